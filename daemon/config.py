@@ -1,0 +1,187 @@
+"""Load a profile once into frozen typed objects.
+
+A profile is YAML with one mapping per section (``printer:``, ``optimizer:``,
+...). Every key is checked against the dataclass that declares it: an unknown
+key, a wrong type or an out-of-range value raises :class:`ConfigError` with one
+line naming the key, the value and what is allowed. Defaults are the
+dataclass defaults, which equal ``config/default.yaml`` (a test keeps them in
+step). ``overrides`` are ``section.key=value`` strings, values parsed as YAML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Iterable
+
+import yaml
+
+from gcode.settings import (GcodeSettings, MeshSettings, ObjectiveSettings, OptimizerSettings,
+                            PrinterSettings, SettingsError, SlicerSettings, ToolpathSettings)
+from daemon.settings import SerialSettings
+
+
+class ConfigError(ValueError):
+    """A user error in a profile or an override: one line, shown as is."""
+
+
+@dataclass(frozen=True)
+class Config:
+    printer: PrinterSettings = PrinterSettings()
+    mesh: MeshSettings = MeshSettings()
+    objective: ObjectiveSettings = ObjectiveSettings()
+    optimizer: OptimizerSettings = OptimizerSettings()
+    slicer: SlicerSettings = SlicerSettings()
+    toolpaths: ToolpathSettings = ToolpathSettings()
+    gcode: GcodeSettings = GcodeSettings()
+    serial: SerialSettings = SerialSettings()
+    source: str = "built-in default"
+
+
+def _describe(meta: dict, kind: str) -> str:
+    parts = [kind]
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    if meta.get("above") is not None:
+        parts.append(f"> {meta['above']:g}")
+    if meta.get("min") is not None:
+        parts.append(f">= {meta['min']:g}")
+    if meta.get("max") is not None:
+        parts.append(f"<= {meta['max']:g}")
+    return " ".join(parts)
+
+
+def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
+    kind = {bool: "true or false", int: "an integer", float: "a number",
+            str: "a string"}.get(ftype, str(ftype))
+
+    def fail() -> typing.NoReturn:
+        raise ConfigError(f"config: {key} = {value!r}: expected {_describe(meta, kind)}")
+
+    if ftype is bool:
+        if not isinstance(value, bool):
+            fail()
+        return value
+    if ftype is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                fail()
+    elif ftype is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail()
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            fail()
+    elif ftype is str:
+        if not isinstance(value, str):
+            fail()
+        if meta.get("choices") and value not in meta["choices"]:
+            fail()
+        return value
+    else:  # pragma: no cover - a settings class declared a type we do not handle
+        raise TypeError(f"{key}: unsupported setting type {ftype!r}")
+    if meta.get("above") is not None and not value > meta["above"]:
+        fail()
+    if meta.get("min") is not None and value < meta["min"]:
+        fail()
+    if meta.get("max") is not None and value > meta["max"]:
+        fail()
+    return value
+
+
+def _build_section(name: str, cls: type, raw: Any, base: Any) -> Any:
+    if raw is None:
+        return base
+    if not isinstance(raw, dict):
+        raise ConfigError(f"config: {name} = {raw!r}: expected a mapping of keys")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    values = {}
+    for key, value in raw.items():
+        if key not in known:
+            allowed = ", ".join(sorted(known))
+            raise ConfigError(f"config: unknown key {name}.{key}; {name} takes: {allowed}")
+        values[key] = _coerce(f"{name}.{key}", value, hints[key], dict(known[key].metadata))
+    section = dataclasses.replace(base, **values)
+    check = getattr(section, "check", None)
+    if check is not None:
+        try:
+            check()
+        except SettingsError as exc:
+            raise ConfigError(f"config: {exc}") from None
+    return section
+
+
+_SECTIONS = {name: cls for name, cls in typing.get_type_hints(Config).items() if name != "source"}
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``'optimizer.seed=3'`` -> ``('optimizer', 'seed', 3)``."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    path, _, raw_value = text.partition("=")
+    section, dot, key = path.strip().partition(".")
+    if not dot or not key or "." in key:
+        raise ConfigError(f"--set {text!r}: expected section.key=value, e.g. optimizer.seed=3")
+    try:
+        value = yaml.safe_load(raw_value) if raw_value.strip() else ""
+    except yaml.YAMLError:
+        value = raw_value
+    return section, key, value
+
+
+def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-in default",
+                 base: Config | None = None) -> Config:
+    """Validate a parsed YAML document (plus overrides) into a :class:`Config`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config {source}: expected a mapping of sections, got {data!r}")
+    merged: dict[str, dict] = {}
+    for section, raw in data.items():
+        if section not in _SECTIONS:
+            allowed = ", ".join(_SECTIONS)
+            raise ConfigError(f"config {source}: unknown section {section!r}; sections are: {allowed}")
+        if raw is not None and not isinstance(raw, dict):
+            raise ConfigError(f"config: {section} = {raw!r}: expected a mapping of keys")
+        merged[section] = dict(raw or {})
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section not in _SECTIONS:
+            allowed = ", ".join(_SECTIONS)
+            raise ConfigError(f"--set {text!r}: unknown section {section!r}; sections are: {allowed}")
+        merged.setdefault(section, {})[key] = value
+    base = base or Config()
+    built = {name: _build_section(name, cls, merged.get(name), getattr(base, name))
+             for name, cls in _SECTIONS.items()}
+    return Config(**built, source=source)
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Read a profile file (or the built-in default when ``path`` is None)."""
+    if path is None:
+        return build_config({}, overrides)
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config {path}: cannot read: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or "not valid YAML"
+        raise ConfigError(f"config {path}:{where}: {problem}") from None
+    return build_config(data, overrides, source=str(path))
+
+
+def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """The profile as plain data (for ``slicerd config`` and the job record)."""
+    return {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}

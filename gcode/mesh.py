@@ -1,0 +1,258 @@
+"""Mesh intake: a model file in, a validated :class:`gcode.types.Mesh` out.
+
+Binary STL is read here directly (the header count is checked against the
+file size before anything is parsed, so a truncated or lying file is refused
+at once); ASCII STL, OBJ, PLY and 3MF go through trimesh. Units are mm.
+
+Refused with :class:`InputError` (one line naming the file): missing or empty
+file, not a mesh, truncated binary STL, a facet count that disagrees with the
+file size, NaN/inf coordinates, zero area or volume, more facets than the cap.
+Accepted with a warning: open meshes (holes are counted), degenerate and
+duplicate facets (dropped), inside-out winding (flipped).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gcode.errors import InputError
+from gcode.settings import MeshSettings
+from gcode.types import Mesh, frozen_array
+
+SUFFIXES = (".stl", ".obj", ".ply", ".3mf")
+
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
+_STL_HEADER = 84
+
+
+def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings()) -> Mesh:
+    """Read and validate a model file."""
+    path = Path(path)
+    name = path.name
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise InputError(f"{name}: unsupported file type {path.suffix or '(none)'!r}; "
+                         f"expected one of {', '.join(SUFFIXES)}")
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise InputError(f"{name}: no such file") from None
+    if size == 0:
+        raise InputError(f"{name}: empty file (0 bytes)")
+    if size > settings.max_file_size_mb * 1024 * 1024:
+        raise InputError(f"{name}: file is {size / 1048576:.1f} MB, above the "
+                         f"{settings.max_file_size_mb:g} MB cap (mesh.max_file_size_mb)")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
+    if suffix == ".stl":
+        triangles = _read_stl(name, data, settings)
+    else:
+        triangles = _read_with_trimesh(name, data, suffix, settings)
+    return mesh_from_triangles(name, triangles, settings)
+
+
+def _read_stl(name: str, data: bytes, settings: MeshSettings) -> np.ndarray:
+    size = len(data)
+    head = data[:1024].lstrip()
+    looks_ascii = head[:5].lower() == b"solid" and (b"facet" in data[:4096] or size < _STL_HEADER)
+    if size >= _STL_HEADER:
+        count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+        expected = _STL_HEADER + 50 * count
+        if expected == size and not (looks_ascii and count == 0):
+            _check_cap(name, count, settings)
+            records = np.frombuffer(data, dtype=_STL_RECORD, count=count, offset=_STL_HEADER)
+            return records["vertices"].astype(np.float64)
+    if looks_ascii:
+        return _read_with_trimesh(name, data, ".stl", settings)
+    if size < _STL_HEADER:
+        raise InputError(f"{name}: not a mesh: {size} bytes is too short for a binary STL "
+                         f"(84-byte header) and it is not ASCII STL")
+    if count == 0:
+        raise InputError(f"{name}: binary STL header says 0 facets")
+    if expected > size:
+        have = (size - _STL_HEADER) // 50
+        raise InputError(f"{name}: truncated binary STL: header says {count} facets "
+                         f"({expected} bytes) but the file has {size} bytes ({have} whole facets)")
+    raise InputError(f"{name}: facet count {count} in the binary STL header disagrees with the "
+                     f"file size ({size} bytes; {count} facets need {expected})")
+
+
+def _check_cap(name: str, count: int, settings: MeshSettings) -> None:
+    if count > settings.max_facets:
+        raise InputError(f"{name}: {count} facets, above the cap of {settings.max_facets} "
+                         f"(mesh.max_facets)")
+
+
+def _read_with_trimesh(name: str, data: bytes, suffix: str, settings: MeshSettings) -> np.ndarray:
+    import io
+    import trimesh
+
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=suffix.lstrip("."), force="mesh",
+                              process=False)
+    except Exception as exc:  # trimesh raises many kinds for bad files
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{name}: not a mesh: {reason[:200]}") from None
+    faces = getattr(loaded, "faces", None)
+    vertices = getattr(loaded, "vertices", None)
+    if faces is None or vertices is None or len(faces) == 0:
+        raise InputError(f"{name}: not a mesh: no triangles found")
+    faces = np.asarray(faces, dtype=np.int64)
+    _check_cap(name, len(faces), settings)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    return vertices[faces]
+
+
+def mesh_from_triangles(name: str, triangles: np.ndarray,
+                        settings: MeshSettings = MeshSettings()) -> Mesh:
+    """Validate triangle soup ``(s, 3, 3) float`` into a :class:`Mesh`.
+
+    Identical vertex coordinates are merged, degenerate and duplicate facets
+    dropped, and the winding of a closed inside-out mesh flipped.
+    """
+    triangles = np.asarray(triangles, dtype=np.float64)
+    if triangles.ndim != 3 or triangles.shape[1:] != (3, 3):
+        raise ValueError(f"triangles must be (s, 3, 3), got {triangles.shape}")
+    if len(triangles) == 0:
+        raise InputError(f"{name}: not a mesh: no triangles found")
+    _check_cap(name, len(triangles), settings)
+    finite = np.isfinite(triangles).all(axis=(1, 2))
+    if not finite.all():
+        bad = int((~finite).sum())
+        raise InputError(f"{name}: {bad} facets have NaN or infinite coordinates")
+
+    warnings: list[str] = []
+    vertices, inverse = merge_vertices(triangles.reshape(-1, 3), settings.merge_tolerance_mm)
+    faces = inverse.reshape(-1, 3)
+
+    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                     vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    doubled = np.linalg.norm(cross, axis=1)
+    scale = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
+    repeated = ((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2])
+                | (faces[:, 0] == faces[:, 2]))
+    degenerate = repeated | (doubled <= (scale * 1e-9) ** 2)
+    if degenerate.all():
+        raise InputError(f"{name}: zero surface area: all {len(faces)} facets are degenerate")
+    keys = np.ascontiguousarray(np.sort(faces, axis=1))
+    _, first = np.unique(keys.view(np.dtype((np.void, 24))).ravel(), return_index=True)
+    duplicate = np.ones(len(faces), dtype=bool)
+    duplicate[first] = False
+    duplicate &= ~degenerate
+    keep = ~(degenerate | duplicate)
+    if degenerate.any():
+        warnings.append(f"{int(degenerate.sum())} degenerate facets dropped")
+    if duplicate.any():
+        warnings.append(f"{int(duplicate.sum())} duplicate facets dropped")
+    faces = faces[keep]
+    cross = cross[keep]
+    doubled = doubled[keep]
+
+    used = np.unique(faces)
+    if len(used) != len(vertices):
+        remap = np.full(len(vertices), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        vertices = vertices[used]
+        faces = remap[faces]
+
+    extents = np.ptp(vertices, axis=0)
+    if (extents <= scale * 1e-9).any() or scale == 0.0:
+        raise InputError(f"{name}: zero volume: the model is flat "
+                         f"({extents[0]:.3g} x {extents[1]:.3g} x {extents[2]:.3g} mm)")
+
+    boundary_edges, holes, consistent = _edge_report(faces)
+    is_closed = boundary_edges == 0 and consistent
+    volume = float(np.einsum("ij,ij->i", vertices[faces[:, 0]], cross).sum() / 6.0)
+    if is_closed:
+        if abs(volume) <= 1e-9 * scale ** 3:
+            raise InputError(f"{name}: zero volume: the closed surface encloses nothing")
+        if volume < 0:
+            faces = faces[:, ::-1].copy()
+            cross = -cross
+            volume = -volume
+            warnings.append("inside-out mesh: facet winding flipped")
+    else:
+        if boundary_edges:
+            warnings.append(f"open mesh: {holes} holes ({boundary_edges} boundary edges)")
+        if not consistent:
+            warnings.append("inconsistent facet winding or non-manifold edges")
+        volume = abs(volume)
+
+    normals = cross / doubled[:, None]
+    return Mesh(name=name, vertices=frozen_array(vertices), faces=frozen_array(faces),
+                face_normals=frozen_array(normals), face_areas=frozen_array(doubled / 2.0),
+                is_closed=bool(is_closed), volume_mm3=volume, warnings=tuple(warnings))
+
+
+def merge_vertices(points: np.ndarray, tolerance_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge ``(m, 3)`` points closer than ``tolerance_mm``.
+
+    Returns ``(vertices (n, 3), inverse (m,) int64)`` with
+    ``vertices[inverse]`` ~= ``points``. Exact duplicates are merged by a
+    byte-level unique; near ones (float32 round-off in STL exports) by a
+    k-d tree over the unique points, joined transitively.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    points = points + 0.0  # folds -0.0 into 0.0 so the byte compare sees them equal
+    keys = points.view(np.dtype((np.void, points.dtype.itemsize * 3))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    unique = points[first]
+    inverse = inverse.ravel().astype(np.int64)
+    if tolerance_mm <= 0 or len(unique) < 2:
+        return unique, inverse
+    pairs = cKDTree(unique).query_pairs(tolerance_mm, output_type="ndarray")
+    if len(pairs) == 0:
+        return unique, inverse
+    n = len(unique)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    # representative: the first unique point of each component
+    order = np.argsort(label, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(label[order]) != 0])
+    representative = order[starts]
+    return unique[representative], label[inverse].astype(np.int64)
+
+
+def _edge_report(faces: np.ndarray) -> tuple[int, int, bool]:
+    """(boundary edge count, hole count, every interior edge used twice with
+    opposite directions)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    n = int(faces.max()) + 1
+    codes, inverse, counts = np.unique(undirected[:, 0] * n + undirected[:, 1],
+                                       return_inverse=True, return_counts=True)
+    uniq = np.stack([codes // n, codes % n], axis=1)
+    inverse = inverse.ravel()
+    forward = directed[:, 0] < directed[:, 1]
+    # per undirected edge: how many of its uses run low->high
+    forward_uses = np.bincount(inverse, weights=forward, minlength=len(uniq))
+    interior = counts == 2
+    consistent = bool((counts <= 2).all() and (forward_uses[interior] == 1).all())
+    boundary = uniq[counts == 1]
+    if len(boundary) == 0:
+        return 0, 0, consistent
+    nodes, local = np.unique(boundary, return_inverse=True)
+    local = local.reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])),
+                       shape=(len(nodes), len(nodes)))
+    holes, _ = connected_components(graph, directed=False)
+    return int(len(boundary)), int(holes), consistent
+
+
+def mesh_from_trimesh(name: str, tm, settings: MeshSettings = MeshSettings()) -> Mesh:
+    """Wrap a ``trimesh.Trimesh`` (tests build closed-form shapes this way)."""
+    vertices = np.asarray(tm.vertices, dtype=np.float64)
+    faces = np.asarray(tm.faces, dtype=np.int64)
+    return mesh_from_triangles(name, vertices[faces], settings)
