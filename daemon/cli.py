@@ -19,6 +19,9 @@ from daemon.config import Config, ConfigError, load_config
 # Modules that contribute subcommands, in --help order.
 COMMAND_MODULES = (
     "daemon.cmd_optimize",
+    "daemon.cmd_config",
+    "daemon.cmd_slice",
+    "daemon.cmd_run",
 )
 
 

@@ -20,7 +20,7 @@ import yaml
 
 from gcode.settings import (GcodeSettings, MeshSettings, ObjectiveSettings, OptimizerSettings,
                             PrinterSettings, SettingsError, SlicerSettings, ToolpathSettings)
-from daemon.settings import SerialSettings
+from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings
 
 
 class ConfigError(ValueError):
@@ -37,7 +37,17 @@ class Config:
     toolpaths: ToolpathSettings = ToolpathSettings()
     gcode: GcodeSettings = GcodeSettings()
     serial: SerialSettings = SerialSettings()
+    daemon: DaemonSettings = DaemonSettings()
+    # None: no ``printers:`` list, one printer from the serial section;
+    # () : ``printers: []``, slice only.
+    printers: tuple[PrinterEntry, ...] | None = None
     source: str = "built-in default"
+
+    def printer_entries(self) -> tuple[PrinterEntry, ...]:
+        """The printers to drive: the list, or one named 'printer' from ``serial``."""
+        if self.printers is None:
+            return (PrinterEntry(name="printer", port=self.serial.port, baud=self.serial.baud),)
+        return self.printers
 
 
 def _describe(meta: dict, kind: str) -> str:
@@ -116,7 +126,28 @@ def _build_section(name: str, cls: type, raw: Any, base: Any) -> Any:
     return section
 
 
-_SECTIONS = {name: cls for name, cls in typing.get_type_hints(Config).items() if name != "source"}
+_SECTIONS = {name: cls for name, cls in typing.get_type_hints(Config).items()
+             if name not in ("source", "printers")}
+_LISTS = ("printers",)
+
+
+def _build_printers(raw: Any, source: str) -> tuple[PrinterEntry, ...]:
+    if not isinstance(raw, list):
+        raise ConfigError(f"config: printers = {raw!r}: expected a list of printer entries "
+                          f"(name, port, baud, profile)")
+    entries = []
+    for index, item in enumerate(raw):
+        if not isinstance(item, dict):
+            raise ConfigError(f"config: printers[{index}] = {item!r}: expected a mapping "
+                              f"with name, port, baud, profile")
+        if "name" not in item:
+            raise ConfigError(f"config: printers[{index}]: missing key name")
+        entry = _build_section(f"printers[{index}]", PrinterEntry, item, PrinterEntry())
+        if entry.name in {e.name for e in entries}:
+            raise ConfigError(f"config: printers[{index}].name = {entry.name!r}: "
+                              f"used by an earlier printer")
+        entries.append(entry)
+    return tuple(entries)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -142,9 +173,14 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
     if not isinstance(data, dict):
         raise ConfigError(f"config {source}: expected a mapping of sections, got {data!r}")
     merged: dict[str, dict] = {}
+    base = base or Config()
+    printers = base.printers
     for section, raw in data.items():
+        if section in _LISTS:
+            printers = _build_printers(raw, source)
+            continue
         if section not in _SECTIONS:
-            allowed = ", ".join(_SECTIONS)
+            allowed = ", ".join((*_SECTIONS, *_LISTS))
             raise ConfigError(f"config {source}: unknown section {section!r}; sections are: {allowed}")
         if raw is not None and not isinstance(raw, dict):
             raise ConfigError(f"config: {section} = {raw!r}: expected a mapping of keys")
@@ -155,10 +191,9 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
             allowed = ", ".join(_SECTIONS)
             raise ConfigError(f"--set {text!r}: unknown section {section!r}; sections are: {allowed}")
         merged.setdefault(section, {})[key] = value
-    base = base or Config()
     built = {name: _build_section(name, cls, merged.get(name), getattr(base, name))
              for name, cls in _SECTIONS.items()}
-    return Config(**built, source=source)
+    return Config(**built, printers=printers, source=source)
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
@@ -184,4 +219,67 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
 
 def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
     """The profile as plain data (for ``slicerd config`` and the job record)."""
-    return {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
+    data: dict[str, Any] = {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
+    if config.printers is not None:
+        data["printers"] = [dataclasses.asdict(entry) for entry in config.printers]
+    return data
+
+
+def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str] = ()) -> Config:
+    """The profile one printer slices with: ``entry.profile`` over ``config``,
+    then the ``--set`` overrides again (they win), with the entry's port and baud
+    in ``serial``. A printer profile holds stage sections only."""
+    if not entry.profile:
+        merged = config
+    else:
+        path = Path(entry.profile)
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"config printers.{entry.name}.profile {path}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config printers.{entry.name}.profile {path}: cannot read: "
+                              f"{exc}") from None
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" line {mark.line + 1}" if mark is not None else ""
+            raise ConfigError(f"config {path}:{where}: "
+                              f"{getattr(exc, 'problem', None) or 'not valid YAML'}") from None
+        if isinstance(data, dict):
+            for section in ("daemon", *_LISTS):
+                if section in data:
+                    raise ConfigError(f"config {path}: section {section!r} belongs in the main "
+                                      f"profile, not in printer {entry.name!r}'s profile")
+        merged = build_config(data, overrides, source=str(path), base=config)
+    serial = dataclasses.replace(merged.serial, port=entry.port, baud=entry.baud)
+    return dataclasses.replace(merged, serial=serial)
+
+
+def _yaml_scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        text = repr(value)
+        mantissa, e, exponent = text.partition("e")
+        if e and "." not in mantissa:       # YAML 1.1 reads 1e-05 as a string
+            text = f"{mantissa}.0e{exponent}"
+        return text
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    return repr(value)
+
+
+def render_profile(config: Config, header: str = "") -> str:
+    """The profile as commented YAML that :func:`load_config` reads back to ``config``."""
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    if lines:
+        lines.append("")
+    for name, cls in _SECTIONS.items():
+        section = getattr(config, name)
+        lines.append(f"{name}:")
+        for f in fields(cls):
+            doc = f.metadata.get("doc")
+            comment = f"   # {doc}" if doc else ""
+            lines.append(f"  {f.name}: {_yaml_scalar(getattr(section, f.name))}{comment}")
+        lines.append("")
+    return "\n".join(lines)

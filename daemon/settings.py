@@ -6,9 +6,10 @@ section, bounds declared with :func:`gcode.settings.setting`.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
-from gcode.settings import setting
+from gcode.settings import SettingsError, setting
 
 
 @dataclass(frozen=True)
@@ -20,3 +21,66 @@ class SerialSettings:
     response_timeout_s: float = setting(10.0, above=0, doc="silence before an M105 probe")
     safe_stop_gcode: str = setting("M104 S0\nM140 S0\nM107\nM84",
                                    doc="sent on cancel and failure while the printer listens")
+    rx_buffer_size: int = setting(128, min=16, max=65536,
+                                  doc="the printer's RX_BUFFER_SIZE: bytes in flight in window mode")
+    blocking_timeout_s: float = setting(
+        1800.0, above=0, doc="silence allowed while M109/M190/G28/G29/G4/M400 runs")
+    max_resend_repeats: int = setting(
+        10, min=1, doc="the same line requested this often in a row ends the job")
+    autoreport_interval_s: int = setting(
+        2, min=0, max=60, doc="M155 temperature autoreport when offered; 0 = off")
+    progress_interval_s: float = setting(0.25, above=0, doc="progress callback period")
+
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """The ``daemon:`` section: folders, completeness check, limits, behaviour.
+
+    Relative folders are taken from the directory ``slicerd run`` starts in.
+    ``done/`` and ``failed/`` sit beside the inbox by default; ``work/`` holds
+    claimed files, the job store and the control socket.
+    """
+
+    inbox: str = setting("inbox", doc="watched folder; one subfolder per printer, files at the "
+                                      "top are served by the first idle printer")
+    done_dir: str = setting("done", doc="outcomes that printed (or sliced, with no printer)")
+    failed_dir: str = setting("failed", doc="refused, failed, cancelled and interrupted jobs")
+    work_dir: str = setting("work", doc="claimed files, the job store and the control socket; must "
+                                        "be on the inbox's file system (claims are renames)")
+    db_path: str = setting("", doc="job store (SQLite, WAL); empty = WORK_DIR/slicerd.db")
+    socket_path: str = setting("", doc="control socket (mode 0600); empty = WORK_DIR/control.sock")
+    stable_time_s: float = setting(2.0, min=0, max=3600,
+                                   doc="size and mtime unchanged this long before a file is taken")
+    watch: str = setting("auto", choices=("auto", "inotify", "poll"),
+                         doc="auto: watchdog's native observer, polling if it cannot start")
+    poll_interval_s: float = setting(1.0, above=0, max=3600,
+                                     doc="rescan period (the polling fallback, and the safety net)")
+    max_file_size_mb: float = setting(512.0, above=0,
+                                      doc="larger inbox files are refused before they are read")
+    job_timeout_s: float = setting(900.0, above=0, doc="wall time for one model's slicing")
+    job_memory_mb: float = setting(4096.0, min=64, doc="address-space limit of the slicing child")
+    max_jobs_per_printer_queue: int = setting(10_000, min=1)
+    reprocess_duplicates: bool = setting(
+        False, doc="process a file whose content equals an earlier done or active job's")
+    on_sigterm: str = setting("stop", choices=("stop", "finish"),
+                              doc="stop: cancel the print (safe-stop, job interrupted); "
+                                  "finish: let the current print end, then exit")
+
+
+@dataclass(frozen=True)
+class PrinterEntry:
+    """One item of the ``printers:`` list."""
+
+    name: str = setting("", doc="letters, digits, _ . -; also the inbox subfolder's name")
+    port: str = setting("virtual", doc="'virtual' (built-in virtual printer) or a device path")
+    baud: int = setting(115200, min=0, doc="0 leaves the port's speed alone (ptys)")
+    profile: str = setting("", doc="profile YAML applied over the main one for this printer")
+
+    def check(self) -> None:
+        if not _SAFE_NAME.match(self.name):
+            raise SettingsError(
+                f"printers.name = {self.name!r}: expected 1-64 letters, digits, '_', '.', '-' "
+                f"(it names the inbox subfolder)")

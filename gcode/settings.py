@@ -94,45 +94,150 @@ class OptimizerSettings:
     polish: bool = setting(True, doc="refine the best point locally on the exact objective")
     fit_build_volume: bool = setting(True, doc="directions whose part does not fit are infeasible")
     normal_bins: int = setting(
-        24, min=0, max=400,
+        12, min=0, max=400,
         doc="cube-map bins per axis for the fast objective inside the search; 0 = exact")
 
 
 @dataclass(frozen=True)
 class SlicerSettings:
     adaptive: bool = setting(False, doc="adaptive layer plan (the paper's AAD) instead of uniform")
-    adaptive_area_deviation: float = setting(0.05, above=0, max=1)
-    adaptive_area_threshold_mm2: float = setting(0.28, min=0)
+    adaptive_area_deviation: float = setting(
+        0.05, above=0, max=1,
+        doc="AAD: a layer may be as thick as keeps area(bottom xor top section) within this "
+            "fraction of the bottom section's area (paper: 5 %)")
+    adaptive_area_threshold_mm2: float = setting(
+        0.28, min=0, doc="AAD: ... or within this absolute area (paper: 0.28 mm^2)")
     min_loop_area_mm2: float = setting(0.01, min=0, doc="smaller loops are dropped")
     gap_close_mm: float = setting(0.5, min=0, doc="open chains with a smaller gap are closed")
+    gap_close_ratio: float = setting(
+        0.05, min=0, max=1,
+        doc="open chains whose gap is at most this fraction of their length are closed too "
+            "(a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm")
     measure_samples: int = setting(4, min=1, max=64,
                                    doc="cross-sections per layer for the measured volume error")
 
 
 @dataclass(frozen=True)
 class ToolpathSettings:
+    """Walls, skins, infill, adhesion, travel (the ``toolpaths:`` section).
+
+    Extrusion widths are factors of the nozzle diameter; line spacing follows
+    the flow cross-section (a rectangle with semicircular ends), so
+    ``spacing = w - h * (1 - pi/4)``.
+    """
+
     perimeters: int = setting(2, min=0, max=50)
     extrusion_width_factor: float = setting(1.125, min=0.5, max=3,
                                             doc="extrusion width = factor x nozzle")
+    first_layer_width_factor: float = setting(1.125, min=0.5, max=3,
+                                              doc="first-layer extrusion width = factor x nozzle")
+    wall_order: str = setting("inner_first", choices=("inner_first", "outer_first"),
+                              doc="print the outer wall last (inner_first) or first")
+    thin_walls: bool = setting(True, doc="regions too thin for a wall get a single centre line")
     infill_percent: float = setting(20.0, min=0, max=100)
     infill_pattern: str = setting("grid", choices=("rectilinear", "grid"))
+    infill_angle_deg: float = setting(45.0, min=-180, max=180,
+                                      doc="sparse and solid infill run at +/- this angle")
+    infill_overlap_percent: float = setting(
+        25.0, min=0, max=100, doc="sparse infill reaches this % of a width into the walls")
+    skin_overlap_percent: float = setting(
+        0.0, min=0, max=100, doc="solid infill reaches this % of a width into the walls")
     top_layers: int = setting(4, min=0)
     bottom_layers: int = setting(3, min=0)
-    min_skin_thickness_mm: float = setting(0.7, min=0)
-    print_speed_mm_s: float = setting(60.0, above=0)
+    min_skin_thickness_mm: float = setting(
+        0.7, min=0, doc="top/bottom skins are at least this thick, whatever the layer heights")
+    print_speed_mm_s: float = setting(60.0, above=0, doc="infill and solid infill")
+    wall_speed_mm_s: float = setting(45.0, above=0, doc="inner walls")
+    outer_wall_speed_mm_s: float = setting(35.0, above=0)
     travel_speed_mm_s: float = setting(150.0, above=0)
-    first_layer_speed_mm_s: float = setting(25.0, above=0)
+    first_layer_speed_mm_s: float = setting(25.0, above=0, doc="every extrusion of layer 0")
     retract_length_mm: float = setting(0.8, min=0)
     retract_speed_mm_s: float = setting(35.0, above=0)
-    z_hop_mm: float = setting(0.0, min=0)
+    retract_min_travel_mm: float = setting(
+        1.5, min=0, doc="travels longer than this retract; shorter ones only when they "
+                        "leave the part (cross a perimeter)")
+    z_hop_mm: float = setting(0.0, min=0, max=10, doc="lift on every retracted travel; 0 = off")
     adhesion: str = setting("skirt", choices=("skirt", "brim", "none"))
+    skirt_loops: int = setting(1, min=1, max=50)
+    skirt_distance_mm: float = setting(6.0, min=0, max=100)
+    brim_width_mm: float = setting(5.0, above=0, max=100)
+    resolution_mm: float = setting(
+        0.0125, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
+
+
+_TEMPLATE_VARIABLES = (
+    "nozzle_temp_c", "first_layer_nozzle_temp_c", "bed_temp_c", "first_layer_bed_temp_c",
+    "bed_x_mm", "bed_y_mm", "max_z_mm", "layer_height_mm", "first_layer_height_mm",
+    "nozzle_diameter_mm", "filament_diameter_mm", "print_height_mm", "layer_count",
+    "printer_name", "travel_speed_mm_min")
+
+DEFAULT_START_GCODE = (
+    "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\n"
+    "M104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\n"
+    "G28 ; home all axes\n"
+    "M190 S{first_layer_bed_temp_c} ; wait for the bed\n"
+    "M109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\n"
+    "G90 ; absolute XYZ\n"
+    "G1 Z5 F{travel_speed_mm_min} ; lift off the bed")
+
+DEFAULT_END_GCODE = (
+    "M104 S0 ; nozzle off\n"
+    "M140 S0 ; bed off\n"
+    "M107 ; fan off\n"
+    "G91\n"
+    "G1 Z10 F600 ; lift the nozzle off the part\n"
+    "G90\n"
+    "G1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\n"
+    "M84 ; motors off")
+
+
+def template_fields(template: str) -> list[str]:
+    """The ``{name}`` variables a G-code template uses (``{{`` escapes a brace)."""
+    import string
+    return [name for _, name, _, _ in string.Formatter().parse(template) if name is not None]
 
 
 @dataclass(frozen=True)
 class GcodeSettings:
+    """Marlin G-code: temperatures, fan, templates, motion limits (the ``gcode:`` section).
+
+    ``start_gcode`` / ``end_gcode`` are templates: ``{bed_temp_c}``,
+    ``{layer_height_mm}``, ... (see ``template_variables``) are filled in.
+    If the start template lacks M190/M109 or G28 the writer adds them in
+    front, so nothing moves before homing and heating.
+    The limits are written as M201/M203/M204/M205 so the printer plans with
+    the values the time estimate used.
+    """
+
     nozzle_temp_c: float = setting(210.0, min=0, max=450)
     first_layer_nozzle_temp_c: float = setting(215.0, min=0, max=450)
     bed_temp_c: float = setting(60.0, min=0, max=150)
     first_layer_bed_temp_c: float = setting(60.0, min=0, max=150)
     relative_e: bool = setting(False, doc="M83 instead of M82")
-    max_acceleration_mm_s2: float = setting(1000.0, above=0)
+    fan_percent: float = setting(100.0, min=0, max=100, doc="part fan from fan_start_layer on")
+    fan_start_layer: int = setting(1, min=0, doc="fan is off below this layer index (0 = first)")
+    start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
+    end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
+    max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")
+    travel_acceleration_mm_s2: float = setting(1500.0, above=0, doc="travel moves (M204 T)")
+    retract_acceleration_mm_s2: float = setting(1000.0, above=0, doc="E-only moves (M204 R)")
+    max_feedrate_xy_mm_s: float = setting(300.0, above=0, doc="per axis (M203 X Y)")
+    max_feedrate_z_mm_s: float = setting(12.0, above=0, doc="M203 Z")
+    max_feedrate_e_mm_s: float = setting(120.0, above=0, doc="M203 E")
+    junction_deviation_mm: float = setting(0.013, min=0, max=1,
+                                           doc="Marlin junction deviation (M205 J)")
+    write_machine_limits: bool = setting(True, doc="emit M201/M203/M204/M205 from these values")
+    progress: bool = setting(True, doc="M73 progress and remaining time at each layer")
+
+    def check(self) -> None:
+        for key in ("start_gcode", "end_gcode"):
+            text = getattr(self, key)
+            try:
+                names = template_fields(text)
+            except ValueError as exc:
+                raise SettingsError(f"gcode.{key}: bad template: {exc}") from None
+            for name in names:
+                if name not in _TEMPLATE_VARIABLES:
+                    raise SettingsError(
+                        f"gcode.{key}: unknown variable {{{name}}}; known: "
+                        + ", ".join(_TEMPLATE_VARIABLES))

@@ -109,7 +109,9 @@ class SliceLayer:
     z_bottom_mm: float
     z_top_mm: float
     z_cut_mm: float
-    region: object             # shapely.geometry.MultiPolygon
+    region: object             # shapely.geometry.MultiPolygon: shells CCW, holes CW
+    open_chains_closed: int = 0    # open contour chains closed across a small gap
+    open_chains_dropped: int = 0   # open contour chains that could not be closed
 
     @property
     def height_mm(self) -> float:
@@ -122,3 +124,76 @@ class SlicedModel:
     plan: LayerPlan
     layers: tuple[SliceLayer, ...]
     warnings: tuple[str, ...] = ()
+
+
+# --- toolpaths and G-code (issue 4) -------------------------------------------------------
+
+#: Extrusion kinds, in the order their codes are numbered in :class:`MoveProgram`.
+PATH_KINDS = ("wall-outer", "wall-inner", "thin-wall", "skin", "infill", "skirt", "brim")
+
+
+@dataclass(frozen=True, eq=False)
+class ExtrusionPath:
+    """One continuous extrusion: a polyline in bed XY at its layer's height.
+
+    Closed loops repeat their first point at the end. The filament it needs is
+    ``length * height * (width - height * (1 - pi/4)) / filament area``.
+    """
+
+    kind: str                  # one of PATH_KINDS
+    points: np.ndarray         # (n, 2) float64, bed XY mm, n >= 2
+    width_mm: float
+    speed_mm_s: float
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+
+
+@dataclass(frozen=True)
+class LayerToolpaths:
+    """A layer's extrusions in print order; ``retract[i]`` says whether the
+    travel to ``paths[i]`` retracts (long, or leaving the part)."""
+
+    index: int
+    z_mm: float                # nozzle height: the layer's top
+    height_mm: float
+    paths: tuple[ExtrusionPath, ...]
+    retract: tuple[bool, ...]
+    region_area_mm2: float     # area of the slice region the paths fill
+
+
+@dataclass(frozen=True)
+class Toolpaths:
+    layers: tuple[LayerToolpaths, ...]
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def path_count(self) -> int:
+        return sum(len(layer.paths) for layer in self.layers)
+
+
+#: Move kinds of :class:`MoveProgram` beyond the extrusion kinds.
+MOVE_KINDS = PATH_KINDS + ("travel", "retract", "unretract", "z")
+
+
+@dataclass(frozen=True, eq=False)
+class MoveProgram:
+    """Every machine move in order, as arrays (the writer renders them as G1).
+
+    ``kind`` indexes :data:`MOVE_KINDS`; ``e_mm`` is the filament fed by the
+    move (negative for a retraction); ``layer`` is the layer index (-1 before
+    the first layer).
+    """
+
+    xyz: np.ndarray            # (m, 3) float64, end point of each move, mm
+    e_mm: np.ndarray           # (m,) float64, filament length fed, mm
+    feed_mm_s: np.ndarray      # (m,) float64, commanded speed (of the XYZ path, or of E alone)
+    kind: np.ndarray           # (m,) int8 index into MOVE_KINDS
+    layer: np.ndarray          # (m,) int32
+    start_xyz: tuple[float, float, float]   # where the head is before the first move
+    layer_z_mm: tuple[float, ...]
+    layer_height_mm: tuple[float, ...]
+
+    def __len__(self) -> int:
+        return int(len(self.e_mm))

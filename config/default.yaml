@@ -1,0 +1,128 @@
+# slicerd default profile: a generic 220 x 220 x 250 mm Marlin printer, 0.4 mm nozzle,
+# 1.75 mm PLA. These values equal the built-in defaults that slicerd uses without
+# --config (tests keep them in step; regenerate with: slicerd config > config/default.yaml).
+# Copy it and change what differs for your printer. Every key is checked: an unknown
+# key or an out-of-range value is refused with a one-line error.
+
+printer:
+  name: "Generic Marlin 220x220x250"   # shown in G-code headers
+  bed_x_mm: 220.0
+  bed_y_mm: 220.0
+  max_z_mm: 250.0
+  nozzle_diameter_mm: 0.4
+  filament_diameter_mm: 1.75
+  filament_density_g_cm3: 1.24   # PLA 1.24
+  min_layer_height_mm: 0.08
+  max_layer_height_mm: 0.32
+  first_layer_height_mm: 0.2
+  z_step_mm: 0.04   # layer heights are snapped to multiples of it; 0 disables
+
+mesh:
+  max_facets: 5000000   # models with more facets are refused
+  max_file_size_mb: 512.0
+  merge_tolerance_mm: 1.0e-05   # vertices closer than this are one vertex
+
+objective:
+  k1: 0.6   # weight of the volume error (mm^3)
+  k2: 0.4   # weight of the layer count
+  flat_tolerance_deg: 0.5   # facets this close to a layer plane make no step (eq. 9)
+
+optimizer:
+  iterations: 200
+  population: 20
+  seed: 1
+  initial_head_angle_rad: 0.7853981633974483
+  head_constant_a: 0   # a of eqs. 15/18; 0 means round(sqrt(dimensions + 1))
+  scrounger_fraction: 0.8
+  seed_facet_normals: true   # start members on the dominant facet normals
+  polish: true   # refine the best point locally on the exact objective
+  fit_build_volume: true   # directions whose part does not fit are infeasible
+  normal_bins: 12   # cube-map bins per axis for the fast objective inside the search; 0 = exact
+
+slicer:
+  adaptive: false   # adaptive layer plan (the paper's AAD) instead of uniform
+  adaptive_area_deviation: 0.05   # AAD: a layer may be as thick as keeps area(bottom xor top section) within this fraction of the bottom section's area (paper: 5 %)
+  adaptive_area_threshold_mm2: 0.28   # AAD: ... or within this absolute area (paper: 0.28 mm^2)
+  min_loop_area_mm2: 0.01   # smaller loops are dropped
+  gap_close_mm: 0.5   # open chains with a smaller gap are closed
+  gap_close_ratio: 0.05   # open chains whose gap is at most this fraction of their length are closed too (a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm
+  measure_samples: 4   # cross-sections per layer for the measured volume error
+
+toolpaths:
+  perimeters: 2
+  extrusion_width_factor: 1.125   # extrusion width = factor x nozzle
+  first_layer_width_factor: 1.125   # first-layer extrusion width = factor x nozzle
+  wall_order: "inner_first"   # print the outer wall last (inner_first) or first
+  thin_walls: true   # regions too thin for a wall get a single centre line
+  infill_percent: 20.0
+  infill_pattern: "grid"
+  infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
+  infill_overlap_percent: 25.0   # sparse infill reaches this % of a width into the walls
+  skin_overlap_percent: 0.0   # solid infill reaches this % of a width into the walls
+  top_layers: 4
+  bottom_layers: 3
+  min_skin_thickness_mm: 0.7   # top/bottom skins are at least this thick, whatever the layer heights
+  print_speed_mm_s: 60.0   # infill and solid infill
+  wall_speed_mm_s: 45.0   # inner walls
+  outer_wall_speed_mm_s: 35.0
+  travel_speed_mm_s: 150.0
+  first_layer_speed_mm_s: 25.0   # every extrusion of layer 0
+  retract_length_mm: 0.8
+  retract_speed_mm_s: 35.0
+  retract_min_travel_mm: 1.5   # travels longer than this retract; shorter ones only when they leave the part (cross a perimeter)
+  z_hop_mm: 0.0   # lift on every retracted travel; 0 = off
+  adhesion: "skirt"
+  skirt_loops: 1
+  skirt_distance_mm: 6.0
+  brim_width_mm: 5.0
+  resolution_mm: 0.0125   # paths are simplified to it; no segment is shorter
+
+gcode:
+  nozzle_temp_c: 210.0
+  first_layer_nozzle_temp_c: 215.0
+  bed_temp_c: 60.0
+  first_layer_bed_temp_c: 60.0
+  relative_e: false   # M83 instead of M82
+  fan_percent: 100.0   # part fan from fan_start_layer on
+  fan_start_layer: 1   # fan is off below this layer index (0 = first)
+  start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
+  end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
+  max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)
+  travel_acceleration_mm_s2: 1500.0   # travel moves (M204 T)
+  retract_acceleration_mm_s2: 1000.0   # E-only moves (M204 R)
+  max_feedrate_xy_mm_s: 300.0   # per axis (M203 X Y)
+  max_feedrate_z_mm_s: 12.0   # M203 Z
+  max_feedrate_e_mm_s: 120.0   # M203 E
+  junction_deviation_mm: 0.013   # Marlin junction deviation (M205 J)
+  write_machine_limits: true   # emit M201/M203/M204/M205 from these values
+  progress: true   # M73 progress and remaining time at each layer
+
+serial:
+  port: "virtual"   # 'virtual' (built-in virtual printer) or a device path
+  baud: 115200   # 0 leaves the port's speed alone (ptys)
+  mode: "window"
+  connect_timeout_s: 10.0
+  response_timeout_s: 10.0   # silence before an M105 probe
+  safe_stop_gcode: "M104 S0\nM140 S0\nM107\nM84"   # sent on cancel and failure while the printer listens
+  rx_buffer_size: 128   # the printer's RX_BUFFER_SIZE: bytes in flight in window mode
+  blocking_timeout_s: 1800.0   # silence allowed while M109/M190/G28/G29/G4/M400 runs
+  max_resend_repeats: 10   # the same line requested this often in a row ends the job
+  autoreport_interval_s: 2   # M155 temperature autoreport when offered; 0 = off
+  progress_interval_s: 0.25   # progress callback period
+
+daemon:
+  inbox: "inbox"   # watched folder; one subfolder per printer, files at the top are served by the first idle printer
+  done_dir: "done"   # outcomes that printed (or sliced, with no printer)
+  failed_dir: "failed"   # refused, failed, cancelled and interrupted jobs
+  work_dir: "work"   # claimed files, the job store and the control socket; must be on the inbox's file system (claims are renames)
+  db_path: ""   # job store (SQLite, WAL); empty = WORK_DIR/slicerd.db
+  socket_path: ""   # control socket (mode 0600); empty = WORK_DIR/control.sock
+  stable_time_s: 2.0   # size and mtime unchanged this long before a file is taken
+  watch: "auto"   # auto: watchdog's native observer, polling if it cannot start
+  poll_interval_s: 1.0   # rescan period (the polling fallback, and the safety net)
+  max_file_size_mb: 512.0   # larger inbox files are refused before they are read
+  job_timeout_s: 900.0   # wall time for one model's slicing
+  job_memory_mb: 4096.0   # address-space limit of the slicing child
+  max_jobs_per_printer_queue: 10000
+  reprocess_duplicates: false   # process a file whose content equals an earlier done or active job's
+  on_sigterm: "stop"   # stop: cancel the print (safe-stop, job interrupted); finish: let the current print end, then exit

@@ -1,0 +1,70 @@
+"""``slicerd optimize MODEL``: the build direction and layer height that minimise Y."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from daemon.cli import config_from_args
+from gcode.mesh import load_mesh
+from gcode.optimizer import optimize
+from gcode.types import Orientation
+
+
+def sample_model() -> Path:
+    """The model shipped inside the package (a 20 mm cube, tilted)."""
+    return Path(__file__).resolve().parent.parent / "gcode" / "samples" / "tilted-cube.stl"
+
+
+def register(subparsers, common) -> None:
+    p = subparsers.add_parser(
+        "optimize", parents=[common],
+        help="choose build direction and layer height (GSO)",
+        description="Choose the build direction and layer height that minimise the paper's "
+                    "objective Y = k1*dV + k2*T, by group search optimization.")
+    p.add_argument("model", nargs="?", help="STL/OBJ/PLY/3MF file (default: the bundled sample)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def orientation_record(model: str, facets: int, o: Orientation) -> dict:
+    return {
+        "model": model,
+        "facets": facets,
+        "direction": list(o.direction),
+        "theta1_deg": math.degrees(o.theta1_rad),
+        "theta2_deg": math.degrees(o.theta2_rad),
+        "layer_height_mm": o.layer_height_mm,
+        "volume_error_mm3": o.volume_error_mm3,
+        "layers": o.layers,
+        "height_mm": o.height_mm,
+        "objective": o.objective,
+        "objective_as_placed": o.objective_as_placed,
+        "evaluations": o.evaluations,
+        "seconds": o.seconds,
+    }
+
+
+def run(args) -> int:
+    config = config_from_args(args)
+    path = Path(args.model) if args.model else sample_model()
+    mesh = load_mesh(path, config.mesh)
+    for warning in mesh.warnings:
+        print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)
+    o = optimize(mesh, config.objective, config.optimizer, config.printer)
+    record = orientation_record(str(path), mesh.facet_count, o)
+    if args.json:
+        print(json.dumps(record))
+        return 0
+    x, y, z = o.direction
+    print(f"model            {path} ({mesh.facet_count} facets)")
+    print(f"build direction  ({x:+.5f}, {y:+.5f}, {z:+.5f})  "
+          f"theta1 {record['theta1_deg']:.2f} deg, theta2 {record['theta2_deg']:.2f} deg")
+    print(f"layer height     {o.layer_height_mm:.4f} mm")
+    print(f"volume error     {o.volume_error_mm3:.2f} mm^3 (modelled, eq. 8)")
+    print(f"layers           {o.layers:.1f} (height {o.height_mm:.2f} mm)")
+    print(f"objective Y      {o.objective:.3f}   (as placed, +Z: {o.objective_as_placed:.3f})")
+    print(f"search           {o.evaluations} evaluations in {o.seconds * 1000:.1f} ms")
+    return 0

@@ -1,0 +1,151 @@
+"""``slicerd run`` (the daemon) and its controls ``status``, ``pause``, ``resume``, ``cancel``.
+
+``run`` logs to stderr, one line per event. Under systemd (``JOURNAL_STREAM``
+set) each line starts with its syslog priority (``<6>``) and carries no
+timestamp, which journald turns into levels and times; elsewhere lines carry
+a UTC timestamp and the level name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import time
+
+from daemon.control import ControlError, request
+
+_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+             logging.CRITICAL: 2}
+
+
+class _JournalFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        prio = _PRIORITY.get(record.levelno, 6)
+        # journald reads one entry per line: keep tracebacks in one entry
+        return f"<{prio}>" + text.replace("\n", "\n ")
+
+
+def setup_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("JOURNAL_STREAM"):
+        handler.setFormatter(_JournalFormatter("%(name)s: %(message)s"))
+    else:
+        fmt = logging.Formatter("%(asctime)s.%(msecs)03dZ %(levelname)s %(name)s: %(message)s",
+                                "%Y-%m-%dT%H:%M:%S")
+        fmt.converter = time.gmtime
+        handler.setFormatter(fmt)
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(getattr(logging, level.upper()))
+
+
+def register(subparsers, common) -> None:
+    run = subparsers.add_parser(
+        "run", parents=[common], help="watch the inbox: slice, print, report (the daemon)",
+        description="Watch the inbox; slice every model dropped into it and print it. With no "
+                    "--config: ./inbox, ./done, ./failed, ./work and the built-in virtual "
+                    "printer.")
+    run.add_argument("--log-level", default="info",
+                     choices=("debug", "info", "warning", "error"))
+    run.set_defaults(func=cmd_run)
+
+    status = subparsers.add_parser("status", parents=[common],
+                                   help="queue, current job, progress, temperatures")
+    status.add_argument("--json", action="store_true", help="print the status as JSON")
+    status.set_defaults(func=cmd_status)
+    for name, text in (("pause", "pause the current print (or JOB's)"),
+                       ("resume", "resume paused printing (or JOB's)"),
+                       ("cancel", "cancel JOB (or the current print)")):
+        sub = subparsers.add_parser(name, parents=[common], help=text)
+        sub.add_argument("job", nargs="?", type=int, metavar="JOB", help="job id (see status)")
+        sub.set_defaults(func=cmd_control, control=name)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from daemon.cli import config_from_args
+    from daemon.service import Service
+
+    setup_logging(args.log_level)
+    config = config_from_args(args)
+    service = Service(config, tuple(args.set or ()))
+    signal.signal(signal.SIGTERM, service.signal_handler)
+    signal.signal(signal.SIGINT, service.signal_handler)
+    try:
+        service.start()
+    except OSError as exc:
+        service.shutdown()
+        print(f"slicerd: {exc}", file=sys.stderr)
+        return 2
+    service.wait()
+    return 0
+
+
+def _socket_path(args):
+    from daemon.cli import config_from_args
+    from daemon.service import resolve_paths
+
+    return resolve_paths(config_from_args(args).daemon).socket
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    try:
+        reply = request(_socket_path(args), {"cmd": args.control, "job": args.job})
+    except ControlError as exc:
+        print(f"slicerd: {exc}", file=sys.stderr)
+        return 1
+    if not reply.get("ok"):
+        print(f"slicerd: {reply.get('error')}", file=sys.stderr)
+        return 1
+    print(reply.get("message", "ok"))
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    try:
+        reply = request(_socket_path(args), {"cmd": "status"})
+    except ControlError as exc:
+        print(f"slicerd: {exc}", file=sys.stderr)
+        return 1
+    if not reply.get("ok"):
+        print(f"slicerd: {reply.get('error')}", file=sys.stderr)
+        return 1
+    status = reply["status"]
+    if args.json:
+        print(json.dumps(status, indent=2, ensure_ascii=False))
+        return 0
+    print(f"slicerd pid {status['pid']} since {status['started_at']}, inbox {status['inbox']}"
+          f" ({status['watch']}){', stopping' if status['stopping'] else ''}")
+    for p in status["printers"]:
+        line = f"printer {p['name']} ({p['port']}): {p['state']}"
+        if p.get("offline_reason"):
+            line += f" - {p['offline_reason']}"
+        if p.get("job") is not None:
+            line += f", job {p['job']}"
+        progress = p.get("progress") or {}
+        if progress.get("percent") is not None:
+            line += f", {progress['percent']:.1f} %"
+            if progress.get("eta_s") is not None:
+                line += f", {progress['eta_s']:.0f} s left"
+        temps = p.get("temperatures") or {}
+        if temps:
+            line += ", " + " ".join(
+                f"{k}:{v.get('actual_c', 0):.0f}/{(v.get('target_c') or 0):.0f}"
+                for k, v in temps.items())
+        print(line)
+    if status["queue"]:
+        print("queue:")
+        for j in status["queue"]:
+            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}")
+    else:
+        print("queue: empty")
+    if status["recent"]:
+        print("recent:")
+        for j in status["recent"]:
+            reason = f"  {j['reason']}" if j.get("reason") else ""
+            print(f"  {j['id']:>5}  {j['state']:<11} {j['file']}{reason}")
+    return 0

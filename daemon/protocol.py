@@ -1,0 +1,241 @@
+"""The Marlin serial protocol as pure functions (no I/O, no state).
+
+Both ends of the wire use these: the streaming host (:mod:`daemon.serial_host`)
+formats numbered lines and classifies the printer's replies; the virtual
+printer (:mod:`daemon.virtual_printer`) parses numbered lines and formats
+Marlin's replies. Every parser is tested against a table of real firmware
+lines (``tests/test_serial_protocol.py``).
+
+Host side
+---------
+``checksum(text) -> int``
+    XOR of the bytes, as Marlin computes it over everything before ``*``.
+``format_line(number, command) -> str``
+    ``'N12 G1 X5*87'`` (no newline).
+``clean_command(raw) -> str``
+    A G-code file line without its ``;`` comment and surrounding blanks
+    (``''`` when nothing is left to send).
+``parse_reply(line) -> Reply``
+    One printer line classified: ``ok`` (with ADVANCED_OK ``N``/``P``/``B``
+    and temperatures when present), ``resend``, ``error`` (``fatal`` unless it
+    is a line-number/checksum complaint), ``start``, ``busy``, ``temperature``
+    (autoreport and M109/M190 wait reports), ``capability`` (M115 ``Cap:``),
+    ``firmware`` (M115 first line), ``echo`` and ``other``.
+``parse_temperatures(line) -> dict[str, Temperature]``
+    ``{'T': Temperature(210.0, 215.0), 'B': ...}`` from ``T:210 /215 B:60 /60``.
+
+Printer side
+------------
+``parse_numbered_line(text) -> NumberedLine``
+    Line number, command and whether the checksum is present and right.
+``command_words(command) -> (code, words)``
+    ``'G1 X5 Y-2.5 F3000'`` -> ``('G1', {'X': 5.0, 'Y': -2.5, 'F': 3000.0})``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
+
+# Reply kinds.
+OK = "ok"
+RESEND = "resend"
+ERROR = "error"
+START = "start"
+BUSY = "busy"
+TEMPERATURE = "temperature"
+CAPABILITY = "capability"
+FIRMWARE = "firmware"
+ECHO = "echo"
+OTHER = "other"
+
+# Marlin's own words (Marlin/src/core/language.h), used by the virtual printer.
+ERR_LINE_NUMBER = "Line Number is not Last Line Number+1, Last Line: "
+ERR_CHECKSUM = "checksum mismatch, Last Line: "
+ERR_NO_CHECKSUM = "No Checksum with line number, Last Line: "
+ERR_KILLED = "Printer halted. kill() called!"
+ERR_THERMAL_RUNAWAY = "Thermal Runaway, system stopped! Heater_ID: "
+
+# Error replies about a damaged or out-of-sequence line: the firmware follows
+# them with ``Resend:`` and the job carries on. Every other ``Error:`` stops it.
+_LINE_ERRORS = ("line number", "checksum", "format error", "no line number")
+
+_EMPTY: Mapping = MappingProxyType({})
+
+
+@dataclass(frozen=True)
+class Temperature:
+    actual_c: float
+    target_c: float | None = None
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One line from the printer, classified."""
+
+    kind: str
+    text: str
+    line_number: int | None = None      # ok N<n> (ADVANCED_OK) or Resend: <n>
+    planner_free: int | None = None     # ok ... P<n>
+    buffer_free: int | None = None      # ok ... B<n>
+    message: str = ""                   # error text, busy reason, capability name
+    fatal: bool = False                 # error that stops the printer (or the job)
+    enabled: bool | None = None         # capability value
+    temperatures: Mapping[str, Temperature] = field(default_factory=lambda: _EMPTY)
+    info: Mapping[str, str] = field(default_factory=lambda: _EMPTY)   # firmware: M115 fields
+
+
+@dataclass(frozen=True)
+class NumberedLine:
+    """A received command line as the firmware sees it."""
+
+    number: int | None          # None when the line carries no N word
+    command: str                # without N word and checksum
+    has_checksum: bool
+    checksum_ok: bool           # True when there is no checksum to check
+
+
+def checksum(text: str | bytes) -> int:
+    """XOR of all bytes of ``text`` (Marlin's line checksum)."""
+    data = text.encode("ascii", "replace") if isinstance(text, str) else text
+    value = 0
+    for byte in data:
+        value ^= byte
+    return value
+
+
+def format_line(number: int, command: str) -> str:
+    """``N<number> <command>*<checksum>`` without the newline."""
+    body = f"N{number} {command}"
+    return f"{body}*{checksum(body)}"
+
+
+def clean_command(raw: str) -> str:
+    """A G-code file line stripped of its ``;`` comment and blanks."""
+    cut = raw.find(";")
+    if cut >= 0:
+        raw = raw[:cut]
+    return raw.strip()
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)"
+_TEMP_RE = re.compile(r"(?<![\w@])([TB]\d*|C|P|A|R|W(?=:\d))\s*:\s*(" + _NUM + r")(?:\s*/\s*(" + _NUM + r"))?")
+_OK_WORD_RE = re.compile(r"(?<![\w@])([NPB])(\d+)(?![\d.:])")
+_RESEND_RE = re.compile(r"^(?:resend|rs)\s*:?\s*N?\s*(\d+)", re.IGNORECASE)
+_FIRMWARE_RE = re.compile(r"([A-Z_]+):(.*?)(?=\s+[A-Z_]+:|$)")
+
+
+def parse_temperatures(line: str) -> dict[str, Temperature]:
+    """Heater readings of a Marlin temperature report.
+
+    ``'ok T:210.0 /215.0 B:60.0 /60.0 @:127 B@:0'`` gives ``T`` and ``B``;
+    ``T0:``/``T1:`` per extruder, ``C:`` chamber; power words (``@:``,
+    ``B@:``) and Marlin 1.x's wait countdown (``W:?``) are not heaters.
+    """
+    result: dict[str, Temperature] = {}
+    for name, actual, target in _TEMP_RE.findall(line):
+        if name.startswith("W"):
+            continue
+        result[name] = Temperature(float(actual), float(target) if target else None)
+    return result
+
+
+def _parse_ok(line: str) -> Reply:
+    rest = line[2:]
+    words: dict[str, int] = {}
+    for letter, value in _OK_WORD_RE.findall(rest):
+        words.setdefault(letter, int(value))
+    temps = parse_temperatures(rest) if ":" in rest else {}
+    return Reply(OK, line, line_number=words.get("N"), planner_free=words.get("P"),
+                 buffer_free=words.get("B"),
+                 temperatures=MappingProxyType(temps) if temps else _EMPTY)
+
+
+def _is_line_error(message: str) -> bool:
+    low = message.lower()
+    return any(word in low for word in _LINE_ERRORS)
+
+
+def parse_reply(line: str) -> Reply:
+    """Classify one line received from the printer (without its newline)."""
+    text = line.strip()
+    low = text.lower()
+    if low == "ok" or low.startswith("ok ") or low.startswith("ok:"):
+        return _parse_ok(text)
+    match = _RESEND_RE.match(text)
+    if match:
+        return Reply(RESEND, text, line_number=int(match.group(1)))
+    if low.startswith("error:") or low.startswith("!!"):
+        message = text[6:].strip() if low.startswith("error:") else text[2:].strip()
+        return Reply(ERROR, text, message=message, fatal=not _is_line_error(message))
+    if low == "start":
+        return Reply(START, text)
+    if low.startswith("echo:busy:") or low.startswith("busy:"):
+        return Reply(BUSY, text, message=text.split("busy:", 1)[1].strip())
+    if text.startswith("Cap:"):
+        name, _, value = text[4:].partition(":")
+        return Reply(CAPABILITY, text, message=name.strip(), enabled=value.strip() == "1")
+    if text.startswith("FIRMWARE_NAME:"):
+        info = {key: value.strip() for key, value in _FIRMWARE_RE.findall(text)}
+        return Reply(FIRMWARE, text, info=MappingProxyType(info))
+    if low.startswith("echo:"):
+        return Reply(ECHO, text, message=text[5:].strip())
+    if text.startswith(("T:", "T0:", "B:")):
+        temps = parse_temperatures(text)
+        if temps:
+            return Reply(TEMPERATURE, text, temperatures=MappingProxyType(temps))
+    return Reply(OTHER, text)
+
+
+def parse_numbered_line(text: str) -> NumberedLine:
+    """Split ``N<n> <command>*<checksum>`` the way Marlin's queue does.
+
+    The checksum covers every byte before the last ``*``; a line without an
+    ``N`` word is an ordinary unnumbered command.
+    """
+    text = text.strip()
+    star = text.rfind("*")
+    has_checksum = star >= 0
+    checksum_ok = True
+    body = text
+    if has_checksum:
+        body = text[:star]
+        digits = text[star + 1:].strip()
+        checksum_ok = digits.isdigit() and int(digits) == checksum(body)
+    number = None
+    command = body.strip()
+    if command[:1] in ("N", "n"):
+        end = 1
+        while end < len(command) and command[end].isdigit():
+            end += 1
+        if end > 1:
+            number = int(command[1:end])
+            command = command[end:].strip()
+        else:
+            checksum_ok = False if has_checksum else checksum_ok
+    return NumberedLine(number, command, has_checksum, checksum_ok)
+
+
+_WORD_RE = re.compile(r"([A-Za-z])\s*(" + _NUM + r")?")
+
+
+def command_words(command: str) -> tuple[str, dict[str, float | None]]:
+    """The command code and its letter words (value None when a word is bare)."""
+    command = command.strip()
+    if not command:
+        return "", {}
+    words = _WORD_RE.findall(command)
+    if not words or not words[0][1]:
+        return command.split()[0].upper(), {}
+    letter, number = words[0]
+    try:
+        code = f"{letter.upper()}{int(float(number))}" if float(number).is_integer() \
+            else f"{letter.upper()}{number}"
+    except ValueError:  # pragma: no cover - the regex only matches numbers
+        code = command.split()[0].upper()
+    values: dict[str, float | None] = {}
+    for letter, number in words[1:]:
+        values[letter.upper()] = float(number) if number else None
+    return code, values

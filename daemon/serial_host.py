@@ -1,0 +1,691 @@
+"""The streaming host: one object owns the serial port and streams a job.
+
+API
+---
+``PrintHost(port_path, settings: SerialSettings = SerialSettings(), *, baud=None,
+mode=None)``
+    ``connect() -> PrinterInfo``  open the port (pyserial), wait for the
+        ``start`` banner of a board that resets on open or for an answer,
+        ``M110 N0``, ``M115`` capabilities, ``M155`` autoreport when offered.
+    ``stream(job, progress_callback=None) -> PrintResult``  ``job`` is a
+        G-code path or an iterable of lines; blocks until the job ends. The
+        callback gets a :class:`Progress` every ``progress_interval_s``.
+    ``pause()``, ``resume()``, ``cancel()``  from any thread; they wake the
+        streaming loop through a pipe.
+    ``progress`` (property) a :class:`Progress` snapshot: lines, bytes,
+        percent, ETA, state and the last parsed temperatures.
+    ``close()``  close the port (idempotent). Usable as a context manager.
+``load_job(job) -> list[str]``  the commands of a G-code file or lines
+    (comments and blanks dropped); :class:`gcode.errors.InputError` for a file
+    that cannot be sent.
+
+How the stream works
+--------------------
+Every job line is sent as ``N<n> <cmd>*<xor>`` (``protocol.format_line``);
+line ``n`` is ``commands[n-1]``, so the job itself is the resend history.
+Flow control is an explicit state machine:
+
+- ``_inflight``: a FIFO of what was sent and not yet answered (number, bytes,
+  kind). Each ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of
+  ``ok N<n>`` answers every entry up to line ``n`` (a lost ``ok`` heals).
+- ``_cursor``: the next line to send. ``Resend: n`` moves it back to ``n``.
+  Repeats of the same request caused by lines that were already on the wire
+  when the first one came are recognised (the number of answers still due
+  from before the rewind is known) and ignored; the same line asked for
+  ``max_resend_repeats`` times in a row ends the job.
+- Ping-pong sends a line when nothing of the job is in flight; window mode
+  sends while the bytes in flight fit the printer's RX buffer
+  (``rx_buffer_size``), which keeps BUFSIZE and the planner fed without
+  overrunning the UART.
+- Lost ``ok``: when the window stays stuck with nothing heard, an ``M105`` probe
+  is sent; its ``ok T:...`` is recognisable and answers everything before it.
+  When a job ends after such doubt, the last line is sent once more: the
+  printer's ``Resend: last+1`` proves it has every line.
+- Silence (nothing heard for ``response_timeout_s``; ``busy:`` and ``T:``
+  reports count as heard, and while M109/M190/G28/G29/G4/M400 runs the limit
+  is ``blocking_timeout_s``) is probed with M105, then the last line is sent
+  again, then the job fails. Each step counts as a timeout.
+- ``start`` during a job: interrupted at once. A fatal ``Error:`` (halt,
+  thermal runaway, ...): failed with the firmware's words; a port that closes:
+  failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
+  ``M108`` to break a heating wait) when the printer still listens.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Mapping
+
+import serial
+
+from daemon import protocol
+from daemon.settings import SerialSettings
+from gcode.errors import InputError
+
+DONE = "done"
+FAILED = "failed"
+INTERRUPTED = "interrupted"
+CANCELLED = "cancelled"
+
+MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
+BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
+                            "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
+_JOB, _PROBE, _CONTROL, _SYNC = "job", "probe", "control", "sync"
+
+
+class PortClosed(Exception):
+    """The serial port went away (cable pulled, device gone)."""
+
+
+class HostError(RuntimeError):
+    """The printer could not be reached or answered nonsense (one line)."""
+
+
+@dataclass(frozen=True)
+class PrinterInfo:
+    firmware: Mapping[str, str]
+    capabilities: Mapping[str, bool]
+    reset_on_open: bool
+
+
+@dataclass(frozen=True)
+class Progress:
+    state: str
+    lines_done: int
+    lines_total: int
+    bytes_sent: int
+    percent: float
+    elapsed_s: float
+    eta_s: float | None
+    resends: int
+    timeouts: int
+    temperatures: Mapping[str, protocol.Temperature] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PrintResult:
+    state: str                  # done, failed, interrupted, cancelled
+    message: str
+    lines: int                  # job lines the printer confirmed
+    lines_total: int
+    bytes: int                  # bytes written to the port during the job (resends included)
+    seconds: float
+    resends: int                # resend requests served
+    timeouts: int               # silence steps (probe, re-send, give up)
+    probes: int                 # M105 probes for lost oks
+    lines_per_s: float
+    link_utilization: float | None   # bytes x 10 bits / (baud x seconds); None without a baud
+    baud: int
+    mode: str
+    link_lost: bool = False     # the port closed or the board reset: reconnect before reuse
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
+    """The commands to send: comments and blank lines dropped, lengths checked."""
+    if isinstance(job, (str, os.PathLike)):
+        path = Path(job)
+        try:
+            text = path.read_text(encoding="ascii")
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such G-code file") from None
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{path}: not ASCII G-code (byte {exc.start})") from None
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read: {exc.strerror}") from None
+        name, lines = str(path), text.splitlines()
+    else:
+        name, lines = "job", list(job)
+    commands = []
+    for index, raw in enumerate(lines, 1):
+        command = protocol.clean_command(raw)
+        if not command:
+            continue
+        if "*" in command:
+            raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
+        if len(command) + 16 > MAX_LINE_BYTES:
+            raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
+                             f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
+        try:
+            command.encode("ascii")
+        except UnicodeEncodeError:
+            raise InputError(f"{name}: line {index}: not ASCII") from None
+        commands.append(command)
+    return commands
+
+
+@dataclass
+class _Entry:
+    kind: str
+    number: int | None
+    nbytes: int
+    blocking: bool = False
+    is_m105: bool = False
+
+
+class _Stop(Exception):
+    def __init__(self, state: str, message: str, *, listening: bool = True,
+                 link_lost: bool = False):
+        super().__init__(message)
+        self.state, self.message = state, message
+        self.listening, self.link_lost = listening, link_lost
+
+
+class PrintHost:
+    def __init__(self, port_path: str, settings: SerialSettings = SerialSettings(), *,
+                 baud: int | None = None, mode: str | None = None) -> None:
+        self.port_path = port_path
+        self.settings = settings
+        self.baud = settings.baud if baud is None else baud
+        self.mode = mode or settings.mode
+        if self.mode not in ("ping-pong", "window"):
+            raise ValueError(f"mode {self.mode!r}: expected ping-pong or window")
+        self._ser: serial.Serial | None = None
+        self._rxbuf = bytearray()
+        self._wake_r, self._wake_w = os.pipe()
+        self._lock = threading.Lock()
+        self._pause_req = False
+        self._cancel_req = False
+        self.info: PrinterInfo | None = None
+        self._temps: dict[str, protocol.Temperature] = {}
+        self._state = "idle"
+        self._reset_job_counters(0)
+
+    # ------------------------------------------------------------- control
+    def pause(self) -> None:
+        with self._lock:
+            self._pause_req = True
+        self._wake()
+
+    def resume(self) -> None:
+        with self._lock:
+            self._pause_req = False
+        self._wake()
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._cancel_req = True
+        self._wake()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    @property
+    def progress(self) -> Progress:
+        with self._lock:
+            return self._progress_locked()
+
+    @property
+    def temperatures(self) -> dict[str, protocol.Temperature]:
+        with self._lock:
+            return dict(self._temps)
+
+    def close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except (OSError, serial.SerialException):
+                pass
+
+    def __enter__(self) -> "PrintHost":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    # ---------------------------------------------------------------- port
+    def _open(self) -> None:
+        self.close()
+        self._rxbuf.clear()
+        try:
+            self._ser = serial.serial_for_url(self.port_path, baudrate=self.baud or 115200,
+                                              timeout=0, write_timeout=None)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
+
+    def _write(self, text: str) -> int:
+        data = (text + "\n").encode("ascii")
+        if self._ser is None:
+            raise PortClosed("port is closed")
+        try:
+            self._ser.write(data)
+        except (serial.SerialException, OSError) as exc:
+            raise PortClosed(str(exc)) from None
+        self._bytes_written += len(data)
+        return len(data)
+
+    def _read_line(self, deadline: float | None) -> str | None:
+        """The next line, or None at the deadline or when woken by a control call."""
+        while True:
+            end = self._rxbuf.find(b"\n")
+            if end >= 0:
+                raw = bytes(self._rxbuf[:end])
+                del self._rxbuf[:end + 1]
+                return raw.decode("ascii", "replace").strip("\r")
+            if self._ser is None:
+                raise PortClosed("port is closed")
+            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                ready, _, _ = select.select([self._ser.fileno(), self._wake_r], [], [], timeout)
+            except (OSError, ValueError) as exc:
+                raise PortClosed(str(exc)) from None
+            if self._wake_r in ready:
+                os.read(self._wake_r, 512)
+                return None
+            if not ready:
+                return None
+            try:
+                data = self._ser.read(4096)
+            except (serial.SerialException, OSError) as exc:
+                raise PortClosed(str(exc)) from None
+            self._rxbuf.extend(data)
+
+    # ----------------------------------------------------------- handshake
+    def connect(self) -> PrinterInfo:
+        """Open the port and learn the firmware; :class:`HostError` when it stays silent."""
+        self._open()
+        s = self.settings
+        deadline = time.monotonic() + s.connect_timeout_s
+        m110 = protocol.format_line(0, "M110 N0")
+        saw_start = False
+        while True:
+            self._write_or_fail(m110)
+            answer = self._await_ok(min(deadline, time.monotonic() + 1.0), on_start="return")
+            if answer == "ok":
+                break
+            if answer == "start":
+                saw_start = True
+                continue
+            if time.monotonic() >= deadline:
+                raise HostError(f"serial port {self.port_path}: no answer from the printer in "
+                                f"{s.connect_timeout_s:g} s")
+        firmware: dict[str, str] = {}
+        caps: dict[str, bool] = {}
+        self._write_or_fail("M115")
+        self._await_ok(time.monotonic() + s.response_timeout_s, firmware=firmware, caps=caps)
+        if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
+            self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
+            self._await_ok(time.monotonic() + s.response_timeout_s)
+        self.info = PrinterInfo(firmware, caps, saw_start)
+        return self.info
+
+    def _write_or_fail(self, text: str) -> None:
+        try:
+            self._write(text)
+        except PortClosed as exc:
+            raise HostError(f"serial port {self.port_path}: closed: {exc}") from None
+
+    def _await_ok(self, deadline: float, *, on_start: str = "raise",
+                  firmware: dict | None = None, caps: dict | None = None) -> str | None:
+        """Outside a job: read until an ``ok`` (or ``start``), noting what came."""
+        while True:
+            try:
+                line = self._read_line(deadline)
+            except PortClosed as exc:
+                raise HostError(f"serial port {self.port_path}: closed: {exc}") from None
+            if line is None:
+                if time.monotonic() >= deadline:
+                    return None
+                continue
+            reply = protocol.parse_reply(line)
+            self._note_temperatures(reply)
+            if reply.kind == protocol.OK:
+                return "ok"
+            if reply.kind == protocol.START:
+                if on_start == "return":
+                    return "start"
+                raise HostError(f"serial port {self.port_path}: the printer reset")
+            if reply.kind == protocol.ERROR and reply.fatal:
+                raise HostError(f"printer error: {reply.message}")
+            if reply.kind == protocol.FIRMWARE and firmware is not None:
+                firmware.update(reply.info)
+            if reply.kind == protocol.CAPABILITY and caps is not None:
+                caps[reply.message] = bool(reply.enabled)
+
+    # ------------------------------------------------------------- the job
+    def _reset_job_counters(self, total: int) -> None:
+        self._commands: list[str] = []
+        self._total = total
+        self._cursor = 1
+        self._highest_sent = 0
+        self._inflight: deque[_Entry] = deque()
+        self._inflight_bytes = 0
+        self._inflight_job = 0
+        self._blocking = 0
+        self._probe_out = False
+        self._confirmed = 0
+        self._rewind_n: int | None = None
+        self._stale_due = 0
+        self._oks_since_rewind = 0
+        self._repeat_n: int | None = None
+        self._repeat_count = 0
+        self._doubt = False
+        self._sync_due = False
+        self._resends = 0
+        self._timeouts = 0
+        self._probes = 0
+        self._bytes_written = 0
+        self._silence_step = 0
+        self._last_rx = time.monotonic()
+        self._ok_gap_s = 0.01
+        self._last_ok = time.monotonic()
+        self._started = time.monotonic()
+
+    def _progress_locked(self) -> Progress:
+        elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
+        done, total = self._confirmed, self._total
+        percent = 100.0 * done / total if total else 0.0
+        eta = elapsed / done * (total - done) if done else None
+        return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
+                        self._resends, self._timeouts, dict(self._temps))
+
+    def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
+               ) -> PrintResult:
+        commands = load_job(job)
+        if self._ser is None:
+            self.connect()
+        with self._lock:
+            self._reset_job_counters(len(commands))
+            self._commands = commands
+            self._state = "printing"
+            self._cancel_req = False
+        self._advanced = bool(self.info and self.info.capabilities.get("ADVANCED_OK"))
+        callback_due = time.monotonic()
+        stop: _Stop | None = None
+        try:
+            self._send_control(protocol.format_line(0, "M110 N0"))
+            while True:
+                self._check_controls()
+                self._fill()
+                if self._finished():
+                    break
+                now = time.monotonic()
+                if progress_callback is not None and now >= callback_due:
+                    callback_due = now + self.settings.progress_interval_s
+                    progress_callback(self.progress)
+                deadline = self._next_deadline(now)
+                if progress_callback is not None:
+                    deadline = callback_due if deadline is None else min(deadline, callback_due)
+                line = self._read_line(deadline)
+                if line is None:
+                    self._on_quiet()
+                else:
+                    self._on_line(line)
+        except _Stop as exc:
+            stop = exc
+        except PortClosed as exc:
+            stop = _Stop(FAILED, f"printer disconnected: serial port {self.port_path} closed "
+                                 f"({exc})", listening=False, link_lost=True)
+        if stop is not None and stop.state in (FAILED, CANCELLED) and stop.listening:
+            self._safe_stop()
+        if stop is not None and stop.link_lost:
+            self.close()
+        result = self._result(stop)
+        with self._lock:
+            self._state = result.state
+        if progress_callback is not None:
+            progress_callback(self.progress)
+        return result
+
+    def _result(self, stop: _Stop | None) -> PrintResult:
+        seconds = max(time.monotonic() - self._started, 1e-9)
+        if stop is None:
+            state, message = DONE, f"printed {self._total} lines in {seconds:.1f} s"
+            self._confirmed = self._total
+        else:
+            state, message = stop.state, stop.message
+        utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) if self.baud else None
+        return PrintResult(state, message, self._confirmed, self._total, self._bytes_written,
+                           seconds, self._resends, self._timeouts, self._probes,
+                           self._confirmed / seconds, utilization, self.baud, self.mode,
+                           bool(stop and stop.link_lost))
+
+    # controls
+    def _check_controls(self) -> None:
+        with self._lock:
+            cancel, pause = self._cancel_req, self._pause_req
+            if not cancel:
+                self._state = "paused" if pause else "printing"
+        if cancel:
+            raise _Stop(CANCELLED, f"cancelled at line {self._confirmed} of {self._total}")
+
+    def _paused(self) -> bool:
+        with self._lock:
+            return self._pause_req
+
+    # sending
+    def _enqueue(self, entry: _Entry) -> None:
+        self._inflight.append(entry)
+        self._inflight_bytes += entry.nbytes
+        if entry.kind == _JOB:
+            self._inflight_job += 1
+        if entry.blocking:
+            self._blocking += 1
+
+    def _send_control(self, text: str) -> None:
+        """A numbered M110 or unnumbered command; answered by one ok like the rest."""
+        nbytes = self._write(text)
+        self._enqueue(_Entry(_CONTROL, None, nbytes))
+
+    def _send_job_line(self, number: int, kind: str = _JOB) -> None:
+        command = self._commands[number - 1]
+        nbytes = self._write(protocol.format_line(number, command))
+        code = command.split(None, 1)[0].upper()
+        self._enqueue(_Entry(kind, number, nbytes, code in BLOCKING_CODES, code == "M105"))
+        self._highest_sent = max(self._highest_sent, number)
+
+    def _room_for(self, nbytes: int) -> bool:
+        if self.mode == "ping-pong":
+            return self._inflight_job == 0 and not self._inflight_control()
+        return not self._inflight or self._inflight_bytes + nbytes <= self.settings.rx_buffer_size
+
+    def _inflight_control(self) -> bool:
+        return any(e.kind == _CONTROL for e in self._inflight)
+
+    def _fill(self) -> None:
+        if self._paused():
+            return
+        while self._cursor <= self._total:
+            number = self._cursor
+            nbytes = len(self._commands[number - 1]) + len(str(number)) + 7
+            if not self._room_for(nbytes):
+                return
+            self._send_job_line(number)
+            self._cursor += 1
+        if self._sync_due and not self._inflight:
+            # The job is sent but an ok went missing on the way: ask the printer.
+            self._sync_due = False
+            self._doubt = False
+            self._send_job_line(self._total, _SYNC)
+
+    def _finished(self) -> bool:
+        if self._cursor <= self._total or self._inflight:
+            return False
+        if self._doubt:
+            self._sync_due = True
+            self._fill()
+            return False
+        return not self._sync_due
+
+    # receiving
+    def _next_deadline(self, now: float) -> float | None:
+        if not self._inflight:
+            return None
+        limit = self.settings.blocking_timeout_s if self._blocking else \
+            self.settings.response_timeout_s
+        deadline = self._last_rx + limit
+        if not self._probe_out and not self._blocking:
+            deadline = min(deadline, self._last_rx + self._stall_s())
+        return deadline
+
+    def _stall_s(self) -> float:
+        """Quiet this long with lines in flight looks like a lost ok."""
+        return min(self.settings.response_timeout_s / 2, max(0.05, 20 * self._ok_gap_s))
+
+    def _on_quiet(self) -> None:
+        if not self._inflight:
+            return
+        quiet = time.monotonic() - self._last_rx
+        limit = self.settings.blocking_timeout_s if self._blocking else \
+            self.settings.response_timeout_s
+        if quiet >= limit:
+            self._timeouts += 1
+            self._silence_step += 1
+            self._last_rx = time.monotonic()
+            if self._silence_step == 1:
+                self._probe()
+            elif self._silence_step == 2 and self._highest_sent:
+                self._doubt = True
+                self._send_job_line(min(self._highest_sent, self._total))
+            else:
+                raise _Stop(FAILED, f"printer stopped answering: nothing for {limit:g} s after "
+                                    f"an M105 probe and a re-sent line "
+                                    f"(line {self._confirmed} of {self._total})")
+        elif not self._probe_out and not self._blocking and quiet >= self._stall_s():
+            self._probe()
+
+    def _probe(self) -> None:
+        self._probes += 1
+        nbytes = self._write("M105")
+        self._enqueue(_Entry(_PROBE, None, nbytes, is_m105=True))
+        self._probe_out = True
+
+    def _pop(self) -> _Entry:
+        entry = self._inflight.popleft()
+        self._inflight_bytes -= entry.nbytes
+        if entry.kind in (_JOB, _SYNC):
+            if entry.kind == _JOB:
+                self._inflight_job -= 1
+            if entry.number is not None and (self._rewind_n is None or
+                                             entry.number < self._cursor):
+                self._confirmed = max(self._confirmed, min(entry.number, self._cursor - 1))
+        if entry.blocking:
+            self._blocking -= 1
+        if entry.kind == _PROBE:
+            self._probe_out = False
+        return entry
+
+    def _on_line(self, line: str) -> None:
+        now = time.monotonic()
+        self._last_rx = now
+        self._silence_step = 0
+        reply = protocol.parse_reply(line)
+        kind = reply.kind
+        self._note_temperatures(reply)
+        if kind == protocol.OK:
+            gap = now - self._last_ok
+            self._last_ok = now
+            self._ok_gap_s += 0.05 * (min(gap, 1.0) - self._ok_gap_s)
+            self._on_ok(reply)
+        elif kind == protocol.RESEND:
+            self._on_resend(reply.line_number)
+        elif kind == protocol.ERROR and reply.fatal:
+            listening = not any(word in reply.message.lower()
+                                for word in ("halted", "kill", "stopped"))
+            raise _Stop(FAILED, f"printer error: {reply.message} (at line {self._confirmed} "
+                                f"of {self._total})", listening=listening)
+        elif kind == protocol.START:
+            raise _Stop(INTERRUPTED, f"the printer reset ('start') at line {self._confirmed} "
+                                     f"of {self._total}", listening=False, link_lost=True)
+
+    def _note_temperatures(self, reply: protocol.Reply) -> None:
+        if reply.temperatures:
+            with self._lock:
+                self._temps.update(reply.temperatures)
+
+    def _on_ok(self, reply: protocol.Reply) -> None:
+        self._oks_since_rewind += 1
+        if not self._inflight:
+            return  # an ok for nothing we sent (a re-sent line answered twice)
+        if reply.temperatures and self._probe_out:
+            # The probe's answer: everything sent before it has been answered.
+            index = next(i for i, e in enumerate(self._inflight) if e.kind == _PROBE)
+            if not any(e.is_m105 for e in list(self._inflight)[:index]):
+                for _ in range(index):
+                    entry = self._pop()
+                    if entry.kind in (_JOB, _SYNC, _CONTROL):
+                        self._doubt = True      # its ok was lost on the way
+                        self._oks_since_rewind += 1
+                self._pop()
+                return
+        if self._advanced and reply.line_number is not None:
+            for i, entry in enumerate(self._inflight):
+                if entry.number == reply.line_number and entry.kind != _CONTROL:
+                    for _ in range(i + 1):
+                        self._pop()
+                    self._oks_since_rewind += i
+                    return
+        self._pop()
+
+    def _on_resend(self, number: int | None) -> None:
+        if number is None:
+            return
+        if number < 1 or number > self._highest_sent + 1:
+            raise _Stop(FAILED, f"printer asked for line {number}, but lines 1..."
+                                f"{self._highest_sent} were sent")
+        if number == self._rewind_n and self._oks_since_rewind < self._stale_due:
+            self._doubt = True   # most likely an echo of the request already served
+            return
+        if number == self._highest_sent + 1 and self._cursor > self._total:
+            # "Send me the line after your last one": the printer has them all.
+            self._doubt = False
+            self._sync_due = False
+            self._rewind_n, self._stale_due = None, 0
+            return
+        if number == self._repeat_n:
+            self._repeat_count += 1
+            if self._repeat_count >= self.settings.max_resend_repeats:
+                raise _Stop(FAILED, f"resend loop: the printer asked for line {number} "
+                                    f"{self._repeat_count} times in a row; the link is "
+                                    f"too noisy or the line cannot be received")
+        else:
+            self._repeat_n, self._repeat_count = number, 1
+        self._resends += 1
+        self._rewind_n = number
+        self._stale_due = len(self._inflight)   # answers still owed for lines already sent
+        self._oks_since_rewind = -1             # the ok that follows this request
+        self._cursor = number
+        self._confirmed = min(self._confirmed, number - 1)
+
+    # safe stop
+    def _safe_stop(self) -> None:
+        """Heaters, fan and motors off; best effort, bounded by response_timeout_s."""
+        try:
+            self._write("M108")
+            lines = [line for line in (protocol.clean_command(raw) for raw in
+                                       self.settings.safe_stop_gcode.splitlines()) if line]
+            for line in lines:
+                self._write(line)
+            deadline = time.monotonic() + self.settings.response_timeout_s
+            owed = len(self._inflight) + len(lines) + 1
+            while owed > 0:
+                line = self._read_line(deadline)
+                if line is None:
+                    if time.monotonic() >= deadline:
+                        return
+                    continue
+                reply = protocol.parse_reply(line)
+                if reply.kind == protocol.OK:
+                    owed -= 1
+                elif reply.kind in (protocol.START,) or (reply.kind == protocol.ERROR
+                                                         and reply.fatal):
+                    return
+        except PortClosed:
+            return

@@ -1,0 +1,832 @@
+"""A virtual Marlin printer on a real pseudo-terminal.
+
+It stands in for the board in tests, benchmarks and ``slicerd virtual-printer``:
+it opens a pty, and answers on the master side the way Marlin 2.x answers on
+its USB serial port.
+
+API
+---
+``VirtualPrinter(options: PrinterOptions = PrinterOptions(), log_path=None)``
+    ``.start() -> str``   opens the pty, starts the firmware, returns the
+                          device path for the host (``/dev/pts/N``).
+    ``.stop()``           stops the threads and closes the pty (idempotent).
+    ``.accepted_log``     list of the commands the firmware executed, in order:
+                          ``'N12 G1 X5'`` for numbered lines, ``'- M105'`` for
+                          unnumbered ones. ``log_path`` gets the same lines.
+    ``.wait_closed(timeout_s)``  True once the printer is gone (disconnect fault
+                          or stop()).
+    ``.stats``            counters: lines received/accepted/damaged, RX bytes
+                          lost to overrun, oks dropped, resets.
+    Usable as a context manager; all methods are safe from any thread.
+
+Model
+-----
+- Line numbers and checksums are checked as ``GCodeQueue`` does (line number
+  first, then checksum): ``Error:Line Number is not Last Line Number+1, Last
+  Line: n`` / ``Error:checksum mismatch, Last Line: n`` /
+  ``Error:No Checksum with line number, Last Line: n``, then ``Resend: n+1``
+  and ``ok``. Errors are answered when a line is read from the RX buffer, oks
+  when a command has been executed (so error replies can overtake the oks of
+  queued commands, as on the real firmware). A line with ``*`` but no leading
+  ``N`` is refused with ``No Line Number with checksum`` (Marlin 1.x words).
+- A command queue of ``bufsize`` entries, read from the RX buffer only while
+  it has room and only between commands (blocking commands do not read).
+- An RX buffer of ``rx_buffer_size`` bytes filled by a receive thread as the
+  bytes arrive; a byte arriving while it is full is lost, as in the UART ISR.
+- An emergency parser in the receive thread for M112 (kill), M108 (break a
+  heating wait) and M410 (quick stop).
+- A planner of ``block_buffer_size`` moves that take their real time
+  (distance / feedrate x ``time_scale``; 0 makes them instant). ``time_scale``
+  scales all simulated time: moves, dwells, homing, probing and heating.
+- Heaters (hotend ``T``, bed ``B``) heat and cool at fixed rates toward their
+  targets; M109/M190 print ``T:`` reports each simulated second and
+  ``echo:busy: processing`` every ``keepalive_s`` simulated seconds;
+  M105, M155 autoreport (interval in real seconds).
+- ``baud`` > 0 paces both directions as a UART at that rate (10 bits a byte).
+- Opening the port (pyserial flushes its input, which a pty master in packet
+  mode sees) reboots the board like a DTR reset when ``reset_on_open``.
+- Faults, seeded by ``seed`` and each fired at most once where it is a count:
+  ``corrupt_rate`` (fraction of received lines with one byte damaged),
+  ``drop_ok_rate``, ``spurious_resend_rate`` (``Resend: n`` for a line that
+  was accepted), ``reset_after_lines``, ``halt_after_lines``,
+  ``disconnect_after_lines`` (executed numbered lines since start; 0 = never),
+  ``thermal_runaway_after_s`` (real seconds after a heater is first switched
+  on; 0 = never).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import random
+import select
+import struct
+import termios
+import threading
+import time
+import tty
+from collections import deque
+from dataclasses import dataclass, field
+
+from daemon import protocol
+
+_TIOCPKT_FLUSHREAD = 1
+
+
+@dataclass(frozen=True)
+class PrinterOptions:
+    baud: int = 0                       # 0 = no pacing (a bare pty)
+    bufsize: int = 4                    # Marlin BUFSIZE (command queue)
+    rx_buffer_size: int = 128           # Marlin RX_BUFFER_SIZE (bytes)
+    block_buffer_size: int = 16         # planner moves
+    time_scale: float = 1.0             # real seconds per simulated second
+    advanced_ok: bool = False           # ok N<n> P<planner free> B<queue free>
+    reset_on_open: bool = True          # a host opening the port reboots the board
+    seed: int = 0
+    corrupt_rate: float = 0.0
+    drop_ok_rate: float = 0.0
+    spurious_resend_rate: float = 0.0
+    reset_after_lines: int = 0
+    halt_after_lines: int = 0
+    disconnect_after_lines: int = 0
+    thermal_runaway_after_s: float = 0.0
+    ambient_c: float = 25.0
+    hotend_heat_rate_c_s: float = 2.0
+    bed_heat_rate_c_s: float = 1.0
+    cool_rate_c_s: float = 1.0
+    home_time_s: float = 3.0
+    probe_time_s: float = 20.0
+    keepalive_s: float = 2.0
+    default_feedrate_mm_s: float = 50.0
+
+    def check(self) -> None:
+        for name in ("corrupt_rate", "drop_ok_rate", "spurious_resend_rate"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} = {value}: expected a fraction in [0, 1]")
+        if self.bufsize < 1 or self.rx_buffer_size < 8 or self.block_buffer_size < 1:
+            raise ValueError("bufsize >= 1, rx_buffer_size >= 8, block_buffer_size >= 1")
+        if self.baud < 0 or self.time_scale < 0:
+            raise ValueError("baud and time_scale must not be negative")
+
+
+@dataclass
+class PrinterStats:
+    lines_received: int = 0
+    lines_accepted: int = 0
+    lines_damaged: int = 0
+    line_errors: int = 0
+    rx_bytes_lost: int = 0
+    oks_dropped: int = 0
+    spurious_resends: int = 0
+    resets: int = 0
+
+
+class _Abort(Exception):
+    """Unwinds the command being executed (kill, reboot, stop)."""
+
+
+@dataclass
+class _Heater:
+    name: str
+    temp_c: float
+    heat_rate_c_s: float
+    cool_rate_c_s: float
+    ambient_c: float
+    target_c: float = 0.0
+
+    def advance(self, dt_s: float) -> None:
+        goal = self.target_c if self.target_c > 0 else self.ambient_c
+        if self.temp_c < goal:
+            self.temp_c = min(goal, self.temp_c + self.heat_rate_c_s * dt_s)
+        elif self.temp_c > goal:
+            self.temp_c = max(goal, self.temp_c - self.cool_rate_c_s * dt_s)
+
+
+@dataclass
+class _Position:
+    axes: dict = field(default_factory=lambda: {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0})
+    relative: bool = False
+    relative_e: bool = False
+    feedrate_mm_s: float = 50.0
+
+
+class VirtualPrinter:
+    def __init__(self, options: PrinterOptions = PrinterOptions(),
+                 log_path: str | os.PathLike | None = None) -> None:
+        options.check()
+        self.options = options
+        self.stats = PrinterStats()
+        self.path: str | None = None
+        self._log_path = log_path
+        self._log_file = None
+        self._accepted: list[str] = []
+        self._rng = random.Random(options.seed)
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._closed = threading.Event()
+        self._master = self._slave = -1
+        self._stop_r = self._stop_w = -1
+        self._threads: list[threading.Thread] = []
+        # State shared with the receive thread (under _cond).
+        self._rx = bytearray()
+        self._reboot_requested = False
+        self._kill_requested = False
+        self._break_wait = False
+        self._quickstop = False
+        self._ep_line = bytearray()
+        # Firmware state (firmware thread only).
+        self._queue: deque[tuple[int | None, str]] = deque()
+        self._last_n = 0
+        self._halted = False
+        self._planner: deque[float] = deque()
+        self._pos = _Position(feedrate_mm_s=options.default_feedrate_mm_s)
+        self._heaters = {
+            "T": _Heater("T", options.ambient_c, options.hotend_heat_rate_c_s,
+                         options.cool_rate_c_s, options.ambient_c),
+            "B": _Heater("B", options.ambient_c, options.bed_heat_rate_c_s,
+                         options.cool_rate_c_s, options.ambient_c),
+        }
+        self._heat_clock = time.monotonic()
+        self._autoreport_s = 0.0
+        self._autoreport_due = math.inf
+        self._runaway_due = math.inf
+        self._tx_free_at = 0.0
+        self._numbered_done = 0
+        self._fired: set[str] = set()
+
+    # ------------------------------------------------------------------ API
+    def start(self) -> str:
+        if self.path is not None:
+            return self.path
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        fcntl.ioctl(self._master, termios.TIOCPKT, struct.pack("i", 1))
+        flags = fcntl.fcntl(self._master, fcntl.F_GETFL)
+        fcntl.fcntl(self._master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+        self._stop_r, self._stop_w = os.pipe()
+        self.path = os.ttyname(self._slave)
+        if self._log_path is not None:
+            self._log_file = open(self._log_path, "w", encoding="ascii", buffering=1 << 16)
+        self._threads = [threading.Thread(target=self._rx_loop, name="vp-rx", daemon=True),
+                         threading.Thread(target=self._firmware_loop, name="vp-fw", daemon=True)]
+        for thread in self._threads:
+            thread.start()
+        return self.path
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._stop_w >= 0:
+            try:
+                os.write(self._stop_w, b"x")
+            except OSError:
+                pass
+        with self._cond:
+            self._cond.notify_all()
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=5)
+        self._close_fds()
+
+    def wait_closed(self, timeout_s: float | None = None) -> bool:
+        return self._closed.wait(timeout_s)
+
+    @property
+    def accepted_log(self) -> list[str]:
+        with self._cond:
+            return list(self._accepted)
+
+    def __enter__(self) -> "VirtualPrinter":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ plumbing
+    def _close_fds(self) -> None:
+        with self._cond:
+            for name in ("_master", "_slave", "_stop_r", "_stop_w"):
+                fd = getattr(self, name)
+                if fd >= 0:
+                    try:
+                        os.close(fd)
+                    except OSError:
+                        pass
+                    setattr(self, name, -1)
+            if self._log_file is not None:
+                self._log_file.close()
+                self._log_file = None
+        self._closed.set()
+
+    def _disconnect(self) -> None:
+        """The USB cable is pulled: the pty goes away under the host."""
+        self._stop.set()
+        try:
+            os.write(self._stop_w, b"x")
+        except OSError:
+            pass
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=5)
+        self._close_fds()
+
+    def _byte_time_s(self) -> float:
+        return 10.0 / self.options.baud if self.options.baud else 0.0
+
+    def _send(self, text: str) -> None:
+        """Write one reply line, paced like a UART when a baud rate is set."""
+        data = (text + "\n").encode("ascii", "replace")
+        if self.options.baud:
+            now = time.monotonic()
+            due = max(now, self._tx_free_at) + len(data) * self._byte_time_s()
+            self._tx_free_at = due
+            if due > now and self._stop.wait(due - now):
+                return
+        while data:
+            fd = self._master
+            if fd < 0 or self._stop.is_set():
+                return
+            try:
+                written = os.write(fd, data)
+                data = data[written:]
+            except BlockingIOError:
+                # Nobody reads the port: wait for room a while, then drop it.
+                _, ready, _ = select.select([], [fd], [], 1.0)
+                if not ready:
+                    return
+            except OSError:
+                return
+
+    def _send_ok(self, number: int | None = None, text: str = "ok") -> None:
+        if self.options.drop_ok_rate and self._rng.random() < self.options.drop_ok_rate:
+            self.stats.oks_dropped += 1
+            return
+        if self.options.advanced_ok and text == "ok":
+            self._planner_purge()
+            free = self.options.block_buffer_size - len(self._planner)
+            numbered = f" N{number}" if number is not None else ""
+            text = f"ok{numbered} P{free} B{self.options.bufsize - len(self._queue)}"
+        self._send(text)
+
+    def _log(self, number: int | None, command: str) -> None:
+        entry = f"N{number} {command}" if number is not None else f"- {command}"
+        with self._cond:
+            self._accepted.append(entry)
+            if self._log_file is not None:
+                self._log_file.write(entry + "\n")
+
+    # --------------------------------------------------------- receive side
+    def _rx_loop(self) -> None:
+        byte_s = self._byte_time_s()
+        arrival = 0.0
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._master, self._stop_r], [], [])
+            except (OSError, ValueError):
+                return
+            if self._stop_r in ready or self._stop.is_set():
+                return
+            try:
+                packet = os.read(self._master, 4096)
+            except BlockingIOError:
+                continue
+            except OSError:
+                return
+            if not packet:
+                continue
+            if packet[0] != 0:
+                if packet[0] & _TIOCPKT_FLUSHREAD and self.options.reset_on_open:
+                    with self._cond:
+                        self._reboot_requested = True
+                        self._cond.notify_all()
+                continue
+            data = packet[1:]
+            if not byte_s:
+                self._arrive(data)
+                continue
+            start = max(time.monotonic(), arrival)
+            step = 16
+            for i in range(0, len(data), step):
+                piece = data[i:i + step]
+                arrival = start + (i + len(piece)) * byte_s
+                delay = arrival - time.monotonic()
+                if delay > 0 and self._stop.wait(delay):
+                    return
+                self._arrive(piece)
+
+    def _arrive(self, data: bytes) -> None:
+        """Bytes reach the UART: emergency parser, then the RX ring (or loss)."""
+        room_total = self.options.rx_buffer_size
+        with self._cond:
+            for byte in data:
+                if byte in (10, 13):
+                    self._emergency_parse()
+                else:
+                    self._ep_line.append(byte)
+                if len(self._rx) < room_total:
+                    self._rx.append(byte)
+                else:
+                    self.stats.rx_bytes_lost += 1
+            self._cond.notify_all()
+
+    def _emergency_parse(self) -> None:
+        text = self._ep_line.decode("ascii", "replace").strip()
+        self._ep_line.clear()
+        if text[:1] == "N":
+            text = protocol.parse_numbered_line(text).command
+        code = text.split("*")[0].strip().upper()
+        if code == "M112":
+            self._kill_requested = True
+        elif code == "M108":
+            self._break_wait = True
+        elif code == "M410":
+            self._quickstop = True
+
+    # -------------------------------------------------------- firmware side
+    def _firmware_loop(self) -> None:
+        try:
+            if not self.options.reset_on_open:
+                self._boot()   # otherwise the board boots when a host opens the port
+            while not self._stop.is_set():
+                try:
+                    self._step()
+                except _Abort:
+                    continue
+        finally:
+            with self._cond:
+                if self._log_file is not None:
+                    self._log_file.flush()
+
+    def _boot(self) -> None:
+        self._queue.clear()
+        self._planner.clear()
+        self._last_n = 0
+        self._halted = False
+        self._pos = _Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
+        for heater in self._heaters.values():
+            heater.target_c = 0.0
+        self._autoreport_s, self._autoreport_due = 0.0, math.inf
+        self._send("start")
+        self._send("echo:Marlin 2.1.2 (slicerd virtual printer)")
+        self._send(f"echo: Last Updated: 2026-01-01 | Author: slicerd")
+        self._send("echo:Compiled: virtual")
+        self._send(f"echo: Free Memory: 4096  PlannerBufferBytes: "
+                   f"{self.options.block_buffer_size * 64}")
+
+    def _step(self) -> None:
+        with self._cond:
+            self._service_locked()
+            if self._halted:
+                self._cond.wait(timeout=self._next_timer())
+                return
+        # Marlin's get_available_commands(): read lines while the queue has room.
+        while len(self._queue) < self.options.bufsize:
+            with self._cond:
+                raw = self._pop_line_locked()
+            if raw is None:
+                break
+            self._take_line(raw)
+        if not self._queue:
+            with self._cond:
+                if self._has_line_locked() or self._reboot_requested or self._kill_requested:
+                    return
+                if self._log_file is not None:
+                    self._log_file.flush()
+                self._cond.wait(timeout=self._next_timer())
+            return
+        number, command = self._queue[0]
+        self._execute(number, command)
+
+    def _next_timer(self) -> float | None:
+        due = min(self._autoreport_due, self._runaway_due)
+        if due == math.inf:
+            return None
+        return max(0.0, due - time.monotonic())
+
+    def _service_locked(self) -> None:
+        """What Marlin's idle() does: emergencies, reboots, timers."""
+        if self._reboot_requested:
+            self._reboot_requested = False
+            self._rx.clear()
+            self.stats.resets += 1
+            self._cond.release()
+            try:
+                self._boot()
+            finally:
+                self._cond.acquire()
+            raise _Abort
+        if self._halted:
+            return
+        if self._kill_requested:
+            self._kill_requested = False
+            self._kill(protocol.ERR_KILLED)
+        now = time.monotonic()
+        if now >= self._runaway_due:
+            self._runaway_due = math.inf
+            self._send("Error:" + protocol.ERR_THERMAL_RUNAWAY + "0")
+            self._kill(protocol.ERR_KILLED)
+        if now >= self._autoreport_due:
+            self._autoreport_due = now + self._autoreport_s
+            self._send(" " + self._heater_report())
+
+    def _kill(self, message: str) -> None:
+        self._send("Error:" + message)
+        self._halted = True
+        self._queue.clear()
+        self._planner.clear()
+        for heater in self._heaters.values():
+            heater.target_c = 0.0
+        raise _Abort
+
+    def _wait_until(self, deadline: float, until=None) -> None:
+        """Block (servicing timers) until ``deadline`` or ``until()`` is true."""
+        with self._cond:
+            while not self._stop.is_set():
+                self._service_locked()
+                if until is not None and until():
+                    return
+                now = time.monotonic()
+                if now >= deadline:
+                    return
+                timer = self._next_timer()
+                timeout = deadline - now if timer is None else min(deadline - now, timer)
+                self._cond.wait(timeout=timeout)
+            raise _Abort
+
+    # --------------------------------------------------------- line intake
+    def _has_line_locked(self) -> bool:
+        return self._rx.find(b"\n") >= 0 or self._rx.find(b"\r") >= 0
+
+    def _pop_line_locked(self) -> bytes | None:
+        end = self._rx.find(b"\n")
+        cr = self._rx.find(b"\r", 0, end if end >= 0 else len(self._rx))
+        if cr >= 0:
+            end = cr
+        if end < 0:
+            return None
+        raw = bytes(self._rx[:end])
+        del self._rx[:end + 1]
+        return raw
+
+    def _take_line(self, raw: bytes) -> None:
+        text = raw.decode("ascii", "replace")
+        if not text.strip():
+            return
+        self.stats.lines_received += 1
+        if self.options.corrupt_rate and self._rng.random() < self.options.corrupt_rate:
+            text = self._damage(text)
+            self.stats.lines_damaged += 1
+        cut = text.find(";")
+        if cut >= 0:
+            text = text[:cut]
+        text = text.strip()
+        if not text:
+            return
+        line = protocol.parse_numbered_line(text)
+        if line.number is None:
+            if line.has_checksum:
+                return self._line_error("No Line Number with checksum, Last Line: ")
+            self._queue.append((None, line.command))
+            return
+        is_m110 = line.command.upper().startswith("M110")
+        if line.number != self._last_n + 1 and not is_m110:
+            return self._line_error(protocol.ERR_LINE_NUMBER)
+        if not line.has_checksum:
+            return self._line_error(protocol.ERR_NO_CHECKSUM)
+        if not line.checksum_ok:
+            return self._line_error(protocol.ERR_CHECKSUM)
+        if is_m110:
+            _, words = protocol.command_words(line.command)
+            value = words.get("N")
+            self._last_n = int(value) if value is not None else line.number
+        else:
+            self._last_n = line.number
+        self.stats.lines_accepted += 1
+        self._queue.append((line.number, line.command))
+        if (self.options.spurious_resend_rate
+                and self._rng.random() < self.options.spurious_resend_rate):
+            self.stats.spurious_resends += 1
+            self._send(f"Resend: {line.number}")
+
+    def _damage(self, text: str) -> str:
+        chars = list(text)
+        at = self._rng.randrange(len(chars))
+        choices = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ .-*"
+        replacement = self._rng.choice([c for c in choices if c != chars[at]])
+        chars[at] = replacement
+        return "".join(chars)
+
+    def _line_error(self, words: str) -> None:
+        self.stats.line_errors += 1
+        self._send(f"Error:{words}{self._last_n}")
+        self._send(f"Resend: {self._last_n + 1}")
+        self._send_ok()
+
+    # ------------------------------------------------------------ commands
+    def _execute(self, number: int | None, command: str) -> None:
+        code, words = protocol.command_words(command)
+        handler = _HANDLERS.get(code)
+        reply_ok = True
+        if handler is None:
+            self._send(f'echo:Unknown command: "{command}"')
+        else:
+            reply_ok = handler(self, words) is not False
+        self._log(number, command)
+        with self._cond:
+            if self._queue:
+                self._queue.popleft()
+        if number is not None:
+            self._numbered_done += 1
+        if reply_ok:
+            self._send_ok(number)
+        if number is not None:
+            self._line_faults()
+
+    def _line_faults(self) -> None:
+        done = self._numbered_done
+        opts = self.options
+        if opts.disconnect_after_lines and done >= opts.disconnect_after_lines \
+                and "disconnect" not in self._fired:
+            self._fired.add("disconnect")
+            self._disconnect()
+            raise _Abort
+        if opts.halt_after_lines and done >= opts.halt_after_lines and "halt" not in self._fired:
+            self._fired.add("halt")
+            self._kill(protocol.ERR_KILLED)
+        if opts.reset_after_lines and done >= opts.reset_after_lines and "reset" not in self._fired:
+            self._fired.add("reset")
+            with self._cond:
+                self._reboot_requested = True
+                self._service_locked()
+
+    # heaters
+    def _advance_heaters(self) -> None:
+        now = time.monotonic()
+        dt_real = now - self._heat_clock
+        self._heat_clock = now
+        dt_sim = math.inf if self.options.time_scale == 0 else dt_real / self.options.time_scale
+        for heater in self._heaters.values():
+            heater.advance(dt_sim)
+
+    def _heater_report(self) -> str:
+        self._advance_heaters()
+        t, b = self._heaters["T"], self._heaters["B"]
+        return (f"T:{t.temp_c:.2f} /{t.target_c:.2f} B:{b.temp_c:.2f} /{b.target_c:.2f} "
+                f"@:{127 if t.temp_c < t.target_c else 0} B@:{127 if b.temp_c < b.target_c else 0}")
+
+    def _set_target(self, name: str, target_c: float) -> None:
+        self._advance_heaters()
+        self._heaters[name].target_c = max(0.0, target_c)
+        if target_c > 0 and self.options.thermal_runaway_after_s and "runaway" not in self._fired:
+            self._fired.add("runaway")
+            self._runaway_due = time.monotonic() + self.options.thermal_runaway_after_s
+
+    def _wait_heater(self, name: str, words: dict) -> None:
+        target = words.get("S") if words.get("S") is not None else words.get("R")
+        if target is not None:
+            self._set_target(name, target)
+        heater = self._heaters[name]
+        if heater.target_c <= 0:
+            return
+        exact = words.get("R") is not None
+        with self._cond:
+            self._break_wait = False
+        sim_s = 0.0
+        scale = self.options.time_scale
+        start = time.monotonic()
+        while True:
+            self._advance_heaters()
+            if (heater.temp_c >= heater.target_c - 1.0) if not exact \
+                    else abs(heater.temp_c - heater.target_c) <= 1.0:
+                return
+            self._send(" " + self._heater_report() + " W:?")
+            sim_s += 1.0
+            if sim_s % self.options.keepalive_s < 1.0:
+                self._send("echo:busy: processing")
+            self._wait_until(start + sim_s * scale, until=lambda: self._break_wait)
+            if self._break_wait:
+                self._break_wait = False
+                return
+
+    def _busy_for(self, sim_s: float) -> None:
+        """A long command (homing, probing, dwell) with host keepalive."""
+        self._planner_drain()
+        scale = self.options.time_scale
+        start = time.monotonic()
+        elapsed = 0.0
+        while elapsed < sim_s:
+            self._send("echo:busy: processing")
+            elapsed = min(sim_s, elapsed + self.options.keepalive_s)
+            self._wait_until(start + elapsed * scale)
+
+    # planner
+    def _planner_purge(self) -> None:
+        now = time.monotonic()
+        while self._planner and self._planner[0] <= now:
+            self._planner.popleft()
+
+    def _planner_drain(self) -> None:
+        if self._planner:
+            self._wait_until(self._planner[-1])
+        self._planner.clear()
+
+    def _plan_move(self, duration_s: float) -> None:
+        real_s = duration_s * self.options.time_scale
+        if real_s <= 0:
+            return
+        self._planner_purge()
+        while len(self._planner) >= self.options.block_buffer_size:
+            self._wait_until(self._planner[0])
+            if self._quickstop:
+                break
+            self._planner_purge()
+        if self._quickstop:
+            self._quickstop = False
+            self._planner.clear()
+            return
+        start = max(time.monotonic(), self._planner[-1] if self._planner else 0.0)
+        self._planner.append(start + real_s)
+
+    def _move(self, words: dict) -> None:
+        pos = self._pos
+        if words.get("F"):
+            pos.feedrate_mm_s = words["F"] / 60.0
+        sq = 0.0
+        e_dist = 0.0
+        for axis in ("X", "Y", "Z", "E"):
+            value = words.get(axis)
+            if value is None:
+                continue
+            relative = pos.relative_e if axis == "E" else pos.relative
+            target = pos.axes[axis] + value if relative else value
+            delta = target - pos.axes[axis]
+            pos.axes[axis] = target
+            if axis == "E":
+                e_dist = abs(delta)
+            else:
+                sq += delta * delta
+        dist = math.sqrt(sq) or e_dist
+        if dist > 0 and pos.feedrate_mm_s > 0:
+            self._plan_move(dist / pos.feedrate_mm_s)
+
+
+def _g_move(p: VirtualPrinter, w: dict) -> None:
+    p._move(w)
+
+
+def _g4(p: VirtualPrinter, w: dict) -> None:
+    seconds = (w.get("P") or 0.0) / 1000.0 + (w.get("S") or 0.0)
+    p._busy_for(seconds)
+
+
+def _g28(p: VirtualPrinter, w: dict) -> None:
+    p._busy_for(p.options.home_time_s)
+    for axis in ("X", "Y", "Z"):
+        p._pos.axes[axis] = 0.0
+
+
+def _g29(p: VirtualPrinter, w: dict) -> None:
+    p._busy_for(p.options.probe_time_s)
+
+
+def _g90(p, w):
+    p._pos.relative = False
+    p._pos.relative_e = False
+
+
+def _g91(p, w):
+    p._pos.relative = True
+    p._pos.relative_e = True
+
+
+def _g92(p, w):
+    for axis in ("X", "Y", "Z", "E"):
+        if w.get(axis) is not None:
+            p._pos.axes[axis] = w[axis]
+
+
+def _m82(p, w):
+    p._pos.relative_e = False
+
+
+def _m83(p, w):
+    p._pos.relative_e = True
+
+
+def _m104(p, w):
+    if w.get("S") is not None:
+        p._set_target("T", w["S"])
+
+
+def _m140(p, w):
+    if w.get("S") is not None:
+        p._set_target("B", w["S"])
+
+
+def _m109(p, w):
+    p._wait_heater("T", w)
+
+
+def _m190(p, w):
+    p._wait_heater("B", w)
+
+
+def _m105(p, w):
+    p._send_ok(text="ok " + p._heater_report())
+    return False
+
+
+def _m110(p, w):
+    return None
+
+
+def _m112(p, w):
+    p._kill(protocol.ERR_KILLED)
+
+
+def _m115(p, w):
+    p._send("FIRMWARE_NAME:Marlin 2.1.2 (slicerd virtual printer) "
+            "SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
+            "MACHINE_TYPE:slicerd virtual printer EXTRUDER_COUNT:1 "
+            "UUID:00000000-0000-4000-8000-000000000000")
+    caps = {"SERIAL_XON_XOFF": 0, "BINARY_FILE_TRANSFER": 0, "EEPROM": 0, "VOLUMETRIC": 1,
+            "AUTOREPORT_POS": 0, "AUTOREPORT_TEMP": 1, "PROGRESS": 0, "PRINT_JOB": 1,
+            "AUTOLEVEL": 1, "Z_PROBE": 1, "LEVELING_DATA": 0, "BUILD_PERCENT": 0,
+            "SOFTWARE_POWER": 0, "TOGGLE_LIGHTS": 0, "CASE_LIGHT_BRIGHTNESS": 0,
+            "EMERGENCY_PARSER": 1, "HOST_ACTION_COMMANDS": 0, "PROMPT_SUPPORT": 0,
+            "SDCARD": 0, "AUTOREPORT_SD_STATUS": 0, "THERMAL_PROTECTION": 1,
+            "ADVANCED_OK": int(p.options.advanced_ok)}
+    for name, value in caps.items():
+        p._send(f"Cap:{name}:{value}")
+
+
+def _m155(p, w):
+    seconds = w.get("S") or 0.0
+    p._autoreport_s = seconds
+    p._autoreport_due = time.monotonic() + seconds if seconds > 0 else math.inf
+
+
+def _m400(p, w):
+    p._planner_drain()
+
+
+def _m410(p, w):
+    p._planner.clear()
+
+
+def _noop(p, w):
+    return None
+
+
+_HANDLERS = {
+    "G0": _g_move, "G1": _g_move, "G2": _g_move, "G3": _g_move, "G4": _g4, "G28": _g28,
+    "G29": _g29, "G90": _g90, "G91": _g91, "G92": _g92, "G21": _noop,
+    "M82": _m82, "M83": _m83, "M84": _noop, "M18": _noop, "M104": _m104, "M105": _m105,
+    "M106": _noop, "M107": _noop, "M108": _noop, "M109": _m109, "M110": _m110, "M112": _m112,
+    "M114": _noop, "M115": _m115, "M117": _noop, "M140": _m140, "M155": _m155,
+    "M190": _m190, "M201": _noop, "M203": _noop, "M204": _noop, "M205": _noop,
+    "M220": _noop, "M221": _noop, "M400": _m400, "M410": _m410, "M73": _noop,
+    "T0": _noop,
+}

@@ -1,0 +1,271 @@
+"""The inbox: find complete files and claim them by an atomic rename.
+
+Layout: files at the top of the inbox are for the first idle printer; a
+subfolder named after a printer (``inbox/<printer>/``) holds files for that
+printer only. Other subfolders are left alone (a warning is logged once).
+
+A file is taken only when it is complete: its size and mtime have not changed
+for ``stable_time_s``. Names that writers use while a file is still coming
+(``*.part``, ``*.tmp``, ``*.crdownload``, ``*.partial``, ``*~``, ``*.swp``) and
+dotfiles are never taken. A complete file is claimed by ``os.rename`` into the
+work folder under a unique name; rename is atomic on one file system, so when
+two daemons share an inbox exactly one rename succeeds and the other sees
+``FileNotFoundError`` and moves on.
+
+Symbolic links are claimed (the link itself is moved, never followed) so
+the caller can refuse them with a reason: nothing outside the inbox is read.
+
+Folder events come from watchdog (inotify on Linux). Events only wake the
+scanner early; a full rescan every ``poll_interval_s`` is the fallback for
+file systems that send no events (network shares) and the safety net for
+missed ones. With ``watch: poll`` no observer is started at all.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import stat
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+log = logging.getLogger("slicerd.watcher")
+
+IGNORED_SUFFIXES = (".part", ".tmp", ".crdownload", ".partial", ".download", ".swp", "~")
+
+
+def is_ignored(name: str) -> bool:
+    """Temporary, partial and hidden names are never taken."""
+    lower = name.lower()
+    return name.startswith(".") or lower.endswith(IGNORED_SUFFIXES)
+
+
+def display_name(name: str) -> str:
+    """``name`` with undecodable bytes (surrogate escapes) replaced, safe for
+    SQLite, JSON and logs."""
+    return os.fsencode(name).decode("utf-8", "replace").replace("\ufffd", "_")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    path: Path                 # in the inbox
+    printer: str | None        # subfolder name, None = shared inbox
+    size_bytes: int
+    mtime_ns: int
+
+
+@dataclass(frozen=True)
+class Claimed:
+    source_name: str           # display name as dropped
+    printer: str | None
+    work_path: Path            # where it is now (ours alone)
+    is_symlink: bool
+    link_target: str | None
+    size_bytes: int
+
+
+class StabilityTracker:
+    """Remembers (size, mtime) per path and since when they are unchanged."""
+
+    def __init__(self, stable_time_s: float, clock: Callable[[], float] = time.monotonic):
+        self.stable_time_s = stable_time_s
+        self.clock = clock
+        self._seen: dict[Path, tuple[int, int, float]] = {}
+
+    def observe(self, found: Iterable[Candidate]) -> tuple[list[Candidate], float | None]:
+        """Feed one scan; returns the candidates stable long enough and the
+        time (clock) at which the next one may become stable."""
+        now = self.clock()
+        present = set()
+        ready, next_due = [], None
+        for cand in found:
+            present.add(cand.path)
+            prev = self._seen.get(cand.path)
+            if prev is None or prev[:2] != (cand.size_bytes, cand.mtime_ns):
+                self._seen[cand.path] = (cand.size_bytes, cand.mtime_ns, now)
+                since = now
+            else:
+                since = prev[2]
+            due = since + self.stable_time_s
+            if due <= now:
+                ready.append(cand)
+            else:
+                next_due = due if next_due is None else min(next_due, due)
+        for gone in set(self._seen) - present:
+            del self._seen[gone]
+        return ready, next_due
+
+    def forget(self, path: Path) -> None:
+        self._seen.pop(path, None)
+
+
+class Inbox:
+    """Scanning and claiming (no threads here; :class:`InboxWatcher` drives it)."""
+
+    def __init__(self, inbox: Path, claim_dir: Path, printer_names: Iterable[str],
+                 stable_time_s: float):
+        self.inbox = Path(inbox)
+        self.claim_dir = Path(claim_dir)
+        self.printer_names = tuple(printer_names)
+        self.tracker = StabilityTracker(stable_time_s)
+        self._warned: set[str] = set()
+        self._counter = 0
+
+    def prepare(self) -> bool:
+        """Create the inbox, the per-printer subfolders and the claim folder.
+        Returns True when the inbox itself was new."""
+        created = not self.inbox.exists()
+        self.inbox.mkdir(parents=True, exist_ok=True)
+        for name in self.printer_names:
+            sub = self.inbox / name
+            if not sub.is_symlink():
+                sub.mkdir(exist_ok=True)
+        self.claim_dir.mkdir(parents=True, exist_ok=True)
+        if os.stat(self.inbox).st_dev != os.stat(self.claim_dir).st_dev:
+            raise OSError(f"work folder {self.claim_dir} is not on the inbox's file system "
+                          f"({self.inbox}); claims are atomic renames and need one")
+        return created
+
+    def scan(self) -> list[Candidate]:
+        """Every file that could be taken, with its size and mtime (lstat)."""
+        found = []
+        folders: list[tuple[Path, str | None]] = [(self.inbox, None)]
+        try:
+            entries = list(os.scandir(self.inbox))
+        except FileNotFoundError:
+            return []
+        for entry in entries:
+            if is_ignored(entry.name):
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                if entry.name in self.printer_names:
+                    folders.append((Path(entry.path), entry.name))
+                elif entry.name not in self._warned:
+                    self._warned.add(entry.name)
+                    log.warning("inbox: ignoring folder %s/ (not a printer's name; printers: %s)",
+                                display_name(entry.name), ", ".join(self.printer_names) or "none")
+        for folder, printer in folders:
+            try:
+                listing = entries if printer is None else list(os.scandir(folder))
+            except (FileNotFoundError, NotADirectoryError):
+                continue
+            for entry in listing:
+                if is_ignored(entry.name):
+                    continue
+                try:
+                    st = entry.stat(follow_symlinks=False)
+                except FileNotFoundError:
+                    continue
+                if stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode):
+                    found.append(Candidate(Path(entry.path), printer, st.st_size, st.st_mtime_ns))
+        return found
+
+    def ready(self) -> tuple[list[Candidate], float | None]:
+        return self.tracker.observe(self.scan())
+
+    def claim(self, cand: Candidate) -> Claimed | None:
+        """Rename the file into the claim folder; None if someone else took it
+        (or it changed since the scan and must settle again)."""
+        try:
+            st = os.lstat(cand.path)
+        except FileNotFoundError:
+            self.tracker.forget(cand.path)
+            return None
+        if (st.st_size, st.st_mtime_ns) != (cand.size_bytes, cand.mtime_ns):
+            return None
+        self._counter += 1
+        shown = display_name(cand.path.name)
+        unique = f"{time.time_ns():x}-{os.getpid()}-{self._counter}-{shown}"
+        target = self.claim_dir / unique
+        try:
+            os.rename(cand.path, target)
+        except FileNotFoundError:
+            self.tracker.forget(cand.path)
+            return None
+        self.tracker.forget(cand.path)
+        is_link = stat.S_ISLNK(st.st_mode)
+        link_target = os.readlink(target) if is_link else None
+        return Claimed(source_name=shown, printer=cand.printer, work_path=target,
+                       is_symlink=is_link, link_target=link_target, size_bytes=st.st_size)
+
+
+class InboxWatcher:
+    """A thread that claims complete files and hands each to ``on_claimed``."""
+
+    def __init__(self, inbox: Inbox, on_claimed: Callable[[Claimed], None], *,
+                 watch: str = "auto", poll_interval_s: float = 1.0):
+        self.inbox = inbox
+        self.on_claimed = on_claimed
+        self.watch = watch
+        self.poll_interval_s = poll_interval_s
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._observer = None
+        self._thread: threading.Thread | None = None
+        self.mode = "poll"
+
+    def start(self) -> None:
+        if self.watch in ("auto", "inotify"):
+            try:
+                self._observer = self._start_observer()
+                self.mode = "events"
+            except Exception as exc:  # inotify limits, unsupported file systems
+                if self.watch == "inotify":
+                    raise OSError(f"cannot watch {self.inbox.inbox} for events: {exc}") from None
+                log.warning("inbox: no folder events (%s); polling every %gs", exc,
+                            self.poll_interval_s)
+        self._thread = threading.Thread(target=self._run, name="inbox-watcher", daemon=True)
+        self._thread.start()
+        log.info("inbox: watching %s (%s, rescan every %gs, stable after %gs)",
+                 self.inbox.inbox, self.mode, self.poll_interval_s,
+                 self.inbox.tracker.stable_time_s)
+
+    def _start_observer(self):
+        from watchdog.events import FileSystemEventHandler
+        from watchdog.observers import Observer
+
+        wake = self._wake
+
+        class Handler(FileSystemEventHandler):
+            def on_any_event(self, event):
+                wake.set()
+
+        observer = Observer()
+        observer.schedule(Handler(), str(self.inbox.inbox), recursive=True)
+        observer.daemon = True
+        observer.start()
+        return observer
+
+    def stop_taking(self) -> None:
+        """Stop claiming files (SIGTERM); the thread ends."""
+        self._stop.set()
+        self._wake.set()
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._observer is not None:
+            self._observer.stop()
+            self._observer.join(timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        next_due = None
+        while not self._stop.is_set():
+            try:
+                ready, next_due = self.inbox.ready()
+                for cand in ready:
+                    if self._stop.is_set():
+                        break
+                    claimed = self.inbox.claim(cand)
+                    if claimed is not None:
+                        self.on_claimed(claimed)
+            except Exception:
+                log.exception("inbox: scan failed; retrying")
+            timeout = self.poll_interval_s
+            if next_due is not None:
+                timeout = max(0.02, min(timeout, next_due - time.monotonic() + 0.01))
+            self._wake.wait(timeout)
+            self._wake.clear()

@@ -1,0 +1,291 @@
+"""One job's heavy work in a child process with a time and a memory limit.
+
+A model goes through :func:`gcode.pipeline.run_pipeline` (load -> optimize ->
+slice -> toolpaths -> G-code) in a child started from a ``forkserver`` that
+has already imported numpy, trimesh and the pipeline, so a child starts in
+milliseconds yet shares nothing with the daemon: a bad or huge model can use
+up its own memory, crash or hang, and the daemon only sees an outcome.
+
+In the child: ``RLIMIT_AS`` = ``daemon.job_memory_mb`` (allocation beyond it
+raises MemoryError), ``RLIMIT_CPU`` = the time limit plus a margin (a
+backstop), and ``PR_SET_PDEATHSIG`` so it dies with its parent. In the
+parent: the wall-time limit ``daemon.job_timeout_s`` (the child is killed
+when it runs over) and cancellation (killed at once).
+
+A ``.gcode`` file is checked in a child the same way (:func:`check_gcode`):
+text, no NUL bytes, every command line a G/M/T word that fits Marlin's
+96-byte command buffer.
+
+The child writes the G-code to ``request.gcode_path`` through a temporary
+name and a rename, and sends back only small messages: stage names while it
+runs, then one outcome (a JSON-able result record or a one-line reason).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import logging
+import math
+import multiprocessing
+import os
+import re
+import resource
+import signal
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+log = logging.getLogger("slicerd.worker")
+
+OK = "ok"
+INPUT = "input"           # the user's file is bad: InputError's one line
+TIMEOUT = "timeout"
+MEMORY = "memory"
+CRASHED = "crashed"       # the child died without an answer (signal, OOM killer)
+ERROR = "error"           # a bug: traceback logged, one line in the outcome
+CANCELLED = "cancelled"
+
+MAX_COMMAND_BYTES = 96    # Marlin's MAX_CMD_SIZE
+_COMMAND = re.compile(r"^(?:N\d+\s*)?[GMTgmt]\d+(?:\.\d+)?(?:\s|$|[A-Za-z*])")
+
+
+@dataclass(frozen=True)
+class WorkRequest:
+    job_id: int
+    kind: str                  # 'model' or 'gcode'
+    input_path: str            # the claimed file (ours alone)
+    display_name: str          # the name as dropped, for messages
+    gcode_path: str            # where the G-code goes (models)
+    config: Any                # daemon.config.Config for the job's printer
+
+
+@dataclass(frozen=True)
+class WorkOutcome:
+    status: str
+    reason: str = ""
+    result: dict | None = None
+    seconds: float = 0.0
+
+
+# -- the child ----------------------------------------------------------------
+
+def _limit_self(memory_mb: float, cpu_s: float) -> None:
+    limit = int(memory_mb * 1024 * 1024)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    cpu = int(math.ceil(cpu_s))
+    resource.setrlimit(resource.RLIMIT_CPU, (cpu, cpu + 5))
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _child_main(conn, request: WorkRequest, memory_mb: float, cpu_s: float) -> None:
+    from gcode.errors import InputError
+
+    _limit_self(memory_mb, cpu_s)
+    try:
+        if request.kind == "gcode":
+            result = check_gcode(request.input_path, request.display_name)
+        else:
+            result = run_model(request, lambda stage: conn.send(("stage", stage)))
+        conn.send((OK, "", result))
+    except InputError as exc:
+        conn.send((INPUT, str(exc), None))
+    except MemoryError:
+        conn.send((MEMORY, f"{request.display_name}: ran out of memory: above the "
+                           f"{memory_mb:g} MB limit (daemon.job_memory_mb)", None))
+    except Exception as exc:  # a bug: keep the traceback
+        tb = traceback.format_exc()
+        conn.send((ERROR, f"{request.display_name}: internal error: "
+                          f"{type(exc).__name__}: {exc}", {"traceback": tb}))
+    finally:
+        conn.close()
+
+
+def run_model(request: WorkRequest, on_stage: Callable[[str], None]) -> dict:
+    """The model pipeline (in the child); returns the JSON-able result."""
+    from gcode import pipeline
+
+    tmp = request.gcode_path + ".tmp"
+    result = pipeline.run_pipeline(request.input_path, request.config, tmp, on_stage=on_stage)
+    os.replace(tmp, request.gcode_path)
+    record = to_jsonable(result)
+    record["model"] = request.display_name
+    record["gcode_path"] = None
+    return record
+
+
+def check_gcode(path: str, display_name: str) -> dict:
+    """Check a ``.gcode`` file can be streamed as it is; counts what it holds."""
+    from gcode.errors import InputError
+    from daemon.protocol import clean_command
+
+    commands = moves = 0
+    with open(path, "rb") as fh:
+        for number, raw in enumerate(fh, 1):
+            if b"\0" in raw:
+                raise InputError(f"{display_name}: line {number}: NUL byte; not a G-code text file")
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise InputError(f"{display_name}: line {number}: not UTF-8 text; "
+                                 f"not a G-code file") from None
+            command = clean_command(text)
+            if not command:
+                continue
+            if not _COMMAND.match(command):
+                raise InputError(f"{display_name}: line {number}: {command[:40]!r} is not a "
+                                 f"G-code command (G, M or T word expected)")
+            if len(command.encode()) > MAX_COMMAND_BYTES - 12:
+                raise InputError(f"{display_name}: line {number}: command is "
+                                 f"{len(command.encode())} bytes; Marlin takes at most "
+                                 f"{MAX_COMMAND_BYTES - 12} with its line number and checksum")
+            commands += 1
+            if command[:3] in ("G0 ", "G1 ") or command in ("G0", "G1"):
+                moves += 1
+    if commands == 0:
+        raise InputError(f"{display_name}: no G-code commands in the file")
+    return {"kind": "gcode", "commands": commands, "moves": moves}
+
+
+def to_jsonable(value: Any) -> Any:
+    """Dataclasses, tuples, numpy scalars and arrays as plain JSON data."""
+    import numpy as np
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, Path):
+        return str(value)
+    return repr(value)
+
+
+# -- the parent ---------------------------------------------------------------
+
+_PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
+            "daemon.protocol", "daemon.worker"]
+
+
+class Worker:
+    """Runs :class:`WorkRequest`s, one child each, from one forkserver."""
+
+    def __init__(self, timeout_s: float, memory_mb: float):
+        self.timeout_s = timeout_s
+        self.memory_mb = memory_mb
+        # One BLAS thread per child: the machine's cores are for the printers'
+        # hosts and the next job, and a threaded BLAS under RLIMIT_AS can spin
+        # on failed allocations instead of raising MemoryError.
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        self._ctx = multiprocessing.get_context("forkserver")
+        self._ctx.set_forkserver_preload(_PRELOAD)
+        self._lock = threading.Lock()
+        self._running: dict[int, Any] = {}
+        self._cancelled: set[int] = set()
+
+    def run(self, request: WorkRequest, on_stage: Callable[[str], None] = lambda s: None
+            ) -> WorkOutcome:
+        """Run one request to its outcome (blocks; call from a worker thread)."""
+        started = time.monotonic()
+        parent, child = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(
+            target=_child_main, name=f"slicerd-job-{request.job_id}",
+            args=(child, request, self.memory_mb, self.timeout_s + 5), daemon=True)
+        with self._lock:
+            if request.job_id in self._cancelled:
+                return WorkOutcome(CANCELLED, "cancelled before it started")
+            proc.start()
+            self._running[request.job_id] = proc
+        child.close()
+        deadline = started + self.timeout_s
+        outcome = None
+        try:
+            while outcome is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    outcome = WorkOutcome(TIMEOUT, f"{request.display_name}: took longer than "
+                                                   f"{self.timeout_s:g} s (daemon.job_timeout_s)")
+                    break
+                if not parent.poll(min(left, 0.5)):
+                    if not proc.is_alive() and not parent.poll(0):
+                        outcome = self._died(request, proc)
+                    continue
+                try:
+                    message = parent.recv()
+                except (EOFError, OSError):
+                    outcome = self._died(request, proc)
+                    break
+                if message[0] == "stage":
+                    on_stage(message[1])
+                    continue
+                status, reason, result = message
+                if status == ERROR and result and "traceback" in result:
+                    log.error("job %d: %s\n%s", request.job_id, reason, result["traceback"])
+                    result = None
+                outcome = WorkOutcome(status, reason, result)
+        finally:
+            if proc.is_alive():
+                proc.kill()
+            proc.join(5)
+            parent.close()
+            with self._lock:
+                self._running.pop(request.job_id, None)
+                cancelled = request.job_id in self._cancelled
+                self._cancelled.discard(request.job_id)
+        if cancelled and outcome.status != OK:
+            outcome = WorkOutcome(CANCELLED, "cancelled")
+        return dataclasses.replace(outcome, seconds=time.monotonic() - started)
+
+    def _died(self, request: WorkRequest, proc) -> WorkOutcome:
+        proc.join(5)
+        with self._lock:
+            if request.job_id in self._cancelled:
+                return WorkOutcome(CANCELLED, "cancelled")
+        code = proc.exitcode
+        if code is not None and code < 0:
+            name = signal.Signals(-code).name
+            if -code == signal.SIGXCPU:
+                return WorkOutcome(TIMEOUT, f"{request.display_name}: used more than "
+                                            f"{self.timeout_s:g} s of CPU (daemon.job_timeout_s)")
+            if -code == signal.SIGKILL:
+                return WorkOutcome(CRASHED, f"{request.display_name}: the slicing process was "
+                                            f"killed (out of memory?); limit "
+                                            f"{self.memory_mb:g} MB (daemon.job_memory_mb)")
+            return WorkOutcome(CRASHED, f"{request.display_name}: the slicing process died "
+                                        f"({name})")
+        return WorkOutcome(CRASHED, f"{request.display_name}: the slicing process exited "
+                                    f"({code}) without an answer")
+
+    def cancel(self, job_id: int) -> bool:
+        """Kill the job's child if it is running (or stop it starting)."""
+        with self._lock:
+            self._cancelled.add(job_id)
+            proc = self._running.get(job_id)
+        if proc is not None and proc.is_alive():
+            proc.kill()
+            return True
+        return False
+
+    def kill_all(self) -> None:
+        with self._lock:
+            procs = list(self._running.values())
+        for proc in procs:
+            if proc.is_alive():
+                proc.kill()

@@ -1,0 +1,175 @@
+"""One model, all stages: load -> optimize (or fixed) -> place -> plan -> slice
+-> measure -> toolpaths -> write, each stage timed.
+
+:func:`run_pipeline` takes any config object with the attributes ``printer``,
+``mesh``, ``objective``, ``optimizer``, ``slicer``, ``toolpaths`` and
+``gcode`` (``daemon.config.Config`` is one; ``gcode`` never imports the
+daemon) and returns a :class:`SliceResult`: plain numbers and strings, all
+that the daemon's job record (NAME.json) and ``slicerd slice --json`` print.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from gcode.errors import InputError
+from gcode.estimate import estimate_times
+from gcode.mesh import load_mesh
+from gcode.optimizer import evaluate_fixed, optimize
+from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh
+from gcode.toolpaths import generate_toolpaths
+from gcode.types import PATH_KINDS
+from gcode.writer import HeaderInfo, build_program, filament_area_mm2, render_gcode
+
+
+@dataclass(frozen=True)
+class SliceResult:
+    """What one model's run produced (JSON-able: numbers, strings, tuples, dicts)."""
+
+    model: str
+    gcode_path: str
+    facets: int
+    closed: bool
+    mesh_volume_mm3: float
+    direction: tuple[float, float, float]
+    theta1_deg: float
+    theta2_deg: float
+    method: str                     # "gso" or "fixed" (--no-optimize)
+    layer_height_mm: float
+    first_layer_height_mm: float
+    plan_kind: str
+    layers: int
+    height_mm: float
+    objective: float
+    objective_as_placed: float
+    volume_error_modelled_mm3: float
+    volume_error_measured_mm3: float
+    estimated_time_s: float
+    filament_mm: float
+    filament_cm3: float
+    filament_g: float
+    extruded_model_volume_mm3: float    # skirt/brim excluded
+    extrusion_ratio: float | None       # extruded model volume / mesh volume (closed meshes)
+    infill_percent: float
+    gcode_lines: int
+    gcode_bytes: int
+    paths: dict                     # extrusion kind -> number of paths
+    seconds: dict                   # stage -> wall seconds (load, optimize, slice, measure,
+                                    # toolpaths, write, total)
+    warnings: tuple[str, ...]
+
+
+def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.PathLike, *,
+                 optimize_direction: bool = True, layer_height_mm: float | None = None,
+                 infill_percent: float | None = None,
+                 on_stage: Callable[[str], None] | None = None) -> SliceResult:
+    """Slice one model to ``output_path``; see the module docstring."""
+    stage = on_stage or (lambda name: None)
+    seconds: dict[str, float] = {}
+    t_start = time.perf_counter()
+    clock = [t_start]
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        seconds[name] = now - clock[0]
+        clock[0] = now
+
+    printer = config.printer
+    toolpath_settings = config.toolpaths
+    if infill_percent is not None:
+        if not (0.0 <= infill_percent <= 100.0) or math.isnan(infill_percent):
+            raise InputError(f"--infill {infill_percent:g}: expected a percentage in [0, 100]")
+        toolpath_settings = dataclasses.replace(toolpath_settings,
+                                                infill_percent=float(infill_percent))
+    if layer_height_mm is not None:
+        if not (printer.min_layer_height_mm <= layer_height_mm <= printer.max_layer_height_mm):
+            raise InputError(
+                f"--layer-height {layer_height_mm:g}: outside the printer's "
+                f"[{printer.min_layer_height_mm:g}, {printer.max_layer_height_mm:g}] mm "
+                "(printer.min_layer_height_mm, printer.max_layer_height_mm)")
+
+    stage("loading")
+    mesh = load_mesh(input_path, config.mesh)
+    warnings = [f"{mesh.name}: {w}" for w in mesh.warnings]
+    lap("load")
+
+    stage("optimizing")
+    if optimize_direction:
+        found = optimize(mesh, config.objective, config.optimizer, printer)
+        if layer_height_mm is not None:
+            fixed = evaluate_fixed(mesh, found.direction, layer_height_mm, config.objective, printer)
+            found = dataclasses.replace(fixed, method="gso, fixed h", seconds=found.seconds,
+                                        evaluations=found.evaluations, history=found.history)
+        orientation = found
+    else:
+        orientation = evaluate_fixed(mesh, (0.0, 0.0, 1.0), layer_height_mm, config.objective,
+                                     printer)
+    lap("optimize")
+
+    stage("slicing")
+    placed = place_mesh(mesh, orientation.direction, printer)
+    plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
+    sliced = slice_mesh(placed, plan, config.slicer)
+    warnings.extend(sliced.warnings)
+    lap("slice")
+
+    stage("measuring")
+    measured = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
+    lap("measure")
+
+    stage("toolpaths")
+    toolpaths = generate_toolpaths(sliced, toolpath_settings, printer, name=mesh.name)
+    warnings.extend(toolpaths.warnings)
+    lap("toolpaths")
+
+    stage("writing")
+    program = build_program(toolpaths, toolpath_settings, printer)
+    times = estimate_times(program, config.gcode)
+    first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
+    header = HeaderInfo(
+        model_name=mesh.name, facets=mesh.facet_count, direction=orientation.direction,
+        theta1_deg=math.degrees(orientation.theta1_rad),
+        theta2_deg=math.degrees(orientation.theta2_rad),
+        layer_height_mm=orientation.layer_height_mm, first_layer_height_mm=first_h,
+        layer_count=len(plan), plan_kind=plan.kind, objective=orientation.objective,
+        volume_error_modelled_mm3=orientation.volume_error_mm3,
+        volume_error_measured_mm3=measured, mesh_volume_mm3=mesh.volume_mm3,
+        method=orientation.method)
+    text, stats = render_gcode(program, times, header, printer, config.gcode, toolpath_settings)
+    output_path = Path(output_path)
+    data = text.encode("ascii", errors="replace")
+    try:
+        output_path.write_bytes(data)
+    except OSError as exc:
+        raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
+    lap("write")
+    seconds["total"] = time.perf_counter() - t_start
+
+    model_volume = stats.model_filament_mm * filament_area_mm2(printer)
+    counts = {kind: 0 for kind in PATH_KINDS}
+    for layer in toolpaths.layers:
+        for path in layer.paths:
+            counts[path.kind] += 1
+    return SliceResult(
+        model=str(input_path), gcode_path=str(output_path), facets=mesh.facet_count,
+        closed=mesh.is_closed, mesh_volume_mm3=mesh.volume_mm3,
+        direction=tuple(orientation.direction), theta1_deg=header.theta1_deg,
+        theta2_deg=header.theta2_deg, method=orientation.method,
+        layer_height_mm=orientation.layer_height_mm, first_layer_height_mm=first_h,
+        plan_kind=plan.kind, layers=len(plan), height_mm=placed.height_mm,
+        objective=orientation.objective, objective_as_placed=orientation.objective_as_placed,
+        volume_error_modelled_mm3=orientation.volume_error_mm3,
+        volume_error_measured_mm3=measured, estimated_time_s=stats.seconds,
+        filament_mm=stats.filament_mm, filament_cm3=stats.filament_cm3,
+        filament_g=stats.filament_g, extruded_model_volume_mm3=model_volume,
+        extrusion_ratio=(model_volume / mesh.volume_mm3
+                         if mesh.is_closed and mesh.volume_mm3 > 0 else None),
+        infill_percent=toolpath_settings.infill_percent, gcode_lines=stats.lines,
+        gcode_bytes=len(data), paths={k: v for k, v in counts.items() if v},
+        seconds=seconds, warnings=tuple(warnings))

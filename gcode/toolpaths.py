@@ -1,0 +1,631 @@
+"""Toolpaths: layer regions in, ordered extrusion paths out.
+
+For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
+
+* walls: ``perimeters`` loops by inward offsets. With extrusion width ``w`` and
+  layer height ``h`` a line's cross-section is a rectangle with semicircular
+  ends, area ``h * (w - h * (1 - pi/4))``, so lines are spaced
+  ``s = w - h * (1 - pi/4)`` apart and loop ``k`` runs at ``s/2 + k*s`` inside
+  the boundary: each loop owns a strip of width ``s`` and ``length * s * h``
+  is that strip's volume. Parts of the region narrower than one line get a
+  single centre line (``thin_walls``) or are reported;
+* top/bottom skins: the part of the inside of the walls that some layer of
+  the window above/below lacks; the window is at least ``top_layers`` /
+  ``bottom_layers`` layers and at least ``min_skin_thickness_mm`` thick, so
+  thin (variable) layers still give a solid skin. Solid lines are spaced
+  ``s`` and alternate +/- ``infill_angle_deg``;
+* sparse infill: rectilinear (one direction per layer, alternating) or grid
+  (both directions every layer) at ``infill_percent``, anchored to the bed so
+  lines stack; 100 % makes every layer solid;
+* skirt or brim on the first layer;
+* order and travel: islands nearest-first, walls (``wall_order``), then
+  solid, then sparse infill; a loop starts at its vertex nearest the head; a
+  travel retracts when it is longer than ``retract_min_travel_mm`` or leaves
+  the part.
+
+Paths are simplified to ``resolution_mm`` (no segment shorter than it where a
+vertex can go). Geometry is shapely (GEOS) plus numpy; this module knows
+nothing about G-code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry.base import BaseGeometry
+
+from gcode.errors import InputError
+from gcode.settings import PrinterSettings, ToolpathSettings
+from gcode.types import ExtrusionPath, LayerToolpaths, SlicedModel, SliceLayer, Toolpaths
+
+_QUAD_SEGS = 4          # arc segments per quarter circle in offsets
+_AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
+
+
+def flow_spacing_mm(width_mm: float, height_mm: float) -> float:
+    """Centre-to-centre spacing of adjacent lines: ``w - h * (1 - pi/4)``."""
+    return width_mm - height_mm * (1.0 - math.pi / 4.0)
+
+
+def line_area_mm2(width_mm: float, height_mm: float) -> float:
+    """Cross-section of one line: a ``(w - h) x h`` rectangle plus two half discs of diameter h."""
+    return height_mm * flow_spacing_mm(width_mm, height_mm)
+
+
+@dataclass(frozen=True)
+class _LayerGeometry:
+    index: int
+    z_bottom_mm: float
+    z_top_mm: float
+    region: BaseGeometry
+    width_mm: float
+    spacing_mm: float
+
+
+# --- small geometry helpers (numpy in, numpy out) -----------------------------------------
+
+def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
+    """The non-empty polygons inside any shapely geometry."""
+    if geom is None or geom.is_empty:
+        return []
+    parts = shapely.get_parts(geom)
+    out = []
+    for part in parts:
+        if isinstance(part, Polygon):
+            if part.area > _AREA_EPS_MM2:
+                out.append(part)
+        elif hasattr(part, "geoms"):
+            out.extend(polygons_of(part))
+    return out
+
+
+def drop_short_segments(points: np.ndarray, min_length_mm: float, closed: bool) -> np.ndarray:
+    """Remove vertices until no segment is shorter than ``min_length_mm``.
+
+    points : (n, 2) float. The first and last vertex stay (for a closed ring
+    they are the same point). Each pass drops the far vertex of every short
+    segment (the near one for the final segment), never two neighbours at
+    once, so the path moves by less than a segment length. Rings that would
+    fall below 3 distinct vertices are returned unchanged.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if min_length_mm <= 0:
+        return pts
+    while len(pts) > 2:
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        short = seg < min_length_mm
+        if not short.any():
+            break
+        n = len(pts)
+        drop = np.zeros(n, dtype=bool)
+        idx = np.flatnonzero(short)
+        far = idx + 1
+        far = np.where(far == n - 1, idx, far)   # last segment: drop its start instead
+        far = far[(far > 0) & (far < n - 1)]
+        if len(far) == 0:
+            break
+        drop[far] = True
+        drop[1:] &= ~drop[:-1]                   # never two neighbours in one pass
+        if closed and n - int(drop.sum()) < 4:
+            break
+        pts = pts[~drop]
+    return pts
+
+
+def _ring_paths(geom: BaseGeometry) -> list[np.ndarray]:
+    """Exterior and interior rings of every polygon, as closed (n, 2) arrays."""
+    rings = []
+    for poly in polygons_of(geom):
+        rings.append(np.asarray(poly.exterior.coords)[:, :2])
+        for hole in poly.interiors:
+            rings.append(np.asarray(hole.coords)[:, :2])
+    return rings
+
+
+def _rotate(points: np.ndarray, angle_rad: float) -> np.ndarray:
+    """(n, 2) points rotated counter-clockwise by ``angle_rad`` about the origin."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return points @ np.array([[c, s], [-s, c]])
+
+
+def _polygon_edges(region: BaseGeometry) -> np.ndarray:
+    """All ring edges of a (multi)polygon: (e, 4) float (x0, y0, x1, y1)."""
+    rings = shapely.get_rings(np.array(polygons_of(region), dtype=object)) if region is not None \
+        else np.empty(0, dtype=object)
+    if len(rings) == 0:
+        return np.zeros((0, 4))
+    coords, ring_id = shapely.get_coordinates(rings, return_index=True)
+    same = ring_id[1:] == ring_id[:-1]
+    return np.hstack([coords[:-1][same], coords[1:][same]])
+
+
+def hatch(region: BaseGeometry, spacing_mm: float, angle_rad: float,
+          phase_mm: float = 0.0) -> list[np.ndarray]:
+    """Parallel lines at ``angle_rad`` clipped to ``region``, in zigzag order.
+
+    Lines sit at ``phase_mm + k * spacing_mm`` across their direction,
+    anchored to the bed origin so that the same lines recur on every layer.
+    Scanline fill in numpy: every ring edge is crossed with the lines its
+    y-range spans (half-open, so a vertex on a line counts once), crossings
+    are sorted along each line and paired even-odd. Returns (2, 2) float
+    arrays (start, end); alternate lines run backwards.
+    """
+    if region is None or region.is_empty or spacing_mm <= 0:
+        return []
+    edges = _polygon_edges(region)
+    if len(edges) == 0:
+        return []
+    # rotate so that the lines are horizontal
+    p0 = _rotate(edges[:, :2], -angle_rad)
+    p1 = _rotate(edges[:, 2:], -angle_rad)
+    y0, y1 = p0[:, 1], p1[:, 1]
+    lo, hi = np.minimum(y0, y1), np.maximum(y0, y1)
+    k_lo = np.ceil((lo - phase_mm) / spacing_mm).astype(np.int64)      # first line with y >= lo
+    k_hi = np.ceil((hi - phase_mm) / spacing_mm).astype(np.int64)      # first line with y >= hi
+    count = np.maximum(k_hi - k_lo, 0)                                 # lines with lo <= y < hi
+    total = int(count.sum())
+    if total == 0:
+        return []
+    edge = np.repeat(np.arange(len(edges)), count)
+    first = np.repeat(np.cumsum(count) - count, count)
+    k = k_lo[edge] + (np.arange(total) - first)
+    y = phase_mm + spacing_mm * k
+    t = (y - y0[edge]) / (y1[edge] - y0[edge])
+    x = p0[edge, 0] + t * (p1[edge, 0] - p0[edge, 0])
+    order = np.lexsort((x, k))
+    k, x, y = k[order], x[order], y[order]
+    # crossings pair up within each line (even-odd rule): (0,1), (2,3), ...
+    start_of_line = np.r_[True, k[1:] != k[:-1]]
+    line_pos = np.arange(total) - np.maximum.accumulate(np.where(start_of_line, np.arange(total), 0))
+    a = np.flatnonzero(line_pos % 2 == 0)
+    a = a[a + 1 < total]
+    a = a[k[a + 1] == k[a]]
+    xa, xb, yk, kk = x[a], x[a + 1], y[a], k[a]
+    keep = xb - xa > 1e-9
+    xa, xb, yk, kk = xa[keep], xb[keep], yk[keep], kk[keep]
+    if len(xa) == 0:
+        return []
+    # zigzag: odd lines run right to left, their pieces in reverse order
+    odd = (kk % 2).astype(bool)
+    order = np.lexsort((np.where(odd, -xa, xa), kk))
+    xa, xb, yk, odd = xa[order], xb[order], yk[order], odd[order]
+    start = np.stack([np.where(odd, xb, xa), yk], axis=1)
+    end = np.stack([np.where(odd, xa, xb), yk], axis=1)
+    seg = np.stack([_rotate(start, angle_rad), _rotate(end, angle_rad)], axis=1)
+    return list(seg)
+
+
+def hatch_reference(region: BaseGeometry, spacing_mm: float, angle_rad: float,
+                    phase_mm: float = 0.0) -> list[np.ndarray]:
+    """:func:`hatch` the slow obvious way (one shapely intersection per line; for tests)."""
+    if region is None or region.is_empty:
+        return []
+    c, s = math.cos(-angle_rad), math.sin(-angle_rad)
+    rot = shapely.affinity.affine_transform(region, (c, -s, s, c, 0.0, 0.0))
+    minx, miny, maxx, maxy = rot.bounds
+    out = []
+    for k in range(math.ceil((miny - phase_mm) / spacing_mm),
+                   math.floor((maxy - phase_mm) / spacing_mm) + 1):
+        y = phase_mm + k * spacing_mm
+        cut = rot.intersection(shapely.LineString([(minx - 1, y), (maxx + 1, y)]))
+        for part in shapely.get_parts(cut):
+            if part.geom_type == "LineString" and part.length > 1e-9:
+                xy = np.asarray(part.coords)[:, :2]
+                out.append(_rotate(np.array([xy[0], xy[-1]]), angle_rad))
+    return out
+
+
+# --- the stage ---------------------------------------------------------------------------
+
+def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
+                       printer: PrinterSettings, name: str | None = None) -> Toolpaths:
+    """All layers' ordered extrusion paths for a sliced model."""
+    name = name or sliced.placed.mesh.name
+    layers = _layer_geometry(sliced.layers, settings, printer)
+    if not layers:
+        raise InputError(f"{name}: nothing to print: the slicer produced no layers")
+    warnings: list[str] = []
+    inner = [_walls_and_inside(layer, settings) for layer in layers]
+    solid = _solid_regions(layers, inner, settings)
+    position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
+    out: list[LayerToolpaths] = []
+    thin_lost_mm2 = 0.0
+    for i, layer in enumerate(layers):
+        paths: list[ExtrusionPath] = []
+        if i == 0 and settings.adhesion != "none":
+            paths.extend(_adhesion(layer, settings, printer, warnings))
+            if paths:
+                position = tuple(paths[-1].points[-1])
+        islands, lost = _layer_islands(layer, inner[i], solid[i], settings)
+        thin_lost_mm2 += lost
+        paths.extend(_order_islands(islands, position, settings.wall_order))
+        if paths:
+            position = tuple(paths[-1].points[-1])
+        retract = _retract_flags(paths, layer.region, settings, out[-1] if out else None)
+        out.append(LayerToolpaths(index=layer.index, z_mm=layer.z_top_mm,
+                                  height_mm=layer.z_top_mm - layer.z_bottom_mm,
+                                  paths=tuple(paths), retract=tuple(retract),
+                                  region_area_mm2=float(layer.region.area)))
+    if thin_lost_mm2 > 0.5:
+        warnings.append(f"{name}: {thin_lost_mm2:.1f} mm^2 of layer area (summed over layers) "
+                        "is too thin for a wall and is not printed")
+    _check_bed(out, printer, name)
+    return Toolpaths(layers=tuple(out), warnings=tuple(warnings))
+
+
+def _layer_geometry(slice_layers, settings: ToolpathSettings,
+                    printer: PrinterSettings) -> list[_LayerGeometry]:
+    out = []
+    for n, sl in enumerate(slice_layers):
+        h = float(sl.z_top_mm - sl.z_bottom_mm)
+        factor = settings.first_layer_width_factor if n == 0 else settings.extrusion_width_factor
+        w = factor * printer.nozzle_diameter_mm
+        if h <= 0:
+            raise InputError(f"layer {sl.index}: height {h:g} mm is not positive")
+        if w <= h * (1 - math.pi / 4) or w < h:
+            raise InputError(f"toolpaths: extrusion width {w:.3f} mm is narrower than the layer "
+                             f"height {h:.3f} mm (toolpaths.extrusion_width_factor)")
+        region = sl.region if sl.region is not None else MultiPolygon()
+        if not region.is_empty and not region.is_valid:
+            region = shapely.make_valid(region)
+        if settings.resolution_mm > 0 and not region.is_empty:
+            region = shapely.simplify(region, settings.resolution_mm, preserve_topology=True)
+        out.append(_LayerGeometry(index=sl.index, z_bottom_mm=float(sl.z_bottom_mm),
+                                  z_top_mm=float(sl.z_top_mm), region=region,
+                                  width_mm=w, spacing_mm=flow_spacing_mm(w, h)))
+    return out
+
+
+@dataclass
+class _IslandWalls:
+    island: Polygon
+    loops: list[list[np.ndarray]]   # loops[k] = rings at depth k (0 = outer wall)
+    thin: list[tuple[np.ndarray, float]]  # (points, width) single lines
+    inside: BaseGeometry            # inside of the innermost wall (infill area)
+    lost_mm2: float
+
+
+def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list[_IslandWalls]:
+    s = layer.spacing_mm
+    n = settings.perimeters
+    out = []
+    for island in polygons_of(layer.region):
+        loops: list[list[np.ndarray]] = []
+        thin: list[tuple[np.ndarray, float]] = []
+        lost = 0.0
+        first_centre = None
+        for k in range(n):
+            centre = island.buffer(-(s / 2 + k * s), quad_segs=_QUAD_SEGS)
+            if k == 0:
+                first_centre = centre
+            rings = [drop_short_segments(r, settings.resolution_mm, closed=True)
+                     for r in _ring_paths(centre)]
+            if not rings:
+                break
+            loops.append(rings)
+        inside = island.buffer(-n * s, quad_segs=_QUAD_SEGS) if n else island
+        if n:
+            # What the walls do not reach: thinner than a line at the surface, or
+            # gaps between loops that vanished. Strips of the first loop's band
+            # the loop never covers become thin walls.
+            covered = first_centre.buffer(s / 2, quad_segs=_QUAD_SEGS)
+            missing = island.area - covered.area
+            gap = island.difference(covered) if missing > 0.25 * s * s else None
+            for piece in polygons_of(gap):
+                if piece.area < 0.25 * s * s:
+                    continue
+                line = _centre_line(piece) if settings.thin_walls else None
+                if line is None:
+                    lost += piece.area
+                else:
+                    thin.append(line)
+        out.append(_IslandWalls(island=island, loops=loops, thin=thin,
+                                inside=inside, lost_mm2=lost))
+    return out
+
+
+def _centre_line(piece: Polygon) -> tuple[np.ndarray, float] | None:
+    """A single line along a thin piece, with the width that carries its area.
+
+    The line is the long axis of the piece's minimum rotated rectangle; its
+    width is area / length, so the extruded volume equals the piece's.
+    """
+    rect = piece.minimum_rotated_rectangle
+    if rect.geom_type != "Polygon":
+        return None
+    c = np.asarray(rect.exterior.coords)[:4, :2]
+    e1, e2 = c[1] - c[0], c[2] - c[1]
+    if np.hypot(*e1) >= np.hypot(*e2):
+        a, b = (c[0] + c[3]) / 2, (c[1] + c[2]) / 2
+    else:
+        a, b = (c[0] + c[1]) / 2, (c[3] + c[2]) / 2
+    length = float(np.hypot(*(b - a)))
+    if length <= 1e-6:
+        return None
+    return np.array([a, b]), piece.area / length
+
+
+def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
+    """Indices of layers below and above whose absence makes layer i solid,
+    and whether the window runs off the bottom or top of the part."""
+    n = len(layers)
+    t = settings.min_skin_thickness_mm
+    below, off_bottom = [], False
+    if settings.bottom_layers > 0 or t > 0:
+        j = i - 1
+        while True:
+            gap = layers[i].z_bottom_mm - (layers[j].z_top_mm if j >= 0 else 0.0)
+            if not (i - j <= settings.bottom_layers or gap < t - 1e-9):
+                break
+            if j < 0:
+                off_bottom = True
+                break
+            below.append(j)
+            j -= 1
+    above, off_top = [], False
+    if settings.top_layers > 0 or t > 0:
+        j = i + 1
+        while True:
+            gap = (layers[j].z_bottom_mm if j < n else layers[-1].z_top_mm) - layers[i].z_top_mm
+            if not (j - i <= settings.top_layers or gap < t - 1e-9):
+                break
+            if j >= n:
+                off_top = True
+                break
+            above.append(j)
+            j += 1
+    return below, above, off_bottom or off_top
+
+
+def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
+                   settings: ToolpathSettings) -> list[BaseGeometry | None]:
+    """Per layer, the part of the inside of the walls that must be solid
+    (``None``: all of it).
+
+    A point of layer i lacks material in some layer of the window above iff
+    it lies in ``R_j - R_{j+1}`` for some j in the window (walk up from i to
+    the first layer without it); likewise below. So the solid region is the
+    inside intersected with the union of those few surface differences, which
+    are small: one overlay per layer instead of one per window layer.
+    """
+    n = len(layers)
+    if settings.infill_percent >= 100.0:
+        return [None] * n
+    regions = np.array([layer.region for layer in layers], dtype=object)
+    up = shapely.difference(regions[:-1], regions[1:]) if n > 1 else np.empty(0, object)
+    down = shapely.difference(regions[1:], regions[:-1]) if n > 1 else np.empty(0, object)
+    out: list[BaseGeometry | None] = []
+    for i in range(n):
+        below, above, off = _skin_window(layers, i, settings)
+        if off:
+            out.append(None)
+            continue
+        parts = [up[j] for j in range(i, i + len(above))]            # R_j - R_{j+1}
+        parts += [down[j - 1] for j in range(i - len(below) + 1, i + 1)]  # R_j - R_{j-1}
+        parts = [g for g in parts if not g.is_empty]
+        if not parts:
+            out.append(MultiPolygon())
+            continue
+        surface = shapely.union_all(parts)
+        inside = [w.inside for w in inner[i] if not w.inside.is_empty]
+        if not inside:
+            out.append(MultiPolygon())
+            continue
+        out.append(shapely.intersection(shapely.union_all(inside), surface))
+    return out
+
+
+def extend_segments(segments: list[np.ndarray], distance_mm: float) -> list[np.ndarray]:
+    """Lengthen (2, 2) segments by ``distance_mm`` at both ends, along themselves."""
+    if distance_mm <= 0 or not segments:
+        return segments
+    seg = np.array(segments)
+    d = seg[:, 1] - seg[:, 0]
+    u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+    seg[:, 0] -= u * distance_mm
+    seg[:, 1] += u * distance_mm
+    return list(seg)
+
+
+@dataclass
+class _Island:
+    start_hint: np.ndarray
+    walls: list[list[np.ndarray]]
+    thin: list[tuple[np.ndarray, float]]
+    solid_lines: list[np.ndarray]
+    sparse_lines: list[np.ndarray]
+    width_mm: float
+    speeds: dict
+
+
+def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
+    if layer.index == 0 or layer.z_bottom_mm <= 1e-9:
+        v = settings.first_layer_speed_mm_s
+        return {k: min(v, getattr(settings, a)) for k, a in (
+            ("wall-outer", "outer_wall_speed_mm_s"), ("wall-inner", "wall_speed_mm_s"),
+            ("thin-wall", "wall_speed_mm_s"), ("skin", "print_speed_mm_s"),
+            ("infill", "print_speed_mm_s"), ("skirt", "print_speed_mm_s"),
+            ("brim", "print_speed_mm_s"))}
+    return {"wall-outer": settings.outer_wall_speed_mm_s, "wall-inner": settings.wall_speed_mm_s,
+            "thin-wall": settings.wall_speed_mm_s, "skin": settings.print_speed_mm_s,
+            "infill": settings.print_speed_mm_s, "skirt": settings.first_layer_speed_mm_s,
+            "brim": settings.first_layer_speed_mm_s}
+
+
+def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_region: BaseGeometry | None,
+                   settings: ToolpathSettings) -> tuple[list[_Island], float]:
+    s, w = layer.spacing_mm, layer.width_mm
+    angle = math.radians(settings.infill_angle_deg)
+    solid_angle = angle if layer.index % 2 == 0 else -angle
+    density = settings.infill_percent / 100.0
+    solid_overlap = settings.skin_overlap_percent / 100.0 * w
+    sparse_overlap = settings.infill_overlap_percent / 100.0 * w
+    islands, lost = [], 0.0
+    speeds = _speeds(layer, settings)
+    for iw in walls:
+        lost += iw.lost_mm2
+        inside = iw.inside
+        solid_lines: list[np.ndarray] = []
+        sparse_lines: list[np.ndarray] = []
+        if inside is not None and not inside.is_empty:
+            if solid_region is None:
+                solid, sparse = inside, None
+            else:
+                solid = None
+                if not solid_region.is_empty and shapely.intersects(solid_region, inside):
+                    solid = inside.intersection(solid_region)
+                    # slivers narrower than half a line go to the sparse side
+                    solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
+                        s / 4, quad_segs=_QUAD_SEGS).intersection(inside)
+                    if solid.is_empty:
+                        solid = None
+                sparse = inside if solid is None else inside.difference(solid)
+            if solid is not None:
+                solid_lines = extend_segments(hatch(solid, s, solid_angle, phase_mm=s / 2),
+                                              solid_overlap)
+            if sparse is not None and not sparse.is_empty and density > 0:
+                if settings.infill_pattern == "grid":
+                    spacing = 2 * s / density
+                    sparse_lines = (hatch(sparse, spacing, angle, s / 2)
+                                    + hatch(sparse, spacing, -angle, s / 2))
+                else:
+                    spacing = s / density
+                    sparse_lines = hatch(sparse, spacing, angle if layer.index % 2 == 0
+                                         else -angle, s / 2)
+                sparse_lines = extend_segments(sparse_lines, sparse_overlap)
+        hint = np.asarray(iw.island.exterior.coords[0])[:2]
+        islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
+                               solid_lines=solid_lines, sparse_lines=sparse_lines,
+                               width_mm=w, speeds=speeds))
+    return islands, lost
+
+
+def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """Rotate a closed ring so that it starts at the vertex nearest ``position``."""
+    body = ring[:-1]
+    k = int(np.argmin(((body - position) ** 2).sum(axis=1)))
+    if k == 0:
+        return ring
+    body = np.concatenate([body[k:], body[:k]])
+    return np.concatenate([body, body[:1]])
+
+
+def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarray]:
+    """Hatch order kept (already zigzag); run it forwards or backwards, whichever starts nearer."""
+    if len(lines) < 2:
+        return lines
+    d_first = ((lines[0][0] - position) ** 2).sum()
+    d_last = ((lines[-1][1] - position) ** 2).sum()
+    if d_last < d_first:
+        return [seg[::-1] for seg in reversed(lines)]
+    return lines
+
+
+def _order_islands(islands: list[_Island], position, wall_order: str) -> list[ExtrusionPath]:
+    """Islands nearest-first; in each: walls, thin walls, solid then sparse infill."""
+    pos = np.asarray(position, dtype=np.float64)
+    remaining = list(islands)
+    paths: list[ExtrusionPath] = []
+    while remaining:
+        k = int(np.argmin([((isl.start_hint - pos) ** 2).sum() for isl in remaining]))
+        isl = remaining.pop(k)
+        depths = list(range(len(isl.walls)))
+        order = reversed(depths) if wall_order == "inner_first" else depths
+        for depth in order:
+            rings = list(isl.walls[depth])
+            kind = "wall-outer" if depth == 0 else "wall-inner"
+            while rings:
+                j = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
+                ring = _start_nearest(rings.pop(j), pos)
+                paths.append(ExtrusionPath(kind, ring, isl.width_mm, isl.speeds[kind]))
+                pos = ring[-1]
+        for line, width in isl.thin:
+            if ((line[1] - pos) ** 2).sum() < ((line[0] - pos) ** 2).sum():
+                line = line[::-1]
+            paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
+            pos = line[-1]
+        for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
+            for seg in _order_lines(lines, pos):
+                paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
+                pos = seg[-1]
+    return paths
+
+
+def _adhesion(layer: _LayerGeometry, settings: ToolpathSettings, printer: PrinterSettings,
+              warnings: list[str]) -> list[ExtrusionPath]:
+    s, w = layer.spacing_mm, layer.width_mm
+    speed = min(settings.first_layer_speed_mm_s, settings.print_speed_mm_s)
+    region = layer.region
+    if region.is_empty:
+        return []
+    bed = box(0.0, 0.0, printer.bed_x_mm, printer.bed_y_mm)
+    rings: list[np.ndarray] = []
+    if settings.adhesion == "skirt":
+        hull = region.convex_hull
+        for k in reversed(range(settings.skirt_loops)):
+            loop = hull.buffer(settings.skirt_distance_mm + s / 2 + k * s, quad_segs=_QUAD_SEGS)
+            rings.append(np.asarray(loop.exterior.coords)[:, :2])
+        kind = "skirt"
+    else:
+        outline = shapely.union_all([Polygon(p.exterior) for p in polygons_of(region)])
+        count = max(1, int(math.ceil(settings.brim_width_mm / s)))
+        for k in reversed(range(count)):
+            loop = outline.buffer(s / 2 + k * s, quad_segs=_QUAD_SEGS)
+            for poly in polygons_of(loop):
+                rings.append(np.asarray(poly.exterior.coords)[:, :2])
+        kind = "brim"
+    out = []
+    dropped = 0
+    for ring in rings:
+        if not bed.covers(shapely.linestrings(ring)):
+            dropped += 1
+            continue
+        ring = drop_short_segments(ring, settings.resolution_mm, closed=True)
+        out.append(ExtrusionPath(kind, ring, w, speed))
+    if dropped:
+        warnings.append(f"{dropped} {kind} loop(s) would leave the bed and were left out")
+    return out
+
+
+def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: ToolpathSettings,
+                   previous: LayerToolpaths | None) -> list[bool]:
+    """Retract before the travel to each path when it is long or leaves the part."""
+    if not paths:
+        return []
+    starts = np.array([p.points[0] for p in paths])
+    ends = np.empty_like(starts)
+    if len(paths) > 1:
+        ends[1:] = [p.points[-1] for p in paths[:-1]]
+    if previous is not None and previous.paths:
+        ends[0] = previous.paths[-1].points[-1]
+    else:
+        ends[0] = starts[0]  # the first travel of the print: nothing to retract yet
+    length = np.hypot(*(starts - ends).T)
+    flags = length > settings.retract_min_travel_mm
+    short = np.flatnonzero(~flags & (length > 1e-9))
+    if len(short) and not region.is_empty:
+        shapely.prepare(region)
+        travel = shapely.linestrings(np.stack([ends[short], starts[short]], axis=1))
+        leaves = ~shapely.covers(region, travel)
+        flags[short[leaves]] = True
+    return [bool(f) for f in flags]
+
+
+def _check_bed(layers: list[LayerToolpaths], printer: PrinterSettings, name: str) -> None:
+    tol = 1e-6
+    for layer in layers:
+        if layer.z_mm > printer.max_z_mm + tol:
+            raise InputError(f"{name}: layer {layer.index} at z = {layer.z_mm:.3f} mm is above "
+                             f"the printer's {printer.max_z_mm:g} mm")
+    pts = [p.points for layer in layers for p in layer.paths]
+    if not pts:
+        return
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    if lo[0] < -tol or lo[1] < -tol or hi[0] > printer.bed_x_mm + tol or hi[1] > printer.bed_y_mm + tol:
+        raise InputError(f"{name}: paths span x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}..{hi[1]:.2f} "
+                         f"mm and leave the {printer.bed_x_mm:g} x {printer.bed_y_mm:g} mm bed")

@@ -1,0 +1,388 @@
+"""G-code out: toolpaths -> machine moves -> Marlin G-code text.
+
+:func:`build_program` turns ordered :class:`gcode.types.Toolpaths` into a
+:class:`gcode.types.MoveProgram` (arrays of moves: where, how fast, how much
+filament, what for). The filament of an extrusion segment of length ``L`` at
+width ``w`` and layer height ``h`` is::
+
+    E = L * h * (w - h * (1 - pi/4)) / (pi * d^2 / 4)
+
+(the line's cross-section is a rectangle with semicircular ends; ``d`` the
+filament diameter). Travels retract (and z-hop) where the toolpaths say.
+
+:func:`render_gcode` writes the program as Marlin G-code: a header (slicerd's
+version, build direction and angles, layer height, Y, modelled and measured
+volume error, estimated time, filament), machine limits (M201/M203/M204/M205,
+so the printer plans with the values the estimate used), heat-up and homing
+before any move, the start template, per layer ``;LAYER_CHANGE`` ``;Z:``
+``;HEIGHT:`` and ``M73`` progress, ``;TYPE:`` comments (WALL-OUTER,
+WALL-INNER, SKIN, FILL, SKIRT, as Cura writes them), fan and second-layer
+temperatures, and the end template.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcode import __version__
+from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
+from gcode.toolpaths import line_area_mm2
+from gcode.types import MOVE_KINDS, PATH_KINDS, MoveProgram, Toolpaths, frozen_array
+
+#: ``;TYPE:`` names (Cura's, which viewers and hosts read).
+TYPE_NAMES = {"wall-outer": "WALL-OUTER", "wall-inner": "WALL-INNER", "thin-wall": "WALL-INNER",
+              "skin": "SKIN", "infill": "FILL", "skirt": "SKIRT", "brim": "SKIRT"}
+
+_K = {name: i for i, name in enumerate(MOVE_KINDS)}
+_START_XYZ = (0.0, 0.0, 5.0)   # where the default start template leaves the head (after G1 Z5)
+
+
+def filament_area_mm2(printer: PrinterSettings) -> float:
+    return math.pi * printer.filament_diameter_mm ** 2 / 4.0
+
+
+def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
+                  printer: PrinterSettings) -> MoveProgram:
+    """Every move of the print in order (no G-code text yet).
+
+    Travels, retractions and z moves are decided path by path (a short Python
+    loop); the extrusion segments of all paths are laid into the arrays at
+    once.
+    """
+    fil = filament_area_mm2(printer)
+    r_len, r_speed = settings.retract_length_mm, settings.retract_speed_mm_s
+    hop, travel = settings.z_hop_mm, settings.travel_speed_mm_s
+    k_retract, k_unretract, k_z, k_travel = _K["retract"], _K["unretract"], _K["z"], _K["travel"]
+    paths = [(lt, n, path) for lt in toolpaths.layers for n, path in enumerate(lt.paths)]
+    if not paths:
+        empty = np.zeros(0)
+        return MoveProgram(frozen_array(np.zeros((0, 3))), frozen_array(empty),
+                           frozen_array(empty), frozen_array(np.zeros(0, np.int8)),
+                           frozen_array(np.zeros(0, np.int32)), _START_XYZ, (), ())
+    points = [path.points for _, _, path in paths]
+    n_points = np.array([len(pt) for pt in points])
+    all_pts = np.concatenate(points)
+    seg_len = np.hypot(*np.diff(all_pts, axis=0).T)
+    point_path = np.repeat(np.arange(len(paths)), n_points)
+    is_seg = np.r_[point_path[1:] == point_path[:-1]] & (seg_len > 0)
+    seg_idx = np.flatnonzero(is_seg) + 1          # index of each segment's end point
+    seg_path = point_path[seg_idx]
+    segs_per_path = np.bincount(seg_path, minlength=len(paths))
+    last_of_path = np.cumsum(n_points) - 1
+
+    pre: list[list[tuple]] = []                   # moves before each path: (x, y, z, e, f, kind)
+    x, y, z = _START_XYZ
+    retracted = False
+    starts = all_pts[np.cumsum(n_points) - n_points]
+    ends = all_pts[last_of_path]
+    for p, (lt, n, path) in enumerate(paths):
+        moves = []
+        layer_z = lt.z_mm
+        do_retract = lt.retract[n] and r_len > 0
+        if do_retract and not retracted:
+            moves.append((x, y, z, -r_len, r_speed, k_retract))
+            retracted = True
+        sx, sy = float(starts[p, 0]), float(starts[p, 1])
+        # travel height: the layer's (plus the hop); going up, Z moves first, going
+        # down (the first layer, the end of a hop) it moves after the XY travel
+        lift = (layer_z + (hop if do_retract else 0.0)) if (n == 0 or do_retract) else z
+        if lift > z + 1e-9:
+            z = lift
+            moves.append((x, y, z, 0.0, travel, k_z))
+        if abs(sx - x) > 1e-9 or abs(sy - y) > 1e-9:
+            x, y = sx, sy
+            moves.append((x, y, z, 0.0, travel, k_travel))
+        if abs(z - layer_z) > 1e-9:
+            z = layer_z
+            moves.append((x, y, z, 0.0, travel, k_z))
+        if retracted and segs_per_path[p]:
+            moves.append((x, y, z, r_len, r_speed, k_unretract))
+            retracted = False
+        pre.append(moves)
+        if segs_per_path[p]:
+            x, y = float(ends[p, 0]), float(ends[p, 1])
+    tail = [(x, y, z, -r_len, r_speed, k_retract)] if r_len > 0 and not retracted else []
+
+    n_pre = np.array([len(m) for m in pre])
+    block = n_pre + segs_per_path                 # moves per path
+    block_start = np.cumsum(block) - block
+    total = int(block.sum()) + len(tail)
+    xyz = np.empty((total, 3))
+    e = np.empty(total)
+    feed = np.empty(total)
+    kind = np.empty(total, dtype=np.int8)
+    layer = np.empty(total, dtype=np.int32)
+    # extrusion segments
+    first_seg = np.cumsum(segs_per_path) - segs_per_path
+    seg_rank = np.arange(len(seg_idx)) - first_seg[seg_path]
+    dest = block_start[seg_path] + n_pre[seg_path] + seg_rank
+    path_z = np.array([lt.z_mm for lt, _, _ in paths])
+    path_area = np.array([line_area_mm2(path.width_mm, lt.height_mm) for lt, _, path in paths])
+    path_speed = np.array([path.speed_mm_s for _, _, path in paths])
+    path_kind = np.array([_K[path.kind] for _, _, path in paths], dtype=np.int8)
+    path_layer = np.array([lt.index for lt, _, _ in paths], dtype=np.int32)
+    xyz[dest, :2] = all_pts[seg_idx]
+    xyz[dest, 2] = path_z[seg_path]
+    e[dest] = seg_len[seg_idx - 1] * path_area[seg_path] / fil
+    feed[dest] = path_speed[seg_path]
+    kind[dest] = path_kind[seg_path]
+    layer[dest] = path_layer[seg_path]
+    # travel, retract and z moves
+    flat = [m for moves in pre for m in moves] + tail
+    if flat:
+        pre_dest = np.concatenate([block_start[p] + np.arange(len(m))
+                                   for p, m in enumerate(pre) if m] or [np.zeros(0, int)])
+        pre_layer = np.repeat(path_layer, n_pre)
+        if tail:
+            pre_dest = np.r_[pre_dest, total - 1]
+            pre_layer = np.r_[pre_layer, path_layer[-1]]
+        arr = np.array(flat, dtype=np.float64)
+        xyz[pre_dest] = arr[:, :3]
+        e[pre_dest] = arr[:, 3]
+        feed[pre_dest] = arr[:, 4]
+        kind[pre_dest] = arr[:, 5].astype(np.int8)
+        layer[pre_dest] = pre_layer
+    return MoveProgram(
+        xyz=frozen_array(xyz), e_mm=frozen_array(e), feed_mm_s=frozen_array(feed),
+        kind=frozen_array(kind), layer=frozen_array(layer), start_xyz=_START_XYZ,
+        layer_z_mm=tuple(lt.z_mm for lt in toolpaths.layers),
+        layer_height_mm=tuple(lt.height_mm for lt in toolpaths.layers))
+
+
+@dataclass(frozen=True)
+class HeaderInfo:
+    """What the header says about the job (filled by the pipeline)."""
+
+    model_name: str
+    facets: int
+    direction: tuple[float, float, float]
+    theta1_deg: float
+    theta2_deg: float
+    layer_height_mm: float
+    first_layer_height_mm: float
+    layer_count: int
+    plan_kind: str
+    objective: float
+    volume_error_modelled_mm3: float
+    volume_error_measured_mm3: float | None
+    mesh_volume_mm3: float
+    method: str
+
+
+@dataclass(frozen=True)
+class GcodeStats:
+    seconds: float
+    filament_mm: float          # net filament fed (retractions cancel out)
+    filament_cm3: float
+    filament_g: float
+    model_filament_mm: float    # without skirt/brim
+    lines: int
+
+
+def program_stats(program: MoveProgram, times_s: np.ndarray, printer: PrinterSettings,
+                  lines: int = 0) -> GcodeStats:
+    e = np.asarray(program.e_mm)
+    kind = np.asarray(program.kind)
+    extruding = kind < len(PATH_KINDS)
+    model = extruding & (kind != _K["skirt"]) & (kind != _K["brim"])
+    fil = filament_area_mm2(printer)
+    total = float(e[extruding].sum())
+    cm3 = total * fil / 1000.0
+    return GcodeStats(seconds=float(np.sum(times_s)), filament_mm=total, filament_cm3=cm3,
+                      filament_g=cm3 * printer.filament_density_g_cm3,
+                      model_filament_mm=float(e[model].sum()), lines=lines)
+
+
+def format_duration(seconds: float) -> str:
+    s = int(round(seconds))
+    d, s = divmod(s, 86400)
+    h, s = divmod(s, 3600)
+    m, s = divmod(s, 60)
+    out = (f"{d}d " if d else "") + (f"{h}h " if d or h else "") + f"{m}m {s}s"
+    return out
+
+
+def template_values(printer: PrinterSettings, gcode: GcodeSettings, toolpaths: ToolpathSettings,
+                    layer_height_mm: float, print_height_mm: float, layer_count: int) -> dict:
+    return {
+        "nozzle_temp_c": f"{gcode.nozzle_temp_c:g}",
+        "first_layer_nozzle_temp_c": f"{gcode.first_layer_nozzle_temp_c:g}",
+        "bed_temp_c": f"{gcode.bed_temp_c:g}",
+        "first_layer_bed_temp_c": f"{gcode.first_layer_bed_temp_c:g}",
+        "bed_x_mm": f"{printer.bed_x_mm:g}", "bed_y_mm": f"{printer.bed_y_mm:g}",
+        "max_z_mm": f"{printer.max_z_mm:g}",
+        "layer_height_mm": f"{layer_height_mm:g}",
+        "first_layer_height_mm": f"{printer.first_layer_height_mm:g}",
+        "nozzle_diameter_mm": f"{printer.nozzle_diameter_mm:g}",
+        "filament_diameter_mm": f"{printer.filament_diameter_mm:g}",
+        "print_height_mm": f"{print_height_mm:.3f}",
+        "layer_count": str(layer_count),
+        "printer_name": printer.name,
+        "travel_speed_mm_min": f"{toolpaths.travel_speed_mm_s * 60:.0f}",
+    }
+
+
+def fill_template(template: str, values: dict) -> str:
+    missing = [n for n in template_fields(template) if n not in values]
+    if missing:  # settings.check() refuses these at load time; a bug if we get here
+        raise KeyError(f"template variables without values: {missing}")
+    return template.format(**values)
+
+
+def _has_command(text: str, command: str) -> bool:
+    pattern = re.compile(rf"^\s*{command}(?![0-9])", re.IGNORECASE | re.MULTILINE)
+    code_only = "\n".join(line.split(";", 1)[0] for line in text.splitlines())
+    return bool(pattern.search(code_only))
+
+
+def _fmt(v: float, digits: int) -> str:
+    text = f"{v:.{digits}f}"
+    if "." in text:
+        text = text.rstrip("0").rstrip(".")
+    if text in ("-0", ""):
+        text = "0"
+    return text
+
+
+def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
+                 printer: PrinterSettings, gcode: GcodeSettings,
+                 toolpaths: ToolpathSettings) -> tuple[str, GcodeStats]:
+    """The G-code text and its statistics."""
+    stats = program_stats(program, times_s, printer)
+    out: list[str] = []
+    add = out.append
+    mesh_v = header.mesh_volume_mm3
+    fil_area = filament_area_mm2(printer)
+    model_cm3 = stats.model_filament_mm * fil_area / 1000.0
+    d = header.direction
+    add(f"; generated by slicerd {__version__} (Marlin flavour)")
+    add(f"; model: {header.model_name} ({header.facets} facets, {mesh_v / 1000.0:.3f} cm3)")
+    add(f"; build direction: ({d[0]:.6f}, {d[1]:.6f}, {d[2]:.6f}) in model coordinates, "
+        f"theta1 = {header.theta1_deg:.3f} deg, theta2 = {header.theta2_deg:.3f} deg "
+        f"({header.method})")
+    add(f"; layer height: {header.layer_height_mm:.3f} mm ({header.plan_kind}, "
+        f"{header.layer_count} layers, first layer {header.first_layer_height_mm:.3f} mm)")
+    add(f"; objective Y: {header.objective:.6g}")
+    measured = ("n/a" if header.volume_error_measured_mm3 is None
+                else f"{header.volume_error_measured_mm3:.3f} mm3")
+    add(f"; volume error: modelled {header.volume_error_modelled_mm3:.3f} mm3, measured {measured}")
+    add(f"; estimated printing time: {format_duration(stats.seconds)} ({stats.seconds:.0f} s)")
+    add(f"; filament: {stats.filament_mm:.1f} mm, {stats.filament_cm3:.3f} cm3, "
+        f"{stats.filament_g:.2f} g (model alone {model_cm3:.3f} cm3)")
+    add(f"; estimated printing time (normal mode) = {format_duration(stats.seconds)}")
+    add(f"; filament used [mm] = {stats.filament_mm:.2f}")
+    add(f"; filament used [g] = {stats.filament_g:.2f}")
+    add(f"; printer: {printer.name}; nozzle {printer.nozzle_diameter_mm:g} mm, filament "
+        f"{printer.filament_diameter_mm:g} mm")
+    add("")
+
+    total_s = max(stats.seconds, 1e-9)
+    if gcode.progress:
+        add(f"M73 P0 R{int(math.ceil(total_s / 60))}")
+    if gcode.write_machine_limits:
+        a_xy = max(gcode.max_acceleration_mm_s2, gcode.travel_acceleration_mm_s2)
+        add(f"M201 X{a_xy:g} Y{a_xy:g} ; max acceleration mm/s^2")
+        add(f"M203 X{gcode.max_feedrate_xy_mm_s:g} Y{gcode.max_feedrate_xy_mm_s:g} "
+            f"Z{gcode.max_feedrate_z_mm_s:g} E{gcode.max_feedrate_e_mm_s:g} ; max feedrate mm/s")
+        add(f"M204 P{gcode.max_acceleration_mm_s2:g} R{gcode.retract_acceleration_mm_s2:g} "
+            f"T{gcode.travel_acceleration_mm_s2:g} ; print, retract, travel acceleration")
+        add(f"M205 J{gcode.junction_deviation_mm:g} ; junction deviation mm")
+    add("M107 ; fan off")
+    print_height = max(program.layer_z_mm) if program.layer_z_mm else 0.0
+    values = template_values(printer, gcode, toolpaths, header.layer_height_mm, print_height,
+                             len(program.layer_z_mm))
+    start = fill_template(gcode.start_gcode, values)
+    if not _has_command(start, "M190"):
+        add(f"M140 S{gcode.first_layer_bed_temp_c:g}")
+        add(f"M190 S{gcode.first_layer_bed_temp_c:g} ; wait for the bed")
+    if not _has_command(start, "M109"):
+        add(f"M104 S{gcode.first_layer_nozzle_temp_c:g}")
+        add(f"M109 S{gcode.first_layer_nozzle_temp_c:g} ; wait for the nozzle")
+    if not _has_command(start, "G28"):
+        add("G28 ; home all axes")
+    add(start)
+    add("G90 ; absolute XYZ")
+    add("M83 ; relative extrusion" if gcode.relative_e else "M82 ; absolute extrusion")
+    add("G92 E0")
+
+    xyz = np.asarray(program.xyz)
+    e = np.asarray(program.e_mm)
+    feed = np.asarray(program.feed_mm_s)
+    kind = np.asarray(program.kind)
+    layer = np.asarray(program.layer)
+    cum_t = np.cumsum(times_s) if len(times_s) else np.zeros(0)
+    # layer indices in the program are the slice indices; map them to positions 0..n-1
+    index_values = sorted(set(int(v) for v in np.unique(layer))) if len(layer) else []
+    z_by_pos = program.layer_z_mm
+    h_by_pos = program.layer_height_mm
+    rel = gcode.relative_e
+    xs, ys, zs = xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist()
+    es, fs, ks, ls = e.tolist(), feed.tolist(), kind.tolist(), layer.tolist()
+    n_path_kinds = len(PATH_KINDS)
+    k_retract, k_unretract, k_z = _K["retract"], _K["unretract"], _K["z"]
+    e_abs = 0.0
+    cur_f = None
+    cur_type = None
+    pos_of_layer = {v: n for n, v in enumerate(index_values)}
+    last_layer = None
+    for i in range(len(es)):
+        li = ls[i]
+        if li != last_layer:
+            n = pos_of_layer[li]
+            last_layer = li
+            done = cum_t[i - 1] if i > 0 else 0.0
+            add(";LAYER_CHANGE")
+            add(f";Z:{_fmt(z_by_pos[n], 3)}")
+            add(f";HEIGHT:{_fmt(h_by_pos[n], 3)}")
+            add(f";LAYER:{n}")
+            if gcode.progress:
+                add(f"M73 P{int(100 * done / total_s)} R{int(math.ceil((total_s - done) / 60))}")
+            if not rel:
+                add("G92 E0")
+                e_abs = 0.0
+            if n == 1:
+                if gcode.nozzle_temp_c != gcode.first_layer_nozzle_temp_c:
+                    add(f"M104 S{gcode.nozzle_temp_c:g}")
+                if gcode.bed_temp_c != gcode.first_layer_bed_temp_c:
+                    add(f"M140 S{gcode.bed_temp_c:g}")
+            if n == gcode.fan_start_layer and gcode.fan_percent > 0:
+                add(f"M106 S{int(round(gcode.fan_percent * 2.55))}")
+            cur_type = None
+        k = ks[i]
+        f = fs[i]
+        f_text = ""
+        if f != cur_f:
+            f_text = f" F{_fmt(f * 60.0, 1)}"
+            cur_f = f
+        if k < n_path_kinds:
+            t = TYPE_NAMES[PATH_KINDS[k]]
+            if t != cur_type:
+                add(f";TYPE:{t}")
+                cur_type = t
+            if rel:
+                add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f} E{es[i]:.5f}{f_text}")
+            else:
+                e_abs += es[i]
+                add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f} E{e_abs:.5f}{f_text}")
+        elif k == k_retract or k == k_unretract:
+            if rel:
+                add(f"G1 E{es[i]:.5f}{f_text}")
+            else:
+                e_abs += es[i]
+                add(f"G1 E{e_abs:.5f}{f_text}")
+        elif k == k_z:
+            add(f"G1 Z{zs[i]:.3f}{f_text}")
+        else:
+            add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f}{f_text}")
+    if gcode.progress:
+        add("M73 P100 R0")
+    add(";TYPE:CUSTOM")
+    add(fill_template(gcode.end_gcode, values))
+    add(f"; estimated printing time: {format_duration(stats.seconds)}")
+    text = "\n".join(out) + "\n"
+    return text, GcodeStats(stats.seconds, stats.filament_mm, stats.filament_cm3, stats.filament_g,
+                            stats.model_filament_mm, text.count("\n"))
