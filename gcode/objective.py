@@ -110,6 +110,8 @@ class ObjectiveModel:
     normals: np.ndarray        # (s, 3) exact facet normals
     areas: np.ndarray          # (s,) exact facet areas
     hull: np.ndarray           # (m, 3) convex-hull vertices (height is exact on them)
+    normals32: np.ndarray      # float32 copies of normals and areas
+    areas32: np.ndarray
     bin_vectors32: np.ndarray  # (3, b) float32, sum of A_j N_j per normal bin, transposed
     flat_start: np.ndarray     # (6 * c * c + 1,) CSR offsets of flat_facets per ~1 degree cell
     flat_facets: np.ndarray    # (s,) facet indices sorted by normal cell
@@ -128,6 +130,13 @@ class ObjectiveModel:
 
     def stepped_exact(self, directions: np.ndarray) -> np.ndarray:
         return stepped_area(self.normals, self.areas, np.atleast_2d(directions), self.flat_cos)
+
+    def stepped_exact32(self, directions: np.ndarray) -> np.ndarray:
+        """:meth:`stepped_exact` in single precision (relative error ~1e-6), for
+        ranking many candidates; reported values use the double-precision path."""
+        d = np.atleast_2d(directions).astype(np.float32)
+        return stepped_area(self.normals32, self.areas32, d, np.float32(self.flat_cos)
+                            ).astype(np.float64)
 
     def stepped_fast(self, directions: np.ndarray) -> np.ndarray:
         """S(P) for the search loop: sum over bins of |sum A N . P|, less the
@@ -229,6 +238,7 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
     proj = probe @ hull.T
     support = hull[np.unique(np.concatenate([proj.argmax(axis=1), proj.argmin(axis=1)]))]
     return ObjectiveModel(normals=normals, areas=areas, hull=np.ascontiguousarray(hull),
+                          normals32=normals.astype(np.float32), areas32=areas.astype(np.float32),
                           bin_vectors32=np.ascontiguousarray(vectors.T, dtype=np.float32),
                           flat_start=flat_start, flat_facets=np.argsort(fine, kind="stable"),
                           support32=np.ascontiguousarray(support.T, dtype=np.float32),

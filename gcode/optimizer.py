@@ -42,6 +42,9 @@ from gcode.types import Mesh, Orientation
 DIMENSIONS = 3  # theta1, theta2, h
 _SEED_NORMALS = 6        # at most this many members start on dominant facet normals
 _FIT_ANGLES = 36         # footprint orientations tried when checking the bed fit
+_BASINS = 8              # archived basins re-ranked on the exact objective
+_SCREEN_DIRECTIONS = 2000  # coarse screen of the sphere that seeds the population
+_FINALISTS = 4           # basins polished coarsely on the exact objective
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,6 +204,8 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
     best = int(np.argmin(fitness))
     best_x, best_y = x[best].copy(), float(fitness[best])
     history: list[float] = []
+    archive = Archive(problem)
+    archive.add(x, fitness)
     failures = 0
     head_memory = [heads[best].copy()]
     n_scroungers = int(round(settings.scrounger_fraction * (n - 1)))
@@ -233,6 +238,7 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
         batch_y = evaluate(batch)
         scans, scan_y = batch[:3], batch_y[:3]
         x[others], fitness[others] = batch[3:], batch_y[3:]
+        archive.add(batch, batch_y)
 
         k = int(np.argmin(scan_y))
         if scan_y[k] < fitness[producer]:
@@ -254,7 +260,38 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
         if fitness[k] < best_y:
             best_y, best_x = float(fitness[k]), x[k].copy()
         history.append(best_y)
-    return best_x, best_y, history
+    return best_x, best_y, history, archive
+
+
+class Archive:
+    """The best points a search has evaluated, for a second look on the exact
+    objective: the fast objective can misrank two basins whose Y differ by
+    less than its error."""
+
+    def __init__(self, problem: Problem, size: int = 64):
+        self.size = size
+        self.x = np.empty((0, DIMENSIONS))
+        self.y = np.empty(0)
+
+    def add(self, x: np.ndarray, y: np.ndarray) -> None:
+        xs = np.vstack([self.x, x])
+        ys = np.concatenate([self.y, y])
+        keep = np.argsort(ys)[: self.size]
+        self.x, self.y = xs[keep], ys[keep]
+
+    def basins(self, count: int, separation_rad: float) -> np.ndarray:
+        """Up to ``count`` directions, best first, pairwise farther apart than
+        ``separation_rad`` (P and -P count as one)."""
+        finite = np.isfinite(self.y)
+        d = directions_from_angles(self.x[finite, 0], self.x[finite, 1])
+        chosen: list[np.ndarray] = []
+        limit = math.cos(separation_rad)
+        for row in d:
+            if all(abs(float(row @ c)) < limit for c in chosen):
+                chosen.append(row)
+                if len(chosen) == count:
+                    break
+        return np.array(chosen).reshape(-1, 3)
 
 
 def dominant_normals(mesh: Mesh, count: int) -> np.ndarray:
@@ -274,7 +311,8 @@ def dominant_normals(mesh: Mesh, count: int) -> np.ndarray:
 
 
 class ExactDirectionObjective:
-    """Y at its best h for directions, exactly, with the feasibility rule."""
+    """Y at its best h for directions on the exact facets (single precision),
+    with the feasibility rule."""
 
     def __init__(self, problem: Problem):
         self.problem = problem
@@ -284,7 +322,7 @@ class ExactDirectionObjective:
         d = np.atleast_2d(directions)
         self.count += len(d)
         p, model = self.problem, self.problem.model
-        s = model.stepped_exact(d)
+        s = model.stepped_exact32(d)
         height = model.height(d)
         h = best_layer_height(s, height, model.k1, model.k2, p.h_min, p.h_max, p.z_step)
         _, _, y = model.combine(s, height, h)
@@ -333,32 +371,34 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     exact = ExactDirectionObjective(problem)
 
     initial = None
+    screened = np.empty((0, 3))
     if optimizer.seed_facet_normals:
-        seeds = np.vstack([dominant_normals(mesh, _SEED_NORMALS), np.eye(3)])
-        t1, t2 = angles_from_directions(seeds)
-        s = problem.model.stepped_exact(seeds)
-        hgt = problem.model.height(seeds)
-        h = best_layer_height(s, hgt, problem.model.k1, problem.model.k2,
-                              problem.h_min, problem.h_max)
-        initial = np.stack([t1, t2, h], axis=1)[: max(1, optimizer.population // 2)]
+        # dominant flat faces, the axes, and the best basins of a coarse screen of
+        # the fast objective over the sphere start the population
+        screened = screen(problem, evaluate, _SCREEN_DIRECTIONS, _BASINS)
+        seeds = np.vstack([dominant_normals(mesh, _SEED_NORMALS), np.eye(3), screened])
+        initial = _members_at(problem, seeds)[: max(1, optimizer.population // 2)]
 
-    best_x, best_y, history = gso(problem, optimizer, rng, evaluate, initial)
+    best_x, best_y, history, archive = gso(problem, optimizer, rng, evaluate, initial)
     direction = directions_from_angles(best_x[0], best_x[1])
     layer_height = float(best_x[2])
     if optimizer.polish or problem.z_step > 0 or not math.isfinite(best_y):
-        candidates = [direction]
-        if not math.isfinite(best_y):
-            candidates = list(_fallback_directions(mesh))
-        best = None
-        for cand in candidates:
-            if optimizer.polish:
-                d, y, h = polish(exact, cand)
-            else:
-                yy, hh = exact(cand)
-                d, y, h = cand, float(yy[0]), float(hh[0])
-            if best is None or y < best[1]:
-                best = (d, y, h)
-        direction, _, layer_height = best
+        if math.isfinite(best_y):
+            # the best basins seen, ranked again on the exact objective: the fast
+            # objective can misrank basins whose Y differ by less than its error
+            candidates = np.vstack([archive.basins(_BASINS, math.radians(3.0)), screened])
+        else:
+            candidates = _fallback_directions(mesh)
+        cy, ch = exact(candidates)
+        order = np.argsort(cy)[:_FINALISTS]
+        if not math.isfinite(cy[order[0]]):
+            raise _does_not_fit(mesh, printer)
+        direction, layer_height = candidates[order[0]], float(ch[order[0]])
+        if optimizer.polish:
+            finalists = [polish(exact, candidates[i], end_step_rad=1e-3) for i in order
+                         if math.isfinite(cy[i])]
+            winner = min(finalists, key=lambda r: r[1])[0]
+            direction, _, layer_height = polish(exact, winner, start_step_rad=2e-3)
     if problem.fit is not None:
         height = float(problem.model.height(direction)[0])
         if not problem.fit.feasible(np.atleast_2d(direction), np.array([height]))[0]:
@@ -368,6 +408,32 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     return _orientation(mesh, direction, layer_height, objective, printer,
                         evaluations=evaluate.count + exact.count, seconds=seconds,
                         history=tuple(history), method="gso")
+
+
+def _members_at(problem: Problem, directions: np.ndarray) -> np.ndarray:
+    """Population rows [theta1, theta2, h*] for directions."""
+    t1, t2 = angles_from_directions(directions)
+    model = problem.model
+    h = best_layer_height(model.stepped_fast(directions), model.height_fast(directions),
+                          model.k1, model.k2, problem.h_min, problem.h_max)
+    return np.stack([t1, t2, h], axis=1)
+
+
+def screen(problem: Problem, evaluate: "Evaluator", count: int, basins: int) -> np.ndarray:
+    """The best ``basins`` distinct directions of a Fibonacci grid of ``count``
+    on the fast objective (each at its best h)."""
+    d = fibonacci_directions(count)
+    model = problem.model
+    s, height = model.stepped_fast(d), model.height_fast(d)
+    h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max)
+    _, _, y = model.combine(s, height, h)
+    if problem.fit is not None:
+        y = np.where(problem.fit.feasible(d, height), y, np.inf)
+    evaluate.count += count
+    archive = Archive(problem, size=8 * basins)
+    t1, t2 = angles_from_directions(d)
+    archive.add(np.stack([t1, t2, h], axis=1), y)
+    return archive.basins(basins, math.radians(6.0))
 
 
 def _fallback_directions(mesh: Mesh) -> np.ndarray:
