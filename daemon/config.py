@@ -66,9 +66,17 @@ def _describe(meta: dict, kind: str) -> str:
 def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
     kind = {bool: "true or false", int: "an integer", float: "a number",
             str: "a string"}.get(ftype, str(ftype))
+    given = value
 
     def fail() -> typing.NoReturn:
-        raise ConfigError(f"config: {key} = {value!r}: expected {_describe(meta, kind)}")
+        raise ConfigError(f"config: {key} = {given!r}: expected {_describe(meta, kind)}")
+
+    if ftype in (int, float) and isinstance(value, str):
+        # YAML 1.1 reads 1e-5 (no dot) as a string; take numbers written that way
+        try:
+            value = float(value) if ftype is float else int(value)
+        except ValueError:
+            fail()
 
     if ftype is bool:
         if not isinstance(value, bool):

@@ -372,11 +372,12 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
 
     initial = None
     screened = np.empty((0, 3))
+    normals = dominant_normals(mesh, _SEED_NORMALS)
     if optimizer.seed_facet_normals:
         # dominant flat faces, the axes, and the best basins of a coarse screen of
         # the fast objective over the sphere start the population
         screened = screen(problem, evaluate, _SCREEN_DIRECTIONS, _BASINS)
-        seeds = np.vstack([dominant_normals(mesh, _SEED_NORMALS), np.eye(3), screened])
+        seeds = np.vstack([normals, np.eye(3), screened])
         initial = _members_at(problem, seeds)[: max(1, optimizer.population // 2)]
 
     best_x, best_y, history, archive = gso(problem, optimizer, rng, evaluate, initial)
@@ -399,6 +400,27 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
                          if math.isfinite(cy[i])]
             winner = min(finalists, key=lambda r: r[1])[0]
             direction, _, layer_height = polish(exact, winner, start_step_rad=2e-3)
+
+    direction = np.asarray(direction, dtype=np.float64)
+    if optimizer.polish or problem.z_step > 0:
+        # h* in double precision for the final direction; never worse than the
+        # model as placed (+Z), which is always a candidate
+        model = problem.model
+        finals = [direction, np.array([0.0, 0.0, 1.0])]
+        if len(normals):
+            # a flat face within the polish's last steps lands exactly on the bed
+            near = normals[np.argmax(np.abs(normals @ direction))]
+            if abs(near @ direction) > math.cos(1e-3):
+                finals.insert(1, near * np.sign(near @ direction))
+        both = np.vstack(finals)
+        s, height = model.stepped_exact(both), model.height(both)
+        h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max,
+                              problem.z_step)
+        _, _, y = model.combine(s, height, h)
+        if problem.fit is not None:
+            y = np.where(problem.fit.feasible(both, height), y, np.inf)
+        pick = int(np.argmin(y))
+        direction, layer_height = both[pick], float(h[pick])
     if problem.fit is not None:
         height = float(problem.model.height(direction)[0])
         if not problem.fit.feasible(np.atleast_2d(direction), np.array([height]))[0]:

@@ -1,0 +1,125 @@
+"""The objective (paper section 2) against closed forms and the slow obvious path."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from gcode.mesh import mesh_from_trimesh
+from gcode.objective import (angles_from_directions, best_layer_height, build_model,
+                             directions_from_angles, evaluate)
+from gcode.settings import ObjectiveSettings
+
+SETTINGS = ObjectiveSettings()
+
+
+def box(x=20.0, y=10.0, z=5.0):
+    return mesh_from_trimesh("box.stl", trimesh.creation.box(extents=(x, y, z)))
+
+
+def random_directions(count, seed=0):
+    d = np.random.default_rng(seed).normal(size=(count, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_angles_round_trip():
+    d = random_directions(200)
+    t1, t2 = angles_from_directions(d)
+    assert np.all((t1 >= 0) & (t1 <= math.pi)) and np.all((t2 >= 0) & (t2 < 2 * math.pi))
+    np.testing.assert_allclose(directions_from_angles(t1, t2), d, atol=1e-12)
+
+
+def test_box_along_an_axis_has_no_step():
+    # vertical faces: c = |P.N| = 0; horizontal faces lie in layer planes: c = 0 (eq. 9)
+    dv, t, y, height = evaluate(box(), (0, 0, 1), 0.2, SETTINGS)
+    assert dv == 0.0
+    assert height == pytest.approx(5.0)
+    assert t == pytest.approx(25.0)
+    assert y == pytest.approx(SETTINGS.k2 * 25.0)
+
+
+def test_box_tilted_matches_hand_sum():
+    # P in the x-z plane at 30 degrees from z: faces +-x (area 50 each) have c = sin 30,
+    # faces +-z (area 200 each) have c = cos 30, faces +-y are vertical
+    p = (math.sin(math.radians(30)), 0.0, math.cos(math.radians(30)))
+    h = 0.25
+    dv, t, _, height = evaluate(box(), p, h, SETTINGS)
+    expected = h / 2 * (2 * 10 * 5 * 0.5 + 2 * 20 * 10 * math.cos(math.radians(30)))
+    assert dv == pytest.approx(expected, rel=1e-12)
+    assert height == pytest.approx(20 * 0.5 + 5 * math.cos(math.radians(30)), rel=1e-12)
+    assert t == pytest.approx(height / h)
+
+
+def test_flat_tolerance_switches_a_face_off():
+    mesh = box()
+    tilt = math.radians(0.4)   # inside the 0.5 degree tolerance: top and bottom count 0
+    inside = evaluate(mesh, (math.sin(tilt), 0, math.cos(tilt)), 0.2, SETTINGS)[0]
+    tilt = math.radians(0.6)   # outside: they count with c = cos(0.6 deg)
+    outside = evaluate(mesh, (math.sin(tilt), 0, math.cos(tilt)), 0.2, SETTINGS)[0]
+    assert inside == pytest.approx(0.1 * 2 * 50 * math.sin(math.radians(0.4)))
+    assert outside > 0.1 * 2 * 200 * 0.99
+
+
+def test_sphere_stepped_area_is_half_the_surface_in_every_direction():
+    # for a sphere, sum A |N.P| -> integral of |cos| over the sphere = 2 pi r^2
+    r = 10.0
+    mesh = mesh_from_trimesh("sphere.stl", trimesh.creation.icosphere(subdivisions=5, radius=r))
+    for p in random_directions(5):
+        dv = evaluate(mesh, p, 2.0, SETTINGS)[0]          # h = 2: dV = S
+        assert dv == pytest.approx(mesh.area_mm2 / 2, rel=5e-3)
+        assert dv == pytest.approx(2 * math.pi * r * r, rel=1e-2)
+
+
+@pytest.mark.parametrize("name", ["sphere", "torus", "box"])
+def test_fast_paths_agree_with_the_slow_one(name):
+    tm = {"sphere": trimesh.creation.icosphere(subdivisions=4, radius=12),
+          "torus": trimesh.creation.torus(major_radius=20, minor_radius=6),
+          "box": trimesh.creation.box(extents=(30, 20, 10))}[name]
+    mesh = mesh_from_trimesh(f"{name}.stl", tm)
+    model = build_model(mesh, SETTINGS, normal_bins=12)
+    d = np.vstack([random_directions(300), np.eye(3), -np.eye(3)])
+    slow = np.array([evaluate(mesh, p, 2.0, SETTINGS)[0] for p in d])
+    heights = np.array([evaluate(mesh, p, 1.0, SETTINGS)[3] for p in d])
+    np.testing.assert_allclose(model.stepped_exact(d), slow, rtol=1e-9)
+    np.testing.assert_allclose(model.stepped_exact32(d), slow, rtol=1e-5)
+    np.testing.assert_allclose(model.height(d), heights, rtol=1e-12)
+    # the binned search-loop path: never above the exact value, and close to it
+    fast = model.stepped_fast(d)
+    assert np.all(fast <= slow * (1 + 1e-5) + 1e-9)
+    np.testing.assert_allclose(fast, slow, rtol=2e-2)
+    assert np.all(model.height_fast(d) <= heights * (1 + 1e-5))
+    np.testing.assert_allclose(model.height_fast(d), heights, rtol=1e-2)
+
+
+def test_flat_cut_equals_brute_force_near_flat_faces():
+    mesh = box()
+    model = build_model(mesh, SETTINGS, normal_bins=12)
+    # directions just inside and outside the tolerance of each face, and near cube-map
+    # edges (45 degrees), where the normal hash must look on both faces
+    rng = np.random.default_rng(3)
+    base = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [1, 0, -1], [1, 1, 1]])])
+    base = base / np.linalg.norm(base, axis=1, keepdims=True)
+    d = base[rng.integers(0, len(base), 400)] + rng.normal(scale=0.012, size=(400, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.abs(d @ model.normals.T)
+    brute = np.where(c > model.flat_cos, c, 0.0) @ model.areas
+    np.testing.assert_allclose(model.flat_cut(d), brute, rtol=1e-12, atol=1e-12)
+
+
+def test_best_layer_height_is_the_minimum():
+    k1, k2 = 0.6, 0.4
+    s, height = np.array([900.0, 50.0, 1e6]), np.array([40.0, 40.0, 40.0])
+    h = best_layer_height(s, height, k1, k2, 0.07, 1.9)
+    grid = np.linspace(0.07, 1.9, 200001)
+    for i in range(3):
+        y = k1 * s[i] * grid / 2 + k2 * height[i] / grid
+        assert h[i] == pytest.approx(grid[np.argmin(y)], abs=2e-5)
+    assert h[2] == 0.07      # clipped at the lower bound
+    # snapped: a multiple of the step, and no worse than any other multiple
+    hs = best_layer_height(s, height, k1, k2, 0.08, 0.32, z_step=0.04)
+    mult = np.arange(2, 9) * 0.04
+    for i in range(3):
+        assert round(hs[i] / 0.04, 9) == round(hs[i] / 0.04)
+        y = k1 * s[i] * mult / 2 + k2 * height[i] / mult
+        assert k1 * s[i] * hs[i] / 2 + k2 * height[i] / hs[i] == pytest.approx(y.min())
