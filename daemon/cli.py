@@ -10,7 +10,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# The matrix products here are thin ((k, 3) x (3, s)); BLAS threads only add
+# contention (several times slower on a busy 2-core machine). Set before numpy
+# is imported; an explicit setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from gcode import __version__
 from gcode.errors import InputError
@@ -22,6 +28,7 @@ COMMAND_MODULES = (
     "daemon.cmd_config",
     "daemon.cmd_slice",
     "daemon.cmd_run",
+    "daemon.cmd_serial",
 )
 
 
