@@ -26,6 +26,7 @@ from daemon.config import Config, ConfigError, load_config
 COMMAND_MODULES = (
     "daemon.cmd_optimize",
     "daemon.cmd_config",
+    "daemon.cmd_compare",
     "daemon.cmd_slice",
     "daemon.cmd_run",
     "daemon.cmd_serial",
@@ -34,13 +35,15 @@ COMMAND_MODULES = (
 
 def config_from_args(args: argparse.Namespace) -> Config:
     """The profile named by ``--config`` with every ``--set`` applied."""
-    return load_config(getattr(args, "config", None), getattr(args, "set", None) or ())
+    path = getattr(args, "config", None) or getattr(args, "default_config", None)
+    return load_config(path, getattr(args, "set", None) or ())
 
 
 def common_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", metavar="FILE",
-                        help="profile YAML (default: the built-in default profile)")
+                        help="profile YAML, or the name of a shipped one (default, paper); "
+                             "default: the built-in default profile")
     common.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
                         help="override one profile key; repeatable")
     return common

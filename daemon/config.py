@@ -204,11 +204,25 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
     return Config(**built, printers=printers, source=source)
 
 
+# the profiles shipped in the repository's config/ folder
+PROFILES_DIR = Path(__file__).resolve().parent.parent / "config"
+
+
+def resolve_profile(name: str | Path) -> Path:
+    """A profile file path; a bare name such as ``paper`` means ``config/paper.yaml``."""
+    text = str(name)
+    if "/" not in text and not text.endswith((".yaml", ".yml")):
+        shipped = PROFILES_DIR / f"{text}.yaml"
+        if shipped.exists():
+            return shipped
+    return Path(name)
+
+
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
     """Read a profile file (or the built-in default when ``path`` is None)."""
     if path is None:
         return build_config({}, overrides)
-    path = Path(path)
+    path = resolve_profile(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:

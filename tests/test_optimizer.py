@@ -38,8 +38,16 @@ def reference_optimum(mesh, config, grid=8000):
         h = np.clip(np.sqrt(2 * k2 * height / (k1 * s)), lo, hi)
         return k1 * s * h / 2 + k2 * height / h
 
-    dirs = fibonacci_directions(grid)
-    ys = np.concatenate([y_of(dirs[i:i + 400]) for i in range(0, grid, 400)])
+    # the grid, the axes and the normals of flat faces (eq. 9 makes Y drop exactly
+    # on a flat face's normal, which no grid samples); faces grouped by normal here
+    # independently of the optimizer's own seeding
+    key = np.round(normals, 6)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    area = np.bincount(inv.ravel(), weights=areas)
+    flats = uniq[np.argsort(area)[::-1][:20]]
+    flats = flats / np.linalg.norm(flats, axis=1, keepdims=True)
+    dirs = np.vstack([fibonacci_directions(grid), np.eye(3), flats])
+    ys = np.concatenate([y_of(dirs[i:i + 400]) for i in range(0, len(dirs), 400)])
     best = float(ys.min())
     for i in np.argsort(ys)[:6]:
         t1, t2 = math.acos(dirs[i, 2]), math.atan2(dirs[i, 1], dirs[i, 0])
@@ -58,6 +66,8 @@ def test_gso_reaches_the_reference_optimum_with_the_paper_profile(name):
     result = optimize(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
     reference = reference_optimum(mesh, PAPER)
     assert result.objective <= reference * 1.001, (result.objective, reference)
+    # (GSO may sit a hair lower: just inside the flat tolerance of a large face, eq. 9)
+    assert result.objective >= reference * (1 - 1e-3), "the reference missed the optimum"
     # the reported Y is the formula at the reported point
     dv, t, y, _ = evaluate(mesh, result.direction, result.layer_height_mm, PAPER.objective)
     assert result.objective == pytest.approx(y, rel=1e-12)
