@@ -42,6 +42,8 @@ def setup_logging(level: str) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper()))
+    # watchdog logs every inotify event at debug: keep ours readable
+    logging.getLogger("watchdog").setLevel(max(logging.INFO, root.level))
 
 
 def register(subparsers, common) -> None:
@@ -85,11 +87,39 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _socket_path(args):
+def _paths(args):
     from daemon.cli import config_from_args
     from daemon.service import resolve_paths
 
-    return resolve_paths(config_from_args(args).daemon).socket
+    return resolve_paths(config_from_args(args).daemon)
+
+
+def _socket_path(args):
+    return _paths(args).socket
+
+
+def _offline_status(args, exc: ControlError) -> int:
+    """The daemon is not running: show what the job store holds."""
+    from daemon import jobs as J
+    from daemon.jobs import JobStore
+
+    db = _paths(args).db
+    print(f"slicerd: {exc}", file=sys.stderr)
+    if not db.exists():
+        return 1
+    store = JobStore(db, readonly=True)
+    try:
+        status = {"running": False, "queue": [j.summary() for j in store.list(states=J.ACTIVE)],
+                  "recent": [j.summary() for j in store.recent(10) if j.state in J.TERMINAL],
+                  "counts": store.counts()}
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(status, indent=2, ensure_ascii=False))
+    else:
+        print(f"not running; job store {db}:")
+        _print_jobs(status)
+    return 1
 
 
 def cmd_control(args: argparse.Namespace) -> int:
@@ -109,8 +139,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     try:
         reply = request(_socket_path(args), {"cmd": "status"})
     except ControlError as exc:
-        print(f"slicerd: {exc}", file=sys.stderr)
-        return 1
+        return _offline_status(args, exc)
     if not reply.get("ok"):
         print(f"slicerd: {reply.get('error')}", file=sys.stderr)
         return 1
@@ -127,7 +156,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         if p.get("job") is not None:
             line += f", job {p['job']}"
         progress = p.get("progress") or {}
-        if progress.get("percent") is not None:
+        if p.get("job") is not None and progress.get("percent") is not None:
             line += f", {progress['percent']:.1f} %"
             if progress.get("eta_s") is not None:
                 line += f", {progress['eta_s']:.0f} s left"
@@ -137,6 +166,11 @@ def cmd_status(args: argparse.Namespace) -> int:
                 f"{k}:{v.get('actual_c', 0):.0f}/{(v.get('target_c') or 0):.0f}"
                 for k, v in temps.items())
         print(line)
+    _print_jobs(status)
+    return 0
+
+
+def _print_jobs(status: dict) -> None:
     if status["queue"]:
         print("queue:")
         for j in status["queue"]:
@@ -148,4 +182,3 @@ def cmd_status(args: argparse.Namespace) -> int:
         for j in status["recent"]:
             reason = f"  {j['reason']}" if j.get("reason") else ""
             print(f"  {j['id']:>5}  {j['state']:<11} {j['file']}{reason}")
-    return 0

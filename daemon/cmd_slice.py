@@ -41,6 +41,12 @@ def register(subparsers, common) -> None:
 
 def add_arguments(p) -> None:
     p.add_argument("model", help="STL/OBJ/PLY/3MF file")
+    p.add_argument("-o", "--output", metavar="OUT.gcode",
+                   help="write Marlin G-code (walls, skins, infill, skirt; see the toolpaths "
+                        "and gcode profile sections)")
+    p.add_argument("--infill", metavar="PERCENT", type=float,
+                   help="sparse infill density for -o (default: toolpaths.infill_percent); "
+                        "100 = solid")
     p.add_argument("--export-svg", metavar="OUT.svg",
                    help="write every layer's contours as SVG (bed coordinates, mm)")
     how = p.add_mutually_exclusive_group()
@@ -65,6 +71,7 @@ class SliceRun:
     sliced: SlicedModel
     measured_volume_error_mm3: float
     seconds: dict
+    outputs: dict = dataclasses.field(default_factory=dict)  # summaries export() adds
 
 
 def parse_direction(text: str) -> tuple[float, float, float]:
@@ -135,6 +142,22 @@ def slice_from_args(args) -> SliceRun:
 def export(args, result: SliceRun) -> dict:
     """Write the files the options ask for; returns {kind: path}."""
     written = {}
+    if getattr(args, "output", None):
+        from gcode.pipeline import with_infill, write_gcode
+
+        config = result.config
+        out = write_gcode(result.mesh, result.orientation, result.sliced,
+                          result.measured_volume_error_mm3, config.printer,
+                          with_infill(config.toolpaths, args.infill), config.gcode, args.output)
+        result.seconds.update(out.seconds)
+        written["gcode"] = out.path
+        result.outputs["gcode"] = {
+            "path": out.path, "lines": out.stats.lines, "bytes": out.bytes,
+            "estimated_time_s": out.stats.seconds, "filament_mm": out.stats.filament_mm,
+            "filament_cm3": out.stats.filament_cm3, "filament_g": out.stats.filament_g,
+            "extruded_model_volume_mm3": out.model_volume_mm3,
+            "extrusion_ratio": out.extrusion_ratio, "paths": out.paths,
+            "warnings": list(out.warnings)}
     if args.export_svg:
         from gcode.svg_export import write_svg
 
@@ -164,6 +187,10 @@ def record(result: SliceRun, written: dict) -> dict:
         "objective": o.objective,
         "seconds": result.seconds,
         "outputs": written,
+        **({"estimated_time_s": result.outputs["gcode"]["estimated_time_s"],
+            "filament_mm": result.outputs["gcode"]["filament_mm"],
+            "filament_g": result.outputs["gcode"]["filament_g"],
+            "gcode": result.outputs["gcode"]} if "gcode" in result.outputs else {}),
         "warnings": [f"{result.mesh.name}: {w}" for w in result.mesh.warnings]
                     + list(result.sliced.warnings),
     }
@@ -184,13 +211,24 @@ def report(rec: dict) -> None:
     t = rec["seconds"]
     print(f"time             slice {t['slice'] * 1000:.0f} ms, measure {t['measure'] * 1000:.0f} ms, "
           f"orient {t['orient'] * 1000:.0f} ms")
+    if "gcode" in rec:
+        g = rec["gcode"]
+        ratio = ("" if g["extrusion_ratio"] is None
+                 else f", {100 * (g['extrusion_ratio'] - 1):+.2f} % of the mesh volume")
+        print(f"g-code           {g['lines']} lines, estimated {g['estimated_time_s'] / 60:.1f} min, "
+              f"filament {g['filament_mm'] / 1000:.2f} m / {g['filament_g']:.1f} g{ratio}")
+        print(f"time             toolpaths {t['toolpaths'] * 1000:.0f} ms, write "
+              f"{t['write'] * 1000:.0f} ms, total {t['total'] * 1000:.0f} ms")
     for kind, path in rec["outputs"].items():
         print(f"wrote            {path} ({kind})")
 
 
 def run(args) -> int:
+    start = time.perf_counter()
     result = slice_from_args(args)
     written = export(args, result)
+    result.seconds["optimize"] = result.seconds.get("orient", 0.0)
+    result.seconds["total"] = time.perf_counter() - start
     rec = record(result, written)
     if args.json:
         print(json.dumps(rec))

@@ -56,16 +56,19 @@ class ControlServer:
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
 
-    def start(self) -> None:
+    def check_free(self) -> None:
+        """OSError if the path is too long or another daemon answers on it."""
         if len(os.fsencode(str(self.path))) > 107:
             raise OSError(f"control socket path {self.path} is longer than 107 bytes; "
                           f"set daemon.socket_path to a shorter one")
+        if (self.path.exists() or self.path.is_symlink()) and _answers(self.path):
+            raise OSError(f"another slicerd is running: its control socket {self.path} answers")
+
+    def start(self) -> None:
+        self.check_free()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists() or self.path.is_symlink():
-            if _answers(self.path):
-                raise OSError(f"another slicerd is running: its control socket {self.path} "
-                              f"answers")
-            self.path.unlink()
+            self.path.unlink()      # left by a daemon that was killed
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         old = os.umask(0o177)
         try:
@@ -125,8 +128,9 @@ class ControlServer:
 
     def close(self) -> None:
         self._closing.set()
-        if self._sock is not None:
-            self._sock.close()
+        if self._sock is None:
+            return              # never bound: the path may be another daemon's
+        self._sock.close()
         if self._thread is not None:
             self._thread.join(2)
         try:

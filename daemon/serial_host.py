@@ -73,6 +73,8 @@ FAILED = "failed"
 INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
 
+PROBE_BYTES = len("M105\n")
+PROBE_RESERVE = 2 * PROBE_BYTES   # RX bytes kept free of job lines so a probe always fits
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
@@ -216,10 +218,13 @@ class PrintHost:
         self._wake()
 
     def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"x")
-        except OSError:
-            pass
+        with self._lock:
+            if self._wake_w < 0:
+                return
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
 
     @property
     def progress(self) -> Progress:
@@ -232,28 +237,30 @@ class PrintHost:
             return dict(self._temps)
 
     def close(self) -> None:
+        """Close the port (and the wake pipe); connect() or stream() opens it again."""
         ser, self._ser = self._ser, None
         if ser is not None:
             try:
                 ser.close()
             except (OSError, serial.SerialException):
                 pass
+        with self._lock:
+            pipe, self._wake_r, self._wake_w = (self._wake_r, self._wake_w), -1, -1
+        for fd in pipe:
+            if fd >= 0:
+                os.close(fd)
 
     def __enter__(self) -> "PrintHost":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-        for fd in (self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
 
     # ---------------------------------------------------------------- port
     def _open(self) -> None:
         self.close()
         self._rxbuf.clear()
+        self._wake_r, self._wake_w = os.pipe()
         try:
             self._ser = serial.serial_for_url(self.port_path, baudrate=self.baud or 115200,
                                               timeout=0, write_timeout=None)
@@ -318,8 +325,14 @@ class PrintHost:
                                 f"{s.connect_timeout_s:g} s")
         firmware: dict[str, str] = {}
         caps: dict[str, bool] = {}
+        # An ok owed to an M110 sent while the board was booting may still come:
+        # the M115 answer is the one after the FIRMWARE_NAME line.
         self._write_or_fail("M115")
-        self._await_ok(time.monotonic() + s.response_timeout_s, firmware=firmware, caps=caps)
+        reply_deadline = time.monotonic() + s.response_timeout_s
+        while not firmware:
+            if self._await_ok(reply_deadline, firmware=firmware, caps=caps) is None:
+                raise HostError(f"serial port {self.port_path}: no answer to M115 in "
+                                f"{s.response_timeout_s:g} s")
         if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
             self._await_ok(time.monotonic() + s.response_timeout_s)
@@ -369,7 +382,9 @@ class PrintHost:
         self._inflight_bytes = 0
         self._inflight_job = 0
         self._blocking = 0
-        self._probe_out = False
+        self._probes_out = 0
+        self._since_probe = 0
+        self._stall_level = 0
         self._confirmed = 0
         self._rewind_n: int | None = None
         self._stale_due = 0
@@ -399,8 +414,13 @@ class PrintHost:
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
                ) -> PrintResult:
         commands = load_job(job)
+        with self._lock:
+            self._reset_job_counters(len(commands))
         if self._ser is None:
-            self.connect()
+            try:
+                self.connect()
+            except HostError as exc:
+                return self._result(_Stop(FAILED, str(exc), listening=False, link_lost=True))
         with self._lock:
             self._reset_job_counters(len(commands))
             self._commands = commands
@@ -494,7 +514,13 @@ class PrintHost:
     def _room_for(self, nbytes: int) -> bool:
         if self.mode == "ping-pong":
             return self._inflight_job == 0 and not self._inflight_control()
-        return not self._inflight or self._inflight_bytes + nbytes <= self.settings.rx_buffer_size
+        if not self._inflight:
+            return True
+        # Everything before the oldest unanswered entry is done, so the printer is
+        # running that entry (it is in the command queue) or is idle and reading:
+        # only what was sent after it can be waiting in the RX buffer.
+        waiting = self._inflight_bytes - self._inflight[0].nbytes
+        return waiting + nbytes <= self.settings.rx_buffer_size - PROBE_RESERVE
 
     def _inflight_control(self) -> bool:
         return any(e.kind == _CONTROL for e in self._inflight)
@@ -509,6 +535,11 @@ class PrintHost:
                 return
             self._send_job_line(number)
             self._cursor += 1
+            self._since_probe += 1
+            if (self.mode == "window" and not self._advanced and self.settings.sync_probe_lines
+                    and self._since_probe >= self.settings.sync_probe_lines
+                    and not self._probes_out):
+                self._probe()
         if self._sync_due and not self._inflight:
             # The job is sent but an ok went missing on the way: ask the printer.
             self._sync_due = False
@@ -531,13 +562,18 @@ class PrintHost:
         limit = self.settings.blocking_timeout_s if self._blocking else \
             self.settings.response_timeout_s
         deadline = self._last_rx + limit
-        if not self._probe_out and not self._blocking:
+        if self._stall_probe_allowed():
             deadline = min(deadline, self._last_rx + self._stall_s())
         return deadline
 
     def _stall_s(self) -> float:
-        """Quiet this long with lines in flight looks like a lost ok."""
-        return min(self.settings.response_timeout_s / 2, max(0.05, 20 * self._ok_gap_s))
+        """Quiet this long with lines in flight looks like a lost ok (doubling per probe)."""
+        base = min(self.settings.response_timeout_s / 4, max(0.01, 20 * self._ok_gap_s))
+        return base * (2 ** min(self._stall_level, 16))
+
+    def _stall_probe_allowed(self) -> bool:
+        waiting = self._inflight_bytes - (self._inflight[0].nbytes if self._inflight else 0)
+        return not self._blocking and waiting + PROBE_BYTES <= self.settings.rx_buffer_size
 
     def _on_quiet(self) -> None:
         if not self._inflight:
@@ -558,38 +594,40 @@ class PrintHost:
                 raise _Stop(FAILED, f"printer stopped answering: nothing for {limit:g} s after "
                                     f"an M105 probe and a re-sent line "
                                     f"(line {self._confirmed} of {self._total})")
-        elif not self._probe_out and not self._blocking and quiet >= self._stall_s():
+        elif self._stall_probe_allowed() and quiet >= self._stall_s():
+            self._stall_level += 1
             self._probe()
 
     def _probe(self) -> None:
+        self._since_probe = 0
         self._probes += 1
         nbytes = self._write("M105")
         self._enqueue(_Entry(_PROBE, None, nbytes, is_m105=True))
-        self._probe_out = True
+        self._probes_out += 1
 
     def _pop(self) -> _Entry:
         entry = self._inflight.popleft()
         self._inflight_bytes -= entry.nbytes
-        if entry.kind in (_JOB, _SYNC):
-            if entry.kind == _JOB:
-                self._inflight_job -= 1
-            if entry.number is not None and (self._rewind_n is None or
-                                             entry.number < self._cursor):
-                self._confirmed = max(self._confirmed, min(entry.number, self._cursor - 1))
+        if entry.kind == _JOB:
+            self._inflight_job -= 1
+            self._confirmed = max(self._confirmed, min(entry.number, self._cursor - 1))
         if entry.blocking:
             self._blocking -= 1
         if entry.kind == _PROBE:
-            self._probe_out = False
+            self._probes_out -= 1
         return entry
 
     def _on_line(self, line: str) -> None:
         now = time.monotonic()
-        self._last_rx = now
-        self._silence_step = 0
         reply = protocol.parse_reply(line)
         kind = reply.kind
         self._note_temperatures(reply)
+        if kind != protocol.TEMPERATURE or self._blocking:
+            # Autoreports come whatever the queue does: they prove nothing.
+            self._last_rx = now
+            self._silence_step = 0
         if kind == protocol.OK:
+            self._stall_level = 0
             gap = now - self._last_ok
             self._last_ok = now
             self._ok_gap_s += 0.05 * (min(gap, 1.0) - self._ok_gap_s)
@@ -603,7 +641,7 @@ class PrintHost:
                                 f"of {self._total})", listening=listening)
         elif kind == protocol.START:
             raise _Stop(INTERRUPTED, f"the printer reset ('start') at line {self._confirmed} "
-                                     f"of {self._total}", listening=False, link_lost=True)
+                                     f"of {self._total}", listening=False)
 
     def _note_temperatures(self, reply: protocol.Reply) -> None:
         if reply.temperatures:
@@ -614,7 +652,7 @@ class PrintHost:
         self._oks_since_rewind += 1
         if not self._inflight:
             return  # an ok for nothing we sent (a re-sent line answered twice)
-        if reply.temperatures and self._probe_out:
+        if reply.temperatures and self._probes_out:
             # The probe's answer: everything sent before it has been answered.
             index = next(i for i, e in enumerate(self._inflight) if e.kind == _PROBE)
             if not any(e.is_m105 for e in list(self._inflight)[:index]):

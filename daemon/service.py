@@ -27,13 +27,13 @@ file as dropped; ``failed/NAME/`` holds ``NAME.error.txt`` (one line),
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
 import os
 import shutil
 import signal
+import stat
 import threading
 import time
 from dataclasses import dataclass
@@ -41,18 +41,17 @@ from pathlib import Path
 from typing import Any
 
 from daemon import jobs as J
-from daemon.config import Config, ConfigError, config_to_dict, printer_config
+from daemon.config import Config, printer_config
 from daemon.control import ControlServer
 from daemon.jobs import Job, JobStore, TransitionError, one_line
 from daemon.settings import DaemonSettings, PrinterEntry
-from daemon.watcher import Claimed, Inbox, InboxWatcher, display_name
-from daemon.worker import OK, CANCELLED, WorkRequest, Worker
+from daemon.watcher import SHARED, Claimed, Inbox, InboxWatcher, display_name
+from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
 
 log = logging.getLogger("slicerd")
 
 MODEL_SUFFIXES = (".stl", ".obj", ".ply", ".3mf")
 GCODE_SUFFIXES = (".gcode", ".gco", ".g")
-SHARED = "_shared"      # claim subfolder for the shared inbox (not a valid printer name)
 
 
 @dataclass(frozen=True)
@@ -89,24 +88,69 @@ class LinkError(RuntimeError):
 
 
 class PrinterLink:
-    """The serial side of one printer: for ``port: virtual`` an in-process
-    virtual Marlin printer on a pty (:mod:`daemon.virtual_printer`), and the
-    streaming host (:mod:`daemon.serial_host`) that owns the port."""
+    """The serial side of one printer: the streaming host that owns the port
+    (:class:`daemon.serial_host.PrintHost`) and, for ``port: virtual``, an
+    in-process virtual Marlin printer on a real pty
+    (:class:`daemon.virtual_printer.VirtualPrinter`).
 
-    def __init__(self, entry: PrinterEntry, host, virtual=None, accepted_log: Path | None = None):
+    With a virtual printer each job's accepted commands (the printer's own
+    record, ``N<n> <command>``) are kept beside its outcome as
+    ``NAME.printer.log``; the whole session's go to ``WORK/virtual-NAME.log``.
+    """
+
+    def __init__(self, entry: PrinterEntry, host, virtual=None):
         self.entry = entry
         self.host = host
         self.virtual = virtual
-        self.accepted_log = accepted_log
         self._lock = threading.Lock()
-        self.progress: dict[str, Any] = {}
+        self._cancel_pending = False
+        self.info = None
 
     @classmethod
     def open(cls, entry: PrinterEntry, config: Config, work: Path) -> "PrinterLink":
-        raise LinkError("printing is not wired in yet")
+        from daemon.serial_host import HostError, PrintHost
 
-    def print_file(self, path: str) -> dict:
-        raise NotImplementedError
+        virtual = None
+        port = entry.port
+        if port == "virtual":
+            from daemon.virtual_printer import PrinterOptions, VirtualPrinter
+
+            virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
+                                     log_path=work / f"virtual-{entry.name}.log")
+            port = virtual.start()
+            log.info("printer %s: virtual Marlin printer on %s (time scale %g)", entry.name,
+                     port, entry.virtual_time_scale)
+        elif not os.path.exists(port):
+            raise LinkError(f"serial port {port}: no such device")
+        host = PrintHost(port, config.serial, baud=entry.baud)
+        link = cls(entry, host, virtual)
+        try:
+            link.info = host.connect()
+        except (HostError, OSError) as exc:
+            link.close()
+            raise LinkError(str(exc)) from None
+        firmware = (link.info.firmware or {}).get("FIRMWARE_NAME", "unknown firmware")
+        log.info("printer %s: connected on %s (%s)", entry.name, port, firmware)
+        return link
+
+    def print_file(self, path: str, record_to: Path | None = None) -> dict:
+        """Stream one G-code file; the print result as a dict (``state`` is
+        done, failed, interrupted or cancelled)."""
+        from gcode.errors import InputError
+
+        with self._lock:
+            if self._cancel_pending:
+                self._cancel_pending = False
+                return {"state": "cancelled", "message": "cancelled before the first line"}
+        start = len(self.virtual.accepted_log) if self.virtual is not None else 0
+        try:
+            result = self.host.stream(path).as_dict()
+        except InputError as exc:
+            result = {"state": "failed", "message": str(exc)}
+        if self.virtual is not None and record_to is not None:
+            accepted = self.virtual.accepted_log[start:]
+            record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
+        return result
 
     def pause(self) -> None:
         self.host.pause()
@@ -115,10 +159,19 @@ class PrinterLink:
         self.host.resume()
 
     def cancel(self) -> None:
+        with self._lock:
+            self._cancel_pending = self.host.progress.state not in ("printing", "paused")
         self.host.cancel()
 
     def status(self) -> dict:
-        return {}
+        from daemon.worker import to_jsonable
+
+        progress = self.host.progress
+        return {"progress": {"state": progress.state, "lines_done": progress.lines_done,
+                             "lines_total": progress.lines_total, "percent": progress.percent,
+                             "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
+                             "resends": progress.resends, "timeouts": progress.timeouts},
+                "temperatures": to_jsonable(dict(self.host.temperatures))}
 
     def close(self) -> None:
         try:
@@ -183,9 +236,9 @@ class Service:
         for slot in self.printers:
             (p.claimed / slot.name).mkdir(exist_ok=True)
         (p.claimed / SHARED).mkdir(exist_ok=True)
-        # the control socket first: it refuses to start beside a running daemon
+        # refuse to start beside a running daemon before touching its job store
         self.control = ControlServer(p.socket, self.handle_request)
-        self.control.start()
+        self.control.check_free()
         self.store = JobStore(p.db)
         inbox = Inbox(p.inbox, p.claimed, [s.name for s in self.printers],
                       self.settings.stable_time_s)
@@ -193,7 +246,6 @@ class Service:
             sample = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
             log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox, sample,
                      p.inbox)
-        self._claim_dirs_checked(inbox)
         self.recover()
         self.worker = Worker(self.settings.job_timeout_s, self.settings.job_memory_mb)
         self._spawn(self._slicer_loop, "slicer")
@@ -202,13 +254,9 @@ class Service:
         self.watcher = InboxWatcher(inbox, self._on_claimed, watch=self.settings.watch,
                                     poll_interval_s=self.settings.poll_interval_s)
         self.watcher.start()
+        self.control.start()
         names = ", ".join(f"{s.name} ({s.entry.port})" for s in self.printers) or "none (slice only)"
         log.info("slicerd running: pid %d, printers: %s, job store %s", os.getpid(), names, p.db)
-
-    def _claim_dirs_checked(self, inbox: Inbox) -> None:
-        if os.stat(self.paths.inbox).st_dev != os.stat(self.paths.claimed).st_dev:
-            raise ConfigError(f"config: daemon.work_dir {self.paths.work} is not on the inbox's "
-                              f"file system; claims are renames and need one")
 
     def _spawn(self, target, name: str, *args) -> threading.Thread:
         thread = threading.Thread(target=self._guard, args=(target, name, *args), name=name,
@@ -236,7 +284,7 @@ class Service:
         if first:
             log.info("stopping (%s): no new files or prints; current print: %s",
                      signal.Signals(signum).name if signum else "request",
-                     "cancelled" if how == "stop" else "finished first")
+                     "stopped safely" if how == "stop" else "finished first")
         elif not self._stop_prints.is_set():
             log.info("second stop request: cancelling the current print")
         self._stopping.set()
@@ -305,35 +353,34 @@ class Service:
             if job.state in J.TERMINAL and (self.paths.jobs / str(job.id)).exists() or (
                     job.state in J.TERMINAL and not job.outcome_path):
                 self._finalize(job)
+        names = {s.name for s in self.printers}
         for sub in sorted(self.paths.claimed.iterdir()):
             if not sub.is_dir():
                 continue
-            for path in sorted(sub.iterdir()):
-                if str(path) in known or path.name.endswith(".tmp"):
+            printer = None if sub.name == SHARED or sub.name not in names else sub.name
+            for holder in sorted(sub.iterdir()):
+                files = [p for p in holder.iterdir()] if holder.is_dir() else []
+                if not files:
+                    if holder.is_dir():
+                        holder.rmdir()      # a claim that lost the race, or finished
                     continue
-                printer = None if sub.name == SHARED else sub.name
-                if printer is not None and printer not in {s.name for s in self.printers}:
-                    printer = None
-                shown = path.name.split("-", 3)[-1]
-                st = os.lstat(path)
-                log.info("claimed file %s has no job yet (the daemon stopped after claiming it); "
-                         "taking it now", shown)
-                self._on_claimed(Claimed(source_name=shown, printer=printer, work_path=path,
-                                         is_symlink=os.path.islink(path),
-                                         link_target=os.readlink(path) if os.path.islink(path)
-                                         else None, size_bytes=st.st_size))
+                for path in files:
+                    if str(path) in known:
+                        continue
+                    st = os.lstat(path)
+                    log.info("claimed file %s has no job yet (the daemon stopped after claiming "
+                             "it); taking it now", display_name(path.name))
+                    is_link = stat.S_ISLNK(st.st_mode)
+                    self._on_claimed(Claimed(
+                        source_name=display_name(path.name), printer=printer, work_path=path,
+                        is_symlink=is_link, link_target=os.readlink(path) if is_link else None,
+                        size_bytes=st.st_size))
 
     # -- intake ------------------------------------------------------------------
 
     def _on_claimed(self, claimed: Claimed) -> None:
         """Record a claimed file as a job, or refuse it with a one-line reason."""
-        # The claim folder is per inbox folder so a restart knows the printer.
-        target_dir = self.paths.claimed / (claimed.printer or SHARED)
         path = claimed.work_path
-        if path.parent != target_dir:
-            new = target_dir / path.name
-            os.rename(path, new)
-            path = new
         name = claimed.source_name
         stem, suffix = os.path.splitext(name)
         suffix = suffix.lower()
@@ -436,7 +483,10 @@ class Service:
                     pass
 
         try:
-            outcome = self.worker.run(request, on_stage)
+            if job.kind == "gcode":
+                outcome = check_gcode_file(request)   # a text scan: no child needed
+            else:
+                outcome = self.worker.run(request, on_stage)
         finally:
             self._slicing_job = self._slicing_stage = None
         current = self.store.get(job.id)
@@ -509,7 +559,9 @@ class Service:
         try:
             if slot.paused:
                 slot.link.pause()
-            result = slot.link.print_file(job.gcode_path)
+            job_dir = self.paths.jobs / str(job.id)
+            job_dir.mkdir(exist_ok=True)
+            result = slot.link.print_file(job.gcode_path, job_dir / f"{job.name}.printer.log")
         except Exception as exc:
             log.exception("job %d: printing failed", job.id)
             result = {"state": "failed", "message": f"internal error: {exc}"}
@@ -554,6 +606,10 @@ class Service:
         source = Path(job.work_path)
         if os.path.lexists(source):
             os.rename(source, staged / job.source_name)
+        try:
+            source.parent.rmdir()       # its claim folder
+        except OSError:
+            pass
         if job.state == J.DONE and job.kind == "model" and job.gcode_path \
                 and os.path.exists(job.gcode_path):
             os.rename(job.gcode_path, staged / f"{name}.gcode")
@@ -561,6 +617,9 @@ class Service:
             kept = staged / job.source_name
             if job.source_name != f"{name}.gcode" and kept.exists():
                 os.rename(kept, staged / f"{name}.gcode")
+        printer_log = job_dir / f"{name}.printer.log"
+        if printer_log.exists():
+            os.rename(printer_log, staged / printer_log.name)
         if job.state != J.DONE:
             (staged / f"{name}.error.txt").write_text(
                 one_line(job.reason or job.state) + "\n", encoding="utf-8")
@@ -647,7 +706,7 @@ class Service:
                                               f"print can be {cmd}d"}
         for slot in slots:
             slot.paused = cmd == "pause"
-            if slot.link is not None and slot.job_id is not None:
+            if slot.link is not None:       # the host keeps the flag between jobs
                 getattr(slot.link, cmd)()
         with self._cv:
             self._cv.notify_all()

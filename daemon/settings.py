@@ -30,6 +30,9 @@ class SerialSettings:
     autoreport_interval_s: int = setting(
         2, min=0, max=60, doc="M155 temperature autoreport when offered; 0 = off")
     progress_interval_s: float = setting(0.25, above=0, doc="progress callback period")
+    sync_probe_lines: int = setting(
+        50, min=0, doc="window mode without ADVANCED_OK: an M105 probe every N lines "
+                       "re-synchronises the count of oks after one was lost; 0 = off")
 
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -62,7 +65,6 @@ class DaemonSettings:
                                       doc="larger inbox files are refused before they are read")
     job_timeout_s: float = setting(900.0, above=0, doc="wall time for one model's slicing")
     job_memory_mb: float = setting(4096.0, min=64, doc="address-space limit of the slicing child")
-    max_jobs_per_printer_queue: int = setting(10_000, min=1)
     reprocess_duplicates: bool = setting(
         False, doc="process a file whose content equals an earlier done or active job's")
     on_sigterm: str = setting("stop", choices=("stop", "finish"),
@@ -78,6 +80,8 @@ class PrinterEntry:
     port: str = setting("virtual", doc="'virtual' (built-in virtual printer) or a device path")
     baud: int = setting(115200, min=0, doc="0 leaves the port's speed alone (ptys)")
     profile: str = setting("", doc="profile YAML applied over the main one for this printer")
+    virtual_time_scale: float = setting(
+        0.01, min=0, max=10, doc="port virtual: real seconds per simulated second (0 = instant)")
 
     def check(self) -> None:
         if not _SAFE_NAME.match(self.name):

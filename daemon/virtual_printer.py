@@ -195,6 +195,7 @@ class VirtualPrinter:
         self._tx_free_at = 0.0
         self._numbered_done = 0
         self._fired: set[str] = set()
+        self._inline_rx = options.baud == 0
 
     # ------------------------------------------------------------------ API
     def start(self) -> str:
@@ -209,8 +210,10 @@ class VirtualPrinter:
         self.path = os.ttyname(self._slave)
         if self._log_path is not None:
             self._log_file = open(self._log_path, "w", encoding="ascii", buffering=1 << 16)
-        self._threads = [threading.Thread(target=self._rx_loop, name="vp-rx", daemon=True),
-                         threading.Thread(target=self._firmware_loop, name="vp-fw", daemon=True)]
+        self._threads = [threading.Thread(target=self._firmware_loop, name="vp-fw", daemon=True)]
+        if not self._inline_rx:
+            self._threads.append(threading.Thread(target=self._rx_loop, name="vp-rx",
+                                                  daemon=True))
         for thread in self._threads:
             thread.start()
         return self.path
@@ -318,35 +321,67 @@ class VirtualPrinter:
                 self._log_file.write(entry + "\n")
 
     # --------------------------------------------------------- receive side
+    def _read_packet(self, timeout: float | None) -> bytes | None:
+        """One read from the pty master (packet mode); None when stopping."""
+        try:
+            ready, _, _ = select.select([self._master, self._stop_r], [], [], timeout)
+        except (OSError, ValueError):
+            return None
+        if self._stop_r in ready or self._stop.is_set():
+            return None
+        if not ready:
+            return b""
+        try:
+            packet = os.read(self._master, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError:
+            return None
+        if packet and packet[0] != 0:
+            if packet[0] & _TIOCPKT_FLUSHREAD and self.options.reset_on_open:
+                with self._cond:
+                    self._reboot_requested = True
+                    self._cond.notify_all()
+            return b""
+        return packet[1:]
+
+    def _idle_wait(self, timeout: float | None) -> None:
+        """Wait (lock held) for bytes or a timer. Without baud pacing the firmware
+        thread reads the pty itself, which saves a thread hand-off per line."""
+        if not self._inline_rx:
+            self._cond.wait(timeout=timeout)
+            return
+        self._cond.release()
+        try:
+            data = self._read_packet(timeout)
+            if data:
+                self._arrive(data)
+        finally:
+            self._cond.acquire()
+
+    def _pump(self) -> None:
+        """Inline receive: take what has arrived without waiting."""
+        if self._inline_rx:
+            data = self._read_packet(0)
+            if data:
+                self._arrive(data)
+
     def _rx_loop(self) -> None:
         byte_s = self._byte_time_s()
         arrival = 0.0
         while not self._stop.is_set():
-            try:
-                ready, _, _ = select.select([self._master, self._stop_r], [], [])
-            except (OSError, ValueError):
+            # Bytes already waiting when the previous ones finished were on the wire
+            # right behind them; only bytes that find the line idle start "now".
+            data = self._read_packet(0)
+            if data:
+                start = arrival
+            else:
+                data = self._read_packet(None)
+                start = max(time.monotonic(), arrival)
+            if data is None:
                 return
-            if self._stop_r in ready or self._stop.is_set():
-                return
-            try:
-                packet = os.read(self._master, 4096)
-            except BlockingIOError:
+            if not data:
                 continue
-            except OSError:
-                return
-            if not packet:
-                continue
-            if packet[0] != 0:
-                if packet[0] & _TIOCPKT_FLUSHREAD and self.options.reset_on_open:
-                    with self._cond:
-                        self._reboot_requested = True
-                        self._cond.notify_all()
-                continue
-            data = packet[1:]
-            if not byte_s:
-                self._arrive(data)
-                continue
-            start = max(time.monotonic(), arrival)
             step = 16
             for i in range(0, len(data), step):
                 piece = data[i:i + step]
@@ -416,10 +451,11 @@ class VirtualPrinter:
                    f"{self.options.block_buffer_size * 64}")
 
     def _step(self) -> None:
+        self._pump()
         with self._cond:
             self._service_locked()
             if self._halted:
-                self._cond.wait(timeout=self._next_timer())
+                self._idle_wait(self._next_timer())
                 return
         # Marlin's get_available_commands(): read lines while the queue has room.
         while len(self._queue) < self.options.bufsize:
@@ -434,7 +470,7 @@ class VirtualPrinter:
                     return
                 if self._log_file is not None:
                     self._log_file.flush()
-                self._cond.wait(timeout=self._next_timer())
+                self._idle_wait(self._next_timer())
             return
         number, command = self._queue[0]
         self._execute(number, command)
@@ -480,8 +516,15 @@ class VirtualPrinter:
             heater.target_c = 0.0
         raise _Abort
 
-    def _wait_until(self, deadline: float, until=None) -> None:
-        """Block (servicing timers) until ``deadline`` or ``until()`` is true."""
+    def _wait_until(self, deadline: float, until=None, keepalive: bool = False) -> None:
+        """Block (servicing timers) until ``deadline`` or ``until()`` is true.
+
+        With ``keepalive`` the wait is a command that is still being processed
+        (a move waiting for the planner): ``echo:busy: processing`` every
+        ``keepalive_s`` simulated seconds, as Marlin's host keepalive does.
+        """
+        busy_every = self.options.keepalive_s * self.options.time_scale
+        busy_at = time.monotonic() + busy_every if keepalive and busy_every > 0 else math.inf
         with self._cond:
             while not self._stop.is_set():
                 self._service_locked()
@@ -490,9 +533,14 @@ class VirtualPrinter:
                 now = time.monotonic()
                 if now >= deadline:
                     return
+                if now >= busy_at:
+                    busy_at = now + busy_every
+                    self._send("echo:busy: processing")
                 timer = self._next_timer()
-                timeout = deadline - now if timer is None else min(deadline - now, timer)
-                self._cond.wait(timeout=timeout)
+                timeout = min(deadline, busy_at) - now
+                if timer is not None:
+                    timeout = min(timeout, timer)
+                self._idle_wait(timeout)
             raise _Abort
 
     # --------------------------------------------------------- line intake
@@ -669,7 +717,7 @@ class VirtualPrinter:
 
     def _planner_drain(self) -> None:
         if self._planner:
-            self._wait_until(self._planner[-1])
+            self._wait_until(self._planner[-1], keepalive=True)
         self._planner.clear()
 
     def _plan_move(self, duration_s: float) -> None:
@@ -678,7 +726,7 @@ class VirtualPrinter:
             return
         self._planner_purge()
         while len(self._planner) >= self.options.block_buffer_size:
-            self._wait_until(self._planner[0])
+            self._wait_until(self._planner[0], keepalive=True)
             if self._quickstop:
                 break
             self._planner_purge()

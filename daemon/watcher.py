@@ -7,8 +7,8 @@ printer only. Other subfolders are left alone (a warning is logged once).
 A file is taken only when it is complete: its size and mtime have not changed
 for ``stable_time_s``. Names that writers use while a file is still coming
 (``*.part``, ``*.tmp``, ``*.crdownload``, ``*.partial``, ``*~``, ``*.swp``) and
-dotfiles are never taken. A complete file is claimed by ``os.rename`` into the
-work folder under a unique name; rename is atomic on one file system, so when
+dotfiles are never taken. A complete file is claimed by ``os.rename`` into a new
+folder of its own, ``WORK/claimed/<printer or _shared>/<unique>/NAME``; rename is atomic on one file system, so when
 two daemons share an inbox exactly one rename succeeds and the other sees
 ``FileNotFoundError`` and moves on.
 
@@ -34,6 +34,7 @@ from typing import Callable, Iterable
 
 log = logging.getLogger("slicerd.watcher")
 
+SHARED = "_shared"   # claim folder for the shared inbox (never a printer's name)
 IGNORED_SUFFIXES = (".part", ".tmp", ".crdownload", ".partial", ".download", ".swp", "~")
 
 
@@ -178,11 +179,14 @@ class Inbox:
             return None
         self._counter += 1
         shown = display_name(cand.path.name)
-        unique = f"{time.time_ns():x}-{os.getpid()}-{self._counter}-{shown}"
-        target = self.claim_dir / unique
+        holder = (self.claim_dir / (cand.printer or SHARED)
+                  / f"{time.time_ns():x}-{os.getpid()}-{self._counter}")
+        holder.mkdir(parents=True)
+        target = holder / cand.path.name
         try:
             os.rename(cand.path, target)
         except FileNotFoundError:
+            holder.rmdir()
             self.tracker.forget(cand.path)
             return None
         self.tracker.forget(cand.path)

@@ -8,13 +8,16 @@ up its own memory, crash or hang, and the daemon only sees an outcome.
 
 In the child: ``RLIMIT_AS`` = ``daemon.job_memory_mb`` (allocation beyond it
 raises MemoryError), ``RLIMIT_CPU`` = the time limit plus a margin (a
-backstop), and ``PR_SET_PDEATHSIG`` so it dies with its parent. In the
+backstop), and it exits as soon as the daemon's end of its pipe closes (the
+forkserver hands every child the server's liveness pipe, so parent-death
+signals alone would not fire when the daemon is killed). In the
 parent: the wall-time limit ``daemon.job_timeout_s`` (the child is killed
 when it runs over) and cancellation (killed at once).
 
-A ``.gcode`` file is checked in a child the same way (:func:`check_gcode`):
-text, no NUL bytes, every command line a G/M/T word that fits Marlin's
-96-byte command buffer.
+A ``.gcode`` file is only checked (:func:`check_gcode`: text, no NUL bytes,
+every command line a G/M/T word, the host's own line checks); that is a
+streaming text scan, so the daemon runs it in-process
+(:func:`check_gcode_file`), and a child when asked (``kind='gcode'``).
 
 The child writes the G-code to ``request.gcode_path`` through a temporary
 name and a rename, and sends back only small messages: stage names while it
@@ -85,10 +88,24 @@ def _limit_self(memory_mb: float, cpu_s: float) -> None:
         pass
 
 
+def _exit_with_parent(conn) -> None:
+    """The daemon never writes to the child: anything readable is its end
+    closing (the daemon died, e.g. kill -9), so the child goes too."""
+    def watch():
+        try:
+            conn.poll(None)
+        except (OSError, EOFError):
+            pass
+        os._exit(70)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _child_main(conn, request: WorkRequest, memory_mb: float, cpu_s: float) -> None:
     from gcode.errors import InputError
 
     _limit_self(memory_mb, cpu_s)
+    _exit_with_parent(conn)
     try:
         if request.kind == "gcode":
             result = check_gcode(request.input_path, request.display_name)
@@ -126,6 +143,8 @@ def check_gcode(path: str, display_name: str) -> dict:
     from gcode.errors import InputError
     from daemon.protocol import clean_command
 
+    from daemon.serial_host import load_job
+
     commands = moves = 0
     with open(path, "rb") as fh:
         for number, raw in enumerate(fh, 1):
@@ -151,7 +170,27 @@ def check_gcode(path: str, display_name: str) -> dict:
                 moves += 1
     if commands == 0:
         raise InputError(f"{display_name}: no G-code commands in the file")
+    try:
+        load_job(path)      # what the host will send: the same checks it makes
+    except InputError as exc:
+        raise InputError(str(exc).replace(str(path), display_name)) from None
     return {"kind": "gcode", "commands": commands, "moves": moves}
+
+
+def check_gcode_file(request: WorkRequest) -> WorkOutcome:
+    """:func:`check_gcode` in the calling process (a streaming text scan, with
+    nothing to limit), as a :class:`WorkOutcome`."""
+    from gcode.errors import InputError
+
+    started = time.monotonic()
+    try:
+        result = check_gcode(request.input_path, request.display_name)
+    except InputError as exc:
+        return WorkOutcome(INPUT, str(exc), None, time.monotonic() - started)
+    except OSError as exc:
+        return WorkOutcome(INPUT, f"{request.display_name}: cannot read: "
+                                  f"{exc.strerror or exc}", None, time.monotonic() - started)
+    return WorkOutcome(OK, "", result, time.monotonic() - started)
 
 
 def to_jsonable(value: Any) -> Any:
@@ -180,7 +219,7 @@ def to_jsonable(value: Any) -> Any:
 # -- the parent ---------------------------------------------------------------
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
-            "daemon.protocol", "daemon.worker"]
+            "daemon.protocol", "daemon.serial_host", "daemon.worker"]
 
 
 class Worker:
@@ -204,7 +243,7 @@ class Worker:
             ) -> WorkOutcome:
         """Run one request to its outcome (blocks; call from a worker thread)."""
         started = time.monotonic()
-        parent, child = self._ctx.Pipe(duplex=False)
+        parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
             target=_child_main, name=f"slicerd-job-{request.job_id}",
             args=(child, request, self.memory_mb, self.timeout_s + 5), daemon=True)

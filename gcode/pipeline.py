@@ -24,8 +24,9 @@ from gcode.mesh import load_mesh
 from gcode.optimizer import evaluate_fixed, optimize
 from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh
 from gcode.toolpaths import generate_toolpaths
-from gcode.types import PATH_KINDS
-from gcode.writer import HeaderInfo, build_program, filament_area_mm2, render_gcode
+from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings
+from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel
+from gcode.writer import GcodeStats, HeaderInfo, build_program, filament_area_mm2, render_gcode
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,15 @@ class SliceResult:
     warnings: tuple[str, ...]
 
 
+def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> ToolpathSettings:
+    """``settings`` with ``--infill PERCENT`` applied (checked: 0..100)."""
+    if infill_percent is None:
+        return settings
+    if math.isnan(infill_percent) or not (0.0 <= infill_percent <= 100.0):
+        raise InputError(f"--infill {infill_percent:g}: expected a percentage in [0, 100]")
+    return dataclasses.replace(settings, infill_percent=float(infill_percent))
+
+
 def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.PathLike, *,
                  optimize_direction: bool = True, layer_height_mm: float | None = None,
                  infill_percent: float | None = None,
@@ -81,12 +91,7 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
         clock[0] = now
 
     printer = config.printer
-    toolpath_settings = config.toolpaths
-    if infill_percent is not None:
-        if not (0.0 <= infill_percent <= 100.0) or math.isnan(infill_percent):
-            raise InputError(f"--infill {infill_percent:g}: expected a percentage in [0, 100]")
-        toolpath_settings = dataclasses.replace(toolpath_settings,
-                                                infill_percent=float(infill_percent))
+    toolpath_settings = with_infill(config.toolpaths, infill_percent)
     if layer_height_mm is not None:
         if not (printer.min_layer_height_mm <= layer_height_mm <= printer.max_layer_height_mm):
             raise InputError(
@@ -123,14 +128,61 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     measured = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
     lap("measure")
 
+    out = write_gcode(mesh, orientation, sliced, measured, printer, toolpath_settings,
+                      config.gcode, output_path, on_stage=stage)
+    seconds.update(out.seconds)
+    warnings.extend(out.warnings)
+    seconds["total"] = time.perf_counter() - t_start
+    stats = out.stats
+    return SliceResult(
+        model=str(input_path), gcode_path=str(output_path), facets=mesh.facet_count,
+        closed=mesh.is_closed, mesh_volume_mm3=mesh.volume_mm3,
+        direction=tuple(orientation.direction), theta1_deg=math.degrees(orientation.theta1_rad),
+        theta2_deg=math.degrees(orientation.theta2_rad), method=orientation.method,
+        layer_height_mm=orientation.layer_height_mm, first_layer_height_mm=out.first_layer_height_mm,
+        plan_kind=sliced.plan.kind, layers=len(sliced.plan), height_mm=sliced.placed.height_mm,
+        objective=orientation.objective, objective_as_placed=orientation.objective_as_placed,
+        volume_error_modelled_mm3=orientation.volume_error_mm3,
+        volume_error_measured_mm3=measured, estimated_time_s=stats.seconds,
+        filament_mm=stats.filament_mm, filament_cm3=stats.filament_cm3,
+        filament_g=stats.filament_g, extruded_model_volume_mm3=out.model_volume_mm3,
+        extrusion_ratio=out.extrusion_ratio,
+        infill_percent=toolpath_settings.infill_percent, gcode_lines=stats.lines,
+        gcode_bytes=out.bytes, paths=out.paths, seconds=seconds, warnings=tuple(warnings))
+
+
+@dataclass(frozen=True)
+class GcodeOutcome:
+    """The toolpaths and write stages' results for one sliced model."""
+
+    path: str
+    stats: GcodeStats
+    bytes: int
+    paths: dict                     # extrusion kind -> number of paths
+    model_volume_mm3: float         # extruded, skirt/brim excluded
+    extrusion_ratio: float | None   # model_volume / mesh volume, closed meshes only
+    first_layer_height_mm: float
+    seconds: dict                   # toolpaths, write
+    warnings: tuple[str, ...]
+
+
+def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
+                measured_volume_error_mm3: float | None, printer: PrinterSettings,
+                toolpath_settings: ToolpathSettings, gcode_settings: GcodeSettings,
+                output_path: str | os.PathLike,
+                on_stage: Callable[[str], None] | None = None) -> GcodeOutcome:
+    """Toolpaths -> moves -> time estimate -> G-code file, for an already sliced model."""
+    stage = on_stage or (lambda name: None)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
     stage("toolpaths")
     toolpaths = generate_toolpaths(sliced, toolpath_settings, printer, name=mesh.name)
-    warnings.extend(toolpaths.warnings)
-    lap("toolpaths")
-
+    t1 = time.perf_counter()
+    seconds["toolpaths"] = t1 - t0
     stage("writing")
     program = build_program(toolpaths, toolpath_settings, printer)
-    times = estimate_times(program, config.gcode)
+    times = estimate_times(program, gcode_settings)
+    plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
     header = HeaderInfo(
         model_name=mesh.name, facets=mesh.facet_count, direction=orientation.direction,
@@ -139,37 +191,24 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
         layer_height_mm=orientation.layer_height_mm, first_layer_height_mm=first_h,
         layer_count=len(plan), plan_kind=plan.kind, objective=orientation.objective,
         volume_error_modelled_mm3=orientation.volume_error_mm3,
-        volume_error_measured_mm3=measured, mesh_volume_mm3=mesh.volume_mm3,
+        volume_error_measured_mm3=measured_volume_error_mm3, mesh_volume_mm3=mesh.volume_mm3,
         method=orientation.method)
-    text, stats = render_gcode(program, times, header, printer, config.gcode, toolpath_settings)
+    text, stats = render_gcode(program, times, header, printer, gcode_settings, toolpath_settings)
     output_path = Path(output_path)
     data = text.encode("ascii", errors="replace")
     try:
         output_path.write_bytes(data)
     except OSError as exc:
         raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
-    lap("write")
-    seconds["total"] = time.perf_counter() - t_start
-
+    seconds["write"] = time.perf_counter() - t1
     model_volume = stats.model_filament_mm * filament_area_mm2(printer)
     counts = {kind: 0 for kind in PATH_KINDS}
     for layer in toolpaths.layers:
         for path in layer.paths:
             counts[path.kind] += 1
-    return SliceResult(
-        model=str(input_path), gcode_path=str(output_path), facets=mesh.facet_count,
-        closed=mesh.is_closed, mesh_volume_mm3=mesh.volume_mm3,
-        direction=tuple(orientation.direction), theta1_deg=header.theta1_deg,
-        theta2_deg=header.theta2_deg, method=orientation.method,
-        layer_height_mm=orientation.layer_height_mm, first_layer_height_mm=first_h,
-        plan_kind=plan.kind, layers=len(plan), height_mm=placed.height_mm,
-        objective=orientation.objective, objective_as_placed=orientation.objective_as_placed,
-        volume_error_modelled_mm3=orientation.volume_error_mm3,
-        volume_error_measured_mm3=measured, estimated_time_s=stats.seconds,
-        filament_mm=stats.filament_mm, filament_cm3=stats.filament_cm3,
-        filament_g=stats.filament_g, extruded_model_volume_mm3=model_volume,
+    return GcodeOutcome(
+        path=str(output_path), stats=stats, bytes=len(data),
+        paths={k: v for k, v in counts.items() if v}, model_volume_mm3=model_volume,
         extrusion_ratio=(model_volume / mesh.volume_mm3
                          if mesh.is_closed and mesh.volume_mm3 > 0 else None),
-        infill_percent=toolpath_settings.infill_percent, gcode_lines=stats.lines,
-        gcode_bytes=len(data), paths={k: v for k, v in counts.items() if v},
-        seconds=seconds, warnings=tuple(warnings))
+        first_layer_height_mm=first_h, seconds=seconds, warnings=toolpaths.warnings)

@@ -139,9 +139,11 @@ class ToolpathSettings:
     infill_angle_deg: float = setting(45.0, min=-180, max=180,
                                       doc="sparse and solid infill run at +/- this angle")
     infill_overlap_percent: float = setting(
-        25.0, min=0, max=100, doc="sparse infill reaches this % of a width into the walls")
+        25.0, min=0, max=100, doc="sparse infill lines run on this % of a width into the walls "
+                           "(measured along the line)")
     skin_overlap_percent: float = setting(
-        0.0, min=0, max=100, doc="solid infill reaches this % of a width into the walls")
+        0.0, min=0, max=100, doc="solid infill lines run on this % of a width into the walls "
+                           "(along the line); 0 keeps 100 % infill volume-exact")
     top_layers: int = setting(4, min=0)
     bottom_layers: int = setting(3, min=0)
     min_skin_thickness_mm: float = setting(

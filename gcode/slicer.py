@@ -18,10 +18,11 @@ How contours are found (all layers at once, no Python loop over segments):
    from the edge where the facet's winding goes from above to below the plane
    to the edge where it goes back up: with outward normals, solid is on the
    left, so outer loops run counter-clockwise seen from +Z.
-3. ``next[start_node] = end_node`` is a successor map; weakly connected
-   components (scipy, C) separate loops and open chains, and one depth-first
-   traversal from a virtual root attached to one head per component emits all
-   loops in chain order.
+3. ``next[start_node] = end_node`` is a successor map (segments of
+   mis-wound or non-manifold facets are set aside for the gap closer); one
+   depth-first traversal (scipy, C) over a spine of virtual nodes -- open
+   chain heads first, then every other node -- emits every loop and chain
+   whole and in chain order.
 4. Loops become rings; nesting comes from containment (even depth = shell,
    odd = hole, parent = smallest container), orientation is fixed (shells
    CCW, holes CW), and shapely 2's vectorised constructors build the
@@ -167,10 +168,6 @@ def placed_as_is(mesh: Mesh) -> PlacedMesh:
 # ---------------------------------------------------------------------------
 # layer plans
 
-def _snap(value: float, step: float) -> float:
-    return round(value / step) * step if step > 0 else value
-
-
 def uniform_plan(height_mm: float, layer_height_mm: float,
                  first_layer_height_mm: float) -> LayerPlan:
     """First layer ``[0, first_layer_height_mm]``, then layers of
@@ -218,8 +215,11 @@ def adaptive_plan(placed: PlacedMesh, printer: PrinterSettings,
     # top or bottom facet on a boundary does not count as its own section
     grid = first + step * np.arange(n_grid + 1)
     delta = min(1e-3, step * 0.01)
-    below = _sections(placed, np.clip(grid - delta, delta, None), slicer_settings).regions
-    above = _sections(placed, np.minimum(grid + delta, height - delta), slicer_settings).regions
+    topology = mesh_edges(placed.mesh.faces)
+    below = _sections(placed, np.clip(grid - delta, delta, None), slicer_settings,
+                      topology).regions
+    above = _sections(placed, np.minimum(grid + delta, height - delta), slicer_settings,
+                      topology).regions
     area_above = shapely.area(above)
     layers = [(0.0, float(first))]
     i = 0
@@ -291,7 +291,7 @@ def _chain(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray,
     """Cut the mesh by every plane in ``planes`` (sorted ascending) at once
     and chain the crossings into loops by the edges they lie on."""
     from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components, depth_first_order
+    from scipy.sparse.csgraph import depth_first_order
 
     z = vertices[:, 2]
     # vk[v] = number of planes at or below vertex v: v is above plane k
@@ -358,55 +358,62 @@ def _chain(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray,
     start = np.concatenate(starts)
     end = np.concatenate(stops)
 
-    # --- successor map; keep it injective on non-manifold / mis-wound input
+    # --- successor map. On a manifold, consistently wound mesh every node
+    # starts one segment and ends one. Segments that share a start or an end
+    # with another (mis-wound facets, non-manifold edges) are kept out of the
+    # map and handed on as loose two-point chains, for the gap closer.
+    starts_per_node = np.bincount(start, minlength=n_nodes)
+    ends_per_node = np.bincount(end, minlength=n_nodes)
+    clash = (starts_per_node[start] > 1) | (ends_per_node[end] > 1)
+    loose = None
+    if clash.any():
+        loose = np.stack([start[clash], end[clash]], axis=1)
+        start, end = start[~clash], end[~clash]
     nxt = np.full(n_nodes, -1, dtype=np.int64)
     nxt[start] = end
-    src = np.flatnonzero(nxt >= 0)
-    indeg = np.bincount(nxt[src], minlength=n_nodes)
-    if (indeg > 1).any():
-        order = np.argsort(nxt[src], kind="stable")
-        tgt = nxt[src][order]
-        dup = np.r_[False, tgt[1:] == tgt[:-1]]
-        nxt[src[order[dup]]] = -1
-        src = np.flatnonzero(nxt >= 0)
-        indeg = np.bincount(nxt[src], minlength=n_nodes)
+    src = np.flatnonzero(nxt >= 0)       # ascending: the rows of the CSR graph below
 
     has_next = nxt >= 0
-    indptr = np.zeros(n_nodes + 2, dtype=np.int64)
+    indeg = np.zeros(n_nodes, dtype=bool)
+    indeg[nxt[src]] = True
+    # Depth-first traversal (scipy, C) from a spine of virtual nodes: virtual
+    # node i has two children, spine[i] and virtual node i+1, so every row is
+    # short (scipy rescans a row each time it returns to it) and the spine
+    # order is ours: open-chain heads (no predecessor) first, then every other
+    # node. Each node has at most one successor, so each chain is emitted
+    # whole, in order, from the first spine node that reaches it -- a loop
+    # from any of its nodes, an open chain from its head.
+    path_heads = np.flatnonzero(~indeg & has_next)  # (a node with neither is alone: skipped)
+    spine = np.concatenate([path_heads, np.flatnonzero(indeg)])
+    n_spine = len(spine)
+    virtual = n_nodes + np.arange(n_spine)
+    children = np.stack([spine, virtual + 1], axis=1).ravel()[:-1]
+    indptr = np.zeros(n_nodes + n_spine + 1, dtype=np.int64)
     np.cumsum(has_next, out=indptr[1:n_nodes + 1])
-    graph = csr_matrix((np.ones(len(src), dtype=np.int8), nxt[src], indptr[:n_nodes + 1]),
-                       shape=(n_nodes, n_nodes))
-    n_comp, label = connected_components(graph, directed=True, connection="weak")
-    # one head per component: the chain's first node for an open chain,
-    # the lowest node id for a loop (labels are numbered in order of first node)
-    head = np.full(n_comp, -1, dtype=np.int64)
-    seen = np.r_[True, label[1:] > np.maximum.accumulate(label)[:-1]]
-    firsts = np.flatnonzero(seen)
-    if len(firsts) == n_comp and (label[firsts] == np.arange(n_comp)).all():
-        head[label[firsts]] = firsts
-    else:  # pragma: no cover - scipy numbering changed; fall back to a sort
-        _, first_idx = np.unique(label, return_index=True)
-        head[:] = first_idx
-    path_heads = np.flatnonzero(indeg == 0)
-    is_open = np.zeros(n_comp, dtype=bool)
-    is_open[label[path_heads]] = True
-    head[label[path_heads]] = path_heads
-
-    # depth-first from a virtual root over the heads emits every component
-    # whole and in chain order (each node has at most one successor)
-    root = n_nodes
-    indptr[n_nodes + 1] = indptr[n_nodes] + n_comp
-    rooted = csr_matrix((np.ones(len(src) + n_comp, dtype=np.int8),
-                         np.concatenate([nxt[src], head]), indptr),
-                        shape=(n_nodes + 1, n_nodes + 1))
-    order = depth_first_order(rooted, root, directed=True, return_predecessors=False)[1:]
-    is_head = np.zeros(n_nodes, dtype=bool)
-    is_head[head] = True
-    starts = np.flatnonzero(is_head[order])
-    offsets = np.append(starts, len(order)).astype(np.int64)
+    indptr[n_nodes + 1:] = indptr[n_nodes] + np.minimum(2 * np.arange(1, n_spine + 1),
+                                                        2 * n_spine - 1)
+    total = n_nodes + n_spine
+    rooted = csr_matrix((np.ones(len(src) + len(children), dtype=np.int8),
+                         np.concatenate([nxt[src], children]), indptr), shape=(total, total))
+    visit = depth_first_order(rooted, n_nodes, directed=True,
+                              return_predecessors=False).astype(np.int64)
+    real = visit < n_nodes
+    heads_at = np.flatnonzero(real[1:] & ~real[:-1]) + 1
+    is_head = np.zeros(len(visit), dtype=bool)
+    is_head[heads_at] = True
+    order = visit[real]
+    starts = np.flatnonzero(is_head[real])
     first_nodes = order[starts]
-    return _Loops(points=node_xy, idx=order.astype(np.int64), offsets=offsets,
-                  plane=node_plane[first_nodes], closed=~is_open[label[first_nodes]], key=key)
+    offsets = np.append(starts, len(order))
+    plane = node_plane[first_nodes]
+    closed = indeg[first_nodes]
+    if loose is not None:
+        order = np.concatenate([order, loose.ravel()])
+        offsets = np.concatenate([offsets, offsets[-1] + 2 * np.arange(1, len(loose) + 1)])
+        plane = np.concatenate([plane, node_plane[loose[:, 0]]])
+        closed = np.concatenate([closed, np.zeros(len(loose), dtype=bool)])
+    return _Loops(points=node_xy, idx=order, offsets=offsets, plane=plane, closed=closed,
+                  key=key)
 
 
 def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes: int
@@ -432,27 +439,45 @@ def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes:
         by_plane.setdefault(int(loops.plane[i]),
                             []).append(loops.idx[loops.offsets[i]:loops.offsets[i + 1]])
     for plane, chains in by_plane.items():
-        pool = [(c, length(c)) for c in chains]
-        while pool:
-            cur, cur_len = pool.pop(0)
-            pieces = 1
+        n = len(chains)
+        heads = pts[[c[0] for c in chains]]
+        tails = pts[[c[-1] for c in chains]]
+        lengths = np.array([length(c) for c in chains])
+        alive = np.ones(n, dtype=bool)
+        for i in range(n):
+            if not alive[i]:
+                continue
+            alive[i] = False
+            cur, cur_len, pieces = [chains[i]], lengths[i], 1
+            first_point, end = heads[i], tails[i]
             while True:
-                end = pts[cur[-1]]
-                own_gap = float(np.hypot(*(pts[cur[0]] - end)))
+                own_gap = float(np.hypot(*(first_point - end)))
                 best, best_gap, best_rev = -1, own_gap, False
-                for j, (other, _) in enumerate(pool):
-                    for rev, point in ((False, other[0]), (True, other[-1])):
-                        gap = float(np.hypot(*(pts[point] - end)))
-                        if gap < best_gap:
-                            best, best_gap, best_rev = j, gap, rev
-                if best >= 0 and best_gap <= max(gap_mm, gap_ratio * (cur_len + pool[best][1])):
-                    other, other_len = pool.pop(best)
-                    cur = np.concatenate([cur, other[::-1] if best_rev else other])
-                    cur_len += other_len + best_gap
+                if alive.any():
+                    cand = np.flatnonzero(alive)
+                    to_head = np.hypot(*(heads[cand] - end).T)
+                    to_tail = np.hypot(*(tails[cand] - end).T)
+                    j_h, j_t = int(np.argmin(to_head)), int(np.argmin(to_tail))
+                    if to_head[j_h] <= to_tail[j_t]:
+                        gap, j, rev = float(to_head[j_h]), int(cand[j_h]), False
+                    else:
+                        gap, j, rev = float(to_tail[j_t]), int(cand[j_t]), True
+                    if gap < best_gap:
+                        best, best_gap, best_rev = j, gap, rev
+                if best >= 0 and best_gap <= max(gap_mm, gap_ratio * (cur_len + lengths[best])):
+                    alive[best] = False
+                    cur.append(chains[best][::-1] if best_rev else chains[best])
+                    end = heads[best] if best_rev else tails[best]
+                    cur_len += lengths[best] + best_gap
                     pieces += 1
                     continue
-                if own_gap <= max(gap_mm, gap_ratio * cur_len) and len(cur) >= 3:
-                    new_chains.append(cur)
+                chain = np.concatenate(cur)
+                # pieces that meet at a shared crossing repeat it: keep one
+                chain = chain[np.r_[True, chain[1:] != chain[:-1]]]
+                if len(chain) > 1 and chain[0] == chain[-1]:
+                    chain = chain[:-1]
+                if own_gap <= max(gap_mm, gap_ratio * cur_len) and len(chain) >= 3:
+                    new_chains.append(chain)
                     new_plane.append(plane)
                     closed_count[plane] += pieces
                 else:
@@ -485,7 +510,7 @@ class _Sections:
     closed_by_gap: np.ndarray   # (n_planes,) int: open chains closed
     dropped_open: np.ndarray    # (n_planes,) int: open chains dropped
     dropped_tiny: np.ndarray    # (n_planes,) int: loops below min_loop_area_mm2
-    repaired: np.ndarray        # (n_planes,) int: polygons made valid
+    repaired: np.ndarray        # (n_planes,) int: 1 where the layer was made valid
 
 
 def cross_sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings = SlicerSettings()
@@ -522,15 +547,18 @@ def _sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings,
 def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed loops -> one MultiPolygon per plane (nesting by containment,
-    shells CCW, holes CW). Returns (regions, tiny loops dropped, repaired)."""
+    shells CCW, holes CW). Returns (regions, tiny loops dropped, repaired).
+
+    The coordinates are gathered once into one ring per loop; everything
+    after works on the ring geometries (areas, orientation, bounds, reversal
+    and regrouping are shapely array operations)."""
     out = np.full(n_planes, _EMPTY, dtype=object)
     dropped_tiny = np.zeros(n_planes, dtype=np.int64)
     repaired = np.zeros(n_planes, dtype=np.int64)
-    idx, offsets = loops.idx, loops.offsets
-    if len(loops.plane) == 0:
+    idx, offsets, plane = loops.idx, loops.offsets, loops.plane
+    if len(plane) == 0:
         return out, dropped_tiny, repaired
     lens = np.diff(offsets)
-    loop_of = np.repeat(np.arange(len(lens)), lens)
     if loops.key is not None:
         # a vertex on a cut plane gives zero-length segments: drop repeated
         # consecutive points (wrapping round each loop) by integer key
@@ -540,98 +568,86 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
         keep = k != k[prev]
         keep[offsets[:-1][lens == 1]] = True
         if not keep.all():
+            loop_of = np.repeat(np.arange(len(lens)), lens)
             idx, loop_of = idx[keep], loop_of[keep]
             lens = np.bincount(loop_of, minlength=len(lens))
             offsets = np.zeros(len(lens) + 1, dtype=np.int64)
             np.cumsum(lens, out=offsets[1:])
+    if (lens < 3).any():           # a point or a doubled segment: no area
+        ok = lens >= 3
+        idx = _gather_ranges(idx, offsets[:-1][ok], lens[ok])
+        lens, plane = lens[ok], plane[ok]
+        offsets = np.zeros(len(lens) + 1, dtype=np.int64)
+        np.cumsum(lens, out=offsets[1:])
+    if len(lens) == 0:
+        return out, dropped_tiny, repaired
     xy = loops.points[idx]
-    nonempty = lens > 0
-    first = offsets[:-1][nonempty]
-    # signed area (shoelace about each loop's first point, for precision)
-    rel = xy - np.repeat(xy[first], lens[nonempty], axis=0)
-    nxt = np.arange(len(xy)) + 1
-    nxt[offsets[1:][nonempty] - 1] = first
-    cross = rel[:, 0] * rel[nxt, 1] - rel[nxt, 0] * rel[:, 1]
-    area = np.bincount(loop_of, weights=cross, minlength=len(lens)) / 2.0
-    good = (lens >= 3) & (np.abs(area) >= max(min_area_mm2, 1e-12))
-    np.add.at(dropped_tiny, loops.plane[~good & (lens >= 3)], 1)
+    rings = shapely.linearrings(xy, indices=np.repeat(np.arange(len(lens)), lens))
+    simple = shapely.polygons(rings)
+    area = shapely.area(simple)
+    good = area >= max(min_area_mm2, 1e-12)
+    np.add.at(dropped_tiny, plane[~good], 1)
     ids = np.flatnonzero(good)
     if len(ids) == 0:
         return out, dropped_tiny, repaired
-    ids = ids[np.argsort(loops.plane[ids], kind="stable")]
-    plane = loops.plane[ids]
-    lens_k, area_k, start_k = lens[ids], area[ids], offsets[:-1][ids]
+    ids = ids[np.argsort(plane[ids], kind="stable")]
+    plane, rings, simple, area = plane[ids], rings[ids], simple[ids], area[ids]
+    ccw = shapely.is_ccw(rings)
+    first = xy[offsets[:-1][ids]]
     n_loops = len(ids)
 
     # --- nesting by containment, only between loops of the same plane
     depth = np.zeros(n_loops, dtype=np.int64)
     parent = np.full(n_loops, -1, dtype=np.int64)
-    g_start = np.searchsorted(plane, plane, side="left")
-    g_count = np.searchsorted(plane, plane, side="right") - g_start
-    if (g_count > 1).any():
-        multi = np.flatnonzero(g_count > 1)
-        reps = g_count[multi]
-        i = np.repeat(multi, reps)
-        j = g_start[i] + (np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps))
-        abs_area = np.abs(area_k)
-        seg = np.flatnonzero(nonempty)
-        mins = np.full((len(lens), 2), np.inf)
-        maxs = np.full((len(lens), 2), -np.inf)
-        mins[seg] = np.minimum.reduceat(xy, first, axis=0)
-        maxs[seg] = np.maximum.reduceat(xy, first, axis=0)
-        mins, maxs = mins[ids], maxs[ids]
-        px, py = xy[start_k, 0], xy[start_k, 1]
-        sel = (i != j) & (abs_area[j] > abs_area[i]) & \
-              (px[i] > mins[j, 0]) & (px[i] < maxs[j, 0]) & \
-              (py[i] > mins[j, 1]) & (py[i] < maxs[j, 1])
+    if n_loops > 1 and (plane[1:] == plane[:-1]).any():
+        # candidates: loop j's bounding box holds loop i's first point, in
+        # the same plane -- planes are kept apart by shifting them along x
+        box = shapely.bounds(rings)
+        px, py = first[:, 0], first[:, 1]
+        width = float(box[:, 2].max() - box[:, 0].min()) + 1.0
+        shift = (plane - plane[0]) * width
+        tree = shapely.STRtree(shapely.box(box[:, 0] + shift, box[:, 1],
+                                           box[:, 2] + shift, box[:, 3]))
+        i, j = tree.query(shapely.points(px + shift, py), predicate="intersects")
+        sel = (plane[i] == plane[j]) & (area[j] > area[i])
         i, j = i[sel], j[sel]
         if len(i):
-            need, j_local = np.unique(j, return_inverse=True)
-            simple = shapely.polygons(shapely.linearrings(
-                _gather_ranges(xy, start_k[need], lens_k[need]),
-                indices=np.repeat(np.arange(len(need)), lens_k[need])))
-            inside = shapely.contains_xy(simple[j_local.ravel()], px[i], py[i])
+            inside = shapely.contains_xy(simple[j], px[i], py[i])
             i, j = i[inside], j[inside]
             depth = np.bincount(i, minlength=n_loops)
-            order = np.lexsort((abs_area[j], i))
+            order = np.lexsort((area[j], i))
             i, j = i[order], j[order]
             head = np.r_[True, i[1:] != i[:-1]]
             parent[i[head]] = j[head]
     is_hole = depth % 2 == 1
-    # --- rings grouped by polygon (the shell, then its holes), orientation
-    # fixed on the way: shells CCW (area > 0), holes CW
+    # --- orientation fixed (shells CCW, holes CW); rings grouped by polygon,
+    # the shell first, then its holes
+    flip = np.flatnonzero(ccw == is_hole)
+    if len(flip):
+        rings[flip] = shapely.reverse(rings[flip])
     shell_ids = np.flatnonzero(~is_hole)
     poly_of = np.full(n_loops, -1, dtype=np.int64)
     poly_of[shell_ids] = np.arange(len(shell_ids))
     poly_of[is_hole] = poly_of[parent[is_hole]]
     ring_order = np.lexsort((is_hole, poly_of))
-    r_lens = lens_k[ring_order]
-    r_start = start_k[ring_order]
-    r_flip = ((area_k > 0) == is_hole)[ring_order]
-    total = int(r_lens.sum())
-    r_off = np.cumsum(r_lens) - r_lens
-    pos = np.arange(total) - np.repeat(r_off, r_lens)           # position within the ring
-    flip_e = np.repeat(r_flip, r_lens)
-    pos[flip_e] = np.repeat(r_lens, r_lens)[flip_e] - 1 - pos[flip_e]
-    coords = xy[np.repeat(r_start, r_lens) + pos]
-    rings = shapely.linearrings(coords, indices=np.repeat(np.arange(n_loops), r_lens))
-    polys = shapely.polygons(rings, indices=poly_of[ring_order])
+    polys = shapely.polygons(rings[ring_order], indices=poly_of[ring_order])
     poly_plane = plane[shell_ids]
-    valid = shapely.is_valid(polys)
-    if not valid.all():
-        bad = np.flatnonzero(~valid)
-        np.add.at(repaired, poly_plane[bad], 1)
-        fixed = shapely.make_valid(polys[bad])
-        for b, geom in zip(bad, fixed):
-            parts = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon"]
-            polys[b] = shapely.union_all(parts) if parts else shapely.Polygon()
-        # a repaired polygon may have become several: expand to parts
-        parts, which = shapely.get_parts(polys, return_index=True)
-        keep = (shapely.get_type_id(parts) == 3) & ~shapely.is_empty(parts)
-        polys, poly_plane = parts[keep], poly_plane[which[keep]]
-        polys = shapely.orient_polygons(polys) if hasattr(shapely, "orient_polygons") else polys
     shapely.multipolygons(polys, indices=poly_plane, out=out)
+    # self-intersecting meshes (a teapot's spout through its body) give
+    # crossing loops or overlapping shells: such a layer becomes the union
+    # of its valid parts
+    bad = np.flatnonzero(~shapely.is_valid(out))
+    for b in bad:
+        out[b] = _as_multipolygon(shapely.union_all(
+            [g for g in shapely.get_parts(shapely.make_valid(shapely.get_parts(out[b])))
+             if g.geom_type == "Polygon"]))
+        repaired[b] = 1
     return out, dropped_tiny, repaired
+
+
+def _as_multipolygon(geom) -> shapely.MultiPolygon:
+    parts = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon" and not g.is_empty]
+    return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 
 def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
@@ -668,7 +684,8 @@ def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
             f"{name}: {int(sec.dropped_tiny.sum())} loops smaller than "
             f"slicer.min_loop_area_mm2 = {settings.min_loop_area_mm2:g} mm^2 dropped")
     if sec.repaired.any():
-        warnings.append(f"{name}: {int(sec.repaired.sum())} self-intersecting polygons repaired")
+        warnings.append(f"{name}: {int(sec.repaired.sum())} layers had crossing or overlapping "
+                        f"loops (self-intersecting mesh) and were replaced by their union")
     return SlicedModel(placed=placed, plan=plan, layers=layers, warnings=tuple(warnings))
 
 

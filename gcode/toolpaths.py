@@ -291,6 +291,7 @@ class _IslandWalls:
 
 def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list[_IslandWalls]:
     s = layer.spacing_mm
+    h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
     out = []
     for island in polygons_of(layer.region):
@@ -318,7 +319,7 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
             for piece in polygons_of(gap):
                 if piece.area < 0.25 * s * s:
                     continue
-                line = _centre_line(piece) if settings.thin_walls else None
+                line = _centre_line(piece, h) if settings.thin_walls else None
                 if line is None:
                     lost += piece.area
                 else:
@@ -328,11 +329,12 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
     return out
 
 
-def _centre_line(piece: Polygon) -> tuple[np.ndarray, float] | None:
+def _centre_line(piece: Polygon, height_mm: float) -> tuple[np.ndarray, float] | None:
     """A single line along a thin piece, with the width that carries its area.
 
     The line is the long axis of the piece's minimum rotated rectangle; its
-    width is area / length, so the extruded volume equals the piece's.
+    flow spacing is area / length (width = that + h (1 - pi/4)), so the
+    extruded volume equals the piece's area times the layer height.
     """
     rect = piece.minimum_rotated_rectangle
     if rect.geom_type != "Polygon":
@@ -346,7 +348,7 @@ def _centre_line(piece: Polygon) -> tuple[np.ndarray, float] | None:
     length = float(np.hypot(*(b - a)))
     if length <= 1e-6:
         return None
-    return np.array([a, b]), piece.area / length
+    return np.array([a, b]), piece.area / length + height_mm * (1.0 - math.pi / 4.0)
 
 
 def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
@@ -384,38 +386,36 @@ def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSetting
 def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
                    settings: ToolpathSettings) -> list[BaseGeometry | None]:
     """Per layer, the part of the inside of the walls that must be solid
-    (``None``: all of it).
+    (``None``: all of it): where some layer of the skin window has no material.
 
-    A point of layer i lacks material in some layer of the window above iff
-    it lies in ``R_j - R_{j+1}`` for some j in the window (walk up from i to
-    the first layer without it); likewise below. So the solid region is the
-    inside intersected with the union of those few surface differences, which
-    are small: one overlay per layer instead of one per window layer.
+    The inside is cut down by each window layer's region in turn (it only
+    shrinks, so the overlays stay small); what is left is sparse, the rest solid.
     """
     n = len(layers)
     if settings.infill_percent >= 100.0:
         return [None] * n
-    regions = np.array([layer.region for layer in layers], dtype=object)
-    up = shapely.difference(regions[:-1], regions[1:]) if n > 1 else np.empty(0, object)
-    down = shapely.difference(regions[1:], regions[:-1]) if n > 1 else np.empty(0, object)
     out: list[BaseGeometry | None] = []
     for i in range(n):
         below, above, off = _skin_window(layers, i, settings)
         if off:
             out.append(None)
             continue
-        parts = [up[j] for j in range(i, i + len(above))]            # R_j - R_{j+1}
-        parts += [down[j - 1] for j in range(i - len(below) + 1, i + 1)]  # R_j - R_{j-1}
-        parts = [g for g in parts if not g.is_empty]
+        parts = [w.inside for w in inner[i] if not w.inside.is_empty]
         if not parts:
             out.append(MultiPolygon())
             continue
-        surface = shapely.union_all(parts)
-        inside = [w.inside for w in inner[i] if not w.inside.is_empty]
-        if not inside:
+        inside = shapely.union_all(parts) if len(parts) > 1 else parts[0]
+        covered = inside
+        for j in below + above:
+            covered = covered.intersection(layers[j].region)
+            if covered.is_empty:
+                break
+        if covered.is_empty:
+            out.append(inside)
+        elif abs(covered.area - inside.area) < 1e-9 * max(1.0, inside.area):
             out.append(MultiPolygon())
-            continue
-        out.append(shapely.intersection(shapely.union_all(inside), surface))
+        else:
+            out.append(inside.difference(covered))
     return out
 
 

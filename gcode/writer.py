@@ -45,19 +45,32 @@ def filament_area_mm2(printer: PrinterSettings) -> float:
     return math.pi * printer.filament_diameter_mm ** 2 / 4.0
 
 
+def path_layer_of(paths) -> np.ndarray:
+    return np.array([lt.index for lt, _, _ in paths], dtype=np.int32)
+
+
 def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
                   printer: PrinterSettings) -> MoveProgram:
     """Every move of the print in order (no G-code text yet).
 
-    Travels, retractions and z moves are decided path by path (a short Python
-    loop); the extrusion segments of all paths are laid into the arrays at
-    once.
+    All paths' segments, and the travel, retract and z moves in front of each
+    path, are laid into the arrays at once.
     """
     fil = filament_area_mm2(printer)
     r_len, r_speed = settings.retract_length_mm, settings.retract_speed_mm_s
     hop, travel = settings.z_hop_mm, settings.travel_speed_mm_s
     k_retract, k_unretract, k_z, k_travel = _K["retract"], _K["unretract"], _K["z"], _K["travel"]
     paths = [(lt, n, path) for lt in toolpaths.layers for n, path in enumerate(lt.paths)]
+    if paths:
+        zero = np.array([path.length_mm <= 0 for _, _, path in paths]) \
+            if any(len(path.points) < 2 for _, _, path in paths) else None
+        lengths = np.concatenate([np.hypot(*np.diff(path.points, axis=0).T)
+                                  for _, _, path in paths]) if zero is None else None
+        if lengths is not None:
+            n_seg = np.array([len(path.points) - 1 for _, _, path in paths])
+            zero = np.add.reduceat(lengths > 0, np.cumsum(n_seg) - n_seg) == 0
+        if zero.any():                            # paths that go nowhere are left out
+            paths = [pp for pp, z in zip(paths, zero) if not z]
     if not paths:
         empty = np.zeros(0)
         return MoveProgram(frozen_array(np.zeros((0, 3))), frozen_array(empty),
@@ -74,78 +87,71 @@ def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
     segs_per_path = np.bincount(seg_path, minlength=len(paths))
     last_of_path = np.cumsum(n_points) - 1
 
-    pre: list[list[tuple]] = []                   # moves before each path: (x, y, z, e, f, kind)
-    x, y, z = _START_XYZ
-    retracted = False
+    # Before each path, in this order and where needed: retract, lift (to the layer,
+    # plus the hop when retracting), XY travel, lower to the layer, unretract.
+    # Every path ends unretracted, so whether to retract depends on its own flag only.
+    n_paths = len(paths)
     starts = all_pts[np.cumsum(n_points) - n_points]
     ends = all_pts[last_of_path]
-    for p, (lt, n, path) in enumerate(paths):
-        moves = []
-        layer_z = lt.z_mm
-        do_retract = lt.retract[n] and r_len > 0
-        if do_retract and not retracted:
-            moves.append((x, y, z, -r_len, r_speed, k_retract))
-            retracted = True
-        sx, sy = float(starts[p, 0]), float(starts[p, 1])
-        # travel height: the layer's (plus the hop); going up, Z moves first, going
-        # down (the first layer, the end of a hop) it moves after the XY travel
-        lift = (layer_z + (hop if do_retract else 0.0)) if (n == 0 or do_retract) else z
-        if lift > z + 1e-9:
-            z = lift
-            moves.append((x, y, z, 0.0, travel, k_z))
-        if abs(sx - x) > 1e-9 or abs(sy - y) > 1e-9:
-            x, y = sx, sy
-            moves.append((x, y, z, 0.0, travel, k_travel))
-        if abs(z - layer_z) > 1e-9:
-            z = layer_z
-            moves.append((x, y, z, 0.0, travel, k_z))
-        if retracted and segs_per_path[p]:
-            moves.append((x, y, z, r_len, r_speed, k_unretract))
-            retracted = False
-        pre.append(moves)
-        if segs_per_path[p]:
-            x, y = float(ends[p, 0]), float(ends[p, 1])
-    tail = [(x, y, z, -r_len, r_speed, k_retract)] if r_len > 0 and not retracted else []
-
-    n_pre = np.array([len(m) for m in pre])
+    layer_z = np.array([lt.z_mm for lt, _, _ in paths])
+    retract = np.array([bool(lt.retract[n]) for lt, n, _ in paths]) & (r_len > 0)
+    first = np.r_[True, path_layer_of(paths)[1:] != path_layer_of(paths)[:-1]]
+    prev_xy = np.vstack([np.array(_START_XYZ[:2]), ends[:-1]])
+    prev_z = np.r_[_START_XYZ[2], layer_z[:-1]]
+    lift = np.where(first | retract, layer_z + np.where(retract, hop, 0.0), prev_z)
+    up = lift > prev_z + 1e-9
+    travel_z = np.where(up, lift, prev_z)
+    moved = np.abs(starts - prev_xy).max(axis=1) > 1e-9
+    down = np.abs(travel_z - layer_z) > 1e-9
+    # (n_paths, 5) candidate moves
+    mask = np.stack([retract, up, moved, down, retract], axis=1)
+    cx = np.stack([prev_xy[:, 0], prev_xy[:, 0], starts[:, 0], starts[:, 0], starts[:, 0]], axis=1)
+    cy = np.stack([prev_xy[:, 1], prev_xy[:, 1], starts[:, 1], starts[:, 1], starts[:, 1]], axis=1)
+    cz = np.stack([prev_z, travel_z, travel_z, layer_z, layer_z], axis=1)
+    ce = np.zeros((n_paths, 5))
+    ce[:, 0], ce[:, 4] = -r_len, r_len
+    cf = np.empty((n_paths, 5))
+    cf[:, [0, 4]] = r_speed
+    cf[:, 1:4] = travel
+    ck = np.broadcast_to(np.array([k_retract, k_z, k_travel, k_z, k_unretract], dtype=np.int8),
+                         (n_paths, 5))
+    n_pre = mask.sum(axis=1)
+    tail = r_len > 0
     block = n_pre + segs_per_path                 # moves per path
     block_start = np.cumsum(block) - block
-    total = int(block.sum()) + len(tail)
+    total = int(block.sum()) + int(tail)
     xyz = np.empty((total, 3))
     e = np.empty(total)
     feed = np.empty(total)
     kind = np.empty(total, dtype=np.int8)
     layer = np.empty(total, dtype=np.int32)
+    path_layer = np.array([lt.index for lt, _, _ in paths], dtype=np.int32)
     # extrusion segments
     first_seg = np.cumsum(segs_per_path) - segs_per_path
     seg_rank = np.arange(len(seg_idx)) - first_seg[seg_path]
     dest = block_start[seg_path] + n_pre[seg_path] + seg_rank
-    path_z = np.array([lt.z_mm for lt, _, _ in paths])
     path_area = np.array([line_area_mm2(path.width_mm, lt.height_mm) for lt, _, path in paths])
     path_speed = np.array([path.speed_mm_s for _, _, path in paths])
     path_kind = np.array([_K[path.kind] for _, _, path in paths], dtype=np.int8)
-    path_layer = np.array([lt.index for lt, _, _ in paths], dtype=np.int32)
     xyz[dest, :2] = all_pts[seg_idx]
-    xyz[dest, 2] = path_z[seg_path]
+    xyz[dest, 2] = layer_z[seg_path]
     e[dest] = seg_len[seg_idx - 1] * path_area[seg_path] / fil
     feed[dest] = path_speed[seg_path]
     kind[dest] = path_kind[seg_path]
     layer[dest] = path_layer[seg_path]
     # travel, retract and z moves
-    flat = [m for moves in pre for m in moves] + tail
-    if flat:
-        pre_dest = np.concatenate([block_start[p] + np.arange(len(m))
-                                   for p, m in enumerate(pre) if m] or [np.zeros(0, int)])
-        pre_layer = np.repeat(path_layer, n_pre)
-        if tail:
-            pre_dest = np.r_[pre_dest, total - 1]
-            pre_layer = np.r_[pre_layer, path_layer[-1]]
-        arr = np.array(flat, dtype=np.float64)
-        xyz[pre_dest] = arr[:, :3]
-        e[pre_dest] = arr[:, 3]
-        feed[pre_dest] = arr[:, 4]
-        kind[pre_dest] = arr[:, 5].astype(np.int8)
-        layer[pre_dest] = pre_layer
+    rank = np.cumsum(mask, axis=1) - 1
+    pre_dest = (block_start[:, None] + rank)[mask]
+    xyz[pre_dest, 0] = cx[mask]
+    xyz[pre_dest, 1] = cy[mask]
+    xyz[pre_dest, 2] = cz[mask]
+    e[pre_dest] = ce[mask]
+    feed[pre_dest] = cf[mask]
+    kind[pre_dest] = ck[mask]
+    layer[pre_dest] = np.broadcast_to(path_layer[:, None], (n_paths, 5))[mask]
+    if tail:                                       # end retracted
+        xyz[-1] = (ends[-1, 0], ends[-1, 1], layer_z[-1])
+        e[-1], feed[-1], kind[-1], layer[-1] = -r_len, r_speed, k_retract, path_layer[-1]
     return MoveProgram(
         xyz=frozen_array(xyz), e_mm=frozen_array(e), feed_mm_s=frozen_array(feed),
         kind=frozen_array(kind), layer=frozen_array(layer), start_xyz=_START_XYZ,
@@ -248,6 +254,93 @@ def _fmt(v: float, digits: int) -> str:
     return text
 
 
+def _layer_header(n: int, z_mm: float, h_mm: float, done_s: float, total_s: float,
+                  gcode: GcodeSettings) -> str:
+    lines = [";LAYER_CHANGE", f";Z:{_fmt(z_mm, 3)}", f";HEIGHT:{_fmt(h_mm, 3)}", f";LAYER:{n}"]
+    if gcode.progress:
+        lines.append(f"M73 P{int(100 * done_s / total_s)} R{int(math.ceil((total_s - done_s) / 60))}")
+    if not gcode.relative_e:
+        lines.append("G92 E0")
+    if n == 1:
+        if gcode.nozzle_temp_c != gcode.first_layer_nozzle_temp_c:
+            lines.append(f"M104 S{gcode.nozzle_temp_c:g}")
+        if gcode.bed_temp_c != gcode.first_layer_bed_temp_c:
+            lines.append(f"M140 S{gcode.bed_temp_c:g}")
+    if n == gcode.fan_start_layer and gcode.fan_percent > 0:
+        lines.append(f"M106 S{int(round(gcode.fan_percent * 2.55))}")
+    return "\n".join(lines)
+
+
+def _format_rows(template: str, columns: list[np.ndarray]) -> list[str]:
+    """``template % row`` for every row of the columns, in one formatting call."""
+    m = len(columns[0]) if columns else 0
+    if m == 0:
+        return []
+    flat = np.column_stack(columns).ravel().tolist()
+    return ("\n".join([template] * m) % tuple(flat)).split("\n")
+
+
+def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
+                  gcode: GcodeSettings) -> list[str]:
+    """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front."""
+    m = len(program)
+    if m == 0:
+        return []
+    xyz = np.asarray(program.xyz)
+    e = np.asarray(program.e_mm)
+    feed = np.asarray(program.feed_mm_s)
+    kind = np.asarray(program.kind).astype(np.int64)
+    layer = np.asarray(program.layer).astype(np.int64)
+    n_path_kinds = len(PATH_KINDS)
+    layer_start = np.r_[True, layer[1:] != layer[:-1]]
+    if gcode.relative_e:
+        e_out = e
+    else:  # absolute E, reset by G92 E0 at each layer: running sum within the layer
+        csum = np.cumsum(e)
+        first = np.maximum.accumulate(np.where(layer_start, np.arange(m), 0))
+        e_out = csum - (csum[first] - e[first])
+    body = np.empty(m, dtype=object)
+    ext = kind < n_path_kinds
+    eonly = (kind == _K["retract"]) | (kind == _K["unretract"])
+    zmove = kind == _K["z"]
+    trav = ~(ext | eonly | zmove)
+    for mask, template, cols in (
+            (ext, "G1 X%.3f Y%.3f E%.5f", (xyz[:, 0], xyz[:, 1], e_out)),
+            (trav, "G1 X%.3f Y%.3f", (xyz[:, 0], xyz[:, 1])),
+            (eonly, "G1 E%.5f", (e_out,)),
+            (zmove, "G1 Z%.3f", (xyz[:, 2],))):
+        idx = np.flatnonzero(mask)
+        if len(idx):
+            body[idx] = _format_rows(template, [c[idx] for c in cols])
+    # F only where the speed changes (Marlin keeps the last F)
+    f_change = np.r_[True, feed[1:] != feed[:-1]]
+    f_text = {f: f" F{_fmt(f * 60.0, 1)}" for f in np.unique(feed[f_change]).tolist()}
+    for i, f in zip(np.flatnonzero(f_change).tolist(), feed[f_change].tolist()):
+        body[i] = body[i] + f_text[f]
+    # ;TYPE: where the extrusion type changes (and at the first extrusion of a layer)
+    type_code = np.array([list(TYPE_NAMES.values()).index(TYPE_NAMES[k]) for k in PATH_KINDS])
+    type_names = list(TYPE_NAMES.values())
+    ext_idx = np.flatnonzero(ext)
+    prefix: dict[int, str] = {}
+    if len(ext_idx):
+        t = type_code[kind[ext_idx]]
+        lay = layer[ext_idx]
+        change = np.r_[True, (t[1:] != t[:-1]) | (lay[1:] != lay[:-1])]
+        for i, tc in zip(ext_idx[change].tolist(), t[change].tolist()):
+            prefix[i] = f";TYPE:{type_names[tc]}"
+    cum_t = np.cumsum(times_s) if len(times_s) == m else np.zeros(m)
+    positions = {v: n for n, v in enumerate(sorted(set(np.unique(layer).tolist())))}
+    for i in np.flatnonzero(layer_start).tolist():
+        n = positions[int(layer[i])]
+        done = float(cum_t[i - 1]) if i > 0 else 0.0
+        head = _layer_header(n, program.layer_z_mm[n], program.layer_height_mm[n], done, total_s,
+                             gcode)
+        prefix[i] = head + ("\n" + prefix[i] if i in prefix else "")
+    for i, text in prefix.items():
+        body[i] = text + "\n" + body[i]
+    return body.tolist()
+
+
 def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
                  printer: PrinterSettings, gcode: GcodeSettings,
                  toolpaths: ToolpathSettings) -> tuple[str, GcodeStats]:
@@ -309,75 +402,7 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add("M83 ; relative extrusion" if gcode.relative_e else "M82 ; absolute extrusion")
     add("G92 E0")
 
-    xyz = np.asarray(program.xyz)
-    e = np.asarray(program.e_mm)
-    feed = np.asarray(program.feed_mm_s)
-    kind = np.asarray(program.kind)
-    layer = np.asarray(program.layer)
-    cum_t = np.cumsum(times_s) if len(times_s) else np.zeros(0)
-    # layer indices in the program are the slice indices; map them to positions 0..n-1
-    index_values = sorted(set(int(v) for v in np.unique(layer))) if len(layer) else []
-    z_by_pos = program.layer_z_mm
-    h_by_pos = program.layer_height_mm
-    rel = gcode.relative_e
-    xs, ys, zs = xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist()
-    es, fs, ks, ls = e.tolist(), feed.tolist(), kind.tolist(), layer.tolist()
-    n_path_kinds = len(PATH_KINDS)
-    k_retract, k_unretract, k_z = _K["retract"], _K["unretract"], _K["z"]
-    e_abs = 0.0
-    cur_f = None
-    cur_type = None
-    pos_of_layer = {v: n for n, v in enumerate(index_values)}
-    last_layer = None
-    for i in range(len(es)):
-        li = ls[i]
-        if li != last_layer:
-            n = pos_of_layer[li]
-            last_layer = li
-            done = cum_t[i - 1] if i > 0 else 0.0
-            add(";LAYER_CHANGE")
-            add(f";Z:{_fmt(z_by_pos[n], 3)}")
-            add(f";HEIGHT:{_fmt(h_by_pos[n], 3)}")
-            add(f";LAYER:{n}")
-            if gcode.progress:
-                add(f"M73 P{int(100 * done / total_s)} R{int(math.ceil((total_s - done) / 60))}")
-            if not rel:
-                add("G92 E0")
-                e_abs = 0.0
-            if n == 1:
-                if gcode.nozzle_temp_c != gcode.first_layer_nozzle_temp_c:
-                    add(f"M104 S{gcode.nozzle_temp_c:g}")
-                if gcode.bed_temp_c != gcode.first_layer_bed_temp_c:
-                    add(f"M140 S{gcode.bed_temp_c:g}")
-            if n == gcode.fan_start_layer and gcode.fan_percent > 0:
-                add(f"M106 S{int(round(gcode.fan_percent * 2.55))}")
-            cur_type = None
-        k = ks[i]
-        f = fs[i]
-        f_text = ""
-        if f != cur_f:
-            f_text = f" F{_fmt(f * 60.0, 1)}"
-            cur_f = f
-        if k < n_path_kinds:
-            t = TYPE_NAMES[PATH_KINDS[k]]
-            if t != cur_type:
-                add(f";TYPE:{t}")
-                cur_type = t
-            if rel:
-                add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f} E{es[i]:.5f}{f_text}")
-            else:
-                e_abs += es[i]
-                add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f} E{e_abs:.5f}{f_text}")
-        elif k == k_retract or k == k_unretract:
-            if rel:
-                add(f"G1 E{es[i]:.5f}{f_text}")
-            else:
-                e_abs += es[i]
-                add(f"G1 E{e_abs:.5f}{f_text}")
-        elif k == k_z:
-            add(f"G1 Z{zs[i]:.3f}{f_text}")
-        else:
-            add(f"G1 X{xs[i]:.3f} Y{ys[i]:.3f}{f_text}")
+    out.extend(_render_moves(program, times_s, total_s, gcode))
     if gcode.progress:
         add("M73 P100 R0")
     add(";TYPE:CUSTOM")

@@ -1,0 +1,149 @@
+"""daemon.protocol against tables of real Marlin lines."""
+
+from __future__ import annotations
+
+import pytest
+
+from daemon import protocol
+from daemon.protocol import Temperature, parse_reply
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("N0 M110 N0", 125),          # the line every host sends first
+    ("N1 G28", 18),
+    ("", 0),
+    ("A", 65),
+    ("AA", 0),
+])
+def test_checksum_is_the_xor_of_the_bytes(text, expected):
+    assert protocol.checksum(text) == expected
+    value = 0
+    for ch in text:
+        value ^= ord(ch)
+    assert protocol.checksum(text.encode()) == value
+
+
+def test_format_line_round_trips_through_the_firmware_parser():
+    for number, command in [(0, "M110 N0"), (1, "G28"), (99999, "G1 X-1.5 Y2 E.03 F1800")]:
+        line = protocol.format_line(number, command)
+        body, _, digits = line.rpartition("*")
+        assert body == f"N{number} {command}"
+        assert int(digits) == protocol.checksum(body)
+        parsed = protocol.parse_numbered_line(line)
+        assert (parsed.number, parsed.command, parsed.has_checksum, parsed.checksum_ok) == \
+            (number, command, True, True)
+
+
+@pytest.mark.parametrize("text, number, command, has_sum, ok", [
+    ("N12 G1 X5*111", 12, "G1 X5", True, False),      # wrong checksum
+    ("N12 G1 X5", 12, "G1 X5", False, True),          # no checksum at all
+    ("G1 X5", None, "G1 X5", False, True),            # unnumbered command
+    ("N12 G1 X5*", 12, "G1 X5", True, False),         # checksum digits missing
+    ("M105", None, "M105", False, True),
+])
+def test_parse_numbered_line_cases(text, number, command, has_sum, ok):
+    parsed = protocol.parse_numbered_line(text)
+    assert (parsed.number, parsed.command, parsed.has_checksum, parsed.checksum_ok) == \
+        (number, command, has_sum, ok)
+
+
+def test_any_single_byte_change_breaks_the_checksum():
+    line = protocol.format_line(4321, "G1 X10.5 Y-3.25 E0.0123 F1800")
+    for i, original in enumerate(line):
+        for replacement in "0123456789NGXYE .-*;":
+            if replacement == original:
+                continue
+            damaged = line[:i] + replacement + line[i + 1:]
+            parsed = protocol.parse_numbered_line(damaged.split(";")[0])
+            intact = (parsed.number == 4321 and parsed.checksum_ok and parsed.has_checksum
+                      and parsed.command == "G1 X10.5 Y-3.25 E0.0123 F1800")
+            assert not intact, damaged
+
+
+@pytest.mark.parametrize("raw, cleaned", [
+    ("G1 X5 ; move", "G1 X5"),
+    ("; only a comment", ""),
+    ("   ", ""),
+    ("M104 S210\r", "M104 S210"),
+    (";LAYER:3", ""),
+])
+def test_clean_command(raw, cleaned):
+    assert protocol.clean_command(raw) == cleaned
+
+
+# (line as Marlin prints it, kind, expected fields)
+REAL_LINES = [
+    ("ok", protocol.OK, {}),
+    ("ok N12 P15 B3", protocol.OK, {"line_number": 12, "planner_free": 15, "buffer_free": 3}),
+    ("ok P15 B3", protocol.OK, {"line_number": None, "planner_free": 15, "buffer_free": 3}),
+    ("ok T:210.0 /210.0 B:60.0 /60.0 @:127 B@:0", protocol.OK,
+     {"temperatures": {"T": Temperature(210.0, 210.0), "B": Temperature(60.0, 60.0)}}),
+    ("ok T:25.00 /0.00 B:24.87 /0.00 T0:25.00 /0.00 @:0 B@:0 @0:0", protocol.OK,
+     {"temperatures": {"T": Temperature(25.0, 0.0), "B": Temperature(24.87, 0.0),
+                       "T0": Temperature(25.0, 0.0)}}),
+    ("Resend: 5", protocol.RESEND, {"line_number": 5}),
+    ("Resend:5", protocol.RESEND, {"line_number": 5}),
+    ("rs N7", protocol.RESEND, {"line_number": 7}),          # Repetier / Teacup
+    ("Error:Line Number is not Last Line Number+1, Last Line: 4", protocol.ERROR,
+     {"fatal": False, "message": "Line Number is not Last Line Number+1, Last Line: 4"}),
+    ("Error:checksum mismatch, Last Line: 4", protocol.ERROR, {"fatal": False}),
+    ("Error:No Checksum with line number, Last Line: 4", protocol.ERROR, {"fatal": False}),
+    ("Error:Printer halted. kill() called!", protocol.ERROR,
+     {"fatal": True, "message": "Printer halted. kill() called!"}),
+    ("Error:Thermal Runaway, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
+    ("Error:MINTEMP triggered, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
+    ("Error:Heating failed, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
+    ("!! Emergency stop", protocol.ERROR, {"fatal": True}),
+    ("start", protocol.START, {}),
+    ("echo:busy: processing", protocol.BUSY, {"message": "processing"}),
+    ("echo:busy: paused for user", protocol.BUSY, {"message": "paused for user"}),
+    ("busy: processing", protocol.BUSY, {}),
+    (" T:201.34 /210.00 B:60.00 /60.00 @:127 B@:0 W:?", protocol.TEMPERATURE,
+     {"temperatures": {"T": Temperature(201.34, 210.0), "B": Temperature(60.0, 60.0)}}),
+    ("T:201.34 E:0 W:?", protocol.TEMPERATURE,                 # Marlin 1.x M109 wait
+     {"temperatures": {"T": Temperature(201.34, None)}}),
+    ("T:201.3 E:0 W:8", protocol.TEMPERATURE, {"temperatures": {"T": Temperature(201.3, None)}}),
+    ("Cap:ADVANCED_OK:1", protocol.CAPABILITY, {"message": "ADVANCED_OK", "enabled": True}),
+    ("Cap:AUTOREPORT_TEMP:0", protocol.CAPABILITY,
+     {"message": "AUTOREPORT_TEMP", "enabled": False}),
+    ("echo:Unknown command: \"G999\"", protocol.ECHO, {"message": "Unknown command: \"G999\""}),
+    ("echo: Last Updated: 2023-08-20 | Author: (none, default config)", protocol.ECHO, {}),
+    ("X:0.00 Y:0.00 Z:0.00 E:0.00 Count X:0 Y:0 Z:0", protocol.OTHER, {}),
+    ("//action:pause", protocol.OTHER, {}),
+]
+
+
+@pytest.mark.parametrize("line, kind, fields", REAL_LINES, ids=[r[0][:40] for r in REAL_LINES])
+def test_parse_reply_on_real_marlin_lines(line, kind, fields):
+    reply = parse_reply(line)
+    assert reply.kind == kind
+    for name, value in fields.items():
+        got = getattr(reply, name)
+        if name == "temperatures":
+            got = dict(got)
+        assert got == value, name
+
+
+def test_m115_firmware_line_fields():
+    line = ("FIRMWARE_NAME:Marlin 2.1.2.1 (Feb  1 2024 12:00:00) SOURCE_CODE_URL:"
+            "github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 MACHINE_TYPE:Ender-3 V2 "
+            "EXTRUDER_COUNT:1 UUID:cede2a2f-41a2-4748-9b12-c55c62f367ff")
+    reply = parse_reply(line)
+    assert reply.kind == protocol.FIRMWARE
+    assert reply.info["FIRMWARE_NAME"] == "Marlin 2.1.2.1 (Feb  1 2024 12:00:00)"
+    assert reply.info["MACHINE_TYPE"] == "Ender-3 V2"
+    assert reply.info["EXTRUDER_COUNT"] == "1"
+    assert reply.info["UUID"] == "cede2a2f-41a2-4748-9b12-c55c62f367ff"
+
+
+@pytest.mark.parametrize("command, code, words", [
+    ("G1 X5 Y-2.5 F3000", "G1", {"X": 5.0, "Y": -2.5, "F": 3000.0}),
+    ("G1 E.5", "G1", {"E": 0.5}),
+    ("M110 N0", "M110", {"N": 0.0}),
+    ("G28", "G28", {}),
+    ("G28 X", "G28", {"X": None}),
+    ("T0", "T0", {}),
+    ("M109 S210", "M109", {"S": 210.0}),
+])
+def test_command_words(command, code, words):
+    assert protocol.command_words(command) == (code, words)
