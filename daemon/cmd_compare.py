@@ -29,7 +29,7 @@ from daemon.config import Config
 from gcode.baselines import nsga2, objective_map, plan_volume_error, reference_optimum
 from gcode.mesh import load_mesh
 from gcode.objective import angles_from_directions, evaluate
-from gcode.optimizer import make_problem, optimize
+from gcode.optimizer import dominant_normals, make_problem, optimize
 from gcode.slicer import adaptive_plan, measure_volume_error, place_mesh, slice_mesh, uniform_plan
 from gcode.types import Mesh
 
@@ -148,7 +148,10 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
 
     for method in ("NSGA", "GSO", "GSO-paper"):
         rows[method]["distance_to_reference"] = rows[method]["objective"] / ref_y - 1.0
+    flats = dominant_normals(mesh, 20)
+    on_flat = bool(len(flats)) and float(np.abs(flats @ np.asarray(g.direction)).max()) > 1 - 1e-9
     return {"model": str(path), "name": path.stem, "facets": mesh.facet_count,
+            "gso_on_flat_normal": on_flat,
             "closed": mesh.is_closed, "warnings": list(mesh.warnings),
             "reference": reference, "methods": rows, "histories": histories,
             "_problem": problem}
@@ -232,8 +235,14 @@ def _report(results: list[dict], config: Config, plots: list[str]) -> str:
                          + ("NSGA minimises dV alone, so it takes h_min and the direction of least "
                             "stepped area, and has the lowest dV by construction; GSO trades dV "
                             "for fewer layers through k2 T" if best_dv == "NSGA" else
-                            f"{best_dv} slices at h_min or thinner where it matters, and GSO trades "
-                            "dV for fewer layers through k2 T"))
+                            f"{best_dv} slices at h_min, and GSO trades dV for fewer layers "
+                            "through k2 T"))
+            ties = [m for m in TABLE_METHODS if m != best_dv and math.isclose(
+                ms[m]["volume_error_modelled_mm3"], ms[best_dv]["volume_error_modelled_mm3"],
+                rel_tol=1e-6)]
+            if ties:
+                notes.append(f"{' and '.join(ties)} ties with {best_dv} on volume error (the same "
+                             "direction at h_min)")
         if best_slices != "GSO":
             notes.append(f"{best_slices} has fewer slices than GSO: "
                          + ("AAD takes thick layers wherever the section barely changes (up to "
@@ -244,6 +253,14 @@ def _report(results: list[dict], config: Config, plots: list[str]) -> str:
             notes.append(f"{best_y} has a lower Y than GSO (within {ms['GSO']['objective'] / ms[best_y]['objective'] * 100 - 100:.2f} %)"
                          + (": AAD's adaptive plan is not in GSO's search space (one uniform h)"
                             if best_y == "AAD" else ""))
+        pure = ms["GSO-paper"]["distance_to_reference"]
+        if pure > 1e-3:
+            why = (" the optimum lies exactly on a flat face's normal, where eq. 9 drops that face's "
+                   "whole step: a set of measure zero that a random search does not hit, and that "
+                   "the seeding with facet normals finds" if r["gso_on_flat_normal"] else
+                   " it stopped in another basin")
+            notes.append(f"GSO as the paper describes it (random start, no polish) ends "
+                         f"{pure * 100:.2f} % above the reference:{why}")
         if ms["NSGA"]["evaluations"]:
             notes.append(f"NSGA-II used {ms['NSGA']['evaluations']} evaluations in "
                          f"{ms['NSGA']['seconds']:.3f} s, GSO {ms['GSO']['evaluations']} in "

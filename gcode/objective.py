@@ -114,7 +114,7 @@ class ObjectiveModel:
     areas32: np.ndarray
     bin_vectors32: np.ndarray  # (3, b) float32, sum of A_j N_j per normal bin, transposed
     flat_start: np.ndarray     # (6 * c * c + 1,) CSR offsets of flat_facets per ~1 degree cell
-    flat_facets: np.ndarray    # (s,) facet indices sorted by normal cell
+    flat_facets: np.ndarray    # facet indices sorted by normal cell (some on two or three faces)
     support32: np.ndarray      # (3, q) float32 hull vertices extreme in a dense set of
                                #      directions: the search loop's height
     k1: float
@@ -152,31 +152,19 @@ class ObjectiveModel:
     def flat_cut(self, d: np.ndarray) -> np.ndarray:
         """sum A_j |N_j . P| over the facets within the flat tolerance of +-P.
 
-        Facets are hashed by normal into ~1 degree cube-map cells; the tolerance
-        cap (<= 0.5 degree by default) around P lies in P's cell and its eight
-        neighbours on the same cube face.
+        Facets are hashed by normal into ~1 degree cube-map cells; a facet near
+        an edge of its cube face is hashed on the neighbouring face(s) too, so
+        the tolerance cap (<= 0.5 degree by default) around P lies in P's cell
+        and its eight neighbours on P's own cube face.
         """
         k = len(d)
         both = np.concatenate([d, -d])                            # (2k, 3)
-        # the cube faces a cap around P can reach: P's own and, near an edge or
-        # a corner of it, the neighbouring ones (ratio within ~1 degree of 45)
-        mag = np.abs(both)
-        reach = mag >= _FACE_REACH * mag.max(axis=1, keepdims=True)      # (2k, 3)
-        ids, ok = [], []
-        bins = _FLAT_CELLS
-        for axis in range(3):
-            major = both[:, axis]
-            other = both[:, [(axis + 1) % 3, (axis + 2) % 3]] / np.maximum(mag[:, axis:axis + 1], 1e-12)
-            ij = np.floor((np.arctan(other) / (math.pi / 2) + 0.5) * bins).astype(np.int64)
-            np.clip(ij, 0, bins - 1, out=ij)
-            i = ij[:, :1] + _NEIGHBOUR_DI                         # (2k, 9)
-            j = ij[:, 1:] + _NEIGHBOUR_DJ
-            face = (axis * 2 + (major > 0))[:, None]
-            ids.append((face * bins + i) * bins + j)
-            ok.append((i >= 0) & (i < bins) & (j >= 0) & (j < bins) & reach[:, axis:axis + 1])
-        ids, ok = np.hstack(ids), np.hstack(ok)                   # (2k, 27)
-        row = np.broadcast_to(np.arange(2 * k)[:, None] % k, ids.shape)[ok]
-        ids = ids[ok]
+        fij = _cube_map_ijk(both, _FLAT_CELLS)
+        i = fij[:, 1:2] + _NEIGHBOUR_DI                           # (2k, 9)
+        j = fij[:, 2:3] + _NEIGHBOUR_DJ
+        ok = (i >= 0) & (i < _FLAT_CELLS) & (j >= 0) & (j < _FLAT_CELLS)
+        ids = ((fij[:, :1] * _FLAT_CELLS + i) * _FLAT_CELLS + j)[ok]
+        row = np.broadcast_to(np.arange(2 * k)[:, None] % k, ok.shape)[ok]
         start = self.flat_start[ids]
         counts = self.flat_start[ids + 1] - start
         total = int(counts.sum())
@@ -232,7 +220,7 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
                             for i in range(3)], axis=1)
     else:
         vectors = normals * areas[:, None]
-    fine = _cube_map_cell(normals, _FLAT_CELLS)
+    fine, fine_facet = _flat_hash(normals)
     flat_start = np.concatenate([[0], np.cumsum(np.bincount(fine, minlength=6 * _FLAT_CELLS ** 2))])
     probe = _fibonacci_sphere(_SUPPORT_DIRECTIONS)
     proj = probe @ hull.T
@@ -240,7 +228,8 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
     return ObjectiveModel(normals=normals, areas=areas, hull=np.ascontiguousarray(hull),
                           normals32=normals.astype(np.float32), areas32=areas.astype(np.float32),
                           bin_vectors32=np.ascontiguousarray(vectors.T, dtype=np.float32),
-                          flat_start=flat_start, flat_facets=np.argsort(fine, kind="stable"),
+                          flat_start=flat_start,
+                          flat_facets=fine_facet[np.argsort(fine, kind="stable")],
                           support32=np.ascontiguousarray(support.T, dtype=np.float32),
                           k1=settings.k1, k2=settings.k2, flat_cos=math.cos(tol))
 
@@ -284,6 +273,25 @@ def _cube_map_ijk(normals: np.ndarray, bins: int) -> np.ndarray:
     ij = np.floor((np.arctan(uv) / (math.pi / 2) + 0.5) * bins).astype(np.int64)
     np.clip(ij, 0, bins - 1, out=ij)
     return np.column_stack([axis * 2 + (major > 0), ij])
+
+
+def _flat_hash(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cell id, facet index) entries: each facet on its own cube face and on
+    every other face whose axis component is within ~2 degrees of its largest."""
+    mag = np.abs(normals)
+    top = mag.max(axis=1)
+    cells, owners = [], []
+    bins = _FLAT_CELLS
+    for axis in range(3):
+        take = np.flatnonzero(mag[:, axis] >= _FACE_REACH * top)
+        n = normals[take]
+        other = n[:, [(axis + 1) % 3, (axis + 2) % 3]] / mag[take, axis:axis + 1]
+        ij = np.floor((np.arctan(other) / (math.pi / 2) + 0.5) * bins).astype(np.int64)
+        np.clip(ij, 0, bins - 1, out=ij)
+        face = axis * 2 + (n[:, axis] > 0)
+        cells.append((face * bins + ij[:, 0]) * bins + ij[:, 1])
+        owners.append(take)
+    return np.concatenate(cells), np.concatenate(owners)
 
 
 def _cube_map_cell(normals: np.ndarray, bins: int) -> np.ndarray:
