@@ -44,7 +44,7 @@ _SEED_NORMALS = 6        # at most this many members start on dominant facet nor
 _FIT_ANGLES = 36         # footprint orientations tried when checking the bed fit
 _BASINS = 8              # archived basins re-ranked on the exact objective
 _SCREEN_DIRECTIONS = 2000  # coarse screen of the sphere that seeds the population
-_FINALISTS = 3           # basins polished coarsely on the exact objective
+_FINALISTS = 5           # basins polished coarsely on the exact objective
 
 
 @dataclass(frozen=True, eq=False)
