@@ -114,7 +114,7 @@ def main() -> int:
         if args.gcode is None:
             spiral(gcode, args.lines)
         commands = load_job(gcode)
-        source = str(args.gcode) if args.gcode else f"dense spiral, 0.25 mm G1 segments"
+        source = str(args.gcode) if args.gcode else "dense spiral, 0.25 mm G1 segments"
         print(f"G-code: {source}: {len(commands)} lines; printer: virtual Marlin at "
               f"{args.baud} baud, BUFSIZE 4, RX 128 B, moves instant")
         results = {}

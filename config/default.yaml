@@ -59,6 +59,7 @@ toolpaths:
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
   infill_overlap_percent: 25.0   # sparse infill reaches this % of a width into the walls
   skin_overlap_percent: 0.0   # solid infill reaches this % of a width into the walls
+  solid_infill_below_area_mm2: 70.0   # an island whose infill area is smaller than this is filled solid
   top_layers: 4
   bottom_layers: 3
   min_skin_thickness_mm: 0.7   # top/bottom skins are at least this thick, whatever the layer heights

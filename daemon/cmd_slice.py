@@ -214,7 +214,7 @@ def report(rec: dict) -> None:
     if "gcode" in rec:
         g = rec["gcode"]
         ratio = ("" if g["extrusion_ratio"] is None
-                 else f", {100 * (g['extrusion_ratio'] - 1):+.2f} % of the mesh volume")
+                 else f", extruded {100 * g['extrusion_ratio']:.2f} % of the mesh volume")
         print(f"g-code           {g['lines']} lines, estimated {g['estimated_time_s'] / 60:.1f} min, "
               f"filament {g['filament_mm'] / 1000:.2f} m / {g['filament_g']:.1f} g{ratio}")
         print(f"time             toolpaths {t['toolpaths'] * 1000:.0f} ms, write "

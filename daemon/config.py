@@ -254,7 +254,7 @@ def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str]
     if not entry.profile:
         merged = config
     else:
-        path = Path(entry.profile)
+        path = resolve_profile(entry.profile)
         try:
             data = yaml.safe_load(path.read_text(encoding="utf-8"))
         except FileNotFoundError:

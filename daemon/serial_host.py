@@ -35,10 +35,14 @@ Flow control is an explicit state machine:
   ``max_resend_repeats`` times in a row ends the job.
 - Ping-pong sends a line when nothing of the job is in flight; window mode
   sends while the bytes in flight fit the printer's RX buffer
-  (``rx_buffer_size``), which keeps BUFSIZE and the planner fed without
-  overrunning the UART.
-- Lost ``ok``: when the window stays stuck with nothing heard, an ``M105`` probe
-  is sent; its ``ok T:...`` is recognisable and answers everything before it.
+  (``rx_buffer_size`` minus room for one probe), counting every unanswered
+  byte: a line leaves the RX buffer only when the firmware reads it, which it
+  does not do while a command blocks, and its ok comes later still. That
+  keeps BUFSIZE and the planner fed without overrunning the UART.
+- Lost ``ok``: an ``M105`` probe (every ``sync_probe_lines`` lines in window
+  mode without ADVANCED_OK, and whenever the window stays stuck with nothing
+  heard) is answered by ``ok T:...``, which is recognisable and answers
+  everything sent before it.
   When a job ends after such doubt, the last line is sent once more: the
   printer's ``Resend: last+1`` proves it has every line.
 - Silence (nothing heard for ``response_timeout_s``; ``busy:`` and ``T:``
@@ -78,7 +82,7 @@ PROBE_RESERVE = 2 * PROBE_BYTES   # RX bytes kept free of job lines so a probe a
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
-_JOB, _PROBE, _CONTROL, _SYNC = "job", "probe", "control", "sync"
+_JOB, _PROBE, _SYNC = "job", "probe", "sync"
 
 
 class PortClosed(Exception):
@@ -430,7 +434,7 @@ class PrintHost:
         callback_due = time.monotonic()
         stop: _Stop | None = None
         try:
-            self._send_control(protocol.format_line(0, "M110 N0"))
+            self._reset_line_numbers()
             while True:
                 self._check_controls()
                 self._fill()
@@ -499,10 +503,35 @@ class PrintHost:
         if entry.blocking:
             self._blocking += 1
 
-    def _send_control(self, text: str) -> None:
-        """A numbered M110 or unnumbered command; answered by one ok like the rest."""
-        nbytes = self._write(text)
-        self._enqueue(_Entry(_CONTROL, None, nbytes))
+    def _reset_line_numbers(self, attempts: int = 5) -> None:
+        """``M110 N0`` and its ok, before any job line (a damaged one is sent again)."""
+        m110 = protocol.format_line(0, "M110 N0")
+        for _ in range(attempts):
+            self._write(m110)
+            deadline = time.monotonic() + self.settings.response_timeout_s
+            refused = False
+            while True:
+                line = self._read_line(deadline)
+                if line is None:
+                    if time.monotonic() >= deadline:
+                        self._timeouts += 1
+                        break
+                    self._check_controls()
+                    continue
+                reply = protocol.parse_reply(line)
+                self._note_temperatures(reply)
+                if reply.kind == protocol.START:
+                    raise _Stop(INTERRUPTED, "the printer reset ('start') before the job began",
+                                listening=False)
+                if reply.kind == protocol.ERROR and reply.fatal:
+                    raise _Stop(FAILED, f"printer error: {reply.message}", listening=False)
+                if reply.kind in (protocol.RESEND, protocol.ERROR):
+                    refused = True
+                elif reply.kind == protocol.OK:
+                    if not refused:
+                        return
+                    break
+        raise _Stop(FAILED, f"the printer did not take M110 N0 in {attempts} attempts")
 
     def _send_job_line(self, number: int, kind: str = _JOB) -> None:
         command = self._commands[number - 1]
@@ -513,17 +542,12 @@ class PrintHost:
 
     def _room_for(self, nbytes: int) -> bool:
         if self.mode == "ping-pong":
-            return self._inflight_job == 0 and not self._inflight_control()
-        if not self._inflight:
-            return True
-        # Everything before the oldest unanswered entry is done, so the printer is
-        # running that entry (it is in the command queue) or is idle and reading:
-        # only what was sent after it can be waiting in the RX buffer.
-        waiting = self._inflight_bytes - self._inflight[0].nbytes
-        return waiting + nbytes <= self.settings.rx_buffer_size - PROBE_RESERVE
-
-    def _inflight_control(self) -> bool:
-        return any(e.kind == _CONTROL for e in self._inflight)
+            return self._inflight_job == 0
+        # Every unanswered byte may still sit in the printer's RX buffer: a line
+        # leaves it when the firmware reads it, which it does not do while a
+        # command blocks (M109, a full planner), and the ok only comes later.
+        limit = self.settings.rx_buffer_size - PROBE_RESERVE
+        return not self._inflight or self._inflight_bytes + nbytes <= limit
 
     def _fill(self) -> None:
         if self._paused():
@@ -572,8 +596,8 @@ class PrintHost:
         return base * (2 ** min(self._stall_level, 16))
 
     def _stall_probe_allowed(self) -> bool:
-        waiting = self._inflight_bytes - (self._inflight[0].nbytes if self._inflight else 0)
-        return not self._blocking and waiting + PROBE_BYTES <= self.settings.rx_buffer_size
+        return (not self._blocking and
+                self._inflight_bytes + PROBE_BYTES <= self.settings.rx_buffer_size)
 
     def _on_quiet(self) -> None:
         if not self._inflight:
@@ -658,14 +682,14 @@ class PrintHost:
             if not any(e.is_m105 for e in list(self._inflight)[:index]):
                 for _ in range(index):
                     entry = self._pop()
-                    if entry.kind in (_JOB, _SYNC, _CONTROL):
+                    if entry.kind in (_JOB, _SYNC):
                         self._doubt = True      # its ok was lost on the way
                         self._oks_since_rewind += 1
                 self._pop()
                 return
         if self._advanced and reply.line_number is not None:
             for i, entry in enumerate(self._inflight):
-                if entry.number == reply.line_number and entry.kind != _CONTROL:
+                if entry.number == reply.line_number:
                     for _ in range(i + 1):
                         self._pop()
                     self._oks_since_rewind += i

@@ -483,7 +483,7 @@ class Service:
                     pass
 
         try:
-            if job.kind == "gcode":
+            if job.kind == "gcode" and job.size_bytes <= _INPROCESS_GCODE_BYTES:
                 outcome = check_gcode_file(request)   # a text scan: no child needed
             else:
                 outcome = self.worker.run(request, on_stage)
@@ -744,6 +744,10 @@ class Service:
                                                f"{slot.name})"}
         return {"ok": False, "error": f"job {job_id} is {job.state}; try again"}
 
+
+# .gcode files up to this size are checked in the daemon; larger ones in a
+# limited child like models (the check holds the file's commands in memory)
+_INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,

@@ -42,7 +42,9 @@ Model
   targets; M109/M190 print ``T:`` reports each simulated second and
   ``echo:busy: processing`` every ``keepalive_s`` simulated seconds;
   M105, M155 autoreport (interval in real seconds).
-- ``baud`` > 0 paces both directions as a UART at that rate (10 bits a byte).
+- ``baud`` > 0 paces both directions as a UART at that rate (10 bits a byte);
+  a receive thread hands bytes over when they would have arrived. With
+  ``baud`` 0 the firmware thread reads the pty itself (one thread hop less).
 - Opening the port (pyserial flushes its input, which a pty master in packet
   mode sees) reboots the board like a DTR reset when ``reset_on_open``.
 - Faults, seeded by ``seed`` and each fired at most once where it is a count:
@@ -382,14 +384,19 @@ class VirtualPrinter:
                 return
             if not data:
                 continue
-            step = 16
-            for i in range(0, len(data), step):
-                piece = data[i:i + step]
-                arrival = start + (i + len(piece)) * byte_s
+            # Hand the bytes over in pieces of at most 16, cut after each newline so a
+            # line is complete exactly when its last byte would have arrived.
+            i = 0
+            while i < len(data):
+                end = data.find(b"\n", i, i + 16)
+                end = i + 16 if end < 0 else end + 1
+                piece = data[i:end]
+                arrival = start + min(end, len(data)) * byte_s
                 delay = arrival - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):
                     return
                 self._arrive(piece)
+                i = end
 
     def _arrive(self, data: bytes) -> None:
         """Bytes reach the UART: emergency parser, then the RX ring (or loss)."""
@@ -445,7 +452,7 @@ class VirtualPrinter:
         self._autoreport_s, self._autoreport_due = 0.0, math.inf
         self._send("start")
         self._send("echo:Marlin 2.1.2 (slicerd virtual printer)")
-        self._send(f"echo: Last Updated: 2026-01-01 | Author: slicerd")
+        self._send("echo: Last Updated: 2026-01-01 | Author: slicerd")
         self._send("echo:Compiled: virtual")
         self._send(f"echo: Free Memory: 4096  PlannerBufferBytes: "
                    f"{self.options.block_buffer_size * 64}")

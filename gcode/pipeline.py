@@ -50,7 +50,7 @@ class SliceResult:
     objective: float
     objective_as_placed: float
     volume_error_modelled_mm3: float
-    volume_error_measured_mm3: float
+    volume_error_measured_mm3: float | None   # None when not measured
     estimated_time_s: float
     filament_mm: float
     filament_cm3: float
@@ -77,9 +77,13 @@ def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> Too
 
 def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.PathLike, *,
                  optimize_direction: bool = True, layer_height_mm: float | None = None,
-                 infill_percent: float | None = None,
+                 infill_percent: float | None = None, measure: bool = True,
                  on_stage: Callable[[str], None] | None = None) -> SliceResult:
-    """Slice one model to ``output_path``; see the module docstring."""
+    """Slice one model to ``output_path``; see the module docstring.
+
+    ``measure=False`` skips the measured volume error (the header then says
+    n/a): it costs several cross-sections per layer.
+    """
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
     t_start = time.perf_counter()
@@ -125,7 +129,8 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     lap("slice")
 
     stage("measuring")
-    measured = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
+    measured = (measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
+                if measure else None)
     lap("measure")
 
     out = write_gcode(mesh, orientation, sliced, measured, printer, toolpath_settings,

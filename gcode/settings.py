@@ -144,6 +144,8 @@ class ToolpathSettings:
     skin_overlap_percent: float = setting(
         0.0, min=0, max=100, doc="solid infill lines run on this % of a width into the walls "
                            "(along the line); 0 keeps 100 % infill volume-exact")
+    solid_infill_below_area_mm2: float = setting(
+        70.0, min=0, doc="an island whose infill area is smaller than this is filled solid")
     top_layers: int = setting(4, min=0)
     bottom_layers: int = setting(3, min=0)
     min_skin_thickness_mm: float = setting(

@@ -5,6 +5,16 @@ Data out: :class:`PlacedMesh` (bed coordinates), :class:`LayerPlan` (layers as
 ``(z_bottom_mm, z_top_mm)``) and :class:`SlicedModel` (one shapely
 ``MultiPolygon`` per layer, cut at the layer's mid-height).
 
+Public API (other stages build on these names):
+
+- ``place_mesh(mesh, direction, printer) -> PlacedMesh`` and ``placed_as_is(mesh)``
+- ``uniform_plan(height_mm, layer_height_mm, first_layer_height_mm) -> LayerPlan``,
+  ``adaptive_plan(placed, printer, slicer_settings) -> LayerPlan``, ``plan_for(...)``
+- ``slice_mesh(placed, plan, settings) -> SlicedModel``,
+  ``cross_sections(placed, heights_mm, settings) -> (n,) MultiPolygon array``
+- ``measure_volume_error(placed, sliced, samples, settings) -> float`` (mm^3)
+- ``mesh_edges(faces) -> (edges, face_edges)``, ``rotation_to_z(direction)``
+
 How contours are found (all layers at once, no Python loop over segments):
 
 1. Every undirected mesh edge gets an integer id. An edge ``(a, b)`` with
@@ -614,6 +624,7 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
         if len(i):
             inside = shapely.contains_xy(simple[j], px[i], py[i])
             i, j = i[inside], j[inside]
+        if len(i):
             depth = np.bincount(i, minlength=n_loops)
             order = np.lexsort((area[j], i))
             i, j = i[order], j[order]

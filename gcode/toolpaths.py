@@ -189,14 +189,83 @@ def hatch(region: BaseGeometry, spacing_mm: float, angle_rad: float,
     xa, xb, yk, kk = xa[keep], xb[keep], yk[keep], kk[keep]
     if len(xa) == 0:
         return []
-    # zigzag: odd lines run right to left, their pieces in reverse order
-    odd = (kk % 2).astype(bool)
-    order = np.lexsort((np.where(odd, -xa, xa), kk))
-    xa, xb, yk, odd = xa[order], xb[order], yk[order], odd[order]
-    start = np.stack([np.where(odd, xb, xa), yk], axis=1)
-    end = np.stack([np.where(odd, xa, xb), yk], axis=1)
+    order, flip = _chain_order(kk, xa, xb, spacing_mm)
+    xa, xb, yk, flip = xa[order], xb[order], yk[order], flip
+    start = np.stack([np.where(flip, xb, xa), yk], axis=1)
+    end = np.stack([np.where(flip, xa, xb), yk], axis=1)
     seg = np.stack([_rotate(start, angle_rad), _rotate(end, angle_rad)], axis=1)
     return list(seg)
+
+
+def _chain_order(line: np.ndarray, xa: np.ndarray, xb: np.ndarray,
+                 spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Print order for scanline segments (sorted by line, then x): chains, zigzagging.
+
+    A chain is a run of segments on consecutive lines whose x-intervals
+    overlap (one column of a concave shape), so within a chain each travel
+    is a step to the next line. Chains follow each other nearest-end first.
+    Returns the segment order and, per ordered segment, whether it runs
+    right to left.
+    """
+    n = len(line)
+    chain_of = np.empty(n, dtype=np.int64)
+    chains: list[list[int]] = []
+    prev: list[int] = []          # segments of the previous line (indices), by x
+    i = 0
+    line_list, xa_list, xb_list = line.tolist(), xa.tolist(), xb.tolist()
+    while i < n:
+        j = i
+        while j < n and line_list[j] == line_list[i]:
+            j += 1
+        current = list(range(i, j))
+        usable = prev if prev and line_list[prev[0]] == line_list[i] - 1 else []
+        taken = set()
+        p = 0
+        for c in current:
+            while p < len(usable) and xb_list[usable[p]] <= xa_list[c]:
+                p += 1
+            q = p
+            chosen = None
+            while q < len(usable) and xa_list[usable[q]] < xb_list[c]:
+                if usable[q] not in taken:
+                    chosen = usable[q]
+                    break
+                q += 1
+            if chosen is None:
+                chain_of[c] = len(chains)
+                chains.append([c])
+            else:
+                taken.add(chosen)
+                chain_of[c] = chain_of[chosen]
+                chains[chain_of[c]].append(c)
+        prev = current
+        i = j
+    # chains nearest-end first, each run from the end nearer the previous chain's last point
+    order: list[int] = []
+    flips: list[bool] = []
+    remaining = set(range(len(chains)))
+    pos = None
+    while remaining:
+        best, best_d, best_rev = None, None, False
+        for c in remaining:
+            segs = chains[c]
+            if pos is None:
+                best = c
+                break
+            a0 = (xa_list[segs[0]], line_list[segs[0]] * spacing_mm)
+            a1 = (xa_list[segs[-1]], line_list[segs[-1]] * spacing_mm)
+            for cand, rev in ((a0, False), (a1, True)):
+                d = (cand[0] - pos[0]) ** 2 + (cand[1] - pos[1]) ** 2
+                if best_d is None or d < best_d:
+                    best, best_d, best_rev = c, d, rev
+        remaining.discard(best)
+        segs = chains[best][::-1] if best_rev else chains[best]
+        for m, sidx in enumerate(segs):
+            order.append(sidx)
+            flips.append(m % 2 == 1)
+        last = segs[-1]
+        pos = (xb_list[last] if not flips[-1] else xa_list[last], line_list[last] * spacing_mm)
+    return np.array(order, dtype=np.int64), np.array(flips, dtype=bool)
 
 
 def hatch_reference(region: BaseGeometry, spacing_mm: float, angle_rad: float,
@@ -229,6 +298,12 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     if not layers:
         raise InputError(f"{name}: nothing to print: the slicer produced no layers")
     warnings: list[str] = []
+    empty = next((i for i, g in enumerate(layers) if not g.region.is_empty), len(layers))
+    if empty == len(layers):
+        raise InputError(f"{name}: nothing to print: every layer's region is empty")
+    if empty > 0:
+        warnings.append(f"{name}: the lowest {empty} layers are empty: the part starts "
+                        f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
     inner = [_walls_and_inside(layer, settings) for layer in layers]
     solid = _solid_regions(layers, inner, settings)
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
@@ -237,7 +312,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     for i, layer in enumerate(layers):
         paths: list[ExtrusionPath] = []
         if i == 0 and settings.adhesion != "none":
-            paths.extend(_adhesion(layer, settings, printer, warnings))
+            base = next((g for g in layers if not g.region.is_empty), layer)
+            paths.extend(_adhesion(layer, base.region, settings, printer, warnings))
             if paths:
                 position = tuple(paths[-1].points[-1])
         islands, lost = _layer_islands(layer, inner[i], solid[i], settings)
@@ -472,7 +548,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
         if inside is not None and not inside.is_empty:
-            if solid_region is None:
+            if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
                 solid, sparse = inside, None
             else:
                 solid = None
@@ -555,11 +631,12 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
     return paths
 
 
-def _adhesion(layer: _LayerGeometry, settings: ToolpathSettings, printer: PrinterSettings,
-              warnings: list[str]) -> list[ExtrusionPath]:
+def _adhesion(layer: _LayerGeometry, region: BaseGeometry, settings: ToolpathSettings,
+              printer: PrinterSettings, warnings: list[str]) -> list[ExtrusionPath]:
+    """Skirt or brim loops on the first layer around ``region`` (the first
+    layer's, or the lowest non-empty one's when the first is empty)."""
     s, w = layer.spacing_mm, layer.width_mm
     speed = min(settings.first_layer_speed_mm_s, settings.print_speed_mm_s)
-    region = layer.region
     if region.is_empty:
         return []
     bed = box(0.0, 0.0, printer.bed_x_mm, printer.bed_y_mm)

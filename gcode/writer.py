@@ -61,27 +61,23 @@ def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
     hop, travel = settings.z_hop_mm, settings.travel_speed_mm_s
     k_retract, k_unretract, k_z, k_travel = _K["retract"], _K["unretract"], _K["z"], _K["travel"]
     paths = [(lt, n, path) for lt in toolpaths.layers for n, path in enumerate(lt.paths)]
-    if paths:
-        zero = np.array([path.length_mm <= 0 for _, _, path in paths]) \
-            if any(len(path.points) < 2 for _, _, path in paths) else None
-        lengths = np.concatenate([np.hypot(*np.diff(path.points, axis=0).T)
-                                  for _, _, path in paths]) if zero is None else None
-        if lengths is not None:
-            n_seg = np.array([len(path.points) - 1 for _, _, path in paths])
-            zero = np.add.reduceat(lengths > 0, np.cumsum(n_seg) - n_seg) == 0
-        if zero.any():                            # paths that go nowhere are left out
-            paths = [pp for pp, z in zip(paths, zero) if not z]
-    if not paths:
-        empty = np.zeros(0)
-        return MoveProgram(frozen_array(np.zeros((0, 3))), frozen_array(empty),
-                           frozen_array(empty), frozen_array(np.zeros(0, np.int8)),
-                           frozen_array(np.zeros(0, np.int32)), _START_XYZ, (), ())
-    points = [path.points for _, _, path in paths]
-    n_points = np.array([len(pt) for pt in points])
-    all_pts = np.concatenate(points)
-    seg_len = np.hypot(*np.diff(all_pts, axis=0).T)
-    point_path = np.repeat(np.arange(len(paths)), n_points)
-    is_seg = np.r_[point_path[1:] == point_path[:-1]] & (seg_len > 0)
+    paths = [pp for pp in paths if len(pp[2].points) >= 2]
+    for _ in range(2):                            # twice at most: once more without empty paths
+        if not paths:
+            empty = np.zeros(0)
+            return MoveProgram(frozen_array(np.zeros((0, 3))), frozen_array(empty),
+                               frozen_array(empty), frozen_array(np.zeros(0, np.int8)),
+                               frozen_array(np.zeros(0, np.int32)), _START_XYZ, (), ())
+        points = [path.points for _, _, path in paths]
+        n_points = np.array([len(pt) for pt in points])
+        all_pts = np.concatenate(points)
+        seg_len = np.hypot(*np.diff(all_pts, axis=0).T)
+        point_path = np.repeat(np.arange(len(paths)), n_points)
+        is_seg = np.r_[point_path[1:] == point_path[:-1]] & (seg_len > 0)
+        has_seg = np.bincount(point_path[1:][is_seg], minlength=len(paths)) > 0
+        if has_seg.all():
+            break
+        paths = [pp for pp, keep in zip(paths, has_seg) if keep]   # paths that go nowhere
     seg_idx = np.flatnonzero(is_seg) + 1          # index of each segment's end point
     seg_path = point_path[seg_idx]
     segs_per_path = np.bincount(seg_path, minlength=len(paths))

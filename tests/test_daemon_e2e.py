@@ -242,8 +242,13 @@ def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     assert (found["done/xyz-cube"] / "xyz-cube.stl").read_bytes() == data
     assert abs(sum(c * c for c in cube["direction"]) - 1) < 1e-9
     assert 0.56 <= cube["layer_height_mm"] <= 0.6
-    for key in ("objective_Y", "volume_error_modelled_mm3", "volume_error_measured_mm3"):
-        assert cube[key] > 0
+    for key in ("volume_error_modelled_mm3", "volume_error_measured_mm3"):
+        assert cube[key] >= 0, cube
+    # the job record's Y is the paper's objective of its own figures (k1, k2 defaults)
+    slicing = cube["slicing"]
+    layers_t = slicing["height_mm"] / cube["layer_height_mm"]
+    assert cube["objective_Y"] == pytest.approx(
+        0.6 * cube["volume_error_modelled_mm3"] + 0.4 * layers_t, rel=1e-6), cube
     assert cube["seconds"]["total"] > 0 and cube["print"]["lines"] > 0
     assert [e["state"] for e in cube["events"]][:2] == ["queued", "optimizing"]
     assert record(found["done/bunny"])["slicing"]["facets"] == 69451

@@ -416,3 +416,57 @@ def test_log_lines_for_journald_carry_priorities(monkeypatch, capsys):
     tail = err.split("\n", 1)[1]
     assert tail.startswith("<3>slicerd.worker: internal\n ")
     assert all(line.startswith(" ") for line in tail.splitlines()[1:])
+
+
+# -- service start-up recovery (in process, slice-only, .gcode jobs) -------------------
+
+def _service(tmp_path):
+    from daemon.service import Service
+    cfg = build_config({"daemon": {"stable_time_s": 0, "poll_interval_s": 0.2},
+                        "printers": []})
+    return Service(cfg, base_dir=tmp_path)
+
+
+def _wait(predicate, timeout_s=20):
+    import time
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError("timed out")
+
+
+def test_start_takes_claimed_files_that_never_became_jobs(tmp_path):
+    # as if a daemon was killed between the claim (rename) and recording the job
+    holder = tmp_path / "work" / "claimed" / "_shared" / "18f0-1-1"
+    holder.mkdir(parents=True)
+    (holder / "orphan.gcode").write_text("G28\nG1 X5 Y5 F3000\n")
+    service = _service(tmp_path)
+    service.start()
+    try:
+        _wait(lambda: (tmp_path / "done" / "orphan" / "orphan.json").exists())
+    finally:
+        service.request_stop()
+        service.wait()
+    assert (tmp_path / "done" / "orphan" / "orphan.gcode").read_text().startswith("G28")
+    assert not holder.exists()
+
+
+def test_start_completes_an_outcome_cut_off_half_way(tmp_path):
+    store = JobStore(tmp_path / "work" / "slicerd.db")
+    claimed = tmp_path / "work" / "claimed" / "_shared" / "x" / "bad.gcode"
+    claimed.parent.mkdir(parents=True)
+    claimed.write_text("nonsense\n")
+    job = store.add(name="bad", source_name="bad.gcode", kind="gcode", work_path=str(claimed),
+                    sha256="0" * 64, size_bytes=9)
+    store.transition(job.id, J.FAILED, reason="bad.gcode: line 1: not G-code")
+    store.close()                     # killed before the outcome folder was made
+    service = _service(tmp_path)
+    service.start()
+    service.request_stop()
+    service.wait()
+    folder = tmp_path / "failed" / "bad"
+    assert (folder / "bad.error.txt").read_text() == "bad.gcode: line 1: not G-code\n"
+    assert (folder / "bad.gcode").read_text() == "nonsense\n"
+    assert JobStore(tmp_path / "work" / "slicerd.db").get(job.id).outcome_path == str(folder)

@@ -69,9 +69,12 @@ def parse_gcode(text: str) -> Parsed:
             elif not out.layer_z and comment:
                 out.header.append(comment)
             continue
-        words = line.split()
-        cmd = words[0].upper()
-        args = {m.group(1): float(m.group(2)) for m in _WORD.finditer(" ".join(words[1:]).upper())}
+        words = line.upper().split()
+        cmd = words[0]
+        if len(words) > 1 and all(len(w) > 1 and w[0].isalpha() for w in words[1:]):
+            args = {w[0]: float(w[1:]) for w in words[1:]}
+        else:  # words written without spaces, e.g. "G1X10Y5"
+            args = {m.group(1): float(m.group(2)) for m in _WORD.finditer(" ".join(words[1:]))}
         if cmd in ("G0", "G1"):
             nx = (args["X"] if absolute_xyz else x + args["X"]) if "X" in args else x
             ny = (args["Y"] if absolute_xyz else y + args["Y"]) if "Y" in args else y
@@ -216,7 +219,7 @@ def test_volumetric_fidelity_at_full_infill(tmp_path, name):
     config = load_config(None, [])
     out = tmp_path / f"{name}.gcode"
     result = run_pipeline(MODELS / f"{name}.stl", config, out, optimize_direction=False,
-                          layer_height_mm=0.2, infill_percent=100)
+                          layer_height_mm=0.2, infill_percent=100, measure=False)
     assert result.closed
     parsed = parse_gcode(out.read_text())
     check_print(parsed, result, config.printer)

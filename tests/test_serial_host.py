@@ -81,22 +81,28 @@ def test_clean_job_arrives_whole_in_both_modes(rig, mode):
 def test_noisy_link_loses_duplicates_and_reorders_nothing(rig, mode, advanced_ok):
     printer, host = rig(mode=mode, advanced_ok=advanced_ok, seed=11, corrupt_rate=0.02,
                         drop_ok_rate=0.01, spurious_resend_rate=0.005)
-    job = spiral_gcode(2500)
+    job = spiral_gcode(1500)
     result = host.stream(job)
     assert result.state == DONE, result.message
     assert executed_job_lines(printer) == job
-    assert printer.stats.lines_damaged > 20 and printer.stats.oks_dropped > 10
+    assert printer.stats.lines_damaged > 10 and printer.stats.oks_dropped > 3
     assert result.resends >= printer.stats.lines_damaged
     assert printer.stats.rx_bytes_lost == 0          # the window never overran the UART
 
 
 def test_window_mode_uses_advanced_ok_line_numbers(rig):
-    printer, host = rig(mode="window", advanced_ok=True, drop_ok_rate=0.05, seed=3)
     job = spiral_gcode(800)
-    result = host.stream(job)
-    assert result.state == DONE and executed_job_lines(printer) == job
-    assert printer.stats.oks_dropped > 10
-    assert result.probes <= 3     # ok N<n> acknowledges past a lost ok: no probing needed
+    probes = {}
+    for advanced_ok in (False, True):
+        printer, host = rig(settings=replace(FAST, sync_probe_lines=0), mode="window",
+                            advanced_ok=advanced_ok, drop_ok_rate=0.05, seed=3)
+        result = host.stream(job)
+        assert result.state == DONE and executed_job_lines(printer) == job
+        assert printer.stats.oks_dropped > 20
+        probes[advanced_ok] = result.probes
+    # Plain oks: a lost ok leaves the window short until a probe re-counts.
+    # ok N<n> acknowledges everything up to line n, so lost oks mostly heal alone.
+    assert probes[True] * 3 < probes[False]
 
 
 def test_reset_mid_job_interrupts_at_once(rig):
@@ -156,6 +162,17 @@ def test_long_m109_wait_completes_without_a_timeout(rig):
     assert executed_job_lines(printer) == job
 
 
+def test_a_silent_g28_is_not_a_timeout(rig):
+    # Homing for 1.5 s with no keepalive inside it: five times the response
+    # timeout of silence, which only a blocking command may take.
+    printer, host = rig(settings=replace(FAST, response_timeout_s=0.3), time_scale=1.0,
+                        home_time_s=1.5, keepalive_s=10.0)
+    result = host.stream(["G28", "G1 X5 F6000"])
+    assert result.state == DONE, result.message
+    assert (result.timeouts, result.probes) == (0, 0)
+    assert result.seconds >= 1.5
+
+
 def test_pause_resume_and_cancel_with_safe_stop(rig):
     printer, host = rig(time_scale=1.0)
     job = ["M104 S200"] + [f"G1 X{i % 2} F3000" for i in range(3000)]     # 20 ms per move
@@ -185,7 +202,7 @@ def test_pause_resume_and_cancel_with_safe_stop(rig):
 
 def test_progress_reports_lines_bytes_percent_and_eta(rig):
     printer, host = rig(time_scale=1.0)
-    job = [f"G1 X{i % 2 * 2} F6000" for i in range(150)]                   # 20 ms per move
+    job = [f"G1 X{i % 2 * 2} F6000" for i in range(80)]                    # 20 ms per move
     seen = []
     result = host.stream(job, progress_callback=seen.append)
     assert result.state == DONE

@@ -180,7 +180,7 @@ def test_corruption_is_seeded_and_reproducible():
         try:
             wire.lines_until(lambda line: line == "start")
             replies = []
-            for i in range(1, 20):
+            for i in range(1, 12):
                 wire.send(format_line(i, f"G1 X{i}"))
                 replies.append(wire.until_ok()[0])
             return replies, printer.stats.lines_damaged

@@ -413,3 +413,28 @@ def test_many_loops_per_layer_each_with_its_own_hole():
         assert all(len(p.interiors) == 1 for p in layer.region.geoms)
         assert layer.region.area == pytest.approx(100 * ring_area, rel=1e-9)
         ring_checks(layer.region)
+
+
+def test_loop_inside_anothers_box_but_outside_it_stays_a_shell():
+    # an L-shaped prism and a small block in its notch: the block's point is
+    # inside the L's bounding box, not inside the L
+    outline = np.array([(0, 0), (20, 0), (20, 5), (5, 5), (5, 20), (0, 20)], dtype=float)
+    low = np.c_[outline, np.zeros(6)]
+    high = np.c_[outline, np.full(6, 3.0)]
+    tris = []
+    for k in range(1, 5):                       # the L is star-shaped from (0, 0): a fan
+        tris.append([low[0], low[k + 1], low[k]])
+        tris.append([high[0], high[k], high[k + 1]])
+    for k in range(6):
+        n = (k + 1) % 6
+        tris.append([low[k], low[n], high[n]])
+        tris.append([low[k], high[n], high[k]])
+    block = trimesh.creation.box((4.0, 4.0, 3.0))
+    block.apply_translation((12.0, 12.0, 1.5))
+    mesh = mesh_from_triangles("notch", np.concatenate([np.array(tris), block.triangles]))
+    assert mesh.is_closed
+    placed = placed_as_is(mesh)
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 1.0, 1.0))
+    for layer in sliced.layers:
+        assert sorted(p.area for p in layer.region.geoms) == pytest.approx([16.0, 175.0])
+        assert all(len(p.interiors) == 0 for p in layer.region.geoms)

@@ -54,6 +54,28 @@ def test_layer_areas_match_trimesh_sections(path):
     assert compared >= (len(cuts) if mesh.is_closed else len(cuts) // 2)
 
 
+@pytest.mark.parametrize("name, direction", [("rocker-arm.stl", (0.62, -0.78, 0.13)),
+                                             ("bunny.stl", (-0.25, -0.23, 0.94))])
+def test_tilted_placement_matches_trimesh_sections(name, direction):
+    pytest.importorskip("rtree")
+    _need_models()
+    mesh = load_mesh(MODELS / name)
+    placed = place_mesh(mesh, direction, PrinterSettings())
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.6, 0.6))
+    tm = trimesh.Trimesh(placed.vertices, mesh.faces, process=False)
+    sections = tm.section_multiplane([0.0, 0.0, 0.0], [0.0, 0.0, 1.0],
+                                     [layer.z_cut_mm for layer in sliced.layers])
+    compared = 0
+    for layer, section in zip(sliced.layers, sections):
+        if section is None or len(section.dangling) or layer.open_chains_closed \
+                or layer.open_chains_dropped:
+            continue
+        theirs = sum(p.area for p in section.polygons_full)
+        assert layer.region.area == pytest.approx(theirs, rel=1e-3), layer.z_cut_mm
+        compared += 1
+    assert compared > len(sliced.layers) * 0.7
+
+
 def test_bunny_slices_to_one_body_in_every_layer():
     _need_models()
     mesh = load_mesh(MODELS / "bunny.stl")

@@ -166,8 +166,8 @@ def test_sparse_infill_density(pattern, percent):
     assert shapely.contains_xy(inside.buffer(1e-6), pts[:, 0], pts[:, 1]).all()
     # lines are anchored to the bed: the same lines come back two layers later
     again = [p for p in tp.layers[8].paths if p.kind == "infill"]
-    assert {tuple(np.round(p.points.ravel(), 6)) for p in infill} == \
-        {tuple(np.round(p.points.ravel(), 6)) for p in again}
+    key = lambda p: tuple(np.round(np.sort(p.points, axis=0).ravel(), 6))   # either direction
+    assert {key(p) for p in infill} == {key(p) for p in again}
 
 
 def test_infill_overlap_reaches_into_walls():
@@ -276,3 +276,39 @@ def test_paths_off_the_bed_are_refused():
     tp = generate_toolpaths(stack([edge] * 2), ToolpathSettings(adhesion="skirt"), PRINTER)
     assert "skirt" not in kinds(tp.layers[0])
     assert any("leave the bed" in w for w in tp.warnings)
+
+
+def test_small_islands_are_filled_solid():
+    small, big = box(60, 60, 68, 68), box(100, 100, 140, 140)      # insides ~52 and ~1530 mm^2
+    settings = ToolpathSettings(adhesion="none", solid_infill_below_area_mm2=70)
+    tp = generate_toolpaths(stack([MultiPolygon([small, big])] * 20), settings, PRINTER)
+    middle = tp.layers[10]
+    fill = {p.kind for p in middle.paths if p.points[:, 0].max() < 80}
+    assert "skin" in fill and "infill" not in fill
+    assert "infill" in {p.kind for p in middle.paths if p.points[:, 0].min() > 90}
+    off = ToolpathSettings(adhesion="none", solid_infill_below_area_mm2=0)
+    tp = generate_toolpaths(stack([small] * 20), off, PRINTER)
+    assert "infill" in kinds(tp.layers[10])
+
+
+def test_part_starting_above_the_bed_is_reported_and_skirted():
+    square = box(100, 100, 120, 120)
+    tp = generate_toolpaths(stack([MultiPolygon()] * 3 + [square] * 5), ToolpathSettings(),
+                            PRINTER)
+    assert any("lowest 3 layers are empty" in w for w in tp.warnings)
+    assert [p.kind for p in tp.layers[0].paths] == ["skirt"]
+    with pytest.raises(InputError, match="nothing to print"):
+        generate_toolpaths(stack([MultiPolygon()] * 3), ToolpathSettings(), PRINTER)
+
+
+def test_hatch_runs_columns_of_a_concave_shape_one_after_the_other():
+    u_shape = box(80, 80, 140, 140).difference(box(95, 95, 125, 145))
+    spacing = 0.5
+    segs = hatch(u_shape, spacing, 0.0, 0.25)
+    travel = np.array([np.linalg.norm(b[0] - a[1]) for a, b in zip(segs, segs[1:])])
+    # within a column each line starts where the previous one ended (one step up);
+    # one long travel: bar + left arm, then the right arm (entered from its near end)
+    assert int((travel > 2 * spacing).sum()) == 1
+    assert np.allclose(np.sort(travel)[:-1], spacing)
+    total = sum(np.linalg.norm(seg[1] - seg[0]) for seg in segs)
+    assert total * spacing == pytest.approx(u_shape.area, rel=0.01)
