@@ -110,6 +110,7 @@ serial:
   max_resend_repeats: 10   # the same line requested this often in a row ends the job
   autoreport_interval_s: 2   # M155 temperature autoreport when offered; 0 = off
   progress_interval_s: 0.25   # progress callback period
+  sync_probe_lines: 50   # window mode without ADVANCED_OK: an M105 probe every N lines re-synchronises the count of oks after one was lost; 0 = off
 
 daemon:
   inbox: "inbox"   # watched folder; one subfolder per printer, files at the top are served by the first idle printer

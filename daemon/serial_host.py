@@ -330,16 +330,19 @@ class PrintHost:
         firmware: dict[str, str] = {}
         caps: dict[str, bool] = {}
         # An ok owed to an M110 sent while the board was booting may still come:
-        # the M115 answer is the one after the FIRMWARE_NAME line.
-        self._write_or_fail("M115")
-        reply_deadline = time.monotonic() + s.response_timeout_s
-        while not firmware:
-            if self._await_ok(reply_deadline, firmware=firmware, caps=caps) is None:
-                raise HostError(f"serial port {self.port_path}: no answer to M115 in "
-                                f"{s.response_timeout_s:g} s")
+        # the M115 answer is the one after the FIRMWARE_NAME line. A damaged M115
+        # is asked again; a firmware that never answers it can still print.
+        for _ in range(3):
+            self._write_or_fail("M115")
+            reply_deadline = time.monotonic() + min(s.response_timeout_s, 1.0)
+            while not firmware:
+                if self._await_ok(reply_deadline, firmware=firmware, caps=caps) is None:
+                    break
+            if firmware:
+                break
         if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
-            self._await_ok(time.monotonic() + s.response_timeout_s)
+            self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         self.info = PrinterInfo(firmware, caps, saw_start)
         return self.info
 
@@ -504,11 +507,17 @@ class PrintHost:
             self._blocking += 1
 
     def _reset_line_numbers(self, attempts: int = 5) -> None:
-        """``M110 N0`` and its ok, before any job line (a damaged one is sent again)."""
+        """``M110 N0`` then an ``M105`` barrier, before any job line.
+
+        The barrier's ``ok T:...`` is recognisable, so every ok still owed to
+        the handshake (or to a damaged line) has arrived when it comes; a
+        refused M110, or no barrier answer, sends both again.
+        """
         m110 = protocol.format_line(0, "M110 N0")
         for _ in range(attempts):
             self._write(m110)
-            deadline = time.monotonic() + self.settings.response_timeout_s
+            self._write("M105")
+            deadline = time.monotonic() + min(self.settings.response_timeout_s, 2.0)
             refused = False
             while True:
                 line = self._read_line(deadline)
@@ -527,7 +536,7 @@ class PrintHost:
                     raise _Stop(FAILED, f"printer error: {reply.message}", listening=False)
                 if reply.kind in (protocol.RESEND, protocol.ERROR):
                     refused = True
-                elif reply.kind == protocol.OK:
+                elif reply.kind == protocol.OK and reply.temperatures:
                     if not refused:
                         return
                     break

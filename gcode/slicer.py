@@ -179,12 +179,16 @@ def placed_as_is(mesh: Mesh) -> PlacedMesh:
 # layer plans
 
 def uniform_plan(height_mm: float, layer_height_mm: float,
-                 first_layer_height_mm: float) -> LayerPlan:
+                 first_layer_height_mm: float, min_last_layer_mm: float | None = None
+                 ) -> LayerPlan:
     """First layer ``[0, first_layer_height_mm]``, then layers of
     ``layer_height_mm`` while their top stays at or below ``height_mm``.
 
-    The unprinted remainder at the top is thinner than one layer. A part
-    thinner than the first layer gets one layer ``[0, height_mm]``.
+    The remainder at the top is thinner than one layer. It is left unprinted,
+    unless ``min_last_layer_mm`` is given and the remainder is at least that
+    thick: then a thinner last layer ends exactly at the top (a 20 mm cube at
+    0.32 mm stays 20 mm tall). A part thinner than the first layer gets one
+    layer ``[0, height_mm]``.
     """
     for name, value in (("height_mm", height_mm), ("layer_height_mm", layer_height_mm),
                         ("first_layer_height_mm", first_layer_height_mm)):
@@ -197,6 +201,9 @@ def uniform_plan(height_mm: float, layer_height_mm: float,
     tops = np.minimum(first_layer_height_mm + layer_height_mm * np.arange(count + 1), height_mm)
     bottoms = np.concatenate([[0.0], tops[:-1]])
     layers = tuple((float(b), float(t)) for b, t in zip(bottoms, tops))
+    rest = height_mm - layers[-1][1]
+    if min_last_layer_mm is not None and rest > tol and rest >= min_last_layer_mm - tol:
+        layers = layers + ((layers[-1][1], float(height_mm)),)
     return LayerPlan(layers=layers, kind="uniform")
 
 
@@ -250,7 +257,8 @@ def plan_for(placed: PlacedMesh, layer_height_mm: float, printer: PrinterSetting
     uniform at ``layer_height_mm``."""
     if slicer_settings.adaptive:
         return adaptive_plan(placed, printer, slicer_settings)
-    return uniform_plan(placed.height_mm, layer_height_mm, printer.first_layer_height_mm)
+    return uniform_plan(placed.height_mm, layer_height_mm, printer.first_layer_height_mm,
+                        min_last_layer_mm=printer.min_layer_height_mm)
 
 
 # ---------------------------------------------------------------------------

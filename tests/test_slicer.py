@@ -165,6 +165,12 @@ def test_uniform_plan_starts_with_the_first_layer_and_stays_under_the_top():
     assert uniform_plan(0.1, 0.2, 0.3).layers == ((0.0, 0.1),)
     with pytest.raises(ValueError):
         uniform_plan(10.0, 0.0, 0.2)
+    # a remainder of at least the printer's thinnest layer is printed as a thinner last layer
+    topped = uniform_plan(20.0, 0.32, 0.2, min_last_layer_mm=0.08)
+    assert len(topped) == 63 and topped.layers[-1] == pytest.approx((19.72, 20.0))
+    assert uniform_plan(10.05, 0.3, 0.2, min_last_layer_mm=0.08).layers[-1] == pytest.approx(
+        (9.8, 10.05))
+    assert len(uniform_plan(9.85, 0.3, 0.2, min_last_layer_mm=0.08)) == 1 + 32   # 0.05 left
 
 
 def test_adaptive_plan_is_thick_on_walls_and_thin_near_the_poles():
