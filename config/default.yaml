@@ -58,6 +58,7 @@ toolpaths:
   infill_pattern: "grid"
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
   infill_overlap_percent: 25.0   # sparse infill reaches this % of a width into the walls
+  connect_infill: true   # join neighbouring sparse infill lines with a short extrusion inside the part (at most two line spacings) instead of a travel
   skin_overlap_percent: 0.0   # solid infill reaches this % of a width into the walls
   solid_infill_below_area_mm2: 70.0   # an island whose infill area is smaller than this is filled solid
   top_layers: 4

@@ -192,7 +192,8 @@ def record(result: SliceRun, written: dict) -> dict:
             "filament_g": result.outputs["gcode"]["filament_g"],
             "gcode": result.outputs["gcode"]} if "gcode" in result.outputs else {}),
         "warnings": [f"{result.mesh.name}: {w}" for w in result.mesh.warnings]
-                    + list(result.sliced.warnings),
+                    + list(result.sliced.warnings)
+                    + list(result.outputs.get("gcode", {}).get("warnings", [])),
     }
 
 

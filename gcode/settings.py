@@ -36,14 +36,16 @@ class SettingsError(ValueError):
 @dataclass(frozen=True)
 class PrinterSettings:
     name: str = setting("Generic Marlin 220x220x250", doc="shown in G-code headers")
-    bed_x_mm: float = setting(220.0, above=0, max=2000)
-    bed_y_mm: float = setting(220.0, above=0, max=2000)
-    max_z_mm: float = setting(250.0, above=0, max=2000)
+    bed_x_mm: float = setting(220.0, above=0, max=2000, doc="printable bed width (X)")
+    bed_y_mm: float = setting(220.0, above=0, max=2000, doc="printable bed depth (Y)")
+    max_z_mm: float = setting(250.0, above=0, max=2000, doc="printable height (Z)")
     nozzle_diameter_mm: float = setting(0.4, min=0.05, max=3.0)
     filament_diameter_mm: float = setting(1.75, min=0.5, max=5.0)
     filament_density_g_cm3: float = setting(1.24, above=0, max=20, doc="PLA 1.24")
-    min_layer_height_mm: float = setting(0.08, above=0, max=5.0)
-    max_layer_height_mm: float = setting(0.32, above=0, max=5.0)
+    min_layer_height_mm: float = setting(0.08, above=0, max=5.0,
+                                         doc="thinnest layer (the optimizer's lower bound on h)")
+    max_layer_height_mm: float = setting(0.32, above=0, max=5.0,
+                                         doc="thickest layer (the optimizer's upper bound on h)")
     first_layer_height_mm: float = setting(0.2, above=0, max=5.0)
     z_step_mm: float = setting(0.04, min=0, max=1.0,
                                doc="layer heights are snapped to multiples of it; 0 disables")
@@ -64,7 +66,7 @@ class PrinterSettings:
 @dataclass(frozen=True)
 class MeshSettings:
     max_facets: int = setting(5_000_000, min=1, doc="models with more facets are refused")
-    max_file_size_mb: float = setting(512.0, above=0)
+    max_file_size_mb: float = setting(512.0, above=0, doc="larger model files are refused")
     merge_tolerance_mm: float = setting(1e-5, min=0, max=0.01,
                                         doc="vertices closer than this are one vertex")
 
@@ -83,13 +85,15 @@ class ObjectiveSettings:
 
 @dataclass(frozen=True)
 class OptimizerSettings:
-    iterations: int = setting(200, min=1, max=100_000)
-    population: int = setting(20, min=3, max=10_000)
-    seed: int = setting(1, min=0)
-    initial_head_angle_rad: float = setting(math.pi / 4, min=-10, max=10)
+    iterations: int = setting(200, min=1, max=100_000, doc="GSO iterations")
+    population: int = setting(20, min=3, max=10_000, doc="GSO members")
+    seed: int = setting(1, min=0, doc="random seed; a seed gives one result")
+    initial_head_angle_rad: float = setting(math.pi / 4, min=-10, max=10,
+                                            doc="initial head angle of every member")
     head_constant_a: int = setting(
         0, min=0, max=1000, doc="a of eqs. 15/18; 0 means round(sqrt(dimensions + 1))")
-    scrounger_fraction: float = setting(0.8, min=0, max=1)
+    scrounger_fraction: float = setting(0.8, min=0, max=1,
+                                        doc="share of the non-producers that scrounge (eq. 16)")
     seed_facet_normals: bool = setting(True, doc="start members on the dominant facet normals")
     polish: bool = setting(True, doc="refine the best point locally on the exact objective")
     fit_build_volume: bool = setting(True, doc="directions whose part does not fit are infeasible")
@@ -141,6 +145,9 @@ class ToolpathSettings:
     infill_overlap_percent: float = setting(
         25.0, min=0, max=100, doc="sparse infill lines run on this % of a width into the walls "
                            "(measured along the line)")
+    connect_infill: bool = setting(
+        True, doc="join neighbouring sparse infill lines with a short extrusion inside the part "
+                  "(at most two line spacings) instead of a travel")
     skin_overlap_percent: float = setting(
         0.0, min=0, max=100, doc="solid infill lines run on this % of a width into the walls "
                            "(along the line); 0 keeps 100 % infill volume-exact")

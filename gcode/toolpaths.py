@@ -16,12 +16,15 @@ For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
   ``s`` and alternate +/- ``infill_angle_deg``;
 * sparse infill: rectilinear (one direction per layer, alternating) or grid
   (both directions every layer) at ``infill_percent``, anchored to the bed so
-  lines stack; 100 % makes every layer solid;
+  lines stack, neighbours joined by short extrusions inside the part
+  (``connect_infill``); islands with less infill area than
+  ``solid_infill_below_area_mm2`` are solid; 100 % makes every layer solid;
 * skirt or brim on the first layer;
 * order and travel: islands nearest-first, walls (``wall_order``), then
-  solid, then sparse infill; a loop starts at its vertex nearest the head; a
-  travel retracts when it is longer than ``retract_min_travel_mm`` or leaves
-  the part.
+  solid, then sparse infill; a loop starts at its vertex nearest the head;
+  hatch lines run column by column (one per lobe of a concave shape),
+  zigzagging; a travel retracts when it is longer than
+  ``retract_min_travel_mm`` or leaves the part.
 
 Paths are simplified to ``resolution_mm`` (no segment shorter than it where a
 vertex can go). Geometry is shapely (GEOS) plus numpy; this module knows
@@ -40,7 +43,7 @@ from shapely.geometry.base import BaseGeometry
 
 from gcode.errors import InputError
 from gcode.settings import PrinterSettings, ToolpathSettings
-from gcode.types import ExtrusionPath, LayerToolpaths, SlicedModel, SliceLayer, Toolpaths
+from gcode.types import ExtrusionPath, LayerToolpaths, SlicedModel, Toolpaths
 
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
@@ -144,7 +147,7 @@ def _polygon_edges(region: BaseGeometry) -> np.ndarray:
 
 
 def hatch(region: BaseGeometry, spacing_mm: float, angle_rad: float,
-          phase_mm: float = 0.0) -> list[np.ndarray]:
+          phase_mm: float = 0.0, min_length_mm: float = 1e-9) -> list[np.ndarray]:
     """Parallel lines at ``angle_rad`` clipped to ``region``, in zigzag order.
 
     Lines sit at ``phase_mm + k * spacing_mm`` across their direction,
@@ -152,7 +155,8 @@ def hatch(region: BaseGeometry, spacing_mm: float, angle_rad: float,
     Scanline fill in numpy: every ring edge is crossed with the lines its
     y-range spans (half-open, so a vertex on a line counts once), crossings
     are sorted along each line and paired even-odd. Returns (2, 2) float
-    arrays (start, end); alternate lines run backwards.
+    arrays (start, end), in columns that zigzag (see :func:`_chain_order`);
+    pieces shorter than ``min_length_mm`` are left out.
     """
     if region is None or region.is_empty or spacing_mm <= 0:
         return []
@@ -185,7 +189,7 @@ def hatch(region: BaseGeometry, spacing_mm: float, angle_rad: float,
     a = a[a + 1 < total]
     a = a[k[a + 1] == k[a]]
     xa, xb, yk, kk = x[a], x[a + 1], y[a], k[a]
-    keep = xb - xa > 1e-9
+    keep = xb - xa > max(min_length_mm, 1e-9)
     xa, xb, yk, kk = xa[keep], xb[keep], yk[keep], kk[keep]
     if len(xa) == 0:
         return []
@@ -471,6 +475,8 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
     if settings.infill_percent >= 100.0:
         return [None] * n
     out: list[BaseGeometry | None] = []
+    for layer in layers:
+        shapely.prepare(layer.region)   # containment tests below skip most overlays
     for i in range(n):
         below, above, off = _skin_window(layers, i, settings)
         if off:
@@ -483,6 +489,8 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
         inside = shapely.union_all(parts) if len(parts) > 1 else parts[0]
         covered = inside
         for j in below + above:
+            if shapely.contains(layers[j].region, covered):
+                continue
             covered = covered.intersection(layers[j].region)
             if covered.is_empty:
                 break
@@ -540,6 +548,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
     density = settings.infill_percent / 100.0
     solid_overlap = settings.skin_overlap_percent / 100.0 * w
     sparse_overlap = settings.infill_overlap_percent / 100.0 * w
+    res = settings.resolution_mm
     islands, lost = [], 0.0
     speeds = _speeds(layer, settings)
     for iw in walls:
@@ -553,31 +562,67 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
             else:
                 solid = None
                 if not solid_region.is_empty and shapely.intersects(solid_region, inside):
-                    solid = inside.intersection(solid_region)
-                    # slivers narrower than half a line go to the sparse side
+                    # the layer's solid region lies inside its islands' insides already
+                    solid = solid_region if len(walls) == 1 else inside.intersection(solid_region)
+                    # slivers narrower than half a line go to the sparse side (an opening
+                    # only shrinks, so the result stays inside)
                     solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
-                        s / 4, quad_segs=_QUAD_SEGS).intersection(inside)
+                        s / 4, quad_segs=_QUAD_SEGS)
                     if solid.is_empty:
                         solid = None
                 sparse = inside if solid is None else inside.difference(solid)
             if solid is not None:
-                solid_lines = extend_segments(hatch(solid, s, solid_angle, phase_mm=s / 2),
+                solid_lines = extend_segments(hatch(solid, s, solid_angle, s / 2, res),
                                               solid_overlap)
             if sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
-                    sparse_lines = (hatch(sparse, spacing, angle, s / 2)
-                                    + hatch(sparse, spacing, -angle, s / 2))
+                    first = extend_segments(hatch(sparse, spacing, angle, s / 2, res), sparse_overlap)
+                    second = extend_segments(hatch(sparse, spacing, -angle, s / 2, res),
+                                             sparse_overlap)
+                    if settings.connect_infill:   # each direction's lines among themselves
+                        first = connect_lines(first, iw.island, 2.0 * spacing)
+                        second = connect_lines(second, iw.island, 2.0 * spacing)
+                    sparse_lines = first + second
                 else:
                     spacing = s / density
                     sparse_lines = hatch(sparse, spacing, angle if layer.index % 2 == 0
-                                         else -angle, s / 2)
-                sparse_lines = extend_segments(sparse_lines, sparse_overlap)
+                                         else -angle, s / 2, res)
+                    sparse_lines = extend_segments(sparse_lines, sparse_overlap)
+                    if settings.connect_infill:
+                        sparse_lines = connect_lines(sparse_lines, iw.island, 2.0 * spacing)
         hint = np.asarray(iw.island.exterior.coords[0])[:2]
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
                                width_mm=w, speeds=speeds))
     return islands, lost
+
+
+def connect_lines(lines: list[np.ndarray], within: BaseGeometry,
+                  max_gap_mm: float) -> list[np.ndarray]:
+    """Join consecutive polylines whose gap (end of one to start of the next) is
+    at most ``max_gap_mm`` and runs inside ``within``: one extrusion instead of
+    a travel. lines: (n_i, 2) arrays in print order; returns fewer, longer ones."""
+    if len(lines) < 2:
+        return lines
+    ends = np.array([line[-1] for line in lines[:-1]])
+    starts = np.array([line[0] for line in lines[1:]])
+    join = np.hypot(*(starts - ends).T) <= max_gap_mm
+    idx = np.flatnonzero(join)
+    if len(idx):
+        shapely.prepare(within)
+        inside = shapely.covers(within, shapely.linestrings(np.stack([ends[idx], starts[idx]],
+                                                                     axis=1)))
+        join[idx[~inside]] = False
+    out, run = [], [lines[0]]
+    for line, joined in zip(lines[1:], join):
+        if joined:
+            run.append(line)
+        else:
+            out.append(np.concatenate(run) if len(run) > 1 else run[0])
+            run = [line]
+    out.append(np.concatenate(run) if len(run) > 1 else run[0])
+    return out
 
 
 def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -595,7 +640,7 @@ def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarr
     if len(lines) < 2:
         return lines
     d_first = ((lines[0][0] - position) ** 2).sum()
-    d_last = ((lines[-1][1] - position) ** 2).sum()
+    d_last = ((lines[-1][-1] - position) ** 2).sum()
     if d_last < d_first:
         return [seg[::-1] for seg in reversed(lines)]
     return lines

@@ -192,8 +192,9 @@ class MoveProgram:
     kind: np.ndarray           # (m,) int8 index into MOVE_KINDS
     layer: np.ndarray          # (m,) int32
     start_xyz: tuple[float, float, float]   # where the head is before the first move
-    layer_z_mm: tuple[float, ...]
+    layer_z_mm: tuple[float, ...]          # per layer of the toolpaths, in order
     layer_height_mm: tuple[float, ...]
+    layer_index: tuple[int, ...] = ()      # the slice index of each of those layers
 
     def __len__(self) -> int:
         return int(len(self.e_mm))

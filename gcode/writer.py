@@ -152,7 +152,8 @@ def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
         xyz=frozen_array(xyz), e_mm=frozen_array(e), feed_mm_s=frozen_array(feed),
         kind=frozen_array(kind), layer=frozen_array(layer), start_xyz=_START_XYZ,
         layer_z_mm=tuple(lt.z_mm for lt in toolpaths.layers),
-        layer_height_mm=tuple(lt.height_mm for lt in toolpaths.layers))
+        layer_height_mm=tuple(lt.height_mm for lt in toolpaths.layers),
+        layer_index=tuple(lt.index for lt in toolpaths.layers))
 
 
 @dataclass(frozen=True)
@@ -325,7 +326,9 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         for i, tc in zip(ext_idx[change].tolist(), t[change].tolist()):
             prefix[i] = f";TYPE:{type_names[tc]}"
     cum_t = np.cumsum(times_s) if len(times_s) == m else np.zeros(m)
-    positions = {v: n for n, v in enumerate(sorted(set(np.unique(layer).tolist())))}
+    # a layer without any move (an empty region) gets no header; positions stay the plan's
+    order = program.layer_index or tuple(sorted(set(np.unique(layer).tolist())))
+    positions = {int(v): n for n, v in enumerate(order)}
     for i in np.flatnonzero(layer_start).tolist():
         n = positions[int(layer[i])]
         done = float(cum_t[i - 1]) if i > 0 else 0.0

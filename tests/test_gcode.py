@@ -303,3 +303,31 @@ def test_cli_slice_json_and_user_errors(tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.strip().count("\n") == 0 and "--infill 150" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_empty_middle_layer_keeps_every_other_layer_at_its_z():
+    from shapely.geometry import MultiPolygon, box
+
+    from gcode.settings import ToolpathSettings
+    from gcode.toolpaths import generate_toolpaths
+    from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
+    from gcode.writer import HeaderInfo, build_program, render_gcode
+
+    regions = [MultiPolygon([box(100, 100, 110, 110)])] * 3 + [MultiPolygon()] + \
+        [MultiPolygon([box(100, 100, 110, 110)])] * 2
+    layers = tuple(SliceLayer(i, 0.2 * i, 0.2 * (i + 1), 0.2 * i + 0.1, r)
+                   for i, r in enumerate(regions))
+    v = np.array([[100, 100, 0], [110, 100, 0], [100, 110, 0], [100, 100, 1.2]])
+    mesh = Mesh("m", v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+                np.zeros((4, 3)), np.ones(4), True, 1.0)
+    sliced = SlicedModel(PlacedMesh(mesh, v, np.eye(3), np.zeros(3)),
+                         LayerPlan(tuple((l.z_bottom_mm, l.z_top_mm) for l in layers)), layers)
+    settings, printer, gsettings = ToolpathSettings(), PrinterSettings(), GcodeSettings()
+    program = build_program(generate_toolpaths(sliced, settings, printer), settings, printer)
+    header = HeaderInfo("m", 4, (0, 0, 1), 0, 0, 0.2, 0.2, 6, "uniform", 0, 0, None, 1.0, "fixed")
+    text, _ = render_gcode(program, estimate_times(program, gsettings), header, printer,
+                           gsettings, settings)
+    parsed = parse_gcode(text)
+    assert parsed.z_mismatch == []
+    assert parsed.layer_z == pytest.approx([0.2, 0.4, 0.6, 1.0, 1.2])
+    assert ";LAYER:4" in text and ";LAYER:3" not in text

@@ -154,7 +154,7 @@ def test_top_skin_over_a_step_and_solid_alternates_45():
 def test_sparse_infill_density(pattern, percent):
     square = box(60, 60, 160, 160)
     settings = ToolpathSettings(infill_percent=percent, infill_pattern=pattern,
-                                infill_overlap_percent=0, adhesion="none")
+                                infill_overlap_percent=0, adhesion="none", connect_infill=False)
     tp = generate_toolpaths(stack([square] * 20), settings, PRINTER)
     layer = tp.layers[6]
     s = flow_spacing_mm(W, 0.2)
@@ -173,7 +173,8 @@ def test_sparse_infill_density(pattern, percent):
 def test_infill_overlap_reaches_into_walls():
     square = box(60, 60, 120, 120)
     s = flow_spacing_mm(W, 0.2)
-    settings = ToolpathSettings(infill_percent=20, infill_overlap_percent=25, adhesion="none")
+    settings = ToolpathSettings(infill_percent=20, infill_overlap_percent=25, adhesion="none",
+                                connect_infill=False)
     tp = generate_toolpaths(stack([square] * 12), settings, PRINTER)
     inside = square.buffer(-2 * s, join_style="mitre")
     infill = [p for p in tp.layers[6].paths if p.kind == "infill"]
@@ -312,3 +313,28 @@ def test_hatch_runs_columns_of_a_concave_shape_one_after_the_other():
     assert np.allclose(np.sort(travel)[:-1], spacing)
     total = sum(np.linalg.norm(seg[1] - seg[0]) for seg in segs)
     assert total * spacing == pytest.approx(u_shape.area, rel=0.01)
+
+
+@pytest.mark.parametrize("pattern", ["rectilinear", "grid"])
+def test_connected_infill_stays_inside_and_saves_travels(pattern):
+    ring = box(60, 60, 160, 160).difference(box(95, 95, 125, 125))
+    plain = ToolpathSettings(infill_pattern=pattern, adhesion="none", connect_infill=False)
+    joined = ToolpathSettings(infill_pattern=pattern, adhesion="none", connect_infill=True)
+    a_layer = generate_toolpaths(stack([ring] * 20), plain, PRINTER).layers[10]
+    a = [p for p in a_layer.paths if p.kind == "infill"]
+    b_layer = generate_toolpaths(stack([ring] * 20), joined, PRINTER).layers[10]
+    b = [p for p in b_layer.paths if p.kind == "infill"]
+    assert len(b) < len(a) / 4
+    spacing = (2 if pattern == "grid" else 1) * flow_spacing_mm(W, 0.2) / 0.2
+    # the same lines are all there, plus connectors of at most two spacings, inside the part
+    lines = sum(p.length_mm for p in a)
+    extra = sum(p.length_mm for p in b) - lines
+    assert 0 < extra < 0.5 * lines
+    for path in b:
+        seg = np.diff(path.points, axis=0)
+        assert np.hypot(*seg.T).max() < 200
+        assert ring.covers(shapely.LineString(path.points))
+    connectors = [np.linalg.norm(p.points[i + 1] - p.points[i]) for p in b
+                  for i in range(1, len(p.points) - 1, 2)]
+    assert max(connectors) <= 2 * spacing + 1e-9
+    assert sum(b_layer.retract) < sum(a_layer.retract) / 4
