@@ -35,7 +35,8 @@ def reference_optimum(mesh, config, grid=8000):
         s = c @ areas
         proj = d @ verts.T
         height = proj.max(axis=1) - proj.min(axis=1)
-        h = np.clip(np.sqrt(2 * k2 * height / (k1 * s)), lo, hi)
+        with np.errstate(divide="ignore"):           # s = 0: no step at all, h = h_max
+            h = np.clip(np.sqrt(2 * k2 * height / (k1 * s)), lo, hi)
         return k1 * s * h / 2 + k2 * height / h
 
     # the grid, the axes and the normals of flat faces (eq. 9 makes Y drop exactly

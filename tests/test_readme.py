@@ -1,7 +1,7 @@
 """The README stays current: its test command is CI's, and it names every key and command."""
 
 import re
-from dataclasses import fields
+from dataclasses import fields, is_dataclass
 
 from conftest import REPO
 from daemon.cli import build_parser
@@ -26,8 +26,11 @@ def test_quick_start_is_two_commands_and_ci_runs_the_second():
 
 
 def test_every_config_key_is_in_the_readme():
-    missing = [f"{name}.{f.name}" for name in vars(Config()) if name != "source"
-               for f in fields(getattr(Config(), name)) if f"`{f.name}`" not in README]
+    config = Config()
+    sections = [name for name, value in vars(config).items() if is_dataclass(value)]
+    assert {"printer", "optimizer", "serial", "daemon"} <= set(sections)
+    missing = [f"{name}.{f.name}" for name in sections
+               for f in fields(getattr(config, name)) if f"`{f.name}`" not in README]
     assert not missing, f"README lacks config keys: {missing}"
 
 
