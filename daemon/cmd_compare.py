@@ -30,7 +30,8 @@ from gcode.baselines import nsga2, objective_map, plan_volume_error, reference_o
 from gcode.mesh import load_mesh
 from gcode.objective import angles_from_directions, evaluate
 from gcode.optimizer import dominant_normals, make_problem, optimize
-from gcode.slicer import adaptive_plan, measure_volume_error, place_mesh, slice_mesh, uniform_plan
+from gcode.slicer import (adaptive_plan, measure_volume_error, place_mesh, slice_mesh,
+                          solid_for_slicing, uniform_plan)
 from gcode.types import Mesh
 
 METHODS = ("DS", "AAD", "NSGA", "GSO", "GSO-paper")
@@ -69,7 +70,7 @@ def _unbounded(config: Config):
 
 def _slice_and_measure(mesh: Mesh, direction, plan_fn, config: Config, samples: int):
     printer = _unbounded(config)
-    placed = place_mesh(mesh, direction, printer)
+    placed = place_mesh(solid_for_slicing(mesh, config.slicer), direction, printer)
     start = time.perf_counter()
     plan = plan_fn(placed)
     sliced = slice_mesh(placed, plan, config.slicer)
@@ -104,7 +105,9 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
         if plan_kind == "uniform":
             dv, t, y, height = evaluate(mesh, d, h, obj)
         else:
-            dv = plan_volume_error(placed, plan, obj)
+            # eq. 8 on the facets as loaded (placed.mesh may carry hole caps)
+            raw = place_mesh(mesh, d, _unbounded(config))
+            dv = plan_volume_error(raw, plan, obj)
             height = placed.height_mm
             t = float(len(plan))
             y = obj.k1 * dv + obj.k2 * t
@@ -123,7 +126,7 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
     record("DS", up, h_min, "uniform", 0, 0.0, uniform(h_min))
     first_min = dataclasses.replace(printer, first_layer_height_mm=h_min)
     start = time.perf_counter()
-    placed_up = place_mesh(mesh, up, _unbounded(config))
+    placed_up = place_mesh(solid_for_slicing(mesh, config.slicer), up, _unbounded(config))
     aad_plan = adaptive_plan(placed_up, first_min, config.slicer)
     aad_s = time.perf_counter() - start
     record("AAD", up, None, "adaptive", 0, aad_s, lambda placed: aad_plan)

@@ -25,7 +25,8 @@ from daemon.cli import config_from_args
 from daemon.config import Config
 from gcode.errors import InputError
 from gcode.mesh import load_mesh
-from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh
+from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
+                          solid_for_slicing)
 from gcode.types import Mesh, Orientation, PlacedMesh, LayerPlan, SlicedModel
 
 
@@ -128,7 +129,7 @@ def slice_from_args(args) -> SliceRun:
     lap("load")
     orientation = _orient(mesh, config, direction, h)
     lap("orient")
-    placed = place_mesh(mesh, orientation.direction, printer)
+    placed = place_mesh(solid_for_slicing(mesh, config.slicer), orientation.direction, printer)
     plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
     lap("plan")
     sliced = slice_mesh(placed, plan, config.slicer)

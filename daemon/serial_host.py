@@ -597,6 +597,8 @@ class PrintHost:
         deadline = self._last_rx + limit
         if self._stall_probe_allowed():
             deadline = min(deadline, self._last_rx + self._stall_s())
+        elif self._blocking and not self._probes_out:
+            deadline = min(deadline, self._last_rx + self.settings.response_timeout_s)
         return deadline
 
     def _stall_s(self) -> float:
@@ -629,6 +631,11 @@ class PrintHost:
                                     f"(line {self._confirmed} of {self._total})")
         elif self._stall_probe_allowed() and quiet >= self._stall_s():
             self._stall_level += 1
+            self._probe()
+        elif (self._blocking and not self._probes_out
+              and quiet >= self.settings.response_timeout_s):
+            # A wait may be silent, but so is a wait whose ok was lost: the probe
+            # is answered after the wait ends, or at once if it already has.
             self._probe()
 
     def _probe(self) -> None:

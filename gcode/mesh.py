@@ -256,3 +256,65 @@ def mesh_from_trimesh(name: str, tm, settings: MeshSettings = MeshSettings()) ->
     vertices = np.asarray(tm.vertices, dtype=np.float64)
     faces = np.asarray(tm.faces, dtype=np.int64)
     return mesh_from_triangles(name, vertices[faces], settings)
+
+
+def close_holes(mesh: Mesh) -> Mesh:
+    """A copy of an open mesh with each hole capped by a fan of facets around
+    the centroid of its boundary loop, so that every cross-section is closed
+    (the bunny's scanned base). A hole whose boundary is not a simple cycle
+    (a non-manifold boundary vertex) is left open. Closed meshes come back as
+    they are.
+    """
+    if mesh.is_closed:
+        return mesh
+    faces = np.asarray(mesh.faces)
+    n = len(mesh.vertices)
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    code = directed[:, 0] * n + directed[:, 1]
+    twin = directed[:, 1] * n + directed[:, 0]
+    boundary = directed[~np.isin(code, twin)]             # directed edges with no twin
+    if len(boundary) == 0:
+        return mesh
+    starts, counts = np.unique(boundary[:, 0], return_counts=True)
+    successor = dict(zip(boundary[:, 0].tolist(), boundary[:, 1].tolist()))
+    branching = set(starts[counts > 1].tolist())
+    centres, caps, seen = [], [], set()
+    for start in successor:
+        if start in seen or start in branching:
+            continue
+        loop, v = [], start
+        while v not in seen and v in successor and v not in branching:
+            seen.add(v)
+            loop.append(v)
+            v = successor[v]
+        if v != start or len(loop) < 3:
+            continue
+        ring = np.array(loop, dtype=np.int64)
+        centre_index = n + len(centres)
+        centres.append(mesh.vertices[ring].mean(axis=0))
+        # the boundary runs a -> b on the existing facets; the cap runs b -> a
+        caps.append(np.stack([np.roll(ring, -1), ring, np.full(len(ring), centre_index)], axis=1))
+    if not caps:
+        return mesh
+    vertices = np.vstack([mesh.vertices, np.array(centres)])
+    cap_faces = np.vstack(caps)
+    cross = np.cross(vertices[cap_faces[:, 1]] - vertices[cap_faces[:, 0]],
+                     vertices[cap_faces[:, 2]] - vertices[cap_faces[:, 0]])
+    doubled = np.linalg.norm(cross, axis=1)
+    keep = doubled > 0
+    cap_faces, cross, doubled = cap_faces[keep], cross[keep], doubled[keep]
+    all_faces = np.vstack([faces, cap_faces])
+    boundary_edges, holes, consistent = _edge_report(all_faces)
+    volume = float(np.einsum("ij,ij->i", vertices[all_faces[:, 0]],
+                             np.cross(vertices[all_faces[:, 1]] - vertices[all_faces[:, 0]],
+                                      vertices[all_faces[:, 2]] - vertices[all_faces[:, 0]])).sum() / 6.0)
+    warnings = tuple(w for w in mesh.warnings if not w.startswith("open mesh")) + (
+        f"{len(caps)} holes capped for slicing ({len(cap_faces)} facets added)",)
+    if boundary_edges:
+        warnings += (f"open mesh: {holes} holes left ({boundary_edges} boundary edges)",)
+    return Mesh(name=mesh.name, vertices=frozen_array(vertices), faces=frozen_array(all_faces),
+                face_normals=frozen_array(np.vstack([mesh.face_normals,
+                                                     cross / doubled[:, None]])),
+                face_areas=frozen_array(np.concatenate([mesh.face_areas, doubled / 2.0])),
+                is_closed=bool(boundary_edges == 0 and consistent), volume_mm3=abs(volume),
+                warnings=warnings)

@@ -22,7 +22,8 @@ from gcode.errors import InputError
 from gcode.estimate import estimate_times
 from gcode.mesh import load_mesh
 from gcode.optimizer import evaluate_fixed, optimize
-from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh
+from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
+                          solid_for_slicing)
 from gcode.toolpaths import generate_toolpaths
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings
 from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel
@@ -122,7 +123,9 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     lap("optimize")
 
     stage("slicing")
-    placed = place_mesh(mesh, orientation.direction, printer)
+    solid = solid_for_slicing(mesh, config.slicer)
+    warnings.extend(f"{mesh.name}: {w}" for w in solid.warnings if w not in mesh.warnings)
+    placed = place_mesh(solid, orientation.direction, printer)
     plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
     sliced = slice_mesh(placed, plan, config.slicer)
     warnings.extend(sliced.warnings)

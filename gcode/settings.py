@@ -105,6 +105,9 @@ class OptimizerSettings:
 @dataclass(frozen=True)
 class SlicerSettings:
     adaptive: bool = setting(False, doc="adaptive layer plan (the paper's AAD) instead of uniform")
+    cap_holes: bool = setting(
+        True, doc="cap the holes of an open mesh before slicing, so every section is closed "
+                  "(the optimizer sees the mesh as loaded)")
     adaptive_area_deviation: float = setting(
         0.05, above=0, max=1,
         doc="AAD: a layer may be as thick as keeps area(bottom xor top section) within this "

@@ -52,6 +52,7 @@ import numpy as np
 import shapely
 
 from gcode.errors import InputError
+from gcode.mesh import close_holes
 from gcode.settings import PrinterSettings, SlicerSettings
 from gcode.types import LayerPlan, Mesh, PlacedMesh, SliceLayer, SlicedModel, frozen_array
 
@@ -128,6 +129,17 @@ def _footprint_angle(xy: np.ndarray, bed_x: float, bed_y: float) -> float | None
         return None
     fitting = candidates[ok]
     return float(fitting[np.argmin(np.abs(fitting))])
+
+
+def solid_for_slicing(mesh: Mesh, settings: SlicerSettings) -> Mesh:
+    """The mesh to slice: an open mesh with its holes capped
+    (:func:`gcode.mesh.close_holes`) when ``settings.cap_holes``, else as it is.
+
+    Without caps a contour that crosses a hole wider than the gap-closing
+    tolerance is lost for the whole layer (57 layers of the bunny lying on its
+    side); the objective is computed on the mesh as loaded either way.
+    """
+    return close_holes(mesh) if settings.cap_holes and not mesh.is_closed else mesh
 
 
 def place_mesh(mesh: Mesh, direction, printer: PrinterSettings) -> PlacedMesh:

@@ -129,3 +129,36 @@ def test_cli_rejection_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert proc.stderr.startswith("slicerd: trunc.stl: truncated binary STL")
+
+
+def test_close_holes_caps_a_cylinder_back_to_its_volume():
+    from gcode.mesh import close_holes, mesh_from_trimesh
+
+    tm = trimesh.creation.cylinder(radius=10, height=20, sections=64)
+    closed = mesh_from_trimesh("cyl.stl", tm)
+    top = tm.triangles_center[:, 2] > 9.999          # drop the top cap's facets
+    opened = mesh_from_triangles("cyl.stl", np.asarray(tm.triangles)[~top])
+    assert not opened.is_closed and any(w.startswith("open mesh: 1 holes") for w in opened.warnings)
+    capped = close_holes(opened)
+    assert capped.is_closed
+    assert capped.volume_mm3 == pytest.approx(closed.volume_mm3, rel=1e-12)
+    assert capped.area_mm2 == pytest.approx(closed.area_mm2, rel=1e-12)
+    assert "1 holes capped for slicing (64 facets added)" in capped.warnings
+    assert close_holes(closed) is closed
+
+
+def test_capped_bunny_slices_without_lost_contours():
+    from gcode.mesh import close_holes
+    from gcode.settings import PrinterSettings
+    from gcode.slicer import place_mesh, slice_mesh, uniform_plan
+
+    capped = close_holes(load_mesh(model_path("bunny.stl")))
+    assert capped.is_closed and capped.facet_count == 69451 + 223
+    # lying on its side (the paper profile's GSO direction) the base holes cut every
+    # section through them; capped, no contour is dropped and the areas run smoothly
+    placed = place_mesh(capped, (-0.0795, 0.9687, -0.2353), PrinterSettings())
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.5, 0.5))
+    assert not any("could not be closed" in w for w in sliced.warnings)
+    area = np.array([layer.region.area for layer in sliced.layers])
+    assert (area[1:-1] > 0).all()
+    assert np.abs(np.diff(area)).max() < 0.2 * area.max()
