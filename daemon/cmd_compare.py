@@ -96,7 +96,10 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
     up = np.array([0.0, 0.0, 1.0])
 
     def uniform(h):
-        return lambda placed: uniform_plan(placed.height_mm, h, h)
+        # a thinner last layer up to the top, as the pipeline prints: the measured
+        # error is then the staircase, not an unprinted band under the top
+        return lambda placed: uniform_plan(placed.height_mm, h, h, min_last_layer_mm=h_min,
+                                           max_layer_mm=printer.max_layer_height_mm)
 
     def record(method, direction, h, plan_kind, evaluations, seconds, plan_fn, extra=None):
         d = np.asarray(direction, dtype=np.float64)
@@ -269,6 +272,18 @@ def _report(results: list[dict], config: Config, plots: list[str]) -> str:
                          f"{ms['NSGA']['seconds']:.3f} s, GSO {ms['GSO']['evaluations']} in "
                          f"{ms['GSO']['seconds']:.3f} s")
         lines += [f"- {n}." for n in notes] + [""]
+    ratios = [r["methods"][m]["volume_error_measured_mm3"] / r["methods"][m]["volume_error_modelled_mm3"]
+              for r in results for m in ("DS", "GSO")
+              if r["methods"][m]["volume_error_modelled_mm3"] > 0]
+    if ratios:
+        lines += ["## Modelled against measured volume error", "",
+                  f"Measured / modelled dV for DS and GSO: {min(ratios):.2f} .. {max(ratios):.2f}. "
+                  "Eq. 3 counts, per layer and facet, the whole triangle between the stair and the "
+                  "slope (h^2 cos / (2 sin)); a slicer that cuts each layer at its mid-height leaves "
+                  "half of it outside and half inside, two triangles of a quarter each, so for sloped "
+                  "faces the measured symmetric difference is about half of eq. 8. Faces the model "
+                  "counts as 0 (flat, eq. 9; vertical) still cost a little measured volume where a "
+                  "layer boundary does not meet them exactly.", ""]
     lines += ["## Against the paper's published numbers", "",
               "The paper's Tables 1 and 2 (below) put GSO first on both volume error and slices "
               "for all three models. Its volume errors (0.21 mm^3 for the bunny) cannot follow from "

@@ -399,7 +399,7 @@ class PrintHost:
         self._repeat_n: int | None = None
         self._repeat_count = 0
         self._doubt = False
-        self._sync_due = False
+        self._all_accepted = False
         self._resends = 0
         self._timeouts = 0
         self._probes = 0
@@ -573,20 +573,30 @@ class PrintHost:
                     and self._since_probe >= self.settings.sync_probe_lines
                     and not self._probes_out):
                 self._probe()
-        if self._sync_due and not self._inflight:
-            # The job is sent but an ok went missing on the way: ask the printer.
-            self._sync_due = False
-            self._doubt = False
-            self._send_job_line(self._total, _SYNC)
+    def _job_entries_in_flight(self) -> bool:
+        return any(e.kind != _PROBE for e in self._inflight)
 
     def _finished(self) -> bool:
-        if self._cursor <= self._total or self._inflight:
+        """All lines sent and answered; after any doubt, proven by the printer.
+
+        ``Resend: total+1`` means the printer's last line is the job's last: it
+        has every line, whatever became of the oks. It is what the printer
+        answers when the last line is sent once more (the sync).
+        """
+        if self._cursor <= self._total:
             return False
-        if self._doubt:
-            self._sync_due = True
-            self._fill()
+        if self._all_accepted:
+            return True
+        if self._job_entries_in_flight():
             return False
-        return not self._sync_due
+        if self._inflight:
+            self._doubt = True          # probes whose answers went to other entries
+        if not self._doubt:
+            return True
+        if not self._paused():
+            self._doubt = False
+            self._send_job_line(self._total, _SYNC)
+        return False
 
     # receiving
     def _next_deadline(self, now: float) -> float | None:
@@ -607,7 +617,7 @@ class PrintHost:
         return base * (2 ** min(self._stall_level, 16))
 
     def _stall_probe_allowed(self) -> bool:
-        return (not self._blocking and
+        return (not self._blocking and self._probes_out < 2 and
                 self._inflight_bytes + PROBE_BYTES <= self.settings.rx_buffer_size)
 
     def _on_quiet(self) -> None:
@@ -710,7 +720,8 @@ class PrintHost:
                         self._pop()
                     self._oks_since_rewind += i
                     return
-        self._pop()
+        if self._pop().kind == _PROBE:
+            self._doubt = True   # a plain ok cannot answer M105: the count has slipped
 
     def _on_resend(self, number: int | None) -> None:
         if number is None:
@@ -718,14 +729,13 @@ class PrintHost:
         if number < 1 or number > self._highest_sent + 1:
             raise _Stop(FAILED, f"printer asked for line {number}, but lines 1..."
                                 f"{self._highest_sent} were sent")
+        if number == self._total + 1 and self._highest_sent == self._total:
+            # "Send me the line after your last one": the printer has them all.
+            self._all_accepted = True
+            self._cursor = self._total + 1
+            return
         if number == self._rewind_n and self._oks_since_rewind < self._stale_due:
             self._doubt = True   # most likely an echo of the request already served
-            return
-        if number == self._highest_sent + 1 and self._cursor > self._total:
-            # "Send me the line after your last one": the printer has them all.
-            self._doubt = False
-            self._sync_due = False
-            self._rewind_n, self._stale_due = None, 0
             return
         if number == self._repeat_n:
             self._repeat_count += 1

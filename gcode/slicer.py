@@ -191,16 +191,17 @@ def placed_as_is(mesh: Mesh) -> PlacedMesh:
 # layer plans
 
 def uniform_plan(height_mm: float, layer_height_mm: float,
-                 first_layer_height_mm: float, min_last_layer_mm: float | None = None
-                 ) -> LayerPlan:
+                 first_layer_height_mm: float, min_last_layer_mm: float | None = None,
+                 max_layer_mm: float | None = None) -> LayerPlan:
     """First layer ``[0, first_layer_height_mm]``, then layers of
     ``layer_height_mm`` while their top stays at or below ``height_mm``.
 
     The remainder at the top is thinner than one layer. It is left unprinted,
     unless ``min_last_layer_mm`` is given and the remainder is at least that
     thick: then a thinner last layer ends exactly at the top (a 20 mm cube at
-    0.32 mm stays 20 mm tall). A part thinner than the first layer gets one
-    layer ``[0, height_mm]``.
+    0.32 mm stays 20 mm tall). A thinner remainder is added to the last layer
+    when that keeps it within ``max_layer_mm``. A part thinner than the first
+    layer gets one layer ``[0, height_mm]``.
     """
     for name, value in (("height_mm", height_mm), ("layer_height_mm", layer_height_mm),
                         ("first_layer_height_mm", first_layer_height_mm)):
@@ -216,6 +217,9 @@ def uniform_plan(height_mm: float, layer_height_mm: float,
     rest = height_mm - layers[-1][1]
     if min_last_layer_mm is not None and rest > tol and rest >= min_last_layer_mm - tol:
         layers = layers + ((layers[-1][1], float(height_mm)),)
+    elif (max_layer_mm is not None and rest > tol and len(layers) > 1
+          and height_mm - layers[-1][0] <= max_layer_mm + tol):
+        layers = layers[:-1] + ((layers[-1][0], float(height_mm)),)
     return LayerPlan(layers=layers, kind="uniform")
 
 
@@ -270,7 +274,8 @@ def plan_for(placed: PlacedMesh, layer_height_mm: float, printer: PrinterSetting
     if slicer_settings.adaptive:
         return adaptive_plan(placed, printer, slicer_settings)
     return uniform_plan(placed.height_mm, layer_height_mm, printer.first_layer_height_mm,
-                        min_last_layer_mm=printer.min_layer_height_mm)
+                        min_last_layer_mm=printer.min_layer_height_mm,
+                        max_layer_mm=printer.max_layer_height_mm)
 
 
 # ---------------------------------------------------------------------------

@@ -169,7 +169,8 @@ def test_a_silent_g28_is_not_a_timeout(rig):
                         home_time_s=1.5, keepalive_s=10.0)
     result = host.stream(["G28", "G1 X5 F6000"])
     assert result.state == DONE, result.message
-    assert (result.timeouts, result.probes) == (0, 0)
+    assert result.timeouts == 0
+    assert result.probes <= 1        # one M105 asks whether the wait's ok was lost
     assert result.seconds >= 1.5
 
 

@@ -171,6 +171,9 @@ def test_uniform_plan_starts_with_the_first_layer_and_stays_under_the_top():
     assert uniform_plan(10.05, 0.3, 0.2, min_last_layer_mm=0.08).layers[-1] == pytest.approx(
         (9.8, 10.05))
     assert len(uniform_plan(9.85, 0.3, 0.2, min_last_layer_mm=0.08)) == 1 + 32   # 0.05 left
+    # ... unless the last layer may take it: then it ends at the top, 0.35 mm thick
+    merged = uniform_plan(9.85, 0.3, 0.2, min_last_layer_mm=0.08, max_layer_mm=0.4)
+    assert len(merged) == 1 + 32 and merged.layers[-1] == pytest.approx((9.5, 9.85))
 
 
 def test_adaptive_plan_is_thick_on_walls_and_thin_near_the_poles():
