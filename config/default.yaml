@@ -1,25 +1,25 @@
 # slicerd default profile: a generic 220 x 220 x 250 mm Marlin printer, 0.4 mm nozzle,
 # 1.75 mm PLA. These values equal the built-in defaults that slicerd uses without
-# --config (tests keep them in step; regenerate with: slicerd config > config/default.yaml).
+# --config (a test keeps them in step; `slicerd config` prints the effective profile).
 # Copy it and change what differs for your printer. Every key is checked: an unknown
 # key or an out-of-range value is refused with a one-line error.
 
 printer:
   name: "Generic Marlin 220x220x250"   # shown in G-code headers
-  bed_x_mm: 220.0
-  bed_y_mm: 220.0
-  max_z_mm: 250.0
+  bed_x_mm: 220.0   # printable bed width (X)
+  bed_y_mm: 220.0   # printable bed depth (Y)
+  max_z_mm: 250.0   # printable height (Z)
   nozzle_diameter_mm: 0.4
   filament_diameter_mm: 1.75
   filament_density_g_cm3: 1.24   # PLA 1.24
-  min_layer_height_mm: 0.08
-  max_layer_height_mm: 0.32
+  min_layer_height_mm: 0.08   # thinnest layer (the optimizer's lower bound on h)
+  max_layer_height_mm: 0.32   # thickest layer (the optimizer's upper bound on h)
   first_layer_height_mm: 0.2
   z_step_mm: 0.04   # layer heights are snapped to multiples of it; 0 disables
 
 mesh:
   max_facets: 5000000   # models with more facets are refused
-  max_file_size_mb: 512.0
+  max_file_size_mb: 512.0   # larger model files are refused
   merge_tolerance_mm: 1.0e-05   # vertices closer than this are one vertex
 
 objective:
@@ -28,12 +28,12 @@ objective:
   flat_tolerance_deg: 0.5   # facets this close to a layer plane make no step (eq. 9)
 
 optimizer:
-  iterations: 200
-  population: 20
-  seed: 1
-  initial_head_angle_rad: 0.7853981633974483
+  iterations: 200   # GSO iterations
+  population: 20   # GSO members
+  seed: 1   # random seed; a seed gives one result
+  initial_head_angle_rad: 0.7853981633974483   # initial head angle of every member
   head_constant_a: 0   # a of eqs. 15/18; 0 means round(sqrt(dimensions + 1))
-  scrounger_fraction: 0.8
+  scrounger_fraction: 0.8   # share of the non-producers that scrounge (eq. 16)
   seed_facet_normals: true   # start members on the dominant facet normals
   polish: true   # refine the best point locally on the exact objective
   fit_build_volume: true   # directions whose part does not fit are infeasible
@@ -41,6 +41,7 @@ optimizer:
 
 slicer:
   adaptive: false   # adaptive layer plan (the paper's AAD) instead of uniform
+  cap_holes: true   # cap the holes of an open mesh before slicing, so every section is closed (the optimizer sees the mesh as loaded)
   adaptive_area_deviation: 0.05   # AAD: a layer may be as thick as keeps area(bottom xor top section) within this fraction of the bottom section's area (paper: 5 %)
   adaptive_area_threshold_mm2: 0.28   # AAD: ... or within this absolute area (paper: 0.28 mm^2)
   min_loop_area_mm2: 0.01   # smaller loops are dropped
@@ -57,9 +58,9 @@ toolpaths:
   infill_percent: 20.0
   infill_pattern: "grid"
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
-  infill_overlap_percent: 25.0   # sparse infill reaches this % of a width into the walls
+  infill_overlap_percent: 25.0   # sparse infill lines run on this % of a width into the walls (measured along the line)
   connect_infill: true   # join neighbouring sparse infill lines with a short extrusion inside the part (at most two line spacings) instead of a travel
-  skin_overlap_percent: 0.0   # solid infill reaches this % of a width into the walls
+  skin_overlap_percent: 0.0   # solid infill lines run on this % of a width into the walls (along the line); 0 keeps 100 % infill volume-exact
   solid_infill_below_area_mm2: 70.0   # an island whose infill area is smaller than this is filled solid
   top_layers: 4
   bottom_layers: 3

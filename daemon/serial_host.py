@@ -47,8 +47,10 @@ Flow control is an explicit state machine:
   printer's ``Resend: last+1`` proves it has every line.
 - Silence (nothing heard for ``response_timeout_s``; ``busy:`` and ``T:``
   reports count as heard, and while M109/M190/G28/G29/G4/M400 runs the limit
-  is ``blocking_timeout_s``) is probed with M105, then the last line is sent
-  again, then the job fails. Each step counts as a timeout.
+  is ``blocking_timeout_s``, with one uncounted M105 after
+  ``response_timeout_s`` in case the wait's ok was lost) is probed with M105,
+  then the last line is sent again, then the job fails. Each step counts as a
+  timeout.
 - ``start`` during a job: interrupted at once. A fatal ``Error:`` (halt,
   thermal runaway, ...): failed with the firmware's words; a port that closes:
   failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after

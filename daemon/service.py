@@ -122,7 +122,9 @@ class PrinterLink:
                      port, entry.virtual_time_scale)
         elif not os.path.exists(port):
             raise LinkError(f"serial port {port}: no such device")
-        host = PrintHost(port, config.serial, baud=entry.baud)
+        # a virtual printer's pty has no UART: no baud, so no link utilization that
+        # would compare its speed with one
+        host = PrintHost(port, config.serial, baud=0 if virtual is not None else entry.baud)
         link = cls(entry, host, virtual)
         try:
             link.info = host.connect()
