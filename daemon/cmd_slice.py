@@ -102,6 +102,8 @@ def _orient(mesh: Mesh, config: Config, direction, layer_height_mm) -> Orientati
 
 def slice_from_args(args) -> SliceRun:
     config = config_from_args(args)
+    if getattr(args, "infill", None) is not None and not getattr(args, "output", None):
+        raise InputError("--infill applies to the G-code: add -o OUT.gcode")
     if getattr(args, "adaptive", False):
         config = dataclasses.replace(config, slicer=dataclasses.replace(config.slicer,
                                                                          adaptive=True))

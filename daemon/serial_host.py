@@ -142,11 +142,11 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
     if isinstance(job, (str, os.PathLike)):
         path = Path(job)
         try:
-            text = path.read_text(encoding="ascii")
+            # comments may carry UTF-8 (slicers write "°C" in them); the commands that
+            # are sent must be ASCII, which is checked per command below
+            text = path.read_text(encoding="utf-8", errors="surrogateescape")
         except FileNotFoundError:
             raise InputError(f"{path}: no such G-code file") from None
-        except UnicodeDecodeError as exc:
-            raise InputError(f"{path}: not ASCII G-code (byte {exc.start})") from None
         except OSError as exc:
             raise InputError(f"{path}: cannot read: {exc.strerror}") from None
         name, lines = str(path), text.splitlines()

@@ -147,3 +147,22 @@ def test_m115_firmware_line_fields():
 ])
 def test_command_words(command, code, words):
     assert protocol.command_words(command) == (code, words)
+
+
+def test_load_job_takes_utf8_comments_and_refuses_non_ascii_commands(tmp_path):
+    import pytest
+
+    from daemon.serial_host import load_job
+    from gcode.errors import InputError
+
+    good = tmp_path / "good.gcode"
+    good.write_text("; nozzle 215 °C\nM104 S215 ; heat to 215 °C\nG28\n", encoding="utf-8")
+    assert load_job(good) == ["M104 S215", "G28"]
+    bad = tmp_path / "bad.gcode"
+    bad.write_bytes(b"G28\nM117 caf\xc3\xa9\n")
+    with pytest.raises(InputError, match=r"bad.gcode: line 2: not ASCII"):
+        load_job(bad)
+    latin = tmp_path / "latin.gcode"
+    latin.write_bytes(b"G28 ; \xb0C\nG1 X\xb01\n")
+    with pytest.raises(InputError, match=r"line 2: not ASCII"):
+        load_job(latin)
