@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcode.objective import angles_from_directions, best_layer_height, directions_from_angles
+from gcode.objective import directions_from_angles
 from gcode.optimizer import (DIMENSIONS, ExactDirectionObjective, Problem, dominant_normals,
                              fibonacci_directions, keep_inside, polish)
 from gcode.settings import ObjectiveSettings
@@ -211,16 +211,3 @@ def plan_volume_error(placed: PlacedMesh, plan: LayerPlan, settings: ObjectiveSe
     heights = np.array([t - b for b, t in plan.layers])
     layer = np.clip(np.searchsorted(tops, centroid_z), 0, len(tops) - 1)
     return float(np.sum(heights[layer] / 2 * c * mesh.face_areas))
-
-
-def best_h_for(problem: Problem, direction) -> float:
-    """h*(P) for one direction on the exact objective (no snapping)."""
-    d = np.atleast_2d(np.asarray(direction, dtype=np.float64))
-    model = problem.model
-    return float(best_layer_height(model.stepped_exact(d), model.height(d), model.k1, model.k2,
-                                   problem.h_min, problem.h_max)[0])
-
-
-__all__ = ["SearchResult", "nsga2", "fast_non_dominated_sort", "crowding_distance",
-           "reference_optimum", "objective_map", "plan_volume_error", "best_h_for",
-           "angles_from_directions"]
