@@ -195,6 +195,8 @@ def record(result: SliceRun, written: dict) -> dict:
             "filament_g": result.outputs["gcode"]["filament_g"],
             "gcode": result.outputs["gcode"]} if "gcode" in result.outputs else {}),
         "warnings": [f"{result.mesh.name}: {w}" for w in result.mesh.warnings]
+                    + [f"{result.mesh.name}: {w}" for w in result.placed.mesh.warnings
+                       if w not in result.mesh.warnings]
                     + list(result.sliced.warnings)
                     + list(result.outputs.get("gcode", {}).get("warnings", [])),
     }
