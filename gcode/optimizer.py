@@ -65,6 +65,18 @@ class Problem:
     def upper(self) -> np.ndarray:
         return np.array([math.pi, 2 * math.pi, self.h_max])
 
+    def at_best_h(self, directions: np.ndarray, stepped: np.ndarray, height: np.ndarray,
+                  snap: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(Y, h*) for directions whose S and H are given, h* snapped to z_step
+        when ``snap``; directions that do not fit get Y = inf."""
+        m = self.model
+        h = best_layer_height(stepped, height, m.k1, m.k2, self.h_min, self.h_max,
+                              self.z_step if snap else 0.0)
+        _, _, y = m.combine(stepped, height, h)
+        if self.fit is not None:
+            y = np.where(self.fit.feasible(directions, height), y, np.inf)
+        return y, h
+
 
 class FitCheck:
     """Does the part, oriented so that P points up, fit the build volume?
@@ -204,7 +216,7 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
     best = int(np.argmin(fitness))
     best_x, best_y = x[best].copy(), float(fitness[best])
     history: list[float] = []
-    archive = Archive(problem)
+    archive = Archive()
     archive.add(x, fitness)
     failures = 0
     head_memory = [heads[best].copy()]
@@ -268,7 +280,7 @@ class Archive:
     objective: the fast objective can misrank two basins whose Y differ by
     less than its error."""
 
-    def __init__(self, problem: Problem, size: int = 64):
+    def __init__(self, size: int = 64):
         self.size = size
         self.x = np.empty((0, DIMENSIONS))
         self.y = np.empty(0)
@@ -321,14 +333,8 @@ class ExactDirectionObjective:
     def __call__(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = np.atleast_2d(directions)
         self.count += len(d)
-        p, model = self.problem, self.problem.model
-        s = model.stepped_exact32(d)
-        height = model.height(d)
-        h = best_layer_height(s, height, model.k1, model.k2, p.h_min, p.h_max, p.z_step)
-        _, _, y = model.combine(s, height, h)
-        if p.fit is not None:
-            y = np.where(p.fit.feasible(d, height), y, np.inf)
-        return y, h
+        model = self.problem.model
+        return self.problem.at_best_h(d, model.stepped_exact32(d), model.height(d))
 
 
 def polish(objective: ExactDirectionObjective, direction: np.ndarray,
@@ -413,12 +419,7 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
             if abs(near @ direction) > math.cos(1e-3):
                 finals.insert(1, near * np.sign(near @ direction))
         both = np.vstack(finals)
-        s, height = model.stepped_exact(both), model.height(both)
-        h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max,
-                              problem.z_step)
-        _, _, y = model.combine(s, height, h)
-        if problem.fit is not None:
-            y = np.where(problem.fit.feasible(both, height), y, np.inf)
+        y, h = problem.at_best_h(both, model.stepped_exact(both), model.height(both))
         pick = int(np.argmin(y))
         direction, layer_height = both[pick], float(h[pick])
     if problem.fit is not None:
@@ -446,13 +447,9 @@ def screen(problem: Problem, evaluate: "Evaluator", count: int, basins: int) -> 
     on the fast objective (each at its best h)."""
     d = fibonacci_directions(count)
     model = problem.model
-    s, height = model.stepped_fast(d), model.height_fast(d)
-    h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max)
-    _, _, y = model.combine(s, height, h)
-    if problem.fit is not None:
-        y = np.where(problem.fit.feasible(d, height), y, np.inf)
+    y, h = problem.at_best_h(d, model.stepped_fast(d), model.height_fast(d), snap=False)
     evaluate.count += count
-    archive = Archive(problem, size=8 * basins)
+    archive = Archive(size=8 * basins)
     t1, t2 = angles_from_directions(d)
     archive.add(np.stack([t1, t2, h], axis=1), y)
     return archive.basins(basins, math.radians(6.0))
