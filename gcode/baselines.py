@@ -126,7 +126,7 @@ def nsga2(problem: Problem, objectives: tuple[str, ...], population: int, genera
         nonlocal evaluations
         evaluations += len(x)
         d = directions_from_angles(x[:, 0], x[:, 1])
-        dv, t, y = model.combine(model.stepped_fast(d), model.height_fast(d), x[:, 2])
+        dv, t, y = model.combine(*model.fast(d), x[:, 2])
         named = {"volume_error": dv, "layers": t, "objective": y}
         return np.stack([named[o] for o in objectives], axis=1), y
 
@@ -185,13 +185,14 @@ def reference_optimum(problem: Problem, mesh: Mesh, grid: int = 20000, refine: i
     exact = ExactDirectionObjective(problem)
     d = np.vstack([fibonacci_directions(grid), np.eye(3), dominant_normals(mesh, 20)])
     y = np.concatenate([exact(d[i:i + 2000])[0] for i in range(0, len(d), 2000)])
-    best = None
+    best, evaluations = None, exact.count
     for i in np.argsort(y)[:refine]:
-        cand = polish(exact, d[i])
+        cand = polish(problem, d[i])
+        evaluations += cand[3]
         if best is None or cand[1] < best[1]:
             best = cand
-    direction, y_best, h = best
-    return direction, h, y_best, exact.count
+    direction, y_best, h, _ = best
+    return direction, h, y_best, evaluations
 
 
 # ---------------------------------------------------------------------------

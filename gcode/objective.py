@@ -12,10 +12,11 @@ With S(P) = sum_j c_j A_j and H(P) the height along P, Y = k1 S h / 2 + k2 H / h
 whose minimum over h is at h* = sqrt(2 k2 H / (k1 S)), clipped to the bounds.
 
 ``ObjectiveModel`` holds the arrays the optimizer needs, precomputed once per
-mesh: the exact facet arrays, the convex-hull vertices (the height only depends
-on them), and a *binned* copy of the facets for the search loop (see
+mesh: the exact facet arrays, the convex hull (the height only depends on its
+vertices), and a *binned* copy of the facets for the search loop (see
 :func:`build_model`). The search may use the binned copy; everything reported
-is evaluated on the exact arrays.
+is evaluated on the exact arrays. The loops over few directions are compiled
+(:mod:`gcode.kernels`); the matrix products over many stay in numpy.
 """
 
 from __future__ import annotations
@@ -29,14 +30,15 @@ from gcode.settings import ObjectiveSettings
 from gcode.types import Mesh
 
 
-# directions probed to pick the hull vertices the search loop measures heights on
-_SUPPORT_DIRECTIONS = 2000
+# cube-map cells per face axis whose centre's farthest hull vertex starts the
+# climb to the farthest vertex along P (gcode.kernels._height)
+_CLIMB_CELLS = 8
 # cube-map cells per face axis hashing normals for the flat tolerance (~1 degree;
 # a cap of the tolerance must fit in a cell's 3 x 3 neighbourhood)
 _FLAT_CELLS = 90
 _FACE_REACH = math.tan(math.radians(45.0 - 2.0))   # faces within ~2 degrees of P's cap
-_NEIGHBOUR_DI = np.array([[-1, -1, -1, 0, 0, 0, 1, 1, 1]])
-_NEIGHBOUR_DJ = np.array([[-1, 0, 1, -1, 0, 1, -1, 0, 1]])
+# directions whose extremes bound the inner polytope of the hull prefilter
+_HULL_PREFILTER = 64
 
 
 def directions_from_angles(theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
@@ -110,16 +112,18 @@ class ObjectiveModel:
     normals: np.ndarray        # (s, 3) exact facet normals
     areas: np.ndarray          # (s,) exact facet areas
     hull: np.ndarray           # (m, 3) convex-hull vertices (height is exact on them)
-    normals32: np.ndarray      # float32 copies of normals and areas
+    normals32: np.ndarray      # float32 copies of normals and areas (big batches)
     areas32: np.ndarray
-    bin_vectors32: np.ndarray  # (3, b) float32, sum of A_j N_j per normal bin, transposed
-    flat_start: np.ndarray     # (6 * c * c + 1,) CSR offsets of flat_facets per ~1 degree cell
-    flat_facets: np.ndarray    # facet indices sorted by normal cell (some on two or three faces)
-    support32: np.ndarray      # (3, q) float32 hull vertices extreme in a dense set of
-                               #      directions: the search loop's height
+    facets_arrays: tuple       # the facet arrays as gcode.kernels takes them: normals,
+                               # normals (3, s), areas, flat_cos, the flat hash (CSR offsets
+                               # per ~1 degree normal cell, facet indices, cell edges),
+                               # and the binned sums of A_j N_j (3, b)
+    hull_arrays: tuple         # the hull as gcode.kernels takes it: vertices (3, m),
+                               # edges (CSR), climb start per direction cell, cell edges
     k1: float
     k2: float
     flat_cos: float
+    flat_tolerance_rad: float
 
     def exact(self, directions: np.ndarray, layer_height_mm: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -133,10 +137,25 @@ class ObjectiveModel:
 
     def stepped_exact32(self, directions: np.ndarray) -> np.ndarray:
         """:meth:`stepped_exact` in single precision (relative error ~1e-6), for
-        ranking many candidates; reported values use the double-precision path."""
+        ranking many candidates (a matrix product); reported values use the
+        double-precision path."""
         d = np.atleast_2d(directions).astype(np.float32)
         return stepped_area(self.normals32, self.areas32, d, np.float32(self.flat_cos)
                             ).astype(np.float64)
+
+    def exact_few(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S, H) in double precision, compiled: for a few directions at a time."""
+        from gcode import kernels
+
+        return kernels.exact_stepped_height(_rows(directions), self.facets_arrays,
+                                            self.hull_arrays)
+
+    def fast(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S, H) of the search loop: :meth:`stepped_fast` and the exact height."""
+        from gcode import kernels
+
+        return kernels.fast_stepped_height(_rows(directions), self.facets_arrays,
+                                           self.hull_arrays)
 
     def stepped_fast(self, directions: np.ndarray) -> np.ndarray:
         """S(P) for the search loop: sum over bins of |sum A N . P|, less the
@@ -145,11 +164,9 @@ class ObjectiveModel:
         The cut is exact except within ~1 degree of a cube-map face edge, and
         the bins differ from the exact S only where P's equator crosses them.
         """
-        d = np.atleast_2d(directions)
-        s = np.abs(d.astype(np.float32) @ self.bin_vectors32).sum(axis=1).astype(np.float64)
-        return s - self.flat_cut(d)
+        return self.fast(directions)[0]
 
-    def flat_cut(self, d: np.ndarray) -> np.ndarray:
+    def flat_cut(self, directions: np.ndarray) -> np.ndarray:
         """sum A_j |N_j . P| over the facets within the flat tolerance of +-P.
 
         Facets are hashed by normal into ~1 degree cube-map cells; a facet near
@@ -157,30 +174,13 @@ class ObjectiveModel:
         the tolerance cap (<= 0.5 degree by default) around P lies in P's cell
         and its eight neighbours on P's own cube face.
         """
-        k = len(d)
-        both = np.concatenate([d, -d])                            # (2k, 3)
-        fij = _cube_map_ijk(both, _FLAT_CELLS)
-        i = fij[:, 1:2] + _NEIGHBOUR_DI                           # (2k, 9)
-        j = fij[:, 2:3] + _NEIGHBOUR_DJ
-        ok = (i >= 0) & (i < _FLAT_CELLS) & (j >= 0) & (j < _FLAT_CELLS)
-        ids = ((fij[:, :1] * _FLAT_CELLS + i) * _FLAT_CELLS + j)[ok]
-        row = np.broadcast_to(np.arange(2 * k)[:, None] % k, ok.shape)[ok]
-        start = self.flat_start[ids]
-        counts = self.flat_start[ids + 1] - start
-        total = int(counts.sum())
-        if total == 0:
-            return np.zeros(k)
-        owner = np.repeat(row, counts)
-        offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-        facets = self.flat_facets[np.repeat(start, counts) + offset]
-        c = np.abs(np.einsum("ij,ij->i", self.normals[facets], d[owner]))
-        return np.bincount(owner, weights=np.where(c > self.flat_cos, c * self.areas[facets], 0.0),
-                           minlength=k)
+        from gcode import kernels
+
+        return kernels.flat_cut(_rows(directions), self.facets_arrays)
 
     def height_fast(self, directions: np.ndarray) -> np.ndarray:
-        """Height on the support subset of the hull (a close lower bound)."""
-        proj = np.atleast_2d(directions).astype(np.float32) @ self.support32
-        return (proj.max(axis=1) - proj.min(axis=1)).astype(np.float64)
+        """The height, compiled: climbing the hull's edges to the extreme vertices."""
+        return self.fast(directions)[1]
 
     def height(self, directions: np.ndarray) -> np.ndarray:
         return heights(self.hull, np.atleast_2d(directions))
@@ -192,11 +192,14 @@ class ObjectiveModel:
         return dv, t, self.k1 * dv + self.k2 * t
 
 
+def _rows(directions: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.atleast_2d(directions), dtype=np.float64)
+
+
 def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) -> ObjectiveModel:
     """Precompute the arrays of :class:`ObjectiveModel` for one mesh.
 
-    Exact path: facets with one normal are merged (:func:`merge_coplanar`); the
-    height is taken over the convex-hull vertices.
+    Exact path: every facet; the height over the convex-hull vertices.
 
     Search-loop path: facets are summed per cell of a cube-map grid of
     ``normal_bins`` x ``normal_bins`` cells per cube face; |sum A N . P| equals
@@ -204,34 +207,87 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
     equator, so the binned S differs from the exact one only through the cells
     that P's equator crosses. The flat tolerance of eq. 9 is applied facet by
     facet through a hash of the normals on ~1 degree cells
-    (:meth:`ObjectiveModel.flat_cut`).
-    ``normal_bins = 0`` keeps one bin per facet.
+    (:meth:`ObjectiveModel.flat_cut`). ``normal_bins = 0`` keeps one bin per
+    facet. The height is exact on both paths.
     """
-    from scipy.spatial import ConvexHull
+    from gcode import kernels
 
-    normals, areas = merge_coplanar(mesh.face_normals, mesh.face_areas)
-    hull = mesh.vertices[ConvexHull(mesh.vertices).vertices]
+    normals = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
+    areas = np.ascontiguousarray(mesh.face_areas, dtype=np.float64)
     tol = math.radians(settings.flat_tolerance_deg)
+    flat_cos = math.cos(tol)
     if normal_bins > 0:
-        _, cell = np.unique(_cube_map_cell(normals, normal_bins), return_inverse=True)
-        cell = cell.ravel()
-        nbins = int(cell.max()) + 1
-        vectors = np.stack([np.bincount(cell, weights=areas * normals[:, i], minlength=nbins)
-                            for i in range(3)], axis=1)
+        vectors = kernels.bin_vectors(normals, areas, kernels.cell_bounds(normal_bins))
     else:
-        vectors = normals * areas[:, None]
-    fine, fine_facet = _flat_hash(normals)
-    flat_start = np.concatenate([[0], np.cumsum(np.bincount(fine, minlength=6 * _FLAT_CELLS ** 2))])
-    probe = _fibonacci_sphere(_SUPPORT_DIRECTIONS)
-    proj = probe @ hull.T
-    support = hull[np.unique(np.concatenate([proj.argmax(axis=1), proj.argmin(axis=1)]))]
-    return ObjectiveModel(normals=normals, areas=areas, hull=np.ascontiguousarray(hull),
-                          normals32=normals.astype(np.float32), areas32=areas.astype(np.float32),
-                          bin_vectors32=np.ascontiguousarray(vectors.T, dtype=np.float32),
-                          flat_start=flat_start,
-                          flat_facets=fine_facet[np.argsort(fine, kind="stable")],
-                          support32=np.ascontiguousarray(support.T, dtype=np.float32),
-                          k1=settings.k1, k2=settings.k2, flat_cos=math.cos(tol))
+        vectors = np.ascontiguousarray((normals * areas[:, None]).T)
+    flat_bounds = kernels.cell_bounds(_FLAT_CELLS)
+    flat_start, flat_facets = kernels.flat_hash(normals, flat_bounds, _FACE_REACH)
+    hull, simplices = convex_hull(mesh.vertices)
+    adj_start, adj = kernels.hull_edges(simplices.astype(np.int64), len(hull))
+    climb_bounds = kernels.cell_bounds(_CLIMB_CELLS)
+    climb_start = (_cell_centres(_CLIMB_CELLS) @ hull.T).argmax(axis=1).astype(np.int64)
+    return ObjectiveModel(
+        normals=normals, areas=areas, hull=hull,
+        normals32=normals.astype(np.float32), areas32=areas.astype(np.float32),
+        facets_arrays=(normals, np.ascontiguousarray(normals.T), areas, flat_cos, flat_start,
+                       flat_facets, flat_bounds, vectors),
+        hull_arrays=(np.ascontiguousarray(hull.T), adj_start, adj, climb_start, climb_bounds),
+        k1=settings.k1, k2=settings.k2, flat_cos=flat_cos, flat_tolerance_rad=tol)
+
+
+def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull of ``points (n, 3)``: its vertices (m, 3) and triangles
+    (t, 3) indexing them.
+
+    Points strictly inside the hull of the extremes along 64 even directions
+    cannot be hull vertices and are dropped before qhull runs.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    from gcode import kernels
+
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if len(points) > 2000:
+        extremes = points[extreme_points(points, _fibonacci_sphere(_HULL_PREFILTER))]
+        try:
+            inner = ConvexHull(extremes)
+        except QhullError:            # flat extremes: nothing to drop safely
+            inner = None
+        if inner is not None:
+            scale = float(np.abs(points).max()) or 1.0
+            points = points[kernels.outside_points(np.ascontiguousarray(points.T),
+                                                   inner.equations, 1e-9 * scale)]
+    hull = ConvexHull(points)
+    index = np.full(len(points), -1, dtype=np.int64)
+    index[hull.vertices] = np.arange(len(hull.vertices))
+    return np.ascontiguousarray(points[hull.vertices]), index[hull.simplices]
+
+
+def _cell_centres(bins: int) -> np.ndarray:
+    """Unit directions at the centres of a cube map's cells, in the cell order of
+    :func:`gcode.kernels.cube_cell`: (6 bins^2, 3)."""
+    t = np.tan(((np.arange(bins) + 0.5) / bins - 0.5) * (math.pi / 2))
+    u, v = np.meshgrid(t, t, indexing="ij")
+    u, v, one = u.ravel(), v.ravel(), np.ones(bins * bins)
+    out = []
+    for face in range(6):
+        axis, sign = divmod(face, 2)
+        major = one if sign else -one
+        d = np.empty((bins * bins, 3))
+        d[:, axis], d[:, (axis + 1) % 3], d[:, (axis + 2) % 3] = major, u, v
+        out.append(d)
+    d = np.vstack(out)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def extreme_points(points: np.ndarray, probes: np.ndarray) -> np.ndarray:
+    """Indices of the points (n, 3) farthest along +- some probe direction (k, 3)."""
+    chunk = max(1, 4_000_000 // max(len(points), 1))
+    found = []
+    for i in range(0, len(probes), chunk):
+        proj = probes[i:i + chunk].astype(np.float32) @ points.T.astype(np.float32)
+        found += [proj.argmax(axis=1), proj.argmin(axis=1)]
+    return np.unique(np.concatenate(found))
 
 
 def _fibonacci_sphere(count: int) -> np.ndarray:
@@ -240,64 +296,6 @@ def _fibonacci_sphere(count: int) -> np.ndarray:
     r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
     phi = i * math.pi * (3.0 - math.sqrt(5.0))
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
-def merge_coplanar(normals: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sum facets with the same normal (to ~1e-6) into one: (g, 3), (g,).
-
-    Both terms of S only depend on a facet's normal and area, so CAD models,
-    whose flat faces are many facets with one normal, shrink a lot; a scanned
-    mesh hardly changes.
-    """
-    normals = np.asarray(normals, dtype=np.float64)
-    areas = np.asarray(areas, dtype=np.float64)
-    q = np.round(normals * 1e6).astype(np.int64) + 1_000_000      # 0 .. 2e6, 21 bits each
-    span = 2_000_001
-    keys = (q[:, 0] * span + q[:, 1]) * span + q[:, 2]             # < 2^63
-    _, first, group = np.unique(keys, return_index=True, return_inverse=True)
-    if len(first) == len(normals):
-        return normals, areas
-    group = group.ravel()
-    return normals[first], np.bincount(group, weights=areas)
-
-
-def _cube_map_ijk(normals: np.ndarray, bins: int) -> np.ndarray:
-    """(face, i, j) of each unit vector on a cube map with ``bins`` x ``bins``
-    equal-angle cells a face; ``(k, 3) -> (k, 3) int64``."""
-    axis = np.argmax(np.abs(normals), axis=1)
-    rows = np.arange(len(normals))
-    major = normals[rows, axis]
-    other = np.stack([normals[rows, (axis + 1) % 3], normals[rows, (axis + 2) % 3]], axis=1)
-    uv = other / np.abs(major)[:, None]                 # in [-1, 1]
-    # equal-angle cells: tan^-1 spacing keeps cells of similar angular size
-    ij = np.floor((np.arctan(uv) / (math.pi / 2) + 0.5) * bins).astype(np.int64)
-    np.clip(ij, 0, bins - 1, out=ij)
-    return np.column_stack([axis * 2 + (major > 0), ij])
-
-
-def _flat_hash(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(cell id, facet index) entries: each facet on its own cube face and on
-    every other face whose axis component is within ~2 degrees of its largest."""
-    mag = np.abs(normals)
-    top = mag.max(axis=1)
-    cells, owners = [], []
-    bins = _FLAT_CELLS
-    for axis in range(3):
-        take = np.flatnonzero(mag[:, axis] >= _FACE_REACH * top)
-        n = normals[take]
-        other = n[:, [(axis + 1) % 3, (axis + 2) % 3]] / mag[take, axis:axis + 1]
-        ij = np.floor((np.arctan(other) / (math.pi / 2) + 0.5) * bins).astype(np.int64)
-        np.clip(ij, 0, bins - 1, out=ij)
-        face = axis * 2 + (n[:, axis] > 0)
-        cells.append((face * bins + ij[:, 0]) * bins + ij[:, 1])
-        owners.append(take)
-    return np.concatenate(cells), np.concatenate(owners)
-
-
-def _cube_map_cell(normals: np.ndarray, bins: int) -> np.ndarray:
-    """Cell id of each unit vector on a cube map with ``bins`` x ``bins`` cells a face."""
-    fij = _cube_map_ijk(normals, bins)
-    return (fij[:, 0] * bins + fij[:, 1]) * bins + fij[:, 2]
 
 
 def evaluate(mesh: Mesh, direction, layer_height_mm: float, settings: ObjectiveSettings

@@ -45,6 +45,8 @@ _FIT_ANGLES = 36         # footprint orientations tried when checking the bed fi
 _BASINS = 8              # archived basins re-ranked on the exact objective
 _SCREEN_DIRECTIONS = 2000  # coarse screen of the sphere that seeds the population
 _FINALISTS = 5           # basins polished coarsely on the exact objective
+_NORMAL_BUCKETS = 1 << 16  # hash buckets of rounded normals (dominant_normals)
+_POLISH_RADIUS = math.radians(4.0)   # how far the polish goes before re-splitting the facets
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +58,7 @@ class Problem:
     h_max: float
     z_step: float
     fit: "FitCheck | None"
+    exact_loop: bool = False     # the search loop on the exact objective (normal_bins = 0)
 
     @property
     def lower(self) -> np.ndarray:
@@ -76,6 +79,15 @@ class Problem:
         if self.fit is not None:
             y = np.where(self.fit.feasible(directions, height), y, np.inf)
         return y, h
+
+    def fit_arrays(self) -> tuple:
+        """The build-volume rule as :mod:`gcode.kernels` takes it."""
+        if self.fit is None:
+            return _NO_FIT
+        return self.fit.packed()
+
+
+_NO_FIT = (np.zeros(5), np.zeros((3, 0)), np.zeros(0), np.zeros(0))
 
 
 class FitCheck:
@@ -98,6 +110,12 @@ class FitCheck:
         self.always_fits = self.footprint_always_fits and 2.0 * radius <= self.max_z
         ang = np.linspace(0.0, math.pi, _FIT_ANGLES, endpoint=False)
         self._cos, self._sin = np.cos(ang), np.sin(ang)
+
+    def packed(self) -> tuple:
+        """(flags and sizes, hull (3, m), cos, sin) as :mod:`gcode.kernels` takes them."""
+        flags = np.array([1.0, 0.0 if self.footprint_always_fits else 1.0,
+                          self.bed[0], self.bed[1], self.max_z])
+        return flags, np.ascontiguousarray(self.hull.T), self._cos, self._sin
 
     def feasible(self, directions: np.ndarray, height: np.ndarray) -> np.ndarray:
         ok = height <= self.max_z + 1e-9
@@ -138,7 +156,8 @@ def make_problem(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerS
     if fit is not None and fit.always_fits:
         fit = None
     return Problem(model=model, h_min=printer.min_layer_height_mm,
-                   h_max=printer.max_layer_height_mm, z_step=printer.z_step_mm, fit=fit)
+                   h_max=printer.max_layer_height_mm, z_step=printer.z_step_mm, fit=fit,
+                   exact_loop=optimizer.normal_bins == 0)
 
 
 def head_direction(angles: np.ndarray) -> np.ndarray:
@@ -171,36 +190,18 @@ def keep_inside(x: np.ndarray, problem: Problem) -> np.ndarray:
     return x
 
 
-class Evaluator:
-    """Counts evaluations and applies the feasibility rule."""
-
-    def __init__(self, problem: Problem, exact: bool):
-        self.problem = problem
-        self.exact = exact
-        self.count = 0
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        self.count += len(x)
-        model = self.problem.model
-        sin, cos = np.sin(x[:, :2]), np.cos(x[:, :2])
-        d = np.column_stack([sin[:, 0] * cos[:, 1], sin[:, 0] * sin[:, 1], cos[:, 0]])
-        if self.exact:
-            s, height = model.stepped_exact(d), model.height(d)
-        else:
-            s, height = model.stepped_fast(d), model.height_fast(d)
-        _, _, y = model.combine(s, height, x[:, 2])
-        if self.problem.fit is not None:
-            y = np.where(self.problem.fit.feasible(d, height), y, np.inf)
-        return y
-
-
 def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
-        evaluate: Evaluator, initial: np.ndarray | None = None
-        ) -> tuple[np.ndarray, float, list[float]]:
-    """Run GSO; returns (best X, best Y, best-so-far Y per iteration)."""
+        initial: np.ndarray | None = None) -> "SearchTrace":
+    """Run GSO (the moves are in :func:`gcode.kernels.gso`).
+
+    The random numbers every iteration draws are drawn here, from ``rng``, in
+    one block; so a seed gives one result.
+    """
+    from gcode import kernels
+
     n = settings.population
     lower, upper = problem.lower, problem.upper
-    a = settings.head_constant_a or int(round(math.sqrt(DIMENSIONS + 1)))
+    a = int(settings.head_constant_a or int(round(math.sqrt(DIMENSIONS + 1))))
     omega_max = math.pi / a ** 2          # maximum pursuit (search) angle
     gamma_max = math.pi / (2 * a ** 2)    # maximum turning angle
     d_max = float(np.linalg.norm(upper - lower))   # eq. 12
@@ -210,121 +211,92 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
         m = min(len(initial), n)
         x[:m] = initial[:m]
     x = keep_inside(x, problem)
-    heads = np.full((n, DIMENSIONS - 1), settings.initial_head_angle_rad)
-    fitness = evaluate(x)
-
-    best = int(np.argmin(fitness))
-    best_x, best_y = x[best].copy(), float(fitness[best])
-    history: list[float] = []
-    archive = Archive()
-    archive.add(x, fitness)
-    failures = 0
-    head_memory = [heads[best].copy()]
+    heads = np.full((n, DIMENSIONS - 1), float(settings.initial_head_angle_rad))
     n_scroungers = int(round(settings.scrounger_fraction * (n - 1)))
-
-    others_buf = np.empty(n - 1, dtype=np.int64)
-    for _ in range(settings.iterations):
-        producer = int(np.argmin(fitness))
-        xp = x[producer].copy()
-        # producer: zero, right and left scans (eq. 13)
-        r1 = rng.standard_normal()
-        r2 = rng.random(DIMENSIONS - 1)
-        phi = heads[producer]
-        scan_angles = np.stack([phi, phi + r2 * omega_max / 2, phi - r2 * omega_max / 2])
-        scans = xp + r1 * d_max * head_direction(scan_angles)
-
-        others_buf[:producer] = np.arange(producer)
-        others_buf[producer:] = np.arange(producer + 1, n)
-        others = rng.permutation(others_buf)
-        scroungers, rangers = others[:n_scroungers], others[n_scroungers:]
-        # scroungers follow the producer's position of this iteration (eq. 16)
-        r3 = rng.random((len(scroungers), DIMENSIONS))
-        x[scroungers] = x[scroungers] + r3 * (xp - x[scroungers])
-        # rangers turn and walk at random (eqs. 17-19)
-        heads[rangers] += rng.random((len(rangers), DIMENSIONS - 1)) * gamma_max
-        dist = a * rng.standard_normal(len(rangers)) * d_max
-        x[rangers] = x[rangers] + dist[:, None] * head_direction(heads[rangers])
-
-        # one batch: the three scans and every moved member
-        batch = keep_inside(np.vstack([scans, x[others]]), problem)
-        batch_y = evaluate(batch)
-        scans, scan_y = batch[:3], batch_y[:3]
-        x[others], fitness[others] = batch[3:], batch_y[3:]
-        archive.add(batch, batch_y)
-
-        k = int(np.argmin(scan_y))
-        if scan_y[k] < fitness[producer]:
-            x[producer] = scans[k]
-            fitness[producer] = scan_y[k]
-            heads[producer] = scan_angles[k]
-            failures = 0
-            head_memory = [heads[producer].copy()]
-        else:
-            heads[producer] = phi + rng.random(DIMENSIONS - 1) * gamma_max   # eq. 14
-            failures += 1
-            head_memory.append(heads[producer].copy())
-            if failures >= a:                                                # eq. 15
-                heads[producer] = head_memory[-1 - a]
-                failures = 0
-                head_memory = [heads[producer].copy()]
-
-        k = int(np.argmin(fitness))
-        if fitness[k] < best_y:
-            best_y, best_x = float(fitness[k]), x[k].copy()
-        history.append(best_y)
-    return best_x, best_y, history, archive
+    n_rangers = n - 1 - n_scroungers
+    iterations = settings.iterations
+    # per iteration: r2 (2), the order of the others (n - 1), r3 (3 per scrounger),
+    # the rangers' turns (2 each), the producer's turn (2); r1 and the rangers' r1
+    uniforms = rng.random((iterations, 2 + (n - 1) + 3 * n_scroungers + 2 * n_rangers + 2))
+    normals = rng.standard_normal((iterations, 1 + n_rangers))
+    model = problem.model
+    best_x, best_y, history, seen_x, seen_y = kernels.gso(
+        x, heads, uniforms, normals, n_scroungers, a, omega_max, gamma_max, d_max,
+        problem.h_min, problem.h_max, model.k1, model.k2, problem.exact_loop,
+        model.facets_arrays, model.hull_arrays, problem.fit_arrays())
+    return SearchTrace(best_x=best_x, best_y=float(best_y), history=tuple(history.tolist()),
+                       seen_x=seen_x, seen_y=seen_y)
 
 
-class Archive:
-    """The best points a search has evaluated, for a second look on the exact
-    objective: the fast objective can misrank two basins whose Y differ by
-    less than its error."""
+@dataclass(frozen=True, eq=False)
+class SearchTrace:
+    """What a GSO run found: its best point, the best-so-far Y per iteration,
+    and every point it evaluated (for a second look on the exact objective)."""
 
-    def __init__(self, size: int = 64):
-        self.size = size
-        self.x = np.empty((0, DIMENSIONS))
-        self.y = np.empty(0)
+    best_x: np.ndarray
+    best_y: float
+    history: tuple[float, ...]
+    seen_x: np.ndarray
+    seen_y: np.ndarray
 
-    def add(self, x: np.ndarray, y: np.ndarray) -> None:
-        xs = np.vstack([self.x, x])
-        ys = np.concatenate([self.y, y])
-        keep = np.argsort(ys)[: self.size]
-        self.x, self.y = xs[keep], ys[keep]
+    @property
+    def evaluations(self) -> int:
+        return len(self.seen_y)
 
-    def basins(self, count: int, separation_rad: float) -> np.ndarray:
-        """Up to ``count`` directions, best first, pairwise farther apart than
-        ``separation_rad`` (P and -P count as one)."""
-        finite = np.isfinite(self.y)
-        d = directions_from_angles(self.x[finite, 0], self.x[finite, 1])
-        chosen: list[np.ndarray] = []
-        limit = math.cos(separation_rad)
-        for row in d:
-            if all(abs(float(row @ c)) < limit for c in chosen):
-                chosen.append(row)
-                if len(chosen) == count:
-                    break
-        return np.array(chosen).reshape(-1, 3)
+    def basins(self, count: int, separation_rad: float, pool: int = 64) -> np.ndarray:
+        return basins(self.seen_x, self.seen_y, count, separation_rad, pool)
+
+
+def basins(x: np.ndarray, y: np.ndarray, count: int, separation_rad: float, pool: int = 64
+           ) -> np.ndarray:
+    """Up to ``count`` directions among the ``pool`` best points, best first,
+    pairwise farther apart than ``separation_rad`` (P and -P count as one).
+
+    The fast objective can misrank two basins whose Y differ by less than its
+    error; these are the ones to look at again on the exact objective."""
+    finite = np.flatnonzero(np.isfinite(y))
+    keep = finite[np.argsort(y[finite], kind="stable")[:pool]]
+    d = directions_from_angles(x[keep, 0], x[keep, 1])
+    chosen: list[np.ndarray] = []
+    limit = math.cos(separation_rad)
+    for row in d:
+        if all(abs(float(row @ c)) < limit for c in chosen):
+            chosen.append(row)
+            if len(chosen) == count:
+                break
+    return np.array(chosen).reshape(-1, 3)
 
 
 def dominant_normals(mesh: Mesh, count: int) -> np.ndarray:
     """Directions of the largest flat faces (facets grouped by normal), up to ``count``.
 
-    Returns (k, 3) unit vectors; P and -P are the same for the objective.
+    Returns (k, 3) unit vectors; P and -P are the same for the objective. Only
+    groups of at least 1 % of the surface count. Facets are first summed into
+    hash buckets of their rounded normal (a bucket's area bounds that of every
+    group in it), so only the facets of heavy buckets are grouped exactly.
     """
     q = np.round(mesh.face_normals * 1e4).astype(np.int64) + 10001
-    _, group = np.unique((q[:, 0] * 20003 + q[:, 1]) * 20003 + q[:, 2], return_inverse=True)
+    keys = (q[:, 0] * 20003 + q[:, 1]) * 20003 + q[:, 2]
+    least = 0.01 * mesh.area_mm2
+    bucket = keys % _NORMAL_BUCKETS
+    heavy = np.bincount(bucket, weights=mesh.face_areas, minlength=_NORMAL_BUCKETS) >= least
+    rows = np.flatnonzero(heavy[bucket])
+    if not len(rows):
+        return np.empty((0, 3))
+    _, group = np.unique(keys[rows], return_inverse=True)
     group = group.ravel()
-    area = np.bincount(group, weights=mesh.face_areas)
+    areas, normals = mesh.face_areas[rows], mesh.face_normals[rows]
+    area = np.bincount(group, weights=areas)
     order = np.argsort(area)[::-1][:count]
-    order = order[area[order] > 0.01 * mesh.area_mm2]
-    vec = np.stack([np.bincount(group, weights=mesh.face_areas * mesh.face_normals[:, i])
+    order = order[area[order] > least]
+    vec = np.stack([np.bincount(group, weights=areas * normals[:, i])
                     for i in range(3)], axis=1)[order]
     return vec / np.linalg.norm(vec, axis=1, keepdims=True)
 
 
 class ExactDirectionObjective:
-    """Y at its best h for directions on the exact facets (single precision),
-    with the feasibility rule."""
+    """Y at its best h for many directions on the exact facets (single
+    precision, a matrix product), with the feasibility rule."""
 
     def __init__(self, problem: Problem):
         self.problem = problem
@@ -337,34 +309,29 @@ class ExactDirectionObjective:
         return self.problem.at_best_h(d, model.stepped_exact32(d), model.height(d))
 
 
-def polish(objective: ExactDirectionObjective, direction: np.ndarray,
-           start_step_rad: float = math.radians(1.0), end_step_rad: float = 1e-5
-           ) -> tuple[np.ndarray, float, float]:
-    """Pattern search on the sphere around ``direction`` with h = h*(P).
+def exact_at_best_h(problem: Problem, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Y, h*) in double precision for a few directions."""
+    d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+    s, height = problem.model.exact_few(d)
+    return problem.at_best_h(d, s, height)
 
-    Tries the 8 neighbours at the current step in one batch; moves to the best
-    if it improves, else halves the step. Returns (direction, Y, h).
+
+def polish(problem: Problem, direction: np.ndarray, start_step_rad: float = math.radians(1.0),
+           end_step_rad: float = 1e-5) -> tuple[np.ndarray, float, float, int]:
+    """Pattern search on the sphere around ``direction`` with h = h*(P), on the
+    exact objective (see :func:`gcode.kernels.polish`).
+
+    Returns (direction, Y, h, evaluations).
     """
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    y, h = objective(d)
-    y, h = float(y[0]), float(h[0])
-    step = start_step_rad
-    ring = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]],
-                    dtype=np.float64)
-    ring[4:] /= math.sqrt(2.0)
-    while step > end_step_rad:
-        u, v = _tangent_basis(d[None, :])
-        cand = d + step * (ring[:, :1] * u + ring[:, 1:] * v)
-        cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        cy, ch = objective(cand)
-        k = int(np.argmin(cy))
-        if cy[k] < y:
-            d, y, h = cand[k], float(cy[k]), float(ch[k])
-            step *= 1.5
-        else:
-            step *= 0.5
-    return d, y, h
+    from gcode import kernels
+
+    model = problem.model
+    radius = max(_POLISH_RADIUS, 2.0 * start_step_rad)
+    d, y, h, count = kernels.polish(
+        np.asarray(direction, dtype=np.float64), float(start_step_rad), float(end_step_rad),
+        radius, model.k1, model.k2, problem.h_min, problem.h_max, problem.z_step,
+        model.flat_tolerance_rad, model.facets_arrays, model.hull_arrays, problem.fit_arrays())
+    return d, float(y), float(h), int(count)
 
 
 def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSettings,
@@ -373,8 +340,7 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     start = time.perf_counter()
     problem = make_problem(mesh, objective, optimizer, printer)
     rng = np.random.default_rng(optimizer.seed)
-    evaluate = Evaluator(problem, exact=optimizer.normal_bins == 0)
-    exact = ExactDirectionObjective(problem)
+    evaluations = 0
 
     initial = None
     screened = np.empty((0, 3))
@@ -382,36 +348,42 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     if optimizer.seed_facet_normals:
         # dominant flat faces, the axes, and the best basins of a coarse screen of
         # the fast objective over the sphere start the population
-        screened = screen(problem, evaluate, _SCREEN_DIRECTIONS, _BASINS)
+        screened = screen(problem, _SCREEN_DIRECTIONS, _BASINS)
+        evaluations += _SCREEN_DIRECTIONS
         seeds = np.vstack([normals, np.eye(3), screened])
         initial = _members_at(problem, seeds)[: max(1, optimizer.population // 2)]
 
-    best_x, best_y, history, archive = gso(problem, optimizer, rng, evaluate, initial)
-    direction = directions_from_angles(best_x[0], best_x[1])
-    layer_height = float(best_x[2])
-    if optimizer.polish or problem.z_step > 0 or not math.isfinite(best_y):
-        if math.isfinite(best_y):
+    trace = gso(problem, optimizer, rng, initial)
+    evaluations += trace.evaluations
+    direction = directions_from_angles(trace.best_x[0], trace.best_x[1])
+    layer_height = float(trace.best_x[2])
+    if optimizer.polish or problem.z_step > 0 or not math.isfinite(trace.best_y):
+        if math.isfinite(trace.best_y):
             # the best basins seen, ranked again on the exact objective: the fast
             # objective can misrank basins whose Y differ by less than its error
-            candidates = np.vstack([archive.basins(_BASINS, math.radians(3.0)), screened])
+            candidates = np.vstack([trace.basins(_BASINS, math.radians(3.0)), screened])
         else:
             candidates = _fallback_directions(mesh)
-        cy, ch = exact(candidates)
+        cy, ch = exact_at_best_h(problem, candidates)
+        evaluations += len(candidates)
         order = np.argsort(cy)[:_FINALISTS]
         if not math.isfinite(cy[order[0]]):
             raise _does_not_fit(mesh, printer)
         direction, layer_height = candidates[order[0]], float(ch[order[0]])
         if optimizer.polish:
-            finalists = [polish(exact, candidates[i], end_step_rad=1e-3) for i in order
-                         if math.isfinite(cy[i])]
+            finalists = []
+            for i in order:
+                if math.isfinite(cy[i]):
+                    finalists.append(polish(problem, candidates[i], end_step_rad=1e-3))
+                    evaluations += finalists[-1][3]
             winner = min(finalists, key=lambda r: r[1])[0]
-            direction, _, layer_height = polish(exact, winner, start_step_rad=2e-3)
+            direction, _, layer_height, count = polish(problem, winner, start_step_rad=2e-3)
+            evaluations += count
 
     direction = np.asarray(direction, dtype=np.float64)
     if optimizer.polish or problem.z_step > 0:
         # h* in double precision for the final direction; never worse than the
         # model as placed (+Z), which is always a candidate
-        model = problem.model
         finals = [direction, np.array([0.0, 0.0, 1.0])]
         if len(normals):
             # a flat face within the polish's last steps lands exactly on the bed
@@ -419,7 +391,7 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
             if abs(near @ direction) > math.cos(1e-3):
                 finals.insert(1, near * np.sign(near @ direction))
         both = np.vstack(finals)
-        y, h = problem.at_best_h(both, model.stepped_exact(both), model.height(both))
+        y, h = exact_at_best_h(problem, both)
         pick = int(np.argmin(y))
         direction, layer_height = both[pick], float(h[pick])
     if problem.fit is not None:
@@ -429,30 +401,28 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     direction = _bed_side_down(mesh, direction, objective)
     seconds = time.perf_counter() - start
     return _orientation(mesh, direction, layer_height, objective, printer,
-                        evaluations=evaluate.count + exact.count, seconds=seconds,
-                        history=tuple(history), method="gso")
+                        evaluations=evaluations, seconds=seconds,
+                        history=trace.history, method="gso")
 
 
 def _members_at(problem: Problem, directions: np.ndarray) -> np.ndarray:
     """Population rows [theta1, theta2, h*] for directions."""
     t1, t2 = angles_from_directions(directions)
     model = problem.model
-    h = best_layer_height(model.stepped_fast(directions), model.height_fast(directions),
-                          model.k1, model.k2, problem.h_min, problem.h_max)
+    s, height = model.fast(directions)
+    h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max)
     return np.stack([t1, t2, h], axis=1)
 
 
-def screen(problem: Problem, evaluate: "Evaluator", count: int, basins: int) -> np.ndarray:
-    """The best ``basins`` distinct directions of a Fibonacci grid of ``count``
-    on the fast objective (each at its best h)."""
+def screen(problem: Problem, count: int, basins_wanted: int) -> np.ndarray:
+    """The best ``basins_wanted`` distinct directions of a Fibonacci grid of
+    ``count`` on the fast objective (each at its best h)."""
     d = fibonacci_directions(count)
-    model = problem.model
-    y, h = problem.at_best_h(d, model.stepped_fast(d), model.height_fast(d), snap=False)
-    evaluate.count += count
-    archive = Archive(size=8 * basins)
+    s, height = problem.model.fast(d)
+    y, h = problem.at_best_h(d, s, height, snap=False)
     t1, t2 = angles_from_directions(d)
-    archive.add(np.stack([t1, t2, h], axis=1), y)
-    return archive.basins(basins, math.radians(6.0))
+    return basins(np.stack([t1, t2, h], axis=1), y, basins_wanted, math.radians(6.0),
+                  pool=8 * basins_wanted)
 
 
 def _fallback_directions(mesh: Mesh) -> np.ndarray:
@@ -486,10 +456,14 @@ def _bed_side_down(mesh: Mesh, direction: np.ndarray, objective: ObjectiveSettin
     height = mesh.vertices @ d
     lo, hi = height.min(), height.max()
     eps = 1e-3 * max(hi - lo, 1e-9)
-    centre = mesh.vertices[mesh.faces].mean(axis=1) @ d
     cos = mesh.face_normals @ d
-    down = float(mesh.face_areas[(cos < -tol) & (centre <= lo + eps)].sum())   # on the bed as is
-    up = float(mesh.face_areas[(cos > tol) & (centre >= hi - eps)].sum())      # on the bed if flipped
+
+    def flat_area(rows: np.ndarray, near_bed) -> float:
+        centre = height[mesh.faces[rows]].mean(axis=1)
+        return float(mesh.face_areas[rows][near_bed(centre)].sum())
+
+    down = flat_area(np.flatnonzero(cos < -tol), lambda c: c <= lo + eps)   # on the bed as is
+    up = flat_area(np.flatnonzero(cos > tol), lambda c: c >= hi - eps)      # on the bed if flipped
     if up > down * 1.0001 or (abs(up - down) <= 1e-9 * mesh.area_mm2 and d[2] < 0):
         return -d
     return d

@@ -1,0 +1,600 @@
+"""Compiled inner loops of the objective (eqs. 8-10) and of GSO (eqs. 11-19).
+
+GSO is sequential: each iteration evaluates ~20 points and decides the next
+move from them, so with numpy the time goes to per-call overhead, not to
+arithmetic. These loops are compiled with numba (``cache=True``: once per
+install, in ``__pycache__``). Everything here is a free function over arrays;
+:mod:`gcode.objective` and :mod:`gcode.optimizer` own the meaning and are the
+only callers.
+
+Arrays travel in three tuples (numba types them like structs):
+
+* ``facets`` = (normals (s, 3), normals_t (3, s), areas (s,), flat_cos,
+  flat_start (6 c c + 1,), flat_facets, flat_bounds (c + 1,), vectors (3, b)):
+  the facets (transposed too, for the loops that run over all of them), the
+  CSR hash of the facets by normal cell for the flat tolerance of eq. 9, and
+  the sum of A_j N_j per normal bin for the search loop's S;
+* ``hull`` = (points_t (3, m), adj_start (m + 1,), adj, start_vertex, bounds):
+  the convex-hull vertices, their edges (CSR), and per cell of a coarse cube
+  map of directions the vertex farthest along the cell's centre. The height
+  along P is found by climbing the hull's edges from there: a vertex with no
+  neighbour farther along P is the farthest vertex of a convex polytope;
+* ``fit`` = (flags [active, check_footprint, bed_x_mm, bed_y_mm, max_z_mm],
+  points_t (3, m), cos, sin): the build-volume rule.
+
+Loops over long arrays use ``fastmath`` (reassociated sums, so SIMD): their
+results differ from numpy's in the last bits only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+def cell_bounds(bins: int) -> np.ndarray:
+    """tan of the edges of ``bins`` equal-angle cells over a cube face's
+    [-45, 45] degrees: (bins + 1,), the ``bounds`` the cube-map functions take."""
+    return np.tan((np.arange(bins + 1) / bins - 0.5) * (math.pi / 2))
+
+
+@njit(cache=True)
+def _cell_index(u, bounds):
+    """i with bounds[i] <= u < bounds[i + 1], clipped to the face: a quick
+    arctangent guess, corrected against the exact edges."""
+    bins = len(bounds) - 1
+    a = abs(u)
+    angle = 0.7853981633974483 * u - u * (a - 1.0) * (0.2447 + 0.0663 * a)   # ~atan(u)
+    i = min(max(int((angle / (0.5 * math.pi) + 0.5) * bins), 0), bins - 1)
+    while i > 0 and u < bounds[i]:
+        i -= 1
+    while i < bins - 1 and u >= bounds[i + 1]:
+        i += 1
+    return i
+
+
+@njit(cache=True)
+def cube_cell(x, y, z, bounds):
+    """(face, i, j) of a unit vector on a cube map of equal-angle cells
+    (``bounds`` from :func:`cell_bounds`); face = 2 * axis + (component > 0)."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    if ax >= ay and ax >= az:
+        axis, major, u, v = 0, x, y, z
+    elif ay >= az:
+        axis, major, u, v = 1, y, z, x
+    else:
+        axis, major, u, v = 2, z, x, y
+    m = abs(major)
+    return (2 * axis + (1 if major > 0 else 0), _cell_index(u / m, bounds),
+            _cell_index(v / m, bounds))
+
+
+@njit(cache=True)
+def bin_vectors(normals, areas, bounds):
+    """Sum of A_j N_j per non-empty cube-map cell: (s, 3), (s,) -> (3, b)."""
+    bins = len(bounds) - 1
+    acc = np.zeros((6 * bins * bins, 3))
+    used = np.zeros(6 * bins * bins, dtype=np.bool_)
+    for f in range(len(areas)):
+        face, i, j = cube_cell(normals[f, 0], normals[f, 1], normals[f, 2], bounds)
+        cell = (face * bins + i) * bins + j
+        used[cell] = True
+        for k in range(3):
+            acc[cell, k] += areas[f] * normals[f, k]
+    return np.ascontiguousarray(acc[used].T)
+
+
+@njit(cache=True)
+def flat_hash(normals, bounds, reach):
+    """CSR of facets by normal cell: each facet on its own cube face and on every
+    other face whose axis component is at least ``reach`` times its largest.
+    Returns (start (6 c c + 1,), facets)."""
+    n = len(normals)
+    cells = len(bounds) - 1
+    cell_of = np.full((n, 3), -1, dtype=np.int64)
+    counts = np.zeros(6 * cells * cells + 1, dtype=np.int64)
+    for f in range(n):
+        top = max(abs(normals[f, 0]), abs(normals[f, 1]), abs(normals[f, 2]))
+        for axis in range(3):
+            mag = abs(normals[f, axis])
+            if mag < reach * top:
+                continue
+            i = _cell_index(normals[f, (axis + 1) % 3] / mag, bounds)
+            j = _cell_index(normals[f, (axis + 2) % 3] / mag, bounds)
+            face = 2 * axis + (1 if normals[f, axis] > 0 else 0)
+            c = (face * cells + i) * cells + j
+            cell_of[f, axis] = c
+            counts[c + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    facets = np.empty(start[-1], dtype=np.int64)
+    for f in range(n):
+        for axis in range(3):
+            c = cell_of[f, axis]
+            if c >= 0:
+                facets[fill[c]] = f
+                fill[c] += 1
+    return start, facets
+
+
+@njit(cache=True)
+def outside_points(points, planes, eps):
+    """Mask of the points (3, q) not strictly inside every plane
+    (n . x + d <= -eps): the candidates for the convex hull's vertices."""
+    out = np.zeros(points.shape[1], dtype=np.bool_)
+    for q in range(points.shape[1]):
+        x, y, z = points[0, q], points[1, q], points[2, q]
+        for f in range(len(planes)):
+            if planes[f, 0] * x + planes[f, 1] * y + planes[f, 2] * z + planes[f, 3] > -eps:
+                out[q] = True
+                break
+    return out
+
+
+# ---------------------------------------------------------------------------
+# one direction
+
+@njit(cache=True)
+def _climb(px, py, pz, v, xs, ys, zs, adj_start, adj):
+    """max over the hull of P . x, climbing from vertex v."""
+    best = px * xs[v] + py * ys[v] + pz * zs[v]
+    while True:
+        nxt = v
+        for e in range(adj_start[v], adj_start[v + 1]):
+            w = adj[e]
+            t = px * xs[w] + py * ys[w] + pz * zs[w]
+            if t > best:
+                best, nxt = t, w
+        if nxt == v:
+            return best
+        v = nxt
+
+
+@njit(cache=True)
+def _height(px, py, pz, hull):
+    """Extent of the hull along P (max - min of P . x over its vertices)."""
+    points_t, adj_start, adj, start_vertex, bounds = hull
+    xs, ys, zs = points_t[0], points_t[1], points_t[2]
+    g = len(bounds) - 1
+    face, i, j = cube_cell(px, py, pz, bounds)
+    hi = _climb(px, py, pz, start_vertex[(face * g + i) * g + j], xs, ys, zs, adj_start, adj)
+    face, i, j = cube_cell(-px, -py, -pz, bounds)
+    lo = -_climb(-px, -py, -pz, start_vertex[(face * g + i) * g + j], xs, ys, zs, adj_start, adj)
+    return hi - lo
+
+
+@njit(cache=True)
+def _flat_cut(px, py, pz, facets):
+    """sum A_j |N_j . P| over the facets within the flat tolerance of +-P, looked
+    up in P's cell and its eight neighbours on P's cube face (and so for -P)."""
+    normals, _, areas, flat_cos, flat_start, flat_facets, bounds, _ = facets
+    cells = len(bounds) - 1
+    cut = 0.0
+    for sign in (1.0, -1.0):
+        face, i, j = cube_cell(sign * px, sign * py, sign * pz, bounds)
+        for ii in range(max(i - 1, 0), min(i + 2, cells)):
+            for jj in range(max(j - 1, 0), min(j + 2, cells)):
+                cell = (face * cells + ii) * cells + jj
+                for e in range(flat_start[cell], flat_start[cell + 1]):
+                    f = flat_facets[e]
+                    c = abs(normals[f, 0] * px + normals[f, 1] * py + normals[f, 2] * pz)
+                    if c > flat_cos:
+                        cut += c * areas[f]
+    return cut
+
+
+@njit(cache=True, fastmath=True)
+def _binned_stepped(px, py, pz, vectors):
+    """sum_b |V_b . P| over ``vectors (3, b)``."""
+    xs, ys, zs = vectors[0], vectors[1], vectors[2]
+    s = 0.0
+    for b in range(len(xs)):
+        s += abs(xs[b] * px + ys[b] * py + zs[b] * pz)
+    return s
+
+
+@njit(cache=True, fastmath=True)
+def _exact_stepped(px, py, pz, normals_t, areas, flat_cos):
+    """sum A_j |N_j . P| over the facets outside the flat tolerance; normals (3, s)."""
+    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
+    s = 0.0
+    for f in range(len(areas)):
+        c = abs(xs[f] * px + ys[f] * py + zs[f] * pz)
+        s += c * areas[f] if c <= flat_cos else 0.0
+    return s
+
+
+@njit(cache=True)
+def _fast_stepped(px, py, pz, facets):
+    return _binned_stepped(px, py, pz, facets[7]) - _flat_cut(px, py, pz, facets)
+
+
+@njit(cache=True)
+def _fits(px, py, pz, height, fit):
+    """The build-volume rule: height <= max z, and the footprint fits the bed in
+    one of the rotations (skipped when every rotation fits)."""
+    flags, points_t, fit_cos, fit_sin = fit
+    if flags[0] == 0.0:
+        return True
+    if height > flags[4] + 1e-9:
+        return False
+    if flags[1] == 0.0:
+        return True
+    # tangent basis as gcode.optimizer._tangent_basis
+    if abs(pz) < 0.9:
+        hx, hy, hz = 0.0, 0.0, 1.0
+    else:
+        hx, hy, hz = 1.0, 0.0, 0.0
+    ux, uy, uz = py * hz - pz * hy, pz * hx - px * hz, px * hy - py * hx
+    norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / norm, uy / norm, uz / norm
+    vx, vy, vz = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+    m = points_t.shape[1]
+    pu = np.empty(m)
+    pv = np.empty(m)
+    for q in range(m):
+        x, y, z = points_t[0, q], points_t[1, q], points_t[2, q]
+        pu[q] = ux * x + uy * y + uz * z
+        pv[q] = vx * x + vy * y + vz * z
+    bx, by = flags[2], flags[3]
+    for k in range(len(fit_cos)):
+        c, s = fit_cos[k], fit_sin[k]
+        alo, ahi, blo, bhi = np.inf, -np.inf, np.inf, -np.inf
+        for q in range(m):
+            a = pu[q] * c + pv[q] * s
+            b = -pu[q] * s + pv[q] * c
+            alo, ahi = min(alo, a), max(ahi, a)
+            blo, bhi = min(blo, b), max(bhi, b)
+        wa, wb = ahi - alo, bhi - blo
+        if (wa <= bx and wb <= by) or (wa <= by and wb <= bx):
+            return True
+    return False
+
+
+@njit(cache=True)
+def best_h(s, height, k1, k2, h_min, h_max, z_step):
+    """As :func:`gcode.objective.best_layer_height` for one direction."""
+    if k1 == 0.0 or s <= 0.0:
+        h = h_max
+    else:
+        h = math.sqrt(2.0 * k2 * height / (k1 * s))
+        if not math.isfinite(h):
+            h = h_max
+    h = min(max(h, h_min), h_max)
+    if z_step > 0.0:
+        lo_mult = math.ceil(h_min / z_step - 1e-9)
+        hi_mult = math.floor(h_max / z_step + 1e-9)
+        lo = min(max(math.floor(h / z_step + 1e-9), lo_mult), hi_mult) * z_step
+        hi = min(max(math.ceil(h / z_step - 1e-9), lo_mult), hi_mult) * z_step
+        y_lo = k1 * s * lo / 2 + k2 * height / lo
+        y_hi = k1 * s * hi / 2 + k2 * height / hi
+        h = hi if y_hi < y_lo else lo
+    return h
+
+
+# ---------------------------------------------------------------------------
+# batches of directions (k, 3)
+
+@njit(cache=True)
+def fast_stepped_height(directions, facets, hull):
+    """The search loop's (S, H): binned S less the flat cut; the hull's height."""
+    k = len(directions)
+    s = np.empty(k)
+    height = np.empty(k)
+    for r in range(k):
+        px, py, pz = directions[r, 0], directions[r, 1], directions[r, 2]
+        s[r] = _fast_stepped(px, py, pz, facets)
+        height[r] = _height(px, py, pz, hull)
+    return s, height
+
+
+@njit(cache=True)
+def flat_cut(directions, facets):
+    out = np.empty(len(directions))
+    for r in range(len(directions)):
+        out[r] = _flat_cut(directions[r, 0], directions[r, 1], directions[r, 2], facets)
+    return out
+
+
+@njit(cache=True)
+def exact_stepped_height(directions, facets, hull):
+    """(S, H) on every facet."""
+    k = len(directions)
+    s = np.empty(k)
+    height = np.empty(k)
+    for r in range(k):
+        px, py, pz = directions[r, 0], directions[r, 1], directions[r, 2]
+        s[r] = _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
+        height[r] = _height(px, py, pz, hull)
+    return s, height
+
+
+@njit(cache=True)
+def hull_edges(simplices, count):
+    """CSR vertex adjacency (start (count + 1,), neighbours) of triangles (t, 3)."""
+    deg = np.zeros(count + 1, dtype=np.int64)
+    for t in range(len(simplices)):
+        for k in range(3):
+            deg[simplices[t, k] + 1] += 2
+    start = np.cumsum(deg)
+    fill = start[:-1].copy()
+    raw = np.empty(start[-1], dtype=np.int64)
+    for t in range(len(simplices)):
+        for k in range(3):
+            a, b = simplices[t, k], simplices[t, (k + 1) % 3]
+            raw[fill[a]] = b
+            fill[a] += 1
+            raw[fill[b]] = a
+            fill[b] += 1
+    # each edge is seen from both its triangles: keep one copy
+    out_start = np.zeros(count + 1, dtype=np.int64)
+    out = np.empty(start[-1], dtype=np.int64)
+    n = 0
+    for v in range(count):
+        seg = np.sort(raw[start[v]:start[v + 1]])
+        for e in range(len(seg)):
+            if e == 0 or seg[e] != seg[e - 1]:
+                out[n] = seg[e]
+                n += 1
+        out_start[v + 1] = n
+    return out_start, out[:n].copy()
+
+
+# ---------------------------------------------------------------------------
+# GSO (paper section 3); gcode.optimizer.gso documents the moves
+
+@njit(cache=True)
+def _keep_inside(x, h_min, h_max):
+    t1 = x[0] % (2 * math.pi)
+    t2 = x[1]
+    if t1 > math.pi:
+        t1 = 2 * math.pi - t1
+        t2 = t2 + math.pi
+    x[0] = t1
+    x[1] = t2 % (2 * math.pi)
+    x[2] = min(max(x[2], h_min), h_max)
+
+
+@njit(cache=True)
+def _gso_y(x, k1, k2, exact, facets, hull, fit):
+    st1 = math.sin(x[0])
+    px, py, pz = st1 * math.cos(x[1]), st1 * math.sin(x[1]), math.cos(x[0])
+    if exact:
+        s = _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
+    else:
+        s = _fast_stepped(px, py, pz, facets)
+    height = _height(px, py, pz, hull)
+    if not _fits(px, py, pz, height, fit):
+        return np.inf
+    return k1 * 0.5 * x[2] * s + k2 * height / x[2]
+
+
+@njit(cache=True)
+def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max, d_max,
+        h_min, h_max, k1, k2, exact, facets, hull, fit):
+    """GSO on the search-loop objective (``exact``: on every facet).
+
+    ``x (n, 3)`` the start positions (inside the bounds), ``heads (n, 2)``;
+    ``uniforms (iterations, 2 + (n - 1) + 3 n_s + 2 n_r + 2)`` and
+    ``normals_rand (iterations, 1 + n_r)`` the random numbers each iteration
+    draws. Returns (best x, best Y, history, every evaluated x, their Y).
+    """
+    n = len(x)
+    iterations = len(uniforms)
+    n_rangers = n - 1 - n_scroungers
+    seen_x = np.empty((n + iterations * (n + 2), 3))
+    seen_y = np.empty(n + iterations * (n + 2))
+    fitness = np.empty(n)
+    for i in range(n):
+        fitness[i] = _gso_y(x[i], k1, k2, exact, facets, hull, fit)
+        seen_x[i] = x[i]
+        seen_y[i] = fitness[i]
+    seen = n
+    best = int(np.argmin(fitness))
+    best_x, best_y = x[best].copy(), fitness[best]
+    history = np.empty(iterations)
+    failures = 0
+    reset_head = heads[best].copy()
+    scans = np.empty((3, 3))
+    scan_heads = np.empty((3, 2))
+    scan_y = np.empty(3)
+    others = np.empty(n - 1, dtype=np.int64)
+    for it in range(iterations):
+        u = uniforms[it]
+        g = normals_rand[it]
+        producer = int(np.argmin(fitness))
+        xp = x[producer].copy()
+        # producer: zero, right and left scans (eq. 13) along the head (eq. 11)
+        r1 = g[0]
+        phi0, phi1 = heads[producer, 0], heads[producer, 1]
+        for k in range(3):
+            sign = (0.0, 1.0, -1.0)[k]
+            a0 = phi0 + sign * u[0] * omega_max / 2
+            a1 = phi1 + sign * u[1] * omega_max / 2
+            scan_heads[k, 0], scan_heads[k, 1] = a0, a1
+            scans[k, 0] = xp[0] + r1 * d_max * math.cos(a0) * math.cos(a1)
+            scans[k, 1] = xp[1] + r1 * d_max * math.sin(a0) * math.cos(a1)
+            scans[k, 2] = xp[2] + r1 * d_max * math.sin(a1)
+        # the others in a random order: scroungers first, then rangers
+        order = np.argsort(u[2:2 + n - 1])
+        for k in range(n - 1):
+            m = order[k]
+            others[k] = m if m < producer else m + 1
+        base = 2 + n - 1
+        for k in range(n_scroungers):                        # eq. 16
+            i = others[k]
+            for dim in range(3):
+                x[i, dim] += u[base + 3 * k + dim] * (xp[dim] - x[i, dim])
+        base += 3 * n_scroungers
+        for k in range(n_rangers):                           # eqs. 17-19
+            i = others[n_scroungers + k]
+            heads[i, 0] += u[base + 2 * k] * gamma_max
+            heads[i, 1] += u[base + 2 * k + 1] * gamma_max
+            dist = a * g[1 + k] * d_max
+            h0, h1 = heads[i, 0], heads[i, 1]
+            x[i, 0] += dist * math.cos(h0) * math.cos(h1)
+            x[i, 1] += dist * math.sin(h0) * math.cos(h1)
+            x[i, 2] += dist * math.sin(h1)
+        base += 2 * n_rangers
+        for k in range(3):
+            _keep_inside(scans[k], h_min, h_max)
+            scan_y[k] = _gso_y(scans[k], k1, k2, exact, facets, hull, fit)
+            seen_x[seen] = scans[k]
+            seen_y[seen] = scan_y[k]
+            seen += 1
+        for k in range(n - 1):
+            i = others[k]
+            _keep_inside(x[i], h_min, h_max)
+            fitness[i] = _gso_y(x[i], k1, k2, exact, facets, hull, fit)
+            seen_x[seen] = x[i]
+            seen_y[seen] = fitness[i]
+            seen += 1
+        k = int(np.argmin(scan_y))
+        if scan_y[k] < fitness[producer]:
+            x[producer] = scans[k]
+            fitness[producer] = scan_y[k]
+            heads[producer] = scan_heads[k]
+            failures = 0
+            reset_head = heads[producer].copy()
+        else:
+            heads[producer, 0] = phi0 + u[base] * gamma_max                  # eq. 14
+            heads[producer, 1] = phi1 + u[base + 1] * gamma_max
+            failures += 1
+            if failures >= a:                                                 # eq. 15
+                heads[producer] = reset_head
+                failures = 0
+        k = int(np.argmin(fitness))
+        if fitness[k] < best_y:
+            best_y = fitness[k]
+            best_x = x[k].copy()
+        history[it] = best_y
+    return best_x, best_y, history, seen_x[:seen], seen_y[:seen]
+
+
+# ---------------------------------------------------------------------------
+# polish: pattern search on the exact objective with h = h*(P)
+
+@njit(cache=True)
+def _local_split(cx, cy, cz, radius, cap_cos, facets, band, cap):
+    """For directions within ``radius`` of C: the facets far from C's equator keep
+    their sign, so their sum A |N . P| is V . P. Returns (V, band count, cap
+    count) and fills ``band`` (4, s) with the normals and areas of the facets
+    near the equator (summed one by one) and ``cap`` with those the flat
+    tolerance may cut (taken off one by one)."""
+    normals, _, areas, _, _, _, _, _ = facets
+    edge = math.sin(radius)
+    vx = vy = vz = 0.0
+    nb = nc = 0
+    for f in range(len(areas)):
+        x, y, z, area = normals[f, 0], normals[f, 1], normals[f, 2], areas[f]
+        t = x * cx + y * cy + z * cz
+        if abs(t) <= edge:
+            band[0, nb], band[1, nb], band[2, nb], band[3, nb] = x, y, z, area
+            nb += 1
+            continue
+        w = area if t > 0 else -area
+        vx += w * x
+        vy += w * y
+        vz += w * z
+        if abs(t) > cap_cos:
+            cap[0, nc], cap[1, nc], cap[2, nc], cap[3, nc] = x, y, z, area
+            nc += 1
+    return vx, vy, vz, nb, nc
+
+
+@njit(cache=True, fastmath=True)
+def _band_sum(px, py, pz, band, count):
+    xs, ys, zs, ar = band[0], band[1], band[2], band[3]
+    s = 0.0
+    for e in range(count):
+        s += ar[e] * abs(xs[e] * px + ys[e] * py + zs[e] * pz)
+    return s
+
+
+@njit(cache=True, fastmath=True)
+def _cap_sum(px, py, pz, cap, count, flat_cos):
+    xs, ys, zs, ar = cap[0], cap[1], cap[2], cap[3]
+    s = 0.0
+    for e in range(count):
+        t = abs(xs[e] * px + ys[e] * py + zs[e] * pz)
+        s += ar[e] * t if t > flat_cos else 0.0
+    return s
+
+
+@njit(cache=True)
+def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step,
+           flat_tol_rad, facets, hull, fit):
+    """Pattern search on the sphere: the 8 neighbours at the current step; move to
+    the best if it improves (step x 1.5, at most radius / 2), else halve the
+    step, until it is below ``end_step``. The objective is exact: S through
+    :func:`_local_split` around a centre re-chosen whenever the point strays
+    more than radius / 2 from it. Returns (direction, Y, h, evaluations)."""
+    n = len(facets[2])
+    flat_cos = facets[3]
+    band = np.empty((4, n))
+    cap = np.empty((4, n))
+    cap_cos = math.cos(min(flat_tol_rad + radius, 0.5 * math.pi))
+    d = direction / math.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
+    c = d.copy()
+    vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets, band, cap)
+    ring = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0],
+                     [0.7071067811865476, 0.7071067811865476],
+                     [0.7071067811865476, -0.7071067811865476],
+                     [-0.7071067811865476, 0.7071067811865476],
+                     [-0.7071067811865476, -0.7071067811865476]])
+    evaluations = 0
+    y_best = np.inf
+    h_best = h_max
+    step = start_step
+    first = True
+    cand = np.empty((8, 3))
+    while first or step > end_step:
+        if first:
+            cand[0] = d
+            count = 1
+        else:
+            if d[0] * c[0] + d[1] * c[1] + d[2] * c[2] < math.cos(radius / 2):
+                c = d.copy()
+                vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
+                                                  band, cap)
+            px, py, pz = d[0], d[1], d[2]
+            if abs(pz) < 0.9:
+                hx, hy, hz = 0.0, 0.0, 1.0
+            else:
+                hx, hy, hz = 1.0, 0.0, 0.0
+            ux, uy, uz = py * hz - pz * hy, pz * hx - px * hz, px * hy - py * hx
+            norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+            ux, uy, uz = ux / norm, uy / norm, uz / norm
+            wx, wy, wz = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+            for k in range(8):
+                ex = px + step * (ring[k, 0] * ux + ring[k, 1] * wx)
+                ey = py + step * (ring[k, 0] * uy + ring[k, 1] * wy)
+                ez = pz + step * (ring[k, 0] * uz + ring[k, 1] * wz)
+                norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+                cand[k, 0], cand[k, 1], cand[k, 2] = ex / norm, ey / norm, ez / norm
+            count = 8
+        k_best, y_k, h_k = -1, np.inf, h_max
+        for k in range(count):
+            px, py, pz = cand[k, 0], cand[k, 1], cand[k, 2]
+            s = (vx * px + vy * py + vz * pz + _band_sum(px, py, pz, band, nb)
+                 - _cap_sum(px, py, pz, cap, nc, flat_cos))
+            s = max(s, 0.0)
+            height = _height(px, py, pz, hull)
+            h = best_h(s, height, k1, k2, h_min, h_max, z_step)
+            y = k1 * 0.5 * h * s + k2 * height / h
+            if not _fits(px, py, pz, height, fit):
+                y = np.inf
+            evaluations += 1
+            if y < y_k:
+                k_best, y_k, h_k = k, y, h
+        if first:
+            y_best, h_best = y_k, h_k
+            first = False
+        elif k_best >= 0 and y_k < y_best:
+            d = cand[k_best].copy()
+            y_best, h_best = y_k, h_k
+            step = min(step * 1.5, radius / 2)
+        else:
+            step *= 0.5
+    return d, y_best, h_best, evaluations
