@@ -126,6 +126,6 @@ daemon:
   poll_interval_s: 1.0   # rescan period (the polling fallback, and the safety net)
   max_file_size_mb: 512.0   # larger inbox files are refused before they are read
   job_timeout_s: 900.0   # wall time for one model's slicing
-  job_memory_mb: 4096.0   # address-space limit of the slicing child
+  job_memory_mb: 4096.0   # memory (address space) a slicing job may add to its child's start-up size
   reprocess_duplicates: false   # process a file whose content equals an earlier done or active job's
   on_sigterm: "stop"   # stop: cancel the print (safe-stop, job interrupted); finish: let the current print end, then exit

@@ -64,7 +64,9 @@ class DaemonSettings:
     max_file_size_mb: float = setting(512.0, above=0,
                                       doc="larger inbox files are refused before they are read")
     job_timeout_s: float = setting(900.0, above=0, doc="wall time for one model's slicing")
-    job_memory_mb: float = setting(4096.0, min=64, doc="address-space limit of the slicing child")
+    job_memory_mb: float = setting(4096.0, min=64,
+                                   doc="memory (address space) a slicing job may add to its "
+                                       "child's start-up size")
     reprocess_duplicates: bool = setting(
         False, doc="process a file whose content equals an earlier done or active job's")
     on_sigterm: str = setting("stop", choices=("stop", "finish"),

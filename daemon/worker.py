@@ -2,12 +2,14 @@
 
 A model goes through :func:`gcode.pipeline.run_pipeline` (load -> optimize ->
 slice -> toolpaths -> G-code) in a child started from a ``forkserver`` that
-has already imported numpy, trimesh and the pipeline, so a child starts in
-milliseconds yet shares nothing with the daemon: a bad or huge model can use
+has already imported numpy, trimesh and the pipeline and loaded the
+optimizer's compiled kernels (``daemon.preload``; the server starts with the
+worker, so that happens while the daemon waits for its first model), so a
+child starts in milliseconds yet shares nothing with the daemon: a bad or huge model can use
 up its own memory, crash or hang, and the daemon only sees an outcome.
 
-In the child: ``RLIMIT_AS`` = ``daemon.job_memory_mb`` (allocation beyond it
-raises MemoryError), ``RLIMIT_CPU`` = the time limit plus a margin (a
+In the child: ``RLIMIT_AS`` = its start-up size + ``daemon.job_memory_mb``
+(allocation beyond it raises MemoryError), ``RLIMIT_CPU`` = the time limit plus a margin (a
 backstop), and it exits as soon as the daemon's end of its pipe closes (the
 forkserver hands every child the server's liveness pipe, so parent-death
 signals alone would not fire when the daemon is killed). In the
@@ -31,6 +33,7 @@ import dataclasses
 import logging
 import math
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import re
 import resource
@@ -76,8 +79,22 @@ class WorkOutcome:
 
 # -- the child ----------------------------------------------------------------
 
+def _address_space_bytes() -> int:
+    """This process's mapped address space (Linux ``VmSize``; 0 where unknown)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmSize:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
 def _limit_self(memory_mb: float, cpu_s: float) -> None:
-    limit = int(memory_mb * 1024 * 1024)
+    # the limit is on what the job maps beyond the child's start-up size (the
+    # libraries and compiled kernels it inherits are not the job's)
+    limit = _address_space_bytes() + int(memory_mb * 1024 * 1024)
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     cpu = int(math.ceil(cpu_s))
     resource.setrlimit(resource.RLIMIT_CPU, (cpu, cpu + 5))
@@ -219,7 +236,7 @@ def to_jsonable(value: Any) -> Any:
 # -- the parent ---------------------------------------------------------------
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
-            "daemon.protocol", "daemon.serial_host", "daemon.worker"]
+            "daemon.protocol", "daemon.serial_host", "daemon.worker", "daemon.preload"]
 
 
 class Worker:
@@ -235,6 +252,7 @@ class Worker:
             os.environ.setdefault(var, "1")
         self._ctx = multiprocessing.get_context("forkserver")
         self._ctx.set_forkserver_preload(_PRELOAD)
+        multiprocessing.forkserver.ensure_running()
         self._lock = threading.Lock()
         self._running: dict[int, Any] = {}
         self._cancelled: set[int] = set()

@@ -29,9 +29,28 @@ results differ from numpy's in the last bits only.
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 
-import numpy as np
-from numba import njit
+
+def _cache_dir() -> None:
+    """numba caches next to the sources, else in ~/.cache; where neither is
+    writable (a read-only install, no home), give it a temporary directory
+    instead of failing to compile."""
+    if "NUMBA_CACHE_DIR" in os.environ or os.access(os.path.dirname(__file__), os.W_OK):
+        return
+    home = os.path.expanduser("~")
+    cache = os.path.join(home, ".cache")
+    if os.access(cache if os.path.isdir(cache) else home, os.W_OK):
+        return
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(),
+                                                 f"slicerd-numba-{os.getuid()}")
+
+
+_cache_dir()
+
+import numpy as np                 # noqa: E402
+from numba import njit             # noqa: E402
 
 def cell_bounds(bins: int) -> np.ndarray:
     """tan of the edges of ``bins`` equal-angle cells over a cube face's
@@ -371,11 +390,19 @@ def _gso_y(x, k1, k2, exact, facets, hull, fit):
 
 
 @njit(cache=True)
+def _evaluate(batch, out, k1, k2, h_min, h_max, exact, facets, hull, fit):
+    """Fold each row of ``batch`` into the bounds and evaluate it into ``out``."""
+    for r in range(len(batch)):
+        _keep_inside(batch[r], h_min, h_max)
+        out[r] = _gso_y(batch[r], k1, k2, exact, facets, hull, fit)
+
+
+@njit(cache=True)
 def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max, d_max,
         h_min, h_max, k1, k2, exact, facets, hull, fit):
     """GSO on the search-loop objective (``exact``: on every facet).
 
-    ``x (n, 3)`` the start positions (inside the bounds), ``heads (n, 2)``;
+    ``x (n, 3)`` the start positions, ``heads (n, 2)``;
     ``uniforms (iterations, 2 + (n - 1) + 3 n_s + 2 n_r + 2)`` and
     ``normals_rand (iterations, 1 + n_r)`` the random numbers each iteration
     draws. Returns (best x, best Y, history, every evaluated x, their Y).
@@ -386,19 +413,18 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
     seen_x = np.empty((n + iterations * (n + 2), 3))
     seen_y = np.empty(n + iterations * (n + 2))
     fitness = np.empty(n)
-    for i in range(n):
-        fitness[i] = _gso_y(x[i], k1, k2, exact, facets, hull, fit)
-        seen_x[i] = x[i]
-        seen_y[i] = fitness[i]
+    _evaluate(x, fitness, k1, k2, h_min, h_max, exact, facets, hull, fit)
+    seen_x[:n] = x
+    seen_y[:n] = fitness
     seen = n
     best = int(np.argmin(fitness))
     best_x, best_y = x[best].copy(), fitness[best]
     history = np.empty(iterations)
     failures = 0
     reset_head = heads[best].copy()
-    scans = np.empty((3, 3))
+    batch = np.empty((n + 2, 3))          # the three scans, then the others
+    batch_y = np.empty(n + 2)
     scan_heads = np.empty((3, 2))
-    scan_y = np.empty(3)
     others = np.empty(n - 1, dtype=np.int64)
     for it in range(iterations):
         u = uniforms[it]
@@ -413,9 +439,9 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
             a0 = phi0 + sign * u[0] * omega_max / 2
             a1 = phi1 + sign * u[1] * omega_max / 2
             scan_heads[k, 0], scan_heads[k, 1] = a0, a1
-            scans[k, 0] = xp[0] + r1 * d_max * math.cos(a0) * math.cos(a1)
-            scans[k, 1] = xp[1] + r1 * d_max * math.sin(a0) * math.cos(a1)
-            scans[k, 2] = xp[2] + r1 * d_max * math.sin(a1)
+            batch[k, 0] = xp[0] + r1 * d_max * math.cos(a0) * math.cos(a1)
+            batch[k, 1] = xp[1] + r1 * d_max * math.sin(a0) * math.cos(a1)
+            batch[k, 2] = xp[2] + r1 * d_max * math.sin(a1)
         # the others in a random order: scroungers first, then rangers
         order = np.argsort(u[2:2 + n - 1])
         for k in range(n - 1):
@@ -425,7 +451,7 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
         for k in range(n_scroungers):                        # eq. 16
             i = others[k]
             for dim in range(3):
-                x[i, dim] += u[base + 3 * k + dim] * (xp[dim] - x[i, dim])
+                batch[3 + k, dim] = x[i, dim] + u[base + 3 * k + dim] * (xp[dim] - x[i, dim])
         base += 3 * n_scroungers
         for k in range(n_rangers):                           # eqs. 17-19
             i = others[n_scroungers + k]
@@ -433,27 +459,22 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
             heads[i, 1] += u[base + 2 * k + 1] * gamma_max
             dist = a * g[1 + k] * d_max
             h0, h1 = heads[i, 0], heads[i, 1]
-            x[i, 0] += dist * math.cos(h0) * math.cos(h1)
-            x[i, 1] += dist * math.sin(h0) * math.cos(h1)
-            x[i, 2] += dist * math.sin(h1)
+            row = 3 + n_scroungers + k
+            batch[row, 0] = x[i, 0] + dist * math.cos(h0) * math.cos(h1)
+            batch[row, 1] = x[i, 1] + dist * math.sin(h0) * math.cos(h1)
+            batch[row, 2] = x[i, 2] + dist * math.sin(h1)
         base += 2 * n_rangers
-        for k in range(3):
-            _keep_inside(scans[k], h_min, h_max)
-            scan_y[k] = _gso_y(scans[k], k1, k2, exact, facets, hull, fit)
-            seen_x[seen] = scans[k]
-            seen_y[seen] = scan_y[k]
-            seen += 1
+        _evaluate(batch, batch_y, k1, k2, h_min, h_max, exact, facets, hull, fit)
+        seen_x[seen:seen + n + 2] = batch
+        seen_y[seen:seen + n + 2] = batch_y
+        seen += n + 2
         for k in range(n - 1):
-            i = others[k]
-            _keep_inside(x[i], h_min, h_max)
-            fitness[i] = _gso_y(x[i], k1, k2, exact, facets, hull, fit)
-            seen_x[seen] = x[i]
-            seen_y[seen] = fitness[i]
-            seen += 1
-        k = int(np.argmin(scan_y))
-        if scan_y[k] < fitness[producer]:
-            x[producer] = scans[k]
-            fitness[producer] = scan_y[k]
+            x[others[k]] = batch[3 + k]
+            fitness[others[k]] = batch_y[3 + k]
+        k = int(np.argmin(batch_y[:3]))
+        if batch_y[k] < fitness[producer]:
+            x[producer] = batch[k]
+            fitness[producer] = batch_y[k]
             heads[producer] = scan_heads[k]
             failures = 0
             reset_head = heads[producer].copy()
@@ -469,7 +490,7 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
             best_y = fitness[k]
             best_x = x[k].copy()
         history[it] = best_y
-    return best_x, best_y, history, seen_x[:seen], seen_y[:seen]
+    return best_x, best_y, history, seen_x, seen_y
 
 
 # ---------------------------------------------------------------------------

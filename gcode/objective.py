@@ -21,6 +21,7 @@ is evaluated on the exact arrays. The loops over few directions are compiled
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -38,7 +39,7 @@ _CLIMB_CELLS = 8
 _FLAT_CELLS = 90
 _FACE_REACH = math.tan(math.radians(45.0 - 2.0))   # faces within ~2 degrees of P's cap
 # directions whose extremes bound the inner polytope of the hull prefilter
-_HULL_PREFILTER = 64
+_HULL_PREFILTER = 24
 
 
 def directions_from_angles(theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
@@ -112,8 +113,6 @@ class ObjectiveModel:
     normals: np.ndarray        # (s, 3) exact facet normals
     areas: np.ndarray          # (s,) exact facet areas
     hull: np.ndarray           # (m, 3) convex-hull vertices (height is exact on them)
-    normals32: np.ndarray      # float32 copies of normals and areas (big batches)
-    areas32: np.ndarray
     facets_arrays: tuple       # the facet arrays as gcode.kernels takes them: normals,
                                # normals (3, s), areas, flat_cos, the flat hash (CSR offsets
                                # per ~1 degree normal cell, facet indices, cell edges),
@@ -140,8 +139,12 @@ class ObjectiveModel:
         ranking many candidates (a matrix product); reported values use the
         double-precision path."""
         d = np.atleast_2d(directions).astype(np.float32)
-        return stepped_area(self.normals32, self.areas32, d, np.float32(self.flat_cos)
-                            ).astype(np.float64)
+        normals32, areas32 = self._single
+        return stepped_area(normals32, areas32, d, np.float32(self.flat_cos)).astype(np.float64)
+
+    @functools.cached_property
+    def _single(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.normals.astype(np.float32), self.areas.astype(np.float32)
 
     def exact_few(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(S, H) in double precision, compiled: for a few directions at a time."""
@@ -228,7 +231,6 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
     climb_start = (_cell_centres(_CLIMB_CELLS) @ hull.T).argmax(axis=1).astype(np.int64)
     return ObjectiveModel(
         normals=normals, areas=areas, hull=hull,
-        normals32=normals.astype(np.float32), areas32=areas.astype(np.float32),
         facets_arrays=(normals, np.ascontiguousarray(normals.T), areas, flat_cos, flat_start,
                        flat_facets, flat_bounds, vectors),
         hull_arrays=(np.ascontiguousarray(hull.T), adj_start, adj, climb_start, climb_bounds),
@@ -239,7 +241,7 @@ def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The convex hull of ``points (n, 3)``: its vertices (m, 3) and triangles
     (t, 3) indexing them.
 
-    Points strictly inside the hull of the extremes along 64 even directions
+    Points strictly inside the hull of the extremes along 24 even directions
     cannot be hull vertices and are dropped before qhull runs.
     """
     from scipy.spatial import ConvexHull, QhullError

@@ -18,16 +18,40 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from gcode.errors import InputError
 from gcode.estimate import estimate_times
-from gcode.mesh import load_mesh
+from gcode.mesh import load_mesh, mesh_from_triangles
 from gcode.optimizer import evaluate_fixed, optimize
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.toolpaths import generate_toolpaths
-from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings
+from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings, PrinterSettings,
+                            ToolpathSettings)
 from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel
 from gcode.writer import GcodeStats, HeaderInfo, build_program, filament_area_mm2, render_gcode
+
+
+def load_kernels() -> float:
+    """Make the optimizer's compiled kernels (:mod:`gcode.kernels`) ready in this
+    process, by optimizing a 10 mm cube once; returns the seconds it took.
+
+    numba compiles them on the first run after an install (~25 s, written to
+    its cache next to the sources) and loads them from that cache afterwards
+    (~0.5 s a process). Call it before timing anything, and in a process that
+    forks workers, before forking.
+    """
+    from gcode import kernels
+
+    start = time.perf_counter()
+    kernels.outside_points(np.zeros((3, 1)), np.zeros((1, 4)), 1e-9)   # big meshes only
+    corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 10) for z in (0, 10)], float)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    cube = mesh_from_triangles("kernels.stl", corners[faces])
+    optimize(cube, ObjectiveSettings(), OptimizerSettings(iterations=2), PrinterSettings())
+    return time.perf_counter() - start
 
 
 @dataclass(frozen=True)

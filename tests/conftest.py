@@ -22,3 +22,13 @@ def models_dir() -> Path:
 
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def pytest_configure(config):
+    # numba compiles the optimizer's kernels on the first run after an install
+    # (~25 s; cached next to the sources) and loads them in ~0.5 s afterwards.
+    # Doing it here, in the first pytest process (before xdist starts its
+    # workers), keeps the compiling out of the tests that time job children.
+    from gcode.pipeline import load_kernels
+
+    load_kernels()
