@@ -225,8 +225,24 @@ def _exact_stepped(px, py, pz, normals_t, areas, flat_cos):
 
 
 @njit(cache=True)
-def _fast_stepped(px, py, pz, facets):
+def _stepped(px, py, pz, exact, facets):
+    if exact:
+        return _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
     return _binned_stepped(px, py, pz, facets[7]) - _flat_cut(px, py, pz, facets)
+
+
+@njit(cache=True)
+def _tangent(px, py, pz):
+    """Two unit vectors spanning the plane normal to P (as
+    gcode.optimizer._tangent_basis)."""
+    if abs(pz) < 0.9:
+        hx, hy, hz = 0.0, 0.0, 1.0
+    else:
+        hx, hy, hz = 1.0, 0.0, 0.0
+    ux, uy, uz = py * hz - pz * hy, pz * hx - px * hz, px * hy - py * hx
+    norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / norm, uy / norm, uz / norm
+    return ux, uy, uz, py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
 
 
 @njit(cache=True)
@@ -240,15 +256,7 @@ def _fits(px, py, pz, height, fit):
         return False
     if flags[1] == 0.0:
         return True
-    # tangent basis as gcode.optimizer._tangent_basis
-    if abs(pz) < 0.9:
-        hx, hy, hz = 0.0, 0.0, 1.0
-    else:
-        hx, hy, hz = 1.0, 0.0, 0.0
-    ux, uy, uz = py * hz - pz * hy, pz * hx - px * hz, px * hy - py * hx
-    norm = math.sqrt(ux * ux + uy * uy + uz * uz)
-    ux, uy, uz = ux / norm, uy / norm, uz / norm
-    vx, vy, vz = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+    ux, uy, uz, vx, vy, vz = _tangent(px, py, pz)
     m = points_t.shape[1]
     pu = np.empty(m)
     pv = np.empty(m)
@@ -296,14 +304,15 @@ def best_h(s, height, k1, k2, h_min, h_max, z_step):
 # batches of directions (k, 3)
 
 @njit(cache=True)
-def fast_stepped_height(directions, facets, hull):
-    """The search loop's (S, H): binned S less the flat cut; the hull's height."""
+def stepped_height(directions, exact, facets, hull):
+    """(S, H): S on every facet (``exact``) or the search loop's binned S less
+    the flat cut; H the hull's height."""
     k = len(directions)
     s = np.empty(k)
     height = np.empty(k)
     for r in range(k):
         px, py, pz = directions[r, 0], directions[r, 1], directions[r, 2]
-        s[r] = _fast_stepped(px, py, pz, facets)
+        s[r] = _stepped(px, py, pz, exact, facets)
         height[r] = _height(px, py, pz, hull)
     return s, height
 
@@ -314,19 +323,6 @@ def flat_cut(directions, facets):
     for r in range(len(directions)):
         out[r] = _flat_cut(directions[r, 0], directions[r, 1], directions[r, 2], facets)
     return out
-
-
-@njit(cache=True)
-def exact_stepped_height(directions, facets, hull):
-    """(S, H) on every facet."""
-    k = len(directions)
-    s = np.empty(k)
-    height = np.empty(k)
-    for r in range(k):
-        px, py, pz = directions[r, 0], directions[r, 1], directions[r, 2]
-        s[r] = _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
-        height[r] = _height(px, py, pz, hull)
-    return s, height
 
 
 @njit(cache=True)
@@ -379,10 +375,7 @@ def _keep_inside(x, h_min, h_max):
 def _gso_y(x, k1, k2, exact, facets, hull, fit):
     st1 = math.sin(x[0])
     px, py, pz = st1 * math.cos(x[1]), st1 * math.sin(x[1]), math.cos(x[0])
-    if exact:
-        s = _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
-    else:
-        s = _fast_stepped(px, py, pz, facets)
+    s = _stepped(px, py, pz, exact, facets)
     height = _height(px, py, pz, hull)
     if not _fits(px, py, pz, height, fit):
         return np.inf
@@ -580,14 +573,7 @@ def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step
                 vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
                                                   band, cap)
             px, py, pz = d[0], d[1], d[2]
-            if abs(pz) < 0.9:
-                hx, hy, hz = 0.0, 0.0, 1.0
-            else:
-                hx, hy, hz = 1.0, 0.0, 0.0
-            ux, uy, uz = py * hz - pz * hy, pz * hx - px * hz, px * hy - py * hx
-            norm = math.sqrt(ux * ux + uy * uy + uz * uz)
-            ux, uy, uz = ux / norm, uy / norm, uz / norm
-            wx, wy, wz = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+            ux, uy, uz, wx, wy, wz = _tangent(px, py, pz)
             for k in range(8):
                 ex = px + step * (ring[k, 0] * ux + ring[k, 1] * wx)
                 ey = py + step * (ring[k, 0] * uy + ring[k, 1] * wy)

@@ -150,15 +150,15 @@ class ObjectiveModel:
         """(S, H) in double precision, compiled: for a few directions at a time."""
         from gcode import kernels
 
-        return kernels.exact_stepped_height(_rows(directions), self.facets_arrays,
-                                            self.hull_arrays)
+        return kernels.stepped_height(_rows(directions), True, self.facets_arrays,
+                                      self.hull_arrays)
 
     def fast(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(S, H) of the search loop: :meth:`stepped_fast` and the exact height."""
         from gcode import kernels
 
-        return kernels.fast_stepped_height(_rows(directions), self.facets_arrays,
-                                           self.hull_arrays)
+        return kernels.stepped_height(_rows(directions), False, self.facets_arrays,
+                                      self.hull_arrays)
 
     def stepped_fast(self, directions: np.ndarray) -> np.ndarray:
         """S(P) for the search loop: sum over bins of |sum A N . P|, less the

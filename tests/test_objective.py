@@ -84,12 +84,28 @@ def test_fast_paths_agree_with_the_slow_one(name):
     np.testing.assert_allclose(model.stepped_exact(d), slow, rtol=1e-9)
     np.testing.assert_allclose(model.stepped_exact32(d), slow, rtol=1e-5)
     np.testing.assert_allclose(model.height(d), heights, rtol=1e-12)
+    # the compiled paths: exact S, and the height by climbing the hull's edges
+    exact_s, climbed = model.exact_few(d)
+    np.testing.assert_allclose(exact_s, slow, rtol=1e-9)
+    np.testing.assert_allclose(climbed, heights, rtol=1e-12)
+    np.testing.assert_allclose(model.height_fast(d), heights, rtol=1e-12)
     # the binned search-loop path: never above the exact value, and close to it
     fast = model.stepped_fast(d)
     assert np.all(fast <= slow * (1 + 1e-5) + 1e-9)
     np.testing.assert_allclose(fast, slow, rtol=2e-2)
-    assert np.all(model.height_fast(d) <= heights * (1 + 1e-5))
-    np.testing.assert_allclose(model.height_fast(d), heights, rtol=1e-2)
+
+
+@pytest.mark.parametrize("name", ["bunny.stl", "rocker-arm.stl", "xyz-cube.stl"])
+def test_climbing_the_hull_gives_the_height_on_real_models(name):
+    from conftest import model_path
+    from gcode.mesh import load_mesh
+
+    mesh = load_mesh(model_path(name))
+    model = build_model(mesh, SETTINGS, normal_bins=12)
+    d = np.vstack([random_directions(2000, seed=5), np.eye(3), -np.eye(3)])
+    proj = d @ mesh.vertices.T                          # every vertex: the obvious way
+    np.testing.assert_allclose(model.height_fast(d), proj.max(axis=1) - proj.min(axis=1),
+                               rtol=1e-12)
 
 
 def test_flat_cut_equals_brute_force_near_flat_faces():

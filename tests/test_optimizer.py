@@ -13,7 +13,7 @@ from gcode.errors import InputError
 from gcode.mesh import load_mesh, mesh_from_trimesh
 from gcode.objective import evaluate
 from gcode.optimizer import (fibonacci_directions, head_direction, keep_inside, make_problem,
-                             optimize)
+                             optimize, polish)
 
 PAPER = load_config(REPO / "config" / "paper.yaml")
 DEFAULT = load_config(None)
@@ -144,6 +144,25 @@ def test_fit_constraint_picks_a_direction_that_fits():
     d = np.array([result.direction])
     assert problem.fit.feasible(d, problem.model.height(d))[0]
     assert result.height_mm <= cfg.printer.max_z_mm
+
+
+@pytest.mark.parametrize("name", ["bunny.stl", "xyz-cube.stl", "featuretype.stl"])
+def test_polish_reports_the_exact_objective_where_it_stops(name):
+    # the polish sums the facets far from P's equator as one vector (their sign
+    # is fixed near its centre): what it reports must be the slow path's Y there
+    mesh = load_mesh(model_path(name))
+    problem = make_problem(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
+    rng = np.random.default_rng(2)
+    starts = np.vstack([rng.normal(size=(3, 3)), np.eye(3) + rng.normal(scale=0.01, size=(3, 3))])
+    for start in starts:
+        d, y, h, count = polish(problem, start / np.linalg.norm(start), end_step_rad=1e-4)
+        assert count > 8
+        _, _, slow, _ = evaluate(mesh, d, h, PAPER.objective)
+        assert y == pytest.approx(slow, rel=1e-9)
+        # and no worse than where it started
+        _, start_h = problem.at_best_h(start[None, :] / np.linalg.norm(start),
+                                       *problem.model.exact_few(start / np.linalg.norm(start)))
+        assert y <= evaluate(mesh, start, float(start_h[0]), PAPER.objective)[2] * (1 + 1e-12)
 
 
 def test_head_direction_is_eq_11():
