@@ -5,14 +5,15 @@ slice -> toolpaths -> G-code) in a child started from a ``forkserver`` that
 has already imported numpy, trimesh and the pipeline and loaded the
 optimizer's compiled kernels (``daemon.preload``; the server starts with the
 worker, so that happens while the daemon waits for its first model), so a
-child starts in milliseconds yet shares nothing with the daemon: a bad or huge model can use
-up its own memory, crash or hang, and the daemon only sees an outcome.
+child starts in milliseconds yet shares nothing with the daemon: a bad or
+huge model can use up its own memory, crash or hang, and the daemon only sees
+an outcome.
 
 In the child: ``RLIMIT_AS`` = its start-up size + ``daemon.job_memory_mb``
-(allocation beyond it raises MemoryError), ``RLIMIT_CPU`` = the time limit plus a margin (a
-backstop), and it exits as soon as the daemon's end of its pipe closes (the
-forkserver hands every child the server's liveness pipe, so parent-death
-signals alone would not fire when the daemon is killed). In the
+(allocation beyond it raises MemoryError), ``RLIMIT_CPU`` = the time limit
+plus a margin (a backstop), and it exits as soon as the daemon's end of its
+pipe closes (the forkserver hands every child the server's liveness pipe, so
+parent-death signals alone would not fire when the daemon is killed). In the
 parent: the wall-time limit ``daemon.job_timeout_s`` (the child is killed
 when it runs over) and cancellation (killed at once).
 

@@ -537,6 +537,20 @@ def _cap_sum(px, py, pz, cap, count, flat_cos):
 
 
 @njit(cache=True)
+def _local_y(px, py, pz, split, cap_cos, flat_cos, hull, fit, k1, k2, h_min, h_max, z_step):
+    """(Y, h*) at P from a :func:`_local_split` around a centre within its radius."""
+    vx, vy, vz, band, nb, cap, nc = split
+    s = (vx * px + vy * py + vz * pz + _band_sum(px, py, pz, band, nb)
+         - _cap_sum(px, py, pz, cap, nc, flat_cos))
+    s = max(s, 0.0)
+    height = _height(px, py, pz, hull)
+    h = best_h(s, height, k1, k2, h_min, h_max, z_step)
+    if not _fits(px, py, pz, height, fit):
+        return np.inf, h
+    return k1 * 0.5 * h * s + k2 * height / h, h
+
+
+@njit(cache=True)
 def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step,
            flat_tol_rad, facets, hull, fit):
     """Pattern search on the sphere: the 8 neighbours at the current step; move to
@@ -552,55 +566,39 @@ def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step
     d = direction / math.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
     c = d.copy()
     vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets, band, cap)
+    split = (vx, vy, vz, band, nb, cap, nc)
     ring = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0],
                      [0.7071067811865476, 0.7071067811865476],
                      [0.7071067811865476, -0.7071067811865476],
                      [-0.7071067811865476, 0.7071067811865476],
                      [-0.7071067811865476, -0.7071067811865476]])
-    evaluations = 0
-    y_best = np.inf
-    h_best = h_max
+    y_best, h_best = _local_y(d[0], d[1], d[2], split, cap_cos, flat_cos, hull, fit,
+                              k1, k2, h_min, h_max, z_step)
+    evaluations = 1
     step = start_step
-    first = True
-    cand = np.empty((8, 3))
-    while first or step > end_step:
-        if first:
-            cand[0] = d
-            count = 1
-        else:
-            if d[0] * c[0] + d[1] * c[1] + d[2] * c[2] < math.cos(radius / 2):
-                c = d.copy()
-                vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
-                                                  band, cap)
-            px, py, pz = d[0], d[1], d[2]
-            ux, uy, uz, wx, wy, wz = _tangent(px, py, pz)
-            for k in range(8):
-                ex = px + step * (ring[k, 0] * ux + ring[k, 1] * wx)
-                ey = py + step * (ring[k, 0] * uy + ring[k, 1] * wy)
-                ez = pz + step * (ring[k, 0] * uz + ring[k, 1] * wz)
-                norm = math.sqrt(ex * ex + ey * ey + ez * ez)
-                cand[k, 0], cand[k, 1], cand[k, 2] = ex / norm, ey / norm, ez / norm
-            count = 8
-        k_best, y_k, h_k = -1, np.inf, h_max
-        for k in range(count):
-            px, py, pz = cand[k, 0], cand[k, 1], cand[k, 2]
-            s = (vx * px + vy * py + vz * pz + _band_sum(px, py, pz, band, nb)
-                 - _cap_sum(px, py, pz, cap, nc, flat_cos))
-            s = max(s, 0.0)
-            height = _height(px, py, pz, hull)
-            h = best_h(s, height, k1, k2, h_min, h_max, z_step)
-            y = k1 * 0.5 * h * s + k2 * height / h
-            if not _fits(px, py, pz, height, fit):
-                y = np.inf
+    cand = np.empty(3)
+    while step > end_step:
+        if d[0] * c[0] + d[1] * c[1] + d[2] * c[2] < math.cos(radius / 2):
+            c = d.copy()
+            vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
+                                              band, cap)
+            split = (vx, vy, vz, band, nb, cap, nc)
+        px, py, pz = d[0], d[1], d[2]
+        ux, uy, uz, wx, wy, wz = _tangent(px, py, pz)
+        moved = False
+        for k in range(8):
+            ex = px + step * (ring[k, 0] * ux + ring[k, 1] * wx)
+            ey = py + step * (ring[k, 0] * uy + ring[k, 1] * wy)
+            ez = pz + step * (ring[k, 0] * uz + ring[k, 1] * wz)
+            norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+            y, h = _local_y(ex / norm, ey / norm, ez / norm, split, cap_cos, flat_cos, hull, fit,
+                            k1, k2, h_min, h_max, z_step)
             evaluations += 1
-            if y < y_k:
-                k_best, y_k, h_k = k, y, h
-        if first:
-            y_best, h_best = y_k, h_k
-            first = False
-        elif k_best >= 0 and y_k < y_best:
-            d = cand[k_best].copy()
-            y_best, h_best = y_k, h_k
+            if y < y_best:
+                cand[0], cand[1], cand[2] = ex / norm, ey / norm, ez / norm
+                y_best, h_best, moved = y, h, True
+        if moved:
+            d = cand.copy()
             step = min(step * 1.5, radius / 2)
         else:
             step *= 0.5

@@ -285,9 +285,10 @@ def _cell_centres(bins: int) -> np.ndarray:
 def extreme_points(points: np.ndarray, probes: np.ndarray) -> np.ndarray:
     """Indices of the points (n, 3) farthest along +- some probe direction (k, 3)."""
     chunk = max(1, 4_000_000 // max(len(points), 1))
+    points_t = points.T.astype(np.float32)
     found = []
     for i in range(0, len(probes), chunk):
-        proj = probes[i:i + chunk].astype(np.float32) @ points.T.astype(np.float32)
+        proj = probes[i:i + chunk].astype(np.float32) @ points_t
         found += [proj.argmax(axis=1), proj.argmin(axis=1)]
     return np.unique(np.concatenate(found))
 

@@ -27,6 +27,7 @@ everything reported is evaluated exactly.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -84,7 +85,7 @@ class Problem:
         """The build-volume rule as :mod:`gcode.kernels` takes it."""
         if self.fit is None:
             return _NO_FIT
-        return self.fit.packed()
+        return self.fit.packed
 
 
 _NO_FIT = (np.zeros(5), np.zeros((3, 0)), np.zeros(0), np.zeros(0))
@@ -111,6 +112,7 @@ class FitCheck:
         ang = np.linspace(0.0, math.pi, _FIT_ANGLES, endpoint=False)
         self._cos, self._sin = np.cos(ang), np.sin(ang)
 
+    @functools.cached_property
     def packed(self) -> tuple:
         """(flags and sizes, hull (3, m), cos, sin) as :mod:`gcode.kernels` takes them."""
         flags = np.array([1.0, 0.0 if self.footprint_always_fits else 1.0,
@@ -201,7 +203,7 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
 
     n = settings.population
     lower, upper = problem.lower, problem.upper
-    a = int(settings.head_constant_a or int(round(math.sqrt(DIMENSIONS + 1))))
+    a = int(settings.head_constant_a or round(math.sqrt(DIMENSIONS + 1)))
     omega_max = math.pi / a ** 2          # maximum pursuit (search) angle
     gamma_max = math.pi / (2 * a ** 2)    # maximum turning angle
     d_max = float(np.linalg.norm(upper - lower))   # eq. 12
@@ -210,7 +212,6 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
     if initial is not None and len(initial):
         m = min(len(initial), n)
         x[:m] = initial[:m]
-    x = keep_inside(x, problem)
     heads = np.full((n, DIMENSIONS - 1), float(settings.initial_head_angle_rad))
     n_scroungers = int(round(settings.scrounger_fraction * (n - 1)))
     n_rangers = n - 1 - n_scroungers
@@ -457,13 +458,11 @@ def _bed_side_down(mesh: Mesh, direction: np.ndarray, objective: ObjectiveSettin
     lo, hi = height.min(), height.max()
     eps = 1e-3 * max(hi - lo, 1e-9)
     cos = mesh.face_normals @ d
-
-    def flat_area(rows: np.ndarray, near_bed) -> float:
-        centre = height[mesh.faces[rows]].mean(axis=1)
-        return float(mesh.face_areas[rows][near_bed(centre)].sum())
-
-    down = flat_area(np.flatnonzero(cos < -tol), lambda c: c <= lo + eps)   # on the bed as is
-    up = flat_area(np.flatnonzero(cos > tol), lambda c: c >= hi - eps)      # on the bed if flipped
+    down_rows, up_rows = np.flatnonzero(cos < -tol), np.flatnonzero(cos > tol)
+    down_centre = height[mesh.faces[down_rows]].mean(axis=1)
+    up_centre = height[mesh.faces[up_rows]].mean(axis=1)
+    down = float(mesh.face_areas[down_rows][down_centre <= lo + eps].sum())   # on the bed as is
+    up = float(mesh.face_areas[up_rows][up_centre >= hi - eps].sum())   # on the bed if flipped
     if up > down * 1.0001 or (abs(up - down) <= 1e-9 * mesh.area_mm2 and d[2] < 0):
         return -d
     return d
