@@ -35,9 +35,9 @@ import serial
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from daemon import protocol  # noqa: E402
-from daemon.serial_host import PrintHost, load_job  # noqa: E402
-from daemon.settings import SerialSettings  # noqa: E402
+from daemon.link import protocol  # noqa: E402
+from daemon.link.host import PrintHost, load_job  # noqa: E402
+from daemon.link.settings import SerialSettings  # noqa: E402
 
 
 def spiral(path: Path, n_lines: int) -> None:

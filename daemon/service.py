@@ -89,9 +89,9 @@ class LinkError(RuntimeError):
 
 class PrinterLink:
     """The serial side of one printer: the streaming host that owns the port
-    (:class:`daemon.serial_host.PrintHost`) and, for ``port: virtual``, an
+    (:class:`daemon.link.host.PrintHost`) and, for ``port: virtual``, an
     in-process virtual Marlin printer on a real pty
-    (:class:`daemon.virtual_printer.VirtualPrinter`).
+    (:class:`daemon.link.virtual_printer.VirtualPrinter`).
 
     With a virtual printer each job's accepted commands (the printer's own
     record, ``N<n> <command>``) are kept beside its outcome as
@@ -108,12 +108,12 @@ class PrinterLink:
 
     @classmethod
     def open(cls, entry: PrinterEntry, config: Config, work: Path) -> "PrinterLink":
-        from daemon.serial_host import HostError, PrintHost
+        from daemon.link.host import HostError, PrintHost
 
         virtual = None
         port = entry.port
         if port == "virtual":
-            from daemon.virtual_printer import PrinterOptions, VirtualPrinter
+            from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
             virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
                                      log_path=work / f"virtual-{entry.name}.log")

@@ -1,4 +1,5 @@
-"""Typed settings for the daemon side (serial link, folders, printers).
+"""Typed settings for the daemon side (folders, printers; the serial link's own
+section, :class:`SerialSettings`, lives with the link in :mod:`daemon.link.settings`).
 
 Same convention as :mod:`gcode.settings`: one frozen dataclass per YAML
 section, bounds declared with :func:`gcode.settings.setting`.
@@ -9,30 +10,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from daemon.link.settings import SerialSettings  # noqa: F401  (the serial: section)
 from gcode.settings import SettingsError, setting
-
-
-@dataclass(frozen=True)
-class SerialSettings:
-    port: str = setting("virtual", doc="'virtual' (built-in virtual printer) or a device path")
-    baud: int = setting(115200, min=0, doc="0 leaves the port's speed alone (ptys)")
-    mode: str = setting("window", choices=("ping-pong", "window"))
-    connect_timeout_s: float = setting(10.0, above=0)
-    response_timeout_s: float = setting(10.0, above=0, doc="silence before an M105 probe")
-    safe_stop_gcode: str = setting("M104 S0\nM140 S0\nM107\nM84",
-                                   doc="sent on cancel and failure while the printer listens")
-    rx_buffer_size: int = setting(128, min=16, max=65536,
-                                  doc="the printer's RX_BUFFER_SIZE: bytes in flight in window mode")
-    blocking_timeout_s: float = setting(
-        1800.0, above=0, doc="silence allowed while M109/M190/G28/G29/G4/M400 runs")
-    max_resend_repeats: int = setting(
-        10, min=1, doc="the same line requested this often in a row ends the job")
-    autoreport_interval_s: int = setting(
-        2, min=0, max=60, doc="M155 temperature autoreport when offered; 0 = off")
-    progress_interval_s: float = setting(0.25, above=0, doc="progress callback period")
-    sync_probe_lines: int = setting(
-        50, min=0, doc="window mode without ADVANCED_OK: an M105 probe every N lines "
-                       "re-synchronises the count of oks after one was lost; 0 = off")
 
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")

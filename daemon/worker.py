@@ -159,9 +159,9 @@ def run_model(request: WorkRequest, on_stage: Callable[[str], None]) -> dict:
 def check_gcode(path: str, display_name: str) -> dict:
     """Check a ``.gcode`` file can be streamed as it is; counts what it holds."""
     from gcode.errors import InputError
-    from daemon.protocol import clean_command
+    from daemon.link.protocol import clean_command
 
-    from daemon.serial_host import load_job
+    from daemon.link.host import load_job
 
     commands = moves = 0
     with open(path, "rb") as fh:
@@ -237,7 +237,7 @@ def to_jsonable(value: Any) -> Any:
 # -- the parent ---------------------------------------------------------------
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
-            "daemon.protocol", "daemon.serial_host", "daemon.worker", "daemon.preload"]
+            "daemon.link.protocol", "daemon.link.host", "daemon.worker", "daemon.preload"]
 
 
 class Worker:

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from daemon.control import ControlError, request
-from daemon.serial_host import load_job
+from daemon.link.host import load_job
 
 MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"

@@ -396,7 +396,7 @@ def test_cancel_kills_the_running_child(tmp_path):
 
 def test_log_lines_for_journald_carry_priorities(monkeypatch, capsys):
     import logging
-    from daemon.cmd_run import setup_logging
+    from daemon.cli.run import setup_logging
 
     monkeypatch.setenv("JOURNAL_STREAM", "8:1234")
     setup_logging("info")

@@ -12,11 +12,11 @@ from dataclasses import replace
 
 import pytest
 
-from daemon import protocol
-from daemon.serial_host import (CANCELLED, DONE, FAILED, INTERRUPTED, HostError, PrintHost,
+from daemon.link import protocol
+from daemon.link.host import (CANCELLED, DONE, FAILED, INTERRUPTED, HostError, PrintHost,
                                 load_job)
-from daemon.settings import SerialSettings
-from daemon.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.settings import SerialSettings
+from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 from gcode.errors import InputError
 
 pytestmark = pytest.mark.timeout(120)

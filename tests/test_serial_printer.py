@@ -7,8 +7,8 @@ import time
 import pytest
 import serial
 
-from daemon.protocol import format_line, parse_reply
-from daemon.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.protocol import format_line, parse_reply
+from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
 pytestmark = pytest.mark.timeout(60)
 

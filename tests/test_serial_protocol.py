@@ -1,11 +1,11 @@
-"""daemon.protocol against tables of real Marlin lines."""
+"""daemon.link.protocol against tables of real Marlin lines."""
 
 from __future__ import annotations
 
 import pytest
 
-from daemon import protocol
-from daemon.protocol import Temperature, parse_reply
+from daemon.link import protocol
+from daemon.link.protocol import Temperature, parse_reply
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -152,7 +152,7 @@ def test_command_words(command, code, words):
 def test_load_job_takes_utf8_comments_and_refuses_non_ascii_commands(tmp_path):
     import pytest
 
-    from daemon.serial_host import load_job
+    from daemon.link.host import load_job
     from gcode.errors import InputError
 
     good = tmp_path / "good.gcode"

@@ -20,8 +20,8 @@ import threading
 from dataclasses import replace
 
 from daemon.cli import config_from_args
-from daemon.serial_host import DONE, PrintHost, Progress
-from daemon.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.host import DONE, PrintHost, Progress
+from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 from gcode.errors import InputError
 
 

@@ -1,8 +1,8 @@
 """The Marlin serial protocol as pure functions (no I/O, no state).
 
-Both ends of the wire use these: the streaming host (:mod:`daemon.serial_host`)
+Both ends of the wire use these: the streaming host (:mod:`daemon.link.host`)
 formats numbered lines and classifies the printer's replies; the virtual
-printer (:mod:`daemon.virtual_printer`) parses numbered lines and formats
+printer (:mod:`daemon.link.virtual_printer`) parses numbered lines and formats
 Marlin's replies. Every parser is tested against a table of real firmware
 lines (``tests/test_serial_protocol.py``).
 

@@ -71,7 +71,7 @@ import tty
 from collections import deque
 from dataclasses import dataclass, field
 
-from daemon import protocol
+from daemon.link import protocol
 
 _TIOCPKT_FLUSHREAD = 1
 

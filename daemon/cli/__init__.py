@@ -1,4 +1,7 @@
-"""The ``slicerd`` command.
+"""The command line: the ``slicerd`` entry point and one module per subcommand.
+
+May import the run loop (:mod:`daemon`), the printer link and the pipeline; nothing
+imports it but ``python -m daemon.cli`` and the ``slicerd`` script.
 
 Each subcommand lives in a module with a ``register(subparsers, common)``
 function; ``common`` is the parent parser carrying ``--config`` and ``--set``.
@@ -24,12 +27,12 @@ from daemon.config import Config, ConfigError, load_config
 
 # Modules that contribute subcommands, in --help order.
 COMMAND_MODULES = (
-    "daemon.cmd_optimize",
-    "daemon.cmd_config",
-    "daemon.cmd_compare",
-    "daemon.cmd_slice",
-    "daemon.cmd_run",
-    "daemon.cmd_serial",
+    "daemon.cli.optimize",
+    "daemon.cli.config",
+    "daemon.cli.compare",
+    "daemon.cli.slice",
+    "daemon.cli.run",
+    "daemon.cli.serial",
 )
 
 

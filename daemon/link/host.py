@@ -70,8 +70,8 @@ from typing import Callable, Iterable, Mapping
 
 import serial
 
-from daemon import protocol
-from daemon.settings import SerialSettings
+from daemon.link import protocol
+from daemon.link.settings import SerialSettings
 from gcode.errors import InputError
 
 DONE = "done"

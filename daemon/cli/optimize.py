@@ -16,7 +16,7 @@ from gcode.types import Orientation
 
 def sample_model() -> Path:
     """The model shipped inside the package (a 20 mm cube, tilted)."""
-    return Path(__file__).resolve().parent.parent / "gcode" / "samples" / "tilted-cube.stl"
+    return Path(__file__).resolve().parents[2] / "gcode" / "samples" / "tilted-cube.stl"
 
 
 def register(subparsers, common) -> None:
