@@ -11,18 +11,14 @@ Threads, each with one job:
   (:mod:`daemon.worker`): ``optimizing -> slicing -> ready``;
 * one thread per printer streams its ready jobs (``printing -> done``);
 * the control socket (:mod:`daemon.control`) answers status, pause, resume
-  and cancel.
+  and cancel (:meth:`Service.handle_request`).
 
-The job store (:mod:`daemon.jobs`) is the truth; every outcome is put
-together in ``WORK/jobs/<id>/out`` and moved into ``done/NAME`` or
-``failed/NAME`` by one rename, so a kill at any moment leaves either no
-outcome or a whole one, and a restart finishes what was cut off
-(:meth:`Service.recover`).
-
-Outcome folders: ``done/NAME/`` holds ``NAME.gcode``, ``NAME.json`` and the
-file as dropped; ``failed/NAME/`` holds ``NAME.error.txt`` (one line),
-``NAME.json`` and the file as dropped. NAME is the file's stem; when taken,
-``NAME-<job id>``.
+The job store (:mod:`daemon.jobs`) is the truth. Each printer is a
+:class:`daemon.printers.PrinterSlot`; every outcome is delivered by
+:class:`daemon.outcomes.Outcomes` (put together in ``WORK/jobs/<id>/out``,
+moved into ``done/NAME`` or ``failed/NAME`` by one rename), so a kill at any
+moment leaves either no outcome or a whole one, and a restart finishes what
+was cut off (:meth:`Service.recover`).
 """
 
 from __future__ import annotations
@@ -31,7 +27,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
 import signal
 import stat
 import threading
@@ -43,8 +38,10 @@ from typing import Any
 from daemon import jobs as J
 from daemon.config import Config, printer_config
 from daemon.control import ControlServer
-from daemon.jobs import Job, JobStore, TransitionError, one_line
-from daemon.settings import DaemonSettings, PrinterEntry
+from daemon.jobs import Job, JobStore, TransitionError
+from daemon.outcomes import Outcomes, iso_utc, safe_stem
+from daemon.printers import LINK_RETRY_S, PrinterSlot
+from daemon.settings import DaemonSettings
 from daemon.watcher import SHARED, Claimed, Inbox, InboxWatcher, display_name
 from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
 
@@ -83,134 +80,13 @@ def resolve_paths(settings: DaemonSettings, base: str | Path | None = None) -> P
                  else work / "control.sock")
 
 
-class LinkError(RuntimeError):
-    """The printer cannot be reached (one line); its jobs wait."""
-
-
-class PrinterLink:
-    """The serial side of one printer: the streaming host that owns the port
-    (:class:`daemon.link.host.PrintHost`) and, for ``port: virtual``, an
-    in-process virtual Marlin printer on a real pty
-    (:class:`daemon.link.virtual_printer.VirtualPrinter`).
-
-    With a virtual printer each job's accepted commands (the printer's own
-    record, ``N<n> <command>``) are kept beside its outcome as
-    ``NAME.printer.log``; the whole session's go to ``WORK/virtual-NAME.log``.
-    """
-
-    def __init__(self, entry: PrinterEntry, host, virtual=None):
-        self.entry = entry
-        self.host = host
-        self.virtual = virtual
-        self._lock = threading.Lock()
-        self._cancel_pending = False
-        self.info = None
-
-    @classmethod
-    def open(cls, entry: PrinterEntry, config: Config, work: Path) -> "PrinterLink":
-        from daemon.link.host import HostError, PrintHost
-
-        virtual = None
-        port = entry.port
-        if port == "virtual":
-            from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
-
-            virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
-                                     log_path=work / f"virtual-{entry.name}.log")
-            port = virtual.start()
-            log.info("printer %s: virtual Marlin printer on %s (time scale %g)", entry.name,
-                     port, entry.virtual_time_scale)
-        elif not os.path.exists(port):
-            raise LinkError(f"serial port {port}: no such device")
-        # a virtual printer's pty has no UART: no baud, so no link utilization that
-        # would compare its speed with one
-        host = PrintHost(port, config.serial, baud=0 if virtual is not None else entry.baud)
-        link = cls(entry, host, virtual)
-        try:
-            link.info = host.connect()
-        except (HostError, OSError) as exc:
-            link.close()
-            raise LinkError(str(exc)) from None
-        firmware = (link.info.firmware or {}).get("FIRMWARE_NAME", "unknown firmware")
-        log.info("printer %s: connected on %s (%s)", entry.name, port, firmware)
-        return link
-
-    def print_file(self, path: str, record_to: Path | None = None) -> dict:
-        """Stream one G-code file; the print result as a dict (``state`` is
-        done, failed, interrupted or cancelled)."""
-        from gcode.errors import InputError
-
-        with self._lock:
-            if self._cancel_pending:
-                self._cancel_pending = False
-                return {"state": "cancelled", "message": "cancelled before the first line"}
-        start = len(self.virtual.accepted_log) if self.virtual is not None else 0
-        try:
-            result = self.host.stream(path).as_dict()
-        except InputError as exc:
-            result = {"state": "failed", "message": str(exc)}
-        if self.virtual is not None and record_to is not None:
-            accepted = self.virtual.accepted_log[start:]
-            record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
-        return result
-
-    def pause(self) -> None:
-        self.host.pause()
-
-    def resume(self) -> None:
-        self.host.resume()
-
-    def cancel(self) -> None:
-        with self._lock:
-            self._cancel_pending = self.host.progress.state not in ("printing", "paused")
-        self.host.cancel()
-
-    def status(self) -> dict:
-        from daemon.worker import to_jsonable
-
-        progress = self.host.progress
-        return {"progress": {"state": progress.state, "lines_done": progress.lines_done,
-                             "lines_total": progress.lines_total, "percent": progress.percent,
-                             "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
-                             "resends": progress.resends, "timeouts": progress.timeouts},
-                "temperatures": to_jsonable(dict(self.host.temperatures))}
-
-    def close(self) -> None:
-        try:
-            self.host.close()
-        finally:
-            if self.virtual is not None:
-                self.virtual.stop()
-
-
-class PrinterSlot:
-    """One configured printer: its profile, its link and what it is doing."""
-
-    def __init__(self, entry: PrinterEntry, config: Config, index: int):
-        self.entry = entry
-        self.name = entry.name
-        self.config = config
-        self.index = index
-        self.link = None              # daemon.printing link, opened on first use
-        self.job_id: int | None = None
-        self.paused = False
-        self.offline_reason: str | None = None
-        self.thread: threading.Thread | None = None
-
-    def state(self) -> str:
-        if self.offline_reason:
-            return "offline"
-        if self.job_id is not None:
-            return "paused" if self.paused else "printing"
-        return "paused" if self.paused else "idle"
-
-
 class Service:
     def __init__(self, config: Config, overrides: tuple[str, ...] = (),
                  base_dir: str | Path | None = None):
         self.config = config
         self.settings = config.daemon
         self.paths = resolve_paths(self.settings, base_dir)
+        self.outcomes = Outcomes(self.paths.done, self.paths.failed, self.paths.jobs)
         self.printers = [PrinterSlot(entry, printer_config(config, entry, overrides), i)
                          for i, entry in enumerate(config.printer_entries())]
         self._cv = threading.Condition()
@@ -297,8 +173,7 @@ class Service:
         if how == "stop" and not self._stop_prints.is_set():
             self._stop_prints.set()
             for slot in self.printers:
-                if slot.link is not None and slot.job_id is not None:
-                    slot.link.cancel()
+                slot.cancel_print()
         with self._cv:
             self._cv.notify_all()
 
@@ -324,12 +199,10 @@ class Service:
         if self.worker is not None:
             self.worker.kill_all()
         for slot in self.printers:
-            if slot.link is not None:
-                try:
-                    slot.link.close()
-                except Exception:
-                    log.exception("printer %s: error while closing", slot.name)
-                slot.link = None
+            try:
+                slot.disconnect()
+            except Exception:
+                log.exception("printer %s: error while closing", slot.name)
         if self.control is not None:
             self.control.close()
         if self.store is not None:
@@ -352,7 +225,7 @@ class Service:
         known = set()
         for job in store.list():
             known.add(job.work_path)
-            if job.state in J.TERMINAL and (self.paths.jobs / str(job.id)).exists() or (
+            if job.state in J.TERMINAL and self.outcomes.job_dir(job.id).exists() or (
                     job.state in J.TERMINAL and not job.outcome_path):
                 self._finalize(job)
         names = {s.name for s in self.printers}
@@ -415,7 +288,7 @@ class Service:
                 reason = (f"{name}: same content as job {dup.id} ({dup.source_name}, {dup.state}); "
                           f"not processed again (set daemon.reprocess_duplicates: true to do so)")
         state = J.FAILED if reason else J.QUEUED
-        job = self.store.add(name=_safe_stem(stem), source_name=name, kind=kind or "unknown",
+        job = self.store.add(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
                              work_path=str(path), sha256=digest, size_bytes=claimed.size_bytes,
                              inbox_printer=claimed.printer, state=state, reason=reason)
         if reason:
@@ -463,7 +336,7 @@ class Service:
                                         attempts=job.attempts + 1)
         except TransitionError:
             return  # cancelled meanwhile
-        job_dir = self.paths.jobs / str(job.id)
+        job_dir = self.outcomes.job_dir(job.id)
         job_dir.mkdir(exist_ok=True)
         gcode_path = (job_dir / f"{job.name}.a{job.attempts}.gcode" if job.kind == "model"
                       else Path(job.work_path))
@@ -536,19 +409,13 @@ class Service:
             with self._cv:
                 if self._stopping.is_set():
                     return
-                job = None if slot.paused else self._next_ready(slot)
+                job = self._next_ready(slot) if slot.takes_jobs() else None
                 if job is None or time.monotonic() < retry_at:
                     self._cv.wait(1.0)
                     continue
-            if slot.link is None:
-                try:
-                    slot.link = PrinterLink.open(slot.entry, slot.config, self.paths.work)
-                    slot.offline_reason = None
-                except LinkError as exc:
-                    slot.offline_reason = one_line(str(exc))
-                    log.error("printer %s: %s; retrying in 10 s", slot.name, slot.offline_reason)
-                    retry_at = time.monotonic() + 10
-                    continue
+            if not slot.connect(self.paths.work):
+                retry_at = time.monotonic() + LINK_RETRY_S
+                continue
             self._print(slot, job)
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
@@ -556,23 +423,8 @@ class Service:
             job = self.store.transition(job.id, J.PRINTING, expect=[J.READY])
         except TransitionError:
             return
-        slot.job_id = job.id
         log.info("job %d %s: printing on %s", job.id, job.source_name, slot.name)
-        try:
-            if slot.paused:
-                slot.link.pause()
-            job_dir = self.paths.jobs / str(job.id)
-            job_dir.mkdir(exist_ok=True)
-            result = slot.link.print_file(job.gcode_path, job_dir / f"{job.name}.printer.log")
-        except Exception as exc:
-            log.exception("job %d: printing failed", job.id)
-            result = {"state": "failed", "message": f"internal error: {exc}"}
-            try:
-                slot.link.close()
-            finally:
-                slot.link = None
-        finally:
-            slot.job_id = None
+        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job))
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":
@@ -591,70 +443,16 @@ class Service:
                  f" ({reason})" if reason and new != J.DONE else
                  f" in {result.get('seconds', 0):.1f} s")
         self._finalize(job)
-        if result.get("link_lost") and slot.link is not None:
-            slot.link.close()
-            slot.link = None
+        if result.get("link_lost"):
+            slot.disconnect()
 
     # -- outcomes ----------------------------------------------------------------
 
     def _finalize(self, job: Job) -> None:
-        """Put the job's outcome folder together and move it into place (once)."""
+        """Deliver the job's outcome folder (once; see :mod:`daemon.outcomes`)."""
         job = self.store.get(job.id)
-        assert job.state in J.TERMINAL, job.state
-        job_dir = self.paths.jobs / str(job.id)
-        staged = job_dir / "out"
-        staged.mkdir(parents=True, exist_ok=True)
-        name = job.name
-        source = Path(job.work_path)
-        if os.path.lexists(source):
-            os.rename(source, staged / job.source_name)
-        try:
-            source.parent.rmdir()       # its claim folder
-        except OSError:
-            pass
-        if job.state == J.DONE and job.kind == "model" and job.gcode_path \
-                and os.path.exists(job.gcode_path):
-            os.rename(job.gcode_path, staged / f"{name}.gcode")
-        elif job.state == J.DONE and job.kind == "gcode":
-            kept = staged / job.source_name
-            if job.source_name != f"{name}.gcode" and kept.exists():
-                os.rename(kept, staged / f"{name}.gcode")
-        printer_log = job_dir / f"{name}.printer.log"
-        if printer_log.exists():
-            os.rename(printer_log, staged / printer_log.name)
-        if job.state != J.DONE:
-            (staged / f"{name}.error.txt").write_text(
-                one_line(job.reason or job.state) + "\n", encoding="utf-8")
-        (staged / f"{name}.json").write_text(
-            json.dumps(self._record(job), indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-        base = self.paths.done if job.state == J.DONE else self.paths.failed
-        if job.outcome_path is None or not Path(job.outcome_path).is_dir():
-            target = _reserve(base, name, job.id)
-            job = self.store.update(job.id, outcome_path=str(target))
-        target = Path(job.outcome_path)
-        try:
-            os.rename(staged, target)   # replaces the empty reserved folder
-        except OSError:
-            if any(target.iterdir()):
-                log.info("job %d: outcome %s was already in place", job.id, target)
-            else:
-                raise
-        shutil.rmtree(job_dir, ignore_errors=True)
-
-    def _record(self, job: Job) -> dict[str, Any]:
-        """NAME.json: what was chosen, how long it took, how the print went."""
-        result = job.result or {}
-        record = {
-            "job": job.id, "file": job.source_name, "state": job.state, "reason": job.reason,
-            "kind": job.kind, "printer": job.printer or job.inbox_printer, "sha256": job.sha256,
-            "size_bytes": job.size_bytes, "attempts": job.attempts,
-        }
-        record.update(_summary(result))
-        record["slicing"] = result or None
-        record["print"] = job.print_result
-        record["events"] = [{"at": _iso(at), "state": state, "note": note}
-                            for at, state, note in self.store.events(job.id)]
-        return record
+        self.outcomes.deliver(job, self.store.events(job.id),
+                              lambda target: self.store.update(job.id, outcome_path=str(target)))
 
     # -- control -----------------------------------------------------------------
 
@@ -676,22 +474,12 @@ class Service:
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     def status(self) -> dict[str, Any]:
-        printers = []
-        for slot in self.printers:
-            info: dict[str, Any] = {"name": slot.name, "port": slot.entry.port,
-                                    "state": slot.state(), "job": slot.job_id,
-                                    "offline_reason": slot.offline_reason}
-            if slot.link is not None:
-                try:
-                    info.update(slot.link.status())
-                except Exception as exc:
-                    info["status_error"] = str(exc)
-            printers.append(info)
+        printers = [slot.status() for slot in self.printers]
         active = [j.summary() for j in self.store.list(states=J.ACTIVE)]
         for item in active:
             if item["id"] == self._slicing_job:
                 item["stage"] = self._slicing_stage
-        return {"pid": os.getpid(), "started_at": _iso(self.started_at),
+        return {"pid": os.getpid(), "started_at": iso_utc(self.started_at),
                 "stopping": self._stopping.is_set(), "inbox": str(self.paths.inbox),
                 "watch": self.watcher.mode if self.watcher else None,
                 "printers": printers, "queue": active,
@@ -707,9 +495,7 @@ class Service:
                 return {"ok": False, "error": f"job {job_id} is {state}, not printing; only a "
                                               f"print can be {cmd}d"}
         for slot in slots:
-            slot.paused = cmd == "pause"
-            if slot.link is not None:       # the host keeps the flag between jobs
-                getattr(slot.link, cmd)()
+            slot.set_paused(cmd == "pause")
         with self._cv:
             self._cv.notify_all()
         names = ", ".join(s.name for s in slots) or "no printer"
@@ -740,8 +526,7 @@ class Service:
             self.worker.cancel(job_id)
             return {"ok": True, "message": f"cancelling job {job_id} (slicing)"}
         for slot in self.printers:
-            if slot.job_id == job_id and slot.link is not None:
-                slot.link.cancel()
+            if slot.cancel_print(job_id):
                 return {"ok": True, "message": f"cancelling job {job_id} (printing on "
                                                f"{slot.name})"}
         return {"ok": False, "error": f"job {job_id} is {job.state}; try again"}
@@ -756,54 +541,6 @@ _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing":
                  "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
 
 
-def _summary(result: dict) -> dict[str, Any]:
-    """The headline figures of a slicing result, under stable names."""
-    out: dict[str, Any] = {}
-
-    def pick(*names):
-        for key in names:
-            node = result
-            for part in key.split("."):
-                if not isinstance(node, dict) or part not in node:
-                    break
-                node = node[part]
-            else:
-                return node
-        return None
-
-    out["direction"] = pick("direction")
-    out["layer_height_mm"] = pick("layer_height_mm")
-    out["objective_Y"] = pick("objective")
-    out["volume_error_modelled_mm3"] = pick("volume_error_modelled_mm3")
-    out["volume_error_measured_mm3"] = pick("volume_error_measured_mm3")
-    out["seconds"] = pick("seconds")
-    return out
-
-
-def _reserve(base: Path, name: str, job_id: int) -> Path:
-    base.mkdir(parents=True, exist_ok=True)
-    for candidate in (name, f"{name}-{job_id}"):
-        try:
-            os.mkdir(base / candidate)
-            return base / candidate
-        except FileExistsError:
-            continue
-    n = 2
-    while True:
-        try:
-            os.mkdir(base / f"{name}-{job_id}-{n}")
-            return base / f"{name}-{job_id}-{n}"
-        except FileExistsError:
-            n += 1
-
-
-def _safe_stem(stem: str) -> str:
-    stem = stem.strip().replace(os.sep, "_")
-    if not stem or stem in (".", ".."):
-        stem = "job"
-    return stem[:200]
-
-
 def _sha256_nofollow(path: Path) -> str:
     fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
     digest = hashlib.sha256()
@@ -812,6 +549,3 @@ def _sha256_nofollow(path: Path) -> str:
             digest.update(chunk)
     return digest.hexdigest()
 
-
-def _iso(t: float) -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"

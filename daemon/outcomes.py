@@ -1,0 +1,196 @@
+"""Outcome delivery: a finished job's folder, put together and moved into place once.
+
+Every job has a work folder ``WORK/jobs/<id>/`` for what it makes on the way
+(the G-code of each slicing attempt, the printer's log of the print). When the
+job ends, :meth:`Outcomes.deliver` puts its outcome together in
+``WORK/jobs/<id>/out`` and moves it into ``done/NAME`` or ``failed/NAME`` by
+one rename, so a kill at any moment leaves either no outcome or a whole one.
+Each step can run again after a kill: files already moved are not looked for
+again, the folder reserved for the job is kept in the job store (the
+``remember`` callback) before anything moves into it, and an outcome already
+in place is not replaced.
+
+Outcome folders: ``done/NAME/`` holds ``NAME.gcode``, ``NAME.json`` and the
+file as dropped; ``failed/NAME/`` holds ``NAME.error.txt`` (one line),
+``NAME.json`` and the file as dropped. With a virtual printer both hold the
+commands the printer accepted, ``NAME.printer.log``. NAME is the file's stem
+made safe (:func:`safe_stem`); when taken, ``NAME-<job id>``
+(:func:`reserve`).
+
+Works on paths and a :class:`daemon.jobs.Job` record only; the job store is
+the caller's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from daemon import jobs as J
+from daemon.jobs import Job, one_line
+
+log = logging.getLogger("slicerd")
+
+Event = tuple[float, str, str | None]     # (at, state, note), as JobStore.events gives
+
+
+class Outcomes:
+    """The jobs' work folders (under ``jobs``) and their delivery into
+    ``done`` or ``failed``."""
+
+    def __init__(self, done: Path, failed: Path, jobs: Path):
+        self.done = done
+        self.failed = failed
+        self.jobs = jobs
+
+    def job_dir(self, job_id: int) -> Path:
+        """The job's work folder (it may not exist)."""
+        return self.jobs / str(job_id)
+
+    def printer_log(self, job: Job) -> Path:
+        """Where the print of ``job`` records the printer's accepted commands."""
+        return self.job_dir(job.id) / f"{job.name}.printer.log"
+
+    def deliver(self, job: Job, events: Iterable[Event],
+                remember: Callable[[Path], Any]) -> Path:
+        """Put the outcome of ``job`` (terminal) together and move it into
+        place; the outcome folder.
+
+        ``events`` is the job's history for ``NAME.json``; ``remember(folder)``
+        must keep the folder reserved for the job (``job.outcome_path`` on
+        the next call) before it returns.
+        """
+        assert job.state in J.TERMINAL, job.state
+        staged = self.stage(job, events)
+        target = self._target(job, remember)
+        self._place(job, staged, target)
+        return target
+
+    def stage(self, job: Job, events: Iterable[Event]) -> Path:
+        """``WORK/jobs/<id>/out`` with everything the outcome holds."""
+        job_dir = self.job_dir(job.id)
+        staged = job_dir / "out"
+        staged.mkdir(parents=True, exist_ok=True)
+        name = job.name
+        source = Path(job.work_path)
+        if os.path.lexists(source):
+            os.rename(source, staged / job.source_name)
+        try:
+            source.parent.rmdir()       # its claim folder
+        except OSError:
+            pass
+        if job.state == J.DONE and job.kind == "model" and job.gcode_path \
+                and os.path.exists(job.gcode_path):
+            os.rename(job.gcode_path, staged / f"{name}.gcode")
+        elif job.state == J.DONE and job.kind == "gcode":
+            kept = staged / job.source_name
+            if job.source_name != f"{name}.gcode" and kept.exists():
+                os.rename(kept, staged / f"{name}.gcode")
+        printer_log = self.printer_log(job)
+        if printer_log.exists():
+            os.rename(printer_log, staged / printer_log.name)
+        if job.state != J.DONE:
+            (staged / f"{name}.error.txt").write_text(
+                one_line(job.reason or job.state) + "\n", encoding="utf-8")
+        (staged / f"{name}.json").write_text(
+            json.dumps(record(job, events), indent=2, ensure_ascii=False) + "\n",
+            encoding="utf-8")
+        return staged
+
+    def _target(self, job: Job, remember: Callable[[Path], Any]) -> Path:
+        """The folder reserved for the job: the one remembered, else a new one."""
+        if job.outcome_path is not None and Path(job.outcome_path).is_dir():
+            return Path(job.outcome_path)
+        target = reserve(self.done if job.state == J.DONE else self.failed, job.name, job.id)
+        remember(target)
+        return target
+
+    def _place(self, job: Job, staged: Path, target: Path) -> None:
+        try:
+            os.rename(staged, target)   # replaces the empty reserved folder
+        except OSError:
+            if any(target.iterdir()):
+                log.info("job %d: outcome %s was already in place", job.id, target)
+            else:
+                raise
+        shutil.rmtree(self.job_dir(job.id), ignore_errors=True)
+
+
+def record(job: Job, events: Iterable[Event]) -> dict[str, Any]:
+    """NAME.json: what was chosen, how long it took, how the print went."""
+    result = job.result or {}
+    out = {
+        "job": job.id, "file": job.source_name, "state": job.state, "reason": job.reason,
+        "kind": job.kind, "printer": job.printer or job.inbox_printer, "sha256": job.sha256,
+        "size_bytes": job.size_bytes, "attempts": job.attempts,
+    }
+    out.update(summary(result))
+    out["slicing"] = result or None
+    out["print"] = job.print_result
+    out["events"] = [{"at": iso_utc(at), "state": state, "note": note}
+                     for at, state, note in events]
+    return out
+
+
+def summary(result: dict) -> dict[str, Any]:
+    """The headline figures of a slicing result, under stable names (None
+    where the result does not have one)."""
+    out: dict[str, Any] = {}
+
+    def pick(*names):
+        for key in names:
+            node = result
+            for part in key.split("."):
+                if not isinstance(node, dict) or part not in node:
+                    break
+                node = node[part]
+            else:
+                return node
+        return None
+
+    out["direction"] = pick("direction")
+    out["layer_height_mm"] = pick("layer_height_mm")
+    out["objective_Y"] = pick("objective")
+    out["volume_error_modelled_mm3"] = pick("volume_error_modelled_mm3")
+    out["volume_error_measured_mm3"] = pick("volume_error_measured_mm3")
+    out["seconds"] = pick("seconds")
+    return out
+
+
+def reserve(base: Path, name: str, job_id: int) -> Path:
+    """A new, empty folder in ``base`` for the job's outcome: ``NAME``, else
+    ``NAME-<job id>``, else ``NAME-<job id>-2``, ``-3``, ...; an existing
+    folder is never reused."""
+    base.mkdir(parents=True, exist_ok=True)
+    for candidate in (name, f"{name}-{job_id}"):
+        try:
+            os.mkdir(base / candidate)
+            return base / candidate
+        except FileExistsError:
+            continue
+    n = 2
+    while True:
+        try:
+            os.mkdir(base / f"{name}-{job_id}-{n}")
+            return base / f"{name}-{job_id}-{n}"
+        except FileExistsError:
+            n += 1
+
+
+def safe_stem(stem: str) -> str:
+    """A file's stem as a job's NAME: one path component, at most 200
+    characters, ``job`` when nothing usable is left."""
+    stem = stem.strip().replace(os.sep, "_")
+    if not stem or stem in (".", ".."):
+        stem = "job"
+    return stem[:200]
+
+
+def iso_utc(t: float) -> str:
+    """A time stamp (seconds since the epoch) as ISO 8601 UTC with milliseconds."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"

@@ -1,0 +1,227 @@
+"""The printer side of the run loop: one slot per configured printer and its link.
+
+:class:`PrinterLink` opens the serial side of one printer (the streaming host,
+and for ``port: virtual`` an in-process virtual Marlin printer on a pty);
+:class:`PrinterSlot` is what the service knows of one printer: its profile,
+its link (opened on first use, dropped when lost), the job it prints, whether
+it is paused and why it is offline. The service's printer thread is the only
+one that opens, uses and drops a slot's link while it runs; the control
+socket's thread pauses, resumes and cancels through the slot.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from pathlib import Path
+from typing import Callable
+
+from daemon.config import Config
+from daemon.jobs import one_line
+from daemon.settings import PrinterEntry
+
+log = logging.getLogger("slicerd")
+
+# a printer that cannot be reached is tried again after this long
+LINK_RETRY_S = 10.0
+
+
+class LinkError(RuntimeError):
+    """The printer cannot be reached (one line); its jobs wait."""
+
+
+class PrinterLink:
+    """The serial side of one printer: the streaming host that owns the port
+    (:class:`daemon.link.host.PrintHost`) and, for ``port: virtual``, an
+    in-process virtual Marlin printer on a real pty
+    (:class:`daemon.link.virtual_printer.VirtualPrinter`).
+
+    With a virtual printer each job's accepted commands (the printer's own
+    record, ``N<n> <command>``) are kept beside its outcome as
+    ``NAME.printer.log``; the whole session's go to ``WORK/virtual-NAME.log``.
+    """
+
+    def __init__(self, entry: PrinterEntry, host, virtual=None):
+        self.entry = entry
+        self.host = host
+        self.virtual = virtual
+        self._lock = threading.Lock()
+        self._cancel_pending = False
+        self.info = None
+
+    @classmethod
+    def open(cls, entry: PrinterEntry, config: Config, work: Path) -> "PrinterLink":
+        from daemon.link.host import HostError, PrintHost
+
+        virtual = None
+        port = entry.port
+        if port == "virtual":
+            from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+
+            virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
+                                     log_path=work / f"virtual-{entry.name}.log")
+            port = virtual.start()
+            log.info("printer %s: virtual Marlin printer on %s (time scale %g)", entry.name,
+                     port, entry.virtual_time_scale)
+        elif not os.path.exists(port):
+            raise LinkError(f"serial port {port}: no such device")
+        # a virtual printer's pty has no UART: no baud, so no link utilization that
+        # would compare its speed with one
+        host = PrintHost(port, config.serial, baud=0 if virtual is not None else entry.baud)
+        link = cls(entry, host, virtual)
+        try:
+            link.info = host.connect()
+        except (HostError, OSError) as exc:
+            link.close()
+            raise LinkError(str(exc)) from None
+        firmware = (link.info.firmware or {}).get("FIRMWARE_NAME", "unknown firmware")
+        log.info("printer %s: connected on %s (%s)", entry.name, port, firmware)
+        return link
+
+    def print_file(self, path: str, record_to: Path | None = None) -> dict:
+        """Stream one G-code file; the print result as a dict (``state`` is
+        done, failed, interrupted or cancelled)."""
+        from gcode.errors import InputError
+
+        with self._lock:
+            if self._cancel_pending:
+                self._cancel_pending = False
+                return {"state": "cancelled", "message": "cancelled before the first line"}
+        start = len(self.virtual.accepted_log) if self.virtual is not None else 0
+        try:
+            result = self.host.stream(path).as_dict()
+        except InputError as exc:
+            result = {"state": "failed", "message": str(exc)}
+        if self.virtual is not None and record_to is not None:
+            accepted = self.virtual.accepted_log[start:]
+            record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
+        return result
+
+    def pause(self) -> None:
+        self.host.pause()
+
+    def resume(self) -> None:
+        self.host.resume()
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._cancel_pending = self.host.progress.state not in ("printing", "paused")
+        self.host.cancel()
+
+    def status(self) -> dict:
+        from daemon.worker import to_jsonable
+
+        progress = self.host.progress
+        return {"progress": {"state": progress.state, "lines_done": progress.lines_done,
+                             "lines_total": progress.lines_total, "percent": progress.percent,
+                             "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
+                             "resends": progress.resends, "timeouts": progress.timeouts},
+                "temperatures": to_jsonable(dict(self.host.temperatures))}
+
+    def close(self) -> None:
+        try:
+            self.host.close()
+        finally:
+            if self.virtual is not None:
+                self.virtual.stop()
+
+
+class PrinterSlot:
+    """One configured printer: its profile, its link and what it is doing.
+
+    ``open_link(entry, config, work) -> link`` opens the link (raising
+    :class:`LinkError` when the printer cannot be reached); a link has
+    ``print_file``, ``pause``, ``resume``, ``cancel``, ``status`` and ``close``
+    like :class:`PrinterLink`.
+    """
+
+    def __init__(self, entry: PrinterEntry, config: Config, index: int,
+                 open_link: Callable[..., PrinterLink] = PrinterLink.open):
+        self.entry = entry
+        self.name = entry.name
+        self.config = config
+        self.index = index
+        self.link = None              # opened on first use (connect)
+        self.job_id: int | None = None
+        self.paused = False
+        self.offline_reason: str | None = None
+        self.thread: threading.Thread | None = None
+        self._open_link = open_link
+
+    def state(self) -> str:
+        if self.offline_reason:
+            return "offline"
+        if self.job_id is not None:
+            return "paused" if self.paused else "printing"
+        return "paused" if self.paused else "idle"
+
+    def takes_jobs(self) -> bool:
+        """Whether the next ready job may start on this printer now."""
+        return not self.paused
+
+    def connect(self, work: Path) -> bool:
+        """Open the link unless it is open; False (and offline, with the
+        reason) when the printer cannot be reached."""
+        if self.link is not None:
+            return True
+        try:
+            self.link = self._open_link(self.entry, self.config, work)
+        except LinkError as exc:
+            self.offline_reason = one_line(str(exc))
+            log.error("printer %s: %s; retrying in %g s", self.name, self.offline_reason,
+                      LINK_RETRY_S)
+            return False
+        self.offline_reason = None
+        return True
+
+    def print_job(self, job_id: int, gcode_path: str, record_to: Path) -> dict:
+        """Print one job's G-code on the open link, its accepted commands
+        recorded to ``record_to``; the print result (``state``: done, failed,
+        interrupted or cancelled). An internal error fails the print and
+        drops the link."""
+        self.job_id = job_id
+        try:
+            if self.paused:
+                self.link.pause()
+            record_to.parent.mkdir(exist_ok=True)
+            return self.link.print_file(gcode_path, record_to)
+        except Exception as exc:
+            log.exception("job %d: printing failed", job_id)
+            self.disconnect()
+            return {"state": "failed", "message": f"internal error: {exc}"}
+        finally:
+            self.job_id = None
+
+    def set_paused(self, paused: bool) -> None:
+        """Pause or resume: the current print, and the printer between jobs
+        (the link keeps the flag)."""
+        self.paused = paused
+        if self.link is not None:
+            (self.link.pause if paused else self.link.resume)()
+
+    def cancel_print(self, job_id: int | None = None) -> bool:
+        """Cancel the current print (only if it is ``job_id``'s, when given);
+        False when there is none to cancel."""
+        current = self.job_id
+        if self.link is None or current is None or job_id not in (None, current):
+            return False
+        self.link.cancel()
+        return True
+
+    def status(self) -> dict:
+        info = {"name": self.name, "port": self.entry.port, "state": self.state(),
+                "job": self.job_id, "offline_reason": self.offline_reason}
+        link = self.link
+        if link is not None:
+            try:
+                info.update(link.status())
+            except Exception as exc:
+                info["status_error"] = str(exc)
+        return info
+
+    def disconnect(self) -> None:
+        """Close the link (if open); the next job opens a new one."""
+        link, self.link = self.link, None
+        if link is not None:
+            link.close()
