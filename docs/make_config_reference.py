@@ -48,9 +48,8 @@ error's words). What the keys do is explained on the area pages (see [the index]
 
 # what the field metadata cannot say about a list section
 LIST_NOTES = {
-    "printers": "A list, one mapping per printer; `name` is required and unique. Without a "
-                "`printers:` list there is one printer, `printer`, on `serial.port` and "
-                "`serial.baud`; `printers: []` slices only. See [Printers](daemon.md#printers).",
+    "printers": "A list, one mapping per printer; `name` is required and unique. What the "
+                "list does, and what runs without it: [Printers](daemon.md#printers).",
 }
 
 
