@@ -1,4 +1,5 @@
-"""The README stays current: its test command is CI's, and it names every key and command."""
+"""The README stays current: its test command is CI's, and every key and command is documented
+(in the README or in docs/; the keys by the generated configuration reference)."""
 
 import re
 from dataclasses import fields, is_dataclass
@@ -6,8 +7,11 @@ from dataclasses import fields, is_dataclass
 from conftest import REPO
 from daemon.cli import build_parser
 from daemon.config import Config
+from daemon.settings import PrinterEntry
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
+DOCS = {path: path.read_text(encoding="utf-8") for path in sorted((REPO / "docs").glob("*.md"))}
+REFERENCE = (REPO / "docs" / "configuration.md").read_text(encoding="utf-8")
 
 
 def quick_start_commands():
@@ -25,17 +29,37 @@ def test_quick_start_is_two_commands_and_ci_runs_the_second():
     assert "slicerd run" in commands[0]
 
 
-def test_every_config_key_is_in_the_readme():
+def test_every_config_key_is_in_the_reference():
     config = Config()
     sections = [name for name, value in vars(config).items() if is_dataclass(value)]
     assert {"printer", "optimizer", "serial", "daemon"} <= set(sections)
-    missing = [f"{name}.{f.name}" for name in sections
-               for f in fields(getattr(config, name)) if f"`{f.name}`" not in README]
-    assert not missing, f"README lacks config keys: {missing}"
+    keys = [(name, f.name) for name in sections for f in fields(getattr(config, name))]
+    keys += [("printers", f.name) for f in fields(PrinterEntry)]
+    for name, key in keys:
+        heading = f"## `{name}:`"
+        assert heading in REFERENCE, f"docs/configuration.md lacks the section {name}"
+        # each section's table runs from its heading to the next one
+        table = REFERENCE.split(heading, 1)[1].split("\n## ", 1)[0]
+        assert f"| `{key}` |" in table, f"docs/configuration.md lacks {name}.{key}"
 
 
-def test_every_command_is_in_the_readme():
+def test_the_readme_links_the_reference():
+    assert "(docs/configuration.md)" in README
+
+
+def commands():
     parser = build_parser()
-    commands = next(a for a in parser._actions if a.dest == "command").choices
-    missing = [c for c in commands if f"slicerd {c}" not in README]
-    assert not missing, f"README lacks commands: {missing}"
+    return next(a for a in parser._actions if a.dest == "command").choices
+
+
+def test_every_command_is_in_the_readme_or_docs():
+    text = "\n".join([README, *DOCS.values()])
+    missing = [c for c in commands() if f"slicerd {c}" not in text]
+    assert not missing, f"README and docs/ lack commands: {missing}"
+
+
+def test_the_readme_is_a_front_door():
+    assert len(README.splitlines()) <= 250
+    table = README.split("## Commands", 1)[1].split("\n## ", 1)[0]
+    missing = [c for c in commands() if f"`slicerd {c}" not in table]
+    assert not missing, f"the README's commands table lacks: {missing}"
