@@ -23,12 +23,13 @@ How the stream works
 --------------------
 Every job line is sent as ``N<n> <cmd>*<xor>`` (``protocol.format_line``);
 line ``n`` is ``commands[n-1]``, so the job itself is the resend history.
-Flow control is an explicit state machine:
+Flow control is an explicit state machine, :class:`daemon.link.window.Window`
+(no I/O; the host writes what it allows and hands it every reply):
 
-- ``_inflight``: a FIFO of what was sent and not yet answered (number, bytes,
-  kind). Each ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of
-  ``ok N<n>`` answers every entry up to line ``n`` (a lost ``ok`` heals).
-- ``_cursor``: the next line to send. ``Resend: n`` moves it back to ``n``.
+- a FIFO of what was sent and not yet answered (number, bytes, kind). Each
+  ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of ``ok N<n>``
+  answers every entry up to line ``n`` (a lost ``ok`` heals).
+- a cursor, the next line to send. ``Resend: n`` moves it back to ``n``.
   Repeats of the same request caused by lines that were already on the wire
   when the first one came are recognised (the number of answers still due
   from before the rewind is known) and ignored; the same line asked for
@@ -63,7 +64,6 @@ import os
 import select
 import threading
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -72,6 +72,8 @@ import serial
 
 from daemon.link import protocol
 from daemon.link.settings import SerialSettings
+from daemon.link.window import (BLOCKING_CODES, DONE as _ALL_ANSWERED, PROBE_BYTES,  # noqa: F401
+                                JOB, PROBE_RESERVE, SYNC, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -79,12 +81,7 @@ FAILED = "failed"
 INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
 
-PROBE_BYTES = len("M105\n")
-PROBE_RESERVE = 2 * PROBE_BYTES   # RX bytes kept free of job lines so a probe always fits
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
-BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
-                            "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
-_JOB, _PROBE, _SYNC = "job", "probe", "sync"
 
 
 class PortClosed(Exception):
@@ -170,15 +167,6 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
     return commands
 
 
-@dataclass
-class _Entry:
-    kind: str
-    number: int | None
-    nbytes: int
-    blocking: bool = False
-    is_m105: bool = False
-
-
 class _Stop(Exception):
     def __init__(self, state: str, message: str, *, listening: bool = True,
                  link_lost: bool = False):
@@ -205,7 +193,7 @@ class PrintHost:
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
         self._state = "idle"
-        self._reset_job_counters(0)
+        self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
     def pause(self) -> None:
@@ -382,27 +370,13 @@ class PrintHost:
                 caps[reply.message] = bool(reply.enabled)
 
     # ------------------------------------------------------------- the job
-    def _reset_job_counters(self, total: int) -> None:
-        self._commands: list[str] = []
-        self._total = total
-        self._cursor = 1
-        self._highest_sent = 0
-        self._inflight: deque[_Entry] = deque()
-        self._inflight_bytes = 0
-        self._inflight_job = 0
-        self._blocking = 0
-        self._probes_out = 0
-        self._since_probe = 0
+    def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False) -> None:
+        s = self.settings
+        self._window = Window(commands, ping_pong=self.mode == "ping-pong",
+                              rx_buffer_size=s.rx_buffer_size, advanced_ok=advanced_ok,
+                              sync_probe_lines=s.sync_probe_lines,
+                              max_resend_repeats=s.max_resend_repeats)
         self._stall_level = 0
-        self._confirmed = 0
-        self._rewind_n: int | None = None
-        self._stale_due = 0
-        self._oks_since_rewind = 0
-        self._repeat_n: int | None = None
-        self._repeat_count = 0
-        self._doubt = False
-        self._all_accepted = False
-        self._resends = 0
         self._timeouts = 0
         self._probes = 0
         self._bytes_written = 0
@@ -414,28 +388,28 @@ class PrintHost:
 
     def _progress_locked(self) -> Progress:
         elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
-        done, total = self._confirmed, self._total
+        w = self._window
+        done, total = w.confirmed, w.total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
-                        self._resends, self._timeouts, dict(self._temps))
+                        w.resends, self._timeouts, dict(self._temps))
 
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
                ) -> PrintResult:
         commands = load_job(job)
         with self._lock:
-            self._reset_job_counters(len(commands))
+            self._reset_job_counters(commands)
         if self._ser is None:
             try:
                 self.connect()
             except HostError as exc:
                 return self._result(_Stop(FAILED, str(exc), listening=False, link_lost=True))
+        advanced = bool(self.info and self.info.capabilities.get("ADVANCED_OK"))
         with self._lock:
-            self._reset_job_counters(len(commands))
-            self._commands = commands
+            self._reset_job_counters(commands, advanced)
             self._state = "printing"
             self._cancel_req = False
-        self._advanced = bool(self.info and self.info.capabilities.get("ADVANCED_OK"))
         callback_due = time.monotonic()
         stop: _Stop | None = None
         try:
@@ -475,15 +449,16 @@ class PrintHost:
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
+        w = self._window
         if stop is None:
-            state, message = DONE, f"printed {self._total} lines in {seconds:.1f} s"
-            self._confirmed = self._total
+            state, message = DONE, f"printed {w.total} lines in {seconds:.1f} s"
+            w.confirmed = w.total
         else:
             state, message = stop.state, stop.message
         utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) if self.baud else None
-        return PrintResult(state, message, self._confirmed, self._total, self._bytes_written,
-                           seconds, self._resends, self._timeouts, self._probes,
-                           self._confirmed / seconds, utilization, self.baud, self.mode,
+        return PrintResult(state, message, w.confirmed, w.total, self._bytes_written,
+                           seconds, w.resends, self._timeouts, self._probes,
+                           w.confirmed / seconds, utilization, self.baud, self.mode,
                            bool(stop and stop.link_lost))
 
     # controls
@@ -493,21 +468,14 @@ class PrintHost:
             if not cancel:
                 self._state = "paused" if pause else "printing"
         if cancel:
-            raise _Stop(CANCELLED, f"cancelled at line {self._confirmed} of {self._total}")
+            raise _Stop(CANCELLED, f"cancelled at line {self._window.confirmed} of "
+                                   f"{self._window.total}")
 
     def _paused(self) -> bool:
         with self._lock:
             return self._pause_req
 
     # sending
-    def _enqueue(self, entry: _Entry) -> None:
-        self._inflight.append(entry)
-        self._inflight_bytes += entry.nbytes
-        if entry.kind == _JOB:
-            self._inflight_job += 1
-        if entry.blocking:
-            self._blocking += 1
-
     def _reset_line_numbers(self, attempts: int = 5) -> None:
         """``M110 N0`` then an ``M105`` barrier, before any job line.
 
@@ -544,72 +512,38 @@ class PrintHost:
                     break
         raise _Stop(FAILED, f"the printer did not take M110 N0 in {attempts} attempts")
 
-    def _send_job_line(self, number: int, kind: str = _JOB) -> None:
-        command = self._commands[number - 1]
-        nbytes = self._write(protocol.format_line(number, command))
-        code = command.split(None, 1)[0].upper()
-        self._enqueue(_Entry(kind, number, nbytes, code in BLOCKING_CODES, code == "M105"))
-        self._highest_sent = max(self._highest_sent, number)
-
-    def _room_for(self, nbytes: int) -> bool:
-        if self.mode == "ping-pong":
-            return self._inflight_job == 0
-        # Every unanswered byte may still sit in the printer's RX buffer: a line
-        # leaves it when the firmware reads it, which it does not do while a
-        # command blocks (M109, a full planner), and the ok only comes later.
-        limit = self.settings.rx_buffer_size - PROBE_RESERVE
-        return not self._inflight or self._inflight_bytes + nbytes <= limit
+    def _send_job_line(self, number: int, kind: str) -> None:
+        """Job line ``number`` once more (the sync, or a re-send after silence)."""
+        nbytes = self._write(protocol.format_line(number, self._window.commands[number - 1]))
+        self._window.sent(number, nbytes, kind)
 
     def _fill(self) -> None:
         if self._paused():
             return
-        while self._cursor <= self._total:
-            number = self._cursor
-            nbytes = len(self._commands[number - 1]) + len(str(number)) + 7
-            if not self._room_for(nbytes):
-                return
-            self._send_job_line(number)
-            self._cursor += 1
-            self._since_probe += 1
-            if (self.mode == "window" and not self._advanced and self.settings.sync_probe_lines
-                    and self._since_probe >= self.settings.sync_probe_lines
-                    and not self._probes_out):
+        w = self._window
+        while (number := w.next_number()) is not None:
+            if w.sent_next(self._write(protocol.format_line(number, w.commands[number - 1]))):
                 self._probe()
-    def _job_entries_in_flight(self) -> bool:
-        return any(e.kind != _PROBE for e in self._inflight)
 
     def _finished(self) -> bool:
-        """All lines sent and answered; after any doubt, proven by the printer.
-
-        ``Resend: total+1`` means the printer's last line is the job's last: it
-        has every line, whatever became of the oks. It is what the printer
-        answers when the last line is sent once more (the sync).
-        """
-        if self._cursor <= self._total:
-            return False
-        if self._all_accepted:
-            return True
-        if self._job_entries_in_flight():
-            return False
-        if self._inflight:
-            self._doubt = True          # probes whose answers went to other entries
-        if not self._doubt:
-            return True
-        if not self._paused():
-            self._doubt = False
-            self._send_job_line(self._total, _SYNC)
-        return False
+        """All lines sent and answered; after any doubt, proven by the printer
+        (the last line sent once more, answered by ``Resend: total+1``)."""
+        step = self._window.finish_step()
+        if step == SYNC_DUE and not self._paused():
+            self._send_job_line(self._window.total, SYNC)
+        return step == _ALL_ANSWERED
 
     # receiving
     def _next_deadline(self, now: float) -> float | None:
-        if not self._inflight:
+        w = self._window
+        if not w.inflight:
             return None
-        limit = self.settings.blocking_timeout_s if self._blocking else \
+        limit = self.settings.blocking_timeout_s if w.blocking else \
             self.settings.response_timeout_s
         deadline = self._last_rx + limit
-        if self._stall_probe_allowed():
+        if w.probe_fits():
             deadline = min(deadline, self._last_rx + self._stall_s())
-        elif self._blocking and not self._probes_out:
+        elif w.blocking and not w.probes_out:
             deadline = min(deadline, self._last_rx + self.settings.response_timeout_s)
         return deadline
 
@@ -618,63 +552,45 @@ class PrintHost:
         base = min(self.settings.response_timeout_s / 4, max(0.01, 20 * self._ok_gap_s))
         return base * (2 ** min(self._stall_level, 16))
 
-    def _stall_probe_allowed(self) -> bool:
-        return (not self._blocking and self._probes_out < 2 and
-                self._inflight_bytes + PROBE_BYTES <= self.settings.rx_buffer_size)
-
     def _on_quiet(self) -> None:
-        if not self._inflight:
+        w = self._window
+        if not w.inflight:
             return
         quiet = time.monotonic() - self._last_rx
-        limit = self.settings.blocking_timeout_s if self._blocking else \
+        limit = self.settings.blocking_timeout_s if w.blocking else \
             self.settings.response_timeout_s
         if quiet >= limit:
             self._timeouts += 1
             self._silence_step += 1
             self._last_rx = time.monotonic()
+            again = w.silence_resend() if self._silence_step == 2 else None
             if self._silence_step == 1:
                 self._probe()
-            elif self._silence_step == 2 and self._highest_sent:
-                self._doubt = True
-                self._send_job_line(min(self._highest_sent, self._total))
+            elif again is not None:
+                self._send_job_line(again, JOB)
             else:
                 raise _Stop(FAILED, f"printer stopped answering: nothing for {limit:g} s after "
                                     f"an M105 probe and a re-sent line "
-                                    f"(line {self._confirmed} of {self._total})")
-        elif self._stall_probe_allowed() and quiet >= self._stall_s():
+                                    f"(line {w.confirmed} of {w.total})")
+        elif w.probe_fits() and quiet >= self._stall_s():
             self._stall_level += 1
             self._probe()
-        elif (self._blocking and not self._probes_out
+        elif (w.blocking and not w.probes_out
               and quiet >= self.settings.response_timeout_s):
             # A wait may be silent, but so is a wait whose ok was lost: the probe
             # is answered after the wait ends, or at once if it already has.
             self._probe()
 
     def _probe(self) -> None:
-        self._since_probe = 0
         self._probes += 1
-        nbytes = self._write("M105")
-        self._enqueue(_Entry(_PROBE, None, nbytes, is_m105=True))
-        self._probes_out += 1
-
-    def _pop(self) -> _Entry:
-        entry = self._inflight.popleft()
-        self._inflight_bytes -= entry.nbytes
-        if entry.kind == _JOB:
-            self._inflight_job -= 1
-            self._confirmed = max(self._confirmed, min(entry.number, self._cursor - 1))
-        if entry.blocking:
-            self._blocking -= 1
-        if entry.kind == _PROBE:
-            self._probes_out -= 1
-        return entry
+        self._window.probe_sent(self._write("M105"))
 
     def _on_line(self, line: str) -> None:
         now = time.monotonic()
         reply = protocol.parse_reply(line)
         kind = reply.kind
         self._note_temperatures(reply)
-        if kind != protocol.TEMPERATURE or self._blocking:
+        if kind != protocol.TEMPERATURE or self._window.blocking:
             # Autoreports come whatever the queue does: they prove nothing.
             self._last_rx = now
             self._silence_step = 0
@@ -683,76 +599,27 @@ class PrintHost:
             gap = now - self._last_ok
             self._last_ok = now
             self._ok_gap_s += 0.05 * (min(gap, 1.0) - self._ok_gap_s)
-            self._on_ok(reply)
+            self._window.on_ok(reply.line_number, bool(reply.temperatures))
         elif kind == protocol.RESEND:
-            self._on_resend(reply.line_number)
+            try:
+                self._window.on_resend(reply.line_number)
+            except WindowError as exc:
+                raise _Stop(FAILED, str(exc)) from None
         elif kind == protocol.ERROR and reply.fatal:
             listening = not any(word in reply.message.lower()
                                 for word in ("halted", "kill", "stopped"))
-            raise _Stop(FAILED, f"printer error: {reply.message} (at line {self._confirmed} "
-                                f"of {self._total})", listening=listening)
+            raise _Stop(FAILED, f"printer error: {reply.message} (at line "
+                                f"{self._window.confirmed} of {self._window.total})",
+                        listening=listening)
         elif kind == protocol.START:
-            raise _Stop(INTERRUPTED, f"the printer reset ('start') at line {self._confirmed} "
-                                     f"of {self._total}", listening=False)
+            raise _Stop(INTERRUPTED, f"the printer reset ('start') at line "
+                                     f"{self._window.confirmed} of {self._window.total}",
+                        listening=False)
 
     def _note_temperatures(self, reply: protocol.Reply) -> None:
         if reply.temperatures:
             with self._lock:
                 self._temps.update(reply.temperatures)
-
-    def _on_ok(self, reply: protocol.Reply) -> None:
-        self._oks_since_rewind += 1
-        if not self._inflight:
-            return  # an ok for nothing we sent (a re-sent line answered twice)
-        if reply.temperatures and self._probes_out:
-            # The probe's answer: everything sent before it has been answered.
-            index = next(i for i, e in enumerate(self._inflight) if e.kind == _PROBE)
-            if not any(e.is_m105 for e in list(self._inflight)[:index]):
-                for _ in range(index):
-                    entry = self._pop()
-                    if entry.kind in (_JOB, _SYNC):
-                        self._doubt = True      # its ok was lost on the way
-                        self._oks_since_rewind += 1
-                self._pop()
-                return
-        if self._advanced and reply.line_number is not None:
-            for i, entry in enumerate(self._inflight):
-                if entry.number == reply.line_number:
-                    for _ in range(i + 1):
-                        self._pop()
-                    self._oks_since_rewind += i
-                    return
-        if self._pop().kind == _PROBE:
-            self._doubt = True   # a plain ok cannot answer M105: the count has slipped
-
-    def _on_resend(self, number: int | None) -> None:
-        if number is None:
-            return
-        if number < 1 or number > self._highest_sent + 1:
-            raise _Stop(FAILED, f"printer asked for line {number}, but lines 1..."
-                                f"{self._highest_sent} were sent")
-        if number == self._total + 1 and self._highest_sent == self._total:
-            # "Send me the line after your last one": the printer has them all.
-            self._all_accepted = True
-            self._cursor = self._total + 1
-            return
-        if number == self._rewind_n and self._oks_since_rewind < self._stale_due:
-            self._doubt = True   # most likely an echo of the request already served
-            return
-        if number == self._repeat_n:
-            self._repeat_count += 1
-            if self._repeat_count >= self.settings.max_resend_repeats:
-                raise _Stop(FAILED, f"resend loop: the printer asked for line {number} "
-                                    f"{self._repeat_count} times in a row; the link is "
-                                    f"too noisy or the line cannot be received")
-        else:
-            self._repeat_n, self._repeat_count = number, 1
-        self._resends += 1
-        self._rewind_n = number
-        self._stale_due = len(self._inflight)   # answers still owed for lines already sent
-        self._oks_since_rewind = -1             # the ok that follows this request
-        self._cursor = number
-        self._confirmed = min(self._confirmed, number - 1)
 
     # safe stop
     def _safe_stop(self) -> None:
@@ -764,7 +631,7 @@ class PrintHost:
             for line in lines:
                 self._write(line)
             deadline = time.monotonic() + self.settings.response_timeout_s
-            owed = len(self._inflight) + len(lines) + 1
+            owed = len(self._window.inflight) + len(lines) + 1
             while owed > 0:
                 line = self._read_line(deadline)
                 if line is None:
