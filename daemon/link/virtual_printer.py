@@ -54,6 +54,12 @@ Model
   ``disconnect_after_lines`` (executed numbered lines since start; 0 = never),
   ``thermal_runaway_after_s`` (real seconds after a heater is first switched
   on; 0 = never).
+
+Parts with their own state live beside it, each usable alone: the heaters
+(:mod:`daemon.link.heaters`), the position and the planner
+(:mod:`daemon.link.planner`), the faults (:mod:`daemon.link.faults`). This
+module owns the pty, the threads and the clock, and answers in Marlin's words
+(``_HANDLERS``: one function per G-code).
 """
 
 from __future__ import annotations
@@ -61,7 +67,6 @@ from __future__ import annotations
 import fcntl
 import math
 import os
-import random
 import select
 import struct
 import termios
@@ -69,9 +74,12 @@ import threading
 import time
 import tty
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from daemon.link import protocol
+from daemon.link.faults import DISCONNECT, HALT, RESET, Faults
+from daemon.link.heaters import Heaters, sim_seconds
+from daemon.link.planner import Planner, Position
 
 _TIOCPKT_FLUSHREAD = 1
 
@@ -129,31 +137,6 @@ class _Abort(Exception):
     """Unwinds the command being executed (kill, reboot, stop)."""
 
 
-@dataclass
-class _Heater:
-    name: str
-    temp_c: float
-    heat_rate_c_s: float
-    cool_rate_c_s: float
-    ambient_c: float
-    target_c: float = 0.0
-
-    def advance(self, dt_s: float) -> None:
-        goal = self.target_c if self.target_c > 0 else self.ambient_c
-        if self.temp_c < goal:
-            self.temp_c = min(goal, self.temp_c + self.heat_rate_c_s * dt_s)
-        elif self.temp_c > goal:
-            self.temp_c = max(goal, self.temp_c - self.cool_rate_c_s * dt_s)
-
-
-@dataclass
-class _Position:
-    axes: dict = field(default_factory=lambda: {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0})
-    relative: bool = False
-    relative_e: bool = False
-    feedrate_mm_s: float = 50.0
-
-
 class VirtualPrinter:
     def __init__(self, options: PrinterOptions = PrinterOptions(),
                  log_path: str | os.PathLike | None = None) -> None:
@@ -164,7 +147,7 @@ class VirtualPrinter:
         self._log_path = log_path
         self._log_file = None
         self._accepted: list[str] = []
-        self._rng = random.Random(options.seed)
+        self._faults = Faults.from_options(options)
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._closed = threading.Event()
@@ -182,21 +165,16 @@ class VirtualPrinter:
         self._queue: deque[tuple[int | None, str]] = deque()
         self._last_n = 0
         self._halted = False
-        self._planner: deque[float] = deque()
-        self._pos = _Position(feedrate_mm_s=options.default_feedrate_mm_s)
-        self._heaters = {
-            "T": _Heater("T", options.ambient_c, options.hotend_heat_rate_c_s,
-                         options.cool_rate_c_s, options.ambient_c),
-            "B": _Heater("B", options.ambient_c, options.bed_heat_rate_c_s,
-                         options.cool_rate_c_s, options.ambient_c),
-        }
+        self._planner = Planner(options.block_buffer_size)
+        self._pos = Position(feedrate_mm_s=options.default_feedrate_mm_s)
+        self._heaters = Heaters(options.ambient_c, options.hotend_heat_rate_c_s,
+                                options.bed_heat_rate_c_s, options.cool_rate_c_s)
         self._heat_clock = time.monotonic()
         self._autoreport_s = 0.0
         self._autoreport_due = math.inf
         self._runaway_due = math.inf
         self._tx_free_at = 0.0
         self._numbered_done = 0
-        self._fired: set[str] = set()
         self._inline_rx = options.baud == 0
 
     # ------------------------------------------------------------------ API
@@ -305,12 +283,11 @@ class VirtualPrinter:
                 return
 
     def _send_ok(self, number: int | None = None, text: str = "ok") -> None:
-        if self.options.drop_ok_rate and self._rng.random() < self.options.drop_ok_rate:
+        if self._faults.drop_ok():
             self.stats.oks_dropped += 1
             return
         if self.options.advanced_ok and text == "ok":
-            self._planner_purge()
-            free = self.options.block_buffer_size - len(self._planner)
+            free = self._planner.free(time.monotonic())
             numbered = f" N{number}" if number is not None else ""
             text = f"ok{numbered} P{free} B{self.options.bufsize - len(self._queue)}"
         self._send(text)
@@ -446,9 +423,8 @@ class VirtualPrinter:
         self._planner.clear()
         self._last_n = 0
         self._halted = False
-        self._pos = _Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
-        for heater in self._heaters.values():
-            heater.target_c = 0.0
+        self._pos = Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
+        self._heaters.all_off()
         self._autoreport_s, self._autoreport_due = 0.0, math.inf
         self._send("start")
         self._send("echo:Marlin 2.1.2 (slicerd virtual printer)")
@@ -519,8 +495,7 @@ class VirtualPrinter:
         self._halted = True
         self._queue.clear()
         self._planner.clear()
-        for heater in self._heaters.values():
-            heater.target_c = 0.0
+        self._heaters.all_off()
         raise _Abort
 
     def _wait_until(self, deadline: float, until=None, keepalive: bool = False) -> None:
@@ -570,8 +545,9 @@ class VirtualPrinter:
         if not text.strip():
             return
         self.stats.lines_received += 1
-        if self.options.corrupt_rate and self._rng.random() < self.options.corrupt_rate:
-            text = self._damage(text)
+        damaged = self._faults.corrupt(text)
+        if damaged is not None:
+            text = damaged
             self.stats.lines_damaged += 1
         cut = text.find(";")
         if cut >= 0:
@@ -600,18 +576,9 @@ class VirtualPrinter:
             self._last_n = line.number
         self.stats.lines_accepted += 1
         self._queue.append((line.number, line.command))
-        if (self.options.spurious_resend_rate
-                and self._rng.random() < self.options.spurious_resend_rate):
+        if self._faults.spurious_resend():
             self.stats.spurious_resends += 1
             self._send(f"Resend: {line.number}")
-
-    def _damage(self, text: str) -> str:
-        chars = list(text)
-        at = self._rng.randrange(len(chars))
-        choices = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ .-*"
-        replacement = self._rng.choice([c for c in choices if c != chars[at]])
-        chars[at] = replacement
-        return "".join(chars)
 
     def _line_error(self, words: str) -> None:
         self.stats.line_errors += 1
@@ -640,18 +607,13 @@ class VirtualPrinter:
             self._line_faults()
 
     def _line_faults(self) -> None:
-        done = self._numbered_done
-        opts = self.options
-        if opts.disconnect_after_lines and done >= opts.disconnect_after_lines \
-                and "disconnect" not in self._fired:
-            self._fired.add("disconnect")
+        fault = self._faults.after_line(self._numbered_done)
+        if fault == DISCONNECT:
             self._disconnect()
             raise _Abort
-        if opts.halt_after_lines and done >= opts.halt_after_lines and "halt" not in self._fired:
-            self._fired.add("halt")
+        if fault == HALT:
             self._kill(protocol.ERR_KILLED)
-        if opts.reset_after_lines and done >= opts.reset_after_lines and "reset" not in self._fired:
-            self._fired.add("reset")
+        if fault == RESET:
             with self._cond:
                 self._reboot_requested = True
                 self._service_locked()
@@ -659,24 +621,19 @@ class VirtualPrinter:
     # heaters
     def _advance_heaters(self) -> None:
         now = time.monotonic()
-        dt_real = now - self._heat_clock
-        self._heat_clock = now
-        dt_sim = math.inf if self.options.time_scale == 0 else dt_real / self.options.time_scale
-        for heater in self._heaters.values():
-            heater.advance(dt_sim)
+        dt_real, self._heat_clock = now - self._heat_clock, now
+        self._heaters.advance(sim_seconds(dt_real, self.options.time_scale))
 
     def _heater_report(self) -> str:
         self._advance_heaters()
-        t, b = self._heaters["T"], self._heaters["B"]
-        return (f"T:{t.temp_c:.2f} /{t.target_c:.2f} B:{b.temp_c:.2f} /{b.target_c:.2f} "
-                f"@:{127 if t.temp_c < t.target_c else 0} B@:{127 if b.temp_c < b.target_c else 0}")
+        return self._heaters.report()
 
     def _set_target(self, name: str, target_c: float) -> None:
         self._advance_heaters()
-        self._heaters[name].target_c = max(0.0, target_c)
-        if target_c > 0 and self.options.thermal_runaway_after_s and "runaway" not in self._fired:
-            self._fired.add("runaway")
-            self._runaway_due = time.monotonic() + self.options.thermal_runaway_after_s
+        self._heaters.set_target(name, target_c)
+        runaway_s = self._faults.runaway_after_s(target_c)
+        if runaway_s is not None:
+            self._runaway_due = time.monotonic() + runaway_s
 
     def _wait_heater(self, name: str, words: dict) -> None:
         target = words.get("S") if words.get("S") is not None else words.get("R")
@@ -693,8 +650,7 @@ class VirtualPrinter:
         start = time.monotonic()
         while True:
             self._advance_heaters()
-            if (heater.temp_c >= heater.target_c - 1.0) if not exact \
-                    else abs(heater.temp_c - heater.target_c) <= 1.0:
+            if heater.reached(exact):
                 return
             self._send(" " + self._heater_report() + " W:?")
             sim_s += 1.0
@@ -717,54 +673,32 @@ class VirtualPrinter:
             self._wait_until(start + elapsed * scale)
 
     # planner
-    def _planner_purge(self) -> None:
-        now = time.monotonic()
-        while self._planner and self._planner[0] <= now:
-            self._planner.popleft()
-
     def _planner_drain(self) -> None:
-        if self._planner:
-            self._wait_until(self._planner[-1], keepalive=True)
+        end = self._planner.last_end
+        if end is not None:
+            self._wait_until(end, keepalive=True)
         self._planner.clear()
 
     def _plan_move(self, duration_s: float) -> None:
         real_s = duration_s * self.options.time_scale
         if real_s <= 0:
             return
-        self._planner_purge()
-        while len(self._planner) >= self.options.block_buffer_size:
-            self._wait_until(self._planner[0], keepalive=True)
+        self._planner.purge(time.monotonic())
+        while self._planner.full:
+            self._wait_until(self._planner.next_end, keepalive=True)
             if self._quickstop:
                 break
-            self._planner_purge()
+            self._planner.purge(time.monotonic())
         if self._quickstop:
             self._quickstop = False
             self._planner.clear()
             return
-        start = max(time.monotonic(), self._planner[-1] if self._planner else 0.0)
-        self._planner.append(start + real_s)
+        self._planner.add(time.monotonic(), real_s)
 
     def _move(self, words: dict) -> None:
-        pos = self._pos
-        if words.get("F"):
-            pos.feedrate_mm_s = words["F"] / 60.0
-        sq = 0.0
-        e_dist = 0.0
-        for axis in ("X", "Y", "Z", "E"):
-            value = words.get(axis)
-            if value is None:
-                continue
-            relative = pos.relative_e if axis == "E" else pos.relative
-            target = pos.axes[axis] + value if relative else value
-            delta = target - pos.axes[axis]
-            pos.axes[axis] = target
-            if axis == "E":
-                e_dist = abs(delta)
-            else:
-                sq += delta * delta
-        dist = math.sqrt(sq) or e_dist
-        if dist > 0 and pos.feedrate_mm_s > 0:
-            self._plan_move(dist / pos.feedrate_mm_s)
+        duration_s = self._pos.move(words)
+        if duration_s > 0:
+            self._plan_move(duration_s)
 
 
 def _g_move(p: VirtualPrinter, w: dict) -> None:
@@ -778,8 +712,7 @@ def _g4(p: VirtualPrinter, w: dict) -> None:
 
 def _g28(p: VirtualPrinter, w: dict) -> None:
     p._busy_for(p.options.home_time_s)
-    for axis in ("X", "Y", "Z"):
-        p._pos.axes[axis] = 0.0
+    p._pos.home()
 
 
 def _g29(p: VirtualPrinter, w: dict) -> None:
@@ -787,19 +720,15 @@ def _g29(p: VirtualPrinter, w: dict) -> None:
 
 
 def _g90(p, w):
-    p._pos.relative = False
-    p._pos.relative_e = False
+    p._pos.set_relative(False)
 
 
 def _g91(p, w):
-    p._pos.relative = True
-    p._pos.relative_e = True
+    p._pos.set_relative(True)
 
 
 def _g92(p, w):
-    for axis in ("X", "Y", "Z", "E"):
-        if w.get(axis) is not None:
-            p._pos.axes[axis] = w[axis]
+    p._pos.set_position(w)
 
 
 def _m82(p, w):
