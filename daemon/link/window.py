@@ -19,8 +19,9 @@ State
 - ``doubt``: an ``ok`` may have been lost; the end of the job is then proven by
   sending the last line once more (``Resend: total+1`` answers it).
 
-A dialect that differs in these rules (ok format, buffer accounting) would be
-given to the window as its parameters; the window itself knows no firmware.
+The firmware's particulars are the window's parameters (RX buffer size,
+ADVANCED_OK, the commands that block), so another firmware dialect is other
+arguments, not another window.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def line_bytes(number: int, command: str) -> int:
 class Window:
     def __init__(self, commands: list[str], *, ping_pong: bool = False,
                  rx_buffer_size: int = 128, advanced_ok: bool = False,
-                 sync_probe_lines: int = 0, max_resend_repeats: int = 10) -> None:
+                 sync_probe_lines: int = 0, max_resend_repeats: int = 10,
+                 blocking_codes: frozenset[str] = BLOCKING_CODES) -> None:
         self.commands = commands
         self.total = len(commands)
         self.ping_pong = ping_pong
@@ -67,6 +69,7 @@ class Window:
         self.advanced_ok = advanced_ok
         self.sync_probe_lines = sync_probe_lines
         self.max_resend_repeats = max_resend_repeats
+        self.blocking_codes = blocking_codes
         self.cursor = 1
         self.highest_sent = 0
         self.inflight: deque[Entry] = deque()
@@ -107,7 +110,7 @@ class Window:
         code = self.commands[number - 1].split(None, 1)[0].upper()
         if kind == SYNC:
             self.doubt = False
-        self._enqueue(Entry(kind, number, nbytes, code in BLOCKING_CODES, code == "M105"))
+        self._enqueue(Entry(kind, number, nbytes, code in self.blocking_codes, code == "M105"))
         self.highest_sent = max(self.highest_sent, number)
 
     def sent_next(self, nbytes: int) -> bool:
