@@ -14,7 +14,7 @@ from daemon.link import protocol
 from daemon.link.faults import DAMAGE_CHARS, DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.planner import Planner, Position
-from daemon.link.window import (DONE, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
+from daemon.link.window import (FINISHED, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
                                 SYNC_DUE, Window, WindowError, line_bytes)
 
 
@@ -292,7 +292,7 @@ def test_resend_rewinds_and_the_echoes_of_lines_on_the_wire_are_not_served_again
     assert not window.doubt and window.finish_step() == SENDING
     window.on_resend(6)
     window.on_ok()
-    assert window.all_accepted and window.finish_step() == DONE
+    assert window.all_accepted and window.finish_step() == FINISHED
 
 
 def test_resend_for_a_line_never_sent_and_a_resend_loop_end_the_job():
@@ -354,7 +354,7 @@ def test_advanced_ok_answers_every_line_up_to_its_number():
     assert window.confirmed == 3 and [e.number for e in window.inflight] == [4, 5]
     assert not window.doubt
     window.on_ok(line_number=5)
-    assert window.confirmed == 5 and window.finish_step() == DONE
+    assert window.confirmed == 5 and window.finish_step() == FINISHED
 
 
 def test_a_plain_ok_for_a_probe_means_the_count_slipped():
@@ -383,4 +383,4 @@ def test_silence_resend_and_the_end_of_an_empty_job():
     fill(window)
     assert window.silence_resend() == 2 and window.doubt
     assert window.inflight[-1].kind == JOB
-    assert Window([]).finish_step() == DONE
+    assert Window([]).finish_step() == FINISHED

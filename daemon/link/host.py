@@ -72,8 +72,9 @@ import serial
 
 from daemon.link import protocol
 from daemon.link.settings import SerialSettings
-from daemon.link.window import (BLOCKING_CODES, DONE as _ALL_ANSWERED, PROBE_BYTES,  # noqa: F401
-                                JOB, PROBE_RESERVE, SYNC, SYNC_DUE, Window, WindowError)
+# BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
+from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
+                                FINISHED, JOB, SYNC, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -531,7 +532,7 @@ class PrintHost:
         step = self._window.finish_step()
         if step == SYNC_DUE and not self._paused():
             self._send_job_line(self._window.total, SYNC)
-        return step == _ALL_ANSWERED
+        return step == FINISHED
 
     # receiving
     def _next_deadline(self, now: float) -> float | None:
@@ -563,10 +564,9 @@ class PrintHost:
             self._timeouts += 1
             self._silence_step += 1
             self._last_rx = time.monotonic()
-            again = w.silence_resend() if self._silence_step == 2 else None
             if self._silence_step == 1:
                 self._probe()
-            elif again is not None:
+            elif self._silence_step == 2 and (again := w.silence_resend()) is not None:
                 self._send_job_line(again, JOB)
             else:
                 raise _Stop(FAILED, f"printer stopped answering: nothing for {limit:g} s after "

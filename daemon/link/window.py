@@ -35,7 +35,7 @@ BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", 
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
 JOB, PROBE, SYNC = "job", "probe", "sync"
 # What :meth:`Window.finish_step` answers.
-SENDING, DONE, SYNC_DUE = "sending", "done", "sync-due"
+SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
 
 
 class WindowError(Exception):
@@ -141,7 +141,7 @@ class Window:
         return min(self.highest_sent, self.total)
 
     def finish_step(self) -> str:
-        """:data:`DONE`: all lines sent and answered, or proven by the printer;
+        """:data:`FINISHED`: all lines sent and answered, or proven by the printer;
         :data:`SYNC_DUE`: in doubt, send the last line once more (:meth:`sent`
         with :data:`SYNC`) and ask again; :data:`SENDING`: not yet.
 
@@ -151,12 +151,12 @@ class Window:
         if self.cursor <= self.total:
             return SENDING
         if self.all_accepted:
-            return DONE
+            return FINISHED
         if any(e.kind != PROBE for e in self.inflight):
             return SENDING
         if self.inflight:
             self.doubt = True          # probes whose answers went to other entries
-        return SYNC_DUE if self.doubt else DONE
+        return SYNC_DUE if self.doubt else FINISHED
 
     def _enqueue(self, entry: Entry) -> None:
         self.inflight.append(entry)
