@@ -1,6 +1,6 @@
 """The printer link's parts with their own state, each alone: the virtual
-printer's heaters, position and planner, and faults; the host's flow-control
-window. No pty, no threads, no clock: times are arguments, expectations are
+printer's line checks, heaters, position and planner, and faults; the host's
+flow-control window. No pty, no threads, no clock: times are arguments, expectations are
 closed-form."""
 
 from __future__ import annotations
@@ -13,9 +13,40 @@ import pytest
 from daemon.link import protocol
 from daemon.link.faults import DAMAGE_CHARS, DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
+from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
 from daemon.link.window import (FINISHED, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
                                 SYNC_DUE, Window, WindowError, line_bytes)
+
+
+# --------------------------------------------------------------- line check
+@pytest.mark.parametrize("text, error, last_n", [
+    (protocol.format_line(1, "G28"), None, 1),
+    (protocol.format_line(2, "G28"), protocol.ERR_LINE_NUMBER, 0),     # 1 expected
+    ("N1 G28", protocol.ERR_NO_CHECKSUM, 0),
+    ("N1 G28*99", protocol.ERR_CHECKSUM, 0),                           # xor is 18
+    ("G28*18", ERR_NO_LINE_NUMBER, 0),
+    ("G28", None, 0),                                                  # unnumbered: taken
+    (protocol.format_line(7, "M110 N41"), None, 41),                   # M110 may jump
+    (protocol.format_line(7, "M110"), None, 7),                        # ... to its own N
+    ("N7 M110", protocol.ERR_NO_CHECKSUM, 0),                          # still checksummed
+])
+def test_line_checks_in_marlins_order(text, error, last_n):
+    checker = LineChecker()
+    verdict = checker.check(text)
+    assert verdict.error == error and checker.last_n == last_n
+    if error is None:
+        assert verdict.command in ("G28", "M110 N41", "M110")
+
+
+def test_line_numbers_run_on_and_a_refusal_keeps_the_last():
+    checker = LineChecker()
+    verdicts = [checker.check(protocol.format_line(n, f"G1 X{n}")) for n in (1, 2, 4, 3)]
+    assert [v.error for v in verdicts] == [None, None, protocol.ERR_LINE_NUMBER, None]
+    assert [v.number for v in verdicts] == [1, 2, 4, 3] and checker.last_n == 3
+    checker.reset()
+    assert checker.check(protocol.format_line(4, "G28")).error == protocol.ERR_LINE_NUMBER
+    assert checker.check(protocol.format_line(1, "G28")).error is None
 
 
 # ------------------------------------------------------------------ heaters

@@ -55,7 +55,8 @@ Model
   ``thermal_runaway_after_s`` (real seconds after a heater is first switched
   on; 0 = never).
 
-Parts with their own state live beside it, each usable alone: the heaters
+Parts with their own state live beside it, each usable alone: the line
+intake's checks (:mod:`daemon.link.line_check`), the heaters
 (:mod:`daemon.link.heaters`), the position and the planner
 (:mod:`daemon.link.planner`), the faults (:mod:`daemon.link.faults`). This
 module owns the pty, the threads and the clock, and answers in Marlin's words
@@ -79,6 +80,7 @@ from dataclasses import dataclass
 from daemon.link import protocol
 from daemon.link.faults import DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
+from daemon.link.line_check import LineChecker
 from daemon.link.planner import Planner, Position
 
 _TIOCPKT_FLUSHREAD = 1
@@ -163,7 +165,7 @@ class VirtualPrinter:
         self._ep_line = bytearray()
         # Firmware state (firmware thread only).
         self._queue: deque[tuple[int | None, str]] = deque()
-        self._last_n = 0
+        self._lines = LineChecker()
         self._halted = False
         self._planner = Planner(options.block_buffer_size)
         self._pos = Position(feedrate_mm_s=options.default_feedrate_mm_s)
@@ -421,7 +423,7 @@ class VirtualPrinter:
     def _boot(self) -> None:
         self._queue.clear()
         self._planner.clear()
-        self._last_n = 0
+        self._lines.reset()
         self._halted = False
         self._pos = Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
         self._heaters.all_off()
@@ -555,35 +557,22 @@ class VirtualPrinter:
         text = text.strip()
         if not text:
             return
-        line = protocol.parse_numbered_line(text)
-        if line.number is None:
-            if line.has_checksum:
-                return self._line_error("No Line Number with checksum, Last Line: ")
-            self._queue.append((None, line.command))
+        verdict = self._lines.check(text)
+        if verdict.error is not None:
+            return self._line_error(verdict.error)
+        self._queue.append((verdict.number, verdict.command))
+        if verdict.number is None:
             return
-        is_m110 = line.command.upper().startswith("M110")
-        if line.number != self._last_n + 1 and not is_m110:
-            return self._line_error(protocol.ERR_LINE_NUMBER)
-        if not line.has_checksum:
-            return self._line_error(protocol.ERR_NO_CHECKSUM)
-        if not line.checksum_ok:
-            return self._line_error(protocol.ERR_CHECKSUM)
-        if is_m110:
-            _, words = protocol.command_words(line.command)
-            value = words.get("N")
-            self._last_n = int(value) if value is not None else line.number
-        else:
-            self._last_n = line.number
         self.stats.lines_accepted += 1
-        self._queue.append((line.number, line.command))
         if self._faults.spurious_resend():
             self.stats.spurious_resends += 1
-            self._send(f"Resend: {line.number}")
+            self._send(f"Resend: {verdict.number}")
 
     def _line_error(self, words: str) -> None:
         self.stats.line_errors += 1
-        self._send(f"Error:{words}{self._last_n}")
-        self._send(f"Resend: {self._last_n + 1}")
+        last_n = self._lines.last_n
+        self._send(f"Error:{words}{last_n}")
+        self._send(f"Resend: {last_n + 1}")
         self._send_ok()
 
     # ------------------------------------------------------------ commands
