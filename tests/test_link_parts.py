@@ -254,15 +254,18 @@ def test_line_bytes_estimate_covers_the_formatted_line():
 
 
 def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer():
-    commands = [f"G1 X{i % 10}" for i in range(1, 41)]       # 8 bytes each
+    commands = [f"G1 X{i % 10}" for i in range(1, 41)]
     window = Window(commands, rx_buffer_size=128)
-    limit = 128 - PROBE_RESERVE
+    assert PROBE_RESERVE == 2 * len("M105\n")
+    limit = 128 - 10
     sent = fill(window)
+    # "N1 G1 X1*cs\n" is 12 bytes for lines 1..9: 108 in flight; line 10 (estimated
+    # 14 bytes, 13 on the wire) would make 121 > 118
+    assert sent == list(range(1, 10)) and window.cursor == 10
     in_flight = sum(wire_bytes(n, commands[n - 1]) for n in sent)
-    assert window.inflight_bytes == in_flight <= limit
-    nxt = len(sent) + 1
+    assert window.inflight_bytes == in_flight == 108
+    nxt = 10
     assert in_flight + line_bytes(nxt, commands[nxt - 1]) > limit
-    assert sent == list(range(1, len(sent) + 1)) and window.cursor == nxt
     # one ok frees the oldest line's bytes, and exactly one more line goes
     window.on_ok()
     assert window.confirmed == 1
@@ -383,6 +386,7 @@ def test_advanced_ok_answers_every_line_up_to_its_number():
     fill(window)
     window.on_ok(line_number=3)                         # the oks of 1 and 2 were lost
     assert window.confirmed == 3 and [e.number for e in window.inflight] == [4, 5]
+    assert window.oks_since_rewind == 3                 # it counts as the three oks
     assert not window.doubt
     window.on_ok(line_number=5)
     assert window.confirmed == 5 and window.finish_step() == FINISHED
