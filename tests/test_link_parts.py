@@ -1,6 +1,6 @@
 """The printer link's parts with their own state, each alone: the virtual
 printer's line checks, heaters, position and planner, and faults; the host's
-flow-control window. No pty, no threads, no clock: times are arguments, expectations are
+flow-control window and silence watch. No pty, no threads, no clock: times are arguments, expectations are
 closed-form."""
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from daemon.link.faults import DAMAGE_CHARS, DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
+from daemon.link.silence import GIVE_UP, PROBE, RESEND, STALL_PROBE, WAIT_PROBE, Silence
 from daemon.link.window import (FINISHED, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
                                 SYNC_DUE, Window, WindowError, line_bytes)
 
@@ -419,3 +420,71 @@ def test_silence_resend_and_the_end_of_an_empty_job():
     assert window.silence_resend() == 2 and window.doubt
     assert window.inflight[-1].kind == JOB
     assert Window([]).finish_step() == FINISHED
+
+
+# ------------------------------------------------------------------ silence
+def window_with(*commands):
+    window = Window(list(commands), rx_buffer_size=4096)
+    fill(window)
+    return window
+
+
+def test_silence_has_no_deadline_with_nothing_in_flight():
+    silence = Silence(10.0, 1800.0, now=100.0)
+    window = Window(["G28"])
+    assert silence.deadline(window) is None and silence.on_quiet(1e9, window) is None
+
+
+def test_quiet_steps_probe_then_resend_then_give_up_and_a_reply_resets_them():
+    silence = Silence(10.0, 1800.0, now=0.0)
+    window = window_with("G1 X1")
+    silence.stall_level = 16                            # keep the stall probe out of the way
+    assert silence.on_quiet(9.9, window) is None
+    assert silence.on_quiet(10.0, window) == PROBE
+    assert silence.deadline(window) == pytest.approx(20.0)
+    assert silence.on_quiet(20.0, window) == RESEND
+    silence.heard(25.0)                                 # e.g. busy: the printer reads
+    assert silence.on_quiet(35.0, window) == PROBE
+    assert silence.on_quiet(45.0, window) == RESEND
+    assert silence.on_quiet(55.0, window) == GIVE_UP
+    assert silence.on_quiet(65.0, window) == GIVE_UP
+
+
+def test_stall_probe_after_twenty_ok_gaps_doubling_until_an_ok():
+    silence = Silence(10.0, 1800.0, now=0.0)
+    window = window_with("G1 X1")
+    assert silence.stall_s() == pytest.approx(0.2)      # 20 x the initial 10 ms gap
+    assert silence.deadline(window) == pytest.approx(0.2)
+    assert silence.on_quiet(0.19, window) is None
+    assert silence.on_quiet(0.2, window) == STALL_PROBE
+    assert silence.stall_s() == pytest.approx(0.4)
+    assert silence.on_quiet(0.5, window) == STALL_PROBE
+    assert silence.deadline(window) == pytest.approx(0.8)
+    silence.heard(1.0, ok=True)                         # an ok: back to the base, gap smoothed
+    assert silence.stall_level == 0
+    assert silence.ok_gap_s == pytest.approx(0.01 + 0.05 * (1.0 - 0.01))
+    assert silence.stall_s() == pytest.approx(20 * silence.ok_gap_s)
+    for _ in range(400):                                # 1 s between oks: capped at 10 s / 4
+        silence.heard(silence.last_ok + 5.0, ok=True)
+    assert silence.ok_gap_s == pytest.approx(1.0) and silence.stall_s() == 2.5
+
+
+def test_a_blocking_wait_gets_one_probe_and_the_long_limit():
+    silence = Silence(10.0, 1800.0, now=0.0)
+    window = window_with("M109 S200")
+    assert not window.probe_fits()
+    assert silence.deadline(window) == pytest.approx(10.0)
+    assert silence.on_quiet(10.0, window) == WAIT_PROBE
+    window.probe_sent(PROBE_BYTES)
+    assert silence.deadline(window) == pytest.approx(1800.0)
+    assert silence.on_quiet(1000.0, window) is None
+    silence.heard(1000.0, proves=False)                 # an autoreport proves nothing
+    assert silence.on_quiet(1800.0, window) == PROBE
+
+
+def test_temperature_autoreport_does_not_count_as_heard():
+    silence = Silence(10.0, 1800.0, now=0.0)
+    silence.heard(5.0, proves=False)
+    assert silence.last_rx == 0.0
+    silence.heard(6.0)
+    assert silence.last_rx == 6.0 and silence.last_ok == 0.0

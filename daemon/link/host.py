@@ -46,12 +46,12 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
   everything sent before it.
   When a job ends after such doubt, the last line is sent once more: the
   printer's ``Resend: last+1`` proves it has every line.
-- Silence (nothing heard for ``response_timeout_s``; ``busy:`` and ``T:``
-  reports count as heard, and while M109/M190/G28/G29/G4/M400 runs the limit
-  is ``blocking_timeout_s``, with one uncounted M105 after
-  ``response_timeout_s`` in case the wait's ok was lost) is probed with M105,
-  then the last line is sent again, then the job fails. Each step counts as a
-  timeout.
+- Silence (:class:`daemon.link.silence.Silence`: nothing heard for
+  ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
+  while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
+  with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
+  was lost) is probed with M105, then the last line is sent again, then the
+  job fails. Each step counts as a timeout.
 - ``start`` during a job: interrupted at once. A fatal ``Error:`` (halt,
   thermal runaway, ...): failed with the firmware's words; a port that closes:
   failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
@@ -72,6 +72,8 @@ import serial
 
 from daemon.link import protocol
 from daemon.link.settings import SerialSettings
+from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
+                                 Silence)
 # BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
 from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
                                 FINISHED, JOB, SYNC, SYNC_DUE, Window, WindowError)
@@ -377,14 +379,10 @@ class PrintHost:
                               rx_buffer_size=s.rx_buffer_size, advanced_ok=advanced_ok,
                               sync_probe_lines=s.sync_probe_lines,
                               max_resend_repeats=s.max_resend_repeats)
-        self._stall_level = 0
+        self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
         self._timeouts = 0
         self._probes = 0
         self._bytes_written = 0
-        self._silence_step = 0
-        self._last_rx = time.monotonic()
-        self._ok_gap_s = 0.01
-        self._last_ok = time.monotonic()
         self._started = time.monotonic()
 
     def _progress_locked(self) -> Progress:
@@ -424,7 +422,7 @@ class PrintHost:
                 if progress_callback is not None and now >= callback_due:
                     callback_due = now + self.settings.progress_interval_s
                     progress_callback(self.progress)
-                deadline = self._next_deadline(now)
+                deadline = self._silence.deadline(self._window)
                 if progress_callback is not None:
                     deadline = callback_due if deadline is None else min(deadline, callback_due)
                 line = self._read_line(deadline)
@@ -535,51 +533,19 @@ class PrintHost:
         return step == FINISHED
 
     # receiving
-    def _next_deadline(self, now: float) -> float | None:
-        w = self._window
-        if not w.inflight:
-            return None
-        limit = self.settings.blocking_timeout_s if w.blocking else \
-            self.settings.response_timeout_s
-        deadline = self._last_rx + limit
-        if w.probe_fits():
-            deadline = min(deadline, self._last_rx + self._stall_s())
-        elif w.blocking and not w.probes_out:
-            deadline = min(deadline, self._last_rx + self.settings.response_timeout_s)
-        return deadline
-
-    def _stall_s(self) -> float:
-        """Quiet this long with lines in flight looks like a lost ok (doubling per probe)."""
-        base = min(self.settings.response_timeout_s / 4, max(0.01, 20 * self._ok_gap_s))
-        return base * (2 ** min(self._stall_level, 16))
-
     def _on_quiet(self) -> None:
         w = self._window
-        if not w.inflight:
-            return
-        quiet = time.monotonic() - self._last_rx
-        limit = self.settings.blocking_timeout_s if w.blocking else \
-            self.settings.response_timeout_s
-        if quiet >= limit:
+        action = self._silence.on_quiet(time.monotonic(), w)
+        if action in TIMEOUT_STEPS:
             self._timeouts += 1
-            self._silence_step += 1
-            self._last_rx = time.monotonic()
-            if self._silence_step == 1:
-                self._probe()
-            elif self._silence_step == 2 and (again := w.silence_resend()) is not None:
-                self._send_job_line(again, JOB)
-            else:
-                raise _Stop(FAILED, f"printer stopped answering: nothing for {limit:g} s after "
-                                    f"an M105 probe and a re-sent line "
-                                    f"(line {w.confirmed} of {w.total})")
-        elif w.probe_fits() and quiet >= self._stall_s():
-            self._stall_level += 1
+        if action in (PROBE, STALL_PROBE, WAIT_PROBE):
             self._probe()
-        elif (w.blocking and not w.probes_out
-              and quiet >= self.settings.response_timeout_s):
-            # A wait may be silent, but so is a wait whose ok was lost: the probe
-            # is answered after the wait ends, or at once if it already has.
-            self._probe()
+        elif action == RESEND and (again := w.silence_resend()) is not None:
+            self._send_job_line(again, JOB)
+        elif action is not None:
+            raise _Stop(FAILED, f"printer stopped answering: nothing for "
+                                f"{self._silence.limit_s(w):g} s after an M105 probe and a "
+                                f"re-sent line (line {w.confirmed} of {w.total})")
 
     def _probe(self) -> None:
         self._probes += 1
@@ -590,15 +556,10 @@ class PrintHost:
         reply = protocol.parse_reply(line)
         kind = reply.kind
         self._note_temperatures(reply)
-        if kind != protocol.TEMPERATURE or self._window.blocking:
-            # Autoreports come whatever the queue does: they prove nothing.
-            self._last_rx = now
-            self._silence_step = 0
+        # Autoreports come whatever the queue does: they prove nothing (but during a wait).
+        proves = kind != protocol.TEMPERATURE or bool(self._window.blocking)
+        self._silence.heard(now, proves=proves, ok=kind == protocol.OK)
         if kind == protocol.OK:
-            self._stall_level = 0
-            gap = now - self._last_ok
-            self._last_ok = now
-            self._ok_gap_s += 0.05 * (min(gap, 1.0) - self._ok_gap_s)
             self._window.on_ok(reply.line_number, bool(reply.temperatures))
         elif kind == protocol.RESEND:
             try:
