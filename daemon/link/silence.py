@@ -21,21 +21,26 @@ answers.
 
 from __future__ import annotations
 
+from dataclasses import InitVar, dataclass, field
+
 PROBE, RESEND, GIVE_UP = "probe", "resend", "give-up"       # the timeout steps
 STALL_PROBE, WAIT_PROBE = "stall-probe", "wait-probe"
 TIMEOUT_STEPS = (PROBE, RESEND, GIVE_UP)
 
 
+@dataclass
 class Silence:
-    def __init__(self, response_timeout_s: float, blocking_timeout_s: float,
-                 now: float) -> None:
-        self.response_timeout_s = response_timeout_s
-        self.blocking_timeout_s = blocking_timeout_s
-        self.last_rx = now
-        self.last_ok = now
-        self.ok_gap_s = 0.01
-        self.stall_level = 0
-        self.step = 0
+    response_timeout_s: float
+    blocking_timeout_s: float
+    now: InitVar[float]                      # the start: as if a line was heard then
+    last_rx: float = field(init=False)       # the last line that proves the printer reads
+    last_ok: float = field(init=False)
+    ok_gap_s: float = field(init=False, default=0.01)   # smoothed time between oks
+    stall_level: int = field(init=False, default=0)     # stall probes since the last ok
+    step: int = field(init=False, default=0)            # timeout steps since a line was heard
+
+    def __post_init__(self, now: float) -> None:
+        self.last_rx = self.last_ok = now
 
     def heard(self, now: float, *, proves: bool = True, ok: bool = False) -> None:
         """A line came; ``proves``: it shows the printer reads (an autoreport does
