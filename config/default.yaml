@@ -129,3 +129,7 @@ daemon:
   job_memory_mb: 4096.0   # memory (address space) a slicing job may add to its child's start-up size
   reprocess_duplicates: false   # process a file whose content equals an earlier done or active job's
   on_sigterm: "stop"   # stop: cancel the print (safe-stop, job interrupted); finish: let the current print end, then exit
+  on_event: ""   # shell command run (detached) on each job event, the job in SLICERD_* environment variables; empty = none
+  on_event_timeout_s: 30.0   # an on_event command running longer is killed
+  progress_percent: 25.0   # a progress event every this many percent of a print; 0 = none
+  apprise_urls: []   # apprise notification URLs (pip install 'slicerd[notify]'), same events

@@ -46,7 +46,8 @@ class Config:
     def printer_entries(self) -> tuple[PrinterEntry, ...]:
         """The printers to drive: the list, or one named 'printer' from ``serial``."""
         if self.printers is None:
-            return (PrinterEntry(name="printer", port=self.serial.port, baud=self.serial.baud),)
+            return (PrinterEntry(name="printer", port=self.serial.port, baud=self.serial.baud,
+                                 auto_start=self.serial.port == "virtual"),)
         return self.printers
 
 
@@ -67,6 +68,11 @@ def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
     kind = {bool: "true or false", int: "an integer", float: "a number",
             str: "a string"}.get(ftype, str(ftype))
     given = value
+    if typing.get_origin(ftype) is tuple:       # tuple[str, ...]: a list of strings
+        items = [value] if isinstance(value, str) else value
+        if not isinstance(items, (list, tuple)) or not all(isinstance(i, str) for i in items):
+            raise ConfigError(f"config: {key} = {given!r}: expected a list of strings")
+        return tuple(items)
 
     def fail() -> typing.NoReturn:
         raise ConfigError(f"config: {key} = {given!r}: expected {_describe(meta, kind)}")
@@ -151,6 +157,8 @@ def _build_printers(raw: Any, source: str) -> tuple[PrinterEntry, ...]:
         if "name" not in item:
             raise ConfigError(f"config: printers[{index}]: missing key name")
         entry = _build_section(f"printers[{index}]", PrinterEntry, item, PrinterEntry())
+        if "auto_start" not in item:        # a virtual printer has no bed to clear
+            entry = dataclasses.replace(entry, auto_start=entry.port == "virtual")
         if entry.name in {e.name for e in entries}:
             raise ConfigError(f"config: printers[{index}].name = {entry.name!r}: "
                               f"used by an earlier printer")
@@ -247,6 +255,21 @@ def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return data
 
 
+def _read_profile(path: Path, what: str) -> Any:
+    """A profile file's parsed YAML (``what`` names it in errors)."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config {what} {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config {what} {path}: cannot read: {exc}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"config {path}:{where}: "
+                          f"{getattr(exc, 'problem', None) or 'not valid YAML'}") from None
+
+
 def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str] = ()) -> Config:
     """The profile one printer slices with: ``entry.profile`` over ``config``,
     then the ``--set`` overrides again (they win), with the entry's port and baud
@@ -255,18 +278,7 @@ def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str]
         merged = config
     else:
         path = resolve_profile(entry.profile)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"config printers.{entry.name}.profile {path}: no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"config printers.{entry.name}.profile {path}: cannot read: "
-                              f"{exc}") from None
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)
-            where = f" line {mark.line + 1}" if mark is not None else ""
-            raise ConfigError(f"config {path}:{where}: "
-                              f"{getattr(exc, 'problem', None) or 'not valid YAML'}") from None
+        data = _read_profile(path, f"printers.{entry.name}.profile")
         if isinstance(data, dict):
             for section in ("daemon", *_LISTS):
                 if section in data:
@@ -277,7 +289,39 @@ def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str]
     return dataclasses.replace(merged, serial=serial)
 
 
+# the sections a folder profile or a sidecar may change: what slicing uses
+SLICING_SECTIONS = ("printer", "mesh", "objective", "optimizer", "slicer", "toolpaths", "gcode")
+
+
+def folder_profiles(entry: PrinterEntry) -> dict[str, Path]:
+    """The ``inbox/<printer>/<profile>/`` folders a printer serves: every
+    profile shipped in ``config/`` by its name, and the entry's own list (by
+    the file's stem; they win on a clash)."""
+    from daemon.settings import profile_folder_name
+
+    found = {p.stem: p for p in sorted(PROFILES_DIR.glob("*.yaml"))}
+    for item in entry.profiles:
+        found[profile_folder_name(item)] = resolve_profile(item)
+    return found
+
+
+def folder_profile_config(config: Config, path: Path, overrides: Iterable[str] = ()) -> Config:
+    """A folder profile over a printer's profile (``config``): its slicing
+    sections only (a full profile such as ``config/default.yaml`` also holds
+    ``daemon:`` and ``serial:``, which stay the daemon's), then the ``--set``
+    overrides again (they win)."""
+    data = _read_profile(path, "folder profile")
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"config {path}: expected a mapping of sections, got {data!r}")
+    data = {k: v for k, v in (data or {}).items() if k in SLICING_SECTIONS or k not in
+            (*_SECTIONS, *_LISTS)}
+    merged = build_config(data, overrides, source=str(path), base=config)
+    return dataclasses.replace(merged, serial=config.serial, daemon=config.daemon)
+
+
 def _yaml_scalar(value: Any) -> str:
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_yaml_scalar(v) for v in value) + "]"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):

@@ -13,7 +13,9 @@ with one JSON object on one line and closes::
     -> {"cmd": "cancel", "job": 12}
     <- {"ok": false, "error": "job 12 is done; nothing to cancel"}
 
-Commands: ``status``, ``pause``, ``resume``, ``cancel`` (``job`` optional).
+Commands: ``status``, ``pause``, ``resume``, ``cancel`` (``job`` optional),
+``ready`` (``printer`` optional: its bed is clear), ``queue`` (the queue with
+positions and ETA), ``move`` (``job``, ``position``), ``retry`` (``job``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any, Callable
 log = logging.getLogger("slicerd.control")
 
 MAX_REQUEST_BYTES = 64 * 1024
-COMMANDS = ("status", "pause", "resume", "cancel")
+COMMANDS = ("status", "pause", "resume", "cancel", "ready", "queue", "move", "retry")
 
 
 class ControlError(RuntimeError):

@@ -76,7 +76,15 @@ CREATE TABLE IF NOT EXISTS jobs (
     print_json    TEXT,                     -- the print result (JSON)
     created_at    REAL NOT NULL,
     updated_at    REAL NOT NULL,
-    finished_at   REAL
+    finished_at   REAL,
+    profile       TEXT,                     -- folder profile (inbox/<printer>/<profile>/)
+    options_json  TEXT,                     -- the sidecar's options (JSON), see daemon.sidecar
+    priority      INTEGER NOT NULL DEFAULT 0,
+    queue_pos     REAL,                     -- order in the queue (lower first)
+    parent_id     INTEGER,                  -- copies: the job whose G-code they print
+    copy_index    INTEGER,                  -- copies: 1..copies
+    copies        INTEGER,
+    retry_of      INTEGER                   -- slicerd retry: the job this one repeats
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state);
 CREATE INDEX IF NOT EXISTS jobs_sha ON jobs(sha256);
@@ -87,11 +95,30 @@ CREATE TABLE IF NOT EXISTS events (
     note    TEXT
 );
 CREATE INDEX IF NOT EXISTS events_job ON events(job_id);
+CREATE TABLE IF NOT EXISTS beds (
+    printer TEXT PRIMARY KEY,               -- a printer waiting for its bed to be cleared
+    job_id  INTEGER,                        -- the print that ended on it
+    since   REAL NOT NULL,
+    note    TEXT
+);
 """
+
+# columns added after the first release: added to an older store on open
+_ADDED_COLUMNS = (("profile", "TEXT"), ("options_json", "TEXT"),
+                  ("priority", "INTEGER NOT NULL DEFAULT 0"), ("queue_pos", "REAL"),
+                  ("parent_id", "INTEGER"), ("copy_index", "INTEGER"), ("copies", "INTEGER"),
+                  ("retry_of", "INTEGER"))
+
+# jobs not yet printing: the part of the queue that ``slicerd queue move`` orders
+WAITING = (QUEUED, OPTIMIZING, SLICING, READY)
 
 
 class TransitionError(RuntimeError):
     """A state change the life cycle does not allow (a bug, not a user error)."""
+
+
+class QueueError(ValueError):
+    """A queue request that cannot be done (one line for the user)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +142,18 @@ class Job:
     created_at: float
     updated_at: float
     finished_at: float | None
+    profile: str | None = None
+    options_json: str | None = None
+    priority: int = 0
+    queue_pos: float | None = None
+    parent_id: int | None = None
+    copy_index: int | None = None
+    copies: int | None = None
+    retry_of: int | None = None
+
+    @property
+    def options(self) -> dict:
+        return json.loads(self.options_json) if self.options_json else {}
 
     @property
     def result(self) -> dict | None:
@@ -129,7 +168,10 @@ class Job:
                 "state": self.state, "printer": self.printer or self.inbox_printer,
                 "reason": self.reason, "outcome": self.outcome_path, "attempts": self.attempts,
                 "created_at": self.created_at, "updated_at": self.updated_at,
-                "finished_at": self.finished_at}
+                "finished_at": self.finished_at, "profile": self.profile,
+                "priority": self.priority,
+                "copy": f"{self.copy_index}/{self.copies}" if self.copies else None,
+                "retry_of": self.retry_of}
 
 
 _COLUMNS = tuple(Job.__dataclass_fields__)
@@ -152,6 +194,10 @@ class JobStore:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
+            have = {r[1] for r in self._db.execute("PRAGMA table_info(jobs)")}
+            for column, kind in _ADDED_COLUMNS:
+                if column not in have:
+                    self._db.execute(f"ALTER TABLE jobs ADD COLUMN {column} {kind}")
         self._db.row_factory = sqlite3.Row
 
     def close(self) -> None:
@@ -180,17 +226,25 @@ class JobStore:
 
     def add(self, *, name: str, source_name: str, kind: str, work_path: str, sha256: str,
             size_bytes: int, inbox_printer: str | None = None, state: str = QUEUED,
-            reason: str | None = None) -> Job:
+            reason: str | None = None, profile: str | None = None,
+            options_json: str | None = None, priority: int = 0, parent_id: int | None = None,
+            copy_index: int | None = None, copies: int | None = None,
+            retry_of: int | None = None) -> Job:
+        """A new job, placed in the queue after every waiting job of its
+        priority or higher and before the first of a lower one."""
         if state not in (QUEUED, FAILED):
             raise TransitionError(f"a new job starts queued or failed, not {state}")
         now = time.time()
         with self._tx() as db:
+            pos = self._place_for(db, priority)
             cur = db.execute(
                 "INSERT INTO jobs (name, source_name, kind, inbox_printer, work_path, sha256, "
-                "size_bytes, state, reason, created_at, updated_at, finished_at) "
-                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                "size_bytes, state, reason, created_at, updated_at, finished_at, profile, "
+                "options_json, priority, queue_pos, parent_id, copy_index, copies, retry_of) "
+                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (name, source_name, kind, inbox_printer, work_path, sha256, size_bytes, state,
-                 reason, now, now, now if state in TERMINAL else None))
+                 reason, now, now, now if state in TERMINAL else None, profile, options_json,
+                 int(priority), pos, parent_id, copy_index, copies, retry_of))
             job_id = int(cur.lastrowid)
             db.execute("INSERT INTO events (job_id, at, state, note) VALUES (?,?,?,?)",
                        (job_id, now, state, reason))
@@ -233,6 +287,82 @@ class JobStore:
                        (job_id, now, state, one_line(note or fields.get("reason") or "") or None))
         return self.get(job_id)
 
+    # -- the queue -----------------------------------------------------------------
+
+    _ORDER = " ORDER BY COALESCE(queue_pos, id), id"
+
+    def _place_for(self, db, priority: int) -> float:
+        """A queue position for a new job of ``priority`` (inside a transaction)."""
+        rows = db.execute(f"SELECT COALESCE(queue_pos, id), priority FROM jobs WHERE state IN "
+                          f"({','.join('?' * len(WAITING))})" + self._ORDER, WAITING).fetchall()
+        last = db.execute("SELECT MAX(COALESCE(queue_pos, id)) FROM jobs").fetchone()[0] or 0.0
+        before = None
+        for index, (pos, prio) in enumerate(rows):
+            if prio < priority:
+                before = index
+                break
+        if before is None:
+            return float(last) + 1.0
+        low = rows[before - 1][0] if before > 0 else rows[before][0] - 1.0
+        return (low + rows[before][0]) / 2.0
+
+    def queue(self, states: Iterable[str] = WAITING) -> list[Job]:
+        """Jobs in ``states`` in queue order (what slices and prints next first)."""
+        states = list(states)
+        with self._lock:
+            rows = self._db.execute(f"SELECT * FROM jobs WHERE state IN "
+                                    f"({','.join('?' * len(states))})" + self._ORDER,
+                                    states).fetchall()
+        return [self._job(r) for r in rows]
+
+    def move(self, job_id: int, position: int) -> int:
+        """Put a waiting job at ``position`` (1 = next) of the waiting jobs;
+        the position it got (a position past the end means last)."""
+        with self._tx() as db:
+            row = db.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                raise QueueError(f"no job {job_id}")
+            if row[0] not in WAITING:
+                raise QueueError(f"job {job_id} is {row[0]}; only jobs not yet printing "
+                                 f"({', '.join(WAITING)}) can be moved")
+            if position < 1:
+                raise QueueError(f"position {position}: expected 1 or more (1 = next)")
+            ids = [r[0] for r in db.execute(
+                f"SELECT id FROM jobs WHERE state IN ({','.join('?' * len(WAITING))})"
+                + self._ORDER, WAITING)]
+            ids.remove(job_id)
+            index = min(position - 1, len(ids))
+            ids.insert(index, job_id)
+            base = db.execute("SELECT MIN(COALESCE(queue_pos, id)) FROM jobs WHERE state IN "
+                              f"({','.join('?' * len(WAITING))})", WAITING).fetchone()[0]
+            for k, other in enumerate(ids):
+                db.execute("UPDATE jobs SET queue_pos = ? WHERE id = ?", (base + k, other))
+            db.execute("INSERT INTO events (job_id, at, state, note) VALUES (?,?,?,?)",
+                       (job_id, time.time(), row[0], f"moved to queue position {index + 1}"))
+        return index + 1
+
+    # -- the bed-clear gate ------------------------------------------------------------
+
+    def set_bed_waiting(self, printer: str, job_id: int | None, note: str) -> None:
+        """``printer`` waits for a person to clear its bed (survives a restart)."""
+        with self._tx() as db:
+            db.execute("INSERT OR REPLACE INTO beds (printer, job_id, since, note) "
+                       "VALUES (?,?,?,?)", (printer, job_id, time.time(), one_line(note)))
+
+    def clear_bed(self, printer: str) -> bool:
+        """The bed of ``printer`` is clear; False if it was not waiting."""
+        with self._tx() as db:
+            return db.execute("DELETE FROM beds WHERE printer = ?", (printer,)).rowcount > 0
+
+    def beds_waiting(self) -> dict[str, dict[str, Any]]:
+        """printer -> {job, since, note} for every printer waiting for bed clear."""
+        with self._lock:
+            try:
+                rows = self._db.execute("SELECT printer, job_id, since, note FROM beds").fetchall()
+            except sqlite3.OperationalError:     # a store from before the gate (read-only)
+                return {}
+        return {r[0]: {"job": r[1], "since": r[2], "note": r[3]} for r in rows}
+
     def update(self, job_id: int, **fields: Any) -> Job:
         """Change fields without a state change."""
         job = self.get(job_id)
@@ -262,7 +392,10 @@ class JobStore:
     # -- reading ---------------------------------------------------------------
 
     def _job(self, row: sqlite3.Row | None) -> Job | None:
-        return None if row is None else Job(**{k: row[k] for k in _COLUMNS})
+        if row is None:
+            return None
+        have = row.keys()       # an older store read-only lacks the added columns
+        return Job(**{k: row[k] for k in _COLUMNS if k in have})
 
     def get(self, job_id: int) -> Job:
         with self._lock:

@@ -80,6 +80,10 @@ class Outcomes:
         source = Path(job.work_path)
         if os.path.lexists(source):
             os.rename(source, staged / job.source_name)
+        if source.parent.is_dir() and source.parent.parent.parent.name == "claimed":
+            for other in source.parent.iterdir():     # its sidecar, claimed with it
+                if not os.path.lexists(staged / other.name):
+                    os.rename(other, staged / other.name)
         try:
             source.parent.rmdir()       # its claim folder
         except OSError:
@@ -128,6 +132,9 @@ def record(job: Job, events: Iterable[Event]) -> dict[str, Any]:
         "job": job.id, "file": job.source_name, "state": job.state, "reason": job.reason,
         "kind": job.kind, "printer": job.printer or job.inbox_printer, "sha256": job.sha256,
         "size_bytes": job.size_bytes, "attempts": job.attempts,
+        "profile": job.profile, "options": job.options or None,
+        "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
+        "retry_of": job.retry_of,
     }
     out.update(summary(result))
     out["slicing"] = result or None

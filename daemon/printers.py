@@ -26,6 +26,9 @@ log = logging.getLogger("slicerd")
 # a printer that cannot be reached is tried again after this long
 LINK_RETRY_S = 10.0
 
+# the printer's state between a print that ended and `slicerd ready`
+WAITING_FOR_BED_CLEAR = "waiting for bed clear"
+
 
 class LinkError(RuntimeError):
     """The printer cannot be reached (one line); its jobs wait."""
@@ -79,9 +82,11 @@ class PrinterLink:
         log.info("printer %s: connected on %s (%s)", entry.name, port, firmware)
         return link
 
-    def print_file(self, path: str, record_to: Path | None = None) -> dict:
+    def print_file(self, path: str, record_to: Path | None = None,
+                   on_progress: Callable[[float], None] | None = None) -> dict:
         """Stream one G-code file; the print result as a dict (``state`` is
-        done, failed, interrupted or cancelled)."""
+        done, failed, interrupted or cancelled). ``on_progress(percent)`` is
+        called every ``serial.progress_interval_s``."""
         from gcode.errors import InputError
 
         with self._lock:
@@ -90,7 +95,9 @@ class PrinterLink:
                 return {"state": "cancelled", "message": "cancelled before the first line"}
         start = len(self.virtual.accepted_log) if self.virtual is not None else 0
         try:
-            result = self.host.stream(path).as_dict()
+            callback = None if on_progress is None else (
+                lambda progress: on_progress(progress.percent or 0.0))
+            result = self.host.stream(path, callback).as_dict()
         except InputError as exc:
             result = {"state": "failed", "message": str(exc)}
         if self.virtual is not None and record_to is not None:
@@ -146,6 +153,11 @@ class PrinterSlot:
         self.job_id: int | None = None
         self.paused = False
         self.offline_reason: str | None = None
+        # the bed-clear gate: {job, since, note} while the printer waits for a
+        # person to clear its bed (kept in the job store; see gated())
+        self.bed_wait: dict | None = None
+        # folder profiles: inbox/<printer>/<name>/ slices with profiles[name]
+        self.profiles: dict[str, Config] = {}
         self.thread: threading.Thread | None = None
         self._open_link = open_link
 
@@ -154,11 +166,31 @@ class PrinterSlot:
             return "offline"
         if self.job_id is not None:
             return "paused" if self.paused else "printing"
-        return "paused" if self.paused else "idle"
+        if self.paused:
+            return "paused"
+        return WAITING_FOR_BED_CLEAR if self.bed_wait is not None else "idle"
 
     def takes_jobs(self) -> bool:
-        """Whether the next ready job may start on this printer now."""
-        return not self.paused
+        """Whether the next ready job may start on this printer now: not
+        paused, and not waiting for its bed to be cleared."""
+        return not self.paused and self.bed_wait is None
+
+    def gated(self) -> bool:
+        """Whether a print on this printer shuts the gate when it starts (the
+        store keeps it shut through a kill). A printer with ``auto_start:
+        false`` waits after every print; one that ejects its own parts
+        (``eject_gcode``) opens again after a print that ended done and was
+        ejected; an ``auto_start`` printer without an eject template (the
+        virtual one) never waits."""
+        return not self.entry.auto_start or bool(self.entry.eject_gcode)
+
+    def eject_text(self, print_height_mm: float | None) -> str:
+        """The printer's ``eject_gcode`` with its variables filled in."""
+        printer, toolpaths = self.config.printer, self.config.toolpaths
+        return self.entry.eject_gcode.format(
+            bed_x_mm=printer.bed_x_mm, bed_y_mm=printer.bed_y_mm, max_z_mm=printer.max_z_mm,
+            print_height_mm=print_height_mm if print_height_mm is not None else printer.max_z_mm,
+            printer_name=printer.name, travel_speed_mm_min=toolpaths.travel_speed_mm_s * 60)
 
     def connect(self, work: Path) -> bool:
         """Open the link unless it is open; False (and offline, with the
@@ -175,7 +207,8 @@ class PrinterSlot:
         self.offline_reason = None
         return True
 
-    def print_job(self, job_id: int, gcode_path: str, record_to: Path) -> dict:
+    def print_job(self, job_id: int, gcode_path: str, record_to: Path,
+                  on_progress: Callable[[float], None] | None = None) -> dict:
         """Print one job's G-code on the open link, its accepted commands
         recorded to ``record_to``; the print result (``state``: done, failed,
         interrupted or cancelled). An internal error fails the print and
@@ -185,7 +218,9 @@ class PrinterSlot:
             if self.paused:
                 self.link.pause()
             record_to.parent.mkdir(exist_ok=True)
-            return self.link.print_file(gcode_path, record_to)
+            if on_progress is None:
+                return self.link.print_file(gcode_path, record_to)
+            return self.link.print_file(gcode_path, record_to, on_progress=on_progress)
         except Exception as exc:
             log.exception("job %d: printing failed", job_id)
             self.disconnect()

@@ -10,8 +10,21 @@ Threads, each with one job:
   first in list order on a tie), and runs it in a child process
   (:mod:`daemon.worker`): ``optimizing -> slicing -> ready``;
 * one thread per printer streams its ready jobs (``printing -> done``);
-* the control socket (:mod:`daemon.control`) answers status, pause, resume
-  and cancel (:meth:`Service.handle_request`).
+* the control socket (:mod:`daemon.control`) answers status, pause, resume,
+  cancel, ready, move and retry (:meth:`Service.handle_request`);
+* the notifier (:mod:`daemon.notify`) runs ``daemon.on_event`` and sends
+  apprise messages, in order, off the run loop.
+
+The bed-clear gate: a printer that is ``gated()`` (``auto_start: false``, or
+one that ejects its own parts) is recorded in the job store as waiting for
+bed clear when a print *starts* on it, so a kill during the print leaves it
+waiting; after the print it stays so until ``slicerd ready`` (an ejecting
+printer opens again by itself once its eject G-code has run after a print
+that ended done). Jobs keep being sliced meanwhile and wait ``ready``.
+
+Copies (a sidecar's ``copies: N``) are N jobs; the first is sliced and the
+others take its G-code when it is ready (hard links), so the part is sliced
+once and each copy is printed behind the gate like any job.
 
 The job store (:mod:`daemon.jobs`) is the truth. Each printer is a
 :class:`daemon.printers.PrinterSlot`; every outcome is delivered by
@@ -27,6 +40,7 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import signal
 import stat
 import threading
@@ -36,13 +50,16 @@ from pathlib import Path
 from typing import Any
 
 from daemon import jobs as J
-from daemon.config import Config, printer_config
+from daemon.config import Config, folder_profile_config, folder_profiles, printer_config
 from daemon.control import ControlServer
-from daemon.jobs import Job, JobStore, TransitionError
+from daemon.jobs import Job, JobStore, QueueError, TransitionError
+from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
-from daemon.printers import LINK_RETRY_S, PrinterSlot
+from daemon.printers import LINK_RETRY_S, WAITING_FOR_BED_CLEAR, PrinterSlot
 from daemon.settings import DaemonSettings
-from daemon.watcher import SHARED, Claimed, Inbox, InboxWatcher, display_name
+from daemon.sidecar import SidecarError, job_config, read_sidecar
+from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
+                            is_sidecar)
 from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
 
 log = logging.getLogger("slicerd")
@@ -89,6 +106,10 @@ class Service:
         self.outcomes = Outcomes(self.paths.done, self.paths.failed, self.paths.jobs)
         self.printers = [PrinterSlot(entry, printer_config(config, entry, overrides), i)
                          for i, entry in enumerate(config.printer_entries())]
+        for slot in self.printers:      # every folder profile read and checked once, here
+            slot.profiles = {name: folder_profile_config(slot.config, path, overrides)
+                             for name, path in folder_profiles(slot.entry).items()}
+        self.notifier = Notifier(self.settings)
         self._cv = threading.Condition()
         self._stopping = threading.Event()
         self._stop_prints = threading.Event()
@@ -119,12 +140,21 @@ class Service:
         self.control.check_free()
         self.store = JobStore(p.db)
         inbox = Inbox(p.inbox, p.claimed, [s.name for s in self.printers],
-                      self.settings.stable_time_s)
+                      self.settings.stable_time_s,
+                      profiles={s.name: tuple(s.profiles) for s in self.printers})
         if inbox.prepare():
             sample = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
             log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox, sample,
                      p.inbox)
+        self.notifier.start()
         self.recover()
+        beds = self.store.beds_waiting()
+        for slot in self.printers:
+            slot.bed_wait = beds.get(slot.name)
+            if slot.bed_wait is not None:
+                log.info("printer %s: waiting for bed clear (since job %s ended); "
+                         "slicerd ready %s when it is clear", slot.name, slot.bed_wait["job"],
+                         slot.name)
         self.worker = Worker(self.settings.job_timeout_s, self.settings.job_memory_mb)
         self._spawn(self._slicer_loop, "slicer")
         for slot in self.printers:
@@ -205,6 +235,7 @@ class Service:
                 log.exception("printer %s: error while closing", slot.name)
         if self.control is not None:
             self.control.close()
+        self.notifier.close()
         if self.store is not None:
             self.store.close()
         log.info("slicerd stopped")
@@ -219,6 +250,7 @@ class Service:
             if job.state == J.INTERRUPTED:
                 log.warning("job %d %s: was printing when the daemon stopped: interrupted, "
                             "not printed again", job.id, job.source_name)
+                self._emit("interrupted", job)
             else:
                 log.info("job %d %s: cut off during %s; queued again", job.id, job.source_name,
                          old)
@@ -239,17 +271,22 @@ class Service:
                     if holder.is_dir():
                         holder.rmdir()      # a claim that lost the race, or finished
                     continue
-                for path in files:
+                models = [f for f in files if not is_sidecar(f.name)] or files
+                for path in models:
                     if str(path) in known:
                         continue
                     st = os.lstat(path)
                     log.info("claimed file %s has no job yet (the daemon stopped after claiming "
                              "it); taking it now", display_name(path.name))
                     is_link = stat.S_ISLNK(st.st_mode)
+                    stem = os.path.splitext(path.name)[0]
+                    side = next((f for f in files if f is not path and is_sidecar(f.name)
+                                 and os.path.splitext(f.name)[0] == stem), None)
                     self._on_claimed(Claimed(
                         source_name=display_name(path.name), printer=printer, work_path=path,
                         is_symlink=is_link, link_target=os.readlink(path) if is_link else None,
-                        size_bytes=st.st_size))
+                        size_bytes=st.st_size, profile=holder_profile(holder.name),
+                        sidecar=side))
 
     # -- intake ------------------------------------------------------------------
 
@@ -282,23 +319,85 @@ class Service:
                 digest = _sha256_nofollow(path)
             except OSError as exc:
                 reason = f"{name}: cannot read: {exc.strerror or exc}"
+        options: dict = {}
+        if reason is None and claimed.sidecar is not None:
+            try:
+                options = read_sidecar(claimed.sidecar, display_name(claimed.sidecar.name),
+                                       self._base_config(claimed.printer, claimed.profile))
+            except SidecarError as exc:
+                reason = str(exc)
+            if reason is None and kind == "gcode" and (
+                    options["orientation"] != "optimize" or options["layer_height_mm"]
+                    or options["set"]):
+                reason = (f"{display_name(claimed.sidecar.name)}: {name} is G-code, already "
+                          f"sliced; its sidecar may only set copies and priority")
         if reason is None and not self.settings.reprocess_duplicates:
             dup = self.store.find_duplicate(digest)
             if dup is not None:
                 reason = (f"{name}: same content as job {dup.id} ({dup.source_name}, {dup.state}); "
                           f"not processed again (set daemon.reprocess_duplicates: true to do so)")
         state = J.FAILED if reason else J.QUEUED
-        job = self.store.add(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
-                             work_path=str(path), sha256=digest, size_bytes=claimed.size_bytes,
-                             inbox_printer=claimed.printer, state=state, reason=reason)
+        copies = options.get("copies", 1)
+        fields = dict(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
+                      sha256=digest, size_bytes=claimed.size_bytes,
+                      inbox_printer=claimed.printer, profile=claimed.profile,
+                      options_json=json.dumps(options) if options else None,
+                      priority=options.get("priority", 0))
+        job = self.store.add(work_path=str(path), state=state, reason=reason,
+                             copies=copies if copies > 1 else None,
+                             copy_index=1 if copies > 1 else None, **fields)
         if reason:
             log.warning("job %d refused: %s", job.id, reason)
             self._finalize(job)
-        else:
-            log.info("job %d queued: %s (%s, %d bytes%s)", job.id, name, kind,
-                     claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "")
-            with self._cv:
-                self._cv.notify_all()
+            return
+        log.info("job %d queued: %s (%s, %d bytes%s%s%s)", job.id, name, kind,
+                 claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "",
+                 f", profile {claimed.profile}" if claimed.profile else "",
+                 f", copy 1 of {copies}" if copies > 1 else "")
+        self._emit("queued", job)
+        for index in range(2, copies + 1):
+            work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile)
+            copy = self.store.add(work_path=str(work), parent_id=job.id, copies=copies,
+                                  copy_index=index, **fields)
+            log.info("job %d queued: %s, copy %d of %d (prints job %d's G-code)", copy.id, name,
+                     index, copies, job.id)
+            self._emit("queued", copy)
+        with self._cv:
+            self._cv.notify_all()
+
+    def _claim_copy(self, path: Path, sidecar: Path | None, printer: str | None,
+                    profile: str | None) -> Path:
+        """A claim folder of its own for a copy, holding the file (and its
+        sidecar) as hard links, copies where links cannot be made."""
+        holder = self.paths.claimed / (printer or SHARED) / (
+            f"{time.time_ns():x}-{os.getpid()}-copy" + (f"+{profile}" if profile else ""))
+        holder.mkdir(parents=True)
+        for item in (path, sidecar):
+            if item is None:
+                continue
+            try:
+                os.link(item, holder / item.name)
+            except OSError:
+                shutil.copy2(item, holder / item.name)
+        return holder / path.name
+
+    def _base_config(self, printer: str | None, profile: str | None) -> Config:
+        """The profile a job of the inbox folder (printer, profile) slices
+        with before its sidecar: the folder's, the printer's, or the main one."""
+        slot = next((s for s in self.printers if s.name == printer), None)
+        if slot is None:
+            return self.printers[0].config if self.printers else self.config
+        return slot.profiles.get(profile, slot.config) if profile else slot.config
+
+    def _emit(self, kind: str, job: Job, **extra) -> None:
+        """One notification event (see :mod:`daemon.notify`) for ``job``."""
+        result = job.result or {}
+        self.notifier.emit(
+            kind, job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
+            reason=job.reason, job_state=job.state, outcome=job.outcome_path,
+            profile=job.profile, copy=f"{job.copy_index}/{job.copies}" if job.copies else None,
+            layer_height_mm=result.get("layer_height_mm"),
+            estimated_time_s=result.get("estimated_time_s"), **extra)
 
     # -- slicing -----------------------------------------------------------------
 
@@ -320,15 +419,75 @@ class Service:
     def _slicer_loop(self) -> None:
         while not self._stopping.is_set():
             with self._cv:
-                queued = self.store.list(states=[J.QUEUED], limit=1)
-                if not queued:
+                job = self._next_to_slice()
+                if job is None:
                     self._cv.wait(1.0)
                     continue
-            self._slice(queued[0])
+            self._slice(job)
+
+    def _next_to_slice(self) -> Job | None:
+        """The first queued job in queue order that can go now: a copy waits
+        for its first job's G-code (and takes it when it is there)."""
+        for job in self.store.queue([J.QUEUED]):
+            if job.parent_id is None:
+                return job
+            parent = self.store.get(job.parent_id)
+            if parent.state in (J.QUEUED, J.OPTIMIZING, J.SLICING):
+                continue
+            if parent.state == J.FAILED and parent.print_json is None:
+                failed = self.store.transition(
+                    job.id, J.FAILED, expect=[J.QUEUED],
+                    reason=f"copy {job.copy_index} of {job.copies} of job {parent.id}, which "
+                           f"failed: {parent.reason}")
+                self._finalize(failed)
+                self._emit("failed", self.store.get(job.id))
+                continue
+            if self._take_parent_gcode(job, parent):
+                continue
+            return job          # its first job's G-code is gone: slice its own file
+        return None
+
+    def _take_parent_gcode(self, copy: Job, parent: Job) -> bool:
+        """Make ``copy`` ready with a hard link to ``parent``'s G-code; False
+        when that G-code is not (or no longer) there."""
+        if not parent.gcode_path or not os.path.isfile(parent.gcode_path):
+            return False
+        job_dir = self.outcomes.job_dir(copy.id)
+        job_dir.mkdir(exist_ok=True)
+        target = job_dir / f"{copy.name}.copy.gcode"
+        if parent.kind == "gcode":
+            target = Path(copy.work_path)       # the file itself, linked with the claim
+        else:
+            try:
+                target.unlink(missing_ok=True)
+                os.link(parent.gcode_path, target)
+            except OSError:
+                shutil.copy2(parent.gcode_path, target)
+        try:
+            self.store.transition(copy.id, J.READY, expect=[J.QUEUED], gcode_path=str(target),
+                                  result_json=parent.result_json, printer=parent.printer,
+                                  note=f"copy {copy.copy_index} of {copy.copies}: prints job "
+                                       f"{parent.id}'s G-code")
+        except TransitionError:
+            return True         # cancelled meanwhile
+        log.info("job %d %s: copy %d of %d ready for %s (job %d's G-code)", copy.id,
+                 copy.source_name, copy.copy_index, copy.copies, parent.printer, parent.id)
+        return True
 
     def _slice(self, job: Job) -> None:
         slot = self._pick_printer(job)
         config = slot.config if slot else self.config
+        if slot is not None and job.profile:
+            config = slot.profiles.get(job.profile, config)
+        options = job.options
+        try:
+            config = job_config(config, options, f"{job.name}.yaml") if options else config
+        except SidecarError as exc:     # checked at intake; this printer's profile refuses it
+            failed = self.store.transition(job.id, J.FAILED, expect=[J.QUEUED], reason=str(exc),
+                                           printer=slot.name if slot else None)
+            self._finalize(failed)
+            self._emit("failed", self.store.get(job.id))
+            return
         first = J.OPTIMIZING if job.kind == "model" else J.QUEUED
         try:
             job = self.store.transition(job.id, first, expect=[J.QUEUED],
@@ -342,7 +501,9 @@ class Service:
                       else Path(job.work_path))
         request = WorkRequest(job_id=job.id, kind=job.kind, input_path=job.work_path,
                               display_name=job.source_name, gcode_path=str(gcode_path),
-                              config=config)
+                              config=config,
+                              orientation=options.get("orientation", "optimize"),
+                              layer_height_mm=options.get("layer_height_mm"))
         self._slicing_job, self._slicing_stage = job.id, first
         log.info("job %d %s: %s%s", job.id, job.source_name,
                  "optimizing" if job.kind == "model" else "checking G-code",
@@ -375,11 +536,16 @@ class Service:
                 log.info("job %d %s: sliced in %.1f s (no printer): done", job.id,
                          job.source_name, outcome.seconds)
                 self._finalize(job)
+                self._emit("done", self.store.get(job.id))
             else:
                 self.store.transition(job.id, J.READY, gcode_path=str(gcode_path),
                                       result_json=result)
                 log.info("job %d %s: ready for %s (%.1f s)", job.id, job.source_name, slot.name,
                          outcome.seconds)
+                parent = self.store.get(job.id)
+                for copy in self.store.queue([J.QUEUED]):
+                    if copy.parent_id == job.id:
+                        self._take_parent_gcode(copy, parent)
                 with self._cv:
                     self._cv.notify_all()
         elif outcome.status == CANCELLED and self._stopping.is_set():
@@ -390,15 +556,17 @@ class Service:
             job = self.store.transition(job.id, J.CANCELLED, reason=f"{job.source_name}: "
                                                                     f"cancelled while slicing")
             self._finalize(job)
+            self._emit("cancelled", self.store.get(job.id))
         else:
             job = self.store.transition(job.id, J.FAILED, reason=outcome.reason)
             log.warning("job %d failed: %s", job.id, job.reason)
             self._finalize(job)
+            self._emit("failed", self.store.get(job.id))
 
     # -- printing ----------------------------------------------------------------
 
     def _next_ready(self, slot: PrinterSlot) -> Job | None:
-        for job in self.store.list(states=[J.READY]):
+        for job in self.store.queue([J.READY]):
             if job.printer == slot.name:
                 return job
         return None
@@ -419,12 +587,30 @@ class Service:
             self._print(slot, job)
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
+        if slot.gated():
+            # shut the gate before the first line: a kill during the print
+            # leaves the printer waiting (a part is on the bed)
+            note = f"job {job.id} {job.source_name} printed on it"
+            self.store.set_bed_waiting(slot.name, job.id, note)
+            slot.bed_wait = {"job": job.id, "since": time.time(), "note": note}
         try:
             job = self.store.transition(job.id, J.PRINTING, expect=[J.READY])
         except TransitionError:
+            self._open_gate(slot)
             return
         log.info("job %d %s: printing on %s", job.id, job.source_name, slot.name)
-        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job))
+        self._emit("printing", job)
+        step = self.settings.progress_percent
+        passed = [0]
+
+        def on_progress(percent: float) -> None:
+            # one event per step crossed, each with its own percentage (0 < k * step < 100)
+            while step > 0 and (passed[0] + 1) * step <= percent and (passed[0] + 1) * step < 100:
+                passed[0] += 1
+                self._emit("progress", job, progress_percent=round(passed[0] * step, 6))
+
+        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job),
+                                on_progress if step > 0 and self.notifier.enabled else None)
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":
@@ -443,8 +629,44 @@ class Service:
                  f" ({reason})" if reason and new != J.DONE else
                  f" in {result.get('seconds', 0):.1f} s")
         self._finalize(job)
+        job = self.store.get(job.id)
+        self._emit(new, job)
         if result.get("link_lost"):
             slot.disconnect()
+        if slot.gated() and new == J.DONE and slot.entry.eject_gcode:
+            self._eject(slot, job)
+        if slot.bed_wait is not None:
+            log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
+                     slot.name, slot.name)
+            self._emit(WAITING_FOR_BED_CLEAR, job)
+
+    def _eject(self, slot: PrinterSlot, job: Job) -> None:
+        """Stream the printer's ``eject_gcode`` after ``job``; the gate opens
+        when it ran to its end, and stays shut otherwise."""
+        height = (job.result or {}).get("height_mm")
+        path = self.paths.work / f"eject-{slot.name}.gcode"
+        path.write_text(slot.eject_text(height) + "\n", encoding="utf-8")
+        if slot.link is None and not slot.connect(self.paths.work):
+            log.warning("printer %s: eject G-code not sent (printer unreachable); waiting for "
+                        "bed clear", slot.name)
+            return
+        log.info("printer %s: ejecting job %d's part (printers.eject_gcode)", slot.name, job.id)
+        result = slot.print_job(job.id, str(path), self.paths.work / f"eject-{slot.name}.log")
+        if result.get("state") == "done":
+            self._open_gate(slot)
+        else:
+            log.warning("printer %s: eject G-code %s: %s; waiting for bed clear", slot.name,
+                        result.get("state"), result.get("message") or "")
+        if result.get("link_lost"):
+            slot.disconnect()
+
+    def _open_gate(self, slot: PrinterSlot) -> bool:
+        """The printer's bed is clear; False if it was not waiting."""
+        was = self.store.clear_bed(slot.name) or slot.bed_wait is not None
+        slot.bed_wait = None
+        with self._cv:
+            self._cv.notify_all()
+        return was
 
     # -- outcomes ----------------------------------------------------------------
 
@@ -471,10 +693,66 @@ class Service:
             return self._pause_resume(cmd, job_id)
         if cmd == "cancel":
             return self._cancel(job_id)
+        if cmd == "ready":
+            return self._ready(request.get("printer"))
+        if cmd == "queue":
+            return {"ok": True, "queue": queue_rows(self.store, [s.status() for s in self.printers])}
+        if cmd == "move":
+            if job_id is None:
+                return {"ok": False, "error": "name the job to move"}
+            try:
+                where = self.store.move(job_id, int(request.get("position", 0)))
+            except (QueueError, TypeError, ValueError) as exc:
+                return {"ok": False, "error": str(exc)}
+            with self._cv:
+                self._cv.notify_all()
+            log.info("job %d: moved to queue position %d", job_id, where)
+            return {"ok": True, "message": f"job {job_id} is now at queue position {where}"}
+        if cmd == "retry":
+            if job_id is None:
+                return {"ok": False, "error": "name the job to retry"}
+            old = self.store.get(job_id)
+            try:
+                job = retry_job(self.store, self.paths, job_id,
+                                self._base_config(old.inbox_printer, old.profile))
+            except QueueError as exc:
+                return {"ok": False, "error": str(exc)}
+            log.info("job %d queued: %s, a retry of job %d", job.id, job.source_name, job_id)
+            self._emit("queued", job)
+            with self._cv:
+                self._cv.notify_all()
+            return {"ok": True, "message": f"job {job_id} queued again as job {job.id}",
+                    "job": job.id}
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
+    def _ready(self, name: str | None) -> dict:
+        """``slicerd ready [PRINTER]``: a person says the bed is clear."""
+        if name:
+            slot = next((s for s in self.printers if s.name == name), None)
+            if slot is None:
+                return {"ok": False, "error": f"no printer {name!r}; printers: "
+                                              f"{', '.join(s.name for s in self.printers) or 'none'}"}
+        else:
+            waiting = [s for s in self.printers if s.bed_wait is not None and s.job_id is None]
+            if not waiting:
+                return {"ok": True, "message": "no printer is waiting for bed clear"}
+            if len(waiting) > 1:
+                return {"ok": False, "error": "name the printer: "
+                                              f"{', '.join(s.name for s in waiting)} wait for "
+                                              f"bed clear"}
+            slot = waiting[0]
+        if slot.job_id is not None:
+            return {"ok": False, "error": f"printer {slot.name} is printing job {slot.job_id}; "
+                                          f"say ready once that print has ended and its bed "
+                                          f"is clear"}
+        if not self._open_gate(slot):
+            return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
+        log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
+        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"}
+
     def status(self) -> dict[str, Any]:
-        printers = [slot.status() for slot in self.printers]
+        printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
+                         bed_wait=slot.bed_wait) for slot in self.printers]
         active = [j.summary() for j in self.store.list(states=J.ACTIVE)]
         for item in active:
             if item["id"] == self._slicing_job:
@@ -539,6 +817,120 @@ _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
                  "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
+
+
+def retry_job(store: JobStore, paths: Paths, job_id: int, sidecar_base: Config) -> Job:
+    """``slicerd retry JOB``: a failed, cancelled or interrupted job queued
+    again, as a new job, from its own file (the one kept in its outcome
+    folder) and its sidecar (read again: it may have been fixed). A retry
+    prints once, whatever ``copies`` said."""
+    try:
+        old = store.get(job_id)
+    except KeyError:
+        raise QueueError(f"no job {job_id}") from None
+    if old.state not in (J.FAILED, J.CANCELLED, J.INTERRUPTED):
+        raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
+                         f"jobs can be retried")
+    candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
+    candidates.append(Path(old.work_path))
+    source = next((c for c in candidates if c.is_file() and not c.is_symlink()), None)
+    if source is None:
+        raise QueueError(f"job {job_id}: its file {old.source_name} is no longer in "
+                         f"{old.outcome_path or old.work_path}; drop it again")
+    options = old.options
+    side = next((source.parent / (os.path.splitext(old.source_name)[0] + suffix)
+                 for suffix in (".yaml", ".yml")
+                 if (source.parent / (os.path.splitext(old.source_name)[0] + suffix)).is_file()),
+                None)
+    if side is not None:
+        try:
+            options = read_sidecar(side, side.name, sidecar_base)
+        except SidecarError as exc:
+            raise QueueError(f"job {job_id}: {exc}") from None
+    if options:
+        options = dict(options, copies=1)
+    holder = paths.claimed / (old.inbox_printer or SHARED) / (
+        f"{time.time_ns():x}-{os.getpid()}-retry" + (f"+{old.profile}" if old.profile else ""))
+    holder.mkdir(parents=True)
+    target = holder / old.source_name
+    shutil.copy2(source, target)
+    if side is not None:
+        shutil.copy2(side, holder / side.name)
+    return store.add(name=old.name, source_name=old.source_name, kind=old.kind,
+                     work_path=str(target), sha256=_sha256_nofollow(target),
+                     size_bytes=target.stat().st_size, inbox_printer=old.inbox_printer,
+                     profile=old.profile, options_json=json.dumps(options) if options else None,
+                     priority=options.get("priority", 0) if options else 0, retry_of=old.id)
+
+
+def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
+    """``slicerd queue``: the jobs printing (position 0) and then the waiting
+    ones in queue order (position 1 = next), each with its printer, state and
+    ETA: ``eta_s``, the estimated seconds until its print ends (the current
+    print's remaining time plus the estimates of the prints before it on its
+    printer, taking every bed clear as immediate), None when one of them has no
+    estimate yet (not sliced, G-code file) or the job has no printer yet."""
+    live = {p["name"]: p for p in printers}
+    ahead: dict[str, float | None] = {}
+    rows = []
+    for job in store.queue([J.PRINTING]):
+        progress = (live.get(job.printer) or {}).get("progress") or {}
+        eta = progress.get("eta_s")
+        ahead[job.printer] = eta
+        rows.append(_queue_row(0, job, eta, live))
+    for position, job in enumerate(store.queue(J.WAITING), 1):
+        printer = job.printer or job.inbox_printer
+        estimate = (job.result or {}).get("estimated_time_s")
+        if estimate is None and job.parent_id is not None:
+            try:
+                estimate = (store.get(job.parent_id).result or {}).get("estimated_time_s")
+            except KeyError:
+                pass
+        before = ahead.get(printer, 0.0)
+        eta = None if printer is None or before is None or estimate is None else before + estimate
+        if printer is not None:
+            ahead[printer] = eta
+        rows.append(_queue_row(position, job, eta, live))
+    return rows
+
+
+def _queue_row(position: int, job: Job, eta: float | None, live: dict) -> dict[str, Any]:
+    printer = job.printer or job.inbox_printer
+    return {"position": position, "id": job.id, "file": job.source_name, "printer": printer,
+            "state": job.state, "eta_s": eta, "priority": job.priority,
+            "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
+            "profile": job.profile,
+            "printer_state": (live.get(printer) or {}).get("state")}
+
+
+def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, Any]]:
+    """``slicerd history``: every finished job (ended at or after ``since``),
+    oldest first: file, printer, state, started (the print's start, else the
+    job's creation) and ended (UTC ISO), print seconds real and estimated,
+    filament, layer height, direction, reason."""
+    rows = []
+    for job in store.list(states=J.TERMINAL):
+        ended = job.finished_at or job.updated_at
+        if since is not None and ended < since:
+            continue
+        printing = [at for at, state, _ in store.events(job.id) if state == J.PRINTING]
+        result = job.result or {}
+        printed = job.print_result or {}
+        direction = result.get("direction")
+        rows.append({
+            "id": job.id, "file": job.source_name, "printer": job.printer or job.inbox_printer,
+            "state": job.state,
+            "started": iso_utc(printing[-1] if printing else job.created_at),
+            "ended": iso_utc(ended),
+            "print_seconds": printed.get("seconds"),
+            "estimated_seconds": result.get("estimated_time_s"),
+            "filament_mm": result.get("filament_mm"), "filament_g": result.get("filament_g"),
+            "layer_height_mm": result.get("layer_height_mm"),
+            "direction": list(direction) if direction else None,
+            "profile": job.profile,
+            "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
+            "retry_of": job.retry_of, "reason": job.reason})
+    return rows
 
 
 def _sha256_nofollow(path: Path) -> str:

@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass
 
 from daemon.link.settings import SerialSettings  # noqa: F401  (the serial: section)
-from gcode.settings import SettingsError, setting
+from gcode.settings import SettingsError, setting, template_fields
 
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -51,6 +51,15 @@ class DaemonSettings:
     on_sigterm: str = setting("stop", choices=("stop", "finish"),
                               doc="stop: cancel the print (safe-stop, job interrupted); "
                                   "finish: let the current print end, then exit")
+    on_event: str = setting("", doc="shell command run (detached) on each job event, the job in "
+                                    "SLICERD_* environment variables; empty = none")
+    on_event_timeout_s: float = setting(30.0, above=0, max=3600,
+                                        doc="an on_event command running longer is killed")
+    progress_percent: float = setting(25.0, min=0, max=100,
+                                      doc="a progress event every this many percent of a "
+                                          "print; 0 = none")
+    apprise_urls: tuple[str, ...] = setting(
+        (), doc="apprise notification URLs (pip install 'slicerd[notify]'), same events")
 
 
 @dataclass(frozen=True)
@@ -63,9 +72,48 @@ class PrinterEntry:
     profile: str = setting("", doc="profile YAML applied over the main one for this printer")
     virtual_time_scale: float = setting(
         0.01, min=0, max=10, doc="port virtual: real seconds per simulated second (0 = instant)")
+    auto_start: bool = setting(
+        False, doc="start the next job when a print ends, without `slicerd ready`; "
+                   "unset: true for port virtual, false otherwise")
+    eject_gcode: str = setting(
+        "", doc="template streamed after each job that printed (a printer that clears its own "
+                "bed; with auto_start: true)")
+    profiles: tuple[str, ...] = setting(
+        (), doc="profiles for inbox/<printer>/<profile>/ folders besides config/'s: names or "
+                "YAML paths (the folder is the file's stem)")
 
     def check(self) -> None:
         if not _SAFE_NAME.match(self.name):
             raise SettingsError(
                 f"printers.name = {self.name!r}: expected 1-64 letters, digits, '_', '.', '-' "
                 f"(it names the inbox subfolder)")
+        for name in template_fields_checked(self.eject_gcode, "eject_gcode"):
+            if name not in EJECT_VARIABLES:
+                raise SettingsError(f"printers.eject_gcode: unknown variable {{{name}}}; known: "
+                                    + ", ".join(EJECT_VARIABLES))
+        for item in self.profiles:
+            stem = profile_folder_name(item)
+            if not _SAFE_NAME.match(stem):
+                raise SettingsError(f"printers.profiles: {item!r}: its folder name {stem!r} must "
+                                    f"be 1-64 letters, digits, '_', '.', '-'")
+
+
+# variables an eject_gcode template may use
+EJECT_VARIABLES = ("bed_x_mm", "bed_y_mm", "max_z_mm", "print_height_mm", "printer_name",
+                   "travel_speed_mm_min")
+
+
+def template_fields_checked(template: str, key: str) -> list[str]:
+    try:
+        return template_fields(template)
+    except ValueError as exc:
+        raise SettingsError(f"printers.{key}: bad template: {exc}") from None
+
+
+def profile_folder_name(item: str) -> str:
+    """``'/etc/slicerd/fine.yaml'`` -> ``'fine'``; a bare name stays as it is."""
+    base = item.rstrip("/").rsplit("/", 1)[-1]
+    for suffix in (".yaml", ".yml"):
+        if base.endswith(suffix):
+            return base[: -len(suffix)]
+    return base

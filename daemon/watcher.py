@@ -2,7 +2,14 @@
 
 Layout: files at the top of the inbox are for the first idle printer; a
 subfolder named after a printer (``inbox/<printer>/``) holds files for that
-printer only. Other subfolders are left alone (a warning is logged once).
+printer only, and its subfolders named after a profile
+(``inbox/<printer>/<profile>/``) files to slice with that profile. Other
+subfolders are left alone (a warning is logged once).
+
+A sidecar ``NAME.yaml`` (or ``.yml``) beside ``NAME.stl`` is never taken by
+itself: the model waits until its sidecar is complete too, and the two are
+claimed into the same folder (the sidecar second). A sidecar with no model of
+its name stays where it is.
 
 A file is taken only when it is complete: its size and mtime have not changed
 for ``stable_time_s``. Names that writers use while a file is still coming
@@ -36,6 +43,16 @@ log = logging.getLogger("slicerd.watcher")
 
 SHARED = "_shared"   # claim folder for the shared inbox (never a printer's name)
 IGNORED_SUFFIXES = (".part", ".tmp", ".crdownload", ".partial", ".download", ".swp", "~")
+SIDECAR_SUFFIXES = (".yaml", ".yml")
+
+
+def is_sidecar(name: str) -> bool:
+    return name.lower().endswith(SIDECAR_SUFFIXES)
+
+
+def holder_profile(holder_name: str) -> str | None:
+    """The folder profile a claim folder was made for (``<unique>+<profile>``)."""
+    return holder_name.partition("+")[2] or None
 
 
 def is_ignored(name: str) -> bool:
@@ -56,6 +73,7 @@ class Candidate:
     printer: str | None        # subfolder name, None = shared inbox
     size_bytes: int
     mtime_ns: int
+    profile: str | None = None     # inbox/<printer>/<profile>/
 
 
 @dataclass(frozen=True)
@@ -66,6 +84,8 @@ class Claimed:
     is_symlink: bool
     link_target: str | None
     size_bytes: int
+    profile: str | None = None     # the folder profile it was dropped in
+    sidecar: Path | None = None    # NAME.yaml, claimed with it (beside work_path)
 
 
 class StabilityTracker:
@@ -107,10 +127,13 @@ class Inbox:
     """Scanning and claiming (no threads here; :class:`InboxWatcher` drives it)."""
 
     def __init__(self, inbox: Path, claim_dir: Path, printer_names: Iterable[str],
-                 stable_time_s: float):
+                 stable_time_s: float, profiles: dict[str, Iterable[str]] | None = None):
         self.inbox = Path(inbox)
         self.claim_dir = Path(claim_dir)
         self.printer_names = tuple(printer_names)
+        # printer -> the profile folder names it serves
+        self.profiles = {k: frozenset(v) for k, v in (profiles or {}).items()}
+        self._sidecars: dict[Path, Candidate] = {}
         self.tracker = StabilityTracker(stable_time_s)
         self._warned: set[str] = set()
         self._counter = 0
@@ -133,7 +156,7 @@ class Inbox:
     def scan(self) -> list[Candidate]:
         """Every file that could be taken, with its size and mtime (lstat)."""
         found = []
-        folders: list[tuple[Path, str | None]] = [(self.inbox, None)]
+        folders: list[tuple[Path, str | None, str | None]] = [(self.inbox, None, None)]
         try:
             entries = list(os.scandir(self.inbox))
         except FileNotFoundError:
@@ -143,12 +166,12 @@ class Inbox:
                 continue
             if entry.is_dir(follow_symlinks=False):
                 if entry.name in self.printer_names:
-                    folders.append((Path(entry.path), entry.name))
+                    folders.append((Path(entry.path), entry.name, None))
                 elif entry.name not in self._warned:
                     self._warned.add(entry.name)
                     log.warning("inbox: ignoring folder %s/ (not a printer's name; printers: %s)",
                                 display_name(entry.name), ", ".join(self.printer_names) or "none")
-        for folder, printer in folders:
+        for folder, printer, profile in folders:
             try:
                 listing = entries if printer is None else list(os.scandir(folder))
             except (FileNotFoundError, NotADirectoryError):
@@ -156,16 +179,48 @@ class Inbox:
             for entry in listing:
                 if is_ignored(entry.name):
                     continue
+                if printer is not None and profile is None \
+                        and entry.is_dir(follow_symlinks=False):
+                    if entry.name in self.profiles.get(printer, ()):
+                        folders.append((Path(entry.path), printer, entry.name))
+                    elif f"{printer}/{entry.name}" not in self._warned:
+                        self._warned.add(f"{printer}/{entry.name}")
+                        log.warning("inbox: ignoring folder %s/%s/ (not a profile's name; "
+                                    "profiles: %s)", printer, display_name(entry.name),
+                                    ", ".join(sorted(self.profiles.get(printer, ()))) or "none")
+                    continue
                 try:
                     st = entry.stat(follow_symlinks=False)
                 except FileNotFoundError:
                     continue
                 if stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode):
-                    found.append(Candidate(Path(entry.path), printer, st.st_size, st.st_mtime_ns))
+                    found.append(Candidate(Path(entry.path), printer, st.st_size, st.st_mtime_ns,
+                                           profile))
         return found
 
     def ready(self) -> tuple[list[Candidate], float | None]:
-        return self.tracker.observe(self.scan())
+        """Complete files to claim: sidecars are held back (they go with their
+        model), and a model waits while its sidecar is still changing."""
+        found = self.scan()
+        ready, next_due = self.tracker.observe(found)
+        stable = {c.path for c in ready}
+        stems = {}
+        for cand in found:
+            if not is_sidecar(cand.path.name):
+                stems.setdefault((cand.path.parent, os.path.splitext(cand.path.name)[0]), cand)
+        self._sidecars = {}
+        waiting = set()
+        for cand in found:
+            if is_sidecar(cand.path.name):
+                model = stems.get((cand.path.parent, os.path.splitext(cand.path.name)[0]))
+                if model is None:
+                    continue        # a sidecar alone waits for its model
+                if cand.path in stable:
+                    self._sidecars[model.path] = cand
+                else:
+                    waiting.add(model.path)
+        return [c for c in ready if not is_sidecar(c.path.name) and c.path not in waiting], \
+            next_due
 
     def claim(self, cand: Candidate) -> Claimed | None:
         """Rename the file into the claim folder; None if someone else took it
@@ -180,7 +235,8 @@ class Inbox:
         self._counter += 1
         shown = display_name(cand.path.name)
         holder = (self.claim_dir / (cand.printer or SHARED)
-                  / f"{time.time_ns():x}-{os.getpid()}-{self._counter}")
+                  / (f"{time.time_ns():x}-{os.getpid()}-{self._counter}"
+                     + (f"+{cand.profile}" if cand.profile else "")))
         holder.mkdir(parents=True)
         target = holder / cand.path.name
         try:
@@ -190,10 +246,20 @@ class Inbox:
             self.tracker.forget(cand.path)
             return None
         self.tracker.forget(cand.path)
+        sidecar = None
+        side = self._sidecars.pop(cand.path, None)
+        if side is not None:
+            try:
+                os.rename(side.path, holder / side.path.name)
+                sidecar = holder / side.path.name
+            except FileNotFoundError:
+                pass
+            self.tracker.forget(side.path)
         is_link = stat.S_ISLNK(st.st_mode)
         link_target = os.readlink(target) if is_link else None
         return Claimed(source_name=shown, printer=cand.printer, work_path=target,
-                       is_symlink=is_link, link_target=link_target, size_bytes=st.st_size)
+                       is_symlink=is_link, link_target=link_target, size_bytes=st.st_size,
+                       profile=cand.profile, sidecar=sidecar)
 
 
 class InboxWatcher:

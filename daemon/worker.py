@@ -68,6 +68,8 @@ class WorkRequest:
     display_name: str          # the name as dropped, for messages
     gcode_path: str            # where the G-code goes (models)
     config: Any                # daemon.config.Config for the job's printer
+    orientation: Any = "optimize"          # 'optimize' | 'keep' | [x, y, z] (a sidecar's)
+    layer_height_mm: float | None = None   # a sidecar's fixed layer height
 
 
 @dataclass(frozen=True)
@@ -148,12 +150,52 @@ def run_model(request: WorkRequest, on_stage: Callable[[str], None]) -> dict:
     from gcode import pipeline
 
     tmp = request.gcode_path + ".tmp"
-    result = pipeline.run_pipeline(request.input_path, request.config, tmp, on_stage=on_stage)
+    source, direction = request.input_path, None
+    if isinstance(request.orientation, (list, tuple)):
+        # a given build direction: the model turned so that it points up, then
+        # sliced as it stands
+        direction = [float(v) for v in request.orientation]
+        source = _turned_model(request, direction)
+    result = pipeline.run_pipeline(source, request.config, tmp, on_stage=on_stage,
+                                   optimize_direction=request.orientation == "optimize",
+                                   layer_height_mm=request.layer_height_mm)
     os.replace(tmp, request.gcode_path)
+    if source != request.input_path:
+        os.unlink(source)
+        os.rmdir(os.path.dirname(source))
     record = to_jsonable(result)
+    if direction is not None:
+        record["direction"] = direction
+        record["method"] = "fixed (sidecar orientation)"
     record["model"] = request.display_name
     record["gcode_path"] = None
     return record
+
+
+def _turned_model(request: WorkRequest, direction: list[float]) -> str:
+    """The model rotated so that ``direction`` (model coordinates) is +Z, as
+    a binary STL of the same name in a folder beside the G-code."""
+    import numpy as np
+
+    from gcode.mesh import load_mesh
+    from gcode.slicer import rotation_to_z
+
+    mesh = load_mesh(request.input_path, request.config.mesh)
+    rotation = rotation_to_z(direction)
+    triangles = mesh.vertices[mesh.faces] @ rotation.T            # (s, 3, 3)
+    normals = mesh.face_normals @ rotation.T
+    folder = Path(request.gcode_path).with_suffix(".turned")
+    folder.mkdir(exist_ok=True)
+    out = folder / (os.path.splitext(request.display_name)[0][:200] + ".stl")
+    record = np.zeros(len(triangles), dtype=[("normal", "<f4", 3), ("vertices", "<f4", (3, 3)),
+                                             ("attr", "<u2")])
+    record["normal"] = normals
+    record["vertices"] = triangles
+    with open(out, "wb") as fh:
+        fh.write(b"slicerd: turned to a sidecar's orientation".ljust(80, b" "))
+        fh.write(np.uint32(len(triangles)).tobytes())
+        fh.write(record.tobytes())
+    return str(out)
 
 
 def check_gcode(path: str, display_name: str) -> dict:

@@ -32,6 +32,7 @@ COMMAND_MODULES = (
     "daemon.cli.compare",
     "daemon.cli.slice",
     "daemon.cli.run",
+    "daemon.cli.queue",
     "daemon.cli.serial",
 )
 

@@ -1,0 +1,159 @@
+"""Per-job options in a sidecar: ``NAME.yaml`` beside ``NAME.stl``, taken with it.
+
+Keys::
+
+    copies: 3                     # print the part 3 times, one job after the other
+    priority: 10                  # higher goes first in the queue (default 0)
+    orientation: keep             # keep (as placed, +Z) | optimize (GSO) | X,Y,Z
+    layer_height_mm: 0.2          # within printer.min/max_layer_height_mm
+    toolpaths.infill_percent: 40  # any --set key of a slicing section ...
+    gcode:                        # ... or a section with its keys
+      nozzle_temp_c: 215
+
+:func:`parse_sidecar` reads and checks it once, when the file is claimed;
+anything wrong is a :class:`SidecarError` with one line naming the sidecar
+and the key. The options travel with the job as plain data (the job store's
+``options_json``); :func:`job_config` applies them to the printer's profile
+when the job is sliced (the ``--set`` keys are checked again there, against
+that printer's profile).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import yaml
+
+from daemon.config import SLICING_SECTIONS, Config, ConfigError, build_config
+
+MAX_SIDECAR_BYTES = 64 * 1024
+SIDECAR_SUFFIXES = (".yaml", ".yml")
+MAX_COPIES = 100
+KEYS = ("copies", "priority", "orientation", "layer_height_mm")
+
+
+class SidecarError(ValueError):
+    """A bad sidecar: one line naming the file and the key."""
+
+
+def _taken() -> str:
+    return (", ".join(KEYS) + ", or SECTION.KEY of " + "/".join(SLICING_SECTIONS)
+            + " (e.g. toolpaths.infill_percent)")
+
+
+def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
+    """The sidecar's options as plain data: ``copies``, ``priority``,
+    ``orientation`` ('optimize', 'keep' or [x, y, z]), ``layer_height_mm``
+    (or None) and ``set`` ({section: {key: value}}), checked against ``base``."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise SidecarError(f"{name}:{where}: not valid YAML: "
+                           f"{getattr(exc, 'problem', None) or exc}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise SidecarError(f"{name}: expected a mapping of keys ({_taken()}), got {data!r}")
+    options: dict[str, Any] = {"copies": 1, "priority": 0, "orientation": "optimize",
+                               "layer_height_mm": None, "set": {}}
+    for key, value in data.items():
+        key = str(key)
+        if key == "copies":
+            if isinstance(value, bool) or not isinstance(value, int) \
+                    or not 1 <= value <= MAX_COPIES:
+                raise SidecarError(f"{name}: copies = {value!r}: expected an integer from 1 to "
+                                   f"{MAX_COPIES}")
+            options["copies"] = value
+        elif key == "priority":
+            if isinstance(value, bool) or not isinstance(value, int) or abs(value) > 1000:
+                raise SidecarError(f"{name}: priority = {value!r}: expected an integer from "
+                                   f"-1000 to 1000 (higher goes first)")
+            options["priority"] = value
+        elif key == "orientation":
+            options["orientation"] = _orientation(value, name)
+        elif key == "layer_height_mm":
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value) or value <= 0:
+                raise SidecarError(f"{name}: layer_height_mm = {value!r}: expected a number "
+                                   f"of mm > 0")
+            options["layer_height_mm"] = float(value)
+        elif "." in key:
+            section, _, sub = key.partition(".")
+            _add_setting(options["set"], section, sub, value, name, key)
+        elif key in SLICING_SECTIONS and isinstance(value, dict):
+            for sub, item in value.items():
+                _add_setting(options["set"], key, str(sub), item, name, f"{key}.{sub}")
+        else:
+            raise SidecarError(f"{name}: unknown key {key!r}; a sidecar takes {_taken()}")
+    job_config(base, options, name)        # the --set keys and the layer height, checked once
+    return options
+
+
+def _add_setting(target: dict, section: str, key: str, value: Any, name: str, shown: str):
+    if section not in SLICING_SECTIONS:
+        raise SidecarError(f"{name}: {shown}: section {section!r} cannot be set per job; a "
+                           f"sidecar takes {_taken()}")
+    if not key or "." in key:
+        raise SidecarError(f"{name}: {shown}: expected SECTION.KEY, e.g. toolpaths.infill_percent")
+    target.setdefault(section, {})[key] = value
+
+
+def _orientation(value: Any, name: str) -> Any:
+    if value in ("keep", "optimize"):
+        return value
+    parts = value if isinstance(value, list) else str(value).split(",")
+    try:
+        vector = [float(p) for p in parts]
+    except (TypeError, ValueError):
+        vector = []
+    if len(vector) != 3 or not all(math.isfinite(v) for v in vector):
+        raise SidecarError(f"{name}: orientation = {value!r}: expected keep, optimize or a "
+                           f"direction X,Y,Z (e.g. 0,0,1)")
+    norm = math.sqrt(sum(v * v for v in vector))
+    if norm == 0:
+        raise SidecarError(f"{name}: orientation = {value!r}: the zero vector is not a "
+                           f"direction")
+    return [v / norm for v in vector]
+
+
+def job_config(base: Config, options: dict[str, Any], name: str) -> Config:
+    """``base`` (the printer's or folder's profile) with the sidecar's
+    ``set`` keys applied; :class:`SidecarError` naming the key when one is
+    unknown or out of range, or the layer height is outside the printer's."""
+    config = base
+    if options.get("set"):
+        try:
+            config = build_config(options["set"], (), source=name, base=base)
+        except ConfigError as exc:
+            text = str(exc)
+            for prefix in ("config: ", f"config {name}: "):
+                if text.startswith(prefix):
+                    text = text[len(prefix):]
+            raise SidecarError(f"{name}: {text}") from None
+    h = options.get("layer_height_mm")
+    printer = config.printer
+    if h is not None and not printer.min_layer_height_mm <= h <= printer.max_layer_height_mm:
+        raise SidecarError(f"{name}: layer_height_mm = {h:g}: outside the printer's "
+                           f"[{printer.min_layer_height_mm:g}, {printer.max_layer_height_mm:g}] "
+                           f"mm (printer.min_layer_height_mm, printer.max_layer_height_mm)")
+    return config
+
+
+def read_sidecar(path, name: str, base: Config) -> dict[str, Any]:
+    """:func:`parse_sidecar` of a file (size-capped, UTF-8)."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_SIDECAR_BYTES + 1)
+    except OSError as exc:
+        raise SidecarError(f"{name}: cannot read: {exc.strerror or exc}") from None
+    if len(data) > MAX_SIDECAR_BYTES:
+        raise SidecarError(f"{name}: larger than {MAX_SIDECAR_BYTES // 1024} KB; a sidecar holds "
+                           f"a few keys")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SidecarError(f"{name}: not UTF-8 text") from None
+    return parse_sidecar(text, name, base)
