@@ -358,7 +358,8 @@ class Service:
         for index in range(2, copies + 1):
             work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile)
             copy = self.store.add(work_path=str(work), parent_id=job.id, copies=copies,
-                                  copy_index=index, **fields)
+                                  copy_index=index,
+                                  **dict(fields, name=safe_stem(f"{stem}-copy{index}")))
             log.info("job %d queued: %s, copy %d of %d (prints job %d's G-code)", copy.id, name,
                      index, copies, job.id)
             self._emit("queued", copy)
@@ -797,6 +798,7 @@ class Service:
                                             reason=f"{job.source_name}: cancelled before "
                                                    f"{'printing' if job.state == J.READY else 'slicing'}")
                 self._finalize(job)
+                self._emit("cancelled", self.store.get(job_id))
                 return {"ok": True, "message": f"cancelled job {job_id}"}
             except TransitionError:
                 job = self.store.get(job_id)

@@ -12,7 +12,7 @@ import shutil
 import subprocess
 import time
 
-from test_daemon_e2e import SAMPLE, _slicerd, config, daemons, outcomes, record  # noqa: F401
+from test_daemon_e2e import FAST, SAMPLE, _slicerd, config, daemons, outcomes, record  # noqa: F401
 
 GATED = ("printers:\n  - name: vp\n    port: virtual\n    virtual_time_scale: 0\n"
          "    auto_start: false\n")
@@ -164,7 +164,10 @@ def test_gate_survives_a_kill_queue_move_ready_retry_history_and_on_event(tmp_pa
 
 
 def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
-    d = daemons(tmp_path, config("  reprocess_duplicates: true\n")).start()
+    # wide enough extrusions for the paper profile's thickest layers (1.9 mm)
+    wide = FAST.replace("toolpaths:\n", "toolpaths:\n  extrusion_width_factor: 3\n"
+                                        "  first_layer_width_factor: 3\n")
+    d = daemons(tmp_path, config("  reprocess_duplicates: true\n", profile=wide)).start()
     # copies: 3 -> three prints of one slicing
     staging = tmp_path / "staging"
     staging.mkdir()
@@ -187,7 +190,7 @@ def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
 
     found = outcomes(tmp_path)
     threes = sorted(k for k in found if k.startswith("done/three"))
-    assert len(threes) == 3, sorted(found)
+    assert threes == ["done/three", "done/three-copy2", "done/three-copy3"], sorted(found)
     recs = [record(found[k]) for k in threes]
     assert sorted(r["copy"] for r in recs) == ["1/3", "2/3", "3/3"]
     assert all(r["print"]["state"] == "done" for r in recs)
@@ -197,7 +200,8 @@ def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
     assert all(r["slicing"]["infill_percent"] == 10 for r in recs)
     gcodes = {(found[k] / f"{found[k].name}.gcode").read_bytes() for k in threes}
     assert len(gcodes) == 1                                       # sliced once
-    assert all((found[k] / "three.yaml").exists() for k in threes)
+    assert all((found[k] / "three.yaml").exists() and (found[k] / "three.stl").exists()
+               for k in threes)
 
     wrong = (found["failed/wrong"] / "wrong.error.txt").read_text()
     assert wrong.count("\n") == 1 and wrong.startswith("wrong.yaml: unknown key 'colour'")
@@ -208,5 +212,5 @@ def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
     cube = record(found["done/cube"])
     assert cube["profile"] == "paper" and cube["state"] == "done"
     # the paper profile: h in [0.07, 1.9] with no Z snapping, GSO 200 x 20
-    assert not (0.56 <= cube["layer_height_mm"] <= 0.6)
+    assert cube["layer_height_mm"] > 0.6                     # above the printer's own range
     assert cube["slicing"]["seconds"]["optimize"] > 0
