@@ -634,7 +634,7 @@ class Service:
         self._emit(new, job)
         if result.get("link_lost"):
             slot.disconnect()
-        if slot.gated() and new == J.DONE and slot.entry.eject_gcode:
+        if new == J.DONE and slot.entry.eject_gcode:
             self._eject(slot, job)
         if slot.bed_wait is not None:
             log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
@@ -642,8 +642,9 @@ class Service:
             self._emit(WAITING_FOR_BED_CLEAR, job)
 
     def _eject(self, slot: PrinterSlot, job: Job) -> None:
-        """Stream the printer's ``eject_gcode`` after ``job``; the gate opens
-        when it ran to its end, and stays shut otherwise."""
+        """Stream the printer's ``eject_gcode`` after ``job``; with
+        ``auto_start`` the gate opens when it ran to its end, and stays shut
+        otherwise (a person looks first)."""
         height = (job.result or {}).get("height_mm")
         path = self.paths.work / f"eject-{slot.name}.gcode"
         path.write_text(slot.eject_text(height) + "\n", encoding="utf-8")
@@ -653,8 +654,11 @@ class Service:
             return
         log.info("printer %s: ejecting job %d's part (printers.eject_gcode)", slot.name, job.id)
         result = slot.print_job(job.id, str(path), self.paths.work / f"eject-{slot.name}.log")
-        if result.get("state") == "done":
+        if result.get("state") == "done" and slot.entry.auto_start:
             self._open_gate(slot)
+        elif result.get("state") == "done":
+            log.info("printer %s: part ejected; waiting for bed clear (auto_start: false)",
+                     slot.name)
         else:
             log.warning("printer %s: eject G-code %s: %s; waiting for bed clear", slot.name,
                         result.get("state"), result.get("message") or "")

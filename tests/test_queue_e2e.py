@@ -214,3 +214,35 @@ def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
     # the paper profile: h in [0.07, 1.9] with no Z snapping, GSO 200 x 20
     assert cube["layer_height_mm"] > 0.6                     # above the printer's own range
     assert cube["slicing"]["seconds"]["optimize"] > 0
+
+
+def test_a_printer_that_ejects_its_parts_starts_the_next_job_itself(tmp_path, daemons):
+    ejecting = ("printers:\n  - name: vp\n    port: virtual\n    virtual_time_scale: 0.05\n"
+                "    auto_start: true\n"
+                "    eject_gcode: \"G91\\nG1 Z{print_height_mm} F600\\nG90\\n"
+                "G1 X{bed_x_mm} Y{bed_y_mm} F{travel_speed_mm_min}\\nM84\"\n")
+    d = daemons(tmp_path, config(printers=ejecting)).start()
+    (d.inbox / "one.gcode").write_text("G28\nG1 X10 Y10 F3000\nG1 X20 Y10 E1\n")
+    (d.inbox / "two.gcode").write_text("G28\nG1 X30 Y30 F3000\nG1 X40 Y30 E1\n")
+    d.wait_outcomes(2, 60)                 # both printed, no `slicerd ready` between them
+    d.wait_for(lambda: printer(d)["state"] == "idle", 20, "the printer to be idle")
+    ejected = [line.split(" ", 1)[1] for line in
+               (tmp_path / "work" / "eject-vp.log").read_text().splitlines()
+               if line.startswith("N") and not line.startswith("N0 ")]
+    # a .gcode file has no known height: {print_height_mm} is the printer's max_z_mm
+    assert ejected == ["G91", "G1 Z250.0 F600", "G90", "G1 X220.0 Y220.0 F9000.0", "M84"]
+    # a print that did not end done is not ejected: the printer waits for a person
+    (d.inbox / "slow.gcode").write_text("G28\nG90\n" + "".join(
+        f"G1 X{10 + 10 * (i % 2)} Y{10 + i} F600\n" for i in range(60)))
+    job = d.wait_for(lambda: printer(d)["job"], 30, "the slow print to start")
+    assert d.control("cancel", job)["ok"]
+    d.wait_for(lambda: printer(d)["state"] == "waiting for bed clear", 30, "the gate")
+    (d.inbox / "three.gcode").write_text("G28\n")
+    d.wait_for(lambda: any(j["file"] == "three.gcode" and j["state"] == "ready"
+                           for j in d.status()["queue"]), 30, "three to wait ready")
+    time.sleep(1.0)
+    assert len(outcomes(tmp_path)) == 3
+    cli(d, "ready")
+    d.wait_outcomes(4, 30)
+    assert d.stop() == 0
+    assert record(outcomes(tmp_path)["done/three"])["print"]["state"] == "done"
