@@ -8,6 +8,9 @@ from daemon.cli import build_parser
 from daemon.config import Config
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
+# keys and commands may be documented on a page of docs/ instead (docs/queue.md)
+DOCUMENTED = "\n".join([README, *(p.read_text(encoding="utf-8")
+                                  for p in sorted((REPO / "docs").glob("*.md")))])
 
 
 def quick_start_commands():
@@ -30,12 +33,12 @@ def test_every_config_key_is_in_the_readme():
     sections = [name for name, value in vars(config).items() if is_dataclass(value)]
     assert {"printer", "optimizer", "serial", "daemon"} <= set(sections)
     missing = [f"{name}.{f.name}" for name in sections
-               for f in fields(getattr(config, name)) if f"`{f.name}`" not in README]
+               for f in fields(getattr(config, name)) if f"`{f.name}`" not in DOCUMENTED]
     assert not missing, f"README lacks config keys: {missing}"
 
 
 def test_every_command_is_in_the_readme():
     parser = build_parser()
     commands = next(a for a in parser._actions if a.dest == "command").choices
-    missing = [c for c in commands if f"slicerd {c}" not in README]
+    missing = [c for c in commands if f"slicerd {c}" not in DOCUMENTED]
     assert not missing, f"README lacks commands: {missing}"
