@@ -40,6 +40,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import stat
@@ -272,6 +273,14 @@ class Service:
                         holder.rmdir()      # a claim that lost the race, or finished
                     continue
                 models = [f for f in files if not is_sidecar(f.name)] or files
+                if _DERIVED_HOLDER.search(holder.name.partition("+")[0]) and not any(
+                        str(f) in known for f in files):
+                    # a copy or retry whose job was never recorded: its first job (or
+                    # the retried one) is in the store; taking it would start it anew
+                    log.info("claim folder %s: a copy or retry cut off before it was "
+                             "recorded; dropped", holder.name)
+                    shutil.rmtree(holder, ignore_errors=True)
+                    continue
                 for path in models:
                     if str(path) in known:
                         continue
@@ -356,7 +365,8 @@ class Service:
                  f", copy 1 of {copies}" if copies > 1 else "")
         self._emit("queued", job)
         for index in range(2, copies + 1):
-            work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile)
+            work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile,
+                                    index)
             copy = self.store.add(work_path=str(work), parent_id=job.id, copies=copies,
                                   copy_index=index,
                                   **dict(fields, name=safe_stem(f"{stem}-copy{index}")))
@@ -367,11 +377,11 @@ class Service:
             self._cv.notify_all()
 
     def _claim_copy(self, path: Path, sidecar: Path | None, printer: str | None,
-                    profile: str | None) -> Path:
+                    profile: str | None, index: int) -> Path:
         """A claim folder of its own for a copy, holding the file (and its
         sidecar) as hard links, copies where links cannot be made."""
         holder = self.paths.claimed / (printer or SHARED) / (
-            f"{time.time_ns():x}-{os.getpid()}-copy" + (f"+{profile}" if profile else ""))
+            f"{time.time_ns():x}-{os.getpid()}-copy{index}" + (f"+{profile}" if profile else ""))
         holder.mkdir(parents=True)
         for item in (path, sidecar):
             if item is None:
@@ -414,6 +424,7 @@ class Service:
             if other.printer in load:
                 load[other.printer] += 1
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
+                                                 + (s.bed_wait is not None)
                                                  + (s.offline_reason is not None) * 1000,
                                                  s.index))
 
@@ -815,6 +826,9 @@ class Service:
                                                f"{slot.name})"}
         return {"ok": False, "error": f"job {job_id} is {job.state}; try again"}
 
+
+# claim folders made by the daemon itself (copies, retries), not by the inbox
+_DERIVED_HOLDER = re.compile(r"-(copy\d+|retry)$")
 
 # .gcode files up to this size are checked in the daemon; larger ones in a
 # limited child like models (the check holds the file's commands in memory)

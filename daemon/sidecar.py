@@ -20,7 +20,9 @@ that printer's profile).
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 from typing import Any
 
 import yaml
@@ -145,10 +147,14 @@ def job_config(base: Config, options: dict[str, Any], name: str) -> Config:
 def read_sidecar(path, name: str, base: Config) -> dict[str, Any]:
     """:func:`parse_sidecar` of a file (size-capped, UTF-8)."""
     try:
-        with open(path, "rb") as fh:
-            data = fh.read(MAX_SIDECAR_BYTES + 1)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise SidecarError(f"{name}: symbolic link refused; drop the file itself (nothing "
+                               f"outside the inbox is read)") from None
         raise SidecarError(f"{name}: cannot read: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as fh:
+        data = fh.read(MAX_SIDECAR_BYTES + 1)
     if len(data) > MAX_SIDECAR_BYTES:
         raise SidecarError(f"{name}: larger than {MAX_SIDECAR_BYTES // 1024} KB; a sidecar holds "
                            f"a few keys")

@@ -314,3 +314,40 @@ def test_apprise_urls_without_the_library_warn_once(caplog, monkeypatch):
     notifier.close()
     assert "apprise library is not installed" in caplog.text
     assert os.environ.get("SLICERD_STATE") is None
+
+
+# -- a sidecar's orientation, in the pipeline --------------------------------------------
+
+@pytest.mark.parametrize("orientation, height_mm", [("keep", 30.0), ([1.0, 0.0, 0.0], 10.0),
+                                                    ([0.0, -1.0, 0.0], 20.0)])
+def test_orientation_keep_or_a_direction_stands_the_box_on_that_axis(tmp_path, orientation,
+                                                                     height_mm):
+    import trimesh
+
+    from daemon.worker import WorkRequest, run_model
+
+    trimesh.creation.box((10, 20, 30)).export(tmp_path / "box.stl")
+    request = WorkRequest(job_id=1, kind="model", input_path=str(tmp_path / "box.stl"),
+                          display_name="box.stl", gcode_path=str(tmp_path / "box.gcode"),
+                          config=build_config({"toolpaths": {"infill_percent": 0}}),
+                          orientation=orientation, layer_height_mm=0.2)
+    result = run_model(request, lambda stage: None)
+    assert result["height_mm"] == pytest.approx(height_mm, abs=1e-6)
+    assert result["layer_height_mm"] == 0.2
+    assert result["direction"] == pytest.approx([0, 0, 1] if orientation == "keep"
+                                                else orientation)
+    assert (tmp_path / "box.gcode").stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl"]
+
+
+def test_a_sidecar_that_is_a_symbolic_link_is_refused_unread(tmp_path):
+    from daemon.sidecar import read_sidecar
+
+    secret = tmp_path / "secret.yaml"
+    secret.write_text("copies: 2\n")
+    os.symlink(secret, tmp_path / "a.yaml")
+    msg = one_line_error(SidecarError, read_sidecar, tmp_path / "a.yaml", "a.yaml", Config())
+    assert msg.startswith("a.yaml: symbolic link refused")
+    (tmp_path / "big.yaml").write_text("# " + "x" * 70000)
+    assert "larger than 64 KB" in one_line_error(SidecarError, read_sidecar,
+                                                  tmp_path / "big.yaml", "big.yaml", Config())
