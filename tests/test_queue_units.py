@@ -3,6 +3,8 @@ store, the inbox's sidecars and profile folders, and the notifier."""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import logging
 import os
@@ -351,3 +353,44 @@ def test_a_sidecar_that_is_a_symbolic_link_is_refused_unread(tmp_path):
     (tmp_path / "big.yaml").write_text("# " + "x" * 70000)
     assert "larger than 64 KB" in one_line_error(SidecarError, read_sidecar,
                                                   tmp_path / "big.yaml", "big.yaml", Config())
+
+
+# -- the command line with no daemon running: the job store itself ---------------------------
+
+def test_queue_move_retry_and_history_work_on_the_store_when_no_daemon_runs(tmp_path, capsys):
+    from daemon.cli import main
+
+    work = tmp_path / "work"
+    cfg = tmp_path / "slicerd.yaml"
+    cfg.write_text(f"daemon:\n  work_dir: {work}\n  inbox: {tmp_path / 'inbox'}\n")
+    store = JobStore(work / "slicerd.db")
+    a, b = add(store, "a"), add(store, "b")
+    outcome = tmp_path / "failed" / "c"
+    outcome.mkdir(parents=True)
+    (outcome / "c.stl").write_bytes(b"solid c\nendsolid c\n")
+    c = add(store, "c", state=J.FAILED, reason="c.stl: broken")
+    store.update(c.id, outcome_path=str(outcome))
+    store.close()
+
+    assert main(["queue", "move", str(b.id), "1", "--config", str(cfg)]) == 0
+    assert "now at queue position 1" in capsys.readouterr().out
+    assert main(["queue", "--json", "--config", str(cfg)]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert listed["running"] is False
+    assert [(r["position"], r["file"]) for r in listed["queue"]] == [(1, "b.stl"), (2, "a.stl")]
+    assert main(["retry", str(a.id), "--config", str(cfg)]) == 1
+    assert "is queued; only failed, cancelled or interrupted" in capsys.readouterr().err
+    assert main(["retry", str(c.id), "--json", "--config", str(cfg)]) == 0
+    reply = json.loads(capsys.readouterr().out)
+    store = JobStore(work / "slicerd.db")
+    new = store.get(reply["job"])
+    assert new.state == J.QUEUED and new.retry_of == c.id
+    assert open(new.work_path, "rb").read() == b"solid c\nendsolid c\n"
+    assert new.work_path.startswith(str(work / "claimed" / "_shared"))
+    store.close()
+    assert main(["history", "--csv", "--config", str(cfg)]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert [(r["file"], r["state"], r["reason"]) for r in rows] == [("c.stl", "failed",
+                                                                     "c.stl: broken")]
+    assert main(["ready", "--config", str(cfg)]) == 1
+    assert "no slicerd is running" in capsys.readouterr().err

@@ -20,50 +20,48 @@ import sys
 from daemon.control import ControlError, request
 
 
+def _command(subparsers, common, name: str, func, text: str, description: str,
+             with_json: bool = True):
+    """One subcommand parser (with ``--json`` unless told otherwise)."""
+    parser = subparsers.add_parser(name, parents=[common], help=text, description=description)
+    if with_json:
+        parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.set_defaults(func=func)
+    return parser
+
+
 def register(subparsers, common) -> None:
-    queue = subparsers.add_parser(
-        "queue", parents=[common], help="the queue: position, printer, state, ETA; queue move",
-        description="List the jobs printing and waiting, in the order they print (position 1 = "
-                    "next), with printer, state and estimated time to the end of their print; "
-                    "'queue move JOB POSITION' reorders.")
-    queue.add_argument("--json", action="store_true", help="print JSON")
-    queue.set_defaults(func=cmd_queue)
-    actions = queue.add_subparsers(dest="action", metavar="ACTION")
-    move = actions.add_parser("move", parents=[common], help="put JOB at POSITION (1 = next)")
+    queue = _command(subparsers, common, "queue", cmd_queue,
+                     "the queue: position, printer, state, ETA; queue move",
+                     "List the jobs printing and waiting, in the order they print (position 1 = "
+                     "next), with printer, state and estimated time to the end of their print; "
+                     "'queue move JOB POSITION' reorders.")
+    move = _command(queue.add_subparsers(dest="action", metavar="ACTION"), common, "move",
+                    cmd_move, "put JOB at POSITION (1 = next)",
+                    "Put a job that is not yet printing at POSITION of the queue (1 = next).")
     move.add_argument("job", type=int, metavar="JOB")
     move.add_argument("position", type=int, metavar="POSITION")
-    move.add_argument("--json", action="store_true", help="print JSON")
-    move.set_defaults(func=cmd_move)
-
-    ready = subparsers.add_parser(
-        "ready", parents=[common], help="the bed of PRINTER is clear: the next job may start",
-        description="Tell the daemon a person has cleared the printer's bed; the printer "
-                    "waits for this after every print unless it has auto_start: true. "
-                    "PRINTER may be left out when only one printer waits.")
-    ready.add_argument("printer", nargs="?", metavar="PRINTER")
-    ready.add_argument("--json", action="store_true", help="print JSON")
-    ready.set_defaults(func=cmd_ready)
-
-    retry = subparsers.add_parser(
-        "retry", parents=[common], help="queue a failed, cancelled or interrupted JOB again",
-        description="Queue a failed, cancelled or interrupted job again, as a new job, from "
-                    "its own file (kept in its outcome folder) and its sidecar.")
-    retry.add_argument("job", type=int, metavar="JOB")
-    retry.add_argument("--json", action="store_true", help="print JSON")
-    retry.set_defaults(func=cmd_retry)
-
-    history = subparsers.add_parser(
-        "history", parents=[common], help="finished jobs: times, filament, layer height, reason",
-        description="Every finished job, oldest first: file, printer, state, started, ended, "
-                    "print seconds (real and estimated), filament, layer height, direction, "
-                    "reason.")
+    _command(subparsers, common, "ready", cmd_ready,
+             "the bed of PRINTER is clear: the next job may start",
+             "Tell the daemon a person has cleared the printer's bed; the printer waits for "
+             "this after every print unless it has auto_start: true. PRINTER may be left out "
+             "when only one printer waits.").add_argument("printer", nargs="?", metavar="PRINTER")
+    _command(subparsers, common, "retry", cmd_retry,
+             "queue a failed, cancelled or interrupted JOB again",
+             "Queue a failed, cancelled or interrupted job again, as a new job, from its own "
+             "file (kept in its outcome folder) and its sidecar.").add_argument(
+        "job", type=int, metavar="JOB")
+    history = _command(subparsers, common, "history", cmd_history,
+                       "finished jobs: times, filament, layer height, reason",
+                       "Every finished job, oldest first: file, printer, state, started, ended, "
+                       "print seconds (real and estimated), filament, layer height, direction, "
+                       "reason.", with_json=False)
     history.add_argument("--since", metavar="DATE",
                          help="only jobs that ended on or after DATE (YYYY-MM-DD or ISO 8601 "
                               "time; UTC unless it gives an offset)")
     form = history.add_mutually_exclusive_group()
     form.add_argument("--csv", action="store_true", help="print CSV (a header row first)")
     form.add_argument("--json", action="store_true", help="print JSON")
-    history.set_defaults(func=cmd_history)
 
 
 # -- plumbing -----------------------------------------------------------------
@@ -169,11 +167,13 @@ def _duration(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
-def cmd_move(args: argparse.Namespace) -> int:
+def _daemon_or_store(args, message: dict, offline) -> int:
+    """Send ``message`` to the running daemon; with none running, do
+    ``offline(store) -> reply`` on the job store itself."""
     from daemon.jobs import QueueError
 
     try:
-        reply = _ask(args, {"cmd": "move", "job": args.job, "position": args.position})
+        reply = _ask(args, message)
     except ControlError as exc:
         return _fail(str(exc))
     if reply is None:
@@ -181,13 +181,21 @@ def cmd_move(args: argparse.Namespace) -> int:
         if store is None:
             return _fail(f"no job {args.job} (no job store yet)")
         try:
-            where = store.move(args.job, args.position)
+            reply = offline(store)
         except QueueError as exc:
             return _fail(str(exc))
         finally:
             store.close()
-        reply = {"ok": True, "message": f"job {args.job} is now at queue position {where}"}
     return _done(args, reply)
+
+
+def cmd_move(args: argparse.Namespace) -> int:
+    def offline(store):
+        where = store.move(args.job, args.position)
+        return {"ok": True, "message": f"job {args.job} is now at queue position {where}"}
+
+    return _daemon_or_store(args, {"cmd": "move", "job": args.job, "position": args.position},
+                            offline)
 
 
 def cmd_ready(args: argparse.Namespace) -> int:
@@ -199,27 +207,14 @@ def cmd_ready(args: argparse.Namespace) -> int:
 
 
 def cmd_retry(args: argparse.Namespace) -> int:
-    from daemon.jobs import QueueError
     from daemon.service import retry_job
 
-    try:
-        reply = _ask(args, {"cmd": "retry", "job": args.job})
-    except ControlError as exc:
-        return _fail(str(exc))
-    if reply is None:
-        store = _store(args, readonly=False)
-        if store is None:
-            return _fail(f"no job {args.job} (no job store yet)")
-        config = _config(args)
-        try:
-            job = retry_job(store, _paths(args), args.job, config)
-        except QueueError as exc:
-            return _fail(str(exc))
-        finally:
-            store.close()
-        reply = {"ok": True, "message": f"job {args.job} queued again as job {job.id} (it "
-                                        f"runs when slicerd starts)", "job": job.id}
-    return _done(args, reply)
+    def offline(store):
+        job = retry_job(store, _paths(args), args.job, _config(args))
+        return {"ok": True, "message": f"job {args.job} queued again as job {job.id} (it runs "
+                                       f"when slicerd starts)", "job": job.id}
+
+    return _daemon_or_store(args, {"cmd": "retry", "job": args.job}, offline)
 
 
 HISTORY_COLUMNS = ("id", "file", "printer", "state", "started", "ended", "print_seconds",
