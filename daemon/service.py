@@ -111,6 +111,7 @@ class Service:
             slot.profiles = {name: folder_profile_config(slot.config, path, overrides)
                              for name, path in folder_profiles(slot.entry).items()}
         self.notifier = Notifier(self.settings)
+        self._busy: set[str] = set()    # printers inside _print (see _ready)
         self._cv = threading.Condition()
         self._stopping = threading.Event()
         self._stop_prints = threading.Event()
@@ -599,6 +600,13 @@ class Service:
             self._print(slot, job)
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
+        self._busy.add(slot.name)       # from the gate's shutting to the eject's end
+        try:
+            self._print_one(slot, job)
+        finally:
+            self._busy.discard(slot.name)
+
+    def _print_one(self, slot: PrinterSlot, job: Job) -> None:
         if slot.gated():
             # shut the gate before the first line: a kill during the print
             # leaves the printer waiting (a part is on the bed)
@@ -749,7 +757,8 @@ class Service:
                 return {"ok": False, "error": f"no printer {name!r}; printers: "
                                               f"{', '.join(s.name for s in self.printers) or 'none'}"}
         else:
-            waiting = [s for s in self.printers if s.bed_wait is not None and s.job_id is None]
+            waiting = [s for s in self.printers if s.bed_wait is not None
+                       and s.job_id is None and s.name not in self._busy]
             if not waiting:
                 return {"ok": True, "message": "no printer is waiting for bed clear"}
             if len(waiting) > 1:
@@ -757,10 +766,11 @@ class Service:
                                               f"{', '.join(s.name for s in waiting)} wait for "
                                               f"bed clear"}
             slot = waiting[0]
-        if slot.job_id is not None:
-            return {"ok": False, "error": f"printer {slot.name} is printing job {slot.job_id}; "
-                                          f"say ready once that print has ended and its bed "
-                                          f"is clear"}
+        if slot.job_id is not None or slot.name in self._busy:
+            job = slot.job_id or (slot.bed_wait or {}).get("job")
+            return {"ok": False, "error": f"printer {slot.name} is printing job {job}; say "
+                                          f"ready once that print has ended and its bed is "
+                                          f"clear"}
         if not self._open_gate(slot):
             return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
         log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
