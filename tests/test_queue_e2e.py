@@ -246,3 +246,34 @@ def test_a_printer_that_ejects_its_parts_starts_the_next_job_itself(tmp_path, da
     d.wait_outcomes(4, 30)
     assert d.stop() == 0
     assert record(outcomes(tmp_path)["done/three"])["print"]["state"] == "done"
+
+
+def test_a_kill_during_a_gated_print_leaves_the_printer_waiting(tmp_path, daemons):
+    slow = GATED.replace("virtual_time_scale: 0\n", "virtual_time_scale: 0.05\n")
+    d = daemons(tmp_path, config(printers=slow)).start()
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    (staging / "slow.gcode").write_text("G28\nG90\n" + "".join(
+        f"G1 X{10 + 10 * (i % 2)} Y{10 + i} F600\n" for i in range(60)))
+    (staging / "slow.yaml").write_text("copies: 2\n")
+    shutil.move(staging / "slow.yaml", d.inbox / "slow.yaml")
+    shutil.move(staging / "slow.gcode", d.inbox / "slow.gcode")
+    d.wait_for(lambda: (printer(d).get("progress") or {}).get("lines_done", 0) > 5, 60,
+               "the first copy to be printing")
+    d.kill9()
+    d.start()
+    d.wait_outcomes(1, 30)
+    assert printer(d)["state"] == "waiting for bed clear"
+    queue = d.status()["queue"]
+    assert [(j["file"], j["state"], j["copy"]) for j in queue] == [("slow.gcode", "ready", "2/2")]
+    time.sleep(1.0)
+    assert d.status()["queue"][0]["state"] == "ready"
+    cli(d, "ready", "vp")
+    d.wait_outcomes(2, 60)
+    assert d.stop() == 0
+    found = outcomes(tmp_path)
+    assert set(found) == {"failed/slow", "done/slow-copy2"}
+    assert record(found["failed/slow"])["state"] == "interrupted"
+    copy = record(found["done/slow-copy2"])
+    assert copy["copy"] == "2/2" and copy["print"]["state"] == "done"
+    assert (found["done/slow-copy2"] / "slow-copy2.gcode").read_text().startswith("G28\n")
