@@ -36,7 +36,6 @@ was cut off (:meth:`Service.recover`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -59,8 +58,9 @@ from daemon.outcomes import Outcomes, iso_utc, safe_stem
 from daemon.printers import LINK_RETRY_S, WAITING_FOR_BED_CLEAR, PrinterSlot
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, job_config, read_sidecar
+from daemon.queueing import queue_rows, retry_job
 from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
-                            is_sidecar)
+                            is_sidecar, sha256_nofollow)
 from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
 
 log = logging.getLogger("slicerd")
@@ -326,7 +326,7 @@ class Service:
                       f"{', '.join(MODEL_SUFFIXES + GCODE_SUFFIXES)}")
         if reason is None:
             try:
-                digest = _sha256_nofollow(path)
+                digest = sha256_nofollow(path)
             except OSError as exc:
                 reason = f"{name}: cannot read: {exc.strerror or exc}"
         options: dict = {}
@@ -737,7 +737,7 @@ class Service:
                 return {"ok": False, "error": "name the job to retry"}
             old = self.store.get(job_id)
             try:
-                job = retry_job(self.store, self.paths, job_id,
+                job = retry_job(self.store, self.paths.claimed, job_id,
                                 self._base_config(old.inbox_printer, old.profile))
             except QueueError as exc:
                 return {"ok": False, "error": str(exc)}
@@ -847,127 +847,3 @@ _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
                  "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
-
-
-def retry_job(store: JobStore, paths: Paths, job_id: int, sidecar_base: Config) -> Job:
-    """``slicerd retry JOB``: a failed, cancelled or interrupted job queued
-    again, as a new job, from its own file (the one kept in its outcome
-    folder) and its sidecar (read again: it may have been fixed). A retry
-    prints once, whatever ``copies`` said."""
-    try:
-        old = store.get(job_id)
-    except KeyError:
-        raise QueueError(f"no job {job_id}") from None
-    if old.state not in (J.FAILED, J.CANCELLED, J.INTERRUPTED):
-        raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
-                         f"jobs can be retried")
-    candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
-    candidates.append(Path(old.work_path))
-    source = next((c for c in candidates if c.is_file() and not c.is_symlink()), None)
-    if source is None:
-        raise QueueError(f"job {job_id}: its file {old.source_name} is no longer in "
-                         f"{old.outcome_path or old.work_path}; drop it again")
-    options = old.options
-    side = next((source.parent / (os.path.splitext(old.source_name)[0] + suffix)
-                 for suffix in (".yaml", ".yml")
-                 if (source.parent / (os.path.splitext(old.source_name)[0] + suffix)).is_file()),
-                None)
-    if side is not None:
-        try:
-            options = read_sidecar(side, side.name, sidecar_base)
-        except SidecarError as exc:
-            raise QueueError(f"job {job_id}: {exc}") from None
-    if options:
-        options = dict(options, copies=1)
-    holder = paths.claimed / (old.inbox_printer or SHARED) / (
-        f"{time.time_ns():x}-{os.getpid()}-retry" + (f"+{old.profile}" if old.profile else ""))
-    holder.mkdir(parents=True)
-    target = holder / old.source_name
-    shutil.copy2(source, target)
-    if side is not None:
-        shutil.copy2(side, holder / side.name)
-    return store.add(name=old.name, source_name=old.source_name, kind=old.kind,
-                     work_path=str(target), sha256=_sha256_nofollow(target),
-                     size_bytes=target.stat().st_size, inbox_printer=old.inbox_printer,
-                     profile=old.profile, options_json=json.dumps(options) if options else None,
-                     priority=options.get("priority", 0) if options else 0, retry_of=old.id)
-
-
-def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
-    """``slicerd queue``: the jobs printing (position 0) and then the waiting
-    ones in queue order (position 1 = next), each with its printer, state and
-    ETA: ``eta_s``, the estimated seconds until its print ends (the current
-    print's remaining time plus the estimates of the prints before it on its
-    printer, taking every bed clear as immediate), None when one of them has no
-    estimate yet (not sliced, G-code file) or the job has no printer yet."""
-    live = {p["name"]: p for p in printers}
-    ahead: dict[str, float | None] = {}
-    rows = []
-    for job in store.queue([J.PRINTING]):
-        progress = (live.get(job.printer) or {}).get("progress") or {}
-        eta = progress.get("eta_s")
-        ahead[job.printer] = eta
-        rows.append(_queue_row(0, job, eta, live))
-    for position, job in enumerate(store.queue(J.WAITING), 1):
-        printer = job.printer or job.inbox_printer
-        estimate = (job.result or {}).get("estimated_time_s")
-        if estimate is None and job.parent_id is not None:
-            try:
-                estimate = (store.get(job.parent_id).result or {}).get("estimated_time_s")
-            except KeyError:
-                pass
-        before = ahead.get(printer, 0.0)
-        eta = None if printer is None or before is None or estimate is None else before + estimate
-        if printer is not None:
-            ahead[printer] = eta
-        rows.append(_queue_row(position, job, eta, live))
-    return rows
-
-
-def _queue_row(position: int, job: Job, eta: float | None, live: dict) -> dict[str, Any]:
-    printer = job.printer or job.inbox_printer
-    return {"position": position, "id": job.id, "file": job.source_name, "printer": printer,
-            "state": job.state, "eta_s": eta, "priority": job.priority,
-            "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
-            "profile": job.profile,
-            "printer_state": (live.get(printer) or {}).get("state")}
-
-
-def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, Any]]:
-    """``slicerd history``: every finished job (ended at or after ``since``),
-    oldest first: file, printer, state, started (the print's start, else the
-    job's creation) and ended (UTC ISO), print seconds real and estimated,
-    filament, layer height, direction, reason."""
-    rows = []
-    for job in store.list(states=J.TERMINAL):
-        ended = job.finished_at or job.updated_at
-        if since is not None and ended < since:
-            continue
-        printing = [at for at, state, _ in store.events(job.id) if state == J.PRINTING]
-        result = job.result or {}
-        printed = job.print_result or {}
-        direction = result.get("direction")
-        rows.append({
-            "id": job.id, "file": job.source_name, "printer": job.printer or job.inbox_printer,
-            "state": job.state,
-            "started": iso_utc(printing[-1] if printing else job.created_at),
-            "ended": iso_utc(ended),
-            "print_seconds": printed.get("seconds"),
-            "estimated_seconds": result.get("estimated_time_s"),
-            "filament_mm": result.get("filament_mm"), "filament_g": result.get("filament_g"),
-            "layer_height_mm": result.get("layer_height_mm"),
-            "direction": list(direction) if direction else None,
-            "profile": job.profile,
-            "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
-            "retry_of": job.retry_of, "reason": job.reason})
-    return rows
-
-
-def _sha256_nofollow(path: Path) -> str:
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
-    digest = hashlib.sha256()
-    with os.fdopen(fd, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-

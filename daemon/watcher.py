@@ -30,6 +30,7 @@ missed ones. With ``watch: poll`` no observer is started at all.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import stat
@@ -339,3 +340,14 @@ class InboxWatcher:
                 timeout = max(0.02, min(timeout, next_due - time.monotonic() + 0.01))
             self._wake.wait(timeout)
             self._wake.clear()
+
+
+def sha256_nofollow(path: Path) -> str:
+    """The SHA-256 of a claimed file, read without following a link."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    digest = hashlib.sha256()
+    with os.fdopen(fd, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+

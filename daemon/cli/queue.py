@@ -115,7 +115,7 @@ def _done(args, reply: dict) -> int:
 # -- commands -----------------------------------------------------------------
 
 def cmd_queue(args: argparse.Namespace) -> int:
-    from daemon.service import queue_rows
+    from daemon.queueing import queue_rows
 
     try:
         reply = _ask(args, {"cmd": "queue"})
@@ -207,10 +207,10 @@ def cmd_ready(args: argparse.Namespace) -> int:
 
 
 def cmd_retry(args: argparse.Namespace) -> int:
-    from daemon.service import retry_job
+    from daemon.queueing import retry_job
 
     def offline(store):
-        job = retry_job(store, _paths(args), args.job, _config(args))
+        job = retry_job(store, _paths(args).claimed, args.job, _config(args))
         return {"ok": True, "message": f"job {args.job} queued again as job {job.id} (it runs "
                                        f"when slicerd starts)", "job": job.id}
 
@@ -237,7 +237,7 @@ def parse_since(text: str) -> float:
 
 
 def cmd_history(args: argparse.Namespace) -> int:
-    from daemon.service import history_rows
+    from daemon.queueing import history_rows
 
     since = parse_since(args.since) if args.since else None
     store = _store(args, readonly=True)
