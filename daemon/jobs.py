@@ -16,6 +16,13 @@ queued again (``attempts`` counts the starts); a job cut off while
 ``printing`` becomes ``interrupted`` and is never restarted by itself, because
 a half-printed part is on the bed.
 
+The queue: jobs not yet printing (:data:`WAITING`) are ordered by
+``queue_pos``; a new job goes after every waiting job of its priority or
+higher (:meth:`JobStore.add`), :meth:`JobStore.move` puts one anywhere.
+The ``beds`` table holds the printers waiting for their bed to be cleared
+(:meth:`JobStore.set_bed_waiting`), so that survives a restart too. Columns
+added since the first release are added to an older store when it is opened.
+
 The store is used from several threads of one daemon (one connection, one
 lock); ``slicerd status`` may read it from another process while the daemon
 runs (WAL readers do not block the writer).

@@ -5,11 +5,13 @@ Threads, each with one job:
 * the inbox watcher (:mod:`daemon.watcher`) claims complete files and
   :meth:`Service._on_claimed` records each as a job (or refuses it at once:
   symlink, too large, unknown type, duplicate);
-* the slicer takes queued jobs oldest first, gives each a printer (its inbox
+* the slicer takes queued jobs in queue order (priority, then arrival;
+  ``slicerd queue move`` reorders), gives each a printer (its inbox
   subfolder's, or for the shared inbox the printer with the least work,
   first in list order on a tie), and runs it in a child process
   (:mod:`daemon.worker`): ``optimizing -> slicing -> ready``;
-* one thread per printer streams its ready jobs (``printing -> done``);
+* one thread per printer streams its ready jobs in queue order
+  (``printing -> done``) while its bed-clear gate is open;
 * the control socket (:mod:`daemon.control`) answers status, pause, resume,
   cancel, ready, move and retry (:meth:`Service.handle_request`);
 * the notifier (:mod:`daemon.notify`) runs ``daemon.on_event`` and sends
