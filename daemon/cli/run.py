@@ -153,6 +153,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         line = f"printer {p['name']} ({p['port']}): {p['state']}"
         if p.get("offline_reason"):
             line += f" - {p['offline_reason']}"
+        if p["state"] == "waiting for bed clear":
+            line += f" (slicerd ready {p['name']} when it is clear)"
         if p.get("job") is not None:
             line += f", job {p['job']}"
         progress = p.get("progress") or {}
