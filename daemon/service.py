@@ -5,13 +5,28 @@ Threads, each with one job:
 * the inbox watcher (:mod:`daemon.watcher`) claims complete files and
   :meth:`Service._on_claimed` records each as a job (or refuses it at once:
   symlink, too large, unknown type, duplicate);
-* the slicer takes queued jobs oldest first, gives each a printer (its inbox
+* the slicer takes queued jobs in queue order (priority, then arrival;
+  ``slicerd queue move`` reorders), gives each a printer (its inbox
   subfolder's, or for the shared inbox the printer with the least work,
   first in list order on a tie), and runs it in a child process
   (:mod:`daemon.worker`): ``optimizing -> slicing -> ready``;
-* one thread per printer streams its ready jobs (``printing -> done``);
-* the control socket (:mod:`daemon.control`) answers status, pause, resume
-  and cancel (:meth:`Service.handle_request`).
+* one thread per printer streams its ready jobs in queue order
+  (``printing -> done``) while its bed-clear gate is open;
+* the control socket (:mod:`daemon.control`) answers status, pause, resume,
+  cancel, ready, move and retry (:meth:`Service.handle_request`);
+* the notifier (:mod:`daemon.notify`) runs ``daemon.on_event`` and sends
+  apprise messages, in order, off the run loop.
+
+The bed-clear gate: a printer that is ``gated()`` (``auto_start: false``, or
+one that ejects its own parts) is recorded in the job store as waiting for
+bed clear when a print *starts* on it, so a kill during the print leaves it
+waiting; after the print it stays so until ``slicerd ready`` (an ejecting
+printer opens again by itself once its eject G-code has run after a print
+that ended done). Jobs keep being sliced meanwhile and wait ``ready``.
+
+Copies (a sidecar's ``copies: N``) are N jobs; the first is sliced and the
+others take its G-code when it is ready (hard links), so the part is sliced
+once and each copy is printed behind the gate like any job.
 
 The job store (:mod:`daemon.jobs`) is the truth. Each printer is a
 :class:`daemon.printers.PrinterSlot`; every outcome is delivered by
@@ -23,10 +38,11 @@ was cut off (:meth:`Service.recover`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
+import re
+import shutil
 import signal
 import stat
 import threading
@@ -36,13 +52,17 @@ from pathlib import Path
 from typing import Any
 
 from daemon import jobs as J
-from daemon.config import Config, printer_config
+from daemon.config import Config, folder_profile_config, folder_profiles, printer_config
 from daemon.control import ControlServer
-from daemon.jobs import Job, JobStore, TransitionError
+from daemon.jobs import Job, JobStore, QueueError, TransitionError
+from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
-from daemon.printers import LINK_RETRY_S, PrinterSlot
+from daemon.printers import LINK_RETRY_S, WAITING_FOR_BED_CLEAR, PrinterSlot
 from daemon.settings import DaemonSettings
-from daemon.watcher import SHARED, Claimed, Inbox, InboxWatcher, display_name
+from daemon.sidecar import SidecarError, job_config, read_sidecar
+from daemon.queueing import queue_rows, retry_job
+from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
+                            is_sidecar, sha256_nofollow)
 from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
 
 log = logging.getLogger("slicerd")
@@ -89,6 +109,11 @@ class Service:
         self.outcomes = Outcomes(self.paths.done, self.paths.failed, self.paths.jobs)
         self.printers = [PrinterSlot(entry, printer_config(config, entry, overrides), i)
                          for i, entry in enumerate(config.printer_entries())]
+        for slot in self.printers:      # every folder profile read and checked once, here
+            slot.profiles = {name: folder_profile_config(slot.config, path, overrides)
+                             for name, path in folder_profiles(slot.entry).items()}
+        self.notifier = Notifier(self.settings)
+        self._busy: set[str] = set()    # printers inside _print (see _ready)
         self._cv = threading.Condition()
         self._stopping = threading.Event()
         self._stop_prints = threading.Event()
@@ -119,12 +144,21 @@ class Service:
         self.control.check_free()
         self.store = JobStore(p.db)
         inbox = Inbox(p.inbox, p.claimed, [s.name for s in self.printers],
-                      self.settings.stable_time_s)
+                      self.settings.stable_time_s,
+                      profiles={s.name: tuple(s.profiles) for s in self.printers})
         if inbox.prepare():
             sample = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
             log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox, sample,
                      p.inbox)
+        self.notifier.start()
         self.recover()
+        beds = self.store.beds_waiting()
+        for slot in self.printers:
+            slot.bed_wait = beds.get(slot.name)
+            if slot.bed_wait is not None:
+                log.info("printer %s: waiting for bed clear (since job %s ended); "
+                         "slicerd ready %s when it is clear", slot.name, slot.bed_wait["job"],
+                         slot.name)
         self.worker = Worker(self.settings.job_timeout_s, self.settings.job_memory_mb)
         self._spawn(self._slicer_loop, "slicer")
         for slot in self.printers:
@@ -205,6 +239,7 @@ class Service:
                 log.exception("printer %s: error while closing", slot.name)
         if self.control is not None:
             self.control.close()
+        self.notifier.close()
         if self.store is not None:
             self.store.close()
         log.info("slicerd stopped")
@@ -219,6 +254,7 @@ class Service:
             if job.state == J.INTERRUPTED:
                 log.warning("job %d %s: was printing when the daemon stopped: interrupted, "
                             "not printed again", job.id, job.source_name)
+                self._emit("interrupted", job)
             else:
                 log.info("job %d %s: cut off during %s; queued again", job.id, job.source_name,
                          old)
@@ -239,17 +275,30 @@ class Service:
                     if holder.is_dir():
                         holder.rmdir()      # a claim that lost the race, or finished
                     continue
-                for path in files:
+                models = [f for f in files if not is_sidecar(f.name)] or files
+                if _DERIVED_HOLDER.search(holder.name.partition("+")[0]) and not any(
+                        str(f) in known for f in files):
+                    # a copy or retry whose job was never recorded: its first job (or
+                    # the retried one) is in the store; taking it would start it anew
+                    log.info("claim folder %s: a copy or retry cut off before it was "
+                             "recorded; dropped", holder.name)
+                    shutil.rmtree(holder, ignore_errors=True)
+                    continue
+                for path in models:
                     if str(path) in known:
                         continue
                     st = os.lstat(path)
                     log.info("claimed file %s has no job yet (the daemon stopped after claiming "
                              "it); taking it now", display_name(path.name))
                     is_link = stat.S_ISLNK(st.st_mode)
+                    stem = os.path.splitext(path.name)[0]
+                    side = next((f for f in files if f is not path and is_sidecar(f.name)
+                                 and os.path.splitext(f.name)[0] == stem), None)
                     self._on_claimed(Claimed(
                         source_name=display_name(path.name), printer=printer, work_path=path,
                         is_symlink=is_link, link_target=os.readlink(path) if is_link else None,
-                        size_bytes=st.st_size))
+                        size_bytes=st.st_size, profile=holder_profile(holder.name),
+                        sidecar=side))
 
     # -- intake ------------------------------------------------------------------
 
@@ -279,26 +328,90 @@ class Service:
                       f"{', '.join(MODEL_SUFFIXES + GCODE_SUFFIXES)}")
         if reason is None:
             try:
-                digest = _sha256_nofollow(path)
+                digest = sha256_nofollow(path)
             except OSError as exc:
                 reason = f"{name}: cannot read: {exc.strerror or exc}"
+        options: dict = {}
+        if reason is None and claimed.sidecar is not None:
+            try:
+                options = read_sidecar(claimed.sidecar, display_name(claimed.sidecar.name),
+                                       self._base_config(claimed.printer, claimed.profile))
+            except SidecarError as exc:
+                reason = str(exc)
+            if reason is None and kind == "gcode" and (
+                    options["orientation"] != "optimize" or options["layer_height_mm"]
+                    or options["set"]):
+                reason = (f"{display_name(claimed.sidecar.name)}: {name} is G-code, already "
+                          f"sliced; its sidecar may only set copies and priority")
         if reason is None and not self.settings.reprocess_duplicates:
             dup = self.store.find_duplicate(digest)
             if dup is not None:
                 reason = (f"{name}: same content as job {dup.id} ({dup.source_name}, {dup.state}); "
                           f"not processed again (set daemon.reprocess_duplicates: true to do so)")
         state = J.FAILED if reason else J.QUEUED
-        job = self.store.add(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
-                             work_path=str(path), sha256=digest, size_bytes=claimed.size_bytes,
-                             inbox_printer=claimed.printer, state=state, reason=reason)
+        copies = options.get("copies", 1)
+        fields = dict(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
+                      sha256=digest, size_bytes=claimed.size_bytes,
+                      inbox_printer=claimed.printer, profile=claimed.profile,
+                      options_json=json.dumps(options) if options else None,
+                      priority=options.get("priority", 0))
+        job = self.store.add(work_path=str(path), state=state, reason=reason,
+                             copies=copies if copies > 1 else None,
+                             copy_index=1 if copies > 1 else None, **fields)
         if reason:
             log.warning("job %d refused: %s", job.id, reason)
             self._finalize(job)
-        else:
-            log.info("job %d queued: %s (%s, %d bytes%s)", job.id, name, kind,
-                     claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "")
-            with self._cv:
-                self._cv.notify_all()
+            return
+        log.info("job %d queued: %s (%s, %d bytes%s%s%s)", job.id, name, kind,
+                 claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "",
+                 f", profile {claimed.profile}" if claimed.profile else "",
+                 f", copy 1 of {copies}" if copies > 1 else "")
+        self._emit("queued", job)
+        for index in range(2, copies + 1):
+            work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile,
+                                    index)
+            copy = self.store.add(work_path=str(work), parent_id=job.id, copies=copies,
+                                  copy_index=index,
+                                  **dict(fields, name=safe_stem(f"{stem}-copy{index}")))
+            log.info("job %d queued: %s, copy %d of %d (prints job %d's G-code)", copy.id, name,
+                     index, copies, job.id)
+            self._emit("queued", copy)
+        with self._cv:
+            self._cv.notify_all()
+
+    def _claim_copy(self, path: Path, sidecar: Path | None, printer: str | None,
+                    profile: str | None, index: int) -> Path:
+        """A claim folder of its own for a copy, holding the file (and its
+        sidecar) as hard links, copies where links cannot be made."""
+        holder = self.paths.claimed / (printer or SHARED) / (
+            f"{time.time_ns():x}-{os.getpid()}-copy{index}" + (f"+{profile}" if profile else ""))
+        holder.mkdir(parents=True)
+        for item in (path, sidecar):
+            if item is None:
+                continue
+            try:
+                os.link(item, holder / item.name)
+            except OSError:
+                shutil.copy2(item, holder / item.name)
+        return holder / path.name
+
+    def _base_config(self, printer: str | None, profile: str | None) -> Config:
+        """The profile a job of the inbox folder (printer, profile) slices
+        with before its sidecar: the folder's, the printer's, or the main one."""
+        slot = next((s for s in self.printers if s.name == printer), None)
+        if slot is None:
+            return self.printers[0].config if self.printers else self.config
+        return slot.profiles.get(profile, slot.config) if profile else slot.config
+
+    def _emit(self, kind: str, job: Job, **extra) -> None:
+        """One notification event (see :mod:`daemon.notify`) for ``job``."""
+        result = job.result or {}
+        self.notifier.emit(
+            kind, job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
+            reason=job.reason, job_state=job.state, outcome=job.outcome_path,
+            profile=job.profile, copy=f"{job.copy_index}/{job.copies}" if job.copies else None,
+            layer_height_mm=result.get("layer_height_mm"),
+            estimated_time_s=result.get("estimated_time_s"), **extra)
 
     # -- slicing -----------------------------------------------------------------
 
@@ -314,21 +427,82 @@ class Service:
             if other.printer in load:
                 load[other.printer] += 1
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
+                                                 + (s.bed_wait is not None)
                                                  + (s.offline_reason is not None) * 1000,
                                                  s.index))
 
     def _slicer_loop(self) -> None:
         while not self._stopping.is_set():
             with self._cv:
-                queued = self.store.list(states=[J.QUEUED], limit=1)
-                if not queued:
+                job = self._next_to_slice()
+                if job is None:
                     self._cv.wait(1.0)
                     continue
-            self._slice(queued[0])
+            self._slice(job)
+
+    def _next_to_slice(self) -> Job | None:
+        """The first queued job in queue order that can go now: a copy waits
+        for its first job's G-code (and takes it when it is there)."""
+        for job in self.store.queue([J.QUEUED]):
+            if job.parent_id is None:
+                return job
+            parent = self.store.get(job.parent_id)
+            if parent.state in (J.QUEUED, J.OPTIMIZING, J.SLICING):
+                continue
+            if parent.state == J.FAILED and parent.print_json is None:
+                failed = self.store.transition(
+                    job.id, J.FAILED, expect=[J.QUEUED],
+                    reason=f"copy {job.copy_index} of {job.copies} of job {parent.id}, which "
+                           f"failed: {parent.reason}")
+                self._finalize(failed)
+                self._emit("failed", self.store.get(job.id))
+                continue
+            if self._take_parent_gcode(job, parent):
+                continue
+            return job          # its first job's G-code is gone: slice its own file
+        return None
+
+    def _take_parent_gcode(self, copy: Job, parent: Job) -> bool:
+        """Make ``copy`` ready with a hard link to ``parent``'s G-code; False
+        when that G-code is not (or no longer) there."""
+        if not parent.gcode_path or not os.path.isfile(parent.gcode_path):
+            return False
+        job_dir = self.outcomes.job_dir(copy.id)
+        job_dir.mkdir(exist_ok=True)
+        target = job_dir / f"{copy.name}.copy.gcode"
+        if parent.kind == "gcode":
+            target = Path(copy.work_path)       # the file itself, linked with the claim
+        else:
+            try:
+                target.unlink(missing_ok=True)
+                os.link(parent.gcode_path, target)
+            except OSError:
+                shutil.copy2(parent.gcode_path, target)
+        try:
+            self.store.transition(copy.id, J.READY, expect=[J.QUEUED], gcode_path=str(target),
+                                  result_json=parent.result_json, printer=parent.printer,
+                                  note=f"copy {copy.copy_index} of {copy.copies}: prints job "
+                                       f"{parent.id}'s G-code")
+        except TransitionError:
+            return True         # cancelled meanwhile
+        log.info("job %d %s: copy %d of %d ready for %s (job %d's G-code)", copy.id,
+                 copy.source_name, copy.copy_index, copy.copies, parent.printer, parent.id)
+        return True
 
     def _slice(self, job: Job) -> None:
         slot = self._pick_printer(job)
         config = slot.config if slot else self.config
+        if slot is not None and job.profile:
+            config = slot.profiles.get(job.profile, config)
+        options = job.options
+        try:
+            config = job_config(config, options, f"{job.name}.yaml") if options else config
+        except SidecarError as exc:     # checked at intake; this printer's profile refuses it
+            failed = self.store.transition(job.id, J.FAILED, expect=[J.QUEUED], reason=str(exc),
+                                           printer=slot.name if slot else None)
+            self._finalize(failed)
+            self._emit("failed", self.store.get(job.id))
+            return
         first = J.OPTIMIZING if job.kind == "model" else J.QUEUED
         try:
             job = self.store.transition(job.id, first, expect=[J.QUEUED],
@@ -342,7 +516,9 @@ class Service:
                       else Path(job.work_path))
         request = WorkRequest(job_id=job.id, kind=job.kind, input_path=job.work_path,
                               display_name=job.source_name, gcode_path=str(gcode_path),
-                              config=config)
+                              config=config,
+                              orientation=options.get("orientation", "optimize"),
+                              layer_height_mm=options.get("layer_height_mm"))
         self._slicing_job, self._slicing_stage = job.id, first
         log.info("job %d %s: %s%s", job.id, job.source_name,
                  "optimizing" if job.kind == "model" else "checking G-code",
@@ -375,11 +551,16 @@ class Service:
                 log.info("job %d %s: sliced in %.1f s (no printer): done", job.id,
                          job.source_name, outcome.seconds)
                 self._finalize(job)
+                self._emit("done", self.store.get(job.id))
             else:
                 self.store.transition(job.id, J.READY, gcode_path=str(gcode_path),
                                       result_json=result)
                 log.info("job %d %s: ready for %s (%.1f s)", job.id, job.source_name, slot.name,
                          outcome.seconds)
+                parent = self.store.get(job.id)
+                for copy in self.store.queue([J.QUEUED]):
+                    if copy.parent_id == job.id:
+                        self._take_parent_gcode(copy, parent)
                 with self._cv:
                     self._cv.notify_all()
         elif outcome.status == CANCELLED and self._stopping.is_set():
@@ -390,15 +571,17 @@ class Service:
             job = self.store.transition(job.id, J.CANCELLED, reason=f"{job.source_name}: "
                                                                     f"cancelled while slicing")
             self._finalize(job)
+            self._emit("cancelled", self.store.get(job.id))
         else:
             job = self.store.transition(job.id, J.FAILED, reason=outcome.reason)
             log.warning("job %d failed: %s", job.id, job.reason)
             self._finalize(job)
+            self._emit("failed", self.store.get(job.id))
 
     # -- printing ----------------------------------------------------------------
 
     def _next_ready(self, slot: PrinterSlot) -> Job | None:
-        for job in self.store.list(states=[J.READY]):
+        for job in self.store.queue([J.READY]):
             if job.printer == slot.name:
                 return job
         return None
@@ -419,12 +602,37 @@ class Service:
             self._print(slot, job)
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
+        self._busy.add(slot.name)       # from the gate's shutting to the eject's end
+        try:
+            self._print_one(slot, job)
+        finally:
+            self._busy.discard(slot.name)
+
+    def _print_one(self, slot: PrinterSlot, job: Job) -> None:
+        if slot.gated():
+            # shut the gate before the first line: a kill during the print
+            # leaves the printer waiting (a part is on the bed)
+            note = f"job {job.id} {job.source_name} printed on it"
+            self.store.set_bed_waiting(slot.name, job.id, note)
+            slot.bed_wait = {"job": job.id, "since": time.time(), "note": note}
         try:
             job = self.store.transition(job.id, J.PRINTING, expect=[J.READY])
         except TransitionError:
+            self._open_gate(slot)
             return
         log.info("job %d %s: printing on %s", job.id, job.source_name, slot.name)
-        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job))
+        self._emit("printing", job)
+        step = self.settings.progress_percent
+        passed = [0]
+
+        def on_progress(percent: float) -> None:
+            # one event per step crossed, each with its own percentage (0 < k * step < 100)
+            while step > 0 and (passed[0] + 1) * step <= percent and (passed[0] + 1) * step < 100:
+                passed[0] += 1
+                self._emit("progress", job, progress_percent=round(passed[0] * step, 6))
+
+        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job),
+                                on_progress if step > 0 and self.notifier.enabled else None)
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":
@@ -443,8 +651,48 @@ class Service:
                  f" ({reason})" if reason and new != J.DONE else
                  f" in {result.get('seconds', 0):.1f} s")
         self._finalize(job)
+        job = self.store.get(job.id)
+        self._emit(new, job)
         if result.get("link_lost"):
             slot.disconnect()
+        if new == J.DONE and slot.entry.eject_gcode:
+            self._eject(slot, job)
+        if slot.bed_wait is not None:
+            log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
+                     slot.name, slot.name)
+            self._emit(WAITING_FOR_BED_CLEAR, job)
+
+    def _eject(self, slot: PrinterSlot, job: Job) -> None:
+        """Stream the printer's ``eject_gcode`` after ``job``; with
+        ``auto_start`` the gate opens when it ran to its end, and stays shut
+        otherwise (a person looks first)."""
+        height = (job.result or {}).get("height_mm")
+        path = self.paths.work / f"eject-{slot.name}.gcode"
+        path.write_text(slot.eject_text(height) + "\n", encoding="utf-8")
+        if slot.link is None and not slot.connect(self.paths.work):
+            log.warning("printer %s: eject G-code not sent (printer unreachable); waiting for "
+                        "bed clear", slot.name)
+            return
+        log.info("printer %s: ejecting job %d's part (printers.eject_gcode)", slot.name, job.id)
+        result = slot.print_job(job.id, str(path), self.paths.work / f"eject-{slot.name}.log")
+        if result.get("state") == "done" and slot.entry.auto_start:
+            self._open_gate(slot)
+        elif result.get("state") == "done":
+            log.info("printer %s: part ejected; waiting for bed clear (auto_start: false)",
+                     slot.name)
+        else:
+            log.warning("printer %s: eject G-code %s: %s; waiting for bed clear", slot.name,
+                        result.get("state"), result.get("message") or "")
+        if result.get("link_lost"):
+            slot.disconnect()
+
+    def _open_gate(self, slot: PrinterSlot) -> bool:
+        """The printer's bed is clear; False if it was not waiting."""
+        was = self.store.clear_bed(slot.name) or slot.bed_wait is not None
+        slot.bed_wait = None
+        with self._cv:
+            self._cv.notify_all()
+        return was
 
     # -- outcomes ----------------------------------------------------------------
 
@@ -471,10 +719,68 @@ class Service:
             return self._pause_resume(cmd, job_id)
         if cmd == "cancel":
             return self._cancel(job_id)
+        if cmd == "ready":
+            return self._ready(request.get("printer"))
+        if cmd == "queue":
+            return {"ok": True, "queue": queue_rows(self.store, [s.status() for s in self.printers])}
+        if cmd == "move":
+            if job_id is None:
+                return {"ok": False, "error": "name the job to move"}
+            try:
+                where = self.store.move(job_id, int(request.get("position", 0)))
+            except (QueueError, TypeError, ValueError) as exc:
+                return {"ok": False, "error": str(exc)}
+            with self._cv:
+                self._cv.notify_all()
+            log.info("job %d: moved to queue position %d", job_id, where)
+            return {"ok": True, "message": f"job {job_id} is now at queue position {where}"}
+        if cmd == "retry":
+            if job_id is None:
+                return {"ok": False, "error": "name the job to retry"}
+            old = self.store.get(job_id)
+            try:
+                job = retry_job(self.store, self.paths.claimed, job_id,
+                                self._base_config(old.inbox_printer, old.profile))
+            except QueueError as exc:
+                return {"ok": False, "error": str(exc)}
+            log.info("job %d queued: %s, a retry of job %d", job.id, job.source_name, job_id)
+            self._emit("queued", job)
+            with self._cv:
+                self._cv.notify_all()
+            return {"ok": True, "message": f"job {job_id} queued again as job {job.id}",
+                    "job": job.id}
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
+    def _ready(self, name: str | None) -> dict:
+        """``slicerd ready [PRINTER]``: a person says the bed is clear."""
+        if name:
+            slot = next((s for s in self.printers if s.name == name), None)
+            if slot is None:
+                return {"ok": False, "error": f"no printer {name!r}; printers: "
+                                              f"{', '.join(s.name for s in self.printers) or 'none'}"}
+        else:
+            waiting = [s for s in self.printers if s.bed_wait is not None
+                       and s.job_id is None and s.name not in self._busy]
+            if not waiting:
+                return {"ok": True, "message": "no printer is waiting for bed clear"}
+            if len(waiting) > 1:
+                return {"ok": False, "error": "name the printer: "
+                                              f"{', '.join(s.name for s in waiting)} wait for "
+                                              f"bed clear"}
+            slot = waiting[0]
+        if slot.job_id is not None or slot.name in self._busy:
+            job = slot.job_id or (slot.bed_wait or {}).get("job")
+            return {"ok": False, "error": f"printer {slot.name} is printing job {job}; say "
+                                          f"ready once that print has ended and its bed is "
+                                          f"clear"}
+        if not self._open_gate(slot):
+            return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
+        log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
+        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"}
+
     def status(self) -> dict[str, Any]:
-        printers = [slot.status() for slot in self.printers]
+        printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
+                         bed_wait=slot.bed_wait) for slot in self.printers]
         active = [j.summary() for j in self.store.list(states=J.ACTIVE)]
         for item in active:
             if item["id"] == self._slicing_job:
@@ -519,6 +825,7 @@ class Service:
                                             reason=f"{job.source_name}: cancelled before "
                                                    f"{'printing' if job.state == J.READY else 'slicing'}")
                 self._finalize(job)
+                self._emit("cancelled", self.store.get(job_id))
                 return {"ok": True, "message": f"cancelled job {job_id}"}
             except TransitionError:
                 job = self.store.get(job_id)
@@ -532,6 +839,9 @@ class Service:
         return {"ok": False, "error": f"job {job_id} is {job.state}; try again"}
 
 
+# claim folders made by the daemon itself (copies, retries), not by the inbox
+_DERIVED_HOLDER = re.compile(r"-(copy\d+|retry)$")
+
 # .gcode files up to this size are checked in the daemon; larger ones in a
 # limited child like models (the check holds the file's commands in memory)
 _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
@@ -539,13 +849,3 @@ _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
                  "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
-
-
-def _sha256_nofollow(path: Path) -> str:
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
-    digest = hashlib.sha256()
-    with os.fdopen(fd, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
