@@ -40,6 +40,9 @@ _FLAT_CELLS = 90
 _FACE_REACH = math.tan(math.radians(45.0 - 2.0))   # faces within ~2 degrees of P's cap
 # directions whose extremes bound the inner polytope of the hull prefilter
 _HULL_PREFILTER = 24
+# a facet whose every vertex is this close to the part's lowest point lies on the
+# bed (a tenth of the thinnest first layer a printer would use)
+BED_CONTACT_MM = 0.01
 
 
 def directions_from_angles(theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
@@ -299,6 +302,20 @@ def _fibonacci_sphere(count: int) -> np.ndarray:
     r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
     phi = i * math.pi * (3.0 - math.sqrt(5.0))
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def bed_contact_mm2(mesh: Mesh, direction, flat_tolerance_deg: float,
+                    within_mm: float = BED_CONTACT_MM) -> float:
+    """Area of the facets that lie on the bed when ``direction`` points up: facing
+    down within ``flat_tolerance_deg`` (at least 0.5 degree) and every vertex
+    within ``within_mm`` of the part's lowest point. The slow obvious path."""
+    p = np.asarray(direction, dtype=np.float64)
+    p = p / np.linalg.norm(p)
+    tol = math.radians(max(flat_tolerance_deg, 0.5))
+    height = mesh.vertices @ p
+    down = np.flatnonzero(mesh.face_normals @ p < -math.cos(tol))
+    low = height[mesh.faces[down]].max(axis=1) <= height.min() + within_mm
+    return float(mesh.face_areas[down[low]].sum())
 
 
 def evaluate(mesh: Mesh, direction, layer_height_mm: float, settings: ObjectiveSettings

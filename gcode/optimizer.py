@@ -400,6 +400,18 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
         if not problem.fit.feasible(np.atleast_2d(direction), np.array([height]))[0]:
             raise _does_not_fit(mesh, printer)
     direction = _bed_side_down(mesh, direction, objective)
+    snapped = direction
+    if optimizer.polish:
+        snapped = snap_to_bed_face(mesh, direction, objective.flat_tolerance_deg,
+                                   problem.model.hull, bed_only=True)
+    if snapped is not direction:
+        # eq. 9 calls the face flat anywhere within the tolerance; the bed needs
+        # it exactly: the face's own normal, at its own best h
+        _, h = exact_at_best_h(problem, snapped)
+        fits = problem.fit is None or problem.fit.feasible(
+            np.atleast_2d(snapped), problem.model.height(snapped))[0]
+        if fits:
+            direction, layer_height = snapped, float(h[0])
     seconds = time.perf_counter() - start
     return _orientation(mesh, direction, layer_height, objective, printer,
                         evaluations=evaluations, seconds=seconds,
@@ -468,13 +480,52 @@ def _bed_side_down(mesh: Mesh, direction: np.ndarray, objective: ObjectiveSettin
     return d
 
 
+def snap_to_bed_face(mesh: Mesh, direction: np.ndarray, flat_tolerance_deg: float,
+                     hull: np.ndarray, bed_only: bool = False) -> np.ndarray:
+    """The build direction exactly opposite a flat face that lies within
+    ``flat_tolerance_deg`` of facing straight down; ``direction`` itself (the
+    same object) when none does.
+
+    A face is a group of facets with one normal (to 1e-6). Among the groups in
+    the tolerance, the one with the most area on the bed (its plane is the
+    part's extreme along its normal, within 1e-4 mm) wins; when none touches
+    the bed, the largest (unless ``bed_only``). Its normal is the area-weighted mean of its facets',
+    so an axis-aligned face gives components exactly 0 and +-1 (components
+    below 1e-12, rounding noise of the normals, are 0). ``hull``
+    (m, 3) are the convex-hull vertices.
+    """
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    tol = math.radians(max(flat_tolerance_deg, 1e-3))
+    rows = np.flatnonzero(mesh.face_normals @ d < -math.cos(tol))
+    if not len(rows):
+        return direction
+    normals, areas = mesh.face_normals[rows], mesh.face_areas[rows]
+    offset = np.einsum("ij,ij->i", normals, mesh.vertices[mesh.faces[rows, 0]])
+    on_bed = offset >= (normals @ hull.T).max(axis=1) - 1e-4
+    _, group = np.unique(np.round(normals * 1e6).astype(np.int64), axis=0, return_inverse=True)
+    group = group.ravel()
+    bed_area = np.bincount(group, weights=areas * on_bed)
+    if bed_only and bed_area.max() <= 0:
+        return direction
+    best = int(np.argmax(bed_area if bed_area.max() > 0 else np.bincount(group, weights=areas)))
+    mine = group == best
+    n = (normals[mine] * areas[mine, None]).sum(axis=0)
+    snapped = -n / np.linalg.norm(n)
+    snapped[np.abs(snapped) < 1e-12] = 0.0      # rounding noise of the facet normals
+    snapped = snapped / np.linalg.norm(snapped) + 0.0     # + 0.0: no negative zeros
+    if np.array_equal(snapped, d):
+        return direction
+    return snapped
+
+
 def _orientation(mesh: Mesh, direction: np.ndarray, layer_height_mm: float,
                  objective: ObjectiveSettings, printer: PrinterSettings, *, evaluations: int,
                  seconds: float, history: tuple[float, ...], method: str) -> Orientation:
     from gcode.objective import evaluate as exact_evaluate
 
     d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
+    d = d / np.linalg.norm(d) + 0.0        # + 0.0: no negative zeros
     dv, t, y, height = exact_evaluate(mesh, d, layer_height_mm, objective)
     t1, t2 = angles_from_directions(d)
     return Orientation(direction=(float(d[0]), float(d[1]), float(d[2])),
