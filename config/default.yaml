@@ -23,9 +23,19 @@ mesh:
   merge_tolerance_mm: 1.0e-05   # vertices closer than this are one vertex
 
 objective:
-  k1: 0.6   # weight of the volume error (mm^3)
-  k2: 0.4   # weight of the layer count
+  form: "printable"   # paper: Y = k1 dV + k2 T (eq. 1); printable: Y in seconds of print time with quality, support and bed contact
+  k1: 0.6   # paper form: weight of the volume error (mm^3)
+  k2: 0.4   # paper form: weight of the layer count
   flat_tolerance_deg: 0.5   # facets this close to a layer plane make no step (eq. 9)
+  quality_s_mm3: 15.0   # printable: print seconds worth 1 mm^3 less surface error (staircase dV and the extrusions' rounded edges); higher = thinner layers
+  overhang_angle_deg: 50.0   # printable: facets overhanging more than this from vertical need support
+  support_s_mm3: 0.05   # printable: seconds charged per mm^3 of estimated support region beyond its print time (material, removal, scars)
+  bed_contact_s_mm2: 2.0   # printable: seconds credited per mm^2 of flat face on the bed, up to bed_contact_target_mm2
+  bed_contact_target_mm2: 100.0   # printable: bed contact beyond this earns nothing more; less is warned
+  layer_time_s: 1.55   # printable time: seconds per layer (layer change, travel, retraction)
+  surface_time_s_mm: 0.052   # printable time: seconds per mm^2 of surface per mm of layer height (walls: perimeters / wall speed)
+  volume_time_s_mm2: 0.0104   # printable time: seconds per mm^3 of part per mm of layer height (infill and skins)
+  support_time_s_mm2: 0.0074   # printable time: seconds per mm^3 of support region per mm of layer height (support at ~20 % density)
 
 optimizer:
   iterations: 200   # GSO iterations

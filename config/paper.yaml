@@ -3,8 +3,10 @@
 #   population 20, initial head angle pi/4, a = round(sqrt(s + 1)) (s = 3 variables),
 #   omega_max = pi / a^2, gamma_max = pi / (2 a^2).
 # No Z snapping and no build-volume constraint: the paper has neither.
+# objective.form: paper keeps eq. 1 (the default profile's objective is in seconds).
 # Use: slicerd optimize MODEL --config config/paper.yaml
 objective:
+  form: paper   # eq. 1 exactly: Y = k1 dV + k2 T
   k1: 0.6
   k2: 0.4
   flat_tolerance_deg: 0.5

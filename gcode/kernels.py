@@ -10,10 +10,18 @@ only callers.
 Arrays travel in three tuples (numba types them like structs):
 
 * ``facets`` = (normals (s, 3), normals_t (3, s), areas (s,), flat_cos,
-  flat_start (6 c c + 1,), flat_facets, flat_bounds (c + 1,), vectors (3, b)):
-  the facets (transposed too, for the loops that run over all of them), the
-  CSR hash of the facets by normal cell for the flat tolerance of eq. 9, and
-  the sum of A_j N_j per normal bin for the search loop's S;
+  flat_start (6 c c + 1,), flat_facets, flat_bounds (c + 1,), vectors (3, b),
+  centres_t (3, s), moments (10, b)): the facets (transposed too, for the
+  loops that run over all of them), the CSR hash of the facets by normal cell
+  for the flat tolerance of eq. 9, the sum of A_j N_j per normal bin for the
+  search loop's S, the facets' centroids, and per bin sum A_j N_j g_j^T
+  (row-major, 9) and |sum A_j N_j| for the search loop's support estimate;
+* ``coef`` = (k1, a_height, c_0, a_support, s_support, b_contact,
+  contact_target, s_add, sin_overhang, contact_within_mm, printable): the
+  objective Y = k1 h (S + s_add) / 2 + (a_height H + c_0 + a_support U) / h
+  + s_support U - b_contact min(C, contact_target), U the support estimate and
+  C the bed contact (both computed only when ``printable``; the paper's eq. 1
+  is (k1, k2, 0, ...));
 * ``hull`` = (points_t (3, m), adj_start (m + 1,), adj, start_vertex, bounds):
   the convex-hull vertices, their edges (CSR), and per cell of a coarse cube
   map of directions the vertex farthest along the cell's centre. The height
@@ -105,6 +113,40 @@ def bin_vectors(normals, areas, bounds):
 
 
 @njit(cache=True)
+def bin_moments(normals, areas, centres, bounds):
+    """Per non-empty cube-map cell (in :func:`bin_vectors`' order): sum A_j N_j g_j^T
+    (row-major, 9 rows) and |sum A_j N_j| (row 9): (s, 3), (s,), (s, 3) -> (10, b).
+    ``bounds`` empty (length < 2): one bin per facet."""
+    if len(bounds) < 2:
+        out = np.empty((10, len(areas)))
+        for f in range(len(areas)):
+            for i in range(3):
+                for j in range(3):
+                    out[3 * i + j, f] = areas[f] * normals[f, i] * centres[f, j]
+            out[9, f] = areas[f] * math.sqrt(normals[f, 0] ** 2 + normals[f, 1] ** 2
+                                             + normals[f, 2] ** 2)
+        return out
+    bins = len(bounds) - 1
+    acc = np.zeros((6 * bins * bins, 12))
+    used = np.zeros(6 * bins * bins, dtype=np.bool_)
+    for f in range(len(areas)):
+        face, i, j = cube_cell(normals[f, 0], normals[f, 1], normals[f, 2], bounds)
+        cell = (face * bins + i) * bins + j
+        used[cell] = True
+        for a in range(3):
+            for b in range(3):
+                acc[cell, 3 * a + b] += areas[f] * normals[f, a] * centres[f, b]
+            acc[cell, 9 + a] += areas[f] * normals[f, a]
+    rows = acc[used]
+    out = np.empty((10, len(rows)))
+    for r in range(len(rows)):
+        for k in range(9):
+            out[k, r] = rows[r, k]
+        out[9, r] = math.sqrt(rows[r, 9] ** 2 + rows[r, 10] ** 2 + rows[r, 11] ** 2)
+    return out
+
+
+@njit(cache=True)
 def flat_hash(normals, bounds, reach):
     """CSR of facets by normal cell: each facet on its own cube face and on every
     other face whose axis component is at least ``reach`` times its largest.
@@ -171,8 +213,8 @@ def _climb(px, py, pz, v, xs, ys, zs, adj_start, adj):
 
 
 @njit(cache=True)
-def _height(px, py, pz, hull):
-    """Extent of the hull along P (max - min of P . x over its vertices)."""
+def _extent(px, py, pz, hull):
+    """(min, max) of P . x over the hull's vertices."""
     points_t, adj_start, adj, start_vertex, bounds = hull
     xs, ys, zs = points_t[0], points_t[1], points_t[2]
     g = len(bounds) - 1
@@ -180,6 +222,13 @@ def _height(px, py, pz, hull):
     hi = _climb(px, py, pz, start_vertex[(face * g + i) * g + j], xs, ys, zs, adj_start, adj)
     face, i, j = cube_cell(-px, -py, -pz, bounds)
     lo = -_climb(-px, -py, -pz, start_vertex[(face * g + i) * g + j], xs, ys, zs, adj_start, adj)
+    return lo, hi
+
+
+@njit(cache=True)
+def _height(px, py, pz, hull):
+    """Extent of the hull along P (max - min of P . x over its vertices)."""
+    lo, hi = _extent(px, py, pz, hull)
     return hi - lo
 
 
@@ -187,7 +236,7 @@ def _height(px, py, pz, hull):
 def _flat_cut(px, py, pz, facets):
     """sum A_j |N_j . P| over the facets within the flat tolerance of +-P, looked
     up in P's cell and its eight neighbours on P's cube face (and so for -P)."""
-    normals, _, areas, flat_cos, flat_start, flat_facets, bounds, _ = facets
+    normals, _, areas, flat_cos, flat_start, flat_facets, bounds, _, _, _ = facets
     cells = len(bounds) - 1
     cut = 0.0
     for sign in (1.0, -1.0):
@@ -229,6 +278,105 @@ def _stepped(px, py, pz, exact, facets):
     if exact:
         return _exact_stepped(px, py, pz, facets[1], facets[2], facets[3])
     return _binned_stepped(px, py, pz, facets[7]) - _flat_cut(px, py, pz, facets)
+
+
+@njit(cache=True, fastmath=True)
+def _exact_support(px, py, pz, lo, normals_t, areas, centres_t, sin_a):
+    """sum A_j |N_j . P| (P . g_j - lo) over the facets facing down more steeply
+    than the overhang angle (N_j . P < -sin_a): the volume between them and the
+    bed, P . g_j the centroid's height."""
+    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
+    gx, gy, gz = centres_t[0], centres_t[1], centres_t[2]
+    u = 0.0
+    for f in range(len(areas)):
+        c = xs[f] * px + ys[f] * py + zs[f] * pz
+        if c < -sin_a:
+            u -= areas[f] * c * (gx[f] * px + gy[f] * py + gz[f] * pz - lo)
+    return u
+
+
+@njit(cache=True, fastmath=True)
+def _binned_support(px, py, pz, lo, vectors, moments, sin_a):
+    """The support estimate over normal bins: a bin whose summed normal V_b faces
+    down beyond the overhang angle counts -P^T M_b P + lo V_b . P, M_b = sum
+    A_j N_j g_j^T (exact for a bin whose facets all face down beyond it)."""
+    u = 0.0
+    for b in range(moments.shape[1]):
+        vp = vectors[0, b] * px + vectors[1, b] * py + vectors[2, b] * pz
+        if vp < -sin_a * moments[9, b]:
+            ptmp = (px * (moments[0, b] * px + moments[1, b] * py + moments[2, b] * pz)
+                    + py * (moments[3, b] * px + moments[4, b] * py + moments[5, b] * pz)
+                    + pz * (moments[6, b] * px + moments[7, b] * py + moments[8, b] * pz))
+            u += lo * vp - ptmp
+    return u
+
+
+@njit(cache=True)
+def _exact_contact(px, py, pz, lo, normals_t, areas, centres_t, flat_cos, within):
+    """Area of the facets within the flat tolerance of facing down whose centroid
+    lies within ``within`` mm of the bed."""
+    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
+    gx, gy, gz = centres_t[0], centres_t[1], centres_t[2]
+    contact = 0.0
+    for f in range(len(areas)):
+        if xs[f] * px + ys[f] * py + zs[f] * pz < -flat_cos:
+            if gx[f] * px + gy[f] * py + gz[f] * pz - lo <= within:
+                contact += areas[f]
+    return contact
+
+
+@njit(cache=True)
+def _hashed_contact(px, py, pz, lo, facets, within):
+    """:func:`_exact_contact` through the flat hash (the cells around -P)."""
+    normals, _, areas, flat_cos, flat_start, flat_facets, bounds, _, centres_t, _ = facets
+    cells = len(bounds) - 1
+    contact = 0.0
+    face, i, j = cube_cell(-px, -py, -pz, bounds)
+    for ii in range(max(i - 1, 0), min(i + 2, cells)):
+        for jj in range(max(j - 1, 0), min(j + 2, cells)):
+            cell = (face * cells + ii) * cells + jj
+            for e in range(flat_start[cell], flat_start[cell + 1]):
+                f = flat_facets[e]
+                if normals[f, 0] * px + normals[f, 1] * py + normals[f, 2] * pz < -flat_cos:
+                    if (centres_t[0, f] * px + centres_t[1, f] * py + centres_t[2, f] * pz
+                            - lo <= within):
+                        contact += areas[f]
+    return contact
+
+
+@njit(cache=True)
+def _terms(px, py, pz, exact, facets, hull, coef):
+    """(S, H, support estimate, bed contact) at P; the last two are 0 unless
+    ``coef`` is the printable form."""
+    s = _stepped(px, py, pz, exact, facets)
+    lo, hi = _extent(px, py, pz, hull)
+    support = 0.0
+    contact = 0.0
+    if coef[10] > 0.0:
+        if exact:
+            support = _exact_support(px, py, pz, lo, facets[1], facets[2], facets[8], coef[8])
+            contact = _exact_contact(px, py, pz, lo, facets[1], facets[2], facets[8],
+                                     facets[3], coef[9])
+        else:
+            support = _binned_support(px, py, pz, lo, facets[7], facets[9], coef[8])
+            contact = _hashed_contact(px, py, pz, lo, facets, coef[9])
+    return s, hi - lo, support, contact
+
+
+@njit(cache=True)
+def terms_y(s, height, support, contact, h, coef):
+    """Y at layer height h from the terms (see ``coef`` in the module docstring);
+    for the paper's coefficients exactly k1 * 0.5 * h * S + k2 * H / h."""
+    return (coef[0] * 0.5 * h * (s + coef[7])
+            + (coef[1] * height + coef[2] + coef[3] * support) / h
+            + coef[4] * support - coef[5] * min(contact, coef[6]))
+
+
+@njit(cache=True)
+def terms_best_h(s, height, support, coef, h_min, h_max, z_step):
+    """The h minimising :func:`terms_y` (as :func:`best_h`)."""
+    return best_h(s + coef[7], coef[1] * height + coef[2] + coef[3] * support, coef[0], 1.0,
+                  h_min, h_max, z_step)
 
 
 @njit(cache=True)
@@ -304,6 +452,18 @@ def best_h(s, height, k1, k2, h_min, h_max, z_step):
 # batches of directions (k, 3)
 
 @njit(cache=True)
+def terms(directions, exact, facets, hull, coef):
+    """(S, H, support estimate, bed contact) for each direction (k, 3)."""
+    k = len(directions)
+    out = np.empty((4, k))
+    for r in range(k):
+        s, height, support, contact = _terms(directions[r, 0], directions[r, 1],
+                                             directions[r, 2], exact, facets, hull, coef)
+        out[0, r], out[1, r], out[2, r], out[3, r] = s, height, support, contact
+    return out
+
+
+@njit(cache=True)
 def stepped_height(directions, exact, facets, hull):
     """(S, H): S on every facet (``exact``) or the search loop's binned S less
     the flat cut; H the hull's height."""
@@ -372,27 +532,26 @@ def _keep_inside(x, h_min, h_max):
 
 
 @njit(cache=True)
-def _gso_y(x, k1, k2, exact, facets, hull, fit):
+def _gso_y(x, coef, exact, facets, hull, fit):
     st1 = math.sin(x[0])
     px, py, pz = st1 * math.cos(x[1]), st1 * math.sin(x[1]), math.cos(x[0])
-    s = _stepped(px, py, pz, exact, facets)
-    height = _height(px, py, pz, hull)
+    s, height, support, contact = _terms(px, py, pz, exact, facets, hull, coef)
     if not _fits(px, py, pz, height, fit):
         return np.inf
-    return k1 * 0.5 * x[2] * s + k2 * height / x[2]
+    return terms_y(s, height, support, contact, x[2], coef)
 
 
 @njit(cache=True)
-def _evaluate(batch, out, k1, k2, h_min, h_max, exact, facets, hull, fit):
+def _evaluate(batch, out, coef, h_min, h_max, exact, facets, hull, fit):
     """Fold each row of ``batch`` into the bounds and evaluate it into ``out``."""
     for r in range(len(batch)):
         _keep_inside(batch[r], h_min, h_max)
-        out[r] = _gso_y(batch[r], k1, k2, exact, facets, hull, fit)
+        out[r] = _gso_y(batch[r], coef, exact, facets, hull, fit)
 
 
 @njit(cache=True)
 def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max, d_max,
-        h_min, h_max, k1, k2, exact, facets, hull, fit):
+        h_min, h_max, coef, exact, facets, hull, fit):
     """GSO on the search-loop objective (``exact``: on every facet).
 
     ``x (n, 3)`` the start positions, ``heads (n, 2)``;
@@ -406,7 +565,7 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
     seen_x = np.empty((n + iterations * (n + 2), 3))
     seen_y = np.empty(n + iterations * (n + 2))
     fitness = np.empty(n)
-    _evaluate(x, fitness, k1, k2, h_min, h_max, exact, facets, hull, fit)
+    _evaluate(x, fitness, coef, h_min, h_max, exact, facets, hull, fit)
     seen_x[:n] = x
     seen_y[:n] = fitness
     seen = n
@@ -457,7 +616,7 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
             batch[row, 1] = x[i, 1] + dist * math.sin(h0) * math.cos(h1)
             batch[row, 2] = x[i, 2] + dist * math.sin(h1)
         base += 2 * n_rangers
-        _evaluate(batch, batch_y, k1, k2, h_min, h_max, exact, facets, hull, fit)
+        _evaluate(batch, batch_y, coef, h_min, h_max, exact, facets, hull, fit)
         seen_x[seen:seen + n + 2] = batch
         seen_y[seen:seen + n + 2] = batch_y
         seen += n + 2
@@ -490,19 +649,50 @@ def gso(x, heads, uniforms, normals_rand, n_scroungers, a, omega_max, gamma_max,
 # polish: pattern search on the exact objective with h = h*(P)
 
 @njit(cache=True)
-def _local_split(cx, cy, cz, radius, cap_cos, facets, band, cap):
+def _local_split(cx, cy, cz, radius, cap_cos, facets, band, cap, coef, support_band, moment):
     """For directions within ``radius`` of C: the facets far from C's equator keep
     their sign, so their sum A |N . P| is V . P. Returns (V, band count, cap
-    count) and fills ``band`` (4, s) with the normals and areas of the facets
-    near the equator (summed one by one) and ``cap`` with those the flat
-    tolerance may cut (taken off one by one)."""
-    normals, _, areas, _, _, _, _, _ = facets
+    count, support band count) and fills ``band`` (4, s) with the normals and
+    areas of the facets near the equator (summed one by one) and ``cap`` (7, s)
+    with those the flat tolerance may cut (taken off one by one; with their
+    centroids, for the bed contact).
+
+    Printable form: the facets that face down beyond the overhang angle at every
+    such P sum to ``moment`` (M = sum A N g^T, 9, then sum A N, 3; the support is
+    lo V . P - P^T M P), those near the angle go to ``support_band`` (7, s)."""
+    normals, _, areas, _, _, _, _, _, centres_t, _ = facets
     edge = math.sin(radius)
     vx = vy = vz = 0.0
-    nb = nc = 0
+    nb = nc = ns = 0
+    sin_a = coef[8]
+    printable = coef[10] > 0.0
+    for k in range(12):
+        moment[k] = 0.0
     for f in range(len(areas)):
         x, y, z, area = normals[f, 0], normals[f, 1], normals[f, 2], areas[f]
         t = x * cx + y * cy + z * cz
+        if printable:
+            if abs(t + sin_a) <= edge:
+                support_band[0, ns], support_band[1, ns], support_band[2, ns] = x, y, z
+                support_band[3, ns] = area
+                support_band[4, ns] = centres_t[0, f]
+                support_band[5, ns] = centres_t[1, f]
+                support_band[6, ns] = centres_t[2, f]
+                ns += 1
+            elif t < -sin_a:
+                g0, g1, g2 = centres_t[0, f], centres_t[1, f], centres_t[2, f]
+                moment[0] += area * x * g0
+                moment[1] += area * x * g1
+                moment[2] += area * x * g2
+                moment[3] += area * y * g0
+                moment[4] += area * y * g1
+                moment[5] += area * y * g2
+                moment[6] += area * z * g0
+                moment[7] += area * z * g1
+                moment[8] += area * z * g2
+                moment[9] += area * x
+                moment[10] += area * y
+                moment[11] += area * z
         if abs(t) <= edge:
             band[0, nb], band[1, nb], band[2, nb], band[3, nb] = x, y, z, area
             nb += 1
@@ -513,8 +703,9 @@ def _local_split(cx, cy, cz, radius, cap_cos, facets, band, cap):
         vz += w * z
         if abs(t) > cap_cos:
             cap[0, nc], cap[1, nc], cap[2, nc], cap[3, nc] = x, y, z, area
+            cap[4, nc], cap[5, nc], cap[6, nc] = centres_t[0, f], centres_t[1, f], centres_t[2, f]
             nc += 1
-    return vx, vy, vz, nb, nc
+    return vx, vy, vz, nb, nc, ns
 
 
 @njit(cache=True, fastmath=True)
@@ -537,21 +728,46 @@ def _cap_sum(px, py, pz, cap, count, flat_cos):
 
 
 @njit(cache=True)
-def _local_y(px, py, pz, split, cap_cos, flat_cos, hull, fit, k1, k2, h_min, h_max, z_step):
-    """(Y, h*) at P from a :func:`_local_split` around a centre within its radius."""
-    vx, vy, vz, band, nb, cap, nc = split
-    s = (vx * px + vy * py + vz * pz + _band_sum(px, py, pz, band, nb)
-         - _cap_sum(px, py, pz, cap, nc, flat_cos))
-    s = max(s, 0.0)
-    height = _height(px, py, pz, hull)
-    h = best_h(s, height, k1, k2, h_min, h_max, z_step)
-    if not _fits(px, py, pz, height, fit):
-        return np.inf, h
-    return k1 * 0.5 * h * s + k2 * height / h, h
+def _local_support_contact(px, py, pz, lo, split, flat_cos, coef):
+    """The support estimate and the bed contact at P from a :func:`_local_split`."""
+    _, _, _, _, _, cap, nc, support_band, ns, m = split
+    sin_a = coef[8]
+    u = (lo * (m[9] * px + m[10] * py + m[11] * pz)
+         - (px * (m[0] * px + m[1] * py + m[2] * pz) + py * (m[3] * px + m[4] * py + m[5] * pz)
+            + pz * (m[6] * px + m[7] * py + m[8] * pz)))
+    for e in range(ns):
+        c = support_band[0, e] * px + support_band[1, e] * py + support_band[2, e] * pz
+        if c < -sin_a:
+            u -= support_band[3, e] * c * (support_band[4, e] * px + support_band[5, e] * py
+                                           + support_band[6, e] * pz - lo)
+    contact = 0.0
+    for e in range(nc):
+        if cap[0, e] * px + cap[1, e] * py + cap[2, e] * pz < -flat_cos:
+            if cap[4, e] * px + cap[5, e] * py + cap[6, e] * pz - lo <= coef[9]:
+                contact += cap[3, e]
+    return max(u, 0.0), contact
 
 
 @njit(cache=True)
-def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step,
+def _local_y(px, py, pz, split, cap_cos, flat_cos, hull, fit, coef, h_min, h_max, z_step):
+    """(Y, h*) at P from a :func:`_local_split` around a centre within its radius."""
+    vx, vy, vz, band, nb, cap, nc, _, _, _ = split
+    s = (vx * px + vy * py + vz * pz + _band_sum(px, py, pz, band, nb)
+         - _cap_sum(px, py, pz, cap, nc, flat_cos))
+    s = max(s, 0.0)
+    lo, hi = _extent(px, py, pz, hull)
+    height = hi - lo
+    support = contact = 0.0
+    if coef[10] > 0.0:
+        support, contact = _local_support_contact(px, py, pz, lo, split, flat_cos, coef)
+    h = terms_best_h(s, height, support, coef, h_min, h_max, z_step)
+    if not _fits(px, py, pz, height, fit):
+        return np.inf, h
+    return terms_y(s, height, support, contact, h, coef), h
+
+
+@njit(cache=True)
+def polish(direction, start_step, end_step, radius, coef, h_min, h_max, z_step,
            flat_tol_rad, facets, hull, fit):
     """Pattern search on the sphere: the 8 neighbours at the current step; move to
     the best if it improves (step x 1.5, at most radius / 2), else halve the
@@ -561,28 +777,31 @@ def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step
     n = len(facets[2])
     flat_cos = facets[3]
     band = np.empty((4, n))
-    cap = np.empty((4, n))
+    cap = np.empty((7, n))
+    support_band = np.empty((7, n if coef[10] > 0.0 else 0))
+    moment = np.zeros(12)
     cap_cos = math.cos(min(flat_tol_rad + radius, 0.5 * math.pi))
     d = direction / math.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
     c = d.copy()
-    vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets, band, cap)
-    split = (vx, vy, vz, band, nb, cap, nc)
+    vx, vy, vz, nb, nc, ns = _local_split(c[0], c[1], c[2], radius, cap_cos, facets, band, cap,
+                                          coef, support_band, moment)
+    split = (vx, vy, vz, band, nb, cap, nc, support_band, ns, moment)
     ring = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0],
                      [0.7071067811865476, 0.7071067811865476],
                      [0.7071067811865476, -0.7071067811865476],
                      [-0.7071067811865476, 0.7071067811865476],
                      [-0.7071067811865476, -0.7071067811865476]])
     y_best, h_best = _local_y(d[0], d[1], d[2], split, cap_cos, flat_cos, hull, fit,
-                              k1, k2, h_min, h_max, z_step)
+                              coef, h_min, h_max, z_step)
     evaluations = 1
     step = start_step
     cand = np.empty(3)
     while step > end_step:
         if d[0] * c[0] + d[1] * c[1] + d[2] * c[2] < math.cos(radius / 2):
             c = d.copy()
-            vx, vy, vz, nb, nc = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
-                                              band, cap)
-            split = (vx, vy, vz, band, nb, cap, nc)
+            vx, vy, vz, nb, nc, ns = _local_split(c[0], c[1], c[2], radius, cap_cos, facets,
+                                                  band, cap, coef, support_band, moment)
+            split = (vx, vy, vz, band, nb, cap, nc, support_band, ns, moment)
         px, py, pz = d[0], d[1], d[2]
         ux, uy, uz, wx, wy, wz = _tangent(px, py, pz)
         moved = False
@@ -592,7 +811,7 @@ def polish(direction, start_step, end_step, radius, k1, k2, h_min, h_max, z_step
             ez = pz + step * (ring[k, 0] * uz + ring[k, 1] * wz)
             norm = math.sqrt(ex * ex + ey * ey + ez * ez)
             y, h = _local_y(ex / norm, ey / norm, ez / norm, split, cap_cos, flat_cos, hull, fit,
-                            k1, k2, h_min, h_max, z_step)
+                            coef, h_min, h_max, z_step)
             evaluations += 1
             if y < y_best:
                 cand[0], cand[1], cand[2] = ex / norm, ey / norm, ez / norm

@@ -40,9 +40,13 @@ _FLAT_CELLS = 90
 _FACE_REACH = math.tan(math.radians(45.0 - 2.0))   # faces within ~2 degrees of P's cap
 # directions whose extremes bound the inner polytope of the hull prefilter
 _HULL_PREFILTER = 24
-# a facet whose every vertex is this close to the part's lowest point lies on the
-# bed (a tenth of the thinnest first layer a printer would use)
-BED_CONTACT_MM = 0.01
+# a flat facet whose centroid is this close to the part's lowest point lies on the bed
+BED_CONTACT_MM = 0.05
+# surface error of the extrusions' rounded edges per mm^2 of surface, per mm of layer
+# height: a line of height h has semicircular sides, leaving h^2 (4 - pi) / 8 of
+# cross-section per layer against a flat wall, (4 - pi) / 8 * h per mm^2; written as
+# (h / 2) * RIDGE * area to sit beside eq. 8's (h / 2) * S
+RIDGE = (4.0 - math.pi) / 4.0
 
 
 def directions_from_angles(theta1: np.ndarray, theta2: np.ndarray) -> np.ndarray:
@@ -126,6 +130,25 @@ class ObjectiveModel:
     k2: float
     flat_cos: float
     flat_tolerance_rad: float
+    coef: tuple                # the objective's coefficients (:func:`coefficients`)
+
+    @property
+    def printable(self) -> bool:
+        return self.coef[10] > 0
+
+    def terms_exact(self, directions: np.ndarray) -> np.ndarray:
+        """(S, H, support, contact) on every facet, compiled: (4, k)."""
+        from gcode import kernels
+
+        return kernels.terms(_rows(directions), True, self.facets_arrays, self.hull_arrays,
+                             self.coef)
+
+    def terms_fast(self, directions: np.ndarray) -> np.ndarray:
+        """(S, H, support, contact) of the search loop (binned S and support): (4, k)."""
+        from gcode import kernels
+
+        return kernels.terms(_rows(directions), False, self.facets_arrays, self.hull_arrays,
+                             self.coef)
 
     def exact(self, directions: np.ndarray, layer_height_mm: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -226,6 +249,10 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
         vectors = kernels.bin_vectors(normals, areas, kernels.cell_bounds(normal_bins))
     else:
         vectors = np.ascontiguousarray((normals * areas[:, None]).T)
+    centres = np.ascontiguousarray(mesh.vertices[mesh.faces].mean(axis=1))
+    moments = kernels.bin_moments(normals, areas, centres,
+                                  kernels.cell_bounds(normal_bins) if normal_bins > 0
+                                  else np.zeros(0))
     flat_bounds = kernels.cell_bounds(_FLAT_CELLS)
     flat_start, flat_facets = kernels.flat_hash(normals, flat_bounds, _FACE_REACH)
     hull, simplices = convex_hull(mesh.vertices)
@@ -235,9 +262,11 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
     return ObjectiveModel(
         normals=normals, areas=areas, hull=hull,
         facets_arrays=(normals, np.ascontiguousarray(normals.T), areas, flat_cos, flat_start,
-                       flat_facets, flat_bounds, vectors),
+                       flat_facets, flat_bounds, vectors, np.ascontiguousarray(centres.T),
+                       moments),
         hull_arrays=(np.ascontiguousarray(hull.T), adj_start, adj, climb_start, climb_bounds),
-        k1=settings.k1, k2=settings.k2, flat_cos=flat_cos, flat_tolerance_rad=tol)
+        k1=settings.k1, k2=settings.k2, flat_cos=flat_cos, flat_tolerance_rad=tol,
+        coef=coefficients(mesh, settings))
 
 
 def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -306,16 +335,99 @@ def _fibonacci_sphere(count: int) -> np.ndarray:
 
 def bed_contact_mm2(mesh: Mesh, direction, flat_tolerance_deg: float,
                     within_mm: float = BED_CONTACT_MM) -> float:
-    """Area of the facets that lie on the bed when ``direction`` points up: facing
-    down within ``flat_tolerance_deg`` (at least 0.5 degree) and every vertex
-    within ``within_mm`` of the part's lowest point. The slow obvious path."""
-    p = np.asarray(direction, dtype=np.float64)
-    p = p / np.linalg.norm(p)
-    tol = math.radians(max(flat_tolerance_deg, 0.5))
-    height = mesh.vertices @ p
-    down = np.flatnonzero(mesh.face_normals @ p < -math.cos(tol))
-    low = height[mesh.faces[down]].max(axis=1) <= height.min() + within_mm
+    """Area of the flat face on the bed when ``direction`` points up: the facets
+    facing down within ``flat_tolerance_deg`` whose centroid lies within
+    ``within_mm`` of the part's lowest point. The slow obvious path."""
+    p = _unit(direction)
+    lowest = float((mesh.vertices @ p).min())
+    down = np.flatnonzero(mesh.face_normals @ p < -math.cos(math.radians(flat_tolerance_deg)))
+    low = _centroids(mesh)[down] @ p - lowest <= within_mm
     return float(mesh.face_areas[down[low]].sum())
+
+
+def support_estimate_mm3(mesh: Mesh, direction, overhang_angle_deg: float) -> float:
+    """The volume between the bed and the facets that overhang more than
+    ``overhang_angle_deg`` from vertical when ``direction`` points up:
+    sum A_j |P . N_j| (height of the centroid above the lowest point) over the
+    facets with P . N_j < -sin(angle). The slow obvious path."""
+    p = _unit(direction)
+    lowest = float((mesh.vertices @ p).min())
+    c = mesh.face_normals @ p
+    down = np.flatnonzero(c < -math.sin(math.radians(overhang_angle_deg)))
+    return float(np.sum(mesh.face_areas[down] * -c[down] * (_centroids(mesh)[down] @ p - lowest)))
+
+
+def _unit(direction) -> np.ndarray:
+    p = np.asarray(direction, dtype=np.float64)
+    return p / np.linalg.norm(p)
+
+
+def _centroids(mesh: Mesh) -> np.ndarray:
+    return mesh.vertices[mesh.faces].mean(axis=1)
+
+
+def coefficients(mesh: Mesh, settings: ObjectiveSettings) -> tuple:
+    """The objective's coefficients as :mod:`gcode.kernels` takes them (``coef``):
+    Y = k1 h (S + s_add) / 2 + (a_height H + c_0 + a_support U) / h + s_support U
+    - b_contact min(C, target)."""
+    if not settings.printable:
+        return (float(settings.k1), float(settings.k2), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+                BED_CONTACT_MM, 0.0)
+    area, volume = mesh.area_mm2, abs(mesh.volume_mm3)
+    return (float(settings.quality_s_mm3), float(settings.layer_time_s),
+            settings.surface_time_s_mm * area + settings.volume_time_s_mm2 * volume,
+            float(settings.support_time_s_mm2), float(settings.support_s_mm3),
+            float(settings.bed_contact_s_mm2), float(settings.bed_contact_target_mm2),
+            RIDGE * area, math.sin(math.radians(settings.overhang_angle_deg)), BED_CONTACT_MM,
+            1.0)
+
+
+def terms_layer_height(terms: np.ndarray, coef: tuple, h_min: float, h_max: float,
+                       z_step: float = 0.0) -> np.ndarray:
+    """The best h for terms (4, k) = (S, H, U, C) (:func:`best_layer_height` on
+    the printable form's S + s_add and time numerator)."""
+    return best_layer_height(terms[0] + coef[7], coef[1] * terms[1] + coef[2] + coef[3] * terms[2],
+                             coef[0], 1.0, h_min, h_max, z_step)
+
+
+def terms_objective(terms: np.ndarray, layer_height_mm, coef: tuple) -> np.ndarray:
+    """Y from terms (4, k) at h (as :func:`gcode.kernels.terms_y`)."""
+    s, height, support, contact = terms
+    h = layer_height_mm
+    return (coef[0] * 0.5 * h * (s + coef[7]) + (coef[1] * height + coef[2] + coef[3] * support) / h
+            + coef[4] * support - coef[5] * np.minimum(contact, coef[6]))
+
+
+@dataclass(frozen=True)
+class Terms:
+    """Every term of the objective at one direction and layer height, from the
+    slow obvious path (:func:`evaluate_terms`)."""
+
+    volume_error_mm3: float     # eq. 8
+    ridge_error_mm3: float      # the rounded edges (printable form; 0 in the paper's)
+    layers: float               # eq. 10
+    height_mm: float
+    time_s: float               # printable form's time estimate (0 in the paper's)
+    support_mm3: float          # support region estimate
+    bed_contact_mm2: float      # flat face on the bed
+    objective: float            # Y of the profile's form
+
+
+def evaluate_terms(mesh: Mesh, direction, layer_height_mm: float, settings: ObjectiveSettings
+                   ) -> Terms:
+    """All terms and Y straight from the formulas (any form)."""
+    dv, t, y, height = evaluate(mesh, direction, layer_height_mm, settings)
+    support = support_estimate_mm3(mesh, direction, settings.overhang_angle_deg)
+    contact = bed_contact_mm2(mesh, direction, settings.flat_tolerance_deg)
+    if not settings.printable:
+        return Terms(dv, 0.0, t, height, 0.0, support, contact, y)
+    h = layer_height_mm
+    coef = coefficients(mesh, settings)
+    ridge = 0.5 * h * coef[7]
+    time_s = (coef[1] * height + coef[2] + coef[3] * support) / h
+    y = (coef[0] * (dv + ridge) + time_s + coef[4] * support
+         - coef[5] * min(contact, coef[6]))
+    return Terms(dv, ridge, t, height, time_s, support, contact, y)
 
 
 def evaluate(mesh: Mesh, direction, layer_height_mm: float, settings: ObjectiveSettings

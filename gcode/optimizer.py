@@ -36,7 +36,8 @@ import numpy as np
 
 from gcode.errors import InputError
 from gcode.objective import (ObjectiveModel, angles_from_directions, best_layer_height,
-                             build_model, directions_from_angles)
+                             build_model, directions_from_angles, terms_layer_height,
+                             terms_objective)
 from gcode.settings import ObjectiveSettings, OptimizerSettings, PrinterSettings
 from gcode.types import Mesh, Orientation
 
@@ -68,6 +69,20 @@ class Problem:
     @property
     def upper(self) -> np.ndarray:
         return np.array([math.pi, 2 * math.pi, self.h_max])
+
+    def terms_at_best_h(self, directions: np.ndarray, terms: np.ndarray, snap: bool = True
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(Y, h*) for directions whose terms (4, k) (S, H, support, contact) are
+        given, in the profile's form; directions that do not fit get Y = inf."""
+        m = self.model
+        if not m.printable:
+            return self.at_best_h(directions, terms[0], terms[1], snap)
+        h = terms_layer_height(terms, m.coef, self.h_min, self.h_max,
+                               self.z_step if snap else 0.0)
+        y = terms_objective(terms, h, m.coef)
+        if self.fit is not None:
+            y = np.where(self.fit.feasible(directions, terms[1]), y, np.inf)
+        return y, h
 
     def at_best_h(self, directions: np.ndarray, stepped: np.ndarray, height: np.ndarray,
                   snap: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -223,7 +238,7 @@ def gso(problem: Problem, settings: OptimizerSettings, rng: np.random.Generator,
     model = problem.model
     best_x, best_y, history, seen_x, seen_y = kernels.gso(
         x, heads, uniforms, normals, n_scroungers, a, omega_max, gamma_max, d_max,
-        problem.h_min, problem.h_max, model.k1, model.k2, problem.exact_loop,
+        problem.h_min, problem.h_max, model.coef, problem.exact_loop,
         model.facets_arrays, model.hull_arrays, problem.fit_arrays())
     return SearchTrace(best_x=best_x, best_y=float(best_y), history=tuple(history.tolist()),
                        seen_x=seen_x, seen_y=seen_y)
@@ -244,14 +259,16 @@ class SearchTrace:
     def evaluations(self) -> int:
         return len(self.seen_y)
 
-    def basins(self, count: int, separation_rad: float, pool: int = 64) -> np.ndarray:
-        return basins(self.seen_x, self.seen_y, count, separation_rad, pool)
+    def basins(self, count: int, separation_rad: float, pool: int = 64,
+               symmetric: bool = True) -> np.ndarray:
+        return basins(self.seen_x, self.seen_y, count, separation_rad, pool, symmetric)
 
 
-def basins(x: np.ndarray, y: np.ndarray, count: int, separation_rad: float, pool: int = 64
-           ) -> np.ndarray:
+def basins(x: np.ndarray, y: np.ndarray, count: int, separation_rad: float, pool: int = 64,
+           symmetric: bool = True) -> np.ndarray:
     """Up to ``count`` directions among the ``pool`` best points, best first,
-    pairwise farther apart than ``separation_rad`` (P and -P count as one).
+    pairwise farther apart than ``separation_rad`` (P and -P count as one when
+    ``symmetric``, as for the paper's objective).
 
     The fast objective can misrank two basins whose Y differ by less than its
     error; these are the ones to look at again on the exact objective."""
@@ -261,7 +278,7 @@ def basins(x: np.ndarray, y: np.ndarray, count: int, separation_rad: float, pool
     chosen: list[np.ndarray] = []
     limit = math.cos(separation_rad)
     for row in d:
-        if all(abs(float(row @ c)) < limit for c in chosen):
+        if all((abs(float(row @ c)) if symmetric else float(row @ c)) < limit for c in chosen):
             chosen.append(row)
             if len(chosen) == count:
                 break
@@ -313,6 +330,8 @@ class ExactDirectionObjective:
 def exact_at_best_h(problem: Problem, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Y, h*) in double precision for a few directions."""
     d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+    if problem.model.printable:
+        return problem.terms_at_best_h(d, problem.model.terms_exact(d))
     s, height = problem.model.exact_few(d)
     return problem.at_best_h(d, s, height)
 
@@ -330,7 +349,7 @@ def polish(problem: Problem, direction: np.ndarray, start_step_rad: float = math
     radius = max(_POLISH_RADIUS, 2.0 * start_step_rad)
     d, y, h, count = kernels.polish(
         np.asarray(direction, dtype=np.float64), float(start_step_rad), float(end_step_rad),
-        radius, model.k1, model.k2, problem.h_min, problem.h_max, problem.z_step,
+        radius, model.coef, problem.h_min, problem.h_max, problem.z_step,
         model.flat_tolerance_rad, model.facets_arrays, model.hull_arrays, problem.fit_arrays())
     return d, float(y), float(h), int(count)
 
@@ -340,6 +359,7 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
     """Pick the build direction and layer height that minimise Y (eq. 1)."""
     start = time.perf_counter()
     problem = make_problem(mesh, objective, optimizer, printer)
+    printable = problem.model.printable
     rng = np.random.default_rng(optimizer.seed)
     evaluations = 0
 
@@ -362,7 +382,8 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
         if math.isfinite(trace.best_y):
             # the best basins seen, ranked again on the exact objective: the fast
             # objective can misrank basins whose Y differ by less than its error
-            candidates = np.vstack([trace.basins(_BASINS, math.radians(3.0)), screened])
+            candidates = np.vstack([trace.basins(_BASINS, math.radians(3.0),
+                                                 symmetric=not printable), screened])
         else:
             candidates = _fallback_directions(mesh)
         cy, ch = exact_at_best_h(problem, candidates)
@@ -386,6 +407,9 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
         # h* in double precision for the final direction; never worse than the
         # model as placed (+Z), which is always a candidate
         finals = [direction, np.array([0.0, 0.0, 1.0])]
+        if printable:
+            # P and -P differ (support, bed contact): both sides are candidates
+            finals.append(-direction)
         if len(normals):
             # a flat face within the polish's last steps lands exactly on the bed
             near = normals[np.argmax(np.abs(normals @ direction))]
@@ -399,11 +423,14 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
         height = float(problem.model.height(direction)[0])
         if not problem.fit.feasible(np.atleast_2d(direction), np.array([height]))[0]:
             raise _does_not_fit(mesh, printer)
-    direction = _bed_side_down(mesh, direction, objective)
+    if not printable:
+        direction = _bed_side_down(mesh, direction, objective)
     snapped = direction
     if optimizer.polish:
+        # the paper's form: only a face that touches the bed (eq. 9 prefers the edge
+        # of the tolerance of a face off the bed, and the comparison keeps eq. 9)
         snapped = snap_to_bed_face(mesh, direction, objective.flat_tolerance_deg,
-                                   problem.model.hull, bed_only=True)
+                                   problem.model.hull, bed_only=not printable)
     if snapped is not direction:
         # eq. 9 calls the face flat anywhere within the tolerance; the bed needs
         # it exactly: the face's own normal, at its own best h
@@ -422,20 +449,29 @@ def _members_at(problem: Problem, directions: np.ndarray) -> np.ndarray:
     """Population rows [theta1, theta2, h*] for directions."""
     t1, t2 = angles_from_directions(directions)
     model = problem.model
-    s, height = model.fast(directions)
-    h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max)
+    if model.printable:
+        h = terms_layer_height(model.terms_fast(directions), model.coef, problem.h_min,
+                               problem.h_max)
+    else:
+        s, height = model.fast(directions)
+        h = best_layer_height(s, height, model.k1, model.k2, problem.h_min, problem.h_max)
     return np.stack([t1, t2, h], axis=1)
 
 
 def screen(problem: Problem, count: int, basins_wanted: int) -> np.ndarray:
     """The best ``basins_wanted`` distinct directions of a Fibonacci grid of
     ``count`` on the fast objective (each at its best h)."""
-    d = fibonacci_directions(count)
-    s, height = problem.model.fast(d)
-    y, h = problem.at_best_h(d, s, height, snap=False)
+    model = problem.model
+    # P and -P differ in the printable form: the whole sphere
+    d = fibonacci_directions(count, hemisphere=not model.printable)
+    if model.printable:
+        y, h = problem.terms_at_best_h(d, model.terms_fast(d), snap=False)
+    else:
+        s, height = model.fast(d)
+        y, h = problem.at_best_h(d, s, height, snap=False)
     t1, t2 = angles_from_directions(d)
     return basins(np.stack([t1, t2, h], axis=1), y, basins_wanted, math.radians(6.0),
-                  pool=8 * basins_wanted)
+                  pool=8 * basins_wanted, symmetric=not model.printable)
 
 
 def _fallback_directions(mesh: Mesh) -> np.ndarray:
@@ -519,22 +555,46 @@ def snap_to_bed_face(mesh: Mesh, direction: np.ndarray, flat_tolerance_deg: floa
     return snapped
 
 
+# a support region larger than this share of the part's volume is warned about
+SUPPORT_WARNING_SHARE = 0.2
+
+
 def _orientation(mesh: Mesh, direction: np.ndarray, layer_height_mm: float,
                  objective: ObjectiveSettings, printer: PrinterSettings, *, evaluations: int,
                  seconds: float, history: tuple[float, ...], method: str) -> Orientation:
-    from gcode.objective import evaluate as exact_evaluate
+    from gcode.objective import evaluate_terms
 
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d) + 0.0        # + 0.0: no negative zeros
-    dv, t, y, height = exact_evaluate(mesh, d, layer_height_mm, objective)
+    terms = evaluate_terms(mesh, d, layer_height_mm, objective)
     t1, t2 = angles_from_directions(d)
     return Orientation(direction=(float(d[0]), float(d[1]), float(d[2])),
                        theta1_rad=float(t1), theta2_rad=float(t2),
-                       layer_height_mm=float(layer_height_mm), volume_error_mm3=dv, layers=t,
-                       height_mm=height, objective=y,
+                       layer_height_mm=float(layer_height_mm),
+                       volume_error_mm3=terms.volume_error_mm3, layers=terms.layers,
+                       height_mm=terms.height_mm, objective=terms.objective,
                        objective_as_placed=objective_as_placed(mesh, objective, printer),
                        evaluations=int(evaluations), seconds=float(seconds), history=history,
-                       method=method)
+                       method=method, objective_form=objective.form,
+                       ridge_error_mm3=terms.ridge_error_mm3, time_s=terms.time_s,
+                       support_mm3=terms.support_mm3, bed_contact_mm2=terms.bed_contact_mm2,
+                       warnings=orientation_warnings(mesh, terms, objective))
+
+
+def orientation_warnings(mesh: Mesh, terms, objective: ObjectiveSettings) -> tuple[str, ...]:
+    """A part that still needs much support, or stands on little flat face."""
+    out = []
+    volume = abs(mesh.volume_mm3)
+    if volume > 0 and terms.support_mm3 > SUPPORT_WARNING_SHARE * volume:
+        out.append(f"needs much support: the region under its overhangs (beyond "
+                   f"{objective.overhang_angle_deg:g} deg from vertical) is an estimated "
+                   f"{terms.support_mm3:,.0f} mm^3, {terms.support_mm3 / volume:.0%} of the "
+                   f"part's volume")
+    if terms.bed_contact_mm2 < objective.bed_contact_target_mm2:
+        out.append(f"stands on {terms.bed_contact_mm2:.0f} mm^2 of flat face (less than "
+                   f"objective.bed_contact_target_mm2 = {objective.bed_contact_target_mm2:g}): "
+                   f"a brim would hold it")
+    return tuple(out)
 
 
 def objective_as_placed(mesh: Mesh, objective: ObjectiveSettings, printer: PrinterSettings) -> float:
@@ -545,8 +605,16 @@ def objective_as_placed(mesh: Mesh, objective: ObjectiveSettings, printer: Print
 def evaluate_direction(mesh: Mesh, direction, objective: ObjectiveSettings,
                        printer: PrinterSettings) -> tuple[float, float]:
     """(Y, h*) for one direction with h at its closed-form optimum (snapped to z_step)."""
-    from gcode.objective import evaluate as exact_evaluate
+    from gcode.objective import coefficients, evaluate as exact_evaluate, evaluate_terms
 
+    if objective.printable:
+        t1 = evaluate_terms(mesh, direction, 1.0, objective)
+        terms = np.array([[2.0 * t1.volume_error_mm3], [t1.height_mm], [t1.support_mm3],
+                          [t1.bed_contact_mm2]])
+        h = float(terms_layer_height(terms, coefficients(mesh, objective),
+                                     printer.min_layer_height_mm, printer.max_layer_height_mm,
+                                     printer.z_step_mm)[0])
+        return evaluate_terms(mesh, direction, h, objective).objective, h
     _, _, _, height = exact_evaluate(mesh, direction, 1.0, objective)
     dv1, _, _, _ = exact_evaluate(mesh, direction, 2.0, objective)   # dV at h = 2 is S
     h = float(best_layer_height(np.array([dv1]), np.array([height]), objective.k1, objective.k2,

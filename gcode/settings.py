@@ -73,14 +73,62 @@ class MeshSettings:
 
 @dataclass(frozen=True)
 class ObjectiveSettings:
-    k1: float = setting(0.6, min=0, doc="weight of the volume error (mm^3)")
-    k2: float = setting(0.4, min=0, doc="weight of the layer count")
+    """What the optimizer minimises (the ``objective:`` section).
+
+    ``form: paper`` is the paper's eq. 1, Y = k1 dV + k2 T (``config/paper.yaml``).
+    ``form: printable`` (the default) is in seconds of print time:
+    Y = time + quality_s_mm3 * (dV + ridge) + support_s_mm3 * support
+    - bed_contact_s_mm2 * min(contact, bed_contact_target_mm2), with
+    time = (surface_time_s_mm * area + volume_time_s_mm2 * volume
+    + layer_time_s * height + support_time_s_mm2 * support) / h
+    (see ``docs/orientation.md``).
+    """
+
+    form: str = setting("printable", choices=("paper", "printable"),
+                        doc="paper: Y = k1 dV + k2 T (eq. 1); printable: Y in seconds of print "
+                            "time with quality, support and bed contact")
+    k1: float = setting(0.6, min=0, doc="paper form: weight of the volume error (mm^3)")
+    k2: float = setting(0.4, min=0, doc="paper form: weight of the layer count")
     flat_tolerance_deg: float = setting(
         0.5, min=0, max=10, doc="facets this close to a layer plane make no step (eq. 9)")
+    quality_s_mm3: float = setting(
+        15.0, min=0, max=1e6,
+        doc="printable: print seconds worth 1 mm^3 less surface error (staircase dV and the "
+            "extrusions' rounded edges); higher = thinner layers")
+    overhang_angle_deg: float = setting(
+        50.0, min=0, max=90,
+        doc="printable: facets overhanging more than this from vertical need support")
+    support_s_mm3: float = setting(
+        0.05, min=0, max=1e6,
+        doc="printable: seconds charged per mm^3 of estimated support region beyond its print "
+            "time (material, removal, scars)")
+    bed_contact_s_mm2: float = setting(
+        2.0, min=0, max=1e6, doc="printable: seconds credited per mm^2 of flat face on the bed, "
+                                 "up to bed_contact_target_mm2")
+    bed_contact_target_mm2: float = setting(
+        100.0, min=0, doc="printable: bed contact beyond this earns nothing more; less is warned")
+    layer_time_s: float = setting(
+        1.55, min=0, doc="printable time: seconds per layer (layer change, travel, retraction)")
+    surface_time_s_mm: float = setting(
+        0.052, min=0, doc="printable time: seconds per mm^2 of surface per mm of layer height "
+                          "(walls: perimeters / wall speed)")
+    volume_time_s_mm2: float = setting(
+        0.0104, min=0, doc="printable time: seconds per mm^3 of part per mm of layer height "
+                           "(infill and skins)")
+    support_time_s_mm2: float = setting(
+        0.0074, min=0, doc="printable time: seconds per mm^3 of support region per mm of layer "
+                           "height (support at ~20 % density)")
+
+    @property
+    def printable(self) -> bool:
+        return self.form == "printable"
 
     def check(self) -> None:
-        if self.k1 == 0 and self.k2 == 0:
+        if self.form == "paper" and self.k1 == 0 and self.k2 == 0:
             raise SettingsError("objective.k1 and objective.k2 are both 0: nothing to minimise")
+        if self.printable and self.quality_s_mm3 == 0:
+            raise SettingsError("objective.quality_s_mm3 = 0 with objective.form = printable: "
+                                "nothing weighs against thick layers")
 
 
 @dataclass(frozen=True)

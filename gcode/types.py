@@ -56,8 +56,9 @@ class Orientation:
     """The optimizer's answer: build direction P and layer thickness h.
 
     ``direction`` is a unit vector in the model's own coordinates;
-    P = (sin t1 cos t2, sin t1 sin t2, cos t1). ``objective`` is
-    Y = k1 * dV + k2 * T evaluated exactly at (direction, layer_height_mm).
+    P = (sin t1 cos t2, sin t1 sin t2, cos t1). ``objective`` is Y of the
+    profile's form evaluated exactly at (direction, layer_height_mm): the paper's
+    k1 * dV + k2 * T, or the printable form in seconds (gcode.objective).
     """
 
     direction: tuple[float, float, float]
@@ -73,6 +74,12 @@ class Orientation:
     seconds: float
     history: tuple[float, ...]   # best-so-far Y after each iteration
     method: str = "gso"
+    objective_form: str = "paper"   # objective.form: "paper" (eq. 1) or "printable" (seconds)
+    ridge_error_mm3: float = 0.0    # printable: the extrusions' rounded edges (h/2 RIDGE area)
+    time_s: float = 0.0             # printable: estimated print time (part and support)
+    support_mm3: float = 0.0        # estimated region under overhangs beyond the support angle
+    bed_contact_mm2: float = 0.0    # flat face on the bed
+    warnings: tuple[str, ...] = ()  # much support, little bed contact
 
 
 @dataclass(frozen=True, eq=False)

@@ -187,24 +187,29 @@ def test_keep_inside_keeps_the_direction():
     np.testing.assert_allclose(p(y), p(x), atol=1e-9)
 
 
-@pytest.mark.parametrize("name, axis", [("fandisk.stl", 2)])
-@pytest.mark.parametrize("profile", ["default", "paper"])
-def test_a_flat_face_lands_exactly_on_the_bed(name, axis, profile):
+@pytest.mark.parametrize("name, profile, axis", [
+    ("fandisk.stl", "paper", 2), ("fandisk.stl", "default", None),
+    ("rocker-arm.stl", "default", None)])
+def test_a_flat_face_lands_exactly_on_the_bed(name, profile, axis):
     # issue 12: the search stopped 0.5 degree off the face (the edge of eq. 9's
     # flat tolerance), so the face touched the bed on a sliver
-    from gcode.objective import bed_contact_mm2
+    from gcode.objective import BED_CONTACT_MM, bed_contact_mm2
 
     config = DEFAULT if profile == "default" else PAPER
     mesh = load_mesh(model_path(name))
     result = optimize(mesh, config.objective, config.optimizer, config.printer)
     d = np.array(result.direction)
     assert sorted(np.abs(d).tolist()) == [0.0, 0.0, 1.0]
-    assert abs(d[axis]) == 1.0
+    if axis is not None:
+        assert abs(d[axis]) == 1.0
+    assert result.bed_contact_mm2 == pytest.approx(
+        bed_contact_mm2(mesh, d, config.objective.flat_tolerance_deg), rel=1e-12)
     # the face on the bed: all of its facets, against a fresh sum over the facets
     # facing straight down at the extreme
     down = np.flatnonzero(mesh.face_normals @ d == -1.0)
-    low = (mesh.vertices[mesh.faces[down]] @ d).max(axis=1) <= (mesh.vertices @ d).min() + 1e-6
+    low = (mesh.vertices[mesh.faces[down]].mean(axis=1) @ d
+           <= (mesh.vertices @ d).min() + BED_CONTACT_MM)
     face_mm2 = float(mesh.face_areas[down[low]].sum())
-    assert bed_contact_mm2(mesh, d, config.objective.flat_tolerance_deg) >= face_mm2 > 0
-    if name == "fandisk.stl":
+    assert result.bed_contact_mm2 >= face_mm2 > 0
+    if (name, profile) == ("fandisk.stl", "paper"):
         assert face_mm2 == pytest.approx(4366, rel=0.01)

@@ -43,6 +43,12 @@ def orientation_record(model: str, facets: int, o: Orientation) -> dict:
         "height_mm": o.height_mm,
         "objective": o.objective,
         "objective_as_placed": o.objective_as_placed,
+        "objective_form": o.objective_form,
+        "ridge_error_mm3": o.ridge_error_mm3,
+        "time_s": o.time_s,
+        "support_mm3": o.support_mm3,
+        "bed_contact_mm2": o.bed_contact_mm2,
+        "warnings": list(o.warnings),
         "evaluations": o.evaluations,
         "seconds": o.seconds,
     }
@@ -57,6 +63,8 @@ def run(args) -> int:
     load_kernels()          # compiled code: like the model, not the optimizer's time
     o = optimize(mesh, config.objective, config.optimizer, config.printer)
     record = orientation_record(str(path), mesh.facet_count, o)
+    for warning in o.warnings:
+        print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(record))
         return 0
@@ -67,6 +75,13 @@ def run(args) -> int:
     print(f"layer height     {o.layer_height_mm:.4f} mm")
     print(f"volume error     {o.volume_error_mm3:.2f} mm^3 (modelled, eq. 8)")
     print(f"layers           {o.layers:.1f} (height {o.height_mm:.2f} mm)")
-    print(f"objective Y      {o.objective:.3f}   (as placed, +Z: {o.objective_as_placed:.3f})")
+    if o.objective_form == "printable":
+        print(f"surface error    {o.ridge_error_mm3:.2f} mm^3 more from the rounded edges")
+        print(f"print time       {o.time_s / 3600:.2f} h (estimate, part and support)")
+    print(f"support          {o.support_mm3:,.0f} mm^3 under overhangs (estimate)")
+    print(f"bed contact      {o.bed_contact_mm2:,.1f} mm^2 of flat face")
+    unit = " s" if o.objective_form == "printable" else ""
+    print(f"objective Y      {o.objective:.3f}{unit}   (as placed, +Z: {o.objective_as_placed:.3f})"
+          f"  [{o.objective_form}]")
     print(f"search           {o.evaluations} evaluations in {o.seconds * 1000:.1f} ms")
     return 0
