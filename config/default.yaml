@@ -29,8 +29,8 @@ objective:
   flat_tolerance_deg: 0.5   # facets this close to a layer plane make no step (eq. 9)
   quality_s_mm3: 15.0   # printable: print seconds worth 1 mm^3 less surface error (staircase dV and the extrusions' rounded edges); higher = thinner layers
   overhang_angle_deg: 50.0   # printable: facets overhanging more than this from vertical need support
-  support_s_mm3: 0.05   # printable: seconds charged per mm^3 of estimated support region beyond its print time (material, removal, scars)
-  bed_contact_s_mm2: 2.0   # printable: seconds credited per mm^2 of flat face on the bed, up to bed_contact_target_mm2
+  support_s_mm3: 0.3   # printable: seconds charged per mm^3 of estimated support region beyond its print time (material, removal, scars)
+  bed_contact_s_mm2: 20.0   # printable: seconds credited per mm^2 of flat face on the bed, up to bed_contact_target_mm2
   bed_contact_target_mm2: 100.0   # printable: bed contact beyond this earns nothing more; less is warned
   layer_time_s: 1.55   # printable time: seconds per layer (layer change, travel, retraction)
   surface_time_s_mm: 0.052   # printable time: seconds per mm^2 of surface per mm of layer height (walls: perimeters / wall speed)

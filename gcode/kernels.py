@@ -11,11 +11,12 @@ Arrays travel in three tuples (numba types them like structs):
 
 * ``facets`` = (normals (s, 3), normals_t (3, s), areas (s,), flat_cos,
   flat_start (6 c c + 1,), flat_facets, flat_bounds (c + 1,), vectors (3, b),
-  centres_t (3, s), moments (10, b)): the facets (transposed too, for the
+  centres_t (3, s), moments (13, b)): the facets (transposed too, for the
   loops that run over all of them), the CSR hash of the facets by normal cell
   for the flat tolerance of eq. 9, the sum of A_j N_j per normal bin for the
-  search loop's S, the facets' centroids, and per bin sum A_j N_j g_j^T
-  (row-major, 9) and |sum A_j N_j| for the search loop's support estimate;
+  search loop's S, the facets' centroids, and per (coarser) bin sum
+  A_j N_j g_j^T (row-major, 9), sum A_j N_j (3) and its length for the search
+  loop's support estimate;
 * ``coef`` = (k1, a_height, c_0, a_support, s_support, b_contact,
   contact_target, s_add, sin_overhang, contact_within_mm, printable): the
   objective Y = k1 h (S + s_add) / 2 + (a_height H + c_0 + a_support U) / h
@@ -114,17 +115,17 @@ def bin_vectors(normals, areas, bounds):
 
 @njit(cache=True)
 def bin_moments(normals, areas, centres, bounds):
-    """Per non-empty cube-map cell (in :func:`bin_vectors`' order): sum A_j N_j g_j^T
-    (row-major, 9 rows) and |sum A_j N_j| (row 9): (s, 3), (s,), (s, 3) -> (10, b).
+    """Per non-empty cube-map cell: sum A_j N_j g_j^T (row-major, rows 0-8), sum
+    A_j N_j (rows 9-11) and its length (row 12): (s, 3), (s,), (s, 3) -> (13, b).
     ``bounds`` empty (length < 2): one bin per facet."""
     if len(bounds) < 2:
-        out = np.empty((10, len(areas)))
+        out = np.empty((13, len(areas)))
         for f in range(len(areas)):
             for i in range(3):
                 for j in range(3):
                     out[3 * i + j, f] = areas[f] * normals[f, i] * centres[f, j]
-            out[9, f] = areas[f] * math.sqrt(normals[f, 0] ** 2 + normals[f, 1] ** 2
-                                             + normals[f, 2] ** 2)
+                out[9 + i, f] = areas[f] * normals[f, i]
+            out[12, f] = math.sqrt(out[9, f] ** 2 + out[10, f] ** 2 + out[11, f] ** 2)
         return out
     bins = len(bounds) - 1
     acc = np.zeros((6 * bins * bins, 12))
@@ -138,11 +139,11 @@ def bin_moments(normals, areas, centres, bounds):
                 acc[cell, 3 * a + b] += areas[f] * normals[f, a] * centres[f, b]
             acc[cell, 9 + a] += areas[f] * normals[f, a]
     rows = acc[used]
-    out = np.empty((10, len(rows)))
+    out = np.empty((13, len(rows)))
     for r in range(len(rows)):
-        for k in range(9):
+        for k in range(12):
             out[k, r] = rows[r, k]
-        out[9, r] = math.sqrt(rows[r, 9] ** 2 + rows[r, 10] ** 2 + rows[r, 11] ** 2)
+        out[12, r] = math.sqrt(rows[r, 9] ** 2 + rows[r, 10] ** 2 + rows[r, 11] ** 2)
     return out
 
 
@@ -296,14 +297,15 @@ def _exact_support(px, py, pz, lo, normals_t, areas, centres_t, sin_a):
 
 
 @njit(cache=True, fastmath=True)
-def _binned_support(px, py, pz, lo, vectors, moments, sin_a):
-    """The support estimate over normal bins: a bin whose summed normal V_b faces
-    down beyond the overhang angle counts -P^T M_b P + lo V_b . P, M_b = sum
-    A_j N_j g_j^T (exact for a bin whose facets all face down beyond it)."""
+def _binned_support(px, py, pz, lo, moments, sin_a):
+    """The support estimate over normal bins (:func:`bin_moments`): a bin whose
+    summed normal V_b faces down beyond the overhang angle counts
+    lo V_b . P - P^T M_b P, M_b = sum A_j N_j g_j^T (exact for a bin whose
+    facets all face down beyond it)."""
     u = 0.0
     for b in range(moments.shape[1]):
-        vp = vectors[0, b] * px + vectors[1, b] * py + vectors[2, b] * pz
-        if vp < -sin_a * moments[9, b]:
+        vp = moments[9, b] * px + moments[10, b] * py + moments[11, b] * pz
+        if vp < -sin_a * moments[12, b]:
             ptmp = (px * (moments[0, b] * px + moments[1, b] * py + moments[2, b] * pz)
                     + py * (moments[3, b] * px + moments[4, b] * py + moments[5, b] * pz)
                     + pz * (moments[6, b] * px + moments[7, b] * py + moments[8, b] * pz))
@@ -358,7 +360,7 @@ def _terms(px, py, pz, exact, facets, hull, coef):
             contact = _exact_contact(px, py, pz, lo, facets[1], facets[2], facets[8],
                                      facets[3], coef[9])
         else:
-            support = _binned_support(px, py, pz, lo, facets[7], facets[9], coef[8])
+            support = _binned_support(px, py, pz, lo, facets[9], coef[8])
             contact = _hashed_contact(px, py, pz, lo, facets, coef[9])
     return s, hi - lo, support, contact
 

@@ -249,10 +249,11 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
         vectors = kernels.bin_vectors(normals, areas, kernels.cell_bounds(normal_bins))
     else:
         vectors = np.ascontiguousarray((normals * areas[:, None]).T)
-    centres = np.ascontiguousarray(mesh.vertices[mesh.faces].mean(axis=1))
+    centres = centroids(mesh)
+    # the support estimate is smooth in P: coarser bins than S's serve the search
     moments = kernels.bin_moments(normals, areas, centres,
-                                  kernels.cell_bounds(normal_bins) if normal_bins > 0
-                                  else np.zeros(0))
+                                  kernels.cell_bounds(max(normal_bins // 2, 1))
+                                  if normal_bins > 0 else np.zeros(0))
     flat_bounds = kernels.cell_bounds(_FLAT_CELLS)
     flat_start, flat_facets = kernels.flat_hash(normals, flat_bounds, _FACE_REACH)
     hull, simplices = convex_hull(mesh.vertices)
@@ -334,18 +335,21 @@ def _fibonacci_sphere(count: int) -> np.ndarray:
 
 
 def bed_contact_mm2(mesh: Mesh, direction, flat_tolerance_deg: float,
-                    within_mm: float = BED_CONTACT_MM) -> float:
+                    within_mm: float = BED_CONTACT_MM, centres: np.ndarray | None = None
+                    ) -> float:
     """Area of the flat face on the bed when ``direction`` points up: the facets
     facing down within ``flat_tolerance_deg`` whose centroid lies within
     ``within_mm`` of the part's lowest point. The slow obvious path."""
     p = _unit(direction)
     lowest = float((mesh.vertices @ p).min())
     down = np.flatnonzero(mesh.face_normals @ p < -math.cos(math.radians(flat_tolerance_deg)))
-    low = _centroids(mesh)[down] @ p - lowest <= within_mm
+    centres = centroids(mesh) if centres is None else centres
+    low = centres[down] @ p - lowest <= within_mm
     return float(mesh.face_areas[down[low]].sum())
 
 
-def support_estimate_mm3(mesh: Mesh, direction, overhang_angle_deg: float) -> float:
+def support_estimate_mm3(mesh: Mesh, direction, overhang_angle_deg: float,
+                         centres: np.ndarray | None = None) -> float:
     """The volume between the bed and the facets that overhang more than
     ``overhang_angle_deg`` from vertical when ``direction`` points up:
     sum A_j |P . N_j| (height of the centroid above the lowest point) over the
@@ -354,7 +358,8 @@ def support_estimate_mm3(mesh: Mesh, direction, overhang_angle_deg: float) -> fl
     lowest = float((mesh.vertices @ p).min())
     c = mesh.face_normals @ p
     down = np.flatnonzero(c < -math.sin(math.radians(overhang_angle_deg)))
-    return float(np.sum(mesh.face_areas[down] * -c[down] * (_centroids(mesh)[down] @ p - lowest)))
+    centres = centroids(mesh) if centres is None else centres
+    return float(np.sum(mesh.face_areas[down] * -c[down] * (centres[down] @ p - lowest)))
 
 
 def _unit(direction) -> np.ndarray:
@@ -362,8 +367,10 @@ def _unit(direction) -> np.ndarray:
     return p / np.linalg.norm(p)
 
 
-def _centroids(mesh: Mesh) -> np.ndarray:
-    return mesh.vertices[mesh.faces].mean(axis=1)
+def centroids(mesh: Mesh) -> np.ndarray:
+    """Facet centroids (s, 3)."""
+    v, f = mesh.vertices, mesh.faces
+    return np.ascontiguousarray((v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
 
 
 def coefficients(mesh: Mesh, settings: ObjectiveSettings) -> tuple:
@@ -417,8 +424,9 @@ def evaluate_terms(mesh: Mesh, direction, layer_height_mm: float, settings: Obje
                    ) -> Terms:
     """All terms and Y straight from the formulas (any form)."""
     dv, t, y, height = evaluate(mesh, direction, layer_height_mm, settings)
-    support = support_estimate_mm3(mesh, direction, settings.overhang_angle_deg)
-    contact = bed_contact_mm2(mesh, direction, settings.flat_tolerance_deg)
+    centres = centroids(mesh)
+    support = support_estimate_mm3(mesh, direction, settings.overhang_angle_deg, centres=centres)
+    contact = bed_contact_mm2(mesh, direction, settings.flat_tolerance_deg, centres=centres)
     if not settings.printable:
         return Terms(dv, 0.0, t, height, 0.0, support, contact, y)
     h = layer_height_mm

@@ -611,10 +611,10 @@ def evaluate_direction(mesh: Mesh, direction, objective: ObjectiveSettings,
         t1 = evaluate_terms(mesh, direction, 1.0, objective)
         terms = np.array([[2.0 * t1.volume_error_mm3], [t1.height_mm], [t1.support_mm3],
                           [t1.bed_contact_mm2]])
-        h = float(terms_layer_height(terms, coefficients(mesh, objective),
-                                     printer.min_layer_height_mm, printer.max_layer_height_mm,
-                                     printer.z_step_mm)[0])
-        return evaluate_terms(mesh, direction, h, objective).objective, h
+        coef = coefficients(mesh, objective)
+        h = terms_layer_height(terms, coef, printer.min_layer_height_mm,
+                               printer.max_layer_height_mm, printer.z_step_mm)
+        return float(terms_objective(terms, h, coef)[0]), float(h[0])
     _, _, _, height = exact_evaluate(mesh, direction, 1.0, objective)
     dv1, _, _, _ = exact_evaluate(mesh, direction, 2.0, objective)   # dV at h = 2 is S
     h = float(best_layer_height(np.array([dv1]), np.array([height]), objective.k1, objective.k2,

@@ -99,11 +99,11 @@ class ObjectiveSettings:
         50.0, min=0, max=90,
         doc="printable: facets overhanging more than this from vertical need support")
     support_s_mm3: float = setting(
-        0.05, min=0, max=1e6,
+        0.3, min=0, max=1e6,
         doc="printable: seconds charged per mm^3 of estimated support region beyond its print "
             "time (material, removal, scars)")
     bed_contact_s_mm2: float = setting(
-        2.0, min=0, max=1e6, doc="printable: seconds credited per mm^2 of flat face on the bed, "
+        20.0, min=0, max=1e6, doc="printable: seconds credited per mm^2 of flat face on the bed, "
                                  "up to bed_contact_target_mm2")
     bed_contact_target_mm2: float = setting(
         100.0, min=0, doc="printable: bed contact beyond this earns nothing more; less is warned")
