@@ -139,3 +139,104 @@ def test_best_layer_height_is_the_minimum():
         assert round(hs[i] / 0.04, 9) == round(hs[i] / 0.04)
         y = k1 * s[i] * mult / 2 + k2 * height[i] / mult
         assert k1 * s[i] * hs[i] / 2 + k2 * height[i] / hs[i] == pytest.approx(y.min())
+
+
+# --- the printable form (issue 12): support estimate, bed contact, kernels vs slow path
+
+from gcode.objective import (RIDGE, bed_contact_mm2, coefficients, evaluate_terms,  # noqa: E402
+                             support_estimate_mm3)
+
+PRINTABLE = ObjectiveSettings(form="printable")
+
+
+def table(top=40.0, leg=10.0, height=30.0, slab=5.0):
+    """A T / table: a top slab top x top x slab on a square leg leg x leg x
+    (height - slab), standing on the leg's foot at z = 0."""
+    top_box = trimesh.creation.box(extents=(top, top, slab))
+    top_box.apply_translation((0, 0, height - slab / 2))
+    leg_box = trimesh.creation.box(extents=(leg, leg, height - slab))
+    leg_box.apply_translation((0, 0, (height - slab) / 2))
+    return mesh_from_trimesh("table.stl", trimesh.util.concatenate([top_box, leg_box]))
+
+
+def test_cube_bed_contact_is_the_face_area():
+    mesh = box(20, 20, 20)
+    for d in ([0, 0, 1], [0, 0, -1], [1, 0, 0], [0, -1, 0]):
+        assert bed_contact_mm2(mesh, d, 0.5) == pytest.approx(400.0, rel=1e-12)
+    # tilted beyond the flat tolerance: an edge on the bed, no face
+    tilt = [math.sin(math.radians(1.0)), 0, math.cos(math.radians(1.0))]
+    assert bed_contact_mm2(mesh, tilt, 0.5) == 0.0
+    # and a cube has nothing to support on any axis
+    assert support_estimate_mm3(mesh, [0, 0, 1], 50.0) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_table_support_is_the_hand_computed_volume():
+    # upright: the top's underside outside the leg (40^2 - 10^2 mm^2) hangs 25 mm above
+    # the bed; the leg's foot is on the bed (0 mm): 1500 * 25 mm^3. The two boxes are
+    # separate shells, so the leg's top face under the slab counts too (100 mm^2 facing
+    # up: not down, 0) and the slab's underside over the leg (100 mm^2 at 25 mm) counts:
+    # the estimate is every downward face times its height.
+    mesh = table()
+    assert support_estimate_mm3(mesh, [0, 0, 1], 50.0) == pytest.approx(1600 * 25, rel=1e-12)
+    # upside down (on the top's face) only the leg's top face, inside the slab, faces
+    # down above the bed (100 mm^2 at 5 mm); the leg's foot now faces up
+    assert support_estimate_mm3(mesh, [0, 0, -1], 50.0) == pytest.approx(100 * 5, rel=1e-12)
+    assert bed_contact_mm2(mesh, [0, 0, -1], 0.5) == pytest.approx(1600, rel=1e-12)
+    assert bed_contact_mm2(mesh, [0, 0, 1], 0.5) == pytest.approx(100, rel=1e-12)
+    # a facet 45 degrees from vertical needs no support at 50 degrees, and does at 40
+    wedge = [math.sin(math.radians(45)), 0, math.cos(math.radians(45))]
+    assert support_estimate_mm3(box(), wedge, 50.0) == 0.0
+    assert support_estimate_mm3(box(), wedge, 40.0) > 0.0
+
+
+def slow_terms(mesh, d, settings):
+    """(S, H, support, contact): the obvious numpy sums, facet by facet."""
+    d = np.asarray(d, dtype=np.float64) / np.linalg.norm(d)
+    c = mesh.face_normals @ d
+    flat = math.cos(math.radians(settings.flat_tolerance_deg))
+    s = float(np.sum(np.where(np.abs(c) > flat, 0.0, np.abs(c)) * mesh.face_areas))
+    proj = mesh.vertices @ d
+    centre = mesh.vertices[mesh.faces].mean(axis=1) @ d - proj.min()
+    down = c < -math.sin(math.radians(settings.overhang_angle_deg))
+    support = float(np.sum((mesh.face_areas * -c * centre)[down]))
+    on_bed = (c < -flat) & (centre <= 0.05)
+    return s, float(proj.max() - proj.min()), support, float(mesh.face_areas[on_bed].sum())
+
+
+@pytest.mark.parametrize("name", ["bunny.stl", "fandisk.stl", "teapot.stl"])
+def test_kernel_terms_agree_with_the_slow_path(name):
+    from conftest import model_path
+    from gcode.mesh import load_mesh
+
+    mesh = load_mesh(model_path(name))
+    model = build_model(mesh, PRINTABLE, 12)
+    d = np.vstack([random_directions(40, seed=3), np.eye(3), -np.eye(3)])
+    exact = model.terms_exact(d)
+    fast = model.terms_fast(d)
+    for k, row in enumerate(d):
+        s, height, support, contact = slow_terms(mesh, row, PRINTABLE)
+        assert exact[0, k] == pytest.approx(s, rel=1e-9, abs=1e-9)
+        assert exact[1, k] == pytest.approx(height, rel=1e-9)
+        assert exact[2, k] == pytest.approx(support, rel=1e-9, abs=1e-6)
+        assert exact[3, k] == pytest.approx(contact, rel=1e-12, abs=1e-12)
+        assert fast[3, k] == pytest.approx(contact, rel=1e-12, abs=1e-12)
+    # the search loop's binned support: close, not exact (a bin that straddles the
+    # angle counts whole or not at all; on CAD parts up to ~20 % of the largest value)
+    scale = float(np.abs(exact[2]).max())
+    assert np.abs(fast[2] - exact[2]).max() <= 0.25 * scale
+
+
+def test_printable_terms_add_up_and_h_is_the_minimum():
+    mesh = table()
+    t = evaluate_terms(mesh, [0, 0, 1], 0.2, PRINTABLE)
+    coef = coefficients(mesh, PRINTABLE)
+    p = PRINTABLE
+    assert t.ridge_error_mm3 == pytest.approx(0.1 * RIDGE * mesh.area_mm2, rel=1e-12)
+    assert t.time_s == pytest.approx(
+        (p.layer_time_s * 30 + p.surface_time_s_mm * mesh.area_mm2
+         + p.volume_time_s_mm2 * abs(mesh.volume_mm3) + p.support_time_s_mm2 * 1600 * 25) / 0.2,
+        rel=1e-9)
+    assert t.objective == pytest.approx(
+        p.quality_s_mm3 * (t.volume_error_mm3 + t.ridge_error_mm3) + t.time_s
+        + p.support_s_mm3 * t.support_mm3 - p.bed_contact_s_mm2 * min(100.0, 100.0), rel=1e-12)
+    assert coef[10] == 1.0 and coefficients(mesh, ObjectiveSettings(form="paper"))[10] == 0.0

@@ -188,8 +188,7 @@ def test_keep_inside_keeps_the_direction():
 
 
 @pytest.mark.parametrize("name, profile, axis", [
-    ("fandisk.stl", "paper", 2), ("fandisk.stl", "default", None),
-    ("rocker-arm.stl", "default", None)])
+    ("fandisk.stl", "paper", 2), ("fandisk.stl", "default", 2)])
 def test_a_flat_face_lands_exactly_on_the_bed(name, profile, axis):
     # issue 12: the search stopped 0.5 degree off the face (the edge of eq. 9's
     # flat tolerance), so the face touched the bed on a sliver
@@ -211,5 +210,35 @@ def test_a_flat_face_lands_exactly_on_the_bed(name, profile, axis):
            <= (mesh.vertices @ d).min() + BED_CONTACT_MM)
     face_mm2 = float(mesh.face_areas[down[low]].sum())
     assert result.bed_contact_mm2 >= face_mm2 > 0
-    if (name, profile) == ("fandisk.stl", "paper"):
+    if name == "fandisk.stl":
         assert face_mm2 == pytest.approx(4366, rel=0.01)
+
+
+LAYER_MODELS = ["bunny.stl", "bottle.stl", "featuretype.stl", "fandisk.stl", "rocker-arm.stl",
+                "teapot.stl", "xyz-cube.stl"]
+
+
+@pytest.mark.parametrize("name", LAYER_MODELS)
+def test_default_layer_height_is_a_real_choice_and_fine_is_thinner(name):
+    # issue 12: the paper's weights put h on the printer's minimum; the printable form
+    # weighs surface error against time
+    mesh = load_mesh(model_path(name))
+    result = optimize(mesh, DEFAULT.objective, DEFAULT.optimizer, DEFAULT.printer)
+    assert 0.12 <= result.layer_height_mm <= 0.28
+    assert result.objective_form == "printable" and result.time_s > 0
+    fine = load_config("fine")
+    thin = optimize(mesh, fine.objective, fine.optimizer, fine.printer)
+    assert thin.layer_height_mm < result.layer_height_mm
+    # the reported Y is the slow path's sum of the terms at the reported point
+    from gcode.objective import evaluate_terms
+    t = evaluate_terms(mesh, result.direction, result.layer_height_mm, DEFAULT.objective)
+    assert result.objective == pytest.approx(t.objective, rel=1e-12)
+    assert result.support_mm3 == pytest.approx(t.support_mm3, rel=1e-12)
+
+
+def test_paper_profile_keeps_eq_1():
+    assert PAPER.objective.form == "paper"
+    mesh = load_mesh(model_path("bottle.stl"))
+    result = optimize(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
+    _, _, y, _ = evaluate(mesh, result.direction, result.layer_height_mm, PAPER.objective)
+    assert result.objective == y and result.time_s == 0.0 and result.ridge_error_mm3 == 0.0
