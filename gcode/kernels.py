@@ -99,17 +99,26 @@ def cube_cell(x, y, z, bounds):
 
 
 @njit(cache=True)
+def _facet_cells(normals, bounds):
+    """Cube-map cell of each facet's normal, and which of the 6 c c cells are used."""
+    bins = len(bounds) - 1
+    cells = np.empty(len(normals), dtype=np.int64)
+    used = np.zeros(6 * bins * bins, dtype=np.bool_)
+    for f in range(len(normals)):
+        face, i, j = cube_cell(normals[f, 0], normals[f, 1], normals[f, 2], bounds)
+        cells[f] = (face * bins + i) * bins + j
+        used[cells[f]] = True
+    return cells, used
+
+
+@njit(cache=True)
 def bin_vectors(normals, areas, bounds):
     """Sum of A_j N_j per non-empty cube-map cell: (s, 3), (s,) -> (3, b)."""
-    bins = len(bounds) - 1
-    acc = np.zeros((6 * bins * bins, 3))
-    used = np.zeros(6 * bins * bins, dtype=np.bool_)
+    cells, used = _facet_cells(normals, bounds)
+    acc = np.zeros((len(used), 3))
     for f in range(len(areas)):
-        face, i, j = cube_cell(normals[f, 0], normals[f, 1], normals[f, 2], bounds)
-        cell = (face * bins + i) * bins + j
-        used[cell] = True
         for k in range(3):
-            acc[cell, k] += areas[f] * normals[f, k]
+            acc[cells[f], k] += areas[f] * normals[f, k]
     return np.ascontiguousarray(acc[used].T)
 
 
@@ -127,13 +136,10 @@ def bin_moments(normals, areas, centres, bounds):
                 out[9 + i, f] = areas[f] * normals[f, i]
             out[12, f] = math.sqrt(out[9, f] ** 2 + out[10, f] ** 2 + out[11, f] ** 2)
         return out
-    bins = len(bounds) - 1
-    acc = np.zeros((6 * bins * bins, 12))
-    used = np.zeros(6 * bins * bins, dtype=np.bool_)
+    cells, used = _facet_cells(normals, bounds)
+    acc = np.zeros((len(used), 12))
     for f in range(len(areas)):
-        face, i, j = cube_cell(normals[f, 0], normals[f, 1], normals[f, 2], bounds)
-        cell = (face * bins + i) * bins + j
-        used[cell] = True
+        cell = cells[f]
         for a in range(3):
             for b in range(3):
                 acc[cell, 3 * a + b] += areas[f] * normals[f, a] * centres[f, b]
