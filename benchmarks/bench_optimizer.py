@@ -65,6 +65,11 @@ def main() -> int:
           f"(as placed: {result.objective_as_placed:.3f})")
     print(f"target               {TARGET_S * 1000:.0f} ms (Tweaker-3 on this model); "
           f"ratio {median / TARGET_S:.2f}x the target")
+    if result.objective_form == "printable":
+        print(f"terms                time {result.time_s / 3600:.2f} h, support estimate "
+              f"{result.support_mm3:,.0f} mm^3, bed contact {result.bed_contact_mm2:.1f} mm^2, "
+              f"dV {result.volume_error_mm3:.1f} mm^3")
+    print(f"load average         {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     return 0
 
 
