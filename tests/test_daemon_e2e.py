@@ -29,6 +29,8 @@ needs_models = pytest.mark.skipif(not MODELS.is_dir(), reason="../shared/models 
 # A quick profile: few GSO iterations, a 0.8 mm nozzle with thick layers, one
 # wall, no sparse infill (the bunny: ~5 s to slice, ~47k lines to print).
 FAST = """
+objective:
+  form: paper   # the record's Y is checked against eq. 1 below
 optimizer:
   iterations: 5
   population: 6
