@@ -1,16 +1,19 @@
 """Support needed at the default profile's orientation, against Tweaker-3's, measured
 by PrusaSlicer.
 
-For each shared model (bunny, fandisk, rocker-arm, teapot) the model is rotated so
-the direction points up (``gcode.slicer.place_mesh``), written as STL, and sliced by
+For each shared model (bunny, fandisk, rocker-arm, teapot) the model (its holes
+capped as slicerd slices it, or ``--as-loaded``) is rotated so the direction points up (``gcode.slicer.place_mesh``), written as STL, and sliced by
 ``prusa-slicer --export-gcode --support-material --layer-height 0.2``; the support
 volume is the filament fed on ``;TYPE:Support material`` and ``;TYPE:Support material
 interface`` lines (relative E) times the filament's cross-section. Three directions
 per model: slicerd's default choice, Tweaker-3's (from issue 12) and the model as
 given (+Z). Prints a table per model, the sums, the must-show checks (ours below
-Tweaker-3's in sum, at most 1.1x on every model) and the load average.
+Tweaker-3's in sum, at most 1.1x on every model) and the load average. Beside the
+support: the modelled estimate, dV at the chosen layer height, the flat face on the bed
+and the first layer's section area (at half the first layer's height).
 
     python benchmarks/bench_orientation.py [--models bunny,fandisk,...] [--profile default]
+                                           [--as-loaded]
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from gcode.mesh import load_mesh                # noqa: E402
 from gcode.objective import evaluate_terms      # noqa: E402
 from gcode.optimizer import optimize            # noqa: E402
 from gcode.pipeline import load_kernels         # noqa: E402
-from gcode.slicer import place_mesh             # noqa: E402
+from gcode.slicer import cross_sections, place_mesh, solid_for_slicing   # noqa: E402
 
 MODELS = REPO.parent / "shared" / "models"
 # Tweaker-3's choices, issue 12 (its default, extended mode off)
@@ -79,6 +82,15 @@ def support_volume_mm3(gcode: str, filament_diameter_mm: float) -> float:
     return fed * math.pi * (filament_diameter_mm / 2) ** 2
 
 
+def first_layer_mm2(mesh, direction, config) -> float:
+    """Area of the part's section at half the first layer's height (where the
+    slicer cuts layer 0), holes capped as the slicer does."""
+    solid = solid_for_slicing(mesh, config.slicer)
+    placed = place_mesh(solid, np.asarray(direction, dtype=np.float64), config.printer)
+    return float(cross_sections(placed, [config.printer.first_layer_height_mm / 2],
+                                config.slicer)[0].area)
+
+
 def prusa_support(mesh, direction, printer, work: Path) -> float:
     placed = place_mesh(mesh, np.asarray(direction, dtype=np.float64), printer)
     stl = work / "part.stl"
@@ -97,6 +109,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default=",".join(TWEAKER))
     ap.add_argument("--profile", default="default", help="a shipped profile name or a file")
+    ap.add_argument("--as-loaded", action="store_true",
+                    help="give PrusaSlicer the mesh as loaded, holes and all (default: with "
+                         "its holes capped, the solid slicerd slices: slicer.cap_holes)")
     args = ap.parse_args()
     config = load_config(None if args.profile == "default" else args.profile)
     load_kernels()
@@ -110,20 +125,26 @@ def main() -> int:
             start = time.perf_counter()
             o = optimize(mesh, config.objective, config.optimizer, config.printer)
             seconds = time.perf_counter() - start
+            # PrusaSlicer mends an open mesh its own way: on the bunny (5 holes in the base)
+            # lying on its side it supported 39,593 mm3 as loaded and 16,015 mm3 capped
+            solid = mesh if args.as_loaded else solid_for_slicing(mesh, config.slicer)
             rows = [("ours", o.direction), ("tweaker", TWEAKER[name]), ("given", (0.0, 0.0, 1.0))]
             measured = {}
-            print(f"\n{name} ({mesh.facet_count} facets), profile {args.profile}: optimize "
+            print(f"\n{name} ({mesh.facet_count} facets, PrusaSlicer given it "
+                  f"{'as loaded' if args.as_loaded else 'with holes capped'}), "
+                  f"profile {args.profile}: optimize "
                   f"{seconds:.3f} s, layer height {o.layer_height_mm:.2f} mm")
             print(f"  {'':8} {'direction':>26} {'support mm3':>12} {'estimate mm3':>13} "
-                  f"{'dV mm3 (h)':>11} {'contact mm2':>12}")
+                  f"{'dV mm3 (h)':>11} {'contact mm2':>12} {'layer 0 mm2':>12}")
             for label, d in rows:
                 d = np.asarray(d, dtype=np.float64) / np.linalg.norm(d)
-                measured[label] = prusa_support(mesh, d, config.printer, work)
+                measured[label] = prusa_support(solid, d, config.printer, work)
                 terms = evaluate_terms(mesh, d, o.layer_height_mm, config.objective)
                 sums[label] += measured[label]
                 print(f"  {label:8} ({d[0]:+.3f}, {d[1]:+.3f}, {d[2]:+.3f})   "
                       f"{measured[label]:12,.0f} {terms.support_mm3:13,.0f} "
-                      f"{terms.volume_error_mm3:11.1f} {terms.bed_contact_mm2:12.1f}")
+                      f"{terms.volume_error_mm3:11.1f} {terms.bed_contact_mm2:12.1f} "
+                      f"{first_layer_mm2(mesh, d, config):12.1f}")
             ratio = measured["ours"] / measured["tweaker"] if measured["tweaker"] > 0 else (
                 0.0 if measured["ours"] == 0 else math.inf)
             worst_ratio = max(worst_ratio, ratio if measured["ours"] > 1.0 else 0.0)
