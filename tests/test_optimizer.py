@@ -242,3 +242,21 @@ def test_paper_profile_keeps_eq_1():
     result = optimize(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
     _, _, y, _ = evaluate(mesh, result.direction, result.layer_height_mm, PAPER.objective)
     assert result.objective == y and result.time_s == 0.0 and result.ridge_error_mm3 == 0.0
+
+
+@pytest.mark.parametrize("name", ["bunny.stl", "fandisk.stl", "rocker-arm.stl"])
+def test_printable_polish_reports_the_slow_paths_y(name):
+    # the polish's local split also sums the support of the facets far from the
+    # overhang angle as one matrix, and keeps the cap's centroids for the contact
+    from gcode.objective import evaluate_terms
+
+    mesh = load_mesh(model_path(name))
+    problem = make_problem(mesh, DEFAULT.objective, DEFAULT.optimizer, DEFAULT.printer)
+    rng = np.random.default_rng(5)
+    starts = np.vstack([rng.normal(size=(4, 3)), -np.eye(3) + rng.normal(scale=0.003, size=(3, 3))])
+    for start in starts:
+        d, y, h, count = polish(problem, start / np.linalg.norm(start), end_step_rad=1e-4)
+        assert count > 8
+        if math.isfinite(y):
+            t = evaluate_terms(mesh, d, h, DEFAULT.objective)
+            assert y == pytest.approx(t.objective, rel=1e-9)
