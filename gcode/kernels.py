@@ -288,21 +288,6 @@ def _stepped(px, py, pz, exact, facets):
 
 
 @njit(cache=True, fastmath=True)
-def _exact_support(px, py, pz, lo, normals_t, areas, centres_t, sin_a):
-    """sum A_j |N_j . P| (P . g_j - lo) over the facets facing down more steeply
-    than the overhang angle (N_j . P < -sin_a): the volume between them and the
-    bed, P . g_j the centroid's height."""
-    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
-    gx, gy, gz = centres_t[0], centres_t[1], centres_t[2]
-    u = 0.0
-    for f in range(len(areas)):
-        c = xs[f] * px + ys[f] * py + zs[f] * pz
-        if c < -sin_a:
-            u -= areas[f] * c * (gx[f] * px + gy[f] * py + gz[f] * pz - lo)
-    return u
-
-
-@njit(cache=True, fastmath=True)
 def _binned_support(px, py, pz, lo, moments, sin_a):
     """The support estimate over normal bins (:func:`bin_moments`): a bin whose
     summed normal V_b faces down beyond the overhang angle counts
@@ -320,22 +305,8 @@ def _binned_support(px, py, pz, lo, moments, sin_a):
 
 
 @njit(cache=True)
-def _exact_contact(px, py, pz, lo, normals_t, areas, centres_t, flat_cos, within):
-    """Area of the facets within the flat tolerance of facing down whose centroid
-    lies within ``within`` mm of the bed."""
-    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
-    gx, gy, gz = centres_t[0], centres_t[1], centres_t[2]
-    contact = 0.0
-    for f in range(len(areas)):
-        if xs[f] * px + ys[f] * py + zs[f] * pz < -flat_cos:
-            if gx[f] * px + gy[f] * py + gz[f] * pz - lo <= within:
-                contact += areas[f]
-    return contact
-
-
-@njit(cache=True)
 def _hashed_contact(px, py, pz, lo, facets, within):
-    """:func:`_exact_contact` through the flat hash (the cells around -P)."""
+    """The bed contact of :func:`_exact_all` through the flat hash (the cells around -P)."""
     normals, _, areas, flat_cos, flat_start, flat_facets, bounds, _, centres_t, _ = facets
     cells = len(bounds) - 1
     contact = 0.0
@@ -352,22 +323,45 @@ def _hashed_contact(px, py, pz, lo, facets, within):
     return contact
 
 
+@njit(cache=True, fastmath=True)
+def _exact_all(px, py, pz, lo, normals_t, areas, centres_t, flat_cos, sin_a, within):
+    """S (as :func:`_exact_stepped`), the support estimate (sum A_j |N_j . P|
+    (P . g_j - lo) over the facets with N_j . P < -sin_a, g_j the centroid) and
+    the bed contact (the area of the facets within the flat tolerance of facing
+    down whose centroid lies within ``within`` mm of the bed), in one pass."""
+    xs, ys, zs = normals_t[0], normals_t[1], normals_t[2]
+    gx, gy, gz = centres_t[0], centres_t[1], centres_t[2]
+    s = 0.0
+    u = 0.0
+    contact = 0.0
+    for f in range(len(areas)):
+        c = xs[f] * px + ys[f] * py + zs[f] * pz
+        a = abs(c)
+        s += a * areas[f] if a <= flat_cos else 0.0
+        if c < -sin_a or c < -flat_cos:
+            height = gx[f] * px + gy[f] * py + gz[f] * pz - lo
+            if c < -sin_a:
+                u -= areas[f] * c * height
+            if c < -flat_cos and height <= within:
+                contact += areas[f]
+    return s, u, contact
+
+
 @njit(cache=True)
 def _terms(px, py, pz, exact, facets, hull, coef):
     """(S, H, support estimate, bed contact) at P; the last two are 0 unless
     ``coef`` is the printable form."""
-    s = _stepped(px, py, pz, exact, facets)
     lo, hi = _extent(px, py, pz, hull)
+    if coef[10] > 0.0 and exact:
+        s, support, contact = _exact_all(px, py, pz, lo, facets[1], facets[2], facets[8],
+                                         facets[3], coef[8], coef[9])
+        return s, hi - lo, support, contact
+    s = _stepped(px, py, pz, exact, facets)
     support = 0.0
     contact = 0.0
     if coef[10] > 0.0:
-        if exact:
-            support = _exact_support(px, py, pz, lo, facets[1], facets[2], facets[8], coef[8])
-            contact = _exact_contact(px, py, pz, lo, facets[1], facets[2], facets[8],
-                                     facets[3], coef[9])
-        else:
-            support = _binned_support(px, py, pz, lo, facets[9], coef[8])
-            contact = _hashed_contact(px, py, pz, lo, facets, coef[9])
+        support = _binned_support(px, py, pz, lo, facets[9], coef[8])
+        contact = _hashed_contact(px, py, pz, lo, facets, coef[9])
     return s, hi - lo, support, contact
 
 
@@ -711,7 +705,9 @@ def _local_split(cx, cy, cz, radius, cap_cos, facets, band, cap, coef, support_b
         vz += w * z
         if abs(t) > cap_cos:
             cap[0, nc], cap[1, nc], cap[2, nc], cap[3, nc] = x, y, z, area
-            cap[4, nc], cap[5, nc], cap[6, nc] = centres_t[0, f], centres_t[1, f], centres_t[2, f]
+            if printable:
+                cap[4, nc], cap[5, nc] = centres_t[0, f], centres_t[1, f]
+                cap[6, nc] = centres_t[2, f]
             nc += 1
     return vx, vy, vz, nb, nc, ns
 

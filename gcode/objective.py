@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -249,11 +250,14 @@ def build_model(mesh: Mesh, settings: ObjectiveSettings, normal_bins: int = 24) 
         vectors = kernels.bin_vectors(normals, areas, kernels.cell_bounds(normal_bins))
     else:
         vectors = np.ascontiguousarray((normals * areas[:, None]).T)
-    centres = centroids(mesh)
-    # the support estimate is smooth in P: coarser bins than S's serve the search
-    moments = kernels.bin_moments(normals, areas, centres,
-                                  kernels.cell_bounds(max(normal_bins // 2, 1))
-                                  if normal_bins > 0 else np.zeros(0))
+    if settings.printable:
+        centres = centroids(mesh)
+        # the support estimate is smooth in P: coarser bins than S's serve the search
+        moments = kernels.bin_moments(normals, areas, centres,
+                                      kernels.cell_bounds(max(normal_bins // 2, 1))
+                                      if normal_bins > 0 else np.zeros(0))
+    else:                          # the paper's eq. 1 needs neither
+        centres, moments = np.zeros((0, 3)), np.zeros((13, 0))
     flat_bounds = kernels.cell_bounds(_FLAT_CELLS)
     flat_start, flat_facets = kernels.flat_hash(normals, flat_bounds, _FACE_REACH)
     hull, simplices = convex_hull(mesh.vertices)
@@ -367,10 +371,18 @@ def _unit(direction) -> np.ndarray:
     return p / np.linalg.norm(p)
 
 
+_CENTROIDS: "weakref.WeakKeyDictionary[Mesh, np.ndarray]" = weakref.WeakKeyDictionary()
+
+
 def centroids(mesh: Mesh) -> np.ndarray:
-    """Facet centroids (s, 3)."""
-    v, f = mesh.vertices, mesh.faces
-    return np.ascontiguousarray((v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
+    """Facet centroids (s, 3), read-only, computed once per mesh (a mesh is frozen)."""
+    found = _CENTROIDS.get(mesh)
+    if found is None:
+        v, f = mesh.vertices, mesh.faces
+        found = np.ascontiguousarray((v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
+        found.flags.writeable = False
+        _CENTROIDS[mesh] = found
+    return found
 
 
 def coefficients(mesh: Mesh, settings: ObjectiveSettings) -> tuple:
