@@ -185,3 +185,78 @@ def test_keep_inside_keeps_the_direction():
         return np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]),
                          np.cos(a[:, 0])], axis=1)
     np.testing.assert_allclose(p(y), p(x), atol=1e-9)
+
+
+@pytest.mark.parametrize("name, profile, axis", [
+    ("fandisk.stl", "paper", 2), ("fandisk.stl", "default", 2)])
+def test_a_flat_face_lands_exactly_on_the_bed(name, profile, axis):
+    # issue 12: the search stopped 0.5 degree off the face (the edge of eq. 9's
+    # flat tolerance), so the face touched the bed on a sliver
+    from gcode.objective import BED_CONTACT_MM, bed_contact_mm2
+
+    config = DEFAULT if profile == "default" else PAPER
+    mesh = load_mesh(model_path(name))
+    result = optimize(mesh, config.objective, config.optimizer, config.printer)
+    d = np.array(result.direction)
+    assert sorted(np.abs(d).tolist()) == [0.0, 0.0, 1.0]
+    if axis is not None:
+        assert abs(d[axis]) == 1.0
+    assert result.bed_contact_mm2 == pytest.approx(
+        bed_contact_mm2(mesh, d, config.objective.flat_tolerance_deg), rel=1e-12)
+    # the face on the bed: all of its facets, against a fresh sum over the facets
+    # facing straight down at the extreme
+    down = np.flatnonzero(mesh.face_normals @ d == -1.0)
+    low = (mesh.vertices[mesh.faces[down]].mean(axis=1) @ d
+           <= (mesh.vertices @ d).min() + BED_CONTACT_MM)
+    face_mm2 = float(mesh.face_areas[down[low]].sum())
+    assert result.bed_contact_mm2 >= face_mm2 > 0
+    if name == "fandisk.stl":
+        assert face_mm2 == pytest.approx(4366, rel=0.01)
+
+
+LAYER_MODELS = ["bunny.stl", "bottle.stl", "featuretype.stl", "fandisk.stl", "rocker-arm.stl",
+                "teapot.stl", "xyz-cube.stl"]
+
+
+@pytest.mark.parametrize("name", LAYER_MODELS)
+def test_default_layer_height_is_a_real_choice_and_fine_is_thinner(name):
+    # issue 12: the paper's weights put h on the printer's minimum; the printable form
+    # weighs surface error against time
+    mesh = load_mesh(model_path(name))
+    result = optimize(mesh, DEFAULT.objective, DEFAULT.optimizer, DEFAULT.printer)
+    assert 0.12 <= result.layer_height_mm <= 0.28
+    assert result.objective_form == "printable" and result.time_s > 0
+    fine = load_config("fine")
+    thin = optimize(mesh, fine.objective, fine.optimizer, fine.printer)
+    assert thin.layer_height_mm < result.layer_height_mm
+    # the reported Y is the slow path's sum of the terms at the reported point
+    from gcode.objective import evaluate_terms
+    t = evaluate_terms(mesh, result.direction, result.layer_height_mm, DEFAULT.objective)
+    assert result.objective == pytest.approx(t.objective, rel=1e-12)
+    assert result.support_mm3 == pytest.approx(t.support_mm3, rel=1e-12)
+
+
+def test_paper_profile_keeps_eq_1():
+    assert PAPER.objective.form == "paper"
+    mesh = load_mesh(model_path("bottle.stl"))
+    result = optimize(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
+    _, _, y, _ = evaluate(mesh, result.direction, result.layer_height_mm, PAPER.objective)
+    assert result.objective == y and result.time_s == 0.0 and result.ridge_error_mm3 == 0.0
+
+
+@pytest.mark.parametrize("name", ["bunny.stl", "fandisk.stl", "rocker-arm.stl"])
+def test_printable_polish_reports_the_slow_paths_y(name):
+    # the polish's local split also sums the support of the facets far from the
+    # overhang angle as one matrix, and keeps the cap's centroids for the contact
+    from gcode.objective import evaluate_terms
+
+    mesh = load_mesh(model_path(name))
+    problem = make_problem(mesh, DEFAULT.objective, DEFAULT.optimizer, DEFAULT.printer)
+    rng = np.random.default_rng(5)
+    starts = np.vstack([rng.normal(size=(4, 3)), -np.eye(3) + rng.normal(scale=0.003, size=(3, 3))])
+    for start in starts:
+        d, y, h, count = polish(problem, start / np.linalg.norm(start), end_step_rad=1e-4)
+        assert count > 8
+        if math.isfinite(y):
+            t = evaluate_terms(mesh, d, h, DEFAULT.objective)
+            assert y == pytest.approx(t.objective, rel=1e-9)
