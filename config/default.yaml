@@ -49,6 +49,26 @@ slicer:
   gap_close_ratio: 0.05   # open chains whose gap is at most this fraction of their length are closed too (a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm
   measure_samples: 4   # cross-sections per layer for the measured volume error
 
+support:
+  enabled: "auto"   # auto: support where an overhang needs it, gaps shorter than max_bridge_mm bridged; on: support under every overhang, bridges too; off: none
+  buildplate_only: false   # support only where it stands on the bed, never on the part
+  angle_deg: 50.0   # overhang angle from vertical beyond which support is needed (Cura's 50)
+  xy_distance_mm: 0.7   # horizontal gap between support and the part
+  z_distance_mm: 0.2   # vertical gap between the support's top and the part above; rounded up to whole layers
+  spacing_mm: 2.5   # line spacing of the sparse body (lines, no walls: it snaps off)
+  interface_layers: 3   # dense layers at the top of the support, under the part
+  interface_spacing_mm: 0.7   # line spacing of the interface layers
+  expand_mm: 0.3   # overhangs are grown by this before they are supported, so the crescents of a gentle slope merge into one area
+  min_area_mm2: 1.0   # support islands smaller than this (after merging) are dropped
+  speed_mm_s: 50.0   # sparse support body
+  interface_speed_mm_s: 40.0
+  flow_percent: 100.0   # support and interface flow, % of a normal line's
+  bridges: true   # print skin over air anchored on both sides as straight bridge lines across the shortest span
+  max_bridge_mm: 8.0   # a gap narrower than this, anchored on both sides, is bridged and (enabled: auto) needs no support
+  bridge_speed_mm_s: 25.0
+  bridge_flow_percent: 100.0   # bridge flow, % of a normal line's
+  much_support_percent: 30.0   # warn when the support volume exceeds this % of the part's volume
+
 toolpaths:
   perimeters: 2
   extrusion_width_factor: 1.125   # extrusion width = factor x nozzle
@@ -74,7 +94,8 @@ toolpaths:
   retract_speed_mm_s: 35.0
   retract_min_travel_mm: 1.5   # travels longer than this retract; shorter ones only when they leave the part (cross a perimeter)
   z_hop_mm: 0.0   # lift on every retracted travel; 0 = off
-  adhesion: "skirt"
+  adhesion: "auto"   # auto: a brim when the first-layer contact is small for the part's height (auto_brim_height_ratio), else a skirt
+  auto_brim_height_ratio: 2.5   # adhesion auto: a brim when the part is taller than this many times the diameter of a disc with its first-layer contact area
   skirt_loops: 1
   skirt_distance_mm: 6.0
   brim_width_mm: 5.0
@@ -88,6 +109,7 @@ gcode:
   relative_e: false   # M83 instead of M82
   fan_percent: 100.0   # part fan from fan_start_layer on
   fan_start_layer: 1   # fan is off below this layer index (0 = first)
+  bridge_fan_percent: 100.0   # part fan while printing bridges
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
   max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)

@@ -23,3 +23,10 @@ printer:
   min_layer_height_mm: 0.07
   max_layer_height_mm: 1.9
   z_step_mm: 0.0
+# G-code with the paper's profile stays as it was before supports: no supports, no bridges,
+# a skirt (not the default profile's automatic brim).
+support:
+  enabled: "off"
+  bridges: false
+toolpaths:
+  adhesion: skirt

@@ -19,7 +19,8 @@ from typing import Any, Iterable
 import yaml
 
 from gcode.settings import (GcodeSettings, MeshSettings, ObjectiveSettings, OptimizerSettings,
-                            PrinterSettings, SettingsError, SlicerSettings, ToolpathSettings)
+                            PrinterSettings, SettingsError, SlicerSettings, SupportSettings,
+                            ToolpathSettings)
 from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings
 
 
@@ -34,6 +35,7 @@ class Config:
     objective: ObjectiveSettings = ObjectiveSettings()
     optimizer: OptimizerSettings = OptimizerSettings()
     slicer: SlicerSettings = SlicerSettings()
+    support: SupportSettings = SupportSettings()
     toolpaths: ToolpathSettings = ToolpathSettings()
     gcode: GcodeSettings = GcodeSettings()
     serial: SerialSettings = SerialSettings()
@@ -95,6 +97,9 @@ def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
         if value != value or value in (float("inf"), float("-inf")):
             fail()
     elif ftype is str:
+        choices = meta.get("choices") or ()
+        if isinstance(value, bool) and "on" in choices and "off" in choices:
+            value = "on" if value else "off"       # YAML 1.1 reads a bare on/off as a bool
         if not isinstance(value, str):
             fail()
         if meta.get("choices") and value not in meta["choices"]:

@@ -1,8 +1,8 @@
 """One model, all stages: load -> optimize (or fixed) -> place -> plan -> slice
--> measure -> toolpaths -> write, each stage timed.
+-> measure -> supports -> toolpaths -> write, each stage timed.
 
 :func:`run_pipeline` takes any config object with the attributes ``printer``,
-``mesh``, ``objective``, ``optimizer``, ``slicer``, ``toolpaths`` and
+``mesh``, ``objective``, ``optimizer``, ``slicer``, ``support``, ``toolpaths`` and
 ``gcode`` (``daemon.config.Config`` is one; ``gcode`` never imports the
 daemon) and returns a :class:`SliceResult`: plain numbers and strings, all
 that the daemon's job record (NAME.json) and ``slicerd slice --json`` print.
@@ -26,11 +26,13 @@ from gcode.mesh import load_mesh, mesh_from_triangles
 from gcode.optimizer import evaluate_fixed, optimize
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
+from gcode.supports import plan_supports
 from gcode.toolpaths import generate_toolpaths
 from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings, PrinterSettings,
-                            ToolpathSettings)
-from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel
-from gcode.writer import GcodeStats, HeaderInfo, build_program, filament_area_mm2, render_gcode
+                            SupportSettings, ToolpathSettings)
+from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel, SupportPlan, Toolpaths
+from gcode.writer import (GcodeStats, HeaderInfo, build_program, filament_area_mm2, program_stats,
+                          render_gcode)
 
 
 def load_kernels() -> float:
@@ -87,8 +89,9 @@ class SliceResult:
     gcode_bytes: int
     paths: dict                     # extrusion kind -> number of paths
     seconds: dict                   # stage -> wall seconds (load, optimize, slice, measure,
-                                    # toolpaths, write, total)
+                                    # supports, toolpaths, write, total)
     warnings: tuple[str, ...]
+    printability: dict = dataclasses.field(default_factory=dict)   # see printability_report
 
 
 def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> ToolpathSettings:
@@ -161,7 +164,7 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     lap("measure")
 
     out = write_gcode(mesh, orientation, sliced, measured, printer, toolpath_settings,
-                      config.gcode, output_path, on_stage=stage)
+                      config.gcode, output_path, on_stage=stage, support_settings=config.support)
     seconds.update(out.seconds)
     warnings.extend(out.warnings)
     seconds["total"] = time.perf_counter() - t_start
@@ -180,7 +183,8 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
         filament_g=stats.filament_g, extruded_model_volume_mm3=out.model_volume_mm3,
         extrusion_ratio=out.extrusion_ratio,
         infill_percent=toolpath_settings.infill_percent, gcode_lines=stats.lines,
-        gcode_bytes=out.bytes, paths=out.paths, seconds=seconds, warnings=tuple(warnings))
+        gcode_bytes=out.bytes, paths=out.paths, seconds=seconds, warnings=tuple(warnings),
+        printability=out.printability)
 
 
 @dataclass(frozen=True)
@@ -194,26 +198,73 @@ class GcodeOutcome:
     model_volume_mm3: float         # extruded, skirt/brim excluded
     extrusion_ratio: float | None   # model_volume / mesh volume, closed meshes only
     first_layer_height_mm: float
-    seconds: dict                   # toolpaths, write
+    seconds: dict                   # supports, toolpaths, write
     warnings: tuple[str, ...]
+    printability: dict = dataclasses.field(default_factory=dict)   # see printability_report
+
+
+def printability_report(plan: SupportPlan, toolpaths: Toolpaths, support_filament_mm: float,
+                        printer: PrinterSettings) -> dict:
+    """What the supports, bridges and adhesion did, as plain numbers (JSON, header, job record).
+
+    ``support_volume_mm3`` is the filament fed on support and interface paths
+    times the filament's cross-section (what the G-code extrudes).
+    """
+    return {
+        "support_enabled": plan.enabled,
+        "support_volume_mm3": support_filament_mm * filament_area_mm2(printer),
+        "support_layers": plan.support_layers,
+        "overhang_mm2": plan.overhang_mm2,
+        "unsupported_overhang_mm2": plan.unsupported_mm2,
+        "bridges": plan.bridge_count,
+        "bridge_area_mm2": plan.bridge_area_mm2,
+        "first_layer_contact_mm2": toolpaths.contact_mm2,
+        "adhesion": toolpaths.adhesion,
+        "brim": toolpaths.adhesion == "brim",
+        "adhesion_reason": toolpaths.adhesion_reason,
+    }
+
+
+def _header_lines(report: dict, support: SupportSettings, toolpaths: ToolpathSettings):
+    """(support, bridges, adhesion) header lines; a feature switched off writes none."""
+    sup = (f"support: {report['support_volume_mm3']:.1f} mm3 in {report['support_layers']} "
+           f"layers (support.enabled: {support.enabled}), overhang "
+           f"{report['overhang_mm2']:.1f} mm2 summed over layers, unsupported "
+           f"{report['unsupported_overhang_mm2']:.1f} mm2") if support.enabled != "off" else ""
+    bridges = (f"bridges: {report['bridges']}, {report['bridge_area_mm2']:.1f} mm2"
+               if support.bridges else "")
+    adhesion = (f"first-layer contact: {report['first_layer_contact_mm2']:.1f} mm2; adhesion: "
+                f"{report['adhesion']} ({report['adhesion_reason']})"
+                if toolpaths.adhesion == "auto" else "")
+    return sup, bridges, adhesion
 
 
 def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                 measured_volume_error_mm3: float | None, printer: PrinterSettings,
                 toolpath_settings: ToolpathSettings, gcode_settings: GcodeSettings,
                 output_path: str | os.PathLike,
-                on_stage: Callable[[str], None] | None = None) -> GcodeOutcome:
-    """Toolpaths -> moves -> time estimate -> G-code file, for an already sliced model."""
+                on_stage: Callable[[str], None] | None = None,
+                support_settings: SupportSettings = SupportSettings()) -> GcodeOutcome:
+    """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model."""
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
+    t_sup = time.perf_counter()
+    stage("supports")
+    support_plan = plan_supports(sliced, support_settings, name=mesh.name)
     t0 = time.perf_counter()
+    seconds["supports"] = t0 - t_sup
     stage("toolpaths")
-    toolpaths = generate_toolpaths(sliced, toolpath_settings, printer, name=mesh.name)
+    toolpaths = generate_toolpaths(sliced, toolpath_settings, printer, name=mesh.name,
+                                   supports=support_plan)
     t1 = time.perf_counter()
     seconds["toolpaths"] = t1 - t0
     stage("writing")
     program = build_program(toolpaths, toolpath_settings, printer)
     times = estimate_times(program, gcode_settings)
+    support_filament = program_stats(program, times, printer).support_filament_mm
+    report = printability_report(support_plan, toolpaths, support_filament, printer)
+    sup_line, bridge_line, adhesion_line = _header_lines(report, support_settings,
+                                                         toolpath_settings)
     plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
     header = HeaderInfo(
@@ -224,7 +275,7 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         layer_count=len(plan), plan_kind=plan.kind, objective=orientation.objective,
         volume_error_modelled_mm3=orientation.volume_error_mm3,
         volume_error_measured_mm3=measured_volume_error_mm3, mesh_volume_mm3=mesh.volume_mm3,
-        method=orientation.method)
+        method=orientation.method, support=sup_line, bridges=bridge_line, adhesion=adhesion_line)
     text, stats = render_gcode(program, times, header, printer, gcode_settings, toolpath_settings)
     output_path = Path(output_path)
     data = text.encode("ascii", errors="replace")
@@ -238,9 +289,18 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     for layer in toolpaths.layers:
         for path in layer.paths:
             counts[path.kind] += 1
+    warnings = list(support_plan.warnings) + list(toolpaths.warnings)
+    part_volume = mesh.volume_mm3 if mesh.is_closed and mesh.volume_mm3 > 0 else model_volume
+    much = support_settings.much_support_percent
+    if part_volume > 0 and report["support_volume_mm3"] > much / 100.0 * part_volume:
+        warnings.append(f"{mesh.name}: needs much support: {report['support_volume_mm3']:.0f} mm^3, "
+                        f"{100 * report['support_volume_mm3'] / part_volume:.0f} % of the part's "
+                        f"{part_volume:.0f} mm^3 (over support.much_support_percent {much:g}); "
+                        "another build direction may need less")
     return GcodeOutcome(
         path=str(output_path), stats=stats, bytes=len(data),
         paths={k: v for k, v in counts.items() if v}, model_volume_mm3=model_volume,
         extrusion_ratio=(model_volume / mesh.volume_mm3
                          if mesh.is_closed and mesh.volume_mm3 > 0 else None),
-        first_layer_height_mm=first_h, seconds=seconds, warnings=toolpaths.warnings)
+        first_layer_height_mm=first_h, seconds=seconds, warnings=tuple(warnings),
+        printability=report)

@@ -171,12 +171,71 @@ class ToolpathSettings:
         1.5, min=0, doc="travels longer than this retract; shorter ones only when they "
                         "leave the part (cross a perimeter)")
     z_hop_mm: float = setting(0.0, min=0, max=10, doc="lift on every retracted travel; 0 = off")
-    adhesion: str = setting("skirt", choices=("skirt", "brim", "none"))
+    adhesion: str = setting(
+        "auto", choices=("auto", "skirt", "brim", "none"),
+        doc="auto: a brim when the first-layer contact is small for the part's height "
+            "(auto_brim_height_ratio), else a skirt")
+    auto_brim_height_ratio: float = setting(
+        2.5, above=0, max=100,
+        doc="adhesion auto: a brim when the part is taller than this many times the diameter "
+            "of a disc with its first-layer contact area")
     skirt_loops: int = setting(1, min=1, max=50)
     skirt_distance_mm: float = setting(6.0, min=0, max=100)
     brim_width_mm: float = setting(5.0, above=0, max=100)
     resolution_mm: float = setting(
         0.0125, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
+
+
+@dataclass(frozen=True)
+class SupportSettings:
+    """Support under overhangs and bridges over short gaps (the ``support:`` section).
+
+    A layer needs support where it reaches further than ``h * tan(angle_deg)``
+    beyond the layer below; a gap narrower than ``max_bridge_mm`` anchored on
+    both sides is bridged instead (``enabled: auto``).
+    """
+
+    enabled: str = setting(
+        "auto", choices=("auto", "on", "off"),
+        doc="auto: support where an overhang needs it, gaps shorter than max_bridge_mm "
+            "bridged; on: support under every overhang, bridges too; off: none")
+    buildplate_only: bool = setting(False, doc="support only where it stands on the bed, "
+                                               "never on the part")
+    angle_deg: float = setting(50.0, min=0, max=89,
+                               doc="overhang angle from vertical beyond which support is "
+                                   "needed (Cura's 50)")
+    xy_distance_mm: float = setting(0.7, min=0, max=10,
+                                    doc="horizontal gap between support and the part")
+    z_distance_mm: float = setting(
+        0.2, min=0, max=5, doc="vertical gap between the support's top and the part above; "
+                               "rounded up to whole layers")
+    spacing_mm: float = setting(2.5, above=0, max=50,
+                                doc="line spacing of the sparse body (lines, no walls: it "
+                                    "snaps off)")
+    interface_layers: int = setting(3, min=0, max=20,
+                                    doc="dense layers at the top of the support, under the part")
+    interface_spacing_mm: float = setting(0.7, above=0, max=10,
+                                          doc="line spacing of the interface layers")
+    expand_mm: float = setting(
+        0.3, min=0, max=10, doc="overhangs are grown by this before they are supported, so "
+                                "the crescents of a gentle slope merge into one area")
+    min_area_mm2: float = setting(1.0, min=0,
+                                  doc="support islands smaller than this (after merging) "
+                                      "are dropped")
+    speed_mm_s: float = setting(50.0, above=0, doc="sparse support body")
+    interface_speed_mm_s: float = setting(40.0, above=0)
+    flow_percent: float = setting(100.0, min=10, max=200,
+                                  doc="support and interface flow, % of a normal line's")
+    bridges: bool = setting(True, doc="print skin over air anchored on both sides as straight "
+                                      "bridge lines across the shortest span")
+    max_bridge_mm: float = setting(
+        8.0, min=0, max=100, doc="a gap narrower than this, anchored on both sides, is "
+                                 "bridged and (enabled: auto) needs no support")
+    bridge_speed_mm_s: float = setting(25.0, above=0)
+    bridge_flow_percent: float = setting(100.0, min=10, max=200,
+                                         doc="bridge flow, % of a normal line's")
+    much_support_percent: float = setting(
+        30.0, min=0, doc="warn when the support volume exceeds this % of the part's volume")
 
 
 _TEMPLATE_VARIABLES = (
@@ -230,6 +289,8 @@ class GcodeSettings:
     relative_e: bool = setting(False, doc="M83 instead of M82")
     fan_percent: float = setting(100.0, min=0, max=100, doc="part fan from fan_start_layer on")
     fan_start_layer: int = setting(1, min=0, doc="fan is off below this layer index (0 = first)")
+    bridge_fan_percent: float = setting(100.0, min=0, max=100,
+                                        doc="part fan while printing bridges")
     start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
     end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")

@@ -19,7 +19,13 @@ For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
   lines stack, neighbours joined by short extrusions inside the part
   (``connect_infill``); islands with less infill area than
   ``solid_infill_below_area_mm2`` are solid; 100 % makes every layer solid;
-* skirt or brim on the first layer;
+* skirt or brim on the first layer (``adhesion: auto``: a brim when the
+  first-layer contact is small for the part's height, see :func:`choose_adhesion`);
+* support (from the supports stage's :class:`gcode.types.SupportPlan`): the
+  sparse body as lines along X at the plan's spacing, anchored to the bed so
+  they stack, the interface as denser lines along Y; bridges: the plan's
+  bridge areas are cut out of the solid skin and printed as lines across
+  their shortest span, with the bridge flow and speed;
 * order and travel: islands nearest-first, walls (``wall_order``), then
   solid, then sparse infill; a loop starts at its vertex nearest the head;
   hatch lines run column by column (one per lobe of a concave shape),
@@ -43,7 +49,8 @@ from shapely.geometry.base import BaseGeometry
 
 from gcode.errors import InputError
 from gcode.settings import PrinterSettings, ToolpathSettings
-from gcode.types import ExtrusionPath, LayerToolpaths, SlicedModel, Toolpaths
+from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, SupportLayer,
+                         SupportPlan, Toolpaths)
 
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
@@ -294,11 +301,51 @@ def hatch_reference(region: BaseGeometry, spacing_mm: float, angle_rad: float,
 
 # --- the stage ---------------------------------------------------------------------------
 
+def flow_width_mm(width_mm: float, height_mm: float, flow: float) -> float:
+    """The width whose line carries ``flow`` times the flow of a ``width_mm`` line."""
+    c = height_mm * (1.0 - math.pi / 4.0)
+    return flow * (width_mm - c) + c
+
+
+def choose_adhesion(sliced: SlicedModel, settings: ToolpathSettings,
+                    name: str = "") -> tuple[str, str, float, list[str]]:
+    """(skirt | brim | none, why, first-layer contact mm^2, warnings).
+
+    ``adhesion: auto`` adds a brim when the part is taller than
+    ``auto_brim_height_ratio`` times the diameter of a disc with the area of its
+    first-layer contact (a part that stands on little for its height), else a
+    skirt. A part that stands on little is reported either way.
+    """
+    layers = sliced.layers
+    contact = float(layers[0].region.area) if layers and layers[0].region is not None else 0.0
+    height = float(layers[-1].z_top_mm) if layers else 0.0
+    diameter = 2.0 * math.sqrt(contact / math.pi)
+    ratio = height / diameter if diameter > 0 else math.inf
+    limit = settings.auto_brim_height_ratio
+    figures = (f"first-layer contact {contact:.1f} mm^2 (a {diameter:.1f} mm disc) for "
+               f"{height:.1f} mm of height: ratio {ratio:.2f}")
+    if settings.adhesion == "auto":
+        kind = "brim" if ratio > limit else "skirt"
+        why = f"auto: {figures} {'>' if kind == 'brim' else '<='} {limit:g}"
+    else:
+        kind = settings.adhesion
+        why = f"toolpaths.adhesion: {kind}"
+    warnings = []
+    if ratio > limit:
+        warnings.append(f"{name}: stands on little: {figures} > {limit:g} "
+                        f"(toolpaths.auto_brim_height_ratio); "
+                        + ("a brim is added" if kind == "brim" else f"adhesion is {kind}"))
+    return kind, why, contact, warnings
+
+
 def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
-                       printer: PrinterSettings, name: str | None = None) -> Toolpaths:
-    """All layers' ordered extrusion paths for a sliced model."""
+                       printer: PrinterSettings, name: str | None = None,
+                       supports: SupportPlan | None = None) -> Toolpaths:
+    """All layers' ordered extrusion paths for a sliced model (and its supports, if planned)."""
     name = name or sliced.placed.mesh.name
     layers = _layer_geometry(sliced.layers, settings, printer)
+    if supports is not None and len(supports.layers) != len(layers):
+        raise ValueError(f"support plan has {len(supports.layers)} layers, the model {len(layers)}")
     if not layers:
         raise InputError(f"{name}: nothing to print: the slicer produced no layers")
     warnings: list[str] = []
@@ -308,6 +355,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     if empty > 0:
         warnings.append(f"{name}: the lowest {empty} layers are empty: the part starts "
                         f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
+    adhesion, adhesion_reason, contact, adhesion_warnings = choose_adhesion(sliced, settings, name)
+    warnings.extend(adhesion_warnings)
     inner = [_walls_and_inside(layer, settings) for layer in layers]
     solid = _solid_regions(layers, inner, settings)
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
@@ -315,17 +364,29 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     thin_lost_mm2 = 0.0
     for i, layer in enumerate(layers):
         paths: list[ExtrusionPath] = []
-        if i == 0 and settings.adhesion != "none":
+        support = supports.layers[i] if supports is not None else None
+        support_area = (shapely.union(support.body, support.interface)
+                        if support is not None else MultiPolygon())
+        if i == 0 and adhesion != "none":
             base = next((g for g in layers if not g.region.is_empty), layer)
-            paths.extend(_adhesion(layer, base.region, settings, printer, warnings))
+            outline = base.region if support_area.is_empty else \
+                shapely.union(base.region, support_area)
+            paths.extend(_adhesion(layer, outline, adhesion, settings, printer, warnings))
             if paths:
                 position = tuple(paths[-1].points[-1])
-        islands, lost = _layer_islands(layer, inner[i], solid[i], settings)
+        if support is not None and not support_area.is_empty:
+            paths.extend(_support_paths(layer, support, supports, settings, position))
+            if paths:
+                position = tuple(paths[-1].points[-1])
+        islands, lost = _layer_islands(layer, inner[i], solid[i], settings,
+                                       support.bridges if support is not None else (), supports)
         thin_lost_mm2 += lost
         paths.extend(_order_islands(islands, position, settings.wall_order))
         if paths:
             position = tuple(paths[-1].points[-1])
-        retract = _retract_flags(paths, layer.region, settings, out[-1] if out else None)
+        within = layer.region if support_area.is_empty else shapely.union(layer.region,
+                                                                         support_area)
+        retract = _retract_flags(paths, within, settings, out[-1] if out else None)
         out.append(LayerToolpaths(index=layer.index, z_mm=layer.z_top_mm,
                                   height_mm=layer.z_top_mm - layer.z_bottom_mm,
                                   paths=tuple(paths), retract=tuple(retract),
@@ -334,7 +395,46 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
         warnings.append(f"{name}: {thin_lost_mm2:.1f} mm^2 of layer area (summed over layers) "
                         "is too thin for a wall and is not printed")
     _check_bed(out, printer, name)
-    return Toolpaths(layers=tuple(out), warnings=tuple(warnings))
+    return Toolpaths(layers=tuple(out), warnings=tuple(warnings), adhesion=adhesion,
+                     adhesion_reason=adhesion_reason, contact_mm2=contact)
+
+
+def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPlan,
+                   settings: ToolpathSettings, position) -> list[ExtrusionPath]:
+    """The layer's support: body lines along X, interface lines along Y, nearest end first.
+
+    A body island too small to meet a line gets one line along its long axis.
+    """
+    h = layer.z_top_mm - layer.z_bottom_mm
+    w = flow_width_mm(layer.width_mm, h, plan.flow)
+    first = layer.index == 0 or layer.z_bottom_mm <= 1e-9
+    cap = settings.first_layer_speed_mm_s if first else math.inf
+    res = settings.resolution_mm
+    pos = np.asarray(position, dtype=np.float64)
+    out: list[ExtrusionPath] = []
+    for kind, area, spacing, angle, speed in (
+            ("support", support.body, plan.body_spacing_mm, 0.0, plan.speed_mm_s),
+            ("support-interface", support.interface, plan.interface_spacing_mm, math.pi / 2,
+             plan.interface_speed_mm_s)):
+        if area.is_empty:
+            continue
+        lines = hatch(area, spacing, angle, 0.0, res)
+        met = np.zeros(0, dtype=bool)
+        parts = polygons_of(area)
+        if lines:
+            mids = shapely.points(np.array([seg.mean(axis=0) for seg in lines]))
+            tree = shapely.STRtree(parts)
+            met = np.zeros(len(parts), dtype=bool)
+            met[tree.query(mids, predicate="intersects")[1]] = True
+        for n, part in enumerate(parts):
+            if len(met) == 0 or not met[n]:
+                line = _centre_line(part, h)
+                if line is not None:
+                    lines.append(line[0])
+        for seg in _order_lines(lines, pos):
+            out.append(ExtrusionPath(kind, seg, w, min(speed, cap)))
+            pos = seg[-1]
+    return out
 
 
 def _layer_geometry(slice_layers, settings: ToolpathSettings,
@@ -524,6 +624,8 @@ class _Island:
     sparse_lines: list[np.ndarray]
     width_mm: float
     speeds: dict
+    bridge_lines: list[np.ndarray]
+    bridge_width_mm: float
 
 
 def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
@@ -541,7 +643,8 @@ def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
 
 
 def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_region: BaseGeometry | None,
-                   settings: ToolpathSettings) -> tuple[list[_Island], float]:
+                   settings: ToolpathSettings, bridges: tuple[Bridge, ...] = (),
+                   plan: SupportPlan | None = None) -> tuple[list[_Island], float]:
     s, w = layer.spacing_mm, layer.width_mm
     angle = math.radians(settings.infill_angle_deg)
     solid_angle = angle if layer.index % 2 == 0 else -angle
@@ -551,11 +654,16 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
     res = settings.resolution_mm
     islands, lost = [], 0.0
     speeds = _speeds(layer, settings)
+    bridge_width = w if plan is None else flow_width_mm(w, layer.z_top_mm - layer.z_bottom_mm,
+                                                        plan.bridge_flow)
+    if plan is not None:
+        speeds = dict(speeds, bridge=plan.bridge_speed_mm_s)
     for iw in walls:
         lost += iw.lost_mm2
         inside = iw.inside
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
+        bridge_lines: list[np.ndarray] = []
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
                 solid, sparse = inside, None
@@ -571,6 +679,8 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                     if solid.is_empty:
                         solid = None
                 sparse = inside if solid is None else inside.difference(solid)
+            if solid is not None and bridges:
+                solid, bridge_lines = _bridge_lines(solid, bridges, s, w, res)
             if solid is not None:
                 solid_lines = extend_segments(hatch(solid, s, solid_angle, s / 2, res),
                                               solid_overlap)
@@ -594,8 +704,27 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         hint = np.asarray(iw.island.exterior.coords[0])[:2]
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
-                               width_mm=w, speeds=speeds))
+                               width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
+                               bridge_width_mm=bridge_width))
     return islands, lost
+
+
+def _bridge_lines(solid: BaseGeometry, bridges: tuple[Bridge, ...], spacing_mm: float,
+                  width_mm: float, resolution_mm: float):
+    """Cut the bridges (grown by a line width onto their anchors) out of ``solid``;
+    returns (the rest of solid or None, bridge lines across each bridge's span)."""
+    lines: list[np.ndarray] = []
+    for bridge in bridges:
+        if not shapely.intersects(solid, bridge.region):
+            continue
+        piece = solid.intersection(bridge.region.buffer(width_mm, quad_segs=_QUAD_SEGS))
+        if piece.is_empty or piece.area < _AREA_EPS_MM2:
+            continue
+        lines.extend(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2, resolution_mm))
+        solid = solid.difference(piece)
+    if solid.is_empty or solid.area < _AREA_EPS_MM2:
+        solid = None
+    return solid, lines
 
 
 def connect_lines(lines: list[np.ndarray], within: BaseGeometry,
@@ -669,6 +798,9 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
                 line = line[::-1]
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
+        for seg in _order_lines(isl.bridge_lines, pos):
+            paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
+            pos = seg[-1]
         for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
             for seg in _order_lines(lines, pos):
                 paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
@@ -676,7 +808,7 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
     return paths
 
 
-def _adhesion(layer: _LayerGeometry, region: BaseGeometry, settings: ToolpathSettings,
+def _adhesion(layer: _LayerGeometry, region: BaseGeometry, kind: str, settings: ToolpathSettings,
               printer: PrinterSettings, warnings: list[str]) -> list[ExtrusionPath]:
     """Skirt or brim loops on the first layer around ``region`` (the first
     layer's, or the lowest non-empty one's when the first is empty)."""
@@ -686,12 +818,11 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, settings: ToolpathSet
         return []
     bed = box(0.0, 0.0, printer.bed_x_mm, printer.bed_y_mm)
     rings: list[np.ndarray] = []
-    if settings.adhesion == "skirt":
+    if kind == "skirt":
         hull = region.convex_hull
         for k in reversed(range(settings.skirt_loops)):
             loop = hull.buffer(settings.skirt_distance_mm + s / 2 + k * s, quad_segs=_QUAD_SEGS)
             rings.append(np.asarray(loop.exterior.coords)[:, :2])
-        kind = "skirt"
     else:
         outline = shapely.union_all([Polygon(p.exterior) for p in polygons_of(region)])
         count = max(1, int(math.ceil(settings.brim_width_mm / s)))
@@ -699,7 +830,6 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, settings: ToolpathSet
             loop = outline.buffer(s / 2 + k * s, quad_segs=_QUAD_SEGS)
             for poly in polygons_of(loop):
                 rings.append(np.asarray(poly.exterior.coords)[:, :2])
-        kind = "brim"
     out = []
     dropped = 0
     for ring in rings:

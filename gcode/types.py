@@ -3,6 +3,7 @@
 mesh intake -> :class:`Mesh`
 objective / optimizer -> :class:`Orientation`
 slicer -> :class:`PlacedMesh`, :class:`LayerPlan`, :class:`SlicedModel`
+supports -> :class:`SupportPlan` (support areas and bridges per layer)
 toolpaths -> :class:`Toolpaths` (declared by the toolpaths stage below)
 
 Arrays inside these records are read-only (``flags.writeable = False``) so a
@@ -126,10 +127,70 @@ class SlicedModel:
     warnings: tuple[str, ...] = ()
 
 
+# --- supports and bridges (issue 12) -----------------------------------------------------
+
+@dataclass(frozen=True)
+class Bridge:
+    """Skin over air anchored on both sides: printed as lines at ``angle_rad``
+    (across the shortest span) inside ``region`` (bed XY, mm)."""
+
+    region: object             # shapely (Multi)Polygon: the part of the layer over the gap
+    angle_rad: float           # line direction, counter-clockwise from +X
+    span_mm: float             # the gap's width across the lines
+
+
+@dataclass(frozen=True)
+class SupportLayer:
+    """One layer's support areas (shapely MultiPolygons, bed XY) and bridges."""
+
+    index: int                 # the slice layer's index
+    body: object               # sparse support body
+    interface: object          # dense interface (the top layers under the part)
+    bridges: tuple[Bridge, ...] = ()
+
+
+@dataclass(frozen=True)
+class SupportPlan:
+    """The supports stage's answer, one :class:`SupportLayer` per slice layer.
+
+    ``unsupported_mm2`` is overhang area (summed over layers) that needs support
+    and gets none (support off, buildplate_only, dropped islands).
+    """
+
+    layers: tuple[SupportLayer, ...]
+    enabled: str               # support.enabled as applied
+    body_spacing_mm: float
+    interface_spacing_mm: float
+    speed_mm_s: float
+    interface_speed_mm_s: float
+    flow: float                # support flow factor
+    bridge_speed_mm_s: float
+    bridge_flow: float
+    overhang_mm2: float        # area needing support, summed over layers
+    unsupported_mm2: float
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def support_layers(self) -> int:
+        return sum(1 for layer in self.layers
+                   if not (layer.body.is_empty and layer.interface.is_empty))
+
+    @property
+    def bridge_count(self) -> int:
+        return sum(len(layer.bridges) for layer in self.layers)
+
+    @property
+    def bridge_area_mm2(self) -> float:
+        return float(sum(b.region.area for layer in self.layers for b in layer.bridges))
+
+
 # --- toolpaths and G-code (issue 4) -------------------------------------------------------
 
 #: Extrusion kinds, in the order their codes are numbered in :class:`MoveProgram`.
-PATH_KINDS = ("wall-outer", "wall-inner", "thin-wall", "skin", "infill", "skirt", "brim")
+PATH_KINDS = ("wall-outer", "wall-inner", "thin-wall", "skin", "infill", "skirt", "brim",
+              "support", "support-interface", "bridge")
+#: Kinds that are not the model (left out of the model's extruded volume).
+NON_MODEL_KINDS = ("skirt", "brim", "support", "support-interface")
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,6 +228,9 @@ class LayerToolpaths:
 class Toolpaths:
     layers: tuple[LayerToolpaths, ...]
     warnings: tuple[str, ...] = ()
+    adhesion: str = "none"             # what was printed: skirt, brim or none
+    adhesion_reason: str = ""          # why (toolpaths.adhesion, or the auto rule's figures)
+    contact_mm2: float = 0.0           # the part's first-layer contact with the bed
 
     @property
     def path_count(self) -> int:

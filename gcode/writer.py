@@ -16,8 +16,9 @@ volume error, estimated time, filament), machine limits (M201/M203/M204/M205,
 so the printer plans with the values the estimate used), heat-up and homing
 before any move, the start template, per layer ``;LAYER_CHANGE`` ``;Z:``
 ``;HEIGHT:`` and ``M73`` progress, ``;TYPE:`` comments (WALL-OUTER,
-WALL-INNER, SKIN, FILL, SKIRT, as Cura writes them), fan and second-layer
-temperatures, and the end template.
+WALL-INNER, SKIN, FILL, SKIRT, SUPPORT, SUPPORT-INTERFACE, BRIDGE, as Cura
+writes them), fan (``gcode.bridge_fan_percent`` while bridging) and
+second-layer temperatures, and the end template.
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ import numpy as np
 from gcode import __version__
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
 from gcode.toolpaths import line_area_mm2
-from gcode.types import MOVE_KINDS, PATH_KINDS, MoveProgram, Toolpaths, frozen_array
+from gcode.types import MOVE_KINDS, NON_MODEL_KINDS, PATH_KINDS, MoveProgram, Toolpaths, frozen_array
 
 #: ``;TYPE:`` names (Cura's, which viewers and hosts read).
 TYPE_NAMES = {"wall-outer": "WALL-OUTER", "wall-inner": "WALL-INNER", "thin-wall": "WALL-INNER",
-              "skin": "SKIN", "infill": "FILL", "skirt": "SKIRT", "brim": "SKIRT"}
+              "skin": "SKIN", "infill": "FILL", "skirt": "SKIRT", "brim": "SKIRT",
+              "support": "SUPPORT", "support-interface": "SUPPORT-INTERFACE", "bridge": "BRIDGE"}
 
 _K = {name: i for i, name in enumerate(MOVE_KINDS)}
 _START_XYZ = (0.0, 0.0, 5.0)   # where the default start template leaves the head (after G1 Z5)
@@ -174,6 +176,9 @@ class HeaderInfo:
     volume_error_measured_mm3: float | None
     mesh_volume_mm3: float
     method: str
+    support: str = ""            # one header line each: the support stage's figures,
+    bridges: str = ""            # the bridges', and the first layer's contact and adhesion
+    adhesion: str = ""
 
 
 @dataclass(frozen=True)
@@ -182,8 +187,9 @@ class GcodeStats:
     filament_mm: float          # net filament fed (retractions cancel out)
     filament_cm3: float
     filament_g: float
-    model_filament_mm: float    # without skirt/brim
+    model_filament_mm: float    # without skirt/brim/support
     lines: int
+    support_filament_mm: float = 0.0   # support and support interface
 
 
 def program_stats(program: MoveProgram, times_s: np.ndarray, printer: PrinterSettings,
@@ -191,13 +197,15 @@ def program_stats(program: MoveProgram, times_s: np.ndarray, printer: PrinterSet
     e = np.asarray(program.e_mm)
     kind = np.asarray(program.kind)
     extruding = kind < len(PATH_KINDS)
-    model = extruding & (kind != _K["skirt"]) & (kind != _K["brim"])
+    model = extruding & ~np.isin(kind, [_K[k] for k in NON_MODEL_KINDS])
+    support = np.isin(kind, [_K["support"], _K["support-interface"]])
     fil = filament_area_mm2(printer)
     total = float(e[extruding].sum())
     cm3 = total * fil / 1000.0
     return GcodeStats(seconds=float(np.sum(times_s)), filament_mm=total, filament_cm3=cm3,
                       filament_g=cm3 * printer.filament_density_g_cm3,
-                      model_filament_mm=float(e[model].sum()), lines=lines)
+                      model_filament_mm=float(e[model].sum()), lines=lines,
+                      support_filament_mm=float(e[support].sum()))
 
 
 def format_duration(seconds: float) -> str:
@@ -268,6 +276,20 @@ def _layer_header(n: int, z_mm: float, h_mm: float, done_s: float, total_s: floa
     return "\n".join(lines)
 
 
+def _layer_fan_percent(n: int, gcode: GcodeSettings) -> float:
+    return gcode.fan_percent if n >= gcode.fan_start_layer else 0.0
+
+
+def _fan_command(bridge: bool, after_bridge: bool, n: int, gcode: GcodeSettings) -> str:
+    """M106/M107 where a bridge starts (``bridge_fan_percent``) or ends (back to the layer's fan);
+    nothing when the two are equal."""
+    layer_fan = _layer_fan_percent(n, gcode)
+    if bridge == after_bridge or gcode.bridge_fan_percent == layer_fan:
+        return ""
+    percent = gcode.bridge_fan_percent if bridge else layer_fan
+    return f"M106 S{int(round(percent * 2.55))}" if percent > 0 else "M107"
+
+
 def _format_rows(template: str, columns: list[np.ndarray]) -> list[str]:
     """``template % row`` for every row of the columns, in one formatting call."""
     m = len(columns[0]) if columns else 0
@@ -319,16 +341,21 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
     type_names = list(TYPE_NAMES.values())
     ext_idx = np.flatnonzero(ext)
     prefix: dict[int, str] = {}
+    order = program.layer_index or tuple(sorted(set(np.unique(layer).tolist())))
+    positions = {int(v): n for n, v in enumerate(order)}
     if len(ext_idx):
         t = type_code[kind[ext_idx]]
         lay = layer[ext_idx]
         change = np.r_[True, (t[1:] != t[:-1]) | (lay[1:] != lay[:-1])]
-        for i, tc in zip(ext_idx[change].tolist(), t[change].tolist()):
-            prefix[i] = f";TYPE:{type_names[tc]}"
+        bridge = type_names.index("BRIDGE")
+        previous = None
+        for i, tc, n in zip(ext_idx[change].tolist(), t[change].tolist(),
+                            lay[change].tolist()):
+            fan = _fan_command(tc == bridge, previous == bridge, positions[int(n)], gcode)
+            prefix[i] = (fan + "\n" if fan else "") + f";TYPE:{type_names[tc]}"
+            previous = tc
     cum_t = np.cumsum(times_s) if len(times_s) == m else np.zeros(m)
     # a layer without any move (an empty region) gets no header; positions stay the plan's
-    order = program.layer_index or tuple(sorted(set(np.unique(layer).tolist())))
-    positions = {int(v): n for n, v in enumerate(order)}
     for i in np.flatnonzero(layer_start).tolist():
         n = positions[int(layer[i])]
         done = float(cum_t[i - 1]) if i > 0 else 0.0
@@ -368,6 +395,9 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add(f"; estimated printing time (normal mode) = {format_duration(stats.seconds)}")
     add(f"; filament used [mm] = {stats.filament_mm:.2f}")
     add(f"; filament used [g] = {stats.filament_g:.2f}")
+    for line in (header.support, header.bridges, header.adhesion):
+        if line:
+            add(f"; {line}")
     add(f"; printer: {printer.name}; nozzle {printer.nozzle_diameter_mm:g} mm, filament "
         f"{printer.filament_diameter_mm:g} mm")
     add("")
@@ -409,4 +439,5 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add(f"; estimated printing time: {format_duration(stats.seconds)}")
     text = "\n".join(out) + "\n"
     return text, GcodeStats(stats.seconds, stats.filament_mm, stats.filament_cm3, stats.filament_g,
-                            stats.model_filament_mm, text.count("\n"))
+                            stats.model_filament_mm, text.count("\n"),
+                            stats.support_filament_mm)

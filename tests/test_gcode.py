@@ -223,7 +223,8 @@ def test_volumetric_fidelity_at_full_infill(tmp_path, name):
     assert result.closed
     parsed = parse_gcode(out.read_text())
     check_print(parsed, result, config.printer)
-    volume = parsed.volume_mm3(config.printer.filament_diameter_mm)
+    volume = parsed.volume_mm3(config.printer.filament_diameter_mm,
+                               exclude=("SKIRT", "SUPPORT", "SUPPORT-INTERFACE"))
     assert volume / result.mesh_volume_mm3 - 1 == pytest.approx(0.0, abs=0.01)
 
 

@@ -294,8 +294,8 @@ def test_small_islands_are_filled_solid():
 
 def test_part_starting_above_the_bed_is_reported_and_skirted():
     square = box(100, 100, 120, 120)
-    tp = generate_toolpaths(stack([MultiPolygon()] * 3 + [square] * 5), ToolpathSettings(),
-                            PRINTER)
+    tp = generate_toolpaths(stack([MultiPolygon()] * 3 + [square] * 5),
+                            ToolpathSettings(adhesion="skirt"), PRINTER)
     assert any("lowest 3 layers are empty" in w for w in tp.warnings)
     assert [p.kind for p in tp.layers[0].paths] == ["skirt"]
     with pytest.raises(InputError, match="nothing to print"):

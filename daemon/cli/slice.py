@@ -152,7 +152,8 @@ def export(args, result: SliceRun) -> dict:
         config = result.config
         out = write_gcode(result.mesh, result.orientation, result.sliced,
                           result.measured_volume_error_mm3, config.printer,
-                          with_infill(config.toolpaths, args.infill), config.gcode, args.output)
+                          with_infill(config.toolpaths, args.infill), config.gcode, args.output,
+                          support_settings=config.support)
         result.seconds.update(out.seconds)
         written["gcode"] = out.path
         result.outputs["gcode"] = {
@@ -161,7 +162,7 @@ def export(args, result: SliceRun) -> dict:
             "filament_cm3": out.stats.filament_cm3, "filament_g": out.stats.filament_g,
             "extruded_model_volume_mm3": out.model_volume_mm3,
             "extrusion_ratio": out.extrusion_ratio, "paths": out.paths,
-            "warnings": list(out.warnings)}
+            "printability": out.printability, "warnings": list(out.warnings)}
     if args.export_svg:
         from gcode.svg_export import write_svg
 
@@ -194,6 +195,7 @@ def record(result: SliceRun, written: dict) -> dict:
         **({"estimated_time_s": result.outputs["gcode"]["estimated_time_s"],
             "filament_mm": result.outputs["gcode"]["filament_mm"],
             "filament_g": result.outputs["gcode"]["filament_g"],
+            "printability": result.outputs["gcode"]["printability"],
             "gcode": result.outputs["gcode"]} if "gcode" in result.outputs else {}),
         "warnings": [f"{result.mesh.name}: {w}" for w in result.mesh.warnings]
                     + [f"{result.mesh.name}: {w}" for w in result.placed.mesh.warnings
@@ -224,7 +226,12 @@ def report(rec: dict) -> None:
                  else f", extruded {100 * g['extrusion_ratio']:.2f} % of the mesh volume")
         print(f"g-code           {g['lines']} lines, estimated {g['estimated_time_s'] / 60:.1f} min, "
               f"filament {g['filament_mm'] / 1000:.2f} m / {g['filament_g']:.1f} g{ratio}")
-        print(f"time             toolpaths {t['toolpaths'] * 1000:.0f} ms, write "
+        p = g["printability"]
+        print(f"support          {p['support_volume_mm3']:.0f} mm^3 in {p['support_layers']} layers "
+              f"({p['support_enabled']}); bridges {p['bridges']}, {p['bridge_area_mm2']:.0f} mm^2")
+        print(f"adhesion         {p['adhesion']}: {p['adhesion_reason']}")
+        print(f"time             supports {t['supports'] * 1000:.0f} ms, "
+              f"toolpaths {t['toolpaths'] * 1000:.0f} ms, write "
               f"{t['write'] * 1000:.0f} ms, total {t['total'] * 1000:.0f} ms")
     for kind, path in rec["outputs"].items():
         print(f"wrote            {path} ({kind})")

@@ -1,0 +1,247 @@
+"""Supports: layer regions in, support areas and bridges out.
+
+The stage between the slicer and the toolpaths. From the layers of a
+:class:`gcode.types.SlicedModel` (bed XY regions, mm) it makes a
+:class:`gcode.types.SupportPlan`:
+
+* **overhang** of layer i: what it has beyond the layer below grown by
+  ``h_i * tan(angle_deg)`` (``support.angle_deg`` from vertical; a wall at that
+  angle or steeper prints on its own);
+* **bridges**: the overhang inside the layer below's morphological closing by
+  ``max_bridge_mm / 2`` (a hole or a gap narrower than ``max_bridge_mm``,
+  anchored on both sides) is skin over air; it is printed as straight lines
+  across the shortest span (the short side of its minimum rotated rectangle)
+  and, with ``enabled: auto``, needs no support;
+* **support**: the rest of the overhang, grown by ``expand_mm`` (the thin
+  crescents of a gentle slope merge into one area), is projected down from the
+  layer ``z_distance_mm`` below the part (rounded up to whole layers) to the
+  bed; it stops on the part (or, ``buildplate_only``, is left out wherever the
+  part lies below it) and keeps ``xy_distance_mm`` from the part on every
+  layer. Islands smaller than ``min_area_mm2`` are dropped;
+* **interface**: the support within ``interface_layers`` layers under the part
+  is dense (``interface_spacing_mm``), the rest a sparse body of lines
+  (``spacing_mm``) that the toolpaths stage lays out.
+
+Geometry is shapely (GEOS) on whole layers; no G-code here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
+
+from gcode.settings import SupportSettings
+from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
+
+_QUAD_SEGS = 4
+_SLIVER_MM2 = 1e-3       # overhang pieces smaller than this are noise of the offsets
+_MIN_BRIDGE_MM2 = 0.5    # bridge pieces smaller than this print as ordinary skin
+_EMPTY = MultiPolygon()
+
+
+def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float = 0.0) -> MultiPolygon:
+    """The polygons of any geometry with area above ``min_area_mm2``, as one MultiPolygon."""
+    if geom is None or geom.is_empty:
+        return _EMPTY
+    parts = [p for p in shapely.get_parts(geom) if isinstance(p, Polygon)]
+    nested = [q for p in shapely.get_parts(geom) if isinstance(p, MultiPolygon)
+              for q in p.geoms]
+    keep = [p for p in parts + nested if p.area > max(min_area_mm2, 0.0) and not p.is_empty]
+    return MultiPolygon(keep) if keep else _EMPTY
+
+
+def closing(region: BaseGeometry, radius_mm: float) -> BaseGeometry:
+    """Morphological closing: ``region`` with its holes and gaps narrower than
+    ``2 * radius_mm`` filled (grow, then shrink by the same round offset)."""
+    if radius_mm <= 0 or region.is_empty:
+        return region
+    return region.buffer(radius_mm, quad_segs=_QUAD_SEGS).buffer(-radius_mm, quad_segs=_QUAD_SEGS)
+
+
+def bridge_direction(region: BaseGeometry) -> tuple[float, float]:
+    """Line angle (radians from +X) across the shortest span of ``region``, and that span (mm).
+
+    The span is the short side of the minimum rotated rectangle; bridge lines
+    run parallel to it, from one anchor to the other.
+    """
+    rect = shapely.minimum_rotated_rectangle(region)
+    xy = np.asarray(rect.exterior.coords)[:4] if isinstance(rect, Polygon) else None
+    if xy is None or len(xy) < 4:
+        return 0.0, 0.0
+    a, b = xy[1] - xy[0], xy[2] - xy[1]
+    la, lb = float(np.hypot(*a)), float(np.hypot(*b))
+    short = a if la <= lb else b
+    return math.atan2(short[1], short[0]) % math.pi, min(la, lb)
+
+
+def layer_overhang(region: BaseGeometry, below: BaseGeometry, height_mm: float,
+                   settings: SupportSettings) -> tuple[BaseGeometry, tuple[Bridge, ...]]:
+    """What layer ``region`` needs supported above ``below``, and its bridges.
+
+    Returns (area needing support, bridges). With ``enabled: on`` the bridges'
+    area needs support too; with ``bridges: false`` no bridges are returned.
+    """
+    if region.is_empty:
+        return _EMPTY, ()
+    reach = height_mm * math.tan(math.radians(settings.angle_deg))
+    if below.is_empty:
+        return region, ()
+    grown = below.buffer(reach, quad_segs=_QUAD_SEGS)
+    shapely.prepare(grown)
+    if shapely.contains(grown, region):
+        return _EMPTY, ()
+    over = as_multipolygon(region.difference(grown), _SLIVER_MM2)
+    if over.is_empty:
+        return _EMPTY, ()
+    r = settings.max_bridge_mm / 2.0
+    if r <= 0:
+        return over, ()
+    dilated = below.buffer(r, quad_segs=_QUAD_SEGS)
+    closed = dilated.buffer(-r, quad_segs=_QUAD_SEGS)
+    bridges: tuple[Bridge, ...] = ()
+    if settings.bridges:
+        zone = as_multipolygon(over.intersection(closed), _MIN_BRIDGE_MM2)
+        found = []
+        for piece in zone.geoms:
+            angle, span = bridge_direction(piece)
+            found.append(Bridge(region=piece, angle_rad=angle, span_mm=span))
+        bridges = tuple(found)
+    if settings.enabled != "auto":
+        return over, bridges
+    closed_grown = dilated.buffer(-(r - reach), quad_segs=_QUAD_SEGS) if r > reach else \
+        closed.buffer(reach, quad_segs=_QUAD_SEGS)
+    return as_multipolygon(over.difference(closed_grown), _SLIVER_MM2), bridges
+
+
+def support_top_layers(z_bottom_mm: np.ndarray, z_top_mm: np.ndarray,
+                       z_distance_mm: float) -> np.ndarray:
+    """For each layer k, the highest layer j whose top is at least ``z_distance_mm``
+    below layer k's bottom (-1: none), i.e. the top of the support under k.
+
+    z_bottom_mm, z_top_mm : (n,) float, contiguous layers.
+    """
+    limit = np.asarray(z_bottom_mm, dtype=np.float64) - z_distance_mm + 1e-6
+    return np.searchsorted(np.asarray(z_top_mm, dtype=np.float64), limit, side="right") - 1
+
+
+def _clip_near(region: BaseGeometry, around: BaseGeometry, margin_mm: float) -> BaseGeometry:
+    """``region`` cut to the bounding box of ``around`` grown by ``margin_mm`` (cheap offsets)."""
+    x0, y0, x1, y1 = around.bounds
+    return shapely.clip_by_rect(region, x0 - margin_mm, y0 - margin_mm, x1 + margin_mm,
+                                y1 + margin_mm)
+
+
+def plan_supports(sliced: SlicedModel, settings: SupportSettings,
+                  name: str | None = None) -> SupportPlan:
+    """Support areas and bridges for every layer of ``sliced`` (see the module docstring)."""
+    name = name or sliced.placed.mesh.name
+    layers = sliced.layers
+    n = len(layers)
+    regions = [layer.region for layer in layers]
+    z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
+    z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
+    need: list[BaseGeometry] = [_EMPTY] * n
+    bridges: list[tuple[Bridge, ...]] = [()] * n
+    for i in range(1, n):
+        if z_bottom[i] <= 1e-9:
+            continue
+        need[i], bridges[i] = layer_overhang(regions[i], regions[i - 1], z_top[i] - z_bottom[i],
+                                             settings)
+    need_area = [float(g.area) for g in need]
+    overhang_mm2 = float(sum(need_area))
+    warnings: list[str] = []
+    unsupported_mm2 = 0.0
+    body = [_EMPTY] * n
+    interface = [_EMPTY] * n
+    if settings.enabled == "off":
+        unsupported_mm2 = overhang_mm2
+        if overhang_mm2 > 1.0:
+            warnings.append(f"{name}: {overhang_mm2:.0f} mm^2 of overhang (summed over layers) "
+                            "needs support and gets none (support.enabled: off)")
+    else:
+        body, interface, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings)
+        if unsupported_mm2 > 1.0:
+            why = "support.buildplate_only" if settings.buildplate_only else "support.min_area_mm2"
+            warnings.append(f"{name}: {unsupported_mm2:.0f} mm^2 of overhang (summed over layers) "
+                            f"is left unsupported ({why})")
+    out = tuple(SupportLayer(index=layer.index, body=body[i], interface=interface[i],
+                             bridges=bridges[i]) for i, layer in enumerate(layers))
+    return SupportPlan(
+        layers=out, enabled=settings.enabled, body_spacing_mm=settings.spacing_mm,
+        interface_spacing_mm=settings.interface_spacing_mm, speed_mm_s=settings.speed_mm_s,
+        interface_speed_mm_s=settings.interface_speed_mm_s, flow=settings.flow_percent / 100.0,
+        bridge_speed_mm_s=settings.bridge_speed_mm_s,
+        bridge_flow=settings.bridge_flow_percent / 100.0, overhang_mm2=overhang_mm2,
+        unsupported_mm2=unsupported_mm2, warnings=tuple(warnings))
+
+
+def _shadows(regions: list[BaseGeometry]) -> list[BaseGeometry]:
+    """Per layer, the union of the part's regions at and below it (bottom-up)."""
+    out, acc = [], _EMPTY
+    for region in regions:
+        if not region.is_empty:
+            acc = region if acc.is_empty else shapely.union(acc, region)
+        out.append(acc)
+    return out
+
+
+def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
+             z_top: np.ndarray, settings: SupportSettings):
+    """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2)."""
+    n = len(regions)
+    top = support_top_layers(z_bottom, z_top, settings.z_distance_mm)
+    grown: dict[int, BaseGeometry] = {}
+    unsupported = 0.0
+    for k in range(n):
+        if need[k].is_empty:
+            continue
+        if top[k] < 0:
+            unsupported += need[k].area
+            continue
+        grown[k] = (need[k].buffer(settings.expand_mm, quad_segs=_QUAD_SEGS)
+                    if settings.expand_mm > 0 else need[k])
+    starts: dict[int, list[int]] = {}
+    for k in grown:
+        starts.setdefault(int(top[k]), []).append(k)
+    shadows = _shadows(regions) if settings.buildplate_only else None
+    body = [_EMPTY] * n
+    interface = [_EMPTY] * n
+    column: BaseGeometry = _EMPTY
+    recent: list[tuple[int, BaseGeometry]] = []     # (support top layer, grown need)
+    xy = settings.xy_distance_mm
+    for j in range(n - 1, -1, -1):
+        added = [grown[k] for k in starts.get(j, ())]
+        if added:
+            column = shapely.union_all([column, *added]) if not column.is_empty else \
+                shapely.union_all(added)
+            recent.extend((j, g) for g in added)
+            if shadows is not None:
+                unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
+        if column.is_empty:
+            continue
+        # buildplate_only: the part anywhere at or below this layer blocks the column
+        blocker = shadows[j] if shadows is not None else regions[j]
+        if not blocker.is_empty:
+            near = _clip_near(blocker, column, xy + 1.0)
+            keep_out = near.buffer(xy, quad_segs=_QUAD_SEGS) if xy > 0 else near
+            area = column.difference(keep_out)
+            column = column.difference(near)          # the column stops on the part
+        else:
+            area = column
+        area = as_multipolygon(area, settings.min_area_mm2)
+        if area.is_empty:
+            continue
+        recent = [(t, g) for t, g in recent if t - j < settings.interface_layers]
+        if recent:
+            under = shapely.union_all([g for _, g in recent])
+            face = as_multipolygon(area.intersection(under), _SLIVER_MM2)
+            body[j] = as_multipolygon(area.difference(face), _SLIVER_MM2) if not face.is_empty \
+                else area
+            interface[j] = face
+        else:
+            body[j] = area
+    return body, interface, unsupported
