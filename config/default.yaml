@@ -58,7 +58,7 @@ support:
   spacing_mm: 2.5   # line spacing of the sparse body (lines, no walls: it snaps off)
   interface_layers: 3   # dense layers at the top of the support, under the part
   interface_spacing_mm: 0.7   # line spacing of the interface layers
-  expand_mm: 0.3   # overhangs are grown by this before they are supported, so the crescents of a gentle slope merge into one area
+  expand_mm: 0.3   # overhangs are grown by this (at least h * tan(angle_deg) + 0.05) inside their layer, so the crescents of a gentle slope merge into one area; 0 = not at all
   min_area_mm2: 1.0   # support islands smaller than this (after merging) are dropped
   speed_mm_s: 50.0   # sparse support body
   interface_speed_mm_s: 40.0

@@ -217,8 +217,9 @@ class SupportSettings:
     interface_spacing_mm: float = setting(0.7, above=0, max=10,
                                           doc="line spacing of the interface layers")
     expand_mm: float = setting(
-        0.3, min=0, max=10, doc="overhangs are grown by this before they are supported, so "
-                                "the crescents of a gentle slope merge into one area")
+        0.3, min=0, max=10, doc="overhangs are grown by this (at least h * tan(angle_deg) + "
+                                "0.05) inside their layer, so the crescents of a gentle slope "
+                                "merge into one area; 0 = not at all")
     min_area_mm2: float = setting(1.0, min=0,
                                   doc="support islands smaller than this (after merging) "
                                       "are dropped")

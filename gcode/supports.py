@@ -8,8 +8,8 @@ The stage between the slicer and the toolpaths. From the layers of a
   ``h_i * tan(angle_deg)`` (``support.angle_deg`` from vertical; a wall at that
   angle or steeper prints on its own);
 * **bridges**: the overhang inside the layer below's morphological closing by
-  ``max_bridge_mm / 2`` (a hole or a gap narrower than ``max_bridge_mm``,
-  anchored on both sides) is skin over air; it is printed as straight lines
+  ``max_bridge_mm / 2`` (mitred offsets: a hole or a gap narrower than
+  ``max_bridge_mm``, anchored on both sides, filled to its open ends) is skin over air; it is printed as straight lines
   across the shortest span (the short side of its minimum rotated rectangle)
   and, with ``enabled: auto``, needs no support;
 * **support**: the rest of the overhang, grown by ``expand_mm`` (the thin
@@ -37,7 +37,10 @@ from shapely.geometry.base import BaseGeometry
 from gcode.settings import SupportSettings
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
 
-_QUAD_SEGS = 4
+_QUAD_SEGS = 2           # arc segments per quarter circle: support outlines need no finer
+_SIMPLIFY_MM = 0.02      # layer regions are simplified to this before the offsets
+_MITRE_LIMIT = 1.5       # closings keep square corners (a slot's open end stays straight);
+                         # sharper corners are bevelled, so no spike reaches out
 _SLIVER_MM2 = 1e-3       # overhang pieces smaller than this are noise of the offsets
 _MIN_BRIDGE_MM2 = 0.5    # bridge pieces smaller than this print as ordinary skin
 _EMPTY = MultiPolygon()
@@ -54,12 +57,18 @@ def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float = 0.0) -> Mul
     return MultiPolygon(keep) if keep else _EMPTY
 
 
+def _offset(region: BaseGeometry, distance_mm: float) -> BaseGeometry:
+    return region.buffer(distance_mm, join_style="mitre", mitre_limit=_MITRE_LIMIT)
+
+
 def closing(region: BaseGeometry, radius_mm: float) -> BaseGeometry:
     """Morphological closing: ``region`` with its holes and gaps narrower than
-    ``2 * radius_mm`` filled (grow, then shrink by the same round offset)."""
+    ``2 * radius_mm`` filled (grow, then shrink by the same offset). Mitred
+    offsets: a gap between two parallel walls is filled right to its open ends
+    (a round closing would leave a bite there), and a square corner stays square."""
     if radius_mm <= 0 or region.is_empty:
         return region
-    return region.buffer(radius_mm, quad_segs=_QUAD_SEGS).buffer(-radius_mm, quad_segs=_QUAD_SEGS)
+    return _offset(_offset(region, radius_mm), -radius_mm)
 
 
 def bridge_direction(region: BaseGeometry) -> tuple[float, float]:
@@ -100,8 +109,8 @@ def layer_overhang(region: BaseGeometry, below: BaseGeometry, height_mm: float,
     r = settings.max_bridge_mm / 2.0
     if r <= 0:
         return over, ()
-    dilated = below.buffer(r, quad_segs=_QUAD_SEGS)
-    closed = dilated.buffer(-r, quad_segs=_QUAD_SEGS)
+    dilated = _offset(below, r)
+    closed = _offset(dilated, -r)
     bridges: tuple[Bridge, ...] = ()
     if settings.bridges:
         zone = as_multipolygon(over.intersection(closed), _MIN_BRIDGE_MM2)
@@ -112,20 +121,23 @@ def layer_overhang(region: BaseGeometry, below: BaseGeometry, height_mm: float,
         bridges = tuple(found)
     if settings.enabled != "auto":
         return over, bridges
-    closed_grown = dilated.buffer(-(r - reach), quad_segs=_QUAD_SEGS) if r > reach else \
-        closed.buffer(reach, quad_segs=_QUAD_SEGS)
+    closed_grown = _offset(dilated, -(r - reach)) if r > reach else _offset(closed, reach)
     return as_multipolygon(over.difference(closed_grown), _SLIVER_MM2), bridges
 
 
 def support_top_layers(z_bottom_mm: np.ndarray, z_top_mm: np.ndarray,
                        z_distance_mm: float) -> np.ndarray:
     """For each layer k, the highest layer j whose top is at least ``z_distance_mm``
-    below layer k's bottom (-1: none), i.e. the top of the support under k.
+    below layer k's bottom, i.e. the top of the support under k; 0 (the first
+    layer) when the gap does not fit above the bed, -1 for layers on the bed.
 
     z_bottom_mm, z_top_mm : (n,) float, contiguous layers.
     """
-    limit = np.asarray(z_bottom_mm, dtype=np.float64) - z_distance_mm + 1e-6
-    return np.searchsorted(np.asarray(z_top_mm, dtype=np.float64), limit, side="right") - 1
+    z_bottom = np.asarray(z_bottom_mm, dtype=np.float64)
+    limit = z_bottom - z_distance_mm + 1e-6
+    top = np.searchsorted(np.asarray(z_top_mm, dtype=np.float64), limit, side="right") - 1
+    # no room for the gap above the bed: the support is the first layer, right under it
+    return np.where((top < 0) & (z_bottom > 1e-9), 0, top)
 
 
 def _clip_near(region: BaseGeometry, around: BaseGeometry, margin_mm: float) -> BaseGeometry:
@@ -141,7 +153,8 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
     name = name or sliced.placed.mesh.name
     layers = sliced.layers
     n = len(layers)
-    regions = [layer.region for layer in layers]
+    regions = [shapely.simplify(layer.region, _SIMPLIFY_MM, preserve_topology=True)
+               if not layer.region.is_empty else _EMPTY for layer in layers]
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
     need: list[BaseGeometry] = [_EMPTY] * n
@@ -202,8 +215,12 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         if top[k] < 0:
             unsupported += need[k].area
             continue
-        grown[k] = (need[k].buffer(settings.expand_mm, quad_segs=_QUAD_SEGS)
-                    if settings.expand_mm > 0 else need[k])
+        # grown inwards only (within its own layer): the crescents of a gentle slope,
+        # h * tan(angle) apart, merge; the support never reaches beyond the part's outline
+        reach = (z_top[k] - z_bottom[k]) * math.tan(math.radians(settings.angle_deg))
+        grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
+        grown[k] = (need[k].buffer(grow, quad_segs=_QUAD_SEGS).intersection(
+            _clip_near(regions[k], need[k], grow + 0.1)) if grow > 0 else need[k])
     starts: dict[int, list[int]] = {}
     for k in grown:
         starts.setdefault(int(top[k]), []).append(k)

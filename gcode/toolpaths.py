@@ -22,8 +22,9 @@ For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
 * skirt or brim on the first layer (``adhesion: auto``: a brim when the
   first-layer contact is small for the part's height, see :func:`choose_adhesion`);
 * support (from the supports stage's :class:`gcode.types.SupportPlan`): the
-  sparse body as lines along X at the plan's spacing, anchored to the bed so
-  they stack, the interface as denser lines along Y; bridges: the plan's
+  sparse body as a loop around each island with lines along X inside at the
+  plan's spacing, anchored to the bed so they stack, the interface as denser
+  lines along Y; bridges: the plan's
   bridge areas are cut out of the solid skin and printed as lines across
   their shortest span, with the bridge flow and speed;
 * order and travel: islands nearest-first, walls (``wall_order``), then
@@ -401,38 +402,41 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
 
 def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPlan,
                    settings: ToolpathSettings, position) -> list[ExtrusionPath]:
-    """The layer's support: body lines along X, interface lines along Y, nearest end first.
-
-    A body island too small to meet a line gets one line along its long axis.
+    """The layer's support: the body as one loop around each island (a sheath, as
+    PrusaSlicer's, so its edges hold what lies above) with lines along X inside,
+    the interface as lines along Y; nearest end first. An island too narrow for a
+    loop gets one line along its long axis.
     """
     h = layer.z_top_mm - layer.z_bottom_mm
     w = flow_width_mm(layer.width_mm, h, plan.flow)
+    s = flow_spacing_mm(w, h)
     first = layer.index == 0 or layer.z_bottom_mm <= 1e-9
     cap = settings.first_layer_speed_mm_s if first else math.inf
     res = settings.resolution_mm
     pos = np.asarray(position, dtype=np.float64)
     out: list[ExtrusionPath] = []
-    for kind, area, spacing, angle, speed in (
-            ("support", support.body, plan.body_spacing_mm, 0.0, plan.speed_mm_s),
-            ("support-interface", support.interface, plan.interface_spacing_mm, math.pi / 2,
-             plan.interface_speed_mm_s)):
-        if area.is_empty:
-            continue
-        lines = hatch(area, spacing, angle, 0.0, res)
-        met = np.zeros(0, dtype=bool)
-        parts = polygons_of(area)
-        if lines:
-            mids = shapely.points(np.array([seg.mean(axis=0) for seg in lines]))
-            tree = shapely.STRtree(parts)
-            met = np.zeros(len(parts), dtype=bool)
-            met[tree.query(mids, predicate="intersects")[1]] = True
-        for n, part in enumerate(parts):
-            if len(met) == 0 or not met[n]:
+    if not support.body.is_empty:
+        speed = min(plan.speed_mm_s, cap)
+        centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
+        rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
+        for part in polygons_of(support.body):
+            if not shapely.intersects(part, centre):
                 line = _centre_line(part, h)
                 if line is not None:
-                    lines.append(line[0])
-        for seg in _order_lines(lines, pos):
-            out.append(ExtrusionPath(kind, seg, w, min(speed, cap)))
+                    out.append(ExtrusionPath("support", line[0], w, speed))
+        while rings:
+            j = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
+            ring = _start_nearest(rings.pop(j), pos)
+            out.append(ExtrusionPath("support", ring, w, speed))
+            pos = ring[-1]
+        for seg in _order_lines(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), pos):
+            out.append(ExtrusionPath("support", seg, w, speed))
+            pos = seg[-1]
+    if not support.interface.is_empty:
+        speed = min(plan.interface_speed_mm_s, cap)
+        for seg in _order_lines(hatch(support.interface, plan.interface_spacing_mm, math.pi / 2,
+                                      0.0, res), pos):
+            out.append(ExtrusionPath("support-interface", seg, w, speed))
             pos = seg[-1]
     return out
 
@@ -680,7 +684,8 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                         solid = None
                 sparse = inside if solid is None else inside.difference(solid)
             if solid is not None and bridges:
-                solid, bridge_lines = _bridge_lines(solid, bridges, s, w, res)
+                solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
+                                                            res)
             if solid is not None:
                 solid_lines = extend_segments(hatch(solid, s, solid_angle, s / 2, res),
                                               solid_overlap)
@@ -709,22 +714,26 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
     return islands, lost
 
 
-def _bridge_lines(solid: BaseGeometry, bridges: tuple[Bridge, ...], spacing_mm: float,
-                  width_mm: float, resolution_mm: float):
-    """Cut the bridges (grown by a line width onto their anchors) out of ``solid``;
-    returns (the rest of solid or None, bridge lines across each bridge's span)."""
+def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometry | None,
+                  bridges: tuple[Bridge, ...], spacing_mm: float, width_mm: float,
+                  resolution_mm: float):
+    """Cut each bridge the solid skin meets, grown by two line widths onto its anchors
+    (within the island's ``inside``), out of the solid and the sparse areas; returns
+    (solid or None, sparse, bridge lines across each bridge's span)."""
     lines: list[np.ndarray] = []
     for bridge in bridges:
         if not shapely.intersects(solid, bridge.region):
             continue
-        piece = solid.intersection(bridge.region.buffer(width_mm, quad_segs=_QUAD_SEGS))
+        piece = inside.intersection(bridge.region.buffer(2.0 * width_mm, quad_segs=_QUAD_SEGS))
         if piece.is_empty or piece.area < _AREA_EPS_MM2:
             continue
         lines.extend(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2, resolution_mm))
         solid = solid.difference(piece)
+        if sparse is not None and not sparse.is_empty:
+            sparse = sparse.difference(piece)
     if solid.is_empty or solid.area < _AREA_EPS_MM2:
         solid = None
-    return solid, lines
+    return solid, sparse, lines
 
 
 def connect_lines(lines: list[np.ndarray], within: BaseGeometry,
