@@ -753,7 +753,8 @@ _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
-                 "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
+                 "measuring": J.SLICING, "supports": J.SLICING, "toolpaths": J.SLICING,
+                 "writing": J.SLICING}
 
 
 def _summary(result: dict) -> dict[str, Any]:
@@ -777,6 +778,8 @@ def _summary(result: dict) -> dict[str, Any]:
     out["volume_error_modelled_mm3"] = pick("volume_error_modelled_mm3")
     out["volume_error_measured_mm3"] = pick("volume_error_measured_mm3")
     out["seconds"] = pick("seconds")
+    out["support_volume_mm3"] = pick("printability.support_volume_mm3")
+    out["brim"] = pick("printability.brim")
     return out
 
 

@@ -106,8 +106,12 @@ def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> Too
 def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.PathLike, *,
                  optimize_direction: bool = True, layer_height_mm: float | None = None,
                  infill_percent: float | None = None, measure: bool = True,
-                 on_stage: Callable[[str], None] | None = None) -> SliceResult:
+                 on_stage: Callable[[str], None] | None = None,
+                 direction: tuple[float, float, float] | None = None) -> SliceResult:
     """Slice one model to ``output_path``; see the module docstring.
+
+    ``direction`` (model coordinates) fixes the build direction instead of the
+    optimizer's (``optimize_direction`` is then ignored), as ``--direction``.
 
     ``measure=False`` skips the measured volume error (the header then says
     n/a): it costs several cross-sections per layer.
@@ -137,7 +141,10 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     lap("load")
 
     stage("optimizing")
-    if optimize_direction:
+    if direction is not None:
+        orientation = evaluate_fixed(mesh, tuple(direction), layer_height_mm, config.objective,
+                                     printer)
+    elif optimize_direction:
         found = optimize(mesh, config.objective, config.optimizer, printer)
         if layer_height_mm is not None:
             fixed = evaluate_fixed(mesh, found.direction, layer_height_mm, config.objective, printer)

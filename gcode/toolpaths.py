@@ -424,9 +424,16 @@ def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
                 line = _centre_line(part, h)
                 if line is not None:
                     out.append(ExtrusionPath("support", line[0], w, speed))
-        while rings:
-            j = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
-            ring = _start_nearest(rings.pop(j), pos)
+        # rings nearest-first by their bounding-box centres (many small islands: one
+        # distance per ring, not per vertex), each started at its vertex nearest the head
+        centres = np.array([(r.min(axis=0) + r.max(axis=0)) / 2 for r in rings]).reshape(-1, 2)
+        left = np.ones(len(rings), dtype=bool)
+        for _ in range(len(rings)):
+            d = ((centres - pos) ** 2).sum(axis=1)
+            d[~left] = np.inf
+            j = int(np.argmin(d))
+            left[j] = False
+            ring = _start_nearest(rings[j], pos)
             out.append(ExtrusionPath("support", ring, w, speed))
             pos = ring[-1]
         for seg in _order_lines(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), pos):
