@@ -38,7 +38,11 @@ from gcode.settings import SupportSettings
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
 
 _QUAD_SEGS = 2           # arc segments per quarter circle: support outlines need no finer
-_SIMPLIFY_MM = 0.02      # layer regions are simplified to this before the offsets
+_SIMPLIFY_MM = 0.02      # layer regions are simplified to this for the overhangs
+_HOLE_MM2 = 4.0          # holes smaller than this in a support column are filled: pockets
+                         # between a gentle slope's crescents, not worth a sheath loop
+_COARSE_MM = 0.05        # and to this where they only shape the support (its outline,
+                         # its clearance): lines 2.5 mm apart need no finer
 _MITRE_LIMIT = 1.5       # closings keep square corners (a slot's open end stays straight);
                          # sharper corners are bevelled, so no spike reaches out
 _SLIVER_MM2 = 1e-3       # overhang pieces smaller than this are noise of the offsets
@@ -202,6 +206,48 @@ def _shadows(regions: list[BaseGeometry]) -> list[BaseGeometry]:
     return out
 
 
+def _polygons(geom: BaseGeometry) -> np.ndarray:
+    """The polygons of a geometry as an object array."""
+    return np.array(list(as_multipolygon(geom).geoms), dtype=object)
+
+
+def fill_holes(geom: BaseGeometry, max_area_mm2: float) -> MultiPolygon:
+    """``geom``'s polygons with their holes smaller than ``max_area_mm2`` filled."""
+    out = []
+    for poly in as_multipolygon(geom).geoms:
+        keep = [ring for ring in poly.interiors if Polygon(ring).area >= max_area_mm2]
+        out.append(poly if len(keep) == len(poly.interiors) else Polygon(poly.exterior, keep))
+    return MultiPolygon(out) if out else _EMPTY
+
+
+def _merge(pieces: np.ndarray, new: BaseGeometry) -> np.ndarray:
+    """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches are
+    merged (and their small holes filled)."""
+    new = fill_holes(new, _HOLE_MM2)
+    if len(pieces) == 0:
+        return _polygons(new)
+    shapely.prepare(new)
+    hit = shapely.intersects(new, pieces)
+    if not hit.any():
+        return np.concatenate([pieces, _polygons(new)])
+    merged = shapely.simplify(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2),
+                              _COARSE_MM, preserve_topology=True)
+    return np.concatenate([pieces[~hit], _polygons(merged)])
+
+
+def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
+    """Disjoint polygons ``pieces`` minus ``cut``: only the pieces it touches are cut."""
+    if len(pieces) == 0 or cut.is_empty:
+        return pieces
+    shapely.prepare(cut)
+    hit = shapely.intersects(cut, pieces)
+    if not hit.any():
+        return pieces
+    rest = shapely.simplify(shapely.difference(pieces[hit], cut), _COARSE_MM,
+                            preserve_topology=True)
+    return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
+
+
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
              z_top: np.ndarray, settings: SupportSettings):
     """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2)."""
@@ -219,39 +265,45 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         # h * tan(angle) apart, merge; the support never reaches beyond the part's outline
         reach = (z_top[k] - z_bottom[k]) * math.tan(math.radians(settings.angle_deg))
         grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
-        grown[k] = (need[k].buffer(grow, quad_segs=_QUAD_SEGS).intersection(
-            _clip_near(regions[k], need[k], grow + 0.1)) if grow > 0 else need[k])
+        inward = need[k].buffer(grow, quad_segs=_QUAD_SEGS) if grow > 0 else need[k]
+        grown[k] = shapely.simplify(inward.intersection(_clip_near(regions[k], need[k],
+                                                                   grow + 0.1)),
+                                    _COARSE_MM, preserve_topology=True)
     starts: dict[int, list[int]] = {}
     for k in grown:
         starts.setdefault(int(top[k]), []).append(k)
     shadows = _shadows(regions) if settings.buildplate_only else None
     body = [_EMPTY] * n
     interface = [_EMPTY] * n
-    column: BaseGeometry = _EMPTY
+    # the column is kept as an array of disjoint polygons, so each step touches only
+    # the pieces it concerns (a new overhang, the part's neighbourhood)
+    column = np.empty(0, dtype=object)
     recent: list[tuple[int, BaseGeometry]] = []     # (support top layer, grown need)
     xy = settings.xy_distance_mm
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
-            column = shapely.union_all([column, *added]) if not column.is_empty else \
-                shapely.union_all(added)
+            column = _merge(column, shapely.union_all(added))
             recent.extend((j, g) for g in added)
             if shadows is not None:
                 unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
-        if column.is_empty:
+        if len(column) == 0:
             continue
         # buildplate_only: the part anywhere at or below this layer blocks the column
         blocker = shadows[j] if shadows is not None else regions[j]
         if not blocker.is_empty:
-            near = _clip_near(blocker, column, xy + 1.0)
-            keep_out = near.buffer(xy, quad_segs=_QUAD_SEGS) if xy > 0 else near
-            area = column.difference(keep_out)
-            column = column.difference(near)          # the column stops on the part
+            near = shapely.simplify(_clip_near(blocker, MultiPolygon(list(column)), xy + 1.0),
+                                    _COARSE_MM, preserve_topology=True)
+            keep_out = shapely.simplify(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM,
+                                        preserve_topology=True) if xy > 0 else near
+            pieces = _subtract(column, keep_out)
+            column = _subtract(column, near)          # the column stops on the part
         else:
-            area = column
-        area = as_multipolygon(area, settings.min_area_mm2)
-        if area.is_empty:
+            pieces = column
+        pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, _SLIVER_MM2)]
+        if len(pieces) == 0:
             continue
+        area = MultiPolygon(list(pieces))
         recent = [(t, g) for t, g in recent if t - j < settings.interface_layers]
         if recent:
             under = shapely.union_all([g for _, g in recent])

@@ -370,8 +370,9 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                         if support is not None else MultiPolygon())
         if i == 0 and adhesion != "none":
             base = next((g for g in layers if not g.region.is_empty), layer)
-            outline = base.region if support_area.is_empty else \
-                shapely.union(base.region, support_area)
+            # a skirt goes round the support too; a brim holds the part itself
+            outline = base.region if support_area.is_empty or adhesion == "brim" else \
+                shapely.union(base.region, support_area.convex_hull)
             paths.extend(_adhesion(layer, outline, adhesion, settings, printer, warnings))
             if paths:
                 position = tuple(paths[-1].points[-1])
@@ -419,11 +420,12 @@ def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
         speed = min(plan.speed_mm_s, cap)
         centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
         rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
-        for part in polygons_of(support.body):
-            if not shapely.intersects(part, centre):
-                line = _centre_line(part, h)
-                if line is not None:
-                    out.append(ExtrusionPath("support", line[0], w, speed))
+        parts = np.array(polygons_of(support.body), dtype=object)
+        shapely.prepare(centre)
+        for part in parts[~shapely.intersects(centre, parts)] if len(parts) else ():
+            line = _centre_line(part, h)
+            if line is not None:
+                out.append(ExtrusionPath("support", line[0], w, speed))
         # rings nearest-first by their bounding-box centres (many small islands: one
         # distance per ring, not per vertex), each started at its vertex nearest the head
         centres = np.array([(r.min(axis=0) + r.max(axis=0)) / 2 for r in rings]).reshape(-1, 2)
@@ -841,6 +843,8 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, kind: str, settings: 
             rings.append(np.asarray(loop.exterior.coords)[:, :2])
     else:
         outline = shapely.union_all([Polygon(p.exterior) for p in polygons_of(region)])
+        if settings.resolution_mm > 0:     # loops simplified to the resolution anyway
+            outline = shapely.simplify(outline, settings.resolution_mm, preserve_topology=True)
         count = max(1, int(math.ceil(settings.brim_width_mm / s)))
         for k in reversed(range(count)):
             loop = outline.buffer(s / 2 + k * s, quad_segs=_QUAD_SEGS)
