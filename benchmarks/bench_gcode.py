@@ -74,6 +74,7 @@ def main() -> int:
         sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
     slicerd = shutil.which("slicerd")
     base = [slicerd] if slicerd else [sys.executable, "-m", "daemon.cli"]
+    print(f"load average {Path('/proc/loadavg').read_text().strip()}")
     with tempfile.TemporaryDirectory() as tmp:
         ours_out, theirs_out = Path(tmp) / "slicerd.gcode", Path(tmp) / "prusa.gcode"
         ours_cmd = base + ["slice", str(args.model), "--no-optimize", "--layer-height", "0.2",
@@ -92,6 +93,7 @@ def main() -> int:
         print(f"prusa-slicer {b:7.2f} s   runs {', '.join(f'{t:.2f}' for t in theirs)}   "
               f"({summary(theirs_out)})")
         print(f"ratio        {a / b:.2f} x PrusaSlicer's wall time (target <= 1.0)")
+        print(f"load average {Path('/proc/loadavg').read_text().strip()}")
     return 0
 
 

@@ -270,3 +270,17 @@ def test_analyser_reads_prusaslicer_support(tmp_path):
     # PrusaSlicer writes the model's first layer over support 0.4 mm thick (bridge flow)
     # and support layers at heights of their own; each part is checked at its own height
     assert rep.layers > 12 / 0.2
+
+
+def test_paper_profile_prints_without_supports_bridges_or_brim(tmp_path):
+    legs = [((3, 3, 12), (x, y, 6)) for x in (-10, 10) for y in (-6, 6)]
+    stl = _mesh_stl(tmp_path, legs + [((36, 24, 2), (0, 0, 13))], "table")
+    out = tmp_path / "paper.gcode"
+    result = run_pipeline(stl, load_config("paper"), out, optimize_direction=False,
+                          layer_height_mm=0.2, measure=False)
+    text = out.read_text()
+    for kind in (";TYPE:SUPPORT", ";TYPE:BRIDGE"):
+        assert kind not in text
+    assert ";TYPE:SKIRT" in text and result.printability["adhesion"] == "skirt"
+    assert "; support:" not in text and "; bridges:" not in text and "; first-layer" not in text
+    assert result.printability["unsupported_overhang_mm2"] > 0
