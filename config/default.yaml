@@ -55,7 +55,7 @@ support:
   angle_deg: 50.0   # overhang angle from vertical beyond which support is needed (Cura's 50)
   xy_distance_mm: 0.7   # horizontal gap between support and the part
   z_distance_mm: 0.2   # vertical gap between the support's top and the part above; rounded up to whole layers
-  spacing_mm: 2.5   # line spacing of the sparse body (lines, no walls: it snaps off)
+  spacing_mm: 2.5   # line spacing of the sparse body
   interface_layers: 3   # dense layers at the top of the support, under the part
   interface_spacing_mm: 0.7   # line spacing of the interface layers
   expand_mm: 0.3   # overhangs are grown by this (at least h * tan(angle_deg) + 0.05) inside their layer, so the crescents of a gentle slope merge into one area; 0 = not at all

@@ -209,9 +209,7 @@ class SupportSettings:
     z_distance_mm: float = setting(
         0.2, min=0, max=5, doc="vertical gap between the support's top and the part above; "
                                "rounded up to whole layers")
-    spacing_mm: float = setting(2.5, above=0, max=50,
-                                doc="line spacing of the sparse body (lines, no walls: it "
-                                    "snaps off)")
+    spacing_mm: float = setting(2.5, above=0, max=50, doc="line spacing of the sparse body")
     interface_layers: int = setting(3, min=0, max=20,
                                     doc="dense layers at the top of the support, under the part")
     interface_spacing_mm: float = setting(0.7, above=0, max=10,

@@ -36,6 +36,7 @@ _QUAD = 2                     # arc segments per quarter circle of a bead's roun
 _Z_EPS = 1e-3                 # mm: two extrusions at Z within this are one layer
 _EMPTY = MultiPolygon()
 _NUMBER = re.compile(r"([XYZEF])(-?\d*\.?\d+)")
+_MODES = {"G90": ("xyz", True), "G91": ("xyz", False), "M82": ("e", True), "M83": ("e", False)}
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class Extrusions:
 
 def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions:
     """Parse G0/G1 with absolute or relative XYZ (G90/G91) and E (M82/M83, G92 E)."""
-    absolute_xyz, absolute_e = True, True
+    absolute = {"xyz": True, "e": True}
     x = y = z = e = 0.0
     kind, width, height = "", None, None
     rows: list[tuple] = []
@@ -76,25 +77,18 @@ def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions
         cmd = code.split(None, 1)[0]
         if cmd in ("G0", "G1"):
             args = {k: float(v) for k, v in _NUMBER.findall(code[len(cmd):])}
-            nx = (args["X"] if absolute_xyz else x + args["X"]) if "X" in args else x
-            ny = (args["Y"] if absolute_xyz else y + args["Y"]) if "Y" in args else y
-            nz = (args["Z"] if absolute_xyz else z + args["Z"]) if "Z" in args else z
-            de = 0.0
-            if "E" in args:
-                de = args["E"] - e if absolute_e else args["E"]
-                e = args["E"] if absolute_e else e + args["E"]
+            base = (0.0, 0.0, 0.0) if absolute["xyz"] else (x, y, z)
+            nx, ny, nz = (base[n] + args[a] if a in args else (x, y, z)[n]
+                          for n, a in enumerate("XYZ"))
+            ne = (args["E"] if absolute["e"] else e + args["E"]) if "E" in args else e
+            de, e = ne - e, ne
             if de > 0 and (nx != x or ny != y):
                 rows.append((x, y, nx, ny, nz, height if height is not None else math.nan, de,
                              width if width is not None else math.nan, kind in SUPPORT_TYPES))
             x, y, z = nx, ny, nz
-        elif cmd == "G90":
-            absolute_xyz = True
-        elif cmd == "G91":
-            absolute_xyz = False
-        elif cmd == "M82":
-            absolute_e = True
-        elif cmd == "M83":
-            absolute_e = False
+        elif cmd in _MODES:
+            axis, value = _MODES[cmd]
+            absolute[axis] = value
         elif cmd == "G92":
             args = {k: float(v) for k, v in _NUMBER.findall(code[3:])}
             e = args.get("E", e)
