@@ -166,6 +166,8 @@ def summary(result: dict) -> dict[str, Any]:
     out["volume_error_modelled_mm3"] = pick("volume_error_modelled_mm3")
     out["volume_error_measured_mm3"] = pick("volume_error_measured_mm3")
     out["seconds"] = pick("seconds")
+    out["support_volume_mm3"] = pick("printability.support_volume_mm3")
+    out["brim"] = pick("printability.brim")
     return out
 
 

@@ -848,4 +848,5 @@ _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
-                 "measuring": J.SLICING, "toolpaths": J.SLICING, "writing": J.SLICING}
+                 "measuring": J.SLICING, "supports": J.SLICING, "toolpaths": J.SLICING,
+                 "writing": J.SLICING}
