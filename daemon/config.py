@@ -194,6 +194,7 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
     if not isinstance(data, dict):
         raise ConfigError(f"config {source}: expected a mapping of sections, got {data!r}")
     merged: dict[str, dict] = {}
+    overridden: list[tuple[str, str]] = []
     base = base or Config()
     printers = base.printers
     for section, raw in data.items():
@@ -212,9 +213,42 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
             allowed = ", ".join(_SECTIONS)
             raise ConfigError(f"--set {text!r}: unknown section {section!r}; sections are: {allowed}")
         merged.setdefault(section, {})[key] = value
+        overridden.append((section, key))
     built = {name: _build_section(name, cls, merged.get(name), getattr(base, name))
              for name, cls in _SECTIONS.items()}
+    _tie_overhang_angle(built, data, overridden)
     return Config(**built, printers=printers, source=source)
+
+
+def _tie_overhang_angle(built: dict, data: dict, overrides: list[tuple[str, str]]) -> None:
+    """``support.angle_deg`` (what the supports stage holds up) and
+    ``objective.overhang_angle_deg`` (what the optimizer avoids) are one angle.
+
+    Giving one gives both; where both are given, a ``--set`` wins over the profile
+    file; both given at the same level with different values is an error.
+    """
+    support, objective = built["support"], built["objective"]
+    if support.angle_deg == objective.overhang_angle_deg:
+        return
+
+    def given(keys) -> tuple[bool, bool]:
+        return (("support", "angle_deg") in keys, ("objective", "overhang_angle_deg") in keys)
+
+    in_file = {(section, key) for section, raw in data.items() if isinstance(raw, dict)
+               for key in raw}
+    for gave_support, gave_objective in (given(set(overrides)), given(in_file)):
+        if gave_support and gave_objective:
+            raise ConfigError(
+                f"config: support.angle_deg = {support.angle_deg:g} and "
+                f"objective.overhang_angle_deg = {objective.overhang_angle_deg:g}: they are one "
+                f"angle (what the supports hold up and what the optimizer avoids); give one, "
+                f"or both equal")
+        if gave_objective:
+            built["support"] = dataclasses.replace(support, angle_deg=objective.overhang_angle_deg)
+            return
+        if gave_support:
+            break
+    built["objective"] = dataclasses.replace(objective, overhang_angle_deg=support.angle_deg)
 
 
 # the profiles shipped in the repository's config/ folder

@@ -121,3 +121,22 @@ def test_cli_optimize_json_on_the_bundled_sample():
     assert record["volume_error_mm3"] == pytest.approx(0.0, abs=1e-5)
     assert record["height_mm"] == pytest.approx(20.0)
     assert record["objective"] < record["objective_as_placed"]
+
+
+def test_the_support_angle_is_one_angle_for_the_supports_and_the_optimizer(tmp_path):
+    # either key gives both; a --set wins over the file; both different at one level is refused
+    for overrides, expected in ((["support.angle_deg=60"], 60.0),
+                                (["objective.overhang_angle_deg=40"], 40.0)):
+        for profile in (None, "default"):
+            cfg = load_config(profile, overrides)
+            assert cfg.support.angle_deg == cfg.objective.overhang_angle_deg == expected
+    profile = tmp_path / "p.yaml"
+    profile.write_text("support:\n  angle_deg: 45\n")
+    cfg = load_config(profile)
+    assert cfg.objective.overhang_angle_deg == 45.0
+    assert load_config(profile, ["objective.overhang_angle_deg=55"]).support.angle_deg == 55.0
+    with pytest.raises(ConfigError, match="support.angle_deg = 60 and objective.overhang_angle_deg = 40"):
+        load_config(None, ["support.angle_deg=60", "objective.overhang_angle_deg=40"])
+    profile.write_text("support:\n  angle_deg: 45\nobjective:\n  overhang_angle_deg: 50\n")
+    with pytest.raises(ConfigError, match="one angle"):
+        load_config(profile)
