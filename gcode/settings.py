@@ -39,14 +39,17 @@ class PrinterSettings:
     bed_x_mm: float = setting(220.0, above=0, max=2000, doc="printable bed width (X)")
     bed_y_mm: float = setting(220.0, above=0, max=2000, doc="printable bed depth (Y)")
     max_z_mm: float = setting(250.0, above=0, max=2000, doc="printable height (Z)")
-    nozzle_diameter_mm: float = setting(0.4, min=0.05, max=3.0)
-    filament_diameter_mm: float = setting(1.75, min=0.5, max=5.0)
+    nozzle_diameter_mm: float = setting(0.4, min=0.05, max=3.0,
+                                        doc="the nozzle's bore; extrusion widths are factors of it")
+    filament_diameter_mm: float = setting(1.75, min=0.5, max=5.0,
+                                          doc="the filament's diameter; E is in mm of it")
     filament_density_g_cm3: float = setting(1.24, above=0, max=20, doc="PLA 1.24")
     min_layer_height_mm: float = setting(0.08, above=0, max=5.0,
                                          doc="thinnest layer (the optimizer's lower bound on h)")
     max_layer_height_mm: float = setting(0.32, above=0, max=5.0,
                                          doc="thickest layer (the optimizer's upper bound on h)")
-    first_layer_height_mm: float = setting(0.2, above=0, max=5.0)
+    first_layer_height_mm: float = setting(0.2, above=0, max=5.0,
+                                           doc="the first layer's thickness, whatever h the optimizer chooses")
     z_step_mm: float = setting(0.04, min=0, max=1.0,
                                doc="layer heights are snapped to multiples of it; 0 disables")
 
@@ -181,7 +184,7 @@ class ToolpathSettings:
     ``spacing = w - h * (1 - pi/4)``.
     """
 
-    perimeters: int = setting(2, min=0, max=50)
+    perimeters: int = setting(2, min=0, max=50, doc="walls (loops) around every island")
     extrusion_width_factor: float = setting(1.125, min=0.5, max=3,
                                             doc="extrusion width = factor x nozzle")
     first_layer_width_factor: float = setting(1.125, min=0.5, max=3,
@@ -189,8 +192,10 @@ class ToolpathSettings:
     wall_order: str = setting("inner_first", choices=("inner_first", "outer_first"),
                               doc="print the outer wall last (inner_first) or first")
     thin_walls: bool = setting(True, doc="regions too thin for a wall get a single centre line")
-    infill_percent: float = setting(20.0, min=0, max=100)
-    infill_pattern: str = setting("grid", choices=("rectilinear", "grid"))
+    infill_percent: float = setting(20.0, min=0, max=100,
+                                    doc="sparse infill density; 100 fills solid")
+    infill_pattern: str = setting("grid", choices=("rectilinear", "grid"),
+                                  doc="sparse infill pattern")
     infill_angle_deg: float = setting(45.0, min=-180, max=180,
                                       doc="sparse and solid infill run at +/- this angle")
     infill_overlap_percent: float = setting(
@@ -204,17 +209,21 @@ class ToolpathSettings:
                            "(along the line); 0 keeps 100 % infill volume-exact")
     solid_infill_below_area_mm2: float = setting(
         70.0, min=0, doc="an island whose infill area is smaller than this is filled solid")
-    top_layers: int = setting(4, min=0)
-    bottom_layers: int = setting(3, min=0)
+    top_layers: int = setting(4, min=0,
+                              doc="solid layers under a top surface (at least min_skin_thickness_mm)")
+    bottom_layers: int = setting(3, min=0,
+                                 doc="solid layers over a bottom surface (at least min_skin_thickness_mm)")
     min_skin_thickness_mm: float = setting(
         0.7, min=0, doc="top/bottom skins are at least this thick, whatever the layer heights")
     print_speed_mm_s: float = setting(60.0, above=0, doc="infill and solid infill")
     wall_speed_mm_s: float = setting(45.0, above=0, doc="inner walls")
-    outer_wall_speed_mm_s: float = setting(35.0, above=0)
-    travel_speed_mm_s: float = setting(150.0, above=0)
+    outer_wall_speed_mm_s: float = setting(35.0, above=0, doc="outer walls (the visible surface)")
+    travel_speed_mm_s: float = setting(150.0, above=0, doc="moves without extrusion")
     first_layer_speed_mm_s: float = setting(25.0, above=0, doc="every extrusion of layer 0")
-    retract_length_mm: float = setting(0.8, min=0)
-    retract_speed_mm_s: float = setting(35.0, above=0)
+    retract_length_mm: float = setting(0.8, min=0,
+                                       doc="filament pulled back before a retracted travel")
+    retract_speed_mm_s: float = setting(35.0, above=0,
+                                        doc="speed of the retraction and of the un-retraction")
     retract_min_travel_mm: float = setting(
         1.5, min=0, doc="travels longer than this retract; shorter ones only when they "
                         "leave the part (cross a perimeter)")
@@ -227,9 +236,12 @@ class ToolpathSettings:
         2.5, above=0, max=100,
         doc="adhesion auto: a brim when the part is taller than this many times the diameter "
             "of a disc with its first-layer contact area")
-    skirt_loops: int = setting(1, min=1, max=50)
-    skirt_distance_mm: float = setting(6.0, min=0, max=100)
-    brim_width_mm: float = setting(5.0, above=0, max=100)
+    skirt_loops: int = setting(1, min=1, max=50,
+                               doc="adhesion skirt: loops around the first layer")
+    skirt_distance_mm: float = setting(6.0, min=0, max=100,
+                                       doc="adhesion skirt: gap between the skirt and the part")
+    brim_width_mm: float = setting(5.0, above=0, max=100,
+                                   doc="adhesion brim: width of the loops attached to the part's first layer")
     resolution_mm: float = setting(
         0.0125, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
 
@@ -270,7 +282,8 @@ class SupportSettings:
                                   doc="support islands smaller than this (after merging) "
                                       "are dropped")
     speed_mm_s: float = setting(50.0, above=0, doc="sparse support body")
-    interface_speed_mm_s: float = setting(40.0, above=0)
+    interface_speed_mm_s: float = setting(40.0, above=0,
+                                          doc="dense interface layers under the part")
     flow_percent: float = setting(100.0, min=10, max=200,
                                   doc="support and interface flow, % of a normal line's")
     bridges: bool = setting(True, doc="print skin over air anchored on both sides as straight "
@@ -278,7 +291,7 @@ class SupportSettings:
     max_bridge_mm: float = setting(
         8.0, min=0, max=100, doc="a gap narrower than this, anchored on both sides, is "
                                  "bridged and (enabled: auto) needs no support")
-    bridge_speed_mm_s: float = setting(25.0, above=0)
+    bridge_speed_mm_s: float = setting(25.0, above=0, doc="bridge lines over air")
     bridge_flow_percent: float = setting(100.0, min=10, max=200,
                                          doc="bridge flow, % of a normal line's")
     much_support_percent: float = setting(
@@ -329,10 +342,14 @@ class GcodeSettings:
     the values the time estimate used.
     """
 
-    nozzle_temp_c: float = setting(210.0, min=0, max=450)
-    first_layer_nozzle_temp_c: float = setting(215.0, min=0, max=450)
-    bed_temp_c: float = setting(60.0, min=0, max=150)
-    first_layer_bed_temp_c: float = setting(60.0, min=0, max=150)
+    nozzle_temp_c: float = setting(210.0, min=0, max=450,
+                                   doc="nozzle temperature from the second layer on")
+    first_layer_nozzle_temp_c: float = setting(215.0, min=0, max=450,
+                                               doc="nozzle temperature for the first layer")
+    bed_temp_c: float = setting(60.0, min=0, max=150,
+                                doc="bed temperature from the second layer on")
+    first_layer_bed_temp_c: float = setting(60.0, min=0, max=150,
+                                            doc="bed temperature for the first layer")
     relative_e: bool = setting(False, doc="M83 instead of M82")
     fan_percent: float = setting(100.0, min=0, max=100, doc="part fan from fan_start_layer on")
     fan_start_layer: int = setting(1, min=0, doc="fan is off below this layer index (0 = first)")

@@ -16,8 +16,10 @@ from gcode.settings import setting
 class SerialSettings:
     port: str = setting("virtual", doc="'virtual' (built-in virtual printer) or a device path")
     baud: int = setting(115200, min=0, doc="0 leaves the port's speed alone (ptys)")
-    mode: str = setting("window", choices=("ping-pong", "window"))
-    connect_timeout_s: float = setting(10.0, above=0)
+    mode: str = setting("window", choices=("ping-pong", "window"),
+                        doc="window: lines in flight up to the printer's RX buffer; ping-pong: one line per ok")
+    connect_timeout_s: float = setting(10.0, above=0,
+                                       doc="how long the printer may take to answer after the port opens")
     response_timeout_s: float = setting(10.0, above=0, doc="silence before an M105 probe")
     safe_stop_gcode: str = setting("M104 S0\nM140 S0\nM107\nM84",
                                    doc="sent on cancel and failure while the printer listens")
