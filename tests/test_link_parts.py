@@ -349,10 +349,6 @@ def test_resend_for_a_line_never_sent_and_a_resend_loop_end_the_job():
     assert 3 <= sent.count(2) and len(sent) <= 2 * 3
 
 
-@pytest.mark.xfail(strict=True, reason="known, left for a behaviour change: the answers "
-                   "still owed after a rewind are counted with the rewound line itself "
-                   "(stale_due = len(inflight), one more than the echoes), so the first "
-                   "request after the echoes is taken for one")
 def test_a_second_request_for_a_resent_line_is_served_at_once():
     window = Window(["G1 X1", "G1 X2", "G1 X3"], ping_pong=True)
     fill(window)

@@ -319,6 +319,61 @@ def test_resend_echoes_from_lines_on_the_wire_are_served_once():
     assert result.resends == 1
 
 
+@pytest.mark.parametrize("words, resend", [
+    ("Error: expected line {n} got {m}", "Resend:{n}"),              # Repetier
+    ("Error:Line Number is not Last Line Number+1, Last Line: {last}", "Resend: {n}"),
+    ("Error: Bad checksum for line {n}", "rs {n}"),                  # words nobody here wrote
+    ("error:checksum mismatch", "rs N{n}"),
+])
+def test_any_error_followed_by_a_resend_request_is_served(words, resend):
+    damaged = {"done": False}
+
+    def answer(line):
+        parsed = protocol.parse_numbered_line(line)
+        if parsed.number == 14 and not damaged["done"]:
+            damaged["done"] = True      # line 14 arrives damaged; 15.. are already on the wire
+            return [words.format(n=14, m=15, last=13), resend.format(n=14), "ok"]
+        if parsed.number and parsed.number > firmware.last_n + 1:
+            firmware_words = words.format(n=firmware.last_n + 1, m=parsed.number,
+                                          last=firmware.last_n)
+            return [firmware_words, resend.format(n=firmware.last_n + 1), "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    host = PrintHost(firmware.path, replace(FAST, mode="window"))
+    try:
+        job = [f"G1 X{i}" for i in range(1, 41)]
+        result = host.stream(job)
+    finally:
+        host.close()
+        firmware.close()
+    assert result.state == DONE, result.message
+    assert [c for _, c in firmware.accepted] == job
+    assert result.resends == 1 and result.printer_errors >= 1
+
+
+def test_an_unknown_error_without_a_resend_is_counted_not_fatal():
+    def answer(line):
+        if protocol.parse_numbered_line(line).command == "M117 hello":
+            parsed = protocol.parse_numbered_line(line)
+            firmware.last_n = parsed.number
+            firmware.accepted.append((parsed.number, parsed.command))
+            return ["Error:LCD not attached", "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    host = PrintHost(firmware.path, replace(FAST, mode="ping-pong"))
+    try:
+        job = ["G1 X1", "M117 hello", "G1 X2"]
+        result = host.stream(job)
+    finally:
+        host.close()
+        firmware.close()
+    assert result.state == DONE, result.message
+    assert [c for _, c in firmware.accepted] == job
+    assert result.printer_errors == 1
+
+
 def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
     def answer(line):
         parsed = protocol.parse_numbered_line(line)

@@ -94,6 +94,24 @@ REAL_LINES = [
     ("Error:MINTEMP triggered, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
     ("Error:Heating failed, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
     ("!! Emergency stop", protocol.ERROR, {"fatal": True}),
+    # Other firmwares' line errors: not fatal, whatever the words (a resend request follows).
+    ("Error:expected line 14 got 15", protocol.ERROR,                       # Repetier
+     {"fatal": False, "message": "expected line 14 got 15"}),
+    ("Error: expected line 14 got 15", protocol.ERROR, {"fatal": False}),
+    ("Error:Wrong checksum", protocol.ERROR, {"fatal": False}),             # Repetier
+    ("Error:No Line Number with checksum, Last Line: 4", protocol.ERROR,    # Marlin 1.x
+     {"fatal": False}),
+    ("Error: Bad command: G1 X10*", protocol.ERROR, {"fatal": False}),      # an unknown error
+    ("!! Must home axis first: 10.000 0.000 0.000 [0.000]", protocol.ERROR,  # Klipper
+     {"fatal": False, "message": "Must home axis first: 10.000 0.000 0.000 [0.000]"}),
+    ("!! Shutdown due to M112 command", protocol.ERROR, {"fatal": True}),   # Klipper
+    ("!!", protocol.ERROR, {"fatal": True, "message": "!!"}),               # Smoothie, halted
+    ("HALTED, M999 or $X to exit HALT state", protocol.ERROR, {"fatal": True}),
+    ("fatal:Heater/sensor failure", protocol.ERROR, {"fatal": True}),       # Repetier
+    ("Error:MAXTEMP triggered, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
+    ("Resend:14", protocol.RESEND, {"line_number": 14}),                    # Repetier
+    ("rs 14", protocol.RESEND, {"line_number": 14}),                        # RRF, Smoothie
+    ("rs N14", protocol.RESEND, {"line_number": 14}),
     ("start", protocol.START, {}),
     ("echo:busy: processing", protocol.BUSY, {"message": "processing"}),
     ("echo:busy: paused for user", protocol.BUSY, {"message": "paused for user"}),
@@ -166,3 +184,18 @@ def test_load_job_takes_utf8_comments_and_refuses_non_ascii_commands(tmp_path):
     latin.write_bytes(b"G28 ; \xb0C\nG1 X\xb01\n")
     with pytest.raises(InputError, match=r"line 2: not ASCII"):
         load_job(latin)
+
+
+@pytest.mark.parametrize("halt", protocol.HALTS, ids=[h.example[:40] for h in protocol.HALTS])
+def test_every_known_halt_is_found_by_its_own_entry_and_is_fatal(halt):
+    assert protocol.known_halt(halt.example) is halt
+    reply = parse_reply(halt.example)
+    assert reply.kind == protocol.ERROR and reply.fatal
+
+
+@pytest.mark.parametrize("line", ["Error:expected line 14 got 15", "Error:checksum mismatch, "
+                                  "Last Line: 4", "!! Unknown command: G999", "ok", "Resend: 3",
+                                  "echo:Unknown command: \"M999\"", "T:20.0 /0.0"])
+def test_what_is_not_a_halt(line):
+    assert protocol.known_halt(line) is None
+    assert not parse_reply(line).fatal

@@ -153,7 +153,8 @@ def run_print(args) -> int:
                   "link_utilization": (None if result.link_utilization is None
                                        else round(result.link_utilization, 4)),
                   "baud": result.baud, "mode": result.mode, "resends": result.resends,
-                  "timeouts": result.timeouts, "probes": result.probes}
+                  "timeouts": result.timeouts, "probes": result.probes,
+                  "printer_errors": result.printer_errors}
         print(json.dumps(record))
     else:
         util = "" if result.link_utilization is None else \

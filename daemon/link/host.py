@@ -52,14 +52,18 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
   with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
   was lost) is probed with M105, then the last line is sent again, then the
   job fails. Each step counts as a timeout.
-- ``start`` during a job: interrupted at once. A fatal ``Error:`` (halt,
-  thermal runaway, ...): failed with the firmware's words; a port that closes:
+- ``start`` during a job: interrupted at once. A known halt
+  (``protocol.HALTS``: kill, thermal runaway, Klipper's shutdown, Smoothie's
+  HALT, ...): failed with the firmware's words. Any other ``Error:`` is
+  counted (``printer_errors``) and logged, never fatal by itself: followed by
+  a resend request it is a line error, whatever its words; a port that closes:
   failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
   ``M108`` to break a heating wait) when the printer still listens.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import select
 import threading
@@ -83,6 +87,8 @@ DONE = "done"
 FAILED = "failed"
 INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
+
+log = logging.getLogger("slicerd.link")
 
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 
@@ -132,6 +138,7 @@ class PrintResult:
     baud: int
     mode: str
     link_lost: bool = False     # the port closed or the board reset: reconnect before reuse
+    printer_errors: int = 0     # Error: lines that were not a known halt (line errors included)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -382,6 +389,8 @@ class PrintHost:
         self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
         self._timeouts = 0
         self._probes = 0
+        self._printer_errors = 0
+        self._last_error = ""
         self._bytes_written = 0
         self._started = time.monotonic()
 
@@ -458,7 +467,7 @@ class PrintHost:
         return PrintResult(state, message, w.confirmed, w.total, self._bytes_written,
                            seconds, w.resends, self._timeouts, self._probes,
                            w.confirmed / seconds, utilization, self.baud, self.mode,
-                           bool(stop and stop.link_lost))
+                           bool(stop and stop.link_lost), self._printer_errors)
 
     # controls
     def _check_controls(self) -> None:
@@ -543,9 +552,10 @@ class PrintHost:
         elif action == RESEND and (again := w.silence_resend()) is not None:
             self._send_job_line(again, JOB)
         elif action is not None:
+            last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
-                                f"re-sent line (line {w.confirmed} of {w.total})")
+                                f"re-sent line (line {w.confirmed} of {w.total}){last}")
 
     def _probe(self) -> None:
         self._probes += 1
@@ -566,12 +576,16 @@ class PrintHost:
                 self._window.on_resend(reply.line_number)
             except WindowError as exc:
                 raise _Stop(FAILED, str(exc)) from None
-        elif kind == protocol.ERROR and reply.fatal:
-            listening = not any(word in reply.message.lower()
-                                for word in ("halted", "kill", "stopped"))
-            raise _Stop(FAILED, f"printer error: {reply.message} (at line "
-                                f"{self._window.confirmed} of {self._window.total})",
-                        listening=listening)
+        elif kind == protocol.ERROR:
+            if reply.fatal:
+                raise _Stop(FAILED, f"printer error: {reply.message} (at line "
+                                    f"{self._window.confirmed} of {self._window.total})",
+                            listening=False)
+            # A line error (its resend request follows) or an error the printer
+            # carries on after: noted, not fatal.
+            self._printer_errors += 1
+            self._last_error = reply.message
+            log.info("printer: %s", reply.text)
         elif kind == protocol.START:
             raise _Stop(INTERRUPTED, f"the printer reset ('start') at line "
                                      f"{self._window.confirmed} of {self._window.total}",

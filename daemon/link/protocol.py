@@ -17,8 +17,8 @@ Host side
     (``''`` when nothing is left to send).
 ``parse_reply(line) -> Reply``
     One printer line classified: ``ok`` (with ADVANCED_OK ``N``/``P``/``B``
-    and temperatures when present), ``resend``, ``error`` (``fatal`` unless it
-    is a line-number/checksum complaint), ``start``, ``busy``, ``temperature``
+    and temperatures when present), ``resend``, ``error`` (``fatal`` when it
+    is a known halt), ``start``, ``busy``, ``temperature``
     (autoreport and M109/M190 wait reports), ``capability`` (M115 ``Cap:``),
     ``firmware`` (M115 first line), ``echo`` and ``other``.
 ``parse_temperatures(line) -> dict[str, Temperature]``
@@ -58,9 +58,77 @@ ERR_NO_CHECKSUM = "No Checksum with line number, Last Line: "
 ERR_KILLED = "Printer halted. kill() called!"
 ERR_THERMAL_RUNAWAY = "Thermal Runaway, system stopped! Heater_ID: "
 
-# Error replies about a damaged or out-of-sequence line: the firmware follows
-# them with ``Resend:`` and the job carries on. Every other ``Error:`` stops it.
-_LINE_ERRORS = ("line number", "checksum", "format error", "no line number")
+
+@dataclass(frozen=True)
+class Halt:
+    """How a firmware says it has stopped (a known halt): its heaters are off
+    and it takes no more job lines, so the host neither streams on nor sends a
+    safe stop. ``pattern`` is searched, case-insensitively, in the message (the
+    text after ``Error:``, ``!!`` or ``fatal:``, or a whole Smoothie line);
+    ``example`` is a real line of that firmware, and the tests check each
+    example is found by its own entry."""
+
+    firmware: str
+    pattern: str
+    example: str
+
+
+# Every known halt, in one place. An ``Error:`` that is none of these is not
+# fatal: followed by a resend request it is a line error (whatever its words,
+# e.g. Repetier's ``expected line 14 got 15``); otherwise it is logged and
+# counted, and only a printer that then stops answering ends the job.
+HALTS: tuple[Halt, ...] = (
+    Halt("marlin, prusa", r"printer halted|kill\(\) called", "Error:Printer halted. kill() called!"),
+    Halt("marlin, prusa", r"printer stopped due to errors",
+         "Error:Printer stopped due to errors. Fix the error and use M999 to restart. "
+         "(Temperature is reset. Set it after restarting)"),
+    Halt("marlin, prusa", r"thermal runaway",
+         "Error:Thermal Runaway, system stopped! Heater_ID: 0"),
+    Halt("marlin, prusa, smoothie", r"mintemp|maxtemp",
+         "Error:MINTEMP triggered, system stopped! Heater_ID: bed"),
+    Halt("marlin", r"heating failed|system stopped",
+         "Error:Heating failed, system stopped! Heater_ID: 0"),
+    Halt("reprapfirmware, prusa", r"emergency stop", "Error: Emergency stop, attempting to reboot"),
+    Halt("reprapfirmware", r"heater \d+ fault",
+         "Error: Heater 1 fault: temperature rising much more slowly than the expected 3.0°C/sec"),
+    Halt("smoothie", r"^halted|halt asserted|kill button pressed|^alarm:",
+         "HALTED, M999 or $X to exit HALT state"),
+    Halt("smoothie", r"^$", "!!"),                       # every line once halted
+    Halt("klipper", r"shutdown due to|printer is shutdown|printer is not ready",
+         "!! Shutdown due to M112 command"),
+    Halt("repetier", r"", "fatal:Heater/sensor failure"),  # "fatal:" is a halt whatever follows
+)
+_HALT_RES = tuple((re.compile(halt.pattern, re.IGNORECASE), halt) for halt in HALTS[:-1])
+_FATAL_PREFIX = HALTS[-1]
+_ERROR_PREFIXES = ("error:", "!!", "fatal:")
+_SMOOTHIE_HALT_STARTS = ("halted", "halt asserted", "alarm:")
+
+
+def error_message(line: str) -> str | None:
+    """The message of an error line (``Error:``, ``!!``, ``fatal:``, Smoothie's
+    unprefixed HALT lines), or None when ``line`` is no error."""
+    text = line.strip()
+    low = text.lower()
+    for prefix in _ERROR_PREFIXES:
+        if low.startswith(prefix):
+            return text[len(prefix):].strip()
+    if low.startswith(_SMOOTHIE_HALT_STARTS):
+        return text
+    return None
+
+
+def known_halt(line: str) -> Halt | None:
+    """The :class:`Halt` an error line is (None: not an error, or not a halt)."""
+    message = error_message(line)
+    if message is None:
+        return None
+    if line.strip().lower().startswith("fatal:"):
+        return _FATAL_PREFIX
+    for regex, halt in _HALT_RES:
+        if regex.search(message):
+            return halt
+    return None
+
 
 _EMPTY: Mapping = MappingProxyType({})
 
@@ -81,7 +149,7 @@ class Reply:
     planner_free: int | None = None     # ok ... P<n>
     buffer_free: int | None = None      # ok ... B<n>
     message: str = ""                   # error text, busy reason, capability name
-    fatal: bool = False                 # error that stops the printer (or the job)
+    fatal: bool = False                 # a known halt (:data:`HALTS`): the job is over
     enabled: bool | None = None         # capability value
     temperatures: Mapping[str, Temperature] = field(default_factory=lambda: _EMPTY)
     info: Mapping[str, str] = field(default_factory=lambda: _EMPTY)   # firmware: M115 fields
@@ -153,11 +221,6 @@ def _parse_ok(line: str) -> Reply:
                  temperatures=MappingProxyType(temps) if temps else _EMPTY)
 
 
-def _is_line_error(message: str) -> bool:
-    low = message.lower()
-    return any(word in low for word in _LINE_ERRORS)
-
-
 def parse_reply(line: str) -> Reply:
     """Classify one line received from the printer (without its newline)."""
     text = line.strip()
@@ -167,9 +230,9 @@ def parse_reply(line: str) -> Reply:
     match = _RESEND_RE.match(text)
     if match:
         return Reply(RESEND, text, line_number=int(match.group(1)))
-    if low.startswith("error:") or low.startswith("!!"):
-        message = text[6:].strip() if low.startswith("error:") else text[2:].strip()
-        return Reply(ERROR, text, message=message, fatal=not _is_line_error(message))
+    message = error_message(text)
+    if message is not None:
+        return Reply(ERROR, text, message=message or text, fatal=known_halt(text) is not None)
     if low == "start":
         return Reply(START, text)
     if low.startswith("echo:busy:") or low.startswith("busy:"):

@@ -230,7 +230,9 @@ class Window:
             self.repeat_n, self.repeat_count = number, 1
         self.resends += 1
         self.rewind_n = number
-        self.stale_due = len(self.inflight)   # answers still owed for lines already sent
+        # Answers still owed for lines already sent, not counting the refused
+        # line itself (its ok follows this request: oks_since_rewind starts at -1).
+        self.stale_due = len(self.inflight) - 1
         self.oks_since_rewind = -1            # the ok that follows this request
         self.cursor = number
         self.confirmed = min(self.confirmed, number - 1)
