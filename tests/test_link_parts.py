@@ -13,7 +13,7 @@ import pytest
 from daemon.link import protocol
 from daemon.link.faults import DAMAGE_CHARS, DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
-from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
+from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker, Verdict
 from daemon.link.planner import Planner, Position
 from daemon.link.silence import GIVE_UP, PROBE, RESEND, STALL_PROBE, WAIT_PROBE, Silence
 from daemon.link.window import (FINISHED, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
@@ -38,6 +38,16 @@ def test_line_checks_in_marlins_order(text, error, last_n):
     assert verdict.error == error and checker.last_n == last_n
     if error is None:
         assert verdict.command in ("G28", "M110 N41", "M110")
+
+
+def test_printruns_m110_n_minus_1_makes_n0_the_next_line():
+    checker = LineChecker()
+    checker.last_n = 57
+    m110 = "N-1 M110 N-1"
+    assert checker.check(f"{m110}*{protocol.checksum(m110)}").error is None
+    assert checker.last_n == -1
+    assert checker.check(protocol.format_line(0, "G28")) == Verdict(0, "G28")
+    assert checker.last_n == 0
 
 
 def test_line_numbers_run_on_and_a_refusal_keeps_the_last():

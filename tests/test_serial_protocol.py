@@ -40,11 +40,29 @@ def test_format_line_round_trips_through_the_firmware_parser():
     ("G1 X5", None, "G1 X5", False, True),            # unnumbered command
     ("N12 G1 X5*", 12, "G1 X5", True, False),         # checksum digits missing
     ("M105", None, "M105", False, True),
+    ("N-1 M110 N-1*125", -1, "M110 N-1", True, True),  # signed, as Marlin's strtol reads it
+    ("N+7 G1", 7, "G1", False, True),
+    ("N 7 G1", 7, "G1", False, True),                  # strtol skips blanks
+    ("N G1", 0, "G1", False, True),                    # no digits: strtol gives 0
 ])
 def test_parse_numbered_line_cases(text, number, command, has_sum, ok):
     parsed = protocol.parse_numbered_line(text)
     assert (parsed.number, parsed.command, parsed.has_checksum, parsed.checksum_ok) == \
         (number, command, has_sum, ok)
+
+
+@pytest.mark.parametrize("text, start, value, end", [
+    ("N12 G1", 1, 12, 3), ("N-1 M110", 1, -1, 3), ("N  +5", 1, 5, 5), ("NG1", 1, 0, 1),
+    ("N-", 1, 0, 1), ("N007x", 1, 7, 4),
+])
+def test_strtol_reads_like_c(text, start, value, end):
+    assert protocol.strtol(text, start) == (value, end)
+
+
+def test_printruns_first_line_is_a_valid_m110():
+    line = "N-1 M110 N-1"
+    parsed = protocol.parse_numbered_line(f"{line}*{protocol.checksum(line)}")
+    assert (parsed.number, parsed.command, parsed.checksum_ok) == (-1, "M110 N-1", True)
 
 
 def test_any_single_byte_change_breaks_the_checksum():

@@ -27,7 +27,8 @@ Host side
 Printer side
 ------------
 ``parse_numbered_line(text) -> NumberedLine``
-    Line number, command and whether the checksum is present and right.
+    Line number (signed, read like C's ``strtol``: :func:`strtol`), command
+    and whether the checksum is present and right.
 ``command_words(command) -> (code, words)``
     ``'G1 X5 Y-2.5 F3000'`` -> ``('G1', {'X': 5.0, 'Y': -2.5, 'F': 3000.0})``.
 """
@@ -252,11 +253,33 @@ def parse_reply(line: str) -> Reply:
     return Reply(OTHER, text)
 
 
+def strtol(text: str, start: int = 0) -> tuple[int, int]:
+    """C's ``strtol(text + start, &end, 10)``: blanks, an optional sign, digits.
+
+    ``(value, end)``; ``(0, start)`` when no digits follow, as in C. Firmwares
+    read the ``N`` word this way, so ``N-1`` is line -1 (Printrun's
+    ``N-1 M110 N-1``)."""
+    i, n = start, len(text)
+    while i < n and text[i] in " \t":
+        i += 1
+    sign = 1
+    if i < n and text[i] in "+-":
+        sign = -1 if text[i] == "-" else 1
+        i += 1
+    digits = i
+    while i < n and "0" <= text[i] <= "9":
+        i += 1
+    if i == digits:
+        return 0, start
+    return sign * int(text[digits:i]), i
+
+
 def parse_numbered_line(text: str) -> NumberedLine:
     """Split ``N<n> <command>*<checksum>`` the way Marlin's queue does.
 
     The checksum covers every byte before the last ``*``; a line without an
-    ``N`` word is an ordinary unnumbered command.
+    ``N`` word is an ordinary unnumbered command. The number is read with
+    :func:`strtol` (signed, as Marlin does), so ``N`` without digits is line 0.
     """
     text = text.strip()
     star = text.rfind("*")
@@ -270,14 +293,8 @@ def parse_numbered_line(text: str) -> NumberedLine:
     number = None
     command = body.strip()
     if command[:1] in ("N", "n"):
-        end = 1
-        while end < len(command) and command[end].isdigit():
-            end += 1
-        if end > 1:
-            number = int(command[1:end])
-            command = command[end:].strip()
-        else:
-            checksum_ok = False if has_checksum else checksum_ok
+        number, end = strtol(command, 1)
+        command = command[end:].strip()
     return NumberedLine(number, command, has_checksum, checksum_ok)
 
 
