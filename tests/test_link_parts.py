@@ -16,7 +16,7 @@ from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker, Verdict
 from daemon.link.planner import Planner, Position
 from daemon.link.silence import GIVE_UP, PROBE, RESEND, STALL_PROBE, WAIT_PROBE, Silence
-from daemon.link.window import (FINISHED, JOB, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
+from daemon.link.window import (END_NOOP, FINISHED, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
                                 SYNC_DUE, Window, WindowError, line_bytes)
 
 
@@ -290,7 +290,7 @@ def test_a_line_larger_than_the_buffer_still_goes_alone():
     window = Window(["M117 " + "x" * 80, "G28"], rx_buffer_size=64)
     assert fill(window) == [1]
     window.on_ok()
-    assert fill(window) == [2]
+    assert fill(window) == [2, 3]                       # 3: the end's no-op
 
 
 def test_ping_pong_sends_one_job_line_at_a_time():
@@ -304,39 +304,57 @@ def test_ping_pong_sends_one_job_line_at_a_time():
 
 def test_blocking_commands_are_counted_in_flight():
     window = Window(["G28", "M109 S200", "G1 X1"], rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3]
+    assert fill(window) == [1, 2, 3, 4]
     assert window.blocking == 2 and not window.probe_fits()
     window.on_ok()
     window.on_ok()
-    assert window.blocking == 0 and window.inflight_job == 1
+    assert window.blocking == 0 and window.inflight_job == 2
 
 
 def test_resend_rewinds_and_the_echoes_of_lines_on_the_wire_are_not_served_again():
-    """Lines 1..5 sent; line 3 arrives damaged. The printer answers ok, ok,
-    Resend: 3 + ok, then, for 4 and 5 (already on the wire), Resend: 3 + ok each."""
+    """Lines 1..5 and the end's no-op (6) sent; line 3 arrives damaged. The printer
+    answers ok, ok, Resend: 3 + ok, then, for 4, 5 and 6 (already on the wire),
+    Resend: 3 + ok each."""
     commands = ["G1 X1", "G1 X2", "G1 X3", "G1 X4", "G1 X5"]
     window = Window(commands, rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3, 4, 5]
+    assert fill(window) == [1, 2, 3, 4, 5, 6]
+    assert window.commands[5] == END_NOOP == "M105" and window.job_total == 5
     window.on_ok()
     window.on_ok()
     window.on_resend(3)
     assert window.cursor == 3 and window.confirmed == 2 and window.resends == 1
     window.on_ok()
-    for _ in range(2):                                  # the echoes
+    for _ in range(3):                                  # the echoes
         window.on_resend(3)
         window.on_ok()
     assert window.resends == 1 and window.cursor == 3 and not window.inflight
     assert window.inflight_bytes == 0 and window.confirmed == 2
-    assert fill(window) == [3, 4, 5]
-    for _ in range(3):
+    assert fill(window) == [3, 4, 5, 6]
+    for _ in range(4):
         window.on_ok()
-    assert window.confirmed == 5
-    # the echoes left doubt: the last line goes once more, and Resend: 6 proves the end
+    assert window.confirmed == 5                        # the no-op is not a job line
+    # the echoes left doubt: the no-op goes once more (never a job line), and
+    # Resend: 7 proves the end
     assert window.finish_step() == SYNC_DUE
-    window.sent(5, wire_bytes(5, commands[4]), SYNC)
+    window.sent(6, wire_bytes(6, END_NOOP), SYNC)
     assert not window.doubt and window.finish_step() == SENDING
-    window.on_resend(6)
+    window.on_resend(7)
     window.on_ok()
+    assert window.all_accepted and window.finish_step() == FINISHED
+
+
+def test_a_firmware_that_skips_line_numbers_proves_the_end_with_the_no_ops_answer():
+    """Klipper runs the repeated no-op (M105) instead of refusing it: its ok T:
+    answers the sync, and nothing of the job ran twice."""
+    window = Window(["G1 X1"], rx_buffer_size=4096)
+    assert fill(window) == [1, 2]
+    window.probe_sent(PROBE_BYTES)
+    window.on_ok()                                      # line 1
+    window.on_ok(temperatures=True)                     # the no-op's ok T:
+    window.on_ok()                                      # a plain ok for the probe: doubt
+    assert window.doubt and window.finish_step() == SYNC_DUE
+    window.sent(2, wire_bytes(2, END_NOOP), SYNC)
+    window.on_ok(temperatures=True)
     assert window.all_accepted and window.finish_step() == FINISHED
 
 
@@ -376,7 +394,8 @@ def test_lost_ok_is_healed_by_the_probe_answer():
     """Window mode without ADVANCED_OK: the ok of line 1 is lost; M105's ok T: answers
     everything sent before it, and the count of oks is right again."""
     window = Window(["G1 X1", "G1 X2", "G1 X3", "G1 X4"], rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3, 4]
+    for number in range(1, 5):                          # the job, not yet the end's no-op
+        window.sent_next(wire_bytes(number, window.commands[number - 1]))
     window.probe_sent(PROBE_BYTES)
     window.on_ok()                                      # line 2's ok (1's was lost)
     window.on_ok()                                      # line 3's
@@ -385,17 +404,19 @@ def test_lost_ok_is_healed_by_the_probe_answer():
     window.on_ok(temperatures=True)                     # the probe's ok T:...
     assert not window.inflight and window.inflight_bytes == 0 and window.probes_out == 0
     assert window.confirmed == 4 and window.doubt
-    assert window.finish_step() == SYNC_DUE
+    assert fill(window) == [5]                          # the no-op
+    window.on_ok(temperatures=True)
+    assert window.finish_step() == SYNC_DUE             # in doubt: proven by the printer
 
 
 def test_advanced_ok_answers_every_line_up_to_its_number():
     window = Window([f"G1 X{i}" for i in range(1, 6)], rx_buffer_size=4096, advanced_ok=True)
     fill(window)
     window.on_ok(line_number=3)                         # the oks of 1 and 2 were lost
-    assert window.confirmed == 3 and [e.number for e in window.inflight] == [4, 5]
+    assert window.confirmed == 3 and [e.number for e in window.inflight] == [4, 5, 6]
     assert window.oks_since_rewind == 3                 # it counts as the three oks
     assert not window.doubt
-    window.on_ok(line_number=5)
+    window.on_ok(line_number=6)                         # the end's no-op
     assert window.confirmed == 5 and window.finish_step() == FINISHED
 
 
@@ -419,13 +440,11 @@ def test_sync_probe_is_due_every_n_lines_without_advanced_ok():
     assert not Window(["G28"] * 3, ping_pong=True, sync_probe_lines=1).sent_next(10)
 
 
-def test_silence_resend_and_the_end_of_an_empty_job():
+def test_the_last_line_sent_is_the_no_op_and_an_empty_job_ends_at_once():
     window = Window(["G28", "G1 X1"], rx_buffer_size=4096)
-    assert window.silence_resend() is None and not window.doubt
-    fill(window)
-    assert window.silence_resend() == 2 and window.doubt
-    assert window.inflight[-1].kind == JOB
-    assert Window([]).finish_step() == FINISHED
+    assert fill(window) == [1, 2, 3] and window.inflight[-1].is_m105
+    assert window.total == 3 and window.job_total == 2
+    assert Window([]).finish_step() == FINISHED and Window([]).total == 0
 
 
 # ------------------------------------------------------------------ silence

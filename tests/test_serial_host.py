@@ -37,9 +37,10 @@ def spiral_gcode(n_moves: int, segment_mm: float = 0.25) -> list[str]:
 
 
 def executed_job_lines(printer: VirtualPrinter) -> list[str]:
-    """Commands the printer executed with a job line number (M110 N0 is line 0)."""
-    return [entry.split(" ", 1)[1] for entry in printer.accepted_log
-            if entry.startswith("N") and not entry.startswith("N0 ")]
+    """Commands the printer executed with a job line number (M110 N0 is line 0; the
+    host ends every job with a numbered M105, and these jobs have no M105 of their own)."""
+    return [command for number, _, command in (e.partition(" ") for e in printer.accepted_log)
+            if number.startswith("N") and number != "N0" and command != "M105"]
 
 
 @pytest.fixture
@@ -261,6 +262,8 @@ class ScriptedMarlin:
             return [f"Error:Line Number is not Last Line Number+1, Last Line: {self.last_n}",
                     f"Resend: {self.last_n + 1}", "ok"]
         self.last_n = parsed.number
+        if parsed.command == "M105":             # the host's end-of-job no-op
+            return ["ok T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0"]
         self.accepted.append((parsed.number, parsed.command))
         return ["ok"]
 
@@ -396,7 +399,8 @@ def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
     assert elapsed < 3.0
     after = firmware.received[firmware.received.index(protocol.format_line(4, "G1 X4")) + 1:]
     assert "M105" in after                                   # probed
-    assert protocol.format_line(4, "G1 X4") in after         # then the last line again
+    assert after.count("M105") >= 2                          # then probed again
+    assert protocol.format_line(4, "G1 X4") not in after     # no job line twice
     assert "M104 S0" in after and "M84" in after             # safe stop was attempted
 
 

@@ -53,8 +53,11 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 def executed(log: Path) -> list[str]:
-    return [line.split(" ", 1)[1] for line in log.read_text().splitlines()
-            if line.startswith("N") and not line.startswith("N0 ")]
+    """Numbered commands the printer ran, but M110 N0 and the host's end-of-job no-op
+    (a numbered M105; the jobs here have no M105 of their own)."""
+    return [command for number, _, command in (e.partition(" ") for e in
+                                               log.read_text().splitlines())
+            if number.startswith("N") and number != "N0" and command != "M105"]
 
 
 @pytest.mark.timeout(400)
@@ -74,6 +77,7 @@ def test_100k_lines_through_corruption_and_lost_oks_arrive_exactly(tmp_path):
     record = json.loads(run.stdout)
     assert record["result"] == "done", record
     assert record["lines"] == record["lines_total"] == 100_000
+    assert record["link_utilization"] is None          # a bare pty paces nothing
     # ~1000 damaged lines and ~500 lost oks were survived, not avoided.
     assert record["resends"] > 500
     assert executed(log) == commands       # nothing lost, duplicated or reordered

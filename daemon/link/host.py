@@ -44,14 +44,15 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
   mode without ADVANCED_OK, and whenever the window stays stuck with nothing
   heard) is answered by ``ok T:...``, which is recognisable and answers
   everything sent before it.
-  When a job ends after such doubt, the last line is sent once more: the
-  printer's ``Resend: last+1`` proves it has every line.
+  A job ends with a numbered no-op (M105) after its last line; after such
+  doubt, the no-op is sent once more: the printer's ``Resend: last+1`` (or,
+  from a firmware that skips line numbers, the no-op's ``ok T:``) proves it
+  has every line. No job line is sent twice on purpose.
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
   with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
-  was lost) is probed with M105, then the last line is sent again, then the
-  job fails. Each step counts as a timeout.
+  was lost) is probed with M105, then probed again, then the job fails. Each step counts as a timeout.
 - ``start`` during a job: interrupted at once. A known halt
   (``protocol.HALTS``: kill, thermal runaway, Klipper's shutdown, Smoothie's
   HALT, ...): failed with the firmware's words. Any other ``Error:`` is
@@ -66,6 +67,7 @@ from __future__ import annotations
 import logging
 import os
 import select
+import stat
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -80,7 +82,7 @@ from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT
                                  Silence)
 # BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
 from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
-                                FINISHED, JOB, SYNC, SYNC_DUE, Window, WindowError)
+                                FINISHED, SYNC, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -135,6 +137,7 @@ class PrintResult:
     probes: int                 # M105 probes for lost oks
     lines_per_s: float
     link_utilization: float | None   # bytes x 10 bits / (baud x seconds); None without a baud
+                                     # or on an unpaced pty
     baud: int
     mode: str
     link_lost: bool = False     # the port closed or the board reset: reconnect before reuse
@@ -175,6 +178,18 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
             raise InputError(f"{name}: line {index}: not ASCII") from None
         commands.append(command)
     return commands
+
+
+_PTY_MAJORS = range(136, 144)      # Unix98 pseudo-terminal slaves (/dev/pts/N)
+
+
+def is_pty(port_path: str) -> bool:
+    """True for a pseudo-terminal (whose baud rate paces nothing)."""
+    try:
+        st = os.stat(port_path)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in _PTY_MAJORS
 
 
 class _Stop(Exception):
@@ -397,7 +412,7 @@ class PrintHost:
     def _progress_locked(self) -> Progress:
         elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
         w = self._window
-        done, total = w.confirmed, w.total
+        done, total = w.confirmed, w.job_total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
@@ -459,15 +474,25 @@ class PrintHost:
         seconds = max(time.monotonic() - self._started, 1e-9)
         w = self._window
         if stop is None:
-            state, message = DONE, f"printed {w.total} lines in {seconds:.1f} s"
-            w.confirmed = w.total
+            state, message = DONE, f"printed {w.job_total} lines in {seconds:.1f} s"
+            w.confirmed = w.job_total
         else:
             state, message = stop.state, stop.message
-        utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) if self.baud else None
-        return PrintResult(state, message, w.confirmed, w.total, self._bytes_written,
+        utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
+            if self.baud and self._paced() else None
+        return PrintResult(state, message, w.confirmed, w.job_total, self._bytes_written,
                            seconds, w.resends, self._timeouts, self._probes,
                            w.confirmed / seconds, utilization, self.baud, self.mode,
                            bool(stop and stop.link_lost), self._printer_errors)
+
+    def _paced(self) -> bool:
+        """Whether bytes go at the baud rate: a real serial port, or a printer
+        that says it paces its pty (slicerd's virtual printer with ``--baud``
+        reports ``UART_BAUD:<n>`` in M115). On a bare pty the baud rate means
+        nothing, and a link utilization would be a made-up figure."""
+        if self.info is not None and self.info.firmware.get("UART_BAUD"):
+            return True
+        return not is_pty(self.port_path)
 
     # controls
     def _check_controls(self) -> None:
@@ -477,7 +502,7 @@ class PrintHost:
                 self._state = "paused" if pause else "printing"
         if cancel:
             raise _Stop(CANCELLED, f"cancelled at line {self._window.confirmed} of "
-                                   f"{self._window.total}")
+                                   f"{self._window.job_total}")
 
     def _paused(self) -> bool:
         with self._lock:
@@ -549,13 +574,16 @@ class PrintHost:
             self._timeouts += 1
         if action in (PROBE, STALL_PROBE, WAIT_PROBE):
             self._probe()
-        elif action == RESEND and (again := w.silence_resend()) is not None:
-            self._send_job_line(again, JOB)
+        elif action == RESEND:
+            # A second probe, not a job line again: a firmware that skips line
+            # numbers would run it twice. A line lost on the way is asked for
+            # when the next numbered line (at the end, the no-op) arrives.
+            self._probe()
         elif action is not None:
             last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
-                                f"re-sent line (line {w.confirmed} of {w.total}){last}")
+                                f"second probe (line {w.confirmed} of {w.job_total}){last}")
 
     def _probe(self) -> None:
         self._probes += 1
@@ -579,7 +607,7 @@ class PrintHost:
         elif kind == protocol.ERROR:
             if reply.fatal:
                 raise _Stop(FAILED, f"printer error: {reply.message} (at line "
-                                    f"{self._window.confirmed} of {self._window.total})",
+                                    f"{self._window.confirmed} of {self._window.job_total})",
                             listening=False)
             # A line error (its resend request follows) or an error the printer
             # carries on after: noted, not fatal.
@@ -588,7 +616,7 @@ class PrintHost:
             log.info("printer: %s", reply.text)
         elif kind == protocol.START:
             raise _Stop(INTERRUPTED, f"the printer reset ('start') at line "
-                                     f"{self._window.confirmed} of {self._window.total}",
+                                     f"{self._window.confirmed} of {self._window.job_total}",
                         listening=False)
 
     def _note_temperatures(self, reply: protocol.Reply) -> None:

@@ -763,7 +763,8 @@ def _m115(p, w):
     p._send("FIRMWARE_NAME:Marlin 2.1.2 (slicerd virtual printer) "
             "SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
             "MACHINE_TYPE:slicerd virtual printer EXTRUDER_COUNT:1 "
-            "UUID:00000000-0000-4000-8000-000000000000")
+            "UUID:00000000-0000-4000-8000-000000000000"
+            + (f" UART_BAUD:{p.options.baud}" if p.options.baud else ""))
     caps = {"SERIAL_XON_XOFF": 0, "BINARY_FILE_TRANSFER": 0, "EEPROM": 0, "VOLUMETRIC": 1,
             "AUTOREPORT_POS": 0, "AUTOREPORT_TEMP": 1, "PROGRESS": 0, "PRINT_JOB": 1,
             "AUTOLEVEL": 1, "Z_PROBE": 1, "LEVELING_DATA": 0, "BUILD_PERCENT": 0,

@@ -16,8 +16,13 @@ State
   (the answers still due from before the rewind are counted) and ignored.
 - Room: ping-pong sends when no job line is in flight; window mode while the
   bytes in flight fit ``rx_buffer_size`` minus :data:`PROBE_RESERVE`.
-- ``doubt``: an ``ok`` may have been lost; the end of the job is then proven by
-  sending the last line once more (``Resend: total+1`` answers it).
+- The end: the job's lines are followed by one numbered no-op,
+  :data:`END_NOOP` (M105, line ``job_total + 1``), so the last line the
+  printer is sent is never a job line. ``doubt``: an ``ok`` may have been
+  lost; the end is then proven by sending the no-op once more: a firmware that
+  checks line numbers answers ``Resend: total+1`` (it has every line), one
+  that skips them (Klipper) runs M105 again, harmlessly, and its ``ok T:``
+  answers. No job line is ever sent twice on purpose.
 
 The firmware's particulars are the window's parameters (RX buffer size,
 ADVANCED_OK, the commands that block), so another firmware dialect is other
@@ -34,6 +39,7 @@ PROBE_RESERVE = 2 * PROBE_BYTES   # RX bytes kept free of job lines so a probe a
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
 JOB, PROBE, SYNC = "job", "probe", "sync"
+END_NOOP = "M105"          # the job's last numbered line: its answer is recognisable
 # What :meth:`Window.finish_step` answers.
 SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
 
@@ -62,8 +68,10 @@ class Window:
                  rx_buffer_size: int = 128, advanced_ok: bool = False,
                  sync_probe_lines: int = 0, max_resend_repeats: int = 10,
                  blocking_codes: frozenset[str] = BLOCKING_CODES) -> None:
-        self.commands = commands
-        self.total = len(commands)
+        self.job_total = len(commands)
+        # The resend history: the job, then the end's no-op (none for an empty job).
+        self.commands = list(commands) + [END_NOOP] if commands else []
+        self.total = len(self.commands)
         self.ping_pong = ping_pong
         self.rx_buffer_size = rx_buffer_size
         self.advanced_ok = advanced_ok
@@ -133,20 +141,14 @@ class Window:
         return (not self.blocking and self.probes_out < 2 and
                 self.inflight_bytes + PROBE_BYTES <= self.rx_buffer_size)
 
-    def silence_resend(self) -> int | None:
-        """The line to send again after a probe went unanswered (None: nothing sent)."""
-        if not self.highest_sent:
-            return None
-        self.doubt = True
-        return min(self.highest_sent, self.total)
-
     def finish_step(self) -> str:
         """:data:`FINISHED`: all lines sent and answered, or proven by the printer;
-        :data:`SYNC_DUE`: in doubt, send the last line once more (:meth:`sent`
+        :data:`SYNC_DUE`: in doubt, send the end's no-op once more (:meth:`sent`
         with :data:`SYNC`) and ask again; :data:`SENDING`: not yet.
 
-        ``Resend: total+1`` means the printer's last line is the job's last: it
-        has every line, whatever became of the oks.
+        ``Resend: total+1`` means the printer's last line is the no-op: it has
+        every line, whatever became of the oks; so does an ``ok T:`` answering
+        the repeated no-op (a firmware that does not check line numbers).
         """
         if self.cursor <= self.total:
             return SENDING
@@ -172,7 +174,8 @@ class Window:
         self.inflight_bytes -= entry.nbytes
         if entry.kind == JOB:
             self.inflight_job -= 1
-            self.confirmed = max(self.confirmed, min(entry.number, self.cursor - 1))
+            self.confirmed = max(self.confirmed,
+                                 min(entry.number, self.cursor - 1, self.job_total))
         if entry.blocking:
             self.blocking -= 1
         if entry.kind == PROBE:
@@ -202,8 +205,11 @@ class Window:
                         self._pop()
                     self.oks_since_rewind += i
                     return
-        if self._pop().kind == PROBE:
+        entry = self._pop()
+        if entry.kind == PROBE:
             self.doubt = True   # a plain ok cannot answer M105: the count has slipped
+        elif entry.kind == SYNC and temperatures:
+            self.all_accepted = True    # the repeated no-op ran: it was not refused
 
     def on_resend(self, number: int | None) -> None:
         """``Resend: number``; :class:`WindowError` for a line never sent or a resend loop."""
@@ -235,4 +241,4 @@ class Window:
         self.stale_due = len(self.inflight) - 1
         self.oks_since_rewind = -1            # the ok that follows this request
         self.cursor = number
-        self.confirmed = min(self.confirmed, number - 1)
+        self.confirmed = min(self.confirmed, number - 1, self.job_total)
