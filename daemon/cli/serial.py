@@ -1,7 +1,8 @@
 """``slicerd virtual-printer`` and ``slicerd print``: both ends of the serial link.
 
-``slicerd virtual-printer [--baud N] [--log FILE] [fault options]`` opens a pty,
-prints ``PTY /dev/pts/N`` as the first line of stdout and answers like Marlin
+``slicerd virtual-printer [--firmware NAME] [--baud N] [--log FILE] [fault options]``
+opens a pty, prints ``PTY /dev/pts/N`` as the first line of stdout and answers like
+the firmware NAME (Marlin 2 by default; ``daemon.link.dialects``)
 until it is stopped (SIGINT/SIGTERM) or a ``--disconnect-after-lines`` fault
 pulls the cable.
 
@@ -20,6 +21,7 @@ import threading
 from dataclasses import replace
 
 from daemon.cli import config_from_args
+from daemon.link.dialects import DIALECTS
 from daemon.link.host import DONE, PrintHost, Progress
 from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 from gcode.errors import InputError
@@ -32,6 +34,9 @@ def register(subparsers, common) -> None:
         description="Open a pty and answer on it like a Marlin printer. The first line of "
                     "stdout is 'PTY <device path>'.")
     d = PrinterOptions()
+    vp.add_argument("--firmware", default=d.firmware, choices=sorted(DIALECTS),
+                    help="the firmware to imitate: its banner, M115, error words, resends, "
+                         "temperature reports (default: %(default)s)")
     vp.add_argument("--baud", type=int, default=0, help="pace bytes like a UART at N baud "
                                                         "(default 0: as fast as the pty)")
     vp.add_argument("--log", metavar="FILE", help="write every executed command here")
@@ -73,7 +78,7 @@ def register(subparsers, common) -> None:
 
 def _options_from_args(args) -> PrinterOptions:
     options = PrinterOptions(
-        baud=args.baud, bufsize=args.bufsize, rx_buffer_size=args.rx_buffer_size,
+        firmware=args.firmware, baud=args.baud, bufsize=args.bufsize, rx_buffer_size=args.rx_buffer_size,
         time_scale=args.time_scale, advanced_ok=args.advanced_ok,
         reset_on_open=not args.no_reset_on_open, seed=args.seed,
         corrupt_rate=args.corrupt_rate, drop_ok_rate=args.drop_ok_rate,

@@ -76,7 +76,7 @@ from typing import Callable, Iterable, Mapping
 
 import serial
 
-from daemon.link import protocol
+from daemon.link import dialects, protocol
 from daemon.link.settings import SerialSettings
 from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
                                  Silence)
@@ -108,6 +108,7 @@ class PrinterInfo:
     firmware: Mapping[str, str]
     capabilities: Mapping[str, bool]
     reset_on_open: bool
+    dialect: str | None = None      # recognised from M115 (daemon.link.dialects.recognise)
 
 
 @dataclass(frozen=True)
@@ -358,7 +359,7 @@ class PrintHost:
         if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
-        self.info = PrinterInfo(firmware, caps, saw_start)
+        self.info = PrinterInfo(firmware, caps, saw_start, dialects.recognise(firmware))
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -382,6 +383,8 @@ class PrintHost:
             reply = protocol.parse_reply(line)
             self._note_temperatures(reply)
             if reply.kind == protocol.OK:
+                if reply.info and firmware is not None:
+                    firmware.update(reply.info)
                 return "ok"
             if reply.kind == protocol.START:
                 if on_start == "return":

@@ -211,8 +211,16 @@ def parse_temperatures(line: str) -> dict[str, Temperature]:
     return result
 
 
+def firmware_fields(text: str) -> dict[str, str]:
+    """The ``KEY:value`` fields of an M115 line (``FIRMWARE_NAME:Marlin 2.1.2 ...``;
+    Smoothie's trailing commas and RRF's blank after the colon dropped)."""
+    return {key: value.strip().rstrip(",").strip() for key, value in _FIRMWARE_RE.findall(text)}
+
+
 def _parse_ok(line: str) -> Reply:
     rest = line[2:]
+    if "FIRMWARE_NAME:" in rest:        # Klipper answers M115 in its ok
+        return Reply(OK, line, info=MappingProxyType(firmware_fields(rest)))
     words: dict[str, int] = {}
     for letter, value in _OK_WORD_RE.findall(rest):
         words.setdefault(letter, int(value))
@@ -242,8 +250,7 @@ def parse_reply(line: str) -> Reply:
         name, _, value = text[4:].partition(":")
         return Reply(CAPABILITY, text, message=name.strip(), enabled=value.strip() == "1")
     if text.startswith("FIRMWARE_NAME:"):
-        info = {key: value.strip() for key, value in _FIRMWARE_RE.findall(text)}
-        return Reply(FIRMWARE, text, info=MappingProxyType(info))
+        return Reply(FIRMWARE, text, info=MappingProxyType(firmware_fields(text)))
     if low.startswith("echo:"):
         return Reply(ECHO, text, message=text[5:].strip())
     if text.startswith(("T:", "T0:", "B:")):

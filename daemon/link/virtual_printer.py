@@ -78,16 +78,22 @@ from collections import deque
 from dataclasses import dataclass
 
 from daemon.link import protocol
+from daemon.link.dialects import (CHECKSUM, DEFAULT, LINE_NUMBER, NO_CHECKSUM, NO_LINE_NUMBER,
+                                  REPEAT_SKIPPED, Dialect, dialect)
 from daemon.link.faults import DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
-from daemon.link.line_check import LineChecker
+from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
 
 _TIOCPKT_FLUSHREAD = 1
+# The line checker's refusal (Marlin's words) -> the check that refused it.
+_OUTCOMES = {protocol.ERR_LINE_NUMBER: LINE_NUMBER, protocol.ERR_CHECKSUM: CHECKSUM,
+             protocol.ERR_NO_CHECKSUM: NO_CHECKSUM, ERR_NO_LINE_NUMBER: NO_LINE_NUMBER}
 
 
 @dataclass(frozen=True)
 class PrinterOptions:
+    firmware: str = DEFAULT             # the dialect (daemon.link.dialects.DIALECTS)
     baud: int = 0                       # 0 = no pacing (a bare pty)
     bufsize: int = 4                    # Marlin BUFSIZE (command queue)
     rx_buffer_size: int = 128           # Marlin RX_BUFFER_SIZE (bytes)
@@ -113,6 +119,7 @@ class PrinterOptions:
     default_feedrate_mm_s: float = 50.0
 
     def check(self) -> None:
+        dialect(self.firmware)
         for name in ("corrupt_rate", "drop_ok_rate", "spurious_resend_rate"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -144,6 +151,7 @@ class VirtualPrinter:
                  log_path: str | os.PathLike | None = None) -> None:
         options.check()
         self.options = options
+        self.dialect: Dialect = dialect(options.firmware)
         self.stats = PrinterStats()
         self.path: str | None = None
         self._log_path = log_path
@@ -292,6 +300,8 @@ class VirtualPrinter:
             free = self._planner.free(time.monotonic())
             numbered = f" N{number}" if number is not None else ""
             text = f"ok{numbered} P{free} B{self.options.bufsize - len(self._queue)}"
+        elif text == "ok" and number is not None and self.dialect.ok_numbered:
+            text = self.dialect.ok_numbered.format(n=number)
         self._send(text)
 
     def _log(self, number: int | None, command: str) -> None:
@@ -428,12 +438,8 @@ class VirtualPrinter:
         self._pos = Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
         self._heaters.all_off()
         self._autoreport_s, self._autoreport_due = 0.0, math.inf
-        self._send("start")
-        self._send("echo:Marlin 2.1.2 (slicerd virtual printer)")
-        self._send("echo: Last Updated: 2026-01-01 | Author: slicerd")
-        self._send("echo:Compiled: virtual")
-        self._send(f"echo: Free Memory: 4096  PlannerBufferBytes: "
-                   f"{self.options.block_buffer_size * 64}")
+        for line in self.dialect.boot:
+            self._send(line)
 
     def _step(self) -> None:
         self._pump()
@@ -482,18 +488,19 @@ class VirtualPrinter:
             return
         if self._kill_requested:
             self._kill_requested = False
-            self._kill(protocol.ERR_KILLED)
+            self._kill()
         now = time.monotonic()
         if now >= self._runaway_due:
             self._runaway_due = math.inf
             self._send("Error:" + protocol.ERR_THERMAL_RUNAWAY + "0")
-            self._kill(protocol.ERR_KILLED)
+            self._kill()
         if now >= self._autoreport_due:
             self._autoreport_due = now + self._autoreport_s
             self._send(" " + self._heater_report())
 
-    def _kill(self, message: str) -> None:
-        self._send("Error:" + message)
+    def _kill(self, message: str | None = None) -> None:
+        """Halt: ``message`` (an ``Error:`` line's words) or the dialect's halt line."""
+        self._send("Error:" + message if message else self.dialect.halt)
         self._halted = True
         self._queue.clear()
         self._planner.clear()
@@ -519,7 +526,7 @@ class VirtualPrinter:
                     return
                 if now >= busy_at:
                     busy_at = now + busy_every
-                    self._send("echo:busy: processing")
+                    self._busy()
                 timer = self._next_timer()
                 timeout = min(deadline, busy_at) - now
                 if timer is not None:
@@ -557,23 +564,36 @@ class VirtualPrinter:
         text = text.strip()
         if not text:
             return
+        if not self.dialect.checks_line_numbers:
+            # Klipper: a leading N word and a *checksum are skipped, not checked.
+            line = protocol.parse_numbered_line(text)
+            self._queue.append((line.number, line.command))
+            if line.number is not None:
+                self.stats.lines_accepted += 1
+            return
         verdict = self._lines.check(text)
         if verdict.error is not None:
-            return self._line_error(verdict.error)
+            if (self.dialect.repeat == REPEAT_SKIPPED and verdict.error == protocol.ERR_LINE_NUMBER
+                    and verdict.number is not None and verdict.number <= self._lines.last_n):
+                self._send(self.dialect.skip.format(n=verdict.number))
+                self._send_ok()
+                return
+            return self._line_error(verdict.error, verdict.number)
         self._queue.append((verdict.number, verdict.command))
         if verdict.number is None:
             return
         self.stats.lines_accepted += 1
         if self._faults.spurious_resend():
             self.stats.spurious_resends += 1
-            self._send(f"Resend: {verdict.number}")
+            self._send(self.dialect.resend.format(n=verdict.number))
 
-    def _line_error(self, words: str) -> None:
+    def _line_error(self, words: str, got: int | None) -> None:
         self.stats.line_errors += 1
         last_n = self._lines.last_n
-        self._send(f"Error:{words}{last_n}")
-        self._send(f"Resend: {last_n + 1}")
-        self._send_ok()
+        self._send(self.dialect.line_error(_OUTCOMES[words], last_n, got))
+        self._send(self.dialect.resend.format(n=last_n + 1))
+        if self.dialect.ok_after_resend:
+            self._send_ok()
 
     # ------------------------------------------------------------ commands
     def _execute(self, number: int | None, command: str) -> None:
@@ -581,7 +601,8 @@ class VirtualPrinter:
         handler = _HANDLERS.get(code)
         reply_ok = True
         if handler is None:
-            self._send(f'echo:Unknown command: "{command}"')
+            prefix = "// " if not self.dialect.checks_line_numbers else "echo:"
+            self._send(f'{prefix}Unknown command: "{command}"')
         else:
             reply_ok = handler(self, words) is not False
         self._log(number, command)
@@ -601,7 +622,7 @@ class VirtualPrinter:
             self._disconnect()
             raise _Abort
         if fault == HALT:
-            self._kill(protocol.ERR_KILLED)
+            self._kill()
         if fault == RESET:
             with self._cond:
                 self._reboot_requested = True
@@ -615,7 +636,13 @@ class VirtualPrinter:
 
     def _heater_report(self) -> str:
         self._advance_heaters()
-        return self._heaters.report()
+        t, b = self._heaters["T"], self._heaters["B"]
+        return self.dialect.temperature_report(t.temp_c, t.target_c, b.temp_c, b.target_c,
+                                               127 if t.heating else 0, 127 if b.heating else 0)
+
+    def _busy(self) -> None:
+        if self.dialect.busy:
+            self._send(self.dialect.busy)
 
     def _set_target(self, name: str, target_c: float) -> None:
         self._advance_heaters()
@@ -641,10 +668,10 @@ class VirtualPrinter:
             self._advance_heaters()
             if heater.reached(exact):
                 return
-            self._send(" " + self._heater_report() + " W:?")
+            self._send(" " + self._heater_report() + self.dialect.wait_suffix)
             sim_s += 1.0
             if sim_s % self.options.keepalive_s < 1.0:
-                self._send("echo:busy: processing")
+                self._busy()
             self._wait_until(start + sim_s * scale, until=lambda: self._break_wait)
             if self._break_wait:
                 self._break_wait = False
@@ -657,7 +684,7 @@ class VirtualPrinter:
         start = time.monotonic()
         elapsed = 0.0
         while elapsed < sim_s:
-            self._send("echo:busy: processing")
+            self._busy()
             elapsed = min(sim_s, elapsed + self.options.keepalive_s)
             self._wait_until(start + elapsed * scale)
 
@@ -756,24 +783,19 @@ def _m110(p, w):
 
 
 def _m112(p, w):
-    p._kill(protocol.ERR_KILLED)
+    p._kill()
 
 
 def _m115(p, w):
-    p._send("FIRMWARE_NAME:Marlin 2.1.2 (slicerd virtual printer) "
-            "SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
-            "MACHINE_TYPE:slicerd virtual printer EXTRUDER_COUNT:1 "
-            "UUID:00000000-0000-4000-8000-000000000000"
-            + (f" UART_BAUD:{p.options.baud}" if p.options.baud else ""))
-    caps = {"SERIAL_XON_XOFF": 0, "BINARY_FILE_TRANSFER": 0, "EEPROM": 0, "VOLUMETRIC": 1,
-            "AUTOREPORT_POS": 0, "AUTOREPORT_TEMP": 1, "PROGRESS": 0, "PRINT_JOB": 1,
-            "AUTOLEVEL": 1, "Z_PROBE": 1, "LEVELING_DATA": 0, "BUILD_PERCENT": 0,
-            "SOFTWARE_POWER": 0, "TOGGLE_LIGHTS": 0, "CASE_LIGHT_BRIGHTNESS": 0,
-            "EMERGENCY_PARSER": 1, "HOST_ACTION_COMMANDS": 0, "PROMPT_SUPPORT": 0,
-            "SDCARD": 0, "AUTOREPORT_SD_STATUS": 0, "THERMAL_PROTECTION": 1,
-            "ADVANCED_OK": int(p.options.advanced_ok)}
-    for name, value in caps.items():
-        p._send(f"Cap:{name}:{value}")
+    d = p.dialect
+    extra = f" UART_BAUD:{p.options.baud}" if p.options.baud else ""
+    line = d.m115.format(firmware=d.firmware_name, extra=extra)
+    if d.m115_in_ok:
+        p._send_ok(text="ok " + line)
+        return False
+    p._send(line)
+    for cap in d.capability_lines(p.options.advanced_ok):
+        p._send(cap)
 
 
 def _m155(p, w):
