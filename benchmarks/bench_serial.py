@@ -1,7 +1,7 @@
 """Serial link figures: link utilization at 115200 baud, ping-pong vs window, and
 the host's CPU time per line.
 
-    python benchmarks/bench_serial.py [--lines N] [--baud 115200] [--gcode FILE]
+    python benchmarks/bench_serial.py [--lines N] [--baud 115200] [--gcode FILE] [--busy N]
 
 The printer is ``slicerd virtual-printer --baud B --time-scale 0`` in its own
 process: bytes are paced as a UART at B baud 8N1 both ways and moves take no
@@ -108,7 +108,25 @@ def main() -> int:
     parser.add_argument("--lines", type=int, default=2000)
     parser.add_argument("--baud", type=int, default=115200)
     parser.add_argument("--gcode", type=Path, help="stream this file instead of a spiral")
+    parser.add_argument("--busy", type=int, default=0, metavar="N",
+                        help="start N CPU-bound processes for the run (a loaded machine)")
     args = parser.parse_args()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(args.busy)]
+    if hogs:
+        print(f"load: {len(hogs)} CPU-bound processes started by this benchmark "
+              f"(pids {', '.join(str(h.pid) for h in hogs)})")
+    print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
+    try:
+        return run(args)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+        print(f"load average at end: {Path('/proc/loadavg').read_text().strip()}")
+
+
+def run(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         gcode = args.gcode or Path(tmp) / "spiral.gcode"
         if args.gcode is None:

@@ -178,8 +178,10 @@ def accepted_commands(log_path: Path) -> list[str]:
         if n == 0:
             continue            # M110 N0
         assert n == expected, f"line N{n} where N{expected} was due"
-        commands.append(command)
         expected += 1
+        if command == "M105":
+            continue            # the host's end-of-job no-op (the jobs have no M105)
+        commands.append(command)
     return commands
 
 

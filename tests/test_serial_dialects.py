@@ -8,22 +8,17 @@ halt, its line errors are not fatal and its resend requests name the line.
 
 from __future__ import annotations
 
-import json
-import subprocess
-from dataclasses import replace
-
 import pytest
 
 from daemon.link import dialects, protocol
 from daemon.link.dialects import DIALECTS
-from daemon.link.host import DONE, FAILED, PrintHost
-from daemon.link.settings import SerialSettings
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.host import DONE, FAILED
+from daemon.link.virtual_printer import PrinterOptions
 from sliced_job import MIN_COMMANDS, job_commands, make_sliced_job
-from test_serial_lossless import REPO, SLICERD, start_virtual_printer, stop
+from test_serial_host import rig  # noqa: F401  (the fixture)
+from test_serial_lossless import print_json, start_virtual_printer, stop
 
 NAMES = sorted(DIALECTS)
-FAST = SerialSettings(baud=0, connect_timeout_s=5.0, response_timeout_s=0.5)
 
 
 @pytest.fixture(scope="session")
@@ -66,27 +61,10 @@ def test_an_unknown_firmware_is_refused_with_the_known_names():
         PrinterOptions(firmware="sprinter").check()
 
 
-@pytest.fixture
-def rig():
-    opened = []
-
-    def _rig(name, mode="window", **options):
-        options.setdefault("time_scale", 0.0)
-        printer = VirtualPrinter(PrinterOptions(firmware=name, **options))
-        host = PrintHost(printer.start(), replace(FAST, mode=mode))
-        opened.append((printer, host))
-        return printer, host
-
-    yield _rig
-    for printer, host in opened:
-        host.close()
-        printer.stop()
-
-
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("name", NAMES)
 def test_the_host_recognises_the_firmware_and_a_halt_in_its_words_fails_the_job(rig, name):
-    printer, host = rig(name, halt_after_lines=200)
+    printer, host = rig(firmware=name, halt_after_lines=200)
     info = host.connect()
     assert info.dialect == name
     job = [f"G1 X{i % 50} Y{i % 7} F6000" for i in range(2000)]
@@ -119,13 +97,9 @@ def test_a_sliced_job_through_faults_arrives_exactly_in_every_dialect(sliced_job
     printer, port = start_virtual_printer("--firmware", name, "--time-scale", "0",
                                           "--seed", "7", *faults, "--log", str(log))
     try:
-        run = subprocess.run([*SLICERD, "print", str(sliced_job), "--port", port, "--baud", "0",
-                              "--mode", "window", "--json"],
-                             cwd=REPO, capture_output=True, text=True, timeout=220)
+        record = print_json(sliced_job, port, 220)
     finally:
         stop(printer)
-    assert run.returncode == 0, run.stderr + run.stdout
-    record = json.loads(run.stdout)
     assert record["result"] == DONE and record["lines"] == len(commands), record
     if faults:
         assert record["resends"] > 50

@@ -294,6 +294,16 @@ class ScriptedMarlin:
             os.close(fd)
 
 
+def stream_through(firmware: "ScriptedMarlin", job: list[str], settings: SerialSettings):
+    """Stream ``job`` to a scripted firmware, then close both."""
+    host = PrintHost(firmware.path, settings)
+    try:
+        return host.stream(job)
+    finally:
+        host.close()
+        firmware.close()
+
+
 def test_resend_echoes_from_lines_on_the_wire_are_served_once():
     damaged = {"done": False}
     firmware = None
@@ -306,13 +316,8 @@ def test_resend_echoes_from_lines_on_the_wire_are_served_once():
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="window", rx_buffer_size=128))
-    try:
-        job = [f"G1 X{i}" for i in range(1, 21)]
-        result = host.stream(job)
-    finally:
-        host.close()
-        firmware.close()
+    job = [f"G1 X{i}" for i in range(1, 21)]
+    result = stream_through(firmware, job, replace(FAST, mode="window", rx_buffer_size=128))
     assert result.state == DONE
     assert [c for _, c in firmware.accepted] == job
     numbers = [protocol.parse_numbered_line(l).number for l in firmware.received
@@ -343,13 +348,8 @@ def test_any_error_followed_by_a_resend_request_is_served(words, resend):
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="window"))
-    try:
-        job = [f"G1 X{i}" for i in range(1, 41)]
-        result = host.stream(job)
-    finally:
-        host.close()
-        firmware.close()
+    job = [f"G1 X{i}" for i in range(1, 41)]
+    result = stream_through(firmware, job, replace(FAST, mode="window"))
     assert result.state == DONE, result.message
     assert [c for _, c in firmware.accepted] == job
     assert result.resends == 1 and result.printer_errors >= 1
@@ -365,13 +365,8 @@ def test_an_unknown_error_without_a_resend_is_counted_not_fatal():
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="ping-pong"))
-    try:
-        job = ["G1 X1", "M117 hello", "G1 X2"]
-        result = host.stream(job)
-    finally:
-        host.close()
-        firmware.close()
+    job = ["G1 X1", "M117 hello", "G1 X2"]
+    result = stream_through(firmware, job, replace(FAST, mode="ping-pong"))
     assert result.state == DONE, result.message
     assert [c for _, c in firmware.accepted] == job
     assert result.printer_errors == 1
@@ -412,12 +407,8 @@ def test_a_resend_loop_ends_the_job_with_a_clear_message():
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="ping-pong", max_resend_repeats=6))
-    try:
-        result = host.stream([f"G1 X{i}" for i in range(1, 11)])
-    finally:
-        host.close()
-        firmware.close()
+    result = stream_through(firmware, [f"G1 X{i}" for i in range(1, 11)],
+                            replace(FAST, mode="ping-pong", max_resend_repeats=6))
     assert result.state == FAILED
     assert "resend loop" in result.message and "line 5" in result.message
     assert [c for _, c in firmware.accepted] == [f"G1 X{i}" for i in range(1, 5)]

@@ -60,6 +60,15 @@ def executed(log: Path) -> list[str]:
             if number.startswith("N") and number != "N0" and command != "M105"]
 
 
+def print_json(gcode: Path, port: str, timeout_s: float, *extra: str) -> dict:
+    """``slicerd print --baud 0 --mode window --json`` on ``port``; its JSON record."""
+    run = subprocess.run([*SLICERD, "print", str(gcode), "--port", port, "--baud", "0",
+                          "--mode", "window", "--json", *extra],
+                         cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+    assert run.returncode == 0, run.stderr + run.stdout
+    return json.loads(run.stdout)
+
+
 @pytest.mark.timeout(400)
 def test_100k_lines_through_corruption_and_lost_oks_arrive_exactly(tmp_path):
     gcode, log = tmp_path / "spiral.gcode", tmp_path / "accepted.log"
@@ -68,13 +77,9 @@ def test_100k_lines_through_corruption_and_lost_oks_arrive_exactly(tmp_path):
                                           "--drop-ok-rate", "0.005", "--seed", "5",
                                           "--log", str(log))
     try:
-        run = subprocess.run([*SLICERD, "print", str(gcode), "--port", port, "--baud", "0",
-                              "--mode", "window", "--json"],
-                             cwd=REPO, capture_output=True, text=True, timeout=380)
+        record = print_json(gcode, port, 380)
     finally:
         stop(printer)
-    assert run.returncode == 0, run.stderr
-    record = json.loads(run.stdout)
     assert record["result"] == "done", record
     assert record["lines"] == record["lines_total"] == 100_000
     assert record["link_utilization"] is None          # a bare pty paces nothing

@@ -56,5 +56,7 @@ def test_printcore_streams_a_sliced_job_and_the_printer_runs_every_line(sliced_j
         core.disconnect()
         stop(printer)
     text = log.read_text()
-    assert text.splitlines()[0].startswith("N-1 M110 N-1")   # taken, as Marlin takes it
+    numbered = [entry for entry in text.splitlines() if entry.startswith("N")]
+    assert numbered[0] == "N-1 M110 N-1"                     # taken, as Marlin takes it
+    assert numbered[1].startswith("N0 ")                     # so printcore's line 0 ran
     assert numbered_job_lines(text) == commands
