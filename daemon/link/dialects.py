@@ -89,6 +89,10 @@ _MARLIN_M115 = ("FIRMWARE_NAME:{firmware} SOURCE_CODE_URL:github.com/MarlinFirmw
                 "PROTOCOL_VERSION:1.0 MACHINE_TYPE:slicerd virtual printer EXTRUDER_COUNT:1 "
                 "UUID:00000000-0000-4000-8000-000000000000{extra}")
 
+# Boards that answer a resend request without an ok, list no capabilities and send
+# no busy line (RepRapFirmware over USB, Smoothieware).
+_RS_WITHOUT_OK = dict(ok_after_resend=False, capabilities=False, busy="", wait_suffix="")
+
 DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
     Dialect(
         "marlin2", "Marlin 2.1.2 (slicerd virtual printer)",
@@ -103,9 +107,7 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
         boot=("start", "echo:Marlin 1.1.9.1", "echo: Last Updated: 2018-12-31 | Author: slicerd",
               "Compiled: Jan  1 2026", "echo: Free Memory: 2048  PlannerBufferBytes: 1232"),
         m115=_MARLIN_M115, line_errors=_MARLIN_ERRORS, resend="Resend: {n}",
-        halt="Error:Printer halted. kill() called!", busy="echo:busy: processing",
-        temperature="T:{t:.2f} /{tt:.2f} B:{b:.2f} /{bt:.2f} @:{tp} B@:{bp}",
-        wait_suffix=" W:?",
+        halt="Error:Printer halted. kill() called!",
         notes="Marlin 1.1.x: the same line words; Cap: lines since 1.1.0."),
     Dialect(
         "prusa", "Prusa-Firmware 3.13.3 based on Marlin",
@@ -136,9 +138,8 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
             NO_CHECKSUM: "Error: Missing checksum, line {got}",
             NO_LINE_NUMBER: "Error: Missing line number",
         }),
-        resend="rs {n}", ok_after_resend=False, capabilities=False,
-        halt="Error: Emergency stop, attempting to reboot", busy="",
-        temperature="T:{t:.1f} /{tt:.1f} B:{b:.1f} /{bt:.1f}", wait_suffix="",
+        resend="rs {n}", halt="Error: Emergency stop, attempting to reboot",
+        temperature="T:{t:.1f} /{tt:.1f} B:{b:.1f} /{bt:.1f}", **_RS_WITHOUT_OK,
         notes="RRF 3 over USB: 'rs n' asks for a line, with no ok after it; no Cap: lines; "
               "no boot banner on USB (the board does not reset when the port opens). The "
               "error words are modelled, not quoted."),
@@ -155,9 +156,8 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
             NO_CHECKSUM: "Error: checksum mismatch",
             NO_LINE_NUMBER: "Error: checksum mismatch",
         }),
-        resend="rs N{n}", ok_after_resend=False, capabilities=False,
-        halt="HALTED, M999 or $X to exit HALT state", busy="",
-        temperature="T:{t:.1f} /{tt:.1f} @{tp} B:{b:.1f} /{bt:.1f} @{bp}", wait_suffix="",
+        resend="rs N{n}", halt="HALTED, M999 or $X to exit HALT state",
+        temperature="T:{t:.1f} /{tt:.1f} @{tp} B:{b:.1f} /{bt:.1f} @{bp}", **_RS_WITHOUT_OK,
         notes="Smoothieware: 'rs N<n>' asks for a line, no ok after it; once halted every "
               "line gets '!!'."),
     Dialect(
