@@ -197,8 +197,11 @@ def test_pause_resume_and_cancel_with_safe_stop(rig):
     result = box["r"]
     assert time.monotonic() - cancel_at < 2.0
     assert result.state == CANCELLED
-    tail = printer.accepted_log[-4:]
-    assert tail == ["- M104 S0", "- M140 S0", "- M107", "- M84"]
+    # the safe stop is numbered and checksummed like the job (after M108 and an M110)
+    tail = [entry.partition(" ") for entry in printer.accepted_log[-6:]]
+    assert [command for _, _, command in tail] == ["M108", f"M110 {tail[1][0]}", "M104 S0",
+                                                   "M140 S0", "M107", "M84"]
+    assert all(number.startswith("N") for number, _, _ in tail)
     assert 0 < result.lines < len(job)
 
 
@@ -396,7 +399,9 @@ def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
     assert "M105" in after                                   # probed
     assert after.count("M105") >= 2                          # then probed again
     assert protocol.format_line(4, "G1 X4") not in after     # no job line twice
-    assert "M104 S0" in after and "M84" in after             # safe stop was attempted
+    commands = [protocol.parse_numbered_line(line).command for line in after]
+    assert "M104 S0" in commands and "M84" in commands      # safe stop was attempted
+    assert all(line.startswith("N") for line in after if "M104" in line or "M84" in line)
 
 
 def test_a_resend_loop_ends_the_job_with_a_clear_message():
@@ -411,7 +416,10 @@ def test_a_resend_loop_ends_the_job_with_a_clear_message():
                             replace(FAST, mode="ping-pong", max_resend_repeats=6))
     assert result.state == FAILED
     assert "resend loop" in result.message and "line 5" in result.message
-    assert [c for _, c in firmware.accepted] == [f"G1 X{i}" for i in range(1, 5)]
+    job_lines = [c for _, c in firmware.accepted if c.startswith("G1")]
+    assert job_lines == [f"G1 X{i}" for i in range(1, 5)]
+    # the safe stop got through although line 5 never did: its M110 renumbers it
+    assert [c for _, c in firmware.accepted][-4:] == ["M104 S0", "M140 S0", "M107", "M84"]
 
 
 def test_connect_to_a_silent_port_fails_in_time():

@@ -59,7 +59,8 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
   counted (``printer_errors``) and logged, never fatal by itself: followed by
   a resend request it is a line error, whatever its words; a port that closes:
   failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
-  ``M108`` to break a heating wait) when the printer still listens.
+  ``M108`` to break a heating wait, and an ``M110``), numbered and
+  checksummed like the job, when the printer still listens.
 """
 
 from __future__ import annotations
@@ -629,15 +630,31 @@ class PrintHost:
 
     # safe stop
     def _safe_stop(self) -> None:
-        """Heaters, fan and motors off; best effort, bounded by response_timeout_s."""
+        """Heaters, fan and motors off; best effort, bounded by response_timeout_s.
+
+        Numbered and checksummed like the job, so a damaged line is refused,
+        not run damaged: ``M108`` first (the emergency parser acts on it
+        whatever its number), then ``M110`` (exempt from the line number check)
+        so that the stop's numbers are the printer's next whatever it expected,
+        then ``serial.safe_stop_gcode``. A refused line is sent again from the
+        one asked for (from the M110 when the request is for a job line).
+        """
+        w = self._window
+        base = w.highest_sent + 1
+        stop_lines = [line for line in (protocol.clean_command(raw) for raw in
+                                        self.settings.safe_stop_gcode.splitlines()) if line]
+        lines = dict(enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base))
+        last = base + len(lines) - 1
+        deadline = time.monotonic() + self.settings.response_timeout_s
+
+        def send_from(number: int) -> int:
+            for n in range(number, last + 1):
+                self._write(protocol.format_line(n, lines[n]))
+            return last + 1 - number
+
         try:
-            self._write("M108")
-            lines = [line for line in (protocol.clean_command(raw) for raw in
-                                       self.settings.safe_stop_gcode.splitlines()) if line]
-            for line in lines:
-                self._write(line)
-            deadline = time.monotonic() + self.settings.response_timeout_s
-            owed = len(self._window.inflight) + len(lines) + 1
+            owed = len(w.inflight) + send_from(base)
+            resends = 0
             while owed > 0:
                 line = self._read_line(deadline)
                 if line is None:
@@ -647,8 +664,13 @@ class PrintHost:
                 reply = protocol.parse_reply(line)
                 if reply.kind == protocol.OK:
                     owed -= 1
-                elif reply.kind in (protocol.START,) or (reply.kind == protocol.ERROR
-                                                         and reply.fatal):
+                elif reply.kind == protocol.RESEND and resends < 2 * len(lines):
+                    resends += 1
+                    number = reply.line_number
+                    owed += send_from(number if number in lines and number > base + 1
+                                      else base + 1)
+                elif reply.kind == protocol.START or (reply.kind == protocol.ERROR
+                                                      and reply.fatal):
                     return
         except PortClosed:
             return
