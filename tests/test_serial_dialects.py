@@ -35,6 +35,16 @@ def test_m115_is_recognised_as_its_own_dialect(name):
     assert dialects.recognise(reply.info) == name
 
 
+@pytest.mark.parametrize("name", [n for n in NAMES if DIALECTS[n].boot])
+def test_the_boot_banner_is_recognised_as_its_own_dialect(name):
+    assert dialects.recognise_banner(DIALECTS[name].boot) == name
+
+
+def test_a_banner_that_names_no_firmware_is_not_recognised():
+    assert dialects.recognise_banner(["start", "ok", "echo:busy: processing"]) is None
+    assert dialects.recognise({"FIRMWARE_NAME": "Sprinter"}) is None
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_the_halt_is_known_and_line_errors_are_not(name):
     d = DIALECTS[name]

@@ -422,6 +422,27 @@ def test_a_resend_loop_ends_the_job_with_a_clear_message():
     assert [c for _, c in firmware.accepted][-4:] == ["M104 S0", "M140 S0", "M107", "M84"]
 
 
+def test_a_board_that_does_not_answer_m115_is_recognised_by_its_boot_banner():
+    booted = {"done": False}
+
+    def answer(line):
+        if line == "M115":
+            return ["ok"]                       # no FIRMWARE_NAME
+        if "M110" in line and not booted["done"]:
+            booted["done"] = True
+            return ["start", "echo:Marlin 1.1.9.1", "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    host = PrintHost(firmware.path, FAST)
+    try:
+        info = host.connect()
+    finally:
+        host.close()
+        firmware.close()
+    assert not info.firmware and info.dialect == "marlin1"
+
+
 def test_connect_to_a_silent_port_fails_in_time():
     master, slave = os.openpty()
     tty.setraw(slave)

@@ -220,3 +220,19 @@ def recognise(firmware: Mapping[str, str]) -> str | None:
         if name.startswith(prefix):
             return dialect_name
     return None
+
+
+# A boot banner line -> dialect, for a firmware that does not answer M115 (the
+# first match wins; "start" alone says nothing).
+_BANNERS = (("echo:Marlin 1.", "marlin1"), ("echo:Marlin", "marlin2"),
+            ("echo: 3.", "prusa"), ("Smoothie", "smoothie"), ("Info:External Reset", "repetier"),
+            ("Info:Power Up", "repetier"))
+
+
+def recognise_banner(lines) -> str | None:
+    """The dialect a board's boot lines name, or None."""
+    for line in lines:
+        for prefix, dialect_name in _BANNERS:
+            if line.startswith(prefix):
+                return dialect_name
+    return None

@@ -214,6 +214,7 @@ class PrintHost:
         self._ser: serial.Serial | None = None
         self._rxbuf = bytearray()
         self._wake_r, self._wake_w = os.pipe()
+        self._banner: list[str] = []        # lines seen while connecting (the boot banner)
         self._lock = threading.Lock()
         self._pause_req = False
         self._cancel_req = False
@@ -329,6 +330,7 @@ class PrintHost:
     def connect(self) -> PrinterInfo:
         """Open the port and learn the firmware; :class:`HostError` when it stays silent."""
         self._open()
+        self._banner = []
         s = self.settings
         deadline = time.monotonic() + s.connect_timeout_s
         m110 = protocol.format_line(0, "M110 N0")
@@ -360,7 +362,8 @@ class PrintHost:
         if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
-        self.info = PrinterInfo(firmware, caps, saw_start, dialects.recognise(firmware))
+        recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
+        self.info = PrinterInfo(firmware, caps, saw_start, recognised)
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -395,6 +398,8 @@ class PrintHost:
                 raise HostError(f"printer error: {reply.message}")
             if reply.kind == protocol.FIRMWARE and firmware is not None:
                 firmware.update(reply.info)
+            if reply.kind in (protocol.ECHO, protocol.OTHER):
+                self._banner.append(reply.text)
             if reply.kind == protocol.CAPABILITY and caps is not None:
                 caps[reply.message] = bool(reply.enabled)
 
