@@ -93,6 +93,7 @@ CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
 
+PROBE_LINE = "M105\n"         # a status probe (unnumbered; its ok T: is recognisable)
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 
 
@@ -290,7 +291,10 @@ class PrintHost:
             raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
 
     def _write(self, text: str) -> int:
-        data = (text + "\n").encode("ascii")
+        """One line (the newline added); the bytes written."""
+        return self._write_bytes((text + "\n").encode("ascii"))
+
+    def _write_bytes(self, data: bytes) -> int:
         if self._ser is None:
             raise PortClosed("port is closed")
         try:
@@ -563,9 +567,18 @@ class PrintHost:
         if self._paused():
             return
         w = self._window
+        # Everything the window allows goes in one write: one system call, not
+        # one a line (nothing is read in between, so the bookkeeping is the same).
+        batch = []
         while (number := w.next_number()) is not None:
-            if w.sent_next(self._write(protocol.format_line(number, w.commands[number - 1]))):
-                self._probe()
+            line = protocol.format_line(number, w.commands[number - 1]) + "\n"
+            batch.append(line)
+            if w.sent_next(len(line)):
+                batch.append(PROBE_LINE)
+                self._probes += 1
+                w.probe_sent(len(PROBE_LINE))
+        if batch:
+            self._write_bytes("".join(batch).encode("ascii"))
 
     def _finished(self) -> bool:
         """All lines sent and answered; after any doubt, proven by the printer
@@ -596,7 +609,7 @@ class PrintHost:
 
     def _probe(self) -> None:
         self._probes += 1
-        self._window.probe_sent(self._write("M105"))
+        self._window.probe_sent(self._write_bytes(PROBE_LINE.encode("ascii")))
 
     def _on_line(self, line: str) -> None:
         now = time.monotonic()
