@@ -2,6 +2,7 @@
 the host's CPU time per line.
 
     python benchmarks/bench_serial.py [--lines N] [--baud 115200] [--gcode FILE] [--busy N]
+        [--advanced-ok]
 
 The printer is ``slicerd virtual-printer --baud B --time-scale 0`` in its own
 process: bytes are paced as a UART at B baud 8N1 both ways and moves take no
@@ -51,11 +52,14 @@ def spiral(path: Path, n_lines: int) -> None:
     path.write_text("\n".join(commands) + "\n")
 
 
+PRINTER_ARGS: list[str] = []      # extra virtual-printer options (--advanced-ok)
+
+
 class Printer:
     def __init__(self, baud: int):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "daemon.cli", "virtual-printer", "--baud", str(baud),
-             "--time-scale", "0"], cwd=REPO, stdout=subprocess.PIPE, text=True)
+             "--time-scale", "0", *PRINTER_ARGS], cwd=REPO, stdout=subprocess.PIPE, text=True)
         self.port = self.proc.stdout.readline().split(" ", 1)[1].strip()
 
     def __enter__(self):
@@ -108,9 +112,13 @@ def main() -> int:
     parser.add_argument("--lines", type=int, default=2000)
     parser.add_argument("--baud", type=int, default=115200)
     parser.add_argument("--gcode", type=Path, help="stream this file instead of a spiral")
+    parser.add_argument("--advanced-ok", action="store_true",
+                        help="the printer answers ok N<n> P<n> B<n> (ADVANCED_OK)")
     parser.add_argument("--busy", type=int, default=0, metavar="N",
                         help="start N CPU-bound processes for the run (a loaded machine)")
     args = parser.parse_args()
+    if args.advanced_ok:
+        PRINTER_ARGS.append("--advanced-ok")
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
             for _ in range(args.busy)]
     if hogs:
