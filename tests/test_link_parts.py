@@ -390,6 +390,16 @@ def test_a_second_request_for_a_resent_line_is_served_at_once():
     assert window.confirmed == 1 and fill(window) == [2]
 
 
+def test_a_request_for_line_1_after_lines_were_answered_means_a_reset():
+    window = Window(["G1 X1", "G1 X2", "G1 X3"], rx_buffer_size=4096)
+    fill(window)
+    assert window.lost_its_place(1) is False            # line 1 may be damaged
+    window.on_ok()
+    assert window.lost_its_place(1) is False            # line 1 taken, line 2 damaged
+    window.on_ok()
+    assert window.lost_its_place(1) and not window.lost_its_place(3)
+
+
 def test_lost_ok_is_healed_by_the_probe_answer():
     """Window mode without ADVANCED_OK: the ok of line 1 is lost; M105's ok T: answers
     everything sent before it, and the count of oks is right again."""

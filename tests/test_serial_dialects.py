@@ -114,3 +114,16 @@ def test_a_sliced_job_through_faults_arrives_exactly_in_every_dialect(sliced_job
     if faults:
         assert record["resends"] > 50
     assert numbered_commands(log.read_text()) == commands
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("name", [n for n in NAMES if DIALECTS[n].checks_line_numbers])
+def test_a_reset_mid_job_interrupts_it_with_or_without_a_banner(rig, name):
+    # A board without a boot banner (RRF on USB) says nothing when it resets; its
+    # request for line 1 says it: the job is interrupted, not printed again.
+    printer, host = rig(firmware=name, reset_after_lines=300)
+    result = host.stream([f"G1 X{i % 50} Y{i % 7} F6000" for i in range(3000)])
+    assert result.state == "interrupted", result.message
+    assert 250 <= result.lines <= 300
+    executed = [e for e in printer.accepted_log if e.startswith("N") and not e.startswith("N0 ")]
+    assert len(executed) <= 300 + 1          # nothing of the job ran a second time

@@ -622,6 +622,11 @@ class PrintHost:
         if kind == protocol.OK:
             self._window.on_ok(reply.line_number, bool(reply.temperatures))
         elif kind == protocol.RESEND:
+            if self._window.lost_its_place(reply.line_number):
+                raise _Stop(INTERRUPTED, f"the printer asked for line 1 again at line "
+                                         f"{self._window.confirmed} of "
+                                         f"{self._window.job_total}: it was reset",
+                            listening=False, link_lost=True)
             try:
                 self._window.on_resend(reply.line_number)
             except WindowError as exc:

@@ -211,6 +211,12 @@ class Window:
         elif entry.kind == SYNC and temperatures:
             self.all_accepted = True    # the repeated no-op ran: it was not refused
 
+    def lost_its_place(self, number: int | None) -> bool:
+        """``Resend: 1`` after lines 1 and 2 were answered: the printer's last line
+        is 0 again, which only a reset does (a board without a boot banner, or
+        one whose banner was lost). Serving it would print the job again."""
+        return number == 1 and self.confirmed >= 2
+
     def on_resend(self, number: int | None) -> None:
         """``Resend: number``; :class:`WindowError` for a line never sent or a resend loop."""
         if number is None:
