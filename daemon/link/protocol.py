@@ -99,8 +99,9 @@ HALTS: tuple[Halt, ...] = (
          "!! Shutdown due to M112 command"),
     Halt("repetier", r"", "fatal:Heater/sensor failure"),  # "fatal:" is a halt whatever follows
 )
-_HALT_RES = tuple((re.compile(halt.pattern, re.IGNORECASE), halt) for halt in HALTS[:-1])
-_FATAL_PREFIX = HALTS[-1]
+_FATAL_PREFIX = next(halt for halt in HALTS if halt.example.startswith("fatal:"))
+_HALT_RES = tuple((re.compile(halt.pattern, re.IGNORECASE), halt) for halt in HALTS
+                  if halt is not _FATAL_PREFIX)
 _ERROR_PREFIXES = ("error:", "!!", "fatal:")
 _SMOOTHIE_HALT_STARTS = ("halted", "halt asserted", "alarm:")
 

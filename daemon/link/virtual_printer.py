@@ -1,8 +1,12 @@
-"""A virtual Marlin printer on a real pseudo-terminal.
+"""A virtual printer on a real pseudo-terminal.
 
 It stands in for the board in tests, benchmarks and ``slicerd virtual-printer``:
 it opens a pty, and answers on the master side the way Marlin 2.x answers on
-its USB serial port.
+its USB serial port, or another firmware: ``PrinterOptions(firmware=NAME)``
+picks a dialect from :data:`daemon.link.dialects.DIALECTS` (its boot lines,
+M115, line-error words, resend form, ok after a resend, repeated line
+numbers, busy line, temperature report, halt line). The Marlin words below
+are the default dialect's.
 
 API
 ---
