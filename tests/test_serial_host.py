@@ -37,9 +37,10 @@ def spiral_gcode(n_moves: int, segment_mm: float = 0.25) -> list[str]:
 
 
 def executed_job_lines(printer: VirtualPrinter) -> list[str]:
-    """Commands the printer executed with a job line number (M110 N0 is line 0)."""
-    return [entry.split(" ", 1)[1] for entry in printer.accepted_log
-            if entry.startswith("N") and not entry.startswith("N0 ")]
+    """Commands the printer executed with a job line number (M110 N0 is line 0; the
+    host ends every job with a numbered M105, and these jobs have no M105 of their own)."""
+    return [command for number, _, command in (e.partition(" ") for e in printer.accepted_log)
+            if number.startswith("N") and number != "N0" and command != "M105"]
 
 
 @pytest.fixture
@@ -196,8 +197,11 @@ def test_pause_resume_and_cancel_with_safe_stop(rig):
     result = box["r"]
     assert time.monotonic() - cancel_at < 2.0
     assert result.state == CANCELLED
-    tail = printer.accepted_log[-4:]
-    assert tail == ["- M104 S0", "- M140 S0", "- M107", "- M84"]
+    # the safe stop is numbered and checksummed like the job (after M108 and an M110)
+    tail = [entry.partition(" ") for entry in printer.accepted_log[-6:]]
+    assert [command for _, _, command in tail] == ["M108", f"M110 {tail[1][0]}", "M104 S0",
+                                                   "M140 S0", "M107", "M84"]
+    assert all(number.startswith("N") for number, _, _ in tail)
     assert 0 < result.lines < len(job)
 
 
@@ -261,6 +265,8 @@ class ScriptedMarlin:
             return [f"Error:Line Number is not Last Line Number+1, Last Line: {self.last_n}",
                     f"Resend: {self.last_n + 1}", "ok"]
         self.last_n = parsed.number
+        if parsed.command == "M105":             # the host's end-of-job no-op
+            return ["ok T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0"]
         self.accepted.append((parsed.number, parsed.command))
         return ["ok"]
 
@@ -291,6 +297,16 @@ class ScriptedMarlin:
             os.close(fd)
 
 
+def stream_through(firmware: "ScriptedMarlin", job: list[str], settings: SerialSettings):
+    """Stream ``job`` to a scripted firmware, then close both."""
+    host = PrintHost(firmware.path, settings)
+    try:
+        return host.stream(job)
+    finally:
+        host.close()
+        firmware.close()
+
+
 def test_resend_echoes_from_lines_on_the_wire_are_served_once():
     damaged = {"done": False}
     firmware = None
@@ -303,13 +319,8 @@ def test_resend_echoes_from_lines_on_the_wire_are_served_once():
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="window", rx_buffer_size=128))
-    try:
-        job = [f"G1 X{i}" for i in range(1, 21)]
-        result = host.stream(job)
-    finally:
-        host.close()
-        firmware.close()
+    job = [f"G1 X{i}" for i in range(1, 21)]
+    result = stream_through(firmware, job, replace(FAST, mode="window", rx_buffer_size=128))
     assert result.state == DONE
     assert [c for _, c in firmware.accepted] == job
     numbers = [protocol.parse_numbered_line(l).number for l in firmware.received
@@ -317,6 +328,51 @@ def test_resend_echoes_from_lines_on_the_wire_are_served_once():
     assert numbers.count(3) == 2           # sent, and re-sent once despite the echoes
     assert max(numbers.count(n) for n in range(4, 21)) <= 2
     assert result.resends == 1
+
+
+@pytest.mark.parametrize("words, resend", [
+    ("Error: expected line {n} got {m}", "Resend:{n}"),              # Repetier
+    ("Error:Line Number is not Last Line Number+1, Last Line: {last}", "Resend: {n}"),
+    ("Error: Bad checksum for line {n}", "rs {n}"),                  # words nobody here wrote
+    ("error:checksum mismatch", "rs N{n}"),
+])
+def test_any_error_followed_by_a_resend_request_is_served(words, resend):
+    damaged = {"done": False}
+
+    def answer(line):
+        parsed = protocol.parse_numbered_line(line)
+        if parsed.number == 14 and not damaged["done"]:
+            damaged["done"] = True      # line 14 arrives damaged; 15.. are already on the wire
+            return [words.format(n=14, m=15, last=13), resend.format(n=14), "ok"]
+        if parsed.number and parsed.number > firmware.last_n + 1:
+            firmware_words = words.format(n=firmware.last_n + 1, m=parsed.number,
+                                          last=firmware.last_n)
+            return [firmware_words, resend.format(n=firmware.last_n + 1), "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    job = [f"G1 X{i}" for i in range(1, 41)]
+    result = stream_through(firmware, job, replace(FAST, mode="window"))
+    assert result.state == DONE, result.message
+    assert [c for _, c in firmware.accepted] == job
+    assert result.resends == 1 and result.printer_errors >= 1
+
+
+def test_an_unknown_error_without_a_resend_is_counted_not_fatal():
+    def answer(line):
+        if protocol.parse_numbered_line(line).command == "M117 hello":
+            parsed = protocol.parse_numbered_line(line)
+            firmware.last_n = parsed.number
+            firmware.accepted.append((parsed.number, parsed.command))
+            return ["Error:LCD not attached", "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    job = ["G1 X1", "M117 hello", "G1 X2"]
+    result = stream_through(firmware, job, replace(FAST, mode="ping-pong"))
+    assert result.state == DONE, result.message
+    assert [c for _, c in firmware.accepted] == job
+    assert result.printer_errors == 1
 
 
 def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
@@ -341,8 +397,11 @@ def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
     assert elapsed < 3.0
     after = firmware.received[firmware.received.index(protocol.format_line(4, "G1 X4")) + 1:]
     assert "M105" in after                                   # probed
-    assert protocol.format_line(4, "G1 X4") in after         # then the last line again
-    assert "M104 S0" in after and "M84" in after             # safe stop was attempted
+    assert after.count("M105") >= 2                          # then probed again
+    assert protocol.format_line(4, "G1 X4") not in after     # no job line twice
+    commands = [protocol.parse_numbered_line(line).command for line in after]
+    assert "M104 S0" in commands and "M84" in commands      # safe stop was attempted
+    assert all(line.startswith("N") for line in after if "M104" in line or "M84" in line)
 
 
 def test_a_resend_loop_ends_the_job_with_a_clear_message():
@@ -353,15 +412,35 @@ def test_a_resend_loop_ends_the_job_with_a_clear_message():
         return None
 
     firmware = ScriptedMarlin(answer)
-    host = PrintHost(firmware.path, replace(FAST, mode="ping-pong", max_resend_repeats=6))
+    result = stream_through(firmware, [f"G1 X{i}" for i in range(1, 11)],
+                            replace(FAST, mode="ping-pong", max_resend_repeats=6))
+    assert result.state == FAILED
+    assert "resend loop" in result.message and "line 5" in result.message
+    job_lines = [c for _, c in firmware.accepted if c.startswith("G1")]
+    assert job_lines == [f"G1 X{i}" for i in range(1, 5)]
+    # the safe stop got through although line 5 never did: its M110 renumbers it
+    assert [c for _, c in firmware.accepted][-4:] == ["M104 S0", "M140 S0", "M107", "M84"]
+
+
+def test_a_board_that_does_not_answer_m115_is_recognised_by_its_boot_banner():
+    booted = {"done": False}
+
+    def answer(line):
+        if line == "M115":
+            return ["ok"]                       # no FIRMWARE_NAME
+        if "M110" in line and not booted["done"]:
+            booted["done"] = True
+            return ["start", "echo:Marlin 1.1.9.1", "ok"]
+        return None
+
+    firmware = ScriptedMarlin(answer)
+    host = PrintHost(firmware.path, FAST)
     try:
-        result = host.stream([f"G1 X{i}" for i in range(1, 11)])
+        info = host.connect()
     finally:
         host.close()
         firmware.close()
-    assert result.state == FAILED
-    assert "resend loop" in result.message and "line 5" in result.message
-    assert [c for _, c in firmware.accepted] == [f"G1 X{i}" for i in range(1, 5)]
+    assert not info.firmware and info.dialect == "marlin1"
 
 
 def test_connect_to_a_silent_port_fails_in_time():

@@ -53,8 +53,20 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 def executed(log: Path) -> list[str]:
-    return [line.split(" ", 1)[1] for line in log.read_text().splitlines()
-            if line.startswith("N") and not line.startswith("N0 ")]
+    """Numbered commands the printer ran, but M110 N0 and the host's end-of-job no-op
+    (a numbered M105; the jobs here have no M105 of their own)."""
+    return [command for number, _, command in (e.partition(" ") for e in
+                                               log.read_text().splitlines())
+            if number.startswith("N") and number != "N0" and command != "M105"]
+
+
+def print_json(gcode: Path, port: str, timeout_s: float, *extra: str) -> dict:
+    """``slicerd print --baud 0 --mode window --json`` on ``port``; its JSON record."""
+    run = subprocess.run([*SLICERD, "print", str(gcode), "--port", port, "--baud", "0",
+                          "--mode", "window", "--json", *extra],
+                         cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+    assert run.returncode == 0, run.stderr + run.stdout
+    return json.loads(run.stdout)
 
 
 @pytest.mark.timeout(400)
@@ -65,15 +77,12 @@ def test_100k_lines_through_corruption_and_lost_oks_arrive_exactly(tmp_path):
                                           "--drop-ok-rate", "0.005", "--seed", "5",
                                           "--log", str(log))
     try:
-        run = subprocess.run([*SLICERD, "print", str(gcode), "--port", port, "--baud", "0",
-                              "--mode", "window", "--json"],
-                             cwd=REPO, capture_output=True, text=True, timeout=380)
+        record = print_json(gcode, port, 380)
     finally:
         stop(printer)
-    assert run.returncode == 0, run.stderr
-    record = json.loads(run.stdout)
     assert record["result"] == "done", record
     assert record["lines"] == record["lines_total"] == 100_000
+    assert record["link_utilization"] is None          # a bare pty paces nothing
     # ~1000 damaged lines and ~500 lost oks were survived, not avoided.
     assert record["resends"] > 500
     assert executed(log) == commands       # nothing lost, duplicated or reordered

@@ -40,11 +40,29 @@ def test_format_line_round_trips_through_the_firmware_parser():
     ("G1 X5", None, "G1 X5", False, True),            # unnumbered command
     ("N12 G1 X5*", 12, "G1 X5", True, False),         # checksum digits missing
     ("M105", None, "M105", False, True),
+    ("N-1 M110 N-1*125", -1, "M110 N-1", True, True),  # signed, as Marlin's strtol reads it
+    ("N+7 G1", 7, "G1", False, True),
+    ("N 7 G1", 7, "G1", False, True),                  # strtol skips blanks
+    ("N G1", 0, "G1", False, True),                    # no digits: strtol gives 0
 ])
 def test_parse_numbered_line_cases(text, number, command, has_sum, ok):
     parsed = protocol.parse_numbered_line(text)
     assert (parsed.number, parsed.command, parsed.has_checksum, parsed.checksum_ok) == \
         (number, command, has_sum, ok)
+
+
+@pytest.mark.parametrize("text, start, value, end", [
+    ("N12 G1", 1, 12, 3), ("N-1 M110", 1, -1, 3), ("N  +5", 1, 5, 5), ("NG1", 1, 0, 1),
+    ("N-", 1, 0, 1), ("N007x", 1, 7, 4),
+])
+def test_strtol_reads_like_c(text, start, value, end):
+    assert protocol.strtol(text, start) == (value, end)
+
+
+def test_printruns_first_line_is_a_valid_m110():
+    line = "N-1 M110 N-1"
+    parsed = protocol.parse_numbered_line(f"{line}*{protocol.checksum(line)}")
+    assert (parsed.number, parsed.command, parsed.checksum_ok) == (-1, "M110 N-1", True)
 
 
 def test_any_single_byte_change_breaks_the_checksum():
@@ -94,6 +112,24 @@ REAL_LINES = [
     ("Error:MINTEMP triggered, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
     ("Error:Heating failed, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
     ("!! Emergency stop", protocol.ERROR, {"fatal": True}),
+    # Other firmwares' line errors: not fatal, whatever the words (a resend request follows).
+    ("Error:expected line 14 got 15", protocol.ERROR,                       # Repetier
+     {"fatal": False, "message": "expected line 14 got 15"}),
+    ("Error: expected line 14 got 15", protocol.ERROR, {"fatal": False}),
+    ("Error:Wrong checksum", protocol.ERROR, {"fatal": False}),             # Repetier
+    ("Error:No Line Number with checksum, Last Line: 4", protocol.ERROR,    # Marlin 1.x
+     {"fatal": False}),
+    ("Error: Bad command: G1 X10*", protocol.ERROR, {"fatal": False}),      # an unknown error
+    ("!! Must home axis first: 10.000 0.000 0.000 [0.000]", protocol.ERROR,  # Klipper
+     {"fatal": False, "message": "Must home axis first: 10.000 0.000 0.000 [0.000]"}),
+    ("!! Shutdown due to M112 command", protocol.ERROR, {"fatal": True}),   # Klipper
+    ("!!", protocol.ERROR, {"fatal": True, "message": "!!"}),               # Smoothie, halted
+    ("HALTED, M999 or $X to exit HALT state", protocol.ERROR, {"fatal": True}),
+    ("fatal:Heater/sensor failure", protocol.ERROR, {"fatal": True}),       # Repetier
+    ("Error:MAXTEMP triggered, system stopped! Heater_ID: 0", protocol.ERROR, {"fatal": True}),
+    ("Resend:14", protocol.RESEND, {"line_number": 14}),                    # Repetier
+    ("rs 14", protocol.RESEND, {"line_number": 14}),                        # RRF, Smoothie
+    ("rs N14", protocol.RESEND, {"line_number": 14}),
     ("start", protocol.START, {}),
     ("echo:busy: processing", protocol.BUSY, {"message": "processing"}),
     ("echo:busy: paused for user", protocol.BUSY, {"message": "paused for user"}),
@@ -166,3 +202,18 @@ def test_load_job_takes_utf8_comments_and_refuses_non_ascii_commands(tmp_path):
     latin.write_bytes(b"G28 ; \xb0C\nG1 X\xb01\n")
     with pytest.raises(InputError, match=r"line 2: not ASCII"):
         load_job(latin)
+
+
+@pytest.mark.parametrize("halt", protocol.HALTS, ids=[h.example[:40] for h in protocol.HALTS])
+def test_every_known_halt_is_found_by_its_own_entry_and_is_fatal(halt):
+    assert protocol.known_halt(halt.example) is halt
+    reply = parse_reply(halt.example)
+    assert reply.kind == protocol.ERROR and reply.fatal
+
+
+@pytest.mark.parametrize("line", ["Error:expected line 14 got 15", "Error:checksum mismatch, "
+                                  "Last Line: 4", "!! Unknown command: G999", "ok", "Resend: 3",
+                                  "echo:Unknown command: \"M999\"", "T:20.0 /0.0"])
+def test_what_is_not_a_halt(line):
+    assert protocol.known_halt(line) is None
+    assert not parse_reply(line).fatal

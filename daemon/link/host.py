@@ -44,24 +44,31 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
   mode without ADVANCED_OK, and whenever the window stays stuck with nothing
   heard) is answered by ``ok T:...``, which is recognisable and answers
   everything sent before it.
-  When a job ends after such doubt, the last line is sent once more: the
-  printer's ``Resend: last+1`` proves it has every line.
+  A job ends with a numbered no-op (M105) after its last line; after such
+  doubt, the no-op is sent once more: the printer's ``Resend: last+1`` (or,
+  from a firmware that skips line numbers, the no-op's ``ok T:``) proves it
+  has every line. No job line is sent twice on purpose.
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
   with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
-  was lost) is probed with M105, then the last line is sent again, then the
-  job fails. Each step counts as a timeout.
-- ``start`` during a job: interrupted at once. A fatal ``Error:`` (halt,
-  thermal runaway, ...): failed with the firmware's words; a port that closes:
+  was lost) is probed with M105, then probed again, then the job fails. Each step counts as a timeout.
+- ``start`` during a job: interrupted at once. A known halt
+  (``protocol.HALTS``: kill, thermal runaway, Klipper's shutdown, Smoothie's
+  HALT, ...): failed with the firmware's words. Any other ``Error:`` is
+  counted (``printer_errors``) and logged, never fatal by itself: followed by
+  a resend request it is a line error, whatever its words; a port that closes:
   failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
-  ``M108`` to break a heating wait) when the printer still listens.
+  ``M108`` to break a heating wait, and an ``M110``), numbered and
+  checksummed like the job, when the printer still listens.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import select
+import stat
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -70,13 +77,13 @@ from typing import Callable, Iterable, Mapping
 
 import serial
 
-from daemon.link import protocol
+from daemon.link import dialects, protocol
 from daemon.link.settings import SerialSettings
 from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
                                  Silence)
 # BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
 from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
-                                FINISHED, JOB, SYNC, SYNC_DUE, Window, WindowError)
+                                FINISHED, SYNC, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -84,6 +91,9 @@ FAILED = "failed"
 INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
 
+log = logging.getLogger("slicerd.link")
+
+PROBE_LINE = "M105\n"         # a status probe (unnumbered; its ok T: is recognisable)
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 
 
@@ -100,6 +110,7 @@ class PrinterInfo:
     firmware: Mapping[str, str]
     capabilities: Mapping[str, bool]
     reset_on_open: bool
+    dialect: str | None = None      # recognised from M115 (daemon.link.dialects.recognise)
 
 
 @dataclass(frozen=True)
@@ -129,9 +140,11 @@ class PrintResult:
     probes: int                 # M105 probes for lost oks
     lines_per_s: float
     link_utilization: float | None   # bytes x 10 bits / (baud x seconds); None without a baud
+                                     # or on an unpaced pty
     baud: int
     mode: str
     link_lost: bool = False     # the port closed or the board reset: reconnect before reuse
+    printer_errors: int = 0     # Error: lines that were not a known halt (line errors included)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -170,6 +183,18 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
     return commands
 
 
+_PTY_MAJORS = range(136, 144)      # Unix98 pseudo-terminal slaves (/dev/pts/N)
+
+
+def is_pty(port_path: str) -> bool:
+    """True for a pseudo-terminal (whose baud rate paces nothing)."""
+    try:
+        st = os.stat(port_path)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in _PTY_MAJORS
+
+
 class _Stop(Exception):
     def __init__(self, state: str, message: str, *, listening: bool = True,
                  link_lost: bool = False):
@@ -190,6 +215,7 @@ class PrintHost:
         self._ser: serial.Serial | None = None
         self._rxbuf = bytearray()
         self._wake_r, self._wake_w = os.pipe()
+        self._banner: list[str] = []        # lines seen while connecting (the boot banner)
         self._lock = threading.Lock()
         self._pause_req = False
         self._cancel_req = False
@@ -265,7 +291,10 @@ class PrintHost:
             raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
 
     def _write(self, text: str) -> int:
-        data = (text + "\n").encode("ascii")
+        """One line (the newline added); the bytes written."""
+        return self._write_bytes((text + "\n").encode("ascii"))
+
+    def _write_bytes(self, data: bytes) -> int:
         if self._ser is None:
             raise PortClosed("port is closed")
         try:
@@ -305,6 +334,7 @@ class PrintHost:
     def connect(self) -> PrinterInfo:
         """Open the port and learn the firmware; :class:`HostError` when it stays silent."""
         self._open()
+        self._banner = []
         s = self.settings
         deadline = time.monotonic() + s.connect_timeout_s
         m110 = protocol.format_line(0, "M110 N0")
@@ -336,7 +366,8 @@ class PrintHost:
         if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
-        self.info = PrinterInfo(firmware, caps, saw_start)
+        recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
+        self.info = PrinterInfo(firmware, caps, saw_start, recognised)
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -360,6 +391,8 @@ class PrintHost:
             reply = protocol.parse_reply(line)
             self._note_temperatures(reply)
             if reply.kind == protocol.OK:
+                if reply.info and firmware is not None:
+                    firmware.update(reply.info)
                 return "ok"
             if reply.kind == protocol.START:
                 if on_start == "return":
@@ -369,6 +402,8 @@ class PrintHost:
                 raise HostError(f"printer error: {reply.message}")
             if reply.kind == protocol.FIRMWARE and firmware is not None:
                 firmware.update(reply.info)
+            if reply.kind in (protocol.ECHO, protocol.OTHER):
+                self._banner.append(reply.text)
             if reply.kind == protocol.CAPABILITY and caps is not None:
                 caps[reply.message] = bool(reply.enabled)
 
@@ -382,13 +417,15 @@ class PrintHost:
         self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
         self._timeouts = 0
         self._probes = 0
+        self._printer_errors = 0
+        self._last_error = ""
         self._bytes_written = 0
         self._started = time.monotonic()
 
     def _progress_locked(self) -> Progress:
         elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
         w = self._window
-        done, total = w.confirmed, w.total
+        done, total = w.confirmed, w.job_total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
@@ -450,15 +487,25 @@ class PrintHost:
         seconds = max(time.monotonic() - self._started, 1e-9)
         w = self._window
         if stop is None:
-            state, message = DONE, f"printed {w.total} lines in {seconds:.1f} s"
-            w.confirmed = w.total
+            state, message = DONE, f"printed {w.job_total} lines in {seconds:.1f} s"
+            w.confirmed = w.job_total
         else:
             state, message = stop.state, stop.message
-        utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) if self.baud else None
-        return PrintResult(state, message, w.confirmed, w.total, self._bytes_written,
+        utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
+            if self.baud and self._paced() else None
+        return PrintResult(state, message, w.confirmed, w.job_total, self._bytes_written,
                            seconds, w.resends, self._timeouts, self._probes,
                            w.confirmed / seconds, utilization, self.baud, self.mode,
-                           bool(stop and stop.link_lost))
+                           bool(stop and stop.link_lost), self._printer_errors)
+
+    def _paced(self) -> bool:
+        """Whether bytes go at the baud rate: a real serial port, or a printer
+        that says it paces its pty (slicerd's virtual printer with ``--baud``
+        reports ``UART_BAUD:<n>`` in M115). On a bare pty the baud rate means
+        nothing, and a link utilization would be a made-up figure."""
+        if self.info is not None and self.info.firmware.get("UART_BAUD"):
+            return True
+        return not is_pty(self.port_path)
 
     # controls
     def _check_controls(self) -> None:
@@ -468,7 +515,7 @@ class PrintHost:
                 self._state = "paused" if pause else "printing"
         if cancel:
             raise _Stop(CANCELLED, f"cancelled at line {self._window.confirmed} of "
-                                   f"{self._window.total}")
+                                   f"{self._window.job_total}")
 
     def _paused(self) -> bool:
         with self._lock:
@@ -520,9 +567,18 @@ class PrintHost:
         if self._paused():
             return
         w = self._window
+        # Everything the window allows goes in one write: one system call, not
+        # one a line (nothing is read in between, so the bookkeeping is the same).
+        batch = []
         while (number := w.next_number()) is not None:
-            if w.sent_next(self._write(protocol.format_line(number, w.commands[number - 1]))):
-                self._probe()
+            line = protocol.format_line(number, w.commands[number - 1]) + "\n"
+            batch.append(line)
+            if w.sent_next(len(line)):
+                batch.append(PROBE_LINE)
+                self._probes += 1
+                w.probe_sent(len(PROBE_LINE))
+        if batch:
+            self._write_bytes("".join(batch).encode("ascii"))
 
     def _finished(self) -> bool:
         """All lines sent and answered; after any doubt, proven by the printer
@@ -540,16 +596,20 @@ class PrintHost:
             self._timeouts += 1
         if action in (PROBE, STALL_PROBE, WAIT_PROBE):
             self._probe()
-        elif action == RESEND and (again := w.silence_resend()) is not None:
-            self._send_job_line(again, JOB)
+        elif action == RESEND:
+            # A second probe, not a job line again: a firmware that skips line
+            # numbers would run it twice. A line lost on the way is asked for
+            # when the next numbered line (at the end, the no-op) arrives.
+            self._probe()
         elif action is not None:
+            last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
-                                f"re-sent line (line {w.confirmed} of {w.total})")
+                                f"second probe (line {w.confirmed} of {w.job_total}){last}")
 
     def _probe(self) -> None:
         self._probes += 1
-        self._window.probe_sent(self._write("M105"))
+        self._window.probe_sent(self._write_bytes(PROBE_LINE.encode("ascii")))
 
     def _on_line(self, line: str) -> None:
         now = time.monotonic()
@@ -562,19 +622,28 @@ class PrintHost:
         if kind == protocol.OK:
             self._window.on_ok(reply.line_number, bool(reply.temperatures))
         elif kind == protocol.RESEND:
+            if self._window.lost_its_place(reply.line_number):
+                raise _Stop(INTERRUPTED, f"the printer asked for line 1 again at line "
+                                         f"{self._window.confirmed} of "
+                                         f"{self._window.job_total}: it was reset",
+                            listening=False, link_lost=True)
             try:
                 self._window.on_resend(reply.line_number)
             except WindowError as exc:
                 raise _Stop(FAILED, str(exc)) from None
-        elif kind == protocol.ERROR and reply.fatal:
-            listening = not any(word in reply.message.lower()
-                                for word in ("halted", "kill", "stopped"))
-            raise _Stop(FAILED, f"printer error: {reply.message} (at line "
-                                f"{self._window.confirmed} of {self._window.total})",
-                        listening=listening)
+        elif kind == protocol.ERROR:
+            if reply.fatal:
+                raise _Stop(FAILED, f"printer error: {reply.message} (at line "
+                                    f"{self._window.confirmed} of {self._window.job_total})",
+                            listening=False)
+            # A line error (its resend request follows) or an error the printer
+            # carries on after: noted, not fatal.
+            self._printer_errors += 1
+            self._last_error = reply.message
+            log.info("printer: %s", reply.text)
         elif kind == protocol.START:
             raise _Stop(INTERRUPTED, f"the printer reset ('start') at line "
-                                     f"{self._window.confirmed} of {self._window.total}",
+                                     f"{self._window.confirmed} of {self._window.job_total}",
                         listening=False)
 
     def _note_temperatures(self, reply: protocol.Reply) -> None:
@@ -584,15 +653,31 @@ class PrintHost:
 
     # safe stop
     def _safe_stop(self) -> None:
-        """Heaters, fan and motors off; best effort, bounded by response_timeout_s."""
+        """Heaters, fan and motors off; best effort, bounded by response_timeout_s.
+
+        Numbered and checksummed like the job, so a damaged line is refused,
+        not run damaged: ``M108`` first (the emergency parser acts on it
+        whatever its number), then ``M110`` (exempt from the line number check)
+        so that the stop's numbers are the printer's next whatever it expected,
+        then ``serial.safe_stop_gcode``. A refused line is sent again from the
+        one asked for (from the M110 when the request is for a job line).
+        """
+        w = self._window
+        base = w.highest_sent + 1
+        stop_lines = [line for line in (protocol.clean_command(raw) for raw in
+                                        self.settings.safe_stop_gcode.splitlines()) if line]
+        lines = dict(enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base))
+        last = base + len(lines) - 1
+        deadline = time.monotonic() + self.settings.response_timeout_s
+
+        def send_from(number: int) -> int:
+            for n in range(number, last + 1):
+                self._write(protocol.format_line(n, lines[n]))
+            return last + 1 - number
+
         try:
-            self._write("M108")
-            lines = [line for line in (protocol.clean_command(raw) for raw in
-                                       self.settings.safe_stop_gcode.splitlines()) if line]
-            for line in lines:
-                self._write(line)
-            deadline = time.monotonic() + self.settings.response_timeout_s
-            owed = len(self._window.inflight) + len(lines) + 1
+            owed = len(w.inflight) + send_from(base)
+            resends = 0
             while owed > 0:
                 line = self._read_line(deadline)
                 if line is None:
@@ -602,8 +687,13 @@ class PrintHost:
                 reply = protocol.parse_reply(line)
                 if reply.kind == protocol.OK:
                     owed -= 1
-                elif reply.kind in (protocol.START,) or (reply.kind == protocol.ERROR
-                                                         and reply.fatal):
+                elif reply.kind == protocol.RESEND and resends < 2 * len(lines):
+                    resends += 1
+                    number = reply.line_number
+                    owed += send_from(number if number in lines and number > base + 1
+                                      else base + 1)
+                elif reply.kind == protocol.START or (reply.kind == protocol.ERROR
+                                                      and reply.fatal):
                     return
         except PortClosed:
             return
