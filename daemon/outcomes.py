@@ -168,6 +168,8 @@ def summary(result: dict) -> dict[str, Any]:
     out["seconds"] = pick("seconds")
     out["support_volume_mm3"] = pick("printability.support_volume_mm3")
     out["brim"] = pick("printability.brim")
+    out["support_estimated_mm3"] = pick("orientation_terms.support_estimated_mm3")
+    out["bed_contact_mm2"] = pick("printability.first_layer_contact_mm2")
     return out
 
 

@@ -92,6 +92,33 @@ class SliceResult:
                                     # supports, toolpaths, write, total)
     warnings: tuple[str, ...]
     printability: dict = dataclasses.field(default_factory=dict)   # see printability_report
+    orientation_terms: dict = dataclasses.field(default_factory=dict)  # see orientation_terms
+
+
+def orientation_terms(orientation: Orientation) -> dict:
+    """The objective's terms at the chosen direction and layer height, as the
+    optimizer estimated them (``printability`` holds what the G-code then has)."""
+    return {
+        "objective_form": orientation.objective_form,
+        "volume_error_mm3": orientation.volume_error_mm3,
+        "ridge_error_mm3": orientation.ridge_error_mm3,
+        "layers": orientation.layers,
+        "time_estimated_s": orientation.time_s,
+        "support_estimated_mm3": orientation.support_mm3,
+        "bed_contact_mm2": orientation.bed_contact_mm2,
+    }
+
+
+def orientation_header_line(orientation: Orientation) -> str:
+    """One header line with the optimizer's terms (the printable form's; the paper's
+    form has only dV and T, which the header gives already)."""
+    if orientation.objective_form != "printable":
+        return ""
+    return (f"orientation terms (objective.form: printable): volume error "
+            f"{orientation.volume_error_mm3:.1f} mm3, rounded edges "
+            f"{orientation.ridge_error_mm3:.1f} mm3, {orientation.layers:.1f} layers, time "
+            f"{orientation.time_s:.0f} s, support region {orientation.support_mm3:.0f} mm3 "
+            f"(estimated), flat bed contact {orientation.bed_contact_mm2:.1f} mm2")
 
 
 def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> ToolpathSettings:
@@ -191,7 +218,7 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
         extrusion_ratio=out.extrusion_ratio,
         infill_percent=toolpath_settings.infill_percent, gcode_lines=stats.lines,
         gcode_bytes=out.bytes, paths=out.paths, seconds=seconds, warnings=tuple(warnings),
-        printability=out.printability)
+        printability=out.printability, orientation_terms=orientation_terms(orientation))
 
 
 @dataclass(frozen=True)
@@ -282,7 +309,8 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         layer_count=len(plan), plan_kind=plan.kind, objective=orientation.objective,
         volume_error_modelled_mm3=orientation.volume_error_mm3,
         volume_error_measured_mm3=measured_volume_error_mm3, mesh_volume_mm3=mesh.volume_mm3,
-        method=orientation.method, support=sup_line, bridges=bridge_line, adhesion=adhesion_line)
+        method=orientation.method, orientation=orientation_header_line(orientation),
+        support=sup_line, bridges=bridge_line, adhesion=adhesion_line)
     text, stats = render_gcode(program, times, header, printer, gcode_settings, toolpath_settings)
     output_path = Path(output_path)
     data = text.encode("ascii", errors="replace")

@@ -176,7 +176,8 @@ class HeaderInfo:
     volume_error_measured_mm3: float | None
     mesh_volume_mm3: float
     method: str
-    support: str = ""            # one header line each: the support stage's figures,
+    orientation: str = ""        # one header line each: the optimizer's terms,
+    support: str = ""            # the support stage's figures,
     bridges: str = ""            # the bridges', and the first layer's contact and adhesion
     adhesion: str = ""
 
@@ -395,7 +396,7 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add(f"; estimated printing time (normal mode) = {format_duration(stats.seconds)}")
     add(f"; filament used [mm] = {stats.filament_mm:.2f}")
     add(f"; filament used [g] = {stats.filament_g:.2f}")
-    for line in (header.support, header.bridges, header.adhesion):
+    for line in (header.orientation, header.support, header.bridges, header.adhesion):
         if line:
             add(f"; {line}")
     add(f"; printer: {printer.name}; nozzle {printer.nozzle_diameter_mm:g} mm, filament "

@@ -101,7 +101,8 @@ def test_summary_picks_the_headline_figures_under_stable_names():
     assert summary(RESULT) == {"direction": [0.0, 0.0, 1.0], "layer_height_mm": 0.2,
                                "objective_Y": 12.5, "volume_error_modelled_mm3": 3.25,
                                "volume_error_measured_mm3": 3.5, "seconds": 1.5,
-                               "support_volume_mm3": None, "brim": None}
+                               "support_volume_mm3": None, "brim": None,
+                               "support_estimated_mm3": None, "bed_contact_mm2": None}
     assert summary({"printability": {"support_volume_mm3": 120.0, "brim": True}})[
         "support_volume_mm3"] == 120.0
     assert set(summary({}).values()) == {None}

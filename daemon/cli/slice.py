@@ -173,6 +173,8 @@ def export(args, result: SliceRun) -> dict:
 
 
 def record(result: SliceRun, written: dict) -> dict:
+    from gcode.pipeline import orientation_terms
+
     o, plan = result.orientation, result.plan
     heights = [top - bottom for bottom, top in plan.layers]
     return {
@@ -190,6 +192,7 @@ def record(result: SliceRun, written: dict) -> dict:
         "volume_error_measured_mm3": result.measured_volume_error_mm3,
         "mesh_volume_mm3": result.mesh.volume_mm3,
         "objective": o.objective,
+        "orientation_terms": orientation_terms(o),
         "seconds": result.seconds,
         "outputs": written,
         **({"estimated_time_s": result.outputs["gcode"]["estimated_time_s"],
