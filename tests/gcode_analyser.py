@@ -23,6 +23,7 @@ filament of ``;TYPE:SUPPORT*`` (slicerd, Cura) and ``;TYPE:Support material*``
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -35,6 +36,8 @@ SUPPORT_TYPES = ("SUPPORT", "SUPPORT-INTERFACE", "Support material", "Support ma
 _QUAD = 2                     # arc segments per quarter circle of a bead's round end
 _Z_EPS = 1e-3                 # mm: two extrusions at Z within this are one layer
 _EMPTY = MultiPolygon()
+_NOISE_MM2 = 1e-4             # pieces of a difference smaller than this are round-off
+_SMALL_MM2 = 0.01             # smaller pieces count as unsupported without the bridge test
 _NUMBER = re.compile(r"([XYZEF])(-?\d*\.?\d+)")
 _MODES = {"G90": ("xyz", True), "G91": ("xyz", False), "M82": ("e", True), "M83": ("e", False)}
 
@@ -127,14 +130,39 @@ def bead_area(ex: Extrusions, index: np.ndarray):
     return shapely.union_all(shapely.buffer(lines, radius, quad_segs=_QUAD))
 
 
-@dataclass(frozen=True)
 class Layer:
-    z_mm: float
-    model_height_mm: float    # the file's ;HEIGHT: (median), model and support apart:
-    support_height_mm: float  # PrusaSlicer prints both at one Z with different heights
-    width_mm: float
-    model: object             # shapely geometry: printed area of model paths
-    support: object           # printed area of support paths
+    """One Z's extrusions; printed areas are built when first asked for (one union of
+    all beads serves most layers; model and support apart only where needed)."""
+
+    def __init__(self, ex: Extrusions, index: np.ndarray):
+        self._ex, self._index = ex, index
+        self._support = index[ex.support[index]]
+        self._model = index[~ex.support[index]]
+        self.z_mm = float(np.median(ex.z_mm[index]))
+        self.model_height_mm = _median_height(ex, self._model)   # the file's ;HEIGHT:, model
+        self.support_height_mm = _median_height(ex, self._support)   # and support apart
+        self.width_mm = float(np.median(ex.width_mm[index]))
+        self.has_model, self.has_support = len(self._model) > 0, len(self._support) > 0
+
+    @functools.cached_property
+    def printed(self):
+        """Printed area of every path at this Z."""
+        return bead_area(self._ex, self._index)
+
+    @functools.cached_property
+    def model(self):
+        return self.printed if not self.has_support else bead_area(self._ex, self._model)
+
+    @functools.cached_property
+    def support(self):
+        return self.printed if not self.has_model else bead_area(self._ex, self._support)
+
+    def grown_support(self, grow_mm: float):
+        """The support's printed area grown by ``grow_mm`` (kept for the next layers)."""
+        key = round(grow_mm, 6)
+        if getattr(self, "_grown", (None,))[0] != key:
+            self._grown = (key, self.support.buffer(grow_mm, quad_segs=_QUAD))
+        return self._grown[1]
 
 
 @dataclass(frozen=True)
@@ -150,24 +178,23 @@ class Report:
         return 100.0 * self.unsupported_mm3 / self.printed_mm3 if self.printed_mm3 > 0 else 0.0
 
 
+def _polygons(geom) -> list:
+    return [p for p in shapely.get_parts(geom) if p.geom_type == "Polygon"] if not geom.is_empty \
+        else []
+
+
 def _median_height(ex: Extrusions, index: np.ndarray) -> float:
     h = ex.height_mm[index]
     return float(np.median(h[np.isfinite(h)])) if np.isfinite(h).any() else math.nan
 
 
 def layers_of(ex: Extrusions) -> list[Layer]:
-    """Extrusions grouped by Z, bottom to top, with their printed areas."""
+    """Extrusions grouped by Z, bottom to top."""
     zr = np.round(ex.z_mm / _Z_EPS).astype(np.int64)
     out = []
     for key in np.unique(zr):
         idx = np.flatnonzero(zr == key)
-        sup = idx[ex.support[idx]]
-        mod = idx[~ex.support[idx]]
-        out.append(Layer(z_mm=float(np.median(ex.z_mm[idx])),
-                         model_height_mm=_median_height(ex, mod),
-                         support_height_mm=_median_height(ex, sup),
-                         width_mm=float(np.median(ex.width_mm[idx])),
-                         model=bead_area(ex, mod), support=bead_area(ex, sup)))
+        out.append(Layer(ex, idx))
     return out
 
 
@@ -193,20 +220,35 @@ def _unsupported_mm2(area, bottom: float, h: float, width: float, layers: list[L
     key = (int(top), round(grow, 6))
     if key not in cache:
         cache.clear()
-        base = shapely.union(layers[top].model, layers[top].support)
+        base = layers[top].printed
         cache[key] = (base, base.buffer(grow, quad_segs=_QUAD))
     base, grown = cache[key]
-    excess = area.difference(grown)
-    if excess.area > 1e-6:
-        x0, y0, x1, y1 = excess.bounds
-        m = bridge_mm + 2 * grow + 1.0
-        lower = [layers[k].support for k in below
-                 if z[k] >= bottom - support_reach_mm - _Z_EPS and k != top]
-        near = shapely.clip_by_rect(shapely.union_all([base, *lower]),
-                                    x0 - m, y0 - m, x1 + m, y1 + m)
+    excess = [p for p in _polygons(area.difference(grown)) if p.area >= _NOISE_MM2]
+    if not excess:
+        return 0.0
+    m = bridge_mm + 2 * grow + 1.0
+    lower = [layers[k] for k in below
+             if z[k] >= bottom - support_reach_mm - _Z_EPS and k != top and layers[k].has_support]
+    for layer in lower:      # support up to support_reach_mm lower holds it too
+        held = layer.grown_support(grow)
+        excess = [q for p in excess for q in _polygons(p.difference(held)) if q.area >= _NOISE_MM2]
+        if not excess:
+            return 0.0
+    # pieces too small to be worth a closing count as unsupported as they are
+    total = sum(p.area for p in excess if p.area < _SMALL_MM2)
+    excess = [p for p in excess if p.area >= _SMALL_MM2]
+    if not excess:
+        return total
+    # over a gap narrower than bridge_mm: bridged (a closing, in a window round each piece)
+    x0, y0, x1, y1 = shapely.total_bounds(excess)
+    around = shapely.clip_by_rect(shapely.union_all([base, *[l.support for l in lower]]),
+                                  x0 - m, y0 - m, x1 + m, y1 + m)
+    for piece in excess:
+        x0, y0, x1, y1 = piece.bounds
+        near = shapely.clip_by_rect(around, x0 - m, y0 - m, x1 + m, y1 + m)
         closed = _closing(near, bridge_mm / 2.0) if bridge_mm > 0 else near
-        excess = excess.difference(closed.buffer(grow, quad_segs=_QUAD))
-    return float(excess.area)
+        total += piece.difference(closed.buffer(grow, quad_segs=_QUAD)).area
+    return total
 
 
 def analyse(text: str, filament_diameter_mm: float = 1.75, bridge_mm: float = 8.0,
@@ -222,13 +264,20 @@ def analyse(text: str, filament_diameter_mm: float = 1.75, bridge_mm: float = 8.
     worst = []
     cache: dict = {}
     for n, layer in enumerate(layers):
-        for part, h in ((layer.model, layer.model_height_mm),
-                        (layer.support, layer.support_height_mm)):
-            if part.is_empty:
-                continue
+        same = (layer.model_height_mm == layer.support_height_mm
+                or not (layer.has_model and layer.has_support))
+        if same:       # one part: everything at this Z was printed from one bottom
+            h = layer.model_height_mm if layer.has_model else layer.support_height_mm
+            parts = [(lambda layer=layer: layer.printed, h)]
+        else:          # PrusaSlicer: model and support at one Z with heights of their own
+            parts = [(lambda layer=layer: layer.model, layer.model_height_mm),
+                     (lambda layer=layer: layer.support, layer.support_height_mm)]
+        for get_part, h in parts:
             if not math.isfinite(h):
                 h = layer.z_mm - (z[n - 1] if n else 0.0)
-            v = _unsupported_mm2(part, layer.z_mm - h, h, layer.width_mm, layers, z,
+            if layer.z_mm - h <= _Z_EPS:
+                continue                                 # on the bed
+            v = _unsupported_mm2(get_part(), layer.z_mm - h, h, layer.width_mm, layers, z,
                                  bridge_mm, support_reach_mm, cache) * h
             if v > 0:
                 unsupported += v

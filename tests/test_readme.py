@@ -8,6 +8,8 @@ from daemon.cli import build_parser
 from daemon.config import Config
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
+# the user documentation moves into docs/: a key documented on one of its pages counts
+DOCS = README + "".join(p.read_text(encoding="utf-8") for p in sorted((REPO / "docs").glob("*.md")))
 
 
 def quick_start_commands():
@@ -30,7 +32,7 @@ def test_every_config_key_is_in_the_readme():
     sections = [name for name, value in vars(config).items() if is_dataclass(value)]
     assert {"printer", "optimizer", "serial", "daemon"} <= set(sections)
     missing = [f"{name}.{f.name}" for name in sections
-               for f in fields(getattr(config, name)) if f"`{f.name}`" not in README]
+               for f in fields(getattr(config, name)) if f"`{f.name}`" not in DOCS]
     assert not missing, f"README lacks config keys: {missing}"
 
 

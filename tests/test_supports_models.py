@@ -13,11 +13,10 @@ from gcode_analyser import analyse
 
 LIMIT_PERCENT = 0.2
 MODELS = ["xyz-cube", "bottle", "featuretype", "fandisk", "rocker-arm", "teapot", "bunny"]
-# directions the optimizer does not choose: a cube on its corner, the teapot upside down,
-# the fandisk and the rocker arm the way Tweaker-3 stands them
-FIXED = [("xyz-cube", (1.0, 1.0, 1.0)), ("teapot", (0.0, 0.0, -1.0)),
-         ("fandisk", (0.0, 0.0, 1.0)), ("rocker-arm", (1.0, 0.0, 0.0))]
-
+# directions the optimizer does not choose: a cube on its corner, the teapot upside down
+# (the fandisk and rocker arm the way Tweaker-3 stands them are in benchmarks/bench_supports.py:
+# minutes each through the analyser)
+FIXED = [("xyz-cube", (1.0, 1.0, 1.0)), ("teapot", (0.0, 0.0, -1.0))]
 
 def _check(tmp_path, name, direction=None):
     config = load_config(None, [])
@@ -31,6 +30,7 @@ def _check(tmp_path, name, direction=None):
     return report, result
 
 
+@pytest.mark.timeout(900)           # the bunny: ~750 layers of 0.08 mm through the analyser
 @pytest.mark.parametrize("name", MODELS)
 def test_default_pipeline_prints_every_model_supported(tmp_path, name):
     _check(tmp_path, name)
