@@ -64,27 +64,40 @@ def test_t_shape_is_supported_exactly_under_the_overhang_with_its_clearances():
     assert plan.unsupported_mm2 == 0
 
 
+def _runs(paths, axis):
+    """The segments of zigzag paths that run along ``axis`` (0: X, 1: Y), longer than 1 mm."""
+    out = []
+    for p in paths:
+        for a, b in zip(p.points[:-1], p.points[1:]):
+            if abs(b[axis] - a[axis]) > 1.0:
+                assert abs(b[1 - axis] - a[1 - axis]) < 1e-9
+                out.append(a)
+    return out
+
+
 def test_support_paths_are_lines_typed_support_and_interface():
     _, slab, sliced = t_shape(stem_layers=20, slab_layers=5)
     plan = plan_supports(sliced, SupportSettings())
     tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
-    body = [p for p in tp.layers[5].paths if p.kind == "support" and len(p.points) == 2]
-    sheath = [p for p in tp.layers[5].paths if p.kind == "support" and len(p.points) > 2]
-    assert len(sheath) == 2 and all((p.points[0] == p.points[-1]).all() for p in sheath)
+    support = [p for p in tp.layers[5].paths if p.kind == "support"]
+    sheath = [p for p in support if (p.points[0] == p.points[-1]).all()]
+    body = [p for p in support if not (p.points[0] == p.points[-1]).all()]
     face = [p for p in tp.layers[18].paths if p.kind == "support-interface"]
-    assert body and face
-    # body lines along X, 2.5 mm apart; interface lines along Y, 0.7 mm apart
-    ys = np.unique(np.round([p.points[0, 1] for p in body], 6))
-    assert all(abs(p.points[0, 1] - p.points[-1, 1]) < 1e-9 for p in body)
+    assert len(sheath) == 2 and body and face
+    # body lines along X, 2.5 mm apart (zigzags: joined at their ends inside the support);
+    # interface lines along Y, 0.7 mm apart
+    ys = np.unique(np.round([a[1] for a in _runs(body, 0)], 6))
     assert np.allclose(np.diff(ys), 2.5)
-    xs = np.unique(np.round([p.points[0, 0] for p in face], 6))
-    assert all(abs(p.points[0, 0] - p.points[-1, 0]) < 1e-9 for p in face)
+    xs = np.unique(np.round([a[0] for a in _runs(face, 1)], 6))
     d = np.diff(xs)                  # both sides of the stem: one grid of lines 0.7 apart
     assert d.min() == pytest.approx(0.7) and np.allclose(d / 0.7, np.round(d / 0.7))
     # the same body lines on every layer: they stack
-    assert ys.tolist() == np.unique(np.round([p.points[0, 1] for p in tp.layers[6].paths
-                                              if p.kind == "support" and len(p.points) == 2],
-                                             6)).tolist()
+    above = [p for p in tp.layers[6].paths if p.kind == "support"
+             and not (p.points[0] == p.points[-1]).all()]
+    assert ys.tolist() == np.unique(np.round([a[1] for a in _runs(above, 0)], 6)).tolist()
+    # every support path lies within the support area
+    area = support_area(plan, 5).buffer(1e-6)
+    assert all(area.covers(shapely.LineString(p.points)) for p in support)
 
 
 def test_off_and_buildplate_only():
