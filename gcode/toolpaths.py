@@ -438,16 +438,13 @@ def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
             ring = _start_nearest(rings[j], pos)
             out.append(ExtrusionPath("support", ring, w, speed))
             pos = ring[-1]
-        lines = connect_lines(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), support.body,
-                              2.0 * plan.body_spacing_mm)     # a zigzag: no travel between
-        for seg in _order_lines(lines, pos):
+        for seg in _order_lines(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), pos):
             out.append(ExtrusionPath("support", seg, w, speed))
             pos = seg[-1]
     if not support.interface.is_empty:
         speed = min(plan.interface_speed_mm_s, cap)
-        lines = connect_lines(hatch(support.interface, plan.interface_spacing_mm, math.pi / 2,
-                                    0.0, res), support.interface, 2.0 * plan.interface_spacing_mm)
-        for seg in _order_lines(lines, pos):
+        for seg in _order_lines(hatch(support.interface, plan.interface_spacing_mm, math.pi / 2,
+                                      0.0, res), pos):
             out.append(ExtrusionPath("support-interface", seg, w, speed))
             pos = seg[-1]
     return out
