@@ -42,7 +42,7 @@ MODELS = REPO.parent / "shared" / "models"
 from daemon.config import load_config  # noqa: E402
 from gcode.mesh import load_mesh  # noqa: E402
 from gcode.slicer import place_mesh, solid_for_slicing  # noqa: E402
-from gcode_analyser import analyse  # noqa: E402
+from gcode_analyser import analyse, read_extrusions  # noqa: E402
 
 TWEAKER = {"bunny": (-0.494, -0.253, 0.832), "fandisk": (0.0, 0.0, -1.0),
            "rocker-arm": (1.0, 0.0, 0.0), "teapot": (0.0, 0.0, 1.0)}
@@ -94,7 +94,13 @@ def write_placed_stl(model: Path, direction, path: Path) -> None:
         f.write(record.tobytes())
 
 
-def bench(name: str, label: str, direction, out: Path) -> dict:
+def support_only(text: str) -> tuple[float, float]:
+    """(support mm^3, nan): the support volume alone, without the (slow) layer analysis."""
+    ex = read_extrusions(text)
+    return float(ex.filament_mm[ex.support].sum() * np.pi * 1.75 ** 2 / 4), float("nan")
+
+
+def bench(name: str, label: str, direction, out: Path, volume_only: bool = False) -> dict:
     model = MODELS / f"{name}.stl"
     d = ",".join(f"{v:.6f}" for v in direction)
     ours = out / f"{name}-{label}-slicerd.gcode"
@@ -108,11 +114,16 @@ def bench(name: str, label: str, direction, out: Path) -> dict:
     write_placed_stl(model, direction, placed)
     t_theirs, _ = run(["prusa-slicer", "--export-gcode", *PRUSA_OPTIONS, "--layer-height",
                        f"{h:g}", "-o", str(theirs), str(placed)])
-    a = analyse(ours.read_text(errors="replace"))
-    b = analyse(theirs.read_text(errors="replace"))
+    if volume_only:
+        (a_mm3, a_pct), (b_mm3, b_pct) = (support_only(p.read_text(errors="replace"))
+                                          for p in (ours, theirs))
+    else:
+        a, b = (analyse(p.read_text(errors="replace")) for p in (ours, theirs))
+        a_mm3, a_pct, b_mm3, b_pct = (a.support_mm3, a.unsupported_percent, b.support_mm3,
+                                      b.unsupported_percent)
     return {"model": name, "direction": label, "vector": direction, "h": h,
-            "ours_mm3": a.support_mm3, "prusa_mm3": b.support_mm3,
-            "ours_unsupported": a.unsupported_percent, "prusa_unsupported": b.unsupported_percent,
+            "ours_mm3": a_mm3, "prusa_mm3": b_mm3,
+            "ours_unsupported": a_pct, "prusa_unsupported": b_pct,
             "ours_s": t_ours, "prusa_s": t_theirs, "load": f"{load_before}->{loadavg()}",
             "supports_s": rec["seconds"].get("supports", 0.0),
             "toolpaths_s": rec["seconds"].get("toolpaths", 0.0)}
@@ -123,6 +134,9 @@ def main(argv=None) -> int:
     p.add_argument("--models", default="bunny,teapot,rocker-arm,fandisk")
     p.add_argument("--directions", default="default,z,tweaker")
     p.add_argument("--out", help="keep the G-code here (default: a temporary folder)")
+    p.add_argument("--volume-only", action="store_true",
+                   help="support volumes only, no unsupported-extrusion analysis (minutes "
+                        "faster on a 700-layer bunny); unsupported shows nan")
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_supports-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -139,7 +153,7 @@ def main(argv=None) -> int:
                 direction = (0.0, 0.0, 1.0)
             else:
                 direction = TWEAKER[name]
-            r = bench(name, label, direction, out)
+            r = bench(name, label, direction, out, args.volume_only)
             ratio = r["ours_mm3"] / r["prusa_mm3"] if r["prusa_mm3"] > 0 else float("nan")
             vec = "(" + ", ".join(f"{v:+.3f}" for v in direction) + ")"
             print(f"{name:<11} {label:<9} {vec:<26} {r['h']:>5.2f} {r['ours_mm3']:>11.0f} "
