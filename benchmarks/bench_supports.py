@@ -108,7 +108,7 @@ def bench(name: str, label: str, direction, out: Path, volume_only: bool = False
     placed = out / f"{name}-{label}-placed.stl"
     load_before = loadavg()
     t_ours, text = run([sys.executable, "-m", "daemon.cli", "slice", str(model),
-                        "--direction", d, "-o", str(ours), "--json"])
+                        f"--direction={d}", "-o", str(ours), "--json"])
     rec = json.loads(text)
     h = rec["layer_height_mm"]
     write_placed_stl(model, direction, placed)
