@@ -9,12 +9,12 @@ printer:
   bed_x_mm: 220.0   # printable bed width (X)
   bed_y_mm: 220.0   # printable bed depth (Y)
   max_z_mm: 250.0   # printable height (Z)
-  nozzle_diameter_mm: 0.4
-  filament_diameter_mm: 1.75
+  nozzle_diameter_mm: 0.4   # the nozzle's bore; extrusion widths are factors of it
+  filament_diameter_mm: 1.75   # the filament's diameter; E is in mm of it
   filament_density_g_cm3: 1.24   # PLA 1.24
   min_layer_height_mm: 0.08   # thinnest layer (the optimizer's lower bound on h)
   max_layer_height_mm: 0.32   # thickest layer (the optimizer's upper bound on h)
-  first_layer_height_mm: 0.2
+  first_layer_height_mm: 0.2   # the first layer's thickness, whatever h the optimizer chooses
   z_step_mm: 0.04   # layer heights are snapped to multiples of it; 0 disables
 
 mesh:
@@ -71,51 +71,51 @@ support:
   expand_mm: 0.3   # overhangs are grown by this (at least h * tan(angle_deg) + 0.05) inside their layer, so the crescents of a gentle slope merge into one area; 0 = not at all
   min_area_mm2: 1.0   # support islands smaller than this (after merging) are dropped
   speed_mm_s: 50.0   # sparse support body
-  interface_speed_mm_s: 40.0
+  interface_speed_mm_s: 40.0   # dense interface layers under the part
   flow_percent: 100.0   # support and interface flow, % of a normal line's
   bridges: true   # print skin over air anchored on both sides as straight bridge lines across the shortest span
   max_bridge_mm: 8.0   # a gap narrower than this, anchored on both sides, is bridged and (enabled: auto) needs no support
-  bridge_speed_mm_s: 25.0
+  bridge_speed_mm_s: 25.0   # bridge lines over air
   bridge_flow_percent: 100.0   # bridge flow, % of a normal line's
   much_support_percent: 30.0   # warn when the support volume exceeds this % of the part's volume
 
 toolpaths:
-  perimeters: 2
+  perimeters: 2   # walls (loops) around every island
   extrusion_width_factor: 1.125   # extrusion width = factor x nozzle
   first_layer_width_factor: 1.125   # first-layer extrusion width = factor x nozzle
   wall_order: "inner_first"   # print the outer wall last (inner_first) or first
   thin_walls: true   # regions too thin for a wall get a single centre line
-  infill_percent: 20.0
-  infill_pattern: "grid"
+  infill_percent: 20.0   # sparse infill density; 100 fills solid
+  infill_pattern: "grid"   # sparse infill pattern
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
   infill_overlap_percent: 25.0   # sparse infill lines run on this % of a width into the walls (measured along the line)
   connect_infill: true   # join neighbouring sparse infill lines with a short extrusion inside the part (at most two line spacings) instead of a travel
   skin_overlap_percent: 0.0   # solid infill lines run on this % of a width into the walls (along the line); 0 keeps 100 % infill volume-exact
   solid_infill_below_area_mm2: 70.0   # an island whose infill area is smaller than this is filled solid
-  top_layers: 4
-  bottom_layers: 3
+  top_layers: 4   # solid layers under a top surface (at least min_skin_thickness_mm)
+  bottom_layers: 3   # solid layers over a bottom surface (at least min_skin_thickness_mm)
   min_skin_thickness_mm: 0.7   # top/bottom skins are at least this thick, whatever the layer heights
   print_speed_mm_s: 60.0   # infill and solid infill
   wall_speed_mm_s: 45.0   # inner walls
-  outer_wall_speed_mm_s: 35.0
-  travel_speed_mm_s: 150.0
+  outer_wall_speed_mm_s: 35.0   # outer walls (the visible surface)
+  travel_speed_mm_s: 150.0   # moves without extrusion
   first_layer_speed_mm_s: 25.0   # every extrusion of layer 0
-  retract_length_mm: 0.8
-  retract_speed_mm_s: 35.0
+  retract_length_mm: 0.8   # filament pulled back before a retracted travel
+  retract_speed_mm_s: 35.0   # speed of the retraction and of the un-retraction
   retract_min_travel_mm: 1.5   # travels longer than this retract; shorter ones only when they leave the part (cross a perimeter)
   z_hop_mm: 0.0   # lift on every retracted travel; 0 = off
   adhesion: "auto"   # auto: a brim when the first-layer contact is small for the part's height (auto_brim_height_ratio), else a skirt
   auto_brim_height_ratio: 2.5   # adhesion auto: a brim when the part is taller than this many times the diameter of a disc with its first-layer contact area
-  skirt_loops: 1
-  skirt_distance_mm: 6.0
-  brim_width_mm: 5.0
+  skirt_loops: 1   # adhesion skirt: loops around the first layer
+  skirt_distance_mm: 6.0   # adhesion skirt: gap between the skirt and the part
+  brim_width_mm: 5.0   # adhesion brim: width of the loops attached to the part's first layer
   resolution_mm: 0.0125   # paths are simplified to it; no segment is shorter
 
 gcode:
-  nozzle_temp_c: 210.0
-  first_layer_nozzle_temp_c: 215.0
-  bed_temp_c: 60.0
-  first_layer_bed_temp_c: 60.0
+  nozzle_temp_c: 210.0   # nozzle temperature from the second layer on
+  first_layer_nozzle_temp_c: 215.0   # nozzle temperature for the first layer
+  bed_temp_c: 60.0   # bed temperature from the second layer on
+  first_layer_bed_temp_c: 60.0   # bed temperature for the first layer
   relative_e: false   # M83 instead of M82
   fan_percent: 100.0   # part fan from fan_start_layer on
   fan_start_layer: 1   # fan is off below this layer index (0 = first)
@@ -135,8 +135,8 @@ gcode:
 serial:
   port: "virtual"   # 'virtual' (built-in virtual printer) or a device path
   baud: 115200   # 0 leaves the port's speed alone (ptys)
-  mode: "window"
-  connect_timeout_s: 10.0
+  mode: "window"   # window: lines in flight up to the printer's RX buffer; ping-pong: one line per ok
+  connect_timeout_s: 10.0   # how long the printer may take to answer after the port opens
   response_timeout_s: 10.0   # silence before an M105 probe
   safe_stop_gcode: "M104 S0\nM140 S0\nM107\nM84"   # sent on cancel and failure while the printer listens
   rx_buffer_size: 128   # the printer's RX_BUFFER_SIZE: bytes in flight in window mode
