@@ -604,12 +604,14 @@ class VirtualPrinter:
         code, words = protocol.command_words(command)
         handler = _HANDLERS.get(code)
         reply_ok = True
+        # logged as execution starts: a handler that answers itself (M105's "ok T:")
+        # may release the host before it returns, and the log must already hold it
+        self._log(number, command)
         if handler is None:
             prefix = "// " if not self.dialect.checks_line_numbers else "echo:"
             self._send(f'{prefix}Unknown command: "{command}"')
         else:
             reply_ok = handler(self, words) is not False
-        self._log(number, command)
         with self._cond:
             if self._queue:
                 self._queue.popleft()
