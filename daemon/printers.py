@@ -101,6 +101,7 @@ class PrinterLink:
         except InputError as exc:
             result = {"state": "failed", "message": str(exc)}
         if self.virtual is not None and record_to is not None:
+            self.virtual.wait_drained(timeout_s=10.0)
             accepted = self.virtual.accepted_log[start:]
             record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
         return result

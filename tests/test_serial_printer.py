@@ -189,3 +189,18 @@ def test_corruption_is_seeded_and_reproducible():
             printer.stop()
     first, second = run(), run()
     assert first == second and first[1] > 0
+
+
+def test_wait_drained_returns_once_every_received_line_has_run(make):
+    # G4 P300 holds the queue 0.3 s: the lines behind it are received, not yet run
+    printer, wire = make(time_scale=1.0)
+    wire.lines_until(lambda line: line == "start")
+    wire.send(format_line(0, "M110 N0"), format_line(1, "G4 P300"), format_line(2, "G1 X1"),
+              format_line(3, "M84"))
+    time.sleep(0.1)
+    assert "N3 M84" not in printer.accepted_log
+    assert printer.wait_drained(timeout_s=5.0)
+    assert printer.accepted_log[-3:] == ["N1 G4 P300", "N2 G1 X1", "N3 M84"]
+    wire.send(format_line(4, "G4 P2000"))
+    time.sleep(0.1)
+    assert not printer.wait_drained(timeout_s=0.2)          # still dwelling: timed out

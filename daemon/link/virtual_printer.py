@@ -229,6 +229,23 @@ class VirtualPrinter:
     def wait_closed(self, timeout_s: float | None = None) -> bool:
         return self._closed.wait(timeout_s)
 
+    def wait_drained(self, timeout_s: float) -> bool:
+        """Wait until every line received has been executed (the queue and the RX
+        buffer empty); False if that took longer than ``timeout_s``.
+
+        A host may finish a job before its last lines ran: Marlin answers the
+        end's repeated no-op with ``Resend:`` as it arrives, while the lines before
+        it still wait in the queue. Whoever reads :attr:`accepted_log` as the
+        job's record waits for this first."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._queue or self._has_line_locked():
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed.is_set():
+                    return False
+                self._cond.wait(min(left, 0.02))
+        return True
+
     @property
     def accepted_log(self) -> list[str]:
         with self._cond:
