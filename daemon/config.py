@@ -230,25 +230,25 @@ def _tie_overhang_angle(built: dict, data: dict, overrides: list[tuple[str, str]
     support, objective = built["support"], built["objective"]
     if support.angle_deg == objective.overhang_angle_deg:
         return
-
-    def given(keys) -> tuple[bool, bool]:
-        return (("support", "angle_deg") in keys, ("objective", "overhang_angle_deg") in keys)
-
     in_file = {(section, key) for section, raw in data.items() if isinstance(raw, dict)
                for key in raw}
-    for gave_support, gave_objective in (given(set(overrides)), given(in_file)):
+    objective_wins = False          # given by neither: the support section's angle holds
+    for given in (set(overrides), in_file):
+        gave_support = ("support", "angle_deg") in given
+        gave_objective = ("objective", "overhang_angle_deg") in given
         if gave_support and gave_objective:
             raise ConfigError(
                 f"config: support.angle_deg = {support.angle_deg:g} and "
                 f"objective.overhang_angle_deg = {objective.overhang_angle_deg:g}: they are one "
                 f"angle (what the supports hold up and what the optimizer avoids); give one, "
                 f"or both equal")
-        if gave_objective:
-            built["support"] = dataclasses.replace(support, angle_deg=objective.overhang_angle_deg)
-            return
-        if gave_support:
+        if gave_support or gave_objective:
+            objective_wins = gave_objective
             break
-    built["objective"] = dataclasses.replace(objective, overhang_angle_deg=support.angle_deg)
+    if objective_wins:
+        built["support"] = dataclasses.replace(support, angle_deg=objective.overhang_angle_deg)
+    else:
+        built["objective"] = dataclasses.replace(objective, overhang_angle_deg=support.angle_deg)
 
 
 # the profiles shipped in the repository's config/ folder

@@ -64,6 +64,7 @@ from daemon.queueing import queue_rows, retry_job
 from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
                             is_sidecar, sha256_nofollow)
 from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
+from gcode import SAMPLE_MODEL
 
 log = logging.getLogger("slicerd")
 
@@ -147,9 +148,8 @@ class Service:
                       self.settings.stable_time_s,
                       profiles={s.name: tuple(s.profiles) for s in self.printers})
         if inbox.prepare():
-            sample = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
-            log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox, sample,
-                     p.inbox)
+            log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox,
+                     SAMPLE_MODEL, p.inbox)
         self.notifier.start()
         self.recover()
         beds = self.store.beds_waiting()

@@ -30,7 +30,7 @@ from daemon.config import Config, _describe, _yaml_scalar  # noqa: E402
 PAGE = REPO / "docs" / "configuration.md"
 
 KINDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
-         tuple[str, ...]: "a list of strings", "tuple[str, ...]": "a list of strings"}
+         tuple[str, ...]: "a list of strings"}
 
 HEADER = """\
 # Configuration reference

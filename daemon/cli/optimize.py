@@ -8,15 +8,11 @@ import sys
 from pathlib import Path
 
 from daemon.cli import config_from_args
+from gcode import SAMPLE_MODEL
 from gcode.mesh import load_mesh
 from gcode.optimizer import optimize
 from gcode.pipeline import load_kernels
 from gcode.types import Orientation
-
-
-def sample_model() -> Path:
-    """The model shipped inside the package (a 20 mm cube, tilted)."""
-    return Path(__file__).resolve().parents[2] / "gcode" / "samples" / "tilted-cube.stl"
 
 
 def register(subparsers, common) -> None:
@@ -56,7 +52,7 @@ def orientation_record(model: str, facets: int, o: Orientation) -> dict:
 
 def run(args) -> int:
     config = config_from_args(args)
-    path = Path(args.model) if args.model else sample_model()
+    path = Path(args.model) if args.model else SAMPLE_MODEL
     mesh = load_mesh(path, config.mesh)
     for warning in mesh.warnings:
         print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)
