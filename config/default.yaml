@@ -131,6 +131,7 @@ gcode:
   junction_deviation_mm: 0.013   # Marlin junction deviation (M205 J)
   write_machine_limits: true   # emit M201/M203/M204/M205 from these values
   progress: true   # M73 progress and remaining time at each layer
+  thumbnails: ["48x48", "300x300"]   # pictures of the part as placed on the bed, written near the top of the G-code as PrusaSlicer's PNG thumbnails (read by OctoPrint, Moonraker, PrusaLink), WIDTHxHEIGHT pixels each (1 to 1024), in this order; [] writes none
 
 serial:
   port: "virtual"   # 'virtual' (built-in virtual printer) or a device path

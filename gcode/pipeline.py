@@ -27,6 +27,7 @@ from gcode.optimizer import evaluate_fixed, optimize
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
+from gcode.thumbnails import thumbnail_lines
 from gcode.toolpaths import generate_toolpaths
 from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings, PrinterSettings,
                             SupportSettings, ToolpathSettings)
@@ -89,7 +90,7 @@ class SliceResult:
     gcode_bytes: int
     paths: dict                     # extrusion kind -> number of paths
     seconds: dict                   # stage -> wall seconds (load, optimize, slice, measure,
-                                    # supports, toolpaths, write, total)
+                                    # supports, toolpaths, thumbnails, write, total)
     warnings: tuple[str, ...]
     printability: dict = dataclasses.field(default_factory=dict)   # see printability_report
     orientation_terms: dict = dataclasses.field(default_factory=dict)  # see orientation_terms
@@ -232,7 +233,7 @@ class GcodeOutcome:
     model_volume_mm3: float         # extruded, skirt/brim excluded
     extrusion_ratio: float | None   # model_volume / mesh volume, closed meshes only
     first_layer_height_mm: float
-    seconds: dict                   # supports, toolpaths, write
+    seconds: dict                   # supports, toolpaths, thumbnails, write
     warnings: tuple[str, ...]
     printability: dict = dataclasses.field(default_factory=dict)   # see printability_report
 
@@ -301,6 +302,9 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                                                          toolpath_settings)
     plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
+    t_pictures = time.perf_counter()
+    thumbnails = thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes)
+    seconds["thumbnails"] = time.perf_counter() - t_pictures
     header = HeaderInfo(
         model_name=mesh.name, facets=mesh.facet_count, direction=orientation.direction,
         theta1_deg=math.degrees(orientation.theta1_rad),
@@ -310,7 +314,8 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         volume_error_modelled_mm3=orientation.volume_error_mm3,
         volume_error_measured_mm3=measured_volume_error_mm3, mesh_volume_mm3=mesh.volume_mm3,
         method=orientation.method, orientation=orientation_header_line(orientation),
-        support=sup_line, bridges=bridge_line, adhesion=adhesion_line)
+        support=sup_line, bridges=bridge_line, adhesion=adhesion_line,
+        thumbnails=tuple(thumbnails))
     text, stats = render_gcode(program, times, header, printer, gcode_settings, toolpath_settings)
     output_path = Path(output_path)
     data = text.encode("ascii", errors="replace")
@@ -318,7 +323,7 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         output_path.write_bytes(data)
     except OSError as exc:
         raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
-    seconds["write"] = time.perf_counter() - t1
+    seconds["write"] = time.perf_counter() - t1 - seconds["thumbnails"]
     model_volume = stats.model_filament_mm * filament_area_mm2(printer)
     counts = {kind: 0 for kind in PATH_KINDS}
     for layer in toolpaths.layers:

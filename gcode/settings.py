@@ -11,6 +11,7 @@ Units are in the names (``_mm``, ``_mm_s``, ``_deg``, ``_s``, ``_c``).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -324,6 +325,26 @@ DEFAULT_END_GCODE = (
     "M84 ; motors off")
 
 
+MAX_THUMBNAIL_PX = 1024
+_THUMBNAIL_SIZE = re.compile(r"\s*(\d+)\s*[xX]\s*(\d+)\s*(?:/\s*(\w+)\s*)?")
+
+
+def parse_thumbnail_size(text: str) -> tuple[int, int]:
+    """``"300x300"`` (or PrusaSlicer's ``"300x300/PNG"``) -> ``(300, 300)``;
+    :class:`SettingsError` naming ``gcode.thumbnails`` otherwise."""
+    match = _THUMBNAIL_SIZE.fullmatch(text)
+    if match is None:
+        raise SettingsError(f"gcode.thumbnails: {text!r}: expected WIDTHxHEIGHT in pixels, "
+                            "e.g. 300x300")
+    if match.group(3) is not None and match.group(3).upper() != "PNG":
+        raise SettingsError(f"gcode.thumbnails: {text!r}: only PNG thumbnails are written")
+    width, height = int(match.group(1)), int(match.group(2))
+    if not (1 <= width <= MAX_THUMBNAIL_PX and 1 <= height <= MAX_THUMBNAIL_PX):
+        raise SettingsError(f"gcode.thumbnails: {text!r}: each side must be 1 to "
+                            f"{MAX_THUMBNAIL_PX} pixels")
+    return width, height
+
+
 def template_fields(template: str) -> list[str]:
     """The ``{name}`` variables a G-code template uses (``{{`` escapes a brace)."""
     import string
@@ -367,8 +388,19 @@ class GcodeSettings:
                                            doc="Marlin junction deviation (M205 J)")
     write_machine_limits: bool = setting(True, doc="emit M201/M203/M204/M205 from these values")
     progress: bool = setting(True, doc="M73 progress and remaining time at each layer")
+    thumbnails: tuple[str, ...] = setting(
+        ("48x48", "300x300"),
+        doc="pictures of the part as placed on the bed, written near the top of the G-code as "
+            "PrusaSlicer's PNG thumbnails (read by OctoPrint, Moonraker, PrusaLink), "
+            f"WIDTHxHEIGHT pixels each (1 to {MAX_THUMBNAIL_PX}), in this order; [] writes none")
+
+    @property
+    def thumbnail_sizes(self) -> tuple[tuple[int, int], ...]:
+        """``thumbnails`` as (width_px, height_px) pairs."""
+        return tuple(parse_thumbnail_size(text) for text in self.thumbnails)
 
     def check(self) -> None:
+        self.thumbnail_sizes            # noqa: B018 - raises SettingsError naming the key
         for key in ("start_gcode", "end_gcode"):
             text = getattr(self, key)
             try:
