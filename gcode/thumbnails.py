@@ -81,7 +81,7 @@ class Thumbnail:
     png: bytes
 
 
-def _camera(view: View) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def view_axes(view: View = VIEW) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(right, up, toward_camera, toward_light): unit (3,) vectors in bed coordinates."""
     el, az = math.radians(view.elevation_deg), math.radians(view.azimuth_deg)
     toward = np.array([math.cos(el) * math.sin(az), -math.cos(el) * math.cos(az), math.sin(el)])
@@ -179,7 +179,7 @@ def _facets(placed: PlacedMesh, view: View, max_facets: int, pixels_per_mm: floa
     cells of ``view.cluster_px`` at ``pixels_per_mm``; facets longer on the picture
     than ``view.split_px`` are split (:func:`split_long_facets`), so that sorting
     by the centre's depth orders what overlaps (a big face next to a recess)."""
-    right, up, toward, light = _camera(view)
+    right, up, toward, light = view_axes(view)
     vertices, faces = np.asarray(placed.vertices, np.float64), np.asarray(placed.mesh.faces)
     if len(faces) > max_facets:
         vertices, faces = cluster_mesh(vertices, faces, view.cluster_px / pixels_per_mm)
@@ -238,7 +238,7 @@ def render_pngs(placed: PlacedMesh, sizes: tuple[tuple[int, int], ...], view: Vi
             raise ValueError(f"thumbnail size {width_px}x{height_px}: expected positive pixels")
     if not sizes:
         return []
-    right, up, _, _ = _camera(view)
+    right, up, _, _ = view_axes(view)
     v = np.asarray(placed.vertices, dtype=np.float64)
     sx, sy = v @ right, v @ up
     span = np.array([max(float(np.ptp(sx)), 1e-9), max(float(np.ptp(sy)), 1e-9)])

@@ -21,6 +21,7 @@ import pytest
 
 from daemon.control import ControlError, request
 from daemon.link.host import load_job
+from gcode.thumbnails import read_thumbnails
 
 MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
@@ -212,8 +213,8 @@ def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     shutil.copy(MODELS / "tray-oversize.stl", inbox / "tray-oversize.stl")
     (inbox / "broken.stl").write_bytes((MODELS / "teapot.stl").read_bytes()[:20_000])
     shutil.copy(SAMPLE, inbox / "vp" / "würfel ü 立方体.stl")
-    (inbox / "moves.gcode").write_text("; hand-written\nG28\nG90\nG1 Z5 F600\n"
-                                       "G1 X50 Y50 F3000\nG1 X60 Y50 E1\nM84\n")
+    moves = "; hand-written\nG28\nG90\nG1 Z5 F600\nG1 X50 Y50 F3000\nG1 X60 Y50 E1\nM84\n"
+    (inbox / "moves.gcode").write_text(moves)
     os.symlink(MODELS / "xyz-cube.stl", inbox / "escape.stl")
     (inbox / "download.stl.part").write_bytes(b"still coming")
     (inbox / "notes.txt").write_text("hello")
@@ -256,6 +257,10 @@ def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     assert cube["seconds"]["total"] > 0 and cube["print"]["lines"] > 0
     assert [e["state"] for e in cube["events"]][:2] == ["queued", "optimizing"]
     assert record(found["done/bunny"])["slicing"]["facets"] == 69451
+    # a sliced model's G-code carries the thumbnails; a dropped .gcode is kept as it came
+    bunny_gcode = (found["done/bunny"] / "bunny.gcode").read_text()
+    assert [(t.width, t.height) for t in read_thumbnails(bunny_gcode)] == [(48, 48), (300, 300)]
+    assert (found["done/moves"] / "moves.gcode").read_text() == moves
 
     reasons = {name: (found[f"failed/{name}"] / f"{name}.error.txt").read_text()
                for name in ("tray-oversize", "broken", "escape", "notes")}
