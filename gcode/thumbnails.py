@@ -139,9 +139,9 @@ def split_long_facets(tri: np.ndarray, plane: np.ndarray, max_edge_mm: float,
     -> ((u, 3, 3) float, (u,) int64 index into ``tri``). Splitting stops once
     the count would pass ``max_count`` (what is left stays whole).
     """
-    tri = np.asarray(tri, dtype=np.float64)
+    tri = np.asarray(tri, dtype=np.float64).reshape(-1, 3, 3)
     parent = np.arange(len(tri))
-    done_tri, done_parent = [], []
+    done_tri, done_parent = [tri[:0]], [parent[:0]]
     total = len(tri)
     while len(tri):
         flat = tri @ np.asarray(plane, dtype=np.float64).T              # (t, 3, 2)
@@ -279,15 +279,14 @@ def box_downsample(rgba: np.ndarray, factor: int) -> np.ndarray:
         return np.ascontiguousarray(rgba)
     rows, cols = rgba.shape[0] // factor, rgba.shape[1] // factor
     px = rgba[:rows * factor, :cols * factor].reshape(rows, factor, cols, factor, 4)
-    px = px.astype(np.uint32)
-    alpha = px[..., 3]
-    weight = alpha.sum(axis=(1, 3))                                  # (H, W)
-    colour = (px[..., :3] * alpha[..., None]).sum(axis=(1, 3))       # (H, W, 3)
-    out = np.zeros((rows, cols, 4), dtype=np.uint8)
-    seen = weight > 0
-    out[..., :3][seen] = ((colour[seen] + weight[seen, None] // 2)
-                          // weight[seen, None]).astype(np.uint8)
-    out[..., 3] = ((weight + factor * factor // 2) // (factor * factor)).astype(np.uint8)
+    alpha = px[..., 3:4].astype(np.uint16)
+    weighted = px[..., :3] * alpha                                   # <= 255 * 255: uint16
+    colour = weighted.sum(axis=3, dtype=np.uint32).sum(axis=1)       # (H, W, 3)
+    weight = alpha[..., 0].sum(axis=3, dtype=np.uint32).sum(axis=1)  # (H, W)
+    out = np.empty((rows, cols, 4), dtype=np.uint8)
+    divisor = np.maximum(weight, 1)[..., None]
+    out[..., :3] = (colour + divisor // 2) // divisor
+    out[..., 3] = (weight + factor * factor // 2) // (factor * factor)
     return out
 
 

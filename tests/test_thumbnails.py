@@ -212,6 +212,23 @@ def test_cluster_and_split_keep_the_surface():
     whole = np.cross(big[0, 1] - big[0, 0], big[0, 2] - big[0, 0])
     assert np.allclose(cross.sum(axis=0), whole)                     # area and facing kept
     assert (cross @ whole > 0).all()
+    none, none_parent = th.split_long_facets(np.zeros((0, 3, 3)), plane, 4.0)
+    assert none.shape == (0, 3, 3) and none_parent.shape == (0,)
+
+
+def test_downsampling_weighs_colour_by_coverage():
+    rng = np.random.default_rng(3)
+    big = rng.integers(0, 256, (12, 9, 4), dtype=np.uint8)
+    small = th.box_downsample(big, 3)
+    assert small.shape == (4, 3, 4)
+    for r in range(4):                      # the slow obvious way, block by block
+        for c in range(3):
+            block = big[3 * r:3 * r + 3, 3 * c:3 * c + 3].reshape(-1, 4).astype(float)
+            a = block[:, 3]
+            assert small[r, c, 3] == pytest.approx(a.mean(), abs=0.5)
+            if a.sum():
+                expected = (block[:, :3] * a[:, None]).sum(axis=0) / a.sum()
+                assert small[r, c, :3] == pytest.approx(expected, abs=0.5)
 
 
 def test_a_big_mesh_is_clustered_to_about_the_same_picture():
