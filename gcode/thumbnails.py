@@ -16,20 +16,22 @@ KlipperScreen), PrusaLink and Prusa's printers read::
     ;
 
 ``1836`` is the length of the base64 text (the lines joined, without their
-``"; "``); one ``;`` line before and after each block, an empty line between
-blocks.
+``"; "``); one ``;`` line before and after each block, an empty line before
+each (:func:`thumbnail_lines`).
 
 How a picture is made (:func:`render_pngs`): the placed mesh is seen
 orthographically from above at an angle (:data:`VIEW`), each facet lit by a
 Lambert term on its normal, back faces culled on a closed mesh (both sides lit
-on an open one), the facets sorted far to near and painted in that order
-(painter's algorithm) with the renderer's triangle call on a matplotlib Agg
-canvas, the part centred and scaled to fit, on a transparent background;
-matplotlib writes the PNG. Projection, light and order are computed once for
-all sizes. A mesh of more than :data:`MAX_FACETS` facets is first simplified by
-vertex clustering to about a pixel (:func:`cluster_mesh`), so the cost stays
-bounded. Everything is a pure function of the mesh and the size: the same part
-gives the same bytes.
+on an open one), facets long on the picture halved (:func:`split_long_facets`)
+so the depth order holds where a big face meets small ones, the facets sorted
+far to near and painted in that order (painter's algorithm) with the renderer's
+triangle call on a matplotlib Agg canvas ``supersample`` times larger, averaged
+down (:func:`box_downsample`), the part centred and scaled to fit, on a
+transparent background; matplotlib writes the PNG. Projection, light and order
+are computed once for all sizes. A mesh of more than :data:`MAX_FACETS` facets
+is first simplified by vertex clustering to about a pixel (:func:`cluster_mesh`),
+so the cost stays bounded. Everything is a pure function of the mesh and the
+size: the same part gives the same bytes.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class View:
     """How the part is seen and lit (one place for the picture's constants)."""
 
     elevation_deg: float = 35.0      # camera above the bed plane
-    azimuth_deg: float = -30.0       # from the front (-Y), positive to the right
+    azimuth_deg: float = -30.0       # from the front (-Y); negative: from the left
     margin_fraction: float = 0.06    # empty border on each side, of the picture's size
     ambient: float = 0.28            # light on a facet turned away from the lamp
     colour_rgb: tuple[float, float, float] = (0.96, 0.55, 0.16)   # filament orange
