@@ -1,8 +1,9 @@
 """G-code thumbnails: the part as placed on the bed, as PNG pictures in PrusaSlicer's comments.
 
 Data in: a :class:`gcode.types.PlacedMesh` (bed coordinates) and the sizes of
-``gcode.thumbnails``. Data out: the comment block the writer puts near the top
-of the G-code, and, read back from any G-code text, the pictures it holds.
+``gcode.thumbnails``. Data out: the comment lines the writer puts after the
+G-code's header paragraph, before any command, and, read back from any G-code
+text, the pictures it holds.
 
 The block is PrusaSlicer's (``GCodeThumbnails::export_thumbnails_to_file``),
 which OctoPrint's PrusaSlicer Thumbnails plugin, Moonraker (Mainsail, Fluidd,
