@@ -41,8 +41,10 @@ class PrinterLink:
     (:class:`daemon.link.virtual_printer.VirtualPrinter`).
 
     With a virtual printer each job's accepted commands (the printer's own
-    record, ``N<n> <command>``) are kept beside its outcome as
-    ``NAME.printer.log``; the whole session's go to ``WORK/virtual-NAME.log``.
+    record, ``N<n> <command>``) are written, as they run, to the job's
+    ``NAME.printer.log`` (kept beside its outcome); what it runs between jobs
+    (the handshake, idle temperature reads) goes to ``WORK/virtual-NAME.log``.
+    Nothing of it is held in memory, whatever the number of jobs.
     """
 
     def __init__(self, entry: PrinterEntry, host, virtual=None):
@@ -63,7 +65,8 @@ class PrinterLink:
             from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
             virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
-                                     log_path=work / f"virtual-{entry.name}.log")
+                                     log_path=work / f"virtual-{entry.name}.log",
+                                     keep_accepted=False)
             port = virtual.start()
             log.info("printer %s: virtual Marlin printer on %s (time scale %g)", entry.name,
                      port, entry.virtual_time_scale)
@@ -93,17 +96,21 @@ class PrinterLink:
             if self._cancel_pending:
                 self._cancel_pending = False
                 return {"state": "cancelled", "message": "cancelled before the first line"}
-        start = len(self.virtual.accepted_log) if self.virtual is not None else 0
+        recording = self.virtual is not None and record_to is not None
+        if recording:
+            # streamed to the job's file as the printer runs it: nothing of a job
+            # stays in memory once it has ended
+            self.virtual.record_to(record_to)
         try:
             callback = None if on_progress is None else (
                 lambda progress: on_progress(progress.percent or 0.0))
             result = self.host.stream(path, callback).as_dict()
         except InputError as exc:
             result = {"state": "failed", "message": str(exc)}
-        if self.virtual is not None and record_to is not None:
-            self.virtual.wait_drained(timeout_s=10.0)
-            accepted = self.virtual.accepted_log[start:]
-            record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
+        finally:
+            if recording:
+                self.virtual.wait_drained(timeout_s=10.0)
+                self.virtual.record_to(None)
         return result
 
     def pause(self) -> None:

@@ -10,13 +10,20 @@ are the default dialect's.
 
 API
 ---
-``VirtualPrinter(options: PrinterOptions = PrinterOptions(), log_path=None)``
+``VirtualPrinter(options: PrinterOptions = PrinterOptions(), log_path=None,
+keep_accepted=True)``
     ``.start() -> str``   opens the pty, starts the firmware, returns the
                           device path for the host (``/dev/pts/N``).
     ``.stop()``           stops the threads and closes the pty (idempotent).
     ``.accepted_log``     list of the commands the firmware executed, in order:
                           ``'N12 G1 X5'`` for numbered lines, ``'- M105'`` for
-                          unnumbered ones. ``log_path`` gets the same lines.
+                          unnumbered ones (kept in memory only with
+                          ``keep_accepted``; a long-lived printer passes False
+                          and reads the files). ``log_path`` gets the same lines,
+                          but those written to a ``record_to`` file.
+    ``.record_to(path)``  the commands executed from now on go to ``path`` (a
+                          job's record, written as they run, not held in
+                          memory) instead of ``log_path``; ``None`` closes it.
     ``.wait_closed(timeout_s)``  True once the printer is gone (disconnect fault
                           or stop()).
     ``.stats``            counters: lines received/accepted/damaged, RX bytes
@@ -152,7 +159,8 @@ class _Abort(Exception):
 
 class VirtualPrinter:
     def __init__(self, options: PrinterOptions = PrinterOptions(),
-                 log_path: str | os.PathLike | None = None) -> None:
+                 log_path: str | os.PathLike | None = None, *,
+                 keep_accepted: bool = True) -> None:
         options.check()
         self.options = options
         self.dialect: Dialect = dialect(options.firmware)
@@ -160,6 +168,8 @@ class VirtualPrinter:
         self.path: str | None = None
         self._log_path = log_path
         self._log_file = None
+        self._record_file = None        # record_to(): a job's record, written as it runs
+        self._keep_accepted = keep_accepted
         self._accepted: list[str] = []
         self._faults = Faults.from_options(options)
         self._cond = threading.Condition()
@@ -248,8 +258,23 @@ class VirtualPrinter:
 
     @property
     def accepted_log(self) -> list[str]:
+        if not self._keep_accepted:
+            raise RuntimeError("this virtual printer keeps no accepted log in memory "
+                               "(keep_accepted=False): read its log_path or record_to files")
         with self._cond:
             return list(self._accepted)
+
+    def record_to(self, path: str | os.PathLike | None) -> None:
+        """Write every command executed from now on to ``path`` (replaced),
+        as it runs, instead of ``log_path``; ``None`` closes the file (the
+        commands go to ``log_path`` again). Call :meth:`wait_drained` first
+        for a record that holds every line received."""
+        opened = open(path, "w", encoding="ascii", buffering=1 << 16) \
+            if path is not None else None
+        with self._cond:
+            old, self._record_file = self._record_file, opened
+            if old is not None:
+                old.close()
 
     def __enter__(self) -> "VirtualPrinter":
         self.start()
@@ -269,9 +294,11 @@ class VirtualPrinter:
                     except OSError:
                         pass
                     setattr(self, name, -1)
-            if self._log_file is not None:
-                self._log_file.close()
-                self._log_file = None
+            for name in ("_log_file", "_record_file"):
+                sink = getattr(self, name)
+                if sink is not None:
+                    sink.close()
+                    setattr(self, name, None)
         self._closed.set()
 
     def _disconnect(self) -> None:
@@ -328,9 +355,16 @@ class VirtualPrinter:
     def _log(self, number: int | None, command: str) -> None:
         entry = f"N{number} {command}" if number is not None else f"- {command}"
         with self._cond:
-            self._accepted.append(entry)
-            if self._log_file is not None:
-                self._log_file.write(entry + "\n")
+            if self._keep_accepted:
+                self._accepted.append(entry)
+            sink = self._record_file if self._record_file is not None else self._log_file
+            if sink is not None:
+                sink.write(entry + "\n")
+
+    def _flush_logs_locked(self) -> None:
+        for sink in (self._log_file, self._record_file):
+            if sink is not None:
+                sink.flush()
 
     # --------------------------------------------------------- receive side
     def _read_packet(self, timeout: float | None) -> bytes | None:
@@ -448,8 +482,7 @@ class VirtualPrinter:
                     continue
         finally:
             with self._cond:
-                if self._log_file is not None:
-                    self._log_file.flush()
+                self._flush_logs_locked()
 
     def _boot(self) -> None:
         self._queue.clear()
@@ -480,8 +513,7 @@ class VirtualPrinter:
             with self._cond:
                 if self._has_line_locked() or self._reboot_requested or self._kill_requested:
                     return
-                if self._log_file is not None:
-                    self._log_file.flush()
+                self._flush_logs_locked()
                 self._idle_wait(self._next_timer())
             return
         number, command = self._queue[0]
