@@ -48,6 +48,10 @@ FAILED = "failed"
 INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
 
+# not a stored state: an ended job whose outcome is not in place yet shows as
+# this (its state is the one it ended in; ``delivery_error`` says why)
+DELIVERING = "delivering"
+
 STATES = (QUEUED, OPTIMIZING, SLICING, READY, PRINTING, DONE, FAILED, INTERRUPTED, CANCELLED)
 TERMINAL = frozenset({DONE, FAILED, INTERRUPTED, CANCELLED})
 ACTIVE = frozenset(STATES) - TERMINAL
@@ -91,7 +95,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     parent_id     INTEGER,                  -- copies: the job whose G-code they print
     copy_index    INTEGER,                  -- copies: 1..copies
     copies        INTEGER,
-    retry_of      INTEGER                   -- slicerd retry: the job this one repeats
+    retry_of      INTEGER,                  -- slicerd retry: the job this one repeats
+    delivery_error TEXT                     -- why its outcome is not in place yet (retried)
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state);
 CREATE INDEX IF NOT EXISTS jobs_sha ON jobs(sha256);
@@ -114,7 +119,7 @@ CREATE TABLE IF NOT EXISTS beds (
 _ADDED_COLUMNS = (("profile", "TEXT"), ("options_json", "TEXT"),
                   ("priority", "INTEGER NOT NULL DEFAULT 0"), ("queue_pos", "REAL"),
                   ("parent_id", "INTEGER"), ("copy_index", "INTEGER"), ("copies", "INTEGER"),
-                  ("retry_of", "INTEGER"))
+                  ("retry_of", "INTEGER"), ("delivery_error", "TEXT"))
 
 # jobs not yet printing: the part of the queue that ``slicerd queue move`` orders
 WAITING = (QUEUED, OPTIMIZING, SLICING, READY)
@@ -157,6 +162,7 @@ class Job:
     copy_index: int | None = None
     copies: int | None = None
     retry_of: int | None = None
+    delivery_error: str | None = None
 
     @property
     def options(self) -> dict:
@@ -170,9 +176,17 @@ class Job:
     def print_result(self) -> dict | None:
         return json.loads(self.print_json) if self.print_json else None
 
+    @property
+    def shown_state(self) -> str:
+        """The state a user sees: ``delivering`` for an ended job whose
+        outcome could not be put in place yet (it is retried)."""
+        return DELIVERING if self.delivery_error else self.state
+
     def summary(self) -> dict[str, Any]:
         return {"id": self.id, "name": self.name, "file": self.source_name, "kind": self.kind,
-                "state": self.state, "printer": self.printer or self.inbox_printer,
+                "state": self.shown_state, "ended_as": self.state,
+                "delivery_error": self.delivery_error,
+                "printer": self.printer or self.inbox_printer,
                 "reason": self.reason, "outcome": self.outcome_path, "attempts": self.attempts,
                 "created_at": self.created_at, "updated_at": self.updated_at,
                 "finished_at": self.finished_at, "profile": self.profile,
@@ -264,7 +278,7 @@ class JobStore:
         if state not in STATES:
             raise TransitionError(f"unknown state {state!r}")
         bad = set(fields) - {"reason", "printer", "outcome_path", "gcode_path", "result_json",
-                             "print_json", "attempts", "work_path"}
+                             "print_json", "attempts", "work_path", "delivery_error"}
         if bad:
             raise TransitionError(f"cannot set {sorted(bad)}")
         now = time.time()
@@ -284,7 +298,7 @@ class JobStore:
             sets = ", ".join(f"{k} = ?" for k in fields)
             values = list(fields.values())
             sql = "UPDATE jobs SET state = ?, updated_at = ?"
-            if state in TERMINAL:
+            if state in TERMINAL and state != current:
                 sql += ", finished_at = ?"
                 values = [now] + values
             if sets:
@@ -430,6 +444,16 @@ class JobStore:
         with self._lock:
             rows = self._db.execute("SELECT * FROM jobs ORDER BY id DESC LIMIT ?",
                                     (limit,)).fetchall()
+        return [self._job(r) for r in rows]
+
+    def undelivered(self) -> list[Job]:
+        """Ended jobs whose outcome could not be put in place (to retry)."""
+        with self._lock:
+            try:
+                rows = self._db.execute("SELECT * FROM jobs WHERE delivery_error IS NOT NULL "
+                                        "ORDER BY id").fetchall()
+            except sqlite3.OperationalError:     # an older store read-only
+                return []
         return [self._job(r) for r in rows]
 
     def find_duplicate(self, sha256: str, exclude_id: int | None = None) -> Job | None:

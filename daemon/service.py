@@ -118,6 +118,7 @@ class Service:
         self._cv = threading.Condition()
         self._stopping = threading.Event()
         self._stop_prints = threading.Event()
+        self._deliver_lock = threading.Lock()
         self._slicing_job: int | None = None
         self._slicing_stage: str | None = None
         self.started_at = time.time()
@@ -161,6 +162,7 @@ class Service:
                          slot.name)
         self.worker = Worker(self.settings.job_timeout_s, self.settings.job_memory_mb)
         self._spawn(self._slicer_loop, "slicer")
+        self._spawn(self._delivery_loop, "delivery")
         for slot in self.printers:
             slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot)
         self.watcher = InboxWatcher(inbox, self._on_claimed, watch=self.settings.watch,
@@ -261,8 +263,8 @@ class Service:
         known = set()
         for job in store.list():
             known.add(job.work_path)
-            if job.state in J.TERMINAL and self.outcomes.job_dir(job.id).exists() or (
-                    job.state in J.TERMINAL and not job.outcome_path):
+            if job.state in J.TERMINAL and (self.outcomes.job_dir(job.id).exists()
+                                            or not job.outcome_path or job.delivery_error):
                 self._finalize(job)
         names = {s.name for s in self.printers}
         for sub in sorted(self.paths.claimed.iterdir()):
@@ -696,11 +698,39 @@ class Service:
 
     # -- outcomes ----------------------------------------------------------------
 
-    def _finalize(self, job: Job) -> None:
-        """Deliver the job's outcome folder (once; see :mod:`daemon.outcomes`)."""
-        job = self.store.get(job.id)
-        self.outcomes.deliver(job, self.store.events(job.id),
-                              lambda target: self.store.update(job.id, outcome_path=str(target)))
+    def _finalize(self, job: Job) -> bool:
+        """Deliver the job's outcome folder (once; see :mod:`daemon.outcomes`);
+        False when it cannot be written now. The job then shows as
+        ``delivering`` with the one-line reason (``delivery_error``) and
+        :meth:`_delivery_loop` tries again every ``DELIVERY_RETRY_S``."""
+        with self._deliver_lock:
+            job = self.store.get(job.id)
+            try:
+                target = self.outcomes.deliver(
+                    job, self.store.events(job.id),
+                    lambda target: self.store.update(job.id, outcome_path=str(target)))
+            except OSError as exc:
+                reason = delivery_reason(exc)
+                if reason != job.delivery_error:
+                    log.warning("job %d %s: %s; outcome not delivered, retrying every %g s",
+                                job.id, job.source_name, reason, DELIVERY_RETRY_S)
+                    self.store.transition(job.id, job.state, expect=[job.state],
+                                          delivery_error=reason,
+                                          note=f"outcome not delivered: {reason}")
+                return False
+            if job.delivery_error:
+                log.info("job %d %s: outcome delivered to %s", job.id, job.source_name, target)
+                self.store.transition(job.id, job.state, expect=[job.state],
+                                      delivery_error=None, note=f"outcome delivered to {target}")
+            return True
+
+    def _delivery_loop(self) -> None:
+        """Outcomes that could not be written are tried again until they are."""
+        while not self._stopping.wait(DELIVERY_RETRY_S):
+            for job in self.store.undelivered():
+                if self._stopping.is_set():
+                    return
+                self._finalize(job)
 
     # -- control -----------------------------------------------------------------
 
@@ -781,7 +811,8 @@ class Service:
     def status(self) -> dict[str, Any]:
         printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
                          bed_wait=slot.bed_wait) for slot in self.printers]
-        active = [j.summary() for j in self.store.list(states=J.ACTIVE)]
+        undelivered = self.store.undelivered()
+        active = [j.summary() for j in self.store.list(states=J.ACTIVE) + undelivered]
         for item in active:
             if item["id"] == self._slicing_job:
                 item["stage"] = self._slicing_stage
@@ -789,7 +820,8 @@ class Service:
                 "stopping": self._stopping.is_set(), "inbox": str(self.paths.inbox),
                 "watch": self.watcher.mode if self.watcher else None,
                 "printers": printers, "queue": active,
-                "recent": [j.summary() for j in self.store.recent(10) if j.state in J.TERMINAL],
+                "recent": [j.summary() for j in self.store.recent(10)
+                           if j.state in J.TERMINAL and not j.delivery_error],
                 "counts": self.store.counts()}
 
     def _pause_resume(self, cmd: str, job_id: int | None) -> dict:
@@ -837,6 +869,16 @@ class Service:
                 return {"ok": True, "message": f"cancelling job {job_id} (printing on "
                                                f"{slot.name})"}
         return {"ok": False, "error": f"job {job_id} is {job.state}; try again"}
+
+
+# an outcome that could not be written is tried again this often
+DELIVERY_RETRY_S = 5.0
+
+
+def delivery_reason(exc: OSError) -> str:
+    """Why an outcome could not be written, in one line naming the path."""
+    where = exc.filename or "the outcome folder"
+    return f"cannot write {where}: {exc.strerror or exc}"
 
 
 # claim folders made by the daemon itself (copies, retries), not by the inbox

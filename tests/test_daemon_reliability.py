@@ -10,8 +10,13 @@ virtual printer's pty; the daemon tests run ``slicerd run`` on temp folders
 from __future__ import annotations
 
 import gc
+import os
+import subprocess
+import time
 import tracemalloc
 from pathlib import Path
+
+from test_daemon_e2e import config, daemons, outcomes, record  # noqa: F401  (fixture)
 
 from daemon.config import build_config
 from daemon.printers import PrinterLink
@@ -52,3 +57,58 @@ def test_a_virtual_link_holds_no_job_in_memory_once_it_has_ended(tmp_path):
     # what ran between the jobs (the handshake) is the session's log; the jobs are not
     session = (tmp_path / "virtual-vp.log").read_text().splitlines()
     assert not any(line.startswith("N1 ") for line in session)
+
+
+# -- item 5: an outcome that cannot be written is shown and retried -----------------
+
+def _read_only(folder: Path, on: bool) -> None:
+    """``folder`` not writable (and writable again): chmod, and for root, whom
+    modes do not stop, the immutable attribute as well."""
+    if on:
+        os.chmod(folder, 0o555)
+    if os.geteuid() == 0:
+        subprocess.run(["chattr", "+i" if on else "-i", str(folder)], check=True)
+    if not on:
+        os.chmod(folder, 0o755)
+
+
+def test_an_outcome_that_cannot_be_written_is_shown_and_delivered_once_it_can(
+        tmp_path, daemons):
+    d = daemons(tmp_path, config()).start()
+    done = tmp_path / "done"
+    _read_only(done, True)
+    try:
+        (d.inbox / "moves.gcode").write_text("G28\nG90\nG1 X50 Y50 F3000\nM84\n")
+        job = d.wait_for(lambda: next((j for j in d.status()["queue"]
+                                       if j["state"] == "delivering"), None), 30,
+                         "the job to wait for delivery")
+        assert job["ended_as"] == "done" and job["file"] == "moves.gcode"
+        assert job["delivery_error"].startswith(f"cannot write {done}/moves")
+        assert "ermission denied" in job["delivery_error"] or "not permitted" in job[
+            "delivery_error"]
+        time.sleep(6)                     # a retry that fails changes nothing
+        assert [j["state"] for j in d.status()["queue"]] == ["delivering"]
+        assert d.status()["printers"][0]["state"] == "idle"     # the loop did not die
+        shown = subprocess.run(_status_cli(d), cwd=tmp_path, capture_output=True, text=True,
+                               timeout=30)
+        assert "delivering" in shown.stdout and "cannot write" in shown.stdout, shown
+    finally:
+        _read_only(done, False)
+    d.wait_outcomes(1, 20)
+    assert list(outcomes(tmp_path)) == ["done/moves"]
+    status = d.status()
+    assert status["queue"] == [] and status["recent"][0]["state"] == "done"
+    assert status["recent"][0]["delivery_error"] is None
+    assert d.stop() == 0
+    logs = d.logs()
+    failed = [line for line in logs.splitlines() if "outcome not delivered" in line]
+    assert len(failed) == 1 and "cannot write" in failed[0], failed      # one line, once
+    assert "outcome delivered to" in logs and "internal error" not in logs
+    rec = record(tmp_path / "done" / "moves")
+    assert rec["state"] == "done"
+    assert any((e["note"] or "").startswith("outcome not delivered") for e in rec["events"])
+
+
+def _status_cli(d) -> list[str]:
+    from test_daemon_e2e import _slicerd
+    return _slicerd() + ["status", "--config", str(d.config)]

@@ -176,7 +176,8 @@ def _print_jobs(status: dict) -> None:
     if status["queue"]:
         print("queue:")
         for j in status["queue"]:
-            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}")
+            why = f"  {j['delivery_error']}" if j.get("delivery_error") else ""
+            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}{why}")
     else:
         print("queue: empty")
     if status["recent"]:
