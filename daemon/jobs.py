@@ -397,8 +397,8 @@ class JobStore:
             if job.state == PRINTING:
                 new = self.transition(
                     job.id, INTERRUPTED, expect=[PRINTING],
-                    reason="print interrupted: the daemon stopped while printing; not restarted "
-                           "(a half-printed part may be on the bed)")
+                    reason=f"{job.source_name}: print interrupted: the daemon stopped while "
+                           f"printing; not restarted (a half-printed part may be on the bed)")
             elif job.state in (OPTIMIZING, SLICING) or (
                     job.state == READY and job.kind == "model"
                     and not (job.gcode_path and Path(job.gcode_path).is_file())):

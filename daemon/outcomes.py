@@ -33,6 +33,7 @@ from typing import Any, Callable, Iterable
 
 from daemon import jobs as J
 from daemon.jobs import Job, one_line
+from daemon.link import protocol
 
 log = logging.getLogger("slicerd")
 
@@ -55,6 +56,11 @@ class Outcomes:
     def printer_log(self, job: Job) -> Path:
         """Where the print of ``job`` records the printer's accepted commands."""
         return self.job_dir(job.id) / f"{job.name}.printer.log"
+
+    def print_progress(self, job: Job) -> Path:
+        """Where the print of ``job`` keeps the last line the printer
+        acknowledged (see :meth:`daemon.printers.PrinterLink.print_file`)."""
+        return self.job_dir(job.id) / "print-progress.json"
 
     def deliver(self, job: Job, events: Iterable[Event],
                 remember: Callable[[Path], Any]) -> Path:
@@ -88,8 +94,11 @@ class Outcomes:
             source.parent.rmdir()       # its claim folder
         except OSError:
             pass
-        if job.state == J.DONE and job.kind == "model" and job.gcode_path \
-                and os.path.exists(job.gcode_path):
+        # the G-code goes with the outcome of a model that was sliced, whatever
+        # the end: a print cut off is judged (and maybe finished) from it
+        printed = job.print_result is not None or self.print_progress(job).exists()
+        if job.kind == "model" and job.gcode_path and os.path.exists(job.gcode_path) and (
+                job.state == J.DONE or printed):
             os.rename(job.gcode_path, staged / f"{name}.gcode")
         elif job.state == J.DONE and job.kind == "gcode":
             kept = staged / job.source_name
@@ -98,13 +107,29 @@ class Outcomes:
         printer_log = self.printer_log(job)
         if printer_log.exists():
             os.rename(printer_log, staged / printer_log.name)
+        stopped = None
+        if job.state != J.DONE and printed:
+            gcode = staged / (f"{name}.gcode" if job.kind == "model" else job.source_name)
+            stopped = stopped_at(gcode, self._lines_done(job)) if gcode.exists() else None
         if job.state != J.DONE:
+            where = f"; {describe_stop(stopped)}" if stopped else ""
             (staged / f"{name}.error.txt").write_text(
-                one_line(job.reason or job.state) + "\n", encoding="utf-8")
+                one_line((job.reason or job.state) + where) + "\n", encoding="utf-8")
         (staged / f"{name}.json").write_text(
-            json.dumps(record(job, events), indent=2, ensure_ascii=False) + "\n",
+            json.dumps(record(job, events, stopped), indent=2, ensure_ascii=False) + "\n",
             encoding="utf-8")
         return staged
+
+    def _lines_done(self, job: Job) -> int:
+        """The last line the printer acknowledged: the print's result, else
+        (a kill cut the print off) what the print wrote down as it went."""
+        lines = (job.print_result or {}).get("lines")
+        if lines is None:
+            try:
+                lines = json.loads(self.print_progress(job).read_text())["lines_done"]
+            except (OSError, ValueError, KeyError, TypeError):
+                lines = 0
+        return int(lines)
 
     def _target(self, job: Job, remember: Callable[[Path], Any]) -> Path:
         """The folder reserved for the job: the one remembered, else a new one."""
@@ -125,8 +150,9 @@ class Outcomes:
         shutil.rmtree(self.job_dir(job.id), ignore_errors=True)
 
 
-def record(job: Job, events: Iterable[Event]) -> dict[str, Any]:
-    """NAME.json: what was chosen, how long it took, how the print went."""
+def record(job: Job, events: Iterable[Event], stopped: dict | None = None) -> dict[str, Any]:
+    """NAME.json: what was chosen, how long it took, how the print went
+    (``stopped_at``, see :func:`stopped_at`, for a print that did not end done)."""
     result = job.result or {}
     out = {
         "job": job.id, "file": job.source_name, "state": job.state, "reason": job.reason,
@@ -139,9 +165,76 @@ def record(job: Job, events: Iterable[Event]) -> dict[str, Any]:
     out.update(summary(result))
     out["slicing"] = result or None
     out["print"] = job.print_result
+    out["stopped_at"] = stopped
     out["events"] = [{"at": iso_utc(at), "state": state, "note": note}
                      for at, state, note in events]
     return out
+
+
+def stopped_at(gcode: Path, lines_done: int) -> dict[str, Any]:
+    """How far a print got: ``{line, lines_total, command, layer, z_mm}``.
+
+    ``line`` is the last job line the printer acknowledged (the host numbers
+    the file's commands from 1, comments and blank lines dropped, as
+    :func:`daemon.link.host.load_job` does) and ``command`` that line;
+    ``layer`` is the layer it belongs to (the last ``;LAYER:n`` comment
+    before it, else the count of ``;LAYER_CHANGE`` comments; None when the
+    file marks no layers) and ``z_mm`` the nozzle height then (the last
+    ``G0``/``G1`` Z, relative moves added up; None before any).
+    """
+    count = 0
+    layer: int | None = None
+    changes = 0
+    z_mm: float | None = None
+    relative = False
+    command = None
+    with open(gcode, encoding="utf-8", errors="replace") as lines:
+        for raw in lines:
+            text = raw.strip()
+            if text.startswith(";"):
+                if count >= lines_done:
+                    continue
+                upper = text.upper()
+                if upper.startswith(";LAYER:"):
+                    try:
+                        layer = int(text[7:].strip())
+                    except ValueError:
+                        pass
+                elif upper.startswith(";LAYER_CHANGE"):
+                    changes += 1
+                continue
+            cmd = protocol.clean_command(raw)
+            if not cmd:
+                continue
+            count += 1
+            if count > lines_done:
+                continue        # counted for lines_total only
+            command = cmd
+            if "Z" not in cmd.upper() and cmd[:3].upper() not in ("G90", "G91", "G28"):
+                continue        # neither a Z move, a homing nor a change of mode
+            code, words = protocol.command_words(cmd)
+            if code == "G90":
+                relative = False
+            elif code == "G91":
+                relative = True
+            elif code in ("G0", "G1") and words.get("Z") is not None:
+                z_mm = (z_mm or 0.0) + words["Z"] if relative else words["Z"]
+            elif code == "G28":
+                z_mm = 0.0 if not words or "Z" in words else z_mm
+    if layer is None and changes:
+        layer = changes
+    return {"line": min(lines_done, count), "lines_total": count, "command": command,
+            "layer": layer, "z_mm": None if z_mm is None else round(z_mm, 4)}
+
+
+def describe_stop(stopped: dict[str, Any]) -> str:
+    """``stopped_at`` in words, for the one-line reason."""
+    text = f"the printer acknowledged line {stopped['line']} of {stopped['lines_total']}"
+    if stopped["layer"] is not None:
+        text += f", layer {stopped['layer']}"
+    if stopped["z_mm"] is not None:
+        text += f", Z {stopped['z_mm']:g} mm"
+    return text
 
 
 def summary(result: dict) -> dict[str, Any]:

@@ -11,9 +11,12 @@ socket's thread pauses, resumes and cancels through the slot.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -25,6 +28,9 @@ log = logging.getLogger("slicerd")
 
 # a printer that cannot be reached is tried again after this long
 LINK_RETRY_S = 10.0
+
+# a print's acknowledged line is written down at most this often (see print_file)
+PROGRESS_WRITE_S = 1.0
 
 # the printer's state between a print that ended and `slicerd ready`
 WAITING_FOR_BED_CLEAR = "waiting for bed clear"
@@ -86,10 +92,14 @@ class PrinterLink:
         return link
 
     def print_file(self, path: str, record_to: Path | None = None,
-                   on_progress: Callable[[float], None] | None = None) -> dict:
+                   on_progress: Callable[[float], None] | None = None,
+                   progress_to: Path | None = None) -> dict:
         """Stream one G-code file; the print result as a dict (``state`` is
         done, failed, interrupted or cancelled). ``on_progress(percent)`` is
-        called every ``serial.progress_interval_s``."""
+        called every ``serial.progress_interval_s``; ``progress_to`` gets the
+        last line the printer acknowledged (``{"lines_done", "lines_total"}``,
+        JSON, replaced at most every ``PROGRESS_WRITE_S``) so that a print cut
+        off by a kill still tells how far it got."""
         from gcode.errors import InputError
 
         with self._lock:
@@ -102,9 +112,8 @@ class PrinterLink:
             # stays in memory once it has ended
             self.virtual.record_to(record_to)
         try:
-            callback = None if on_progress is None else (
-                lambda progress: on_progress(progress.percent or 0.0))
-            result = self.host.stream(path, callback).as_dict()
+            result = self.host.stream(path, _progress_callback(on_progress, progress_to)
+                                      ).as_dict()
         except InputError as exc:
             result = {"state": "failed", "message": str(exc)}
         finally:
@@ -140,6 +149,28 @@ class PrinterLink:
         finally:
             if self.virtual is not None:
                 self.virtual.stop()
+
+
+def _progress_callback(on_progress: Callable[[float], None] | None,
+                       progress_to: Path | None):
+    """The host's progress callback: ``on_progress(percent)`` and the
+    acknowledged line written to ``progress_to`` (None when neither)."""
+    if on_progress is None and progress_to is None:
+        return None
+    written = [-math.inf, -1]       # when, and the line written then
+
+    def callback(progress) -> None:
+        if on_progress is not None:
+            on_progress(progress.percent or 0.0)
+        now = time.monotonic()
+        if progress_to is not None and progress.lines_done != written[1] and (
+                now - written[0] >= PROGRESS_WRITE_S or progress.state != "printing"):
+            written[:] = [now, progress.lines_done]
+            tmp = progress_to.with_name(progress_to.name + ".tmp")
+            tmp.write_text(json.dumps({"lines_done": progress.lines_done,
+                                       "lines_total": progress.lines_total}))
+            os.replace(tmp, progress_to)    # whole or absent after a kill
+    return callback
 
 
 class PrinterSlot:
@@ -216,9 +247,11 @@ class PrinterSlot:
         return True
 
     def print_job(self, job_id: int, gcode_path: str, record_to: Path,
-                  on_progress: Callable[[float], None] | None = None) -> dict:
+                  on_progress: Callable[[float], None] | None = None,
+                  progress_to: Path | None = None) -> dict:
         """Print one job's G-code on the open link, its accepted commands
-        recorded to ``record_to``; the print result (``state``: done, failed,
+        recorded to ``record_to`` and its acknowledged line to
+        ``progress_to``; the print result (``state``: done, failed,
         interrupted or cancelled). An internal error fails the print and
         drops the link."""
         self.job_id = job_id
@@ -226,9 +259,10 @@ class PrinterSlot:
             if self.paused:
                 self.link.pause()
             record_to.parent.mkdir(exist_ok=True)
-            if on_progress is None:
-                return self.link.print_file(gcode_path, record_to)
-            return self.link.print_file(gcode_path, record_to, on_progress=on_progress)
+            extra = {name: value for name, value in (("on_progress", on_progress),
+                                                     ("progress_to", progress_to))
+                     if value is not None}
+            return self.link.print_file(gcode_path, record_to, **extra)
         except Exception as exc:
             log.exception("job %d: printing failed", job_id)
             self.disconnect()

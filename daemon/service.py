@@ -634,7 +634,8 @@ class Service:
                 self._emit("progress", job, progress_percent=round(passed[0] * step, 6))
 
         result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job),
-                                on_progress if step > 0 and self.notifier.enabled else None)
+                                on_progress if step > 0 and self.notifier.enabled else None,
+                                progress_to=self.outcomes.print_progress(job))
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":

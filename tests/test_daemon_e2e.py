@@ -302,7 +302,9 @@ def test_kill9_during_print_then_restart_marks_it_interrupted(tmp_path, daemons)
     d = daemons(tmp_path, config(time_scale=0.05)).start()
     shutil.copy(SAMPLE, d.inbox / "part.stl")
     d.wait_for(lambda: any(p["state"] == "printing" and (p.get("progress") or {}).get(
-        "lines_done", 0) > 5 for p in d.status()["printers"]), 60, "the print to be under way")
+        "lines_done", 0) > 60 for p in d.status()["printers"]), 60, "the print to be under way")
+    seen = d.status()["printers"][0]["progress"]["lines_done"]
+    time.sleep(1.5)                       # written down at least once since (every 1 s)
     d.kill9()
     (tmp_path / "work" / "virtual-vp.log").unlink(missing_ok=True)
     d.start()
@@ -315,6 +317,32 @@ def test_kill9_during_print_then_restart_marks_it_interrupted(tmp_path, daemons)
     assert rec["state"] == "interrupted"
     reason = (found["failed/part"] / "part.error.txt").read_text()
     assert "interrupted" in reason and "not restarted" in reason
+    assert reason.startswith("part.stl: ") and rec["reason"].startswith("part.stl: ")
+    # what a user needs to judge the part on the bed: the G-code, the printer's
+    # record and the last line it acknowledged, with its layer and Z
+    folder = found["failed/part"]
+    commands = load_job(folder / "part.gcode")
+    executed = accepted_commands(folder / "part.printer.log")
+    assert executed == commands[:len(executed)]             # a prefix of the job, in order
+    stop = rec["stopped_at"]
+    assert seen <= stop["line"] < stop["lines_total"] == len(commands)
+    assert stop["command"] == commands[stop["line"] - 1]
+    layer, z_mm, count = None, None, 0      # the slow way: the file's comments and Z words
+    for raw in (folder / "part.gcode").read_text().splitlines():
+        if raw.startswith(";LAYER:"):
+            layer = int(raw[7:])
+        command = raw.split(";")[0].strip()
+        if not command:
+            continue
+        count += 1
+        if command.startswith(("G0 ", "G1 ")) and " Z" in command:
+            z_mm = float(command.split(" Z")[1].split()[0])
+        elif command == "G28":
+            z_mm = 0.0
+        if count == stop["line"]:
+            break
+    assert layer is not None and (stop["layer"], stop["z_mm"]) == (layer, z_mm)
+    assert f"line {stop['line']} of {stop['lines_total']}, layer {layer}, Z {z_mm:g} mm" in reason
     session = tmp_path / "work" / "virtual-vp.log"
     assert not session.exists() or not [l for l in session.read_text().splitlines()
                                         if l.startswith("N") and not l.startswith("N0 ")]

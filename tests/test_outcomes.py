@@ -253,3 +253,65 @@ def test_a_failed_move_is_raised_and_keeps_the_staged_outcome_for_another_try(tr
     assert tree.deliver(replace(job, outcome_path=str(tree.remembered[0]))) == tree.remembered[0]
     assert listing(tree.root / "done" / "cube") == ["cube.json", "cube.stl"]
     assert not tree.outcomes.job_dir(job.id).exists()
+
+
+# -- a print that did not end done (issue 14, item 6) ---------------------------------
+
+LAYERED = """; a header comment
+G28 ; home
+G90
+G1 Z5 F600
+;LAYER_CHANGE
+;Z:0.2
+;LAYER:0
+G1 Z0.2 F600
+G1 X10 Y10 E1
+G1 X20 Y10 E1
+;LAYER_CHANGE
+;Z:0.4
+;LAYER:1
+G1 Z0.8 ; hop
+G1 Z0.4
+G1 X10 Y20 E1
+G91
+G1 Z1.5
+G90
+M84
+"""
+
+
+def test_stopped_at_names_the_line_its_layer_and_the_height_reached(tmp_path):
+    from daemon.outcomes import stopped_at
+
+    gcode = tmp_path / "p.gcode"
+    gcode.write_text(LAYERED)
+    # the host's numbering: line n is the n-th command, comments and blanks dropped
+    expect = {0: (None, None, None), 1: ("G28", None, 0.0), 3: ("G1 Z5 F600", None, 5.0),
+              4: ("G1 Z0.2 F600", 0, 0.2), 6: ("G1 X20 Y10 E1", 0, 0.2),
+              7: ("G1 Z0.8", 1, 0.8), 9: ("G1 X10 Y20 E1", 1, 0.4),
+              11: ("G1 Z1.5", 1, 1.9), 13: ("M84", 1, 1.9)}
+    for line, (command, layer, z_mm) in expect.items():
+        assert stopped_at(gcode, line) == {"line": line, "lines_total": 13, "command": command,
+                                           "layer": layer, "z_mm": z_mm}, line
+
+
+def test_an_interrupted_print_keeps_its_gcode_printer_log_and_how_far_it_got(tree):
+    job = tree.job("part.stl", J.INTERRUPTED,
+                   reason="part.stl: print interrupted: the daemon stopped while printing")
+    job_dir = tree.outcomes.job_dir(job.id)
+    job_dir.mkdir(parents=True)
+    (job_dir / "part.a1.gcode").write_text(LAYERED)
+    tree.outcomes.printer_log(job).write_text("N0 M110 N0\nN1 G28\n")
+    # a kill cut the print off: no print result, only the line written down as it went
+    tree.outcomes.print_progress(job).write_text('{"lines_done": 9, "lines_total": 13}')
+    target = tree.deliver(replace(job, gcode_path=str(job_dir / "part.a1.gcode")))
+    assert target == tree.root / "failed" / "part"
+    assert listing(target) == ["part.error.txt", "part.gcode", "part.json", "part.printer.log",
+                               "part.stl"]
+    assert (target / "part.gcode").read_text() == LAYERED
+    rec = json.loads((target / "part.json").read_text())
+    assert rec["stopped_at"] == {"line": 9, "lines_total": 13, "command": "G1 X10 Y20 E1",
+                                 "layer": 1, "z_mm": 0.4}
+    assert (target / "part.error.txt").read_text() == (
+        "part.stl: print interrupted: the daemon stopped while printing; the printer "
+        "acknowledged line 9 of 13, layer 1, Z 0.4 mm\n")

@@ -97,6 +97,8 @@ from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
 
 _TIOCPKT_FLUSHREAD = 1
+# the logs are written through at least this often while commands run (and when idle)
+_LOG_FLUSH_S = 0.5
 # The line checker's refusal (Marlin's words) -> the check that refused it.
 _OUTCOMES = {protocol.ERR_LINE_NUMBER: LINE_NUMBER, protocol.ERR_CHECKSUM: CHECKSUM,
              protocol.ERR_NO_CHECKSUM: NO_CHECKSUM, ERR_NO_LINE_NUMBER: NO_LINE_NUMBER}
@@ -170,6 +172,7 @@ class VirtualPrinter:
         self._log_file = None
         self._record_file = None        # record_to(): a job's record, written as it runs
         self._keep_accepted = keep_accepted
+        self._flush_due = 0.0
         self._accepted: list[str] = []
         self._faults = Faults.from_options(options)
         self._cond = threading.Condition()
@@ -360,6 +363,10 @@ class VirtualPrinter:
             sink = self._record_file if self._record_file is not None else self._log_file
             if sink is not None:
                 sink.write(entry + "\n")
+                now = time.monotonic()
+                if now >= self._flush_due:      # a kill of the process loses little
+                    self._flush_due = now + _LOG_FLUSH_S
+                    sink.flush()
 
     def _flush_logs_locked(self) -> None:
         for sink in (self._log_file, self._record_file):
