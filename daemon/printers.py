@@ -29,6 +29,9 @@ log = logging.getLogger("slicerd")
 # a printer that cannot be reached is tried again after this long
 LINK_RETRY_S = 10.0
 
+# an idle printer's temperatures are read this often (autoreport or M105)
+IDLE_TEMPERATURE_S = 2.0
+
 # a print's acknowledged line is written down at most this often (see print_file)
 PROGRESS_WRITE_S = 1.0
 
@@ -137,11 +140,20 @@ class PrinterLink:
         from daemon.worker import to_jsonable
 
         progress = self.host.progress
+        ages = self.host.temperature_ages_s
+        temperatures = {name: dict(to_jsonable(reading), age_s=round(ages[name], 1)
+                                   if name in ages else None)
+                        for name, reading in self.host.temperatures.items()}
         return {"progress": {"state": progress.state, "lines_done": progress.lines_done,
                              "lines_total": progress.lines_total, "percent": progress.percent,
                              "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
                              "resends": progress.resends, "timeouts": progress.timeouts},
-                "temperatures": to_jsonable(dict(self.host.temperatures))}
+                "temperatures": temperatures}
+
+    def poll_temperatures(self) -> None:
+        """Between prints: read the printer's temperatures (autoreport or
+        M105, see :meth:`daemon.link.host.PrintHost.poll_temperatures`)."""
+        self.host.poll_temperatures()
 
     def close(self) -> None:
         try:
@@ -269,6 +281,20 @@ class PrinterSlot:
             return {"state": "failed", "message": f"internal error: {exc}"}
         finally:
             self.job_id = None
+
+    def read_temperatures(self) -> None:
+        """Between prints, on an open link: fresh temperatures for status. A
+        link that is gone is dropped (the next job opens a new one)."""
+        from daemon.link.host import HostError
+
+        if self.link is None or self.job_id is not None:
+            return
+        try:
+            self.link.poll_temperatures()
+        except (HostError, OSError) as exc:
+            log.warning("printer %s: lost while idle (%s); reconnecting for the next job",
+                        self.name, one_line(str(exc)))
+            self.disconnect()
 
     def set_paused(self, paused: bool) -> None:
         """Pause or resume: the current print, and the printer between jobs

@@ -57,7 +57,8 @@ from daemon.control import ControlServer
 from daemon.jobs import Job, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
-from daemon.printers import LINK_RETRY_S, WAITING_FOR_BED_CLEAR, PrinterSlot
+from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR,
+                             PrinterSlot)
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, job_config, read_sidecar
 from daemon.queueing import queue_rows, retry_job
@@ -590,7 +591,12 @@ class Service:
 
     def _printer_loop(self, slot: PrinterSlot) -> None:
         retry_at = 0.0
+        read_at = 0.0
         while True:
+            if slot.link is not None and time.monotonic() >= read_at:
+                # an idle printer's temperatures stay fresh (status shows their age)
+                read_at = time.monotonic() + IDLE_TEMPERATURE_S
+                slot.read_temperatures()
             with self._cv:
                 if self._stopping.is_set():
                     return

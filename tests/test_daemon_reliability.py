@@ -112,3 +112,33 @@ def test_an_outcome_that_cannot_be_written_is_shown_and_delivered_once_it_can(
 def _status_cli(d) -> list[str]:
     from test_daemon_e2e import _slicerd
     return _slicerd() + ["status", "--config", str(d.config)]
+
+
+# -- item 7: an idle printer's temperatures stay fresh ---------------------------------
+
+def test_an_idle_printer_shows_fresh_temperatures_with_their_age(tmp_path, daemons):
+    """The job heats the hotend to 60 C and switches it off as its last line:
+    the last reading of the job says about 60 C. Idle, the hotend cools (at 1
+    C per simulated second, 20 C/s at time scale 0.05): status must follow it
+    down to near ambient, each reading a few seconds old at most."""
+    d = daemons(tmp_path, config(time_scale=0.05)).start()
+    (d.inbox / "heat.gcode").write_text("M104 S60\nM109 S60\nG28\nG1 X10 Y10 F3000\n"
+                                        "M104 S0\n")
+    d.wait_outcomes(1, 30)
+    assert list(outcomes(tmp_path)) == ["done/heat"]
+
+    def cooled():
+        printer = d.status()["printers"][0]
+        hotend = (printer.get("temperatures") or {}).get("T")
+        return printer if printer["state"] == "idle" and hotend and hotend["target_c"] == 0 \
+            and hotend["actual_c"] < 35 else None
+
+    printer = d.wait_for(cooled, 15, "an idle status with the hotend cooled down")
+    assert 0 <= printer["temperatures"]["T"]["age_s"] <= 5, printer["temperatures"]
+    time.sleep(4)           # still read while idle: the ages stay small
+    temps = d.status()["printers"][0]["temperatures"]
+    assert all(0 <= t["age_s"] <= 5 for t in temps.values()), temps
+    shown = subprocess.run(_status_cli(d), cwd=tmp_path, capture_output=True, text=True,
+                           timeout=30).stdout
+    assert " s ago)" in shown and "T:" in shown, shown
+    assert d.stop() == 0

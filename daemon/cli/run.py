@@ -166,6 +166,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         if temps:
             line += ", " + " ".join(
                 f"{k}:{v.get('actual_c', 0):.0f}/{(v.get('target_c') or 0):.0f}"
+                + (f" ({v['age_s']:.0f} s ago)" if v.get("age_s") is not None else "")
                 for k, v in temps.items())
         print(line)
     _print_jobs(status)

@@ -14,6 +14,8 @@ mode=None)``
         streaming loop through a pipe.
     ``progress`` (property) a :class:`Progress` snapshot: lines, bytes,
         percent, ETA, state and the last parsed temperatures.
+    ``poll_temperatures()``  between jobs: read the autoreports, or ask with
+        ``M105``; ``temperature_ages_s`` how old each reading is.
     ``close()``  close the port (idempotent). Usable as a context manager.
 ``load_job(job) -> list[str]``  the commands of a G-code file or lines
     (comments and blanks dropped); :class:`gcode.errors.InputError` for a file
@@ -66,6 +68,7 @@ Flow control is an explicit state machine, :class:`daemon.link.window.Window`
 from __future__ import annotations
 
 import logging
+import math
 import os
 import select
 import stat
@@ -221,6 +224,8 @@ class PrintHost:
         self._cancel_req = False
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
+        self._temps_at: dict[str, float] = {}       # when each was read (monotonic)
+        self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
         self._reset_job_counters([])
 
@@ -258,6 +263,26 @@ class PrintHost:
     def temperatures(self) -> dict[str, protocol.Temperature]:
         with self._lock:
             return dict(self._temps)
+
+    @property
+    def temperature_ages_s(self) -> dict[str, float]:
+        """Seconds since each reading of :attr:`temperatures` was read."""
+        now = time.monotonic()
+        with self._lock:
+            return {name: now - at for name, at in self._temps_at.items()}
+
+    def poll_temperatures(self, timeout_s: float = 1.0) -> None:
+        """Between jobs (never while :meth:`stream` runs): read the reports
+        of M155 autoreport, or ask with ``M105`` when there is none (or its
+        reports stopped: a board that reset forgets M155); the readings go to
+        :attr:`temperatures`. :class:`HostError` when the port is gone."""
+        if self._ser is None:
+            raise HostError(f"serial port {self.port_path}: not connected")
+        newest_s = min(self.temperature_ages_s.values(), default=math.inf)
+        fresh = self._autoreport and newest_s < 2 * self.settings.autoreport_interval_s + 1
+        if not fresh:
+            self._write_or_fail("M105")
+        self._await_ok(time.monotonic() + (0.05 if fresh else timeout_s))
 
     def close(self) -> None:
         """Close the port (and the wake pipe); connect() or stream() opens it again."""
@@ -363,7 +388,8 @@ class PrintHost:
                     break
             if firmware:
                 break
-        if caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0:
+        self._autoreport = bool(caps.get("AUTOREPORT_TEMP") and s.autoreport_interval_s > 0)
+        if self._autoreport:
             self._write_or_fail(f"M155 S{s.autoreport_interval_s}")
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
@@ -648,8 +674,10 @@ class PrintHost:
 
     def _note_temperatures(self, reply: protocol.Reply) -> None:
         if reply.temperatures:
+            now = time.monotonic()
             with self._lock:
                 self._temps.update(reply.temperatures)
+                self._temps_at.update(dict.fromkeys(reply.temperatures, now))
 
     # safe stop
     def _safe_stop(self) -> None:
