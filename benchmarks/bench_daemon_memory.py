@@ -70,6 +70,8 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=10)
     parser.add_argument("--lines", type=int, default=888_000)
     args = parser.parse_args()
+    # a SIGTERM (a run stopped early) still stops the daemon and removes the folder
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(1))
     root = Path(tempfile.mkdtemp(prefix="slicerd-bench-mem-"))
     try:
         (root / "slicerd.yaml").write_text(
