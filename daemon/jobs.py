@@ -11,6 +11,10 @@ job is ``done`` once sliced. Every change is one transaction that updates the
 job row and appends an ``events`` row (timestamp, state, note), so the history
 of a job is kept with its timestamps, printer and reason.
 
+An ended job whose outcome folder could not be written keeps the state it
+ended in and a ``delivery_error`` (one line) until the service has put it in
+place; meanwhile it shows as ``delivering`` (:attr:`Job.shown_state`).
+
 Restart recovery (:meth:`JobStore.recover`): work cut off before printing is
 queued again (``attempts`` counts the starts); a job cut off while
 ``printing`` becomes ``interrupted`` and is never restarted by itself, because

@@ -13,7 +13,10 @@ in place is not replaced.
 Outcome folders: ``done/NAME/`` holds ``NAME.gcode``, ``NAME.json`` and the
 file as dropped; ``failed/NAME/`` holds ``NAME.error.txt`` (one line),
 ``NAME.json`` and the file as dropped. With a virtual printer both hold the
-commands the printer accepted, ``NAME.printer.log``. NAME is the file's stem
+commands the printer accepted, ``NAME.printer.log``. A print that started and
+did not end done also keeps its ``NAME.gcode`` in ``failed/NAME/``, and how
+far it got (:func:`stopped_at`: ``stopped_at`` in ``NAME.json``, and the
+reason's end). NAME is the file's stem
 made safe (:func:`safe_stem`); when taken, ``NAME-<job id>``
 (:func:`reserve`).
 
