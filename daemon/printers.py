@@ -11,6 +11,7 @@ socket's thread pauses, resumes and cancels through the slot.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import math
@@ -123,6 +124,7 @@ class PrinterLink:
             if recording:
                 self.virtual.wait_drained(timeout_s=10.0)
                 self.virtual.record_to(None)
+            trim_heap()
         return result
 
     def pause(self) -> None:
@@ -161,6 +163,26 @@ class PrinterLink:
         finally:
             if self.virtual is not None:
                 self.virtual.stop()
+
+
+def trim_heap() -> None:
+    """Give the heap's free pages back to the system (glibc ``malloc_trim``).
+
+    A print builds and frees a whole job's lines (a bunny-sized job: ~900,000
+    strings) in the printer thread; glibc keeps freed memory in that thread's
+    malloc arena, fragmented, and the daemon's resident size would creep up
+    job after job. Without glibc this does nothing."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(None).malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
 
 
 def _progress_callback(on_progress: Callable[[float], None] | None,
