@@ -11,9 +11,13 @@ socket's thread pauses, resumes and cancels through the slot.
 
 from __future__ import annotations
 
+import ctypes
+import json
 import logging
+import math
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -25,6 +29,12 @@ log = logging.getLogger("slicerd")
 
 # a printer that cannot be reached is tried again after this long
 LINK_RETRY_S = 10.0
+
+# an idle printer's temperatures are read this often (autoreport or M105)
+IDLE_TEMPERATURE_S = 2.0
+
+# a print's acknowledged line is written down at most this often (see print_file)
+PROGRESS_WRITE_S = 1.0
 
 # the printer's state between a print that ended and `slicerd ready`
 WAITING_FOR_BED_CLEAR = "waiting for bed clear"
@@ -41,8 +51,10 @@ class PrinterLink:
     (:class:`daemon.link.virtual_printer.VirtualPrinter`).
 
     With a virtual printer each job's accepted commands (the printer's own
-    record, ``N<n> <command>``) are kept beside its outcome as
-    ``NAME.printer.log``; the whole session's go to ``WORK/virtual-NAME.log``.
+    record, ``N<n> <command>``) are written, as they run, to the job's
+    ``NAME.printer.log`` (kept beside its outcome); what it runs between jobs
+    (the handshake, idle temperature reads) goes to ``WORK/virtual-NAME.log``.
+    Nothing of it is held in memory, whatever the number of jobs.
     """
 
     def __init__(self, entry: PrinterEntry, host, virtual=None):
@@ -63,7 +75,8 @@ class PrinterLink:
             from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
             virtual = VirtualPrinter(PrinterOptions(time_scale=entry.virtual_time_scale),
-                                     log_path=work / f"virtual-{entry.name}.log")
+                                     log_path=work / f"virtual-{entry.name}.log",
+                                     keep_accepted=False)
             port = virtual.start()
             log.info("printer %s: virtual Marlin printer on %s (time scale %g)", entry.name,
                      port, entry.virtual_time_scale)
@@ -83,27 +96,35 @@ class PrinterLink:
         return link
 
     def print_file(self, path: str, record_to: Path | None = None,
-                   on_progress: Callable[[float], None] | None = None) -> dict:
+                   on_progress: Callable[[float], None] | None = None,
+                   progress_to: Path | None = None) -> dict:
         """Stream one G-code file; the print result as a dict (``state`` is
         done, failed, interrupted or cancelled). ``on_progress(percent)`` is
-        called every ``serial.progress_interval_s``."""
+        called every ``serial.progress_interval_s``; ``progress_to`` gets the
+        last line the printer acknowledged (``{"lines_done", "lines_total"}``,
+        JSON, replaced at most every ``PROGRESS_WRITE_S``) so that a print cut
+        off by a kill still tells how far it got."""
         from gcode.errors import InputError
 
         with self._lock:
             if self._cancel_pending:
                 self._cancel_pending = False
                 return {"state": "cancelled", "message": "cancelled before the first line"}
-        start = len(self.virtual.accepted_log) if self.virtual is not None else 0
+        recording = self.virtual is not None and record_to is not None
+        if recording:
+            # streamed to the job's file as the printer runs it: nothing of a job
+            # stays in memory once it has ended
+            self.virtual.record_to(record_to)
         try:
-            callback = None if on_progress is None else (
-                lambda progress: on_progress(progress.percent or 0.0))
-            result = self.host.stream(path, callback).as_dict()
+            result = self.host.stream(path, _progress_callback(on_progress, progress_to)
+                                      ).as_dict()
         except InputError as exc:
             result = {"state": "failed", "message": str(exc)}
-        if self.virtual is not None and record_to is not None:
-            self.virtual.wait_drained(timeout_s=10.0)
-            accepted = self.virtual.accepted_log[start:]
-            record_to.write_text("".join(line + "\n" for line in accepted), encoding="ascii")
+        finally:
+            if recording:
+                self.virtual.wait_drained(timeout_s=10.0)
+                self.virtual.record_to(None)
+            trim_heap()
         return result
 
     def pause(self) -> None:
@@ -121,11 +142,20 @@ class PrinterLink:
         from daemon.worker import to_jsonable
 
         progress = self.host.progress
+        ages = self.host.temperature_ages_s
+        temperatures = {name: dict(to_jsonable(reading), age_s=round(ages[name], 1)
+                                   if name in ages else None)
+                        for name, reading in self.host.temperatures.items()}
         return {"progress": {"state": progress.state, "lines_done": progress.lines_done,
                              "lines_total": progress.lines_total, "percent": progress.percent,
                              "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
                              "resends": progress.resends, "timeouts": progress.timeouts},
-                "temperatures": to_jsonable(dict(self.host.temperatures))}
+                "temperatures": temperatures}
+
+    def poll_temperatures(self) -> None:
+        """Between prints: read the printer's temperatures (autoreport or
+        M105, see :meth:`daemon.link.host.PrintHost.poll_temperatures`)."""
+        self.host.poll_temperatures()
 
     def close(self) -> None:
         try:
@@ -133,6 +163,48 @@ class PrinterLink:
         finally:
             if self.virtual is not None:
                 self.virtual.stop()
+
+
+def trim_heap() -> None:
+    """Give the heap's free pages back to the system (glibc ``malloc_trim``).
+
+    A print builds and frees a whole job's lines (a bunny-sized job: ~900,000
+    strings) in the printer thread; glibc keeps freed memory in that thread's
+    malloc arena, fragmented, and the daemon's resident size would creep up
+    job after job. Without glibc this does nothing."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(None).malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
+
+
+def _progress_callback(on_progress: Callable[[float], None] | None,
+                       progress_to: Path | None):
+    """The host's progress callback: ``on_progress(percent)`` and the
+    acknowledged line written to ``progress_to`` (None when neither)."""
+    if on_progress is None and progress_to is None:
+        return None
+    written = [-math.inf, -1]       # when, and the line written then
+
+    def callback(progress) -> None:
+        if on_progress is not None:
+            on_progress(progress.percent or 0.0)
+        now = time.monotonic()
+        if progress_to is not None and progress.lines_done != written[1] and (
+                now - written[0] >= PROGRESS_WRITE_S or progress.state != "printing"):
+            written[:] = [now, progress.lines_done]
+            tmp = progress_to.with_name(progress_to.name + ".tmp")
+            tmp.write_text(json.dumps({"lines_done": progress.lines_done,
+                                       "lines_total": progress.lines_total}))
+            os.replace(tmp, progress_to)    # whole or absent after a kill
+    return callback
 
 
 class PrinterSlot:
@@ -209,9 +281,11 @@ class PrinterSlot:
         return True
 
     def print_job(self, job_id: int, gcode_path: str, record_to: Path,
-                  on_progress: Callable[[float], None] | None = None) -> dict:
+                  on_progress: Callable[[float], None] | None = None,
+                  progress_to: Path | None = None) -> dict:
         """Print one job's G-code on the open link, its accepted commands
-        recorded to ``record_to``; the print result (``state``: done, failed,
+        recorded to ``record_to`` and its acknowledged line to
+        ``progress_to``; the print result (``state``: done, failed,
         interrupted or cancelled). An internal error fails the print and
         drops the link."""
         self.job_id = job_id
@@ -219,15 +293,30 @@ class PrinterSlot:
             if self.paused:
                 self.link.pause()
             record_to.parent.mkdir(exist_ok=True)
-            if on_progress is None:
-                return self.link.print_file(gcode_path, record_to)
-            return self.link.print_file(gcode_path, record_to, on_progress=on_progress)
+            extra = {name: value for name, value in (("on_progress", on_progress),
+                                                     ("progress_to", progress_to))
+                     if value is not None}
+            return self.link.print_file(gcode_path, record_to, **extra)
         except Exception as exc:
             log.exception("job %d: printing failed", job_id)
             self.disconnect()
             return {"state": "failed", "message": f"internal error: {exc}"}
         finally:
             self.job_id = None
+
+    def read_temperatures(self) -> None:
+        """Between prints, on an open link: fresh temperatures for status. A
+        link that is gone is dropped (the next job opens a new one)."""
+        from daemon.link.host import HostError
+
+        if self.link is None or self.job_id is not None:
+            return
+        try:
+            self.link.poll_temperatures()
+        except (HostError, OSError) as exc:
+            log.warning("printer %s: lost while idle (%s); reconnecting for the next job",
+                        self.name, one_line(str(exc)))
+            self.disconnect()
 
     def set_paused(self, paused: bool) -> None:
         """Pause or resume: the current print, and the printer between jobs

@@ -166,6 +166,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         if temps:
             line += ", " + " ".join(
                 f"{k}:{v.get('actual_c', 0):.0f}/{(v.get('target_c') or 0):.0f}"
+                + (f" ({v['age_s']:.0f} s ago)" if v.get("age_s") is not None else "")
                 for k, v in temps.items())
         print(line)
     _print_jobs(status)
@@ -176,7 +177,8 @@ def _print_jobs(status: dict) -> None:
     if status["queue"]:
         print("queue:")
         for j in status["queue"]:
-            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}")
+            why = f"  {j['delivery_error']}" if j.get("delivery_error") else ""
+            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}{why}")
     else:
         print("queue: empty")
     if status["recent"]:
