@@ -5,8 +5,15 @@ imports it but ``python -m daemon.cli`` and the ``slicerd`` script.
 
 Each subcommand lives in a module with a ``register(subparsers, common)``
 function; ``common`` is the parent parser carrying ``--config`` and ``--set``.
-User errors (:class:`gcode.errors.InputError`, :class:`daemon.config.ConfigError`)
-print one line on stderr and exit 2; nothing else is caught here.
+User errors (:class:`gcode.errors.InputError`, :class:`daemon.config.ConfigError`,
+a :class:`PermissionError` on a path) print one line on stderr and exit 2;
+nothing else is caught here.
+
+Options that take numbers (``type=int``, ``type=float`` or :func:`numbers`)
+accept a negative value after a space: argparse alone reads
+``--direction -0.08,0.97,-0.24`` (or ``--layer-height -1e-3``) as an unknown
+option, so :class:`Parser` joins such a pair into ``--direction=-0.08,...``
+before parsing.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 
 # The matrix products here are thin ((k, 3) x (3, s)); BLAS threads only add
@@ -37,6 +45,53 @@ COMMAND_MODULES = (
 )
 
 
+# a negative number or a comma-separated list of numbers starting with one
+_NEGATIVE = re.compile(r"^-(?:\d|\.\d|inf|nan)", re.IGNORECASE)
+
+NEGATIVE_HELP = ("an option's negative value may follow it (--direction -0.08,0.97,-0.24) or "
+                 "be joined to it with = (--direction=-0.08,0.97,-0.24)")
+
+
+def numbers(text: str) -> str:
+    """argparse ``type`` of an option whose value is a comma-separated list of
+    numbers (``X,Y,Z``): kept as text for the command's own check, and marked
+    as numeric so that a negative first number is read as the value."""
+    return text
+
+
+def _takes_numbers(action: argparse.Action) -> bool:
+    return action.option_strings and action.nargs is None and \
+        action.type in (int, float, numbers)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser that reads ``--opt -1.5`` and ``--opt -1,2,3`` as the
+    option with its value when ``--opt`` takes numbers (argparse reads only
+    plain negative numbers such as ``-1`` or ``-0.5`` that way). Subcommand
+    parsers are made of this class too."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(self._join_negative_values(args), namespace)
+
+    def _join_negative_values(self, args: list[str]) -> list[str]:
+        numeric = {option for action in self._actions if _takes_numbers(action)
+                   for option in action.option_strings}
+        out, i = [], 0
+        while i < len(args):
+            arg = args[i]
+            if arg == "--":
+                out.extend(args[i:])
+                break
+            if arg in numeric and i + 1 < len(args) and _NEGATIVE.match(args[i + 1]):
+                out.append(f"{arg}={args[i + 1]}")
+                i += 2
+                continue
+            out.append(arg)
+            i += 1
+        return out
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     """The profile named by ``--config`` with every ``--set`` applied."""
     path = getattr(args, "config", None) or getattr(args, "default_config", None)
@@ -44,7 +99,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def common_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     common.add_argument("--config", metavar="FILE",
                         help="profile YAML, or the name of a shipped one (default, paper); "
                              "default: the built-in default profile")
@@ -54,10 +109,11 @@ def common_parser() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="slicerd",
         description="Printer-integrated slicing daemon: picks the build direction and layer "
-                    "height (GSO), slices, writes Marlin G-code and streams it to a printer.")
+                    "height (GSO), slices, writes Marlin G-code and streams it to a printer.",
+        epilog=f"Every COMMAND takes --help. Numbers: {NEGATIVE_HELP}.")
     parser.add_argument("--version", action="version", version=f"slicerd {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     common = common_parser()
@@ -76,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except (InputError, ConfigError) as exc:
         print(f"slicerd: {exc}", file=sys.stderr)
+        return 2
+    except PermissionError as exc:
+        # a folder or file of another user (the daemon's 0700 work folder, ...)
+        what = f"{exc.filename}: " if exc.filename else ""
+        print(f"slicerd: {what}permission denied (it belongs to another user, or its mode "
+              f"does not let you in)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("slicerd: interrupted", file=sys.stderr)

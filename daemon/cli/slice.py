@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from daemon.cli import config_from_args
+from daemon.cli import config_from_args, numbers
 from daemon.config import Config
 from gcode.errors import InputError
 from gcode.mesh import load_mesh
@@ -52,8 +52,10 @@ def add_arguments(p) -> None:
     p.add_argument("--export-svg", metavar="OUT.svg",
                    help="write every layer's contours as SVG (bed coordinates, mm)")
     how = p.add_mutually_exclusive_group()
-    how.add_argument("--direction", metavar="X,Y,Z",
-                     help="build direction in model coordinates instead of optimising it")
+    how.add_argument("--direction", metavar="X,Y,Z", type=numbers,
+                     help="build direction in model coordinates instead of optimising it; "
+                          "a negative first component works as printed (--direction "
+                          "-0.08,0.97,-0.24), and so does --direction=-0.08,0.97,-0.24")
     how.add_argument("--no-optimize", action="store_true",
                      help="slice the model as it stands (direction +Z)")
     p.add_argument("--layer-height", metavar="MM", type=float,
