@@ -39,6 +39,11 @@ class ControlError(RuntimeError):
     """No daemon answers, or it refused the request: one line for the user."""
 
 
+class ControlRefused(ControlError):
+    """The socket is another user's: its folder or file does not let us in, or
+    the daemon closed the connection on our uid. Nothing to fall back on."""
+
+
 def _peer_uid(conn: socket.socket) -> int | None:
     try:
         creds = conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
@@ -164,7 +169,10 @@ def request(path: str | Path, message: dict[str, Any], timeout_s: float = 10.0) 
         except (FileNotFoundError, ConnectionRefusedError):
             raise ControlError(f"no slicerd is running (nothing answers on {path})") from None
         except PermissionError:
-            raise ControlError(f"not allowed to use {path} (it belongs to another user)") from None
+            raise ControlRefused(f"not allowed to use {path} (it belongs to another user; "
+                                 f"run slicerd as that user)") from None
+        except OSError as exc:      # not a socket, path too long, ...
+            raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
         sock.sendall(json.dumps(message).encode() + b"\n")
         data = b""
         while not data.endswith(b"\n"):
@@ -174,9 +182,26 @@ def request(path: str | Path, message: dict[str, Any], timeout_s: float = 10.0) 
             data += chunk
     except socket.timeout:
         raise ControlError(f"slicerd did not answer on {path} within {timeout_s:g} s") from None
+    except (ConnectionResetError, BrokenPipeError):
+        # the daemon closes a connection from another uid without a word
+        raise ControlRefused(f"slicerd on {path} closed the connection: it answers only its "
+                             f"own user (uid {_owner(path)}) and root") from None
+    except OSError as exc:
+        raise ControlError(f"lost the connection to slicerd on {path}: "
+                           f"{exc.strerror or exc}") from None
     finally:
         sock.close()
+    if not data:
+        raise ControlRefused(f"slicerd on {path} closed the connection without an answer (it "
+                             f"answers only its own user, uid {_owner(path)}, and root)")
     try:
         return json.loads(data.decode("utf-8"))
     except ValueError:
         raise ControlError(f"slicerd sent an unreadable reply on {path}") from None
+
+
+def _owner(path: Path) -> str:
+    try:
+        return str(path.stat().st_uid)
+    except OSError:
+        return "?"

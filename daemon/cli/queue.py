@@ -17,7 +17,7 @@ import datetime as dt
 import json
 import sys
 
-from daemon.control import ControlError, request
+from daemon.control import ControlError, ControlRefused, request
 
 
 def _command(subparsers, common, name: str, func, text: str, description: str,
@@ -97,9 +97,10 @@ def _store(args, *, readonly: bool):
     return JobStore(db, readonly=readonly)
 
 
-def _fail(message: str) -> int:
+def _fail(message, code: int = 1) -> int:
+    """One line on stderr; exit 2 for a daemon of another user (nothing to fall back on)."""
     print(f"slicerd: {message}", file=sys.stderr)
-    return 1
+    return 2 if isinstance(message, ControlRefused) else code
 
 
 def _done(args, reply: dict) -> int:
@@ -120,7 +121,7 @@ def cmd_queue(args: argparse.Namespace) -> int:
     try:
         reply = _ask(args, {"cmd": "queue"})
     except ControlError as exc:
-        return _fail(str(exc))
+        return _fail(exc)
     if reply is not None:
         if not reply.get("ok"):
             return _fail(reply.get("error", "failed"))
@@ -175,7 +176,7 @@ def _daemon_or_store(args, message: dict, offline) -> int:
     try:
         reply = _ask(args, message)
     except ControlError as exc:
-        return _fail(str(exc))
+        return _fail(exc)
     if reply is None:
         store = _store(args, readonly=False)
         if store is None:
@@ -183,7 +184,7 @@ def _daemon_or_store(args, message: dict, offline) -> int:
         try:
             reply = offline(store)
         except QueueError as exc:
-            return _fail(str(exc))
+            return _fail(exc)
         finally:
             store.close()
     return _done(args, reply)
@@ -202,7 +203,7 @@ def cmd_ready(args: argparse.Namespace) -> int:
     try:
         reply = request(_paths(args).socket, {"cmd": "ready", "printer": args.printer})
     except ControlError as exc:
-        return _fail(str(exc))
+        return _fail(exc)
     return _done(args, reply)
 
 

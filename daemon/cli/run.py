@@ -16,7 +16,7 @@ import signal
 import sys
 import time
 
-from daemon.control import ControlError, request
+from daemon.control import ControlError, ControlRefused, request
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
              logging.CRITICAL: 2}
@@ -103,11 +103,18 @@ def _offline_status(args, exc: ControlError) -> int:
     from daemon import jobs as J
     from daemon.jobs import JobStore
 
-    db = _paths(args).db
     print(f"slicerd: {exc}", file=sys.stderr)
-    if not db.exists():
-        return 1
-    store = JobStore(db, readonly=True)
+    if isinstance(exc, ControlRefused):
+        return 2                # another user's daemon: its job store is not ours to read
+    db = _paths(args).db
+    try:
+        if not db.exists():
+            return 1
+        store = JobStore(db, readonly=True)
+    except PermissionError:
+        print(f"slicerd: cannot read the job store {db}: permission denied (its folder "
+              f"belongs to another user)", file=sys.stderr)
+        return 2
     try:
         status = {"running": False, "queue": [j.summary() for j in store.list(states=J.ACTIVE)],
                   "recent": [j.summary() for j in store.recent(10) if j.state in J.TERMINAL],
@@ -127,7 +134,7 @@ def cmd_control(args: argparse.Namespace) -> int:
         reply = request(_socket_path(args), {"cmd": args.control, "job": args.job})
     except ControlError as exc:
         print(f"slicerd: {exc}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(exc, ControlRefused) else 1
     if not reply.get("ok"):
         print(f"slicerd: {reply.get('error')}", file=sys.stderr)
         return 1
