@@ -58,17 +58,20 @@ from daemon.jobs import Job, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
 from daemon.printers import LINK_RETRY_S, WAITING_FOR_BED_CLEAR, PrinterSlot
+from daemon.progress import EtaTracker, StepReporter, progress_line, read_time_marks
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, job_config, read_sidecar
 from daemon.queueing import queue_rows, retry_job
 from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
                             is_sidecar, sha256_nofollow)
-from daemon.worker import OK, CANCELLED, WorkRequest, Worker, check_gcode_file
+from daemon.worker import (KERNELS_SLOW_NOTE, OK, CANCELLED, WorkRequest, Worker,
+                           check_gcode_file)
 from gcode import SAMPLE_MODEL
 
 log = logging.getLogger("slicerd")
 
 MODEL_SUFFIXES = (".stl", ".obj", ".ply", ".3mf")
+PROGRESS_LOG_PERCENT = 10.0     # a log line per this much of a print
 GCODE_SUFFIXES = (".gcode", ".gco", ".g")
 
 
@@ -120,6 +123,7 @@ class Service:
         self._stop_prints = threading.Event()
         self._slicing_job: int | None = None
         self._slicing_stage: str | None = None
+        self._estimates: dict[str, Any] = {}    # printer -> its print's daemon.progress.Estimate
         self.started_at = time.time()
         self.store: JobStore | None = None
         self.worker: Worker | None = None
@@ -160,6 +164,7 @@ class Service:
                          "slicerd ready %s when it is clear", slot.name, slot.bed_wait["job"],
                          slot.name)
         self.worker = Worker(self.settings.job_timeout_s, self.settings.job_memory_mb)
+        threading.Thread(target=self._warm_up, name="kernels", daemon=True).start()
         self._spawn(self._slicer_loop, "slicer")
         for slot in self.printers:
             slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot)
@@ -169,6 +174,21 @@ class Service:
         self.control.start()
         names = ", ".join(f"{s.name} ({s.entry.port})" for s in self.printers) or "none (slice only)"
         log.info("slicerd running: pid %d, printers: %s, job store %s", os.getpid(), names, p.db)
+
+    def _warm_up(self) -> None:
+        """Say so once when the job children's kernels take long to load
+        (numba compiling them on the first run after an install)."""
+        said = []
+        state = self.worker.warm_up(lambda: (said.append(True), log.info(KERNELS_SLOW_NOTE)))
+        if state is None or not (said or state.get("compiled") or state.get("error")):
+            return
+        if state.get("error"):
+            log.warning("the optimizer's kernels could not be preloaded (%s); each job loads "
+                        "them itself", state["error"])
+        else:
+            log.info("the optimizer's kernels are %s (%.0f s); models are sliced now",
+                     "compiled and cached" if state.get("compiled") else "loaded",
+                     state.get("seconds", 0.0))
 
     def _spawn(self, target, name: str, *args) -> threading.Thread:
         thread = threading.Thread(target=self._guard, args=(target, name, *args), name=name,
@@ -194,9 +214,18 @@ class Service:
         if not first:
             how = "stop"
         if first:
-            log.info("stopping (%s): no new files or prints; current print: %s",
+            printing = [f"job {s.job_id} on {s.name}" for s in self.printers
+                        if s.job_id is not None]
+            doing = []
+            if printing:
+                doing.append(f"current print ({', '.join(printing)}): " +
+                             ("stopped safely" if how == "stop" else "finished first"))
+            if self._slicing_job is not None:
+                doing.append(f"job {self._slicing_job} (slicing) is queued again for the "
+                             f"next start")
+            log.info("stopping (%s): no new files or prints%s",
                      signal.Signals(signum).name if signum else "request",
-                     "stopped safely" if how == "stop" else "finished first")
+                     "; " + "; ".join(doing) if doing else "; nothing was printing")
         elif not self._stop_prints.is_set():
             log.info("second stop request: cancelling the current print")
         self._stopping.set()
@@ -548,9 +577,9 @@ class Service:
             if slot is None:
                 job = self.store.transition(job.id, J.DONE, gcode_path=str(gcode_path),
                                             result_json=result)
-                log.info("job %d %s: sliced in %.1f s (no printer): done", job.id,
-                         job.source_name, outcome.seconds)
                 self._finalize(job)
+                log.info("job %d %s: sliced in %.1f s (no printer): done%s", job.id,
+                         job.source_name, outcome.seconds, self._where(job))
                 self._emit("done", self.store.get(job.id))
             else:
                 self.store.transition(job.id, J.READY, gcode_path=str(gcode_path),
@@ -567,15 +596,18 @@ class Service:
             # cut off by a stop: slice again on the next start
             self.store.transition(job.id, J.QUEUED, note="stopped while slicing; queued again",
                                   gcode_path=None)
+            log.info("job %d %s: stopped while slicing; queued again for the next start",
+                     job.id, job.source_name)
         elif outcome.status == CANCELLED:
             job = self.store.transition(job.id, J.CANCELLED, reason=f"{job.source_name}: "
                                                                     f"cancelled while slicing")
+            log.info("job %d %s: cancelled while slicing", job.id, job.source_name)
             self._finalize(job)
             self._emit("cancelled", self.store.get(job.id))
         else:
             job = self.store.transition(job.id, J.FAILED, reason=outcome.reason)
-            log.warning("job %d failed: %s", job.id, job.reason)
             self._finalize(job)
+            log.warning("job %d failed: %s%s", job.id, job.reason, self._where(job))
             self._emit("failed", self.store.get(job.id))
 
     # -- printing ----------------------------------------------------------------
@@ -624,15 +656,20 @@ class Service:
         self._emit("printing", job)
         step = self.settings.progress_percent
         passed = [0]
+        show = self._progress_log(slot, job)
 
         def on_progress(percent: float) -> None:
+            show(percent)
             # one event per step crossed, each with its own percentage (0 < k * step < 100)
             while step > 0 and (passed[0] + 1) * step <= percent and (passed[0] + 1) * step < 100:
                 passed[0] += 1
                 self._emit("progress", job, progress_percent=round(passed[0] * step, 6))
 
-        result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job),
-                                on_progress if step > 0 and self.notifier.enabled else None)
+        try:
+            result = slot.print_job(job.id, job.gcode_path, self.outcomes.printer_log(job),
+                                    on_progress)
+        finally:
+            self._estimates.pop(slot.name, None)
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":
@@ -647,11 +684,11 @@ class Service:
         else:
             new, reason = J.FAILED, f"{job.source_name}: print failed: {message}"
         job = self.store.transition(job.id, new, reason=reason, print_json=json.dumps(result))
-        log.info("job %d %s: %s%s", job.id, job.source_name, new,
-                 f" ({reason})" if reason and new != J.DONE else
-                 f" in {result.get('seconds', 0):.1f} s")
         self._finalize(job)
         job = self.store.get(job.id)
+        log.info("job %d %s: %s%s%s", job.id, job.source_name, new,
+                 f" ({reason})" if reason and new != J.DONE else
+                 f" in {result.get('seconds', 0):.1f} s", self._where(job))
         self._emit(new, job)
         if result.get("link_lost"):
             slot.disconnect()
@@ -661,6 +698,36 @@ class Service:
             log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
                      slot.name, slot.name)
             self._emit(WAITING_FOR_BED_CLEAR, job)
+
+    def _progress_log(self, slot: PrinterSlot, job: Job):
+        """``show(percent)`` for the print's callback: a log line every
+        PROGRESS_LOG_PERCENT of the G-code's estimated time, with the layer and
+        an ETA from the G-code's own estimate (:mod:`daemon.progress`)."""
+        scale = slot.entry.virtual_time_scale if slot.entry.port == "virtual" else 1.0
+        tracker = EtaTracker(read_time_marks(job.gcode_path), scale)
+        steps = StepReporter(PROGRESS_LOG_PERCENT)
+        started = time.monotonic()
+
+        def show(percent: float) -> None:
+            total = tracker.marks.commands
+            estimate = tracker.update(int(round(percent * total / 100.0)),
+                                      time.monotonic() - started)
+            self._estimates[slot.name] = estimate
+            if steps.due(estimate.percent):
+                log.info("job %d %s: printing %s", job.id, job.source_name,
+                         progress_line(estimate))
+        return show
+
+    def _where(self, job: Job) -> str:
+        """``' -> done/NAME'``: where the job's outcome folder is (for the log)."""
+        job = self.store.get(job.id)
+        if not job.outcome_path:
+            return ""
+        path = Path(job.outcome_path)
+        try:
+            return f" -> {path.relative_to(Path.cwd())}"
+        except ValueError:
+            return f" -> {path}"
 
     def _eject(self, slot: PrinterSlot, job: Job) -> None:
         """Stream the printer's ``eject_gcode`` after ``job``; with
@@ -781,6 +848,11 @@ class Service:
     def status(self) -> dict[str, Any]:
         printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
                          bed_wait=slot.bed_wait) for slot in self.printers]
+        for p in printers:      # the ETA from the G-code's own estimate (daemon.progress)
+            estimate = self._estimates.get(p["name"])
+            if estimate is not None and p.get("progress"):
+                p["progress"] = dict(p["progress"], eta_s=estimate.eta_s, layer=estimate.layer,
+                                     layers=estimate.layers)
         active = [j.summary() for j in self.store.list(states=J.ACTIVE)]
         for item in active:
             if item["id"] == self._slicing_job:
@@ -831,6 +903,7 @@ class Service:
                 job = self.store.get(job_id)
         if job.state in (J.OPTIMIZING, J.SLICING, J.QUEUED):
             self.worker.cancel(job_id)
+            log.info("job %d %s: cancel requested while %s", job_id, job.source_name, job.state)
             return {"ok": True, "message": f"cancelling job {job_id} (slicing)"}
         for slot in self.printers:
             if slot.cancel_print(job_id):

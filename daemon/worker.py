@@ -278,6 +278,19 @@ def to_jsonable(value: Any) -> Any:
 
 # -- the parent ---------------------------------------------------------------
 
+KERNELS_SLOW_NOTE = ("loading the optimizer's kernels: numba compiles them on the first run "
+                     "after an install or an upgrade (about 30 s, once); models wait until then")
+KERNELS_SLOW_AFTER_S = 5.0      # a cached load takes ~1 s
+
+
+def _report_preload(conn) -> None:
+    """In a child of the forkserver: what preloading the kernels did."""
+    from daemon import preload
+
+    conn.send(dict(preload.STATE))
+    conn.close()
+
+
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
             "daemon.link.protocol", "daemon.link.host", "daemon.worker", "daemon.preload"]
 
@@ -299,6 +312,32 @@ class Worker:
         self._lock = threading.Lock()
         self._running: dict[int, Any] = {}
         self._cancelled: set[int] = set()
+
+    def warm_up(self, on_slow: Callable[[], None], slow_after_s: float = KERNELS_SLOW_AFTER_S,
+                timeout_s: float = 900.0) -> dict | None:
+        """Wait until the forkserver has loaded the kernels (its first child
+        starts only then); ``on_slow()`` once if that takes over
+        ``slow_after_s``. Returns :data:`daemon.preload.STATE` (None if no
+        answer came)."""
+        timer = threading.Timer(slow_after_s, on_slow)
+        timer.daemon = True
+        timer.start()
+        parent, child = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(target=_report_preload, args=(child,), daemon=True,
+                                 name="slicerd-warm-up")
+        try:
+            proc.start()        # blocks while the forkserver preloads
+            child.close()
+            state = parent.recv() if parent.poll(timeout_s) else None
+        except (EOFError, OSError):
+            state = None
+        finally:
+            timer.cancel()
+            parent.close()
+            if proc.is_alive():
+                proc.kill()
+            proc.join(5)
+        return state
 
     def run(self, request: WorkRequest, on_stage: Callable[[str], None] = lambda s: None
             ) -> WorkOutcome:

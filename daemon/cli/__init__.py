@@ -92,6 +92,25 @@ class Parser(argparse.ArgumentParser):
         return out
 
 
+def load_kernels_telling(slow_after_s: float | None = None) -> float:
+    """:func:`gcode.pipeline.load_kernels`, saying once on stderr what is
+    going on when it takes long (numba compiling on the first run)."""
+    import threading
+
+    from gcode import pipeline
+    from daemon.worker import KERNELS_SLOW_AFTER_S, KERNELS_SLOW_NOTE
+
+    timer = threading.Timer(KERNELS_SLOW_AFTER_S if slow_after_s is None else slow_after_s,
+                            lambda: print(f"slicerd: {KERNELS_SLOW_NOTE}", file=sys.stderr,
+                                          flush=True))
+    timer.daemon = True
+    timer.start()
+    try:
+        return pipeline.load_kernels()
+    finally:
+        timer.cancel()
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     """The profile named by ``--config`` with every ``--set`` applied."""
     path = getattr(args, "config", None) or getattr(args, "default_config", None)

@@ -24,13 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.cli import config_from_args
+from daemon.cli import config_from_args, load_kernels_telling
 from daemon.config import Config
 from gcode.baselines import nsga2, objective_map, plan_volume_error, reference_optimum
 from gcode.mesh import load_mesh
 from gcode.objective import angles_from_directions, evaluate
 from gcode.optimizer import dominant_normals, make_problem, optimize
-from gcode.pipeline import load_kernels
 from gcode.slicer import (adaptive_plan, measure_volume_error, place_mesh, slice_mesh,
                           solid_for_slicing, uniform_plan)
 from gcode.types import Mesh
@@ -367,7 +366,7 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     samples = args.samples or config.slicer.measure_samples
-    load_kernels()          # so that the first model's timings are the optimizers' own
+    load_kernels_telling()          # so that the first model's timings are the optimizers' own
     results, plots = [], []
     for model in args.models:
         path = Path(model)

@@ -7,11 +7,10 @@ import math
 import sys
 from pathlib import Path
 
-from daemon.cli import config_from_args
+from daemon.cli import config_from_args, load_kernels_telling
 from gcode import SAMPLE_MODEL
 from gcode.mesh import load_mesh
 from gcode.optimizer import optimize
-from gcode.pipeline import load_kernels
 from gcode.types import Orientation
 
 
@@ -56,7 +55,7 @@ def run(args) -> int:
     mesh = load_mesh(path, config.mesh)
     for warning in mesh.warnings:
         print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)
-    load_kernels()          # compiled code: like the model, not the optimizer's time
+    load_kernels_telling()          # compiled code: like the model, not the optimizer's time
     o = optimize(mesh, config.objective, config.optimizer, config.printer)
     record = orientation_record(str(path), mesh.facet_count, o)
     for warning in o.warnings:

@@ -17,6 +17,7 @@ import sys
 import time
 
 from daemon.control import ControlError, ControlRefused, request
+from daemon.progress import duration
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
              logging.CRITICAL: 2}
@@ -167,8 +168,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         progress = p.get("progress") or {}
         if p.get("job") is not None and progress.get("percent") is not None:
             line += f", {progress['percent']:.1f} %"
+            if progress.get("layers"):
+                line += f", layer {progress['layer']}/{progress['layers']}"
             if progress.get("eta_s") is not None:
-                line += f", {progress['eta_s']:.0f} s left"
+                line += f", {duration(progress['eta_s'])} left"
         temps = p.get("temperatures") or {}
         if temps:
             line += ", " + " ".join(

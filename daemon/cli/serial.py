@@ -9,7 +9,10 @@ pulls the cable.
 ``slicerd print FILE.gcode --port PATH [--baud N] [--mode ping-pong|window]
 [--json]`` streams a file; ``--port virtual`` starts an in-process virtual
 printer. Exit status 0 when the job is done, 1 when it failed, was cancelled
-(Ctrl-C) or interrupted.
+(Ctrl-C) or interrupted. While it prints, stdout shows the progress: a live
+bar when it is a terminal, else a line every 10 %; the ETA comes from the
+G-code's own time estimate (:mod:`daemon.progress`). ``--json`` prints only
+the result.
 """
 
 from __future__ import annotations
@@ -24,7 +27,11 @@ from daemon.cli import config_from_args
 from daemon.link.dialects import DIALECTS
 from daemon.link.host import DONE, PrintHost, Progress
 from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.progress import (EtaTracker, StepReporter, progress_bar, progress_line,
+                             read_time_marks)
 from gcode.errors import InputError
+
+PROGRESS_STEP_PERCENT = 10.0
 
 
 def register(subparsers, common) -> None:
@@ -116,12 +123,34 @@ def run_virtual_printer(args) -> int:
     return 0
 
 
-def _progress_line(p: Progress) -> str:
-    eta = f"{p.eta_s:.0f} s" if p.eta_s is not None else "?"
-    temps = " ".join(f"{k}:{t.actual_c:.0f}/{(t.target_c or 0):.0f}"
-                     for k, t in sorted(p.temperatures.items()))
-    return (f"\r{p.state} {p.lines_done}/{p.lines_total} lines {p.percent:5.1f}% "
-            f"{p.bytes_sent} B eta {eta} {temps}   ")
+class ProgressShow:
+    """The terminal side of a print's progress: on a terminal one live bar
+    (rewritten in place), elsewhere a line per ``step_percent``."""
+
+    def __init__(self, gcode_path: str, out, live: bool, time_scale: float = 1.0,
+                 step_percent: float = PROGRESS_STEP_PERCENT):
+        self.tracker = EtaTracker(read_time_marks(gcode_path), time_scale)
+        self.steps = StepReporter(step_percent)
+        self.out = out
+        self.live = live
+        self._width = 0
+
+    def __call__(self, p: Progress) -> None:
+        e = self.tracker.update(p.lines_done, p.elapsed_s, p.lines_total)
+        if self.live:
+            temps = " ".join(f"{k}:{t.actual_c:.0f}/{(t.target_c or 0):.0f}"
+                             for k, t in sorted(p.temperatures.items()))
+            state = "" if p.state == "printing" else f"  {p.state}"
+            text = f"{progress_bar(e)}  {temps}{state}".rstrip()
+            pad = max(self._width - len(text), 0)
+            self._width = len(text)
+            print(f"\r{text}{' ' * pad}", end="", file=self.out, flush=True)
+        elif p.state in ("printing", "paused") and self.steps.due(e.percent):
+            print(f"printing: {progress_line(e)}", file=self.out, flush=True)
+
+    def end(self) -> None:
+        if self.live and self._width:
+            print(file=self.out, flush=True)
 
 
 def run_print(args) -> int:
@@ -135,13 +164,15 @@ def run_print(args) -> int:
         settings = replace(settings, mode=args.mode)
     port = args.port or settings.port
     printer = None
+    options = PrinterOptions(time_scale=0.0)
     if port == "virtual":
-        printer = VirtualPrinter(PrinterOptions(time_scale=0.0))
+        printer = VirtualPrinter(options)
         port = printer.start()
     host = PrintHost(port, settings)
     previous = signal.signal(signal.SIGINT, lambda signum, frame: host.cancel())
-    show = None if args.json or not sys.stderr.isatty() else \
-        (lambda p: print(_progress_line(p), end="", file=sys.stderr, flush=True))
+    show = None if args.json else ProgressShow(
+        args.gcode, sys.stdout, live=sys.stdout.isatty(),
+        time_scale=options.time_scale if printer is not None else 1.0)
     try:
         result = host.stream(args.gcode, show)
     finally:
@@ -150,7 +181,7 @@ def run_print(args) -> int:
         if printer is not None:
             printer.stop()
     if show is not None:
-        print(file=sys.stderr)
+        show.end()
     if args.json:
         record = {"result": result.state, "message": result.message, "lines": result.lines,
                   "lines_total": result.lines_total, "bytes": result.bytes,

@@ -21,11 +21,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from daemon.cli import config_from_args, numbers
+from daemon.cli import config_from_args, load_kernels_telling, numbers
 from daemon.config import Config
 from gcode.errors import InputError
 from gcode.mesh import load_mesh
-from gcode.pipeline import load_kernels
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.types import Mesh, Orientation, PlacedMesh, LayerPlan, SlicedModel
@@ -244,7 +243,7 @@ def report(rec: dict) -> None:
 
 def run(args) -> int:
     start = time.perf_counter()
-    load_kernels()          # compiled code, loaded before the stages are timed
+    load_kernels_telling()          # compiled code, loaded before the stages are timed
     result = slice_from_args(args)
     written = export(args, result)
     result.seconds["optimize"] = result.seconds.get("orient", 0.0)
