@@ -11,6 +11,7 @@ step). ``overrides`` are ``section.key=value`` strings, values parsed as YAML.
 from __future__ import annotations
 
 import dataclasses
+import reprlib
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -26,6 +27,43 @@ from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings
 
 class ConfigError(ValueError):
     """A user error in a profile or an override: one line, shown as is."""
+
+
+# A value quoted in an error: short, whatever its size or depth (YAML aliases
+# can make a small file's value exponentially large).
+_QUOTE = reprlib.Repr()
+_QUOTE.maxstring = _QUOTE.maxother = 60
+_QUOTE.maxlist = _QUOTE.maxtuple = _QUOTE.maxdict = _QUOTE.maxset = 6
+_QUOTE.maxlevel = 3
+
+
+def _q(value: Any) -> str:
+    """``repr(value)``, cut short (see ``_QUOTE``)."""
+    return _QUOTE.repr(value)
+
+
+def _key(key: Any) -> str:
+    """A key as written (a string without its quotes), cut short."""
+    return _q(key)[1:-1] if isinstance(key, str) else _q(key)
+
+
+# What yaml.safe_load raises for a file it cannot read into data, beside
+# YAMLError: a bad date (2001-02-30), an integer of more than 4300 digits or a
+# bad !!int (ValueError), nesting thousands deep (RecursionError).
+_YAML_VALUE_ERRORS = (ValueError, OverflowError, RecursionError)
+
+
+def _yaml_error(path: Any, exc: BaseException) -> ConfigError:
+    """The one-line error for a profile YAML could not read."""
+    mark = getattr(exc, "problem_mark", None)
+    where = f" line {mark.line + 1}" if mark is not None else ""
+    if isinstance(exc, yaml.YAMLError):
+        problem = getattr(exc, "problem", None) or "not valid YAML"
+    elif isinstance(exc, RecursionError):
+        problem = "not a profile: nested too deeply"
+    else:
+        problem = f"not valid YAML: {_QUOTE.repr(str(exc))[1:-1]}"
+    return ConfigError(f"config {path}:{where}: {problem}")
 
 
 @dataclass(frozen=True)
@@ -73,11 +111,11 @@ def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
     if typing.get_origin(ftype) is tuple:       # tuple[str, ...]: a list of strings
         items = [value] if isinstance(value, str) else value
         if not isinstance(items, (list, tuple)) or not all(isinstance(i, str) for i in items):
-            raise ConfigError(f"config: {key} = {given!r}: expected a list of strings")
+            raise ConfigError(f"config: {key} = {_q(given)}: expected a list of strings")
         return tuple(items)
 
     def fail() -> typing.NoReturn:
-        raise ConfigError(f"config: {key} = {given!r}: expected {_describe(meta, kind)}")
+        raise ConfigError(f"config: {key} = {_q(given)}: expected {_describe(meta, kind)}")
 
     if ftype in (int, float) and isinstance(value, str):
         # YAML 1.1 reads 1e-5 (no dot) as a string; take numbers written that way
@@ -126,14 +164,14 @@ def _build_section(name: str, cls: type, raw: Any, base: Any) -> Any:
     if raw is None:
         return base
     if not isinstance(raw, dict):
-        raise ConfigError(f"config: {name} = {raw!r}: expected a mapping of keys")
+        raise ConfigError(f"config: {name} = {_q(raw)}: expected a mapping of keys")
     hints = typing.get_type_hints(cls)
     known = {f.name: f for f in fields(cls)}
     values = {}
     for key, value in raw.items():
         if key not in known:
             allowed = ", ".join(sorted(known))
-            raise ConfigError(f"config: unknown key {name}.{key}; {name} takes: {allowed}")
+            raise ConfigError(f"config: unknown key {name}.{_key(key)}; {name} takes: {allowed}")
         values[key] = _coerce(f"{name}.{key}", value, hints[key], dict(known[key].metadata))
     section = dataclasses.replace(base, **values)
     check = getattr(section, "check", None)
@@ -152,12 +190,12 @@ _LISTS = ("printers",)
 
 def _build_printers(raw: Any, source: str) -> tuple[PrinterEntry, ...]:
     if not isinstance(raw, list):
-        raise ConfigError(f"config: printers = {raw!r}: expected a list of printer entries "
+        raise ConfigError(f"config: printers = {_q(raw)}: expected a list of printer entries "
                           f"(name, port, baud, profile)")
     entries = []
     for index, item in enumerate(raw):
         if not isinstance(item, dict):
-            raise ConfigError(f"config: printers[{index}] = {item!r}: expected a mapping "
+            raise ConfigError(f"config: printers[{index}] = {_q(item)}: expected a mapping "
                               f"with name, port, baud, profile")
         if "name" not in item:
             raise ConfigError(f"config: printers[{index}]: missing key name")
@@ -174,15 +212,15 @@ def _build_printers(raw: Any, source: str) -> tuple[PrinterEntry, ...]:
 def parse_override(text: str) -> tuple[str, str, Any]:
     """``'optimizer.seed=3'`` -> ``('optimizer', 'seed', 3)``."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected section.key=value")
+        raise ConfigError(f"--set {_q(text)}: expected section.key=value")
     path, _, raw_value = text.partition("=")
     section, dot, key = path.strip().partition(".")
     if not dot or not key or "." in key:
-        raise ConfigError(f"--set {text!r}: expected section.key=value, e.g. optimizer.seed=3")
+        raise ConfigError(f"--set {_q(text)}: expected section.key=value, e.g. optimizer.seed=3")
     try:
         value = yaml.safe_load(raw_value) if raw_value.strip() else ""
-    except yaml.YAMLError:
-        value = raw_value
+    except (yaml.YAMLError, *_YAML_VALUE_ERRORS):
+        value = raw_value       # not YAML: the text as it is (a string setting takes it)
     return section, key, value
 
 
@@ -192,7 +230,7 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"config {source}: expected a mapping of sections, got {data!r}")
+        raise ConfigError(f"config {source}: expected a mapping of sections, got {_q(data)}")
     merged: dict[str, dict] = {}
     overridden: list[tuple[str, str]] = []
     base = base or Config()
@@ -203,15 +241,15 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
             continue
         if section not in _SECTIONS:
             allowed = ", ".join((*_SECTIONS, *_LISTS))
-            raise ConfigError(f"config {source}: unknown section {section!r}; sections are: {allowed}")
+            raise ConfigError(f"config {source}: unknown section {_q(section)}; sections are: {allowed}")
         if raw is not None and not isinstance(raw, dict):
-            raise ConfigError(f"config: {section} = {raw!r}: expected a mapping of keys")
+            raise ConfigError(f"config: {section} = {_q(raw)}: expected a mapping of keys")
         merged[section] = dict(raw or {})
     for text in overrides:
         section, key, value = parse_override(text)
         if section not in _SECTIONS:
             allowed = ", ".join(_SECTIONS)
-            raise ConfigError(f"--set {text!r}: unknown section {section!r}; sections are: {allowed}")
+            raise ConfigError(f"--set {_q(text)}: unknown section {_q(section)}; sections are: {allowed}")
         merged.setdefault(section, {})[key] = value
         overridden.append((section, key))
     built = {name: _build_section(name, cls, merged.get(name), getattr(base, name))
@@ -278,11 +316,8 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         raise ConfigError(f"config {path}: cannot read: {exc}") from None
     try:
         data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "not valid YAML"
-        raise ConfigError(f"config {path}:{where}: {problem}") from None
+    except (yaml.YAMLError, *_YAML_VALUE_ERRORS) as exc:
+        raise _yaml_error(path, exc) from None
     return build_config(data, overrides, source=str(path))
 
 
@@ -302,11 +337,8 @@ def _read_profile(path: Path, what: str) -> Any:
         raise ConfigError(f"config {what} {path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"config {what} {path}: cannot read: {exc}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"config {path}:{where}: "
-                          f"{getattr(exc, 'problem', None) or 'not valid YAML'}") from None
+    except (yaml.YAMLError, *_YAML_VALUE_ERRORS) as exc:
+        raise _yaml_error(path, exc) from None
 
 
 def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str] = ()) -> Config:
@@ -321,7 +353,7 @@ def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str]
         if isinstance(data, dict):
             for section in ("daemon", *_LISTS):
                 if section in data:
-                    raise ConfigError(f"config {path}: section {section!r} belongs in the main "
+                    raise ConfigError(f"config {path}: section {_q(section)} belongs in the main "
                                       f"profile, not in printer {entry.name!r}'s profile")
         merged = build_config(data, overrides, source=str(path), base=config)
     serial = dataclasses.replace(merged.serial, port=entry.port, baud=entry.baud)
@@ -351,7 +383,7 @@ def folder_profile_config(config: Config, path: Path, overrides: Iterable[str] =
     overrides again (they win)."""
     data = _read_profile(path, "folder profile")
     if data is not None and not isinstance(data, dict):
-        raise ConfigError(f"config {path}: expected a mapping of sections, got {data!r}")
+        raise ConfigError(f"config {path}: expected a mapping of sections, got {_q(data)}")
     data = {k: v for k, v in (data or {}).items() if k in SLICING_SECTIONS or k not in
             (*_SECTIONS, *_LISTS)}
     merged = build_config(data, overrides, source=str(path), base=config)

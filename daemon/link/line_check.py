@@ -50,7 +50,9 @@ class LineChecker:
         if is_m110:
             _, words = protocol.command_words(line.command)
             value = words.get("N")
-            self.last_n = int(value) if value is not None else line.number
+            # Marlin reads the N word as a long: clamped, never an overflow
+            self.last_n = (int(min(max(value, -protocol.LONG_MAX - 1), protocol.LONG_MAX))
+                           if value is not None else line.number)
         else:
             self.last_n = line.number
         return Verdict(line.number, line.command)

@@ -167,6 +167,20 @@ class NumberedLine:
     checksum_ok: bool           # True when there is no checksum to check
 
 
+LONG_MAX = 2 ** 31 - 1      # a firmware's ``long`` (32 bits on its boards)
+
+
+def to_long(digits: str, sign: int = 1) -> int:
+    """A run of decimal digits as C's ``strtol`` reads it: clamped to
+    ``[-LONG_MAX - 1, LONG_MAX]`` (Python's ``int()`` refuses texts of more than
+    4300 digits, and a noisy line can hold any number of them)."""
+    significant = digits.lstrip("0")
+    value = int(significant) if 0 < len(significant) <= 12 else (0 if not significant
+                                                                  else LONG_MAX + 1)
+    value *= sign
+    return min(max(value, -LONG_MAX - 1), LONG_MAX)
+
+
 def checksum(text: str | bytes) -> int:
     """XOR of all bytes of ``text`` (Marlin's line checksum)."""
     data = text.encode("ascii", "replace") if isinstance(text, str) else text
@@ -224,7 +238,7 @@ def _parse_ok(line: str) -> Reply:
         return Reply(OK, line, info=MappingProxyType(firmware_fields(rest)))
     words: dict[str, int] = {}
     for letter, value in _OK_WORD_RE.findall(rest):
-        words.setdefault(letter, int(value))
+        words.setdefault(letter, to_long(value))
     temps = parse_temperatures(rest) if ":" in rest else {}
     return Reply(OK, line, line_number=words.get("N"), planner_free=words.get("P"),
                  buffer_free=words.get("B"),
@@ -239,7 +253,7 @@ def parse_reply(line: str) -> Reply:
         return _parse_ok(text)
     match = _RESEND_RE.match(text)
     if match:
-        return Reply(RESEND, text, line_number=int(match.group(1)))
+        return Reply(RESEND, text, line_number=to_long(match.group(1)))
     message = error_message(text)
     if message is not None:
         return Reply(ERROR, text, message=message or text, fatal=known_halt(text) is not None)
@@ -279,7 +293,7 @@ def strtol(text: str, start: int = 0) -> tuple[int, int]:
         i += 1
     if i == digits:
         return 0, start
-    return sign * int(text[digits:i]), i
+    return to_long(text[digits:i], sign), i
 
 
 def parse_numbered_line(text: str) -> NumberedLine:
@@ -297,7 +311,8 @@ def parse_numbered_line(text: str) -> NumberedLine:
     if has_checksum:
         body = text[:star]
         digits = text[star + 1:].strip()
-        checksum_ok = digits.isdigit() and int(digits) == checksum(body)
+        # ASCII digits only: str.isdigit() is true for '²', which int() refuses
+        checksum_ok = digits.isascii() and digits.isdigit() and to_long(digits) == checksum(body)
     number = None
     command = body.strip()
     if command[:1] in ("N", "n"):
