@@ -287,8 +287,12 @@ def _report_preload(conn) -> None:
     """In a child of the forkserver: what preloading the kernels did."""
     from daemon import preload
 
-    conn.send(dict(preload.STATE))
-    conn.close()
+    try:
+        conn.send(dict(preload.STATE))
+    except OSError:
+        pass                    # the daemon is gone
+    finally:
+        conn.close()
 
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
