@@ -137,7 +137,10 @@ def _coerce(key: str, value: Any, ftype: Any, meta: dict) -> Any:
     elif ftype is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             fail()
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:       # an integer beyond any float (1e309 written out)
+            fail()
         if value != value or value in (float("inf"), float("-inf")):
             fail()
     elif ftype is str:

@@ -20,7 +20,8 @@ What these found, and is fixed: a checksum written in non-ASCII digits
 (``N1 G1*²``: ``str.isdigit`` is true, ``int`` fails) raised ValueError; a
 line number or word of more than 4300 digits raised ValueError (Python's
 int-from-text limit); a profile whose YAML makes a bad date (``2001-02-30``),
-an over-long integer or a bad ``!!int`` raised ValueError, and one nested
+an over-long integer or a bad ``!!int`` raised ValueError, an integer beyond
+any float for a number setting OverflowError, and one nested
 a few thousand levels deep RecursionError, instead of the one-line error; a
 value quoted in an error message could be as long as the file (or, through
 YAML aliases, exponentially longer).
@@ -45,7 +46,6 @@ from daemon.link.line_check import LineChecker
 CI = settings(max_examples=int(os.environ.get("SLICERD_FUZZ_EXAMPLES", "200")), deadline=2000,
               database=None,
               suppress_health_check=[HealthCheck.too_slow], derandomize=True)
-MAX_MESSAGE_CHARS = 400     # an error is one line a person reads
 
 KINDS = {protocol.OK, protocol.RESEND, protocol.ERROR, protocol.START, protocol.BUSY,
          protocol.TEMPERATURE, protocol.CAPABILITY, protocol.FIRMWARE, protocol.ECHO,
@@ -185,6 +185,10 @@ DEFAULT_YAML = (REPO / "config" / "default.yaml").read_text(encoding="utf-8")
 _DEFAULT = yaml.safe_load(DEFAULT_YAML)
 SECTIONS = sorted(_DEFAULT)
 KEYS = sorted({(s, k) for s, v in _DEFAULT.items() if isinstance(v, dict) for k in v})
+# an error is one line a person reads: what it quotes is cut short, and the
+# longest thing it may list is a section's keys
+MAX_MESSAGE_CHARS = 300 + max(len(", ".join(v)) for v in _DEFAULT.values()
+                              if isinstance(v, dict))
 
 scalars = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 30, 10 ** 30),
                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20),
@@ -323,6 +327,7 @@ def test_the_cases_the_fuzzers_found():
     assert protocol.parse_numbered_line("N" + "9" * 5000 + " G1*1").number > 0
     assert protocol.parse_reply("Resend: " + "9" * 5000).kind == protocol.RESEND
     assert protocol.parse_reply("ok N" + "9" * 5000).kind == protocol.OK
+    check_override("gcode.retract_acceleration_mm_s2=" + "9" * 400)
     for text in ("a: 2001-02-30\n", "printer: {bed_x_mm: " + "9" * 5000 + "}\n",
                  "[" * 1100 + "]" * 1100, "a: !!int x\n", "a: !!float x\n"):
         try:
