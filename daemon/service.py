@@ -71,8 +71,8 @@ from gcode import SAMPLE_MODEL
 log = logging.getLogger("slicerd")
 
 MODEL_SUFFIXES = (".stl", ".obj", ".ply", ".3mf")
-PROGRESS_LOG_PERCENT = 10.0     # a log line per this much of a print
 GCODE_SUFFIXES = (".gcode", ".gco", ".g")
+PROGRESS_LOG_PERCENT = 10.0     # a log line per this much of a print
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,11 @@ PROGRESS = re.compile(r"INFO slicerd: job 1 tilted-cube\.stl: printing (\d+) % "
 def test_the_run_log_tells_progress_outcome_cancel_and_stop(tmp_path, daemons):
     d = daemons(tmp_path, config(time_scale=0.003)).start()
     shutil.copy(SAMPLE, d.inbox / "tilted-cube.stl")
+    # while it prints, status has the layer and the ETA from the G-code's estimate
+    printing = d.wait_for(lambda: next((p["progress"] for p in d.status()["printers"]
+                                        if (p.get("progress") or {}).get("layers")), None),
+                          120, "the cube printing")
+    assert printing["layers"] > 10 and printing["eta_s"] is not None
     d.wait_outcomes(1, 120)
     assert "done/tilted-cube" in outcomes(tmp_path)
 
