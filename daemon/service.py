@@ -127,6 +127,11 @@ class Service:
         self.control: ControlServer | None = None
         self._threads: list[threading.Thread] = []
         self._signals: list[int] = []
+        # faces besides the control socket (the HTTP server: daemon.http), each with
+        # start() and close(), added by the command line; listeners get every
+        # event as (kind, fields) on the thread that emits it and must not block
+        self.faces: list = []
+        self.listeners: list = []
 
     # -- start and stop --------------------------------------------------------
 
@@ -167,6 +172,8 @@ class Service:
                                     poll_interval_s=self.settings.poll_interval_s)
         self.watcher.start()
         self.control.start()
+        for face in self.faces:
+            face.start()
         names = ", ".join(f"{s.name} ({s.entry.port})" for s in self.printers) or "none (slice only)"
         log.info("slicerd running: pid %d, printers: %s, job store %s", os.getpid(), names, p.db)
 
@@ -239,6 +246,8 @@ class Service:
                 log.exception("printer %s: error while closing", slot.name)
         if self.control is not None:
             self.control.close()
+        for face in self.faces:
+            face.close()
         self.notifier.close()
         if self.store is not None:
             self.store.close()
@@ -342,7 +351,7 @@ class Service:
                     options["orientation"] != "optimize" or options["layer_height_mm"]
                     or options["set"]):
                 reason = (f"{display_name(claimed.sidecar.name)}: {name} is G-code, already "
-                          f"sliced; its sidecar may only set copies and priority")
+                          f"sliced; its sidecar may only set copies, priority and hold")
         if reason is None and not self.settings.reprocess_duplicates:
             dup = self.store.find_duplicate(digest)
             if dup is not None:
@@ -406,12 +415,15 @@ class Service:
     def _emit(self, kind: str, job: Job, **extra) -> None:
         """One notification event (see :mod:`daemon.notify`) for ``job``."""
         result = job.result or {}
-        self.notifier.emit(
-            kind, job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
+        fields = dict(
+            job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
             reason=job.reason, job_state=job.state, outcome=job.outcome_path,
             profile=job.profile, copy=f"{job.copy_index}/{job.copies}" if job.copies else None,
             layer_height_mm=result.get("layer_height_mm"),
             estimated_time_s=result.get("estimated_time_s"), **extra)
+        self.notifier.emit(kind, **fields)
+        for listener in self.listeners:
+            listener(kind, fields)
 
     # -- slicing -----------------------------------------------------------------
 
@@ -582,9 +594,15 @@ class Service:
 
     def _next_ready(self, slot: PrinterSlot) -> Job | None:
         for job in self.store.queue([J.READY]):
-            if job.printer == slot.name:
+            if job.printer == slot.name and not job.options.get("hold"):
                 return job
         return None
+
+    def _held(self, slot: PrinterSlot) -> Job | None:
+        """The first ready job on ``slot`` held for ``slicerd ready`` (a sidecar's
+        ``hold: true``, an upload's ``print=false``)."""
+        return next((job for job in self.store.queue([J.READY])
+                     if job.printer == slot.name and job.options.get("hold")), None)
 
     def _printer_loop(self, slot: PrinterSlot) -> None:
         retry_at = 0.0
@@ -759,7 +777,7 @@ class Service:
                 return {"ok": False, "error": f"no printer {name!r}; printers: "
                                               f"{', '.join(s.name for s in self.printers) or 'none'}"}
         else:
-            waiting = [s for s in self.printers if s.bed_wait is not None
+            waiting = [s for s in self.printers if (s.bed_wait is not None or self._held(s))
                        and s.job_id is None and s.name not in self._busy]
             if not waiting:
                 return {"ok": True, "message": "no printer is waiting for bed clear"}
@@ -773,10 +791,17 @@ class Service:
             return {"ok": False, "error": f"printer {slot.name} is printing job {job}; say "
                                           f"ready once that print has ended and its bed is "
                                           f"clear"}
-        if not self._open_gate(slot):
+        held = self._held(slot)
+        if held is not None:        # one held job goes, the others wait for their ready
+            self.store.update(held.id, options_json=json.dumps(
+                {k: v for k, v in held.options.items() if k != "hold"}))
+            log.info("job %d %s: released (slicerd ready %s)", held.id, held.source_name,
+                     slot.name)
+        if not self._open_gate(slot) and held is None:
             return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
         log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
-        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"}
+        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"
+                                       + (f" (job {held.id} released)" if held else "")}
 
     def status(self) -> dict[str, Any]:
         printers = [dict(slot.status(), auto_start=slot.entry.auto_start,

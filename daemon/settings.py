@@ -7,6 +7,7 @@ section, bounds declared with :func:`gcode.settings.setting`.
 
 from __future__ import annotations
 
+import ipaddress
 import re
 from dataclasses import dataclass
 
@@ -60,6 +61,47 @@ class DaemonSettings:
                                           "print; 0 = none")
     apprise_urls: tuple[str, ...] = setting(
         (), doc="apprise notification URLs (pip install 'slicerd[notify]'), same events")
+    http_listen: str = setting(
+        "127.0.0.1:5000", doc="HOST:PORT of the web dashboard and the OctoPrint-compatible "
+                              "upload API; empty = off; a port in use leaves the daemon running "
+                              "without it")
+    http_allow_remote: bool = setting(
+        False, doc="let http_listen be an address other hosts reach (not loopback); every "
+                   "change still needs the API key")
+    http_read_without_key: bool = setting(
+        True, doc="requests that only read (the dashboard, status, the event stream) from "
+                  "loopback need no X-Api-Key; anything that changes something always does")
+    http_max_upload_mb: float = setting(
+        256.0, above=0, doc="larger uploads are refused (413) while they arrive")
+
+    def check(self) -> None:
+        if self.http_listen:
+            host, _port = http_address(self.http_listen)
+            if not self.http_allow_remote and not is_loopback(host):
+                raise SettingsError(
+                    f"daemon.http_listen = {self.http_listen!r}: {host} is not a loopback "
+                    f"address; set daemon.http_allow_remote: true to serve other hosts")
+
+
+def http_address(text: str) -> tuple[str, int]:
+    """``'127.0.0.1:5000'`` -> ``('127.0.0.1', 5000)``; ``'[::1]:5000'`` ->
+    ``('::1', 5000)``; :class:`SettingsError` naming the key otherwise. Port 0
+    takes a free port."""
+    match = re.fullmatch(r"\[([0-9A-Fa-f:.]+)\]:(\d{1,5})|([A-Za-z0-9.-]+):(\d{1,5})", text.strip())
+    port = int(match.group(2) or match.group(4)) if match else -1
+    if not match or not 0 <= port <= 65535:
+        raise SettingsError(f"daemon.http_listen = {text!r}: expected HOST:PORT (e.g. "
+                            f"127.0.0.1:5000, [::1]:5000, 0.0.0.0:5000), or empty for off")
+    return match.group(1) or match.group(3), port
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False            # a host name: it may resolve to anything
 
 
 @dataclass(frozen=True)

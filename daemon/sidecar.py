@@ -6,6 +6,7 @@ Keys::
     priority: 10                  # higher goes first in the queue (default 0)
     orientation: keep             # keep (as placed, +Z) | optimize (GSO) | X,Y,Z
     layer_height_mm: 0.2          # within printer.min/max_layer_height_mm
+    hold: true                    # sliced, then waits for `slicerd ready` (an upload's print=false)
     toolpaths.infill_percent: 40  # any --set key of a slicing section ...
     gcode:                        # ... or a section with its keys
       nozzle_temp_c: 215
@@ -32,7 +33,7 @@ from daemon.config import SLICING_SECTIONS, Config, ConfigError, build_config
 MAX_SIDECAR_BYTES = 64 * 1024
 SIDECAR_SUFFIXES = (".yaml", ".yml")
 MAX_COPIES = 100
-KEYS = ("copies", "priority", "orientation", "layer_height_mm")
+KEYS = ("copies", "priority", "orientation", "layer_height_mm", "hold")
 
 
 class SidecarError(ValueError):
@@ -74,6 +75,11 @@ def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
                 raise SidecarError(f"{name}: priority = {value!r}: expected an integer from "
                                    f"-1000 to 1000 (higher goes first)")
             options["priority"] = value
+        elif key == "hold":
+            if not isinstance(value, bool):
+                raise SidecarError(f"{name}: hold = {value!r}: expected true or false")
+            if value:
+                options["hold"] = True
         elif key == "orientation":
             options["orientation"] = _orientation(value, name)
         elif key == "layer_height_mm":

@@ -34,6 +34,7 @@ COMMAND_MODULES = (
     "daemon.cli.run",
     "daemon.cli.queue",
     "daemon.cli.serial",
+    "daemon.cli.api_key",
 )
 
 

@@ -75,6 +75,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     config = config_from_args(args)
     service = Service(config, tuple(args.set or ()))
+    if config.daemon.http_listen:
+        from daemon.http.server import HttpFace
+
+        service.faces.append(HttpFace(service))
     signal.signal(signal.SIGTERM, service.signal_handler)
     signal.signal(signal.SIGINT, service.signal_handler)
     try:

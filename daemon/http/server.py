@@ -1,0 +1,555 @@
+"""The HTTP server: dashboard, native JSON API, OctoPrint-compatible subset.
+
+Runs in the daemon's process, on a thread of its own with an asyncio loop
+(aiohttp); every request that reads or changes the daemon's state calls the
+service from a worker thread (``asyncio.to_thread``), through the same
+``Service.handle_request`` the Unix control socket uses, so the loop never
+waits on the job store's lock.
+
+Access: a request that changes anything needs the API key in ``X-Api-Key``
+(401 without it, 403 with a wrong one). Reads need it too unless
+``daemon.http_read_without_key`` is on and the request comes from loopback
+and names a loopback host (a page from elsewhere that a browser points at
+``127.0.0.1`` by DNS rebinding names its own host). ``GET`` requests may give
+the key as ``?apikey=`` (the browser's ``EventSource`` cannot set headers).
+Every error is a JSON object ``{"error": "..."}``; a bug is logged with its
+traceback and the client gets one line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+from urllib.parse import quote
+
+from aiohttp import web
+from aiohttp_sse import sse_response
+
+from daemon import jobs as J
+from daemon.http import octoprint
+from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
+from daemon.http.keys import ApiKeyError, key_path, load_or_create
+from daemon.http.preview import cached_svg
+from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name
+from daemon.queueing import history_rows, queue_rows
+from daemon.service import GCODE_SUFFIXES, MODEL_SUFFIXES
+from daemon.settings import http_address, is_loopback
+from daemon.sidecar import SidecarError, job_config
+from gcode.errors import InputError
+
+log = logging.getLogger("slicerd.http")
+
+STATIC = Path(__file__).with_name("static")
+URL_FILE = "http-url"           # WORK/http-url: the address the server listens on
+SNAPSHOT_PERIOD_S = 0.5         # the event stream's status is looked at this often
+MAX_FIELD_BYTES = 4096          # a multipart field other than the file
+MAX_JSON_BYTES = 64 * 1024
+SUFFIXES = MODEL_SUFFIXES + GCODE_SUFFIXES
+
+
+class ApiError(Exception):
+    """A refused request: HTTP status and one line."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+def _error(status: int, message: str) -> web.Response:
+    return web.json_response({"error": message}, status=status)
+
+
+def _truthy(text: str | None) -> bool:
+    return (text or "").strip().lower() in ("true", "yes", "y", "1", "on")
+
+
+class HttpFace:
+    """The HTTP face of one :class:`daemon.service.Service` (``start``/``close``)."""
+
+    def __init__(self, service):
+        self.service = service
+        self.settings = service.settings
+        self.url: str | None = None
+        self.key: str | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._clients: set[asyncio.Queue] = set()
+        self._last_status: str | None = None
+        self._layers: dict[str, tuple[float, LayerIndex]] = {}
+        self._preview_lock = threading.Lock()
+
+    # -- start and stop ----------------------------------------------------------
+
+    def start(self) -> None:
+        host, port = http_address(self.settings.http_listen)
+        work = self.service.paths.work
+        try:
+            self.key, created = load_or_create(work)
+        except (ApiKeyError, OSError) as exc:
+            log.warning("http: %s; the daemon runs without its HTTP face", exc)
+            return
+        if created:
+            log.info("http: API key %s (made now, kept in %s; `slicerd api-key` shows it again)",
+                     self.key, key_path(work))
+        self.service.listeners.append(self._on_event)
+        self._thread = threading.Thread(target=asyncio.run, args=(self._main(host, port),),
+                                        name="http", daemon=True)
+        self._thread.start()
+        self._ready.wait(15)
+
+    async def _main(self, host: str, port: int) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        runner = web.AppRunner(self.make_app(), access_log=None, shutdown_timeout=1.0)
+        await runner.setup()
+        site = web.TCPSite(runner, host, port)
+        try:
+            await site.start()
+        except OSError as exc:
+            log.warning("http: cannot listen on %s: %s; the daemon runs without its HTTP face "
+                        "(daemon.http_listen)", self.settings.http_listen,
+                        exc.strerror or exc)
+            await runner.cleanup()
+            self._ready.set()
+            return
+        bound = runner.addresses[0]
+        shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
+        self.url = f"http://{shown}:{bound[1]}"
+        url_file = self.service.paths.work / URL_FILE
+        url_file.write_text(self.url + "\n", encoding="utf-8")
+        log.info("http: dashboard and API on %s/", self.url)
+        self._ready.set()
+        ticker = asyncio.create_task(self._broadcast())
+        try:
+            await self._stop.wait()
+        finally:
+            ticker.cancel()
+            for queue in list(self._clients):
+                queue.put_nowait(None)
+            await runner.cleanup()
+            url_file.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:
+                pass            # the loop has ended already
+        if self._thread is not None:
+            self._thread.join(5)
+
+    # -- the application -----------------------------------------------------------
+
+    def make_app(self) -> web.Application:
+        app = web.Application(middlewares=[self._errors, self._auth],
+                              client_max_size=MAX_JSON_BYTES)
+        r = app.router
+        r.add_get("/", self.index)
+        r.add_static("/static/", STATIC)
+        # OctoPrint's subset
+        r.add_get("/api/version", self.op_version)
+        r.add_get("/api/server", self.op_server)
+        r.add_post("/api/files/local", self.op_upload)
+        r.add_get("/api/files/local/{path:.+}", self.op_file)
+        r.add_get("/api/job", self.op_job)
+        r.add_get("/api/printer", self.op_printer)
+        # native
+        n = "/api/slicerd"
+        r.add_get(f"{n}/status", self.status)
+        r.add_get(f"{n}/events", self.events)
+        r.add_get(f"{n}/jobs", self.jobs)
+        r.add_get(f"{n}/jobs/{{id}}", self.job)
+        r.add_get(f"{n}/jobs/{{id}}/thumbnail.png", self.thumbnail)
+        r.add_get(f"{n}/jobs/{{id}}/preview.svg", self.preview)
+        r.add_post(f"{n}/jobs/{{id}}/{{action:cancel|retry|move}}", self.job_action)
+        r.add_get(f"{n}/printers", self.printers)
+        r.add_post(f"{n}/printers/{{name}}/{{action:pause|resume|ready}}", self.printer_action)
+        r.add_get(f"{n}/history", self.history)
+        return app
+
+    @web.middleware
+    async def _errors(self, request: web.Request, handler):
+        try:
+            return await handler(request)
+        except ApiError as exc:
+            return _error(exc.status, str(exc))
+        except UploadError as exc:
+            return _error(exc.status, str(exc))
+        except web.HTTPException as exc:
+            if exc.status < 400:
+                raise
+            text = {404: f"no such resource: {request.method} {request.path}",
+                    405: f"{request.method} is not allowed on {request.path}",
+                    413: f"request body larger than {MAX_JSON_BYTES // 1024} KB"}.get(
+                        exc.status, exc.reason)
+            return _error(exc.status, text)
+        except (ConnectionResetError, asyncio.CancelledError):
+            raise
+        except Exception as exc:   # a bug: logged whole, one line to the client
+            log.exception("http: %s %s failed", request.method, request.path)
+            return _error(500, f"internal error: {type(exc).__name__}: {exc}")
+
+    def _read_free(self, request: web.Request) -> bool:
+        if not self.settings.http_read_without_key:
+            return False
+        return is_loopback(request.remote or "") and is_loopback(request.url.host or "")
+
+    @web.middleware
+    async def _auth(self, request: web.Request, handler):
+        reading = request.method in ("GET", "HEAD")
+        if reading and self._read_free(request):
+            return await handler(request)
+        given = request.headers.get("X-Api-Key") or (request.query.get("apikey")
+                                                     if reading else None)
+        if not given:
+            raise ApiError(401, f"{request.method} {request.path} needs the API key in an "
+                                f"X-Api-Key header (`slicerd api-key` shows it)")
+        if not hmac.compare_digest(given.encode("utf-8", "replace"), self.key.encode()):
+            raise ApiError(403, "X-Api-Key does not match this daemon's API key "
+                                "(`slicerd api-key` shows it)")
+        return await handler(request)
+
+    # -- calls into the service (off the loop) ---------------------------------------
+
+    async def _call(self, fn, *args):
+        return await asyncio.to_thread(fn, *args)
+
+    async def _control(self, request_: dict) -> web.Response:
+        reply = await self._call(self.service.handle_request, request_)
+        if reply.get("ok"):
+            return web.json_response(reply)
+        error = reply.get("error") or "refused"
+        return _error(404 if error.startswith(("no job", "no printer")) else 409, error)
+
+    def _job(self, request: web.Request) -> J.Job:
+        text = request.match_info["id"]
+        try:
+            return self.service.store.get(int(text))
+        except (ValueError, KeyError):
+            raise ApiError(404, f"no job {text!r}") from None
+
+    # -- OctoPrint -------------------------------------------------------------------
+
+    async def op_version(self, request: web.Request) -> web.Response:
+        return web.json_response(octoprint.version())
+
+    async def op_server(self, request: web.Request) -> web.Response:
+        return web.json_response({"version": octoprint.SERVER_VERSION, "safemode": None})
+
+    async def op_job(self, request: web.Request) -> web.Response:
+        def build():
+            printer = octoprint.pick_printer(self.service.status()["printers"])
+            job = None
+            if printer is not None and printer.get("job") is not None:
+                record = self.service.store.get(printer["job"])
+                job = dict(record.summary(), result=record.result,
+                           size_bytes=record.size_bytes)
+            return octoprint.job_reply(printer, job)
+        return web.json_response(await self._call(build))
+
+    async def op_printer(self, request: web.Request) -> web.Response:
+        printer = octoprint.pick_printer((await self._call(self.service.status))["printers"])
+        if printer is None or printer.get("state") == "offline":
+            raise ApiError(409, "Printer is not operational"
+                           + (f": {printer.get('offline_reason')}" if printer else
+                              " (no printer configured)"))
+        return web.json_response(octoprint.printer_reply(printer))
+
+    async def op_file(self, request: web.Request) -> web.Response:
+        path = request.match_info["path"]
+        name = path.rsplit("/", 1)[-1]
+
+        def find():
+            return next((j for j in self.service.store.recent(200) if j.source_name == name),
+                        None)
+        job = await self._call(find)
+        if job is None:
+            waiting = self.service.paths.inbox / path
+            if ".." in Path(path).parts or not waiting.is_file():
+                raise ApiError(404, f"no file {path!r}")
+            return web.json_response({"name": name, "path": path, "origin": "local",
+                                      "slicerd": {"state": "in the inbox"}})
+        return web.json_response({"name": name, "path": path, "origin": "local",
+                                  "slicerd": job.summary()})
+
+    async def op_upload(self, request: web.Request) -> web.Response:
+        if request.content_type != "multipart/form-data":
+            raise ApiError(400, "expected multipart/form-data with a file field named 'file'")
+        service = self.service
+        reader = await request.multipart()
+        fields: dict[str, str] = {}
+        upload: Upload | None = None
+        name = None
+        try:
+            async for part in reader:
+                if part.name == "file":
+                    if upload is not None:
+                        raise ApiError(400, "more than one 'file' field")
+                    name = safe_name(part.filename or "", SUFFIXES)
+                    await self._call(self._refuse_printing, name)
+                    upload = Upload(service.paths.inbox,
+                                    int(self.settings.http_max_upload_mb * 1048576))
+                    while chunk := await part.read_chunk(256 * 1024):
+                        upload.write(chunk)
+                else:
+                    data = bytearray()
+                    while chunk := await part.read_chunk(MAX_FIELD_BYTES):
+                        data += chunk
+                        if len(data) > MAX_FIELD_BYTES:
+                            raise ApiError(400, f"field {part.name!r}: longer than "
+                                                f"{MAX_FIELD_BYTES} bytes")
+                    fields[part.name or ""] = data.decode("utf-8", "replace")
+            if upload is None:
+                raise ApiError(400, "no file included (expected a multipart field named 'file')")
+            folder = inbox_folder(fields.get("path", ""),
+                                  {s.name: tuple(s.profiles) for s in service.printers})
+            hold = not _truthy(fields.get("print"))
+            await self._call(self._refuse_printing, name)
+            target = await self._call(upload.commit, folder, name, hold)
+        except BaseException:
+            if upload is not None:
+                upload.discard()
+            raise
+        relative = "/".join((*folder, target.name))
+        log.info("http: %s uploaded into the inbox (%d bytes%s)", relative, upload.size_bytes,
+                 ", held for slicerd ready (print=false)" if hold else "")
+        location = f"{request.scheme}://{request.host}/api/files/local/{quote(relative)}"
+        entry = {"name": target.name, "path": relative, "display": target.name,
+                 "origin": "local", "size": upload.size_bytes, "date": int(time.time()),
+                 "refs": {"resource": location}}
+        return web.json_response({"files": {"local": entry}, "done": True,
+                                  "slicerd": {"inbox": relative, "hold": hold}},
+                                 status=201, headers={"Location": location})
+
+    def _refuse_printing(self, name: str) -> None:
+        for job in self.service.store.list(states=[J.PRINTING]):
+            if job.source_name == name:
+                raise ApiError(409, f"{name} is being printed (job {job.id} on "
+                                    f"{job.printer}); upload it under another name or after "
+                                    f"the print")
+
+    # -- native: reads -----------------------------------------------------------------
+
+    def snapshot(self) -> dict:
+        """What the dashboard shows: printers (with the layer printing), the
+        queue, recent jobs."""
+        service = self.service
+        status = service.status()
+        for printer in status["printers"]:
+            printer["file"] = printer["layer"] = printer["layers"] = None
+            if printer.get("job") is None:
+                continue
+            job = service.store.get(printer["job"])
+            printer["file"] = job.source_name
+            index = self._layer_index(job.gcode_path)
+            if index is not None and index.layers:
+                done = (printer.get("progress") or {}).get("lines_done") or 0
+                printer["layer"], printer["layers"] = index.layer_at(done), index.layers
+        queue = queue_rows(service.store, status["printers"])
+        for row in queue:
+            row["hold"] = bool(service.store.get(row["id"]).options.get("hold"))
+        return {"printers": status["printers"], "queue": queue, "recent": status["recent"],
+                "counts": status["counts"], "stopping": status["stopping"]}
+
+    def _layer_index(self, path: str | None) -> LayerIndex | None:
+        if not path:
+            return None
+        try:
+            mtime = os.stat(path).st_mtime
+        except OSError:
+            return None
+        cached = self._layers.get(path)
+        if cached is None or cached[0] != mtime:
+            with open(path, encoding="utf-8", errors="replace") as fh:
+                cached = (mtime, layer_index(fh))
+            self._layers = {path: cached}       # the printing files only
+        return cached[1]
+
+    async def index(self, request: web.Request) -> web.Response:
+        return web.FileResponse(STATIC / "index.html")
+
+    async def status(self, request: web.Request) -> web.Response:
+        return web.json_response(await self._call(self.snapshot))
+
+    async def jobs(self, request: web.Request) -> web.Response:
+        def build():
+            printers = [s.status() for s in self.service.printers]
+            return {"queue": queue_rows(self.service.store, printers),
+                    "recent": [j.summary() for j in self.service.store.recent(50)
+                               if j.state in J.TERMINAL]}
+        return web.json_response(await self._call(build))
+
+    async def job(self, request: web.Request) -> web.Response:
+        job = self._job(request)
+        base = f"/api/slicerd/jobs/{job.id}"
+
+        def build():
+            result = job.result or {}
+            events = [{"at": at, "state": state, "note": note}
+                      for at, state, note in self.service.store.events(job.id)]
+            return dict(job.summary(), options=job.options, result=result, events=events,
+                        orientation_terms=result.get("orientation_terms"),
+                        thumbnail=(f"{base}/thumbnail.png" if self._thumbnail_of(job)
+                                   else None),
+                        preview=(f"{base}/preview.svg" if job.kind == "model" and
+                                 result.get("direction") else None))
+        return web.json_response(await self._call(build))
+
+    def _gcode_file(self, job: J.Job) -> Path | None:
+        candidates = [Path(job.gcode_path)] if job.gcode_path else []
+        if job.outcome_path:
+            out = Path(job.outcome_path)
+            candidates += [p for p in sorted(out.glob("*.gcode"))]
+            if job.kind == "gcode":
+                candidates.append(out / job.source_name)
+        if job.kind == "gcode":
+            candidates.append(Path(job.work_path))
+        return next((p for p in candidates if p.is_file()), None)
+
+    def _thumbnail_of(self, job: J.Job):
+        path = self._gcode_file(job)
+        if path is None:
+            return None
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            return largest_thumbnail(fh)
+
+    async def thumbnail(self, request: web.Request) -> web.Response:
+        job = self._job(request)
+        thumb = await self._call(self._thumbnail_of, job)
+        if thumb is None:
+            raise ApiError(404, f"job {job.id}: its G-code has no thumbnail")
+        return web.Response(body=thumb.png, content_type="image/png",
+                            headers={"X-Thumbnail-Size": f"{thumb.width_px}x{thumb.height_px}"})
+
+    async def preview(self, request: web.Request) -> web.Response:
+        job = self._job(request)
+        result = job.result or {}
+        if job.kind != "model" or not result.get("direction"):
+            raise ApiError(404, f"job {job.id}: no layer preview ("
+                           + ("a G-code file" if job.kind == "gcode" else "not sliced yet")
+                           + ")")
+        candidates = [Path(job.outcome_path) / job.source_name] if job.outcome_path else []
+        candidates.append(Path(job.work_path))
+        model = next((p for p in candidates if p.is_file() and not p.is_symlink()), None)
+        if model is None:
+            raise ApiError(404, f"job {job.id}: its model {job.source_name} is no longer kept")
+        slot = next((s for s in self.service.printers if s.name == job.printer), None)
+        config = slot.config if slot else self.service.config
+        if slot is not None and job.profile:
+            config = slot.profiles.get(job.profile, config)
+
+        def build():
+            with self._preview_lock:    # one at a time: it slices
+                cfg = job_config(config, job.options, f"{job.name}.yaml") if job.options \
+                    else config
+                return cached_svg(self.service.outcomes.job_dir(job.id) / "preview.svg", model,
+                                  cfg, result["direction"], result["layer_height_mm"])
+        try:
+            text = await self._call(build)
+        except (InputError, SidecarError) as exc:
+            raise ApiError(422, f"job {job.id}: no layer preview: {exc}") from None
+        return web.Response(text=text, content_type="image/svg+xml")
+
+    async def printers(self, request: web.Request) -> web.Response:
+        return web.json_response({"printers": (await self._call(self.snapshot))["printers"]})
+
+    async def history(self, request: web.Request) -> web.Response:
+        return web.json_response({"history": await self._call(history_rows,
+                                                              self.service.store)})
+
+    async def events(self, request: web.Request) -> web.StreamResponse:
+        """Server-Sent Events: ``status`` (the dashboard's snapshot, whenever it
+        changed) and ``job`` (each job event as ``daemon.on_event`` gets it)."""
+        queue: asyncio.Queue = asyncio.Queue(maxsize=256)
+        first = json.dumps(await self._call(self.snapshot))
+        async with sse_response(request) as stream:
+            self._clients.add(queue)
+            try:
+                await stream.send(first, event="status")
+                while stream.is_connected():
+                    item = await queue.get()
+                    if item is None:
+                        break
+                    await stream.send(item[1], event=item[0])
+            finally:
+                self._clients.discard(queue)
+        return stream
+
+    def _push(self, kind: str, data: str) -> None:
+        for queue in list(self._clients):
+            if queue.full():
+                self._clients.discard(queue)   # a client that stopped reading: dropped
+            else:
+                queue.put_nowait((kind, data))
+
+    def _on_event(self, kind: str, fields: dict) -> None:
+        """A service listener (any thread): hand the event to the loop."""
+        loop = self._loop
+        if loop is None or not self._clients:
+            return
+        data = json.dumps(dict(fields, event=kind), default=str)
+        try:
+            loop.call_soon_threadsafe(self._push, "job", data)
+        except RuntimeError:
+            pass
+
+    async def _broadcast(self) -> None:
+        while True:
+            await asyncio.sleep(SNAPSHOT_PERIOD_S)
+            if not self._clients:
+                self._last_status = None
+                continue
+            try:
+                text = json.dumps(await self._call(self.snapshot))
+            except Exception:
+                log.exception("http: status for the event stream failed")
+                continue
+            if text != self._last_status:
+                self._last_status = text
+                self._push("status", text)
+
+    # -- native: changes ---------------------------------------------------------------
+
+    async def _json_body(self, request: web.Request) -> dict:
+        if not request.can_read_body:
+            return {}
+        try:
+            body = await request.json()
+        except ValueError:
+            raise ApiError(400, "the request body is not JSON") from None
+        if not isinstance(body, dict):
+            raise ApiError(400, "expected a JSON object")
+        return body
+
+    async def job_action(self, request: web.Request) -> web.Response:
+        job = self._job(request)
+        action = request.match_info["action"]
+        message = {"cmd": action, "job": job.id}
+        if action == "move":
+            position = (await self._json_body(request)).get("position")
+            if isinstance(position, bool) or not isinstance(position, int) or position < 1:
+                raise ApiError(400, f"position = {position!r}: expected an integer >= 1 "
+                                    f"(1 = next)")
+            message["position"] = position
+        return await self._control(message)
+
+    async def printer_action(self, request: web.Request) -> web.Response:
+        name = request.match_info["name"]
+        action = request.match_info["action"]
+        slot = next((s for s in self.service.printers if s.name == name), None)
+        if slot is None:
+            raise ApiError(404, f"no printer {name!r}; printers: "
+                                f"{', '.join(s.name for s in self.service.printers) or 'none'}")
+        if action == "ready":
+            return await self._control({"cmd": "ready", "printer": name})
+        if slot.job_id is None:
+            raise ApiError(409, f"printer {name} is not printing; {action} acts on a print")
+        return await self._control({"cmd": action, "job": slot.job_id})

@@ -1,0 +1,211 @@
+// The slicerd dashboard: one page, no framework. It draws the daemon's
+// snapshot (GET /api/slicerd/status) and redraws it on every "status" event
+// of the Server-Sent Events stream (/api/slicerd/events). Buttons call the
+// native API with the key typed in the header (kept in this browser only).
+"use strict";
+
+const API = "/api/slicerd";
+const keyInput = document.getElementById("api-key");
+keyInput.value = localStorage.getItem("slicerd-api-key") || "";
+keyInput.addEventListener("change", () => localStorage.setItem("slicerd-api-key", keyInput.value));
+
+let shownJob = null;
+
+function el(tag, attrs, ...children) {
+  const node = document.createElement(tag);
+  for (const [name, value] of Object.entries(attrs || {})) {
+    if (name === "onclick") node.addEventListener("click", value);
+    else if (value !== null && value !== undefined) node.setAttribute(name, value);
+  }
+  for (const child of children) {
+    if (child === null || child === undefined) continue;
+    node.append(child instanceof Node ? child : String(child));
+  }
+  return node;
+}
+
+function duration(seconds) {
+  if (seconds === null || seconds === undefined) return "–";
+  const s = Math.round(seconds);
+  const h = Math.floor(s / 3600), m = Math.floor((s % 3600) / 60), r = s % 60;
+  const two = (n) => String(n).padStart(2, "0");
+  return h ? `${h}:${two(m)}:${two(r)}` : `${m}:${two(r)}`;
+}
+
+function temperature(temps, name) {
+  const t = temps && temps[name];
+  if (!t) return "–";
+  return `${t.actual_c.toFixed(1)}` + (t.target_c !== null && t.target_c !== undefined ? ` / ${t.target_c.toFixed(0)}` : "") + " °C";
+}
+
+function say(text, ok) {
+  const box = document.getElementById("message");
+  box.textContent = text || "";
+  box.style.color = ok ? "#2a6" : "#a33";
+}
+
+async function act(path, body) {
+  const headers = {"X-Api-Key": keyInput.value};
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  try {
+    const reply = await fetch(API + path, {method: "POST", headers,
+                                           body: body === undefined ? undefined : JSON.stringify(body)});
+    const data = await reply.json();
+    say(data.error || data.message, !data.error);
+  } catch (err) {
+    say(`${path}: ${err}`);
+  }
+}
+
+function drawPrinters(printers) {
+  const box = document.getElementById("printers");
+  box.replaceChildren();
+  if (!printers.length) box.append(el("p", {class: "muted"}, "no printer (slice only)"));
+  for (const p of printers) {
+    const progress = p.progress || {};
+    const printing = p.job !== null && p.job !== undefined;
+    const percent = printing && progress.percent !== undefined ? progress.percent : 0;
+    const stateClass = p.state.startsWith("waiting") ? "waiting" : p.state;
+    const layer = p.layer ? `layer ${p.layer} of ${p.layers}` : (p.layers ? `– of ${p.layers} layers` : "");
+    box.append(el("div", {class: "printer", "data-printer": p.name},
+      el("h3", {}, p.name, " ", el("span", {class: "muted"}, p.port)),
+      el("div", {}, el("span", {class: `state ${stateClass}`, "data-field": "state"}, p.state),
+         p.offline_reason ? el("span", {class: "muted"}, ` (${p.offline_reason})`) : null),
+      el("div", {}, "nozzle ", el("span", {"data-field": "nozzle"}, temperature(p.temperatures, "T")),
+         " · bed ", el("span", {"data-field": "bed"}, temperature(p.temperatures, "B"))),
+      printing ? el("div", {}, `job ${p.job} `, el("b", {}, p.file || "")) : null,
+      el("div", {class: "bar"}, el("div", {style: `width: ${percent}%`})),
+      el("div", {},
+         el("span", {"data-field": "percent"}, printing ? `${percent.toFixed(1)} %` : "–"), " · ",
+         el("span", {"data-field": "layer"}, layer || "–"), " · ETA ",
+         el("span", {"data-field": "eta"}, printing ? duration(progress.eta_s) : "–")),
+      el("div", {},
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`)}, "pause"),
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`)}, "resume"),
+         el("button", {onclick: () => printing && act(`/jobs/${p.job}/cancel`), disabled: printing ? null : ""}, "cancel"),
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)}, "bed is clear"))));
+  }
+}
+
+function drawQueue(queue) {
+  const body = document.querySelector("#queue tbody");
+  body.replaceChildren();
+  const waiting = queue.filter((row) => row.position > 0).length;
+  for (const row of queue) {
+    const pos = row.position;
+    body.append(el("tr", {class: "clickable", "data-job": row.id, onclick: () => showJob(row.id)},
+      el("td", {class: "num"}, pos === 0 ? "now" : pos),
+      el("td", {class: "num"}, row.id),
+      el("td", {}, row.file, row.copy ? ` (copy ${row.copy})` : "", row.profile ? ` (profile ${row.profile})` : ""),
+      el("td", {}, row.state + (row.hold ? " (held: bed is clear starts it)" : "")),
+      el("td", {}, row.printer || "–"),
+      el("td", {class: "num"}, duration(row.eta_s)),
+      el("td", {onclick: (event) => event.stopPropagation()},
+         pos > 1 ? el("button", {onclick: () => act(`/jobs/${row.id}/move`, {position: pos - 1})}, "▲") : null,
+         pos > 0 && pos < waiting ? el("button", {onclick: () => act(`/jobs/${row.id}/move`, {position: pos + 1})}, "▼") : null,
+         el("button", {onclick: () => act(`/jobs/${row.id}/cancel`)}, "cancel"))));
+  }
+  if (!queue.length) body.append(el("tr", {}, el("td", {colspan: 7, class: "muted"}, "nothing queued")));
+}
+
+function drawRecent(recent) {
+  const body = document.querySelector("#recent tbody");
+  body.replaceChildren();
+  for (const job of recent) {
+    const ended = job.finished_at ? new Date(job.finished_at * 1000).toLocaleString() : "–";
+    const retry = ["failed", "cancelled", "interrupted"].includes(job.state);
+    body.append(el("tr", {class: "clickable", "data-job": job.id, onclick: () => showJob(job.id)},
+      el("td", {class: "num"}, job.id), el("td", {}, job.file),
+      el("td", {title: job.reason || ""}, job.state), el("td", {}, job.printer || "–"),
+      el("td", {}, ended),
+      el("td", {onclick: (event) => event.stopPropagation()},
+         retry ? el("button", {onclick: () => act(`/jobs/${job.id}/retry`)}, "retry") : null)));
+  }
+}
+
+function draw(snapshot) {
+  drawPrinters(snapshot.printers);
+  drawQueue(snapshot.queue);
+  drawRecent(snapshot.recent);
+}
+
+function rows(table, pairs) {
+  const body = document.querySelector(`#${table} tbody`);
+  body.replaceChildren();
+  for (const [name, value] of pairs) {
+    if (value === null || value === undefined) continue;
+    body.append(el("tr", {}, el("th", {}, name), el("td", {class: "num"}, value)));
+  }
+}
+
+function fixed(value, digits, unit) {
+  return typeof value === "number" ? `${value.toFixed(digits)}${unit ? " " + unit : ""}` : value;
+}
+
+async function showJob(id) {
+  shownJob = id;
+  const reply = await fetch(`${API}/jobs/${id}`);
+  const job = await reply.json();
+  if (job.error) { say(job.error); return; }
+  document.getElementById("job-view").hidden = false;
+  document.getElementById("job-title").textContent = `${job.id}: ${job.file} (${job.state})`;
+  const r = job.result || {};
+  rows("job-facts", [
+    ["state", job.state], ["reason", job.reason], ["printer", job.printer],
+    ["direction", r.direction ? r.direction.map((v) => v.toFixed(3)).join(", ") : null],
+    ["layer height", fixed(r.layer_height_mm, 3, "mm")], ["layers", r.layers],
+    ["height", fixed(r.height_mm, 2, "mm")],
+    ["estimated time", r.estimated_time_s !== undefined ? duration(r.estimated_time_s) : null],
+    ["filament", fixed(r.filament_g, 1, "g")], ["method", r.method]]);
+  const terms = job.orientation_terms || {};
+  rows("job-terms", Object.entries(terms).map(([k, v]) => [k, typeof v === "number" ? fixed(v, 2) : v]));
+  const img = document.getElementById("job-thumbnail");
+  img.hidden = !job.thumbnail;
+  document.getElementById("job-thumbnail-none").hidden = !!job.thumbnail;
+  if (job.thumbnail) img.src = job.thumbnail;
+  else img.removeAttribute("src");
+  const preview = document.getElementById("preview");
+  const none = document.getElementById("preview-none");
+  const controls = document.getElementById("preview-controls");
+  preview.replaceChildren();
+  controls.hidden = true;
+  none.textContent = job.preview ? "slicing the preview…" : "no layer preview (a G-code file, or not sliced yet)";
+  if (!job.preview) return;
+  const svgReply = await fetch(job.preview);
+  if (shownJob !== id) return;
+  if (!svgReply.ok) { none.textContent = (await svgReply.json()).error; return; }
+  const doc = new DOMParser().parseFromString(await svgReply.text(), "image/svg+xml");
+  const svg = document.importNode(doc.documentElement, true);
+  preview.append(svg);
+  none.textContent = "";
+  const layers = svg.querySelectorAll("g.layer");
+  const slider = document.getElementById("preview-layer");
+  const label = document.getElementById("preview-label");
+  slider.max = Math.max(layers.length - 1, 0);
+  slider.value = 0;
+  const show = () => {
+    layers.forEach((g, i) => g.classList.toggle("shown", i === Number(slider.value)));
+    const g = layers[Number(slider.value)];
+    label.textContent = g ? `layer ${Number(slider.value) + 1} of ${layers.length}, z ${Number(g.dataset.z).toFixed(2)} mm` : "";
+  };
+  slider.oninput = show;
+  controls.hidden = layers.length === 0;
+  show();
+}
+
+function connect() {
+  const status = document.getElementById("connection");
+  const source = new EventSource(`${API}/events` + (keyInput.value ? `?apikey=${encodeURIComponent(keyInput.value)}` : ""));
+  source.addEventListener("status", (event) => {
+    status.textContent = "live";
+    draw(JSON.parse(event.data));
+  });
+  source.addEventListener("job", (event) => {
+    const e = JSON.parse(event.data);
+    if (shownJob === e.job_id && e.event !== "progress") showJob(e.job_id);
+  });
+  source.onerror = () => { status.textContent = "reconnecting…"; };
+}
+
+fetch(`${API}/status`).then((r) => r.json()).then((s) => { if (!s.error) draw(s); });
+connect();
