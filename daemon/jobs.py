@@ -264,7 +264,7 @@ class JobStore:
         if state not in STATES:
             raise TransitionError(f"unknown state {state!r}")
         bad = set(fields) - {"reason", "printer", "outcome_path", "gcode_path", "result_json",
-                             "print_json", "attempts", "work_path"}
+                             "print_json", "attempts", "work_path", "options_json"}
         if bad:
             raise TransitionError(f"cannot set {sorted(bad)}")
         now = time.time()

@@ -793,8 +793,14 @@ class Service:
                                           f"clear"}
         held = self._held(slot)
         if held is not None:        # one held job goes, the others wait for their ready
-            self.store.update(held.id, options_json=json.dumps(
-                {k: v for k, v in held.options.items() if k != "hold"}))
+            try:
+                self.store.transition(held.id, J.READY, expect=[J.READY],
+                                      note=f"released (slicerd ready {slot.name})",
+                                      options_json=json.dumps(
+                                          {k: v for k, v in held.options.items() if k != "hold"}))
+            except TransitionError:
+                held = None         # cancelled meanwhile
+        if held is not None:
             log.info("job %d %s: released (slicerd ready %s)", held.id, held.source_name,
                      slot.name)
         if not self._open_gate(slot) and held is None:

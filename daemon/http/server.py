@@ -26,7 +26,7 @@ import os
 import threading
 import time
 from pathlib import Path
-from urllib.parse import quote
+from urllib.parse import quote, unquote
 
 from aiohttp import web
 from aiohttp_sse import sse_response
@@ -124,7 +124,9 @@ class HttpFace:
         shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
         self.url = f"http://{shown}:{bound[1]}"
         url_file = self.service.paths.work / URL_FILE
-        url_file.write_text(self.url + "\n", encoding="utf-8")
+        tmp = url_file.with_name(URL_FILE + ".tmp")
+        tmp.write_text(self.url + "\n", encoding="utf-8")
+        os.replace(tmp, url_file)           # whole or not there, for a reader
         log.info("http: dashboard and API on %s/", self.url)
         self._ready.set()
         ticker = asyncio.create_task(self._broadcast())
@@ -293,7 +295,8 @@ class HttpFace:
                 if part.name == "file":
                     if upload is not None:
                         raise ApiError(400, "more than one 'file' field")
-                    name = safe_name(part.filename or "", SUFFIXES)
+                    # some clients (aiohttp's) percent-encode the name: decoded first
+                    name = safe_name(unquote(part.filename or ""), SUFFIXES)
                     await self._call(self._refuse_printing, name)
                     upload = Upload(service.paths.inbox,
                                     int(self.settings.http_max_upload_mb * 1048576))

@@ -1,0 +1,289 @@
+"""Issue 16 end to end: the real daemon (``slicerd run`` as a process) with its
+HTTP face on a free port, the virtual printer on a real pty, and clients that
+behave as PrusaSlicer's OctoPrint upload and a browser do."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import aiohttp
+import pytest
+import trimesh
+
+SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
+
+FAST = """
+daemon:
+  stable_time_s: 0.2
+  poll_interval_s: 0.2
+  http_listen: "127.0.0.1:0"
+optimizer:
+  iterations: 5
+  population: 6
+printer:
+  nozzle_diameter_mm: 0.8
+  min_layer_height_mm: 0.56
+  max_layer_height_mm: 0.6
+  first_layer_height_mm: 0.4
+toolpaths:
+  perimeters: 1
+  infill_percent: 0
+  top_layers: 1
+  bottom_layers: 1
+  min_skin_thickness_mm: 0
+printers:
+  - name: sim
+    port: virtual
+    virtual_time_scale: {scale}
+"""
+
+
+class Daemon:
+    """One ``slicerd run`` in a temp folder; its HTTP address from WORK/http-url."""
+
+    def __init__(self, root: Path, time_scale: float):
+        self.root = root
+        (root / "slicerd.yaml").write_text(FAST.format(scale=time_scale))
+        env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+        self.log = open(root / "daemon.log", "wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "daemon.cli", "run", "--config", "slicerd.yaml"],
+            cwd=root, stdout=self.log, stderr=subprocess.STDOUT, env=env)
+
+    def wait_ready(self) -> "Daemon":
+        url_file = self.root / "work" / "http-url"
+        self.wait_for(url_file.is_file, 60, "the HTTP face to listen")
+        self.url = url_file.read_text().strip()
+        self.key = (self.root / "work" / "api-key").read_text().strip()
+        return self
+
+    @property
+    def inbox(self) -> Path:
+        return self.root / "inbox"
+
+    def logs(self) -> str:
+        return (self.root / "daemon.log").read_text(errors="replace")
+
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"daemon exited {self.proc.returncode}:\n{self.logs()}")
+            value = predicate()
+            if value:
+                return value
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}\n{self.logs()[-5000:]}")
+
+    def call(self, method: str, path: str, *, key: str | None = "", data=None,
+             json_body=None, headers: dict | None = None) -> tuple[int, dict, dict]:
+        """One request; ``key=""`` sends this daemon's key, None none."""
+        headers = dict(headers or {})
+        if key is not None:
+            headers["X-Api-Key"] = key or self.key
+
+        async def go():
+            async with aiohttp.ClientSession() as session:
+                async with session.request(method, self.url + path, data=data,
+                                           json=json_body, headers=headers) as reply:
+                    body = await reply.read()
+                    try:
+                        parsed = json.loads(body)
+                    except ValueError:
+                        parsed = {"_raw": body}
+                    return reply.status, dict(reply.headers), parsed
+        return asyncio.run(go())
+
+    def job(self, name: str) -> dict | None:
+        _, _, jobs = self.call("GET", "/api/slicerd/jobs")
+        found = [j for j in jobs["queue"] + jobs["recent"] if j["file"] == name]
+        return found[-1] if found else None
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(30)
+        self.log.close()
+        return rc
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    started = []
+
+    def make(time_scale: float) -> Daemon:
+        root = tmp_path / f"d{len(started)}"
+        root.mkdir()
+        started.append(Daemon(root, time_scale))
+        return started[-1].wait_ready()
+
+    yield make
+    for d in started:
+        if d.proc.poll() is None:
+            d.proc.kill()
+            d.proc.wait(10)
+
+
+def box_stl(path: Path, size_mm: float) -> Path:
+    trimesh.creation.box(extents=(size_mm, size_mm, size_mm / 2)).export(path)
+    return path
+
+
+def prusaslicer_upload(d: Daemon, path: Path, filename: str, *, key: str | None = "",
+                       print_: bool = True, folder: str = "") -> tuple[int, dict, dict]:
+    """What PrusaSlicer's OctoPrint host does on "Upload and Print": the
+    version check, then one multipart POST (fields print, path, file)."""
+    status, _, version = d.call("GET", "/api/version", key=key,
+                                headers={"User-Agent": "PrusaSlicer/2.7.1"})
+    if status != 200:
+        return status, {}, version
+    assert version["text"].startswith("OctoPrint")
+    # libcurl's form (curl_mime) as PrusaSlicer fills it: the fields in this order, the
+    # file name as given (not percent-encoded, as aiohttp's FormData would)
+    form = aiohttp.MultipartWriter("form-data")
+    for name, value in (("print", "true" if print_ else "false"), ("path", folder)):
+        form.append(value, {"Content-Type": "text/plain"}).set_content_disposition(
+            "form-data", name=name)
+    form.append(path.read_bytes(), {"Content-Type": "application/octet-stream"}) \
+        .set_content_disposition("form-data", quote_fields=False, name="file",
+                                 filename=filename)
+    return d.call("POST", "/api/files/local", key=key, data=form,
+                  headers={"User-Agent": "PrusaSlicer/2.7.1"})
+
+
+def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daemon, tmp_path):
+    d = daemon(0)           # the instant virtual printer
+    status, headers, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
+    assert status == 201, body
+    assert headers["Location"].endswith("/api/files/local/tilted-cube.stl")
+    assert body["done"] is True and body["files"]["local"]["name"] == "tilted-cube.stl"
+
+    # without the key, or with a wrong one: refused before anything is stored
+    other = box_stl(tmp_path / "other.stl", 12)
+    assert prusaslicer_upload(d, other, "nokey.stl", key=None)[0] == 401
+    status, _, body = prusaslicer_upload(d, other, "badkey.stl", key="0" * 32)
+    assert status == 403 and "api-key" in body["error"]
+    # a name that climbs out of the inbox is stored inside it
+    status, _, body = prusaslicer_upload(d, other, "../../x.stl")
+    assert status == 201 and body["files"]["local"]["path"] == "x.stl"
+    # unsupported type; a path that is no inbox folder
+    status, _, body = prusaslicer_upload(d, other, "notes.txt")
+    assert status == 415 and "unsupported file type '.txt'" in body["error"]
+    status, _, body = prusaslicer_upload(d, other, "y.stl", folder="../elsewhere")
+    assert status == 400 and "not an inbox folder" in body["error"]
+
+    d.wait_for(lambda: all((d.job(f"{name}.stl") or {}).get("state") == "done"
+                           and (d.root / "done" / name / f"{name}.json").is_file()
+                           for name in ("tilted-cube", "x")), 90, "both uploads to print")
+    for name in ("tilted-cube", "x"):
+        assert (d.root / "done" / name / f"{name}.gcode").is_file()
+    for leaked in (d.root / "x.stl", d.root.parent / "x.stl", d.root / "nokey.stl",
+                   d.root / "done" / "nokey", d.root / "done" / "badkey"):
+        assert not leaked.exists(), leaked
+    assert not [p for p in d.inbox.rglob("*") if p.is_file()]     # nothing left behind
+
+    job = d.job("tilted-cube.stl")
+    _, _, detail = d.call("GET", f"/api/slicerd/jobs/{job['id']}")
+    terms = detail["orientation_terms"]
+    record = json.loads((d.root / "done" / "tilted-cube" / "tilted-cube.json").read_text())
+    assert terms and terms == record["slicing"]["orientation_terms"]
+    status, headers, svg = d.call("GET", detail["preview"])
+    text = svg["_raw"].decode()
+    assert status == 200 and text.count('class="layer"') == record["slicing"]["layers"]
+    status, _, body = d.call("GET", f"/api/slicerd/jobs/{job['id']}/thumbnail.png")
+    assert (status == 200) == bool(detail["thumbnail"])
+    _, _, history = d.call("GET", "/api/slicerd/history")
+    assert {"tilted-cube.stl", "x.stl"} <= {row["file"] for row in history["history"]}
+
+    # print=false: sliced, then held until "bed is clear"
+    held = box_stl(tmp_path / "held.stl", 14)
+    status, _, body = prusaslicer_upload(d, held, "held.stl", print_=False)
+    assert status == 201 and body["slicerd"]["hold"] is True
+    d.wait_for(lambda: (d.job("held.stl") or {}).get("state") == "ready", 60, "held.stl ready")
+    time.sleep(1.0)
+    assert d.job("held.stl")["state"] == "ready"        # not started by itself
+    _, _, snap = d.call("GET", "/api/slicerd/status")
+    assert [row["hold"] for row in snap["queue"] if row["file"] == "held.stl"] == [True]
+    assert d.call("POST", "/api/slicerd/printers/sim/ready", key=None)[0] == 401
+    status, _, body = d.call("POST", "/api/slicerd/printers/sim/ready")
+    assert status == 200 and "released" in body["message"], body
+    d.wait_for(lambda: d.job("held.stl")["state"] == "done", 60, "held.stl to print")
+
+    # JSON errors, never a traceback
+    for method, path, body_, want in (
+            ("GET", "/api/slicerd/jobs/abc", None, 404),
+            ("GET", "/no/such/page", None, 404),
+            ("POST", f"/api/slicerd/jobs/{job['id']}/move", {"position": "first"}, 400),
+            ("POST", f"/api/slicerd/jobs/{job['id']}/cancel", None, 409),
+            ("POST", "/api/slicerd/printers/nope/pause", None, 404),
+            ("POST", "/api/slicerd/printers/sim/pause", None, 409),
+            ("DELETE", "/api/version", None, 405)):
+        status, _, reply = d.call(method, path, json_body=body_)
+        assert status == want and "\n" not in reply["error"] and "Traceback" not in reply[
+            "error"], (path, status, reply)
+    status, _, body = d.call("POST", "/api/files/local", data=b"x",
+                             headers={"Content-Type": "text/plain"})
+    assert status == 400 and "multipart/form-data" in body["error"]
+    assert d.stop() == 0
+    assert "Traceback" not in d.logs()
+
+
+def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_path):
+    chromium, driver_path = shutil.which("chromium"), shutil.which("chromedriver")
+    if not chromium or not driver_path:
+        pytest.skip("no browser: install Debian's chromium and chromium-driver "
+                    "(.ci/run does)")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    d = daemon(0.06)            # the tilted cube prints in ~10 s
+    status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
+    assert status == 201
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--window-size=1280,1000"):
+        options.add_argument(arg)
+    browser = webdriver.Chrome(service=webdriver.ChromeService(executable_path=driver_path),
+                               options=options)
+    try:
+        browser.get(d.url + "/")
+        wait = WebDriverWait(browser, 60, poll_frequency=0.1)
+        wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, '[data-printer="sim"]'))
+        state = lambda: browser.find_element(  # noqa: E731
+            By.CSS_SELECTOR, '[data-printer="sim"] [data-field="state"]').text
+        percent = lambda: browser.find_element(  # noqa: E731
+            By.CSS_SELECTOR, '[data-printer="sim"] [data-field="percent"]').text
+        wait.until(lambda b: state() == "printing")
+        # while it prints: a second upload of the same name would overwrite it
+        status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
+        assert status == 409 and "being printed" in body["error"]
+        seen = set()
+        wait.until(lambda b: seen.add(percent()) or len({p for p in seen if "%" in p}) >= 3)
+        values = sorted(float(p.split()[0]) for p in seen if "%" in p)
+        assert values[-1] > values[0]
+        layer = browser.find_element(By.CSS_SELECTOR,
+                                     '[data-printer="sim"] [data-field="layer"]').text
+        assert layer.startswith("layer "), layer
+        assert "°C" in browser.find_element(By.CSS_SELECTOR,
+                                            '[data-printer="sim"] [data-field="nozzle"]').text
+        # the job view: terms and the layer preview
+        browser.find_element(By.CSS_SELECTOR, "#queue tr[data-job]").click()
+        wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, "#preview svg g.layer.shown"))
+        assert browser.find_elements(By.CSS_SELECTOR, "#job-terms tr")
+        shot = tmp_path / "dashboard.png"
+        browser.save_screenshot(str(shot))
+        print(f"dashboard screenshot: {shot}")
+        assert shot.stat().st_size > 10_000
+        wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, "#recent tr[data-job]"))
+    finally:
+        browser.quit()
+    assert d.stop() == 0
