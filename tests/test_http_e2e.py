@@ -250,18 +250,26 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
     options = webdriver.ChromeOptions()
     options.binary_location = chromium
     for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--window-size=1280,1000"):
+                "--window-size=1280,1700"):
         options.add_argument(arg)
     browser = webdriver.Chrome(service=webdriver.ChromeService(executable_path=driver_path),
                                options=options)
     try:
         browser.get(d.url + "/")
         wait = WebDriverWait(browser, 60, poll_frequency=0.1)
-        wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, '[data-printer="sim"]'))
-        state = lambda: browser.find_element(  # noqa: E731
-            By.CSS_SELECTOR, '[data-printer="sim"] [data-field="state"]').text
-        percent = lambda: browser.find_element(  # noqa: E731
-            By.CSS_SELECTOR, '[data-printer="sim"] [data-field="percent"]').text
+
+        def text(css: str) -> str | None:
+            # read in one script: the page redraws its printers on every status event,
+            # so an element found in one call may be gone by the next
+            return browser.execute_script(
+                "const e = document.querySelector(arguments[0]); return e && e.textContent;",
+                css)
+
+        def field(name: str) -> str | None:
+            return text(f'[data-printer="sim"] [data-field="{name}"]')
+
+        state = lambda: field("state")  # noqa: E731
+        percent = lambda: field("percent") or ""  # noqa: E731
         wait.until(lambda b: state() == "printing")
         # while it prints: a second upload of the same name would overwrite it
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
@@ -270,13 +278,11 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
         wait.until(lambda b: seen.add(percent()) or len({p for p in seen if "%" in p}) >= 3)
         values = sorted(float(p.split()[0]) for p in seen if "%" in p)
         assert values[-1] > values[0]
-        layer = browser.find_element(By.CSS_SELECTOR,
-                                     '[data-printer="sim"] [data-field="layer"]').text
+        layer = field("layer")
         assert layer.startswith("layer "), layer
-        assert "°C" in browser.find_element(By.CSS_SELECTOR,
-                                            '[data-printer="sim"] [data-field="nozzle"]').text
+        assert "°C" in field("nozzle")
         # the job view: terms and the layer preview
-        browser.find_element(By.CSS_SELECTOR, "#queue tr[data-job]").click()
+        browser.execute_script("document.querySelector('#queue tr[data-job]').click()")
         wait.until(lambda b: b.find_elements(By.CSS_SELECTOR, "#preview svg g.layer.shown"))
         assert browser.find_elements(By.CSS_SELECTOR, "#job-terms tr")
         shot = tmp_path / "dashboard.png"
