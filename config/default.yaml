@@ -165,3 +165,7 @@ daemon:
   on_event_timeout_s: 30.0   # an on_event command running longer is killed
   progress_percent: 25.0   # a progress event every this many percent of a print; 0 = none
   apprise_urls: []   # apprise notification URLs (pip install 'slicerd[notify]'), same events
+  http_listen: "127.0.0.1:5000"   # HOST:PORT of the web dashboard and the OctoPrint-compatible upload API; empty = off; a port in use leaves the daemon running without it
+  http_allow_remote: false   # let http_listen be an address other hosts reach (not loopback); every change still needs the API key
+  http_read_without_key: true   # requests that only read (the dashboard, status, the event stream) from loopback need no X-Api-Key; anything that changes something always does
+  http_max_upload_mb: 256.0   # larger uploads are refused (413) while they arrive

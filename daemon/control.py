@@ -3,7 +3,8 @@
 The daemon listens on ``daemon.socket_path`` (default ``WORK_DIR/control.sock``):
 the socket file is created mode 0600 inside a 0700 folder, and every
 connection's peer credentials (``SO_PEERCRED``) must be the daemon's own user
-or root. There is no network listener.
+or root. It has no network side (the HTTP face, :mod:`daemon.http`, is the
+network one, and calls the same handler).
 
 Protocol: the client sends one JSON object on one line, the daemon answers
 with one JSON object on one line and closes::

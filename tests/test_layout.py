@@ -1,4 +1,7 @@
-"""Imports run one way: cli -> run loop -> printer link / pipeline.
+"""Imports run one way: the faces (cli, http) -> run loop -> printer link / pipeline.
+
+The command line may start the HTTP face (``slicerd run``, ``slicerd api-key``);
+the HTTP face never imports the command line, and the run loop neither face.
 
 Every ``import`` and ``from ... import`` in a module is read from its source (also
 those inside functions), so a lazy import cannot hide a wrong direction.
@@ -33,7 +36,7 @@ def package_of(name):
     parts = name.split(".")
     if parts[0] == "gcode":
         return "gcode" if parts[1:2] not in (["errors"], ["settings"]) else "gcode.shared"
-    if parts[1:2] in (["link"], ["cli"]):
+    if parts[1:2] in (["link"], ["cli"], ["http"]):
         return f"daemon.{parts[1]}"
     return "daemon"
 
@@ -43,10 +46,12 @@ ALLOWED = {
     "gcode": {"gcode", "gcode.shared"},
     "daemon.link": {"daemon.link", "gcode.shared"},
     "daemon": {"daemon", "daemon.link", "gcode", "gcode.shared"},
-    "daemon.cli": {"daemon.cli", "daemon", "daemon.link", "gcode", "gcode.shared"},
+    "daemon.http": {"daemon.http", "daemon", "daemon.link", "gcode", "gcode.shared"},
+    "daemon.cli": {"daemon.cli", "daemon.http", "daemon", "daemon.link", "gcode",
+                   "gcode.shared"},
 }
 FOLDERS = {"gcode": "gcode", "daemon.link": "daemon/link", "daemon": "daemon",
-           "daemon.cli": "daemon/cli"}
+           "daemon.http": "daemon/http", "daemon.cli": "daemon/cli"}
 
 
 @pytest.mark.parametrize("package", sorted(FOLDERS))
