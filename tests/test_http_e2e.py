@@ -274,12 +274,34 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
         # while it prints: a second upload of the same name would overwrite it
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
         assert status == 409 and "being printed" in body["error"]
-        seen = set()
-        wait.until(lambda b: seen.add(percent()) or len({p for p in seen if "%" in p}) >= 3)
-        values = sorted(float(p.split()[0]) for p in seen if "%" in p)
-        assert values[-1] > values[0]
-        layer = field("layer")
-        assert layer.startswith("layer "), layer
+        # the buttons, with the key typed in: pause holds the progress, resume goes on
+        key = browser.find_element(By.ID, "api-key")
+        key.send_keys(d.key)
+        key.send_keys("\t")
+
+        def press(label: str) -> None:
+            browser.execute_script(
+                "for (const b of document.querySelectorAll('[data-printer=\"sim\"] button'))"
+                "  if (b.textContent === arguments[0]) { b.click(); return; }", label)
+
+        press("pause")
+        wait.until(lambda b: state() == "paused")
+        held_at = percent()
+        time.sleep(1.0)
+        assert percent() == held_at and text("#message") == "paused sim"
+        press("resume")
+        wait.until(lambda b: state() == "printing")
+        # past the heat-up: the progress and the layer move
+        seen: set[tuple[str, str]] = set()
+
+        def moving(_) -> bool:
+            layer = field("layer") or ""
+            if layer.startswith("layer ") and "%" in percent():
+                seen.add((percent(), layer))
+            return len({s[0] for s in seen}) >= 3 and len({s[1] for s in seen}) >= 2
+        wait.until(moving)
+        values = sorted(float(p.split()[0]) for p, _ in seen)
+        assert 0 < values[0] < values[-1] < 100
         assert "°C" in field("nozzle")
         # the job view: terms and the layer preview
         browser.execute_script("document.querySelector('#queue tr[data-job]').click()")

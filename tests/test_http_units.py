@@ -193,3 +193,41 @@ def test_octoprint_shapes_from_the_daemon_status():
     assert temps["temperature"]["tool0"] == {"actual": 210.2, "target": 215.0, "offset": 0}
     assert temps["temperature"]["bed"]["actual"] == 59.8
     assert temps["state"]["flags"]["printing"] and temps["state"]["text"] == "Printing"
+
+
+def test_a_sidecar_hold_is_a_bool():
+    from daemon.config import Config
+    from daemon.sidecar import SidecarError, parse_sidecar
+
+    assert parse_sidecar("hold: true\n", "x.yaml", Config())["hold"] is True
+    assert "hold" not in parse_sidecar("hold: false\n", "x.yaml", Config())
+    with pytest.raises(SidecarError, match="x.yaml: hold = 'soon': expected true or false"):
+        parse_sidecar("hold: soon\n", "x.yaml", Config())
+
+
+def test_a_port_in_use_leaves_the_daemon_without_http_and_one_warning(tmp_path, caplog):
+    import logging
+    import socket
+    import types
+
+    from daemon.http.server import HttpFace
+    from daemon.settings import DaemonSettings
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen(1)
+    port = taken.getsockname()[1]
+    service = types.SimpleNamespace(
+        settings=DaemonSettings(http_listen=f"127.0.0.1:{port}"),
+        paths=types.SimpleNamespace(work=tmp_path / "work"), listeners=[])
+    face = HttpFace(service)
+    try:
+        with caplog.at_level(logging.INFO, logger="slicerd.http"):
+            face.start()
+            face.close()
+    finally:
+        taken.close()
+    assert face.url is None and not (tmp_path / "work" / "http-url").exists()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and f"127.0.0.1:{port}" in warnings[0]
+    assert "runs without its HTTP face" in warnings[0] and "\n" not in warnings[0]

@@ -231,10 +231,10 @@ class HttpFace:
         error = reply.get("error") or "refused"
         return _error(404 if error.startswith(("no job", "no printer")) else 409, error)
 
-    def _job(self, request: web.Request) -> J.Job:
+    async def _job(self, request: web.Request) -> J.Job:
         text = request.match_info["id"]
         try:
-            return self.service.store.get(int(text))
+            return await self._call(self.service.store.get, int(text))
         except (ValueError, KeyError):
             raise ApiError(404, f"no job {text!r}") from None
 
@@ -275,7 +275,7 @@ class HttpFace:
         job = await self._call(find)
         if job is None:
             waiting = self.service.paths.inbox / path
-            if ".." in Path(path).parts or not waiting.is_file():
+            if Path(path).is_absolute() or ".." in Path(path).parts or not waiting.is_file():
                 raise ApiError(404, f"no file {path!r}")
             return web.json_response({"name": name, "path": path, "origin": "local",
                                       "slicerd": {"state": "in the inbox"}})
@@ -301,7 +301,7 @@ class HttpFace:
                     upload = Upload(service.paths.inbox,
                                     int(self.settings.http_max_upload_mb * 1048576))
                     while chunk := await part.read_chunk(256 * 1024):
-                        upload.write(chunk)
+                        await self._call(upload.write, chunk)
                 else:
                     data = bytearray()
                     while chunk := await part.read_chunk(MAX_FIELD_BYTES):
@@ -391,7 +391,7 @@ class HttpFace:
         return web.json_response(await self._call(build))
 
     async def job(self, request: web.Request) -> web.Response:
-        job = self._job(request)
+        job = await self._job(request)
         base = f"/api/slicerd/jobs/{job.id}"
 
         def build():
@@ -425,7 +425,7 @@ class HttpFace:
             return largest_thumbnail(fh)
 
     async def thumbnail(self, request: web.Request) -> web.Response:
-        job = self._job(request)
+        job = await self._job(request)
         thumb = await self._call(self._thumbnail_of, job)
         if thumb is None:
             raise ApiError(404, f"job {job.id}: its G-code has no thumbnail")
@@ -433,7 +433,7 @@ class HttpFace:
                             headers={"X-Thumbnail-Size": f"{thumb.width_px}x{thumb.height_px}"})
 
     async def preview(self, request: web.Request) -> web.Response:
-        job = self._job(request)
+        job = await self._job(request)
         result = job.result or {}
         if job.kind != "model" or not result.get("direction"):
             raise ApiError(404, f"job {job.id}: no layer preview ("
@@ -478,7 +478,10 @@ class HttpFace:
             try:
                 await stream.send(first, event="status")
                 while stream.is_connected():
-                    item = await queue.get()
+                    try:    # a client gone is seen within a ping's time (aiohttp-sse pings)
+                        item = await asyncio.wait_for(queue.get(), 15)
+                    except asyncio.TimeoutError:
+                        continue
                     if item is None:
                         break
                     await stream.send(item[1], event=item[0])
@@ -533,7 +536,7 @@ class HttpFace:
         return body
 
     async def job_action(self, request: web.Request) -> web.Response:
-        job = self._job(request)
+        job = await self._job(request)
         action = request.match_info["action"]
         message = {"cmd": action, "job": job.id}
         if action == "move":
