@@ -197,8 +197,12 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
     status, headers, svg = d.call("GET", detail["preview"])
     text = svg["_raw"].decode()
     assert status == 200 and text.count('class="layer"') == record["slicing"]["layers"]
-    status, _, body = d.call("GET", f"/api/slicerd/jobs/{job['id']}/thumbnail.png")
+    status, headers, body = d.call("GET", f"/api/slicerd/jobs/{job['id']}/thumbnail.png")
     assert (status == 200) == bool(detail["thumbnail"])
+    if status == 200:       # a PNG of the size its block states (IHDR: width, height)
+        png = body["_raw"]
+        width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
+        assert png.startswith(b"\x89PNG") and headers["X-Thumbnail-Size"] == f"{width}x{height}"
     _, _, history = d.call("GET", "/api/slicerd/history")
     assert {"tilted-cube.stl", "x.stl"} <= {row["file"] for row in history["history"]}
 
@@ -231,8 +235,12 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
     status, _, body = d.call("POST", "/api/files/local", data=b"x",
                              headers={"Content-Type": "text/plain"})
     assert status == 400 and "multipart/form-data" in body["error"]
+    # the key: printed once in the log, shown by `slicerd api-key`
+    shown = subprocess.run([sys.executable, "-m", "daemon.cli", "api-key", "--config",
+                            "slicerd.yaml"], cwd=d.root, capture_output=True, text=True)
+    assert shown.returncode == 0 and shown.stdout.strip() == d.key
     assert d.stop() == 0
-    assert "Traceback" not in d.logs()
+    assert d.logs().count(d.key) == 1 and "Traceback" not in d.logs()
 
 
 def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_path):
