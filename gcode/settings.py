@@ -166,6 +166,11 @@ class SlicerSettings:
     adaptive_area_threshold_mm2: float = setting(
         0.28, min=0, doc="AAD: ... or within this absolute area (paper: 0.28 mm^2)")
     min_loop_area_mm2: float = setting(0.01, min=0, doc="smaller loops are dropped")
+    precision_grid_mm: float = setting(
+        1e-6, above=0, max=0.01,
+        doc="every layer's region is made valid and its coordinates snapped to a grid of this "
+            "size, once, at the slicer's output; later geometry (walls, infill, supports) works "
+            "on that grid, which keeps it robust on self-intersecting meshes")
     gap_close_mm: float = setting(0.5, min=0, doc="open chains with a smaller gap are closed")
     gap_close_ratio: float = setting(
         0.05, min=0, max=1,
@@ -244,6 +249,11 @@ class ToolpathSettings:
                                    doc="adhesion brim: width of the loops attached to the part's first layer")
     resolution_mm: float = setting(
         0.0125, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
+    repair_grid_mm: float = setting(
+        0.001, above=0, max=0.1,
+        doc="a layer whose geometry GEOS fails on is made valid, snapped to a grid of this "
+            "size (10x, 100x if need be) and done again; each repair is a warning naming "
+            "the layer")
 
 
 @dataclass(frozen=True)

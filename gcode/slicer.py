@@ -573,6 +573,7 @@ def _sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings,
     loops, closed_gap, dropped_open = _close_open_chains(
         loops, settings.gap_close_mm, settings.gap_close_ratio, n)
     regions, dropped_tiny, repaired = _build_regions(loops, n, settings.min_loop_area_mm2)
+    regions = snap_regions(regions, settings.precision_grid_mm)
     unsort = np.empty(n, dtype=np.int64)
     unsort[sort] = np.arange(n)
     return _Sections(regions[unsort], closed_gap[unsort], dropped_open[unsort],
@@ -679,6 +680,30 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
              if g.geom_type == "Polygon"]))
         repaired[b] = 1
     return out, dropped_tiny, repaired
+
+
+def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
+    """Valid regions ``(n,) object`` (MultiPolygons) snapped to a ``grid_mm``
+    precision grid: vertices rounded to the grid, edges noded on it (GEOS
+    snap-rounding, so the result is valid in fixed precision), shells CCW,
+    holes CW, each a MultiPolygon again (an empty one where a sliver collapsed).
+
+    The grid stays attached to the geometries, so later operations on them
+    (the walls' offsets, the infill's differences) run in the same fixed
+    precision, where GEOS overlays cannot fail with a non-noded intersection.
+    """
+    regions = np.asarray(regions, dtype=object)
+    if len(regions) == 0:
+        return regions
+    invalid = ~shapely.is_valid(regions)
+    if invalid.any():       # set_precision needs valid input
+        regions = regions.copy()
+        regions[invalid] = shapely.make_valid(regions[invalid], method="structure")
+    snapped = shapely.orient_polygons(shapely.set_precision(regions, grid_mm))
+    other = np.flatnonzero(shapely.get_type_id(snapped) != 6)   # 6: MultiPolygon
+    for i in other:
+        snapped[i] = shapely.set_precision(_as_multipolygon(snapped[i]), grid_mm)
+    return snapped
 
 
 def _as_multipolygon(geom) -> shapely.MultiPolygon:

@@ -304,6 +304,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         if len(pieces) == 0:
             continue
         area = MultiPolygon(list(pieces))
+        if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
+            area = as_multipolygon(shapely.make_valid(area, method="structure"))
         recent = [(t, g) for t, g in recent if t - j < settings.interface_layers]
         if recent:
             under = shapely.union_all([g for _, g in recent])

@@ -40,12 +40,14 @@ nothing about G-code.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
 from gcode.errors import InputError
@@ -358,8 +360,10 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                         f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
     adhesion, adhesion_reason, contact, adhesion_warnings = choose_adhesion(sliced, settings, name)
     warnings.extend(adhesion_warnings)
-    inner = [_walls_and_inside(layer, settings) for layer in layers]
-    solid = _solid_regions(layers, inner, settings)
+    repairs = _LayerRepairs(settings.repair_grid_mm)
+    inner = [repairs.run(layers, i, lambda g, grid: _walls_and_inside(g, settings))
+             for i in range(len(layers))]
+    solid = repairs.solid_regions(layers, inner, settings)
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
@@ -380,8 +384,17 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             paths.extend(_support_paths(layer, support, supports, settings, position))
             if paths:
                 position = tuple(paths[-1].points[-1])
-        islands, lost = _layer_islands(layer, inner[i], solid[i], settings,
-                                       support.bridges if support is not None else (), supports)
+        bridges = support.bridges if support is not None else ()
+
+        def islands_of(g: _LayerGeometry, grid: float | None):
+            if grid is None:
+                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports)
+            return _layer_islands(g, _walls_and_inside(g, settings), snapped(solid[i], grid),
+                                  settings, tuple(dataclasses.replace(
+                                      b, region=snapped(b.region, grid)) for b in bridges),
+                                  supports)
+        islands, lost = repairs.run(layers, i, islands_of)
+        layer = layers[i]
         thin_lost_mm2 += lost
         paths.extend(_order_islands(islands, position, settings.wall_order))
         if paths:
@@ -396,9 +409,80 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     if thin_lost_mm2 > 0.5:
         warnings.append(f"{name}: {thin_lost_mm2:.1f} mm^2 of layer area (summed over layers) "
                         "is too thin for a wall and is not printed")
+    warnings.extend(f"{name}: {note}" for note in repairs.notes)
     _check_bed(out, printer, name)
     return Toolpaths(layers=tuple(out), warnings=tuple(warnings), adhesion=adhesion,
                      adhesion_reason=adhesion_reason, contact_mm2=contact)
+
+
+def snapped(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
+    """``geom`` made valid and snapped to a ``grid_mm`` precision grid (polygonal
+    parts only; ``None`` stays ``None``)."""
+    if geom is None or geom.is_empty:
+        return geom
+    fixed = shapely.set_precision(shapely.make_valid(geom, method="structure"), grid_mm)
+    return MultiPolygon(polygons_of(fixed)) if fixed.geom_type != "Polygon" else fixed
+
+
+class _LayerRepairs:
+    """A GEOS failure in one layer's work (a ``TopologyException`` on a nearly
+    degenerate region) costs that layer a repair, never the job: its region is
+    made valid and snapped to ``grid_mm`` (then 10x, 100x that) and the work is
+    done again on the repaired layer, which replaces it; what was done is one
+    note per layer (the stage's warnings). A layer no grid repairs is left
+    empty, with a note saying so."""
+
+    def __init__(self, grid_mm: float):
+        self.grids_mm = (grid_mm, 10.0 * grid_mm, 100.0 * grid_mm)
+        self.notes: list[str] = []
+
+    def run(self, layers: list[_LayerGeometry], i: int, work):
+        """``work(layers[i], None)``; on a GEOS failure ``work(repaired, grid_mm)``."""
+        try:
+            return work(layers[i], None)
+        except GEOSException as exc:
+            reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
+        layer = layers[i]
+        for grid in self.grids_mm:
+            try:
+                fixed = dataclasses.replace(layer, region=snapped(layer.region, grid))
+                result = work(fixed, grid)
+            except GEOSException:
+                continue
+            layers[i] = fixed
+            self.notes.append(f"layer {layer.index} (z {layer.z_top_mm:.2f} mm): geometry error "
+                              f"({reason}); its region was snapped to a {grid:g} mm grid and "
+                              f"done again (area {layer.region.area:.2f} -> "
+                              f"{fixed.region.area:.2f} mm^2)")
+            return result
+        layers[i] = dataclasses.replace(layer, region=MultiPolygon())
+        self.notes.append(f"layer {layer.index} (z {layer.z_top_mm:.2f} mm): geometry error "
+                          f"({reason}) that no repair grid up to {self.grids_mm[-1]:g} mm "
+                          f"fixes; the layer is left empty")
+        return work(layers[i], self.grids_mm[-1])
+
+    def solid_regions(self, layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
+                      settings: ToolpathSettings) -> list[BaseGeometry | None]:
+        """:func:`_solid_regions` (it overlays neighbouring layers); on a GEOS
+        failure, again with every region and inside snapped to the repair grid,
+        and failing that every layer solid."""
+        try:
+            return _solid_regions(layers, inner, settings)
+        except GEOSException as exc:
+            reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
+        grid = self.grids_mm[0]
+        fixed = [dataclasses.replace(g, region=snapped(g.region, grid)) for g in layers]
+        walls = [[dataclasses.replace(w, inside=snapped(w.inside, grid)) for w in ws]
+                 for ws in inner]
+        try:
+            out = _solid_regions(fixed, walls, settings)
+            self.notes.append(f"top/bottom skins: geometry error ({reason}); regions snapped to "
+                              f"a {grid:g} mm grid and done again")
+            return out
+        except GEOSException:
+            self.notes.append(f"top/bottom skins: geometry error ({reason}) that the repair "
+                              f"grid does not fix; every layer's infill is solid")
+            return [None] * len(layers)
 
 
 def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPlan,

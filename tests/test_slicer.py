@@ -20,6 +20,17 @@ from gcode.types import LayerPlan
 
 PRINTER = PrinterSettings()
 CENTRE = np.array([PRINTER.bed_x_mm / 2, PRINTER.bed_y_mm / 2])
+GRID_MM = SlicerSettings().precision_grid_mm
+
+
+def on_grid(area_mm2, perimeter_mm):
+    """``area_mm2`` up to the slicer's snapping to its precision grid: a vertex
+    moves at most grid / sqrt(2), so an area by at most perimeter x grid."""
+    return pytest.approx(area_mm2, rel=0, abs=perimeter_mm * GRID_MM)
+
+
+def ngon_perimeter(n, r):
+    return 2 * n * r * math.sin(math.pi / n)
 
 
 def sliced_upright(tm, h=0.5, first=None, settings=SlicerSettings()):
@@ -59,7 +70,7 @@ def test_cylinder_area_is_pi_r_squared():
     assert len(areas) == 50
     assert np.abs(areas / (math.pi * r * r) - 1).max() < 0.005
     # and the exact value for the inscribed 256-gon
-    assert areas == pytest.approx(128 * r * r * math.sin(2 * math.pi / 256), rel=1e-9)
+    assert areas == on_grid(128 * r * r * math.sin(2 * math.pi / 256), ngon_perimeter(256, r))
 
 
 def test_sphere_area_follows_pi_r2_minus_z2():
@@ -116,10 +127,10 @@ def test_facet_plane_exactly_at_a_cut_height_does_not_break_the_loop():
     areas = [layer.region.area for layer in sliced.layers]
     # a plane through vertices takes the section just below them
     assert areas[0] == 0.0
-    assert areas[1] == pytest.approx(big, rel=1e-12)
-    assert areas[2] == pytest.approx(small, rel=1e-12)
-    assert areas[3] == pytest.approx(big, rel=1e-12)
-    assert areas[4] == pytest.approx(small, rel=1e-12)
+    assert areas[1] == on_grid(big, ngon_perimeter(64, 10))
+    assert areas[2] == on_grid(small, ngon_perimeter(64, 5))
+    assert areas[3] == on_grid(big, ngon_perimeter(64, 10))
+    assert areas[4] == on_grid(small, ngon_perimeter(64, 5))
     for layer in sliced.layers[1:]:
         assert len(layer.region.geoms) == 1
         assert layer.open_chains_closed == layer.open_chains_dropped == 0
@@ -327,8 +338,9 @@ def test_nested_islands_alternate_shell_hole_shell():
         assert [len(p.interiors) for p in polys] == [1, 1, 0]
         hole_free = sum(p.area for p in polys)
         s = lambda n, r: n / 2 * r * r * math.sin(2 * math.pi / n)
-        assert hole_free == pytest.approx(s(64, 20) - s(64, 15) + s(64, 10) - s(64, 5)
-                                          + s(32, 2), rel=1e-9)
+        perimeter = sum(ngon_perimeter(64, r) for r in (20, 15, 10, 5)) + ngon_perimeter(32, 2)
+        assert hole_free == on_grid(s(64, 20) - s(64, 15) + s(64, 10) - s(64, 5) + s(32, 2),
+                                    perimeter)
 
 
 # ---------------------------------------------------------------- volume error
@@ -390,7 +402,7 @@ def test_mis_wound_facets_still_give_the_full_section():
     expected = 32 * 100 * math.sin(2 * math.pi / 64)
     for layer in sliced.layers:
         assert layer.open_chains_dropped == 0 and layer.open_chains_closed > 0
-        assert layer.region.area == pytest.approx(expected, rel=1e-9)
+        assert layer.region.area == on_grid(expected, ngon_perimeter(64, 10))
         ring_checks(layer.region)
 
 
@@ -420,7 +432,8 @@ def test_many_loops_per_layer_each_with_its_own_hole():
     for layer in sliced.layers:
         assert len(layer.region.geoms) == 100
         assert all(len(p.interiors) == 1 for p in layer.region.geoms)
-        assert layer.region.area == pytest.approx(100 * ring_area, rel=1e-9)
+        assert layer.region.area == on_grid(100 * ring_area,
+                                            100 * (ngon_perimeter(16, 1.0) + ngon_perimeter(16, 0.5)))
         ring_checks(layer.region)
 
 
