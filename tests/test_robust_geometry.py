@@ -1,0 +1,113 @@
+"""Robust geometry (issue 14, items 1 and 10): regions valid and on the slicer's
+precision grid; a GEOS failure in one layer is repaired and reported, never a
+failed job; open and non-manifold meshes keep every layer's area."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import trimesh
+
+from conftest import model_path
+from gcode.mesh import load_mesh, mesh_from_triangles, mesh_from_trimesh
+from gcode.settings import PrinterSettings, SlicerSettings, SupportSettings, ToolpathSettings
+from gcode.slicer import place_mesh, placed_as_is, slice_mesh, solid_for_slicing, uniform_plan
+from gcode.supports import plan_supports
+from gcode.toolpaths import generate_toolpaths, line_area_mm2
+from gcode.types import NON_MODEL_KINDS
+from test_toolpaths import stack
+
+PRINTER = PrinterSettings()
+SLICER = SlicerSettings()
+DATA = Path(__file__).parent / "data"
+
+
+def on_grid(region, grid_mm) -> bool:
+    xy = shapely.get_coordinates(region)
+    return bool(np.abs(xy / grid_mm - np.round(xy / grid_mm)).max() < 1e-6)
+
+
+def ring_checks(region):
+    assert shapely.is_valid(region)
+    for poly in region.geoms:
+        assert poly.exterior.is_ccw
+        assert all(not ring.is_ccw for ring in poly.interiors)
+
+
+def through_toolpaths(mesh, direction, layer_height_mm):
+    """Slice, supports and toolpaths as the pipeline runs them."""
+    solid = solid_for_slicing(mesh, SLICER)
+    placed = place_mesh(solid, direction, PRINTER)
+    plan = uniform_plan(placed.height_mm, layer_height_mm, PRINTER.first_layer_height_mm)
+    sliced = slice_mesh(placed, plan, SLICER)
+    supports = plan_supports(sliced, SupportSettings(), name=mesh.name)
+    return sliced, generate_toolpaths(sliced, ToolpathSettings(), PRINTER, name=mesh.name,
+                                      supports=supports)
+
+
+# ---------------------------------------------------------------- item 1
+
+@pytest.mark.parametrize("direction", [
+    # (before: TopologyException: found non-noded intersection at island.difference(covered)
+    # in toolpaths._walls_and_inside)
+    (-0.8967022761251738, -0.4416644114201207, 0.029284393059288184),
+    # (before: IllegalArgumentException: Invalid number of points in LinearRing, in the
+    # supports' clip_by_rect)
+    (0.16021416297716448, -0.818128926665578, 0.5522648652001644),
+])
+def test_self_intersecting_open_teapot_gets_toolpaths(direction):
+    mesh = load_mesh(model_path("teapot.stl"))
+    assert not mesh.is_closed
+    sliced, toolpaths = through_toolpaths(mesh, direction, 0.3)
+    grid = SLICER.precision_grid_mm
+    assert any("replaced by their union" in w for w in sliced.warnings)  # self-intersecting
+    for layer in sliced.layers:
+        ring_checks(layer.region)
+        assert on_grid(layer.region, grid)
+        assert shapely.get_precision(layer.region) == grid
+    assert len(toolpaths.layers) == len(sliced.layers)
+    printed = [layer for layer in toolpaths.layers if layer.paths]
+    assert len(printed) >= len(sliced.layers) - 1
+
+
+def test_snapping_moves_an_area_by_at_most_perimeter_times_grid():
+    tm = trimesh.creation.cylinder(radius=7.3, height=3.0, sections=97)
+    mesh = mesh_from_trimesh("cyl", tm)
+    placed = place_mesh(mesh, (0.3, 0.1, 0.95), PRINTER)
+    coarse = SlicerSettings(precision_grid_mm=1e-3)
+    plan = uniform_plan(placed.height_mm, 0.5, 0.5)
+    fine = slice_mesh(placed, plan, SlicerSettings(precision_grid_mm=1e-9))
+    snapped = slice_mesh(placed, plan, coarse)
+    for a, b in zip(fine.layers, snapped.layers):
+        assert on_grid(b.region, 1e-3) and not on_grid(a.region, 1e-3)
+        ring_checks(b.region)
+        bound = a.region.length * 1e-3
+        assert abs(a.region.area - b.region.area) <= bound
+        assert a.region.symmetric_difference(b.region).area <= bound
+
+
+def test_a_layer_geos_fails_on_is_repaired_and_reported():
+    # a real teapot layer (the slicer's region before it snapped to its grid) on which
+    # GEOS raises "found non-noded intersection" in the walls' difference
+    region = shapely.from_wkb((DATA / "teapot-layer-geos-failure.wkb.hex").read_text().strip())
+    assert region.is_valid
+    settings = ToolpathSettings()
+    toolpaths = generate_toolpaths(stack([region] * 3, heights=[0.12] * 3, first=0.12),
+                                   settings, PRINTER)
+    notes = [w for w in toolpaths.warnings if "geometry error" in w]
+    assert len(notes) == 3
+    for i, note in enumerate(notes):
+        assert note.startswith(f"test: layer {i} (z {0.12 * (i + 1):.2f} mm): geometry error "
+                               "(TopologyException")
+        assert f"snapped to a {settings.repair_grid_mm:g} mm grid" in note
+    for layer in toolpaths.layers:
+        # three layers: all skin, so the extruded volume is the region's (within the
+        # walls' rounding at the corners)
+        volume = sum(p.length_mm * line_area_mm2(p.width_mm, layer.height_mm)
+                     for p in layer.paths if p.kind not in NON_MODEL_KINDS)
+        assert volume == pytest.approx(region.area * layer.height_mm, rel=0.03)
+        assert abs(layer.region_area_mm2 - region.area) <= region.length * settings.repair_grid_mm
