@@ -7,6 +7,11 @@ at once); ASCII STL, OBJ, PLY and 3MF go through trimesh. Units are mm.
 Refused with :class:`InputError` (one line naming the file): missing or empty
 file, not a mesh, truncated binary STL, a facet count that disagrees with the
 file size, NaN/inf coordinates, zero area or volume, more facets than the cap.
+A file that is not what its suffix says is named for what it is, from its
+first bytes (:func:`sniff`): "not an STL file: text that is not ASCII STL",
+"not an STL file: a PNG image", "not a 3MF file: a ZIP archive without a 3D
+model part", ...; a PLY header or a 3MF archive that promises more than the
+file or the caps allow is refused before anything is parsed.
 Accepted with a warning: open meshes (holes are counted), degenerate and
 duplicate facets (dropped), inside-out winding (flipped).
 """
@@ -52,8 +57,155 @@ def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings()) 
     if suffix == ".stl":
         triangles = _read_stl(name, data, settings)
     else:
+        _check_kind(name, data, suffix, settings)
         triangles = _read_with_trimesh(name, data, suffix, settings)
     return mesh_from_triangles(name, triangles, settings)
+
+
+# (first bytes, what the file is): files that are obviously not a model
+_MAGIC = (
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"GIF87a", "a GIF image"),
+    (b"GIF89a", "a GIF image"),
+    (b"%PDF-", "a PDF document"),
+    (b"%!PS", "a PostScript document"),
+    (b"PK\x03\x04", "a ZIP archive"),
+    (b"PK\x05\x06", "a ZIP archive (empty)"),
+    (b"\x1f\x8b", "a gzip archive"),
+    (b"\xfd7zXZ\x00", "an xz archive"),
+    (b"7z\xbc\xaf\x27\x1c", "a 7-Zip archive"),
+    (b"Rar!\x1a\x07", "a RAR archive"),
+    (b"\x7fELF", "an ELF executable"),
+    (b"\xd0\xcf\x11\xe0\xa1\xb1\x1a\xe1", "an MS Office document"),
+    (b"glTF", "a binary glTF model (export it as STL or 3MF)"),
+    (b"Kaydara FBX Binary", "an FBX model (export it as STL or 3MF)"),
+    (b"ISO-10303-21;", "a STEP file (CAD: export it as STL or 3MF)"),
+)
+_TEXT_MAGIC = (
+    ("<!doctype html", "an HTML page"),
+    ("<html", "an HTML page"),
+    ("<?xml", "an XML document"),
+    ("<svg", "an SVG image"),
+)
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def is_text(data: bytes) -> bool:
+    """Whether ``data`` reads as text: no NUL byte and UTF-8 in its first 64 KiB
+    (a character cut at the end of that window is allowed)."""
+    head = data[:65536]
+    if b"\0" in head:
+        return False
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return exc.start >= len(head) - 3 and len(head) == 65536
+    return True
+
+
+def sniff(data: bytes) -> str | None:
+    """What a file obviously is, from its first bytes ("a PNG image", "a ZIP
+    archive", "an HTML page", ...), or ``None`` when nothing is recognised."""
+    for magic, what in _MAGIC:
+        if data.startswith(magic):
+            return what
+    if is_text(data):
+        start = data[:256].lstrip(b"\xef\xbb\xbf \t\r\n").decode("utf-8", "replace").lower()
+        for magic, what in _TEXT_MAGIC:
+            if start.startswith(magic):
+                return what
+    return None
+
+
+def _first_line(data: bytes) -> str:
+    line = data.lstrip()[:200].splitlines()[0] if data.strip() else b""
+    return repr(line.decode("utf-8", "replace")[:40])
+
+
+def _check_kind(name: str, data: bytes, suffix: str, settings: MeshSettings) -> None:
+    """Refuse a .obj/.ply/.3mf that obviously is something else, naming what it
+    is, and a PLY header or 3MF archive promising more than the caps allow."""
+    what = sniff(data)
+    label = {".obj": "an OBJ", ".ply": "a PLY", ".3mf": "a 3MF"}[suffix]
+    if suffix == ".3mf":
+        if not data.startswith(_ZIP_MAGIC):
+            kind = what or ("text" if is_text(data) else "binary data")
+            raise InputError(f"{name}: not a 3MF file: {kind} (a 3MF file is a ZIP archive)")
+        _check_3mf(name, data, settings)
+        return
+    if what is not None:
+        raise InputError(f"{name}: not {label} file: {what}")
+    if suffix == ".obj" and not is_text(data):
+        raise InputError(f"{name}: not an OBJ file: binary data (OBJ is a text format)")
+    if suffix == ".ply":
+        _check_ply_header(name, data, settings)
+
+
+def _check_3mf(name: str, data: bytes, settings: MeshSettings) -> None:
+    import io
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            infos = archive.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError) as exc:
+        raise InputError(f"{name}: not a 3MF file: a broken ZIP archive ({exc})") from None
+    models = [i for i in infos if i.filename.lower().endswith(".model")]
+    if not models:
+        listed = ", ".join(i.filename for i in infos[:3]) or "nothing"
+        raise InputError(f"{name}: not a 3MF file: a ZIP archive without a 3D model part "
+                         f"(3D/3dmodel.model); it holds {listed}"
+                         + (f" and {len(infos) - 3} more" if len(infos) > 3 else ""))
+    unpacked = sum(i.file_size for i in infos)
+    if unpacked > settings.max_file_size_mb * 1024 * 1024:
+        raise InputError(f"{name}: 3MF unpacks to {unpacked / 1048576:.1f} MB, above the "
+                         f"{settings.max_file_size_mb:g} MB cap (mesh.max_file_size_mb)")
+
+
+# bytes per item of a binary PLY property type
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+              "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+              "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _check_ply_header(name: str, data: bytes, settings: MeshSettings) -> None:
+    """A PLY starts with a ``ply`` line and a header up to ``end_header``; its
+    element counts must fit the file (each vertex/face takes at least one byte
+    or line) and the facet cap, so a lying header is refused before trimesh
+    allocates for it."""
+    if not (data.startswith(b"ply\n") or data.startswith(b"ply\r\n")):
+        kind = "text" if is_text(data) else "binary data"
+        raise InputError(f"{name}: not a PLY file: {kind} without the 'ply' header line "
+                         f"(starts {_first_line(data)})")
+    end = data.find(b"end_header", 0, 65536)
+    if end < 0:
+        raise InputError(f"{name}: PLY header has no end_header line in its first 64 KiB")
+    header = data[:end].decode("ascii", "replace").split("\n")
+    body = len(data) - end
+    binary = any(line.split()[:2] in (["format", "binary_little_endian"],
+                                      ["format", "binary_big_endian"]) for line in header)
+    # per element: name, count, at least how many bytes one item takes (binary:
+    # a scalar its size, a list its count; text: a digit and a blank per property)
+    elements: list[list] = []
+    for line in header:
+        words = line.split()
+        if words[:1] == ["element"]:
+            if len(words) != 3 or not words[2].isdigit():
+                raise InputError(f"{name}: PLY header line {line.strip()[:60]!r}: expected "
+                                 "'element NAME COUNT'")
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and elements:
+            kind = words[2] if words[1:2] == ["list"] and len(words) > 2 else \
+                (words[1] if len(words) > 1 else "")
+            elements[-1][2] += _PLY_SIZES.get(kind, 1) if binary else 2
+    for element, count, item_bytes in elements:
+        if element == "face":
+            _check_cap(name, count, settings)
+        need = count * max(item_bytes, 1)
+        if need > body:
+            raise InputError(f"{name}: truncated PLY: header says {count} {element} elements "
+                             f"(at least {need} bytes) but {body} bytes follow it")
 
 
 def _read_stl(name: str, data: bytes, settings: MeshSettings) -> np.ndarray:
@@ -69,6 +221,13 @@ def _read_stl(name: str, data: bytes, settings: MeshSettings) -> np.ndarray:
             return records["vertices"].astype(np.float64)
     if looks_ascii:
         return _read_with_trimesh(name, data, ".stl", settings)
+    what = sniff(data)
+    if what is not None:
+        raise InputError(f"{name}: not an STL file: {what}")
+    if is_text(data):
+        raise InputError(f"{name}: not an STL file: text that is not ASCII STL "
+                         f"(starts {_first_line(data)}; ASCII STL starts 'solid' and "
+                         f"holds facets)")
     if size < _STL_HEADER:
         raise InputError(f"{name}: not a mesh: {size} bytes is too short for a binary STL "
                          f"(84-byte header) and it is not ASCII STL")

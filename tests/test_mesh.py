@@ -72,7 +72,8 @@ def test_rejections(tmp_path):
     tri = cube_triangles()
     good = binary_stl(tri)
     assert "empty file" in rejected(tmp_path, "empty.stl", b"")
-    assert "not a mesh" in rejected(tmp_path, "short.stl", b"hello")
+    assert "not an STL file: text that is not ASCII STL" in rejected(tmp_path, "short.stl",
+                                                                     b"hello")
     msg = rejected(tmp_path, "trunc.stl", good[:-70])
     assert "truncated binary STL" in msg and "12 facets" in msg
     msg = rejected(tmp_path, "count.stl", good + b"\0" * 50 * 3)
@@ -88,7 +89,8 @@ def test_rejections(tmp_path):
     assert "zero surface area" in rejected(tmp_path, "line.stl", binary_stl(line))
     msg = rejected(tmp_path, "big.stl", good, MeshSettings(max_facets=10))
     assert "12 facets, above the cap of 10" in msg
-    assert "not a mesh" in rejected(tmp_path, "junk.obj", b"this is not an obj file\n\x00\x01")
+    assert "not an OBJ file: binary data" in rejected(tmp_path, "junk.obj",
+                                                      b"this is not an obj file\n\x00\x01")
     assert "unsupported file type" in rejected(tmp_path, "x.step", b"ISO-10303-21;")
     with pytest.raises(InputError, match="missing.stl: no such file"):
         load_mesh(tmp_path / "missing.stl")
