@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from gcode.errors import InputError
-from gcode.mesh import load_mesh, sniff
+from gcode import mesh as mesh_module
+from gcode.mesh import load_mesh
 from gcode.settings import MeshSettings
 
 
@@ -106,7 +107,7 @@ def test_real_models_still_load(tmp_path, fmt):
     path.write_bytes(data if isinstance(data, bytes) else data.encode())
     mesh = load_mesh(path)
     assert mesh.is_closed and mesh.volume_mm3 == pytest.approx(6000.0)
-    assert sniff(path.read_bytes()) in (None, "a ZIP archive")
+    assert mesh_module.sniff(path.read_bytes()) in (None, "a ZIP archive")
 
 
 def test_binary_stl_with_any_header_is_still_a_binary_stl(tmp_path):
