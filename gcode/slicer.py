@@ -62,6 +62,7 @@ _UP_EDGE = np.array([-1, 2, 0, 2, 1, 1, 0, -1], dtype=np.int64)
 _DOWN_EDGE = np.array([-1, 0, 1, 1, 2, 0, 2, -1], dtype=np.int64)
 
 _EMPTY = shapely.MultiPolygon()
+_WINDING_NEIGHBOURS = 3     # connectors from each open chain end to its nearest other ends
 _FIT_EPS_MM = 1e-6
 
 
@@ -452,17 +453,20 @@ def _chain(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray,
 
 
 def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes: int
-                       ) -> tuple[_Loops, np.ndarray, np.ndarray]:
+                       ) -> tuple[_Loops, np.ndarray, np.ndarray, dict[int, list[np.ndarray]]]:
     """Join open chains of a plane end to start (either way round) while the
     gap is at most ``max(gap_mm, gap_ratio * chain length)``, greedily by the
     nearest end; a chain is closed on itself under the same rule. Returns the
-    loops with the closed chains appended and every open chain removed, and
-    per-plane counts of chains closed and dropped."""
+    loops with the closed chains appended and every open chain removed,
+    per-plane counts of chains closed and dropped, and per plane the joined
+    chains that stayed open (point indices, run the way most of their length's
+    facets wind)."""
     closed_count = np.zeros(n_planes, dtype=np.int64)
     dropped_count = np.zeros(n_planes, dtype=np.int64)
+    dropped: dict[int, list[np.ndarray]] = {}
     open_ids = np.flatnonzero(~loops.closed)
     if len(open_ids) == 0:
-        return loops, closed_count, dropped_count
+        return loops, closed_count, dropped_count, dropped
     pts = loops.points
 
     def length(chain: np.ndarray) -> float:
@@ -484,6 +488,7 @@ def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes:
                 continue
             alive[i] = False
             cur, cur_len, pieces = [chains[i]], lengths[i], 1
+            agree = lengths[i]      # length run along the facets' winding, minus against
             first_point, end = heads[i], tails[i]
             while True:
                 own_gap = float(np.hypot(*(first_point - end)))
@@ -502,6 +507,7 @@ def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes:
                 if best >= 0 and best_gap <= max(gap_mm, gap_ratio * (cur_len + lengths[best])):
                     alive[best] = False
                     cur.append(chains[best][::-1] if best_rev else chains[best])
+                    agree += -lengths[best] if best_rev else lengths[best]
                     end = heads[best] if best_rev else tails[best]
                     cur_len += lengths[best] + best_gap
                     pieces += 1
@@ -511,12 +517,15 @@ def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes:
                 chain = chain[np.r_[True, chain[1:] != chain[:-1]]]
                 if len(chain) > 1 and chain[0] == chain[-1]:
                     chain = chain[:-1]
+                if agree < 0:       # run it the way most of its length's facets wind
+                    chain = chain[::-1]
                 if own_gap <= max(gap_mm, gap_ratio * cur_len) and len(chain) >= 3:
                     new_chains.append(chain)
                     new_plane.append(plane)
                     closed_count[plane] += pieces
                 else:
                     dropped_count[plane] += pieces
+                    dropped.setdefault(plane, []).append(chain)
                 break
     keep = np.flatnonzero(loops.closed)
     lens = np.diff(loops.offsets)[keep]
@@ -527,7 +536,7 @@ def _close_open_chains(loops: _Loops, gap_mm: float, gap_ratio: float, n_planes:
     plane = np.concatenate([loops.plane[keep], np.array(new_plane, dtype=np.int64)])
     merged = _Loops(points=pts, idx=np.concatenate(parts).astype(np.int64), offsets=offsets,
                     plane=plane, closed=np.ones(len(plane), dtype=bool), key=loops.key)
-    return merged, closed_count, dropped_count
+    return merged, closed_count, dropped_count, dropped
 
 
 def _gather_ranges(values: np.ndarray, starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
@@ -539,6 +548,80 @@ def _gather_ranges(values: np.ndarray, starts: np.ndarray, lens: np.ndarray) -> 
     return values[base + np.arange(total)]
 
 
+def winding_number(segments: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number ``(q,)`` of directed segments ``(m, 2, 2)``
+    about ``points (q, 2)``: the signed angle each segment subtends, summed, over
+    2 pi. Inside a closed counter-clockwise loop it is 1, outside 0; a gap in
+    the loop lowers it only by the angle the gap subtends, so it still tells
+    inside from outside beside a hole."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(points))
+    step = max(1, 2_000_000 // max(1, len(segments)))
+    for lo in range(0, len(points), step):
+        p = points[lo:lo + step, None, :]
+        u = segments[None, :, 0, :] - p
+        v = segments[None, :, 1, :] - p
+        cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+        dot = (u * v).sum(axis=-1)
+        out[lo:lo + step] = np.arctan2(cross, dot).sum(axis=1) / (2.0 * np.pi)
+    return out
+
+
+def winding_section(loops: list[np.ndarray], chains: list[np.ndarray], min_area_mm2: float,
+                    grid_mm: float = SlicerSettings().precision_grid_mm) -> shapely.MultiPolygon:
+    """The section bounded by closed ``loops`` and open ``chains`` (``(p, 2)``
+    points each, run the way their facets wind: solid on the left): the cells
+    of the arrangement of the loops, the chains, a connector from each chain
+    end to its nearest other ends and their convex hull, kept where the
+    winding number (:func:`winding_number`) of the loops and chains is above
+    1/2.
+
+    The connectors only cut the plane into cells (they close a chain across
+    the hole it runs into, as a cap would); whether a cell is solid is the
+    facets' own say, so a wrong connector costs nothing but an extra edge."""
+    pieces = [np.stack([c, np.roll(c, -1, axis=0)], axis=1) for c in loops if len(c) > 2]
+    pieces += [np.stack([c[:-1], c[1:]], axis=1) for c in chains if len(c) > 1]
+    if not pieces:
+        return _EMPTY
+    segments = np.concatenate(pieces)
+    lines = [segments]
+    if chains:
+        from scipy.spatial import cKDTree
+
+        # each chain closed on itself, and every chain end joined to the nearest
+        # few other ends: enough edges that every gap is bridged by some connector
+        ends = np.array([p for c in chains for p in (c[0], c[-1])])
+        lines.append(np.stack([ends[1::2], ends[0::2]], axis=1))
+        k = min(_WINDING_NEIGHBOURS + 1, len(ends))
+        if k > 1:
+            _, near = cKDTree(ends).query(ends, k=k)
+            near = near.reshape(len(ends), -1)[:, 1:]
+            lines.append(np.stack([np.repeat(ends, near.shape[1], axis=0),
+                                   ends[near.ravel()]], axis=1))
+    every = np.concatenate(lines)
+    keep = np.hypot(*(every[:, 1] - every[:, 0]).T) > 0
+    strings = list(shapely.linestrings(every[keep]))
+    hull = shapely.convex_hull(shapely.multipoints(every.reshape(-1, 2)))
+    if hull.geom_type == "Polygon":
+        strings.append(hull.exterior)
+    try:
+        noded = shapely.node(shapely.MultiLineString(strings))
+    except shapely.errors.GEOSException:
+        # near-coincident lines: noded on the precision grid (snap-rounding converges)
+        noded = shapely.union_all(strings, grid_size=grid_mm)
+    cells = shapely.get_parts(shapely.polygonize(shapely.get_parts(noded)))
+    if len(cells) == 0:
+        return _EMPTY
+    cells = cells[shapely.area(cells) > 0]
+    inside = winding_number(segments, shapely.get_coordinates(
+        shapely.point_on_surface(cells))) > 0.5
+    # the cells tile the plane: their union is a coverage union (no overlay)
+    region = _as_multipolygon(shapely.make_valid(shapely.coverage_union_all(cells[inside]))) \
+        if inside.any() else _EMPTY
+    parts = [g for g in region.geoms if g.area >= max(min_area_mm2, 1e-12)]
+    return shapely.MultiPolygon(parts) if parts else _EMPTY
+
+
 @dataclass(frozen=True)
 class _Sections:
     regions: np.ndarray         # (n_planes,) object: shapely MultiPolygon
@@ -546,6 +629,7 @@ class _Sections:
     dropped_open: np.ndarray    # (n_planes,) int: open chains dropped
     dropped_tiny: np.ndarray    # (n_planes,) int: loops below min_loop_area_mm2
     repaired: np.ndarray        # (n_planes,) int: 1 where the layer was made valid
+    by_winding: np.ndarray      # (n_planes,) int: 1 where the winding number decided it
 
 
 def cross_sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings = SlicerSettings()
@@ -562,7 +646,7 @@ def _sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings,
     n = len(heights)
     zeros = np.zeros(n, dtype=np.int64)
     if n == 0:
-        return _Sections(np.empty(0, dtype=object), zeros, zeros, zeros, zeros)
+        return _Sections(np.empty(0, dtype=object), zeros, zeros, zeros, zeros, zeros)
     if not np.isfinite(heights).all():
         raise ValueError("heights_mm must be finite")
     sort = np.argsort(heights, kind="stable")
@@ -570,14 +654,24 @@ def _sections(placed: PlacedMesh, heights_mm, settings: SlicerSettings,
     faces = placed.mesh.faces
     edges, face_edges = topology if topology is not None else mesh_edges(faces)
     loops = _chain(placed.vertices, faces, edges, face_edges, planes)
-    loops, closed_gap, dropped_open = _close_open_chains(
+    loops, closed_gap, dropped_open, dropped = _close_open_chains(
         loops, settings.gap_close_mm, settings.gap_close_ratio, n)
     regions, dropped_tiny, repaired = _build_regions(loops, n, settings.min_loop_area_mm2)
+    by_winding = np.zeros(n, dtype=np.int64)
+    for k, chains in dropped.items():
+        # chains that cannot be closed (an open, non-manifold scan): the section is
+        # decided by the winding number of the plane's loops and those chains
+        ids = np.flatnonzero(loops.plane == k)
+        closed = [loops.points[loops.idx[loops.offsets[i]:loops.offsets[i + 1]]] for i in ids]
+        region = winding_section(closed, [loops.points[c] for c in chains],
+                                 settings.min_loop_area_mm2, settings.precision_grid_mm)
+        regions[k] = region
+        by_winding[k] = 1
     regions = snap_regions(regions, settings.precision_grid_mm)
     unsort = np.empty(n, dtype=np.int64)
     unsort[sort] = np.arange(n)
     return _Sections(regions[unsort], closed_gap[unsort], dropped_open[unsort],
-                     dropped_tiny[unsort], repaired[unsort])
+                     dropped_tiny[unsort], repaired[unsort], by_winding[unsort])
 
 
 def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
@@ -728,12 +822,20 @@ def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
         for i in range(len(cuts)))
     warnings = []
     name = placed.mesh.name
-    if sec.dropped_open.any():
+    lost = sec.dropped_open * (1 - sec.by_winding)
+    if sec.by_winding.any():
         warnings.append(
-            f"{name}: {int(sec.dropped_open.sum())} open contour chains could not be closed "
+            f"{name}: {int((sec.dropped_open * sec.by_winding).sum())} open contour chains "
+            f"could not be closed (gap above slicer.gap_close_mm = {settings.gap_close_mm:g} mm "
+            f"and slicer.gap_close_ratio = {settings.gap_close_ratio:g} of their length) in "
+            f"{int(sec.by_winding.sum())} layers (an open or non-manifold mesh); those layers' "
+            f"sections were decided by the facets' winding number")
+    if lost.any():
+        warnings.append(
+            f"{name}: {int(lost.sum())} open contour chains could not be closed "
             f"(gap above slicer.gap_close_mm = {settings.gap_close_mm:g} mm and "
             f"slicer.gap_close_ratio = {settings.gap_close_ratio:g} of their length) and were dropped "
-            f"in {int((sec.dropped_open > 0).sum())} layers")
+            f"in {int((lost > 0).sum())} layers")
     if sec.closed_by_gap.any():
         warnings.append(
             f"{name}: {int(sec.closed_by_gap.sum())} open contour chains were closed across a "

@@ -296,19 +296,31 @@ def test_small_hole_is_closed_and_counted():
     assert any("10 open contour chains were closed" in w for w in sliced.warnings)
 
 
-def test_large_hole_is_dropped_with_a_counting_warning():
+def test_large_hole_is_closed_by_winding_number_with_a_counting_warning():
     mesh = _cylinder_with_hole(64, 0.6)                # ~12 mm gap
     placed = placed_as_is(mesh)
     strict = SlicerSettings(gap_close_mm=0.5, gap_close_ratio=0.0)
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 1.0, 1.0), strict)
-    assert all(layer.region.is_empty and layer.open_chains_dropped == 1
-               for layer in sliced.layers)
+    # the chain is too open to close by the gap rule (issue 14 item 10: it was dropped,
+    # every layer empty); the facets' winding number decides the section instead: the
+    # 64-gon's vertices that the facets keep, closed by the chord across the hole
+    side = np.abs(mesh.face_normals[:, 2]) < 0.5
+    ids = np.unique(mesh.faces[side])
+    xy = placed.vertices[ids[placed.vertices[ids, 2] < 1e-9], :2]
+    kept = xy[np.argsort(np.arctan2(xy[:, 1], xy[:, 0]))]
+    expected = shapely.Polygon(kept).area
+    assert expected < 64 / 2 * 100 * math.sin(2 * math.pi / 64) - 10
+    for layer in sliced.layers:
+        assert layer.open_chains_dropped == 1
+        assert layer.region.area == on_grid(expected, shapely.Polygon(kept).length)
+        ring_checks(layer.region)
     assert any(w.startswith("holey: 10 open contour chains could not be closed")
-               and "in 10 layers" in w for w in sliced.warnings)
+               and "in 10 layers" in w and "decided by the facets' winding number" in w
+               for w in sliced.warnings)
     # relative to the chain's length (~50 mm) a 12 mm gap closes at 25 %
     loose = SlicerSettings(gap_close_mm=0.5, gap_close_ratio=0.25)
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 1.0, 1.0), loose)
-    assert all(not layer.region.is_empty for layer in sliced.layers)
+    assert all(layer.region.area == on_grid(expected, 70.0) for layer in sliced.layers)
 
 
 def test_tiny_loops_are_dropped_and_counted():
