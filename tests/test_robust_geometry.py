@@ -5,6 +5,7 @@ failed job; open and non-manifold meshes keep every layer's area."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -111,3 +112,101 @@ def test_a_layer_geos_fails_on_is_repaired_and_reported():
                      for p in layer.paths if p.kind not in NON_MODEL_KINDS)
         assert volume == pytest.approx(region.area * layer.height_mm, rel=0.03)
         assert abs(layer.region_area_mm2 - region.area) <= region.length * settings.repair_grid_mm
+
+
+# ---------------------------------------------------------------- item 10
+
+def face_rings(tm, seeds, rings):
+    """Facets within ``rings`` steps (across edges) of the ``seeds`` facets."""
+    neighbours = [[] for _ in range(len(tm.faces))]
+    for a, b in tm.face_adjacency:
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    out = set()
+    for seed in seeds:
+        grown = {int(seed)}
+        for _ in range(rings):
+            grown |= {n for f in grown for n in neighbours[f]}
+        out |= grown
+    return np.array(sorted(out), dtype=np.int64)
+
+
+def scan_damage(tm, holes, rings, seed, flip_fraction=0.3, fins=20):
+    """``tm``'s triangles made into a bad scan on purpose: ``holes`` holes of
+    ``rings`` facet rings punched, ``flip_fraction`` of the facets around them
+    wound the wrong way, ``fins`` non-manifold fins (a third facet on an edge,
+    into the part), and some facets twice."""
+    rng = np.random.default_rng(seed)
+    tris = np.array(tm.triangles)
+    removed = face_rings(tm, rng.choice(len(tm.faces), holes, replace=False), rings)
+    kept = np.setdiff1d(np.arange(len(tris)), removed)
+    near = np.setdiff1d(face_rings(tm, removed, 2), removed)
+    flip = near[rng.random(len(near)) < flip_fraction]
+    tris[flip] = tris[flip][:, ::-1]
+    out = [tris[kept], tris[rng.choice(kept, 10, replace=False)]]
+    centre = np.asarray(tm.vertices).mean(axis=0)
+    for f in rng.choice(kept, fins, replace=False):
+        a, b, _ = tris[f]
+        out.append(np.array([[a, b, 0.7 * (a + b) / 2 + 0.3 * centre]]))
+    return np.concatenate(out)
+
+
+def layer_ratios(reference_mesh, mesh, direction, layer_height_mm):
+    """Per layer, the section area of ``mesh`` over the closed reference's at the
+    same heights (layers where the reference has at least 5 % of its largest)."""
+    ref = place_mesh(reference_mesh, direction, PRINTER)
+    placed = place_mesh(solid_for_slicing(mesh, SLICER), direction, PRINTER)
+    plan = uniform_plan(min(ref.height_mm, placed.height_mm), layer_height_mm,
+                        layer_height_mm)
+    sliced = slice_mesh(placed, plan, SLICER)
+    truth = slice_mesh(ref, plan, SLICER)
+    a = np.array([layer.region.area for layer in sliced.layers])
+    r = np.array([layer.region.area for layer in truth.layers])
+    for layer in sliced.layers:
+        ring_checks(layer.region)
+    big = r >= 0.05 * r.max()
+    return a[big] / r[big], sliced
+
+
+@pytest.mark.parametrize("shape, direction, holes, rings", [
+    ("sphere", (0.0, 0.0, 1.0), 10, 3),
+    ("torus", (0.0, 0.0, 1.0), 12, 2),
+    ("torus", (0.0, 1.0, 0.0), 12, 3),
+])
+def test_open_non_manifold_shapes_keep_every_layer(shape, direction, holes, rings):
+    # before: whole layers empty (the open chains round the holes could not be
+    # closed and were dropped; the mis-wound facets keep the holes from being capped)
+    tm = (trimesh.creation.icosphere(subdivisions=4, radius=20.0) if shape == "sphere" else
+          trimesh.creation.torus(major_radius=20.0, minor_radius=8.0, major_sections=96,
+                                 minor_sections=32))
+    closed = mesh_from_trimesh(shape, tm)
+    assert closed.is_closed
+    scan = mesh_from_triangles(f"{shape}-scan", scan_damage(tm, holes, rings, seed=2))
+    assert not scan.is_closed and any("non-manifold" in w for w in scan.warnings)
+    ratios, sliced = layer_ratios(closed, scan, direction, 0.5)
+    # the holes are closed straight across, so a layer may lose the sliver a
+    # chord cuts off; no layer loses more, none gains (the torus keeps its hole)
+    assert ratios.min() >= 0.85 and ratios.max() <= 1.01
+    assert np.median(ratios) >= 0.995
+    assert any("decided by the facets' winding number" in w for w in sliced.warnings)
+    assert not any("were dropped" in w for w in sliced.warnings)
+
+
+def test_low_resolution_bunny_with_holes_keeps_every_layer():
+    # the issue's model: a low-resolution scan (the bunny's vertices clustered on a
+    # 2 mm grid: ~70 holes, non-manifold edges) with more holes punched, mis-wound
+    # facets and fins. Before, 6 layers fell from ~4,400 to ~100 mm^2.
+    bunny = solid_for_slicing(load_mesh(model_path("bunny.stl")), SLICER)
+    low = mesh_from_triangles("low-bunny", np.round(bunny.vertices[bunny.faces] / 2.0) * 2.0)
+    holes = [int(m.group(1)) for w in low.warnings if (m := re.match(r"open mesh: (\d+) holes", w))]
+    assert not low.is_closed and 50 <= holes[0] <= 90
+    assert any("non-manifold" in w for w in low.warnings)
+    # the low-resolution bunny follows the full one (the clustering moves the surface
+    # by at most sqrt(3) mm: thin ears and the base differ, no layer is lost)
+    ratios, _ = layer_ratios(bunny, low, (0.0, 1.0, 0.0), 1.0)
+    assert ratios.min() >= 0.7 and ratios.max() <= 1.3
+    tm = trimesh.Trimesh(low.vertices, low.faces, process=False)
+    scan = mesh_from_triangles("bunny-scan", scan_damage(tm, 70, 1, seed=3, fins=10))
+    ratios, sliced = layer_ratios(low, scan, (0.0, 1.0, 0.0), 1.0)
+    assert ratios.min() >= 0.95 and ratios.max() <= 1.05
+    assert not any("were dropped" in w for w in sliced.warnings)
