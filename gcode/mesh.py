@@ -218,7 +218,8 @@ def _read_stl(name: str, data: bytes, settings: MeshSettings) -> np.ndarray:
         if expected == size and not (looks_ascii and count == 0):
             _check_cap(name, count, settings)
             records = np.frombuffer(data, dtype=_STL_RECORD, count=count, offset=_STL_HEADER)
-            return records["vertices"].astype(np.float64)
+            with np.errstate(invalid="ignore"):      # NaNs are refused below, by name
+                return records["vertices"].astype(np.float64)
     if looks_ascii:
         return _read_with_trimesh(name, data, ".stl", settings)
     what = sniff(data)
