@@ -262,10 +262,20 @@ def _read_with_trimesh(name: str, data: bytes, suffix: str, settings: MeshSettin
     vertices = getattr(loaded, "vertices", None)
     if faces is None or vertices is None or len(faces) == 0:
         raise InputError(f"{name}: not a mesh: no triangles found")
-    faces = np.asarray(faces, dtype=np.int64)
+    faces = np.asarray(faces)
+    vertices = np.asarray(vertices)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise InputError(f"{name}: not a mesh: vertices are not 3-D points "
+                         f"(shape {vertices.shape})")
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise InputError(f"{name}: not a mesh: facets are not triangles (shape {faces.shape})")
     _check_cap(name, len(faces), settings)
-    vertices = np.asarray(vertices, dtype=np.float64)
-    return vertices[faces]
+    faces = faces.astype(np.int64)
+    bad = (faces < 0) | (faces >= len(vertices))
+    if bad.any():
+        raise InputError(f"{name}: not a mesh: facet {int(np.flatnonzero(bad.any(axis=1))[0])} "
+                         f"refers to vertex {int(faces[bad][0])} of {len(vertices)}")
+    return vertices.astype(np.float64)[faces]
 
 
 def mesh_from_triangles(name: str, triangles: np.ndarray,

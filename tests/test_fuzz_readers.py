@@ -192,3 +192,17 @@ def test_seeds_are_accepted(kind):
         assert check(path)["commands"] == 10
     else:
         assert load(path).volume_mm3 == pytest.approx(1000.0)
+
+
+def test_inputs_the_fuzzer_found():
+    # a PLY face naming a vertex the file does not have (IndexError before), an OBJ
+    # with a 2-D vertex (ValueError before): one line each
+    ply = bytearray(SEEDS["ply"])
+    at = ply.index(b"end_header\n") + len(b"end_header\n") + 8 * 12 + 1   # first face, 1st index
+    ply[at:at + 4] = np.uint32(259).tobytes()
+    with pytest.raises(InputError, match=r"^p\.ply: not a mesh: facet 0 refers to vertex 259 "
+                                         r"of 8$"):
+        load(write("p.ply", bytes(ply)))
+    obj = SEEDS["obj"].replace(b"v ", b"v 1 2\nv ", 1)
+    with pytest.raises(InputError, match=r"^o\.obj: not a mesh: "):
+        load(write("o.obj", obj))
