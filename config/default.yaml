@@ -55,6 +55,7 @@ slicer:
   adaptive_area_deviation: 0.05   # AAD: a layer may be as thick as keeps area(bottom xor top section) within this fraction of the bottom section's area (paper: 5 %)
   adaptive_area_threshold_mm2: 0.28   # AAD: ... or within this absolute area (paper: 0.28 mm^2)
   min_loop_area_mm2: 0.01   # smaller loops are dropped
+  precision_grid_mm: 1.0e-06   # every layer's region is made valid and its coordinates snapped to a grid of this size, once, at the slicer's output; later geometry (walls, infill, supports) works on that grid, which keeps it robust on self-intersecting meshes
   gap_close_mm: 0.5   # open chains with a smaller gap are closed
   gap_close_ratio: 0.05   # open chains whose gap is at most this fraction of their length are closed too (a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm
   measure_samples: 4   # cross-sections per layer for the measured volume error
@@ -110,6 +111,7 @@ toolpaths:
   skirt_distance_mm: 6.0   # adhesion skirt: gap between the skirt and the part
   brim_width_mm: 5.0   # adhesion brim: width of the loops attached to the part's first layer
   resolution_mm: 0.0125   # paths are simplified to it; no segment is shorter
+  repair_grid_mm: 0.001   # a layer whose geometry GEOS fails on is made valid, snapped to a grid of this size (10x, 100x if need be) and done again; each repair is a warning naming the layer
 
 gcode:
   nozzle_temp_c: 210.0   # nozzle temperature from the second layer on

@@ -793,7 +793,14 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
     if invalid.any():       # set_precision needs valid input
         regions = regions.copy()
         regions[invalid] = shapely.make_valid(regions[invalid], method="structure")
-    snapped = shapely.orient_polygons(shapely.set_precision(regions, grid_mm))
+    # rounding each vertex is enough where the rounded region is still valid (almost
+    # every layer: 10x cheaper than a snap-rounding overlay); the rest are snap-rounded
+    snapped = shapely.remove_repeated_points(
+        shapely.set_precision(regions, grid_mm, mode="pointwise"))
+    broken = np.flatnonzero(~shapely.is_valid(snapped))
+    if len(broken):
+        snapped[broken] = shapely.set_precision(regions[broken], grid_mm)
+    snapped = shapely.orient_polygons(snapped)
     other = np.flatnonzero(shapely.get_type_id(snapped) != 6)   # 6: MultiPolygon
     for i in other:
         snapped[i] = shapely.set_precision(_as_multipolygon(snapped[i]), grid_mm)
