@@ -75,6 +75,21 @@ def test_self_intersecting_open_teapot_gets_toolpaths(direction):
     assert len(printed) >= len(sliced.layers) - 1
 
 
+def test_overlapping_support_pieces_are_made_valid():
+    # on the grid, this direction at 0.12 mm still failed in the supports (before:
+    # "TopologyException: side location conflict": the simplified column pieces
+    # overlapped, an invalid MultiPolygon met the interface's intersection)
+    mesh = load_mesh(model_path("teapot.stl"))
+    direction = (-0.48084066086736654, -0.28671759289545506, -0.8286044175484887)
+    placed = place_mesh(solid_for_slicing(mesh, SLICER), direction, PRINTER)
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.12,
+                                             PRINTER.first_layer_height_mm), SLICER)
+    plan = plan_supports(sliced, SupportSettings(), name=mesh.name)
+    for layer in plan.layers:
+        assert shapely.is_valid(layer.body) and shapely.is_valid(layer.interface)
+    assert plan.support_layers > 0
+
+
 def test_snapping_moves_an_area_by_at_most_perimeter_times_grid():
     tm = trimesh.creation.cylinder(radius=7.3, height=3.0, sections=97)
     mesh = mesh_from_trimesh("cyl", tm)
