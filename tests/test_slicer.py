@@ -20,6 +20,17 @@ from gcode.types import LayerPlan
 
 PRINTER = PrinterSettings()
 CENTRE = np.array([PRINTER.bed_x_mm / 2, PRINTER.bed_y_mm / 2])
+GRID_MM = SlicerSettings().precision_grid_mm
+
+
+def on_grid(area_mm2, perimeter_mm):
+    """``area_mm2`` up to the slicer's snapping to its precision grid: a vertex
+    moves at most grid / sqrt(2), so an area by at most perimeter x grid."""
+    return pytest.approx(area_mm2, rel=0, abs=perimeter_mm * GRID_MM)
+
+
+def ngon_perimeter(n, r):
+    return 2 * n * r * math.sin(math.pi / n)
 
 
 def sliced_upright(tm, h=0.5, first=None, settings=SlicerSettings()):
@@ -59,7 +70,7 @@ def test_cylinder_area_is_pi_r_squared():
     assert len(areas) == 50
     assert np.abs(areas / (math.pi * r * r) - 1).max() < 0.005
     # and the exact value for the inscribed 256-gon
-    assert areas == pytest.approx(128 * r * r * math.sin(2 * math.pi / 256), rel=1e-9)
+    assert areas == on_grid(128 * r * r * math.sin(2 * math.pi / 256), ngon_perimeter(256, r))
 
 
 def test_sphere_area_follows_pi_r2_minus_z2():
@@ -116,10 +127,10 @@ def test_facet_plane_exactly_at_a_cut_height_does_not_break_the_loop():
     areas = [layer.region.area for layer in sliced.layers]
     # a plane through vertices takes the section just below them
     assert areas[0] == 0.0
-    assert areas[1] == pytest.approx(big, rel=1e-12)
-    assert areas[2] == pytest.approx(small, rel=1e-12)
-    assert areas[3] == pytest.approx(big, rel=1e-12)
-    assert areas[4] == pytest.approx(small, rel=1e-12)
+    assert areas[1] == on_grid(big, ngon_perimeter(64, 10))
+    assert areas[2] == on_grid(small, ngon_perimeter(64, 5))
+    assert areas[3] == on_grid(big, ngon_perimeter(64, 10))
+    assert areas[4] == on_grid(small, ngon_perimeter(64, 5))
     for layer in sliced.layers[1:]:
         assert len(layer.region.geoms) == 1
         assert layer.open_chains_closed == layer.open_chains_dropped == 0
@@ -285,19 +296,31 @@ def test_small_hole_is_closed_and_counted():
     assert any("10 open contour chains were closed" in w for w in sliced.warnings)
 
 
-def test_large_hole_is_dropped_with_a_counting_warning():
+def test_large_hole_is_closed_by_winding_number_with_a_counting_warning():
     mesh = _cylinder_with_hole(64, 0.6)                # ~12 mm gap
     placed = placed_as_is(mesh)
     strict = SlicerSettings(gap_close_mm=0.5, gap_close_ratio=0.0)
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 1.0, 1.0), strict)
-    assert all(layer.region.is_empty and layer.open_chains_dropped == 1
-               for layer in sliced.layers)
+    # the chain is too open to close by the gap rule (issue 14 item 10: it was dropped,
+    # every layer empty); the facets' winding number decides the section instead: the
+    # 64-gon's vertices that the facets keep, closed by the chord across the hole
+    side = np.abs(mesh.face_normals[:, 2]) < 0.5
+    ids = np.unique(mesh.faces[side])
+    xy = placed.vertices[ids[placed.vertices[ids, 2] < 1e-9], :2]
+    kept = xy[np.argsort(np.arctan2(xy[:, 1], xy[:, 0]))]
+    expected = shapely.Polygon(kept).area
+    assert expected < 64 / 2 * 100 * math.sin(2 * math.pi / 64) - 10
+    for layer in sliced.layers:
+        assert layer.open_chains_dropped == 1
+        assert layer.region.area == on_grid(expected, shapely.Polygon(kept).length)
+        ring_checks(layer.region)
     assert any(w.startswith("holey: 10 open contour chains could not be closed")
-               and "in 10 layers" in w for w in sliced.warnings)
+               and "in 10 layers" in w and "decided by the facets' winding number" in w
+               for w in sliced.warnings)
     # relative to the chain's length (~50 mm) a 12 mm gap closes at 25 %
     loose = SlicerSettings(gap_close_mm=0.5, gap_close_ratio=0.25)
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 1.0, 1.0), loose)
-    assert all(not layer.region.is_empty for layer in sliced.layers)
+    assert all(layer.region.area == on_grid(expected, 70.0) for layer in sliced.layers)
 
 
 def test_tiny_loops_are_dropped_and_counted():
@@ -327,8 +350,9 @@ def test_nested_islands_alternate_shell_hole_shell():
         assert [len(p.interiors) for p in polys] == [1, 1, 0]
         hole_free = sum(p.area for p in polys)
         s = lambda n, r: n / 2 * r * r * math.sin(2 * math.pi / n)
-        assert hole_free == pytest.approx(s(64, 20) - s(64, 15) + s(64, 10) - s(64, 5)
-                                          + s(32, 2), rel=1e-9)
+        perimeter = sum(ngon_perimeter(64, r) for r in (20, 15, 10, 5)) + ngon_perimeter(32, 2)
+        assert hole_free == on_grid(s(64, 20) - s(64, 15) + s(64, 10) - s(64, 5) + s(32, 2),
+                                    perimeter)
 
 
 # ---------------------------------------------------------------- volume error
@@ -390,7 +414,7 @@ def test_mis_wound_facets_still_give_the_full_section():
     expected = 32 * 100 * math.sin(2 * math.pi / 64)
     for layer in sliced.layers:
         assert layer.open_chains_dropped == 0 and layer.open_chains_closed > 0
-        assert layer.region.area == pytest.approx(expected, rel=1e-9)
+        assert layer.region.area == on_grid(expected, ngon_perimeter(64, 10))
         ring_checks(layer.region)
 
 
@@ -420,7 +444,8 @@ def test_many_loops_per_layer_each_with_its_own_hole():
     for layer in sliced.layers:
         assert len(layer.region.geoms) == 100
         assert all(len(p.interiors) == 1 for p in layer.region.geoms)
-        assert layer.region.area == pytest.approx(100 * ring_area, rel=1e-9)
+        assert layer.region.area == on_grid(100 * ring_area,
+                                            100 * (ngon_perimeter(16, 1.0) + ngon_perimeter(16, 0.5)))
         ring_checks(layer.region)
 
 

@@ -1,0 +1,227 @@
+"""Robust geometry (issue 14, items 1 and 10): regions valid and on the slicer's
+precision grid; a GEOS failure in one layer is repaired and reported, never a
+failed job; open and non-manifold meshes keep every layer's area."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+import trimesh
+
+from conftest import model_path
+from gcode.mesh import load_mesh, mesh_from_triangles, mesh_from_trimesh
+from gcode.settings import PrinterSettings, SlicerSettings, SupportSettings, ToolpathSettings
+from gcode.slicer import place_mesh, placed_as_is, slice_mesh, solid_for_slicing, uniform_plan
+from gcode.supports import plan_supports
+from gcode.toolpaths import generate_toolpaths, line_area_mm2
+from gcode.types import NON_MODEL_KINDS
+from test_toolpaths import stack
+
+PRINTER = PrinterSettings()
+SLICER = SlicerSettings()
+DATA = Path(__file__).parent / "data"
+
+
+def on_grid(region, grid_mm) -> bool:
+    xy = shapely.get_coordinates(region)
+    return bool(np.abs(xy / grid_mm - np.round(xy / grid_mm)).max() < 1e-6)
+
+
+def ring_checks(region):
+    assert shapely.is_valid(region)
+    for poly in region.geoms:
+        assert poly.exterior.is_ccw
+        assert all(not ring.is_ccw for ring in poly.interiors)
+
+
+def through_toolpaths(mesh, direction, layer_height_mm):
+    """Slice, supports and toolpaths as the pipeline runs them."""
+    solid = solid_for_slicing(mesh, SLICER)
+    placed = place_mesh(solid, direction, PRINTER)
+    plan = uniform_plan(placed.height_mm, layer_height_mm, PRINTER.first_layer_height_mm)
+    sliced = slice_mesh(placed, plan, SLICER)
+    supports = plan_supports(sliced, SupportSettings(), name=mesh.name)
+    return sliced, generate_toolpaths(sliced, ToolpathSettings(), PRINTER, name=mesh.name,
+                                      supports=supports)
+
+
+# ---------------------------------------------------------------- item 1
+
+@pytest.mark.parametrize("direction", [
+    # (before: TopologyException: found non-noded intersection at island.difference(covered)
+    # in toolpaths._walls_and_inside)
+    (-0.8967022761251738, -0.4416644114201207, 0.029284393059288184),
+    # (before: IllegalArgumentException: Invalid number of points in LinearRing, in the
+    # supports' clip_by_rect)
+    (0.16021416297716448, -0.818128926665578, 0.5522648652001644),
+])
+def test_self_intersecting_open_teapot_gets_toolpaths(direction):
+    mesh = load_mesh(model_path("teapot.stl"))
+    assert not mesh.is_closed
+    sliced, toolpaths = through_toolpaths(mesh, direction, 0.3)
+    grid = SLICER.precision_grid_mm
+    assert any("replaced by their union" in w for w in sliced.warnings)  # self-intersecting
+    for layer in sliced.layers:
+        ring_checks(layer.region)
+        assert on_grid(layer.region, grid)
+        assert shapely.get_precision(layer.region) == grid
+    assert len(toolpaths.layers) == len(sliced.layers)
+    printed = [layer for layer in toolpaths.layers if layer.paths]
+    assert len(printed) >= len(sliced.layers) - 1
+
+
+def test_overlapping_support_pieces_are_made_valid():
+    # on the grid, this direction at 0.12 mm still failed in the supports (before:
+    # "TopologyException: side location conflict": the simplified column pieces
+    # overlapped, an invalid MultiPolygon met the interface's intersection)
+    mesh = load_mesh(model_path("teapot.stl"))
+    direction = (-0.48084066086736654, -0.28671759289545506, -0.8286044175484887)
+    placed = place_mesh(solid_for_slicing(mesh, SLICER), direction, PRINTER)
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.12,
+                                             PRINTER.first_layer_height_mm), SLICER)
+    plan = plan_supports(sliced, SupportSettings(), name=mesh.name)
+    for layer in plan.layers:
+        assert shapely.is_valid(layer.body) and shapely.is_valid(layer.interface)
+    assert plan.support_layers > 0
+
+
+def test_snapping_moves_an_area_by_at_most_perimeter_times_grid():
+    tm = trimesh.creation.cylinder(radius=7.3, height=3.0, sections=97)
+    mesh = mesh_from_trimesh("cyl", tm)
+    placed = place_mesh(mesh, (0.3, 0.1, 0.95), PRINTER)
+    coarse = SlicerSettings(precision_grid_mm=1e-3)
+    plan = uniform_plan(placed.height_mm, 0.5, 0.5)
+    fine = slice_mesh(placed, plan, SlicerSettings(precision_grid_mm=1e-9))
+    snapped = slice_mesh(placed, plan, coarse)
+    for a, b in zip(fine.layers, snapped.layers):
+        assert on_grid(b.region, 1e-3) and not on_grid(a.region, 1e-3)
+        ring_checks(b.region)
+        bound = a.region.length * 1e-3
+        assert abs(a.region.area - b.region.area) <= bound
+        assert a.region.symmetric_difference(b.region).area <= bound
+
+
+def test_a_layer_geos_fails_on_is_repaired_and_reported():
+    # a real teapot layer (the slicer's region before it snapped to its grid) on which
+    # GEOS raises "found non-noded intersection" in the walls' difference
+    region = shapely.from_wkb((DATA / "teapot-layer-geos-failure.wkb.hex").read_text().strip())
+    assert region.is_valid
+    settings = ToolpathSettings()
+    toolpaths = generate_toolpaths(stack([region] * 3, heights=[0.12] * 3, first=0.12),
+                                   settings, PRINTER)
+    notes = [w for w in toolpaths.warnings if "geometry error" in w]
+    assert len(notes) == 3
+    for i, note in enumerate(notes):
+        assert note.startswith(f"test: layer {i} (z {0.12 * (i + 1):.2f} mm): geometry error "
+                               "(TopologyException")
+        assert f"snapped to a {settings.repair_grid_mm:g} mm grid" in note
+    for layer in toolpaths.layers:
+        # three layers: all skin, so the extruded volume is the region's (within the
+        # walls' rounding at the corners)
+        volume = sum(p.length_mm * line_area_mm2(p.width_mm, layer.height_mm)
+                     for p in layer.paths if p.kind not in NON_MODEL_KINDS)
+        assert volume == pytest.approx(region.area * layer.height_mm, rel=0.03)
+        assert abs(layer.region_area_mm2 - region.area) <= region.length * settings.repair_grid_mm
+
+
+# ---------------------------------------------------------------- item 10
+
+def face_rings(tm, seeds, rings):
+    """Facets within ``rings`` steps (across edges) of the ``seeds`` facets."""
+    neighbours = [[] for _ in range(len(tm.faces))]
+    for a, b in tm.face_adjacency:
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    out = set()
+    for seed in seeds:
+        grown = {int(seed)}
+        for _ in range(rings):
+            grown |= {n for f in grown for n in neighbours[f]}
+        out |= grown
+    return np.array(sorted(out), dtype=np.int64)
+
+
+def scan_damage(tm, holes, rings, seed, flip_fraction=0.3, fins=20):
+    """``tm``'s triangles made into a bad scan on purpose: ``holes`` holes of
+    ``rings`` facet rings punched, ``flip_fraction`` of the facets around them
+    wound the wrong way, ``fins`` non-manifold fins (a third facet on an edge,
+    into the part), and some facets twice."""
+    rng = np.random.default_rng(seed)
+    tris = np.array(tm.triangles)
+    removed = face_rings(tm, rng.choice(len(tm.faces), holes, replace=False), rings)
+    kept = np.setdiff1d(np.arange(len(tris)), removed)
+    near = np.setdiff1d(face_rings(tm, removed, 2), removed)
+    flip = near[rng.random(len(near)) < flip_fraction]
+    tris[flip] = tris[flip][:, ::-1]
+    out = [tris[kept], tris[rng.choice(kept, 10, replace=False)]]
+    centre = np.asarray(tm.vertices).mean(axis=0)
+    for f in rng.choice(kept, fins, replace=False):
+        a, b, _ = tris[f]
+        out.append(np.array([[a, b, 0.7 * (a + b) / 2 + 0.3 * centre]]))
+    return np.concatenate(out)
+
+
+def layer_ratios(reference_mesh, mesh, direction, layer_height_mm):
+    """Per layer, the section area of ``mesh`` over the closed reference's at the
+    same heights (layers where the reference has at least 5 % of its largest)."""
+    ref = place_mesh(reference_mesh, direction, PRINTER)
+    placed = place_mesh(solid_for_slicing(mesh, SLICER), direction, PRINTER)
+    plan = uniform_plan(min(ref.height_mm, placed.height_mm), layer_height_mm,
+                        layer_height_mm)
+    sliced = slice_mesh(placed, plan, SLICER)
+    truth = slice_mesh(ref, plan, SLICER)
+    a = np.array([layer.region.area for layer in sliced.layers])
+    r = np.array([layer.region.area for layer in truth.layers])
+    for layer in sliced.layers:
+        ring_checks(layer.region)
+    big = r >= 0.05 * r.max()
+    return a[big] / r[big], sliced
+
+
+@pytest.mark.parametrize("shape, direction, holes, rings", [
+    ("sphere", (0.0, 0.0, 1.0), 10, 3),
+    ("torus", (0.0, 0.0, 1.0), 12, 2),
+    ("torus", (0.0, 1.0, 0.0), 12, 3),
+])
+def test_open_non_manifold_shapes_keep_every_layer(shape, direction, holes, rings):
+    # before: whole layers empty (the open chains round the holes could not be
+    # closed and were dropped; the mis-wound facets keep the holes from being capped)
+    tm = (trimesh.creation.icosphere(subdivisions=4, radius=20.0) if shape == "sphere" else
+          trimesh.creation.torus(major_radius=20.0, minor_radius=8.0, major_sections=96,
+                                 minor_sections=32))
+    closed = mesh_from_trimesh(shape, tm)
+    assert closed.is_closed
+    scan = mesh_from_triangles(f"{shape}-scan", scan_damage(tm, holes, rings, seed=2))
+    assert not scan.is_closed and any("non-manifold" in w for w in scan.warnings)
+    ratios, sliced = layer_ratios(closed, scan, direction, 0.5)
+    # the holes are closed straight across, so a layer may lose the sliver a
+    # chord cuts off; no layer loses more, none gains (the torus keeps its hole)
+    assert ratios.min() >= 0.85 and ratios.max() <= 1.01
+    assert np.median(ratios) >= 0.995
+    assert any("decided by the facets' winding number" in w for w in sliced.warnings)
+    assert not any("were dropped" in w for w in sliced.warnings)
+
+
+def test_low_resolution_bunny_with_holes_keeps_every_layer():
+    # the issue's model: a low-resolution scan (the bunny's vertices clustered on a
+    # 2 mm grid: ~70 holes, non-manifold edges) with more holes punched, mis-wound
+    # facets and fins. Before, 6 layers fell from ~4,400 to ~100 mm^2.
+    bunny = solid_for_slicing(load_mesh(model_path("bunny.stl")), SLICER)
+    low = mesh_from_triangles("low-bunny", np.round(bunny.vertices[bunny.faces] / 2.0) * 2.0)
+    holes = [int(m.group(1)) for w in low.warnings if (m := re.match(r"open mesh: (\d+) holes", w))]
+    assert not low.is_closed and 50 <= holes[0] <= 90
+    assert any("non-manifold" in w for w in low.warnings)
+    # the low-resolution bunny follows the full one (the clustering moves the surface
+    # by at most sqrt(3) mm: thin ears and the base differ, no layer is lost)
+    ratios, _ = layer_ratios(bunny, low, (0.0, 1.0, 0.0), 1.0)
+    assert ratios.min() >= 0.7 and ratios.max() <= 1.3
+    tm = trimesh.Trimesh(low.vertices, low.faces, process=False)
+    scan = mesh_from_triangles("bunny-scan", scan_damage(tm, 70, 1, seed=3, fins=10))
+    ratios, sliced = layer_ratios(low, scan, (0.0, 1.0, 0.0), 1.0)
+    assert ratios.min() >= 0.95 and ratios.max() <= 1.05
+    assert not any("were dropped" in w for w in sliced.warnings)
