@@ -226,7 +226,12 @@ class ToolpathSettings:
                                         doc="speed of the retraction and of the un-retraction")
     retract_min_travel_mm: float = setting(
         1.5, min=0, doc="travels longer than this retract; shorter ones only when they "
-                        "leave the part (cross a perimeter)")
+                        "leave the part (cross a perimeter); with combing only travels that "
+                        "leave the part retract")
+    combing: bool = setting(
+        True, doc="a travel that stays inside the layer's part does not retract, however long "
+                  "(Cura's combing, PrusaSlicer's only_retract_when_crossing_perimeters); false: "
+                  "travels longer than retract_min_travel_mm retract too")
     z_hop_mm: float = setting(0.0, min=0, max=10, doc="lift on every retracted travel; 0 = off")
     adhesion: str = setting(
         "auto", choices=("auto", "skirt", "brim", "none"),

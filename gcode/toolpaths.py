@@ -55,6 +55,8 @@ from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, Sup
 
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
+_LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
+_SOLID_MAX_GAP = 3.0    # solid lines are joined across at most this many line spacings
 
 
 def flow_spacing_mm(width_mm: float, height_mm: float) -> float:
@@ -696,25 +698,22 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
                                                             res)
             if solid is not None:
-                solid_lines = extend_segments(hatch(solid, s, solid_angle, s / 2, res),
-                                              solid_overlap)
+                solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
+                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True)
             if sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
-                    first = extend_segments(hatch(sparse, spacing, angle, s / 2, res), sparse_overlap)
-                    second = extend_segments(hatch(sparse, spacing, -angle, s / 2, res),
-                                             sparse_overlap)
-                    if settings.connect_infill:   # each direction's lines among themselves
-                        first = connect_lines(first, iw.island, 2.0 * spacing)
-                        second = connect_lines(second, iw.island, 2.0 * spacing)
-                    sparse_lines = first + second
+                    directions = (angle, -angle)
                 else:
                     spacing = s / density
-                    sparse_lines = hatch(sparse, spacing, angle if layer.index % 2 == 0
-                                         else -angle, s / 2, res)
-                    sparse_lines = extend_segments(sparse_lines, sparse_overlap)
-                    if settings.connect_infill:
-                        sparse_lines = connect_lines(sparse_lines, iw.island, 2.0 * spacing)
+                    directions = (angle if layer.index % 2 == 0 else -angle,)
+                # each direction's lines among themselves
+                max_gap = 2.0 * spacing if settings.connect_infill else 0.0
+                lanes = lanes_of(sparse, s / 2) if max_gap > 0 else None
+                for direction in directions:
+                    sparse_lines += zigzag(hatch(sparse, spacing, direction, s / 2, res), sparse,
+                                           s / 2, sparse_overlap, max_gap, res, route=True,
+                                           lanes=lanes)
         hint = np.asarray(iw.island.exterior.coords[0])[:2]
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
@@ -745,31 +744,183 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
     return solid, sparse, lines
 
 
-def connect_lines(lines: list[np.ndarray], within: BaseGeometry,
-                  max_gap_mm: float) -> list[np.ndarray]:
-    """Join consecutive polylines whose gap (end of one to start of the next) is
-    at most ``max_gap_mm`` and runs inside ``within``: one extrusion instead of
-    a travel. lines: (n_i, 2) arrays in print order; returns fewer, longer ones."""
-    if len(lines) < 2:
-        return lines
-    ends = np.array([line[-1] for line in lines[:-1]])
-    starts = np.array([line[0] for line in lines[1:]])
-    join = np.hypot(*(starts - ends).T) <= max_gap_mm
-    idx = np.flatnonzero(join)
-    if len(idx):
-        shapely.prepare(within)
-        inside = shapely.covers(within, shapely.linestrings(np.stack([ends[idx], starts[idx]],
-                                                                     axis=1)))
-        join[idx[~inside]] = False
-    out, run = [], [lines[0]]
-    for line, joined in zip(lines[1:], join):
-        if joined:
-            run.append(line)
+def zigzag(segments: list[np.ndarray], region: BaseGeometry, lane_mm: float,
+           overlap_mm: float, max_gap_mm: float, min_length_mm: float,
+           route: bool = False, lanes: tuple | None = None) -> list[np.ndarray]:
+    """Hatch segments joined into zigzag polylines whose connectors run inside ``region``.
+
+    segments : (2, 2) float arrays in print order (as :func:`hatch` gives them),
+    ending on ``region``'s boundary. Where the end P of one line and the start Q
+    of the next are at most ``max_gap_mm`` apart, both lines are cut back along
+    themselves to the lane ``lane_mm`` inside the boundary (by
+    ``tau = lane * |PQ| / spacing`` for a straight boundary, ``spacing`` being
+    the lines' distance) and joined by the connector P'Q', kept only where it
+    lies in the lane (``region`` shrunk by ``lane_mm``, so never on a wall) and
+    both lines keep ``min_length_mm``. With ``lane_mm = spacing / 2`` the cuts
+    (2 tau) equal the connector's length: a solid zigzag extrudes exactly the
+    area the lines did. With ``route``, where the chord leaves the lane (a
+    concave stretch) the lines are cut where they cross the lane's ring and the
+    connector follows the ring (at most 1.5 ``max_gap_mm``). Ends left free are
+    lengthened by ``overlap_mm``. ``lanes``: :func:`lanes_of` ``(region, lane_mm)``
+    when the caller has it. Returns (n_i, 2) polylines in print order.
+    """
+    if not segments:
+        return []
+    seg = np.array(segments, dtype=np.float64)
+    n = len(seg)
+    vec = seg[:, 1] - seg[:, 0]
+    length = np.hypot(vec[:, 0], vec[:, 1])
+    u = vec / np.maximum(length, 1e-12)[:, None]
+    joins = max(n - 1, 0)
+    join = np.zeros(joins, dtype=bool)
+    cut_end = np.zeros(joins)          # join j: seg j's end is cut back by this
+    cut_next = np.zeros(joins)         # ... and seg j+1's start by this
+    via: dict[int, np.ndarray] = {}    # join j: connector points between the cuts
+    if n > 1 and max_gap_mm > 0:
+        p, q = seg[:-1, 1], seg[1:, 0]
+        pq = q - p
+        gap = np.hypot(pq[:, 0], pq[:, 1])
+        perp = np.abs(u[:-1, 0] * pq[:, 1] - u[:-1, 1] * pq[:, 0])
+        antiparallel = (u[:-1] * u[1:]).sum(axis=1) < -0.999
+        cand = antiparallel & (gap <= max_gap_mm) & (perp > 1e-6)
+        tau = np.where(cand, lane_mm * gap / np.maximum(perp, 1e-12), 0.0)
+        cut_end[:], cut_next[:] = tau, tau
+        idx = np.flatnonzero(cand)
+        if len(idx):
+            lane, lane_path = lanes if lanes is not None else lanes_of(region, lane_mm)
+            a = p[idx] - u[idx] * tau[idx, None]
+            b = q[idx] + u[idx + 1] * tau[idx, None]
+            ok = shapely.covers(lane, shapely.linestrings(np.stack([a, b], axis=1)))
+            if route and not ok.all():
+                bad = idx[~ok]
+                found = _lane_arcs(lane_path, lane, seg[bad], seg[bad + 1], 1.5 * max_gap_mm)
+                for j, hit in zip(bad.tolist(), found):
+                    if hit is not None:
+                        cut_end[j], cut_next[j], via[j] = hit
+                ok[~ok] = [hit is not None for hit in found]
+            cand[idx[~ok]] = False
+        # every line keeps min_length_mm between its cuts
+        for j in np.flatnonzero(cand).tolist():
+            before = cut_next[j - 1] if j > 0 and join[j - 1] else 0.0
+            if length[j] - before - cut_end[j] >= min_length_mm and \
+                    length[j + 1] - cut_next[j] >= min_length_mm:
+                join[j] = True
+    out: list[np.ndarray] = []
+    run: list[np.ndarray] = []
+    for j in range(n):
+        if j > 0 and join[j - 1]:
+            start = seg[j, 0] + u[j] * cut_next[j - 1]
         else:
-            out.append(np.concatenate(run) if len(run) > 1 else run[0])
-            run = [line]
-    out.append(np.concatenate(run) if len(run) > 1 else run[0])
+            start = seg[j, 0] - u[j] * overlap_mm
+        if j < n - 1 and join[j]:
+            run.extend([start, seg[j, 1] - u[j] * cut_end[j]])
+            if j in via:
+                run.extend(via[j])
+        else:
+            run.extend([start, seg[j, 1] + u[j] * overlap_mm])
+            out.append(np.array(run))
+            run = []
     return out
+
+
+def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, BaseGeometry]:
+    """(``region`` shrunk by ``lane_mm`` less a small tolerance, prepared: where a connector
+    may run; ``region`` shrunk by ``lane_mm``: the rings a routed connector follows)."""
+    lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
+    shapely.prepare(lane)
+    return lane, region.buffer(-lane_mm, quad_segs=_QUAD_SEGS)
+
+
+def _lane_arcs(lane_path: BaseGeometry, lane: BaseGeometry, first: np.ndarray,
+               second: np.ndarray, max_length_mm: float):
+    """For each pair of hatch lines (first[i] ends where second[i] starts, both
+    (m, 2, 2)): where each crosses the nearest ring of ``lane_path`` near that
+    end, and the way between the two crossings along the ring (the shorter way
+    round). Returns per pair (cut of the first line's end, cut of the second's
+    start, the ring's vertices between) or None when the ends are not near one
+    ring, the way is longer than ``max_length_mm`` or it leaves ``lane``
+    (prepared)."""
+    out: list = [None] * len(first)
+    rings = shapely.get_rings(np.array(polygons_of(lane_path), dtype=object)) \
+        if not lane_path.is_empty else np.empty(0, dtype=object)
+    if len(rings) == 0 or len(first) == 0:
+        return out
+    tree = shapely.STRtree(rings)
+    p, q = first[:, 1], second[:, 0]
+    ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
+    iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
+    same = np.flatnonzero(ip == iq)
+    if len(same) == 0:
+        return out
+    ring_of = ip[same]
+    a, found_a = _crossing_nearest(shapely.linestrings(first[same]), rings[ring_of], p[same])
+    b, found_b = _crossing_nearest(shapely.linestrings(second[same]), rings[ring_of], q[same])
+    keep = found_a & found_b
+    same, ring_of, a, b = same[keep], ring_of[keep], a[keep], b[keep]
+    if len(same) == 0:
+        return out
+    s0 = shapely.line_locate_point(rings[ring_of], shapely.points(a))
+    s1 = shapely.line_locate_point(rings[ring_of], shapely.points(b))
+    total = shapely.length(rings[ring_of])
+    forward = np.mod(s1 - s0, total)
+    shorter = np.minimum(forward, total - forward)
+    keep = shorter <= max_length_mm
+    coords_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    ways, where = [], []
+    for k in np.flatnonzero(keep).tolist():
+        r = int(ring_of[k])
+        if r not in coords_cache:
+            xy = shapely.get_coordinates(rings[r])
+            coords_cache[r] = (xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        xy, cum = coords_cache[r]
+        if forward[k] <= total[k] - forward[k]:
+            way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
+        else:
+            way = _ring_walk(xy, cum, float(s1[k]), float(total[k] - forward[k]))[::-1]
+        way[0], way[-1] = a[k], b[k]
+        ways.append(way)
+        where.append(int(same[k]))
+    if ways:
+        ok = shapely.covers(lane, np.array([shapely.LineString(w) for w in ways], dtype=object))
+        for k, way, good in zip(where, ways, ok):
+            if good:
+                out[k] = (float(np.hypot(*(p[k] - way[0]))), float(np.hypot(*(q[k] - way[-1]))),
+                          way[1:-1])
+    return out
+
+
+def _crossing_nearest(lines: np.ndarray, rings: np.ndarray,
+                      points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per i, the crossing of lines[i] with rings[i] nearest points[i] (m, 2), and
+    whether there is one."""
+    cross = shapely.intersection(lines, rings)
+    xy, owner = shapely.get_coordinates(cross, return_index=True)
+    out = np.zeros((len(lines), 2))
+    found = np.zeros(len(lines), dtype=bool)
+    if len(xy):
+        d = ((xy - points[owner]) ** 2).sum(axis=1)
+        order = np.lexsort((d, owner))
+        firsts = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+        out[owner[firsts]] = xy[firsts]
+        found[owner[firsts]] = True
+    return out, found
+
+
+def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
+    """Points along a closed ring (xy (n, 2), cum its running length) from
+    ``start_mm`` on for ``length_mm``: the two end points and every vertex between."""
+    total = float(cum[-1])
+    end = start_mm + length_mm
+    m = len(xy) - 1
+    k0 = int(np.searchsorted(cum, start_mm, side="right"))
+    if end <= total:
+        mid = xy[k0:int(np.searchsorted(cum, end, side="left"))]
+    else:
+        mid = np.concatenate([xy[k0:m], xy[:int(np.searchsorted(cum, end - total, side="left"))]])
+    e = end - total if end > total else end
+    ends = np.array([[np.interp(start_mm, cum, xy[:, 0]), np.interp(start_mm, cum, xy[:, 1])],
+                     [np.interp(e, cum, xy[:, 0]), np.interp(e, cum, xy[:, 1])]])
+    return np.concatenate([ends[:1], mid, ends[1:]])
 
 
 def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -791,6 +942,78 @@ def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarr
     if d_last < d_first:
         return [seg[::-1] for seg in reversed(lines)]
     return lines
+
+
+def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8) -> list[np.ndarray]:
+    """Print order and direction for open polylines ((n_i, 2) arrays), starting at ``position``.
+
+    A nearest-neighbour tour (either end of any line next), improved by 2-opt:
+    reversing a run of the tour (its order and every line's direction) where
+    that shortens the two travels at its ends, until no reversal helps or
+    ``max_passes`` passes are done. Returns the lines, some reversed.
+    """
+    n = len(lines)
+    if n == 0:
+        return []
+    pos = np.asarray(position, dtype=np.float64)
+    heads = np.array([line[0] for line in lines], dtype=np.float64)
+    tails = np.array([line[-1] for line in lines], dtype=np.float64)
+    # nearest neighbour
+    left = np.ones(n, dtype=bool)
+    order = np.empty(n, dtype=np.int64)
+    flip = np.empty(n, dtype=bool)
+    here = pos
+    for k in range(n):
+        dh = ((heads - here) ** 2).sum(axis=1)
+        dt = ((tails - here) ** 2).sum(axis=1)
+        d = np.minimum(dh, dt)
+        d[~left] = np.inf
+        j = int(np.argmin(d))
+        left[j] = False
+        order[k], flip[k] = j, dt[j] < dh[j]
+        here = heads[j] if flip[k] else tails[j]
+    if n > 2:
+        order, flip = _two_opt(heads, tails, order, flip, pos, max_passes)
+    return [lines[j][::-1] if f else lines[j] for j, f in zip(order.tolist(), flip.tolist())]
+
+
+def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.ndarray,
+             pos: np.ndarray, max_passes: int) -> tuple[np.ndarray, np.ndarray]:
+    """2-opt on an open tour of oriented lines that starts at ``pos`` (see order_polylines)."""
+    n = len(order)
+
+    def ends_of(order, flip):
+        start = np.where(flip[:, None], tails[order], heads[order])   # where each line begins
+        end = np.where(flip[:, None], heads[order], tails[order])     # ... and ends
+        before = np.concatenate([pos[None, :], end[:-1]])             # where it is entered from
+        return start, end, before
+
+    start, end, before = ends_of(order, flip)
+    for _ in range(max_passes):
+        improved = False
+        for i in range(n - 1):
+            # reversing tour[i..j] turns the travels before[i] -> start[i] and
+            # end[j] -> start[j+1] into before[i] -> end[j] and start[i] -> start[j+1]
+            e = end[i + 1:]
+            nxt = start[i + 2:]
+            old = np.empty(n - i - 1)
+            new = np.empty(n - i - 1)
+            old[:-1] = np.hypot(nxt[:, 0] - e[:-1, 0], nxt[:, 1] - e[:-1, 1])
+            new[:-1] = np.hypot(nxt[:, 0] - start[i, 0], nxt[:, 1] - start[i, 1])
+            old[-1] = new[-1] = 0.0
+            old += math.hypot(start[i, 0] - before[i, 0], start[i, 1] - before[i, 1])
+            new += np.hypot(e[:, 0] - before[i, 0], e[:, 1] - before[i, 1])
+            gain = old - new
+            k = int(np.argmax(gain))
+            if gain[k] > 1e-9:
+                j = i + 1 + k
+                order[i:j + 1] = order[i:j + 1][::-1].copy()
+                flip[i:j + 1] = ~flip[i:j + 1][::-1]
+                start, end, before = ends_of(order, flip)
+                improved = True
+        if not improved:
+            break
+    return order, flip
 
 
 def _order_islands(islands: list[_Island], position, wall_order: str) -> list[ExtrusionPath]:
@@ -816,11 +1039,11 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
                 line = line[::-1]
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
-        for seg in _order_lines(isl.bridge_lines, pos):
+        for seg in order_polylines(isl.bridge_lines, pos):
             paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
             pos = seg[-1]
         for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
-            for seg in _order_lines(lines, pos):
+            for seg in order_polylines(lines, pos):
                 paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
                 pos = seg[-1]
     return paths
@@ -865,7 +1088,8 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, kind: str, settings: 
 
 def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: ToolpathSettings,
                    previous: LayerToolpaths | None) -> list[bool]:
-    """Retract before the travel to each path when it is long or leaves the part."""
+    """Retract before the travel to each path when it leaves the part (``region``) or, without
+    ``combing``, when it is longer than ``retract_min_travel_mm``."""
     if not paths:
         return []
     starts = np.array([p.points[0] for p in paths])
@@ -877,7 +1101,7 @@ def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: T
     else:
         ends[0] = starts[0]  # the first travel of the print: nothing to retract yet
     length = np.hypot(*(starts - ends).T)
-    flags = length > settings.retract_min_travel_mm
+    flags = (length > settings.retract_min_travel_mm) & (not settings.combing)
     short = np.flatnonzero(~flags & (length > 1e-9))
     if len(short) and not region.is_empty:
         shapely.prepare(region)

@@ -17,6 +17,9 @@ Layers whose bottom is the bed are supported by it. Support volume is the
 filament of ``;TYPE:SUPPORT*`` (slicerd, Cura) and ``;TYPE:Support material*``
 (PrusaSlicer) paths times the filament's cross-section.
 
+:func:`travel_stats` counts the moves between extrusions (travels, their XY
+length, retractions) the same way for either slicer.
+
     python tests/gcode_analyser.py FILE.gcode [--filament-diameter 1.75]
 """
 
@@ -287,17 +290,81 @@ def analyse(text: str, filament_diameter_mm: float = 1.75, bridge_mm: float = 8.
                   layers=len(layers), worst=tuple(worst[:5]))
 
 
+@dataclass(frozen=True)
+class TravelStats:
+    """The moves between the first and the last extrusion of a file."""
+
+    travels: int              # runs of XY moves without extrusion between two extrusions
+    travel_mm: float          # their XY length
+    retractions: int          # moves that pull filament back (E decreases)
+    extrusions: int           # extruding XY segments
+
+
+def travel_stats(text: str) -> TravelStats:
+    """Travels, travel length and retractions of a G-code file (G0/G1, G90/G91, M82/M83, G92,
+    firmware retraction G10 counted as a retraction). Start and end templates are left out:
+    only moves after the first extrusion and before the last one count."""
+    absolute = {"xyz": True, "e": True}
+    x = y = z = e = 0.0
+    travels = retractions = extrusions = 0
+    travel_mm = 0.0
+    run_mm, run_moved, run_retracts = 0.0, False, 0   # since the last extrusion
+    started = False
+    for raw in text.splitlines():
+        code = raw.partition(";")[0].strip().upper()
+        if not code:
+            continue
+        cmd = code.split(None, 1)[0]
+        if cmd in ("G0", "G1"):
+            args = {k: float(v) for k, v in _NUMBER.findall(code[len(cmd):])}
+            base = (0.0, 0.0, 0.0) if absolute["xyz"] else (x, y, z)
+            nx, ny, nz = (base[n] + args[a] if a in args else (x, y, z)[n]
+                          for n, a in enumerate("XYZ"))
+            ne = (args["E"] if absolute["e"] else e + args["E"]) if "E" in args else e
+            de, e = ne - e, ne
+            moved = math.hypot(nx - x, ny - y)
+            if de > 1e-9 and moved > 0:
+                if started:
+                    travels += run_moved
+                    travel_mm += run_mm
+                    retractions += run_retracts
+                started = True
+                extrusions += 1
+                run_mm, run_moved, run_retracts = 0.0, False, 0
+            else:
+                run_mm += moved
+                run_moved |= moved > 1e-9
+                run_retracts += de < -1e-9
+            x, y, z = nx, ny, nz
+        elif cmd == "G10":
+            run_retracts += 1
+        elif cmd in _MODES:
+            axis, value = _MODES[cmd]
+            absolute[axis] = value
+        elif cmd == "G92":
+            args = {k: float(v) for k, v in _NUMBER.findall(code[3:])}
+            e = args.get("E", e)
+        elif cmd == "G28":
+            x = y = z = 0.0
+    return TravelStats(travels=travels, travel_mm=travel_mm, retractions=retractions,
+                       extrusions=extrusions)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("gcode")
     p.add_argument("--filament-diameter", type=float, default=1.75)
     args = p.parse_args(argv)
     with open(args.gcode, encoding="ascii", errors="replace") as f:
-        r = analyse(f.read(), args.filament_diameter)
+        text = f.read()
+    r = analyse(text, args.filament_diameter)
     print(f"{args.gcode}: {r.layers} layers, printed {r.printed_mm3:.0f} mm^3, support "
           f"{r.support_mm3:.0f} mm^3, unsupported {r.unsupported_mm3:.1f} mm^3 "
           f"({r.unsupported_percent:.3f} %); worst layers (z, mm^3): "
           + ", ".join(f"({zz:.2f}, {v:.2f})" for zz, v in r.worst))
+    t = travel_stats(text)
+    print(f"{args.gcode}: {t.travels} travels, {t.travel_mm / 1000:.2f} m, "
+          f"{t.retractions} retractions, {t.extrusions} extruding segments")
     return 0
 
 

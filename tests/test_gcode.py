@@ -179,6 +179,7 @@ def test_box_print_reads_back(tmp_path, relative_e):
 def test_z_hop_and_brim(tmp_path):
     stl = _box_stl(tmp_path, (30, 8, 1.0))
     config = load_config(None, ["toolpaths.z_hop_mm=0.4", "toolpaths.adhesion=brim",
+                                "toolpaths.combing=false",   # a box: every travel is inside
                                 "toolpaths.infill_percent=15"])
     out = tmp_path / "hop.gcode"
     result = run_pipeline(stl, config, out, optimize_direction=False, layer_height_mm=0.2)

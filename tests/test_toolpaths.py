@@ -11,9 +11,9 @@ from shapely.geometry import MultiPolygon, Point, Polygon, box
 
 from gcode.errors import InputError
 from gcode.settings import PrinterSettings, ToolpathSettings
-from gcode.toolpaths import (drop_short_segments, flow_spacing_mm, generate_toolpaths, hatch,
+from gcode.toolpaths import (_retract_flags, drop_short_segments, flow_spacing_mm, generate_toolpaths, hatch,
                              hatch_reference, line_area_mm2)
-from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
+from gcode.types import ExtrusionPath, LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
 
 PRINTER = PrinterSettings()
 W = 1.125 * PRINTER.nozzle_diameter_mm      # default extrusion width
@@ -138,13 +138,13 @@ def test_top_skin_over_a_step_and_solid_alternates_45():
     for i in (7, 8, 9):
         skin = [p for p in tp.layers[i].paths if p.kind == "skin"]
         assert skin
-        mids = np.array([p.points.mean(axis=0) for p in skin])
-        assert not np.any((mids[:, 0] > 101) & (mids[:, 0] < 119) &
-                          (mids[:, 1] > 101) & (mids[:, 1] < 119))
+        pts = np.concatenate([p.points for p in skin])
+        assert not np.any((pts[:, 0] > 101) & (pts[:, 0] < 119) &
+                          (pts[:, 1] > 101) & (pts[:, 1] < 119))
     angles = []
     for i in (0, 1):
         seg = next(p for p in tp.layers[i].paths if p.kind == "skin").points
-        d = seg[-1] - seg[0]
+        d = seg[1] - seg[0]           # a zigzag's first stretch is a line
         angles.append(math.degrees(math.atan2(d[1], d[0])) % 180)
     assert sorted(round(a) for a in angles) == [45, 135]
 
@@ -224,27 +224,30 @@ def test_drop_short_segments():
     assert np.hypot(*np.diff(out, axis=0).T).min() >= 0.0125
 
 
-def test_retract_on_long_travel_and_when_leaving_the_part():
+@pytest.mark.parametrize("combing", [False, True])
+def test_retract_on_long_travel_and_when_leaving_the_part(combing):
     left, right = box(80, 100, 95, 115), box(125, 100, 140, 115)
-    settings = ToolpathSettings(adhesion="none", infill_percent=100, retract_min_travel_mm=1.5)
+    settings = ToolpathSettings(adhesion="none", infill_percent=100, retract_min_travel_mm=1.5,
+                                combing=combing)
     tp = generate_toolpaths(stack([MultiPolygon([left, right])] * 2), settings, PRINTER)
     layer = tp.layers[1]
     ends = [p.points[-1] for p in layer.paths]
+    long_inside = 0
     for n in range(1, len(layer.paths)):
         start = layer.paths[n].points[0]
         travel = shapely.LineString([ends[n - 1], start])
         long = travel.length > 1.5
         leaves = not MultiPolygon([left, right]).covers(travel)
-        assert layer.retract[n] == (long or leaves)
+        long_inside += long and not leaves
+        # combing: a travel inside the part needs no retraction, however long
+        assert layer.retract[n] == (leaves or (long and not combing))
     assert any(layer.retract) and not all(layer.retract)
     # a short hop across a gap narrower than the threshold still retracts: it leaves the part
     c_shape = box(90, 90, 130, 130).difference(box(109.5, 95, 110.5, 135))
-    tp = generate_toolpaths(stack([c_shape] * 2), settings, PRINTER)
-    layer = tp.layers[1]
-    for n in range(1, len(layer.paths)):
-        travel = shapely.LineString([layer.paths[n - 1].points[-1], layer.paths[n].points[0]])
-        if travel.length <= 1.5 and not c_shape.covers(travel):
-            assert layer.retract[n]
+    line = [ExtrusionPath("skin", np.array([[100.0, 120.0], [109.2, 120.0]]), W, 60.0),
+            ExtrusionPath("skin", np.array([[110.8, 120.0], [120.0, 120.0]]), W, 60.0),
+            ExtrusionPath("skin", np.array([[120.0, 100.0], [100.0, 100.0]]), W, 60.0)]
+    assert _retract_flags(line, c_shape, settings, None) == [False, True, not combing]
 
 
 def test_skirt_and_brim():
@@ -334,7 +337,27 @@ def test_connected_infill_stays_inside_and_saves_travels(pattern):
         seg = np.diff(path.points, axis=0)
         assert np.hypot(*seg.T).max() < 200
         assert ring.covers(shapely.LineString(path.points))
-    connectors = [np.linalg.norm(p.points[i + 1] - p.points[i]) for p in b
-                  for i in range(1, len(p.points) - 1, 2)]
-    assert max(connectors) <= 2 * spacing + 1e-9
-    assert sum(b_layer.retract) < sum(a_layer.retract) / 4
+    # connectors (the stretches off the lines' directions) follow the inside of the walls
+    # half a spacing into the infill area, at most 1.5 x two spacings each
+    s = flow_spacing_mm(W, 0.2)
+    walls = shapely.MultiLineString([p.points for p in b_layer.paths if p.kind.startswith("wall")])
+    runs = []
+    for path in b:
+        on_line = _along_hatch(path.points)
+        seg_len = np.hypot(*np.diff(path.points, axis=0).T)
+        for k in np.flatnonzero(~on_line & np.r_[True, on_line[:-1]]):
+            stop = k
+            while stop < len(on_line) and not on_line[stop]:
+                stop += 1
+            runs.append(seg_len[k:stop].sum())
+            piece = shapely.LineString(path.points[k:stop + 1])
+            assert shapely.distance(piece, walls) >= s - 0.011
+    assert runs and max(runs) <= 1.5 * 2 * spacing + 1e-6
+    assert sum(b_layer.retract) <= sum(a_layer.retract)
+
+
+def _along_hatch(points: np.ndarray, angles_deg=(45.0, 135.0)) -> np.ndarray:
+    """Per segment of a polyline: whether it runs along one of the hatch directions."""
+    d = np.diff(points, axis=0)
+    a = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 180.0
+    return np.any([np.abs(a - t) < 1e-6 for t in angles_deg], axis=0)
