@@ -57,6 +57,7 @@ _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
 _SOLID_MAX_GAP = 3.0    # solid lines are joined across at most this many line spacings
+_MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 
 
 def flow_spacing_mm(width_mm: float, height_mm: float) -> float:
@@ -637,6 +638,8 @@ class _Island:
     thin: list[tuple[np.ndarray, float]]
     solid_lines: list[np.ndarray]
     sparse_lines: list[np.ndarray]
+    sparse_lanes: tuple | None          # lanes_of(sparse area): where joins between lines run
+    sparse_join_mm: float               # longest join between two ordered sparse lines
     width_mm: float
     speeds: dict
     bridge_lines: list[np.ndarray]
@@ -679,6 +682,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
         bridge_lines: list[np.ndarray] = []
+        lanes, join_mm = None, 0.0
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
                 solid, sparse = inside, None
@@ -710,6 +714,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 # each direction's lines among themselves
                 max_gap = 2.0 * spacing if settings.connect_infill else 0.0
                 lanes = lanes_of(sparse, s / 2) if max_gap > 0 else None
+                join_mm = 1.5 * max_gap
                 for direction in directions:
                     sparse_lines += zigzag(hatch(sparse, spacing, direction, s / 2, res), sparse,
                                            s / 2, sparse_overlap, max_gap, res, route=True,
@@ -717,6 +722,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         hint = np.asarray(iw.island.exterior.coords[0])[:2]
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
+                               sparse_lanes=lanes, sparse_join_mm=join_mm,
                                width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
                                bridge_width_mm=bridge_width))
     return islands, lost
@@ -923,6 +929,46 @@ def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: floa
     return np.concatenate([ends[:1], mid, ends[1:]])
 
 
+def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
+                 min_length_mm: float) -> list[np.ndarray]:
+    """Consecutive polylines (in print order, each ending with a hatch line
+    across the lane's boundary) joined where the travel between them is at most
+    ``max_mm``: both are cut where they cross the lane (``lanes`` from
+    :func:`lanes_of`) and the connector follows its ring (at most ``max_mm``)."""
+    if len(lines) < 2:
+        return lines
+    ends = np.array([line[-1] for line in lines[:-1]])
+    starts = np.array([line[0] for line in lines[1:]])
+    idx = np.flatnonzero(np.hypot(*(starts - ends).T) <= max_mm)
+    if len(idx) == 0:
+        return lines
+    lane, lane_path = lanes
+    first = np.array([lines[i][-2:] for i in idx])
+    second = np.array([lines[i + 1][:2] for i in idx])
+    found = dict(zip(idx.tolist(), _lane_arcs(lane_path, lane, first, second, max_mm)))
+    out: list[np.ndarray] = []
+    run = [lines[0].copy()]
+    for i in range(len(lines) - 1):
+        nxt = lines[i + 1].copy()
+        hit = found.get(i)
+        if hit is not None:
+            cut_a, cut_b, via = hit
+            a = run[-1]
+            la = float(np.hypot(*(a[-1] - a[-2])))
+            lb = float(np.hypot(*(nxt[1] - nxt[0])))
+            # the last line keeps min_length_mm (its start may have been cut already)
+            if la - cut_a >= min_length_mm and lb - cut_b >= min_length_mm:
+                a[-1] = a[-1] + (a[-2] - a[-1]) * (cut_a / la)
+                nxt[0] = nxt[0] + (nxt[1] - nxt[0]) * (cut_b / lb)
+                run.append(via.reshape(-1, 2))
+                run.append(nxt)
+                continue
+        out.append(np.concatenate(run) if len(run) > 1 else run[0])
+        run = [nxt]
+    out.append(np.concatenate(run) if len(run) > 1 else run[0])
+    return out
+
+
 def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
     """Rotate a closed ring so that it starts at the vertex nearest ``position``."""
     body = ring[:-1]
@@ -1043,7 +1089,11 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
             paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
             pos = seg[-1]
         for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
-            for seg in order_polylines(lines, pos):
+            lines = order_polylines(lines, pos)
+            if kind == "infill" and isl.sparse_lanes is not None:
+                lines = join_ordered(lines, isl.sparse_lanes, isl.sparse_join_mm,
+                                     _MIN_LINE_MM)
+            for seg in lines:
                 paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
                 pos = seg[-1]
     return paths
