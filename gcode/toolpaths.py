@@ -58,6 +58,7 @@ _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
 _SOLID_MAX_GAP = 3.0    # solid lines are joined across at most this many line spacings
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
+_STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
 
 
 def flow_spacing_mm(width_mm: float, height_mm: float) -> float:
@@ -361,7 +362,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                         f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
     adhesion, adhesion_reason, contact, adhesion_warnings = choose_adhesion(sliced, settings, name)
     warnings.extend(adhesion_warnings)
-    inner = [_walls_and_inside(layer, settings) for layer in layers]
+    min_width = printer.nozzle_diameter_mm / 2.0    # no line is narrower
+    inner = [_walls_and_inside(layer, settings, min_width) for layer in layers]
     solid = _solid_regions(layers, inner, settings)
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
     out: list[LayerToolpaths] = []
@@ -384,7 +386,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             if paths:
                 position = tuple(paths[-1].points[-1])
         islands, lost = _layer_islands(layer, inner[i], solid[i], settings,
-                                       support.bridges if support is not None else (), supports)
+                                       support.bridges if support is not None else (), supports,
+                                       min_width)
         thin_lost_mm2 += lost
         paths.extend(_order_islands(islands, position, settings.wall_order))
         if paths:
@@ -485,7 +488,8 @@ class _IslandWalls:
     lost_mm2: float
 
 
-def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list[_IslandWalls]:
+def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings,
+                      min_width: float = 0.0) -> list[_IslandWalls]:
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
@@ -515,7 +519,8 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
             for piece in polygons_of(gap):
                 if piece.area < 0.25 * s * s:
                     continue
-                line = _centre_line(piece, h) if settings.thin_walls else None
+                line = _centre_line(piece, h, min_width, straight_only=True) \
+                    if settings.thin_walls else None
                 if line is None:
                     lost += piece.area
                 else:
@@ -525,15 +530,23 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
     return out
 
 
-def _centre_line(piece: Polygon, height_mm: float) -> tuple[np.ndarray, float] | None:
+def _centre_line(piece: Polygon, height_mm: float, min_width_mm: float = 0.0,
+                 straight_only: bool = False) -> tuple[np.ndarray, float] | None:
     """A single line along a thin piece, with the width that carries its area.
 
     The line is the long axis of the piece's minimum rotated rectangle; its
     flow spacing is area / length (width = that + h (1 - pi/4)), so the
-    extruded volume equals the piece's area times the layer height.
+    extruded volume equals the piece's area times the layer height. A line
+    that would be narrower than ``min_width_mm`` is shortened about its middle
+    until it has that width (the same volume); None when even that leaves less
+    than a dot as long as it is wide, or (``straight_only``) when the piece
+    fills less than :data:`_STRIP_FILL` of its rectangle (a bent piece: a
+    straight line would leave it).
     """
     rect = piece.minimum_rotated_rectangle
     if rect.geom_type != "Polygon":
+        return None
+    if straight_only and piece.area < _STRIP_FILL * rect.area:
         return None
     c = np.asarray(rect.exterior.coords)[:4, :2]
     e1, e2 = c[1] - c[0], c[2] - c[1]
@@ -544,7 +557,39 @@ def _centre_line(piece: Polygon, height_mm: float) -> tuple[np.ndarray, float] |
     length = float(np.hypot(*(b - a)))
     if length <= 1e-6:
         return None
-    return np.array([a, b]), piece.area / length + height_mm * (1.0 - math.pi / 4.0)
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    width = piece.area / length + round_ends
+    if width < min_width_mm:
+        short = piece.area / (min_width_mm - round_ends)
+        if short < min_width_mm:
+            return None
+        mid = (a + b) / 2
+        a, b = mid + (a - mid) * (short / length), mid + (b - mid) * (short / length)
+        width = min_width_mm
+    return np.array([a, b]), width
+
+
+def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
+                   min_width_mm: float) -> tuple[BaseGeometry, list[tuple[np.ndarray, float]]]:
+    """Split a solid area into what is hatched and straight strips narrower than
+    1.5 line spacings (a band along a steep wall), each printed as one line
+    along itself whose width carries its area (:func:`_centre_line`) instead of
+    a row of stubs across it. Returns (the rest, [(line, width)])."""
+    r = 0.75 * spacing_mm
+    wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
+    narrow = solid.difference(wide)
+    strips: list[tuple[np.ndarray, float]] = []
+    taken = []
+    for piece in polygons_of(narrow):
+        if piece.area < 0.5 * spacing_mm * spacing_mm:
+            continue
+        line = _centre_line(piece, height_mm, min_width_mm, straight_only=True)
+        if line is not None and line[1] <= 2.0 * spacing_mm:
+            strips.append(line)
+            taken.append(piece)
+    if not taken:
+        return solid, []
+    return solid.difference(shapely.union_all(taken)), strips
 
 
 def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
@@ -640,6 +685,7 @@ class _Island:
     sparse_lines: list[np.ndarray]
     sparse_lanes: tuple | None          # lanes_of(sparse area): where joins between lines run
     sparse_join_mm: float               # longest join between two ordered sparse lines
+    solid_strips: list[tuple[np.ndarray, float]]   # narrow solid bands: (line, width)
     width_mm: float
     speeds: dict
     bridge_lines: list[np.ndarray]
@@ -662,7 +708,8 @@ def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
 
 def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_region: BaseGeometry | None,
                    settings: ToolpathSettings, bridges: tuple[Bridge, ...] = (),
-                   plan: SupportPlan | None = None) -> tuple[list[_Island], float]:
+                   plan: SupportPlan | None = None,
+                   min_width_mm: float = 0.0) -> tuple[list[_Island], float]:
     s, w = layer.spacing_mm, layer.width_mm
     angle = math.radians(settings.infill_angle_deg)
     solid_angle = angle if layer.index % 2 == 0 else -angle
@@ -683,6 +730,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         sparse_lines: list[np.ndarray] = []
         bridge_lines: list[np.ndarray] = []
         lanes, join_mm = None, 0.0
+        strips: list[tuple[np.ndarray, float]] = []
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
                 solid, sparse = inside, None
@@ -702,6 +750,9 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
                                                             res)
             if solid is not None:
+                solid, strips = _narrow_strips(solid, s, layer.z_top_mm - layer.z_bottom_mm,
+                                               min_width_mm)
+            if solid is not None and not solid.is_empty:
                 solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
                                      solid_overlap, _SOLID_MAX_GAP * s, res, route=True)
             if sparse is not None and not sparse.is_empty and density > 0:
@@ -723,6 +774,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
                                sparse_lanes=lanes, sparse_join_mm=join_mm,
+                               solid_strips=strips,
                                width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
                                bridge_width_mm=bridge_width))
     return islands, lost
@@ -990,17 +1042,19 @@ def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarr
     return lines
 
 
-def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8) -> list[np.ndarray]:
+def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
+                    return_order: bool = False):
     """Print order and direction for open polylines ((n_i, 2) arrays), starting at ``position``.
 
     A nearest-neighbour tour (either end of any line next), improved by 2-opt:
     reversing a run of the tour (its order and every line's direction) where
     that shortens the two travels at its ends, until no reversal helps or
-    ``max_passes`` passes are done. Returns the lines, some reversed.
+    ``max_passes`` passes are done. Returns the lines, some reversed (with
+    ``return_order``: the order, and per place whether that line runs reversed).
     """
     n = len(lines)
     if n == 0:
-        return []
+        return ([], []) if return_order else []
     pos = np.asarray(position, dtype=np.float64)
     heads = np.array([line[0] for line in lines], dtype=np.float64)
     tails = np.array([line[-1] for line in lines], dtype=np.float64)
@@ -1020,6 +1074,8 @@ def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8) -> l
         here = heads[j] if flip[k] else tails[j]
     if n > 2:
         order, flip = _two_opt(heads, tails, order, flip, pos, max_passes)
+    if return_order:
+        return order.tolist(), flip.tolist()
     return [lines[j][::-1] if f else lines[j] for j, f in zip(order.tolist(), flip.tolist())]
 
 
@@ -1080,22 +1136,29 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
                 ring = _start_nearest(rings.pop(j), pos)
                 paths.append(ExtrusionPath(kind, ring, isl.width_mm, isl.speeds[kind]))
                 pos = ring[-1]
-        for line, width in isl.thin:
-            if ((line[1] - pos) ** 2).sum() < ((line[0] - pos) ** 2).sum():
-                line = line[::-1]
+        order, flip = order_polylines([line for line, _ in isl.thin], pos, return_order=True)
+        for j, f in zip(order, flip):
+            line, width = isl.thin[j]
+            line = line[::-1] if f else line
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
         for seg in order_polylines(isl.bridge_lines, pos):
             paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
             pos = seg[-1]
-        for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
-            lines = order_polylines(lines, pos)
-            if kind == "infill" and isl.sparse_lanes is not None:
-                lines = join_ordered(lines, isl.sparse_lanes, isl.sparse_join_mm,
-                                     _MIN_LINE_MM)
-            for seg in lines:
-                paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
-                pos = seg[-1]
+        # skin: zigzags and narrow strips (each its own width) in one tour
+        lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
+        widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
+        order, flip = order_polylines(lines, pos, return_order=True)
+        for j, f in zip(order, flip):
+            seg = lines[j][::-1] if f else lines[j]
+            paths.append(ExtrusionPath("skin", seg, widths[j], isl.speeds["skin"]))
+            pos = seg[-1]
+        lines = order_polylines(isl.sparse_lines, pos)
+        if isl.sparse_lanes is not None:
+            lines = join_ordered(lines, isl.sparse_lanes, isl.sparse_join_mm, _MIN_LINE_MM)
+        for seg in lines:
+            paths.append(ExtrusionPath("infill", seg, isl.width_mm, isl.speeds["infill"]))
+            pos = seg[-1]
     return paths
 
 
