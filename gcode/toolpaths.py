@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import shapely.ops
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
@@ -534,27 +535,30 @@ def _centre_line(piece: Polygon, height_mm: float, min_width_mm: float = 0.0,
                  straight_only: bool = False) -> tuple[np.ndarray, float] | None:
     """A single line along a thin piece, with the width that carries its area.
 
-    The line is the long axis of the piece's minimum rotated rectangle; its
-    flow spacing is area / length (width = that + h (1 - pi/4)), so the
-    extruded volume equals the piece's area times the layer height. A line
-    that would be narrower than ``min_width_mm`` is shortened about its middle
-    until it has that width (the same volume); None when even that leaves less
-    than a dot as long as it is wide, or (``straight_only``) when the piece
-    fills less than :data:`_STRIP_FILL` of its rectangle (a bent piece: a
-    straight line would leave it).
+    The line is the long axis of the piece's minimum rotated rectangle, or
+    (``straight_only``) for a piece that fills less than :data:`_STRIP_FILL` of
+    that rectangle, its mid-curve (:func:`_ribbon_centre`; None when the piece
+    is no simple ribbon). The line's flow spacing is area / length (width =
+    that + h (1 - pi/4)), so the extruded volume equals the piece's area times
+    the layer height. A line that would be narrower than ``min_width_mm`` is
+    shortened about its middle until it has that width (the same volume); None
+    when even that leaves less than a dot as long as it is wide.
     """
     rect = piece.minimum_rotated_rectangle
     if rect.geom_type != "Polygon":
         return None
     if straight_only and piece.area < _STRIP_FILL * rect.area:
-        return None
-    c = np.asarray(rect.exterior.coords)[:4, :2]
-    e1, e2 = c[1] - c[0], c[2] - c[1]
-    if np.hypot(*e1) >= np.hypot(*e2):
-        a, b = (c[0] + c[3]) / 2, (c[1] + c[2]) / 2
+        line = _ribbon_centre(piece)
+        if line is None:
+            return None
     else:
-        a, b = (c[0] + c[1]) / 2, (c[3] + c[2]) / 2
-    length = float(np.hypot(*(b - a)))
+        c = np.asarray(rect.exterior.coords)[:4, :2]
+        e1, e2 = c[1] - c[0], c[2] - c[1]
+        if np.hypot(*e1) >= np.hypot(*e2):
+            line = np.array([(c[0] + c[3]) / 2, (c[1] + c[2]) / 2])
+        else:
+            line = np.array([(c[0] + c[1]) / 2, (c[3] + c[2]) / 2])
+    length = float(np.hypot(*np.diff(line, axis=0).T).sum())
     if length <= 1e-6:
         return None
     round_ends = height_mm * (1.0 - math.pi / 4.0)
@@ -563,10 +567,41 @@ def _centre_line(piece: Polygon, height_mm: float, min_width_mm: float = 0.0,
         short = piece.area / (min_width_mm - round_ends)
         if short < min_width_mm:
             return None
-        mid = (a + b) / 2
-        a, b = mid + (a - mid) * (short / length), mid + (b - mid) * (short / length)
+        middle = shapely.ops.substring(shapely.LineString(line), (length - short) / 2,
+                                       (length + short) / 2)
+        line = np.asarray(middle.coords)[:, :2]
         width = min_width_mm
-    return np.array([a, b]), width
+    return line, width
+
+
+def _ribbon_centre(piece: Polygon, step_mm: float = 0.5) -> np.ndarray | None:
+    """The mid-curve of a ribbon-like piece (a curved band without holes): its
+    outline split at its two farthest-apart vertices into two sides, both
+    sampled at the same fractions of their length, and averaged. None when the
+    piece has holes or the curve leaves the piece."""
+    if len(piece.interiors):
+        return None
+    ring = np.asarray(piece.exterior.coords)[:-1, :2]
+    if len(ring) < 4:
+        return None
+    i = int(np.argmax(((ring - ring[0]) ** 2).sum(axis=1)))
+    j = int(np.argmax(((ring - ring[i]) ** 2).sum(axis=1)))
+    i, j = min(i, j), max(i, j)
+    if j - i < 2 or len(ring) - (j - i) < 2:
+        return None
+    one = ring[i:j + 1]
+    two = np.concatenate([ring[j:], ring[:i + 1]])[::-1]       # also from ring[i] to ring[j]
+
+    def along(side: np.ndarray, t: np.ndarray) -> np.ndarray:
+        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(side, axis=0).T))]
+        d = t * cum[-1]
+        return np.stack([np.interp(d, cum, side[:, 0]), np.interp(d, cum, side[:, 1])], axis=1)
+    span = float(np.hypot(*(ring[j] - ring[i])))
+    t = np.linspace(0.0, 1.0, max(3, int(math.ceil(span / step_mm)) + 1))
+    centre = (along(one, t) + along(two, t)) / 2
+    if not piece.buffer(_LANE_TOL_MM).covers(shapely.LineString(centre)):
+        return None
+    return centre
 
 
 def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
