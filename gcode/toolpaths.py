@@ -574,11 +574,12 @@ def _centre_line(piece: Polygon, height_mm: float, min_width_mm: float = 0.0,
     return line, width
 
 
-def _ribbon_centre(piece: Polygon, step_mm: float = 0.5) -> np.ndarray | None:
-    """The mid-curve of a ribbon-like piece (a curved band without holes): its
-    outline split at its two farthest-apart vertices into two sides, both
-    sampled at the same fractions of their length, and averaged. None when the
-    piece has holes or the curve leaves the piece."""
+def _ribbon_centre(piece: Polygon, step_mm: float = 0.5, lines: int = 1) -> np.ndarray | None:
+    """Lines along a ribbon-like piece (a curved band without holes): its outline
+    split at its two farthest-apart vertices into two sides, both sampled at the
+    same fractions of their length; line k runs at ``(k + 1/2) / lines`` of the
+    way from one side to the other, the lines joined end to end into one
+    serpentine. None when the piece has holes or a line leaves the piece."""
     if len(piece.interiors):
         return None
     ring = np.asarray(piece.exterior.coords)[:-1, :2]
@@ -598,28 +599,43 @@ def _ribbon_centre(piece: Polygon, step_mm: float = 0.5) -> np.ndarray | None:
         return np.stack([np.interp(d, cum, side[:, 0]), np.interp(d, cum, side[:, 1])], axis=1)
     span = float(np.hypot(*(ring[j] - ring[i])))
     t = np.linspace(0.0, 1.0, max(3, int(math.ceil(span / step_mm)) + 1))
-    centre = (along(one, t) + along(two, t)) / 2
-    if not piece.buffer(_LANE_TOL_MM).covers(shapely.LineString(centre)):
+    a, b = along(one, t), along(two, t)
+    curves = []
+    for k in range(lines):
+        f = (k + 0.5) / lines
+        curve = a + f * (b - a)
+        curves.append(curve if k % 2 == 0 else curve[::-1])
+    out = np.concatenate(curves)
+    if not piece.buffer(_LANE_TOL_MM).covers(shapely.LineString(out)):
         return None
-    return centre
+    return out
 
 
 def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
                    min_width_mm: float) -> tuple[BaseGeometry, list[tuple[np.ndarray, float]]]:
-    """Split a solid area into what is hatched and straight strips narrower than
-    1.5 line spacings (a band along a steep wall), each printed as one line
-    along itself whose width carries its area (:func:`_centre_line`) instead of
-    a row of stubs across it. Returns (the rest, [(line, width)])."""
-    r = 0.75 * spacing_mm
+    """Split a solid area into what is hatched and bands narrower than three line
+    spacings (along a steep wall), each printed as one or two lines along
+    itself (:func:`_centre_line`, :func:`_ribbon_centre`) whose width carries its
+    area, instead of a row of stubs across it. Returns (the rest, [(line, width)])."""
+    r = 1.5 * spacing_mm
     wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
     narrow = solid.difference(wide)
     strips: list[tuple[np.ndarray, float]] = []
     taken = []
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    max_width = 1.5 * spacing_mm + round_ends
     for piece in polygons_of(narrow):
         if piece.area < 0.5 * spacing_mm * spacing_mm:
             continue
         line = _centre_line(piece, height_mm, min_width_mm, straight_only=True)
-        if line is not None and line[1] <= 2.0 * spacing_mm:
+        if line is not None and line[1] > max_width:
+            curve = _ribbon_centre(piece, lines=2)
+            line = None
+            if curve is not None:
+                width = piece.area / float(np.hypot(*np.diff(curve, axis=0).T).sum()) + round_ends
+                if min_width_mm <= width <= max_width:
+                    line = (curve, width)
+        if line is not None:
             strips.append(line)
             taken.append(piece)
     if not taken:
