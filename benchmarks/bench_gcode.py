@@ -1,6 +1,7 @@
 """Whole-process slicing time: slicerd vs PrusaSlicer on the same model and settings.
 
     python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
+    python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
 
 Times ``slicerd slice MODEL --no-optimize --layer-height 0.2 -o OUT.gcode`` as a
 process (start-up, load, slice, measure, toolpaths, G-code) next to the
@@ -9,11 +10,19 @@ anchor, ``prusa-slicer --export-gcode --layer-height 0.2`` (Debian package
 interleaved so both see the same machine load. Prints the median wall time of
 each, the ratio slicerd / PrusaSlicer (target <= 1.0), and for reference both
 programs' own print-time estimates and filament.
+
+``--paths``: the G-code economy instead of the time. Each model is sliced once
+by both at 0.2 mm with equal settings (slicerd with supports off and a skirt,
+as PrusaSlicer's command line has them), and both G-codes are read by the same
+parser (tests/gcode_analyser.py ``travel_stats``): travels (runs of moves
+without extrusion between two extrusions), their length, retractions, and the
+print-time estimates; the load average is printed before and after.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import shutil
 import statistics
@@ -24,7 +33,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_MODEL = REPO.parent / "shared" / "models" / "bunny.stl"
+MODELS = REPO.parent / "shared" / "models"
+DEFAULT_MODEL = MODELS / "bunny.stl"
+PATH_MODELS = ("bunny", "fandisk", "rocker-arm")
+# PrusaSlicer's command line prints no support and a skirt: slicerd the same
+SLICERD_EQUAL = ["--set", "support.enabled=off", "--set", "toolpaths.adhesion=skirt"]
 
 # Equal settings on both sides (slicerd's defaults, spelled out for PrusaSlicer).
 PRUSA_OPTIONS = [
@@ -62,11 +75,68 @@ def summary(path: Path) -> str:
             f"{text.count(chr(10))} lines")
 
 
+def load_average() -> str:
+    return "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def estimated_s(text: str) -> float:
+    """PrusaSlicer's ``; estimated printing time (normal mode) = 1h 2m 3s`` line, in seconds."""
+    m = re.search(r"estimated printing time \(normal mode\) = (.+)", text)
+    if not m:
+        return float("nan")
+    units = {"d": 86400, "h": 3600, "m": 60, "s": 1}
+    return float(sum(int(n) * units[u] for n, u in re.findall(r"(\d+)([dhms])", m.group(1))))
+
+
+def paths(models: list[str], base: list[str], prusa: str) -> int:
+    """Travels, travel length, retractions and estimated print time, side by side."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from gcode_analyser import travel_stats
+    print(load_average())
+    print("layer height 0.2 mm, 2 walls, 20 % grid infill, 4 top / 3 bottom (>= 0.7 mm), "
+          "skirt, no support")
+    print(f"{'model':12s} {'slicer':13s} {'travels':>8s} {'length m':>9s} {'retractions':>12s} "
+          f"{'est. print':>11s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in models:
+            model = MODELS / f"{name}.stl"
+            if not model.exists():
+                sys.exit(f"bench_gcode: {model}: no such model")
+            ours_out, theirs_out = Path(tmp) / f"{name}-slicerd.gcode", Path(tmp) / f"{name}-prusa.gcode"
+            run_timed(base + ["slice", str(model), "--no-optimize", "--layer-height", "0.2",
+                              *SLICERD_EQUAL, "-o", str(ours_out)])
+            run_timed([prusa, "--export-gcode", *PRUSA_OPTIONS, "-o", str(theirs_out), str(model)])
+            rows = []
+            for who, out in (("slicerd", ours_out), ("prusa-slicer", theirs_out)):
+                text = out.read_text(errors="replace")
+                t = travel_stats(text)
+                rows.append((t, estimated_s(text)))
+                print(f"{name:12s} {who:13s} {t.travels:8d} {t.travel_mm / 1000:9.1f} "
+                      f"{t.retractions:12d} {rows[-1][1] / 3600:10.2f}h")
+            (a, ta), (b, tb) = rows
+            print(f"{name:12s} {'ratio':13s} {a.travels / b.travels:8.2f} "
+                  f"{a.travel_mm / b.travel_mm:9.2f} {a.retractions / max(b.retractions, 1):12.2f} "
+                  f"{ta / tb:11.2f}   (slicerd / PrusaSlicer, target <= 1)")
+    print(load_average())
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--paths", action="store_true",
+                    help="travels, travel length and retractions instead of the time")
+    ap.add_argument("--models", nargs="+", default=list(PATH_MODELS),
+                    help="with --paths: names in ../shared/models")
     args = ap.parse_args()
+    if args.paths:
+        prusa = shutil.which("prusa-slicer")
+        if prusa is None:
+            sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
+        slicerd = shutil.which("slicerd")
+        return paths(args.models, [slicerd] if slicerd else [sys.executable, "-m", "daemon.cli"],
+                     prusa)
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")
     prusa = shutil.which("prusa-slicer")

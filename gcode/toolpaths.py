@@ -844,7 +844,9 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
         piece = inside.intersection(bridge.region.buffer(2.0 * width_mm, quad_segs=_QUAD_SEGS))
         if piece.is_empty or piece.area < _AREA_EPS_MM2:
             continue
-        lines.extend(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2, resolution_mm))
+        lines.extend(zigzag(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2,
+                                  resolution_mm), piece, spacing_mm / 2, 0.0,
+                            _SOLID_MAX_GAP * spacing_mm, resolution_mm, route=True))
         solid = solid.difference(piece)
         if sparse is not None and not sparse.is_empty:
             sparse = sparse.difference(piece)
