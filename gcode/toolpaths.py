@@ -57,7 +57,7 @@ from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, Sup
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
-_SOLID_MAX_GAP = 3.0    # solid lines are joined across at most this many line spacings
+_SOLID_MAX_GAP = 5.0    # solid lines are joined across at most this many line spacings
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 _STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
 
@@ -816,7 +816,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 # each direction's lines among themselves
                 max_gap = 2.0 * spacing if settings.connect_infill else 0.0
                 lanes = lanes_of(sparse, s / 2) if max_gap > 0 else None
-                join_mm = 1.5 * max_gap
+                join_mm = 3.0 * max_gap
                 for direction in directions:
                     sparse_lines += zigzag(hatch(sparse, spacing, direction, s / 2, res), sparse,
                                            s / 2, sparse_overlap, max_gap, res, route=True,
