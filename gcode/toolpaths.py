@@ -898,13 +898,13 @@ def zigzag(segments: list[np.ndarray], region: BaseGeometry, lane_mm: float,
         cut_end[:], cut_next[:] = tau, tau
         idx = np.flatnonzero(cand)
         if len(idx):
-            lane, lane_path = lanes if lanes is not None else lanes_of(region, lane_mm)
+            lane, rings = lanes if lanes is not None else lanes_of(region, lane_mm)
             a = p[idx] - u[idx] * tau[idx, None]
             b = q[idx] + u[idx + 1] * tau[idx, None]
             ok = shapely.covers(lane, shapely.linestrings(np.stack([a, b], axis=1)))
             if route and not ok.all():
                 bad = idx[~ok]
-                found = _lane_arcs(lane_path, lane, seg[bad], seg[bad + 1], 1.5 * max_gap_mm)
+                found = _lane_arcs(rings, seg[bad], seg[bad + 1], 1.5 * max_gap_mm)
                 for j, hit in zip(bad.tolist(), found):
                     if hit is not None:
                         cut_end[j], cut_next[j], via[j] = hit
@@ -929,92 +929,99 @@ def zigzag(segments: list[np.ndarray], region: BaseGeometry, lane_mm: float,
                 run.extend(via[j])
         else:
             run.extend([start, seg[j, 1] + u[j] * overlap_mm])
-            out.append(np.array(run))
+            out.append(_without_repeats(np.array(run)))
             run = []
     return out
 
 
-def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, BaseGeometry]:
-    """(``region`` shrunk by ``lane_mm`` less a small tolerance, prepared: where a connector
-    may run; ``region`` shrunk by ``lane_mm``: the rings a routed connector follows)."""
+def _without_repeats(points: np.ndarray, eps_mm: float = 1e-3) -> np.ndarray:
+    """A polyline (n, 2) without vertices closer than ``eps_mm`` to the one before
+    (their filament would round to nothing in the G-code); the last point stays."""
+    if len(points) < 3:
+        return points
+    step = np.hypot(*np.diff(points, axis=0).T)
+    keep = np.r_[True, step > eps_mm]
+    if not keep[-1]:               # the end stays; the kept vertex just before it goes
+        before = int(np.flatnonzero(keep)[-1])
+        keep[-1] = True
+        if before > 0:
+            keep[before] = False
+    return points[keep]
+
+
+def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
+    """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
+    connector may run) and its rings as (xy (n, 2), running length (n,)) pairs (the
+    ways a routed connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
-    return lane, region.buffer(-lane_mm, quad_segs=_QUAD_SEGS)
+    rings = []
+    for poly in polygons_of(lane):
+        for ring in (poly.exterior, *poly.interiors):
+            xy = np.asarray(ring.coords)[:, :2]
+            rings.append((xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]))
+    return lane, rings
 
 
-def _lane_arcs(lane_path: BaseGeometry, lane: BaseGeometry, first: np.ndarray,
-               second: np.ndarray, max_length_mm: float):
+def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
+               max_length_mm: float) -> list:
     """For each pair of hatch lines (first[i] ends where second[i] starts, both
-    (m, 2, 2)): where each crosses the nearest ring of ``lane_path`` near that
-    end, and the way between the two crossings along the ring (the shorter way
-    round). Returns per pair (cut of the first line's end, cut of the second's
-    start, the ring's vertices between) or None when the ends are not near one
-    ring, the way is longer than ``max_length_mm`` or it leaves ``lane``
-    (prepared)."""
+    (m, 2, 2)): where each crosses the lane ring nearest that end (``rings`` from
+    :func:`lanes_of`), and the way between the two crossings along that ring (the
+    shorter way round; on the lane's own boundary, so inside it). Returns per
+    pair (cut of the first line's end, cut of the second's start, the ring's
+    points between) or None when the two are not on one ring or the way is
+    longer than ``max_length_mm``."""
     out: list = [None] * len(first)
-    rings = shapely.get_rings(np.array(polygons_of(lane_path), dtype=object)) \
-        if not lane_path.is_empty else np.empty(0, dtype=object)
-    if len(rings) == 0 or len(first) == 0:
+    if not rings or len(first) == 0:
         return out
-    tree = shapely.STRtree(rings)
+    tree = shapely.STRtree([shapely.LinearRing(xy) for xy, _ in rings])
     p, q = first[:, 1], second[:, 0]
     ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
     iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
-    same = np.flatnonzero(ip == iq)
-    if len(same) == 0:
-        return out
-    ring_of = ip[same]
-    a, found_a = _crossing_nearest(shapely.linestrings(first[same]), rings[ring_of], p[same])
-    b, found_b = _crossing_nearest(shapely.linestrings(second[same]), rings[ring_of], q[same])
-    keep = found_a & found_b
-    same, ring_of, a, b = same[keep], ring_of[keep], a[keep], b[keep]
-    if len(same) == 0:
-        return out
-    s0 = shapely.line_locate_point(rings[ring_of], shapely.points(a))
-    s1 = shapely.line_locate_point(rings[ring_of], shapely.points(b))
-    total = shapely.length(rings[ring_of])
-    forward = np.mod(s1 - s0, total)
-    shorter = np.minimum(forward, total - forward)
-    keep = shorter <= max_length_mm
-    coords_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    ways, where = [], []
-    for k in np.flatnonzero(keep).tolist():
-        r = int(ring_of[k])
-        if r not in coords_cache:
-            xy = shapely.get_coordinates(rings[r])
-            coords_cache[r] = (xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-        xy, cum = coords_cache[r]
-        if forward[k] <= total[k] - forward[k]:
-            way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
-        else:
-            way = _ring_walk(xy, cum, float(s1[k]), float(total[k] - forward[k]))[::-1]
-        way[0], way[-1] = a[k], b[k]
-        ways.append(way)
-        where.append(int(same[k]))
-    if ways:
-        ok = shapely.covers(lane, np.array([shapely.LineString(w) for w in ways], dtype=object))
-        for k, way, good in zip(where, ways, ok):
-            if good:
-                out[k] = (float(np.hypot(*(p[k] - way[0]))), float(np.hypot(*(q[k] - way[-1]))),
-                          way[1:-1])
+    for r in np.unique(ip).tolist():
+        group = np.flatnonzero((ip == r) & (iq == r))
+        if len(group) == 0:
+            continue
+        xy, cum = rings[r]
+        total = float(cum[-1])
+        a, s0, ok_a = _ring_crossings(xy, cum, first[group], last=True)
+        b, s1, ok_b = _ring_crossings(xy, cum, second[group], last=False)
+        forward = np.mod(s1 - s0, total)
+        back = total - forward
+        good = ok_a & ok_b & (np.minimum(forward, back) <= max_length_mm)
+        for k in np.flatnonzero(good).tolist():
+            if forward[k] <= back[k]:
+                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
+            else:
+                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]))[::-1]
+            i = int(group[k])
+            out[i] = (float(np.hypot(*(p[i] - a[k]))), float(np.hypot(*(q[i] - b[k]))),
+                      way[1:-1])
     return out
 
 
-def _crossing_nearest(lines: np.ndarray, rings: np.ndarray,
-                      points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per i, the crossing of lines[i] with rings[i] nearest points[i] (m, 2), and
-    whether there is one."""
-    cross = shapely.intersection(lines, rings)
-    xy, owner = shapely.get_coordinates(cross, return_index=True)
-    out = np.zeros((len(lines), 2))
-    found = np.zeros(len(lines), dtype=bool)
-    if len(xy):
-        d = ((xy - points[owner]) ** 2).sum(axis=1)
-        order = np.lexsort((d, owner))
-        firsts = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
-        out[owner[firsts]] = xy[firsts]
-        found[owner[firsts]] = True
-    return out, found
+def _ring_crossings(xy: np.ndarray, cum: np.ndarray, segments: np.ndarray,
+                    last: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each (2, 2) segment crosses the ring xy (n, 2): the crossing nearest its
+    end (``last``) or its start, its distance along the ring, and whether there is one."""
+    e0, e1 = xy[:-1], xy[1:]
+    d = segments[:, 1] - segments[:, 0]                       # (k, 2)
+    f = e1 - e0                                               # (E, 2)
+    w = e0[None, :, :] - segments[:, None, 0, :]              # (k, E, 2)
+    den = d[:, None, 0] * f[None, :, 1] - d[:, None, 1] * f[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[..., 0] * f[None, :, 1] - w[..., 1] * f[None, :, 0]) / den
+        u = (w[..., 0] * d[:, None, 1] - w[..., 1] * d[:, None, 0]) / den
+    hit = (np.abs(den) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    score = np.where(hit, t if last else -t, -np.inf)
+    e = np.argmax(score, axis=1)
+    rows = np.arange(len(segments))
+    found = hit[rows, e]
+    tt, uu = t[rows, e], u[rows, e]
+    point = segments[:, 0] + tt[:, None] * d
+    along = cum[e] + uu * (cum[e + 1] - cum[e])
+    return point, np.where(found, along, 0.0), found
 
 
 def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
@@ -1047,10 +1054,9 @@ def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
     idx = np.flatnonzero(np.hypot(*(starts - ends).T) <= max_mm)
     if len(idx) == 0:
         return lines
-    lane, lane_path = lanes
     first = np.array([lines[i][-2:] for i in idx])
     second = np.array([lines[i + 1][:2] for i in idx])
-    found = dict(zip(idx.tolist(), _lane_arcs(lane_path, lane, first, second, max_mm)))
+    found = dict(zip(idx.tolist(), _lane_arcs(lanes[1], first, second, max_mm)))
     out: list[np.ndarray] = []
     run = [lines[0].copy()]
     for i in range(len(lines) - 1):
@@ -1068,9 +1074,9 @@ def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
                 run.append(via.reshape(-1, 2))
                 run.append(nxt)
                 continue
-        out.append(np.concatenate(run) if len(run) > 1 else run[0])
+        out.append(_without_repeats(np.concatenate(run)) if len(run) > 1 else run[0])
         run = [nxt]
-    out.append(np.concatenate(run) if len(run) > 1 else run[0])
+    out.append(_without_repeats(np.concatenate(run)) if len(run) > 1 else run[0])
     return out
 
 

@@ -20,7 +20,7 @@ from shapely.geometry import Point, Polygon, box
 
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings
 from gcode.toolpaths import (_centre_line, _narrow_strips, flow_spacing_mm, generate_toolpaths,
-                             hatch, lanes_of, order_polylines, zigzag)
+                             hatch, order_polylines, zigzag)
 from gcode_analyser import read_extrusions, travel_stats
 from test_toolpaths import W, stack
 
@@ -36,14 +36,15 @@ def _length(lines) -> float:
 
 @pytest.mark.parametrize("region, rel", [
     (box(90, 90, 130, 120), 1e-9),
-    (Polygon([(80, 80), (140, 80), (140, 140), (120, 140), (120, 100), (80, 100)]), 1e-9),
+    (Polygon([(80, 80), (140, 80), (140, 140), (120, 140), (120, 100), (80, 100)]), 1e-4),
     (Point(110, 110).buffer(15, quad_segs=32), 2e-3),
 ])
 def test_solid_zigzag_extrudes_what_its_lines_did_with_connectors_in_the_lane(region, rel):
     lines = hatch(region, S, math.radians(45), S / 2, 0.0125)
     zz = zigzag(lines, region, S / 2, 0.0, 3 * S, 0.0125, route=True)
     assert len(zz) < len(lines) / 10
-    # the cut-backs (2 tau) equal the connector on a straight boundary; a curve is close
+    # the cut-backs (2 tau) equal the connector on a straight boundary; round a curve or
+    # a concave corner (routed along the lane) they are close
     assert _length(zz) == pytest.approx(_length(lines), rel=rel)
     inner = region.buffer(-(S / 2 - 0.011))
     for line in zz:                    # past its free ends, a zigzag runs in the lane
@@ -59,7 +60,7 @@ def test_routed_connectors_follow_the_lane_of_a_ring():
     plain = zigzag(lines, ring, S / 2, 0.1, 2 * spacing, 0.0125, route=False)
     routed = zigzag(lines, ring, S / 2, 0.1, 2 * spacing, 0.0125, route=True)
     assert len(routed) < len(plain)
-    lane, _ = lanes_of(ring, S / 2)
+    lane = ring.buffer(-(S / 2 - 0.02))
     for line in routed:                # past the free (overlapping) ends
         if len(line) > 3:
             assert lane.covers(shapely.LineString(line[1:-1]))
@@ -186,7 +187,7 @@ def test_no_extrusion_narrower_than_half_the_nozzle_and_travels_read_back(fandis
     end = None
     for layer in toolpaths.layers:
         for path, retract in zip(layer.paths, layer.retract):
-            if end is not None and np.abs(path.points[0] - end).max() > 1e-3:
+            if end is not None and np.any(np.round(path.points[0], 3) != np.round(end, 3)):
                 moves += 1
                 flags += retract
             end = path.points[-1]

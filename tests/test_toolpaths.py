@@ -351,7 +351,7 @@ def test_connected_infill_stays_inside_and_saves_travels(pattern):
                 stop += 1
             runs.append(seg_len[k:stop].sum())
             piece = shapely.LineString(path.points[k:stop + 1])
-            assert shapely.distance(piece, walls) >= s - 0.011
+            assert shapely.distance(piece, walls) >= s - 0.03    # lane s / 2 - 0.01, arcs as chords
     assert runs and max(runs) <= 1.5 * 2 * spacing + 1e-6
     assert sum(b_layer.retract) <= sum(a_layer.retract)
 
