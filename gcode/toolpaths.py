@@ -1026,15 +1026,18 @@ def _ring_crossings(xy: np.ndarray, cum: np.ndarray, segments: np.ndarray,
 
 def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
     """Points along a closed ring (xy (n, 2), cum its running length) from
-    ``start_mm`` on for ``length_mm``: the two end points and every vertex between."""
+    ``start_mm`` on for ``length_mm``: the two end points and every vertex between
+    (but those within 1 um of an end point)."""
     total = float(cum[-1])
     end = start_mm + length_mm
     m = len(xy) - 1
-    k0 = int(np.searchsorted(cum, start_mm, side="right"))
+    eps = 1e-3                     # vertices this near an end point are left out
+    k0 = int(np.searchsorted(cum, start_mm + eps, side="right"))
     if end <= total:
-        mid = xy[k0:int(np.searchsorted(cum, end, side="left"))]
+        mid = xy[k0:max(k0, int(np.searchsorted(cum, end - eps, side="left")))]
     else:
-        mid = np.concatenate([xy[k0:m], xy[:int(np.searchsorted(cum, end - total, side="left"))]])
+        mid = np.concatenate([xy[k0:m],
+                              xy[:max(0, int(np.searchsorted(cum, end - total - eps, side="left")))]])
     e = end - total if end > total else end
     ends = np.array([[np.interp(start_mm, cum, xy[:, 0]), np.interp(start_mm, cum, xy[:, 1])],
                      [np.interp(e, cum, xy[:, 0]), np.interp(e, cum, xy[:, 1])]])
