@@ -619,6 +619,8 @@ def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
     area, instead of a row of stubs across it. Returns (the rest, [(line, width)])."""
     r = 1.5 * spacing_mm
     wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
+    if solid.area - wide.area < 0.5 * spacing_mm * spacing_mm:
+        return solid, []               # nothing narrow enough to matter
     narrow = solid.difference(wide)
     strips: list[tuple[np.ndarray, float]] = []
     taken = []
@@ -951,15 +953,15 @@ def _without_repeats(points: np.ndarray, eps_mm: float = 1e-3) -> np.ndarray:
 
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
-    connector may run) and its rings as (xy (n, 2), running length (n,)) pairs (the
-    ways a routed connector follows)."""
+    connector may run) and its rings as [xy (n, 2), running length (n,), edge tree
+    (made when first needed)] (the ways a routed connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
     rings = []
     for poly in polygons_of(lane):
         for ring in (poly.exterior, *poly.interiors):
             xy = np.asarray(ring.coords)[:, :2]
-            rings.append((xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]))
+            rings.append([xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))], None])
     return lane, rings
 
 
@@ -975,7 +977,7 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
     out: list = [None] * len(first)
     if not rings or len(first) == 0:
         return out
-    tree = shapely.STRtree([shapely.LinearRing(xy) for xy, _ in rings])
+    tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
     p, q = first[:, 1], second[:, 0]
     ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
     iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
@@ -983,10 +985,10 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
         group = np.flatnonzero((ip == r) & (iq == r))
         if len(group) == 0:
             continue
-        xy, cum = rings[r]
+        xy, cum = rings[r][0], rings[r][1]
         total = float(cum[-1])
-        a, s0, ok_a = _ring_crossings(xy, cum, first[group], last=True)
-        b, s1, ok_b = _ring_crossings(xy, cum, second[group], last=False)
+        a, s0, ok_a = _ring_crossings(rings[r], first[group], last=True)
+        b, s1, ok_b = _ring_crossings(rings[r], second[group], last=False)
         forward = np.mod(s1 - s0, total)
         back = total - forward
         good = ok_a & ok_b & (np.minimum(forward, back) <= max_length_mm)
@@ -1001,27 +1003,39 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
     return out
 
 
-def _ring_crossings(xy: np.ndarray, cum: np.ndarray, segments: np.ndarray,
+def _ring_crossings(ring: list, segments: np.ndarray,
                     last: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each (2, 2) segment crosses the ring xy (n, 2): the crossing nearest its
-    end (``last``) or its start, its distance along the ring, and whether there is one."""
-    e0, e1 = xy[:-1], xy[1:]
-    d = segments[:, 1] - segments[:, 0]                       # (k, 2)
-    f = e1 - e0                                               # (E, 2)
-    w = e0[None, :, :] - segments[:, None, 0, :]              # (k, E, 2)
-    den = d[:, None, 0] * f[None, :, 1] - d[:, None, 1] * f[None, :, 0]
+    """Where each (2, 2) segment crosses the ring ``[xy (n, 2), running length (n,),
+    edge tree or None]`` (the tree is made here once): the crossing nearest the
+    segment's end (``last``) or its start, its distance along the ring, and
+    whether there is one."""
+    xy, cum = ring[0], ring[1]
+    k = len(segments)
+    point = np.zeros((k, 2))
+    along = np.zeros(k)
+    found = np.zeros(k, dtype=bool)
+    # candidate (segment, edge) pairs: the ring's edges in a tree (made once per ring)
+    if len(ring) < 3 or ring[2] is None:
+        ring[2:] = [shapely.STRtree(shapely.linestrings(np.stack([xy[:-1], xy[1:]], axis=1)))]
+    si, ei = ring[2].query(shapely.linestrings(segments))
+    p0, d = segments[si, 0], segments[si, 1] - segments[si, 0]
+    e0, f = xy[ei], xy[ei + 1] - xy[ei]
+    w = e0 - p0
+    den = d[:, 0] * f[:, 1] - d[:, 1] * f[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (w[..., 0] * f[None, :, 1] - w[..., 1] * f[None, :, 0]) / den
-        u = (w[..., 0] * d[:, None, 1] - w[..., 1] * d[:, None, 0]) / den
+        t = (w[:, 0] * f[:, 1] - w[:, 1] * f[:, 0]) / den
+        u = (w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]) / den
     hit = (np.abs(den) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-    score = np.where(hit, t if last else -t, -np.inf)
-    e = np.argmax(score, axis=1)
-    rows = np.arange(len(segments))
-    found = hit[rows, e]
-    tt, uu = t[rows, e], u[rows, e]
-    point = segments[:, 0] + tt[:, None] * d
-    along = cum[e] + uu * (cum[e + 1] - cum[e])
-    return point, np.where(found, along, 0.0), found
+    si, ei, t, u = si[hit], ei[hit], t[hit], u[hit]
+    if len(si) == 0:
+        return point, along, found
+    best = np.lexsort((-t if last else t, si))                        # per segment, best first
+    first = best[np.r_[True, si[best][1:] != si[best][:-1]]]
+    rows = si[first]
+    found[rows] = True
+    point[rows] = segments[rows, 0] + t[first, None] * (segments[rows, 1] - segments[rows, 0])
+    along[rows] = cum[ei[first]] + u[first] * (cum[ei[first] + 1] - cum[ei[first]])
+    return point, along, found
 
 
 def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
