@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import shapely.ops
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
@@ -57,6 +58,10 @@ from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, Sup
 
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
+_LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
+_SOLID_MAX_GAP = 5.0    # solid lines are joined across at most this many line spacings
+_MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
+_STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
 
 
 def flow_spacing_mm(width_mm: float, height_mm: float) -> float:
@@ -360,8 +365,9 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                         f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
     adhesion, adhesion_reason, contact, adhesion_warnings = choose_adhesion(sliced, settings, name)
     warnings.extend(adhesion_warnings)
+    min_width = printer.nozzle_diameter_mm / 2.0    # no line is narrower
     repairs = _LayerRepairs(settings.repair_grid_mm)
-    inner = [repairs.run(layers, i, lambda g, grid: _walls_and_inside(g, settings))
+    inner = [repairs.run(layers, i, lambda g, grid: _walls_and_inside(g, settings, min_width))
              for i in range(len(layers))]
     solid = repairs.solid_regions(layers, inner, settings)
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
@@ -388,11 +394,12 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
 
         def islands_of(g: _LayerGeometry, grid: float | None):
             if grid is None:
-                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports)
-            return _layer_islands(g, _walls_and_inside(g, settings), snapped(solid[i], grid),
-                                  settings, tuple(dataclasses.replace(
+                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports,
+                                      min_width)
+            return _layer_islands(g, _walls_and_inside(g, settings, min_width),
+                                  snapped(solid[i], grid), settings, tuple(dataclasses.replace(
                                       b, region=snapped(b.region, grid)) for b in bridges),
-                                  supports)
+                                  supports, min_width)
         islands, lost = repairs.run(layers, i, islands_of)
         layer = layers[i]
         thin_lost_mm2 += lost
@@ -566,7 +573,8 @@ class _IslandWalls:
     lost_mm2: float
 
 
-def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list[_IslandWalls]:
+def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings,
+                      min_width: float = 0.0) -> list[_IslandWalls]:
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
@@ -596,7 +604,8 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
             for piece in polygons_of(gap):
                 if piece.area < 0.25 * s * s:
                     continue
-                line = _centre_line(piece, h) if settings.thin_walls else None
+                line = _centre_line(piece, h, min_width, straight_only=True) \
+                    if settings.thin_walls else None
                 if line is None:
                     lost += piece.area
                 else:
@@ -606,26 +615,118 @@ def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings) -> list
     return out
 
 
-def _centre_line(piece: Polygon, height_mm: float) -> tuple[np.ndarray, float] | None:
+def _centre_line(piece: Polygon, height_mm: float, min_width_mm: float = 0.0,
+                 straight_only: bool = False) -> tuple[np.ndarray, float] | None:
     """A single line along a thin piece, with the width that carries its area.
 
-    The line is the long axis of the piece's minimum rotated rectangle; its
-    flow spacing is area / length (width = that + h (1 - pi/4)), so the
-    extruded volume equals the piece's area times the layer height.
+    The line is the long axis of the piece's minimum rotated rectangle, or
+    (``straight_only``) for a piece that fills less than :data:`_STRIP_FILL` of
+    that rectangle, its mid-curve (:func:`_ribbon_centre`; None when the piece
+    is no simple ribbon). The line's flow spacing is area / length (width =
+    that + h (1 - pi/4)), so the extruded volume equals the piece's area times
+    the layer height. A line that would be narrower than ``min_width_mm`` is
+    shortened about its middle until it has that width (the same volume); None
+    when even that leaves less than a dot as long as it is wide.
     """
     rect = piece.minimum_rotated_rectangle
     if rect.geom_type != "Polygon":
         return None
-    c = np.asarray(rect.exterior.coords)[:4, :2]
-    e1, e2 = c[1] - c[0], c[2] - c[1]
-    if np.hypot(*e1) >= np.hypot(*e2):
-        a, b = (c[0] + c[3]) / 2, (c[1] + c[2]) / 2
+    if straight_only and piece.area < _STRIP_FILL * rect.area:
+        line = _ribbon_centre(piece)
+        if line is None:
+            return None
     else:
-        a, b = (c[0] + c[1]) / 2, (c[3] + c[2]) / 2
-    length = float(np.hypot(*(b - a)))
+        c = np.asarray(rect.exterior.coords)[:4, :2]
+        e1, e2 = c[1] - c[0], c[2] - c[1]
+        if np.hypot(*e1) >= np.hypot(*e2):
+            line = np.array([(c[0] + c[3]) / 2, (c[1] + c[2]) / 2])
+        else:
+            line = np.array([(c[0] + c[1]) / 2, (c[3] + c[2]) / 2])
+    length = float(np.hypot(*np.diff(line, axis=0).T).sum())
     if length <= 1e-6:
         return None
-    return np.array([a, b]), piece.area / length + height_mm * (1.0 - math.pi / 4.0)
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    width = piece.area / length + round_ends
+    if width < min_width_mm:
+        short = piece.area / (min_width_mm - round_ends)
+        if short < min_width_mm:
+            return None
+        middle = shapely.ops.substring(shapely.LineString(line), (length - short) / 2,
+                                       (length + short) / 2)
+        line = np.asarray(middle.coords)[:, :2]
+        width = min_width_mm
+    return line, width
+
+
+def _ribbon_centre(piece: Polygon, step_mm: float = 0.5, lines: int = 1) -> np.ndarray | None:
+    """Lines along a ribbon-like piece (a curved band without holes): its outline
+    split at its two farthest-apart vertices into two sides, both sampled at the
+    same fractions of their length; line k runs at ``(k + 1/2) / lines`` of the
+    way from one side to the other, the lines joined end to end into one
+    serpentine. None when the piece has holes or a line leaves the piece."""
+    if len(piece.interiors):
+        return None
+    ring = np.asarray(piece.exterior.coords)[:-1, :2]
+    if len(ring) < 4:
+        return None
+    i = int(np.argmax(((ring - ring[0]) ** 2).sum(axis=1)))
+    j = int(np.argmax(((ring - ring[i]) ** 2).sum(axis=1)))
+    i, j = min(i, j), max(i, j)
+    if j - i < 2 or len(ring) - (j - i) < 2:
+        return None
+    one = ring[i:j + 1]
+    two = np.concatenate([ring[j:], ring[:i + 1]])[::-1]       # also from ring[i] to ring[j]
+
+    def along(side: np.ndarray, t: np.ndarray) -> np.ndarray:
+        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(side, axis=0).T))]
+        d = t * cum[-1]
+        return np.stack([np.interp(d, cum, side[:, 0]), np.interp(d, cum, side[:, 1])], axis=1)
+    span = float(np.hypot(*(ring[j] - ring[i])))
+    t = np.linspace(0.0, 1.0, max(3, int(math.ceil(span / step_mm)) + 1))
+    a, b = along(one, t), along(two, t)
+    curves = []
+    for k in range(lines):
+        f = (k + 0.5) / lines
+        curve = a + f * (b - a)
+        curves.append(curve if k % 2 == 0 else curve[::-1])
+    out = np.concatenate(curves)
+    if not piece.buffer(_LANE_TOL_MM).covers(shapely.LineString(out)):
+        return None
+    return out
+
+
+def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
+                   min_width_mm: float) -> tuple[BaseGeometry, list[tuple[np.ndarray, float]]]:
+    """Split a solid area into what is hatched and bands narrower than three line
+    spacings (along a steep wall), each printed as one or two lines along
+    itself (:func:`_centre_line`, :func:`_ribbon_centre`) whose width carries its
+    area, instead of a row of stubs across it. Returns (the rest, [(line, width)])."""
+    r = 1.5 * spacing_mm
+    wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
+    if solid.area - wide.area < 0.5 * spacing_mm * spacing_mm:
+        return solid, []               # nothing narrow enough to matter
+    narrow = solid.difference(wide)
+    strips: list[tuple[np.ndarray, float]] = []
+    taken = []
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    max_width = 1.5 * spacing_mm + round_ends
+    for piece in polygons_of(narrow):
+        if piece.area < 0.5 * spacing_mm * spacing_mm:
+            continue
+        line = _centre_line(piece, height_mm, min_width_mm, straight_only=True)
+        if line is not None and line[1] > max_width:
+            curve = _ribbon_centre(piece, lines=2)
+            line = None
+            if curve is not None:
+                width = piece.area / float(np.hypot(*np.diff(curve, axis=0).T).sum()) + round_ends
+                if min_width_mm <= width <= max_width:
+                    line = (curve, width)
+        if line is not None:
+            strips.append(line)
+            taken.append(piece)
+    if not taken:
+        return solid, []
+    return solid.difference(shapely.union_all(taken)), strips
 
 
 def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
@@ -719,6 +820,9 @@ class _Island:
     thin: list[tuple[np.ndarray, float]]
     solid_lines: list[np.ndarray]
     sparse_lines: list[np.ndarray]
+    sparse_lanes: tuple | None          # lanes_of(sparse area): where joins between lines run
+    sparse_join_mm: float               # longest join between two ordered sparse lines
+    solid_strips: list[tuple[np.ndarray, float]]   # narrow solid bands: (line, width)
     width_mm: float
     speeds: dict
     bridge_lines: list[np.ndarray]
@@ -741,7 +845,8 @@ def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
 
 def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_region: BaseGeometry | None,
                    settings: ToolpathSettings, bridges: tuple[Bridge, ...] = (),
-                   plan: SupportPlan | None = None) -> tuple[list[_Island], float]:
+                   plan: SupportPlan | None = None,
+                   min_width_mm: float = 0.0) -> tuple[list[_Island], float]:
     s, w = layer.spacing_mm, layer.width_mm
     angle = math.radians(settings.infill_angle_deg)
     solid_angle = angle if layer.index % 2 == 0 else -angle
@@ -761,6 +866,8 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
         bridge_lines: list[np.ndarray] = []
+        lanes, join_mm = None, 0.0
+        strips: list[tuple[np.ndarray, float]] = []
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
                 solid, sparse = inside, None
@@ -780,28 +887,31 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
                                                             res)
             if solid is not None:
-                solid_lines = extend_segments(hatch(solid, s, solid_angle, s / 2, res),
-                                              solid_overlap)
+                solid, strips = _narrow_strips(solid, s, layer.z_top_mm - layer.z_bottom_mm,
+                                               min_width_mm)
+            if solid is not None and not solid.is_empty:
+                solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
+                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True)
             if sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
-                    first = extend_segments(hatch(sparse, spacing, angle, s / 2, res), sparse_overlap)
-                    second = extend_segments(hatch(sparse, spacing, -angle, s / 2, res),
-                                             sparse_overlap)
-                    if settings.connect_infill:   # each direction's lines among themselves
-                        first = connect_lines(first, iw.island, 2.0 * spacing)
-                        second = connect_lines(second, iw.island, 2.0 * spacing)
-                    sparse_lines = first + second
+                    directions = (angle, -angle)
                 else:
                     spacing = s / density
-                    sparse_lines = hatch(sparse, spacing, angle if layer.index % 2 == 0
-                                         else -angle, s / 2, res)
-                    sparse_lines = extend_segments(sparse_lines, sparse_overlap)
-                    if settings.connect_infill:
-                        sparse_lines = connect_lines(sparse_lines, iw.island, 2.0 * spacing)
+                    directions = (angle if layer.index % 2 == 0 else -angle,)
+                # each direction's lines among themselves
+                max_gap = 2.0 * spacing if settings.connect_infill else 0.0
+                lanes = lanes_of(sparse, s / 2) if max_gap > 0 else None
+                join_mm = 3.0 * max_gap
+                for direction in directions:
+                    sparse_lines += zigzag(hatch(sparse, spacing, direction, s / 2, res), sparse,
+                                           s / 2, sparse_overlap, max_gap, res, route=True,
+                                           lanes=lanes)
         hint = np.asarray(iw.island.exterior.coords[0])[:2]
         islands.append(_Island(start_hint=hint, walls=iw.loops, thin=iw.thin,
                                solid_lines=solid_lines, sparse_lines=sparse_lines,
+                               sparse_lanes=lanes, sparse_join_mm=join_mm,
+                               solid_strips=strips,
                                width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
                                bridge_width_mm=bridge_width))
     return islands, lost
@@ -820,7 +930,9 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
         piece = inside.intersection(bridge.region.buffer(2.0 * width_mm, quad_segs=_QUAD_SEGS))
         if piece.is_empty or piece.area < _AREA_EPS_MM2:
             continue
-        lines.extend(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2, resolution_mm))
+        lines.extend(zigzag(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2,
+                                  resolution_mm), piece, spacing_mm / 2, 0.0,
+                            _SOLID_MAX_GAP * spacing_mm, resolution_mm, route=True))
         solid = solid.difference(piece)
         if sparse is not None and not sparse.is_empty:
             sparse = sparse.difference(piece)
@@ -829,30 +941,243 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
     return solid, sparse, lines
 
 
-def connect_lines(lines: list[np.ndarray], within: BaseGeometry,
-                  max_gap_mm: float) -> list[np.ndarray]:
-    """Join consecutive polylines whose gap (end of one to start of the next) is
-    at most ``max_gap_mm`` and runs inside ``within``: one extrusion instead of
-    a travel. lines: (n_i, 2) arrays in print order; returns fewer, longer ones."""
+def zigzag(segments: list[np.ndarray], region: BaseGeometry, lane_mm: float,
+           overlap_mm: float, max_gap_mm: float, min_length_mm: float,
+           route: bool = False, lanes: tuple | None = None) -> list[np.ndarray]:
+    """Hatch segments joined into zigzag polylines whose connectors run inside ``region``.
+
+    segments : (2, 2) float arrays in print order (as :func:`hatch` gives them),
+    ending on ``region``'s boundary. Where the end P of one line and the start Q
+    of the next are at most ``max_gap_mm`` apart, both lines are cut back along
+    themselves to the lane ``lane_mm`` inside the boundary (by
+    ``tau = lane * |PQ| / spacing`` for a straight boundary, ``spacing`` being
+    the lines' distance) and joined by the connector P'Q', kept only where it
+    lies in the lane (``region`` shrunk by ``lane_mm``, so never on a wall) and
+    both lines keep ``min_length_mm``. With ``lane_mm = spacing / 2`` the cuts
+    (2 tau) equal the connector's length: a solid zigzag extrudes exactly the
+    area the lines did. With ``route``, where the chord leaves the lane (a
+    concave stretch) the lines are cut where they cross the lane's ring and the
+    connector follows the ring (at most 1.5 ``max_gap_mm``). Ends left free are
+    lengthened by ``overlap_mm``. ``lanes``: :func:`lanes_of` ``(region, lane_mm)``
+    when the caller has it. Returns (n_i, 2) polylines in print order.
+    """
+    if not segments:
+        return []
+    seg = np.array(segments, dtype=np.float64)
+    n = len(seg)
+    vec = seg[:, 1] - seg[:, 0]
+    length = np.hypot(vec[:, 0], vec[:, 1])
+    u = vec / np.maximum(length, 1e-12)[:, None]
+    joins = max(n - 1, 0)
+    join = np.zeros(joins, dtype=bool)
+    cut_end = np.zeros(joins)          # join j: seg j's end is cut back by this
+    cut_next = np.zeros(joins)         # ... and seg j+1's start by this
+    via: dict[int, np.ndarray] = {}    # join j: connector points between the cuts
+    if n > 1 and max_gap_mm > 0:
+        p, q = seg[:-1, 1], seg[1:, 0]
+        pq = q - p
+        gap = np.hypot(pq[:, 0], pq[:, 1])
+        perp = np.abs(u[:-1, 0] * pq[:, 1] - u[:-1, 1] * pq[:, 0])
+        antiparallel = (u[:-1] * u[1:]).sum(axis=1) < -0.999
+        cand = antiparallel & (gap <= max_gap_mm) & (perp > 1e-6)
+        tau = np.where(cand, lane_mm * gap / np.maximum(perp, 1e-12), 0.0)
+        cut_end[:], cut_next[:] = tau, tau
+        idx = np.flatnonzero(cand)
+        if len(idx):
+            lane, rings = lanes if lanes is not None else lanes_of(region, lane_mm)
+            a = p[idx] - u[idx] * tau[idx, None]
+            b = q[idx] + u[idx + 1] * tau[idx, None]
+            ok = shapely.covers(lane, shapely.linestrings(np.stack([a, b], axis=1)))
+            if route and not ok.all():
+                bad = idx[~ok]
+                found = _lane_arcs(rings, seg[bad], seg[bad + 1], 1.5 * max_gap_mm)
+                for j, hit in zip(bad.tolist(), found):
+                    if hit is not None:
+                        cut_end[j], cut_next[j], via[j] = hit
+                ok[~ok] = [hit is not None for hit in found]
+            cand[idx[~ok]] = False
+        # every line keeps min_length_mm between its cuts
+        for j in np.flatnonzero(cand).tolist():
+            before = cut_next[j - 1] if j > 0 and join[j - 1] else 0.0
+            if length[j] - before - cut_end[j] >= min_length_mm and \
+                    length[j + 1] - cut_next[j] >= min_length_mm:
+                join[j] = True
+    out: list[np.ndarray] = []
+    run: list[np.ndarray] = []
+    for j in range(n):
+        if j > 0 and join[j - 1]:
+            start = seg[j, 0] + u[j] * cut_next[j - 1]
+        else:
+            start = seg[j, 0] - u[j] * overlap_mm
+        if j < n - 1 and join[j]:
+            run.extend([start, seg[j, 1] - u[j] * cut_end[j]])
+            if j in via:
+                run.extend(via[j])
+        else:
+            run.extend([start, seg[j, 1] + u[j] * overlap_mm])
+            out.append(_without_repeats(np.array(run)))
+            run = []
+    return out
+
+
+def _without_repeats(points: np.ndarray, eps_mm: float = 1e-3) -> np.ndarray:
+    """A polyline (n, 2) without vertices closer than ``eps_mm`` to the one before
+    (their filament would round to nothing in the G-code); the last point stays."""
+    if len(points) < 3:
+        return points
+    step = np.hypot(*np.diff(points, axis=0).T)
+    keep = np.r_[True, step > eps_mm]
+    if not keep[-1]:               # the end stays; the kept vertex just before it goes
+        before = int(np.flatnonzero(keep)[-1])
+        keep[-1] = True
+        if before > 0:
+            keep[before] = False
+    return points[keep]
+
+
+def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
+    """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
+    connector may run) and its rings as [xy (n, 2), running length (n,), edge tree
+    (made when first needed)] (the ways a routed connector follows)."""
+    lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
+    shapely.prepare(lane)
+    rings = []
+    for poly in polygons_of(lane):
+        for ring in (poly.exterior, *poly.interiors):
+            xy = np.asarray(ring.coords)[:, :2]
+            rings.append([xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))], None])
+    return lane, rings
+
+
+def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
+               max_length_mm: float) -> list:
+    """For each pair of hatch lines (first[i] ends where second[i] starts, both
+    (m, 2, 2)): where each crosses the lane ring nearest that end (``rings`` from
+    :func:`lanes_of`), and the way between the two crossings along that ring (the
+    shorter way round; on the lane's own boundary, so inside it). Returns per
+    pair (cut of the first line's end, cut of the second's start, the ring's
+    points between) or None when the two are not on one ring or the way is
+    longer than ``max_length_mm``."""
+    out: list = [None] * len(first)
+    if not rings or len(first) == 0:
+        return out
+    tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
+    p, q = first[:, 1], second[:, 0]
+    ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
+    iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
+    for r in np.unique(ip).tolist():
+        group = np.flatnonzero((ip == r) & (iq == r))
+        if len(group) == 0:
+            continue
+        xy, cum = rings[r][0], rings[r][1]
+        total = float(cum[-1])
+        a, s0, ok_a = _ring_crossings(rings[r], first[group], last=True)
+        b, s1, ok_b = _ring_crossings(rings[r], second[group], last=False)
+        forward = np.mod(s1 - s0, total)
+        back = total - forward
+        good = ok_a & ok_b & (np.minimum(forward, back) <= max_length_mm)
+        for k in np.flatnonzero(good).tolist():
+            if forward[k] <= back[k]:
+                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
+            else:
+                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]))[::-1]
+            i = int(group[k])
+            out[i] = (float(np.hypot(*(p[i] - a[k]))), float(np.hypot(*(q[i] - b[k]))),
+                      way[1:-1])
+    return out
+
+
+def _ring_crossings(ring: list, segments: np.ndarray,
+                    last: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each (2, 2) segment crosses the ring ``[xy (n, 2), running length (n,),
+    edge tree or None]`` (the tree is made here once): the crossing nearest the
+    segment's end (``last``) or its start, its distance along the ring, and
+    whether there is one."""
+    xy, cum = ring[0], ring[1]
+    k = len(segments)
+    point = np.zeros((k, 2))
+    along = np.zeros(k)
+    found = np.zeros(k, dtype=bool)
+    # candidate (segment, edge) pairs: the ring's edges in a tree (made once per ring)
+    if len(ring) < 3 or ring[2] is None:
+        ring[2:] = [shapely.STRtree(shapely.linestrings(np.stack([xy[:-1], xy[1:]], axis=1)))]
+    si, ei = ring[2].query(shapely.linestrings(segments))
+    p0, d = segments[si, 0], segments[si, 1] - segments[si, 0]
+    e0, f = xy[ei], xy[ei + 1] - xy[ei]
+    w = e0 - p0
+    den = d[:, 0] * f[:, 1] - d[:, 1] * f[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * f[:, 1] - w[:, 1] * f[:, 0]) / den
+        u = (w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]) / den
+    hit = (np.abs(den) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    si, ei, t, u = si[hit], ei[hit], t[hit], u[hit]
+    if len(si) == 0:
+        return point, along, found
+    best = np.lexsort((-t if last else t, si))                        # per segment, best first
+    first = best[np.r_[True, si[best][1:] != si[best][:-1]]]
+    rows = si[first]
+    found[rows] = True
+    point[rows] = segments[rows, 0] + t[first, None] * (segments[rows, 1] - segments[rows, 0])
+    along[rows] = cum[ei[first]] + u[first] * (cum[ei[first] + 1] - cum[ei[first]])
+    return point, along, found
+
+
+def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
+    """Points along a closed ring (xy (n, 2), cum its running length) from
+    ``start_mm`` on for ``length_mm``: the two end points and every vertex between
+    (but those within 1 um of an end point)."""
+    total = float(cum[-1])
+    end = start_mm + length_mm
+    m = len(xy) - 1
+    eps = 1e-3                     # vertices this near an end point are left out
+    k0 = int(np.searchsorted(cum, start_mm + eps, side="right"))
+    if end <= total:
+        mid = xy[k0:max(k0, int(np.searchsorted(cum, end - eps, side="left")))]
+    else:
+        mid = np.concatenate([xy[k0:m],
+                              xy[:max(0, int(np.searchsorted(cum, end - total - eps, side="left")))]])
+    e = end - total if end > total else end
+    ends = np.array([[np.interp(start_mm, cum, xy[:, 0]), np.interp(start_mm, cum, xy[:, 1])],
+                     [np.interp(e, cum, xy[:, 0]), np.interp(e, cum, xy[:, 1])]])
+    return np.concatenate([ends[:1], mid, ends[1:]])
+
+
+def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
+                 min_length_mm: float) -> list[np.ndarray]:
+    """Consecutive polylines (in print order, each ending with a hatch line
+    across the lane's boundary) joined where the travel between them is at most
+    ``max_mm``: both are cut where they cross the lane (``lanes`` from
+    :func:`lanes_of`) and the connector follows its ring (at most ``max_mm``)."""
     if len(lines) < 2:
         return lines
     ends = np.array([line[-1] for line in lines[:-1]])
     starts = np.array([line[0] for line in lines[1:]])
-    join = np.hypot(*(starts - ends).T) <= max_gap_mm
-    idx = np.flatnonzero(join)
-    if len(idx):
-        shapely.prepare(within)
-        inside = shapely.covers(within, shapely.linestrings(np.stack([ends[idx], starts[idx]],
-                                                                     axis=1)))
-        join[idx[~inside]] = False
-    out, run = [], [lines[0]]
-    for line, joined in zip(lines[1:], join):
-        if joined:
-            run.append(line)
-        else:
-            out.append(np.concatenate(run) if len(run) > 1 else run[0])
-            run = [line]
-    out.append(np.concatenate(run) if len(run) > 1 else run[0])
+    idx = np.flatnonzero(np.hypot(*(starts - ends).T) <= max_mm)
+    if len(idx) == 0:
+        return lines
+    first = np.array([lines[i][-2:] for i in idx])
+    second = np.array([lines[i + 1][:2] for i in idx])
+    found = dict(zip(idx.tolist(), _lane_arcs(lanes[1], first, second, max_mm)))
+    out: list[np.ndarray] = []
+    run = [lines[0].copy()]
+    for i in range(len(lines) - 1):
+        nxt = lines[i + 1].copy()
+        hit = found.get(i)
+        if hit is not None:
+            cut_a, cut_b, via = hit
+            a = run[-1]
+            la = float(np.hypot(*(a[-1] - a[-2])))
+            lb = float(np.hypot(*(nxt[1] - nxt[0])))
+            # the last line keeps min_length_mm (its start may have been cut already)
+            if la - cut_a >= min_length_mm and lb - cut_b >= min_length_mm:
+                a[-1] = a[-1] + (a[-2] - a[-1]) * (cut_a / la)
+                nxt[0] = nxt[0] + (nxt[1] - nxt[0]) * (cut_b / lb)
+                run.append(via.reshape(-1, 2))
+                run.append(nxt)
+                continue
+        out.append(_without_repeats(np.concatenate(run)) if len(run) > 1 else run[0])
+        run = [nxt]
+    out.append(_without_repeats(np.concatenate(run)) if len(run) > 1 else run[0])
     return out
 
 
@@ -877,6 +1202,82 @@ def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarr
     return lines
 
 
+def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
+                    return_order: bool = False):
+    """Print order and direction for open polylines ((n_i, 2) arrays), starting at ``position``.
+
+    A nearest-neighbour tour (either end of any line next), improved by 2-opt:
+    reversing a run of the tour (its order and every line's direction) where
+    that shortens the two travels at its ends, until no reversal helps or
+    ``max_passes`` passes are done. Returns the lines, some reversed (with
+    ``return_order``: the order, and per place whether that line runs reversed).
+    """
+    n = len(lines)
+    if n == 0:
+        return ([], []) if return_order else []
+    pos = np.asarray(position, dtype=np.float64)
+    heads = np.array([line[0] for line in lines], dtype=np.float64)
+    tails = np.array([line[-1] for line in lines], dtype=np.float64)
+    # nearest neighbour
+    left = np.ones(n, dtype=bool)
+    order = np.empty(n, dtype=np.int64)
+    flip = np.empty(n, dtype=bool)
+    here = pos
+    for k in range(n):
+        dh = ((heads - here) ** 2).sum(axis=1)
+        dt = ((tails - here) ** 2).sum(axis=1)
+        d = np.minimum(dh, dt)
+        d[~left] = np.inf
+        j = int(np.argmin(d))
+        left[j] = False
+        order[k], flip[k] = j, dt[j] < dh[j]
+        here = heads[j] if flip[k] else tails[j]
+    if n > 2:
+        order, flip = _two_opt(heads, tails, order, flip, pos, max_passes)
+    if return_order:
+        return order.tolist(), flip.tolist()
+    return [lines[j][::-1] if f else lines[j] for j, f in zip(order.tolist(), flip.tolist())]
+
+
+def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.ndarray,
+             pos: np.ndarray, max_passes: int) -> tuple[np.ndarray, np.ndarray]:
+    """2-opt on an open tour of oriented lines that starts at ``pos`` (see order_polylines)."""
+    n = len(order)
+
+    def ends_of(order, flip):
+        start = np.where(flip[:, None], tails[order], heads[order])   # where each line begins
+        end = np.where(flip[:, None], heads[order], tails[order])     # ... and ends
+        before = np.concatenate([pos[None, :], end[:-1]])             # where it is entered from
+        return start, end, before
+
+    start, end, before = ends_of(order, flip)
+    for _ in range(max_passes):
+        improved = False
+        for i in range(n - 1):
+            # reversing tour[i..j] turns the travels before[i] -> start[i] and
+            # end[j] -> start[j+1] into before[i] -> end[j] and start[i] -> start[j+1]
+            e = end[i + 1:]
+            nxt = start[i + 2:]
+            old = np.empty(n - i - 1)
+            new = np.empty(n - i - 1)
+            old[:-1] = np.hypot(nxt[:, 0] - e[:-1, 0], nxt[:, 1] - e[:-1, 1])
+            new[:-1] = np.hypot(nxt[:, 0] - start[i, 0], nxt[:, 1] - start[i, 1])
+            old[-1] = new[-1] = 0.0
+            old += math.hypot(start[i, 0] - before[i, 0], start[i, 1] - before[i, 1])
+            new += np.hypot(e[:, 0] - before[i, 0], e[:, 1] - before[i, 1])
+            gain = old - new
+            k = int(np.argmax(gain))
+            if gain[k] > 1e-9:
+                j = i + 1 + k
+                order[i:j + 1] = order[i:j + 1][::-1].copy()
+                flip[i:j + 1] = ~flip[i:j + 1][::-1]
+                start, end, before = ends_of(order, flip)
+                improved = True
+        if not improved:
+            break
+    return order, flip
+
+
 def _order_islands(islands: list[_Island], position, wall_order: str) -> list[ExtrusionPath]:
     """Islands nearest-first; in each: walls, thin walls, solid then sparse infill."""
     pos = np.asarray(position, dtype=np.float64)
@@ -895,18 +1296,29 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
                 ring = _start_nearest(rings.pop(j), pos)
                 paths.append(ExtrusionPath(kind, ring, isl.width_mm, isl.speeds[kind]))
                 pos = ring[-1]
-        for line, width in isl.thin:
-            if ((line[1] - pos) ** 2).sum() < ((line[0] - pos) ** 2).sum():
-                line = line[::-1]
+        order, flip = order_polylines([line for line, _ in isl.thin], pos, return_order=True)
+        for j, f in zip(order, flip):
+            line, width = isl.thin[j]
+            line = line[::-1] if f else line
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
-        for seg in _order_lines(isl.bridge_lines, pos):
+        for seg in order_polylines(isl.bridge_lines, pos):
             paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
             pos = seg[-1]
-        for kind, lines in (("skin", isl.solid_lines), ("infill", isl.sparse_lines)):
-            for seg in _order_lines(lines, pos):
-                paths.append(ExtrusionPath(kind, seg, isl.width_mm, isl.speeds[kind]))
-                pos = seg[-1]
+        # skin: zigzags and narrow strips (each its own width) in one tour
+        lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
+        widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
+        order, flip = order_polylines(lines, pos, return_order=True)
+        for j, f in zip(order, flip):
+            seg = lines[j][::-1] if f else lines[j]
+            paths.append(ExtrusionPath("skin", seg, widths[j], isl.speeds["skin"]))
+            pos = seg[-1]
+        lines = order_polylines(isl.sparse_lines, pos)
+        if isl.sparse_lanes is not None:
+            lines = join_ordered(lines, isl.sparse_lanes, isl.sparse_join_mm, _MIN_LINE_MM)
+        for seg in lines:
+            paths.append(ExtrusionPath("infill", seg, isl.width_mm, isl.speeds["infill"]))
+            pos = seg[-1]
     return paths
 
 
@@ -949,7 +1361,8 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, kind: str, settings: 
 
 def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: ToolpathSettings,
                    previous: LayerToolpaths | None) -> list[bool]:
-    """Retract before the travel to each path when it is long or leaves the part."""
+    """Retract before the travel to each path when it leaves the part (``region``) or, without
+    ``combing``, when it is longer than ``retract_min_travel_mm``."""
     if not paths:
         return []
     starts = np.array([p.points[0] for p in paths])
@@ -961,7 +1374,7 @@ def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: T
     else:
         ends[0] = starts[0]  # the first travel of the print: nothing to retract yet
     length = np.hypot(*(starts - ends).T)
-    flags = length > settings.retract_min_travel_mm
+    flags = (length > settings.retract_min_travel_mm) & (not settings.combing)
     short = np.flatnonzero(~flags & (length > 1e-9))
     if len(short) and not region.is_empty:
         shapely.prepare(region)
