@@ -280,7 +280,7 @@ def to_jsonable(value: Any) -> Any:
 
 KERNELS_SLOW_NOTE = ("loading the optimizer's kernels: numba compiles them on the first run "
                      "after an install or an upgrade (about 30 s, once); models wait until then")
-KERNELS_SLOW_AFTER_S = 5.0      # a cached load takes ~1 s
+KERNELS_SLOW_AFTER_S = 10.0     # a cached load takes ~1 s (5 s on a very busy machine)
 
 
 def _report_preload(conn) -> None:

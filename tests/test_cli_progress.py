@@ -226,13 +226,18 @@ def test_the_cli_says_once_that_the_kernels_are_being_compiled(monkeypatch, caps
     from daemon.cli import load_kernels_telling
 
     monkeypatch.setattr(pipeline, "load_kernels", lambda: time.sleep(0.4) or 0.4)
+    terminal = io.StringIO()
+    load_kernels_telling(slow_after_s=0.1, out=terminal)
+    assert terminal.getvalue().count("\n") == 1
+    assert "numba compiles them on the first run" in terminal.getvalue()
+    # stderr that is no terminal (a script's) keeps its one line for errors
     load_kernels_telling(slow_after_s=0.1)
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "numba compiles them on the first run" in err
-    monkeypatch.setattr(pipeline, "load_kernels", lambda: 0.0)
-    load_kernels_telling(slow_after_s=0.1)
-    time.sleep(0.2)
     assert capsys.readouterr().err == ""
+    monkeypatch.setattr(pipeline, "load_kernels", lambda: 0.0)
+    fast = io.StringIO()
+    load_kernels_telling(slow_after_s=0.1, out=fast)
+    time.sleep(0.2)
+    assert fast.getvalue() == ""
 
 
 def test_the_daemons_worker_reports_its_kernels():

@@ -92,17 +92,22 @@ class Parser(argparse.ArgumentParser):
         return out
 
 
-def load_kernels_telling(slow_after_s: float | None = None) -> float:
-    """:func:`gcode.pipeline.load_kernels`, saying once on stderr what is
-    going on when it takes long (numba compiling on the first run)."""
+def load_kernels_telling(slow_after_s: float | None = None, out=None) -> float:
+    """:func:`gcode.pipeline.load_kernels`, saying once what is going on when
+    it takes long (numba compiling on the first run after an install). The
+    note is for a person at a terminal: it goes to ``out``, by default stderr
+    when that is a terminal, else nowhere (a script's stderr keeps its one line)."""
     import threading
 
     from gcode import pipeline
     from daemon.worker import KERNELS_SLOW_AFTER_S, KERNELS_SLOW_NOTE
 
+    if out is None and sys.stderr.isatty():
+        out = sys.stderr
+    if out is None:
+        return pipeline.load_kernels()
     timer = threading.Timer(KERNELS_SLOW_AFTER_S if slow_after_s is None else slow_after_s,
-                            lambda: print(f"slicerd: {KERNELS_SLOW_NOTE}", file=sys.stderr,
-                                          flush=True))
+                            lambda: print(f"slicerd: {KERNELS_SLOW_NOTE}", file=out, flush=True))
     timer.daemon = True
     timer.start()
     try:
