@@ -279,6 +279,7 @@ def to_jsonable(value: Any) -> Any:
 # -- the parent ---------------------------------------------------------------
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
+            "gcode.thumbnails",
             "daemon.link.protocol", "daemon.link.host", "daemon.worker", "daemon.preload"]
 
 

@@ -27,7 +27,6 @@ from gcode.optimizer import evaluate_fixed, optimize
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
-from gcode.thumbnails import thumbnail_lines
 from gcode.toolpaths import generate_toolpaths
 from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings, PrinterSettings,
                             SupportSettings, ToolpathSettings)
@@ -303,6 +302,8 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
     t_pictures = time.perf_counter()
+    from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
+
     thumbnails = thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes)
     seconds["thumbnails"] = time.perf_counter() - t_pictures
     header = HeaderInfo(
