@@ -12,7 +12,7 @@ same placed part ``--runs`` times and prints the median, per size too, and the
 ratio thumbnails / write (target: well under 1). ``--big`` adds a 1.3 million
 facet sphere, clustered before drawing (``gcode.thumbnails.MAX_FACETS``). Also
 prints the one-off import of matplotlib's parts in a fresh process (the daemon's
-forkserver has it preloaded with ``gcode.pipeline``). The load average is
+forkserver preloads ``gcode.thumbnails``). The load average is
 printed with every figure (2 shared cores: times are noisy).
 """
 
