@@ -296,6 +296,7 @@ def _report_preload(conn) -> None:
 
 
 _PRELOAD = ["numpy", "trimesh", "scipy.spatial", "shapely", "gcode.mesh", "gcode.pipeline",
+            "gcode.thumbnails",
             "daemon.link.protocol", "daemon.link.host", "daemon.worker", "daemon.preload"]
 
 
