@@ -81,9 +81,9 @@ from daemon.link import dialects, protocol
 from daemon.link.settings import SerialSettings
 from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
                                  Silence)
-# BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
-from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
-                                FINISHED, SYNC, SYNC_DUE, Window, WindowError)
+# BLOCKING_CODES stays importable from here.
+from daemon.link.window import (BARRIER_LINE, BLOCKING_CODES,  # noqa: F401
+                                FINISHED, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -93,7 +93,6 @@ CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
 
-PROBE_LINE = "M105\n"         # a status probe (unnumbered; its ok T: is recognisable)
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 
 
@@ -219,6 +218,8 @@ class PrintHost:
         self._lock = threading.Lock()
         self._pause_req = False
         self._cancel_req = False
+        self._controls = False          # a control call came: the loop looks at them
+        self._fd = -1
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
         self._state = "idle"
@@ -228,16 +229,19 @@ class PrintHost:
     def pause(self) -> None:
         with self._lock:
             self._pause_req = True
+            self._controls = True
         self._wake()
 
     def resume(self) -> None:
         with self._lock:
             self._pause_req = False
+            self._controls = True
         self._wake()
 
     def cancel(self) -> None:
         with self._lock:
             self._cancel_req = True
+            self._controls = True
         self._wake()
 
     def _wake(self) -> None:
@@ -287,7 +291,11 @@ class PrintHost:
         try:
             self._ser = serial.serial_for_url(self.port_path, baudrate=self.baud or 115200,
                                               timeout=0, write_timeout=None)
-        except (serial.SerialException, OSError, ValueError) as exc:
+            # pyserial opens and configures the port; the stream reads and writes its
+            # descriptor directly (one system call each, no per-call wrapper).
+            self._fd = self._ser.fileno()
+        except (serial.SerialException, OSError, ValueError, AttributeError) as exc:
+            self._ser = None
             raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
 
     def _write(self, text: str) -> int:
@@ -295,14 +303,48 @@ class PrintHost:
         return self._write_bytes((text + "\n").encode("ascii"))
 
     def _write_bytes(self, data: bytes) -> int:
+        """All of ``data`` in as few ``write`` calls as the port takes (one, unless
+        the port's buffer is full)."""
         if self._ser is None:
             raise PortClosed("port is closed")
+        fd = self._fd
+        view = memoryview(data)
         try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as exc:
+            while view:
+                try:
+                    view = view[os.write(fd, view):]
+                except BlockingIOError:
+                    select.select([], [fd], [], 1.0)
+        except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
         self._bytes_written += len(data)
         return len(data)
+
+    def _receive(self, timeout: float | None) -> bool:
+        """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
+        receive buffer; False when the wait ended without any (the deadline, or a
+        control call woke it)."""
+        if self._ser is None:
+            raise PortClosed("port is closed")
+        fd = self._fd
+        try:
+            ready, _, _ = select.select([fd, self._wake_r], [], [], timeout)
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if self._wake_r in ready:
+            os.read(self._wake_r, 512)
+        if fd not in ready:
+            return False
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            raise PortClosed(str(exc)) from None
+        if not data:
+            raise PortClosed("the device reports data but returned none (disconnected)")
+        self._rxbuf += data
+        return True
 
     def _read_line(self, deadline: float | None) -> str | None:
         """The next line, or None at the deadline or when woken by a control call."""
@@ -312,23 +354,9 @@ class PrintHost:
                 raw = bytes(self._rxbuf[:end])
                 del self._rxbuf[:end + 1]
                 return raw.decode("ascii", "replace").strip("\r")
-            if self._ser is None:
-                raise PortClosed("port is closed")
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                ready, _, _ = select.select([self._ser.fileno(), self._wake_r], [], [], timeout)
-            except (OSError, ValueError) as exc:
-                raise PortClosed(str(exc)) from None
-            if self._wake_r in ready:
-                os.read(self._wake_r, 512)
+            if not self._receive(timeout):
                 return None
-            if not ready:
-                return None
-            try:
-                data = self._ser.read(4096)
-            except (serial.SerialException, OSError) as exc:
-                raise PortClosed(str(exc)) from None
-            self._rxbuf.extend(data)
 
     # ----------------------------------------------------------- handshake
     def connect(self) -> PrinterInfo:
@@ -410,10 +438,15 @@ class PrintHost:
     # ------------------------------------------------------------- the job
     def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False) -> None:
         s = self.settings
+        # What the recognised firmware does (an unknown one is taken for a Marlin):
+        # whether an ok follows a resend request, whether it checks line numbers.
+        known = dialects.DIALECTS.get(self.info.dialect or "") if self.info else None
         self._window = Window(commands, ping_pong=self.mode == "ping-pong",
                               rx_buffer_size=s.rx_buffer_size, advanced_ok=advanced_ok,
                               sync_probe_lines=s.sync_probe_lines,
-                              max_resend_repeats=s.max_resend_repeats)
+                              max_resend_repeats=s.max_resend_repeats,
+                              resend_has_ok=known.ok_after_resend if known else True,
+                              checks_numbers=known.checks_line_numbers if known else True)
         self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
         self._timeouts = 0
         self._probes = 0
@@ -450,23 +483,7 @@ class PrintHost:
         stop: _Stop | None = None
         try:
             self._reset_line_numbers()
-            while True:
-                self._check_controls()
-                self._fill()
-                if self._finished():
-                    break
-                now = time.monotonic()
-                if progress_callback is not None and now >= callback_due:
-                    callback_due = now + self.settings.progress_interval_s
-                    progress_callback(self.progress)
-                deadline = self._silence.deadline(self._window)
-                if progress_callback is not None:
-                    deadline = callback_due if deadline is None else min(deadline, callback_due)
-                line = self._read_line(deadline)
-                if line is None:
-                    self._on_quiet()
-                else:
-                    self._on_line(line)
+            self._run(progress_callback)
         except _Stop as exc:
             stop = exc
         except PortClosed as exc:
@@ -483,19 +500,62 @@ class PrintHost:
             progress_callback(self.progress)
         return result
 
+    def _run(self, progress_callback) -> None:
+        """The streaming loop: fill the window, wait for the printer, hand over what
+        it said; until the window is finished or a :class:`_Stop`."""
+        w, silence = self._window, self._silence
+        interval = self.settings.progress_interval_s
+        callback_due = time.monotonic()
+        buf = self._rxbuf
+        while True:
+            if self._controls:
+                self._check_controls()
+            if not self._pause_req:
+                data = w.fill()
+                if data:
+                    self._write_bytes(data)
+            if self._finished():
+                return
+            now = time.monotonic()
+            deadline = silence.deadline(w)
+            if progress_callback is not None:
+                if now >= callback_due:
+                    callback_due = now + interval
+                    progress_callback(self.progress)
+                deadline = callback_due if deadline is None else min(deadline, callback_due)
+            if b"\n" not in buf:
+                timeout = None if deadline is None else max(0.0, deadline - now)
+                if not self._receive(timeout):
+                    if deadline is not None and time.monotonic() >= deadline:
+                        self._on_quiet()
+                    continue
+            # Every complete line that came; a plain ok (most of them) takes the
+            # short way.
+            end = buf.rfind(b"\n")
+            lines = bytes(buf[:end]).split(b"\n")
+            del buf[:end + 1]
+            now = time.monotonic()
+            for raw in lines:
+                if raw == b"ok" or raw == b"ok\r":
+                    w.on_plain_ok()
+                    silence.heard(now, ok=True)
+                else:
+                    self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
         w = self._window
         if stop is None:
             state, message = DONE, f"printed {w.job_total} lines in {seconds:.1f} s"
-            w.confirmed = w.job_total
+            lines = w.job_total
         else:
             state, message = stop.state, stop.message
+            lines = w.confirmed
         utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
             if self.baud and self._paced() else None
-        return PrintResult(state, message, w.confirmed, w.job_total, self._bytes_written,
-                           seconds, w.resends, self._timeouts, self._probes,
-                           w.confirmed / seconds, utilization, self.baud, self.mode,
+        return PrintResult(state, message, lines, w.job_total, self._bytes_written,
+                           seconds, w.resends, self._timeouts, w.probes,
+                           lines / seconds, utilization, self.baud, self.mode,
                            bool(stop and stop.link_lost), self._printer_errors)
 
     def _paced(self) -> bool:
@@ -511,6 +571,7 @@ class PrintHost:
     def _check_controls(self) -> None:
         with self._lock:
             cancel, pause = self._cancel_req, self._pause_req
+            self._controls = pause
             if not cancel:
                 self._state = "paused" if pause else "printing"
         if cancel:
@@ -523,16 +584,16 @@ class PrintHost:
 
     # sending
     def _reset_line_numbers(self, attempts: int = 5) -> None:
-        """``M110 N0`` then an ``M105`` barrier, before any job line.
+        """``M110 N0`` then the barrier ``N1 M105`` (numbered like the job, which
+        starts at line 2), before any job line.
 
         The barrier's ``ok T:...`` is recognisable, so every ok still owed to
         the handshake (or to a damaged line) has arrived when it comes; a
-        refused M110, or no barrier answer, sends both again.
+        refused M110 or barrier, or no barrier answer, sends both again.
         """
-        m110 = protocol.format_line(0, "M110 N0")
+        m110 = (protocol.format_line(0, "M110 N0") + "\n").encode("ascii")
         for _ in range(attempts):
-            self._write(m110)
-            self._write("M105")
+            self._write_bytes(m110 + BARRIER_LINE)
             deadline = time.monotonic() + min(self.settings.response_timeout_s, 2.0)
             refused = False
             while True:
@@ -558,34 +619,15 @@ class PrintHost:
                     break
         raise _Stop(FAILED, f"the printer did not take M110 N0 in {attempts} attempts")
 
-    def _send_job_line(self, number: int, kind: str) -> None:
-        """Job line ``number`` once more (the sync, or a re-send after silence)."""
-        nbytes = self._write(protocol.format_line(number, self._window.commands[number - 1]))
-        self._window.sent(number, nbytes, kind)
-
-    def _fill(self) -> None:
-        if self._paused():
-            return
-        w = self._window
-        # Everything the window allows goes in one write: one system call, not
-        # one a line (nothing is read in between, so the bookkeeping is the same).
-        batch = []
-        while (number := w.next_number()) is not None:
-            line = protocol.format_line(number, w.commands[number - 1]) + "\n"
-            batch.append(line)
-            if w.sent_next(len(line)):
-                batch.append(PROBE_LINE)
-                self._probes += 1
-                w.probe_sent(len(PROBE_LINE))
-        if batch:
-            self._write_bytes("".join(batch).encode("ascii"))
-
     def _finished(self) -> bool:
-        """All lines sent and answered; after any doubt, proven by the printer
-        (the last line sent once more, answered by ``Resend: total+1``)."""
+        """The printer proved it has every line (the end's no-op ran, or it asked
+        for the line after the last); with every line answered and no proof, a
+        fresh M105 asks it."""
         step = self._window.finish_step()
         if step == SYNC_DUE and not self._paused():
-            self._send_job_line(self._window.total, SYNC)
+            data = self._window.sync()
+            if data is not None:
+                self._write_bytes(data)
         return step == FINISHED
 
     # receiving
@@ -594,25 +636,37 @@ class PrintHost:
         action = self._silence.on_quiet(time.monotonic(), w)
         if action in TIMEOUT_STEPS:
             self._timeouts += 1
-        if action in (PROBE, STALL_PROBE, WAIT_PROBE):
+        if action == STALL_PROBE:
             self._probe()
-        elif action == RESEND:
-            # A second probe, not a job line again: a firmware that skips line
-            # numbers would run it twice. A line lost on the way is asked for
-            # when the next numbered line (at the end, the no-op) arrives.
+        elif action == WAIT_PROBE:
+            # A fresh M105 when it fits: it runs after the wait, and its ok T: also
+            # answers the wait's ok if that was lost.
             self._probe()
+        elif action in (PROBE, RESEND):
+            # Probes, not a job line again: a firmware that skips line numbers would
+            # run it twice. A line lost on the way is asked for when the next
+            # numbered line arrives.
+            self._probe(timeout=True)
         elif action is not None:
             last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
                                 f"second probe (line {w.confirmed} of {w.job_total}){last}")
 
-    def _probe(self) -> None:
-        self._probes += 1
-        self._window.probe_sent(self._write_bytes(PROBE_LINE.encode("ascii")))
+    def _probe(self, timeout: bool = False) -> None:
+        """A sync (:meth:`Window.sync`), numbered like every line, when it fits the
+        RX buffer; after a timeout with lines sent before still to send again, the
+        next of them goes, room or not (the printer has said nothing for
+        ``response_timeout_s``)."""
+        w = self._window
+        data = w.sync()
+        if data is None and timeout:
+            data = w.sync(force=True) if w.cursor > w.highest_sent else w.force_next()
+        if data is not None:
+            self._write_bytes(data)
 
-    def _on_line(self, line: str) -> None:
-        now = time.monotonic()
+    def _on_line(self, line: str, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
         reply = protocol.parse_reply(line)
         kind = reply.kind
         self._note_temperatures(reply)
@@ -620,7 +674,10 @@ class PrintHost:
         proves = kind != protocol.TEMPERATURE or bool(self._window.blocking)
         self._silence.heard(now, proves=proves, ok=kind == protocol.OK)
         if kind == protocol.OK:
-            self._window.on_ok(reply.line_number, bool(reply.temperatures))
+            self._window.on_ok(reply.line_number, bool(reply.temperatures),
+                               reply.planner_free, reply.buffer_free)
+        elif kind == protocol.SKIP:
+            self._window.on_skip(reply.line_number)
         elif kind == protocol.RESEND:
             if self._window.lost_its_place(reply.line_number):
                 raise _Stop(INTERRUPTED, f"the printer asked for line 1 again at line "
@@ -676,7 +733,7 @@ class PrintHost:
             return last + 1 - number
 
         try:
-            owed = len(w.inflight) + send_from(base)
+            owed = w.unanswered + send_from(base)
             resends = 0
             while owed > 0:
                 line = self._read_line(deadline)

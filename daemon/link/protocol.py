@@ -20,7 +20,11 @@ Host side
     and temperatures when present), ``resend``, ``error`` (``fatal`` when it
     is a known halt), ``start``, ``busy``, ``temperature``
     (autoreport and M109/M190 wait reports), ``capability`` (M115 ``Cap:``),
-    ``firmware`` (M115 first line), ``echo`` and ``other``.
+    ``firmware`` (M115 first line), ``echo``, ``skip`` (Repetier's ``skip n``)
+    and ``other``. Repetier's ``ok 123`` carries the line number like
+    ADVANCED_OK's ``ok N123``.
+``xor_each(pieces) -> list[int]``
+    The XOR of each byte string, vectorised (a job's checksums at once).
 ``parse_temperatures(line) -> dict[str, Temperature]``
     ``{'T': Temperature(210.0, 215.0), 'B': ...}`` from ``T:210 /215 B:60 /60``.
 
@@ -40,6 +44,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
+import numpy as np
+
 # Reply kinds.
 OK = "ok"
 RESEND = "resend"
@@ -50,6 +56,7 @@ TEMPERATURE = "temperature"
 CAPABILITY = "capability"
 FIRMWARE = "firmware"
 ECHO = "echo"
+SKIP = "skip"
 OTHER = "other"
 
 # Marlin's own words (Marlin/src/core/language.h), used by the virtual printer.
@@ -176,6 +183,25 @@ def checksum(text: str | bytes) -> int:
     return value
 
 
+def xor_of(data: bytes) -> int:
+    """XOR of the bytes of ``data`` (a short piece: a line number's ``N<n> ``)."""
+    value = 0
+    for byte in data:
+        value ^= byte
+    return value
+
+
+def xor_each(pieces: list[bytes]) -> list[int]:
+    """The XOR of each of many non-empty byte strings, in one vectorised pass (the
+    checksum of every command of a job, computed once)."""
+    if not pieces:
+        return []
+    joined = np.frombuffer(b"".join(pieces), dtype=np.uint8)
+    starts = np.zeros(len(pieces), dtype=np.int64)
+    np.cumsum([len(p) for p in pieces[:-1]], out=starts[1:])
+    return np.bitwise_xor.reduceat(joined, starts).tolist()
+
+
 def format_line(number: int, command: str) -> str:
     """``N<number> <command>*<checksum>`` without the newline."""
     body = f"N{number} {command}"
@@ -223,6 +249,9 @@ def _parse_ok(line: str) -> Reply:
     if "FIRMWARE_NAME:" in rest:        # Klipper answers M115 in its ok
         return Reply(OK, line, info=MappingProxyType(firmware_fields(rest)))
     words: dict[str, int] = {}
+    bare = rest.strip()
+    if bare.isdigit():                  # Repetier: "ok 123", the line's number
+        return Reply(OK, line, line_number=int(bare))
     for letter, value in _OK_WORD_RE.findall(rest):
         words.setdefault(letter, int(value))
     temps = parse_temperatures(rest) if ":" in rest else {}
@@ -245,6 +274,9 @@ def parse_reply(line: str) -> Reply:
         return Reply(ERROR, text, message=message or text, fatal=known_halt(text) is not None)
     if low == "start":
         return Reply(START, text)
+    if low.startswith("skip "):         # Repetier: a line number it already has
+        number = text[5:].strip()
+        return Reply(SKIP, text, line_number=int(number) if number.isdigit() else None)
     if low.startswith("echo:busy:") or low.startswith("busy:"):
         return Reply(BUSY, text, message=text.split("busy:", 1)[1].strip())
     if text.startswith("Cap:"):

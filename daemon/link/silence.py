@@ -7,8 +7,8 @@ answers.
 
 - Nothing heard for the limit (``response_timeout_s``; ``blocking_timeout_s``
   while a blocking command is in flight) is a timeout: the first is answered
-  by an M105 probe (:data:`PROBE`), the second by sending the last line again
-  (:data:`RESEND`), the third ends the job (:data:`GIVE_UP`). Anything that
+  by a probe (:data:`PROBE`), the second by another
+  (:data:`RESEND`, named for what it once was), the third ends the job (:data:`GIVE_UP`). Anything that
   proves the printer reads resets the count.
 - A stall: quiet for :meth:`Silence.stall_s` (20 times the smoothed gap between
   oks, at least 10 ms, at most a quarter of the response timeout, doubling with
@@ -64,10 +64,10 @@ class Silence:
 
     def deadline(self, window) -> float | None:
         """When :meth:`on_quiet` next has something to do; None with nothing in flight."""
-        if not window.inflight:
+        if not window.unanswered:
             return None
         deadline = self.last_rx + self.limit_s(window)
-        if window.probe_fits():
+        if window.sync_fits():
             deadline = min(deadline, self.last_rx + self.stall_s())
         elif window.blocking and not window.probes_out:
             deadline = min(deadline, self.last_rx + self.response_timeout_s)
@@ -75,14 +75,14 @@ class Silence:
 
     def on_quiet(self, now: float, window) -> str | None:
         """Nothing came before the deadline: what to do (None: keep waiting)."""
-        if not window.inflight:
+        if not window.unanswered:
             return None
         quiet = now - self.last_rx
         if quiet >= self.limit_s(window):
             self.step += 1
             self.last_rx = now
             return TIMEOUT_STEPS[min(self.step, 3) - 1]
-        if window.probe_fits() and quiet >= self.stall_s():
+        if window.sync_fits() and quiet >= self.stall_s():
             self.stall_level += 1
             return STALL_PROBE
         if window.blocking and not window.probes_out and quiet >= self.response_timeout_s:

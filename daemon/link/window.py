@@ -1,65 +1,104 @@
 """The host's flow-control window: an explicit state machine, no I/O, no clock.
 
 :class:`daemon.link.host.PrintHost` owns the port and the read loop; it asks the
-window what may be sent next, tells it what it wrote, and hands it every ``ok``
-and ``Resend:``. Everything here can be driven by a test line by line.
+window for the bytes it may write (:meth:`Window.fill`, :meth:`Window.sync`),
+and hands it every ``ok``, ``Resend:`` and ``skip``. Everything here can be
+driven by a test line by line.
 
-State
------
-- ``inflight``: a FIFO of :class:`Entry` (number, bytes, kind) sent and not yet
-  answered. Each ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of
-  ``ok N<n>`` answers every entry up to line ``n`` (a lost ``ok`` heals). An
-  ``ok T:...`` answers the oldest M105 probe and everything sent before it.
-- ``cursor``: the next job line to send (line ``n`` is ``commands[n-1]``, so
-  the job is the resend history). ``Resend: n`` moves it back to ``n``; repeats
-  of a request caused by lines already on the wire when it came are recognised
-  (the answers still due from before the rewind are counted) and ignored.
-- Room: ping-pong sends when no job line is in flight; window mode while the
-  bytes in flight fit ``rx_buffer_size`` minus :data:`PROBE_RESERVE`.
-- The end: the job's lines are followed by one numbered no-op,
-  :data:`END_NOOP` (M105, line ``job_total + 1``), so the last line the
-  printer is sent is never a job line. ``doubt``: an ``ok`` may have been
-  lost; the end is then proven by sending the no-op once more: a firmware that
-  checks line numbers answers ``Resend: total+1`` (it has every line), one
-  that skips them (Klipper) runs M105 again, harmlessly, and its ``ok T:``
-  answers. No job line is ever sent twice on purpose.
+Numbers
+-------
+Every line the host sends during a job is numbered and checksummed: the job's
+lines, the status probes (M105) and the end's no-op alike. Line 1 is the
+barrier ``N1 M105`` the host sends before the job (after ``M110 N0``); a
+number is given to a line when it is first sent, and ``lines[n]`` keeps its
+bytes, so the history is a record of what each number carried and a
+``Resend: n`` is served by sending ``lines[n:]`` again, exactly, probes
+included. The job's commands are encoded and their checksums computed once
+(:func:`daemon.link.protocol.xor_each`); numbering a line is then one
+``%``-format.
+
+- A probe every ``sync_probe_lines`` job lines (window mode without
+  ADVANCED_OK) is an M105 at the next number: it waits for room like any line.
+- The job ends with a numbered no-op, :data:`END_NOOP` (M105), so the last line
+  the printer is sent is never a job line.
+- A *sync* (:meth:`Window.sync`) asks a quiet printer where it is, when an ok
+  may have been lost: on a firmware that checks line numbers, the barrier
+  sent again (``N1 M105``, a number it already has: refused, never run; its
+  ``Resend: last+1`` or Repetier's ``skip 1`` says the printer read every line
+  before it); on one that does not (Klipper), or at the end, a fresh M105 at
+  the next number, whose ``ok T:`` says it ran.
+
+What the printer has read (the RX buffer)
+-----------------------------------------
+Every write is logged in send order (``sends``); a line leaves the printer's
+RX buffer when the firmware reads it, which is in send order. The window keeps
+two lower bounds of how many sent lines were read, and the bytes after
+``max`` of them are what may still sit in the RX buffer (or on the wire):
+
+- ``answered``, the count chain: each ``ok`` is one line read (a firmware
+  answers a line at most once), so it moves one on; an answer that says *which*
+  line ran (execution proofs: ``ok N<n>`` of ADVANCED_OK or Repetier's
+  ``ok <n>``; the ``ok T:`` of an M105, attributed below) moves it to that
+  line's first copy sent. Answers after an execution proof are for lines sent
+  after it (execution is in order; a refusal is answered when read), so the
+  chain stays a lower bound.
+- ``read``, static proofs that later answers may not add to: ``B<b>`` of
+  ADVANCED_OK (the ``BUFSIZE - b`` lines queued behind line ``n`` have left
+  the RX buffer, though their oks are still to come), ``Resend: H+1`` (``H``
+  the highest number sent: the printer has every line and has read one more,
+  the sync, since), Repetier's ``skip 1`` (the k-th answers the k-th sync).
+
+An ``ok T:`` cannot say which M105 ran. A firmware that checks numbers accepts
+them strictly in order, one each, and answers in order of execution; a
+refusal's ``ok`` comes right after its ``Resend:``. So after an answer known to
+be line ``f`` and ``c`` plain oks of accepted lines since (not those right after
+a resend request or a skip), the next ``ok T:`` is from an M105 numbered above
+``f + c``: the first such M105 sent is its lower bound, and it re-synchronises
+by itself after a lost ``ok T:``.
+
+Room: ping-pong sends a job line when no job line is unread; window mode
+while the bytes that may be in the RX buffer fit ``rx_buffer_size`` minus one
+sync line (so a sync always fits). ``Resend: n`` moves the cursor back to
+``n``; repeats of a request caused by lines already on the wire are counted
+(the answers still due from before the rewind) and ignored.
+
+The end: :data:`FINISHED` once the printer proved it has the end's no-op
+(an execution proof at or beyond it, or ``Resend: H+1``); with every line
+answered and no proof, :data:`SYNC_DUE`: send a fresh M105 and ask again. No
+job line is ever sent twice on purpose.
 
 The firmware's particulars are the window's parameters (RX buffer size,
-ADVANCED_OK, the commands that block), so another firmware dialect is other
+ADVANCED_OK, the commands that block, whether a resend request has an ok
+after it, whether numbers are checked), so another dialect is other
 arguments, not another window.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass
+from bisect import bisect_left, bisect_right
 
-PROBE_BYTES = len("M105\n")
-PROBE_RESERVE = 2 * PROBE_BYTES   # RX bytes kept free of job lines so a probe always fits
+from daemon.link import protocol
+
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
-JOB, PROBE, SYNC = "job", "probe", "sync"
-END_NOOP = "M105"          # the job's last numbered line: its answer is recognisable
+PROBE = "M105"             # the status probe: its ok T:... is recognisable
+END_NOOP = PROBE           # the job's last numbered line: its answer is recognisable
+BARRIER = 1                # line 1: the barrier M105, sent before the job
+BARRIER_LINE = (protocol.format_line(BARRIER, PROBE) + "\n").encode("ascii")
 # What :meth:`Window.finish_step` answers.
 SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
+_PROBE_BYTES = PROBE.encode("ascii")
+_PROBE_XOR = protocol.xor_of(_PROBE_BYTES)
+_MAX_FRESH_BYTES = 17      # N<6 digits> M105*<3 digits>\n: a fresh probe fits this
 
 
 class WindowError(Exception):
     """The printer asked for something the job cannot give (one line)."""
 
 
-@dataclass
-class Entry:
-    kind: str
-    number: int | None
-    nbytes: int
-    blocking: bool = False
-    is_m105: bool = False
-
-
 def line_bytes(number: int, command: str) -> int:
     """Bytes of ``N<number> <command>*<xor>\\n`` with a checksum of up to 3 digits
-    (the window's estimate before a line is formatted)."""
+    (an upper bound before a line is formatted)."""
     return len(command) + len(str(number)) + 7
 
 
@@ -67,171 +106,365 @@ class Window:
     def __init__(self, commands: list[str], *, ping_pong: bool = False,
                  rx_buffer_size: int = 128, advanced_ok: bool = False,
                  sync_probe_lines: int = 0, max_resend_repeats: int = 10,
-                 blocking_codes: frozenset[str] = BLOCKING_CODES) -> None:
-        self.job_total = len(commands)
-        # The resend history: the job, then the end's no-op (none for an empty job).
-        self.commands = list(commands) + [END_NOOP] if commands else []
-        self.total = len(self.commands)
+                 blocking_codes: frozenset[str] = BLOCKING_CODES,
+                 resend_has_ok: bool = True, checks_numbers: bool = True) -> None:
+        self.job = list(commands)
+        self.job_total = len(self.job)
+        self._job_bytes = [c.encode("ascii") for c in self.job]
+        self._job_xor = protocol.xor_each(self._job_bytes)
+        codes = [c.split(None, 1)[0].upper() for c in self.job]
+        self._job_blocking = [code in blocking_codes for code in codes]
+        self._job_m105 = [code == PROBE for code in codes]
         self.ping_pong = ping_pong
         self.rx_buffer_size = rx_buffer_size
         self.advanced_ok = advanced_ok
-        self.sync_probe_lines = sync_probe_lines
+        self.probe_every = 0 if ping_pong or advanced_ok else sync_probe_lines
         self.max_resend_repeats = max_resend_repeats
-        self.blocking_codes = blocking_codes
-        self.cursor = 1
-        self.highest_sent = 0
-        self.inflight: deque[Entry] = deque()
-        self.inflight_bytes = 0
-        self.inflight_job = 0
-        self.blocking = 0
-        self.probes_out = 0
+        self.resend_has_ok = resend_has_ok
+        self.checks_numbers = checks_numbers
+        # The sync a quiet printer is asked with, and the room kept for it.
+        self.reserve = len(BARRIER_LINE) if checks_numbers else _MAX_FRESH_BYTES
+        self.limit = rx_buffer_size - self.reserve
+        # The history, by number (0: M110 N0 and 1: the barrier, both sent before the job).
+        self.lines: list[bytes] = [b"", BARRIER_LINE]
+        self.line_job: list[int] = [-1, -1]          # job line index, -1 for a probe
+        self.line_blocking: list[bool] = [False, False]
+        self.line_m105: list[bool] = [False, True]
+        self.first_seq: list[int] = [-1, -1]         # where each number was first sent
+        self.job_upto: list[int] = [0, 0]            # job lines numbered up to n
+        self.m105_numbers: list[int] = []            # the job's M105 lines, ascending
+        self.highest_sent = BARRIER
+        self.cursor = BARRIER + 1
+        self.next_job = 0
+        self.end_number: int | None = None
         self.since_probe = 0
-        self.confirmed = 0
+        # The sends, in order: number, and running sums of bytes and blocking lines.
+        self.send_number: list[int] = []
+        self.cum_bytes: list[int] = [0]
+        self.cum_blocking: list[int] = [0]
+        self.last_job_seq = -1                       # the last send that was no probe
+        self.sync_seqs: list[int] = []               # sends of the barrier again
+        self.answered = 0                            # the count chain (sends answered)
+        self.read = 0                                # static read proofs
+        # Attributing ok T: (see the module docstring).
+        self.known_number = BARRIER                  # the last line known to have run
+        self.accepted_since = 0                      # plain oks of accepted lines since
+        self.after_refusal = False                   # the next ok answers a refused line
+        self.top_resends = 0                         # Resend: H+1 seen for this H
+        self.skips_1 = 0                             # Repetier's skip 1 seen
+        self.max_free_b = 0                          # the largest B<b> seen (BUFSIZE)
+        self.planner_free: int | None = None         # the printer's last P<p> and B<b>
+        self.buffer_free: int | None = None
+        self.confirmed_number = BARRIER
         self.rewind_n: int | None = None
         self.stale_due = 0
         self.oks_since_rewind = 0
         self.repeat_n: int | None = None
         self.repeat_count = 0
-        self.doubt = False
         self.all_accepted = False
         self.resends = 0
+        self.probes = 0
+        if not self.job:
+            self.end_number = BARRIER
+            self.all_accepted = True
+
+    # ------------------------------------------------------------ state
+    @property
+    def sent_count(self) -> int:
+        return len(self.send_number)
+
+    @property
+    def unread(self) -> int:
+        """Sends that may still be in the RX buffer."""
+        return len(self.send_number) - max(self.answered, self.read)
+
+    @property
+    def inflight_bytes(self) -> int:
+        """Bytes that may still be in the printer's RX buffer (or on the wire)."""
+        return self.cum_bytes[-1] - self.cum_bytes[max(self.answered, self.read)]
+
+    @property
+    def unanswered(self) -> int:
+        """Sends whose answer has not come (or was lost): what silence watches."""
+        return len(self.send_number) - self.answered
+
+    @property
+    def blocking(self) -> int:
+        """Unanswered blocking commands (M109, G28, ...)."""
+        return self.cum_blocking[-1] - self.cum_blocking[self.answered]
+
+    @property
+    def probes_out(self) -> int:
+        """M105 probes and syncs sent and not yet answered."""
+        n = len(self.send_number)
+        start = max(self.answered, self.read)
+        out = len(self.sync_seqs) - bisect_left(self.sync_seqs, start)
+        if start < n:
+            out += sum(1 for s in range(start, n) if self.line_m105[self.send_number[s]])
+        return out
+
+    @property
+    def confirmed(self) -> int:
+        """Job lines the printer has confirmed."""
+        return self.job_upto[min(self.confirmed_number, self.highest_sent)]
 
     # ------------------------------------------------------------- sending
-    def has_room(self, nbytes: int) -> bool:
+    def _fits(self, nbytes: int) -> bool:
+        start = max(self.answered, self.read)
         if self.ping_pong:
-            return self.inflight_job == 0
-        # Every unanswered byte may still sit in the printer's RX buffer: a line
-        # leaves it when the firmware reads it, which it does not do while a
-        # command blocks (M109, a full planner), and the ok only comes later.
-        limit = self.rx_buffer_size - PROBE_RESERVE
-        return not self.inflight or self.inflight_bytes + nbytes <= limit
+            return start > self.last_job_seq
+        if start >= len(self.send_number):
+            return True            # a line larger than the window still goes alone
+        return self.cum_bytes[-1] - self.cum_bytes[start] + nbytes <= self.limit
 
-    def next_number(self) -> int | None:
-        """The job line that may be sent now; None when all are sent or there is no room."""
-        if self.cursor > self.total:
+    def _number(self, job_index: int) -> bytes:
+        """Give the next number to job line ``job_index`` (-1: a probe); its bytes."""
+        number = self.highest_sent + 1
+        if job_index >= 0:
+            body, xor = self._job_bytes[job_index], self._job_xor[job_index]
+            blocking, m105 = self._job_blocking[job_index], self._job_m105[job_index]
+        else:
+            body, xor, blocking, m105 = _PROBE_BYTES, _PROBE_XOR, False, True
+        head = b"N%d " % number
+        data = b"%s%s*%d\n" % (head, body, protocol.xor_of(head) ^ xor)
+        self.highest_sent = number
+        self.top_resends = 0
+        self.lines.append(data)
+        self.line_job.append(job_index)
+        self.line_blocking.append(blocking)
+        self.line_m105.append(m105)
+        self.first_seq.append(-1)
+        self.job_upto.append(self.job_upto[-1] + (job_index >= 0))
+        if m105:
+            self.m105_numbers.append(number)
+        return data
+
+    def _fresh(self) -> bytes | None:
+        """The next line of the job (numbered now), if it fits; None when none is left
+        or there is no room."""
+        if self.end_number is not None:
             return None
+        if self.probe_every and self.since_probe >= self.probe_every and \
+                self.next_job < self.job_total:
+            if not self._fits(_MAX_FRESH_BYTES):
+                return None
+            self.since_probe = 0
+            self.probes += 1
+            return self._number(-1)
+        if self.next_job < self.job_total:
+            i = self.next_job
+            if not self._fits(len(self._job_bytes[i]) + len(str(self.highest_sent + 1)) + 7):
+                return None
+            self.next_job += 1
+            self.since_probe += 1
+            return self._number(i)
+        if not self._fits(_MAX_FRESH_BYTES):
+            return None
+        data = self._number(-1)
+        self.end_number = self.highest_sent
+        return data
+
+    def _record(self, number: int, nbytes: int, sync: bool = False) -> None:
+        seq = len(self.send_number)
+        self.send_number.append(number)
+        self.cum_bytes.append(self.cum_bytes[-1] + nbytes)
+        self.cum_blocking.append(self.cum_blocking[-1] + self.line_blocking[number])
+        if sync:
+            self.sync_seqs.append(seq)
+            return
+        if self.first_seq[number] < 0:
+            self.first_seq[number] = seq
+        if self.line_job[number] >= 0 or number == self.end_number:
+            self.last_job_seq = seq
+
+    def fill(self) -> bytes:
+        """Every line the window allows now, in one piece (b"" for none): the
+        cursor's line onwards, lines sent before again after a rewind, then new
+        lines numbered as they go."""
+        out = []
+        lines = self.lines
+        while True:
+            number = self.cursor
+            if number <= self.highest_sent:
+                data = lines[number]
+                if not self._fits(len(data)):
+                    break
+            else:
+                data = self._fresh()
+                if data is None:
+                    break
+            self._record(number, len(data))
+            self.cursor = number + 1
+            out.append(data)
+        return b"".join(out)
+
+    def sync(self, force: bool = False) -> bytes | None:
+        """A line that makes a quiet printer say where it is (see the module
+        docstring), recorded as sent: a fresh M105 at the next number when it fits
+        (its ok T: re-counts the answers), else, on a firmware that checks line
+        numbers, the barrier again (which fits: the window keeps room for it);
+        None when neither fits. ``force``: even when it does not fit."""
+        if self.cursor > self.highest_sent and (
+                force or self.inflight_bytes + _MAX_FRESH_BYTES <= self.rx_buffer_size):
+            number = self.highest_sent + 1
+            data = self._number(-1)
+            self._record(number, len(data))
+            self.cursor = number + 1
+            self.probes += 1
+            return data
+        if not self.checks_numbers or (
+                not force and self.inflight_bytes + len(BARRIER_LINE) > self.rx_buffer_size):
+            return None
+        self._record(BARRIER, len(BARRIER_LINE), sync=True)
+        self.probes += 1
+        return BARRIER_LINE
+
+    def force_next(self) -> bytes | None:
+        """The cursor's line (one sent before, being sent again), recorded as sent
+        whatever the room: for a printer silent for a whole response timeout
+        while the window waits for answers that were lost."""
         number = self.cursor
-        return number if self.has_room(line_bytes(number, self.commands[number - 1])) else None
+        if number > self.highest_sent:
+            return None
+        data = self.lines[number]
+        self._record(number, len(data))
+        self.cursor = number + 1
+        return data
 
-    def sent(self, number: int, nbytes: int, kind: str = JOB) -> None:
-        """Job line ``number`` was written (``nbytes`` on the wire); the cursor stays."""
-        code = self.commands[number - 1].split(None, 1)[0].upper()
-        if kind == SYNC:
-            self.doubt = False
-        self._enqueue(Entry(kind, number, nbytes, code in self.blocking_codes, code == "M105"))
-        self.highest_sent = max(self.highest_sent, number)
-
-    def sent_next(self, nbytes: int) -> bool:
-        """The cursor's line was written; True when a sync probe is due now
-        (window mode without ADVANCED_OK, every ``sync_probe_lines`` lines)."""
-        self.sent(self.cursor, nbytes)
-        self.cursor += 1
-        self.since_probe += 1
-        return (not self.ping_pong and not self.advanced_ok and self.sync_probe_lines > 0
-                and self.since_probe >= self.sync_probe_lines and not self.probes_out)
-
-    def probe_sent(self, nbytes: int) -> None:
-        """An unnumbered M105 was written; its ``ok T:...`` is recognisable."""
-        self.since_probe = 0
-        self._enqueue(Entry(PROBE, None, nbytes, is_m105=True))
-        self.probes_out += 1
-
-    def probe_fits(self) -> bool:
-        """A probe for a lost ok may go now (nothing blocks, it fits the RX buffer)."""
-        return (not self.blocking and self.probes_out < 2 and
-                self.inflight_bytes + PROBE_BYTES <= self.rx_buffer_size)
+    def sync_fits(self) -> bool:
+        """A sync may go now: nothing blocks and it fits the RX buffer."""
+        if self.blocking:
+            return False
+        room = self.rx_buffer_size - self.inflight_bytes
+        if self.cursor > self.highest_sent and room >= _MAX_FRESH_BYTES:
+            return True
+        return self.checks_numbers and room >= len(BARRIER_LINE)
 
     def finish_step(self) -> str:
-        """:data:`FINISHED`: all lines sent and answered, or proven by the printer;
-        :data:`SYNC_DUE`: in doubt, send the end's no-op once more (:meth:`sent`
-        with :data:`SYNC`) and ask again; :data:`SENDING`: not yet.
-
-        ``Resend: total+1`` means the printer's last line is the no-op: it has
-        every line, whatever became of the oks; so does an ``ok T:`` answering
-        the repeated no-op (a firmware that does not check line numbers).
-        """
-        if self.cursor <= self.total:
-            return SENDING
+        """:data:`FINISHED`: the printer proved it has the end's no-op; :data:`SYNC_DUE`:
+        every line answered, no proof: send a fresh M105 (:meth:`sync`) and
+        ask again; :data:`SENDING`: not yet."""
         if self.all_accepted:
             return FINISHED
-        if any(e.kind != PROBE for e in self.inflight):
+        if self.end_number is None or self.cursor <= self.highest_sent:
             return SENDING
-        if self.inflight:
-            self.doubt = True          # probes whose answers went to other entries
-        return SYNC_DUE if self.doubt else FINISHED
-
-    def _enqueue(self, entry: Entry) -> None:
-        self.inflight.append(entry)
-        self.inflight_bytes += entry.nbytes
-        if entry.kind == JOB:
-            self.inflight_job += 1
-        if entry.blocking:
-            self.blocking += 1
+        return SYNC_DUE if self.answered >= len(self.send_number) else SENDING
 
     # ----------------------------------------------------------- receiving
-    def _pop(self) -> Entry:
-        entry = self.inflight.popleft()
-        self.inflight_bytes -= entry.nbytes
-        if entry.kind == JOB:
-            self.inflight_job -= 1
-            self.confirmed = max(self.confirmed,
-                                 min(entry.number, self.cursor - 1, self.job_total))
-        if entry.blocking:
-            self.blocking -= 1
-        if entry.kind == PROBE:
-            self.probes_out -= 1
-        return entry
+    def _advance(self, to: int) -> None:
+        n = len(self.send_number)
+        if to > n:
+            to = n
+        step = to - self.answered
+        self.oks_since_rewind += step if step > 0 else 1
+        if step <= 0:
+            return
+        self.answered = to
+        number = self.send_number[to - 1]
+        last = self.cursor - 1
+        if number > last:
+            number = last
+        if number > self.confirmed_number:
+            self.confirmed_number = number
 
-    def on_ok(self, line_number: int | None = None, temperatures: bool = False) -> None:
-        """An ``ok`` (``ok N<n>`` with ADVANCED_OK; ``ok T:...`` with temperatures)."""
-        self.oks_since_rewind += 1
-        if not self.inflight:
-            return  # an ok for nothing we sent (a re-sent line answered twice)
-        if temperatures and self.probes_out:
-            # The probe's answer: everything sent before it has been answered.
-            index = next(i for i, e in enumerate(self.inflight) if e.kind == PROBE)
-            if not any(e.is_m105 for e in list(self.inflight)[:index]):
-                for _ in range(index):
-                    entry = self._pop()
-                    if entry.kind in (JOB, SYNC):
-                        self.doubt = True      # its ok was lost on the way
-                        self.oks_since_rewind += 1
-                self._pop()
-                return
-        if self.advanced_ok and line_number is not None:
-            for i, entry in enumerate(self.inflight):
-                if entry.number == line_number:
-                    for _ in range(i + 1):
-                        self._pop()
-                    self.oks_since_rewind += i
-                    return
-        entry = self._pop()
-        if entry.kind == PROBE:
-            self.doubt = True   # a plain ok cannot answer M105: the count has slipped
-        elif entry.kind == SYNC and temperatures:
-            self.all_accepted = True    # the repeated no-op ran: it was not refused
+    def _ran(self, number: int) -> int:
+        """Line ``number`` is known to have run: every line before its first copy was read."""
+        self.known_number = number
+        self.accepted_since = 0
+        if number > self.confirmed_number:
+            self.confirmed_number = number
+        if self.end_number is not None and number >= self.end_number:
+            self.all_accepted = True
+        return self.first_seq[number] + 1
+
+    def on_plain_ok(self) -> None:
+        """A plain ``ok``."""
+        if self.after_refusal:
+            self.after_refusal = False
+        else:
+            self.accepted_since += 1
+        self._advance(self.answered + 1)
+
+    def on_ok(self, line_number: int | None = None, temperatures: bool = False,
+              planner_free: int | None = None, buffer_free: int | None = None) -> None:
+        """An ``ok`` (``ok N<n> P<p> B<b>`` with ADVANCED_OK, ``ok <n>`` from Repetier,
+        ``ok T:...`` with temperatures)."""
+        if line_number is None and not temperatures:
+            if buffer_free is not None:
+                self._note_counts(planner_free, buffer_free)
+            self.on_plain_ok()
+            return
+        self.after_refusal = False
+        to = self.answered + 1
+        if temperatures:
+            # The first M105 numbered above what is known to have run, and the
+            # accepted lines answered since.
+            floor = self.known_number + self.accepted_since
+            i = bisect_right(self.m105_numbers, floor)
+            if i < len(self.m105_numbers) and self.first_seq[self.m105_numbers[i]] >= 0:
+                to = max(to, self._ran(self.m105_numbers[i]))
+            else:
+                self.accepted_since += 1
+        elif 2 <= line_number <= self.highest_sent and self.first_seq[line_number] >= 0:
+            first = self._ran(line_number)
+            to = max(to, first)
+            if buffer_free is not None:
+                # The lines queued behind it have left the RX buffer.
+                self._note_counts(planner_free, buffer_free)
+                queued = self.max_free_b - buffer_free
+                self.read = min(max(self.read, first + queued), len(self.send_number))
+        else:
+            self.accepted_since += 1
+            if buffer_free is not None:
+                self._note_counts(planner_free, buffer_free)
+        self._advance(to)
+
+    def _note_counts(self, planner_free: int | None, buffer_free: int) -> None:
+        self.planner_free, self.buffer_free = planner_free, buffer_free
+        if buffer_free > self.max_free_b:
+            self.max_free_b = buffer_free
+
+    def on_skip(self, number: int | None) -> None:
+        """Repetier's ``skip n``: a line it already has, read and not run (an ok follows)."""
+        self.after_refusal = True
+        if number == BARRIER and self.skips_1 < len(self.sync_seqs):
+            self.read = max(self.read, self.sync_seqs[self.skips_1] + 1)
+            self.skips_1 += 1
 
     def lost_its_place(self, number: int | None) -> bool:
-        """``Resend: 1`` after lines 1 and 2 were answered: the printer's last line
-        is 0 again, which only a reset does (a board without a boot banner, or
-        one whose banner was lost). Serving it would print the job again."""
-        return number == 1 and self.confirmed >= 2
+        """``Resend: 1`` during a job: the barrier was taken before the job began, so
+        the printer's last line is 0 again, which only a reset does (a board
+        without a boot banner, or one whose banner was lost). Serving it would
+        print the job again."""
+        return number == BARRIER
 
     def on_resend(self, number: int | None) -> None:
         """``Resend: number``; :class:`WindowError` for a line never sent or a resend loop."""
         if number is None:
             return
-        if number < 1 or number > self.highest_sent + 1:
+        if not self.resend_has_ok:
+            self._advance(self.answered + 1)     # the request is the refused line's answer
+        self.after_refusal = True
+        top = self.highest_sent
+        if number < 1 or number > top + 1:
             raise WindowError(f"printer asked for line {number}, but lines 1..."
-                              f"{self.highest_sent} were sent")
-        if number == self.total + 1 and self.highest_sent == self.total:
-            # "Send me the line after your last one": the printer has them all.
-            self.all_accepted = True
-            self.cursor = self.total + 1
+                              f"{top} were sent")
+        if number == top + 1:
+            # The printer has every line sent, and has read one more line since the
+            # first copy of the highest (the sync, or a line sent again).
+            self.top_resends += 1
+            first = self.first_seq[top]
+            if first >= 0:
+                self.read = min(max(self.read, first + 1 + self.top_resends),
+                                len(self.send_number))
+            self.cursor = top + 1
+            if top > self.confirmed_number:
+                self.confirmed_number = top
+            if self.end_number is not None and top >= self.end_number:
+                self.all_accepted = True
             return
         if number == self.rewind_n and self.oks_since_rewind < self.stale_due:
-            self.doubt = True   # most likely an echo of the request already served
-            return
+            return      # most likely an echo of the request already served
         if number == self.repeat_n:
             self.repeat_count += 1
             if self.repeat_count >= self.max_resend_repeats:
@@ -243,8 +476,9 @@ class Window:
         self.resends += 1
         self.rewind_n = number
         # Answers still owed for lines already sent, not counting the refused
-        # line itself (its ok follows this request: oks_since_rewind starts at -1).
-        self.stale_due = len(self.inflight) - 1
-        self.oks_since_rewind = -1            # the ok that follows this request
+        # line itself (its ok follows this request: oks_since_rewind starts at -1;
+        # without that ok, the request itself was its answer).
+        self.stale_due = self.unanswered - (1 if self.resend_has_ok else 0)
+        self.oks_since_rewind = -1
         self.cursor = number
-        self.confirmed = min(self.confirmed, number - 1, self.job_total)
+        self.confirmed_number = min(self.confirmed_number, number - 1)
