@@ -16,8 +16,8 @@ from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker, Verdict
 from daemon.link.planner import Planner, Position
 from daemon.link.silence import GIVE_UP, PROBE, RESEND, STALL_PROBE, WAIT_PROBE, Silence
-from daemon.link.window import (END_NOOP, FINISHED, PROBE_BYTES, PROBE_RESERVE, SENDING, SYNC,
-                                SYNC_DUE, Window, WindowError, line_bytes)
+from daemon.link.window import (BARRIER_LINE, END_NOOP, FINISHED, SENDING, SYNC_DUE, Window,
+                                WindowError, line_bytes)
 
 
 # --------------------------------------------------------------- line check
@@ -248,219 +248,358 @@ def wire_bytes(number, command):
     return len(protocol.format_line(number, command)) + 1
 
 
-def fill(window):
-    """What the host's fill does: send while the window allows; the numbers sent."""
-    sent = []
-    while (number := window.next_number()) is not None:
-        window.sent_next(wire_bytes(number, window.commands[number - 1]))
-        sent.append(number)
-    return sent
+def numbers(data: bytes) -> list[int]:
+    """The line numbers in a piece the window gave to write."""
+    return [protocol.parse_numbered_line(line).number for line in data.decode().splitlines()]
 
 
-def test_line_bytes_estimate_covers_the_formatted_line():
-    for number in (1, 9, 10, 99, 100, 12345):
-        for command in ("G28", "G1 X100.125 Y57.5 E0.01234 F1800", "M105"):
-            estimate = line_bytes(number, command)
-            assert wire_bytes(number, command) <= estimate <= wire_bytes(number, command) + 2
+def test_lines_are_numbered_as_they_are_sent_from_2_and_their_bytes_are_the_protocols():
+    job = [f"G1 X{i} Y{i * 7 % 13}.25 E0.0{i}" for i in range(1, 30)]
+    window = Window(job, rx_buffer_size=4096)
+    data = window.fill()
+    assert numbers(data) == list(range(2, 32))           # 1 is the barrier; 31 the no-op
+    expected = "".join(protocol.format_line(n, c) + "\n"
+                       for n, c in enumerate(job + [END_NOOP], 2)).encode()
+    assert data == expected and window.lines[1] == BARRIER_LINE
+    assert BARRIER_LINE == (protocol.format_line(1, "M105") + "\n").encode()
+    # the checksums computed at once are the slow path's
+    assert protocol.xor_each([c.encode() for c in job]) == [protocol.checksum(c) for c in job]
+    assert window.end_number == 31 and window.cursor == 32
 
 
-def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer():
+def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer_less_one_sync():
     commands = [f"G1 X{i % 10}" for i in range(1, 41)]
     window = Window(commands, rx_buffer_size=128)
-    assert PROBE_RESERVE == 2 * len("M105\n")
-    limit = 128 - 10
-    sent = fill(window)
-    # "N1 G1 X1*cs\n" is 12 bytes for lines 1..9: 108 in flight; line 10 (estimated
-    # 14 bytes, 13 on the wire) would make 121 > 118
-    assert sent == list(range(1, 10)) and window.cursor == 10
-    in_flight = sum(wire_bytes(n, commands[n - 1]) for n in sent)
-    assert window.inflight_bytes == in_flight == 108
-    nxt = 10
-    assert in_flight + line_bytes(nxt, commands[nxt - 1]) > limit
-    # one ok frees the oldest line's bytes, and exactly one more line goes
-    window.on_ok()
-    assert window.confirmed == 1
-    assert window.inflight_bytes == in_flight - wire_bytes(1, commands[0])
-    assert fill(window) == [nxt]
-    # the probe reserve keeps room for an M105 when the job fills the window
-    assert window.inflight_bytes + PROBE_BYTES <= 128 and window.probe_fits()
+    assert window.limit == 128 - len(BARRIER_LINE) == 117
+    sent = numbers(window.fill())
+    sizes = [wire_bytes(n, c) for n, c in enumerate(commands, 2)]
+    fit = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 117)     # the slow way
+    in_flight = sum(sizes[:fit])
+    assert sent == list(range(2, 2 + fit)) and window.inflight_bytes == in_flight
+    assert in_flight + sizes[fit] > 117
+    window.on_ok()                                       # one ok frees the oldest line
+    assert window.inflight_bytes == in_flight - wire_bytes(2, commands[0])
+    assert numbers(window.fill()) == [2 + fit]
+    # a sync always fits
+    assert window.sync_fits() and window.inflight_bytes + len(BARRIER_LINE) <= 128
 
 
-def test_a_line_larger_than_the_buffer_still_goes_alone():
+def test_a_line_larger_than_the_window_still_goes_alone():
     window = Window(["M117 " + "x" * 80, "G28"], rx_buffer_size=64)
-    assert fill(window) == [1]
+    assert numbers(window.fill()) == [2]
     window.on_ok()
-    assert fill(window) == [2, 3]                       # 3: the end's no-op
+    assert numbers(window.fill()) == [3, 4]              # 4: the end's no-op
+
+
+def test_probes_are_numbered_lines_that_wait_for_room_like_any_line():
+    job = [f"G1 X{i}" for i in range(1, 8)]
+    window = Window(job, rx_buffer_size=4096, sync_probe_lines=3)
+    data = window.fill().decode().splitlines()
+    commands = [protocol.parse_numbered_line(line).command for line in data]
+    assert commands == ["G1 X1", "G1 X2", "G1 X3", "M105", "G1 X4", "G1 X5", "G1 X6", "M105",
+                        "G1 X7", "M105"]                 # the last M105 is the end's no-op
+    assert numbers(window.fill() or b"") == [] and window.probes == 2
+    small = Window(job, rx_buffer_size=12 + 3 * 12, sync_probe_lines=3)
+    assert numbers(small.fill()) == [2, 3, 4]            # no room left for the probe (15 B)
+    small.on_ok()
+    small.on_ok()
+    assert numbers(small.fill()) == [5, 6]               # it goes when there is
+    assert small.lines[5] == (protocol.format_line(5, "M105") + "\n").encode()
+    # no probes with ADVANCED_OK or in ping-pong: the oks say enough
+    assert Window(job, advanced_ok=True, sync_probe_lines=3).probe_every == 0
+    assert Window(job, ping_pong=True, sync_probe_lines=3).probe_every == 0
+
+
+def test_a_resend_is_served_from_the_history_with_its_probe_and_echoes_are_not_served_again():
+    """Lines 2..6 (a probe at 4) and the end's no-op (7) sent; line 4, the probe,
+    arrives damaged. The printer answers ok, ok, Resend: 4 + ok, then for 5, 6 and 7
+    (already on the wire) Resend: 4 + ok each."""
+    window = Window(["G1 X1", "G1 X2", "G1 X3", "G1 X4"], rx_buffer_size=4096,
+                    sync_probe_lines=2)
+    first = window.fill()
+    assert numbers(first) == [2, 3, 4, 5, 6, 7] and window.line_m105[4]
+    window.on_ok()
+    window.on_ok()
+    window.on_resend(4)
+    assert window.cursor == 4 and window.confirmed == 2 and window.resends == 1
+    window.on_ok()
+    for _ in range(3):                                   # the echoes
+        window.on_resend(4)
+        window.on_ok()
+    assert window.resends == 1 and window.cursor == 4 and window.unanswered == 0
+    again = window.fill()
+    assert again == b"".join(window.lines[4:8]) and first.endswith(again)   # exactly as before
+    window.on_ok(temperatures=True)                      # the probe ran
+    window.on_ok()
+    window.on_ok()
+    assert window.finish_step() == SENDING
+    window.on_ok(temperatures=True)                      # the no-op ran: proven
+    assert window.all_accepted and window.finish_step() == FINISHED and window.confirmed == 4
+
+
+def test_ok_t_is_the_first_m105_above_what_is_known_to_have_run_and_heals_lost_oks():
+    job = [f"G1 X{i}" for i in range(1, 13)]
+    window = Window(job, rx_buffer_size=4096, sync_probe_lines=4)
+    window.fill()        # 2-5 job, 6 probe, 7-10 job, 11 probe, 12-15 job, 16 no-op
+    assert window.m105_numbers == [6, 11, 16]
+    for _ in range(3):
+        window.on_ok()                                   # 2, 3, 4; the ok of 5 is lost
+    window.on_ok(temperatures=True)                      # 6 ran: 2..6 were read
+    assert window.answered == 5 and window.known_number == 6
+    for _ in range(4):
+        window.on_ok()                                   # 7..10
+    assert window.answered == 9                          # the lost ok is healed
+    # the ok T: of 11 is lost; 12..15 answered: the next ok T: is above 11 + 4
+    for _ in range(4):
+        window.on_ok()
+    window.on_ok(temperatures=True)
+    assert window.known_number == 16 and window.all_accepted
+    assert window.finish_step() == FINISHED
+
+
+def test_a_refusals_ok_is_not_counted_as_an_accepted_line():
+    window = Window([f"G1 X{i}" for i in range(1, 9)], rx_buffer_size=4096, sync_probe_lines=3)
+    window.fill()        # 2-4 job, 5 probe, 6-8 job, 9 probe, 10-11 job, 12 no-op
+    window.on_ok()
+    window.on_resend(3)                                  # 3 damaged
+    window.on_ok()                                       # its ok: a refusal
+    assert window.accepted_since == 1
+    for _ in range(9):                                   # the echoes of 4..12
+        window.on_resend(3)
+        window.on_ok()
+    assert window.accepted_since == 1 and window.unanswered == 0
+    window.fill()
+    for _ in range(2):
+        window.on_ok()                                   # 3, 4
+    window.on_ok(temperatures=True)                      # 5, not 9: 1 + 1 + 2 accepted = 4 < 5
+    assert window.known_number == 5
+
+
+def test_advanced_ok_follows_the_printers_line_numbers_and_queue():
+    window = Window([f"G1 X{i}" for i in range(1, 12)], rx_buffer_size=4096, advanced_ok=True)
+    window.fill()                                        # 2..12 and the no-op 13
+    window.on_ok(line_number=2, planner_free=15, buffer_free=4)    # learns BUFSIZE free: 4
+    window.on_ok(line_number=4, planner_free=14, buffer_free=1)    # 3's ok lost; 3 queued
+    assert window.answered == 3 and window.confirmed == 3 and not window.all_accepted
+    # 5, 6 and 7 are in the printer's queue: out of the RX buffer, answers still owed
+    assert window.read == 6 and window.unread == window.sent_count - 6
+    assert window.inflight_bytes == sum(len(window.lines[n]) for n in range(8, 14))
+    assert (window.planner_free, window.buffer_free) == (14, 1)
+    assert window.unanswered == window.sent_count - 3
+    window.on_ok(line_number=13)                         # the end's no-op
+    assert window.all_accepted and window.finish_step() == FINISHED
+
+
+def test_a_quiet_printer_is_asked_with_the_barrier_or_a_fresh_m105():
+    job = [f"G1 X{i} Y{i}" for i in range(1, 5)]
+    window = Window(job, rx_buffer_size=46)
+    assert numbers(window.fill()) == [2, 3]              # 2 x 15 B; a third would not fit 35
+    assert window.sync_fits()                            # both oks are lost
+    data = window.sync()
+    assert data == BARRIER_LINE and window.sync_seqs == [2]          # no room for a fresh one
+    window.on_resend(4)                                  # Resend: H+1, the sync was read
+    window.on_ok()
+    assert window.read == 3 and window.inflight_bytes == 0 and window.cursor == 4
+    assert numbers(window.fill()) == [4, 5]
+    assert window.sync() == BARRIER_LINE                 # still no room for a fresh one
+    window.on_resend(6)
+    assert numbers(window.sync()) == [6] and window.line_m105[6]      # now: it will run
+    window.on_ok(temperatures=True)                      # 6 ran: all before it answered
+    assert window.answered == window.sent_count and window.known_number == 6
+    assert numbers(window.fill()) == [7]                 # the no-op
+    assert Window(job, checks_numbers=False).reserve == 17   # Klipper: only fresh M105s
+    klipper = Window(job, rx_buffer_size=4096, checks_numbers=False)
+    klipper.fill()
+    assert numbers(klipper.sync()) == [7]
+
+
+def test_without_a_proof_the_end_asks_with_a_fresh_m105():
+    window = Window(["G1 X1"], rx_buffer_size=4096)
+    window.fill()
+    window.on_ok()
+    window.on_ok()                                       # a plain ok for the no-op (an
+    assert window.finish_step() == SYNC_DUE              # echo... or a lost ok T:): no proof
+    assert numbers(window.sync()) == [4]
+    assert window.finish_step() == SENDING
+    window.on_ok(temperatures=True)
+    assert window.finish_step() == FINISHED
+    repeat = Window(["G1 X1"], rx_buffer_size=4096)
+    repeat.fill()
+    repeat.on_resend(4)                                  # Resend: H+1 after the no-op
+    assert repeat.finish_step() == FINISHED
+    assert Window([]).finish_step() == FINISHED
+
+
+def test_rrf_requests_count_as_answers_and_repetier_skips_answer_the_sync():
+    rrf = Window([f"G1 X{i}" for i in range(1, 6)], rx_buffer_size=4096, resend_has_ok=False)
+    rrf.fill()                                           # 2..6 and the no-op 7
+    rrf.on_ok()
+    for _ in range(5):                                   # 3 damaged; 4..7 echo: rs 3, no ok
+        rrf.on_resend(3)
+    assert rrf.unanswered == 0 and rrf.resends == 1 and rrf.cursor == 3
+    repetier = Window(["G1 X1"], rx_buffer_size=28)
+    assert numbers(repetier.fill()) == [2]
+    assert repetier.sync() == BARRIER_LINE               # no room for a fresh M105 (17 B)
+    repetier.on_skip(1)                                  # skip 1: the sync was read
+    repetier.on_ok()
+    assert repetier.read == 2 and repetier.inflight_bytes == 0 and repetier.accepted_since == 0
 
 
 def test_ping_pong_sends_one_job_line_at_a_time():
     window = Window(["G28", "G1 X1", "G1 X2"], ping_pong=True, rx_buffer_size=4096)
-    assert fill(window) == [1]
-    window.probe_sent(PROBE_BYTES)                       # a probe does not hold the job
+    assert numbers(window.fill()) == [2]
+    assert numbers(window.sync()) == [3]                 # a probe does not hold the job
     window.on_ok()
-    assert window.confirmed == 1 and fill(window) == [2]
+    assert window.confirmed == 1 and numbers(window.fill()) == [4]
     assert window.blocking == 0
 
 
-def test_blocking_commands_are_counted_in_flight():
+def test_blocking_commands_are_counted_until_answered():
     window = Window(["G28", "M109 S200", "G1 X1"], rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3, 4]
-    assert window.blocking == 2 and not window.probe_fits()
+    assert numbers(window.fill()) == [2, 3, 4, 5]
+    assert window.blocking == 2 and not window.sync_fits()
     window.on_ok()
     window.on_ok()
-    assert window.blocking == 0 and window.inflight_job == 2
-
-
-def test_resend_rewinds_and_the_echoes_of_lines_on_the_wire_are_not_served_again():
-    """Lines 1..5 and the end's no-op (6) sent; line 3 arrives damaged. The printer
-    answers ok, ok, Resend: 3 + ok, then, for 4, 5 and 6 (already on the wire),
-    Resend: 3 + ok each."""
-    commands = ["G1 X1", "G1 X2", "G1 X3", "G1 X4", "G1 X5"]
-    window = Window(commands, rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3, 4, 5, 6]
-    assert window.commands[5] == END_NOOP == "M105" and window.job_total == 5
-    window.on_ok()
-    window.on_ok()
-    window.on_resend(3)
-    assert window.cursor == 3 and window.confirmed == 2 and window.resends == 1
-    window.on_ok()
-    for _ in range(3):                                  # the echoes
-        window.on_resend(3)
-        window.on_ok()
-    assert window.resends == 1 and window.cursor == 3 and not window.inflight
-    assert window.inflight_bytes == 0 and window.confirmed == 2
-    assert fill(window) == [3, 4, 5, 6]
-    for _ in range(4):
-        window.on_ok()
-    assert window.confirmed == 5                        # the no-op is not a job line
-    # the echoes left doubt: the no-op goes once more (never a job line), and
-    # Resend: 7 proves the end
-    assert window.finish_step() == SYNC_DUE
-    window.sent(6, wire_bytes(6, END_NOOP), SYNC)
-    assert not window.doubt and window.finish_step() == SENDING
-    window.on_resend(7)
-    window.on_ok()
-    assert window.all_accepted and window.finish_step() == FINISHED
-
-
-def test_a_firmware_that_skips_line_numbers_proves_the_end_with_the_no_ops_answer():
-    """Klipper runs the repeated no-op (M105) instead of refusing it: its ok T:
-    answers the sync, and nothing of the job ran twice."""
-    window = Window(["G1 X1"], rx_buffer_size=4096)
-    assert fill(window) == [1, 2]
-    window.probe_sent(PROBE_BYTES)
-    window.on_ok()                                      # line 1
-    window.on_ok(temperatures=True)                     # the no-op's ok T:
-    window.on_ok()                                      # a plain ok for the probe: doubt
-    assert window.doubt and window.finish_step() == SYNC_DUE
-    window.sent(2, wire_bytes(2, END_NOOP), SYNC)
-    window.on_ok(temperatures=True)
-    assert window.all_accepted and window.finish_step() == FINISHED
+    assert window.blocking == 0 and window.unanswered == 2
 
 
 def test_resend_for_a_line_never_sent_and_a_resend_loop_end_the_job():
     window = Window(["G1 X1", "G1 X2", "G1 X3"], ping_pong=True, max_resend_repeats=3)
-    fill(window)
-    with pytest.raises(WindowError, match="asked for line 3, but lines 1...1 were sent"):
-        window.on_resend(3)
+    window.fill()
+    with pytest.raises(WindowError, match="asked for line 4, but lines 1...2 were sent"):
+        window.on_resend(4)
     with pytest.raises(WindowError, match="asked for line 0"):
         window.on_resend(0)
     window.on_ok()
-    # line 2 never gets through: whatever is sent, the printer answers Resend: 2 and ok
     sent = []
-    with pytest.raises(WindowError, match="resend loop: the printer asked for line 2 3 times"):
-        for _ in range(10):
-            for number in fill(window):
+    with pytest.raises(WindowError, match="resend loop: the printer asked for line 3 3 times"):
+        for _ in range(10):          # line 3 never gets through: Resend: 3 and ok
+            for number in numbers(window.fill() or b""):
                 sent.append(number)
-                window.on_resend(2)
+                window.on_resend(3)
                 window.on_ok()
-    assert 3 <= sent.count(2) and len(sent) <= 2 * 3
+    assert 3 <= sent.count(3) and len(sent) <= 2 * 3
 
 
-def test_a_second_request_for_a_resent_line_is_served_at_once():
-    window = Window(["G1 X1", "G1 X2", "G1 X3"], ping_pong=True)
-    fill(window)
-    window.on_ok()
-    assert fill(window) == [2]
-    window.on_resend(2)                                 # damaged: no echoes owed
-    window.on_ok()
-    assert fill(window) == [2]
-    window.on_resend(2)                                 # damaged again: a new request
-    window.on_ok()
-    assert window.confirmed == 1 and fill(window) == [2]
+def test_a_request_for_the_barrier_during_a_job_means_a_reset():
+    window = Window(["G1 X1", "G1 X2"], rx_buffer_size=4096)
+    window.fill()
+    assert window.lost_its_place(1) and not window.lost_its_place(2)
 
 
-def test_a_request_for_line_1_after_lines_were_answered_means_a_reset():
-    window = Window(["G1 X1", "G1 X2", "G1 X3"], rx_buffer_size=4096)
-    fill(window)
-    assert window.lost_its_place(1) is False            # line 1 may be damaged
-    window.on_ok()
-    assert window.lost_its_place(1) is False            # line 1 taken, line 2 damaged
-    window.on_ok()
-    assert window.lost_its_place(1) and not window.lost_its_place(3)
+class MarlinModel:
+    """A Marlin, slow and obvious, for the window to talk to: the bytes on the wire,
+    an RX buffer, a command queue of BUFSIZE read only when it has room, the line
+    checks, refusals answered as they are read, oks when a command has run."""
+
+    def __init__(self, rng, *, bufsize=4, damage=0.0, drop=0.0, ok_after_resend=True,
+                 advanced_ok=False):
+        self.rng, self.bufsize, self.damage, self.drop = rng, bufsize, damage, drop
+        self.ok_after_resend, self.advanced_ok = ok_after_resend, advanced_ok
+        self.wire, self.rx, self.queue, self.out, self.ran = bytearray(), bytearray(), [], [], []
+        self.last = 1                                   # the barrier was taken
+
+    def _answer(self, line):
+        if line.startswith("ok") and self.rng.random() < self.drop:
+            return
+        self.out.append(line)
+
+    def events(self):
+        can = []
+        if self.wire:
+            can.append(self.arrive)
+        if b"\n" in self.rx and len(self.queue) < self.bufsize:
+            can.append(self.read)
+        if self.queue:
+            can.append(self.execute)
+        return can
+
+    def arrive(self):
+        n = self.rng.randint(1, 20)
+        self.rx += self.wire[:n]
+        del self.wire[:n]
+
+    def read(self):
+        end = self.rx.index(b"\n")
+        text = self.rx[:end].decode()
+        del self.rx[:end + 1]
+        line = protocol.parse_numbered_line(text)
+        if self.rng.random() < self.damage or line.number != self.last + 1:
+            self.out += [f"Error:refused, Last Line: {self.last}", f"Resend: {self.last + 1}"]
+            if self.ok_after_resend:
+                self._answer("ok")
+            return
+        self.last = line.number
+        self.queue.append((line.number, line.command))
+
+    def execute(self):
+        number, command = self.queue.pop(0)
+        self.ran.append((number, command))
+        if command == "M105":
+            self._answer("ok T:20.0 /0.0 B:20.0 /0.0")
+        elif self.advanced_ok:
+            self._answer(f"ok N{number} P15 B{self.bufsize - len(self.queue)}")
+        else:
+            self._answer("ok")
 
 
-def test_lost_ok_is_healed_by_the_probe_answer():
-    """Window mode without ADVANCED_OK: the ok of line 1 is lost; M105's ok T: answers
-    everything sent before it, and the count of oks is right again."""
-    window = Window(["G1 X1", "G1 X2", "G1 X3", "G1 X4"], rx_buffer_size=4096)
-    for number in range(1, 5):                          # the job, not yet the end's no-op
-        window.sent_next(wire_bytes(number, window.commands[number - 1]))
-    window.probe_sent(PROBE_BYTES)
-    window.on_ok()                                      # line 2's ok (1's was lost)
-    window.on_ok()                                      # line 3's
-    window.on_ok()                                      # line 4's
-    assert len(window.inflight) == 2 and window.probes_out == 1
-    window.on_ok(temperatures=True)                     # the probe's ok T:...
-    assert not window.inflight and window.inflight_bytes == 0 and window.probes_out == 0
-    assert window.confirmed == 4 and window.doubt
-    assert fill(window) == [5]                          # the no-op
-    window.on_ok(temperatures=True)
-    assert window.finish_step() == SYNC_DUE             # in doubt: proven by the printer
+def drive(window, printer, rng, rx_buffer_size):
+    """The host's loop against the model, one event at a time; checks after each that
+    the window's bound covers what the model really holds unread."""
+    steps = 0
+    while window.finish_step() != FINISHED:
+        steps += 1
+        assert steps < 200_000, "no progress"
+        printer.wire += window.fill()
+        if window.finish_step() == SYNC_DUE:
+            printer.wire += window.sync() or b""
+        can = printer.events() + ([None] if printer.out else [])
+        if not can:                                     # quiet: ask where it is
+            data = window.sync()
+            if data is None:                            # the host's timeout step
+                data = window.sync(force=True) or window.force_next()
+            printer.wire += data
+            continue
+        event = rng.choice(can)
+        if event is not None:
+            event()
+        else:
+            reply = protocol.parse_reply(printer.out.pop(0))
+            if reply.kind == protocol.OK:
+                window.on_ok(reply.line_number, bool(reply.temperatures),
+                             reply.planner_free, reply.buffer_free)
+            elif reply.kind == protocol.RESEND:
+                assert not window.lost_its_place(reply.line_number)
+                window.on_resend(reply.line_number)
+        unread = len(printer.wire) + len(printer.rx)
+        assert unread <= window.inflight_bytes <= rx_buffer_size + 17, (unread, steps)
+        assert len(printer.rx) <= rx_buffer_size        # never an overrun
 
 
-def test_advanced_ok_answers_every_line_up_to_its_number():
-    window = Window([f"G1 X{i}" for i in range(1, 6)], rx_buffer_size=4096, advanced_ok=True)
-    fill(window)
-    window.on_ok(line_number=3)                         # the oks of 1 and 2 were lost
-    assert window.confirmed == 3 and [e.number for e in window.inflight] == [4, 5, 6]
-    assert window.oks_since_rewind == 3                 # it counts as the three oks
-    assert not window.doubt
-    window.on_ok(line_number=6)                         # the end's no-op
-    assert window.confirmed == 5 and window.finish_step() == FINISHED
-
-
-def test_a_plain_ok_for_a_probe_means_the_count_slipped():
-    window = Window(["G28"], rx_buffer_size=4096)
-    window.probe_sent(PROBE_BYTES)
-    window.on_ok()
-    assert window.doubt and window.probes_out == 0
-    window.on_ok()                                      # an ok for nothing in flight
-    assert not window.inflight
-
-
-def test_sync_probe_is_due_every_n_lines_without_advanced_ok():
-    window = Window([f"G1 X{i}" for i in range(1, 10)], rx_buffer_size=4096,
-                    sync_probe_lines=3)
-    due = [window.sent_next(20) for _ in range(3)]
-    assert due == [False, False, True]
-    window.probe_sent(PROBE_BYTES)
-    assert [window.sent_next(20) for _ in range(3)] == [False, False, False]  # one is out
-    assert not Window(["G28"] * 3, advanced_ok=True, sync_probe_lines=1).sent_next(10)
-    assert not Window(["G28"] * 3, ping_pong=True, sync_probe_lines=1).sent_next(10)
-
-
-def test_the_last_line_sent_is_the_no_op_and_an_empty_job_ends_at_once():
-    window = Window(["G28", "G1 X1"], rx_buffer_size=4096)
-    assert fill(window) == [1, 2, 3] and window.inflight[-1].is_m105
-    assert window.total == 3 and window.job_total == 2
-    assert Window([]).finish_step() == FINISHED and Window([]).total == 0
+@pytest.mark.parametrize("seed", range(12))
+def test_the_window_never_counts_less_in_the_rx_buffer_than_is_there(seed):
+    """Damaged lines, lost oks, refusals that overtake queued oks, ok after a resend
+    or not, ADVANCED_OK or not: at every step the window's count of bytes that may
+    be unread covers the model's, and the job runs exactly once, in order, with only
+    whole M105 probes beside it."""
+    rng = random.Random(seed)
+    job = [f"G1 X{i % 97} Y{i % 13}" if i % 37 else "M105" for i in range(1, 400)]
+    kinds = dict(ok_after_resend=seed % 3 != 2, advanced_ok=seed % 4 == 3)
+    printer = MarlinModel(rng, bufsize=1 + seed % 4, damage=0.03, drop=0.02, **kinds)
+    window = Window(job, rx_buffer_size=96, sync_probe_lines=20, advanced_ok=kinds["advanced_ok"],
+                    resend_has_ok=kinds["ok_after_resend"])
+    drive(window, printer, rng, 96)
+    ran_job = [command for number, command in printer.ran if window.line_job[number] >= 0]
+    assert ran_job == job
+    assert all(command == "M105" for number, command in printer.ran
+               if window.line_job[number] < 0)
+    assert [number for number, _ in printer.ran] == list(range(2, len(printer.ran) + 2))
 
 
 # ------------------------------------------------------------------ silence
 def window_with(*commands):
     window = Window(list(commands), rx_buffer_size=4096)
-    fill(window)
+    window.fill()
     return window
 
 
@@ -507,10 +646,10 @@ def test_stall_probe_after_twenty_ok_gaps_doubling_until_an_ok():
 def test_a_blocking_wait_gets_one_probe_and_the_long_limit():
     silence = Silence(10.0, 1800.0, now=0.0)
     window = window_with("M109 S200")
-    assert not window.probe_fits()
+    assert not window.sync_fits()
     assert silence.deadline(window) == pytest.approx(10.0)
     assert silence.on_quiet(10.0, window) == WAIT_PROBE
-    window.probe_sent(PROBE_BYTES)
+    window.sync()
     assert silence.deadline(window) == pytest.approx(1800.0)
     assert silence.on_quiet(1000.0, window) is None
     silence.heard(1000.0, proves=False)                 # an autoreport proves nothing

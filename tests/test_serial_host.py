@@ -376,11 +376,13 @@ def test_an_unknown_error_without_a_resend_is_counted_not_fatal():
 
 
 def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
+    hung = {"now": False}
+
     def answer(line):
-        parsed = protocol.parse_numbered_line(line)
-        if (parsed.number or 0) >= 4 or (line == "M105" and len(firmware.accepted) >= 3):
-            return []                       # the board hangs after line 3
-        return None
+        # The board hangs when the job's fourth line (number 5: line 1 is the
+        # barrier) arrives: nothing is answered from then on.
+        hung["now"] = hung["now"] or protocol.parse_numbered_line(line).number == 5
+        return [] if hung["now"] else None
 
     firmware = ScriptedMarlin(answer)
     settings = replace(FAST, mode="ping-pong", response_timeout_s=0.3)
@@ -395,27 +397,27 @@ def test_real_silence_is_probed_then_the_last_line_resent_then_fails():
     assert result.state == FAILED and "stopped answering" in result.message
     assert result.timeouts == 3
     assert elapsed < 3.0
-    after = firmware.received[firmware.received.index(protocol.format_line(4, "G1 X4")) + 1:]
-    assert "M105" in after                                   # probed
-    assert after.count("M105") >= 2                          # then probed again
-    assert protocol.format_line(4, "G1 X4") not in after     # no job line twice
+    after = firmware.received[firmware.received.index(protocol.format_line(5, "G1 X4")) + 1:]
     commands = [protocol.parse_numbered_line(line).command for line in after]
+    assert commands.count("M105") >= 2                       # probed, then probed again
+    assert protocol.format_line(5, "G1 X4") not in after     # no job line twice
     assert "M104 S0" in commands and "M84" in commands      # safe stop was attempted
-    assert all(line.startswith("N") for line in after if "M104" in line or "M84" in line)
+    # every line after the job began was numbered and checksummed, probes included
+    assert all(protocol.parse_numbered_line(line).has_checksum for line in after)
 
 
 def test_a_resend_loop_ends_the_job_with_a_clear_message():
     def answer(line):
         parsed = protocol.parse_numbered_line(line)
-        if parsed.number == 5:
-            return ["Error:checksum mismatch, Last Line: 4", "Resend: 5", "ok"]
+        if parsed.number == 6:                   # job line 5 (line 1 is the barrier)
+            return ["Error:checksum mismatch, Last Line: 5", "Resend: 6", "ok"]
         return None
 
     firmware = ScriptedMarlin(answer)
     result = stream_through(firmware, [f"G1 X{i}" for i in range(1, 11)],
                             replace(FAST, mode="ping-pong", max_resend_repeats=6))
     assert result.state == FAILED
-    assert "resend loop" in result.message and "line 5" in result.message
+    assert "resend loop" in result.message and "line 6" in result.message
     job_lines = [c for _, c in firmware.accepted if c.startswith("G1")]
     assert job_lines == [f"G1 X{i}" for i in range(1, 5)]
     # the safe stop got through although line 5 never did: its M110 renumbers it

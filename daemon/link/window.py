@@ -195,12 +195,14 @@ class Window:
 
     @property
     def probes_out(self) -> int:
-        """M105 probes and syncs sent and not yet answered."""
+        """Probes and syncs sent and not yet read (not the job's own M105 lines)."""
         n = len(self.send_number)
         start = max(self.answered, self.read)
         out = len(self.sync_seqs) - bisect_left(self.sync_seqs, start)
-        if start < n:
-            out += sum(1 for s in range(start, n) if self.line_m105[self.send_number[s]])
+        for seq in range(start, n):
+            number = self.send_number[seq]
+            if self.line_job[number] < 0 and number != self.end_number and number != BARRIER:
+                out += 1
         return out
 
     @property
