@@ -267,13 +267,18 @@ def test_lines_are_numbered_as_they_are_sent_from_2_and_their_bytes_are_the_prot
     assert window.end_number == 31 and window.cursor == 32
 
 
-def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer_less_one_sync():
+def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer_less_one_sync_once_needed():
     commands = [f"G1 X{i % 10}" for i in range(1, 41)]
+    sizes = [wire_bytes(n, c) for n, c in enumerate(commands, 2)]
+    clean = Window(commands, rx_buffer_size=128)
+    assert clean.limit == 128                            # no answer lost yet: all of it
+    full = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 128)     # the slow way
+    assert numbers(clean.fill()) == list(range(2, 2 + full))
     window = Window(commands, rx_buffer_size=128)
+    window.keep_reserve()                                # an answer was lost: room for a sync
     assert window.limit == 128 - len(BARRIER_LINE) == 117
     sent = numbers(window.fill())
-    sizes = [wire_bytes(n, c) for n, c in enumerate(commands, 2)]
-    fit = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 117)     # the slow way
+    fit = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 117)
     in_flight = sum(sizes[:fit])
     assert sent == list(range(2, 2 + fit)) and window.inflight_bytes == in_flight
     assert in_flight + sizes[fit] > 117
@@ -299,8 +304,12 @@ def test_probes_are_numbered_lines_that_wait_for_room_like_any_line():
     assert commands == ["G1 X1", "G1 X2", "G1 X3", "M105", "G1 X4", "G1 X5", "G1 X6", "M105",
                         "G1 X7", "M105"]                 # the last M105 is the end's no-op
     assert numbers(window.fill() or b"") == [] and window.probes == 2
-    small = Window(job, rx_buffer_size=12 + 3 * 12, sync_probe_lines=3)
-    assert numbers(small.fill()) == [2, 3, 4]            # no room left for the probe (15 B)
+    rx = sum(len(line) for line in window.lines[2:6])    # three lines and the probe (11 B)
+    small = Window(job, rx_buffer_size=rx, sync_probe_lines=3)
+    assert numbers(small.fill()) == [2, 3, 4, 5]
+    small = Window(job, rx_buffer_size=rx, sync_probe_lines=3)
+    small.keep_reserve()
+    assert numbers(small.fill()) == [2, 3, 4]            # no room left for the probe
     small.on_ok()
     small.on_ok()
     assert numbers(small.fill()) == [5, 6]               # it goes when there is
@@ -392,7 +401,12 @@ def test_advanced_ok_follows_the_printers_line_numbers_and_queue():
 
 def test_a_quiet_printer_is_asked_with_the_barrier_or_a_fresh_m105():
     job = [f"G1 X{i} Y{i}" for i in range(1, 5)]
+    brim = Window(job, rx_buffer_size=45)
+    assert numbers(brim.fill()) == [2, 3, 4]             # 3 x 15 B: the buffer to the brim
+    assert brim.sync() is None                           # no room: the timeout step forces it
+    assert numbers(brim.sync(force=True)) == [5] and brim.limit == 45 - 11
     window = Window(job, rx_buffer_size=46)
+    window.keep_reserve()                                # an answer is known to be lost
     assert numbers(window.fill()) == [2, 3]              # 2 x 15 B; a third would not fit 35
     assert window.sync_fits()                            # both oks are lost
     data = window.sync()
@@ -438,6 +452,7 @@ def test_rrf_requests_count_as_answers_and_repetier_skips_answer_the_sync():
         rrf.on_resend(3)
     assert rrf.unanswered == 0 and rrf.resends == 1 and rrf.cursor == 3
     repetier = Window(["G1 X1"], rx_buffer_size=28)
+    repetier.keep_reserve()
     assert numbers(repetier.fill()) == [2]
     assert repetier.sync() == BARRIER_LINE               # no room for a fresh M105 (17 B)
     repetier.on_skip(1)                                  # skip 1: the sync was read

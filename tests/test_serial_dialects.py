@@ -16,7 +16,7 @@ from daemon.link.host import DONE, FAILED
 from daemon.link.virtual_printer import PrinterOptions
 from sliced_job import MIN_COMMANDS, job_commands, make_sliced_job
 from test_serial_host import rig  # noqa: F401  (the fixture)
-from test_serial_lossless import print_json, start_virtual_printer, stop
+from test_serial_lossless import executed, print_json, start_virtual_printer, stop
 
 NAMES = sorted(DIALECTS)
 
@@ -85,13 +85,6 @@ def test_the_host_recognises_the_firmware_and_a_halt_in_its_words_fails_the_job(
     assert result.lines <= 200
 
 
-def numbered_commands(log_text: str) -> list[str]:
-    """Numbered commands run, without M110 N0 and the host's end-of-job no-op (M105;
-    the sliced job has no M105 of its own)."""
-    return [command for number, _, command in (e.partition(" ") for e in log_text.splitlines())
-            if number.startswith("N") and number != "N0" and command != "M105"]
-
-
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("name", NAMES)
 def test_a_sliced_job_through_faults_arrives_exactly_in_every_dialect(sliced_job, tmp_path,
@@ -102,7 +95,8 @@ def test_a_sliced_job_through_faults_arrives_exactly_in_every_dialect(sliced_job
     log = tmp_path / "accepted.log"
     # Klipper's pty is a local pipe that neither damages bytes nor loses answers, and
     # Klipper checks no checksum: a damaged line would run damaged whatever the host
-    # did, so its run is clean. Every other dialect gets 1 % damaged lines, 0.5 % lost oks.
+    # did, so its run is clean. Every other dialect gets 1 % damaged lines (probes
+    # among them), 0.5 % lost oks.
     faults = [] if name == "klipper" else ["--corrupt-rate", "0.01", "--drop-ok-rate", "0.005"]
     printer, port = start_virtual_printer("--firmware", name, "--time-scale", "0",
                                           "--seed", "7", *faults, "--log", str(log))
@@ -113,7 +107,9 @@ def test_a_sliced_job_through_faults_arrives_exactly_in_every_dialect(sliced_job
     assert record["result"] == DONE and record["lines"] == len(commands), record
     if faults:
         assert record["resends"] > 50
-    assert numbered_commands(log.read_text()) == commands
+    # the job exactly, beside it only whole M105 probes, nothing damaged ran
+    assert executed(log) == commands
+    assert record["probes"] > 0
 
 
 @pytest.mark.timeout(60)

@@ -53,11 +53,17 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 def executed(log: Path) -> list[str]:
-    """Numbered commands the printer ran, but M110 N0 and the host's end-of-job no-op
-    (a numbered M105; the jobs here have no M105 of their own)."""
-    return [command for number, _, command in (e.partition(" ") for e in
-                                               log.read_text().splitlines())
-            if number.startswith("N") and number != "N0" and command != "M105"]
+    """The job's commands as the printer ran them, checked for what else ran: from
+    the job's ``M110 N0`` on, every command was numbered, each number ran once and
+    in order (1 is the host's barrier). Without the ``M105`` lines (the host's
+    probes and its end-of-job no-op; the jobs here have none of their own) it must
+    equal the job, so any other command, a damaged probe among them, fails it."""
+    entries = log.read_text().splitlines()
+    start = max(i for i, e in enumerate(entries) if e == "N0 M110 N0") + 1
+    numbered = [e.partition(" ") for e in entries[start:]]
+    assert all(n.startswith("N") for n, _, _ in numbered), "an unnumbered command ran"
+    assert [int(n[1:]) for n, _, _ in numbered] == list(range(1, len(numbered) + 1))
+    return [command for _, _, command in numbered if command != "M105"]
 
 
 def print_json(gcode: Path, port: str, timeout_s: float, *extra: str) -> dict:

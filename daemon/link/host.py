@@ -165,21 +165,27 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
     else:
         name, lines = "job", list(job)
     commands = []
+    append = commands.append
+    longest = MAX_LINE_BYTES - 16
     for index, raw in enumerate(lines, 1):
-        command = protocol.clean_command(raw)
+        cut = raw.find(";")
+        command = (raw[:cut] if cut >= 0 else raw).strip()
         if not command:
             continue
-        if "*" in command:
-            raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
-        if len(command) + 16 > MAX_LINE_BYTES:
-            raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
-                             f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
-        try:
-            command.encode("ascii")
-        except UnicodeEncodeError:
-            raise InputError(f"{name}: line {index}: not ASCII") from None
-        commands.append(command)
+        if len(command) > longest or "*" in command or not command.isascii():
+            _refuse(name, index, command)
+        append(command)
     return commands
+
+
+def _refuse(name: str, index: int, command: str) -> None:
+    """Why a command cannot be sent: one line naming the file and the line."""
+    if "*" in command:
+        raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
+    if len(command) + 16 > MAX_LINE_BYTES:
+        raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
+                         f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
+    raise InputError(f"{name}: line {index}: not ASCII")
 
 
 _PTY_MAJORS = range(136, 144)      # Unix98 pseudo-terminal slaves (/dev/pts/N)
@@ -219,6 +225,7 @@ class PrintHost:
         self._pause_req = False
         self._cancel_req = False
         self._controls = False          # a control call came: the loop looks at them
+        self.pace_reads = True          # on a paced link, wake once for two lines (see _run)
         self._fd = -1
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
@@ -436,8 +443,10 @@ class PrintHost:
                 caps[reply.message] = bool(reply.enabled)
 
     # ------------------------------------------------------------- the job
-    def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False) -> None:
+    def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False,
+                            total: int | None = None) -> None:
         s = self.settings
+        self._job_total = len(commands) if total is None else total
         # What the recognised firmware does (an unknown one is taken for a Marlin):
         # whether an ok follows a resend request, whether it checks line numbers.
         known = dialects.DIALECTS.get(self.info.dialect or "") if self.info else None
@@ -458,7 +467,7 @@ class PrintHost:
     def _progress_locked(self) -> Progress:
         elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
         w = self._window
-        done, total = w.confirmed, w.job_total
+        done, total = w.confirmed, self._job_total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
@@ -468,7 +477,7 @@ class PrintHost:
                ) -> PrintResult:
         commands = load_job(job)
         with self._lock:
-            self._reset_job_counters(commands)
+            self._reset_job_counters([], total=len(commands))   # its window: once connected
         if self._ser is None:
             try:
                 self.connect()
@@ -502,11 +511,25 @@ class PrintHost:
 
     def _run(self, progress_callback) -> None:
         """The streaming loop: fill the window, wait for the printer, hand over what
-        it said; until the window is finished or a :class:`_Stop`."""
+        it said; until the window is finished or a :class:`_Stop`.
+
+        On a paced link (:meth:`_paced`) the loop also keeps a model of the wire:
+        when each line's last byte reaches the printer at the baud rate. While
+        three or more lines are on their way it sleeps until only the last one is
+        left to go, then takes every ok that came at once and refills the window
+        in one write: one wake-up for two lines, and the wire still busy with the
+        last line meanwhile. An ok that comes before its line could have arrived
+        means the link is faster than its baud (a USB board ignores the rate):
+        the loop then wakes for every answer again, for the rest of the job.
+        """
         w, silence = self._window, self._silence
         interval = self.settings.progress_interval_s
         callback_due = time.monotonic()
         buf = self._rxbuf
+        byte_s = 10.0 / self.baud if self.baud and self.pace_reads and self._paced() else 0.0
+        answer_s = 3 * byte_s + 0.0002                  # an "ok" coming back
+        arrive: list[float] = []                        # when each send reaches the printer
+        wire_free = 0.0
         while True:
             if self._controls:
                 self._check_controls()
@@ -517,6 +540,12 @@ class PrintHost:
             if self._finished():
                 return
             now = time.monotonic()
+            if byte_s and len(arrive) < w.sent_count:
+                cum, t = w.cum_bytes, max(wire_free, now)
+                for seq in range(len(arrive), w.sent_count):
+                    t += (cum[seq + 1] - cum[seq]) * byte_s
+                    arrive.append(t)
+                wire_free = t
             deadline = silence.deadline(w)
             if progress_callback is not None:
                 if now >= callback_due:
@@ -524,6 +553,17 @@ class PrintHost:
                     progress_callback(self.progress)
                 deadline = callback_due if deadline is None else min(deadline, callback_due)
             if b"\n" not in buf:
+                if byte_s and w.unread >= 3:
+                    # until only the last line is left to go; a printer that answers
+                    # late (its own wake-ups) still leaves that line's time
+                    n = w.sent_count
+                    last_s = (w.cum_bytes[n] - w.cum_bytes[n - 1]) * byte_s
+                    wake = max(arrive[n - 2] + answer_s, now + 0.8 * last_s)
+                    if deadline is not None and deadline < wake:
+                        wake = deadline
+                    if wake > now + 0.0005:
+                        self._doze(wake - now)
+                        now = time.monotonic()
                 timeout = None if deadline is None else max(0.0, deadline - now)
                 if not self._receive(timeout):
                     if deadline is not None and time.monotonic() >= deadline:
@@ -539,21 +579,33 @@ class PrintHost:
                 if raw == b"ok" or raw == b"ok\r":
                     w.on_plain_ok()
                     silence.heard(now, ok=True)
+                    if byte_s and w.answered and now + 0.005 < arrive[w.answered - 1]:
+                        byte_s = 0.0                    # faster than the baud: not paced
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+
+    def _doze(self, seconds: float) -> None:
+        """Sleep, woken early only by a control call (not by the printer's bytes)."""
+        try:
+            ready, _, _ = select.select([self._wake_r], [], [], seconds)
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if ready:
+            os.read(self._wake_r, 512)
+            self._controls = True
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
         w = self._window
         if stop is None:
-            state, message = DONE, f"printed {w.job_total} lines in {seconds:.1f} s"
-            lines = w.job_total
+            state, message = DONE, f"printed {self._job_total} lines in {seconds:.1f} s"
+            lines = self._job_total
         else:
             state, message = stop.state, stop.message
             lines = w.confirmed
         utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
             if self.baud and self._paced() else None
-        return PrintResult(state, message, lines, w.job_total, self._bytes_written,
+        return PrintResult(state, message, lines, self._job_total, self._bytes_written,
                            seconds, w.resends, self._timeouts, w.probes,
                            lines / seconds, utilization, self.baud, self.mode,
                            bool(stop and stop.link_lost), self._printer_errors)

@@ -57,8 +57,10 @@ a resend request or a skip), the next ``ok T:`` is from an M105 numbered above
 by itself after a lost ``ok T:``.
 
 Room: ping-pong sends a job line when no job line is unread; window mode
-while the bytes that may be in the RX buffer fit ``rx_buffer_size`` minus one
-sync line (so a sync always fits). ``Resend: n`` moves the cursor back to
+while the bytes that may be in the RX buffer fit ``rx_buffer_size``, minus one
+sync line once an answer is known to have been lost or a sync was needed (then
+a sync always fits; on a clean link the whole buffer is used: three lines of
+a sliced job instead of two). ``Resend: n`` moves the cursor back to
 ``n``; repeats of a request caused by lines already on the wire are counted
 (the answers still due from before the rewind) and ignored.
 
@@ -90,6 +92,7 @@ SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
 _PROBE_BYTES = PROBE.encode("ascii")
 _PROBE_XOR = protocol.xor_of(_PROBE_BYTES)
 _MAX_FRESH_BYTES = 17      # N<6 digits> M105*<3 digits>\n: a fresh probe fits this
+_CHUNK = 512               # plan lines formatted ahead at once
 
 
 class WindowError(Exception):
@@ -110,9 +113,10 @@ class Window:
                  resend_has_ok: bool = True, checks_numbers: bool = True) -> None:
         self.job = list(commands)
         self.job_total = len(self.job)
-        self._job_bytes = [c.encode("ascii") for c in self.job]
+        # Encoded and checksummed once, each in one pass.
+        self._job_bytes = "\n".join(self.job).encode("ascii").split(b"\n") if self.job else []
         self._job_xor = protocol.xor_each(self._job_bytes)
-        codes = [c.split(None, 1)[0].upper() for c in self.job]
+        codes = [c.partition(" ")[0].upper() for c in self.job]
         self._job_blocking = [code in blocking_codes for code in codes]
         self._job_m105 = [code == PROBE for code in codes]
         self.ping_pong = ping_pong
@@ -122,9 +126,10 @@ class Window:
         self.max_resend_repeats = max_resend_repeats
         self.resend_has_ok = resend_has_ok
         self.checks_numbers = checks_numbers
-        # The sync a quiet printer is asked with, and the room kept for it.
+        # The sync a quiet printer is asked with, and the room kept for it once an
+        # answer is known to have been lost (until then the whole buffer is used).
         self.reserve = len(BARRIER_LINE) if checks_numbers else _MAX_FRESH_BYTES
-        self.limit = rx_buffer_size - self.reserve
+        self.limit = rx_buffer_size
         # The history, by number (0: M110 N0 and 1: the barrier, both sent before the job).
         self.lines: list[bytes] = [b"", BARRIER_LINE]
         self.line_job: list[int] = [-1, -1]          # job line index, -1 for a probe
@@ -135,9 +140,7 @@ class Window:
         self.m105_numbers: list[int] = []            # the job's M105 lines, ascending
         self.highest_sent = BARRIER
         self.cursor = BARRIER + 1
-        self.next_job = 0
         self.end_number: int | None = None
-        self.since_probe = 0
         # The sends, in order: number, and running sums of bytes and blocking lines.
         self.send_number: list[int] = []
         self.cum_bytes: list[int] = [0]
@@ -164,6 +167,24 @@ class Window:
         self.all_accepted = False
         self.resends = 0
         self.probes = 0
+        # The plan: the job's lines (their index), a probe (-1) after every
+        # probe_every of them, the end's no-op (-2); numbered and formatted ahead in
+        # chunks, as if sent in a row (a sync given a number in between re-formats
+        # the chunk from there).
+        every = self.probe_every
+        if every:
+            plan = []
+            for start in range(0, self.job_total, every):
+                plan.extend(range(start, min(start + every, self.job_total)))
+                plan.append(-1)
+            if plan and plan[-1] == -1:
+                plan.pop()
+        else:
+            plan = list(range(self.job_total))
+        plan.append(-2)
+        self._plan = plan if self.job else []
+        self._plan_pos = 0
+        self._chunk_start, self._chunk_first, self._chunk = 0, -1, []
         if not self.job:
             self.end_number = BARRIER
             self.all_accepted = True
@@ -219,52 +240,66 @@ class Window:
             return True            # a line larger than the window still goes alone
         return self.cum_bytes[-1] - self.cum_bytes[start] + nbytes <= self.limit
 
-    def _number(self, job_index: int) -> bytes:
-        """Give the next number to job line ``job_index`` (-1: a probe); its bytes."""
+    def _number(self, job_index: int, data: bytes | None = None) -> bytes:
+        """Give the next number to job line ``job_index`` (-1: a probe, -2: the end's
+        no-op); its bytes (``data`` when already formatted for that number)."""
         number = self.highest_sent + 1
         if job_index >= 0:
-            body, xor = self._job_bytes[job_index], self._job_xor[job_index]
             blocking, m105 = self._job_blocking[job_index], self._job_m105[job_index]
         else:
-            body, xor, blocking, m105 = _PROBE_BYTES, _PROBE_XOR, False, True
-        head = b"N%d " % number
-        data = b"%s%s*%d\n" % (head, body, protocol.xor_of(head) ^ xor)
+            blocking, m105 = False, True
+        if data is None:
+            head = b"N%d " % number
+            body, xor = (self._job_bytes[job_index], self._job_xor[job_index]) \
+                if job_index >= 0 else (_PROBE_BYTES, _PROBE_XOR)
+            data = b"%s%s*%d\n" % (head, body, protocol.xor_of(head) ^ xor)
         self.highest_sent = number
         self.top_resends = 0
         self.lines.append(data)
-        self.line_job.append(job_index)
+        self.line_job.append(job_index if job_index >= 0 else -1)
         self.line_blocking.append(blocking)
         self.line_m105.append(m105)
         self.first_seq.append(-1)
         self.job_upto.append(self.job_upto[-1] + (job_index >= 0))
         if m105:
             self.m105_numbers.append(number)
+        if job_index == -2:
+            self.end_number = number
         return data
 
+    def _format_chunk(self) -> None:
+        """Number and format the next plan items as if sent in a row from the next
+        number: the commands' checksums were computed once, the numbers' are
+        computed here for the whole chunk at once."""
+        start = self._plan_pos
+        items = self._plan[start:start + _CHUNK]
+        first = self.highest_sent + 1
+        heads = [b"N%d " % n for n in range(first, first + len(items))]
+        job_bytes, job_xor = self._job_bytes, self._job_xor
+        bodies = [job_bytes[j] if j >= 0 else _PROBE_BYTES for j in items]
+        xors = [job_xor[j] if j >= 0 else _PROBE_XOR for j in items]
+        self._chunk = [b"%s%s*%d\n" % (h, b, hx ^ bx) for h, b, hx, bx in
+                       zip(heads, bodies, protocol.xor_each(heads), xors)]
+        self._chunk_start, self._chunk_first = start, first
+
     def _fresh(self) -> bytes | None:
-        """The next line of the job (numbered now), if it fits; None when none is left
-        or there is no room."""
-        if self.end_number is not None:
+        """The next line of the plan (numbered now), if it fits; None when none is
+        left or there is no room."""
+        pos = self._plan_pos
+        if pos >= len(self._plan):
             return None
-        if self.probe_every and self.since_probe >= self.probe_every and \
-                self.next_job < self.job_total:
-            if not self._fits(_MAX_FRESH_BYTES):
-                return None
-            self.since_probe = 0
+        k = pos - self._chunk_start
+        if k >= len(self._chunk) or self._chunk_first + k != self.highest_sent + 1:
+            self._format_chunk()
+            k = 0
+        data = self._chunk[k]
+        if not self._fits(len(data)):
+            return None
+        self._plan_pos = pos + 1
+        item = self._plan[pos]
+        if item == -1:
             self.probes += 1
-            return self._number(-1)
-        if self.next_job < self.job_total:
-            i = self.next_job
-            if not self._fits(len(self._job_bytes[i]) + len(str(self.highest_sent + 1)) + 7):
-                return None
-            self.next_job += 1
-            self.since_probe += 1
-            return self._number(i)
-        if not self._fits(_MAX_FRESH_BYTES):
-            return None
-        data = self._number(-1)
-        self.end_number = self.highest_sent
-        return data
+        return self._number(item, data)
 
     def _record(self, number: int, nbytes: int, sync: bool = False) -> None:
         seq = len(self.send_number)
@@ -300,12 +335,19 @@ class Window:
             out.append(data)
         return b"".join(out)
 
+    def keep_reserve(self) -> None:
+        """From now on keep room for a sync in the RX buffer: an answer was lost (or
+        the printer went quiet), so the count of oks may run behind and the window
+        may fill with lines already read; a sync that fits then says so."""
+        self.limit = self.rx_buffer_size - self.reserve
+
     def sync(self, force: bool = False) -> bytes | None:
         """A line that makes a quiet printer say where it is (see the module
         docstring), recorded as sent: a fresh M105 at the next number when it fits
         (its ok T: re-counts the answers), else, on a firmware that checks line
-        numbers, the barrier again (which fits: the window keeps room for it);
-        None when neither fits. ``force``: even when it does not fit."""
+        numbers, the barrier again (the window keeps room for it once an answer
+        was lost); None when neither fits. ``force``: even when it does not fit."""
+        self.keep_reserve()
         if self.cursor > self.highest_sent and (
                 force or self.inflight_bytes + _MAX_FRESH_BYTES <= self.rx_buffer_size):
             number = self.highest_sent + 1
@@ -371,6 +413,8 @@ class Window:
 
     def _ran(self, number: int) -> int:
         """Line ``number`` is known to have run: every line before its first copy was read."""
+        if number > self.known_number + self.accepted_since + 1:
+            self.keep_reserve()             # answers of accepted lines were lost
         self.known_number = number
         self.accepted_since = 0
         if number > self.confirmed_number:
