@@ -1,28 +1,33 @@
-"""Serial link figures: link utilization at 115200 baud, ping-pong vs window, and
-the host's CPU time per line.
+"""Serial link figures: link utilization of a paced virtual printer, window mode against
+ping-pong and a naive loop, and the host's CPU time per line, at 115200 and 250000 baud,
+on a quiet machine and beside two CPU-bound processes.
 
-    python benchmarks/bench_serial.py [--lines N] [--baud 115200] [--gcode FILE] [--busy N]
+    python benchmarks/bench_serial.py [--gcode FILE] [--lines N] [--baud B] [--busy N]
         [--advanced-ok]
 
-The printer is ``slicerd virtual-printer --baud B --time-scale 0`` in its own
-process: bytes are paced as a UART at B baud 8N1 both ways and moves take no
-time, so the wire is the only bottleneck and the figure measures the host.
-The G-code is a dense spiral of short G1 segments (0.25 mm, like a slicer's
-curved perimeters) unless ``--gcode`` names a slicer output.
+Without ``--baud``/``--busy`` it runs four configurations: 115200 and 250000 baud, each
+alone and with two CPU-bound processes that the benchmark starts itself (and says so).
 
-Figures printed:
-- link utilization = bytes written x 10 bits / (baud x seconds) per mode; the
-  anchor is the wire time of the same bytes (utilization is their ratio);
-- host CPU time per line (``time.process_time`` of the streaming process) per
-  mode, against the anchor: a naive pyserial ping-pong loop
-  (``write(line)``, ``readline()`` until ``ok``) streaming the same lines to
-  the same printer, and the ratio.
+The printer is ``slicerd virtual-printer --baud B --time-scale 0`` in its own process:
+bytes are paced as a UART at B baud 8N1 both ways and moves take no time, so the wire
+is the only bottleneck and the figure measures the host. The G-code is the first
+``--lines`` commands (3,000) of a sliced job: ``slicerd slice`` of the shared
+xyz-cube at 0.1 mm (made by the benchmark, about 30 s), or ``--gcode FILE``.
+
+Figures printed, each with the load average (``os.getloadavg``) before and after it:
+- link utilization = bytes written x 10 bits / (baud x seconds) per mode; the anchor
+  is the wire time of the same bytes (utilization is their ratio);
+- host CPU time per line = ``time.process_time`` of the streaming process over
+  ``PrintHost.stream`` (reading the file, numbering, the window, the port) / lines,
+  against the anchor: a naive pyserial ping-pong loop (``write(line)``,
+  ``readline()`` until ``ok``) streaming the same lines to the same printer, and
+  the ratio.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import os
 import signal
 import subprocess
 import sys
@@ -40,19 +45,30 @@ from daemon.link import protocol  # noqa: E402
 from daemon.link.host import PrintHost, load_job  # noqa: E402
 from daemon.link.settings import SerialSettings  # noqa: E402
 
-
-def spiral(path: Path, n_lines: int) -> None:
-    commands = ["G28", "G90", "M83", "G1 Z0.2 F3000"]
-    radius, angle = 5.0, 0.0
-    while len(commands) < n_lines:
-        angle += 0.25 / radius
-        radius += 0.0005
-        commands.append(f"G1 X{100 + radius * math.cos(angle):.3f} "
-                        f"Y{100 + radius * math.sin(angle):.3f} E0.01234 F1800")
-    path.write_text("\n".join(commands) + "\n")
-
-
+MODEL = REPO.parent / "shared" / "models" / "xyz-cube.stl"
 PRINTER_ARGS: list[str] = []      # extra virtual-printer options (--advanced-ok)
+
+
+def load() -> str:
+    return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+def sliced_job(tmp: Path, n_lines: int) -> tuple[Path, str]:
+    """The first ``n_lines`` commands of the sliced xyz-cube (comments kept in place)."""
+    full = tmp / "xyz-cube.gcode"
+    subprocess.run([sys.executable, "-m", "daemon.cli", "slice", str(MODEL), "--no-optimize",
+                    "--layer-height", "0.1", "-o", str(full)], cwd=REPO, check=True,
+                   capture_output=True, timeout=600)
+    out, kept = [], 0
+    for raw in full.read_text().splitlines():
+        out.append(raw)
+        if protocol.clean_command(raw):
+            kept += 1
+            if kept >= n_lines:
+                break
+    path = tmp / "first.gcode"
+    path.write_text("\n".join(out) + "\n")
+    return path, f"slicerd slice {MODEL.name} --no-optimize --layer-height 0.1, first {kept} commands"
 
 
 class Printer:
@@ -107,63 +123,77 @@ def run_naive(commands: list[str], baud: int) -> tuple[float, float, int]:
     return cpu, wall, sent
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--lines", type=int, default=2000)
-    parser.add_argument("--baud", type=int, default=115200)
-    parser.add_argument("--gcode", type=Path, help="stream this file instead of a spiral")
-    parser.add_argument("--advanced-ok", action="store_true",
-                        help="the printer answers ok N<n> P<n> B<n> (ADVANCED_OK)")
-    parser.add_argument("--busy", type=int, default=0, metavar="N",
-                        help="start N CPU-bound processes for the run (a loaded machine)")
-    args = parser.parse_args()
-    if args.advanced_ok:
-        PRINTER_ARGS.append("--advanced-ok")
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-            for _ in range(args.busy)]
-    if hogs:
-        print(f"load: {len(hogs)} CPU-bound processes started by this benchmark "
-              f"(pids {', '.join(str(h.pid) for h in hogs)})")
-    print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
+def configuration(gcode: Path, commands: list[str], baud: int, busy: int) -> float:
+    """One configuration: both modes and the anchor; the window mode's utilization."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(busy)]
     try:
-        return run(args)
+        extra = (f"{busy} CPU-bound processes started by this benchmark "
+                 f"(pids {', '.join(str(h.pid) for h in hogs)})") if hogs else "nothing else started"
+        print(f"\n== {baud} baud, {extra}; {load()}")
+        results = {}
+        for mode in ("window", "ping-pong"):
+            before = load()
+            result, cpu = run_host(gcode, baud, mode)
+            results[mode] = (result, cpu)
+            wire_s = result.bytes * 10 / baud
+            print(f"{mode:9s}: {result.lines} lines, {result.bytes} B in {result.seconds:.2f} s; "
+                  f"wire time of those bytes (anchor) {wire_s:.2f} s; link utilization "
+                  f"{100 * result.link_utilization:.1f} %; {result.lines_per_s:.0f} lines/s; "
+                  f"host CPU {1e6 * cpu / result.lines:.1f} us/line; "
+                  f"{before} -> {load()}")
+        before = load()
+        naive_cpu, naive_wall, naive_bytes = run_naive(commands, baud)
+        naive_util = naive_bytes * 10 / baud / naive_wall
+        print(f"anchor   : naive pyserial readline ping-pong: {naive_wall:.2f} s, link "
+              f"{100 * naive_util:.1f} %, host CPU {1e6 * naive_cpu / len(commands):.1f} "
+              f"us/line; {before} -> {load()}")
+        for mode, (result, cpu) in results.items():
+            print(f"ratio    : {mode} host CPU per line / naive = "
+                  f"{cpu / result.lines / (naive_cpu / len(commands)):.2f}; "
+                  f"link utilization / naive = {result.link_utilization / naive_util:.2f}")
+        window, cpu = results["window"]
+        per_line = 1e6 * cpu / window.lines
+        print(f"window   : link utilization {100 * window.link_utilization:.1f} % (target "
+              f">= 95 %: {'met' if window.link_utilization >= 0.95 else 'NOT met'}), host CPU "
+              f"{per_line:.1f} us/line (target <= 40: {'met' if per_line <= 40 else 'NOT met'})"
+              f"; {load()}")
+        return window.link_utilization
     finally:
         for hog in hogs:
             hog.kill()
             hog.wait()
-        print(f"load average at end: {Path('/proc/loadavg').read_text().strip()}")
 
 
-def run(args) -> int:
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--lines", type=int, default=3000,
+                        help="commands of the sliced job to stream (default 3000)")
+    parser.add_argument("--baud", type=int, help="one baud rate (default: 115200 and 250000)")
+    parser.add_argument("--gcode", type=Path, help="stream this file instead of the sliced job")
+    parser.add_argument("--advanced-ok", action="store_true",
+                        help="the printer answers ok N<n> P<n> B<n> (ADVANCED_OK)")
+    parser.add_argument("--busy", type=int, metavar="N",
+                        help="start N CPU-bound processes for the runs (default: 0, then 2)")
+    args = parser.parse_args()
+    if args.advanced_ok:
+        PRINTER_ARGS.append("--advanced-ok")
+    print(f"machine: {os.cpu_count()} cores; {load()}")
     with tempfile.TemporaryDirectory() as tmp:
-        gcode = args.gcode or Path(tmp) / "spiral.gcode"
-        if args.gcode is None:
-            spiral(gcode, args.lines)
+        if args.gcode:
+            gcode, source = args.gcode, str(args.gcode)
+        else:
+            gcode, source = sliced_job(Path(tmp), args.lines)
         commands = load_job(gcode)
-        source = str(args.gcode) if args.gcode else "dense spiral, 0.25 mm G1 segments"
-        print(f"G-code: {source}: {len(commands)} lines; printer: virtual Marlin at "
-              f"{args.baud} baud, BUFSIZE 4, RX 128 B, moves instant")
-        results = {}
-        for mode in ("ping-pong", "window"):
-            result, cpu = run_host(gcode, args.baud, mode)
-            results[mode] = (result, cpu)
-            wire_s = result.bytes * 10 / args.baud
-            print(f"{mode:9s}: {result.lines} lines, {result.bytes} B in {result.seconds:.2f} s; "
-                  f"wire time of those bytes (anchor) {wire_s:.2f} s; link utilization "
-                  f"{100 * result.link_utilization:.1f} %; {result.lines_per_s:.0f} lines/s; "
-                  f"host CPU {1e6 * cpu / result.lines:.0f} us/line")
-        naive_cpu, naive_wall, naive_bytes = run_naive(commands, args.baud)
-        naive_util = naive_bytes * 10 / args.baud / naive_wall
-        print(f"anchor   : naive pyserial readline ping-pong: {naive_wall:.2f} s, link "
-              f"{100 * naive_util:.1f} %, host CPU {1e6 * naive_cpu / len(commands):.0f} us/line")
-        for mode, (result, cpu) in results.items():
-            per_line = cpu / result.lines
-            print(f"ratio    : {mode} host CPU per line / naive = "
-                  f"{per_line / (naive_cpu / len(commands)):.2f}; "
-                  f"link utilization / naive = {result.link_utilization / naive_util:.2f}")
-        window = results["window"][0].link_utilization
-        print(f"window-mode link utilization {100 * window:.1f} % (target >= 95 %): "
-              f"{'met' if window >= 0.95 else 'NOT met'}")
+        print(f"G-code: {source}: {len(commands)} commands, "
+              f"{sum(len(c) for c in commands) / len(commands):.1f} characters on average; "
+              f"printer: virtual Marlin, BUFSIZE 4, RX 128 B, moves instant"
+              f"{', ADVANCED_OK' if args.advanced_ok else ''}")
+        bauds = [args.baud] if args.baud else [115200, 250000]
+        busies = [args.busy] if args.busy is not None else [0, 2]
+        for baud in bauds:
+            for busy in busies:
+                configuration(gcode, commands, baud, busy)
+    print(f"\nend: {load()}")
     return 0
 
 

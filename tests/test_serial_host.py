@@ -106,6 +106,21 @@ def test_window_mode_uses_advanced_ok_line_numbers(rig):
     assert probes[True] * 3 < probes[False]
 
 
+def test_with_advanced_ok_the_window_follows_the_printers_queue(rig):
+    """Moves that take time fill the printer's queue: ``ok N<n> P<p> B<b>`` says
+    which lines are queued, out of the RX buffer though unanswered, and the window
+    puts that many more lines on the wire, without an overrun."""
+    job = spiral_gcode(400)
+    printer, host = rig(advanced_ok=True, time_scale=0.3)
+    result = host.stream(job)
+    assert result.state == DONE and executed_job_lines(printer) == job
+    window = host._window
+    assert window.most_queued >= 3                    # B reported 3 or 4 lines queued
+    assert window.most_unanswered_bytes > printer.options.rx_buffer_size
+    assert printer.stats.rx_bytes_lost == 0
+    assert host.progress.buffer_free is not None and host.progress.planner_free is not None
+
+
 def test_reset_mid_job_interrupts_at_once(rig):
     printer, host = rig(reset_after_lines=300)
     start = time.monotonic()

@@ -124,6 +124,8 @@ class Progress:
     resends: int
     timeouts: int
     temperatures: Mapping[str, protocol.Temperature] = field(default_factory=dict)
+    planner_free: int | None = None     # ADVANCED_OK: the printer's last P<p> and B<b>
+    buffer_free: int | None = None
 
 
 @dataclass(frozen=True)
@@ -471,7 +473,8 @@ class PrintHost:
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
-                        w.resends, self._timeouts, dict(self._temps))
+                        w.resends, self._timeouts, dict(self._temps), w.planner_free,
+                        w.buffer_free)
 
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
                ) -> PrintResult:
@@ -697,22 +700,23 @@ class PrintHost:
         elif action in (PROBE, RESEND):
             # Probes, not a job line again: a firmware that skips line numbers would
             # run it twice. A line lost on the way is asked for when the next
-            # numbered line arrives.
-            self._probe(timeout=True)
+            # numbered line arrives. After two response timeouts of silence the
+            # probe goes even if the RX buffer may look full.
+            self._probe(force=action == RESEND)
         elif action is not None:
             last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
                                 f"second probe (line {w.confirmed} of {w.job_total}){last}")
 
-    def _probe(self, timeout: bool = False) -> None:
+    def _probe(self, force: bool = False) -> None:
         """A sync (:meth:`Window.sync`), numbered like every line, when it fits the
-        RX buffer; after a timeout with lines sent before still to send again, the
-        next of them goes, room or not (the printer has said nothing for
-        ``response_timeout_s``)."""
+        RX buffer; with ``force`` (the printer has said nothing for two response
+        timeouts) room or not, and with lines sent before still to send again, the
+        next of them instead."""
         w = self._window
         data = w.sync()
-        if data is None and timeout:
+        if data is None and force:
             data = w.sync(force=True) if w.cursor > w.highest_sent else w.force_next()
         if data is not None:
             self._write_bytes(data)

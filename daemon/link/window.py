@@ -158,6 +158,8 @@ class Window:
         self.max_free_b = 0                          # the largest B<b> seen (BUFSIZE)
         self.planner_free: int | None = None         # the printer's last P<p> and B<b>
         self.buffer_free: int | None = None
+        self.most_queued = 0                         # most lines B said were queued
+        self.most_unanswered_bytes = 0               # most bytes sent and unanswered
         self.confirmed_number = BARRIER
         self.rewind_n: int | None = None
         self.stale_due = 0
@@ -333,6 +335,10 @@ class Window:
             self._record(number, len(data))
             self.cursor = number + 1
             out.append(data)
+        if out:
+            unanswered = self.cum_bytes[-1] - self.cum_bytes[self.answered]
+            if unanswered > self.most_unanswered_bytes:
+                self.most_unanswered_bytes = unanswered
         return b"".join(out)
 
     def keep_reserve(self) -> None:
@@ -459,6 +465,8 @@ class Window:
                 self._note_counts(planner_free, buffer_free)
                 queued = self.max_free_b - buffer_free
                 self.read = min(max(self.read, first + queued), len(self.send_number))
+                if queued > self.most_queued:
+                    self.most_queued = queued
         else:
             self.accepted_since += 1
             if buffer_free is not None:
