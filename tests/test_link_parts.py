@@ -17,7 +17,7 @@ from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker, Verdict
 from daemon.link.planner import Planner, Position
 from daemon.link.silence import GIVE_UP, PROBE, RESEND, STALL_PROBE, WAIT_PROBE, Silence
 from daemon.link.window import (BARRIER_LINE, END_NOOP, FINISHED, SENDING, SYNC_DUE, Window,
-                                WindowError, line_bytes)
+                                WindowError)
 
 
 # --------------------------------------------------------------- line check

@@ -21,38 +21,39 @@ mode=None)``
 
 How the stream works
 --------------------
-Every job line is sent as ``N<n> <cmd>*<xor>`` (``protocol.format_line``);
-line ``n`` is ``commands[n-1]``, so the job itself is the resend history.
-Flow control is an explicit state machine, :class:`daemon.link.window.Window`
-(no I/O; the host writes what it allows and hands it every reply):
+Every line sent while a job runs is ``N<n> <cmd>*<xor>``: ``M110 N0`` and the
+barrier ``N1 M105``, then the job from line 2, its status probes, syncs and
+end-of-job no-op, all numbered and checksummed, so a damaged one is refused
+and sent again, never run damaged. Flow control is an explicit state machine,
+:class:`daemon.link.window.Window` (no I/O; the host writes what it allows and
+hands it every reply; its docstring says how):
 
-- a FIFO of what was sent and not yet answered (number, bytes, kind). Each
-  ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of ``ok N<n>``
-  answers every entry up to line ``n`` (a lost ``ok`` heals).
-- a cursor, the next line to send. ``Resend: n`` moves it back to ``n``.
-  Repeats of the same request caused by lines that were already on the wire
-  when the first one came are recognised (the number of answers still due
-  from before the rewind is known) and ignored; the same line asked for
-  ``max_resend_repeats`` times in a row ends the job.
-- Ping-pong sends a line when nothing of the job is in flight; window mode
-  sends while the bytes in flight fit the printer's RX buffer
-  (``rx_buffer_size`` minus room for one probe), counting every unanswered
-  byte: a line leaves the RX buffer only when the firmware reads it, which it
-  does not do while a command blocks, and its ok comes later still. That
-  keeps BUFSIZE and the planner fed without overrunning the UART.
-- Lost ``ok``: an ``M105`` probe (every ``sync_probe_lines`` lines in window
-  mode without ADVANCED_OK, and whenever the window stays stuck with nothing
-  heard) is answered by ``ok T:...``, which is recognisable and answers
-  everything sent before it.
-  A job ends with a numbered no-op (M105) after its last line; after such
-  doubt, the no-op is sent once more: the printer's ``Resend: last+1`` (or,
-  from a firmware that skips line numbers, the no-op's ``ok T:``) proves it
-  has every line. No job line is sent twice on purpose.
+- a history of what each number carried (``Resend: n`` is served from it
+  exactly, probes included) and a cursor, the next line to send. Repeats of
+  the same request caused by lines already on the wire when the first one came
+  are recognised and ignored; the same line asked for ``max_resend_repeats``
+  times in a row ends the job.
+- lower bounds of how many sent lines the printer has read (one per ``ok``;
+  the line an ``ok N<n>`` or Repetier's ``ok <n>`` names; the M105 an ``ok
+  T:`` is from; ADVANCED_OK's ``B`` and ``Resend: last+1`` for the RX buffer
+  alone). Window mode sends while the bytes after that bound fit
+  ``rx_buffer_size`` (less one sync line once an answer was lost); ping-pong
+  one job line at a time.
+- Lost ``ok``: a numbered M105 every ``sync_probe_lines`` lines in window mode
+  without ADVANCED_OK, and a sync when the window stays stuck with nothing
+  heard (a fresh M105, or the barrier again).
+  A job ends with a numbered no-op (M105); it is done when the printer proved
+  it has it (its ``ok T:``, ``ok N`` at or beyond it, or ``Resend: last+1``),
+  else a fresh M105 asks. No job line is sent twice on purpose.
+- The port is read and written through its descriptor (pyserial opens and
+  configures it): one ``write`` for every line the window allows at once, one
+  ``read`` for every answer that came.
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
-  with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
-  was lost) is probed with M105, then probed again, then the job fails. Each step counts as a timeout.
+  with one uncounted sync after ``response_timeout_s`` in case the wait's ok
+  was lost) is probed with a sync, then another, then the job fails. Each step
+  counts as a timeout.
 - ``start`` during a job: interrupted at once. A known halt
   (``protocol.HALTS``: kill, thermal runaway, Klipper's shutdown, Smoothie's
   HALT, ...): failed with the firmware's words. Any other ``Error:`` is
@@ -227,7 +228,6 @@ class PrintHost:
         self._pause_req = False
         self._cancel_req = False
         self._controls = False          # a control call came: the loop looks at them
-        self.pace_reads = True          # on a paced link, wake once for two lines (see _run)
         self._fd = -1
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
@@ -491,7 +491,6 @@ class PrintHost:
             self._reset_job_counters(commands, advanced)
             self._state = "printing"
             self._cancel_req = False
-        callback_due = time.monotonic()
         stop: _Stop | None = None
         try:
             self._reset_line_numbers()
@@ -514,25 +513,13 @@ class PrintHost:
 
     def _run(self, progress_callback) -> None:
         """The streaming loop: fill the window, wait for the printer, hand over what
-        it said; until the window is finished or a :class:`_Stop`.
-
-        On a paced link (:meth:`_paced`) the loop also keeps a model of the wire:
-        when each line's last byte reaches the printer at the baud rate. While
-        three or more lines are on their way it sleeps until only the last one is
-        left to go, then takes every ok that came at once and refills the window
-        in one write: one wake-up for two lines, and the wire still busy with the
-        last line meanwhile. An ok that comes before its line could have arrived
-        means the link is faster than its baud (a USB board ignores the rate):
-        the loop then wakes for every answer again, for the rest of the job.
-        """
+        it said; until the window is finished or a :class:`_Stop`. Per wake-up:
+        one ``select``, one ``read`` of every answer that came (a plain ok takes a
+        short way), one ``write`` of every line the window then allows."""
         w, silence = self._window, self._silence
         interval = self.settings.progress_interval_s
         callback_due = time.monotonic()
         buf = self._rxbuf
-        byte_s = 10.0 / self.baud if self.baud and self.pace_reads and self._paced() else 0.0
-        answer_s = 3 * byte_s + 0.0002                  # an "ok" coming back
-        arrive: list[float] = []                        # when each send reaches the printer
-        wire_free = 0.0
         while True:
             if self._controls:
                 self._check_controls()
@@ -543,12 +530,6 @@ class PrintHost:
             if self._finished():
                 return
             now = time.monotonic()
-            if byte_s and len(arrive) < w.sent_count:
-                cum, t = w.cum_bytes, max(wire_free, now)
-                for seq in range(len(arrive), w.sent_count):
-                    t += (cum[seq + 1] - cum[seq]) * byte_s
-                    arrive.append(t)
-                wire_free = t
             deadline = silence.deadline(w)
             if progress_callback is not None:
                 if now >= callback_due:
@@ -556,17 +537,6 @@ class PrintHost:
                     progress_callback(self.progress)
                 deadline = callback_due if deadline is None else min(deadline, callback_due)
             if b"\n" not in buf:
-                if byte_s and w.unread >= 3:
-                    # until only the last line is left to go; a printer that answers
-                    # late (its own wake-ups) still leaves that line's time
-                    n = w.sent_count
-                    last_s = (w.cum_bytes[n] - w.cum_bytes[n - 1]) * byte_s
-                    wake = max(arrive[n - 2] + answer_s, now + 0.8 * last_s)
-                    if deadline is not None and deadline < wake:
-                        wake = deadline
-                    if wake > now + 0.0005:
-                        self._doze(wake - now)
-                        now = time.monotonic()
                 timeout = None if deadline is None else max(0.0, deadline - now)
                 if not self._receive(timeout):
                     if deadline is not None and time.monotonic() >= deadline:
@@ -582,20 +552,8 @@ class PrintHost:
                 if raw == b"ok" or raw == b"ok\r":
                     w.on_plain_ok()
                     silence.heard(now, ok=True)
-                    if byte_s and w.answered and now + 0.005 < arrive[w.answered - 1]:
-                        byte_s = 0.0                    # faster than the baud: not paced
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
-
-    def _doze(self, seconds: float) -> None:
-        """Sleep, woken early only by a control call (not by the printer's bytes)."""
-        try:
-            ready, _, _ = select.select([self._wake_r], [], [], seconds)
-        except (OSError, ValueError) as exc:
-            raise PortClosed(str(exc)) from None
-        if ready:
-            os.read(self._wake_r, 512)
-            self._controls = True
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)

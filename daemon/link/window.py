@@ -99,12 +99,6 @@ class WindowError(Exception):
     """The printer asked for something the job cannot give (one line)."""
 
 
-def line_bytes(number: int, command: str) -> int:
-    """Bytes of ``N<number> <command>*<xor>\\n`` with a checksum of up to 3 digits
-    (an upper bound before a line is formatted)."""
-    return len(command) + len(str(number)) + 7
-
-
 class Window:
     def __init__(self, commands: list[str], *, ping_pong: bool = False,
                  rx_buffer_size: int = 128, advanced_ok: bool = False,
