@@ -200,8 +200,8 @@ def test_a_virtual_link_prints_and_records_what_the_printer_accepted(tmp_path):
         assert result["state"] == "done" and result["lines"] == 2
         numbered = [line for line in (tmp_path / "a.printer.log").read_text().splitlines()
                     if not line.startswith("- ")]
-        # N3: the host's end-of-job no-op (a numbered M105 after the last job line)
-        assert numbered == ["N0 M110 N0", "N1 G28", "N2 G1 X5 Y5 F3000", "N3 M105"]
+        # N1: the host's barrier before the job; N4: its end-of-job no-op (numbered M105s)
+        assert numbered == ["N0 M110 N0", "N1 M105", "N2 G28", "N3 G1 X5 Y5 F3000", "N4 M105"]
         assert link.status()["progress"]["state"] == "done"
         link.cancel()                           # between prints: the next one does not start
         assert link.print_file(str(gcode), tmp_path / "b.printer.log") == {

@@ -229,8 +229,8 @@ def test_a_printer_that_ejects_its_parts_starts_the_next_job_itself(tmp_path, da
     ejected = [line.split(" ", 1)[1] for line in
                (tmp_path / "work" / "eject-vp.log").read_text().splitlines()
                if line.startswith("N") and not line.startswith("N0 ")]
-    assert ejected[-1] == "M105"          # the host's numbered end-of-job no-op
-    ejected = ejected[:-1]
+    assert ejected[0] == ejected[-1] == "M105"   # the host's barrier (N1) and end-of-job no-op
+    ejected = ejected[1:-1]
     # a .gcode file has no known height: {print_height_mm} is the printer's max_z_mm
     assert ejected == ["G91", "G1 Z250.0 F600", "G90", "G1 X220.0 Y220.0 F9000.0", "M84"]
     # a print that did not end done is not ejected: the printer waits for a person

@@ -758,6 +758,11 @@ class PrintHost:
                 reply = protocol.parse_reply(line)
                 if reply.kind == protocol.OK:
                     owed -= 1
+                elif reply.kind == protocol.RESEND and reply.line_number == base:
+                    # "the M108 next": the printer has every line before the stop (a
+                    # sync's answer, or a damaged M108: the M110 after it renumbers
+                    # anyway). Sending the stop again would run it twice.
+                    continue
                 elif reply.kind == protocol.RESEND and resends < 2 * len(lines):
                     resends += 1
                     number = reply.line_number

@@ -14,19 +14,20 @@ number is given to a line when it is first sent, and ``lines[n]`` keeps its
 bytes, so the history is a record of what each number carried and a
 ``Resend: n`` is served by sending ``lines[n:]`` again, exactly, probes
 included. The job's commands are encoded and their checksums computed once
-(:func:`daemon.link.protocol.xor_each`); numbering a line is then one
-``%``-format.
+(:func:`daemon.link.protocol.xor_each`), and the plan (the job, its probes,
+the no-op) is numbered and formatted ahead in chunks of 512 lines as if sent
+in a row; a sync given a number in between re-formats from there.
 
 - A probe every ``sync_probe_lines`` job lines (window mode without
   ADVANCED_OK) is an M105 at the next number: it waits for room like any line.
 - The job ends with a numbered no-op, :data:`END_NOOP` (M105), so the last line
   the printer is sent is never a job line.
 - A *sync* (:meth:`Window.sync`) asks a quiet printer where it is, when an ok
-  may have been lost: on a firmware that checks line numbers, the barrier
-  sent again (``N1 M105``, a number it already has: refused, never run; its
-  ``Resend: last+1`` or Repetier's ``skip 1`` says the printer read every line
-  before it); on one that does not (Klipper), or at the end, a fresh M105 at
-  the next number, whose ``ok T:`` says it ran.
+  may have been lost: a fresh M105 at the next number when it fits, whose
+  ``ok T:`` says it ran (and re-counts the answers); else, on a firmware that
+  checks line numbers, the barrier sent again (``N1 M105``, 11 bytes, a number
+  it already has: refused, never run; its ``Resend: last+1`` or Repetier's
+  ``skip 1`` says the printer read every line before it).
 
 What the printer has read (the RX buffer)
 -----------------------------------------
