@@ -23,38 +23,39 @@ mode=None)``
 
 How the stream works
 --------------------
-Every job line is sent as ``N<n> <cmd>*<xor>`` (``protocol.format_line``);
-line ``n`` is ``commands[n-1]``, so the job itself is the resend history.
-Flow control is an explicit state machine, :class:`daemon.link.window.Window`
-(no I/O; the host writes what it allows and hands it every reply):
+Every line sent while a job runs is ``N<n> <cmd>*<xor>``: ``M110 N0`` and the
+barrier ``N1 M105``, then the job from line 2, its status probes, syncs and
+end-of-job no-op, all numbered and checksummed, so a damaged one is refused
+and sent again, never run damaged. Flow control is an explicit state machine,
+:class:`daemon.link.window.Window` (no I/O; the host writes what it allows and
+hands it every reply; its docstring says how):
 
-- a FIFO of what was sent and not yet answered (number, bytes, kind). Each
-  ``ok`` answers the oldest entry; with ADVANCED_OK the ``N`` of ``ok N<n>``
-  answers every entry up to line ``n`` (a lost ``ok`` heals).
-- a cursor, the next line to send. ``Resend: n`` moves it back to ``n``.
-  Repeats of the same request caused by lines that were already on the wire
-  when the first one came are recognised (the number of answers still due
-  from before the rewind is known) and ignored; the same line asked for
-  ``max_resend_repeats`` times in a row ends the job.
-- Ping-pong sends a line when nothing of the job is in flight; window mode
-  sends while the bytes in flight fit the printer's RX buffer
-  (``rx_buffer_size`` minus room for one probe), counting every unanswered
-  byte: a line leaves the RX buffer only when the firmware reads it, which it
-  does not do while a command blocks, and its ok comes later still. That
-  keeps BUFSIZE and the planner fed without overrunning the UART.
-- Lost ``ok``: an ``M105`` probe (every ``sync_probe_lines`` lines in window
-  mode without ADVANCED_OK, and whenever the window stays stuck with nothing
-  heard) is answered by ``ok T:...``, which is recognisable and answers
-  everything sent before it.
-  A job ends with a numbered no-op (M105) after its last line; after such
-  doubt, the no-op is sent once more: the printer's ``Resend: last+1`` (or,
-  from a firmware that skips line numbers, the no-op's ``ok T:``) proves it
-  has every line. No job line is sent twice on purpose.
+- a history of what each number carried (``Resend: n`` is served from it
+  exactly, probes included) and a cursor, the next line to send. Repeats of
+  the same request caused by lines already on the wire when the first one came
+  are recognised and ignored; the same line asked for ``max_resend_repeats``
+  times in a row ends the job.
+- lower bounds of how many sent lines the printer has read (one per ``ok``;
+  the line an ``ok N<n>`` or Repetier's ``ok <n>`` names; the M105 an ``ok
+  T:`` is from; ADVANCED_OK's ``B`` and ``Resend: last+1`` for the RX buffer
+  alone). Window mode sends while the bytes after that bound fit
+  ``rx_buffer_size`` (less one sync line once an answer was lost); ping-pong
+  one job line at a time.
+- Lost ``ok``: a numbered M105 every ``sync_probe_lines`` lines in window mode
+  without ADVANCED_OK, and a sync when the window stays stuck with nothing
+  heard (a fresh M105, or the barrier again).
+  A job ends with a numbered no-op (M105); it is done when the printer proved
+  it has it (its ``ok T:``, ``ok N`` at or beyond it, or ``Resend: last+1``),
+  else a fresh M105 asks. No job line is sent twice on purpose.
+- The port is read and written through its descriptor (pyserial opens and
+  configures it): one ``write`` for every line the window allows at once, one
+  ``read`` for every answer that came.
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
-  with one uncounted M105 after ``response_timeout_s`` in case the wait's ok
-  was lost) is probed with M105, then probed again, then the job fails. Each step counts as a timeout.
+  with one uncounted sync after ``response_timeout_s`` in case the wait's ok
+  was lost) is probed with a sync, then another, then the job fails. Each step
+  counts as a timeout.
 - ``start`` during a job: interrupted at once. A known halt
   (``protocol.HALTS``: kill, thermal runaway, Klipper's shutdown, Smoothie's
   HALT, ...): failed with the firmware's words. Any other ``Error:`` is
@@ -84,9 +85,9 @@ from daemon.link import dialects, protocol
 from daemon.link.settings import SerialSettings
 from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
                                  Silence)
-# BLOCKING_CODES, PROBE_BYTES and PROBE_RESERVE stay importable from here.
-from daemon.link.window import (BLOCKING_CODES, PROBE_BYTES, PROBE_RESERVE,  # noqa: F401
-                                FINISHED, SYNC, SYNC_DUE, Window, WindowError)
+# BLOCKING_CODES stays importable from here.
+from daemon.link.window import (BARRIER_LINE, BLOCKING_CODES,  # noqa: F401
+                                FINISHED, SYNC_DUE, Window, WindowError)
 from gcode.errors import InputError
 
 DONE = "done"
@@ -96,7 +97,6 @@ CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
 
-PROBE_LINE = "M105\n"         # a status probe (unnumbered; its ok T: is recognisable)
 MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
 
 
@@ -128,6 +128,8 @@ class Progress:
     resends: int
     timeouts: int
     temperatures: Mapping[str, protocol.Temperature] = field(default_factory=dict)
+    planner_free: int | None = None     # ADVANCED_OK: the printer's last P<p> and B<b>
+    buffer_free: int | None = None
 
 
 @dataclass(frozen=True)
@@ -169,21 +171,27 @@ def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
     else:
         name, lines = "job", list(job)
     commands = []
+    append = commands.append
+    longest = MAX_LINE_BYTES - 16
     for index, raw in enumerate(lines, 1):
-        command = protocol.clean_command(raw)
+        cut = raw.find(";")
+        command = (raw[:cut] if cut >= 0 else raw).strip()
         if not command:
             continue
-        if "*" in command:
-            raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
-        if len(command) + 16 > MAX_LINE_BYTES:
-            raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
-                             f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
-        try:
-            command.encode("ascii")
-        except UnicodeEncodeError:
-            raise InputError(f"{name}: line {index}: not ASCII") from None
-        commands.append(command)
+        if len(command) > longest or "*" in command or not command.isascii():
+            _refuse(name, index, command)
+        append(command)
     return commands
+
+
+def _refuse(name: str, index: int, command: str) -> None:
+    """Why a command cannot be sent: one line naming the file and the line."""
+    if "*" in command:
+        raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
+    if len(command) + 16 > MAX_LINE_BYTES:
+        raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
+                         f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
+    raise InputError(f"{name}: line {index}: not ASCII")
 
 
 _PTY_MAJORS = range(136, 144)      # Unix98 pseudo-terminal slaves (/dev/pts/N)
@@ -222,6 +230,8 @@ class PrintHost:
         self._lock = threading.Lock()
         self._pause_req = False
         self._cancel_req = False
+        self._controls = False          # a control call came: the loop looks at them
+        self._fd = -1
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
         self._temps_at: dict[str, float] = {}       # when each was read (monotonic)
@@ -233,16 +243,19 @@ class PrintHost:
     def pause(self) -> None:
         with self._lock:
             self._pause_req = True
+            self._controls = True
         self._wake()
 
     def resume(self) -> None:
         with self._lock:
             self._pause_req = False
+            self._controls = True
         self._wake()
 
     def cancel(self) -> None:
         with self._lock:
             self._cancel_req = True
+            self._controls = True
         self._wake()
 
     def _wake(self) -> None:
@@ -312,7 +325,11 @@ class PrintHost:
         try:
             self._ser = serial.serial_for_url(self.port_path, baudrate=self.baud or 115200,
                                               timeout=0, write_timeout=None)
-        except (serial.SerialException, OSError, ValueError) as exc:
+            # pyserial opens and configures the port; the stream reads and writes its
+            # descriptor directly (one system call each, no per-call wrapper).
+            self._fd = self._ser.fileno()
+        except (serial.SerialException, OSError, ValueError, AttributeError) as exc:
+            self._ser = None
             raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
 
     def _write(self, text: str) -> int:
@@ -320,14 +337,48 @@ class PrintHost:
         return self._write_bytes((text + "\n").encode("ascii"))
 
     def _write_bytes(self, data: bytes) -> int:
+        """All of ``data`` in as few ``write`` calls as the port takes (one, unless
+        the port's buffer is full)."""
         if self._ser is None:
             raise PortClosed("port is closed")
+        fd = self._fd
+        view = memoryview(data)
         try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as exc:
+            while view:
+                try:
+                    view = view[os.write(fd, view):]
+                except BlockingIOError:
+                    select.select([], [fd], [], 1.0)
+        except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
         self._bytes_written += len(data)
         return len(data)
+
+    def _receive(self, timeout: float | None) -> bool:
+        """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
+        receive buffer; False when the wait ended without any (the deadline, or a
+        control call woke it)."""
+        if self._ser is None:
+            raise PortClosed("port is closed")
+        fd = self._fd
+        try:
+            ready, _, _ = select.select([fd, self._wake_r], [], [], timeout)
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if self._wake_r in ready:
+            os.read(self._wake_r, 512)
+        if fd not in ready:
+            return False
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            raise PortClosed(str(exc)) from None
+        if not data:
+            raise PortClosed("the device reports data but returned none (disconnected)")
+        self._rxbuf += data
+        return True
 
     def _read_line(self, deadline: float | None) -> str | None:
         """The next line, or None at the deadline or when woken by a control call."""
@@ -337,23 +388,9 @@ class PrintHost:
                 raw = bytes(self._rxbuf[:end])
                 del self._rxbuf[:end + 1]
                 return raw.decode("ascii", "replace").strip("\r")
-            if self._ser is None:
-                raise PortClosed("port is closed")
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                ready, _, _ = select.select([self._ser.fileno(), self._wake_r], [], [], timeout)
-            except (OSError, ValueError) as exc:
-                raise PortClosed(str(exc)) from None
-            if self._wake_r in ready:
-                os.read(self._wake_r, 512)
+            if not self._receive(timeout):
                 return None
-            if not ready:
-                return None
-            try:
-                data = self._ser.read(4096)
-            except (serial.SerialException, OSError) as exc:
-                raise PortClosed(str(exc)) from None
-            self._rxbuf.extend(data)
 
     # ----------------------------------------------------------- handshake
     def connect(self) -> PrinterInfo:
@@ -434,12 +471,19 @@ class PrintHost:
                 caps[reply.message] = bool(reply.enabled)
 
     # ------------------------------------------------------------- the job
-    def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False) -> None:
+    def _reset_job_counters(self, commands: list[str], advanced_ok: bool = False,
+                            total: int | None = None) -> None:
         s = self.settings
+        self._job_total = len(commands) if total is None else total
+        # What the recognised firmware does (an unknown one is taken for a Marlin):
+        # whether an ok follows a resend request, whether it checks line numbers.
+        known = dialects.DIALECTS.get(self.info.dialect or "") if self.info else None
         self._window = Window(commands, ping_pong=self.mode == "ping-pong",
                               rx_buffer_size=s.rx_buffer_size, advanced_ok=advanced_ok,
                               sync_probe_lines=s.sync_probe_lines,
-                              max_resend_repeats=s.max_resend_repeats)
+                              max_resend_repeats=s.max_resend_repeats,
+                              resend_has_ok=known.ok_after_resend if known else True,
+                              checks_numbers=known.checks_line_numbers if known else True)
         self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
         self._timeouts = 0
         self._probes = 0
@@ -451,17 +495,18 @@ class PrintHost:
     def _progress_locked(self) -> Progress:
         elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
         w = self._window
-        done, total = w.confirmed, w.job_total
+        done, total = w.confirmed, self._job_total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
-                        w.resends, self._timeouts, dict(self._temps))
+                        w.resends, self._timeouts, dict(self._temps), w.planner_free,
+                        w.buffer_free)
 
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
                ) -> PrintResult:
         commands = load_job(job)
         with self._lock:
-            self._reset_job_counters(commands)
+            self._reset_job_counters([], total=len(commands))   # its window: once connected
         if self._ser is None:
             try:
                 self.connect()
@@ -472,27 +517,10 @@ class PrintHost:
             self._reset_job_counters(commands, advanced)
             self._state = "printing"
             self._cancel_req = False
-        callback_due = time.monotonic()
         stop: _Stop | None = None
         try:
             self._reset_line_numbers()
-            while True:
-                self._check_controls()
-                self._fill()
-                if self._finished():
-                    break
-                now = time.monotonic()
-                if progress_callback is not None and now >= callback_due:
-                    callback_due = now + self.settings.progress_interval_s
-                    progress_callback(self.progress)
-                deadline = self._silence.deadline(self._window)
-                if progress_callback is not None:
-                    deadline = callback_due if deadline is None else min(deadline, callback_due)
-                line = self._read_line(deadline)
-                if line is None:
-                    self._on_quiet()
-                else:
-                    self._on_line(line)
+            self._run(progress_callback)
         except _Stop as exc:
             stop = exc
         except PortClosed as exc:
@@ -510,19 +538,64 @@ class PrintHost:
             progress_callback(self.progress)
         return result
 
+    def _run(self, progress_callback) -> None:
+        """The streaming loop: fill the window, wait for the printer, hand over what
+        it said; until the window is finished or a :class:`_Stop`. Per wake-up:
+        one ``select``, one ``read`` of every answer that came (a plain ok takes a
+        short way), one ``write`` of every line the window then allows."""
+        w, silence = self._window, self._silence
+        interval = self.settings.progress_interval_s
+        callback_due = time.monotonic()
+        buf = self._rxbuf
+        while True:
+            if self._controls:
+                self._check_controls()
+            if not self._pause_req:
+                data = w.fill()
+                if data:
+                    self._write_bytes(data)
+            if self._finished():
+                return
+            now = time.monotonic()
+            deadline = silence.deadline(w)
+            if progress_callback is not None:
+                if now >= callback_due:
+                    callback_due = now + interval
+                    progress_callback(self.progress)
+                deadline = callback_due if deadline is None else min(deadline, callback_due)
+            if b"\n" not in buf:
+                timeout = None if deadline is None else max(0.0, deadline - now)
+                if not self._receive(timeout):
+                    if deadline is not None and time.monotonic() >= deadline:
+                        self._on_quiet()
+                    continue
+            # Every complete line that came; a plain ok (most of them) takes the
+            # short way.
+            end = buf.rfind(b"\n")
+            lines = bytes(buf[:end]).split(b"\n")
+            del buf[:end + 1]
+            now = time.monotonic()
+            for raw in lines:
+                if raw == b"ok" or raw == b"ok\r":
+                    w.on_plain_ok()
+                    silence.heard(now, ok=True)
+                else:
+                    self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
         w = self._window
         if stop is None:
-            state, message = DONE, f"printed {w.job_total} lines in {seconds:.1f} s"
-            w.confirmed = w.job_total
+            state, message = DONE, f"printed {self._job_total} lines in {seconds:.1f} s"
+            lines = self._job_total
         else:
             state, message = stop.state, stop.message
+            lines = w.confirmed
         utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
             if self.baud and self._paced() else None
-        return PrintResult(state, message, w.confirmed, w.job_total, self._bytes_written,
-                           seconds, w.resends, self._timeouts, self._probes,
-                           w.confirmed / seconds, utilization, self.baud, self.mode,
+        return PrintResult(state, message, lines, self._job_total, self._bytes_written,
+                           seconds, w.resends, self._timeouts, w.probes,
+                           lines / seconds, utilization, self.baud, self.mode,
                            bool(stop and stop.link_lost), self._printer_errors)
 
     def _paced(self) -> bool:
@@ -538,6 +611,7 @@ class PrintHost:
     def _check_controls(self) -> None:
         with self._lock:
             cancel, pause = self._cancel_req, self._pause_req
+            self._controls = pause
             if not cancel:
                 self._state = "paused" if pause else "printing"
         if cancel:
@@ -550,16 +624,16 @@ class PrintHost:
 
     # sending
     def _reset_line_numbers(self, attempts: int = 5) -> None:
-        """``M110 N0`` then an ``M105`` barrier, before any job line.
+        """``M110 N0`` then the barrier ``N1 M105`` (numbered like the job, which
+        starts at line 2), before any job line.
 
         The barrier's ``ok T:...`` is recognisable, so every ok still owed to
         the handshake (or to a damaged line) has arrived when it comes; a
-        refused M110, or no barrier answer, sends both again.
+        refused M110 or barrier, or no barrier answer, sends both again.
         """
-        m110 = protocol.format_line(0, "M110 N0")
+        m110 = (protocol.format_line(0, "M110 N0") + "\n").encode("ascii")
         for _ in range(attempts):
-            self._write(m110)
-            self._write("M105")
+            self._write_bytes(m110 + BARRIER_LINE)
             deadline = time.monotonic() + min(self.settings.response_timeout_s, 2.0)
             refused = False
             while True:
@@ -585,34 +659,15 @@ class PrintHost:
                     break
         raise _Stop(FAILED, f"the printer did not take M110 N0 in {attempts} attempts")
 
-    def _send_job_line(self, number: int, kind: str) -> None:
-        """Job line ``number`` once more (the sync, or a re-send after silence)."""
-        nbytes = self._write(protocol.format_line(number, self._window.commands[number - 1]))
-        self._window.sent(number, nbytes, kind)
-
-    def _fill(self) -> None:
-        if self._paused():
-            return
-        w = self._window
-        # Everything the window allows goes in one write: one system call, not
-        # one a line (nothing is read in between, so the bookkeeping is the same).
-        batch = []
-        while (number := w.next_number()) is not None:
-            line = protocol.format_line(number, w.commands[number - 1]) + "\n"
-            batch.append(line)
-            if w.sent_next(len(line)):
-                batch.append(PROBE_LINE)
-                self._probes += 1
-                w.probe_sent(len(PROBE_LINE))
-        if batch:
-            self._write_bytes("".join(batch).encode("ascii"))
-
     def _finished(self) -> bool:
-        """All lines sent and answered; after any doubt, proven by the printer
-        (the last line sent once more, answered by ``Resend: total+1``)."""
+        """The printer proved it has every line (the end's no-op ran, or it asked
+        for the line after the last); with every line answered and no proof, a
+        fresh M105 asks it."""
         step = self._window.finish_step()
         if step == SYNC_DUE and not self._paused():
-            self._send_job_line(self._window.total, SYNC)
+            data = self._window.sync()
+            if data is not None:
+                self._write_bytes(data)
         return step == FINISHED
 
     # receiving
@@ -621,25 +676,38 @@ class PrintHost:
         action = self._silence.on_quiet(time.monotonic(), w)
         if action in TIMEOUT_STEPS:
             self._timeouts += 1
-        if action in (PROBE, STALL_PROBE, WAIT_PROBE):
+        if action == STALL_PROBE:
             self._probe()
-        elif action == RESEND:
-            # A second probe, not a job line again: a firmware that skips line
-            # numbers would run it twice. A line lost on the way is asked for
-            # when the next numbered line (at the end, the no-op) arrives.
+        elif action == WAIT_PROBE:
+            # A fresh M105 when it fits: it runs after the wait, and its ok T: also
+            # answers the wait's ok if that was lost.
             self._probe()
+        elif action in (PROBE, RESEND):
+            # Probes, not a job line again: a firmware that skips line numbers would
+            # run it twice. A line lost on the way is asked for when the next
+            # numbered line arrives. After two response timeouts of silence the
+            # probe goes even if the RX buffer may look full.
+            self._probe(force=action == RESEND)
         elif action is not None:
             last = f"; its last error: {self._last_error}" if self._last_error else ""
             raise _Stop(FAILED, f"printer stopped answering: nothing for "
                                 f"{self._silence.limit_s(w):g} s after an M105 probe and a "
                                 f"second probe (line {w.confirmed} of {w.job_total}){last}")
 
-    def _probe(self) -> None:
-        self._probes += 1
-        self._window.probe_sent(self._write_bytes(PROBE_LINE.encode("ascii")))
+    def _probe(self, force: bool = False) -> None:
+        """A sync (:meth:`Window.sync`), numbered like every line, when it fits the
+        RX buffer; with ``force`` (the printer has said nothing for two response
+        timeouts) room or not, and with lines sent before still to send again, the
+        next of them instead."""
+        w = self._window
+        data = w.sync()
+        if data is None and force:
+            data = w.sync(force=True) if w.cursor > w.highest_sent else w.force_next()
+        if data is not None:
+            self._write_bytes(data)
 
-    def _on_line(self, line: str) -> None:
-        now = time.monotonic()
+    def _on_line(self, line: str, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
         reply = protocol.parse_reply(line)
         kind = reply.kind
         self._note_temperatures(reply)
@@ -647,7 +715,10 @@ class PrintHost:
         proves = kind != protocol.TEMPERATURE or bool(self._window.blocking)
         self._silence.heard(now, proves=proves, ok=kind == protocol.OK)
         if kind == protocol.OK:
-            self._window.on_ok(reply.line_number, bool(reply.temperatures))
+            self._window.on_ok(reply.line_number, bool(reply.temperatures),
+                               reply.planner_free, reply.buffer_free)
+        elif kind == protocol.SKIP:
+            self._window.on_skip(reply.line_number)
         elif kind == protocol.RESEND:
             if self._window.lost_its_place(reply.line_number):
                 raise _Stop(INTERRUPTED, f"the printer asked for line 1 again at line "
@@ -705,7 +776,7 @@ class PrintHost:
             return last + 1 - number
 
         try:
-            owed = len(w.inflight) + send_from(base)
+            owed = w.unanswered + send_from(base)
             resends = 0
             while owed > 0:
                 line = self._read_line(deadline)
@@ -716,6 +787,11 @@ class PrintHost:
                 reply = protocol.parse_reply(line)
                 if reply.kind == protocol.OK:
                     owed -= 1
+                elif reply.kind == protocol.RESEND and reply.line_number == base:
+                    # "the M108 next": the printer has every line before the stop (a
+                    # sync's answer, or a damaged M108: the M110 after it renumbers
+                    # anyway). Sending the stop again would run it twice.
+                    continue
                 elif reply.kind == protocol.RESEND and resends < 2 * len(lines):
                     resends += 1
                     number = reply.line_number
