@@ -294,9 +294,16 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
 
         press("pause")
         wait.until(lambda b: state() == "paused")
-        held_at = percent()
-        time.sleep(1.0)
-        assert percent() == held_at and text("#message") == "paused sim"
+        assert text("#message") == "paused sim"
+        # the lines already sent drain; then the progress stands still
+        held_at, deadline = percent(), time.monotonic() + 20
+        while True:
+            time.sleep(1.5)
+            now = percent()
+            if now == held_at:
+                break
+            assert time.monotonic() < deadline, f"progress still moving while paused: {now}"
+            held_at = now
         press("resume")
         wait.until(lambda b: state() == "printing")
         # past the heat-up: the progress and the layer move
@@ -309,7 +316,7 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
             return len({s[0] for s in seen}) >= 3 and len({s[1] for s in seen}) >= 2
         wait.until(moving)
         values = sorted(float(p.split()[0]) for p, _ in seen)
-        assert 0 < values[0] < values[-1] < 100
+        assert 0 < values[0] < values[-1] < 100 and values[-1] > float(held_at.split()[0])
         assert "°C" in field("nozzle")
         # the job view: terms and the layer preview
         browser.execute_script("document.querySelector('#queue tr[data-job]').click()")
