@@ -46,7 +46,8 @@ def test_a_virtual_link_holds_no_job_in_memory_once_it_has_ended(tmp_path):
             log = tmp_path / f"job{k}.printer.log"
             assert link.print_file(str(gcode), log)["state"] == "done"
             numbered = [line for line in log.read_text().splitlines() if line.startswith("N")]
-            assert len(numbered) == 5_000 + 2        # M110 N0 and the end's no-op
+            # the job's lines once each (besides them: M110 N0, M105 barrier, probes, the end)
+            assert len([line for line in numbered if " G1 " in line]) == 5_000
             gc.collect()
             after.append(tracemalloc.get_traced_memory()[0])
         tracemalloc.stop()

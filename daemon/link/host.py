@@ -533,7 +533,7 @@ class PrintHost:
         result = self._result(stop)
         with self._lock:
             self._state = result.state
-            self._window.commands = []  # the job's lines are not held past its end
+            self._window = self._window.ended()     # the job's lines are not held past its end
         if progress_callback is not None:
             progress_callback(self.progress)
         return result

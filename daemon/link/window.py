@@ -79,6 +79,7 @@ arguments, not another window.
 from __future__ import annotations
 
 from bisect import bisect_left, bisect_right
+from dataclasses import dataclass
 
 from daemon.link import protocol
 
@@ -98,6 +99,21 @@ _CHUNK = 512               # plan lines formatted ahead at once
 
 class WindowError(Exception):
     """The printer asked for something the job cannot give (one line)."""
+
+
+@dataclass(frozen=True)
+class EndedWindow:
+    """What is still read of a job's window once its stream has ended (its
+    progress), without the per-line history a 900k-line job fills."""
+
+    confirmed: int
+    job_total: int
+    resends: int
+    probes: int
+    planner_free: int | None
+    buffer_free: int | None
+    most_queued: int                # most lines ADVANCED_OK's B said were queued
+    most_unanswered_bytes: int
 
 
 class Window:
@@ -185,6 +201,12 @@ class Window:
         if not self.job:
             self.end_number = BARRIER
             self.all_accepted = True
+
+    def ended(self) -> EndedWindow:
+        """This window's progress alone, to keep once the job has ended."""
+        return EndedWindow(self.confirmed, self.job_total, self.resends, self.probes,
+                           self.planner_free, self.buffer_free, self.most_queued,
+                           self.most_unanswered_bytes)
 
     # ------------------------------------------------------------ state
     @property
