@@ -29,9 +29,13 @@ For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
   their shortest span, with the bridge flow and speed;
 * order and travel: islands nearest-first, walls (``wall_order``), then
   solid, then sparse infill; a loop starts at its vertex nearest the head;
-  hatch lines run column by column (one per lobe of a concave shape),
-  zigzagging; a travel retracts when it is longer than
-  ``retract_min_travel_mm`` or leaves the part.
+  hatch lines run column by column (one per lobe of a concave shape) as
+  zigzags whose connectors run in the lane half a spacing inside the area
+  (:func:`zigzag`; never on a wall, volume-exact for solid lines), narrow
+  solid bands and thin parts as lines along them (never narrower than half
+  the nozzle), and each island's lines as a nearest-neighbour tour improved
+  by 2-opt (:func:`order_polylines`); a travel retracts when it leaves the
+  part or (without ``combing``) is longer than ``retract_min_travel_mm``.
 
 Paths are simplified to ``resolution_mm`` (no segment shorter than it where a
 vertex can go). Geometry is shapely (GEOS) plus numpy; this module knows
@@ -57,7 +61,7 @@ from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, Sup
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
-_SOLID_MAX_GAP = 5.0    # solid lines are joined across at most this many line spacings
+_SOLID_MAX_GAP = 8.0    # solid lines are joined across at most this many line spacings
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 _STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
 
@@ -717,18 +721,6 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
     return out
 
 
-def extend_segments(segments: list[np.ndarray], distance_mm: float) -> list[np.ndarray]:
-    """Lengthen (2, 2) segments by ``distance_mm`` at both ends, along themselves."""
-    if distance_mm <= 0 or not segments:
-        return segments
-    seg = np.array(segments)
-    d = seg[:, 1] - seg[:, 0]
-    u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
-    seg[:, 0] -= u * distance_mm
-    seg[:, 1] += u * distance_mm
-    return list(seg)
-
-
 @dataclass
 class _Island:
     start_hint: np.ndarray
@@ -818,7 +810,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 # each direction's lines among themselves
                 max_gap = 2.0 * spacing if settings.connect_infill else 0.0
                 lanes = lanes_of(sparse, s / 2) if max_gap > 0 else None
-                join_mm = 3.0 * max_gap
+                join_mm = 6.0 * max_gap
                 for direction in directions:
                     sparse_lines += zigzag(hatch(sparse, spacing, direction, s / 2, res), sparse,
                                            s / 2, sparse_overlap, max_gap, res, route=True,
