@@ -158,11 +158,13 @@ def test_short_bridge_gets_no_support_and_prints_across_the_short_span():
     tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
     lines = [p for p in tp.layers[30].paths if p.kind == "bridge"]
     assert lines
-    for p in lines:                                  # along X, across the 5 mm gap
-        d = p.points[-1] - p.points[0]
-        assert abs(d[1]) < 1e-9 and abs(d[0]) > 5.0 + W        # anchored on both pillars
+    for p in lines:                    # zigzags: lines along X across the 5 mm gap, joined
+        d = np.diff(p.points, axis=0)    # on the pillars by short connectors
+        across = np.abs(d[:, 1]) < 1e-9
+        assert across[0] and across[-1]
+        assert np.all(np.abs(d[across, 0]) > 5.0 + W)          # anchored on both pillars
         assert p.speed_mm_s == SupportSettings().bridge_speed_mm_s
-    covered = sum(abs(p.points[-1, 0] - p.points[0, 0]) for p in lines)
+    covered = sum(np.abs(np.diff(p.points, axis=0)[:, 0]).sum() for p in lines)
     assert covered * (tp.layers[30].paths[0].width_mm - H * (1 - math.pi / 4)) \
         > 0.95 * bridge.region.area
     assert not [p for l in tp.layers[31:] for p in l.paths if p.kind == "bridge"]
