@@ -136,7 +136,7 @@ def test_sigkill_at_random_moments_loses_and_repeats_nothing(tmp_path, daemons):
 
     # -- no command of a job executed twice ---------------------------------------
     job_logs = [p for p in tmp_path.glob("*/*/*.printer.log")]
-    logs = kept_logs or job_logs
+    logs = kept_logs + job_logs      # the session logs hold what ran between jobs
     assert logs, "no printer log to read"
     counts = Counter(c for log in logs for c in executed(log) if UNIQUE.match(c))
     twice = {c: n for c, n in counts.items() if n > 1}
