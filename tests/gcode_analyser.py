@@ -59,26 +59,19 @@ class Extrusions:
     types: tuple[str, ...]    # the ;TYPE: names seen
 
 
-def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions:
-    """Parse G0/G1 with absolute or relative XYZ (G90/G91) and E (M82/M83, G92 E)."""
+def moves(text: str):
+    """The file's moves as the printer would make them: for every G0/G1, ``("move",
+    comment, (x, y, z), (nx, ny, nz), de)`` (absolute or relative XYZ by G90/G91, E by
+    M82/M83 and G92 E, G28 home at 0); for any other command ``(CMD, comment)``; for a
+    comment-only line ``("", comment)``."""
     absolute = {"xyz": True, "e": True}
     x = y = z = e = 0.0
-    kind, width, height = "", None, None
-    rows: list[tuple] = []
-    types: set[str] = set()
     for raw in text.splitlines():
         code, _, comment = raw.partition(";")
-        if comment:
-            c = comment.strip()
-            if c.startswith("TYPE:"):
-                kind = c[5:].strip()
-                types.add(kind)
-            elif c.startswith("WIDTH:"):
-                width = float(c[6:])
-            elif c.startswith("HEIGHT:"):
-                height = float(c[7:])
         code = code.strip().upper()
         if not code:
+            if comment:
+                yield "", comment
             continue
         cmd = code.split(None, 1)[0]
         if cmd in ("G0", "G1"):
@@ -88,11 +81,10 @@ def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions
                           for n, a in enumerate("XYZ"))
             ne = (args["E"] if absolute["e"] else e + args["E"]) if "E" in args else e
             de, e = ne - e, ne
-            if de > 0 and (nx != x or ny != y):
-                rows.append((x, y, nx, ny, nz, height if height is not None else math.nan, de,
-                             width if width is not None else math.nan, kind in SUPPORT_TYPES))
+            yield "move", comment, (x, y, z), (nx, ny, nz), de
             x, y, z = nx, ny, nz
-        elif cmd in _MODES:
+            continue
+        if cmd in _MODES:
             axis, value = _MODES[cmd]
             absolute[axis] = value
         elif cmd == "G92":
@@ -100,6 +92,30 @@ def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions
             e = args.get("E", e)
         elif cmd == "G28":
             x = y = z = 0.0
+        yield cmd, comment
+
+
+def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions:
+    """Parse G0/G1 with absolute or relative XYZ (G90/G91) and E (M82/M83, G92 E)."""
+    kind, width, height = "", None, None
+    rows: list[tuple] = []
+    types: set[str] = set()
+    for item in moves(text):
+        comment = item[1]
+        if comment:
+            c = comment.strip()
+            if c.startswith("TYPE:"):
+                kind = c[5:].strip()
+                types.add(kind)
+            elif c.startswith("WIDTH:"):
+                width = float(c[6:])
+            elif c.startswith("HEIGHT:"):
+                height = float(c[7:])
+        if item[0] == "move":
+            _, _, (x, y, _z), (nx, ny, nz), de = item
+            if de > 0 and (nx != x or ny != y):
+                rows.append((x, y, nx, ny, nz, height if height is not None else math.nan, de,
+                             width if width is not None else math.nan, kind in SUPPORT_TYPES))
     a = np.array(rows, dtype=np.float64).reshape(-1, 9)
     length = np.hypot(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
     h = a[:, 5]
@@ -304,24 +320,13 @@ def travel_stats(text: str) -> TravelStats:
     """Travels, travel length and retractions of a G-code file (G0/G1, G90/G91, M82/M83, G92,
     firmware retraction G10 counted as a retraction). Start and end templates are left out:
     only moves after the first extrusion and before the last one count."""
-    absolute = {"xyz": True, "e": True}
-    x = y = z = e = 0.0
     travels = retractions = extrusions = 0
     travel_mm = 0.0
     run_mm, run_moved, run_retracts = 0.0, False, 0   # since the last extrusion
     started = False
-    for raw in text.splitlines():
-        code = raw.partition(";")[0].strip().upper()
-        if not code:
-            continue
-        cmd = code.split(None, 1)[0]
-        if cmd in ("G0", "G1"):
-            args = {k: float(v) for k, v in _NUMBER.findall(code[len(cmd):])}
-            base = (0.0, 0.0, 0.0) if absolute["xyz"] else (x, y, z)
-            nx, ny, nz = (base[n] + args[a] if a in args else (x, y, z)[n]
-                          for n, a in enumerate("XYZ"))
-            ne = (args["E"] if absolute["e"] else e + args["E"]) if "E" in args else e
-            de, e = ne - e, ne
+    for item in moves(text):
+        if item[0] == "move":
+            _, _, (x, y, _z), (nx, ny, _nz), de = item
             moved = math.hypot(nx - x, ny - y)
             if de > 1e-9 and moved > 0:
                 if started:
@@ -335,17 +340,8 @@ def travel_stats(text: str) -> TravelStats:
                 run_mm += moved
                 run_moved |= moved > 1e-9
                 run_retracts += de < -1e-9
-            x, y, z = nx, ny, nz
-        elif cmd == "G10":
+        elif item[0] == "G10":
             run_retracts += 1
-        elif cmd in _MODES:
-            axis, value = _MODES[cmd]
-            absolute[axis] = value
-        elif cmd == "G92":
-            args = {k: float(v) for k, v in _NUMBER.findall(code[3:])}
-            e = args.get("E", e)
-        elif cmd == "G28":
-            x = y = z = 0.0
     return TravelStats(travels=travels, travel_mm=travel_mm, retractions=retractions,
                        extrusions=extrusions)
 

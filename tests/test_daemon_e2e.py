@@ -22,31 +22,17 @@ import pytest
 from daemon.control import ControlError, request
 from daemon.link.host import load_job
 from gcode.thumbnails import read_thumbnails
+from profiles import QUICK
 
 MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
 needs_models = pytest.mark.skipif(not MODELS.is_dir(), reason="../shared/models absent")
 
-# A quick profile: few GSO iterations, a 0.8 mm nozzle with thick layers, one
-# wall, no sparse infill (the bunny: ~5 s to slice, ~47k lines to print).
+# the quick profile (tests/profiles.py), the objective as in the paper
 FAST = """
 objective:
   form: paper   # the record's Y is checked against eq. 1 below
-optimizer:
-  iterations: 5
-  population: 6
-printer:
-  nozzle_diameter_mm: 0.8
-  min_layer_height_mm: 0.56
-  max_layer_height_mm: 0.6
-  first_layer_height_mm: 0.4
-toolpaths:
-  perimeters: 1
-  infill_percent: 0
-  top_layers: 1
-  bottom_layers: 1
-  min_skin_thickness_mm: 0
-"""
+""" + QUICK
 
 
 def _slicerd() -> list[str]:

@@ -17,6 +17,7 @@ from pathlib import Path
 import aiohttp
 import pytest
 import trimesh
+from profiles import QUICK
 
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
 
@@ -25,21 +26,7 @@ daemon:
   stable_time_s: 0.2
   poll_interval_s: 0.2
   http_listen: "127.0.0.1:0"
-optimizer:
-  iterations: 5
-  population: 6
-printer:
-  nozzle_diameter_mm: 0.8
-  min_layer_height_mm: 0.56
-  max_layer_height_mm: 0.6
-  first_layer_height_mm: 0.4
-toolpaths:
-  perimeters: 1
-  infill_percent: 0
-  top_layers: 1
-  bottom_layers: 1
-  min_skin_thickness_mm: 0
-printers:
+""" + QUICK + """printers:
   - name: sim
     port: virtual
     virtual_time_scale: {scale}
