@@ -1,31 +1,20 @@
 """What the dashboard reads from a job's G-code file: its largest thumbnail,
 and which layer a printed line belongs to. Pure functions over lines of text.
 
-Thumbnails are PrusaSlicer's format, in the file's comments::
-
-    ; thumbnail begin 300x300 12345
-    ; iVBORw0KGgoAAAANSUhEUgAA...
-    ; thumbnail end
-
-(``12345`` is the number of base64 characters). Only PNG blocks are taken
-(``thumbnail_JPG`` and ``thumbnail_QOI`` blocks are other formats); a block
-whose text does not decode to a PNG of the stated length is skipped.
+Thumbnails are PrusaSlicer's format (gcode.thumbnail_format, which reads them
+without matplotlib). Only PNG blocks are taken (``thumbnail_JPG`` and
+``thumbnail_QOI`` blocks are other formats); a broken block is skipped.
 """
 
 from __future__ import annotations
 
-import base64
-import binascii
 import bisect
-import re
 from dataclasses import dataclass
 from typing import Iterable
 
 from daemon.link.protocol import clean_command
+from gcode.thumbnail_format import read_thumbnails
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_BEGIN = re.compile(r"^;\s*thumbnail begin\s+(\d+)x(\d+)\s+(\d+)\s*$")
-_END = re.compile(r"^;\s*thumbnail end\s*$")
 LAYER_MARK = ";LAYER_CHANGE"        # slicerd's writer and PrusaSlicer both write it
 
 
@@ -37,37 +26,17 @@ class Thumbnail:
 
 
 def thumbnails(lines: Iterable[str]) -> list[Thumbnail]:
-    """Every well-formed PNG thumbnail block, in file order. Reading stops at
-    the first layer (thumbnails are in the header)."""
-    found: list[Thumbnail] = []
-    block: list[str] | None = None
-    size = (0, 0, 0)
+    """Every well-formed PNG thumbnail block, in file order
+    (:func:`gcode.thumbnail_format.read_thumbnails`, broken blocks skipped).
+    Reading stops at the first layer (thumbnails are in the header)."""
+    header: list[str] = []
     for raw in lines:
         line = raw.strip()
         if line.startswith(LAYER_MARK):
             break
-        if block is None:
-            match = _BEGIN.match(line)
-            if match:
-                block, size = [], tuple(int(g) for g in match.groups())
-            continue
-        if _END.match(line):
-            text = "".join(block)
-            block = None
-            if len(text) != size[2]:
-                continue
-            try:
-                png = base64.b64decode(text, validate=True)
-            except (binascii.Error, ValueError):
-                continue
-            if png.startswith(PNG_SIGNATURE):
-                found.append(Thumbnail(size[0], size[1], png))
-            continue
-        if not line.startswith(";"):
-            block = None            # a command inside a block: not a thumbnail
-            continue
-        block.append(line[1:].strip())
-    return found
+        header.append(line)
+    return [Thumbnail(t.width, t.height, t.png)
+            for t in read_thumbnails("\n".join(header), strict=False)]
 
 
 def largest_thumbnail(lines: Iterable[str]) -> Thumbnail | None:
