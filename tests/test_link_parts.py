@@ -350,7 +350,7 @@ def test_ok_t_is_the_first_m105_above_what_is_known_to_have_run_and_heals_lost_o
     job = [f"G1 X{i}" for i in range(1, 13)]
     window = Window(job, rx_buffer_size=4096, sync_probe_lines=4)
     window.fill()        # 2-5 job, 6 probe, 7-10 job, 11 probe, 12-15 job, 16 no-op
-    assert window.m105_numbers == [6, 11, 16]
+    assert list(window.m105_numbers) == [6, 11, 16]
     for _ in range(3):
         window.on_ok()                                   # 2, 3, 4; the ok of 5 is lost
     window.on_ok(temperatures=True)                      # 6 ran: 2..6 were read
@@ -410,7 +410,7 @@ def test_a_quiet_printer_is_asked_with_the_barrier_or_a_fresh_m105():
     assert numbers(window.fill()) == [2, 3]              # 2 x 15 B; a third would not fit 35
     assert window.sync_fits()                            # both oks are lost
     data = window.sync()
-    assert data == BARRIER_LINE and window.sync_seqs == [2]          # no room for a fresh one
+    assert data == BARRIER_LINE and list(window.sync_seqs) == [2]          # no room for a fresh one
     window.on_resend(4)                                  # Resend: H+1, the sync was read
     window.on_ok()
     assert window.read == 3 and window.inflight_bytes == 0 and window.cursor == 4

@@ -73,6 +73,7 @@ import math
 import os
 import select
 import stat
+import termios
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -82,6 +83,7 @@ from typing import Callable, Iterable, Mapping
 import serial
 
 from daemon.link import dialects, protocol
+from daemon.link.job import MAX_LINE_BYTES, JobLines  # noqa: F401 (MAX_LINE_BYTES: importable)
 from daemon.link.settings import SerialSettings
 from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
                                  Silence)
@@ -97,7 +99,12 @@ CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
 
-MAX_LINE_BYTES = 96          # Marlin MAX_CMD_SIZE: longer lines are cut by the firmware
+
+
+# Batched wake-ups on a paced link (PrintHost._batch_wait): wait for two oks when the
+# lines left in flight behind them keep the wire busy this long; the wait's margin.
+BATCH_SLACK_S = 0.002
+BATCH_MARGIN_S = 0.002
 
 
 class PortClosed(Exception):
@@ -156,42 +163,14 @@ class PrintResult:
 
 
 def load_job(job: str | os.PathLike | Iterable[str]) -> list[str]:
-    """The commands to send: comments and blank lines dropped, lengths checked."""
-    if isinstance(job, (str, os.PathLike)):
-        path = Path(job)
-        try:
-            # comments may carry UTF-8 (slicers write "°C" in them); the commands that
-            # are sent must be ASCII, which is checked per command below
-            text = path.read_text(encoding="utf-8", errors="surrogateescape")
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such G-code file") from None
-        except OSError as exc:
-            raise InputError(f"{path}: cannot read: {exc.strerror}") from None
-        name, lines = str(path), text.splitlines()
-    else:
-        name, lines = "job", list(job)
-    commands = []
-    append = commands.append
-    longest = MAX_LINE_BYTES - 16
-    for index, raw in enumerate(lines, 1):
-        cut = raw.find(";")
-        command = (raw[:cut] if cut >= 0 else raw).strip()
-        if not command:
-            continue
-        if len(command) > longest or "*" in command or not command.isascii():
-            _refuse(name, index, command)
-        append(command)
-    return commands
+    """The commands to send: comments and blank lines dropped, lengths checked
+    (:class:`gcode.errors.InputError` naming the file and the line otherwise)."""
+    return load_job_lines(job).commands()
 
 
-def _refuse(name: str, index: int, command: str) -> None:
-    """Why a command cannot be sent: one line naming the file and the line."""
-    if "*" in command:
-        raise InputError(f"{name}: line {index}: '*' is reserved for the checksum")
-    if len(command) + 16 > MAX_LINE_BYTES:
-        raise InputError(f"{name}: line {index}: command of {len(command)} characters; "
-                         f"Marlin takes lines of at most {MAX_LINE_BYTES} bytes")
-    raise InputError(f"{name}: line {index}: not ASCII")
+def load_job_lines(job: str | os.PathLike | Iterable[str]) -> JobLines:
+    """:func:`load_job`'s commands held compactly (what :meth:`PrintHost.stream` sends)."""
+    return JobLines.load(job, BLOCKING_CODES)
 
 
 _PTY_MAJORS = range(136, 144)      # Unix98 pseudo-terminal slaves (/dev/pts/N)
@@ -237,6 +216,9 @@ class PrintHost:
         self._temps_at: dict[str, float] = {}       # when each was read (monotonic)
         self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
+        self._seconds_per_byte = 0.0    # of the wire, on a paced link
+        self._wake_bytes = 1            # the port's VMIN while a job streams (_batch_wait)
+        self._termios: list | None = None
         self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
@@ -328,6 +310,9 @@ class PrintHost:
             # pyserial opens and configures the port; the stream reads and writes its
             # descriptor directly (one system call each, no per-call wrapper).
             self._fd = self._ser.fileno()
+            self._poller = select.poll()
+            self._poller.register(self._fd, select.POLLIN)
+            self._poller.register(self._wake_r, select.POLLIN)
         except (serial.SerialException, OSError, ValueError, AttributeError) as exc:
             self._ser = None
             raise HostError(f"serial port {self.port_path}: cannot open: {exc}") from None
@@ -354,20 +339,26 @@ class PrintHost:
         self._bytes_written += len(data)
         return len(data)
 
-    def _receive(self, timeout: float | None) -> bool:
+    def _receive(self, timeout: float | None, *, take_any: bool = False) -> bool:
         """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
         receive buffer; False when the wait ended without any (the deadline, or a
-        control call woke it)."""
+        control call woke it). The wait ends when the port has as many bytes as
+        its ``VMIN`` asks (one, unless :meth:`_batch_wait` batches wake-ups);
+        ``take_any``: at the end of the wait, take whatever has come, fewer too."""
         if self._ser is None:
             raise PortClosed("port is closed")
         fd = self._fd
         try:
-            ready, _, _ = select.select([fd, self._wake_r], [], [], timeout)
+            events = self._poller.poll(None if timeout is None else timeout * 1000.0)
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
-        if self._wake_r in ready:
-            os.read(self._wake_r, 512)
-        if fd not in ready:
+        readable = False
+        for ready_fd, _ in events:
+            if ready_fd == fd:
+                readable = True
+            else:
+                os.read(self._wake_r, 512)
+        if not readable and not take_any:
             return False
         try:
             data = os.read(fd, 4096)
@@ -376,6 +367,8 @@ class PrintHost:
         except OSError as exc:
             raise PortClosed(str(exc)) from None
         if not data:
+            if not readable:
+                return False
             raise PortClosed("the device reports data but returned none (disconnected)")
         self._rxbuf += data
         return True
@@ -504,7 +497,7 @@ class PrintHost:
 
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
                ) -> PrintResult:
-        commands = load_job(job)
+        commands = load_job_lines(job)
         with self._lock:
             self._reset_job_counters([], total=len(commands))   # its window: once connected
         if self._ser is None:
@@ -541,9 +534,21 @@ class PrintHost:
     def _run(self, progress_callback) -> None:
         """The streaming loop: fill the window, wait for the printer, hand over what
         it said; until the window is finished or a :class:`_Stop`. Per wake-up:
-        one ``select``, one ``read`` of every answer that came (a plain ok takes a
-        short way), one ``write`` of every line the window then allows."""
+        one ``poll``, one ``read`` of every answer that came (a read of nothing but
+        plain oks is counted, not parsed), one ``write`` of every line the window
+        then allows (a batch is bounded by the RX buffer, so a cancel or a pause
+        never waits behind one). On a paced link the wake-ups are batched
+        (:meth:`_batch_wait`)."""
         w, silence = self._window, self._silence
+        batching = self._start_batching()      # on a paced link (_batch_wait)
+        try:
+            self._stream_loop(w, silence, progress_callback, batching)
+        finally:
+            if batching:
+                self._set_wake_bytes(1)
+
+    def _stream_loop(self, w: Window, silence: Silence, progress_callback,
+                     batching: bool) -> None:
         interval = self.settings.progress_interval_s
         callback_due = time.monotonic()
         buf = self._rxbuf
@@ -565,22 +570,83 @@ class PrintHost:
                 deadline = callback_due if deadline is None else min(deadline, callback_due)
             if b"\n" not in buf:
                 timeout = None if deadline is None else max(0.0, deadline - now)
-                if not self._receive(timeout):
-                    if deadline is not None and time.monotonic() >= deadline:
+                batch_s = self._batch_wait(w) if batching else None
+                if batch_s is not None and (timeout is None or batch_s < timeout):
+                    wait_s, quiet_due = batch_s, False
+                else:
+                    wait_s, quiet_due = timeout, True
+                if not self._receive(wait_s, take_any=self._wake_bytes > 1):
+                    if quiet_due and deadline is not None and time.monotonic() >= deadline:
                         self._on_quiet()
                     continue
-            # Every complete line that came; a plain ok (most of them) takes the
-            # short way.
+                if b"\n" not in buf:
+                    continue
+            now = time.monotonic()
+            size = len(buf)
+            if buf[-1] == 10 and buf.count(b"ok\n") * 3 == size:
+                # Nothing but plain oks (most wake-ups): count them.
+                oks = size // 3
+                buf.clear()
+                for _ in range(oks):
+                    w.on_plain_ok()
+                silence.heard(now, ok=True, oks=oks)
+                continue
+            # Every complete line that came; a plain ok takes the short way.
             end = buf.rfind(b"\n")
             lines = bytes(buf[:end]).split(b"\n")
             del buf[:end + 1]
-            now = time.monotonic()
             for raw in lines:
                 if raw == b"ok" or raw == b"ok\r":
                     w.on_plain_ok()
                     silence.heard(now, ok=True)
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+
+    # batched wake-ups
+    def _start_batching(self) -> bool:
+        """Whether this job's wake-ups may be batched: window mode on a paced link
+        of known baud whose port is a terminal (its ``VMIN`` says how many bytes
+        a wait for the port needs)."""
+        self._wake_bytes = 1
+        if self.mode != "window" or not self.baud or not self._paced():
+            return False
+        try:
+            self._termios = termios.tcgetattr(self._fd)
+        except (termios.error, OSError, ValueError):
+            return False
+        self._seconds_per_byte = 10.0 / self.baud
+        return True
+
+    def _set_wake_bytes(self, count: int) -> None:
+        if count == self._wake_bytes:
+            return
+        attrs = self._termios
+        attrs[6][termios.VMIN] = count
+        try:
+            termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
+            self._wake_bytes = count
+        except (termios.error, OSError, ValueError):
+            pass
+
+    def _batch_wait(self, w: Window) -> float | None:
+        """On a paced link every ok frees room for one line, so waking for each
+        costs a wake-up a line. When the lines still in flight after the two
+        oldest keep the wire busy for :data:`BATCH_SLACK_S` at this baud, the
+        port's ``VMIN`` is set to 6 (``ok`` twice; any longer answer ends the
+        wait as well) and both lines go in one write: the seconds returned bound
+        that wait (the wire time of those two lines and :data:`BATCH_MARGIN_S`),
+        after which whatever came is taken. Otherwise ``VMIN`` is 1 (None)."""
+        start = max(w.answered, w.read)
+        sent = len(w.send_number)
+        if sent - start >= 3 and not w.blocking:
+            cum = w.cum_bytes
+            if (cum[sent] - cum[start + 2]) * self._seconds_per_byte >= BATCH_SLACK_S:
+                self._set_wake_bytes(6)
+                if self._wake_bytes == 6:
+                    return (cum[start + 2] - cum[start]) * self._seconds_per_byte + \
+                        BATCH_MARGIN_S
+        self._set_wake_bytes(1)
+        return None
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)

@@ -42,15 +42,17 @@ class Silence:
     def __post_init__(self, now: float) -> None:
         self.last_rx = self.last_ok = now
 
-    def heard(self, now: float, *, proves: bool = True, ok: bool = False) -> None:
+    def heard(self, now: float, *, proves: bool = True, ok: bool = False,
+              oks: int = 1) -> None:
         """A line came; ``proves``: it shows the printer reads (an autoreport does
-        not, unless a blocking command runs); ``ok``: it was an ok."""
+        not, unless a blocking command runs); ``ok``: it was an ok (``oks`` of
+        them, read at once)."""
         if proves:
             self.last_rx = now
             self.step = 0
         if ok:
             self.stall_level = 0
-            gap = now - self.last_ok
+            gap = (now - self.last_ok) / oks
             self.last_ok = now
             self.ok_gap_s += 0.05 * (min(gap, 1.0) - self.ok_gap_s)
 

@@ -78,10 +78,16 @@ arguments, not another window.
 
 from __future__ import annotations
 
+from array import array
 from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
+from itertools import accumulate
+from typing import Iterable
+
+import numpy as np
 
 from daemon.link import protocol
+from daemon.link.job import JobLines
 
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
@@ -95,6 +101,20 @@ _PROBE_BYTES = PROBE.encode("ascii")
 _PROBE_XOR = protocol.xor_of(_PROBE_BYTES)
 _MAX_FRESH_BYTES = 17      # N<6 digits> M105*<3 digits>\n: a fresh probe fits this
 _CHUNK = 512               # plan lines formatted ahead at once
+# XOR of the digits of i (str(i)) and of i written with 4 digits ("%04d"), i < 10,000:
+# the XOR of any line number's digits from these, for a whole chunk at once.
+_DIGITS_XOR = np.array([protocol.xor_of(b"%d" % i) for i in range(10000)], dtype=np.int64)
+_DIGITS4_XOR = np.array([protocol.xor_of(b"%04d" % i) for i in range(10000)], dtype=np.int64)
+_HEAD_XOR = protocol.xor_of(b"N ")
+
+
+def number_xor(numbers: np.ndarray) -> np.ndarray:
+    """XOR of the bytes of ``N<n> `` for each line number ``n`` (< 10**12) at once."""
+    lo, hi = numbers % 10000, numbers // 10000
+    mid, top = hi % 10000, hi // 10000
+    digits = np.where(top > 0, _DIGITS_XOR[top] ^ _DIGITS4_XOR[mid] ^ _DIGITS4_XOR[lo],
+                      np.where(hi > 0, _DIGITS_XOR[hi] ^ _DIGITS4_XOR[lo], _DIGITS_XOR[lo]))
+    return digits ^ _HEAD_XOR
 
 
 class WindowError(Exception):
@@ -116,20 +136,39 @@ class EndedWindow:
     most_unanswered_bytes: int
 
 
+class _History:
+    """``window.lines[n]``: the bytes line ``n`` carried (formatted again from what
+    the window keeps of it: its job line, or a probe)."""
+
+    __slots__ = ("_window",)
+
+    def __init__(self, window: "Window") -> None:
+        self._window = window
+
+    def __len__(self) -> int:
+        return self._window.highest_sent + 1
+
+    def __getitem__(self, number):
+        if isinstance(number, slice):
+            return [self[n] for n in range(*number.indices(len(self)))]
+        if number < 0:
+            number += len(self)
+        if not 0 <= number < len(self):
+            raise IndexError(number)
+        return self._window.line_bytes(number)
+
+
 class Window:
-    def __init__(self, commands: list[str], *, ping_pong: bool = False,
+    def __init__(self, commands: Iterable[str] | JobLines, *, ping_pong: bool = False,
                  rx_buffer_size: int = 128, advanced_ok: bool = False,
                  sync_probe_lines: int = 0, max_resend_repeats: int = 10,
                  blocking_codes: frozenset[str] = BLOCKING_CODES,
                  resend_has_ok: bool = True, checks_numbers: bool = True) -> None:
-        self.job = list(commands)
-        self.job_total = len(self.job)
-        # Encoded and checksummed once, each in one pass.
-        self._job_bytes = "\n".join(self.job).encode("ascii").split(b"\n") if self.job else []
-        self._job_xor = protocol.xor_each(self._job_bytes)
-        codes = [c.partition(" ")[0].upper() for c in self.job]
-        self._job_blocking = [code in blocking_codes for code in codes]
-        self._job_m105 = [code == PROBE for code in codes]
+        # The job's commands, encoded and checksummed once (daemon.link.job): one
+        # buffer, offsets, an XOR and two flags a line; nothing a line in Python objects.
+        self._job = commands if isinstance(commands, JobLines) else \
+            JobLines.from_commands(commands, blocking_codes)
+        self.job_total = len(self._job)
         self.ping_pong = ping_pong
         self.rx_buffer_size = rx_buffer_size
         self.advanced_ok = advanced_ok
@@ -141,23 +180,24 @@ class Window:
         # answer is known to have been lost (until then the whole buffer is used).
         self.reserve = len(BARRIER_LINE) if checks_numbers else _MAX_FRESH_BYTES
         self.limit = rx_buffer_size
-        # The history, by number (0: M110 N0 and 1: the barrier, both sent before the job).
-        self.lines: list[bytes] = [b"", BARRIER_LINE]
-        self.line_job: list[int] = [-1, -1]          # job line index, -1 for a probe
-        self.line_blocking: list[bool] = [False, False]
-        self.line_m105: list[bool] = [False, True]
-        self.first_seq: list[int] = [-1, -1]         # where each number was first sent
-        self.job_upto: list[int] = [0, 0]            # job lines numbered up to n
-        self.m105_numbers: list[int] = []            # the job's M105 lines, ascending
+        # The history, by number (0: M110 N0 and 1: the barrier, both sent before the
+        # job), in typed arrays (one buffer each, not an object a line).
+        self.lines = _History(self)
+        self.line_job = array("q", [-1, -1])         # job line index, -1 for a probe
+        self.line_blocking = array("b", [0, 0])
+        self.line_m105 = array("b", [0, 1])
+        self.first_seq = array("q", [-1, -1])        # where each number was first sent
+        self.job_upto = array("q", [0, 0])           # job lines numbered up to n
+        self.m105_numbers = array("q")               # the job's M105 lines, ascending
         self.highest_sent = BARRIER
         self.cursor = BARRIER + 1
         self.end_number: int | None = None
         # The sends, in order: number, and running sums of bytes and blocking lines.
-        self.send_number: list[int] = []
-        self.cum_bytes: list[int] = [0]
-        self.cum_blocking: list[int] = [0]
+        self.send_number = array("q")
+        self.cum_bytes = array("q", [0])
+        self.cum_blocking = array("q", [0])
         self.last_job_seq = -1                       # the last send that was no probe
-        self.sync_seqs: list[int] = []               # sends of the barrier again
+        self.sync_seqs = array("q")                  # sends of the barrier again
         self.answered = 0                            # the count chain (sends answered)
         self.read = 0                                # static read proofs
         # Attributing ok T: (see the module docstring).
@@ -181,24 +221,19 @@ class Window:
         self.resends = 0
         self.probes = 0
         # The plan: the job's lines (their index), a probe (-1) after every
-        # probe_every of them, the end's no-op (-2); numbered and formatted ahead in
+        # probe_every of them (none after the last), the end's no-op (-2). Item p is
+        # computed from p (:meth:`_plan_items`); numbered and formatted ahead in
         # chunks, as if sent in a row (a sync given a number in between re-formats
         # the chunk from there).
         every = self.probe_every
-        if every:
-            plan = []
-            for start in range(0, self.job_total, every):
-                plan.extend(range(start, min(start + every, self.job_total)))
-                plan.append(-1)
-            if plan and plan[-1] == -1:
-                plan.pop()
-        else:
-            plan = list(range(self.job_total))
-        plan.append(-2)
-        self._plan = plan if self.job else []
+        probes = (self.job_total - 1) // every if every and self.job_total else 0
+        self._plan_len = self.job_total + probes + 1 if self.job_total else 0
         self._plan_pos = 0
-        self._chunk_start, self._chunk_first, self._chunk = 0, -1, []
-        if not self.job:
+        self._chunk_start, self._chunk_first = 0, -1
+        self._chunk_items: list[int] = []
+        self._chunk_buf = b""
+        self._chunk_ends: list[int] = [0]
+        if not self.job_total:
             self.end_number = BARRIER
             self.all_accepted = True
 
@@ -259,66 +294,148 @@ class Window:
             return True            # a line larger than the window still goes alone
         return self.cum_bytes[-1] - self.cum_bytes[start] + nbytes <= self.limit
 
-    def _number(self, job_index: int, data: bytes | None = None) -> bytes:
-        """Give the next number to job line ``job_index`` (-1: a probe, -2: the end's
-        no-op); its bytes (``data`` when already formatted for that number)."""
-        number = self.highest_sent + 1
-        if job_index >= 0:
-            blocking, m105 = self._job_blocking[job_index], self._job_m105[job_index]
+    def _room(self) -> tuple[int, bool]:
+        """Bytes the window may write now, and whether nothing may be unread (then
+        the first line goes whatever its size: a line larger than the window
+        still goes alone)."""
+        start = max(self.answered, self.read)
+        if start >= len(self.send_number):
+            return self.limit, True
+        return self.limit - (self.cum_bytes[-1] - self.cum_bytes[start]), False
+
+    def line_bytes(self, number: int) -> bytes:
+        """The bytes line ``number`` carried (the history: formatted again)."""
+        if number == BARRIER:
+            return BARRIER_LINE
+        if number == 0:
+            return b""
+        index = self.line_job[number]
+        if index >= 0:
+            body, xor = self._job.data(index), self._job.xor[index]
         else:
-            blocking, m105 = False, True
-        if data is None:
-            head = b"N%d " % number
-            body, xor = (self._job_bytes[job_index], self._job_xor[job_index]) \
-                if job_index >= 0 else (_PROBE_BYTES, _PROBE_XOR)
-            data = b"%s%s*%d\n" % (head, body, protocol.xor_of(head) ^ xor)
+            body, xor = _PROBE_BYTES, _PROBE_XOR
+        head = b"N%d " % number
+        return b"%s%s*%d\n" % (head, body, protocol.xor_of(head) ^ xor)
+
+    def _number(self, item: int) -> None:
+        """Give the next number to plan item ``item`` (a job line's index; -1: a
+        probe, -2: the end's no-op)."""
+        number = self.highest_sent + 1
+        if item >= 0:
+            blocking, m105 = self._job.blocking[item], self._job.m105[item]
+        else:
+            blocking, m105 = 0, 1
         self.highest_sent = number
         self.top_resends = 0
-        self.lines.append(data)
-        self.line_job.append(job_index if job_index >= 0 else -1)
+        self.line_job.append(item if item >= 0 else -1)
         self.line_blocking.append(blocking)
         self.line_m105.append(m105)
         self.first_seq.append(-1)
-        self.job_upto.append(self.job_upto[-1] + (job_index >= 0))
+        self.job_upto.append(self.job_upto[-1] + (item >= 0))
         if m105:
             self.m105_numbers.append(number)
-        if job_index == -2:
+        if item == -2:
             self.end_number = number
-        return data
+
+    def _plan_items(self, start: int, stop: int) -> np.ndarray:
+        """Plan items ``start..stop-1``: job line indices, -1 for a probe, -2 for the end."""
+        positions = np.arange(start, stop, dtype=np.int64)
+        every = self.probe_every
+        if every:
+            group, rest = np.divmod(positions, every + 1)
+            items = np.where(rest == every, -1, group * every + rest)
+        else:
+            items = positions.copy()
+        items[positions == self._plan_len - 1] = -2
+        return items
 
     def _format_chunk(self) -> None:
         """Number and format the next plan items as if sent in a row from the next
-        number: the commands' checksums were computed once, the numbers' are
-        computed here for the whole chunk at once."""
+        number, into one buffer: the commands' checksums were computed once, the
+        numbers' are computed here for the whole chunk at once."""
         start = self._plan_pos
-        items = self._plan[start:start + _CHUNK]
+        stop = min(start + _CHUNK, self._plan_len)
+        items = self._plan_items(start, stop)
         first = self.highest_sent + 1
-        heads = [b"N%d " % n for n in range(first, first + len(items))]
-        job_bytes, job_xor = self._job_bytes, self._job_xor
-        bodies = [job_bytes[j] if j >= 0 else _PROBE_BYTES for j in items]
-        xors = [job_xor[j] if j >= 0 else _PROBE_XOR for j in items]
-        self._chunk = [b"%s%s*%d\n" % (h, b, hx ^ bx) for h, b, hx, bx in
-                       zip(heads, bodies, protocol.xor_each(heads), xors)]
+        job = self._job
+        is_job = items >= 0
+        index = np.where(is_job, items, 0)
+        job_xor = np.frombuffer(job.xor, dtype=np.uint8).astype(np.int64)[index] \
+            if self.job_total else np.zeros(len(items), dtype=np.int64)
+        xors = number_xor(np.arange(first, first + len(items), dtype=np.int64)) ^ \
+            np.where(is_job, job_xor, _PROBE_XOR)
+        starts = np.where(is_job, job.starts[index] if self.job_total else 0, -1).tolist()
+        ends = job.ends[index].tolist() if self.job_total else [0] * len(items)
+        body = job.body
+        lines = [b"N%d %s*%d\n" % (number, body[s:e] if s >= 0 else _PROBE_BYTES, x)
+                 for number, s, e, x in zip(range(first, first + len(items)), starts, ends,
+                                            xors.tolist())]
+        self._chunk_items = items.tolist()
+        self._chunk_buf = b"".join(lines)
+        self._chunk_ends = [0, *accumulate(map(len, lines))]
         self._chunk_start, self._chunk_first = start, first
 
-    def _fresh(self) -> bytes | None:
-        """The next line of the plan (numbered now), if it fits; None when none is
-        left or there is no room."""
+    def _fresh(self, most: int) -> bytes:
+        """The next lines of the plan (numbered and recorded now), as many as fit,
+        at most ``most``, in one piece; b"" when none is left or there is no room."""
         pos = self._plan_pos
-        if pos >= len(self._plan):
-            return None
+        if pos >= self._plan_len or most <= 0:
+            return b""
         k = pos - self._chunk_start
-        if k >= len(self._chunk) or self._chunk_first + k != self.highest_sent + 1:
+        ends = self._chunk_ends
+        if k >= len(ends) - 1 or self._chunk_first + k != self.highest_sent + 1:
             self._format_chunk()
             k = 0
-        data = self._chunk[k]
-        if not self._fits(len(data)):
-            return None
-        self._plan_pos = pos + 1
-        item = self._plan[pos]
-        if item == -1:
-            self.probes += 1
-        return self._number(item, data)
+            ends = self._chunk_ends
+        left = len(ends) - 1 - k
+        if self.ping_pong:
+            count = 1 if self._fits(ends[k + 1] - ends[k]) else 0
+        else:
+            room, empty = self._room()
+            count = bisect_right(ends, ends[k] + room, k, min(len(ends), k + most + 1)) - 1 - k
+            if count <= 0 and empty:
+                count = 1
+        if count > left:
+            count = left
+        if count <= 0:
+            return b""
+        # Numbered and recorded in a row.
+        items = self._chunk_items[k:k + count]
+        seq = len(self.send_number)
+        base = self.cum_bytes[-1]
+        job = self._job
+        number = self.highest_sent
+        last_job_seq = self.last_job_seq
+        for i, item in enumerate(items):
+            number += 1
+            if item >= 0:
+                blocking, m105 = job.blocking[item], job.m105[item]
+                self.line_job.append(item)
+                self.job_upto.append(self.job_upto[-1] + 1)
+                last_job_seq = seq + i
+            else:
+                blocking, m105 = 0, 1
+                self.line_job.append(-1)
+                self.job_upto.append(self.job_upto[-1])
+                if item == -2:
+                    self.end_number = number
+                    last_job_seq = seq + i
+                else:
+                    self.probes += 1
+            self.line_blocking.append(blocking)
+            self.line_m105.append(m105)
+            self.first_seq.append(seq + i)
+            if m105:
+                self.m105_numbers.append(number)
+            self.send_number.append(number)
+            self.cum_bytes.append(base + ends[k + i + 1] - ends[k])
+            self.cum_blocking.append(self.cum_blocking[-1] + blocking)
+        self.highest_sent = number
+        self.top_resends = 0
+        self.last_job_seq = last_job_seq
+        self._plan_pos = pos + count
+        self.cursor = number + 1
+        return self._chunk_buf[ends[k]:ends[k + count]]
 
     def _record(self, number: int, nbytes: int, sync: bool = False) -> None:
         seq = len(self.send_number)
@@ -333,30 +450,35 @@ class Window:
         if self.line_job[number] >= 0 or number == self.end_number:
             self.last_job_seq = seq
 
-    def fill(self) -> bytes:
-        """Every line the window allows now, in one piece (b"" for none): the
-        cursor's line onwards, lines sent before again after a rewind, then new
-        lines numbered as they go."""
+    def fill(self, most_lines: int = 1 << 30) -> bytes:
+        """Every line the window allows now (at most ``most_lines``), in one piece
+        (b"" for none): the cursor's line onwards, lines sent before again after a
+        rewind, then new lines numbered as they go (from the chunk formatted ahead,
+        a run of them in one slice)."""
         out = []
-        lines = self.lines
-        while True:
+        left = most_lines
+        while left > 0:
             number = self.cursor
             if number <= self.highest_sent:
-                data = lines[number]
+                data = self.line_bytes(number)
                 if not self._fits(len(data)):
                     break
+                self._record(number, len(data))
+                self.cursor = number + 1
+                left -= 1
             else:
-                data = self._fresh()
-                if data is None:
+                before = self.highest_sent
+                data = self._fresh(left)
+                if not data:
                     break
-            self._record(number, len(data))
-            self.cursor = number + 1
+                left -= self.highest_sent - before
             out.append(data)
-        if out:
-            unanswered = self.cum_bytes[-1] - self.cum_bytes[self.answered]
-            if unanswered > self.most_unanswered_bytes:
-                self.most_unanswered_bytes = unanswered
-        return b"".join(out)
+        if not out:
+            return b""
+        unanswered = self.cum_bytes[-1] - self.cum_bytes[self.answered]
+        if unanswered > self.most_unanswered_bytes:
+            self.most_unanswered_bytes = unanswered
+        return out[0] if len(out) == 1 else b"".join(out)
 
     def keep_reserve(self) -> None:
         """From now on keep room for a sync in the RX buffer: an answer was lost (or
@@ -374,7 +496,8 @@ class Window:
         if self.cursor > self.highest_sent and (
                 force or self.inflight_bytes + _MAX_FRESH_BYTES <= self.rx_buffer_size):
             number = self.highest_sent + 1
-            data = self._number(-1)
+            self._number(-1)
+            data = self.line_bytes(number)
             self._record(number, len(data))
             self.cursor = number + 1
             self.probes += 1
@@ -393,7 +516,7 @@ class Window:
         number = self.cursor
         if number > self.highest_sent:
             return None
-        data = self.lines[number]
+        data = self.line_bytes(number)
         self._record(number, len(data))
         self.cursor = number + 1
         return data
