@@ -217,7 +217,7 @@ class PrintHost:
         self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
         self._seconds_per_byte = 0.0    # of the wire, on a paced link
-        self._wake_bytes = 1            # the port's VMIN while a job streams (_batch_wait)
+        self._wake_bytes = self._vmin = 1   # the port's VMIN while a job streams, and before
         self._termios: list | None = None
         self._reset_job_counters([])
 
@@ -545,7 +545,7 @@ class PrintHost:
             self._stream_loop(w, silence, progress_callback, batching)
         finally:
             if batching:
-                self._set_wake_bytes(1)
+                self._set_wake_bytes(self._vmin)
 
     def _stream_loop(self, w: Window, silence: Silence, progress_callback,
                      batching: bool) -> None:
@@ -614,6 +614,9 @@ class PrintHost:
             self._termios = termios.tcgetattr(self._fd)
         except (termios.error, OSError, ValueError):
             return False
+        # pyserial leaves VMIN 0 (a wait ends at the first byte, as with 1): restored
+        # at the job's end
+        self._vmin = self._wake_bytes = self._termios[6][termios.VMIN]
         self._seconds_per_byte = 10.0 / self.baud
         return True
 
@@ -635,7 +638,8 @@ class PrintHost:
         port's ``VMIN`` is set to 6 (``ok`` twice; any longer answer ends the
         wait as well) and both lines go in one write: the seconds returned bound
         that wait (the wire time of those two lines and :data:`BATCH_MARGIN_S`),
-        after which whatever came is taken. Otherwise ``VMIN`` is 1 (None)."""
+        after which whatever came is taken. Otherwise ``VMIN`` is what it was
+        (a wait ends at the first byte) and None is returned."""
         start = max(w.answered, w.read)
         sent = len(w.send_number)
         if sent - start >= 3 and not w.blocking:
@@ -645,7 +649,7 @@ class PrintHost:
                 if self._wake_bytes == 6:
                     return (cum[start + 2] - cum[start]) * self._seconds_per_byte + \
                         BATCH_MARGIN_S
-        self._set_wake_bytes(1)
+        self._set_wake_bytes(self._vmin)
         return None
 
     def _result(self, stop: _Stop | None) -> PrintResult:

@@ -112,8 +112,10 @@ def number_xor(numbers: np.ndarray) -> np.ndarray:
     """XOR of the bytes of ``N<n> `` for each line number ``n`` (< 10**12) at once."""
     lo, hi = numbers % 10000, numbers // 10000
     mid, top = hi % 10000, hi // 10000
+    short_hi = np.where(top > 0, 0, hi)             # < 10,000 where it is used
     digits = np.where(top > 0, _DIGITS_XOR[top] ^ _DIGITS4_XOR[mid] ^ _DIGITS4_XOR[lo],
-                      np.where(hi > 0, _DIGITS_XOR[hi] ^ _DIGITS4_XOR[lo], _DIGITS_XOR[lo]))
+                      np.where(hi > 0, _DIGITS_XOR[short_hi] ^ _DIGITS4_XOR[lo],
+                               _DIGITS_XOR[lo]))
     return digits ^ _HEAD_XOR
 
 
