@@ -48,7 +48,7 @@ def _codes_pattern(codes: Iterable[str]) -> re.Pattern:
 
 class JobLines:
     """The commands of a job: ``body`` (commands joined by newlines), their
-    ``starts``/``ends`` in it (int64), ``xor`` (uint8 per command, as bytes),
+    ``starts``/``ends`` in it (int32 below 2 GB), ``xor`` (uint8 per command, as bytes),
     ``blocking`` and ``m105`` (one byte per command)."""
 
     __slots__ = ("body", "starts", "ends", "xor", "blocking", "m105", "name")
@@ -63,8 +63,9 @@ class JobLines:
             return
         raw = np.frombuffer(body, dtype=np.uint8)
         newlines = np.flatnonzero(raw == 10)
-        self.starts = np.concatenate(([0], newlines + 1)).astype(np.int64)
-        self.ends = np.concatenate((newlines, [len(body)])).astype(np.int64)
+        width = np.int32 if len(body) < 2**31 else np.int64
+        self.starts = np.concatenate(([0], newlines + 1)).astype(width)
+        self.ends = np.concatenate((newlines, [len(body)])).astype(width)
         # XOR of each command without its newline: the newline's 10 is XORed into
         # every command but the last by reduceat, and taken out again.
         xor = np.bitwise_xor.reduceat(raw, self.starts)

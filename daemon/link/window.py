@@ -183,23 +183,24 @@ class Window:
         self.reserve = len(BARRIER_LINE) if checks_numbers else _MAX_FRESH_BYTES
         self.limit = rx_buffer_size
         # The history, by number (0: M110 N0 and 1: the barrier, both sent before the
-        # job), in typed arrays (one buffer each, not an object a line).
+        # job), in typed arrays (one buffer each, not an object a line; int32 but the
+        # running byte count).
         self.lines = _History(self)
-        self.line_job = array("q", [-1, -1])         # job line index, -1 for a probe
+        self.line_job = array("i", [-1, -1])         # job line index, -1 for a probe
         self.line_blocking = array("b", [0, 0])
         self.line_m105 = array("b", [0, 1])
-        self.first_seq = array("q", [-1, -1])        # where each number was first sent
-        self.job_upto = array("q", [0, 0])           # job lines numbered up to n
-        self.m105_numbers = array("q")               # the job's M105 lines, ascending
+        self.first_seq = array("i", [-1, -1])        # where each number was first sent
+        self.job_upto = array("i", [0, 0])           # job lines numbered up to n
+        self.m105_numbers = array("i")               # the job's M105 lines, ascending
         self.highest_sent = BARRIER
         self.cursor = BARRIER + 1
         self.end_number: int | None = None
         # The sends, in order: number, and running sums of bytes and blocking lines.
-        self.send_number = array("q")
+        self.send_number = array("i")
         self.cum_bytes = array("q", [0])
-        self.cum_blocking = array("q", [0])
+        self.cum_blocking = array("i", [0])
         self.last_job_seq = -1                       # the last send that was no probe
-        self.sync_seqs = array("q")                  # sends of the barrier again
+        self.sync_seqs = array("i")                  # sends of the barrier again
         self.answered = 0                            # the count chain (sends answered)
         self.read = 0                                # static read proofs
         # Attributing ok T: (see the module docstring).
