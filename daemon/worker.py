@@ -203,7 +203,7 @@ def check_gcode(path: str, display_name: str) -> dict:
     from gcode.errors import InputError
     from daemon.link.protocol import clean_command
 
-    from daemon.link.host import load_job
+    from daemon.link.host import load_job_lines
 
     commands = moves = 0
     with open(path, "rb") as fh:
@@ -231,7 +231,9 @@ def check_gcode(path: str, display_name: str) -> dict:
     if commands == 0:
         raise InputError(f"{display_name}: no G-code commands in the file")
     try:
-        load_job(path)      # what the host will send: the same checks it makes
+        # what the host will send: the same checks it makes (held compactly: a list
+        # of a job's commands would leave the daemon's small-object heap fragmented)
+        load_job_lines(path)
     except InputError as exc:
         raise InputError(str(exc).replace(str(path), display_name)) from None
     return {"kind": "gcode", "commands": commands, "moves": moves}

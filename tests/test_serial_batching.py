@@ -201,3 +201,24 @@ def test_a_cancel_between_batches_stops_the_job_at_once_with_the_safe_stop():
     finally:
         host.close()
         printer.stop()
+
+
+def test_a_window_and_its_job_are_freed_when_let_go_not_at_the_next_collection():
+    """A reference cycle would keep a whole job's buffers alive until the cyclic
+    collector ran, after the heap was trimmed: the daemon's memory would then
+    depend on when that happened."""
+    import gc
+    import weakref
+
+    window = Window([f"G1 X{i}" for i in range(5000)], rx_buffer_size=4096)
+    window.fill()
+    assert window.lines[5] == window.line_bytes(5)
+    refs = weakref.ref(window), weakref.ref(window._job)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        del window
+        assert all(ref() is None for ref in refs)
+    finally:
+        if enabled:
+            gc.enable()

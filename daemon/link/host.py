@@ -515,7 +515,9 @@ class PrintHost:
             self._reset_line_numbers()
             self._run(progress_callback)
         except _Stop as exc:
-            stop = exc
+            # without its traceback: frames that hold the job's window would otherwise
+            # stay alive in a cycle (this frame, the exception) until a collection
+            stop = exc.with_traceback(None)
         except PortClosed as exc:
             stop = _Stop(FAILED, f"printer disconnected: serial port {self.port_path} closed "
                                  f"({exc})", listening=False, link_lost=True)

@@ -51,7 +51,7 @@ class JobLines:
     ``starts``/``ends`` in it (int32 below 2 GB), ``xor`` (uint8 per command, as bytes),
     ``blocking`` and ``m105`` (one byte per command)."""
 
-    __slots__ = ("body", "starts", "ends", "xor", "blocking", "m105", "name")
+    __slots__ = ("body", "starts", "ends", "xor", "blocking", "m105", "name", "__weakref__")
 
     def __init__(self, body: bytes, blocking_codes: Iterable[str], name: str = "job") -> None:
         self.name = name

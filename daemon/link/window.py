@@ -185,7 +185,6 @@ class Window:
         # The history, by number (0: M110 N0 and 1: the barrier, both sent before the
         # job), in typed arrays (one buffer each, not an object a line; int32 but the
         # running byte count).
-        self.lines = _History(self)
         self.line_job = array("i", [-1, -1])         # job line index, -1 for a probe
         self.line_blocking = array("b", [0, 0])
         self.line_m105 = array("b", [0, 1])
@@ -239,6 +238,13 @@ class Window:
         if not self.job_total:
             self.end_number = BARRIER
             self.all_accepted = True
+
+    @property
+    def lines(self) -> _History:
+        """``lines[n]``: the bytes line ``n`` carried (a view made on demand: the
+        window holds no reference to itself, so it is freed, buffers and all, the
+        moment its job lets go of it, not at the next cyclic collection)."""
+        return _History(self)
 
     def ended(self) -> EndedWindow:
         """This window's progress alone, to keep once the job has ended."""
