@@ -119,6 +119,8 @@ def main() -> int:
         print(f"daemon RSS after job 1: {rss[0]:.1f} MB, after job {args.jobs}: "
               f"{rss[-1]:.1f} MB, growth {growth:+.1f} MB (target: within {TARGET_MB:g} MB)"
               f"  load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+        print(f"after every job: lowest {min(rss):.1f} MB, highest {max(rss):.1f} MB; "
+              f"highest after job 2 on minus job 1: {max(rss[1:] or rss) - rss[0]:+.1f} MB")
         return 0 if abs(growth) <= TARGET_MB else 1
     finally:
         shutil.rmtree(root, ignore_errors=True)

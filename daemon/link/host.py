@@ -48,8 +48,11 @@ hands it every reply; its docstring says how):
   it has it (its ``ok T:``, ``ok N`` at or beyond it, or ``Resend: last+1``),
   else a fresh M105 asks. No job line is sent twice on purpose.
 - The port is read and written through its descriptor (pyserial opens and
-  configures it): one ``write`` for every line the window allows at once, one
-  ``read`` for every answer that came.
+  configures it): one ``write`` for every line the window allows at once (a
+  run of lines formatted ahead is one slice of one buffer), one ``read`` for
+  every answer that came (nothing but plain oks: counted, not parsed). On a
+  paced link whose lines leave enough wire behind two oks, the port's
+  ``VMIN`` makes one wake-up take two oks (:meth:`PrintHost._batch_wait`).
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
@@ -77,7 +80,6 @@ import termios
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 import serial
@@ -90,7 +92,7 @@ from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT
 # BLOCKING_CODES stays importable from here.
 from daemon.link.window import (BARRIER_LINE, BLOCKING_CODES,  # noqa: F401
                                 FINISHED, SYNC_DUE, Window, WindowError)
-from gcode.errors import InputError
+from gcode.errors import InputError  # noqa: F401 (load_job raises it; importable from here)
 
 DONE = "done"
 FAILED = "failed"
