@@ -86,9 +86,19 @@ class _LayerGeometry:
     region: BaseGeometry
     width_mm: float
     spacing_mm: float
+    grid_mm: float = 0.0        # the slicer's precision grid the region came on (0: none)
 
 
 # --- small geometry helpers (numpy in, numpy out) -----------------------------------------
+
+def _polygonal(geom: BaseGeometry) -> BaseGeometry:
+    """The polygonal part of an overlay's result (a Polygon or MultiPolygon): the
+    lines and points a difference can leave make every later overlay on it GEOS's
+    slow mixed-collection case."""
+    if geom.geom_type in ("Polygon", "MultiPolygon"):
+        return geom
+    return MultiPolygon(polygons_of(geom))
+
 
 def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
     """The non-empty polygons inside any shapely geometry."""
@@ -103,6 +113,26 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
         elif hasattr(part, "geoms"):
             out.extend(polygons_of(part))
     return out
+
+
+def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
+    """``geom`` with the same coordinates in floating precision.
+
+    The slicer hands regions over on its precision grid (GEOS then overlays them
+    by snap-rounding, robust but 5-10x slower on a few thousand vertices). The
+    per-layer work runs in floating precision on those on-grid coordinates, and
+    only where GEOS fails there again on the grid (:func:`_on_grid`)."""
+    if geom is None or shapely.get_precision(geom) == 0:
+        return geom
+    return shapely.set_precision(geom, 0.0, mode="pointwise")
+
+
+def _on_grid(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
+    """``geom`` on a ``grid_mm`` precision grid (valid there), for the retry after
+    a GEOS failure in floating precision; ``grid_mm <= 0`` leaves it as it is."""
+    if geom is None or grid_mm <= 0 or geom.is_empty or shapely.get_precision(geom) >= grid_mm:
+        return geom
+    return snapped(geom, grid_mm)
 
 
 def drop_short_segments(points: np.ndarray, min_length_mm: float, closed: bool) -> np.ndarray:
@@ -562,9 +592,10 @@ def _layer_geometry(slice_layers, settings: ToolpathSettings,
             region = shapely.make_valid(region)
         if settings.resolution_mm > 0 and not region.is_empty:
             region = shapely.simplify(region, settings.resolution_mm, preserve_topology=True)
+        grid = float(shapely.get_precision(region))
         out.append(_LayerGeometry(index=sl.index, z_bottom_mm=float(sl.z_bottom_mm),
-                                  z_top_mm=float(sl.z_top_mm), region=region,
-                                  width_mm=w, spacing_mm=flow_spacing_mm(w, h)))
+                                  z_top_mm=float(sl.z_top_mm), region=_floating(region),
+                                  width_mm=w, spacing_mm=flow_spacing_mm(w, h), grid_mm=grid))
     return out
 
 
@@ -577,8 +608,29 @@ class _IslandWalls:
     lost_mm2: float
 
 
+def _grid_of(layer: _LayerGeometry) -> float:
+    """The grid a layer's work falls back to: its region's own (a repaired layer's)
+    or the slicer's."""
+    return max(float(shapely.get_precision(layer.region)), layer.grid_mm)
+
+
 def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings,
                       min_width: float = 0.0) -> list[_IslandWalls]:
+    """Per island of the layer's region: wall loops, thin walls, the inside of the
+    walls. In floating precision; on a GEOS failure again on the layer's grid."""
+    try:
+        return _walls_of(dataclasses.replace(layer, region=_floating(layer.region)), settings,
+                         min_width)
+    except GEOSException:
+        grid = _grid_of(layer)
+        if grid <= 0:
+            raise
+        return _walls_of(dataclasses.replace(layer, region=_on_grid(layer.region, grid)),
+                         settings, min_width)
+
+
+def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
+              min_width: float) -> list[_IslandWalls]:
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
@@ -709,7 +761,7 @@ def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
     wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
     if solid.area - wide.area < 0.5 * spacing_mm * spacing_mm:
         return solid, []               # nothing narrow enough to matter
-    narrow = solid.difference(wide)
+    narrow = _polygonal(solid.difference(wide))
     strips: list[tuple[np.ndarray, float]] = []
     taken = []
     round_ends = height_mm * (1.0 - math.pi / 4.0)
@@ -730,7 +782,7 @@ def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
             taken.append(piece)
     if not taken:
         return solid, []
-    return solid.difference(shapely.union_all(taken)), strips
+    return _polygonal(solid.difference(shapely.union_all(taken))), strips
 
 
 def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
@@ -788,21 +840,33 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
         if not parts:
             out.append(MultiPolygon())
             continue
-        inside = shapely.union_all(parts) if len(parts) > 1 else parts[0]
-        covered = inside
-        for j in below + above:
-            if shapely.contains(layers[j].region, covered):
-                continue
-            covered = covered.intersection(layers[j].region)
-            if covered.is_empty:
-                break
-        if covered.is_empty:
-            out.append(inside)
-        elif abs(covered.area - inside.area) < 1e-9 * max(1.0, inside.area):
-            out.append(MultiPolygon())
-        else:
-            out.append(inside.difference(covered))
+        window = [layers[j].region for j in below + above]
+        try:
+            out.append(_solid_of(_floating(shapely.union_all(parts) if len(parts) > 1
+                                           else parts[0]), window))
+        except GEOSException:
+            grid = _grid_of(layers[i])
+            if grid <= 0:
+                raise
+            out.append(_solid_of(_on_grid(shapely.union_all(parts), grid),
+                                 [_on_grid(r, grid) for r in window]))
     return out
+
+
+def _solid_of(inside: BaseGeometry, window: list[BaseGeometry]) -> BaseGeometry:
+    """The part of ``inside`` that some region of ``window`` lacks."""
+    covered = inside
+    for region in window:
+        if shapely.contains(region, covered):
+            continue
+        covered = covered.intersection(region)
+        if covered.is_empty:
+            break
+    if covered.is_empty:
+        return inside
+    if abs(covered.area - inside.area) < 1e-9 * max(1.0, inside.area):
+        return MultiPolygon()
+    return _polygonal(inside.difference(covered))
 
 
 @dataclass
@@ -839,6 +903,28 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                    settings: ToolpathSettings, bridges: tuple[Bridge, ...] = (),
                    plan: SupportPlan | None = None,
                    min_width_mm: float = 0.0) -> tuple[list[_Island], float]:
+    """Each island's lines (skin, sparse infill, bridges, narrow strips) and the
+    area too thin for walls. In floating precision; on a GEOS failure again with
+    the insides and solid region on the layer's grid."""
+    try:
+        return _islands_of(layer, [dataclasses.replace(iw, inside=_floating(iw.inside))
+                                   for iw in walls], _floating(solid_region), settings,
+                           tuple(dataclasses.replace(b, region=_floating(b.region))
+                                 for b in bridges), plan, min_width_mm)
+    except GEOSException:
+        grid = _grid_of(layer)
+        if grid <= 0:
+            raise
+        return _islands_of(layer, [dataclasses.replace(iw, inside=_on_grid(iw.inside, grid))
+                                   for iw in walls], _on_grid(solid_region, grid), settings,
+                           tuple(dataclasses.replace(b, region=_on_grid(b.region, grid))
+                                 for b in bridges), plan, min_width_mm)
+
+
+def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
+                solid_region: BaseGeometry | None, settings: ToolpathSettings,
+                bridges: tuple[Bridge, ...], plan: SupportPlan | None,
+                min_width_mm: float) -> tuple[list[_Island], float]:
     s, w = layer.spacing_mm, layer.width_mm
     angle = math.radians(settings.infill_angle_deg)
     solid_angle = angle if layer.index % 2 == 0 else -angle
@@ -867,14 +953,15 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid = None
                 if not solid_region.is_empty and shapely.intersects(solid_region, inside):
                     # the layer's solid region lies inside its islands' insides already
-                    solid = solid_region if len(walls) == 1 else inside.intersection(solid_region)
+                    solid = solid_region if len(walls) == 1 else _polygonal(
+                        inside.intersection(solid_region))
                     # slivers narrower than half a line go to the sparse side (an opening
                     # only shrinks, so the result stays inside)
                     solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
                         s / 4, quad_segs=_QUAD_SEGS)
                     if solid.is_empty:
                         solid = None
-                sparse = inside if solid is None else inside.difference(solid)
+                sparse = inside if solid is None else _polygonal(inside.difference(solid))
             if solid is not None and bridges:
                 solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
                                                             res)
@@ -925,9 +1012,9 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
         lines.extend(zigzag(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2,
                                   resolution_mm), piece, spacing_mm / 2, 0.0,
                             _SOLID_MAX_GAP * spacing_mm, resolution_mm, route=True))
-        solid = solid.difference(piece)
+        solid = _polygonal(solid.difference(piece))
         if sparse is not None and not sparse.is_empty:
-            sparse = sparse.difference(piece)
+            sparse = _polygonal(sparse.difference(piece))
     if solid.is_empty or solid.area < _AREA_EPS_MM2:
         solid = None
     return solid, sparse, lines
