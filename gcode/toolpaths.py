@@ -883,6 +883,12 @@ class _Island:
     speeds: dict
     bridge_lines: list[np.ndarray]
     bridge_width_mm: float
+    solid_lanes: tuple | None = None    # lanes_of(hatched solid area, s/2)
+    spacing_mm: float = 0.0
+    solid_overlap_mm: float = 0.0
+    resolution_mm: float = 0.0
+    height_mm: float = 0.0
+    min_width_mm: float = 0.0
 
 
 def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
@@ -944,7 +950,7 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
         bridge_lines: list[np.ndarray] = []
-        lanes, join_mm = None, 0.0
+        lanes, join_mm, solid_lanes = None, 0.0, None
         strips: list[tuple[np.ndarray, float]] = []
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
@@ -969,8 +975,10 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                 solid, strips = _narrow_strips(solid, s, layer.z_top_mm - layer.z_bottom_mm,
                                                min_width_mm)
             if solid is not None and not solid.is_empty:
+                solid_lanes = lanes_of(solid, s / 2)
                 solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
-                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True)
+                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True,
+                                     lanes=solid_lanes)
             if sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
@@ -992,7 +1000,10 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                                sparse_lanes=lanes, sparse_join_mm=join_mm,
                                solid_strips=strips,
                                width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
-                               bridge_width_mm=bridge_width))
+                               bridge_width_mm=bridge_width, solid_lanes=solid_lanes,
+                               spacing_mm=s, solid_overlap_mm=solid_overlap,
+                               resolution_mm=res, height_mm=layer.z_top_mm - layer.z_bottom_mm,
+                               min_width_mm=min_width_mm))
     return islands, lost
 
 
@@ -1260,6 +1271,130 @@ def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
     return out
 
 
+def join_adjacent(lines: list[np.ndarray], widths: list[float], width_mm: float, lanes: tuple,
+                  lane_mm: float, spacing_mm: float, overlap_mm: float,
+                  min_length_mm: float) -> tuple[list[np.ndarray], list[float]]:
+    """Consecutive zigzags of a tour (in print order, each starting and ending with
+    a hatch line that ends on the area's boundary, lengthened by ``overlap_mm``)
+    joined where the tour put two neighbouring lines end to end: the last line of
+    one and the first of the next run antiparallel one ``spacing_mm`` apart. The
+    join is :func:`zigzag`'s: both are cut back by ``tau = lane |PQ| / spacing``
+    from their boundary ends P and Q, and P'Q' joins them where it lies in the
+    lane (``lanes`` from :func:`lanes_of`) and both keep ``min_length_mm``; so
+    the cuts (2 tau) equal the connector and the volume stays what it was.
+    Only lines of ``width_mm`` are joined (narrow strips keep their own width).
+    Returns (lines, widths)."""
+    n = len(lines)
+    if n < 2:
+        return lines, widths
+    a0 = np.array([line[-2] for line in lines[:-1]])
+    a1 = np.array([line[-1] for line in lines[:-1]])
+    b0 = np.array([line[0] for line in lines[1:]])
+    b1 = np.array([line[1] for line in lines[1:]])
+    la = np.hypot(*(a1 - a0).T)
+    lb = np.hypot(*(b1 - b0).T)
+    u = (a1 - a0) / np.maximum(la, 1e-12)[:, None]
+    v = (b1 - b0) / np.maximum(lb, 1e-12)[:, None]
+    p = a1 - u * overlap_mm                  # the boundary ends
+    q = b0 + v * overlap_mm
+    pq = q - p
+    gap = np.hypot(*pq.T)
+    perp = np.abs(u[:, 0] * pq[:, 1] - u[:, 1] * pq[:, 0])
+    same = np.array([abs(w - width_mm) < 1e-9 for w in widths])
+    cand = (same[:-1] & same[1:] & ((u * v).sum(axis=1) < -0.999)
+            & (np.abs(perp - spacing_mm) <= 0.02 * spacing_mm) & (gap <= _SOLID_MAX_GAP * spacing_mm))
+    idx = np.flatnonzero(cand)
+    if len(idx) == 0:
+        return lines, widths
+    tau = lane_mm * gap[idx] / np.maximum(perp[idx], 1e-12)
+    pa = p[idx] - u[idx] * tau[:, None]
+    qb = q[idx] + v[idx] * tau[:, None]
+    ok = shapely.covers(lanes[0], shapely.linestrings(np.stack([pa, qb], axis=1)))
+    joins = {int(i): (pa[k], qb[k], float(tau[k])) for k, i in enumerate(idx) if ok[k]}
+    if not joins:
+        return lines, widths
+    out, out_w = [], []
+    run = lines[0]
+    for i in range(n - 1):
+        nxt = lines[i + 1]
+        hit = joins.get(i)
+        if hit is not None:
+            pa_i, qb_i, tau_i = hit
+            # the run's last line may have lost its start to a join already
+            last = float(np.hypot(*(run[-1] - run[-2])))
+            if last - overlap_mm - tau_i >= min_length_mm and \
+                    lb[i] - overlap_mm - tau_i >= min_length_mm:
+                run = np.concatenate([run[:-1], pa_i[None], qb_i[None], nxt[1:]])
+                continue
+        out.append(run)
+        out_w.append(widths[i])
+        run = nxt
+    out.append(run)
+    out_w.append(widths[-1])
+    return out, out_w
+
+
+def merge_stubs(lines: list[np.ndarray], widths: list[float], width_mm: float,
+                spacing_mm: float, height_mm: float,
+                min_width_mm: float) -> tuple[list[np.ndarray], list[float]]:
+    """Runs of stubs (single hatch lines of ``width_mm`` at most 1.5 spacings long)
+    that a tour prints one after the other, each the next line over (parallel, one
+    ``spacing_mm`` apart, midpoints at most 1.5 spacings apart: the lines across a
+    narrow band, too short for zigzag connectors), printed as one line along the
+    band instead: through their midpoints, half a spacing past the first and last,
+    with the width that carries their volume (``sum(l_i) (w_s - c) = L (w - c)``,
+    ``w_s`` the stubs' width, ``c = h (1 - pi/4)``),
+    if that is at least ``min_width_mm`` and at most 1.5 spacings (+ the round ends).
+    One path where there were k, the same volume. Returns (lines, widths)."""
+    n = len(lines)
+    if n < 2:
+        return lines, widths
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    stub = np.zeros(n, dtype=bool)
+    a = np.zeros((n, 2))
+    b = np.zeros((n, 2))
+    for k, (line, w) in enumerate(zip(lines, widths)):
+        if len(line) == 2 and abs(w - width_mm) < 1e-9:
+            a[k], b[k] = line[0], line[1]
+            stub[k] = True
+    length = np.hypot(*(b - a).T)
+    stub &= (length <= 1.5 * spacing_mm) & (length > 1e-9)
+    if stub.sum() < 2:
+        return lines, widths
+    mid = (a + b) / 2
+    u = (b - a) / np.maximum(length, 1e-12)[:, None]
+    step = mid[1:] - mid[:-1]
+    perp = np.abs(u[:-1, 0] * step[:, 1] - u[:-1, 1] * step[:, 0])
+    nxt = (stub[:-1] & stub[1:] & (np.abs((u[:-1] * u[1:]).sum(axis=1)) > 0.999)
+           & (np.abs(perp - spacing_mm) <= 0.02 * spacing_mm)
+           & (np.hypot(*step.T) <= 1.5 * spacing_mm))
+    if not nxt.any():
+        return lines, widths
+    out, out_w = [], []
+    i = 0
+    while i < n:
+        j = i
+        while j < n - 1 and nxt[j]:
+            j += 1
+        if j > i:
+            pts = mid[i:j + 1]
+            d0 = (pts[0] - pts[1]) / np.hypot(*(pts[0] - pts[1]))
+            d1 = (pts[-1] - pts[-2]) / np.hypot(*(pts[-1] - pts[-2]))
+            line = np.concatenate([[pts[0] + d0 * spacing_mm / 2], pts,
+                                   [pts[-1] + d1 * spacing_mm / 2]])
+            along = float(np.hypot(*np.diff(line, axis=0).T).sum())
+            width = float(length[i:j + 1].sum()) * (width_mm - round_ends) / along + round_ends
+            if min_width_mm <= width <= 1.5 * spacing_mm + round_ends:
+                out.append(line)
+                out_w.append(width)
+                i = j + 1
+                continue
+        out.extend(lines[i:j + 1])
+        out_w.extend(widths[i:j + 1])
+        i = j + 1
+    return out, out_w
+
+
 def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
     """Rotate a closed ring so that it starts at the vertex nearest ``position``."""
     body = ring[:-1]
@@ -1381,16 +1516,27 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
             line = line[::-1] if f else line
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
-        for seg in order_polylines(isl.bridge_lines, pos):
-            paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
+        bridge = order_polylines(isl.bridge_lines, pos)
+        bridge, bridge_widths = merge_stubs(bridge, [isl.bridge_width_mm] * len(bridge),
+                                            isl.bridge_width_mm, isl.spacing_mm, isl.height_mm,
+                                            isl.min_width_mm)
+        for seg, width in zip(bridge, bridge_widths):
+            paths.append(ExtrusionPath("bridge", seg, width, isl.speeds["bridge"]))
             pos = seg[-1]
         # skin: zigzags and narrow strips (each its own width) in one tour
         lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
         widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
         order, flip = order_polylines(lines, pos, return_order=True)
-        for j, f in zip(order, flip):
-            seg = lines[j][::-1] if f else lines[j]
-            paths.append(ExtrusionPath("skin", seg, widths[j], isl.speeds["skin"]))
+        ordered = [lines[j][::-1] if f else lines[j] for j, f in zip(order, flip)]
+        widths = [widths[j] for j in order]
+        if isl.solid_lanes is not None:
+            ordered, widths = join_adjacent(ordered, widths, isl.width_mm, isl.solid_lanes,
+                                            isl.spacing_mm / 2, isl.spacing_mm,
+                                            isl.solid_overlap_mm, isl.resolution_mm)
+        ordered, widths = merge_stubs(ordered, widths, isl.width_mm, isl.spacing_mm,
+                                      isl.height_mm, isl.min_width_mm)
+        for seg, width in zip(ordered, widths):
+            paths.append(ExtrusionPath("skin", seg, width, isl.speeds["skin"]))
             pos = seg[-1]
         lines = order_polylines(isl.sparse_lines, pos)
         if isl.sparse_lanes is not None:

@@ -20,7 +20,7 @@ from shapely.geometry import Point, Polygon, box
 
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings
 from gcode.toolpaths import (_centre_line, _narrow_strips, flow_spacing_mm, generate_toolpaths,
-                             hatch, order_polylines, zigzag)
+                             hatch, join_adjacent, lanes_of, merge_stubs, order_polylines, zigzag)
 from gcode_analyser import read_extrusions, travel_stats
 from test_toolpaths import W, stack
 
@@ -91,6 +91,44 @@ def test_curved_narrow_band_becomes_one_line_along_it():
     assert length == pytest.approx(math.pi / 2 * 20.3, rel=0.01)          # a quarter circle
     assert length * (width - C) == pytest.approx(band.area, rel=1e-9)
     assert band.buffer(0.011).covers(shapely.LineString(line))
+
+
+def test_zigzags_a_tour_puts_end_to_end_are_joined_volume_exactly_in_the_lane():
+    region = box(90, 90, 130, 120)
+    lines = hatch(region, S, math.radians(45), S / 2, 0.0125)
+    k = len(lines) // 2                 # two zigzags that meet where the hatch was split
+    halves = [zigzag(part, region, S / 2, 0.0, 3 * S, 0.0125, route=True)
+              for part in (lines[:k], lines[k:])]
+    pair = [halves[0][-1], halves[1][0]]          # the last zigzag of one, the first of the other
+    lanes = lanes_of(region, S / 2)
+    joined, widths = join_adjacent(pair, [W, W], W, lanes, S / 2, S, 0.0, 0.0125)
+    assert len(joined) == 1 and widths == [W]
+    assert _length(joined) == pytest.approx(_length(pair), rel=1e-9)      # cuts = connector
+    assert region.buffer(-(S / 2 - 0.011)).covers(shapely.LineString(joined[0][1:-1]))
+    # a strip of its own width, or a zigzag two lines over, is left alone
+    apart = [halves[0][-1], zigzag(lines[k + 1:], region, S / 2, 0.0, 3 * S, 0.0125)[0]]
+    assert len(join_adjacent(pair, [W, W + 0.1], W, lanes, S / 2, S, 0.0, 0.0125)[0]) == 2
+    assert len(join_adjacent(apart, [W, W], W, lanes, S / 2, S, 0.0, 0.0125)[0]) == 2
+
+
+def test_stubs_across_a_narrow_band_become_one_line_along_it_with_their_volume():
+    nozzle = PRINTER.nozzle_diameter_mm
+    band = box(100, 100, 100.3, 105)                    # lines across it are 0.3 mm stubs
+    stubs = hatch(band, S, 0.0, S / 2, 0.0125)
+    assert len(stubs) > 5 and all(len(l) == 2 for l in stubs)
+    lines, widths = merge_stubs(list(stubs), [W] * len(stubs), W, S, 0.2, nozzle / 2)
+    assert len(lines) == 1
+    length = float(np.hypot(*np.diff(lines[0], axis=0).T).sum())
+    assert length * (widths[0] - C) == pytest.approx(_length(stubs) * S, rel=1e-9)
+    assert nozzle / 2 <= widths[0] <= 1.5 * S + C
+    # inside the band across, and along it no farther than the stubs' own strips reach
+    assert box(100, 100 - S / 2, 100.3, 105 + S / 2).covers(shapely.LineString(lines[0]))
+    # stubs too short for a line of half the nozzle, or two spacings apart, stay as they are
+    thin = hatch(box(100, 100, 100.1, 105), S, 0.0, S / 2, 0.0125)
+    assert len(merge_stubs(list(thin), [W] * len(thin), W, S, 0.2, nozzle / 2)[0]) == len(thin)
+    every_other = list(stubs[::2])
+    assert len(merge_stubs(every_other, [W] * len(every_other), W, S, 0.2,
+                           nozzle / 2)[0]) == len(every_other)
 
 
 def _tour_mm(lines, start) -> float:
