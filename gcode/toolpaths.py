@@ -115,6 +115,19 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
     return out
 
 
+def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
+    """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
+    faster) where that keeps it valid with all its polygons and holes, else
+    GEOS's topology-preserving simplifier."""
+    quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
+    if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
+            shapely.get_num_geometries(region) and
+            shapely.get_num_interior_rings(shapely.get_parts(quick)).sum() ==
+            shapely.get_num_interior_rings(shapely.get_parts(region)).sum()):
+        return quick
+    return shapely.simplify(region, tolerance_mm, preserve_topology=True)
+
+
 def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
     """``geom`` with the same coordinates in floating precision.
 
@@ -590,9 +603,9 @@ def _layer_geometry(slice_layers, settings: ToolpathSettings,
         region = sl.region if sl.region is not None else MultiPolygon()
         if not region.is_empty and not region.is_valid:
             region = shapely.make_valid(region)
-        if settings.resolution_mm > 0 and not region.is_empty:
-            region = shapely.simplify(region, settings.resolution_mm, preserve_topology=True)
         grid = float(shapely.get_precision(region))
+        if settings.resolution_mm > 0 and not region.is_empty:
+            region = _simplified(_floating(region), settings.resolution_mm)
         out.append(_LayerGeometry(index=sl.index, z_bottom_mm=float(sl.z_bottom_mm),
                                   z_top_mm=float(sl.z_top_mm), region=_floating(region),
                                   width_mm=w, spacing_mm=flow_spacing_mm(w, h), grid_mm=grid))
@@ -1125,13 +1138,18 @@ def _without_repeats(points: np.ndarray, eps_mm: float = 1e-3) -> np.ndarray:
     return points[keep]
 
 
+class _Rings(list):
+    """A lane's rings (see :func:`lanes_of`) and a tree of them, made when first needed."""
+    tree = None
+
+
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
-    connector may run) and its rings as [xy (n, 2), running length (n,), edge tree
+    connector may run) and its rings as [xy (n, 2), running length (n,), edge boxes
     (made when first needed)] (the ways a routed connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
-    rings = []
+    rings = _Rings()
     for poly in polygons_of(lane):
         for ring in (poly.exterior, *poly.interiors):
             xy = np.asarray(ring.coords)[:, :2]
@@ -1151,10 +1169,17 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
     out: list = [None] * len(first)
     if not rings or len(first) == 0:
         return out
-    tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
     p, q = first[:, 1], second[:, 0]
-    ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
-    iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
+    if len(rings) == 1:
+        ip = iq = np.zeros(len(first), dtype=np.int64)
+    else:
+        tree = getattr(rings, "tree", None)
+        if tree is None:
+            tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
+            if isinstance(rings, _Rings):
+                rings.tree = tree
+        ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
+        iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
     for r in np.unique(ip).tolist():
         group = np.flatnonzero((ip == r) & (iq == r))
         if len(group) == 0:
@@ -1180,7 +1205,7 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
 def _ring_crossings(ring: list, segments: np.ndarray,
                     last: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where each (2, 2) segment crosses the ring ``[xy (n, 2), running length (n,),
-    edge tree or None]`` (the tree is made here once): the crossing nearest the
+    edge boxes or None]`` (the boxes are made here once): the crossing nearest the
     segment's end (``last``) or its start, its distance along the ring, and
     whether there is one."""
     xy, cum = ring[0], ring[1]
@@ -1188,10 +1213,15 @@ def _ring_crossings(ring: list, segments: np.ndarray,
     point = np.zeros((k, 2))
     along = np.zeros(k)
     found = np.zeros(k, dtype=bool)
-    # candidate (segment, edge) pairs: the ring's edges in a tree (made once per ring)
+    # candidate (segment, edge) pairs: those whose bounding boxes meet (the edges' boxes
+    # made once per ring)
     if len(ring) < 3 or ring[2] is None:
-        ring[2:] = [shapely.STRtree(shapely.linestrings(np.stack([xy[:-1], xy[1:]], axis=1)))]
-    si, ei = ring[2].query(shapely.linestrings(segments))
+        ring[2:] = [(np.minimum(xy[:-1, 0], xy[1:, 0]), np.maximum(xy[:-1, 0], xy[1:, 0]),
+                     np.minimum(xy[:-1, 1], xy[1:, 1]), np.maximum(xy[:-1, 1], xy[1:, 1]))]
+    x0, x1, y0, y1 = ring[2]
+    lo, hi = segments.min(axis=1), segments.max(axis=1)
+    si, ei = np.nonzero((x0 <= hi[:, :1]) & (x1 >= lo[:, :1]) & (y0 <= hi[:, 1:]) &
+                        (y1 >= lo[:, 1:]))
     p0, d = segments[si, 0], segments[si, 1] - segments[si, 0]
     e0, f = xy[ei], xy[ei + 1] - xy[ei]
     w = e0 - p0
