@@ -44,6 +44,7 @@ nothing about G-code.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -183,12 +184,12 @@ def drop_short_segments(points: np.ndarray, min_length_mm: float, closed: bool) 
 
 def _ring_paths(geom: BaseGeometry) -> list[np.ndarray]:
     """Exterior and interior rings of every polygon, as closed (n, 2) arrays."""
-    rings = []
-    for poly in polygons_of(geom):
-        rings.append(np.asarray(poly.exterior.coords)[:, :2])
-        for hole in poly.interiors:
-            rings.append(np.asarray(hole.coords)[:, :2])
-    return rings
+    polys = polygons_of(geom)
+    if not polys:
+        return []
+    rings = shapely.get_rings(np.array(polys, dtype=object))
+    xy, ring_id = shapely.get_coordinates(rings, return_index=True)
+    return np.split(xy, np.flatnonzero(ring_id[1:] != ring_id[:-1]) + 1)
 
 
 def _rotate(points: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -1146,14 +1147,14 @@ class _Rings(list):
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
     connector may run) and its rings as [xy (n, 2), running length (n,), edge boxes
-    (made when first needed)] (the ways a routed connector follows)."""
+    (made when first needed), running length as a list] (the ways a routed
+    connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
     rings = _Rings()
-    for poly in polygons_of(lane):
-        for ring in (poly.exterior, *poly.interiors):
-            xy = np.asarray(ring.coords)[:, :2]
-            rings.append([xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))], None])
+    for xy in _ring_paths(lane):
+        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+        rings.append([xy, cum, None, cum.tolist()])
     return lane, rings
 
 
@@ -1191,11 +1192,12 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
         forward = np.mod(s1 - s0, total)
         back = total - forward
         good = ok_a & ok_b & (np.minimum(forward, back) <= max_length_mm)
+        cl = rings[r][3] if len(rings[r]) > 3 else cum.tolist()
         for k in np.flatnonzero(good).tolist():
             if forward[k] <= back[k]:
-                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
+                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]), cl)
             else:
-                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]))[::-1]
+                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]), cl)[::-1]
             i = int(group[k])
             out[i] = (float(np.hypot(*(p[i] - a[k]))), float(np.hypot(*(q[i] - b[k]))),
                       way[1:-1])
@@ -1215,9 +1217,9 @@ def _ring_crossings(ring: list, segments: np.ndarray,
     found = np.zeros(k, dtype=bool)
     # candidate (segment, edge) pairs: those whose bounding boxes meet (the edges' boxes
     # made once per ring)
-    if len(ring) < 3 or ring[2] is None:
-        ring[2:] = [(np.minimum(xy[:-1, 0], xy[1:, 0]), np.maximum(xy[:-1, 0], xy[1:, 0]),
-                     np.minimum(xy[:-1, 1], xy[1:, 1]), np.maximum(xy[:-1, 1], xy[1:, 1]))]
+    if ring[2] is None:
+        ring[2] = ((np.minimum(xy[:-1, 0], xy[1:, 0]), np.maximum(xy[:-1, 0], xy[1:, 0]),
+                     np.minimum(xy[:-1, 1], xy[1:, 1]), np.maximum(xy[:-1, 1], xy[1:, 1])))
     x0, x1, y0, y1 = ring[2]
     lo, hi = segments.min(axis=1), segments.max(axis=1)
     si, ei = np.nonzero((x0 <= hi[:, :1]) & (x1 >= lo[:, :1]) & (y0 <= hi[:, 1:]) &
@@ -1242,24 +1244,30 @@ def _ring_crossings(ring: list, segments: np.ndarray,
     return point, along, found
 
 
-def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
-    """Points along a closed ring (xy (n, 2), cum its running length) from
-    ``start_mm`` on for ``length_mm``: the two end points and every vertex between
-    (but those within 1 um of an end point)."""
-    total = float(cum[-1])
+def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float,
+               cum_list: list | None = None) -> np.ndarray:
+    """Points along a closed ring (xy (n, 2), cum its running length, also as a
+    list ``cum_list`` when the caller has it) from ``start_mm`` on for
+    ``length_mm``: the two end points and every vertex between (but those within
+    1 um of an end point)."""
+    cl = cum_list if cum_list is not None else cum.tolist()
+    total = cl[-1]
     end = start_mm + length_mm
     m = len(xy) - 1
     eps = 1e-3                     # vertices this near an end point are left out
-    k0 = int(np.searchsorted(cum, start_mm + eps, side="right"))
+    k0 = bisect.bisect_right(cl, start_mm + eps)
     if end <= total:
-        mid = xy[k0:max(k0, int(np.searchsorted(cum, end - eps, side="left")))]
+        mid = xy[k0:max(k0, bisect.bisect_left(cl, end - eps))]
     else:
-        mid = np.concatenate([xy[k0:m],
-                              xy[:max(0, int(np.searchsorted(cum, end - total - eps, side="left")))]])
+        mid = np.concatenate([xy[k0:m], xy[:max(0, bisect.bisect_left(cl, end - total - eps))]])
     e = end - total if end > total else end
-    ends = np.array([[np.interp(start_mm, cum, xy[:, 0]), np.interp(start_mm, cum, xy[:, 1])],
-                     [np.interp(e, cum, xy[:, 0]), np.interp(e, cum, xy[:, 1])]])
-    return np.concatenate([ends[:1], mid, ends[1:]])
+
+    def at(d: float) -> np.ndarray:
+        i = min(max(bisect.bisect_right(cl, d) - 1, 0), m - 1)
+        span = cl[i + 1] - cl[i]
+        t = min(max((d - cl[i]) / span, 0.0), 1.0) if span > 0 else 1.0
+        return xy[i] + t * (xy[i + 1] - xy[i])
+    return np.concatenate([at(start_mm)[None], mid, at(e)[None]])
 
 
 def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
