@@ -2,6 +2,7 @@
 
     python benchmarks/bench_toolpaths.py [--models bunny fandisk rocker-arm]
                                          [--layer-height 0.2] [--runs 1] [--profile N]
+                                         [--tree /work/main]
 
 Each model is loaded, sliced with its build direction as it stands (as
 ``slicerd slice MODEL --no-optimize --layer-height 0.2``, default profile,
@@ -11,7 +12,8 @@ process CPU time (``time.process_time``, all threads of this process) and wall
 time are printed with the load average (``os.getloadavg()``) of the moment.
 Target (issue 17): <= 3 s CPU on the bunny at 0.2 mm. ``--profile N`` prints
 cProfile's N most expensive functions (by own time) of the last run instead of
-nothing.
+nothing. ``--tree DIR`` imports slicerd from another checkout (DIR) instead of
+this one, for a before/after figure on the same machine.
 """
 
 from __future__ import annotations
@@ -53,7 +55,10 @@ def main(argv=None) -> int:
     ap.add_argument("--layer-height", type=float, default=0.2)
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--profile", type=int, default=0, metavar="N")
+    ap.add_argument("--tree", type=Path, default=None, metavar="DIR")
     args = ap.parse_args(argv)
+    if args.tree is not None:
+        sys.path.insert(0, str(args.tree.resolve()))
     from gcode.toolpaths import generate_toolpaths
 
     for model in args.models:
@@ -76,7 +81,8 @@ def main(argv=None) -> int:
             best_cpu, best_wall = min(best_cpu, cpu), min(best_wall, wall)
         paths = sum(len(layer.paths) for layer in result.layers)
         load = os.getloadavg()
-        print(f"{model} @ {args.layer_height:g} mm: toolpaths {best_cpu:.2f} s CPU, "
+        tree = f" [{args.tree}]" if args.tree is not None else ""
+        print(f"{model}{tree} @ {args.layer_height:g} mm: toolpaths {best_cpu:.2f} s CPU, "
               f"{best_wall:.2f} s wall (best of {args.runs}); {len(result.layers)} layers, "
               f"{paths} paths; target <= 3 s CPU (bunny); load average "
               f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}", flush=True)
