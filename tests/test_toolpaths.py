@@ -363,3 +363,38 @@ def _along_hatch(points: np.ndarray, angles_deg=(45.0, 135.0)) -> np.ndarray:
     d = np.diff(points, axis=0)
     a = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 180.0
     return np.any([np.abs(a - t) < 1e-6 for t in angles_deg], axis=0)
+
+
+def test_a_geos_failure_in_floating_precision_is_done_again_on_the_slicers_grid(monkeypatch):
+    # the per-layer work runs in floating precision on the slicer's on-grid coordinates;
+    # where GEOS fails there, the step is done again with the geometry on the grid
+    import gcode.toolpaths as tp
+    from shapely.errors import GEOSException
+    grid = 1e-6
+    region = shapely.set_precision(MultiPolygon([box(90, 90, 130, 120)]), grid)
+    stacked = stack([region] * 8)
+    settings = ToolpathSettings()
+    layers = tp._layer_geometry(stacked.layers, settings, PRINTER)
+    assert layers[4].grid_mm == grid and shapely.get_precision(layers[4].region) == 0
+    floating = tp._walls_and_inside(layers[4], settings)
+    seen = []
+
+    def fails_when_floating(real):
+        def work(layer, *args):
+            precision = float(shapely.get_precision(layer.region))
+            seen.append(precision)
+            if precision == 0:
+                raise GEOSException("TopologyException: found non-noded intersection")
+            return real(layer, *args)
+        return work
+    monkeypatch.setattr(tp, "_walls_of", fails_when_floating(tp._walls_of))
+    again = tp._walls_and_inside(layers[4], settings)
+    assert seen == [0.0, grid]
+    assert shapely.get_precision(again[0].inside) == grid
+    assert again[0].inside.area == pytest.approx(floating[0].inside.area, abs=1e-3)
+    assert [len(r) for r in again[0].loops] == [len(r) for r in floating[0].loops]
+    # a layer that came without a grid has nothing to fall back to: the failure goes on
+    # to the per-layer repair (_LayerRepairs)
+    bare = tp._LayerGeometry(**{**layers[4].__dict__, "grid_mm": 0.0})
+    with pytest.raises(GEOSException):
+        tp._walls_and_inside(bare, settings)
