@@ -44,6 +44,7 @@ nothing about G-code.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -86,9 +87,19 @@ class _LayerGeometry:
     region: BaseGeometry
     width_mm: float
     spacing_mm: float
+    grid_mm: float = 0.0        # the slicer's precision grid the region came on (0: none)
 
 
 # --- small geometry helpers (numpy in, numpy out) -----------------------------------------
+
+def _polygonal(geom: BaseGeometry) -> BaseGeometry:
+    """The polygonal part of an overlay's result (a Polygon or MultiPolygon): the
+    lines and points a difference can leave make every later overlay on it GEOS's
+    slow mixed-collection case."""
+    if geom.geom_type in ("Polygon", "MultiPolygon"):
+        return geom
+    return MultiPolygon(polygons_of(geom))
+
 
 def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
     """The non-empty polygons inside any shapely geometry."""
@@ -103,6 +114,39 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
         elif hasattr(part, "geoms"):
             out.extend(polygons_of(part))
     return out
+
+
+def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
+    """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
+    faster) where that keeps it valid with all its polygons and holes, else
+    GEOS's topology-preserving simplifier."""
+    quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
+    if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
+            shapely.get_num_geometries(region) and
+            shapely.get_num_interior_rings(shapely.get_parts(quick)).sum() ==
+            shapely.get_num_interior_rings(shapely.get_parts(region)).sum()):
+        return quick
+    return shapely.simplify(region, tolerance_mm, preserve_topology=True)
+
+
+def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
+    """``geom`` with the same coordinates in floating precision.
+
+    The slicer hands regions over on its precision grid (GEOS then overlays them
+    by snap-rounding, robust but 5-10x slower on a few thousand vertices). The
+    per-layer work runs in floating precision on those on-grid coordinates, and
+    only where GEOS fails there again on the grid (:func:`_on_grid`)."""
+    if geom is None or shapely.get_precision(geom) == 0:
+        return geom
+    return shapely.set_precision(geom, 0.0, mode="pointwise")
+
+
+def _on_grid(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
+    """``geom`` on a ``grid_mm`` precision grid (valid there), for the retry after
+    a GEOS failure in floating precision; ``grid_mm <= 0`` leaves it as it is."""
+    if geom is None or grid_mm <= 0 or geom.is_empty or shapely.get_precision(geom) >= grid_mm:
+        return geom
+    return snapped(geom, grid_mm)
 
 
 def drop_short_segments(points: np.ndarray, min_length_mm: float, closed: bool) -> np.ndarray:
@@ -140,12 +184,12 @@ def drop_short_segments(points: np.ndarray, min_length_mm: float, closed: bool) 
 
 def _ring_paths(geom: BaseGeometry) -> list[np.ndarray]:
     """Exterior and interior rings of every polygon, as closed (n, 2) arrays."""
-    rings = []
-    for poly in polygons_of(geom):
-        rings.append(np.asarray(poly.exterior.coords)[:, :2])
-        for hole in poly.interiors:
-            rings.append(np.asarray(hole.coords)[:, :2])
-    return rings
+    polys = polygons_of(geom)
+    if not polys:
+        return []
+    rings = shapely.get_rings(np.array(polys, dtype=object))
+    xy, ring_id = shapely.get_coordinates(rings, return_index=True)
+    return np.split(xy, np.flatnonzero(ring_id[1:] != ring_id[:-1]) + 1)
 
 
 def _rotate(points: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -560,11 +604,12 @@ def _layer_geometry(slice_layers, settings: ToolpathSettings,
         region = sl.region if sl.region is not None else MultiPolygon()
         if not region.is_empty and not region.is_valid:
             region = shapely.make_valid(region)
+        grid = float(shapely.get_precision(region))
         if settings.resolution_mm > 0 and not region.is_empty:
-            region = shapely.simplify(region, settings.resolution_mm, preserve_topology=True)
+            region = _simplified(_floating(region), settings.resolution_mm)
         out.append(_LayerGeometry(index=sl.index, z_bottom_mm=float(sl.z_bottom_mm),
-                                  z_top_mm=float(sl.z_top_mm), region=region,
-                                  width_mm=w, spacing_mm=flow_spacing_mm(w, h)))
+                                  z_top_mm=float(sl.z_top_mm), region=_floating(region),
+                                  width_mm=w, spacing_mm=flow_spacing_mm(w, h), grid_mm=grid))
     return out
 
 
@@ -577,8 +622,29 @@ class _IslandWalls:
     lost_mm2: float
 
 
+def _grid_of(layer: _LayerGeometry) -> float:
+    """The grid a layer's work falls back to: its region's own (a repaired layer's)
+    or the slicer's."""
+    return max(float(shapely.get_precision(layer.region)), layer.grid_mm)
+
+
 def _walls_and_inside(layer: _LayerGeometry, settings: ToolpathSettings,
                       min_width: float = 0.0) -> list[_IslandWalls]:
+    """Per island of the layer's region: wall loops, thin walls, the inside of the
+    walls. In floating precision; on a GEOS failure again on the layer's grid."""
+    try:
+        return _walls_of(dataclasses.replace(layer, region=_floating(layer.region)), settings,
+                         min_width)
+    except GEOSException:
+        grid = _grid_of(layer)
+        if grid <= 0:
+            raise
+        return _walls_of(dataclasses.replace(layer, region=_on_grid(layer.region, grid)),
+                         settings, min_width)
+
+
+def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
+              min_width: float) -> list[_IslandWalls]:
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
@@ -709,7 +775,7 @@ def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
     wide = solid.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
     if solid.area - wide.area < 0.5 * spacing_mm * spacing_mm:
         return solid, []               # nothing narrow enough to matter
-    narrow = solid.difference(wide)
+    narrow = _polygonal(solid.difference(wide))
     strips: list[tuple[np.ndarray, float]] = []
     taken = []
     round_ends = height_mm * (1.0 - math.pi / 4.0)
@@ -730,7 +796,7 @@ def _narrow_strips(solid: BaseGeometry, spacing_mm: float, height_mm: float,
             taken.append(piece)
     if not taken:
         return solid, []
-    return solid.difference(shapely.union_all(taken)), strips
+    return _polygonal(solid.difference(shapely.union_all(taken))), strips
 
 
 def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSettings):
@@ -788,21 +854,33 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
         if not parts:
             out.append(MultiPolygon())
             continue
-        inside = shapely.union_all(parts) if len(parts) > 1 else parts[0]
-        covered = inside
-        for j in below + above:
-            if shapely.contains(layers[j].region, covered):
-                continue
-            covered = covered.intersection(layers[j].region)
-            if covered.is_empty:
-                break
-        if covered.is_empty:
-            out.append(inside)
-        elif abs(covered.area - inside.area) < 1e-9 * max(1.0, inside.area):
-            out.append(MultiPolygon())
-        else:
-            out.append(inside.difference(covered))
+        window = [layers[j].region for j in below + above]
+        try:
+            out.append(_solid_of(_floating(shapely.union_all(parts) if len(parts) > 1
+                                           else parts[0]), window))
+        except GEOSException:
+            grid = _grid_of(layers[i])
+            if grid <= 0:
+                raise
+            out.append(_solid_of(_on_grid(shapely.union_all(parts), grid),
+                                 [_on_grid(r, grid) for r in window]))
     return out
+
+
+def _solid_of(inside: BaseGeometry, window: list[BaseGeometry]) -> BaseGeometry:
+    """The part of ``inside`` that some region of ``window`` lacks."""
+    covered = inside
+    for region in window:
+        if shapely.contains(region, covered):
+            continue
+        covered = covered.intersection(region)
+        if covered.is_empty:
+            break
+    if covered.is_empty:
+        return inside
+    if abs(covered.area - inside.area) < 1e-9 * max(1.0, inside.area):
+        return MultiPolygon()
+    return _polygonal(inside.difference(covered))
 
 
 @dataclass
@@ -819,6 +897,12 @@ class _Island:
     speeds: dict
     bridge_lines: list[np.ndarray]
     bridge_width_mm: float
+    solid_lanes: tuple | None = None    # lanes_of(hatched solid area, s/2)
+    spacing_mm: float = 0.0
+    solid_overlap_mm: float = 0.0
+    resolution_mm: float = 0.0
+    height_mm: float = 0.0
+    min_width_mm: float = 0.0
 
 
 def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
@@ -839,6 +923,28 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                    settings: ToolpathSettings, bridges: tuple[Bridge, ...] = (),
                    plan: SupportPlan | None = None,
                    min_width_mm: float = 0.0) -> tuple[list[_Island], float]:
+    """Each island's lines (skin, sparse infill, bridges, narrow strips) and the
+    area too thin for walls. In floating precision; on a GEOS failure again with
+    the insides and solid region on the layer's grid."""
+    try:
+        return _islands_of(layer, [dataclasses.replace(iw, inside=_floating(iw.inside))
+                                   for iw in walls], _floating(solid_region), settings,
+                           tuple(dataclasses.replace(b, region=_floating(b.region))
+                                 for b in bridges), plan, min_width_mm)
+    except GEOSException:
+        grid = _grid_of(layer)
+        if grid <= 0:
+            raise
+        return _islands_of(layer, [dataclasses.replace(iw, inside=_on_grid(iw.inside, grid))
+                                   for iw in walls], _on_grid(solid_region, grid), settings,
+                           tuple(dataclasses.replace(b, region=_on_grid(b.region, grid))
+                                 for b in bridges), plan, min_width_mm)
+
+
+def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
+                solid_region: BaseGeometry | None, settings: ToolpathSettings,
+                bridges: tuple[Bridge, ...], plan: SupportPlan | None,
+                min_width_mm: float) -> tuple[list[_Island], float]:
     s, w = layer.spacing_mm, layer.width_mm
     angle = math.radians(settings.infill_angle_deg)
     solid_angle = angle if layer.index % 2 == 0 else -angle
@@ -858,7 +964,7 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
         solid_lines: list[np.ndarray] = []
         sparse_lines: list[np.ndarray] = []
         bridge_lines: list[np.ndarray] = []
-        lanes, join_mm = None, 0.0
+        lanes, join_mm, solid_lanes = None, 0.0, None
         strips: list[tuple[np.ndarray, float]] = []
         if inside is not None and not inside.is_empty:
             if solid_region is None or inside.area < settings.solid_infill_below_area_mm2:
@@ -867,14 +973,15 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid = None
                 if not solid_region.is_empty and shapely.intersects(solid_region, inside):
                     # the layer's solid region lies inside its islands' insides already
-                    solid = solid_region if len(walls) == 1 else inside.intersection(solid_region)
+                    solid = solid_region if len(walls) == 1 else _polygonal(
+                        inside.intersection(solid_region))
                     # slivers narrower than half a line go to the sparse side (an opening
                     # only shrinks, so the result stays inside)
                     solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
                         s / 4, quad_segs=_QUAD_SEGS)
                     if solid.is_empty:
                         solid = None
-                sparse = inside if solid is None else inside.difference(solid)
+                sparse = inside if solid is None else _polygonal(inside.difference(solid))
             if solid is not None and bridges:
                 solid, sparse, bridge_lines = _bridge_lines(inside, solid, sparse, bridges, s, w,
                                                             res)
@@ -882,8 +989,10 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                 solid, strips = _narrow_strips(solid, s, layer.z_top_mm - layer.z_bottom_mm,
                                                min_width_mm)
             if solid is not None and not solid.is_empty:
+                solid_lanes = lanes_of(solid, s / 2)
                 solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
-                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True)
+                                     solid_overlap, _SOLID_MAX_GAP * s, res, route=True,
+                                     lanes=solid_lanes)
             if sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
@@ -905,7 +1014,10 @@ def _layer_islands(layer: _LayerGeometry, walls: list[_IslandWalls], solid_regio
                                sparse_lanes=lanes, sparse_join_mm=join_mm,
                                solid_strips=strips,
                                width_mm=w, speeds=speeds, bridge_lines=bridge_lines,
-                               bridge_width_mm=bridge_width))
+                               bridge_width_mm=bridge_width, solid_lanes=solid_lanes,
+                               spacing_mm=s, solid_overlap_mm=solid_overlap,
+                               resolution_mm=res, height_mm=layer.z_top_mm - layer.z_bottom_mm,
+                               min_width_mm=min_width_mm))
     return islands, lost
 
 
@@ -925,9 +1037,9 @@ def _bridge_lines(inside: BaseGeometry, solid: BaseGeometry, sparse: BaseGeometr
         lines.extend(zigzag(hatch(piece, spacing_mm, bridge.angle_rad, spacing_mm / 2,
                                   resolution_mm), piece, spacing_mm / 2, 0.0,
                             _SOLID_MAX_GAP * spacing_mm, resolution_mm, route=True))
-        solid = solid.difference(piece)
+        solid = _polygonal(solid.difference(piece))
         if sparse is not None and not sparse.is_empty:
-            sparse = sparse.difference(piece)
+            sparse = _polygonal(sparse.difference(piece))
     if solid.is_empty or solid.area < _AREA_EPS_MM2:
         solid = None
     return solid, sparse, lines
@@ -1027,17 +1139,22 @@ def _without_repeats(points: np.ndarray, eps_mm: float = 1e-3) -> np.ndarray:
     return points[keep]
 
 
+class _Rings(list):
+    """A lane's rings (see :func:`lanes_of`) and a tree of them, made when first needed."""
+    tree = None
+
+
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
-    connector may run) and its rings as [xy (n, 2), running length (n,), edge tree
-    (made when first needed)] (the ways a routed connector follows)."""
+    connector may run) and its rings as [xy (n, 2), running length (n,), edge boxes
+    (made when first needed), running length as a list] (the ways a routed
+    connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
-    rings = []
-    for poly in polygons_of(lane):
-        for ring in (poly.exterior, *poly.interiors):
-            xy = np.asarray(ring.coords)[:, :2]
-            rings.append([xy, np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))], None])
+    rings = _Rings()
+    for xy in _ring_paths(lane):
+        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+        rings.append([xy, cum, None, cum.tolist()])
     return lane, rings
 
 
@@ -1053,10 +1170,17 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
     out: list = [None] * len(first)
     if not rings or len(first) == 0:
         return out
-    tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
     p, q = first[:, 1], second[:, 0]
-    ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
-    iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
+    if len(rings) == 1:
+        ip = iq = np.zeros(len(first), dtype=np.int64)
+    else:
+        tree = getattr(rings, "tree", None)
+        if tree is None:
+            tree = shapely.STRtree([shapely.LinearRing(ring[0]) for ring in rings])
+            if isinstance(rings, _Rings):
+                rings.tree = tree
+        ip = tree.query_nearest(shapely.points(p), return_distance=False, all_matches=False)[1]
+        iq = tree.query_nearest(shapely.points(q), return_distance=False, all_matches=False)[1]
     for r in np.unique(ip).tolist():
         group = np.flatnonzero((ip == r) & (iq == r))
         if len(group) == 0:
@@ -1068,11 +1192,12 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
         forward = np.mod(s1 - s0, total)
         back = total - forward
         good = ok_a & ok_b & (np.minimum(forward, back) <= max_length_mm)
+        cl = rings[r][3] if len(rings[r]) > 3 else cum.tolist()
         for k in np.flatnonzero(good).tolist():
             if forward[k] <= back[k]:
-                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]))
+                way = _ring_walk(xy, cum, float(s0[k]), float(forward[k]), cl)
             else:
-                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]))[::-1]
+                way = _ring_walk(xy, cum, float(s1[k]), float(back[k]), cl)[::-1]
             i = int(group[k])
             out[i] = (float(np.hypot(*(p[i] - a[k]))), float(np.hypot(*(q[i] - b[k]))),
                       way[1:-1])
@@ -1082,7 +1207,7 @@ def _lane_arcs(rings: list, first: np.ndarray, second: np.ndarray,
 def _ring_crossings(ring: list, segments: np.ndarray,
                     last: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where each (2, 2) segment crosses the ring ``[xy (n, 2), running length (n,),
-    edge tree or None]`` (the tree is made here once): the crossing nearest the
+    edge boxes or None]`` (the boxes are made here once): the crossing nearest the
     segment's end (``last``) or its start, its distance along the ring, and
     whether there is one."""
     xy, cum = ring[0], ring[1]
@@ -1090,10 +1215,15 @@ def _ring_crossings(ring: list, segments: np.ndarray,
     point = np.zeros((k, 2))
     along = np.zeros(k)
     found = np.zeros(k, dtype=bool)
-    # candidate (segment, edge) pairs: the ring's edges in a tree (made once per ring)
-    if len(ring) < 3 or ring[2] is None:
-        ring[2:] = [shapely.STRtree(shapely.linestrings(np.stack([xy[:-1], xy[1:]], axis=1)))]
-    si, ei = ring[2].query(shapely.linestrings(segments))
+    # candidate (segment, edge) pairs: those whose bounding boxes meet (the edges' boxes
+    # made once per ring)
+    if ring[2] is None:
+        ring[2] = ((np.minimum(xy[:-1, 0], xy[1:, 0]), np.maximum(xy[:-1, 0], xy[1:, 0]),
+                     np.minimum(xy[:-1, 1], xy[1:, 1]), np.maximum(xy[:-1, 1], xy[1:, 1])))
+    x0, x1, y0, y1 = ring[2]
+    lo, hi = segments.min(axis=1), segments.max(axis=1)
+    si, ei = np.nonzero((x0 <= hi[:, :1]) & (x1 >= lo[:, :1]) & (y0 <= hi[:, 1:]) &
+                        (y1 >= lo[:, 1:]))
     p0, d = segments[si, 0], segments[si, 1] - segments[si, 0]
     e0, f = xy[ei], xy[ei + 1] - xy[ei]
     w = e0 - p0
@@ -1114,24 +1244,30 @@ def _ring_crossings(ring: list, segments: np.ndarray,
     return point, along, found
 
 
-def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float) -> np.ndarray:
-    """Points along a closed ring (xy (n, 2), cum its running length) from
-    ``start_mm`` on for ``length_mm``: the two end points and every vertex between
-    (but those within 1 um of an end point)."""
-    total = float(cum[-1])
+def _ring_walk(xy: np.ndarray, cum: np.ndarray, start_mm: float, length_mm: float,
+               cum_list: list | None = None) -> np.ndarray:
+    """Points along a closed ring (xy (n, 2), cum its running length, also as a
+    list ``cum_list`` when the caller has it) from ``start_mm`` on for
+    ``length_mm``: the two end points and every vertex between (but those within
+    1 um of an end point)."""
+    cl = cum_list if cum_list is not None else cum.tolist()
+    total = cl[-1]
     end = start_mm + length_mm
     m = len(xy) - 1
     eps = 1e-3                     # vertices this near an end point are left out
-    k0 = int(np.searchsorted(cum, start_mm + eps, side="right"))
+    k0 = bisect.bisect_right(cl, start_mm + eps)
     if end <= total:
-        mid = xy[k0:max(k0, int(np.searchsorted(cum, end - eps, side="left")))]
+        mid = xy[k0:max(k0, bisect.bisect_left(cl, end - eps))]
     else:
-        mid = np.concatenate([xy[k0:m],
-                              xy[:max(0, int(np.searchsorted(cum, end - total - eps, side="left")))]])
+        mid = np.concatenate([xy[k0:m], xy[:max(0, bisect.bisect_left(cl, end - total - eps))]])
     e = end - total if end > total else end
-    ends = np.array([[np.interp(start_mm, cum, xy[:, 0]), np.interp(start_mm, cum, xy[:, 1])],
-                     [np.interp(e, cum, xy[:, 0]), np.interp(e, cum, xy[:, 1])]])
-    return np.concatenate([ends[:1], mid, ends[1:]])
+
+    def at(d: float) -> np.ndarray:
+        i = min(max(bisect.bisect_right(cl, d) - 1, 0), m - 1)
+        span = cl[i + 1] - cl[i]
+        t = min(max((d - cl[i]) / span, 0.0), 1.0) if span > 0 else 1.0
+        return xy[i] + t * (xy[i + 1] - xy[i])
+    return np.concatenate([at(start_mm)[None], mid, at(e)[None]])
 
 
 def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
@@ -1171,6 +1307,130 @@ def join_ordered(lines: list[np.ndarray], lanes: tuple, max_mm: float,
         run = [nxt]
     out.append(_without_repeats(np.concatenate(run)) if len(run) > 1 else run[0])
     return out
+
+
+def join_adjacent(lines: list[np.ndarray], widths: list[float], width_mm: float, lanes: tuple,
+                  lane_mm: float, spacing_mm: float, overlap_mm: float,
+                  min_length_mm: float) -> tuple[list[np.ndarray], list[float]]:
+    """Consecutive zigzags of a tour (in print order, each starting and ending with
+    a hatch line that ends on the area's boundary, lengthened by ``overlap_mm``)
+    joined where the tour put two neighbouring lines end to end: the last line of
+    one and the first of the next run antiparallel one ``spacing_mm`` apart. The
+    join is :func:`zigzag`'s: both are cut back by ``tau = lane |PQ| / spacing``
+    from their boundary ends P and Q, and P'Q' joins them where it lies in the
+    lane (``lanes`` from :func:`lanes_of`) and both keep ``min_length_mm``; so
+    the cuts (2 tau) equal the connector and the volume stays what it was.
+    Only lines of ``width_mm`` are joined (narrow strips keep their own width).
+    Returns (lines, widths)."""
+    n = len(lines)
+    if n < 2:
+        return lines, widths
+    a0 = np.array([line[-2] for line in lines[:-1]])
+    a1 = np.array([line[-1] for line in lines[:-1]])
+    b0 = np.array([line[0] for line in lines[1:]])
+    b1 = np.array([line[1] for line in lines[1:]])
+    la = np.hypot(*(a1 - a0).T)
+    lb = np.hypot(*(b1 - b0).T)
+    u = (a1 - a0) / np.maximum(la, 1e-12)[:, None]
+    v = (b1 - b0) / np.maximum(lb, 1e-12)[:, None]
+    p = a1 - u * overlap_mm                  # the boundary ends
+    q = b0 + v * overlap_mm
+    pq = q - p
+    gap = np.hypot(*pq.T)
+    perp = np.abs(u[:, 0] * pq[:, 1] - u[:, 1] * pq[:, 0])
+    same = np.array([abs(w - width_mm) < 1e-9 for w in widths])
+    cand = (same[:-1] & same[1:] & ((u * v).sum(axis=1) < -0.999)
+            & (np.abs(perp - spacing_mm) <= 0.02 * spacing_mm) & (gap <= _SOLID_MAX_GAP * spacing_mm))
+    idx = np.flatnonzero(cand)
+    if len(idx) == 0:
+        return lines, widths
+    tau = lane_mm * gap[idx] / np.maximum(perp[idx], 1e-12)
+    pa = p[idx] - u[idx] * tau[:, None]
+    qb = q[idx] + v[idx] * tau[:, None]
+    ok = shapely.covers(lanes[0], shapely.linestrings(np.stack([pa, qb], axis=1)))
+    joins = {int(i): (pa[k], qb[k], float(tau[k])) for k, i in enumerate(idx) if ok[k]}
+    if not joins:
+        return lines, widths
+    out, out_w = [], []
+    run = lines[0]
+    for i in range(n - 1):
+        nxt = lines[i + 1]
+        hit = joins.get(i)
+        if hit is not None:
+            pa_i, qb_i, tau_i = hit
+            # the run's last line may have lost its start to a join already
+            last = float(np.hypot(*(run[-1] - run[-2])))
+            if last - overlap_mm - tau_i >= min_length_mm and \
+                    lb[i] - overlap_mm - tau_i >= min_length_mm:
+                run = np.concatenate([run[:-1], pa_i[None], qb_i[None], nxt[1:]])
+                continue
+        out.append(run)
+        out_w.append(widths[i])
+        run = nxt
+    out.append(run)
+    out_w.append(widths[-1])
+    return out, out_w
+
+
+def merge_stubs(lines: list[np.ndarray], widths: list[float], width_mm: float,
+                spacing_mm: float, height_mm: float,
+                min_width_mm: float) -> tuple[list[np.ndarray], list[float]]:
+    """Runs of stubs (single hatch lines of ``width_mm`` at most 1.5 spacings long)
+    that a tour prints one after the other, each the next line over (parallel, one
+    ``spacing_mm`` apart, midpoints at most 1.5 spacings apart: the lines across a
+    narrow band, too short for zigzag connectors), printed as one line along the
+    band instead: through their midpoints, half a spacing past the first and last,
+    with the width that carries their volume (``sum(l_i) (w_s - c) = L (w - c)``,
+    ``w_s`` the stubs' width, ``c = h (1 - pi/4)``),
+    if that is at least ``min_width_mm`` and at most 1.5 spacings (+ the round ends).
+    One path where there were k, the same volume. Returns (lines, widths)."""
+    n = len(lines)
+    if n < 2:
+        return lines, widths
+    round_ends = height_mm * (1.0 - math.pi / 4.0)
+    stub = np.zeros(n, dtype=bool)
+    a = np.zeros((n, 2))
+    b = np.zeros((n, 2))
+    for k, (line, w) in enumerate(zip(lines, widths)):
+        if len(line) == 2 and abs(w - width_mm) < 1e-9:
+            a[k], b[k] = line[0], line[1]
+            stub[k] = True
+    length = np.hypot(*(b - a).T)
+    stub &= (length <= 1.5 * spacing_mm) & (length > 1e-9)
+    if stub.sum() < 2:
+        return lines, widths
+    mid = (a + b) / 2
+    u = (b - a) / np.maximum(length, 1e-12)[:, None]
+    step = mid[1:] - mid[:-1]
+    perp = np.abs(u[:-1, 0] * step[:, 1] - u[:-1, 1] * step[:, 0])
+    nxt = (stub[:-1] & stub[1:] & (np.abs((u[:-1] * u[1:]).sum(axis=1)) > 0.999)
+           & (np.abs(perp - spacing_mm) <= 0.02 * spacing_mm)
+           & (np.hypot(*step.T) <= 1.5 * spacing_mm))
+    if not nxt.any():
+        return lines, widths
+    out, out_w = [], []
+    i = 0
+    while i < n:
+        j = i
+        while j < n - 1 and nxt[j]:
+            j += 1
+        if j > i:
+            pts = mid[i:j + 1]
+            d0 = (pts[0] - pts[1]) / np.hypot(*(pts[0] - pts[1]))
+            d1 = (pts[-1] - pts[-2]) / np.hypot(*(pts[-1] - pts[-2]))
+            line = np.concatenate([[pts[0] + d0 * spacing_mm / 2], pts,
+                                   [pts[-1] + d1 * spacing_mm / 2]])
+            along = float(np.hypot(*np.diff(line, axis=0).T).sum())
+            width = float(length[i:j + 1].sum()) * (width_mm - round_ends) / along + round_ends
+            if min_width_mm <= width <= 1.5 * spacing_mm + round_ends:
+                out.append(line)
+                out_w.append(width)
+                i = j + 1
+                continue
+        out.extend(lines[i:j + 1])
+        out_w.extend(widths[i:j + 1])
+        i = j + 1
+    return out, out_w
 
 
 def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -1294,16 +1554,27 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
             line = line[::-1] if f else line
             paths.append(ExtrusionPath("thin-wall", line, width, isl.speeds["thin-wall"]))
             pos = line[-1]
-        for seg in order_polylines(isl.bridge_lines, pos):
-            paths.append(ExtrusionPath("bridge", seg, isl.bridge_width_mm, isl.speeds["bridge"]))
+        bridge = order_polylines(isl.bridge_lines, pos)
+        bridge, bridge_widths = merge_stubs(bridge, [isl.bridge_width_mm] * len(bridge),
+                                            isl.bridge_width_mm, isl.spacing_mm, isl.height_mm,
+                                            isl.min_width_mm)
+        for seg, width in zip(bridge, bridge_widths):
+            paths.append(ExtrusionPath("bridge", seg, width, isl.speeds["bridge"]))
             pos = seg[-1]
         # skin: zigzags and narrow strips (each its own width) in one tour
         lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
         widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
         order, flip = order_polylines(lines, pos, return_order=True)
-        for j, f in zip(order, flip):
-            seg = lines[j][::-1] if f else lines[j]
-            paths.append(ExtrusionPath("skin", seg, widths[j], isl.speeds["skin"]))
+        ordered = [lines[j][::-1] if f else lines[j] for j, f in zip(order, flip)]
+        widths = [widths[j] for j in order]
+        if isl.solid_lanes is not None:
+            ordered, widths = join_adjacent(ordered, widths, isl.width_mm, isl.solid_lanes,
+                                            isl.spacing_mm / 2, isl.spacing_mm,
+                                            isl.solid_overlap_mm, isl.resolution_mm)
+        ordered, widths = merge_stubs(ordered, widths, isl.width_mm, isl.spacing_mm,
+                                      isl.height_mm, isl.min_width_mm)
+        for seg, width in zip(ordered, widths):
+            paths.append(ExtrusionPath("skin", seg, width, isl.speeds["skin"]))
             pos = seg[-1]
         lines = order_polylines(isl.sparse_lines, pos)
         if isl.sparse_lanes is not None:
