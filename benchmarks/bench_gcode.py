@@ -1,15 +1,25 @@
 """Whole-process slicing time: slicerd vs PrusaSlicer on the same model and settings.
 
     python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
+                                     [--no-optimizer-run] [--stages]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
 
-Times ``slicerd slice MODEL --no-optimize --layer-height 0.2 -o OUT.gcode`` as a
-process (start-up, load, slice, measure, toolpaths, G-code) next to the
-anchor, ``prusa-slicer --export-gcode --layer-height 0.2`` (Debian package
-``prusa-slicer``), with equal walls, skins, infill, widths and skirt, runs
-interleaved so both see the same machine load. Prints the median wall time of
-each, the ratio slicerd / PrusaSlicer (target <= 1.0), and for reference both
-programs' own print-time estimates and filament.
+Times two ``slicerd slice`` processes (start-up, load, slice, supports,
+toolpaths, G-code, and the measured volume error alongside) next to the anchor,
+``prusa-slicer --export-gcode --layer-height 0.2`` (Debian package
+``prusa-slicer``) with equal walls, skins, infill, widths and skirt:
+
+* ``slicerd slice MODEL --no-optimize --layer-height 0.2 -o OUT.gcode``
+  (issue 17's target: <= 0.5 x PrusaSlicer's wall time in the same run);
+* ``slicerd slice MODEL --layer-height 0.2 -o OUT.gcode``: the optimizer picks
+  the build direction (target <= 0.6 x).
+
+The three commands run interleaved, ``--runs`` rounds, so all see the same
+machine load; every run prints its wall time and CPU time (user + sys, children
+included: on a busy machine the wall time follows it) with the load average at its start,
+then the medians and the ratios. ``--stages`` adds one ``--json`` run of each
+slicerd command and prints its per-stage seconds. For reference both
+programs' own print-time estimates and filament are printed.
 
 ``--paths``: the G-code economy instead of the time. Each model is sliced once
 by both at 0.2 mm with equal settings (slicerd with supports off and a skirt,
@@ -22,8 +32,10 @@ print-time estimates; the load average is printed before and after.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -57,13 +69,22 @@ PRUSA_OPTIONS = [
 
 
 def run_timed(cmd: list[str]) -> float:
+    seconds, _ = run_timed_cpu(cmd)
+    return seconds
+
+
+def run_timed_cpu(cmd: list[str]) -> tuple[float, float]:
+    """(wall seconds, CPU seconds: user + sys of the process and its children)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if proc.returncode != 0:
         sys.exit(f"bench_gcode: {' '.join(cmd[:3])} ... failed ({proc.returncode}):\n"
                  f"{proc.stderr[-2000:]}")
-    return seconds
+    return seconds, cpu
 
 
 def summary(path: Path) -> str:
@@ -76,7 +97,8 @@ def summary(path: Path) -> str:
 
 
 def load_average() -> str:
-    return "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+    one, five, fifteen = os.getloadavg()
+    return f"load {one:.2f} {five:.2f} {fifteen:.2f}"
 
 
 def estimated_s(text: str) -> float:
@@ -121,6 +143,35 @@ def paths(models: list[str], base: list[str], prusa: str) -> int:
     return 0
 
 
+def slicerd_base() -> list[str]:
+    """The slicerd command: this checkout's package (PYTHONPATH wins over an install)."""
+    return [sys.executable, "-m", "daemon.cli"]
+
+
+def stage_seconds(cmd: list[str]) -> str:
+    """One ``--json`` run of a slicerd command: its per-stage seconds, as one line."""
+    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.exit(f"bench_gcode: {' '.join(cmd[:4])} ... --json failed:\n{proc.stderr[-2000:]}")
+    sec = json.loads(proc.stdout)["seconds"]
+    keys = ("load", "optimize", "plan", "slice", "supports", "toolpaths", "write", "measure",
+            "total")
+    return ", ".join(f"{k} {sec[k]:.2f}" for k in keys if k in sec) + " s"
+
+
+def wall_times(cmds: dict[str, list[str]], runs: int) -> dict[str, list[tuple[float, str]]]:
+    """Each command ``runs`` times, interleaved: name -> [(seconds, load average at start)]."""
+    times: dict[str, list[tuple[float, str]]] = {name: [] for name in cmds}
+    for r in range(runs):
+        for name, cmd in cmds.items():
+            load = load_average()
+            seconds, cpu = run_timed_cpu(cmd)
+            times[name].append((seconds, load))
+            print(f"  run {r + 1} {name:22s} {seconds:6.2f} s, CPU {cpu:6.2f} s   ({load})",
+                  flush=True)
+    return times
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
@@ -129,41 +180,57 @@ def main() -> int:
                     help="travels, travel length and retractions instead of the time")
     ap.add_argument("--models", nargs="+", default=list(PATH_MODELS),
                     help="with --paths: names in ../shared/models")
+    ap.add_argument("--no-optimizer-run", action="store_true",
+                    help="time only the --no-optimize command (and PrusaSlicer)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
     if args.paths:
         prusa = shutil.which("prusa-slicer")
         if prusa is None:
             sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
-        slicerd = shutil.which("slicerd")
-        return paths(args.models, [slicerd] if slicerd else [sys.executable, "-m", "daemon.cli"],
-                     prusa)
+        return paths(args.models, slicerd_base(), prusa)
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")
     prusa = shutil.which("prusa-slicer")
     if prusa is None:
         sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
-    slicerd = shutil.which("slicerd")
-    base = [slicerd] if slicerd else [sys.executable, "-m", "daemon.cli"]
-    print(f"load average {Path('/proc/loadavg').read_text().strip()}")
+    base = slicerd_base()
+    print(f"{load_average()} at the start; {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
-        ours_out, theirs_out = Path(tmp) / "slicerd.gcode", Path(tmp) / "prusa.gcode"
-        ours_cmd = base + ["slice", str(args.model), "--no-optimize", "--layer-height", "0.2",
-                           "-o", str(ours_out)]
-        theirs_cmd = [prusa, "--export-gcode", *PRUSA_OPTIONS, "-o", str(theirs_out),
-                      str(args.model)]
-        ours, theirs = [], []
-        for _ in range(args.runs):
-            ours.append(run_timed(ours_cmd))
-            theirs.append(run_timed(theirs_cmd))
-        a, b = statistics.median(ours), statistics.median(theirs)
+        outs = {"slicerd --no-optimize": Path(tmp) / "slicerd.gcode",
+                "slicerd (optimizer)": Path(tmp) / "slicerd-gso.gcode",
+                "prusa-slicer": Path(tmp) / "prusa.gcode"}
+        cmds = {
+            "slicerd --no-optimize": base + ["slice", str(args.model), "--no-optimize",
+                                             "--layer-height", "0.2", "-o",
+                                             str(outs["slicerd --no-optimize"])],
+            "slicerd (optimizer)": base + ["slice", str(args.model), "--layer-height", "0.2",
+                                           "-o", str(outs["slicerd (optimizer)"])],
+            "prusa-slicer": [prusa, "--export-gcode", *PRUSA_OPTIONS, "-o",
+                             str(outs["prusa-slicer"]), str(args.model)],
+        }
+        if args.no_optimizer_run:
+            del cmds["slicerd (optimizer)"]
+        times = wall_times(cmds, args.runs)
+        median = {name: statistics.median(t for t, _ in runs) for name, runs in times.items()}
         print(f"model        {args.model.name}, layer height 0.2 mm, 2 walls, 20 % grid infill, "
-              f"4 top / 3 bottom (>= 0.7 mm), skirt; median of {args.runs} runs")
-        print(f"slicerd      {a:7.2f} s   runs {', '.join(f'{t:.2f}' for t in ours)}   "
-              f"({summary(ours_out)})")
-        print(f"prusa-slicer {b:7.2f} s   runs {', '.join(f'{t:.2f}' for t in theirs)}   "
-              f"({summary(theirs_out)})")
-        print(f"ratio        {a / b:.2f} x PrusaSlicer's wall time (target <= 1.0)")
-        print(f"load average {Path('/proc/loadavg').read_text().strip()}")
+              f"4 top / 3 bottom (>= 0.7 mm), skirt; median of {args.runs} interleaved runs")
+        for name, runs in times.items():
+            print(f"{name:22s} {median[name]:6.2f} s   runs "
+                  f"{', '.join(f'{t:.2f}' for t, _ in runs)}   ({summary(outs[name])})")
+        theirs = median["prusa-slicer"]
+        targets = {"slicerd --no-optimize": 0.5, "slicerd (optimizer)": 0.6}
+        for name, target in targets.items():
+            if name in median:
+                ratio = median[name] / theirs
+                print(f"ratio {name:16s} {ratio:.2f} x PrusaSlicer's wall time (target <= "
+                      f"{target}: {'met' if ratio <= target else 'not met'})")
+        print(f"{load_average()} at the end")
+        if args.stages:
+            for name, cmd in cmds.items():
+                if name.startswith("slicerd"):
+                    print(f"stages {name:16s} {stage_seconds(cmd)}   ({load_average()})")
     return 0
 
 

@@ -1,5 +1,6 @@
 """One model, all stages: load -> optimize (or fixed) -> place -> plan -> slice
--> measure -> supports -> toolpaths -> write, each stage timed.
+-> supports -> toolpaths -> write, each stage timed, with the measured volume
+error computed alongside (a report: the G-code does not wait for it).
 
 :func:`run_pipeline` takes any config object with the attributes ``printer``,
 ``mesh``, ``objective``, ``optimizer``, ``slicer``, ``support``, ``toolpaths`` and
@@ -24,6 +25,7 @@ from gcode.errors import InputError
 from gcode.estimate import estimate_times
 from gcode.mesh import load_mesh, mesh_from_triangles
 from gcode.optimizer import evaluate_fixed, optimize
+from gcode.parallel import worker_count
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
@@ -95,6 +97,20 @@ class SliceResult:
     orientation_terms: dict = dataclasses.field(default_factory=dict)  # see orientation_terms
 
 
+MEASURE_NICENESS = 5   # the measuring child yields to the G-code's stages on a busy machine
+
+
+def start_measuring(placed, sliced: SlicedModel, settings, workers: int):
+    """The measured volume error (:func:`gcode.slicer.measure_volume_error`) started
+    in a forked child (``workers`` as ``toolpaths.workers``; 1 = computed here when
+    asked); ``.result()`` gives the mm^3, ``.seconds`` its own wall time."""
+    from gcode.parallel import Background
+
+    return Background(lambda: measure_volume_error(placed, sliced, settings.measure_samples,
+                                                   settings), worker_count(workers),
+                      niceness=MEASURE_NICENESS)
+
+
 def orientation_terms(orientation: Orientation) -> dict:
     """The objective's terms at the chosen direction and layer height, as the
     optimizer estimated them (``printability`` holds what the G-code then has)."""
@@ -140,8 +156,10 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     ``direction`` (model coordinates) fixes the build direction instead of the
     optimizer's (``optimize_direction`` is then ignored), as ``--direction``.
 
-    ``measure=False`` skips the measured volume error (the header then says
-    n/a): it costs several cross-sections per layer.
+    ``measure=False`` skips the measured volume error: it costs several
+    cross-sections per layer. It is not in the G-code's header (the G-code does
+    not wait for it); the result carries it, and ``seconds["measure"]`` is its own
+    wall time, spent alongside the supports, toolpaths and write stages.
     """
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
@@ -192,14 +210,24 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     warnings.extend(sliced.warnings)
     lap("slice")
 
-    stage("measuring")
-    measured = (measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
-                if measure else None)
-    lap("measure")
-
-    out = write_gcode(mesh, orientation, sliced, measured, printer, toolpath_settings,
-                      config.gcode, output_path, on_stage=stage, support_settings=config.support)
+    # the measured volume error is a report, not on the G-code's path: it runs in a
+    # child alongside the supports, toolpaths and writer (or, with one worker, after them)
+    measuring = (start_measuring(placed, sliced, config.slicer, toolpath_settings.workers)
+                 if measure else None)
+    try:
+        out = write_gcode(mesh, orientation, sliced, None, printer, toolpath_settings,
+                          config.gcode, output_path, on_stage=stage,
+                          support_settings=config.support)
+    except BaseException:
+        if measuring is not None:
+            measuring.cancel()
+        raise
     seconds.update(out.seconds)
+    measured = None
+    if measuring is not None:
+        stage("measuring")
+        measured = measuring.result()
+    seconds["measure"] = measuring.seconds if measuring is not None else 0.0
     warnings.extend(out.warnings)
     seconds["total"] = time.perf_counter() - t_start
     stats = out.stats
@@ -284,7 +312,8 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     seconds: dict[str, float] = {}
     t_sup = time.perf_counter()
     stage("supports")
-    support_plan = plan_supports(sliced, support_settings, name=mesh.name)
+    support_plan = plan_supports(sliced, support_settings, name=mesh.name,
+                                 workers=worker_count(toolpath_settings.workers))
     t0 = time.perf_counter()
     seconds["supports"] = t0 - t_sup
     stage("toolpaths")

@@ -152,22 +152,39 @@ def _clip_near(region: BaseGeometry, around: BaseGeometry, margin_mm: float) -> 
 
 
 def plan_supports(sliced: SlicedModel, settings: SupportSettings,
-                  name: str | None = None) -> SupportPlan:
-    """Support areas and bridges for every layer of ``sliced`` (see the module docstring)."""
+                  name: str | None = None, workers: int = 1) -> SupportPlan:
+    """Support areas and bridges for every layer of ``sliced`` (see the module docstring).
+
+    The per-layer part (each layer's overhang, bridges and grown need) runs on
+    ``workers`` processes (:func:`gcode.parallel.layer_map`), the projection down
+    the column in this one; the plan does not depend on the number of workers.
+    """
+    from gcode.parallel import layer_map, thread_map
+
     name = name or sliced.placed.mesh.name
     layers = sliced.layers
     n = len(layers)
-    regions = [shapely.simplify(layer.region, _SIMPLIFY_MM, preserve_topology=True)
-               if not layer.region.is_empty else _EMPTY for layer in layers]
+    regions = thread_map(lambda layer: shapely.simplify(layer.region, _SIMPLIFY_MM,
+                                                        preserve_topology=True)
+                         if not layer.region.is_empty else _EMPTY, layers, workers)
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
-    need: list[BaseGeometry] = [_EMPTY] * n
-    bridges: list[tuple[Bridge, ...]] = [()] * n
-    for i in range(1, n):
-        if z_bottom[i] <= 1e-9:
-            continue
-        need[i], bridges[i] = layer_overhang(regions[i], regions[i - 1], z_top[i] - z_bottom[i],
-                                             settings)
+    top = support_top_layers(z_bottom, z_top, settings.z_distance_mm)
+
+    def one_layer(i: int):
+        """(need, bridges, grown need or None) of layer i."""
+        if i == 0 or z_bottom[i] <= 1e-9:
+            return _EMPTY, (), None
+        need, found = layer_overhang(regions[i], regions[i - 1], z_top[i] - z_bottom[i],
+                                     settings)
+        grown = (_grow_need(need, regions[i], z_top[i] - z_bottom[i], settings)
+                 if settings.enabled != "off" and not need.is_empty and top[i] >= 0 else None)
+        return need, found, grown
+
+    per_layer = list(layer_map(one_layer, n, workers))
+    need = [r[0] for r in per_layer]
+    bridges = [r[1] for r in per_layer]
+    grown = {i: r[2] for i, r in enumerate(per_layer) if r[2] is not None}
     need_area = [float(g.area) for g in need]
     overhang_mm2 = float(sum(need_area))
     warnings: list[str] = []
@@ -180,7 +197,8 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
             warnings.append(f"{name}: {overhang_mm2:.0f} mm^2 of overhang (summed over layers) "
                             "needs support and gets none (support.enabled: off)")
     else:
-        body, interface, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings)
+        body, interface, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings,
+                                                    grown, workers)
         if unsupported_mm2 > 1.0:
             why = "support.buildplate_only" if settings.buildplate_only else "support.min_area_mm2"
             warnings.append(f"{name}: {unsupported_mm2:.0f} mm^2 of overhang (summed over layers) "
@@ -248,71 +266,98 @@ def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
     return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
 
 
+def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
+               settings: SupportSettings) -> BaseGeometry:
+    """A layer's need grown inwards only (within its own layer ``region``): the
+    crescents of a gentle slope, h * tan(angle) apart, merge; the support never
+    reaches beyond the part's outline."""
+    reach = height_mm * math.tan(math.radians(settings.angle_deg))
+    grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
+    inward = need.buffer(grow, quad_segs=_QUAD_SEGS) if grow > 0 else need
+    return shapely.simplify(inward.intersection(_clip_near(region, need, grow + 0.1)),
+                            _COARSE_MM, preserve_topology=True)
+
+
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
-             z_top: np.ndarray, settings: SupportSettings):
-    """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2)."""
+             z_top: np.ndarray, settings: SupportSettings,
+             grown: dict[int, BaseGeometry] | None = None, workers: int = 1):
+    """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2).
+
+    ``grown`` (layer -> :func:`_grow_need`, for every layer with a need and room for
+    a support under it) when already computed; the per-layer part runs on ``workers``
+    processes."""
     n = len(regions)
     top = support_top_layers(z_bottom, z_top, settings.z_distance_mm)
-    grown: dict[int, BaseGeometry] = {}
     unsupported = 0.0
+    made = grown is None
+    grown = {} if grown is None else grown
     for k in range(n):
         if need[k].is_empty:
             continue
         if top[k] < 0:
             unsupported += need[k].area
             continue
-        # grown inwards only (within its own layer): the crescents of a gentle slope,
-        # h * tan(angle) apart, merge; the support never reaches beyond the part's outline
-        reach = (z_top[k] - z_bottom[k]) * math.tan(math.radians(settings.angle_deg))
-        grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
-        inward = need[k].buffer(grow, quad_segs=_QUAD_SEGS) if grow > 0 else need[k]
-        grown[k] = shapely.simplify(inward.intersection(_clip_near(regions[k], need[k],
-                                                                   grow + 0.1)),
-                                    _COARSE_MM, preserve_topology=True)
+        if made:
+            grown[k] = _grow_need(need[k], regions[k], z_top[k] - z_bottom[k], settings)
     starts: dict[int, list[int]] = {}
     for k in grown:
         starts.setdefault(int(top[k]), []).append(k)
     shadows = _shadows(regions) if settings.buildplate_only else None
-    body = [_EMPTY] * n
-    interface = [_EMPTY] * n
     # the column is kept as an array of disjoint polygons, so each step touches only
-    # the pieces it concerns (a new overhang, the part's neighbourhood)
+    # the pieces it concerns (a new overhang, the part's neighbourhood). This pass, top
+    # down, only carries the column; what each layer prints of it is made after, per layer
     column = np.empty(0, dtype=object)
-    recent: list[tuple[int, BaseGeometry]] = []     # (support top layer, grown need)
     xy = settings.xy_distance_mm
+    at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None]] = {}   # j -> (column, near)
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
             column = _merge(column, shapely.union_all(added))
-            recent.extend((j, g) for g in added)
             if shadows is not None:
                 unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
         if len(column) == 0:
             continue
         # buildplate_only: the part anywhere at or below this layer blocks the column
         blocker = shadows[j] if shadows is not None else regions[j]
+        near = None
         if not blocker.is_empty:
             near = shapely.simplify(_clip_near(blocker, MultiPolygon(list(column)), xy + 1.0),
                                     _COARSE_MM, preserve_topology=True)
+        at_layer[j] = (column, near)
+        if near is not None:
+            column = _subtract(column, near)          # the column stops on the part
+
+    def printed(j: int) -> tuple[BaseGeometry, BaseGeometry]:
+        """(body, interface) of layer j: its column clear of the part by xy_distance_mm,
+        dense within interface_layers under a need."""
+        if j not in at_layer:
+            return _EMPTY, _EMPTY
+        pieces, near = at_layer[j]
+        if near is not None:
             keep_out = shapely.simplify(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM,
                                         preserve_topology=True) if xy > 0 else near
-            pieces = _subtract(column, keep_out)
-            column = _subtract(column, near)          # the column stops on the part
-        else:
-            pieces = column
+            pieces = _subtract(pieces, keep_out)
         pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, _SLIVER_MM2)]
         if len(pieces) == 0:
-            continue
+            return _EMPTY, _EMPTY
         area = MultiPolygon(list(pieces))
         if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
             area = as_multipolygon(shapely.make_valid(area, method="structure"))
-        recent = [(t, g) for t, g in recent if t - j < settings.interface_layers]
-        if recent:
-            under = shapely.union_all([g for _, g in recent])
-            face = as_multipolygon(area.intersection(under), _SLIVER_MM2)
-            body[j] = as_multipolygon(area.difference(face), _SLIVER_MM2) if not face.is_empty \
-                else area
-            interface[j] = face
-        else:
-            body[j] = area
+        # the needs whose support top is at most interface_layers - 1 above, the
+        # highest first
+        recent = [grown[k] for t in range(min(n - 1, j + settings.interface_layers - 1), j - 1, -1)
+                  for k in starts.get(t, ())]
+        if not recent:
+            return area, _EMPTY
+        under = shapely.union_all(recent)
+        face = as_multipolygon(area.intersection(under), _SLIVER_MM2)
+        body = as_multipolygon(area.difference(face), _SLIVER_MM2) if not face.is_empty \
+            else area
+        return body, face
+
+    from gcode.parallel import layer_map
+
+    both = list(layer_map(printed, n, workers))
+    body = [b for b, _ in both]
+    interface = [f for _, f in both]
     return body, interface, unsupported

@@ -301,9 +301,13 @@ def _format_rows(template: str, columns: list[np.ndarray]) -> list[str]:
     return ("\n".join([template] * m) % tuple(flat)).split("\n")
 
 
+_ROWS_PER_BLOCK = 8192     # moves formatted together (a worker formats blocks of them)
+
+
 def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
-                  gcode: GcodeSettings) -> list[str]:
-    """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front."""
+                  gcode: GcodeSettings, workers: int = 1) -> list[str]:
+    """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front
+    (the G1 lines formatted on ``workers`` processes, in blocks of moves)."""
     m = len(program)
     if m == 0:
         return []
@@ -320,19 +324,30 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         csum = np.cumsum(e)
         first = np.maximum.accumulate(np.where(layer_start, np.arange(m), 0))
         e_out = csum - (csum[first] - e[first])
-    body = np.empty(m, dtype=object)
     ext = kind < n_path_kinds
     eonly = (kind == _K["retract"]) | (kind == _K["unretract"])
     zmove = kind == _K["z"]
     trav = ~(ext | eonly | zmove)
-    for mask, template, cols in (
-            (ext, "G1 X%.3f Y%.3f E%.5f", (xyz[:, 0], xyz[:, 1], e_out)),
-            (trav, "G1 X%.3f Y%.3f", (xyz[:, 0], xyz[:, 1])),
-            (eonly, "G1 E%.5f", (e_out,)),
-            (zmove, "G1 Z%.3f", (xyz[:, 2],))):
-        idx = np.flatnonzero(mask)
-        if len(idx):
-            body[idx] = _format_rows(template, [c[idx] for c in cols])
+    forms = ((ext, "G1 X%.3f Y%.3f E%.5f", (xyz[:, 0], xyz[:, 1], e_out)),
+             (trav, "G1 X%.3f Y%.3f", (xyz[:, 0], xyz[:, 1])),
+             (eonly, "G1 E%.5f", (e_out,)),
+             (zmove, "G1 Z%.3f", (xyz[:, 2],)))
+
+    def rows(block: int) -> list[str]:
+        """The G1 lines of moves [block * size, (block + 1) * size)."""
+        a, b = block * _ROWS_PER_BLOCK, min((block + 1) * _ROWS_PER_BLOCK, m)
+        out = np.empty(b - a, dtype=object)
+        for mask, template, cols in forms:
+            idx = np.flatnonzero(mask[a:b])
+            if len(idx):
+                out[idx] = _format_rows(template, [c[a:b][idx] for c in cols])
+        return out.tolist()
+
+    from gcode.parallel import layer_map
+
+    body = np.empty(m, dtype=object)
+    body[:] = [line for block in layer_map(rows, -(-m // _ROWS_PER_BLOCK), workers)
+               for line in block]
     # F only where the speed changes (Marlin keeps the last F)
     f_change = np.r_[True, feed[1:] != feed[:-1]]
     f_text = {f: f" F{_fmt(f * 60.0, 1)}" for f in np.unique(feed[f_change]).tolist()}
@@ -388,7 +403,9 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add(f"; layer height: {header.layer_height_mm:.3f} mm ({header.plan_kind}, "
         f"{header.layer_count} layers, first layer {header.first_layer_height_mm:.3f} mm)")
     add(f"; objective Y: {header.objective:.6g}")
-    measured = ("n/a" if header.volume_error_measured_mm3 is None
+    # the pipeline measures alongside the G-code, which does not wait for it: the job's
+    # report (slicerd slice --json, NAME.json) carries the measured figure
+    measured = ("in the job report" if header.volume_error_measured_mm3 is None
                 else f"{header.volume_error_measured_mm3:.3f} mm3")
     add(f"; volume error: modelled {header.volume_error_modelled_mm3:.3f} mm3, measured {measured}")
     add(f"; estimated printing time: {format_duration(stats.seconds)} ({stats.seconds:.0f} s)")
@@ -436,7 +453,10 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add("M83 ; relative extrusion" if gcode.relative_e else "M82 ; absolute extrusion")
     add("G92 E0")
 
-    out.extend(_render_moves(program, times_s, total_s, gcode))
+    from gcode.parallel import worker_count
+
+    out.extend(_render_moves(program, times_s, total_s, gcode,
+                             worker_count(toolpaths.workers)))
     if gcode.progress:
         add("M73 P100 R0")
     add(";TYPE:CUSTOM")

@@ -25,8 +25,7 @@ from daemon.cli import config_from_args, load_kernels_telling, numbers
 from daemon.config import Config
 from gcode.errors import InputError
 from gcode.mesh import load_mesh
-from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
-                          solid_for_slicing)
+from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
 from gcode.types import Mesh, Orientation, PlacedMesh, LayerPlan, SlicedModel
 
 
@@ -72,8 +71,9 @@ class SliceRun:
     placed: PlacedMesh
     plan: LayerPlan
     sliced: SlicedModel
-    measured_volume_error_mm3: float
+    measured_volume_error_mm3: float | None   # None until measuring.result()
     seconds: dict
+    measuring: object = None        # gcode.parallel.Background: the measured volume error
     outputs: dict = dataclasses.field(default_factory=dict)  # summaries export() adds
 
 
@@ -138,10 +138,13 @@ def slice_from_args(args) -> SliceRun:
     lap("plan")
     sliced = slice_mesh(placed, plan, config.slicer)
     lap("slice")
-    measured = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
-    lap("measure")
+    from gcode.pipeline import start_measuring
+
+    # alongside the G-code (which does not wait for it): see run()
+    measuring = start_measuring(placed, sliced, config.slicer, config.toolpaths.workers)
     return SliceRun(config=config, mesh=mesh, orientation=orientation, placed=placed, plan=plan,
-                    sliced=sliced, measured_volume_error_mm3=measured, seconds=seconds)
+                    sliced=sliced, measured_volume_error_mm3=None, seconds=seconds,
+                    measuring=measuring)
 
 
 def export(args, result: SliceRun) -> dict:
@@ -243,9 +246,16 @@ def report(rec: dict) -> None:
 
 def run(args) -> int:
     start = time.perf_counter()
-    load_kernels_telling()          # compiled code, loaded before the stages are timed
+    if args.direction is None and not args.no_optimize:
+        load_kernels_telling()      # the optimizer's compiled code, loaded before the stages are timed
     result = slice_from_args(args)
-    written = export(args, result)
+    try:
+        written = export(args, result)
+    except BaseException:
+        result.measuring.cancel()
+        raise
+    result = dataclasses.replace(result, measured_volume_error_mm3=result.measuring.result())
+    result.seconds["measure"] = result.measuring.seconds
     result.seconds["optimize"] = result.seconds.get("orient", 0.0)
     result.seconds["total"] = time.perf_counter() - start
     rec = record(result, written)

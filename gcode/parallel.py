@@ -1,0 +1,181 @@
+"""Per-layer work on several cores: forked worker processes, results in layer order.
+
+The toolpath and support stages do most of their work one layer at a time,
+given read-only data that already exists (the sliced layers, the support
+plan). :func:`layer_map` runs such a per-layer function over ``range(n)`` in
+``workers`` processes forked from this one, so the children inherit that data
+(nothing is pickled on the way in; only the results come back) and run it in
+parallel, GIL or not. Results are yielded in layer order as contiguous
+chunks complete, so the caller can do its sequential part (ordering, travel)
+on the early layers while the workers compute the later ones.
+
+The result of layer i is ``task(i)`` whatever the number of workers, so the
+output of a stage built on it does not depend on the worker count. With one
+worker (or few layers) nothing is forked. :func:`thread_map` is the same for
+work that releases the GIL (shapely's array functions) where forking would
+cost more than it saves.
+
+Children ignore SIGINT (the parent handles Ctrl-C and ends them) and die
+with the parent (``PR_SET_PDEATHSIG``), so a killed job leaves none behind.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing
+import os
+import signal
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterator, Sequence, TypeVar
+
+T = TypeVar("T")
+
+MAX_AUTO_WORKERS = 8       # ``workers: 0`` (auto) uses at most this many processes
+MIN_CHUNK_LAYERS = 4       # a chunk (one task sent to a worker) has at least this many layers
+CHUNKS_PER_WORKER = 6      # smaller chunks balance uneven layers; larger ones cost less
+
+_TASK: Callable[[int], object] | None = None     # the per-layer function, seen by forked children
+
+
+def worker_count(setting: int) -> int:
+    """Processes for a ``workers`` setting: the setting itself, or for 0 (auto) the
+    CPUs not busy with other work: the CPUs this process may run on, plus one,
+    minus the 1-minute load average, at least 1 and at most :data:`MAX_AUTO_WORKERS`.
+
+    On a busy machine more processes buy no more CPU (the scheduler shares it out
+    per session or cgroup, not per process) and cost some (each worker pays for its
+    copy of the data it touches and for its results' pickling), so auto keeps to
+    one there. The output does not depend on the count."""
+    if setting > 0:
+        return int(setting)
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = 0.0
+    return max(1, min(cpus, MAX_AUTO_WORKERS, int(cpus + 1 - load)))
+
+
+def _fork_available() -> bool:
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+def _child_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _run_chunk(bounds: tuple[int, int]) -> list:
+    start, stop = bounds
+    return [_TASK(i) for i in range(start, stop)]
+
+
+def chunks(n: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous (start, stop) layer ranges covering range(n)."""
+    size = max(MIN_CHUNK_LAYERS, -(-n // (workers * CHUNKS_PER_WORKER)))
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def layer_map(task: Callable[[int], T], n: int, workers: int) -> Iterator[T]:
+    """``task(0), task(1), ... task(n - 1)``, computed in ``workers`` forked
+    processes (in this one when ``workers <= 1`` or there are too few layers to
+    share), yielded in order. ``task`` may be a closure: children inherit it."""
+    global _TASK
+    if workers <= 1 or n < 2 * MIN_CHUNK_LAYERS or not _fork_available():
+        for i in range(n):
+            yield task(i)
+        return
+    parts = chunks(n, workers)
+    _TASK = task
+    try:
+        with multiprocessing.get_context("fork").Pool(min(workers, len(parts)),
+                                                      initializer=_child_init) as pool:
+            for results in pool.imap(_run_chunk, parts):
+                yield from results
+    finally:
+        _TASK = None
+
+
+def thread_map(task: Callable[[T], object], items: Sequence[T], workers: int) -> list:
+    """``[task(x) for x in items]`` on ``workers`` threads (for GIL-releasing work)."""
+    if workers <= 1 or len(items) < 2:
+        return [task(x) for x in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(task, items))
+
+
+class Background:
+    """``task()`` run in a forked child while this process carries on (the child
+    inherits everything ``task`` reads); :meth:`result` waits for it. With
+    ``workers <= 1`` (or no fork) ``task`` runs in this process when
+    :meth:`result` is first called, i.e. after whatever came in between.
+    ``seconds`` is the task's own wall time (in the child, or here). ``niceness``
+    lowers the child's CPU priority (a report that should not slow the main work)."""
+
+    def __init__(self, task: Callable[[], T], workers: int, niceness: int = 0):
+        self._task = task
+        self._niceness = niceness
+        self._done = False
+        self._value = None
+        self.seconds = 0.0
+        self._conn = self._proc = None
+        if workers > 1 and _fork_available():
+            ctx = multiprocessing.get_context("fork")
+            self._conn, child_end = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=self._child, args=(child_end,), daemon=True)
+            self._proc.start()
+            child_end.close()
+
+    def _child(self, conn) -> None:
+        import time
+
+        _child_init()
+        if self._niceness:
+            try:
+                os.nice(self._niceness)     # the parent's work comes first on a busy machine
+            except OSError:
+                pass
+        start = time.perf_counter()
+        try:
+            value = (True, self._task())
+        except BaseException as exc:       # handed to the parent, raised there
+            value = (False, exc)
+        conn.send((value, time.perf_counter() - start))
+        conn.close()
+
+    def result(self):
+        import time
+
+        if not self._done:
+            if self._proc is None:
+                start = time.perf_counter()
+                self._value = (True, self._task())
+                self.seconds = time.perf_counter() - start
+            else:
+                try:
+                    self._value, self.seconds = self._conn.recv()
+                except EOFError:
+                    self._value = (False, RuntimeError(
+                        f"background task died (exit code {self._proc.exitcode})"))
+                finally:
+                    self._conn.close()
+                    self._proc.join()
+            self._done = True
+        ok, value = self._value
+        if not ok:
+            raise value
+        return value
+
+    def cancel(self) -> None:
+        """End the child without waiting for its result."""
+        if self._proc is not None and not self._done:
+            self._proc.kill()
+            self._proc.join()
+            self._conn.close()
+            self._done, self._value = True, (False, RuntimeError("cancelled"))

@@ -1,0 +1,81 @@
+"""The per-layer work on several processes (gcode/parallel.py): it really runs in
+forked children, in layer order, and the G-code is byte-identical whatever the
+number of workers."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from conftest import model_path
+from daemon.config import load_config
+from gcode.errors import InputError
+from gcode.parallel import MIN_CHUNK_LAYERS, Background, chunks, layer_map, worker_count
+from gcode.pipeline import run_pipeline
+
+
+def test_layer_map_runs_in_children_in_order():
+    parent = os.getpid()
+    got = list(layer_map(lambda i: (i, i * i, os.getpid()), 40, 2))
+    assert [(i, sq) for i, sq, _ in got] == [(i, i * i) for i in range(40)]
+    assert parent not in {pid for _, _, pid in got}          # all of it in the children
+    # one worker, or too few layers to share: in this process
+    assert {pid for _, _, pid in layer_map(lambda i: (i, 0, os.getpid()), 40, 1)} == {parent}
+    small = 2 * MIN_CHUNK_LAYERS - 1
+    assert {p for *_, p in layer_map(lambda i: (i, 0, os.getpid()), small, 4)} == {parent}
+
+
+def test_chunks_cover_every_layer_once():
+    for n, w in ((8, 2), (463, 2), (1000, 8), (9, 3)):
+        parts = chunks(n, w)
+        assert [i for a, b in parts for i in range(a, b)] == list(range(n))
+        assert all(b - a >= MIN_CHUNK_LAYERS for a, b in parts[:-1])
+
+
+def test_layer_map_raises_a_childs_error():
+    def task(i):
+        if i == 17:
+            raise InputError("layer 17: broken")
+        return i
+
+    with pytest.raises(InputError, match="layer 17: broken"):
+        list(layer_map(task, 40, 2))
+
+
+def test_background_result_from_a_child_and_its_error():
+    parent = os.getpid()
+    job = Background(lambda: (os.getpid(), sum(range(1000))), 2)
+    pid, value = job.result()
+    assert pid != parent and value == 499500 and job.seconds >= 0
+    here = Background(lambda: os.getpid(), 1)
+    assert here.result() == parent
+    failing = Background(lambda: 1 / 0, 2)
+    with pytest.raises(ZeroDivisionError):
+        failing.result()
+
+
+def test_worker_count_auto_is_the_idle_cpus(monkeypatch):
+    assert worker_count(3) == 3
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    for load, expected in ((0.0, 4), (0.2, 4), (1.5, 3), (3.2, 1), (12.0, 1)):
+        monkeypatch.setattr(os, "getloadavg", lambda load=load: (load, load, load))
+        assert worker_count(0) == expected, load
+
+
+def test_gcode_identical_with_one_and_two_workers(tmp_path):
+    """The teapot (150 layers, supports under the spout and lid, bridges): the
+    support and toolpath stages on one process and on two give the same bytes,
+    and the measured volume error (in a child with two) is the same figure."""
+    model = model_path("teapot.stl")
+    texts, measured = [], []
+    for workers in (1, 2):
+        config = load_config(None, [f"toolpaths.workers={workers}"])
+        out = tmp_path / f"teapot-{workers}.gcode"
+        result = run_pipeline(model, config, out, optimize_direction=False,
+                              layer_height_mm=0.2)
+        texts.append(out.read_bytes())
+        measured.append(result.volume_error_measured_mm3)
+        assert result.paths.get("support", 0) > 0
+    assert texts[0] == texts[1]
+    assert measured[0] == measured[1] > 0
