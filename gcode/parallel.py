@@ -15,6 +15,11 @@ worker (or few layers) nothing is forked. :func:`thread_map` is the same for
 work that releases the GIL (shapely's array functions) where forking would
 cost more than it saves.
 
+Results travel back pickled; a shapely geometry keeps its precision grid on the
+way (:func:`_reduce_geometry`: plain pickling drops it, and GEOS's overlay
+operations on a geometry snap to its grid, so a layer's work would change
+by where it ran).
+
 Children ignore SIGINT (the parent handles Ctrl-C and ends them) and die
 with the parent (``PR_SET_PDEATHSIG``), so a killed job leaves none behind.
 """
@@ -57,6 +62,38 @@ def worker_count(setting: int) -> int:
     except (AttributeError, OSError):
         load = 0.0
     return max(1, min(cpus, MAX_AUTO_WORKERS, int(cpus + 1 - load)))
+
+
+def _geometry_from(wkb: bytes, grid_mm: float):
+    import shapely
+
+    geom = shapely.from_wkb(wkb)
+    if grid_mm > 0:
+        # the coordinates are on the grid already (GEOS made them so): only the grid is set
+        geom = shapely.set_precision(geom, grid_mm, mode="pointwise")
+    return geom
+
+
+def _reduce_geometry(geom):
+    """A shapely geometry pickled with its precision grid (WKB alone has none)."""
+    import shapely
+
+    return _geometry_from, (shapely.to_wkb(geom, include_srid=True),
+                            float(shapely.get_precision(geom)))
+
+
+def _register_geometry_pickling() -> None:
+    """Workers' results keep their geometries' grids (see :func:`_reduce_geometry`)."""
+    from multiprocessing.reduction import ForkingPickler
+
+    import shapely.geometry as g
+
+    for cls in (g.Point, g.LineString, g.LinearRing, g.Polygon, g.MultiPoint,
+                g.MultiLineString, g.MultiPolygon, g.GeometryCollection):
+        ForkingPickler.register(cls, _reduce_geometry)
+
+
+_register_geometry_pickling()
 
 
 def _fork_available() -> bool:

@@ -353,8 +353,23 @@ def choose_adhesion(sliced: SlicedModel, settings: ToolpathSettings,
 def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                        printer: PrinterSettings, name: str | None = None,
                        supports: SupportPlan | None = None) -> Toolpaths:
-    """All layers' ordered extrusion paths for a sliced model (and its supports, if planned)."""
+    """All layers' ordered extrusion paths for a sliced model (and its supports, if planned).
+
+    The work that needs no nozzle position runs on ``settings.workers`` processes
+    (:func:`gcode.parallel.layer_map`, forked: they inherit the layers and the
+    support plan), in two passes: each layer's walls and inside, then (after the
+    skins, which overlay neighbouring layers, are found here) each layer's islands
+    (skins, infill, bridges) and the area its travels may cross. What depends on
+    where the nozzle is (adhesion, support lines, the islands' order, retractions)
+    is done here, layer by layer in print order, as the workers' results arrive.
+    Results come back as the per-layer functions return them, and a repaired layer
+    (:class:`_LayerRepairs`) with its note, so the G-code does not depend on the
+    number of workers.
+    """
+    from gcode.parallel import layer_map, worker_count
+
     name = name or sliced.placed.mesh.name
+    workers = worker_count(settings.workers)
     layers = _layer_geometry(sliced.layers, settings, printer)
     if supports is not None and len(supports.layers) != len(layers):
         raise ValueError(f"support plan has {len(supports.layers)} layers, the model {len(layers)}")
@@ -371,17 +386,57 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     warnings.extend(adhesion_warnings)
     min_width = printer.nozzle_diameter_mm / 2.0    # no line is narrower
     repairs = _LayerRepairs(settings.repair_grid_mm)
-    inner = [repairs.run(layers, i, lambda g, grid: _walls_and_inside(g, settings, min_width))
-             for i in range(len(layers))]
+
+    def repaired(i: int, work):
+        """``repairs.run`` on layer i alone, wherever it runs: (result, the layer as
+        repaired or None, the repair's notes), for this process to adopt."""
+        local = _LayerRepairs(settings.repair_grid_mm)
+        one = [layers[i]]
+        result = local.run(one, 0, work)
+        return result, (one[0] if local.notes else None), local.notes
+
+    def adopt(i: int, fixed, notes) -> None:
+        if fixed is not None:
+            layers[i] = fixed
+        repairs.notes.extend(notes)
+
+    # pass 1: walls and inside of every layer
+    inner = []
+    for i, (walls, fixed, notes) in enumerate(layer_map(
+            lambda i: repaired(i, lambda g, grid: _walls_and_inside(g, settings, min_width)),
+            len(layers), workers)):
+        adopt(i, fixed, notes)
+        inner.append(walls)
     solid = repairs.solid_regions(layers, inner, settings)
+
+    # pass 2: each layer's islands and support area on the workers, ordered here
+    def layer_parts(i: int):
+        support = supports.layers[i] if supports is not None else None
+        bridges = support.bridges if support is not None else ()
+
+        def islands_of(g: _LayerGeometry, grid: float | None):
+            if grid is None:
+                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports,
+                                      min_width)
+            return _layer_islands(g, _walls_and_inside(g, settings, min_width),
+                                  snapped(solid[i], grid), settings, tuple(dataclasses.replace(
+                                      b, region=snapped(b.region, grid)) for b in bridges),
+                                  supports, min_width)
+        (islands, lost), fixed, notes = repaired(i, islands_of)
+        support_area = (shapely.union(support.body, support.interface)
+                        if support is not None else MultiPolygon())
+        region = (fixed if fixed is not None else layers[i]).region
+        within = region if support_area.is_empty else shapely.union(region, support_area)
+        return islands, lost, fixed, notes, support_area, within
+
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
-    for i, layer in enumerate(layers):
+    for i, (islands, lost, fixed, notes, support_area, within) in enumerate(
+            layer_map(layer_parts, len(layers), workers)):
+        layer = layers[i]
         paths: list[ExtrusionPath] = []
         support = supports.layers[i] if supports is not None else None
-        support_area = (shapely.union(support.body, support.interface)
-                        if support is not None else MultiPolygon())
         if i == 0 and adhesion != "none":
             base = next((g for g in layers if not g.region.is_empty), layer)
             # a skirt goes round the support too; a brim holds the part itself
@@ -394,24 +449,12 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             paths.extend(_support_paths(layer, support, supports, settings, position))
             if paths:
                 position = tuple(paths[-1].points[-1])
-        bridges = support.bridges if support is not None else ()
-
-        def islands_of(g: _LayerGeometry, grid: float | None):
-            if grid is None:
-                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports,
-                                      min_width)
-            return _layer_islands(g, _walls_and_inside(g, settings, min_width),
-                                  snapped(solid[i], grid), settings, tuple(dataclasses.replace(
-                                      b, region=snapped(b.region, grid)) for b in bridges),
-                                  supports, min_width)
-        islands, lost = repairs.run(layers, i, islands_of)
+        adopt(i, fixed, notes)
         layer = layers[i]
         thin_lost_mm2 += lost
         paths.extend(_order_islands(islands, position, settings.wall_order))
         if paths:
             position = tuple(paths[-1].points[-1])
-        within = layer.region if support_area.is_empty else shapely.union(layer.region,
-                                                                         support_area)
         retract = _retract_flags(paths, within, settings, out[-1] if out else None)
         out.append(LayerToolpaths(index=layer.index, z_mm=layer.z_top_mm,
                                   height_mm=layer.z_top_mm - layer.z_bottom_mm,
