@@ -15,10 +15,9 @@ worker (or few layers) nothing is forked. :func:`thread_map` is the same for
 work that releases the GIL (shapely's array functions) where forking would
 cost more than it saves.
 
-Results travel back pickled; a shapely geometry keeps its precision grid on the
-way (:func:`_reduce_geometry`: plain pickling drops it, and GEOS's overlay
-operations on a geometry snap to its grid, so a layer's work would change
-by where it ran).
+Results travel back as :func:`pack` makes them: the point arrays and shapely
+geometries in bulk (a layer's results are many small ones, which plain
+pickling makes slow), each geometry with its precision grid.
 
 Children ignore SIGINT (the parent handles Ctrl-C and ends them) and die
 with the parent (``PR_SET_PDEATHSIG``), so a killed job leaves none behind.
@@ -27,11 +26,17 @@ with the parent (``PR_SET_PDEATHSIG``), so a killed job leaves none behind.
 from __future__ import annotations
 
 import ctypes
+import io
 import multiprocessing
 import os
+import pickle
 import signal
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
+
+import numpy as np
+import shapely
+from shapely.geometry.base import BaseGeometry
 
 T = TypeVar("T")
 
@@ -64,36 +69,69 @@ def worker_count(setting: int) -> int:
     return max(1, min(cpus, MAX_AUTO_WORKERS, int(cpus + 1 - load)))
 
 
-def _geometry_from(wkb: bytes, grid_mm: float):
-    import shapely
+class _Packer(pickle.Pickler):
+    """Pickles an object graph with its (n, 2) float64 arrays and its shapely
+    geometries set aside (each once, however often it is referred to), so they
+    travel in bulk: the points as one array, the geometries as one array of WKB."""
 
-    geom = shapely.from_wkb(wkb)
-    if grid_mm > 0:
-        # the coordinates are on the grid already (GEOS made them so): only the grid is set
-        geom = shapely.set_precision(geom, grid_mm, mode="pointwise")
-    return geom
+    def __init__(self, file):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.arrays: list[np.ndarray] = []
+        self.geoms: list = []
+        self._seen: dict[int, tuple[str, int]] = {}
 
-
-def _reduce_geometry(geom):
-    """A shapely geometry pickled with its precision grid (WKB alone has none)."""
-    import shapely
-
-    return _geometry_from, (shapely.to_wkb(geom, include_srid=True),
-                            float(shapely.get_precision(geom)))
-
-
-def _register_geometry_pickling() -> None:
-    """Workers' results keep their geometries' grids (see :func:`_reduce_geometry`)."""
-    from multiprocessing.reduction import ForkingPickler
-
-    import shapely.geometry as g
-
-    for cls in (g.Point, g.LineString, g.LinearRing, g.Polygon, g.MultiPoint,
-                g.MultiLineString, g.MultiPolygon, g.GeometryCollection):
-        ForkingPickler.register(cls, _reduce_geometry)
+    def persistent_id(self, obj):
+        if type(obj) is np.ndarray:
+            if obj.dtype != np.float64 or obj.ndim != 2 or obj.shape[1] != 2:
+                return None
+            store, tag = self.arrays, "a"
+        elif isinstance(obj, BaseGeometry):
+            store, tag = self.geoms, "g"
+        else:
+            return None
+        key = self._seen.get(id(obj))
+        if key is None:
+            key = self._seen[id(obj)] = (tag, len(store))
+            store.append(obj)
+        return key
 
 
-_register_geometry_pickling()
+class _Unpacker(pickle.Unpickler):
+    def __init__(self, file, arrays, geoms):
+        super().__init__(file)
+        self._stores = {"a": arrays, "g": geoms}
+
+    def persistent_load(self, key):
+        tag, i = key
+        return self._stores[tag][i]
+
+
+def pack(obj) -> tuple:
+    """``obj`` as (pickle bytes, points, rows per array, WKB per geometry, each
+    geometry's precision grid): :func:`unpack` gives an equal object back, its
+    arrays with the same values and its geometries with the same coordinates
+    and precision grid (plain pickling drops the grid, and GEOS's overlay
+    operations snap to it, so a layer's work would change with where it ran)."""
+    buf = io.BytesIO()
+    packer = _Packer(buf)
+    packer.dump(obj)
+    arrays, geoms = packer.arrays, np.array(packer.geoms + [None], dtype=object)[:-1]
+    lengths = np.array([len(a) for a in arrays], dtype=np.int64)
+    points = np.concatenate(arrays) if arrays else np.zeros((0, 2))
+    return (buf.getvalue(), points, lengths, shapely.to_wkb(geoms, include_srid=True),
+            shapely.get_precision(geoms))
+
+
+def unpack(packed: tuple):
+    data, points, lengths, wkb, grids = packed
+    arrays = np.split(points, np.cumsum(lengths)[:-1]) if len(lengths) else []
+    geoms = shapely.from_wkb(wkb)
+    gridded = np.flatnonzero(grids > 0)
+    if len(gridded):
+        # the coordinates are on their grids already (GEOS put them there): only the
+        # grid is set again
+        geoms[gridded] = shapely.set_precision(geoms[gridded], grids[gridded], mode="pointwise")
+    return _Unpacker(io.BytesIO(data), arrays, geoms).load()
 
 
 def _fork_available() -> bool:
@@ -110,7 +148,7 @@ def _child_init() -> None:
 
 def _run_chunk(bounds: tuple[int, int]) -> list:
     start, stop = bounds
-    return [_TASK(i) for i in range(start, stop)]
+    return pack([_TASK(i) for i in range(start, stop)])
 
 
 def chunks(n: int, workers: int) -> list[tuple[int, int]]:
@@ -134,7 +172,7 @@ def layer_map(task: Callable[[int], T], n: int, workers: int) -> Iterator[T]:
         with multiprocessing.get_context("fork").Pool(min(workers, len(parts)),
                                                       initializer=_child_init) as pool:
             for results in pool.imap(_run_chunk, parts):
-                yield from results
+                yield from unpack(results)
     finally:
         _TASK = None
 
@@ -180,7 +218,7 @@ class Background:
                 pass
         start = time.perf_counter()
         try:
-            value = (True, self._task())
+            value = (True, pack(self._task()))
         except BaseException as exc:       # handed to the parent, raised there
             value = (False, exc)
         conn.send((value, time.perf_counter() - start))
@@ -196,7 +234,8 @@ class Background:
                 self.seconds = time.perf_counter() - start
             else:
                 try:
-                    self._value, self.seconds = self._conn.recv()
+                    (ok, value), self.seconds = self._conn.recv()
+                    self._value = (ok, unpack(value) if ok else value)
                 except EOFError:
                     self._value = (False, RuntimeError(
                         f"background task died (exit code {self._proc.exitcode})"))
