@@ -308,12 +308,37 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                 on_stage: Callable[[str], None] | None = None,
                 support_settings: SupportSettings = SupportSettings()) -> GcodeOutcome:
     """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model."""
+    from gcode.parallel import Background
+
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
+    workers = worker_count(toolpath_settings.workers)
+    # the pictures need only the placed mesh: drawn in a child alongside the supports
+    # and toolpaths (with one worker, here when the header needs them); matplotlib is
+    # imported there, not in this process
+    pictures = Background(lambda: _thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes),
+                          workers)
+    try:
+        return _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
+                            toolpath_settings, gcode_settings, output_path, stage,
+                            support_settings, workers, pictures, seconds)
+    except BaseException:
+        pictures.cancel()
+        raise
+
+
+def _thumbnail_lines(placed, sizes) -> list[str]:
+    from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
+
+    return thumbnail_lines(placed, sizes)
+
+
+def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
+                 toolpath_settings, gcode_settings, output_path, stage, support_settings,
+                 workers, pictures, seconds) -> GcodeOutcome:
     t_sup = time.perf_counter()
     stage("supports")
-    support_plan = plan_supports(sliced, support_settings, name=mesh.name,
-                                 workers=worker_count(toolpath_settings.workers))
+    support_plan = plan_supports(sliced, support_settings, name=mesh.name, workers=workers)
     t0 = time.perf_counter()
     seconds["supports"] = t0 - t_sup
     stage("toolpaths")
@@ -331,10 +356,9 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
     t_pictures = time.perf_counter()
-    from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
-
-    thumbnails = thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes)
-    seconds["thumbnails"] = time.perf_counter() - t_pictures
+    thumbnails = pictures.result()
+    waited = time.perf_counter() - t_pictures
+    seconds["thumbnails"] = pictures.seconds          # its own time, here or in the child
     header = HeaderInfo(
         model_name=mesh.name, facets=mesh.facet_count, direction=orientation.direction,
         theta1_deg=math.degrees(orientation.theta1_rad),
@@ -353,7 +377,7 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         output_path.write_bytes(data)
     except OSError as exc:
         raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
-    seconds["write"] = time.perf_counter() - t1 - seconds["thumbnails"]
+    seconds["write"] = time.perf_counter() - t1 - waited
     model_volume = stats.model_filament_mm * filament_area_mm2(printer)
     counts = {kind: 0 for kind in PATH_KINDS}
     for layer in toolpaths.layers:

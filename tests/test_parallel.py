@@ -6,12 +6,16 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
 
 from conftest import model_path
 from daemon.config import load_config
 from gcode.errors import InputError
-from gcode.parallel import MIN_CHUNK_LAYERS, Background, chunks, layer_map, worker_count
+from gcode.parallel import (MIN_CHUNK_LAYERS, Background, chunks, layer_map, pack, unpack,
+                            worker_count)
 from gcode.pipeline import run_pipeline
 
 
@@ -31,6 +35,28 @@ def test_chunks_cover_every_layer_once():
         parts = chunks(n, w)
         assert [i for a, b in parts for i in range(a, b)] == list(range(n))
         assert all(b - a >= MIN_CHUNK_LAYERS for a, b in parts[:-1])
+
+
+def test_pack_keeps_values_sharing_and_precision_grids():
+    """What a worker sends back: equal arrays and geometries, an object referred to
+    twice still one object, and each geometry's precision grid (plain pickling
+    loses it, and an overlay on the unpickled geometry then gives other coordinates)."""
+    gridded = shapely.set_precision(Polygon([(0, 0), (10, 0.3), (4, 7)]), 0.001)
+    plain = box(1, 1, 2, 2)
+    ring = np.array([[0.1, 0.2], [0.3, 0.5], [0.7, 0.11]])
+    odd = np.arange(6, dtype=np.int32).reshape(3, 2)     # not (n, 2) float64: pickled as is
+    obj = {"walls": [ring, ring, np.zeros((0, 2))], "inside": gridded, "other": [plain, odd],
+           "none": MultiPolygon(), "n": 3}
+    back = unpack(pack(obj))
+    assert back["walls"][0] is back["walls"][1]
+    assert np.array_equal(back["walls"][0], ring) and back["walls"][2].shape == (0, 2)
+    assert back["other"][1].dtype == np.int32 and np.array_equal(back["other"][1], odd)
+    assert back["inside"].equals_exact(gridded, 0) and back["other"][0].equals_exact(plain, 0)
+    assert shapely.get_precision(back["inside"]) == 0.001
+    assert shapely.get_precision(back["other"][0]) == 0.0
+    assert back["none"].is_empty and back["n"] == 3
+    cut = Polygon([(2.00031, -1), (3.00017, 9), (2.5, 9)])
+    assert back["inside"].difference(cut).equals_exact(gridded.difference(cut), 0)
 
 
 def test_layer_map_raises_a_childs_error():
