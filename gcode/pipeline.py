@@ -1,5 +1,6 @@
 """One model, all stages: load -> optimize (or fixed) -> place -> plan -> slice
--> measure -> supports -> toolpaths -> write, each stage timed.
+-> supports -> toolpaths -> write, each stage timed, with the measured volume
+error computed alongside (a report: the G-code does not wait for it).
 
 :func:`run_pipeline` takes any config object with the attributes ``printer``,
 ``mesh``, ``objective``, ``optimizer``, ``slicer``, ``support``, ``toolpaths`` and
@@ -24,6 +25,7 @@ from gcode.errors import InputError
 from gcode.estimate import estimate_times
 from gcode.mesh import load_mesh, mesh_from_triangles
 from gcode.optimizer import evaluate_fixed, optimize
+from gcode.parallel import worker_count
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
@@ -95,6 +97,20 @@ class SliceResult:
     orientation_terms: dict = dataclasses.field(default_factory=dict)  # see orientation_terms
 
 
+MEASURE_NICENESS = 5   # the measuring child yields to the G-code's stages on a busy machine
+
+
+def start_measuring(placed, sliced: SlicedModel, settings, workers: int):
+    """The measured volume error (:func:`gcode.slicer.measure_volume_error`) started
+    in a forked child (``workers`` as ``toolpaths.workers``; 1 = computed here when
+    asked); ``.result()`` gives the mm^3, ``.seconds`` its own wall time."""
+    from gcode.parallel import Background
+
+    return Background(lambda: measure_volume_error(placed, sliced, settings.measure_samples,
+                                                   settings), worker_count(workers),
+                      niceness=MEASURE_NICENESS)
+
+
 def orientation_terms(orientation: Orientation) -> dict:
     """The objective's terms at the chosen direction and layer height, as the
     optimizer estimated them (``printability`` holds what the G-code then has)."""
@@ -140,8 +156,10 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     ``direction`` (model coordinates) fixes the build direction instead of the
     optimizer's (``optimize_direction`` is then ignored), as ``--direction``.
 
-    ``measure=False`` skips the measured volume error (the header then says
-    n/a): it costs several cross-sections per layer.
+    ``measure=False`` skips the measured volume error: it costs several
+    cross-sections per layer. It is not in the G-code's header (the G-code does
+    not wait for it); the result carries it, and ``seconds["measure"]`` is its own
+    wall time, spent alongside the supports, toolpaths and write stages.
     """
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
@@ -192,14 +210,24 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     warnings.extend(sliced.warnings)
     lap("slice")
 
-    stage("measuring")
-    measured = (measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
-                if measure else None)
-    lap("measure")
-
-    out = write_gcode(mesh, orientation, sliced, measured, printer, toolpath_settings,
-                      config.gcode, output_path, on_stage=stage, support_settings=config.support)
+    # the measured volume error is a report, not on the G-code's path: it runs in a
+    # child alongside the supports, toolpaths and writer (or, with one worker, after them)
+    measuring = (start_measuring(placed, sliced, config.slicer, toolpath_settings.workers)
+                 if measure else None)
+    try:
+        out = write_gcode(mesh, orientation, sliced, None, printer, toolpath_settings,
+                          config.gcode, output_path, on_stage=stage,
+                          support_settings=config.support)
+    except BaseException:
+        if measuring is not None:
+            measuring.cancel()
+        raise
     seconds.update(out.seconds)
+    measured = None
+    if measuring is not None:
+        stage("measuring")
+        measured = measuring.result()
+    seconds["measure"] = measuring.seconds if measuring is not None else 0.0
     warnings.extend(out.warnings)
     seconds["total"] = time.perf_counter() - t_start
     stats = out.stats
@@ -280,11 +308,37 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                 on_stage: Callable[[str], None] | None = None,
                 support_settings: SupportSettings = SupportSettings()) -> GcodeOutcome:
     """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model."""
+    from gcode.parallel import Background
+
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
+    workers = worker_count(toolpath_settings.workers)
+    # the pictures need only the placed mesh: drawn in a child alongside the supports
+    # and toolpaths (with one worker, here when the header needs them); matplotlib is
+    # imported there, not in this process
+    pictures = Background(lambda: _thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes),
+                          workers)
+    try:
+        return _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
+                            toolpath_settings, gcode_settings, output_path, stage,
+                            support_settings, workers, pictures, seconds)
+    except BaseException:
+        pictures.cancel()
+        raise
+
+
+def _thumbnail_lines(placed, sizes) -> list[str]:
+    from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
+
+    return thumbnail_lines(placed, sizes)
+
+
+def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
+                 toolpath_settings, gcode_settings, output_path, stage, support_settings,
+                 workers, pictures, seconds) -> GcodeOutcome:
     t_sup = time.perf_counter()
     stage("supports")
-    support_plan = plan_supports(sliced, support_settings, name=mesh.name)
+    support_plan = plan_supports(sliced, support_settings, name=mesh.name, workers=workers)
     t0 = time.perf_counter()
     seconds["supports"] = t0 - t_sup
     stage("toolpaths")
@@ -302,10 +356,9 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     plan = sliced.plan
     first_h = plan.layers[0][1] - plan.layers[0][0] if plan.layers else 0.0
     t_pictures = time.perf_counter()
-    from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
-
-    thumbnails = thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes)
-    seconds["thumbnails"] = time.perf_counter() - t_pictures
+    thumbnails = pictures.result()
+    waited = time.perf_counter() - t_pictures
+    seconds["thumbnails"] = pictures.seconds          # its own time, here or in the child
     header = HeaderInfo(
         model_name=mesh.name, facets=mesh.facet_count, direction=orientation.direction,
         theta1_deg=math.degrees(orientation.theta1_rad),
@@ -324,7 +377,7 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         output_path.write_bytes(data)
     except OSError as exc:
         raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
-    seconds["write"] = time.perf_counter() - t1 - seconds["thumbnails"]
+    seconds["write"] = time.perf_counter() - t1 - waited
     model_volume = stats.model_filament_mm * filament_area_mm2(printer)
     counts = {kind: 0 for kind in PATH_KINDS}
     for layer in toolpaths.layers:
