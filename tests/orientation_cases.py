@@ -19,7 +19,8 @@ import shapely
 import trimesh
 
 from gcode.mesh import load_mesh, mesh_from_triangles
-from gcode.settings import PrinterSettings, SlicerSettings, SupportSettings, ToolpathSettings
+from gcode.settings import (GcodeSettings, PrinterSettings, SlicerSettings, SupportSettings,
+                            ToolpathSettings)
 from gcode.slicer import place_mesh, slice_mesh, solid_for_slicing, uniform_plan
 from gcode.supports import plan_supports
 from gcode.toolpaths import generate_toolpaths
@@ -28,6 +29,15 @@ PRINTER = PrinterSettings()
 SLICER = SlicerSettings()
 SHARED = ("bottle.stl", "bunny.stl", "fandisk.stl", "featuretype.stl", "rocker-arm.stl",
           "teapot.stl", "tray-oversize.stl", "xyz-cube.stl")
+
+
+def _cylinder() -> np.ndarray:
+    return np.array(trimesh.creation.cylinder(radius=10.0, height=10.0, sections=64).triangles)
+
+
+def _torus() -> trimesh.Trimesh:
+    return trimesh.creation.torus(major_radius=12.0, minor_radius=5.0, major_sections=48,
+                                  minor_sections=24)
 
 
 def _mis_wound() -> np.ndarray:
@@ -49,8 +59,7 @@ def _crossing() -> np.ndarray:
 
 def _holey_scan(seed: int = 5) -> np.ndarray:
     """A torus with holes punched, facets round them mis-wound, and fins."""
-    tm = trimesh.creation.torus(major_radius=12.0, minor_radius=5.0, major_sections=48,
-                                minor_sections=24)
+    tm = _torus()
     rng = np.random.default_rng(seed)
     tris = np.array(tm.triangles)
     holes = rng.choice(len(tris), 10, replace=False)
@@ -83,18 +92,109 @@ def cases(models_dir: Path, size_mm: float | None = None, shared=SHARED) -> dict
     return out
 
 
+def references(size_mm: float | None = None) -> dict:
+    """For the cases made broken on purpose, the closed mesh they were made from
+    (in the same model coordinates as :func:`cases`' mesh) and how much of its
+    section each layer must keep: ``{name: (Mesh, relative tolerance)}``. The
+    mis-wound cylinder has the cylinder's sections; the holey torus lost 10
+    facets to holes (each layer keeps at least 85 % of the closed torus' section,
+    docs/slicer.md) and gained fins (no area)."""
+    out = {}
+    for name, broken, whole, tol in (("mis-wound", _mis_wound(), _cylinder(), 0.01),
+                                     ("holey-scan", _holey_scan(), np.array(_torus().triangles),
+                                      0.15)):
+        tris = np.asarray(whole, dtype=np.float64)
+        if size_mm is not None:
+            b = np.asarray(broken, dtype=np.float64).reshape(-1, 3)
+            tris = (tris - b.min(axis=0)) * (size_mm / float(np.ptp(b, axis=0).max()))
+        out[name] = (mesh_from_triangles(name, tris), tol)
+    return out
+
+
 def random_directions(count: int, seed: int) -> np.ndarray:
     d = np.random.default_rng(seed).normal(size=(count, 3))
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def run(mesh, direction, layer_height_mm: float) -> dict:
-    """Slice, supports, toolpaths for one direction; checks what must hold."""
-    placed = place_mesh(solid_for_slicing(mesh, SLICER), direction, PRINTER)
+def facet_section_area(vertices: np.ndarray, faces: np.ndarray, z_mm: float) -> float:
+    """The signed area of the mesh's section at ``z_mm`` from its facets alone:
+    each facet crossing the plane gives a segment oriented by its winding, and
+    the shoelace terms of all segments are summed (no chaining, no polygons).
+    For a closed, consistently wound mesh that does not cross itself this is the
+    section's area (Green's theorem over the section's boundary)."""
+    tri = vertices[faces]
+    z = tri[:, :, 2] - z_mm
+    above = z >= 0.0                      # a vertex on the plane counts as above
+    n_above = above.sum(axis=1)
+    cut = (n_above == 1) | (n_above == 2)
+    tri, z, above = tri[cut], z[cut], above[cut]
+    # the lone vertex (the one on its own side) and the two after it, in winding order
+    lone = np.where(above.sum(axis=1) == 1, np.argmax(above, axis=1), np.argmin(above, axis=1))
+    rows = np.arange(len(tri))
+    a = tri[rows, lone]
+    b = tri[rows, (lone + 1) % 3]
+    c = tri[rows, (lone + 2) % 3]
+    za, zb, zc = z[rows, lone], z[rows, (lone + 1) % 3], z[rows, (lone + 2) % 3]
+    p_ab = a + (b - a) * (za / (za - zb))[:, None]
+    p_ca = c + (a - c) * (zc / (zc - za))[:, None]
+    # lone vertex above: the section runs from edge ab to edge ca (outward normal
+    # to the right of the segment as seen from above); below: the other way
+    sign = np.where(above[rows, lone], 1.0, -1.0)
+    start = np.where(sign[:, None] > 0, p_ab, p_ca)
+    end = np.where(sign[:, None] > 0, p_ca, p_ab)
+    return float(0.5 * np.sum(start[:, 0] * end[:, 1] - end[:, 0] * start[:, 1]))
+
+
+# cases whose facets bound one solid without crossing: each layer's region must
+# have the area of the facets' section there
+CROSSES_ITSELF = {"crossing", "teapot.stl"}
+
+
+def run(mesh, direction, layer_height_mm: float, check_gcode: bool = False,
+        reference=None) -> dict:
+    """Slice, supports, toolpaths (and, with ``check_gcode``, the G-code file) for
+    one direction; checks what must hold:
+
+    * every layer's region is valid;
+    * on a closed mesh that does not cross itself, each layer's region area is the
+      facets' section area at its cut height (:func:`facet_section_area`) within
+      1 % + 0.5 mm^2 (loops under ``slicer.min_loop_area_mm2`` are dropped, the
+      precision grid moves an area by perimeter x 1 nm);
+    * with ``reference`` (``(closed Mesh, relative tolerance)`` from :func:`references`),
+      each layer's region area is the reference's facet section area within the
+      tolerance (+ 0.5 mm^2);
+    * on a mesh that crosses itself, no layer's region is larger than the facets'
+      section area (the union counts twice-covered parts once);
+    * every layer with a region of more than 1 mm^2 gets paths;
+    * the G-code passes the daemon's file check and extrudes at the Z of every such
+      layer, read from the G-code text alone (``tests/gcode_analyser.py``).
+    """
+    solid = solid_for_slicing(mesh, SLICER)
+    placed = place_mesh(solid, direction, PRINTER)
     plan = uniform_plan(placed.height_mm, layer_height_mm, PRINTER.first_layer_height_mm)
     sliced = slice_mesh(placed, plan, SLICER)
+    if reference is not None:
+        whole, tolerance = reference
+        truth_vertices = whole.vertices @ placed.rotation.T + placed.translation
+        truth_faces = whole.faces
+    elif solid.is_closed:
+        truth_vertices, truth_faces, tolerance = placed.vertices, placed.mesh.faces, 0.01
+    else:
+        truth_faces = None
+    worst = 0.0
     for layer in sliced.layers:
         assert shapely.is_valid(layer.region), (mesh.name, direction, layer.index)
+        if truth_faces is None:
+            continue
+        truth = facet_section_area(truth_vertices, truth_faces, layer.z_cut_mm)
+        where = (mesh.name, tuple(float(c) for c in direction), layer.index,
+                 layer.region.area, truth)
+        if mesh.name in CROSSES_ITSELF and reference is None:
+            assert layer.region.area <= truth + 0.01 * truth + 0.5, where
+            continue
+        off = abs(layer.region.area - truth)
+        worst = max(worst, off / max(truth, 1.0))
+        assert off <= tolerance * truth + 0.5, where
     supports = plan_supports(sliced, SupportSettings(), name=mesh.name)
     toolpaths = generate_toolpaths(sliced, ToolpathSettings(), PRINTER, name=mesh.name,
                                    supports=supports)
@@ -102,6 +202,37 @@ def run(mesh, direction, layer_height_mm: float) -> dict:
     for sl, tp in zip(sliced.layers, toolpaths.layers):
         if sl.region.area > 1.0:          # a layer with a region gets paths
             assert tp.paths, (mesh.name, direction, sl.index)
+    if check_gcode:
+        _check_gcode(toolpaths, sliced, mesh.name)
     repaired = [w for w in toolpaths.warnings if "geometry error" in w]
     return {"layers": len(sliced.layers), "repaired_layers": len(repaired),
-            "paths": toolpaths.path_count}
+            "paths": toolpaths.path_count, "area_off": worst}
+
+
+def _check_gcode(toolpaths, sliced, name: str) -> None:
+    import tempfile
+
+    from daemon.worker import check_gcode
+    from gcode.estimate import estimate_times
+    from gcode.writer import HeaderInfo, build_program, render_gcode
+    from gcode_analyser import read_extrusions
+
+    settings = GcodeSettings(thumbnails=())
+    program = build_program(toolpaths, ToolpathSettings(), PRINTER)
+    times = estimate_times(program, settings)
+    header = HeaderInfo(
+        model_name=name, facets=int(len(sliced.placed.mesh.faces)), direction=(0.0, 0.0, 1.0),
+        theta1_deg=0.0, theta2_deg=0.0, layer_height_mm=0.0, first_layer_height_mm=0.0,
+        layer_count=len(sliced.layers), plan_kind=sliced.plan.kind, objective=0.0,
+        volume_error_modelled_mm3=0.0, volume_error_measured_mm3=None, mesh_volume_mm3=0.0,
+        method="fixed", orientation="", support="", bridges="", adhesion="", thumbnails=())
+    text, _ = render_gcode(program, times, header, PRINTER, settings, ToolpathSettings())
+    with tempfile.NamedTemporaryFile("w", suffix=".gcode") as fh:
+        fh.write(text)
+        fh.flush()
+        counted = check_gcode(fh.name, name + ".gcode")
+    assert counted, name
+    printed_z = np.unique(np.round(read_extrusions(text).z_mm, 3))
+    for layer in sliced.layers:
+        if layer.region.area > 1.0:
+            assert np.min(np.abs(printed_z - layer.z_top_mm)) < 2e-3, (name, layer.index)
