@@ -770,8 +770,7 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
     bad = np.flatnonzero(~shapely.is_valid(out))
     for b in bad:
         out[b] = _as_multipolygon(shapely.union_all(
-            [g for g in shapely.get_parts(shapely.make_valid(shapely.get_parts(out[b])))
-             if g.geom_type == "Polygon"]))
+            _polygon_parts(shapely.make_valid(shapely.get_parts(out[b])))))
         repaired[b] = 1
     return out, dropped_tiny, repaired
 
@@ -807,8 +806,24 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
     return snapped
 
 
+def _polygon_parts(geoms) -> np.ndarray:
+    """The non-empty polygons in ``geoms`` (a geometry or an array of them), at any
+    depth: ``make_valid`` of a polygon with crossing rings can give a
+    GeometryCollection holding a MultiPolygon (and the lines it collapsed to), so
+    one ``get_parts`` is not enough -- taking only its direct Polygon members lost
+    a low-resolution bunny's whole 3,050 mm^2 section on one layer."""
+    parts = shapely.get_parts(geoms)
+    while True:
+        kind = shapely.get_type_id(parts)
+        nested = (kind == 6) | (kind == 7)      # MultiPolygon, GeometryCollection
+        if not nested.any():
+            break
+        parts = np.concatenate([parts[~nested], shapely.get_parts(parts[nested])])
+    return parts[(shapely.get_type_id(parts) == 3) & ~shapely.is_empty(parts)]
+
+
 def _as_multipolygon(geom) -> shapely.MultiPolygon:
-    parts = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon" and not g.is_empty]
+    parts = list(_polygon_parts(geom))
     return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 

@@ -116,15 +116,14 @@ def random_directions(count: int, seed: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def facet_section_area(vertices: np.ndarray, faces: np.ndarray, z_mm: float) -> float:
-    """The signed area of the mesh's section at ``z_mm`` from its facets alone:
-    each facet crossing the plane gives a segment oriented by its winding, and
-    the shoelace terms of all segments are summed (no chaining, no polygons).
-    For a closed, consistently wound mesh that does not cross itself this is the
-    section's area (Green's theorem over the section's boundary)."""
+def facet_segments(vertices: np.ndarray, faces: np.ndarray, z_mm: float) -> np.ndarray:
+    """The segments ``(m, 2, 2)`` (bed XY) where the facets cross the plane at
+    ``z_mm``, each run the way its facet winds (solid on its left, seen from
+    above); a vertex on the plane counts as above it. From the facets alone: no
+    edge table, no chaining."""
     tri = vertices[faces]
     z = tri[:, :, 2] - z_mm
-    above = z >= 0.0                      # a vertex on the plane counts as above
+    above = z >= 0.0
     n_above = above.sum(axis=1)
     cut = (n_above == 1) | (n_above == 2)
     tri, z, above = tri[cut], z[cut], above[cut]
@@ -137,12 +136,20 @@ def facet_section_area(vertices: np.ndarray, faces: np.ndarray, z_mm: float) -> 
     za, zb, zc = z[rows, lone], z[rows, (lone + 1) % 3], z[rows, (lone + 2) % 3]
     p_ab = a + (b - a) * (za / (za - zb))[:, None]
     p_ca = c + (a - c) * (zc / (zc - za))[:, None]
-    # lone vertex above: the section runs from edge ab to edge ca (outward normal
-    # to the right of the segment as seen from above); below: the other way
-    sign = np.where(above[rows, lone], 1.0, -1.0)
-    start = np.where(sign[:, None] > 0, p_ab, p_ca)
-    end = np.where(sign[:, None] > 0, p_ca, p_ab)
-    return float(0.5 * np.sum(start[:, 0] * end[:, 1] - end[:, 0] * start[:, 1]))
+    # lone vertex above: the section runs from edge ab to edge ca; below: back
+    up = above[rows, lone][:, None]
+    start = np.where(up, p_ab, p_ca)
+    end = np.where(up, p_ca, p_ab)
+    return np.stack([start[:, :2], end[:, :2]], axis=1)
+
+
+def facet_section_area(vertices: np.ndarray, faces: np.ndarray, z_mm: float) -> float:
+    """The signed area of the mesh's section at ``z_mm`` from its facets alone:
+    the shoelace terms of all :func:`facet_segments` summed. For a closed,
+    consistently wound mesh that does not cross itself this is the section's
+    area (Green's theorem over the section's boundary)."""
+    s = facet_segments(vertices, faces, z_mm)
+    return float(0.5 * np.sum(s[:, 0, 0] * s[:, 1, 1] - s[:, 1, 0] * s[:, 0, 1]))
 
 
 # cases whose facets bound one solid without crossing: each layer's region must

@@ -225,3 +225,49 @@ def test_low_resolution_bunny_with_holes_keeps_every_layer():
     ratios, sliced = layer_ratios(low, scan, (0.0, 1.0, 0.0), 1.0)
     assert ratios.min() >= 0.95 and ratios.max() <= 1.05
     assert not any("were dropped" in w for w in sliced.warnings)
+
+
+def planar_winding_area(segments: np.ndarray, box, grid_mm: float) -> float:
+    """The area where the winding number of the directed ``segments`` (the signed
+    angle each subtends about a point, over 2 pi) is above 1/2, counted on a
+    ``grid_mm`` grid of cell centres over ``box`` (x0, y0, x1, y1). A slow, obvious
+    path, written apart from the slicer's: every grid point against every segment."""
+    x0, y0, x1, y1 = box
+    gx, gy = np.meshgrid(np.arange(x0, x1, grid_mm) + grid_mm / 2,
+                         np.arange(y0, y1, grid_mm) + grid_mm / 2)
+    px, py = gx.ravel()[:, None], gy.ravel()[:, None]
+    ux, uy = segments[None, :, 0, 0] - px, segments[None, :, 0, 1] - py
+    vx, vy = segments[None, :, 1, 0] - px, segments[None, :, 1, 1] - py
+    turn = np.arctan2(ux * vy - uy * vx, ux * vx + uy * vy).sum(axis=1) / (2 * math.pi)
+    return float((turn > 0.5).sum()) * grid_mm * grid_mm
+
+
+@pytest.fixture(scope="module")
+def low_bunny():
+    bunny = solid_for_slicing(load_mesh(model_path("bunny.stl")), SLICER)
+    return mesh_from_triangles("low-bunny", np.round(bunny.vertices[bunny.faces] / 2.0) * 2.0)
+
+
+@pytest.mark.parametrize("direction", [
+    # before: layer 59 (z 59.5 mm) came out 32 mm^2 of 3,092: the gap closer's
+    # loops touched themselves at non-manifold vertices, make_valid gave a
+    # GeometryCollection holding a MultiPolygon, and only its direct Polygon
+    # members were kept
+    (0.3, -0.5, 0.8),
+    (0.7415052042025201, 0.5385471155343273, -0.4001712589507583),   # (before: layer 65 empty)
+])
+def test_low_resolution_bunny_layers_keep_the_facets_winding_area(low_bunny, direction):
+    from orientation_cases import facet_segments
+
+    placed = place_mesh(solid_for_slicing(low_bunny, SLICER), direction, PRINTER)
+    plan = uniform_plan(placed.height_mm, 1.0, 1.0)
+    sliced = slice_mesh(placed, plan, SLICER)
+    assert any(layer.open_chains_closed for layer in sliced.layers)
+    grid = 1.5
+    for layer in sliced.layers:
+        segments = facet_segments(placed.vertices, placed.mesh.faces, layer.z_cut_mm)
+        box = (*segments.reshape(-1, 2).min(axis=0), *segments.reshape(-1, 2).max(axis=0))
+        truth = planar_winding_area(segments, box, grid)
+        # a grid count misjudges at most the cells the boundary runs through
+        bound = 0.05 * truth + grid * layer.region.length / 2 + 5.0
+        assert abs(layer.region.area - truth) <= bound, (layer.index, layer.region.area, truth)
