@@ -794,9 +794,14 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
         regions[invalid] = shapely.make_valid(regions[invalid], method="structure")
     # rounding each vertex is enough where the rounded region is still valid (almost
     # every layer: 10x cheaper than a snap-rounding overlay); the rest are snap-rounded
-    snapped = shapely.remove_repeated_points(
-        shapely.set_precision(regions, grid_mm, mode="pointwise"))
-    broken = np.flatnonzero(~shapely.is_valid(snapped))
+    rounded = shapely.set_precision(regions, grid_mm, mode="pointwise")
+    try:
+        snapped = shapely.remove_repeated_points(rounded)
+    except shapely.errors.GEOSException:
+        # a sliver ring whose points round onto two grid points cannot lose its
+        # repeats (a ring needs 3): such a region is snap-rounded below
+        snapped = np.array([_without_repeats(g) for g in rounded], dtype=object)
+    broken = np.flatnonzero(shapely.is_missing(snapped) | ~shapely.is_valid(snapped))
     if len(broken):
         snapped[broken] = shapely.set_precision(regions[broken], grid_mm)
     snapped = shapely.orient_polygons(snapped)
@@ -804,6 +809,15 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
     for i in other:
         snapped[i] = shapely.set_precision(_as_multipolygon(snapped[i]), grid_mm)
     return snapped
+
+
+def _without_repeats(geom):
+    """``remove_repeated_points`` of one geometry, or None where a ring would be
+    left with fewer than 3 points."""
+    try:
+        return shapely.remove_repeated_points(geom)
+    except shapely.errors.GEOSException:
+        return None
 
 
 def _polygon_parts(geoms) -> np.ndarray:

@@ -16,7 +16,8 @@ import trimesh
 from conftest import model_path
 from gcode.mesh import load_mesh, mesh_from_triangles, mesh_from_trimesh
 from gcode.settings import PrinterSettings, SlicerSettings, SupportSettings, ToolpathSettings
-from gcode.slicer import place_mesh, placed_as_is, slice_mesh, solid_for_slicing, uniform_plan
+from gcode.slicer import (place_mesh, placed_as_is, slice_mesh, snap_regions, solid_for_slicing,
+                          uniform_plan)
 from gcode.supports import plan_supports
 from gcode.toolpaths import generate_toolpaths, line_area_mm2
 from gcode.types import NON_MODEL_KINDS
@@ -104,6 +105,25 @@ def test_snapping_moves_an_area_by_at_most_perimeter_times_grid():
         bound = a.region.length * 1e-3
         assert abs(a.region.area - b.region.area) <= bound
         assert a.region.symmetric_difference(b.region).area <= bound
+
+
+def test_a_speck_that_rounds_to_one_grid_point_is_snapped_away():
+    # before: IllegalArgumentException: Invalid number of points in LinearRing found 2 in
+    # snap_regions' remove_repeated_points (the holey torus at full size in direction
+    # (0.5718879113983445, -0.7598891615414897, -0.309051256215229), found by the long run)
+    grid = SLICER.precision_grid_mm
+    # the piece that layer held: three points within 1e-13 mm (area 6e-28 mm^2), valid
+    speck = shapely.Polygon([(118.35100172646167, 121.99710591306305),
+                             (118.35100172646176, 121.99710591306301),
+                             (118.35100172646167, 121.99710591306307)])
+    square = shapely.MultiPolygon([shapely.box(100, 100, 110, 110), speck])
+    plain = shapely.MultiPolygon([shapely.box(30, 0, 35, 5)])
+    assert square.is_valid
+    out = snap_regions(np.array([square, plain], dtype=object), grid)
+    for region in out:
+        assert region.geom_type == "MultiPolygon" and on_grid(region, grid)
+        ring_checks(region)
+    assert out[0].area == pytest.approx(100.0) and out[1].area == 25.0
 
 
 def test_a_layer_geos_fails_on_is_repaired_and_reported():
