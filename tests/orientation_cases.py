@@ -94,20 +94,22 @@ def cases(models_dir: Path, size_mm: float | None = None, shared=SHARED) -> dict
 
 def references(size_mm: float | None = None) -> dict:
     """For the cases made broken on purpose, the closed mesh they were made from
-    (in the same model coordinates as :func:`cases`' mesh) and how much of its
-    section each layer must keep: ``{name: (Mesh, relative tolerance)}``. The
+    (in the same model coordinates as :func:`cases`' mesh) and how far each layer's
+    area may be from its section: ``{name: (Mesh, relative tolerance, mm^2)}``. The
     mis-wound cylinder has the cylinder's sections; the holey torus lost 10
     facets to holes (each layer keeps at least 85 % of the closed torus' section,
-    docs/slicer.md) and gained fins (no area)."""
+    docs/slicer.md, less the footprint of about one facet, ~2 mm^2 at full size,
+    where a hole takes a large share of a tiny section: its bottom layer lies
+    against a hole in one direction the long run tried) and gained fins (no area)."""
     out = {}
-    for name, broken, whole, tol in (("mis-wound", _mis_wound(), _cylinder(), 0.01),
-                                     ("holey-scan", _holey_scan(), np.array(_torus().triangles),
-                                      0.15)):
+    for name, broken, whole, tol, mm2 in (
+            ("mis-wound", _mis_wound(), _cylinder(), 0.01, 0.5),
+            ("holey-scan", _holey_scan(), np.array(_torus().triangles), 0.15, 2.5)):
         tris = np.asarray(whole, dtype=np.float64)
         if size_mm is not None:
             b = np.asarray(broken, dtype=np.float64).reshape(-1, 3)
             tris = (tris - b.min(axis=0)) * (size_mm / float(np.ptp(b, axis=0).max()))
-        out[name] = (mesh_from_triangles(name, tris), tol)
+        out[name] = (mesh_from_triangles(name, tris), tol, mm2)
     return out
 
 
@@ -167,9 +169,9 @@ def run(mesh, direction, layer_height_mm: float, check_gcode: bool = False,
       facets' section area at its cut height (:func:`facet_section_area`) within
       1 % + 0.5 mm^2 (loops under ``slicer.min_loop_area_mm2`` are dropped, the
       precision grid moves an area by perimeter x 1 nm);
-    * with ``reference`` (``(closed Mesh, relative tolerance)`` from :func:`references`),
-      each layer's region area is the reference's facet section area within the
-      tolerance (+ 0.5 mm^2);
+    * with ``reference`` (``(closed Mesh, relative tolerance, mm^2)`` from
+      :func:`references`), each layer's region area is the reference's facet
+      section area within the tolerance;
     * on a mesh that crosses itself, no layer's region is larger than the facets'
       section area (the union counts twice-covered parts once);
     * every layer with a region of more than 1 mm^2 gets paths;
@@ -181,11 +183,12 @@ def run(mesh, direction, layer_height_mm: float, check_gcode: bool = False,
     plan = uniform_plan(placed.height_mm, layer_height_mm, PRINTER.first_layer_height_mm)
     sliced = slice_mesh(placed, plan, SLICER)
     if reference is not None:
-        whole, tolerance = reference
+        whole, tolerance, slack_mm2 = reference
         truth_vertices = whole.vertices @ placed.rotation.T + placed.translation
         truth_faces = whole.faces
     elif solid.is_closed:
-        truth_vertices, truth_faces, tolerance = placed.vertices, placed.mesh.faces, 0.01
+        truth_vertices, truth_faces = placed.vertices, placed.mesh.faces
+        tolerance, slack_mm2 = 0.01, 0.5
     else:
         truth_faces = None
     worst = 0.0
@@ -201,7 +204,7 @@ def run(mesh, direction, layer_height_mm: float, check_gcode: bool = False,
             continue
         off = abs(layer.region.area - truth)
         worst = max(worst, off / max(truth, 1.0))
-        assert off <= tolerance * truth + 0.5, where
+        assert off <= tolerance * truth + slack_mm2, where
     supports = plan_supports(sliced, SupportSettings(), name=mesh.name)
     toolpaths = generate_toolpaths(sliced, ToolpathSettings(), PRINTER, name=mesh.name,
                                    supports=supports)

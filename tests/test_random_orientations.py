@@ -1,15 +1,17 @@
 """The shared models and the mis-wound, self-intersecting and open scan-like
-meshes through slicing, supports and toolpaths in random build directions,
-without an exception (issue 14). A few directions per model, scaled to 20 mm
-and sliced at a coarse 0.4 mm here; ``benchmarks/random_orientations.py`` runs
-200 per model at full size."""
+meshes through slicing, supports, toolpaths and G-code in random build
+directions, without an exception and with the checks of
+``orientation_cases.run`` (each layer's area against the facets' section, paths
+on every layer, the G-code file check) (issue 14). A few directions per model,
+scaled to 20 mm and sliced at a coarse 0.4 mm here;
+``benchmarks/random_orientations.py`` runs 200 per model at full size."""
 
 from __future__ import annotations
 
 import pytest
 
 from conftest import SHARED_MODELS
-from orientation_cases import cases, random_directions, run
+from orientation_cases import cases, random_directions, references, run
 
 DIRECTIONS_PER_MODEL = 2
 
@@ -26,7 +28,23 @@ def small_models():
                                   "xyz-cube.stl", "mis-wound", "crossing", "holey-scan"])
 def test_random_directions_slice_and_get_toolpaths(small_models, name):
     mesh = small_models[name]
+    reference = references(20.0).get(name)
     for i, direction in enumerate(random_directions(DIRECTIONS_PER_MODEL,
                                                     seed=sum(map(ord, name)))):
-        result = run(mesh, direction, 0.4)
+        result = run(mesh, direction, 0.4, check_gcode=i == 0, reference=reference)
         assert result["layers"] >= 20 * abs(direction).min() / 0.4 and result["paths"] > 0
+
+
+@pytest.mark.parametrize("direction", [
+    # found by the long run (benchmarks/random_orientations.py): before, GEOSException
+    # "Invalid number of points in LinearRing found 2" in the slicer's snap_regions
+    (0.5718879113983445, -0.7598891615414897, -0.309051256215229),
+    # its bottom layer lies against a hole: ~55 % of the closed torus' 4.6 mm^2
+    (-0.98632690117391, -0.024237261804305982, -0.16300858615699254),
+])
+def test_holey_scan_at_full_size_in_directions_the_long_run_found(direction):
+    import numpy as np
+
+    mesh = cases(SHARED_MODELS, None, shared=())["holey-scan"]
+    run(mesh, np.array(direction), 0.4, check_gcode=True,
+        reference=references(None)["holey-scan"])
