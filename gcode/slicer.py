@@ -618,7 +618,14 @@ def winding_section(loops: list[np.ndarray], chains: list[np.ndarray], min_area_
     # the cells tile the plane: their union is a coverage union (no overlay)
     region = _as_multipolygon(shapely.make_valid(shapely.coverage_union_all(cells[inside]))) \
         if inside.any() else _EMPTY
-    parts = [g for g in region.geoms if g.area >= max(min_area_mm2, 1e-12)]
+    smallest = max(min_area_mm2, 1e-12)
+    parts = []
+    for g in region.geoms:
+        if g.area < smallest:
+            continue
+        # the cells' union can leave specks of holes (1e-28 mm^2) where cells meet
+        holes = [r for r in g.interiors if shapely.Polygon(r).area >= smallest]
+        parts.append(g if len(holes) == len(g.interiors) else shapely.Polygon(g.exterior, holes))
     return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 
