@@ -39,6 +39,9 @@ def test_random_directions_slice_and_get_toolpaths(small_models, name):
     # found by the long run (benchmarks/random_orientations.py): before, GEOSException
     # "Invalid number of points in LinearRing found 2" in the slicer's snap_regions
     (0.5718879113983445, -0.7598891615414897, -0.309051256215229),
+    # before, layer 12 came out empty (0 of 202 mm^2): the union of crossing loops kept only
+    # the direct Polygon members of what make_valid returned (the low-resolution bunny's fault)
+    (-0.670394345314389, -0.723622890199949, 0.16413815689584244),
     # its bottom layer lies against a hole: ~55 % of the closed torus' 4.6 mm^2
     (-0.98632690117391, -0.024237261804305982, -0.16300858615699254),
 ])
