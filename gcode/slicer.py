@@ -618,7 +618,14 @@ def winding_section(loops: list[np.ndarray], chains: list[np.ndarray], min_area_
     # the cells tile the plane: their union is a coverage union (no overlay)
     region = _as_multipolygon(shapely.make_valid(shapely.coverage_union_all(cells[inside]))) \
         if inside.any() else _EMPTY
-    parts = [g for g in region.geoms if g.area >= max(min_area_mm2, 1e-12)]
+    smallest = max(min_area_mm2, 1e-12)
+    parts = []
+    for g in region.geoms:
+        if g.area < smallest:
+            continue
+        # the cells' union can leave specks of holes (1e-28 mm^2) where cells meet
+        holes = [r for r in g.interiors if shapely.Polygon(r).area >= smallest]
+        parts.append(g if len(holes) == len(g.interiors) else shapely.Polygon(g.exterior, holes))
     return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 
@@ -770,8 +777,7 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
     bad = np.flatnonzero(~shapely.is_valid(out))
     for b in bad:
         out[b] = _as_multipolygon(shapely.union_all(
-            [g for g in shapely.get_parts(shapely.make_valid(shapely.get_parts(out[b])))
-             if g.geom_type == "Polygon"]))
+            _polygon_parts(shapely.make_valid(shapely.get_parts(out[b])))))
         repaired[b] = 1
     return out, dropped_tiny, repaired
 
@@ -795,9 +801,14 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
         regions[invalid] = shapely.make_valid(regions[invalid], method="structure")
     # rounding each vertex is enough where the rounded region is still valid (almost
     # every layer: 10x cheaper than a snap-rounding overlay); the rest are snap-rounded
-    snapped = shapely.remove_repeated_points(
-        shapely.set_precision(regions, grid_mm, mode="pointwise"))
-    broken = np.flatnonzero(~shapely.is_valid(snapped))
+    rounded = shapely.set_precision(regions, grid_mm, mode="pointwise")
+    try:
+        snapped = shapely.remove_repeated_points(rounded)
+    except shapely.errors.GEOSException:
+        # a sliver ring whose points round onto two grid points cannot lose its
+        # repeats (a ring needs 3): such a region is snap-rounded below
+        snapped = np.array([_without_repeats(g) for g in rounded], dtype=object)
+    broken = np.flatnonzero(shapely.is_missing(snapped) | ~shapely.is_valid(snapped))
     if len(broken):
         snapped[broken] = shapely.set_precision(regions[broken], grid_mm)
     snapped = shapely.orient_polygons(snapped)
@@ -807,8 +818,33 @@ def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
     return snapped
 
 
+def _without_repeats(geom):
+    """``remove_repeated_points`` of one geometry, or None where a ring would be
+    left with fewer than 3 points."""
+    try:
+        return shapely.remove_repeated_points(geom)
+    except shapely.errors.GEOSException:
+        return None
+
+
+def _polygon_parts(geoms) -> np.ndarray:
+    """The non-empty polygons in ``geoms`` (a geometry or an array of them), at any
+    depth: ``make_valid`` of a polygon with crossing rings can give a
+    GeometryCollection holding a MultiPolygon (and the lines it collapsed to), so
+    one ``get_parts`` is not enough -- taking only its direct Polygon members lost
+    a low-resolution bunny's whole 3,050 mm^2 section on one layer."""
+    parts = shapely.get_parts(geoms)
+    while True:
+        kind = shapely.get_type_id(parts)
+        nested = (kind == 6) | (kind == 7)      # MultiPolygon, GeometryCollection
+        if not nested.any():
+            break
+        parts = np.concatenate([parts[~nested], shapely.get_parts(parts[nested])])
+    return parts[(shapely.get_type_id(parts) == 3) & ~shapely.is_empty(parts)]
+
+
 def _as_multipolygon(geom) -> shapely.MultiPolygon:
-    parts = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon" and not g.is_empty]
+    parts = list(_polygon_parts(geom))
     return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 
