@@ -49,24 +49,20 @@ _TASK: Callable[[int], object] | None = None     # the per-layer function, seen 
 
 def worker_count(setting: int) -> int:
     """Processes for a ``workers`` setting: the setting itself, or for 0 (auto) the
-    CPUs not busy with other work: the CPUs this process may run on, plus one,
-    minus the 1-minute load average, at least 1 and at most :data:`MAX_AUTO_WORKERS`.
+    CPUs this process may run on, at most :data:`MAX_AUTO_WORKERS` (as PrusaSlicer
+    and Cura use every core).
 
-    On a busy machine more processes buy no more CPU (the scheduler shares it out
-    per session or cgroup, not per process) and cost some (each worker pays for its
-    copy of the data it touches and for its results' pickling), so auto keeps to
-    one there. The output does not depend on the count."""
+    Auto does not look at the load average: a slicing run's own previous stages
+    raise it to about one on an idle 2-core machine, so a load-based rule halved
+    the workers there (measured: 10.7 s on one worker against 7.4-8.2 s on two,
+    bunny at 0.2 mm, load 1.2). The output does not depend on the count."""
     if setting > 0:
         return int(setting)
     try:
         cpus = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cpus = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
-        load = 0.0
-    return max(1, min(cpus, MAX_AUTO_WORKERS, int(cpus + 1 - load)))
+    return max(1, min(cpus, MAX_AUTO_WORKERS))
 
 
 class _Packer(pickle.Pickler):

@@ -263,8 +263,7 @@ class ToolpathSettings:
     workers: int = setting(
         0, min=0, max=64,
         doc="processes for the per-layer work of the support, toolpath and writer stages and "
-            "the measured volume error; 0 = auto: the CPUs not busy with other work (the CPUs "
-            "slicerd may run on + 1 - the 1-minute load average; at least 1, at most 8); "
+            "the measured volume error; 0 = auto: the CPUs slicerd may run on (at most 8); "
             "1 = all in one process. The G-code is the same whatever the number")
 
 

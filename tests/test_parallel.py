@@ -81,12 +81,12 @@ def test_background_result_from_a_child_and_its_error():
         failing.result()
 
 
-def test_worker_count_auto_is_the_idle_cpus(monkeypatch):
+def test_worker_count_auto_is_the_usable_cpus(monkeypatch):
     assert worker_count(3) == 3
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
-    for load, expected in ((0.0, 4), (0.2, 4), (1.5, 3), (3.2, 1), (12.0, 1)):
-        monkeypatch.setattr(os, "getloadavg", lambda load=load: (load, load, load))
-        assert worker_count(0) == expected, load
+    monkeypatch.setattr(os, "getloadavg", lambda: (12.0, 12.0, 12.0))   # not consulted
+    for cpus, expected in ((1, 1), (2, 2), (4, 4), (32, 8)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cpus: set(range(n)))
+        assert worker_count(0) == expected, cpus
 
 
 def test_gcode_identical_with_one_and_two_workers(tmp_path):
