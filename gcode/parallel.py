@@ -131,7 +131,12 @@ def unpack(packed: tuple):
 
 
 def _fork_available() -> bool:
-    return "fork" in multiprocessing.get_all_start_methods()
+    """Whether workers can be forked here: the platform forks, and this process is not
+    a daemonic multiprocessing child (multiprocessing refuses children there: the
+    daemon's job children are daemonic, so a job in ``slicerd run`` slices in one
+    process and leaves the other cores to the printer links and the next job)."""
+    return ("fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)
 
 
 def _child_init() -> None:

@@ -105,3 +105,28 @@ def test_gcode_identical_with_one_and_two_workers(tmp_path):
         assert result.paths.get("support", 0) > 0
     assert texts[0] == texts[1]
     assert measured[0] == measured[1] > 0
+
+
+def _in_a_daemonic_child(conn) -> None:
+    me = os.getpid()
+    rows = list(layer_map(lambda i: (i, i + 1, os.getpid()), 40, 2))
+    measured = Background(lambda: os.getpid(), 2)
+    conn.send(([(i, j) for i, j, _ in rows], {p for *_, p in rows} == {me},
+               measured.result() == me))
+
+
+def test_a_daemonic_process_maps_in_itself():
+    """The daemon's job children are daemonic, where multiprocessing refuses children:
+    there the map and the background task run in the process itself (before, a job in
+    ``slicerd run`` failed with 'daemonic processes are not allowed to have children')."""
+    import multiprocessing
+    ctx = multiprocessing.get_context("fork")
+    parent_end, child_end = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_in_a_daemonic_child, args=(child_end,), daemon=True)
+    proc.start()
+    child_end.close()
+    assert parent_end.poll(60), "the daemonic child sent nothing"
+    rows, in_itself, background_here = parent_end.recv()     # EOFError if it died
+    proc.join(30)
+    assert rows == [(i, i + 1) for i in range(40)]
+    assert in_itself and background_here
