@@ -27,11 +27,13 @@ Geometry is shapely (GEOS) on whole layers; no G-code here.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon
+from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
 from gcode.settings import SupportSettings
@@ -54,11 +56,19 @@ def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float = 0.0) -> Mul
     """The polygons of any geometry with area above ``min_area_mm2``, as one MultiPolygon."""
     if geom is None or geom.is_empty:
         return _EMPTY
-    parts = [p for p in shapely.get_parts(geom) if isinstance(p, Polygon)]
-    nested = [q for p in shapely.get_parts(geom) if isinstance(p, MultiPolygon)
-              for q in p.geoms]
-    keep = [p for p in parts + nested if p.area > max(min_area_mm2, 0.0) and not p.is_empty]
+    keep = [p for p in _polygons_in(geom) if p.area > max(min_area_mm2, 0.0) and not p.is_empty]
     return MultiPolygon(keep) if keep else _EMPTY
+
+
+def _polygons_in(geom: BaseGeometry) -> list[Polygon]:
+    """The polygons of a geometry, collections unpacked to any depth."""
+    out = []
+    for part in shapely.get_parts(geom):
+        if isinstance(part, Polygon):
+            out.append(part)
+        elif hasattr(part, "geoms"):
+            out.extend(_polygons_in(part))
+    return out
 
 
 def _offset(region: BaseGeometry, distance_mm: float) -> BaseGeometry:
@@ -151,6 +161,10 @@ def _clip_near(region: BaseGeometry, around: BaseGeometry, margin_mm: float) -> 
                                 y1 + margin_mm)
 
 
+# grids (mm) the layers are snapped to when GEOS fails on the support planning
+_REPAIR_GRIDS_MM = (0.001, 0.01, 0.1)
+
+
 def plan_supports(sliced: SlicedModel, settings: SupportSettings,
                   name: str | None = None, workers: int = 1) -> SupportPlan:
     """Support areas and bridges for every layer of ``sliced`` (see the module docstring).
@@ -158,14 +172,60 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
     The per-layer part (each layer's overhang, bridges and grown need) runs on
     ``workers`` processes (:func:`gcode.parallel.layer_map`), the projection down
     the column in this one; the plan does not depend on the number of workers.
+
+    A GEOS failure (a ``TopologyException`` on nearly degenerate regions) never
+    fails the job: the plan is made again with every layer made valid and snapped
+    to a 0.001 mm grid (then 0.01, 0.1 mm), with a warning; if no grid helps, the
+    model gets neither support nor bridges, and a warning says so.
     """
+    name = name or sliced.placed.mesh.name
+    try:
+        return _plan_supports(sliced, settings, name, workers, None)
+    except GEOSException as exc:
+        reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
+    for grid_mm in _REPAIR_GRIDS_MM:
+        try:
+            plan = _plan_supports(sliced, settings, name, workers, grid_mm)
+        except GEOSException:
+            continue
+        return dataclasses.replace(plan, warnings=(
+            f"{name}: support planning: geometry error ({reason}); the layers were snapped "
+            f"to a {grid_mm:g} mm grid and planned again", *plan.warnings))
+    empty = tuple(SupportLayer(index=layer.index, body=_EMPTY, interface=_EMPTY, bridges=())
+                  for layer in sliced.layers)
+    return SupportPlan(
+        layers=empty, enabled=settings.enabled, body_spacing_mm=settings.spacing_mm,
+        interface_spacing_mm=settings.interface_spacing_mm, speed_mm_s=settings.speed_mm_s,
+        interface_speed_mm_s=settings.interface_speed_mm_s, flow=settings.flow_percent / 100.0,
+        bridge_speed_mm_s=settings.bridge_speed_mm_s,
+        bridge_flow=settings.bridge_flow_percent / 100.0, overhang_mm2=0.0, unsupported_mm2=0.0,
+        warnings=(f"{name}: support planning: geometry error ({reason}) that no repair grid up "
+                  f"to {_REPAIR_GRIDS_MM[-1]:g} mm fixes; the part gets no support and no "
+                  "bridges",))
+
+
+def _snapped(region: BaseGeometry, grid_mm: float | None) -> BaseGeometry:
+    if grid_mm is None or region.is_empty:
+        return region
+    return shapely.set_precision(as_multipolygon(shapely.make_valid(region, method="structure")),
+                                 grid_mm)
+
+
+def _simplified(region: BaseGeometry) -> BaseGeometry:
+    """``region`` simplified to ``_SIMPLIFY_MM`` keeping its topology, or as it is
+    where GEOS's simplifier leaves it invalid (a hole outside its shell)."""
+    out = shapely.simplify(region, _SIMPLIFY_MM, preserve_topology=True)
+    return out if shapely.is_valid(out) else region
+
+
+def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, workers: int,
+                   grid_mm: float | None) -> SupportPlan:
+    """:func:`plan_supports` on the layers as sliced (``grid_mm`` None) or snapped."""
     from gcode.parallel import layer_map, thread_map
 
-    name = name or sliced.placed.mesh.name
     layers = sliced.layers
     n = len(layers)
-    regions = thread_map(lambda layer: shapely.simplify(layer.region, _SIMPLIFY_MM,
-                                                        preserve_topology=True)
+    regions = thread_map(lambda layer: _simplified(_snapped(layer.region, grid_mm))
                          if not layer.region.is_empty else _EMPTY, layers, workers)
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)

@@ -119,14 +119,16 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
 def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
     """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
     faster) where that keeps it valid with all its polygons and holes, else
-    GEOS's topology-preserving simplifier."""
+    GEOS's topology-preserving simplifier, and where even that is not valid (it
+    can leave a hole outside its shell) the region as it is."""
     quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
     if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
             shapely.get_num_geometries(region) and
             shapely.get_num_interior_rings(shapely.get_parts(quick)).sum() ==
             shapely.get_num_interior_rings(shapely.get_parts(region)).sum()):
         return quick
-    return shapely.simplify(region, tolerance_mm, preserve_topology=True)
+    kept = shapely.simplify(region, tolerance_mm, preserve_topology=True)
+    return kept if shapely.is_valid(kept) else region
 
 
 def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
@@ -467,10 +469,13 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                                       b, region=snapped(b.region, grid)) for b in bridges),
                                   supports, min_width)
         (islands, lost), fixed, notes = repaired(i, islands_of)
-        support_area = (shapely.union(support.body, support.interface)
+        layer = fixed if fixed is not None else layers[i]
+        notes = list(notes)
+        support_area = (_union_repaired(support.body, support.interface, layer,
+                                        "support body and interface", settings, notes)
                         if support is not None else MultiPolygon())
-        region = (fixed if fixed is not None else layers[i]).region
-        within = region if support_area.is_empty else shapely.union(region, support_area)
+        within = layer.region if support_area.is_empty else _union_repaired(
+            layer.region, support_area, layer, "part and support (travel area)", settings, notes)
         return islands, lost, fixed, notes, support_area, within
 
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
@@ -520,6 +525,27 @@ def snapped(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
         return geom
     fixed = shapely.set_precision(shapely.make_valid(geom, method="structure"), grid_mm)
     return MultiPolygon(polygons_of(fixed)) if fixed.geom_type != "Polygon" else fixed
+
+
+def _union_repaired(a: BaseGeometry, b: BaseGeometry, layer: _LayerGeometry, what: str,
+                    settings: ToolpathSettings, notes: list[str]) -> BaseGeometry:
+    """``a`` ∪ ``b``; on a GEOS failure the union of both snapped to the repair
+    grid (then 10x, 100x it), and failing that ``a`` alone, with a note each."""
+    try:
+        return shapely.union(a, b)
+    except GEOSException as exc:
+        reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
+    where = f"layer {layer.index} (z {layer.z_top_mm:.2f} mm): geometry error ({reason}) in " \
+            f"the union of {what}"
+    for grid in _LayerRepairs(settings.repair_grid_mm).grids_mm:
+        try:
+            out = shapely.union(snapped(a, grid), snapped(b, grid))
+        except GEOSException:
+            continue
+        notes.append(f"{where}; both were snapped to a {grid:g} mm grid and joined again")
+        return out
+    notes.append(f"{where} that no repair grid fixes; the first is used alone")
+    return a
 
 
 class _LayerRepairs:

@@ -51,3 +51,16 @@ def test_holey_scan_at_full_size_in_directions_the_long_run_found(direction):
     mesh = cases(SHARED_MODELS, None, shared=())["holey-scan"]
     run(mesh, np.array(direction), 0.4, check_gcode=True,
         reference=references(None)["holey-scan"])
+
+
+def test_bunny_at_full_size_where_the_travel_area_union_failed():
+    """Found by the long run: layer 50's part ∪ support (the travel area), computed on
+    the workers outside the per-layer repair, raised GEOS's "unable to assign free
+    hole to a shell" and failed the job; now that union is repaired like a layer."""
+    import numpy as np
+
+    from gcode.mesh import load_mesh
+
+    mesh = load_mesh(SHARED_MODELS / "bunny.stl")
+    result = run(mesh, np.array((0.605277, -0.401906, 0.687104)), 0.4, check_gcode=True)
+    assert result["layers"] > 150 and result["paths"] > 0

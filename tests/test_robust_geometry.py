@@ -291,3 +291,74 @@ def test_low_resolution_bunny_layers_keep_the_facets_winding_area(low_bunny, dir
         # a grid count misjudges at most the cells the boundary runs through
         bound = 0.05 * truth + grid * layer.region.length / 2 + 5.0
         assert abs(layer.region.area - truth) <= bound, (layer.index, layer.region.area, truth)
+
+
+# ---------------------------------------------------------------- found by the long run
+
+def test_simplifying_a_layer_never_leaves_it_invalid():
+    # the bunny's layer 50 in direction (0.605277, -0.401906, 0.687104) at 0.4 mm: GEOS's
+    # topology-preserving simplifier leaves one of its holes outside its shell; before,
+    # that invalid region went on to the toolpaths and failed the travel area's union
+    from gcode.toolpaths import _floating, _simplified
+
+    region = _floating(shapely.from_wkb((DATA / "bunny-layer50-region.wkb.hex").read_text()))
+    assert region.is_valid
+    tolerance_mm = ToolpathSettings().resolution_mm
+    out = _simplified(region, tolerance_mm)
+    assert out.is_valid
+    assert abs(out.area - region.area) <= region.length * tolerance_mm
+    assert shapely.get_num_interior_rings(shapely.get_parts(out)).sum() == \
+        shapely.get_num_interior_rings(shapely.get_parts(region)).sum()
+
+
+def test_a_union_geos_fails_on_is_repaired_and_reported():
+    # the invalid region above, simplified as before, and that layer's support area: the
+    # travel area's union of the two raised "unable to assign free hole to a shell" on a
+    # worker, outside the per-layer repair, and failed the job
+    from gcode.toolpaths import _LayerGeometry, _union_repaired
+
+    part = shapely.from_wkb((DATA / "bunny-layer50-part.wkb.hex").read_text())
+    support = shapely.from_wkb((DATA / "bunny-layer50-support.wkb.hex").read_text())
+    with pytest.raises(shapely.errors.GEOSException):
+        shapely.union(part, support)
+    layer = _LayerGeometry(index=50, z_bottom_mm=20.0, z_top_mm=20.2, region=part,
+                           width_mm=0.45, spacing_mm=0.4, grid_mm=1e-6)
+    notes: list[str] = []
+    out = _union_repaired(part, support, layer, "part and support", ToolpathSettings(), notes)
+    assert out.is_valid and len(notes) == 1
+    assert notes[0].startswith("layer 50 (z 20.20 mm): geometry error (TopologyException")
+    fixed = shapely.make_valid(part)
+    assert out.area == pytest.approx(shapely.union(fixed, support).area, rel=1e-3)
+
+
+def test_a_support_plan_geos_fails_on_is_made_again_on_the_grid(monkeypatch):
+    # a GEOS failure anywhere in the support planning: planned again on the repair grid
+    # with a warning; where no grid helps, no support and a warning, never a failed job
+    import gcode.supports as supports
+
+    mesh = load_mesh(model_path("teapot.stl"))
+    placed = place_mesh(solid_for_slicing(mesh, SLICER), (0.0, 0.0, 1.0), PRINTER)
+    sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.32,
+                                             PRINTER.first_layer_height_mm), SLICER)
+    plain = plan_supports(sliced, SupportSettings(), name="teapot.stl")
+    assert plain.support_layers > 0 and not any("geometry error" in w for w in plain.warnings)
+    real = supports.layer_overhang
+    failing = {"grids": ()}
+
+    def overhang(region, below, *args):
+        if shapely.get_precision(region) not in failing["grids"]:
+            raise shapely.errors.GEOSException("TopologyException: side location conflict at 1 2")
+        return real(region, below, *args)
+
+    monkeypatch.setattr(supports, "layer_overhang", overhang)
+    failing["grids"] = (0.001,)
+    again = plan_supports(sliced, SupportSettings(), name="teapot.stl")
+    assert again.warnings[0] == ("teapot.stl: support planning: geometry error (TopologyException:"
+                                 " side location conflict); the layers were snapped to a 0.001 "
+                                 "mm grid and planned again")
+    area = sum(layer.body.area + layer.interface.area for layer in plain.layers)
+    assert sum(layer.body.area + layer.interface.area for layer in again.layers) == \
+        pytest.approx(area, rel=0.02)
+    failing["grids"] = ()
+    none = plan_supports(sliced, SupportSettings(), name="teapot.stl")
+    assert none.support_layers == 0 and "gets no support and no bridges" in none.warnings[0]
