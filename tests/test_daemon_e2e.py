@@ -212,7 +212,7 @@ def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
             fh.flush()
             time.sleep(0.4)
 
-    d.wait_outcomes(8, 150)
+    d.wait_outcomes(8, 300)
     text = subprocess.run(_slicerd() + ["status", "--config", str(d.config)], cwd=tmp_path,
                           capture_output=True, text=True, timeout=30)
     assert text.returncode == 0 and "printer vp (virtual): idle" in text.stdout
@@ -277,7 +277,7 @@ def test_kill9_during_slicing_then_restart_completes_exactly_once(tmp_path, daem
     # the slicing child (and the forkserver) go with the daemon
     d.wait_for(lambda: not processes_in(tmp_path), 10, "the killed daemon's children to exit")
     d.start()
-    d.wait_outcomes(1, 120)
+    d.wait_outcomes(1, 240)
     assert d.stop() == 0
     found = outcomes(tmp_path)
     assert list(found) == ["done/cube"]

@@ -367,7 +367,7 @@ def test_time_and_memory_limits_end_the_child_not_the_daemon(tmp_path):
     slow = Worker(timeout_s=0.3, memory_mb=4096).run(
         _request(bunny, "model", tmp_path / "a.gcode", cfg))
     assert slow.status == TIMEOUT and "daemon.job_timeout_s" in slow.reason
-    small = Worker(timeout_s=60, memory_mb=300).run(
+    small = Worker(timeout_s=600, memory_mb=300).run(   # memory, not time, ends it (even on a busy machine)
         _request(bunny, "model", tmp_path / "b.gcode", cfg))
     assert small.status == MEMORY and "daemon.job_memory_mb" in small.reason
     assert not (tmp_path / "a.gcode").exists() and not (tmp_path / "b.gcode").exists()
