@@ -898,6 +898,9 @@ def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
 # ---------------------------------------------------------------------------
 # measured volume error
 
+_MEASURE_CHUNK_PLANES = 256     # cross-sections made and compared at once
+
+
 def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int = 4,
                          settings: SlicerSettings | None = None) -> float:
     """The volume (mm^3) between the printed stack of layer prisms and the mesh.
@@ -907,6 +910,12 @@ def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int =
     the symmetric-difference areas are integrated over z (midpoint rule).
     The band between the top of the last layer and the top of the part,
     which is not printed, counts in full.
+
+    The sections are made and compared a chunk of layers at a time (a bounded
+    working set instead of every sample's crossings at once), and each
+    symmetric difference is an overlay in floating precision on the same
+    on-grid coordinates (GEOS's snap-rounding on the grid costs ~4x); where
+    GEOS fails in floating precision, that pair is overlaid on the grid.
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
@@ -928,6 +937,32 @@ def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int =
         return 0.0
     z = np.concatenate(heights)
     w = np.concatenate(weights)
-    truth = _sections(placed, z, settings).regions
-    diff = shapely.area(shapely.symmetric_difference(np.array(regions, dtype=object), truth))
-    return float((diff * w).sum())
+    printed = np.array(regions, dtype=object)
+    topology = mesh_edges(placed.mesh.faces)
+    total = 0.0
+    for lo in range(0, len(z), _MEASURE_CHUNK_PLANES):
+        hi = min(lo + _MEASURE_CHUNK_PLANES, len(z))
+        truth = _sections(placed, z[lo:hi], settings, topology).regions
+        total += float((symmetric_difference_areas(printed[lo:hi], truth) * w[lo:hi]).sum())
+    return total
+
+
+def symmetric_difference_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``area(a[i] symmetric-difference b[i])`` of valid (multi)polygons
+    ``a, b (n,) object`` -> ``(n,) float`` (mm^2), the overlays in floating
+    precision (each geometry's precision grid dropped, its coordinates kept);
+    a pair GEOS cannot overlay so is done on the geometries' own grid."""
+    a = np.asarray(a, dtype=object)
+    b = np.asarray(b, dtype=object)
+    fa = shapely.set_precision(a, 0.0, mode="pointwise")
+    fb = shapely.set_precision(b, 0.0, mode="pointwise")
+    try:
+        return shapely.area(shapely.symmetric_difference(fa, fb))
+    except shapely.errors.GEOSException:
+        out = np.empty(len(a))
+        for i in range(len(a)):
+            try:
+                out[i] = shapely.symmetric_difference(fa[i], fb[i]).area
+            except shapely.errors.GEOSException:
+                out[i] = shapely.symmetric_difference(a[i], b[i]).area
+        return out
