@@ -476,16 +476,17 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
                         if support is not None else MultiPolygon())
         within = layer.region if support_area.is_empty else _union_repaired(
             layer.region, support_area, layer, "part and support (travel area)", settings, notes)
-        return islands, lost, fixed, notes, support_area, within
+        lines = (_support_lines(layers[i], support, supports, settings)
+                 if support is not None and not support_area.is_empty else None)
+        return islands, lost, fixed, notes, support_area, within, lines
 
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
-    for i, (islands, lost, fixed, notes, support_area, within) in enumerate(
+    for i, (islands, lost, fixed, notes, support_area, within, support_lines) in enumerate(
             layer_map(layer_parts, len(layers), workers)):
         layer = layers[i]
         paths: list[ExtrusionPath] = []
-        support = supports.layers[i] if supports is not None else None
         if i == 0 and adhesion != "none":
             base = next((g for g in layers if not g.region.is_empty), layer)
             # a skirt goes round the support too; a brim holds the part itself
@@ -494,8 +495,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             paths.extend(_adhesion(layer, outline, adhesion, settings, printer, warnings))
             if paths:
                 position = tuple(paths[-1].points[-1])
-        if support is not None and not support_area.is_empty:
-            paths.extend(_support_paths(layer, support, supports, settings, position))
+        if support_lines is not None:
+            paths.extend(_support_paths(support_lines, position))
             if paths:
                 position = tuple(paths[-1].points[-1])
         adopt(i, fixed, notes)
@@ -609,23 +610,32 @@ class _LayerRepairs:
             return [None] * len(layers)
 
 
-def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPlan,
-                   settings: ToolpathSettings, position) -> list[ExtrusionPath]:
-    """The layer's support: the body as one loop around each island (a sheath, as
-    PrusaSlicer's, so its edges hold what lies above) with lines along X inside,
-    the interface as lines along Y; nearest end first. An island too narrow for a
-    loop gets one line along its long axis.
-    """
+@dataclass(frozen=True)
+class _SupportLines:
+    """A layer's support lines before their order (no nozzle position needed: made
+    on the workers): the stubs of islands too narrow for a loop, the body's loops
+    (sheath) and X lines, the interface's Y lines, each in hatch order."""
+
+    width_mm: float
+    body_speed_mm_s: float
+    interface_speed_mm_s: float
+    stubs: list            # (n, 2) lines, in the body's polygon order
+    rings: list            # closed (n, 2) loops around the body's islands
+    body: list             # hatch lines inside the loops
+    interface: list        # hatch lines of the interface
+
+
+def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPlan,
+                   settings: ToolpathSettings) -> _SupportLines:
+    """The geometry of :func:`_support_paths` (everything but the order)."""
     h = layer.z_top_mm - layer.z_bottom_mm
     w = flow_width_mm(layer.width_mm, h, plan.flow)
     s = flow_spacing_mm(w, h)
     first = layer.index == 0 or layer.z_bottom_mm <= 1e-9
     cap = settings.first_layer_speed_mm_s if first else math.inf
     res = settings.resolution_mm
-    pos = np.asarray(position, dtype=np.float64)
-    out: list[ExtrusionPath] = []
+    stubs, rings, body, interface = [], [], [], []
     if not support.body.is_empty:
-        speed = min(plan.speed_mm_s, cap)
         centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
         rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
         parts = np.array(polygons_of(support.body), dtype=object)
@@ -633,28 +643,47 @@ def _support_paths(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
         for part in parts[~shapely.intersects(centre, parts)] if len(parts) else ():
             line = _centre_line(part, h)
             if line is not None:
-                out.append(ExtrusionPath("support", line[0], w, speed))
-        # rings nearest-first by their bounding-box centres (many small islands: one
-        # distance per ring, not per vertex), each started at its vertex nearest the head
-        centres = np.array([(r.min(axis=0) + r.max(axis=0)) / 2 for r in rings]).reshape(-1, 2)
-        left = np.ones(len(rings), dtype=bool)
-        for _ in range(len(rings)):
-            d = ((centres - pos) ** 2).sum(axis=1)
-            d[~left] = np.inf
-            j = int(np.argmin(d))
-            left[j] = False
-            ring = _start_nearest(rings[j], pos)
-            out.append(ExtrusionPath("support", ring, w, speed))
-            pos = ring[-1]
-        for seg in _order_lines(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), pos):
-            out.append(ExtrusionPath("support", seg, w, speed))
-            pos = seg[-1]
+                stubs.append(line[0])
+        body = hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res)
     if not support.interface.is_empty:
-        speed = min(plan.interface_speed_mm_s, cap)
-        for seg in _order_lines(hatch(support.interface, plan.interface_spacing_mm, math.pi / 2,
-                                      0.0, res), pos):
-            out.append(ExtrusionPath("support-interface", seg, w, speed))
-            pos = seg[-1]
+        interface = hatch(support.interface, plan.interface_spacing_mm, math.pi / 2, 0.0, res)
+    return _SupportLines(width_mm=w, body_speed_mm_s=min(plan.speed_mm_s, cap),
+                         interface_speed_mm_s=min(plan.interface_speed_mm_s, cap),
+                         stubs=stubs, rings=rings, body=body, interface=interface)
+
+
+def _support_paths(lines: _SupportLines, position) -> list[ExtrusionPath]:
+    """The layer's support (:func:`_support_lines`) in print order from ``position``:
+    the body as one loop around each island (a sheath, as PrusaSlicer's, so its
+    edges hold what lies above) with lines along X inside, the interface as lines
+    along Y; nearest end first. An island too narrow for a loop gets one line
+    along its long axis.
+    """
+    w = lines.width_mm
+    pos = np.asarray(position, dtype=np.float64)
+    out: list[ExtrusionPath] = []
+    speed = lines.body_speed_mm_s
+    for line in lines.stubs:
+        out.append(ExtrusionPath("support", line, w, speed))
+    # rings nearest-first by their bounding-box centres (many small islands: one
+    # distance per ring, not per vertex), each started at its vertex nearest the head
+    rings = lines.rings
+    centres = np.array([(r.min(axis=0) + r.max(axis=0)) / 2 for r in rings]).reshape(-1, 2)
+    left = np.ones(len(rings), dtype=bool)
+    for _ in range(len(rings)):
+        d = ((centres - pos) ** 2).sum(axis=1)
+        d[~left] = np.inf
+        j = int(np.argmin(d))
+        left[j] = False
+        ring = _start_nearest(rings[j], pos)
+        out.append(ExtrusionPath("support", ring, w, speed))
+        pos = ring[-1]
+    for seg in _order_lines(lines.body, pos):
+        out.append(ExtrusionPath("support", seg, w, speed))
+        pos = seg[-1]
+    for seg in _order_lines(lines.interface, pos):
+        out.append(ExtrusionPath("support-interface", seg, w, lines.interface_speed_mm_s))
+        pos = seg[-1]
     return out
 
 
