@@ -306,8 +306,9 @@ _ROWS_PER_BLOCK = 8192     # moves formatted together (a worker formats blocks o
 
 def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
                   gcode: GcodeSettings, workers: int = 1) -> list[str]:
-    """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front
-    (the G1 lines formatted on ``workers`` processes, in blocks of moves)."""
+    """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front,
+    as blocks of lines joined by newlines (formatted on ``workers`` processes, in
+    blocks of :data:`_ROWS_PER_BLOCK` moves)."""
     m = len(program)
     if m == 0:
         return []
@@ -333,26 +334,9 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
              (eonly, "G1 E%.5f", (e_out,)),
              (zmove, "G1 Z%.3f", (xyz[:, 2],)))
 
-    def rows(block: int) -> list[str]:
-        """The G1 lines of moves [block * size, (block + 1) * size)."""
-        a, b = block * _ROWS_PER_BLOCK, min((block + 1) * _ROWS_PER_BLOCK, m)
-        out = np.empty(b - a, dtype=object)
-        for mask, template, cols in forms:
-            idx = np.flatnonzero(mask[a:b])
-            if len(idx):
-                out[idx] = _format_rows(template, [c[a:b][idx] for c in cols])
-        return out.tolist()
-
-    from gcode.parallel import layer_map
-
-    body = np.empty(m, dtype=object)
-    body[:] = [line for block in layer_map(rows, -(-m // _ROWS_PER_BLOCK), workers)
-               for line in block]
     # F only where the speed changes (Marlin keeps the last F)
     f_change = np.r_[True, feed[1:] != feed[:-1]]
     f_text = {f: f" F{_fmt(f * 60.0, 1)}" for f in np.unique(feed[f_change]).tolist()}
-    for i, f in zip(np.flatnonzero(f_change).tolist(), feed[f_change].tolist()):
-        body[i] = body[i] + f_text[f]
     # ;TYPE: where the extrusion type changes (and at the first extrusion of a layer)
     type_code = np.array([list(TYPE_NAMES.values()).index(TYPE_NAMES[k]) for k in PATH_KINDS])
     type_names = list(TYPE_NAMES.values())
@@ -379,9 +363,29 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         head = _layer_header(n, program.layer_z_mm[n], program.layer_height_mm[n], done, total_s,
                              gcode)
         prefix[i] = head + ("\n" + prefix[i] if i in prefix else "")
-    for i, text in prefix.items():
-        body[i] = text + "\n" + body[i]
-    return body.tolist()
+    prefixed = np.array(sorted(prefix), dtype=np.int64)
+
+    def text_of(block: int) -> str:
+        """Moves [block * size, (block + 1) * size) as G-code lines (their G1, F and the
+        comments and commands in front), joined: one string a block, so neither the
+        workers nor this process handle a Python string per move."""
+        a, b = block * _ROWS_PER_BLOCK, min((block + 1) * _ROWS_PER_BLOCK, m)
+        out = np.empty(b - a, dtype=object)
+        for mask, template, cols in forms:
+            idx = np.flatnonzero(mask[a:b])
+            if len(idx):
+                out[idx] = _format_rows(template, [c[a:b][idx] for c in cols])
+        changed = np.flatnonzero(f_change[a:b])
+        for i, f in zip(changed.tolist(), feed[a:b][changed].tolist()):
+            out[i] = out[i] + f_text[f]
+        lo, hi = np.searchsorted(prefixed, [a, b])
+        for i in prefixed[lo:hi].tolist():
+            out[i - a] = prefix[i] + "\n" + out[i - a]
+        return "\n".join(out.tolist())
+
+    from gcode.parallel import layer_map
+
+    return list(layer_map(text_of, -(-m // _ROWS_PER_BLOCK), workers))
 
 
 def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
