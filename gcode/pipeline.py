@@ -34,7 +34,7 @@ from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings,
                             SupportSettings, ToolpathSettings)
 from gcode.types import PATH_KINDS, Mesh, Orientation, SlicedModel, SupportPlan, Toolpaths
 from gcode.writer import (GcodeStats, HeaderInfo, build_program, filament_area_mm2, program_stats,
-                          render_gcode)
+                          render_gcode_pieces, write_pieces)
 
 
 def load_kernels() -> float:
@@ -370,11 +370,11 @@ def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
         method=orientation.method, orientation=orientation_header_line(orientation),
         support=sup_line, bridges=bridge_line, adhesion=adhesion_line,
         thumbnails=tuple(thumbnails))
-    text, stats = render_gcode(program, times, header, printer, gcode_settings, toolpath_settings)
+    pieces, stats = render_gcode_pieces(program, times, header, printer, gcode_settings,
+                                        toolpath_settings)
     output_path = Path(output_path)
-    data = text.encode("ascii", errors="replace")
     try:
-        output_path.write_bytes(data)
+        size = write_pieces(output_path, pieces)
     except OSError as exc:
         raise InputError(f"{output_path}: cannot write G-code: {exc.strerror or exc}") from None
     seconds["write"] = time.perf_counter() - t1 - waited
@@ -392,7 +392,7 @@ def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
                         f"{part_volume:.0f} mm^3 (over support.much_support_percent {much:g}); "
                         "another build direction may need less")
     return GcodeOutcome(
-        path=str(output_path), stats=stats, bytes=len(data),
+        path=str(output_path), stats=stats, bytes=size,
         paths={k: v for k, v in counts.items() if v}, model_volume_mm3=model_volume,
         extrusion_ratio=(model_volume / mesh.volume_mm3
                          if mesh.is_closed and mesh.volume_mm3 > 0 else None),

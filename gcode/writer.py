@@ -392,6 +392,16 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
                  printer: PrinterSettings, gcode: GcodeSettings,
                  toolpaths: ToolpathSettings) -> tuple[str, GcodeStats]:
     """The G-code text and its statistics."""
+    pieces, stats = render_gcode_pieces(program, times_s, header, printer, gcode, toolpaths)
+    return "\n".join(pieces) + "\n", stats
+
+
+def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
+                        printer: PrinterSettings, gcode: GcodeSettings,
+                        toolpaths: ToolpathSettings) -> tuple[list[str], GcodeStats]:
+    """The G-code as pieces (lines, and blocks of lines) whose ``"\n".join(pieces) +
+    "\n"`` is :func:`render_gcode`'s text, and its statistics: a caller can write
+    them one by one (:func:`write_pieces`) instead of making the whole text."""
     stats = program_stats(program, times_s, printer)
     out: list[str] = []
     add = out.append
@@ -466,7 +476,17 @@ def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
     add(";TYPE:CUSTOM")
     add(fill_template(gcode.end_gcode, values))
     add(f"; estimated printing time: {format_duration(stats.seconds)}")
-    text = "\n".join(out) + "\n"
-    return text, GcodeStats(stats.seconds, stats.filament_mm, stats.filament_cm3, stats.filament_g,
-                            stats.model_filament_mm, text.count("\n"),
-                            stats.support_filament_mm)
+    lines = len(out) + sum(piece.count("\n") for piece in out)
+    return out, GcodeStats(stats.seconds, stats.filament_mm, stats.filament_cm3, stats.filament_g,
+                           stats.model_filament_mm, lines, stats.support_filament_mm)
+
+
+def write_pieces(path, pieces: list[str]) -> int:
+    """``"\n".join(pieces) + "\n"`` written to ``path`` as ASCII (anything else as
+    ``?``), piece by piece (no copy of the whole text is made); returns the bytes
+    written. Raises OSError as ``open`` and ``write`` do."""
+    with open(path, "w", encoding="ascii", errors="replace", newline="\n") as f:
+        for piece in pieces:
+            f.write(piece)
+            f.write("\n")
+    return sum(len(piece) for piece in pieces) + len(pieces)
