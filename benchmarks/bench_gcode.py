@@ -3,6 +3,7 @@
     python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
                                      [--no-optimizer-run] [--stages]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
+    python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
 
 Times two ``slicerd slice`` processes (start-up, load, slice, supports,
 toolpaths, G-code, and the measured volume error alongside) next to the anchor,
@@ -27,6 +28,11 @@ as PrusaSlicer's command line has them), and both G-codes are read by the same
 parser (tests/gcode_analyser.py ``travel_stats``): travels (runs of moves
 without extrusion between two extrusions), their length, retractions, and the
 print-time estimates; the load average is printed before and after.
+
+``--measure``: the measured volume error alone (``gcode.slicer.measure_volume_error``,
+the model as it stands at 0.2 mm, ``slicer.measure_samples`` per layer): its CPU and
+wall seconds in a fresh process, and with ``--tree DIR`` the same in another
+checkout, interleaved, ``--runs`` rounds, with the load average of each run.
 """
 
 from __future__ import annotations
@@ -143,6 +149,42 @@ def paths(models: list[str], base: list[str], prusa: str) -> int:
     return 0
 
 
+MEASURE_SNIPPET = """
+import os, sys, time
+from daemon.config import load_config
+from gcode.mesh import load_mesh
+from gcode.optimizer import evaluate_fixed
+from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh, solid_for_slicing
+config = load_config()
+mesh = load_mesh(sys.argv[1], config.mesh)
+o = evaluate_fixed(mesh, (0.0, 0.0, 1.0), 0.2, config.objective, config.printer)
+placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
+sliced = slice_mesh(placed, plan_for(placed, 0.2, config.printer, config.slicer), config.slicer)
+c, w = time.process_time(), time.perf_counter()
+v = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
+print(v, time.process_time() - c, time.perf_counter() - w, len(sliced.layers))
+"""
+
+
+def measure(model: Path, runs: int, other: Path | None) -> int:
+    """The measured volume error's seconds in this checkout (and ``other``), interleaved."""
+    trees = {"this tree": REPO} | ({f"{other}": other.resolve()} if other is not None else {})
+    print(f"{load_average()} at the start; measured volume error of {model.name} at 0.2 mm")
+    for r in range(runs):
+        for name, tree in trees.items():
+            load = load_average()
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            proc = subprocess.run([sys.executable, "-c", MEASURE_SNIPPET, str(model)], env=env,
+                                  capture_output=True, text=True, cwd=tree)
+            if proc.returncode != 0:
+                sys.exit(f"bench_gcode: --measure in {tree} failed:\n{proc.stderr[-2000:]}")
+            value, cpu, wall, layers = proc.stdout.split()[-4:]
+            print(f"  run {r + 1} {name:22s} {float(value):10.3f} mm3 ({layers} layers)  "
+                  f"CPU {float(cpu):6.2f} s, wall {float(wall):6.2f} s   ({load})", flush=True)
+    print(f"{load_average()} at the end")
+    return 0
+
+
 def slicerd_base() -> list[str]:
     """The slicerd command: this checkout's package (PYTHONPATH wins over an install)."""
     return [sys.executable, "-m", "daemon.cli"]
@@ -182,6 +224,11 @@ def main() -> int:
                     help="with --paths: names in ../shared/models")
     ap.add_argument("--no-optimizer-run", action="store_true",
                     help="time only the --no-optimize command (and PrusaSlicer)")
+    ap.add_argument("--measure", action="store_true",
+                    help="time the measured volume error alone (with --tree: in another "
+                         "checkout too)")
+    ap.add_argument("--tree", type=Path, default=None, metavar="DIR",
+                    help="with --measure: another checkout to time beside this one")
     ap.add_argument("--stages", action="store_true",
                     help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
@@ -192,6 +239,8 @@ def main() -> int:
         return paths(args.models, slicerd_base(), prusa)
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")
+    if args.measure:
+        return measure(args.model, args.runs, args.tree)
     prusa = shutil.which("prusa-slicer")
     if prusa is None:
         sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
