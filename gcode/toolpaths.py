@@ -453,7 +453,7 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             len(layers), workers)):
         adopt(i, fixed, notes)
         inner.append(walls)
-    solid = repairs.solid_regions(layers, inner, settings)
+    solid = repairs.solid_regions(layers, inner, settings, workers)
 
     # pass 2: each layer's islands and support area on the workers, ordered here
     def layer_parts(i: int):
@@ -587,12 +587,12 @@ class _LayerRepairs:
         return work(layers[i], self.grids_mm[-1])
 
     def solid_regions(self, layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                      settings: ToolpathSettings) -> list[BaseGeometry | None]:
-        """:func:`_solid_regions` (it overlays neighbouring layers); on a GEOS
-        failure, again with every region and inside snapped to the repair grid,
-        and failing that every layer solid."""
+                      settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
+        """:func:`_solid_regions` (it overlays neighbouring layers; on ``workers``
+        processes); on a GEOS failure, again here with every region and inside
+        snapped to the repair grid, and failing that every layer solid."""
         try:
-            return _solid_regions(layers, inner, settings)
+            return _solid_regions(layers, inner, settings, workers)
         except GEOSException as exc:
             reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
         grid = self.grids_mm[0]
@@ -930,39 +930,43 @@ def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSetting
 
 
 def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                   settings: ToolpathSettings) -> list[BaseGeometry | None]:
+                   settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
     """Per layer, the part of the inside of the walls that must be solid
     (``None``: all of it): where some layer of the skin window has no material.
 
     The inside is cut down by each window layer's region in turn (it only
     shrinks, so the overlays stay small); what is left is sparse, the rest solid.
+    Each layer's is a function of the layers alone, computed on ``workers``
+    processes (:func:`gcode.parallel.layer_map`; a GEOS failure is raised here as
+    it would be in one process: the first failing layer's).
     """
+    from gcode.parallel import layer_map
+
     n = len(layers)
     if settings.infill_percent >= 100.0:
         return [None] * n
-    out: list[BaseGeometry | None] = []
     for layer in layers:
         shapely.prepare(layer.region)   # containment tests below skip most overlays
-    for i in range(n):
+
+    def solid_at(i: int) -> BaseGeometry | None:
         below, above, off = _skin_window(layers, i, settings)
         if off:
-            out.append(None)
-            continue
+            return None
         parts = [w.inside for w in inner[i] if not w.inside.is_empty]
         if not parts:
-            out.append(MultiPolygon())
-            continue
+            return MultiPolygon()
         window = [layers[j].region for j in below + above]
         try:
-            out.append(_solid_of(_floating(shapely.union_all(parts) if len(parts) > 1
-                                           else parts[0]), window))
+            return _solid_of(_floating(shapely.union_all(parts) if len(parts) > 1
+                                       else parts[0]), window)
         except GEOSException:
             grid = _grid_of(layers[i])
             if grid <= 0:
                 raise
-            out.append(_solid_of(_on_grid(shapely.union_all(parts), grid),
-                                 [_on_grid(r, grid) for r in window]))
-    return out
+            return _solid_of(_on_grid(shapely.union_all(parts), grid),
+                             [_on_grid(r, grid) for r in window])
+
+    return list(layer_map(solid_at, n, workers))
 
 
 def _solid_of(inside: BaseGeometry, window: list[BaseGeometry]) -> BaseGeometry:
