@@ -403,10 +403,11 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
 
     The work that needs no nozzle position runs on ``settings.workers`` processes
     (:func:`gcode.parallel.layer_map`, forked: they inherit the layers and the
-    support plan), in two passes: each layer's walls and inside, then (after the
-    skins, which overlay neighbouring layers, are found here) each layer's islands
-    (skins, infill, bridges) and the area its travels may cross. What depends on
-    where the nozzle is (adhesion, support lines, the islands' order, retractions)
+    support plan), in three passes: each layer's walls and inside, each layer's
+    skin region (an overlay with the layers of its skin window), then each layer's
+    islands (skins, infill, bridges), the area its travels may cross and its support
+    lines' geometry. What depends on where the nozzle is (adhesion, the support
+    lines' order, the islands' order, retractions)
     is done here, layer by layer in print order, as the workers' results arrive.
     Results come back as the per-layer functions return them, and a repaired layer
     (:class:`_LayerRepairs`) with its note, so the G-code does not depend on the
