@@ -1,7 +1,7 @@
 """Whole-process slicing time: slicerd vs PrusaSlicer on the same model and settings.
 
     python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
-                                     [--no-optimizer-run] [--stages]
+                                     [--no-optimizer-run] [--stages] [--tree DIR]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
     python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
 
@@ -19,7 +19,9 @@ The three commands run interleaved, ``--runs`` rounds, so all see the same
 machine load; every run prints its wall time and CPU time (user + sys, children
 included: on a busy machine the wall time follows it) with the load average at its start,
 then the medians and the ratios. ``--stages`` adds one ``--json`` run of each
-slicerd command and prints its per-stage seconds. For reference both
+slicerd command and prints its per-stage seconds. ``--tree DIR`` adds the
+``--no-optimize`` command run from another checkout (``PYTHONPATH=DIR``) to the
+rounds, for a before/after in the same run. For reference both
 programs' own print-time estimates and filament are printed.
 
 ``--paths``: the G-code economy instead of the time. Each model is sliced once
@@ -79,11 +81,11 @@ def run_timed(cmd: list[str]) -> float:
     return seconds
 
 
-def run_timed_cpu(cmd: list[str]) -> tuple[float, float]:
+def run_timed_cpu(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
     """(wall seconds, CPU seconds: user + sys of the process and its children)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -190,9 +192,9 @@ def slicerd_base() -> list[str]:
     return [sys.executable, "-m", "daemon.cli"]
 
 
-def stage_seconds(cmd: list[str]) -> str:
+def stage_seconds(cmd: list[str], env: dict | None = None) -> str:
     """One ``--json`` run of a slicerd command: its per-stage seconds, as one line."""
-    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True)
+    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         sys.exit(f"bench_gcode: {' '.join(cmd[:4])} ... --json failed:\n{proc.stderr[-2000:]}")
     sec = json.loads(proc.stdout)["seconds"]
@@ -201,13 +203,14 @@ def stage_seconds(cmd: list[str]) -> str:
     return ", ".join(f"{k} {sec[k]:.2f}" for k in keys if k in sec) + " s"
 
 
-def wall_times(cmds: dict[str, list[str]], runs: int) -> dict[str, list[tuple[float, str]]]:
+def wall_times(cmds: dict[str, list[str]], runs: int,
+               envs: dict[str, dict] | None = None) -> dict[str, list[tuple[float, str]]]:
     """Each command ``runs`` times, interleaved: name -> [(seconds, load average at start)]."""
     times: dict[str, list[tuple[float, str]]] = {name: [] for name in cmds}
     for r in range(runs):
         for name, cmd in cmds.items():
             load = load_average()
-            seconds, cpu = run_timed_cpu(cmd)
+            seconds, cpu = run_timed_cpu(cmd, (envs or {}).get(name))
             times[name].append((seconds, load))
             print(f"  run {r + 1} {name:22s} {seconds:6.2f} s, CPU {cpu:6.2f} s   ({load})",
                   flush=True)
@@ -228,7 +231,8 @@ def main() -> int:
                     help="time the measured volume error alone (with --tree: in another "
                          "checkout too)")
     ap.add_argument("--tree", type=Path, default=None, metavar="DIR",
-                    help="with --measure: another checkout to time beside this one")
+                    help="another checkout to time beside this one (with --measure, or "
+                         "its --no-optimize run beside the others)")
     ap.add_argument("--stages", action="store_true",
                     help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
@@ -261,7 +265,13 @@ def main() -> int:
         }
         if args.no_optimizer_run:
             del cmds["slicerd (optimizer)"]
-        times = wall_times(cmds, args.runs)
+        envs = {}
+        if args.tree is not None:       # the same --no-optimize command from another checkout
+            other = f"--no-optimize [{args.tree.name}]"
+            outs[other] = Path(tmp) / "other.gcode"
+            cmds[other] = cmds["slicerd --no-optimize"][:-1] + [str(outs[other])]
+            envs[other] = dict(os.environ, PYTHONPATH=str(args.tree.resolve()))
+        times = wall_times(cmds, args.runs, envs)
         median = {name: statistics.median(t for t, _ in runs) for name, runs in times.items()}
         print(f"model        {args.model.name}, layer height 0.2 mm, 2 walls, 20 % grid infill, "
               f"4 top / 3 bottom (>= 0.7 mm), skirt; median of {args.runs} interleaved runs")
@@ -275,11 +285,17 @@ def main() -> int:
                 ratio = median[name] / theirs
                 print(f"ratio {name:16s} {ratio:.2f} x PrusaSlicer's wall time (target <= "
                       f"{target}: {'met' if ratio <= target else 'not met'})")
+        for other in envs:
+            print(f"ratio this tree / {other}: {median['slicerd --no-optimize'] / median[other]:.2f}"
+                  f" (wall, --no-optimize)")
         print(f"{load_average()} at the end")
         if args.stages:
             for name, cmd in cmds.items():
                 if name.startswith("slicerd"):
                     print(f"stages {name:16s} {stage_seconds(cmd)}   ({load_average()})")
+                elif name in envs:
+                    print(f"stages {name:16s} {stage_seconds(cmd, envs[name])}   "
+                          f"({load_average()})")
     return 0
 
 
