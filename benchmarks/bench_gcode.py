@@ -1,8 +1,9 @@
 """Whole-process slicing time: slicerd vs PrusaSlicer on the same model and settings.
 
     python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
-                                     [--no-optimizer-run] [--stages]
+                                     [--no-optimizer-run] [--stages] [--tree DIR]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
+    python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
 
 Times two ``slicerd slice`` processes (start-up, load, slice, supports,
 toolpaths, G-code, and the measured volume error alongside) next to the anchor,
@@ -18,7 +19,9 @@ The three commands run interleaved, ``--runs`` rounds, so all see the same
 machine load; every run prints its wall time and CPU time (user + sys, children
 included: on a busy machine the wall time follows it) with the load average at its start,
 then the medians and the ratios. ``--stages`` adds one ``--json`` run of each
-slicerd command and prints its per-stage seconds. For reference both
+slicerd command and prints its per-stage seconds. ``--tree DIR`` adds the
+``--no-optimize`` command run from another checkout (``PYTHONPATH=DIR``) to the
+rounds, for a before/after in the same run. For reference both
 programs' own print-time estimates and filament are printed.
 
 ``--paths``: the G-code economy instead of the time. Each model is sliced once
@@ -27,6 +30,11 @@ as PrusaSlicer's command line has them), and both G-codes are read by the same
 parser (tests/gcode_analyser.py ``travel_stats``): travels (runs of moves
 without extrusion between two extrusions), their length, retractions, and the
 print-time estimates; the load average is printed before and after.
+
+``--measure``: the measured volume error alone (``gcode.slicer.measure_volume_error``,
+the model as it stands at 0.2 mm, ``slicer.measure_samples`` per layer): its CPU and
+wall seconds in a fresh process, and with ``--tree DIR`` the same in another
+checkout, interleaved, ``--runs`` rounds, with the load average of each run.
 """
 
 from __future__ import annotations
@@ -73,11 +81,11 @@ def run_timed(cmd: list[str]) -> float:
     return seconds
 
 
-def run_timed_cpu(cmd: list[str]) -> tuple[float, float]:
+def run_timed_cpu(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
     """(wall seconds, CPU seconds: user + sys of the process and its children)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -143,14 +151,50 @@ def paths(models: list[str], base: list[str], prusa: str) -> int:
     return 0
 
 
+MEASURE_SNIPPET = """
+import os, sys, time
+from daemon.config import load_config
+from gcode.mesh import load_mesh
+from gcode.optimizer import evaluate_fixed
+from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh, solid_for_slicing
+config = load_config()
+mesh = load_mesh(sys.argv[1], config.mesh)
+o = evaluate_fixed(mesh, (0.0, 0.0, 1.0), 0.2, config.objective, config.printer)
+placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
+sliced = slice_mesh(placed, plan_for(placed, 0.2, config.printer, config.slicer), config.slicer)
+c, w = time.process_time(), time.perf_counter()
+v = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
+print(v, time.process_time() - c, time.perf_counter() - w, len(sliced.layers))
+"""
+
+
+def measure(model: Path, runs: int, other: Path | None) -> int:
+    """The measured volume error's seconds in this checkout (and ``other``), interleaved."""
+    trees = {"this tree": REPO} | ({f"{other}": other.resolve()} if other is not None else {})
+    print(f"{load_average()} at the start; measured volume error of {model.name} at 0.2 mm")
+    for r in range(runs):
+        for name, tree in trees.items():
+            load = load_average()
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            proc = subprocess.run([sys.executable, "-c", MEASURE_SNIPPET, str(model)], env=env,
+                                  capture_output=True, text=True, cwd=tree)
+            if proc.returncode != 0:
+                sys.exit(f"bench_gcode: --measure in {tree} failed:\n{proc.stderr[-2000:]}")
+            value, cpu, wall, layers = proc.stdout.split()[-4:]
+            print(f"  run {r + 1} {name:22s} {float(value):10.3f} mm3 ({layers} layers)  "
+                  f"CPU {float(cpu):6.2f} s, wall {float(wall):6.2f} s   ({load})", flush=True)
+    print(f"{load_average()} at the end")
+    return 0
+
+
 def slicerd_base() -> list[str]:
     """The slicerd command: this checkout's package (PYTHONPATH wins over an install)."""
     return [sys.executable, "-m", "daemon.cli"]
 
 
-def stage_seconds(cmd: list[str]) -> str:
+def stage_seconds(cmd: list[str], env: dict | None = None) -> str:
     """One ``--json`` run of a slicerd command: its per-stage seconds, as one line."""
-    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True)
+    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         sys.exit(f"bench_gcode: {' '.join(cmd[:4])} ... --json failed:\n{proc.stderr[-2000:]}")
     sec = json.loads(proc.stdout)["seconds"]
@@ -159,13 +203,14 @@ def stage_seconds(cmd: list[str]) -> str:
     return ", ".join(f"{k} {sec[k]:.2f}" for k in keys if k in sec) + " s"
 
 
-def wall_times(cmds: dict[str, list[str]], runs: int) -> dict[str, list[tuple[float, str]]]:
+def wall_times(cmds: dict[str, list[str]], runs: int,
+               envs: dict[str, dict] | None = None) -> dict[str, list[tuple[float, str]]]:
     """Each command ``runs`` times, interleaved: name -> [(seconds, load average at start)]."""
     times: dict[str, list[tuple[float, str]]] = {name: [] for name in cmds}
     for r in range(runs):
         for name, cmd in cmds.items():
             load = load_average()
-            seconds, cpu = run_timed_cpu(cmd)
+            seconds, cpu = run_timed_cpu(cmd, (envs or {}).get(name))
             times[name].append((seconds, load))
             print(f"  run {r + 1} {name:22s} {seconds:6.2f} s, CPU {cpu:6.2f} s   ({load})",
                   flush=True)
@@ -182,6 +227,12 @@ def main() -> int:
                     help="with --paths: names in ../shared/models")
     ap.add_argument("--no-optimizer-run", action="store_true",
                     help="time only the --no-optimize command (and PrusaSlicer)")
+    ap.add_argument("--measure", action="store_true",
+                    help="time the measured volume error alone (with --tree: in another "
+                         "checkout too)")
+    ap.add_argument("--tree", type=Path, default=None, metavar="DIR",
+                    help="another checkout to time beside this one (with --measure, or "
+                         "its --no-optimize run beside the others)")
     ap.add_argument("--stages", action="store_true",
                     help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
@@ -192,6 +243,8 @@ def main() -> int:
         return paths(args.models, slicerd_base(), prusa)
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")
+    if args.measure:
+        return measure(args.model, args.runs, args.tree)
     prusa = shutil.which("prusa-slicer")
     if prusa is None:
         sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
@@ -212,7 +265,13 @@ def main() -> int:
         }
         if args.no_optimizer_run:
             del cmds["slicerd (optimizer)"]
-        times = wall_times(cmds, args.runs)
+        envs = {}
+        if args.tree is not None:       # the same --no-optimize command from another checkout
+            other = f"--no-optimize [{args.tree.name}]"
+            outs[other] = Path(tmp) / "other.gcode"
+            cmds[other] = cmds["slicerd --no-optimize"][:-1] + [str(outs[other])]
+            envs[other] = dict(os.environ, PYTHONPATH=str(args.tree.resolve()))
+        times = wall_times(cmds, args.runs, envs)
         median = {name: statistics.median(t for t, _ in runs) for name, runs in times.items()}
         print(f"model        {args.model.name}, layer height 0.2 mm, 2 walls, 20 % grid infill, "
               f"4 top / 3 bottom (>= 0.7 mm), skirt; median of {args.runs} interleaved runs")
@@ -226,11 +285,17 @@ def main() -> int:
                 ratio = median[name] / theirs
                 print(f"ratio {name:16s} {ratio:.2f} x PrusaSlicer's wall time (target <= "
                       f"{target}: {'met' if ratio <= target else 'not met'})")
+        for other in envs:
+            print(f"ratio this tree / {other}: {median['slicerd --no-optimize'] / median[other]:.2f}"
+                  f" (wall, --no-optimize)")
         print(f"{load_average()} at the end")
         if args.stages:
             for name, cmd in cmds.items():
                 if name.startswith("slicerd"):
                     print(f"stages {name:16s} {stage_seconds(cmd)}   ({load_average()})")
+                elif name in envs:
+                    print(f"stages {name:16s} {stage_seconds(cmd, envs[name])}   "
+                          f"({load_average()})")
     return 0
 
 
