@@ -79,6 +79,7 @@ import stat
 import termios
 import threading
 import time
+from bisect import bisect_left
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Mapping
 
@@ -103,10 +104,13 @@ log = logging.getLogger("slicerd.link")
 
 
 
-# Batched wake-ups on a paced link (PrintHost._batch_wait): wait for two oks when the
-# lines left in flight behind them keep the wire busy this long; the wait's margin.
-BATCH_SLACK_S = 0.002
-BATCH_MARGIN_S = 0.002
+# Coalesced wake-ups on a paced link (PrintHost._batch_due): sleep through the oks of
+# the oldest lines in flight while the lines behind them keep the wire busy this long,
+# and wake this long after the last of those oks is due (its line's last byte on the
+# wire, the ok's own bytes back).
+BATCH_SLACK_S = 0.001
+BATCH_MARGIN_S = 0.0003
+_OK_BYTES = 3                       # "ok\n"
 
 
 class PortClosed(Exception):
@@ -219,7 +223,12 @@ class PrintHost:
         self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
         self._seconds_per_byte = 0.0    # of the wire, on a paced link
-        self._wake_bytes = self._vmin = 1   # the port's VMIN while a job streams, and before
+        # The wire model while a job streams on a paced link: after each write, the
+        # window's byte count and when its last byte leaves (monotonic).
+        self._wire_on = False
+        self._wire_free_t = 0.0
+        self._wire_cum: list[int] = []
+        self._wire_t: list[float] = []
         self._termios: list | None = None
         self._reset_job_counters([])
 
@@ -339,6 +348,8 @@ class PrintHost:
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
         self._bytes_written += len(data)
+        if self._wire_on:
+            self._note_wire(len(data))
         return len(data)
 
     def _receive(self, timeout: float | None, *, take_any: bool = False) -> bool:
@@ -541,15 +552,14 @@ class PrintHost:
         one ``poll``, one ``read`` of every answer that came (a read of nothing but
         plain oks is counted, not parsed), one ``write`` of every line the window
         then allows (a batch is bounded by the RX buffer, so a cancel or a pause
-        never waits behind one). On a paced link the wake-ups are batched
-        (:meth:`_batch_wait`)."""
+        never waits behind one). On a paced link the wake-ups are coalesced
+        (:meth:`_batch_due`)."""
         w, silence = self._window, self._silence
-        batching = self._start_batching()      # on a paced link (_batch_wait)
+        batching = self._start_batching()      # on a paced link (_batch_due)
         try:
             self._stream_loop(w, silence, progress_callback, batching)
         finally:
-            if batching:
-                self._set_wake_bytes(self._vmin)
+            self._wire_on = False
 
     def _stream_loop(self, w: Window, silence: Silence, progress_callback,
                      batching: bool) -> None:
@@ -573,16 +583,19 @@ class PrintHost:
                     progress_callback(self.progress)
                 deadline = callback_due if deadline is None else min(deadline, callback_due)
             if b"\n" not in buf:
-                timeout = None if deadline is None else max(0.0, deadline - now)
-                batch_s = self._batch_wait(w) if batching else None
-                if batch_s is not None and (timeout is None or batch_s < timeout):
-                    wait_s, quiet_due = batch_s, False
+                due = self._batch_due(w, now) if batching else None
+                if due is not None and (deadline is None or due < deadline):
+                    # Sleep through the oks (a control call still wakes it), then
+                    # take what came; none: the next turn waits for the port.
+                    self._sleep(due - now)
+                    if not self._receive_now():
+                        continue
                 else:
-                    wait_s, quiet_due = timeout, True
-                if not self._receive(wait_s, take_any=self._wake_bytes > 1):
-                    if quiet_due and deadline is not None and time.monotonic() >= deadline:
-                        self._on_quiet()
-                    continue
+                    timeout = None if deadline is None else max(0.0, deadline - now)
+                    if not self._receive(timeout):
+                        if deadline is not None and time.monotonic() >= deadline:
+                            self._on_quiet()
+                        continue
                 if b"\n" not in buf:
                     continue
             now = time.monotonic()
@@ -606,55 +619,92 @@ class PrintHost:
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
 
-    # batched wake-ups
+    # coalesced wake-ups
     def _start_batching(self) -> bool:
-        """Whether this job's wake-ups may be batched: window mode on a paced link
-        of known baud whose port is a terminal (its ``VMIN`` says how many bytes
-        a wait for the port needs)."""
-        self._wake_bytes = 1
+        """Whether this job's wake-ups may be coalesced: window mode on a paced link
+        of known baud (the wire model, :meth:`_note_wire`, then runs)."""
+        self._wire_cum.clear()
+        self._wire_t.clear()
+        self._wire_free_t = 0.0
         if self.mode != "window" or not self.baud or not self._paced():
             return False
-        try:
-            self._termios = termios.tcgetattr(self._fd)
-        except (termios.error, OSError, ValueError):
-            return False
-        # pyserial leaves VMIN 0 (a wait ends at the first byte, as with 1): restored
-        # at the job's end
-        self._vmin = self._wake_bytes = self._termios[6][termios.VMIN]
         self._seconds_per_byte = 10.0 / self.baud
+        self._wire_on = True
         return True
 
-    def _set_wake_bytes(self, count: int) -> None:
-        if count == self._wake_bytes:
-            return
-        attrs = self._termios
-        attrs[6][termios.VMIN] = count
-        try:
-            termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
-            self._wake_bytes = count
-        except (termios.error, OSError, ValueError):
-            pass
+    def _note_wire(self, nbytes: int) -> None:
+        """A write of ``nbytes`` during a paced job: when its last byte leaves (the
+        wire takes bytes in order at the baud; on a real port the kernel's output
+        queue, ``TIOCOUTQ``, says what is still ahead of them)."""
+        now = time.monotonic()
+        free = self._wire_free_t
+        if now > free:
+            free = now
+        self._wire_free_t = free + nbytes * self._seconds_per_byte
+        cum = self._wire_cum
+        if len(cum) > 64:
+            # only the writes that hold lines still in flight are looked up
+            del cum[:32], self._wire_t[:32]
+        cum.append(self._window.cum_bytes[-1])
+        self._wire_t.append(self._wire_free_t)
 
-    def _batch_wait(self, w: Window) -> float | None:
+    def _wire_done_at(self, end_bytes: int) -> float | None:
+        """When the byte that ends at the window's count ``end_bytes`` has left (None:
+        written before the model's memory)."""
+        cum = self._wire_cum
+        i = bisect_left(cum, end_bytes)
+        if i >= len(cum) or (i == 0 and cum[0] != end_bytes and len(cum) > 64):
+            return None
+        return self._wire_t[i] - (cum[i] - end_bytes) * self._seconds_per_byte
+
+    def _batch_due(self, w: Window, now: float) -> float | None:
         """On a paced link every ok frees room for one line, so waking for each
-        costs a wake-up a line. When the lines still in flight after the two
-        oldest keep the wire busy for :data:`BATCH_SLACK_S` at this baud, the
-        port's ``VMIN`` is set to 6 (``ok`` twice; any longer answer ends the
-        wait as well) and both lines go in one write: the seconds returned bound
-        that wait (the wire time of those two lines and :data:`BATCH_MARGIN_S`),
-        after which whatever came is taken. Otherwise ``VMIN`` is what it was
-        (a wait ends at the first byte) and None is returned."""
-        start = max(w.answered, w.read)
+        costs a wake-up a line. When the lines in flight behind the oldest ``k``
+        (k >= 2, as many as allow) keep the wire busy for :data:`BATCH_SLACK_S`,
+        the host sleeps, not watching the port, until the ``k``-th ok is due (its
+        line's last byte on the wire, the ok's bytes back, :data:`BATCH_MARGIN_S`),
+        then takes every answer that came and writes the lines they free in one
+        write: one wake-up for ``k`` lines. None: wait for the port as usual (the
+        wire too short behind, a blocking command, the ok overdue)."""
+        start = w.answered
         sent = len(w.send_number)
-        if sent - start >= 3 and not w.blocking:
-            cum = w.cum_bytes
-            if (cum[sent] - cum[start + 2]) * self._seconds_per_byte >= BATCH_SLACK_S:
-                self._set_wake_bytes(6)
-                if self._wake_bytes == 6:
-                    return (cum[start + 2] - cum[start]) * self._seconds_per_byte + \
-                        BATCH_MARGIN_S
-        self._set_wake_bytes(self._vmin)
-        return None
+        if sent - start < 3 or w.read > start or w.blocking:
+            return None
+        cum = w.cum_bytes
+        spb = self._seconds_per_byte
+        total = cum[sent]
+        k = 0
+        while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= BATCH_SLACK_S:
+            k += 1
+        if k < 2:
+            return None
+        done = self._wire_done_at(cum[start + k])
+        if done is None:
+            return None
+        due = done + _OK_BYTES * spb + BATCH_MARGIN_S
+        return due if due > now + 0.0002 else None
+
+    def _sleep(self, seconds: float) -> None:
+        """Sleep, woken early by a control call only (not by the port)."""
+        try:
+            ready, _, _ = select.select([self._wake_r], [], [], seconds)
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if ready:
+            os.read(self._wake_r, 512)
+
+    def _receive_now(self) -> bool:
+        """Take whatever has come, without waiting; False for nothing."""
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return False
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if not data:
+            return False
+        self._rxbuf += data
+        return True
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
