@@ -154,9 +154,9 @@ def job_lines(printer: VirtualPrinter) -> list[str]:
 class CountingHost(PrintHost):
     writes = 0
 
-    def _write_bytes(self, data: bytes) -> int:
+    def _write_bytes(self, data: bytes, **kwargs) -> int:
         self.writes += 1
-        return super()._write_bytes(data)
+        return super()._write_bytes(data, **kwargs)
 
 
 def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found():

@@ -110,6 +110,10 @@ log = logging.getLogger("slicerd.link")
 # wire, the ok's own bytes back).
 BATCH_SLACK_S = 0.001
 BATCH_MARGIN_S = 0.0003
+BATCH_MAX_LATE_S = 0.005
+# The special characters a terminal in canonical mode acts on: all disabled in line mode.
+_SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
+                  "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
 
 
@@ -229,7 +233,10 @@ class PrintHost:
         self._wire_free_t = 0.0
         self._wire_cum: list[int] = []
         self._wire_t: list[float] = []
-        self._termios: list | None = None
+        self._late_s = 0.0              # how late the printer's oks have been lately
+        self._batch_k = 0               # the oks a coalesced wake-up waits for
+        self._termios: list | None = None    # the port's termios before line mode
+        self._canonical = False
         self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
@@ -332,13 +339,27 @@ class PrintHost:
         """One line (the newline added); the bytes written."""
         return self._write_bytes((text + "\n").encode("ascii"))
 
-    def _write_bytes(self, data: bytes) -> int:
+    def _write_bytes(self, data: bytes, *, wire_noted: bool = False) -> int:
         """All of ``data`` in as few ``write`` calls as the port takes (one, unless
-        the port's buffer is full)."""
+        the port's buffer is full). ``wire_noted``: the wire model has it already."""
         if self._ser is None:
             raise PortClosed("port is closed")
+        if self._wire_on and not wire_noted:
+            self._note_wire(len(data), time.monotonic())
+        try:
+            written = os.write(self._fd, data)
+        except BlockingIOError:
+            written = 0
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if written < len(data):
+            self._write_rest(memoryview(data)[written:])
+        self._bytes_written += len(data)
+        return len(data)
+
+    def _write_rest(self, view: memoryview) -> None:
+        """The rest of a write the port did not take at once: wait for room."""
         fd = self._fd
-        view = memoryview(data)
         try:
             while view:
                 try:
@@ -347,17 +368,12 @@ class PrintHost:
                     select.select([], [fd], [], 1.0)
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
-        self._bytes_written += len(data)
-        if self._wire_on:
-            self._note_wire(len(data))
-        return len(data)
 
-    def _receive(self, timeout: float | None, *, take_any: bool = False) -> bool:
+    def _receive(self, timeout: float | None) -> bool:
         """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
         receive buffer; False when the wait ended without any (the deadline, or a
-        control call woke it). The wait ends when the port has as many bytes as
-        its ``VMIN`` asks (one, unless :meth:`_batch_wait` batches wake-ups);
-        ``take_any``: at the end of the wait, take whatever has come, fewer too."""
+        control call woke it). In line mode (:meth:`_line_mode`) the port is
+        readable once a whole line has come, and every line that has is taken."""
         if self._ser is None:
             raise PortClosed("port is closed")
         fd = self._fd
@@ -371,7 +387,7 @@ class PrintHost:
                 readable = True
             else:
                 os.read(self._wake_r, 512)
-        if not readable and not take_any:
+        if not readable:
             return False
         try:
             data = os.read(fd, 4096)
@@ -380,11 +396,32 @@ class PrintHost:
         except OSError as exc:
             raise PortClosed(str(exc)) from None
         if not data:
-            if not readable:
-                return False
             raise PortClosed("the device reports data but returned none (disconnected)")
         self._rxbuf += data
+        if self._canonical:
+            self._receive_now()
         return True
+
+    def _receive_now(self) -> bool:
+        """Take whatever has come, without waiting (in line mode a read takes one
+        line: read until there is none); False for nothing."""
+        fd = self._fd
+        buf = self._rxbuf
+        got = False
+        try:
+            while True:
+                data = os.read(fd, 4096)
+                if not data:
+                    break
+                buf += data
+                got = True
+                if not self._canonical:
+                    break
+        except BlockingIOError:
+            pass
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        return got
 
     def _read_line(self, deadline: float | None) -> str | None:
         """The next line, or None at the deadline or when woken by a control call."""
@@ -556,46 +593,106 @@ class PrintHost:
         (:meth:`_batch_due`)."""
         w, silence = self._window, self._silence
         batching = self._start_batching()      # on a paced link (_batch_due)
+        self._line_mode(True)
         try:
             self._stream_loop(w, silence, progress_callback, batching)
         finally:
             self._wire_on = False
+            self._line_mode(False)
+
+    def _line_mode(self, on: bool) -> None:
+        """While a job streams, the port's line discipline assembles the printer's
+        lines (canonical mode: ``ICANON``, every special character disabled, no
+        echo, no signals, no CR/NL translation either way), so a wait on the port
+        ends once a whole line has come, however its bytes were cut up on the way
+        (a UART's bytes, USB packets), and a read takes one line. ``on=False``
+        puts back the port's settings as they were. Not a terminal: nothing."""
+        if on:
+            self._canonical = False
+            try:
+                self._termios = termios.tcgetattr(self._fd)
+            except (termios.error, OSError, ValueError):
+                self._termios = None
+                return
+            iflag, oflag, cflag, lflag, ispeed, ospeed, cc = self._termios
+            cc = list(cc)
+            for name in _SPECIAL_CHARS:
+                index = getattr(termios, name, None)
+                if index is not None:
+                    cc[index] = b"\0"          # _POSIX_VDISABLE
+            iflag &= ~(termios.ICRNL | termios.INLCR | termios.IGNCR | termios.ISTRIP |
+                       termios.IXON | termios.IXOFF | getattr(termios, "IUCLC", 0))
+            oflag &= ~termios.OPOST
+            lflag = (lflag | termios.ICANON) & ~(termios.ECHO | termios.ECHOE | termios.ECHOK |
+                                                 termios.ECHONL | termios.ISIG | termios.IEXTEN)
+            try:
+                termios.tcsetattr(self._fd, termios.TCSANOW,
+                                  [iflag, oflag, cflag, lflag, ispeed, ospeed, cc])
+                self._canonical = True
+            except (termios.error, OSError, ValueError):
+                pass
+            return
+        saved, self._termios = self._termios, None
+        was, self._canonical = self._canonical, False
+        if saved is not None and was and self._ser is not None:
+            try:
+                termios.tcsetattr(self._fd, termios.TCSANOW, saved)
+            except (termios.error, OSError, ValueError):
+                pass
 
     def _stream_loop(self, w: Window, silence: Silence, progress_callback,
                      batching: bool) -> None:
         interval = self.settings.progress_interval_s
         callback_due = time.monotonic()
         buf = self._rxbuf
+        # The silence deadline is never sooner than this after the last line heard
+        # (Silence.stall_s's floor): a coalesced wake-up due before it needs no look.
+        quiet_floor_s = min(0.01, self.settings.response_timeout_s / 4)
         while True:
             if self._controls:
                 self._check_controls()
-            if not self._pause_req:
-                data = w.fill()
-                if data:
-                    self._write_bytes(data)
-            if self._finished():
+            data = w.fill() if not self._pause_req else b""
+            if not data and self._finished():
                 return
+            # What to wait for is worked out before the write: a write wakes the
+            # printer, which may take this CPU from the host until it sleeps.
             now = time.monotonic()
-            deadline = silence.deadline(w)
-            if progress_callback is not None:
-                if now >= callback_due:
-                    callback_due = now + interval
-                    progress_callback(self.progress)
-                deadline = callback_due if deadline is None else min(deadline, callback_due)
+            if data and batching:
+                self._note_wire(len(data), now)
+            due = self._batch_due(w, now) if batching and b"\n" not in buf else None
+            if due is not None and progress_callback is None and \
+                    due < silence.last_rx + quiet_floor_s:
+                deadline = None             # the wake-up comes before any deadline
+            else:
+                deadline = silence.deadline(w)
+                if progress_callback is not None:
+                    if now >= callback_due:
+                        callback_due = now + interval
+                        progress_callback(self.progress)
+                    deadline = callback_due if deadline is None else min(deadline,
+                                                                          callback_due)
+                if due is not None and deadline is not None and due >= deadline:
+                    due = None
+            if data:
+                self._write_bytes(data, wire_noted=batching)
             if b"\n" not in buf:
-                due = self._batch_due(w, now) if batching else None
-                if due is not None and (deadline is None or due < deadline):
+                if due is not None:
                     # Sleep through the oks (a control call still wakes it), then
                     # take what came; none: the next turn waits for the port.
-                    self._sleep(due - now)
+                    self._sleep(due - time.monotonic())
                     if not self._receive_now():
+                        self._ok_late(True)
                         continue
+                    self._ok_late(buf.count(b"\n") < self._batch_k)
                 else:
-                    timeout = None if deadline is None else max(0.0, deadline - now)
+                    timeout = None if deadline is None else \
+                        max(0.0, deadline - time.monotonic())
                     if not self._receive(timeout):
                         if deadline is not None and time.monotonic() >= deadline:
                             self._on_quiet()
                         continue
+                    if batching:
+                        self._ok_came(w)
                 if b"\n" not in buf:
                     continue
             now = time.monotonic()
@@ -604,8 +701,7 @@ class PrintHost:
                 # Nothing but plain oks (most wake-ups): count them.
                 oks = size // 3
                 buf.clear()
-                for _ in range(oks):
-                    w.on_plain_ok()
+                w.on_plain_oks(oks)
                 silence.heard(now, ok=True, oks=oks)
                 continue
             # Every complete line that came; a plain ok takes the short way.
@@ -626,17 +722,18 @@ class PrintHost:
         self._wire_cum.clear()
         self._wire_t.clear()
         self._wire_free_t = 0.0
+        self._late_s = 0.0
+        self._batch_k = 0
         if self.mode != "window" or not self.baud or not self._paced():
             return False
         self._seconds_per_byte = 10.0 / self.baud
         self._wire_on = True
         return True
 
-    def _note_wire(self, nbytes: int) -> None:
+    def _note_wire(self, nbytes: int, now: float) -> None:
         """A write of ``nbytes`` during a paced job: when its last byte leaves (the
         wire takes bytes in order at the baud; on a real port the kernel's output
         queue, ``TIOCOUTQ``, says what is still ahead of them)."""
-        now = time.monotonic()
         free = self._wire_free_t
         if now > free:
             free = now
@@ -674,37 +771,51 @@ class PrintHost:
         spb = self._seconds_per_byte
         total = cum[sent]
         k = 0
-        while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= BATCH_SLACK_S:
+        slack_s = BATCH_SLACK_S + self._late_s
+        while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= slack_s:
             k += 1
         if k < 2:
             return None
         done = self._wire_done_at(cum[start + k])
         if done is None:
             return None
-        due = done + _OK_BYTES * spb + BATCH_MARGIN_S
+        self._batch_k = k
+        due = done + _OK_BYTES * spb + BATCH_MARGIN_S + self._late_s
         return due if due > now + 0.0002 else None
+
+    def _ok_came(self, w: Window) -> None:
+        """An answer woke the port's wait: how late it came after its line left
+        (the oldest line unanswered), for :meth:`_batch_due`'s wait."""
+        sent = len(w.send_number)
+        if w.answered >= sent:
+            return
+        done = self._wire_done_at(w.cum_bytes[w.answered + 1])
+        if done is None:
+            return
+        late = time.monotonic() - done - _OK_BYTES * self._seconds_per_byte
+        late = min(max(late, 0.0), BATCH_MAX_LATE_S)
+        self._late_s += 0.25 * (late - self._late_s)
+
+    def _ok_late(self, late: bool) -> None:
+        """After a coalesced wake-up: were the oks it waited for late (fewer came)?
+        A printer that answers late (a busy machine, a slow firmware) makes the
+        wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept busy behind
+        it as much longer; oks on time shorten it again."""
+        if late:
+            self._late_s = min(2.0 * self._late_s + 0.0002, BATCH_MAX_LATE_S)
+        else:
+            self._late_s *= 0.95
 
     def _sleep(self, seconds: float) -> None:
         """Sleep, woken early by a control call only (not by the port)."""
+        if seconds <= 0:
+            return
         try:
             ready, _, _ = select.select([self._wake_r], [], [], seconds)
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
         if ready:
             os.read(self._wake_r, 512)
-
-    def _receive_now(self) -> bool:
-        """Take whatever has come, without waiting; False for nothing."""
-        try:
-            data = os.read(self._fd, 4096)
-        except BlockingIOError:
-            return False
-        except (OSError, ValueError) as exc:
-            raise PortClosed(str(exc)) from None
-        if not data:
-            return False
-        self._rxbuf += data
-        return True
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)

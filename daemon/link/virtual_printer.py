@@ -130,6 +130,9 @@ class PrinterOptions:
     probe_time_s: float = 20.0
     keepalive_s: float = 2.0
     default_feedrate_mm_s: float = 50.0
+    line_end: str = "\n"                # "\r\n" for a firmware that ends its replies so
+    bytewise_replies: bool = False      # each reply byte its own write (a UART's bytes
+                                        # as a driver hands them over), 0.5 ms apart at least
 
     def check(self) -> None:
         dialect(self.firmware)
@@ -141,6 +144,8 @@ class PrinterOptions:
             raise ValueError("bufsize >= 1, rx_buffer_size >= 8, block_buffer_size >= 1")
         if self.baud < 0 or self.time_scale < 0:
             raise ValueError("baud and time_scale must not be negative")
+        if self.line_end not in ("\n", "\r\n"):
+            raise ValueError(f"line_end {self.line_end!r}: expected '\\n' or '\\r\\n'")
 
 
 @dataclass
@@ -321,7 +326,10 @@ class VirtualPrinter:
 
     def _send(self, text: str) -> None:
         """Write one reply line, paced like a UART when a baud rate is set."""
-        data = (text + "\n").encode("ascii", "replace")
+        data = (text + self.options.line_end).encode("ascii", "replace")
+        if self.options.bytewise_replies:
+            self._send_bytewise(data)
+            return
         if self.options.baud:
             now = time.monotonic()
             due = max(now, self._tx_free_at) + len(data) * self._byte_time_s()
@@ -340,6 +348,19 @@ class VirtualPrinter:
                 _, ready, _ = select.select([], [fd], [], 1.0)
                 if not ready:
                     return
+            except OSError:
+                return
+
+    def _send_bytewise(self, data: bytes) -> None:
+        """A reply a byte a write, each when a UART would deliver it (0.5 ms apart
+        at least, so that a reader waiting on the port sees them one by one)."""
+        gap_s = max(self._byte_time_s(), 0.0005)
+        for i in range(len(data)):
+            fd = self._master
+            if fd < 0 or self._stop.wait(gap_s):
+                return
+            try:
+                os.write(fd, data[i:i + 1])
             except OSError:
                 return
 

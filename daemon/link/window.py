@@ -232,9 +232,9 @@ class Window:
         self._plan_len = self.job_total + probes + 1 if self.job_total else 0
         self._plan_pos = 0
         self._chunk_start, self._chunk_first = 0, -1
-        self._chunk_items: list[int] = []
         self._chunk_buf = b""
         self._chunk_ends: list[int] = [0]
+        self._room_ended = False
         if not self.job_total:
             self.end_number = BARRIER
             self.all_accepted = True
@@ -361,7 +361,8 @@ class Window:
     def _format_chunk(self) -> None:
         """Number and format the next plan items as if sent in a row from the next
         number, into one buffer: the commands' checksums were computed once, the
-        numbers' are computed here for the whole chunk at once."""
+        numbers' are computed here for the whole chunk at once, and so is what the
+        history records of each line (:meth:`_fresh` extends it by slices)."""
         start = self._plan_pos
         stop = min(start + _CHUNK, self._plan_len)
         items = self._plan_items(start, stop)
@@ -379,10 +380,25 @@ class Window:
         lines = [b"N%d %s*%d\n" % (number, body[s:e] if s >= 0 else _PROBE_BYTES, x)
                  for number, s, e, x in zip(range(first, first + len(items)), starts, ends,
                                             xors.tolist())]
-        self._chunk_items = items.tolist()
         self._chunk_buf = b"".join(lines)
         self._chunk_ends = [0, *accumulate(map(len, lines))]
         self._chunk_start, self._chunk_first = start, first
+        # What the history records of each item (see _fresh), by the item's place.
+        if self.job_total:
+            blocking = np.where(is_job, np.frombuffer(job.blocking, dtype=np.int8)[index], 0)
+            m105 = np.where(is_job, np.frombuffer(job.m105, dtype=np.int8)[index], 1)
+        else:
+            blocking = np.zeros(len(items), dtype=np.int8)
+            m105 = np.ones(len(items), dtype=np.int8)
+        self._chunk_line_job = array("i", np.where(is_job, items, -1).astype(np.int32).tobytes())
+        self._chunk_blocking = array("b", blocking.astype(np.int8).tobytes())
+        self._chunk_m105 = array("b", m105.astype(np.int8).tobytes())
+        self._chunk_job_upto = array("i", (self.job_upto[-1] + np.cumsum(is_job))
+                                     .astype(np.int32).tobytes())
+        self._chunk_blocking_cum = [0, *accumulate(blocking.tolist())]
+        self._chunk_m105_at = np.flatnonzero(m105).tolist()
+        self._chunk_probe_at = np.flatnonzero(items == -1).tolist()
+        self._chunk_end_at = int(np.flatnonzero(items == -2)[0]) if (items == -2).any() else -1
 
     def _fresh(self, most: int) -> bytes:
         """The next lines of the plan (numbered and recorded now), as many as fit,
@@ -408,43 +424,51 @@ class Window:
             count = left
         if count <= 0:
             return b""
-        # Numbered and recorded in a row.
-        items = self._chunk_items[k:k + count]
+        # Whether the room (not the chunk's end or ``most``) ended the run: then no
+        # more fits now.
+        self._room_ended = count < left and count < most
+        # Numbered and recorded in a row: slices of what the chunk computed.
+        stop = k + count
         seq = len(self.send_number)
-        base = self.cum_bytes[-1]
-        job = self._job
-        number = self.highest_sent
-        last_job_seq = self.last_job_seq
-        for i, item in enumerate(items):
-            number += 1
-            if item >= 0:
-                blocking, m105 = job.blocking[item], job.m105[item]
-                self.line_job.append(item)
-                self.job_upto.append(self.job_upto[-1] + 1)
-                last_job_seq = seq + i
-            else:
-                blocking, m105 = 0, 1
-                self.line_job.append(-1)
-                self.job_upto.append(self.job_upto[-1])
-                if item == -2:
-                    self.end_number = number
-                    last_job_seq = seq + i
-                else:
-                    self.probes += 1
-            self.line_blocking.append(blocking)
-            self.line_m105.append(m105)
-            self.first_seq.append(seq + i)
-            if m105:
-                self.m105_numbers.append(number)
-            self.send_number.append(number)
-            self.cum_bytes.append(base + ends[k + i + 1] - ends[k])
-            self.cum_blocking.append(self.cum_blocking[-1] + blocking)
+        first = self.highest_sent + 1
+        number = first + count - 1
+        self.line_job.extend(self._chunk_line_job[k:stop])
+        self.line_blocking.extend(self._chunk_blocking[k:stop])
+        self.line_m105.extend(self._chunk_m105[k:stop])
+        self.job_upto.extend(self._chunk_job_upto[k:stop])
+        self.first_seq.extend(range(seq, seq + count))
+        self.send_number.extend(range(first, number + 1))
+        shift = self.cum_bytes[-1] - ends[k]
+        self.cum_bytes.extend([shift + e for e in ends[k + 1:stop + 1]])
+        bcum = self._chunk_blocking_cum
+        if bcum[stop] == bcum[k]:
+            self.cum_blocking.extend([self.cum_blocking[-1]] * count)
+        else:
+            bshift = self.cum_blocking[-1] - bcum[k]
+            self.cum_blocking.extend([bshift + b for b in bcum[k + 1:stop + 1]])
+        m105_at = self._chunk_m105_at
+        lo = bisect_left(m105_at, k)
+        hi = bisect_left(m105_at, stop, lo)
+        if hi > lo:
+            self.m105_numbers.extend([first - k + i for i in m105_at[lo:hi]])
+        probe_at = self._chunk_probe_at
+        lo = bisect_left(probe_at, k)
+        hi = bisect_left(probe_at, stop, lo)
+        self.probes += hi - lo
+        if k <= self._chunk_end_at < stop:
+            self.end_number = first - k + self._chunk_end_at
+        # The last send that was no probe (a job line or the end's no-op).
+        last = stop - 1
+        while hi > lo and probe_at[hi - 1] == last:
+            hi -= 1
+            last -= 1
+        if last >= k:
+            self.last_job_seq = seq + last - k
         self.highest_sent = number
         self.top_resends = 0
-        self.last_job_seq = last_job_seq
         self._plan_pos = pos + count
         self.cursor = number + 1
-        return self._chunk_buf[ends[k]:ends[k + count]]
+        return self._chunk_buf[ends[k]:ends[stop]]
 
     def _record(self, number: int, nbytes: int, sync: bool = False) -> None:
         seq = len(self.send_number)
@@ -481,6 +505,9 @@ class Window:
                 if not data:
                     break
                 left -= self.highest_sent - before
+                if self._room_ended:
+                    out.append(data)
+                    break
             out.append(data)
         if not out:
             return b""
@@ -585,6 +612,28 @@ class Window:
         else:
             self.accepted_since += 1
         self._advance(self.answered + 1)
+
+    def on_plain_oks(self, count: int) -> None:
+        """``count`` plain oks read at once: the same as :meth:`on_plain_ok` that
+        many times, in one call."""
+        to = self.answered + count
+        if count <= 0 or to > len(self.send_number):
+            for _ in range(count):
+                self.on_plain_ok()
+            return
+        if self.after_refusal:
+            self.after_refusal = False
+            self.accepted_since += count - 1
+        else:
+            self.accepted_since += count
+        self.oks_since_rewind += count
+        number = max(self.send_number[self.answered:to])
+        self.answered = to
+        last = self.cursor - 1
+        if number > last:
+            number = last
+        if number > self.confirmed_number:
+            self.confirmed_number = number
 
     def on_ok(self, line_number: int | None = None, temperatures: bool = False,
               planner_free: int | None = None, buffer_free: int | None = None) -> None:

@@ -1,0 +1,195 @@
+"""The host's wake-ups: the port in line mode (canonical) while a job streams, and
+coalesced wake-ups on a paced link (real ptys; the window's bulk paths against
+their line-at-a-time forms)."""
+
+from __future__ import annotations
+
+import random
+import termios
+import threading
+from dataclasses import replace
+
+import pytest
+
+from daemon.link.host import CANCELLED, DONE, PrintHost
+from daemon.link.settings import SerialSettings
+from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.window import Window
+
+pytestmark = pytest.mark.timeout(120)
+
+FAST = SerialSettings(baud=0, connect_timeout_s=5.0, response_timeout_s=1.0)
+PACED = SerialSettings(baud=250000, connect_timeout_s=5.0, response_timeout_s=1.0)
+
+
+def moves(n: int) -> list[str]:
+    return [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(n)]
+
+
+def job_lines(printer: VirtualPrinter) -> list[str]:
+    printer.wait_drained(timeout_s=5.0)
+    return [command for number, _, command in (e.partition(" ") for e in printer.accepted_log)
+            if number.startswith("N") and number != "N0" and command != "M105"]
+
+
+class WakeCountingHost(PrintHost):
+    """Counts the wake-ups that took bytes from the port while a job streamed."""
+
+    receives = 0
+    sleeps = 0
+    streaming = False
+
+    def _receive(self, timeout):
+        got = super()._receive(timeout)
+        if got and self.streaming:
+            self.receives += 1
+        return got
+
+    def _sleep(self, seconds):
+        self.sleeps += 1
+        return super()._sleep(seconds)
+
+    def _run(self, progress_callback):
+        self.streaming = True           # the job's lines (not the handshake before them)
+        try:
+            return super()._run(progress_callback)
+        finally:
+            self.streaming = False
+
+
+class RawHost(WakeCountingHost):
+    """The same host with the port left in raw mode (what line mode is measured against)."""
+
+    def _line_mode(self, on):
+        self._canonical = False
+
+
+def run(host_class, options: PrinterOptions, settings: SerialSettings, job, **stream):
+    printer = VirtualPrinter(options)
+    host = host_class(printer.start(), settings)
+    try:
+        host.connect()
+        before = termios.tcgetattr(host._fd)
+        result = host.stream(job, **stream)
+        after = termios.tcgetattr(host._fd)
+        return printer, host, result, before, after
+    finally:
+        host.close()
+        printer.stop()
+
+
+def test_a_reply_cut_into_bytes_wakes_the_host_once_a_line_in_line_mode():
+    job = moves(150)
+    options = PrinterOptions(time_scale=0.0, bytewise_replies=True)
+    printer, host, result, before, after = run(WakeCountingHost, options, FAST, job)
+    assert result.state == DONE, result.message
+    assert job_lines(printer) == job
+    # every line answered by an ok, a few by more (the barrier's and the probes' ok T:)
+    assert host.receives <= 1.1 * len(job)
+    assert after == before                          # the port's settings put back
+    # the same bytes in raw mode wake the host for about every byte of every ok
+    printer, raw, result, _, _ = run(RawHost, options, FAST, job)
+    assert result.state == DONE and job_lines(printer) == job
+    assert raw.receives >= 2 * len(job)
+
+
+@pytest.mark.parametrize("settings", [FAST, PACED], ids=["unpaced", "paced"])
+def test_replies_ending_in_cr_lf_stream_a_job_exactly_resends_included(settings):
+    job = moves(400)
+    options = PrinterOptions(time_scale=0.0, baud=settings.baud, line_end="\r\n", seed=3,
+                             corrupt_rate=0.03)
+    printer, host, result, before, after = run(WakeCountingHost, options, settings, job)
+    assert result.state == DONE, result.message
+    assert result.resends > 0 and job_lines(printer) == job
+    assert printer.stats.rx_bytes_lost == 0
+    assert after == before
+
+
+def test_line_mode_is_on_while_the_job_streams_and_the_port_is_put_back_after_a_cancel():
+    job = moves(4000)
+    options = PrinterOptions(time_scale=0.0, baud=115200)
+    printer = VirtualPrinter(options)
+    host = PrintHost(printer.start(), replace(PACED, baud=115200, progress_interval_s=0.05))
+    seen = []
+
+    def progress(p):
+        if p.state == "printing":
+            seen.append(termios.tcgetattr(host._fd)[3] & termios.ICANON)
+
+    try:
+        host.connect()
+        before = termios.tcgetattr(host._fd)
+        assert not before[3] & termios.ICANON
+        timer = threading.Timer(0.5, host.cancel)
+        timer.start()
+        result = host.stream(job, progress)
+        timer.join()
+        assert result.state == CANCELLED
+        assert seen and all(seen)
+        assert termios.tcgetattr(host._fd) == before
+        ran = job_lines(printer)
+        stop = ran.index("M108")                    # the safe stop ran, after the job's lines
+        assert 0 < stop < len(job) and ran[:stop] == job[:stop]
+        host.poll_temperatures(timeout_s=1.0)       # raw mode again between jobs
+    finally:
+        host.close()
+        printer.stop()
+
+
+def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns():
+    job = moves(1200)
+    options = PrinterOptions(time_scale=0.0, baud=115200, seed=11, corrupt_rate=0.01,
+                             drop_ok_rate=0.005)
+    printer, host, result, _, _ = run(WakeCountingHost, options,
+                                      replace(PACED, baud=115200), job)
+    assert result.state == DONE, result.message
+    assert job_lines(printer) == job and result.resends > 0
+    assert printer.stats.rx_bytes_lost == 0         # no wake-up wrote past the RX buffer
+    assert host.sleeps > 0.3 * len(job)             # the oks mostly slept through...
+    # ...two a wake-up, mostly (one an ok was 1.0)
+    assert host.receives + host.sleeps < 0.85 * len(job)
+
+
+def drive(window: Window, rng: random.Random, bulk: bool) -> list:
+    """Feed a window a fixed script of answers (plain oks, resends, oks T:), filling
+    after each; ``bulk``: all it allows at once and the oks in one call, else a line
+    and an ok at a time. Returns its history."""
+    steps = 0
+    while window.finish_step() != "finished" and steps < 20000:
+        steps += 1
+        if bulk:
+            window.fill()
+        else:
+            while window.fill(1):
+                pass
+        r = rng.random()
+        if r < 0.03 and window.highest_sent > 3:
+            window.on_resend(rng.randint(max(2, window.highest_sent - 3), window.highest_sent))
+        elif r < 0.06:
+            window.on_ok(temperatures=True)
+        else:
+            count = rng.randint(1, 3)
+            if bulk:
+                window.on_plain_oks(count)
+            else:
+                for _ in range(count):
+                    window.on_plain_ok()
+        if window.unanswered == 0 and window.finish_step() == "sync-due":
+            window.sync()
+            window.on_ok(temperatures=True)
+    names = ("line_job", "line_blocking", "line_m105", "first_seq", "job_upto", "m105_numbers",
+             "send_number", "cum_bytes", "cum_blocking", "sync_seqs")
+    return [list(getattr(window, name)) for name in names] + [
+        window.answered, window.confirmed, window.probes, window.end_number,
+        window.last_job_seq, window.oks_since_rewind, window.accepted_since,
+        [window.lines[n] for n in range(len(window.lines))]]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_windows_bulk_fill_and_oks_record_what_a_line_at_a_time_does(seed):
+    rng = random.Random(seed)
+    job = [rng.choice(["G28", "M109 S210", "M105", "G4 P1"]) if rng.random() < 0.05 else
+           f"G1 X{rng.uniform(0, 200):.3f} E0.0{rng.randint(0, 999)}" for _ in range(1500)]
+    slow = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=False)
+    fast = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=True)
+    assert fast == slow
