@@ -71,6 +71,7 @@ hands it every reply; its docstring says how):
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import os
@@ -79,6 +80,7 @@ import stat
 import termios
 import threading
 import time
+from array import array
 from bisect import bisect_left
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Mapping
@@ -237,6 +239,7 @@ class PrintHost:
         self._batch_k = 0               # the oks a coalesced wake-up waits for
         self._termios: list | None = None    # the port's termios before line mode
         self._canonical = False
+        self._inq = array("i", [0])         # FIONREAD's answer
         self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
@@ -389,6 +392,8 @@ class PrintHost:
                 os.read(self._wake_r, 512)
         if not readable:
             return False
+        if self._canonical and self._receive_now():
+            return True
         try:
             data = os.read(fd, 4096)
         except BlockingIOError:
@@ -398,30 +403,37 @@ class PrintHost:
         if not data:
             raise PortClosed("the device reports data but returned none (disconnected)")
         self._rxbuf += data
-        if self._canonical:
-            self._receive_now()
         return True
 
     def _receive_now(self) -> bool:
-        """Take whatever has come, without waiting (in line mode a read takes one
-        line: read until there is none); False for nothing."""
+        """Take whatever has come, without waiting; False for nothing. In line mode
+        a read takes one line: the port says (``FIONREAD``) how many bytes of
+        whole lines it holds, and they are read line by line."""
         fd = self._fd
-        buf = self._rxbuf
-        got = False
         try:
-            while True:
+            if not self._canonical:
+                data = os.read(fd, 4096)
+                if not data:
+                    return False
+                self._rxbuf += data
+                return True
+            inq = self._inq
+            fcntl.ioctl(fd, termios.FIONREAD, inq, True)
+            left = inq[0]
+            if left <= 0:
+                return False
+            buf = self._rxbuf
+            while left > 0:
                 data = os.read(fd, 4096)
                 if not data:
                     break
                 buf += data
-                got = True
-                if not self._canonical:
-                    break
+                left -= len(data)
+            return True
         except BlockingIOError:
-            pass
+            return False
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
-        return got
 
     def _read_line(self, deadline: float | None) -> str | None:
         """The next line, or None at the deadline or when woken by a control call."""

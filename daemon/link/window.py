@@ -398,6 +398,7 @@ class Window:
         self._chunk_blocking_cum = [0, *accumulate(blocking.tolist())]
         self._chunk_m105_at = np.flatnonzero(m105).tolist()
         self._chunk_probe_at = np.flatnonzero(items == -1).tolist()
+        self._chunk_m105_i = self._chunk_probe_i = 0    # the first at or after _fresh's k
         self._chunk_end_at = int(np.flatnonzero(items == -2)[0]) if (items == -2).any() else -1
 
     def _fresh(self, most: int) -> bytes:
@@ -408,16 +409,26 @@ class Window:
             return b""
         k = pos - self._chunk_start
         ends = self._chunk_ends
-        if k >= len(ends) - 1 or self._chunk_first + k != self.highest_sent + 1:
+        first = self.highest_sent + 1
+        if k >= len(ends) - 1 or self._chunk_first + k != first:
             self._format_chunk()
             k = 0
             ends = self._chunk_ends
         left = len(ends) - 1 - k
+        send_number = self.send_number
+        seq = len(send_number)
+        cum_bytes = self.cum_bytes
         if self.ping_pong:
             count = 1 if self._fits(ends[k + 1] - ends[k]) else 0
         else:
-            room, empty = self._room()
-            count = bisect_right(ends, ends[k] + room, k, min(len(ends), k + most + 1)) - 1 - k
+            start = self.answered if self.answered > self.read else self.read
+            if start >= seq:
+                room, empty = self.limit, True
+            else:
+                room, empty = self.limit - (cum_bytes[-1] - cum_bytes[start]), False
+            hi = k + most + 1
+            count = bisect_right(ends, ends[k] + room, k, hi if hi < len(ends) else len(ends)) \
+                - 1 - k
             if count <= 0 and empty:
                 count = 1
         if count > left:
@@ -429,41 +440,41 @@ class Window:
         self._room_ended = count < left and count < most
         # Numbered and recorded in a row: slices of what the chunk computed.
         stop = k + count
-        seq = len(self.send_number)
-        first = self.highest_sent + 1
         number = first + count - 1
         self.line_job.extend(self._chunk_line_job[k:stop])
         self.line_blocking.extend(self._chunk_blocking[k:stop])
         self.line_m105.extend(self._chunk_m105[k:stop])
         self.job_upto.extend(self._chunk_job_upto[k:stop])
         self.first_seq.extend(range(seq, seq + count))
-        self.send_number.extend(range(first, number + 1))
-        shift = self.cum_bytes[-1] - ends[k]
-        self.cum_bytes.extend([shift + e for e in ends[k + 1:stop + 1]])
+        send_number.extend(range(first, number + 1))
+        shift = cum_bytes[-1] - ends[k]
+        cum_bytes.extend([shift + e for e in ends[k + 1:stop + 1]])
         bcum = self._chunk_blocking_cum
+        cum_blocking = self.cum_blocking
         if bcum[stop] == bcum[k]:
-            self.cum_blocking.extend([self.cum_blocking[-1]] * count)
+            cum_blocking.extend([cum_blocking[-1]] * count)
         else:
-            bshift = self.cum_blocking[-1] - bcum[k]
-            self.cum_blocking.extend([bshift + b for b in bcum[k + 1:stop + 1]])
-        m105_at = self._chunk_m105_at
-        lo = bisect_left(m105_at, k)
-        hi = bisect_left(m105_at, stop, lo)
-        if hi > lo:
-            self.m105_numbers.extend([first - k + i for i in m105_at[lo:hi]])
-        probe_at = self._chunk_probe_at
-        lo = bisect_left(probe_at, k)
-        hi = bisect_left(probe_at, stop, lo)
-        self.probes += hi - lo
-        if k <= self._chunk_end_at < stop:
-            self.end_number = first - k + self._chunk_end_at
-        # The last send that was no probe (a job line or the end's no-op).
-        last = stop - 1
-        while hi > lo and probe_at[hi - 1] == last:
-            hi -= 1
+            bshift = cum_blocking[-1] - bcum[k]
+            cum_blocking.extend([bshift + b for b in bcum[k + 1:stop + 1]])
+        # The chunk's M105 lines and probes at or after k (k only grows in a chunk).
+        m105_at, i = self._chunk_m105_at, self._chunk_m105_i
+        while i < len(m105_at) and m105_at[i] < stop:
+            self.m105_numbers.append(first - k + m105_at[i])
+            i += 1
+        self._chunk_m105_i = i
+        probe_at, i = self._chunk_probe_at, self._chunk_probe_i
+        last = stop - 1                 # the last send that was no probe
+        while i < len(probe_at) and probe_at[i] < stop:
+            self.probes += 1
+            i += 1
+        self._chunk_probe_i = i
+        while i > 0 and probe_at[i - 1] == last and last >= k:
+            i -= 1
             last -= 1
         if last >= k:
             self.last_job_seq = seq + last - k
+        if k <= self._chunk_end_at < stop:
+            self.end_number = first - k + self._chunk_end_at
         self.highest_sent = number
         self.top_resends = 0
         self._plan_pos = pos + count
@@ -488,7 +499,19 @@ class Window:
         (b"" for none): the cursor's line onwards, lines sent before again after a
         rewind, then new lines numbered as they go (from the chunk formatted ahead,
         a run of them in one slice)."""
-        out = []
+        if self.cursor > self.highest_sent:
+            # Nothing to send again (the usual case): fresh lines in one slice.
+            data = self._fresh(most_lines)
+            if not data or self._room_ended or self._plan_pos >= self._plan_len:
+                if data:
+                    unanswered = self.cum_bytes[-1] - self.cum_bytes[self.answered]
+                    if unanswered > self.most_unanswered_bytes:
+                        self.most_unanswered_bytes = unanswered
+                return data
+            most_lines -= data.count(b"\n")
+            out = [data]
+        else:
+            out = []
         left = most_lines
         while left > 0:
             number = self.cursor
