@@ -193,3 +193,31 @@ def test_the_windows_bulk_fill_and_oks_record_what_a_line_at_a_time_does(seed):
     slow = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=False)
     fast = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=True)
     assert fast == slow
+
+
+def test_line_mode_passes_every_byte_a_terminal_would_act_on_and_waits_for_whole_lines():
+    import os
+    import tty
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    host = PrintHost(os.ttyname(slave), FAST)
+    try:
+        host._open()
+        before = termios.tcgetattr(host._fd)
+        host._line_mode(True)
+        assert host._canonical
+        # DEL (VERASE), ^U (VKILL), ^W (VWERASE), ^D (VEOF), ^C (VINTR), ^Z (VSUSP),
+        # ^S/^Q (VSTOP/VSTART), ^V (VLNEXT), ^R (VREPRINT), NUL, CR: all plain bytes here
+        line = b"echo:a\x7fb\x15c\x17d\x04e\x03f\x1ag\x13h\x11i\x16j\x12k\x00l\r\n"
+        for i in range(len(line) - 1):
+            os.write(master, line[i:i + 1])
+        assert not host._receive(0.05)              # no whole line yet: nothing to wake for
+        os.write(master, b"\n" + b"ok\n" + b"ok 12\r\n")
+        assert host._receive(1.0)
+        assert bytes(host._rxbuf) == line + b"ok\n" + b"ok 12\r\n"   # every line, one wake-up
+        host._line_mode(False)
+        assert termios.tcgetattr(host._fd) == before
+    finally:
+        host.close()
+        os.close(master)
+        os.close(slave)

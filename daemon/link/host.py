@@ -50,9 +50,14 @@ hands it every reply; its docstring says how):
 - The port is read and written through its descriptor (pyserial opens and
   configures it): one ``write`` for every line the window allows at once (a
   run of lines formatted ahead is one slice of one buffer), one ``read`` for
-  every answer that came (nothing but plain oks: counted, not parsed). On a
-  paced link whose lines leave enough wire behind two oks, the port's
-  ``VMIN`` makes one wake-up take two oks (:meth:`PrintHost._batch_wait`).
+  every answer that came (nothing but plain oks: counted, not parsed). While a
+  job streams the port is in line mode (:meth:`PrintHost._line_mode`:
+  canonical, every special character disabled, restored after), so a wait on
+  the port ends only once a whole line has come. On a paced link the host
+  sleeps through the oks of the oldest lines in flight while the lines behind
+  them keep the wire busy, by a model of the wire (when each write's last byte
+  leaves at the baud), and takes them all in one wake-up
+  (:meth:`PrintHost._batch_due`).
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
@@ -235,6 +240,7 @@ class PrintHost:
         self._wire_free_t = 0.0
         self._wire_cum: list[int] = []
         self._wire_t: list[float] = []
+        self._wire_base = 0
         self._late_s = 0.0              # how late the printer's oks have been lately
         self._batch_k = 0               # the oks a coalesced wake-up waits for
         self._termios: list | None = None    # the port's termios before line mode
@@ -692,10 +698,11 @@ class PrintHost:
                     # Sleep through the oks (a control call still wakes it), then
                     # take what came; none: the next turn waits for the port.
                     self._sleep(due - time.monotonic())
+                    over_s = time.monotonic() - due
                     if not self._receive_now():
-                        self._ok_late(True)
+                        self._ok_late(True, over_s)
                         continue
-                    self._ok_late(buf.count(b"\n") < self._batch_k)
+                    self._ok_late(buf.count(b"\n") < self._batch_k, over_s)
                 else:
                     timeout = None if deadline is None else \
                         max(0.0, deadline - time.monotonic())
@@ -734,6 +741,7 @@ class PrintHost:
         self._wire_cum.clear()
         self._wire_t.clear()
         self._wire_free_t = 0.0
+        self._wire_base = 0             # the window's byte count before the writes kept
         self._late_s = 0.0
         self._batch_k = 0
         if self.mode != "window" or not self.baud or not self._paced():
@@ -743,9 +751,11 @@ class PrintHost:
         return True
 
     def _note_wire(self, nbytes: int, now: float) -> None:
-        """A write of ``nbytes`` during a paced job: when its last byte leaves (the
-        wire takes bytes in order at the baud; on a real port the kernel's output
-        queue, ``TIOCOUTQ``, says what is still ahead of them)."""
+        """A write of ``nbytes`` at ``now`` during a paced job: when its last byte
+        leaves (the wire takes bytes in order at the baud, from when it is free).
+        The model can only be early, never late (a wire is never faster than its
+        baud): a wake-up it times finds the oks not yet come at worst, and the
+        next wait is on the port."""
         free = self._wire_free_t
         if now > free:
             free = now
@@ -753,16 +763,17 @@ class PrintHost:
         cum = self._wire_cum
         if len(cum) > 64:
             # only the writes that hold lines still in flight are looked up
+            self._wire_base = cum[31]
             del cum[:32], self._wire_t[:32]
         cum.append(self._window.cum_bytes[-1])
         self._wire_t.append(self._wire_free_t)
 
     def _wire_done_at(self, end_bytes: int) -> float | None:
         """When the byte that ends at the window's count ``end_bytes`` has left (None:
-        written before the model's memory)."""
+        not written yet, or before the writes the model keeps)."""
         cum = self._wire_cum
         i = bisect_left(cum, end_bytes)
-        if i >= len(cum) or (i == 0 and cum[0] != end_bytes and len(cum) > 64):
+        if i >= len(cum) or end_bytes <= self._wire_base:
             return None
         return self._wire_t[i] - (cum[i] - end_bytes) * self._seconds_per_byte
 
@@ -808,15 +819,17 @@ class PrintHost:
         late = min(max(late, 0.0), BATCH_MAX_LATE_S)
         self._late_s += 0.25 * (late - self._late_s)
 
-    def _ok_late(self, late: bool) -> None:
-        """After a coalesced wake-up: were the oks it waited for late (fewer came)?
-        A printer that answers late (a busy machine, a slow firmware) makes the
-        wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept busy behind
-        it as much longer; oks on time shorten it again."""
+    def _ok_late(self, late: bool, over_s: float) -> None:
+        """After a coalesced wake-up: were the oks it waited for late (fewer came),
+        and how late did the host itself wake (``over_s``, a busy machine)? Either
+        makes the wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept
+        busy behind it as much longer (at worst too long to coalesce: a wake-up
+        an ok, as without); wake-ups on time shorten it again."""
         if late:
             self._late_s = min(2.0 * self._late_s + 0.0002, BATCH_MAX_LATE_S)
         else:
-            self._late_s *= 0.95
+            over_s = min(max(over_s, 0.0), BATCH_MAX_LATE_S)
+            self._late_s += 0.1 * (over_s - self._late_s)
 
     def _sleep(self, seconds: float) -> None:
         """Sleep, woken early by a control call only (not by the port)."""
