@@ -21,13 +21,16 @@ Figures printed, each with the load average (``os.getloadavg``) before and after
   ``PrintHost.stream`` (reading the file, numbering, the window, the port) / lines,
   against the anchor: a naive pyserial ping-pong loop (``write(line)``,
   ``readline()`` until ``ok``) streaming the same lines to the same printer, and
-  the ratio.
+  the ratio;
+- wake-ups per line = the streaming process's voluntary context switches
+  (``getrusage``: each wait that slept) over the same span / lines.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -86,19 +89,26 @@ class Printer:
         self.proc.wait(10)
 
 
-def run_host(gcode: Path, baud: int, mode: str) -> tuple[object, float]:
+def wakeups() -> int:
+    """This process's voluntary context switches so far: each wait that slept and woke."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_nvcsw
+
+
+def run_host(gcode: Path, baud: int, mode: str) -> tuple[object, float, int]:
     with Printer(baud) as printer:
         host = PrintHost(printer.port, replace(SerialSettings(), baud=baud, mode=mode))
         host.connect()
+        woke = wakeups()
         cpu = time.process_time()
         result = host.stream(gcode)
         cpu = time.process_time() - cpu
+        woke = wakeups() - woke
         host.close()
     assert result.state == "done", result.message
-    return result, cpu
+    return result, cpu, woke
 
 
-def run_naive(commands: list[str], baud: int) -> tuple[float, float, int]:
+def run_naive(commands: list[str], baud: int) -> tuple[float, float, int, int]:
     """The anchor: the obvious pyserial loop (no resend handling at all)."""
     with Printer(baud) as printer:
         ser = serial.Serial(printer.port, baud, timeout=5)
@@ -107,6 +117,7 @@ def run_naive(commands: list[str], baud: int) -> tuple[float, float, int]:
         while time.monotonic() < deadline and not ser.readline().startswith(b"ok"):
             pass
         sent = 0
+        woke = wakeups()
         cpu, wall = time.process_time(), time.monotonic()
         for number, command in enumerate(commands, 1):
             data = (protocol.format_line(number, command) + "\n").encode()
@@ -119,8 +130,9 @@ def run_naive(commands: list[str], baud: int) -> tuple[float, float, int]:
                 if line.startswith(b"ok"):
                     break
         cpu, wall = time.process_time() - cpu, time.monotonic() - wall
+        woke = wakeups() - woke
         ser.close()
-    return cpu, wall, sent
+    return cpu, wall, sent, woke
 
 
 def configuration(gcode: Path, commands: list[str], baud: int, busy: int) -> float:
@@ -133,20 +145,20 @@ def configuration(gcode: Path, commands: list[str], baud: int, busy: int) -> flo
         results = {}
         for mode in ("window", "ping-pong"):
             before = load()
-            result, cpu = run_host(gcode, baud, mode)
+            result, cpu, woke = run_host(gcode, baud, mode)
             results[mode] = (result, cpu)
             wire_s = result.bytes * 10 / baud
             print(f"{mode:9s}: {result.lines} lines, {result.bytes} B in {result.seconds:.2f} s; "
                   f"wire time of those bytes (anchor) {wire_s:.2f} s; link utilization "
                   f"{100 * result.link_utilization:.1f} %; {result.lines_per_s:.0f} lines/s; "
                   f"host CPU {1e6 * cpu / result.lines:.1f} us/line; "
-                  f"{before} -> {load()}")
+                  f"{woke / result.lines:.2f} wake-ups/line; {before} -> {load()}")
         before = load()
-        naive_cpu, naive_wall, naive_bytes = run_naive(commands, baud)
+        naive_cpu, naive_wall, naive_bytes, naive_woke = run_naive(commands, baud)
         naive_util = naive_bytes * 10 / baud / naive_wall
         print(f"anchor   : naive pyserial readline ping-pong: {naive_wall:.2f} s, link "
               f"{100 * naive_util:.1f} %, host CPU {1e6 * naive_cpu / len(commands):.1f} "
-              f"us/line; {before} -> {load()}")
+              f"us/line; {naive_woke / len(commands):.2f} wake-ups/line; {before} -> {load()}")
         for mode, (result, cpu) in results.items():
             print(f"ratio    : {mode} host CPU per line / naive = "
                   f"{cpu / result.lines / (naive_cpu / len(commands)):.2f}; "
