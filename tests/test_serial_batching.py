@@ -1,5 +1,5 @@
 """The host's bulk paths: the job held in one buffer, lines formatted in chunks and
-written in runs, and batched wake-ups on a paced link (real ptys where it is on the wire)."""
+written in runs, and coalesced wake-ups on a paced link (real ptys where it is on the wire)."""
 
 from __future__ import annotations
 
@@ -168,13 +168,13 @@ def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_
     try:
         info = host.connect()
         assert info.firmware.get("UART_BAUD") == "115200"
-        vmin = termios.tcgetattr(host._fd)[6][termios.VMIN]
+        before = termios.tcgetattr(host._fd)
         result = host.stream(job)
         assert result.state == DONE, result.message
         assert job_lines(printer) == job and result.resends > 0
         assert printer.stats.rx_bytes_lost == 0                 # no batch overran the RX buffer
         assert host.writes < 0.8 * len(job)                     # two oks a wake-up, mostly
-        assert termios.tcgetattr(host._fd)[6][termios.VMIN] == vmin
+        assert termios.tcgetattr(host._fd) == before            # line mode undone
         host.poll_temperatures(timeout_s=1.0)                   # a lone ok ends a wait again
     finally:
         host.close()
