@@ -150,6 +150,7 @@ serial:
   autoreport_interval_s: 2   # M155 temperature autoreport when offered; 0 = off
   progress_interval_s: 0.25   # progress callback period
   sync_probe_lines: 50   # window mode without ADVANCED_OK: an M105 probe every N lines re-synchronises the count of oks after one was lost; 0 = off
+  line_mode: false   # while a job streams, the port in canonical mode: a wait ends only once a whole line has come (for an adapter that hands a line over in pieces)
 
 daemon:
   inbox: "inbox"   # watched folder; one subfolder per printer, files at the top are served by the first idle printer

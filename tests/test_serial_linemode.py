@@ -1,5 +1,5 @@
-"""The host's wake-ups: the port in line mode (canonical) while a job streams, and
-coalesced wake-ups on a paced link (real ptys; the window's bulk paths against
+"""The host's wake-ups: the port in line mode (canonical, ``serial.line_mode``) while a
+job streams, and coalesced wake-ups on a paced link (real ptys; the window's bulk paths against
 their line-at-a-time forms)."""
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ pytestmark = pytest.mark.timeout(120)
 
 FAST = SerialSettings(baud=0, connect_timeout_s=5.0, response_timeout_s=1.0)
 PACED = SerialSettings(baud=250000, connect_timeout_s=5.0, response_timeout_s=1.0)
+LINES = replace(FAST, line_mode=True)
+PACED_LINES = replace(PACED, line_mode=True)
 
 
 def moves(n: int) -> list[str]:
@@ -57,13 +59,6 @@ class WakeCountingHost(PrintHost):
             self.streaming = False
 
 
-class RawHost(WakeCountingHost):
-    """The same host with the port left in raw mode (what line mode is measured against)."""
-
-    def _line_mode(self, on):
-        self._canonical = False
-
-
 def run(host_class, options: PrinterOptions, settings: SerialSettings, job, **stream):
     printer = VirtualPrinter(options)
     host = host_class(printer.start(), settings)
@@ -81,19 +76,20 @@ def run(host_class, options: PrinterOptions, settings: SerialSettings, job, **st
 def test_a_reply_cut_into_bytes_wakes_the_host_once_a_line_in_line_mode():
     job = moves(150)
     options = PrinterOptions(time_scale=0.0, bytewise_replies=True)
-    printer, host, result, before, after = run(WakeCountingHost, options, FAST, job)
+    printer, host, result, before, after = run(WakeCountingHost, options, LINES, job)
     assert result.state == DONE, result.message
     assert job_lines(printer) == job
     # every line answered by an ok, a few by more (the barrier's and the probes' ok T:)
     assert host.receives <= 1.1 * len(job)
     assert after == before                          # the port's settings put back
-    # the same bytes in raw mode wake the host for about every byte of every ok
-    printer, raw, result, _, _ = run(RawHost, options, FAST, job)
+    # the same bytes in raw mode (the default) wake the host for about every byte of every ok
+    printer, raw, result, _, _ = run(WakeCountingHost, options, FAST, job)
     assert result.state == DONE and job_lines(printer) == job
     assert raw.receives >= 2 * len(job)
 
 
-@pytest.mark.parametrize("settings", [FAST, PACED], ids=["unpaced", "paced"])
+@pytest.mark.parametrize("settings", [FAST, LINES, PACED, PACED_LINES],
+                         ids=["unpaced", "unpaced-line-mode", "paced", "paced-line-mode"])
 def test_replies_ending_in_cr_lf_stream_a_job_exactly_resends_included(settings):
     job = moves(400)
     options = PrinterOptions(time_scale=0.0, baud=settings.baud, line_end="\r\n", seed=3,
@@ -106,10 +102,12 @@ def test_replies_ending_in_cr_lf_stream_a_job_exactly_resends_included(settings)
 
 
 def test_line_mode_is_on_while_the_job_streams_and_the_port_is_put_back_after_a_cancel():
+    """With ``serial.line_mode`` (off by default)."""
     job = moves(4000)
     options = PrinterOptions(time_scale=0.0, baud=115200)
     printer = VirtualPrinter(options)
-    host = PrintHost(printer.start(), replace(PACED, baud=115200, progress_interval_s=0.05))
+    host = PrintHost(printer.start(), replace(PACED_LINES, baud=115200,
+                                              progress_interval_s=0.05))
     seen = []
 
     def progress(p):
@@ -142,6 +140,7 @@ def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns():
                              drop_ok_rate=0.005)
     printer, host, result, _, _ = run(WakeCountingHost, options,
                                       replace(PACED, baud=115200), job)
+    assert not host._canonical                      # raw mode unless asked
     assert result.state == DONE, result.message
     assert job_lines(printer) == job and result.resends > 0
     assert printer.stats.rx_bytes_lost == 0         # no wake-up wrote past the RX buffer

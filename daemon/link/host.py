@@ -50,10 +50,11 @@ hands it every reply; its docstring says how):
 - The port is read and written through its descriptor (pyserial opens and
   configures it): one ``write`` for every line the window allows at once (a
   run of lines formatted ahead is one slice of one buffer), one ``read`` for
-  every answer that came (nothing but plain oks: counted, not parsed). While a
-  job streams the port is in line mode (:meth:`PrintHost._line_mode`:
-  canonical, every special character disabled, restored after), so a wait on
-  the port ends only once a whole line has come. On a paced link the host
+  every answer that came (nothing but plain oks: counted, not parsed). With
+  ``serial.line_mode`` the port is in line mode while a job streams
+  (:meth:`PrintHost._line_mode`: canonical, every special character disabled,
+  restored after), so a wait on the port ends only once a whole line has
+  come. On a paced link the host
   sleeps through the oks of the oldest lines in flight while the lines behind
   them keep the wire busy, by a model of the wire (when each write's last byte
   leaves at the baud), and takes them all in one wake-up
@@ -611,7 +612,8 @@ class PrintHost:
         (:meth:`_batch_due`)."""
         w, silence = self._window, self._silence
         batching = self._start_batching()      # on a paced link (_batch_due)
-        self._line_mode(True)
+        if self.settings.line_mode:
+            self._line_mode(True)
         try:
             self._stream_loop(w, silence, progress_callback, batching)
         finally:
@@ -619,12 +621,13 @@ class PrintHost:
             self._line_mode(False)
 
     def _line_mode(self, on: bool) -> None:
-        """While a job streams, the port's line discipline assembles the printer's
-        lines (canonical mode: ``ICANON``, every special character disabled, no
-        echo, no signals, no CR/NL translation either way), so a wait on the port
-        ends once a whole line has come, however its bytes were cut up on the way
-        (a UART's bytes, USB packets), and a read takes one line. ``on=False``
-        puts back the port's settings as they were. Not a terminal: nothing."""
+        """With ``serial.line_mode``, while a job streams, the port's line
+        discipline assembles the printer's lines (canonical mode: ``ICANON``,
+        every special character disabled, no echo, no signals, no CR/NL
+        translation either way), so a wait on the port ends once a whole line has
+        come, however its bytes were cut up on the way (a UART's bytes, USB
+        packets), and a read takes one line. ``on=False`` puts back the port's
+        settings as they were. Not a terminal: nothing."""
         if on:
             self._canonical = False
             try:

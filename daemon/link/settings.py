@@ -35,3 +35,6 @@ class SerialSettings:
     sync_probe_lines: int = setting(
         50, min=0, doc="window mode without ADVANCED_OK: an M105 probe every N lines "
                        "re-synchronises the count of oks after one was lost; 0 = off")
+    line_mode: bool = setting(
+        False, doc="while a job streams, the port in canonical mode: a wait ends only once a "
+                   "whole line has come (for an adapter that hands a line over in pieces)")
