@@ -160,14 +160,17 @@ class CountingHost(PrintHost):
 
 
 def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found():
-    # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer
-    job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(700)]
-    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=115200, seed=5,
+    # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer;
+    # at 38400 a line is 10 ms of wire, more than a late printer or host can take
+    # from the wait behind two oks (BATCH_MAX_LATE_S), so they are coalesced on a
+    # loaded machine too
+    job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(300)]
+    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=38400, seed=5,
                                             corrupt_rate=0.02))
-    host = CountingHost(printer.start(), replace(PACED, mode="window"))
+    host = CountingHost(printer.start(), replace(PACED, baud=38400, mode="window"))
     try:
         info = host.connect()
-        assert info.firmware.get("UART_BAUD") == "115200"
+        assert info.firmware.get("UART_BAUD") == "38400"
         before = termios.tcgetattr(host._fd)
         result = host.stream(job)
         assert result.state == DONE, result.message
