@@ -116,7 +116,7 @@ log = logging.getLogger("slicerd.link")
 # the oldest lines in flight while the lines behind them keep the wire busy this long,
 # and wake this long after the last of those oks is due (its line's last byte on the
 # wire, the ok's own bytes back).
-BATCH_SLACK_S = 0.001
+BATCH_SLACK_S = 0.002
 BATCH_MARGIN_S = 0.0003
 BATCH_MAX_LATE_S = 0.005
 # The special characters a terminal in canonical mode acts on: all disabled in line mode.
