@@ -1,5 +1,5 @@
 """The host's bulk paths: the job held in one buffer, lines formatted in chunks and
-written in runs, and batched wake-ups on a paced link (real ptys where it is on the wire)."""
+written in runs, and coalesced wake-ups on a paced link (real ptys where it is on the wire)."""
 
 from __future__ import annotations
 
@@ -154,27 +154,30 @@ def job_lines(printer: VirtualPrinter) -> list[str]:
 class CountingHost(PrintHost):
     writes = 0
 
-    def _write_bytes(self, data: bytes) -> int:
+    def _write_bytes(self, data: bytes, **kwargs) -> int:
         self.writes += 1
-        return super()._write_bytes(data)
+        return super()._write_bytes(data, **kwargs)
 
 
 def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found():
-    # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer
-    job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(700)]
-    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=115200, seed=5,
+    # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer;
+    # at 38400 a line is 10 ms of wire, more than a late printer or host can take
+    # from the wait behind two oks (BATCH_MAX_LATE_S), so they are coalesced on a
+    # loaded machine too
+    job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(300)]
+    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=38400, seed=5,
                                             corrupt_rate=0.02))
-    host = CountingHost(printer.start(), replace(PACED, mode="window"))
+    host = CountingHost(printer.start(), replace(PACED, baud=38400, mode="window"))
     try:
         info = host.connect()
-        assert info.firmware.get("UART_BAUD") == "115200"
-        vmin = termios.tcgetattr(host._fd)[6][termios.VMIN]
+        assert info.firmware.get("UART_BAUD") == "38400"
+        before = termios.tcgetattr(host._fd)
         result = host.stream(job)
         assert result.state == DONE, result.message
         assert job_lines(printer) == job and result.resends > 0
         assert printer.stats.rx_bytes_lost == 0                 # no batch overran the RX buffer
         assert host.writes < 0.8 * len(job)                     # two oks a wake-up, mostly
-        assert termios.tcgetattr(host._fd)[6][termios.VMIN] == vmin
+        assert termios.tcgetattr(host._fd) == before            # line mode undone
         host.poll_temperatures(timeout_s=1.0)                   # a lone ok ends a wait again
     finally:
         host.close()

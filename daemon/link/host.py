@@ -50,9 +50,15 @@ hands it every reply; its docstring says how):
 - The port is read and written through its descriptor (pyserial opens and
   configures it): one ``write`` for every line the window allows at once (a
   run of lines formatted ahead is one slice of one buffer), one ``read`` for
-  every answer that came (nothing but plain oks: counted, not parsed). On a
-  paced link whose lines leave enough wire behind two oks, the port's
-  ``VMIN`` makes one wake-up take two oks (:meth:`PrintHost._batch_wait`).
+  every answer that came (nothing but plain oks: counted, not parsed). With
+  ``serial.line_mode`` the port is in line mode while a job streams
+  (:meth:`PrintHost._line_mode`: canonical, every special character disabled,
+  restored after), so a wait on the port ends only once a whole line has
+  come. On a paced link the host
+  sleeps through the oks of the oldest lines in flight while the lines behind
+  them keep the wire busy, by a model of the wire (when each write's last byte
+  leaves at the baud), and takes them all in one wake-up
+  (:meth:`PrintHost._batch_due`).
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
@@ -71,6 +77,7 @@ hands it every reply; its docstring says how):
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import os
@@ -79,6 +86,8 @@ import stat
 import termios
 import threading
 import time
+from array import array
+from bisect import bisect_left
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Mapping
 
@@ -103,10 +112,17 @@ log = logging.getLogger("slicerd.link")
 
 
 
-# Batched wake-ups on a paced link (PrintHost._batch_wait): wait for two oks when the
-# lines left in flight behind them keep the wire busy this long; the wait's margin.
+# Coalesced wake-ups on a paced link (PrintHost._batch_due): sleep through the oks of
+# the oldest lines in flight while the lines behind them keep the wire busy this long,
+# and wake this long after the last of those oks is due (its line's last byte on the
+# wire, the ok's own bytes back).
 BATCH_SLACK_S = 0.002
-BATCH_MARGIN_S = 0.002
+BATCH_MARGIN_S = 0.0003
+BATCH_MAX_LATE_S = 0.005
+# The special characters a terminal in canonical mode acts on: all disabled in line mode.
+_SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
+                  "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
+_OK_BYTES = 3                       # "ok\n"
 
 
 class PortClosed(Exception):
@@ -219,8 +235,18 @@ class PrintHost:
         self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
         self._seconds_per_byte = 0.0    # of the wire, on a paced link
-        self._wake_bytes = self._vmin = 1   # the port's VMIN while a job streams, and before
-        self._termios: list | None = None
+        # The wire model while a job streams on a paced link: after each write, the
+        # window's byte count and when its last byte leaves (monotonic).
+        self._wire_on = False
+        self._wire_free_t = 0.0
+        self._wire_cum: list[int] = []
+        self._wire_t: list[float] = []
+        self._wire_base = 0
+        self._late_s = 0.0              # how late the printer's oks have been lately
+        self._batch_k = 0               # the oks a coalesced wake-up waits for
+        self._termios: list | None = None    # the port's termios before line mode
+        self._canonical = False
+        self._inq = array("i", [0])         # FIONREAD's answer
         self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
@@ -323,13 +349,27 @@ class PrintHost:
         """One line (the newline added); the bytes written."""
         return self._write_bytes((text + "\n").encode("ascii"))
 
-    def _write_bytes(self, data: bytes) -> int:
+    def _write_bytes(self, data: bytes, *, wire_noted: bool = False) -> int:
         """All of ``data`` in as few ``write`` calls as the port takes (one, unless
-        the port's buffer is full)."""
+        the port's buffer is full). ``wire_noted``: the wire model has it already."""
         if self._ser is None:
             raise PortClosed("port is closed")
+        if self._wire_on and not wire_noted:
+            self._note_wire(len(data), time.monotonic())
+        try:
+            written = os.write(self._fd, data)
+        except BlockingIOError:
+            written = 0
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if written < len(data):
+            self._write_rest(memoryview(data)[written:])
+        self._bytes_written += len(data)
+        return len(data)
+
+    def _write_rest(self, view: memoryview) -> None:
+        """The rest of a write the port did not take at once: wait for room."""
         fd = self._fd
-        view = memoryview(data)
         try:
             while view:
                 try:
@@ -338,15 +378,12 @@ class PrintHost:
                     select.select([], [fd], [], 1.0)
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
-        self._bytes_written += len(data)
-        return len(data)
 
-    def _receive(self, timeout: float | None, *, take_any: bool = False) -> bool:
+    def _receive(self, timeout: float | None) -> bool:
         """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
         receive buffer; False when the wait ended without any (the deadline, or a
-        control call woke it). The wait ends when the port has as many bytes as
-        its ``VMIN`` asks (one, unless :meth:`_batch_wait` batches wake-ups);
-        ``take_any``: at the end of the wait, take whatever has come, fewer too."""
+        control call woke it). In line mode (:meth:`_line_mode`) the port is
+        readable once a whole line has come, and every line that has is taken."""
         if self._ser is None:
             raise PortClosed("port is closed")
         fd = self._fd
@@ -360,8 +397,10 @@ class PrintHost:
                 readable = True
             else:
                 os.read(self._wake_r, 512)
-        if not readable and not take_any:
+        if not readable:
             return False
+        if self._canonical and self._receive_now():
+            return True
         try:
             data = os.read(fd, 4096)
         except BlockingIOError:
@@ -369,11 +408,39 @@ class PrintHost:
         except OSError as exc:
             raise PortClosed(str(exc)) from None
         if not data:
-            if not readable:
-                return False
             raise PortClosed("the device reports data but returned none (disconnected)")
         self._rxbuf += data
         return True
+
+    def _receive_now(self) -> bool:
+        """Take whatever has come, without waiting; False for nothing. In line mode
+        a read takes one line: the port says (``FIONREAD``) how many bytes of
+        whole lines it holds, and they are read line by line."""
+        fd = self._fd
+        try:
+            if not self._canonical:
+                data = os.read(fd, 4096)
+                if not data:
+                    return False
+                self._rxbuf += data
+                return True
+            inq = self._inq
+            fcntl.ioctl(fd, termios.FIONREAD, inq, True)
+            left = inq[0]
+            if left <= 0:
+                return False
+            buf = self._rxbuf
+            while left > 0:
+                data = os.read(fd, 4096)
+                if not data:
+                    break
+                buf += data
+                left -= len(data)
+            return True
+        except BlockingIOError:
+            return False
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
 
     def _read_line(self, deadline: float | None) -> str | None:
         """The next line, or None at the deadline or when woken by a control call."""
@@ -541,48 +608,113 @@ class PrintHost:
         one ``poll``, one ``read`` of every answer that came (a read of nothing but
         plain oks is counted, not parsed), one ``write`` of every line the window
         then allows (a batch is bounded by the RX buffer, so a cancel or a pause
-        never waits behind one). On a paced link the wake-ups are batched
-        (:meth:`_batch_wait`)."""
+        never waits behind one). On a paced link the wake-ups are coalesced
+        (:meth:`_batch_due`)."""
         w, silence = self._window, self._silence
-        batching = self._start_batching()      # on a paced link (_batch_wait)
+        batching = self._start_batching()      # on a paced link (_batch_due)
+        if self.settings.line_mode:
+            self._line_mode(True)
         try:
             self._stream_loop(w, silence, progress_callback, batching)
         finally:
-            if batching:
-                self._set_wake_bytes(self._vmin)
+            self._wire_on = False
+            self._line_mode(False)
+
+    def _line_mode(self, on: bool) -> None:
+        """With ``serial.line_mode``, while a job streams, the port's line
+        discipline assembles the printer's lines (canonical mode: ``ICANON``,
+        every special character disabled, no echo, no signals, no CR/NL
+        translation either way), so a wait on the port ends once a whole line has
+        come, however its bytes were cut up on the way (a UART's bytes, USB
+        packets), and a read takes one line. ``on=False`` puts back the port's
+        settings as they were. Not a terminal: nothing."""
+        if on:
+            self._canonical = False
+            try:
+                self._termios = termios.tcgetattr(self._fd)
+            except (termios.error, OSError, ValueError):
+                self._termios = None
+                return
+            iflag, oflag, cflag, lflag, ispeed, ospeed, cc = self._termios
+            cc = list(cc)
+            for name in _SPECIAL_CHARS:
+                index = getattr(termios, name, None)
+                if index is not None:
+                    cc[index] = b"\0"          # _POSIX_VDISABLE
+            iflag &= ~(termios.ICRNL | termios.INLCR | termios.IGNCR | termios.ISTRIP |
+                       termios.IXON | termios.IXOFF | getattr(termios, "IUCLC", 0))
+            oflag &= ~termios.OPOST
+            lflag = (lflag | termios.ICANON) & ~(termios.ECHO | termios.ECHOE | termios.ECHOK |
+                                                 termios.ECHONL | termios.ISIG | termios.IEXTEN)
+            try:
+                termios.tcsetattr(self._fd, termios.TCSANOW,
+                                  [iflag, oflag, cflag, lflag, ispeed, ospeed, cc])
+                self._canonical = True
+            except (termios.error, OSError, ValueError):
+                pass
+            return
+        saved, self._termios = self._termios, None
+        was, self._canonical = self._canonical, False
+        if saved is not None and was and self._ser is not None:
+            try:
+                termios.tcsetattr(self._fd, termios.TCSANOW, saved)
+            except (termios.error, OSError, ValueError):
+                pass
 
     def _stream_loop(self, w: Window, silence: Silence, progress_callback,
                      batching: bool) -> None:
         interval = self.settings.progress_interval_s
         callback_due = time.monotonic()
         buf = self._rxbuf
+        # The silence deadline is never sooner than this after the last line heard
+        # (Silence.stall_s's floor): a coalesced wake-up due before it needs no look.
+        quiet_floor_s = min(0.01, self.settings.response_timeout_s / 4)
         while True:
             if self._controls:
                 self._check_controls()
-            if not self._pause_req:
-                data = w.fill()
-                if data:
-                    self._write_bytes(data)
-            if self._finished():
+            data = w.fill() if not self._pause_req else b""
+            if not data and self._finished():
                 return
+            # What to wait for is worked out before the write: a write wakes the
+            # printer, which may take this CPU from the host until it sleeps.
             now = time.monotonic()
-            deadline = silence.deadline(w)
-            if progress_callback is not None:
-                if now >= callback_due:
-                    callback_due = now + interval
-                    progress_callback(self.progress)
-                deadline = callback_due if deadline is None else min(deadline, callback_due)
+            if data and batching:
+                self._note_wire(len(data), now)
+            due = self._batch_due(w, now) if batching and b"\n" not in buf else None
+            if due is not None and progress_callback is None and \
+                    due < silence.last_rx + quiet_floor_s:
+                deadline = None             # the wake-up comes before any deadline
+            else:
+                deadline = silence.deadline(w)
+                if progress_callback is not None:
+                    if now >= callback_due:
+                        callback_due = now + interval
+                        progress_callback(self.progress)
+                    deadline = callback_due if deadline is None else min(deadline,
+                                                                          callback_due)
+                if due is not None and deadline is not None and due >= deadline:
+                    due = None
+            if data:
+                self._write_bytes(data, wire_noted=batching)
             if b"\n" not in buf:
-                timeout = None if deadline is None else max(0.0, deadline - now)
-                batch_s = self._batch_wait(w) if batching else None
-                if batch_s is not None and (timeout is None or batch_s < timeout):
-                    wait_s, quiet_due = batch_s, False
+                if due is not None:
+                    # Sleep through the oks (a control call still wakes it), then
+                    # take what came; none: the next turn waits for the port.
+                    self._sleep(due - time.monotonic())
+                    over_s = time.monotonic() - due
+                    if not self._receive_now():
+                        self._ok_late(True, over_s)
+                        continue
+                    self._ok_late(buf.count(b"\n") < self._batch_k, over_s)
                 else:
-                    wait_s, quiet_due = timeout, True
-                if not self._receive(wait_s, take_any=self._wake_bytes > 1):
-                    if quiet_due and deadline is not None and time.monotonic() >= deadline:
-                        self._on_quiet()
-                    continue
+                    timeout = None if deadline is None else \
+                        max(0.0, deadline - time.monotonic())
+                    if not self._receive(timeout):
+                        if deadline is not None and time.monotonic() >= deadline:
+                            self._on_quiet()
+                        continue
+                    if batching:
+                        self._ok_came(w)
                 if b"\n" not in buf:
                     continue
             now = time.monotonic()
@@ -591,8 +723,7 @@ class PrintHost:
                 # Nothing but plain oks (most wake-ups): count them.
                 oks = size // 3
                 buf.clear()
-                for _ in range(oks):
-                    w.on_plain_ok()
+                w.on_plain_oks(oks)
                 silence.heard(now, ok=True, oks=oks)
                 continue
             # Every complete line that came; a plain ok takes the short way.
@@ -606,55 +737,113 @@ class PrintHost:
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
 
-    # batched wake-ups
+    # coalesced wake-ups
     def _start_batching(self) -> bool:
-        """Whether this job's wake-ups may be batched: window mode on a paced link
-        of known baud whose port is a terminal (its ``VMIN`` says how many bytes
-        a wait for the port needs)."""
-        self._wake_bytes = 1
+        """Whether this job's wake-ups may be coalesced: window mode on a paced link
+        of known baud (the wire model, :meth:`_note_wire`, then runs)."""
+        self._wire_cum.clear()
+        self._wire_t.clear()
+        self._wire_free_t = 0.0
+        self._wire_base = 0             # the window's byte count before the writes kept
+        self._late_s = 0.0
+        self._batch_k = 0
         if self.mode != "window" or not self.baud or not self._paced():
             return False
-        try:
-            self._termios = termios.tcgetattr(self._fd)
-        except (termios.error, OSError, ValueError):
-            return False
-        # pyserial leaves VMIN 0 (a wait ends at the first byte, as with 1): restored
-        # at the job's end
-        self._vmin = self._wake_bytes = self._termios[6][termios.VMIN]
         self._seconds_per_byte = 10.0 / self.baud
+        self._wire_on = True
         return True
 
-    def _set_wake_bytes(self, count: int) -> None:
-        if count == self._wake_bytes:
-            return
-        attrs = self._termios
-        attrs[6][termios.VMIN] = count
-        try:
-            termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
-            self._wake_bytes = count
-        except (termios.error, OSError, ValueError):
-            pass
+    def _note_wire(self, nbytes: int, now: float) -> None:
+        """A write of ``nbytes`` at ``now`` during a paced job: when its last byte
+        leaves (the wire takes bytes in order at the baud, from when it is free).
+        The model can only be early, never late (a wire is never faster than its
+        baud): a wake-up it times finds the oks not yet come at worst, and the
+        next wait is on the port."""
+        free = self._wire_free_t
+        if now > free:
+            free = now
+        self._wire_free_t = free + nbytes * self._seconds_per_byte
+        cum = self._wire_cum
+        if len(cum) > 64:
+            # only the writes that hold lines still in flight are looked up
+            self._wire_base = cum[31]
+            del cum[:32], self._wire_t[:32]
+        cum.append(self._window.cum_bytes[-1])
+        self._wire_t.append(self._wire_free_t)
 
-    def _batch_wait(self, w: Window) -> float | None:
+    def _wire_done_at(self, end_bytes: int) -> float | None:
+        """When the byte that ends at the window's count ``end_bytes`` has left (None:
+        not written yet, or before the writes the model keeps)."""
+        cum = self._wire_cum
+        i = bisect_left(cum, end_bytes)
+        if i >= len(cum) or end_bytes <= self._wire_base:
+            return None
+        return self._wire_t[i] - (cum[i] - end_bytes) * self._seconds_per_byte
+
+    def _batch_due(self, w: Window, now: float) -> float | None:
         """On a paced link every ok frees room for one line, so waking for each
-        costs a wake-up a line. When the lines still in flight after the two
-        oldest keep the wire busy for :data:`BATCH_SLACK_S` at this baud, the
-        port's ``VMIN`` is set to 6 (``ok`` twice; any longer answer ends the
-        wait as well) and both lines go in one write: the seconds returned bound
-        that wait (the wire time of those two lines and :data:`BATCH_MARGIN_S`),
-        after which whatever came is taken. Otherwise ``VMIN`` is what it was
-        (a wait ends at the first byte) and None is returned."""
-        start = max(w.answered, w.read)
+        costs a wake-up a line. When the lines in flight behind the oldest ``k``
+        (k >= 2, as many as allow) keep the wire busy for :data:`BATCH_SLACK_S`,
+        the host sleeps, not watching the port, until the ``k``-th ok is due (its
+        line's last byte on the wire, the ok's bytes back, :data:`BATCH_MARGIN_S`),
+        then takes every answer that came and writes the lines they free in one
+        write: one wake-up for ``k`` lines. None: wait for the port as usual (the
+        wire too short behind, a blocking command, the ok overdue)."""
+        start = w.answered
         sent = len(w.send_number)
-        if sent - start >= 3 and not w.blocking:
-            cum = w.cum_bytes
-            if (cum[sent] - cum[start + 2]) * self._seconds_per_byte >= BATCH_SLACK_S:
-                self._set_wake_bytes(6)
-                if self._wake_bytes == 6:
-                    return (cum[start + 2] - cum[start]) * self._seconds_per_byte + \
-                        BATCH_MARGIN_S
-        self._set_wake_bytes(self._vmin)
-        return None
+        if sent - start < 3 or w.read > start or w.blocking:
+            return None
+        cum = w.cum_bytes
+        spb = self._seconds_per_byte
+        total = cum[sent]
+        k = 0
+        slack_s = BATCH_SLACK_S + self._late_s
+        while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= slack_s:
+            k += 1
+        if k < 2:
+            return None
+        done = self._wire_done_at(cum[start + k])
+        if done is None:
+            return None
+        self._batch_k = k
+        due = done + _OK_BYTES * spb + BATCH_MARGIN_S + self._late_s
+        return due if due > now + 0.0002 else None
+
+    def _ok_came(self, w: Window) -> None:
+        """An answer woke the port's wait: how late it came after its line left
+        (the oldest line unanswered), for :meth:`_batch_due`'s wait."""
+        sent = len(w.send_number)
+        if w.answered >= sent:
+            return
+        done = self._wire_done_at(w.cum_bytes[w.answered + 1])
+        if done is None:
+            return
+        late = time.monotonic() - done - _OK_BYTES * self._seconds_per_byte
+        late = min(max(late, 0.0), BATCH_MAX_LATE_S)
+        self._late_s += 0.25 * (late - self._late_s)
+
+    def _ok_late(self, late: bool, over_s: float) -> None:
+        """After a coalesced wake-up: were the oks it waited for late (fewer came),
+        and how late did the host itself wake (``over_s``, a busy machine)? Either
+        makes the wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept
+        busy behind it as much longer (at worst too long to coalesce: a wake-up
+        an ok, as without); wake-ups on time shorten it again."""
+        if late:
+            self._late_s = min(2.0 * self._late_s + 0.0002, BATCH_MAX_LATE_S)
+        else:
+            over_s = min(max(over_s, 0.0), BATCH_MAX_LATE_S)
+            self._late_s += 0.1 * (over_s - self._late_s)
+
+    def _sleep(self, seconds: float) -> None:
+        """Sleep, woken early by a control call only (not by the port)."""
+        if seconds <= 0:
+            return
+        try:
+            ready, _, _ = select.select([self._wake_r], [], [], seconds)
+        except (OSError, ValueError) as exc:
+            raise PortClosed(str(exc)) from None
+        if ready:
+            os.read(self._wake_r, 512)
 
     def _result(self, stop: _Stop | None) -> PrintResult:
         seconds = max(time.monotonic() - self._started, 1e-9)
