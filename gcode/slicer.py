@@ -917,9 +917,27 @@ def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int =
     on-grid coordinates (GEOS's snap-rounding on the grid costs ~4x); where
     GEOS fails in floating precision, that pair is overlaid on the grid.
     """
+    settings = settings or SlicerSettings()
+    z, w, printed = measure_samples(placed, sliced, samples)
+    if not len(z):
+        return 0.0
+    topology = mesh_edges(placed.mesh.faces)
+    total = 0.0
+    for lo in range(0, len(z), _MEASURE_CHUNK_PLANES):
+        hi = min(lo + _MEASURE_CHUNK_PLANES, len(z))
+        truth = _sections(placed, z[lo:hi], settings, topology).regions
+        total += float((symmetric_difference_areas(printed[lo:hi], truth) * w[lo:hi]).sum())
+    return total
+
+
+def measure_samples(placed: PlacedMesh, sliced: SlicedModel, samples: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where :func:`measure_volume_error` compares: the heights ``z (n,)`` mm, each
+    one's thickness ``w (n,)`` mm and the printed region there ``(n,) object``:
+    ``samples`` midpoints of equal sub-intervals per layer, and as many in the
+    unprinted band above the last layer (compared with nothing)."""
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
-    settings = settings or SlicerSettings()
     frac = (np.arange(samples) + 0.5) / samples
     regions, heights, weights = [], [], []
     for layer in sliced.layers:
@@ -934,17 +952,8 @@ def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int =
         weights.append(np.full(samples, gap / samples))
         regions.extend([_EMPTY] * samples)
     if not heights:
-        return 0.0
-    z = np.concatenate(heights)
-    w = np.concatenate(weights)
-    printed = np.array(regions, dtype=object)
-    topology = mesh_edges(placed.mesh.faces)
-    total = 0.0
-    for lo in range(0, len(z), _MEASURE_CHUNK_PLANES):
-        hi = min(lo + _MEASURE_CHUNK_PLANES, len(z))
-        truth = _sections(placed, z[lo:hi], settings, topology).regions
-        total += float((symmetric_difference_areas(printed[lo:hi], truth) * w[lo:hi]).sum())
-    return total
+        return np.zeros(0), np.zeros(0), np.empty(0, dtype=object)
+    return np.concatenate(heights), np.concatenate(weights), np.array(regions, dtype=object)
 
 
 def symmetric_difference_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:

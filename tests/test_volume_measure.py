@@ -22,23 +22,11 @@ PRINTER = PrinterSettings()
 
 
 def slow_volume_error(placed, sliced, samples, settings=SlicerSettings()):
-    """The obvious measurement: all sections at once, overlays on the grid."""
-    frac = (np.arange(samples) + 0.5) / samples
-    regions, heights, weights = [], [], []
-    for layer in sliced.layers:
-        h = layer.z_top_mm - layer.z_bottom_mm
-        heights.append(layer.z_bottom_mm + frac * h)
-        weights.append(np.full(samples, h / samples))
-        regions.extend([layer.region] * samples)
-    top = sliced.layers[-1].z_top_mm
-    gap = placed.height_mm - top
-    if gap > 1e-9:
-        heights.append(top + frac * gap)
-        weights.append(np.full(samples, gap / samples))
-        regions.extend([shapely.MultiPolygon()] * samples)
-    z, w = np.concatenate(heights), np.concatenate(weights)
+    """The obvious measurement at the same samples: all sections at once, overlays
+    on the grid."""
+    z, w, regions = slicer.measure_samples(placed, sliced, samples)
     truth = slicer._sections(placed, z, settings).regions
-    diff = shapely.area(shapely.symmetric_difference(np.array(regions, dtype=object), truth))
+    diff = shapely.area(shapely.symmetric_difference(regions, truth))
     return float((diff * w).sum())
 
 
