@@ -62,6 +62,9 @@ from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, Sup
                          SupportPlan, Toolpaths)
 
 _QUAD_SEGS = 4          # arc segments per quarter circle in offsets
+_SUPPORT_TOL_MM = 0.05  # a support sheath is simplified to this (as the supports shape their
+                        # outlines): it follows the part's curves at 0.25 mm a vertex otherwise,
+                        # 60 % of the bunny's support moves; the sheath holds up nothing finer
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
 _SOLID_MAX_GAP = 8.0    # solid lines are joined across at most this many line spacings
@@ -638,6 +641,8 @@ def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
     stubs, rings, body, interface = [], [], [], []
     if not support.body.is_empty:
         centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
+        if not centre.is_empty:
+            centre = _simplified(centre, _SUPPORT_TOL_MM)
         rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
         parts = np.array(polygons_of(support.body), dtype=object)
         shapely.prepare(centre)
