@@ -37,6 +37,7 @@ from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
 from gcode.settings import SupportSettings
+from gcode.slicer import snap_regions
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
 
 _QUAD_SEGS = 2           # arc segments per quarter circle: support outlines need no finer
@@ -204,13 +205,6 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
                   "bridges",))
 
 
-def _snapped(region: BaseGeometry, grid_mm: float | None) -> BaseGeometry:
-    if grid_mm is None or region.is_empty:
-        return region
-    return shapely.set_precision(as_multipolygon(shapely.make_valid(region, method="structure")),
-                                 grid_mm)
-
-
 def _simplified(region: BaseGeometry) -> BaseGeometry:
     """``region`` simplified to ``_SIMPLIFY_MM`` keeping its topology, or as it is
     where GEOS's simplifier leaves it invalid (a hole outside its shell)."""
@@ -225,8 +219,11 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
 
     layers = sliced.layers
     n = len(layers)
-    regions = thread_map(lambda layer: _simplified(_snapped(layer.region, grid_mm))
-                         if not layer.region.is_empty else _EMPTY, layers, workers)
+    regions = [layer.region for layer in layers]
+    if grid_mm is not None:
+        regions = list(snap_regions(np.array(regions, dtype=object), grid_mm))
+    regions = thread_map(lambda region: _simplified(region) if not region.is_empty else _EMPTY,
+                         regions, workers)
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
     top = support_top_layers(z_bottom, z_top, settings.z_distance_mm)
