@@ -15,7 +15,13 @@ toolpaths, G-code, and the measured volume error alongside) next to the anchor,
 * ``slicerd slice MODEL --layer-height 0.2 -o OUT.gcode``: the optimizer picks
   the build direction (target <= 0.6 x).
 
-The three commands run interleaved, ``--runs`` rounds, so all see the same
+A second anchor, ``prusa-slicer +support``, adds what slicerd's default profile gives the
+bunny and PrusaSlicer's command line does not: support under the overhangs (threshold 40 deg
+from horizontal = slicerd's 50 from vertical, equal gaps, pitch and interface) and a 5 mm brim
+instead of the skirt. Its ratios are printed next to the issue's; ``--no-support-anchor``
+leaves it out.
+
+The commands run interleaved, ``--runs`` rounds, so all see the same
 machine load; every run prints its wall time and CPU time (user + sys, children
 included: on a busy machine the wall time follows it) with the load average at its start,
 then the medians and the ratios. ``--stages`` adds one ``--json`` run of each
@@ -73,6 +79,16 @@ PRUSA_OPTIONS = [
     "--gcode-flavor", "marlin2", "--retract-length", "0.8",
     "--temperature", "210", "--first-layer-temperature", "215",
     "--bed-temperature", "60", "--first-layer-bed-temperature", "60",
+]
+# slicerd's default profile also supports the bunny (support.enabled auto) and gives it a 5 mm
+# brim (toolpaths.adhesion auto): the same for PrusaSlicer, for a second, equal-work anchor.
+# support.angle_deg 50 from vertical is PrusaSlicer's threshold 40 from horizontal; its
+# interface spacing is the gap between lines (slicerd's 0.7 mm line pitch less the 0.45 width).
+PRUSA_SUPPORT_OPTIONS = [
+    "--support-material", "--support-material-threshold", "40",
+    "--support-material-contact-distance", "0.2", "--support-material-xy-spacing", "0.7",
+    "--support-material-spacing", "2.5", "--support-material-interface-layers", "3",
+    "--support-material-interface-spacing", "0.25", "--brim-width", "5", "--skirts", "0",
 ]
 
 
@@ -233,6 +249,9 @@ def main() -> int:
     ap.add_argument("--tree", type=Path, default=None, metavar="DIR",
                     help="another checkout to time beside this one (with --measure, or "
                          "its --no-optimize run beside the others)")
+    ap.add_argument("--no-support-anchor", action="store_true",
+                    help="skip the second anchor, PrusaSlicer with support and a brim as "
+                         "slicerd's defaults give the bunny")
     ap.add_argument("--stages", action="store_true",
                     help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
@@ -253,7 +272,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         outs = {"slicerd --no-optimize": Path(tmp) / "slicerd.gcode",
                 "slicerd (optimizer)": Path(tmp) / "slicerd-gso.gcode",
-                "prusa-slicer": Path(tmp) / "prusa.gcode"}
+                "prusa-slicer": Path(tmp) / "prusa.gcode",
+                "prusa-slicer +support": Path(tmp) / "prusa-support.gcode"}
         cmds = {
             "slicerd --no-optimize": base + ["slice", str(args.model), "--no-optimize",
                                              "--layer-height", "0.2", "-o",
@@ -262,9 +282,14 @@ def main() -> int:
                                            "-o", str(outs["slicerd (optimizer)"])],
             "prusa-slicer": [prusa, "--export-gcode", *PRUSA_OPTIONS, "-o",
                              str(outs["prusa-slicer"]), str(args.model)],
+            "prusa-slicer +support": [prusa, "--export-gcode", *PRUSA_OPTIONS,
+                                      *PRUSA_SUPPORT_OPTIONS, "-o",
+                                      str(outs["prusa-slicer +support"]), str(args.model)],
         }
         if args.no_optimizer_run:
             del cmds["slicerd (optimizer)"]
+        if args.no_support_anchor:
+            del cmds["prusa-slicer +support"]
         envs = {}
         if args.tree is not None:       # the same --no-optimize command from another checkout
             other = f"--no-optimize [{args.tree.name}]"
@@ -285,6 +310,9 @@ def main() -> int:
                 ratio = median[name] / theirs
                 print(f"ratio {name:16s} {ratio:.2f} x PrusaSlicer's wall time (target <= "
                       f"{target}: {'met' if ratio <= target else 'not met'})")
+                if "prusa-slicer +support" in median:
+                    print(f"      {'':16s} {median[name] / median['prusa-slicer +support']:.2f} x "
+                          "PrusaSlicer's with equal work (support and brim too)")
         for other in envs:
             print(f"ratio this tree / {other}: {median['slicerd --no-optimize'] / median[other]:.2f}"
                   f" (wall, --no-optimize)")
