@@ -97,11 +97,25 @@ def run_timed(cmd: list[str]) -> float:
     return seconds
 
 
+def tree_env(tree: Path = REPO) -> dict:
+    """The environment of a slicerd command from checkout ``tree``: its package first."""
+    return dict(os.environ, PYTHONPATH=str(tree.resolve()))
+
+
+def run_in_tree(cmd: list[str], env: dict | None) -> subprocess.CompletedProcess:
+    """``cmd`` with ``env`` (default: this checkout's), from the directory of the checkout its
+    ``PYTHONPATH`` names: ``python -m`` puts the working directory first on the path, so run
+    from another checkout it would import that one's package instead."""
+    env = env if env is not None else tree_env()
+    return subprocess.run(cmd, capture_output=True, text=True, env=env,
+                          cwd=env["PYTHONPATH"].split(os.pathsep)[0])
+
+
 def run_timed_cpu(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
     """(wall seconds, CPU seconds: user + sys of the process and its children)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    proc = run_in_tree(cmd, env)
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -210,7 +224,7 @@ def slicerd_base() -> list[str]:
 
 def stage_seconds(cmd: list[str], env: dict | None = None) -> str:
     """One ``--json`` run of a slicerd command: its per-stage seconds, as one line."""
-    proc = subprocess.run(cmd + ["--json"], capture_output=True, text=True, env=env)
+    proc = run_in_tree(cmd + ["--json"], env)
     if proc.returncode != 0:
         sys.exit(f"bench_gcode: {' '.join(cmd[:4])} ... --json failed:\n{proc.stderr[-2000:]}")
     sec = json.loads(proc.stdout)["seconds"]
@@ -260,6 +274,7 @@ def main() -> int:
         if prusa is None:
             sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
         return paths(args.models, slicerd_base(), prusa)
+    args.model = args.model.resolve()
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")
     if args.measure:
@@ -295,7 +310,7 @@ def main() -> int:
             other = f"--no-optimize [{args.tree.name}]"
             outs[other] = Path(tmp) / "other.gcode"
             cmds[other] = cmds["slicerd --no-optimize"][:-1] + [str(outs[other])]
-            envs[other] = dict(os.environ, PYTHONPATH=str(args.tree.resolve()))
+            envs[other] = tree_env(args.tree)
         times = wall_times(cmds, args.runs, envs)
         median = {name: statistics.median(t for t, _ in runs) for name, runs in times.items()}
         print(f"model        {args.model.name}, layer height 0.2 mm, 2 walls, 20 % grid infill, "
