@@ -119,11 +119,17 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
     return out
 
 
-def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
+def _simplified(region: BaseGeometry, tolerance_mm: float,
+                min_area_mm2: float = 0.0) -> BaseGeometry:
     """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
     faster) where that keeps it valid with all its polygons and holes, else
     GEOS's topology-preserving simplifier, and where even that is not valid (it
-    can leave a hole outside its shell) the region as it is."""
+    can leave a hole outside its shell) the region as it is. With
+    ``min_area_mm2`` its polygons and holes smaller than that are dropped first
+    (Douglas-Peucker collapses them, which sent nearly every support sheath to
+    the topology-preserving simplifier, 8x slower)."""
+    if min_area_mm2 > 0:
+        region = _without_specks(region, min_area_mm2)
     quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
     if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
             shapely.get_num_geometries(region) and
@@ -132,6 +138,28 @@ def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
         return quick
     kept = shapely.simplify(region, tolerance_mm, preserve_topology=True)
     return kept if shapely.is_valid(kept) else region
+
+
+def _without_specks(region: BaseGeometry, min_area_mm2: float) -> BaseGeometry:
+    """``region``'s polygons of at least ``min_area_mm2``, each without its holes
+    smaller than that."""
+    parts = shapely.get_parts(region)
+    if len(parts) == 0:
+        return region
+    areas = shapely.area(parts)
+    holes = shapely.get_num_interior_rings(parts)
+    if (areas >= min_area_mm2).all() and not holes.any():
+        return region
+    kept = []
+    for part, area, n in zip(parts.tolist(), areas.tolist(), holes.tolist()):
+        if area < min_area_mm2 or part.geom_type != "Polygon":
+            continue
+        if n:
+            inner = [r for r in part.interiors if Polygon(r).area >= min_area_mm2]
+            if len(inner) < n:
+                part = Polygon(part.exterior, inner)
+        kept.append(part)
+    return MultiPolygon(kept)
 
 
 def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
@@ -642,7 +670,7 @@ def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
     if not support.body.is_empty:
         centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
         if not centre.is_empty:
-            centre = _simplified(centre, _SUPPORT_TOL_MM)
+            centre = _simplified(centre, _SUPPORT_TOL_MM, _SUPPORT_TOL_MM ** 2)
         rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
         parts = np.array(polygons_of(support.body), dtype=object)
         shapely.prepare(centre)
