@@ -140,6 +140,14 @@ def _simplified(region: BaseGeometry, tolerance_mm: float,
     return kept if shapely.is_valid(kept) else region
 
 
+def _resolved(geom: BaseGeometry, resolution_mm: float) -> BaseGeometry:
+    """An offset simplified to ``resolution_mm`` (:func:`_simplified`, specks under
+    ``resolution_mm`` squared dropped); ``resolution_mm <= 0`` leaves it as it is."""
+    if resolution_mm <= 0 or geom.is_empty:
+        return geom
+    return _simplified(geom, resolution_mm, resolution_mm ** 2)
+
+
 def _without_specks(region: BaseGeometry, min_area_mm2: float) -> BaseGeometry:
     """``region``'s polygons of at least ``min_area_mm2``, each without its holes
     smaller than that."""
@@ -780,6 +788,7 @@ def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
+    res = settings.resolution_mm
     out = []
     for island in polygons_of(layer.region):
         loops: list[list[np.ndarray]] = []
@@ -787,15 +796,17 @@ def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
         lost = 0.0
         first_centre = None
         for k in range(n):
-            centre = island.buffer(-(s / 2 + k * s), quad_segs=_QUAD_SEGS)
+            # offsets come back with a vertex or more per arc of every corner (half of
+            # a skin's segments were under 0.015 mm): simplified to the resolution like
+            # the region, for the paths and for every overlay made on them
+            centre = _resolved(island.buffer(-(s / 2 + k * s), quad_segs=_QUAD_SEGS), res)
             if k == 0:
                 first_centre = centre
-            rings = [drop_short_segments(r, settings.resolution_mm, closed=True)
-                     for r in _ring_paths(centre)]
+            rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
             if not rings:
                 break
             loops.append(rings)
-        inside = island.buffer(-n * s, quad_segs=_QUAD_SEGS) if n else island
+        inside = _resolved(island.buffer(-n * s, quad_segs=_QUAD_SEGS), res) if n else island
         if n:
             # What the walls do not reach: thinner than a line at the surface, or
             # gaps between loops that vanished. Strips of the first loop's band
@@ -1112,9 +1123,10 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                     solid = solid_region if len(walls) == 1 else _polygonal(
                         inside.intersection(solid_region))
                     # slivers narrower than half a line go to the sparse side (an opening
-                    # only shrinks, so the result stays inside)
-                    solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
-                        s / 4, quad_segs=_QUAD_SEGS)
+                    # only shrinks, so the result stays inside, but for the simplification
+                    # of its arcs to the resolution)
+                    solid = _resolved(solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
+                        s / 4, quad_segs=_QUAD_SEGS), res)
                     if solid.is_empty:
                         solid = None
                 sparse = inside if solid is None else _polygonal(inside.difference(solid))
