@@ -571,8 +571,15 @@ def snapped(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
 def _union_repaired(a: BaseGeometry, b: BaseGeometry, layer: _LayerGeometry, what: str,
                     settings: ToolpathSettings, notes: list[str]) -> BaseGeometry:
     """``a`` ∪ ``b``; on a GEOS failure the union of both snapped to the repair
-    grid (then 10x, 100x it), and failing that ``a`` alone, with a note each."""
+    grid (then 10x, 100x it), and failing that ``a`` alone, with a note each.
+    Where the two are valid and do not meet (a part and its support, which keeps
+    its distance from it; a body and an interface apart) their polygons are put
+    together as they are: the same set, without an overlay (0.02 s for the bunny's
+    checks against 0.4 s of unions)."""
     try:
+        if shapely.is_valid(a) and shapely.is_valid(b) and (
+                a.is_empty or b.is_empty or not shapely.intersects(a, b)):
+            return MultiPolygon(polygons_of(a) + polygons_of(b))
         return shapely.union(a, b)
     except GEOSException as exc:
         reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
