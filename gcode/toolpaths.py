@@ -141,10 +141,18 @@ def _simplified(region: BaseGeometry, tolerance_mm: float,
 
 
 def _resolved(geom: BaseGeometry, resolution_mm: float) -> BaseGeometry:
-    """An offset simplified to ``resolution_mm`` (:func:`_simplified`, specks under
-    ``resolution_mm`` squared dropped); ``resolution_mm <= 0`` leaves it as it is."""
+    """An offset simplified to ``resolution_mm``: Douglas-Peucker where that is
+    valid and moves no more area than ``resolution_mm`` times the outline's
+    length (Douglas-Peucker moves no point farther, so what it dropped beyond that
+    was a polygon or hole narrower than twice the resolution, which no line
+    prints), else :func:`_simplified` with specks under ``resolution_mm`` squared
+    dropped; ``resolution_mm <= 0`` leaves it as it is."""
     if resolution_mm <= 0 or geom.is_empty:
         return geom
+    quick = shapely.simplify(geom, resolution_mm, preserve_topology=False)
+    if shapely.is_valid(quick) and (abs(shapely.area(quick) - shapely.area(geom)) <=
+                                    resolution_mm * shapely.length(geom)):
+        return quick
     return _simplified(geom, resolution_mm, resolution_mm ** 2)
 
 
