@@ -43,6 +43,7 @@ T = TypeVar("T")
 MAX_AUTO_WORKERS = 8       # ``workers: 0`` (auto) uses at most this many processes
 MIN_CHUNK_LAYERS = 4       # a chunk (one task sent to a worker) has at least this many layers
 CHUNKS_PER_WORKER = 6      # smaller chunks balance uneven layers; larger ones cost less
+WEIGHTED_CHUNKS_PER_WORKER = 16   # chunks of about equal estimated cost (``weights``)
 
 _TASK: Callable[[int], object] | None = None     # the per-layer function, seen by forked children
 
@@ -152,22 +153,47 @@ def _run_chunk(bounds: tuple[int, int]) -> list:
     return pack([_TASK(i) for i in range(start, stop)])
 
 
-def chunks(n: int, workers: int) -> list[tuple[int, int]]:
-    """Contiguous (start, stop) layer ranges covering range(n)."""
-    size = max(MIN_CHUNK_LAYERS, -(-n // (workers * CHUNKS_PER_WORKER)))
-    return [(a, min(a + size, n)) for a in range(0, n, size)]
+def chunks(n: int, workers: int,
+           weights: Sequence[float] | None = None) -> list[tuple[int, int]]:
+    """Contiguous (start, stop) layer ranges covering range(n): of
+    :data:`MIN_CHUNK_LAYERS` layers or more, or with ``weights`` (an estimate of
+    each layer's cost) of about equal total weight, :data:`WEIGHTED_CHUNKS_PER_WORKER`
+    per worker, a heavy layer alone. (The bunny's lowest 39 layers, many support
+    islands each, were a third of the toolpath stage's second pass: one worker
+    had them all while the other ran out of work, and nothing came back in
+    order until they were done.)"""
+    if weights is None:
+        size = max(MIN_CHUNK_LAYERS, -(-n // (workers * CHUNKS_PER_WORKER)))
+        return [(a, min(a + size, n)) for a in range(0, n, size)]
+    w = np.asarray(weights, dtype=np.float64)[:n].clip(min=0.0)
+    if len(w) != n:
+        raise ValueError(f"{len(w)} weights for {n} layers")
+    w = w + max(float(w.mean()), 1e-12) * 0.01        # an empty layer still costs a little
+    target = float(w.sum()) / (workers * WEIGHTED_CHUNKS_PER_WORKER)
+    out, start, acc = [], 0, 0.0
+    for i, x in enumerate(w.tolist()):
+        acc += x
+        if acc >= target:
+            out.append((start, i + 1))
+            start, acc = i + 1, 0.0
+    if start < n:
+        out.append((start, n))
+    return out
 
 
-def layer_map(task: Callable[[int], T], n: int, workers: int) -> Iterator[T]:
+def layer_map(task: Callable[[int], T], n: int, workers: int,
+              weights: Sequence[float] | None = None) -> Iterator[T]:
     """``task(0), task(1), ... task(n - 1)``, computed in ``workers`` forked
     processes (in this one when ``workers <= 1`` or there are too few layers to
-    share), yielded in order. ``task`` may be a closure: children inherit it."""
+    share), yielded in order. ``task`` may be a closure: children inherit it.
+    ``weights``: each layer's estimated cost, for chunks of about equal cost
+    (:func:`chunks`); the results do not depend on them."""
     global _TASK
     if workers <= 1 or n < 2 * MIN_CHUNK_LAYERS or not _fork_available():
         for i in range(n):
             yield task(i)
         return
-    parts = chunks(n, workers)
+    parts = chunks(n, workers, weights)
     _TASK = task
     try:
         with multiprocessing.get_context("fork").Pool(min(workers, len(parts)),

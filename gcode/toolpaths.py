@@ -494,14 +494,24 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             layers[i] = fixed
         repairs.notes.extend(notes)
 
+    # each layer's cost, for chunks of about equal cost: its outline's vertices, and
+    # its support's (islands of support are many and small; the bunny's lowest layers
+    # are the dearest for both)
+    outline = shapely.get_num_coordinates(np.array([g.region for g in layers], dtype=object))
+    weights = outline.astype(np.float64)
+    if supports is not None:
+        weights += shapely.get_num_coordinates(np.array(
+            [x for sl in supports.layers for x in (sl.body, sl.interface)], dtype=object)
+        ).reshape(-1, 2).sum(axis=1)
+
     # pass 1: walls and inside of every layer
     inner = []
     for i, (walls, fixed, notes) in enumerate(layer_map(
             lambda i: repaired(i, lambda g, grid: _walls_and_inside(g, settings, min_width)),
-            len(layers), workers)):
+            len(layers), workers, outline)):
         adopt(i, fixed, notes)
         inner.append(walls)
-    solid = repairs.solid_regions(layers, inner, settings, workers)
+    solid = repairs.solid_regions(layers, inner, settings, workers, outline)
 
     # pass 2: each layer's islands and support area on the workers, ordered here
     def layer_parts(i: int):
@@ -532,7 +542,7 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
     for i, (islands, lost, fixed, notes, support_area, within, support_lines) in enumerate(
-            layer_map(layer_parts, len(layers), workers)):
+            layer_map(layer_parts, len(layers), workers, weights)):
         layer = layers[i]
         paths: list[ExtrusionPath] = []
         if i == 0 and adhesion != "none":
@@ -642,12 +652,14 @@ class _LayerRepairs:
         return work(layers[i], self.grids_mm[-1])
 
     def solid_regions(self, layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                      settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
+                      settings: ToolpathSettings, workers: int = 1,
+                      weights=None) -> list[BaseGeometry | None]:
         """:func:`_solid_regions` (it overlays neighbouring layers; on ``workers``
-        processes); on a GEOS failure, again here with every region and inside
-        snapped to the repair grid, and failing that every layer solid."""
+        processes, ``weights`` as :func:`gcode.parallel.layer_map`'s); on a GEOS
+        failure, again here with every region and inside snapped to the repair
+        grid, and failing that every layer solid."""
         try:
-            return _solid_regions(layers, inner, settings, workers)
+            return _solid_regions(layers, inner, settings, workers, weights)
         except GEOSException as exc:
             reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
         grid = self.grids_mm[0]
@@ -990,7 +1002,8 @@ def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSetting
 
 
 def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                   settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
+                   settings: ToolpathSettings, workers: int = 1,
+                   weights=None) -> list[BaseGeometry | None]:
     """Per layer, the part of the inside of the walls that must be solid
     (``None``: all of it): where some layer of the skin window has no material.
 
@@ -1026,7 +1039,7 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
             return _solid_of(_on_grid(shapely.union_all(parts), grid),
                              [_on_grid(r, grid) for r in window])
 
-    return list(layer_map(solid_at, n, workers))
+    return list(layer_map(solid_at, n, workers, weights))
 
 
 def _solid_of(inside: BaseGeometry, window: list[BaseGeometry]) -> BaseGeometry:

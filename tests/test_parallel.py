@@ -37,6 +37,23 @@ def test_chunks_cover_every_layer_once():
         assert all(b - a >= MIN_CHUNK_LAYERS for a, b in parts[:-1])
 
 
+def test_weighted_chunks_cover_every_layer_once_and_balance_the_cost():
+    rng = np.random.default_rng(3)
+    for n, w in ((8, 2), (463, 2), (1000, 8), (9, 3)):
+        weights = rng.exponential(1.0, n) * np.where(np.arange(n) < n // 10, 50.0, 1.0)
+        parts = chunks(n, w, weights)
+        assert [i for a, b in parts for i in range(a, b)] == list(range(n))
+        # no chunk but a single heavy layer weighs more than the target plus one layer
+        target = (weights.sum() * 1.01) / (w * 16)
+        for a, b in parts:
+            assert b - a == 1 or weights[a:b - 1].sum() < target
+    # the bunny's case: ten heavy layers first, then light ones; each heavy one alone
+    parts = chunks(60, 2, np.r_[np.full(10, 100.0), np.ones(50)])
+    assert parts[:10] == [(i, i + 1) for i in range(10)]
+    assert list(layer_map(lambda i: i * i, 60, 2, np.r_[np.full(10, 100.0), np.ones(50)])) == \
+        [i * i for i in range(60)]
+
+
 def test_pack_keeps_values_sharing_and_precision_grids():
     """What a worker sends back: equal arrays and geometries, an object referred to
     twice still one object, and each geometry's precision grid (plain pickling
