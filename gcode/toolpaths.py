@@ -67,6 +67,7 @@ _SUPPORT_TOL_MM = 0.05  # a support sheath is simplified to this (as the support
                         # 60 % of the bunny's support moves; the sheath holds up nothing finer
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
+                        # (a routed one 1.5 times this: see lanes_of)
 _SOLID_MAX_GAP = 8.0    # solid lines are joined across at most this many line spacings
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 _STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
@@ -1322,13 +1323,16 @@ class _Rings(list):
 
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
-    connector may run) and its rings as [xy (n, 2), running length (n,), edge boxes
-    (made when first needed), running length as a list] (the ways a routed
-    connector follows)."""
+    connector may run) and its rings, simplified to half that tolerance, as [xy
+    (n, 2), running length (n,), edge boxes (made when first needed), running
+    length as a list] (the ways a routed connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
     rings = _Rings()
-    for xy in _ring_paths(lane):
+    # the ways are simplified to half the tolerance (an offset has a vertex or more
+    # per arc: they were 40 % of the bunny's infill vertices), so a routed connector
+    # may come 1.5 tolerances nearer the boundary than its lane
+    for xy in _ring_paths(shapely.simplify(lane, _LANE_TOL_MM / 2, preserve_topology=False)):
         cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
         rings.append([xy, cum, None, cum.tolist()])
     return lane, rings
