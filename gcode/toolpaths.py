@@ -530,11 +530,15 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
         (islands, lost), fixed, notes = repaired(i, islands_of)
         layer = fixed if fixed is not None else layers[i]
         notes = list(notes)
+        before = len(notes)
         support_area = (_union_repaired(support.body, support.interface, layer,
                                         "support body and interface", settings, notes)
                         if support is not None else MultiPolygon())
+        # a union (or disjoint valid parts put together) is valid; the first part alone
+        # after a failed repair may not be
         within = layer.region if support_area.is_empty else _union_repaired(
-            layer.region, support_area, layer, "part and support (travel area)", settings, notes)
+            layer.region, support_area, layer, "part and support (travel area)", settings, notes,
+            b_valid=len(notes) == before)
         lines = (_support_lines(layers[i], support, supports, settings)
                  if support is not None and not support_area.is_empty else None)
         return islands, lost, fixed, notes, support_area, within, lines
@@ -588,16 +592,17 @@ def snapped(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
 
 
 def _union_repaired(a: BaseGeometry, b: BaseGeometry, layer: _LayerGeometry, what: str,
-                    settings: ToolpathSettings, notes: list[str]) -> BaseGeometry:
+                    settings: ToolpathSettings, notes: list[str],
+                    b_valid: bool = False) -> BaseGeometry:
     """``a`` ∪ ``b``; on a GEOS failure the union of both snapped to the repair
     grid (then 10x, 100x it), and failing that ``a`` alone, with a note each.
     Where the two are valid and do not meet (a part and its support, which keeps
     its distance from it; a body and an interface apart) their polygons are put
     together as they are: the same set, without an overlay (0.02 s for the bunny's
-    checks against 0.4 s of unions)."""
+    checks against 0.4 s of unions); ``b_valid``: ``b`` is known to be valid."""
     try:
-        if shapely.is_valid(a) and shapely.is_valid(b) and (
-                a.is_empty or b.is_empty or not shapely.intersects(a, b)):
+        if (a.is_empty or b.is_empty or not shapely.intersects(a, b)) and \
+                shapely.is_valid(a) and (b_valid or shapely.is_valid(b)):
             return MultiPolygon(polygons_of(a) + polygons_of(b))
         return shapely.union(a, b)
     except GEOSException as exc:
