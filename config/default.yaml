@@ -111,7 +111,7 @@ toolpaths:
   skirt_loops: 1   # adhesion skirt: loops around the first layer
   skirt_distance_mm: 6.0   # adhesion skirt: gap between the skirt and the part
   brim_width_mm: 5.0   # adhesion brim: width of the loops attached to the part's first layer
-  resolution_mm: 0.0125   # paths are simplified to it; no segment is shorter
+  resolution_mm: 0.02   # paths are simplified to it; no segment is shorter
   repair_grid_mm: 0.001   # a layer whose geometry GEOS fails on is made valid, snapped to a grid of this size (10x, 100x if need be) and done again; each repair is a warning naming the layer
   workers: 0   # processes for the per-layer work of the support, toolpath and writer stages and the measured volume error; 0 = auto: the CPUs slicerd may run on (at most 8); 1 = all in one process. The G-code is the same whatever the number
 

@@ -254,7 +254,7 @@ class ToolpathSettings:
     brim_width_mm: float = setting(5.0, above=0, max=100,
                                    doc="adhesion brim: width of the loops attached to the part's first layer")
     resolution_mm: float = setting(
-        0.0125, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
+        0.02, min=0, max=1, doc="paths are simplified to it; no segment is shorter")
     repair_grid_mm: float = setting(
         0.001, above=0, max=0.1,
         doc="a layer whose geometry GEOS fails on is made valid, snapped to a grid of this "

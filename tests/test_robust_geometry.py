@@ -131,7 +131,9 @@ def test_a_layer_geos_fails_on_is_repaired_and_reported():
     # GEOS raises "found non-noded intersection" in the walls' difference
     region = shapely.from_wkb((DATA / "teapot-layer-geos-failure.wkb.hex").read_text().strip())
     assert region.is_valid
-    settings = ToolpathSettings()
+    # GEOS fails on this region as simplified to 0.0125 mm (the resolution it was found
+    # at; the default is coarser now, and the region simplified to it passes)
+    settings = ToolpathSettings(resolution_mm=0.0125)
     toolpaths = generate_toolpaths(stack([region] * 3, heights=[0.12] * 3, first=0.12),
                                    settings, PRINTER)
     notes = [w for w in toolpaths.warnings if "geometry error" in w]
