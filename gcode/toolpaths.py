@@ -598,8 +598,9 @@ def _union_repaired(a: BaseGeometry, b: BaseGeometry, layer: _LayerGeometry, wha
     grid (then 10x, 100x it), and failing that ``a`` alone, with a note each.
     Where the two are valid and do not meet (a part and its support, which keeps
     its distance from it; a body and an interface apart) their polygons are put
-    together as they are: the same set, without an overlay (0.02 s for the bunny's
-    checks against 0.4 s of unions); ``b_valid``: ``b`` is known to be valid."""
+    together as they are: the same set, without an overlay (on the bunny 0.02 s of
+    checks in place of 0.22 s of part-and-support unions; its body and interface
+    meet on 188 of 397 layers); ``b_valid``: ``b`` is known to be valid."""
     try:
         if (a.is_empty or b.is_empty or not shapely.intersects(a, b)) and \
                 shapely.is_valid(a) and (b_valid or shapely.is_valid(b)):
