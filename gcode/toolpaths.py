@@ -67,6 +67,7 @@ _SUPPORT_TOL_MM = 0.05  # a support sheath is simplified to this (as the support
                         # 60 % of the bunny's support moves; the sheath holds up nothing finer
 _AREA_EPS_MM2 = 1e-6    # polygons smaller than this are noise
 _LANE_TOL_MM = 0.01     # a zigzag connector may come this much nearer the boundary than its lane
+                        # (a routed one 1.5 times this: see lanes_of)
 _SOLID_MAX_GAP = 8.0    # solid lines are joined across at most this many line spacings
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 _STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
@@ -119,11 +120,17 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
     return out
 
 
-def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
+def _simplified(region: BaseGeometry, tolerance_mm: float,
+                min_area_mm2: float = 0.0) -> BaseGeometry:
     """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
     faster) where that keeps it valid with all its polygons and holes, else
     GEOS's topology-preserving simplifier, and where even that is not valid (it
-    can leave a hole outside its shell) the region as it is."""
+    can leave a hole outside its shell) the region as it is. With
+    ``min_area_mm2`` its polygons and holes smaller than that are dropped first
+    (Douglas-Peucker collapses them, which sent nearly every support sheath to
+    the topology-preserving simplifier, 8x slower)."""
+    if min_area_mm2 > 0:
+        region = _without_specks(region, min_area_mm2)
     quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
     if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
             shapely.get_num_geometries(region) and
@@ -132,6 +139,44 @@ def _simplified(region: BaseGeometry, tolerance_mm: float) -> BaseGeometry:
         return quick
     kept = shapely.simplify(region, tolerance_mm, preserve_topology=True)
     return kept if shapely.is_valid(kept) else region
+
+
+def _resolved(geom: BaseGeometry, resolution_mm: float) -> BaseGeometry:
+    """An offset simplified to ``resolution_mm``: Douglas-Peucker where that is
+    valid and moves no more area than ``resolution_mm`` times the outline's
+    length (Douglas-Peucker moves no point farther, so what it dropped beyond that
+    was a polygon or hole narrower than twice the resolution, which no line
+    prints), else :func:`_simplified` with specks under ``resolution_mm`` squared
+    dropped; ``resolution_mm <= 0`` leaves it as it is."""
+    if resolution_mm <= 0 or geom.is_empty:
+        return geom
+    quick = shapely.simplify(geom, resolution_mm, preserve_topology=False)
+    if shapely.is_valid(quick) and (abs(shapely.area(quick) - shapely.area(geom)) <=
+                                    resolution_mm * shapely.length(geom)):
+        return quick
+    return _simplified(geom, resolution_mm, resolution_mm ** 2)
+
+
+def _without_specks(region: BaseGeometry, min_area_mm2: float) -> BaseGeometry:
+    """``region``'s polygons of at least ``min_area_mm2``, each without its holes
+    smaller than that."""
+    parts = shapely.get_parts(region)
+    if len(parts) == 0:
+        return region
+    areas = shapely.area(parts)
+    holes = shapely.get_num_interior_rings(parts)
+    if (areas >= min_area_mm2).all() and not holes.any():
+        return region
+    kept = []
+    for part, area, n in zip(parts.tolist(), areas.tolist(), holes.tolist()):
+        if area < min_area_mm2 or part.geom_type != "Polygon":
+            continue
+        if n:
+            inner = [r for r in part.interiors if Polygon(r).area >= min_area_mm2]
+            if len(inner) < n:
+                part = Polygon(part.exterior, inner)
+        kept.append(part)
+    return MultiPolygon(kept)
 
 
 def _floating(geom: BaseGeometry | None) -> BaseGeometry | None:
@@ -450,14 +495,24 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
             layers[i] = fixed
         repairs.notes.extend(notes)
 
+    # each layer's cost, for chunks of about equal cost: its outline's vertices, and
+    # its support's (islands of support are many and small; the bunny's lowest layers
+    # are the dearest for both)
+    outline = shapely.get_num_coordinates(np.array([g.region for g in layers], dtype=object))
+    weights = outline.astype(np.float64)
+    if supports is not None:
+        weights += shapely.get_num_coordinates(np.array(
+            [x for sl in supports.layers for x in (sl.body, sl.interface)], dtype=object)
+        ).reshape(-1, 2).sum(axis=1)
+
     # pass 1: walls and inside of every layer
     inner = []
     for i, (walls, fixed, notes) in enumerate(layer_map(
             lambda i: repaired(i, lambda g, grid: _walls_and_inside(g, settings, min_width)),
-            len(layers), workers)):
+            len(layers), workers, outline)):
         adopt(i, fixed, notes)
         inner.append(walls)
-    solid = repairs.solid_regions(layers, inner, settings, workers)
+    solid = repairs.solid_regions(layers, inner, settings, workers, outline)
 
     # pass 2: each layer's islands and support area on the workers, ordered here
     def layer_parts(i: int):
@@ -475,11 +530,15 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
         (islands, lost), fixed, notes = repaired(i, islands_of)
         layer = fixed if fixed is not None else layers[i]
         notes = list(notes)
+        before = len(notes)
         support_area = (_union_repaired(support.body, support.interface, layer,
                                         "support body and interface", settings, notes)
                         if support is not None else MultiPolygon())
+        # a union (or disjoint valid parts put together) is valid; the first part alone
+        # after a failed repair may not be
         within = layer.region if support_area.is_empty else _union_repaired(
-            layer.region, support_area, layer, "part and support (travel area)", settings, notes)
+            layer.region, support_area, layer, "part and support (travel area)", settings, notes,
+            b_valid=len(notes) == before)
         lines = (_support_lines(layers[i], support, supports, settings)
                  if support is not None and not support_area.is_empty else None)
         return islands, lost, fixed, notes, support_area, within, lines
@@ -488,7 +547,7 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
     for i, (islands, lost, fixed, notes, support_area, within, support_lines) in enumerate(
-            layer_map(layer_parts, len(layers), workers)):
+            layer_map(layer_parts, len(layers), workers, weights)):
         layer = layers[i]
         paths: list[ExtrusionPath] = []
         if i == 0 and adhesion != "none":
@@ -533,10 +592,19 @@ def snapped(geom: BaseGeometry | None, grid_mm: float) -> BaseGeometry | None:
 
 
 def _union_repaired(a: BaseGeometry, b: BaseGeometry, layer: _LayerGeometry, what: str,
-                    settings: ToolpathSettings, notes: list[str]) -> BaseGeometry:
+                    settings: ToolpathSettings, notes: list[str],
+                    b_valid: bool = False) -> BaseGeometry:
     """``a`` ∪ ``b``; on a GEOS failure the union of both snapped to the repair
-    grid (then 10x, 100x it), and failing that ``a`` alone, with a note each."""
+    grid (then 10x, 100x it), and failing that ``a`` alone, with a note each.
+    Where the two are valid and do not meet (a part and its support, which keeps
+    its distance from it; a body and an interface apart) their polygons are put
+    together as they are: the same set, without an overlay (on the bunny 0.02 s of
+    checks in place of 0.22 s of part-and-support unions; its body and interface
+    meet on 188 of 397 layers); ``b_valid``: ``b`` is known to be valid."""
     try:
+        if (a.is_empty or b.is_empty or not shapely.intersects(a, b)) and \
+                shapely.is_valid(a) and (b_valid or shapely.is_valid(b)):
+            return MultiPolygon(polygons_of(a) + polygons_of(b))
         return shapely.union(a, b)
     except GEOSException as exc:
         reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
@@ -591,12 +659,14 @@ class _LayerRepairs:
         return work(layers[i], self.grids_mm[-1])
 
     def solid_regions(self, layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                      settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
+                      settings: ToolpathSettings, workers: int = 1,
+                      weights=None) -> list[BaseGeometry | None]:
         """:func:`_solid_regions` (it overlays neighbouring layers; on ``workers``
-        processes); on a GEOS failure, again here with every region and inside
-        snapped to the repair grid, and failing that every layer solid."""
+        processes, ``weights`` as :func:`gcode.parallel.layer_map`'s); on a GEOS
+        failure, again here with every region and inside snapped to the repair
+        grid, and failing that every layer solid."""
         try:
-            return _solid_regions(layers, inner, settings, workers)
+            return _solid_regions(layers, inner, settings, workers, weights)
         except GEOSException as exc:
             reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
         grid = self.grids_mm[0]
@@ -642,7 +712,7 @@ def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
     if not support.body.is_empty:
         centre = support.body.buffer(-s / 2, quad_segs=_QUAD_SEGS)
         if not centre.is_empty:
-            centre = _simplified(centre, _SUPPORT_TOL_MM)
+            centre = _simplified(centre, _SUPPORT_TOL_MM, _SUPPORT_TOL_MM ** 2)
         rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
         parts = np.array(polygons_of(support.body), dtype=object)
         shapely.prepare(centre)
@@ -752,6 +822,7 @@ def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
     s = layer.spacing_mm
     h = layer.z_top_mm - layer.z_bottom_mm
     n = settings.perimeters
+    res = settings.resolution_mm
     out = []
     for island in polygons_of(layer.region):
         loops: list[list[np.ndarray]] = []
@@ -759,15 +830,17 @@ def _walls_of(layer: _LayerGeometry, settings: ToolpathSettings,
         lost = 0.0
         first_centre = None
         for k in range(n):
-            centre = island.buffer(-(s / 2 + k * s), quad_segs=_QUAD_SEGS)
+            # offsets come back with a vertex or more per arc of every corner (half of
+            # a skin's segments were under 0.015 mm): simplified to the resolution like
+            # the region, for the paths and for every overlay made on them
+            centre = _resolved(island.buffer(-(s / 2 + k * s), quad_segs=_QUAD_SEGS), res)
             if k == 0:
                 first_centre = centre
-            rings = [drop_short_segments(r, settings.resolution_mm, closed=True)
-                     for r in _ring_paths(centre)]
+            rings = [drop_short_segments(r, res, closed=True) for r in _ring_paths(centre)]
             if not rings:
                 break
             loops.append(rings)
-        inside = island.buffer(-n * s, quad_segs=_QUAD_SEGS) if n else island
+        inside = _resolved(island.buffer(-n * s, quad_segs=_QUAD_SEGS), res) if n else island
         if n:
             # What the walls do not reach: thinner than a line at the surface, or
             # gaps between loops that vanished. Strips of the first loop's band
@@ -936,7 +1009,8 @@ def _skin_window(layers: list[_LayerGeometry], i: int, settings: ToolpathSetting
 
 
 def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]],
-                   settings: ToolpathSettings, workers: int = 1) -> list[BaseGeometry | None]:
+                   settings: ToolpathSettings, workers: int = 1,
+                   weights=None) -> list[BaseGeometry | None]:
     """Per layer, the part of the inside of the walls that must be solid
     (``None``: all of it): where some layer of the skin window has no material.
 
@@ -972,7 +1046,7 @@ def _solid_regions(layers: list[_LayerGeometry], inner: list[list[_IslandWalls]]
             return _solid_of(_on_grid(shapely.union_all(parts), grid),
                              [_on_grid(r, grid) for r in window])
 
-    return list(layer_map(solid_at, n, workers))
+    return list(layer_map(solid_at, n, workers, weights))
 
 
 def _solid_of(inside: BaseGeometry, window: list[BaseGeometry]) -> BaseGeometry:
@@ -1084,9 +1158,10 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                     solid = solid_region if len(walls) == 1 else _polygonal(
                         inside.intersection(solid_region))
                     # slivers narrower than half a line go to the sparse side (an opening
-                    # only shrinks, so the result stays inside)
-                    solid = solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
-                        s / 4, quad_segs=_QUAD_SEGS)
+                    # only shrinks, so the result stays inside, but for the simplification
+                    # of its arcs to the resolution)
+                    solid = _resolved(solid.buffer(-s / 4, quad_segs=_QUAD_SEGS).buffer(
+                        s / 4, quad_segs=_QUAD_SEGS), res)
                     if solid.is_empty:
                         solid = None
                 sparse = inside if solid is None else _polygonal(inside.difference(solid))
@@ -1254,13 +1329,16 @@ class _Rings(list):
 
 def lanes_of(region: BaseGeometry, lane_mm: float) -> tuple[BaseGeometry, list]:
     """``region`` shrunk by ``lane_mm`` less a small tolerance (prepared: where a
-    connector may run) and its rings as [xy (n, 2), running length (n,), edge boxes
-    (made when first needed), running length as a list] (the ways a routed
-    connector follows)."""
+    connector may run) and its rings, simplified to half that tolerance, as [xy
+    (n, 2), running length (n,), edge boxes (made when first needed), running
+    length as a list] (the ways a routed connector follows)."""
     lane = region.buffer(-(lane_mm - _LANE_TOL_MM), quad_segs=_QUAD_SEGS)
     shapely.prepare(lane)
     rings = _Rings()
-    for xy in _ring_paths(lane):
+    # the ways are simplified to half the tolerance (an offset has a vertex or more
+    # per arc: they were 40 % of the bunny's infill vertices), so a routed connector
+    # may come 1.5 tolerances nearer the boundary than its lane
+    for xy in _ring_paths(shapely.simplify(lane, _LANE_TOL_MM / 2, preserve_topology=False)):
         cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
         rings.append([xy, cum, None, cum.tolist()])
     return lane, rings
