@@ -275,7 +275,9 @@ def test_kill9_during_slicing_then_restart_completes_exactly_once(tmp_path, daem
     time.sleep(0.3)
     d.kill9()
     # the slicing child (and the forkserver) go with the daemon
-    d.wait_for(lambda: not processes_in(tmp_path), 10, "the killed daemon's children to exit")
+    # (the forkserver notices the daemon's end on its pipe and exits, its children with it;
+    # under load 7-9 on two cores that took more than 10 s once)
+    d.wait_for(lambda: not processes_in(tmp_path), 30, "the killed daemon's children to exit")
     d.start()
     d.wait_outcomes(1, 240)
     assert d.stop() == 0
