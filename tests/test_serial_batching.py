@@ -151,14 +151,6 @@ def job_lines(printer: VirtualPrinter) -> list[str]:
             if number.startswith("N") and number != "N0" and command != "M105"]
 
 
-class CountingHost(PrintHost):
-    writes = 0
-
-    def _write_bytes(self, data: bytes, **kwargs) -> int:
-        self.writes += 1
-        return super()._write_bytes(data, **kwargs)
-
-
 def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found():
     # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer;
     # at 38400 a line is 10 ms of wire, more than a late printer or host can take
@@ -167,7 +159,7 @@ def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_
     job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(300)]
     printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=38400, seed=5,
                                             corrupt_rate=0.02))
-    host = CountingHost(printer.start(), replace(PACED, baud=38400, mode="window"))
+    host = PrintHost(printer.start(), replace(PACED, baud=38400, mode="window"))
     try:
         info = host.connect()
         assert info.firmware.get("UART_BAUD") == "38400"
@@ -176,7 +168,7 @@ def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_
         assert result.state == DONE, result.message
         assert job_lines(printer) == job and result.resends > 0
         assert printer.stats.rx_bytes_lost == 0                 # no batch overran the RX buffer
-        assert host.writes < 0.8 * len(job)                     # two oks a wake-up, mostly
+        assert host.counts.writes < 0.8 * len(job)              # two oks a wake-up, mostly
         assert termios.tcgetattr(host._fd) == before            # line mode undone
         host.poll_temperatures(timeout_s=1.0)                   # a lone ok ends a wait again
     finally:

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import random
 import termios
+from bisect import bisect_right
 import threading
 from dataclasses import replace
 
 import pytest
 
+from daemon.link import protocol
 from daemon.link.host import CANCELLED, DONE, PrintHost
 from daemon.link.settings import SerialSettings
 from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
@@ -146,19 +148,45 @@ def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns():
     assert result.state == DONE, result.message
     assert job_lines(printer) == job and result.resends > 0
     assert printer.stats.rx_bytes_lost == 0         # no wake-up wrote past the RX buffer
-    assert host.sleeps > 0.3 * len(job)             # the oks mostly slept through...
+    counts = host.counts
+    assert counts.sleeps > 0.3 * len(job)           # the oks mostly slept through...
     # ...two a wake-up, mostly (one an ok was 1.0)
-    assert host.receives + host.sleeps < 0.85 * len(job)
+    assert counts.waits + counts.sleeps < 0.85 * len(job)
+    # mostly by the steady state (PrintHost._coast): faults and probes hand back
+    assert counts.coasted_lines > 0.5 * len(job)
 
 
-def drive(window: Window, rng: random.Random, bulk: bool) -> list:
+def ahead_fill(window: Window) -> bytes:
+    """What the host's steady state (PrintHost._coast) sends: the lines of
+    run_ahead's chunk that fit the RX buffer, reported with took_ahead, then what
+    fill allows beyond them (a blocking line, the next chunk)."""
+    ahead = window.run_ahead()
+    sent = b""
+    if ahead is not None:
+        chunk, ends, k, stop = ahead
+        start = max(window.answered, window.read)
+        room = window.limit - (window.cum_bytes[-1] - window.cum_bytes[start])
+        hi = bisect_right(ends, ends[k] + room, k, stop + 1) - 1
+        if hi == k and start >= len(window.send_number):
+            hi = k + 1                          # a line larger than the window goes alone
+        before = window.highest_sent
+        window.took_ahead(hi - k)
+        sent = chunk[ends[k]:ends[hi]]
+        assert sent == b"".join(window.lines[before + 1:window.highest_sent + 1])
+    return sent + window.fill()
+
+
+def drive(window: Window, rng: random.Random, bulk: bool | str) -> list:
     """Feed a window a fixed script of answers (plain oks, resends, oks T:), filling
     after each; ``bulk``: all it allows at once and the oks in one call, else a line
-    and an ok at a time. Returns its history."""
+    and an ok at a time; ``"ahead"``: as bulk, the fresh lines by the host's steady
+    state (:func:`ahead_fill`). Returns its history."""
     steps = 0
     while window.finish_step() != "finished" and steps < 20000:
         steps += 1
-        if bulk:
+        if bulk == "ahead":
+            ahead_fill(window)
+        elif bulk:
             window.fill()
         else:
             while window.fill(1):
@@ -194,6 +222,31 @@ def test_the_windows_bulk_fill_and_oks_record_what_a_line_at_a_time_does(seed):
     slow = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=False)
     fast = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk=True)
     assert fast == slow
+    ahead = drive(Window(job, sync_probe_lines=20), random.Random(seed), bulk="ahead")
+    assert ahead == slow
+
+
+def test_the_steady_state_is_offered_only_when_nothing_but_plain_oks_can_change_the_window():
+    job = [f"G1 X{i}.5 E0.01" for i in range(40)] + ["G28"] + [f"G1 Y{i}" for i in range(40)]
+    window = Window(job, sync_probe_lines=0)
+    chunk, ends, k, stop = window.run_ahead()
+    assert (k, stop) == (0, 40)                     # up to the blocking line, not past it
+    # its bytes are the numbered, checksummed lines from the job's first, line 2
+    assert chunk[:ends[2]].decode() == "".join(
+        protocol.format_line(n, job[n - 2]) + "\n" for n in (2, 3))
+    window.took_ahead(3)
+    assert window.run_ahead()[2:] == (3, 40)        # the run in flight continues it
+    window.on_resend(3)                             # a rewind: the general loop serves it
+    assert window.run_ahead() is None
+    window.fill()
+    window.on_plain_oks(window.unanswered)
+    assert window.run_ahead() is not None
+    window.took_ahead(window.run_ahead()[3] - window.run_ahead()[2])
+    window.on_plain_oks(window.unanswered)
+    assert window.run_ahead() is None               # the G28 is next: the general loop's
+    assert window.fill().startswith(b"N42 G28*")
+    assert window.blocking and window.run_ahead() is None
+    assert Window(job, ping_pong=True).run_ahead() is None
 
 
 def test_line_mode_passes_every_byte_a_terminal_would_act_on_and_waits_for_whole_lines():

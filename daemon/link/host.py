@@ -87,7 +87,7 @@ import termios
 import threading
 import time
 from array import array
-from bisect import bisect_left
+from bisect import bisect_left, bisect_right
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Mapping
 
@@ -131,6 +131,16 @@ class PortClosed(Exception):
 
 class HostError(RuntimeError):
     """The printer could not be reached or answered nonsense (one line)."""
+
+
+@dataclass
+class LinkCounts:
+    """What the streaming loop did during the last job (:attr:`PrintHost.counts`)."""
+
+    writes: int = 0             # write calls that sent lines
+    sleeps: int = 0             # coalesced waits that did not watch the port
+    waits: int = 0              # waits on the port
+    coasted_lines: int = 0      # lines sent by the steady state (PrintHost._coast)
 
 
 @dataclass(frozen=True)
@@ -356,6 +366,7 @@ class PrintHost:
             raise PortClosed("port is closed")
         if self._wire_on and not wire_noted:
             self._note_wire(len(data), time.monotonic())
+        self.counts.writes += 1
         try:
             written = os.write(self._fd, data)
         except BlockingIOError:
@@ -387,6 +398,7 @@ class PrintHost:
         if self._ser is None:
             raise PortClosed("port is closed")
         fd = self._fd
+        self.counts.waits += 1
         try:
             events = self._poller.poll(None if timeout is None else timeout * 1000.0)
         except (OSError, ValueError) as exc:
@@ -552,6 +564,7 @@ class PrintHost:
         self._printer_errors = 0
         self._last_error = ""
         self._bytes_written = 0
+        self.counts = LinkCounts()
         self._started = time.monotonic()
 
     def _progress_locked(self) -> Progress:
@@ -672,6 +685,11 @@ class PrintHost:
         while True:
             if self._controls:
                 self._check_controls()
+            if batching and not buf and not self._pause_req:
+                # The steady state: plain oks in, the chunk formatted ahead out.
+                self._coast(w, silence, callback_due if progress_callback else math.inf)
+                if self._controls:
+                    self._check_controls()
             data = w.fill() if not self._pause_req else b""
             if not data and self._finished():
                 return
@@ -736,6 +754,164 @@ class PrintHost:
                     silence.heard(now, ok=True)
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+
+    def _coast(self, w: Window, silence: Silence, until: float) -> None:
+        """The steady state of a paced job, with as little Python a wake-up as it
+        takes: while every answer is a plain ``ok`` and the next lines are the
+        chunk formatted ahead (:meth:`Window.run_ahead`), a wake-up is a ``read``,
+        a count of the oks, a slice of the chunk and one ``write``, with the wire
+        model, the coalesced wait (the same as :meth:`_batch_due`, :meth:`_ok_came`,
+        :meth:`_ok_late`) and the silence bookkeeping in local variables. It hands
+        back to the general loop, the window told what was sent and answered
+        (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), at anything else:
+        an answer that is not a plain ok (left in the receive buffer), a blocking
+        command or the chunk's end next, a control call, the quiet floor of the
+        silence watch, ``until`` (the progress callback's time)."""
+        ahead = w.run_ahead()
+        if ahead is None:
+            return
+        chunk, ends, k0, stop = ahead
+        answered = w.answered
+        inflight = len(w.send_number) - answered
+        a = k0 - inflight               # chunk index of the oldest line unanswered
+        s = k0                          # chunk index of the next line to send
+        done = [0.0] * len(ends)        # when each line's last byte leaves (the wire model)
+        cum = w.cum_bytes
+        for j in range(a, s):
+            t = self._wire_done_at(cum[answered + 1 + j - a])
+            if t is None:
+                return
+            done[j] = t
+        spb = self._seconds_per_byte
+        ok_s = _OK_BYTES * spb + BATCH_MARGIN_S
+        limit = w.limit
+        wire_free = self._wire_free_t
+        late = self._late_s
+        fd, wake_r = self._fd, self._wake_r
+        poller = self._poller
+        quiet_s = min(0.01, self.settings.response_timeout_s / 4)
+        last_rx, last_ok, gap_s = silence.last_rx, silence.last_ok, silence.ok_gap_s
+        monotonic, read, write = time.monotonic, os.read, os.write
+        select_ = select.select
+        counts = self.counts
+        oks = written = most_unanswered = sleeps = polls = writes = 0
+        try:
+            while not self._controls:
+                # What fits the RX buffer now, and the wait, worked out before the write.
+                hi = bisect_right(ends, ends[a] + limit, s, stop + 1) - 1
+                now = monotonic()
+                if now >= until:
+                    return
+                if hi > s:
+                    if wire_free < now:
+                        wire_free = now
+                    wire_free += (ends[hi] - ends[s]) * spb
+                    for j in range(s, hi):
+                        done[j] = wire_free - (ends[hi] - ends[j + 1]) * spb
+                    data = chunk[ends[s]:ends[hi]]
+                    s = hi
+                elif a >= s or s >= stop:
+                    return                  # nothing in flight, or the general loop's turn
+                else:
+                    data = None
+                due = None
+                if s - a >= 3:
+                    slack_s = BATCH_SLACK_S + late
+                    k = 0
+                    while a + k + 1 < s and (ends[s] - ends[a + k + 1]) * spb >= slack_s:
+                        k += 1
+                    if k >= 2:
+                        due = done[a + k - 1] + ok_s + late
+                        if due <= now + 0.0002:
+                            due = None
+                if data is not None:
+                    n = write(fd, data)
+                    if n < len(data):
+                        self._write_rest(memoryview(data)[n:])
+                    written += len(data)
+                    writes += 1
+                    if ends[s] - ends[a] > most_unanswered:
+                        most_unanswered = ends[s] - ends[a]
+                if due is not None:
+                    if due >= last_rx + quiet_s:
+                        return              # the silence watch may be due first
+                    # Sleep through the oks (a control call still wakes it).
+                    sleeps += 1
+                    wait_s = due - monotonic()
+                    if select_([wake_r], [], [], wait_s if wait_s > 0 else 0)[0]:
+                        read(wake_r, 512)
+                        return
+                    now = monotonic()
+                    try:
+                        got = read(fd, 4096)
+                    except BlockingIOError:
+                        got = b""
+                    if not got:             # the oks are late
+                        late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
+                        continue
+                    m = len(got) // 3
+                    if m < k:
+                        late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
+                    else:
+                        over_s = now - due
+                        over_s = 0.0 if over_s < 0 else min(over_s, BATCH_MAX_LATE_S)
+                        late += 0.1 * (over_s - late)
+                else:
+                    polls += 1
+                    timeout_s = last_rx + quiet_s - monotonic()
+                    events = poller.poll(timeout_s * 1000.0 if timeout_s > 0 else 0)
+                    if not events:
+                        return              # quiet: the general loop's silence watch
+                    if len(events) > 1 or events[0][0] != fd:
+                        read(wake_r, 512)
+                        return
+                    now = monotonic()
+                    try:
+                        got = read(fd, 4096)
+                    except BlockingIOError:
+                        continue
+                    # how late the oldest line's ok came after its line left
+                    late_s = now - done[a] - _OK_BYTES * spb
+                    late_s = 0.0 if late_s < 0 else min(late_s, BATCH_MAX_LATE_S)
+                    late += 0.25 * (late_s - late)
+                    m = len(got) // 3
+                    if not got:
+                        raise PortClosed("the device reports data but returned none "
+                                         "(disconnected)")
+                if got.count(b"ok\n") != m or 3 * m != len(got):
+                    self._rxbuf += got      # not only plain oks: the general loop's
+                    return
+                # m plain oks: m lines read (the silence watch hears them too)
+                a += m
+                oks += m
+                last_rx = now
+                gap = (now - last_ok) / m
+                last_ok = now
+                gap_s += 0.05 * ((gap if gap < 1.0 else 1.0) - gap_s)
+        except BlockingIOError:
+            self._write_rest(memoryview(data))      # the port took none of a write
+            written += len(data)
+            writes += 1
+        except OSError as exc:
+            raise PortClosed(str(exc)) from None
+        finally:
+            # The window, the silence watch and the wire model told what happened.
+            w.took_ahead(s - k0, most_unanswered)
+            if oks:
+                w.on_plain_oks(oks)
+                silence.last_rx, silence.last_ok, silence.ok_gap_s = last_rx, last_ok, gap_s
+                silence.step = silence.stall_level = 0
+            self._bytes_written += written
+            self._late_s = late
+            self._wire_free_t = wire_free
+            answered = w.answered
+            self._wire_base = w.cum_bytes[answered]
+            self._wire_cum[:] = w.cum_bytes[answered + 1:]
+            self._wire_t[:] = done[a:s]
+            counts.coasted_lines += s - k0
+            counts.sleeps += sleeps
+            counts.waits += polls
+            counts.writes += writes
 
     # coalesced wake-ups
     def _start_batching(self) -> bool:
@@ -838,6 +1014,7 @@ class PrintHost:
         """Sleep, woken early by a control call only (not by the port)."""
         if seconds <= 0:
             return
+        self.counts.sleeps += 1
         try:
             ready, _, _ = select.select([self._wake_r], [], [], seconds)
         except (OSError, ValueError) as exc:

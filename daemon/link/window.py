@@ -438,7 +438,15 @@ class Window:
         # Whether the room (not the chunk's end or ``most``) ended the run: then no
         # more fits now.
         self._room_ended = count < left and count < most
-        # Numbered and recorded in a row: slices of what the chunk computed.
+        return self._take(k, count, first, seq)
+
+    def _take(self, k: int, count: int, first: int, seq: int) -> bytes:
+        """Chunk lines ``k..k+count-1`` numbered from ``first`` and recorded as sent
+        from send ``seq`` on (slices of what the chunk computed); their bytes."""
+        pos = self._chunk_start + k
+        ends = self._chunk_ends
+        send_number = self.send_number
+        cum_bytes = self.cum_bytes
         stop = k + count
         number = first + count - 1
         self.line_job.extend(self._chunk_line_job[k:stop])
@@ -480,6 +488,45 @@ class Window:
         self._plan_pos = pos + count
         self.cursor = number + 1
         return self._chunk_buf[ends[k]:ends[stop]]
+
+    def run_ahead(self) -> tuple[bytes, list[int], int, int] | None:
+        """The steady state, for a host that streams the chunk formatted ahead by
+        itself for a while (:meth:`PrintHost._coast`): ``(chunk, ends, k, stop)``,
+        the chunk's bytes, its line ends (line ``j`` is ``chunk[ends[j]:ends[j+1]]``),
+        the next line to send and the line before which the host must stop (the
+        chunk's end, or its next blocking command), when every line in flight is the
+        run of chunk lines just before ``k`` and nothing but plain oks is expected
+        to change the window; None otherwise (a rewind, a static read proof, a
+        blocking command in flight, ping-pong, the plan all sent). The host then
+        reports what it did with :meth:`took_ahead` and :meth:`on_plain_oks`."""
+        if self.ping_pong or self.cursor <= self.highest_sent or self.read > self.answered \
+                or self._plan_pos >= self._plan_len or self.blocking:
+            return None
+        k = self._plan_pos - self._chunk_start
+        first = self.highest_sent + 1
+        if k >= len(self._chunk_ends) - 1 or self._chunk_first + k != first:
+            self._format_chunk()
+            k = 0
+        sent = len(self.send_number)
+        inflight = sent - self.answered
+        if inflight > k or (inflight and self.send_number[self.answered:] !=
+                            array("i", range(first - inflight, first))):
+            return None
+        bcum = self._chunk_blocking_cum
+        stop = bisect_right(bcum, bcum[k]) - 1        # the next blocking line, or the end
+        if stop <= k:
+            return None
+        return self._chunk_buf, self._chunk_ends, k, stop
+
+    def took_ahead(self, count: int, most_unanswered_bytes: int = 0) -> None:
+        """The host sent the next ``count`` lines of :meth:`run_ahead`'s chunk, in
+        order (recorded as :meth:`fill` would have, whatever the writes were), and
+        at most ``most_unanswered_bytes`` were unanswered at once."""
+        if count > 0:
+            self._take(self._plan_pos - self._chunk_start, count, self.highest_sent + 1,
+                       len(self.send_number))
+        if most_unanswered_bytes > self.most_unanswered_bytes:
+            self.most_unanswered_bytes = most_unanswered_bytes
 
     def _record(self, number: int, nbytes: int, sync: bool = False) -> None:
         seq = len(self.send_number)
