@@ -117,12 +117,16 @@ log = logging.getLogger("slicerd.link")
 # and wake this long after the last of those oks is due (its line's last byte on the
 # wire, the ok's own bytes back).
 BATCH_SLACK_S = 0.002
+# ...but at most the wire time of this many bytes (two thirds of a sliced job's numbered
+# line), so that a fast link (250000 baud: 1.5 ms a line) still coalesces.
+BATCH_SLACK_BYTES = 24
 BATCH_MARGIN_S = 0.0003
 BATCH_MAX_LATE_S = 0.005
 # The special characters a terminal in canonical mode acts on: all disabled in line mode.
 _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
+_PLAIN_OKS = tuple(b"ok\n" * n for n in range(64))     # what n plain oks read as
 
 
 class PortClosed(Exception):
@@ -757,46 +761,55 @@ class PrintHost:
 
     def _coast(self, w: Window, silence: Silence, until: float) -> None:
         """The steady state of a paced job, with as little Python a wake-up as it
-        takes: while every answer is a plain ``ok`` and the next lines are the
-        chunk formatted ahead (:meth:`Window.run_ahead`), a wake-up is a ``read``,
-        a count of the oks, a slice of the chunk and one ``write``, with the wire
-        model, the coalesced wait (the same as :meth:`_batch_due`, :meth:`_ok_came`,
-        :meth:`_ok_late`) and the silence bookkeeping in local variables. It hands
-        back to the general loop, the window told what was sent and answered
-        (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), at anything else:
-        an answer that is not a plain ok (left in the receive buffer), a blocking
-        command or the chunk's end next, a control call, the quiet floor of the
-        silence watch, ``until`` (the progress callback's time)."""
+        takes: while the answers are oks and the next lines are the chunk
+        formatted ahead (:meth:`Window.run_ahead`), a wake-up is a ``read``, a
+        comparison of what came with plain oks, a slice of the chunk and one
+        ``write``, with the wire model, the coalesced wait (the same as
+        :meth:`_batch_due`, :meth:`_ok_came`, :meth:`_ok_late`) and the silence
+        bookkeeping in local variables. An ``ok T:`` (a probe's answer) is handed
+        to :meth:`_on_line` with the window told first what was sent and
+        answered (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), and
+        the steady state goes on. It hands back to the general loop at anything
+        else: another answer (left in the receive buffer), a blocking command or
+        the chunk's end next, a control call (the wake pipe), the quiet floor of
+        the silence watch, ``until`` (the progress callback's time)."""
         ahead = w.run_ahead()
         if ahead is None:
             return
         chunk, ends, k0, stop = ahead
-        answered = w.answered
-        inflight = len(w.send_number) - answered
-        a = k0 - inflight               # chunk index of the oldest line unanswered
-        s = k0                          # chunk index of the next line to send
+        base_seq = w.answered                   # send base_seq + j - base_j is chunk line j
+        inflight = len(w.send_number) - base_seq
+        base_j = a = k0 - inflight              # chunk index of the oldest line unanswered
+        s = j0 = k0                             # chunk index of the next line to send
         done = [0.0] * len(ends)        # when each line's last byte leaves (the wire model)
         cum = w.cum_bytes
         for j in range(a, s):
-            t = self._wire_done_at(cum[answered + 1 + j - a])
+            t = self._wire_done_at(cum[base_seq + 1 + j - a])
             if t is None:
                 return
             done[j] = t
         spb = self._seconds_per_byte
         ok_s = _OK_BYTES * spb + BATCH_MARGIN_S
+        ok_late_s = _OK_BYTES * spb
+        slack0_s = self._slack_s
         limit = w.limit
         wire_free = self._wire_free_t
         late = self._late_s
         fd, wake_r = self._fd, self._wake_r
-        poller = self._poller
-        quiet_s = min(0.01, self.settings.response_timeout_s / 4)
-        last_rx, last_ok, gap_s = silence.last_rx, silence.last_ok, silence.ok_gap_s
+        poll = self._poller.poll
+        # The silence watch's deadline is never sooner than this after the last line
+        # heard (Silence.stall_s at its lowest level, below the response timeout).
+        quiet_s = min(self.settings.response_timeout_s / 4, max(0.01, 20 * silence.ok_gap_s))
+        last_rx, last_ok = silence.last_rx, silence.last_ok
+        first_ok = last_ok
         monotonic, read, write = time.monotonic, os.read, os.write
-        select_ = select.select
+        select_ = select.select         # microseconds (poll's timeout is whole milliseconds)
+        wake_list = [wake_r]
+        plain = _PLAIN_OKS
         counts = self.counts
-        oks = written = most_unanswered = sleeps = polls = writes = 0
+        oks = all_oks = ok_wakes = written = most_unanswered = sleeps = polls = writes = 0
         try:
-            while not self._controls:
+            while True:
                 # What fits the RX buffer now, and the wait, worked out before the write.
                 hi = bisect_right(ends, ends[a] + limit, s, stop + 1) - 1
                 now = monotonic()
@@ -805,7 +818,8 @@ class PrintHost:
                 if hi > s:
                     if wire_free < now:
                         wire_free = now
-                    wire_free += (ends[hi] - ends[s]) * spb
+                    nbytes = ends[hi] - ends[s]
+                    wire_free += nbytes * spb
                     for j in range(s, hi):
                         done[j] = wire_free - (ends[hi] - ends[j + 1]) * spb
                     data = chunk[ends[s]:ends[hi]]
@@ -816,31 +830,28 @@ class PrintHost:
                     data = None
                 due = None
                 if s - a >= 3:
-                    slack_s = BATCH_SLACK_S + late
+                    slack_s = slack0_s + late
                     k = 0
                     while a + k + 1 < s and (ends[s] - ends[a + k + 1]) * spb >= slack_s:
                         k += 1
                     if k >= 2:
                         due = done[a + k - 1] + ok_s + late
-                        if due <= now + 0.0002:
-                            due = None
+                        if due <= now + 0.0002 or due >= last_rx + quiet_s:
+                            due = None      # overdue, or the silence watch may be due first
                 if data is not None:
                     n = write(fd, data)
-                    if n < len(data):
+                    if n < nbytes:
                         self._write_rest(memoryview(data)[n:])
-                    written += len(data)
+                    written += nbytes
                     writes += 1
                     if ends[s] - ends[a] > most_unanswered:
                         most_unanswered = ends[s] - ends[a]
                 if due is not None:
-                    if due >= last_rx + quiet_s:
-                        return              # the silence watch may be due first
                     # Sleep through the oks (a control call still wakes it).
                     sleeps += 1
                     wait_s = due - monotonic()
-                    if select_([wake_r], [], [], wait_s if wait_s > 0 else 0)[0]:
-                        read(wake_r, 512)
-                        return
+                    if select_(wake_list, (), (), wait_s if wait_s > 0 else 0)[0]:
+                        return              # a control call: the general loop's
                     now = monotonic()
                     try:
                         got = read(fd, 4096)
@@ -849,48 +860,70 @@ class PrintHost:
                     if not got:             # the oks are late
                         late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
                         continue
-                    m = len(got) // 3
-                    if m < k:
+                    if len(got) < 3 * k:
                         late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
                     else:
                         over_s = now - due
-                        over_s = 0.0 if over_s < 0 else min(over_s, BATCH_MAX_LATE_S)
-                        late += 0.1 * (over_s - late)
+                        late += 0.1 * ((0.0 if over_s < 0 else over_s if
+                                        over_s < BATCH_MAX_LATE_S else BATCH_MAX_LATE_S) - late)
                 else:
                     polls += 1
                     timeout_s = last_rx + quiet_s - monotonic()
-                    events = poller.poll(timeout_s * 1000.0 if timeout_s > 0 else 0)
-                    if not events:
-                        return              # quiet: the general loop's silence watch
-                    if len(events) > 1 or events[0][0] != fd:
-                        read(wake_r, 512)
-                        return
+                    events = poll(timeout_s * 1000.0 if timeout_s > 0 else 0)
+                    if not events or len(events) > 1 or events[0][0] != fd:
+                        return              # quiet, or a control call: the general loop's
                     now = monotonic()
                     try:
                         got = read(fd, 4096)
                     except BlockingIOError:
                         continue
-                    # how late the oldest line's ok came after its line left
-                    late_s = now - done[a] - _OK_BYTES * spb
-                    late_s = 0.0 if late_s < 0 else min(late_s, BATCH_MAX_LATE_S)
-                    late += 0.25 * (late_s - late)
-                    m = len(got) // 3
                     if not got:
                         raise PortClosed("the device reports data but returned none "
                                          "(disconnected)")
-                if got.count(b"ok\n") != m or 3 * m != len(got):
-                    self._rxbuf += got      # not only plain oks: the general loop's
+                    # how late the oldest line's ok came after its line left
+                    late_s = now - done[a] - ok_late_s
+                    late += 0.25 * ((0.0 if late_s < 0 else late_s if
+                                     late_s < BATCH_MAX_LATE_S else BATCH_MAX_LATE_S) - late)
+                m = len(got) // 3
+                if m < 64 and got == plain[m]:
+                    # m plain oks: m lines read (the silence watch hears them too)
+                    a += m
+                    oks += m
+                    ok_wakes += 1
+                    last_rx = last_ok = now
+                    continue
+                # Not only plain oks: a probe's ok T: goes on here, anything else to
+                # the general loop. The window first learns what was sent and answered.
+                if not got.endswith(b"\n") or any(
+                        line != b"ok" and not line.startswith(b"ok T:")
+                        for line in got[:-1].split(b"\n")):
+                    self._rxbuf += got
                     return
-                # m plain oks: m lines read (the silence watch hears them too)
-                a += m
-                oks += m
-                last_rx = now
-                gap = (now - last_ok) / m
-                last_ok = now
-                gap_s += 0.05 * ((gap if gap < 1.0 else 1.0) - gap_s)
+                w.took_ahead(s - k0, most_unanswered)
+                k0, most_unanswered = s, 0
+                for line in got[:-1].split(b"\n"):
+                    if line == b"ok":
+                        oks += 1
+                        continue
+                    if oks:
+                        w.on_plain_oks(oks)
+                        all_oks += oks
+                        oks = 0
+                    silence.last_rx, silence.last_ok = last_rx, last_ok
+                    self._on_line(line.decode("ascii", "replace"), now)
+                if oks:
+                    w.on_plain_oks(oks)
+                    all_oks += oks
+                    oks = 0
+                last_rx = last_ok = now
+                ok_wakes += 1
+                a = base_j + w.answered - base_seq
+                limit = w.limit
+                if w.all_accepted or w.cursor <= w.highest_sent or w.read > w.answered:
+                    return
         except BlockingIOError:
             self._write_rest(memoryview(data))      # the port took none of a write
-            written += len(data)
+            written += nbytes
             writes += 1
         except OSError as exc:
             raise PortClosed(str(exc)) from None
@@ -899,7 +932,12 @@ class PrintHost:
             w.took_ahead(s - k0, most_unanswered)
             if oks:
                 w.on_plain_oks(oks)
-                silence.last_rx, silence.last_ok, silence.ok_gap_s = last_rx, last_ok, gap_s
+                all_oks += oks
+            if ok_wakes:
+                # the smoothed gap between oks (Silence.heard's), for the wake-ups at once
+                gap = min((last_ok - first_ok) / max(all_oks, 1), 1.0)
+                silence.ok_gap_s += (1.0 - 0.95 ** ok_wakes) * (gap - silence.ok_gap_s)
+                silence.last_rx = silence.last_ok = last_ok
                 silence.step = silence.stall_level = 0
             self._bytes_written += written
             self._late_s = late
@@ -907,8 +945,9 @@ class PrintHost:
             answered = w.answered
             self._wire_base = w.cum_bytes[answered]
             self._wire_cum[:] = w.cum_bytes[answered + 1:]
-            self._wire_t[:] = done[a:s]
-            counts.coasted_lines += s - k0
+            first = base_j + answered - base_seq
+            self._wire_t[:] = done[first:first + len(self._wire_cum)]
+            counts.coasted_lines += s - j0
             counts.sleeps += sleeps
             counts.waits += polls
             counts.writes += writes
@@ -926,6 +965,7 @@ class PrintHost:
         if self.mode != "window" or not self.baud or not self._paced():
             return False
         self._seconds_per_byte = 10.0 / self.baud
+        self._slack_s = min(BATCH_SLACK_S, BATCH_SLACK_BYTES * self._seconds_per_byte)
         self._wire_on = True
         return True
 
@@ -973,7 +1013,7 @@ class PrintHost:
         spb = self._seconds_per_byte
         total = cum[sent]
         k = 0
-        slack_s = BATCH_SLACK_S + self._late_s
+        slack_s = self._slack_s + self._late_s
         while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= slack_s:
             k += 1
         if k < 2:
