@@ -176,6 +176,21 @@ def ahead_fill(window: Window) -> bytes:
     return sent + window.fill()
 
 
+@pytest.mark.parametrize("options", [{"line_end": "\r\n"}, {"firmware": "repetier"},
+                                     {"advanced_ok": True}], ids=["crlf", "repetier", "adv-ok"])
+def test_oks_the_steady_state_cannot_take_leave_the_job_to_the_general_loop(options):
+    # "ok\r\n", Repetier's "ok 12", ADVANCED_OK's "ok N12 P15 B3": the steady state
+    # (PrintHost._coast) gives up after a few tries, or (ADVANCED_OK) is not tried
+    job = moves(300)
+    printer, host, result, _, _ = run(
+        PrintHost, PrinterOptions(time_scale=0.0, baud=250000, seed=4, corrupt_rate=0.01,
+                                  **options), PACED, job)
+    assert result.state == DONE, result.message
+    assert job_lines(printer) == job and result.resends > 0
+    assert printer.stats.rx_bytes_lost == 0
+    assert host.counts.coasted_lines <= (0 if options.get("advanced_ok") else 8 * 4)
+
+
 def drive(window: Window, rng: random.Random, bulk: bool | str) -> list:
     """Feed a window a fixed script of answers (plain oks, resends, oks T:), filling
     after each; ``bulk``: all it allows at once and the oks in one call, else a line

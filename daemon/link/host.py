@@ -58,7 +58,11 @@ hands it every reply; its docstring says how):
   sleeps through the oks of the oldest lines in flight while the lines behind
   them keep the wire busy, by a model of the wire (when each write's last byte
   leaves at the baud), and takes them all in one wake-up
-  (:meth:`PrintHost._batch_due`).
+  (:meth:`PrintHost._batch_due`). The steady state of such a job (plain oks
+  and probe answers in, the chunk formatted ahead out) runs in one tight loop,
+  :meth:`PrintHost._coast`, that tells the window what it sent and what was
+  answered when it hands back (:meth:`Window.run_ahead`,
+  :meth:`Window.took_ahead`).
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
@@ -126,6 +130,7 @@ BATCH_MAX_LATE_S = 0.005
 _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
+_COAST_MISSES = 8                   # _coast tries that took no ok before it gives up
 _PLAIN_OKS = tuple(b"ok\n" * n for n in range(64))     # what n plain oks read as
 
 
@@ -686,12 +691,23 @@ class PrintHost:
         # The silence deadline is never sooner than this after the last line heard
         # (Silence.stall_s's floor): a coalesced wake-up due before it needs no look.
         quiet_floor_s = min(0.01, self.settings.response_timeout_s / 4)
+        # The steady state (_coast) on a paced link; not with ADVANCED_OK, whose every
+        # ok carries counts for the general loop.
+        coasting, misses = batching and not w.advanced_ok, 0
         while True:
             if self._controls:
                 self._check_controls()
-            if batching and not buf and not self._pause_req:
+            if coasting and not buf and not self._pause_req:
                 # The steady state: plain oks in, the chunk formatted ahead out.
-                self._coast(w, silence, callback_due if progress_callback else math.inf)
+                took = self._coast(w, silence, callback_due if progress_callback else
+                                   math.inf)
+                if took is False:
+                    misses += 1
+                    # a printer whose oks are not plain ("ok 12", "ok\r\n"): the
+                    # general loop's, without a try a wake-up
+                    coasting = misses < _COAST_MISSES
+                elif took:
+                    misses = 0
                 if self._controls:
                     self._check_controls()
             data = w.fill() if not self._pause_req else b""
@@ -759,7 +775,7 @@ class PrintHost:
                 else:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
 
-    def _coast(self, w: Window, silence: Silence, until: float) -> None:
+    def _coast(self, w: Window, silence: Silence, until: float) -> bool | None:
         """The steady state of a paced job, with as little Python a wake-up as it
         takes: while the answers are oks and the next lines are the chunk
         formatted ahead (:meth:`Window.run_ahead`), a wake-up is a ``read``, a
@@ -772,10 +788,12 @@ class PrintHost:
         the steady state goes on. It hands back to the general loop at anything
         else: another answer (left in the receive buffer), a blocking command or
         the chunk's end next, a control call (the wake pipe), the quiet floor of
-        the silence watch, ``until`` (the progress callback's time)."""
+        the silence watch, ``until`` (the progress callback's time). True when it
+        took oks, False when its first answer was none it could take, None when
+        it read nothing."""
         ahead = w.run_ahead()
         if ahead is None:
-            return
+            return None
         chunk, ends, k0, stop = ahead
         base_seq = w.answered                   # send base_seq + j - base_j is chunk line j
         inflight = len(w.send_number) - base_seq
@@ -786,7 +804,7 @@ class PrintHost:
         for j in range(a, s):
             t = self._wire_done_at(cum[base_seq + 1 + j - a])
             if t is None:
-                return
+                return None
             done[j] = t
         spb = self._seconds_per_byte
         ok_s = _OK_BYTES * spb + BATCH_MARGIN_S
@@ -807,6 +825,7 @@ class PrintHost:
         wake_list = [wake_r]
         plain = _PLAIN_OKS
         counts = self.counts
+        took = None                     # what it returns: True once it took oks
         oks = all_oks = ok_wakes = written = most_unanswered = sleeps = polls = writes = 0
         try:
             while True:
@@ -814,7 +833,7 @@ class PrintHost:
                 hi = bisect_right(ends, ends[a] + limit, s, stop + 1) - 1
                 now = monotonic()
                 if now >= until:
-                    return
+                    return took
                 if hi > s:
                     if wire_free < now:
                         wire_free = now
@@ -825,7 +844,7 @@ class PrintHost:
                     data = chunk[ends[s]:ends[hi]]
                     s = hi
                 elif a >= s or s >= stop:
-                    return                  # nothing in flight, or the general loop's turn
+                    return took     # nothing in flight, or the general loop's turn
                 else:
                     data = None
                 due = None
@@ -851,7 +870,7 @@ class PrintHost:
                     sleeps += 1
                     wait_s = due - monotonic()
                     if select_(wake_list, (), (), wait_s if wait_s > 0 else 0)[0]:
-                        return              # a control call: the general loop's
+                        return took     # a control call: the general loop's
                     now = monotonic()
                     try:
                         got = read(fd, 4096)
@@ -871,7 +890,7 @@ class PrintHost:
                     timeout_s = last_rx + quiet_s - monotonic()
                     events = poll(timeout_s * 1000.0 if timeout_s > 0 else 0)
                     if not events or len(events) > 1 or events[0][0] != fd:
-                        return              # quiet, or a control call: the general loop's
+                        return took     # quiet, or a control call: the general loop's
                     now = monotonic()
                     try:
                         got = read(fd, 4096)
@@ -890,6 +909,7 @@ class PrintHost:
                     a += m
                     oks += m
                     ok_wakes += 1
+                    took = True
                     last_rx = last_ok = now
                     continue
                 # Not only plain oks: a probe's ok T: goes on here, anything else to
@@ -898,7 +918,7 @@ class PrintHost:
                         line != b"ok" and not line.startswith(b"ok T:")
                         for line in got[:-1].split(b"\n")):
                     self._rxbuf += got
-                    return
+                    return bool(took)   # False: not one ok it could take
                 w.took_ahead(s - k0, most_unanswered)
                 k0, most_unanswered = s, 0
                 for line in got[:-1].split(b"\n"):
@@ -917,10 +937,11 @@ class PrintHost:
                     oks = 0
                 last_rx = last_ok = now
                 ok_wakes += 1
+                took = True
                 a = base_j + w.answered - base_seq
                 limit = w.limit
                 if w.all_accepted or w.cursor <= w.highest_sent or w.read > w.answered:
-                    return
+                    return took
         except BlockingIOError:
             self._write_rest(memoryview(data))      # the port took none of a write
             written += nbytes
