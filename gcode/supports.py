@@ -205,11 +205,33 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
                   "bridges",))
 
 
+def _simplify(geoms, tolerance_mm: float):
+    """Geometries (one, or an array of them) simplified to ``tolerance_mm``:
+    Douglas-Peucker (several times faster than GEOS's topology-preserving
+    simplifier) where its result is valid with as many polygons and holes, else
+    the topology-preserving one, and where that is invalid too (a hole outside its
+    shell) the geometry as it is."""
+    arr = np.asarray(geoms, dtype=object)
+    flat = arr.reshape(-1)
+    quick = shapely.simplify(flat, tolerance_mm, preserve_topology=False)
+    ok = shapely.is_valid(quick) & (shapely.get_num_geometries(quick)
+                                    == shapely.get_num_geometries(flat))
+    if ok.any():
+        holes = [np.bincount(index, shapely.get_num_interior_rings(parts), minlength=len(flat))
+                 for parts, index in (shapely.get_parts(g, return_index=True)
+                                      for g in (quick, flat))]
+        ok &= holes[0] == holes[1]
+    out = quick
+    if not ok.all():
+        slow = np.flatnonzero(~ok)
+        kept = shapely.simplify(flat[slow], tolerance_mm, preserve_topology=True)
+        out[slow] = np.where(shapely.is_valid(kept), kept, flat[slow])
+    return out.reshape(arr.shape) if arr.ndim else out[0]
+
+
 def _simplified(region: BaseGeometry) -> BaseGeometry:
-    """``region`` simplified to ``_SIMPLIFY_MM`` keeping its topology, or as it is
-    where GEOS's simplifier leaves it invalid (a hole outside its shell)."""
-    out = shapely.simplify(region, _SIMPLIFY_MM, preserve_topology=True)
-    return out if shapely.is_valid(out) else region
+    """``region`` simplified to ``_SIMPLIFY_MM`` (:func:`_simplify`)."""
+    return _simplify(region, _SIMPLIFY_MM)
 
 
 def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, workers: int,
@@ -305,8 +327,7 @@ def _merge(pieces: np.ndarray, new: BaseGeometry) -> np.ndarray:
     hit = shapely.intersects(new, pieces)
     if not hit.any():
         return np.concatenate([pieces, _polygons(new)])
-    merged = shapely.simplify(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2),
-                              _COARSE_MM, preserve_topology=True)
+    merged = _simplify(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2), _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
 
 
@@ -318,8 +339,7 @@ def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
     hit = shapely.intersects(cut, pieces)
     if not hit.any():
         return pieces
-    rest = shapely.simplify(shapely.difference(pieces[hit], cut), _COARSE_MM,
-                            preserve_topology=True)
+    rest = _simplify(shapely.difference(pieces[hit], cut), _COARSE_MM)
     return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
 
 
@@ -331,8 +351,7 @@ def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
     reach = height_mm * math.tan(math.radians(settings.angle_deg))
     grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
     inward = need.buffer(grow, quad_segs=_QUAD_SEGS) if grow > 0 else need
-    return shapely.simplify(inward.intersection(_clip_near(region, need, grow + 0.1)),
-                            _COARSE_MM, preserve_topology=True)
+    return _simplify(inward.intersection(_clip_near(region, need, grow + 0.1)), _COARSE_MM)
 
 
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
@@ -378,8 +397,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         blocker = shadows[j] if shadows is not None else regions[j]
         near = None
         if not blocker.is_empty:
-            near = shapely.simplify(_clip_near(blocker, MultiPolygon(list(column)), xy + 1.0),
-                                    _COARSE_MM, preserve_topology=True)
+            near = _simplify(_clip_near(blocker, MultiPolygon(list(column)), xy + 1.0),
+                             _COARSE_MM)
         at_layer[j] = (column, near)
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
@@ -391,8 +410,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             return _EMPTY, _EMPTY
         pieces, near = at_layer[j]
         if near is not None:
-            keep_out = shapely.simplify(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM,
-                                        preserve_topology=True) if xy > 0 else near
+            keep_out = _simplify(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
+                if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
         pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, _SLIVER_MM2)]
         if len(pieces) == 0:
