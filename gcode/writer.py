@@ -292,26 +292,24 @@ def _fan_command(bridge: bool, after_bridge: bool, n: int, gcode: GcodeSettings)
     return f"M106 S{int(round(percent * 2.55))}" if percent > 0 else "M107"
 
 
-def _format_rows(template: str, columns: list[np.ndarray]) -> list[str]:
-    """``template % row`` for every row of the columns, in one formatting call."""
-    m = len(columns[0]) if columns else 0
-    if m == 0:
-        return []
-    flat = np.column_stack(columns).ravel().tolist()
-    return ("\n".join([template] * m) % tuple(flat)).split("\n")
-
-
 _ROWS_PER_BLOCK = 8192     # moves formatted together (a worker formats blocks of them)
 
 
+def _without_leading_zeros(text: str, letter: str) -> str:
+    """``text`` with the zero before the point of every ``letter`` word dropped
+    (``E0.0234`` -> ``E.0234``, ``E-0.8`` -> ``E-.8``), as PrusaSlicer writes them;
+    every firmware's strtod reads them."""
+    return text.replace(f" {letter}0.", f" {letter}.").replace(f" {letter}-0.", f" {letter}-.")
+
+
 def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
-                  gcode: GcodeSettings, workers: int = 1) -> list[str]:
+                  gcode: GcodeSettings, workers: int = 1) -> tuple[list[str], int]:
     """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front,
     as blocks of lines joined by newlines (formatted on ``workers`` processes, in
-    blocks of :data:`_ROWS_PER_BLOCK` moves)."""
+    blocks of :data:`_ROWS_PER_BLOCK` moves), and the number of lines in them."""
     m = len(program)
     if m == 0:
-        return []
+        return [], 0
     xyz = np.asarray(program.xyz)
     e = np.asarray(program.e_mm)
     feed = np.asarray(program.feed_mm_s)
@@ -328,15 +326,25 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
     ext = kind < n_path_kinds
     eonly = (kind == _K["retract"]) | (kind == _K["unretract"])
     zmove = kind == _K["z"]
-    trav = ~(ext | eonly | zmove)
-    forms = ((ext, "G1 X%.3f Y%.3f E%.5f", (xyz[:, 0], xyz[:, 1], e_out)),
-             (trav, "G1 X%.3f Y%.3f", (xyz[:, 0], xyz[:, 1])),
-             (eonly, "G1 E%.5f", (e_out,)),
-             (zmove, "G1 Z%.3f", (xyz[:, 2],)))
+    # each move's form: 0 extrusion (X Y E), 1 travel (X Y), 2 E only, 3 Z only
+    form = np.where(ext, 0, np.where(eonly, 2, np.where(zmove, 3, 1)))
+    forms = ("G1 X%.3f Y%.3f E%.5f", "G1 X%.3f Y%.3f", "G1 E%.5f", "G1 Z%.3f")
+    # each move's numbers in line order: (m, 3) with the ones its form writes
+    values = np.empty((m, 3))
+    values[:, 0] = np.where(form == 2, e_out, np.where(form == 3, xyz[:, 2], xyz[:, 0]))
+    values[:, 1] = xyz[:, 1]
+    values[:, 2] = e_out
+    written = np.array([[True, True, True], [True, True, False], [True, False, False],
+                        [True, False, False]])[form]
 
     # F only where the speed changes (Marlin keeps the last F)
     f_change = np.r_[True, feed[1:] != feed[:-1]]
-    f_text = {f: f" F{_fmt(f * 60.0, 1)}" for f in np.unique(feed[f_change]).tolist()}
+    speeds = np.unique(feed[f_change])
+    f_text = [""] + [f" F{_fmt(f * 60.0, 1)}" for f in speeds.tolist()]
+    speed_code = np.where(f_change, np.searchsorted(speeds, feed) + 1, 0)
+    # one line template per (form, speed code); a move's is templates[line_code]
+    templates = np.array([f + t for f in forms for t in f_text], dtype=object)
+    line_code = form * len(f_text) + speed_code
     # ;TYPE: where the extrusion type changes (and at the first extrusion of a layer)
     type_code = np.array([list(TYPE_NAMES.values()).index(TYPE_NAMES[k]) for k in PATH_KINDS])
     type_names = list(TYPE_NAMES.values())
@@ -364,28 +372,24 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
                              gcode)
         prefix[i] = head + ("\n" + prefix[i] if i in prefix else "")
     prefixed = np.array(sorted(prefix), dtype=np.int64)
+    prefix_lines = sum(text.count("\n") + 1 for text in prefix.values())
 
     def text_of(block: int) -> str:
         """Moves [block * size, (block + 1) * size) as G-code lines (their G1, F and the
-        comments and commands in front), joined: one string a block, so neither the
-        workers nor this process handle a Python string per move."""
+        comments and commands in front), joined: one template a block, filled by one
+        formatting call, so neither the workers nor this process handle a Python
+        string per move."""
         a, b = block * _ROWS_PER_BLOCK, min((block + 1) * _ROWS_PER_BLOCK, m)
-        out = np.empty(b - a, dtype=object)
-        for mask, template, cols in forms:
-            idx = np.flatnonzero(mask[a:b])
-            if len(idx):
-                out[idx] = _format_rows(template, [c[a:b][idx] for c in cols])
-        changed = np.flatnonzero(f_change[a:b])
-        for i, f in zip(changed.tolist(), feed[a:b][changed].tolist()):
-            out[i] = out[i] + f_text[f]
+        rows = templates[line_code[a:b]]
         lo, hi = np.searchsorted(prefixed, [a, b])
         for i in prefixed[lo:hi].tolist():
-            out[i - a] = prefix[i] + "\n" + out[i - a]
-        return "\n".join(out.tolist())
+            rows[i - a] = prefix[i].replace("%", "%%") + "\n" + rows[i - a]
+        text = "\n".join(rows.tolist()) % tuple(values[a:b][written[a:b]].tolist())
+        return _without_leading_zeros(text, "E")
 
     from gcode.parallel import layer_map
 
-    return list(layer_map(text_of, -(-m // _ROWS_PER_BLOCK), workers))
+    return (list(layer_map(text_of, -(-m // _ROWS_PER_BLOCK), workers)), m + prefix_lines)
 
 
 def render_gcode(program: MoveProgram, times_s: np.ndarray, header: HeaderInfo,
@@ -469,14 +473,17 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
 
     from gcode.parallel import worker_count
 
-    out.extend(_render_moves(program, times_s, total_s, gcode,
-                             worker_count(toolpaths.workers)))
+    n_head = len(out)
+    moves, move_lines = _render_moves(program, times_s, total_s, gcode,
+                                      worker_count(toolpaths.workers))
+    out.extend(moves)
     if gcode.progress:
         add("M73 P100 R0")
     add(";TYPE:CUSTOM")
     add(fill_template(gcode.end_gcode, values))
     add(f"; estimated printing time: {format_duration(stats.seconds)}")
-    lines = len(out) + sum(piece.count("\n") for piece in out)
+    others = out[:n_head] + out[n_head + len(moves):]      # the header and the end
+    lines = move_lines + len(others) + sum(piece.count("\n") for piece in others)
     return out, GcodeStats(stats.seconds, stats.filament_mm, stats.filament_cm3, stats.filament_g,
                            stats.model_filament_mm, lines, stats.support_filament_mm)
 
