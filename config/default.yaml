@@ -58,7 +58,7 @@ slicer:
   precision_grid_mm: 1.0e-06   # every layer's region is made valid and its coordinates snapped to a grid of this size, once, at the slicer's output; later geometry (walls, infill, supports) works on that grid, which keeps it robust on self-intersecting meshes
   gap_close_mm: 0.5   # open chains with a smaller gap are closed
   gap_close_ratio: 0.05   # open chains whose gap is at most this fraction of their length are closed too (a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm
-  measure_samples: 4   # cross-sections per layer for the measured volume error
+  measure_samples: 2   # cross-sections per layer for the measured volume error (rounded up to even: as many below the cut as above, at the Gauss-Radau heights)
 
 support:
   enabled: "auto"   # auto: support where an overhang needs it, gaps shorter than max_bridge_mm bridged; on: support under every overhang, bridges too; off: none

@@ -177,8 +177,10 @@ class SlicerSettings:
         0.05, min=0, max=1,
         doc="open chains whose gap is at most this fraction of their length are closed too "
             "(a scanned shell with a hole in its side); 0 = only slicer.gap_close_mm")
-    measure_samples: int = setting(4, min=1, max=64,
-                                   doc="cross-sections per layer for the measured volume error")
+    measure_samples: int = setting(
+        2, min=1, max=64,
+        doc="cross-sections per layer for the measured volume error (rounded up to even: as "
+            "many below the cut as above, at the Gauss-Radau heights)")
 
 
 @dataclass(frozen=True)

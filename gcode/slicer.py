@@ -901,15 +901,16 @@ def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
 _MEASURE_CHUNK_PLANES = 256     # cross-sections made and compared at once
 
 
-def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int = 4,
+def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int = 2,
                          settings: SlicerSettings | None = None) -> float:
     """The volume (mm^3) between the printed stack of layer prisms and the mesh.
 
     Each layer's region is compared with the true cross-sections at
-    ``samples`` heights inside the layer (midpoints of equal sub-intervals);
-    the symmetric-difference areas are integrated over z (midpoint rule).
-    The band between the top of the last layer and the top of the part,
-    which is not printed, counts in full.
+    ``samples`` heights inside the layer (rounded up to even: Gauss-Radau heights
+    on either side of the cut, :func:`measure_samples`); the symmetric-difference
+    areas are integrated over z with the rule's weights. The band between the top
+    of the last layer and the top of the part, which is not printed, counts in
+    full.
 
     The sections are made and compared a chunk of layers at a time (a bounded
     working set instead of every sample's crossings at once), and each
@@ -930,27 +931,56 @@ def measure_volume_error(placed: PlacedMesh, sliced: SlicedModel, samples: int =
     return total
 
 
+def radau_rule(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Radau quadrature on [0, 1] with its fixed node at 0 and ``k`` free
+    nodes: (nodes (k,), weights (k,)) of the free ones. With the fixed node's term
+    left out it integrates exactly every polynomial of degree <= 2k that is 0 at 0.
+
+    The free nodes are the roots of (P_k + P_{k+1}) / (1 + t) on [-1, 1] (Legendre
+    P), weights (1 - t) / ((k + 1)^2 P_k(t)^2), mapped to [0, 1]."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    from numpy.polynomial import legendre
+
+    series = np.zeros(k + 2)
+    series[k] = series[k + 1] = 1.0
+    quotient, _ = legendre.legdiv(series, legendre.poly2leg([1.0, 1.0]))
+    t = np.sort(legendre.legroots(quotient).real)
+    p_k = legendre.legval(t, np.eye(k + 1)[k])
+    weights = (1.0 - t) / ((k + 1) ** 2 * p_k ** 2)
+    return (t + 1.0) / 2.0, weights / 2.0
+
+
 def measure_samples(placed: PlacedMesh, sliced: SlicedModel, samples: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where :func:`measure_volume_error` compares: the heights ``z (n,)`` mm, each
-    one's thickness ``w (n,)`` mm and the printed region there ``(n,) object``:
-    ``samples`` midpoints of equal sub-intervals per layer, and as many in the
-    unprinted band above the last layer (compared with nothing)."""
+    one's weight ``w (n,)`` mm and the printed region there ``(n,) object``.
+
+    A layer's symmetric difference with the true section is 0 at its cut height
+    (its region is the section there) and grows on either side of it, smoothly
+    but with a kink at the cut: each of the two half-layers gets ``ceil(samples /
+    2)`` heights of the Gauss-Radau rule whose fixed node is the cut
+    (:func:`radau_rule`; its term is 0), exact where the difference grows as a
+    polynomial of degree up to 2 * ceil(samples / 2) from the cut. The unprinted
+    band above the last layer (compared with nothing, no kink) gets as many
+    midpoints of equal sub-intervals."""
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
-    frac = (np.arange(samples) + 0.5) / samples
+    per_half = -(-samples // 2)
+    nodes, node_w = radau_rule(per_half)
     regions, heights, weights = [], [], []
     for layer in sliced.layers:
-        h = layer.z_top_mm - layer.z_bottom_mm
-        heights.append(layer.z_bottom_mm + frac * h)
-        weights.append(np.full(samples, h / samples))
-        regions.extend([layer.region] * samples)
+        below, above = layer.z_cut_mm - layer.z_bottom_mm, layer.z_top_mm - layer.z_cut_mm
+        heights += [layer.z_cut_mm - nodes * below, layer.z_cut_mm + nodes * above]
+        weights += [node_w * below, node_w * above]
+        regions.extend([layer.region] * (2 * per_half))
     top = sliced.layers[-1].z_top_mm if sliced.layers else 0.0
     gap = placed.height_mm - top
     if gap > 1e-9:
+        frac = (np.arange(2 * per_half) + 0.5) / (2 * per_half)
         heights.append(top + frac * gap)
-        weights.append(np.full(samples, gap / samples))
-        regions.extend([_EMPTY] * samples)
+        weights.append(np.full(2 * per_half, gap / (2 * per_half)))
+        regions.extend([_EMPTY] * (2 * per_half))
     if not heights:
         return np.zeros(0), np.zeros(0), np.empty(0, dtype=object)
     return np.concatenate(heights), np.concatenate(weights), np.array(regions, dtype=object)

@@ -85,3 +85,40 @@ def test_symmetric_difference_areas_in_closed_form():
     out = symmetric_difference_areas(np.array([a, ring, a, shapely.MultiPolygon()], object),
                                      np.array([b, disc, a, b], object))
     assert out == pytest.approx([150.0, disc.area - ring.area, 0.0, 100.0], abs=1e-9)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+def test_radau_rule_integrates_polynomials_that_vanish_at_the_cut(k):
+    nodes, weights = slicer.radau_rule(k)
+    assert len(nodes) == k and ((nodes > 0) & (nodes <= 1)).all()
+    for degree in range(1, 2 * k + 1):        # x^d, d >= 1: zero at the fixed node 0
+        assert float((weights * nodes ** degree).sum()) == pytest.approx(1 / (degree + 1),
+                                                                         rel=1e-12)
+    # one degree more is not exact: the rule is no better than it says
+    assert abs(float((weights * nodes ** (2 * k + 1)).sum()) - 1 / (2 * k + 2)) > 1e-9
+
+
+def test_two_sections_a_layer_are_exact_on_a_cone():
+    # the cone's section area is quadratic in z, so the symmetric difference with the
+    # layer's cut, |A(z_cut) - A(z)|, is a quadratic that is 0 at the cut on either side:
+    # one Radau height per half-layer integrates it exactly (the old midpoints did not)
+    r, height, h = 10.0, 10.0, 0.5
+    n = 512
+    placed, model = sliced(trimesh.creation.cone(radius=r, height=height, sections=n), h=h)
+    k = n / 2 * math.sin(2 * math.pi / n)           # polygon area = k * radius^2
+
+    def area(z):
+        return k * (r * (1 - z / height)) ** 2
+
+    expected = 0.0
+    for layer in model.layers:
+        for lo, hi in ((layer.z_bottom_mm, layer.z_cut_mm), (layer.z_cut_mm, layer.z_top_mm)):
+            z = np.linspace(lo, hi, 20001)
+            diff = np.abs(area(layer.z_cut_mm) - area(z))
+            expected += float(((diff[1:] + diff[:-1]) / 2).sum() * (z[1] - z[0]))
+    assert measure_volume_error(placed, model, 2) == pytest.approx(expected, rel=1e-5)
+    z, w, _ = slicer.measure_samples(placed, model, 2)
+    # two heights a layer; the weights leave out the cut's own (1/4 of the layer at k = 1),
+    # where the difference is 0
+    assert len(z) == 2 * len(model.layers)
+    assert w.sum() == pytest.approx(0.75 * placed.height_mm)
