@@ -97,7 +97,12 @@ class SliceResult:
     orientation_terms: dict = dataclasses.field(default_factory=dict)  # see orientation_terms
 
 
-MEASURE_NICENESS = 5   # the measuring child yields to the G-code's stages on a busy machine
+# The measuring child runs at the lowest priority: it takes a core only where the
+# G-code's stages leave one idle (the supports' column pass, the writer's serial part,
+# the end), never a share of the toolpath workers' (nice 5 took about a quarter of a
+# core from them). The run ends when it is done, so nothing is lost where no core is
+# idle: the parent then waits and its core is the child's.
+MEASURE_NICENESS = 19
 
 
 def start_measuring(placed, sliced: SlicedModel, settings, workers: int):
