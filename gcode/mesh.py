@@ -310,7 +310,11 @@ def mesh_from_triangles(name: str, triangles: np.ndarray,
     if degenerate.all():
         raise InputError(f"{name}: zero surface area: all {len(faces)} facets are degenerate")
     keys = np.ascontiguousarray(np.sort(faces, axis=1))
-    _, first = np.unique(keys.view(np.dtype((np.void, 24))).ravel(), return_index=True)
+    if len(vertices) <= 1 << 21:                  # three 21-bit indices in one int64
+        _, first = np.unique((keys[:, 0] << 42) | (keys[:, 1] << 21) | keys[:, 2],
+                             return_index=True)
+    else:
+        _, first = np.unique(keys.view(np.dtype((np.void, 24))).ravel(), return_index=True)
     duplicate = np.ones(len(faces), dtype=bool)
     duplicate[first] = False
     duplicate &= ~degenerate
@@ -369,17 +373,24 @@ def merge_vertices(points: np.ndarray, tolerance_mm: float) -> tuple[np.ndarray,
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
 
     points = np.ascontiguousarray(points, dtype=np.float64)
     points = points + 0.0  # folds -0.0 into 0.0 so the byte compare sees them equal
-    keys = points.view(np.dtype((np.void, points.dtype.itemsize * 3))).ravel()
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    # the points in the order of their bytes (np.unique's on a row of 24 bytes, so the
+    # vertices come out as they always have): each coordinate's 8 little-endian bytes
+    # compare as the byte-swapped uint64, and a lexsort of three is faster than a
+    # sort of 24-byte records
+    words = points.view(np.uint64).reshape(-1, 3).byteswap()
+    order = np.lexsort((words[:, 2], words[:, 1], words[:, 0]))
+    ordered = words[order]
+    new = np.r_[True, (ordered[1:] != ordered[:-1]).any(axis=1)]
+    first = order[new]                            # lexsort is stable: first occurrences
+    inverse = np.empty(len(points), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
     unique = points[first]
-    inverse = inverse.ravel().astype(np.int64)
     if tolerance_mm <= 0 or len(unique) < 2:
         return unique, inverse
-    pairs = cKDTree(unique).query_pairs(tolerance_mm, output_type="ndarray")
+    pairs = near_pairs(unique, tolerance_mm)
     if len(pairs) == 0:
         return unique, inverse
     n = len(unique)
@@ -390,6 +401,50 @@ def merge_vertices(points: np.ndarray, tolerance_mm: float) -> tuple[np.ndarray,
     starts = np.flatnonzero(np.r_[True, np.diff(label[order]) != 0])
     representative = order[starts]
     return unique[representative], label[inverse].astype(np.int64)
+
+
+_HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9],
+                 dtype=np.uint64).view(np.int64)
+_SHIFTS = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64)
+
+
+def near_pairs(points: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Index pairs ``(k, 2) int64`` (i < j, each once) of the ``(n, 3)`` points at most
+    ``radius_mm`` apart, as ``scipy.spatial.cKDTree.query_pairs`` (without
+    importing scipy.spatial at start-up: 0.1 s).
+
+    Cubes of twice the radius, in 8 grids shifted by the radius along each
+    combination of axes: along one axis two coordinates at most r apart have at
+    most one multiple of r between them, so in one of the two shifts they share
+    a cell, and in one of the 8 grids two such points share a cube. Per grid the
+    points are sorted by a hash of their cube; runs of equal hashes whose cubes
+    are really equal give the candidate pairs, kept where the distance is at
+    most the radius."""
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    if n < 2 or radius_mm <= 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    found = []
+    for shift in _SHIFTS:
+        cell = np.floor((points + shift * radius_mm) / (2.0 * radius_mm)).astype(np.int64)
+        keys = (cell * _HASH).sum(axis=1)       # wraps around: only a hash
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        same = sorted_keys[1:] == sorted_keys[:-1]
+        gap = 1
+        while same.any():                       # pairs gap places apart in a run of equal keys
+            k = np.flatnonzero(same)
+            i, j = order[k], order[k + gap]
+            keep = (cell[i] == cell[j]).all(axis=1)
+            keep &= ((points[i] - points[j]) ** 2).sum(axis=1) <= radius_mm ** 2
+            found.append(np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)[keep])
+            gap += 1
+            same = same[1:] & (sorted_keys[gap:] == sorted_keys[:-gap])
+    if not found:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = np.concatenate(found)
+    code = np.unique(pairs[:, 0] * n + pairs[:, 1])     # a pair shares cubes in several grids
+    return np.stack([code // n, code % n], axis=1)
 
 
 def _edge_report(faces: np.ndarray) -> tuple[int, int, bool]:

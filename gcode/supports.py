@@ -155,9 +155,10 @@ def support_top_layers(z_bottom_mm: np.ndarray, z_top_mm: np.ndarray,
     return np.where((top < 0) & (z_bottom > 1e-9), 0, top)
 
 
-def _clip_near(region: BaseGeometry, around: BaseGeometry, margin_mm: float) -> BaseGeometry:
-    """``region`` cut to the bounding box of ``around`` grown by ``margin_mm`` (cheap offsets)."""
-    x0, y0, x1, y1 = around.bounds
+def _clip_near(region: BaseGeometry, around, margin_mm: float) -> BaseGeometry:
+    """``region`` cut to the bounding box of ``around`` (a geometry or an array of them)
+    grown by ``margin_mm`` (cheap offsets)."""
+    x0, y0, x1, y1 = shapely.total_bounds(around)
     return shapely.clip_by_rect(region, x0 - margin_mm, y0 - margin_mm, x1 + margin_mm,
                                 y1 + margin_mm)
 
@@ -397,8 +398,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         blocker = shadows[j] if shadows is not None else regions[j]
         near = None
         if not blocker.is_empty:
-            near = _simplify(_clip_near(blocker, MultiPolygon(list(column)), xy + 1.0),
-                             _COARSE_MM)
+            near = _simplify(_clip_near(blocker, column, xy + 1.0), _COARSE_MM)
         at_layer[j] = (column, near)
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
