@@ -116,6 +116,19 @@ def start_measuring(placed, sliced: SlicedModel, settings, workers: int):
                       niceness=MEASURE_NICENESS)
 
 
+def start_pictures(placed, gcode_settings: GcodeSettings, workers: int):
+    """The G-code's thumbnails drawn in a forked child from the placed mesh alone
+    (``workers`` as ``toolpaths.workers``; 1 = drawn in this process when the
+    header asks for them); pass it to :func:`write_gcode`. Started as soon as the
+    part is placed, it draws while this process plans and slices the layers on
+    one core, instead of taking a core from the support workers."""
+    from gcode.parallel import Background
+
+    # matplotlib is imported there, not in this process
+    return Background(lambda: _thumbnail_lines(placed, gcode_settings.thumbnail_sizes),
+                      worker_count(workers))
+
+
 def orientation_terms(orientation: Orientation) -> dict:
     """The objective's terms at the chosen direction and layer height, as the
     optimizer estimated them (``printability`` holds what the G-code then has)."""
@@ -210,20 +223,23 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     solid = solid_for_slicing(mesh, config.slicer)
     warnings.extend(f"{mesh.name}: {w}" for w in solid.warnings if w not in mesh.warnings)
     placed = place_mesh(solid, orientation.direction, printer)
-    plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
-    sliced = slice_mesh(placed, plan, config.slicer)
-    warnings.extend(sliced.warnings)
-    lap("slice")
-
-    # the measured volume error is a report, not on the G-code's path: it runs in a
-    # child alongside the supports, toolpaths and writer (or, with one worker, after them)
-    measuring = (start_measuring(placed, sliced, config.slicer, toolpath_settings.workers)
-                 if measure else None)
+    pictures = start_pictures(placed, config.gcode, toolpath_settings.workers)
+    measuring = None
     try:
+        plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
+        sliced = slice_mesh(placed, plan, config.slicer)
+        warnings.extend(sliced.warnings)
+        lap("slice")
+
+        # the measured volume error is a report, not on the G-code's path: it runs in a
+        # child alongside the supports, toolpaths and writer (or, with one worker, after them)
+        measuring = (start_measuring(placed, sliced, config.slicer, toolpath_settings.workers)
+                     if measure else None)
         out = write_gcode(mesh, orientation, sliced, None, printer, toolpath_settings,
                           config.gcode, output_path, on_stage=stage,
-                          support_settings=config.support)
+                          support_settings=config.support, pictures=pictures)
     except BaseException:
+        pictures.cancel()
         if measuring is not None:
             measuring.cancel()
         raise
@@ -311,18 +327,17 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                 toolpath_settings: ToolpathSettings, gcode_settings: GcodeSettings,
                 output_path: str | os.PathLike,
                 on_stage: Callable[[str], None] | None = None,
-                support_settings: SupportSettings = SupportSettings()) -> GcodeOutcome:
-    """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model."""
-    from gcode.parallel import Background
+                support_settings: SupportSettings = SupportSettings(),
+                pictures=None) -> GcodeOutcome:
+    """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model.
 
+    ``pictures``: the thumbnails already started (:func:`start_pictures` on
+    ``sliced.placed``); None starts them here, alongside the supports and toolpaths."""
     stage = on_stage or (lambda name: None)
     seconds: dict[str, float] = {}
     workers = worker_count(toolpath_settings.workers)
-    # the pictures need only the placed mesh: drawn in a child alongside the supports
-    # and toolpaths (with one worker, here when the header needs them); matplotlib is
-    # imported there, not in this process
-    pictures = Background(lambda: _thumbnail_lines(sliced.placed, gcode_settings.thumbnail_sizes),
-                          workers)
+    if pictures is None:
+        pictures = start_pictures(sliced.placed, gcode_settings, workers)
     try:
         return _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
                             toolpath_settings, gcode_settings, output_path, stage,

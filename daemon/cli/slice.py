@@ -74,6 +74,7 @@ class SliceRun:
     measured_volume_error_mm3: float | None   # None until measuring.result()
     seconds: dict
     measuring: object = None        # gcode.parallel.Background: the measured volume error
+    pictures: object = None         # gcode.parallel.Background: the G-code's thumbnails (-o)
     outputs: dict = dataclasses.field(default_factory=dict)  # summaries export() adds
 
 
@@ -134,17 +135,26 @@ def slice_from_args(args) -> SliceRun:
     orientation = _orient(mesh, config, direction, h)
     lap("orient")
     placed = place_mesh(solid_for_slicing(mesh, config.slicer), orientation.direction, printer)
-    plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
-    lap("plan")
-    sliced = slice_mesh(placed, plan, config.slicer)
-    lap("slice")
-    from gcode.pipeline import start_measuring
+    from gcode.pipeline import start_measuring, start_pictures
 
+    # the thumbnails need only the placed part: drawn in a child while the layers are
+    # sliced here (one core is idle then)
+    pictures = (start_pictures(placed, config.gcode, config.toolpaths.workers)
+                if getattr(args, "output", None) else None)
+    try:
+        plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
+        lap("plan")
+        sliced = slice_mesh(placed, plan, config.slicer)
+        lap("slice")
+    except BaseException:
+        if pictures is not None:
+            pictures.cancel()
+        raise
     # alongside the G-code (which does not wait for it): see run()
     measuring = start_measuring(placed, sliced, config.slicer, config.toolpaths.workers)
     return SliceRun(config=config, mesh=mesh, orientation=orientation, placed=placed, plan=plan,
                     sliced=sliced, measured_volume_error_mm3=None, seconds=seconds,
-                    measuring=measuring)
+                    measuring=measuring, pictures=pictures)
 
 
 def export(args, result: SliceRun) -> dict:
@@ -157,7 +167,7 @@ def export(args, result: SliceRun) -> dict:
         out = write_gcode(result.mesh, result.orientation, result.sliced,
                           result.measured_volume_error_mm3, config.printer,
                           with_infill(config.toolpaths, args.infill), config.gcode, args.output,
-                          support_settings=config.support)
+                          support_settings=config.support, pictures=result.pictures)
         result.seconds.update(out.seconds)
         written["gcode"] = out.path
         result.outputs["gcode"] = {
