@@ -19,6 +19,15 @@ Directions: ``default`` is what ``slicerd optimize MODEL --json`` picks now,
 ``z`` is (0, 0, 1), ``tweaker`` is Tweaker-3's (bunny (-0.494, -0.253, 0.832),
 fandisk (0, 0, -1), rocker-arm (1, 0, 0), teapot (0, 0, 1)), for which the
 issue quotes PrusaSlicer's support volumes 39,723 / 0 / 6,515 / 1,453 mm^3.
+
+    python benchmarks/bench_supports.py --stage-cpu [--models bunny] [--runs 3] [--tree DIR]
+
+``--stage-cpu``: the support stage alone (``gcode.supports.plan_supports`` on one
+worker, the model upright at 0.2 mm as ``slicerd slice --no-optimize`` slices it,
+default profile): its least CPU seconds (``time.process_time``) of ``--runs`` in
+a fresh process, and the plan's body, interface and overhang areas summed over
+layers; with ``--tree DIR`` the same from another checkout, interleaved, each
+run with the load average.
 """
 
 from __future__ import annotations
@@ -129,6 +138,48 @@ def bench(name: str, label: str, direction, out: Path, volume_only: bool = False
             "toolpaths_s": rec["seconds"].get("toolpaths", 0.0)}
 
 
+STAGE_CPU = """
+import os, sys, time
+from daemon.config import load_config
+from gcode.mesh import load_mesh
+from gcode.optimizer import evaluate_fixed
+from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
+from gcode.supports import plan_supports
+config = load_config()
+mesh = load_mesh(sys.argv[1], config.mesh)
+o = evaluate_fixed(mesh, (0.0, 0.0, 1.0), 0.2, config.objective, config.printer)
+placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
+sliced = slice_mesh(placed, plan_for(placed, 0.2, config.printer, config.slicer), config.slicer)
+best = float("inf")
+for _ in range(int(sys.argv[2])):
+    start = time.process_time()
+    plan = plan_supports(sliced, config.support, workers=1)
+    best = min(best, time.process_time() - start)
+body = sum(float(layer.body.area) for layer in plan.layers)
+face = sum(float(layer.interface.area) for layer in plan.layers)
+print(f"{best:.3f} {body:.1f} {face:.1f} {plan.overhang_mm2:.1f}")
+"""
+
+
+def stage_cpu(models: list[str], runs: int, tree: str | None) -> int:
+    trees = [("this tree", str(REPO))] + ([("--tree", str(Path(tree).resolve()))] if tree else [])
+    print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
+    for name in models:
+        for _ in range(runs):
+            for label, path in trees:
+                load = loadavg()
+                proc = subprocess.run([sys.executable, "-c", STAGE_CPU, str(MODELS / f"{name}.stl"),
+                                       "1"], capture_output=True, text=True, cwd=path,
+                                      env=dict(os.environ, PYTHONPATH=path))
+                if proc.returncode != 0:
+                    sys.exit(f"bench_supports: {label} failed:\n{proc.stderr[-2000:]}")
+                cpu, body, face, over = proc.stdout.split()
+                print(f"{name:<11} {label:<9} supports CPU {cpu} s; body {body} mm2, "
+                      f"interface {face} mm2, overhang {over} mm2 (load {load})", flush=True)
+    print(f"load average at end: {Path('/proc/loadavg').read_text().strip()}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--models", default="bunny,teapot,rocker-arm,fandisk")
@@ -137,7 +188,14 @@ def main(argv=None) -> int:
     p.add_argument("--volume-only", action="store_true",
                    help="support volumes only, no unsupported-extrusion analysis (minutes "
                         "faster on a 700-layer bunny); unsupported shows nan")
+    p.add_argument("--stage-cpu", action="store_true",
+                   help="the support stage's CPU seconds alone (one worker), --runs times")
+    p.add_argument("--runs", type=int, default=3, help="--stage-cpu: rounds")
+    p.add_argument("--tree", help="--stage-cpu: another checkout, interleaved")
     args = p.parse_args(argv)
+    if args.stage_cpu:
+        models = args.models.split(",") if args.models != p.get_default("models") else ["bunny"]
+        return stage_cpu(models, args.runs, args.tree)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_supports-"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
