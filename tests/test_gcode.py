@@ -333,3 +333,55 @@ def test_empty_middle_layer_keeps_every_other_layer_at_its_z():
     assert parsed.z_mismatch == []
     assert parsed.layer_z == pytest.approx([0.2, 0.4, 0.6, 1.0, 1.2])
     assert ";LAYER:4" in text and ";LAYER:3" not in text
+
+
+@pytest.mark.parametrize("relative_e", [True, False])
+def test_every_move_reads_back_as_the_program_has_it(relative_e):
+    # the writer's block templates against the program's arrays, read by a plain
+    # parser (the analyser's number pattern): every G1 in order, X Y Z to 0.0005 mm,
+    # E to 0.000005 mm, and E never with a zero before its point
+    import dataclasses
+
+    from shapely.geometry import MultiPolygon, box
+
+    from gcode.settings import ToolpathSettings
+    from gcode.toolpaths import generate_toolpaths
+    from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
+    from gcode.writer import HeaderInfo, build_program, render_gcode
+
+    regions = [MultiPolygon([box(100, 100, 110, 110), box(115, 100, 125, 104)])] * 4
+    layers = tuple(SliceLayer(i, 0.2 * i, 0.2 * (i + 1), 0.2 * i + 0.1, r)
+                   for i, r in enumerate(regions))
+    v = np.array([[100, 100, 0], [125, 100, 0], [100, 110, 0], [100, 100, 0.8]])
+    mesh = Mesh("m", v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+                np.zeros((4, 3)), np.ones(4), True, 1.0)
+    sliced = SlicedModel(PlacedMesh(mesh, v, np.eye(3), np.zeros(3)),
+                         LayerPlan(tuple((l.z_bottom_mm, l.z_top_mm) for l in layers)), layers)
+    settings, printer = ToolpathSettings(), PrinterSettings()
+    gsettings = dataclasses.replace(GcodeSettings(), relative_e=relative_e)
+    program = build_program(generate_toolpaths(sliced, settings, printer), settings, printer)
+    header = HeaderInfo("m", 4, (0, 0, 1), 0, 0, 0.2, 0.2, 4, "uniform", 0, 0, None, 1.0, "fixed")
+    text, stats = render_gcode(program, estimate_times(program, gsettings), header, printer,
+                               gsettings, settings)
+    assert stats.lines == text.count("\n")
+    assert not re.search(r" E-?0\.", text)
+    number = re.compile(r"([XYZEF])(-?\d*\.?\d+)")
+    body = text[text.index(";LAYER_CHANGE"):text.index(";TYPE:CUSTOM")]   # no templates
+    moves = [dict((k, float(n)) for k, n in number.findall(line[3:]))
+             for line in body.splitlines() if line.startswith("G1 ")]
+    assert len(moves) == len(program)
+    kinds = np.asarray(program.kind)
+    xyz, e = np.asarray(program.xyz), np.asarray(program.e_mm)
+    layer = np.asarray(program.layer)
+    absolute_e = 0.0
+    for i, move in enumerate(moves):
+        if i and layer[i] != layer[i - 1]:
+            absolute_e = 0.0                   # G92 E0 at each layer
+        absolute_e += e[i]
+        if "E" in move:
+            assert move["E"] == pytest.approx(e[i] if relative_e else absolute_e, abs=6e-6)
+        else:
+            assert abs(e[i]) < 1e-12 or MOVE_KINDS[kinds[i]] in ("travel", "z")
+        for axis, col in (("X", 0), ("Y", 1), ("Z", 2)):
+            if axis in move:
+                assert move[axis] == pytest.approx(xyz[i, col], abs=6e-4)
