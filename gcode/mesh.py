@@ -424,9 +424,16 @@ def near_pairs(points: np.ndarray, radius_mm: float) -> np.ndarray:
     n = len(points)
     if n < 2 or radius_mm <= 0:
         return np.zeros((0, 2), dtype=np.int64)
+    scaled = points / (2.0 * radius_mm)
+    if not (np.abs(scaled) < 2.0 ** 60).all():
+        # cube indices beyond int64 (coordinates ~1e13 times the radius: no printable
+        # part, but the reader must not slow down or wrap on them): the k-d tree
+        from scipy.spatial import cKDTree
+
+        return cKDTree(points).query_pairs(radius_mm, output_type="ndarray").astype(np.int64)
     found = []
     for shift in _SHIFTS:
-        cell = np.floor((points + shift * radius_mm) / (2.0 * radius_mm)).astype(np.int64)
+        cell = np.floor(scaled + shift / 2.0).astype(np.int64)
         keys = (cell * _HASH).sum(axis=1)       # wraps around: only a hash
         order = np.argsort(keys, kind="stable")
         sorted_keys = keys[order]
