@@ -390,7 +390,9 @@ def merge_vertices(points: np.ndarray, tolerance_mm: float) -> tuple[np.ndarray,
     unique = points[first]
     if tolerance_mm <= 0 or len(unique) < 2:
         return unique, inverse
-    pairs = near_pairs(unique, tolerance_mm)
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(unique).query_pairs(tolerance_mm, output_type="ndarray")
     if len(pairs) == 0:
         return unique, inverse
     n = len(unique)
@@ -401,57 +403,6 @@ def merge_vertices(points: np.ndarray, tolerance_mm: float) -> tuple[np.ndarray,
     starts = np.flatnonzero(np.r_[True, np.diff(label[order]) != 0])
     representative = order[starts]
     return unique[representative], label[inverse].astype(np.int64)
-
-
-_HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9],
-                 dtype=np.uint64).view(np.int64)
-_SHIFTS = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64)
-
-
-def near_pairs(points: np.ndarray, radius_mm: float) -> np.ndarray:
-    """Index pairs ``(k, 2) int64`` (i < j, each once) of the ``(n, 3)`` points at most
-    ``radius_mm`` apart, as ``scipy.spatial.cKDTree.query_pairs`` (without
-    importing scipy.spatial at start-up: 0.1 s).
-
-    Cubes of twice the radius, in 8 grids shifted by the radius along each
-    combination of axes: along one axis two coordinates at most r apart have at
-    most one multiple of r between them, so in one of the two shifts they share
-    a cell, and in one of the 8 grids two such points share a cube. Per grid the
-    points are sorted by a hash of their cube; runs of equal hashes whose cubes
-    are really equal give the candidate pairs, kept where the distance is at
-    most the radius."""
-    points = np.asarray(points, dtype=np.float64)
-    n = len(points)
-    if n < 2 or radius_mm <= 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    scaled = points / (2.0 * radius_mm)
-    if not (np.abs(scaled) < 2.0 ** 60).all():
-        # cube indices beyond int64 (coordinates ~1e13 times the radius: no printable
-        # part, but the reader must not slow down or wrap on them): the k-d tree
-        from scipy.spatial import cKDTree
-
-        return cKDTree(points).query_pairs(radius_mm, output_type="ndarray").astype(np.int64)
-    found = []
-    for shift in _SHIFTS:
-        cell = np.floor(scaled + shift / 2.0).astype(np.int64)
-        keys = (cell * _HASH).sum(axis=1)       # wraps around: only a hash
-        order = np.argsort(keys, kind="stable")
-        sorted_keys = keys[order]
-        same = sorted_keys[1:] == sorted_keys[:-1]
-        gap = 1
-        while same.any():                       # pairs gap places apart in a run of equal keys
-            k = np.flatnonzero(same)
-            i, j = order[k], order[k + gap]
-            keep = (cell[i] == cell[j]).all(axis=1)
-            keep &= ((points[i] - points[j]) ** 2).sum(axis=1) <= radius_mm ** 2
-            found.append(np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)[keep])
-            gap += 1
-            same = same[1:] & (sorted_keys[gap:] == sorted_keys[:-gap])
-    if not found:
-        return np.zeros((0, 2), dtype=np.int64)
-    pairs = np.concatenate(found)
-    code = np.unique(pairs[:, 0] * n + pairs[:, 1])     # a pair shares cubes in several grids
-    return np.stack([code // n, code % n], axis=1)
 
 
 def _edge_report(faces: np.ndarray) -> tuple[int, int, bool]:

@@ -166,27 +166,6 @@ def test_capped_bunny_slices_without_lost_contours():
     assert np.abs(np.diff(area)).max() < 0.2 * area.max()
 
 
-@pytest.mark.parametrize("radius, scale, seed", [(1e-5, 200.0, 0), (0.01, 2.0, 1), (0.3, 1.0, 2)])
-def test_near_pairs_are_the_kd_trees_pairs(radius, scale, seed):
-    from scipy.spatial import cKDTree
-
-    from gcode.mesh import near_pairs
-
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(0, scale, (4000, 3))
-    # near copies, some exactly on the radius along an axis, and points on cube edges
-    copies = points[:400] + rng.normal(0, radius / 2, (400, 3))
-    on_radius = points[400:500] + np.array([radius, 0.0, 0.0])
-    edges = np.round(points[500:600] / (2 * radius)) * (2 * radius)
-    points = np.concatenate([points, copies, on_radius, edges, edges + radius / 3])
-    expected = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    found = near_pairs(points, radius)
-    assert len(found) == len({tuple(p) for p in found.tolist()})       # each pair once
-    assert (found[:, 0] < found[:, 1]).all()
-    assert {tuple(p) for p in np.sort(expected, axis=1).tolist()} == {
-        tuple(p) for p in found.tolist()}
-
-
 def test_vertices_within_the_tolerance_are_merged_transitively():
     # a chain of points 0.6 tolerance apart: one vertex, though its ends are 1.2 apart
     from gcode.mesh import merge_vertices
