@@ -181,17 +181,23 @@ def paths(models: list[str], base: list[str], prusa: str) -> int:
     return 0
 
 
-MEASURE_SNIPPET = """
+# The model sys.argv[1] as it stands, sliced at 0.2 mm with the default profile, in a fresh
+# process (``config``, ``placed``, ``sliced``): the start of a snippet that times one stage.
+SLICED_PRELUDE = """
 import os, sys, time
 from daemon.config import load_config
 from gcode.mesh import load_mesh
 from gcode.optimizer import evaluate_fixed
-from gcode.slicer import measure_volume_error, place_mesh, plan_for, slice_mesh, solid_for_slicing
+from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
 config = load_config()
 mesh = load_mesh(sys.argv[1], config.mesh)
 o = evaluate_fixed(mesh, (0.0, 0.0, 1.0), 0.2, config.objective, config.printer)
 placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
 sliced = slice_mesh(placed, plan_for(placed, 0.2, config.printer, config.slicer), config.slicer)
+"""
+
+MEASURE_SNIPPET = SLICED_PRELUDE + """
+from gcode.slicer import measure_volume_error
 c, w = time.process_time(), time.perf_counter()
 v = measure_volume_error(placed, sliced, config.slicer.measure_samples, config.slicer)
 print(v, time.process_time() - c, time.perf_counter() - w, len(sliced.layers))

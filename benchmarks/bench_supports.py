@@ -53,6 +53,9 @@ from gcode.mesh import load_mesh  # noqa: E402
 from gcode.slicer import place_mesh, solid_for_slicing  # noqa: E402
 from gcode_analyser import analyse, read_extrusions  # noqa: E402
 
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_gcode import SLICED_PRELUDE  # noqa: E402
+
 TWEAKER = {"bunny": (-0.494, -0.253, 0.832), "fandisk": (0.0, 0.0, -1.0),
            "rocker-arm": (1.0, 0.0, 0.0), "teapot": (0.0, 0.0, 1.0)}
 QUOTED_PRUSA_MM3 = {"bunny": 39723, "fandisk": 0, "rocker-arm": 6515, "teapot": 1453}
@@ -138,18 +141,8 @@ def bench(name: str, label: str, direction, out: Path, volume_only: bool = False
             "toolpaths_s": rec["seconds"].get("toolpaths", 0.0)}
 
 
-STAGE_CPU = """
-import os, sys, time
-from daemon.config import load_config
-from gcode.mesh import load_mesh
-from gcode.optimizer import evaluate_fixed
-from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
+STAGE_CPU = SLICED_PRELUDE + """
 from gcode.supports import plan_supports
-config = load_config()
-mesh = load_mesh(sys.argv[1], config.mesh)
-o = evaluate_fixed(mesh, (0.0, 0.0, 1.0), 0.2, config.objective, config.printer)
-placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
-sliced = slice_mesh(placed, plan_for(placed, 0.2, config.printer, config.slicer), config.slicer)
 best = float("inf")
 for _ in range(int(sys.argv[2])):
     start = time.process_time()

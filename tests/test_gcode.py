@@ -307,23 +307,31 @@ def test_cli_slice_json_and_user_errors(tmp_path):
     assert "Traceback" not in bad.stderr
 
 
+def _sliced_layers(regions, x_max_mm: float, height_mm: float = 0.2):
+    """A sliced model of the given layer regions (layers of ``height_mm`` from z 0) over a
+    stand-in tetrahedron of the regions' height, from x 100 to ``x_max_mm``."""
+    from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
+
+    layers = tuple(SliceLayer(i, height_mm * i, height_mm * (i + 1), height_mm * (i + 0.5), r)
+                   for i, r in enumerate(regions))
+    v = np.array([[100, 100, 0], [x_max_mm, 100, 0], [100, 110, 0],
+                  [100, 100, height_mm * len(regions)]])
+    mesh = Mesh("m", v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+                np.zeros((4, 3)), np.ones(4), True, 1.0)
+    return SlicedModel(PlacedMesh(mesh, v, np.eye(3), np.zeros(3)),
+                       LayerPlan(tuple((l.z_bottom_mm, l.z_top_mm) for l in layers)), layers)
+
+
 def test_empty_middle_layer_keeps_every_other_layer_at_its_z():
     from shapely.geometry import MultiPolygon, box
 
     from gcode.settings import ToolpathSettings
     from gcode.toolpaths import generate_toolpaths
-    from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
     from gcode.writer import HeaderInfo, build_program, render_gcode
 
     regions = [MultiPolygon([box(100, 100, 110, 110)])] * 3 + [MultiPolygon()] + \
         [MultiPolygon([box(100, 100, 110, 110)])] * 2
-    layers = tuple(SliceLayer(i, 0.2 * i, 0.2 * (i + 1), 0.2 * i + 0.1, r)
-                   for i, r in enumerate(regions))
-    v = np.array([[100, 100, 0], [110, 100, 0], [100, 110, 0], [100, 100, 1.2]])
-    mesh = Mesh("m", v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
-                np.zeros((4, 3)), np.ones(4), True, 1.0)
-    sliced = SlicedModel(PlacedMesh(mesh, v, np.eye(3), np.zeros(3)),
-                         LayerPlan(tuple((l.z_bottom_mm, l.z_top_mm) for l in layers)), layers)
+    sliced = _sliced_layers(regions, x_max_mm=110)
     settings, printer, gsettings = ToolpathSettings(), PrinterSettings(), GcodeSettings()
     program = build_program(generate_toolpaths(sliced, settings, printer), settings, printer)
     header = HeaderInfo("m", 4, (0, 0, 1), 0, 0, 0.2, 0.2, 6, "uniform", 0, 0, None, 1.0, "fixed")
@@ -346,17 +354,10 @@ def test_every_move_reads_back_as_the_program_has_it(relative_e):
 
     from gcode.settings import ToolpathSettings
     from gcode.toolpaths import generate_toolpaths
-    from gcode.types import LayerPlan, Mesh, PlacedMesh, SlicedModel, SliceLayer
     from gcode.writer import HeaderInfo, build_program, render_gcode
 
     regions = [MultiPolygon([box(100, 100, 110, 110), box(115, 100, 125, 104)])] * 4
-    layers = tuple(SliceLayer(i, 0.2 * i, 0.2 * (i + 1), 0.2 * i + 0.1, r)
-                   for i, r in enumerate(regions))
-    v = np.array([[100, 100, 0], [125, 100, 0], [100, 110, 0], [100, 100, 0.8]])
-    mesh = Mesh("m", v, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
-                np.zeros((4, 3)), np.ones(4), True, 1.0)
-    sliced = SlicedModel(PlacedMesh(mesh, v, np.eye(3), np.zeros(3)),
-                         LayerPlan(tuple((l.z_bottom_mm, l.z_top_mm) for l in layers)), layers)
+    sliced = _sliced_layers(regions, x_max_mm=125)
     settings, printer = ToolpathSettings(), PrinterSettings()
     gsettings = dataclasses.replace(GcodeSettings(), relative_e=relative_e)
     program = build_program(generate_toolpaths(sliced, settings, printer), settings, printer)
