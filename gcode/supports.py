@@ -206,8 +206,9 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
                   "bridges",))
 
 
-def _simplify(geoms, tolerance_mm: float):
-    """Geometries (one, or an array of them) simplified to ``tolerance_mm``:
+def simplify_valid(geoms, tolerance_mm: float):
+    """Geometries (one, or an array of them) simplified to ``tolerance_mm`` (also the
+    toolpaths' simplifier):
     Douglas-Peucker (several times faster than GEOS's topology-preserving
     simplifier) where its result is valid with as many polygons and holes, else
     the topology-preserving one, and where that is invalid too (a hole outside its
@@ -231,8 +232,8 @@ def _simplify(geoms, tolerance_mm: float):
 
 
 def _simplified(region: BaseGeometry) -> BaseGeometry:
-    """``region`` simplified to ``_SIMPLIFY_MM`` (:func:`_simplify`)."""
-    return _simplify(region, _SIMPLIFY_MM)
+    """``region`` simplified to ``_SIMPLIFY_MM`` (:func:`simplify_valid`)."""
+    return simplify_valid(region, _SIMPLIFY_MM)
 
 
 def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, workers: int,
@@ -328,7 +329,8 @@ def _merge(pieces: np.ndarray, new: BaseGeometry) -> np.ndarray:
     hit = shapely.intersects(new, pieces)
     if not hit.any():
         return np.concatenate([pieces, _polygons(new)])
-    merged = _simplify(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2), _COARSE_MM)
+    merged = simplify_valid(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2),
+                            _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
 
 
@@ -340,7 +342,7 @@ def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
     hit = shapely.intersects(cut, pieces)
     if not hit.any():
         return pieces
-    rest = _simplify(shapely.difference(pieces[hit], cut), _COARSE_MM)
+    rest = simplify_valid(shapely.difference(pieces[hit], cut), _COARSE_MM)
     return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
 
 
@@ -352,7 +354,8 @@ def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
     reach = height_mm * math.tan(math.radians(settings.angle_deg))
     grow = max(settings.expand_mm, reach + 0.05) if settings.expand_mm > 0 else 0.0
     inward = need.buffer(grow, quad_segs=_QUAD_SEGS) if grow > 0 else need
-    return _simplify(inward.intersection(_clip_near(region, need, grow + 0.1)), _COARSE_MM)
+    return simplify_valid(inward.intersection(_clip_near(region, need, grow + 0.1)),
+                          _COARSE_MM)
 
 
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
@@ -398,7 +401,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         blocker = shadows[j] if shadows is not None else regions[j]
         near = None
         if not blocker.is_empty:
-            near = _simplify(_clip_near(blocker, column, xy + 1.0), _COARSE_MM)
+            near = simplify_valid(_clip_near(blocker, column, xy + 1.0), _COARSE_MM)
         at_layer[j] = (column, near)
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
@@ -410,7 +413,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             return _EMPTY, _EMPTY
         pieces, near = at_layer[j]
         if near is not None:
-            keep_out = _simplify(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
+            keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
         pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, _SLIVER_MM2)]

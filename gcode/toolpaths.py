@@ -58,6 +58,7 @@ from shapely.geometry.base import BaseGeometry
 
 from gcode.errors import InputError
 from gcode.settings import PrinterSettings, ToolpathSettings
+from gcode.supports import simplify_valid
 from gcode.types import (Bridge, ExtrusionPath, LayerToolpaths, SlicedModel, SupportLayer,
                          SupportPlan, Toolpaths)
 
@@ -122,23 +123,15 @@ def polygons_of(geom: BaseGeometry | None) -> list[Polygon]:
 
 def _simplified(region: BaseGeometry, tolerance_mm: float,
                 min_area_mm2: float = 0.0) -> BaseGeometry:
-    """``region`` simplified to ``tolerance_mm``: Douglas-Peucker (several times
-    faster) where that keeps it valid with all its polygons and holes, else
-    GEOS's topology-preserving simplifier, and where even that is not valid (it
-    can leave a hole outside its shell) the region as it is. With
+    """``region`` simplified to ``tolerance_mm`` (:func:`gcode.supports.simplify_valid`:
+    Douglas-Peucker where that keeps it valid with all its polygons and holes, else
+    GEOS's topology-preserving simplifier, else the region as it is). With
     ``min_area_mm2`` its polygons and holes smaller than that are dropped first
     (Douglas-Peucker collapses them, which sent nearly every support sheath to
     the topology-preserving simplifier, 8x slower)."""
     if min_area_mm2 > 0:
         region = _without_specks(region, min_area_mm2)
-    quick = shapely.simplify(region, tolerance_mm, preserve_topology=False)
-    if (shapely.is_valid(quick) and shapely.get_num_geometries(quick) ==
-            shapely.get_num_geometries(region) and
-            shapely.get_num_interior_rings(shapely.get_parts(quick)).sum() ==
-            shapely.get_num_interior_rings(shapely.get_parts(region)).sum()):
-        return quick
-    kept = shapely.simplify(region, tolerance_mm, preserve_topology=True)
-    return kept if shapely.is_valid(kept) else region
+    return simplify_valid(region, tolerance_mm)
 
 
 def _resolved(geom: BaseGeometry, resolution_mm: float) -> BaseGeometry:
