@@ -95,6 +95,7 @@ from bisect import bisect_left, bisect_right
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable, Mapping
 
+import numpy as np
 import serial
 
 from daemon.link import dialects, protocol
@@ -131,7 +132,24 @@ _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRI
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
 _COAST_MISSES = 8                   # _coast tries that took no ok before it gives up
-_PLAIN_OKS = tuple(b"ok\n" * n for n in range(64))     # what n plain oks read as
+_PUMP: list = []                    # daemon.link.pump once loaded (None: it cannot be)
+
+
+def _pump():
+    """The compiled steady state (:mod:`daemon.link.pump`), loaded and warmed up on
+    first use: numba and its cached machine code take about a second to load, so only
+    a paced window-mode link pays that, at connect. None where it cannot compile: the
+    general loop then streams every line."""
+    if not _PUMP:
+        try:
+            from daemon.link import pump
+            pump.warm_up()
+        except Exception as exc:            # numba missing or failing: no steady state
+            log.warning("the compiled steady state is not available (%s); every line "
+                        "takes the general loop", exc)
+            pump = None
+        _PUMP.append(pump)
+    return _PUMP[0]
 
 
 class PortClosed(Exception):
@@ -248,6 +266,9 @@ class PrintHost:
         self._cancel_req = False
         self._controls = False          # a control call came: the loop looks at them
         self._fd = -1
+        self._pump_state = None         # the compiled steady state's arrays (connect())
+        self._pump_chunk = None         # the chunk whose arrays these are
+        self._pump_arrays = None
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
         self._temps_at: dict[str, float] = {}       # when each was read (monotonic)
@@ -514,6 +535,8 @@ class PrintHost:
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
         self.info = PrinterInfo(firmware, caps, saw_start, recognised)
+        if self.mode == "window" and self.baud and self._paced() and _pump() is not None:
+            self._pump_state = _pump().buffers()      # the steady state's, compiled
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -693,7 +716,8 @@ class PrintHost:
         quiet_floor_s = min(0.01, self.settings.response_timeout_s / 4)
         # The steady state (_coast) on a paced link; not with ADVANCED_OK, whose every
         # ok carries counts for the general loop.
-        coasting, misses = batching and not w.advanced_ok, 0
+        coasting = batching and not w.advanced_ok and self._pump_state is not None
+        misses = 0
         while True:
             if self._controls:
                 self._check_controls()
@@ -776,151 +800,91 @@ class PrintHost:
                     self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
 
     def _coast(self, w: Window, silence: Silence, until: float) -> bool | None:
-        """The steady state of a paced job, with as little Python a wake-up as it
-        takes: while the answers are oks and the next lines are the chunk
-        formatted ahead (:meth:`Window.run_ahead`), a wake-up is a ``read``, a
-        comparison of what came with plain oks, a slice of the chunk and one
-        ``write``, with the wire model, the coalesced wait (the same as
-        :meth:`_batch_due`, :meth:`_ok_came`, :meth:`_ok_late`) and the silence
-        bookkeeping in local variables. An ``ok T:`` (a probe's answer) is handed
-        to :meth:`_on_line` with the window told first what was sent and
-        answered (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), and
-        the steady state goes on. It hands back to the general loop at anything
-        else: another answer (left in the receive buffer), a blocking command or
-        the chunk's end next, a control call (the wake pipe), the quiet floor of
-        the silence watch, ``until`` (the progress callback's time). True when it
-        took oks, False when its first answer was none it could take, None when
-        it read nothing."""
+        """The steady state of a paced job, with as little work a wake-up as it takes:
+        while the answers are oks and the next lines are the chunk formatted ahead
+        (:meth:`Window.run_ahead`), the compiled loop :func:`daemon.link.pump.coast`
+        streams them: a wake-up is a ``read``, a look at what came (plain oks), a
+        slice of the chunk and one ``write``, with the wire model, the coalesced wait
+        (the rules of :meth:`_batch_due`, :meth:`_ok_came`, :meth:`_ok_late`) and the
+        silence bookkeeping in its state arrays. An ``ok T:`` (a probe's answer) is
+        handed to :meth:`_on_line` here, with the window told first what was sent and
+        answered (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), and the
+        steady state goes on. It hands back to the general loop at anything else:
+        another answer (left in the receive buffer), a blocking command or the chunk's
+        end next, a control call (the wake pipe), the quiet floor of the silence
+        watch, ``until`` (the progress callback's time). True when it took oks, False
+        when its first answer was none it could take, None when it read nothing."""
         ahead = w.run_ahead()
         if ahead is None:
             return None
+        pump = _pump()
         chunk, ends, k0, stop = ahead
         base_seq = w.answered                   # send base_seq + j - base_j is chunk line j
         inflight = len(w.send_number) - base_seq
         base_j = a = k0 - inflight              # chunk index of the oldest line unanswered
-        s = j0 = k0                             # chunk index of the next line to send
-        done = [0.0] * len(ends)        # when each line's last byte leaves (the wire model)
+        j0 = k0                                 # chunk index of the next line to send
+        done = np.zeros(len(ends))      # when each line's last byte leaves (the wire model)
         cum = w.cum_bytes
-        for j in range(a, s):
+        for j in range(a, k0):
             t = self._wire_done_at(cum[base_seq + 1 + j - a])
             if t is None:
                 return None
             done[j] = t
+        if self._pump_chunk is not chunk:
+            self._pump_chunk = chunk
+            self._pump_arrays = (np.frombuffer(chunk, dtype=np.uint8),
+                                 np.array(ends, dtype=np.int64))
+        chunk_u8, ends_i = self._pump_arrays
+        rx, ist, fst, pfd, ts = self._pump_state
         spb = self._seconds_per_byte
-        ok_s = _OK_BYTES * spb + BATCH_MARGIN_S
-        ok_late_s = _OK_BYTES * spb
-        slack0_s = self._slack_s
-        limit = w.limit
-        wire_free = self._wire_free_t
-        late = self._late_s
-        fd, wake_r = self._fd, self._wake_r
-        poll = self._poller.poll
+        ist[:] = 0
+        ist[pump.A], ist[pump.S], ist[pump.STOP], ist[pump.LIMIT] = a, k0, stop, w.limit
+        fst[pump.WIRE_FREE], fst[pump.LATE] = self._wire_free_t, self._late_s
+        fst[pump.LAST_RX], fst[pump.LAST_OK] = silence.last_rx, silence.last_ok
         # The silence watch's deadline is never sooner than this after the last line
         # heard (Silence.stall_s at its lowest level, below the response timeout).
-        quiet_s = min(self.settings.response_timeout_s / 4, max(0.01, 20 * silence.ok_gap_s))
-        last_rx, last_ok = silence.last_rx, silence.last_ok
-        first_ok = last_ok
-        monotonic, read, write = time.monotonic, os.read, os.write
-        select_ = select.select         # microseconds (poll's timeout is whole milliseconds)
-        wake_list = [wake_r]
-        plain = _PLAIN_OKS
-        counts = self.counts
+        fst[pump.QUIET_S] = min(self.settings.response_timeout_s / 4,
+                                max(0.01, 20 * silence.ok_gap_s))
+        fst[pump.UNTIL], fst[pump.SPB] = until, spb
+        fst[pump.OK_S] = _OK_BYTES * spb + BATCH_MARGIN_S
+        fst[pump.OK_LATE_S], fst[pump.SLACK0_S] = _OK_BYTES * spb, self._slack_s
+        fst[pump.MAX_LATE_S] = BATCH_MAX_LATE_S
+        first_ok = silence.last_ok
+        fd, wake_r = self._fd, self._wake_r
+        all_oks = 0
         took = None                     # what it returns: True once it took oks
-        oks = all_oks = ok_wakes = written = most_unanswered = sleeps = polls = writes = 0
         try:
             while True:
-                # What fits the RX buffer now, and the wait, worked out before the write.
-                hi = bisect_right(ends, ends[a] + limit, s, stop + 1) - 1
-                now = monotonic()
-                if now >= until:
-                    return took
-                if hi > s:
-                    if wire_free < now:
-                        wire_free = now
-                    nbytes = ends[hi] - ends[s]
-                    wire_free += nbytes * spb
-                    for j in range(s, hi):
-                        done[j] = wire_free - (ends[hi] - ends[j + 1]) * spb
-                    data = chunk[ends[s]:ends[hi]]
-                    s = hi
-                elif a >= s or s >= stop:
-                    return took     # nothing in flight, or the general loop's turn
-                else:
-                    data = None
-                due = None
-                if s - a >= 3:
-                    slack_s = slack0_s + late
-                    k = 0
-                    while a + k + 1 < s and (ends[s] - ends[a + k + 1]) * spb >= slack_s:
-                        k += 1
-                    if k >= 2:
-                        due = done[a + k - 1] + ok_s + late
-                        if due <= now + 0.0002 or due >= last_rx + quiet_s:
-                            due = None      # overdue, or the silence watch may be due first
-                if data is not None:
-                    n = write(fd, data)
-                    if n < nbytes:
-                        self._write_rest(memoryview(data)[n:])
-                    written += nbytes
-                    writes += 1
-                    if ends[s] - ends[a] > most_unanswered:
-                        most_unanswered = ends[s] - ends[a]
-                if due is not None:
-                    # Sleep through the oks (a control call still wakes it).
-                    sleeps += 1
-                    wait_s = due - monotonic()
-                    if select_(wake_list, (), (), wait_s if wait_s > 0 else 0)[0]:
-                        return took     # a control call: the general loop's
-                    now = monotonic()
-                    try:
-                        got = read(fd, 4096)
-                    except BlockingIOError:
-                        got = b""
-                    if not got:             # the oks are late
-                        late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
-                        continue
-                    if len(got) < 3 * k:
-                        late = min(2.0 * late + 0.0002, BATCH_MAX_LATE_S)
-                    else:
-                        over_s = now - due
-                        late += 0.1 * ((0.0 if over_s < 0 else over_s if
-                                        over_s < BATCH_MAX_LATE_S else BATCH_MAX_LATE_S) - late)
-                else:
-                    polls += 1
-                    timeout_s = last_rx + quiet_s - monotonic()
-                    events = poll(timeout_s * 1000.0 if timeout_s > 0 else 0)
-                    if not events or len(events) > 1 or events[0][0] != fd:
-                        return took     # quiet, or a control call: the general loop's
-                    now = monotonic()
-                    try:
-                        got = read(fd, 4096)
-                    except BlockingIOError:
-                        continue
-                    if not got:
-                        raise PortClosed("the device reports data but returned none "
-                                         "(disconnected)")
-                    # how late the oldest line's ok came after its line left
-                    late_s = now - done[a] - ok_late_s
-                    late += 0.25 * ((0.0 if late_s < 0 else late_s if
-                                     late_s < BATCH_MAX_LATE_S else BATCH_MAX_LATE_S) - late)
-                m = len(got) // 3
-                if m < 64 and got == plain[m]:
-                    # m plain oks: m lines read (the silence watch hears them too)
-                    a += m
-                    oks += m
-                    ok_wakes += 1
+                status = pump.coast(fd, wake_r, chunk_u8, ends_i, done, rx, ist, fst, pfd, ts)
+                if ist[pump.TOOK]:
                     took = True
-                    last_rx = last_ok = now
+                if status == pump.WRITE_SHORT:
+                    self._write_rest(memoryview(chunk)[ist[pump.WSTART]:ist[pump.WEND]])
                     continue
+                if status == pump.INTERRUPTED:
+                    continue            # a signal: its Python handler has run by now
+                if status == pump.READ_ERROR or status == pump.WRITE_ERROR:
+                    err = int(ist[pump.ERRNO])
+                    raise PortClosed(str(OSError(err, os.strerror(err))))
+                if status == pump.EOF:
+                    raise PortClosed("the device reports data but returned none "
+                                     "(disconnected)")
+                if status != pump.OTHER:
+                    return took         # the deadline, idle, a control call, quiet
                 # Not only plain oks: a probe's ok T: goes on here, anything else to
                 # the general loop. The window first learns what was sent and answered.
+                got = rx[:ist[pump.NREAD]].tobytes()
                 if not got.endswith(b"\n") or any(
                         line != b"ok" and not line.startswith(b"ok T:")
                         for line in got[:-1].split(b"\n")):
                     self._rxbuf += got
                     return bool(took)   # False: not one ok it could take
-                w.took_ahead(s - k0, most_unanswered)
-                k0, most_unanswered = s, 0
+                now = fst[pump.NOW]
+                s = int(ist[pump.S])
+                w.took_ahead(s - k0, int(ist[pump.MOST]))
+                k0 = s
+                ist[pump.MOST] = 0
+                oks = int(ist[pump.OKS])
                 for line in got[:-1].split(b"\n"):
                     if line == b"ok":
                         oks += 1
@@ -929,49 +893,50 @@ class PrintHost:
                         w.on_plain_oks(oks)
                         all_oks += oks
                         oks = 0
-                    silence.last_rx, silence.last_ok = last_rx, last_ok
+                    silence.last_rx, silence.last_ok = fst[pump.LAST_RX], fst[pump.LAST_OK]
                     self._on_line(line.decode("ascii", "replace"), now)
                 if oks:
                     w.on_plain_oks(oks)
                     all_oks += oks
-                    oks = 0
-                last_rx = last_ok = now
-                ok_wakes += 1
+                ist[pump.OKS] = 0
+                fst[pump.LAST_RX] = fst[pump.LAST_OK] = now
+                ist[pump.OK_WAKES] += 1
                 took = True
-                a = base_j + w.answered - base_seq
-                limit = w.limit
+                ist[pump.A] = base_j + w.answered - base_seq
+                ist[pump.LIMIT] = w.limit
                 if w.all_accepted or w.cursor <= w.highest_sent or w.read > w.answered:
                     return took
-        except BlockingIOError:
-            self._write_rest(memoryview(data))      # the port took none of a write
-            written += nbytes
-            writes += 1
         except OSError as exc:
             raise PortClosed(str(exc)) from None
         finally:
             # The window, the silence watch and the wire model told what happened.
-            w.took_ahead(s - k0, most_unanswered)
+            s = int(ist[pump.S])
+            w.took_ahead(s - k0, int(ist[pump.MOST]))
+            oks = int(ist[pump.OKS])
             if oks:
                 w.on_plain_oks(oks)
                 all_oks += oks
+            last_ok = float(fst[pump.LAST_OK])
+            ok_wakes = int(ist[pump.OK_WAKES])
             if ok_wakes:
                 # the smoothed gap between oks (Silence.heard's), for the wake-ups at once
                 gap = min((last_ok - first_ok) / max(all_oks, 1), 1.0)
                 silence.ok_gap_s += (1.0 - 0.95 ** ok_wakes) * (gap - silence.ok_gap_s)
                 silence.last_rx = silence.last_ok = last_ok
                 silence.step = silence.stall_level = 0
-            self._bytes_written += written
-            self._late_s = late
-            self._wire_free_t = wire_free
+            self._bytes_written += int(ist[pump.WRITTEN])
+            self._late_s = float(fst[pump.LATE])
+            self._wire_free_t = float(fst[pump.WIRE_FREE])
             answered = w.answered
             self._wire_base = w.cum_bytes[answered]
             self._wire_cum[:] = w.cum_bytes[answered + 1:]
             first = base_j + answered - base_seq
-            self._wire_t[:] = done[first:first + len(self._wire_cum)]
+            self._wire_t[:] = done[first:first + len(self._wire_cum)].tolist()
+            counts = self.counts
             counts.coasted_lines += s - j0
-            counts.sleeps += sleeps
-            counts.waits += polls
-            counts.writes += writes
+            counts.sleeps += int(ist[pump.SLEEPS])
+            counts.waits += int(ist[pump.POLLS])
+            counts.writes += int(ist[pump.WRITES])
 
     # coalesced wake-ups
     def _start_batching(self) -> bool:
