@@ -125,7 +125,11 @@ BATCH_SLACK_S = 0.002
 # ...but at most the wire time of this many bytes (two thirds of a sliced job's numbered
 # line), so that a fast link (250000 baud: 1.5 ms a line) still coalesces.
 BATCH_SLACK_BYTES = 24
-BATCH_MARGIN_S = 0.0003
+# How long after its due time an ok is looked for: the printer's own delay in answering.
+# 1 ms, not 0.3: with the steady state compiled the host wakes on time, and the virtual
+# printer's oks came 0.3-0.6 ms after their bytes often enough that a wake-up found one
+# of two oks (a second wake-up for it) 10-50 % of the time at 250000 baud.
+BATCH_MARGIN_S = 0.001
 BATCH_MAX_LATE_S = 0.005
 # The special characters a terminal in canonical mode acts on: all disabled in line mode.
 _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
