@@ -38,25 +38,10 @@ results differ from numpy's in the last bits only.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 
+from gcode.compiled import ensure_cache_dir
 
-def _cache_dir() -> None:
-    """numba caches next to the sources, else in ~/.cache; where neither is
-    writable (a read-only install, no home), give it a temporary directory
-    instead of failing to compile."""
-    if "NUMBA_CACHE_DIR" in os.environ or os.access(os.path.dirname(__file__), os.W_OK):
-        return
-    home = os.path.expanduser("~")
-    cache = os.path.join(home, ".cache")
-    if os.access(cache if os.path.isdir(cache) else home, os.W_OK):
-        return
-    os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(),
-                                                 f"slicerd-numba-{os.getuid()}")
-
-
-_cache_dir()
+ensure_cache_dir(__file__)
 
 import numpy as np                 # noqa: E402
 from numba import njit             # noqa: E402

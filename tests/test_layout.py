@@ -35,7 +35,8 @@ def sources(folder):
 def package_of(name):
     parts = name.split(".")
     if parts[0] == "gcode":
-        return "gcode" if parts[1:2] not in (["errors"], ["settings"]) else "gcode.shared"
+        return "gcode" if parts[1:2] not in (["errors"], ["settings"], ["compiled"]) \
+            else "gcode.shared"
     if parts[1:2] in (["link"], ["cli"], ["http"]):
         return f"daemon.{parts[1]}"
     return "daemon"

@@ -35,6 +35,11 @@ def start_state(stop: int, until_s: float = 5.0, quiet_s: float = 1.0,
     return rx, ist, fst, pfd, ts
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compiled():
+    pump.warm_up()          # compiled (or loaded from the cache) before any timing
+
+
 @pytest.fixture
 def link():
     host, printer = socket.socketpair()

@@ -27,7 +27,9 @@ lateness of the oks (``late``).
 
 from __future__ import annotations
 
-import gcode.kernels  # noqa: F401  (numba's cache directory, where the sources are read-only)
+from gcode.compiled import ensure_cache_dir
+
+ensure_cache_dir(__file__)
 
 import numpy as np                  # noqa: E402
 from numba import njit, types       # noqa: E402
