@@ -8,6 +8,7 @@ import math
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -116,6 +117,38 @@ def test_print_json_reports_the_link_figures(tmp_path, mode):
     assert 0 < record["link_utilization"] <= 1.02
     assert record["bytes"] * 10 / 115200 <= record["seconds"] * 1.02
     assert executed(log) == commands
+
+
+def test_ctrl_c_cancels_a_paced_print_at_once_with_the_safe_stop(tmp_path):
+    # on a paced link the steady state runs compiled (daemon.link.pump), outside the
+    # interpreter; it comes back often enough for Ctrl-C's handler (a cancel) to run
+    gcode, log = tmp_path / "long.gcode", tmp_path / "accepted.log"
+    commands = write_spiral(gcode, 20_000)          # about 70 s of wire at 115200
+    printer, port = start_virtual_printer("--time-scale", "0", "--baud", "115200",
+                                          "--log", str(log))
+    try:
+        proc = subprocess.Popen([*SLICERD, "print", str(gcode), "--port", port, "--baud",
+                                 "115200", "--json"], cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        # running once the printer has executed a few hundred lines
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (
+                not log.exists() or log.read_text().count("\n") < 300):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - sent
+    finally:
+        stop(printer)
+    assert proc.returncode == 1, err                # not done
+    record = json.loads(out)
+    assert record["result"] == "cancelled", record
+    assert took < 5.0                               # the stop, not the rest of the job
+    ran = executed(log)
+    assert 300 <= record["lines"] < len(commands) and ran[:record["lines"]] == \
+        commands[:record["lines"]]
+    assert "M108" in ran[record["lines"]:]          # the safe stop ran
 
 
 def test_print_a_missing_file_is_one_line_and_status_2(tmp_path):

@@ -136,6 +136,8 @@ _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRI
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
 _COAST_MISSES = 8                   # _coast tries that took no ok before it gives up
+# The compiled loop returns to Python at least this often, for the signal handlers.
+_PUMP_SLICE_S = 0.05
 _PUMP: list = []                    # daemon.link.pump once loaded (None: it cannot be)
 
 
@@ -849,7 +851,8 @@ class PrintHost:
         # heard (Silence.stall_s at its lowest level, below the response timeout).
         fst[pump.QUIET_S] = min(self.settings.response_timeout_s / 4,
                                 max(0.01, 20 * silence.ok_gap_s))
-        fst[pump.UNTIL], fst[pump.SPB] = until, spb
+        fst[pump.UNTIL] = min(until, time.monotonic() + _PUMP_SLICE_S)
+        fst[pump.SPB] = spb
         fst[pump.OK_S] = _OK_BYTES * spb + BATCH_MARGIN_S
         fst[pump.OK_LATE_S], fst[pump.SLACK0_S] = _OK_BYTES * spb, self._slack_s
         fst[pump.MAX_LATE_S] = BATCH_MAX_LATE_S
@@ -867,6 +870,11 @@ class PrintHost:
                     continue
                 if status == pump.INTERRUPTED:
                     continue            # a signal: its Python handler has run by now
+                if status == pump.UNTIL_DUE and fst[pump.UNTIL] < until:
+                    # a slice's end: back in Python for a moment, so that a signal that
+                    # came while the loop ran has its handler run (Ctrl-C: a cancel)
+                    fst[pump.UNTIL] = min(until, time.monotonic() + _PUMP_SLICE_S)
+                    continue
                 if status == pump.READ_ERROR or status == pump.WRITE_ERROR:
                     err = int(ist[pump.ERRNO])
                     raise PortClosed(str(OSError(err, os.strerror(err))))
