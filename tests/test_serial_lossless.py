@@ -146,7 +146,8 @@ def test_ctrl_c_cancels_a_paced_print_at_once_with_the_safe_stop(tmp_path):
     assert record["result"] == "cancelled", record
     assert took < 5.0                               # the stop, not the rest of the job
     ran = executed(log)
-    assert 300 <= record["lines"] < len(commands) and ran[:record["lines"]] == \
+    # (the log's 300 lines hold the host's probes and barrier too)
+    assert 250 <= record["lines"] < len(commands) and ran[:record["lines"]] == \
         commands[:record["lines"]]
     assert "M108" in ran[record["lines"]:]          # the safe stop ran
 
