@@ -4,6 +4,7 @@
                                      [--no-optimizer-run] [--stages] [--tree DIR]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
     python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
+    python benchmarks/bench_gcode.py --timeline [--model ...] [--runs 1] [--tree DIR]
 
 Times two ``slicerd slice`` processes (start-up, load, slice, supports,
 toolpaths, G-code, and the measured volume error alongside) next to the anchor,
@@ -41,6 +42,14 @@ print-time estimates; the load average is printed before and after.
 the model as it stands at 0.2 mm, ``slicer.measure_samples`` per layer): its CPU and
 wall seconds in a fresh process, and with ``--tree DIR`` the same in another
 checkout, interleaved, ``--runs`` rounds, with the load average of each run.
+
+``--timeline``: how many cores the ``--no-optimize`` command keeps busy, stage by stage.
+The command runs in a fresh process with its stage functions wrapped to print a
+timestamp as each begins and ends (the wrappers change nothing else); this process
+samples every 25 ms the CPU time of that process, of its children (live ones, and
+those it reaped) and of the whole machine (``/proc``), and prints per stage its wall
+seconds and cores busy, then the run in 0.25 s bins. A stage at about 1 core on a
+2-core machine leaves the other idle: wall time the CPU does not need.
 """
 
 from __future__ import annotations
@@ -57,6 +66,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO.parent / "shared" / "models"
@@ -223,6 +234,166 @@ def measure(model: Path, runs: int, other: Path | None) -> int:
     return 0
 
 
+# The --no-optimize command in this process, its stages marked: "@@ MONOTONIC begin|end NAME".
+TIMELINE_SNIPPET = """
+import sys, time
+def mark(what): print(f"@@ {time.monotonic():.6f} {what}", flush=True)
+mark("begin imports")
+import importlib, daemon.cli, daemon.cli.slice, gcode.pipeline, gcode.parallel
+mark("end imports")
+def wrapped(fn, name, generator=False):
+    def call(*a, **k):
+        mark("begin " + name)
+        try:
+            return fn(*a, **k)
+        finally:
+            mark("end " + name)
+    def gen(*a, **k):
+        task = getattr(a[0], "__qualname__", "?").replace(".<locals>", "").split(".")
+        label = name + ":" + "/".join(t for t in task[-2:] if t != "<lambda>")
+        mark("begin " + label)
+        try:
+            yield from fn(*a, **k)
+        finally:
+            mark("end " + label)
+    return gen if generator else call
+for mod, names in (("daemon.cli.slice", "load_mesh _orient place_mesh plan_for slice_mesh"),
+                   ("gcode.pipeline", "start_measuring start_pictures plan_supports "
+                    "generate_toolpaths build_program estimate_times render_gcode_pieces "
+                    "write_pieces")):
+    m = importlib.import_module(mod)
+    for name in names.split():
+        setattr(m, name, wrapped(getattr(m, name), name))
+gcode.parallel.layer_map = wrapped(gcode.parallel.layer_map, "layer_map", generator=True)
+result = gcode.parallel.Background.result
+def waited(self):
+    mark("begin wait")
+    try:
+        return result(self)
+    finally:
+        mark("end wait")
+gcode.parallel.Background.result = waited
+daemon.cli.main(sys.argv[1:])
+mark("end run")
+"""
+
+TOP_STAGES = ("imports", "load_mesh", "_orient", "place_mesh", "plan_for", "slice_mesh",
+              "plan_supports", "generate_toolpaths", "build_program", "estimate_times",
+              "render_gcode_pieces", "write_pieces")
+
+
+def _proc_times() -> dict[int, tuple[int, int, int]]:
+    """pid -> (parent pid, own CPU ticks, reaped children's CPU ticks), every process."""
+    out = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        # after the command: state ppid ... utime(12) stime(13) cutime(14) cstime(15)
+        out[int(entry)] = (int(fields[1]), int(fields[11]) + int(fields[12]),
+                           int(fields[13]) + int(fields[14]))
+    return out
+
+
+def _tree_ticks(root: int) -> tuple[int, int]:
+    """(CPU ticks of ``root`` itself, of all its descendants: live, and reaped)."""
+    procs = _proc_times()
+    if root not in procs:
+        return -1, -1
+    kids: dict[int, list[int]] = {}
+    for pid, (ppid, _, _) in procs.items():
+        kids.setdefault(ppid, []).append(pid)
+    own = procs[root][1]
+    children, todo = procs[root][2], list(kids.get(root, ()))
+    while todo:
+        pid = todo.pop()
+        children += procs[pid][1] + procs[pid][2]
+        todo.extend(kids.get(pid, ()))
+    return own, children
+
+
+def _machine_ticks() -> int:
+    with open("/proc/stat") as f:
+        cpu = f.readline().split()[1:]
+    return sum(int(x) for x in cpu[:8]) - int(cpu[3]) - int(cpu[4])   # all but idle, iowait
+
+
+def timeline(model: Path, tree: Path, bin_s: float = 0.25) -> int:
+    """One --no-optimize run's cores busy per stage (see the module docstring)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["slice", str(model), "--no-optimize", "--layer-height", "0.2", "-o",
+                str(Path(tmp) / "timeline.gcode")]
+        load = load_average()
+        env = tree_env(tree)
+        start = time.monotonic()
+        proc = subprocess.Popen([sys.executable, "-c", TIMELINE_SNIPPET, *args], env=env,
+                                cwd=env["PYTHONPATH"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        samples = []            # (monotonic, own ticks, children ticks, machine ticks)
+        while proc.poll() is None:
+            own, children = _tree_ticks(proc.pid)
+            if own >= 0:
+                samples.append((time.monotonic(), own, children, _machine_ticks()))
+            time.sleep(0.025)
+        out, err = proc.communicate()
+    if proc.returncode != 0:
+        sys.exit(f"bench_gcode: --timeline failed ({proc.returncode}):\n{err[-2000:]}")
+    marks = [(float(t) - start, what, name) for t, what, name in
+             (line.split(maxsplit=3)[1:] for line in out.splitlines() if line.startswith("@@ "))]
+    t = np.array([s[0] - start for s in samples])
+    cum = np.array([s[1:] for s in samples], dtype=np.float64) / tick
+
+    def cores(a: float, b: float) -> np.ndarray:
+        """Mean cores busy over [a, b]: this process, its children, the machine."""
+        x = np.array([np.interp(b, t, cum[:, k]) - np.interp(a, t, cum[:, k]) for k in range(3)])
+        return x / max(b - a, 1e-9)
+
+    opened: dict[str, float] = {}
+    rows = []
+    for when, what, name in marks:
+        if what == "begin":
+            opened[name] = when
+        elif name in opened:
+            rows.append((opened.pop(name), when, name))
+    rows.sort()
+    print(f"timeline of slicerd slice {model.name} --no-optimize --layer-height 0.2, tree "
+          f"{tree}: {len(samples)} samples ({load} at the start)")
+    print(f"{'stage':44s} {'from s':>7s} {'wall s':>7s}  cores busy: {'slicerd':>7s} "
+          f"{'main':>5s} {'children':>8s} {'machine':>7s}")
+    end = t[-1] if len(t) else 0.0
+    for a, b, name in [(0.0, rows[0][0] if rows else end, "(interpreter start)")] + rows:
+        top = name in TOP_STAGES
+        c = cores(a, b)
+        label = name if top else "  " + name
+        print(f"{label[:44]:44s} {a:7.2f} {b - a:7.2f}  {'':11s} {c[0] + c[1]:7.2f} {c[0]:5.2f} "
+              f"{c[1]:8.2f} {c[2]:7.2f}")
+    total = cores(0.0, end)
+    print(f"{'whole run':44s} {0.0:7.2f} {end:7.2f}  {'':11s} {total[0] + total[1]:7.2f} "
+          f"{total[0]:5.2f} {total[1]:8.2f} {total[2]:7.2f}")
+    print(f"bins of {bin_s:g} s: from s, cores busy (slicerd = main + children; machine), stage")
+    idle = 0.0
+    for a in np.arange(0.0, end, bin_s):
+        b = min(a + bin_s, end)
+        c = cores(a, b)
+        stage = next((n for x, y, n in reversed(rows) if x <= (a + b) / 2 < y and
+                      n in TOP_STAGES), "")
+        inner = next((n for x, y, n in reversed(rows) if x <= (a + b) / 2 < y and
+                      n not in TOP_STAGES), "")
+        ncpu = os.cpu_count() or 1
+        idle += max(0.0, min(ncpu, 2) - (c[0] + c[1])) * (b - a)
+        bar = "#" * int(round(4 * (c[0] + c[1])))
+        print(f"  {a:6.2f} {c[0] + c[1]:5.2f} = {c[0]:4.2f} + {c[1]:4.2f}  machine {c[2]:4.2f}  "
+              f"{bar:9s} {stage} {inner}")
+    print(f"core-seconds slicerd left idle of 2 cores: {idle:.2f} s in {end:.2f} s "
+          f"({load_average()} at the end)")
+    return 0
+
+
 def slicerd_base() -> list[str]:
     """The slicerd command: this checkout's package (PYTHONPATH wins over an install)."""
     return [sys.executable, "-m", "daemon.cli"]
@@ -272,6 +443,9 @@ def main() -> int:
     ap.add_argument("--no-support-anchor", action="store_true",
                     help="skip the second anchor, PrusaSlicer with support and a brim as "
                          "slicerd's defaults give the bunny")
+    ap.add_argument("--timeline", action="store_true",
+                    help="cores busy per stage of one --no-optimize run (sampled from /proc); "
+                         "--tree DIR: of that checkout instead")
     ap.add_argument("--stages", action="store_true",
                     help="also print one --json run's per-stage seconds for each slicerd command")
     args = ap.parse_args()
@@ -285,6 +459,10 @@ def main() -> int:
         sys.exit(f"bench_gcode: {args.model}: no such model")
     if args.measure:
         return measure(args.model, args.runs, args.tree)
+    if args.timeline:
+        for _ in range(args.runs if args.runs != ap.get_default("runs") else 1):
+            timeline(args.model, (args.tree or REPO).resolve())
+        return 0
     prusa = shutil.which("prusa-slicer")
     if prusa is None:
         sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
