@@ -46,7 +46,7 @@ checkout, interleaved, ``--runs`` rounds, with the load average of each run.
 ``--timeline``: how many cores the ``--no-optimize`` command keeps busy, stage by stage.
 The command runs in a fresh process with its stage functions wrapped to print a
 timestamp as each begins and ends (the wrappers change nothing else); this process
-samples every 25 ms the CPU time of that process, of its children (live ones, and
+samples every 30 ms the CPU time of that process, of its children (live ones, and
 those it reaped) and of the whole machine (``/proc``), and prints per stage its wall
 seconds and cores busy, then the run in 0.25 s bins. A stage at about 1 core on a
 2-core machine leaves the other idle: wall time the CPU does not need.
@@ -258,12 +258,13 @@ def wrapped(fn, name, generator=False):
             mark("end " + label)
     return gen if generator else call
 for mod, names in (("daemon.cli.slice", "load_mesh _orient place_mesh plan_for slice_mesh"),
-                   ("gcode.pipeline", "start_measuring start_pictures plan_supports "
+                   ("gcode.pipeline", "start_measuring start_pictures prepare_pictures plan_supports "
                     "generate_toolpaths build_program estimate_times render_gcode_pieces "
                     "write_pieces")):
     m = importlib.import_module(mod)
     for name in names.split():
-        setattr(m, name, wrapped(getattr(m, name), name))
+        if hasattr(m, name):        # another tree may lack one
+            setattr(m, name, wrapped(getattr(m, name), name))
 gcode.parallel.layer_map = wrapped(gcode.parallel.layer_map, "layer_map", generator=True)
 result = gcode.parallel.Background.result
 def waited(self):
@@ -273,10 +274,20 @@ def waited(self):
     finally:
         mark("end wait")
 gcode.parallel.Background.result = waited
+child = gcode.parallel.Background._child
+def in_child(self, *a):
+    task = getattr(self._task, "__qualname__", "?").split(".")[0]
+    mark("begin child:" + task)
+    try:
+        child(self, *a)
+    finally:
+        mark("end child:" + task)
+gcode.parallel.Background._child = in_child
 daemon.cli.main(sys.argv[1:])
 mark("end run")
 """
 
+SAMPLE_S = 0.03           # between two samples of /proc (each costs ~2 ms of this process)
 TOP_STAGES = ("imports", "load_mesh", "_orient", "place_mesh", "plan_for", "slice_mesh",
               "plan_supports", "generate_toolpaths", "build_program", "estimate_times",
               "render_gcode_pieces", "write_pieces")
@@ -339,7 +350,7 @@ def timeline(model: Path, tree: Path, bin_s: float = 0.25) -> int:
             own, children = _tree_ticks(proc.pid)
             if own >= 0:
                 samples.append((time.monotonic(), own, children, _machine_ticks()))
-            time.sleep(0.025)
+            time.sleep(SAMPLE_S)
         out, err = proc.communicate()
     if proc.returncode != 0:
         sys.exit(f"bench_gcode: --timeline failed ({proc.returncode}):\n{err[-2000:]}")

@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
 
@@ -212,29 +213,63 @@ def thread_map(task: Callable[[T], object], items: Sequence[T], workers: int) ->
         return list(pool.map(task, items))
 
 
+def _received(conn):
+    """One object from ``conn``, or None when the other end closed first."""
+    try:
+        return conn.recv()
+    except EOFError:
+        return None
+
+
 class Background:
     """``task()`` run in a forked child while this process carries on (the child
     inherits everything ``task`` reads); :meth:`result` waits for it. With
     ``workers <= 1`` (or no fork) ``task`` runs in this process when
     :meth:`result` is first called, i.e. after whatever came in between.
     ``seconds`` is the task's own wall time (in the child, or here). ``niceness``
-    lowers the child's CPU priority (a report that should not slow the main work)."""
+    lowers the child's CPU priority (a report that should not slow the main work).
 
-    def __init__(self, task: Callable[[], T], workers: int, niceness: int = 0):
+    ``given=True``: the child is started before its input exists; it runs
+    ``prepare()`` (its imports, say) and waits for :meth:`give`'s arguments, then
+    runs ``task(*args)``. So a child's start-up is spent while this process is
+    busy on one core (reading the model) instead of beside the workers later."""
+
+    def __init__(self, task: Callable[..., T], workers: int, niceness: int = 0,
+                 prepare: Callable[[], object] | None = None, given: bool = False):
         self._task = task
         self._niceness = niceness
+        self._prepare = prepare
+        self._given = given
+        self._args: tuple | None = None if given else ()
         self._done = False
         self._value = None
         self.seconds = 0.0
-        self._conn = self._proc = None
+        self._conn = self._proc = self._feed = None
         if workers > 1 and _fork_available():
             ctx = multiprocessing.get_context("fork")
             self._conn, child_end = ctx.Pipe(duplex=False)
-            self._proc = ctx.Process(target=self._child, args=(child_end,), daemon=True)
+            feed = None
+            if given:
+                feed, self._feed = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=self._child, args=(child_end, feed), daemon=True)
             self._proc.start()
             child_end.close()
+            if feed is not None:
+                feed.close()
 
-    def _child(self, conn) -> None:
+    def give(self, *args) -> None:
+        """The task's arguments (``given=True`` only; once)."""
+        if not self._given or self._args is not None:
+            raise RuntimeError("give(): the task takes no arguments, or has them already")
+        self._args = args
+        if self._feed is not None:
+            try:
+                self._feed.send(args)
+            except (BrokenPipeError, ConnectionResetError):
+                pass                        # the child died: result() says so
+            self._feed.close()
+
+    def _child(self, conn, feed=None) -> None:
         import time
 
         _child_init()
@@ -243,9 +278,27 @@ class Background:
                 os.nice(self._niceness)     # the parent's work comes first on a busy machine
             except OSError:
                 pass
+        given: list = []
+        reader = None
+        if feed is not None:                # drained while preparing: give() never blocks
+            reader = threading.Thread(target=lambda: given.append(_received(feed)), daemon=True)
+            reader.start()
+        try:
+            if self._prepare is not None:
+                self._prepare()
+        except BaseException as exc:
+            conn.send(((False, exc), 0.0))
+            conn.close()
+            return
+        if reader is not None:
+            reader.join()
+        args = given[0] if reader is not None else ()
+        if args is None:                    # the parent gave nothing: it has given up
+            conn.close()
+            return
         start = time.perf_counter()
         try:
-            value = (True, pack(self._task()))
+            value = (True, pack(self._task(*args)))
         except BaseException as exc:       # handed to the parent, raised there
             value = (False, exc)
         conn.send((value, time.perf_counter() - start))
@@ -255,9 +308,13 @@ class Background:
         import time
 
         if not self._done:
+            if self._args is None:
+                raise RuntimeError("result() before give()")
             if self._proc is None:
                 start = time.perf_counter()
-                self._value = (True, self._task())
+                if self._prepare is not None:
+                    self._prepare()
+                self._value = (True, self._task(*self._args))
                 self.seconds = time.perf_counter() - start
             else:
                 try:
@@ -281,4 +338,6 @@ class Background:
             self._proc.kill()
             self._proc.join()
             self._conn.close()
+            if self._feed is not None:
+                self._feed.close()
             self._done, self._value = True, (False, RuntimeError("cancelled"))

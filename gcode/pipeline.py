@@ -116,17 +116,27 @@ def start_measuring(placed, sliced: SlicedModel, settings, workers: int):
                       niceness=MEASURE_NICENESS)
 
 
-def start_pictures(placed, gcode_settings: GcodeSettings, workers: int):
-    """The G-code's thumbnails drawn in a forked child from the placed mesh alone
-    (``workers`` as ``toolpaths.workers``; 1 = drawn in this process when the
-    header asks for them); pass it to :func:`write_gcode`. Started as soon as the
-    part is placed, it draws while this process plans and slices the layers on
-    one core, instead of taking a core from the support workers."""
+def prepare_pictures(gcode_settings: GcodeSettings, workers: int):
+    """The G-code's thumbnails' child, forked now, before the part exists: it imports
+    the drawing code (matplotlib, ~0.4 s) while this process reads the model on one
+    core, then waits for the placed mesh (``.give(placed)``, once placed) and draws
+    it; pass it to :func:`write_gcode`. ``workers`` as ``toolpaths.workers`` (1 =
+    drawn in this process when the header asks for them)."""
     from gcode.parallel import Background
 
+    sizes = gcode_settings.thumbnail_sizes
     # matplotlib is imported there, not in this process
-    return Background(lambda: _thumbnail_lines(placed, gcode_settings.thumbnail_sizes),
-                      worker_count(workers))
+    return Background(lambda placed: _thumbnail_lines(placed, sizes), worker_count(workers),
+                      prepare=_import_thumbnails if sizes else None, given=True)
+
+
+def start_pictures(placed, gcode_settings: GcodeSettings, workers: int):
+    """:func:`prepare_pictures` given ``placed`` at once. Started as soon as the
+    part is placed, it draws while this process plans and slices the layers on
+    one core, instead of taking a core from the support workers."""
+    pictures = prepare_pictures(gcode_settings, workers)
+    pictures.give(placed)
+    return pictures
 
 
 def orientation_terms(orientation: Orientation) -> dict:
@@ -198,34 +208,37 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
                 f"[{printer.min_layer_height_mm:g}, {printer.max_layer_height_mm:g}] mm "
                 "(printer.min_layer_height_mm, printer.max_layer_height_mm)")
 
-    stage("loading")
-    mesh = load_mesh(input_path, config.mesh)
-    warnings = [f"{mesh.name}: {w}" for w in mesh.warnings]
-    lap("load")
-
-    stage("optimizing")
-    if direction is not None:
-        orientation = evaluate_fixed(mesh, tuple(direction), layer_height_mm, config.objective,
-                                     printer)
-    elif optimize_direction:
-        found = optimize(mesh, config.objective, config.optimizer, printer)
-        if layer_height_mm is not None:
-            fixed = evaluate_fixed(mesh, found.direction, layer_height_mm, config.objective, printer)
-            found = dataclasses.replace(fixed, method="gso, fixed h", seconds=found.seconds,
-                                        evaluations=found.evaluations, history=found.history)
-        orientation = found
-    else:
-        orientation = evaluate_fixed(mesh, (0.0, 0.0, 1.0), layer_height_mm, config.objective,
-                                     printer)
-    lap("optimize")
-
-    stage("slicing")
-    solid = solid_for_slicing(mesh, config.slicer)
-    warnings.extend(f"{mesh.name}: {w}" for w in solid.warnings if w not in mesh.warnings)
-    placed = place_mesh(solid, orientation.direction, printer)
-    pictures = start_pictures(placed, config.gcode, toolpath_settings.workers)
+    # the thumbnails' child imports its drawing code while the model is read here
+    pictures = prepare_pictures(config.gcode, toolpath_settings.workers)
     measuring = None
     try:
+        stage("loading")
+        mesh = load_mesh(input_path, config.mesh)
+        warnings = [f"{mesh.name}: {w}" for w in mesh.warnings]
+        lap("load")
+
+        stage("optimizing")
+        if direction is not None:
+            orientation = evaluate_fixed(mesh, tuple(direction), layer_height_mm,
+                                         config.objective, printer)
+        elif optimize_direction:
+            found = optimize(mesh, config.objective, config.optimizer, printer)
+            if layer_height_mm is not None:
+                fixed = evaluate_fixed(mesh, found.direction, layer_height_mm, config.objective,
+                                       printer)
+                found = dataclasses.replace(fixed, method="gso, fixed h", seconds=found.seconds,
+                                            evaluations=found.evaluations, history=found.history)
+            orientation = found
+        else:
+            orientation = evaluate_fixed(mesh, (0.0, 0.0, 1.0), layer_height_mm,
+                                         config.objective, printer)
+        lap("optimize")
+
+        stage("slicing")
+        solid = solid_for_slicing(mesh, config.slicer)
+        warnings.extend(f"{mesh.name}: {w}" for w in solid.warnings if w not in mesh.warnings)
+        placed = place_mesh(solid, orientation.direction, printer)
+        pictures.give(placed)
         plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
         sliced = slice_mesh(placed, plan, config.slicer)
         warnings.extend(sliced.warnings)
@@ -347,10 +360,14 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
         raise
 
 
+def _import_thumbnails() -> None:
+    import gcode.thumbnails  # noqa: F401  (matplotlib: not for every CLI command)
+
+
 def _thumbnail_lines(placed, sizes) -> list[str]:
     from gcode.thumbnails import thumbnail_lines   # matplotlib: not for every CLI command
 
-    return thumbnail_lines(placed, sizes)
+    return thumbnail_lines(placed, sizes) if sizes else []
 
 
 def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,

@@ -98,6 +98,33 @@ def test_background_result_from_a_child_and_its_error():
         failing.result()
 
 
+def test_background_given_its_input_later():
+    """A child started before its input exists: it prepares, then takes what give()
+    sends (a payload far above a pipe's buffer: give() does not wait for the child
+    to finish preparing), in a child with two workers and here with one."""
+    import time
+
+    big = np.arange(400_000, dtype=np.float64).reshape(-1, 2)
+    for workers in (2, 1):
+        prepared = []
+        job = Background(lambda a, k: (os.getpid(), float(a.sum()) * k, len(prepared)), workers,
+                         prepare=lambda: (time.sleep(0.3), prepared.append(1)), given=True)
+        start = time.perf_counter()
+        job.give(big, 2)
+        assert time.perf_counter() - start < 0.25
+        pid, value, ready = job.result()
+        assert value == 2 * big.sum() and ready == 1
+        assert (pid != os.getpid()) == (workers == 2)
+    early = Background(lambda x: x, 2, given=True)
+    with pytest.raises(RuntimeError, match="before give"):
+        early.result()
+    early.cancel()
+    broken = Background(lambda x: x, 2, prepare=lambda: 1 / 0, given=True)
+    broken.give(1)
+    with pytest.raises(ZeroDivisionError):
+        broken.result()
+
+
 def test_worker_count_auto_is_the_usable_cpus(monkeypatch):
     assert worker_count(3) == 3
     monkeypatch.setattr(os, "getloadavg", lambda: (12.0, 12.0, 12.0))   # not consulted

@@ -130,18 +130,22 @@ def slice_from_args(args) -> SliceRun:
         seconds[name] = now - clock
         clock = now
 
-    mesh = load_mesh(Path(args.model), config.mesh)
-    lap("load")
-    orientation = _orient(mesh, config, direction, h)
-    lap("orient")
-    placed = place_mesh(solid_for_slicing(mesh, config.slicer), orientation.direction, printer)
-    from gcode.pipeline import start_measuring, start_pictures
+    from gcode.pipeline import prepare_pictures, start_measuring
 
-    # the thumbnails need only the placed part: drawn in a child while the layers are
-    # sliced here (one core is idle then)
-    pictures = (start_pictures(placed, config.gcode, config.toolpaths.workers)
+    # the thumbnails need only the placed part: their child imports its drawing code
+    # while the model is read here and draws while the layers are sliced (one core is
+    # idle then)
+    pictures = (prepare_pictures(config.gcode, config.toolpaths.workers)
                 if getattr(args, "output", None) else None)
     try:
+        mesh = load_mesh(Path(args.model), config.mesh)
+        lap("load")
+        orientation = _orient(mesh, config, direction, h)
+        lap("orient")
+        placed = place_mesh(solid_for_slicing(mesh, config.slicer), orientation.direction,
+                            printer)
+        if pictures is not None:
+            pictures.give(placed)
         plan = plan_for(placed, orientation.layer_height_mm, printer, config.slicer)
         lap("plan")
         sliced = slice_mesh(placed, plan, config.slicer)
