@@ -284,11 +284,11 @@ def in_child(self, *a):
         mark("end child:" + task)
 gcode.parallel.Background._child = in_child
 daemon.cli.main(sys.argv[1:])
-mark("end run")
+mark("begin exit")
 """
 
 SAMPLE_S = 0.03           # between two samples of /proc (each costs ~2 ms of this process)
-TOP_STAGES = ("imports", "load_mesh", "_orient", "place_mesh", "plan_for", "slice_mesh",
+TOP_STAGES = ("imports", "exit", "load_mesh", "_orient", "place_mesh", "plan_for", "slice_mesh",
               "plan_supports", "generate_toolpaths", "build_program", "estimate_times",
               "render_gcode_pieces", "write_pieces")
 
@@ -371,12 +371,13 @@ def timeline(model: Path, tree: Path, bin_s: float = 0.25) -> int:
             opened[name] = when
         elif name in opened:
             rows.append((opened.pop(name), when, name))
+    end = t[-1] if len(t) else 0.0
+    rows.extend((when, end, name) for name, when in opened.items())   # to the process's end
     rows.sort()
     print(f"timeline of slicerd slice {model.name} --no-optimize --layer-height 0.2, tree "
           f"{tree}: {len(samples)} samples ({load} at the start)")
     print(f"{'stage':44s} {'from s':>7s} {'wall s':>7s}  cores busy: {'slicerd':>7s} "
           f"{'main':>5s} {'children':>8s} {'machine':>7s}")
-    end = t[-1] if len(t) else 0.0
     for a, b, name in [(0.0, rows[0][0] if rows else end, "(interpreter start)")] + rows:
         top = name in TOP_STAGES
         c = cores(a, b)
