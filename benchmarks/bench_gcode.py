@@ -388,7 +388,7 @@ def timeline(model: Path, tree: Path, bin_s: float = 0.25) -> int:
     print(f"{'whole run':44s} {0.0:7.2f} {end:7.2f}  {'':11s} {total[0] + total[1]:7.2f} "
           f"{total[0]:5.2f} {total[1]:8.2f} {total[2]:7.2f}")
     print(f"bins of {bin_s:g} s: from s, cores busy (slicerd = main + children; machine), stage")
-    idle = 0.0
+    idle = others = 0.0
     for a in np.arange(0.0, end, bin_s):
         b = min(a + bin_s, end)
         c = cores(a, b)
@@ -398,11 +398,12 @@ def timeline(model: Path, tree: Path, bin_s: float = 0.25) -> int:
                       n not in TOP_STAGES), "")
         ncpu = os.cpu_count() or 1
         idle += max(0.0, min(ncpu, 2) - (c[0] + c[1])) * (b - a)
+        others += max(0.0, c[2] - (c[0] + c[1])) * (b - a)
         bar = "#" * int(round(4 * (c[0] + c[1])))
         print(f"  {a:6.2f} {c[0] + c[1]:5.2f} = {c[0]:4.2f} + {c[1]:4.2f}  machine {c[2]:4.2f}  "
               f"{bar:9s} {stage} {inner}")
-    print(f"core-seconds slicerd left idle of 2 cores: {idle:.2f} s in {end:.2f} s "
-          f"({load_average()} at the end)")
+    print(f"core-seconds of 2 cores slicerd did not use: {idle:.2f} s in {end:.2f} s; other "
+          f"processes (this sampler among them) used {others:.2f} ({load_average()} at the end)")
     return 0
 
 
