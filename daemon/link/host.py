@@ -136,8 +136,9 @@ _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRI
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
 _OK_BYTES = 3                       # "ok\n"
 _COAST_MISSES = 8                   # _coast tries that took no ok before it gives up
-# The compiled loop returns to Python at least this often, for the signal handlers.
-_PUMP_SLICE_S = 0.05
+# The compiled loop returns to Python at least this often, for the signal handlers
+# (a return costs 30-50 us of cold Python: at 0.05 s that was 2-3 us a line at 115200).
+_PUMP_SLICE_S = 0.25
 _PUMP: list = []                    # daemon.link.pump once loaded (None: it cannot be)
 
 
