@@ -85,6 +85,17 @@ def _wait(pfd, nfds, timeout_s, ts):
 
 
 @njit(cache=True, nogil=True)
+def _failed(ist):
+    """After a call returned -1: whether it failed (errno in ``ist[ERRNO]``), not
+    merely found the port not ready (EAGAIN)."""
+    err = _errno_location()[0]
+    if err == _EAGAIN:
+        return False
+    ist[ERRNO] = err
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _clamp(x, top):
     return 0.0 if x < 0.0 else x if x < top else top
 
@@ -154,9 +165,7 @@ def coast(fd, wake_fd, chunk, ends, done, rx, ist, fst, pfd, ts):
                 most = ends[s] - ends[a]
             if n < nbytes:
                 if n < 0:
-                    err = _errno_location()[0]
-                    if err != _EAGAIN:
-                        ist[ERRNO] = err
+                    if _failed(ist):
                         status = WRITE_ERROR
                         break
                     n = 0
@@ -179,9 +188,7 @@ def coast(fd, wake_fd, chunk, ends, done, rx, ist, fst, pfd, ts):
             now = _monotonic(ts)
             n = _read(fd, rx_ptr, rx_size)
             if n < 0:
-                err = _errno_location()[0]
-                if err != _EAGAIN:
-                    ist[ERRNO] = err
+                if _failed(ist):
                     status = READ_ERROR
                     break
                 n = 0
@@ -211,10 +218,8 @@ def coast(fd, wake_fd, chunk, ends, done, rx, ist, fst, pfd, ts):
             now = _monotonic(ts)
             n = _read(fd, rx_ptr, rx_size)
             if n < 0:
-                err = _errno_location()[0]
-                if err == _EAGAIN:
+                if not _failed(ist):
                     continue
-                ist[ERRNO] = err
                 status = READ_ERROR
                 break
             if n == 0:
