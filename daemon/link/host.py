@@ -542,8 +542,10 @@ class PrintHost:
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
         self.info = PrinterInfo(firmware, caps, saw_start, recognised)
-        if self.mode == "window" and self.baud and self._paced() and _pump() is not None:
-            self._pump_state = _pump().buffers()      # the steady state's, compiled
+        if self.mode == "window" and self.baud and self._paced():
+            pump = _pump()
+            if pump is not None:
+                self._pump_state = pump.buffers()     # the steady state's, compiled
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -919,8 +921,6 @@ class PrintHost:
                 ist[pump.LIMIT] = w.limit
                 if w.all_accepted or w.cursor <= w.highest_sent or w.read > w.answered:
                     return took
-        except OSError as exc:
-            raise PortClosed(str(exc)) from None
         finally:
             # The window, the silence watch and the wire model told what happened.
             s = int(ist[pump.S])

@@ -27,6 +27,10 @@ lateness of the oks (``late``).
 
 from __future__ import annotations
 
+import errno
+import select
+import time
+
 from gcode.compiled import ensure_cache_dir
 
 ensure_cache_dir(__file__)
@@ -55,9 +59,10 @@ WRITE_SHORT = 7     # the port took only part of a write: chunk[ist[WSTART]:ist[
 WRITE_ERROR = 8     # write failed (ist[ERRNO])
 INTERRUPTED = 9     # ppoll was interrupted by a signal: the caller lets Python run it
 
-_EAGAIN = 11
-_POLLIN = 1
-_CLOCK_MONOTONIC = 1        # what time.monotonic reads
+# the C constants, frozen into the machine code when it compiles
+_EAGAIN = errno.EAGAIN
+_POLLIN = select.POLLIN
+_CLOCK_MONOTONIC = time.CLOCK_MONOTONIC     # what time.monotonic reads
 
 _read = types.ExternalFunction("read", types.intp(types.int32, types.intp, types.uintp))
 _write = types.ExternalFunction("write", types.intp(types.int32, types.intp, types.uintp))
