@@ -1,6 +1,6 @@
 """Whole-process slicing time: slicerd vs PrusaSlicer on the same model and settings.
 
-    python benchmarks/bench_gcode.py [--model ../shared/models/bunny.stl] [--runs 3]
+    python benchmarks/bench_gcode.py [--model tests/models/bunny.stl] [--runs 3]
                                      [--no-optimizer-run] [--stages] [--tree DIR]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
     python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
@@ -70,7 +70,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-MODELS = REPO.parent / "shared" / "models"
+MODELS = REPO / "tests" / "models"
 DEFAULT_MODEL = MODELS / "bunny.stl"
 PATH_MODELS = ("bunny", "fandisk", "rocker-arm")
 # PrusaSlicer's command line prints no support and a skirt: slicerd the same
@@ -444,7 +444,7 @@ def main() -> int:
     ap.add_argument("--paths", action="store_true",
                     help="travels, travel length and retractions instead of the time")
     ap.add_argument("--models", nargs="+", default=list(PATH_MODELS),
-                    help="with --paths: names in ../shared/models")
+                    help="with --paths: names in tests/models")
     ap.add_argument("--no-optimizer-run", action="store_true",
                     help="time only the --no-optimize command (and PrusaSlicer)")
     ap.add_argument("--measure", action="store_true",

@@ -36,7 +36,7 @@ TARGET_S = 0.1
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("model", nargs="?", default=str(REPO.parent / "shared" / "models" / "bunny.stl"))
+    ap.add_argument("model", nargs="?", default=str(REPO / "tests" / "models" / "bunny.stl"))
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--profile", choices=("paper", "default"), default="paper")
     args = ap.parse_args()

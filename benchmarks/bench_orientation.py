@@ -41,7 +41,7 @@ from gcode.optimizer import optimize            # noqa: E402
 from gcode.pipeline import load_kernels         # noqa: E402
 from gcode.slicer import cross_sections, place_mesh, solid_for_slicing   # noqa: E402
 
-MODELS = REPO.parent / "shared" / "models"
+MODELS = REPO / "tests" / "models"
 # Tweaker-3's choices, issue 12 (its default, extended mode off)
 TWEAKER = {
     "bunny": (-0.494, -0.253, 0.832),

@@ -48,7 +48,7 @@ from daemon.link import protocol  # noqa: E402
 from daemon.link.host import PrintHost, load_job  # noqa: E402
 from daemon.link.settings import SerialSettings  # noqa: E402
 
-MODEL = REPO.parent / "shared" / "models" / "xyz-cube.stl"
+MODEL = REPO / "tests" / "models" / "xyz-cube.stl"
 PRINTER_ARGS: list[str] = []      # extra virtual-printer options (--advanced-ok)
 
 

@@ -2,7 +2,7 @@
 trimesh's ``section_multiplane`` + ``polygons_full`` (the anchor), same cut
 heights, same run.
 
-    python benchmarks/bench_slicer.py [--model ../shared/models/bunny.stl] [--layer-height 0.2]
+    python benchmarks/bench_slicer.py [--model tests/models/bunny.stl] [--layer-height 0.2]
 
 Both sides start from the loaded mesh in memory and do all their own work
 (slicerd: edge table, crossings, chaining, nesting, shapely MultiPolygons;
@@ -44,7 +44,7 @@ from gcode.slicer import (adaptive_plan, measure_volume_error, place_mesh,  # no
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default=str(ROOT.parent / "shared" / "models" / "bunny.stl"))
+    parser.add_argument("--model", default=str(ROOT / "tests" / "models" / "bunny.stl"))
     parser.add_argument("--layer-height", type=float, default=0.2)
     parser.add_argument("--repeat", type=int, default=7, help="runs of slicerd (best is kept)")
     parser.add_argument("--anchor-repeat", type=int, default=2, help="runs of trimesh")
@@ -149,7 +149,7 @@ def measure_study(models: list[str], layer_height_mm: float) -> int:
     printer, settings = PrinterSettings(), SlicerSettings()
     print(f"load {os.getloadavg()[0]:.2f}; layer height {layer_height_mm} mm, upright")
     for name in models:
-        mesh = load_mesh(ROOT.parent / "shared" / "models" / f"{name}.stl")
+        mesh = load_mesh(ROOT / "tests" / "models" / f"{name}.stl")
         placed = place_mesh(solid_for_slicing(mesh, settings), (0.0, 0.0, 1.0), printer)
         sliced = slice_mesh(placed, plan_for(placed, layer_height_mm, printer, settings),
                             settings)

@@ -46,7 +46,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
-MODELS = REPO.parent / "shared" / "models"
+MODELS = REPO / "tests" / "models"
 
 from daemon.config import load_config  # noqa: E402
 from gcode.mesh import load_mesh  # noqa: E402

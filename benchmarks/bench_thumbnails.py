@@ -1,6 +1,6 @@
 """G-code thumbnails: their cost next to the G-code writing they are part of.
 
-    python benchmarks/bench_thumbnails.py [--model ../shared/models/bunny.stl] [--runs 5]
+    python benchmarks/bench_thumbnails.py [--model tests/models/bunny.stl] [--runs 5]
                                           [--sizes 48x48,300x300] [--big]
 
 Slices the model once through the pipeline (``--no-optimize`` at 0.2 mm, as
@@ -29,7 +29,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-DEFAULT_MODEL = REPO.parent / "shared" / "models" / "bunny.stl"
+DEFAULT_MODEL = REPO / "tests" / "models" / "bunny.stl"
 
 from daemon.config import load_config  # noqa: E402
 from gcode import thumbnails as th  # noqa: E402

@@ -32,7 +32,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-MODELS = REPO.parent / "shared" / "models"
+MODELS = REPO / "tests" / "models"
 
 
 def prepared(model: str, layer_height_mm: float):

@@ -52,7 +52,7 @@ def main() -> int:
                              "holey-scan (default: all of them)")
     args = parser.parse_args()
     size = args.size_mm or None
-    models = cases(ROOT.parent / "shared" / "models", size,
+    models = cases(ROOT / "tests" / "models", size,
                    shared=tuple(n for n in SHARED if not args.model or n in args.model))
     refs = references(size)
     chosen = args.model or ORDER

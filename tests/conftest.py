@@ -4,21 +4,21 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_MODELS = REPO.parent / "shared" / "models"
+# the test models ship with the repository (tests/models/README.md: sources, licences)
+MODELS = REPO / "tests" / "models"
 
 
 def model_path(name: str) -> Path:
-    path = SHARED_MODELS / name
-    if not path.exists():
-        pytest.skip(f"{path} not present (../shared/models beside the repo)")
+    """A test model by its file name; a missing one fails the test that asks."""
+    path = MODELS / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such test model (tests/models/README.md)")
     return path
 
 
 @pytest.fixture
 def models_dir() -> Path:
-    if not SHARED_MODELS.is_dir():
-        pytest.skip("../shared/models not present")
-    return SHARED_MODELS
+    return MODELS
 
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

@@ -13,17 +13,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-MODEL = REPO.parent / "shared" / "models" / "xyz-cube.stl"
+MODEL = REPO / "tests" / "models" / "xyz-cube.stl"
 LAYER_HEIGHT_MM = "0.1"
 MIN_COMMANDS = 20_000
 
 
 def make_sliced_job(tmp_path_factory) -> Path:
-    if not MODEL.exists():
-        pytest.skip(f"{MODEL} not present (../shared/models beside the repo)")
     shared = tmp_path_factory.getbasetemp().parent
     out = shared / f"sliced-xyz-cube-{LAYER_HEIGHT_MM}.gcode"
     with open(shared / "sliced-job.lock", "w") as lock:

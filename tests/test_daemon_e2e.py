@@ -24,9 +24,8 @@ from daemon.link.host import load_job
 from gcode.thumbnails import read_thumbnails
 from profiles import QUICK
 
-MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
+MODELS = Path(__file__).resolve().parent / "models"
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
-needs_models = pytest.mark.skipif(not MODELS.is_dir(), reason="../shared/models absent")
 
 # the quick profile (tests/profiles.py), the objective as in the paper
 FAST = """
@@ -190,7 +189,6 @@ def config(extra: str = "", *, stable_s: float = 0.5, time_scale: float = 0.0,
 
 # -- the main drop -------------------------------------------------------------------
 
-@needs_models
 def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     d = daemons(tmp_path, config(stable_s=1.0)).start()
     inbox = d.inbox

@@ -17,7 +17,7 @@ from daemon.jobs import JobStore, TransitionError
 from daemon.watcher import Candidate, Inbox, StabilityTracker, is_ignored
 from daemon.worker import CANCELLED, INPUT, MEMORY, OK, TIMEOUT, Worker, WorkRequest
 
-MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
+MODELS = Path(__file__).resolve().parent / "models"
 
 
 # -- job store -------------------------------------------------------------------
@@ -360,7 +360,6 @@ def test_bad_model_gives_the_loaders_one_line(worker, tmp_path):
     assert outcome.reason.startswith("trunc.stl: truncated binary STL")
 
 
-@pytest.mark.skipif(not (MODELS / "bunny.stl").exists(), reason="shared models absent")
 def test_time_and_memory_limits_end_the_child_not_the_daemon(tmp_path):
     cfg = load_config(None, ["optimizer.iterations=5"])
     bunny = MODELS / "bunny.stl"
@@ -374,8 +373,6 @@ def test_time_and_memory_limits_end_the_child_not_the_daemon(tmp_path):
 
 
 def test_cancel_kills_the_running_child(tmp_path):
-    if not (MODELS / "bunny.stl").exists():
-        pytest.skip("shared models absent")
     worker = Worker(timeout_s=60, memory_mb=4096)
     cfg = load_config(None, ["optimizer.iterations=5"])
     result = {}

@@ -24,7 +24,7 @@ from gcode.pipeline import run_pipeline
 from gcode.settings import GcodeSettings, PrinterSettings
 from gcode.types import MOVE_KINDS, MoveProgram
 
-MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
+MODELS = Path(__file__).resolve().parent / "models"
 CLOSED_MODELS = ["xyz-cube", "bottle", "featuretype", "fandisk", "rocker-arm"]
 
 _WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+(?:[eE][-+]?\d+)?)")
@@ -213,7 +213,6 @@ def test_template_variables_are_checked_at_load():
     assert "{layer_count}" in config.gcode.end_gcode
 
 
-@pytest.mark.skipif(not MODELS.is_dir(), reason="../shared/models is not there")
 @pytest.mark.parametrize("name", CLOSED_MODELS)
 def test_volumetric_fidelity_at_full_infill(tmp_path, name):
     """At 100 % infill the filament fed (model paths) is the mesh volume within 1 %."""

@@ -27,7 +27,7 @@ from test_toolpaths import W, stack
 PRINTER = PrinterSettings()
 S = flow_spacing_mm(W, 0.2)
 C = 0.2 * (1 - math.pi / 4)         # what the round ends add to a line's width at h = 0.2
-MODELS = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "models"
+MODELS = __import__("pathlib").Path(__file__).resolve().parent / "models"
 
 
 def _length(lines) -> float:
@@ -164,8 +164,6 @@ def test_two_opt_tour_is_no_longer_than_nearest_neighbour_and_finds_the_obvious_
 @pytest.fixture(scope="module")
 def fandisk(tmp_path_factory):
     """fandisk upright at 0.2 mm: its toolpath records and its G-code."""
-    if not (MODELS / "fandisk.stl").exists():
-        pytest.skip("../shared/models is not there")
     from gcode.mesh import load_mesh
     from gcode.optimizer import evaluate_fixed
     from gcode.pipeline import write_gcode

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import SHARED_MODELS
+from conftest import MODELS
 from orientation_cases import cases, random_directions, references, run
 
 DIRECTIONS_PER_MODEL = 2
@@ -18,9 +18,7 @@ DIRECTIONS_PER_MODEL = 2
 
 @pytest.fixture(scope="module")
 def small_models():
-    if not SHARED_MODELS.is_dir():
-        pytest.skip("../shared/models not present")
-    return cases(SHARED_MODELS, size_mm=20.0)
+    return cases(MODELS, size_mm=20.0)
 
 
 @pytest.mark.parametrize("name", ["bottle.stl", "bunny.stl", "fandisk.stl", "featuretype.stl",
@@ -48,7 +46,7 @@ def test_random_directions_slice_and_get_toolpaths(small_models, name):
 def test_holey_scan_at_full_size_in_directions_the_long_run_found(direction):
     import numpy as np
 
-    mesh = cases(SHARED_MODELS, None, shared=())["holey-scan"]
+    mesh = cases(MODELS, None, shared=())["holey-scan"]
     run(mesh, np.array(direction), 0.4, check_gcode=True,
         reference=references(None)["holey-scan"])
 
@@ -61,6 +59,6 @@ def test_bunny_at_full_size_where_the_travel_area_union_failed():
 
     from gcode.mesh import load_mesh
 
-    mesh = load_mesh(SHARED_MODELS / "bunny.stl")
+    mesh = load_mesh(MODELS / "bunny.stl")
     result = run(mesh, np.array((0.605277, -0.401906, 0.687104)), 0.4, check_gcode=True)
     assert result["layers"] > 150 and result["paths"] > 0

@@ -17,14 +17,9 @@ from gcode.settings import PrinterSettings
 from gcode.slicer import place_mesh, placed_as_is, slice_mesh, uniform_plan
 from gcode.svg_export import svg_document
 
-MODELS = Path(__file__).resolve().parents[2] / "shared" / "models"
-MODEL_FILES = sorted(MODELS.glob("*.stl")) if MODELS.is_dir() else []
+MODELS = Path(__file__).resolve().parent / "models"
+MODEL_FILES = sorted(MODELS.glob("*.stl"))
 SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
-
-
-def _need_models():
-    if not MODEL_FILES:
-        pytest.skip(f"shared test models not found at {MODELS}")
 
 
 @pytest.mark.parametrize("path", MODEL_FILES, ids=[p.name for p in MODEL_FILES])
@@ -58,7 +53,6 @@ def test_layer_areas_match_trimesh_sections(path):
                                              ("bunny.stl", (-0.25, -0.23, 0.94))])
 def test_tilted_placement_matches_trimesh_sections(name, direction):
     pytest.importorskip("rtree")
-    _need_models()
     mesh = load_mesh(MODELS / name)
     placed = place_mesh(mesh, direction, PrinterSettings())
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.6, 0.6))
@@ -77,7 +71,6 @@ def test_tilted_placement_matches_trimesh_sections(name, direction):
 
 
 def test_bunny_slices_to_one_body_in_every_layer():
-    _need_models()
     mesh = load_mesh(MODELS / "bunny.stl")
     placed = place_mesh(mesh, (0.0, 0.0, 1.0), PrinterSettings())
     sliced = slice_mesh(placed, uniform_plan(placed.height_mm, 0.2, 0.2))
@@ -153,7 +146,6 @@ def test_slice_command_bad_options_are_one_line(argv, message, capsys):
 
 
 def test_slice_command_refuses_a_part_that_does_not_fit(capsys):
-    _need_models()
     assert main(["slice", str(MODELS / "tray-oversize.stl"), "--no-optimize"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("slicerd: tray-oversize.stl: does not fit") and "\n" not in err
