@@ -12,13 +12,12 @@ import shutil
 import signal
 import subprocess
 
-from test_daemon_e2e import MODELS, SAMPLE, config, daemons, needs_models, outcomes  # noqa: F401
+from test_daemon_e2e import MODELS, SAMPLE, config, daemons, outcomes  # noqa: F401
 
 PROGRESS = re.compile(r"INFO slicerd: job 1 tilted-cube\.stl: printing (\d+) % "
                       r"\(layer (\d+)/(\d+)\), (\d+):(\d\d) left$")
 
 
-@needs_models
 def test_the_run_log_tells_progress_outcome_cancel_and_stop(tmp_path, daemons):
     d = daemons(tmp_path, config(time_scale=0.003)).start()
     shutil.copy(SAMPLE, d.inbox / "tilted-cube.stl")
