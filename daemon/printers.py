@@ -336,7 +336,8 @@ class PrinterSlot:
 
     def status(self) -> dict:
         info = {"name": self.name, "port": self.entry.port, "state": self.state(),
-                "job": self.job_id, "offline_reason": self.offline_reason}
+                "job": self.job_id, "offline_reason": self.offline_reason,
+                "time_scale": self.entry.time_scale}
         link = self.link
         if link is not None:
             try:

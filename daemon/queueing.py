@@ -71,8 +71,9 @@ def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
     ones in queue order (position 1 = next), each with its printer, state and
     ETA: ``eta_s``, the estimated seconds until its print ends (the current
     print's remaining time plus the estimates of the prints before it on its
-    printer, taking every bed clear as immediate), None when one of them has no
-    estimate yet (not sliced, G-code file) or the job has no printer yet."""
+    printer, each at the printer's ``time_scale``, taking every bed clear as
+    immediate), None when one of them has no estimate yet (not sliced, G-code
+    file) or the job has no printer yet."""
     live = {p["name"]: p for p in printers}
     ahead: dict[str, float | None] = {}
     rows = []
@@ -90,7 +91,9 @@ def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
             except KeyError:
                 pass
         before = ahead.get(printer, 0.0)
-        eta = None if printer is None or before is None or estimate is None else before + estimate
+        scale = (live.get(printer) or {}).get("time_scale", 1.0)
+        eta = None if printer is None or before is None or estimate is None else \
+            before + estimate * scale
         if printer is not None:
             ahead[printer] = eta
         rows.append(_queue_row(position, job, eta, live))

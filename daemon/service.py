@@ -53,7 +53,7 @@ from typing import Any
 
 from daemon import jobs as J
 from daemon.config import Config, folder_profile_config, folder_profiles, printer_config
-from daemon.control import ControlServer
+from daemon.control import ControlServer, Request
 from daemon.jobs import Job, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
@@ -343,7 +343,12 @@ class Service:
 
     # -- intake ------------------------------------------------------------------
 
-    def _on_claimed(self, claimed: Claimed) -> None:
+    def take(self, claimed: Claimed) -> Job:
+        """Record a file another face claimed (an HTTP upload) as a job, now:
+        the job, failed with its reason when it is refused."""
+        return self._on_claimed(claimed)
+
+    def _on_claimed(self, claimed: Claimed) -> Job:
         """Record a claimed file as a job, or refuse it with a one-line reason."""
         path = claimed.work_path
         name = claimed.source_name
@@ -384,7 +389,8 @@ class Service:
                     or options["set"]):
                 reason = (f"{display_name(claimed.sidecar.name)}: {name} is G-code, already "
                           f"sliced; its sidecar may only set copies, priority and hold")
-        if reason is None and not self.settings.reprocess_duplicates:
+        if reason is None and not self.settings.reprocess_duplicates \
+                and claimed.origin == "inbox":      # an upload asks for another copy
             dup = self.store.find_duplicate(digest)
             if dup is not None:
                 reason = (f"{name}: same content as job {dup.id} ({dup.source_name}, {dup.state}); "
@@ -402,7 +408,7 @@ class Service:
         if reason:
             log.warning("job %d refused: %s", job.id, reason)
             self._finalize(job)
-            return
+            return job
         log.info("job %d queued: %s (%s, %d bytes%s%s%s)", job.id, name, kind,
                  claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "",
                  f", profile {claimed.profile}" if claimed.profile else "",
@@ -419,6 +425,7 @@ class Service:
             self._emit("queued", copy)
         with self._cv:
             self._cv.notify_all()
+        return job
 
     def _claim_copy(self, path: Path, sidecar: Path | None, printer: str | None,
                     profile: str | None, index: int) -> Path:
@@ -729,8 +736,7 @@ class Service:
         """``show(percent)`` for the print's callback: a log line every
         PROGRESS_LOG_PERCENT of the G-code's estimated time, with the layer and
         an ETA from the G-code's own estimate (:mod:`daemon.progress`)."""
-        scale = slot.entry.virtual_time_scale if slot.entry.port == "virtual" else 1.0
-        tracker = EtaTracker(read_time_marks(job.gcode_path), scale)
+        tracker = EtaTracker(read_time_marks(job.gcode_path), slot.entry.time_scale)
         steps = StepReporter(PROGRESS_LOG_PERCENT)
         started = time.monotonic()
 
@@ -825,15 +831,14 @@ class Service:
 
     # -- control -----------------------------------------------------------------
 
-    def handle_request(self, request: dict) -> dict:
-        cmd = request.get("cmd")
-        job_id = request.get("job")
+    def handle_request(self, request: Request) -> dict:
+        """One control request (read by :func:`daemon.control.parse_request`)."""
+        cmd, job_id = request.cmd, request.job
         if job_id is not None:
             try:
-                job_id = int(job_id)
                 self.store.get(job_id)
-            except (TypeError, ValueError, KeyError):
-                return {"ok": False, "error": f"no job {request.get('job')!r}"}
+            except KeyError:
+                return {"ok": False, "error": f"no job {job_id}"}
         if cmd == "status":
             return {"ok": True, "status": self.status()}
         if cmd in ("pause", "resume"):
@@ -841,23 +846,19 @@ class Service:
         if cmd == "cancel":
             return self._cancel(job_id)
         if cmd == "ready":
-            return self._ready(request.get("printer"))
+            return self._ready(request.printer)
         if cmd == "queue":
             return {"ok": True, "queue": queue_rows(self.store, [s.status() for s in self.printers])}
         if cmd == "move":
-            if job_id is None:
-                return {"ok": False, "error": "name the job to move"}
             try:
-                where = self.store.move(job_id, int(request.get("position", 0)))
-            except (QueueError, TypeError, ValueError) as exc:
+                where = self.store.move(job_id, request.position)
+            except QueueError as exc:
                 return {"ok": False, "error": str(exc)}
             with self._cv:
                 self._cv.notify_all()
             log.info("job %d: moved to queue position %d", job_id, where)
             return {"ok": True, "message": f"job {job_id} is now at queue position {where}"}
         if cmd == "retry":
-            if job_id is None:
-                return {"ok": False, "error": "name the job to retry"}
             old = self.store.get(job_id)
             try:
                 job = retry_job(self.store, self.paths.claimed, job_id,

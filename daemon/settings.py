@@ -124,6 +124,12 @@ class PrinterEntry:
         (), doc="profiles for inbox/<printer>/<profile>/ folders besides config/'s: names or "
                 "YAML paths (the folder is the file's stem)")
 
+    @property
+    def time_scale(self) -> float:
+        """Real seconds per second of a print's estimate on this printer: the
+        built-in virtual printer's ``virtual_time_scale``, 1 for a port."""
+        return self.virtual_time_scale if self.port == "virtual" else 1.0
+
     def check(self) -> None:
         if not _SAFE_NAME.match(self.name):
             raise SettingsError(

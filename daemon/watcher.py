@@ -87,6 +87,7 @@ class Claimed:
     size_bytes: int
     profile: str | None = None     # the folder profile it was dropped in
     sidecar: Path | None = None    # NAME.yaml, claimed with it (beside work_path)
+    origin: str = "inbox"          # or "upload" (the HTTP face): never refused as a duplicate
 
 
 class StabilityTracker:

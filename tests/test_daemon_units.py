@@ -12,7 +12,7 @@ import pytest
 
 from daemon import jobs as J
 from daemon.config import ConfigError, build_config, load_config, printer_config
-from daemon.control import ControlError, ControlServer, request
+from daemon.control import ControlError, ControlServer, Request, request
 from daemon.jobs import JobStore, TransitionError
 from daemon.watcher import Candidate, Inbox, StabilityTracker, is_ignored
 from daemon.worker import CANCELLED, INPUT, MEMORY, OK, TIMEOUT, Worker, WorkRequest
@@ -276,15 +276,15 @@ def test_control_socket_is_private_and_answers_json_lines(tmp_path):
 
     def handler(req):
         seen.append(req)
-        return {"ok": True, "echo": req}
+        return {"ok": True, "echo": req.cmd}
 
     server = ControlServer(path, handler)
     server.start()
     try:
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
-        assert request(path, {"cmd": "status"}) == {"ok": True, "echo": {"cmd": "status"}}
+        assert request(path, {"cmd": "status"}) == {"ok": True, "echo": "status"}
         assert request(path, {"cmd": "reboot"})["ok"] is False      # unknown command
-        assert seen == [{"cmd": "status"}]
+        assert seen == [Request("status")]
         with pytest.raises(OSError, match="another slicerd is running"):
             ControlServer(path, handler).start()
     finally:
@@ -292,6 +292,76 @@ def test_control_socket_is_private_and_answers_json_lines(tmp_path):
     assert not path.exists()
     with pytest.raises(ControlError, match="no slicerd is running"):
         request(path, {"cmd": "status"})
+
+
+@pytest.mark.parametrize("given, expected", [
+    ({"cmd": "status"}, Request("status")),
+    ({"cmd": "cancel", "job": None}, Request("cancel")),          # null: not given
+    ({"cmd": "cancel", "job": 12}, Request("cancel", job=12)),
+    ({"cmd": "ready", "printer": "mk3"}, Request("ready", printer="mk3")),
+    ({"cmd": "move", "job": 3, "position": 1}, Request("move", job=3, position=1)),
+    ({"cmd": "cancel", "job": 2 ** 63 - 1}, Request("cancel", job=2 ** 63 - 1)),
+    ({"cmd": "cancel", "job": True}, "job True: expected a job id"),     # not job 1
+    ({"cmd": "cancel", "job": 2 ** 64}, "job 18446744073709551616: expected a job id, a whole "
+                                        "number from 1 to 9223372036854775807"),
+    ({"cmd": "cancel", "job": 0}, "job 0: expected a job id"),
+    ({"cmd": "cancel", "job": "12"}, "job '12': expected a job id"),
+    ({"cmd": "cancel", "job": 1.0}, "job 1.0: expected a job id"),
+    ({"cmd": "move", "job": 3, "position": False}, "position False: expected a whole number"),
+    ({"cmd": "move", "job": 3}, "move: name the position"),
+    ({"cmd": "retry"}, "name the job to retry"),
+    ({"cmd": "ready", "printer": ["mk3"]}, "printer ['mk3']: expected a printer's name"),
+    ({"cmd": "status", "job": 1}, "status: unknown field 'job'; status takes no fields"),
+    ({"cmd": "cancel", "jobs": 1}, "cancel: unknown field 'jobs'; cancel takes job"),
+    ({"cmd": True}, "cmd True: expected one of status"),
+    ([{"cmd": "status"}], "expected a JSON object"),
+])
+def test_a_control_request_is_read_once_into_typed_fields(given, expected):
+    from daemon.control import RequestError, parse_request
+
+    if isinstance(expected, Request):
+        assert parse_request(given) == expected
+        return
+    with pytest.raises(RequestError) as err:
+        parse_request(given)
+    assert str(err.value).startswith(expected) and "\n" not in str(err.value)
+
+
+def test_every_unreadable_control_line_gets_one_error_line_and_the_handler_never_sees_it(
+        tmp_path):
+    import json
+    import socket
+
+    path = tmp_path / "c.sock"
+    seen = []
+    server = ControlServer(path, lambda req: seen.append(req) or {"ok": True})
+    server.start()
+
+    def ask(line: bytes) -> dict:
+        with socket.socket(socket.AF_UNIX) as s:
+            s.settimeout(10)
+            s.connect(str(path))
+            s.sendall(line + b"\n")
+            data = b""
+            while not data.endswith(b"\n"):
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                data += chunk
+        assert data, f"closed with no reply: {line[:40]!r}"
+        return json.loads(data)
+    try:
+        for line, says in ((b"[" * 60000, "nested too deeply"), (b"{" * 30000, "not JSON"),
+                           (b'{"cmd": "cancel", "job": 18446744073709551616}', "expected a job id"),
+                           (b'{"cmd": "cancel", "job": true}', "job True"),
+                           (b"\xff\xfe", "not JSON"), (b"status", "not JSON")):
+            reply = ask(line)
+            assert reply["ok"] is False and says in reply["error"], (line[:40], reply)
+            assert reply["error"].startswith("bad request: ") and "\n" not in reply["error"]
+        assert seen == []
+        assert ask(b'{"cmd": "status"}') == {"ok": True} and seen == [Request("status")]
+    finally:
+        server.close()
 
 
 def test_stale_socket_file_is_replaced(tmp_path):

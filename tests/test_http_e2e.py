@@ -4,145 +4,12 @@ behave as PrusaSlicer's OctoPrint upload and a browser do."""
 
 from __future__ import annotations
 
-import asyncio
 import json
-import os
-import shutil
-import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-import aiohttp
-import pytest
-import trimesh
-from profiles import QUICK
-
-SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
-
-FAST = """
-daemon:
-  stable_time_s: 0.2
-  poll_interval_s: 0.2
-  http_listen: "127.0.0.1:0"
-""" + QUICK + """printers:
-  - name: sim
-    port: virtual
-    virtual_time_scale: {scale}
-"""
-
-
-class Daemon:
-    """One ``slicerd run`` in a temp folder; its HTTP address from WORK/http-url."""
-
-    def __init__(self, root: Path, time_scale: float):
-        self.root = root
-        (root / "slicerd.yaml").write_text(FAST.format(scale=time_scale))
-        env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
-        self.log = open(root / "daemon.log", "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon.cli", "run", "--config", "slicerd.yaml"],
-            cwd=root, stdout=self.log, stderr=subprocess.STDOUT, env=env)
-
-    def wait_ready(self) -> "Daemon":
-        url_file = self.root / "work" / "http-url"
-        self.wait_for(url_file.is_file, 60, "the HTTP face to listen")
-        self.url = url_file.read_text().strip()
-        self.key = (self.root / "work" / "api-key").read_text().strip()
-        return self
-
-    @property
-    def inbox(self) -> Path:
-        return self.root / "inbox"
-
-    def logs(self) -> str:
-        return (self.root / "daemon.log").read_text(errors="replace")
-
-    def wait_for(self, predicate, timeout_s: float, what: str):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise AssertionError(f"daemon exited {self.proc.returncode}:\n{self.logs()}")
-            value = predicate()
-            if value:
-                return value
-            time.sleep(0.1)
-        raise AssertionError(f"timed out waiting for {what}\n{self.logs()[-5000:]}")
-
-    def call(self, method: str, path: str, *, key: str | None = "", data=None,
-             json_body=None, headers: dict | None = None) -> tuple[int, dict, dict]:
-        """One request; ``key=""`` sends this daemon's key, None none."""
-        headers = dict(headers or {})
-        if key is not None:
-            headers["X-Api-Key"] = key or self.key
-
-        async def go():
-            async with aiohttp.ClientSession() as session:
-                async with session.request(method, self.url + path, data=data,
-                                           json=json_body, headers=headers) as reply:
-                    body = await reply.read()
-                    try:
-                        parsed = json.loads(body)
-                    except ValueError:
-                        parsed = {"_raw": body}
-                    return reply.status, dict(reply.headers), parsed
-        return asyncio.run(go())
-
-    def job(self, name: str) -> dict | None:
-        _, _, jobs = self.call("GET", "/api/slicerd/jobs")
-        found = [j for j in jobs["queue"] + jobs["recent"] if j["file"] == name]
-        return found[-1] if found else None
-
-    def stop(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(30)
-        self.log.close()
-        return rc
-
-
-@pytest.fixture
-def daemon(tmp_path):
-    started = []
-
-    def make(time_scale: float) -> Daemon:
-        root = tmp_path / f"d{len(started)}"
-        root.mkdir()
-        started.append(Daemon(root, time_scale))
-        return started[-1].wait_ready()
-
-    yield make
-    for d in started:
-        if d.proc.poll() is None:
-            d.proc.kill()
-            d.proc.wait(10)
-
-
-def box_stl(path: Path, size_mm: float) -> Path:
-    trimesh.creation.box(extents=(size_mm, size_mm, size_mm / 2)).export(path)
-    return path
-
-
-def prusaslicer_upload(d: Daemon, path: Path, filename: str, *, key: str | None = "",
-                       print_: bool = True, folder: str = "") -> tuple[int, dict, dict]:
-    """What PrusaSlicer's OctoPrint host does on "Upload and Print": the
-    version check, then one multipart POST (fields print, path, file)."""
-    status, _, version = d.call("GET", "/api/version", key=key,
-                                headers={"User-Agent": "PrusaSlicer/2.7.1"})
-    if status != 200:
-        return status, {}, version
-    assert version["text"].startswith("OctoPrint")
-    # libcurl's form (curl_mime) as PrusaSlicer fills it: the fields in this order, the
-    # file name as given (not percent-encoded, as aiohttp's FormData would)
-    form = aiohttp.MultipartWriter("form-data")
-    for name, value in (("print", "true" if print_ else "false"), ("path", folder)):
-        form.append(value, {"Content-Type": "text/plain"}).set_content_disposition(
-            "form-data", name=name)
-    form.append(path.read_bytes(), {"Content-Type": "application/octet-stream"}) \
-        .set_content_disposition("form-data", quote_fields=False, name="file",
-                                 filename=filename)
-    return d.call("POST", "/api/files/local", key=key, data=form,
-                  headers={"User-Agent": "PrusaSlicer/2.7.1"})
+from http_daemon import SAMPLE, box_stl, daemon, headless_chromium, prusaslicer_upload  # noqa: F401
 
 
 def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daemon, tmp_path):
@@ -209,7 +76,8 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
 
     # JSON errors, never a traceback
     for method, path, body_, want in (
-            ("GET", "/api/slicerd/jobs/abc", None, 404),
+            ("GET", "/api/slicerd/jobs/abc", None, 400),
+            ("GET", "/api/slicerd/jobs/999", None, 404),
             ("GET", "/no/such/page", None, 404),
             ("POST", f"/api/slicerd/jobs/{job['id']}/move", {"position": "first"}, 400),
             ("POST", f"/api/slicerd/jobs/{job['id']}/cancel", None, 409),
@@ -231,24 +99,13 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
 
 
 def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_path):
-    chromium, driver_path = shutil.which("chromium"), shutil.which("chromedriver")
-    if not chromium or not driver_path:
-        pytest.skip("no browser: install Debian's chromium and chromium-driver "
-                    "(.ci/run does)")
-    webdriver = pytest.importorskip("selenium.webdriver")
+    browser = headless_chromium()
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
     d = daemon(0.06)            # the tilted cube prints in ~10 s
     status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
     assert status == 201
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--window-size=1280,1700"):
-        options.add_argument(arg)
-    browser = webdriver.Chrome(service=webdriver.ChromeService(executable_path=driver_path),
-                               options=options)
     try:
         browser.get(d.url + "/")
         wait = WebDriverWait(browser, 60, poll_frequency=0.1)
@@ -266,7 +123,7 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
         state = lambda: field("state")  # noqa: E731
         percent = lambda: field("percent") or ""  # noqa: E731
         wait.until(lambda b: state() == "printing")
-        # while it prints: a second upload of the same name would overwrite it
+        # while it prints: a second upload of the same name is refused in the reply
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
         assert status == 409 and "being printed" in body["error"]
         # the buttons, with the key typed in: pause holds the progress, resume goes on

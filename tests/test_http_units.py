@@ -117,28 +117,40 @@ def test_octoprint_path_maps_onto_printer_and_profile_folders():
         assert err.value.status == 400 and "'mk3/paper'" in str(err.value)
 
 
-def test_an_upload_is_renamed_into_place_whole_with_its_hold_sidecar(tmp_path):
-    inbox = tmp_path / "inbox"
+def test_an_upload_is_claimed_whole_with_its_hold_sidecar_and_never_seen_in_the_inbox(
+        tmp_path):
+    from daemon.watcher import is_ignored
+
+    inbox, claimed = tmp_path / "inbox", tmp_path / "work" / "claimed"
     up = Upload(inbox, max_bytes=100)
     up.write(b"solid x\n")
-    assert up.tmp.name.startswith(".") and up.tmp.name.endswith(".part")   # never taken
-    target = up.commit(("mk3",), "x.stl", hold=True)
-    assert target == inbox / "mk3" / "x.stl" and target.read_bytes() == b"solid x\n"
-    assert "hold: true" in (inbox / "mk3" / "x.yaml").read_text()
-    assert sorted(p.name for p in inbox.iterdir()) == ["mk3"]       # no temporary left
-    # a sidecar already waiting beside it is not overwritten
+    assert is_ignored(up.folder.name) and up.folder.parent == inbox      # never taken
+    claim = up.claim(claimed, ("mk3", "fine"), "x.stl", hold=True)
+    holder = claim.work_path.parent
+    assert holder.parent == claimed / "mk3" and holder.name.endswith("+fine")
+    assert claim.work_path.read_bytes() == b"solid x\n" and claim.size_bytes == 8
+    assert (claim.origin, claim.printer, claim.profile) == ("upload", "mk3", "fine")
+    assert claim.sidecar == holder / "x.yaml" and "hold: true" in claim.sidecar.read_text()
+    assert sorted(p.name for p in holder.iterdir()) == ["x.stl", "x.yaml"]
+    assert list(inbox.iterdir()) == []                              # nothing left behind
+    # a sidecar of that name waiting in the inbox is neither used nor touched
     (inbox / "y.yaml").write_text("copies: 2\n")
     up = Upload(inbox, 100)
     up.write(b"data")
+    claim = up.claim(claimed, (), "y.stl", hold=False)
+    assert claim.work_path.parent.parent.name == "_shared" and claim.sidecar is None
+    assert sorted(p.name for p in inbox.iterdir()) == ["y.yaml"]
+    assert (inbox / "y.yaml").read_text() == "copies: 2\n"
+    # empty: refused, nothing left
+    up = Upload(inbox, 10)
     with pytest.raises(UploadError) as err:
-        up.commit((), "y.stl", hold=True)
-    assert err.value.status == 409 and (inbox / "y.yaml").read_text() == "copies: 2\n"
-    assert not (inbox / "y.stl").exists() and not up.tmp.exists()
+        up.claim(claimed, (), "z.stl", hold=False)
+    assert err.value.status == 400 and not up.folder.exists()
     # too large: refused while it arrives, nothing left behind
     up = Upload(inbox, 10)
     with pytest.raises(UploadError) as err:
         up.write(b"x" * 11)
-    assert err.value.status == 413 and not up.tmp.exists()
+    assert err.value.status == 413 and not up.folder.exists()
 
 
 def test_http_settings_refuse_a_remote_address_without_allow_remote():

@@ -39,9 +39,13 @@ def state_text(printer: dict | None) -> str:
 
 def job_reply(printer: dict | None, job: dict | None) -> dict[str, Any]:
     """``GET /api/job``: ``job`` is the printing job's summary with its
-    ``result`` (or None)."""
+    ``result`` (or None); ``estimatedPrintTime`` is the G-code's estimate at
+    the printer's ``time_scale`` (a virtual printer's)."""
     progress = (printer or {}).get("progress") or {}
     result = (job or {}).get("result") or {}
+    estimate_s = result.get("estimated_time_s")
+    if estimate_s is not None:
+        estimate_s *= (printer or {}).get("time_scale", 1.0)
     filament_mm = result.get("filament_mm")
     printing = job is not None and printer is not None and printer.get("job") == job.get("id")
     return {
@@ -50,7 +54,7 @@ def job_reply(printer: dict | None, job: dict | None) -> dict[str, Any]:
                      "path": job["file"] if job else None,
                      "size": job.get("size_bytes") if job else None,
                      "date": int(job["created_at"]) if job else None},
-            "estimatedPrintTime": result.get("estimated_time_s"),
+            "estimatedPrintTime": estimate_s,
             "filament": ({"tool0": {"length": filament_mm,
                                     "volume": result.get("filament_cm3")}}
                          if filament_mm is not None else None),

@@ -6,14 +6,17 @@ service from a worker thread (``asyncio.to_thread``), through the same
 ``Service.handle_request`` the Unix control socket uses, so the loop never
 waits on the job store's lock.
 
-Access: a request that changes anything needs the API key in ``X-Api-Key``
-(401 without it, 403 with a wrong one). Reads need it too unless
-``daemon.http_read_without_key`` is on and the request comes from loopback
-and names a loopback host (a page from elsewhere that a browser points at
-``127.0.0.1`` by DNS rebinding names its own host). ``GET`` requests may give
-the key as ``?apikey=`` (the browser's ``EventSource`` cannot set headers).
-Every error is a JSON object ``{"error": "..."}``; a bug is logged with its
-traceback and the client gets one line.
+Access: a key that is given (``X-Api-Key``, or ``?apikey=`` on a ``GET``: the
+browser's ``EventSource`` and ``<img>`` cannot set headers) and wrong is 403
+on every path. Without a key: the dashboard's page and its static files are
+served to anyone (they hold no data); a request that changes anything is 401;
+a read is 401 too unless ``daemon.http_read_without_key`` is on and the
+request comes from loopback and names a loopback host (a page from elsewhere
+that a browser points at ``127.0.0.1`` by DNS rebinding names its own host).
+Every error is a JSON object ``{"error": "..."}``; a request that cannot be
+read (a job id out of range, a body that is not JSON) is a 400 of one line; a
+client that goes away is one log line; a bug is logged with its traceback
+and the client gets one line.
 """
 
 from __future__ import annotations
@@ -29,14 +32,16 @@ from pathlib import Path
 from urllib.parse import quote, unquote
 
 from aiohttp import web
+from aiohttp.web_urldispatcher import _default_expect_handler
 from aiohttp_sse import sse_response
 
 from daemon import jobs as J
+from daemon.control import Request, RequestError, job_id, queue_position, read_json
 from daemon.http import octoprint
 from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
 from daemon.http.keys import ApiKeyError, key_path, load_or_create
 from daemon.http.preview import cached_svg
-from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name
+from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name, too_large
 from daemon.queueing import history_rows, queue_rows
 from daemon.service import GCODE_SUFFIXES, MODEL_SUFFIXES
 from daemon.settings import http_address, is_loopback
@@ -50,6 +55,7 @@ URL_FILE = "http-url"           # WORK/http-url: the address the server listens 
 SNAPSHOT_PERIOD_S = 0.5         # the event stream's status is looked at this often
 MAX_FIELD_BYTES = 4096          # a multipart field other than the file
 MAX_JSON_BYTES = 64 * 1024
+FORM_ALLOWANCE_BYTES = 64 * 1024    # an upload's form around its file (boundaries, fields)
 SUFFIXES = MODEL_SUFFIXES + GCODE_SUFFIXES
 
 
@@ -59,6 +65,10 @@ class ApiError(Exception):
     def __init__(self, status: int, message: str):
         super().__init__(message)
         self.status = status
+
+
+class ClientGone(ConnectionResetError):
+    """The client went away mid-request: one line for the log."""
 
 
 def _error(status: int, message: str) -> web.Response:
@@ -154,12 +164,12 @@ class HttpFace:
         app = web.Application(middlewares=[self._errors, self._auth],
                               client_max_size=MAX_JSON_BYTES)
         r = app.router
-        r.add_get("/", self.index)
-        r.add_static("/static/", STATIC)
+        # the page and its files: public (no data in them; the page asks for the key)
+        self._public = {r.add_get("/", self.index).resource, r.add_static("/static/", STATIC)}
         # OctoPrint's subset
         r.add_get("/api/version", self.op_version)
         r.add_get("/api/server", self.op_server)
-        r.add_post("/api/files/local", self.op_upload)
+        r.add_post("/api/files/local", self.op_upload, expect_handler=self._expect_upload)
         r.add_get("/api/files/local/{path:.+}", self.op_file)
         r.add_get("/api/job", self.op_job)
         r.add_get("/api/printer", self.op_printer)
@@ -185,6 +195,15 @@ class HttpFace:
             return _error(exc.status, str(exc))
         except UploadError as exc:
             return _error(exc.status, str(exc))
+        except RequestError as exc:
+            return _error(400, str(exc))
+        except ClientGone as exc:
+            log.info("http: %s %s: %s", request.method, request.path, exc)
+            return web.Response(status=499)     # never seen: there is nobody to send it to
+        except ConnectionResetError as exc:     # aiohttp's ClientConnectionResetError too
+            log.info("http: %s %s: the client went away (%s)", request.method, request.path,
+                     exc)
+            return web.Response(status=499)
         except web.HTTPException as exc:
             if exc.status < 400:
                 raise
@@ -193,7 +212,7 @@ class HttpFace:
                     413: f"request body larger than {MAX_JSON_BYTES // 1024} KB"}.get(
                         exc.status, exc.reason)
             return _error(exc.status, text)
-        except (ConnectionResetError, asyncio.CancelledError):
+        except asyncio.CancelledError:
             raise
         except Exception as exc:   # a bug: logged whole, one line to the client
             log.exception("http: %s %s failed", request.method, request.path)
@@ -204,19 +223,28 @@ class HttpFace:
             return False
         return is_loopback(request.remote or "") and is_loopback(request.url.host or "")
 
-    @web.middleware
-    async def _auth(self, request: web.Request, handler):
+    def _refusal(self, request: web.Request) -> ApiError | None:
+        """Why ``request`` may not go on (401, 403), or None. A key that is
+        given is checked whatever the path and the peer."""
         reading = request.method in ("GET", "HEAD")
-        if reading and self._read_free(request):
-            return await handler(request)
         given = request.headers.get("X-Api-Key") or (request.query.get("apikey")
                                                      if reading else None)
-        if not given:
-            raise ApiError(401, f"{request.method} {request.path} needs the API key in an "
-                                f"X-Api-Key header (`slicerd api-key` shows it)")
-        if not hmac.compare_digest(given.encode("utf-8", "replace"), self.key.encode()):
-            raise ApiError(403, "X-Api-Key does not match this daemon's API key "
-                                "(`slicerd api-key` shows it)")
+        if given:
+            if hmac.compare_digest(given.encode("utf-8", "replace"), self.key.encode()):
+                return None
+            return ApiError(403, "the API key given (X-Api-Key or ?apikey=) does not match "
+                                 "this daemon's (`slicerd api-key` shows it)")
+        if reading and (request.match_info.route.resource in self._public
+                        or self._read_free(request)):
+            return None
+        return ApiError(401, f"{request.method} {request.path} needs the API key in an "
+                             f"X-Api-Key header (`slicerd api-key` shows it)")
+
+    @web.middleware
+    async def _auth(self, request: web.Request, handler):
+        refusal = self._refusal(request)
+        if refusal is not None:
+            raise refusal
         return await handler(request)
 
     # -- calls into the service (off the loop) ---------------------------------------
@@ -224,7 +252,7 @@ class HttpFace:
     async def _call(self, fn, *args):
         return await asyncio.to_thread(fn, *args)
 
-    async def _control(self, request_: dict) -> web.Response:
+    async def _control(self, request_: Request) -> web.Response:
         reply = await self._call(self.service.handle_request, request_)
         if reply.get("ok"):
             return web.json_response(reply)
@@ -233,10 +261,12 @@ class HttpFace:
 
     async def _job(self, request: web.Request) -> J.Job:
         text = request.match_info["id"]
+        ident = job_id(int(text) if text.isascii() and text.isdigit() and len(text) <= 40
+                       else text)
         try:
-            return await self._call(self.service.store.get, int(text))
-        except (ValueError, KeyError):
-            raise ApiError(404, f"no job {text!r}") from None
+            return await self._call(self.service.store.get, ident)
+        except KeyError:
+            raise ApiError(404, f"no job {ident}") from None
 
     # -- OctoPrint -------------------------------------------------------------------
 
@@ -282,7 +312,27 @@ class HttpFace:
         return web.json_response({"name": name, "path": path, "origin": "local",
                                   "slicerd": job.summary()})
 
+    def _upload_limit(self, request: web.Request) -> UploadError | None:
+        """413 when the request says (Content-Length) it is larger than an
+        upload may be, before a byte of its body is read."""
+        max_bytes = int(self.settings.http_max_upload_mb * 1048576)
+        length = request.content_length
+        if length is not None and length > max_bytes + FORM_ALLOWANCE_BYTES:
+            return too_large(max_bytes)
+        return None
+
+    async def _expect_upload(self, request: web.Request) -> web.Response | None:
+        """``Expect: 100-continue`` (libcurl's, for larger bodies): a refusal is
+        the answer instead of the 100, so the client never sends the body."""
+        refusal = self._refusal(request) or self._upload_limit(request)
+        if refusal is not None:
+            return _error(refusal.status, str(refusal))
+        return await _default_expect_handler(request)
+
     async def op_upload(self, request: web.Request) -> web.Response:
+        refusal = self._upload_limit(request)
+        if refusal is not None:
+            raise refusal
         if request.content_type != "multipart/form-data":
             raise ApiError(400, "expected multipart/form-data with a file field named 'file'")
         service = self.service
@@ -298,8 +348,8 @@ class HttpFace:
                     # some clients (aiohttp's) percent-encode the name: decoded first
                     name = safe_name(unquote(part.filename or ""), SUFFIXES)
                     await self._call(self._refuse_printing, name)
-                    upload = Upload(service.paths.inbox,
-                                    int(self.settings.http_max_upload_mb * 1048576))
+                    upload = await self._call(Upload, service.paths.inbox,
+                                              int(self.settings.http_max_upload_mb * 1048576))
                     while chunk := await part.read_chunk(256 * 1024):
                         await self._call(upload.write, chunk)
                 else:
@@ -316,20 +366,29 @@ class HttpFace:
                                   {s.name: tuple(s.profiles) for s in service.printers})
             hold = not _truthy(fields.get("print"))
             await self._call(self._refuse_printing, name)
-            target = await self._call(upload.commit, folder, name, hold)
+            claimed = await self._call(upload.claim, service.paths.claimed, folder, name, hold)
+        except ConnectionResetError as exc:
+            if upload is not None:
+                upload.discard()
+            raise ClientGone(f"{name or 'an upload'}: cut off by the client after "
+                             f"{upload.size_bytes if upload else 0} bytes; nothing kept "
+                             f"({exc})") from None
         except BaseException:
             if upload is not None:
                 upload.discard()
             raise
-        relative = "/".join((*folder, target.name))
-        log.info("http: %s uploaded into the inbox (%d bytes%s)", relative, upload.size_bytes,
+        job = await self._call(service.take, claimed)
+        relative = "/".join((*folder, name))
+        if job.state == J.FAILED:       # refused as a dropped file would be: said here
+            raise ApiError(409, f"{job.reason} (job {job.id})")
+        log.info("http: %s uploaded (%d bytes): job %d%s", relative, upload.size_bytes, job.id,
                  ", held for slicerd ready (print=false)" if hold else "")
         location = f"{request.scheme}://{request.host}/api/files/local/{quote(relative)}"
-        entry = {"name": target.name, "path": relative, "display": target.name,
+        entry = {"name": name, "path": relative, "display": name,
                  "origin": "local", "size": upload.size_bytes, "date": int(time.time()),
                  "refs": {"resource": location}}
         return web.json_response({"files": {"local": entry}, "done": True,
-                                  "slicerd": {"inbox": relative, "hold": hold}},
+                                  "slicerd": {"job": job.id, "path": relative, "hold": hold}},
                                  status=201, headers={"Location": location})
 
     def _refuse_printing(self, name: str) -> None:
@@ -485,6 +544,11 @@ class HttpFace:
                     if item is None:
                         break
                     await stream.send(item[1], event=item[0])
+            except (ConnectionResetError, TimeoutError) as exc:
+                # a tab closed (reset), or a client that stopped reading (aiohttp-sse's
+                # send timeout): routine
+                log.debug("http: event stream to %s closed (%s)", request.remote,
+                          type(exc).__name__)
             finally:
                 self._clients.discard(queue)
         return stream
@@ -527,10 +591,7 @@ class HttpFace:
     async def _json_body(self, request: web.Request) -> dict:
         if not request.can_read_body:
             return {}
-        try:
-            body = await request.json()
-        except ValueError:
-            raise ApiError(400, "the request body is not JSON") from None
+        body = read_json(await request.read(), "the request body")
         if not isinstance(body, dict):
             raise ApiError(400, "expected a JSON object")
         return body
@@ -538,14 +599,10 @@ class HttpFace:
     async def job_action(self, request: web.Request) -> web.Response:
         job = await self._job(request)
         action = request.match_info["action"]
-        message = {"cmd": action, "job": job.id}
+        position = None
         if action == "move":
-            position = (await self._json_body(request)).get("position")
-            if isinstance(position, bool) or not isinstance(position, int) or position < 1:
-                raise ApiError(400, f"position = {position!r}: expected an integer >= 1 "
-                                    f"(1 = next)")
-            message["position"] = position
-        return await self._control(message)
+            position = queue_position((await self._json_body(request)).get("position"))
+        return await self._control(Request(action, job=job.id, position=position))
 
     async def printer_action(self, request: web.Request) -> web.Response:
         name = request.match_info["name"]
@@ -555,7 +612,7 @@ class HttpFace:
             raise ApiError(404, f"no printer {name!r}; printers: "
                                 f"{', '.join(s.name for s in self.service.printers) or 'none'}")
         if action == "ready":
-            return await self._control({"cmd": "ready", "printer": name})
+            return await self._control(Request("ready", printer=name))
         if slot.job_id is None:
             raise ApiError(409, f"printer {name} is not printing; {action} acts on a print")
-        return await self._control({"cmd": action, "job": slot.job_id})
+        return await self._control(Request(action, job=slot.job_id))

@@ -1,23 +1,31 @@
-"""An uploaded file into the inbox, exactly like a dropped one.
+"""An uploaded file, claimed as the watcher claims a dropped one.
 
-:func:`safe_name` turns the name a client sends into one file name inside the
-inbox (no folders, no ``..``, no hidden or control characters);
-:func:`inbox_folder` maps OctoPrint's ``path`` field onto the inbox's printer
-and profile folders. :class:`Upload` streams the body to a hidden temporary
-name in the inbox (which the watcher never takes) and renames it into place
-when it is whole, so the watcher sees a complete file or none. With
-``hold`` a sidecar ``NAME.yaml`` saying ``hold: true`` is put beside it first
-(the watcher takes a model together with its sidecar).
+:func:`safe_name` turns the name a client sends into one file name (no
+folders, no ``..``, no hidden or control characters); :func:`inbox_folder`
+maps OctoPrint's ``path`` field onto the inbox's printer and profile folders.
+:class:`Upload` streams the body into a hidden folder of its own in the inbox
+(which the watcher never takes) and, when it is whole, renames that folder
+into the claim folders (``WORK/claimed/<printer or _shared>/<unique>``, the
+model and, with ``hold``, a sidecar ``NAME.yaml`` saying ``hold: true``), so
+the job is recorded at once (:meth:`daemon.service.Service.take`) and the
+reply can say what became of it. Nothing of an upload is ever in the inbox
+where the watcher looks: a file waiting there, or a sidecar of the same
+name, is not touched.
 """
 
 from __future__ import annotations
 
 import os
 import secrets
+import shutil
+import time
 import unicodedata
 from pathlib import Path
 
+from daemon.watcher import SHARED, Claimed
+
 MAX_NAME_BYTES = 200
+HOLD_SIDECAR = "hold: true      # uploaded with print=false: waits for `slicerd ready`\n"
 
 
 class UploadError(ValueError):
@@ -65,16 +73,24 @@ def inbox_folder(path: str, printers: dict[str, tuple[str, ...]]) -> tuple[str, 
                            + ", ".join(repr(a) for a in allowed))
 
 
+def too_large(max_bytes: int) -> UploadError:
+    """The refusal of an upload above ``max_bytes`` (413)."""
+    return UploadError(413, f"upload larger than {max_bytes / 1048576:g} MB "
+                            f"(daemon.http_max_upload_mb)")
+
+
 class Upload:
-    """One file on its way into ``inbox``: ``write`` its chunks, then
-    ``commit`` (or ``discard``)."""
+    """One file on its way in: ``write`` its chunks, then ``claim`` (or
+    ``discard``)."""
 
     def __init__(self, inbox: Path, max_bytes: int):
-        self.inbox = Path(inbox)
         self.max_bytes = max_bytes
         self.size_bytes = 0
-        self.tmp = self.inbox / f".slicerd-upload-{secrets.token_hex(8)}.part"
-        self.inbox.mkdir(parents=True, exist_ok=True)
+        # a hidden folder in the inbox (the watcher takes no dotfile): on the claim
+        # folders' file system, so the claim is one rename
+        self.folder = Path(inbox) / f".slicerd-upload-{secrets.token_hex(8)}.part"
+        self.folder.mkdir(parents=True)
+        self.tmp = self.folder / "upload.part"
         fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
         self._fh = os.fdopen(fd, "wb")
 
@@ -82,34 +98,36 @@ class Upload:
         self.size_bytes += len(chunk)
         if self.size_bytes > self.max_bytes:
             self.discard()
-            raise UploadError(413, f"upload larger than {self.max_bytes / 1048576:g} MB "
-                                   f"(daemon.http_max_upload_mb)")
+            raise too_large(self.max_bytes)
         self._fh.write(chunk)
 
-    def commit(self, folder: tuple[str, ...], name: str, hold: bool) -> Path:
-        """Rename into ``inbox/FOLDER/NAME`` (after its ``hold`` sidecar)."""
+    def claim(self, claim_dir: Path, folder: tuple[str, ...], name: str, hold: bool) -> Claimed:
+        """The whole upload as a claim: ``NAME`` (and its ``hold`` sidecar) in
+        ``CLAIM_DIR/<printer or _shared>/<unique>-upload[+PROFILE]/``, put
+        there by one rename of its folder, so a claim folder never holds half
+        an upload."""
         self._fh.close()
         if self.size_bytes == 0:
             self.discard()
             raise UploadError(400, f"{name}: empty file (0 bytes)")
-        target_dir = self.inbox.joinpath(*folder)
-        target_dir.mkdir(parents=True, exist_ok=True)
-        target = target_dir / name
+        printer = folder[0] if folder else None
+        profile = folder[1] if len(folder) > 1 else None
+        os.replace(self.tmp, self.folder / name)
+        sidecar = None
         if hold:
-            stem = os.path.splitext(name)[0]
-            side = target_dir / f"{stem}.yaml"
-            if side.exists() or (target_dir / f"{stem}.yml").exists():
-                self.discard()
-                raise UploadError(409, f"{side.name} already waits in the inbox beside "
-                                       f"{name}; upload with print=true or another name")
-            tmp_side = target_dir / f".slicerd-upload-{secrets.token_hex(8)}.part"
-            tmp_side.write_text("hold: true      # uploaded with print=false: waits for "
-                                "`slicerd ready`\n", encoding="utf-8")
-            os.replace(tmp_side, side)
-        os.replace(self.tmp, target)
-        return target
+            sidecar = self.folder / f"{os.path.splitext(name)[0]}.yaml"
+            sidecar.write_text(HOLD_SIDECAR, encoding="utf-8")
+        parent = Path(claim_dir) / (printer or SHARED)
+        parent.mkdir(parents=True, exist_ok=True)
+        holder = parent / (f"{time.time_ns():x}-{os.getpid()}-upload{secrets.token_hex(4)}"
+                           + (f"+{profile}" if profile else ""))
+        os.rename(self.folder, holder)
+        return Claimed(source_name=name, printer=printer, work_path=holder / name,
+                       is_symlink=False, link_target=None, size_bytes=self.size_bytes,
+                       profile=profile, sidecar=holder / sidecar.name if sidecar else None,
+                       origin="upload")
 
     def discard(self) -> None:
         if not self._fh.closed:
             self._fh.close()
-        self.tmp.unlink(missing_ok=True)
+        shutil.rmtree(self.folder, ignore_errors=True)

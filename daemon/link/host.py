@@ -607,9 +607,12 @@ class PrintHost:
         self._bytes_written = 0
         self.counts = LinkCounts()
         self._started = time.monotonic()
+        self._ended: float | None = None        # when the job's result was made
 
     def _progress_locked(self) -> Progress:
-        elapsed = time.monotonic() - self._started if self._state != "idle" else 0.0
+        # a print's time stops at its end (its result), not when the next one starts
+        end = self._ended if self._ended is not None else time.monotonic()
+        elapsed = end - self._started if self._state != "idle" else 0.0
         w = self._window
         done, total = w.confirmed, self._job_total
         percent = 100.0 * done / total if total else 0.0
@@ -1062,7 +1065,8 @@ class PrintHost:
             os.read(self._wake_r, 512)
 
     def _result(self, stop: _Stop | None) -> PrintResult:
-        seconds = max(time.monotonic() - self._started, 1e-9)
+        self._ended = time.monotonic()
+        seconds = max(self._ended - self._started, 1e-9)
         w = self._window
         if stop is None:
             state, message = DONE, f"printed {self._job_total} lines in {seconds:.1f} s"

@@ -1,13 +1,33 @@
 // The slicerd dashboard: one page, no framework. It draws the daemon's
 // snapshot (GET /api/slicerd/status) and redraws it on every "status" event
-// of the Server-Sent Events stream (/api/slicerd/events). Buttons call the
-// native API with the key typed in the header (kept in this browser only).
+// of the Server-Sent Events stream (/api/slicerd/events). Every request it
+// makes carries the API key it was given: the page's own ?apikey=, else the
+// one typed in the header (kept in this browser only) -- as X-Api-Key on a
+// fetch, as ?apikey= where the browser sends no headers (EventSource, <img>).
 "use strict";
 
 const API = "/api/slicerd";
 const keyInput = document.getElementById("api-key");
-keyInput.value = localStorage.getItem("slicerd-api-key") || "";
-keyInput.addEventListener("change", () => localStorage.setItem("slicerd-api-key", keyInput.value));
+const pageKey = new URLSearchParams(location.search).get("apikey");
+keyInput.value = pageKey || localStorage.getItem("slicerd-api-key") || "";
+keyInput.addEventListener("change", () => {
+  localStorage.setItem("slicerd-api-key", keyInput.value);
+  refresh();
+  connect();
+});
+
+function keyHeaders(headers) {
+  return keyInput.value ? Object.assign({"X-Api-Key": keyInput.value}, headers) : (headers || {});
+}
+
+function withKey(url) {
+  if (!keyInput.value) return url;
+  return url + (url.includes("?") ? "&" : "?") + `apikey=${encodeURIComponent(keyInput.value)}`;
+}
+
+function get(url) {
+  return fetch(url, {headers: keyHeaders()});
+}
 
 let shownJob = null;
 
@@ -45,8 +65,7 @@ function say(text, ok) {
 }
 
 async function act(path, body) {
-  const headers = {"X-Api-Key": keyInput.value};
-  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const headers = keyHeaders(body === undefined ? {} : {"Content-Type": "application/json"});
   try {
     const reply = await fetch(API + path, {method: "POST", headers,
                                            body: body === undefined ? undefined : JSON.stringify(body)});
@@ -64,6 +83,7 @@ function drawPrinters(printers) {
   for (const p of printers) {
     const progress = p.progress || {};
     const printing = p.job !== null && p.job !== undefined;
+    const only = (state) => (p.state === state ? null : "");   // enabled in that state only
     const percent = printing && progress.percent !== undefined ? progress.percent : 0;
     const stateClass = p.state.startsWith("waiting") ? "waiting" : p.state;
     const layer = p.layer ? `layer ${p.layer} of ${p.layers}` : (p.layers ? `– of ${p.layers} layers` : "");
@@ -80,8 +100,8 @@ function drawPrinters(printers) {
          el("span", {"data-field": "layer"}, layer || "–"), " · ETA ",
          el("span", {"data-field": "eta"}, printing ? duration(progress.eta_s) : "–")),
       el("div", {},
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`)}, "pause"),
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`)}, "resume"),
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`), disabled: only("printing")}, "pause"),
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`), disabled: only("paused")}, "resume"),
          el("button", {onclick: () => printing && act(`/jobs/${p.job}/cancel`), disabled: printing ? null : ""}, "cancel"),
          el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)}, "bed is clear"))));
   }
@@ -144,7 +164,7 @@ function fixed(value, digits, unit) {
 
 async function showJob(id) {
   shownJob = id;
-  const reply = await fetch(`${API}/jobs/${id}`);
+  const reply = await get(`${API}/jobs/${id}`);
   const job = await reply.json();
   if (job.error) { say(job.error); return; }
   document.getElementById("job-view").hidden = false;
@@ -162,7 +182,7 @@ async function showJob(id) {
   const img = document.getElementById("job-thumbnail");
   img.hidden = !job.thumbnail;
   document.getElementById("job-thumbnail-none").hidden = !!job.thumbnail;
-  if (job.thumbnail) img.src = job.thumbnail;
+  if (job.thumbnail) img.src = withKey(job.thumbnail);
   else img.removeAttribute("src");
   const preview = document.getElementById("preview");
   const none = document.getElementById("preview-none");
@@ -171,7 +191,7 @@ async function showJob(id) {
   controls.hidden = true;
   none.textContent = job.preview ? "slicing the preview…" : "no layer preview (a G-code file, or not sliced yet)";
   if (!job.preview) return;
-  const svgReply = await fetch(job.preview);
+  const svgReply = await get(job.preview);
   if (shownJob !== id) return;
   if (!svgReply.ok) { none.textContent = (await svgReply.json()).error; return; }
   const doc = new DOMParser().parseFromString(await svgReply.text(), "image/svg+xml");
@@ -193,9 +213,12 @@ async function showJob(id) {
   show();
 }
 
+let source = null;
+
 function connect() {
   const status = document.getElementById("connection");
-  const source = new EventSource(`${API}/events` + (keyInput.value ? `?apikey=${encodeURIComponent(keyInput.value)}` : ""));
+  if (source) source.close();
+  source = new EventSource(withKey(`${API}/events`));
   source.addEventListener("status", (event) => {
     status.textContent = "live";
     draw(JSON.parse(event.data));
@@ -207,5 +230,12 @@ function connect() {
   source.onerror = () => { status.textContent = "reconnecting…"; };
 }
 
-fetch(`${API}/status`).then((r) => r.json()).then((s) => { if (!s.error) draw(s); });
+function refresh() {
+  get(`${API}/status`).then((r) => r.json()).then((s) => {
+    if (s.error) say(s.error);
+    else draw(s);
+  }).catch((err) => say(`status: ${err}`));
+}
+
+refresh();
 connect();
