@@ -72,7 +72,8 @@ class DaemonSettings:
         True, doc="requests that only read (the dashboard, status, the event stream) from "
                   "loopback need no X-Api-Key; anything that changes something always does")
     http_max_upload_mb: float = setting(
-        256.0, above=0, doc="larger uploads are refused (413) while they arrive")
+        256.0, above=0, doc="larger uploads are refused (413): at once when their "
+                            "Content-Length says so, else while they arrive")
 
     def check(self) -> None:
         if self.http_listen:

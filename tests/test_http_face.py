@@ -34,6 +34,7 @@ def raw_http(d, head: str, body: bytes = b"", *, read_timeout_s: float = 10.0,
     try:
         sock.sendall(head.replace("\n", "\r\n").encode() + b"\r\n" + body)
         if reset:
+            time.sleep(0.5)             # what was sent is read first
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             return b""
         answer = b""
@@ -112,7 +113,7 @@ def test_job_ids_and_bodies_that_cannot_be_read_are_one_line_400s_on_http_and_th
     d = daemon(0)
     status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
     assert status == 201
-    job = body["slicerd"]["job"]
+    job = d.wait_for(lambda: d.job("tilted-cube.stl"), 10, "the upload's job")["id"]
     big = 2 ** 64
     for method, path, data, says in (
             ("GET", f"/api/slicerd/jobs/{big}", None, f"job {big}: expected a job id"),
@@ -167,6 +168,10 @@ def test_a_client_that_goes_away_is_one_log_line_not_a_traceback(daemon, tmp_pat
     for s in streams:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         s.close()
+    d.wait_for(lambda: (d.job("tilted-cube.stl") or {}).get("state") == "done", 120,
+               "the print to end")         # status events went on meanwhile
+    time.sleep(1.0)
+    quiet_log(d)
     # an upload cut off half way (a slicer closed, a network gone)
     boundary = "b0undary"
     part = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; "
@@ -174,13 +179,12 @@ def test_a_client_that_goes_away_is_one_log_line_not_a_traceback(daemon, tmp_pat
     raw_http(d, f"POST /api/files/local HTTP/1.1\nHost: {url.netloc}\nX-Api-Key: {d.key}\n"
                 f"Content-Type: multipart/form-data; boundary={boundary}\n"
                 f"Content-Length: 900000\n", part + b"x" * 300000, reset=True)
-    d.wait_for(lambda: "cut off by the client" in d.logs(), 20, "the cut-off upload's line")
-    d.wait_for(lambda: (d.job("tilted-cube.stl") or {}).get("state") == "done", 120,
-               "the print to end")         # status events went on meanwhile
+    d.wait_for(lambda: "cut.stl" in d.logs(), 20, "the cut-off upload's line")
     time.sleep(1.0)
     text = quiet_log(d)
     lines = [line for line in text.splitlines() if "cut off by the client" in line]
     assert len(lines) == 1 and " INFO " in lines[0] and "cut.stl" in lines[0], lines
+    assert re.search(r"after [1-9]\d* bytes; nothing kept", lines[0]), lines
     assert not [p for p in d.inbox.iterdir() if p.name.startswith(".slicerd-upload")]
     assert d.job("cut.stl") is None
     assert d.stop() == 0
@@ -215,19 +219,23 @@ def test_a_content_length_above_the_cap_is_refused_before_the_body_is_read(daemo
 def test_an_upload_is_never_a_duplicate_and_a_refused_one_is_refused_in_the_reply(
         daemon, tmp_path):
     d = daemon(0, max_file_size_mb=1)
-    done = lambda job: d.call("GET", f"/api/slicerd/jobs/{job}")[2]["state"] == "done"  # noqa
-    ids = []
+
+    def newest() -> dict:
+        jobs = d.call("GET", "/api/slicerd/jobs")[2]
+        return max(jobs["queue"] + jobs["recent"], key=lambda j: j["id"],
+                   default={"id": 0, "state": None})
+    ids, replies = [], []
     for _ in range(2):      # "Upload and print" of a file printed before: another copy
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
         assert status == 201, body
-        ids.append(body["slicerd"]["job"])
-        d.wait_for(lambda: done(ids[-1]), 90, f"job {ids[-1]} to print")
-    assert ids[1] > ids[0]
+        job = d.wait_for(lambda: newest()["id"] > (ids or [0])[-1] and newest()["state"] in
+                         ("done", "failed") and newest(), 90, "the upload to print")
+        assert job["state"] == "done", job
+        ids.append(job["id"])
+        replies.append(body["slicerd"].get("job"))
+    assert replies == ids and ids[1] > ids[0]       # the reply names its job
     # the same file dropped into the inbox twice is still refused as a copy of a copy
     (d.inbox / "tilted-cube.stl").write_bytes(SAMPLE.read_bytes())
-    def newest() -> dict:
-        jobs = d.call("GET", "/api/slicerd/jobs")[2]
-        return max(jobs["queue"] + jobs["recent"], key=lambda j: j["id"])
     dropped = d.wait_for(lambda: newest()["id"] > ids[1] and newest(), 30,
                          "the dropped file's job")
     assert dropped["state"] == "failed" and "same content as job" in dropped["reason"]
@@ -247,10 +255,10 @@ def test_etas_are_at_the_virtual_printers_time_scale_and_elapsed_stops_at_the_en
 
     scale = 0.05
     d = daemon(scale)
-    status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
-    first = body["slicerd"]["job"]
-    status, _, body = prusaslicer_upload(d, box_stl(tmp_path / "box.stl", 12), "box.stl")
-    second = body["slicerd"]["job"]
+    assert prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")[0] == 201
+    assert prusaslicer_upload(d, box_stl(tmp_path / "box.stl", 12), "box.stl")[0] == 201
+    first, second = (d.wait_for(lambda: d.job(name), 10, name)["id"]
+                     for name in ("tilted-cube.stl", "box.stl"))
     d.wait_for(lambda: (d.job("tilted-cube.stl") or {}).get("state") == "printing", 90,
                "the first print")
 
@@ -334,12 +342,6 @@ def test_the_dashboard_by_its_apikey_url_behind_another_host_loads_and_sends_the
                       "return e && e.textContent;",
                       f'[data-printer="sim"] [data-field="{name}"]')
 
-        # without the key: the page and its style load, and it says what it needs
-        browser.get(page)
-        wait.until(lambda b: "needs the API key" in (js(
-            "return document.getElementById('message').textContent") or ""))
-        assert js("return getComputedStyle(document.querySelector('header'))"
-                  ".backgroundColor") == "rgb(38, 70, 83)"
         # opened as /?apikey=KEY: everything it fetches carries the key
         browser.get(f"{page}?apikey={d.key}")
         wait.until(lambda b: field("state") == "idle")
@@ -374,6 +376,12 @@ def test_the_dashboard_by_its_apikey_url_behind_another_host_loads_and_sends_the
         wait.until(lambda b: js("return document.getElementById('job-thumbnail')"
                                 ".naturalWidth") > 0)
         assert js("return document.getElementById('message').textContent") == "resumed sim"
+        # opened without the key: the page and its style load, and it says what it needs
+        browser.get(page)
+        wait.until(lambda b: "needs the API key" in (js(
+            "return document.getElementById('message').textContent") or ""))
+        assert js("return getComputedStyle(document.querySelector('header'))"
+                  ".backgroundColor") == "rgb(38, 70, 83)"
     finally:
         browser.quit()
     d.wait_for(lambda: (d.job("tilted-cube.stl") or {}).get("state") == "done", 120,

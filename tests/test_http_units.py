@@ -200,6 +200,10 @@ def test_octoprint_shapes_from_the_daemon_status():
     assert reply["state"] == "Printing" and reply["job"]["file"]["name"] == "cube.stl"
     assert reply["progress"]["completion"] == 41.5 and reply["progress"]["printTimeLeft"] == 42
     assert reply["job"]["filament"]["tool0"]["length"] == 900.0
+    assert reply["job"]["estimatedPrintTime"] == 72.0
+    # the built-in virtual printer at virtual_time_scale: its estimate scaled
+    fast = dict(printing, time_scale=0.05)
+    assert octoprint.job_reply(fast, job)["job"]["estimatedPrintTime"] == pytest.approx(3.6)
     assert octoprint.job_reply(idle, None)["progress"]["completion"] is None
     temps = octoprint.printer_reply(printing)
     assert temps["temperature"]["tool0"] == {"actual": 210.2, "target": 215.0, "offset": 0}

@@ -80,7 +80,7 @@ def test_a_new_slot_is_idle_without_a_link():
     slot, opener = make_slot()
     assert slot.state() == "idle" and slot.takes_jobs() and slot.link is None
     assert slot.status() == {"name": "vp", "port": "virtual", "state": "idle", "job": None,
-                             "offline_reason": None}
+                             "offline_reason": None, "time_scale": 0.01}
     assert opener.opened == []
 
 
@@ -154,7 +154,7 @@ def test_status_adds_the_link_s_progress_or_its_error(tmp_path):
     slot.connect(tmp_path)
     slot.job_id = 3
     assert slot.status() == {"name": "vp", "port": "virtual", "state": "printing", "job": 3,
-                             "offline_reason": None,
+                             "offline_reason": None, "time_scale": 0.01,
                              "progress": {"state": "printing", "percent": 50.0}}
     link._status = OSError("EIO")
     assert slot.status()["status_error"] == "EIO"

@@ -157,6 +157,24 @@ def test_priority_places_a_job_and_move_reorders_the_waiting_ones(tmp_path):
     assert any("moved to queue position 6" == note for _, _, note in store.events(c.id))
 
 
+def test_queue_etas_add_each_jobs_estimate_at_its_printers_time_scale(tmp_path):
+    from daemon.queueing import queue_rows
+
+    store = JobStore(tmp_path / "j.db")
+    printing, first, second = add(store, "p"), add(store, "f"), add(store, "s")
+    for job, estimate_s in ((printing, 900.0), (first, 880.0), (second, 100.0)):
+        for state in (J.OPTIMIZING, J.SLICING, J.READY):
+            store.transition(job.id, state, printer="vp",
+                             result_json=json.dumps({"estimated_time_s": estimate_s}))
+    store.transition(printing.id, J.PRINTING)
+    live = {"name": "vp", "progress": {"eta_s": 5.0}}
+    etas = {row["id"]: row["eta_s"] for row in queue_rows(store, [dict(live, time_scale=0.02)])}
+    assert etas == {printing.id: 5.0, first.id: pytest.approx(5.0 + 17.6),
+                    second.id: pytest.approx(5.0 + 17.6 + 2.0)}
+    etas = {row["id"]: row["eta_s"] for row in queue_rows(store, [live])}     # a real port
+    assert etas[second.id] == pytest.approx(5.0 + 880.0 + 100.0)
+
+
 def test_the_gate_survives_reopening_the_store(tmp_path):
     store = JobStore(tmp_path / "j.db")
     store.set_bed_waiting("mk3", 7, "job 7 cube.stl printed on it")

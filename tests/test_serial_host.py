@@ -234,6 +234,16 @@ def test_progress_reports_lines_bytes_percent_and_eta(rig):
     assert "T" in host.temperatures
 
 
+def test_a_prints_elapsed_time_stops_at_its_end(rig):
+    printer, host = rig(time_scale=1.0)
+    result = host.stream([f"G1 X{i % 2 * 2} F6000" for i in range(20)])    # 20 ms per move
+    assert result.state == DONE
+    ended = host.progress
+    time.sleep(0.5)
+    assert host.progress.elapsed_s == ended.elapsed_s
+    assert ended.state == DONE and ended.elapsed_s == pytest.approx(result.seconds, abs=1e-6)
+
+
 def test_load_job_refuses_what_marlin_cannot_take(tmp_path):
     with pytest.raises(InputError, match="no such G-code file"):
         load_job(tmp_path / "missing.gcode")
