@@ -342,12 +342,7 @@ def test_every_unreadable_control_line_gets_one_error_line_and_the_handler_never
             s.settimeout(10)
             s.connect(str(path))
             s.sendall(line + b"\n")
-            data = b""
-            while not data.endswith(b"\n"):
-                chunk = s.recv(65536)
-                if not chunk:
-                    break
-                data += chunk
+            data = s.makefile("rb").readline()      # one line, or b"" when closed
         assert data, f"closed with no reply: {line[:40]!r}"
         return json.loads(data)
     try:
