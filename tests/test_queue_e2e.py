@@ -86,7 +86,9 @@ def test_gate_survives_a_kill_queue_move_ready_retry_history_and_on_event(tmp_pa
     rows = json.loads(cli(d, "queue", "--json").stdout)["queue"]
     assert [(r["position"], r["file"], r["state"], r["printer"]) for r in rows] == [
         (1, "b.stl", "ready", "vp"), (2, "c.stl", "ready", "vp")]
-    assert all(r["eta_s"] > 0 for r in rows) and rows[1]["eta_s"] > rows[0]["eta_s"]
+    # an instant printer (virtual_time_scale: 0): ETAs at its scale are 0 (the sums of the
+    # estimates at a scale: test_queue_units, test_http_face)
+    assert [r["eta_s"] for r in rows] == [0.0, 0.0]
     c_id = job_by_file(d, "c.stl")["id"]
     moved = cli(d, "queue", "move", str(c_id), "1")
     assert "position 1" in moved.stdout
