@@ -72,7 +72,8 @@ class DaemonSettings:
         True, doc="requests that only read (the dashboard, status, the event stream) from "
                   "loopback need no X-Api-Key; anything that changes something always does")
     http_max_upload_mb: float = setting(
-        256.0, above=0, doc="larger uploads are refused (413) while they arrive")
+        256.0, above=0, doc="larger uploads are refused (413): at once when their "
+                            "Content-Length says so, else while they arrive")
 
     def check(self) -> None:
         if self.http_listen:
@@ -123,6 +124,12 @@ class PrinterEntry:
     profiles: tuple[str, ...] = setting(
         (), doc="profiles for inbox/<printer>/<profile>/ folders besides config/'s: names or "
                 "YAML paths (the folder is the file's stem)")
+
+    @property
+    def time_scale(self) -> float:
+        """Real seconds per second of a print's estimate on this printer: the
+        built-in virtual printer's ``virtual_time_scale``, 1 for a port."""
+        return self.virtual_time_scale if self.port == "virtual" else 1.0
 
     def check(self) -> None:
         if not _SAFE_NAME.match(self.name):
