@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 
 from gcode.compiled import ensure_cache_dir
+from gcode.tolerances import MAX_Z_CANDIDATE_MM, Z_STEP_REL
 
 ensure_cache_dir(__file__)
 
@@ -387,7 +388,7 @@ def _fits(px, py, pz, height, fit):
     flags, points_t, fit_cos, fit_sin = fit
     if flags[0] == 0.0:
         return True
-    if height > flags[4] + 1e-9:
+    if height > flags[4] + MAX_Z_CANDIDATE_MM:
         return False
     if flags[1] == 0.0:
         return True
@@ -425,10 +426,10 @@ def best_h(s, height, k1, k2, h_min, h_max, z_step):
             h = h_max
     h = min(max(h, h_min), h_max)
     if z_step > 0.0:
-        lo_mult = math.ceil(h_min / z_step - 1e-9)
-        hi_mult = math.floor(h_max / z_step + 1e-9)
-        lo = min(max(math.floor(h / z_step + 1e-9), lo_mult), hi_mult) * z_step
-        hi = min(max(math.ceil(h / z_step - 1e-9), lo_mult), hi_mult) * z_step
+        lo_mult = math.ceil(h_min / z_step - Z_STEP_REL)
+        hi_mult = math.floor(h_max / z_step + Z_STEP_REL)
+        lo = min(max(math.floor(h / z_step + Z_STEP_REL), lo_mult), hi_mult) * z_step
+        hi = min(max(math.ceil(h / z_step - Z_STEP_REL), lo_mult), hi_mult) * z_step
         y_lo = k1 * s * lo / 2 + k2 * height / lo
         y_hi = k1 * s * hi / 2 + k2 * height / hi
         h = hi if y_hi < y_lo else lo

@@ -25,6 +25,7 @@ import numpy as np
 
 from gcode.errors import InputError
 from gcode.settings import MeshSettings
+from gcode.tolerances import MESH_SIZE_REL
 from gcode.types import Mesh, frozen_array
 
 SUFFIXES = (".stl", ".obj", ".ply", ".3mf")
@@ -306,7 +307,7 @@ def mesh_from_triangles(name: str, triangles: np.ndarray,
     scale = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0
     repeated = ((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2])
                 | (faces[:, 0] == faces[:, 2]))
-    degenerate = repeated | (doubled <= (scale * 1e-9) ** 2)
+    degenerate = repeated | (doubled <= (scale * MESH_SIZE_REL) ** 2)
     if degenerate.all():
         raise InputError(f"{name}: zero surface area: all {len(faces)} facets are degenerate")
     keys = np.ascontiguousarray(np.sort(faces, axis=1))
@@ -335,7 +336,7 @@ def mesh_from_triangles(name: str, triangles: np.ndarray,
         faces = remap[faces]
 
     extents = np.ptp(vertices, axis=0)
-    if (extents <= scale * 1e-9).any() or scale == 0.0:
+    if (extents <= scale * MESH_SIZE_REL).any() or scale == 0.0:
         raise InputError(f"{name}: zero volume: the model is flat "
                          f"({extents[0]:.3g} x {extents[1]:.3g} x {extents[2]:.3g} mm)")
 
@@ -343,7 +344,7 @@ def mesh_from_triangles(name: str, triangles: np.ndarray,
     is_closed = boundary_edges == 0 and consistent
     volume = float(np.einsum("ij,ij->i", vertices[faces[:, 0]], cross).sum() / 6.0)
     if is_closed:
-        if abs(volume) <= 1e-9 * scale ** 3:
+        if abs(volume) <= MESH_SIZE_REL * scale ** 3:
             raise InputError(f"{name}: zero volume: the closed surface encloses nothing")
         if volume < 0:
             faces = faces[:, ::-1].copy()

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcode.settings import ObjectiveSettings
+from gcode.tolerances import MESH_SIZE_REL, Z_STEP_REL
 from gcode.types import Mesh
 
 
@@ -104,10 +105,10 @@ def best_layer_height(stepped: np.ndarray, height: np.ndarray, k1: float, k2: fl
     h = np.where(np.isfinite(h), h, h_max)
     h = np.clip(h, h_min, h_max)
     if z_step > 0:
-        lo_mult = math.ceil(h_min / z_step - 1e-9)
-        hi_mult = math.floor(h_max / z_step + 1e-9)
-        lo = np.clip(np.floor(h / z_step + 1e-9), lo_mult, hi_mult) * z_step
-        hi = np.clip(np.ceil(h / z_step - 1e-9), lo_mult, hi_mult) * z_step
+        lo_mult = math.ceil(h_min / z_step - Z_STEP_REL)
+        hi_mult = math.floor(h_max / z_step + Z_STEP_REL)
+        lo = np.clip(np.floor(h / z_step + Z_STEP_REL), lo_mult, hi_mult) * z_step
+        hi = np.clip(np.ceil(h / z_step - Z_STEP_REL), lo_mult, hi_mult) * z_step
         y_lo = k1 * stepped * lo / 2 + k2 * height / lo
         y_hi = k1 * stepped * hi / 2 + k2 * height / hi
         h = np.where(y_hi < y_lo, hi, lo)
@@ -295,7 +296,7 @@ def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if inner is not None:
             scale = float(np.abs(points).max()) or 1.0
             points = points[kernels.outside_points(np.ascontiguousarray(points.T),
-                                                   inner.equations, 1e-9 * scale)]
+                                                   inner.equations, MESH_SIZE_REL * scale)]
     hull = ConvexHull(points)
     index = np.full(len(points), -1, dtype=np.int64)
     index[hull.vertices] = np.arange(len(hull.vertices))

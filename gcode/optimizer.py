@@ -39,6 +39,8 @@ from gcode.objective import (ObjectiveModel, angles_from_directions, best_layer_
                              build_model, directions_from_angles, terms_layer_height,
                              terms_objective)
 from gcode.settings import ObjectiveSettings, OptimizerSettings, PrinterSettings
+from gcode.tolerances import (EQUAL_AREA_REL, FACE_ON_BED_MM, FACE_SNAP_RAD, FLAT_FACE_DEG,
+                              MAX_Z_CANDIDATE_MM, ON_BED_HEIGHT_REL, ZERO_LENGTH_MM, ZERO_NORM)
 from gcode.types import Mesh, Orientation
 
 DIMENSIONS = 3  # theta1, theta2, h
@@ -49,6 +51,9 @@ _SCREEN_DIRECTIONS = 2000  # coarse screen of the sphere that seeds the populati
 _FINALISTS = 5           # basins polished coarsely on the exact objective
 _NORMAL_BUCKETS = 1 << 16  # hash buckets of rounded normals (dominant_normals)
 _POLISH_RADIUS = math.radians(4.0)   # how far the polish goes before re-splitting the facets
+_POLISH_END_STEP_RAD = 1e-5          # the polish stops when its step is below this
+_FINALIST_END_STEP_RAD = 1e-3        # ... the coarse polish of each finalist, below this
+_WINNER_START_STEP_RAD = 2e-3        # the winner's fine polish starts with this step
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +140,7 @@ class FitCheck:
         return flags, np.ascontiguousarray(self.hull.T), self._cos, self._sin
 
     def feasible(self, directions: np.ndarray, height: np.ndarray) -> np.ndarray:
-        ok = height <= self.max_z + 1e-9
+        ok = height <= self.max_z + MAX_Z_CANDIDATE_MM
         if self.footprint_always_fits or not ok.any():
             return ok
         rows = np.flatnonzero(ok)
@@ -337,7 +342,7 @@ def exact_at_best_h(problem: Problem, directions: np.ndarray) -> tuple[np.ndarra
 
 
 def polish(problem: Problem, direction: np.ndarray, start_step_rad: float = math.radians(1.0),
-           end_step_rad: float = 1e-5) -> tuple[np.ndarray, float, float, int]:
+           end_step_rad: float = _POLISH_END_STEP_RAD) -> tuple[np.ndarray, float, float, int]:
     """Pattern search on the sphere around ``direction`` with h = h*(P), on the
     exact objective (see :func:`gcode.kernels.polish`).
 
@@ -396,10 +401,10 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
             finalists = []
             for i in order:
                 if math.isfinite(cy[i]):
-                    finalists.append(polish(problem, candidates[i], end_step_rad=1e-3))
+                    finalists.append(polish(problem, candidates[i], end_step_rad=_FINALIST_END_STEP_RAD))
                     evaluations += finalists[-1][3]
             winner = min(finalists, key=lambda r: r[1])[0]
-            direction, _, layer_height, count = polish(problem, winner, start_step_rad=2e-3)
+            direction, _, layer_height, count = polish(problem, winner, start_step_rad=_WINNER_START_STEP_RAD)
             evaluations += count
 
     direction = np.asarray(direction, dtype=np.float64)
@@ -413,7 +418,7 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
         if len(normals):
             # a flat face within the polish's last steps lands exactly on the bed
             near = normals[np.argmax(np.abs(normals @ direction))]
-            if abs(near @ direction) > math.cos(1e-3):
+            if abs(near @ direction) > math.cos(FACE_SNAP_RAD):
                 finals.insert(1, near * np.sign(near @ direction))
         both = np.vstack(finals)
         y, h = exact_at_best_h(problem, both)
@@ -504,14 +509,14 @@ def _bed_side_down(mesh: Mesh, direction: np.ndarray, objective: ObjectiveSettin
     tol = math.cos(math.radians(max(objective.flat_tolerance_deg, 0.5)))
     height = mesh.vertices @ d
     lo, hi = height.min(), height.max()
-    eps = 1e-3 * max(hi - lo, 1e-9)
+    eps = ON_BED_HEIGHT_REL * max(hi - lo, ZERO_LENGTH_MM)
     cos = mesh.face_normals @ d
     down_rows, up_rows = np.flatnonzero(cos < -tol), np.flatnonzero(cos > tol)
     down_centre = height[mesh.faces[down_rows]].mean(axis=1)
     up_centre = height[mesh.faces[up_rows]].mean(axis=1)
     down = float(mesh.face_areas[down_rows][down_centre <= lo + eps].sum())   # on the bed as is
     up = float(mesh.face_areas[up_rows][up_centre >= hi - eps].sum())   # on the bed if flipped
-    if up > down * 1.0001 or (abs(up - down) <= 1e-9 * mesh.area_mm2 and d[2] < 0):
+    if up > down * 1.0001 or (abs(up - down) <= EQUAL_AREA_REL * mesh.area_mm2 and d[2] < 0):
         return -d
     return d
 
@@ -532,13 +537,13 @@ def snap_to_bed_face(mesh: Mesh, direction: np.ndarray, flat_tolerance_deg: floa
     """
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
-    tol = math.radians(max(flat_tolerance_deg, 1e-3))
+    tol = math.radians(max(flat_tolerance_deg, FLAT_FACE_DEG))
     rows = np.flatnonzero(mesh.face_normals @ d < -math.cos(tol))
     if not len(rows):
         return direction
     normals, areas = mesh.face_normals[rows], mesh.face_areas[rows]
     offset = np.einsum("ij,ij->i", normals, mesh.vertices[mesh.faces[rows, 0]])
-    on_bed = offset >= (normals @ hull.T).max(axis=1) - 1e-4
+    on_bed = offset >= (normals @ hull.T).max(axis=1) - FACE_ON_BED_MM
     _, group = np.unique(np.round(normals * 1e6).astype(np.int64), axis=0, return_inverse=True)
     group = group.ravel()
     bed_area = np.bincount(group, weights=areas * on_bed)
@@ -548,7 +553,7 @@ def snap_to_bed_face(mesh: Mesh, direction: np.ndarray, flat_tolerance_deg: floa
     mine = group == best
     n = (normals[mine] * areas[mine, None]).sum(axis=0)
     snapped = -n / np.linalg.norm(n)
-    snapped[np.abs(snapped) < 1e-12] = 0.0      # rounding noise of the facet normals
+    snapped[np.abs(snapped) < ZERO_NORM] = 0.0      # rounding noise of the facet normals
     snapped = snapped / np.linalg.norm(snapped) + 0.0     # + 0.0: no negative zeros
     if np.array_equal(snapped, d):
         return direction

@@ -39,6 +39,8 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from gcode.tolerances import ZERO_COST
+
 T = TypeVar("T")
 
 MAX_AUTO_WORKERS = 8       # ``workers: 0`` (auto) uses at most this many processes
@@ -169,7 +171,7 @@ def chunks(n: int, workers: int,
     w = np.asarray(weights, dtype=np.float64)[:n].clip(min=0.0)
     if len(w) != n:
         raise ValueError(f"{len(w)} weights for {n} layers")
-    w = w + max(float(w.mean()), 1e-12) * 0.01        # an empty layer still costs a little
+    w = w + max(float(w.mean()), ZERO_COST) * 0.01        # an empty layer still costs a little
     target = float(w.sum()) / (workers * WEIGHTED_CHUNKS_PER_WORKER)
     out, start, acc = [], 0, 0.0
     for i, x in enumerate(w.tolist()):

@@ -29,6 +29,7 @@ from gcode.parallel import worker_count
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
+from gcode.tolerances import MESH_SIZE_REL
 from gcode.toolpaths import generate_toolpaths
 from gcode.settings import (GcodeSettings, ObjectiveSettings, OptimizerSettings, PrinterSettings,
                             SupportSettings, ToolpathSettings)
@@ -49,7 +50,7 @@ def load_kernels() -> float:
     from gcode import kernels
 
     start = time.perf_counter()
-    kernels.outside_points(np.zeros((3, 1)), np.zeros((1, 4)), 1e-9)   # big meshes only
+    kernels.outside_points(np.zeros((3, 1)), np.zeros((1, 4)), MESH_SIZE_REL)  # big meshes
     corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 10) for z in (0, 10)], float)
     faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])

@@ -15,6 +15,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from gcode.tolerances import LAYER_HEIGHT_FIT_MM, Z_STEP_REL
+
 
 def setting(default: Any, *, min: float | None = None, max: float | None = None,
             above: float | None = None, choices: tuple | None = None,
@@ -60,8 +62,8 @@ class PrinterSettings:
                 f"printer.min_layer_height_mm = {self.min_layer_height_mm} is above "
                 f"printer.max_layer_height_mm = {self.max_layer_height_mm}")
         if self.z_step_mm > 0:
-            lo = math.ceil(self.min_layer_height_mm / self.z_step_mm - 1e-9) * self.z_step_mm
-            if lo > self.max_layer_height_mm + 1e-9:
+            lo = math.ceil(self.min_layer_height_mm / self.z_step_mm - Z_STEP_REL) * self.z_step_mm
+            if lo > self.max_layer_height_mm + LAYER_HEIGHT_FIT_MM:
                 raise SettingsError(
                     f"printer.z_step_mm = {self.z_step_mm}: no multiple of it lies in "
                     f"[{self.min_layer_height_mm}, {self.max_layer_height_mm}] mm")

@@ -52,8 +52,11 @@ import numpy as np
 import shapely
 
 from gcode.errors import InputError
+from gcode.geometry import as_multipolygon, polygon_parts, snap_regions
 from gcode.mesh import close_holes
 from gcode.settings import PrinterSettings, SlicerSettings
+from gcode.tolerances import (BUILD_VOLUME_MM, PLAN_HEIGHT_REL, SECTION_OFFSET_MM, Z_STEP_REL,
+                               ZERO_AREA_MM2, ZERO_LENGTH_MM, ZERO_NORM)
 from gcode.types import LayerPlan, Mesh, PlacedMesh, SliceLayer, SlicedModel, frozen_array
 
 # Up / down crossing edge (local edge j = v_j -> v_{j+1}) for the "above"
@@ -63,7 +66,6 @@ _DOWN_EDGE = np.array([-1, 0, 1, 1, 2, 0, 2, -1], dtype=np.int64)
 
 _EMPTY = shapely.MultiPolygon()
 _WINDING_NEIGHBOURS = 3     # connectors from each open chain end to its nearest other ends
-_FIT_EPS_MM = 1e-6
 
 
 # ---------------------------------------------------------------------------
@@ -76,7 +78,7 @@ def rotation_to_z(direction) -> np.ndarray:
     c = float(d @ z)
     axis = np.cross(d, z)
     s = float(np.linalg.norm(axis))
-    if s < 1e-12:
+    if s < ZERO_NORM:
         if c > 0:
             return np.eye(3)
         return np.diag([1.0, -1.0, -1.0])  # half turn about X
@@ -90,7 +92,7 @@ def _unit(direction) -> np.ndarray:
     if d.shape != (3,) or not np.isfinite(d).all():
         raise ValueError(f"direction must be a finite (3,) vector, got {direction!r}")
     n = float(np.linalg.norm(d))
-    if n < 1e-12:
+    if n < ZERO_NORM:
         raise ValueError("direction must not be the zero vector")
     return d / n
 
@@ -117,7 +119,7 @@ def _footprint_angle(xy: np.ndarray, bed_x: float, bed_y: float) -> float | None
     if hull.ndim != 2 or len(hull) < 2:
         return 0.0
     ex, ey = extents(np.array([0.0]))
-    if ex[0] <= bed_x + _FIT_EPS_MM and ey[0] <= bed_y + _FIT_EPS_MM:
+    if ex[0] <= bed_x + BUILD_VOLUME_MM and ey[0] <= bed_y + BUILD_VOLUME_MM:
         return 0.0
     edges = np.diff(hull, axis=0)
     edge_angles = -np.arctan2(edges[:, 1], edges[:, 0])
@@ -125,7 +127,7 @@ def _footprint_angle(xy: np.ndarray, bed_x: float, bed_y: float) -> float | None
                                  np.deg2rad(np.arange(-90.0, 90.0, 0.5))])
     candidates = (candidates + np.pi / 2) % np.pi - np.pi / 2  # footprint has period pi
     ex, ey = extents(candidates)
-    ok = (ex <= bed_x + _FIT_EPS_MM) & (ey <= bed_y + _FIT_EPS_MM)
+    ok = (ex <= bed_x + BUILD_VOLUME_MM) & (ey <= bed_y + BUILD_VOLUME_MM)
     if not ok.any():
         return None
     fitting = candidates[ok]
@@ -159,7 +161,7 @@ def place_mesh(mesh: Mesh, direction, printer: PrinterSettings) -> PlacedMesh:
     size = f"{ext[0]:.1f} x {ext[1]:.1f} x {height:.1f} mm"
     volume = f"{printer.bed_x_mm:g} x {printer.bed_y_mm:g} x {printer.max_z_mm:g} mm"
     dtext = f"({d[0]:.3f}, {d[1]:.3f}, {d[2]:.3f})"
-    if height > printer.max_z_mm + _FIT_EPS_MM:
+    if height > printer.max_z_mm + BUILD_VOLUME_MM:
         raise InputError(f"{mesh.name}: does not fit: {size} along build direction {dtext} "
                          f"is {height:.1f} mm tall, build volume is {volume}")
     angle = _footprint_angle(rotated[:, :2], printer.bed_x_mm, printer.bed_y_mm)
@@ -208,7 +210,7 @@ def uniform_plan(height_mm: float, layer_height_mm: float,
                         ("first_layer_height_mm", first_layer_height_mm)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value!r}")
-    tol = 1e-9 * max(1.0, height_mm)
+    tol = PLAN_HEIGHT_REL * max(1.0, height_mm)
     if first_layer_height_mm > height_mm + tol:
         return LayerPlan(layers=((0.0, float(height_mm)),), kind="uniform")
     count = int(math.floor((height_mm - first_layer_height_mm + tol) / layer_height_mm))
@@ -237,18 +239,18 @@ def adaptive_plan(placed: PlacedMesh, printer: PrinterSettings,
     height = placed.height_mm
     step = printer.z_step_mm if printer.z_step_mm > 0 else 0.01
     first = printer.first_layer_height_mm
-    tol = 1e-9 * max(1.0, height)
+    tol = PLAN_HEIGHT_REL * max(1.0, height)
     if first > height + tol:
         return LayerPlan(layers=((0.0, float(height)),), kind="adaptive")
-    j_min = max(1, int(math.ceil(printer.min_layer_height_mm / step - 1e-9)))
-    j_max = max(j_min, int(math.floor(printer.max_layer_height_mm / step + 1e-9)))
+    j_min = max(1, int(math.ceil(printer.min_layer_height_mm / step - Z_STEP_REL)))
+    j_max = max(j_min, int(math.floor(printer.max_layer_height_mm / step + Z_STEP_REL)))
     n_grid = int(math.floor((height - first + tol) / step))
     if n_grid < j_min:
         return LayerPlan(layers=((0.0, float(first)),), kind="adaptive")
     # sections at every grid height, a hair inside the layer so that a flat
     # top or bottom facet on a boundary does not count as its own section
     grid = first + step * np.arange(n_grid + 1)
-    delta = min(1e-3, step * 0.01)
+    delta = min(SECTION_OFFSET_MM, step * 0.01)
     topology = mesh_edges(placed.mesh.faces)
     below = _sections(placed, np.clip(grid - delta, delta, None), slicer_settings,
                       topology).regions
@@ -616,9 +618,9 @@ def winding_section(loops: list[np.ndarray], chains: list[np.ndarray], min_area_
     inside = winding_number(segments, shapely.get_coordinates(
         shapely.point_on_surface(cells))) > 0.5
     # the cells tile the plane: their union is a coverage union (no overlay)
-    region = _as_multipolygon(shapely.make_valid(shapely.coverage_union_all(cells[inside]))) \
+    region = as_multipolygon(shapely.make_valid(shapely.coverage_union_all(cells[inside])), None) \
         if inside.any() else _EMPTY
-    smallest = max(min_area_mm2, 1e-12)
+    smallest = max(min_area_mm2, ZERO_AREA_MM2)
     parts = []
     for g in region.geoms:
         if g.area < smallest:
@@ -722,7 +724,7 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
     rings = shapely.linearrings(xy, indices=np.repeat(np.arange(len(lens)), lens))
     simple = shapely.polygons(rings)
     area = shapely.area(simple)
-    good = area >= max(min_area_mm2, 1e-12)
+    good = area >= max(min_area_mm2, ZERO_AREA_MM2)
     np.add.at(dropped_tiny, plane[~good], 1)
     ids = np.flatnonzero(good)
     if len(ids) == 0:
@@ -776,76 +778,10 @@ def _build_regions(loops: _Loops, n_planes: int, min_area_mm2: float
     # of its valid parts
     bad = np.flatnonzero(~shapely.is_valid(out))
     for b in bad:
-        out[b] = _as_multipolygon(shapely.union_all(
-            _polygon_parts(shapely.make_valid(shapely.get_parts(out[b])))))
+        out[b] = as_multipolygon(shapely.union_all(
+            polygon_parts(shapely.make_valid(shapely.get_parts(out[b])))), None)
         repaired[b] = 1
     return out, dropped_tiny, repaired
-
-
-def snap_regions(regions: np.ndarray, grid_mm: float) -> np.ndarray:
-    """Valid regions ``(n,) object`` (MultiPolygons) snapped to a ``grid_mm``
-    precision grid: vertices rounded to the grid, edges noded on it (GEOS
-    snap-rounding, so the result is valid in fixed precision), shells CCW,
-    holes CW, each a MultiPolygon again (an empty one where a sliver collapsed).
-
-    The grid stays attached to the geometries, so later operations on them
-    (the walls' offsets, the infill's differences) run in the same fixed
-    precision, where GEOS overlays cannot fail with a non-noded intersection.
-    """
-    regions = np.asarray(regions, dtype=object)
-    if len(regions) == 0:
-        return regions
-    invalid = ~shapely.is_valid(regions)
-    if invalid.any():       # set_precision needs valid input
-        regions = regions.copy()
-        regions[invalid] = shapely.make_valid(regions[invalid], method="structure")
-    # rounding each vertex is enough where the rounded region is still valid (almost
-    # every layer: 10x cheaper than a snap-rounding overlay); the rest are snap-rounded
-    rounded = shapely.set_precision(regions, grid_mm, mode="pointwise")
-    try:
-        snapped = shapely.remove_repeated_points(rounded)
-    except shapely.errors.GEOSException:
-        # a sliver ring whose points round onto two grid points cannot lose its
-        # repeats (a ring needs 3): such a region is snap-rounded below
-        snapped = np.array([_without_repeats(g) for g in rounded], dtype=object)
-    broken = np.flatnonzero(shapely.is_missing(snapped) | ~shapely.is_valid(snapped))
-    if len(broken):
-        snapped[broken] = shapely.set_precision(regions[broken], grid_mm)
-    snapped = shapely.orient_polygons(snapped)
-    other = np.flatnonzero(shapely.get_type_id(snapped) != 6)   # 6: MultiPolygon
-    for i in other:
-        snapped[i] = shapely.set_precision(_as_multipolygon(snapped[i]), grid_mm)
-    return snapped
-
-
-def _without_repeats(geom):
-    """``remove_repeated_points`` of one geometry, or None where a ring would be
-    left with fewer than 3 points."""
-    try:
-        return shapely.remove_repeated_points(geom)
-    except shapely.errors.GEOSException:
-        return None
-
-
-def _polygon_parts(geoms) -> np.ndarray:
-    """The non-empty polygons in ``geoms`` (a geometry or an array of them), at any
-    depth: ``make_valid`` of a polygon with crossing rings can give a
-    GeometryCollection holding a MultiPolygon (and the lines it collapsed to), so
-    one ``get_parts`` is not enough -- taking only its direct Polygon members lost
-    a low-resolution bunny's whole 3,050 mm^2 section on one layer."""
-    parts = shapely.get_parts(geoms)
-    while True:
-        kind = shapely.get_type_id(parts)
-        nested = (kind == 6) | (kind == 7)      # MultiPolygon, GeometryCollection
-        if not nested.any():
-            break
-        parts = np.concatenate([parts[~nested], shapely.get_parts(parts[nested])])
-    return parts[(shapely.get_type_id(parts) == 3) & ~shapely.is_empty(parts)]
-
-
-def _as_multipolygon(geom) -> shapely.MultiPolygon:
-    parts = list(_polygon_parts(geom))
-    return shapely.MultiPolygon(parts) if parts else _EMPTY
 
 
 def slice_mesh(placed: PlacedMesh, plan: LayerPlan,
@@ -976,7 +912,7 @@ def measure_samples(placed: PlacedMesh, sliced: SlicedModel, samples: int
         regions.extend([layer.region] * (2 * per_half))
     top = sliced.layers[-1].z_top_mm if sliced.layers else 0.0
     gap = placed.height_mm - top
-    if gap > 1e-9:
+    if gap > ZERO_LENGTH_MM:
         frac = (np.arange(2 * per_half) + 0.5) / (2 * per_half)
         heights.append(top + frac * gap)
         weights.append(np.full(2 * per_half, gap / (2 * per_half)))

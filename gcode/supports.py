@@ -36,8 +36,10 @@ from shapely.geometry import MultiPolygon, Polygon
 from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
+from gcode.geometry import EMPTY as _EMPTY
+from gcode.geometry import as_multipolygon, geos_reason, simplified, simplify_valid, snap_regions
 from gcode.settings import SupportSettings
-from gcode.slicer import snap_regions
+from gcode.tolerances import ON_BED_Z_MM, SLIVER_AREA_MM2, SUPPORT_GAP_MM
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
 
 _QUAD_SEGS = 2           # arc segments per quarter circle: support outlines need no finer
@@ -48,28 +50,7 @@ _COARSE_MM = 0.05        # and to this where they only shape the support (its ou
                          # its clearance): lines 2.5 mm apart need no finer
 _MITRE_LIMIT = 1.5       # closings keep square corners (a slot's open end stays straight);
                          # sharper corners are bevelled, so no spike reaches out
-_SLIVER_MM2 = 1e-3       # overhang pieces smaller than this are noise of the offsets
 _MIN_BRIDGE_MM2 = 0.5    # bridge pieces smaller than this print as ordinary skin
-_EMPTY = MultiPolygon()
-
-
-def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float = 0.0) -> MultiPolygon:
-    """The polygons of any geometry with area above ``min_area_mm2``, as one MultiPolygon."""
-    if geom is None or geom.is_empty:
-        return _EMPTY
-    keep = [p for p in _polygons_in(geom) if p.area > max(min_area_mm2, 0.0) and not p.is_empty]
-    return MultiPolygon(keep) if keep else _EMPTY
-
-
-def _polygons_in(geom: BaseGeometry) -> list[Polygon]:
-    """The polygons of a geometry, collections unpacked to any depth."""
-    out = []
-    for part in shapely.get_parts(geom):
-        if isinstance(part, Polygon):
-            out.append(part)
-        elif hasattr(part, "geoms"):
-            out.extend(_polygons_in(part))
-    return out
 
 
 def _offset(region: BaseGeometry, distance_mm: float) -> BaseGeometry:
@@ -118,7 +99,7 @@ def layer_overhang(region: BaseGeometry, below: BaseGeometry, height_mm: float,
     shapely.prepare(grown)
     if shapely.contains(grown, region):
         return _EMPTY, ()
-    over = as_multipolygon(region.difference(grown), _SLIVER_MM2)
+    over = as_multipolygon(region.difference(grown), SLIVER_AREA_MM2)
     if over.is_empty:
         return _EMPTY, ()
     r = settings.max_bridge_mm / 2.0
@@ -137,7 +118,7 @@ def layer_overhang(region: BaseGeometry, below: BaseGeometry, height_mm: float,
     if settings.enabled != "auto":
         return over, bridges
     closed_grown = _offset(dilated, -(r - reach)) if r > reach else _offset(closed, reach)
-    return as_multipolygon(over.difference(closed_grown), _SLIVER_MM2), bridges
+    return as_multipolygon(over.difference(closed_grown), SLIVER_AREA_MM2), bridges
 
 
 def support_top_layers(z_bottom_mm: np.ndarray, z_top_mm: np.ndarray,
@@ -149,10 +130,10 @@ def support_top_layers(z_bottom_mm: np.ndarray, z_top_mm: np.ndarray,
     z_bottom_mm, z_top_mm : (n,) float, contiguous layers.
     """
     z_bottom = np.asarray(z_bottom_mm, dtype=np.float64)
-    limit = z_bottom - z_distance_mm + 1e-6
+    limit = z_bottom - z_distance_mm + SUPPORT_GAP_MM
     top = np.searchsorted(np.asarray(z_top_mm, dtype=np.float64), limit, side="right") - 1
     # no room for the gap above the bed: the support is the first layer, right under it
-    return np.where((top < 0) & (z_bottom > 1e-9), 0, top)
+    return np.where((top < 0) & (z_bottom > ON_BED_Z_MM), 0, top)
 
 
 def _clip_near(region: BaseGeometry, around, margin_mm: float) -> BaseGeometry:
@@ -184,7 +165,7 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
     try:
         return _plan_supports(sliced, settings, name, workers, None)
     except GEOSException as exc:
-        reason = str(exc).split(" between ")[0].split(" at ")[0][:120]
+        reason = geos_reason(exc)
     for grid_mm in _REPAIR_GRIDS_MM:
         try:
             plan = _plan_supports(sliced, settings, name, workers, grid_mm)
@@ -206,36 +187,6 @@ def plan_supports(sliced: SlicedModel, settings: SupportSettings,
                   "bridges",))
 
 
-def simplify_valid(geoms, tolerance_mm: float):
-    """Geometries (one, or an array of them) simplified to ``tolerance_mm`` (also the
-    toolpaths' simplifier):
-    Douglas-Peucker (several times faster than GEOS's topology-preserving
-    simplifier) where its result is valid with as many polygons and holes, else
-    the topology-preserving one, and where that is invalid too (a hole outside its
-    shell) the geometry as it is."""
-    arr = np.asarray(geoms, dtype=object)
-    flat = arr.reshape(-1)
-    quick = shapely.simplify(flat, tolerance_mm, preserve_topology=False)
-    ok = shapely.is_valid(quick) & (shapely.get_num_geometries(quick)
-                                    == shapely.get_num_geometries(flat))
-    if ok.any():
-        holes = [np.bincount(index, shapely.get_num_interior_rings(parts), minlength=len(flat))
-                 for parts, index in (shapely.get_parts(g, return_index=True)
-                                      for g in (quick, flat))]
-        ok &= holes[0] == holes[1]
-    out = quick
-    if not ok.all():
-        slow = np.flatnonzero(~ok)
-        kept = shapely.simplify(flat[slow], tolerance_mm, preserve_topology=True)
-        out[slow] = np.where(shapely.is_valid(kept), kept, flat[slow])
-    return out.reshape(arr.shape) if arr.ndim else out[0]
-
-
-def _simplified(region: BaseGeometry) -> BaseGeometry:
-    """``region`` simplified to ``_SIMPLIFY_MM`` (:func:`simplify_valid`)."""
-    return simplify_valid(region, _SIMPLIFY_MM)
-
-
 def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, workers: int,
                    grid_mm: float | None) -> SupportPlan:
     """:func:`plan_supports` on the layers as sliced (``grid_mm`` None) or snapped."""
@@ -246,7 +197,8 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
     regions = [layer.region for layer in layers]
     if grid_mm is not None:
         regions = list(snap_regions(np.array(regions, dtype=object), grid_mm))
-    regions = thread_map(lambda region: _simplified(region) if not region.is_empty else _EMPTY,
+    regions = thread_map(lambda region: simplified(region, _SIMPLIFY_MM) if not region.is_empty
+                         else _EMPTY,
                          regions, workers)
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
@@ -254,7 +206,7 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
 
     def one_layer(i: int):
         """(need, bridges, grown need or None) of layer i."""
-        if i == 0 or z_bottom[i] <= 1e-9:
+        if i == 0 or z_bottom[i] <= ON_BED_Z_MM:
             return _EMPTY, (), None
         need, found = layer_overhang(regions[i], regions[i - 1], z_top[i] - z_bottom[i],
                                      settings)
@@ -416,7 +368,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
-        pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, _SLIVER_MM2)]
+        pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, SLIVER_AREA_MM2)]
         if len(pieces) == 0:
             return _EMPTY, _EMPTY
         area = MultiPolygon(list(pieces))
@@ -429,8 +381,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         if not recent:
             return area, _EMPTY
         under = shapely.union_all(recent)
-        face = as_multipolygon(area.intersection(under), _SLIVER_MM2)
-        body = as_multipolygon(area.difference(face), _SLIVER_MM2) if not face.is_empty \
+        face = as_multipolygon(area.intersection(under), SLIVER_AREA_MM2)
+        body = as_multipolygon(area.difference(face), SLIVER_AREA_MM2) if not face.is_empty \
             else area
         return body, face
 

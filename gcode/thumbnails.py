@@ -49,6 +49,7 @@ from matplotlib.figure import Figure
 
 from gcode.thumbnail_format import (BASE64_LINE_CHARS, Thumbnail, ThumbnailFormatError,
                                     png_size, read_thumbnails, thumbnail_block)
+from gcode.tolerances import ZERO_LENGTH_MM
 from gcode.types import PlacedMesh
 
 __all__ = ["BASE64_LINE_CHARS", "Thumbnail", "ThumbnailFormatError", "png_size",
@@ -238,7 +239,7 @@ def render_pngs(placed: PlacedMesh, sizes: tuple[tuple[int, int], ...], view: Vi
     right, up, _, _ = view_axes(view)
     v = np.asarray(placed.vertices, dtype=np.float64)
     sx, sy = v @ right, v @ up
-    span = np.array([max(float(np.ptp(sx)), 1e-9), max(float(np.ptp(sy)), 1e-9)])
+    span = np.array([max(float(np.ptp(sx)), ZERO_LENGTH_MM), max(float(np.ptp(sy)), ZERO_LENGTH_MM)])
     centre = np.array([(sx.min() + sx.max()) / 2.0, (sy.min() + sy.max()) / 2.0])
 
     def pixels_per_mm(width_px: int, height_px: int) -> float:

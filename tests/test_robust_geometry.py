@@ -301,12 +301,13 @@ def test_simplifying_a_layer_never_leaves_it_invalid():
     # the bunny's layer 50 in direction (0.605277, -0.401906, 0.687104) at 0.4 mm: GEOS's
     # topology-preserving simplifier leaves one of its holes outside its shell; before,
     # that invalid region went on to the toolpaths and failed the travel area's union
-    from gcode.toolpaths import _floating, _simplified
+    from gcode.geometry import simplified
+    from gcode.toolpaths import _floating
 
     region = _floating(shapely.from_wkb((DATA / "bunny-layer50-region.wkb.hex").read_text()))
     assert region.is_valid
     tolerance_mm = ToolpathSettings().resolution_mm
-    out = _simplified(region, tolerance_mm)
+    out = simplified(region, tolerance_mm)
     assert out.is_valid
     assert abs(out.area - region.area) <= region.length * tolerance_mm
     assert shapely.get_num_interior_rings(shapely.get_parts(out)).sum() == \

@@ -369,6 +369,7 @@ def test_a_geos_failure_in_floating_precision_is_done_again_on_the_slicers_grid(
     # the per-layer work runs in floating precision on the slicer's on-grid coordinates;
     # where GEOS fails there, the step is done again with the geometry on the grid
     import gcode.toolpaths as tp
+    import gcode.toolpaths.walls as walls
     from shapely.errors import GEOSException
     grid = 1e-6
     region = shapely.set_precision(MultiPolygon([box(90, 90, 130, 120)]), grid)
@@ -387,7 +388,7 @@ def test_a_geos_failure_in_floating_precision_is_done_again_on_the_slicers_grid(
                 raise GEOSException("TopologyException: found non-noded intersection")
             return real(layer, *args)
         return work
-    monkeypatch.setattr(tp, "_walls_of", fails_when_floating(tp._walls_of))
+    monkeypatch.setattr(walls, "_walls_of", fails_when_floating(walls._walls_of))
     again = tp._walls_and_inside(layers[4], settings)
     assert seen == [0.0, grid]
     assert shapely.get_precision(again[0].inside) == grid
