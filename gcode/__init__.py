@@ -1,7 +1,9 @@
 """slicerd's pipeline: mesh intake -> objective -> optimizer -> slicer -> toolpaths -> writer.
 
-One module per stage, small frozen records (:mod:`gcode.types`) passed forward, no stage
-reaching back. Imports only itself: never :mod:`daemon` (the run loop, link or CLI).
+One module per stage (a package where it has grown: :mod:`gcode.toolpaths`), small frozen
+records (:mod:`gcode.types`) passed forward, no stage reaching back; the geometry the stages
+share is :mod:`gcode.geometry` (it imports no stage), every tolerance :mod:`gcode.tolerances`.
+Imports only itself: never :mod:`daemon` (the run loop, link or CLI).
 """
 
 from pathlib import Path

@@ -75,7 +75,7 @@ from gcode.errors import InputError
 from gcode.geometry import polygons_of, snapped
 from gcode.settings import PrinterSettings, ToolpathSettings
 from gcode.tolerances import BUILD_VOLUME_MM
-from gcode.toolpaths.adhesion import _adhesion, choose_adhesion
+from gcode.toolpaths.adhesion import _adhesion_around, choose_adhesion
 from gcode.toolpaths.hatching import hatch, hatch_reference
 from gcode.toolpaths.infill import _layer_islands
 from gcode.toolpaths.joining import join_adjacent, join_ordered, lanes_of, merge_stubs, zigzag
@@ -83,16 +83,16 @@ from gcode.toolpaths.layer import (_floating, _LayerGeometry, _layer_geometry, f
                                    flow_width_mm, line_area_mm2)
 from gcode.toolpaths.ordering import _order_islands, order_polylines
 from gcode.toolpaths.polylines import drop_short_segments
-from gcode.toolpaths.repairs import _LayerRepairs, _union_repaired
+from gcode.toolpaths.repairs import _LayerRepairs, _repaired_alone, _union_repaired
 from gcode.toolpaths.skins import _narrow_strips
 from gcode.toolpaths.support_lines import _support_lines, _support_paths
 from gcode.toolpaths.travel import _retract_flags
 from gcode.toolpaths.walls import _centre_line, _walls_and_inside
 from gcode.types import ExtrusionPath, LayerToolpaths, SlicedModel, SupportPlan, Toolpaths
 
-# what ``from gcode.toolpaths import ...`` gives the rest of slicerd (the tests also take
-# a few underscored names of the modules through it: those imported above and
-# _centre_line, _floating, _narrow_strips, _retract_flags, _union_repaired)
+# the stage's public names (``from gcode.toolpaths import ...``); the tests also import a few
+# of its modules' own names from here, three of them (_centre_line, _floating,
+# _narrow_strips) imported above for that alone
 __all__ = ["choose_adhesion", "drop_short_segments", "flow_spacing_mm", "flow_width_mm",
            "generate_toolpaths", "hatch", "hatch_reference", "join_adjacent", "join_ordered",
            "lanes_of", "line_area_mm2", "merge_stubs", "order_polylines", "polygons_of",
@@ -120,97 +120,41 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
 
     name = name or sliced.placed.mesh.name
     workers = worker_count(settings.workers)
-    layers = _layer_geometry(sliced.layers, settings, printer)
-    if supports is not None and len(supports.layers) != len(layers):
-        raise ValueError(f"support plan has {len(supports.layers)} layers, the model {len(layers)}")
-    if not layers:
-        raise InputError(f"{name}: nothing to print: the slicer produced no layers")
-    warnings: list[str] = []
-    empty = next((i for i, g in enumerate(layers) if not g.region.is_empty), len(layers))
-    if empty == len(layers):
-        raise InputError(f"{name}: nothing to print: every layer's region is empty")
-    if empty > 0:
-        warnings.append(f"{name}: the lowest {empty} layers are empty: the part starts "
-                        f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
+    layers, warnings = _checked_layers(sliced, settings, printer, supports, name)
     adhesion, adhesion_reason, contact, adhesion_warnings = choose_adhesion(sliced, settings, name)
     warnings.extend(adhesion_warnings)
     min_width = printer.nozzle_diameter_mm / 2.0    # no line is narrower
     repairs = _LayerRepairs(settings.repair_grid_mm)
-
-    def repaired(i: int, work):
-        """``repairs.run`` on layer i alone, wherever it runs: (result, the layer as
-        repaired or None, the repair's notes), for this process to adopt."""
-        local = _LayerRepairs(settings.repair_grid_mm)
-        one = [layers[i]]
-        result = local.run(one, 0, work)
-        return result, (one[0] if local.notes else None), local.notes
 
     def adopt(i: int, fixed, notes) -> None:
         if fixed is not None:
             layers[i] = fixed
         repairs.notes.extend(notes)
 
-    # each layer's cost, for chunks of about equal cost: its outline's vertices, and
-    # its support's (islands of support are many and small; the bunny's lowest layers
-    # are the dearest for both)
-    outline = shapely.get_num_coordinates(np.array([g.region for g in layers], dtype=object))
-    weights = outline.astype(np.float64)
-    if supports is not None:
-        weights += shapely.get_num_coordinates(np.array(
-            [x for sl in supports.layers for x in (sl.body, sl.interface)], dtype=object)
-        ).reshape(-1, 2).sum(axis=1)
+    outline, weights = _layer_costs(layers, supports)
 
     # pass 1: walls and inside of every layer
     inner = []
     for i, (walls, fixed, notes) in enumerate(layer_map(
-            lambda i: repaired(i, lambda g, grid: _walls_and_inside(g, settings, min_width)),
+            lambda i: _repaired_alone(layers, i, settings.repair_grid_mm,
+                                      lambda g, grid: _walls_and_inside(g, settings, min_width)),
             len(layers), workers, outline)):
         adopt(i, fixed, notes)
         inner.append(walls)
     solid = repairs.solid_regions(layers, inner, settings, workers, outline)
 
     # pass 2: each layer's islands and support area on the workers, ordered here
-    def layer_parts(i: int):
-        support = supports.layers[i] if supports is not None else None
-        bridges = support.bridges if support is not None else ()
-
-        def islands_of(g: _LayerGeometry, grid: float | None):
-            if grid is None:
-                return _layer_islands(g, inner[i], solid[i], settings, bridges, supports,
-                                      min_width)
-            return _layer_islands(g, _walls_and_inside(g, settings, min_width),
-                                  snapped(solid[i], grid), settings, tuple(dataclasses.replace(
-                                      b, region=snapped(b.region, grid)) for b in bridges),
-                                  supports, min_width)
-        (islands, lost), fixed, notes = repaired(i, islands_of)
-        layer = fixed if fixed is not None else layers[i]
-        notes = list(notes)
-        before = len(notes)
-        support_area = (_union_repaired(support.body, support.interface, layer,
-                                        "support body and interface", settings, notes)
-                        if support is not None else MultiPolygon())
-        # a union (or disjoint valid parts put together) is valid; the first part alone
-        # after a failed repair may not be
-        within = layer.region if support_area.is_empty else _union_repaired(
-            layer.region, support_area, layer, "part and support (travel area)", settings, notes,
-            b_valid=len(notes) == before)
-        lines = (_support_lines(layers[i], support, supports, settings)
-                 if support is not None and not support_area.is_empty else None)
-        return islands, lost, fixed, notes, support_area, within, lines
-
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
     for i, (islands, lost, fixed, notes, support_area, within, support_lines) in enumerate(
-            layer_map(layer_parts, len(layers), workers, weights)):
+            layer_map(lambda i: _layer_parts(i, layers, inner, solid, settings, supports,
+                                             min_width), len(layers), workers, weights)):
         layer = layers[i]
         paths: list[ExtrusionPath] = []
         if i == 0 and adhesion != "none":
-            base = next((g for g in layers if not g.region.is_empty), layer)
-            # a skirt goes round the support too; a brim holds the part itself
-            outline = base.region if support_area.is_empty or adhesion == "brim" else \
-                shapely.union(base.region, support_area.convex_hull)
-            paths.extend(_adhesion(layer, outline, adhesion, settings, printer, warnings))
+            paths.extend(_adhesion_around(layers, layer, support_area, adhesion, settings,
+                                          printer, warnings))
             if paths:
                 position = tuple(paths[-1].points[-1])
         if support_lines is not None:
@@ -235,6 +179,74 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
     _check_bed(out, printer, name)
     return Toolpaths(layers=tuple(out), warnings=tuple(warnings), adhesion=adhesion,
                      adhesion_reason=adhesion_reason, contact_mm2=contact)
+
+
+def _checked_layers(sliced: SlicedModel, settings: ToolpathSettings, printer: PrinterSettings,
+                    supports: SupportPlan | None,
+                    name: str) -> tuple[list[_LayerGeometry], list[str]]:
+    """The layers as the stage sees them (:func:`_layer_geometry`), refused when there is
+    nothing to print, and the warning for empty lowest layers."""
+    layers = _layer_geometry(sliced.layers, settings, printer)
+    if supports is not None and len(supports.layers) != len(layers):
+        raise ValueError(f"support plan has {len(supports.layers)} layers, the model {len(layers)}")
+    if not layers:
+        raise InputError(f"{name}: nothing to print: the slicer produced no layers")
+    warnings: list[str] = []
+    empty = next((i for i, g in enumerate(layers) if not g.region.is_empty), len(layers))
+    if empty == len(layers):
+        raise InputError(f"{name}: nothing to print: every layer's region is empty")
+    if empty > 0:
+        warnings.append(f"{name}: the lowest {empty} layers are empty: the part starts "
+                        f"{layers[empty].z_bottom_mm:.2f} mm above the bed, unsupported")
+    return layers, warnings
+
+
+def _layer_costs(layers: list[_LayerGeometry],
+                 supports: SupportPlan | None) -> tuple[np.ndarray, np.ndarray]:
+    """Each layer's cost, for chunks of about equal cost (:func:`gcode.parallel.layer_map`):
+    its outline's vertices (pass 1), and those plus its support's (pass 2: islands of
+    support are many and small; the bunny's lowest layers are the dearest for both)."""
+    outline = shapely.get_num_coordinates(np.array([g.region for g in layers], dtype=object))
+    weights = outline.astype(np.float64)
+    if supports is not None:
+        weights += shapely.get_num_coordinates(np.array(
+            [x for sl in supports.layers for x in (sl.body, sl.interface)], dtype=object)
+        ).reshape(-1, 2).sum(axis=1)
+    return outline, weights
+
+
+def _layer_parts(i: int, layers: list[_LayerGeometry], inner: list, solid: list,
+                 settings: ToolpathSettings, supports: SupportPlan | None, min_width: float):
+    """Layer i's work that needs no nozzle position (on a worker): (islands, area too thin
+    for walls, the layer as repaired or None, the repairs' notes, its support area, the area
+    its travels may cross, its support lines or None)."""
+    support = supports.layers[i] if supports is not None else None
+    bridges = support.bridges if support is not None else ()
+
+    def islands_of(g: _LayerGeometry, grid: float | None):
+        if grid is None:
+            return _layer_islands(g, inner[i], solid[i], settings, bridges, supports,
+                                  min_width)
+        return _layer_islands(g, _walls_and_inside(g, settings, min_width),
+                              snapped(solid[i], grid), settings, tuple(dataclasses.replace(
+                                  b, region=snapped(b.region, grid)) for b in bridges),
+                              supports, min_width)
+    (islands, lost), fixed, notes = _repaired_alone(layers, i, settings.repair_grid_mm,
+                                                    islands_of)
+    layer = fixed if fixed is not None else layers[i]
+    notes = list(notes)
+    before = len(notes)
+    support_area = (_union_repaired(support.body, support.interface, layer,
+                                    "support body and interface", settings, notes)
+                    if support is not None else MultiPolygon())
+    # a union (or disjoint valid parts put together) is valid; the first part alone
+    # after a failed repair may not be
+    within = layer.region if support_area.is_empty else _union_repaired(
+        layer.region, support_area, layer, "part and support (travel area)", settings, notes,
+        b_valid=len(notes) == before)
+    lines = (_support_lines(layers[i], support, supports, settings)
+             if support is not None and not support_area.is_empty else None)
+    return islands, lost, fixed, notes, support_area, within, lines
 
 
 def _check_bed(layers: list[LayerToolpaths], printer: PrinterSettings, name: str) -> None:

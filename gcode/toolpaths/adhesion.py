@@ -82,3 +82,14 @@ def _adhesion(layer: _LayerGeometry, region: BaseGeometry, kind: str, settings: 
     if dropped:
         warnings.append(f"{dropped} {kind} loop(s) would leave the bed and were left out")
     return out
+
+
+def _adhesion_around(layers: list[_LayerGeometry], layer: _LayerGeometry,
+                     support_area: BaseGeometry, kind: str, settings: ToolpathSettings,
+                     printer: PrinterSettings, warnings: list[str]) -> list[ExtrusionPath]:
+    """The first layer's skirt or brim (:func:`_adhesion`) around the lowest non-empty
+    layer's region: a skirt goes round the support too; a brim holds the part itself."""
+    base = next((g for g in layers if not g.region.is_empty), layer)
+    outline = base.region if support_area.is_empty or kind == "brim" else \
+        shapely.union(base.region, support_area.convex_hull)
+    return _adhesion(layer, outline, kind, settings, printer, warnings)

@@ -108,3 +108,13 @@ class _LayerRepairs:
             self.notes.append(f"top/bottom skins: geometry error ({reason}) that the repair "
                               f"grid does not fix; every layer's infill is solid")
             return [None] * len(layers)
+
+
+def _repaired_alone(layers: list[_LayerGeometry], i: int, grid_mm: float, work):
+    """:meth:`_LayerRepairs.run` on layer i alone, wherever it runs (a worker or this
+    process): (result, the layer as repaired or None, the repair's notes), for the
+    caller to adopt."""
+    local = _LayerRepairs(grid_mm)
+    one = [layers[i]]
+    result = local.run(one, 0, work)
+    return result, (one[0] if local.notes else None), local.notes
