@@ -56,11 +56,13 @@ def _move_parameters(program: MoveProgram, limits: GcodeSettings):
             (np.abs(unit[:, 2]), limits.max_feedrate_z_mm_s)]
     for comp, vmax in caps:
         with np.errstate(divide="ignore"):
-            feed = np.minimum(feed, np.where(comp > ZERO_NORM, vmax / np.maximum(comp, ZERO_NORM), np.inf))
+            feed = np.minimum(feed, np.where(comp > ZERO_NORM, vmax / np.maximum(comp, ZERO_NORM),
+                                             np.inf))
     with np.errstate(divide="ignore", invalid="ignore"):
         e_ratio = np.where(e_only, 1.0, np.abs(e) / np.where(e_only, 1.0, length_xyz))
         feed = np.minimum(feed, np.where(e_ratio > ZERO_RATIO,
-                                         limits.max_feedrate_e_mm_s / np.maximum(e_ratio, ZERO_RATIO),
+                                         limits.max_feedrate_e_mm_s
+                                         / np.maximum(e_ratio, ZERO_RATIO),
                                          np.inf))
     kind = np.asarray(program.kind)
     accel = np.where(e_only, limits.retract_acceleration_mm_s2,
@@ -82,7 +84,8 @@ def _junction_caps_sq(unit: np.ndarray, feed: np.ndarray, accel: np.ndarray,
     sin_half = np.sqrt(np.maximum(0.0, 0.5 * (1.0 - cos_theta)))
     a = np.minimum(accel[:-1], accel[1:])
     with np.errstate(divide="ignore", invalid="ignore"):
-        vj2 = np.where(sin_half < 1.0 - STRAIGHT_ON, a * deviation_mm * sin_half / (1.0 - sin_half), np.inf)
+        vj2 = np.where(sin_half < 1.0 - STRAIGHT_ON,
+                       a * deviation_mm * sin_half / (1.0 - sin_half), np.inf)
     vj2 = np.minimum(vj2, np.minimum(feed[:-1], feed[1:]) ** 2)
     stop = e_only[:-1] | e_only[1:] | (length[:-1] <= 0) | (length[1:] <= 0)
     caps[:-1] = np.where(stop, 0.0, vj2)

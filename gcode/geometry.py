@@ -6,9 +6,10 @@ what each needs of such a region beyond shapely's own operations is written once
 * **polygon extraction**: :func:`polygon_parts` (the non-empty polygons in any geometry or
   array of geometries, collections unpacked to any depth, in order), :func:`polygons_of`,
   :func:`as_multipolygon`, :func:`polygonal`;
-* **validity repair**: :func:`geos_reason` (a GEOS error for a note), :func:`snap_regions` (the slicer's regions on its precision grid,
-  vectorised: rounding where that stays valid, else snap-rounding) and :func:`snapped` (one
-  geometry made valid and snap-rounded, for the retry after a GEOS failure);
+* **validity repair**: :func:`snap_regions` (the slicer's regions on its precision grid,
+  vectorised: rounding where that stays valid, else snap-rounding), :func:`snapped` (one
+  geometry made valid and snap-rounded, for the retry after a GEOS failure) and
+  :func:`geos_reason` (a GEOS error as a repair's note says it);
 * **simplification**: :func:`simplify_valid` (Douglas-Peucker where it keeps the geometry
   valid, else the topology-preserving simplifier), :func:`simplified` (the same after
   dropping specks), :func:`resolved` (an offset to the toolpaths' resolution),

@@ -39,8 +39,9 @@ from gcode.objective import (ObjectiveModel, angles_from_directions, best_layer_
                              build_model, directions_from_angles, terms_layer_height,
                              terms_objective)
 from gcode.settings import ObjectiveSettings, OptimizerSettings, PrinterSettings
-from gcode.tolerances import (EQUAL_AREA_REL, FACE_ON_BED_MM, FACE_SNAP_RAD, FLAT_FACE_DEG,
-                              MAX_Z_CANDIDATE_MM, ON_BED_HEIGHT_REL, ZERO_LENGTH_MM, ZERO_NORM)
+from gcode.tolerances import (EQUAL_AREA_REL, FACE_ON_BED_MM, FACE_SNAP_RAD,
+                              FINALIST_END_STEP_RAD, FLAT_FACE_DEG, MAX_Z_CANDIDATE_MM,
+                              ON_BED_HEIGHT_REL, POLISH_END_STEP_RAD, ZERO_LENGTH_MM, ZERO_NORM)
 from gcode.types import Mesh, Orientation
 
 DIMENSIONS = 3  # theta1, theta2, h
@@ -51,9 +52,7 @@ _SCREEN_DIRECTIONS = 2000  # coarse screen of the sphere that seeds the populati
 _FINALISTS = 5           # basins polished coarsely on the exact objective
 _NORMAL_BUCKETS = 1 << 16  # hash buckets of rounded normals (dominant_normals)
 _POLISH_RADIUS = math.radians(4.0)   # how far the polish goes before re-splitting the facets
-_POLISH_END_STEP_RAD = 1e-5          # the polish stops when its step is below this
-_FINALIST_END_STEP_RAD = 1e-3        # ... the coarse polish of each finalist, below this
-_WINNER_START_STEP_RAD = 2e-3        # the winner's fine polish starts with this step
+_WINNER_START_STEP_RAD = 0.002      # the winner's fine polish starts with this step
 
 
 @dataclass(frozen=True, eq=False)
@@ -342,7 +341,7 @@ def exact_at_best_h(problem: Problem, directions: np.ndarray) -> tuple[np.ndarra
 
 
 def polish(problem: Problem, direction: np.ndarray, start_step_rad: float = math.radians(1.0),
-           end_step_rad: float = _POLISH_END_STEP_RAD) -> tuple[np.ndarray, float, float, int]:
+           end_step_rad: float = POLISH_END_STEP_RAD) -> tuple[np.ndarray, float, float, int]:
     """Pattern search on the sphere around ``direction`` with h = h*(P), on the
     exact objective (see :func:`gcode.kernels.polish`).
 
@@ -401,10 +400,12 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
             finalists = []
             for i in order:
                 if math.isfinite(cy[i]):
-                    finalists.append(polish(problem, candidates[i], end_step_rad=_FINALIST_END_STEP_RAD))
+                    finalists.append(polish(problem, candidates[i],
+                                            end_step_rad=FINALIST_END_STEP_RAD))
                     evaluations += finalists[-1][3]
             winner = min(finalists, key=lambda r: r[1])[0]
-            direction, _, layer_height, count = polish(problem, winner, start_step_rad=_WINNER_START_STEP_RAD)
+            direction, _, layer_height, count = polish(problem, winner,
+                                                       start_step_rad=_WINNER_START_STEP_RAD)
             evaluations += count
 
     direction = np.asarray(direction, dtype=np.float64)

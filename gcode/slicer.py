@@ -52,7 +52,7 @@ import numpy as np
 import shapely
 
 from gcode.errors import InputError
-from gcode.geometry import as_multipolygon, polygon_parts, snap_regions
+from gcode.geometry import EMPTY as _EMPTY, as_multipolygon, polygon_parts, snap_regions
 from gcode.mesh import close_holes
 from gcode.settings import PrinterSettings, SlicerSettings
 from gcode.tolerances import (BUILD_VOLUME_MM, PLAN_HEIGHT_REL, SECTION_OFFSET_MM, Z_STEP_REL,
@@ -64,7 +64,6 @@ from gcode.types import LayerPlan, Mesh, PlacedMesh, SliceLayer, SlicedModel, fr
 _UP_EDGE = np.array([-1, 2, 0, 2, 1, 1, 0, -1], dtype=np.int64)
 _DOWN_EDGE = np.array([-1, 0, 1, 1, 2, 0, 2, -1], dtype=np.int64)
 
-_EMPTY = shapely.MultiPolygon()
 _WINDING_NEIGHBOURS = 3     # connectors from each open chain end to its nearest other ends
 
 

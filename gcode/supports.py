@@ -36,8 +36,8 @@ from shapely.geometry import MultiPolygon, Polygon
 from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
-from gcode.geometry import EMPTY as _EMPTY
-from gcode.geometry import as_multipolygon, geos_reason, simplified, simplify_valid, snap_regions
+from gcode.geometry import (EMPTY as _EMPTY, as_multipolygon, geos_reason, simplified,
+                            simplify_valid, snap_regions)
 from gcode.settings import SupportSettings
 from gcode.tolerances import ON_BED_Z_MM, SLIVER_AREA_MM2, SUPPORT_GAP_MM
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
@@ -197,9 +197,8 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
     regions = [layer.region for layer in layers]
     if grid_mm is not None:
         regions = list(snap_regions(np.array(regions, dtype=object), grid_mm))
-    regions = thread_map(lambda region: simplified(region, _SIMPLIFY_MM) if not region.is_empty
-                         else _EMPTY,
-                         regions, workers)
+    regions = thread_map(lambda region: (simplified(region, _SIMPLIFY_MM) if not region.is_empty
+                                         else _EMPTY), regions, workers)
     z_bottom = np.array([layer.z_bottom_mm for layer in layers], dtype=np.float64)
     z_top = np.array([layer.z_top_mm for layer in layers], dtype=np.float64)
     top = support_top_layers(z_bottom, z_top, settings.z_distance_mm)

@@ -239,7 +239,8 @@ def render_pngs(placed: PlacedMesh, sizes: tuple[tuple[int, int], ...], view: Vi
     right, up, _, _ = view_axes(view)
     v = np.asarray(placed.vertices, dtype=np.float64)
     sx, sy = v @ right, v @ up
-    span = np.array([max(float(np.ptp(sx)), ZERO_LENGTH_MM), max(float(np.ptp(sy)), ZERO_LENGTH_MM)])
+    span = np.array([max(float(np.ptp(sx)), ZERO_LENGTH_MM),
+                     max(float(np.ptp(sy)), ZERO_LENGTH_MM)])
     centre = np.array([(sx.min() + sx.max()) / 2.0, (sy.min() + sy.max()) / 2.0])
 
     def pixels_per_mm(width_px: int, height_px: int) -> float:

@@ -74,3 +74,5 @@ ZERO_COST = 1e-12            # a layer's mean work estimate below this is none
 FLAT_FACE_DEG = 1e-3         # the flat-face tolerance is never below this angle
 FACE_SNAP_RAD = 1e-3         # a flat face within this angle of the polished direction is tried
                              # exactly on the bed
+POLISH_END_STEP_RAD = 1e-5   # the optimizer's polish stops when its step is below this angle
+FINALIST_END_STEP_RAD = 1e-3 # ... and its coarse polish of each finalist, below this one

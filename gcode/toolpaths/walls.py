@@ -17,7 +17,8 @@ from shapely.geometry.base import BaseGeometry
 from gcode.geometry import polygons_of, resolved
 from gcode.settings import ToolpathSettings
 from gcode.tolerances import DOT_LENGTH_MM
-from gcode.toolpaths.layer import _LANE_TOL_MM, _QUAD_SEGS, _floating, _grid_of, _LayerGeometry, _on_grid
+from gcode.toolpaths.layer import (_LANE_TOL_MM, _QUAD_SEGS, _floating, _grid_of, _LayerGeometry,
+                                   _on_grid)
 from gcode.toolpaths.polylines import _ring_paths, drop_short_segments
 
 _STRIP_FILL = 0.6       # a thin piece filling less of its bounding rectangle is bent, not a strip
