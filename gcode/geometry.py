@@ -46,6 +46,8 @@ def polygon_parts(geoms) -> np.ndarray:
     taking only its direct Polygon members lost a low-resolution bunny's whole 3,050 mm^2
     section on one layer."""
     parts = shapely.get_parts(geoms)
+    if isinstance(geoms, BaseGeometry) and geoms.geom_type in ("Polygon", "MultiPolygon"):
+        return parts[~shapely.is_empty(parts)]          # nothing nested (the usual case)
     while True:
         kind = shapely.get_type_id(parts)
         nested = (kind == _MULTIPOLYGON) | (kind == _COLLECTION)
@@ -61,10 +63,15 @@ def polygon_parts(geoms) -> np.ndarray:
 
 def polygons_of(geom: BaseGeometry | None, min_area_mm2: float = NOISE_AREA_MM2) -> list[Polygon]:
     """The polygons inside any shapely geometry with more area than ``min_area_mm2``
-    (default: :data:`gcode.tolerances.NOISE_AREA_MM2`, what is smaller is noise)."""
+    (at least 0; default :data:`gcode.tolerances.NOISE_AREA_MM2`: what is smaller is
+    noise). Called for every island and overlay of every layer: a Polygon or a
+    MultiPolygon (nothing nested) is taken apart without :func:`polygon_parts`."""
     if geom is None or geom.is_empty:
         return []
-    parts = polygon_parts(geom)
+    kind = geom.geom_type
+    if kind == "Polygon":
+        return [geom] if geom.area > min_area_mm2 else []
+    parts = shapely.get_parts(geom) if kind == "MultiPolygon" else polygon_parts(geom)
     return parts[shapely.area(parts) > min_area_mm2].tolist()
 
 
@@ -73,10 +80,9 @@ def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float | None = 0.0)
     non-empty one, whatever its area), as one MultiPolygon."""
     if geom is None or geom.is_empty:
         return EMPTY
-    parts = polygon_parts(geom)
-    if min_area_mm2 is not None:
-        parts = parts[shapely.area(parts) > max(min_area_mm2, 0.0)]
-    return MultiPolygon(parts.tolist()) if len(parts) else EMPTY
+    parts = (polygon_parts(geom).tolist() if min_area_mm2 is None
+             else polygons_of(geom, max(min_area_mm2, 0.0)))
+    return MultiPolygon(parts) if parts else EMPTY
 
 
 def polygonal(geom: BaseGeometry) -> BaseGeometry:

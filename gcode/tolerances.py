@@ -33,8 +33,8 @@ MAX_Z_CANDIDATE_MM = 1e-9    # the optimizer's build-volume rule: a direction wh
 ON_BED_Z_MM = 1e-9           # a layer whose bottom is at most this high lies on the bed
 SKIN_THICKNESS_MM = 1e-9     # a skin window this much thinner than min_skin_thickness_mm is
                              # thick enough (sums of layer heights round)
-SUPPORT_GAP_MM = 1e-6        # a layer whose top is this much less than z_distance_mm below a
-                             # layer still leaves the gap under it
+SUPPORT_GAP_MM = 1e-6        # a layer whose top is up to this less than z_distance_mm below a
+                             # layer's bottom still leaves that gap: it tops the support there
 LAYER_HEIGHT_FIT_MM = 1e-9   # a multiple of z_step this much above max_layer_height_mm lies
                              # within the printer's layer heights
 SECTION_OFFSET_MM = 1e-3     # the adaptive plan's sections are taken at most this far inside a
