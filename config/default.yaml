@@ -16,6 +16,8 @@ printer:
   max_layer_height_mm: 0.32   # thickest layer (the optimizer's upper bound on h)
   first_layer_height_mm: 0.2   # the first layer's thickness, whatever h the optimizer chooses
   z_step_mm: 0.04   # layer heights are snapped to multiples of it; 0 disables
+  max_nozzle_temp_c: 275.0   # the hottest nozzle target the printer takes (gcode: temperatures and every temperature command of a dropped or uploaded G-code are held to it)
+  max_bed_temp_c: 120.0   # the hottest bed target, held to like max_nozzle_temp_c
 
 mesh:
   max_facets: 5000000   # models with more facets are refused

@@ -11,7 +11,7 @@ step). ``overrides`` are ``section.key=value`` strings, values parsed as YAML.
 from __future__ import annotations
 
 import dataclasses
-import reprlib
+import re
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -19,27 +19,21 @@ from typing import Any, Iterable
 
 import yaml
 
+from gcode.errors import quote
 from gcode.settings import (GcodeSettings, MeshSettings, ObjectiveSettings, OptimizerSettings,
                             PrinterSettings, SettingsError, SlicerSettings, SupportSettings,
                             ToolpathSettings)
-from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings
+from daemon.link.protocol import clean_command, temperature_problem
+from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings, check_ports
 
 
 class ConfigError(ValueError):
     """A user error in a profile or an override: one line, shown as is."""
 
 
-# A value quoted in an error: short, whatever its size or depth (YAML aliases
-# can make a small file's value exponentially large).
-_QUOTE = reprlib.Repr()
-_QUOTE.maxstring = _QUOTE.maxother = 60
-_QUOTE.maxlist = _QUOTE.maxtuple = _QUOTE.maxdict = _QUOTE.maxset = 6
-_QUOTE.maxlevel = 3
-
-
 def _q(value: Any) -> str:
-    """``repr(value)``, cut short (see ``_QUOTE``)."""
-    return _QUOTE.repr(value)
+    """``repr(value)``, cut short (:func:`gcode.errors.quote`)."""
+    return quote(value)
 
 
 def _key(key: Any) -> str:
@@ -52,18 +46,83 @@ def _key(key: Any) -> str:
 # bad !!int (ValueError), nesting thousands deep (RecursionError).
 _YAML_VALUE_ERRORS = (ValueError, OverflowError, RecursionError)
 
+# How much a profile may hold once its aliases are expanded, and how deep.
+PROFILE_MAX_NODES = 100_000
+PROFILE_MAX_DEPTH = 32
 
-def _yaml_error(path: Any, exc: BaseException) -> ConfigError:
+
+class YamlUnreadable(ValueError):
+    """YAML that :func:`read_yaml` cannot read into data: ``where`` (``" line
+    N"`` or empty) and ``problem``, one short line."""
+
+    def __init__(self, where: str, problem: str):
+        super().__init__(problem)
+        self.where, self.problem = where, problem
+
+    def message(self, name: str) -> str:
+        """``'NAME: line N: problem'`` (``'NAME: problem'`` without a line)."""
+        return f"{name}:{self.where}: {self.problem}" if self.where else f"{name}: {self.problem}"
+
+
+def read_yaml(text: str, *, max_nodes: int = PROFILE_MAX_NODES,
+              max_depth: int = PROFILE_MAX_DEPTH, what: str = "document") -> Any:
+    """``yaml.safe_load(text)`` for a document that holds at most
+    ``max_nodes`` values (scalars and collections, every alias counted as
+    what it stands for) nested at most ``max_depth`` deep; anything it cannot
+    read is :class:`YamlUnreadable`, never a traceback.
+
+    The size is counted on the parser's event stream before anything is built
+    (the parser keeps a stack of its own; building is recursive), so neither an
+    alias bomb (a few hundred bytes that expand to millions of values) nor
+    brackets nested thousands deep get that far.
+    """
+    def mark_line(mark) -> str:
+        return f" line {mark.line + 1}" if mark is not None else ""
+
+    try:
+        sizes: dict[str, int] = {}          # anchor -> the values it stands for
+        open_at: list[tuple[int, str | None]] = []     # collections open: (count, anchor)
+        count = 0
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            if isinstance(event, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+                open_at.append((count, event.anchor))
+                count += 1
+                if len(open_at) > max_depth:
+                    raise YamlUnreadable(mark_line(event.start_mark),
+                                         f"nested deeper than {max_depth} levels; a {what} "
+                                         f"is not that deep")
+            elif isinstance(event, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+                start, anchor = open_at.pop()
+                if anchor is not None:
+                    sizes[anchor] = count - start
+            elif isinstance(event, yaml.ScalarEvent):
+                count += 1
+                if event.anchor is not None:
+                    sizes[event.anchor] = 1
+            elif isinstance(event, yaml.AliasEvent):
+                count += sizes.get(event.anchor, 1)
+            else:
+                continue
+            if count > max_nodes:
+                raise YamlUnreadable(mark_line(event.start_mark),
+                                     f"more than {max_nodes} values once its aliases are "
+                                     f"expanded; a {what} holds far fewer")
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise YamlUnreadable(mark_line(mark), "not valid YAML: " + (
+            getattr(exc, "problem", None) or quote(str(exc))[1:-1])) from None
+    except RecursionError:
+        raise YamlUnreadable("", f"nested too deeply; a {what} is not that deep") from None
+    except (ValueError, OverflowError) as exc:
+        if isinstance(exc, YamlUnreadable):
+            raise
+        raise YamlUnreadable("", f"not valid YAML: {quote(str(exc))[1:-1]}") from None
+
+
+def _yaml_error(path: Any, exc: YamlUnreadable) -> ConfigError:
     """The one-line error for a profile YAML could not read."""
-    mark = getattr(exc, "problem_mark", None)
-    where = f" line {mark.line + 1}" if mark is not None else ""
-    if isinstance(exc, yaml.YAMLError):
-        problem = getattr(exc, "problem", None) or "not valid YAML"
-    elif isinstance(exc, RecursionError):
-        problem = "not a profile: nested too deeply"
-    else:
-        problem = f"not valid YAML: {_QUOTE.repr(str(exc))[1:-1]}"
-    return ConfigError(f"config {path}:{where}: {problem}")
+    return ConfigError(exc.message(f"config {path}"))
 
 
 @dataclass(frozen=True)
@@ -209,6 +268,10 @@ def _build_printers(raw: Any, source: str) -> tuple[PrinterEntry, ...]:
             raise ConfigError(f"config: printers[{index}].name = {entry.name!r}: "
                               f"used by an earlier printer")
         entries.append(entry)
+    try:
+        check_ports(entries)
+    except SettingsError as exc:
+        raise ConfigError(f"config: {exc}") from None
     return tuple(entries)
 
 
@@ -258,7 +321,33 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
     built = {name: _build_section(name, cls, merged.get(name), getattr(base, name))
              for name, cls in _SECTIONS.items()}
     _tie_overhang_angle(built, data, overridden)
+    _check_temperatures(built["printer"], built["gcode"])
     return Config(**built, printers=printers, source=source)
+
+
+def _check_temperatures(printer: PrinterSettings, gcode: GcodeSettings) -> None:
+    """The ``gcode:`` temperatures and every temperature command its start and
+    end templates hold are within the printer's maximum temperatures."""
+    for key, heater in (("first_layer_nozzle_temp_c", "nozzle"), ("nozzle_temp_c", "nozzle"),
+                        ("first_layer_bed_temp_c", "bed"), ("bed_temp_c", "bed")):
+        problem = printer.over_limit(heater, getattr(gcode, key))
+        if problem:
+            raise ConfigError(f"config: gcode.{key} = {getattr(gcode, key):g}: {problem}")
+    for key in ("start_gcode", "end_gcode"):
+        problem = template_temperature_problem(getattr(gcode, key), printer)
+        if problem:
+            raise ConfigError(f"config: gcode.{key}: {problem}")
+
+
+def template_temperature_problem(template: str, printer: PrinterSettings) -> str | None:
+    """``'line N: ...'`` for the first line of a G-code template that sets a
+    heater above the printer's maximum (its ``{variables}`` are the checked
+    settings, so only the numbers written in it count); None when none does."""
+    for number, line in enumerate(template.splitlines(), 1):
+        problem = temperature_problem(clean_command(re.sub(r"\{[^{}]*\}", "", line)), printer)
+        if problem:
+            return f"line {number}: {problem}"
+    return None
 
 
 def _tie_overhang_angle(built: dict, data: dict, overrides: list[tuple[str, str]]) -> None:
@@ -318,8 +407,8 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"config {path}: cannot read: {exc}") from None
     try:
-        data = yaml.safe_load(text)
-    except (yaml.YAMLError, *_YAML_VALUE_ERRORS) as exc:
+        data = read_yaml(text, what="profile")
+    except YamlUnreadable as exc:
         raise _yaml_error(path, exc) from None
     return build_config(data, overrides, source=str(path))
 
@@ -335,12 +424,12 @@ def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
 def _read_profile(path: Path, what: str) -> Any:
     """A profile file's parsed YAML (``what`` names it in errors)."""
     try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
+        return read_yaml(path.read_text(encoding="utf-8"), what="profile")
     except FileNotFoundError:
         raise ConfigError(f"config {what} {path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"config {what} {path}: cannot read: {exc}") from None
-    except (yaml.YAMLError, *_YAML_VALUE_ERRORS) as exc:
+    except YamlUnreadable as exc:
         raise _yaml_error(path, exc) from None
 
 
@@ -359,6 +448,9 @@ def printer_config(config: Config, entry: PrinterEntry, overrides: Iterable[str]
                     raise ConfigError(f"config {path}: section {_q(section)} belongs in the main "
                                       f"profile, not in printer {entry.name!r}'s profile")
         merged = build_config(data, overrides, source=str(path), base=config)
+    problem = template_temperature_problem(entry.eject_gcode, merged.printer)
+    if problem:
+        raise ConfigError(f"config: printers.{entry.name}.eject_gcode: {problem}")
     serial = dataclasses.replace(merged.serial, port=entry.port, baud=entry.baud)
     return dataclasses.replace(merged, serial=serial)
 

@@ -42,6 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+from gcode.errors import safe_text
+
 QUEUED = "queued"
 OPTIMIZING = "optimizing"
 SLICING = "slicing"
@@ -461,6 +463,13 @@ class JobStore:
                 return []
         return [self._job(r) for r in rows]
 
+    def job_for_path(self, work_path: str) -> Job | None:
+        """The job recorded for a claimed file, if any."""
+        with self._lock:
+            row = self._db.execute("SELECT * FROM jobs WHERE work_path = ? ORDER BY id LIMIT 1",
+                                   (work_path,)).fetchone()
+        return self._job(row)
+
     def find_duplicate(self, sha256: str, exclude_id: int | None = None) -> Job | None:
         """An earlier job with this content that is done or still active."""
         with self._lock:
@@ -484,6 +493,8 @@ class JobStore:
 
 
 def one_line(text: str, limit: int = 500) -> str:
-    """Collapse whitespace so a reason is one line."""
-    text = " ".join(str(text).split())
+    """A reason as one short printable line: whitespace collapsed, anything
+    else unprintable made safe (:func:`gcode.errors.safe_text`), at most
+    ``limit`` characters."""
+    text = safe_text(" ".join(str(text).split()))
     return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -26,16 +26,19 @@ the caller's.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import shutil
+import stat
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, BinaryIO, Callable, Iterable
 
 from daemon import jobs as J
 from daemon.jobs import Job, one_line
+from gcode.errors import safe_text
 from daemon.link import protocol
 
 log = logging.getLogger("slicerd")
@@ -88,11 +91,11 @@ class Outcomes:
         name = job.name
         source = Path(job.work_path)
         if os.path.lexists(source):
-            os.rename(source, staged / job.source_name)
+            _keep(source, staged / job.source_name)
         if source.parent.is_dir() and source.parent.parent.parent.name == "claimed":
             for other in source.parent.iterdir():     # its sidecar, claimed with it
                 if not os.path.lexists(staged / other.name):
-                    os.rename(other, staged / other.name)
+                    _keep(other, staged / other.name)
         try:
             source.parent.rmdir()       # its claim folder
         except OSError:
@@ -123,6 +126,35 @@ class Outcomes:
             encoding="utf-8")
         return staged
 
+    def set_aside(self, files: Iterable[Path], name: str, reason: str, file: str) -> Path:
+        """Files that could not become a job (a claim the daemon cannot
+        read or record) into ``failed/NAME/``, put together and moved as one
+        like any outcome: the files (links dropped, never kept), ``NAME.error.txt``
+        (``reason``, one line) and ``NAME.json`` (``"job": null``). ``file``
+        is the name the files came as. Returns the folder."""
+        name = safe_stem(name)
+        staged = self.jobs / f"aside-{time.time_ns():x}-{os.getpid()}" / "out"
+        staged.mkdir(parents=True)
+        for path in files:
+            if os.path.lexists(path):
+                _keep(path, staged / safe_text(path.name))
+        reason = one_line(reason)
+        (staged / f"{name}.error.txt").write_text(reason + "\n", encoding="utf-8")
+        now = time.time()
+        (staged / f"{name}.json").write_text(json.dumps(
+            {"job": None, "file": file, "state": J.FAILED, "reason": reason, "kind": "claim",
+             "events": [{"at": iso_utc(now), "state": J.FAILED, "note": reason}]},
+            indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
+        target = reserve(self.failed, name, f"{now:.0f}")
+        os.rename(staged, target)
+        shutil.rmtree(staged.parent, ignore_errors=True)
+        return target
+
+    def open(self, path: str | os.PathLike) -> BinaryIO:
+        """A job's file (in ``done/``, ``failed/`` or the work folder) opened
+        for reading without following a link (:func:`open_kept`)."""
+        return open_kept(path, (self.done, self.failed, self.jobs.parent))
+
     def _lines_done(self, job: Job) -> int:
         """The last line the printer acknowledged: the print's result, else
         (a kill cut the print off) what the print wrote down as it went."""
@@ -151,6 +183,49 @@ class Outcomes:
             else:
                 raise
         shutil.rmtree(self.job_dir(job.id), ignore_errors=True)
+
+
+def _keep(path: Path, target: Path) -> None:
+    """Move a claimed file into an outcome; a symbolic link is removed
+    instead (a refused link is never kept as a link: its target is in the
+    reason)."""
+    if os.path.islink(path):
+        os.unlink(path)
+    else:
+        os.rename(path, target)
+
+
+def open_kept(path: str | os.PathLike, roots: Iterable[Path]) -> BinaryIO:
+    """``path`` opened for reading without following a symbolic link: not
+    its own name (``O_NOFOLLOW``) nor any folder between it and the one of
+    ``roots`` it lies in (each opened in turn, ``O_NOFOLLOW``, from the one
+    before); only a regular file is opened (a FIFO or a device is refused
+    without waiting on it). :class:`OSError` otherwise (``ELOOP`` for a
+    link), naming the path."""
+    path = Path(os.path.abspath(path))
+    root = next((Path(r) for r in roots if path.is_relative_to(r) and path != Path(r)), None)
+    flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+    if root is None:
+        fd = os.open(path, flags)
+    else:
+        parts = path.relative_to(root).parts
+        folder = os.open(root, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            for part in parts[:-1]:
+                inner = os.open(part, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC,
+                                dir_fd=folder)
+                os.close(folder)
+                folder = inner
+            fd = os.open(parts[-1], flags, dir_fd=folder)
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        finally:
+            os.close(folder)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OSError(errno.EINVAL, "not a regular file", str(path))
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
 
 
 def record(job: Job, events: Iterable[Event], stopped: dict | None = None) -> dict[str, Any]:
@@ -269,7 +344,7 @@ def summary(result: dict) -> dict[str, Any]:
     return out
 
 
-def reserve(base: Path, name: str, job_id: int) -> Path:
+def reserve(base: Path, name: str, job_id: int | str) -> Path:
     """A new, empty folder in ``base`` for the job's outcome: ``NAME``, else
     ``NAME-<job id>``, else ``NAME-<job id>-2``, ``-3``, ...; an existing
     folder is never reused."""
@@ -289,13 +364,29 @@ def reserve(base: Path, name: str, job_id: int) -> Path:
             n += 1
 
 
+# a NAME's UTF-8 bytes at most: the longest file an outcome makes of it,
+# NAME-<job id>-<n>/NAME.printer.log or NAME.a<n>.gcode.tmp, stays well within
+# the 255 bytes a file name may have
+MAX_NAME_BYTES = 200
+
+
 def safe_stem(stem: str) -> str:
-    """A file's stem as a job's NAME: one path component, at most 200
-    characters, ``job`` when nothing usable is left."""
-    stem = stem.strip().replace(os.sep, "_")
+    """A file's stem as a job's NAME: one printable path component
+    (:func:`gcode.errors.safe_text`) of at most :data:`MAX_NAME_BYTES` UTF-8
+    bytes, cut at a character, ``job`` when nothing usable is left."""
+    stem = safe_text(stem).strip().replace(os.sep, "_")
+    stem = cut_utf8(stem, MAX_NAME_BYTES).rstrip()
     if not stem or stem in (".", ".."):
         stem = "job"
-    return stem[:200]
+    return stem
+
+
+def cut_utf8(text: str, max_bytes: int) -> str:
+    """``text`` cut to at most ``max_bytes`` UTF-8 bytes, at a character."""
+    data = text.encode("utf-8", "surrogatepass")
+    if len(data) <= max_bytes:
+        return text
+    return data[:max_bytes].decode("utf-8", "ignore")
 
 
 def iso_utc(t: float) -> str:

@@ -17,7 +17,7 @@ from typing import Any
 from daemon import jobs as J
 from daemon.config import Config
 from daemon.jobs import Job, JobStore, QueueError
-from daemon.outcomes import iso_utc
+from daemon.outcomes import iso_utc, open_kept
 from daemon.sidecar import SidecarError, read_sidecar
 from daemon.watcher import SHARED, sha256_nofollow
 
@@ -36,7 +36,15 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
                          f"jobs can be retried")
     candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
     candidates.append(Path(old.work_path))
-    source = next((c for c in candidates if c.is_file() and not c.is_symlink()), None)
+    roots = [Path(old.outcome_path).parent] if old.outcome_path else []
+    source = kept = None
+    for candidate in candidates:        # read without following a link (open_kept)
+        try:
+            kept = open_kept(candidate, roots + [claimed.parent])
+        except OSError:
+            continue
+        source = candidate
+        break
     if source is None:
         raise QueueError(f"job {job_id}: its file {old.source_name} is no longer in "
                          f"{old.outcome_path or old.work_path}; drop it again")
@@ -49,6 +57,7 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
         try:
             options = read_sidecar(side, side.name, sidecar_base)
         except SidecarError as exc:
+            kept.close()
             raise QueueError(f"job {job_id}: {exc}") from None
     if options:
         options = dict(options, copies=1)
@@ -56,7 +65,8 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
         f"{time.time_ns():x}-{os.getpid()}-retry" + (f"+{old.profile}" if old.profile else ""))
     holder.mkdir(parents=True)
     target = holder / old.source_name
-    shutil.copy2(source, target)
+    with kept, open(target, "wb") as copy:
+        shutil.copyfileobj(kept, copy)
     if side is not None:
         shutil.copy2(side, holder / side.name)
     return store.add(name=old.name, source_name=old.source_name, kind=old.kind,

@@ -65,6 +65,7 @@ from daemon.sidecar import SidecarError, job_config, read_sidecar
 from daemon.queueing import queue_rows, retry_job
 from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
                             is_sidecar, sha256_nofollow)
+from gcode.errors import quote
 from daemon.worker import (KERNELS_SLOW_NOTE, OK, CANCELLED, WorkRequest, Worker,
                            check_gcode_file)
 from gcode import SAMPLE_MODEL
@@ -176,7 +177,7 @@ class Service:
         self._spawn(self._delivery_loop, "delivery")
         for slot in self.printers:
             slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot)
-        self.watcher = InboxWatcher(inbox, self._on_claimed, watch=self.settings.watch,
+        self.watcher = InboxWatcher(inbox, self._take, watch=self.settings.watch,
                                     poll_interval_s=self.settings.poll_interval_s)
         self.watcher.start()
         self.control.start()
@@ -304,44 +305,123 @@ class Service:
             known.add(job.work_path)
             if job.state in J.TERMINAL and (self.outcomes.job_dir(job.id).exists()
                                             or not job.outcome_path or job.delivery_error):
-                self._finalize(job)
+                try:
+                    self._finalize(job)
+                except Exception:   # a bug: the job shows as it is, the others go on
+                    log.exception("job %d: outcome not delivered (internal error)", job.id)
         names = {s.name for s in self.printers}
         for sub in sorted(self.paths.claimed.iterdir()):
-            if not sub.is_dir():
+            if sub.is_symlink() or not sub.is_dir():
+                self._set_aside([sub], f"{display_name(sub.name)}: found in "
+                                       f"{self.paths.claimed}, which holds only claim folders")
                 continue
             printer = None if sub.name == SHARED or sub.name not in names else sub.name
             for holder in sorted(sub.iterdir()):
-                files = [p for p in holder.iterdir()] if holder.is_dir() else []
-                if not files:
-                    if holder.is_dir():
-                        holder.rmdir()      # a claim that lost the race, or finished
-                    continue
-                models = [f for f in files if not is_sidecar(f.name)] or files
-                if _DERIVED_HOLDER.search(holder.name.partition("+")[0]) and not any(
-                        str(f) in known for f in files):
-                    # a copy or retry whose job was never recorded: its first job (or
-                    # the retried one) is in the store; taking it would start it anew
-                    log.info("claim folder %s: a copy or retry cut off before it was "
-                             "recorded; dropped", holder.name)
-                    shutil.rmtree(holder, ignore_errors=True)
-                    continue
-                for path in models:
-                    if str(path) in known:
-                        continue
-                    st = os.lstat(path)
-                    log.info("claimed file %s has no job yet (the daemon stopped after claiming "
-                             "it); taking it now", display_name(path.name))
-                    is_link = stat.S_ISLNK(st.st_mode)
-                    stem = os.path.splitext(path.name)[0]
-                    side = next((f for f in files if f is not path and is_sidecar(f.name)
-                                 and os.path.splitext(f.name)[0] == stem), None)
-                    self._on_claimed(Claimed(
-                        source_name=display_name(path.name), printer=printer, work_path=path,
-                        is_symlink=is_link, link_target=os.readlink(path) if is_link else None,
-                        size_bytes=st.st_size, profile=holder_profile(holder.name),
-                        sidecar=side))
+                try:
+                    self._recover_claim(holder, printer, known)
+                except Exception as exc:    # a bug: the claim goes to failed/, the rest on
+                    log.exception("claim folder %s: cannot take it", holder)
+                    files = ([f for f in holder.iterdir() if str(f) not in known]
+                             if holder.is_dir() and not holder.is_symlink() else [holder])
+                    self._set_aside(files, f"{display_name(holder.name)}: internal error while "
+                                           f"taking the claim ({type(exc).__name__}); the "
+                                           f"daemon's log has the traceback")
+
+    def _recover_claim(self, holder: Path, printer: str | None, known: set[str]) -> None:
+        """Take a claim folder the daemon stopped with: files claimed but not
+        yet recorded become jobs (or refusals); whatever cannot be read goes to
+        ``failed/`` with the reason. Never raises for what the folder holds."""
+        if holder.is_symlink() or not holder.is_dir():
+            self._set_aside([holder], f"{display_name(holder.name)}: not a claim folder (a "
+                                      f"{'link' if holder.is_symlink() else 'file'} in "
+                                      f"{holder.parent})")
+            return
+        files = []
+        for path in sorted(holder.iterdir()):
+            shown = display_name(path.name)
+            if str(path) not in known and shown != path.name:
+                # a name claimed before names were made safe: under its display name
+                safe = holder / shown
+                n = 1
+                while os.path.lexists(safe):
+                    n += 1
+                    stem, suffix = os.path.splitext(shown)
+                    safe = holder / f"{stem}-{n}{suffix}"
+                os.rename(path, safe)
+                path = safe
+            files.append(path)
+        if not files:
+            holder.rmdir()      # a claim that lost the race, or finished
+            return
+        models = [f for f in files if not is_sidecar(f.name)]
+        if _DERIVED_HOLDER.search(holder.name.partition("+")[0]) and not any(
+                str(f) in known for f in files):
+            # a copy or retry whose job was never recorded: its first job (or
+            # the retried one) is in the store; taking it would start it anew
+            log.info("claim folder %s: a copy or retry cut off before it was "
+                     "recorded; dropped", holder.name)
+            shutil.rmtree(holder, ignore_errors=True)
+            return
+        if not models:          # a late sidecar cut off before it was recorded
+            models, late_for = files, "its model"
+        else:
+            late_for = None
+        for path in models:
+            if str(path) in known:
+                continue
+            st = os.lstat(path)
+            log.info("claimed file %s has no job yet (the daemon stopped after claiming "
+                     "it); taking it now", path.name)
+            is_link = stat.S_ISLNK(st.st_mode)
+            stem = os.path.splitext(path.name)[0]
+            side = None if late_for else next(
+                (f for f in files if f is not path and is_sidecar(f.name)
+                 and os.path.splitext(f.name)[0] == stem), None)
+            self._take(Claimed(
+                source_name=path.name, printer=printer, work_path=path,
+                is_symlink=is_link, link_target=os.readlink(path) if is_link else None,
+                size_bytes=st.st_size, profile=holder_profile(holder.name),
+                sidecar=side, late_for=late_for))
 
     # -- intake ------------------------------------------------------------------
+
+    def _take(self, claimed: Claimed) -> None:
+        """:meth:`_on_claimed`, and for a claim it could not record (a bug:
+        the traceback is logged) the claimed files set aside into ``failed/``
+        with the reason: a claim never stays behind in ``claimed/``."""
+        try:
+            self._on_claimed(claimed)
+        except Exception as exc:
+            log.exception("%s: internal error while taking it", claimed.source_name)
+            try:
+                recorded = self.store.job_for_path(str(claimed.work_path))
+            except Exception:
+                recorded = None
+            if recorded is None:
+                self._set_aside([p for p in (claimed.work_path, claimed.sidecar) if p],
+                                f"{claimed.source_name}: internal error while taking it "
+                                f"({type(exc).__name__}); the daemon's log has the traceback")
+
+    def _set_aside(self, paths: list[Path], reason: str) -> None:
+        """Files that cannot become a job into ``failed/`` (see
+        :meth:`daemon.outcomes.Outcomes.set_aside`), their claim folder removed
+        when it is empty; the reason is logged. Its first word is the name."""
+        if not paths:
+            return
+        first = paths[0]
+        name = display_name(first.name)
+        try:
+            target = self.outcomes.set_aside(paths, os.path.splitext(name)[0], reason, name)
+        except OSError as exc:
+            log.error("%s; and it could not be set aside: %s", reason, exc)
+            return
+        for folder in {p.parent for p in paths}:
+            if folder.parent.parent == self.paths.claimed:
+                try:
+                    folder.rmdir()
+                except OSError:
+                    pass
+        log.warning("%s: set aside -> %s", reason, target)
 
     def _on_claimed(self, claimed: Claimed) -> None:
         """Record a claimed file as a job, or refuse it with a one-line reason."""
@@ -352,13 +432,24 @@ class Service:
         kind = "model" if suffix in MODEL_SUFFIXES else "gcode" if suffix in GCODE_SUFFIXES else None
         reason = None
         digest = ""
-        if claimed.is_symlink:
+        if claimed.late_for is not None:
+            kind = "sidecar"
+            taken = next((j for j in self.store.recent(100) if j.source_name == claimed.late_for
+                          and j.inbox_printer == claimed.printer), None)
+            reason = (f"{name}: came after {claimed.late_for} was taken"
+                      + (f" (job {taken.id})" if taken else "")
+                      + f"; it was applied to no job and is not kept for a later "
+                        f"{claimed.late_for}: drop a sidecar with its model, or before it")
+        elif claimed.is_symlink:
             target = claimed.link_target or "?"
             resolved = os.path.normpath(os.path.join(str(self.paths.inbox), target))
             where = ("outside the inbox" if not resolved.startswith(str(self.paths.inbox) + os.sep)
                      else "inside the inbox")
-            reason = (f"{name}: symbolic link to {display_name(target)} ({where}) refused; "
-                      f"drop the file itself (nothing outside the inbox is read)")
+            reason = (f"{name}: symbolic link to {quote(display_name(target))} ({where}) "
+                      f"refused, and not kept; drop the file itself (nothing outside the inbox "
+                      f"is read)")
+        elif (refused := _not_taken(path, name)) is not None:
+            reason = refused
         elif claimed.size_bytes > self.settings.max_file_size_mb * 1048576:
             reason = (f"{name}: file is {claimed.size_bytes / 1048576:.1f} MB, above the "
                       f"{self.settings.max_file_size_mb:g} MB cap (daemon.max_file_size_mb)")
@@ -562,7 +653,8 @@ class Service:
                               display_name=job.source_name, gcode_path=str(gcode_path),
                               config=config,
                               orientation=options.get("orientation", "optimize"),
-                              layer_height_mm=options.get("layer_height_mm"))
+                              layer_height_mm=options.get("layer_height_mm"),
+                              quote_content=_readable_by_all(job.work_path))
         self._slicing_job, self._slicing_stage = job.id, first
         log.info("job %d %s: %s%s", job.id, job.source_name,
                  "optimizing" if job.kind == "model" else "checking G-code",
@@ -989,6 +1081,33 @@ def delivery_reason(exc: OSError) -> str:
     """Why an outcome could not be written, in one line naming the path."""
     where = exc.filename or "the outcome folder"
     return f"cannot write {where}: {exc.strerror or exc}"
+
+
+def _readable_by_all(path: str) -> bool:
+    """Whether every user may read the file, so a message may quote its text."""
+    try:
+        return bool(os.stat(path).st_mode & stat.S_IROTH)
+    except OSError:
+        return False
+
+
+def _not_taken(path: Path, name: str) -> str | None:
+    """Why a claimed file is refused before it is read, whatever its name
+    says: it is not a regular file (a swap after the stable check), or it is
+    a hard link to a file not every user may read (the daemon would expose
+    what the dropper may not see: nothing outside the inbox is read); None
+    when it may be read."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        return f"{name}: cannot read: {exc.strerror or exc}"
+    if not stat.S_ISREG(st.st_mode):
+        return f"{name}: not a regular file; drop the file itself"
+    if st.st_nlink > 1 and not st.st_mode & stat.S_IROTH:
+        return (f"{name}: a hard link ({st.st_nlink} links) to a file not every user may read "
+                f"(mode {stat.S_IMODE(st.st_mode):04o}) refused; drop a copy of the file itself "
+                f"(nothing outside the inbox is read)")
+    return None
 
 
 # claim folders made by the daemon itself (copies, retries), not by the inbox

@@ -8,6 +8,7 @@ section, bounds declared with :func:`gcode.settings.setting`.
 from __future__ import annotations
 
 import ipaddress
+import os
 import re
 from dataclasses import dataclass
 
@@ -138,6 +139,24 @@ class PrinterEntry:
             if not _SAFE_NAME.match(stem):
                 raise SettingsError(f"printers.profiles: {item!r}: its folder name {stem!r} must "
                                     f"be 1-64 letters, digits, '_', '.', '-'")
+
+
+def check_ports(entries) -> None:
+    """No two printers on one port (they would fight over it): the ports'
+    real paths are compared, so ``/dev/serial/by-id/...`` and the
+    ``/dev/ttyACM0`` it points to are one port. ``virtual`` is a port of its
+    own for every printer. :class:`SettingsError` naming both printers."""
+    seen: dict[str, str] = {}
+    for index, entry in enumerate(entries):
+        if entry.port == "virtual":
+            continue
+        real = os.path.realpath(entry.port)
+        if real in seen:
+            same = "" if real == entry.port else f" ({real})"
+            raise SettingsError(
+                f"printers[{index}].port = {entry.port!r}{same}: printer {seen[real]!r} is "
+                f"on that port already; one port drives one printer")
+        seen[real] = entry.name
 
 
 # variables an eject_gcode template may use

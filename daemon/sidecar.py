@@ -26,11 +26,16 @@ import math
 import os
 from typing import Any
 
-import yaml
-
-from daemon.config import SLICING_SECTIONS, Config, ConfigError, build_config
+from daemon.config import (SLICING_SECTIONS, Config, ConfigError, YamlUnreadable, build_config,
+                           read_yaml)
+from gcode.errors import quote, safe_text
 
 MAX_SIDECAR_BYTES = 64 * 1024
+# what a sidecar may hold once parsed (aliases expanded), and how deep: a few keys
+MAX_SIDECAR_VALUES = 2_000
+MAX_SIDECAR_DEPTH = 8
+# the printer's own limits: set in its profile, never raised by a job
+PRINTER_ONLY = ("printer.max_nozzle_temp_c", "printer.max_bed_temp_c")
 SIDECAR_SUFFIXES = (".yaml", ".yml")
 MAX_COPIES = 100
 KEYS = ("copies", "priority", "orientation", "layer_height_mm", "hold")
@@ -50,34 +55,32 @@ def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
     ``orientation`` ('optimize', 'keep' or [x, y, z]), ``layer_height_mm``
     (or None) and ``set`` ({section: {key: value}}), checked against ``base``."""
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise SidecarError(f"{name}:{where}: not valid YAML: "
-                           f"{getattr(exc, 'problem', None) or exc}") from None
+        data = read_yaml(text, max_nodes=MAX_SIDECAR_VALUES, max_depth=MAX_SIDECAR_DEPTH,
+                         what="sidecar")
+    except YamlUnreadable as exc:
+        raise SidecarError(exc.message(name)) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise SidecarError(f"{name}: expected a mapping of keys ({_taken()}), got {data!r}")
+        raise SidecarError(f"{name}: expected a mapping of keys ({_taken()}), got {quote(data)}")
     options: dict[str, Any] = {"copies": 1, "priority": 0, "orientation": "optimize",
                                "layer_height_mm": None, "set": {}}
     for key, value in data.items():
-        key = str(key)
+        key = safe_text(str(key))
         if key == "copies":
             if isinstance(value, bool) or not isinstance(value, int) \
                     or not 1 <= value <= MAX_COPIES:
-                raise SidecarError(f"{name}: copies = {value!r}: expected an integer from 1 to "
+                raise SidecarError(f"{name}: copies = {quote(value)}: expected an integer from 1 to "
                                    f"{MAX_COPIES}")
             options["copies"] = value
         elif key == "priority":
             if isinstance(value, bool) or not isinstance(value, int) or abs(value) > 1000:
-                raise SidecarError(f"{name}: priority = {value!r}: expected an integer from "
+                raise SidecarError(f"{name}: priority = {quote(value)}: expected an integer from "
                                    f"-1000 to 1000 (higher goes first)")
             options["priority"] = value
         elif key == "hold":
             if not isinstance(value, bool):
-                raise SidecarError(f"{name}: hold = {value!r}: expected true or false")
+                raise SidecarError(f"{name}: hold = {quote(value)}: expected true or false")
             if value:
                 options["hold"] = True
         elif key == "orientation":
@@ -85,7 +88,7 @@ def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
         elif key == "layer_height_mm":
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value) or value <= 0:
-                raise SidecarError(f"{name}: layer_height_mm = {value!r}: expected a number "
+                raise SidecarError(f"{name}: layer_height_mm = {quote(value)}: expected a number "
                                    f"of mm > 0")
             options["layer_height_mm"] = float(value)
         elif "." in key:
@@ -95,17 +98,20 @@ def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
             for sub, item in value.items():
                 _add_setting(options["set"], key, str(sub), item, name, f"{key}.{sub}")
         else:
-            raise SidecarError(f"{name}: unknown key {key!r}; a sidecar takes {_taken()}")
+            raise SidecarError(f"{name}: unknown key {quote(key)}; a sidecar takes {_taken()}")
     job_config(base, options, name)        # the --set keys and the layer height, checked once
     return options
 
 
 def _add_setting(target: dict, section: str, key: str, value: Any, name: str, shown: str):
     if section not in SLICING_SECTIONS:
-        raise SidecarError(f"{name}: {shown}: section {section!r} cannot be set per job; a "
+        raise SidecarError(f"{name}: {shown}: section {quote(section)} cannot be set per job; a "
                            f"sidecar takes {_taken()}")
     if not key or "." in key:
         raise SidecarError(f"{name}: {shown}: expected SECTION.KEY, e.g. toolpaths.infill_percent")
+    if f"{section}.{key}" in PRINTER_ONLY:
+        raise SidecarError(f"{name}: {shown}: the printer's own limit; set it in the printer's "
+                           f"profile, not per job")
     target.setdefault(section, {})[key] = value
 
 
@@ -115,16 +121,18 @@ def _orientation(value: Any, name: str) -> Any:
     parts = value if isinstance(value, list) else str(value).split(",")
     try:
         vector = [float(p) for p in parts]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         vector = []
     if len(vector) != 3 or not all(math.isfinite(v) for v in vector):
-        raise SidecarError(f"{name}: orientation = {value!r}: expected keep, optimize or a "
+        raise SidecarError(f"{name}: orientation = {quote(value)}: expected keep, optimize or a "
                            f"direction X,Y,Z (e.g. 0,0,1)")
-    norm = math.sqrt(sum(v * v for v in vector))
-    if norm == 0:
-        raise SidecarError(f"{name}: orientation = {value!r}: the zero vector is not a "
+    largest = max(abs(v) for v in vector)
+    if largest == 0:
+        raise SidecarError(f"{name}: orientation = {quote(value)}: the zero vector is not a "
                            f"direction")
-    return [v / norm for v in vector]
+    scaled = [v / largest for v in vector]      # no overflow (1e200) or underflow (1e-320)
+    norm = math.hypot(*scaled)
+    return [v / norm for v in scaled]
 
 
 def job_config(base: Config, options: dict[str, Any], name: str) -> Config:

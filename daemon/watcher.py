@@ -30,6 +30,7 @@ missed ones. With ``watch: poll`` no observer is started at all.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -40,9 +41,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
+from gcode.errors import safe_text
+
 log = logging.getLogger("slicerd.watcher")
 
 SHARED = "_shared"   # claim folder for the shared inbox (never a printer's name)
+MAX_TAKEN_REMEMBERED = 1000   # models taken without a sidecar, for late sidecars
 IGNORED_SUFFIXES = (".part", ".tmp", ".crdownload", ".partial", ".download", ".swp", "~")
 SIDECAR_SUFFIXES = (".yaml", ".yml")
 
@@ -63,9 +67,11 @@ def is_ignored(name: str) -> bool:
 
 
 def display_name(name: str) -> str:
-    """``name`` with undecodable bytes (surrogate escapes) replaced, safe for
-    SQLite, JSON and logs."""
-    return os.fsencode(name).decode("utf-8", "replace").replace("\ufffd", "_")
+    """A file name as the daemon shows and keeps it: undecodable bytes
+    (surrogate escapes), control and format characters each ``_``
+    (:func:`gcode.errors.safe_text`), so it is safe for SQLite, JSON, logs and
+    G-code comments; never longer in bytes than the name itself."""
+    return safe_text(name)
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,7 @@ class Claimed:
     size_bytes: int
     profile: str | None = None     # the folder profile it was dropped in
     sidecar: Path | None = None    # NAME.yaml, claimed with it (beside work_path)
+    late_for: str | None = None    # a sidecar that came after its model (this one) was taken
 
 
 class StabilityTracker:
@@ -135,6 +142,8 @@ class Inbox:
         # printer -> the profile folder names it serves
         self.profiles = {k: frozenset(v) for k, v in (profiles or {}).items()}
         self._sidecars: dict[Path, Candidate] = {}
+        # (folder, stem) -> name of the models taken without a sidecar, latest last
+        self._taken: dict[tuple[Path, str], str] = {}
         self.tracker = StabilityTracker(stable_time_s)
         self._warned: set[str] = set()
         self._counter = 0
@@ -210,22 +219,27 @@ class Inbox:
             if not is_sidecar(cand.path.name):
                 stems.setdefault((cand.path.parent, os.path.splitext(cand.path.name)[0]), cand)
         self._sidecars = {}
-        waiting = set()
+        waiting, late = set(), set()
         for cand in found:
             if is_sidecar(cand.path.name):
-                model = stems.get((cand.path.parent, os.path.splitext(cand.path.name)[0]))
+                key = (cand.path.parent, os.path.splitext(cand.path.name)[0])
+                model = stems.get(key)
                 if model is None:
-                    continue        # a sidecar alone waits for its model
+                    if key in self._taken and cand.path in stable:
+                        late.add(cand.path)     # its model was taken before it came
+                    continue                    # else a sidecar alone waits for its model
                 if cand.path in stable:
                     self._sidecars[model.path] = cand
                 else:
                     waiting.add(model.path)
-        return [c for c in ready if not is_sidecar(c.path.name) and c.path not in waiting], \
-            next_due
+        return [c for c in ready if (not is_sidecar(c.path.name) or c.path in late)
+                and c.path not in waiting], next_due
 
     def claim(self, cand: Candidate) -> Claimed | None:
         """Rename the file into the claim folder; None if someone else took it
-        (or it changed since the scan and must settle again)."""
+        (or it changed since the scan and must settle again). It is claimed
+        under its :func:`display_name` (a safe one), and what was renamed is
+        what counts: a file swapped for a link after the check is a link."""
         try:
             st = os.lstat(cand.path)
         except FileNotFoundError:
@@ -239,7 +253,7 @@ class Inbox:
                   / (f"{time.time_ns():x}-{os.getpid()}-{self._counter}"
                      + (f"+{cand.profile}" if cand.profile else "")))
         holder.mkdir(parents=True)
-        target = holder / cand.path.name
+        target = holder / shown
         try:
             os.rename(cand.path, target)
         except FileNotFoundError:
@@ -247,20 +261,34 @@ class Inbox:
             self.tracker.forget(cand.path)
             return None
         self.tracker.forget(cand.path)
-        sidecar = None
-        side = self._sidecars.pop(cand.path, None)
-        if side is not None:
-            try:
-                os.rename(side.path, holder / side.path.name)
-                sidecar = holder / side.path.name
-            except FileNotFoundError:
-                pass
-            self.tracker.forget(side.path)
-        is_link = stat.S_ISLNK(st.st_mode)
-        link_target = os.readlink(target) if is_link else None
+        key = (cand.path.parent, os.path.splitext(cand.path.name)[0])
+        sidecar = late_for = None
+        if is_sidecar(cand.path.name):          # a late one (see ready)
+            late_for = self._taken.pop(key, None) or "its model"
+        else:
+            side = self._sidecars.pop(cand.path, None)
+            if side is not None:
+                try:
+                    os.rename(side.path, holder / display_name(side.path.name))
+                    sidecar = holder / display_name(side.path.name)
+                except OSError:
+                    pass                        # gone (or not ours to move): the model alone
+                self.tracker.forget(side.path)
+            self._taken.pop(key, None)
+            if sidecar is None:                 # a sidecar coming after it is late
+                self._taken[key] = shown
+                while len(self._taken) > MAX_TAKEN_REMEMBERED:
+                    del self._taken[next(iter(self._taken))]
+        is_link, link_target = stat.S_ISLNK(st.st_mode), None
+        try:
+            st = os.lstat(target)
+            is_link = stat.S_ISLNK(st.st_mode)
+            link_target = os.readlink(target) if is_link else None
+        except OSError:
+            pass                                # changed under us: _on_claimed reads it again
         return Claimed(source_name=shown, printer=cand.printer, work_path=target,
                        is_symlink=is_link, link_target=link_target, size_bytes=st.st_size,
-                       profile=cand.profile, sidecar=sidecar)
+                       profile=cand.profile, sidecar=sidecar, late_for=late_for)
 
 
 class InboxWatcher:
@@ -343,8 +371,13 @@ class InboxWatcher:
 
 
 def sha256_nofollow(path: Path) -> str:
-    """The SHA-256 of a claimed file, read without following a link."""
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    """The SHA-256 of a claimed file, read without following a link (and
+    without waiting on a FIFO: only a regular file is read)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OSError(errno.EINVAL, "not a regular file", str(path))
+    os.set_blocking(fd, True)
     digest = hashlib.sha256()
     with os.fdopen(fd, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):

@@ -46,6 +46,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from gcode.errors import quote
+
 log = logging.getLogger("slicerd.worker")
 
 OK = "ok"
@@ -70,6 +72,7 @@ class WorkRequest:
     config: Any                # daemon.config.Config for the job's printer
     orientation: Any = "optimize"          # 'optimize' | 'keep' | [x, y, z] (a sidecar's)
     layer_height_mm: float | None = None   # a sidecar's fixed layer height
+    quote_content: bool = True  # messages may quote the file's text (every user may read it)
 
 
 @dataclass(frozen=True)
@@ -128,7 +131,8 @@ def _child_main(conn, request: WorkRequest, memory_mb: float, cpu_s: float) -> N
     _exit_with_parent(conn)
     try:
         if request.kind == "gcode":
-            result = check_gcode(request.input_path, request.display_name)
+            result = check_gcode(request.input_path, request.display_name,
+                                 _printer_of(request), request.quote_content)
         else:
             result = run_model(request, lambda stage: conn.send(("stage", stage)))
         conn.send((OK, "", result))
@@ -198,10 +202,16 @@ def _turned_model(request: WorkRequest, direction: list[float]) -> str:
     return str(out)
 
 
-def check_gcode(path: str, display_name: str) -> dict:
-    """Check a ``.gcode`` file can be streamed as it is; counts what it holds."""
+def check_gcode(path: str, display_name: str, printer=None, quote_content: bool = True) -> dict:
+    """Check a ``.gcode`` file can be streamed as it is; counts what it holds.
+
+    With ``printer`` (:class:`gcode.settings.PrinterSettings`), every
+    temperature command is held to its maximum temperatures. A refusal names
+    the line; it quotes the line's text only with ``quote_content`` (the
+    caller says whether the file's content may be shown: a file not every
+    user may read is never quoted)."""
     from gcode.errors import InputError
-    from daemon.link.protocol import clean_command
+    from daemon.link.protocol import clean_command, temperature_problem
 
     from daemon.link.host import load_job_lines
 
@@ -218,13 +228,17 @@ def check_gcode(path: str, display_name: str) -> dict:
             command = clean_command(text)
             if not command:
                 continue
+            shown = f"{quote(command[:40])} " if quote_content else ""
             if not _COMMAND.match(command):
-                raise InputError(f"{display_name}: line {number}: {command[:40]!r} is not a "
-                                 f"G-code command (G, M or T word expected)")
+                raise InputError(f"{display_name}: line {number}: {shown}is not a G-code "
+                                 f"command (G, M or T word expected)")
             if len(command.encode()) > MAX_COMMAND_BYTES - 12:
                 raise InputError(f"{display_name}: line {number}: command is "
                                  f"{len(command.encode())} bytes; Marlin takes at most "
                                  f"{MAX_COMMAND_BYTES - 12} with its line number and checksum")
+            problem = temperature_problem(command, printer) if printer is not None else None
+            if problem:
+                raise InputError(f"{display_name}: line {number}: {shown}refused: {problem}")
             commands += 1
             if command[:3] in ("G0 ", "G1 ") or command in ("G0", "G1"):
                 moves += 1
@@ -239,6 +253,11 @@ def check_gcode(path: str, display_name: str) -> dict:
     return {"kind": "gcode", "commands": commands, "moves": moves}
 
 
+def _printer_of(request: WorkRequest):
+    """The printer profile a request's G-code is held to (None: no limits)."""
+    return request.config.printer if request.config is not None else None
+
+
 def check_gcode_file(request: WorkRequest) -> WorkOutcome:
     """:func:`check_gcode` in the calling process (a streaming text scan, with
     nothing to limit), as a :class:`WorkOutcome`."""
@@ -246,7 +265,8 @@ def check_gcode_file(request: WorkRequest) -> WorkOutcome:
 
     started = time.monotonic()
     try:
-        result = check_gcode(request.input_path, request.display_name)
+        result = check_gcode(request.input_path, request.display_name, _printer_of(request),
+                             request.quote_content)
     except InputError as exc:
         return WorkOutcome(INPUT, str(exc), None, time.monotonic() - started)
     except OSError as exc:
@@ -383,7 +403,8 @@ class Worker:
                     continue
                 status, reason, result = message
                 if status == ERROR and result and "traceback" in result:
-                    log.error("job %d: %s\n%s", request.job_id, reason, result["traceback"])
+                    log.error("job %d: %s", request.job_id, reason,
+                              extra={"traceback": result["traceback"]})
                     result = None
                 outcome = WorkOutcome(status, reason, result)
         finally:

@@ -33,8 +33,10 @@ _STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("
 _STL_HEADER = 84
 
 
-def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings()) -> Mesh:
-    """Read and validate a model file."""
+def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings(),
+              data: bytes | None = None) -> Mesh:
+    """Read and validate a model file (``data``: its bytes, read by the
+    caller; ``path`` then only names it)."""
     path = Path(path)
     name = path.name
     suffix = path.suffix.lower()
@@ -42,7 +44,7 @@ def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings()) 
         raise InputError(f"{name}: unsupported file type {path.suffix or '(none)'!r}; "
                          f"expected one of {', '.join(SUFFIXES)}")
     try:
-        size = path.stat().st_size
+        size = path.stat().st_size if data is None else len(data)
     except FileNotFoundError:
         raise InputError(f"{name}: no such file") from None
     if size == 0:
@@ -51,7 +53,7 @@ def load_mesh(path: str | os.PathLike, settings: MeshSettings = MeshSettings()) 
         raise InputError(f"{name}: file is {size / 1048576:.1f} MB, above the "
                          f"{settings.max_file_size_mb:g} MB cap (mesh.max_file_size_mb)")
     try:
-        data = path.read_bytes()
+        data = path.read_bytes() if data is None else data
     except OSError as exc:
         raise InputError(f"{name}: cannot read: {exc.strerror or exc}") from None
     if suffix == ".stl":

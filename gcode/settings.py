@@ -53,6 +53,22 @@ class PrinterSettings:
                                            doc="the first layer's thickness, whatever h the optimizer chooses")
     z_step_mm: float = setting(0.04, min=0, max=1.0,
                                doc="layer heights are snapped to multiples of it; 0 disables")
+    max_nozzle_temp_c: float = setting(
+        275.0, min=0, max=500,
+        doc="the hottest nozzle target the printer takes: the gcode: temperatures and every "
+            "temperature command of a dropped or uploaded G-code file are held to it")
+    max_bed_temp_c: float = setting(
+        120.0, min=0, max=200, doc="the hottest bed target, held to like max_nozzle_temp_c")
+
+    def over_limit(self, heater: str, temp_c: float) -> str | None:
+        """What is wrong with a target of ``temp_c`` for ``heater`` ('nozzle'
+        or 'bed'), naming the limit's key; None when within it."""
+        key = f"max_{heater}_temp_c"
+        limit = getattr(self, key)
+        if temp_c <= limit:
+            return None
+        return (f"{heater} target {temp_c:g} °C is above the printer's maximum of {limit:g} °C "
+                f"(printer.{key})")
 
     def check(self) -> None:
         if self.min_layer_height_mm > self.max_layer_height_mm:

@@ -18,12 +18,30 @@ import time
 
 from daemon.control import ControlError, ControlRefused, request
 from daemon.progress import duration
+from gcode.errors import safe_text
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
              logging.CRITICAL: 2}
 
 
-class _JournalFormatter(logging.Formatter):
+class SafeFormatter(logging.Formatter):
+    """Every log line's message as one printable line
+    (:func:`gcode.errors.safe_text`): a file name, a sidecar's text or a
+    printer's reply cannot forge a log line. A traceback (``exc_info``, or a
+    job child's, given as ``extra={"traceback": text}``) follows on lines of
+    its own."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        record = logging.makeLogRecord(record.__dict__)     # others may hold the record
+        record.msg, record.args = safe_text(record.getMessage()), None
+        text = super().format(record)
+        traceback = getattr(record, "traceback", None)
+        if traceback:
+            text += "\n" + traceback.rstrip("\n")
+        return text
+
+
+class _JournalFormatter(SafeFormatter):
     def format(self, record: logging.LogRecord) -> str:
         text = super().format(record)
         prio = _PRIORITY.get(record.levelno, 6)
@@ -36,8 +54,8 @@ def setup_logging(level: str) -> None:
     if os.environ.get("JOURNAL_STREAM"):
         handler.setFormatter(_JournalFormatter("%(name)s: %(message)s"))
     else:
-        fmt = logging.Formatter("%(asctime)s.%(msecs)03dZ %(levelname)s %(name)s: %(message)s",
-                                "%Y-%m-%dT%H:%M:%S")
+        fmt = SafeFormatter("%(asctime)s.%(msecs)03dZ %(levelname)s %(name)s: %(message)s",
+                            "%Y-%m-%dT%H:%M:%S")
         fmt.converter = time.gmtime
         handler.setFormatter(fmt)
     root = logging.getLogger()

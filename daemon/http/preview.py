@@ -11,18 +11,24 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import BinaryIO
 
 from gcode.mesh import load_mesh
 from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
 from gcode.svg_export import svg_document
 
 
-def model_svg(model_path: str | os.PathLike, config, direction, layer_height_mm: float) -> str:
+def model_svg(model_path: str | os.PathLike, config, direction, layer_height_mm: float,
+              model_file: BinaryIO | None = None) -> str:
     """The SVG of ``model_path`` placed with build direction ``direction``
     (model coordinates) and sliced at ``layer_height_mm`` with ``config``'s
     printer and slicer settings; :class:`gcode.errors.InputError` for a model
-    that cannot be read."""
-    mesh = load_mesh(model_path, config.mesh)
+    that cannot be read. With ``model_file`` (the model, opened), the model
+    is read from it and ``model_path`` only names it."""
+    data = None
+    if model_file is not None:
+        data = model_file.read(int(config.mesh.max_file_size_mb * 1048576) + 1)
+    mesh = load_mesh(model_path, config.mesh, data=data)
     solid = solid_for_slicing(mesh, config.slicer)
     placed = place_mesh(solid, tuple(float(v) for v in direction), config.printer)
     plan = plan_for(placed, float(layer_height_mm), config.printer, config.slicer)
@@ -30,12 +36,12 @@ def model_svg(model_path: str | os.PathLike, config, direction, layer_height_mm:
 
 
 def cached_svg(cache: Path, model_path: str | os.PathLike, config, direction,
-               layer_height_mm: float) -> str:
+               layer_height_mm: float, model_file: BinaryIO | None = None) -> str:
     """:func:`model_svg`, kept in ``cache`` (written whole, then renamed)."""
     cache = Path(cache)
     if cache.is_file():
         return cache.read_text(encoding="utf-8")
-    text = model_svg(model_path, config, direction, layer_height_mm)
+    text = model_svg(model_path, config, direction, layer_height_mm, model_file)
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache.with_name(cache.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")

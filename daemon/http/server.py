@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import io
 import json
 import logging
 import os
@@ -51,6 +52,11 @@ SNAPSHOT_PERIOD_S = 0.5         # the event stream's status is looked at this of
 MAX_FIELD_BYTES = 4096          # a multipart field other than the file
 MAX_JSON_BYTES = 64 * 1024
 SUFFIXES = MODEL_SUFFIXES + GCODE_SUFFIXES
+
+
+def _text(fh):
+    """A binary file as lines of text (UTF-8, undecodable bytes replaced)."""
+    return io.TextIOWrapper(fh, encoding="utf-8", errors="replace")
 
 
 class ApiError(Exception):
@@ -371,8 +377,12 @@ class HttpFace:
             return None
         cached = self._layers.get(path)
         if cached is None or cached[0] != mtime:
-            with open(path, encoding="utf-8", errors="replace") as fh:
-                cached = (mtime, layer_index(fh))
+            try:
+                fh = self.service.outcomes.open(path)
+            except OSError:
+                return None
+            with _text(fh) as lines:
+                cached = (mtime, layer_index(lines))
             self._layers = {path: cached}       # the printing files only
         return cached[1]
 
@@ -406,7 +416,9 @@ class HttpFace:
                                  result.get("direction") else None))
         return web.json_response(await self._call(build))
 
-    def _gcode_file(self, job: J.Job) -> Path | None:
+    def _open_gcode(self, job: J.Job):
+        """The job's G-code file, opened as text without following a link
+        (:meth:`daemon.outcomes.Outcomes.open`), or None."""
         candidates = [Path(job.gcode_path)] if job.gcode_path else []
         if job.outcome_path:
             out = Path(job.outcome_path)
@@ -415,14 +427,19 @@ class HttpFace:
                 candidates.append(out / job.source_name)
         if job.kind == "gcode":
             candidates.append(Path(job.work_path))
-        return next((p for p in candidates if p.is_file()), None)
+        for path in candidates:
+            try:
+                return _text(self.service.outcomes.open(path))
+            except OSError:
+                continue
+        return None
 
     def _thumbnail_of(self, job: J.Job):
-        path = self._gcode_file(job)
-        if path is None:
+        lines = self._open_gcode(job)
+        if lines is None:
             return None
-        with open(path, encoding="utf-8", errors="replace") as fh:
-            return largest_thumbnail(fh)
+        with lines:
+            return largest_thumbnail(lines)
 
     async def thumbnail(self, request: web.Request) -> web.Response:
         job = await self._job(request)
@@ -441,7 +458,13 @@ class HttpFace:
                            + ")")
         candidates = [Path(job.outcome_path) / job.source_name] if job.outcome_path else []
         candidates.append(Path(job.work_path))
-        model = next((p for p in candidates if p.is_file() and not p.is_symlink()), None)
+        model = None
+        for path in candidates:
+            try:
+                model = self.service.outcomes.open(path)
+                break
+            except OSError:
+                continue
         if model is None:
             raise ApiError(404, f"job {job.id}: its model {job.source_name} is no longer kept")
         slot = next((s for s in self.service.printers if s.name == job.printer), None)
@@ -450,11 +473,12 @@ class HttpFace:
             config = slot.profiles.get(job.profile, config)
 
         def build():
-            with self._preview_lock:    # one at a time: it slices
+            with self._preview_lock, model:     # one at a time: it slices
                 cfg = job_config(config, job.options, f"{job.name}.yaml") if job.options \
                     else config
-                return cached_svg(self.service.outcomes.job_dir(job.id) / "preview.svg", model,
-                                  cfg, result["direction"], result["layer_height_mm"])
+                return cached_svg(self.service.outcomes.job_dir(job.id) / "preview.svg",
+                                  Path(job.source_name), cfg, result["direction"],
+                                  result["layer_height_mm"], model)
         try:
             text = await self._call(build)
         except (InputError, SidecarError) as exc:

@@ -35,6 +35,13 @@ Printer side
     and whether the checksum is present and right.
 ``command_words(command) -> (code, words)``
     ``'G1 X5 Y-2.5 F3000'`` -> ``('G1', {'X': 5.0, 'Y': -2.5, 'F': 3000.0})``.
+
+Either side
+-----------
+``heater_targets(command) -> [(heater, temp_c)]``
+    ``'M109 S999'`` -> ``[('nozzle', 999.0)]``: the temperatures a command sets.
+``temperature_problem(command, printer) -> str | None``
+    Whether one of them is above the printer profile's maximum, in words.
 """
 
 from __future__ import annotations
@@ -45,6 +52,8 @@ from types import MappingProxyType
 from typing import Mapping
 
 import numpy as np
+
+from gcode.settings import PrinterSettings
 
 # Reply kinds.
 OK = "ok"
@@ -374,3 +383,41 @@ def command_words(command: str) -> tuple[str, dict[str, float | None]]:
     for letter, number in words[1:]:
         values[letter.upper()] = float(number) if number else None
     return code, values
+
+
+# The commands that set a heater's target and the words that carry a
+# temperature (Marlin's): M104/M109 the nozzle's S, R (wait either way) and B
+# (autotemp's top); M140/M190 the bed's S and R; M303 (PID autotune) S, for the
+# bed when E is -1 (E -2, the chamber, has no limit in a printer profile).
+_HEATER_WORDS = {"M104": ("nozzle", "SRB"), "M109": ("nozzle", "SRB"),
+                 "M140": ("bed", "SR"), "M190": ("bed", "SR"), "M303": ("nozzle", "S")}
+_LINE_NUMBER_RE = re.compile(r"^[Nn]\s*[-+]?\d+\s*")
+
+
+def heater_targets(command: str) -> list[tuple[str, float]]:
+    """``[('nozzle', 999.0)]`` for ``'M109 S999'``: every temperature a
+    command (a line's command, a line number in front and a checksum behind
+    allowed) sets, each ``'nozzle'`` or ``'bed'``; empty for other commands.
+    A word given twice counts twice (firmwares differ in which one wins)."""
+    text = _LINE_NUMBER_RE.sub("", command.split("*", 1)[0].strip())
+    code, values = command_words(text)
+    if code not in _HEATER_WORDS:
+        return []
+    heater, letters = _HEATER_WORDS[code]
+    if code == "M303" and (values.get("E") or 0) < 0:
+        if values["E"] != -1:
+            return []
+        heater = "bed"
+    return [(heater, float(number)) for letter, number in _WORD_RE.findall(text)[1:]
+            if number and letter.upper() in letters]
+
+
+def temperature_problem(command: str, printer: PrinterSettings) -> str | None:
+    """What is wrong with ``command`` when it sets a heater above the
+    printer profile's maximum (:meth:`PrinterSettings.over_limit`); None when
+    it does not."""
+    for heater, temp_c in heater_targets(command):
+        problem = printer.over_limit(heater, temp_c)
+        if problem:
+            return problem
+    return None
