@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import sys
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -117,6 +118,9 @@ def read_yaml(text: str, *, max_nodes: int = PROFILE_MAX_NODES,
     except (ValueError, OverflowError) as exc:
         if isinstance(exc, YamlUnreadable):
             raise
+        if "integer string conversion" in str(exc):     # Python's guard on int("9" * 5000)
+            raise YamlUnreadable("", f"an integer of more than {sys.get_int_max_str_digits()} "
+                                     f"digits; no setting takes one") from None
         raise YamlUnreadable("", f"not valid YAML: {quote(str(exc))[1:-1]}") from None
 
 

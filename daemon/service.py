@@ -449,7 +449,9 @@ class Service:
                       f"refused, and not kept; drop the file itself (nothing outside the inbox "
                       f"is read)")
         elif (refused := _not_taken(path, name)) is not None:
-            reason = refused
+            reason, keep = refused
+            if not keep:            # the file itself stays where it was linked from
+                os.unlink(path)
         elif claimed.size_bytes > self.settings.max_file_size_mb * 1048576:
             reason = (f"{name}: file is {claimed.size_bytes / 1048576:.1f} MB, above the "
                       f"{self.settings.max_file_size_mb:g} MB cap (daemon.max_file_size_mb)")
@@ -1091,22 +1093,23 @@ def _readable_by_all(path: str) -> bool:
         return False
 
 
-def _not_taken(path: Path, name: str) -> str | None:
+def _not_taken(path: Path, name: str) -> tuple[str, bool] | None:
     """Why a claimed file is refused before it is read, whatever its name
-    says: it is not a regular file (a swap after the stable check), or it is
-    a hard link to a file not every user may read (the daemon would expose
-    what the dropper may not see: nothing outside the inbox is read); None
-    when it may be read."""
+    says, and whether it is kept in the outcome: it is not a regular file (a
+    swap after the stable check; kept), or it is a hard link to a file not
+    every user may read (the daemon would expose what the dropper may not
+    see: nothing outside the inbox is read; not kept, the file is where it
+    was linked from); None when it may be read."""
     try:
         st = os.lstat(path)
     except OSError as exc:
-        return f"{name}: cannot read: {exc.strerror or exc}"
+        return f"{name}: cannot read: {exc.strerror or exc}", True
     if not stat.S_ISREG(st.st_mode):
-        return f"{name}: not a regular file; drop the file itself"
+        return f"{name}: not a regular file; drop the file itself", True
     if st.st_nlink > 1 and not st.st_mode & stat.S_IROTH:
         return (f"{name}: a hard link ({st.st_nlink} links) to a file not every user may read "
-                f"(mode {stat.S_IMODE(st.st_mode):04o}) refused; drop a copy of the file itself "
-                f"(nothing outside the inbox is read)")
+                f"(mode {stat.S_IMODE(st.st_mode):04o}) refused, and not kept; drop a copy of "
+                f"the file itself (nothing outside the inbox is read)"), False
     return None
 
 

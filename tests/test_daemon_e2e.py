@@ -257,7 +257,7 @@ def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     assert "unsupported file type" in reasons["notes"]
     assert (inbox / "download.stl.part").exists()    # never taken
     assert (MODELS / "xyz-cube.stl").exists()        # the link's target was not touched
-    assert os.path.islink(found["failed/escape"] / "escape.stl")
+    assert not os.path.lexists(found["failed/escape"] / "escape.stl")   # not kept as a link
 
 
 # -- crashes ----------------------------------------------------------------------
