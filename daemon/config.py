@@ -111,8 +111,9 @@ def read_yaml(text: str, *, max_nodes: int = PROFILE_MAX_NODES,
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
+        said = [getattr(exc, "context", None), getattr(exc, "problem", None)]
         raise YamlUnreadable(mark_line(mark), "not valid YAML: " + (
-            getattr(exc, "problem", None) or quote(str(exc))[1:-1])) from None
+            "; ".join(text for text in said if text) or quote(str(exc))[1:-1])) from None
     except RecursionError:
         raise YamlUnreadable("", f"nested too deeply; a {what} is not that deep") from None
     except (ValueError, OverflowError) as exc:

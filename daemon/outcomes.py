@@ -12,13 +12,20 @@ in place is not replaced.
 
 Outcome folders: ``done/NAME/`` holds ``NAME.gcode``, ``NAME.json`` and the
 file as dropped; ``failed/NAME/`` holds ``NAME.error.txt`` (one line),
-``NAME.json`` and the file as dropped. With a virtual printer both hold the
+``NAME.json`` and the file as dropped (a symbolic link is not kept: it is
+removed, its target is in the reason). With a virtual printer both hold the
 commands the printer accepted, ``NAME.printer.log``. A print that started and
 did not end done also keeps its ``NAME.gcode`` in ``failed/NAME/``, and how
 far it got (:func:`stopped_at`: ``stopped_at`` in ``NAME.json``, and the
 reason's end). NAME is the file's stem
-made safe (:func:`safe_stem`); when taken, ``NAME-<job id>``
-(:func:`reserve`).
+made safe (:func:`safe_stem`: one printable line, at most
+:data:`MAX_NAME_BYTES` bytes); when taken, ``NAME-<job id>``
+(:func:`reserve`). Files that could not become a job at all go to
+``failed/NAME/`` the same way (:meth:`Outcomes.set_aside`).
+
+What is kept is read back (the HTTP job view, ``slicerd retry``) only through
+:func:`open_kept`, which follows no link: ``done/`` and ``failed/`` are the
+users' folders, and a link put there must not make the daemon read elsewhere.
 
 Works on paths and a :class:`daemon.jobs.Job` record only; the job store is
 the caller's.

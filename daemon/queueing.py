@@ -34,6 +34,9 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
     if old.state not in (J.FAILED, J.CANCELLED, J.INTERRUPTED):
         raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
                          f"jobs can be retried")
+    if old.kind not in ("model", "gcode"):
+        raise QueueError(f"job {job_id}: {old.source_name} is not a model or a G-code file; "
+                         f"nothing to retry (drop the file it belongs with)")
     candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
     candidates.append(Path(old.work_path))
     roots = [Path(old.outcome_path).parent] if old.outcome_path else []

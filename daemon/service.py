@@ -4,7 +4,10 @@ Threads, each with one job:
 
 * the inbox watcher (:mod:`daemon.watcher`) claims complete files and
   :meth:`Service._on_claimed` records each as a job (or refuses it at once:
-  symlink, too large, unknown type, duplicate);
+  symlink, hard link to a private file, not a regular file, too large,
+  unknown type, bad or late sidecar, duplicate); a claim it cannot record
+  (a bug) is set aside into ``failed/`` (:meth:`Service._take`), never left
+  in ``claimed/``;
 * the slicer takes queued jobs in queue order (priority, then arrival;
   ``slicerd queue move`` reorders), gives each a printer (its inbox
   subfolder's, or for the shared inbox the printer with the least work,

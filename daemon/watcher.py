@@ -9,7 +9,11 @@ subfolders are left alone (a warning is logged once).
 A sidecar ``NAME.yaml`` (or ``.yml``) beside ``NAME.stl`` is never taken by
 itself: the model waits until its sidecar is complete too, and the two are
 claimed into the same folder (the sidecar second). A sidecar with no model of
-its name stays where it is.
+its name stays where it is, unless a model of its name was taken from that
+folder without a sidecar before it came (remembered while the daemon runs,
+the last :data:`MAX_TAKEN_REMEMBERED`): then it is late, claimed alone with
+``late_for`` set, and refused by the caller, never kept for the next model
+of that name.
 
 A file is taken only when it is complete: its size and mtime have not changed
 for ``stable_time_s``. Names that writers use while a file is still coming
@@ -17,10 +21,13 @@ for ``stable_time_s``. Names that writers use while a file is still coming
 dotfiles are never taken. A complete file is claimed by ``os.rename`` into a new
 folder of its own, ``WORK/claimed/<printer or _shared>/<unique>/NAME``; rename is atomic on one file system, so when
 two daemons share an inbox exactly one rename succeeds and the other sees
-``FileNotFoundError`` and moves on.
+``FileNotFoundError`` and moves on. NAME is the file's :func:`display_name`
+(one printable line, never longer), so nothing below sees a raw name.
 
 Symbolic links are claimed (the link itself is moved, never followed) so
 the caller can refuse them with a reason: nothing outside the inbox is read.
+What the claim reports is what was renamed (looked at again after the
+rename): a file swapped for a link after the completeness check is a link.
 
 Folder events come from watchdog (inotify on Linux). Events only wake the
 scanner early; a full rescan every ``poll_interval_s`` is the fallback for

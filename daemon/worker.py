@@ -181,6 +181,7 @@ def _turned_model(request: WorkRequest, direction: list[float]) -> str:
     a binary STL of the same name in a folder beside the G-code."""
     import numpy as np
 
+    from daemon.outcomes import safe_stem
     from gcode.mesh import load_mesh
     from gcode.slicer import rotation_to_z
 
@@ -190,7 +191,7 @@ def _turned_model(request: WorkRequest, direction: list[float]) -> str:
     normals = mesh.face_normals @ rotation.T
     folder = Path(request.gcode_path).with_suffix(".turned")
     folder.mkdir(exist_ok=True)
-    out = folder / (os.path.splitext(request.display_name)[0][:200] + ".stl")
+    out = folder / (safe_stem(os.path.splitext(request.display_name)[0]) + ".stl")
     record = np.zeros(len(triangles), dtype=[("normal", "<f4", 3), ("vertices", "<f4", (3, 3)),
                                              ("attr", "<u2")])
     record["normal"] = normals
