@@ -45,8 +45,8 @@ from typing import Any, BinaryIO, Callable, Iterable
 
 from daemon import jobs as J
 from daemon.jobs import Job, one_line
-from gcode.errors import safe_text
 from daemon.link import protocol
+from gcode.errors import safe_text
 
 log = logging.getLogger("slicerd")
 

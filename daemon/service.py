@@ -68,10 +68,10 @@ from daemon.sidecar import SidecarError, job_config, read_sidecar
 from daemon.queueing import queue_rows, retry_job
 from daemon.watcher import (SHARED, Claimed, Inbox, InboxWatcher, display_name, holder_profile,
                             is_sidecar, sha256_nofollow)
-from gcode.errors import quote
 from daemon.worker import (KERNELS_SLOW_NOTE, OK, CANCELLED, WorkRequest, Worker,
                            check_gcode_file)
 from gcode import SAMPLE_MODEL
+from gcode.errors import quote
 
 log = logging.getLogger("slicerd")
 
