@@ -38,10 +38,17 @@ PROGRESS_WRITE_S = 1.0
 
 # the printer's state between a print that ended and `slicerd ready`
 WAITING_FOR_BED_CLEAR = "waiting for bed clear"
+# the printer's state after a halt (M112, a kill, thermal runaway) until it is reset
+HALTED = "halted"
 
 
 class LinkError(RuntimeError):
-    """The printer cannot be reached (one line); its jobs wait."""
+    """The printer cannot be reached (one line); its jobs wait. ``halted``: it
+    answered, with a halt (it needs a reset: :meth:`PrinterSlot.reset`)."""
+
+    def __init__(self, message: str, halted: bool = False):
+        super().__init__(message)
+        self.halted = halted
 
 
 class PrinterLink:
@@ -66,8 +73,11 @@ class PrinterLink:
         self.info = None
 
     @classmethod
-    def open(cls, entry: PrinterEntry, config: Config, work: Path) -> "PrinterLink":
-        from daemon.link.host import HostError, PrintHost
+    def open(cls, entry: PrinterEntry, config: Config, work: Path,
+             restart: str = "") -> "PrinterLink":
+        """Open the port and shake hands; ``restart`` (M999, FIRMWARE_RESTART) is
+        sent first, to leave a halt."""
+        from daemon.link.host import HostError, PrintHost, PrinterHalted
 
         virtual = None
         port = entry.port
@@ -87,10 +97,10 @@ class PrinterLink:
         host = PrintHost(port, config.serial, baud=0 if virtual is not None else entry.baud)
         link = cls(entry, host, virtual)
         try:
-            link.info = host.connect()
+            link.info = host.connect(first=restart)
         except (HostError, OSError) as exc:
             link.close()
-            raise LinkError(str(exc)) from None
+            raise LinkError(str(exc), halted=isinstance(exc, PrinterHalted)) from None
         firmware = (link.info.firmware or {}).get("FIRMWARE_NAME", "unknown firmware")
         log.info("printer %s: connected on %s (%s)", entry.name, port, firmware)
         return link
@@ -107,9 +117,9 @@ class PrinterLink:
         from gcode.errors import InputError
 
         with self._lock:
-            if self._cancel_pending:
-                self._cancel_pending = False
-                return {"state": "cancelled", "message": "cancelled before the first line"}
+            cancelled, self._cancel_pending = self._cancel_pending, False
+        if cancelled:
+            return {"state": "cancelled", "message": "cancelled before the first line"}
         recording = self.virtual is not None and record_to is not None
         if recording:
             # streamed to the job's file as the printer runs it: nothing of a job
@@ -151,6 +161,22 @@ class PrinterLink:
                              "elapsed_s": progress.elapsed_s, "eta_s": progress.eta_s,
                              "resends": progress.resends, "timeouts": progress.timeouts},
                 "temperatures": temperatures}
+
+    def safe_stop(self) -> bool:
+        """Between prints: heaters, fan and motors off (``serial.safe_stop_gcode``,
+        :meth:`daemon.link.host.PrintHost.safe_stop`); True when the printer
+        answered every line. HostError when the port is gone."""
+        return self.host.safe_stop()
+
+    @property
+    def needs_safe_stop(self) -> bool:
+        """Whether job lines ran since the last safe stop (the printer may be hot)."""
+        return self.host.needs_safe_stop
+
+    @property
+    def dialect(self) -> str | None:
+        """The firmware's dialect as the handshake recognised it (None: unknown)."""
+        return self.info.dialect if self.info is not None else None
 
     def poll_temperatures(self) -> None:
         """Between prints: read the printer's temperatures (autoreport or
@@ -210,10 +236,10 @@ def _progress_callback(on_progress: Callable[[float], None] | None,
 class PrinterSlot:
     """One configured printer: its profile, its link and what it is doing.
 
-    ``open_link(entry, config, work) -> link`` opens the link (raising
-    :class:`LinkError` when the printer cannot be reached); a link has
-    ``print_file``, ``pause``, ``resume``, ``cancel``, ``status`` and ``close``
-    like :class:`PrinterLink`.
+    ``open_link(entry, config, work, restart="") -> link`` opens the link
+    (raising :class:`LinkError` when the printer cannot be reached); a link has
+    ``print_file``, ``pause``, ``resume``, ``cancel``, ``status``,
+    ``safe_stop``, ``needs_safe_stop`` and ``close`` like :class:`PrinterLink`.
     """
 
     def __init__(self, entry: PrinterEntry, config: Config, index: int,
@@ -226,6 +252,15 @@ class PrinterSlot:
         self.job_id: int | None = None
         self.paused = False
         self.offline_reason: str | None = None
+        # the printer halted: {reason, since}; no job starts until reset() brings it back
+        self.halted: dict | None = None
+        self.reset_requested = False    # slicerd ready on a halted printer (reset())
+        self.reset_done = threading.Event()
+        # a job cut off while printing (the daemon was killed): the printer is sent
+        # the safe stop as soon as it can be reached (made_safe_after_kill)
+        self.unsafe_job: int | None = None
+        self.notice: str | None = None  # one line for status: what was done to it
+        self.dialect: str | None = None     # the firmware's, from the last handshake
         # the bed-clear gate: {job, since, note} while the printer waits for a
         # person to clear its bed (kept in the job store; see gated())
         self.bed_wait: dict | None = None
@@ -235,6 +270,8 @@ class PrinterSlot:
         self._open_link = open_link
 
     def state(self) -> str:
+        if self.halted is not None:
+            return HALTED
         if self.offline_reason:
             return "offline"
         if self.job_id is not None:
@@ -245,8 +282,8 @@ class PrinterSlot:
 
     def takes_jobs(self) -> bool:
         """Whether the next ready job may start on this printer now: not
-        paused, and not waiting for its bed to be cleared."""
-        return not self.paused and self.bed_wait is None
+        paused, not halted, and not waiting for its bed to be cleared."""
+        return not self.paused and self.bed_wait is None and self.halted is None
 
     def gated(self) -> bool:
         """Whether a print on this printer shuts the gate when it starts (the
@@ -265,20 +302,84 @@ class PrinterSlot:
             print_height_mm=print_height_mm if print_height_mm is not None else printer.max_z_mm,
             printer_name=printer.name, travel_speed_mm_min=toolpaths.travel_speed_mm_s * 60)
 
-    def connect(self, work: Path) -> bool:
+    def connect(self, work: Path, restart: str = "") -> bool:
         """Open the link unless it is open; False (and offline, with the
-        reason) when the printer cannot be reached."""
+        reason, or halted) when the printer cannot be reached. ``restart`` is
+        sent before the handshake (:meth:`reset`)."""
         if self.link is not None:
             return True
         try:
-            self.link = self._open_link(self.entry, self.config, work)
+            self.link = self._open_link(self.entry, self.config, work, restart=restart)
         except LinkError as exc:
-            self.offline_reason = one_line(str(exc))
-            log.error("printer %s: %s; retrying in %g s", self.name, self.offline_reason,
-                      LINK_RETRY_S)
+            reason = one_line(str(exc))
+            if exc.halted:
+                self.offline_reason = None
+                self.set_halted(reason)
+                return False
+            if reason != self.offline_reason:       # said once, not every retry
+                log.error("printer %s: %s; retrying every %g s", self.name, reason,
+                          LINK_RETRY_S)
+            self.offline_reason = reason
             return False
+        if self.offline_reason:
+            log.info("printer %s: connected again", self.name)
         self.offline_reason = None
+        self.dialect = getattr(self.link, "dialect", None) or self.dialect
         return True
+
+    def set_halted(self, reason: str) -> None:
+        """The printer halted (its words in ``reason``): no job starts on it
+        until :meth:`reset` (``slicerd ready``, or ``printers.on_halt: reset``)."""
+        if self.halted is not None and self.halted["reason"] == reason:
+            return
+        self.halted = {"reason": reason, "since": time.time()}
+        how = ("resetting it (printers.on_halt: reset)" if self.entry.on_halt == "reset"
+               else f"its jobs wait; slicerd ready {self.name} resets it")
+        log.error("printer %s: halted (%s); %s", self.name, reason, how)
+
+    def reset(self, work: Path) -> bool:
+        """Bring a halted printer back: the firmware's restart command (M999,
+        FIRMWARE_RESTART: :func:`daemon.link.dialects.restart_command`) sent on
+        a port opened anew, then the handshake; where only a reset leaves the
+        halt (Marlin's kill), the port opened anew alone (a board that resets on
+        open reboots). True when it answers again; False, still halted with the
+        reason, when not."""
+        from daemon.link.dialects import restart_command
+
+        if self.halted is None:
+            self.halted = {"reason": "", "since": time.time()}
+        reason = self.halted["reason"]
+        command = restart_command(self.dialect, reason)
+        how = command or "port opened again"
+        self.disconnect()
+        if not self.connect(work, restart=command):
+            why = self.offline_reason or self.halted["reason"]
+            self.offline_reason = None
+            self.halted["reset_error"] = f"{how}: {why}"
+            log.warning("printer %s: reset (%s) did not bring it back: %s; still halted",
+                        self.name, how, why)
+            return False
+        self.halted = None
+        log.info("printer %s: reset (%s) and connected; its jobs go on", self.name, how)
+        self.notice = f"{self.name}: reset ({how}) after a halt ({reason})"
+        return True
+
+    def make_safe(self) -> bool:
+        """The one stop path between jobs, on the open link: heaters, fan and
+        motors off (``serial.safe_stop_gcode``). True when the printer answered
+        every line; LinkError when there is no link or the port is gone."""
+        from daemon.link.host import HostError
+
+        if self.link is None:
+            raise LinkError(self.offline_reason or "not connected")
+        try:
+            return self.link.safe_stop()
+        except (HostError, OSError) as exc:
+            raise LinkError(str(exc)) from None
+
+    def needs_safe_stop(self) -> bool:
+        """Whether the open link ran job lines since its last safe stop."""
+        return self.link is not None and bool(getattr(self.link, "needs_safe_stop", False))
 
     def print_job(self, job_id: int, gcode_path: str, record_to: Path,
                   on_progress: Callable[[float], None] | None = None,
@@ -286,8 +387,13 @@ class PrinterSlot:
         """Print one job's G-code on the open link, its accepted commands
         recorded to ``record_to`` and its acknowledged line to
         ``progress_to``; the print result (``state``: done, failed,
-        interrupted or cancelled). An internal error fails the print and
-        drops the link."""
+        interrupted or cancelled). A print that ended with the printer
+        halted halts the slot (:meth:`set_halted`). An internal error that
+        reaches here (the host stops the printer itself for one inside its
+        stream) fails the print through the same stop path: the safe stop on
+        the link, then the link dropped."""
+        from daemon.link.host import internal_error
+
         self.job_id = job_id
         try:
             if self.paused:
@@ -296,23 +402,42 @@ class PrinterSlot:
             extra = {name: value for name, value in (("on_progress", on_progress),
                                                      ("progress_to", progress_to))
                      if value is not None}
-            return self.link.print_file(gcode_path, record_to, **extra)
+            result = self.link.print_file(gcode_path, record_to, **extra)
         except Exception as exc:
-            log.exception("job %d: printing failed", job_id)
-            self.disconnect()
-            return {"state": "failed", "message": f"internal error: {exc}"}
+            log.exception("job %d: printing failed (%s)", job_id, internal_error(exc))
+            self.stop_after_bug()
+            return {"state": "failed", "message": internal_error(exc), "link_lost": True}
         finally:
             self.job_id = None
+        if result.get("halted"):
+            self.set_halted(one_line(result.get("message") or "printer halted"))
+        return result
+
+    def stop_after_bug(self) -> None:
+        """After a bug (the link's state is not known): the safe stop, where the
+        port still takes it, then the link dropped (the next use opens it anew)."""
+        if self.link is None:
+            return
+        try:
+            self.make_safe()
+        except LinkError as exc:
+            log.warning("printer %s: safe stop not sent: %s", self.name, one_line(str(exc)))
+        except Exception:
+            log.exception("printer %s: the safe stop failed", self.name)
+        finally:
+            self.disconnect()
 
     def read_temperatures(self) -> None:
         """Between prints, on an open link: fresh temperatures for status. A
         link that is gone is dropped (the next job opens a new one)."""
-        from daemon.link.host import HostError
+        from daemon.link.host import HostError, PrinterHalted
 
-        if self.link is None or self.job_id is not None:
+        if self.link is None or self.job_id is not None or self.halted is not None:
             return
         try:
             self.link.poll_temperatures()
+        except PrinterHalted as exc:
+            self.set_halted(one_line(str(exc)))
         except (HostError, OSError) as exc:
             log.warning("printer %s: lost while idle (%s); reconnecting for the next job",
                         self.name, one_line(str(exc)))
@@ -337,6 +462,10 @@ class PrinterSlot:
     def status(self) -> dict:
         info = {"name": self.name, "port": self.entry.port, "state": self.state(),
                 "job": self.job_id, "offline_reason": self.offline_reason}
+        if self.halted is not None:
+            info["halted"] = dict(self.halted)
+        if self.notice:
+            info["notice"] = self.notice
         link = self.link
         if link is not None:
             try:

@@ -58,7 +58,7 @@ from daemon.jobs import Job, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
 from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR,
-                             PrinterSlot)
+                             LinkError, PrinterSlot)
 from daemon.progress import EtaTracker, StepReporter, progress_line, read_time_marks
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, job_config, read_sidecar
@@ -162,9 +162,13 @@ class Service:
             log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox,
                      SAMPLE_MODEL, p.inbox)
         self.notifier.start()
+        # prints a kill cut off: each printer is made safe as soon as it can be reached
+        cut_off = {job.printer: job.id for job in self.store.list(states=[J.PRINTING])
+                   if job.printer}
         self.recover()
         beds = self.store.beds_waiting()
         for slot in self.printers:
+            slot.unsafe_job = cut_off.get(slot.name)
             slot.bed_wait = beds.get(slot.name)
             if slot.bed_wait is not None:
                 log.info("printer %s: waiting for bed clear (since job %s ended); "
@@ -175,7 +179,9 @@ class Service:
         self._spawn(self._slicer_loop, "slicer")
         self._spawn(self._delivery_loop, "delivery")
         for slot in self.printers:
-            slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot)
+            slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot,
+                                      on_crash=lambda exc, slot=slot:
+                                      self._printer_crashed(slot, exc))
         self.watcher = InboxWatcher(inbox, self._on_claimed, watch=self.settings.watch,
                                     poll_interval_s=self.settings.poll_interval_s)
         self.watcher.start()
@@ -200,20 +206,28 @@ class Service:
                      "compiled and cached" if state.get("compiled") else "loaded",
                      state.get("seconds", 0.0))
 
-    def _spawn(self, target, name: str, *args) -> threading.Thread:
+    def _spawn(self, target, name: str, *args, on_crash=None) -> threading.Thread:
         thread = threading.Thread(target=self._guard, args=(target, name, *args), name=name,
-                                  daemon=True)
+                                  kwargs={"on_crash": on_crash}, daemon=True)
         thread.start()
         self._threads.append(thread)
         return thread
 
-    def _guard(self, target, name: str, *args) -> None:
+    def _guard(self, target, name: str, *args, on_crash=None) -> None:
+        """Run a loop; a bug in it is logged with its traceback, ``on_crash(exc)``
+        cleans up after it (a printer's: the one stop path), and the loop starts
+        again."""
         while not self._stopping.is_set() or name.startswith("printer-"):
             try:
                 target(*args)
                 return
-            except Exception:
+            except Exception as exc:
                 log.exception("%s: internal error; restarting the loop in 2 s", name)
+                if on_crash is not None:
+                    try:
+                        on_crash(exc)
+                    except Exception:
+                        log.exception("%s: cleaning up after the error failed", name)
                 if self._stopping.wait(2):
                     return
 
@@ -272,6 +286,12 @@ class Service:
         if self.worker is not None:
             self.worker.kill_all()
         for slot in self.printers:
+            try:
+                if slot.needs_safe_stop():      # heaters kept on for a job that never came
+                    slot.make_safe()
+                    log.info("printer %s: heaters off (the daemon stops)", slot.name)
+            except LinkError as exc:
+                log.warning("printer %s: heaters not switched off: %s", slot.name, exc)
             try:
                 slot.disconnect()
             except Exception:
@@ -472,7 +492,8 @@ class Service:
                 load[other.printer] += 1
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
                                                  + (s.bed_wait is not None)
-                                                 + (s.offline_reason is not None) * 1000,
+                                                 + (s.offline_reason is not None
+                                                    or s.halted is not None) * 1000,
                                                  s.index))
 
     def _slicer_loop(self) -> None:
@@ -640,9 +661,28 @@ class Service:
                      if job.printer == slot.name and job.options.get("hold")), None)
 
     def _printer_loop(self, slot: PrinterSlot) -> None:
+        """One printer: connected from the start (and again whenever it is lost,
+        every LINK_RETRY_S), so that status has its temperatures before the first
+        job; made safe at once when a kill cut off its print; reset when halted
+        and a person or ``printers.on_halt`` says so; then its ready jobs, one by
+        one."""
         retry_at = 0.0
         read_at = 0.0
         while True:
+            now = time.monotonic()
+            if slot.halted is not None:
+                if slot.reset_requested or (slot.entry.on_halt == "reset" and now >= retry_at):
+                    slot.reset_requested = False
+                    if not slot.reset(self.paths.work):
+                        retry_at = time.monotonic() + LINK_RETRY_S
+                    slot.reset_done.set()
+                    with self._cv:
+                        self._cv.notify_all()
+            elif slot.link is None and now >= retry_at and not self._stopping.is_set():
+                if not slot.connect(self.paths.work):
+                    retry_at = time.monotonic() + LINK_RETRY_S
+            if slot.unsafe_job is not None:
+                self._make_safe_after_kill(slot)
             if slot.link is not None and time.monotonic() >= read_at:
                 # an idle printer's temperatures stay fresh (status shows their age)
                 read_at = time.monotonic() + IDLE_TEMPERATURE_S
@@ -650,14 +690,70 @@ class Service:
             with self._cv:
                 if self._stopping.is_set():
                     return
-                job = self._next_ready(slot) if slot.takes_jobs() else None
-                if job is None or time.monotonic() < retry_at:
-                    self._cv.wait(1.0)
+                job = (self._next_ready(slot) if slot.takes_jobs() and slot.link is not None
+                       else None)
+                if job is None:
+                    if not slot.reset_requested:
+                        self._cv.wait(1.0)
                     continue
-            if not slot.connect(self.paths.work):
-                retry_at = time.monotonic() + LINK_RETRY_S
-                continue
             self._print(slot, job)
+
+    def _make_safe_after_kill(self, slot: PrinterSlot) -> None:
+        """A print the daemon's kill cut off: the printer is as its last line left
+        it (hot, the fan on); the safe stop goes as soon as it can be reached
+        (heaters, fan and motors off: ``serial.safe_stop_gcode``, no homing, no
+        move), said in the log and on the printer's status line."""
+        job_id = slot.unsafe_job
+        if slot.halted is not None:
+            slot.unsafe_job = None
+            slot.notice = (f"{slot.name}: halted after interrupted job {job_id} (a halted "
+                           f"firmware has turned its heaters off)")
+            log.warning("printer %s: %s", slot.name, slot.notice.partition(": ")[2])
+            return
+        if slot.link is None:
+            slot.notice = (f"{slot.name}: not yet made safe after interrupted job {job_id}: "
+                           f"{slot.offline_reason or 'not connected'}; retrying every "
+                           f"{LINK_RETRY_S:g} s")
+            return
+        try:
+            answered = slot.make_safe()
+        except LinkError as exc:
+            slot.disconnect()
+            slot.offline_reason = str(exc)
+            slot.notice = (f"{slot.name}: not yet made safe after interrupted job {job_id}: "
+                           f"{exc}; retrying every {LINK_RETRY_S:g} s")
+            return
+        slot.unsafe_job = None
+        slot.notice = (f"{slot.name}: made safe after interrupted job {job_id}: heaters off"
+                       if answered else
+                       f"{slot.name}: safe stop sent after interrupted job {job_id} (heaters "
+                       f"off), the printer did not confirm every line")
+        log.warning("printer %s: made safe after interrupted job %d: %s (serial.safe_stop_gcode)",
+                    slot.name, job_id, "heaters, fan and motors off" if answered else
+                    "safe stop sent, not confirmed by the printer")
+
+    def _printer_crashed(self, slot: PrinterSlot, exc: Exception) -> None:
+        """A printer loop that crashed (a bug; :meth:`_guard` restarts it) goes
+        through the one stop path: the printer made safe on the link it had (then
+        dropped: its state is not known), and a job left ``printing`` fails with
+        the error."""
+        from daemon.link.host import internal_error
+
+        slot.stop_after_bug()
+        slot.job_id = None
+        reason = internal_error(exc)
+        for job in self.store.list(states=[J.PRINTING]):
+            if job.printer != slot.name:
+                continue
+            try:
+                job = self.store.transition(job.id, J.FAILED, expect=[J.PRINTING],
+                                            reason=f"{job.source_name}: print failed: {reason}")
+            except TransitionError:
+                continue
+            self._finalize(job)
+            log.warning("job %d %s: failed (%s)%s", job.id, job.source_name, job.reason,
+                        self._where(job))
+            self._emit(J.FAILED, self.store.get(job.id))
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
         self._busy.add(slot.name)       # from the gate's shutting to the eject's end
@@ -720,10 +816,35 @@ class Service:
             slot.disconnect()
         if new == J.DONE and slot.entry.eject_gcode:
             self._eject(slot, job)
+        self._heaters_after(slot, job, new)
         if slot.bed_wait is not None:
             log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
                      slot.name, slot.name)
             self._emit(WAITING_FOR_BED_CLEAR, job)
+
+    def _heaters_after(self, slot: PrinterSlot, job: Job, state: str) -> None:
+        """After every job, whatever its G-code did (an end G-code that leaves the
+        heaters on, none at all): the safe stop, unless the host sent it already
+        (a job that did not end done) or ``printers.keep_heaters_on`` keeps them
+        for the next job, ready to start on this printer now."""
+        if not slot.needs_safe_stop():
+            return
+        if slot.entry.keep_heaters_on and state == J.DONE and slot.takes_jobs():
+            following = self._next_ready(slot)
+            if following is not None:
+                log.info("printer %s: heaters kept on after job %d for job %d "
+                         "(printers.keep_heaters_on)", slot.name, job.id, following.id)
+                return
+        try:
+            answered = slot.make_safe()
+        except LinkError as exc:
+            log.warning("printer %s: heaters not switched off after job %d: %s", slot.name,
+                        job.id, exc)
+            slot.disconnect()
+            return
+        log.info("printer %s: heaters off after job %d (serial.safe_stop_gcode%s)%s", slot.name,
+                 job.id, "; no job ready to follow" if slot.entry.keep_heaters_on else "",
+                 "" if answered else ": sent, not confirmed by the printer")
 
     def _progress_log(self, slot: PrinterSlot, job: Job):
         """``show(percent)`` for the print's callback: a log line every
@@ -873,14 +994,16 @@ class Service:
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     def _ready(self, name: str | None) -> dict:
-        """``slicerd ready [PRINTER]``: a person says the bed is clear."""
+        """``slicerd ready [PRINTER]``: a person says the bed is clear (and, for a
+        halted printer, that it may be reset: :meth:`_reset`)."""
         if name:
             slot = next((s for s in self.printers if s.name == name), None)
             if slot is None:
                 return {"ok": False, "error": f"no printer {name!r}; printers: "
                                               f"{', '.join(s.name for s in self.printers) or 'none'}"}
         else:
-            waiting = [s for s in self.printers if (s.bed_wait is not None or self._held(s))
+            waiting = [s for s in self.printers
+                       if (s.bed_wait is not None or s.halted is not None or self._held(s))
                        and s.job_id is None and s.name not in self._busy]
             if not waiting:
                 return {"ok": True, "message": "no printer is waiting for bed clear"}
@@ -894,6 +1017,12 @@ class Service:
             return {"ok": False, "error": f"printer {slot.name} is printing job {job}; say "
                                           f"ready once that print has ended and its bed is "
                                           f"clear"}
+        reset = ""
+        if slot.halted is not None:
+            reply = self._reset(slot)
+            if not reply.get("ok") or slot.halted is not None:
+                return reply
+            reset = reply["message"]
         held = self._held(slot)
         if held is not None:        # one held job goes, the others wait for their ready
             try:
@@ -907,10 +1036,29 @@ class Service:
             log.info("job %d %s: released (slicerd ready %s)", held.id, held.source_name,
                      slot.name)
         if not self._open_gate(slot) and held is None:
-            return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
+            return {"ok": True, "message": reset or f"printer {slot.name} was not waiting for "
+                                                    f"bed clear"}
         log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
-        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"
-                                       + (f" (job {held.id} released)" if held else "")}
+        return {"ok": True, "message": (f"{reset}; " if reset else "") +
+                f"printer {slot.name}: bed clear; the next job may start"
+                + (f" (job {held.id} released)" if held else "")}
+
+    def _reset(self, slot: PrinterSlot) -> dict:
+        """A halted printer reset by its thread (the one that owns its link), the
+        reply once it has tried (or after RESET_WAIT_S: status tells the rest)."""
+        slot.reset_done.clear()
+        slot.reset_requested = True
+        with self._cv:
+            self._cv.notify_all()
+        if not slot.reset_done.wait(RESET_WAIT_S):
+            return {"ok": True, "message": f"printer {slot.name}: resetting after its halt; "
+                                           f"slicerd status shows when it is back"}
+        if slot.halted is not None:
+            return {"ok": False, "error": f"printer {slot.name}: still halted: "
+                                          f"{slot.halted.get('reset_error') or slot.halted['reason']}"}
+        log.info("printer %s: reset after its halt (slicerd ready)", slot.name)
+        return {"ok": True, "message": f"printer {slot.name}: reset and connected; its jobs "
+                                       f"go on"}
 
     def status(self) -> dict[str, Any]:
         printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
@@ -983,6 +1131,10 @@ class Service:
 
 # an outcome that could not be written is tried again this often
 DELIVERY_RETRY_S = 5.0
+
+# `slicerd ready` on a halted printer waits this long for the reset's outcome (the
+# control socket's clients give up after 10 s)
+RESET_WAIT_S = 8.0
 
 
 def delivery_reason(exc: OSError) -> str:

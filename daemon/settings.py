@@ -123,6 +123,15 @@ class PrinterEntry:
     profiles: tuple[str, ...] = setting(
         (), doc="profiles for inbox/<printer>/<profile>/ folders besides config/'s: names or "
                 "YAML paths (the folder is the file's stem)")
+    on_halt: str = setting(
+        "wait", choices=("wait", "reset"),
+        doc="after the printer halts (M112, a kill, thermal runaway): wait: its jobs wait "
+            "until `slicerd ready` resets it; reset: it is reset at once (M999, "
+            "FIRMWARE_RESTART or a port reopen, as its firmware needs) and its jobs go on")
+    keep_heaters_on: bool = setting(
+        False, doc="after a job that ended done, leave the heaters as its G-code left them "
+                   "while this printer's next job is ready to start (a queue printing back "
+                   "to back); false: heaters, fan and motors off after every job")
 
     def check(self) -> None:
         if not _SAFE_NAME.match(self.name):

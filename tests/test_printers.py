@@ -41,6 +41,10 @@ class FakeLink:
     def cancel(self):
         self.calls.append("cancel")
 
+    def safe_stop(self):
+        self.calls.append("safe stop")
+        return True
+
     def status(self):
         if isinstance(self._status, Exception):
             raise self._status
@@ -57,8 +61,8 @@ class Opener:
         self.links = list(links)
         self.opened: list[tuple] = []
 
-    def __call__(self, entry, config, work):
-        self.opened.append((entry.name, work))
+    def __call__(self, entry, config, work, restart=""):
+        self.opened.append((entry.name, work) + ((restart,) if restart else ()))
         link = self.links.pop(0)
         if isinstance(link, Exception):
             raise link
@@ -126,13 +130,17 @@ def test_a_paused_slot_takes_no_jobs_and_starts_its_next_print_paused(tmp_path):
     assert link.calls[-1] == "resume" and slot.takes_jobs() and slot.state() == "idle"
 
 
-def test_an_internal_error_while_printing_fails_the_print_and_drops_the_link(tmp_path):
+def test_an_internal_error_while_printing_stops_the_printer_fails_the_print_and_drops_the_link(
+        tmp_path):
     link = FakeLink(result=RuntimeError("port vanished"))
     slot, _ = make_slot(link)
     slot.connect(tmp_path)
     result = slot.print_job(6, "/w/a.gcode", tmp_path / "a.printer.log")
-    assert result == {"state": "failed", "message": "internal error: port vanished"}
-    assert link.calls[-1] == "close" and slot.link is None and slot.job_id is None
+    assert result == {"state": "failed", "message": "internal error: RuntimeError: port vanished",
+                      "link_lost": True}
+    # the one stop path: the safe stop, then the link dropped
+    assert link.calls[-2:] == ["safe stop", "close"]
+    assert slot.link is None and slot.job_id is None
 
 
 def test_cancel_reaches_only_the_job_being_printed(tmp_path):

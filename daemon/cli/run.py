@@ -167,6 +167,11 @@ def cmd_status(args: argparse.Namespace) -> int:
             line += f" - {p['offline_reason']}"
         if p["state"] == "waiting for bed clear":
             line += f" (slicerd ready {p['name']} when it is clear)"
+        halted = p.get("halted")
+        if halted:
+            line += f" - {halted['reason']}" + (
+                f" (reset failed: {halted['reset_error']})" if halted.get("reset_error") else
+                "") + f"; its jobs wait (slicerd ready {p['name']} resets it)"
         if p.get("job") is not None:
             line += f", job {p['job']}"
         progress = p.get("progress") or {}
@@ -183,6 +188,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                 + (f" ({v['age_s']:.0f} s ago)" if v.get("age_s") is not None else "")
                 for k, v in temps.items())
         print(line)
+        if p.get("notice"):
+            print(f"  {p['notice']}")
     _print_jobs(status)
     return 0
 

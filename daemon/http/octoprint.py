@@ -23,7 +23,7 @@ def version() -> dict[str, str]:
 
 
 _STATE_TEXT = {"printing": "Printing", "paused": "Paused", "idle": "Operational",
-               "waiting for bed clear": "Operational", "offline": "Offline"}
+               "waiting for bed clear": "Operational", "offline": "Offline", "halted": "Error"}
 
 
 def pick_printer(printers: list[dict]) -> dict | None:
@@ -75,12 +75,12 @@ def printer_reply(printer: dict) -> dict[str, Any]:
     temps = printer.get("temperatures") or {}
     temperature = {"tool0": _temperature(temps.get("T0") or temps.get("T")),
                    "bed": _temperature(temps.get("B"))}
-    operational = state != "offline"
+    operational = state not in ("offline", "halted")
     return {
         "temperature": temperature,
         "sd": {"ready": False},
         "state": {"text": state_text(printer), "flags": {
             "operational": operational, "printing": state == "printing",
             "paused": state == "paused", "pausing": False, "cancelling": False,
-            "sdReady": False, "error": state == "offline", "ready": state == "idle",
-            "closedOrError": state == "offline"}}}
+            "sdReady": False, "error": not operational, "ready": state == "idle",
+            "closedOrError": not operational}}}

@@ -13,6 +13,11 @@ project could read them (Marlin's ``language.h`` and ``queue.cpp``, Klipper's
 detail was not found, the entry follows the firmware's documented behaviour
 and says so in its ``notes``.
 
+After a halt the host leaves it as the firmware says (:func:`restart_command`):
+its ``restart`` command (M999, Klipper's FIRMWARE_RESTART) and a fresh
+handshake, or, where only a reset leaves it (Marlin's ``kill()``), the port
+opened again (a board that resets on open reboots).
+
 Line-error templates get ``last`` (the last line taken), ``got`` (the number
 received) and ``expected`` (``last + 1``). The halt line must be one the host
 knows (:data:`daemon.link.protocol.HALTS`); the tests check it.
@@ -50,6 +55,8 @@ class Dialect:
     line_errors: Mapping[str, str]           # check outcome -> error line template
     resend: str                              # resend request template ({n})
     halt: str                                # the line M112 / a kill prints
+    restart: str = ""                        # the command that leaves the halt ("": only a
+                                             # reset does: the host opens the port again)
     ok_after_resend: bool = True             # an ok follows the resend request
     checks_line_numbers: bool = True         # False: N and *checksum are skipped (Klipper)
     repeat: str = REPEAT_REFUSED             # a repeated line number: refused or skipped
@@ -119,14 +126,14 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
               "UUID:00000000-0000-0000-0000-000000000000{extra}"),
         line_errors=_MARLIN_ERRORS, resend="Resend: {n}",
         halt="Error:Printer stopped due to errors. Fix the error and use M999 to restart. "
-             "(Temperature is reset. Set it after restarting)",
+             "(Temperature is reset. Set it after restarting)", restart="M999",
         temperature="T:{t:.1f} /{tt:.1f} B:{b:.1f} /{bt:.1f} T0:{t:.1f} /{tt:.1f} @:{tp} "
                     "B@:{bp} P:0.0 A:26.2",
         wait_suffix=" E:0 W:?",
         caps=(("AUTOREPORT_TEMP", 1), ("AUTOREPORT_FANS", 1), ("AUTOREPORT_POSITION", 1),
               ("EXTENDED_M20", 1), ("PRUSA_MMU2", 1)),
         notes="Prusa-Firmware (MK3): Marlin 1.x line handling; M105 with P (PINDA) and A "
-              "(ambient); its M115 and its Cap: set."),
+              "(ambient); its M115 and its Cap: set; a stop (its halt) is left with M999."),
     Dialect(
         "reprapfirmware", "RepRapFirmware for Duet 3 MB6HC",
         boot=(),
@@ -138,7 +145,7 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
             NO_CHECKSUM: "Error: Missing checksum, line {got}",
             NO_LINE_NUMBER: "Error: Missing line number",
         }),
-        resend="rs {n}", halt="Error: Emergency stop, attempting to reboot",
+        resend="rs {n}", halt="Error: Emergency stop, attempting to reboot", restart="M999",
         temperature="T:{t:.1f} /{tt:.1f} B:{b:.1f} /{bt:.1f}", **_RS_WITHOUT_OK,
         notes="RRF 3 over USB: 'rs n' asks for a line, with no ok after it; no Cap: lines; "
               "no boot banner on USB (the board does not reset when the port opens). The "
@@ -156,10 +163,10 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
             NO_CHECKSUM: "Error: checksum mismatch",
             NO_LINE_NUMBER: "Error: checksum mismatch",
         }),
-        resend="rs N{n}", halt="HALTED, M999 or $X to exit HALT state",
+        resend="rs N{n}", halt="HALTED, M999 or $X to exit HALT state", restart="M999",
         temperature="T:{t:.1f} /{tt:.1f} @{tp} B:{b:.1f} /{bt:.1f} @{bp}", **_RS_WITHOUT_OK,
         notes="Smoothieware: 'rs N<n>' asks for a line, no ok after it; once halted every "
-              "line gets '!!'."),
+              "line gets '!!' until M999."),
     Dialect(
         "repetier", "Repetier_1.0.4",
         boot=("start", "Info:External Reset", "Info:Free RAM:3078", "Info:Power Up"),
@@ -186,12 +193,12 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
         m115="FIRMWARE_NAME:Klipper FIRMWARE_VERSION:v0.12.0-slicerd{extra}",
         line_errors=MappingProxyType({}), resend="", ok_after_resend=False,
         checks_line_numbers=False, capabilities=False, m115_in_ok=True,
-        halt="!! Shutdown due to M112 command", busy="",
+        halt="!! Shutdown due to M112 command", restart="FIRMWARE_RESTART", busy="",
         temperature="B:{b:.1f} /{bt:.1f} T0:{t:.1f} /{tt:.1f}", wait_suffix="",
         notes="Klipper's pseudo-tty (klippy's gcode.py): a leading N word and a *checksum "
               "are skipped, not checked; unknown commands get '// Unknown command:\"X\"'; "
               "errors are '!! ' lines followed by ok; M115's answer is the ok's text; no "
-              "reset when the port opens."),
+              "reset when the port opens; a shutdown is left with FIRMWARE_RESTART."),
 )})
 
 DEFAULT = "marlin2"
@@ -204,6 +211,21 @@ def dialect(name: str) -> Dialect:
     except KeyError:
         raise ValueError(f"firmware {name!r}: expected one of "
                          f"{', '.join(sorted(DIALECTS))}") from None
+
+
+# Restart commands a halt line may name (Marlin's stop(): "... use M999 to restart").
+_NAMED_RESTARTS = ("M999", "FIRMWARE_RESTART")
+
+
+def restart_command(dialect_name: str | None, halt_text: str = "") -> str:
+    """The command that leaves a halt: the dialect's ``restart``, else one the halt's
+    words name (Marlin's "use M999 to restart"); "" when only a reset leaves it (the
+    host opens the port again)."""
+    known = DIALECTS.get(dialect_name or "")
+    if known is not None and known.restart:
+        return known.restart
+    upper = halt_text.upper()
+    return next((command for command in _NAMED_RESTARTS if command in upper), "")
 
 
 # M115's FIRMWARE_NAME -> dialect; the first match wins (Prusa's name says "based on

@@ -4,9 +4,11 @@ API
 ---
 ``PrintHost(port_path, settings: SerialSettings = SerialSettings(), *, baud=None,
 mode=None)``
-    ``connect() -> PrinterInfo``  open the port (pyserial), wait for the
+    ``connect(first="") -> PrinterInfo``  open the port (pyserial), wait for the
         ``start`` banner of a board that resets on open or for an answer,
-        ``M110 N0``, ``M115`` capabilities, ``M155`` autoreport when offered.
+        ``M110 N0``, ``M115`` capabilities, ``M155`` autoreport when offered
+        (``first`` before them: a restart that leaves a halt);
+        :class:`PrinterHalted` when the printer answers with a halt.
     ``stream(job, progress_callback=None) -> PrintResult``  ``job`` is a
         G-code path or an iterable of lines; blocks until the job ends. The
         callback gets a :class:`Progress` every ``progress_interval_s``.
@@ -16,6 +18,9 @@ mode=None)``
         percent, ETA, state and the last parsed temperatures.
     ``poll_temperatures()``  between jobs: read the autoreports, or ask with
         ``M105``; ``temperature_ages_s`` how old each reading is.
+    ``safe_stop() -> bool``  between jobs: heaters, fan and motors off
+        (``serial.safe_stop_gcode``); ``needs_safe_stop`` whether job lines ran
+        since the last one.
     ``close()``  close the port (idempotent). Usable as a context manager.
 ``load_job(job) -> list[str]``  the commands of a G-code file or lines
     (comments and blanks dropped); :class:`gcode.errors.InputError` for a file
@@ -74,9 +79,16 @@ hands it every reply; its docstring says how):
   HALT, ...): failed with the firmware's words. Any other ``Error:`` is
   counted (``printer_errors``) and logged, never fatal by itself: followed by
   a resend request it is a line error, whatever its words; a port that closes:
-  failed, ``link_lost``. Cancel and failure send ``safe_stop_gcode`` (after
-  ``M108`` to break a heating wait, and an ``M110``), numbered and
-  checksummed like the job, when the printer still listens.
+  failed, ``link_lost``. A bug anywhere while a job streams (the window, the
+  loop, the progress callback): failed, "internal error: ...", its traceback
+  logged, ``link_lost`` (the port is opened anew).
+- Every way out of a job but done goes through one stop path
+  (:meth:`PrintHost._end`): ``safe_stop_gcode`` (after ``M108`` to break a
+  heating wait, and an ``M110``), numbered and checksummed like the job, sent
+  while the port is open; waited for when the printer listens, only written
+  after a halt or a reset. :meth:`PrintHost.safe_stop` sends the same between
+  jobs (the daemon: after a job that ended done, after a restart that found a
+  print cut off).
 """
 
 from __future__ import annotations
@@ -92,7 +104,7 @@ import threading
 import time
 from array import array
 from bisect import bisect_left, bisect_right
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
@@ -167,6 +179,17 @@ class HostError(RuntimeError):
     """The printer could not be reached or answered nonsense (one line)."""
 
 
+class PrinterHalted(HostError):
+    """The printer answered with a halt (``protocol.HALTS``: kill, thermal runaway,
+    Klipper's shutdown, ...): it takes nothing until it is reset (one line)."""
+
+
+def internal_error(exc: BaseException) -> str:
+    """A bug's one line for a job's reason (its traceback goes to the log)."""
+    text = " ".join(str(exc).split())
+    return f"internal error: {type(exc).__name__}" + (f": {text}" if text else "")
+
+
 @dataclass
 class LinkCounts:
     """What the streaming loop did during the last job (:attr:`PrintHost.counts`)."""
@@ -219,6 +242,7 @@ class PrintResult:
     mode: str
     link_lost: bool = False     # the port closed or the board reset: reconnect before reuse
     printer_errors: int = 0     # Error: lines that were not a known halt (line errors included)
+    halted: bool = False        # the printer halted (a known halt): it needs a reset
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -249,10 +273,10 @@ def is_pty(port_path: str) -> bool:
 
 class _Stop(Exception):
     def __init__(self, state: str, message: str, *, listening: bool = True,
-                 link_lost: bool = False):
+                 link_lost: bool = False, halted: bool = False):
         super().__init__(message)
         self.state, self.message = state, message
-        self.listening, self.link_lost = listening, link_lost
+        self.listening, self.link_lost, self.halted = listening, link_lost, halted
 
 
 class PrintHost:
@@ -294,6 +318,9 @@ class PrintHost:
         self._termios: list | None = None    # the port's termios before line mode
         self._canonical = False
         self._inq = array("i", [0])         # FIONREAD's answer
+        # the number the printer expects next between jobs (the safe stop's first)
+        self._next_number = 1
+        self._job_since_stop = False    # job lines sent since the last safe stop
         self._reset_job_counters([])
 
     # ------------------------------------------------------------- control
@@ -504,11 +531,18 @@ class PrintHost:
                 return None
 
     # ----------------------------------------------------------- handshake
-    def connect(self) -> PrinterInfo:
-        """Open the port and learn the firmware; :class:`HostError` when it stays silent."""
+    def connect(self, first: str = "") -> PrinterInfo:
+        """Open the port and learn the firmware; :class:`HostError` when it stays silent,
+        :class:`PrinterHalted` when it answers with a halt. ``first``: a command sent
+        before the handshake, its answer awaited a moment (a restart that leaves a
+        halt, M999)."""
         self._open()
         self._banner = []
+        self._job_since_stop = False
         s = self.settings
+        if first:
+            self._write_or_fail(first)
+            self._await_ok(time.monotonic() + min(s.response_timeout_s, 2.0), on_start="return")
         deadline = time.monotonic() + s.connect_timeout_s
         m110 = protocol.format_line(0, "M110 N0")
         saw_start = False
@@ -516,6 +550,7 @@ class PrintHost:
             self._write_or_fail(m110)
             answer = self._await_ok(min(deadline, time.monotonic() + 1.0), on_start="return")
             if answer == "ok":
+                self._next_number = 1
                 break
             if answer == "start":
                 saw_start = True
@@ -577,7 +612,7 @@ class PrintHost:
                     return "start"
                 raise HostError(f"serial port {self.port_path}: the printer reset")
             if reply.kind == protocol.ERROR and reply.fatal:
-                raise HostError(f"printer error: {reply.message}")
+                raise PrinterHalted(f"printer error: {reply.message}")
             if reply.kind == protocol.FIRMWARE and firmware is not None:
                 firmware.update(reply.info)
             if reply.kind in (protocol.ECHO, protocol.OTHER):
@@ -628,13 +663,14 @@ class PrintHost:
                 self.connect()
             except HostError as exc:
                 return self._result(_Stop(FAILED, str(exc), listening=False, link_lost=True))
-        advanced = bool(self.info and self.info.capabilities.get("ADVANCED_OK"))
-        with self._lock:
-            self._reset_job_counters(commands, advanced)
-            self._state = "printing"
-            self._cancel_req = False
         stop: _Stop | None = None
         try:
+            advanced = bool(self.info and self.info.capabilities.get("ADVANCED_OK"))
+            with self._lock:
+                self._reset_job_counters(commands, advanced)
+                self._state = "printing"
+                self._cancel_req = False
+            self._job_since_stop = True
             self._reset_line_numbers()
             self._run(progress_callback)
         except _Stop as exc:
@@ -644,16 +680,49 @@ class PrintHost:
         except PortClosed as exc:
             stop = _Stop(FAILED, f"printer disconnected: serial port {self.port_path} closed "
                                  f"({exc})", listening=False, link_lost=True)
-        if stop is not None and stop.state in (FAILED, CANCELLED) and stop.listening:
-            self._safe_stop()
-        if stop is not None and stop.link_lost:
-            self.close()
+        except Exception as exc:        # a bug: the window, the loop, the progress callback
+            stop = self._internal_error(exc)
+        return self._end(stop, progress_callback)
+
+    def _internal_error(self, exc: Exception) -> _Stop:
+        """A bug while a job streams (called where it was caught): its traceback to
+        the log; the job fails, the printer is stopped safely and the port opened
+        anew for the next job (whatever state the bug left the host in)."""
+        log.error("%s on %s (a bug); stopping the printer safely", internal_error(exc),
+                  self.port_path, exc_info=exc)
+        return _Stop(FAILED, internal_error(exc), link_lost=True)
+
+    def _end(self, stop: _Stop | None, progress_callback) -> PrintResult:
+        """The one way out of a job, whatever ended it (done, cancel, a failure, a
+        halt, the port gone, a bug): a job that did not end done is stopped safely
+        (:meth:`_safe_stop`) while the port is open, whether the printer listens or
+        not; the port is closed when the link was lost; the last progress goes to
+        the callback (a bug there fails the job and stops the printer too)."""
+        w = self._window
+        live = isinstance(w, Window)
+        if live:
+            self._next_number = w.highest_sent + 1
+        if stop is not None:
+            self._safe_stop(listening=stop.listening)
+            if stop.link_lost:
+                self.close()
         result = self._result(stop)
         with self._lock:
             self._state = result.state
-            self._window = self._window.ended()     # the job's lines are not held past its end
+            if live:
+                self._window = w.ended()    # the job's lines are not held past its end
         if progress_callback is not None:
-            progress_callback(self.progress)
+            try:
+                progress_callback(self.progress)
+            except Exception as exc:
+                bug = self._internal_error(exc)
+                if stop is None:
+                    self._safe_stop()
+                self.close()
+                result = replace(result, state=FAILED, message=bug.message,
+                                 link_lost=True)
+                with self._lock:
+                    self._state = FAILED
         return result
 
     def _run(self, progress_callback) -> None:
@@ -1075,7 +1144,8 @@ class PrintHost:
         return PrintResult(state, message, lines, self._job_total, self._bytes_written,
                            seconds, w.resends, self._timeouts, w.probes,
                            lines / seconds, utilization, self.baud, self.mode,
-                           bool(stop and stop.link_lost), self._printer_errors)
+                           bool(stop and stop.link_lost), self._printer_errors,
+                           bool(stop and stop.halted))
 
     def _paced(self) -> bool:
         """Whether bytes go at the baud rate: a real serial port, or a printer
@@ -1129,7 +1199,8 @@ class PrintHost:
                     raise _Stop(INTERRUPTED, "the printer reset ('start') before the job began",
                                 listening=False)
                 if reply.kind == protocol.ERROR and reply.fatal:
-                    raise _Stop(FAILED, f"printer error: {reply.message}", listening=False)
+                    raise _Stop(FAILED, f"printer error: {reply.message}", listening=False,
+                                halted=True)
                 if reply.kind in (protocol.RESEND, protocol.ERROR):
                     refused = True
                 elif reply.kind == protocol.OK and reply.temperatures:
@@ -1212,7 +1283,7 @@ class PrintHost:
             if reply.fatal:
                 raise _Stop(FAILED, f"printer error: {reply.message} (at line "
                                     f"{self._window.confirmed} of {self._window.job_total})",
-                            listening=False)
+                            listening=False, halted=True)
             # A line error (its resend request follows) or an error the printer
             # carries on after: noted, not fatal.
             self._printer_errors += 1
@@ -1231,8 +1302,31 @@ class PrintHost:
                 self._temps_at.update(dict.fromkeys(reply.temperatures, now))
 
     # safe stop
-    def _safe_stop(self) -> None:
+    def safe_stop(self) -> bool:
+        """Between jobs (never while :meth:`stream` runs): the safe stop a job that
+        did not end done gets (:meth:`_safe_stop`), on the open port: after a job
+        that ended done with its heaters on, or after a restart that found a job cut
+        off. True when the printer answered every line; :class:`HostError` when the
+        port is not open or will not take the lines."""
+        if self._ser is None:
+            raise HostError(f"serial port {self.port_path}: not connected")
+        answered = self._safe_stop()
+        if answered is None:
+            raise HostError(f"serial port {self.port_path}: closed before the safe stop "
+                            f"was sent")
+        return answered
+
+    @property
+    def needs_safe_stop(self) -> bool:
+        """Whether job lines ran since the last safe stop (or since connect): the
+        printer may be as the job left it (hot)."""
+        return self._job_since_stop
+
+    def _safe_stop(self, listening: bool = True) -> bool | None:
         """Heaters, fan and motors off; best effort, bounded by response_timeout_s.
+        True when the printer answered every line, False when not (or it is not
+        ``listening``: a halted or reset board, sent the lines all the same and not
+        waited for), None when the port would not take them.
 
         Numbered and checksummed like the job, so a damaged line is refused,
         not run damaged: ``M108`` first (the emergency parser acts on it
@@ -1242,12 +1336,15 @@ class PrintHost:
         one asked for (from the M110 when the request is for a job line).
         """
         w = self._window
-        base = w.highest_sent + 1
+        live = isinstance(w, Window)        # during a job, or between jobs (ended)
+        base = w.highest_sent + 1 if live else self._next_number
         stop_lines = [line for line in (protocol.clean_command(raw) for raw in
                                         self.settings.safe_stop_gcode.splitlines()) if line]
         lines = dict(enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base))
         last = base + len(lines) - 1
         deadline = time.monotonic() + self.settings.response_timeout_s
+        self._next_number = last + 1
+        self._job_since_stop = False
 
         def send_from(number: int) -> int:
             for n in range(number, last + 1):
@@ -1255,15 +1352,18 @@ class PrintHost:
             return last + 1 - number
 
         try:
-            owed = w.unanswered + send_from(base)
+            owed = (w.unanswered if live else 0) + send_from(base)
+            if not listening:
+                return False
             resends = 0
             while owed > 0:
                 line = self._read_line(deadline)
                 if line is None:
                     if time.monotonic() >= deadline:
-                        return
+                        return False
                     continue
                 reply = protocol.parse_reply(line)
+                self._note_temperatures(reply)
                 if reply.kind == protocol.OK:
                     owed -= 1
                 elif reply.kind == protocol.RESEND and reply.line_number == base:
@@ -1278,6 +1378,16 @@ class PrintHost:
                                       else base + 1)
                 elif reply.kind == protocol.START or (reply.kind == protocol.ERROR
                                                       and reply.fatal):
-                    return
+                    return False
+            return True
         except PortClosed:
-            return
+            return None
+        except Exception as exc:        # a bug: the lines as they are, unnumbered
+            log.error("the safe stop failed (%s); sending its lines unnumbered",
+                      internal_error(exc), exc_info=exc)
+            try:
+                os.write(self._fd, "".join(f"{line}\n" for line in
+                                           ["M108", *stop_lines]).encode("ascii"))
+            except (OSError, ValueError):
+                return None
+            return False

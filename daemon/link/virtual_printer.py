@@ -45,7 +45,12 @@ Model
 - An RX buffer of ``rx_buffer_size`` bytes filled by a receive thread as the
   bytes arrive; a byte arriving while it is full is lost, as in the UART ISR.
 - An emergency parser in the receive thread for M112 (kill), M108 (break a
-  heating wait) and M410 (quick stop).
+  heating wait) and M410 (quick stop). A halt (M112, a fault) turns the heaters
+  off and ignores every line until a reset (a reopen of the port when
+  ``reset_on_open``), or, for a firmware with a restart command
+  (:attr:`daemon.link.dialects.Dialect.restart`: Prusa's and Smoothie's M999,
+  Klipper's FIRMWARE_RESTART), answers every line with the halt's words until
+  that command comes.
 - A planner of ``block_buffer_size`` moves that take their real time
   (distance / feedrate x ``time_scale``; 0 makes them instant). ``time_scale``
   scales all simulated time: moves, dwells, homing, probing and heating.
@@ -528,8 +533,13 @@ class VirtualPrinter:
         with self._cond:
             self._service_locked()
             if self._halted:
-                self._idle_wait(self._next_timer())
-                return
+                raw = self._pop_line_locked() if self.dialect.restart else None
+                if raw is None:
+                    self._idle_wait(self._next_timer())
+                    return
+        if self._halted:
+            self._take_halted(raw)
+            return
         # Marlin's get_available_commands(): read lines while the queue has room.
         while len(self._queue) < self.options.bufsize:
             with self._cond:
@@ -578,6 +588,22 @@ class VirtualPrinter:
         if now >= self._autoreport_due:
             self._autoreport_due = now + self._autoreport_s
             self._send(" " + self._heater_report())
+
+    def _take_halted(self, raw: bytes) -> None:
+        """A line read while halted, on a firmware that leaves its halt with a
+        command (:attr:`Dialect.restart`: M999, FIRMWARE_RESTART): that command
+        ends the halt (the heaters stay off); any other is refused with the halt's
+        words. A firmware that only a reset revives (Marlin's kill) reads nothing."""
+        text = raw.decode("ascii", "replace").partition(";")[0].strip()
+        if not text:
+            return
+        command = protocol.parse_numbered_line(text).command if text[:1] in "Nn" else text
+        if command.split("*")[0].strip().upper() != self.dialect.restart:
+            self._send(self.dialect.halt)
+            return
+        self._log(None, command)
+        self._halted = False
+        self._send_ok()
 
     def _kill(self, message: str | None = None) -> None:
         """Halt: ``message`` (an ``Error:`` line's words) or the dialect's halt line."""

@@ -70,7 +70,9 @@ function drawPrinters(printers) {
     box.append(el("div", {class: "printer", "data-printer": p.name},
       el("h3", {}, p.name, " ", el("span", {class: "muted"}, p.port)),
       el("div", {}, el("span", {class: `state ${stateClass}`, "data-field": "state"}, p.state),
-         p.offline_reason ? el("span", {class: "muted"}, ` (${p.offline_reason})`) : null),
+         p.offline_reason ? el("span", {class: "muted"}, ` (${p.offline_reason})`) : null,
+         p.halted ? el("span", {class: "muted", "data-field": "halted"}, ` (${p.halted.reason})`) : null),
+      p.notice ? el("div", {class: "muted", "data-field": "notice"}, p.notice) : null,
       el("div", {}, "nozzle ", el("span", {"data-field": "nozzle"}, temperature(p.temperatures, "T")),
          " · bed ", el("span", {"data-field": "bed"}, temperature(p.temperatures, "B"))),
       printing ? el("div", {}, `job ${p.job} `, el("b", {}, p.file || "")) : null,
@@ -83,7 +85,8 @@ function drawPrinters(printers) {
          el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`)}, "pause"),
          el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`)}, "resume"),
          el("button", {onclick: () => printing && act(`/jobs/${p.job}/cancel`), disabled: printing ? null : ""}, "cancel"),
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)}, "bed is clear"))));
+         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)},
+            p.halted ? "reset printer" : "bed is clear"))));
   }
 }
 
