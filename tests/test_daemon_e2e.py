@@ -49,6 +49,7 @@ class Daemon:
         self.config.write_text(config)
         self.proc: subprocess.Popen | None = None
         self.runs = 0
+        self.prelude = ""       # Python run in the daemon's process before it starts
 
     @property
     def inbox(self) -> Path:
@@ -58,8 +59,11 @@ class Daemon:
         self.runs += 1
         env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
         self.log = open(self.root / f"daemon-{self.runs}.log", "wb")
-        self.proc = subprocess.Popen(_slicerd() + ["run", "--config", str(self.config),
-                                                   "--log-level", "debug"],
+        command = _slicerd() if not self.prelude else [
+            sys.executable, "-c", self.prelude + "\nimport sys\nfrom daemon.cli import main\n"
+                                                 "sys.exit(main())"]
+        self.proc = subprocess.Popen(command + ["run", "--config", str(self.config),
+                                                "--log-level", "debug"],
                                      cwd=self.root, stdout=self.log, stderr=subprocess.STDOUT,
                                      env=env)
         self.wait_for(lambda: self.status() is not None, 30, "the daemon to answer")
@@ -334,9 +338,12 @@ def test_kill9_during_print_then_restart_marks_it_interrupted(tmp_path, daemons)
             break
     assert layer is not None and (stop["layer"], stop["z_mm"]) == (layer, z_mm)
     assert f"line {stop['line']} of {stop['lines_total']}, layer {layer}, Z {z_mm:g} mm" in reason
+    # the restarted daemon printed no job line: it only made the printer safe
     session = tmp_path / "work" / "virtual-vp.log"
-    assert not session.exists() or not [l for l in session.read_text().splitlines()
-                                        if l.startswith("N") and not l.startswith("N0 ")]
+    numbered = [line.partition(" ")[2] for line in session.read_text().splitlines()
+                if line.startswith("N") and not line.startswith("N0 ")]
+    assert numbered[0] == "M108" and numbered[1].startswith("M110 N")
+    assert numbered[2:] == ["M104 S0", "M140 S0", "M107", "M84"]
 
 
 # -- controls and SIGTERM ------------------------------------------------------------

@@ -273,10 +273,11 @@ def is_pty(port_path: str) -> bool:
 
 class _Stop(Exception):
     def __init__(self, state: str, message: str, *, listening: bool = True,
-                 link_lost: bool = False, halted: bool = False):
+                 link_lost: bool = False, halted: bool = False, bug: bool = False):
         super().__init__(message)
         self.state, self.message = state, message
         self.listening, self.link_lost, self.halted = listening, link_lost, halted
+        self.bug = bug          # a bug ended it: the window's counts are not trusted
 
 
 class PrintHost:
@@ -541,8 +542,10 @@ class PrintHost:
         self._job_since_stop = False
         s = self.settings
         if first:
+            # the halt's words still owed to what was sent before it are passed over
             self._write_or_fail(first)
-            self._await_ok(time.monotonic() + min(s.response_timeout_s, 2.0), on_start="return")
+            self._await_ok(time.monotonic() + min(s.response_timeout_s, 2.0), on_start="return",
+                           halts=False)
         deadline = time.monotonic() + s.connect_timeout_s
         m110 = protocol.format_line(0, "M110 N0")
         saw_start = False
@@ -590,8 +593,10 @@ class PrintHost:
             raise HostError(f"serial port {self.port_path}: closed: {exc}") from None
 
     def _await_ok(self, deadline: float, *, on_start: str = "raise",
-                  firmware: dict | None = None, caps: dict | None = None) -> str | None:
-        """Outside a job: read until an ``ok`` (or ``start``), noting what came."""
+                  firmware: dict | None = None, caps: dict | None = None,
+                  halts: bool = True) -> str | None:
+        """Outside a job: read until an ``ok`` (or ``start``), noting what came; a
+        halt raises :class:`PrinterHalted` (with ``halts``; else it is passed over)."""
         while True:
             try:
                 line = self._read_line(deadline)
@@ -611,7 +616,7 @@ class PrintHost:
                 if on_start == "return":
                     return "start"
                 raise HostError(f"serial port {self.port_path}: the printer reset")
-            if reply.kind == protocol.ERROR and reply.fatal:
+            if reply.kind == protocol.ERROR and reply.fatal and halts:
                 raise PrinterHalted(f"printer error: {reply.message}")
             if reply.kind == protocol.FIRMWARE and firmware is not None:
                 firmware.update(reply.info)
@@ -690,7 +695,7 @@ class PrintHost:
         anew for the next job (whatever state the bug left the host in)."""
         log.error("%s on %s (a bug); stopping the printer safely", internal_error(exc),
                   self.port_path, exc_info=exc)
-        return _Stop(FAILED, internal_error(exc), link_lost=True)
+        return _Stop(FAILED, internal_error(exc), link_lost=True, bug=True)
 
     def _end(self, stop: _Stop | None, progress_callback) -> PrintResult:
         """The one way out of a job, whatever ended it (done, cancel, a failure, a
@@ -703,7 +708,7 @@ class PrintHost:
         if live:
             self._next_number = w.highest_sent + 1
         if stop is not None:
-            self._safe_stop(listening=stop.listening)
+            self._safe_stop(listening=stop.listening, renumber=stop.bug)
             if stop.link_lost:
                 self.close()
         result = self._result(stop)
@@ -717,7 +722,7 @@ class PrintHost:
             except Exception as exc:
                 bug = self._internal_error(exc)
                 if stop is None:
-                    self._safe_stop()
+                    self._safe_stop(renumber=True)
                 self.close()
                 result = replace(result, state=FAILED, message=bug.message,
                                  link_lost=True)
@@ -1322,11 +1327,14 @@ class PrintHost:
         printer may be as the job left it (hot)."""
         return self._job_since_stop
 
-    def _safe_stop(self, listening: bool = True) -> bool | None:
+    def _safe_stop(self, listening: bool = True, renumber: bool = False) -> bool | None:
         """Heaters, fan and motors off; best effort, bounded by response_timeout_s.
         True when the printer answered every line, False when not (or it is not
         ``listening``: a halted or reset board, sent the lines all the same and not
-        waited for), None when the port would not take them.
+        waited for), None when the port would not take them. With ``renumber`` (a
+        bug ended the job: what the window numbered may not all have been written)
+        an ``M110 N0`` goes first and the stop is numbered from 1, and only the
+        stop's own answers are waited for.
 
         Numbered and checksummed like the job, so a damaged line is refused,
         not run damaged: ``M108`` first (the emergency parser acts on it
@@ -1336,8 +1344,8 @@ class PrintHost:
         one asked for (from the M110 when the request is for a job line).
         """
         w = self._window
-        live = isinstance(w, Window)        # during a job, or between jobs (ended)
-        base = w.highest_sent + 1 if live else self._next_number
+        live = isinstance(w, Window) and not renumber   # a job's in flight, or none
+        base = 1 if renumber else self._next_number     # the job's next, or after it
         stop_lines = [line for line in (protocol.clean_command(raw) for raw in
                                         self.settings.safe_stop_gcode.splitlines()) if line]
         lines = dict(enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base))
@@ -1352,7 +1360,11 @@ class PrintHost:
             return last + 1 - number
 
         try:
-            owed = (w.unanswered if live else 0) + send_from(base)
+            owed = w.unanswered if live else 0
+            if renumber:
+                self._write(protocol.format_line(0, "M110 N0"))
+                owed += 1
+            owed += send_from(base)
             if not listening:
                 return False
             resends = 0
