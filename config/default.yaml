@@ -143,7 +143,7 @@ serial:
   mode: "window"   # window: lines in flight up to the printer's RX buffer; ping-pong: one line per ok
   connect_timeout_s: 10.0   # how long the printer may take to answer after the port opens
   response_timeout_s: 10.0   # silence before an M105 probe
-  safe_stop_gcode: "M104 S0\nM140 S0\nM107\nM84"   # sent on cancel and failure while the printer listens
+  safe_stop_gcode: "M104 S0\nM140 S0\nM107\nM84"   # heaters, fan and motors off: sent on every way out of a print but done (cancel, failure, halt, a bug), after a job that left its heaters on, and at start to a printer whose print a kill cut off; no move or homing (refused)
   rx_buffer_size: 128   # the printer's RX_BUFFER_SIZE: bytes in flight in window mode
   blocking_timeout_s: 1800.0   # silence allowed while M109/M190/G28/G29/G4/M400 runs
   max_resend_repeats: 10   # the same line requested this often in a row ends the job

@@ -143,6 +143,27 @@ def test_an_internal_error_while_printing_stops_the_printer_fails_the_print_and_
     assert slot.link is None and slot.job_id is None
 
 
+def test_a_print_that_halted_the_printer_halts_the_slot_until_a_reset(tmp_path):
+    halted = {"state": "failed", "halted": True,
+              "message": "printer error: Printer stopped due to errors. Fix the error and use "
+                         "M999 to restart. (at line 3 of 9)"}
+    first, second = FakeLink(result=halted), FakeLink()
+    first.dialect = "prusa"
+    slot, opener = make_slot(first, LinkError("no answer"), second)
+    slot.connect(tmp_path)
+    assert slot.print_job(7, "/w/a.gcode", tmp_path / "a.printer.log") == halted
+    assert slot.state() == "halted" and not slot.takes_jobs()
+    assert slot.status()["halted"]["reason"] == halted["message"]
+    assert slot.link is first                   # kept as it is until the reset
+    assert not slot.reset(tmp_path)             # M999 sent on a port opened anew: no answer
+    assert slot.state() == "halted" and slot.halted["reset_error"] == "M999: no answer"
+    assert slot.reset(tmp_path)
+    assert slot.state() == "idle" and slot.takes_jobs() and slot.link is second
+    assert opener.opened[1:] == [("vp", tmp_path, "M999"), ("vp", tmp_path, "M999")]
+    assert first.calls[-1] == "close"
+    assert slot.status()["notice"].startswith("vp: reset (M999) after a halt (printer error:")
+
+
 def test_cancel_reaches_only_the_job_being_printed(tmp_path):
     link = FakeLink()
     slot, _ = make_slot(link)

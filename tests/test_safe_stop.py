@@ -409,3 +409,84 @@ def test_keep_heaters_on_keeps_them_only_while_the_next_job_is_ready(tmp_path, d
         assert d.stop() == 0
     finally:
         stop(printer)
+
+
+# -- the parts on their own ----------------------------------------------------------
+
+def test_each_dialect_says_how_its_halt_is_left():
+    from daemon.link.dialects import DIALECTS, restart_command
+
+    assert {name: restart_command(name) for name in DIALECTS} == {
+        "marlin2": "", "marlin1": "", "repetier": "",       # kill(): only a reset
+        "prusa": "M999", "smoothie": "M999", "reprapfirmware": "M999",
+        "klipper": "FIRMWARE_RESTART"}
+    # a firmware not recognised: what its halt's words name, else a reset
+    assert restart_command(None, "printer error: Printer stopped due to errors. Fix the "
+                                 "error and use M999 to restart.") == "M999"
+    assert restart_command("marlin2", "Printer halted. kill() called!") == ""
+
+
+@pytest.mark.parametrize("gcode", ["G28", "G91\nG1 Z10 F600", "M600", "G29 ; level",
+                                   "G38.2 Z-10"])
+def test_a_safe_stop_that_would_move_the_printer_is_refused(gcode):
+    from daemon.config import ConfigError, build_config
+
+    with pytest.raises(ConfigError, match=r"^config: serial\.safe_stop_gcode: '.+' would move "
+                                          r"the printer"):
+        build_config({"serial": {"safe_stop_gcode": f"M104 S0\n{gcode}"}})
+    assert build_config({"serial": {"safe_stop_gcode": "TURN_OFF_HEATERS\nM107\nM84"}})
+
+
+@pytest.mark.parametrize("firmware, answers", [("marlin2", False), ("prusa", True),
+                                               ("smoothie", True), ("klipper", True)])
+def test_a_halted_virtual_printer_takes_only_its_restart_command(firmware, answers):
+    from daemon.link.dialects import dialect
+    from daemon.link.host import HostError, PrinterHalted, PrintHost
+    from daemon.link.settings import SerialSettings
+    from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+
+    halt = dialect(firmware).halt
+    settings = SerialSettings(baud=0, connect_timeout_s=1.0, response_timeout_s=0.5)
+    with VirtualPrinter(PrinterOptions(firmware=firmware, time_scale=0.0,
+                                       reset_on_open=False)) as printer:
+        port = printer.start()
+        host = PrintHost(port, settings)
+        host.connect()
+        result = host.stream(["G28", "M112", "G1 X5"])
+        assert result.state == "failed" and result.halted, result
+        host.close()
+        with PrintHost(port, settings) as host:
+            if not answers:     # Marlin's kill: silent until a reset
+                with pytest.raises(HostError, match="no answer"):
+                    host.connect()
+                return
+            with pytest.raises(PrinterHalted, match="printer error: "):
+                host.connect()                          # every line: the halt's words
+            host.close()
+            info = host.connect(first=dialect(firmware).restart)     # restarted
+            assert info.dialect == firmware
+            assert host.stream(["G28", "G1 X5"]).state == "done"
+        assert printer.accepted_log[-3:] == ["N2 G28", "N3 G1 X5", "N4 M105"]
+        assert f"- {dialect(firmware).restart}" in printer.accepted_log
+        assert halt not in printer.accepted_log         # refused lines never run
+
+
+def test_the_safe_stop_between_jobs_is_numbered_as_the_printer_expects():
+    from daemon.link.host import PrintHost
+    from daemon.link.settings import SerialSettings
+    from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+
+    with VirtualPrinter(PrinterOptions(time_scale=0.0)) as printer:
+        with PrintHost(printer.start(), SerialSettings(baud=0)) as host:
+            host.connect()
+            assert not host.needs_safe_stop
+            assert host.safe_stop() is True             # right after the handshake: from N1
+            assert host.stream(["M104 S250", "G28"]).state == "done"
+            assert host.needs_safe_stop                 # the job left its heater on
+            assert host.safe_stop() is True             # after the job: from its next line
+            assert not host.needs_safe_stop
+        log = printer.accepted_log
+        assert printer.stats.line_errors == 0           # no line refused, none run twice
+        assert [e for e in log if e.endswith(("M104 S0", "M84"))] == \
+            ["N3 M104 S0", "N6 M84", f"{log[-4].split()[0]} M104 S0", log[-1]]
+        assert log[-1].endswith("M84")

@@ -9,7 +9,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gcode.settings import setting
+from daemon.link.protocol import clean_command, command_words
+from gcode.settings import SettingsError, setting
+
+# What the safe stop must never do: move or home. It also runs where the head's
+# position and what is under it are not known (after a bug, after a restart that
+# found a print cut off): moves, arcs, homing, probing, leveling, parking, a
+# filament change. A code with a subcode (G38.2) is refused by its whole code.
+SAFE_STOP_REFUSED = frozenset({
+    "G0", "G1", "G2", "G3", "G5", "G12", "G26", "G27", "G28", "G29", "G30", "G33", "G34",
+    "G35", "G38", "G76", "G425", "M48", "M125", "M600", "M701", "M702"})
 
 
 @dataclass(frozen=True)
@@ -21,8 +30,11 @@ class SerialSettings:
     connect_timeout_s: float = setting(10.0, above=0,
                                        doc="how long the printer may take to answer after the port opens")
     response_timeout_s: float = setting(10.0, above=0, doc="silence before an M105 probe")
-    safe_stop_gcode: str = setting("M104 S0\nM140 S0\nM107\nM84",
-                                   doc="sent on cancel and failure while the printer listens")
+    safe_stop_gcode: str = setting(
+        "M104 S0\nM140 S0\nM107\nM84",
+        doc="heaters, fan and motors off: sent on every way out of a print but done (cancel, "
+            "failure, halt, a bug), after a job that left its heaters on, and at start to a "
+            "printer whose print a kill cut off; no move or homing (refused)")
     rx_buffer_size: int = setting(128, min=16, max=65536,
                                   doc="the printer's RX_BUFFER_SIZE: bytes in flight in window mode")
     blocking_timeout_s: float = setting(
@@ -38,3 +50,13 @@ class SerialSettings:
     line_mode: bool = setting(
         False, doc="while a job streams, the port in canonical mode: a wait ends only once a "
                    "whole line has come (for an adapter that hands a line over in pieces)")
+
+    def check(self) -> None:
+        for raw in self.safe_stop_gcode.splitlines():
+            command = clean_command(raw)
+            code = command_words(command)[0].split(".")[0] if command else ""
+            if code in SAFE_STOP_REFUSED:
+                raise SettingsError(
+                    f"serial.safe_stop_gcode: {command!r} would move the printer; the safe "
+                    f"stop also runs when where the head is and what is under it are not known "
+                    f"(after a crash): heaters, fan and motors only")
