@@ -1054,8 +1054,8 @@ class Service:
             return {"ok": True, "message": f"printer {slot.name}: resetting after its halt; "
                                            f"slicerd status shows when it is back"}
         if slot.halted is not None:
-            return {"ok": False, "error": f"printer {slot.name}: still halted: "
-                                          f"{slot.halted.get('reset_error') or slot.halted['reason']}"}
+            why = slot.halted.get("reset_error") or slot.halted["reason"]
+            return {"ok": False, "error": f"printer {slot.name}: still halted: {why}"}
         log.info("printer %s: reset after its halt (slicerd ready)", slot.name)
         return {"ok": True, "message": f"printer {slot.name}: reset and connected; its jobs "
                                        f"go on"}

@@ -38,6 +38,25 @@ SAFE_STOP = ["M104 S0", "M140 S0", "M107", "M84"]       # serial.safe_stop_gcode
 HANDSHAKE = {"M110 N0", "M115", "M155 S2", "M105"}      # what a connect (or a poll) sends
 
 
+@pytest.fixture
+def vprinter(tmp_path):
+    """``vprinter(time_scale, *options) -> (port, log)``: a ``slicerd virtual-printer``
+    process that does not reset when its port opens (as boards without DTR reset, Klipper
+    and RepRapFirmware do not), recording what it runs in ``log``; stopped after."""
+    started = []
+
+    def start(time_scale: float, *options: str) -> tuple[str, Path]:
+        log = tmp_path / f"printer-{len(started)}.log"
+        proc, port = start_virtual_printer("--no-reset-on-open", "--time-scale",
+                                           str(time_scale), "--log", str(log), *options)
+        started.append(proc)
+        return port, log
+
+    yield start
+    for proc in started:
+        stop(proc)
+
+
 def ran(log: Path) -> list[str]:
     """The commands the printer executed, in order (numbered and not)."""
     out = []
@@ -82,6 +101,15 @@ def assert_safe_stop_follows(commands: list[str], job: list[str]) -> list[str]:
     return after[6:]
 
 
+def assert_next_job_prints(d, root: Path, log: Path, name: str) -> None:
+    """The daemon carries on: a short job dropped now prints whole."""
+    text, moves = job_gcode(50, 20)
+    drop(d.inbox, f"{name}.gcode", text)
+    d.wait_outcomes(len(outcomes(root)) + 1, 60)
+    assert record(outcomes(root)[f"done/{name}"])["state"] == "done"
+    assert [c for c in ran(log) if c in set(moves)] == moves
+
+
 def wait_printer(d, predicate, timeout_s: float, what: str) -> dict:
     return d.wait_for(lambda: next((p for p in d.status()["printers"] if predicate(p)), None),
                       timeout_s, what)
@@ -123,53 +151,42 @@ H.PrintHost._coast = coast
 
 
 @pytest.mark.parametrize("where", list(INJECT))
-def test_a_bug_mid_print_fails_the_job_and_leaves_the_printer_safe(tmp_path, daemons, where):
-    log = tmp_path / "printer.log"
+def test_a_bug_mid_print_fails_the_job_and_leaves_the_printer_safe(tmp_path, daemons, vprinter,
+                                                                  where):
     # the compiled steady state runs only on a paced link (a baud)
     baud = 115200 if where == "compiled loop's caller" else 0
-    printer, port = start_virtual_printer("--no-reset-on-open", "--time-scale", "0.01",
-                                          "--baud", str(baud), "--log", str(log))
-    try:
-        d = daemons(tmp_path, printer_config(port, baud=baud))
-        d.prelude = INJECT[where]
-        d.start()
-        text, job = job_gcode(0, 1500)          # 15 s of moves at this time scale
-        drop(d.inbox, "long.gcode", text)
-        d.wait_outcomes(1, 90)
-        folder = outcomes(tmp_path)["failed/long"]
-        rec = record(folder)
-        assert rec["state"] == "failed"
-        assert rec["reason"] == (f"long.gcode: print failed: internal error: RuntimeError: "
-                                 f"injected fault in the {where}")
-        logs = d.logs()
-        assert "Traceback (most recent call last)" in logs and f"fault in the {where}" in logs
-        time.sleep(1.0)                          # what was in flight has run
-        after = assert_safe_stop_follows(ran(log), job)
-        assert not after, after                  # and nothing but a new handshake since
-        executed = [c for c in ran(log) if c in set(job)]
-        assert 180 < len(executed) < len(job)      # the fault came after 200 lines
-        # the daemon carries on: it answers, and prints the next job on a fresh link
-        assert d.status()["printers"][0]["state"] == "idle"
-        text2, job2 = job_gcode(50, 20)
-        drop(d.inbox, "after.gcode", text2)
-        d.wait_outcomes(2, 60)
-        assert record(outcomes(tmp_path)["done/after"])["state"] == "done"
-        assert [c for c in ran(log) if c in set(job2)] == job2
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+    port, log = vprinter(0.01, "--baud", str(baud))
+    d = daemons(tmp_path, printer_config(port, baud=baud))
+    d.prelude = INJECT[where]
+    d.start()
+    text, job = job_gcode(0, 1500)          # 15 s of moves at this time scale
+    drop(d.inbox, "long.gcode", text)
+    d.wait_outcomes(1, 90)
+    folder = outcomes(tmp_path)["failed/long"]
+    rec = record(folder)
+    assert rec["state"] == "failed"
+    assert rec["reason"] == (f"long.gcode: print failed: internal error: RuntimeError: "
+                             f"injected fault in the {where}")
+    logs = d.logs()
+    assert "Traceback (most recent call last)" in logs and f"fault in the {where}" in logs
+    time.sleep(1.0)                          # what was in flight has run
+    after = assert_safe_stop_follows(ran(log), job)
+    assert not after, after                  # and nothing but a new handshake since
+    executed = [c for c in ran(log) if c in set(job)]
+    assert 180 < len(executed) < len(job)      # the fault came after 200 lines
+    # the daemon carries on: it answers, and prints the next job on a fresh link
+    assert d.status()["printers"][0]["state"] == "idle"
+    assert_next_job_prints(d, tmp_path, log, "after")
+    assert d.stop() == 0
 
 
 def test_a_crash_of_the_printer_loop_fails_its_job_through_the_same_stop_path(
-        tmp_path, daemons):
-    log = tmp_path / "printer.log"
-    printer, port = start_virtual_printer("--no-reset-on-open", "--time-scale", "0", "--log",
-                                          str(log))
-    try:
-        d = daemons(tmp_path, printer_config(port))
-        # a bug in the printer loop outside the print (its progress display is set up
-        # after the job became `printing`): Service._guard restarts the loop
-        d.prelude = """
+        tmp_path, daemons, vprinter):
+    port, log = vprinter(0)
+    d = daemons(tmp_path, printer_config(port))
+    # a bug in the printer loop outside the print (its progress display is set up
+    # after the job became `printing`): Service._guard restarts the loop
+    d.prelude = """
 import daemon.service as S
 _progress_log = S.Service._progress_log
 def progress_log(self, slot, job):
@@ -178,110 +195,98 @@ def progress_log(self, slot, job):
     return _progress_log(self, slot, job)
 S.Service._progress_log = progress_log
 """
-        d.start()
-        wait_printer(d, lambda p: p.get("temperatures"), 30, "the printer to be connected")
-        drop(d.inbox, "first.gcode", job_gcode(0, 30)[0])
-        d.wait_outcomes(1, 60)
-        rec = record(outcomes(tmp_path)["failed/first"])
-        assert rec["state"] == "failed"
-        assert rec["reason"] == ("first.gcode: print failed: internal error: RuntimeError: "
-                                 "injected fault in the printer loop")
-        assert "printer-mk3: internal error; restarting the loop" in d.logs()
-        commands = [c for c in ran(log) if c not in HANDSHAKE]
-        assert commands[0] == "M108" and commands[2:6] == SAFE_STOP, commands
-        # the loop runs again: the next job prints
-        text, job = job_gcode(50, 20)
-        drop(d.inbox, "second.gcode", text)
-        d.wait_outcomes(2, 60)
-        assert record(outcomes(tmp_path)["done/second"])["state"] == "done"
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+    d.start()
+    wait_printer(d, lambda p: p.get("temperatures"), 30, "the printer to be connected")
+    drop(d.inbox, "first.gcode", job_gcode(0, 30)[0])
+    d.wait_outcomes(1, 60)
+    rec = record(outcomes(tmp_path)["failed/first"])
+    assert rec["state"] == "failed"
+    assert rec["reason"] == ("first.gcode: print failed: internal error: RuntimeError: "
+                             "injected fault in the printer loop")
+    assert "printer-mk3: internal error; restarting the loop" in d.logs()
+    commands = [c for c in ran(log) if c not in HANDSHAKE]
+    assert commands[0] == "M108" and commands[2:6] == SAFE_STOP, commands
+    # the loop runs again: the next job prints
+    assert_next_job_prints(d, tmp_path, log, "second")
+    assert d.stop() == 0
 
 
 # -- issue 25.2: after a kill mid-print, the restarted daemon makes the printer safe ----
 
 def test_after_a_kill9_mid_print_the_restarted_daemon_makes_the_printer_safe_at_once(
-        tmp_path, daemons):
-    log = tmp_path / "printer.log"
-    printer, pty = start_virtual_printer("--no-reset-on-open", "--time-scale", "0.2", "--log",
-                                         str(log))
+        tmp_path, daemons, vprinter):
+    pty, log = vprinter(0.2)
     port = tmp_path / "ttyMK3"           # the printer's port, as udev names it
     port.symlink_to(pty)
-    try:
-        d = daemons(tmp_path, printer_config(str(port)))
-        d.start()
-        shutil.copy(MODELS / "xyz-cube.stl", d.inbox / "xyz-cube.stl")
-        wait_printer(d, lambda p: p["state"] == "printing" and (
-            p.get("progress") or {}).get("percent", 0) >= 3, 150, "the print to be under way")
-        d.kill9()
-        time.sleep(1.0)
-        before = ran(log)
-        # hot, and nothing told it otherwise
-        assert [c for c in before if c.startswith("M104")][-1] != "M104 S0"
-        assert [c for c in before if c.startswith("M140")][-1] != "M140 S0"
+    d = daemons(tmp_path, printer_config(str(port)))
+    d.start()
+    shutil.copy(MODELS / "xyz-cube.stl", d.inbox / "xyz-cube.stl")
+    wait_printer(d, lambda p: p["state"] == "printing" and (
+        p.get("progress") or {}).get("percent", 0) >= 3, 150, "the print to be under way")
+    d.kill9()
+    time.sleep(1.0)
+    before = ran(log)
+    # hot, and nothing told it otherwise
+    assert [c for c in before if c.startswith("M104")][-1] != "M104 S0"
+    assert [c for c in before if c.startswith("M140")][-1] != "M140 S0"
 
-        # restarted while the port is not there: it says so, and keeps trying
-        port.unlink()
-        d.start()
-        p = wait_printer(d, lambda p: "not yet made safe" in (p.get("notice") or ""), 30,
-                         "the notice that the printer is not yet safe")
-        assert p["notice"].startswith("mk3: not yet made safe after interrupted job 1: serial "
-                                      f"port {port}: no such device; retrying every")
-        assert p["state"] == "offline"
-        assert ran(log) == before
-        port.symlink_to(pty)
-        p = wait_printer(d, lambda p: p.get("notice") ==
-                         "mk3: made safe after interrupted job 1: heaters off", 30,
-                         "the printer made safe")
-        assert "printer mk3: made safe after interrupted job 1: heaters, fan and motors off" \
-            in d.logs()
-        # what it ran since: a handshake and the safe stop; no homing, no move
-        since = ran(log)[len(before):]
-        assert [c for c in since if c not in HANDSHAKE][0] == "M108"
-        assert SAFE_STOP == [c for c in since if c in SAFE_STOP]
-        assert not [c for c in since if c.split()[0] in ("G0", "G1", "G28", "G29")], since
-        # its state: both heaters' targets 0 (from the printer's own reports)
-        p = wait_printer(d, lambda p: all(
-            (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
-            10, "targets of 0 in the printer's reports")
-        assert p["temperatures"]["T"]["actual_c"] > 100     # still cooling down
-        text = subprocess.run(_slicerd() + ["status", "--config", str(d.config)],
-                              cwd=tmp_path, capture_output=True, text=True, timeout=30).stdout
-        assert "  mk3: made safe after interrupted job 1: heaters off" in text
-        assert [j["state"] for j in d.jobs()] == ["interrupted"]
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+    # restarted while the port is not there: it says so, and keeps trying
+    port.unlink()
+    d.start()
+    p = wait_printer(d, lambda p: "not yet made safe" in (p.get("notice") or ""), 30,
+                     "the notice that the printer is not yet safe")
+    assert p["notice"].startswith("mk3: not yet made safe after interrupted job 1: serial "
+                                  f"port {port}: no such device; retrying every")
+    assert p["state"] == "offline"
+    assert ran(log) == before
+    port.symlink_to(pty)
+    p = wait_printer(d, lambda p: p.get("notice") ==
+                     "mk3: made safe after interrupted job 1: heaters off", 30,
+                     "the printer made safe")
+    assert "printer mk3: made safe after interrupted job 1: heaters, fan and motors off" \
+        in d.logs()
+    # what it ran since: a handshake and the safe stop; no homing, no move
+    since = ran(log)[len(before):]
+    assert [c for c in since if c not in HANDSHAKE][0] == "M108"
+    assert SAFE_STOP == [c for c in since if c in SAFE_STOP]
+    assert not [c for c in since if c.split()[0] in ("G0", "G1", "G28", "G29")], since
+    # its state: both heaters' targets 0 (from the printer's own reports)
+    p = wait_printer(d, lambda p: all(
+        (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
+        10, "targets of 0 in the printer's reports")
+    assert p["temperatures"]["T"]["actual_c"] > 100     # still cooling down
+    text = subprocess.run(_slicerd() + ["status", "--config", str(d.config)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=30).stdout
+    assert "  mk3: made safe after interrupted job 1: heaters off" in text
+    assert [j["state"] for j in d.jobs()] == ["interrupted"]
+    assert d.stop() == 0
 
 
-def test_an_idle_printer_is_connected_at_start_and_shows_its_temperatures(tmp_path, daemons):
-    printer, port = start_virtual_printer("--no-reset-on-open", "--time-scale", "0")
-    try:
-        d = daemons(tmp_path, printer_config(port, daemon='  http_listen: "127.0.0.1:0"\n'))
-        d.start()
-        p = wait_printer(d, lambda p: "T" in (p.get("temperatures") or {}), 30,
-                         "the idle printer's temperatures")
-        assert p["state"] == "idle" and p["temperatures"]["B"]["actual_c"] == 25.0
-        assert p["temperatures"]["T"]["age_s"] < 5
-        url = (tmp_path / "work" / "http-url").read_text().strip()
-        key = (tmp_path / "work" / "api-key").read_text().strip()
+def test_an_idle_printer_is_connected_at_start_and_shows_its_temperatures(
+        tmp_path, daemons, vprinter):
+    port, _ = vprinter(0)
+    d = daemons(tmp_path, printer_config(port, daemon='  http_listen: "127.0.0.1:0"\n'))
+    d.start()
+    p = wait_printer(d, lambda p: "T" in (p.get("temperatures") or {}), 30,
+                     "the idle printer's temperatures")
+    assert p["state"] == "idle" and p["temperatures"]["B"]["actual_c"] == 25.0
+    assert p["temperatures"]["T"]["age_s"] < 5
+    url = (tmp_path / "work" / "http-url").read_text().strip()
+    key = (tmp_path / "work" / "api-key").read_text().strip()
 
-        def get(path: str) -> dict:
-            req = urllib.request.Request(url + path, headers={"X-Api-Key": key})
-            with urllib.request.urlopen(req, timeout=10) as reply:
-                return json.loads(reply.read())
+    def get(path: str) -> dict:
+        req = urllib.request.Request(url + path, headers={"X-Api-Key": key})
+        with urllib.request.urlopen(req, timeout=10) as reply:
+            return json.loads(reply.read())
 
-        api = get("/api/printer")
-        assert api["temperature"]["tool0"]["actual"] == 25.0
-        assert api["temperature"]["bed"]["actual"] == 25.0
-        assert api["state"]["text"] == "Operational"
-        # the dashboard draws the printer card from this
-        card = get("/api/slicerd/status")["printers"][0]
-        assert card["temperatures"]["T"]["actual_c"] == 25.0
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+    api = get("/api/printer")
+    assert api["temperature"]["tool0"]["actual"] == 25.0
+    assert api["temperature"]["bed"]["actual"] == 25.0
+    assert api["state"]["text"] == "Operational"
+    # the dashboard draws the printer card from this
+    card = get("/api/slicerd/status")["printers"][0]
+    assert card["temperatures"]["T"]["actual_c"] == 25.0
+    assert d.stop() == 0
 
 
 # -- issue 33.5: one M112 halts the printer, not the queue -----------------------------
@@ -327,31 +332,26 @@ def test_a_halted_printer_is_shown_halted_its_jobs_wait_and_ready_resets_it(tmp_
     assert d.stop() == 0
 
 
-def test_on_halt_reset_restarts_a_prusa_with_m999_and_its_jobs_go_on(tmp_path, daemons):
-    log = tmp_path / "printer.log"
+def test_on_halt_reset_restarts_a_prusa_with_m999_and_its_jobs_go_on(tmp_path, daemons, vprinter):
     # a board that does not reset when the port opens: only M999 leaves its halt
-    printer, port = start_virtual_printer("--firmware", "prusa", "--no-reset-on-open",
-                                          "--time-scale", "0", "--log", str(log))
-    try:
-        d = daemons(tmp_path, printer_config(port, "    on_halt: reset\n")).start()
-        drop(d.inbox, "halt.gcode", HALT_JOB)
-        d.wait_outcomes(1, 60)
-        assert "Printer stopped due to errors" in record(outcomes(tmp_path)["failed/halt"])[
-            "reason"]
-        text, job = job_gcode(0, 10)
-        drop(d.inbox, "next.gcode", text)
-        d.wait_outcomes(2, 60)
-        assert record(outcomes(tmp_path)["done/next"])["state"] == "done"
-        commands = ran(log)
-        assert "M999" in commands
-        assert commands.index("M999") < commands.index(job[0])
-        logs = d.logs()
-        assert "printer mk3: halted (printer error: Printer stopped due to errors" in logs
-        assert "resetting it (printers.on_halt: reset)" in logs
-        assert "printer mk3: reset (M999) and connected; its jobs go on" in logs
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+    port, log = vprinter(0, "--firmware", "prusa")
+    d = daemons(tmp_path, printer_config(port, "    on_halt: reset\n")).start()
+    drop(d.inbox, "halt.gcode", HALT_JOB)
+    d.wait_outcomes(1, 60)
+    assert "Printer stopped due to errors" in record(outcomes(tmp_path)["failed/halt"])[
+        "reason"]
+    text, job = job_gcode(0, 10)
+    drop(d.inbox, "next.gcode", text)
+    d.wait_outcomes(2, 60)
+    assert record(outcomes(tmp_path)["done/next"])["state"] == "done"
+    commands = ran(log)
+    assert "M999" in commands
+    assert commands.index("M999") < commands.index(job[0])
+    logs = d.logs()
+    assert "printer mk3: halted (printer error: Printer stopped due to errors" in logs
+    assert "resetting it (printers.on_halt: reset)" in logs
+    assert "printer mk3: reset (M999) and connected; its jobs go on" in logs
+    assert d.stop() == 0
 
 
 # -- issue 33.8: a done job never leaves the printer hot -------------------------------
@@ -360,55 +360,45 @@ HOT_END = "G28\nG1 X10 Y10 F3000\nM104 S250\nM140 S100\n"
 
 
 def test_a_done_job_that_leaves_its_heaters_on_is_followed_by_the_safe_stop(
-        tmp_path, daemons):
-    log = tmp_path / "printer.log"
-    printer, port = start_virtual_printer("--no-reset-on-open", "--time-scale", "0", "--log",
-                                          str(log))
-    try:
-        d = daemons(tmp_path, printer_config(port)).start()
-        drop(d.inbox, "hot.gcode", HOT_END)
-        d.wait_outcomes(1, 60)
-        assert record(outcomes(tmp_path)["done/hot"])["state"] == "done"
-        d.wait_for(lambda: "printer mk3: heaters off after job 1 (serial.safe_stop_gcode)"
-                   in d.logs(), 10, "the heaters-off line")
-        commands = ran(log)
-        last = len(commands) - 1 - commands[::-1].index("M140 S100")
-        after = [c for c in commands[last + 1:] if c not in HANDSHAKE]
-        assert after[0] == "M108" and after[2:] == SAFE_STOP, after
-        wait_printer(d, lambda p: all(
-            (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
-            10, "targets of 0 in the printer's reports")
-        assert d.status()["printers"][0]["state"] == "idle"
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+        tmp_path, daemons, vprinter):
+    port, log = vprinter(0)
+    d = daemons(tmp_path, printer_config(port)).start()
+    drop(d.inbox, "hot.gcode", HOT_END)
+    d.wait_outcomes(1, 60)
+    assert record(outcomes(tmp_path)["done/hot"])["state"] == "done"
+    d.wait_for(lambda: "printer mk3: heaters off after job 1 (serial.safe_stop_gcode)"
+               in d.logs(), 10, "the heaters-off line")
+    commands = ran(log)
+    last = len(commands) - 1 - commands[::-1].index("M140 S100")
+    after = [c for c in commands[last + 1:] if c not in HANDSHAKE]
+    assert after[0] == "M108" and after[2:] == SAFE_STOP, after
+    wait_printer(d, lambda p: all(
+        (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
+        10, "targets of 0 in the printer's reports")
+    assert d.status()["printers"][0]["state"] == "idle"
+    assert d.stop() == 0
 
 
-def test_keep_heaters_on_keeps_them_only_while_the_next_job_is_ready(tmp_path, daemons):
-    log = tmp_path / "printer.log"
-    printer, port = start_virtual_printer("--no-reset-on-open", "--time-scale", "0.01", "--log",
-                                          str(log))
-    try:
-        d = daemons(tmp_path, printer_config(port, "    keep_heaters_on: true\n")).start()
-        first, job1 = job_gcode(0, 300)          # 3 s of moves: the second is ready by then
-        second, job2 = job_gcode(50, 20)
-        drop(d.inbox, "a.gcode", first)
-        wait_printer(d, lambda p: p["state"] == "printing", 30, "the first print")
-        drop(d.inbox, "b.gcode", second)
-        d.wait_outcomes(2, 60)
-        d.wait_for(lambda: "heaters off after job 2" in d.logs(), 10, "heaters off after job 2")
-        logs = d.logs()
-        assert "printer mk3: heaters kept on after job 1 for job 2 (printers.keep_heaters_on)" \
-            in logs
-        assert ("printer mk3: heaters off after job 2 (serial.safe_stop_gcode; no job ready to "
-                "follow)") in logs
-        commands = ran(log)
-        between = commands[commands.index(job1[-1]):commands.index(job2[0])]
-        assert "M104 S0" not in between and "M108" not in between
-        assert assert_safe_stop_follows(commands, job2) == []
-        assert d.stop() == 0
-    finally:
-        stop(printer)
+def test_keep_heaters_on_keeps_them_only_while_the_next_job_is_ready(tmp_path, daemons, vprinter):
+    port, log = vprinter(0.01)
+    d = daemons(tmp_path, printer_config(port, "    keep_heaters_on: true\n")).start()
+    first, job1 = job_gcode(0, 300)          # 3 s of moves: the second is ready by then
+    second, job2 = job_gcode(50, 20)
+    drop(d.inbox, "a.gcode", first)
+    wait_printer(d, lambda p: p["state"] == "printing", 30, "the first print")
+    drop(d.inbox, "b.gcode", second)
+    d.wait_outcomes(2, 60)
+    d.wait_for(lambda: "heaters off after job 2" in d.logs(), 10, "heaters off after job 2")
+    logs = d.logs()
+    assert "printer mk3: heaters kept on after job 1 for job 2 (printers.keep_heaters_on)" \
+        in logs
+    assert ("printer mk3: heaters off after job 2 (serial.safe_stop_gcode; no job ready to "
+            "follow)") in logs
+    commands = ran(log)
+    between = commands[commands.index(job1[-1]):commands.index(job2[0])]
+    assert "M104 S0" not in between and "M108" not in between
+    assert assert_safe_stop_follows(commands, job2) == []
+    assert d.stop() == 0
 
 
 # -- the parts on their own ----------------------------------------------------------
