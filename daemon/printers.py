@@ -256,9 +256,10 @@ class PrinterSlot:
         self.halted: dict | None = None
         self.reset_requested = False    # slicerd ready on a halted printer (reset())
         self.reset_done = threading.Event()
-        # a job cut off while printing (the daemon was killed): the printer is sent
-        # the safe stop as soon as it can be reached (made_safe_after_kill)
-        self.unsafe_job: int | None = None
+        # what left the printer as a job's lines left it, maybe hot ("interrupted job
+        # 3": the daemon was killed while printing; a link lost before the safe stop):
+        # the safe stop goes as soon as it can be reached (make_safe_pending)
+        self.unsafe: str | None = None
         self.notice: str | None = None  # one line for status: what was done to it
         self.dialect: str | None = None     # the firmware's, from the last handshake
         # the bed-clear gate: {job, since, note} while the printer waits for a
@@ -405,7 +406,7 @@ class PrinterSlot:
             result = self.link.print_file(gcode_path, record_to, **extra)
         except Exception as exc:
             log.exception("job %d: printing failed (%s)", job_id, internal_error(exc))
-            self.stop_after_bug()
+            self.stop_after_bug(f"job {job_id}, cut off by an internal error")
             return {"state": "failed", "message": internal_error(exc), "link_lost": True}
         finally:
             self.job_id = None
@@ -413,19 +414,65 @@ class PrinterSlot:
             self.set_halted(one_line(result.get("message") or "printer halted"))
         return result
 
-    def stop_after_bug(self) -> None:
-        """After a bug (the link's state is not known): the safe stop, where the
-        port still takes it, then the link dropped (the next use opens it anew)."""
+    def stop_after_bug(self, what: str) -> None:
+        """After a bug (``what``; the link's state is not known): the safe stop,
+        where the port still takes it, then the link dropped (the next use opens
+        it anew). Not sent: sent once the printer is back (:meth:`make_safe_pending`)."""
         if self.link is None:
             return
         try:
             self.make_safe()
         except LinkError as exc:
             log.warning("printer %s: safe stop not sent: %s", self.name, one_line(str(exc)))
+            self.unsafe = self.unsafe or what
         except Exception:
             log.exception("printer %s: the safe stop failed", self.name)
+            self.unsafe = self.unsafe or what
         finally:
             self.disconnect()
+
+    def drop_lost_link(self, what: str) -> None:
+        """The link was lost (a print's ``link_lost``): dropped; when the safe stop
+        could not go after the job's lines (``what``), it goes once the printer is
+        back (:meth:`make_safe_pending`)."""
+        if self.needs_safe_stop():
+            self.unsafe = self.unsafe or what
+        self.disconnect()
+
+    def make_safe_pending(self) -> None:
+        """The printer may be as a job's lines left it (:attr:`unsafe`: the daemon
+        was killed mid-print, the link was lost before the safe stop): the safe stop
+        (heaters, fan and motors off; no homing, no move) as soon as it can be
+        reached, said in the log and on its status line (:attr:`notice`), and until
+        then that it is not yet safe."""
+        what = self.unsafe
+        if what is None:
+            return
+        if self.halted is not None:
+            self.unsafe = None
+            self.notice = (f"{self.name}: halted after {what} (a halted firmware has turned "
+                           f"its heaters off)")
+            log.warning("printer %s: halted after %s", self.name, what)
+            return
+        retry = f"; retrying every {LINK_RETRY_S:g} s"
+        if self.link is None:
+            self.notice = (f"{self.name}: not yet made safe after {what}: "
+                           f"{self.offline_reason or 'not connected'}{retry}")
+            return
+        try:
+            answered = self.make_safe()
+        except LinkError as exc:
+            self.disconnect()
+            self.offline_reason = one_line(str(exc))
+            self.notice = f"{self.name}: not yet made safe after {what}: {exc}{retry}"
+            return
+        self.unsafe = None
+        self.notice = (f"{self.name}: made safe after {what}: heaters off" if answered else
+                       f"{self.name}: safe stop sent after {what} (heaters off), the printer "
+                       f"did not confirm every line")
+        log.warning("printer %s: made safe after %s: %s (serial.safe_stop_gcode)", self.name,
+                    what, "heaters, fan and motors off" if answered else
+                    "safe stop sent, not confirmed by the printer")
 
     def read_temperatures(self) -> None:
         """Between prints, on an open link: fresh temperatures for status. A

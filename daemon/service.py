@@ -168,7 +168,8 @@ class Service:
         self.recover()
         beds = self.store.beds_waiting()
         for slot in self.printers:
-            slot.unsafe_job = cut_off.get(slot.name)
+            if slot.name in cut_off:
+                slot.unsafe = f"interrupted job {cut_off[slot.name]}"
             slot.bed_wait = beds.get(slot.name)
             if slot.bed_wait is not None:
                 log.info("printer %s: waiting for bed clear (since job %s ended); "
@@ -681,8 +682,7 @@ class Service:
             elif slot.link is None and now >= retry_at and not self._stopping.is_set():
                 if not slot.connect(self.paths.work):
                     retry_at = time.monotonic() + LINK_RETRY_S
-            if slot.unsafe_job is not None:
-                self._make_safe_after_kill(slot)
+            slot.make_safe_pending()
             if slot.link is not None and time.monotonic() >= read_at:
                 # an idle printer's temperatures stay fresh (status shows their age)
                 read_at = time.monotonic() + IDLE_TEMPERATURE_S
@@ -698,40 +698,6 @@ class Service:
                     continue
             self._print(slot, job)
 
-    def _make_safe_after_kill(self, slot: PrinterSlot) -> None:
-        """A print the daemon's kill cut off: the printer is as its last line left
-        it (hot, the fan on); the safe stop goes as soon as it can be reached
-        (heaters, fan and motors off: ``serial.safe_stop_gcode``, no homing, no
-        move), said in the log and on the printer's status line."""
-        job_id = slot.unsafe_job
-        if slot.halted is not None:
-            slot.unsafe_job = None
-            slot.notice = (f"{slot.name}: halted after interrupted job {job_id} (a halted "
-                           f"firmware has turned its heaters off)")
-            log.warning("printer %s: %s", slot.name, slot.notice.partition(": ")[2])
-            return
-        if slot.link is None:
-            slot.notice = (f"{slot.name}: not yet made safe after interrupted job {job_id}: "
-                           f"{slot.offline_reason or 'not connected'}; retrying every "
-                           f"{LINK_RETRY_S:g} s")
-            return
-        try:
-            answered = slot.make_safe()
-        except LinkError as exc:
-            slot.disconnect()
-            slot.offline_reason = str(exc)
-            slot.notice = (f"{slot.name}: not yet made safe after interrupted job {job_id}: "
-                           f"{exc}; retrying every {LINK_RETRY_S:g} s")
-            return
-        slot.unsafe_job = None
-        slot.notice = (f"{slot.name}: made safe after interrupted job {job_id}: heaters off"
-                       if answered else
-                       f"{slot.name}: safe stop sent after interrupted job {job_id} (heaters "
-                       f"off), the printer did not confirm every line")
-        log.warning("printer %s: made safe after interrupted job %d: %s (serial.safe_stop_gcode)",
-                    slot.name, job_id, "heaters, fan and motors off" if answered else
-                    "safe stop sent, not confirmed by the printer")
-
     def _printer_crashed(self, slot: PrinterSlot, exc: Exception) -> None:
         """A printer loop that crashed (a bug; :meth:`_guard` restarts it) goes
         through the one stop path: the printer made safe on the link it had (then
@@ -739,7 +705,7 @@ class Service:
         the error."""
         from daemon.link.host import internal_error
 
-        slot.stop_after_bug()
+        slot.stop_after_bug("the printer loop's internal error")
         slot.job_id = None
         reason = internal_error(exc)
         for job in self.store.list(states=[J.PRINTING]):
@@ -813,7 +779,7 @@ class Service:
                  f" in {result.get('seconds', 0):.1f} s", self._where(job))
         self._emit(new, job)
         if result.get("link_lost"):
-            slot.disconnect()
+            slot.drop_lost_link(f"job {job.id}, cut off by a lost link")
         if new == J.DONE and slot.entry.eject_gcode:
             self._eject(slot, job)
         self._heaters_after(slot, job, new)
@@ -838,8 +804,9 @@ class Service:
         try:
             answered = slot.make_safe()
         except LinkError as exc:
-            log.warning("printer %s: heaters not switched off after job %d: %s", slot.name,
-                        job.id, exc)
+            log.warning("printer %s: heaters not switched off after job %d: %s; trying again "
+                        "once it is back", slot.name, job.id, exc)
+            slot.unsafe = f"job {job.id}, which left its heaters on"
             slot.disconnect()
             return
         log.info("printer %s: heaters off after job %d (serial.safe_stop_gcode%s)%s", slot.name,
@@ -898,7 +865,7 @@ class Service:
             log.warning("printer %s: eject G-code %s: %s; waiting for bed clear", slot.name,
                         result.get("state"), result.get("message") or "")
         if result.get("link_lost"):
-            slot.disconnect()
+            slot.drop_lost_link(f"job {job.id}'s eject G-code, cut off by a lost link")
 
     def _open_gate(self, slot: PrinterSlot) -> bool:
         """The printer's bed is clear; False if it was not waiting."""

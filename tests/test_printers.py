@@ -164,6 +164,35 @@ def test_a_print_that_halted_the_printer_halts_the_slot_until_a_reset(tmp_path):
     assert slot.status()["notice"].startswith("vp: reset (M999) after a halt (printer error:")
 
 
+def test_a_printer_whose_link_went_before_the_safe_stop_is_made_safe_once_it_is_back(tmp_path):
+    lost, back = FakeLink(), FakeLink()
+    lost.needs_safe_stop = True                 # job lines ran; the stop could not go
+    slot, _ = make_slot(lost, LinkError("serial port /dev/ttyX: no such device"), back)
+    slot.connect(tmp_path)
+    slot.drop_lost_link("job 3, cut off by a lost link")
+    assert slot.link is None and lost.calls == ["close"]
+    assert not slot.connect(tmp_path)
+    slot.make_safe_pending()
+    assert slot.notice == ("vp: not yet made safe after job 3, cut off by a lost link: serial "
+                           "port /dev/ttyX: no such device; retrying every 10 s")
+    assert slot.connect(tmp_path)
+    slot.make_safe_pending()
+    assert back.calls == ["safe stop"] and slot.unsafe is None
+    assert slot.status()["notice"] == "vp: made safe after job 3, cut off by a lost link: " \
+                                      "heaters off"
+    slot.make_safe_pending()                    # once
+    assert back.calls == ["safe stop"]
+
+
+def test_a_link_dropped_after_its_safe_stop_leaves_nothing_pending(tmp_path):
+    link = FakeLink()
+    link.needs_safe_stop = False
+    slot, _ = make_slot(link)
+    slot.connect(tmp_path)
+    slot.drop_lost_link("job 4, cut off by a lost link")
+    assert slot.unsafe is None and slot.link is None
+
+
 def test_cancel_reaches_only_the_job_being_printed(tmp_path):
     link = FakeLink()
     slot, _ = make_slot(link)

@@ -1352,7 +1352,6 @@ class PrintHost:
         last = base + len(lines) - 1
         deadline = time.monotonic() + self.settings.response_timeout_s
         self._next_number = last + 1
-        self._job_since_stop = False
 
         def send_from(number: int) -> int:
             for n in range(number, last + 1):
@@ -1365,6 +1364,7 @@ class PrintHost:
                 self._write(protocol.format_line(0, "M110 N0"))
                 owed += 1
             owed += send_from(base)
+            self._job_since_stop = False        # the stop is on its way
             if not listening:
                 return False
             resends = 0
@@ -1402,4 +1402,5 @@ class PrintHost:
                                            ["M108", *stop_lines]).encode("ascii"))
             except (OSError, ValueError):
                 return None
+            self._job_since_stop = False
             return False
