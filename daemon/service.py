@@ -671,15 +671,16 @@ class Service:
         read_at = 0.0
         while True:
             now = time.monotonic()
-            if slot.halted is not None:
-                if slot.reset_requested or (slot.entry.on_halt == "reset" and now >= retry_at):
-                    slot.reset_requested = False
-                    if not slot.reset(self.paths.work):
-                        retry_at = time.monotonic() + LINK_RETRY_S
-                    slot.reset_done.set()
-                    with self._cv:
-                        self._cv.notify_all()
-            elif slot.link is None and now >= retry_at and not self._stopping.is_set():
+            if slot.reset_requested or (slot.halted is not None and slot.entry.on_halt == "reset"
+                                        and now >= retry_at):
+                slot.reset_requested = False
+                if slot.halted is not None and not slot.reset(self.paths.work):
+                    retry_at = time.monotonic() + LINK_RETRY_S
+                slot.reset_done.set()
+                with self._cv:
+                    self._cv.notify_all()
+            elif (slot.halted is None and slot.link is None and now >= retry_at
+                  and not self._stopping.is_set()):
                 if not slot.connect(self.paths.work):
                     retry_at = time.monotonic() + LINK_RETRY_S
             slot.make_safe_pending()
