@@ -23,6 +23,7 @@ import json
 import shutil
 import subprocess
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -304,10 +305,14 @@ def test_a_halted_printer_is_shown_halted_its_jobs_wait_and_ready_resets_it(tmp_
     p = wait_printer(d, lambda p: p["state"] == "halted", 10, "the printer shown halted")
     assert "Printer halted. kill() called!" in p["halted"]["reason"]
     url = (tmp_path / "work" / "http-url").read_text().strip()
-    with urllib.request.urlopen(url + "/api/printer", timeout=10) as reply:
-        api = json.loads(reply.read())
-    assert api["state"]["text"] == "Error" and api["state"]["flags"]["error"]
-    assert not api["state"]["flags"]["operational"]
+    with urllib.request.urlopen(url + "/api/slicerd/status", timeout=10) as reply:
+        card = json.loads(reply.read())["printers"][0]      # what the dashboard draws
+    assert card["state"] == "halted" and "kill() called" in card["halted"]["reason"]
+    with pytest.raises(urllib.error.HTTPError) as refused:     # as OctoPrint: not operational
+        urllib.request.urlopen(url + "/api/printer", timeout=10)
+    assert refused.value.code == 409
+    assert "Printer is not operational: halted: printer error: Printer halted" in \
+        refused.value.read().decode()
     text = subprocess.run(_slicerd() + ["status", "--config", str(d.config)], cwd=tmp_path,
                           capture_output=True, text=True, timeout=30).stdout
     assert "printer vp (virtual): halted - " in text and "slicerd ready vp resets it" in text

@@ -75,12 +75,12 @@ def printer_reply(printer: dict) -> dict[str, Any]:
     temps = printer.get("temperatures") or {}
     temperature = {"tool0": _temperature(temps.get("T0") or temps.get("T")),
                    "bed": _temperature(temps.get("B"))}
-    operational = state not in ("offline", "halted")
+    operational = state != "offline"
     return {
         "temperature": temperature,
         "sd": {"ready": False},
         "state": {"text": state_text(printer), "flags": {
             "operational": operational, "printing": state == "printing",
             "paused": state == "paused", "pausing": False, "cancelling": False,
-            "sdReady": False, "error": not operational, "ready": state == "idle",
-            "closedOrError": not operational}}}
+            "sdReady": False, "error": state == "offline", "ready": state == "idle",
+            "closedOrError": state == "offline"}}}

@@ -259,9 +259,11 @@ class HttpFace:
 
     async def op_printer(self, request: web.Request) -> web.Response:
         printer = octoprint.pick_printer((await self._call(self.service.status))["printers"])
-        if printer is None or printer.get("state") == "offline":
+        if printer is None or printer.get("state") in ("offline", "halted"):
+            halted = (printer or {}).get("halted")
             raise ApiError(409, "Printer is not operational"
-                           + (f": {printer.get('offline_reason')}" if printer else
+                           + (f": halted: {halted['reason']}" if halted else
+                              f": {printer.get('offline_reason')}" if printer else
                               " (no printer configured)"))
         return web.json_response(octoprint.printer_reply(printer))
 
