@@ -261,6 +261,7 @@ class PrinterSlot:
         # the safe stop goes as soon as it can be reached (make_safe_pending)
         self.unsafe: str | None = None
         self.notice: str | None = None  # one line for status: what was done to it
+        self.kept_hot_after: int | None = None  # the job printers.keep_heaters_on kept them for
         self.dialect: str | None = None     # the firmware's, from the last handshake
         # the bed-clear gate: {job, since, note} while the printer waits for a
         # person to clear its bed (kept in the job store; see gated())

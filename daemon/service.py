@@ -693,10 +693,15 @@ class Service:
                     return
                 job = (self._next_ready(slot) if slot.takes_jobs() and slot.link is not None
                        else None)
-                if job is None:
+                # heaters kept on for a next job that cannot start now (paused, gone)
+                kept_hot = job is None and slot.needs_safe_stop()
+                if job is None and not kept_hot:
                     if not slot.reset_requested:
                         self._cv.wait(1.0)
                     continue
+            if kept_hot:
+                self._heaters_off(slot, slot.kept_hot_after, "; the next job cannot start now")
+                continue
             self._print(slot, job)
 
     def _printer_crashed(self, slot: PrinterSlot, exc: Exception) -> None:
@@ -799,20 +804,27 @@ class Service:
         if slot.entry.keep_heaters_on and state == J.DONE and slot.takes_jobs():
             following = self._next_ready(slot)
             if following is not None:
+                # until it starts; the printer loop switches them off if it cannot
+                slot.kept_hot_after = job.id
                 log.info("printer %s: heaters kept on after job %d for job %d "
                          "(printers.keep_heaters_on)", slot.name, job.id, following.id)
                 return
+        self._heaters_off(slot, job.id, "; no job ready to follow"
+                          if slot.entry.keep_heaters_on else "")
+
+    def _heaters_off(self, slot: PrinterSlot, job_id: int | None, why: str = "") -> None:
+        """The safe stop after job ``job_id``'s lines, said in the log; a printer
+        that cannot take it now gets it once it is back."""
         try:
             answered = slot.make_safe()
         except LinkError as exc:
-            log.warning("printer %s: heaters not switched off after job %d: %s; trying again "
-                        "once it is back", slot.name, job.id, exc)
-            slot.unsafe = f"job {job.id}, which left its heaters on"
+            log.warning("printer %s: heaters not switched off after job %s: %s; trying again "
+                        "once it is back", slot.name, job_id, exc)
+            slot.unsafe = f"job {job_id}, which left its heaters on"
             slot.disconnect()
             return
-        log.info("printer %s: heaters off after job %d (serial.safe_stop_gcode%s)%s", slot.name,
-                 job.id, "; no job ready to follow" if slot.entry.keep_heaters_on else "",
-                 "" if answered else ": sent, not confirmed by the printer")
+        log.info("printer %s: heaters off after job %s (serial.safe_stop_gcode%s)%s", slot.name,
+                 job_id, why, "" if answered else ": sent, not confirmed by the printer")
 
     def _progress_log(self, slot: PrinterSlot, job: Job):
         """``show(percent)`` for the print's callback: a log line every

@@ -406,6 +406,38 @@ def test_keep_heaters_on_keeps_them_only_while_the_next_job_is_ready(tmp_path, d
     assert d.stop() == 0
 
 
+def test_heaters_kept_for_a_next_job_that_then_cannot_start_go_off(tmp_path, daemons, vprinter):
+    port, log = vprinter(0.01)
+    d = daemons(tmp_path, printer_config(port, "    keep_heaters_on: true\n"))
+    # a person pauses the printer the moment job 1 has ended, its heaters kept for job 2
+    d.prelude = """
+import daemon.service as S
+_heaters_after = S.Service._heaters_after
+def heaters_after(self, slot, job, state):
+    _heaters_after(self, slot, job, state)
+    if job.id == 1:
+        slot.set_paused(True)
+S.Service._heaters_after = heaters_after
+"""
+    d.start()
+    first, job1 = job_gcode(0, 300)
+    drop(d.inbox, "a.gcode", first)
+    wait_printer(d, lambda p: p["state"] == "printing", 30, "the first print")
+    second, job2 = job_gcode(50, 20)
+    drop(d.inbox, "b.gcode", second)
+    d.wait_for(lambda: "heaters off after job 1" in d.logs(), 30, "heaters off after job 1")
+    logs = d.logs()
+    assert "printer mk3: heaters kept on after job 1 for job 2 (printers.keep_heaters_on)" in logs
+    assert ("printer mk3: heaters off after job 1 (serial.safe_stop_gcode; the next job cannot "
+            "start now)") in logs
+    assert assert_safe_stop_follows(ran(log), job1) == []
+    assert [j["state"] for j in d.jobs() if j["file"] == "b.gcode"] == ["ready"]
+    assert d.control("resume")["ok"]
+    d.wait_outcomes(2, 60)
+    assert assert_safe_stop_follows(ran(log), job2) == []
+    assert d.stop() == 0
+
+
 # -- the parts on their own ----------------------------------------------------------
 
 def test_each_dialect_says_how_its_halt_is_left():
