@@ -74,9 +74,9 @@ class PrinterLink:
 
     @classmethod
     def open(cls, entry: PrinterEntry, config: Config, work: Path,
-             restart: str = "") -> "PrinterLink":
-        """Open the port and shake hands; ``restart`` (M999, FIRMWARE_RESTART) is
-        sent first, to leave a halt."""
+             first: str = "") -> "PrinterLink":
+        """Open the port and shake hands; ``first`` is sent before the handshake
+        (M999, FIRMWARE_RESTART to leave a halt; M108 to break a heating wait)."""
         from daemon.link.host import HostError, PrintHost, PrinterHalted
 
         virtual = None
@@ -97,7 +97,7 @@ class PrinterLink:
         host = PrintHost(port, config.serial, baud=0 if virtual is not None else entry.baud)
         link = cls(entry, host, virtual)
         try:
-            link.info = host.connect(first=restart)
+            link.info = host.connect(first=first)
         except (HostError, OSError) as exc:
             link.close()
             raise LinkError(str(exc), halted=isinstance(exc, PrinterHalted)) from None
@@ -236,7 +236,7 @@ def _progress_callback(on_progress: Callable[[float], None] | None,
 class PrinterSlot:
     """One configured printer: its profile, its link and what it is doing.
 
-    ``open_link(entry, config, work, restart="") -> link`` opens the link
+    ``open_link(entry, config, work, first="") -> link`` opens the link
     (raising :class:`LinkError` when the printer cannot be reached); a link has
     ``print_file``, ``pause``, ``resume``, ``cancel``, ``status``,
     ``safe_stop``, ``needs_safe_stop`` and ``close`` like :class:`PrinterLink`.
@@ -304,14 +304,16 @@ class PrinterSlot:
             print_height_mm=print_height_mm if print_height_mm is not None else printer.max_z_mm,
             printer_name=printer.name, travel_speed_mm_min=toolpaths.travel_speed_mm_s * 60)
 
-    def connect(self, work: Path, restart: str = "") -> bool:
+    def connect(self, work: Path, first: str = "") -> bool:
         """Open the link unless it is open; False (and offline, with the
-        reason, or halted) when the printer cannot be reached. ``restart`` is
-        sent before the handshake (:meth:`reset`)."""
+        reason, or halted) when the printer cannot be reached. ``first`` is
+        sent before the handshake (:meth:`reset`'s restart; M108 for a printer
+        that may still wait for a heater a killed daemon set: :attr:`unsafe`)."""
         if self.link is not None:
             return True
         try:
-            self.link = self._open_link(self.entry, self.config, work, restart=restart)
+            self.link = self._open_link(self.entry, self.config, work,
+                                        first=first or ("M108" if self.unsafe else ""))
         except LinkError as exc:
             reason = one_line(str(exc))
             if exc.halted:
@@ -354,7 +356,7 @@ class PrinterSlot:
         command = restart_command(self.dialect, reason)
         how = command or "port opened again"
         self.disconnect()
-        if not self.connect(work, restart=command):
+        if not self.connect(work, first=command):
             why = self.offline_reason or self.halted["reason"]
             self.offline_reason = None
             self.halted["reset_error"] = f"{how}: {why}"

@@ -61,8 +61,8 @@ class Opener:
         self.links = list(links)
         self.opened: list[tuple] = []
 
-    def __call__(self, entry, config, work, restart=""):
-        self.opened.append((entry.name, work) + ((restart,) if restart else ()))
+    def __call__(self, entry, config, work, first=""):
+        self.opened.append((entry.name, work) + ((first,) if first else ()))
         link = self.links.pop(0)
         if isinstance(link, Exception):
             raise link

@@ -263,6 +263,32 @@ def test_after_a_kill9_mid_print_the_restarted_daemon_makes_the_printer_safe_at_
     assert d.stop() == 0
 
 
+def test_a_kill9_during_a_heating_wait_is_made_safe_at_once_too(tmp_path, daemons, vprinter):
+    port, log = vprinter(1.0)       # the printer's own time: 95 s for the nozzle to reach 215
+    d = daemons(tmp_path, printer_config(port)).start()
+    text, moves = job_gcode(0, 50)
+    drop(d.inbox, "warm.gcode", "M109 S215 ; wait for the nozzle\n" + text)
+    wait_printer(d, lambda p: p["state"] == "printing" and (p.get("temperatures") or {}).get(
+        "T", {}).get("target_c") == 215, 30, "the heating wait")
+    d.kill9()
+    # the printer still waits for its nozzle, deaf to anything but its emergency parser
+    started = time.monotonic()
+    d.start()
+    # at once: not once the nozzle has reached 215 (~90 s on), under load too
+    wait_printer(d, lambda p: p.get("notice") ==
+                 "mk3: made safe after interrupted job 1: heaters off", 40,
+                 "the printer made safe while it was heating")
+    assert time.monotonic() - started < 40
+    time.sleep(1.0)                 # the printer's record is written through when it idles
+    commands = ran(log)
+    assert commands[commands.index("M109 S215") + 1:].count("M108") >= 2   # the wait broken
+    p = wait_printer(d, lambda p: all(
+        (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
+        10, "targets of 0 in the printer's reports")
+    assert p["temperatures"]["T"]["actual_c"] < 215
+    assert d.stop() == 0
+
+
 def test_an_idle_printer_is_connected_at_start_and_shows_its_temperatures(
         tmp_path, daemons, vprinter):
     port, _ = vprinter(0)
