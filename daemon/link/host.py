@@ -7,7 +7,7 @@ mode=None)``
     ``connect(first="") -> PrinterInfo``  open the port (pyserial), wait for the
         ``start`` banner of a board that resets on open or for an answer,
         ``M110 N0``, ``M115`` capabilities, ``M155`` autoreport when offered
-        (``first`` before them: a restart that leaves a halt);
+        (``first`` before them: a restart that leaves a halt, M108);
         :class:`PrinterHalted` when the printer answers with a halt.
     ``stream(job, progress_callback=None) -> PrintResult``  ``job`` is a
         G-code path or an iterable of lines; blocks until the job ends. The
@@ -536,7 +536,7 @@ class PrintHost:
         """Open the port and learn the firmware; :class:`HostError` when it stays silent,
         :class:`PrinterHalted` when it answers with a halt. ``first``: a command sent
         before the handshake, its answer awaited a moment (a restart that leaves a
-        halt, M999)."""
+        halt, M999; M108, whose emergency parser breaks a heating wait)."""
         self._open()
         self._banner = []
         self._job_since_stop = False
