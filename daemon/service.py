@@ -61,7 +61,7 @@ from daemon.jobs import Job, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
 from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR,
-                             PrinterSlot)
+                             LinkError, PrinterSlot)
 from daemon.progress import EtaTracker, StepReporter, progress_line, read_time_marks
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, job_config, read_sidecar
@@ -166,9 +166,14 @@ class Service:
             log.info("inbox %s created; drop a model into it, e.g. cp %s %s/", p.inbox,
                      SAMPLE_MODEL, p.inbox)
         self.notifier.start()
+        # prints a kill cut off: each printer is made safe as soon as it can be reached
+        cut_off = {job.printer: job.id for job in self.store.list(states=[J.PRINTING])
+                   if job.printer}
         self.recover()
         beds = self.store.beds_waiting()
         for slot in self.printers:
+            if slot.name in cut_off:
+                slot.unsafe = f"interrupted job {cut_off[slot.name]}"
             slot.bed_wait = beds.get(slot.name)
             if slot.bed_wait is not None:
                 log.info("printer %s: waiting for bed clear (since job %s ended); "
@@ -179,7 +184,9 @@ class Service:
         self._spawn(self._slicer_loop, "slicer")
         self._spawn(self._delivery_loop, "delivery")
         for slot in self.printers:
-            slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot)
+            slot.thread = self._spawn(self._printer_loop, f"printer-{slot.name}", slot,
+                                      on_crash=lambda exc, slot=slot:
+                                      self._printer_crashed(slot, exc))
         self.watcher = InboxWatcher(inbox, self._take, watch=self.settings.watch,
                                     poll_interval_s=self.settings.poll_interval_s)
         self.watcher.start()
@@ -204,20 +211,28 @@ class Service:
                      "compiled and cached" if state.get("compiled") else "loaded",
                      state.get("seconds", 0.0))
 
-    def _spawn(self, target, name: str, *args) -> threading.Thread:
+    def _spawn(self, target, name: str, *args, on_crash=None) -> threading.Thread:
         thread = threading.Thread(target=self._guard, args=(target, name, *args), name=name,
-                                  daemon=True)
+                                  kwargs={"on_crash": on_crash}, daemon=True)
         thread.start()
         self._threads.append(thread)
         return thread
 
-    def _guard(self, target, name: str, *args) -> None:
+    def _guard(self, target, name: str, *args, on_crash=None) -> None:
+        """Run a loop; a bug in it is logged with its traceback, ``on_crash(exc)``
+        cleans up after it (a printer's: the one stop path), and the loop starts
+        again."""
         while not self._stopping.is_set() or name.startswith("printer-"):
             try:
                 target(*args)
                 return
-            except Exception:
+            except Exception as exc:
                 log.exception("%s: internal error; restarting the loop in 2 s", name)
+                if on_crash is not None:
+                    try:
+                        on_crash(exc)
+                    except Exception:
+                        log.exception("%s: cleaning up after the error failed", name)
                 if self._stopping.wait(2):
                     return
 
@@ -276,6 +291,12 @@ class Service:
         if self.worker is not None:
             self.worker.kill_all()
         for slot in self.printers:
+            try:
+                if slot.needs_safe_stop():      # heaters kept on for a job that never came
+                    slot.make_safe()
+                    log.info("printer %s: heaters off (the daemon stops)", slot.name)
+            except LinkError as exc:
+                log.warning("printer %s: heaters not switched off: %s", slot.name, exc)
             try:
                 slot.disconnect()
             except Exception:
@@ -577,7 +598,8 @@ class Service:
                 load[other.printer] += 1
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
                                                  + (s.bed_wait is not None)
-                                                 + (s.offline_reason is not None) * 1000,
+                                                 + (s.offline_reason is not None
+                                                    or s.halted is not None) * 1000,
                                                  s.index))
 
     def _slicer_loop(self) -> None:
@@ -746,9 +768,28 @@ class Service:
                      if job.printer == slot.name and job.options.get("hold")), None)
 
     def _printer_loop(self, slot: PrinterSlot) -> None:
+        """One printer: connected from the start (and again whenever it is lost,
+        every LINK_RETRY_S), so that status has its temperatures before the first
+        job; made safe at once when a kill cut off its print; reset when halted
+        and a person or ``printers.on_halt`` says so; then its ready jobs, one by
+        one."""
         retry_at = 0.0
         read_at = 0.0
         while True:
+            now = time.monotonic()
+            if slot.reset_requested or (slot.halted is not None and slot.entry.on_halt == "reset"
+                                        and now >= retry_at):
+                slot.reset_requested = False
+                if slot.halted is not None and not slot.reset(self.paths.work):
+                    retry_at = time.monotonic() + LINK_RETRY_S
+                slot.reset_done.set()
+                with self._cv:
+                    self._cv.notify_all()
+            elif (slot.halted is None and slot.link is None and now >= retry_at
+                  and not self._stopping.is_set()):
+                if not slot.connect(self.paths.work):
+                    retry_at = time.monotonic() + LINK_RETRY_S
+            slot.make_safe_pending()
             if slot.link is not None and time.monotonic() >= read_at:
                 # an idle printer's temperatures stay fresh (status shows their age)
                 read_at = time.monotonic() + IDLE_TEMPERATURE_S
@@ -756,14 +797,41 @@ class Service:
             with self._cv:
                 if self._stopping.is_set():
                     return
-                job = self._next_ready(slot) if slot.takes_jobs() else None
-                if job is None or time.monotonic() < retry_at:
-                    self._cv.wait(1.0)
+                job = (self._next_ready(slot) if slot.takes_jobs() and slot.link is not None
+                       else None)
+                # heaters kept on for a next job that cannot start now (paused, gone)
+                kept_hot = job is None and slot.needs_safe_stop()
+                if job is None and not kept_hot:
+                    if not slot.reset_requested:
+                        self._cv.wait(1.0)
                     continue
-            if not slot.connect(self.paths.work):
-                retry_at = time.monotonic() + LINK_RETRY_S
+            if kept_hot:
+                self._heaters_off(slot, slot.kept_hot_after, "; the next job cannot start now")
                 continue
             self._print(slot, job)
+
+    def _printer_crashed(self, slot: PrinterSlot, exc: Exception) -> None:
+        """A printer loop that crashed (a bug; :meth:`_guard` restarts it) goes
+        through the one stop path: the printer made safe on the link it had (then
+        dropped: its state is not known), and a job left ``printing`` fails with
+        the error."""
+        from daemon.link.host import internal_error
+
+        slot.stop_after_bug("the printer loop's internal error")
+        slot.job_id = None
+        reason = internal_error(exc)
+        for job in self.store.list(states=[J.PRINTING]):
+            if job.printer != slot.name:
+                continue
+            try:
+                job = self.store.transition(job.id, J.FAILED, expect=[J.PRINTING],
+                                            reason=f"{job.source_name}: print failed: {reason}")
+            except TransitionError:
+                continue
+            self._finalize(job)
+            log.warning("job %d %s: failed (%s)%s", job.id, job.source_name, job.reason,
+                        self._where(job))
+            self._emit(J.FAILED, self.store.get(job.id))
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
         self._busy.add(slot.name)       # from the gate's shutting to the eject's end
@@ -823,13 +891,46 @@ class Service:
                  f" in {result.get('seconds', 0):.1f} s", self._where(job))
         self._emit(new, job)
         if result.get("link_lost"):
-            slot.disconnect()
+            slot.drop_lost_link(f"job {job.id}, cut off by a lost link")
         if new == J.DONE and slot.entry.eject_gcode:
             self._eject(slot, job)
+        self._heaters_after(slot, job, new)
         if slot.bed_wait is not None:
             log.info("printer %s: waiting for bed clear; slicerd ready %s when it is clear",
                      slot.name, slot.name)
             self._emit(WAITING_FOR_BED_CLEAR, job)
+
+    def _heaters_after(self, slot: PrinterSlot, job: Job, state: str) -> None:
+        """After every job, whatever its G-code did (an end G-code that leaves the
+        heaters on, none at all): the safe stop, unless the host sent it already
+        (a job that did not end done) or ``printers.keep_heaters_on`` keeps them
+        for the next job, ready to start on this printer now."""
+        if not slot.needs_safe_stop():
+            return
+        if slot.entry.keep_heaters_on and state == J.DONE and slot.takes_jobs():
+            following = self._next_ready(slot)
+            if following is not None:
+                # until it starts; the printer loop switches them off if it cannot
+                slot.kept_hot_after = job.id
+                log.info("printer %s: heaters kept on after job %d for job %d "
+                         "(printers.keep_heaters_on)", slot.name, job.id, following.id)
+                return
+        self._heaters_off(slot, job.id, "; no job ready to follow"
+                          if slot.entry.keep_heaters_on else "")
+
+    def _heaters_off(self, slot: PrinterSlot, job_id: int | None, why: str = "") -> None:
+        """The safe stop after job ``job_id``'s lines, said in the log; a printer
+        that cannot take it now gets it once it is back."""
+        try:
+            answered = slot.make_safe()
+        except LinkError as exc:
+            log.warning("printer %s: heaters not switched off after job %s: %s; trying again "
+                        "once it is back", slot.name, job_id, exc)
+            slot.unsafe = f"job {job_id}, which left its heaters on"
+            slot.disconnect()
+            return
+        log.info("printer %s: heaters off after job %s (serial.safe_stop_gcode%s)%s", slot.name,
+                 job_id, why, "" if answered else ": sent, not confirmed by the printer")
 
     def _progress_log(self, slot: PrinterSlot, job: Job):
         """``show(percent)`` for the print's callback: a log line every
@@ -882,7 +983,7 @@ class Service:
             log.warning("printer %s: eject G-code %s: %s; waiting for bed clear", slot.name,
                         result.get("state"), result.get("message") or "")
         if result.get("link_lost"):
-            slot.disconnect()
+            slot.drop_lost_link(f"job {job.id}'s eject G-code, cut off by a lost link")
 
     def _open_gate(self, slot: PrinterSlot) -> bool:
         """The printer's bed is clear; False if it was not waiting."""
@@ -973,14 +1074,16 @@ class Service:
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     def _ready(self, name: str | None) -> dict:
-        """``slicerd ready [PRINTER]``: a person says the bed is clear."""
+        """``slicerd ready [PRINTER]``: a person says the bed is clear (and, for a
+        halted printer, that it may be reset: :meth:`_reset`)."""
         if name:
             slot = next((s for s in self.printers if s.name == name), None)
             if slot is None:
                 return {"ok": False, "error": f"no printer {name!r}; printers: "
                                               f"{', '.join(s.name for s in self.printers) or 'none'}"}
         else:
-            waiting = [s for s in self.printers if (s.bed_wait is not None or self._held(s))
+            waiting = [s for s in self.printers
+                       if (s.bed_wait is not None or s.halted is not None or self._held(s))
                        and s.job_id is None and s.name not in self._busy]
             if not waiting:
                 return {"ok": True, "message": "no printer is waiting for bed clear"}
@@ -994,6 +1097,12 @@ class Service:
             return {"ok": False, "error": f"printer {slot.name} is printing job {job}; say "
                                           f"ready once that print has ended and its bed is "
                                           f"clear"}
+        reset = ""
+        if slot.halted is not None:
+            reply = self._reset(slot)
+            if not reply.get("ok") or slot.halted is not None:
+                return reply
+            reset = reply["message"]
         held = self._held(slot)
         if held is not None:        # one held job goes, the others wait for their ready
             try:
@@ -1007,10 +1116,29 @@ class Service:
             log.info("job %d %s: released (slicerd ready %s)", held.id, held.source_name,
                      slot.name)
         if not self._open_gate(slot) and held is None:
-            return {"ok": True, "message": f"printer {slot.name} was not waiting for bed clear"}
+            return {"ok": True, "message": reset or f"printer {slot.name} was not waiting for "
+                                                    f"bed clear"}
         log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)
-        return {"ok": True, "message": f"printer {slot.name}: bed clear; the next job may start"
-                                       + (f" (job {held.id} released)" if held else "")}
+        return {"ok": True, "message": (f"{reset}; " if reset else "") +
+                f"printer {slot.name}: bed clear; the next job may start"
+                + (f" (job {held.id} released)" if held else "")}
+
+    def _reset(self, slot: PrinterSlot) -> dict:
+        """A halted printer reset by its thread (the one that owns its link), the
+        reply once it has tried (or after RESET_WAIT_S: status tells the rest)."""
+        slot.reset_done.clear()
+        slot.reset_requested = True
+        with self._cv:
+            self._cv.notify_all()
+        if not slot.reset_done.wait(RESET_WAIT_S):
+            return {"ok": True, "message": f"printer {slot.name}: resetting after its halt; "
+                                           f"slicerd status shows when it is back"}
+        if slot.halted is not None:
+            why = slot.halted.get("reset_error") or slot.halted["reason"]
+            return {"ok": False, "error": f"printer {slot.name}: still halted: {why}"}
+        log.info("printer %s: reset after its halt (slicerd ready)", slot.name)
+        return {"ok": True, "message": f"printer {slot.name}: reset and connected; its jobs "
+                                       f"go on"}
 
     def status(self) -> dict[str, Any]:
         printers = [dict(slot.status(), auto_start=slot.entry.auto_start,
@@ -1083,6 +1211,10 @@ class Service:
 
 # an outcome that could not be written is tried again this often
 DELIVERY_RETRY_S = 5.0
+
+# `slicerd ready` on a halted printer waits this long for the reset's outcome (the
+# control socket's clients give up after 10 s)
+RESET_WAIT_S = 8.0
 
 
 def delivery_reason(exc: OSError) -> str:

@@ -41,6 +41,10 @@ class FakeLink:
     def cancel(self):
         self.calls.append("cancel")
 
+    def safe_stop(self):
+        self.calls.append("safe stop")
+        return True
+
     def status(self):
         if isinstance(self._status, Exception):
             raise self._status
@@ -57,8 +61,8 @@ class Opener:
         self.links = list(links)
         self.opened: list[tuple] = []
 
-    def __call__(self, entry, config, work):
-        self.opened.append((entry.name, work))
+    def __call__(self, entry, config, work, first=""):
+        self.opened.append((entry.name, work) + ((first,) if first else ()))
         link = self.links.pop(0)
         if isinstance(link, Exception):
             raise link
@@ -126,13 +130,67 @@ def test_a_paused_slot_takes_no_jobs_and_starts_its_next_print_paused(tmp_path):
     assert link.calls[-1] == "resume" and slot.takes_jobs() and slot.state() == "idle"
 
 
-def test_an_internal_error_while_printing_fails_the_print_and_drops_the_link(tmp_path):
+def test_an_internal_error_while_printing_stops_the_printer_fails_the_print_and_drops_the_link(
+        tmp_path):
     link = FakeLink(result=RuntimeError("port vanished"))
     slot, _ = make_slot(link)
     slot.connect(tmp_path)
     result = slot.print_job(6, "/w/a.gcode", tmp_path / "a.printer.log")
-    assert result == {"state": "failed", "message": "internal error: port vanished"}
-    assert link.calls[-1] == "close" and slot.link is None and slot.job_id is None
+    assert result == {"state": "failed", "message": "internal error: RuntimeError: port vanished",
+                      "link_lost": True}
+    # the one stop path: the safe stop, then the link dropped
+    assert link.calls[-2:] == ["safe stop", "close"]
+    assert slot.link is None and slot.job_id is None
+
+
+def test_a_print_that_halted_the_printer_halts_the_slot_until_a_reset(tmp_path):
+    halted = {"state": "failed", "halted": True,
+              "message": "printer error: Printer stopped due to errors. Fix the error and use "
+                         "M999 to restart. (at line 3 of 9)"}
+    first, second = FakeLink(result=halted), FakeLink()
+    first.dialect = "prusa"
+    slot, opener = make_slot(first, LinkError("no answer"), second)
+    slot.connect(tmp_path)
+    assert slot.print_job(7, "/w/a.gcode", tmp_path / "a.printer.log") == halted
+    assert slot.state() == "halted" and not slot.takes_jobs()
+    assert slot.status()["halted"]["reason"] == halted["message"]
+    assert slot.link is first                   # kept as it is until the reset
+    assert not slot.reset(tmp_path)             # M999 sent on a port opened anew: no answer
+    assert slot.state() == "halted" and slot.halted["reset_error"] == "M999: no answer"
+    assert slot.reset(tmp_path)
+    assert slot.state() == "idle" and slot.takes_jobs() and slot.link is second
+    assert opener.opened[1:] == [("vp", tmp_path, "M999"), ("vp", tmp_path, "M999")]
+    assert first.calls[-1] == "close"
+    assert slot.status()["notice"].startswith("vp: reset (M999) after a halt (printer error:")
+
+
+def test_a_printer_whose_link_went_before_the_safe_stop_is_made_safe_once_it_is_back(tmp_path):
+    lost, back = FakeLink(), FakeLink()
+    lost.needs_safe_stop = True                 # job lines ran; the stop could not go
+    slot, _ = make_slot(lost, LinkError("serial port /dev/ttyX: no such device"), back)
+    slot.connect(tmp_path)
+    slot.drop_lost_link("job 3, cut off by a lost link")
+    assert slot.link is None and lost.calls == ["close"]
+    assert not slot.connect(tmp_path)
+    slot.make_safe_pending()
+    assert slot.notice == ("vp: not yet made safe after job 3, cut off by a lost link: serial "
+                           "port /dev/ttyX: no such device; retrying every 10 s")
+    assert slot.connect(tmp_path)
+    slot.make_safe_pending()
+    assert back.calls == ["safe stop"] and slot.unsafe is None
+    assert slot.status()["notice"] == "vp: made safe after job 3, cut off by a lost link: " \
+                                      "heaters off"
+    slot.make_safe_pending()                    # once
+    assert back.calls == ["safe stop"]
+
+
+def test_a_link_dropped_after_its_safe_stop_leaves_nothing_pending(tmp_path):
+    link = FakeLink()
+    link.needs_safe_stop = False
+    slot, _ = make_slot(link)
+    slot.connect(tmp_path)
+    slot.drop_lost_link("job 4, cut off by a lost link")
+    assert slot.unsafe is None and slot.link is None
 
 
 def test_cancel_reaches_only_the_job_being_printed(tmp_path):

@@ -23,7 +23,7 @@ def version() -> dict[str, str]:
 
 
 _STATE_TEXT = {"printing": "Printing", "paused": "Paused", "idle": "Operational",
-               "waiting for bed clear": "Operational", "offline": "Offline"}
+               "waiting for bed clear": "Operational", "offline": "Offline", "halted": "Error"}
 
 
 def pick_printer(printers: list[dict]) -> dict | None:
