@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from daemon import jobs as J
 from daemon.config import build_config
+from daemon.control import parse_request
 from daemon.service import Service
 from daemon.sidecar import job_config
 from daemon.watcher import SHARED, Inbox
@@ -144,7 +145,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
                     assert f"; model: {name} (12 facets, 0.001 cm3)" in lines
                     assert not any(line.startswith(("M", "G", "T")) and name in line
                                    for line in lines)
-                assert service.handle_request({"cmd": "cancel", "job": job.id})["ok"]
+                assert service.handle_request(parse_request({"cmd": "cancel", "job": job.id}))["ok"]
                 job = service.store.get(job.id)
             assert job.state in J.TERMINAL, job
             reason = job.reason or ""

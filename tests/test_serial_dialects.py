@@ -121,5 +121,8 @@ def test_a_reset_mid_job_interrupts_it_with_or_without_a_banner(rig, name):
     result = host.stream([f"G1 X{i % 50} Y{i % 7} F6000" for i in range(3000)])
     assert result.state == "interrupted", result.message
     assert 250 <= result.lines <= 300
-    executed = [e for e in printer.accepted_log if e.startswith("N") and not e.startswith("N0 ")]
-    assert len(executed) <= 300 + 1          # nothing of the job ran a second time
+    # nothing of the job ran a second time (the safe stop's lines may follow: heaters off
+    # again on a board that reset is harmless)
+    executed = [e.split(" ", 1)[1] for e in printer.accepted_log
+                if e.startswith("N") and " G1 X" in e]
+    assert len(executed) == len(set(executed)) <= 300
