@@ -56,21 +56,28 @@ def load() -> str:
     return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
+def first_commands(full: Path, n_lines: int, out: Path) -> int:
+    """Write the first ``n_lines`` commands of G-code file ``full`` to ``out`` (comments
+    kept in place; all of it when it has fewer); how many commands were kept."""
+    lines, kept = [], 0
+    for raw in full.read_text().splitlines():
+        lines.append(raw)
+        if protocol.clean_command(raw):
+            kept += 1
+            if kept >= n_lines:
+                break
+    out.write_text("\n".join(lines) + "\n")
+    return kept
+
+
 def sliced_job(tmp: Path, n_lines: int) -> tuple[Path, str]:
     """The first ``n_lines`` commands of the sliced xyz-cube (comments kept in place)."""
     full = tmp / "xyz-cube.gcode"
     subprocess.run([sys.executable, "-m", "daemon.cli", "slice", str(MODEL), "--no-optimize",
                     "--layer-height", "0.1", "-o", str(full)], cwd=REPO, check=True,
                    capture_output=True, timeout=600)
-    out, kept = [], 0
-    for raw in full.read_text().splitlines():
-        out.append(raw)
-        if protocol.clean_command(raw):
-            kept += 1
-            if kept >= n_lines:
-                break
     path = tmp / "first.gcode"
-    path.write_text("\n".join(out) + "\n")
+    kept = first_commands(full, n_lines, path)
     return path, f"slicerd slice {MODEL.name} --no-optimize --layer-height 0.1, first {kept} commands"
 
 

@@ -271,22 +271,22 @@ def test_window_sends_while_the_bytes_in_flight_fit_the_rx_buffer_less_one_sync_
     commands = [f"G1 X{i % 10}" for i in range(1, 41)]
     sizes = [wire_bytes(n, c) for n, c in enumerate(commands, 2)]
     clean = Window(commands, rx_buffer_size=128)
-    assert clean.limit == 128                            # no answer lost yet: all of it
-    full = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 128)     # the slow way
+    assert clean.limit == 127                            # no loss yet: all a 128 B ring holds
+    full = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 127)     # the slow way
     assert numbers(clean.fill()) == list(range(2, 2 + full))
     window = Window(commands, rx_buffer_size=128)
     window.keep_reserve()                                # an answer was lost: room for a sync
-    assert window.limit == 128 - len(BARRIER_LINE) == 117
+    assert window.limit == 127 - len(BARRIER_LINE) == 116
     sent = numbers(window.fill())
-    fit = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 117)
+    fit = max(k for k in range(len(sizes)) if sum(sizes[:k]) <= 116)
     in_flight = sum(sizes[:fit])
     assert sent == list(range(2, 2 + fit)) and window.inflight_bytes == in_flight
-    assert in_flight + sizes[fit] > 117
+    assert in_flight + sizes[fit] > 116
     window.on_ok()                                       # one ok frees the oldest line
     assert window.inflight_bytes == in_flight - wire_bytes(2, commands[0])
     assert numbers(window.fill()) == [2 + fit]
     # a sync always fits
-    assert window.sync_fits() and window.inflight_bytes + len(BARRIER_LINE) <= 128
+    assert window.sync_fits() and window.inflight_bytes + len(BARRIER_LINE) <= 127
 
 
 def test_a_line_larger_than_the_window_still_goes_alone():
@@ -305,9 +305,9 @@ def test_probes_are_numbered_lines_that_wait_for_room_like_any_line():
                         "G1 X7", "M105"]                 # the last M105 is the end's no-op
     assert numbers(window.fill() or b"") == [] and window.probes == 2
     rx = sum(len(line) for line in window.lines[2:6])    # three lines and the probe (11 B)
-    small = Window(job, rx_buffer_size=rx, sync_probe_lines=3)
+    small = Window(job, rx_buffer_size=rx + 1, sync_probe_lines=3)    # holds rx bytes
     assert numbers(small.fill()) == [2, 3, 4, 5]
-    small = Window(job, rx_buffer_size=rx, sync_probe_lines=3)
+    small = Window(job, rx_buffer_size=rx + 1, sync_probe_lines=3)
     small.keep_reserve()
     assert numbers(small.fill()) == [2, 3, 4]            # no room left for the probe
     small.on_ok()
@@ -401,13 +401,17 @@ def test_advanced_ok_follows_the_printers_line_numbers_and_queue():
 
 def test_a_quiet_printer_is_asked_with_the_barrier_or_a_fresh_m105():
     job = [f"G1 X{i} Y{i}" for i in range(1, 5)]
-    brim = Window(job, rx_buffer_size=45)
+    brim = Window(job, rx_buffer_size=46)                # holds 45 bytes
     assert numbers(brim.fill()) == [2, 3, 4]             # 3 x 15 B: the buffer to the brim
     assert brim.sync() is None                           # no room: the timeout step forces it
     assert numbers(brim.sync(force=True)) == [5] and brim.limit == 45 - 11
-    window = Window(job, rx_buffer_size=46)
+    clean = Window(job, rx_buffer_size=42)               # holds 41 bytes
+    assert numbers(clean.fill()) == [2, 3]               # 2 x 15 B, 11 B left
+    # no loss shown: the barrier, which the printer refuses, does not go where it fits
+    assert not clean.sync_fits() and clean.sync() is None and not clean.sync_seqs
+    window = Window(job, rx_buffer_size=42)
     window.keep_reserve()                                # an answer is known to be lost
-    assert numbers(window.fill()) == [2, 3]              # 2 x 15 B; a third would not fit 35
+    assert numbers(window.fill()) == [2, 3]              # 2 x 15 B; a third would not fit 30
     assert window.sync_fits()                            # both oks are lost
     data = window.sync()
     assert data == BARRIER_LINE and list(window.sync_seqs) == [2]          # no room for a fresh one
@@ -451,10 +455,10 @@ def test_rrf_requests_count_as_answers_and_repetier_skips_answer_the_sync():
     for _ in range(5):                                   # 3 damaged; 4..7 echo: rs 3, no ok
         rrf.on_resend(3)
     assert rrf.unanswered == 0 and rrf.resends == 1 and rrf.cursor == 3
-    repetier = Window(["G1 X1"], rx_buffer_size=28)
+    repetier = Window(["G1 X1"], rx_buffer_size=24)     # holds 12 B and the barrier
     repetier.keep_reserve()
     assert numbers(repetier.fill()) == [2]
-    assert repetier.sync() == BARRIER_LINE               # no room for a fresh M105 (17 B)
+    assert repetier.sync() == BARRIER_LINE               # no room for a fresh M105 (12 B)
     repetier.on_skip(1)                                  # skip 1: the sync was read
     repetier.on_ok()
     assert repetier.read == 2 and repetier.inflight_bytes == 0 and repetier.accepted_since == 0

@@ -1155,6 +1155,7 @@ class PrintHost:
         action = self._silence.on_quiet(time.monotonic(), w)
         if action in TIMEOUT_STEPS:
             self._timeouts += 1
+            w.keep_reserve()        # silent for a response timeout: a loss shown
         if action == STALL_PROBE:
             self._probe()
         elif action == WAIT_PROBE:

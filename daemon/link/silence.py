@@ -15,8 +15,9 @@ answers.
   each stall probe until an ok comes) while a probe fits the window looks like
   a lost ok: :data:`STALL_PROBE`.
 - A blocking command may be silent, but so is one whose ok was lost: one probe
-  (:data:`WAIT_PROBE`) after ``response_timeout_s``; it is answered after the
-  wait ends, or at once if it already has.
+  (:data:`WAIT_PROBE`) after ``response_timeout_s`` when a sync may go
+  (:meth:`daemon.link.window.Window.can_sync`); it is answered after the wait
+  ends, or at once if it already has.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class Silence:
         deadline = self.last_rx + self.limit_s(window)
         if window.sync_fits():
             deadline = min(deadline, self.last_rx + self.stall_s())
-        elif window.blocking and not window.probes_out:
+        elif window.blocking and not window.probes_out and window.can_sync():
             deadline = min(deadline, self.last_rx + self.response_timeout_s)
         return deadline
 
@@ -87,6 +88,7 @@ class Silence:
         if window.sync_fits() and quiet >= self.stall_s():
             self.stall_level += 1
             return STALL_PROBE
-        if window.blocking and not window.probes_out and quiet >= self.response_timeout_s:
+        if window.blocking and not window.probes_out and window.can_sync() and \
+                quiet >= self.response_timeout_s:
             return WAIT_PROBE
         return None

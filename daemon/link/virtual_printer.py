@@ -43,7 +43,9 @@ Model
 - A command queue of ``bufsize`` entries, read from the RX buffer only while
   it has room and only between commands (blocking commands do not read).
 - An RX buffer of ``rx_buffer_size`` bytes filled by a receive thread as the
-  bytes arrive; a byte arriving while it is full is lost, as in the UART ISR.
+  bytes arrive; it holds one byte less (a ring that keeps a slot free:
+  :func:`daemon.link.window.rx_holds`), and a byte arriving while it is full is
+  lost, as in the UART ISR.
 - An emergency parser in the receive thread for M112 (kill), M108 (break a
   heating wait) and M410 (quick stop).
 - A planner of ``block_buffer_size`` moves that take their real time
@@ -95,6 +97,7 @@ from daemon.link.faults import DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
+from daemon.link.window import rx_holds
 
 _TIOCPKT_FLUSHREAD = 1
 # the logs are written through at least this often while commands run (and when idle)
@@ -472,7 +475,7 @@ class VirtualPrinter:
 
     def _arrive(self, data: bytes) -> None:
         """Bytes reach the UART: emergency parser, then the RX ring (or loss)."""
-        room_total = self.options.rx_buffer_size
+        room_total = rx_holds(self.options.rx_buffer_size)
         with self._cond:
             for byte in data:
                 if byte in (10, 13):

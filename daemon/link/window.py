@@ -25,9 +25,29 @@ in a row; a sync given a number in between re-formats from there.
 - A *sync* (:meth:`Window.sync`) asks a quiet printer where it is, when an ok
   may have been lost: a fresh M105 at the next number when it fits, whose
   ``ok T:`` says it ran (and re-counts the answers); else, on a firmware that
-  checks line numbers, the barrier sent again (``N1 M105``, 11 bytes, a number
-  it already has: refused, never run; its ``Resend: last+1`` or Repetier's
-  ``skip 1`` says the printer read every line before it).
+  checks line numbers and once the link has shown a loss (below), the barrier
+  sent again (``N1 M105``, 11 bytes, a number it already has: refused, never
+  run; its ``Resend: last+1`` or Repetier's ``skip 1`` says the printer read
+  every line before it).
+
+A clean link
+------------
+The rule: **until the link has shown a loss, every byte on the wire is a line the
+printer will take, and the bytes that may be in its RX buffer, probes and syncs
+included, never exceed what it holds** (:func:`rx_holds`: ``rx_buffer_size - 1``).
+A clean link therefore never sees a line error nor a resend request.
+
+- What it holds: a firmware's RX buffer is a ring that keeps one slot free to tell
+  full from empty (Marlin's ``store_rxd_char`` stores a byte only while
+  ``head + 1 != tail``), so a ``RX_BUFFER_SIZE`` of 128 holds 127 bytes; the
+  128th is lost while the firmware does not read (and the line it ended is run
+  together with the next one).
+- A loss shown (:meth:`Window.keep_reserve`): an ``ok T:`` that says answers were
+  lost, a resend request or a skip, a response timeout (the host's). Until then a
+  quiet printer with a full window is a busy one (its planner full, a move that
+  takes time): it is asked only with a fresh M105 that fits, never with the
+  barrier, whose refusal is an ``Error:`` line and a resend request by design.
+  After it, the window keeps room for the barrier and may send it.
 
 What the printer has read (the RX buffer)
 -----------------------------------------
@@ -58,10 +78,9 @@ a resend request or a skip), the next ``ok T:`` is from an M105 numbered above
 by itself after a lost ``ok T:``.
 
 Room: ping-pong sends a job line when no job line is unread; window mode
-while the bytes that may be in the RX buffer fit ``rx_buffer_size``, minus one
-sync line once an answer is known to have been lost or a sync was needed (then
-a sync always fits; on a clean link the whole buffer is used: three lines of
-a sliced job instead of two). ``Resend: n`` moves the cursor back to
+while the bytes that may be in the RX buffer fit what it holds, minus one sync
+line once the link has shown a loss (then a sync always fits; on a clean link
+the whole buffer is used: three lines of a sliced job instead of two). ``Resend: n`` moves the cursor back to
 ``n``; repeats of a request caused by lines already on the wire are counted
 (the answers still due from before the rewind) and ignored.
 
@@ -99,7 +118,8 @@ BARRIER_LINE = (protocol.format_line(BARRIER, PROBE) + "\n").encode("ascii")
 SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
 _PROBE_BYTES = PROBE.encode("ascii")
 _PROBE_XOR = protocol.xor_of(_PROBE_BYTES)
-_MAX_FRESH_BYTES = 17      # N<6 digits> M105*<3 digits>\n: a fresh probe fits this
+_FRESH_BYTES = 11          # N M105*<3 digits>\n and the number's digits: a fresh probe
+_MAX_FRESH_BYTES = _FRESH_BYTES + 6     # ... numbered below 1,000,000
 _CHUNK = 512               # plan lines formatted ahead at once
 # XOR of the digits of i (str(i)) and of i written with 4 digits ("%04d"), i < 10,000:
 # the XOR of any line number's digits from these, for a whole chunk at once.
@@ -117,6 +137,12 @@ def number_xor(numbers: np.ndarray) -> np.ndarray:
                       np.where(hi > 0, _DIGITS_XOR[short_hi] ^ _DIGITS4_XOR[lo],
                                _DIGITS_XOR[lo]))
     return digits ^ _HEAD_XOR
+
+
+def rx_holds(rx_buffer_size: int) -> int:
+    """The bytes a firmware's RX buffer of ``rx_buffer_size`` holds: one less, a ring
+    that keeps a slot free (see the module docstring, *A clean link*)."""
+    return rx_buffer_size - 1
 
 
 class WindowError(Exception):
@@ -178,10 +204,13 @@ class Window:
         self.max_resend_repeats = max_resend_repeats
         self.resend_has_ok = resend_has_ok
         self.checks_numbers = checks_numbers
-        # The sync a quiet printer is asked with, and the room kept for it once an
-        # answer is known to have been lost (until then the whole buffer is used).
+        # What the RX buffer holds; the sync a quiet printer is asked with, and the
+        # room kept for it once the link has shown a loss (until then the whole
+        # buffer is used, and no line goes that the printer would refuse).
+        self.holds = rx_holds(rx_buffer_size)
         self.reserve = len(BARRIER_LINE) if checks_numbers else _MAX_FRESH_BYTES
-        self.limit = rx_buffer_size
+        self.limit = self.holds
+        self.loss_seen = False
         # The history, by number (0: M110 N0 and 1: the barrier, both sent before the
         # job), in typed arrays (one buffer each, not an object a line; int32 but the
         # running byte count).
@@ -587,20 +616,34 @@ class Window:
         return out[0] if len(out) == 1 else b"".join(out)
 
     def keep_reserve(self) -> None:
-        """From now on keep room for a sync in the RX buffer: an answer was lost (or
-        the printer went quiet), so the count of oks may run behind and the window
-        may fill with lines already read; a sync that fits then says so."""
-        self.limit = self.rx_buffer_size - self.reserve
+        """The link has shown a loss (an answer lost, a line refused or asked for
+        again, a response timeout): from now on the count of oks may run behind and
+        the window fill with lines already read, so room is kept for a sync, and the
+        barrier, which the printer refuses, may be sent (:meth:`sync`)."""
+        self.loss_seen = True
+        self.limit = self.holds - self.reserve
+
+    def _fresh_probe_fits(self) -> bool:
+        """A fresh M105 may go and fits what the RX buffer holds."""
+        return self.cursor > self.highest_sent and self.inflight_bytes + _FRESH_BYTES + \
+            len(b"%d" % (self.highest_sent + 1)) <= self.holds
+
+    def _barrier_fits(self) -> bool:
+        """The barrier may go (the link has shown a loss, the firmware checks numbers)
+        and fits what the RX buffer holds."""
+        return self.loss_seen and self.checks_numbers and \
+            self.inflight_bytes + len(BARRIER_LINE) <= self.holds
 
     def sync(self, force: bool = False) -> bytes | None:
         """A line that makes a quiet printer say where it is (see the module
         docstring), recorded as sent: a fresh M105 at the next number when it fits
         (its ok T: re-counts the answers), else, on a firmware that checks line
-        numbers, the barrier again (the window keeps room for it once an answer
-        was lost); None when neither fits. ``force``: even when it does not fit."""
-        self.keep_reserve()
-        if self.cursor > self.highest_sent and (
-                force or self.inflight_bytes + _MAX_FRESH_BYTES <= self.rx_buffer_size):
+        numbers and once the link has shown a loss, the barrier again; None when
+        neither may go. ``force`` (the printer silent for two response timeouts):
+        a loss shown, and the sync goes even when it does not fit."""
+        if force:
+            self.keep_reserve()
+        if self.cursor > self.highest_sent and (force or self._fresh_probe_fits()):
             number = self.highest_sent + 1
             self._number(-1)
             data = self.line_bytes(number)
@@ -608,8 +651,7 @@ class Window:
             self.cursor = number + 1
             self.probes += 1
             return data
-        if not self.checks_numbers or (
-                not force and self.inflight_bytes + len(BARRIER_LINE) > self.rx_buffer_size):
+        if not self.checks_numbers or not (force or self._barrier_fits()):
             return None
         self._record(BARRIER, len(BARRIER_LINE), sync=True)
         self.probes += 1
@@ -627,14 +669,14 @@ class Window:
         self.cursor = number + 1
         return data
 
+    def can_sync(self) -> bool:
+        """:meth:`sync` would send a line now: a fresh M105 fits, or the barrier may
+        go and fits."""
+        return self._fresh_probe_fits() or self._barrier_fits()
+
     def sync_fits(self) -> bool:
-        """A sync may go now: nothing blocks and it fits the RX buffer."""
-        if self.blocking:
-            return False
-        room = self.rx_buffer_size - self.inflight_bytes
-        if self.cursor > self.highest_sent and room >= _MAX_FRESH_BYTES:
-            return True
-        return self.checks_numbers and room >= len(BARRIER_LINE)
+        """A sync may go now: nothing blocks, and :meth:`sync` would send one."""
+        return not self.blocking and self.can_sync()
 
     def finish_step(self) -> str:
         """:data:`FINISHED`: the printer proved it has the end's no-op; :data:`SYNC_DUE`:
@@ -748,6 +790,7 @@ class Window:
 
     def on_skip(self, number: int | None) -> None:
         """Repetier's ``skip n``: a line it already has, read and not run (an ok follows)."""
+        self.keep_reserve()
         self.after_refusal = True
         if number == BARRIER and self.skips_1 < len(self.sync_seqs):
             self.read = max(self.read, self.sync_seqs[self.skips_1] + 1)
@@ -764,6 +807,7 @@ class Window:
         """``Resend: number``; :class:`WindowError` for a line never sent or a resend loop."""
         if number is None:
             return
+        self.keep_reserve()
         if not self.resend_has_ok:
             self._advance(self.answered + 1)     # the request is the refused line's answer
         self.after_refusal = True
