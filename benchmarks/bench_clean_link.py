@@ -17,9 +17,10 @@ where the baud means nothing (the setting of the issue's report).
 The jobs: each model's default G-code (``slicerd slice MODEL -o``, the default pipeline, made
 once into ``--work``; a model the pipeline refuses is reported and left out), cut to its first
 ``--lines`` commands (default 3000; 0: the whole job) at time scales 0 and 0.01, and to its
-first ``--lines-at-1`` commands (default 300: the start G-code, whose heating alone takes about
-130 s at scale 1, and the first layer's first moves) at time scale 1, where every move takes its
-real time. Runs at scale 1 are mostly waiting, so ``--parallel-at-1`` of them (default 21: every
+first ``--lines-at-1`` commands (default 500: the start G-code, whose heating alone takes about
+130 s at scale 1, and the first layer's first moves, among them featuretype's first 4.6 s move,
+line 402, that used to leave the printer quiet with a full window at line 421) at time scale 1,
+where every move takes its real time. Runs at scale 1 are mostly waiting, so ``--parallel-at-1`` of them (default 21: every
 dialect x baud of a model) run at once; the others run ``--parallel`` at a time (default 1).
 The output says what was run.
 """
@@ -29,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from bench_serial import first_commands, load  # noqa: E402
+from bench_serial import Printer, first_commands, load  # noqa: E402
 from daemon.link.dialects import DIALECTS  # noqa: E402
 from daemon.link.host import load_job  # noqa: E402
 
@@ -51,45 +51,43 @@ BAUDS = (0, 115200, 250000)
 
 
 def default_gcode(model: Path, work: Path) -> tuple[Path | None, str]:
-    """The model's default G-code (made once into ``work``), or None and the pipeline's
-    one line when it refuses the model."""
+    """The model's default G-code (made once into ``work``) and how it came, or None
+    and the pipeline's one line when it refuses the model."""
     out = work / f"{model.stem}.gcode"
     if out.exists():
-        return out, ""
-    part = work / f"{model.stem}.part.gcode"
+        return out, f"kept in {work}"
+    part = work / f"{model.stem}.{os.getpid()}.part"
+    start = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "daemon.cli", "slice", str(model), "-o",
                            str(part)], cwd=REPO, capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
         return None, (done.stderr.strip().splitlines() or ["exit status %d" % done.returncode])[-1]
     part.rename(out)
-    return out, ""
+    return out, f"sliced in {time.monotonic() - start:.0f} s"
+
+
+def job_prefix(gcode: Path, n: int, work: Path) -> tuple[Path, int]:
+    """The first ``n`` commands of ``gcode`` (0: all) as a file in ``work``; how many."""
+    job = work / f"{gcode.stem}-first-{n or 'all'}.gcode"
+    part = job.with_suffix(f".{os.getpid()}.part")
+    sent = first_commands(gcode, n or 1 << 62, part)
+    part.rename(job)            # whole, for a second benchmark run on the same folder
+    return job, sent
 
 
 def run_one(job: Path, firmware: str, scale: float, baud: int) -> dict:
     """One clean-link run: a virtual printer in its own process, ``slicerd print`` in
     another; the print's JSON record (and the load average around it)."""
     before = os.getloadavg()[0]
-    printer = subprocess.Popen(
-        [sys.executable, "-m", "daemon.cli", "virtual-printer", "--firmware", firmware,
-         "--baud", str(baud), "--time-scale", repr(scale)],
-        cwd=REPO, stdout=subprocess.PIPE, text=True)
-    try:
-        port = printer.stdout.readline().split(" ", 1)[1].strip()
+    with Printer(baud, "--firmware", firmware, "--time-scale", repr(scale)) as printer:
         baud_args = ["--baud", str(baud)] if baud else []
         done = subprocess.run([sys.executable, "-m", "daemon.cli", "print", str(job), "--port",
-                               port, *baud_args, "--json"], cwd=REPO, capture_output=True,
-                              text=True, timeout=3600)
-        try:
-            record = json.loads(done.stdout.strip().splitlines()[-1])
-        except (IndexError, ValueError):
-            record = {"result": "no record", "message": done.stderr.strip()[-300:]}
-    finally:
-        printer.send_signal(signal.SIGTERM)
-        try:
-            printer.wait(10)
-        except subprocess.TimeoutExpired:
-            printer.kill()
-            printer.wait()
+                               printer.port, *baud_args, "--json"], cwd=REPO,
+                              capture_output=True, text=True, timeout=3600)
+    try:
+        record = json.loads(done.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        record = {"result": "no record", "message": done.stderr.strip()[-300:]}
     record["load"] = (before, os.getloadavg()[0])
     return record
 
@@ -130,8 +128,8 @@ def main() -> int:
                         help="0 is the bare pty (default: 0 115200 250000)")
     parser.add_argument("--lines", type=int, default=3000,
                         help="commands of each job at scales below 1 (default 3000; 0: all)")
-    parser.add_argument("--lines-at-1", type=int, default=300,
-                        help="commands of each job at time scale 1 and above (default 300; "
+    parser.add_argument("--lines-at-1", type=int, default=500,
+                        help="commands of each job at time scale 1 and above (default 500; "
                              "0: all)")
     parser.add_argument("--parallel", type=int, default=1,
                         help="runs at once at scales below 1 (default 1)")
@@ -153,19 +151,17 @@ def main() -> int:
         work = args.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         for name in args.models:
-            start = time.monotonic()
-            gcode, refused = default_gcode(MODELS / f"{name}.stl", work)
+            gcode, how = default_gcode(MODELS / f"{name}.stl", work)
             if gcode is None:
-                print(f"\n{name}: the pipeline refuses it ({refused}): left out")
+                print(f"\n{name}: the pipeline refuses it ({how}): left out")
                 continue
             total = len(load_job(gcode))
-            print(f"\n== {name}: default G-code, {total} commands (sliced in "
-                  f"{time.monotonic() - start:.0f} s or kept); {load()}")
+            print(f"\n== {name}: default G-code (slicerd slice {name}.stl), {total} commands "
+                  f"({how}); {load()}")
             print(HEAD)
             for scale in args.scales:
-                n = args.lines_at_1 if scale >= 1 else args.lines
-                job = work / f"{name}-first-{n or 'all'}.gcode"
-                sent = first_commands(gcode, n or total, job)
+                job, sent = job_prefix(gcode, args.lines_at_1 if scale >= 1 else args.lines,
+                                       work)
                 plan = [(firmware, baud) for firmware in args.firmware for baud in args.bauds]
                 at_once = args.parallel_at_1 if scale >= 1 else args.parallel
                 with ThreadPoolExecutor(max(1, at_once)) as pool:

@@ -82,10 +82,14 @@ def sliced_job(tmp: Path, n_lines: int) -> tuple[Path, str]:
 
 
 class Printer:
-    def __init__(self, baud: int):
+    """``slicerd virtual-printer --baud B`` in its own process (by default with
+    ``--time-scale 0`` and :data:`PRINTER_ARGS`, else with ``args``); ``.port``."""
+
+    def __init__(self, baud: int, *args: str):
+        options = args or ("--time-scale", "0", *PRINTER_ARGS)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "daemon.cli", "virtual-printer", "--baud", str(baud),
-             "--time-scale", "0", *PRINTER_ARGS], cwd=REPO, stdout=subprocess.PIPE, text=True)
+             *options], cwd=REPO, stdout=subprocess.PIPE, text=True)
         self.port = self.proc.stdout.readline().split(" ", 1)[1].strip()
 
     def __enter__(self):

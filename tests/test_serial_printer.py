@@ -148,6 +148,18 @@ def test_rx_buffer_overrun_loses_bytes(make):
     assert printer.stats.rx_bytes_lost > 0
 
 
+@pytest.mark.parametrize("sent, lost", [(127, 0), (128, 1)])
+def test_the_rx_buffer_holds_one_byte_less_than_its_size(make, sent, lost):
+    # a ring buffer keeps a slot free (Marlin's store_rxd_char): RX_BUFFER_SIZE 128 holds 127
+    printer, wire = make(time_scale=1.0, rx_buffer_size=128)
+    wire.lines_until(lambda line: line == "start")
+    wire.send("G4 P500")
+    time.sleep(0.15)                        # the dwell runs: the firmware reads nothing
+    wire.send("M117 " + "x" * (sent - 6))   # ``sent`` bytes with its newline
+    time.sleep(0.15)
+    assert printer.stats.rx_bytes_lost == lost
+
+
 def test_baud_pacing_takes_the_uart_time(make):
     printer, wire = make(time_scale=0, baud=9600)
     wire.lines_until(lambda line: line.startswith("echo: Free Memory"))
