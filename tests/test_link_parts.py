@@ -675,6 +675,17 @@ def test_a_blocking_wait_gets_one_probe_and_the_long_limit():
     assert silence.on_quiet(1800.0, window) == PROBE
 
 
+def test_a_blocking_wait_with_no_room_for_a_probe_waits_for_the_long_limit():
+    silence = Silence(10.0, 1800.0, now=0.0)
+    window = Window(["M109 S200", "G1 X1 Y1", "G1 X2 Y2"], rx_buffer_size=44)
+    assert numbers(window.fill()) == [2, 3]              # 11 B left: only the barrier fits
+    assert not window.can_sync()                         # no loss shown: it may not go
+    assert silence.deadline(window) == pytest.approx(1800.0)
+    assert silence.on_quiet(10.0, window) is None        # no probe that cannot go, no spin
+    window.keep_reserve()                                # a loss shown: the barrier may go
+    assert window.can_sync() and silence.on_quiet(10.0, window) == WAIT_PROBE
+
+
 def test_temperature_autoreport_does_not_count_as_heard():
     silence = Silence(10.0, 1800.0, now=0.0)
     silence.heard(5.0, proves=False)

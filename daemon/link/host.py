@@ -38,12 +38,13 @@ hands it every reply; its docstring says how):
 - lower bounds of how many sent lines the printer has read (one per ``ok``;
   the line an ``ok N<n>`` or Repetier's ``ok <n>`` names; the M105 an ``ok
   T:`` is from; ADVANCED_OK's ``B`` and ``Resend: last+1`` for the RX buffer
-  alone). Window mode sends while the bytes after that bound fit
-  ``rx_buffer_size`` (less one sync line once an answer was lost); ping-pong
-  one job line at a time.
+  alone). Window mode sends while the bytes after that bound fit what the RX
+  buffer holds, ``rx_buffer_size - 1`` (less one sync line once the link has
+  shown a loss); ping-pong one job line at a time.
 - Lost ``ok``: a numbered M105 every ``sync_probe_lines`` lines in window mode
   without ADVANCED_OK, and a sync when the window stays stuck with nothing
-  heard (a fresh M105, or the barrier again).
+  heard (a fresh M105, or, once the link has shown a loss, the barrier again:
+  on a clean link no line goes that the printer refuses, the window's rule).
   A job ends with a numbered no-op (M105); it is done when the printer proved
   it has it (its ``ok T:``, ``ok N`` at or beyond it, or ``Resend: last+1``),
   else a fresh M105 asks. No job line is sent twice on purpose.

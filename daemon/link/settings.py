@@ -24,7 +24,7 @@ class SerialSettings:
     safe_stop_gcode: str = setting("M104 S0\nM140 S0\nM107\nM84",
                                    doc="sent on cancel and failure while the printer listens")
     rx_buffer_size: int = setting(128, min=16, max=65536,
-                                  doc="the printer's RX_BUFFER_SIZE: bytes in flight in window mode")
+                                  doc="the printer's RX_BUFFER_SIZE; a ring buffer holds one byte less: the most bytes window mode keeps in flight")
     blocking_timeout_s: float = setting(
         1800.0, above=0, doc="silence allowed while M109/M190/G28/G29/G4/M400 runs")
     max_resend_repeats: int = setting(

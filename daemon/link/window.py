@@ -80,9 +80,10 @@ by itself after a lost ``ok T:``.
 Room: ping-pong sends a job line when no job line is unread; window mode
 while the bytes that may be in the RX buffer fit what it holds, minus one sync
 line once the link has shown a loss (then a sync always fits; on a clean link
-the whole buffer is used: three lines of a sliced job instead of two). ``Resend: n`` moves the cursor back to
-``n``; repeats of a request caused by lines already on the wire are counted
-(the answers still due from before the rewind) and ignored.
+the whole buffer is used: three lines of a sliced job instead of two).
+``Resend: n`` moves the cursor back to ``n``; repeats of a request caused by
+lines already on the wire are counted (the answers still due from before the
+rewind) and ignored.
 
 The end: :data:`FINISHED` once the printer proved it has the end's no-op
 (an execution proof at or beyond it, or ``Resend: H+1``); with every line
