@@ -36,7 +36,7 @@ class SerialSettings:
             "failure, halt, a bug), after a job that left its heaters on, and at start to a "
             "printer whose print a kill cut off; no move or homing (refused)")
     rx_buffer_size: int = setting(128, min=16, max=65536,
-                                  doc="the printer's RX_BUFFER_SIZE: bytes in flight in window mode")
+                                  doc="the printer's RX_BUFFER_SIZE; a ring buffer holds one byte less: the most bytes window mode keeps in flight")
     blocking_timeout_s: float = setting(
         1800.0, above=0, doc="silence allowed while M109/M190/G28/G29/G4/M400 runs")
     max_resend_repeats: int = setting(
