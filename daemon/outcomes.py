@@ -27,7 +27,7 @@ What is kept is read back (the HTTP job view, ``slicerd retry``) only through
 :func:`open_kept`, which follows no link: ``done/`` and ``failed/`` are the
 users' folders, and a link put there must not make the daemon read elsewhere.
 
-Works on paths and a :class:`daemon.jobs.Job` record only; the job store is
+Works on paths and a :class:`daemon.job_store.Job` record only; the job store is
 the caller's.
 """
 
@@ -43,8 +43,7 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterable
 
-from daemon import jobs as J
-from daemon.jobs import Job, one_line
+from daemon.job_store import TERMINAL, Job, JobState, one_line
 from daemon.link import protocol
 from gcode.errors import safe_text
 
@@ -84,7 +83,7 @@ class Outcomes:
         must keep the folder reserved for the job (``job.outcome_path`` on
         the next call) before it returns.
         """
-        assert job.state in J.TERMINAL, job.state
+        assert job.state in TERMINAL, job.state
         staged = self.stage(job, events)
         target = self._target(job, remember)
         self._place(job, staged, target)
@@ -111,9 +110,9 @@ class Outcomes:
         # the end: a print cut off is judged (and maybe finished) from it
         printed = job.print_result is not None or self.print_progress(job).exists()
         if job.kind == "model" and job.gcode_path and os.path.exists(job.gcode_path) and (
-                job.state == J.DONE or printed):
+                job.state == JobState.DONE or printed):
             os.rename(job.gcode_path, staged / f"{name}.gcode")
-        elif job.state == J.DONE and job.kind == "gcode":
+        elif job.state == JobState.DONE and job.kind == "gcode":
             kept = staged / job.source_name
             if job.source_name != f"{name}.gcode" and kept.exists():
                 os.rename(kept, staged / f"{name}.gcode")
@@ -121,10 +120,10 @@ class Outcomes:
         if printer_log.exists():
             os.rename(printer_log, staged / printer_log.name)
         stopped = None
-        if job.state != J.DONE and printed:
+        if job.state != JobState.DONE and printed:
             gcode = staged / (f"{name}.gcode" if job.kind == "model" else job.source_name)
             stopped = stopped_at(gcode, self._lines_done(job)) if gcode.exists() else None
-        if job.state != J.DONE:
+        if job.state != JobState.DONE:
             where = f"; {describe_stop(stopped)}" if stopped else ""
             (staged / f"{name}.error.txt").write_text(
                 one_line((job.reason or job.state) + where) + "\n", encoding="utf-8")
@@ -149,8 +148,8 @@ class Outcomes:
         (staged / f"{name}.error.txt").write_text(reason + "\n", encoding="utf-8")
         now = time.time()
         (staged / f"{name}.json").write_text(json.dumps(
-            {"job": None, "file": file, "state": J.FAILED, "reason": reason, "kind": "claim",
-             "events": [{"at": iso_utc(now), "state": J.FAILED, "note": reason}]},
+            {"job": None, "file": file, "state": JobState.FAILED, "reason": reason, "kind": "claim",
+             "events": [{"at": iso_utc(now), "state": JobState.FAILED, "note": reason}]},
             indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
         target = reserve(self.failed, name, f"{now:.0f}")
         os.rename(staged, target)
@@ -177,7 +176,7 @@ class Outcomes:
         """The folder reserved for the job: the one remembered, else a new one."""
         if job.outcome_path is not None and Path(job.outcome_path).is_dir():
             return Path(job.outcome_path)
-        target = reserve(self.done if job.state == J.DONE else self.failed, job.name, job.id)
+        target = reserve(self.done if job.state == JobState.DONE else self.failed, job.name, job.id)
         remember(target)
         return target
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 from daemon.config import Config
-from daemon.jobs import one_line
+from daemon.job_store import one_line
 from daemon.settings import PrinterEntry
 
 log = logging.getLogger("slicerd")

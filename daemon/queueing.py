@@ -1,6 +1,6 @@
 """The queue and the history as the command line shows them, and ``slicerd retry``.
 
-Functions over the job store (:mod:`daemon.jobs`), used by the daemon's
+Functions over the job store (:mod:`daemon.job_store`), used by the daemon's
 control socket (:meth:`daemon.service.Service.handle_request`) and, when no
 daemon runs, by the command line on the store itself.
 """
@@ -14,9 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from daemon import jobs as J
 from daemon.config import Config
-from daemon.jobs import Job, JobStore, QueueError
+from daemon.job_store import TERMINAL, WAITING, Job, JobState, JobStore, QueueError
 from daemon.outcomes import iso_utc, open_kept
 from daemon.sidecar import SidecarError, read_sidecar
 from daemon.watcher import SHARED, sha256_nofollow
@@ -31,7 +30,7 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
         old = store.get(job_id)
     except KeyError:
         raise QueueError(f"no job {job_id}") from None
-    if old.state not in (J.FAILED, J.CANCELLED, J.INTERRUPTED):
+    if old.state not in (JobState.FAILED, JobState.CANCELLED, JobState.INTERRUPTED):
         raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
                          f"jobs can be retried")
     if old.kind not in ("model", "gcode"):
@@ -90,12 +89,12 @@ def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
     live = {p["name"]: p for p in printers}
     ahead: dict[str, float | None] = {}
     rows = []
-    for job in store.queue([J.PRINTING]):
+    for job in store.queue([JobState.PRINTING]):
         progress = (live.get(job.printer) or {}).get("progress") or {}
         eta = progress.get("eta_s")
         ahead[job.printer] = eta
         rows.append(_queue_row(0, job, eta, live))
-    for position, job in enumerate(store.queue(J.WAITING), 1):
+    for position, job in enumerate(store.queue(WAITING), 1):
         printer = job.printer or job.inbox_printer
         estimate = (job.result or {}).get("estimated_time_s")
         if estimate is None and job.parent_id is not None:
@@ -128,11 +127,11 @@ def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, 
     job's creation) and ended (UTC ISO), print seconds real and estimated,
     filament, layer height, direction, reason."""
     rows = []
-    for job in store.list(states=J.TERMINAL):
+    for job in store.list(states=TERMINAL):
         ended = job.finished_at or job.updated_at
         if since is not None and ended < since:
             continue
-        printing = [at for at, state, _ in store.events(job.id) if state == J.PRINTING]
+        printing = [at for at, state, _ in store.events(job.id) if state == JobState.PRINTING]
         result = job.result or {}
         printed = job.print_result or {}
         direction = result.get("direction")

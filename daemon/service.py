@@ -31,7 +31,7 @@ Copies (a sidecar's ``copies: N``) are N jobs; the first is sliced and the
 others take its G-code when it is ready (hard links), so the part is sliced
 once and each copy is printed behind the gate like any job.
 
-The job store (:mod:`daemon.jobs`) is the truth. Each printer is a
+The job store (:mod:`daemon.job_store`) is the truth. Each printer is a
 :class:`daemon.printers.PrinterSlot`; every outcome is delivered by
 :class:`daemon.outcomes.Outcomes` (put together in ``WORK/jobs/<id>/out``,
 moved into ``done/NAME`` or ``failed/NAME`` by one rename), so a kill at any
@@ -54,10 +54,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from daemon import jobs as J
 from daemon.config import Config, folder_profile_config, folder_profiles, printer_config
 from daemon.control import ControlServer, Request
-from daemon.jobs import Job, JobStore, QueueError, TransitionError
+from daemon.job_store import ACTIVE, TERMINAL, Job, JobState, JobStore, QueueError, TransitionError
 from daemon.notify import Notifier
 from daemon.outcomes import Outcomes, iso_utc, safe_stem
 from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR,
@@ -167,7 +166,7 @@ class Service:
                      SAMPLE_MODEL, p.inbox)
         self.notifier.start()
         # prints a kill cut off: each printer is made safe as soon as it can be reached
-        cut_off = {job.printer: job.id for job in self.store.list(states=[J.PRINTING])
+        cut_off = {job.printer: job.id for job in self.store.list(states=[JobState.PRINTING])
                    if job.printer}
         self.recover()
         beds = self.store.beds_waiting()
@@ -317,7 +316,7 @@ class Service:
         outcomes, and take claimed files that never became jobs."""
         store = self.store
         for job, old in store.recover():
-            if job.state == J.INTERRUPTED:
+            if job.state == JobState.INTERRUPTED:
                 log.warning("job %d %s: was printing when the daemon stopped: interrupted, "
                             "not printed again", job.id, job.source_name)
                 self._emit("interrupted", job)
@@ -327,7 +326,7 @@ class Service:
         known = set()
         for job in store.list():
             known.add(job.work_path)
-            if job.state in J.TERMINAL and (self.outcomes.job_dir(job.id).exists()
+            if job.state in TERMINAL and (self.outcomes.job_dir(job.id).exists()
                                             or not job.outcome_path or job.delivery_error):
                 try:
                     self._finalize(job)
@@ -514,7 +513,7 @@ class Service:
             if dup is not None:
                 reason = (f"{name}: same content as job {dup.id} ({dup.source_name}, {dup.state}); "
                           f"not processed again (set daemon.reprocess_duplicates: true to do so)")
-        state = J.FAILED if reason else J.QUEUED
+        state = JobState.FAILED if reason else JobState.QUEUED
         copies = options.get("copies", 1)
         fields = dict(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
                       sha256=digest, size_bytes=claimed.size_bytes,
@@ -593,7 +592,7 @@ class Service:
                 if slot.name == job.inbox_printer:
                     return slot
         load = {s.name: 0 for s in self.printers}
-        for other in self.store.list(states=(J.OPTIMIZING, J.SLICING, J.READY, J.PRINTING)):
+        for other in self.store.list(states=(JobState.OPTIMIZING, JobState.SLICING, JobState.READY, JobState.PRINTING)):
             if other.printer in load:
                 load[other.printer] += 1
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
@@ -614,15 +613,15 @@ class Service:
     def _next_to_slice(self) -> Job | None:
         """The first queued job in queue order that can go now: a copy waits
         for its first job's G-code (and takes it when it is there)."""
-        for job in self.store.queue([J.QUEUED]):
+        for job in self.store.queue([JobState.QUEUED]):
             if job.parent_id is None:
                 return job
             parent = self.store.get(job.parent_id)
-            if parent.state in (J.QUEUED, J.OPTIMIZING, J.SLICING):
+            if parent.state in (JobState.QUEUED, JobState.OPTIMIZING, JobState.SLICING):
                 continue
-            if parent.state == J.FAILED and parent.print_json is None:
+            if parent.state == JobState.FAILED and parent.print_json is None:
                 failed = self.store.transition(
-                    job.id, J.FAILED, expect=[J.QUEUED],
+                    job.id, JobState.FAILED, expect=[JobState.QUEUED],
                     reason=f"copy {job.copy_index} of {job.copies} of job {parent.id}, which "
                            f"failed: {parent.reason}")
                 self._finalize(failed)
@@ -650,7 +649,7 @@ class Service:
             except OSError:
                 shutil.copy2(parent.gcode_path, target)
         try:
-            self.store.transition(copy.id, J.READY, expect=[J.QUEUED], gcode_path=str(target),
+            self.store.transition(copy.id, JobState.READY, expect=[JobState.QUEUED], gcode_path=str(target),
                                   result_json=parent.result_json, printer=parent.printer,
                                   note=f"copy {copy.copy_index} of {copy.copies}: prints job "
                                        f"{parent.id}'s G-code")
@@ -669,14 +668,14 @@ class Service:
         try:
             config = job_config(config, options, f"{job.name}.yaml") if options else config
         except SidecarError as exc:     # checked at intake; this printer's profile refuses it
-            failed = self.store.transition(job.id, J.FAILED, expect=[J.QUEUED], reason=str(exc),
+            failed = self.store.transition(job.id, JobState.FAILED, expect=[JobState.QUEUED], reason=str(exc),
                                            printer=slot.name if slot else None)
             self._finalize(failed)
             self._emit("failed", self.store.get(job.id))
             return
-        first = J.OPTIMIZING if job.kind == "model" else J.QUEUED
+        first = JobState.OPTIMIZING if job.kind == "model" else JobState.QUEUED
         try:
-            job = self.store.transition(job.id, first, expect=[J.QUEUED],
+            job = self.store.transition(job.id, first, expect=[JobState.QUEUED],
                                         printer=slot.name if slot else None,
                                         attempts=job.attempts + 1)
         except TransitionError:
@@ -700,7 +699,7 @@ class Service:
             state = _STAGE_STATES.get(stage)
             if state and state != self._slicing_stage:
                 try:
-                    self.store.transition(job.id, state, expect=[J.OPTIMIZING, J.SLICING])
+                    self.store.transition(job.id, state, expect=[JobState.OPTIMIZING, JobState.SLICING])
                     self._slicing_stage = state
                 except TransitionError:
                     pass
@@ -713,42 +712,42 @@ class Service:
         finally:
             self._slicing_job = self._slicing_stage = None
         current = self.store.get(job.id)
-        if current.state in J.TERMINAL:
+        if current.state in TERMINAL:
             return
         if outcome.status == OK:
             result = json.dumps(outcome.result)
             if slot is None:
-                job = self.store.transition(job.id, J.DONE, gcode_path=str(gcode_path),
+                job = self.store.transition(job.id, JobState.DONE, gcode_path=str(gcode_path),
                                             result_json=result)
                 self._finalize(job)
                 log.info("job %d %s: sliced in %.1f s (no printer): done%s", job.id,
                          job.source_name, outcome.seconds, self._where(job))
                 self._emit("done", self.store.get(job.id))
             else:
-                self.store.transition(job.id, J.READY, gcode_path=str(gcode_path),
+                self.store.transition(job.id, JobState.READY, gcode_path=str(gcode_path),
                                       result_json=result)
                 log.info("job %d %s: ready for %s (%.1f s)", job.id, job.source_name, slot.name,
                          outcome.seconds)
                 parent = self.store.get(job.id)
-                for copy in self.store.queue([J.QUEUED]):
+                for copy in self.store.queue([JobState.QUEUED]):
                     if copy.parent_id == job.id:
                         self._take_parent_gcode(copy, parent)
                 with self._cv:
                     self._cv.notify_all()
         elif outcome.status == CANCELLED and self._stopping.is_set():
             # cut off by a stop: slice again on the next start
-            self.store.transition(job.id, J.QUEUED, note="stopped while slicing; queued again",
+            self.store.transition(job.id, JobState.QUEUED, note="stopped while slicing; queued again",
                                   gcode_path=None)
             log.info("job %d %s: stopped while slicing; queued again for the next start",
                      job.id, job.source_name)
         elif outcome.status == CANCELLED:
-            job = self.store.transition(job.id, J.CANCELLED, reason=f"{job.source_name}: "
+            job = self.store.transition(job.id, JobState.CANCELLED, reason=f"{job.source_name}: "
                                                                     f"cancelled while slicing")
             log.info("job %d %s: cancelled while slicing", job.id, job.source_name)
             self._finalize(job)
             self._emit("cancelled", self.store.get(job.id))
         else:
-            job = self.store.transition(job.id, J.FAILED, reason=outcome.reason)
+            job = self.store.transition(job.id, JobState.FAILED, reason=outcome.reason)
             self._finalize(job)
             log.warning("job %d failed: %s%s", job.id, job.reason, self._where(job))
             self._emit("failed", self.store.get(job.id))
@@ -756,7 +755,7 @@ class Service:
     # -- printing ----------------------------------------------------------------
 
     def _next_ready(self, slot: PrinterSlot) -> Job | None:
-        for job in self.store.queue([J.READY]):
+        for job in self.store.queue([JobState.READY]):
             if job.printer == slot.name and not job.options.get("hold"):
                 return job
         return None
@@ -764,7 +763,7 @@ class Service:
     def _held(self, slot: PrinterSlot) -> Job | None:
         """The first ready job on ``slot`` held for ``slicerd ready`` (a sidecar's
         ``hold: true``, an upload's ``print=false``)."""
-        return next((job for job in self.store.queue([J.READY])
+        return next((job for job in self.store.queue([JobState.READY])
                      if job.printer == slot.name and job.options.get("hold")), None)
 
     def _printer_loop(self, slot: PrinterSlot) -> None:
@@ -820,18 +819,18 @@ class Service:
         slot.stop_after_bug("the printer loop's internal error")
         slot.job_id = None
         reason = internal_error(exc)
-        for job in self.store.list(states=[J.PRINTING]):
+        for job in self.store.list(states=[JobState.PRINTING]):
             if job.printer != slot.name:
                 continue
             try:
-                job = self.store.transition(job.id, J.FAILED, expect=[J.PRINTING],
+                job = self.store.transition(job.id, JobState.FAILED, expect=[JobState.PRINTING],
                                             reason=f"{job.source_name}: print failed: {reason}")
             except TransitionError:
                 continue
             self._finalize(job)
             log.warning("job %d %s: failed (%s)%s", job.id, job.source_name, job.reason,
                         self._where(job))
-            self._emit(J.FAILED, self.store.get(job.id))
+            self._emit(JobState.FAILED, self.store.get(job.id))
 
     def _print(self, slot: PrinterSlot, job: Job) -> None:
         self._busy.add(slot.name)       # from the gate's shutting to the eject's end
@@ -848,7 +847,7 @@ class Service:
             self.store.set_bed_waiting(slot.name, job.id, note)
             slot.bed_wait = {"job": job.id, "since": time.time(), "note": note}
         try:
-            job = self.store.transition(job.id, J.PRINTING, expect=[J.READY])
+            job = self.store.transition(job.id, JobState.PRINTING, expect=[JobState.READY])
         except TransitionError:
             self._open_gate(slot)
             return
@@ -873,26 +872,26 @@ class Service:
         state = result.get("state")
         message = result.get("message") or ""
         if state == "done":
-            new, reason = J.DONE, None
+            new, reason = JobState.DONE, None
         elif state == "cancelled" and self._stop_prints.is_set():
-            new, reason = J.INTERRUPTED, (f"{job.source_name}: print stopped because the daemon "
+            new, reason = JobState.INTERRUPTED, (f"{job.source_name}: print stopped because the daemon "
                                           f"was stopped (daemon.on_sigterm: stop)")
         elif state == "cancelled":
-            new, reason = J.CANCELLED, f"{job.source_name}: print cancelled"
+            new, reason = JobState.CANCELLED, f"{job.source_name}: print cancelled"
         elif state == "interrupted":
-            new, reason = J.INTERRUPTED, f"{job.source_name}: print interrupted: {message}"
+            new, reason = JobState.INTERRUPTED, f"{job.source_name}: print interrupted: {message}"
         else:
-            new, reason = J.FAILED, f"{job.source_name}: print failed: {message}"
+            new, reason = JobState.FAILED, f"{job.source_name}: print failed: {message}"
         job = self.store.transition(job.id, new, reason=reason, print_json=json.dumps(result))
         self._finalize(job)
         job = self.store.get(job.id)
         log.info("job %d %s: %s%s%s", job.id, job.source_name, new,
-                 f" ({reason})" if reason and new != J.DONE else
+                 f" ({reason})" if reason and new != JobState.DONE else
                  f" in {result.get('seconds', 0):.1f} s", self._where(job))
         self._emit(new, job)
         if result.get("link_lost"):
             slot.drop_lost_link(f"job {job.id}, cut off by a lost link")
-        if new == J.DONE and slot.entry.eject_gcode:
+        if new == JobState.DONE and slot.entry.eject_gcode:
             self._eject(slot, job)
         self._heaters_after(slot, job, new)
         if slot.bed_wait is not None:
@@ -907,7 +906,7 @@ class Service:
         for the next job, ready to start on this printer now."""
         if not slot.needs_safe_stop():
             return
-        if slot.entry.keep_heaters_on and state == J.DONE and slot.takes_jobs():
+        if slot.entry.keep_heaters_on and state == JobState.DONE and slot.takes_jobs():
             following = self._next_ready(slot)
             if following is not None:
                 # until it starts; the printer loop switches them off if it cannot
@@ -1106,7 +1105,7 @@ class Service:
         held = self._held(slot)
         if held is not None:        # one held job goes, the others wait for their ready
             try:
-                self.store.transition(held.id, J.READY, expect=[J.READY],
+                self.store.transition(held.id, JobState.READY, expect=[JobState.READY],
                                       note=f"released (slicerd ready {slot.name})",
                                       options_json=json.dumps(
                                           {k: v for k, v in held.options.items() if k != "hold"}))
@@ -1149,7 +1148,7 @@ class Service:
                 p["progress"] = dict(p["progress"], eta_s=estimate.eta_s, layer=estimate.layer,
                                      layers=estimate.layers)
         undelivered = self.store.undelivered()
-        active = [j.summary() for j in self.store.list(states=J.ACTIVE) + undelivered]
+        active = [j.summary() for j in self.store.list(states=ACTIVE) + undelivered]
         for item in active:
             if item["id"] == self._slicing_job:
                 item["stage"] = self._slicing_stage
@@ -1158,7 +1157,7 @@ class Service:
                 "watch": self.watcher.mode if self.watcher else None,
                 "printers": printers, "queue": active,
                 "recent": [j.summary() for j in self.store.recent(10)
-                           if j.state in J.TERMINAL and not j.delivery_error],
+                           if j.state in TERMINAL and not j.delivery_error],
                 "counts": self.store.counts()}
 
     def _pause_resume(self, cmd: str, job_id: int | None) -> dict:
@@ -1183,22 +1182,22 @@ class Service:
             if len(printing) != 1:
                 return {"ok": False, "error": "name the job to cancel (slicerd status lists "
                                               "them)" if printing or self.store.list(
-                                                  states=J.ACTIVE) else "nothing to cancel"}
+                                                  states=ACTIVE) else "nothing to cancel"}
             job_id = printing[0].job_id
         job = self.store.get(job_id)
-        if job.state in J.TERMINAL:
+        if job.state in TERMINAL:
             return {"ok": False, "error": f"job {job_id} is {job.state}; nothing to cancel"}
-        if job.state in (J.QUEUED, J.READY):
+        if job.state in (JobState.QUEUED, JobState.READY):
             try:
-                job = self.store.transition(job_id, J.CANCELLED, expect=[J.QUEUED, J.READY],
+                job = self.store.transition(job_id, JobState.CANCELLED, expect=[JobState.QUEUED, JobState.READY],
                                             reason=f"{job.source_name}: cancelled before "
-                                                   f"{'printing' if job.state == J.READY else 'slicing'}")
+                                                   f"{'printing' if job.state == JobState.READY else 'slicing'}")
                 self._finalize(job)
                 self._emit("cancelled", self.store.get(job_id))
                 return {"ok": True, "message": f"cancelled job {job_id}"}
             except TransitionError:
                 job = self.store.get(job_id)
-        if job.state in (J.OPTIMIZING, J.SLICING, J.QUEUED):
+        if job.state in (JobState.OPTIMIZING, JobState.SLICING, JobState.QUEUED):
             self.worker.cancel(job_id)
             log.info("job %d %s: cancel requested while %s", job_id, job.source_name, job.state)
             return {"ok": True, "message": f"cancelling job {job_id} (slicing)"}
@@ -1259,6 +1258,6 @@ _DERIVED_HOLDER = re.compile(r"-(copy\d+|retry)$")
 _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
 
 # gcode.pipeline's stage names -> job states
-_STAGE_STATES = {"loading": J.OPTIMIZING, "optimizing": J.OPTIMIZING, "slicing": J.SLICING,
-                 "measuring": J.SLICING, "supports": J.SLICING, "toolpaths": J.SLICING,
-                 "writing": J.SLICING}
+_STAGE_STATES = {"loading": JobState.OPTIMIZING, "optimizing": JobState.OPTIMIZING, "slicing": JobState.SLICING,
+                 "measuring": JobState.SLICING, "supports": JobState.SLICING, "toolpaths": JobState.SLICING,
+                 "writing": JobState.SLICING}

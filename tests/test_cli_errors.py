@@ -26,7 +26,7 @@ import pytest
 from conftest import REPO
 from daemon.cli import main
 from daemon.control import ControlServer
-from daemon.jobs import JobStore
+from daemon.job_store import JobStore
 
 
 def _nobody():
@@ -64,7 +64,7 @@ def _settings(base: Path, socket_path: Path | None = None) -> list[str]:
 # [exit status, stderr] (a traceback escaping main() is stderr too).
 AS_NOBODY = """
 import contextlib, io, json, os, sys, traceback
-import daemon.cli, daemon.cli.run, daemon.cli.queue, daemon.jobs, daemon.queueing, daemon.service
+import daemon.cli, daemon.cli.run, daemon.cli.queue, daemon.job_store, daemon.queueing, daemon.service
 daemon.cli.build_parser()
 os.setgroups([])
 os.setgid({gid})

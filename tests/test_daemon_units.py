@@ -10,10 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from daemon import jobs as J
 from daemon.config import ConfigError, build_config, load_config, printer_config
 from daemon.control import ControlError, ControlServer, Request, request
-from daemon.jobs import JobStore, TransitionError
+from daemon.job_store import Job, JobState, JobStore, TransitionError
 from daemon.watcher import Candidate, Inbox, StabilityTracker, is_ignored
 from daemon.worker import CANCELLED, INPUT, MEMORY, OK, TIMEOUT, Worker, WorkRequest
 
@@ -22,7 +21,7 @@ MODELS = Path(__file__).resolve().parent / "models"
 
 # -- job store -------------------------------------------------------------------
 
-def _add(store: JobStore, n: int = 0, **kw) -> J.Job:
+def _add(store: JobStore, n: int = 0, **kw) -> Job:
     args = dict(name=f"m{n}", source_name=f"m{n}.stl", kind="model", work_path=f"/w/m{n}.stl",
                 sha256=f"{n:064x}", size_bytes=10)
     args.update(kw)
@@ -32,15 +31,15 @@ def _add(store: JobStore, n: int = 0, **kw) -> J.Job:
 def test_store_uses_wal_and_keeps_history(tmp_path):
     store = JobStore(tmp_path / "j.db")
     job = _add(store)
-    assert job.state == J.QUEUED and job.attempts == 0
-    store.transition(job.id, J.OPTIMIZING, printer="p1", attempts=1)
-    store.transition(job.id, J.SLICING)
-    store.transition(job.id, J.READY, gcode_path="/w/m0.gcode")
-    store.transition(job.id, J.PRINTING)
-    done = store.transition(job.id, J.DONE)
+    assert job.state == JobState.QUEUED and job.attempts == 0
+    store.transition(job.id, JobState.OPTIMIZING, printer="p1", attempts=1)
+    store.transition(job.id, JobState.SLICING)
+    store.transition(job.id, JobState.READY, gcode_path="/w/m0.gcode")
+    store.transition(job.id, JobState.PRINTING)
+    done = store.transition(job.id, JobState.DONE)
     assert done.printer == "p1" and done.finished_at is not None
     assert [e[1] for e in store.events(job.id)] == [
-        J.QUEUED, J.OPTIMIZING, J.SLICING, J.READY, J.PRINTING, J.DONE]
+        JobState.QUEUED, JobState.OPTIMIZING, JobState.SLICING, JobState.READY, JobState.PRINTING, JobState.DONE]
     times = [e[0] for e in store.events(job.id)]
     assert times == sorted(times)
     store.close()
@@ -52,13 +51,13 @@ def test_store_refuses_transitions_outside_the_life_cycle(tmp_path):
     store = JobStore(tmp_path / "j.db")
     job = _add(store)
     with pytest.raises(TransitionError):
-        store.transition(job.id, J.PRINTING)          # queued -> printing skips slicing
-    store.transition(job.id, J.FAILED, reason="bad\nfile   here")
+        store.transition(job.id, JobState.PRINTING)          # queued -> printing skips slicing
+    store.transition(job.id, JobState.FAILED, reason="bad\nfile   here")
     assert store.get(job.id).reason == "bad file here"    # one line
     with pytest.raises(TransitionError):
-        store.transition(job.id, J.QUEUED)            # terminal is final
+        store.transition(job.id, JobState.QUEUED)            # terminal is final
     with pytest.raises(TransitionError):
-        store.transition(job.id, J.FAILED, expect=[J.QUEUED])
+        store.transition(job.id, JobState.FAILED, expect=[JobState.QUEUED])
 
 
 def test_recovery_restarts_work_and_interrupts_prints(tmp_path):
@@ -67,29 +66,29 @@ def test_recovery_restarts_work_and_interrupts_prints(tmp_path):
     store = JobStore(tmp_path / "j.db")
     queued = _add(store, 0)
     slicing = _add(store, 1)
-    store.transition(slicing.id, J.OPTIMIZING)
-    store.transition(slicing.id, J.SLICING)
+    store.transition(slicing.id, JobState.OPTIMIZING)
+    store.transition(slicing.id, JobState.SLICING)
     ready = _add(store, 2)
-    store.transition(ready.id, J.OPTIMIZING)
-    store.transition(ready.id, J.READY, gcode_path=str(gcode))
+    store.transition(ready.id, JobState.OPTIMIZING)
+    store.transition(ready.id, JobState.READY, gcode_path=str(gcode))
     ready_lost = _add(store, 3)
-    store.transition(ready_lost.id, J.OPTIMIZING)
-    store.transition(ready_lost.id, J.READY, gcode_path=str(tmp_path / "gone.gcode"))
+    store.transition(ready_lost.id, JobState.OPTIMIZING)
+    store.transition(ready_lost.id, JobState.READY, gcode_path=str(tmp_path / "gone.gcode"))
     printing = _add(store, 4)
-    store.transition(printing.id, J.OPTIMIZING)
-    store.transition(printing.id, J.READY, gcode_path=str(gcode))
-    store.transition(printing.id, J.PRINTING)
+    store.transition(printing.id, JobState.OPTIMIZING)
+    store.transition(printing.id, JobState.READY, gcode_path=str(gcode))
+    store.transition(printing.id, JobState.PRINTING)
     done = _add(store, 5)
-    store.transition(done.id, J.FAILED, reason="x")
+    store.transition(done.id, JobState.FAILED, reason="x")
     store.close()
 
     store = JobStore(tmp_path / "j.db")        # as after a kill -9
     changed = {job.id: (old, job.state) for job, old in store.recover()}
-    assert changed == {slicing.id: (J.SLICING, J.QUEUED),
-                       ready_lost.id: (J.READY, J.QUEUED),
-                       printing.id: (J.PRINTING, J.INTERRUPTED)}
-    assert store.get(queued.id).state == J.QUEUED
-    assert store.get(ready.id).state == J.READY
+    assert changed == {slicing.id: (JobState.SLICING, JobState.QUEUED),
+                       ready_lost.id: (JobState.READY, JobState.QUEUED),
+                       printing.id: (JobState.PRINTING, JobState.INTERRUPTED)}
+    assert store.get(queued.id).state == JobState.QUEUED
+    assert store.get(ready.id).state == JobState.READY
     assert "not restarted" in store.get(printing.id).reason
     assert store.recover() == []               # a second recovery changes nothing
 
@@ -97,14 +96,14 @@ def test_recovery_restarts_work_and_interrupts_prints(tmp_path):
 def test_duplicates_are_found_among_done_and_active_jobs_only(tmp_path):
     store = JobStore(tmp_path / "j.db")
     failed = _add(store, 1, sha256="a" * 64)
-    store.transition(failed.id, J.FAILED, reason="broken")
+    store.transition(failed.id, JobState.FAILED, reason="broken")
     assert store.find_duplicate("a" * 64) is None      # a failed file may be dropped again
     active = _add(store, 2, sha256="a" * 64)
     assert store.find_duplicate("a" * 64).id == active.id
     assert store.find_duplicate("a" * 64, exclude_id=active.id) is None
-    store.transition(active.id, J.CANCELLED, reason="c")
+    store.transition(active.id, JobState.CANCELLED, reason="c")
     done = _add(store, 3, sha256="b" * 64)
-    store.transition(done.id, J.DONE)
+    store.transition(done.id, JobState.DONE)
     assert store.find_duplicate("b" * 64).id == done.id
 
 
@@ -114,14 +113,14 @@ def test_store_is_safe_from_threads(tmp_path):
     def add_many(k):
         for i in range(50):
             job = _add(store, k * 1000 + i)
-            store.transition(job.id, J.FAILED, reason="r")
+            store.transition(job.id, JobState.FAILED, reason="r")
 
     threads = [threading.Thread(target=add_many, args=(k,)) for k in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert store.counts() == {J.FAILED: 200}
+    assert store.counts() == {JobState.FAILED: 200}
     assert len({j.id for j in store.list()}) == 200
 
 
@@ -522,7 +521,7 @@ def test_start_completes_an_outcome_cut_off_half_way(tmp_path):
     claimed.write_text("nonsense\n")
     job = store.add(name="bad", source_name="bad.gcode", kind="gcode", work_path=str(claimed),
                     sha256="0" * 64, size_bytes=9)
-    store.transition(job.id, J.FAILED, reason="bad.gcode: line 1: not G-code")
+    store.transition(job.id, JobState.FAILED, reason="bad.gcode: line 1: not G-code")
     store.close()                     # killed before the outcome folder was made
     service = _service(tmp_path)
     service.start()

@@ -29,7 +29,7 @@ import aiohttp
 from test_daemon_e2e import (MODELS, SAMPLE, _slicerd, config, daemons,  # noqa: F401 (fixture)
                              outcomes, record)
 from test_http_units import png_bytes
-from daemon.jobs import JobStore
+from daemon.job_store import JobStore
 from gcode.thumbnail_format import thumbnail_block
 
 HTTP = '  http_listen: "127.0.0.1:0"\n'

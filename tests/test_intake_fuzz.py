@@ -22,7 +22,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daemon import jobs as J
+from daemon.job_store import TERMINAL, JobState, JobStore
 from daemon.config import build_config
 from daemon.control import parse_request
 from daemon.service import Service
@@ -79,7 +79,7 @@ def _service(root: Path) -> Service:
     p = service.paths
     for folder in (p.work, p.claimed / SHARED, p.jobs, p.done, p.failed):
         folder.mkdir(parents=True, exist_ok=True)
-    service.store = J.JobStore(p.db)
+    service.store = JobStore(p.db)
     return service
 
 
@@ -136,7 +136,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
             job = jobs[0]
             assert job.source_name.isprintable() and job.name.isprintable()
             assert len(job.name.encode()) <= 200
-            if job.state == J.QUEUED:
+            if job.state == JobState.QUEUED:
                 if job.kind == "model":     # what the G-code header would say of it
                     printer = job_config(service.config, job.options, "s.yaml").printer \
                         if job.options else service.config.printer
@@ -147,7 +147,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
                                    for line in lines)
                 assert service.handle_request(parse_request({"cmd": "cancel", "job": job.id}))["ok"]
                 job = service.store.get(job.id)
-            assert job.state in J.TERMINAL, job
+            assert job.state in TERMINAL, job
             reason = job.reason or ""
             assert "\n" not in reason and len(reason) <= 500 and reason.isprintable()
             outcome = Path(job.outcome_path)
@@ -156,7 +156,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
             for item in outcome.iterdir():
                 assert len(item.name.encode()) <= 255
             kept = {p.name for p in outcome.iterdir()}
-            assert job.source_name in kept or job.state == J.FAILED and not _content(content)
+            assert job.source_name in kept or job.state == JobState.FAILED and not _content(content)
             claims = [p for p in service.paths.claimed.rglob("*") if not p.is_dir()]
             assert claims == []
             assert list(service.paths.jobs.iterdir()) == []

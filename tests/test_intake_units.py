@@ -333,16 +333,15 @@ def test_a_log_line_is_one_line_whatever_it_quotes_and_tracebacks_stay(capsys):
 
 
 def test_a_refused_sidecar_is_not_retried_as_a_job(tmp_path):
-    from daemon import jobs as J
-    from daemon.jobs import QueueError
+    from daemon.job_store import JobState, JobStore, QueueError
     from daemon.queueing import retry_job
 
-    store = J.JobStore(tmp_path / "slicerd.db")
+    store = JobStore(tmp_path / "slicerd.db")
     side = tmp_path / "failed" / "cube" / "cube.yaml"
     side.parent.mkdir(parents=True)
     side.write_text("copies: 2\n")
     job = store.add(name="cube", source_name="cube.yaml", kind="sidecar", work_path=str(side),
-                    sha256="", size_bytes=10, state=J.FAILED, reason="cube.yaml: came after")
+                    sha256="", size_bytes=10, state=JobState.FAILED, reason="cube.yaml: came after")
     store.update(job.id, outcome_path=str(side.parent))
     with pytest.raises(QueueError, match=r"^job 1: cube\.yaml is not a model or a G-code file"):
         retry_job(store, tmp_path / "work" / "claimed", job.id, BASE)

@@ -9,14 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from daemon import jobs as J
-from daemon.jobs import Job
+from daemon.job_store import Job, JobState
 from daemon.outcomes import Outcomes, iso_utc, record, reserve, safe_stem, summary
 
 RESULT = {"direction": [0.0, 0.0, 1.0], "layer_height_mm": 0.2, "objective": 12.5,
           "volume_error_modelled_mm3": 3.25, "volume_error_measured_mm3": 3.5, "seconds": 1.5,
           "layers": 100}
-EVENTS = [(0.25, J.QUEUED, None), (1.5, J.OPTIMIZING, None), (3.0, J.DONE, "sliced")]
+EVENTS = [(0.25, JobState.QUEUED, None), (1.5, JobState.OPTIMIZING, None), (3.0, JobState.DONE, "sliced")]
 
 
 class Tree:
@@ -109,10 +108,10 @@ def test_summary_picks_the_headline_figures_under_stable_names():
 
 
 def test_record_holds_the_job_its_choice_its_print_and_its_history(tree):
-    job = tree.job("cube.stl", J.DONE, result_json=json.dumps(RESULT),
+    job = tree.job("cube.stl", JobState.DONE, result_json=json.dumps(RESULT),
                    print_json=json.dumps({"state": "done", "seconds": 4.0}))
     out = record(job, EVENTS)
-    assert out["job"] == 7 and out["file"] == "cube.stl" and out["state"] == J.DONE
+    assert out["job"] == 7 and out["file"] == "cube.stl" and out["state"] == JobState.DONE
     assert out["printer"] == "vp" and out["kind"] == "model" and out["attempts"] == 1
     assert out["objective_Y"] == 12.5 and out["layer_height_mm"] == 0.2
     assert out["slicing"] == RESULT
@@ -124,7 +123,7 @@ def test_record_holds_the_job_its_choice_its_print_and_its_history(tree):
 
 
 def test_record_of_a_refused_file_has_no_slicing_and_names_its_inbox_printer(tree):
-    job = tree.job("x.txt", J.FAILED, kind="unknown", printer=None, inbox_printer="p2",
+    job = tree.job("x.txt", JobState.FAILED, kind="unknown", printer=None, inbox_printer="p2",
                    reason="x.txt: unsupported file type '.txt'")
     out = record(job, [])
     assert out["printer"] == "p2" and out["slicing"] is None and out["print"] is None
@@ -134,7 +133,7 @@ def test_record_of_a_refused_file_has_no_slicing_and_names_its_inbox_printer(tre
 # -- delivery ------------------------------------------------------------------------
 
 def test_a_printed_model_is_delivered_whole_into_done(tree):
-    job = tree.job("cube.stl", J.DONE, result_json=json.dumps(RESULT))
+    job = tree.job("cube.stl", JobState.DONE, result_json=json.dumps(RESULT))
     job_dir = tree.outcomes.job_dir(job.id)
     job_dir.mkdir(parents=True)
     (job_dir / "cube.a1.gcode").write_text("G28\n")
@@ -153,7 +152,7 @@ def test_a_printed_model_is_delivered_whole_into_done(tree):
 
 
 def test_a_failed_job_gets_a_one_line_reason_and_no_gcode(tree):
-    job = tree.job("bad.stl", J.FAILED, reason="bad.stl: not an STL\n  (line 3)")
+    job = tree.job("bad.stl", JobState.FAILED, reason="bad.stl: not an STL\n  (line 3)")
     job_dir = tree.outcomes.job_dir(job.id)
     job_dir.mkdir(parents=True)
     (job_dir / "bad.a1.gcode").write_text("half\n")
@@ -165,7 +164,7 @@ def test_a_failed_job_gets_a_one_line_reason_and_no_gcode(tree):
     assert json.loads((target / "bad.json").read_text())["reason"] == job.reason
 
 
-@pytest.mark.parametrize("state", [J.CANCELLED, J.INTERRUPTED])
+@pytest.mark.parametrize("state", [JobState.CANCELLED, JobState.INTERRUPTED])
 def test_a_job_without_a_reason_names_its_state(tree, state):
     target = tree.deliver(tree.job("cube.stl", state))
     assert target.parent == tree.root / "failed"
@@ -175,14 +174,14 @@ def test_a_job_without_a_reason_names_its_state(tree, state):
 @pytest.mark.parametrize("source, kept", [("part.gco", ["part.gcode", "part.json"]),
                                           ("part.gcode", ["part.gcode", "part.json"])])
 def test_a_printed_gcode_file_is_kept_as_name_gcode(tree, source, kept):
-    job = tree.job(source, J.DONE, kind="gcode", text="G28\nG1 X1\n")
+    job = tree.job(source, JobState.DONE, kind="gcode", text="G28\nG1 X1\n")
     target = tree.deliver(job)
     assert listing(target) == kept
     assert (target / "part.gcode").read_text() == "G28\nG1 X1\n"
 
 
 def test_a_failed_gcode_file_keeps_its_own_name(tree):
-    target = tree.deliver(tree.job("part.gco", J.FAILED, kind="gcode", reason="no"))
+    target = tree.deliver(tree.job("part.gco", JobState.FAILED, kind="gcode", reason="no"))
     assert listing(target) == ["part.error.txt", "part.gco", "part.json"]
 
 
@@ -190,7 +189,7 @@ def test_a_taken_name_gets_the_job_id_and_the_earlier_outcome_is_untouched(tree)
     earlier = tree.root / "done" / "cube"
     earlier.mkdir(parents=True)
     (earlier / "cube.json").write_text("{}")
-    target = tree.deliver(tree.job("cube.stl", J.DONE, job_id=12))
+    target = tree.deliver(tree.job("cube.stl", JobState.DONE, job_id=12))
     assert target == tree.root / "done" / "cube-12"
     assert listing(earlier) == ["cube.json"] and (earlier / "cube.json").read_text() == "{}"
 
@@ -199,7 +198,7 @@ def test_delivery_cut_off_after_the_reservation_fills_the_reserved_folder(tree):
     # killed after the folder was reserved and remembered, before the move
     reserved = tree.root / "failed" / "bad-3"
     reserved.mkdir(parents=True)
-    job = tree.job("bad.stl", J.FAILED, job_id=3, reason="bad", outcome_path=str(reserved))
+    job = tree.job("bad.stl", JobState.FAILED, job_id=3, reason="bad", outcome_path=str(reserved))
     assert tree.deliver(job) == reserved
     assert tree.remembered == []
     assert listing(reserved) == ["bad.error.txt", "bad.json", "bad.stl"]
@@ -207,7 +206,7 @@ def test_delivery_cut_off_after_the_reservation_fills_the_reserved_folder(tree):
 
 
 def test_delivering_again_leaves_the_outcome_in_place(tree):
-    job = tree.job("cube.stl", J.DONE)
+    job = tree.job("cube.stl", JobState.DONE)
     target = tree.deliver(job)
     before = {p.name: p.read_bytes() for p in target.iterdir()}
     # killed after the move, before the work folder was removed: delivered again on restart
@@ -220,13 +219,13 @@ def test_delivering_again_leaves_the_outcome_in_place(tree):
 
 
 def test_a_remembered_folder_that_is_gone_is_reserved_again(tree):
-    job = tree.job("cube.stl", J.DONE, outcome_path=str(tree.root / "done" / "gone"))
+    job = tree.job("cube.stl", JobState.DONE, outcome_path=str(tree.root / "done" / "gone"))
     target = tree.deliver(job)
     assert target == tree.root / "done" / "cube" and tree.remembered == [target]
 
 
 def test_only_a_finished_job_is_delivered(tree):
-    job = tree.job("cube.stl", J.PRINTING)
+    job = tree.job("cube.stl", JobState.PRINTING)
     with pytest.raises(AssertionError):
         tree.deliver(job)
     assert Path(job.work_path).exists() and not (tree.root / "done").exists()
@@ -234,7 +233,7 @@ def test_only_a_finished_job_is_delivered(tree):
 
 def test_a_failed_move_is_raised_and_keeps_the_staged_outcome_for_another_try(tree,
                                                                               monkeypatch):
-    job = tree.job("cube.stl", J.DONE)
+    job = tree.job("cube.stl", JobState.DONE)
     real_rename = os.rename
 
     def rename(src, dst):
@@ -296,7 +295,7 @@ def test_stopped_at_names_the_line_its_layer_and_the_height_reached(tmp_path):
 
 
 def test_an_interrupted_print_keeps_its_gcode_printer_log_and_how_far_it_got(tree):
-    job = tree.job("part.stl", J.INTERRUPTED,
+    job = tree.job("part.stl", JobState.INTERRUPTED,
                    reason="part.stl: print interrupted: the daemon stopped while printing")
     job_dir = tree.outcomes.job_dir(job.id)
     job_dir.mkdir(parents=True)

@@ -15,10 +15,9 @@ from http.server import BaseHTTPRequestHandler, HTTPServer
 
 import pytest
 
-from daemon import jobs as J
 from daemon.config import ConfigError, Config, build_config, folder_profile_config, \
     folder_profiles, load_config
-from daemon.jobs import JobStore, QueueError
+from daemon.job_store import JobState, JobStore, QueueError
 from daemon.notify import Notifier, event_environment, Event
 from daemon.settings import DaemonSettings
 from daemon.sidecar import SidecarError, parse_sidecar
@@ -143,10 +142,10 @@ def test_priority_places_a_job_and_move_reorders_the_waiting_ones(tmp_path):
     assert order(store) == ["c", "urgent", "soon", "a", "b", "later"]
     assert store.move(c.id, 99) == 6                    # past the end: last
     assert order(store) == ["urgent", "soon", "a", "b", "later", "c"]
-    store.transition(a.id, J.OPTIMIZING)
-    store.transition(a.id, J.SLICING)
-    store.transition(a.id, J.READY)
-    store.transition(a.id, J.PRINTING)
+    store.transition(a.id, JobState.OPTIMIZING)
+    store.transition(a.id, JobState.SLICING)
+    store.transition(a.id, JobState.READY)
+    store.transition(a.id, JobState.PRINTING)
     assert "a" not in order(store)
     assert one_line_error(QueueError, store.move, a.id, 1).startswith(
         f"job {a.id} is printing; only jobs not yet printing")
@@ -163,10 +162,10 @@ def test_queue_etas_add_each_jobs_estimate_at_its_printers_time_scale(tmp_path):
     store = JobStore(tmp_path / "j.db")
     printing, first, second = add(store, "p"), add(store, "f"), add(store, "s")
     for job, estimate_s in ((printing, 900.0), (first, 880.0), (second, 100.0)):
-        for state in (J.OPTIMIZING, J.SLICING, J.READY):
+        for state in (JobState.OPTIMIZING, JobState.SLICING, JobState.READY):
             store.transition(job.id, state, printer="vp",
                              result_json=json.dumps({"estimated_time_s": estimate_s}))
-    store.transition(printing.id, J.PRINTING)
+    store.transition(printing.id, JobState.PRINTING)
     live = {"name": "vp", "progress": {"eta_s": 5.0}}
     etas = {row["id"]: row["eta_s"] for row in queue_rows(store, [dict(live, time_scale=0.02)])}
     assert etas == {printing.id: 5.0, first.id: pytest.approx(5.0 + 17.6),
@@ -386,7 +385,7 @@ def test_queue_move_retry_and_history_work_on_the_store_when_no_daemon_runs(tmp_
     outcome = tmp_path / "failed" / "c"
     outcome.mkdir(parents=True)
     (outcome / "c.stl").write_bytes(b"solid c\nendsolid c\n")
-    c = add(store, "c", state=J.FAILED, reason="c.stl: broken")
+    c = add(store, "c", state=JobState.FAILED, reason="c.stl: broken")
     store.update(c.id, outcome_path=str(outcome))
     store.close()
 
@@ -402,7 +401,7 @@ def test_queue_move_retry_and_history_work_on_the_store_when_no_daemon_runs(tmp_
     reply = json.loads(capsys.readouterr().out)
     store = JobStore(work / "slicerd.db")
     new = store.get(reply["job"])
-    assert new.state == J.QUEUED and new.retry_of == c.id
+    assert new.state == JobState.QUEUED and new.retry_of == c.id
     assert open(new.work_path, "rb").read() == b"solid c\nendsolid c\n"
     assert new.work_path.startswith(str(work / "claimed" / "_shared"))
     store.close()

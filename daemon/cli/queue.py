@@ -89,7 +89,7 @@ def _ask(args, message: dict) -> dict | None:
 
 
 def _store(args, *, readonly: bool):
-    from daemon.jobs import JobStore
+    from daemon.job_store import JobStore
 
     db = _paths(args).db
     if not db.exists():
@@ -171,7 +171,7 @@ def _duration(seconds: float) -> str:
 def _daemon_or_store(args, message: dict, offline) -> int:
     """Send ``message`` to the running daemon; with none running, do
     ``offline(store) -> reply`` on the job store itself."""
-    from daemon.jobs import QueueError
+    from daemon.job_store import QueueError
 
     try:
         reply = _ask(args, message)

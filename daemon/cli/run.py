@@ -123,8 +123,7 @@ def _socket_path(args):
 
 def _offline_status(args, exc: ControlError) -> int:
     """The daemon is not running: show what the job store holds."""
-    from daemon import jobs as J
-    from daemon.jobs import JobStore
+    from daemon.job_store import ACTIVE, TERMINAL, JobStore
 
     print(f"slicerd: {exc}", file=sys.stderr)
     if isinstance(exc, ControlRefused):
@@ -139,8 +138,8 @@ def _offline_status(args, exc: ControlError) -> int:
               f"belongs to another user)", file=sys.stderr)
         return 2
     try:
-        status = {"running": False, "queue": [j.summary() for j in store.list(states=J.ACTIVE)],
-                  "recent": [j.summary() for j in store.recent(10) if j.state in J.TERMINAL],
+        status = {"running": False, "queue": [j.summary() for j in store.list(states=ACTIVE)],
+                  "recent": [j.summary() for j in store.recent(10) if j.state in TERMINAL],
                   "counts": store.counts()}
     finally:
         store.close()

@@ -36,7 +36,7 @@ from aiohttp import web
 from aiohttp.web_urldispatcher import _default_expect_handler
 from aiohttp_sse import sse_response
 
-from daemon import jobs as J
+from daemon.job_store import TERMINAL, Job, JobState
 from daemon.control import Request, RequestError, job_id, queue_position, read_json
 from daemon.http import octoprint
 from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
@@ -265,7 +265,7 @@ class HttpFace:
         error = reply.get("error") or "refused"
         return _error(404 if error.startswith(("no job", "no printer")) else 409, error)
 
-    async def _job(self, request: web.Request) -> J.Job:
+    async def _job(self, request: web.Request) -> Job:
         text = request.match_info["id"]
         ident = job_id(int(text) if text.isascii() and text.isdigit() and len(text) <= 40
                        else text)
@@ -390,7 +390,7 @@ class HttpFace:
         if job is None:                 # a bug while recording it: the claim was set aside
             raise ApiError(500, f"{relative}: internal error while taking it; the daemon's "
                                 f"log has the traceback")
-        if job.state == J.FAILED:       # refused as a dropped file would be: said here
+        if job.state == JobState.FAILED:       # refused as a dropped file would be: said here
             raise ApiError(409, f"{job.reason} (job {job.id})")
         log.info("http: %s uploaded (%d bytes): job %d%s", relative, upload.size_bytes, job.id,
                  ", held for slicerd ready (print=false)" if hold else "")
@@ -403,7 +403,7 @@ class HttpFace:
                                  status=201, headers={"Location": location})
 
     def _refuse_printing(self, name: str) -> None:
-        for job in self.service.store.list(states=[J.PRINTING]):
+        for job in self.service.store.list(states=[JobState.PRINTING]):
             if job.source_name == name:
                 raise ApiError(409, f"{name} is being printed (job {job.id} on "
                                     f"{job.printer}); upload it under another name or after "
@@ -461,7 +461,7 @@ class HttpFace:
             printers = [s.status() for s in self.service.printers]
             return {"queue": queue_rows(self.service.store, printers),
                     "recent": [j.summary() for j in self.service.store.recent(50)
-                               if j.state in J.TERMINAL]}
+                               if j.state in TERMINAL]}
         return web.json_response(await self._call(build))
 
     async def job(self, request: web.Request) -> web.Response:
@@ -480,7 +480,7 @@ class HttpFace:
                                  result.get("direction") else None))
         return web.json_response(await self._call(build))
 
-    def _open_gcode(self, job: J.Job):
+    def _open_gcode(self, job: Job):
         """The job's G-code file, opened as text without following a link
         (:meth:`daemon.outcomes.Outcomes.open`), or None."""
         candidates = [Path(job.gcode_path)] if job.gcode_path else []
@@ -498,7 +498,7 @@ class HttpFace:
                 continue
         return None
 
-    def _thumbnail_of(self, job: J.Job):
+    def _thumbnail_of(self, job: Job):
         lines = self._open_gcode(job)
         if lines is None:
             return None

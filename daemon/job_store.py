@@ -39,38 +39,44 @@ import sqlite3
 import threading
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, Iterable
 
 from gcode.errors import safe_text
 
-QUEUED = "queued"
-OPTIMIZING = "optimizing"
-SLICING = "slicing"
-READY = "ready"
-PRINTING = "printing"
-DONE = "done"
-FAILED = "failed"
-INTERRUPTED = "interrupted"
-CANCELLED = "cancelled"
+class JobState(StrEnum):
+    """A job's stored state (its life cycle above). A member is its word: it
+    compares equal to the string, and is stored, logged and sent as it."""
+
+    QUEUED = "queued"
+    OPTIMIZING = "optimizing"
+    SLICING = "slicing"
+    READY = "ready"
+    PRINTING = "printing"
+    DONE = "done"
+    FAILED = "failed"
+    INTERRUPTED = "interrupted"
+    CANCELLED = "cancelled"
+
 
 # not a stored state: an ended job whose outcome is not in place yet shows as
 # this (its state is the one it ended in; ``delivery_error`` says why)
 DELIVERING = "delivering"
 
-STATES = (QUEUED, OPTIMIZING, SLICING, READY, PRINTING, DONE, FAILED, INTERRUPTED, CANCELLED)
-TERMINAL = frozenset({DONE, FAILED, INTERRUPTED, CANCELLED})
-ACTIVE = frozenset(STATES) - TERMINAL
-# Before printing: safe to start again from the claimed file after a crash.
-RESTARTABLE = frozenset({QUEUED, OPTIMIZING, SLICING, READY})
+TERMINAL = frozenset({JobState.DONE, JobState.FAILED, JobState.INTERRUPTED, JobState.CANCELLED})
+ACTIVE = frozenset(JobState) - TERMINAL
+# jobs not yet printing: the part of the queue that ``slicerd queue move`` orders
+WAITING = (JobState.QUEUED, JobState.OPTIMIZING, JobState.SLICING, JobState.READY)
 
+_S = JobState
 _ALLOWED = {
-    QUEUED: {OPTIMIZING, READY, DONE, FAILED, CANCELLED},
-    OPTIMIZING: {SLICING, READY, QUEUED, FAILED, CANCELLED, DONE},
-    SLICING: {READY, QUEUED, FAILED, CANCELLED, DONE},
-    READY: {PRINTING, QUEUED, FAILED, CANCELLED, DONE},
-    PRINTING: {DONE, FAILED, INTERRUPTED, CANCELLED},
-    DONE: set(), FAILED: set(), INTERRUPTED: set(), CANCELLED: set(),
+    _S.QUEUED: {_S.OPTIMIZING, _S.READY, _S.DONE, _S.FAILED, _S.CANCELLED},
+    _S.OPTIMIZING: {_S.SLICING, _S.READY, _S.QUEUED, _S.FAILED, _S.CANCELLED, _S.DONE},
+    _S.SLICING: {_S.READY, _S.QUEUED, _S.FAILED, _S.CANCELLED, _S.DONE},
+    _S.READY: {_S.PRINTING, _S.QUEUED, _S.FAILED, _S.CANCELLED, _S.DONE},
+    _S.PRINTING: {_S.DONE, _S.FAILED, _S.INTERRUPTED, _S.CANCELLED},
+    _S.DONE: set(), _S.FAILED: set(), _S.INTERRUPTED: set(), _S.CANCELLED: set(),
 }
 
 _SCHEMA = """
@@ -127,9 +133,6 @@ _ADDED_COLUMNS = (("profile", "TEXT"), ("options_json", "TEXT"),
                   ("parent_id", "INTEGER"), ("copy_index", "INTEGER"), ("copies", "INTEGER"),
                   ("retry_of", "INTEGER"), ("delivery_error", "TEXT"))
 
-# jobs not yet printing: the part of the queue that ``slicerd queue move`` orders
-WAITING = (QUEUED, OPTIMIZING, SLICING, READY)
-
 
 class TransitionError(RuntimeError):
     """A state change the life cycle does not allow (a bug, not a user error)."""
@@ -150,7 +153,7 @@ class Job:
     work_path: str
     sha256: str
     size_bytes: int
-    state: str
+    state: JobState
     reason: str | None
     outcome_path: str | None
     gcode_path: str | None
@@ -252,14 +255,15 @@ class JobStore:
         return _Tx()
 
     def add(self, *, name: str, source_name: str, kind: str, work_path: str, sha256: str,
-            size_bytes: int, inbox_printer: str | None = None, state: str = QUEUED,
+            size_bytes: int, inbox_printer: str | None = None,
+            state: JobState = JobState.QUEUED,
             reason: str | None = None, profile: str | None = None,
             options_json: str | None = None, priority: int = 0, parent_id: int | None = None,
             copy_index: int | None = None, copies: int | None = None,
             retry_of: int | None = None) -> Job:
         """A new job, placed in the queue after every waiting job of its
         priority or higher and before the first of a lower one."""
-        if state not in (QUEUED, FAILED):
+        if state not in (JobState.QUEUED, JobState.FAILED):
             raise TransitionError(f"a new job starts queued or failed, not {state}")
         now = time.time()
         with self._tx() as db:
@@ -277,12 +281,15 @@ class JobStore:
                        (job_id, now, state, reason))
         return self.get(job_id)
 
-    def transition(self, job_id: int, state: str, *, expect: Iterable[str] | None = None,
+    def transition(self, job_id: int, state: JobState, *,
+                   expect: Iterable[JobState] | None = None,
                    note: str | None = None, **fields: Any) -> Job:
         """Move a job to ``state`` (checked against the life cycle and, when
         given, ``expect``), updating ``fields`` in the same transaction."""
-        if state not in STATES:
-            raise TransitionError(f"unknown state {state!r}")
+        try:
+            state = JobState(state)
+        except ValueError:
+            raise TransitionError(f"unknown state {state!r}") from None
         bad = set(fields) - {"reason", "printer", "outcome_path", "gcode_path", "result_json",
                              "print_json", "attempts", "work_path", "delivery_error",
                              "options_json"}
@@ -401,15 +408,15 @@ class JobStore:
         cut off to ``interrupted``. Returns ``(job, old_state)`` pairs."""
         changed = []
         for job in self.list(states=ACTIVE):
-            if job.state == PRINTING:
+            if job.state == JobState.PRINTING:
                 new = self.transition(
-                    job.id, INTERRUPTED, expect=[PRINTING],
+                    job.id, JobState.INTERRUPTED, expect=[JobState.PRINTING],
                     reason=f"{job.source_name}: print interrupted: the daemon stopped while "
                            f"printing; not restarted (a half-printed part may be on the bed)")
-            elif job.state in (OPTIMIZING, SLICING) or (
-                    job.state == READY and job.kind == "model"
+            elif job.state in (JobState.OPTIMIZING, JobState.SLICING) or (
+                    job.state == JobState.READY and job.kind == "model"
                     and not (job.gcode_path and Path(job.gcode_path).is_file())):
-                new = self.transition(job.id, QUEUED, expect=[job.state], gcode_path=None,
+                new = self.transition(job.id, JobState.QUEUED, expect=[job.state], gcode_path=None,
                                       note=f"restarted after the daemon stopped during "
                                            f"{job.state}")
             else:
@@ -423,7 +430,8 @@ class JobStore:
         if row is None:
             return None
         have = row.keys()       # an older store read-only lacks the added columns
-        return Job(**{k: row[k] for k in _COLUMNS if k in have})
+        values = {k: row[k] for k in _COLUMNS if k in have}
+        return Job(**dict(values, state=JobState(values["state"])))
 
     def get(self, job_id: int) -> Job:
         with self._lock:
@@ -476,7 +484,8 @@ class JobStore:
             row = self._db.execute(
                 f"SELECT * FROM jobs WHERE sha256 = ? AND id != ? AND state IN "
                 f"({','.join('?' * (len(ACTIVE) + 1))}) ORDER BY id LIMIT 1",
-                (sha256, -1 if exclude_id is None else exclude_id, DONE, *sorted(ACTIVE))
+                (sha256, -1 if exclude_id is None else exclude_id, JobState.DONE,
+                 *sorted(ACTIVE))
             ).fetchone()
         return self._job(row)
 
