@@ -18,11 +18,13 @@ Commands: ``status``, ``pause``, ``resume``, ``cancel`` (``job`` optional),
 ``ready`` (``printer`` optional: its bed is clear), ``queue`` (the queue with
 positions and ETA), ``move`` (``job``, ``position``), ``retry`` (``job``).
 
-A request is read once into a typed :class:`Request` (:func:`parse_request`,
-pure): a line that is not JSON (or nests too deep), an unknown command or
-field, a job id that is not a whole number from 1 to ``MAX_JOB_ID`` (``true``
-is not job 1) gets ``{"ok": false, "error": "..."}`` of one line, never a
-closed connection. The HTTP face reads its requests with the same functions.
+A line is read once into a typed :class:`daemon.api.Request`
+(:func:`daemon.api.parse_request`, pure): a line that is not JSON (or nests
+too deep), an unknown command or field, a job id that is not a whole number
+from 1 to ``MAX_JOB_ID`` (``true`` is not job 1) gets ``{"ok": false, "error":
+"bad request: ..."}`` of one line, never a closed connection. The request
+then takes the one path the HTTP face's requests take too
+(:meth:`daemon.commands.Commands.reply`).
 """
 
 from __future__ import annotations
@@ -33,89 +35,14 @@ import os
 import socket
 import struct
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from daemon.config import _q
+from daemon.api import Request, RequestError, parse_request, read_json
 
 log = logging.getLogger("slicerd.control")
 
 MAX_REQUEST_BYTES = 64 * 1024
-COMMANDS = ("status", "pause", "resume", "cancel", "ready", "queue", "move", "retry")
-# the fields each command takes, and those it needs
-FIELDS = {"status": (), "queue": (), "pause": ("job",), "resume": ("job",),
-          "cancel": ("job",), "ready": ("printer",), "move": ("job", "position"),
-          "retry": ("job",)}
-REQUIRED = {"move": ("job", "position"), "retry": ("job",)}
-MAX_JOB_ID = 2 ** 63 - 1        # SQLite's INTEGER: job ids are rowids
-
-
-class RequestError(ValueError):
-    """A request that cannot be read: one line (HTTP answers it with 400)."""
-
-
-@dataclass(frozen=True)
-class Request:
-    """One control request, its fields checked and typed."""
-
-    cmd: str
-    job: int | None = None          # a job id, 1 .. MAX_JOB_ID
-    printer: str | None = None      # a printer's name (``ready``)
-    position: int | None = None     # ``move``: 1 = next
-
-
-def read_json(data: bytes | str, what: str = "the request") -> Any:
-    """JSON text -> its value; :class:`RequestError` for text that is not
-    JSON, not UTF-8, or nests deeper than the parser can go."""
-    try:
-        return json.loads(data)
-    except RecursionError:
-        raise RequestError(f"{what} is not JSON this daemon reads: nested too deeply") from None
-    except ValueError:          # JSONDecodeError, UnicodeDecodeError
-        raise RequestError(f"{what} is not JSON") from None
-
-
-def job_id(value: Any) -> int:
-    """A job id: an integer (not a bool) from 1 to ``MAX_JOB_ID``."""
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_JOB_ID:
-        raise RequestError(f"job {_q(value)}: expected a job id, a whole number from 1 to "
-                           f"{MAX_JOB_ID}")
-    return value
-
-
-def queue_position(value: Any) -> int:
-    """A queue position: an integer (not a bool), 1 or more (1 = next; past
-    the end means last)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise RequestError(f"position {_q(value)}: expected a whole number, 1 or more "
-                           f"(1 = next)")
-    return value
-
-
-def parse_request(value: Any) -> Request:
-    """A decoded JSON request -> :class:`Request`; :class:`RequestError`
-    naming the field and what is allowed. ``null`` is as if the field were
-    not given."""
-    if not isinstance(value, dict):
-        raise RequestError(f"expected a JSON object with cmd one of {', '.join(COMMANDS)}")
-    cmd = value.get("cmd")
-    if not isinstance(cmd, str) or cmd not in COMMANDS:
-        raise RequestError(f"cmd {_q(cmd)}: expected one of {', '.join(COMMANDS)}")
-    given = {k: v for k, v in value.items() if k != "cmd" and v is not None}
-    unknown = [k for k in given if k not in FIELDS[cmd]]
-    if unknown:
-        raise RequestError(f"{cmd}: unknown field {_q(unknown[0])}; {cmd} takes "
-                           + (", ".join(FIELDS[cmd]) or "no fields"))
-    for name in REQUIRED.get(cmd, ()):
-        if name not in given:
-            raise RequestError(f"{cmd}: name the {name}" if name == "position" else
-                               f"name the job to {cmd}")
-    printer = given.get("printer")
-    if printer is not None and not isinstance(printer, str):
-        raise RequestError(f"printer {_q(printer)}: expected a printer's name")
-    return Request(cmd, job=job_id(given["job"]) if "job" in given else None, printer=printer,
-                   position=queue_position(given["position"]) if "position" in given else None)
 
 
 class ControlError(RuntimeError):
@@ -137,8 +64,8 @@ def _peer_uid(conn: socket.socket) -> int | None:
 
 
 class ControlServer:
-    """Serves requests with ``handler(request) -> reply`` (a :class:`Request`,
-    a dict)."""
+    """Serves requests with ``handler(request) -> reply`` (a
+    :class:`daemon.api.Request`, the reply as a dict)."""
 
     def __init__(self, path: str | Path, handler: Callable[[Request], dict]):
         self.path = Path(path)

@@ -43,6 +43,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, Iterable
 
+from daemon.api import ApiError, ErrorKind
 from gcode.errors import safe_text
 
 class JobState(StrEnum):
@@ -138,8 +139,8 @@ class TransitionError(RuntimeError):
     """A state change the life cycle does not allow (a bug, not a user error)."""
 
 
-class QueueError(ValueError):
-    """A queue request that cannot be done (one line for the user)."""
+class QueueError(ApiError, ValueError):
+    """A queue request that cannot be done: its kind and one line for the user."""
 
 
 @dataclass(frozen=True)
@@ -303,7 +304,7 @@ class JobStore:
             current = row[0]
             if expect is not None and current not in set(expect):
                 raise TransitionError(f"job {job_id} is {current}, expected one of "
-                                      f"{sorted(expect)}")
+                                      f"{sorted(str(s) for s in expect)}")
             if state != current and state not in _ALLOWED[current]:
                 raise TransitionError(f"job {job_id}: {current} -> {state} is not allowed")
             fields = dict(fields)
@@ -356,12 +357,14 @@ class JobStore:
         with self._tx() as db:
             row = db.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:
-                raise QueueError(f"no job {job_id}")
+                raise QueueError(ErrorKind.NOT_FOUND, f"no job {job_id}")
             if row[0] not in WAITING:
-                raise QueueError(f"job {job_id} is {row[0]}; only jobs not yet printing "
+                raise QueueError(ErrorKind.CONFLICT,
+                                 f"job {job_id} is {row[0]}; only jobs not yet printing "
                                  f"({', '.join(WAITING)}) can be moved")
             if position < 1:
-                raise QueueError(f"position {position}: expected 1 or more (1 = next)")
+                raise QueueError(ErrorKind.BAD_INPUT,
+                                 f"position {position}: expected 1 or more (1 = next)")
             ids = [r[0] for r in db.execute(
                 f"SELECT id FROM jobs WHERE state IN ({','.join('?' * len(WAITING))})"
                 + self._ORDER, WAITING)]

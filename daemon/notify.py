@@ -26,19 +26,17 @@ import signal
 import subprocess
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
+from daemon.job_store import Job
 from daemon.settings import DaemonSettings
 
 log = logging.getLogger("slicerd.notify")
 
-EVENTS = ("queued", "printing", "progress", "done", "failed", "cancelled", "interrupted",
-          "waiting for bed clear")
-
 
 @dataclass(frozen=True)
 class Event:
-    kind: str                   # one of EVENTS
+    kind: str                   # one of the events above
     fields: dict[str, Any]      # job_id, file, printer, reason, progress_percent, ...
 
 
@@ -159,3 +157,29 @@ class Notifier:
         if not self._apprise.notify(title=event_title(event), body=body or event.kind):
             log.warning("apprise: %s event for job %s was not delivered", event.kind,
                         f.get("job_id"))
+
+
+class JobEvents:
+    """Where the run loop's parts say what happened to a job: each event goes
+    to the :class:`Notifier` and to every listener (the HTTP face's event
+    stream), as ``(kind, fields)`` on the thread that emits it; a listener
+    must not block."""
+
+    def __init__(self, notifier: Notifier):
+        self.notifier = notifier
+        self.listeners: list[Callable[[str, dict[str, Any]], None]] = []
+
+    def emit(self, kind: str, job: Job, **extra: Any) -> None:
+        """One event for ``job`` (``extra``: ``progress_percent``); ``kind`` is
+        one of the events above."""
+        result = job.result or {}
+        fields = dict(
+            job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
+            reason=job.reason, job_state=job.state, outcome=job.outcome_path,
+            profile=job.profile, copy=f"{job.copy_index}/{job.copies}" if job.copies else None,
+            layer_height_mm=result.get("layer_height_mm"),
+            estimated_time_s=result.get("estimated_time_s"), **extra)
+        kind = str(kind)        # a JobState: its word
+        self.notifier.emit(kind, **fields)
+        for listener in self.listeners:
+            listener(kind, fields)

@@ -282,6 +282,11 @@ class PrinterSlot:
             return "paused"
         return WAITING_FOR_BED_CLEAR if self.bed_wait is not None else "idle"
 
+    def profile_config(self, profile: str | None) -> Config:
+        """The profile a job of the folder profile ``profile`` (None: none)
+        slices with on this printer, before its sidecar."""
+        return self.profiles.get(profile, self.config) if profile else self.config
+
     def takes_jobs(self) -> bool:
         """Whether the next ready job may start on this printer now: not
         paused, not halted, and not waiting for its bed to be cleared."""
@@ -530,3 +535,8 @@ class PrinterSlot:
         link, self.link = self.link, None
         if link is not None:
             link.close()
+
+
+def find_slot(slots: list[PrinterSlot], name: str | None) -> PrinterSlot | None:
+    """The printer called ``name`` (None when there is none of that name)."""
+    return next((slot for slot in slots if slot.name == name), None)

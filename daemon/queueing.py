@@ -1,7 +1,7 @@
 """The queue and the history as the command line shows them, and ``slicerd retry``.
 
 Functions over the job store (:mod:`daemon.job_store`), used by the daemon's
-control socket (:meth:`daemon.service.Service.handle_request`) and, when no
+request path (:class:`daemon.commands.Commands`) and, when no
 daemon runs, by the command line on the store itself.
 """
 
@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from daemon.api import ErrorKind
 from daemon.config import Config
 from daemon.job_store import TERMINAL, WAITING, Job, JobState, JobStore, QueueError
 from daemon.outcomes import iso_utc, open_kept
@@ -29,12 +30,14 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
     try:
         old = store.get(job_id)
     except KeyError:
-        raise QueueError(f"no job {job_id}") from None
+        raise QueueError(ErrorKind.NOT_FOUND, f"no job {job_id}") from None
     if old.state not in (JobState.FAILED, JobState.CANCELLED, JobState.INTERRUPTED):
-        raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
+        raise QueueError(ErrorKind.CONFLICT,
+                         f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
                          f"jobs can be retried")
     if old.kind not in ("model", "gcode"):
-        raise QueueError(f"job {job_id}: {old.source_name} is not a model or a G-code file; "
+        raise QueueError(ErrorKind.REFUSED,
+                         f"job {job_id}: {old.source_name} is not a model or a G-code file; "
                          f"nothing to retry (drop the file it belongs with)")
     candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
     candidates.append(Path(old.work_path))
@@ -48,7 +51,8 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
         source = candidate
         break
     if source is None:
-        raise QueueError(f"job {job_id}: its file {old.source_name} is no longer in "
+        raise QueueError(ErrorKind.REFUSED,
+                         f"job {job_id}: its file {old.source_name} is no longer in "
                          f"{old.outcome_path or old.work_path}; drop it again")
     options = old.options
     side = next((source.parent / (os.path.splitext(old.source_name)[0] + suffix)
@@ -60,7 +64,7 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
             options = read_sidecar(side, side.name, sidecar_base)
         except SidecarError as exc:
             kept.close()
-            raise QueueError(f"job {job_id}: {exc}") from None
+            raise QueueError(ErrorKind.REFUSED, f"job {job_id}: {exc}") from None
     if options:
         options = dict(options, copies=1)
     holder = claimed / (old.inbox_printer or SHARED) / (

@@ -11,6 +11,7 @@ import ipaddress
 import os
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 from daemon.link.settings import SerialSettings  # noqa: F401  (the serial: section)
 from gcode.settings import SettingsError, setting, template_fields
@@ -83,6 +84,37 @@ class DaemonSettings:
                 raise SettingsError(
                     f"daemon.http_listen = {self.http_listen!r}: {host} is not a loopback "
                     f"address; set daemon.http_allow_remote: true to serve other hosts")
+
+
+@dataclass(frozen=True)
+class Paths:
+    """The daemon's folders and files, absolute (:func:`resolve_paths`)."""
+
+    inbox: Path
+    done: Path
+    failed: Path
+    work: Path
+    claimed: Path
+    jobs: Path
+    db: Path
+    socket: Path
+
+
+def resolve_paths(settings: DaemonSettings, base: str | Path | None = None) -> Paths:
+    """Absolute folders from the ``daemon`` section (relative to ``base``, the
+    directory the daemon runs in)."""
+    base = Path(base or os.getcwd()).absolute()
+
+    def abs_(p: str) -> Path:
+        return Path(os.path.normpath(base / Path(p).expanduser()))
+
+    work = abs_(settings.work_dir)
+    return Paths(inbox=abs_(settings.inbox), done=abs_(settings.done_dir),
+                 failed=abs_(settings.failed_dir), work=work, claimed=work / "claimed",
+                 jobs=work / "jobs",
+                 db=abs_(settings.db_path) if settings.db_path else work / "slicerd.db",
+                 socket=abs_(settings.socket_path) if settings.socket_path
+                 else work / "control.sock")
 
 
 def http_address(text: str) -> tuple[str, int]:

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from daemon.api import Request
 from daemon.config import ConfigError, build_config, load_config, printer_config
-from daemon.control import ControlError, ControlServer, Request, request
+from daemon.control import ControlError, ControlServer, request
 from daemon.job_store import Job, JobState, JobStore, TransitionError
 from daemon.watcher import Candidate, Inbox, StabilityTracker, is_ignored
 from daemon.worker import CANCELLED, INPUT, MEMORY, OK, TIMEOUT, Worker, WorkRequest
@@ -39,7 +40,8 @@ def test_store_uses_wal_and_keeps_history(tmp_path):
     done = store.transition(job.id, JobState.DONE)
     assert done.printer == "p1" and done.finished_at is not None
     assert [e[1] for e in store.events(job.id)] == [
-        JobState.QUEUED, JobState.OPTIMIZING, JobState.SLICING, JobState.READY, JobState.PRINTING, JobState.DONE]
+        JobState.QUEUED, JobState.OPTIMIZING, JobState.SLICING, JobState.READY,
+        JobState.PRINTING, JobState.DONE]
     times = [e[0] for e in store.events(job.id)]
     assert times == sorted(times)
     store.close()
@@ -316,7 +318,7 @@ def test_control_socket_is_private_and_answers_json_lines(tmp_path):
     ([{"cmd": "status"}], "expected a JSON object"),
 ])
 def test_a_control_request_is_read_once_into_typed_fields(given, expected):
-    from daemon.control import RequestError, parse_request
+    from daemon.api import RequestError, parse_request
 
     if isinstance(expected, Request):
         assert parse_request(given) == expected

@@ -16,7 +16,7 @@ from daemon.http import octoprint
 from daemon.http.gcode_info import largest_thumbnail, layer_index, thumbnails
 from daemon.http.keys import ApiKeyError, load_or_create
 from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name
-from daemon.service import GCODE_SUFFIXES, MODEL_SUFFIXES
+from daemon.intake import GCODE_SUFFIXES, MODEL_SUFFIXES
 
 SUFFIXES = MODEL_SUFFIXES + GCODE_SUFFIXES
 
@@ -233,10 +233,10 @@ def test_a_port_in_use_leaves_the_daemon_without_http_and_one_warning(tmp_path, 
     taken.bind(("127.0.0.1", 0))
     taken.listen(1)
     port = taken.getsockname()[1]
-    service = types.SimpleNamespace(
-        settings=DaemonSettings(http_listen=f"127.0.0.1:{port}"),
-        paths=types.SimpleNamespace(work=tmp_path / "work"), listeners=[])
-    face = HttpFace(service)
+    api = types.SimpleNamespace(
+        settings=DaemonSettings(http_listen=f"127.0.0.1:{port}"), work=tmp_path / "work",
+        add_listener=lambda listener: None)
+    face = HttpFace(api)
     try:
         with caplog.at_level(logging.INFO, logger="slicerd.http"):
             face.start()
@@ -247,3 +247,49 @@ def test_a_port_in_use_leaves_the_daemon_without_http_and_one_warning(tmp_path, 
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and f"127.0.0.1:{port}" in warnings[0]
     assert "runs without its HTTP face" in warnings[0] and "\n" not in warnings[0]
+
+
+def test_every_error_kind_is_answered_with_its_status_code():
+    import asyncio
+    import types
+
+    from aiohttp.test_utils import TestClient, TestServer
+
+    from daemon.api import Answer, ApiError, ErrorKind
+    from daemon.http.server import STATUS, HttpFace
+    from daemon.settings import DaemonSettings
+
+    assert STATUS == {ErrorKind.BAD_INPUT: 400, ErrorKind.NOT_FOUND: 404,
+                      ErrorKind.CONFLICT: 409, ErrorKind.REFUSED: 409}
+
+    class Api:
+        """The request API, refusing each command with the kind it is told."""
+
+        settings = DaemonSettings()
+        kind = None
+
+        def job(self, job_id):
+            return types.SimpleNamespace(id=job_id)
+
+        def handle(self, request):
+            if self.kind is None:
+                return Answer(f"cancelled job {request.job}")
+            raise ApiError(self.kind, f"{self.kind.value}: {request.cmd} {request.job}")
+
+    api = Api()
+    face = HttpFace(api)
+    face.key = "k" * 32
+
+    async def ask():
+        replies = {}
+        async with TestClient(TestServer(face.make_app(), host="127.0.0.1")) as client:
+            for kind in [*ErrorKind, None]:
+                api.kind = kind
+                reply = await client.post("/api/slicerd/jobs/3/cancel",
+                                          headers={"X-Api-Key": face.key})
+                replies[kind] = (reply.status, await reply.json())
+        return replies
+    replies = asyncio.run(ask())
+    for kind in ErrorKind:
+        assert replies[kind] == (STATUS[kind], {"error": f"{kind.value}: cancel 3"}), kind
+    assert replies[None] == (200, {"ok": True, "message": "cancelled job 3"})

@@ -4,7 +4,7 @@ as a job outcome or a one-line refusal, and no G-code line comes from a name.
 Hypothesis drives file names (raw bytes, newlines, control characters, long
 multi-byte names) and sidecar texts (aliases, depth, huge numbers, dates, any
 text or bytes) through the daemon's own intake in process: the inbox's scan
-and claim (:class:`daemon.watcher.Inbox`), :meth:`Service._take` (the job
+and claim (:class:`daemon.watcher.Inbox`), :meth:`daemon.intake.Intake.take` (the job
 store, the sidecar check, outcome delivery) and, for a claim cut off before
 it was recorded, the start-up recovery. A bounded number of examples keeps it
 a few seconds; the real daemon runs the same kinds of input in
@@ -22,9 +22,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daemon.job_store import TERMINAL, JobState, JobStore
+from daemon.api import parse_request
 from daemon.config import build_config
-from daemon.control import parse_request
+from daemon.job_store import TERMINAL, JobState, JobStore
 from daemon.service import Service
 from daemon.sidecar import job_config
 from daemon.watcher import SHARED, Inbox
@@ -73,13 +73,15 @@ def _content(kind: str) -> bytes:
 
 
 def _service(root: Path) -> Service:
+    """The service's parts over a job store, no thread started (intake,
+    recovery and the request API are what this test asks)."""
     config = build_config({"daemon": {"stable_time_s": 0, "reprocess_duplicates": True},
                            "printers": []})
     service = Service(config, base_dir=root)
     p = service.paths
     for folder in (p.work, p.claimed / SHARED, p.jobs, p.done, p.failed):
         folder.mkdir(parents=True, exist_ok=True)
-    service.store = JobStore(p.db)
+    service.assemble(JobStore(p.db), worker=None)
     return service
 
 
@@ -130,7 +132,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
             if cut_off:             # the daemon stopped after the claim: the next start takes it
                 service.recover()
             else:
-                service._take(claimed)
+                service.intake.take(claimed)
             jobs = service.store.list()
             assert len(jobs) == 1
             job = jobs[0]
@@ -145,7 +147,7 @@ def test_any_name_and_sidecar_end_as_an_outcome_or_a_refusal(stem, suffix, conte
                     assert f"; model: {name} (12 facets, 0.001 cm3)" in lines
                     assert not any(line.startswith(("M", "G", "T")) and name in line
                                    for line in lines)
-                assert service.handle_request(parse_request({"cmd": "cancel", "job": job.id}))["ok"]
+                assert service.commands.reply(parse_request({"cmd": "cancel", "job": job.id}))["ok"]
                 job = service.store.get(job.id)
             assert job.state in TERMINAL, job
             reason = job.reason or ""

@@ -8,6 +8,10 @@ imports a later one.
 
 Every ``import`` and ``from ... import`` in a module is read from its source (also
 those inside functions), so a lazy import cannot hide a wrong direction.
+
+The HTTP face reads and changes the run loop only through the request API
+(``daemon/commands.py``'s public names, ``daemon/api.py``'s records): no attribute of the
+service or of its parts, no import of them.
 """
 
 import ast
@@ -120,3 +124,68 @@ def test_every_package_says_what_lives_there():
     for folder in FOLDERS.values():
         doc = ast.get_docstring(ast.parse((REPO / folder / "__init__.py").read_text()))
         assert doc and "import" in doc.lower(), f"{folder}/__init__.py needs a docstring saying what it may import"
+
+
+# -- the HTTP face reads the run loop only through the request API ---------------------
+
+# what of the run loop the HTTP face may import: the request API's records, the job record
+# and its states, the typed settings, and the inbox's and the sidecar's vocabulary; never
+# the service, a part of it, the store or the outcome folders
+HTTP_MAY_IMPORT = {"daemon.api", "daemon.job_store", "daemon.intake", "daemon.settings",
+                   "daemon.sidecar", "daemon.watcher"}
+HTTP_MAY_NOT_IMPORT = {"daemon.job_store.JobStore", "daemon.intake.Intake",
+                       "daemon.watcher.Inbox", "daemon.watcher.InboxWatcher"}
+# the service's and its parts' attributes (the face's own ``printers`` handler aside)
+AROUND_THE_API = {"service", "store", "outcomes", "paths", "intake", "slicing", "delivery",
+                  "commands", "handle_request"}
+
+
+def request_api():
+    """The public names of :class:`daemon.commands.Commands`: its methods and properties,
+    and the attributes its ``__init__`` sets without a leading underscore."""
+    tree = ast.parse((REPO / "daemon" / "commands.py").read_text(encoding="utf-8"))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Commands")
+    names = {n.name for n in cls.body if isinstance(n, ast.FunctionDef)}
+    init = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    names |= {t.attr for n in ast.walk(init) if isinstance(n, ast.Assign) for t in n.targets
+              if isinstance(t, ast.Attribute) and isinstance(t.value, ast.Name)
+              and t.value.id == "self"}
+    return {name for name in names if not name.startswith("_")}
+
+
+def api_uses(tree):
+    """``(line, name)`` for every ``self.api.NAME`` and ``api.NAME`` in a module."""
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute):
+            continue
+        holder = node.value
+        if (isinstance(holder, ast.Attribute) and holder.attr == "api"
+                and isinstance(holder.value, ast.Name) and holder.value.id == "self") or (
+                isinstance(holder, ast.Name) and holder.id == "api"):
+            yield node.lineno, node.attr
+
+
+def test_the_http_face_uses_only_the_request_api():
+    api = request_api()
+    assert {"handle", "status", "job", "take", "settings"} <= api      # the check sees it
+    wrong = []
+    used = set()
+    for path in sources("daemon/http"):
+        where = path.relative_to(REPO)
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for line, name in api_uses(tree):
+            used.add(name)
+            if name not in api:
+                wrong.append(f"{where}:{line}: api.{name} is not the request API's")
+        for node in ast.walk(tree):     # the service, or a part of it, by another name
+            if (isinstance(node, ast.Attribute) and node.attr in AROUND_THE_API) or (
+                    isinstance(node, ast.Name) and node.id == "service"):
+                wrong.append(f"{where}:{node.lineno}: reaches around the request API")
+        for name in imported_modules(path):
+            if not name.startswith("daemon.") or package_of(name) != "daemon":
+                continue
+            module = ".".join(name.split(".")[:2])
+            if module not in HTTP_MAY_IMPORT or name in HTTP_MAY_NOT_IMPORT:
+                wrong.append(f"{where} imports {name}")
+    assert not wrong, wrong
+    assert used, "the HTTP face was expected to call the request API"

@@ -15,7 +15,8 @@ from daemon.outcomes import Outcomes, iso_utc, record, reserve, safe_stem, summa
 RESULT = {"direction": [0.0, 0.0, 1.0], "layer_height_mm": 0.2, "objective": 12.5,
           "volume_error_modelled_mm3": 3.25, "volume_error_measured_mm3": 3.5, "seconds": 1.5,
           "layers": 100}
-EVENTS = [(0.25, JobState.QUEUED, None), (1.5, JobState.OPTIMIZING, None), (3.0, JobState.DONE, "sliced")]
+EVENTS = [(0.25, JobState.QUEUED, None), (1.5, JobState.OPTIMIZING, None),
+          (3.0, JobState.DONE, "sliced")]
 
 
 class Tree:

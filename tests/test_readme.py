@@ -63,3 +63,16 @@ def test_the_readme_is_a_front_door():
     table = README.split("## Commands", 1)[1].split("\n## ", 1)[0]
     missing = [c for c in commands() if f"`slicerd {c}" not in table]
     assert not missing, f"the README's commands table lacks: {missing}"
+
+
+def test_the_map_names_every_module_of_the_run_loop_and_its_faces():
+    # daemon/link/ is left to the link's own row
+    section = README.split("## Map of the code", 1)[1].split("\n## ", 1)[0]
+    missing = []
+    for folder in ("daemon", "daemon/http", "daemon/cli"):
+        for path in sorted((REPO / folder).glob("*.py")):
+            if path.name == "__init__.py" and folder != "daemon/cli":
+                continue
+            if f"`{path.name}`" not in section and f"`{path.stem}`" not in section:
+                missing.append(str(path.relative_to(REPO)))
+    assert not missing, f"the README's map of the code lacks {missing}"

@@ -188,13 +188,13 @@ def test_a_crash_of_the_printer_loop_fails_its_job_through_the_same_stop_path(
     # a bug in the printer loop outside the print (its progress display is set up
     # after the job became `printing`): Service._guard restarts the loop
     d.prelude = """
-import daemon.service as S
-_progress_log = S.Service._progress_log
+import daemon.printing as P
+_progress_log = P.Printing._progress_log
 def progress_log(self, slot, job):
     if job.source_name == "first.gcode":
         raise RuntimeError("injected fault in the printer loop")
     return _progress_log(self, slot, job)
-S.Service._progress_log = progress_log
+P.Printing._progress_log = progress_log
 """
     d.start()
     wait_printer(d, lambda p: p.get("temperatures"), 30, "the printer to be connected")
@@ -437,13 +437,13 @@ def test_heaters_kept_for_a_next_job_that_then_cannot_start_go_off(tmp_path, dae
     d = daemons(tmp_path, printer_config(port, "    keep_heaters_on: true\n"))
     # a person pauses the printer the moment job 1 has ended, its heaters kept for job 2
     d.prelude = """
-import daemon.service as S
-_heaters_after = S.Service._heaters_after
+import daemon.printing as P
+_heaters_after = P.Printing._heaters_after
 def heaters_after(self, slot, job, state):
     _heaters_after(self, slot, job, state)
     if job.id == 1:
         slot.set_paused(True)
-S.Service._heaters_after = heaters_after
+P.Printing._heaters_after = heaters_after
 """
     d.start()
     first, job1 = job_gcode(0, 300)

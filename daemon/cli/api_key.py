@@ -24,7 +24,7 @@ def register(subparsers, common) -> None:
 def cmd_api_key(args: argparse.Namespace) -> int:
     from daemon.cli import config_from_args
     from daemon.http.keys import ApiKeyError, key_path, load_or_create
-    from daemon.service import resolve_paths
+    from daemon.settings import resolve_paths
 
     settings = config_from_args(args).daemon
     work = resolve_paths(settings).work

@@ -73,7 +73,7 @@ def _config(args):
 
 
 def _paths(args):
-    from daemon.service import resolve_paths
+    from daemon.settings import resolve_paths
 
     return resolve_paths(_config(args).daemon)
 

@@ -97,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if config.daemon.http_listen:
         from daemon.http.server import HttpFace
 
-        service.faces.append(HttpFace(service))
+        service.faces.append(HttpFace)
     signal.signal(signal.SIGTERM, service.signal_handler)
     signal.signal(signal.SIGINT, service.signal_handler)
     try:
@@ -112,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _paths(args):
     from daemon.cli import config_from_args
-    from daemon.service import resolve_paths
+    from daemon.settings import resolve_paths
 
     return resolve_paths(config_from_args(args).daemon)
 

@@ -1,6 +1,6 @@
 """OctoPrint's JSON shapes for what slicers and their status views read.
 
-Pure functions from the daemon's status (``Service.status()`` printers and
+Pure functions from the daemon's status (``Commands.status()`` printers and
 jobs) to OctoPrint's ``/api/version``, ``/api/job`` and ``/api/printer``
 replies. OctoPrint drives one printer; slicerd answers for the printer that
 is printing, else the first one.

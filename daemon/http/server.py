@@ -1,10 +1,11 @@
 """The HTTP server: dashboard, native JSON API, OctoPrint-compatible subset.
 
 Runs in the daemon's process, on a thread of its own with an asyncio loop
-(aiohttp); every request that reads or changes the daemon's state calls the
-service from a worker thread (``asyncio.to_thread``), through the same
-``Service.handle_request`` the Unix control socket uses, so the loop never
-waits on the job store's lock.
+(aiohttp); every request that reads or changes the daemon's state goes from a
+worker thread (``asyncio.to_thread``) through the request API,
+:class:`daemon.commands.Commands` (the one path the Unix control socket's
+requests take too), and reads nothing of the daemon around it; so the loop
+never waits on the job store's lock.
 
 Access: a key that is given (``X-Api-Key``, or ``?apikey=`` on a ``GET``: the
 browser's ``EventSource`` and ``<img>`` cannot set headers) and wrong is 403
@@ -13,10 +14,13 @@ served to anyone (they hold no data); a request that changes anything is 401;
 a read is 401 too unless ``daemon.http_read_without_key`` is on and the
 request comes from loopback and names a loopback host (a page from elsewhere
 that a browser points at ``127.0.0.1`` by DNS rebinding names its own host).
-Every error is a JSON object ``{"error": "..."}``; a request that cannot be
-read (a job id out of range, a body that is not JSON) is a 400 of one line; a
-client that goes away is one log line; a bug is logged with its traceback
-and the client gets one line.
+Every error is a JSON object ``{"error": "..."}``. A refusal's status code
+comes from its kind (:class:`daemon.api.ErrorKind`, :data:`STATUS`): a request
+that cannot be read (a job id out of range, a body that is not JSON) is a 400
+of one line, an unknown job or printer a 404, what the job's or printer's
+state does not allow now (or the daemon does not take) a 409. A client that
+goes away is one log line; a bug is logged with its traceback and the client
+gets one line.
 """
 
 from __future__ import annotations
@@ -36,17 +40,16 @@ from aiohttp import web
 from aiohttp.web_urldispatcher import _default_expect_handler
 from aiohttp_sse import sse_response
 
-from daemon.job_store import TERMINAL, Job, JobState
-from daemon.control import Request, RequestError, job_id, queue_position, read_json
+from daemon.api import ApiError, ErrorKind, Request, job_id, queue_position, read_json
 from daemon.http import octoprint
 from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
 from daemon.http.keys import ApiKeyError, key_path, load_or_create
 from daemon.http.preview import cached_svg
 from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name, too_large
-from daemon.queueing import history_rows, queue_rows
-from daemon.service import GCODE_SUFFIXES, MODEL_SUFFIXES
+from daemon.intake import GCODE_SUFFIXES, MODEL_SUFFIXES
+from daemon.job_store import TERMINAL, Job, JobState
 from daemon.settings import http_address, is_loopback
-from daemon.sidecar import SidecarError, job_config
+from daemon.sidecar import SidecarError
 from gcode.errors import InputError
 
 log = logging.getLogger("slicerd.http")
@@ -58,6 +61,9 @@ MAX_FIELD_BYTES = 4096          # a multipart field other than the file
 MAX_JSON_BYTES = 64 * 1024
 FORM_ALLOWANCE_BYTES = 64 * 1024    # an upload's form around its file (boundaries, fields)
 SUFFIXES = MODEL_SUFFIXES + GCODE_SUFFIXES
+# the status code of each kind of refusal the request API gives
+STATUS = {ErrorKind.BAD_INPUT: 400, ErrorKind.NOT_FOUND: 404, ErrorKind.CONFLICT: 409,
+          ErrorKind.REFUSED: 409}
 
 
 def _text(fh):
@@ -65,8 +71,9 @@ def _text(fh):
     return io.TextIOWrapper(fh, encoding="utf-8", errors="replace")
 
 
-class ApiError(Exception):
-    """A refused request: HTTP status and one line."""
+class HttpError(Exception):
+    """A request the HTTP side refuses itself (the key, the body): its
+    status and one line."""
 
     def __init__(self, status: int, message: str):
         super().__init__(message)
@@ -86,11 +93,12 @@ def _truthy(text: str | None) -> bool:
 
 
 class HttpFace:
-    """The HTTP face of one :class:`daemon.service.Service` (``start``/``close``)."""
+    """The HTTP face over the request API (``start``/``close``); ``api`` is a
+    :class:`daemon.commands.Commands`."""
 
-    def __init__(self, service):
-        self.service = service
-        self.settings = service.settings
+    def __init__(self, api):
+        self.api = api
+        self.settings = api.settings
         self.url: str | None = None
         self.key: str | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -106,7 +114,7 @@ class HttpFace:
 
     def start(self) -> None:
         host, port = http_address(self.settings.http_listen)
-        work = self.service.paths.work
+        work = self.api.work
         try:
             self.key, created = load_or_create(work)
         except (ApiKeyError, OSError) as exc:
@@ -115,7 +123,7 @@ class HttpFace:
         if created:
             log.info("http: API key %s (made now, kept in %s; `slicerd api-key` shows it again)",
                      self.key, key_path(work))
-        self.service.listeners.append(self._on_event)
+        self.api.add_listener(self._on_event)
         self._thread = threading.Thread(target=asyncio.run, args=(self._main(host, port),),
                                         name="http", daemon=True)
         self._thread.start()
@@ -139,7 +147,7 @@ class HttpFace:
         bound = runner.addresses[0]
         shown = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
         self.url = f"http://{shown}:{bound[1]}"
-        url_file = self.service.paths.work / URL_FILE
+        url_file = self.api.work / URL_FILE
         tmp = url_file.with_name(URL_FILE + ".tmp")
         tmp.write_text(self.url + "\n", encoding="utf-8")
         os.replace(tmp, url_file)           # whole or not there, for a reader
@@ -197,12 +205,10 @@ class HttpFace:
     async def _errors(self, request: web.Request, handler):
         try:
             return await handler(request)
-        except ApiError as exc:
+        except ApiError as exc:         # a bad request (RequestError) too
+            return _error(STATUS[exc.kind], str(exc))
+        except (HttpError, UploadError) as exc:
             return _error(exc.status, str(exc))
-        except UploadError as exc:
-            return _error(exc.status, str(exc))
-        except RequestError as exc:
-            return _error(400, str(exc))
         except ClientGone as exc:
             log.info("http: %s %s: %s", request.method, request.path, exc)
             return web.Response(status=499)     # never seen: there is nobody to send it to
@@ -229,7 +235,7 @@ class HttpFace:
             return False
         return is_loopback(request.remote or "") and is_loopback(request.url.host or "")
 
-    def _refusal(self, request: web.Request) -> ApiError | None:
+    def _refusal(self, request: web.Request) -> HttpError | None:
         """Why ``request`` may not go on (401, 403), or None. A key that is
         given is checked whatever the path and the peer."""
         reading = request.method in ("GET", "HEAD")
@@ -238,12 +244,12 @@ class HttpFace:
         if given:
             if hmac.compare_digest(given.encode("utf-8", "replace"), self.key.encode()):
                 return None
-            return ApiError(403, "the API key given (X-Api-Key or ?apikey=) does not match "
+            return HttpError(403, "the API key given (X-Api-Key or ?apikey=) does not match "
                                  "this daemon's (`slicerd api-key` shows it)")
         if reading and (request.match_info.route.resource in self._public
                         or self._read_free(request)):
             return None
-        return ApiError(401, f"{request.method} {request.path} needs the API key in an "
+        return HttpError(401, f"{request.method} {request.path} needs the API key in an "
                              f"X-Api-Key header (`slicerd api-key` shows it)")
 
     @web.middleware
@@ -253,26 +259,22 @@ class HttpFace:
             raise refusal
         return await handler(request)
 
-    # -- calls into the service (off the loop) ---------------------------------------
+    # -- calls into the request API (off the loop) ------------------------------------
 
     async def _call(self, fn, *args):
         return await asyncio.to_thread(fn, *args)
 
     async def _control(self, request_: Request) -> web.Response:
-        reply = await self._call(self.service.handle_request, request_)
-        if reply.get("ok"):
-            return web.json_response(reply)
-        error = reply.get("error") or "refused"
-        return _error(404 if error.startswith(("no job", "no printer")) else 409, error)
+        """A command; its answer is the control socket's reply, a refusal
+        goes to :meth:`_errors` with its kind."""
+        answer = await self._call(self.api.handle, request_)
+        return web.json_response(answer.as_dict())
 
     async def _job(self, request: web.Request) -> Job:
         text = request.match_info["id"]
         ident = job_id(int(text) if text.isascii() and text.isdigit() and len(text) <= 40
                        else text)
-        try:
-            return await self._call(self.service.store.get, ident)
-        except KeyError:
-            raise ApiError(404, f"no job {ident}") from None
+        return await self._call(self.api.job, ident)
 
     # -- OctoPrint -------------------------------------------------------------------
 
@@ -284,20 +286,20 @@ class HttpFace:
 
     async def op_job(self, request: web.Request) -> web.Response:
         def build():
-            printer = octoprint.pick_printer(self.service.status()["printers"])
+            printer = octoprint.pick_printer(self.api.status()["printers"])
             job = None
             if printer is not None and printer.get("job") is not None:
-                record = self.service.store.get(printer["job"])
+                record = self.api.job(printer["job"])
                 job = dict(record.summary(), result=record.result,
                            size_bytes=record.size_bytes)
             return octoprint.job_reply(printer, job)
         return web.json_response(await self._call(build))
 
     async def op_printer(self, request: web.Request) -> web.Response:
-        printer = octoprint.pick_printer((await self._call(self.service.status))["printers"])
+        printer = octoprint.pick_printer((await self._call(self.api.status))["printers"])
         if printer is None or printer.get("state") in ("offline", "halted"):
             halted = (printer or {}).get("halted")
-            raise ApiError(409, "Printer is not operational"
+            raise ApiError(ErrorKind.CONFLICT, "Printer is not operational"
                            + (f": halted: {halted['reason']}" if halted else
                               f": {printer.get('offline_reason')}" if printer else
                               " (no printer configured)"))
@@ -308,13 +310,11 @@ class HttpFace:
         name = path.rsplit("/", 1)[-1]
 
         def find():
-            return next((j for j in self.service.store.recent(200) if j.source_name == name),
-                        None)
+            return next((j for j in self.api.recent(200) if j.source_name == name), None)
         job = await self._call(find)
         if job is None:
-            waiting = self.service.paths.inbox / path
-            if Path(path).is_absolute() or ".." in Path(path).parts or not waiting.is_file():
-                raise ApiError(404, f"no file {path!r}")
+            if not await self._call(self.api.in_inbox, path):
+                raise ApiError(ErrorKind.NOT_FOUND, f"no file {path!r}")
             return web.json_response({"name": name, "path": path, "origin": "local",
                                       "slicerd": {"state": "in the inbox"}})
         return web.json_response({"name": name, "path": path, "origin": "local",
@@ -342,8 +342,9 @@ class HttpFace:
         if refusal is not None:
             raise refusal
         if request.content_type != "multipart/form-data":
-            raise ApiError(400, "expected multipart/form-data with a file field named 'file'")
-        service = self.service
+            raise ApiError(ErrorKind.BAD_INPUT,
+                           "expected multipart/form-data with a file field named 'file'")
+        api = self.api
         reader = await request.multipart()
         fields: dict[str, str] = {}
         upload: Upload | None = None
@@ -352,11 +353,11 @@ class HttpFace:
             async for part in reader:
                 if part.name == "file":
                     if upload is not None:
-                        raise ApiError(400, "more than one 'file' field")
+                        raise ApiError(ErrorKind.BAD_INPUT, "more than one 'file' field")
                     # some clients (aiohttp's) percent-encode the name: decoded first
                     name = safe_name(unquote(part.filename or ""), SUFFIXES)
                     await self._call(self._refuse_printing, name)
-                    upload = await self._call(Upload, service.paths.inbox,
+                    upload = await self._call(Upload, api.inbox,
                                               int(self.settings.http_max_upload_mb * 1048576))
                     while chunk := await part.read_chunk(256 * 1024):
                         await self._call(upload.write, chunk)
@@ -365,16 +366,17 @@ class HttpFace:
                     while chunk := await part.read_chunk(MAX_FIELD_BYTES):
                         data += chunk
                         if len(data) > MAX_FIELD_BYTES:
-                            raise ApiError(400, f"field {part.name!r}: longer than "
-                                                f"{MAX_FIELD_BYTES} bytes")
+                            raise ApiError(ErrorKind.BAD_INPUT,
+                                           f"field {part.name!r}: longer than "
+                                           f"{MAX_FIELD_BYTES} bytes")
                     fields[part.name or ""] = data.decode("utf-8", "replace")
             if upload is None:
-                raise ApiError(400, "no file included (expected a multipart field named 'file')")
-            folder = inbox_folder(fields.get("path", ""),
-                                  {s.name: tuple(s.profiles) for s in service.printers})
+                raise ApiError(ErrorKind.BAD_INPUT,
+                               "no file included (expected a multipart field named 'file')")
+            folder = inbox_folder(fields.get("path", ""), api.folders())
             hold = not _truthy(fields.get("print"))
             await self._call(self._refuse_printing, name)
-            claimed = await self._call(upload.claim, service.paths.claimed, folder, name, hold)
+            claimed = await self._call(upload.claim, api.claimed, folder, name, hold)
         except ConnectionResetError as exc:
             if upload is not None:
                 upload.discard()
@@ -385,13 +387,13 @@ class HttpFace:
             if upload is not None:
                 upload.discard()
             raise
-        job = await self._call(service.take, claimed)
+        job = await self._call(api.take, claimed)
         relative = "/".join((*folder, name))
         if job is None:                 # a bug while recording it: the claim was set aside
-            raise ApiError(500, f"{relative}: internal error while taking it; the daemon's "
+            raise HttpError(500, f"{relative}: internal error while taking it; the daemon's "
                                 f"log has the traceback")
         if job.state == JobState.FAILED:       # refused as a dropped file would be: said here
-            raise ApiError(409, f"{job.reason} (job {job.id})")
+            raise ApiError(ErrorKind.REFUSED, f"{job.reason} (job {job.id})")
         log.info("http: %s uploaded (%d bytes): job %d%s", relative, upload.size_bytes, job.id,
                  ", held for slicerd ready (print=false)" if hold else "")
         location = f"{request.scheme}://{request.host}/api/files/local/{quote(relative)}"
@@ -403,32 +405,32 @@ class HttpFace:
                                  status=201, headers={"Location": location})
 
     def _refuse_printing(self, name: str) -> None:
-        for job in self.service.store.list(states=[JobState.PRINTING]):
+        for job in self.api.jobs(states=[JobState.PRINTING]):
             if job.source_name == name:
-                raise ApiError(409, f"{name} is being printed (job {job.id} on "
-                                    f"{job.printer}); upload it under another name or after "
-                                    f"the print")
+                raise ApiError(ErrorKind.CONFLICT,
+                               f"{name} is being printed (job {job.id} on {job.printer}); "
+                               f"upload it under another name or after the print")
 
     # -- native: reads -----------------------------------------------------------------
 
     def snapshot(self) -> dict:
         """What the dashboard shows: printers (with the layer printing), the
         queue, recent jobs."""
-        service = self.service
-        status = service.status()
+        api = self.api
+        status = api.status()
         for printer in status["printers"]:
             printer["file"] = printer["layer"] = printer["layers"] = None
             if printer.get("job") is None:
                 continue
-            job = service.store.get(printer["job"])
+            job = api.job(printer["job"])
             printer["file"] = job.source_name
             index = self._layer_index(job.gcode_path)
             if index is not None and index.layers:
                 done = (printer.get("progress") or {}).get("lines_done") or 0
                 printer["layer"], printer["layers"] = index.layer_at(done), index.layers
-        queue = queue_rows(service.store, status["printers"])
+        queue = api.queue(status["printers"])
         for row in queue:
-            row["hold"] = bool(service.store.get(row["id"]).options.get("hold"))
+            row["hold"] = bool(api.job(row["id"]).options.get("hold"))
         return {"printers": status["printers"], "queue": queue, "recent": status["recent"],
                 "counts": status["counts"], "stopping": status["stopping"]}
 
@@ -442,7 +444,7 @@ class HttpFace:
         cached = self._layers.get(path)
         if cached is None or cached[0] != mtime:
             try:
-                fh = self.service.outcomes.open(path)
+                fh = self.api.open_file(path)
             except OSError:
                 return None
             with _text(fh) as lines:
@@ -458,10 +460,8 @@ class HttpFace:
 
     async def jobs(self, request: web.Request) -> web.Response:
         def build():
-            printers = [s.status() for s in self.service.printers]
-            return {"queue": queue_rows(self.service.store, printers),
-                    "recent": [j.summary() for j in self.service.store.recent(50)
-                               if j.state in TERMINAL]}
+            return {"queue": self.api.queue(),
+                    "recent": [j.summary() for j in self.api.recent(50) if j.state in TERMINAL]}
         return web.json_response(await self._call(build))
 
     async def job(self, request: web.Request) -> web.Response:
@@ -471,7 +471,7 @@ class HttpFace:
         def build():
             result = job.result or {}
             events = [{"at": at, "state": state, "note": note}
-                      for at, state, note in self.service.store.events(job.id)]
+                      for at, state, note in self.api.events(job.id)]
             return dict(job.summary(), options=job.options, result=result, events=events,
                         orientation_terms=result.get("orientation_terms"),
                         thumbnail=(f"{base}/thumbnail.png" if self._thumbnail_of(job)
@@ -482,21 +482,9 @@ class HttpFace:
 
     def _open_gcode(self, job: Job):
         """The job's G-code file, opened as text without following a link
-        (:meth:`daemon.outcomes.Outcomes.open`), or None."""
-        candidates = [Path(job.gcode_path)] if job.gcode_path else []
-        if job.outcome_path:
-            out = Path(job.outcome_path)
-            candidates += [p for p in sorted(out.glob("*.gcode"))]
-            if job.kind == "gcode":
-                candidates.append(out / job.source_name)
-        if job.kind == "gcode":
-            candidates.append(Path(job.work_path))
-        for path in candidates:
-            try:
-                return _text(self.service.outcomes.open(path))
-            except OSError:
-                continue
-        return None
+        (:meth:`daemon.commands.Commands.open_gcode`), or None."""
+        fh = self.api.open_gcode(job)
+        return _text(fh) if fh is not None else None
 
     def _thumbnail_of(self, job: Job):
         lines = self._open_gcode(job)
@@ -509,7 +497,7 @@ class HttpFace:
         job = await self._job(request)
         thumb = await self._call(self._thumbnail_of, job)
         if thumb is None:
-            raise ApiError(404, f"job {job.id}: its G-code has no thumbnail")
+            raise ApiError(ErrorKind.NOT_FOUND, f"job {job.id}: its G-code has no thumbnail")
         return web.Response(body=thumb.png, content_type="image/png",
                             headers={"X-Thumbnail-Size": f"{thumb.width_px}x{thumb.height_px}"})
 
@@ -517,44 +505,27 @@ class HttpFace:
         job = await self._job(request)
         result = job.result or {}
         if job.kind != "model" or not result.get("direction"):
-            raise ApiError(404, f"job {job.id}: no layer preview ("
+            raise ApiError(ErrorKind.NOT_FOUND, f"job {job.id}: no layer preview ("
                            + ("a G-code file" if job.kind == "gcode" else "not sliced yet")
                            + ")")
-        candidates = [Path(job.outcome_path) / job.source_name] if job.outcome_path else []
-        candidates.append(Path(job.work_path))
-        model = None
-        for path in candidates:
-            try:
-                model = self.service.outcomes.open(path)
-                break
-            except OSError:
-                continue
-        if model is None:
-            raise ApiError(404, f"job {job.id}: its model {job.source_name} is no longer kept")
-        slot = next((s for s in self.service.printers if s.name == job.printer), None)
-        config = slot.config if slot else self.service.config
-        if slot is not None and job.profile:
-            config = slot.profiles.get(job.profile, config)
+        model = await self._call(self.api.open_model, job)
 
         def build():
             with self._preview_lock, model:     # one at a time: it slices
-                cfg = job_config(config, job.options, f"{job.name}.yaml") if job.options \
-                    else config
-                return cached_svg(self.service.outcomes.job_dir(job.id) / "preview.svg",
-                                  Path(job.source_name), cfg, result["direction"],
+                return cached_svg(self.api.preview_path(job), Path(job.source_name),
+                                  self.api.slicing_config(job), result["direction"],
                                   result["layer_height_mm"], model)
         try:
             text = await self._call(build)
         except (InputError, SidecarError) as exc:
-            raise ApiError(422, f"job {job.id}: no layer preview: {exc}") from None
+            raise HttpError(422, f"job {job.id}: no layer preview: {exc}") from None
         return web.Response(text=text, content_type="image/svg+xml")
 
     async def printers(self, request: web.Request) -> web.Response:
         return web.json_response({"printers": (await self._call(self.snapshot))["printers"]})
 
     async def history(self, request: web.Request) -> web.Response:
-        return web.json_response({"history": await self._call(history_rows,
-                                                              self.service.store)})
+        return web.json_response({"history": await self._call(self.api.history)})
 
     async def events(self, request: web.Request) -> web.StreamResponse:
         """Server-Sent Events: ``status`` (the dashboard's snapshot, whenever it
@@ -590,7 +561,7 @@ class HttpFace:
                 queue.put_nowait((kind, data))
 
     def _on_event(self, kind: str, fields: dict) -> None:
-        """A service listener (any thread): hand the event to the loop."""
+        """A listener of the daemon's job events (any thread): hand the event to the loop."""
         loop = self._loop
         if loop is None or not self._clients:
             return
@@ -622,7 +593,7 @@ class HttpFace:
             return {}
         body = read_json(await request.read(), "the request body")
         if not isinstance(body, dict):
-            raise ApiError(400, "expected a JSON object")
+            raise ApiError(ErrorKind.BAD_INPUT, "expected a JSON object")
         return body
 
     async def job_action(self, request: web.Request) -> web.Response:
@@ -636,12 +607,10 @@ class HttpFace:
     async def printer_action(self, request: web.Request) -> web.Response:
         name = request.match_info["name"]
         action = request.match_info["action"]
-        slot = next((s for s in self.service.printers if s.name == name), None)
-        if slot is None:
-            raise ApiError(404, f"no printer {name!r}; printers: "
-                                f"{', '.join(s.name for s in self.service.printers) or 'none'}")
+        printer = await self._call(self.api.printer, name)      # 404 for no such printer
         if action == "ready":
             return await self._control(Request("ready", printer=name))
-        if slot.job_id is None:
-            raise ApiError(409, f"printer {name} is not printing; {action} acts on a print")
-        return await self._control(Request(action, job=slot.job_id))
+        if printer["job"] is None:
+            raise ApiError(ErrorKind.CONFLICT,
+                           f"printer {name} is not printing; {action} acts on a print")
+        return await self._control(Request(action, job=printer["job"]))

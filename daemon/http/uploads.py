@@ -7,7 +7,7 @@ maps OctoPrint's ``path`` field onto the inbox's printer and profile folders.
 (which the watcher never takes) and, when it is whole, renames that folder
 into the claim folders (``WORK/claimed/<printer or _shared>/<unique>``, the
 model and, with ``hold``, a sidecar ``NAME.yaml`` saying ``hold: true``), so
-the job is recorded at once (:meth:`daemon.service.Service.take`) and the
+the job is recorded at once (:meth:`daemon.commands.Commands.take`) and the
 reply can say what became of it. Nothing of an upload is ever in the inbox
 where the watcher looks: a file waiting there, or a sidecar of the same
 name, is not touched.
