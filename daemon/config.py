@@ -418,14 +418,6 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     return build_config(data, overrides, source=str(path))
 
 
-def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
-    """The profile as plain data (for ``slicerd config`` and the job record)."""
-    data: dict[str, Any] = {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
-    if config.printers is not None:
-        data["printers"] = [dataclasses.asdict(entry) for entry in config.printers]
-    return data
-
-
 def _read_profile(path: Path, what: str) -> Any:
     """A profile file's parsed YAML (``what`` names it in errors)."""
     try:

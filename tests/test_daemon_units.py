@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import sqlite3
 import stat
@@ -60,6 +61,25 @@ def test_store_refuses_transitions_outside_the_life_cycle(tmp_path):
         store.transition(job.id, JobState.QUEUED)            # terminal is final
     with pytest.raises(TransitionError):
         store.transition(job.id, JobState.FAILED, expect=[JobState.QUEUED])
+
+
+def test_a_job_s_state_is_a_job_state_kept_and_sent_as_its_word(tmp_path):
+    store = JobStore(tmp_path / "j.db")
+    job = _add(store)
+    assert type(job.state) is JobState and job.state is JobState.QUEUED
+    ready = store.transition(job.id, "optimizing")      # the word is the state
+    assert ready.state is JobState.OPTIMIZING
+    with pytest.raises(TransitionError, match="unknown state 'sliced'"):
+        store.transition(job.id, "sliced")
+    with pytest.raises(TransitionError) as err:
+        store.transition(job.id, JobState.READY, expect=[JobState.QUEUED])
+    assert str(err.value) == f"job {job.id} is optimizing, expected one of ['queued']"
+    assert json.loads(json.dumps(ready.summary()))["state"] == "optimizing"
+    assert f"{ready.state} {ready.state!s}" == "optimizing optimizing"
+    store.close()
+    db = sqlite3.connect(tmp_path / "j.db")
+    assert db.execute("SELECT state, typeof(state) FROM jobs").fetchall() == [
+        ("optimizing", "text")]
 
 
 def test_recovery_restarts_work_and_interrupts_prints(tmp_path):

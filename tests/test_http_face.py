@@ -388,3 +388,49 @@ def test_the_dashboard_by_its_apikey_url_behind_another_host_loads_and_sends_the
                "the print to end")
     assert d.stop() == 0
     quiet_log(d)
+
+
+def test_a_command_answers_alike_on_http_and_the_socket_with_the_status_of_its_kind(
+        daemon, tmp_path):
+    # one request path (daemon/commands.py): the socket's reply and the HTTP answer carry
+    # the same words; the HTTP status is the refusal's kind's (daemon.http.server.STATUS)
+    from daemon.control import request
+
+    d = daemon(0)
+    small = tmp_path / "small.gcode"
+    small.write_text("G28\nG1 X5 Y5 F3000\n")
+    assert prusaslicer_upload(d, small, "small.gcode")[0] == 201
+    job = d.wait_for(lambda: (d.job("small.gcode") or {}).get("state") == "done"
+                     and d.job("small.gcode"), 60, "the upload to print")["id"]
+    sock = d.root / "work" / "control.sock"
+    for method, path, body, message, status, words in (
+            ("POST", f"jobs/{job}/cancel", None, {"cmd": "cancel", "job": job}, 409,
+             f"job {job} is done; nothing to cancel"),
+            ("POST", f"jobs/{job}/retry", None, {"cmd": "retry", "job": job}, 409,
+             f"job {job} is done; only failed, cancelled or interrupted jobs can be retried"),
+            ("POST", f"jobs/{job}/move", {"position": 1},
+             {"cmd": "move", "job": job, "position": 1}, 409,
+             f"job {job} is done; only jobs not yet printing (queued, optimizing, slicing, "
+             f"ready) can be moved"),
+            ("POST", "jobs/999/cancel", None, {"cmd": "cancel", "job": 999}, 404, "no job 999"),
+            ("POST", "printers/nope/ready", None, {"cmd": "ready", "printer": "nope"}, 404,
+             "no printer 'nope'; printers: sim"),
+            ("POST", "printers/sim/ready", None, {"cmd": "ready", "printer": "sim"}, 200,
+             "printer sim was not waiting for bed clear")):
+        http_status, _, answer = d.call(method, f"/api/slicerd/{path}", json_body=body)
+        reply = request(sock, message)
+        assert http_status == status, (path, answer)
+        if status == 200:
+            assert answer == reply == {"ok": True, "message": words}
+        else:
+            assert answer == {"error": words} and reply == {"ok": False, "error": words}, path
+    # what only the HTTP face refuses, in the same words and kinds
+    for method, path, status, words in (
+            ("POST", "printers/sim/pause", 409, "printer sim is not printing; pause acts on a "
+                                                "print"),
+            ("GET", f"jobs/{job}/preview.svg", 404, f"job {job}: no layer preview (a G-code "
+                                                    f"file)")):
+        http_status, _, answer = d.call(method, f"/api/slicerd/{path}")
+        assert (http_status, answer) == (status, {"error": words}), path
+    assert d.stop() == 0
+    quiet_log(d)
