@@ -133,17 +133,8 @@ class Intake:
             except OSError as exc:
                 reason = f"{name}: cannot read: {exc.strerror or exc}"
         options: dict = {}
-        if reason is None and claimed.sidecar is not None:
-            try:
-                options = read_sidecar(claimed.sidecar, display_name(claimed.sidecar.name),
-                                       self.base_config(claimed.printer, claimed.profile))
-            except SidecarError as exc:
-                reason = str(exc)
-            if reason is None and kind == "gcode" and (
-                    options["orientation"] != "optimize" or options["layer_height_mm"]
-                    or options["set"]):
-                reason = (f"{display_name(claimed.sidecar.name)}: {name} is G-code, already "
-                          f"sliced; its sidecar may only set copies, priority and hold")
+        if reason is None:
+            options, reason = self._options(claimed, kind)
         if reason is None and not self.settings.reprocess_duplicates \
                 and claimed.origin == "inbox":      # an upload asks for another copy
             dup = self.store.find_duplicate(digest)
@@ -170,16 +161,40 @@ class Intake:
                  f", copy 1 of {copies}" if copies > 1 else "")
         self.events.emit("queued", job)
         for index in range(2, copies + 1):
-            work = self._claim_copy(path, claimed.sidecar, claimed.printer, claimed.profile,
-                                    index)
-            copy = self.store.add(work_path=str(work), parent_id=job.id, copies=copies,
-                                  copy_index=index,
-                                  **dict(fields, name=safe_stem(f"{stem}-copy{index}")))
-            log.info("job %d queued: %s, copy %d of %d (prints job %d's G-code)", copy.id, name,
-                     index, copies, job.id)
-            self.events.emit("queued", copy)
+            self._add_copy(job, claimed, index, fields)
         self.run.wake()
         return job
+
+    def _options(self, claimed: Claimed, kind: str | None) -> tuple[dict, str | None]:
+        """The options of the claim's sidecar ({} without one), and why the
+        claim is refused for it (None: it is not)."""
+        if claimed.sidecar is None:
+            return {}, None
+        shown = display_name(claimed.sidecar.name)
+        try:
+            options = read_sidecar(claimed.sidecar, shown,
+                                   self.base_config(claimed.printer, claimed.profile))
+        except SidecarError as exc:
+            return {}, str(exc)
+        if kind == "gcode" and (options["orientation"] != "optimize"
+                                or options["layer_height_mm"] or options["set"]):
+            return options, (f"{shown}: {claimed.source_name} is G-code, already sliced; its "
+                             f"sidecar may only set copies, priority and hold")
+        return options, None
+
+    def _add_copy(self, first: Job, claimed: Claimed, index: int, fields: dict) -> Job:
+        """Copy ``index`` of ``first`` (a sidecar's ``copies``): a queued job
+        of its own, with a claim folder of its own."""
+        work = self._claim_copy(claimed.work_path, claimed.sidecar, claimed.printer,
+                                claimed.profile, index)
+        stem = os.path.splitext(claimed.source_name)[0]
+        copy = self.store.add(work_path=str(work), parent_id=first.id, copies=first.copies,
+                              copy_index=index,
+                              **dict(fields, name=safe_stem(f"{stem}-copy{index}")))
+        log.info("job %d queued: %s, copy %d of %d (prints job %d's G-code)", copy.id,
+                 claimed.source_name, index, first.copies, first.id)
+        self.events.emit("queued", copy)
+        return copy
 
     def _refusal(self, claimed: Claimed, kind: str | None, suffix: str) -> str | None:
         """Why a claimed file is refused before its content is read (None:

@@ -26,7 +26,8 @@ from daemon.outcomes import Outcomes
 from daemon.printers import PrinterSlot
 from daemon.run_state import RunState
 from daemon.sidecar import SidecarError, job_config
-from daemon.worker import CANCELLED, OK, Worker, WorkRequest, check_gcode_file
+from daemon.worker import (CANCELLED, OK, Worker, WorkOutcome, WorkRequest,
+                           check_gcode_file)
 
 log = logging.getLogger("slicerd")
 
@@ -187,7 +188,16 @@ class Slicing:
         log.info("job %d %s: %s%s", job.id, job.source_name,
                  "optimizing" if job.kind == "model" else "checking G-code",
                  f" for printer {slot.name}" if slot else "")
+        try:
+            outcome = self._run(job, request)
+        finally:
+            self.job_id = self.stage = None
+        if self.store.get(job.id).state not in TERMINAL:
+            self._ended(job, slot, gcode_path, outcome)
 
+    def _run(self, job: Job, request: WorkRequest) -> WorkOutcome:
+        """The job's slicing (a model's, in a child) or check (a G-code file's:
+        a small one in the daemon), its stages moving the job's state."""
         def on_stage(stage: str) -> None:
             state = _STAGE_STATES.get(stage)
             if state and state != self.stage:
@@ -198,16 +208,13 @@ class Slicing:
                 except TransitionError:
                     pass
 
-        try:
-            if job.kind == "gcode" and job.size_bytes <= _INPROCESS_GCODE_BYTES:
-                outcome = check_gcode_file(request)   # a text scan: no child needed
-            else:
-                outcome = self.worker.run(request, on_stage)
-        finally:
-            self.job_id = self.stage = None
-        current = self.store.get(job.id)
-        if current.state in TERMINAL:
-            return
+        if job.kind == "gcode" and job.size_bytes <= _INPROCESS_GCODE_BYTES:
+            return check_gcode_file(request)   # a text scan: no child needed
+        return self.worker.run(request, on_stage)
+
+    def _ended(self, job: Job, slot: PrinterSlot | None, gcode_path: Path,
+               outcome: WorkOutcome) -> None:
+        """What the slicing's outcome makes of a job that was not ended meanwhile."""
         if outcome.status == OK:
             self._sliced(job, slot, gcode_path, outcome)
         elif outcome.status == CANCELLED and self.run.stopping.is_set():
@@ -227,7 +234,8 @@ class Slicing:
             log.warning("job %d failed: %s%s", job.id, job.reason, self.delivery.where(job))
             self.events.emit("failed", self.store.get(job.id))
 
-    def _sliced(self, job: Job, slot: PrinterSlot | None, gcode_path: Path, outcome) -> None:
+    def _sliced(self, job: Job, slot: PrinterSlot | None, gcode_path: Path,
+                outcome: WorkOutcome) -> None:
         """A job whose slicing (or check) went through: done with no printer,
         else ready for ``slot``, its waiting copies with it."""
         result = json.dumps(outcome.result)
