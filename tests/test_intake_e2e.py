@@ -483,8 +483,11 @@ def test_files_swapped_for_links_while_they_are_taken_all_reach_an_outcome(tmp_p
         path.unlink(missing_ok=True)        # unless the daemon takes it first
     for path in staging.iterdir():
         path.unlink()
+    # a refused claim's files leave claimed/ a moment before its outcome folder is in
+    # the store: the wait covers that last step too
     d.wait_for(lambda: files_under(tmp_path / "work" / "claimed") == []
-               and not d.status()["queue"], 60, "every claim to reach an outcome")
+               and not d.status()["queue"] and all(j.outcome_path for j in all_jobs(d)), 60,
+               "every claim to reach an outcome")
     jobs = all_jobs(d)
     assert len(jobs) >= rounds
     assert all(j.state in ("done", "failed") and j.outcome_path for j in jobs)
