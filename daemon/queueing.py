@@ -1,7 +1,7 @@
 """The queue and the history as the command line shows them, and ``slicerd retry``.
 
-Functions over the job store (:mod:`daemon.jobs`), used by the daemon's
-control socket (:meth:`daemon.service.Service.handle_request`) and, when no
+Functions over the job store (:mod:`daemon.job_store`), used by the daemon's
+request path (:class:`daemon.commands.Commands`) and, when no
 daemon runs, by the command line on the store itself.
 """
 
@@ -14,9 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from daemon import jobs as J
+from daemon.api import ErrorKind
 from daemon.config import Config
-from daemon.jobs import Job, JobStore, QueueError
+from daemon.job_store import TERMINAL, WAITING, Job, JobState, JobStore, QueueError
 from daemon.outcomes import iso_utc, open_kept
 from daemon.sidecar import SidecarError, read_sidecar
 from daemon.watcher import SHARED, sha256_nofollow
@@ -30,12 +30,14 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
     try:
         old = store.get(job_id)
     except KeyError:
-        raise QueueError(f"no job {job_id}") from None
-    if old.state not in (J.FAILED, J.CANCELLED, J.INTERRUPTED):
-        raise QueueError(f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
+        raise QueueError(ErrorKind.NOT_FOUND, f"no job {job_id}") from None
+    if old.state not in (JobState.FAILED, JobState.CANCELLED, JobState.INTERRUPTED):
+        raise QueueError(ErrorKind.CONFLICT,
+                         f"job {job_id} is {old.state}; only failed, cancelled or interrupted "
                          f"jobs can be retried")
     if old.kind not in ("model", "gcode"):
-        raise QueueError(f"job {job_id}: {old.source_name} is not a model or a G-code file; "
+        raise QueueError(ErrorKind.REFUSED,
+                         f"job {job_id}: {old.source_name} is not a model or a G-code file; "
                          f"nothing to retry (drop the file it belongs with)")
     candidates = [Path(old.outcome_path) / old.source_name] if old.outcome_path else []
     candidates.append(Path(old.work_path))
@@ -49,7 +51,8 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
         source = candidate
         break
     if source is None:
-        raise QueueError(f"job {job_id}: its file {old.source_name} is no longer in "
+        raise QueueError(ErrorKind.REFUSED,
+                         f"job {job_id}: its file {old.source_name} is no longer in "
                          f"{old.outcome_path or old.work_path}; drop it again")
     options = old.options
     side = next((source.parent / (os.path.splitext(old.source_name)[0] + suffix)
@@ -61,7 +64,7 @@ def retry_job(store: JobStore, claimed: Path, job_id: int, sidecar_base: Config)
             options = read_sidecar(side, side.name, sidecar_base)
         except SidecarError as exc:
             kept.close()
-            raise QueueError(f"job {job_id}: {exc}") from None
+            raise QueueError(ErrorKind.REFUSED, f"job {job_id}: {exc}") from None
     if options:
         options = dict(options, copies=1)
     holder = claimed / (old.inbox_printer or SHARED) / (
@@ -90,12 +93,12 @@ def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
     live = {p["name"]: p for p in printers}
     ahead: dict[str, float | None] = {}
     rows = []
-    for job in store.queue([J.PRINTING]):
+    for job in store.queue([JobState.PRINTING]):
         progress = (live.get(job.printer) or {}).get("progress") or {}
         eta = progress.get("eta_s")
         ahead[job.printer] = eta
         rows.append(_queue_row(0, job, eta, live))
-    for position, job in enumerate(store.queue(J.WAITING), 1):
+    for position, job in enumerate(store.queue(WAITING), 1):
         printer = job.printer or job.inbox_printer
         estimate = (job.result or {}).get("estimated_time_s")
         if estimate is None and job.parent_id is not None:
@@ -128,11 +131,11 @@ def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, 
     job's creation) and ended (UTC ISO), print seconds real and estimated,
     filament, layer height, direction, reason."""
     rows = []
-    for job in store.list(states=J.TERMINAL):
+    for job in store.list(states=TERMINAL):
         ended = job.finished_at or job.updated_at
         if since is not None and ended < since:
             continue
-        printing = [at for at, state, _ in store.events(job.id) if state == J.PRINTING]
+        printing = [at for at, state, _ in store.events(job.id) if state == JobState.PRINTING]
         result = job.result or {}
         printed = job.print_result or {}
         direction = result.get("direction")

@@ -29,7 +29,7 @@ import aiohttp
 from test_daemon_e2e import (MODELS, SAMPLE, _slicerd, config, daemons,  # noqa: F401 (fixture)
                              outcomes, record)
 from test_http_units import png_bytes
-from daemon.jobs import JobStore
+from daemon.job_store import JobStore
 from gcode.thumbnail_format import thumbnail_block
 
 HTTP = '  http_listen: "127.0.0.1:0"\n'
@@ -483,8 +483,11 @@ def test_files_swapped_for_links_while_they_are_taken_all_reach_an_outcome(tmp_p
         path.unlink(missing_ok=True)        # unless the daemon takes it first
     for path in staging.iterdir():
         path.unlink()
+    # a refused claim's files leave claimed/ a moment before its outcome folder is in
+    # the store: the wait covers that last step too
     d.wait_for(lambda: files_under(tmp_path / "work" / "claimed") == []
-               and not d.status()["queue"], 60, "every claim to reach an outcome")
+               and not d.status()["queue"] and all(j.outcome_path for j in all_jobs(d)), 60,
+               "every claim to reach an outcome")
     jobs = all_jobs(d)
     assert len(jobs) >= rounds
     assert all(j.state in ("done", "failed") and j.outcome_path for j in jobs)

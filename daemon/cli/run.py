@@ -97,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if config.daemon.http_listen:
         from daemon.http.server import HttpFace
 
-        service.faces.append(HttpFace(service))
+        service.faces.append(HttpFace)
     signal.signal(signal.SIGTERM, service.signal_handler)
     signal.signal(signal.SIGINT, service.signal_handler)
     try:
@@ -112,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _paths(args):
     from daemon.cli import config_from_args
-    from daemon.service import resolve_paths
+    from daemon.settings import resolve_paths
 
     return resolve_paths(config_from_args(args).daemon)
 
@@ -123,8 +123,7 @@ def _socket_path(args):
 
 def _offline_status(args, exc: ControlError) -> int:
     """The daemon is not running: show what the job store holds."""
-    from daemon import jobs as J
-    from daemon.jobs import JobStore
+    from daemon.job_store import ACTIVE, TERMINAL, JobStore
 
     print(f"slicerd: {exc}", file=sys.stderr)
     if isinstance(exc, ControlRefused):
@@ -139,8 +138,8 @@ def _offline_status(args, exc: ControlError) -> int:
               f"belongs to another user)", file=sys.stderr)
         return 2
     try:
-        status = {"running": False, "queue": [j.summary() for j in store.list(states=J.ACTIVE)],
-                  "recent": [j.summary() for j in store.recent(10) if j.state in J.TERMINAL],
+        status = {"running": False, "queue": [j.summary() for j in store.list(states=ACTIVE)],
+                  "recent": [j.summary() for j in store.recent(10) if j.state in TERMINAL],
                   "counts": store.counts()}
     finally:
         store.close()
