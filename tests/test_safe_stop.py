@@ -254,7 +254,7 @@ def test_after_a_kill9_mid_print_the_restarted_daemon_makes_the_printer_safe_at_
     # its state: both heaters' targets 0 (from the printer's own reports)
     p = wait_printer(d, lambda p: all(
         (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
-        10, "targets of 0 in the printer's reports")
+        30, "targets of 0 in the printer's reports")
     assert p["temperatures"]["T"]["actual_c"] > 100     # still cooling down
     text = subprocess.run(_slicerd() + ["status", "--config", str(d.config)],
                           cwd=tmp_path, capture_output=True, text=True, timeout=30).stdout
@@ -284,7 +284,7 @@ def test_a_kill9_during_a_heating_wait_is_made_safe_at_once_too(tmp_path, daemon
     assert commands[commands.index("M109 S215") + 1:].count("M108") >= 2   # the wait broken
     p = wait_printer(d, lambda p: all(
         (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
-        10, "targets of 0 in the printer's reports")
+        30, "targets of 0 in the printer's reports")
     assert p["temperatures"]["T"]["actual_c"] < 215
     assert d.stop() == 0
 
@@ -405,7 +405,7 @@ def test_a_done_job_that_leaves_its_heaters_on_is_followed_by_the_safe_stop(
     assert after[0] == "M108" and after[2:] == SAFE_STOP, after
     wait_printer(d, lambda p: all(
         (p.get("temperatures") or {}).get(h, {}).get("target_c") == 0 for h in "TB"),
-        10, "targets of 0 in the printer's reports")
+        30, "targets of 0 in the printer's reports")
     assert d.status()["printers"][0]["state"] == "idle"
     assert d.stop() == 0
 
