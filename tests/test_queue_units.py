@@ -284,7 +284,7 @@ def test_a_command_that_cannot_start_is_logged(tmp_path, caplog):
 
 
 def test_apprise_urls_post_each_event_to_a_local_json_endpoint():
-    pytest.importorskip("apprise")
+    import apprise  # noqa: F401 (in the test extra: the notifier really posts)
     received = []
 
     class Handler(BaseHTTPRequestHandler):
