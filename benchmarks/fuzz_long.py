@@ -2,7 +2,7 @@
 
     python benchmarks/fuzz_long.py [--examples 20000] [-k obj]
 
-Runs the targets of ``tests/test_fuzz_readers.py`` under its ``long`` hypothesis
+Runs the targets of ``tests/gcode/test_fuzz_readers.py`` under its ``long`` hypothesis
 profile (random, not derandomized: every run tries new inputs; a failure is
 shrunk and printed by hypothesis), with ``--examples`` examples per target
 instead of the CI's few hundred. The only exception a target may let out is

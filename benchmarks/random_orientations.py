@@ -1,6 +1,6 @@
 """Every shared model (and the mis-wound, self-intersecting and scan-like meshes
 of the tests) through slicing, supports and toolpaths in many random build
-directions: a long run of what ``tests/test_random_orientations.py`` does a
+directions: a long run of what ``tests/gcode/test_random_orientations.py`` does a
 few of.
 
     python benchmarks/random_orientations.py [--per-model 200] [--layer-height 0.4]

@@ -2,7 +2,7 @@
 
 A tolerance is the amount below which a quantity counts as zero, two count as equal, or a
 point counts as lying on something. Each name says what it is for; its suffix is its unit:
-``_MM`` (mm), ``_MM2`` (mm^2), ``_DEG`` / ``_RAD`` (an angle), ``_REL`` (a fraction of the
+``_MM`` (mm), ``_MM2`` (mm^2), ``_S`` (s), ``_DEG`` / ``_RAD`` (an angle), ``_REL`` (a fraction of the
 quantity the comment names); no suffix: a pure number. Two equal values that mean different
 things have different names, so that one can change without the other.
 
@@ -51,6 +51,11 @@ SLIVER_AREA_MM2 = 1e-3       # an overhang or support piece smaller than this is
                              # offsets
 PARALLEL_CROSS_MM2 = 1e-12   # two segments whose direction vectors' cross product is at most
                              # this are parallel: they do not cross
+
+# --- times (s) ---------------------------------------------------------------------------
+
+ZERO_DURATION_S = 1e-9       # a print time that is divided by is at least this (an empty
+                             # program's progress is 0 %, not a division by zero)
 
 # --- fractions and pure numbers -----------------------------------------------------------
 

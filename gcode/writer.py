@@ -37,6 +37,7 @@ import numpy as np
 from gcode import __version__
 from gcode.errors import safe_text
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
+from gcode.tolerances import ZERO_DURATION_S, ZERO_LENGTH_MM
 from gcode.toolpaths import line_area_mm2
 from gcode.types import MOVE_KINDS, NON_MODEL_KINDS, PATH_KINDS, MoveProgram, Toolpaths, frozen_array
 
@@ -103,10 +104,10 @@ def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
     prev_xy = np.vstack([np.array(_START_XYZ[:2]), ends[:-1]])
     prev_z = np.r_[_START_XYZ[2], layer_z[:-1]]
     lift = np.where(first | retract, layer_z + np.where(retract, hop, 0.0), prev_z)
-    up = lift > prev_z + 1e-9
+    up = lift > prev_z + ZERO_LENGTH_MM
     travel_z = np.where(up, lift, prev_z)
-    moved = np.abs(starts - prev_xy).max(axis=1) > 1e-9
-    down = np.abs(travel_z - layer_z) > 1e-9
+    moved = np.abs(starts - prev_xy).max(axis=1) > ZERO_LENGTH_MM
+    down = np.abs(travel_z - layer_z) > ZERO_LENGTH_MM
     # (n_paths, 5) candidate moves
     mask = np.stack([retract, up, moved, down, retract], axis=1)
     cx = np.stack([prev_xy[:, 0], prev_xy[:, 0], starts[:, 0], starts[:, 0], starts[:, 0]], axis=1)
@@ -449,7 +450,7 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
         out.extend(header.thumbnails)
         add("")
 
-    total_s = max(stats.seconds, 1e-9)
+    total_s = max(stats.seconds, ZERO_DURATION_S)
     if gcode.progress:
         add(f"M73 P0 R{int(math.ceil(total_s / 60))}")
     if gcode.write_machine_limits:

@@ -1,5 +1,5 @@
 """Models in random build directions through slicing, supports and toolpaths
-(issue 14): the cases ``tests/test_random_orientations.py`` runs a few of and
+(issue 14): the cases ``tests/gcode/test_random_orientations.py`` runs a few of and
 ``benchmarks/random_orientations.py`` runs many of.
 
 ``cases(models_dir) -> {name: Mesh}``: the shared models, and the mis-wound,

@@ -18,7 +18,7 @@ from daemon.job_store import Job, JobState, JobStore, TransitionError
 from daemon.watcher import Candidate, Inbox, StabilityTracker, is_ignored
 from daemon.worker import CANCELLED, INPUT, MEMORY, OK, TIMEOUT, Worker, WorkRequest
 
-MODELS = Path(__file__).resolve().parent / "models"
+MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 # -- job store -------------------------------------------------------------------

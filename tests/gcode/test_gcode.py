@@ -24,7 +24,7 @@ from gcode.pipeline import run_pipeline
 from gcode.settings import GcodeSettings, PrinterSettings
 from gcode.types import MOVE_KINDS, MoveProgram
 
-MODELS = Path(__file__).resolve().parent / "models"
+MODELS = Path(__file__).resolve().parents[1] / "models"
 CLOSED_MODELS = ["xyz-cube", "bottle", "featuretype", "fandisk", "rocker-arm"]
 
 _WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+(?:[eE][-+]?\d+)?)")

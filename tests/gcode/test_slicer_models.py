@@ -17,9 +17,9 @@ from gcode.settings import PrinterSettings
 from gcode.slicer import place_mesh, placed_as_is, slice_mesh, uniform_plan
 from gcode.svg_export import svg_document
 
-MODELS = Path(__file__).resolve().parent / "models"
+MODELS = Path(__file__).resolve().parents[1] / "models"
 MODEL_FILES = sorted(MODELS.glob("*.stl"))
-SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
+SAMPLE = Path(__file__).resolve().parents[2] / "gcode" / "samples" / "tilted-cube.stl"
 
 
 @pytest.mark.parametrize("path", MODEL_FILES, ids=[p.name for p in MODEL_FILES])

@@ -15,9 +15,6 @@ from conftest import REPO
 
 GCODE = REPO / "gcode"
 NEGATIVE_EXPONENT = re.compile(r"^[0-9_.]+[eE]-[0-9_]+$")
-# gcode/writer.py's four (the travel's lift and moves, the total time's floor) are the next
-# change to the writer's (issue 26)
-NOT_YET = {"writer.py"}
 
 
 def setting_defaults(tree):
@@ -41,7 +38,7 @@ def literals(path):
 def test_no_module_but_the_tolerances_writes_one():
     found = [f"{path.relative_to(REPO)}:{line}: {text}"
              for path in sorted(GCODE.rglob("*.py"))
-             if path.name != "tolerances.py" and path.relative_to(GCODE).as_posix() not in NOT_YET
+             if path.name != "tolerances.py"
              for line, text in literals(path)]
     assert not found, found
 

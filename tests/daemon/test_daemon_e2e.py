@@ -24,8 +24,8 @@ from daemon.link.host import load_job
 from gcode.thumbnails import read_thumbnails
 from profiles import QUICK
 
-MODELS = Path(__file__).resolve().parent / "models"
-SAMPLE = Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SAMPLE = Path(__file__).resolve().parents[2] / "gcode" / "samples" / "tilted-cube.stl"
 
 # the quick profile (tests/profiles.py), the objective as in the paper
 FAST = """

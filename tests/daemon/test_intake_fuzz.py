@@ -8,7 +8,7 @@ and claim (:class:`daemon.watcher.Inbox`), :meth:`daemon.intake.Intake.take` (th
 store, the sidecar check, outcome delivery) and, for a claim cut off before
 it was recorded, the start-up recovery. A bounded number of examples keeps it
 a few seconds; the real daemon runs the same kinds of input in
-``tests/test_intake_e2e.py``.
+``tests/daemon/test_intake_e2e.py``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from gcode.writer import HeaderInfo, build_program, render_gcode
 
 from test_intake_e2e import BOMB, GCODE
 
-SAMPLE = (Path(__file__).resolve().parents[1] / "gcode" / "samples" / "tilted-cube.stl"
+SAMPLE = (Path(__file__).resolve().parents[2] / "gcode" / "samples" / "tilted-cube.stl"
           ).read_bytes()
 
 _NASTY = ["\n", "\r", "\t", "\x1b[2J", "\u202e", "\u2028", "\x85", "\x00", "\x7f", ";", "*",

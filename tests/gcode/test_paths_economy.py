@@ -27,7 +27,7 @@ from test_toolpaths import W, stack
 PRINTER = PrinterSettings()
 S = flow_spacing_mm(W, 0.2)
 C = 0.2 * (1 - math.pi / 4)         # what the round ends add to a line's width at h = 0.2
-MODELS = __import__("pathlib").Path(__file__).resolve().parent / "models"
+MODELS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models"
 
 
 def _length(lines) -> float:

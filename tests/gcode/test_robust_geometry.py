@@ -25,7 +25,7 @@ from test_toolpaths import stack
 
 PRINTER = PrinterSettings()
 SLICER = SlicerSettings()
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 
 
 def on_grid(region, grid_mm) -> bool:
