@@ -65,14 +65,14 @@ def test_the_readme_is_a_front_door():
     assert not missing, f"the README's commands table lacks: {missing}"
 
 
-def test_the_map_names_every_module_of_the_run_loop_and_its_faces():
-    # daemon/link/ is left to the link's own row
+def test_the_map_names_every_module():
     section = README.split("## Map of the code", 1)[1].split("\n## ", 1)[0]
     missing = []
-    for folder in ("daemon", "daemon/http", "daemon/cli"):
+    for folder in ("gcode", "gcode/toolpaths", "daemon", "daemon/http", "daemon/cli"):
         for path in sorted((REPO / folder).glob("*.py")):
             if path.name == "__init__.py" and folder != "daemon/cli":
                 continue
-            if f"`{path.name}`" not in section and f"`{path.stem}`" not in section:
+            names = (f"`{path.name}`", f"`{path.stem}`", f"`{folder}/{path.name}`")
+            if not any(name in section for name in names):
                 missing.append(str(path.relative_to(REPO)))
     assert not missing, f"the README's map of the code lacks {missing}"
