@@ -31,9 +31,12 @@ How the stream works
 Every line sent while a job runs is ``N<n> <cmd>*<xor>``: ``M110 N0`` and the
 barrier ``N1 M105``, then the job from line 2, its status probes, syncs and
 end-of-job no-op, all numbered and checksummed, so a damaged one is refused
-and sent again, never run damaged. Flow control is an explicit state machine,
-:class:`daemon.link.window.Window` (no I/O; the host writes what it allows and
-hands it every reply; its docstring says how):
+and sent again, never run damaged. What to send and when is one state machine
+without I/O, :class:`daemon.link.engine.LinkEngine` (the flow control,
+:class:`daemon.link.window.Window`; the silence watch,
+:class:`daemon.link.silence.Silence`; the wire model, :mod:`daemon.link.wire`);
+this module is the port and the loop that does what it answers (write these
+bytes, sleep until t, wait for input until t). Their docstrings say how:
 
 - a history of what each number carried (``Resend: n`` is served from it
   exactly, probes included) and a cursor, the next line to send. Repeats of
@@ -64,11 +67,10 @@ hands it every reply; its docstring says how):
   sleeps through the oks of the oldest lines in flight while the lines behind
   them keep the wire busy, by a model of the wire (when each write's last byte
   leaves at the baud), and takes them all in one wake-up
-  (:meth:`PrintHost._batch_due`). The steady state of such a job (plain oks
-  and probe answers in, the chunk formatted ahead out) runs in one tight loop,
-  :meth:`PrintHost._coast`, that tells the window what it sent and what was
-  answered when it hands back (:meth:`Window.run_ahead`,
-  :meth:`Window.took_ahead`).
+  (:func:`daemon.link.wire.wake_due`). The steady state of such a job (plain
+  oks and probe answers in, the chunk formatted ahead out) runs compiled,
+  :func:`daemon.link.steady.run`: the same engine, state and rules, driven in
+  machine code (:meth:`PrintHost._run_steady` hands it the port).
 - Silence (:class:`daemon.link.silence.Silence`: nothing heard for
   ``response_timeout_s``; ``busy:`` and ``T:`` reports count as heard, and
   while M109/M190/G28/G29/G4/M400 runs the limit is ``blocking_timeout_s``,
@@ -104,72 +106,47 @@ import termios
 import threading
 import time
 from array import array
-from bisect import bisect_left, bisect_right
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Iterable, Mapping
 
-import numpy as np
 import serial
 
 from daemon.link import dialects, protocol
-from daemon.link.job import MAX_LINE_BYTES, JobLines  # noqa: F401 (MAX_LINE_BYTES: importable)
+from daemon.link.engine import (CANCELLED, DONE, FAILED, INTERRUPTED,  # noqa: F401 (importable)
+                                LinkEngine, Stop as _Stop, steady_status)
+from daemon.link.job_lines import JobLines
 from daemon.link.settings import SerialSettings
-from daemon.link.silence import (PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE,
-                                 Silence)
 # BLOCKING_CODES stays importable from here.
-from daemon.link.window import (BARRIER_LINE, BLOCKING_CODES,  # noqa: F401
-                                FINISHED, SYNC_DUE, Window, WindowError)
+from daemon.link.window import BARRIER_LINE, BLOCKING_CODES, Window  # noqa: F401
 from gcode.errors import InputError  # noqa: F401 (load_job raises it; importable from here)
-
-DONE = "done"
-FAILED = "failed"
-INTERRUPTED = "interrupted"
-CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
 
-
-
-# Coalesced wake-ups on a paced link (PrintHost._batch_due): sleep through the oks of
-# the oldest lines in flight while the lines behind them keep the wire busy this long,
-# and wake this long after the last of those oks is due (its line's last byte on the
-# wire, the ok's own bytes back).
-BATCH_SLACK_S = 0.002
-# ...but at most the wire time of this many bytes (two thirds of a sliced job's numbered
-# line), so that a fast link (250000 baud: 1.5 ms a line) still coalesces.
-BATCH_SLACK_BYTES = 24
-# How long after its due time an ok is looked for: the printer's own delay in answering.
-# 1 ms, not 0.3: with the steady state compiled the host wakes on time, and the virtual
-# printer's oks came 0.3-0.6 ms after their bytes often enough that a wake-up found one
-# of two oks (a second wake-up for it) 10-50 % of the time at 250000 baud.
-BATCH_MARGIN_S = 0.001
-BATCH_MAX_LATE_S = 0.005
 # The special characters a terminal in canonical mode acts on: all disabled in line mode.
 _SPECIAL_CHARS = ("VEOF", "VEOL", "VEOL2", "VERASE", "VKILL", "VWERASE", "VREPRINT", "VLNEXT",
                   "VINTR", "VQUIT", "VSUSP", "VSTART", "VSTOP", "VDISCARD", "VSWTC")
-_OK_BYTES = 3                       # "ok\n"
-_COAST_MISSES = 8                   # _coast tries that took no ok before it gives up
-# The compiled loop returns to Python at least this often, for the signal handlers
+_STEADY_MISSES = 8                  # steady-state tries that took no ok before it gives up
+# The compiled steady state returns to Python at least this often, for the signal handlers
 # (a return costs 30-50 us of cold Python: at 0.05 s that was 2-3 us a line at 115200).
-_PUMP_SLICE_S = 0.25
-_PUMP: list = []                    # daemon.link.pump once loaded (None: it cannot be)
+_STEADY_SLICE_S = 0.25
+_STEADY: list = []                  # daemon.link.steady once loaded (None: it cannot be)
 
 
-def _pump():
-    """The compiled steady state (:mod:`daemon.link.pump`), loaded and warmed up on
+def _steady_state():
+    """The compiled steady state (:mod:`daemon.link.steady`), loaded and warmed up on
     first use: numba and its cached machine code take about a second to load, so only
     a paced window-mode link pays that, at connect. None where it cannot compile: the
     general loop then streams every line."""
-    if not _PUMP:
+    if not _STEADY:
         try:
-            from daemon.link import pump
-            pump.warm_up()
+            from daemon.link import steady
+            steady.warm_up()
         except Exception as exc:            # numba missing or failing: no steady state
             log.warning("the compiled steady state is not available (%s); every line "
                         "takes the general loop", exc)
-            pump = None
-        _PUMP.append(pump)
-    return _PUMP[0]
+            steady = None
+        _STEADY.append(steady)
+    return _STEADY[0]
 
 
 class PortClosed(Exception):
@@ -198,7 +175,7 @@ class LinkCounts:
     writes: int = 0             # write calls that sent lines
     sleeps: int = 0             # coalesced waits that did not watch the port
     waits: int = 0              # waits on the port
-    coasted_lines: int = 0      # lines sent by the steady state (PrintHost._coast)
+    coasted_lines: int = 0      # lines sent by the compiled steady state
 
 
 @dataclass(frozen=True)
@@ -272,15 +249,6 @@ def is_pty(port_path: str) -> bool:
     return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in _PTY_MAJORS
 
 
-class _Stop(Exception):
-    def __init__(self, state: str, message: str, *, listening: bool = True,
-                 link_lost: bool = False, halted: bool = False, bug: bool = False):
-        super().__init__(message)
-        self.state, self.message = state, message
-        self.listening, self.link_lost, self.halted = listening, link_lost, halted
-        self.bug = bug          # a bug ended it: the window's counts are not trusted
-
-
 class PrintHost:
     def __init__(self, port_path: str, settings: SerialSettings = SerialSettings(), *,
                  baud: int | None = None, mode: str | None = None) -> None:
@@ -299,24 +267,16 @@ class PrintHost:
         self._cancel_req = False
         self._controls = False          # a control call came: the loop looks at them
         self._fd = -1
-        self._pump_state = None         # the compiled steady state's arrays (connect())
-        self._pump_chunk = None         # the chunk whose arrays these are
-        self._pump_arrays = None
+        # The compiled steady state (connect(): a paced window-mode link): the loop, the
+        # port's argument for its primitives, its receive buffer.
+        self._steady_run = None
+        self._steady_io = None
+        self._steady_rx = None
         self.info: PrinterInfo | None = None
         self._temps: dict[str, protocol.Temperature] = {}
         self._temps_at: dict[str, float] = {}       # when each was read (monotonic)
         self._autoreport = False                    # M155 asked for in connect()
         self._state = "idle"
-        self._seconds_per_byte = 0.0    # of the wire, on a paced link
-        # The wire model while a job streams on a paced link: after each write, the
-        # window's byte count and when its last byte leaves (monotonic).
-        self._wire_on = False
-        self._wire_free_t = 0.0
-        self._wire_cum: list[int] = []
-        self._wire_t: list[float] = []
-        self._wire_base = 0
-        self._late_s = 0.0              # how late the printer's oks have been lately
-        self._batch_k = 0               # the oks a coalesced wake-up waits for
         self._termios: list | None = None    # the port's termios before line mode
         self._canonical = False
         self._inq = array("i", [0])         # FIONREAD's answer
@@ -425,13 +385,15 @@ class PrintHost:
         """One line (the newline added); the bytes written."""
         return self._write_bytes((text + "\n").encode("ascii"))
 
-    def _write_bytes(self, data: bytes, *, wire_noted: bool = False) -> int:
+    # The port's primitives (a test's fake port and clock replace them: the loop and
+    # the engine know the port by these alone).
+    _now = staticmethod(time.monotonic)
+
+    def _write_bytes(self, data: bytes) -> int:
         """All of ``data`` in as few ``write`` calls as the port takes (one, unless
-        the port's buffer is full). ``wire_noted``: the wire model has it already."""
+        the port's buffer is full)."""
         if self._ser is None:
             raise PortClosed("port is closed")
-        if self._wire_on and not wire_noted:
-            self._note_wire(len(data), time.monotonic())
         self.counts.writes += 1
         try:
             written = os.write(self._fd, data)
@@ -456,17 +418,19 @@ class PrintHost:
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
 
-    def _receive(self, timeout: float | None) -> bool:
-        """Wait up to ``timeout`` for bytes (None: no limit) and add them to the
-        receive buffer; False when the wait ended without any (the deadline, or a
+    def _receive(self, deadline: float | None) -> bool:
+        """Wait until ``deadline`` for bytes (None or ``inf``: no limit) and add them to
+        the receive buffer; False when the wait ended without any (the deadline, or a
         control call woke it). In line mode (:meth:`_line_mode`) the port is
         readable once a whole line has come, and every line that has is taken."""
         if self._ser is None:
             raise PortClosed("port is closed")
         fd = self._fd
         self.counts.waits += 1
+        timeout_ms = None if deadline is None or deadline == math.inf else \
+            max(0.0, deadline - time.monotonic()) * 1000.0
         try:
-            events = self._poller.poll(None if timeout is None else timeout * 1000.0)
+            events = self._poller.poll(timeout_ms)
         except (OSError, ValueError) as exc:
             raise PortClosed(str(exc)) from None
         readable = False
@@ -528,8 +492,7 @@ class PrintHost:
                 raw = bytes(self._rxbuf[:end])
                 del self._rxbuf[:end + 1]
                 return raw.decode("ascii", "replace").strip("\r")
-            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if not self._receive(timeout):
+            if not self._receive(deadline):
                 return None
 
     # ----------------------------------------------------------- handshake
@@ -581,10 +544,12 @@ class PrintHost:
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
         self.info = PrinterInfo(firmware, caps, saw_start, recognised)
-        if self.mode == "window" and self.baud and self._paced():
-            pump = _pump()
-            if pump is not None:
-                self._pump_state = pump.buffers()     # the steady state's, compiled
+        self._steady_run = None
+        if self._batching():
+            steady = _steady_state()
+            if steady is not None:
+                self._steady_run, self._steady_rx = steady.run, steady.rx_buffer()
+                self._steady_io = steady.port_io(self._fd, self._wake_r)
         return self.info
 
     def _write_or_fail(self, text: str) -> None:
@@ -640,26 +605,24 @@ class PrintHost:
                               max_resend_repeats=s.max_resend_repeats,
                               resend_has_ok=known.ok_after_resend if known else True,
                               checks_numbers=known.checks_line_numbers if known else True)
-        self._silence = Silence(s.response_timeout_s, s.blocking_timeout_s, time.monotonic())
-        self._timeouts = 0
-        self._probes = 0
-        self._printer_errors = 0
-        self._last_error = ""
         self._bytes_written = 0
         self.counts = LinkCounts()
-        self._started = time.monotonic()
+        self._started = self._now()
+        self._engine = LinkEngine(self._window, s.response_timeout_s, s.blocking_timeout_s,
+                                  self._started, baud=self.baud if self._batching() else 0,
+                                  note_temperatures=self._note_temperatures)
         self._ended: float | None = None        # when the job's result was made
 
     def _progress_locked(self) -> Progress:
         # a print's time stops at its end (its result), not when the next one starts
-        end = self._ended if self._ended is not None else time.monotonic()
+        end = self._ended if self._ended is not None else self._now()
         elapsed = end - self._started if self._state != "idle" else 0.0
         w = self._window
         done, total = w.confirmed, self._job_total
         percent = 100.0 * done / total if total else 0.0
         eta = elapsed / done * (total - done) if done else None
         return Progress(self._state, done, total, self._bytes_written, percent, elapsed, eta,
-                        w.resends, self._timeouts, dict(self._temps), w.planner_free,
+                        w.resends, self._engine.timeouts, dict(self._temps), w.planner_free,
                         w.buffer_free)
 
     def stream(self, job, progress_callback: Callable[[Progress], None] | None = None
@@ -735,21 +698,13 @@ class PrintHost:
         return result
 
     def _run(self, progress_callback) -> None:
-        """The streaming loop: fill the window, wait for the printer, hand over what
-        it said; until the window is finished or a :class:`_Stop`. Per wake-up:
-        one ``poll``, one ``read`` of every answer that came (a read of nothing but
-        plain oks is counted, not parsed), one ``write`` of every line the window
-        then allows (a batch is bounded by the RX buffer, so a cancel or a pause
-        never waits behind one). On a paced link the wake-ups are coalesced
-        (:meth:`_batch_due`)."""
-        w, silence = self._window, self._silence
-        batching = self._start_batching()      # on a paced link (_batch_due)
+        """The streaming loop (:meth:`_stream_loop`) with the port in line mode when
+        asked, put back however the job ends."""
         if self.settings.line_mode:
             self._line_mode(True)
         try:
-            self._stream_loop(w, silence, progress_callback, batching)
+            self._stream_loop(self._engine, progress_callback)
         finally:
-            self._wire_on = False
             self._line_mode(False)
 
     def _line_mode(self, on: bool) -> None:
@@ -793,342 +748,148 @@ class PrintHost:
             except (termios.error, OSError, ValueError):
                 pass
 
-    def _stream_loop(self, w: Window, silence: Silence, progress_callback,
-                     batching: bool) -> None:
+    def _stream_loop(self, e: LinkEngine, progress_callback) -> None:
+        """The general driver of the link's state machine (:class:`LinkEngine`): ask
+        it what to do, do it on the port, tell it what came; until it says finished
+        or a :class:`_Stop`. Per wake-up: one ``poll``, one ``read`` of every answer
+        that came (a read of nothing but plain oks is counted, not parsed), one
+        ``write`` of every line the window then allows (a batch is bounded by the RX
+        buffer, so a cancel or a pause never waits behind one). What to wait for is
+        worked out before the write: a write wakes the printer, which may take this
+        CPU from the host until it sleeps. On a paced link the wake-ups are
+        coalesced (:func:`daemon.link.wire.wake_due`), and the steady state runs
+        compiled (:meth:`_run_steady`)."""
         interval = self.settings.progress_interval_s
-        callback_due = time.monotonic()
+        callback_due = self._now() if progress_callback is not None else math.inf
         buf = self._rxbuf
-        # The silence deadline is never sooner than this after the last line heard
-        # (Silence.stall_s's floor): a coalesced wake-up due before it needs no look.
-        quiet_floor_s = min(0.01, self.settings.response_timeout_s / 4)
-        # The steady state (_coast) on a paced link; not with ADVANCED_OK, whose every
+        # The compiled steady state on a paced link; not with ADVANCED_OK, whose every
         # ok carries counts for the general loop.
-        coasting = batching and not w.advanced_ok and self._pump_state is not None
+        steady = e.batching and not e.window.advanced_ok and self._steady_run is not None
         misses = 0
         while True:
             if self._controls:
                 self._check_controls()
-            if coasting and not buf and not self._pause_req:
+            if steady and not buf and not self._pause_req:
                 # The steady state: plain oks in, the chunk formatted ahead out.
-                took = self._coast(w, silence, callback_due if progress_callback else
-                                   math.inf)
+                took, quiet = self._run_steady(e, callback_due)
                 if took is False:
                     misses += 1
                     # a printer whose oks are not plain ("ok 12", "ok\r\n"): the
                     # general loop's, without a try a wake-up
-                    coasting = misses < _COAST_MISSES
+                    steady = misses < _STEADY_MISSES
                 elif took:
                     misses = 0
+                if quiet:
+                    self._write_some(e.quiet(self._now()))
+                    continue
                 if self._controls:
                     self._check_controls()
-            data = w.fill() if not self._pause_req else b""
-            if not data and self._finished():
-                return
-            # What to wait for is worked out before the write: a write wakes the
-            # printer, which may take this CPU from the host until it sleeps.
-            now = time.monotonic()
-            if data and batching:
-                self._note_wire(len(data), now)
-            due = self._batch_due(w, now) if batching and b"\n" not in buf else None
-            if due is not None and progress_callback is None and \
-                    due < silence.last_rx + quiet_floor_s:
-                deadline = None             # the wake-up comes before any deadline
-            else:
-                deadline = silence.deadline(w)
-                if progress_callback is not None:
-                    if now >= callback_due:
-                        callback_due = now + interval
-                        progress_callback(self.progress)
-                    deadline = callback_due if deadline is None else min(deadline,
-                                                                          callback_due)
-                if due is not None and deadline is not None and due >= deadline:
-                    due = None
-            if data:
-                self._write_bytes(data, wire_noted=batching)
-            if b"\n" not in buf:
-                if due is not None:
-                    # Sleep through the oks (a control call still wakes it), then
-                    # take what came; none: the next turn waits for the port.
-                    self._sleep(due - time.monotonic())
-                    over_s = time.monotonic() - due
-                    if not self._receive_now():
-                        self._ok_late(True, over_s)
-                        continue
-                    self._ok_late(buf.count(b"\n") < self._batch_k, over_s)
-                else:
-                    timeout = None if deadline is None else \
-                        max(0.0, deadline - time.monotonic())
-                    if not self._receive(timeout):
-                        if deadline is not None and time.monotonic() >= deadline:
-                            self._on_quiet()
-                        continue
-                    if batching:
-                        self._ok_came(w)
-                if b"\n" not in buf:
-                    continue
-            now = time.monotonic()
-            size = len(buf)
-            if buf[-1] == 10 and buf.count(b"ok\n") * 3 == size:
-                # Nothing but plain oks (most wake-ups): count them.
-                oks = size // 3
-                buf.clear()
-                w.on_plain_oks(oks)
-                silence.heard(now, ok=True, oks=oks)
+            if b"\n" in buf:
+                e.take(self._now(), buf)    # what the steady state handed back
                 continue
-            # Every complete line that came; a plain ok takes the short way.
-            end = buf.rfind(b"\n")
-            lines = bytes(buf[:end]).split(b"\n")
-            del buf[:end + 1]
-            for raw in lines:
-                if raw == b"ok" or raw == b"ok\r":
-                    w.on_plain_ok()
-                    silence.heard(now, ok=True)
-                else:
-                    self._on_line(raw.decode("ascii", "replace").strip("\r"), now)
+            now = self._now()
+            callback = now >= callback_due
+            if callback:
+                callback_due = now + interval
+            step = e.step(now, self._pause_req, callback_due)
+            if step is None:
+                return
+            data, due, deadline = step
+            if callback:
+                progress_callback(self.progress)
+            if data:
+                self._write_bytes(data)
+            if due >= 0.0:
+                # Sleep through the oks (a control call still wakes it), then take
+                # what came; none: the next turn waits for the port.
+                self._sleep_until(due)
+                over_s = self._now() - due
+                came = self._receive_now()
+                e.slept(over_s, buf.count(b"\n") if came else 0)
+                if not came:
+                    continue
+            elif not self._receive(deadline):
+                if self._now() >= deadline:
+                    self._write_some(e.quiet(self._now()))
+                continue
+            else:
+                e.answered(self._now())
+            if b"\n" in buf:
+                e.take(self._now(), buf)
 
-    def _coast(self, w: Window, silence: Silence, until: float) -> bool | None:
-        """The steady state of a paced job, with as little work a wake-up as it takes:
-        while the answers are oks and the next lines are the chunk formatted ahead
-        (:meth:`Window.run_ahead`), the compiled loop :func:`daemon.link.pump.coast`
-        streams them: a wake-up is a ``read``, a look at what came (plain oks), a
-        slice of the chunk and one ``write``, with the wire model, the coalesced wait
-        (the rules of :meth:`_batch_due`, :meth:`_ok_came`, :meth:`_ok_late`) and the
-        silence bookkeeping in its state arrays. An ``ok T:`` (a probe's answer) is
-        handed to :meth:`_on_line` here, with the window told first what was sent and
-        answered (:meth:`Window.took_ahead`, :meth:`Window.on_plain_oks`), and the
-        steady state goes on. It hands back to the general loop at anything else:
-        another answer (left in the receive buffer), a blocking command or the chunk's
-        end next, a control call (the wake pipe), the quiet floor of the silence
-        watch, ``until`` (the progress callback's time). True when it took oks, False
-        when its first answer was none it could take, None when it read nothing."""
-        ahead = w.run_ahead()
-        if ahead is None:
-            return None
-        pump = _pump()
-        chunk, ends, k0, stop = ahead
-        base_seq = w.answered                   # send base_seq + j - base_j is chunk line j
-        inflight = len(w.send_number) - base_seq
-        base_j = a = k0 - inflight              # chunk index of the oldest line unanswered
-        j0 = k0                                 # chunk index of the next line to send
-        done = np.zeros(len(ends))      # when each line's last byte leaves (the wire model)
-        cum = w.cum_bytes
-        for j in range(a, k0):
-            t = self._wire_done_at(cum[base_seq + 1 + j - a])
-            if t is None:
-                return None
-            done[j] = t
-        if self._pump_chunk is not chunk:
-            self._pump_chunk = chunk
-            self._pump_arrays = (np.frombuffer(chunk, dtype=np.uint8),
-                                 np.array(ends, dtype=np.int64))
-        chunk_u8, ends_i = self._pump_arrays
-        rx, ist, fst, pfd, ts = self._pump_state
-        spb = self._seconds_per_byte
-        ist[:] = 0
-        ist[pump.A], ist[pump.S], ist[pump.STOP], ist[pump.LIMIT] = a, k0, stop, w.limit
-        fst[pump.WIRE_FREE], fst[pump.LATE] = self._wire_free_t, self._late_s
-        fst[pump.LAST_RX], fst[pump.LAST_OK] = silence.last_rx, silence.last_ok
-        # The silence watch's deadline is never sooner than this after the last line
-        # heard (Silence.stall_s at its lowest level, below the response timeout).
-        fst[pump.QUIET_S] = min(self.settings.response_timeout_s / 4,
-                                max(0.01, 20 * silence.ok_gap_s))
-        fst[pump.UNTIL] = min(until, time.monotonic() + _PUMP_SLICE_S)
-        fst[pump.SPB] = spb
-        fst[pump.OK_S] = _OK_BYTES * spb + BATCH_MARGIN_S
-        fst[pump.OK_LATE_S], fst[pump.SLACK0_S] = _OK_BYTES * spb, self._slack_s
-        fst[pump.MAX_LATE_S] = BATCH_MAX_LATE_S
-        first_ok = silence.last_ok
-        fd, wake_r = self._fd, self._wake_r
-        all_oks = 0
+    def _write_some(self, data: bytes | None) -> None:
+        if data:
+            self._write_bytes(data)
+
+    def _run_steady(self, e: LinkEngine, until: float) -> tuple[bool | None, bool]:
+        """The compiled driver (:func:`daemon.link.steady.run`) while the engine is in
+        the steady state of a paced job (:meth:`LinkEngine.steady_begin`): a wake-up
+        is a ``read``, a look at what came (plain oks), a slice of the chunk and one
+        ``write``. A probe's ``ok T:`` is taken here (:meth:`LinkEngine.take`, the
+        window told first what was sent and answered) and the steady state goes on.
+        It hands back to the general loop at anything else: another answer (left in
+        the receive buffer), the chunk's stop, a control call (the wake pipe), a wait
+        that reached its deadline, ``until`` (the progress callback's time). Returns
+        ``(took, quiet)``: took True when it took oks, False when its first answer
+        was none it could take, None when it read nothing; quiet when a wait on the
+        port reached its deadline (the caller's :meth:`LinkEngine.quiet`)."""
+        if not e.steady_begin(until, min(until, self._now() + _STEADY_SLICE_S)):
+            return None, False
+        run, arrays, rx = e.run, e.steady_arrays(), self._steady_rx
         took = None                     # what it returns: True once it took oks
         try:
             while True:
-                status = pump.coast(fd, wake_r, chunk_u8, ends_i, done, rx, ist, fst, pfd, ts)
-                if ist[pump.TOOK]:
+                status = self._steady_run(self._steady_io, *arrays, rx)
+                if run.took:
                     took = True
-                if status == pump.WRITE_SHORT:
-                    self._write_rest(memoryview(chunk)[ist[pump.WSTART]:ist[pump.WEND]])
+                if status == steady_status.WRITE_SHORT:
+                    self._write_rest(memoryview(e.steady_chunk)[run.wstart:run.wend])
                     continue
-                if status == pump.INTERRUPTED:
+                if status == steady_status.INTERRUPTED:
                     continue            # a signal: its Python handler has run by now
-                if status == pump.UNTIL_DUE and fst[pump.UNTIL] < until:
+                if status == steady_status.UNTIL_DUE and run.slice_end < until:
                     # a slice's end: back in Python for a moment, so that a signal that
                     # came while the loop ran has its handler run (Ctrl-C: a cancel)
-                    fst[pump.UNTIL] = min(until, time.monotonic() + _PUMP_SLICE_S)
+                    run.slice_end = min(until, self._now() + _STEADY_SLICE_S)
                     continue
-                if status == pump.READ_ERROR or status == pump.WRITE_ERROR:
-                    err = int(ist[pump.ERRNO])
-                    raise PortClosed(str(OSError(err, os.strerror(err))))
-                if status == pump.EOF:
+                if status == steady_status.READ_ERROR or status == steady_status.WRITE_ERROR:
+                    raise PortClosed(str(OSError(run.errno, os.strerror(run.errno))))
+                if status == steady_status.EOF:
                     raise PortClosed("the device reports data but returned none "
                                      "(disconnected)")
-                if status != pump.OTHER:
-                    return took         # the deadline, idle, a control call, quiet
-                # Not only plain oks: a probe's ok T: goes on here, anything else to
+                if status != steady_status.OTHER:
+                    return took, status == steady_status.QUIET
+                # Not only plain oks: a probe's ok T: is taken here, anything else by
                 # the general loop. The window first learns what was sent and answered.
-                got = rx[:ist[pump.NREAD]].tobytes()
+                got = rx[:run.nread].tobytes()
                 if not got.endswith(b"\n") or any(
                         line != b"ok" and not line.startswith(b"ok T:")
                         for line in got[:-1].split(b"\n")):
                     self._rxbuf += got
-                    return bool(took)   # False: not one ok it could take
-                now = fst[pump.NOW]
-                s = int(ist[pump.S])
-                w.took_ahead(s - k0, int(ist[pump.MOST]))
-                k0 = s
-                ist[pump.MOST] = 0
-                oks = int(ist[pump.OKS])
-                for line in got[:-1].split(b"\n"):
-                    if line == b"ok":
-                        oks += 1
-                        continue
-                    if oks:
-                        w.on_plain_oks(oks)
-                        all_oks += oks
-                        oks = 0
-                    silence.last_rx, silence.last_ok = fst[pump.LAST_RX], fst[pump.LAST_OK]
-                    self._on_line(line.decode("ascii", "replace"), now)
-                if oks:
-                    w.on_plain_oks(oks)
-                    all_oks += oks
-                ist[pump.OKS] = 0
-                fst[pump.LAST_RX] = fst[pump.LAST_OK] = now
-                ist[pump.OK_WAKES] += 1
+                    return bool(took), False    # False: not one ok it could take
+                e.steady_sync()
+                e.take(run.now, bytearray(got))
                 took = True
-                ist[pump.A] = base_j + w.answered - base_seq
-                ist[pump.LIMIT] = w.limit
-                if w.all_accepted or w.cursor <= w.highest_sent or w.read > w.answered:
-                    return took
+                if not e.steady_resume():
+                    return took, False
         finally:
-            # The window, the silence watch and the wire model told what happened.
-            s = int(ist[pump.S])
-            w.took_ahead(s - k0, int(ist[pump.MOST]))
-            oks = int(ist[pump.OKS])
-            if oks:
-                w.on_plain_oks(oks)
-                all_oks += oks
-            last_ok = float(fst[pump.LAST_OK])
-            ok_wakes = int(ist[pump.OK_WAKES])
-            if ok_wakes:
-                # the smoothed gap between oks (Silence.heard's), for the wake-ups at once
-                gap = min((last_ok - first_ok) / max(all_oks, 1), 1.0)
-                silence.ok_gap_s += (1.0 - 0.95 ** ok_wakes) * (gap - silence.ok_gap_s)
-                silence.last_rx = silence.last_ok = last_ok
-                silence.step = silence.stall_level = 0
-            self._bytes_written += int(ist[pump.WRITTEN])
-            self._late_s = float(fst[pump.LATE])
-            self._wire_free_t = float(fst[pump.WIRE_FREE])
-            answered = w.answered
-            self._wire_base = w.cum_bytes[answered]
-            self._wire_cum[:] = w.cum_bytes[answered + 1:]
-            first = base_j + answered - base_seq
-            self._wire_t[:] = done[first:first + len(self._wire_cum)].tolist()
+            # The window told what happened; the counts.
+            lines, written, writes, sleeps, waits = e.steady_end()
+            self._bytes_written += written
             counts = self.counts
-            counts.coasted_lines += s - j0
-            counts.sleeps += int(ist[pump.SLEEPS])
-            counts.waits += int(ist[pump.POLLS])
-            counts.writes += int(ist[pump.WRITES])
+            counts.coasted_lines += lines
+            counts.writes += writes
+            counts.sleeps += sleeps
+            counts.waits += waits
 
-    # coalesced wake-ups
-    def _start_batching(self) -> bool:
-        """Whether this job's wake-ups may be coalesced: window mode on a paced link
-        of known baud (the wire model, :meth:`_note_wire`, then runs)."""
-        self._wire_cum.clear()
-        self._wire_t.clear()
-        self._wire_free_t = 0.0
-        self._wire_base = 0             # the window's byte count before the writes kept
-        self._late_s = 0.0
-        self._batch_k = 0
-        if self.mode != "window" or not self.baud or not self._paced():
-            return False
-        self._seconds_per_byte = 10.0 / self.baud
-        self._slack_s = min(BATCH_SLACK_S, BATCH_SLACK_BYTES * self._seconds_per_byte)
-        self._wire_on = True
-        return True
+    def _batching(self) -> bool:
+        """Whether a job's wake-ups may be coalesced: window mode on a paced link of
+        known baud (the engine's wire model then runs)."""
+        return self.mode == "window" and bool(self.baud) and self._paced()
 
-    def _note_wire(self, nbytes: int, now: float) -> None:
-        """A write of ``nbytes`` at ``now`` during a paced job: when its last byte
-        leaves (the wire takes bytes in order at the baud, from when it is free).
-        The model can only be early, never late (a wire is never faster than its
-        baud): a wake-up it times finds the oks not yet come at worst, and the
-        next wait is on the port."""
-        free = self._wire_free_t
-        if now > free:
-            free = now
-        self._wire_free_t = free + nbytes * self._seconds_per_byte
-        cum = self._wire_cum
-        if len(cum) > 64:
-            # only the writes that hold lines still in flight are looked up
-            self._wire_base = cum[31]
-            del cum[:32], self._wire_t[:32]
-        cum.append(self._window.cum_bytes[-1])
-        self._wire_t.append(self._wire_free_t)
-
-    def _wire_done_at(self, end_bytes: int) -> float | None:
-        """When the byte that ends at the window's count ``end_bytes`` has left (None:
-        not written yet, or before the writes the model keeps)."""
-        cum = self._wire_cum
-        i = bisect_left(cum, end_bytes)
-        if i >= len(cum) or end_bytes <= self._wire_base:
-            return None
-        return self._wire_t[i] - (cum[i] - end_bytes) * self._seconds_per_byte
-
-    def _batch_due(self, w: Window, now: float) -> float | None:
-        """On a paced link every ok frees room for one line, so waking for each
-        costs a wake-up a line. When the lines in flight behind the oldest ``k``
-        (k >= 2, as many as allow) keep the wire busy for :data:`BATCH_SLACK_S`,
-        the host sleeps, not watching the port, until the ``k``-th ok is due (its
-        line's last byte on the wire, the ok's bytes back, :data:`BATCH_MARGIN_S`),
-        then takes every answer that came and writes the lines they free in one
-        write: one wake-up for ``k`` lines. None: wait for the port as usual (the
-        wire too short behind, a blocking command, the ok overdue)."""
-        start = w.answered
-        sent = len(w.send_number)
-        if sent - start < 3 or w.read > start or w.blocking:
-            return None
-        cum = w.cum_bytes
-        spb = self._seconds_per_byte
-        total = cum[sent]
-        k = 0
-        slack_s = self._slack_s + self._late_s
-        while start + k + 1 < sent and (total - cum[start + k + 1]) * spb >= slack_s:
-            k += 1
-        if k < 2:
-            return None
-        done = self._wire_done_at(cum[start + k])
-        if done is None:
-            return None
-        self._batch_k = k
-        due = done + _OK_BYTES * spb + BATCH_MARGIN_S + self._late_s
-        return due if due > now + 0.0002 else None
-
-    def _ok_came(self, w: Window) -> None:
-        """An answer woke the port's wait: how late it came after its line left
-        (the oldest line unanswered), for :meth:`_batch_due`'s wait."""
-        sent = len(w.send_number)
-        if w.answered >= sent:
-            return
-        done = self._wire_done_at(w.cum_bytes[w.answered + 1])
-        if done is None:
-            return
-        late = time.monotonic() - done - _OK_BYTES * self._seconds_per_byte
-        late = min(max(late, 0.0), BATCH_MAX_LATE_S)
-        self._late_s += 0.25 * (late - self._late_s)
-
-    def _ok_late(self, late: bool, over_s: float) -> None:
-        """After a coalesced wake-up: were the oks it waited for late (fewer came),
-        and how late did the host itself wake (``over_s``, a busy machine)? Either
-        makes the wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept
-        busy behind it as much longer (at worst too long to coalesce: a wake-up
-        an ok, as without); wake-ups on time shorten it again."""
-        if late:
-            self._late_s = min(2.0 * self._late_s + 0.0002, BATCH_MAX_LATE_S)
-        else:
-            over_s = min(max(over_s, 0.0), BATCH_MAX_LATE_S)
-            self._late_s += 0.1 * (over_s - self._late_s)
-
-    def _sleep(self, seconds: float) -> None:
-        """Sleep, woken early by a control call only (not by the port)."""
+    def _sleep_until(self, t: float) -> None:
+        """Sleep until ``t``, woken early by a control call only (not by the port)."""
+        seconds = t - time.monotonic()
         if seconds <= 0:
             return
         self.counts.sleeps += 1
@@ -1140,7 +901,7 @@ class PrintHost:
             os.read(self._wake_r, 512)
 
     def _result(self, stop: _Stop | None) -> PrintResult:
-        self._ended = time.monotonic()
+        self._ended = self._now()
         seconds = max(self._ended - self._started, 1e-9)
         w = self._window
         if stop is None:
@@ -1152,9 +913,9 @@ class PrintHost:
         utilization = (self._bytes_written * 10.0 / (self.baud * seconds)) \
             if self.baud and self._paced() else None
         return PrintResult(state, message, lines, self._job_total, self._bytes_written,
-                           seconds, w.resends, self._timeouts, w.probes,
+                           seconds, w.resends, self._engine.timeouts, w.probes,
                            lines / seconds, utilization, self.baud, self.mode,
-                           bool(stop and stop.link_lost), self._printer_errors,
+                           bool(stop and stop.link_lost), self._engine.printer_errors,
                            bool(stop and stop.halted))
 
     def _paced(self) -> bool:
@@ -1177,10 +938,6 @@ class PrintHost:
             raise _Stop(CANCELLED, f"cancelled at line {self._window.confirmed} of "
                                    f"{self._window.job_total}")
 
-    def _paused(self) -> bool:
-        with self._lock:
-            return self._pause_req
-
     # sending
     def _reset_line_numbers(self, attempts: int = 5) -> None:
         """``M110 N0`` then the barrier ``N1 M105`` (numbered like the job, which
@@ -1193,13 +950,13 @@ class PrintHost:
         m110 = (protocol.format_line(0, "M110 N0") + "\n").encode("ascii")
         for _ in range(attempts):
             self._write_bytes(m110 + BARRIER_LINE)
-            deadline = time.monotonic() + min(self.settings.response_timeout_s, 2.0)
+            deadline = self._now() + min(self.settings.response_timeout_s, 2.0)
             refused = False
             while True:
                 line = self._read_line(deadline)
                 if line is None:
-                    if time.monotonic() >= deadline:
-                        self._timeouts += 1
+                    if self._now() >= deadline:
+                        self._engine.timeouts += 1
                         break
                     self._check_controls()
                     continue
@@ -1219,92 +976,7 @@ class PrintHost:
                     break
         raise _Stop(FAILED, f"the printer did not take M110 N0 in {attempts} attempts")
 
-    def _finished(self) -> bool:
-        """The printer proved it has every line (the end's no-op ran, or it asked
-        for the line after the last); with every line answered and no proof, a
-        fresh M105 asks it."""
-        step = self._window.finish_step()
-        if step == SYNC_DUE and not self._paused():
-            data = self._window.sync()
-            if data is not None:
-                self._write_bytes(data)
-        return step == FINISHED
-
     # receiving
-    def _on_quiet(self) -> None:
-        w = self._window
-        action = self._silence.on_quiet(time.monotonic(), w)
-        if action in TIMEOUT_STEPS:
-            self._timeouts += 1
-            w.keep_reserve()        # silent for a response timeout: a loss shown
-        if action == STALL_PROBE:
-            self._probe()
-        elif action == WAIT_PROBE:
-            # A fresh M105 when it fits: it runs after the wait, and its ok T: also
-            # answers the wait's ok if that was lost.
-            self._probe()
-        elif action in (PROBE, RESEND):
-            # Probes, not a job line again: a firmware that skips line numbers would
-            # run it twice. A line lost on the way is asked for when the next
-            # numbered line arrives. After two response timeouts of silence the
-            # probe goes even if the RX buffer may look full.
-            self._probe(force=action == RESEND)
-        elif action is not None:
-            last = f"; its last error: {self._last_error}" if self._last_error else ""
-            raise _Stop(FAILED, f"printer stopped answering: nothing for "
-                                f"{self._silence.limit_s(w):g} s after an M105 probe and a "
-                                f"second probe (line {w.confirmed} of {w.job_total}){last}")
-
-    def _probe(self, force: bool = False) -> None:
-        """A sync (:meth:`Window.sync`), numbered like every line, when it fits the
-        RX buffer; with ``force`` (the printer has said nothing for two response
-        timeouts) room or not, and with lines sent before still to send again, the
-        next of them instead."""
-        w = self._window
-        data = w.sync()
-        if data is None and force:
-            data = w.sync(force=True) if w.cursor > w.highest_sent else w.force_next()
-        if data is not None:
-            self._write_bytes(data)
-
-    def _on_line(self, line: str, now: float | None = None) -> None:
-        now = time.monotonic() if now is None else now
-        reply = protocol.parse_reply(line)
-        kind = reply.kind
-        self._note_temperatures(reply)
-        # Autoreports come whatever the queue does: they prove nothing (but during a wait).
-        proves = kind != protocol.TEMPERATURE or bool(self._window.blocking)
-        self._silence.heard(now, proves=proves, ok=kind == protocol.OK)
-        if kind == protocol.OK:
-            self._window.on_ok(reply.line_number, bool(reply.temperatures),
-                               reply.planner_free, reply.buffer_free)
-        elif kind == protocol.SKIP:
-            self._window.on_skip(reply.line_number)
-        elif kind == protocol.RESEND:
-            if self._window.lost_its_place(reply.line_number):
-                raise _Stop(INTERRUPTED, f"the printer asked for line 1 again at line "
-                                         f"{self._window.confirmed} of "
-                                         f"{self._window.job_total}: it was reset",
-                            listening=False, link_lost=True)
-            try:
-                self._window.on_resend(reply.line_number)
-            except WindowError as exc:
-                raise _Stop(FAILED, str(exc)) from None
-        elif kind == protocol.ERROR:
-            if reply.fatal:
-                raise _Stop(FAILED, f"printer error: {reply.message} (at line "
-                                    f"{self._window.confirmed} of {self._window.job_total})",
-                            listening=False, halted=True)
-            # A line error (its resend request follows) or an error the printer
-            # carries on after: noted, not fatal.
-            self._printer_errors += 1
-            self._last_error = reply.message
-            log.info("printer: %s", reply.text)
-        elif kind == protocol.START:
-            raise _Stop(INTERRUPTED, f"the printer reset ('start') at line "
-                                     f"{self._window.confirmed} of {self._window.job_total}",
-                        listening=False)
-
     def _note_temperatures(self, reply: protocol.Reply) -> None:
         if reply.temperatures:
             now = time.monotonic()

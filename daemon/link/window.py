@@ -1,9 +1,10 @@
 """The host's flow-control window: an explicit state machine, no I/O, no clock.
 
-:class:`daemon.link.host.PrintHost` owns the port and the read loop; it asks the
-window for the bytes it may write (:meth:`Window.fill`, :meth:`Window.sync`),
-and hands it every ``ok``, ``Resend:`` and ``skip``. Everything here can be
-driven by a test line by line.
+Part of the link's state machine (:class:`daemon.link.engine.LinkEngine`, with the
+silence watch and the wire model), which asks the window for the bytes it may write
+(:meth:`Window.fill`, :meth:`Window.sync`) and hands it every ``ok``, ``Resend:``
+and ``skip``; :class:`daemon.link.host.PrintHost` owns the port and the loop.
+Everything here can be driven by a test line by line.
 
 Numbers
 -------
@@ -107,7 +108,7 @@ from typing import Iterable
 import numpy as np
 
 from daemon.link import protocol
-from daemon.link.job import JobLines
+from daemon.link.job_lines import JobLines
 
 BLOCKING_CODES = frozenset({"M109", "M190", "M191", "G28", "G29", "G4", "M400", "M303",
                             "M600", "G30", "G33", "G34", "M0", "M1", "M116"})
@@ -120,6 +121,7 @@ SENDING, FINISHED, SYNC_DUE = "sending", "finished", "sync-due"
 _PROBE_BYTES = PROBE.encode("ascii")
 _PROBE_XOR = protocol.xor_of(_PROBE_BYTES)
 _FRESH_BYTES = 11          # N M105*<3 digits>\n and the number's digits: a fresh probe
+_BARRIER_BYTES = len(BARRIER_LINE)
 _MAX_FRESH_BYTES = _FRESH_BYTES + 6     # ... numbered below 1,000,000
 _CHUNK = 512               # plan lines formatted ahead at once
 # XOR of the digits of i (str(i)) and of i written with 4 digits ("%04d"), i < 10,000:
@@ -138,6 +140,34 @@ def number_xor(numbers: np.ndarray) -> np.ndarray:
                       np.where(hi > 0, _DIGITS_XOR[short_hi] ^ _DIGITS4_XOR[lo],
                                _DIGITS_XOR[lo]))
     return digits ^ _HEAD_XOR
+
+
+# The rules of what fits, written once: the window's methods call them, and the compiled
+# steady state (daemon.link.steady) calls the same functions compiled (numbers only).
+def fresh_probe_fits(inflight_bytes, next_number, holds):
+    """A fresh M105 numbered ``next_number`` fits what the RX buffer holds (``holds``)
+    behind the ``inflight_bytes`` that may be in it."""
+    digits = 1
+    while next_number >= 10:
+        next_number //= 10
+        digits += 1
+    return inflight_bytes + _FRESH_BYTES + digits <= holds
+
+
+def barrier_fits(loss_seen, checks_numbers, inflight_bytes, holds):
+    """The barrier may go (the link has shown a loss, the firmware checks numbers) and
+    fits behind the ``inflight_bytes``."""
+    return loss_seen and checks_numbers and inflight_bytes + _BARRIER_BYTES <= holds
+
+
+def can_sync_at(fresh_may, inflight_bytes, next_number, holds, loss_seen, checks_numbers):
+    """:meth:`Window.can_sync`: a fresh M105 may go (``fresh_may``: no line is being
+    sent again) and fits, or the barrier may go and fits."""
+    return (fresh_may and fresh_probe_fits(inflight_bytes, next_number, holds)) or \
+        barrier_fits(loss_seen, checks_numbers, inflight_bytes, holds)
+
+
+RULES = (fresh_probe_fits, barrier_fits, can_sync_at)
 
 
 def rx_holds(rx_buffer_size: int) -> int:
@@ -193,7 +223,7 @@ class Window:
                  sync_probe_lines: int = 0, max_resend_repeats: int = 10,
                  blocking_codes: frozenset[str] = BLOCKING_CODES,
                  resend_has_ok: bool = True, checks_numbers: bool = True) -> None:
-        # The job's commands, encoded and checksummed once (daemon.link.job): one
+        # The job's commands, encoded and checksummed once (daemon.link.job_lines): one
         # buffer, offsets, an XOR and two flags a line; nothing a line in Python objects.
         self._job = commands if isinstance(commands, JobLines) else \
             JobLines.from_commands(commands, blocking_codes)
@@ -332,15 +362,6 @@ class Window:
         if start >= len(self.send_number):
             return True            # a line larger than the window still goes alone
         return self.cum_bytes[-1] - self.cum_bytes[start] + nbytes <= self.limit
-
-    def _room(self) -> tuple[int, bool]:
-        """Bytes the window may write now, and whether nothing may be unread (then
-        the first line goes whatever its size: a line larger than the window
-        still goes alone)."""
-        start = max(self.answered, self.read)
-        if start >= len(self.send_number):
-            return self.limit, True
-        return self.limit - (self.cum_bytes[-1] - self.cum_bytes[start]), False
 
     def line_bytes(self, number: int) -> bytes:
         """The bytes line ``number`` carried (the history: formatted again)."""
@@ -520,10 +541,11 @@ class Window:
         return self._chunk_buf[ends[k]:ends[stop]]
 
     def run_ahead(self) -> tuple[bytes, list[int], int, int] | None:
-        """The steady state, for a host that streams the chunk formatted ahead by
-        itself for a while (:meth:`PrintHost._coast`): ``(chunk, ends, k, stop)``,
-        the chunk's bytes, its line ends (line ``j`` is ``chunk[ends[j]:ends[j+1]]``),
-        the next line to send and the line before which the host must stop (the
+        """The steady state, for a driver that streams the chunk formatted ahead by
+        itself for a while (the compiled one, :mod:`daemon.link.steady`): ``(chunk,
+        ends, k, stop)``, the chunk's bytes, its line ends (line ``j`` is
+        ``chunk[ends[j]:ends[j+1]]``), the next line to send and the line before which
+        the host must stop (the
         chunk's end, or its next blocking command), when every line in flight is the
         run of chunk lines just before ``k`` and nothing but plain oks is expected
         to change the window; None otherwise (a rewind, a static read proof, a
@@ -626,14 +648,14 @@ class Window:
 
     def _fresh_probe_fits(self) -> bool:
         """A fresh M105 may go and fits what the RX buffer holds."""
-        return self.cursor > self.highest_sent and self.inflight_bytes + _FRESH_BYTES + \
-            len(b"%d" % (self.highest_sent + 1)) <= self.holds
+        return self.cursor > self.highest_sent and \
+            fresh_probe_fits(self.inflight_bytes, self.highest_sent + 1, self.holds)
 
     def _barrier_fits(self) -> bool:
         """The barrier may go (the link has shown a loss, the firmware checks numbers)
         and fits what the RX buffer holds."""
-        return self.loss_seen and self.checks_numbers and \
-            self.inflight_bytes + len(BARRIER_LINE) <= self.holds
+        return barrier_fits(self.loss_seen, self.checks_numbers, self.inflight_bytes,
+                            self.holds)
 
     def sync(self, force: bool = False) -> bytes | None:
         """A line that makes a quiet printer say where it is (see the module
@@ -673,7 +695,9 @@ class Window:
     def can_sync(self) -> bool:
         """:meth:`sync` would send a line now: a fresh M105 fits, or the barrier may
         go and fits."""
-        return self._fresh_probe_fits() or self._barrier_fits()
+        return can_sync_at(self.cursor > self.highest_sent, self.inflight_bytes,
+                           self.highest_sent + 1, self.holds, self.loss_seen,
+                           self.checks_numbers)
 
     def sync_fits(self) -> bool:
         """A sync may go now: nothing blocks, and :meth:`sync` would send one."""
