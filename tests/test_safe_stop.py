@@ -141,12 +141,12 @@ W.Window.fill = fill
 """,
     "compiled loop's caller": """
 import daemon.link.host as H
-_coast = H.PrintHost._coast
-def coast(self, w, *args, **kw):
-    if w.confirmed > 200 and w.job_total > 1000:
+_run_steady = H.PrintHost._run_steady
+def run_steady(self, e, *args, **kw):
+    if e.window.confirmed > 200 and e.window.job_total > 1000:
         raise RuntimeError("injected fault in the compiled loop's caller")
-    return _coast(self, w, *args, **kw)
-H.PrintHost._coast = coast
+    return _run_steady(self, e, *args, **kw)
+H.PrintHost._run_steady = run_steady
 """,
 }
 

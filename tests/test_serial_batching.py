@@ -15,7 +15,7 @@ import pytest
 
 from daemon.link import protocol
 from daemon.link.host import CANCELLED, DONE, PrintHost, load_job_lines
-from daemon.link.job import JobLines
+from daemon.link.job_lines import JobLines
 from daemon.link.settings import SerialSettings
 from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 from daemon.link.window import BLOCKING_CODES, END_NOOP, Window, number_xor

@@ -93,8 +93,7 @@ class SteadyRun(ctypes.Structure):
         ("nread", ctypes.c_int64),          # OTHER: bytes read that are not only plain oks
         ("now", ctypes.c_double),           # ... and when
         ("wstart", ctypes.c_int64),         # WRITE_SHORT: chunk[wstart:wend] is left to write
-        ("wend", ctypes.c_int64),
-        ("errno", ctypes.c_int64),          # READ_ERROR, WRITE_ERROR
+        ("wend", ctypes.c_int64),           # (READ_ERROR, WRITE_ERROR: errno in the port's record)
     ]
 
 

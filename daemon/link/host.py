@@ -113,7 +113,7 @@ import serial
 
 from daemon.link import dialects, protocol
 from daemon.link.engine import (CANCELLED, DONE, FAILED, INTERRUPTED,  # noqa: F401 (importable)
-                                LinkEngine, Stop as _Stop, steady_status)
+                                LinkEngine, Stop as _Stop)
 from daemon.link.job_lines import JobLines
 from daemon.link.settings import SerialSettings
 # BLOCKING_CODES stays importable from here.
@@ -267,8 +267,9 @@ class PrintHost:
         self._cancel_req = False
         self._controls = False          # a control call came: the loop looks at them
         self._fd = -1
-        # The compiled steady state (connect(): a paced window-mode link): the loop, the
-        # port's argument for its primitives, its receive buffer.
+        # The compiled steady state (connect(): a paced window-mode link): its module,
+        # the loop, the port's argument for its primitives, its receive buffer.
+        self._steady = None
         self._steady_run = None
         self._steady_io = None
         self._steady_rx = None
@@ -544,11 +545,12 @@ class PrintHost:
             self._await_ok(time.monotonic() + min(s.response_timeout_s, 1.0))
         recognised = dialects.recognise(firmware) or dialects.recognise_banner(self._banner)
         self.info = PrinterInfo(firmware, caps, saw_start, recognised)
-        self._steady_run = None
+        self._steady = self._steady_run = None
         if self._batching():
             steady = _steady_state()
             if steady is not None:
-                self._steady_run, self._steady_rx = steady.run, steady.rx_buffer()
+                self._steady, self._steady_run = steady, steady.run
+                self._steady_rx = steady.rx_buffer()
                 self._steady_io = steady.port_io(self._fd, self._wake_r)
         return self.info
 
@@ -835,30 +837,31 @@ class PrintHost:
         port reached its deadline (the caller's :meth:`LinkEngine.quiet`)."""
         if not e.steady_begin(until, min(until, self._now() + _STEADY_SLICE_S)):
             return None, False
-        run, arrays, rx = e.run, e.steady_arrays(), self._steady_rx
+        st, run, arrays, rx = self._steady, e.run, e.steady_arrays(), self._steady_rx
         took = None                     # what it returns: True once it took oks
         try:
             while True:
                 status = self._steady_run(self._steady_io, *arrays, rx)
                 if run.took:
                     took = True
-                if status == steady_status.WRITE_SHORT:
+                if status == st.WRITE_SHORT:
                     self._write_rest(memoryview(e.steady_chunk)[run.wstart:run.wend])
                     continue
-                if status == steady_status.INTERRUPTED:
+                if status == st.INTERRUPTED:
                     continue            # a signal: its Python handler has run by now
-                if status == steady_status.UNTIL_DUE and run.slice_end < until:
+                if status == st.UNTIL_DUE and run.slice_end < until:
                     # a slice's end: back in Python for a moment, so that a signal that
                     # came while the loop ran has its handler run (Ctrl-C: a cancel)
                     run.slice_end = min(until, self._now() + _STEADY_SLICE_S)
                     continue
-                if status == steady_status.READ_ERROR or status == steady_status.WRITE_ERROR:
-                    raise PortClosed(str(OSError(run.errno, os.strerror(run.errno))))
-                if status == steady_status.EOF:
+                if status == st.READ_ERROR or status == st.WRITE_ERROR:
+                    err = int(self._steady_io[0][0]["errno"])
+                    raise PortClosed(str(OSError(err, os.strerror(err))))
+                if status == st.EOF:
                     raise PortClosed("the device reports data but returned none "
                                      "(disconnected)")
-                if status != steady_status.OTHER:
-                    return took, status == steady_status.QUIET
+                if status != st.OTHER:
+                    return took, status == st.QUIET
                 # Not only plain oks: a probe's ok T: is taken here, anything else by
                 # the general loop. The window first learns what was sent and answered.
                 got = rx[:run.nread].tobytes()

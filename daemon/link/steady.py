@@ -70,9 +70,9 @@ CONTROL = 2         # the wake pipe is readable (or the port and the pipe both)
 QUIET = 3           # a wait on the port reached its deadline: the general driver's quiet()
 OTHER = 4           # run.nread bytes in rx that are not only plain oks (run.now: when)
 EOF = 5             # the port reported data and returned none
-READ_ERROR = 6      # read failed (run.errno)
+READ_ERROR = 6      # read failed (the errno in the port's record)
 WRITE_SHORT = 7     # the port took only part of a write: chunk[run.wstart:run.wend] is left
-WRITE_ERROR = 8     # write failed (run.errno)
+WRITE_ERROR = 8     # write failed (the errno in the port's record)
 INTERRUPTED = 9     # ppoll was interrupted by a signal: the caller lets Python run it
 
 # what the port primitives answer
