@@ -41,8 +41,8 @@ import numpy as np
 from daemon.link import protocol
 from daemon.link.silence import PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE, Silence
 from daemon.link.window import FINISHED, SYNC_DUE, Window, WindowError
-from daemon.link.wire import NONE, RING, Wire, late_after_answer, late_after_sleep, \
-    note_write, wait_plan
+from daemon.link.wire import NONE, OK_BYTES, PLAIN_OK, RING, Wire, late_after_answer, \
+    late_after_sleep, note_write, wait_plan
 
 DONE = "done"
 FAILED = "failed"
@@ -50,6 +50,7 @@ INTERRUPTED = "interrupted"
 CANCELLED = "cancelled"
 
 log = logging.getLogger("slicerd.link")
+_NEWLINE = PLAIN_OK[-1]
 
 
 class Stop(Exception):
@@ -178,9 +179,9 @@ class LinkEngine:
         if not size:
             return
         w, silence = self.window, self.silence
-        if buf[-1] == 10 and buf.count(b"ok\n") * 3 == size:
+        if buf[-1] == _NEWLINE and buf.count(PLAIN_OK) * OK_BYTES == size:
             # Nothing but plain oks (most wake-ups): count them.
-            oks = size // 3
+            oks = size // OK_BYTES
             buf.clear()
             w.on_plain_oks(oks)
             silence.heard(now, ok=True, oks=oks)

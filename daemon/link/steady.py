@@ -57,8 +57,8 @@ from numba.extending import register_jitable  # noqa: E402
 from daemon.link import silence as _silence, window as _window, wire as _wire  # noqa: E402
 from daemon.link.silence import deadline_of, heard_at  # noqa: E402
 from daemon.link.window import can_sync_at  # noqa: E402
-from daemon.link.wire import late_after_answer, late_after_sleep, note_write, \
-    wait_plan  # noqa: E402
+from daemon.link.wire import OK_BYTES, PLAIN_OK, late_after_answer, late_after_sleep, \
+    note_write, wait_plan  # noqa: E402
 
 for _rule in (*_silence.RULES, *_window.RULES, *_wire.RULES):
     register_jitable(_rule)     # the plain function, compiled where this code calls it
@@ -81,6 +81,8 @@ WOKEN = 2           # port_poll, port_sleep: the wake pipe is readable
 SIGNAL = -1         # port_poll, port_sleep: interrupted
 NOT_READY = -1      # port_read: nothing to read (EAGAIN)
 FAILED = -2         # port_read, port_write: failed (the errno in the port's record)
+
+_O, _K, _NL = PLAIN_OK      # its bytes' codes
 
 # the C constants, frozen into the machine code when it compiles
 _EAGAIN = errno.EAGAIN
@@ -214,7 +216,7 @@ def _fits_up_to(ends, x, lo, hi):
 def _newlines(rx, n):
     count = 0
     for i in range(n):
-        if rx[i] == 10:
+        if rx[i] == _NL:
             count += 1
     return count
 
@@ -222,11 +224,11 @@ def _newlines(rx, n):
 @njit(cache=True, nogil=True)
 def _plain_oks(rx, n):
     """``rx[:n]`` is ``ok\\n`` repeated: how many; -1 when it is anything else."""
-    m = n // 3
-    if n != 3 * m:
+    m = n // OK_BYTES
+    if n != OK_BYTES * m:
         return -1
-    for i in range(0, n, 3):
-        if rx[i] != 111 or rx[i + 1] != 107 or rx[i + 2] != 10:     # b"ok\n"
+    for i in range(0, n, OK_BYTES):
+        if rx[i] != _O or rx[i + 1] != _K or rx[i + 2] != _NL:
             return -1
     return m
 
