@@ -5,7 +5,7 @@
 
 Three loops, each ``--wakeups`` times (default 1,000) at each period (default 6.6 ms,
 two sliced-job lines of 38 bytes at 115200 baud, the coalesced wait of
-``PrintHost._coast``; and 3.0 ms, the same at 250000), CPU time
+the compiled steady state, ``daemon.link.steady``; and 3.0 ms, the same at 250000), CPU time
 (``time.process_time``) per wake-up:
 
 - ``select``: ``select.select`` on a pipe with a timeout, nothing else (the sleep);

@@ -1,7 +1,7 @@
 """What every numba-compiled module needs first: a cache directory it can write.
 
 Shared by the pipeline's kernels (:mod:`gcode.kernels`) and the printer link's
-steady state (:mod:`daemon.link.pump`); it imports nothing of ours, so the link
+steady state (:mod:`daemon.link.steady`); it imports nothing of ours, so the link
 may use it (tests/test_layout.py)."""
 
 from __future__ import annotations

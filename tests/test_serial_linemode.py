@@ -152,12 +152,12 @@ def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns():
     assert counts.sleeps > 0.3 * len(job)           # the oks mostly slept through...
     # ...two a wake-up, mostly (one an ok was 1.0)
     assert counts.waits + counts.sleeps < 0.85 * len(job)
-    # mostly by the steady state (PrintHost._coast): faults and probes hand back
+    # mostly by the steady state (daemon.link.steady): faults and probes hand back
     assert counts.coasted_lines > 0.5 * len(job)
 
 
 def ahead_fill(window: Window) -> bytes:
-    """What the host's steady state (PrintHost._coast) sends: the lines of
+    """What the host's steady state (daemon.link.steady) sends: the lines of
     run_ahead's chunk that fit the RX buffer, reported with took_ahead, then what
     fill allows beyond them (a blocking line, the next chunk)."""
     ahead = window.run_ahead()
@@ -180,7 +180,7 @@ def ahead_fill(window: Window) -> bytes:
                                      {"advanced_ok": True}], ids=["crlf", "repetier", "adv-ok"])
 def test_oks_the_steady_state_cannot_take_leave_the_job_to_the_general_loop(options):
     # "ok\r\n", Repetier's "ok 12", ADVANCED_OK's "ok N12 P15 B3": the steady state
-    # (PrintHost._coast) gives up after a few tries, or (ADVANCED_OK) is not tried
+    # (daemon.link.steady) gives up after a few tries, or (ADVANCED_OK) is not tried
     job = moves(300)
     printer, host, result, _, _ = run(
         PrintHost, PrinterOptions(time_scale=0.0, baud=250000, seed=4, corrupt_rate=0.01,

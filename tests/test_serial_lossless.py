@@ -120,7 +120,7 @@ def test_print_json_reports_the_link_figures(tmp_path, mode):
 
 
 def test_ctrl_c_cancels_a_paced_print_at_once_with_the_safe_stop(tmp_path):
-    # on a paced link the steady state runs compiled (daemon.link.pump), outside the
+    # on a paced link the steady state runs compiled (daemon.link.steady), outside the
     # interpreter; it comes back often enough for Ctrl-C's handler (a cancel) to run
     gcode, log = tmp_path / "long.gcode", tmp_path / "accepted.log"
     commands = write_spiral(gcode, 20_000)          # about 70 s of wire at 115200

@@ -41,7 +41,7 @@ import numpy as np
 from daemon.link import protocol
 from daemon.link.silence import PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE, Silence
 from daemon.link.window import FINISHED, SYNC_DUE, Window, WindowError
-from daemon.link.wire import NONE, OK_BYTES, PLAIN_OK, RING, Wire, late_after_answer, \
+from daemon.link.wire import OK_BYTES, PLAIN_OK, RING, Wire, late_after_answer, \
     late_after_sleep, note_write, wait_plan
 
 DONE = "done"
@@ -340,5 +340,5 @@ class LinkEngine:
         return run.s - self._began, run.written, run.writes, run.sleeps, run.waits
 
 
-__all__ = ["CANCELLED", "DONE", "FAILED", "INTERRUPTED", "LinkEngine", "NONE", "Stop",
+__all__ = ["CANCELLED", "DONE", "FAILED", "INTERRUPTED", "LinkEngine", "Stop",
            "SteadyRun", "record_view"]

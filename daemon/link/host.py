@@ -892,7 +892,7 @@ class PrintHost:
 
     def _sleep_until(self, t: float) -> None:
         """Sleep until ``t``, woken early by a control call only (not by the port)."""
-        seconds = t - time.monotonic()
+        seconds = t - self._now()
         if seconds <= 0:
             return
         self.counts.sleeps += 1
