@@ -200,7 +200,7 @@ def test_a_closed_port_is_end_of_file_or_an_error(link):
     status = call(link, chunk, ends, state)
     assert status in (steady.EOF, steady.WRITE_ERROR, steady.READ_ERROR)
     if status != steady.EOF:
-        assert state.io[0][0]["errno"] > 0            # the port's record says why
+        assert steady.port_errno(state.io) > 0            # the port's record says why
 
 
 def test_a_write_the_port_takes_only_part_of_is_reported_with_the_rest(link):

@@ -855,7 +855,7 @@ class PrintHost:
                     run.slice_end = min(until, self._now() + _STEADY_SLICE_S)
                     continue
                 if status == st.READ_ERROR or status == st.WRITE_ERROR:
-                    err = int(self._steady_io[0][0]["errno"])
+                    err = st.port_errno(self._steady_io)
                     raise PortClosed(str(OSError(err, os.strerror(err))))
                 if status == st.EOF:
                     raise PortClosed("the device reports data but returned none "

@@ -29,7 +29,7 @@ answer (``OTHER``: the bytes in ``rx``), the fill reaching the chunk's stop or a
 that goes alone (``IDLE``), a wait that reached its deadline (``QUIET``), a control
 call on the wake pipe, the caller's deadline, a short write, an error.
 
-The port is four primitives (:func:`port_now`, :func:`port_write`, :func:`port_sleep`,
+The port is five primitives (:func:`port_now`, :func:`port_write`, :func:`port_sleep`,
 :func:`port_poll`, :func:`port_read`); :func:`compile_with` compiles the same loop
 over other ones (a test's fake clock and port: ``tests/test_link_replay.py``).
 
@@ -110,6 +110,11 @@ def port_io(fd: int, wake_fd: int, canonical: bool = False) -> tuple:
     rec = np.zeros(1, dtype=PORT)
     rec[0]["fd"], rec[0]["wake_fd"], rec[0]["canonical"] = fd, wake_fd, canonical
     return rec, np.zeros(4, dtype=np.int32), np.zeros(2, dtype=np.int64)
+
+
+def port_errno(io) -> int:
+    """Why the real port's last call failed (after READ_ERROR, WRITE_ERROR)."""
+    return int(io[0][0]["errno"])
 
 
 @njit(cache=True, nogil=True)
@@ -283,33 +288,24 @@ def _run(io, chunk, ends, ring, wire_a, silence_a, run_a, rx):
             if r != 0:
                 status = CONTROL if r == WOKEN else INTERRUPTED
                 break
-            now = port_now(io)
-            n = port_read(io, rx)
-            if n == FAILED:
-                status = READ_ERROR
+        else:
+            run.waits += 1
+            r = port_poll(io, deadline)
+            if r != READY:
+                status = QUIET if r == 0 else CONTROL if r == WOKEN else INTERRUPTED
                 break
+        now = port_now(io)
+        n = port_read(io, rx)
+        if n == FAILED:
+            status = READ_ERROR
+            break
+        if due >= 0.0:
             if n < 0:
                 n = 0
             late_after_sleep(wire, _newlines(rx, n) < wire.batch_k, now - due)
             if n == 0:
                 continue
         else:
-            run.waits += 1
-            r = port_poll(io, deadline)
-            if r == SIGNAL:
-                status = INTERRUPTED
-                break
-            if r == 0:
-                status = QUIET
-                break
-            if r == WOKEN:
-                status = CONTROL
-                break
-            now = port_now(io)
-            n = port_read(io, rx)
-            if n == FAILED:
-                status = READ_ERROR
-                break
             if n == NOT_READY:
                 continue
             if n == 0:
