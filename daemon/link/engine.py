@@ -39,7 +39,8 @@ import logging
 import numpy as np
 
 from daemon.link import protocol
-from daemon.link.silence import PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE, Silence
+from daemon.link.silence import PROBE, RESEND, STALL_PROBE, TIMEOUT_STEPS, WAIT_PROBE, Silence, \
+    heard_at
 from daemon.link.window import FINISHED, SYNC_DUE, Window, WindowError
 from daemon.link.wire import OK_BYTES, PLAIN_OK, RING, Wire, late_after_answer, \
     late_after_sleep, note_write, wait_plan
@@ -147,9 +148,14 @@ class LinkEngine:
                 return None
             if finish == SYNC_DUE and not paused:
                 data = w.sync() or b""
-        self._note_write(data, sent, now)
-        coalesce = self.batching and w.read <= w.answered and not w.blocking
-        due, deadline = wait_plan(self.wire, self.ring, w.cum_bytes, w.answered,
+        answered = w.answered
+        if self.batching:
+            if data:
+                note_write(self.wire, self.ring, w.cum_bytes, sent, len(w.send_number), 0, now)
+            coalesce = w.read <= answered and not w.blocking
+        else:
+            coalesce = False
+        due, deadline = wait_plan(self.wire, self.ring, w.cum_bytes, answered,
                                   len(w.send_number), 0, now, coalesce,
                                   self.silence.deadline_s(w), until)
         return data, due, deadline
@@ -184,7 +190,7 @@ class LinkEngine:
             oks = size // OK_BYTES
             buf.clear()
             w.on_plain_oks(oks)
-            silence.heard(now, ok=True, oks=oks)
+            heard_at(silence, now, True, True, oks)
             return
         end = buf.rfind(b"\n")
         if end < 0:

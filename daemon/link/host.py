@@ -768,6 +768,7 @@ class PrintHost:
         # ok carries counts for the general loop.
         steady = e.batching and not e.window.advanced_ok and self._steady_run is not None
         misses = 0
+        clock, step_of, take = self._now, e.step, e.take
         while True:
             if self._controls:
                 self._check_controls()
@@ -787,13 +788,13 @@ class PrintHost:
                 if self._controls:
                     self._check_controls()
             if b"\n" in buf:
-                e.take(self._now(), buf)    # what the steady state handed back
+                take(clock(), buf)      # what the steady state handed back
                 continue
-            now = self._now()
+            now = clock()
             callback = now >= callback_due
             if callback:
                 callback_due = now + interval
-            step = e.step(now, self._pause_req, callback_due)
+            step = step_of(now, self._pause_req, callback_due)
             if step is None:
                 return
             data, due, deadline = step
@@ -805,19 +806,19 @@ class PrintHost:
                 # Sleep through the oks (a control call still wakes it), then take
                 # what came; none: the next turn waits for the port.
                 self._sleep_until(due)
-                over_s = self._now() - due
+                over_s = clock() - due
                 came = self._receive_now()
                 e.slept(over_s, buf.count(b"\n") if came else 0)
                 if not came:
                     continue
             elif not self._receive(deadline):
-                if self._now() >= deadline:
-                    self._write_some(e.quiet(self._now()))
+                if clock() >= deadline:
+                    self._write_some(e.quiet(clock()))
                 continue
             else:
-                e.answered(self._now())
+                e.answered(clock())
             if b"\n" in buf:
-                e.take(self._now(), buf)
+                take(clock(), buf)
 
     def _write_some(self, data: bytes | None) -> None:
         if data:

@@ -83,8 +83,9 @@ class Silence(ctypes.Structure):
         unanswered = window.unanswered
         if not unanswered:
             return INF
-        fits, wait_probe = self._probes_may(window)
-        return deadline_of(self, unanswered, window.blocking, fits, wait_probe)
+        blocking = window.blocking
+        fits, wait_probe = self._probes_may(window, blocking)
+        return deadline_of(self, unanswered, blocking, fits, wait_probe)
 
     def on_quiet(self, now: float, window) -> str | None:
         """Nothing came before the deadline: what to do (None: keep waiting)."""
@@ -95,7 +96,7 @@ class Silence(ctypes.Structure):
             self.step += 1
             self.last_rx = now
             return TIMEOUT_STEPS[min(self.step, 3) - 1]
-        fits, wait_probe = self._probes_may(window)
+        fits, wait_probe = self._probes_may(window, window.blocking)
         if fits and quiet >= self.stall_s():
             self.stall_level += 1
             return STALL_PROBE
@@ -104,10 +105,10 @@ class Silence(ctypes.Structure):
         return None
 
     @staticmethod
-    def _probes_may(window) -> tuple[bool, bool]:
+    def _probes_may(window, blocking: int) -> tuple[bool, bool]:
         """Whether a stall probe may go (a sync fits, nothing blocks), and whether a
-        blocking wait's one probe may (none out yet, a sync may go)."""
-        blocking = window.blocking
+        blocking wait's one probe may (none out yet, a sync may go); ``blocking``: the
+        window's blocking commands in flight."""
         return (not blocking and window.can_sync(),
                 bool(blocking) and not window.probes_out and window.can_sync())
 
