@@ -30,7 +30,7 @@ RULE_MODULES = (silence, window, wire)
 # The drivers' logic: every function of the compiled loop but the port's primitives
 # (pollfd layouts, timespecs), the engine, and the host's loop.
 DRIVERS = {
-    steady: {"_run", "_fits_up_to", "_newlines", "_plain_oks"},
+    steady: {"_run", "_fits_up_to", "_plain_oks"},
     engine: None,                                   # all of it
     host: {"_stream_loop", "_run_steady"},
 }

@@ -1,8 +1,9 @@
 """The link's one state machine: the window, the silence watch and the wire model.
 
 No I/O: the clock is an argument. A driver asks :class:`LinkEngine` what to do and
-does it: :meth:`LinkEngine.step` answers *write these bytes, then sleep until t* (a
-coalesced wake-up), *... then wait for input until t*, or *finished*; the driver says
+does it: :meth:`LinkEngine.fill` answers *write these bytes* or *finished*, and
+:meth:`LinkEngine.plan` (given when they go) *then sleep until t* (a coalesced
+wake-up) or *then wait for input until t*; the driver says
 what came of it: :meth:`~LinkEngine.slept` (after a sleep, whether the answers came),
 :meth:`~LinkEngine.answered` (input woke a wait), :meth:`~LinkEngine.take` (the lines
 that came), :meth:`~LinkEngine.quiet` (a wait reached its deadline: the bytes of a probe
@@ -127,17 +128,17 @@ class LinkEngine:
         self._chunk_arrays = None
         self._told = 0                  # the chunk line up to which the window was told
         self._began = 0
+        self._sent_before = 0           # the sends before fill()'s
 
     # -------------------------------------------------------- the general driver
-    def step(self, now: float, paused: bool, until: float):
-        """What to do now: None when the job is finished (the printer proved it has every
-        line), else ``(data, due, deadline)``: write ``data`` (may be b""), then sleep
-        until ``due`` when it is >= 0 (then :meth:`slept`), else wait for input until
-        ``deadline`` (``inf``: no limit), then :meth:`answered` and :meth:`take`, or at
-        the deadline :meth:`quiet`. ``until``: the driver's own next deadline (``inf``:
-        none); ``paused``: no new line goes, answers are still waited for."""
+    def fill(self, paused: bool) -> bytes | None:
+        """What to write now (may be b""), None when the job is finished (the printer
+        proved it has every line); then :meth:`plan`, once the bytes are ready (the
+        clock read after the fill, which may format a chunk ahead: the wire model's
+        time is when they go). ``paused``: no new line goes, answers are still
+        waited for."""
         w = self.window
-        sent = len(w.send_number)
+        self._sent_before = len(w.send_number)
         data = w.fill() if not paused else b""
         if not data:
             # The printer proved it has every line (the end's no-op ran, or it asked
@@ -148,17 +149,25 @@ class LinkEngine:
                 return None
             if finish == SYNC_DUE and not paused:
                 data = w.sync() or b""
+        return data
+
+    def plan(self, now: float, data: bytes, until: float) -> tuple[float, float]:
+        """``data`` (:meth:`fill`'s) is written at ``now``; what to do after the write:
+        ``(due, deadline)``, sleep until ``due`` when it is >= 0 (then :meth:`slept`),
+        else wait for input until ``deadline`` (``inf``: no limit), then
+        :meth:`answered` and :meth:`take`, or at the deadline :meth:`quiet`. ``until``:
+        the driver's own next deadline (``inf``: none)."""
+        w = self.window
         answered = w.answered
         if self.batching:
             if data:
-                note_write(self.wire, self.ring, w.cum_bytes, sent, len(w.send_number), 0, now)
+                note_write(self.wire, self.ring, w.cum_bytes, self._sent_before,
+                           len(w.send_number), 0, now)
             coalesce = w.read <= answered and not w.blocking
         else:
             coalesce = False
-        due, deadline = wait_plan(self.wire, self.ring, w.cum_bytes, answered,
-                                  len(w.send_number), 0, now, coalesce,
-                                  self.silence.deadline_s(w), until)
-        return data, due, deadline
+        return wait_plan(self.wire, self.ring, w.cum_bytes, answered, len(w.send_number), 0,
+                         now, coalesce, self.silence.deadline_s(w), until)
 
     def _note_write(self, data: bytes, sent_before: int, now: float) -> None:
         """``data``, the window's sends from ``sent_before`` on, is written at ``now``."""
@@ -167,10 +176,10 @@ class LinkEngine:
             note_write(self.wire, self.ring, w.cum_bytes, sent_before, len(w.send_number), 0,
                        now)
 
-    def slept(self, over_s: float, lines: int) -> None:
-        """After a coalesced wake-up: ``lines`` came (the oks waited for, or fewer), the
+    def slept(self, over_s: float, nbytes: int) -> None:
+        """After a coalesced wake-up: ``nbytes`` came (the oks waited for, or fewer), the
         host woke ``over_s`` after the wake-up was due."""
-        late_after_sleep(self.wire, lines < self.wire.batch_k, over_s)
+        late_after_sleep(self.wire, nbytes, over_s)
 
     def answered(self, now: float) -> None:
         """Input woke a wait on the port at ``now``."""

@@ -768,7 +768,7 @@ class PrintHost:
         # ok carries counts for the general loop.
         steady = e.batching and not e.window.advanced_ok and self._steady_run is not None
         misses = 0
-        clock, step_of, take = self._now, e.step, e.take
+        clock, fill, plan, take = self._now, e.fill, e.plan, e.take
         while True:
             if self._controls:
                 self._check_controls()
@@ -790,14 +790,14 @@ class PrintHost:
             if b"\n" in buf:
                 take(clock(), buf)      # what the steady state handed back
                 continue
+            data = fill(self._pause_req)
+            if data is None:
+                return
             now = clock()
             callback = now >= callback_due
             if callback:
                 callback_due = now + interval
-            step = step_of(now, self._pause_req, callback_due)
-            if step is None:
-                return
-            data, due, deadline = step
+            due, deadline = plan(now, data, callback_due)
             if callback:
                 progress_callback(self.progress)
             if data:
@@ -807,8 +807,9 @@ class PrintHost:
                 # what came; none: the next turn waits for the port.
                 self._sleep_until(due)
                 over_s = clock() - due
+                before = len(buf)
                 came = self._receive_now()
-                e.slept(over_s, buf.count(b"\n") if came else 0)
+                e.slept(over_s, len(buf) - before)
                 if not came:
                     continue
             elif not self._receive(deadline):

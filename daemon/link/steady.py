@@ -218,15 +218,6 @@ def _fits_up_to(ends, x, lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _newlines(rx, n):
-    count = 0
-    for i in range(n):
-        if rx[i] == _NL:
-            count += 1
-    return count
-
-
-@njit(cache=True, nogil=True)
 def _plain_oks(rx, n):
     """``rx[:n]`` is ``ok\\n`` repeated: how many; -1 when it is anything else."""
     m = n // OK_BYTES
@@ -302,7 +293,7 @@ def _run(io, chunk, ends, ring, wire_a, silence_a, run_a, rx):
         if due >= 0.0:
             if n < 0:
                 n = 0
-            late_after_sleep(wire, _newlines(rx, n) < wire.batch_k, now - due)
+            late_after_sleep(wire, n, now - due)
             if n == 0:
                 continue
         else:
@@ -360,7 +351,7 @@ def _built_from():
 
 
 _CACHED = (_built_from, run, port_now, _failed, _ppoll_until, port_sleep, port_poll, port_read,
-           port_write, _fits_up_to, _newlines, _plain_oks)
+           port_write, _fits_up_to, _plain_oks)
 
 
 def warm_up() -> None:

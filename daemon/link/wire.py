@@ -140,13 +140,14 @@ def late_after_answer(st, ring, seq, now):
     st.late_s += ANSWER_GAIN * (late - st.late_s)
 
 
-def late_after_sleep(st, fewer, over_s):
-    """After a coalesced wake-up: were the oks it waited for late (``fewer`` came), and how
-    late did the host itself wake (``over_s``, a busy machine)? Either makes the wait
-    longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept busy behind it as much longer
-    (at worst too long to coalesce: a wake-up an ok, as without); wake-ups on time shorten
-    it again."""
-    if fewer:
+def late_after_sleep(st, nbytes, over_s):
+    """After a coalesced wake-up: were the oks it waited for late (fewer came: less than
+    the :attr:`Wire.batch_k` plain oks' bytes in the ``nbytes`` read; an ``ok T:`` is
+    longer), and how late did the host itself wake (``over_s``, a busy machine)? Either
+    makes the wait longer, up to :data:`BATCH_MAX_LATE_S`, and the wire kept busy behind
+    it as much longer (at worst too long to coalesce: a wake-up an ok, as without);
+    wake-ups on time shorten it again."""
+    if nbytes < OK_BYTES * st.batch_k:
         st.late_s = min(LATE_GROWTH * st.late_s + LATE_STEP_S, BATCH_MAX_LATE_S)
     else:
         st.late_s += WAKE_GAIN * (min(max(over_s, 0.0), BATCH_MAX_LATE_S) - st.late_s)
