@@ -20,7 +20,9 @@ until when) must be the recording's, exactly.
 
 from __future__ import annotations
 
+import gc
 import math
+import weakref
 
 import numpy as np
 import pytest
@@ -204,7 +206,7 @@ class FakeHost(PrintHost):
         return fake_now(self.io)
 
     def connect(self, first: str = "") -> PrinterInfo:
-        self._ser = self                 # "open" (close() closes nothing)
+        self._ser = object()             # "open" (close() closes nothing)
         self.info = PrinterInfo({"FIRMWARE_NAME": "Marlin", "UART_BAUD": str(BAUD)}, {},
                                 False, "marlin")
         if self.compiled:
@@ -330,3 +332,32 @@ def test_the_fake_port_is_the_hosts_port(recorded):
     for name in ("_stream_loop", "_run_steady", "stream", "_end"):
         assert getattr(FakeHost, name) is getattr(host_module.PrintHost, name)
     assert protocol.parse_reply(TEMPS.decode().strip()).kind == protocol.OK
+
+
+def test_a_finished_job_leaves_no_window_and_no_cycle_behind():
+    # The job's window (its lines, history and chunks) is freed when the job ends, and
+    # the host when it is let go, without the cyclic collector (the daemon's memory must
+    # not wait for it): the engine holds no bound method of its host.
+    trace = Trace()
+    io = fake_io()
+    host = FakeHost(io, compiled=False, recording=trace)
+    host.connect()
+    windows = []
+    run = host._run
+
+    def keep(callback):
+        windows.append(weakref.ref(host._window))
+        run(callback)
+    host._run = keep
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        assert host.stream(job(200)).state == DONE
+        assert windows and windows[0]() is None             # the job's window: gone
+        del host._run, run, keep
+        ref = weakref.ref(host)
+        del host
+        assert ref() is None
+    finally:
+        if enabled:
+            gc.enable()

@@ -291,6 +291,12 @@ class LinkEngine:
             self._note_write(data, sent, now)
         return data
 
+    def end(self, window) -> None:
+        """The job ended: its window and the chunk let go (``window``: what stays of it,
+        :meth:`Window.ended`), so that the job's buffers are freed now."""
+        self.window = window
+        self._chunk = self._chunk_arrays = None
+
     # ------------------------------------------------ the compiled steady state
     def steady_begin(self, callback_due: float, slice_end: float) -> bool:
         """Set up :attr:`run` for the compiled steady state (:func:`daemon.link.steady.run`)

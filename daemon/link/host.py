@@ -107,6 +107,7 @@ import threading
 import time
 from array import array
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from typing import Callable, Iterable, Mapping
 
 import serial
@@ -247,6 +248,19 @@ def is_pty(port_path: str) -> bool:
     except OSError:
         return False
     return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in _PTY_MAJORS
+
+
+def _note_temperatures(lock: threading.Lock, temps: dict, temps_at: dict,
+                       reply: protocol.Reply) -> None:
+    """The readings a reply carries, into ``temps`` (and when, into ``temps_at``). A
+    function of the host's dicts, not a method: the job's engine holds it, and a bound
+    method would make a reference cycle (the host, its engine) that keeps a job's
+    buffers alive until the cyclic collector runs."""
+    if reply.temperatures:
+        now = time.monotonic()
+        with lock:
+            temps.update(reply.temperatures)
+            temps_at.update(dict.fromkeys(reply.temperatures, now))
 
 
 class PrintHost:
@@ -612,7 +626,8 @@ class PrintHost:
         self._started = self._now()
         self._engine = LinkEngine(self._window, s.response_timeout_s, s.blocking_timeout_s,
                                   self._started, baud=self.baud if self._batching() else 0,
-                                  note_temperatures=self._note_temperatures)
+                                  note_temperatures=partial(_note_temperatures, self._lock,
+                                                            self._temps, self._temps_at))
         self._ended: float | None = None        # when the job's result was made
 
     def _progress_locked(self) -> Progress:
@@ -685,6 +700,7 @@ class PrintHost:
             self._state = result.state
             if live:
                 self._window = w.ended()    # the job's lines are not held past its end
+                self._engine.end(self._window)
         if progress_callback is not None:
             try:
                 progress_callback(self.progress)
@@ -983,11 +999,7 @@ class PrintHost:
 
     # receiving
     def _note_temperatures(self, reply: protocol.Reply) -> None:
-        if reply.temperatures:
-            now = time.monotonic()
-            with self._lock:
-                self._temps.update(reply.temperatures)
-                self._temps_at.update(dict.fromkeys(reply.temperatures, now))
+        _note_temperatures(self._lock, self._temps, self._temps_at, reply)
 
     # safe stop
     def safe_stop(self) -> bool:
