@@ -2,7 +2,7 @@
 
     python benchmarks/fuzz_long_parsers.py [--examples 20000] [--seed N] [--target NAME ...]
 
-Runs the targets of ``tests/test_fuzz_parsers.py`` (the same checks and input
+Runs the targets of ``tests/link/test_fuzz_parsers.py`` (the same checks and input
 strategies: the reply parser, the numbered-line parser and its round trip, the
 virtual printer's line checker, the config loader from data, ``--set`` text and
 file bytes) with many more examples than CI does, from a random seed (printed,

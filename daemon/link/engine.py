@@ -28,7 +28,7 @@ Two drivers run it, with the same rules (the functions of ``silence``, ``wire`` 
   memory), the run's own numbers a third (:class:`SteadyRun`), the rules the same
   functions compiled by numba. It hands back at anything else, where the general driver
   goes on as if it had run that far itself (:meth:`~LinkEngine.steady_begin` ...
-  :meth:`~LinkEngine.steady_end`). ``tests/test_link_replay.py`` feeds both one recorded
+  :meth:`~LinkEngine.steady_end`). ``tests/link/test_link_replay.py`` feeds both one recorded
   reply trace and requires the same writes and wake-ups.
 """
 

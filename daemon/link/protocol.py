@@ -4,7 +4,7 @@ Both ends of the wire use these: the streaming host (:mod:`daemon.link.host`)
 formats numbered lines and classifies the printer's replies; the virtual
 printer (:mod:`daemon.link.virtual_printer`) parses numbered lines and formats
 Marlin's replies. Every parser is tested against a table of real firmware
-lines (``tests/test_serial_protocol.py``).
+lines (``tests/link/test_serial_protocol.py``).
 
 Host side
 ---------

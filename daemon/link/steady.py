@@ -31,7 +31,7 @@ call on the wake pipe, the caller's deadline, a short write, an error.
 
 The port is five primitives (:func:`port_now`, :func:`port_write`, :func:`port_sleep`,
 :func:`port_poll`, :func:`port_read`); :func:`compile_with` compiles the same loop
-over other ones (a test's fake clock and port: ``tests/test_link_replay.py``).
+over other ones (a test's fake clock and port: ``tests/link/test_link_replay.py``).
 
 numba caches a function's machine code by its own file only (callees in other files
 are not looked at), so :func:`warm_up` drops the cache when a rule's module changed

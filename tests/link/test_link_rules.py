@@ -25,7 +25,7 @@ import pytest
 
 from daemon.link import engine, host, silence, steady, window, wire
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 RULE_MODULES = (silence, window, wire)
 # The drivers' logic: every function of the compiled loop but the port's primitives
 # (pollfd layouts, timespecs), the engine, and the host's loop.
