@@ -110,8 +110,13 @@ def test_with_advanced_ok_the_window_follows_the_printers_queue(rig):
     """Moves that take time fill the printer's queue: ``ok N<n> P<p> B<b>`` says
     which lines are queued, out of the RX buffer though unanswered, and the window
     puts that many more lines on the wire, without an overrun."""
-    job = spiral_gcode(400)
-    printer, host = rig(advanced_ok=True, time_scale=0.3)
+    # Each move takes its real 8 ms, so the printer's queue is full whenever an ok
+    # leaves even on a loaded machine (at 2.5 ms a move a busy CI host once fell behind);
+    # a fast travel to the spiral's start keeps the silence before it short.
+    job = spiral_gcode(240)
+    job.insert(4, "G0 X105 Y100 F12000")
+    printer, host = rig(settings=replace(FAST, response_timeout_s=5.0), advanced_ok=True,
+                        time_scale=1.0)
     result = host.stream(job)
     assert result.state == DONE and executed_job_lines(printer) == job
     window = host._window
