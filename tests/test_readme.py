@@ -68,7 +68,8 @@ def test_the_readme_is_a_front_door():
 def test_the_map_names_every_module():
     section = README.split("## Map of the code", 1)[1].split("\n## ", 1)[0]
     missing = []
-    for folder in ("gcode", "gcode/toolpaths", "daemon", "daemon/link", "daemon/http", "daemon/cli"):
+    for folder in ("gcode", "gcode/toolpaths", "daemon", "daemon/link", "daemon/http", "daemon/cli",
+                   "daemon/testing"):
         for path in sorted((REPO / folder).glob("*.py")):
             if path.name == "__init__.py" and folder != "daemon/cli":
                 continue

@@ -1,6 +1,7 @@
 """``slicerd virtual-printer`` and ``slicerd print``: both ends of the serial link.
 
-``slicerd virtual-printer [--firmware NAME] [--baud N] [--log FILE] [fault options]``
+``slicerd virtual-printer [--firmware NAME | --replay SERIAL.LOG] [--baud N] [--log FILE]
+[--transcript FILE] [fault options]``
 opens a pty, prints ``PTY /dev/pts/N`` as the first line of stdout and answers like
 the firmware NAME (Marlin 2 by default; ``daemon.link.dialects``)
 until it is stopped (SIGINT/SIGTERM) or a ``--disconnect-after-lines`` fault
@@ -69,6 +70,16 @@ def register(subparsers, common) -> None:
                         help=f"{what} after N executed numbered lines")
     vp.add_argument("--thermal-runaway-after-s", type=float, default=0.0, metavar="S",
                     help="thermal runaway S seconds after a heater is first switched on")
+    vp.add_argument("--replay", metavar="SERIAL.LOG",
+                    help="answer like the printer of a recorded session (OctoPrint's "
+                         "serial.log or a slicerd link log): its banner, M115, temperature "
+                         "report, busy, error, resend and halt words; what it never showed "
+                         "gets the recognised firmware's default (docs/testing.md)")
+    vp.add_argument("--replay-timing", action="store_true",
+                    help="with --replay: also its boot line gaps and reply delays")
+    vp.add_argument("--transcript", metavar="FILE",
+                    help="write every line exchanged here (slicerd's link log; "
+                         "--replay reads it)")
     vp.set_defaults(func=run_virtual_printer)
 
     pr = subparsers.add_parser(
@@ -92,7 +103,10 @@ def _options_from_args(args) -> PrinterOptions:
         spurious_resend_rate=args.spurious_resend_rate,
         reset_after_lines=args.reset_after_lines, halt_after_lines=args.halt_after_lines,
         disconnect_after_lines=args.disconnect_after_lines,
-        thermal_runaway_after_s=args.thermal_runaway_after_s)
+        thermal_runaway_after_s=args.thermal_runaway_after_s, replay=args.replay or "",
+        replay_timing=args.replay_timing)
+    if args.replay_timing and not args.replay:
+        raise InputError("virtual-printer: --replay-timing needs --replay SERIAL.LOG")
     try:
         options.check()
     except ValueError as exc:
@@ -102,7 +116,7 @@ def _options_from_args(args) -> PrinterOptions:
 
 def run_virtual_printer(args) -> int:
     options = _options_from_args(args)
-    printer = VirtualPrinter(options, log_path=args.log)
+    printer = VirtualPrinter(options, log_path=args.log, transcript_path=args.transcript)
     done = threading.Event()
 
     def on_signal(signum, frame):

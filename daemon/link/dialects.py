@@ -67,6 +67,7 @@ class Dialect:
     busy: str = "echo:busy: processing"      # host keepalive ("" for none)
     temperature: str = ("T:{t:.2f} /{tt:.2f} B:{b:.2f} /{bt:.2f} @:{tp} B@:{bp}")
     wait_suffix: str = " W:?"                # appended to M109/M190 wait reports
+    unknown: str = 'echo:Unknown command: "{command}"'   # a command it does not know
     notes: str = ""
     caps: tuple[tuple[str, int], ...] = field(default_factory=tuple)
 
@@ -195,6 +196,7 @@ DIALECTS: Mapping[str, Dialect] = MappingProxyType({d.name: d for d in (
         checks_line_numbers=False, capabilities=False, m115_in_ok=True,
         halt="!! Shutdown due to M112 command", restart="FIRMWARE_RESTART", busy="",
         temperature="B:{b:.1f} /{bt:.1f} T0:{t:.1f} /{tt:.1f}", wait_suffix="",
+        unknown='// Unknown command: "{command}"',
         notes="Klipper's pseudo-tty (klippy's gcode.py): a leading N word and a *checksum "
               "are skipped, not checked; unknown commands get '// Unknown command:\"X\"'; "
               "errors are '!! ' lines followed by ok; M115's answer is the ok's text; no "

@@ -102,6 +102,11 @@ class Planner:
         self.purge(now)
         return self.block_buffer_size - len(self._ends)
 
+    def queued(self, now: float) -> int:
+        """Moves not finished by ``now``, without changing the buffer (safe to ask
+        from another thread)."""
+        return sum(1 for end in tuple(self._ends) if end > now)
+
     def add(self, now: float, duration: float) -> float:
         """Queue a move of ``duration`` (the caller checks :attr:`full`); its end."""
         end = max(now, self._ends[-1] if self._ends else 0.0) + duration

@@ -94,6 +94,7 @@ import time
 import tty
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from daemon.link import protocol
 from daemon.link.dialects import (CHECKSUM, DEFAULT, LINE_NUMBER, NO_CHECKSUM, NO_LINE_NUMBER,
@@ -102,6 +103,7 @@ from daemon.link.faults import DISCONNECT, HALT, RESET, Faults
 from daemon.link.heaters import Heaters, sim_seconds
 from daemon.link.line_check import ERR_NO_LINE_NUMBER, LineChecker
 from daemon.link.planner import Planner, Position
+from daemon.link.replay import RECV, SEND, link_log_line, recording
 from daemon.link.window import rx_holds
 
 _TIOCPKT_FLUSHREAD = 1
@@ -141,6 +143,10 @@ class PrinterOptions:
     line_end: str = "\n"                # "\r\n" for a firmware that ends its replies so
     bytewise_replies: bool = False      # each reply byte its own write (a UART's bytes
                                         # as a driver hands them over), 0.5 ms apart at least
+    replay: str = ""                    # a recorded session (OctoPrint serial.log or a
+                                        # slicerd link log): answer in its words
+    replay_timing: bool = False         # ...and at its pace (boot lines, reply delays)
+    transcript_lines: int = 200         # the last lines exchanged, kept for a report
 
     def check(self) -> None:
         dialect(self.firmware)
@@ -154,6 +160,10 @@ class PrinterOptions:
             raise ValueError("baud and time_scale must not be negative")
         if self.line_end not in ("\n", "\r\n"):
             raise ValueError(f"line_end {self.line_end!r}: expected '\\n' or '\\r\\n'")
+        if self.transcript_lines < 0:
+            raise ValueError("transcript_lines must not be negative")
+        if self.replay:
+            recording(self.replay)
 
 
 @dataclass
@@ -168,6 +178,21 @@ class PrinterStats:
     resets: int = 0
 
 
+class Executed(NamedTuple):
+    """A command the firmware executed: its line number (None: sent unnumbered)."""
+
+    number: int | None
+    command: str
+
+    def __str__(self) -> str:
+        return f"N{self.number} {self.command}" if self.number is not None else f"- {self.command}"
+
+
+class HeaterState(NamedTuple):
+    temp_c: float
+    target_c: float
+
+
 class _Abort(Exception):
     """Unwinds the command being executed (kill, reboot, stop)."""
 
@@ -175,10 +200,26 @@ class _Abort(Exception):
 class VirtualPrinter:
     def __init__(self, options: PrinterOptions = PrinterOptions(),
                  log_path: str | os.PathLike | None = None, *,
-                 keep_accepted: bool = True) -> None:
+                 keep_accepted: bool = True,
+                 transcript_path: str | os.PathLike | None = None) -> None:
         options.check()
         self.options = options
         self.dialect: Dialect = dialect(options.firmware)
+        self._advanced_ok = options.advanced_ok
+        self._boot_gaps_s: tuple[float, ...] = ()
+        self._reply_delays_s: dict[str, float] = {}
+        self.recording = None
+        if options.replay:
+            self.recording = recording(options.replay)
+            self.dialect = self.recording.dialect
+            self._advanced_ok = options.advanced_ok or self.recording.advanced_ok
+            if options.replay_timing:
+                self._boot_gaps_s = self.recording.boot_gaps_s
+                self._reply_delays_s = dict(self.recording.reply_delays_s)
+        self._transcript: deque[tuple[float, str, str]] = deque(maxlen=options.transcript_lines)
+        self._transcript_path = transcript_path
+        self._transcript_file = None
+        self._t0 = time.monotonic()
         self.stats = PrinterStats()
         self.path: str | None = None
         self._log_path = log_path
@@ -186,13 +227,18 @@ class VirtualPrinter:
         self._record_file = None        # record_to(): a job's record, written as it runs
         self._keep_accepted = keep_accepted
         self._flush_due = 0.0
-        self._accepted: list[str] = []
+        self._accepted: list[Executed] = []
+        self._halt_requested: str | None = None
+        self._oks_to_drop = 0
+        self._fan_pwm = 0
         self._faults = Faults.from_options(options)
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._closed = threading.Event()
         self._master = self._slave = -1
         self._stop_r = self._stop_w = -1
+        self._wake_r = self._wake_w = -1
+        self._heat_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         # State shared with the receive thread (under _cond).
         self._rx = bytearray()
@@ -227,9 +273,16 @@ class VirtualPrinter:
         flags = fcntl.fcntl(self._master, fcntl.F_GETFL)
         fcntl.fcntl(self._master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
         self._stop_r, self._stop_w = os.pipe()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self.path = os.ttyname(self._slave)
+        self._t0 = time.monotonic()
         if self._log_path is not None:
             self._log_file = open(self._log_path, "w", encoding="ascii", buffering=1 << 16)
+        if self._transcript_path is not None:
+            self._transcript_file = open(self._transcript_path, "w", encoding="utf-8",
+                                         buffering=1 << 16)
         self._threads = [threading.Thread(target=self._firmware_loop, name="vp-fw", daemon=True)]
         if not self._inline_rx:
             self._threads.append(threading.Thread(target=self._rx_loop, name="vp-rx",
@@ -278,7 +331,105 @@ class VirtualPrinter:
             raise RuntimeError("this virtual printer keeps no accepted log in memory "
                                "(keep_accepted=False): read its log_path or record_to files")
         with self._cond:
+            return [str(entry) for entry in self._accepted]
+
+    @property
+    def executed(self) -> list[Executed]:
+        """The commands executed so far, in order, with their line numbers."""
+        self.accepted_log       # the same refusal without keep_accepted
+        with self._cond:
             return list(self._accepted)
+
+    def wait_for(self, command: str, timeout_s: float = 10.0, start: int = 0) -> Executed:
+        """Wait until the firmware has executed ``command``: a command that is it
+        or begins with its words (``"M104"`` matches ``M104 S200``, ``"G1 X5"``
+        matches ``G1 X5 F3000``; case does not matter), looking at the executed
+        commands from index ``start`` on; the entry. TimeoutError (with the last
+        commands) if none comes in ``timeout_s``."""
+        self.accepted_log
+        want = " ".join(command.upper().split())
+        deadline = time.monotonic() + timeout_s
+        at = start
+        with self._cond:
+            while True:
+                while at < len(self._accepted):
+                    entry = self._accepted[at]
+                    text = entry.command.upper()
+                    if text == want or text.startswith(want + " "):
+                        return entry
+                    at += 1
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed.is_set():
+                    last = ", ".join(str(e) for e in self._accepted[-5:]) or "nothing"
+                    raise TimeoutError(f"the virtual printer did not execute {command!r} in "
+                                       f"{timeout_s:g} s (last executed: {last})")
+                self._cond.wait(min(left, 0.05))
+
+    # state, read from any thread
+    @property
+    def temperatures(self) -> dict[str, HeaterState]:
+        """Hotend ``T`` and bed ``B``: temperature and target now."""
+        self._advance_heaters()
+        return {name: HeaterState(h.temp_c, h.target_c)
+                for name, h in self._heaters.by_name.items()}
+
+    @property
+    def position(self) -> dict[str, float]:
+        """X, Y, Z, E of the last move taken (the planner's target, as M114 says)."""
+        return dict(self._pos.axes)
+
+    @property
+    def planner_queue(self) -> int:
+        """Moves in the planner's buffer now (taken, not yet finished)."""
+        return self._planner.queued(time.monotonic())
+
+    @property
+    def fan_pwm(self) -> int:
+        """The part fan's duty, 0..255 (M106 S, M107)."""
+        return self._fan_pwm
+
+    @property
+    def halted(self) -> bool:
+        return self._halted
+
+    def transcript(self, last: int | None = None) -> list[str]:
+        """The last lines exchanged (up to ``transcript_lines``), oldest first, in
+        slicerd's link log format (:func:`daemon.link.replay.link_log_line`):
+        ``Send:`` what the host wrote, ``Recv:`` what the printer answered."""
+        with self._cond:
+            entries = list(self._transcript)
+        if last is not None:
+            entries = entries[-last:] if last > 0 else []
+        return [link_log_line(t, direction, text) for t, direction, text in entries]
+
+    # faults at run time
+    def disconnect(self) -> None:
+        """Pull the USB cable now: the pty goes away under the host."""
+        self._disconnect()
+
+    def halt(self, reason: str | None = None) -> None:
+        """Halt as the firmware's kill does: ``Error:<reason>`` first when given,
+        then the dialect's halt line; the heaters go off."""
+        with self._cond:
+            self._halt_requested = reason or ""
+        self._wake()
+
+    def reset(self) -> None:
+        """Reboot the board now (its banner again, line numbers from 0)."""
+        with self._cond:
+            self._reboot_requested = True
+        self._wake()
+
+    def drop_oks(self, count: int) -> None:
+        """The next ``count`` oks are lost on the way to the host."""
+        with self._cond:
+            self._oks_to_drop += count
+
+    def thermal_runaway(self) -> None:
+        """A heater's thermal runaway now: the firmware's words, then its halt."""
+        with self._cond:
+            self._runaway_due = time.monotonic()
+        self._wake()
 
     def record_to(self, path: str | os.PathLike | None) -> None:
         """Write every command executed from now on to ``path`` (replaced),
@@ -302,7 +453,7 @@ class VirtualPrinter:
     # ------------------------------------------------------------ plumbing
     def _close_fds(self) -> None:
         with self._cond:
-            for name in ("_master", "_slave", "_stop_r", "_stop_w"):
+            for name in ("_master", "_slave", "_stop_r", "_stop_w", "_wake_r", "_wake_w"):
                 fd = getattr(self, name)
                 if fd >= 0:
                     try:
@@ -310,12 +461,22 @@ class VirtualPrinter:
                     except OSError:
                         pass
                     setattr(self, name, -1)
-            for name in ("_log_file", "_record_file"):
+            for name in ("_log_file", "_record_file", "_transcript_file"):
                 sink = getattr(self, name)
                 if sink is not None:
                     sink.close()
                     setattr(self, name, None)
         self._closed.set()
+
+    def _wake(self) -> None:
+        """Wake the firmware thread (waiting on the port or the condition)."""
+        with self._cond:
+            self._cond.notify_all()
+        if self._wake_w >= 0:
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
 
     def _disconnect(self) -> None:
         """The USB cable is pulled: the pty goes away under the host."""
@@ -332,8 +493,20 @@ class VirtualPrinter:
     def _byte_time_s(self) -> float:
         return 10.0 / self.options.baud if self.options.baud else 0.0
 
+    def _note(self, direction: str, text: str) -> None:
+        """One line exchanged, for the transcript (and its file)."""
+        entry = (time.monotonic() - self._t0, direction, text)
+        self._transcript.append(entry)
+        sink = self._transcript_file
+        if sink is not None:
+            try:
+                sink.write(link_log_line(*entry) + "\n")
+            except ValueError:          # closed under us by stop()
+                pass
+
     def _send(self, text: str) -> None:
         """Write one reply line, paced like a UART when a baud rate is set."""
+        self._note(RECV, text)
         data = (text + self.options.line_end).encode("ascii", "replace")
         if self.options.bytewise_replies:
             self._send_bytewise(data)
@@ -373,10 +546,15 @@ class VirtualPrinter:
                 return
 
     def _send_ok(self, number: int | None = None, text: str = "ok") -> None:
+        if self._oks_to_drop > 0:
+            with self._cond:
+                self._oks_to_drop -= 1
+            self.stats.oks_dropped += 1
+            return
         if self._faults.drop_ok():
             self.stats.oks_dropped += 1
             return
-        if self.options.advanced_ok and text == "ok":
+        if self._advanced_ok and text == "ok":
             free = self._planner.free(time.monotonic())
             numbered = f" N{number}" if number is not None else ""
             text = f"ok{numbered} P{free} B{self.options.bufsize - len(self._queue)}"
@@ -385,20 +563,21 @@ class VirtualPrinter:
         self._send(text)
 
     def _log(self, number: int | None, command: str) -> None:
-        entry = f"N{number} {command}" if number is not None else f"- {command}"
+        entry = Executed(number, command)
         with self._cond:
             if self._keep_accepted:
                 self._accepted.append(entry)
+                self._cond.notify_all()
             sink = self._record_file if self._record_file is not None else self._log_file
             if sink is not None:
-                sink.write(entry + "\n")
+                sink.write(str(entry) + "\n")
                 now = time.monotonic()
                 if now >= self._flush_due:      # a kill of the process loses little
                     self._flush_due = now + _LOG_FLUSH_S
                     sink.flush()
 
     def _flush_logs_locked(self) -> None:
-        for sink in (self._log_file, self._record_file):
+        for sink in (self._log_file, self._record_file, self._transcript_file):
             if sink is not None:
                 sink.flush()
 
@@ -406,11 +585,19 @@ class VirtualPrinter:
     def _read_packet(self, timeout: float | None) -> bytes | None:
         """One read from the pty master (packet mode); None when stopping."""
         try:
-            ready, _, _ = select.select([self._master, self._stop_r], [], [], timeout)
+            ready, _, _ = select.select([self._master, self._stop_r, self._wake_r], [], [],
+                                        timeout)
         except (OSError, ValueError):
             return None
         if self._stop_r in ready or self._stop.is_set():
             return None
+        if self._wake_r in ready:
+            try:
+                os.read(self._wake_r, 64)
+            except OSError:
+                pass
+            if self._master not in ready:
+                return b""
         if not ready:
             return b""
         try:
@@ -528,7 +715,11 @@ class VirtualPrinter:
         self._pos = Position(feedrate_mm_s=self.options.default_feedrate_mm_s)
         self._heaters.all_off()
         self._autoreport_s, self._autoreport_due = 0.0, math.inf
-        for line in self.dialect.boot:
+        self._fan_pwm = 0
+        gaps = self._boot_gaps_s
+        for i, line in enumerate(self.dialect.boot):
+            if i < len(gaps) and gaps[i] > 0 and self._stop.wait(gaps[i]):
+                return
             self._send(line)
 
     def _step(self) -> None:
@@ -583,6 +774,11 @@ class VirtualPrinter:
         if self._kill_requested:
             self._kill_requested = False
             self._kill()
+        if self._halt_requested is not None:
+            reason, self._halt_requested = self._halt_requested, None
+            if reason:
+                self._send("Error:" + reason)
+            self._kill()
         now = time.monotonic()
         if now >= self._runaway_due:
             self._runaway_due = math.inf
@@ -597,6 +793,7 @@ class VirtualPrinter:
         command (:attr:`Dialect.restart`: M999, FIRMWARE_RESTART): that command
         ends the halt (the heaters stay off); any other is refused with the halt's
         words. A firmware that only a reset revives (Marlin's kill) reads nothing."""
+        self._note(SEND, raw.decode("ascii", "replace"))
         text = raw.decode("ascii", "replace").partition(";")[0].strip()
         if not text:
             return
@@ -668,6 +865,7 @@ class VirtualPrinter:
         if damaged is not None:
             text = damaged
             self.stats.lines_damaged += 1
+        self._note(SEND, text)
         cut = text.find(";")
         if cut >= 0:
             text = text[:cut]
@@ -713,9 +911,11 @@ class VirtualPrinter:
         # logged as execution starts: a handler that answers itself (M105's "ok T:")
         # may release the host before it returns, and the log must already hold it
         self._log(number, command)
+        delay_s = self._reply_delays_s.get(code) if self._reply_delays_s else None
+        if delay_s:
+            self._wait_until(time.monotonic() + delay_s)
         if handler is None:
-            prefix = "// " if not self.dialect.checks_line_numbers else "echo:"
-            self._send(f'{prefix}Unknown command: "{command}"')
+            self._send(self.dialect.unknown.format(command=command))
         else:
             reply_ok = handler(self, words) is not False
         with self._cond:
@@ -742,9 +942,10 @@ class VirtualPrinter:
 
     # heaters
     def _advance_heaters(self) -> None:
-        now = time.monotonic()
-        dt_real, self._heat_clock = now - self._heat_clock, now
-        self._heaters.advance(sim_seconds(dt_real, self.options.time_scale))
+        with self._heat_lock:       # also read from other threads (temperatures)
+            now = time.monotonic()
+            dt_real, self._heat_clock = now - self._heat_clock, now
+            self._heaters.advance(sim_seconds(dt_real, self.options.time_scale))
 
     def _heater_report(self) -> str:
         self._advance_heaters()
@@ -906,8 +1107,17 @@ def _m115(p, w):
         p._send_ok(text="ok " + line)
         return False
     p._send(line)
-    for cap in d.capability_lines(p.options.advanced_ok):
+    for cap in d.capability_lines(p._advanced_ok):
         p._send(cap)
+
+
+def _m106(p, w):
+    speed = w.get("S")
+    p._fan_pwm = int(max(0.0, min(255.0, 255.0 if speed is None else speed)))
+
+
+def _m107(p, w):
+    p._fan_pwm = 0
 
 
 def _m155(p, w):
@@ -932,7 +1142,7 @@ _HANDLERS = {
     "G0": _g_move, "G1": _g_move, "G2": _g_move, "G3": _g_move, "G4": _g4, "G28": _g28,
     "G29": _g29, "G90": _g90, "G91": _g91, "G92": _g92, "G21": _noop,
     "M82": _m82, "M83": _m83, "M84": _noop, "M18": _noop, "M104": _m104, "M105": _m105,
-    "M106": _noop, "M107": _noop, "M108": _noop, "M109": _m109, "M110": _m110, "M112": _m112,
+    "M106": _m106, "M107": _m107, "M108": _noop, "M109": _m109, "M110": _m110, "M112": _m112,
     "M114": _noop, "M115": _m115, "M117": _noop, "M140": _m140, "M155": _m155,
     "M190": _m190, "M201": _noop, "M203": _noop, "M204": _noop, "M205": _noop,
     "M220": _noop, "M221": _noop, "M400": _m400, "M410": _m410, "M73": _noop,

@@ -16,7 +16,7 @@ from daemon.link import protocol
 from daemon.link.host import (CANCELLED, DONE, FAILED, INTERRUPTED, HostError, PrintHost,
                                 load_job)
 from daemon.link.settings import SerialSettings
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.testing import VirtualPrinter
 from gcode.errors import InputError
 
 pytestmark = pytest.mark.timeout(120)
@@ -44,20 +44,21 @@ def executed_job_lines(printer: VirtualPrinter) -> list[str]:
 
 
 @pytest.fixture
-def rig():
-    opened = []
+def rig(virtual_printer):
+    """A virtual printer (slicerd's pytest plugin: daemon.testing.plugin) and a host on it;
+    the hosts are closed before the plugin stops the printers."""
+    hosts = []
 
     def _rig(settings: SerialSettings = FAST, mode: str = "window", **options):
         options.setdefault("time_scale", 0.0)
-        printer = VirtualPrinter(PrinterOptions(**options))
-        host = PrintHost(printer.start(), replace(settings, mode=mode))
-        opened.append((printer, host))
+        printer = virtual_printer(**options)
+        host = PrintHost(printer.path, replace(settings, mode=mode))
+        hosts.append(host)
         return printer, host
 
     yield _rig
-    for printer, host in opened:
+    for host in hosts:
         host.close()
-        printer.stop()
 
 
 @pytest.mark.parametrize("mode", ["ping-pong", "window"])

@@ -8,7 +8,6 @@ import pytest
 import serial
 
 from daemon.link.protocol import format_line, parse_reply
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -43,21 +42,19 @@ class Wire:
 
 
 @pytest.fixture
-def make():
-    printers, wires = [], []
+def make(virtual_printer):
+    """A virtual printer (slicerd's pytest plugin) and a pyserial wire to it."""
+    wires = []
 
     def _make(**options):
-        printer = VirtualPrinter(PrinterOptions(**options))
-        printers.append(printer)
-        wire = Wire(printer.start())
+        printer = virtual_printer(**options)
+        wire = Wire(printer.path)
         wires.append(wire)
         return printer, wire
 
     yield _make
     for wire in wires:
         wire.close()
-    for printer in printers:
-        printer.stop()
 
 
 def test_opening_the_port_boots_the_board_with_a_start_banner(make):
@@ -185,10 +182,10 @@ def test_m112_kills_the_printer(make):
         wire.until_ok(timeout_s=0.3)           # a halted board answers nothing
 
 
-def test_corruption_is_seeded_and_reproducible():
+def test_corruption_is_seeded_and_reproducible(virtual_printer):
     def run():
-        printer = VirtualPrinter(PrinterOptions(time_scale=0, corrupt_rate=0.3, seed=7))
-        wire = Wire(printer.start())
+        printer = virtual_printer(time_scale=0, corrupt_rate=0.3, seed=7)
+        wire = Wire(printer.path)
         try:
             wire.lines_until(lambda line: line == "start")
             replies = []
