@@ -121,7 +121,8 @@ def _decimals(number: str) -> int:
     return len(number.partition(".")[2])
 
 
-_TEMP_WORD_RE = re.compile(r"(?<![\w@])(T0|T|B)(\s*:\s*)(-?\d+(?:\.\d+)?)(?:(\s*/\s*)(-?\d+(?:\.\d+)?))?")
+_TEMP_WORD_RE = re.compile(r"(?<![\w@])(T0|T|B)(\s*:\s*)(-?\d+(?:\.\d+)?)"
+                           r"(?:(\s*/\s*)(-?\d+(?:\.\d+)?))?")
 _POWER_RE = re.compile(r"(?<![\w])(B@|@)(\s*:?\s*)(-?\d+)")
 _WAIT_TAIL_RE = re.compile(r"(\s+(?:E:\d+\s+)?W:)\S+\s*$")
 

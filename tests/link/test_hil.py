@@ -187,7 +187,7 @@ def recorded_replies(path: Path, command: str) -> list[str]:
 
 
 @pytest.mark.parametrize("log, firmware", [(MARLIN, "marlin2"), (PRUSA, "prusa"),
-                                           (KLIPPER, "klipper")], ids=lambda v: getattr(v, "stem", v))
+                                           (KLIPPER, "klipper")], ids=["marlin2", "prusa", "klipper"])
 def test_a_replayed_printer_has_the_recorded_banner_m115_and_capabilities(virtual_printer, log,
                                                                           firmware):
     recorded = recording(log)
@@ -225,7 +225,7 @@ def test_a_replayed_printer_has_the_recorded_banner_m115_and_capabilities(virtua
         host.close()
 
 
-@pytest.mark.parametrize("log", [MARLIN, PRUSA], ids=lambda p: p.stem)
+@pytest.mark.parametrize("log", [MARLIN, PRUSA], ids=lambda p: p.name.split(".")[0])
 def test_a_replayed_printer_refuses_damaged_lines_in_its_words_and_the_job_arrives(
         virtual_printer, log):
     printer = virtual_printer(replay=log, time_scale=0, corrupt_rate=0.03, seed=5)
@@ -247,7 +247,7 @@ def test_a_replayed_printer_refuses_damaged_lines_in_its_words_and_the_job_arriv
     assert any(line.startswith("ok N") for line in said) == advanced
 
 
-@pytest.mark.parametrize("log", [MARLIN, PRUSA, KLIPPER], ids=lambda p: p.stem)
+@pytest.mark.parametrize("log", [MARLIN, PRUSA, KLIPPER], ids=lambda p: p.name.split(".")[0])
 def test_a_replayed_halt_fails_the_job_in_the_recorded_words(virtual_printer, log):
     printer = virtual_printer(replay=log, time_scale=0, halt_after_lines=50)
     host = PrintHost(printer.path, FAST)

@@ -17,7 +17,7 @@ from daemon.link import protocol
 from daemon.link.host import CANCELLED, DONE, PrintHost, load_job_lines
 from daemon.link.job_lines import JobLines
 from daemon.link.settings import SerialSettings
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.testing import VirtualPrinter
 from daemon.link.window import BLOCKING_CODES, END_NOOP, Window, number_xor
 from gcode.errors import InputError
 
@@ -140,9 +140,10 @@ def test_a_resend_in_the_middle_of_a_batch_sends_the_same_bytes_again():
 PACED = SerialSettings(baud=115200, connect_timeout_s=5.0, response_timeout_s=1.0)
 
 
-def paced_rig(**options):
-    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=115200, **options))
-    host = PrintHost(printer.start(), replace(PACED, mode="window"))
+def paced_rig(start, **options):
+    """A virtual printer that ``start`` (the plugin's fixture) started, and a host on it."""
+    printer = start(time_scale=0.0, baud=115200, **options)
+    host = PrintHost(printer.path, replace(PACED, mode="window"))
     return printer, host
 
 
@@ -151,15 +152,15 @@ def job_lines(printer: VirtualPrinter) -> list[str]:
             if number.startswith("N") and number != "N0" and command != "M105"]
 
 
-def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found():
+def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_found(
+        virtual_printer):
     # a sliced job's line length: three numbered lines fit Marlin's 128-byte RX buffer;
     # at 38400 a line is 10 ms of wire, more than a late printer or host can take
     # from the wait behind two oks (BATCH_MAX_LATE_S), so they are coalesced on a
     # loaded machine too
     job = [f"G1 X{100 + i % 50:.2f} Y{100 + i % 37:.2f} E0.0123" for i in range(300)]
-    printer = VirtualPrinter(PrinterOptions(time_scale=0.0, baud=38400, seed=5,
-                                            corrupt_rate=0.02))
-    host = PrintHost(printer.start(), replace(PACED, baud=38400, mode="window"))
+    printer = virtual_printer(time_scale=0.0, baud=38400, seed=5, corrupt_rate=0.02)
+    host = PrintHost(printer.path, replace(PACED, baud=38400, mode="window"))
     try:
         info = host.connect()
         assert info.firmware.get("UART_BAUD") == "38400"
@@ -173,12 +174,11 @@ def test_on_a_paced_link_wakeups_are_batched_losslessly_and_the_port_is_left_as_
         host.poll_temperatures(timeout_s=1.0)                   # a lone ok ends a wait again
     finally:
         host.close()
-        printer.stop()
 
 
-def test_a_cancel_between_batches_stops_the_job_at_once_with_the_safe_stop():
+def test_a_cancel_between_batches_stops_the_job_at_once_with_the_safe_stop(virtual_printer):
     job = [f"G1 X{100 + i % 50:.3f} Y{100 + i % 37:.3f} E0.01234 F1800" for i in range(5000)]
-    printer, host = paced_rig()
+    printer, host = paced_rig(virtual_printer)
     try:
         host.connect()
         timer = threading.Timer(0.4, host.cancel)
@@ -195,7 +195,6 @@ def test_a_cancel_between_batches_stops_the_job_at_once_with_the_safe_stop():
         assert ran[stop:] == ["M108", ran[stop + 1], "M104 S0", "M140 S0", "M107", "M84"]
     finally:
         host.close()
-        printer.stop()
 
 
 def test_a_window_and_its_job_are_freed_when_let_go_not_at_the_next_collection():

@@ -8,14 +8,14 @@ import random
 import termios
 from bisect import bisect_right
 import threading
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 
 from daemon.link import protocol
 from daemon.link.host import CANCELLED, DONE, PrintHost
 from daemon.link.settings import SerialSettings
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.testing import PrinterOptions, VirtualPrinter
 from daemon.link.window import Window
 
 pytestmark = pytest.mark.timeout(120)
@@ -61,9 +61,11 @@ class WakeCountingHost(PrintHost):
             self.streaming = False
 
 
-def run(host_class, options: PrinterOptions, settings: SerialSettings, job, **stream):
-    printer = VirtualPrinter(options)
-    host = host_class(printer.start(), settings)
+def run(start, host_class, options: PrinterOptions, settings: SerialSettings, job, **stream):
+    """A job through ``host_class`` to a virtual printer that ``start`` (the plugin's
+    ``virtual_printer`` fixture) started with ``options``; the plugin stops it."""
+    printer = start(**asdict(options))
+    host = host_class(printer.path, settings)
     try:
         host.connect()
         before = termios.tcgetattr(host._fd)
@@ -72,44 +74,46 @@ def run(host_class, options: PrinterOptions, settings: SerialSettings, job, **st
         return printer, host, result, before, after
     finally:
         host.close()
-        printer.stop()
 
 
-def test_a_reply_cut_into_bytes_wakes_the_host_once_a_line_in_line_mode():
+def test_a_reply_cut_into_bytes_wakes_the_host_once_a_line_in_line_mode(virtual_printer):
     job = moves(150)
     options = PrinterOptions(time_scale=0.0, bytewise_replies=True)
-    printer, host, result, before, after = run(WakeCountingHost, options, LINES, job)
+    printer, host, result, before, after = run(virtual_printer, WakeCountingHost, options,
+                                               LINES, job)
     assert result.state == DONE, result.message
     assert job_lines(printer) == job
     # every line answered by an ok, a few by more (the barrier's and the probes' ok T:)
     assert host.receives <= 1.1 * len(job)
     assert after == before                          # the port's settings put back
     # the same bytes in raw mode (the default) wake the host for about every byte of every ok
-    printer, raw, result, _, _ = run(WakeCountingHost, options, FAST, job)
+    printer, raw, result, _, _ = run(virtual_printer, WakeCountingHost, options, FAST, job)
     assert result.state == DONE and job_lines(printer) == job
     assert raw.receives >= 1.5 * len(job)
 
 
 @pytest.mark.parametrize("settings", [FAST, LINES, PACED, PACED_LINES],
                          ids=["unpaced", "unpaced-line-mode", "paced", "paced-line-mode"])
-def test_replies_ending_in_cr_lf_stream_a_job_exactly_resends_included(settings):
+def test_replies_ending_in_cr_lf_stream_a_job_exactly_resends_included(virtual_printer, settings):
     job = moves(400)
     options = PrinterOptions(time_scale=0.0, baud=settings.baud, line_end="\r\n", seed=3,
                              corrupt_rate=0.03)
-    printer, host, result, before, after = run(WakeCountingHost, options, settings, job)
+    printer, host, result, before, after = run(virtual_printer, WakeCountingHost, options,
+                                               settings, job)
     assert result.state == DONE, result.message
     assert result.resends > 0 and job_lines(printer) == job
     assert printer.stats.rx_bytes_lost == 0
     assert after == before
 
 
-def test_line_mode_is_on_while_the_job_streams_and_the_port_is_put_back_after_a_cancel():
+def test_line_mode_is_on_while_the_job_streams_and_the_port_is_put_back_after_a_cancel(
+        virtual_printer):
     """With ``serial.line_mode`` (off by default)."""
     job = moves(4000)
     options = PrinterOptions(time_scale=0.0, baud=115200)
-    printer = VirtualPrinter(options)
-    host = PrintHost(printer.start(), replace(PACED_LINES, baud=115200,
-                                              progress_interval_s=0.05))
+    printer = virtual_printer(**asdict(options))
+    host = PrintHost(printer.path, replace(PACED_LINES, baud=115200,
+                                           progress_interval_s=0.05))
     seen = []
 
     def progress(p):
@@ -133,16 +137,15 @@ def test_line_mode_is_on_while_the_job_streams_and_the_port_is_put_back_after_a_
         host.poll_temperatures(timeout_s=1.0)       # raw mode again between jobs
     finally:
         host.close()
-        printer.stop()
 
 
-def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns():
+def test_on_a_paced_link_a_wake_up_takes_two_oks_and_nothing_overruns(virtual_printer):
     # at 38400 a line is 10 ms of wire: more than the lateness a loaded machine may
     # add to the wait (BATCH_MAX_LATE_S), so the oks are coalesced whatever the load
     job = moves(300)
     options = PrinterOptions(time_scale=0.0, baud=38400, seed=11, corrupt_rate=0.01,
                              drop_ok_rate=0.005)
-    printer, host, result, _, _ = run(WakeCountingHost, options,
+    printer, host, result, _, _ = run(virtual_printer, WakeCountingHost, options,
                                       replace(PACED, baud=38400), job)
     assert not host._canonical                      # raw mode unless asked
     assert result.state == DONE, result.message
@@ -178,13 +181,15 @@ def ahead_fill(window: Window) -> bytes:
 
 @pytest.mark.parametrize("options", [{"line_end": "\r\n"}, {"firmware": "repetier"},
                                      {"advanced_ok": True}], ids=["crlf", "repetier", "adv-ok"])
-def test_oks_the_steady_state_cannot_take_leave_the_job_to_the_general_loop(options):
+def test_oks_the_steady_state_cannot_take_leave_the_job_to_the_general_loop(virtual_printer,
+                                                                           options):
     # "ok\r\n", Repetier's "ok 12", ADVANCED_OK's "ok N12 P15 B3": the steady state
     # (daemon.link.steady) gives up after a few tries, or (ADVANCED_OK) is not tried
     job = moves(300)
     printer, host, result, _, _ = run(
-        PrintHost, PrinterOptions(time_scale=0.0, baud=250000, seed=4, corrupt_rate=0.01,
-                                  **options), PACED, job)
+        virtual_printer, PrintHost,
+        PrinterOptions(time_scale=0.0, baud=250000, seed=4, corrupt_rate=0.01, **options),
+        PACED, job)
     assert result.state == DONE, result.message
     assert job_lines(printer) == job and result.resends > 0
     assert printer.stats.rx_bytes_lost == 0
