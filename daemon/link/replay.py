@@ -50,6 +50,8 @@ _LINK_LOG_RE = re.compile(r"^\s*(\d+(?:\.\d+)?) (Send|Recv):(?: (.*))?$")
 _MODELLED = frozenset({"G0", "G1", "G2", "G3", "G4", "G28", "G29", "M109", "M190", "M400"})
 # a reply delay longer than this is the recording's host or printer stalling, not its pace
 _MAX_DELAY_S = 2.0
+# how many lines after an M115 its answer may come
+_M115_REACH = 60
 # the first answer-like line ends the banner
 _NOT_BANNER = (protocol.OK, protocol.RESEND, protocol.ERROR, protocol.BUSY, protocol.CAPABILITY,
                protocol.FIRMWARE, protocol.TEMPERATURE, protocol.SKIP)
@@ -250,15 +252,19 @@ def recording_from_text(text: str, source: str = "the log") -> Recording:
     for i, e in enumerate(exchanges):
         if e.direction != SEND or _code(e.text) != "M115":
             continue
-        for answer in _answers(exchanges, i):
+        # the answer may come after the ok of a line sent before (a host that does not
+        # wait): the firmware line, then its Cap: lines
+        for answer in (a for a in exchanges[i + 1:i + 1 + _M115_REACH] if a.direction == RECV):
             reply = protocol.parse_reply(answer.text)
-            if reply.info:
+            if reply.info and not firmware_fields:
                 firmware_fields = dict(reply.info)
                 line = answer.text[3:] if reply.kind == protocol.OK else answer.text
                 changes["m115"] = _escape(line.strip()) + "{extra}"
                 changes["m115_in_ok"] = reply.kind == protocol.OK
-            elif reply.kind == protocol.CAPABILITY:
+            elif firmware_fields and reply.kind == protocol.CAPABILITY:
                 caps.append((reply.message, int(bool(reply.enabled))))
+            elif firmware_fields:
+                break
         if firmware_fields:
             break
     base_name = recognise(firmware_fields) or recognise_banner(changes.get("boot", ())) \

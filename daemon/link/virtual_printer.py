@@ -28,7 +28,17 @@ keep_accepted=True)``
                           or stop()).
     ``.stats``            counters: lines received/accepted/damaged, RX bytes
                           lost to overrun, oks dropped, resets.
-    Usable as a context manager; all methods are safe from any thread.
+    ``.executed``         the same as ``Executed(number, command)`` records;
+                          ``.wait_for(command)`` waits for one.
+    ``.temperatures``, ``.position``, ``.planner_queue``, ``.fan_pwm``,
+    ``.halted``           the firmware's state now.
+    ``.transcript()``     the last lines exchanged (slicerd's link log format,
+                          :mod:`daemon.link.replay`); ``transcript_path`` gets all.
+    ``.disconnect()``, ``.halt(reason)``, ``.reset()``, ``.drop_oks(n)``,
+    ``.thermal_runaway()``  faults at run time.
+    Usable as a context manager; all methods are safe from any thread. The
+    public face (stable import path, pytest plugin) is :mod:`daemon.testing`
+    (docs/testing.md).
 
 Model
 -----
@@ -72,6 +82,8 @@ Model
   ``disconnect_after_lines`` (executed numbered lines since start; 0 = never),
   ``thermal_runaway_after_s`` (real seconds after a heater is first switched
   on; 0 = never).
+- ``replay``: a recorded session (:mod:`daemon.link.replay`) gives the dialect
+  (its words over the recognised firmware's), ``replay_timing`` its pace.
 
 Parts with their own state live beside it, each usable alone: the line
 intake's checks (:mod:`daemon.link.line_check`), the heaters

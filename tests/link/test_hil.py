@@ -14,7 +14,7 @@ import pytest
 
 from conftest import REPO
 from daemon.link import protocol
-from daemon.link.dialects import CHECKSUM, dialect
+from daemon.link.dialects import CHECKSUM, NO_CHECKSUM, dialect
 from daemon.link.host import DONE, FAILED, PrintHost
 from daemon.link.protocol import format_line
 from daemon.link.replay import parse_log, recording, recording_from_text, temperature_template
@@ -265,6 +265,18 @@ def test_a_replayed_prusa_leaves_its_halt_with_m999_and_klipper_with_firmware_re
     assert recording(MARLIN).dialect.restart == ""      # only a reset leaves Marlin's kill()
 
 
+def test_what_a_recording_never_showed_is_the_recognised_dialects_default():
+    marlin, prusa = recording(MARLIN).dialect, recording(PRUSA).dialect
+    # neither session refused a line without a checksum: Marlin's words for it
+    assert marlin.line_errors[NO_CHECKSUM] == dialect("marlin2").line_errors[NO_CHECKSUM]
+    assert prusa.line_errors[NO_CHECKSUM] == dialect("prusa").line_errors[NO_CHECKSUM]
+    # what they did show is theirs, not the default's
+    assert marlin.boot[1] == "echo:Marlin 2.1.2.1" != dialect("marlin2").boot[1]
+    assert prusa.halt.startswith("Error:Printer stopped due to errors")
+    klipper = recording(KLIPPER).dialect
+    assert (klipper.busy, klipper.checks_line_numbers) == ("", False)   # Klipper's own
+
+
 def test_replay_timing_gives_the_recorded_boot_gaps(virtual_printer):
     gaps = recording(PRUSA).boot_gaps_s
     assert sum(gaps) > 0.7
@@ -317,7 +329,9 @@ def test_a_link_log_replayed_answers_in_the_recorded_printers_words(virtual_prin
 
 def test_the_command_line_replays_a_serial_log(tmp_path):
     from test_serial_lossless import start_virtual_printer, stop
-    proc, port = start_virtual_printer("--replay", str(PRUSA), "--time-scale", "0")
+    transcript = tmp_path / "link.log"
+    proc, port = start_virtual_printer("--replay", str(PRUSA), "--time-scale", "0",
+                                       "--transcript", str(transcript))
     host = PrintHost(port, FAST)
     try:
         info = host.connect()
@@ -326,8 +340,16 @@ def test_the_command_line_replays_a_serial_log(tmp_path):
     finally:
         host.close()
         stop(proc)
+    said = parse_log(transcript.read_text())        # the exchange, as a link log
+    assert [e.text for e in said if e.direction == "Recv"][:2] == ["start", "echo: 3.14.1-8237"]
+    assert any(e.direction == "Send" and "M115" in e.text for e in said)
+    assert recording(transcript).dialect.m115 == recording(PRUSA).dialect.m115
     bad = subprocess.run([sys.executable, "-m", "daemon.cli", "virtual-printer", "--replay",
                           str(tmp_path / "none.log")], capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [
         f"slicerd: virtual-printer: {tmp_path / 'none.log'}: No such file or directory"]
+    lonely = subprocess.run([sys.executable, "-m", "daemon.cli", "virtual-printer",
+                             "--replay-timing"], capture_output=True, text=True, timeout=30)
+    assert lonely.returncode == 2 and lonely.stderr.strip().splitlines() == [
+        "slicerd: virtual-printer: --replay-timing needs --replay SERIAL.LOG"]
