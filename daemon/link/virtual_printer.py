@@ -205,6 +205,15 @@ class HeaterState(NamedTuple):
     target_c: float
 
 
+def _poke(fd: int) -> None:
+    """One byte down a wake-up pipe (nothing when it is closed)."""
+    if fd >= 0:
+        try:
+            os.write(fd, b"x")
+        except OSError:
+            pass
+
+
 class _Abort(Exception):
     """Unwinds the command being executed (kill, reboot, stop)."""
 
@@ -305,11 +314,7 @@ class VirtualPrinter:
 
     def stop(self) -> None:
         self._stop.set()
-        if self._stop_w >= 0:
-            try:
-                os.write(self._stop_w, b"x")
-            except OSError:
-                pass
+        _poke(self._stop_w)
         with self._cond:
             self._cond.notify_all()
         for thread in self._threads:
@@ -484,19 +489,12 @@ class VirtualPrinter:
         """Wake the firmware thread (waiting on the port or the condition)."""
         with self._cond:
             self._cond.notify_all()
-        if self._wake_w >= 0:
-            try:
-                os.write(self._wake_w, b"x")
-            except OSError:
-                pass
+        _poke(self._wake_w)
 
     def _disconnect(self) -> None:
         """The USB cable is pulled: the pty goes away under the host."""
         self._stop.set()
-        try:
-            os.write(self._stop_w, b"x")
-        except OSError:
-            pass
+        _poke(self._stop_w)
         for thread in self._threads:
             if thread is not threading.current_thread():
                 thread.join(timeout=5)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from contextlib import closing
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -39,8 +40,7 @@ def wire_to(printer) -> Wire:
 # ------------------------------------------------------------------ the library's API
 def test_the_printer_tells_its_state_and_waits_for_a_command(virtual_printer):
     printer = virtual_printer(time_scale=0)
-    wire = wire_to(printer)
-    try:
+    with closing(wire_to(printer)) as wire:
         for i, command in enumerate(["M110 N0", "M104 S215", "M140 S60", "G1 X12.5 Y7 Z0.3 F3000",
                                      "M106 S200", "G92 E4"]):
             wire.send(format_line(i, command))
@@ -58,14 +58,11 @@ def test_the_printer_tells_its_state_and_waits_for_a_command(virtual_printer):
         assert [str(e) for e in printer.executed][:2] == ["N0 M110 N0", "N1 M104 S215"]
         with pytest.raises(TimeoutError, match="did not execute 'M109'.*M107"):
             printer.wait_for("M109", timeout_s=0.2)
-    finally:
-        wire.close()
 
 
 def test_the_planner_queue_fills_with_moves_that_take_their_time(virtual_printer):
     printer = virtual_printer(time_scale=1.0)
-    wire = wire_to(printer)
-    try:
+    with closing(wire_to(printer)) as wire:
         wire.send(*(format_line(i, f"G1 X{10 * i} F6000") for i in range(1, 6)))
         printer.wait_for("G1 X50")
         assert 3 <= printer.planner_queue <= 5       # 100 ms moves: queued, not yet done
@@ -74,14 +71,11 @@ def test_the_planner_queue_fills_with_moves_that_take_their_time(virtual_printer
         while printer.planner_queue and time.monotonic() < deadline:
             time.sleep(0.02)
         assert printer.planner_queue == 0
-    finally:
-        wire.close()
 
 
 def test_run_time_faults_halt_reset_lost_oks_runaway_and_disconnect(virtual_printer):
     printer = virtual_printer(time_scale=0)
-    wire = wire_to(printer)
-    try:
+    with closing(wire_to(printer)) as wire:
         printer.drop_oks(2)
         wire.send("M105", "M105", "G4 P0")
         printer.wait_for("G4")
@@ -108,8 +102,6 @@ def test_run_time_faults_halt_reset_lost_oks_runaway_and_disconnect(virtual_prin
         assert printer.temperatures["B"].target_c == 0
         printer.disconnect()
         assert printer.wait_closed(2.0)
-    finally:
-        wire.close()
 
 
 def test_options_are_checked_by_name():
@@ -191,7 +183,9 @@ def recorded_replies(path: Path, command: str) -> list[str]:
 def test_a_replayed_printer_has_the_recorded_banner_m115_and_capabilities(virtual_printer, log,
                                                                           firmware):
     recorded = recording(log)
-    printer = virtual_printer(replay=log, time_scale=0)
+    # a firmware without a banner (Klipper) does not reset when the port opens: a reset
+    # would be a race with the first line sent, which nothing says when to send
+    printer = virtual_printer(replay=log, time_scale=0, reset_on_open=bool(recorded.dialect.boot))
     wire = Wire(printer.path)
     try:
         boot = recorded.dialect.boot
