@@ -73,7 +73,8 @@ ALLOWED = {
                    "gcode.geometry", "gcode.shared"},
 }
 FOLDERS = {"gcode": "gcode", "gcode.toolpaths": "gcode/toolpaths", "daemon.link": "daemon/link",
-           "daemon": "daemon", "daemon.http": "daemon/http", "daemon.cli": "daemon/cli", "daemon.testing": "daemon/testing"}
+           "daemon": "daemon", "daemon.http": "daemon/http", "daemon.cli": "daemon/cli",
+           "daemon.testing": "daemon/testing"}
 
 # The pipeline's stages in the order they run (gcode/__init__.py): a stage may use the
 # records and helpers of an earlier one, never a later one's.
