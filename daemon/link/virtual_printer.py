@@ -505,6 +505,8 @@ class VirtualPrinter:
 
     def _note(self, direction: str, text: str) -> None:
         """One line exchanged, for the transcript (and its file)."""
+        if not self._transcript.maxlen and self._transcript_file is None:
+            return
         entry = (time.monotonic() - self._t0, direction, text)
         self._transcript.append(entry)
         sink = self._transcript_file
