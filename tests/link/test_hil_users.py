@@ -151,6 +151,15 @@ def test_the_plugin_works_in_a_fresh_venv_with_only_pip_install_slicerd(tmp_path
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
                    timeout=60)
+    try:
+        check_fresh_venv(venv, wheel, tmp_path, quiet)
+    finally:
+        shutil.rmtree(venv, ignore_errors=True)         # ~0.5 GB: not kept with tmp_path
+
+
+def check_fresh_venv(venv: Path, wheel: Path, tmp_path: Path, quiet: dict) -> None:
+    """Install the wheel and pytest into the empty ``venv``; no test extra comes along;
+    the docs' example suite runs there as in a user's project."""
     python = str(venv / "bin" / "python")
     installed = subprocess.run([sys.executable, "-m", "pip", "--python", python, "install", "-q",
                                 "--no-compile", str(wheel), "pytest"], **quiet)
