@@ -39,6 +39,7 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from gcode import progress
 from gcode.tolerances import ZERO_COST
 
 T = TypeVar("T")
@@ -190,18 +191,28 @@ def layer_map(task: Callable[[int], T], n: int, workers: int,
     processes (in this one when ``workers <= 1`` or there are too few layers to
     share), yielded in order. ``task`` may be a closure: children inherit it.
     ``weights``: each layer's estimated cost, for chunks of about equal cost
-    (:func:`chunks`); the results do not depend on them."""
+    (:func:`chunks`); the results do not depend on them. The run's progress
+    tracker (:func:`gcode.progress.active`), if any, is told the layers done as
+    each chunk comes back."""
     global _TASK
+    tracker = progress.active()
+    if tracker is not None:
+        tracker.begin_pass(n)
     if workers <= 1 or n < 2 * MIN_CHUNK_LAYERS or not _fork_available():
         for i in range(n):
-            yield task(i)
+            result = task(i)
+            if tracker is not None:
+                tracker.layers_done(1)
+            yield result
         return
     parts = chunks(n, workers, weights)
     _TASK = task
     try:
         with multiprocessing.get_context("fork").Pool(min(workers, len(parts)),
                                                       initializer=_child_init) as pool:
-            for results in pool.imap(_run_chunk, parts):
+            for (start, stop), results in zip(parts, pool.imap(_run_chunk, parts)):
+                if tracker is not None:         # a chunk of layers back from a worker
+                    tracker.layers_done(stop - start)
                 yield from unpack(results)
     finally:
         _TASK = None

@@ -26,6 +26,7 @@ from gcode.estimate import estimate_times
 from gcode.mesh import load_mesh, mesh_from_triangles
 from gcode.optimizer import evaluate_fixed, optimize
 from gcode.parallel import worker_count
+from gcode.progress import ProgressTracker, StageProgress, track, untrack
 from gcode.slicer import (measure_volume_error, place_mesh, plan_for, slice_mesh,
                           solid_for_slicing)
 from gcode.supports import plan_supports
@@ -178,7 +179,7 @@ def with_infill(settings: ToolpathSettings, infill_percent: float | None) -> Too
 def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.PathLike, *,
                  optimize_direction: bool = True, layer_height_mm: float | None = None,
                  infill_percent: float | None = None, measure: bool = True,
-                 on_stage: Callable[[str], None] | None = None,
+                 on_progress: Callable[[StageProgress], None] | None = None,
                  direction: tuple[float, float, float] | None = None) -> SliceResult:
     """Slice one model to ``output_path``; see the module docstring.
 
@@ -189,8 +190,13 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     cross-sections per layer. It is not in the G-code's header (the G-code does
     not wait for it); the result carries it, and ``seconds["measure"]`` is its own
     wall time, spent alongside the supports, toolpaths and write stages.
+
+    ``on_progress`` gets the run's progress (:mod:`gcode.progress`): each stage
+    as it starts, layers done of layers where the stage knows them, a few
+    times a second at most.
     """
-    stage = on_stage or (lambda name: None)
+    tracker = ProgressTracker(on_progress)
+    stage = tracker.stage
     seconds: dict[str, float] = {}
     t_start = time.perf_counter()
     clock = [t_start]
@@ -212,6 +218,7 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
     # the thumbnails' child imports its drawing code while the model is read here
     pictures = prepare_pictures(config.gcode, toolpath_settings.workers)
     measuring = None
+    token = track(tracker)
     try:
         stage("loading")
         mesh = load_mesh(input_path, config.mesh)
@@ -250,13 +257,15 @@ def run_pipeline(input_path: str | os.PathLike, config, output_path: str | os.Pa
         measuring = (start_measuring(placed, sliced, config.slicer, toolpath_settings.workers)
                      if measure else None)
         out = write_gcode(mesh, orientation, sliced, None, printer, toolpath_settings,
-                          config.gcode, output_path, on_stage=stage,
+                          config.gcode, output_path, tracker=tracker,
                           support_settings=config.support, pictures=pictures)
     except BaseException:
         pictures.cancel()
         if measuring is not None:
             measuring.cancel()
         raise
+    finally:
+        untrack(token)
     seconds.update(out.seconds)
     measured = None
     if measuring is not None:
@@ -340,18 +349,21 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
                 measured_volume_error_mm3: float | None, printer: PrinterSettings,
                 toolpath_settings: ToolpathSettings, gcode_settings: GcodeSettings,
                 output_path: str | os.PathLike,
-                on_stage: Callable[[str], None] | None = None,
+                tracker: ProgressTracker | None = None,
                 support_settings: SupportSettings = SupportSettings(),
                 pictures=None) -> GcodeOutcome:
     """Supports -> toolpaths -> moves -> time estimate -> G-code file, for a sliced model.
 
     ``pictures``: the thumbnails already started (:func:`start_pictures` on
-    ``sliced.placed``); None starts them here, alongside the supports and toolpaths."""
-    stage = on_stage or (lambda name: None)
+    ``sliced.placed``); None starts them here, alongside the supports and toolpaths.
+    ``tracker``: the run's progress (:class:`gcode.progress.ProgressTracker`)."""
+    tracker = tracker or ProgressTracker(None)
+    stage = tracker.stage
     seconds: dict[str, float] = {}
     workers = worker_count(toolpath_settings.workers)
     if pictures is None:
         pictures = start_pictures(sliced.placed, gcode_settings, workers)
+    token = track(tracker)
     try:
         return _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
                             toolpath_settings, gcode_settings, output_path, stage,
@@ -359,6 +371,8 @@ def write_gcode(mesh: Mesh, orientation: Orientation, sliced: SlicedModel,
     except BaseException:
         pictures.cancel()
         raise
+    finally:
+        untrack(token)
 
 
 def _import_thumbnails() -> None:
