@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterable
 
@@ -225,9 +226,16 @@ class Commands:
                                      layers=estimate.layers)
         undelivered = self._store.undelivered()
         active = [j.summary() for j in self._store.list(states=ACTIVE) + undelivered]
+        slicing = self.slicing_progress()
         for item in active:
             if item["id"] == self._slicing.job_id:
                 item["stage"] = self._slicing.stage
+                item["slicing_progress"] = slicing
+        for p in printers:
+            # the job being sliced for this printer, with its stage and ETA
+            p["slicing"] = None
+            if slicing is not None and slicing["printer"] == p["name"]:
+                p["slicing"] = slicing
         return {"pid": os.getpid(), "started_at": iso_utc(self._started_at),
                 "stopping": self._run.stopping.is_set(), "inbox": str(self._paths.inbox),
                 "watch": self._watching(),
@@ -236,13 +244,36 @@ class Commands:
                            if j.state in TERMINAL and not j.delivery_error],
                 "counts": self._store.counts()}
 
+    def slicing_progress(self) -> dict[str, Any] | None:
+        """The job being optimized or sliced: ``job``, ``file``, ``printer`` and
+        its pipeline's last report (:meth:`gcode.progress.StageProgress.as_dict`:
+        ``stage``, ``fraction``, ``overall``, ``elapsed_s``, ``eta_s``); None
+        when no model is being sliced or it has not reported yet."""
+        job_id, progress = self._slicing.job_id, self._slicing.progress
+        if job_id is None or progress is None:
+            return None
+        job = self._store.get(job_id)
+        report = progress.as_dict()
+        # a stage without a fraction reports once: its clock goes on since
+        age = max(time.monotonic() - self._slicing.progress_at, 0.0)
+        report["elapsed_s"] += age
+        if report["eta_s"] is not None:
+            report["eta_s"] = max(report["eta_s"] - age, 0.0)
+        return dict(report, job=job_id, file=job.source_name,
+                    printer=job.printer or job.inbox_printer)
+
     def queue(self, printers: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
         """``slicerd queue``: the queue's rows (:func:`daemon.queueing.queue_rows`),
         each ETA from ``printers`` (the status's printers; None: each printer's
-        own status)."""
+        own status); the job being sliced has its ``slicing_progress``
+        (:meth:`slicing_progress`), the others None."""
         if printers is None:
             printers = [s.status() for s in self._printers]
-        return queue_rows(self._store, printers)
+        rows = queue_rows(self._store, printers)
+        slicing = self.slicing_progress()
+        for row in rows:
+            row["slicing_progress"] = slicing if slicing and row["id"] == slicing["job"] else None
+        return rows
 
     def history(self) -> list[dict[str, Any]]:
         """``slicerd history``: every finished job, oldest first."""

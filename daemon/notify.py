@@ -172,6 +172,21 @@ class JobEvents:
     def emit(self, kind: str, job: Job, **extra: Any) -> None:
         """One event for ``job`` (``extra``: ``progress_percent``); ``kind`` is
         one of the events above."""
+        kind, fields = str(kind), self._fields(job, extra)    # a JobState: its word
+        self.notifier.emit(kind, **fields)
+        for listener in self.listeners:
+            listener(kind, fields)
+
+    def emit_live(self, kind: str, job: Job, **extra: Any) -> None:
+        """An event for the listeners only (the event stream), not for
+        ``daemon.on_event`` or apprise: ``slicing``, the slicing's progress a few
+        times a second (``extra``: :meth:`gcode.progress.StageProgress.as_dict`)."""
+        fields = self._fields(job, extra)
+        for listener in self.listeners:
+            listener(kind, fields)
+
+    @staticmethod
+    def _fields(job: Job, extra: dict[str, Any]) -> dict[str, Any]:
         result = job.result or {}
         fields = dict(
             job_id=job.id, file=job.source_name, printer=job.printer or job.inbox_printer,
@@ -179,7 +194,4 @@ class JobEvents:
             profile=job.profile, copy=f"{job.copy_index}/{job.copies}" if job.copies else None,
             layer_height_mm=result.get("layer_height_mm"),
             estimated_time_s=result.get("estimated_time_s"), **extra)
-        kind = str(kind)        # a JobState: its word
-        self.notifier.emit(kind, **fields)
-        for listener in self.listeners:
-            listener(kind, fields)
+        return fields

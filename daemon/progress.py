@@ -249,3 +249,15 @@ def progress_bar(e: Estimate, width: int = 30) -> str:
     layer = f"  layer {e.layer}/{e.layers}" if e.layers else ""
     return (f"[{'#' * filled}{'-' * (width - filled)}] {e.percent:3.0f} %{layer}  "
             f"{duration(e.eta_s)} left")
+
+
+def stage_text(report: dict) -> str:
+    """A slicing's progress (:meth:`gcode.progress.StageProgress.as_dict`) for a
+    person: ``'toolpaths 43 %, 0:05 left'``, ``'optimizing'`` (a stage with no
+    fraction, no ETA yet)."""
+    text = report["stage"]
+    if report.get("fraction") is not None:
+        text += f" {100 * report['fraction']:.0f} %"
+    if report.get("eta_s") is not None:
+        text += f", {duration(report['eta_s'])} left"
+    return text

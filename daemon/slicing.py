@@ -16,6 +16,7 @@ import logging
 import os
 import shutil
 import stat
+import time
 from pathlib import Path
 
 from daemon.config import Config
@@ -28,6 +29,7 @@ from daemon.run_state import RunState
 from daemon.sidecar import SidecarError, job_config
 from daemon.worker import (CANCELLED, OK, Worker, WorkOutcome, WorkRequest,
                            check_gcode_file)
+from gcode.progress import StageProgress
 
 log = logging.getLogger("slicerd")
 
@@ -53,7 +55,8 @@ def slicing_config(slot: PrinterSlot | None, default: Config, job: Job) -> Confi
 
 class Slicing:
     """The slicer thread's part: which job it is slicing (:attr:`job_id`,
-    :attr:`stage`, read by status) and the children it runs (``worker``)."""
+    :attr:`stage`, :attr:`progress`, read by status) and the children it runs
+    (``worker``)."""
 
     def __init__(self, store: JobStore, printers: list[PrinterSlot], config: Config,
                  outcomes: Outcomes, worker: Worker | None, delivery: Delivery,
@@ -68,6 +71,9 @@ class Slicing:
         self.run = run
         self.job_id: int | None = None          # the job being sliced, and its state
         self.stage: JobState | None = None
+        # its pipeline's last report (gcode.progress.StageProgress), read by status
+        self.progress: StageProgress | None = None
+        self.progress_at = 0.0                  # time.monotonic() when it came
 
     def loop(self) -> None:
         """The slicer thread: one job after the other until the daemon stops."""
@@ -191,26 +197,32 @@ class Slicing:
         try:
             outcome = self._run(job, request)
         finally:
-            self.job_id = self.stage = None
+            self.job_id = self.stage = self.progress = None
         if self.store.get(job.id).state not in TERMINAL:
             self._ended(job, slot, gcode_path, outcome)
 
     def _run(self, job: Job, request: WorkRequest) -> WorkOutcome:
         """The job's slicing (a model's, in a child) or check (a G-code file's:
-        a small one in the daemon), its stages moving the job's state."""
-        def on_stage(stage: str) -> None:
-            state = _STAGE_STATES.get(stage)
+        a small one in the daemon), its stages moving the job's state; each
+        progress report is kept for status and goes to the event stream's
+        listeners (a ``slicing`` event: not to ``daemon.on_event``)."""
+        current = [job]
+
+        def on_progress(progress: StageProgress) -> None:
+            state = _STAGE_STATES.get(progress.stage)
             if state and state != self.stage:
                 try:
-                    self.store.transition(job.id, state,
-                                          expect=[JobState.OPTIMIZING, JobState.SLICING])
+                    current[0] = self.store.transition(
+                        job.id, state, expect=[JobState.OPTIMIZING, JobState.SLICING])
                     self.stage = state
                 except TransitionError:
                     pass
+            self.progress, self.progress_at = progress, time.monotonic()
+            self.events.emit_live("slicing", current[0], **progress.as_dict())
 
         if job.kind == "gcode" and job.size_bytes <= _INPROCESS_GCODE_BYTES:
             return check_gcode_file(request)   # a text scan: no child needed
-        return self.worker.run(request, on_stage)
+        return self.worker.run(request, on_progress)
 
     def _ended(self, job: Job, slot: PrinterSlot | None, gcode_path: Path,
                outcome: WorkOutcome) -> None:

@@ -23,7 +23,8 @@ streaming text scan, so the daemon runs it in-process
 (:func:`check_gcode_file`), and a child when asked (``kind='gcode'``).
 
 The child writes the G-code to ``request.gcode_path`` through a temporary
-name and a rename, and sends back only small messages: stage names while it
+name and a rename, and sends back only small messages: its progress
+(:class:`gcode.progress.StageProgress`, a few a second at most) while it
 runs, then one outcome (a JSON-able result record or a one-line reason).
 """
 
@@ -47,6 +48,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from gcode.errors import quote
+from gcode.progress import StageProgress
 
 log = logging.getLogger("slicerd.worker")
 
@@ -134,7 +136,7 @@ def _child_main(conn, request: WorkRequest, memory_mb: float, cpu_s: float) -> N
             result = check_gcode(request.input_path, request.display_name,
                                  _printer_of(request), request.quote_content)
         else:
-            result = run_model(request, lambda stage: conn.send(("stage", stage)))
+            result = run_model(request, lambda progress: conn.send(("progress", progress)))
         conn.send((OK, "", result))
     except InputError as exc:
         conn.send((INPUT, str(exc), None))
@@ -149,8 +151,9 @@ def _child_main(conn, request: WorkRequest, memory_mb: float, cpu_s: float) -> N
         conn.close()
 
 
-def run_model(request: WorkRequest, on_stage: Callable[[str], None]) -> dict:
-    """The model pipeline (in the child); returns the JSON-able result."""
+def run_model(request: WorkRequest, on_progress: Callable[[StageProgress], None]) -> dict:
+    """The model pipeline (in the child), its progress to ``on_progress``;
+    returns the JSON-able result."""
     from gcode import pipeline
 
     tmp = request.gcode_path + ".tmp"
@@ -160,7 +163,7 @@ def run_model(request: WorkRequest, on_stage: Callable[[str], None]) -> dict:
         # sliced as it stands
         direction = [float(v) for v in request.orientation]
         source = _turned_model(request, direction)
-    result = pipeline.run_pipeline(source, request.config, tmp, on_stage=on_stage,
+    result = pipeline.run_pipeline(source, request.config, tmp, on_progress=on_progress,
                                    optimize_direction=request.orientation == "optimize",
                                    layer_height_mm=request.layer_height_mm)
     os.replace(tmp, request.gcode_path)
@@ -367,9 +370,10 @@ class Worker:
             proc.join(5)
         return state
 
-    def run(self, request: WorkRequest, on_stage: Callable[[str], None] = lambda s: None
-            ) -> WorkOutcome:
-        """Run one request to its outcome (blocks; call from a worker thread)."""
+    def run(self, request: WorkRequest,
+            on_progress: Callable[[StageProgress], None] = lambda p: None) -> WorkOutcome:
+        """Run one request to its outcome (blocks; call from a worker thread);
+        ``on_progress`` gets the pipeline's progress reports as they come."""
         started = time.monotonic()
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
@@ -399,8 +403,8 @@ class Worker:
                 except (EOFError, OSError):
                     outcome = self._died(request, proc)
                     break
-                if message[0] == "stage":
-                    on_stage(message[1])
+                if message[0] == "progress":
+                    on_progress(message[1])
                     continue
                 status, reason, result = message
                 if status == ERROR and result and "traceback" in result:

@@ -15,8 +15,8 @@ done plus the current pass's share, never going back. The loading, optimizing
 (one compiled call), slicing (one vectorized pass) and measuring stages have
 no fraction (``None``).
 
-Reports are throttled: a new stage is reported at once, a fraction at most
-every ``interval_s`` (:data:`REPORT_INTERVAL_S`), so a callback that writes a
+Reports are throttled: a new stage is reported at once (after the stage it
+ends, with that stage's last fraction), a fraction at most every ``interval_s`` (:data:`REPORT_INTERVAL_S`), so a callback that writes a
 terminal line or a pipe message costs nothing next to the stage's work
 (``benchmarks/bench_progress.py`` measures it).
 
@@ -93,6 +93,7 @@ class ProgressTracker:
         self._pass_total = 0
         self._pass_done = 0
         self._fraction: float | None = None
+        self._reported: float | None = None     # the fraction last reported
         self.passes_seen: dict[str, int] = {}     # per stage, the passes it made (for tests)
 
     @property
@@ -100,9 +101,12 @@ class ProgressTracker:
         return self._callback is not None and os.getpid() == self._pid
 
     def stage(self, name: str) -> None:
-        """Stage ``name`` starts (reported at once)."""
+        """Stage ``name`` starts (reported at once, after the stage before it
+        with its last fraction, where that was not reported yet)."""
         if name not in STAGE_SHARE:
             raise ValueError(f"unknown stage {name!r}; expected one of {', '.join(STAGES)}")
+        if self._fraction is not None and self._fraction != self._reported:
+            self._report(force=True)
         self.stage_name = name
         self._visited.append(name)
         self._passes = STAGE_PASSES.get(name, 0)
@@ -153,7 +157,9 @@ class ProgressTracker:
         if not force and now - self._last < self._interval_s:
             return
         self._last = now
-        self._callback(self.current())
+        report = self.current()
+        self._reported = report.fraction
+        self._callback(report)
 
 
 _ACTIVE: contextvars.ContextVar[ProgressTracker | None] = contextvars.ContextVar(

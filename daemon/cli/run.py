@@ -17,7 +17,7 @@ import sys
 import time
 
 from daemon.control import ControlError, ControlRefused, request
-from daemon.progress import duration
+from daemon.progress import duration, stage_text
 from gcode.errors import safe_text
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
@@ -191,6 +191,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                 "") + f"; its jobs wait (slicerd ready {p['name']} resets it)"
         if p.get("job") is not None:
             line += f", job {p['job']}"
+        if p.get("slicing"):
+            line += f", slicing job {p['slicing']['job']}: {stage_text(p['slicing'])}"
         progress = p.get("progress") or {}
         if p.get("job") is not None and progress.get("percent") is not None:
             line += f", {progress['percent']:.1f} %"
@@ -216,6 +218,8 @@ def _print_jobs(status: dict) -> None:
         print("queue:")
         for j in status["queue"]:
             why = f"  {j['delivery_error']}" if j.get("delivery_error") else ""
+            if j.get("slicing_progress"):
+                why += f"  {stage_text(j['slicing_progress'])}"
             print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}{why}")
     else:
         print("queue: empty")

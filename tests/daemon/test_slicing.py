@@ -16,6 +16,7 @@ from daemon.printers import PrinterSlot
 from daemon.settings import PrinterEntry
 from daemon.slicing import Slicing
 from daemon.worker import CANCELLED, INPUT, OK, WorkOutcome
+from gcode.progress import StageProgress
 
 CONFIG = build_config({"printers": []})
 
@@ -33,10 +34,10 @@ class FakeWorker:
         self.states = []
         self.cancelled = []
 
-    def run(self, request, on_stage):
+    def run(self, request, on_progress):
         self.requests.append(request)
-        for stage in self.stages:
-            on_stage(stage)
+        for i, stage in enumerate(self.stages):
+            on_progress(StageProgress(stage, None, i / len(self.stages), float(i), None))
             self.states.append(self.store.get(request.job_id).state)
         Path(request.gcode_path).write_text("G28\nG1 X1\n")
         return self.outcome
@@ -90,7 +91,9 @@ def test_a_model_goes_through_its_stages_to_ready_for_its_printer(bench):
     assert (ready.state, ready.printer, ready.gcode_path) == (
         JobState.READY, "vp", request.gcode_path)
     assert ready.result == {"estimated_time_s": 12.0}
-    assert woken == [1] and bench.seen == []
+    # each report goes to the event stream's listeners (not to daemon.on_event)
+    assert woken == [1] and bench.seen == [("slicing", job.id)] * 4
+    assert part.progress is None        # the job is no longer being sliced
 
 
 def test_a_copy_takes_its_first_job_s_gcode_as_a_hard_link(bench):
