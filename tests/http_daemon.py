@@ -168,3 +168,47 @@ def headless_chromium(*arguments: str):
         options.add_argument(arg)
     return webdriver.Chrome(service=webdriver.ChromeService(executable_path=driver_path),
                             options=options)
+
+
+class EventStream:
+    """The daemon's event stream (``GET /api/slicerd/events``) read on a thread
+    of its own from a plain socket, as ``(event, data)`` pairs as they come."""
+
+    def __init__(self, d: Daemon):
+        import socket
+        import threading
+        from urllib.parse import urlsplit
+
+        url = urlsplit(d.url)
+        self._sock = socket.create_connection((url.hostname, url.port), timeout=120)
+        self._sock.sendall(f"GET /api/slicerd/events HTTP/1.1\r\nHost: {url.netloc}\r\n"
+                           f"X-Api-Key: {d.key}\r\n\r\n".encode())
+        self.events: list[tuple[str, dict]] = []
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        buffer = b""
+        try:
+            while chunk := self._sock.recv(65536):
+                buffer += chunk
+                while b"\r\n\r\n" in buffer or b"\n\n" in buffer:
+                    cut = min(i for i in (buffer.find(b"\r\n\r\n"), buffer.find(b"\n\n"))
+                              if i >= 0)
+                    block, buffer = buffer[:cut], buffer[cut:].lstrip(b"\r\n")
+                    fields = dict(line.split(": ", 1) for line in
+                                  block.decode().replace("\r\n", "\n").split("\n")
+                                  if line.startswith(("event: ", "data: ")))
+                    if "event" in fields and "data" in fields:
+                        self.events.append((fields["event"], json.loads(fields["data"])))
+        except OSError:
+            pass
+
+    def jobs(self, kind: str, file: str) -> list[dict]:
+        """The ``job`` events of one kind for one file, in order."""
+        return [data for event, data in list(self.events)
+                if event == "job" and data.get("event") == kind and data.get("file") == file]
+
+    def close(self) -> None:
+        self._sock.close()
+        self._thread.join(5)

@@ -9,11 +9,16 @@ import subprocess
 import sys
 import time
 
-from http_daemon import SAMPLE, box_stl, daemon, headless_chromium, prusaslicer_upload  # noqa: F401
+from http_daemon import (SAMPLE, EventStream, box_stl, daemon, headless_chromium,  # noqa: F401
+                         prusaslicer_upload)
+
+from gcode.progress import STAGES
 
 
 def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daemon, tmp_path):
     d = daemon(0)           # the instant virtual printer
+    stream = EventStream(d)
+    d.wait_for(lambda: stream.events, 10, "the event stream's first status")
     status, headers, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
     assert status == 201, body
     assert headers["Location"].endswith("/api/files/local/tilted-cube.stl")
@@ -38,6 +43,19 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
                            for name in ("tilted-cube", "x")), 90, "both uploads to print")
     for name in ("tilted-cube", "x"):
         assert (d.root / "done" / name / f"{name}.gcode").is_file()
+    # while it sliced, the event stream had its stages in order, each fraction rising
+    stages = stream.jobs("slicing", "tilted-cube.stl")
+    stream.close()
+    names = [e["stage"] for e in stages]
+    assert [s for s in STAGES if s in names] == list(dict.fromkeys(names)), names
+    assert {"loading", "optimizing", "supports", "toolpaths", "writing"} <= set(names), names
+    assert {e["job_state"] for e in stages} == {"optimizing", "slicing"}
+    for stage in ("supports", "toolpaths"):
+        fractions = [e["fraction"] for e in stages if e["stage"] == stage]
+        assert fractions == sorted(fractions) and fractions[0] < fractions[-1] == 1.0, stage
+    overall = [e["overall"] for e in stages]
+    assert overall == sorted(overall) and 0.5 < overall[-1] <= 1.0
+    assert any(e["eta_s"] is not None for e in stages)
     for leaked in (d.root / "x.stl", d.root.parent / "x.stl", d.root / "nokey.stl",
                    d.root / "done" / "nokey", d.root / "done" / "badkey"):
         assert not leaked.exists(), leaked

@@ -52,6 +52,15 @@ function duration(seconds) {
   return h ? `${h}:${two(m)}:${two(r)}` : `${m}:${two(r)}`;
 }
 
+// a slicing's progress (gcode.progress.StageProgress): "toolpaths 43 % · 0:05 left"
+function stageText(s) {
+  if (!s) return "";
+  let text = s.stage;
+  if (s.fraction !== null && s.fraction !== undefined) text += ` ${Math.round(100 * s.fraction)} %`;
+  if (s.eta_s !== null && s.eta_s !== undefined) text += ` · ${duration(s.eta_s)} left`;
+  return text;
+}
+
 function temperature(temps, name) {
   const t = temps && temps[name];
   if (!t) return "–";
@@ -96,6 +105,8 @@ function drawPrinters(printers) {
       el("div", {}, "nozzle ", el("span", {"data-field": "nozzle"}, temperature(p.temperatures, "T")),
          " · bed ", el("span", {"data-field": "bed"}, temperature(p.temperatures, "B"))),
       printing ? el("div", {}, `job ${p.job} `, el("b", {}, p.file || "")) : null,
+      p.slicing ? el("div", {}, `slicing job ${p.slicing.job} `, el("b", {}, p.slicing.file), ": ",
+                     el("span", {"data-field": "slicing"}, stageText(p.slicing))) : null,
       el("div", {class: "bar"}, el("div", {style: `width: ${percent}%`})),
       el("div", {},
          el("span", {"data-field": "percent"}, printing ? `${percent.toFixed(1)} %` : "–"), " · ",
@@ -120,7 +131,9 @@ function drawQueue(queue) {
       el("td", {class: "num"}, pos === 0 ? "now" : pos),
       el("td", {class: "num"}, row.id),
       el("td", {}, row.file, row.copy ? ` (copy ${row.copy})` : "", row.profile ? ` (profile ${row.profile})` : ""),
-      el("td", {}, row.state + (row.hold ? " (held: bed is clear starts it)" : "")),
+      el("td", {}, row.state + (row.hold ? " (held: bed is clear starts it)" : ""),
+         row.slicing_progress ? el("span", {class: "muted", "data-field": "stage"},
+                                   ` (${stageText(row.slicing_progress)})`) : null),
       el("td", {}, row.printer || "–"),
       el("td", {class: "num"}, duration(row.eta_s)),
       el("td", {onclick: (event) => event.stopPropagation()},
@@ -228,7 +241,8 @@ function connect() {
   });
   source.addEventListener("job", (event) => {
     const e = JSON.parse(event.data);
-    if (shownJob === e.job_id && e.event !== "progress") showJob(e.job_id);
+    // a print's percentages and a slicing's stages come often: the status redraws them
+    if (shownJob === e.job_id && e.event !== "progress" && e.event !== "slicing") showJob(e.job_id);
   });
   source.onerror = () => { status.textContent = "reconnecting…"; };
 }
