@@ -122,12 +122,7 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
     from selenium.webdriver.support.ui import WebDriverWait
 
     d = daemon(0.06)            # the tilted cube prints in ~10 s
-    status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
-    assert status == 201
     try:
-        browser.get(d.url + "/")
-        wait = WebDriverWait(browser, 60, poll_frequency=0.1)
-
         def text(css: str) -> str | None:
             # read in one script: the page redraws its printers on every status event,
             # so an element found in one call may be gone by the next
@@ -135,12 +130,31 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
                 "const e = document.querySelector(arguments[0]); return e && e.textContent;",
                 css)
 
+        browser.get(d.url + "/")
+        wait = WebDriverWait(browser, 60, poll_frequency=0.1)
+        wait.until(lambda b: text("#connection") == "live")
+        # every stage text the page shows while the model slices (the queue row's and
+        # the printer card's), as the page draws it
+        browser.execute_script("""
+            window.stagesSeen = [];
+            new MutationObserver(() => {
+              for (const e of document.querySelectorAll(
+                  '#queue [data-field="stage"], [data-printer="sim"] [data-field="slicing"]'))
+                window.stagesSeen.push(e.textContent);
+            }).observe(document.body, {childList: true, subtree: true});""")
+        status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
+        assert status == 201
+
         def field(name: str) -> str | None:
             return text(f'[data-printer="sim"] [data-field="{name}"]')
 
         state = lambda: field("state")  # noqa: E731
         percent = lambda: field("percent") or ""  # noqa: E731
         wait.until(lambda b: state() == "printing")
+        seen_stages = browser.execute_script("return window.stagesSeen")
+        stage_words = {s.strip(" ()").split()[0] for s in seen_stages}
+        print("stages seen on the page:", sorted(set(seen_stages)))
+        assert {"loading", "toolpaths", "writing"} <= stage_words <= set(STAGES), seen_stages
         # while it prints: a second upload of the same name is refused in the reply
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
         assert status == 409 and "being printed" in body["error"]

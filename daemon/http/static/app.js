@@ -1,6 +1,7 @@
 // The slicerd dashboard: one page, no framework. It draws the daemon's
 // snapshot (GET /api/slicerd/status) and redraws it on every "status" event
-// of the Server-Sent Events stream (/api/slicerd/events). Every request it
+// of the Server-Sent Events stream (/api/slicerd/events), and on every "slicing"
+// job event (a slicing's stage and fraction, a few times a second). Every request it
 // makes carries the API key it was given: the page's own ?apikey=, else the
 // one typed in the header (kept in this browser only) -- as X-Api-Key on a
 // fetch, as ?apikey= where the browser sends no headers (EventSource, <img>).
@@ -159,7 +160,10 @@ function drawRecent(recent) {
   }
 }
 
+let lastSnapshot = null;
+
 function draw(snapshot) {
+  lastSnapshot = snapshot;
   drawPrinters(snapshot.printers);
   drawQueue(snapshot.queue);
   drawRecent(snapshot.recent);
@@ -241,6 +245,16 @@ function connect() {
   });
   source.addEventListener("job", (event) => {
     const e = JSON.parse(event.data);
+    if (e.event === "slicing" && lastSnapshot) {
+      // each stage as it starts, between two status snapshots: into the job's queue row
+      // and its printer's card
+      const report = {stage: e.stage, fraction: e.fraction, eta_s: e.eta_s, job: e.job_id, file: e.file};
+      for (const row of lastSnapshot.queue) {
+        if (row.id === e.job_id) Object.assign(row, {state: e.job_state, slicing_progress: report});
+      }
+      for (const p of lastSnapshot.printers) if (p.name === e.printer) p.slicing = report;
+      draw(lastSnapshot);
+    }
     // a print's percentages and a slicing's stages come often: the status redraws them
     if (shownJob === e.job_id && e.event !== "progress" && e.event !== "slicing") showJob(e.job_id);
   });
