@@ -74,13 +74,22 @@ class ProgressTracker:
     """Turns stage starts and layers done into throttled :class:`StageProgress`
     reports to ``on_progress`` (called in the thread that runs the stages).
 
+    ``stages``, ``shares`` and ``passes``: the pipeline's (:data:`STAGES`,
+    :data:`STAGE_SHARE`, :data:`STAGE_PASSES`) unless a caller with other
+    stages (``slicerd compare``'s methods) gives its own.
+
     Only the process that made the tracker reports: a forked child (a layer
     worker, the measuring child) that inherits it stays silent."""
 
     def __init__(self, on_progress: Callable[[StageProgress], None] | None,
                  interval_s: float = REPORT_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic,
+                 stages: tuple[str, ...] = STAGES, shares: dict[str, float] | None = None,
+                 passes: dict[str, int] | None = None):
         self._callback = on_progress
+        self.stages = stages
+        self._shares = STAGE_SHARE if shares is None else shares
+        self._stage_passes = STAGE_PASSES if passes is None else passes
         self._interval_s = interval_s
         self._clock = clock
         self._pid = os.getpid()
@@ -103,13 +112,13 @@ class ProgressTracker:
     def stage(self, name: str) -> None:
         """Stage ``name`` starts (reported at once, after the stage before it
         with its last fraction, where that was not reported yet)."""
-        if name not in STAGE_SHARE:
-            raise ValueError(f"unknown stage {name!r}; expected one of {', '.join(STAGES)}")
+        if name not in self._shares:
+            raise ValueError(f"unknown stage {name!r}; expected one of {', '.join(self.stages)}")
         if self._fraction is not None and self._fraction != self._reported:
             self._report(force=True)
         self.stage_name = name
         self._visited.append(name)
-        self._passes = STAGE_PASSES.get(name, 0)
+        self._passes = self._stage_passes.get(name, 0)
         self._passes_done = self._pass_total = self._pass_done = 0
         self._fraction = 0.0 if self._passes else None
         self.passes_seen.setdefault(name, 0)
@@ -139,12 +148,14 @@ class ProgressTracker:
     def current(self) -> StageProgress:
         """The report as it stands."""
         elapsed = self._clock() - self._t0
-        name = self.stage_name or STAGES[0]
-        order = STAGES.index(name)
-        skipped = sum(STAGE_SHARE[s] for s in STAGES[:order] if s not in self._visited)
-        done = sum(STAGE_SHARE[s] for s in STAGES[:order] if s in self._visited)
-        done += STAGE_SHARE[name] * (self._fraction or 0.0)
-        overall = min(done / (1.0 - skipped), 1.0) if skipped < 1.0 else 0.0
+        shares = self._shares
+        name = self.stage_name or self.stages[0]
+        order = self.stages.index(name)
+        total = sum(shares.values())
+        skipped = sum(shares[s] for s in self.stages[:order] if s not in self._visited)
+        done = sum(shares[s] for s in self.stages[:order] if s in self._visited)
+        done += shares[name] * (self._fraction or 0.0)
+        overall = min(done / (total - skipped), 1.0) if skipped < total else 0.0
         eta = (elapsed * (1.0 - overall) / overall
                if overall >= ETA_AFTER_FRACTION else None)
         return StageProgress(stage=name, fraction=self._fraction, overall=overall,

@@ -25,11 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from daemon.cli import config_from_args, load_kernels_telling
+from daemon.cli.stages import add_quiet, stage_display
 from daemon.config import Config
 from gcode.baselines import nsga2, objective_map, plan_volume_error, reference_optimum
 from gcode.mesh import load_mesh
 from gcode.objective import angles_from_directions, evaluate
 from gcode.optimizer import dominant_normals, make_problem, optimize
+from gcode.progress import ProgressTracker
 from gcode.slicer import (adaptive_plan, measure_volume_error, place_mesh, slice_mesh,
                           solid_for_slicing, uniform_plan)
 from gcode.types import Mesh
@@ -60,6 +62,7 @@ def register(subparsers, common) -> None:
                    help="cross-sections per layer for the measured volume error "
                         "(default: slicer.measure_samples)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_quiet(p)
     p.set_defaults(func=run, default_config="paper")
 
 
@@ -78,12 +81,27 @@ def _slice_and_measure(mesh: Mesh, direction, plan_fn, config: Config, samples: 
     return placed, plan, measured, time.perf_counter() - start
 
 
-def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
+# compare_model's stages, for the progress display, weighted alike (the run's ETA is rough)
+COMPARE_STAGES = ("loading", "reference", *METHODS)
+
+
+def compare_tracker(display) -> ProgressTracker:
+    return ProgressTracker(display, stages=COMPARE_STAGES,
+                           shares=dict.fromkeys(COMPARE_STAGES, 1.0))
+
+
+def compare_model(path: Path, config: Config, grid: int, samples: int,
+                  tracker: ProgressTracker | None = None) -> dict:
+    """One model's row of the comparison; ``tracker`` is told each of
+    :data:`COMPARE_STAGES` as it starts."""
+    stage = (tracker or compare_tracker(None)).stage
+    stage("loading")
     mesh = load_mesh(path, config.mesh)
     obj, opt, printer = config.objective, config.optimizer, config.printer
     h_min = printer.min_layer_height_mm
     problem = make_problem(mesh, obj, dataclasses.replace(opt, fit_build_volume=False), printer)
 
+    stage("reference")
     start = time.perf_counter()
     ref_dir, ref_h, ref_y, ref_evals = reference_optimum(problem, mesh, grid=grid)
     _, _, ref_y, _ = evaluate(mesh, ref_dir, ref_h, obj)
@@ -126,7 +144,9 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
             row.update(extra)
         rows[method] = row
 
+    stage("DS")
     record("DS", up, h_min, "uniform", 0, 0.0, uniform(h_min))
+    stage("AAD")
     first_min = dataclasses.replace(printer, first_layer_height_mm=h_min)
     start = time.perf_counter()
     placed_up = place_mesh(solid_for_slicing(mesh, config.slicer), up, _unbounded(config))
@@ -134,11 +154,13 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
     aad_s = time.perf_counter() - start
     record("AAD", up, None, "adaptive", 0, aad_s, lambda placed: aad_plan)
 
+    stage("NSGA")
     ns = nsga2(problem, ("volume_error",), opt.population, opt.iterations, opt.seed)
     histories["NSGA"] = list(ns.history_objective)
     record("NSGA", ns.direction, ns.layer_height_mm, "uniform", ns.evaluations, ns.seconds,
            uniform(ns.layer_height_mm))
 
+    stage("GSO")
     unbounded_opt = dataclasses.replace(opt, fit_build_volume=False)
     g = optimize(mesh, obj, unbounded_opt, printer)
     histories["GSO"] = list(g.history)
@@ -147,6 +169,7 @@ def compare_model(path: Path, config: Config, grid: int, samples: int) -> dict:
 
     pure_opt = dataclasses.replace(unbounded_opt, seed_facet_normals=False, polish=False,
                                    normal_bins=0)
+    stage("GSO-paper")
     gp = optimize(mesh, obj, pure_opt, printer)
     histories["GSO-paper"] = list(gp.history)
     record("GSO-paper", gp.direction, gp.layer_height_mm, "uniform", gp.evaluations, gp.seconds,
@@ -371,7 +394,12 @@ def run(args) -> int:
     for model in args.models:
         path = Path(model)
         print(f"slicerd compare: {path.name} ...", file=sys.stderr, flush=True)
-        r = compare_model(path, config, args.grid, samples)
+        display = stage_display(args, prefix=f"{path.name}: ")
+        try:
+            r = compare_model(path, config, args.grid, samples, compare_tracker(display))
+        finally:
+            if display is not None:
+                display.close()
         if not args.no_plots:
             plots += _plots(out, r)
         results.append(r)

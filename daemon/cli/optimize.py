@@ -8,9 +8,11 @@ import sys
 from pathlib import Path
 
 from daemon.cli import config_from_args, load_kernels_telling
+from daemon.cli.stages import add_quiet, stage_display
 from gcode import SAMPLE_MODEL
 from gcode.mesh import load_mesh
 from gcode.optimizer import optimize
+from gcode.progress import STAGE_SHARE, ProgressTracker
 from gcode.types import Orientation
 
 
@@ -22,6 +24,7 @@ def register(subparsers, common) -> None:
                     "objective Y = k1*dV + k2*T, by group search optimization.")
     p.add_argument("model", nargs="?", help="STL/OBJ/PLY/3MF file (default: the bundled sample)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_quiet(p)
     p.set_defaults(func=run)
 
 
@@ -52,11 +55,21 @@ def orientation_record(model: str, facets: int, o: Orientation) -> dict:
 def run(args) -> int:
     config = config_from_args(args)
     path = Path(args.model) if args.model else SAMPLE_MODEL
-    mesh = load_mesh(path, config.mesh)
+    display = stage_display(args)
+    stages = ("loading", "optimizing")
+    tracker = ProgressTracker(display, stages=stages,
+                              shares={s: STAGE_SHARE[s] for s in stages})
+    try:
+        tracker.stage("loading")
+        mesh = load_mesh(path, config.mesh)
+        load_kernels_telling()      # compiled code: like the model, not the optimizer's time
+        tracker.stage("optimizing")
+        o = optimize(mesh, config.objective, config.optimizer, config.printer)
+    finally:
+        if display is not None:
+            display.close()
     for warning in mesh.warnings:
         print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)
-    load_kernels_telling()          # compiled code: like the model, not the optimizer's time
-    o = optimize(mesh, config.objective, config.optimizer, config.printer)
     record = orientation_record(str(path), mesh.facet_count, o)
     for warning in o.warnings:
         print(f"slicerd: warning: {mesh.name}: {warning}", file=sys.stderr)

@@ -22,9 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from daemon.cli import config_from_args, load_kernels_telling, numbers
+from daemon.cli.stages import add_quiet, stage_display
 from daemon.config import Config
 from gcode.errors import InputError
 from gcode.mesh import load_mesh
+from gcode.progress import ProgressTracker
 from gcode.slicer import place_mesh, plan_for, slice_mesh, solid_for_slicing
 from gcode.types import Mesh, Orientation, PlacedMesh, LayerPlan, SlicedModel
 
@@ -61,6 +63,7 @@ def add_arguments(p) -> None:
     p.add_argument("--adaptive", action="store_true",
                    help="adaptive layer plan (the paper's AAD; same as --set slicer.adaptive=true)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_quiet(p)
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,9 @@ def _orient(mesh: Mesh, config: Config, direction, layer_height_mm) -> Orientati
     return evaluate_fixed(mesh, direction, layer_height_mm, config.objective, config.printer)
 
 
-def slice_from_args(args) -> SliceRun:
+def slice_from_args(args, tracker: ProgressTracker | None = None) -> SliceRun:
+    """Load, orient, place, plan and slice; ``tracker`` is told each stage."""
+    tracker = tracker or ProgressTracker(None)
     config = config_from_args(args)
     if getattr(args, "infill", None) is not None and not getattr(args, "output", None):
         raise InputError("--infill applies to the G-code: add -o OUT.gcode")
@@ -138,10 +143,13 @@ def slice_from_args(args) -> SliceRun:
     pictures = (prepare_pictures(config.gcode, config.toolpaths.workers)
                 if getattr(args, "output", None) else None)
     try:
+        tracker.stage("loading")
         mesh = load_mesh(Path(args.model), config.mesh)
         lap("load")
+        tracker.stage("optimizing")
         orientation = _orient(mesh, config, direction, h)
         lap("orient")
+        tracker.stage("slicing")
         placed = place_mesh(solid_for_slicing(mesh, config.slicer), orientation.direction,
                             printer)
         if pictures is not None:
@@ -161,8 +169,9 @@ def slice_from_args(args) -> SliceRun:
                     measuring=measuring, pictures=pictures)
 
 
-def export(args, result: SliceRun) -> dict:
-    """Write the files the options ask for; returns {kind: path}."""
+def export(args, result: SliceRun, tracker: ProgressTracker | None = None) -> dict:
+    """Write the files the options ask for; returns {kind: path}. ``tracker``:
+    the run's progress (the G-code's stages)."""
     written = {}
     if getattr(args, "output", None):
         from gcode.pipeline import with_infill, write_gcode
@@ -171,7 +180,8 @@ def export(args, result: SliceRun) -> dict:
         out = write_gcode(result.mesh, result.orientation, result.sliced,
                           result.measured_volume_error_mm3, config.printer,
                           with_infill(config.toolpaths, args.infill), config.gcode, args.output,
-                          support_settings=config.support, pictures=result.pictures)
+                          tracker=tracker, support_settings=config.support,
+                          pictures=result.pictures)
         result.seconds.update(out.seconds)
         written["gcode"] = out.path
         result.outputs["gcode"] = {
@@ -262,13 +272,21 @@ def run(args) -> int:
     start = time.perf_counter()
     if args.direction is None and not args.no_optimize:
         load_kernels_telling()      # the optimizer's compiled code, loaded before the stages are timed
-    result = slice_from_args(args)
+    display = stage_display(args)
+    tracker = ProgressTracker(display)
     try:
-        written = export(args, result)
-    except BaseException:
-        result.measuring.cancel()
-        raise
-    result = dataclasses.replace(result, measured_volume_error_mm3=result.measuring.result())
+        result = slice_from_args(args, tracker)
+        try:
+            written = export(args, result, tracker)
+        except BaseException:
+            result.measuring.cancel()
+            raise
+        tracker.stage("measuring")
+        measured = result.measuring.result()
+    finally:
+        if display is not None:
+            display.close()
+    result = dataclasses.replace(result, measured_volume_error_mm3=measured)
     result.seconds["measure"] = result.measuring.seconds
     result.seconds["optimize"] = result.seconds.get("orient", 0.0)
     result.seconds["total"] = time.perf_counter() - start
