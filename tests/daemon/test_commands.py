@@ -6,6 +6,8 @@ started."""
 from __future__ import annotations
 
 import json
+import re
+import time
 from pathlib import Path
 
 import pytest
@@ -188,3 +190,38 @@ def test_answer_and_refusal_records():
     assert error.kind == ErrorKind.BAD_INPUT and isinstance(error, ValueError)
     assert error.as_dict() == {"ok": False, "error": "job true: expected a job id"}
     assert [k.value for k in ErrorKind] == ["bad input", "not found", "conflict", "refused"]
+
+
+def test_a_job_being_sliced_shows_its_stage_in_status_the_queue_and_its_printer(
+        service, monkeypatch, capsys):
+    """Issue 32: ``slicerd status``, the JSON API's status and queue, and the printer
+    the job is sliced for carry the pipeline's last report; before, only the state."""
+    from daemon.cli import main
+    from daemon.cli import run as cli_run
+    from gcode.progress import StageProgress
+
+    job = take(service, "cube.stl", "solid cube\nendsolid cube\n")
+    service.store.transition(job.id, JobState.OPTIMIZING, printer="vp")
+    service.store.transition(job.id, JobState.SLICING)
+    slicing = service.slicing
+    slicing.job_id, slicing.stage = job.id, JobState.SLICING
+    slicing.progress = StageProgress("toolpaths", 0.43, 0.5, 2.0, 9.0)
+    slicing.progress_at = time.monotonic()
+    status = service.commands.status()
+    item = next(i for i in status["queue"] if i["id"] == job.id)
+    report = item["slicing_progress"]
+    assert (report["stage"], report["fraction"], report["job"], report["file"],
+            report["printer"]) == ("toolpaths", 0.43, job.id, "cube.stl", "vp")
+    assert 2.0 <= report["elapsed_s"] < 3.0 and 8.0 < report["eta_s"] <= 9.0
+    assert status["printers"][0]["slicing"] == report
+    row = next(r for r in service.commands.queue() if r["id"] == job.id)
+    assert row["slicing_progress"]["stage"] == "toolpaths"
+    # slicerd status, as the control socket would answer it
+    monkeypatch.setattr(cli_run, "request", lambda path, message: {"ok": True,
+                                                                  "status": status})
+    assert main(["status"]) == 0
+    out = capsys.readouterr().out
+    assert f"slicing job {job.id}: toolpaths 43 %, 0:09 left" in out
+    assert re.search(rf"{job.id}\s+slicing\s+vp\s+cube.stl\s+toolpaths 43 %, 0:09 left", out)
+    slicing.job_id = slicing.progress = None
+    assert service.commands.status()["printers"][0]["slicing"] is None
