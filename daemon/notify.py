@@ -3,7 +3,9 @@
 Events: ``queued``, ``printing``, ``progress`` (every ``daemon.progress_percent``
 of a print), ``done``, ``failed``, ``cancelled``, ``interrupted`` and
 ``waiting for bed clear``. Each is handed to one thread that delivers them in
-the order they happened, so the run loop never waits for a notification:
+the order they happened, so the run loop never waits for a notification (the
+slicing's progress, ``slicing`` a few times a second, goes to the listeners,
+the event stream, only: :meth:`JobEvents.emit_live`):
 
 * ``on_event`` runs through ``/bin/sh -c`` in a session of its own (stdin
   from /dev/null, output to the daemon's log at debug), with the job in

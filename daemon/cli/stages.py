@@ -16,7 +16,8 @@ import sys
 from daemon.progress import duration
 from gcode.progress import StageProgress
 
-# the stage name is padded to the longest one's
+# a bar's line: the stage (padded to the longest name), its layers done, its own time and
+# the run's time left
 _BAR = "{desc}{percentage:3.0f} %|{bar}| {elapsed}{postfix}"
 _NO_FRACTION = "{desc}{elapsed}{postfix}"
 
@@ -33,21 +34,20 @@ class StageDisplay:
         self._bar = None
 
     def __call__(self, report: StageProgress) -> None:
-        left = f", {duration(report.eta_s)} left" if report.eta_s is not None else ""
         if not self.live:
             if report.stage != self._stage:
                 self._stage = report.stage
                 print(f"stage: {self.prefix}{report.stage}", file=self.out, flush=True)
             return
-        if report.stage != self._stage or (self._bar is not None and report.fraction is not None
-                                           and self._bar.total is None):
+        if report.stage != self._stage:
             self._close_bar()
             self._stage = report.stage
             self._bar = self._new_bar(report)
         bar = self._bar
         if report.fraction is not None:
             bar.n = round(100 * report.fraction, 1)
-        bar.set_postfix_str(left.lstrip(", "), refresh=False)
+        left = f"{duration(report.eta_s)} left" if report.eta_s is not None else ""
+        bar.set_postfix_str(left, refresh=False)
         bar.refresh()
 
     def _new_bar(self, report: StageProgress):

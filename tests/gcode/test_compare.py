@@ -29,6 +29,11 @@ def compared(tmp_path_factory):
                            "--out", str(out), "--grid", "3000"],
                           capture_output=True, text=True, cwd=REPO, timeout=600)
     assert proc.returncode == 0, proc.stderr
+    # not a terminal: one line per model and stage, in order, before the table (issue 32)
+    from daemon.cli.compare import COMPARE_STAGES
+    stages = [line for line in proc.stdout.splitlines() if line.startswith("stage: ")]
+    assert stages == [f"stage: {model}: {stage}" for model in ("xyz-cube.stl", "torus.stl")
+                      for stage in COMPARE_STAGES]
     return out, json.loads((out / "results.json").read_text())
 
 
