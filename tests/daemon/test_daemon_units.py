@@ -428,12 +428,16 @@ def test_model_runs_through_the_pipeline_in_the_child(worker, tmp_path):
     trimesh.creation.box((20, 10, 5)).export(path)
     cfg = load_config(None, ["optimizer.iterations=5", "toolpaths.infill_percent=0"])
     out = tmp_path / "box.gcode"
-    stages = []
-    outcome = worker.run(_request(path, "model", out, cfg), stages.append)
+    reports = []
+    outcome = worker.run(_request(path, "model", out, cfg), reports.append)
     assert outcome.status == OK, outcome.reason
     assert out.stat().st_size == outcome.result["gcode_bytes"] > 0
     assert abs(outcome.result["mesh_volume_mm3"] - 1000.0) < 1e-6
-    assert stages[0] == "loading" and "optimizing" in stages and "slicing" in stages
+    # the pipeline's reports cross the child's pipe as they are: every stage, in order
+    from gcode.progress import STAGES, StageProgress
+    assert all(isinstance(r, StageProgress) for r in reports)
+    assert list(dict.fromkeys(r.stage for r in reports)) == list(STAGES)
+    assert [r.fraction for r in reports if r.stage == "toolpaths"][-1] == 1.0
 
 
 def test_bad_model_gives_the_loaders_one_line(worker, tmp_path):
