@@ -17,8 +17,7 @@ import pytest
 
 from conftest import REPO
 from daemon.config import load_config
-from daemon.link.host import PrintHost, load_job
-from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
+from daemon.link.host import load_job
 from daemon.progress import (EtaTracker, StepReporter, TimeMarks, parse_duration,
                              progress_bar, progress_line, read_time_marks)
 
@@ -97,17 +96,6 @@ def test_the_eta_follows_a_slower_printer_after_heating():
     assert errors == sorted(errors, reverse=True)
 
 
-def _stream(gcode, time_scale: float, show):
-    printer = VirtualPrinter(PrinterOptions(time_scale=time_scale))
-    port = printer.start()
-    host = PrintHost(port)
-    try:
-        return host.stream(str(gcode), show)
-    finally:
-        host.close()
-        printer.stop()
-
-
 def printer_seconds(commands: list[str], heating_s: float) -> list[float]:
     """Seconds each command takes on a simple printer, another model than the
     G-code's estimate: the virtual printer's (distance / feedrate, no
@@ -165,17 +153,11 @@ def test_the_eta_is_near_the_truth_from_the_first_percent(cube_gcode):
     assert checked > 100 and min(naive_errors) > 1.0, naive_errors[:5]
 
 
-def test_slicerd_print_shows_a_line_every_ten_percent(cube_gcode, capsys, monkeypatch):
+def test_slicerd_print_shows_a_line_every_ten_percent(cube_gcode, capsys, virtual_printer):
     from daemon.cli import main
-    import daemon.cli.serial as cli_serial
 
-    scale = 0.003
-    printer = VirtualPrinter(PrinterOptions(time_scale=scale))
-    port = printer.start()
-    try:
-        code = main(["print", str(cube_gcode), "--port", port])
-    finally:
-        printer.stop()
+    printer = virtual_printer(time_scale=0.003)
+    code = main(["print", str(cube_gcode), "--port", printer.path])
     out = capsys.readouterr().out.splitlines()
     assert code == 0 and out[-1].startswith("done: printed")
     lines = out[:-1]

@@ -492,17 +492,16 @@ def test_a_safe_stop_that_would_move_the_printer_is_refused(gcode):
 
 @pytest.mark.parametrize("firmware, answers", [("marlin2", False), ("prusa", True),
                                                ("smoothie", True), ("klipper", True)])
-def test_a_halted_virtual_printer_takes_only_its_restart_command(firmware, answers):
+def test_a_halted_virtual_printer_takes_only_its_restart_command(firmware, answers,
+                                                                 virtual_printer):
     from daemon.link.dialects import dialect
     from daemon.link.host import HostError, PrinterHalted, PrintHost
     from daemon.link.settings import SerialSettings
-    from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
     halt = dialect(firmware).halt
     settings = SerialSettings(baud=0, connect_timeout_s=1.0, response_timeout_s=0.5)
-    with VirtualPrinter(PrinterOptions(firmware=firmware, time_scale=0.0,
-                                       reset_on_open=False)) as printer:
-        port = printer.start()
+    with virtual_printer(firmware=firmware, time_scale=0.0, reset_on_open=False) as printer:
+        port = printer.path
         host = PrintHost(port, settings)
         host.connect()
         result = host.stream(["G28", "M112", "G1 X5"])
@@ -524,13 +523,12 @@ def test_a_halted_virtual_printer_takes_only_its_restart_command(firmware, answe
         assert halt not in printer.accepted_log         # refused lines never run
 
 
-def test_the_safe_stop_between_jobs_is_numbered_as_the_printer_expects():
+def test_the_safe_stop_between_jobs_is_numbered_as_the_printer_expects(virtual_printer):
     from daemon.link.host import PrintHost
     from daemon.link.settings import SerialSettings
-    from daemon.link.virtual_printer import PrinterOptions, VirtualPrinter
 
-    with VirtualPrinter(PrinterOptions(time_scale=0.0)) as printer:
-        with PrintHost(printer.start(), SerialSettings(baud=0)) as host:
+    with virtual_printer(time_scale=0.0) as printer:
+        with PrintHost(printer.path, SerialSettings(baud=0)) as host:
             host.connect()
             assert not host.needs_safe_stop
             assert host.safe_stop() is True             # right after the handshake: from N1
