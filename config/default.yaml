@@ -123,9 +123,14 @@ gcode:
   bed_temp_c: 60.0   # bed temperature from the second layer on
   first_layer_bed_temp_c: 60.0   # bed temperature for the first layer
   relative_e: false   # M83 instead of M82
-  fan_percent: 100.0   # part fan from fan_start_layer on
-  fan_start_layer: 1   # fan is off below this layer index (0 = first)
-  bridge_fan_percent: 100.0   # part fan while printing bridges
+  min_layer_time_s: 10.0   # a layer that would print faster is slowed down to last this long: its extrusions, the fastest first, not below min_print_speed_mm_s (bridges keep their speed); PrusaSlicer's slowdown_below_layer_time; 0 = off
+  min_print_speed_mm_s: 15.0   # min_layer_time_s slows no extrusion below this speed
+  fan_below_layer_time_s: 60.0   # a layer shorter than this runs the fan between min_fan_percent (at this time) and max_fan_percent (at min_layer_time_s and below)
+  min_fan_percent: 100.0   # part fan on layers of fan_below_layer_time_s and longer (with fan_always_on)
+  max_fan_percent: 100.0   # part fan on layers of min_layer_time_s and shorter
+  fan_always_on: true   # long layers run the fan at min_fan_percent; false: off on them
+  fan_start_layer: 1   # the fan is off below this layer index (0 = first), bridges too; PrusaSlicer's disable_fan_first_layers
+  bridge_fan_percent: 100.0   # part fan while printing bridges, where it is more than the layer's
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
   max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)

@@ -21,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 
+from gcode.cooling import slow_down
 from gcode.errors import InputError
 from gcode.estimate import estimate_times
 from gcode.mesh import load_mesh, mesh_from_triangles
@@ -385,7 +386,7 @@ def _write_gcode(mesh, orientation, sliced, measured_volume_error_mm3, printer,
     t1 = time.perf_counter()
     seconds["toolpaths"] = t1 - t0
     stage("writing")
-    program = build_program(toolpaths, toolpath_settings, printer)
+    program = slow_down(build_program(toolpaths, toolpath_settings, printer), gcode_settings)
     times = estimate_times(program, gcode_settings)
     support_filament = program_stats(program, times, printer).support_filament_mm
     report = printability_report(support_plan, toolpaths, support_filament, printer)

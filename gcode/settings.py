@@ -400,7 +400,8 @@ class GcodeSettings:
     If the start template lacks M190/M109 or G28 the writer adds them in
     front, so nothing moves before homing and heating.
     The limits are written as M201/M203/M204/M205 so the printer plans with
-    the values the time estimate used.
+    the values the time estimate used. Cooling (minimum layer time, the fan
+    by layer time) is :mod:`gcode.cooling`'s.
     """
 
     nozzle_temp_c: float = setting(210.0, min=0, max=450,
@@ -412,10 +413,30 @@ class GcodeSettings:
     first_layer_bed_temp_c: float = setting(60.0, min=0, max=150,
                                             doc="bed temperature for the first layer")
     relative_e: bool = setting(False, doc="M83 instead of M82")
-    fan_percent: float = setting(100.0, min=0, max=100, doc="part fan from fan_start_layer on")
-    fan_start_layer: int = setting(1, min=0, doc="fan is off below this layer index (0 = first)")
-    bridge_fan_percent: float = setting(100.0, min=0, max=100,
-                                        doc="part fan while printing bridges")
+    min_layer_time_s: float = setting(
+        10.0, min=0, max=3600,
+        doc="a layer that would print faster is slowed down to last this long: its "
+            "extrusions, the fastest first, not below min_print_speed_mm_s (bridges keep their "
+            "speed); PrusaSlicer's slowdown_below_layer_time; 0 = off")
+    min_print_speed_mm_s: float = setting(
+        15.0, above=0, doc="min_layer_time_s slows no extrusion below this speed")
+    fan_below_layer_time_s: float = setting(
+        60.0, min=0, max=3600,
+        doc="a layer shorter than this runs the fan between min_fan_percent (at this time) "
+            "and max_fan_percent (at min_layer_time_s and below)")
+    min_fan_percent: float = setting(
+        100.0, min=0, max=100,
+        doc="part fan on layers of fan_below_layer_time_s and longer (with fan_always_on)")
+    max_fan_percent: float = setting(100.0, min=0, max=100,
+                                     doc="part fan on layers of min_layer_time_s and shorter")
+    fan_always_on: bool = setting(
+        True, doc="long layers run the fan at min_fan_percent; false: off on them")
+    fan_start_layer: int = setting(
+        1, min=0, doc="the fan is off below this layer index (0 = first), bridges too; "
+                      "PrusaSlicer's disable_fan_first_layers")
+    bridge_fan_percent: float = setting(
+        100.0, min=0, max=100, doc="part fan while printing bridges, where it is more than "
+                                   "the layer's")
     start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
     end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")

@@ -17,8 +17,9 @@ so the printer plans with the values the estimate used), heat-up and homing
 before any move, the start template, per layer ``;LAYER_CHANGE`` ``;Z:``
 ``;HEIGHT:`` and ``M73`` progress, ``;TYPE:`` comments (WALL-OUTER,
 WALL-INNER, SKIN, FILL, SKIRT, SUPPORT, SUPPORT-INTERFACE, BRIDGE, as Cura
-writes them), fan (``gcode.bridge_fan_percent`` while bridging) and
-second-layer temperatures, and the end template.
+writes them), the fan by layer time (:mod:`gcode.cooling`: set at a layer's
+first extrusion and around bridges, where it changes) and second-layer
+temperatures, and the end template.
 
 Every string the header or a template takes from a file name, a sidecar or a
 model (the model's name, the printer's name, the header lines) goes through
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcode import __version__
+from gcode.cooling import bridge_fan_percent, fan_command, layer_fan_percents
 from gcode.errors import safe_text
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
 from gcode.tolerances import ZERO_DURATION_S, ZERO_LENGTH_MM
@@ -280,23 +282,7 @@ def _layer_header(n: int, z_mm: float, h_mm: float, done_s: float, total_s: floa
             lines.append(f"M104 S{gcode.nozzle_temp_c:g}")
         if gcode.bed_temp_c != gcode.first_layer_bed_temp_c:
             lines.append(f"M140 S{gcode.bed_temp_c:g}")
-    if n == gcode.fan_start_layer and gcode.fan_percent > 0:
-        lines.append(f"M106 S{int(round(gcode.fan_percent * 2.55))}")
     return "\n".join(lines)
-
-
-def _layer_fan_percent(n: int, gcode: GcodeSettings) -> float:
-    return gcode.fan_percent if n >= gcode.fan_start_layer else 0.0
-
-
-def _fan_command(bridge: bool, after_bridge: bool, n: int, gcode: GcodeSettings) -> str:
-    """M106/M107 where a bridge starts (``bridge_fan_percent``) or ends (back to the layer's fan);
-    nothing when the two are equal."""
-    layer_fan = _layer_fan_percent(n, gcode)
-    if bridge == after_bridge or gcode.bridge_fan_percent == layer_fan:
-        return ""
-    percent = gcode.bridge_fan_percent if bridge else layer_fan
-    return f"M106 S{int(round(percent * 2.55))}" if percent > 0 else "M107"
 
 
 _ROWS_PER_BLOCK = 8192     # moves formatted together (a worker formats blocks of them)
@@ -364,12 +350,17 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         lay = layer[ext_idx]
         change = np.r_[True, (t[1:] != t[:-1]) | (lay[1:] != lay[:-1])]
         bridge = type_names.index("BRIDGE")
-        previous = None
+        # the fan, set where it changes: at a layer's first extrusion, a bridge's start and end
+        layer_fan = layer_fan_percents(program, gcode)
+        fan_now = 0                                   # the header's M107
         for i, tc, n in zip(ext_idx[change].tolist(), t[change].tolist(),
                             lay[change].tolist()):
-            fan = _fan_command(tc == bridge, previous == bridge, positions[int(n)], gcode)
-            prefix[i] = (fan + "\n" if fan else "") + f";TYPE:{type_names[tc]}"
-            previous = tc
+            at = positions[int(n)]
+            fan = (bridge_fan_percent(layer_fan[at], at, gcode) if tc == bridge
+                   else layer_fan[at])
+            prefix[i] = (fan_command(fan) + "\n" if fan != fan_now else "") \
+                + f";TYPE:{type_names[tc]}"
+            fan_now = fan
     cum_t = np.cumsum(times_s) if len(times_s) == m else np.zeros(m)
     # a layer without any move (an empty region) gets no header; positions stay the plan's
     for i in np.flatnonzero(layer_start).tolist():

@@ -59,13 +59,15 @@ class Extrusions:
     types: tuple[str, ...]    # the ;TYPE: names seen
 
 
-def moves(text: str):
+def moves(text: str, details: bool = False):
     """The file's moves as the printer would make them: for every G0/G1, ``("move",
     comment, (x, y, z), (nx, ny, nz), de)`` (absolute or relative XYZ by G90/G91, E by
     M82/M83 and G92 E, G28 home at 0); for any other command ``(CMD, comment)``; for a
-    comment-only line ``("", comment)``."""
+    comment-only line ``("", comment)``. ``details``: each move also carries its feed rate
+    in mm/s (F is modal), ``("move", ..., de, feed_mm_s)``, and each other command its
+    numbers, ``(CMD, comment, {"S": 255.0, ...})``."""
     absolute = {"xyz": True, "e": True}
-    x = y = z = e = 0.0
+    x = y = z = e = feed = 0.0
     for raw in text.splitlines():
         code, _, comment = raw.partition(";")
         code = code.strip().upper()
@@ -81,7 +83,11 @@ def moves(text: str):
                           for n, a in enumerate("XYZ"))
             ne = (args["E"] if absolute["e"] else e + args["E"]) if "E" in args else e
             de, e = ne - e, ne
-            yield "move", comment, (x, y, z), (nx, ny, nz), de
+            feed = args["F"] / 60.0 if "F" in args else feed
+            if details:
+                yield "move", comment, (x, y, z), (nx, ny, nz), de, feed
+            else:
+                yield "move", comment, (x, y, z), (nx, ny, nz), de
             x, y, z = nx, ny, nz
             continue
         if cmd in _MODES:
@@ -92,7 +98,11 @@ def moves(text: str):
             e = args.get("E", e)
         elif cmd == "G28":
             x = y = z = 0.0
-        yield cmd, comment
+        if details:
+            yield cmd, comment, {k: float(v) for k, v in re.findall(r"([A-Z])(-?\d*\.?\d+)",
+                                                                      code[len(cmd):])}
+        else:
+            yield cmd, comment
 
 
 def read_extrusions(text: str, filament_diameter_mm: float = 1.75) -> Extrusions:
@@ -344,6 +354,62 @@ def travel_stats(text: str) -> TravelStats:
             run_retracts += 1
     return TravelStats(travels=travels, travel_mm=travel_mm, retractions=retractions,
                        extrusions=extrusions)
+
+
+@dataclass(frozen=True)
+class LayerCooling:
+    """One layer's time and fan as the file has them (from a ``;LAYER_CHANGE`` to its last
+    extrusion)."""
+
+    time_s: float               # every move at its commanded speed: XYZ length (or |E| alone) / F
+    fastest_mm_s: float         # the fastest extrusion that is not a bridge (0: none)
+    fans: frozenset             # fan PWM (0-255, M107 = 0) in effect during those extrusions
+    bridge_fans: frozenset      # ... and during bridge extrusions
+    extrusions: int
+
+
+def cooling_by_layer(text: str) -> list[LayerCooling]:
+    """Per layer: its time at the commanded speeds (acceleration left out: a lower bound of
+    the printer's) and the fan in effect while it extrudes (M106 S, M107 off). F is modal,
+    as the firmware keeps it."""
+    layers: list[LayerCooling] = []
+    fan = 0.0
+    kind = ""
+    run: dict | None = None
+
+    def close(run):
+        if run is not None:
+            layers.append(LayerCooling(run["done_s"], run["fastest"], frozenset(run["fans"]),
+                                       frozenset(run["bridge_fans"]), run["extrusions"]))
+
+    for item in moves(text, details=True):
+        cmd, comment = item[0], item[1].strip()
+        if comment == "LAYER_CHANGE":
+            close(run)
+            run = {"t": 0.0, "done_s": 0.0, "fastest": 0.0, "fans": set(), "bridge_fans": set(),
+                   "extrusions": 0}
+        elif comment.startswith("TYPE:"):
+            kind = comment[5:].strip()
+        if cmd == "M106":
+            fan = item[2].get("S", 255.0)
+        elif cmd == "M107":
+            fan = 0.0
+        if cmd != "move":
+            continue
+        _, _, start, end, de, feed = item
+        if run is None:
+            continue
+        length = math.dist(start, end)
+        run["t"] += (length if length > 1e-9 else abs(de)) / feed if feed > 0 else math.inf
+        if de > 1e-9 and length > 1e-9:
+            bridge = kind.upper() in ("BRIDGE", "BRIDGE INFILL", "OVERHANG PERIMETER")
+            run["bridge_fans" if bridge else "fans"].add(int(round(fan)))
+            if not bridge:
+                run["fastest"] = max(run["fastest"], feed)
+            run["extrusions"] += 1
+            run["done_s"] = run["t"]
+    close(run)
+    return layers
 
 
 def main(argv=None) -> int:

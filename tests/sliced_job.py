@@ -3,9 +3,12 @@
 ``make_sliced_job(tmp_path_factory) -> Path``: ``slicerd slice`` of the shared xyz-cube at
 0.1 mm (about 20,900 commands, 630 kB), a job of more than 20,000 lines.
 ``make_default_job(tmp_path_factory, model) -> Path``: a shared model's default G-code
-(``slicerd slice MODEL -o``, the default pipeline). The files live beside the
-session's temporary directories, so pytest-xdist's workers slice each once between
-them (a file lock), not once each.
+(``slicerd slice MODEL -o``, the default pipeline).
+``make_quality_job(tmp_path_factory, model) -> Path``: a shared model as given, at
+:data:`QUALITY_OVERRIDES` (a 0.8 mm nozzle at 0.6 mm layers, the fan rule's range
+open), by the pipeline in this process: the G-code the cooling and seam tests read.
+The files live beside the session's temporary directories, so pytest-xdist's workers
+slice each once between them (a file lock), not once each.
 """
 
 from __future__ import annotations
@@ -22,19 +25,51 @@ LAYER_HEIGHT_MM = "0.1"
 MIN_COMMANDS = 20_000
 
 
-def _sliced_once(tmp_path_factory, name: str, model: Path, *options: str) -> Path:
-    """``slicerd slice model options`` into the session's shared folder, once."""
+#: The quality jobs' profile: few layers (0.6 mm) so every shared model slices in seconds,
+#: and a fan rule whose range is open (min 35 %, max 100 %) so the tests see it work.
+QUALITY_OVERRIDES = (
+    "printer.nozzle_diameter_mm=0.8", "printer.min_layer_height_mm=0.2",
+    "printer.max_layer_height_mm=0.6", "printer.first_layer_height_mm=0.4",
+    "gcode.min_layer_time_s=10", "gcode.min_print_speed_mm_s=15",
+    "gcode.fan_below_layer_time_s=60", "gcode.min_fan_percent=35",
+    "gcode.max_fan_percent=100", "gcode.bridge_fan_percent=100", "gcode.fan_start_layer=1",
+    "gcode.thumbnails=[]", "toolpaths.workers=1")
+QUALITY_LAYER_HEIGHT_MM = 0.6
+
+
+def _made_once(tmp_path_factory, name: str, make) -> Path:
+    """``make(part)`` writing the file ``name`` in the session's shared folder, once."""
     shared = tmp_path_factory.getbasetemp().parent
     out = shared / name
     with open(shared / "sliced-job.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not out.exists():
             part = out.with_suffix(".part")
-            subprocess.run([sys.executable, "-m", "daemon.cli", "slice", str(model), *options,
-                            "-o", str(part)], cwd=REPO, check=True, capture_output=True,
-                           timeout=300)
+            make(part)
             part.rename(out)
     return out
+
+
+def _sliced_once(tmp_path_factory, name: str, model: Path, *options: str) -> Path:
+    """``slicerd slice model options`` into the session's shared folder, once."""
+    return _made_once(tmp_path_factory, name, lambda part: subprocess.run(
+        [sys.executable, "-m", "daemon.cli", "slice", str(model), *options, "-o", str(part)],
+        cwd=REPO, check=True, capture_output=True, timeout=300))
+
+
+def quality_config():
+    from daemon.config import load_config
+
+    return load_config(None, QUALITY_OVERRIDES)
+
+
+def make_quality_job(tmp_path_factory, model: str) -> Path:
+    """``tests/models/<model>.stl`` as given at :data:`QUALITY_OVERRIDES`, 0.6 mm layers."""
+    from gcode.pipeline import run_pipeline
+
+    return _made_once(tmp_path_factory, f"quality-{model}.gcode", lambda part: run_pipeline(
+        REPO / "tests" / "models" / f"{model}.stl", quality_config(), part,
+        optimize_direction=False, layer_height_mm=QUALITY_LAYER_HEIGHT_MM, measure=False))
 
 
 def make_sliced_job(tmp_path_factory) -> Path:
