@@ -34,6 +34,7 @@ objective:
   support_s_mm3: 0.3   # printable: seconds charged per mm^3 of estimated support region beyond its print time (material, removal, scars)
   bed_contact_s_mm2: 20.0   # printable: seconds credited per mm^2 of flat face on the bed, up to bed_contact_target_mm2
   bed_contact_target_mm2: 100.0   # printable: bed contact beyond this earns nothing more; less is warned
+  keep_as_given_s: 10.0   # printable: the model as given (+Z up) is kept where its Y is within this many seconds of the optimum's (a tie: the XYZ cube prints as drawn); 0 = always the optimum
   layer_time_s: 1.55   # printable time: seconds per layer (layer change, travel, retraction)
   surface_time_s_mm: 0.052   # printable time: seconds per mm^2 of surface per mm of layer height (walls: perimeters / wall speed)
   volume_time_s_mm2: 0.0104   # printable time: seconds per mm^3 of part per mm of layer height (infill and skins)

@@ -445,6 +445,9 @@ def optimize(mesh: Mesh, objective: ObjectiveSettings, optimizer: OptimizerSetti
             np.atleast_2d(snapped), problem.model.height(snapped))[0]
         if fits:
             direction, layer_height = snapped, float(h[0])
+    if printable and objective.keep_as_given_s > 0:
+        direction, layer_height = _kept_as_given(problem, direction, layer_height,
+                                                 objective.keep_as_given_s)
     seconds = time.perf_counter() - start
     return _orientation(mesh, direction, layer_height, objective, printer,
                         evaluations=evaluations, seconds=seconds,
@@ -499,6 +502,19 @@ def _does_not_fit(mesh: Mesh, printer: PrinterSettings) -> InputError:
     return InputError(f"{mesh.name}: does not fit the build volume in any direction: model "
                       f"{x:.1f} x {y:.1f} x {z:.1f} mm, build volume {printer.bed_x_mm:g} x "
                       f"{printer.bed_y_mm:g} x {printer.max_z_mm:g} mm")
+
+
+def _kept_as_given(problem: Problem, direction: np.ndarray, layer_height: float,
+                   tolerance_s: float) -> tuple[np.ndarray, float]:
+    """+Z (the model as given) at its own best h where its Y is within ``tolerance_s``
+    of the chosen direction's (a tie: the part prints as drawn); else the choice."""
+    up = np.array([0.0, 0.0, 1.0])
+    if np.array_equal(direction, up):
+        return direction, layer_height
+    y, h = exact_at_best_h(problem, np.vstack([direction, up]))
+    if math.isfinite(y[1]) and y[1] <= y[0] + tolerance_s:
+        return up, float(h[1])
+    return direction, layer_height
 
 
 def _bed_side_down(mesh: Mesh, direction: np.ndarray, objective: ObjectiveSettings) -> np.ndarray:

@@ -129,6 +129,11 @@ class ObjectiveSettings:
                                  "up to bed_contact_target_mm2")
     bed_contact_target_mm2: float = setting(
         100.0, min=0, doc="printable: bed contact beyond this earns nothing more; less is warned")
+    keep_as_given_s: float = setting(
+        10.0, min=0, max=1e6,
+        doc="printable: the model as given (+Z up) is kept where its Y is within this many "
+            "seconds of the optimum's (a tie: the XYZ cube prints as drawn); 0 = always the "
+            "optimum")
     layer_time_s: float = setting(
         1.55, min=0, doc="printable time: seconds per layer (layer change, travel, retraction)")
     surface_time_s_mm: float = setting(

@@ -260,3 +260,19 @@ def test_printable_polish_reports_the_slow_paths_y(name):
         if math.isfinite(y):
             t = evaluate_terms(mesh, d, h, DEFAULT.objective)
             assert y == pytest.approx(t.objective, rel=1e-9)
+
+
+def test_a_tie_keeps_the_model_as_given():
+    # issue 27: the XYZ cube's two faces tie within objective.keep_as_given_s (its
+    # engraved letters' support estimate differs by ~7.5 s): it prints as drawn, Z up, not
+    # upside down with the engraved Z on the bed; with the rule off the optimum is -Z
+    import dataclasses
+
+    mesh = load_mesh(model_path("xyz-cube.stl"))
+    kept = optimize(mesh, DEFAULT.objective, DEFAULT.optimizer, DEFAULT.printer)
+    assert kept.direction == (0.0, 0.0, 1.0)
+    assert kept.objective == pytest.approx(kept.objective_as_placed, rel=1e-9)
+    off = dataclasses.replace(DEFAULT.objective, keep_as_given_s=0.0)
+    best = optimize(mesh, off, DEFAULT.optimizer, DEFAULT.printer)
+    assert best.direction == (0.0, 0.0, -1.0)
+    assert best.objective < kept.objective <= best.objective + DEFAULT.objective.keep_as_given_s
