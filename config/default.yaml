@@ -88,6 +88,7 @@ toolpaths:
   extrusion_width_factor: 1.125   # extrusion width = factor x nozzle
   first_layer_width_factor: 1.125   # first-layer extrusion width = factor x nozzle
   wall_order: "inner_first"   # print the outer wall last (inner_first) or first
+  seam_position: "aligned"   # where wall loops start (PrusaSlicer's seam_position): aligned: at the seam of the layer below, so seams stack into one line (fresh ones in a concave corner); rear: at the back (largest Y); nearest: at the vertex nearest the nozzle; random: anywhere along the loop
   thin_walls: true   # regions too thin for a wall get a single centre line
   infill_percent: 20.0   # sparse infill density; 100 fills solid
   infill_pattern: "grid"   # sparse infill pattern

@@ -222,6 +222,12 @@ class ToolpathSettings:
                                               doc="first-layer extrusion width = factor x nozzle")
     wall_order: str = setting("inner_first", choices=("inner_first", "outer_first"),
                               doc="print the outer wall last (inner_first) or first")
+    seam_position: str = setting(
+        "aligned", choices=("aligned", "rear", "nearest", "random"),
+        doc="where wall loops start (PrusaSlicer's seam_position): aligned: at the seam of the "
+            "layer below, so seams stack into one line (fresh ones in a concave corner); rear: "
+            "at the back (largest Y); nearest: at the vertex nearest the nozzle; random: "
+            "anywhere along the loop")
     thin_walls: bool = setting(True, doc="regions too thin for a wall get a single centre line")
     infill_percent: float = setting(20.0, min=0, max=100,
                                     doc="sparse infill density; 100 fills solid")

@@ -412,6 +412,44 @@ def cooling_by_layer(text: str) -> list[LayerCooling]:
     return layers
 
 
+OUTER_WALL_TYPES = ("WALL-OUTER", "External perimeter")
+
+
+def outer_walls_by_layer(text: str) -> list[list[np.ndarray]]:
+    """Per layer (``;LAYER_CHANGE``), its outer-wall paths as (n, 2) polylines in print
+    order: runs of extruding moves under ``;TYPE:WALL-OUTER`` (PrusaSlicer: ``External
+    perimeter``) without a travel between them. A path's first point is its seam."""
+    layers: list[list[np.ndarray]] = []
+    kind = ""
+    path: list | None = None
+
+    def close():
+        if path is not None and len(path) > 1 and layers:
+            layers[-1].append(np.array(path))
+
+    for item in moves(text):
+        comment = item[1].strip()
+        if comment == "LAYER_CHANGE":
+            close()
+            path = None
+            layers.append([])
+        elif comment.startswith("TYPE:"):
+            kind = comment[5:].strip()
+        if item[0] != "move":
+            continue
+        _, _, (x, y, _z), (nx, ny, _nz), de = item
+        extruding = de > 1e-9 and (nx != x or ny != y)
+        if extruding and kind in OUTER_WALL_TYPES:
+            if path is None:
+                path = [(x, y)]
+            path.append((nx, ny))
+        elif path is not None and (nx != x or ny != y or not extruding):
+            close()
+            path = None
+    close()
+    return layers
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("gcode")

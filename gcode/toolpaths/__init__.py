@@ -28,7 +28,8 @@ For each :class:`gcode.types.SliceLayer` region (bed XY, mm) this stage makes
   bridge areas are cut out of the solid skin and printed as lines across
   their shortest span, with the bridge flow and speed;
 * order and travel: islands nearest-first, walls (``wall_order``), then
-  solid, then sparse infill; a loop starts at its vertex nearest the head;
+  solid, then sparse infill; a loop starts at its seam (``seam_position``, :mod:`.seams`:
+  aligned over the layers by default, or rear, random, or the vertex nearest the head);
   hatch lines run column by column (one per lobe of a concave shape) as
   zigzags whose connectors run in the lane half a spacing inside the area
   (:func:`zigzag`; never on a wall, volume-exact for solid lines), narrow
@@ -51,6 +52,7 @@ One module per concern; :func:`generate_toolpaths` (here) runs them layer by lay
 * :mod:`.hatching`: parallel lines clipped to a region, in zigzag order;
 * :mod:`.joining`: zigzag connectors in the lanes, joins along a tour, merged stubs;
 * :mod:`.ordering`: islands and lines in print order (nearest neighbour, 2-opt);
+* :mod:`.seams`: where each wall loop starts;
 * :mod:`.support_lines`: the support plan's areas as lines, in order;
 * :mod:`.adhesion`: skirt or brim; :mod:`.travel`: retractions;
 * :mod:`.repairs`: a GEOS failure costs a layer a repair, never the job;
@@ -84,6 +86,7 @@ from gcode.toolpaths.layer import (_floating, _LayerGeometry, _layer_geometry, f
 from gcode.toolpaths.ordering import _order_islands, order_polylines
 from gcode.toolpaths.polylines import drop_short_segments
 from gcode.toolpaths.repairs import _LayerRepairs, _repaired_alone, _union_repaired
+from gcode.toolpaths.seams import SeamPlacer
 from gcode.toolpaths.skins import _narrow_strips
 from gcode.toolpaths.support_lines import _support_lines, _support_paths
 from gcode.toolpaths.travel import _retract_flags
@@ -145,6 +148,7 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
 
     # pass 2: each layer's islands and support area on the workers, ordered here
     position = (printer.bed_x_mm / 2.0, printer.bed_y_mm / 2.0)
+    seams = SeamPlacer(settings.seam_position, settings.resolution_mm)
     out: list[LayerToolpaths] = []
     thin_lost_mm2 = 0.0
     for i, (islands, lost, fixed, notes, support_area, within, support_lines) in enumerate(
@@ -164,7 +168,8 @@ def generate_toolpaths(sliced: SlicedModel, settings: ToolpathSettings,
         adopt(i, fixed, notes)
         layer = layers[i]
         thin_lost_mm2 += lost
-        paths.extend(_order_islands(islands, position, settings.wall_order))
+        seams.next_layer(layer.index)
+        paths.extend(_order_islands(islands, position, settings.wall_order, seams))
         if paths:
             position = tuple(paths[-1].points[-1])
         retract = _retract_flags(paths, within, settings, out[-1] if out else None)

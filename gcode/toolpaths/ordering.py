@@ -1,6 +1,6 @@
-"""Ordering: islands nearest-first and, in each, walls, thin walls, bridges, skin and sparse
-infill as nearest-neighbour tours improved by 2-opt (the joins of :mod:`.joining` applied
-to the tour)."""
+"""Ordering: islands nearest-first and, in each, walls (started at their seams,
+:mod:`.seams`), thin walls, bridges, skin and sparse infill as nearest-neighbour tours
+improved by 2-opt (the joins of :mod:`.joining` applied to the tour)."""
 
 from __future__ import annotations
 
@@ -11,19 +11,10 @@ import numpy as np
 from gcode.tolerances import TOUR_GAIN_MM
 from gcode.toolpaths.infill import _Island
 from gcode.toolpaths.joining import join_adjacent, join_ordered, merge_stubs
+from gcode.toolpaths.seams import SeamPlacer
 from gcode.types import ExtrusionPath
 
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
-
-
-def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """Rotate a closed ring so that it starts at the vertex nearest ``position``."""
-    body = ring[:-1]
-    k = int(np.argmin(((body - position) ** 2).sum(axis=1)))
-    if k == 0:
-        return ring
-    body = np.concatenate([body[k:], body[:k]])
-    return np.concatenate([body, body[:1]])
 
 
 def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarray]:
@@ -113,8 +104,10 @@ def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.n
     return order, flip
 
 
-def _order_islands(islands: list[_Island], position, wall_order: str) -> list[ExtrusionPath]:
-    """Islands nearest-first; in each: walls, thin walls, solid then sparse infill."""
+def _order_islands(islands: list[_Island], position, wall_order: str,
+                   seams: SeamPlacer) -> list[ExtrusionPath]:
+    """Islands nearest-first; in each: walls (each loop started at its seam, ``seams``),
+    thin walls, solid then sparse infill."""
     pos = np.asarray(position, dtype=np.float64)
     remaining = list(islands)
     paths: list[ExtrusionPath] = []
@@ -123,12 +116,18 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
         isl = remaining.pop(k)
         depths = list(range(len(isl.walls)))
         order = reversed(depths) if wall_order == "inner_first" else depths
+        outer = list(isl.walls[0]) if isl.walls and seams.mode != "nearest" else []
+        outer_seams = seams.outer_seams(outer)
         for depth in order:
             rings = list(isl.walls[depth])
             kind = "wall-outer" if depth == 0 else "wall-inner"
             while rings:
                 j = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
-                ring = _start_nearest(rings.pop(j), pos)
+                ring = rings.pop(j)
+                seam = None
+                if depth == 0 and outer:
+                    seam = outer_seams[next(n for n, r in enumerate(outer) if r is ring)]
+                ring = seams.start(ring, pos, seam)
                 paths.append(ExtrusionPath(kind, ring, isl.width_mm, isl.speeds[kind]))
                 pos = ring[-1]
         order, flip = order_polylines([line for line, _ in isl.thin], pos, return_order=True)

@@ -15,8 +15,9 @@ from gcode.settings import ToolpathSettings
 from gcode.tolerances import ON_BED_Z_MM
 from gcode.toolpaths.hatching import hatch
 from gcode.toolpaths.layer import _QUAD_SEGS, _LayerGeometry, flow_spacing_mm, flow_width_mm
-from gcode.toolpaths.ordering import _order_lines, _start_nearest
+from gcode.toolpaths.ordering import _order_lines
 from gcode.toolpaths.polylines import _ring_paths, drop_short_segments
+from gcode.toolpaths.seams import start_nearest_vertex
 from gcode.toolpaths.walls import _centre_line
 from gcode.types import ExtrusionPath, SupportLayer, SupportPlan
 
@@ -92,7 +93,7 @@ def _support_paths(lines: _SupportLines, position) -> list[ExtrusionPath]:
         d[~left] = np.inf
         j = int(np.argmin(d))
         left[j] = False
-        ring = _start_nearest(rings[j], pos)
+        ring = start_nearest_vertex(rings[j], pos)
         out.append(ExtrusionPath("support", ring, w, speed))
         pos = ring[-1]
     for seg in _order_lines(lines.body, pos):
