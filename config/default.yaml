@@ -91,7 +91,8 @@ toolpaths:
   seam_position: "aligned"   # where wall loops start (PrusaSlicer's seam_position): aligned: at the seam of the layer below, so seams stack into one line (fresh ones in a concave corner); rear: at the back (largest Y); nearest: at the vertex nearest the nozzle; random: anywhere along the loop
   thin_walls: true   # regions too thin for a wall get a single centre line
   infill_percent: 20.0   # sparse infill density; 100 fills solid
-  infill_pattern: "grid"   # sparse infill pattern
+  infill_pattern: "grid"   # sparse infill pattern: rectilinear (one direction a layer, alternating), grid (both every layer) or gyroid (the gyroid surface's section, its period set by the density; its lines are not joined)
+  skin_pattern: "rectilinear"   # solid fill (top and bottom skins, small and 100 % solid islands): rectilinear (zigzags in the shortest tour) or monotonic (PrusaSlicer's: of two neighbouring lines the lower across them is always printed first, so no line is laid against the far side of a later one)
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
   infill_overlap_percent: 25.0   # sparse infill lines run on this % of a width into the walls (measured along the line)
   connect_infill: true   # join neighbouring sparse infill lines with a short extrusion inside the part (at most two line spacings) instead of a travel

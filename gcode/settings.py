@@ -231,8 +231,17 @@ class ToolpathSettings:
     thin_walls: bool = setting(True, doc="regions too thin for a wall get a single centre line")
     infill_percent: float = setting(20.0, min=0, max=100,
                                     doc="sparse infill density; 100 fills solid")
-    infill_pattern: str = setting("grid", choices=("rectilinear", "grid"),
-                                  doc="sparse infill pattern")
+    infill_pattern: str = setting(
+        "grid", choices=("rectilinear", "grid", "gyroid"),
+        doc="sparse infill pattern: rectilinear (one direction a layer, alternating), grid "
+            "(both every layer) or gyroid (the gyroid surface's section, its period set by "
+            "the density; its lines are not joined)")
+    skin_pattern: str = setting(
+        "rectilinear", choices=("rectilinear", "monotonic"),
+        doc="solid fill (top and bottom skins, small and 100 % solid islands): rectilinear "
+            "(zigzags in the shortest tour) or monotonic (PrusaSlicer's: of two neighbouring "
+            "lines the lower across them is always printed first, so no line is laid "
+            "against the far side of a later one)")
     infill_angle_deg: float = setting(45.0, min=-180, max=180,
                                       doc="sparse and solid infill run at +/- this angle")
     infill_overlap_percent: float = setting(

@@ -1,5 +1,5 @@
 """Infill: each island's lines inside its walls -- solid skin, sparse infill in its pattern
-(rectilinear or grid), bridges and narrow strips -- as an :class:`_Island` for the ordering."""
+(rectilinear, grid or gyroid, :mod:`.gyroid`), bridges and narrow strips -- as an :class:`_Island` for the ordering."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from gcode.settings import ToolpathSettings
 from gcode.tolerances import ON_BED_Z_MM
 from gcode.toolpaths.hatching import hatch
 from gcode.toolpaths.joining import lanes_of, zigzag
+from gcode.toolpaths.gyroid import gyroid_lines
 from gcode.toolpaths.layer import (_QUAD_SEGS, _SOLID_MAX_GAP, _floating, _grid_of, _LayerGeometry,
                                    _on_grid, flow_width_mm)
 from gcode.toolpaths.skins import _bridge_lines, _narrow_strips
@@ -44,6 +45,8 @@ class _Island:
     resolution_mm: float = 0.0
     height_mm: float = 0.0
     min_width_mm: float = 0.0
+    solid_angle_rad: float = 0.0        # the solid lines' direction
+    monotonic: bool = False             # toolpaths.skin_pattern: monotonic
 
 
 def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
@@ -135,7 +138,12 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                 solid_lines = zigzag(hatch(solid, s, solid_angle, s / 2, res), solid, s / 2,
                                      solid_overlap, _SOLID_MAX_GAP * s, res, route=True,
                                      lanes=solid_lanes)
-            if sparse is not None and not sparse.is_empty and density > 0:
+            if (sparse is not None and not sparse.is_empty and density > 0
+                    and settings.infill_pattern == "gyroid"):
+                sparse_lines = gyroid_lines(sparse, s, density, layer.z_top_mm, res)
+                if settings.connect_infill:     # neighbours joined along the lane
+                    lanes, join_mm = lanes_of(sparse, s / 2), 4.0 * s / density
+            elif sparse is not None and not sparse.is_empty and density > 0:
                 if settings.infill_pattern == "grid":
                     spacing = 2 * s / density
                     directions = (angle, -angle)
@@ -159,5 +167,6 @@ def _islands_of(layer: _LayerGeometry, walls: list[_IslandWalls],
                                bridge_width_mm=bridge_width, solid_lanes=solid_lanes,
                                spacing_mm=s, solid_overlap_mm=solid_overlap,
                                resolution_mm=res, height_mm=layer.z_top_mm - layer.z_bottom_mm,
-                               min_width_mm=min_width_mm))
+                               min_width_mm=min_width_mm, solid_angle_rad=solid_angle,
+                               monotonic=settings.skin_pattern == "monotonic"))
     return islands, lost

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from gcode.tolerances import TOUR_GAIN_MM
+from gcode.tolerances import COLLINEAR_MM, TOUR_GAIN_MM
 from gcode.toolpaths.infill import _Island
 from gcode.toolpaths.joining import join_adjacent, join_ordered, merge_stubs
 from gcode.toolpaths.seams import SeamPlacer
@@ -63,6 +63,62 @@ def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
     if return_order:
         return order.tolist(), flip.tolist()
     return [lines[j][::-1] if f else lines[j] for j, f in zip(order.tolist(), flip.tolist())]
+
+
+def monotonic_order(lines: list[np.ndarray], angle_rad: float, spacing_mm: float,
+                    position) -> tuple[list[int], list[bool]]:
+    """Print order and direction (as :func:`order_polylines` with ``return_order``) for solid
+    lines hatched at ``angle_rad`` and ``spacing_mm`` (zigzags, strips) so that the fill is
+    monotonic (PrusaSlicer's ``monotonic``): of two lines on neighbouring scanlines that
+    overlap along them, the one lower across the lines is printed first, and every zigzag
+    runs upwards. Among the pieces free to go next, the one starting nearest the nozzle goes;
+    a cycle (a spiral) is broken at the lowest piece left."""
+    n = len(lines)
+    if n == 0:
+        return [], []
+    d = np.array([math.cos(angle_rad), math.sin(angle_rad)])
+    normal = np.array([-d[1], d[0]])
+    rows = []                            # (scanline, u from, u to, piece) of every hatch line
+    lowest = np.empty(n)
+    flip = np.zeros(n, dtype=bool)
+    for i, line in enumerate(lines):
+        v, u = line @ normal, line @ d
+        flip[i] = v[-1] < v[0] - COLLINEAR_MM
+        lowest[i] = v.min()
+        along = np.flatnonzero((np.abs(np.diff(v)) <= COLLINEAR_MM) & (np.abs(np.diff(u)) > 0))
+        for j in along.tolist():
+            rows.append((int(round(v[j] / spacing_mm - 0.5)), min(u[j], u[j + 1]),
+                         max(u[j], u[j + 1]), i))
+    after: list[set] = [set() for _ in range(n)]
+    indegree = np.zeros(n, dtype=np.int64)
+    by_line: dict[int, list] = {}
+    for row in rows:
+        by_line.setdefault(row[0], []).append(row)
+    for k, here in by_line.items():
+        for _, a0, a1, i in here:
+            for _, b0, b1, j in by_line.get(k + 1, ()):
+                if i != j and min(a1, b1) - max(a0, b0) > COLLINEAR_MM and j not in after[i]:
+                    after[i].add(j)
+                    indegree[j] += 1
+    starts = np.array([line[-1] if f else line[0] for line, f in zip(lines, flip)])
+    ends = np.array([line[0] if f else line[-1] for line, f in zip(lines, flip)])
+    left = np.ones(n, dtype=bool)
+    here = np.asarray(position, dtype=np.float64)
+    order: list[int] = []
+    for _ in range(n):
+        free = left & (indegree == 0)
+        if free.any():
+            cand = np.flatnonzero(free)
+            i = int(cand[np.argmin(((starts[cand] - here) ** 2).sum(axis=1))])
+        else:
+            cand = np.flatnonzero(left)
+            i = int(cand[np.argmin(lowest[cand])])
+        left[i] = False
+        order.append(i)
+        for j in after[i]:
+            indegree[j] -= 1
+        here = ends[i]
+    return order, [bool(flip[i]) for i in order]
 
 
 def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.ndarray,
@@ -146,7 +202,10 @@ def _order_islands(islands: list[_Island], position, wall_order: str,
         # skin: zigzags and narrow strips (each its own width) in one tour
         lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
         widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
-        order, flip = order_polylines(lines, pos, return_order=True)
+        if isl.monotonic:
+            order, flip = monotonic_order(lines, isl.solid_angle_rad, isl.spacing_mm, pos)
+        else:
+            order, flip = order_polylines(lines, pos, return_order=True)
         ordered = [lines[j][::-1] if f else lines[j] for j, f in zip(order, flip)]
         widths = [widths[j] for j in order]
         if isl.solid_lanes is not None:
