@@ -3,6 +3,7 @@
     python benchmarks/bench_gcode.py [--model tests/models/bunny.stl] [--runs 3]
                                      [--no-optimizer-run] [--stages] [--tree DIR]
     python benchmarks/bench_gcode.py --paths [--models bunny fandisk rocker-arm]
+    python benchmarks/bench_gcode.py --paths --support [--models bunny rocker-arm teapot]
     python benchmarks/bench_gcode.py --measure [--model ...] [--tree /work/main]
     python benchmarks/bench_gcode.py --timeline [--model ...] [--runs 1] [--tree DIR]
 
@@ -33,6 +34,10 @@ slicerd command and prints its per-stage seconds. ``--tree DIR`` adds the
 ``--no-optimize`` command run from another checkout (``PYTHONPATH=DIR``) to the
 rounds, for a before/after in the same run. For reference both
 programs' own print-time estimates and filament are printed.
+
+``--paths --support [--models bunny rocker-arm teapot]``: the same with supports on in both
+(slicerd ``support.enabled=on``, PrusaSlicer ``--support-material`` with the support options
+of the second anchor, both with a skirt).
 
 ``--paths``: the G-code economy instead of the time. Each model is sliced once
 by both at 0.2 mm with equal settings (slicerd with supports off and a skirt,
@@ -78,6 +83,8 @@ DEFAULT_MODEL = MODELS / "bunny.stl"
 PATH_MODELS = ("bunny", "fandisk", "rocker-arm")
 # PrusaSlicer's command line prints no support and a skirt: slicerd the same
 SLICERD_EQUAL = ["--set", "support.enabled=off", "--set", "toolpaths.adhesion=skirt"]
+# --paths --support: support under every overhang in both, a skirt in both
+SLICERD_SUPPORT = ["--set", "support.enabled=on", "--set", "toolpaths.adhesion=skirt"]
 
 # Equal settings on both sides (slicerd's defaults, spelled out for PrusaSlicer).
 PRUSA_OPTIONS = [
@@ -164,13 +171,19 @@ def estimated_s(text: str) -> float:
     return float(sum(int(n) * units[u] for n, u in re.findall(r"(\d+)([dhms])", m.group(1))))
 
 
-def paths(models: list[str], base: list[str], prusa: str) -> int:
-    """Travels, travel length, retractions and estimated print time, side by side."""
+def paths(models: list[str], base: list[str], prusa: str, support: bool = False) -> int:
+    """Travels, travel length, retractions and estimated print time, side by side
+    (``support``: with supports on in both)."""
     sys.path.insert(0, str(REPO / "tests"))
     from gcode_analyser import travel_stats
+    ours_options = SLICERD_SUPPORT if support else SLICERD_EQUAL
+    theirs_options = PRUSA_OPTIONS + (PRUSA_SUPPORT_OPTIONS[:PRUSA_SUPPORT_OPTIONS.index(
+        "--brim-width")] if support else [])
     print(load_average())
     print("layer height 0.2 mm, 2 walls, 20 % grid infill, 4 top / 3 bottom (>= 0.7 mm), "
-          "skirt, no support")
+          "skirt, " + ("support on in both (slicerd support.enabled=on, PrusaSlicer "
+                       "--support-material, equal gaps, pitch and interface)" if support
+                       else "no support"))
     print(f"{'model':12s} {'slicer':13s} {'travels':>8s} {'length m':>9s} {'retractions':>12s} "
           f"{'est. print':>11s}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -180,8 +193,9 @@ def paths(models: list[str], base: list[str], prusa: str) -> int:
                 sys.exit(f"bench_gcode: {model}: no such model")
             ours_out, theirs_out = Path(tmp) / f"{name}-slicerd.gcode", Path(tmp) / f"{name}-prusa.gcode"
             run_timed(base + ["slice", str(model), "--no-optimize", "--layer-height", "0.2",
-                              *SLICERD_EQUAL, "-o", str(ours_out)])
-            run_timed([prusa, "--export-gcode", *PRUSA_OPTIONS, "-o", str(theirs_out), str(model)])
+                              *ours_options, "-o", str(ours_out)])
+            run_timed([prusa, "--export-gcode", *theirs_options, "-o", str(theirs_out),
+                       str(model)])
             rows = []
             for who, out in (("slicerd", ours_out), ("prusa-slicer", theirs_out)):
                 text = out.read_text(errors="replace")
@@ -448,6 +462,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--paths", action="store_true",
                     help="travels, travel length and retractions instead of the time")
+    ap.add_argument("--support", action="store_true",
+                    help="with --paths: supports on in both (the issue's support economy)")
     ap.add_argument("--models", nargs="+", default=list(PATH_MODELS),
                     help="with --paths: names in tests/models")
     ap.add_argument("--no-optimizer-run", action="store_true",
@@ -471,7 +487,7 @@ def main() -> int:
         prusa = shutil.which("prusa-slicer")
         if prusa is None:
             sys.exit("bench_gcode: prusa-slicer not found (apt-get install -y prusa-slicer)")
-        return paths(args.models, slicerd_base(), prusa)
+        return paths(args.models, slicerd_base(), prusa, args.support)
     args.model = args.model.resolve()
     if not args.model.exists():
         sys.exit(f"bench_gcode: {args.model}: no such model")

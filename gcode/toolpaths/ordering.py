@@ -17,17 +17,6 @@ from gcode.types import ExtrusionPath
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
 
 
-def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarray]:
-    """Hatch order kept (already zigzag); run it forwards or backwards, whichever starts nearer."""
-    if len(lines) < 2:
-        return lines
-    d_first = ((lines[0][0] - position) ** 2).sum()
-    d_last = ((lines[-1][-1] - position) ** 2).sum()
-    if d_last < d_first:
-        return [seg[::-1] for seg in reversed(lines)]
-    return lines
-
-
 def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
                     return_order: bool = False):
     """Print order and direction for open polylines ((n_i, 2) arrays), starting at ``position``.
