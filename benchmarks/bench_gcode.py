@@ -100,6 +100,10 @@ PRUSA_OPTIONS = [
     "--gcode-flavor", "marlin2", "--retract-length", "0.8",
     "--temperature", "210", "--first-layer-temperature", "215",
     "--bed-temperature", "60", "--first-layer-bed-temperature", "60",
+    # cooling (gcode/cooling.py): PrusaSlicer's rule with slicerd's defaults
+    "--cooling", "--slowdown-below-layer-time", "10", "--min-print-speed", "15",
+    "--fan-below-layer-time", "60", "--min-fan-speed", "100", "--max-fan-speed", "100",
+    "--bridge-fan-speed", "100", "--disable-fan-first-layers", "1", "--fan-always-on",
 ]
 # slicerd's default profile also supports the bunny (support.enabled auto) and gives it a 5 mm
 # brim (toolpaths.adhesion auto): the same for PrusaSlicer, for a second, equal-work anchor.
