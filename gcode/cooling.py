@@ -32,16 +32,13 @@ import math
 import numpy as np
 
 from gcode.settings import GcodeSettings
-from gcode.tolerances import ZERO_LENGTH_MM
+from gcode.tolerances import LAYER_TIME_MARGIN_REL, ROUND_DOWN_STEPS, ZERO_LENGTH_MM
 from gcode.types import MOVE_KINDS, PATH_KINDS, MoveProgram, frozen_array
 
 _BRIDGE = MOVE_KINDS.index("bridge")
 #: Slowed speeds are rounded down to what the G-code writes (F in 0.1 mm/min), so the
 #: layer time read back from the text is not below the one computed here.
 _F_STEPS_PER_MM_S = 600.0
-#: A slowed layer aims this fraction above min_layer_time_s (PrusaSlicer: 1.001), so
-#: the rounding of the written coordinates cannot take it below.
-_TARGET_MARGIN = 1e-3
 
 
 def _layer_positions(program: MoveProgram) -> np.ndarray:
@@ -117,7 +114,7 @@ def slow_down(program: MoveProgram, gcode: GcodeSettings) -> MoveProgram:
     lengths = times * feed
     order = np.argsort(pos, kind="stable")
     bounds = np.searchsorted(pos[order], np.arange(n_layers + 1))
-    goal = target * (1.0 + _TARGET_MARGIN)
+    goal = target * (1.0 + LAYER_TIME_MARGIN_REL)
     for n in short.tolist():
         idx = order[bounds[n]:bounds[n + 1]]
         adj = idx[adjustable[idx]]
@@ -128,7 +125,7 @@ def slow_down(program: MoveProgram, gcode: GcodeSettings) -> MoveProgram:
         # rounded down to what the G-code writes, but not below the floor
         if math.isinf(cap):
             continue
-        cap = max(math.floor(cap * _F_STEPS_PER_MM_S + 1e-6) / _F_STEPS_PER_MM_S, floor)
+        cap = max(math.floor(cap * _F_STEPS_PER_MM_S + ROUND_DOWN_STEPS) / _F_STEPS_PER_MM_S, floor)
         new_feed[adj] = np.minimum(feed[adj], cap)
     return dataclasses.replace(program, feed_mm_s=frozen_array(new_feed))
 

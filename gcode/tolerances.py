@@ -59,6 +59,9 @@ ZERO_DURATION_S = 1e-9       # a print time that is divided by is at least this 
 
 # --- fractions and pure numbers -----------------------------------------------------------
 
+LAYER_TIME_MARGIN_REL = 1e-3 # a layer slowed to the minimum layer time aims this fraction above it
+                             # (PrusaSlicer's 1.001), so the G-code's rounding cannot take it below
+ROUND_DOWN_STEPS = 1e-6      # a value within this many steps under a whole step rounds down onto it
 PLAN_HEIGHT_REL = 1e-9       # layer plans: heights within this fraction of the part's height
                              # (of 1 mm at least) are equal
 Z_STEP_REL = 1e-9            # a layer height within this fraction of a z step of a multiple of

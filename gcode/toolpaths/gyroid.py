@@ -21,6 +21,8 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from gcode.tolerances import ZERO_LENGTH_MM, ZERO_NORM
+
 _SAMPLES_PER_PERIOD = 48     # points per 2 pi along a curve (a chord error under 0.2 % of it)
 
 
@@ -32,7 +34,7 @@ def _branches(t: np.ndarray, z: float, swapped: bool) -> tuple[np.ndarray, np.nd
         a, b, c = math.sin(z), np.cos(t), -np.sin(t) * math.cos(z)
     r = np.hypot(a, b)
     phi = np.arctan2(b, a)
-    half = np.arccos(np.clip(c / np.maximum(r, 1e-12), -1.0, 1.0))
+    half = np.arccos(np.clip(c / np.maximum(r, ZERO_NORM), -1.0, 1.0))
     return phi + half, phi - half
 
 
@@ -88,7 +90,7 @@ def gyroid_lines(region: BaseGeometry, spacing_mm: float, density: float, z_mm: 
     out = []
     for geom in clipped:
         for part in shapely.get_parts(geom):
-            if part.geom_type == "LineString" and part.length >= max(min_length_mm, 1e-9):
+            if part.geom_type == "LineString" and part.length >= max(min_length_mm, ZERO_LENGTH_MM):
                 out.append(_straight_ends(np.asarray(part.coords)[:, :2], spacing_mm))
     return out
 

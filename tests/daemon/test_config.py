@@ -57,7 +57,8 @@ def test_errors_name_key_value_and_range():
     assert "unknown key printer.nozzle_size" in msg and "nozzle_diameter_mm" in msg
     assert "unknown section 'printerz'" in error({"printerz": {}})
     assert "optimizer.polish = 'yes': expected true or false" in error({"optimizer": {"polish": "yes"}})
-    assert "one of 'rectilinear', 'grid'" in error({"toolpaths": {"infill_pattern": "gyroid"}})
+    assert "one of 'rectilinear', 'grid', 'gyroid'" in error(
+        {"toolpaths": {"infill_pattern": "honeycomb"}})
     msg = error({"printer": {"min_layer_height_mm": 0.3, "max_layer_height_mm": 0.2}})
     assert "printer.min_layer_height_mm = 0.3 is above printer.max_layer_height_mm = 0.2" in msg
     assert "expected a number" in error({"printer": {"bed_x_mm": float("nan")}})
