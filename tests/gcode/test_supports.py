@@ -299,3 +299,21 @@ def test_paper_profile_prints_without_supports_bridges_or_brim(tmp_path):
     assert ";TYPE:SKIRT" in text and result.printability["adhesion"] == "skirt"
     assert "; support:" not in text and "; bridges:" not in text and "; first-layer" not in text
     assert result.printability["unsupported_overhang_mm2"] > 0
+
+
+def test_support_lines_are_zigzags_printed_island_by_island():
+    # issue 27: each body island's lines are joined into zigzags inside its sheath and
+    # printed right after it (not every line a path, all sheaths before all lines), and
+    # the interface's too: few paths, and a travel between islands only
+    _, slab, sliced = t_shape(stem_layers=20, slab_layers=5)
+    plan = plan_supports(sliced, SupportSettings())
+    tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
+    support = [p for p in tp.layers[5].paths if p.kind == "support"]
+    closed = [(p.points[0] == p.points[-1]).all() for p in support]
+    lines = len(_runs([p for p, c in zip(support, closed) if not c], 0))
+    assert closed.count(True) == 2 and lines >= 6          # three lines a zigzag
+    assert closed == [True, False, True, False]          # sheath, its zigzag, sheath, ...
+    for ring, body in (support[0:2], support[2:4]):
+        assert shapely.Polygon(ring.points).buffer(1e-6).covers(shapely.LineString(body.points))
+    face = [p for p in tp.layers[18].paths if p.kind == "support-interface"]
+    assert len(_runs(face, 1)) >= 10 * len(face)
