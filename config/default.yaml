@@ -34,6 +34,7 @@ objective:
   support_s_mm3: 0.3   # printable: seconds charged per mm^3 of estimated support region beyond its print time (material, removal, scars)
   bed_contact_s_mm2: 20.0   # printable: seconds credited per mm^2 of flat face on the bed, up to bed_contact_target_mm2
   bed_contact_target_mm2: 100.0   # printable: bed contact beyond this earns nothing more; less is warned
+  keep_as_given_s: 10.0   # printable: the model as given (+Z up) is kept where its Y is within this many seconds of the optimum's (a tie: the XYZ cube prints as drawn); 0 = always the optimum
   layer_time_s: 1.55   # printable time: seconds per layer (layer change, travel, retraction)
   surface_time_s_mm: 0.052   # printable time: seconds per mm^2 of surface per mm of layer height (walls: perimeters / wall speed)
   volume_time_s_mm2: 0.0104   # printable time: seconds per mm^3 of part per mm of layer height (infill and skins)
@@ -87,9 +88,11 @@ toolpaths:
   extrusion_width_factor: 1.125   # extrusion width = factor x nozzle
   first_layer_width_factor: 1.125   # first-layer extrusion width = factor x nozzle
   wall_order: "inner_first"   # print the outer wall last (inner_first) or first
+  seam_position: "aligned"   # where wall loops start (PrusaSlicer's seam_position): aligned: at the seam of the layer below, so seams stack into one line (fresh ones in a concave corner); rear: at the back (largest Y); nearest: at the vertex nearest the nozzle; random: anywhere along the loop
   thin_walls: true   # regions too thin for a wall get a single centre line
   infill_percent: 20.0   # sparse infill density; 100 fills solid
-  infill_pattern: "grid"   # sparse infill pattern
+  infill_pattern: "grid"   # sparse infill pattern: rectilinear (one direction a layer, alternating), grid (both every layer) or gyroid (the gyroid surface's section, its period set by the density; its lines are not joined)
+  skin_pattern: "rectilinear"   # solid fill (top and bottom skins, small and 100 % solid islands): rectilinear (zigzags in the shortest tour) or monotonic (PrusaSlicer's: of two neighbouring lines the lower across them is always printed first, so no line is laid against the far side of a later one)
   infill_angle_deg: 45.0   # sparse and solid infill run at +/- this angle
   infill_overlap_percent: 25.0   # sparse infill lines run on this % of a width into the walls (measured along the line)
   connect_infill: true   # join neighbouring sparse infill lines with a short extrusion inside the part (at most two line spacings) instead of a travel
@@ -123,9 +126,14 @@ gcode:
   bed_temp_c: 60.0   # bed temperature from the second layer on
   first_layer_bed_temp_c: 60.0   # bed temperature for the first layer
   relative_e: false   # M83 instead of M82
-  fan_percent: 100.0   # part fan from fan_start_layer on
-  fan_start_layer: 1   # fan is off below this layer index (0 = first)
-  bridge_fan_percent: 100.0   # part fan while printing bridges
+  min_layer_time_s: 10.0   # a layer that would print faster is slowed down to last this long: its extrusions, the fastest first, not below min_print_speed_mm_s (bridges keep their speed); PrusaSlicer's slowdown_below_layer_time; 0 = off
+  min_print_speed_mm_s: 15.0   # min_layer_time_s slows no extrusion below this speed
+  fan_below_layer_time_s: 60.0   # a layer shorter than this runs the fan between min_fan_percent (at this time) and max_fan_percent (at min_layer_time_s and below)
+  min_fan_percent: 100.0   # part fan on layers of fan_below_layer_time_s and longer (with fan_always_on)
+  max_fan_percent: 100.0   # part fan on layers of min_layer_time_s and shorter
+  fan_always_on: true   # long layers run the fan at min_fan_percent; false: off on them
+  fan_start_layer: 1   # the fan is off below this layer index (0 = first), bridges too; PrusaSlicer's disable_fan_first_layers
+  bridge_fan_percent: 100.0   # part fan while printing bridges, where it is more than the layer's
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
   max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)

@@ -129,6 +129,11 @@ class ObjectiveSettings:
                                  "up to bed_contact_target_mm2")
     bed_contact_target_mm2: float = setting(
         100.0, min=0, doc="printable: bed contact beyond this earns nothing more; less is warned")
+    keep_as_given_s: float = setting(
+        10.0, min=0, max=1e6,
+        doc="printable: the model as given (+Z up) is kept where its Y is within this many "
+            "seconds of the optimum's (a tie: the XYZ cube prints as drawn); 0 = always the "
+            "optimum")
     layer_time_s: float = setting(
         1.55, min=0, doc="printable time: seconds per layer (layer change, travel, retraction)")
     surface_time_s_mm: float = setting(
@@ -217,11 +222,26 @@ class ToolpathSettings:
                                               doc="first-layer extrusion width = factor x nozzle")
     wall_order: str = setting("inner_first", choices=("inner_first", "outer_first"),
                               doc="print the outer wall last (inner_first) or first")
+    seam_position: str = setting(
+        "aligned", choices=("aligned", "rear", "nearest", "random"),
+        doc="where wall loops start (PrusaSlicer's seam_position): aligned: at the seam of the "
+            "layer below, so seams stack into one line (fresh ones in a concave corner); rear: "
+            "at the back (largest Y); nearest: at the vertex nearest the nozzle; random: "
+            "anywhere along the loop")
     thin_walls: bool = setting(True, doc="regions too thin for a wall get a single centre line")
     infill_percent: float = setting(20.0, min=0, max=100,
                                     doc="sparse infill density; 100 fills solid")
-    infill_pattern: str = setting("grid", choices=("rectilinear", "grid"),
-                                  doc="sparse infill pattern")
+    infill_pattern: str = setting(
+        "grid", choices=("rectilinear", "grid", "gyroid"),
+        doc="sparse infill pattern: rectilinear (one direction a layer, alternating), grid "
+            "(both every layer) or gyroid (the gyroid surface's section, its period set by "
+            "the density; its lines are not joined)")
+    skin_pattern: str = setting(
+        "rectilinear", choices=("rectilinear", "monotonic"),
+        doc="solid fill (top and bottom skins, small and 100 % solid islands): rectilinear "
+            "(zigzags in the shortest tour) or monotonic (PrusaSlicer's: of two neighbouring "
+            "lines the lower across them is always printed first, so no line is laid "
+            "against the far side of a later one)")
     infill_angle_deg: float = setting(45.0, min=-180, max=180,
                                       doc="sparse and solid infill run at +/- this angle")
     infill_overlap_percent: float = setting(
@@ -400,7 +420,8 @@ class GcodeSettings:
     If the start template lacks M190/M109 or G28 the writer adds them in
     front, so nothing moves before homing and heating.
     The limits are written as M201/M203/M204/M205 so the printer plans with
-    the values the time estimate used.
+    the values the time estimate used. Cooling (minimum layer time, the fan
+    by layer time) is :mod:`gcode.cooling`'s.
     """
 
     nozzle_temp_c: float = setting(210.0, min=0, max=450,
@@ -412,10 +433,30 @@ class GcodeSettings:
     first_layer_bed_temp_c: float = setting(60.0, min=0, max=150,
                                             doc="bed temperature for the first layer")
     relative_e: bool = setting(False, doc="M83 instead of M82")
-    fan_percent: float = setting(100.0, min=0, max=100, doc="part fan from fan_start_layer on")
-    fan_start_layer: int = setting(1, min=0, doc="fan is off below this layer index (0 = first)")
-    bridge_fan_percent: float = setting(100.0, min=0, max=100,
-                                        doc="part fan while printing bridges")
+    min_layer_time_s: float = setting(
+        10.0, min=0, max=3600,
+        doc="a layer that would print faster is slowed down to last this long: its "
+            "extrusions, the fastest first, not below min_print_speed_mm_s (bridges keep their "
+            "speed); PrusaSlicer's slowdown_below_layer_time; 0 = off")
+    min_print_speed_mm_s: float = setting(
+        15.0, above=0, doc="min_layer_time_s slows no extrusion below this speed")
+    fan_below_layer_time_s: float = setting(
+        60.0, min=0, max=3600,
+        doc="a layer shorter than this runs the fan between min_fan_percent (at this time) "
+            "and max_fan_percent (at min_layer_time_s and below)")
+    min_fan_percent: float = setting(
+        100.0, min=0, max=100,
+        doc="part fan on layers of fan_below_layer_time_s and longer (with fan_always_on)")
+    max_fan_percent: float = setting(100.0, min=0, max=100,
+                                     doc="part fan on layers of min_layer_time_s and shorter")
+    fan_always_on: bool = setting(
+        True, doc="long layers run the fan at min_fan_percent; false: off on them")
+    fan_start_layer: int = setting(
+        1, min=0, doc="the fan is off below this layer index (0 = first), bridges too; "
+                      "PrusaSlicer's disable_fan_first_layers")
+    bridge_fan_percent: float = setting(
+        100.0, min=0, max=100, doc="part fan while printing bridges, where it is more than "
+                                   "the layer's")
     start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
     end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")
