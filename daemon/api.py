@@ -27,12 +27,15 @@ from typing import Any
 
 from daemon.config import _q
 
-COMMANDS = ("status", "pause", "resume", "cancel", "ready", "queue", "move", "retry")
+COMMANDS = ("status", "pause", "resume", "cancel", "ready", "queue", "move", "retry",
+            "gcode", "connect", "disconnect")
 # the fields each command takes, and those it needs
 FIELDS = {"status": (), "queue": (), "pause": ("job",), "resume": ("job",),
           "cancel": ("job",), "ready": ("printer",), "move": ("job", "position"),
-          "retry": ("job",)}
-REQUIRED = {"move": ("job", "position"), "retry": ("job",)}
+          "retry": ("job",), "gcode": ("printer", "lines"), "connect": ("printer",),
+          "disconnect": ("printer",)}
+REQUIRED = {"move": ("job", "position"), "retry": ("job",), "gcode": ("lines",)}
+MAX_GCODE_LINES = 64            # a ``gcode`` request's lines (a client's manual commands)
 MAX_JOB_ID = 2 ** 63 - 1        # SQLite's INTEGER: job ids are rowids
 
 
@@ -74,6 +77,7 @@ class Request:
     job: int | None = None          # a job id, 1 .. MAX_JOB_ID
     printer: str | None = None      # a printer's name (``ready``)
     position: int | None = None     # ``move``: 1 = next
+    lines: tuple[str, ...] | None = None    # ``gcode``: G-code lines for an idle printer
 
 
 @dataclass(frozen=True)
@@ -146,4 +150,20 @@ def parse_request(value: Any) -> Request:
     if printer is not None and not isinstance(printer, str):
         raise RequestError(f"printer {_q(printer)}: expected a printer's name")
     return Request(cmd, job=job_id(given["job"]) if "job" in given else None, printer=printer,
-                   position=queue_position(given["position"]) if "position" in given else None)
+                   position=queue_position(given["position"]) if "position" in given else None,
+                   lines=gcode_lines(given["lines"]) if "lines" in given else None)
+
+
+def gcode_lines(value: Any) -> tuple[str, ...]:
+    """G-code lines for an idle printer: a string (one or more lines) or a
+    list of strings; blank lines dropped; 1 to MAX_GCODE_LINES of them."""
+    if isinstance(value, str):
+        value = value.splitlines()
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise RequestError(f"lines {_q(value)}: expected G-code lines (a string or a list of "
+                           f"strings)")
+    lines = tuple(v.strip() for v in value if v.strip())
+    if not 1 <= len(lines) <= MAX_GCODE_LINES:
+        raise RequestError(f"lines: expected 1 to {MAX_GCODE_LINES} G-code lines, got "
+                           f"{len(lines)}")
+    return lines

@@ -6,7 +6,8 @@ calls :meth:`Commands.handle` (an :class:`daemon.api.Answer`, or an
 :class:`daemon.api.ApiError` whose kind it maps to a status code) and the
 reads below, and nothing else of the daemon. Commands: ``status``, ``pause``,
 ``resume``, ``cancel``, ``ready`` (the bed is clear; a halted printer is
-reset), ``queue``, ``move`` and ``retry``.
+reset), ``queue``, ``move``, ``retry``, and a client's manual ``gcode``
+(lines for an idle printer), ``connect`` and ``disconnect``.
 
 A request runs on its face's thread (a control connection's, an HTTP worker
 thread); what a printer's link does is left to that printer's thread
@@ -27,7 +28,8 @@ from daemon.intake import Intake
 from daemon.job_store import ACTIVE, TERMINAL, Job, JobState, JobStore, TransitionError
 from daemon.notify import JobEvents
 from daemon.outcomes import Outcomes, iso_utc
-from daemon.printers import PrinterSlot, find_slot
+from daemon.link.protocol import clean_command, command_words, temperature_problem
+from daemon.printers import ManualRequest, PrinterSlot, find_slot
 from daemon.printing import Printing
 from daemon.queueing import history_rows, queue_rows, retry_job
 from daemon.run_state import RunState
@@ -40,6 +42,7 @@ log = logging.getLogger("slicerd")
 # `slicerd ready` on a halted printer waits this long for the reset's outcome (the
 # control socket's clients give up after 10 s)
 RESET_WAIT_S = 8.0
+MANUAL_WAIT_S = 8.0      # a manual request's answer waits this long for the printer's thread
 
 
 class Commands:
@@ -104,7 +107,58 @@ class Commands:
             self._events.emit("queued", job)
             self._run.wake()
             return Answer(f"job {job_id} queued again as job {job.id}", job=job.id)
+        if cmd in ("gcode", "connect", "disconnect"):
+            return self._manual(cmd, request.printer, request.lines or ())
         raise ApiError(ErrorKind.BAD_INPUT, f"unknown command {cmd!r}")
+
+    def _one_slot(self, name: str | None) -> PrinterSlot:
+        """The printer named, or the only one there is."""
+        if name:
+            return self._slot(name)
+        if len(self._printers) != 1:
+            raise ApiError(ErrorKind.BAD_INPUT if self._printers else ErrorKind.NOT_FOUND,
+                           f"name the printer: {', '.join(s.name for s in self._printers)}"
+                           if self._printers else "no printer is configured")
+        return self._printers[0]
+
+    def _manual(self, cmd: str, name: str | None, lines: tuple[str, ...]) -> Answer:
+        """A client's manual request (G-code lines for an idle printer, connect,
+        disconnect): checked here, run by the printer's thread
+        (:meth:`daemon.printing.Printing.manual`). Lines are refused while a job
+        prints, when a command is not in ``daemon.manual_gcode_allow``, and when
+        a temperature is above the printer profile's maximum; none is sent then."""
+        slot = self._one_slot(name)
+        if slot.job_id is not None or self._printing.busy(slot):
+            raise ApiError(ErrorKind.CONFLICT,
+                           f"printer {slot.name} is printing job {slot.job_id}; "
+                           + ("manual G-code waits until the print has ended" if cmd == "gcode"
+                              else f"{cmd} acts on a printer that is not printing "
+                                   f"(cancel the print first)"))
+        if cmd == "gcode":
+            if slot.halted is not None:
+                raise ApiError(ErrorKind.CONFLICT, f"printer {slot.name} is halted "
+                               f"({slot.halted['reason']}); slicerd ready {slot.name} resets it")
+            if slot.link is None:
+                raise ApiError(ErrorKind.CONFLICT, f"printer {slot.name} is not connected ("
+                               f"{slot.offline_reason or 'disconnected'})")
+            allowed = {c.upper() for c in self.settings.manual_gcode_allow}
+            for line in lines:
+                code, _ = command_words(clean_command(line))
+                if code not in allowed:
+                    raise ApiError(ErrorKind.BAD_INPUT,
+                                   f"{line!r}: {code or 'not a G-code command'} is not in "
+                                   f"daemon.manual_gcode_allow; nothing sent")
+                problem = temperature_problem(clean_command(line), slot.config.printer)
+                if problem:
+                    raise ApiError(ErrorKind.BAD_INPUT, f"{line!r}: {problem}; nothing sent")
+        request = ManualRequest(cmd, lines)
+        if not self._printing.manual(slot, request, MANUAL_WAIT_S):
+            return Answer(f"printer {slot.name}: {cmd} handed to its thread; slicerd status "
+                          f"shows how it went")
+        if request.error:
+            raise ApiError(ErrorKind.CONFLICT, f"printer {slot.name}: {cmd}: {request.error}")
+        return Answer(f"printer {slot.name}: " + (f"{len(lines)} G-code line(s) sent"
+                                                  if cmd == "gcode" else f"{cmd}ed"))
 
     def _slot(self, name: str) -> PrinterSlot:
         """The printer called ``name``; not found, naming the printers there are."""
@@ -271,6 +325,10 @@ class Commands:
         """The printer's status (``job``: the job it prints); not found,
         naming the printers there are."""
         return self._slot(name).status()
+
+    def printer_settings(self, name: str):
+        """The printer's profile (its ``printer:`` section: bed, volume, limits)."""
+        return self._slot(name).config.printer
 
     # -- files ---------------------------------------------------------------------
 

@@ -18,6 +18,7 @@ import math
 import os
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -137,6 +138,11 @@ class PrinterLink:
             trim_heap()
         return result
 
+    def send_lines(self, lines: list[str]) -> dict:
+        """Between prints: a few G-code lines (a client's manual commands) streamed
+        as a job is, numbered and checked; the result as :meth:`print_file`'s."""
+        return self.host.stream(list(lines)).as_dict()
+
     def pause(self) -> None:
         self.host.pause()
 
@@ -233,6 +239,17 @@ def _progress_callback(on_progress: Callable[[float], None] | None,
     return callback
 
 
+@dataclass
+class ManualRequest:
+    """One manual request for a printer's thread: ``action`` (``gcode``,
+    ``connect``, ``disconnect``), its lines, and what came of it."""
+
+    action: str
+    lines: tuple[str, ...] = ()
+    done: threading.Event = field(default_factory=threading.Event)
+    error: str | None = None
+
+
 class PrinterSlot:
     """One configured printer: its profile, its link and what it is doing.
 
@@ -269,12 +286,21 @@ class PrinterSlot:
         # folder profiles: inbox/<printer>/<name>/ slices with profiles[name]
         self.profiles: dict[str, Config] = {}
         self.thread: threading.Thread | None = None
+        # manual requests (a client's G-code lines, connect, disconnect) for this
+        # printer's thread, the one that owns its link (daemon.printing.Printing.manual)
+        self.manual: list[ManualRequest] = []
+        self.manual_lock = threading.Lock()
+        # a client's disconnect: the thread keeps the link closed until connect
+        self.held_offline = False
+        # what a client's heater commands keep hot until this time.monotonic() (the
+        # printer thread's safe stop then; daemon.manual_heat_timeout_s)
+        self.manual_heat_until: float | None = None
         self._open_link = open_link
 
     def state(self) -> str:
         if self.halted is not None:
             return HALTED
-        if self.offline_reason:
+        if self.offline_reason or self.held_offline:
             return "offline"
         if self.job_id is not None:
             return "paused" if self.paused else "printing"
@@ -516,7 +542,9 @@ class PrinterSlot:
 
     def status(self) -> dict:
         info = {"name": self.name, "port": self.entry.port, "state": self.state(),
-                "job": self.job_id, "offline_reason": self.offline_reason,
+                "job": self.job_id, "offline_reason": self.offline_reason or (
+                    "disconnected by a client (connect opens it again)"
+                    if self.held_offline else None),
                 "time_scale": self.entry.time_scale}
         if self.halted is not None:
             info["halted"] = dict(self.halted)

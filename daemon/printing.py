@@ -32,7 +32,7 @@ from daemon.job_store import Job, JobState, JobStore, TransitionError
 from daemon.notify import JobEvents
 from daemon.outcomes import Outcomes
 from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR, LinkError,
-                             PrinterSlot)
+                             ManualRequest, PrinterSlot)
 from daemon.progress import Estimate, EtaTracker, StepReporter, progress_line, read_time_marks
 from daemon.run_state import RunState
 from daemon.settings import DaemonSettings
@@ -108,6 +108,59 @@ class Printing:
         self.run.wake()
         return slot.reset_done.wait(timeout_s)
 
+    def manual(self, slot: PrinterSlot, request: ManualRequest, timeout_s: float) -> bool:
+        """Hand ``slot``'s thread (the one that owns its link) a manual request
+        (:meth:`_run_manual` runs it between jobs); whether it ran within
+        ``timeout_s`` (its ``error`` says how it went)."""
+        with slot.manual_lock:
+            slot.manual.append(request)
+        self.run.wake()
+        return request.done.wait(timeout_s)
+
+    def _run_manual(self, slot: PrinterSlot) -> None:
+        """The manual requests waiting for ``slot``, in order, between jobs: a
+        disconnect makes the printer safe and closes the link (kept closed until a
+        connect); G-code lines go out on the open link, and what they heat is kept
+        hot for ``daemon.manual_heat_timeout_s`` (then the safe stop)."""
+        while True:
+            with slot.manual_lock:
+                if not slot.manual:
+                    return
+                request = slot.manual.pop(0)
+            try:
+                if request.action == "connect":
+                    slot.held_offline = False
+                    if slot.halted is None and not slot.connect(self.work):
+                        request.error = f"cannot connect: {slot.offline_reason}"
+                elif request.action == "disconnect":
+                    if slot.needs_safe_stop():
+                        self._heaters_off(slot, None, "a client's disconnect")
+                    slot.manual_heat_until = None
+                    slot.held_offline = True
+                    slot.disconnect()
+                    log.info("printer %s: disconnected (a client's disconnect)", slot.name)
+                elif slot.link is None:
+                    request.error = f"not connected ({slot.offline_reason or 'disconnected'})"
+                else:
+                    result = slot.link.send_lines(list(request.lines))
+                    if result.get("state") != JobState.DONE:
+                        request.error = result.get("message") or str(result.get("state"))
+                    if result.get("link_lost"):
+                        slot.drop_lost_link("a client's G-code lines, cut off by a lost link")
+                    elif slot.needs_safe_stop():
+                        slot.manual_heat_until = (time.monotonic()
+                                                  + self.settings.manual_heat_timeout_s)
+                    log.info("printer %s: %d manual G-code line(s): %s%s", slot.name,
+                             len(request.lines), "; ".join(request.lines)[:200],
+                             f" ({request.error})" if request.error else "")
+            finally:
+                request.done.set()
+
+    def _manual_heat_held(self, slot: PrinterSlot) -> bool:
+        """Whether a client's heater command keeps the heaters on now."""
+        until = slot.manual_heat_until
+        return until is not None and time.monotonic() < until
+
     # -- the printer thread ----------------------------------------------------------
 
     def loop(self, slot: PrinterSlot) -> None:
@@ -128,10 +181,11 @@ class Printing:
                 slot.reset_done.set()
                 self.run.wake()
             elif (slot.halted is None and slot.link is None and now >= retry_at
-                  and not self.run.stopping.is_set()):
+                  and not slot.held_offline and not self.run.stopping.is_set()):
                 if not slot.connect(self.work):
                     retry_at = time.monotonic() + LINK_RETRY_S
             slot.make_safe_pending()
+            self._run_manual(slot)
             if slot.link is not None and time.monotonic() >= read_at:
                 # an idle printer's temperatures stay fresh (status shows their age)
                 read_at = time.monotonic() + IDLE_TEMPERATURE_S
@@ -141,15 +195,24 @@ class Printing:
                     return
                 job = (self._next_ready(slot) if slot.takes_jobs() and slot.link is not None
                        else None)
-                # heaters kept on for a next job that cannot start now (paused, gone)
-                kept_hot = job is None and slot.needs_safe_stop()
+                # heaters kept on for a next job that cannot start now (paused, gone),
+                # or by a client's command for longer than it may keep them
+                kept_hot = (job is None and slot.needs_safe_stop()
+                            and not self._manual_heat_held(slot))
                 if job is None and not kept_hot:
-                    if not slot.reset_requested:
+                    if not slot.reset_requested and not slot.manual:
                         self.run.cv.wait(1.0)
                     continue
             if kept_hot:
-                self._heaters_off(slot, slot.kept_hot_after, "; the next job cannot start now")
+                if slot.manual_heat_until is not None:
+                    slot.manual_heat_until = None
+                    self._heaters_off(slot, None, "a client's heater command, after "
+                                      "daemon.manual_heat_timeout_s")
+                else:
+                    self._heaters_off(slot, slot.kept_hot_after,
+                                      "; the next job cannot start now")
                 continue
+            slot.manual_heat_until = None       # the job's own lines from here
             self._print(slot, job)
 
     def crashed(self, slot: PrinterSlot, exc: Exception) -> None:
@@ -272,18 +335,21 @@ class Printing:
                           if slot.entry.keep_heaters_on else "")
 
     def _heaters_off(self, slot: PrinterSlot, job_id: int | None, why: str = "") -> None:
-        """The safe stop after job ``job_id``'s lines, said in the log; a printer
-        that cannot take it now gets it once it is back."""
+        """The safe stop after job ``job_id``'s lines (None: after ``why``, a
+        client's manual lines), said in the log; a printer that cannot take it
+        now gets it once it is back."""
+        after = f"job {job_id}" if job_id is not None else why
         try:
             answered = slot.make_safe()
         except LinkError as exc:
-            log.warning("printer %s: heaters not switched off after job %s: %s; trying again "
-                        "once it is back", slot.name, job_id, exc)
-            slot.unsafe = f"job {job_id}, which left its heaters on"
+            log.warning("printer %s: heaters not switched off after %s: %s; trying again "
+                        "once it is back", slot.name, after, exc)
+            slot.unsafe = f"{after}, which left its heaters on"
             slot.disconnect()
             return
-        log.info("printer %s: heaters off after job %s (serial.safe_stop_gcode%s)%s", slot.name,
-                 job_id, why, "" if answered else ": sent, not confirmed by the printer")
+        log.info("printer %s: heaters off after %s (serial.safe_stop_gcode%s)%s", slot.name,
+                 after, why if job_id is not None else "",
+                 "" if answered else ": sent, not confirmed by the printer")
 
     def _progress_log(self, slot: PrinterSlot, job: Job):
         """``show(percent)`` for the print's callback: a log line every

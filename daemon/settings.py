@@ -76,6 +76,15 @@ class DaemonSettings:
     http_max_upload_mb: float = setting(
         256.0, above=0, doc="larger uploads are refused (413): at once when their "
                             "Content-Length says so, else while they arrive")
+    manual_gcode_allow: tuple[str, ...] = setting(
+        ("G0", "G1", "G28", "G90", "G91", "G92", "M18", "M84", "M104", "M105", "M106", "M107",
+         "M109", "M114", "M117", "M140", "M190", "M220", "M221"),
+        doc="the G-code commands a client may send an idle printer (OctoPrint's "
+            "/api/printer/command, tool, bed, printhead); a line of any other is refused (400)")
+    manual_heat_timeout_s: float = setting(
+        1800.0, above=0, max=86400,
+        doc="heaters a client's command switched on stay on this long without a job, "
+            "then the safe stop switches them off")
 
     def check(self) -> None:
         if self.http_listen:

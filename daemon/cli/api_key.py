@@ -1,4 +1,5 @@
-"""``slicerd api-key``: the key the HTTP API wants in ``X-Api-Key``."""
+"""``slicerd api-key``: the key the HTTP API wants in ``X-Api-Key``; the
+applications' keys (``--list``, ``--revoke``)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,15 @@ def register(subparsers, common) -> None:
                     "every command finds it: daemon.work_dir, relative to the current folder, "
                     "so run this where `slicerd run` runs. The daemon makes the key on its "
                     "first start; this command makes one only in a work folder that is there "
-                    "already, and otherwise fails naming the folder it looked in.")
+                    "already, and otherwise fails naming the folder it looked in. --list shows "
+                    "the keys applications got through OctoPrint's appkeys flow (allowed on the "
+                    "dashboard; kept hashed in WORK_DIR/app-keys.json), --revoke ID_OR_APP "
+                    "revokes one at once.")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--list", action="store_true",
+                      help="list the applications' keys (id, application, user, made)")
+    what.add_argument("--revoke", metavar="ID_OR_APP",
+                      help="revoke an application's key (its id from --list, or its name)")
     p.set_defaults(func=cmd_api_key)
 
 
@@ -34,6 +43,8 @@ def cmd_api_key(args: argparse.Namespace) -> int:
         print(f"slicerd: no work folder {work}{where}; run slicerd api-key where `slicerd run` "
               f"runs (its key is made on its first start)", file=sys.stderr)
         return 2
+    if args.list or args.revoke:
+        return _app_keys(work, args.revoke)
     try:
         key, created = load_or_create(work)
     except (ApiKeyError, OSError) as exc:
@@ -42,4 +53,33 @@ def cmd_api_key(args: argparse.Namespace) -> int:
     if created:
         print(f"slicerd: made a new API key in {key_path(work)}", file=sys.stderr)
     print(key)
+    return 0
+
+
+def _app_keys(work, revoke: str | None) -> int:
+    import time
+
+    from daemon.http.keys import ApiKeyError, load_app_keys, revoke_app_key
+
+    try:
+        if revoke:
+            gone = revoke_app_key(work, revoke)
+            if not gone:
+                print(f"slicerd: no application key {revoke!r} (slicerd api-key --list shows "
+                      f"them)", file=sys.stderr)
+                return 2
+            for key in gone:
+                print(f"revoked {key.id} ({key.app})")
+            return 0
+        keys = load_app_keys(work)
+    except (ApiKeyError, OSError) as exc:
+        print(f"slicerd: {exc}", file=sys.stderr)
+        return 2
+    if not keys:
+        print("no application keys (an application asks through OctoPrint's appkeys flow; "
+              "the dashboard allows it)")
+    for key in keys:
+        made = time.strftime("%Y-%m-%d %H:%M", time.localtime(key.created_at))
+        print(f"{key.id}  {key.app}" + (f" (user {key.user})" if key.user else "")
+              + f"  made {made}")
     return 0

@@ -88,3 +88,134 @@ def printer_reply(printer: dict) -> dict[str, Any]:
             "paused": state == "paused", "pausing": False, "cancelling": False,
             "sdReady": False, "error": state == "offline", "ready": state == "idle",
             "closedOrError": state == "offline"}}}
+
+
+PROFILE_ID = "_default"
+
+
+def connection_reply(printer: dict | None, profile_name: str) -> dict[str, Any]:
+    """``GET /api/connection``: the printer's link as OctoPrint's serial connection."""
+    port = (printer or {}).get("port")
+    return {"current": {"state": state_text(printer) if printer and printer.get("state")
+                        not in ("offline",) else "Closed",
+                        "port": port, "baudrate": 115200 if port else None,
+                        "printerProfile": PROFILE_ID},
+            "options": {"ports": [port] if port else [], "baudrates": [115200],
+                        "printerProfiles": [{"id": PROFILE_ID, "name": profile_name}],
+                        "portPreference": port, "baudratePreference": 115200,
+                        "printerProfilePreference": PROFILE_ID, "autoconnect": True}}
+
+
+def printer_profile(printer_settings, printer_name: str) -> dict[str, Any]:
+    """One printer profile (``/api/printerprofiles``) from the slicerd profile's
+    ``printer:`` section (a :class:`gcode.settings.PrinterSettings`)."""
+    p = printer_settings
+    return {"id": PROFILE_ID, "name": p.name, "model": printer_name, "color": "default",
+            "current": True, "default": True, "heatedBed": p.max_bed_temp_c > 0,
+            "heatedChamber": False,
+            "volume": {"width": p.bed_x_mm, "depth": p.bed_y_mm, "height": p.max_z_mm,
+                       "formFactor": "rectangular", "origin": "lowerleft",
+                       "custom_box": False},
+            "extruder": {"count": 1, "nozzleDiameter": p.nozzle_diameter_mm,
+                         "offsets": [[0.0, 0.0]], "sharedNozzle": False,
+                         "defaultExtrusionLength": 5},
+            "axes": {axis: {"speed": speed, "inverted": False}
+                     for axis, speed in (("x", 6000), ("y", 6000), ("z", 200), ("e", 300))}}
+
+
+def settings_reply(*, name: str, uuid: str, admin_key: str | None) -> dict[str, Any]:
+    """``GET /api/settings``: the part clients read (the instance's name, no
+    webcam, the feature flags, the discovery plugin's UUID); ``api.key`` only
+    for the daemon's own key."""
+    return {"api": {"key": admin_key, "allowCrossOrigin": False},
+            "appearance": {"name": name, "color": "default", "colorTransparent": False,
+                           "defaultLanguage": "_default", "showFahrenheitAlso": False},
+            "feature": {"temperatureGraph": True, "sdSupport": False, "keyboardControl": False,
+                        "pollWatched": False, "modelSizeDetection": True,
+                        "printStartConfirmation": False, "printCancelConfirmation": True,
+                        "autoUppercaseBlacklist": []},
+            "folder": {"uploads": None, "timelapse": None, "watched": None},
+            "serial": {"autoconnect": True, "baudrate": 115200, "port": None},
+            "temperature": {"profiles": [], "cutoff": 30, "sendAutomatically": False},
+            "webcam": {"webcamEnabled": False, "timelapseEnabled": False, "streamUrl": "",
+                       "snapshotUrl": "", "snapshotSslValidation": True, "bitrate": "",
+                       "flipH": False, "flipV": False, "rotate90": False},
+            "plugins": {"discovery": {"upnpUuid": uuid, "publicHost": None,
+                                      "publicPort": None, "pathPrefix": None,
+                                      "httpUsername": None, "httpPassword": None,
+                                      "zeroConf": [], "model": {"name": "slicerd"}},
+                        "appkeys": {}}}
+
+
+def file_entry(job: dict, *, resource: str, thumbnail: str | None) -> dict[str, Any]:
+    """One ``/api/files`` entry for a job's file: ``job`` is its summary with
+    ``result``, ``kind`` and ``size_bytes``; ``gcodeAnalysis`` from the G-code's
+    own estimate (its header)."""
+    result = job.get("result") or {}
+    machine = job.get("kind") == "gcode" or bool(result.get("estimated_time_s"))
+    entry: dict[str, Any] = {
+        "name": job["file"], "path": job["file"], "display": job["file"], "origin": "local",
+        "type": "machinecode" if job.get("kind") == "gcode" else "model",
+        "typePath": ["machinecode", "gcode"] if job.get("kind") == "gcode" else ["model", "stl"],
+        "size": job.get("size_bytes"), "date": int(job["created_at"]),
+        "refs": {"resource": resource}, "slicerd": {"job": job["id"], "state": job["state"]}}
+    if thumbnail:
+        entry["thumbnail"] = thumbnail
+        entry["refs"]["thumbnail"] = thumbnail
+    if machine and result.get("estimated_time_s") is not None:
+        filament = result.get("filament_mm")
+        entry["gcodeAnalysis"] = {
+            "estimatedPrintTime": result["estimated_time_s"],
+            "filament": ({"tool0": {"length": filament, "volume": result.get("filament_cm3")}}
+                         if filament is not None else {})}
+    if job["state"] in ("done", "failed", "cancelled", "interrupted"):
+        ok = job["state"] == "done"
+        entry["prints"] = {"success": int(ok), "failure": int(not ok),
+                           "last": {"date": job.get("finished_at") or job["created_at"],
+                                    "success": ok}}
+    return entry
+
+
+def temperature_now(printer: dict) -> dict[str, dict[str, Any]]:
+    temps = printer.get("temperatures") or {}
+    return {"tool0": _temperature(temps.get("T0") or temps.get("T")),
+            "bed": _temperature(temps.get("B"))}
+
+
+def user_reply(name: str, admin: bool) -> dict[str, Any]:
+    """``/api/currentuser`` and a passive ``/api/login``: the key's user."""
+    groups = ["admins", "users"] if admin else ["users"]
+    permissions = (["ADMIN", "STATUS", "CONNECTION", "CONTROL", "FILES_LIST", "FILES_UPLOAD",
+                    "FILES_DOWNLOAD", "FILES_DELETE", "FILES_SELECT", "PRINT", "GCODE_VIEWER",
+                    "SETTINGS_READ", "SLICE"] if admin else
+                   ["STATUS", "CONNECTION", "CONTROL", "FILES_LIST", "FILES_UPLOAD",
+                    "FILES_DOWNLOAD", "FILES_DELETE", "FILES_SELECT", "PRINT", "GCODE_VIEWER",
+                    "SETTINGS_READ", "SLICE"])
+    return {"name": name, "active": True, "admin": admin, "user": True, "apikey": None,
+            "groups": groups, "permissions": permissions, "needs": {"group": groups,
+                                                                   "role": permissions},
+            "roles": permissions, "settings": {}, "_is_external_client": False}
+
+
+def discovery_xml(*, uuid: str, name: str, url: str) -> str:
+    """The UPnP device description the discovery plugin serves (``discovery.xml``)."""
+    from xml.sax.saxutils import escape
+
+    return f"""<?xml version="1.0"?>
+<root xmlns="urn:schemas-upnp-org:device-1-0">
+  <specVersion><major>1</major><minor>0</minor></specVersion>
+  <URLBase>{escape(url)}</URLBase>
+  <device>
+    <deviceType>urn:schemas-upnp-org:device:Basic:1</deviceType>
+    <friendlyName>{escape(name)}</friendlyName>
+    <manufacturer>slicerd</manufacturer>
+    <manufacturerURL>https://octoprint.org</manufacturerURL>
+    <modelDescription>slicerd, an OctoPrint-compatible printer daemon</modelDescription>
+    <modelName>OctoPrint</modelName>
+    <modelNumber>{SERVER_VERSION}</modelNumber>
+    <serialNumber></serialNumber>
+    <UDN>uuid:{escape(uuid)}</UDN>
+    <presentationURL>{escape(url)}</presentationURL>
+  </device>
+</root>
+"""

@@ -37,13 +37,16 @@ from pathlib import Path
 from urllib.parse import quote, unquote
 
 from aiohttp import web
+from aiohttp.web_middlewares import normalize_path_middleware
 from aiohttp.web_urldispatcher import _default_expect_handler
 from aiohttp_sse import sse_response
 
 from daemon.api import ApiError, ErrorKind, Request, job_id, queue_position, read_json
 from daemon.http import octoprint
 from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
-from daemon.http.keys import ApiKeyError, key_path, load_or_create
+from daemon.http.clients import OctoPrintClients
+from daemon.http.keys import (ApiKeyError, AppKey, app_keys_path, find_app_key, instance_uuid,
+                              key_path, load_app_keys, load_or_create)
 from daemon.http.preview import cached_svg
 from daemon.http.uploads import Upload, UploadError, inbox_folder, safe_name, too_large
 from daemon.intake import GCODE_SUFFIXES, MODEL_SUFFIXES
@@ -92,9 +95,10 @@ def _truthy(text: str | None) -> bool:
     return (text or "").strip().lower() in ("true", "yes", "y", "1", "on")
 
 
-class HttpFace:
+class HttpFace(OctoPrintClients):
     """The HTTP face over the request API (``start``/``close``); ``api`` is a
-    :class:`daemon.commands.Commands`."""
+    :class:`daemon.commands.Commands`; the OctoPrint clients' routes come from
+    :class:`daemon.http.clients.OctoPrintClients`."""
 
     def __init__(self, api):
         self.api = api
@@ -109,6 +113,9 @@ class HttpFace:
         self._last_status: str | None = None
         self._layers: dict[str, tuple[float, LayerIndex]] = {}
         self._preview_lock = threading.Lock()
+        self.uuid: str | None = None
+        self._app_keys: tuple[float | None, list[AppKey]] = (None, [])
+        self._clients_init()
 
     # -- start and stop ----------------------------------------------------------
 
@@ -117,6 +124,7 @@ class HttpFace:
         work = self.api.work
         try:
             self.key, created = load_or_create(work)
+            self.uuid = instance_uuid(work)
         except (ApiKeyError, OSError) as exc:
             log.warning("http: %s; the daemon runs without its HTTP face", exc)
             return
@@ -154,10 +162,12 @@ class HttpFace:
         log.info("http: dashboard and API on %s/", self.url)
         self._ready.set()
         ticker = asyncio.create_task(self._broadcast())
+        sampler = asyncio.create_task(self.sample_temperatures())
         try:
             await self._stop.wait()
         finally:
             ticker.cancel()
+            sampler.cancel()
             for queue in list(self._clients):
                 queue.put_nowait(None)
             await runner.cleanup()
@@ -175,11 +185,20 @@ class HttpFace:
     # -- the application -----------------------------------------------------------
 
     def make_app(self) -> web.Application:
-        app = web.Application(middlewares=[self._errors, self._auth],
+        app = web.Application(middlewares=[
+            # a path with doubled slashes (pyoctoprintapi's ``//api/printer/bed``): a 308
+            # to the path with single ones (a client follows it with its body)
+            normalize_path_middleware(append_slash=False, merge_slashes=True,
+                                      redirect_class=web.HTTPPermanentRedirect),
+            self._errors, self._auth],
                               client_max_size=MAX_JSON_BYTES)
         r = app.router
         # the page and its files: public (no data in them; the page asks for the key)
         self._public = {r.add_get("/", self.index).resource, r.add_static("/static/", STATIC)}
+        # the OctoPrint clients' calls; the appkeys flow and discovery are public
+        # (the appkeys flow's request is a POST anyone may make: a person decides)
+        self._open = self.add_client_routes(r)
+        self._public |= self._open
         # OctoPrint's subset
         r.add_get("/api/version", self.op_version)
         r.add_get("/api/server", self.op_server)
@@ -243,14 +262,38 @@ class HttpFace:
                                                      if reading else None)
         if given:
             if hmac.compare_digest(given.encode("utf-8", "replace"), self.key.encode()):
+                request["key_kind"] = "admin"
+                return None
+            app = find_app_key(self.app_keys(), given)
+            if app is not None:
+                request["key_kind"], request["app_key"] = "app", app
                 return None
             return HttpError(403, "the API key given (X-Api-Key or ?apikey=) does not match "
-                                 "this daemon's (`slicerd api-key` shows it)")
-        if reading and (request.match_info.route.resource in self._public
-                        or self._read_free(request)):
+                                 "this daemon's (`slicerd api-key` shows it) nor an "
+                                 "application's (`slicerd api-key --list`)")
+        resource = request.match_info.route.resource
+        if resource in self._open or (reading and (resource in self._public
+                                                   or self._read_free(request))):
             return None
         return HttpError(401, f"{request.method} {request.path} needs the API key in an "
                              f"X-Api-Key header (`slicerd api-key` shows it)")
+
+    def app_keys(self) -> list[AppKey]:
+        """The application keys, read again whenever the file changed (a
+        ``slicerd api-key --revoke`` holds at once); none when it cannot be read
+        (said in the log)."""
+        path = app_keys_path(self.api.work)
+        try:
+            mtime = os.stat(path).st_mtime_ns
+        except OSError:
+            mtime = None
+        if mtime != self._app_keys[0]:
+            try:
+                self._app_keys = (mtime, load_app_keys(self.api.work))
+            except ApiKeyError as exc:
+                log.warning("http: %s; no application key is accepted", exc)
+                self._app_keys = (mtime, [])
+        return self._app_keys[1]
 
     @web.middleware
     async def _auth(self, request: web.Request, handler):
