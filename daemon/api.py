@@ -31,7 +31,7 @@ COMMANDS = ("status", "pause", "resume", "cancel", "ready", "queue", "move", "re
             "gcode", "connect", "disconnect")
 # the fields each command takes, and those it needs
 FIELDS = {"status": (), "queue": (), "pause": ("job",), "resume": ("job",),
-          "cancel": ("job",), "ready": ("printer",), "move": ("job", "position"),
+          "cancel": ("job",), "ready": ("printer", "job"), "move": ("job", "position"),
           "retry": ("job",), "gcode": ("printer", "lines"), "connect": ("printer",),
           "disconnect": ("printer",)}
 REQUIRED = {"move": ("job", "position"), "retry": ("job",), "gcode": ("lines",)}

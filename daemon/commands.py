@@ -91,7 +91,7 @@ class Commands:
         if cmd == "cancel":
             return self._cancel(job_id)
         if cmd == "ready":
-            return self._ready(request.printer)
+            return self._ready(request.printer, job_id)
         if cmd == "queue":
             return Answer(queue=self.queue())
         if cmd == "move":
@@ -169,10 +169,13 @@ class Commands:
                            f"{', '.join(s.name for s in self._printers) or 'none'}")
         return slot
 
-    def _ready(self, name: str | None) -> Answer:
+    def _ready(self, name: str | None, job_id: int | None = None) -> Answer:
         """``slicerd ready [PRINTER]``: a person says the bed is clear (and, for a
-        halted printer, that it may be reset: :meth:`_reset`)."""
+        halted printer, that it may be reset: :meth:`_reset`); with ``job_id``
+        (a client's "print this file"), that held job is the one released."""
         printing = self._printing
+        if job_id is not None and not name:
+            name = self.job(job_id).printer
         if name:
             slot = self._slot(name)
         else:
@@ -197,7 +200,7 @@ class Commands:
             if slot.halted is not None:
                 return answer
             reset = answer.message
-        held = printing.release(slot)
+        held = printing.release(slot, job_id)
         if not printing.open_gate(slot) and held is None:
             return Answer(reset or f"printer {slot.name} was not waiting for bed clear")
         log.info("printer %s: bed clear (slicerd ready); the next job may start", slot.name)

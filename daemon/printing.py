@@ -69,17 +69,18 @@ class Printing:
         (:mod:`daemon.progress`), while it prints."""
         return self._estimates.get(slot.name)
 
-    def held(self, slot: PrinterSlot) -> Job | None:
+    def held(self, slot: PrinterSlot, job_id: int | None = None) -> Job | None:
         """The first ready job on ``slot`` held for ``slicerd ready`` (a sidecar's
-        ``hold: true``, an upload's ``print=false``)."""
+        ``hold: true``, an upload's ``print=false``); only job ``job_id``, when given."""
         return next((job for job in self.store.queue([JobState.READY])
-                     if job.printer == slot.name and job.options.get("hold")), None)
+                     if job.printer == slot.name and job.options.get("hold")
+                     and job_id in (None, job.id)), None)
 
-    def release(self, slot: PrinterSlot) -> Job | None:
-        """``slicerd ready``: the first held job on ``slot`` may print (the
-        others wait for their own ready); None when none is held (or it was
-        cancelled meanwhile)."""
-        held = self.held(slot)
+    def release(self, slot: PrinterSlot, job_id: int | None = None) -> Job | None:
+        """``slicerd ready``: the first held job on ``slot`` (or job ``job_id``,
+        when it is held there) may print (the others wait for their own ready);
+        None when none is held (or it was cancelled meanwhile)."""
+        held = self.held(slot, job_id)
         if held is None:
             return None
         try:

@@ -43,6 +43,7 @@ APPKEY_DECIDE_TIMEOUT_S = 600.0     # a request nobody decided on this long is d
 TEMPERATURE_SAMPLE_S = 2.0          # the temperature history's period
 TEMPERATURE_HISTORY = 900           # samples kept: 30 minutes
 MAX_JOG_MM = 1000.0
+RESTART_WAIT_S = 20.0               # a restart waits this long for the cancel to end the job
 
 
 @dataclass
@@ -224,6 +225,12 @@ class OctoPrintClients:
                 raise ApiError(ErrorKind.CONFLICT, "Printer is not paused; restart starts a "
                                                    "paused job from its beginning")
             await self._call(self.api.handle, Request("cancel", job=job))
+            deadline = time.monotonic() + RESTART_WAIT_S
+            while (await self._call(self.api.job, job)).state not in TERMINAL:
+                if time.monotonic() > deadline:
+                    raise ApiError(ErrorKind.CONFLICT, f"job {job}: cancelled, not yet "
+                                                       f"ended; start it again once it has")
+                await asyncio.sleep(0.2)
             return await self._run(Request("retry", job=job))
         # start: the file selected
         if job is not None:
@@ -238,7 +245,7 @@ class OctoPrintClients:
         """Print a job's file: a held job is released (``ready``), a finished
         one is queued again (``retry``)."""
         if job.state == JobState.READY and job.options.get("hold"):
-            return await self._run(Request("ready", printer=job.printer or printer))
+            return await self._run(Request("ready", printer=job.printer or printer, job=job.id))
         if job.state in TERMINAL:
             return await self._run(Request("retry", job=job.id))
         raise ApiError(ErrorKind.CONFLICT, f"{job.source_name} is job {job.id}, {job.state}: "

@@ -346,7 +346,11 @@ class HttpFace(OctoPrintClients):
                            + (f": halted: {halted['reason']}" if halted else
                               f": {printer.get('offline_reason')}" if printer else
                               " (no printer configured)"))
-        return web.json_response(octoprint.printer_reply(printer))
+        reply = self._with_history(request, printer, octoprint.printer_reply(printer),
+                                   ("tool0", "bed"))
+        for part in request.query.get("exclude", "").split(","):
+            reply.pop(part.strip(), None)       # temperature, sd, state
+        return web.json_response(reply)
 
     async def op_file(self, request: web.Request) -> web.Response:
         path = request.match_info["path"]
