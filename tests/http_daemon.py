@@ -36,11 +36,12 @@ daemon:
 class Daemon:
     """One ``slicerd run`` in a temp folder; its HTTP address from WORK/http-url."""
 
-    def __init__(self, root: Path, time_scale: float, **daemon):
+    def __init__(self, root: Path, time_scale: float, sections: str = "", **daemon):
+        """``sections``: more of the config file (YAML sections besides ``daemon:``)."""
         self.root = root
         (root / "slicerd.yaml").write_text(FAST.format(
             scale=time_scale, daemon="".join(f"  {k}: {json.dumps(v)}\n"
-                                             for k, v in daemon.items())))
+                                             for k, v in daemon.items())) + sections)
         env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
         self.log = open(root / "daemon.log", "wb")
         self.proc = subprocess.Popen(

@@ -22,15 +22,18 @@ from http_daemon import Daemon
 octorest = pytest.importorskip("octorest")
 pyoctoprintapi = pytest.importorskip("pyoctoprintapi")
 
-# a slow G-code job (the virtual printer at time scale 1): 0.4 s moves, about a minute
+# a slow G-code job (the virtual printer at time scale 1): 0.1 s moves, about a minute
 SLOW = "\n".join(["G28", "G90", "M83", "G1 Z1 F600"]
-                 + [f"G1 X{10 + 4 * (i % 2)} Y20 F600" for i in range(150)]) + "\n"
+                 + [f"G1 X{10 + (i % 2)} Y20 F600" for i in range(600)]) + "\n"
 
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
     root = tmp_path_factory.mktemp("clients")
-    daemon = Daemon(root, 1.0, manual_heat_timeout_s=4.0).wait_ready()
+    # a cancel's safe stop waits response_timeout_s for the virtual printer's last
+    # answer (10 s by default); 2 s keeps the module's two cancels short
+    daemon = Daemon(root, 1.0, "serial:\n  response_timeout_s: 2\n",
+                    manual_heat_timeout_s=4.0).wait_ready()
     yield daemon
     if daemon.proc.poll() is None:
         daemon.proc.kill()
