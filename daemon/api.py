@@ -144,7 +144,7 @@ def parse_request(value: Any) -> Request:
                            + (", ".join(FIELDS[cmd]) or "no fields"))
     for name in REQUIRED.get(cmd, ()):
         if name not in given:
-            raise RequestError(f"{cmd}: name the {name}" if name == "position" else
+            raise RequestError(f"{cmd}: name the {name}" if name in ("position", "lines") else
                                f"name the job to {cmd}")
     printer = given.get("printer")
     if printer is not None and not isinstance(printer, str):

@@ -293,3 +293,39 @@ def test_every_error_kind_is_answered_with_its_status_code():
     for kind in ErrorKind:
         assert replies[kind] == (STATUS[kind], {"error": f"{kind.value}: cancel 3"}), kind
     assert replies[None] == (200, {"ok": True, "message": "cancelled job 3"})
+
+
+def test_application_keys_are_kept_hashed_mode_0600_one_per_application_and_revocable(tmp_path):
+    from daemon.http.keys import (add_app_key, app_keys_path, find_app_key, instance_uuid,
+                                  load_app_keys, revoke_app_key)
+
+    assert load_app_keys(tmp_path) == []
+    first, record = add_app_key(tmp_path, "Home Assistant", "me")
+    text = app_keys_path(tmp_path).read_text()
+    assert first not in text and record.sha256 in text
+    assert os.stat(app_keys_path(tmp_path)).st_mode & 0o777 == 0o600
+    assert find_app_key(load_app_keys(tmp_path), first) == record
+    assert find_app_key(load_app_keys(tmp_path), first.lower()) is None
+    second, _ = add_app_key(tmp_path, "Home Assistant", "me")       # asked again: replaced
+    other, _ = add_app_key(tmp_path, "OctoPod")
+    keys = load_app_keys(tmp_path)
+    assert [k.app for k in keys] == ["Home Assistant", "OctoPod"]
+    assert find_app_key(keys, first) is None and find_app_key(keys, second) is not None
+    assert [k.app for k in revoke_app_key(tmp_path, keys[1].id)] == ["OctoPod"]
+    assert find_app_key(load_app_keys(tmp_path), other) is None
+    assert revoke_app_key(tmp_path, "nobody") == []
+    # the instance's UUID: made once, the same when read again
+    assert instance_uuid(tmp_path) == instance_uuid(tmp_path)
+
+
+def test_gcode_lines_of_a_request_are_read_once_bounded():
+    from daemon.api import MAX_GCODE_LINES, RequestError, parse_request
+
+    assert parse_request({"cmd": "gcode", "lines": "G28\n\n M104 S200 "}).lines == \
+        ("G28", "M104 S200")
+    for bad, why in (([], "1 to"), ([1], "expected G-code lines"),
+                     (["G0"] * (MAX_GCODE_LINES + 1), "1 to")):
+        with pytest.raises(RequestError, match=why):
+            parse_request({"cmd": "gcode", "lines": bad})
+    with pytest.raises(RequestError, match="gcode: name the lines"):
+        parse_request({"cmd": "gcode"})
