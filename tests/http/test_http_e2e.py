@@ -9,11 +9,16 @@ import subprocess
 import sys
 import time
 
-from http_daemon import SAMPLE, box_stl, daemon, headless_chromium, prusaslicer_upload  # noqa: F401
+from http_daemon import (SAMPLE, EventStream, box_stl, daemon, headless_chromium,  # noqa: F401
+                         prusaslicer_upload)
+
+from gcode.progress import STAGES
 
 
 def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daemon, tmp_path):
     d = daemon(0)           # the instant virtual printer
+    stream = EventStream(d)
+    d.wait_for(lambda: stream.events, 10, "the event stream's first status")
     status, headers, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
     assert status == 201, body
     assert headers["Location"].endswith("/api/files/local/tilted-cube.stl")
@@ -38,6 +43,19 @@ def test_a_prusaslicer_upload_runs_to_done_and_bad_requests_get_json_errors(daem
                            for name in ("tilted-cube", "x")), 90, "both uploads to print")
     for name in ("tilted-cube", "x"):
         assert (d.root / "done" / name / f"{name}.gcode").is_file()
+    # while it sliced, the event stream had its stages in order, each fraction rising
+    stages = stream.jobs("slicing", "tilted-cube.stl")
+    stream.close()
+    names = [e["stage"] for e in stages]
+    assert [s for s in STAGES if s in names] == list(dict.fromkeys(names)), names
+    assert {"loading", "optimizing", "supports", "toolpaths", "writing"} <= set(names), names
+    assert {e["job_state"] for e in stages} == {"optimizing", "slicing"}
+    for stage in ("supports", "toolpaths"):
+        fractions = [e["fraction"] for e in stages if e["stage"] == stage]
+        assert fractions == sorted(fractions) and fractions[0] < fractions[-1] == 1.0, stage
+    overall = [e["overall"] for e in stages]
+    assert overall == sorted(overall) and 0.5 < overall[-1] <= 1.0
+    assert any(e["eta_s"] is not None for e in stages)
     for leaked in (d.root / "x.stl", d.root.parent / "x.stl", d.root / "nokey.stl",
                    d.root / "done" / "nokey", d.root / "done" / "badkey"):
         assert not leaked.exists(), leaked
@@ -104,12 +122,7 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
     from selenium.webdriver.support.ui import WebDriverWait
 
     d = daemon(0.06)            # the tilted cube prints in ~10 s
-    status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
-    assert status == 201
     try:
-        browser.get(d.url + "/")
-        wait = WebDriverWait(browser, 60, poll_frequency=0.1)
-
         def text(css: str) -> str | None:
             # read in one script: the page redraws its printers on every status event,
             # so an element found in one call may be gone by the next
@@ -117,12 +130,31 @@ def test_the_dashboard_in_a_headless_browser_shows_a_print_moving(daemon, tmp_pa
                 "const e = document.querySelector(arguments[0]); return e && e.textContent;",
                 css)
 
+        browser.get(d.url + "/")
+        wait = WebDriverWait(browser, 60, poll_frequency=0.1)
+        wait.until(lambda b: text("#connection") == "live")
+        # every stage text the page shows while the model slices (the queue row's and
+        # the printer card's), as the page draws it
+        browser.execute_script("""
+            window.stagesSeen = [];
+            new MutationObserver(() => {
+              for (const e of document.querySelectorAll(
+                  '#queue [data-field="stage"], [data-printer="sim"] [data-field="slicing"]'))
+                window.stagesSeen.push(e.textContent);
+            }).observe(document.body, {childList: true, subtree: true});""")
+        status, _, _ = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
+        assert status == 201
+
         def field(name: str) -> str | None:
             return text(f'[data-printer="sim"] [data-field="{name}"]')
 
         state = lambda: field("state")  # noqa: E731
         percent = lambda: field("percent") or ""  # noqa: E731
         wait.until(lambda b: state() == "printing")
+        seen_stages = browser.execute_script("return window.stagesSeen")
+        stage_words = {s.strip(" ()").split()[0] for s in seen_stages}
+        print("stages seen on the page:", sorted(set(seen_stages)))
+        assert {"loading", "toolpaths", "writing"} <= stage_words <= set(STAGES), seen_stages
         # while it prints: a second upload of the same name is refused in the reply
         status, _, body = prusaslicer_upload(d, SAMPLE, "tilted-cube.stl")
         assert status == 409 and "being printed" in body["error"]
