@@ -77,3 +77,77 @@ def layer_index(lines: Iterable[str]) -> LayerIndex:
         elif clean_command(raw):
             commands += 1
     return LayerIndex(tuple(starts), commands)
+
+
+@dataclass(frozen=True)
+class LayerMoves:
+    """One layer's moves in the XY plane: ``segments`` are ``(x0, y0, x1, y1,
+    command, extruding)``, ``command`` the move's index among the file's
+    commands (as :class:`LayerIndex` counts them), so that what the printer has
+    done (``lines_done``) splits them."""
+
+    layer: int
+    layers: int
+    segments: tuple[tuple[float, float, float, float, int, bool], ...]
+
+
+_MOVES = ("G0", "G1", "G2", "G3")
+
+
+def layer_moves(lines: Iterable[str], layer: int, max_segments: int = 50000) -> LayerMoves:
+    """The moves of layer ``layer`` (1-based) of a G-code file, its position
+    followed through ``G90``/``G91``, ``G92`` and ``M82``/``M83`` from the
+    start (arcs drawn as their chords); at most ``max_segments`` of them."""
+    from daemon.link.protocol import command_words
+
+    lines = iter(lines)
+    x = y = 0.0
+    e = 0.0
+    relative = relative_e = False
+    current = 0
+    commands = 0
+    segments: list[tuple[float, float, float, float, int, bool]] = []
+    for raw in lines:
+        if raw.lstrip().startswith(LAYER_MARK):
+            current += 1
+            continue
+        text = clean_command(raw)
+        if not text:
+            continue
+        index = commands
+        commands += 1
+        code, words = command_words(text)
+        if code == "G90":
+            relative = False
+        elif code == "G91":
+            relative = True
+        elif code == "M82":
+            relative_e = False
+        elif code == "M83":
+            relative_e = True
+        elif code == "G92":
+            x = words.get("X") if words.get("X") is not None else x
+            y = words.get("Y") if words.get("Y") is not None else y
+            e = words.get("E") if words.get("E") is not None else e
+        elif code in _MOVES:
+            nx, ny, ne = x, y, e
+            if words.get("X") is not None:
+                nx = x + words["X"] if relative else words["X"]
+            if words.get("Y") is not None:
+                ny = y + words["Y"] if relative else words["Y"]
+            extruding = False
+            if words.get("E") is not None:
+                step = words["E"] if (relative or relative_e) else words["E"] - e
+                ne = e + step
+                extruding = step > 0
+            if current == layer and (nx, ny) != (x, y) and len(segments) < max_segments:
+                segments.append((round(x, 3), round(y, 3), round(nx, 3), round(ny, 3), index,
+                                 extruding))
+            x, y, e = nx, ny, ne
+        if current > layer:
+            break
+    total = current
+    for raw in lines:       # the rest of the file: how many layers there are
+        if raw.lstrip().startswith(LAYER_MARK):
+            total += 1
+    return LayerMoves(layer, total, tuple(segments))

@@ -43,7 +43,7 @@ from aiohttp_sse import sse_response
 
 from daemon.api import ApiError, ErrorKind, Request, job_id, queue_position, read_json
 from daemon.http import octoprint
-from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index
+from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index, layer_moves
 from daemon.http.clients import OctoPrintClients
 from daemon.http.keys import (ApiKeyError, AppKey, app_keys_path, find_app_key, instance_uuid,
                               key_path, load_app_keys, load_or_create)
@@ -214,6 +214,7 @@ class HttpFace(OctoPrintClients):
         r.add_get(f"{n}/jobs/{{id}}", self.job)
         r.add_get(f"{n}/jobs/{{id}}/thumbnail.png", self.thumbnail)
         r.add_get(f"{n}/jobs/{{id}}/preview.svg", self.preview)
+        r.add_get(f"{n}/jobs/{{id}}/layers/{{layer:[0-9]{{1,7}}}}", self.layer_moves)
         r.add_post(f"{n}/jobs/{{id}}/{{action:cancel|retry|move}}", self.job_action)
         r.add_get(f"{n}/printers", self.printers)
         r.add_post(f"{n}/printers/{{name}}/{{action:pause|resume|ready}}", self.printer_action)
@@ -547,6 +548,28 @@ class HttpFace(OctoPrintClients):
             raise ApiError(ErrorKind.NOT_FOUND, f"job {job.id}: its G-code has no thumbnail")
         return web.Response(body=thumb.png, content_type="image/png",
                             headers={"X-Thumbnail-Size": f"{thumb.width_px}x{thumb.height_px}"})
+
+    async def layer_moves(self, request: web.Request) -> web.Response:
+        """One layer's moves from the job's G-code (the printer card's live layer
+        view): segments ``[x0, y0, x1, y1, command, extruding]`` and the bed."""
+        job = await self._job(request)
+        layer = int(request.match_info["layer"])
+
+        def build():
+            lines = self._open_gcode(job)
+            if lines is None:
+                raise ApiError(ErrorKind.NOT_FOUND, f"job {job.id}: no G-code (yet)")
+            with lines:
+                moves = layer_moves(lines, layer)
+            if not 1 <= layer <= moves.layers:
+                raise ApiError(ErrorKind.NOT_FOUND, f"job {job.id}: no layer {layer} (it has "
+                                                    f"{moves.layers})")
+            printer = self.api.printer_settings(job.printer) if job.printer else None
+            return {"job": job.id, "layer": layer, "layers": moves.layers,
+                    "bed": ({"x_mm": printer.bed_x_mm, "y_mm": printer.bed_y_mm}
+                            if printer else None),
+                    "segments": [list(s) for s in moves.segments]}
+        return web.json_response(await self._call(build))
 
     async def preview(self, request: web.Request) -> web.Response:
         job = await self._job(request)
