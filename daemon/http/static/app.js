@@ -15,6 +15,7 @@ keyInput.addEventListener("change", () => {
   localStorage.setItem("slicerd-api-key", keyInput.value);
   refresh();
   connect();
+  drawAppKeys();
 });
 
 function keyHeaders(headers) {
@@ -86,6 +87,21 @@ async function act(path, body) {
   }
 }
 
+// per printer, the nodes kept across redraws (a chart's canvas, the layer view, the
+// thumbnail: redrawn, not made again, on every status)
+const cards = {};
+
+function cardParts(name) {
+  if (!cards[name]) {
+    cards[name] = {chart: el("canvas", {class: "chart", "data-field": "chart"}),
+                   layer: el("canvas", {class: "layer-view", "data-field": "layer-view"}),
+                   thumb: el("img", {class: "thumb", alt: "the part printing", "data-field": "thumbnail"}),
+                   thumbJob: null};
+    cards[name].thumb.onerror = () => { cards[name].thumb.hidden = true; };
+  }
+  return cards[name];
+}
+
 function drawPrinters(printers) {
   const box = document.getElementById("printers");
   box.replaceChildren();
@@ -97,29 +113,167 @@ function drawPrinters(printers) {
     const percent = printing && progress.percent !== undefined ? progress.percent : 0;
     const stateClass = p.state.startsWith("waiting") ? "waiting" : p.state;
     const layer = p.layer ? `layer ${p.layer} of ${p.layers}` : (p.layers ? `– of ${p.layers} layers` : "");
-    box.append(el("div", {class: "printer", "data-printer": p.name},
-      el("h3", {}, p.name, " ", el("span", {class: "muted"}, p.port)),
-      el("div", {}, el("span", {class: `state ${stateClass}`, "data-field": "state"}, p.state),
-         p.offline_reason ? el("span", {class: "muted"}, ` (${p.offline_reason})`) : null,
-         p.halted ? el("span", {class: "muted", "data-field": "halted"}, ` (${p.halted.reason})`) : null),
-      p.notice ? el("div", {class: "muted", "data-field": "notice"}, p.notice) : null,
-      el("div", {}, "nozzle ", el("span", {"data-field": "nozzle"}, temperature(p.temperatures, "T")),
-         " · bed ", el("span", {"data-field": "bed"}, temperature(p.temperatures, "B"))),
-      printing ? el("div", {}, `job ${p.job} `, el("b", {}, p.file || "")) : null,
-      p.slicing ? el("div", {}, `slicing job ${p.slicing.job} `, el("b", {}, p.slicing.file), ": ",
-                     el("span", {"data-field": "slicing"}, stageText(p.slicing))) : null,
-      el("div", {class: "bar"}, el("div", {style: `width: ${percent}%`})),
-      el("div", {},
-         el("span", {"data-field": "percent"}, printing ? `${percent.toFixed(1)} %` : "–"), " · ",
-         el("span", {"data-field": "layer"}, layer || "–"), " · ETA ",
-         el("span", {"data-field": "eta"}, printing ? duration(progress.eta_s) : "–")),
-      el("div", {},
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`), disabled: only("printing")}, "pause"),
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`), disabled: only("paused")}, "resume"),
-         el("button", {onclick: () => printing && act(`/jobs/${p.job}/cancel`), disabled: printing ? null : ""}, "cancel"),
-         el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)},
-            p.halted ? "reset printer" : "bed is clear"))));
+    const parts = cardParts(p.name);
+    if (printing && parts.thumbJob !== p.job) {
+      parts.thumbJob = p.job;
+      parts.thumb.hidden = false;
+      parts.thumb.src = withKey(`${API}/jobs/${p.job}/thumbnail.png`);
+    }
+    parts.thumb.hidden = parts.thumb.hidden || !printing;
+    const held = (lastSnapshot ? lastSnapshot.queue : []).filter((row) => row.hold && row.printer === p.name);
+    const waiting = p.state === "waiting for bed clear" || (held.length && !printing);
+    const card = el("div", {class: "printer", "data-printer": p.name},
+      el("div", {class: "info"},
+        el("h3", {}, p.name, " ", el("span", {class: "muted"}, p.port)),
+        el("div", {}, el("span", {class: `state ${stateClass}`, "data-field": "state"}, p.state),
+           p.offline_reason ? el("span", {class: "muted"}, ` (${p.offline_reason})`) : null,
+           p.halted ? el("span", {class: "muted", "data-field": "halted"}, ` (${p.halted.reason})`) : null),
+        p.notice ? el("div", {class: "muted", "data-field": "notice"}, p.notice) : null,
+        el("div", {}, "nozzle ", el("span", {"data-field": "nozzle"}, temperature(p.temperatures, "T")),
+           " · bed ", el("span", {"data-field": "bed"}, temperature(p.temperatures, "B"))),
+        printing ? el("div", {}, `job ${p.job} `, el("b", {}, p.file || "")) : null,
+        p.slicing ? el("div", {}, `slicing job ${p.slicing.job} `, el("b", {}, p.slicing.file), ": ",
+                       el("span", {"data-field": "slicing"}, stageText(p.slicing))) : null,
+        el("div", {class: "bar"}, el("div", {style: `width: ${percent}%`})),
+        el("div", {},
+           el("span", {"data-field": "percent"}, printing ? `${percent.toFixed(1)} %` : "–"), " · ",
+           el("span", {"data-field": "layer"}, layer || "–"), " · ETA ",
+           el("span", {"data-field": "eta"}, printing ? duration(progress.eta_s) : "–")),
+        el("div", {},
+           el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/pause`), disabled: only("printing")}, "pause"),
+           el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/resume`), disabled: only("paused")}, "resume"),
+           el("button", {onclick: () => printing && act(`/jobs/${p.job}/cancel`), disabled: printing ? null : ""}, "cancel"),
+           waiting ? null : el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)},
+              p.halted ? "reset printer" : "bed is clear"))),
+      el("div", {class: "pictures"}, parts.thumb, printing && p.layer ? parts.layer : null),
+      waiting ? el("div", {class: "call-to-action", "data-field": "bed-clear"},
+        el("div", {}, el("b", {}, "Is the bed clear? "),
+           held.length ? `${held[0].file} waits to print on ${p.name}.` : `The last print is on ${p.name}'s bed.`,
+           " Take the part off, then:"),
+        el("button", {onclick: () => act(`/printers/${encodeURIComponent(p.name)}/ready`)},
+           held.length ? "Bed is clear: print it" : "Bed is clear")) : null,
+      parts.chart,
+      el("div", {class: "legend"}, el("i", {style: "background:#d62828"}), "nozzle",
+         el("i", {style: "background:#1d6fb8"}), "bed", " (dashed: target; the last 30 minutes)"));
+    dropTarget(card, p.name);
+    box.append(card);
+    drawChart(parts.chart, history[p.name] || []);
+    if (printing && p.layer) drawLayer(parts.layer, p.job, p.layer, progress.lines_done || 0);
   }
+}
+
+// -- the temperature chart: the last 30 minutes, from /temperatures, then each status --
+const HISTORY_S = 30 * 60;
+const history = {};     // printer -> [{time, tool0: {actual, target}, bed: {...}}]
+
+function remember(printers) {
+  const now = Date.now() / 1000;
+  for (const p of printers) {
+    const t = p.temperatures;
+    if (!t || (!t.T && !t.T0 && !t.B)) continue;
+    const rows = history[p.name] || (history[p.name] = []);
+    if (rows.length && now - rows[rows.length - 1].time < 1.5) continue;
+    const nozzle = t.T0 || t.T || {}, bed = t.B || {};
+    rows.push({time: now, tool0: {actual: nozzle.actual_c, target: nozzle.target_c},
+               bed: {actual: bed.actual_c, target: bed.target_c}});
+    while (rows.length && now - rows[0].time > HISTORY_S) rows.shift();
+  }
+}
+
+async function loadHistory() {
+  try {
+    const data = await (await get(`${API}/temperatures`)).json();
+    for (const [name, rows] of Object.entries(data.printers || {})) {
+      history[name] = rows.concat(history[name] || []);
+    }
+    if (lastSnapshot) draw(lastSnapshot);
+  } catch (err) { /* the chart fills from the stream */ }
+}
+
+function drawChart(canvas, rows) {
+  const width = canvas.clientWidth || 400, height = canvas.clientHeight || 140;
+  const ratio = window.devicePixelRatio || 1;
+  canvas.width = width * ratio; canvas.height = height * ratio;
+  const g = canvas.getContext("2d");
+  g.scale(ratio, ratio);
+  g.clearRect(0, 0, width, height);
+  const values = rows.flatMap((r) => [r.tool0.actual, r.tool0.target, r.bed.actual, r.bed.target])
+                     .filter((v) => typeof v === "number");
+  const top = Math.max(50, ...values) * 1.1;
+  const now = Date.now() / 1000, left = 30, span = HISTORY_S;
+  const X = (t) => left + (width - left - 4) * (1 - (now - t) / span);
+  const Y = (v) => height - 14 - (height - 20) * v / top;
+  g.font = "10px system-ui, sans-serif"; g.fillStyle = "#888"; g.strokeStyle = "#eee";
+  for (let v = 0; v <= top; v += top > 150 ? 50 : 25) {
+    g.beginPath(); g.moveTo(left, Y(v)); g.lineTo(width, Y(v)); g.stroke();
+    g.fillText(`${v}°`, 2, Y(v) + 3);
+  }
+  g.fillText("−30 min", left, height - 2); g.fillText("now", width - 22, height - 2);
+  canvas.dataset.points = String(rows.length);
+  for (const [heater, colour] of [["tool0", "#d62828"], ["bed", "#1d6fb8"]]) {
+    for (const [field, dash] of [["target", [4, 3]], ["actual", []]]) {
+      g.beginPath(); g.setLineDash(dash); g.strokeStyle = colour; g.lineWidth = 1.5;
+      let started = false;
+      for (const r of rows) {
+        const v = r[heater][field];
+        if (typeof v !== "number") { started = false; continue; }
+        if (started) g.lineTo(X(r.time), Y(v)); else g.moveTo(X(r.time), Y(v));
+        started = true;
+      }
+      g.stroke();
+    }
+  }
+  g.setLineDash([]);
+}
+
+// -- the live layer view: the layer printing, done in one colour and left in another --
+const layerCache = new Map();   // "job:layer" -> the layer's moves
+
+async function drawLayer(canvas, job, layer, done) {
+  const key = `${job}:${layer}`;
+  let moves = layerCache.get(key);
+  if (moves === undefined) {
+    layerCache.set(key, null);      // asked once
+    try {
+      const reply = await get(`${API}/jobs/${job}/layers/${layer}`);
+      moves = reply.ok ? await reply.json() : null;
+    } catch (err) { moves = null; }
+    layerCache.set(key, moves);
+    if (layerCache.size > 6) layerCache.delete(layerCache.keys().next().value);
+  }
+  if (!moves) return;
+  const size = canvas.clientWidth || 180, ratio = window.devicePixelRatio || 1;
+  canvas.width = size * ratio; canvas.height = size * ratio;
+  const g = canvas.getContext("2d");
+  g.scale(ratio, ratio);
+  const extruded = moves.segments.filter((s) => s[5]);
+  const bed = moves.bed || {x_mm: Math.max(1, ...extruded.map((s) => Math.max(s[0], s[2]))),
+                            y_mm: Math.max(1, ...extruded.map((s) => Math.max(s[1], s[3])))};
+  // the part's own extent, with a margin, so a small part is seen
+  const xs = extruded.flatMap((s) => [s[0], s[2]]), ys = extruded.flatMap((s) => [s[1], s[3]]);
+  const x0 = xs.length ? Math.min(...xs) : 0, x1 = xs.length ? Math.max(...xs) : bed.x_mm;
+  const y0 = ys.length ? Math.min(...ys) : 0, y1 = ys.length ? Math.max(...ys) : bed.y_mm;
+  const extent = Math.max(x1 - x0, y1 - y0, 1) * 1.1;
+  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  const P = (x, y) => [size / 2 + (x - cx) * size / extent, size / 2 - (y - cy) * size / extent];
+  g.clearRect(0, 0, size, size);
+  g.lineWidth = Math.max(1, size / extent * 0.45);
+  g.lineCap = "round";
+  let doneCount = 0;
+  for (const [isDone, colour] of [[false, "#cfd8dc"], [true, "#2a9d8f"]]) {
+    g.beginPath(); g.strokeStyle = colour;
+    for (const s of extruded) {
+      if ((s[4] < done) !== isDone) continue;
+      if (isDone) doneCount += 1;
+      const [ax, ay] = P(s[0], s[1]), [bx, by] = P(s[2], s[3]);
+      g.moveTo(ax, ay); g.lineTo(bx, by);
+    }
+    g.stroke();
+  }
+  canvas.dataset.layer = String(layer);
+  canvas.dataset.done = String(doneCount);
+  canvas.dataset.moves = String(extruded.length);
+  canvas.title = `layer ${layer}: ${doneCount} of ${extruded.length} moves done`;
 }
 
 function drawQueue(queue) {
@@ -164,6 +318,7 @@ let lastSnapshot = null;
 
 function draw(snapshot) {
   lastSnapshot = snapshot;
+  remember(snapshot.printers);
   drawPrinters(snapshot.printers);
   drawQueue(snapshot.queue);
   drawRecent(snapshot.recent);
@@ -258,6 +413,7 @@ function connect() {
     // a print's percentages and a slicing's stages come often: the status redraws them
     if (shownJob === e.job_id && e.event !== "progress" && e.event !== "slicing") showJob(e.job_id);
   });
+  source.addEventListener("appkeys", drawAppKeys);
   source.onerror = () => { status.textContent = "reconnecting…"; };
 }
 
@@ -268,5 +424,95 @@ function refresh() {
   }).catch((err) => say(`status: ${err}`));
 }
 
+// -- upload from the page: the file picker, or a file dropped on the page or a printer's
+// card (that printer's inbox folder), through OctoPrint's upload (POST /api/files/local)
+function upload(file, printer) {
+  const bar = el("div", {});
+  const row = el("div", {class: "upload", "data-upload": file.name},
+    el("span", {}, `${file.name}${printer ? " → " + printer : ""}`),
+    el("div", {class: "bar"}, bar), el("span", {"data-field": "upload-state"}, "0 %"));
+  document.getElementById("uploads").append(row);
+  const form = new FormData();
+  form.append("print", "true");
+  form.append("path", printer || "");
+  form.append("file", file, file.name);
+  const xhr = new XMLHttpRequest();   // fetch() reports no upload progress
+  xhr.open("POST", "/api/files/local");
+  if (keyInput.value) xhr.setRequestHeader("X-Api-Key", keyInput.value);
+  xhr.upload.onprogress = (event) => {
+    if (!event.lengthComputable) return;
+    const percent = 100 * event.loaded / event.total;
+    bar.style.width = `${percent}%`;
+    row.lastChild.textContent = `${percent.toFixed(0)} %`;
+  };
+  xhr.onload = () => {
+    let data = {};
+    try { data = JSON.parse(xhr.responseText); } catch (err) { /* not JSON */ }
+    bar.style.width = "100%";
+    if (xhr.status === 201) {
+      row.lastChild.textContent = `job ${data.slicerd.job}`;
+      say(`${file.name}: uploaded, job ${data.slicerd.job}`, true);
+      setTimeout(() => row.remove(), 8000);
+    } else {
+      row.lastChild.textContent = "refused";
+      say(`${file.name}: ${data.error || xhr.status}`);
+    }
+  };
+  xhr.onerror = () => { row.lastChild.textContent = "failed"; say(`${file.name}: upload failed`); };
+  xhr.send(form);
+}
+
+document.getElementById("upload-input").addEventListener("change", (event) => {
+  for (const file of event.target.files) upload(file, null);
+  event.target.value = "";
+});
+
+const hint = document.getElementById("drop-hint");
+let dragDepth = 0;
+const carriesFiles = (event) => event.dataTransfer && Array.from(event.dataTransfer.types || []).includes("Files");
+document.addEventListener("dragenter", (event) => { if (carriesFiles(event)) { dragDepth += 1; hint.hidden = false; } });
+document.addEventListener("dragleave", () => { dragDepth = Math.max(0, dragDepth - 1); if (!dragDepth) hint.hidden = true; });
+document.addEventListener("dragover", (event) => { if (carriesFiles(event)) event.preventDefault(); });
+document.addEventListener("drop", (event) => {
+  event.preventDefault();
+  dragDepth = 0; hint.hidden = true;
+  for (const file of (event.dataTransfer ? event.dataTransfer.files : [])) upload(file, event.printer || null);
+});
+
+function dropTarget(card, name) {
+  card.addEventListener("dragover", () => card.classList.add("drop-target"));
+  card.addEventListener("dragleave", () => card.classList.remove("drop-target"));
+  card.addEventListener("drop", (event) => { card.classList.remove("drop-target"); event.printer = name; });
+}
+
+// -- application keys: a client (Home Assistant, a phone app) asks; a person allows it --
+async function drawAppKeys() {
+  let data;
+  try {
+    const reply = await get(`${API}/appkeys`);
+    if (!reply.ok) return;
+    data = await reply.json();
+  } catch (err) { return; }
+  const box = document.getElementById("appkey-requests");
+  box.replaceChildren();
+  for (const req of data.pending) {
+    const decide = async (decision) => {
+      const reply = await fetch(`${API}/appkeys/${encodeURIComponent(req.token)}/${decision}`,
+                                {method: "POST", headers: keyHeaders()});
+      const answer = await reply.json();
+      say(answer.error || `${req.app}: ${answer.allowed ? "allowed" : "denied"}`, !answer.error);
+      drawAppKeys();
+    };
+    box.append(el("div", {class: "appkey", "data-app": req.app},
+      el("span", {}, el("b", {}, req.app), req.user ? ` (user ${req.user})` : "",
+         " wants its own API key for this printer"),
+      el("button", {class: "allow", onclick: () => decide("allow")}, "Allow"),
+      el("button", {class: "deny", onclick: () => decide("deny")}, "Deny")));
+  }
+  document.getElementById("appkeys").hidden = data.pending.length === 0;
+}
+
 refresh();
 connect();
+loadHistory();
+drawAppKeys();
