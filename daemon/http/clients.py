@@ -542,6 +542,11 @@ class OctoPrintClients:
         return web.json_response({"api_key": req.key})
 
     async def appkeys_list(self, request: web.Request) -> web.Response:
+        if request.get("key_kind") is None:
+            # not among the reads loopback may make without a key: a pending token is
+            # what the polling client gets its key with once a person allows it
+            raise web.HTTPUnauthorized(reason="the application keys need the API key "
+                                              "(X-Api-Key)")
         self._expire_appkey_requests()
         keys = await self._call(self.app_keys)
         return web.json_response({

@@ -262,3 +262,93 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
     logs = d.logs()
     assert "G28 X Y" in logs and "G91; G1 X10 Y5 F6000; G90" in logs
     assert "M117 hello" in logs and "M500" not in logs.split("manual G-code")[-1]
+
+
+def layered_gcode(layers: int) -> str:
+    """A G-code file of ``layers`` layers, each a 10 mm square (0.5 s a side at
+    time scale 1), with slicerd's layer marks."""
+    lines = ["G28", "G90", "M83"]
+    for n in range(layers):
+        lines += [";LAYER_CHANGE", f"G1 Z{0.2 * (n + 1):.1f} F600", "G1 X100 Y100 F1200"]
+        lines += [f"G1 X{x} Y{y} E0.5 F1200" for x, y in ((110, 100), (110, 110), (100, 110),
+                                                            (100, 100))]
+    return "\n".join(lines) + "\n"
+
+
+def test_the_dashboard_uploads_draws_the_chart_and_layer_and_approves_an_app(d, tmp_path):
+    from http_daemon import headless_chromium
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    browser = headless_chromium("--window-size=1400,1000")
+    try:
+        # an application asks before the page is open: the page shows the request
+        status, headers, body = d.call("POST", "/plugin/appkeys/request", key=None,
+                                       json_body={"app": "OctoPod"})
+        assert status == 201
+        poll = urlsplit(headers["Location"]).path
+        assert d.call("GET", poll, key=None)[0] == 202
+        assert d.call("GET", "/api/slicerd/appkeys", key=None)[0] == 401   # tokens: keyed
+
+        def script(text: str, *args):
+            return browser.execute_script(text, *args)
+
+        def field(name: str):
+            return script("const e = document.querySelector(`[data-printer=\"sim\"] "
+                          "[data-field=\"${arguments[0]}\"]`); return e && (e.dataset.layer "
+                          "!== undefined ? [e.dataset.layer, e.dataset.done, e.dataset.moves] "
+                          ": e.dataset.points !== undefined ? e.dataset.points : "
+                          "e.textContent);", name)
+
+        browser.get(f"{d.url}/?apikey={d.key}")
+        wait = WebDriverWait(browser, 30, poll_frequency=0.1)
+        wait.until(lambda b: script("return document.querySelector('#connection')"
+                                    ".textContent") == "live")
+        wait.until(lambda b: script("return !document.getElementById('appkeys').hidden"))
+        assert "OctoPod" in script("return document.getElementById('appkeys').textContent")
+        script("document.querySelector('[data-app=\"OctoPod\"] .allow').click()")
+        wait.until(lambda b: d.call("GET", poll, key=None)[0] == 200)
+        assert script("return document.getElementById('appkeys').hidden")
+
+        # the file picker: the upload starts a job, with its progress row
+        path = tmp_path / "layers.gcode"
+        path.write_text(layered_gcode(12))
+        browser.find_element(By.ID, "upload-input").send_keys(str(path))
+        wait.until(lambda b: field("state") == "printing")
+        assert "layers.gcode" in script("return document.getElementById('uploads').textContent")
+        # a file dropped on the printer's card goes to that printer (its inbox folder)
+        script("""
+            const dt = new DataTransfer();
+            dt.items.add(new File([arguments[0]], "dropped.gcode"));
+            const card = document.querySelector('[data-printer="sim"]');
+            card.dispatchEvent(new DragEvent("drop", {dataTransfer: dt, bubbles: true,
+                                                      cancelable: true}));""",
+               "G28\nG1 X5 F600\n")
+        wait.until(lambda b: d.job("dropped.gcode") is not None)
+        dropped = d.job("dropped.gcode")
+        assert dropped["printer"] == "sim"
+
+        # the chart has points; the layer view advances while the print goes on
+        wait.until(lambda b: int(field("chart") or 0) >= 2)
+        wait.until(lambda b: field("layer-view") and int(field("layer-view")[0]) >= 1)
+        first = field("layer-view")
+        wait.until(lambda b: (int(field("layer-view")[0]), int(field("layer-view")[1]))
+                   > (int(first[0]), int(first[1])))
+        later = field("layer-view")
+        print("layer view: layer, moves done, moves:", first, "->", later)
+        wide = tmp_path / "dashboard-1400x1000.png"
+        browser.save_screenshot(str(wide))
+        browser.set_window_size(390, 844)
+        wait.until(lambda b: script("return document.querySelector('.printer')"
+                                    ".getBoundingClientRect().width") <= 390)
+        assert script("return document.documentElement.scrollWidth") <= 400   # no sideways
+        narrow = tmp_path / "dashboard-390x844.png"
+        browser.save_screenshot(str(narrow))
+        print("screenshots:", wide, narrow)
+        assert script("return document.querySelector('link[rel=icon]').href").endswith(
+            "/static/favicon.svg")
+        assert d.call("GET", "/static/favicon.svg", key=None)[0] == 200
+    finally:
+        browser.quit()
+        for job in d.call("GET", "/api/slicerd/jobs")[2]["queue"]:
+            d.call("POST", f"/api/slicerd/jobs/{job['id']}/cancel")

@@ -154,7 +154,7 @@ function drawPrinters(printers) {
            held.length ? "Bed is clear: print it" : "Bed is clear")) : null,
       parts.chart,
       el("div", {class: "legend"}, el("i", {style: "background:#d62828"}), "nozzle",
-         el("i", {style: "background:#1d6fb8"}), "bed", " (dashed: target; the last 30 minutes)"));
+         el("i", {style: "background:#1d6fb8"}), "bed", " (dashed: target; up to the last 30 minutes)"));
     dropTarget(card, p.name);
     box.append(card);
     drawChart(parts.chart, history[p.name] || []);
@@ -200,7 +200,9 @@ function drawChart(canvas, rows) {
   const values = rows.flatMap((r) => [r.tool0.actual, r.tool0.target, r.bed.actual, r.bed.target])
                      .filter((v) => typeof v === "number");
   const top = Math.max(50, ...values) * 1.1;
-  const now = Date.now() / 1000, left = 30, span = HISTORY_S;
+  // the time the samples cover, 2 to 30 minutes
+  const now = Date.now() / 1000, left = 30;
+  const span = Math.min(HISTORY_S, Math.max(120, rows.length ? now - rows[0].time : 0));
   const X = (t) => left + (width - left - 4) * (1 - (now - t) / span);
   const Y = (v) => height - 14 - (height - 20) * v / top;
   g.font = "10px system-ui, sans-serif"; g.fillStyle = "#888"; g.strokeStyle = "#eee";
@@ -208,7 +210,7 @@ function drawChart(canvas, rows) {
     g.beginPath(); g.moveTo(left, Y(v)); g.lineTo(width, Y(v)); g.stroke();
     g.fillText(`${v}°`, 2, Y(v) + 3);
   }
-  g.fillText("−30 min", left, height - 2); g.fillText("now", width - 22, height - 2);
+  g.fillText(`−${Math.round(span / 60)} min`, left, height - 2); g.fillText("now", width - 22, height - 2);
   canvas.dataset.points = String(rows.length);
   for (const [heater, colour] of [["tool0", "#d62828"], ["bed", "#1d6fb8"]]) {
     for (const [field, dash] of [["target", [4, 3]], ["actual", []]]) {
