@@ -9,8 +9,6 @@ import asyncio
 import os
 import re
 import stat
-import subprocess
-import sys
 import threading
 import time
 from urllib.parse import urlsplit
@@ -33,7 +31,7 @@ def d(tmp_path_factory):
     # a cancel's safe stop waits response_timeout_s for the virtual printer's last
     # answer (10 s by default); 2 s keeps the module's two cancels short
     daemon = Daemon(root, 1.0, "serial:\n  response_timeout_s: 2\n",
-                    manual_heat_timeout_s=4.0).wait_ready()
+                    manual_heat_timeout_s=3.0).wait_ready()
     yield daemon
     if daemon.proc.poll() is None:
         daemon.proc.kill()
@@ -60,10 +58,22 @@ def approve_next(d: Daemon, app: str, *, allow: bool = True) -> threading.Thread
     return thread
 
 
-def cli(d: Daemon, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "daemon.cli", "api-key", "--config",
-                           "slicerd.yaml", *args], cwd=d.root, capture_output=True, text=True,
-                          timeout=60)
+def cli(d: Daemon, *args: str) -> tuple[int, str]:
+    """``slicerd api-key ARGS`` where the daemon runs (in this process: the
+    command's own code, without a second interpreter's start-up)."""
+    from contextlib import redirect_stderr, redirect_stdout
+    from io import StringIO
+
+    from daemon.cli import main
+
+    out, here = StringIO(), os.getcwd()
+    os.chdir(d.root)
+    try:
+        with redirect_stdout(out), redirect_stderr(out):
+            code = main(["api-key", "--config", "slicerd.yaml", *args])
+    finally:
+        os.chdir(here)
+    return code, out.getvalue()
 
 
 def printer_targets(d: Daemon) -> tuple[float, float]:
@@ -148,10 +158,10 @@ def test_home_assistant_sets_up_by_appkeys_and_discovery_and_its_services_work(d
     assert results["disconnected"]["state"] == "Closed"
     assert "M140 S500" not in d.logs()
 
-    # a client's heaters are switched off after daemon.manual_heat_timeout_s (4 s here)
+    # a client's heaters are switched off after daemon.manual_heat_timeout_s (3 s here)
     assert d.call("POST", "/api/printer/bed", json_body={"command": "target", "target": 45},
                   key=key)[0] == 204
-    d.wait_for(lambda: printer_targets(d) == (0.0, 45.0), 5, "the bed's target")
+    d.wait_for(lambda: printer_targets(d)[1] == 45.0, 5, "the bed's target")
     d.wait_for(lambda: printer_targets(d) == (0.0, 0.0), 10, "the safe stop")
     assert "heaters off after a client's heater command" in d.logs()
 
@@ -163,14 +173,14 @@ def test_home_assistant_sets_up_by_appkeys_and_discovery_and_its_services_work(d
     keys_file = d.root / "work" / "app-keys.json"
     assert stat.S_IMODE(os.stat(keys_file).st_mode) == 0o600
     assert key not in keys_file.read_text()
-    listed = cli(d, "--list")
-    assert listed.returncode == 0 and "Home Assistant (user homeassistant)" in listed.stdout
+    code, listed = cli(d, "--list")
+    assert code == 0 and "Home Assistant (user homeassistant)" in listed
     assert d.call("GET", "/api/settings", key=key)[2]["api"]["key"] is None   # not the admin's
     assert d.call("GET", "/api/settings")[2]["api"]["key"] == d.key
-    revoked = cli(d, "--revoke", "Home Assistant")
-    assert revoked.returncode == 0 and "revoked" in revoked.stdout
+    code, revoked = cli(d, "--revoke", "Home Assistant")
+    assert code == 0 and "revoked" in revoked
     assert d.call("GET", "/api/job", key=key)[0] == 403
-    assert cli(d, "--revoke", "Home Assistant").returncode == 2
+    assert cli(d, "--revoke", "Home Assistant")[0] == 2
 
 
 def test_octorest_every_call_gets_what_octoprint_would_answer(d):
@@ -206,7 +216,7 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
     assert c.logs()["files"] == []
 
     # files: an upload held (print=false), listed with its analysis, selected and printed
-    job = upload_gcode(d, "held.gcode", "G28\nG1 X5 F600\nG1 X10 F600\n", False)
+    job = upload_gcode(d, "held.gcode", "G90\nG1 X1 F3000\n", False)
     local = c.files("local")
     assert [f["name"] for f in c.files()["files"]] == [f["name"] for f in local["files"]]
     entry = next(f for f in local["files"] if f["name"] == "held.gcode")
@@ -243,8 +253,8 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
 
     # the print head and manual G-code (the allow-list; the profile's limits)
     d.wait_for(lambda: d.call("GET", "/api/job")[2]["state"] == "Operational", 30, "idle")
-    c.home(["x", "y"])
-    c.jog(x=10, y=5)
+    c.home(["z"])           # (the virtual printer homes in real time: z is near)
+    c.jog(x=1, y=0.5)
     c.gcode("M117 hello")
     with pytest.raises(RuntimeError, match="manual_gcode_allow"):
         c.gcode("M500")
@@ -260,18 +270,17 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
     with pytest.raises(RuntimeError, match="404"):
         c.execute_system_command("core", "shutdown")
     logs = d.logs()
-    assert "G28 X Y" in logs and "G91; G1 X10 Y5 F6000; G90" in logs
+    assert "G28 Z" in logs and "G91; G1 X1 Y0.5 F6000; G90" in logs
     assert "M117 hello" in logs and "M500" not in logs.split("manual G-code")[-1]
 
 
 def layered_gcode(layers: int) -> str:
-    """A G-code file of ``layers`` layers, each a 10 mm square (0.5 s a side at
-    time scale 1), with slicerd's layer marks."""
-    lines = ["G28", "G90", "M83"]
+    """A G-code file of ``layers`` layers, each a 10 mm square at the origin
+    (0.5 s a side at time scale 1), with slicerd's layer marks."""
+    lines = ["G90", "M83", "G1 X0 Y0 F6000"]
     for n in range(layers):
-        lines += [";LAYER_CHANGE", f"G1 Z{0.2 * (n + 1):.1f} F600", "G1 X100 Y100 F1200"]
-        lines += [f"G1 X{x} Y{y} E0.5 F1200" for x, y in ((110, 100), (110, 110), (100, 110),
-                                                            (100, 100))]
+        lines += [";LAYER_CHANGE", f"G1 Z{0.2 * (n + 1):.1f} F600"]
+        lines += [f"G1 X{x} Y{y} E0.5 F1200" for x, y in ((10, 0), (10, 10), (0, 10), (0, 0))]
     return "\n".join(lines) + "\n"
 
 
