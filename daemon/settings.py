@@ -76,6 +76,10 @@ class DaemonSettings:
     http_max_upload_mb: float = setting(
         256.0, above=0, doc="larger uploads are refused (413): at once when their "
                             "Content-Length says so, else while they arrive")
+    http_zeroconf: bool = setting(
+        True, doc="announce the dashboard and API as an _octoprint._tcp service by mDNS "
+                  "(pip install 'slicerd[zeroconf]'), so phone apps and Cura find it; only "
+                  "when http_listen is an address other hosts reach")
     manual_gcode_allow: tuple[str, ...] = setting(
         ("G0", "G1", "G28", "G90", "G91", "G92", "M18", "M84", "M104", "M105", "M106", "M107",
          "M109", "M114", "M117", "M140", "M190", "M220", "M221"),

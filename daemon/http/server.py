@@ -31,6 +31,7 @@ import io
 import json
 import logging
 import os
+import socket
 import threading
 import time
 from pathlib import Path
@@ -43,6 +44,7 @@ from aiohttp_sse import sse_response
 
 from daemon.api import ApiError, ErrorKind, Request, job_id, queue_position, read_json
 from daemon.http import octoprint
+from daemon.http.announce import announce, withdraw
 from daemon.http.gcode_info import LayerIndex, largest_thumbnail, layer_index, layer_moves
 from daemon.http.clients import OctoPrintClients
 from daemon.http.keys import (ApiKeyError, AppKey, app_keys_path, find_app_key, instance_uuid,
@@ -160,6 +162,10 @@ class HttpFace(OctoPrintClients):
         tmp.write_text(self.url + "\n", encoding="utf-8")
         os.replace(tmp, url_file)           # whole or not there, for a reader
         log.info("http: dashboard and API on %s/", self.url)
+        zeroconf = None
+        if self.settings.http_zeroconf:
+            zeroconf = await announce(bound[0], bound[1], self.uuid,
+                                      f"slicerd on {socket.gethostname()}")
         self._ready.set()
         ticker = asyncio.create_task(self._broadcast())
         sampler = asyncio.create_task(self.sample_temperatures())
@@ -168,6 +174,7 @@ class HttpFace(OctoPrintClients):
         finally:
             ticker.cancel()
             sampler.cancel()
+            await withdraw(zeroconf)
             for queue in list(self._clients):
                 queue.put_nowait(None)
             await runner.cleanup()

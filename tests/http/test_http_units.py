@@ -329,3 +329,34 @@ def test_gcode_lines_of_a_request_are_read_once_bounded():
             parse_request({"cmd": "gcode", "lines": bad})
     with pytest.raises(RequestError, match="gcode: name the lines"):
         parse_request({"cmd": "gcode"})
+
+
+def test_the_zeroconf_announcement_is_found_as_octoprint_with_its_uuid_and_not_for_loopback():
+    zeroconf = pytest.importorskip("zeroconf")
+    import asyncio
+
+    from daemon.http.announce import SERVICE, addresses, announce, withdraw
+
+    ips = addresses("0.0.0.0")
+    if not ips:
+        pytest.skip("no network interface but loopback to announce on")
+
+    async def go():
+        assert await announce("127.0.0.1", 5000, "u", "none") is None
+        zc = await announce("0.0.0.0", 5123, "1234-uuid", "slicerd unit test")
+        try:
+            found = await asyncio.to_thread(_resolve, f"slicerd unit test.{SERVICE}")
+        finally:
+            await withdraw(zc)
+        return found
+
+    def _resolve(name):
+        other = zeroconf.Zeroconf(ip_version=zeroconf.IPVersion.V4Only)
+        try:
+            return other.get_service_info(SERVICE, name, timeout=3000)
+        finally:
+            other.close()
+    found = asyncio.run(go())
+    assert found is not None and found.port == 5123
+    assert found.properties[b"uuid"] == b"1234-uuid" and found.properties[b"path"] == b"/"
+    assert found.parsed_addresses()[0] in ips
