@@ -15,8 +15,11 @@ with one JSON object on one line and closes::
     <- {"ok": false, "error": "job 12 is done; nothing to cancel"}
 
 Commands: ``status``, ``pause``, ``resume``, ``cancel`` (``job`` optional),
-``ready`` (``printer`` optional: its bed is clear), ``queue`` (the queue with
-positions and ETA), ``move`` (``job``, ``position``), ``retry`` (``job``).
+``ready`` (``printer`` optional: its bed is clear; ``job`` optional: the held
+job to release), ``queue`` (the queue with positions and ETA), ``move``
+(``job``, ``position``), ``retry`` (``job``), and a client's manual ``gcode``
+(``lines``, ``printer`` optional), ``connect`` and ``disconnect`` (``printer``
+optional).
 
 A line is read once into a typed :class:`daemon.api.Request`
 (:func:`daemon.api.parse_request`, pure): a line that is not JSON (or nests
