@@ -177,3 +177,6 @@ daemon:
   http_allow_remote: false   # let http_listen be an address other hosts reach (not loopback); every change still needs the API key
   http_read_without_key: true   # requests that only read (the dashboard, status, the event stream) from loopback need no X-Api-Key; anything that changes something always does
   http_max_upload_mb: 256.0   # larger uploads are refused (413) while they arrive
+  http_zeroconf: true   # announce the dashboard and API as _octoprint._tcp by mDNS (pip install 'slicerd[zeroconf]') when http_listen is not loopback
+  manual_gcode_allow: ["G0", "G1", "G28", "G90", "G91", "G92", "M18", "M82", "M83", "M84", "M104", "M105", "M106", "M107", "M109", "M114", "M117", "M140", "M190", "M220", "M221"]   # the G-code commands a client may send an idle printer (OctoPrint's printer/command, tool, bed, printhead)
+  manual_heat_timeout_s: 1800.0   # heaters a client's command switched on stay on this long without a job, then the safe stop
