@@ -81,8 +81,8 @@ class DaemonSettings:
                   "(pip install 'slicerd[zeroconf]'), so phone apps and Cura find it; only "
                   "when http_listen is an address other hosts reach")
     manual_gcode_allow: tuple[str, ...] = setting(
-        ("G0", "G1", "G28", "G90", "G91", "G92", "M18", "M82", "M83", "M84", "M104", "M105", "M106", "M107",
-         "M109", "M114", "M117", "M140", "M190", "M220", "M221"),
+        ("G0", "G1", "G28", "G90", "G91", "G92", "M18", "M82", "M83", "M84", "M104", "M105",
+         "M106", "M107", "M109", "M114", "M117", "M140", "M190", "M220", "M221"),
         doc="the G-code commands a client may send an idle printer (OctoPrint's "
             "/api/printer/command, tool, bed, printhead); a line of any other is refused (400)")
     manual_heat_timeout_s: float = setting(

@@ -256,6 +256,7 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
     c.home(["z"])           # (the virtual printer homes in real time: z is near)
     c.jog(x=1, y=0.5)
     c.gcode("M117 hello")
+    c.extrude(1)
     with pytest.raises(RuntimeError, match="manual_gcode_allow"):
         c.gcode("M500")
     with pytest.raises(RuntimeError, match="printer.max_nozzle_temp_c"):
@@ -271,6 +272,7 @@ def test_octorest_every_call_gets_what_octoprint_would_answer(d):
         c.execute_system_command("core", "shutdown")
     logs = d.logs()
     assert "G28 Z" in logs and "G91; G1 X1 Y0.5 F6000; G90" in logs
+    assert "M83; G1 E1 F300; M82" in logs
     assert "M117 hello" in logs and "M500" not in logs.split("manual G-code")[-1]
 
 
