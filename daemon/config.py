@@ -24,6 +24,7 @@ from gcode.errors import quote
 from gcode.settings import (GcodeSettings, MeshSettings, ObjectiveSettings, OptimizerSettings,
                             PrinterSettings, SettingsError, SlicerSettings, SupportSettings,
                             ToolpathSettings)
+from gcode.placeholders import TEMPLATE_KEYS, PlaceholderError, check_templates
 from daemon.link.protocol import clean_command, temperature_problem
 from daemon.settings import DaemonSettings, PrinterEntry, SerialSettings, check_ports
 
@@ -327,7 +328,19 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
              for name, cls in _SECTIONS.items()}
     _tie_overhang_angle(built, data, overridden)
     _check_temperatures(built["printer"], built["gcode"])
+    _check_prusaslicer_templates(built["gcode"])
     return Config(**built, printers=printers, source=source)
+
+
+def _check_prusaslicer_templates(gcode: GcodeSettings) -> None:
+    """``template_language: prusaslicer``: every template expands on ``template_values``."""
+    if gcode.template_language != "prusaslicer":
+        return
+    try:
+        check_templates({key: getattr(gcode, key) for key in TEMPLATE_KEYS},
+                        gcode.template_values)
+    except PlaceholderError as exc:
+        raise ConfigError(f"config: gcode.{exc}") from None
 
 
 def _check_temperatures(printer: PrinterSettings, gcode: GcodeSettings) -> None:

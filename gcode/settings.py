@@ -418,6 +418,18 @@ class GcodeSettings:
                                         doc="part fan while printing bridges")
     start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
     end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
+    before_layer_gcode: str = setting("", doc="template run before each layer's ;LAYER_CHANGE "
+                                              "(template_language prusaslicer)")
+    layer_gcode: str = setting("", doc="template run after each layer's change "
+                                       "(template_language prusaslicer)")
+    template_language: str = setting(
+        "slicerd", choices=("slicerd", "prusaslicer"),
+        doc="slicerd: {name} variables (template_variables); prusaslicer: PrusaSlicer's macro "
+            "language ([key], {expression}, {if}...{endif}; docs/profiles.md) on "
+            "template_values and the print's values (layer_z, max_layer_z, ...)")
+    template_values: tuple[str, ...] = setting(
+        (), doc="template_language prusaslicer: the PrusaSlicer options the templates read, "
+                "'key = value' as in its INI (slicerd profile import writes them)")
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")
     travel_acceleration_mm_s2: float = setting(1500.0, above=0, doc="travel moves (M204 T)")
     retract_acceleration_mm_s2: float = setting(1000.0, above=0, doc="E-only moves (M204 R)")
@@ -441,6 +453,11 @@ class GcodeSettings:
 
     def check(self) -> None:
         self.thumbnail_sizes            # noqa: B018 - raises SettingsError naming the key
+        if self.template_language == "prusaslicer":
+            return          # daemon/config.py expands them once (gcode.placeholders)
+        for key in ("before_layer_gcode", "layer_gcode"):
+            if getattr(self, key):
+                raise SettingsError(f"gcode.{key}: needs template_language prusaslicer")
         for key in ("start_gcode", "end_gcode"):
             text = getattr(self, key)
             try:

@@ -35,7 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcode import __version__
-from gcode.errors import safe_text
+from gcode.errors import InputError, safe_text
+from gcode.placeholders import (PlaceholderError, expand, layer_variables, print_variables,
+                                template_config)
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
 from gcode.tolerances import ZERO_DURATION_S, ZERO_LENGTH_MM
 from gcode.toolpaths import line_area_mm2
@@ -253,6 +255,35 @@ def fill_template(template: str, values: dict) -> str:
     return template.format(**values)
 
 
+def _prusaslicer_templates(program: MoveProgram, header: HeaderInfo, printer: PrinterSettings,
+                           gcode: GcodeSettings):
+    """``custom(key, layer, z_mm)``: the template ``gcode.<key>`` expanded in PrusaSlicer's
+    macro language on ``gcode.template_values`` and this print's values (the first layer's
+    bounding box, the layer count, layer_num / layer_z / max_layer_z); a template the print
+    cannot expand is the user's :class:`InputError` naming it."""
+    base = dict(template_config(gcode.template_values))
+    first = program.layer == 0 if len(program) else np.zeros(0, dtype=bool)
+    xy = np.asarray(program.xyz)[first & (np.asarray(program.e_mm) > 0)][:, :2] \
+        if len(program) else np.zeros((0, 2))
+    if len(xy) == 0:
+        xy = np.array([[printer.bed_x_mm / 2, printer.bed_y_mm / 2]])
+    base.update(print_variables(
+        bed_min_xy=(0.0, 0.0), bed_max_xy=(printer.bed_x_mm, printer.bed_y_mm),
+        first_layer_min_xy=tuple(xy.min(axis=0)), first_layer_max_xy=tuple(xy.max(axis=0)),
+        layer_count=len(program.layer_z_mm), input_filename=header.model_name))
+    highest = np.maximum.accumulate(program.layer_z_mm) if program.layer_z_mm else ()
+
+    def custom(key: str, layer: int, z_mm: float) -> str:
+        config = dict(base)
+        top = float(highest[layer]) if len(highest) and key != "start_gcode" else 0.0
+        config.update(layer_variables(layer, z_mm, top))
+        try:
+            return expand(getattr(gcode, key), config.get)
+        except PlaceholderError as exc:
+            raise InputError(f"gcode.{key}: {exc}") from None
+    return custom
+
+
 def _has_command(text: str, command: str) -> bool:
     pattern = re.compile(rf"^\s*{command}(?![0-9])", re.IGNORECASE | re.MULTILINE)
     code_only = "\n".join(line.split(";", 1)[0] for line in text.splitlines())
@@ -269,8 +300,12 @@ def _fmt(v: float, digits: int) -> str:
 
 
 def _layer_header(n: int, z_mm: float, h_mm: float, done_s: float, total_s: float,
-                  gcode: GcodeSettings) -> str:
+                  gcode: GcodeSettings, custom=None) -> str:
+    """A layer's change; ``custom(key, n, z_mm)`` expands ``before_layer_gcode`` (put in
+    front) and ``layer_gcode`` (put after) where there are any."""
     lines = [";LAYER_CHANGE", f";Z:{_fmt(z_mm, 3)}", f";HEIGHT:{_fmt(h_mm, 3)}", f";LAYER:{n}"]
+    if custom is not None and gcode.before_layer_gcode:
+        lines.insert(0, custom("before_layer_gcode", n, z_mm))
     if gcode.progress:
         lines.append(f"M73 P{int(100 * done_s / total_s)} R{int(math.ceil((total_s - done_s) / 60))}")
     if not gcode.relative_e:
@@ -282,6 +317,8 @@ def _layer_header(n: int, z_mm: float, h_mm: float, done_s: float, total_s: floa
             lines.append(f"M140 S{gcode.bed_temp_c:g}")
     if n == gcode.fan_start_layer and gcode.fan_percent > 0:
         lines.append(f"M106 S{int(round(gcode.fan_percent * 2.55))}")
+    if custom is not None and gcode.layer_gcode:
+        lines.append(custom("layer_gcode", n, z_mm))
     return "\n".join(lines)
 
 
@@ -310,7 +347,8 @@ def _without_leading_zeros(text: str, letter: str) -> str:
 
 
 def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
-                  gcode: GcodeSettings, workers: int = 1) -> tuple[list[str], int]:
+                  gcode: GcodeSettings, workers: int = 1,
+                  custom=None) -> tuple[list[str], int]:
     """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front,
     as blocks of lines joined by newlines (formatted on ``workers`` processes, in
     blocks of :data:`_ROWS_PER_BLOCK` moves), and the number of lines in them."""
@@ -376,7 +414,7 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         n = positions[int(layer[i])]
         done = float(cum_t[i - 1]) if i > 0 else 0.0
         head = _layer_header(n, program.layer_z_mm[n], program.layer_height_mm[n], done, total_s,
-                             gcode)
+                             gcode, custom)
         prefix[i] = head + ("\n" + prefix[i] if i in prefix else "")
     prefixed = np.array(sorted(prefix), dtype=np.int64)
     prefix_lines = sum(text.count("\n") + 1 for text in prefix.values())
@@ -465,7 +503,12 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
     print_height = max(program.layer_z_mm) if program.layer_z_mm else 0.0
     values = template_values(printer, gcode, toolpaths, header.layer_height_mm, print_height,
                              len(program.layer_z_mm))
-    start = fill_template(gcode.start_gcode, values)
+    custom = None
+    if gcode.template_language == "prusaslicer":
+        custom = _prusaslicer_templates(program, header, printer, gcode)
+        start = custom("start_gcode", 0, program.layer_z_mm[0] if program.layer_z_mm else 0.0)
+    else:
+        start = fill_template(gcode.start_gcode, values)
     if not _has_command(start, "M190"):
         add(f"M140 S{gcode.first_layer_bed_temp_c:g}")
         add(f"M190 S{gcode.first_layer_bed_temp_c:g} ; wait for the bed")
@@ -483,12 +526,16 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
 
     n_head = len(out)
     moves, move_lines = _render_moves(program, times_s, total_s, gcode,
-                                      worker_count(toolpaths.workers))
+                                      worker_count(toolpaths.workers), custom)
     out.extend(moves)
     if gcode.progress:
         add("M73 P100 R0")
     add(";TYPE:CUSTOM")
-    add(fill_template(gcode.end_gcode, values))
+    if custom is not None:
+        last = len(program.layer_z_mm) - 1
+        add(custom("end_gcode", max(last, 0), print_height))
+    else:
+        add(fill_template(gcode.end_gcode, values))
     add(f"; estimated printing time: {format_duration(stats.seconds)}")
     others = out[:n_head] + out[n_head + len(moves):]      # the header and the end
     lines = move_lines + len(others) + sum(piece.count("\n") for piece in others)

@@ -43,6 +43,7 @@ COMMAND_MODULES = (
     "daemon.cli.queue",
     "daemon.cli.serial",
     "daemon.cli.api_key",
+    "daemon.cli.profile",
 )
 
 
