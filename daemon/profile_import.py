@@ -233,6 +233,14 @@ def map_config(config: dict[str, Option]) -> Mapped:
               config=c)
     if brim > 0:
         m.set("toolpaths", "brim_width_mm", brim, "brim_width", config=c)
+    overlap = _float_or_percent(c, "infill_overlap", width)
+    m.set("toolpaths", "infill_overlap_percent", round(100 * overlap / width, 3), "infill_overlap",
+          config=c)
+    if first("solid_infill_below_area", 0) > 0:
+        m.set("toolpaths", "solid_infill_below_area_mm2", float(first("solid_infill_below_area")),
+              "solid_infill_below_area", config=c)
+    m.used.add("solid_infill_below_area")
+    m.used.add("resolution")            # 0: PrusaSlicer's own resolution, slicerd's default
     if first("resolution", 0) > 0:
         m.set("toolpaths", "resolution_mm", float(first("resolution")), "resolution", config=c)
 
