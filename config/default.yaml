@@ -128,6 +128,10 @@ gcode:
   bridge_fan_percent: 100.0   # part fan while printing bridges
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
+  before_layer_gcode: ""   # template run before each layer's ;LAYER_CHANGE (template_language prusaslicer)
+  layer_gcode: ""   # template run after each layer's change (template_language prusaslicer)
+  template_language: "slicerd"   # slicerd: {name} variables (template_variables); prusaslicer: PrusaSlicer's macro language ([key], {expression}, {if}...{endif}; docs/profiles.md) on template_values and the print's values (layer_z, max_layer_z, ...)
+  template_values: []   # template_language prusaslicer: the PrusaSlicer options the templates read, 'key = value' as in its INI (slicerd profile import writes them)
   max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)
   travel_acceleration_mm_s2: 1500.0   # travel moves (M204 T)
   retract_acceleration_mm_s2: 1000.0   # E-only moves (M204 R)

@@ -178,20 +178,15 @@ class Bundle:
         """Whether preset ``name`` of ``group`` (filament or print) fits the printer (and a
         filament the print, where one is given)."""
         keys = self.resolved(group, name)
-        listed = split_strings(keys.get("compatible_printers", "")) or []
-        if listed:
-            ok = printer in listed
-        else:
-            ok = evaluate_condition(keys.get("compatible_printers_condition", ""),
-                                    self.typed("printer", printer))
-        if ok and group == "filament" and print_name is not None:
-            listed = split_strings(keys.get("compatible_prints", "")) or []
+
+        def fits(kind: str, other: str) -> bool:
+            listed = split_strings(keys.get(f"compatible_{kind}s", "")) or []
             if listed:
-                ok = print_name in listed
-            else:
-                ok = evaluate_condition(keys.get("compatible_prints_condition", ""),
-                                        self.typed("print", print_name))
-        return ok
+                return other in listed
+            return evaluate_condition(keys.get(f"compatible_{kind}s_condition", ""),
+                                      self.typed(kind, other))
+        return fits("printer", printer) and (
+            group != "filament" or print_name is None or fits("print", print_name))
 
 
 def evaluate_condition(text: str, config: dict[str, Option]) -> bool:

@@ -237,23 +237,19 @@ class _Parser:
             self.fail(f"'{op}' of a value that is not a boolean", at)
         return (lhs or rhs) if op == "or" else (lhs and rhs)
 
-    def logical_or(self):
+    def _chain(self, operand, word: str, symbol: str):
+        """``operand (word|symbol operand)*``: a left-associative chain of and / or."""
         at = self.i
-        value = self.logical_and()
-        while True:
-            if self.keyword("or") or self.take("||"):
-                value = self._logical(value, self.logical_and(), "or", at)
-            else:
-                return value
+        value = operand()
+        while self.keyword(word) or self.take(symbol):
+            value = self._logical(value, operand(), word, at)
+        return value
+
+    def logical_or(self):
+        return self._chain(self.logical_and, "or", "||")
 
     def logical_and(self):
-        at = self.i
-        value = self.equality()
-        while True:
-            if self.keyword("and") or self.take("&&"):
-                value = self._logical(value, self.equality(), "and", at)
-            else:
-                return value
+        return self._chain(self.equality, "and", "&&")
 
     def compare(self, lhs, rhs, op: str, at: int) -> bool:
         if _numeric(lhs) and _numeric(rhs):
