@@ -174,8 +174,10 @@ def one(folder: Path, bundle, printer, filament, print_name, model: str):
     tb, fb, rb, cb, _, _ = commands(b)
     g = data["gcode"]
     values = dict(template_config(tuple(g["template_values"])))
-    bed_x, bed_y = data["printer"]["bed_x_mm"], data["printer"]["bed_y_mm"]
-    values.update(print_variables(bed_min_xy=(0, 0), bed_max_xy=(bed_x, bed_y),
+    ox = data["printer"].get("bed_origin_x_mm", 0.0)
+    oy = data["printer"].get("bed_origin_y_mm", 0.0)
+    bed_x, bed_y = ox + data["printer"]["bed_x_mm"], oy + data["printer"]["bed_y_mm"]
+    values.update(print_variables(bed_min_xy=(ox, oy), bed_max_xy=(bed_x, bed_y),
                                   first_layer_min_xy=(0, 0), first_layer_max_xy=(1, 1),
                                   layer_count=1, input_filename=MODELS[model].name))
     values.update(layer_variables(0, 0.2, 0.2))
@@ -184,7 +186,7 @@ def one(folder: Path, bundle, printer, filament, print_name, model: str):
     end_lines = [l for l in code_lines(expand(g["end_gcode"], values.get)) if "Z" not in l]
     end_ok = all(l in code_lines(b)[-len(end_lines) - 40:] for l in end_lines) and \
         all(l in code_lines(a)[-len(end_lines) - 40:] for l in end_lines)
-    inside = boxa is not None and 0 <= boxa[0] and 0 <= boxa[1] and boxa[2] <= bed_x \
+    inside = boxa is not None and ox <= boxa[0] and oy <= boxa[1] and boxa[2] <= bed_x \
         and boxa[3] <= bed_y
     return {
         "preset": f"{bundle} / {printer}", "model": model,

@@ -8,6 +8,8 @@ printer:
   name: "Generic Marlin 220x220x250"   # shown in G-code headers
   bed_x_mm: 220.0   # printable bed width (X)
   bed_y_mm: 220.0   # printable bed depth (Y)
+  bed_origin_x_mm: 0.0   # the machine's X at the printable bed's corner: every X the G-code holds is the bed's plus this (PrusaSlicer's bed_shape starting off 0,0)
+  bed_origin_y_mm: 0.0   # the same for Y
   max_z_mm: 250.0   # printable height (Z)
   nozzle_diameter_mm: 0.4   # the nozzle's bore; extrusion widths are factors of it
   filament_diameter_mm: 1.75   # the filament's diameter; E is in mm of it

@@ -94,11 +94,11 @@ def map_config(config: dict[str, Option]) -> Mapped:
     if len(points) != 4 or len({round(x, 6) for x in xs}) != 2 or len({round(y, 6) for y in ys}) != 2:
         m.warnings.append(f"bed_shape is not a rectangle ({len(points)} points): its "
                           f"bounding rectangle {width:g} x {depth:g} mm is used")
-    if (min(xs), min(ys)) != (0.0, 0.0):
-        m.warnings.append(f"bed_shape's origin is at ({-min(xs):g}, {-min(ys):g}) mm from its "
-                          f"corner: slicerd's bed starts at 0,0, so the coordinates differ")
     m.set("printer", "bed_x_mm", width, "bed_shape", config=c)
     m.set("printer", "bed_y_mm", depth, "bed_shape", config=c)
+    if (min(xs), min(ys)) != (0.0, 0.0):        # the printable area starts off the origin
+        m.set("printer", "bed_origin_x_mm", float(min(xs)), "bed_shape", config=c)
+        m.set("printer", "bed_origin_y_mm", float(min(ys)), "bed_shape", config=c)
     m.set("printer", "max_z_mm", first("max_print_height"), "max_print_height", config=c)
     nozzle = first("nozzle_diameter")
     m.set("printer", "nozzle_diameter_mm", nozzle, "nozzle_diameter", config=c)
@@ -151,8 +151,11 @@ def map_config(config: dict[str, Option]) -> Mapped:
     m.set("gcode", "write_machine_limits", usage == "emit_to_gcode", "machine_limits_usage",
           config=c)
     extruding = first("machine_max_acceleration_extruding", 0) or 1000.0
-    m.set("gcode", "max_acceleration_mm_s2", float(extruding),
-          "machine_max_acceleration_extruding", config=c)
+    # the printing moves' M204: PrusaSlicer's default_acceleration where it sets one (its
+    # per-feature accelerations have no slicerd key), within the machine's limit
+    printing = first("default_acceleration", 0) or extruding
+    m.set("gcode", "max_acceleration_mm_s2", float(min(printing, extruding)),
+          "default_acceleration", "machine_max_acceleration_extruding", config=c)
     m.set("gcode", "travel_acceleration_mm_s2",
           float(first("machine_max_acceleration_travel", 0) or extruding),
           "machine_max_acceleration_travel", config=c)

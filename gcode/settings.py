@@ -41,6 +41,12 @@ class PrinterSettings:
     name: str = setting("Generic Marlin 220x220x250", doc="shown in G-code headers")
     bed_x_mm: float = setting(220.0, above=0, max=2000, doc="printable bed width (X)")
     bed_y_mm: float = setting(220.0, above=0, max=2000, doc="printable bed depth (Y)")
+    bed_origin_x_mm: float = setting(
+        0.0, min=-2000, max=2000,
+        doc="the machine's X at the printable bed's corner: every X the G-code holds is the "
+            "bed's plus this (PrusaSlicer's bed_shape starting off 0,0)")
+    bed_origin_y_mm: float = setting(0.0, min=-2000, max=2000,
+                                     doc="the same for Y")
     max_z_mm: float = setting(250.0, above=0, max=2000, doc="printable height (Z)")
     nozzle_diameter_mm: float = setting(0.4, min=0.05, max=3.0,
                                         doc="the nozzle's bore; extrusion widths are factors of it")

@@ -267,8 +267,10 @@ def _prusaslicer_templates(program: MoveProgram, header: HeaderInfo, printer: Pr
         if len(program) else np.zeros((0, 2))
     if len(xy) == 0:
         xy = np.array([[printer.bed_x_mm / 2, printer.bed_y_mm / 2]])
+    origin = np.array([printer.bed_origin_x_mm, printer.bed_origin_y_mm])
+    xy = xy + origin
     base.update(print_variables(
-        bed_min_xy=(0.0, 0.0), bed_max_xy=(printer.bed_x_mm, printer.bed_y_mm),
+        bed_min_xy=tuple(origin), bed_max_xy=tuple(origin + (printer.bed_x_mm, printer.bed_y_mm)),
         first_layer_min_xy=tuple(xy.min(axis=0)), first_layer_max_xy=tuple(xy.max(axis=0)),
         layer_count=len(program.layer_z_mm), input_filename=header.model_name))
     highest = np.maximum.accumulate(program.layer_z_mm) if program.layer_z_mm else ()
@@ -348,7 +350,7 @@ def _without_leading_zeros(text: str, letter: str) -> str:
 
 def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
                   gcode: GcodeSettings, workers: int = 1,
-                  custom=None) -> tuple[list[str], int]:
+                  custom=None, origin_xy: tuple[float, float] = (0.0, 0.0)) -> tuple[list[str], int]:
     """The G1 lines of the program with layer headers and ``;TYPE:`` comments in front,
     as blocks of lines joined by newlines (formatted on ``workers`` processes, in
     blocks of :data:`_ROWS_PER_BLOCK` moves), and the number of lines in them."""
@@ -356,6 +358,8 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
     if m == 0:
         return [], 0
     xyz = np.asarray(program.xyz)
+    if origin_xy != (0.0, 0.0):         # the bed's corner in machine coordinates
+        xyz = xyz + np.array([origin_xy[0], origin_xy[1], 0.0])
     e = np.asarray(program.e_mm)
     feed = np.asarray(program.feed_mm_s)
     kind = np.asarray(program.kind).astype(np.int64)
@@ -526,7 +530,8 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
 
     n_head = len(out)
     moves, move_lines = _render_moves(program, times_s, total_s, gcode,
-                                      worker_count(toolpaths.workers), custom)
+                                      worker_count(toolpaths.workers), custom,
+                                      (printer.bed_origin_x_mm, printer.bed_origin_y_mm))
     out.extend(moves)
     if gcode.progress:
         add("M73 P100 R0")
