@@ -250,3 +250,30 @@ def test_flatten_is_an_ini_prusaslicer_slices(tmp_path):
     out = gcode.read_text()
     assert 'M862.3 P "MK3S" ; printer model check' in out
     assert "; printer_settings_id = Original Prusa i3 MK3S & MK3S+" in out
+
+
+def test_a_bed_off_the_origin_shifts_the_gcode(tmp_path):
+    """An Ender-3's bed_shape 3x3,228x3,...: the part is centred on the printable area in
+    machine coordinates (115.5, 115.5), where PrusaSlicer centres it."""
+    import re
+    import trimesh
+    from gcode.pipeline import run_pipeline
+    ini = tmp_path / "ender.ini"
+    ini.write_text("bed_shape = 3x3,228x3,228x228,3x228\nmax_print_height = 250\n"
+                   "layer_height = 0.2\nprinter_settings_id = Ender\n"
+                   "start_gcode = G28\\nG1 X{print_bed_max[0] - 5} Y{first_layer_print_min[1]}\n")
+    profile = tmp_path / "ender.yaml"
+    assert main(["profile", "import", str(ini), "-o", str(profile)]) == 0
+    config = load_config(str(profile))
+    assert (config.printer.bed_origin_x_mm, config.printer.bed_x_mm) == (3.0, 225.0)
+    stl = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(20.0, 10.0, 0.6)).export(stl)
+    out = tmp_path / "box.gcode"
+    run_pipeline(stl, config, out, optimize_direction=False, layer_height_mm=0.2)
+    text = out.read_text()
+    assert "G1 X223 Y" in text                        # print_bed_max in machine coordinates
+    body = text.split(";LAYER:1", 1)[1]
+    xs = [float(x) for x in re.findall(r"^G1 X([\d.]+) Y[\d.]+ E", body, re.M)]
+    ys = [float(y) for y in re.findall(r"^G1 X[\d.]+ Y([\d.]+) E", body, re.M)]
+    assert (min(xs) + max(xs)) / 2 == pytest.approx(115.5, abs=0.05)
+    assert (min(ys) + max(ys)) / 2 == pytest.approx(115.5, abs=0.05)
