@@ -493,7 +493,10 @@ class _Parser:
 def expand(template: str, lookup: Lookup, current_extruder: int = 0) -> str:
     """``template`` with every macro expanded (:class:`PlaceholderError`: one that cannot)."""
     parser = _Parser(template, lookup, current_extruder)
-    return parser.text_block(False)
+    try:
+        return parser.text_block(False)
+    except RecursionError:
+        raise PlaceholderError("nested too deeply to expand") from None
 
 
 def variables(template: str) -> set[str]:

@@ -140,3 +140,33 @@ def test_every_printer_preset_of_the_vendor_bundles_expands():
     assert not failed, failed[:5]
     # the walk exercised the language's parts the vendors use
     assert {"{if", "{else}", "=~", "?", "[layer_z]", "max_layer_z"} <= uses
+
+
+from hypothesis import given, settings, strategies as st
+
+_PIECES = st.sampled_from(["{", "}", "[", "]", "if ", "elsif ", "else", "endif", "temperature",
+                           "layer_height", "[0]", " == ", " =~ /a.*/", "+", "-", "*", "/", "%",
+                           "(", ")", "?", ":", '"s"', "1", "0.5", "max(", ",", "and", "not ",
+                           "\n", "G1 X", ";", "digits(", "true"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_PIECES, max_size=25).map("".join))
+def test_any_template_expands_or_is_one_placeholder_error(template):
+    values = config(temperature="215,200", layer_height="0.2")
+    try:
+        out = expand(template, values.get)
+    except PlaceholderError as exc:
+        assert "\n" not in str(exc)
+    else:
+        assert isinstance(out, str)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.text(alphabet="[]=;#ab \n:%\\\"*", max_size=80))
+def test_any_ini_text_reads_or_is_one_profile_error(text):
+    from daemon.prusa_profiles import ProfileError, parse_ini
+    try:
+        parse_ini(text, "fuzz.ini")
+    except ProfileError as exc:
+        assert "\n" not in str(exc)
