@@ -328,19 +328,24 @@ def build_config(data: Any, overrides: Iterable[str] = (), source: str = "built-
              for name, cls in _SECTIONS.items()}
     _tie_overhang_angle(built, data, overridden)
     _check_temperatures(built["printer"], built["gcode"])
-    _check_prusaslicer_templates(built["gcode"])
+    _check_prusaslicer_templates(built["printer"], built["gcode"])
     return Config(**built, printers=printers, source=source)
 
 
-def _check_prusaslicer_templates(gcode: GcodeSettings) -> None:
-    """``template_language: prusaslicer``: every template expands on ``template_values``."""
+def _check_prusaslicer_templates(printer: PrinterSettings, gcode: GcodeSettings) -> None:
+    """``template_language: prusaslicer``: every template expands on ``template_values``,
+    and no temperature command of the expansion is above the printer's maximum."""
     if gcode.template_language != "prusaslicer":
         return
     try:
-        check_templates({key: getattr(gcode, key) for key in TEMPLATE_KEYS},
-                        gcode.template_values)
+        expanded = check_templates({key: getattr(gcode, key) for key in TEMPLATE_KEYS},
+                                   gcode.template_values)
     except PlaceholderError as exc:
         raise ConfigError(f"config: gcode.{exc}") from None
+    for key, text in expanded.items():
+        problem = template_temperature_problem(text, printer)
+        if problem:
+            raise ConfigError(f"config: gcode.{key} (expanded): {problem}")
 
 
 def _check_temperatures(printer: PrinterSettings, gcode: GcodeSettings) -> None:
@@ -351,7 +356,7 @@ def _check_temperatures(printer: PrinterSettings, gcode: GcodeSettings) -> None:
         problem = printer.over_limit(heater, getattr(gcode, key))
         if problem:
             raise ConfigError(f"config: gcode.{key} = {getattr(gcode, key):g}: {problem}")
-    for key in ("start_gcode", "end_gcode"):
+    for key in ("start_gcode", "end_gcode") if gcode.template_language == "slicerd" else ():
         problem = template_temperature_problem(getattr(gcode, key), printer)
         if problem:
             raise ConfigError(f"config: gcode.{key}: {problem}")

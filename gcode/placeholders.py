@@ -591,17 +591,19 @@ def template_config(lines: tuple[str, ...]) -> dict[str, Option]:
     return config
 
 
-def check_templates(templates: dict[str, str], values: tuple[str, ...]) -> None:
+def check_templates(templates: dict[str, str], values: tuple[str, ...]) -> dict[str, str]:
     """Expand every template once on the values and a made-up print (a 10 mm part in the
     bed's middle, 50 layers): a name the templates need and neither has, or a macro that
-    cannot be expanded, is a :class:`PlaceholderError` naming the template."""
+    cannot be expanded, is a :class:`PlaceholderError` naming the template; the expansions."""
     config = dict(template_config(values))
     config.update(print_variables(bed_min_xy=(0, 0), bed_max_xy=(200, 200),
                                   first_layer_min_xy=(95, 95), first_layer_max_xy=(105, 105),
                                   layer_count=50, input_filename="part.stl"))
     config.update(layer_variables(49, 10.0, 10.0))
+    expanded = {}
     for key, text in templates.items():
         try:
-            expand(text, config.get)
+            expanded[key] = expand(text, config.get)
         except PlaceholderError as exc:
             raise PlaceholderError(f"{key}: {exc}") from None
+    return expanded
