@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gcode.placeholders import TEMPLATE_KEYS, variables
-from gcode.prusa_options import Option
+from gcode.prusa_options import Option, canonical_key
 from daemon.link.dialects import DIALECTS
 from daemon.config import ConfigError, _yaml_scalar, build_config
 from daemon.prusa_profiles import ProfileError, Selection
@@ -281,7 +281,8 @@ def map_config(config: dict[str, Option]) -> Mapped:
 
 def unmapped_keys(keys: dict[str, str], mapped: Mapped) -> list[str]:
     """The selection's PrusaSlicer keys that set nothing in the profile."""
-    return sorted(k for k in keys if k not in mapped.used and k not in IGNORED)
+    return sorted(k for k in keys
+                  if canonical_key(k) not in mapped.used and canonical_key(k) not in IGNORED)
 
 
 def build_mapped(mapped: Mapped, source: str):

@@ -30,8 +30,8 @@ from pathlib import Path
 
 from daemon.config import ConfigError
 from gcode.placeholders import PlaceholderError, evaluate_boolean
-from gcode.prusa_options import (Option, OptionValueError, default_option, option_table,
-                                 join_strings, parse_value, split_strings)
+from gcode.prusa_options import (Option, OptionValueError, canonical_key, default_option,
+                                 join_strings, option_table, parse_value, split_strings)
 
 GROUPS = ("printer", "filament", "print")
 DEFAULT_BUNDLES_DIR = Path("/usr/share/PrusaSlicer/profiles")
@@ -222,6 +222,7 @@ def typed_config(keys: dict[str, str], *, defaults: bool = True) -> dict[str, Op
     wrong type: :class:`ProfileError`)."""
     config: dict[str, Option] = dict(_defaults()) if defaults else {}
     for key, text in keys.items():
+        key = canonical_key(key)
         try:
             config[key] = parse_value(key, text)
         except OptionValueError as exc:

@@ -29,6 +29,17 @@ def option_table() -> dict[str, tuple[str, str | None]]:
     return {key: (kind, default) for key, (kind, default) in data["options"].items()}
 
 
+@lru_cache(maxsize=1)
+def _aliases() -> dict[str, str]:
+    return json.loads(_TABLE.read_text(encoding="utf-8"))["aliases"]
+
+
+def canonical_key(key: str) -> str:
+    """An obsolete key's option (PrusaSlicer's aliases: ``external_fill_pattern`` sets
+    ``bottom_fill_pattern``, the first option in name order that has it as an alias)."""
+    return key if key in option_table() else _aliases().get(key, key)
+
+
 def option_type(key: str) -> str:
     """The key's PrusaSlicer type; a key PrusaSlicer does not declare is a string."""
     return option_table().get(key, ("coString", None))[0]

@@ -89,6 +89,15 @@ def test_inheritance_is_prusaslicers_order():
     assert not bundle.compatible("filament", "Big PLA", "Box")
 
 
+def test_an_obsolete_key_sets_its_option():
+    # PrusaSlicer's aliases: the first option by name that lists it (bottom before top)
+    from daemon.prusa_profiles import typed_config
+    config = typed_config({"external_fill_pattern": "rectilinear", "perimeter_feed_rate": "33"})
+    assert config["bottom_fill_pattern"].value == "rectilinear"
+    assert config["top_fill_pattern"].value == "monotonic"          # PrusaSlicer's default
+    assert config["perimeter_speed"].value == 33.0
+
+
 @pytest.mark.parametrize("text, said", [
     ("[printer:A]\ninherits = B\n", "inherits an unknown preset 'B'"),
     ("[printer:A]\ninherits = B\n[printer:B]\ninherits = A\n", "inherits itself"),
