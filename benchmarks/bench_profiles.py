@@ -44,7 +44,9 @@ PRESETS = [
     ("Creality", "Creality Ender-3 V2 (0.4 mm nozzle)", "Generic PLA @CREALITY",
      "0.20 mm NORMAL (0.4 mm nozzle) @CREALITY"),
     ("Voron", "Voron_v2_300 0.4 nozzle", "Basic PLA @VORON", "0.2mm 0.4nozzle V2"),
-    ("Artillery", "Artillery Sidewinder X1", "Generic PLA @Artillery", "0.20mm NORMAL @Artillery"),
+    # (Artillery's "0.20mm NORMAL @Artillery" is refused by prusa-slicer 2.5's command line
+    # itself: its first_layer_height 150% "can't be greater than nozzle diameter")
+    ("Anycubic", "Anycubic i3 Mega S", "Generic PLA @MEGA", "0.20mm QUALITY @MEGA"),
 ]
 MODELS = {"xyz-cube": REPO / "tests" / "models" / "xyz-cube.stl",
           "bunny": REPO / "tests" / "models" / "bunny.stl"}
