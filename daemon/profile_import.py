@@ -130,10 +130,22 @@ def map_config(config: dict[str, Option]) -> Mapped:
         m.set("gcode", key, float(first(ini, 0)), ini, config=c)
     m.set("gcode", "relative_e", bool(first("use_relative_e_distances")),
           "use_relative_e_distances", config=c)
+    # cooling (PrusaSlicer's CoolingBuffer): with cooling off no layer is slowed and the fan
+    # follows no layer time (fan_always_on alone runs it at min_fan_speed)
     cooling = bool(first("cooling", True))
-    always = bool(first("fan_always_on", False))
-    fan = float(first("min_fan_speed", 0)) if (cooling and always) else 0.0
-    m.set("gcode", "fan_percent", fan, "min_fan_speed", "fan_always_on", "cooling", config=c)
+    m.set("gcode", "min_layer_time_s",
+          float(first("slowdown_below_layer_time", 0)) if cooling else 0.0,
+          "slowdown_below_layer_time", "cooling", config=c)
+    m.set("gcode", "min_print_speed_mm_s", float(first("min_print_speed", 10)) or 10.0,
+          "min_print_speed", config=c)
+    m.set("gcode", "fan_below_layer_time_s",
+          float(first("fan_below_layer_time", 0)) if cooling else 0.0,
+          "fan_below_layer_time", "cooling", config=c)
+    m.set("gcode", "min_fan_percent", float(first("min_fan_speed", 0)), "min_fan_speed", config=c)
+    m.set("gcode", "max_fan_percent", float(first("max_fan_speed", 100)), "max_fan_speed",
+          config=c)
+    m.set("gcode", "fan_always_on", bool(first("fan_always_on", False)), "fan_always_on",
+          config=c)
     m.set("gcode", "fan_start_layer", int(first("disable_fan_first_layers", 1)),
           "disable_fan_first_layers", config=c)
     m.set("gcode", "bridge_fan_percent", float(first("bridge_fan_speed", 100)),
@@ -196,12 +208,22 @@ def map_config(config: dict[str, Option]) -> Mapped:
     m.set("toolpaths", "thin_walls", bool(first("thin_walls")), "thin_walls", config=c)
     m.set("toolpaths", "infill_percent", float(first("fill_density")), "fill_density", config=c)
     pattern = first("fill_pattern")
-    if pattern in ("rectilinear", "grid"):
+    if pattern in ("rectilinear", "grid", "gyroid"):
         m.set("toolpaths", "infill_pattern", pattern, "fill_pattern", config=c)
     else:
-        m.warnings.append(f"fill_pattern = {pattern}: slicerd has rectilinear and grid; "
+        m.warnings.append(f"fill_pattern = {pattern}: slicerd has rectilinear, grid and gyroid; "
                           f"grid is used")
         m.set("toolpaths", "infill_pattern", "grid", "fill_pattern", config=c)
+    skins = {first("top_fill_pattern"), first("bottom_fill_pattern")}
+    skin = "monotonic" if "monotonic" in skins else "rectilinear"
+    if not skins <= {"monotonic", "rectilinear"}:
+        m.warnings.append(f"top/bottom_fill_pattern = {', '.join(sorted(skins))}: slicerd has "
+                          f"rectilinear and monotonic skins; {skin} is used")
+    elif len(skins) > 1:
+        m.warnings.append("top_fill_pattern and bottom_fill_pattern differ: slicerd has one "
+                          "skin pattern; monotonic is used")
+    m.set("toolpaths", "skin_pattern", skin, "top_fill_pattern", "bottom_fill_pattern", config=c)
+    m.set("toolpaths", "seam_position", first("seam_position"), "seam_position", config=c)
     m.set("toolpaths", "infill_angle_deg", float(first("fill_angle")), "fill_angle", config=c)
     top, bottom = int(first("top_solid_layers")), int(first("bottom_solid_layers"))
     m.set("toolpaths", "top_layers", top, "top_solid_layers", config=c)

@@ -1,6 +1,6 @@
-"""Ordering: islands nearest-first and, in each, walls, thin walls, bridges, skin and sparse
-infill as nearest-neighbour tours improved by 2-opt (the joins of :mod:`.joining` applied
-to the tour)."""
+"""Ordering: islands nearest-first and, in each, walls (started at their seams,
+:mod:`.seams`), thin walls, bridges, skin and sparse infill as nearest-neighbour tours
+improved by 2-opt (the joins of :mod:`.joining` applied to the tour)."""
 
 from __future__ import annotations
 
@@ -8,33 +8,13 @@ import math
 
 import numpy as np
 
-from gcode.tolerances import TOUR_GAIN_MM
+from gcode.tolerances import COLLINEAR_MM, TOUR_GAIN_MM
 from gcode.toolpaths.infill import _Island
 from gcode.toolpaths.joining import join_adjacent, join_ordered, merge_stubs
+from gcode.toolpaths.seams import SeamPlacer
 from gcode.types import ExtrusionPath
 
 _MIN_LINE_MM = 0.2      # a joined sparse line keeps at least this much of itself
-
-
-def _start_nearest(ring: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """Rotate a closed ring so that it starts at the vertex nearest ``position``."""
-    body = ring[:-1]
-    k = int(np.argmin(((body - position) ** 2).sum(axis=1)))
-    if k == 0:
-        return ring
-    body = np.concatenate([body[k:], body[:k]])
-    return np.concatenate([body, body[:1]])
-
-
-def _order_lines(lines: list[np.ndarray], position: np.ndarray) -> list[np.ndarray]:
-    """Hatch order kept (already zigzag); run it forwards or backwards, whichever starts nearer."""
-    if len(lines) < 2:
-        return lines
-    d_first = ((lines[0][0] - position) ** 2).sum()
-    d_last = ((lines[-1][-1] - position) ** 2).sum()
-    if d_last < d_first:
-        return [seg[::-1] for seg in reversed(lines)]
-    return lines
 
 
 def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
@@ -72,6 +52,62 @@ def order_polylines(lines: list[np.ndarray], position, max_passes: int = 8,
     if return_order:
         return order.tolist(), flip.tolist()
     return [lines[j][::-1] if f else lines[j] for j, f in zip(order.tolist(), flip.tolist())]
+
+
+def monotonic_order(lines: list[np.ndarray], angle_rad: float, spacing_mm: float,
+                    position) -> tuple[list[int], list[bool]]:
+    """Print order and direction (as :func:`order_polylines` with ``return_order``) for solid
+    lines hatched at ``angle_rad`` and ``spacing_mm`` (zigzags, strips) so that the fill is
+    monotonic (PrusaSlicer's ``monotonic``): of two lines on neighbouring scanlines that
+    overlap along them, the one lower across the lines is printed first, and every zigzag
+    runs upwards. Among the pieces free to go next, the one starting nearest the nozzle goes;
+    a cycle (a spiral) is broken at the lowest piece left."""
+    n = len(lines)
+    if n == 0:
+        return [], []
+    d = np.array([math.cos(angle_rad), math.sin(angle_rad)])
+    normal = np.array([-d[1], d[0]])
+    rows = []                            # (scanline, u from, u to, piece) of every hatch line
+    lowest = np.empty(n)
+    flip = np.zeros(n, dtype=bool)
+    for i, line in enumerate(lines):
+        v, u = line @ normal, line @ d
+        flip[i] = v[-1] < v[0] - COLLINEAR_MM
+        lowest[i] = v.min()
+        along = np.flatnonzero((np.abs(np.diff(v)) <= COLLINEAR_MM) & (np.abs(np.diff(u)) > 0))
+        for j in along.tolist():
+            rows.append((int(round(v[j] / spacing_mm - 0.5)), min(u[j], u[j + 1]),
+                         max(u[j], u[j + 1]), i))
+    after: list[set] = [set() for _ in range(n)]
+    indegree = np.zeros(n, dtype=np.int64)
+    by_line: dict[int, list] = {}
+    for row in rows:
+        by_line.setdefault(row[0], []).append(row)
+    for k, here in by_line.items():
+        for _, a0, a1, i in here:
+            for _, b0, b1, j in by_line.get(k + 1, ()):
+                if i != j and min(a1, b1) - max(a0, b0) > COLLINEAR_MM and j not in after[i]:
+                    after[i].add(j)
+                    indegree[j] += 1
+    starts = np.array([line[-1] if f else line[0] for line, f in zip(lines, flip)])
+    ends = np.array([line[0] if f else line[-1] for line, f in zip(lines, flip)])
+    left = np.ones(n, dtype=bool)
+    here = np.asarray(position, dtype=np.float64)
+    order: list[int] = []
+    for _ in range(n):
+        free = left & (indegree == 0)
+        if free.any():
+            cand = np.flatnonzero(free)
+            i = int(cand[np.argmin(((starts[cand] - here) ** 2).sum(axis=1))])
+        else:
+            cand = np.flatnonzero(left)
+            i = int(cand[np.argmin(lowest[cand])])
+        left[i] = False
+        order.append(i)
+        for j in after[i]:
+            indegree[j] -= 1
+        here = ends[i]
+    return order, [bool(flip[i]) for i in order]
 
 
 def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.ndarray,
@@ -113,8 +149,10 @@ def _two_opt(heads: np.ndarray, tails: np.ndarray, order: np.ndarray, flip: np.n
     return order, flip
 
 
-def _order_islands(islands: list[_Island], position, wall_order: str) -> list[ExtrusionPath]:
-    """Islands nearest-first; in each: walls, thin walls, solid then sparse infill."""
+def _order_islands(islands: list[_Island], position, wall_order: str,
+                   seams: SeamPlacer) -> list[ExtrusionPath]:
+    """Islands nearest-first; in each: walls (each loop started at its seam, ``seams``),
+    thin walls, solid then sparse infill."""
     pos = np.asarray(position, dtype=np.float64)
     remaining = list(islands)
     paths: list[ExtrusionPath] = []
@@ -123,12 +161,18 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
         isl = remaining.pop(k)
         depths = list(range(len(isl.walls)))
         order = reversed(depths) if wall_order == "inner_first" else depths
+        outer = list(isl.walls[0]) if isl.walls and seams.mode != "nearest" else []
+        outer_seams = seams.outer_seams(outer)
         for depth in order:
             rings = list(isl.walls[depth])
             kind = "wall-outer" if depth == 0 else "wall-inner"
             while rings:
                 j = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
-                ring = _start_nearest(rings.pop(j), pos)
+                ring = rings.pop(j)
+                seam = None
+                if depth == 0 and outer:
+                    seam = outer_seams[next(n for n, r in enumerate(outer) if r is ring)]
+                ring = seams.start(ring, pos, seam)
                 paths.append(ExtrusionPath(kind, ring, isl.width_mm, isl.speeds[kind]))
                 pos = ring[-1]
         order, flip = order_polylines([line for line, _ in isl.thin], pos, return_order=True)
@@ -147,7 +191,10 @@ def _order_islands(islands: list[_Island], position, wall_order: str) -> list[Ex
         # skin: zigzags and narrow strips (each its own width) in one tour
         lines = isl.solid_lines + [line for line, _ in isl.solid_strips]
         widths = [isl.width_mm] * len(isl.solid_lines) + [w for _, w in isl.solid_strips]
-        order, flip = order_polylines(lines, pos, return_order=True)
+        if isl.monotonic:
+            order, flip = monotonic_order(lines, isl.solid_angle_rad, isl.spacing_mm, pos)
+        else:
+            order, flip = order_polylines(lines, pos, return_order=True)
         ordered = [lines[j][::-1] if f else lines[j] for j, f in zip(order, flip)]
         widths = [widths[j] for j in order]
         if isl.solid_lanes is not None:

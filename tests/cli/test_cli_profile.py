@@ -172,7 +172,13 @@ def test_import_writes_a_profile_slicerd_loads(tmp_path, capsys):
     assert "  bed_x_mm: 250.0   # bed_shape = 0x0,250x0,250x210,0x210" in text
     assert "# PrusaSlicer keys not mapped (" in text and "#   wipe_tower_x = 170" in text
     assert "prusa dialect" in text                         # gcode_flavor, Prusa's firmware
-    assert "fill_pattern = gyroid" in capsys.readouterr().err       # a warning
+    # issue 27's keys: cooling, seam, patterns
+    assert config.toolpaths.infill_pattern == "gyroid"
+    assert config.toolpaths.seam_position == "aligned"
+    assert (config.gcode.min_layer_time_s, config.gcode.min_print_speed_mm_s) == (15, 15)
+    assert (config.gcode.fan_below_layer_time_s, config.gcode.min_fan_percent) == (100, 100)
+    # external_fill_pattern (obsolete) sets bottom_fill_pattern only, as in PrusaSlicer
+    assert "bottom_fill_pattern differ" in capsys.readouterr().err       # a warning
 
 
 def test_imported_templates_expand_in_the_gcode(tmp_path):
