@@ -41,6 +41,12 @@ class PrinterSettings:
     name: str = setting("Generic Marlin 220x220x250", doc="shown in G-code headers")
     bed_x_mm: float = setting(220.0, above=0, max=2000, doc="printable bed width (X)")
     bed_y_mm: float = setting(220.0, above=0, max=2000, doc="printable bed depth (Y)")
+    bed_origin_x_mm: float = setting(
+        0.0, min=-2000, max=2000,
+        doc="the machine's X at the printable bed's corner: every X the G-code holds is the "
+            "bed's plus this (PrusaSlicer's bed_shape starting off 0,0)")
+    bed_origin_y_mm: float = setting(0.0, min=-2000, max=2000,
+                                     doc="the same for Y")
     max_z_mm: float = setting(250.0, above=0, max=2000, doc="printable height (Z)")
     nozzle_diameter_mm: float = setting(0.4, min=0.05, max=3.0,
                                         doc="the nozzle's bore; extrusion widths are factors of it")
@@ -459,6 +465,18 @@ class GcodeSettings:
                                    "the layer's")
     start_gcode: str = setting(DEFAULT_START_GCODE, doc="template run before the first layer")
     end_gcode: str = setting(DEFAULT_END_GCODE, doc="template run after the last layer")
+    before_layer_gcode: str = setting("", doc="template run before each layer's ;LAYER_CHANGE "
+                                              "(template_language prusaslicer)")
+    layer_gcode: str = setting("", doc="template run after each layer's change "
+                                       "(template_language prusaslicer)")
+    template_language: str = setting(
+        "slicerd", choices=("slicerd", "prusaslicer"),
+        doc="slicerd: {name} variables (template_variables); prusaslicer: PrusaSlicer's macro "
+            "language ([key], {expression}, {if}...{endif}; docs/profiles.md) on "
+            "template_values and the print's values (layer_z, max_layer_z, ...)")
+    template_values: tuple[str, ...] = setting(
+        (), doc="template_language prusaslicer: the PrusaSlicer options the templates read, "
+                "'key = value' as in its INI (slicerd profile import writes them)")
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")
     travel_acceleration_mm_s2: float = setting(1500.0, above=0, doc="travel moves (M204 T)")
     retract_acceleration_mm_s2: float = setting(1000.0, above=0, doc="E-only moves (M204 R)")
@@ -482,6 +500,11 @@ class GcodeSettings:
 
     def check(self) -> None:
         self.thumbnail_sizes            # noqa: B018 - raises SettingsError naming the key
+        if self.template_language == "prusaslicer":
+            return          # daemon/config.py expands them once (gcode.placeholders)
+        for key in ("before_layer_gcode", "layer_gcode"):
+            if getattr(self, key):
+                raise SettingsError(f"gcode.{key}: needs template_language prusaslicer")
         for key in ("start_gcode", "end_gcode"):
             text = getattr(self, key)
             try:
