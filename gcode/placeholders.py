@@ -27,6 +27,7 @@ import re
 from typing import Callable
 
 from gcode.prusa_options import Option, OptionValueError, number_text, parse_value
+from gcode.tolerances import TEMPLATE_EQUAL
 
 Lookup = Callable[[str], "Option | None"]
 
@@ -255,7 +256,7 @@ class _Parser:
         if _numeric(lhs) and _numeric(rhs):
             if isinstance(lhs, float) or isinstance(rhs, float):
                 a, b = float(lhs), float(rhs)
-                equal = abs(a - b) < 1e-8
+                equal = abs(a - b) < TEMPLATE_EQUAL
             else:
                 a, b, equal = lhs, rhs, lhs == rhs
         elif isinstance(lhs, bool) and isinstance(rhs, bool):

@@ -75,6 +75,7 @@ ON_BED_HEIGHT_REL = 1e-3     # a facet within this fraction of the part's height
                              # level lies on the bed
 ZERO_NORM = 1e-12            # a unit vector's component, or the norm of a direction or of a
                              # cross product of unit vectors, below this is rounding noise: zero
+TEMPLATE_EQUAL = 1e-8        # PrusaSlicer's macro language: numbers this near compare equal
 ZERO_RATIO = 1e-12           # filament per mm of move below this caps no feed rate
 STRAIGHT_ON = 1e-12          # a junction whose half-angle sine is within this of 1 goes straight
                              # on (no junction speed limit)
