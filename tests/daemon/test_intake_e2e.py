@@ -479,13 +479,13 @@ def test_files_swapped_for_links_while_they_are_taken_all_reach_an_outcome(tmp_p
     stop.set()
     for t in threads:
         t.join(30)
-    for path in d.inbox.glob("race*"):
-        path.unlink(missing_ok=True)        # unless the daemon takes it first
     for path in staging.iterdir():
         path.unlink()
-    # a refused claim's files leave claimed/ a moment before its outcome folder is in
-    # the store: the wait covers that last step too
-    d.wait_for(lambda: files_under(tmp_path / "work" / "claimed") == []
+    # what each name last was stays for the daemon to take (a loaded machine may not
+    # have claimed every name while the swappers ran); a refused claim's files leave
+    # claimed/ a moment before its outcome folder is in the store: the wait covers both
+    d.wait_for(lambda: not list(d.inbox.glob("race*"))
+               and files_under(tmp_path / "work" / "claimed") == []
                and not d.status()["queue"] and all(j.outcome_path for j in all_jobs(d)), 60,
                "every claim to reach an outcome")
     jobs = all_jobs(d)
