@@ -544,37 +544,74 @@ def snap_to_bed_face(mesh: Mesh, direction: np.ndarray, flat_tolerance_deg: floa
     ``flat_tolerance_deg`` of facing straight down; ``direction`` itself (the
     same object) when none does.
 
-    A face is a group of facets with one normal (to 1e-6). Among the groups in
-    the tolerance, the one with the most area on the bed (its plane is the
-    part's extreme along its normal, within 1e-4 mm) wins; when none touches
-    the bed, the largest (unless ``bed_only``). Its normal is the area-weighted mean of its facets',
-    so an axis-aligned face gives components exactly 0 and +-1 (components
-    below 1e-12, rounding noise of the normals, are 0). ``hull``
-    (m, 3) are the convex-hull vertices.
+    A facet lies on the bed when its plane is the part's extreme along its normal
+    (within 1e-4 mm). Among the facets in the tolerance, grouped by normal (to 1e-6),
+    the group with the most area on the bed wins, and with it every facet on the bed
+    joined to it through shared vertices: one face of several normals, each within
+    the tolerance (an open scan's bottom faceted as a shallow cone, 0.3 degree a
+    facet). Its normal is the area-weighted mean of its facets'; the face is taken
+    again about that normal until it keeps its facets (a facet of a cone first out of
+    the tolerance comes in). When no facet touches the bed, the largest group (unless
+    ``bed_only``). An axis-aligned face gives components exactly 0 and +-1
+    (components below 1e-12, rounding noise of the normals, are 0). ``hull`` (m, 3)
+    are the convex-hull vertices.
     """
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
     tol = math.radians(max(flat_tolerance_deg, FLAT_FACE_DEG))
-    rows = np.flatnonzero(mesh.face_normals @ d < -math.cos(tol))
-    if not len(rows):
+    axis, face, n = d, None, None
+    for _ in range(_FACE_ROUNDS):
+        rows = np.flatnonzero(mesh.face_normals @ axis < -math.cos(tol))
+        if not len(rows):
+            break
+        normals, areas = mesh.face_normals[rows], mesh.face_areas[rows]
+        offset = np.einsum("ij,ij->i", normals, mesh.vertices[mesh.faces[rows, 0]])
+        on_bed = offset >= (normals @ hull.T).max(axis=1) - FACE_ON_BED_MM
+        _, group = np.unique(np.round(normals * 1e6).astype(np.int64), axis=0,
+                             return_inverse=True)
+        group = group.ravel()
+        bed_area = np.bincount(group, weights=areas * on_bed)
+        if bed_area.max() <= 0:
+            if face is None and not bed_only:
+                best = int(np.argmax(np.bincount(group, weights=areas)))
+                mine = group == best
+                n = (normals[mine] * areas[mine, None]).sum(axis=0)
+            break
+        mine = _joined(mesh.faces[rows], group == int(np.argmax(bed_area)), on_bed)
+        if face is not None and np.array_equal(rows[mine], face):
+            break
+        face = rows[mine]
+        n = (normals[mine] * areas[mine, None]).sum(axis=0)
+        axis = -n / np.linalg.norm(n)
+    if n is None:
         return direction
-    normals, areas = mesh.face_normals[rows], mesh.face_areas[rows]
-    offset = np.einsum("ij,ij->i", normals, mesh.vertices[mesh.faces[rows, 0]])
-    on_bed = offset >= (normals @ hull.T).max(axis=1) - FACE_ON_BED_MM
-    _, group = np.unique(np.round(normals * 1e6).astype(np.int64), axis=0, return_inverse=True)
-    group = group.ravel()
-    bed_area = np.bincount(group, weights=areas * on_bed)
-    if bed_only and bed_area.max() <= 0:
-        return direction
-    best = int(np.argmax(bed_area if bed_area.max() > 0 else np.bincount(group, weights=areas)))
-    mine = group == best
-    n = (normals[mine] * areas[mine, None]).sum(axis=0)
     snapped = -n / np.linalg.norm(n)
     snapped[np.abs(snapped) < ZERO_NORM] = 0.0      # rounding noise of the facet normals
     snapped = snapped / np.linalg.norm(snapped) + 0.0     # + 0.0: no negative zeros
     if np.array_equal(snapped, d):
         return direction
     return snapped
+
+
+_FACE_ROUNDS = 8         # the face on the bed is taken again about its own normal at most this often
+
+
+def _joined(corners: np.ndarray, seed: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Which facets (rows of ``corners``, (k, 3) vertex indices) are ``seed`` or ``keep``
+    facets joined to a seed facet through shared vertices over ``keep`` facets."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    inside = seed | keep
+    k = len(corners)
+    verts, local = np.unique(corners, return_inverse=True)
+    local = local.reshape(-1, 3)
+    rows = np.repeat(np.flatnonzero(inside), 3)
+    cols = k + local[inside].ravel()
+    # facets and vertices as one graph: a facet joins its three corners
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(k + len(verts),) * 2)
+    _, label = connected_components(graph, directed=False)
+    return inside & np.isin(label[:k], np.unique(label[:k][seed]))
 
 
 # a support region larger than this share of the part's volume is warned about

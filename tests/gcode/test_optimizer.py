@@ -18,7 +18,7 @@ from gcode.optimizer import (fibonacci_directions, head_direction, keep_inside, 
 PAPER = load_config(REPO / "config" / "paper.yaml")
 DEFAULT = load_config(None)
 MODELS = ["bunny.stl", "bottle.stl", "featuretype.stl", "fandisk.stl", "rocker-arm.stl",
-          "teapot.stl", "xyz-cube.stl", "tray-oversize.stl"]
+          "teapot.stl", "xyz-cube.stl", "tray-oversize.stl", "utah-teapot.stl"]
 
 
 def reference_optimum(mesh, config, grid=8000):
@@ -212,6 +212,31 @@ def test_a_flat_face_lands_exactly_on_the_bed(name, profile, axis):
     assert result.bed_contact_mm2 >= face_mm2 > 0
     if name == "fandisk.stl":
         assert face_mm2 == pytest.approx(4366, rel=0.01)
+
+
+def test_a_bottom_faceted_as_a_shallow_cone_lands_on_its_axis():
+    # issue 27: the open Utah teapot's 114 mm^2 bottom is a fan of 40 facets, each 0.32
+    # degree off -Z (a cone 0.034 mm deep); each facet touches the bed, and the snap took
+    # the largest one: Y 406.78, 0.34 % above the optimum. The face is all 40, on its axis
+    from gcode.optimizer import snap_to_bed_face
+
+    mesh = load_mesh(model_path("utah-teapot.stl"))
+    problem = make_problem(mesh, PAPER.objective, PAPER.optimizer, PAPER.printer)
+    cone = np.flatnonzero(mesh.face_normals[:, 2] < -math.cos(math.radians(0.5)))
+    assert len(cone) == 40
+    tilt = np.degrees(np.arccos(-mesh.face_normals[cone, 2]))
+    assert np.all((tilt > 0.3) & (tilt < 0.35))
+    for facet in cone[:: 7]:
+        d = -mesh.face_normals[facet]               # where the search stopped: one facet
+        snapped = snap_to_bed_face(mesh, d, PAPER.objective.flat_tolerance_deg,
+                                   problem.model.hull, bed_only=True)
+        assert snapped.tolist() == [0.0, 0.0, 1.0]
+    # a CAD face keeps its own normal: fandisk's base, not its near-flat neighbours
+    fandisk = load_mesh(model_path("fandisk.stl"))
+    hull = make_problem(fandisk, PAPER.objective, PAPER.optimizer, PAPER.printer).model.hull
+    tilted = np.array([0.004, -0.003, -1.0])
+    assert snap_to_bed_face(fandisk, tilted / np.linalg.norm(tilted), 0.5, hull,
+                            bed_only=True).tolist() == [0.0, 0.0, -1.0]
 
 
 LAYER_MODELS = ["bunny.stl", "bottle.stl", "featuretype.stl", "fandisk.stl", "rocker-arm.stl",
