@@ -339,6 +339,11 @@ class SupportSettings:
         0.3, min=0, max=10, doc="overhangs are grown by this (at least h * tan(angle_deg) + "
                                 "0.05) inside their layer, so the crescents of a gentle slope "
                                 "merge into one area; 0 = not at all")
+    closing_radius_mm: float = setting(
+        2.0, min=0, max=20, doc="support areas closer than twice this are merged into one "
+                                "(a morphological closing, PrusaSlicer's "
+                                "support_material_closing_radius): one island, one sheath and "
+                                "its lines instead of many small ones; 0 = not at all")
     min_area_mm2: float = setting(1.0, min=0,
                                   doc="support islands smaller than this (after merging) "
                                       "are dropped")

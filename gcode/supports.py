@@ -270,18 +270,24 @@ def fill_holes(geom: BaseGeometry, max_area_mm2: float) -> MultiPolygon:
     return MultiPolygon(out) if out else _EMPTY
 
 
-def _merge(pieces: np.ndarray, new: BaseGeometry) -> np.ndarray:
-    """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches are
-    merged (and their small holes filled)."""
+def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.ndarray:
+    """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches, or
+    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (:func:`closing`:
+    the gaps between them filled, so they print as one island) and their small holes
+    filled."""
     new = fill_holes(new, _HOLE_MM2)
     if len(pieces) == 0:
-        return _polygons(new)
-    shapely.prepare(new)
-    hit = shapely.intersects(new, pieces)
-    if not hit.any():
+        if radius_mm <= 0:
+            return _polygons(new)
+        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm), _HOLE_MM2),
+                                        _COARSE_MM))
+    reach = _offset(new, 2.0 * radius_mm) if radius_mm > 0 else new
+    shapely.prepare(reach)
+    hit = shapely.intersects(reach, pieces)
+    if not hit.any() and radius_mm <= 0:
         return np.concatenate([pieces, _polygons(new)])
-    merged = simplify_valid(fill_holes(shapely.union_all([new, *pieces[hit]]), _HOLE_MM2),
-                            _COARSE_MM)
+    merged = simplify_valid(fill_holes(closing(shapely.union_all([new, *pieces[hit]]),
+                                               radius_mm), _HOLE_MM2), _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
 
 
@@ -295,6 +301,24 @@ def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
         return pieces
     rest = simplify_valid(shapely.difference(pieces[hit], cut), _COARSE_MM)
     return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
+
+
+def _absorb(into: MultiPolygon, rest: MultiPolygon, small_mm2: float,
+            narrow_mm: float = 0.0) -> tuple[MultiPolygon, MultiPolygon]:
+    """(``into`` with the pieces of ``rest`` that touch it and are smaller than
+    ``small_mm2`` or narrower than ``narrow_mm`` on average (twice the area over the
+    perimeter), ``rest`` without them); the two are disjoint and stay so."""
+    parts = _polygons(rest)
+    if len(parts) == 0 or into.is_empty:
+        return into, rest
+    shapely.prepare(into)
+    area = shapely.area(parts)
+    thin = 2.0 * area < narrow_mm * shapely.length(parts)
+    moved = ((area < small_mm2) | thin) & shapely.intersects(into, parts)
+    if not moved.any():
+        return into, rest
+    joined = as_multipolygon(shapely.union_all([into, *parts[moved]]), SLIVER_AREA_MM2)
+    return joined, MultiPolygon(list(parts[~moved]))
 
 
 def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
@@ -343,7 +367,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
-            column = _merge(column, shapely.union_all(added))
+            column = _merge(column, shapely.union_all(added), settings.closing_radius_mm)
             if shadows is not None:
                 unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
         if len(column) == 0:
@@ -357,6 +381,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
 
+    small_mm2 = max(settings.min_area_mm2, SLIVER_AREA_MM2)
+
     def printed(j: int) -> tuple[BaseGeometry, BaseGeometry]:
         """(body, interface) of layer j: its column clear of the part by xy_distance_mm,
         dense within interface_layers under a need."""
@@ -367,7 +393,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
-        pieces = pieces[shapely.area(pieces) >= max(settings.min_area_mm2, SLIVER_AREA_MM2)]
+        pieces = pieces[shapely.area(pieces) >= small_mm2]
         if len(pieces) == 0:
             return _EMPTY, _EMPTY
         area = MultiPolygon(list(pieces))
@@ -381,8 +407,16 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             return area, _EMPTY
         under = shapely.union_all(recent)
         face = as_multipolygon(area.intersection(under), SLIVER_AREA_MM2)
-        body = as_multipolygon(area.difference(face), SLIVER_AREA_MM2) if not face.is_empty \
-            else area
+        if face.is_empty:
+            return area, _EMPTY
+        body = as_multipolygon(area.difference(face), SLIVER_AREA_MM2)
+        # the split leaves slivers along the needs' edges: a body piece smaller than
+        # min_area_mm2 prints with the interface it borders, then an interface piece that
+        # small, or narrower on average than one interface pitch, with the body (each
+        # piece its own island: a travel, often a retraction; a sliver's interface lines
+        # are stubs across it, each one more)
+        face, body = _absorb(face, body, small_mm2)
+        body, face = _absorb(body, face, small_mm2, settings.interface_spacing_mm)
         return body, face
 
     from gcode.parallel import layer_map

@@ -86,14 +86,15 @@ def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
 
 
 def _joined(lines: list, region, spacing_mm: float, pitch_mm: float, res: float,
-            max_gap_pitches: float = 2.0) -> list:
+            max_gap_pitches: float = 4.0) -> list:
     """Hatch ``lines`` (in hatch order) of ``region`` joined into zigzags whose connectors
     run in the lane half a line inside it (:func:`zigzag`), where two neighbours' ends are at
     most ``max_gap_pitches`` pitches apart."""
     if len(lines) < 2 or region.is_empty:
         return lines
-    return zigzag(lines, region, spacing_mm / 2, 0.0, max_gap_pitches * pitch_mm, res,
-                  route=True)
+    return zigzag(lines, region, spacing_mm / 2, 0.0,
+                  max_gap_pitches * pitch_mm, res, route=True)
+
 
 
 def _by_island(lines: list, islands: list) -> list[list]:
@@ -139,12 +140,49 @@ def _support_paths(lines: _SupportLines, position) -> list[ExtrusionPath]:
         kind, rings, inside = groups[j]
         group_speed = speed if kind == "support" else lines.interface_speed_mm_s
         rings = list(rings)
+        tour = order_polylines(inside, pos)
+        # the loop nearest the zigzags' start goes last, started where the first zigzag
+        # starts: the two print as one path (the zigzag's end lies on the loop, or half a
+        # line inside it), no travel between a sheath and its lines
+        last = None
+        if rings and tour:
+            last = rings.pop(int(np.argmin([_ring_distance(r, tour[0][0]) for r in rings])))
         while rings:
             k = int(np.argmin([((r[:-1] - pos) ** 2).sum(axis=1).min() for r in rings]))
             ring = start_nearest_vertex(rings.pop(k), pos)
             out.append(ExtrusionPath(kind, ring, w, group_speed))
             pos = ring[-1]
-        for seg in order_polylines(inside, pos):
+        if last is not None:
+            ring = _ring_from(last, tour[0][0])
+            if float(np.hypot(*(ring[-1] - tour[0][0]))) <= _SHEATH_JOIN_WIDTHS * w:
+                tour[0] = np.concatenate([ring, tour[0]])
+            else:
+                out.append(ExtrusionPath(kind, ring, w, group_speed))
+        for seg in tour:
             out.append(ExtrusionPath(kind, seg, w, group_speed))
             pos = seg[-1]
     return out
+
+
+_SHEATH_JOIN_WIDTHS = 1.5   # a zigzag starting at most this many widths from its sheath prints
+                            # on from it, the step between them extruded
+
+
+def _ring_distance(ring: np.ndarray, point: np.ndarray) -> float:
+    return float(shapely.distance(shapely.LineString(ring), shapely.Point(point)))
+
+
+def _ring_from(ring: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """The closed ring started (and ended) at its point nearest ``point``: on a vertex
+    when that is one, else at a new vertex on the nearest segment."""
+    a, b = ring[:-1], ring[1:]
+    ab = b - a
+    t = np.clip(((point - a) * ab).sum(axis=1) / np.maximum((ab ** 2).sum(axis=1), 1e-18),
+                0.0, 1.0)
+    foot = a + ab * t[:, None]
+    k = int(np.argmin(((foot - point) ** 2).sum(axis=1)))
+    body = ring[:-1]
+    if t[k] <= 0.0 or t[k] >= 1.0:
+        return start_nearest_vertex(ring, foot[k])
+    body = np.concatenate([foot[k:k + 1], body[k + 1:], body[:k + 1]])
+    return np.concatenate([body, body[:1]])

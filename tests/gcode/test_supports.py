@@ -75,13 +75,29 @@ def _runs(paths, axis):
     return out
 
 
+class _Part:
+    def __init__(self, points):
+        self.points = points
+
+
+def _sheath_and_lines(path):
+    """(the closed loop a support path starts with or None, the rest from its end on)."""
+    pts = path.points
+    again = np.flatnonzero((pts[1:] == pts[0]).all(axis=1))
+    if not len(again):
+        return None, path
+    k = int(again[0]) + 1
+    return _Part(pts[:k + 1]), _Part(pts[k:])
+
+
 def test_support_paths_are_lines_typed_support_and_interface():
     _, slab, sliced = t_shape(stem_layers=20, slab_layers=5)
     plan = plan_supports(sliced, SupportSettings())
     tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
     support = [p for p in tp.layers[5].paths if p.kind == "support"]
-    sheath = [p for p in support if (p.points[0] == p.points[-1]).all()]
-    body = [p for p in support if not (p.points[0] == p.points[-1]).all()]
+    split = [_sheath_and_lines(p) for p in support]
+    sheath = [ring for ring, _ in split if ring is not None]
+    body = [rest for _, rest in split if len(rest.points) > 1]
     face = [p for p in tp.layers[18].paths if p.kind == "support-interface"]
     assert len(sheath) == 2 and body and face
     # body lines along X, 2.5 mm apart (zigzags: joined at their ends inside the support);
@@ -92,8 +108,7 @@ def test_support_paths_are_lines_typed_support_and_interface():
     d = np.diff(xs)                  # both sides of the stem: one grid of lines 0.7 apart
     assert d.min() == pytest.approx(0.7) and np.allclose(d / 0.7, np.round(d / 0.7))
     # the same body lines on every layer: they stack
-    above = [p for p in tp.layers[6].paths if p.kind == "support"
-             and not (p.points[0] == p.points[-1]).all()]
+    above = [_sheath_and_lines(p)[1] for p in tp.layers[6].paths if p.kind == "support"]
     assert ys.tolist() == np.unique(np.round([a[1] for a in _runs(above, 0)], 6)).tolist()
     # every support path lies within the support area
     area = support_area(plan, 5).buffer(1e-6)
@@ -303,17 +318,46 @@ def test_paper_profile_prints_without_supports_bridges_or_brim(tmp_path):
 
 def test_support_lines_are_zigzags_printed_island_by_island():
     # issue 27: each body island's lines are joined into zigzags inside its sheath and
-    # printed right after it (not every line a path, all sheaths before all lines), and
-    # the interface's too: few paths, and a travel between islands only
+    # printed on from it as one path (not every line a path, all sheaths before all
+    # lines, a travel from a sheath to its lines), and the interface's too: few paths,
+    # and a travel between islands only
     _, slab, sliced = t_shape(stem_layers=20, slab_layers=5)
     plan = plan_supports(sliced, SupportSettings())
     tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
     support = [p for p in tp.layers[5].paths if p.kind == "support"]
-    closed = [(p.points[0] == p.points[-1]).all() for p in support]
-    lines = len(_runs([p for p, c in zip(support, closed) if not c], 0))
-    assert closed.count(True) == 2 and lines >= 6          # three lines a zigzag
-    assert closed == [True, False, True, False]          # sheath, its zigzag, sheath, ...
-    for ring, body in (support[0:2], support[2:4]):
+    assert len(support) == 2                             # one path an island
+    for path in support:
+        ring, body = _sheath_and_lines(path)
+        assert ring is not None and len(_runs([body], 0)) >= 3     # its sheath, then lines
+        step = np.hypot(*(body.points[1] - body.points[0]))        # the join: extruded,
+        assert step <= 1.5 * path.width_mm                         # within a line or so
         assert shapely.Polygon(ring.points).buffer(1e-6).covers(shapely.LineString(body.points))
     face = [p for p in tp.layers[18].paths if p.kind == "support-interface"]
     assert len(_runs(face, 1)) >= 10 * len(face)
+
+
+def test_close_support_areas_merge_into_one_island():
+    # issue 27: a 5 x 5 grid of 2 mm tabs 1.5 mm apart beside a stem needs 25 columns of
+    # support; closed by closing_radius_mm (PrusaSlicer's 2 mm) they are one island a
+    # layer, printed as one path (its sheath, then its lines) with no travel inside it
+    from gcode.geometry import as_multipolygon
+
+    stem = box(100, 100, 110, 110)
+    tabs = shapely.union_all([box(x, y, x + 2, y + 2) for x in np.arange(115, 132, 3.5)
+                              for y in np.arange(100, 117, 3.5)])
+    sliced = stack([stem] * 20 + [shapely.union(stem, tabs)] * 5)
+    apart = plan_supports(sliced, SupportSettings(closing_radius_mm=0.0))
+    plan = plan_supports(sliced, SupportSettings())
+    assert len(as_multipolygon(support_area(apart, 5)).geoms) == 25
+    for i in range(19):
+        area = support_area(plan, i)
+        assert len(as_multipolygon(area).geoms) == 1
+        assert area.covers(support_area(apart, i))           # under every tab still
+        assert area.distance(stem) >= SupportSettings().xy_distance_mm - 1e-3
+    tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
+    layer = tp.layers[5]
+    support = [k for k, p in enumerate(layer.paths) if p.kind == "support"]
+    assert len(support) == 1 and _sheath_and_lines(layer.paths[support[0]])[0] is not None
+    several = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER,
+                                 supports=apart).layers[5]
+    assert sum(p.kind == "support" for p in several.paths) >= 25
