@@ -12,7 +12,7 @@ import shapely
 
 from gcode.geometry import polygons_of, simplified
 from gcode.settings import ToolpathSettings
-from gcode.tolerances import ON_BED_Z_MM
+from gcode.tolerances import ON_BED_Z_MM, ZERO_AREA_MM2
 from gcode.toolpaths.hatching import hatch
 from gcode.toolpaths.layer import _QUAD_SEGS, _SOLID_MAX_GAP, _LayerGeometry, flow_spacing_mm, flow_width_mm
 from gcode.toolpaths.joining import zigzag
@@ -177,7 +177,7 @@ def _ring_from(ring: np.ndarray, point: np.ndarray) -> np.ndarray:
     when that is one, else at a new vertex on the nearest segment."""
     a, b = ring[:-1], ring[1:]
     ab = b - a
-    t = np.clip(((point - a) * ab).sum(axis=1) / np.maximum((ab ** 2).sum(axis=1), 1e-18),
+    t = np.clip(((point - a) * ab).sum(axis=1) / np.maximum((ab ** 2).sum(axis=1), ZERO_AREA_MM2),
                 0.0, 1.0)
     foot = a + ab * t[:, None]
     k = int(np.argmin(((foot - point) ** 2).sum(axis=1)))
