@@ -96,14 +96,14 @@ _MOVES = ("G0", "G1", "G2", "G3")
 
 def layer_moves(lines: Iterable[str], layer: int, max_segments: int = 50000) -> LayerMoves:
     """The moves of layer ``layer`` (1-based) of a G-code file, its position
-    followed through ``G90``/``G91``, ``G92`` and ``M82``/``M83`` from the
+    followed through ``G90``/``G91``, ``G92``, ``G28`` and ``M82``/``M83`` from the
     start (arcs drawn as their chords); at most ``max_segments`` of them."""
+    from daemon.link.planner import Position
     from daemon.link.protocol import command_words
 
     lines = iter(lines)
-    x = y = 0.0
-    e = 0.0
-    relative = relative_e = False
+    pos = Position()            # the printer's modal state, as the virtual printer keeps it
+    axes = pos.axes
     current = 0
     commands = 0
     segments: list[tuple[float, float, float, float, int, bool]] = []
@@ -117,33 +117,21 @@ def layer_moves(lines: Iterable[str], layer: int, max_segments: int = 50000) -> 
         index = commands
         commands += 1
         code, words = command_words(text)
-        if code == "G90":
-            relative = False
-        elif code == "G91":
-            relative = True
-        elif code == "M82":
-            relative_e = False
-        elif code == "M83":
-            relative_e = True
+        if code in ("G90", "G91"):
+            pos.set_relative(code == "G91")
+        elif code in ("M82", "M83"):
+            pos.relative_e = code == "M83"
         elif code == "G92":
-            x = words.get("X") if words.get("X") is not None else x
-            y = words.get("Y") if words.get("Y") is not None else y
-            e = words.get("E") if words.get("E") is not None else e
+            pos.set_position(words)
+        elif code == "G28":
+            pos.home()
         elif code in _MOVES:
-            nx, ny, ne = x, y, e
-            if words.get("X") is not None:
-                nx = x + words["X"] if relative else words["X"]
-            if words.get("Y") is not None:
-                ny = y + words["Y"] if relative else words["Y"]
-            extruding = False
-            if words.get("E") is not None:
-                step = words["E"] if (relative or relative_e) else words["E"] - e
-                ne = e + step
-                extruding = step > 0
+            x, y, e = axes["X"], axes["Y"], axes["E"]
+            pos.move(words)
+            nx, ny = axes["X"], axes["Y"]
             if current == layer and (nx, ny) != (x, y) and len(segments) < max_segments:
                 segments.append((round(x, 3), round(y, 3), round(nx, 3), round(ny, 3), index,
-                                 extruding))
-            x, y, e = nx, ny, ne
+                                 axes["E"] > e))
         if current > layer:
             break
     total = current

@@ -360,3 +360,38 @@ def test_the_zeroconf_announcement_is_found_as_octoprint_with_its_uuid_and_not_f
     assert found is not None and found.port == 5123
     assert found.properties[b"uuid"] == b"1234-uuid" and found.properties[b"path"] == b"/"
     assert found.parsed_addresses()[0] in ips
+
+
+def test_layer_moves_follow_the_printers_modal_state():
+    """The dashboard's layer view: positions through G91 (E relative too, as Marlin's
+    G91 makes it), G92, G28 and M83, worked out by hand."""
+    from daemon.http.gcode_info import layer_moves
+
+    gcode = """G28
+G90
+M82
+G1 X10 Y10 F3000
+;LAYER_CHANGE
+G1 X20 Y10 E1.0
+G91
+G1 X0 Y5 E0.5
+G90
+G92 X0 Y0 E0
+G1 X5 E0.0
+M83
+G1 Y5 E0.2
+G28
+G1 X1 Y1
+;LAYER_CHANGE
+G1 X2 Y2 E0.1
+""".splitlines()
+    moves = layer_moves(gcode, 1)
+    assert (moves.layer, moves.layers) == (1, 2)
+    assert moves.segments == (
+        (10.0, 10.0, 20.0, 10.0, 4, True),      # absolute E 0 -> 1
+        (20.0, 10.0, 20.0, 15.0, 6, True),      # G91: relative X/Y and E
+        (0.0, 0.0, 5.0, 0.0, 9, False),         # after G92: absolute E 0 -> 0
+        (5.0, 0.0, 5.0, 5.0, 11, True),         # M83: E relative
+        (0.0, 0.0, 1.0, 1.0, 13, False),        # after G28 the head is at 0, 0
+    )
+    assert layer_moves(gcode, 2).segments == ((1.0, 1.0, 2.0, 2.0, 14, True),)
