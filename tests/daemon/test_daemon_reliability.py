@@ -97,8 +97,13 @@ def test_an_outcome_that_cannot_be_written_is_shown_and_delivered_once_it_can(
         _read_only(done, False)
     d.wait_outcomes(1, 20)
     assert list(outcomes(tmp_path)) == ["done/moves"]
-    status = d.status()
-    assert status["queue"] == [] and status["recent"][0]["state"] == "done"
+    # the outcome folder is in place a moment before the store says the job is done
+    def delivered():
+        now = d.status()
+        return now if not now["queue"] else None
+
+    status = d.wait_for(delivered, 20, "the delivered job to leave the queue")
+    assert status["recent"][0]["state"] == "done"
     assert status["recent"][0]["delivery_error"] is None
     assert d.stop() == 0
     logs = d.logs()
