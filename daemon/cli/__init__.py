@@ -6,8 +6,10 @@ imports it but ``python -m daemon.cli`` and the ``slicerd`` script.
 Each subcommand lives in a module with a ``register(subparsers, common)``
 function; ``common`` is the parent parser carrying ``--config`` and ``--set``.
 User errors (:class:`gcode.errors.InputError`, :class:`daemon.config.ConfigError`,
-a :class:`PermissionError` on a path) print one line on stderr and exit 2;
-nothing else is caught here.
+a :class:`PermissionError` on a path) print one line on stderr and exit 2.
+Output piped into a reader that stops early (``slicerd profile list | head``)
+ends quietly with 141, as a shell's own tools do on SIGPIPE; a broken pipe
+that is not standard output keeps its traceback. Nothing else is caught here.
 
 Options that take numbers (``type=int``, ``type=float`` or :func:`numbers`)
 accept a negative value after a space: argparse alone reads
@@ -22,6 +24,7 @@ import argparse
 import importlib
 import os
 import re
+import select
 import sys
 
 # The matrix products here are thin ((k, 3) x (3, s)); BLAS threads only add
@@ -168,6 +171,28 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("slicerd: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        if not _stdout_is_broken():
+            raise
+        return 141  # 128 + SIGPIPE: what `head`'s writer gets from a shell tool
+
+
+def _stdout_is_broken() -> bool:
+    """True when standard output's reader has gone away (its pipe polls as an error).
+    Standard output is then pointed at the null device, so the interpreter's flush
+    at exit stays quiet."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    if not any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0)):
+        return False
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
+    return True
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,6 +7,7 @@ direction ``slicerd optimize`` prints could not be pasted back.
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
@@ -111,3 +112,31 @@ def test_a_negative_value_out_of_range_is_one_line_naming_the_option():
                           cwd=REPO, timeout=300)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "--layer-height -0.001" in proc.stderr
+
+
+def test_output_into_a_closed_pipe_ends_quietly_with_141():
+    """`slicerd config | head -0`: the reader is gone before the first write. The
+    command ends with 141 (128 + SIGPIPE, as a shell tool's writer would) and no
+    traceback, neither from the command nor from the interpreter's flush at exit."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run([sys.executable, "-m", "daemon.cli", "config"], cwd=REPO,
+                              stdout=write_end, stderr=subprocess.PIPE, timeout=60)
+    finally:
+        os.close(write_end)
+    assert done.returncode == 141, done.stderr.decode()
+    assert done.stderr == b""
+
+
+def test_a_broken_pipe_that_is_not_standard_output_keeps_its_traceback(monkeypatch):
+    """Only standard output's reader going away is quiet: a socket's broken pipe
+    inside a command is a bug's (or a link's) and propagates."""
+    import daemon.cli.config as config_command
+
+    def run(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(config_command, "run", run)
+    with pytest.raises(BrokenPipeError):
+        main(["config"])
