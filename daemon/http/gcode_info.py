@@ -117,14 +117,8 @@ def layer_moves(lines: Iterable[str], layer: int, max_segments: int = 50000) -> 
         index = commands
         commands += 1
         code, words = command_words(text)
-        if code in ("G90", "G91"):
-            pos.set_relative(code == "G91")
-        elif code in ("M82", "M83"):
-            pos.relative_e = code == "M83"
-        elif code == "G92":
-            pos.set_position(words)
-        elif code == "G28":
-            pos.home()
+        if pos.apply(code, words):
+            pass
         elif code in _MOVES:
             x, y, e = axes["X"], axes["Y"], axes["E"]
             pos.move(words)

@@ -67,6 +67,22 @@ class Position:
         """G91 (True) / G90 (False): every axis, E included."""
         self.relative = self.relative_e = relative
 
+    def apply(self, code: str, words: dict) -> bool:
+        """The modal commands' effect (G90/G91, M82/M83, G92, G28); True when
+        ``code`` is one of them. The one dispatch of these rules: the virtual
+        printer, the dashboard's layer view and the tests' timing model use it."""
+        if code in ("G90", "G91"):
+            self.set_relative(code == "G91")
+        elif code in ("M82", "M83"):
+            self.relative_e = code == "M83"
+        elif code == "G92":
+            self.set_position(words)
+        elif code == "G28":
+            self.home()
+        else:
+            return False
+        return True
+
 
 class Planner:
     """Marlin's block buffer: the finishing time of each queued move."""

@@ -1053,31 +1053,18 @@ def _g4(p: VirtualPrinter, w: dict) -> None:
 
 def _g28(p: VirtualPrinter, w: dict) -> None:
     p._busy_for(p.options.home_time_s)
-    p._pos.home()
+    p._pos.apply("G28", w)
 
 
 def _g29(p: VirtualPrinter, w: dict) -> None:
     p._busy_for(p.options.probe_time_s)
 
 
-def _g90(p, w):
-    p._pos.set_relative(False)
-
-
-def _g91(p, w):
-    p._pos.set_relative(True)
-
-
-def _g92(p, w):
-    p._pos.set_position(w)
-
-
-def _m82(p, w):
-    p._pos.relative_e = False
-
-
-def _m83(p, w):
-    p._pos.relative_e = True
+def _modal(code: str):
+    """G90/G91, M82/M83 and G92: the position's own rule (``Position.apply``)."""
+    def command(p: VirtualPrinter, w: dict) -> None:
+        p._pos.apply(code, w)
+    return command
 
 
 def _m104(p, w):
@@ -1152,8 +1139,8 @@ def _noop(p, w):
 
 _HANDLERS = {
     "G0": _g_move, "G1": _g_move, "G2": _g_move, "G3": _g_move, "G4": _g4, "G28": _g28,
-    "G29": _g29, "G90": _g90, "G91": _g91, "G92": _g92, "G21": _noop,
-    "M82": _m82, "M83": _m83, "M84": _noop, "M18": _noop, "M104": _m104, "M105": _m105,
+    "G29": _g29, "G90": _modal("G90"), "G91": _modal("G91"), "G92": _modal("G92"), "G21": _noop,
+    "M82": _modal("M82"), "M83": _modal("M83"), "M84": _noop, "M18": _noop, "M104": _m104, "M105": _m105,
     "M106": _m106, "M107": _m107, "M108": _noop, "M109": _m109, "M110": _m110, "M112": _m112,
     "M114": _noop, "M115": _m115, "M117": _noop, "M140": _m140, "M155": _m155,
     "M190": _m190, "M201": _noop, "M203": _noop, "M204": _noop, "M205": _noop,

@@ -109,14 +109,8 @@ def printer_seconds(commands: list[str], heating_s: float) -> list[float]:
         took = 0.0
         if code in ("G0", "G1"):
             took = pos.move(values)
-        elif code in ("G90", "G91"):
-            pos.set_relative(code == "G91")
-        elif code in ("M82", "M83"):
-            pos.relative_e = code == "M83"
-        elif code == "G92":
-            pos.set_position(values)
-        elif code == "G28":
-            pos.home()
+        elif pos.apply(code, values):
+            pass
         elif code in ("M109", "M190"):
             took = heating_s
         seconds.append(took)

@@ -142,17 +142,20 @@ def test_move_time_is_distance_over_feedrate():
 def test_relative_modes_g92_and_homing():
     pos = Position(feedrate_mm_s=10.0)
     pos.move({"X": 10.0, "Y": 10.0})
-    pos.set_relative(True)                              # G91: every axis
+    assert pos.apply("G91", {})                         # every axis
     assert pos.move({"X": 3.0, "Y": 4.0, "E": 1.0}) == pytest.approx(0.5)
     assert pos.axes == {"X": 13.0, "Y": 14.0, "Z": 0.0, "E": 1.0}
-    pos.set_relative(False)
-    pos.relative_e = True                               # M83
+    assert pos.apply("G90", {}) and pos.apply("M83", {})
     pos.move({"X": 13.0, "E": 1.0})
     assert pos.axes["X"] == 13.0 and pos.axes["E"] == 2.0
-    pos.set_position({"E": 0.0, "X": 100.0})            # G92
-    assert pos.move({"X": 94.0}) == pytest.approx(0.6)
-    pos.home()
-    assert pos.axes == {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0}
+    assert pos.apply("G92", {"E": 0.0, "X": 100.0})
+    assert pos.move({"X": 94.0, "E": 0.5}) == pytest.approx(0.6)
+    assert pos.apply("M82", {})
+    pos.move({"E": 0.25})
+    assert pos.axes["E"] == 0.25                        # absolute E again
+    assert pos.apply("G28", {})
+    assert pos.axes == {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.25}    # homing keeps E
+    assert not pos.apply("G1", {"X": 5.0}) and pos.axes["X"] == 0.0  # not a modal command
 
 
 def test_planner_queues_moves_back_to_back_and_frees_blocks_as_they_finish():
