@@ -106,6 +106,7 @@ import termios
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from typing import Callable, Iterable, Mapping
@@ -118,7 +119,7 @@ from daemon.link.engine import (CANCELLED, DONE, FAILED, INTERRUPTED,  # noqa: F
 from daemon.link.job_lines import JobLines
 from daemon.link.settings import SerialSettings
 # BLOCKING_CODES stays importable from here.
-from daemon.link.window import BARRIER_LINE, BLOCKING_CODES, Window  # noqa: F401
+from daemon.link.window import BARRIER_LINE, BLOCKING_CODES, Window, rx_holds  # noqa: F401
 from gcode.errors import InputError  # noqa: F401 (load_job raises it; importable from here)
 
 log = logging.getLogger("slicerd.link")
@@ -1048,22 +1049,43 @@ class PrintHost:
         deadline = time.monotonic() + self.settings.response_timeout_s
         self._next_number = last + 1
 
-        def send_from(number: int) -> int:
-            for n in range(number, last + 1):
-                self._write(protocol.format_line(n, lines[n]))
-            return last + 1 - number
+        holds = rx_holds(self.settings.rx_buffer_size)
+        # The bytes each awaited ok frees from the printer's RX buffer, in send order:
+        # the job's lines in flight (freed, to be safe, by the last of their oks), then
+        # each stop line. A line is written only when it fits beside them, as the
+        # job's were (the window's rule): a stop written at once on top of a full
+        # window overflows the buffer, and its last line, lost whole, is never
+        # answered nor asked for again.
+        awaited: deque[int] = deque()
+        if live and w.unanswered:
+            awaited.extend([0] * (w.unanswered - 1))
+            awaited.append(w.inflight_bytes)
+        to_send: deque[int] = deque()
+
+        def write(number: int) -> None:
+            awaited.append(self._write(protocol.format_line(number, lines[number])))
+
+        def pump() -> None:
+            while to_send:
+                size = len(protocol.format_line(to_send[0], lines[to_send[0]])) + 1
+                if awaited and sum(awaited) + size > holds:
+                    return
+                write(to_send.popleft())
+            self._job_since_stop = False        # every line of the stop is on its way
 
         try:
-            owed = w.unanswered if live else 0
             if renumber:
-                self._write(protocol.format_line(0, "M110 N0"))
-                owed += 1
-            owed += send_from(base)
-            self._job_since_stop = False        # the stop is on its way
-            if not listening:
+                awaited.append(self._write(protocol.format_line(0, "M110 N0")))
+            write(base)     # M108 at once: the emergency parser acts on it as it arrives
+            to_send.extend(range(base + 1, last + 1))
+            if not listening:           # a halted or reset board: all at once, unwaited
+                while to_send:
+                    write(to_send.popleft())
+                self._job_since_stop = False
                 return False
+            pump()
             resends = 0
-            while owed > 0:
+            while awaited or to_send:
                 line = self._read_line(deadline)
                 if line is None:
                     if time.monotonic() >= deadline:
@@ -1072,7 +1094,8 @@ class PrintHost:
                 reply = protocol.parse_reply(line)
                 self._note_temperatures(reply)
                 if reply.kind == protocol.OK:
-                    owed -= 1
+                    if awaited:
+                        awaited.popleft()
                 elif reply.kind == protocol.RESEND and reply.line_number == base:
                     # "the M108 next": the printer has every line before the stop (a
                     # sync's answer, or a damaged M108: the M110 after it renumbers
@@ -1081,11 +1104,12 @@ class PrintHost:
                 elif reply.kind == protocol.RESEND and resends < 2 * len(lines):
                     resends += 1
                     number = reply.line_number
-                    owed += send_from(number if number in lines and number > base + 1
-                                      else base + 1)
+                    to_send.extend(range(number if number in lines and number > base + 1
+                                         else base + 1, last + 1))
                 elif reply.kind == protocol.START or (reply.kind == protocol.ERROR
                                                       and reply.fatal):
                     return False
+                pump()
             return True
         except PortClosed:
             return None

@@ -489,3 +489,30 @@ def test_connect_to_a_silent_port_fails_in_time():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_a_safe_stop_on_a_full_rx_buffer_is_paced_and_nothing_of_it_is_lost(rig):
+    """Cancel during a heating wait with the printer's RX buffer full of job lines:
+    the stop's lines go out only as they fit beside what is in flight (the window's
+    rule). Written at once they overflowed the buffer: the last one (M84), lost
+    whole, was never answered nor asked for, and the stop waited out
+    response_timeout_s (the intermittent slow cancel of the clients' tests)."""
+    stop = "M104 S0\nM140 S0\nM107\nG91\nG1 Z5 F600\nG90\nM84"
+    settings = replace(FAST, response_timeout_s=6.0, safe_stop_gcode=stop)
+    printer, host = rig(settings, time_scale=1.0, hotend_heat_rate_c_s=2.0)
+    # short lines: more of them in flight than the command queue takes, so the
+    # rest wait in the RX buffer while M109 waits
+    job = ["M109 S200"] + [f"G1 X{i % 2}" for i in range(200)]
+    box = {}
+    worker = threading.Thread(target=lambda: box.setdefault("r", host.stream(job)))
+    worker.start()
+    printer.wait_for("M109 S200", timeout_s=5)
+    time.sleep(0.5)                                  # the window fills the RX buffer
+    cancel_at = time.monotonic()
+    host.cancel()
+    worker.join(10)
+    assert box["r"].state == CANCELLED
+    assert time.monotonic() - cancel_at < 3.0
+    assert printer.stats.rx_bytes_lost == 0
+    assert [e.partition(" ")[2] for e in printer.accepted_log[-7:]] == stop.splitlines()
+    assert printer.temperatures["T"].target_c == 0
