@@ -28,10 +28,7 @@ SLOW = "\n".join(["G28", "G90", "M83", "G1 Z1 F600"]
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
     root = tmp_path_factory.mktemp("clients")
-    # a cancel's safe stop waits response_timeout_s for the virtual printer's last
-    # answer (10 s by default); 2 s keeps the module's two cancels short
-    daemon = Daemon(root, 1.0, "serial:\n  response_timeout_s: 2\n",
-                    manual_heat_timeout_s=3.0).wait_ready()
+    daemon = Daemon(root, 1.0, "", manual_heat_timeout_s=3.0).wait_ready()
     yield daemon
     if daemon.proc.poll() is None:
         daemon.proc.kill()
