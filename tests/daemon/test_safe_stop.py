@@ -298,7 +298,9 @@ def test_an_idle_printer_is_connected_at_start_and_shows_its_temperatures(
                      "the idle printer's temperatures")
     assert p["state"] == "idle" and p["temperatures"]["B"]["actual_c"] == 25.0
     assert p["temperatures"]["T"]["age_s"] < 5
-    url = (tmp_path / "work" / "http-url").read_text().strip()
+    url_file = tmp_path / "work" / "http-url"       # the HTTP face may come up after the link
+    url = d.wait_for(lambda: url_file.is_file() and url_file.read_text().strip(), 30,
+                     "the HTTP face's address")
     key = (tmp_path / "work" / "api-key").read_text().strip()
 
     def get(path: str) -> dict:

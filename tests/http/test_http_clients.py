@@ -316,7 +316,8 @@ def test_the_dashboard_uploads_draws_the_chart_and_layer_and_approves_an_app(d, 
         assert "OctoPod" in script("return document.getElementById('appkeys').textContent")
         script("document.querySelector('[data-app=\"OctoPod\"] .allow').click()")
         wait.until(lambda b: d.call("GET", poll, key=None)[0] == 200)
-        assert script("return document.getElementById('appkeys').hidden")
+        # the panel hides when the dashboard hears of the decision (its next event)
+        wait.until(lambda b: script("return document.getElementById('appkeys').hidden"))
 
         # the file picker: the upload starts a job, with its progress row
         path = tmp_path / "layers.gcode"
