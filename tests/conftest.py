@@ -25,6 +25,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "long(weight=1): a test of tens of seconds, started first, the heaviest "
+                   "first (pytest_collection_modifyitems)")
     # numba compiles the optimizer's kernels on the first run after an install
     # (~25 s; cached next to the sources) and loads them in ~0.5 s afterwards.
     # Doing it here, in the first pytest process (before xdist starts its
@@ -32,3 +35,14 @@ def pytest_configure(config):
     from gcode.pipeline import load_kernels
 
     load_kernels()
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The tests marked ``long`` first, the rest in their order: xdist hands tests
+    out in this order, so the longest are not the last to start and the two
+    workers end together (the longest-first rule of scheduling)."""
+    def weight(item) -> float:
+        mark = item.get_closest_marker("long")
+        return 0.0 if mark is None else float(mark.args[0] if mark.args else 1)
+
+    items.sort(key=lambda item: -weight(item))

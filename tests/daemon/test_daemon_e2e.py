@@ -193,6 +193,7 @@ def config(extra: str = "", *, stable_s: float = 0.5, time_scale: float = 0.0,
 
 # -- the main drop -------------------------------------------------------------------
 
+@pytest.mark.long
 def test_drop_of_mixed_files_each_reaches_its_outcome(tmp_path, daemons):
     d = daemons(tmp_path, config(stable_s=1.0)).start()
     inbox = d.inbox

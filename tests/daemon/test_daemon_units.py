@@ -450,6 +450,7 @@ def test_bad_model_gives_the_loaders_one_line(worker, tmp_path):
     assert outcome.reason.startswith("trunc.stl: truncated binary STL")
 
 
+@pytest.mark.long
 def test_time_and_memory_limits_end_the_child_not_the_daemon(tmp_path):
     cfg = load_config(None, ["optimizer.iterations=5"])
     bunny = MODELS / "bunny.stl"

@@ -12,6 +12,8 @@ import shutil
 import subprocess
 import time
 
+import pytest
+
 from test_daemon_e2e import FAST, SAMPLE, _slicerd, config, daemons, outcomes, record  # noqa: F401
 
 GATED = ("printers:\n  - name: vp\n    port: virtual\n    virtual_time_scale: 0\n"
@@ -52,6 +54,7 @@ def printed_order(root) -> list[str]:
     return [f for _, f in sorted(starts)]
 
 
+@pytest.mark.long
 def test_gate_survives_a_kill_queue_move_ready_retry_history_and_on_event(tmp_path, daemons):
     events = tmp_path / "events.txt"
     on_event = (f"  on_event: 'printf \"%s|%s|%s|%s\\\\n\" \"$SLICERD_STATE\" \"$SLICERD_JOB_ID\" "

@@ -214,6 +214,7 @@ P.Printing._progress_log = progress_log
 
 # -- issue 25.2: after a kill mid-print, the restarted daemon makes the printer safe ----
 
+@pytest.mark.long
 def test_after_a_kill9_mid_print_the_restarted_daemon_makes_the_printer_safe_at_once(
         tmp_path, daemons, vprinter):
     pty, log = vprinter(0.2)

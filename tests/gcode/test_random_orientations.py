@@ -51,6 +51,7 @@ def test_holey_scan_at_full_size_in_directions_the_long_run_found(direction):
         reference=references(None)["holey-scan"])
 
 
+@pytest.mark.long
 def test_bunny_at_full_size_where_the_travel_area_union_failed():
     """Found by the long run: layer 50's part ∪ support (the travel area), computed on
     the workers outside the per-layer repair, raised GEOS's "unable to assign free

@@ -12,7 +12,8 @@ from gcode.pipeline import run_pipeline
 from gcode_analyser import analyse
 
 LIMIT_PERCENT = 0.2
-MODELS = ["xyz-cube", "bottle", "featuretype", "fandisk", "rocker-arm", "teapot", "bunny"]
+# the heaviest first (they start before the rest of the suite: the long marker)
+MODELS = ["bunny", "rocker-arm", "featuretype", "bottle", "fandisk", "teapot", "xyz-cube"]
 # directions the optimizer does not choose: a cube on its corner, the teapot upside down
 # (the fandisk and rocker arm the way Tweaker-3 stands them are in benchmarks/bench_supports.py:
 # minutes each through the analyser)
@@ -30,6 +31,7 @@ def _check(tmp_path, name, direction=None):
     return report, result
 
 
+@pytest.mark.long(2)
 @pytest.mark.timeout(900)           # the bunny: ~750 layers of 0.08 mm through the analyser
 @pytest.mark.parametrize("name", MODELS)
 def test_default_pipeline_prints_every_model_supported(tmp_path, name):

@@ -130,6 +130,7 @@ def test_a_plain_pyserial_script_streams_with_checksums_and_resends(virtual_prin
 
 
 # ------------------------------------------------------------------ a fresh venv
+@pytest.mark.long
 @pytest.mark.timeout(300)
 def test_the_plugin_works_in_a_fresh_venv_with_only_pip_install_slicerd(tmp_path):
     """``pip install slicerd pytest`` in an empty venv (no test extras): the plugin is
