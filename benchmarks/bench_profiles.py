@@ -13,7 +13,9 @@ in both. From the two G-code files alone it prints:
 - the part's centre (extrusions of the layers, skirt and brim aside) in each, and whether
   slicerd's part is inside the bed;
 - the estimated print time and the filament (the headers' figures), slicerd / PrusaSlicer;
-- the shortest layer time of slicerd's G-code (each move's length over its feed rate).
+- the shortest layer time of slicerd's G-code (each move's length over its feed rate), the
+  preset's slowdown_below_layer_time, and whether every layer lasts it or runs every
+  extrusion but bridges at min_print_speed.
 
     python benchmarks/bench_profiles.py [--models xyz-cube bunny] [--only N]
 
@@ -81,7 +83,8 @@ def header_filament_mm(text: str) -> float:
 
 
 def commands(text: str):
-    """(temperatures, fan speeds, retractions, part centre, part bbox, layer times)."""
+    """(temperatures, fan speeds, retractions, part centre, part bbox, (layer times, each
+    layer's fastest extrusion but bridges))."""
     temps, fans, retracts = set(), set(), set()
     x = y = z = 0.0
     e_rel = False
@@ -90,6 +93,7 @@ def commands(text: str):
     in_layers = False
     xs, ys = [], []
     layer_times: list[float] = []
+    layer_fastest: list[float] = []     # each layer's fastest extrusion (bridges aside), mm/s
     pulled = 0.0
     for raw in text.splitlines():
         if raw.startswith(";TYPE:"):
@@ -100,6 +104,7 @@ def commands(text: str):
         if raw.startswith(";LAYER_CHANGE"):
             in_layers = True
             layer_times.append(0.0)
+            layer_fastest.append(0.0)
             continue
         code = raw.split(";", 1)[0].strip()
         if not code:
@@ -129,13 +134,15 @@ def commands(text: str):
             dist = math.dist((x, y, z), (nx, ny, nz))
             if in_layers and layer_times and feed > 0:
                 layer_times[-1] += (dist if dist > 0 else abs(e)) / (feed / 60)
+            if in_layers and layer_times and e > 0 and dist > 0 and "bridge" not in kind:
+                layer_fastest[-1] = max(layer_fastest[-1], feed / 60)
             if in_layers and e > 0 and dist > 0 and "skirt" not in kind and "brim" not in kind:
                 xs.append(nx)
                 ys.append(ny)
             x, y, z = nx, ny, nz
     centre = ((min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2) if xs else (math.nan, math.nan)
     bbox = (min(xs), min(ys), max(xs), max(ys)) if xs else None
-    return temps, fans, retracts, centre, bbox, layer_times
+    return temps, fans, retracts, centre, bbox, (layer_times, layer_fastest)
 
 
 def run(cmd, **kw):
@@ -172,9 +179,10 @@ def one(folder: Path, bundle, printer, filament, print_name, model: str):
     run([*ps, "--export-gcode", str(MODELS[model]), "-o", str(theirs)],
         env={**os.environ, "HOME": str(folder)})
     a, b = ours.read_text(), theirs.read_text()
-    ta, fa, ra, ca, boxa, times = commands(a)
+    ta, fa, ra, ca, boxa, (times, fastest) = commands(a)
     tb, fb, rb, cb, _, _ = commands(b)
     g = data["gcode"]
+    target, floor = g.get("min_layer_time_s", 0.0), g.get("min_print_speed_mm_s", 10.0)
     values = dict(template_config(tuple(g["template_values"])))
     ox = data["printer"].get("bed_origin_x_mm", 0.0)
     oy = data["printer"].get("bed_origin_y_mm", 0.0)
@@ -198,6 +206,11 @@ def one(folder: Path, bundle, printer, filament, print_name, model: str):
         "time": header_seconds(a) / header_seconds(b),
         "filament": header_filament_mm(a) / header_filament_mm(b),
         "shortest_layer_s": min(times[1:] or times) if times else math.nan,
+        "slowdown_s": target,
+        # every layer lasts the preset's slowdown_below_layer_time, or runs every extrusion
+        # (bridges aside) at min_print_speed at most; 1 % for the F rounding
+        "cooling": all(t >= target * 0.99 or v <= floor + 0.05
+                       for t, v in zip(times, fastest)),
         "unmapped": unmapped,
     }
 
@@ -209,7 +222,7 @@ def main(argv=None) -> int:
     parser.add_argument("--only", type=int, default=len(PRESETS), help="the first N presets")
     args = parser.parse_args(argv)
     print(f"{'preset':58} {'model':8} start end temps fan retract inside  time   filament "
-          f"min-layer-s unmapped  centre (slicerd vs PrusaSlicer)")
+          f"min-layer-s (slowdown) cooling unmapped  centre (slicerd vs PrusaSlicer)")
     with tempfile.TemporaryDirectory() as tmp:
         for bundle, printer, filament, print_name in PRESETS[:args.only]:
             for model in args.models:
@@ -222,7 +235,8 @@ def main(argv=None) -> int:
                 print(f"{r['preset'][:58]:58} {model:8} {yes[r['start']]:5} {yes[r['end']]:3} "
                       f"{yes[r['temps']]:5} {yes[r['fan']]:3} {yes[r['retract']]:7} "
                       f"{yes[r['inside']]:6} {r['time']:5.3f}  {r['filament']:6.3f}   "
-                      f"{r['shortest_layer_s']:8.1f}    {r['unmapped']:5}    {r['centre']}")
+                      f"{r['shortest_layer_s']:8.1f} ({r['slowdown_s']:4.0f})    "
+                      f"{yes[r['cooling']]:4}  {r['unmapped']:5}    {r['centre']}")
                 if not r["retract"]:
                     print(f"{'':67}retractions (mm): slicerd {r['retract_ours'][:4]}, "
                           f"PrusaSlicer {r['retract_ps'][:4]}")

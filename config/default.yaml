@@ -14,6 +14,7 @@ printer:
   nozzle_diameter_mm: 0.4   # the nozzle's bore; extrusion widths are factors of it
   filament_diameter_mm: 1.75   # the filament's diameter; E is in mm of it
   filament_density_g_cm3: 1.24   # PLA 1.24
+  extrusion_multiplier: 1.0   # every extrusion's E is multiplied by this (the filament's flow calibration; PrusaSlicer's extrusion_multiplier)
   min_layer_height_mm: 0.08   # thinnest layer (the optimizer's lower bound on h)
   max_layer_height_mm: 0.32   # thickest layer (the optimizer's upper bound on h)
   first_layer_height_mm: 0.2   # the first layer's thickness, whatever h the optimizer chooses
@@ -104,7 +105,8 @@ toolpaths:
   top_layers: 4   # solid layers under a top surface (at least min_skin_thickness_mm)
   bottom_layers: 3   # solid layers over a bottom surface (at least min_skin_thickness_mm)
   min_skin_thickness_mm: 0.7   # top/bottom skins are at least this thick, whatever the layer heights
-  print_speed_mm_s: 60.0   # infill and solid infill
+  print_speed_mm_s: 60.0   # infill (and solid infill, unless skin_speed_mm_s)
+  skin_speed_mm_s: 0.0   # solid infill (top and bottom skins); 0 = print_speed_mm_s; PrusaSlicer's solid_infill_speed
   wall_speed_mm_s: 45.0   # inner walls
   outer_wall_speed_mm_s: 35.0   # outer walls (the visible surface)
   travel_speed_mm_s: 150.0   # moves without extrusion
@@ -136,6 +138,7 @@ gcode:
   max_fan_percent: 100.0   # part fan on layers of min_layer_time_s and shorter
   fan_always_on: true   # long layers run the fan at min_fan_percent; false: off on them
   fan_start_layer: 1   # the fan is off below this layer index (0 = first), bridges too; PrusaSlicer's disable_fan_first_layers
+  full_fan_layer: 0   # the fan ramps up linearly from fan_start_layer to this layer index (PrusaSlicer's full_fan_speed_layer); 0 = no ramp
   bridge_fan_percent: 100.0   # part fan while printing bridges, where it is more than the layer's
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer
@@ -146,6 +149,12 @@ gcode:
   max_acceleration_mm_s2: 1000.0   # printing moves (M204 P)
   travel_acceleration_mm_s2: 1500.0   # travel moves (M204 T)
   retract_acceleration_mm_s2: 1000.0   # E-only moves (M204 R)
+  default_acceleration_mm_s2: 0.0   # per-feature accelerations on (PrusaSlicer's default_acceleration), each capped at max_acceleration_mm_s2; 0 = off
+  first_layer_acceleration_mm_s2: 0.0   # with default_acceleration_mm_s2: every path of the first layer; 0 = by feature
+  perimeter_acceleration_mm_s2: 0.0   # with default_acceleration_mm_s2: walls; 0 = the default
+  bridge_acceleration_mm_s2: 0.0   # with default_acceleration_mm_s2: bridges; 0 = the default
+  infill_acceleration_mm_s2: 0.0   # with default_acceleration_mm_s2: infill and skin; 0 = the default
+  acceleration_word: "P"   # the per-feature M204's letter: P (printing only; Marlin 2, RepRapFirmware) or S (printing and travel; Marlin 1)
   max_feedrate_xy_mm_s: 300.0   # per axis (M203 X Y)
   max_feedrate_z_mm_s: 12.0   # M203 Z
   max_feedrate_e_mm_s: 120.0   # M203 E

@@ -104,6 +104,8 @@ def map_config(config: dict[str, Option]) -> Mapped:
     m.set("printer", "nozzle_diameter_mm", nozzle, "nozzle_diameter", config=c)
     m.set("printer", "filament_diameter_mm", first("filament_diameter"), "filament_diameter",
           config=c)
+    m.set("printer", "extrusion_multiplier", float(first("extrusion_multiplier", 1.0)),
+          "extrusion_multiplier", config=c)
     if first("filament_density", 0) > 0:
         m.set("printer", "filament_density_g_cm3", first("filament_density"), "filament_density",
               config=c)
@@ -148,6 +150,8 @@ def map_config(config: dict[str, Option]) -> Mapped:
           config=c)
     m.set("gcode", "fan_start_layer", int(first("disable_fan_first_layers", 1)),
           "disable_fan_first_layers", config=c)
+    m.set("gcode", "full_fan_layer", int(first("full_fan_speed_layer", 0)),
+          "full_fan_speed_layer", config=c)
     m.set("gcode", "bridge_fan_percent", float(first("bridge_fan_speed", 100)),
           "bridge_fan_speed", config=c)
     m.set("gcode", "template_language", "prusaslicer", "PrusaSlicer's macro language")
@@ -163,11 +167,23 @@ def map_config(config: dict[str, Option]) -> Mapped:
     m.set("gcode", "write_machine_limits", usage == "emit_to_gcode", "machine_limits_usage",
           config=c)
     extruding = first("machine_max_acceleration_extruding", 0) or 1000.0
-    # the printing moves' M204: PrusaSlicer's default_acceleration where it sets one (its
-    # per-feature accelerations have no slicerd key), within the machine's limit
-    printing = first("default_acceleration", 0) or extruding
-    m.set("gcode", "max_acceleration_mm_s2", float(min(printing, extruding)),
-          "default_acceleration", "machine_max_acceleration_extruding", config=c)
+    # the printing moves' M204: the machine's limit, and PrusaSlicer's per-feature
+    # accelerations where default_acceleration turns them on (GCode.cpp: first layer,
+    # perimeter, bridge, infill, else the default; each capped at the limit, as its estimate
+    # caps them)
+    m.set("gcode", "max_acceleration_mm_s2", float(extruding),
+          "machine_max_acceleration_extruding", config=c)
+    if first("default_acceleration", 0) > 0:
+        for key in ("default_acceleration", "first_layer_acceleration", "perimeter_acceleration",
+                    "bridge_acceleration", "infill_acceleration"):
+            m.set("gcode", f"{key}_mm_s2", float(first(key, 0)), key, config=c)
+        # GCodeWriter: M204 P for Marlin 2 and RepRapFirmware, M204 S for the others
+        m.set("gcode", "acceleration_word",
+              "P" if first("gcode_flavor", "") in ("marlin2", "reprapfirmware") else "S",
+              "gcode_flavor", config=c)
+    else:
+        m.used.update(("default_acceleration", "first_layer_acceleration",
+                       "perimeter_acceleration", "bridge_acceleration", "infill_acceleration"))
     m.set("gcode", "travel_acceleration_mm_s2",
           float(first("machine_max_acceleration_travel", 0) or extruding),
           "machine_max_acceleration_travel", config=c)
@@ -236,7 +252,10 @@ def map_config(config: dict[str, Option]) -> Mapped:
     m.set("toolpaths", "outer_wall_speed_mm_s",
           _float_or_percent(c, "external_perimeter_speed", perimeter), "external_perimeter_speed",
           config=c)
-    m.set("toolpaths", "print_speed_mm_s", float(first("infill_speed")), "infill_speed", config=c)
+    infill_speed = float(first("infill_speed"))
+    m.set("toolpaths", "print_speed_mm_s", infill_speed, "infill_speed", config=c)
+    m.set("toolpaths", "skin_speed_mm_s", _float_or_percent(c, "solid_infill_speed", infill_speed),
+          "solid_infill_speed", config=c)
     m.set("toolpaths", "travel_speed_mm_s", float(first("travel_speed")), "travel_speed", config=c)
     m.set("toolpaths", "first_layer_speed_mm_s",
           _float_or_percent(c, "first_layer_speed", perimeter), "first_layer_speed", config=c)

@@ -20,7 +20,8 @@ their speed.
 when ``t < min_layer_time_s``; between ``fan_below_layer_time_s`` and
 ``min_layer_time_s`` from ``min_fan_percent`` (at the former) linearly up to
 ``max_fan_percent`` (at the latter); above, ``min_fan_percent`` (0 unless
-``fan_always_on``). Bridges run at ``bridge_fan_percent`` where that is more
+``fan_always_on``); over the first layers up to ``gcode.full_fan_layer`` that fan (and the
+bridges') ramps up linearly from ``fan_start_layer`` (:func:`ramped_fan_percent`). Bridges run at ``bridge_fan_percent`` where that is more
 than the layer's fan. Percentages are whole numbers, rounded half up.
 """
 
@@ -142,7 +143,19 @@ def fan_percent_for(layer_time_s: float, position: int, gcode: GcodeSettings) ->
     elif layer_time_s < fan_below:
         t = (layer_time_s - slow) / (fan_below - slow)
         percent = t * low + (1.0 - t) * high
-    return int(math.floor(percent + 0.5))
+    return ramped_fan_percent(int(math.floor(percent + 0.5)), position, gcode)
+
+
+def ramped_fan_percent(percent: int, position: int, gcode: GcodeSettings) -> int:
+    """``percent`` on the layer at ``position`` scaled by the ramp up to ``gcode.full_fan_layer``
+    (PrusaSlicer's CoolingBuffer: from ``fan_start_layer`` on, while ``position + 1 <
+    full_fan_layer``, by ``(position + 1 - fan_start_layer) / (full_fan_layer -
+    fan_start_layer)``, rounded half up); unchanged elsewhere."""
+    start, full = gcode.fan_start_layer, gcode.full_fan_layer
+    if start <= position and position + 1 < full:
+        factor = (position + 1 - start) / (full - start)
+        return min(max(int(math.floor(percent * factor + 0.5)), 0), 100)
+    return percent
 
 
 def layer_fan_percents(program: MoveProgram, gcode: GcodeSettings) -> list[int]:
@@ -156,7 +169,8 @@ def bridge_fan_percent(layer_fan: int, position: int, gcode: GcodeSettings) -> i
     is more (and the fan is on at that layer), else the layer's."""
     if position < gcode.fan_start_layer:
         return layer_fan
-    return max(layer_fan, int(math.floor(gcode.bridge_fan_percent + 0.5)))
+    bridge = ramped_fan_percent(int(math.floor(gcode.bridge_fan_percent + 0.5)), position, gcode)
+    return max(layer_fan, bridge)
 
 
 def fan_command(percent: int) -> str:

@@ -2,7 +2,9 @@
 
 Each move accelerates from its entry speed to its (limited) nominal speed,
 cruises, and decelerates to its exit speed, at the profile's acceleration for
-its kind (printing, travel, E-only). Nominal speeds are capped by the per-axis
+its kind (printing, travel, E-only), or per feature where the profile sets
+per-feature accelerations (:func:`commanded_accelerations`, the M204 the writer
+emits). Nominal speeds are capped by the per-axis
 feed limits (M203). The speed at a junction is capped by Marlin's junction
 deviation rule (M205 J)::
 
@@ -31,10 +33,43 @@ import numpy as np
 
 from gcode.settings import GcodeSettings
 from gcode.tolerances import STRAIGHT_ON, ZERO_LENGTH_MM, ZERO_NORM, ZERO_RATIO
-from gcode.types import MOVE_KINDS, MoveProgram
+from gcode.types import MOVE_KINDS, PATH_KINDS, MoveProgram
 
 _TRAVEL = MOVE_KINDS.index("travel")
 _Z = MOVE_KINDS.index("z")
+#: the features of PrusaSlicer's per-feature accelerations (GCode.cpp's is_perimeter,
+#: is_bridge, is_infill), by slicerd's path kinds; the rest run at the default
+_FEATURE_KINDS = (("perimeter_acceleration_mm_s2", ("wall-outer", "wall-inner", "thin-wall")),
+                  ("bridge_acceleration_mm_s2", ("bridge",)),
+                  ("infill_acceleration_mm_s2", ("skin", "infill")))
+
+
+def commanded_accelerations(program: MoveProgram, gcode: GcodeSettings) -> np.ndarray | None:
+    """The M204 value in force at each move, as PrusaSlicer 2.5's GCode.cpp sets it, or
+    None when ``gcode.default_acceleration_mm_s2`` is 0 (no per-feature M204).
+
+    Each extrusion path runs at the first that is set (non-zero) of: the first layer's
+    acceleration (on the first layer), its feature's (walls, bridges, infill and skin), the
+    default; every other move (travel, lift, retraction) at the default, as PrusaSlicer
+    resets it after each path. Each value is capped at ``gcode.max_acceleration_mm_s2``
+    (the machine's printing limit; PrusaSlicer's estimate caps M204 the same way), so the
+    printer runs what the estimate assumes. The writer emits an M204 where this changes;
+    the estimate reads the same array (:func:`_move_parameters`)."""
+    default = gcode.default_acceleration_mm_s2
+    if default <= 0 or len(program) == 0:
+        return None
+    kind = np.asarray(program.kind)
+    layer = np.asarray(program.layer)
+    value = np.full(len(kind), float(default))
+    extruding = kind < len(PATH_KINDS)
+    for key, kinds in _FEATURE_KINDS:
+        a = getattr(gcode, key)
+        if a > 0:
+            value[extruding & np.isin(kind, [MOVE_KINDS.index(k) for k in kinds])] = a
+    if gcode.first_layer_acceleration_mm_s2 > 0:
+        first = program.layer_index[0] if program.layer_index else int(layer.min())
+        value[extruding & (layer == first)] = gcode.first_layer_acceleration_mm_s2
+    return np.minimum(value, gcode.max_acceleration_mm_s2)
 
 
 def _move_parameters(program: MoveProgram, limits: GcodeSettings):
@@ -65,9 +100,14 @@ def _move_parameters(program: MoveProgram, limits: GcodeSettings):
                                          / np.maximum(e_ratio, ZERO_RATIO),
                                          np.inf))
     kind = np.asarray(program.kind)
+    printing = commanded_accelerations(program, limits)
+    travel: float | np.ndarray = limits.travel_acceleration_mm_s2
+    if printing is None:
+        printing = limits.max_acceleration_mm_s2
+    elif limits.acceleration_word == "S":      # M204 S sets the travel acceleration too
+        travel = np.minimum(printing, limits.travel_acceleration_mm_s2)
     accel = np.where(e_only, limits.retract_acceleration_mm_s2,
-                     np.where((kind == _TRAVEL) | (kind == _Z) | (e <= 0),
-                              limits.travel_acceleration_mm_s2, limits.max_acceleration_mm_s2))
+                     np.where((kind == _TRAVEL) | (kind == _Z) | (e <= 0), travel, printing))
     return length, feed, accel.astype(np.float64), unit, e_only
 
 

@@ -53,6 +53,10 @@ class PrinterSettings:
     filament_diameter_mm: float = setting(1.75, min=0.5, max=5.0,
                                           doc="the filament's diameter; E is in mm of it")
     filament_density_g_cm3: float = setting(1.24, above=0, max=20, doc="PLA 1.24")
+    extrusion_multiplier: float = setting(
+        1.0, above=0, max=2.0,
+        doc="every extrusion's E is multiplied by this (the filament's flow calibration; "
+            "PrusaSlicer's extrusion_multiplier)")
     min_layer_height_mm: float = setting(0.08, above=0, max=5.0,
                                          doc="thinnest layer (the optimizer's lower bound on h)")
     max_layer_height_mm: float = setting(0.32, above=0, max=5.0,
@@ -267,7 +271,11 @@ class ToolpathSettings:
                                  doc="solid layers over a bottom surface (at least min_skin_thickness_mm)")
     min_skin_thickness_mm: float = setting(
         0.7, min=0, doc="top/bottom skins are at least this thick, whatever the layer heights")
-    print_speed_mm_s: float = setting(60.0, above=0, doc="infill and solid infill")
+    print_speed_mm_s: float = setting(60.0, above=0, doc="infill (and solid infill, "
+                                                         "unless skin_speed_mm_s)")
+    skin_speed_mm_s: float = setting(
+        0.0, min=0, doc="solid infill (top and bottom skins); 0 = print_speed_mm_s; "
+                        "PrusaSlicer's solid_infill_speed")
     wall_speed_mm_s: float = setting(45.0, above=0, doc="inner walls")
     outer_wall_speed_mm_s: float = setting(35.0, above=0, doc="outer walls (the visible surface)")
     travel_speed_mm_s: float = setting(150.0, above=0, doc="moves without extrusion")
@@ -465,6 +473,12 @@ class GcodeSettings:
     fan_start_layer: int = setting(
         1, min=0, doc="the fan is off below this layer index (0 = first), bridges too; "
                       "PrusaSlicer's disable_fan_first_layers")
+    full_fan_layer: int = setting(
+        0, min=0,
+        doc="the fan ramps up linearly from fan_start_layer to this layer index (PrusaSlicer's "
+            "full_fan_speed_layer): at layer n, fan_start_layer <= n < full_fan_layer - 1, the "
+            "layer's and the bridges' fan are scaled by (n + 1 - fan_start_layer) / "
+            "(full_fan_layer - fan_start_layer); 0 = no ramp")
     bridge_fan_percent: float = setting(
         100.0, min=0, max=100, doc="part fan while printing bridges, where it is more than "
                                    "the layer's")
@@ -485,6 +499,28 @@ class GcodeSettings:
     max_acceleration_mm_s2: float = setting(1000.0, above=0, doc="printing moves (M204 P)")
     travel_acceleration_mm_s2: float = setting(1500.0, above=0, doc="travel moves (M204 T)")
     retract_acceleration_mm_s2: float = setting(1000.0, above=0, doc="E-only moves (M204 R)")
+    default_acceleration_mm_s2: float = setting(
+        0.0, min=0,
+        doc="per-feature accelerations on (PrusaSlicer's default_acceleration): every "
+            "extrusion path runs at its feature's acceleration below, each set by an M204 where "
+            "it changes, and the moves between paths at this one; every value is capped at "
+            "max_acceleration_mm_s2, and the estimate uses the same; 0 = off (every printing "
+            "move at max_acceleration_mm_s2)")
+    first_layer_acceleration_mm_s2: float = setting(
+        0.0, min=0, doc="with default_acceleration_mm_s2: every path of the first layer; "
+                        "0 = by feature, as the other layers")
+    perimeter_acceleration_mm_s2: float = setting(
+        0.0, min=0, doc="with default_acceleration_mm_s2: walls; 0 = the default")
+    bridge_acceleration_mm_s2: float = setting(
+        0.0, min=0, doc="with default_acceleration_mm_s2: bridges; 0 = the default")
+    infill_acceleration_mm_s2: float = setting(
+        0.0, min=0, doc="with default_acceleration_mm_s2: infill and skin; 0 = the default")
+    acceleration_word: str = setting(
+        "P", choices=("P", "S"),
+        doc="the per-feature M204's letter: P sets the printing acceleration (Marlin 2, "
+            "RepRapFirmware, Klipper), travels keep travel_acceleration_mm_s2; S (Marlin 1, "
+            "PrusaSlicer's 'marlin' flavour) sets printing and travel at once, so travels run at "
+            "the default acceleration (within travel_acceleration_mm_s2)")
     max_feedrate_xy_mm_s: float = setting(300.0, above=0, doc="per axis (M203 X Y)")
     max_feedrate_z_mm_s: float = setting(12.0, above=0, doc="M203 Z")
     max_feedrate_e_mm_s: float = setting(120.0, above=0, doc="M203 E")

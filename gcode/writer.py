@@ -38,6 +38,7 @@ import numpy as np
 from gcode import __version__
 from gcode.cooling import bridge_fan_percent, fan_command, layer_fan_percents
 from gcode.errors import InputError, safe_text
+from gcode.estimate import commanded_accelerations
 from gcode.placeholders import (PlaceholderError, expand, layer_variables, print_variables,
                                 template_config)
 from gcode.settings import GcodeSettings, PrinterSettings, ToolpathSettings, template_fields
@@ -144,7 +145,7 @@ def build_program(toolpaths: Toolpaths, settings: ToolpathSettings,
     path_kind = np.array([_K[path.kind] for _, _, path in paths], dtype=np.int8)
     xyz[dest, :2] = all_pts[seg_idx]
     xyz[dest, 2] = layer_z[seg_path]
-    e[dest] = seg_len[seg_idx - 1] * path_area[seg_path] / fil
+    e[dest] = seg_len[seg_idx - 1] * path_area[seg_path] / fil * printer.extrusion_multiplier
     feed[dest] = path_speed[seg_path]
     kind[dest] = path_kind[seg_path]
     layer[dest] = path_layer[seg_path]
@@ -411,6 +412,12 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
         head = _layer_header(n, program.layer_z_mm[n], program.layer_height_mm[n], done, total_s,
                              gcode, custom)
         prefix[i] = head + ("\n" + prefix[i] if i in prefix else "")
+    # the per-feature acceleration, set where it changes (gcode.estimate's rule)
+    accel = commanded_accelerations(program, gcode)
+    if accel is not None:
+        for i in np.flatnonzero(np.r_[True, accel[1:] != accel[:-1]]).tolist():
+            command = f"M204 {gcode.acceleration_word}{float(accel[i]):g}"
+            prefix[i] = (prefix[i] + "\n" if i in prefix else "") + command
     prefixed = np.array(sorted(prefix), dtype=np.int64)
     prefix_lines = sum(text.count("\n") + 1 for text in prefix.values())
 
@@ -505,7 +512,8 @@ def render_gcode_pieces(program: MoveProgram, times_s: np.ndarray, header: Heade
     else:
         start = fill_template(gcode.start_gcode, values)
     if not _has_command(start, "M190"):
-        add(f"M140 S{gcode.first_layer_bed_temp_c:g}")
+        if custom is None:      # (PrusaSlicer's macro language: its M190 alone, as PrusaSlicer)
+            add(f"M140 S{gcode.first_layer_bed_temp_c:g}")
         add(f"M190 S{gcode.first_layer_bed_temp_c:g} ; wait for the bed")
     if not _has_command(start, "M109"):
         add(f"M104 S{gcode.first_layer_nozzle_temp_c:g}")

@@ -50,15 +50,16 @@ class _Island:
 
 
 def _speeds(layer: _LayerGeometry, settings: ToolpathSettings) -> dict:
+    skin = settings.skin_speed_mm_s or settings.print_speed_mm_s
     if layer.index == 0 or layer.z_bottom_mm <= ON_BED_Z_MM:
         v = settings.first_layer_speed_mm_s
-        return {k: min(v, getattr(settings, a)) for k, a in (
+        return {k: min(v, getattr(settings, a) if a else skin) for k, a in (
             ("wall-outer", "outer_wall_speed_mm_s"), ("wall-inner", "wall_speed_mm_s"),
-            ("thin-wall", "wall_speed_mm_s"), ("skin", "print_speed_mm_s"),
+            ("thin-wall", "wall_speed_mm_s"), ("skin", ""),
             ("infill", "print_speed_mm_s"), ("skirt", "print_speed_mm_s"),
             ("brim", "print_speed_mm_s"))}
     return {"wall-outer": settings.outer_wall_speed_mm_s, "wall-inner": settings.wall_speed_mm_s,
-            "thin-wall": settings.wall_speed_mm_s, "skin": settings.print_speed_mm_s,
+            "thin-wall": settings.wall_speed_mm_s, "skin": skin,
             "infill": settings.print_speed_mm_s, "skirt": settings.first_layer_speed_mm_s,
             "brim": settings.first_layer_speed_mm_s}
 

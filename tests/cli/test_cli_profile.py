@@ -302,3 +302,50 @@ def test_a_bed_off_the_origin_shifts_the_gcode(tmp_path):
     ys = [float(y) for y in re.findall(r"^G1 X[\d.]+ Y([\d.]+) E", body, re.M)]
     assert (min(xs) + max(xs)) / 2 == pytest.approx(115.5, abs=0.05)
     assert (min(ys) + max(ys)) / 2 == pytest.approx(115.5, abs=0.05)
+
+
+def test_accelerations_fan_ramp_flow_and_solid_speed_map(tmp_path):
+    """default/first_layer/perimeter/bridge/infill_acceleration, full_fan_speed_layer,
+    extrusion_multiplier and solid_infill_speed set slicerd's keys; the M204 letter follows
+    gcode_flavor (PrusaSlicer's GCodeWriter: P for marlin2, S for marlin); a start G-code
+    without M190 gets PrusaSlicer's M190 alone."""
+    import re
+    import trimesh
+    from gcode.pipeline import run_pipeline
+    base = ("bed_shape = 0x0,200x0,200x200,0x200\nmax_print_height = 100\nnozzle_diameter = 0.4\n"
+            "layer_height = 0.2\nprinter_settings_id = Mine\nstart_gcode = G28\n"
+            "machine_max_acceleration_extruding = 1500\ndefault_acceleration = 3000\n"
+            "first_layer_acceleration = 1000\nperimeter_acceleration = 800\n"
+            "bridge_acceleration = 0\ninfill_acceleration = 4000\nfull_fan_speed_layer = 4\n"
+            "extrusion_multiplier = 0.95\ninfill_speed = 80\nsolid_infill_speed = 50%\n"
+            "first_layer_bed_temperature = 65\n")
+    for flavor, word in (("marlin", "S"), ("marlin2", "P")):
+        ini = tmp_path / f"{flavor}.ini"
+        ini.write_text(base + f"gcode_flavor = {flavor}\n")
+        out = tmp_path / f"{flavor}.yaml"
+        assert main(["profile", "import", str(ini), "-o", str(out)]) == 0
+        g = load_config(str(out)).gcode
+        assert (g.default_acceleration_mm_s2, g.first_layer_acceleration_mm_s2,
+                g.perimeter_acceleration_mm_s2, g.bridge_acceleration_mm_s2,
+                g.infill_acceleration_mm_s2, g.max_acceleration_mm_s2) == (
+            3000, 1000, 800, 0, 4000, 1500)
+        assert g.acceleration_word == word and g.full_fan_layer == 4
+        text = out.read_text()
+        assert "perimeter_acceleration_mm_s2: 800.0   # perimeter_acceleration = 800" in text
+        for key in ("perimeter_acceleration", "full_fan_speed_layer", "extrusion_multiplier",
+                    "solid_infill_speed"):
+            assert f"#   {key} =" not in text          # not in the unmapped list
+    config = load_config(str(out))
+    assert config.printer.extrusion_multiplier == 0.95
+    assert config.toolpaths.skin_speed_mm_s == 40.0    # 50 % of infill_speed
+    stl = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(10.0, 10.0, 1.0)).export(stl)
+    gcode = tmp_path / "box.gcode"
+    run_pipeline(stl, config, gcode, optimize_direction=False, layer_height_mm=0.2,
+                 measure=False)
+    text = gcode.read_text()
+    head = text[:text.index("G28")]
+    assert "M190 S65" in head and "M140" not in head
+    body = text[text.index(";LAYER_CHANGE"):]
+    # the first layer at 1000, walls at 800, infill and the default capped at the limit
+    assert {"M204 P1000", "M204 P800", "M204 P1500"} == set(re.findall(r"M204 P\d+", body))
