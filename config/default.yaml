@@ -139,6 +139,7 @@ gcode:
   fan_always_on: true   # long layers run the fan at min_fan_percent; false: off on them
   fan_start_layer: 1   # the fan is off below this layer index (0 = first), bridges too; PrusaSlicer's disable_fan_first_layers
   full_fan_layer: 0   # the fan ramps up linearly from fan_start_layer to this layer index (PrusaSlicer's full_fan_speed_layer); 0 = no ramp
+  fan_pwm_exact: false   # M106 S as the percentage times 2.55 with its decimals (S84.15 for 33 %), as PrusaSlicer writes it; false: rounded to a whole number (S84)
   bridge_fan_percent: 100.0   # part fan while printing bridges, where it is more than the layer's
   start_gcode: "M140 S{first_layer_bed_temp_c} ; bed heating, no wait\nM104 S{first_layer_nozzle_temp_c} ; nozzle heating, no wait\nG28 ; home all axes\nM190 S{first_layer_bed_temp_c} ; wait for the bed\nM109 S{first_layer_nozzle_temp_c} ; wait for the nozzle\nG90 ; absolute XYZ\nG1 Z5 F{travel_speed_mm_min} ; lift off the bed"   # template run before the first layer
   end_gcode: "M104 S0 ; nozzle off\nM140 S0 ; bed off\nM107 ; fan off\nG91\nG1 Z10 F600 ; lift the nozzle off the part\nG90\nG1 X0 Y{bed_y_mm} F{travel_speed_mm_min} ; present the part\nM84 ; motors off"   # template run after the last layer

@@ -150,6 +150,8 @@ def map_config(config: dict[str, Option]) -> Mapped:
           config=c)
     m.set("gcode", "fan_start_layer", int(first("disable_fan_first_layers", 1)),
           "disable_fan_first_layers", config=c)
+    m.set("gcode", "fan_pwm_exact", True, "PrusaSlicer's M106 S")
+    m.used.discard("PrusaSlicer's M106 S")
     m.set("gcode", "full_fan_layer", int(first("full_fan_speed_layer", 0)),
           "full_fan_speed_layer", config=c)
     m.set("gcode", "bridge_fan_percent", float(first("bridge_fan_speed", 100)),

@@ -173,6 +173,9 @@ def bridge_fan_percent(layer_fan: int, position: int, gcode: GcodeSettings) -> i
     return max(layer_fan, bridge)
 
 
-def fan_command(percent: int) -> str:
-    """M106 at ``percent`` (of 255), or M107 for off."""
-    return f"M106 S{int(round(percent * 2.55))}" if percent > 0 else "M107"
+def fan_command(percent: int, exact: bool = False) -> str:
+    """M106 at ``percent`` (of 255: rounded to a whole number, or with ``exact`` the product
+    ``percent * 2.55`` as PrusaSlicer's GCodeWriter writes it, 6 digits), or M107 for off."""
+    if percent <= 0:
+        return "M107"
+    return f"M106 S{percent * 2.55:.6g}" if exact else f"M106 S{int(round(percent * 2.55))}"

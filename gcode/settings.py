@@ -479,6 +479,9 @@ class GcodeSettings:
             "full_fan_speed_layer): at layer n, fan_start_layer <= n < full_fan_layer - 1, the "
             "layer's and the bridges' fan are scaled by (n + 1 - fan_start_layer) / "
             "(full_fan_layer - fan_start_layer); 0 = no ramp")
+    fan_pwm_exact: bool = setting(
+        False, doc="M106 S as the percentage times 2.55 with its decimals (S84.15 for 33 %), as "
+                   "PrusaSlicer writes it; false: rounded to a whole number (S84)")
     bridge_fan_percent: float = setting(
         100.0, min=0, max=100, doc="part fan while printing bridges, where it is more than "
                                    "the layer's")

@@ -401,7 +401,7 @@ def _render_moves(program: MoveProgram, times_s: np.ndarray, total_s: float,
             at = positions[int(n)]
             fan = (bridge_fan_percent(layer_fan[at], at, gcode) if tc == bridge
                    else layer_fan[at])
-            prefix[i] = (fan_command(fan) + "\n" if fan != fan_now else "") \
+            prefix[i] = (fan_command(fan, gcode.fan_pwm_exact) + "\n" if fan != fan_now else "") \
                 + f";TYPE:{type_names[tc]}"
             fan_now = fan
     cum_t = np.cumsum(times_s) if len(times_s) == m else np.zeros(m)

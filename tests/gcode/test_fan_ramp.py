@@ -89,3 +89,11 @@ def test_bridges_ramp_with_the_layer():
         assert layer == ramp_truth(40, n, 1, 5)
         want = layer if n < 1 else max(layer, ramp_truth(100, n, 1, 5))
         assert bridge_fan_percent(layer, n, gcode) == want
+
+
+def test_exact_pwm_writes_prusaslicers_numbers(tmp_path):
+    text = _slice(tmp_path, "gcode.fan_start_layer=1", "gcode.full_fan_layer=4",
+                  "gcode.max_fan_percent=100", "gcode.min_fan_percent=100",
+                  "gcode.fan_pwm_exact=true")
+    speeds = [line.split()[1] for line in text.splitlines() if line.startswith("M106")]
+    assert speeds == ["S84.15", "S170.85", "S255"]        # 33 %, 67 %, 100 % times 2.55
