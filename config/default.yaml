@@ -115,6 +115,7 @@ toolpaths:
   retract_speed_mm_s: 35.0   # speed of the retraction and of the un-retraction
   retract_min_travel_mm: 1.5   # travels longer than this retract; shorter ones only when they leave the part (cross a perimeter); with combing only travels that leave the part retract
   combing: true   # a travel that stays inside the layer's part does not retract, however long (Cura's combing, PrusaSlicer's only_retract_when_crossing_perimeters); false: travels longer than retract_min_travel_mm retract too
+  retract_layer_change: false   # the travel to each layer's first path retracts, whatever its length (PrusaSlicer's retract_layer_change); false: as any other travel
   z_hop_mm: 0.0   # lift on every retracted travel; 0 = off
   adhesion: "auto"   # auto: a brim when the first-layer contact is small for the part's height (auto_brim_height_ratio), else a skirt
   auto_brim_height_ratio: 2.5   # adhesion auto: a brim when the part is taller than this many times the diameter of a disc with its first-layer contact area

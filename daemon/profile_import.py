@@ -269,6 +269,8 @@ def map_config(config: dict[str, Option]) -> Mapped:
           "retract_before_travel", config=c)
     m.set("toolpaths", "combing", bool(first("only_retract_when_crossing_perimeters")),
           "only_retract_when_crossing_perimeters", config=c)
+    m.set("toolpaths", "retract_layer_change", bool(first("retract_layer_change", False)),
+          "retract_layer_change", config=c)
     m.set("toolpaths", "z_hop_mm", float(first("retract_lift", 0)), "retract_lift", config=c)
     brim, skirts = float(first("brim_width", 0)), int(first("skirts", 0))
     adhesion = "brim" if brim > 0 else "skirt" if skirts > 0 else "none"

@@ -292,6 +292,9 @@ class ToolpathSettings:
         True, doc="a travel that stays inside the layer's part does not retract, however long "
                   "(Cura's combing, PrusaSlicer's only_retract_when_crossing_perimeters); false: "
                   "travels longer than retract_min_travel_mm retract too")
+    retract_layer_change: bool = setting(
+        False, doc="the travel to each layer's first path retracts, whatever its length "
+                   "(PrusaSlicer's retract_layer_change); false: as any other travel")
     z_hop_mm: float = setting(0.0, min=0, max=10, doc="lift on every retracted travel; 0 = off")
     adhesion: str = setting(
         "auto", choices=("auto", "skirt", "brim", "none"),

@@ -14,7 +14,8 @@ from gcode.types import ExtrusionPath, LayerToolpaths
 def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: ToolpathSettings,
                    previous: LayerToolpaths | None) -> list[bool]:
     """Retract before the travel to each path when it leaves the part (``region``) or, without
-    ``combing``, when it is longer than ``retract_min_travel_mm``."""
+    ``combing``, when it is longer than ``retract_min_travel_mm``; with
+    ``retract_layer_change`` the travel from the previous layer too."""
     if not paths:
         return []
     starts = np.array([p.points[0] for p in paths])
@@ -33,4 +34,6 @@ def _retract_flags(paths: list[ExtrusionPath], region: BaseGeometry, settings: T
         travel = shapely.linestrings(np.stack([ends[short], starts[short]], axis=1))
         leaves = ~shapely.covers(region, travel)
         flags[short[leaves]] = True
+    if settings.retract_layer_change and previous is not None and previous.paths:
+        flags[0] = True                 # the layer change
     return [bool(f) for f in flags]
