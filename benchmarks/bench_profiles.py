@@ -6,7 +6,7 @@ imported profile and ``prusa-slicer --load FLAT.ini --export-gcode`` of the same
 it stands (no re-orientation: both at 0.2 mm), at 100 % infill; the bunny with supports on
 in both. From the two G-code files alone it prints:
 
-- start / end: whether the expanded start and end G-code (comments and blank lines aside)
+- start / end: whether the expanded start and end G-code (comments, blank lines and M73 aside)
   stand in both files as one block each;
 - temperatures, fan and retraction: the sets of M104/M109/M140/M190 targets, M106 speeds and
   retraction moves (length, speed), equal or not;
@@ -55,10 +55,13 @@ MODELS = {"xyz-cube": REPO / "tests" / "models" / "xyz-cube.stl",
 
 
 def code_lines(text: str) -> list[str]:
+    """The G-code's commands, comments, blank lines and M73 aside (PrusaSlicer's
+    post-processor puts its M73 progress lines where the minutes pass, inside the start
+    G-code too)."""
     out = []
     for line in text.splitlines():
         code = line.split(";", 1)[0].strip()
-        if code:
+        if code and not code.startswith("M73"):
             out.append(re.sub(r"\s+", " ", code))
     return out
 
