@@ -41,7 +41,7 @@ import time
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from daemon.api import ApiError, ErrorKind
 from gcode.errors import safe_text
@@ -237,23 +237,39 @@ class JobStore:
 
     # -- writing ---------------------------------------------------------------
 
-    def _tx(self):
-        store = self
+    # the store's SQL is written once, for both back ends (``?`` placeholders;
+    # :class:`daemon.farm_store.FarmStore` runs it on PostgreSQL); these hooks
+    # are where they differ
+    _EVENT_ORDER = "rowid"                      # events in the order they were added
+    _OLD_STORE = (sqlite3.OperationalError,)    # a table missing from an older store
+    _RELEASE: dict[str, Any] = {}      # what a job queued again gives up besides its G-code
+    _LOCK_ROW = ""      # a job's row locked for its change (a SQLite write locks it all)
+    # the fields a state change may set besides the state
+    _SETTABLE = frozenset({"reason", "printer", "outcome_path", "gcode_path", "result_json",
+                           "print_json", "attempts", "work_path", "delivery_error",
+                           "options_json"})
 
-        class _Tx:
-            def __enter__(self):
-                store._lock.acquire()
-                store._db.execute("BEGIN IMMEDIATE")
-                return store._db
+    def _write(self, work: Callable[[Any], Any]) -> Any:
+        """``work(db)`` in one transaction (committed, or rolled back when it
+        raises); its result."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                result = work(self._db)
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+            return result
 
-            def __exit__(self, exc_type, exc, tb):
-                try:
-                    store._db.execute("ROLLBACK" if exc_type else "COMMIT")
-                finally:
-                    store._lock.release()
-                return False
+    def _read(self, sql: str, args: Iterable[Any] = ()) -> list:
+        """The rows of one query."""
+        with self._lock:
+            return self._db.execute(sql, list(args)).fetchall()
 
-        return _Tx()
+    def _add_columns(self) -> dict[str, Any]:
+        """Columns a new job gets besides the ones :meth:`add` sets."""
+        return {}
 
     def add(self, *, name: str, source_name: str, kind: str, work_path: str, sha256: str,
             size_bytes: int, inbox_printer: str | None = None,
@@ -267,20 +283,24 @@ class JobStore:
         if state not in (JobState.QUEUED, JobState.FAILED):
             raise TransitionError(f"a new job starts queued or failed, not {state}")
         now = time.time()
-        with self._tx() as db:
-            pos = self._place_for(db, priority)
-            cur = db.execute(
-                "INSERT INTO jobs (name, source_name, kind, inbox_printer, work_path, sha256, "
-                "size_bytes, state, reason, created_at, updated_at, finished_at, profile, "
-                "options_json, priority, queue_pos, parent_id, copy_index, copies, retry_of) "
-                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                (name, source_name, kind, inbox_printer, work_path, sha256, size_bytes, state,
-                 reason, now, now, now if state in TERMINAL else None, profile, options_json,
-                 int(priority), pos, parent_id, copy_index, copies, retry_of))
-            job_id = int(cur.lastrowid)
+        columns = dict(name=name, source_name=source_name, kind=kind,
+                       inbox_printer=inbox_printer, work_path=work_path, sha256=sha256,
+                       size_bytes=size_bytes, state=str(state), reason=reason, created_at=now,
+                       updated_at=now, finished_at=now if state in TERMINAL else None,
+                       profile=profile, options_json=options_json, priority=int(priority),
+                       parent_id=parent_id, copy_index=copy_index, copies=copies,
+                       retry_of=retry_of, **self._add_columns())
+
+        def work(db):
+            values = dict(columns, queue_pos=self._place_for(db, priority))
+            job_id = int(db.execute(
+                f"INSERT INTO jobs ({', '.join(values)}) VALUES "
+                f"({','.join('?' * len(values))}) RETURNING id", list(values.values())
+            ).fetchone()[0])
             db.execute("INSERT INTO events (job_id, at, state, note) VALUES (?,?,?,?)",
-                       (job_id, now, state, reason))
-        return self.get(job_id)
+                       (job_id, now, str(state), reason))
+            return job_id
+        return self.get(self._write(work))
 
     def transition(self, job_id: int, state: JobState, *,
                    expect: Iterable[JobState] | None = None,
@@ -291,25 +311,25 @@ class JobStore:
             state = JobState(state)
         except ValueError:
             raise TransitionError(f"unknown state {state!r}") from None
-        bad = set(fields) - {"reason", "printer", "outcome_path", "gcode_path", "result_json",
-                             "print_json", "attempts", "work_path", "delivery_error",
-                             "options_json"}
+        bad = set(fields) - self._SETTABLE
         if bad:
             raise TransitionError(f"cannot set {sorted(bad)}")
         now = time.time()
-        with self._tx() as db:
-            row = db.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        fields = dict(fields)
+        if "reason" in fields and fields["reason"] is not None:
+            fields["reason"] = one_line(fields["reason"])
+
+        def work(db):
+            row = db.execute("SELECT state FROM jobs WHERE id = ?" + self._LOCK_ROW,
+                             (job_id,)).fetchone()
             if row is None:
                 raise TransitionError(f"no job {job_id}")
-            current = row[0]
+            current = JobState(row[0])
             if expect is not None and current not in set(expect):
                 raise TransitionError(f"job {job_id} is {current}, expected one of "
                                       f"{sorted(str(s) for s in expect)}")
             if state != current and state not in _ALLOWED[current]:
                 raise TransitionError(f"job {job_id}: {current} -> {state} is not allowed")
-            fields = dict(fields)
-            if "reason" in fields and fields["reason"] is not None:
-                fields["reason"] = one_line(fields["reason"])
             sets = ", ".join(f"{k} = ?" for k in fields)
             values = list(fields.values())
             sql = "UPDATE jobs SET state = ?, updated_at = ?"
@@ -318,9 +338,11 @@ class JobStore:
                 values = [now] + values
             if sets:
                 sql += ", " + sets
-            db.execute(sql + " WHERE id = ?", [state, now, *values, job_id])
+            db.execute(sql + " WHERE id = ?", [str(state), now, *values, job_id])
             db.execute("INSERT INTO events (job_id, at, state, note) VALUES (?,?,?,?)",
-                       (job_id, now, state, one_line(note or fields.get("reason") or "") or None))
+                       (job_id, now, str(state),
+                        one_line(note or fields.get("reason") or "") or None))
+        self._write(work)
         return self.get(job_id)
 
     # -- the queue -----------------------------------------------------------------
@@ -330,7 +352,7 @@ class JobStore:
     def _place_for(self, db, priority: int) -> float:
         """A queue position for a new job of ``priority`` (inside a transaction)."""
         rows = db.execute(f"SELECT COALESCE(queue_pos, id), priority FROM jobs WHERE state IN "
-                          f"({','.join('?' * len(WAITING))})" + self._ORDER, WAITING).fetchall()
+                          f"({','.join('?' * len(WAITING))})" + self._ORDER, _words(WAITING)).fetchall()
         last = db.execute("SELECT MAX(COALESCE(queue_pos, id)) FROM jobs").fetchone()[0] or 0.0
         before = None
         for index, (pos, prio) in enumerate(rows):
@@ -344,18 +366,17 @@ class JobStore:
 
     def queue(self, states: Iterable[str] = WAITING) -> list[Job]:
         """Jobs in ``states`` in queue order (what slices and prints next first)."""
-        states = list(states)
-        with self._lock:
-            rows = self._db.execute(f"SELECT * FROM jobs WHERE state IN "
-                                    f"({','.join('?' * len(states))})" + self._ORDER,
-                                    states).fetchall()
+        states = _words(states)
+        rows = self._read(f"SELECT * FROM jobs WHERE state IN "
+                          f"({','.join('?' * len(states))})" + self._ORDER, states)
         return [self._job(r) for r in rows]
 
     def move(self, job_id: int, position: int) -> int:
         """Put a waiting job at ``position`` (1 = next) of the waiting jobs;
         the position it got (a position past the end means last)."""
-        with self._tx() as db:
-            row = db.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        def work(db):
+            row = db.execute("SELECT state FROM jobs WHERE id = ?" + self._LOCK_ROW,
+                             (job_id,)).fetchone()
             if row is None:
                 raise QueueError(ErrorKind.NOT_FOUND, f"no job {job_id}")
             if row[0] not in WAITING:
@@ -367,38 +388,40 @@ class JobStore:
                                  f"position {position}: expected 1 or more (1 = next)")
             ids = [r[0] for r in db.execute(
                 f"SELECT id FROM jobs WHERE state IN ({','.join('?' * len(WAITING))})"
-                + self._ORDER, WAITING)]
+                + self._ORDER, _words(WAITING)).fetchall()]
             ids.remove(job_id)
             index = min(position - 1, len(ids))
             ids.insert(index, job_id)
             base = db.execute("SELECT MIN(COALESCE(queue_pos, id)) FROM jobs WHERE state IN "
-                              f"({','.join('?' * len(WAITING))})", WAITING).fetchone()[0]
+                              f"({','.join('?' * len(WAITING))})", _words(WAITING)).fetchone()[0]
             for k, other in enumerate(ids):
                 db.execute("UPDATE jobs SET queue_pos = ? WHERE id = ?", (base + k, other))
             db.execute("INSERT INTO events (job_id, at, state, note) VALUES (?,?,?,?)",
                        (job_id, time.time(), row[0], f"moved to queue position {index + 1}"))
-        return index + 1
+            return index + 1
+        return self._write(work)
 
     # -- the bed-clear gate ------------------------------------------------------------
 
     def set_bed_waiting(self, printer: str, job_id: int | None, note: str) -> None:
         """``printer`` waits for a person to clear its bed (survives a restart)."""
-        with self._tx() as db:
-            db.execute("INSERT OR REPLACE INTO beds (printer, job_id, since, note) "
-                       "VALUES (?,?,?,?)", (printer, job_id, time.time(), one_line(note)))
+        self._write(lambda db: db.execute(
+            "INSERT INTO beds (printer, job_id, since, note) VALUES (?,?,?,?) "
+            "ON CONFLICT (printer) DO UPDATE SET job_id = excluded.job_id, "
+            "since = excluded.since, note = excluded.note",
+            (printer, job_id, time.time(), one_line(note))))
 
     def clear_bed(self, printer: str) -> bool:
         """The bed of ``printer`` is clear; False if it was not waiting."""
-        with self._tx() as db:
-            return db.execute("DELETE FROM beds WHERE printer = ?", (printer,)).rowcount > 0
+        return self._write(lambda db: db.execute("DELETE FROM beds WHERE printer = ?",
+                                                 (printer,)).rowcount > 0)
 
     def beds_waiting(self) -> dict[str, dict[str, Any]]:
         """printer -> {job, since, note} for every printer waiting for bed clear."""
-        with self._lock:
-            try:
-                rows = self._db.execute("SELECT printer, job_id, since, note FROM beds").fetchall()
-            except sqlite3.OperationalError:     # a store from before the gate (read-only)
-                return {}
+        try:
+            rows = self._read("SELECT printer, job_id, since, note FROM beds")
+        except self._OLD_STORE:     # a store from before the gate (read-only)
+            return {}
         return {r[0]: {"job": r[1], "since": r[2], "note": r[3]} for r in rows}
 
     def update(self, job_id: int, **fields: Any) -> Job:
@@ -411,6 +434,8 @@ class JobStore:
         cut off to ``interrupted``. Returns ``(job, old_state)`` pairs."""
         changed = []
         for job in self.list(states=ACTIVE):
+            if not self.is_local(job):
+                continue        # a farm: another host's job
             if job.state == JobState.PRINTING:
                 new = self.transition(
                     job.id, JobState.INTERRUPTED, expect=[JobState.PRINTING],
@@ -421,7 +446,7 @@ class JobStore:
                     and not (job.gcode_path and Path(job.gcode_path).is_file())):
                 new = self.transition(job.id, JobState.QUEUED, expect=[job.state], gcode_path=None,
                                       note=f"restarted after the daemon stopped during "
-                                           f"{job.state}")
+                                           f"{job.state}", **self._RELEASE)
             else:
                 continue
             changed.append((new, job.state))
@@ -437,9 +462,8 @@ class JobStore:
         return Job(**dict(values, state=JobState(values["state"])))
 
     def get(self, job_id: int) -> Job:
-        with self._lock:
-            row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        job = self._job(row)
+        rows = self._read("SELECT * FROM jobs WHERE id = ?", (job_id,))
+        job = self._job(rows[0] if rows else None)
         if job is None:
             raise KeyError(job_id)
         return job
@@ -447,61 +471,68 @@ class JobStore:
     def list(self, states: Iterable[str] | None = None, limit: int | None = None) -> list[Job]:
         sql, args = "SELECT * FROM jobs", []
         if states is not None:
-            states = list(states)
+            states = _words(states)
             sql += f" WHERE state IN ({','.join('?' * len(states))})"
             args += states
         sql += " ORDER BY id"
         if limit is not None:
             sql += " LIMIT ?"
             args.append(int(limit))
-        with self._lock:
-            rows = self._db.execute(sql, args).fetchall()
-        return [self._job(r) for r in rows]
+        return [self._job(r) for r in self._read(sql, args)]
 
     def recent(self, limit: int = 20) -> list[Job]:
-        with self._lock:
-            rows = self._db.execute("SELECT * FROM jobs ORDER BY id DESC LIMIT ?",
-                                    (limit,)).fetchall()
-        return [self._job(r) for r in rows]
+        return [self._job(r) for r in self._read("SELECT * FROM jobs ORDER BY id DESC LIMIT ?",
+                                                 (limit,))]
 
     def undelivered(self) -> list[Job]:
         """Ended jobs whose outcome could not be put in place (to retry)."""
-        with self._lock:
-            try:
-                rows = self._db.execute("SELECT * FROM jobs WHERE delivery_error IS NOT NULL "
-                                        "ORDER BY id").fetchall()
-            except sqlite3.OperationalError:     # an older store read-only
-                return []
+        try:
+            rows = self._read("SELECT * FROM jobs WHERE delivery_error IS NOT NULL ORDER BY id")
+        except self._OLD_STORE:     # an older store read-only
+            return []
         return [self._job(r) for r in rows]
 
     def job_for_path(self, work_path: str) -> Job | None:
         """The job recorded for a claimed file, if any."""
-        with self._lock:
-            row = self._db.execute("SELECT * FROM jobs WHERE work_path = ? ORDER BY id LIMIT 1",
-                                   (work_path,)).fetchone()
-        return self._job(row)
+        rows = self._read("SELECT * FROM jobs WHERE work_path = ? ORDER BY id LIMIT 1",
+                          (work_path,))
+        return self._job(rows[0] if rows else None)
 
     def find_duplicate(self, sha256: str, exclude_id: int | None = None) -> Job | None:
         """An earlier job with this content that is done or still active."""
-        with self._lock:
-            row = self._db.execute(
-                f"SELECT * FROM jobs WHERE sha256 = ? AND id != ? AND state IN "
-                f"({','.join('?' * (len(ACTIVE) + 1))}) ORDER BY id LIMIT 1",
-                (sha256, -1 if exclude_id is None else exclude_id, JobState.DONE,
-                 *sorted(ACTIVE))
-            ).fetchone()
-        return self._job(row)
+        rows = self._read(
+            f"SELECT * FROM jobs WHERE sha256 = ? AND id != ? AND state IN "
+            f"({','.join('?' * (len(ACTIVE) + 1))}) ORDER BY id LIMIT 1",
+            (sha256, -1 if exclude_id is None else exclude_id,
+             *_words([JobState.DONE, *sorted(ACTIVE)])))
+        return self._job(rows[0] if rows else None)
 
     def events(self, job_id: int) -> list[tuple[float, str, str | None]]:
-        with self._lock:
-            rows = self._db.execute("SELECT at, state, note FROM events WHERE job_id = ? "
-                                    "ORDER BY rowid", (job_id,)).fetchall()
+        rows = self._read("SELECT at, state, note FROM events WHERE job_id = ? "
+                          "ORDER BY " + self._EVENT_ORDER, (job_id,))
         return [(r[0], r[1], r[2]) for r in rows]
 
     def counts(self) -> dict[str, int]:
-        with self._lock:
-            rows = self._db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall()
+        rows = self._read("SELECT state, COUNT(*) FROM jobs GROUP BY state")
         return {r[0]: r[1] for r in rows}
+
+    # -- what a farm's store adds (daemon.farm_store); one host has it all ------------
+
+    shared = False      # whether other hosts share this store (a farm)
+
+    def is_local(self, job: Job) -> bool:
+        """Whether ``job``'s files and outcome are this host's to handle."""
+        return True
+
+    def local_file(self, job: Job, which: str) -> str:
+        """The path on this host of ``job``'s ``"source"`` (the file as dropped)
+        or ``"gcode"`` (what it prints)."""
+        return job.work_path if which == "source" else job.gcode_path
+
+
+def _words(states: Iterable[str]) -> list[str]:
+    """States as the plain words the store holds."""
+    return [str(s) for s in states]
 
 
 def one_line(text: str, limit: int = 500) -> str:
