@@ -173,6 +173,11 @@ class Job:
     copies: int | None = None
     retry_of: int | None = None
     delivery_error: str | None = None
+    # a farm's (daemon.farm_store; None in the SQLite store): the host the job
+    # came in on, the host that claimed it, its sliced G-code's SHA-256 in the store
+    host: str | None = None
+    claimed_by: str | None = None
+    gcode_sha256: str | None = None
 
     @property
     def options(self) -> dict:
@@ -202,7 +207,13 @@ class Job:
                 "finished_at": self.finished_at, "profile": self.profile,
                 "priority": self.priority,
                 "copy": f"{self.copy_index}/{self.copies}" if self.copies else None,
-                "retry_of": self.retry_of}
+                "retry_of": self.retry_of, **self.farm_fields()}
+
+    def farm_fields(self) -> dict[str, Any]:
+        """In a farm, ``host``: the host the job is on (the one that claimed it,
+        else the one it came in on); nothing in the SQLite store."""
+        where = self.claimed_by or self.host
+        return {"host": where} if where else {}
 
 
 _COLUMNS = tuple(Job.__dataclass_fields__)

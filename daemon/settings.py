@@ -10,6 +10,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import re
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,17 @@ class DaemonSettings:
     work_dir: str = setting("work", doc="claimed files, the job store and the control socket; must "
                                         "be on the inbox's file system (claims are renames)")
     db_path: str = setting("", doc="job store (SQLite, WAL); empty = WORK_DIR/slicerd.db")
+    store: str = setting("", doc="the job store: empty or 'sqlite' = the SQLite file db_path; "
+                                 "postgresql://USER@HOST/DB = a farm's shared queue "
+                                 "(docs/farm.md)")
+    host_name: str = setting("", doc="this host's name in a farm (daemon.store: postgresql://); "
+                                     "empty = the machine's host name")
+    heartbeat_s: float = setting(2.0, above=0, max=60,
+                                 doc="a farm host beats (and updates its printers) this often")
+    host_timeout_s: float = setting(
+        15.0, above=0, max=3600,
+        doc="a farm host silent this long is down: its prints interrupted, its other jobs "
+            "back in the queue")
     socket_path: str = setting("", doc="control socket (mode 0600); empty = WORK_DIR/control.sock")
     stable_time_s: float = setting(2.0, min=0, max=3600,
                                    doc="size and mtime unchanged this long before a file is taken")
@@ -90,7 +102,26 @@ class DaemonSettings:
         doc="heaters a client's command switched on stay on this long without a job, "
             "then the safe stop switches them off")
 
+    @property
+    def store_url(self) -> str:
+        """The farm's PostgreSQL URL; empty for the SQLite file."""
+        return "" if self.store in ("", "sqlite") else self.store
+
+    @property
+    def host(self) -> str:
+        """This host's name in a farm."""
+        return self.host_name or socket.gethostname()
+
     def check(self) -> None:
+        if self.store not in ("", "sqlite") and not re.match(r"postgres(ql)?://", self.store):
+            raise SettingsError(f"daemon.store = {self.store!r}: expected empty or 'sqlite' (the "
+                                f"SQLite file) or postgresql://USER@HOST/DB (a farm)")
+        if self.host_name and not _SAFE_NAME.match(self.host_name):
+            raise SettingsError(f"daemon.host_name = {self.host_name!r}: expected 1-64 letters, "
+                                f"digits, '_', '.', '-'")
+        if self.host_timeout_s < 2 * self.heartbeat_s:
+            raise SettingsError(f"daemon.host_timeout_s = {self.host_timeout_s:g}: expected at "
+                                f"least twice daemon.heartbeat_s ({self.heartbeat_s:g})")
         if self.http_listen:
             host, _port = http_address(self.http_listen)
             if not self.http_allow_remote and not is_loopback(host):
