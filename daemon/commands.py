@@ -299,7 +299,9 @@ class Commands:
                 "printers": printers, "queue": active,
                 "recent": [j.summary() for j in self._store.recent(10)
                            if j.state in TERMINAL and not j.delivery_error],
-                "counts": self._store.counts()}
+                "counts": self._store.counts(),
+                # a farm (daemon.store: postgresql): every host and printer of it
+                **({"farm": self._store.farm()} if self._store.shared else {})}
 
     def slicing_progress(self) -> dict[str, Any] | None:
         """The job being optimized or sliced: ``job``, ``file``, ``printer`` and

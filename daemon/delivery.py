@@ -86,6 +86,8 @@ class Delivery:
             for job in self.store.undelivered():
                 if self._stopping.is_set():
                     return
+                if not self.store.is_local(job):
+                    continue        # a farm: another host's outcome
                 self.finalize(job)
 
     def where(self, job: Job) -> str:
@@ -115,7 +117,7 @@ class Delivery:
         known = set()
         for job in store.list():
             known.add(job.work_path)
-            if job.state in TERMINAL and (self.outcomes.job_dir(job.id).exists()
+            if job.state in TERMINAL and store.is_local(job) and (self.outcomes.job_dir(job.id).exists()
                                           or not job.outcome_path or job.delivery_error):
                 try:
                     self.finalize(job)

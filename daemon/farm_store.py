@@ -40,7 +40,8 @@ from typing import Any, Callable, Iterable
 
 import psycopg
 
-from daemon.job_store import _SCHEMA, ACTIVE, Job, JobState, JobStore, _words
+from daemon.job_store import (_SCHEMA, ACTIVE, FileUnavailable, Job, JobState, JobStore,
+                               _words)
 from daemon.settings import DaemonSettings, Paths
 from daemon.watcher import sha256_nofollow
 
@@ -51,10 +52,6 @@ WAIT_RETRY_S = 1.0          # between tries while the server is away
 
 class StoreUnavailable(RuntimeError):
     """The farm's PostgreSQL cannot be reached (and the caller may not wait)."""
-
-
-class FileUnavailable(RuntimeError):
-    """A job's file is not in the farm's store, or its copy fails its SHA-256 check."""
 
 
 def _pg_schema(sqlite_schema: str) -> str:

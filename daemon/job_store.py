@@ -139,6 +139,11 @@ class TransitionError(RuntimeError):
     """A state change the life cycle does not allow (a bug, not a user error)."""
 
 
+class FileUnavailable(RuntimeError):
+    """A job's file cannot be had on this host (a farm's store lacks it, or its
+    copy fails its SHA-256 check): that job's failure, one line."""
+
+
 class QueueError(ApiError, ValueError):
     """A queue request that cannot be done: its kind and one line for the user."""
 

@@ -22,13 +22,14 @@ A printer thread that crashes (a bug) goes through the one stop path
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
 from pathlib import Path
 
 from daemon.delivery import Delivery
-from daemon.job_store import Job, JobState, JobStore, TransitionError
+from daemon.job_store import FileUnavailable, Job, JobState, JobStore, TransitionError
 from daemon.notify import JobEvents
 from daemon.outcomes import Outcomes
 from daemon.printers import (IDLE_TEMPERATURE_S, LINK_RETRY_S, WAITING_FOR_BED_CLEAR, LinkError,
@@ -242,7 +243,8 @@ class Printing:
 
     def _next_ready(self, slot: PrinterSlot) -> Job | None:
         for job in self.store.queue([JobState.READY]):
-            if job.printer == slot.name and not job.options.get("hold"):
+            if job.printer == slot.name and not job.options.get("hold") \
+                    and self.store.is_local(job):
                 return job
         return None
 
@@ -254,6 +256,17 @@ class Printing:
             self._busy.discard(slot.name)
 
     def _print_one(self, slot: PrinterSlot, job: Job) -> None:
+        try:        # in a farm, read from the store (and checked) when it is not here
+            job = dataclasses.replace(job, gcode_path=self.store.local_file(job, "gcode"))
+        except FileUnavailable as exc:
+            try:
+                failed = self.store.transition(job.id, JobState.FAILED, expect=[JobState.READY],
+                                               reason=str(exc))
+            except TransitionError:
+                return
+            log.warning("job %d %s: failed (%s)", job.id, job.source_name, failed.reason)
+            self.delivery.end(failed)
+            return
         if slot.gated():
             # shut the gate before the first line: a kill during the print
             # leaves the printer waiting (a part is on the bed)

@@ -91,6 +91,9 @@ def queue_rows(store: JobStore, printers: list[dict]) -> list[dict[str, Any]]:
     immediate), None when one of them has no estimate yet (not sliced, G-code
     file) or the job has no printer yet."""
     live = {p["name"]: p for p in printers}
+    if store.shared:            # a farm: the other hosts' printers as they last beat
+        for p in store.farm()["printers"]:
+            live.setdefault(p["name"], p)
     ahead: dict[str, float | None] = {}
     rows = []
     for job in store.queue([JobState.PRINTING]):
@@ -122,7 +125,7 @@ def _queue_row(position: int, job: Job, eta: float | None, live: dict) -> dict[s
             "state": job.state, "eta_s": eta, "priority": job.priority,
             "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
             "profile": job.profile,
-            "printer_state": (live.get(printer) or {}).get("state")}
+            "printer_state": (live.get(printer) or {}).get("state"), **job.farm_fields()}
 
 
 def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, Any]]:
@@ -151,5 +154,5 @@ def history_rows(store: JobStore, since: float | None = None) -> list[dict[str, 
             "direction": list(direction) if direction else None,
             "profile": job.profile,
             "copy": f"{job.copy_index}/{job.copies}" if job.copies else None,
-            "retry_of": job.retry_of, "reason": job.reason})
+            "retry_of": job.retry_of, "reason": job.reason, **job.farm_fields()})
     return rows

@@ -41,6 +41,8 @@ from daemon.commands import Commands
 from daemon.config import Config, folder_profile_config, folder_profiles, printer_config
 from daemon.control import ControlServer
 from daemon.delivery import Delivery
+from daemon.farm import Farm
+from daemon.farm_store import open_store
 from daemon.intake import Intake
 from daemon.job_store import JobState, JobStore
 from daemon.notify import JobEvents, Notifier
@@ -83,6 +85,7 @@ class Service:
         self.worker: Worker | None = None
         self.watcher: InboxWatcher | None = None
         self.control: ControlServer | None = None
+        self.farm: Farm | None = None           # the farm's heartbeat (daemon.store: postgresql)
         self._threads: list[threading.Thread] = []
         self._signals: list[int] = []
         # faces besides the control socket (the HTTP server: daemon.http), added by the
@@ -124,8 +127,12 @@ class Service:
         # refuse to start beside a running daemon before touching its job store
         self.control = ControlServer(p.socket, self._answer)
         self.control.check_free()
-        store = JobStore(p.db)
+        store = open_store(self.settings, p)
         self.store = store
+        if store.shared:        # a farm: this host and its printers join it (names checked)
+            store.give_up = self.run.stopping
+            self.farm = Farm(store, self.printers, self.settings, self.run, self.events)
+            self.farm.register()
         inbox = Inbox(p.inbox, p.claimed, [s.name for s in self.printers],
                       self.settings.stable_time_s,
                       profiles={s.name: tuple(s.profiles) for s in self.printers})
@@ -136,7 +143,9 @@ class Service:
         self.assemble(store, None)
         # prints a kill cut off: each printer is made safe as soon as it can be reached
         cut_off = {job.printer: job.id for job in store.list(states=[JobState.PRINTING])
-                   if job.printer}
+                   if job.printer and store.is_local(job)}
+        if self.farm is not None:
+            cut_off.update(self.farm.reaped_prints())
         self.recover()
         beds = store.beds_waiting()
         for slot in self.printers:
@@ -152,6 +161,8 @@ class Service:
         threading.Thread(target=self._warm_up, name="kernels", daemon=True).start()
         self._spawn(self.slicing.loop, "slicer")
         self._spawn(self.delivery.loop, "delivery")
+        if self.farm is not None:
+            self._spawn(self.farm.loop, "farm")
         for slot in self.printers:
             slot.thread = self._spawn(self.printing.loop, f"printer-{slot.name}", slot,
                                       on_crash=lambda exc, slot=slot:
@@ -165,7 +176,8 @@ class Service:
             self._faces.append(face)
             face.start()
         names = ", ".join(f"{s.name} ({s.entry.port})" for s in self.printers) or "none (slice only)"
-        log.info("slicerd running: pid %d, printers: %s, job store %s", os.getpid(), names, p.db)
+        log.info("slicerd running: pid %d, printers: %s, job store %s", os.getpid(), names,
+                 f"{store.path} (farm host {self.settings.host})" if store.shared else p.db)
 
     def _answer(self, request: Request) -> dict:
         """The control socket's handler: the one request path (made after the

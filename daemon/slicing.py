@@ -21,7 +21,8 @@ from pathlib import Path
 
 from daemon.config import Config
 from daemon.delivery import Delivery
-from daemon.job_store import TERMINAL, Job, JobState, JobStore, TransitionError
+from daemon.job_store import (TERMINAL, FileUnavailable, Job, JobState, JobStore,
+                               TransitionError)
 from daemon.notify import JobEvents
 from daemon.outcomes import Outcomes
 from daemon.printers import PrinterSlot
@@ -36,6 +37,9 @@ log = logging.getLogger("slicerd")
 # .gcode files up to this size are checked in the daemon; larger ones in a
 # limited child like models (the check holds the file's commands in memory)
 _INPROCESS_GCODE_BYTES = 16 * 1024 * 1024
+
+# a farm host claims a job for a printer of its own with fewer jobs on it than this
+FARM_AHEAD = 2
 
 # gcode.pipeline's stage names -> job states
 _STAGE_STATES = {"loading": JobState.OPTIMIZING, "optimizing": JobState.OPTIMIZING,
@@ -92,7 +96,10 @@ class Slicing:
 
     def next_job(self) -> Job | None:
         """The first queued job in queue order that can go now: a copy waits
-        for its first job's G-code (and takes it when it is there)."""
+        for its first job's G-code (and takes it when it is there). In a farm
+        (a shared store), the first this host can print, claimed for it."""
+        if self.store.shared:
+            return self.store.claim(self.free_printers())
         for job in self.store.queue([JobState.QUEUED]):
             if job.parent_id is None:
                 return job
@@ -139,6 +146,25 @@ class Slicing:
                  copy.source_name, copy.copy_index, copy.copies, parent.printer, parent.id)
         return True
 
+    def _load(self) -> dict[str, int]:
+        """printer -> its jobs being sliced, ready or printing."""
+        load = {s.name: 0 for s in self.printers}
+        for other in self.store.list(states=(JobState.OPTIMIZING, JobState.SLICING,
+                                             JobState.READY, JobState.PRINTING)):
+            if other.printer in load:
+                load[other.printer] += 1
+        return load
+
+    def free_printers(self) -> list[str]:
+        """A farm host's printers that may take another job now: reachable, not
+        halted or waiting for bed clear, and fewer than FARM_AHEAD jobs on them
+        (one printing, one ready behind it), so that a job waits in the farm's
+        queue for the first printer of any host that has room."""
+        load = self._load()
+        return [s.name for s in self.printers
+                if s.offline_reason is None and s.halted is None and s.bed_wait is None
+                and not s.held_offline and load[s.name] < FARM_AHEAD]
+
     def pick_printer(self, job: Job) -> PrinterSlot | None:
         """The printer ``job`` is sliced for: its inbox folder's, else the one
         with the least work (an offline or halted one last), first in list
@@ -149,11 +175,7 @@ class Slicing:
             for slot in self.printers:
                 if slot.name == job.inbox_printer:
                     return slot
-        load = {s.name: 0 for s in self.printers}
-        for other in self.store.list(states=(JobState.OPTIMIZING, JobState.SLICING,
-                                             JobState.READY, JobState.PRINTING)):
-            if other.printer in load:
-                load[other.printer] += 1
+        load = self._load()
         return min(self.printers, key=lambda s: (load[s.name] + (s.job_id is not None)
                                                  + (s.bed_wait is not None)
                                                  + (s.offline_reason is not None
@@ -173,6 +195,13 @@ class Slicing:
             self.delivery.end(failed)
             return
         options = job.options
+        try:        # the file as dropped: in a farm maybe another host's, from the store
+            source = self.store.local_file(job, "source")
+        except FileUnavailable as exc:
+            failed = self.store.transition(job.id, JobState.FAILED, expect=[JobState.QUEUED],
+                                           reason=str(exc), printer=slot.name if slot else None)
+            self.delivery.end(failed)
+            return
         first = JobState.OPTIMIZING if job.kind == "model" else JobState.QUEUED
         try:
             job = self.store.transition(job.id, first, expect=[JobState.QUEUED],
@@ -183,13 +212,13 @@ class Slicing:
         job_dir = self.outcomes.job_dir(job.id)
         job_dir.mkdir(exist_ok=True)
         gcode_path = (job_dir / f"{job.name}.a{job.attempts}.gcode" if job.kind == "model"
-                      else Path(job.work_path))
-        request = WorkRequest(job_id=job.id, kind=job.kind, input_path=job.work_path,
+                      else Path(source))
+        request = WorkRequest(job_id=job.id, kind=job.kind, input_path=source,
                               display_name=job.source_name, gcode_path=str(gcode_path),
                               config=config,
                               orientation=options.get("orientation", "optimize"),
                               layer_height_mm=options.get("layer_height_mm"),
-                              quote_content=_readable_by_all(job.work_path))
+                              quote_content=_readable_by_all(source))
         self.job_id, self.stage = job.id, first
         log.info("job %d %s: %s%s", job.id, job.source_name,
                  "optimizing" if job.kind == "model" else "checking G-code",

@@ -89,12 +89,11 @@ def _ask(args, message: dict) -> dict | None:
 
 
 def _store(args, *, readonly: bool):
-    from daemon.job_store import JobStore
+    """The job store ``daemon.store`` names (None: no SQLite file yet)."""
+    from daemon.cli import config_from_args
+    from daemon.farm_store import open_store
 
-    db = _paths(args).db
-    if not db.exists():
-        return None
-    return JobStore(db, readonly=readonly)
+    return open_store(config_from_args(args).daemon, _paths(args), readonly=readonly)
 
 
 def _fail(message, code: int = 1) -> int:
@@ -156,9 +155,15 @@ def cmd_queue(args: argparse.Namespace) -> int:
         if r.get("printer_state") == "waiting for bed clear" and r["position"]:
             extra.append("printer waits for bed clear")
         more = f"  ({', '.join(extra)})" if extra else ""
-        print(f"{pos:>4}  {r['id']:>5}  {r['state']:<11} {r['printer'] or '-':<12} {eta:>9}  "
+        print(f"{pos:>4}  {r['id']:>5}  {r['state']:<11} {_where(r):<12} {eta:>9}  "
               f"{r['file']}{more}")
     return 0
+
+
+def _where(row: dict) -> str:
+    """A row's printer, ``printer@host`` in a farm."""
+    where = row["printer"] or "-"
+    return f"{where}@{row['host']}" if row.get("host") else where
 
 
 def _duration(seconds: float) -> str:
@@ -268,6 +273,6 @@ def cmd_history(args: argparse.Namespace) -> int:
         h = "-" if r["layer_height_mm"] is None else f"{r['layer_height_mm']:.2f} mm"
         fil = "-" if r["filament_g"] is None else f"{r['filament_g']:.1f} g"
         reason = f"  {r['reason']}" if r["reason"] else ""
-        print(f"{r['id']:>5}  {r['state']:<11} {r['printer'] or '-':<10} {r['ended'][:19]}  "
+        print(f"{r['id']:>5}  {r['state']:<11} {_where(r):<10} {r['ended'][:19]}  "
               f"print {real} (est. {est})  {fil}  h {h}  {r['file']}{reason}")
     return 0

@@ -78,6 +78,8 @@ def register(subparsers, common) -> None:
     status = subparsers.add_parser("status", parents=[common],
                                    help="queue, current job, progress, temperatures")
     status.add_argument("--json", action="store_true", help="print the status as JSON")
+    status.add_argument("--farm", action="store_true",
+                        help="every host and printer of the farm (daemon.store: postgresql)")
     status.set_defaults(func=cmd_status)
     for name, text in (("pause", "pause the current print (or JOB's)"),
                        ("resume", "resume paused printing (or JOB's)"),
@@ -100,9 +102,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         service.faces.append(HttpFace)
     signal.signal(signal.SIGTERM, service.signal_handler)
     signal.signal(signal.SIGINT, service.signal_handler)
+    from daemon.farm_store import FarmError, StoreUnavailable
+
     try:
         service.start()
-    except OSError as exc:
+    except (OSError, FarmError, StoreUnavailable) as exc:
         service.shutdown()
         print(f"slicerd: {exc}", file=sys.stderr)
         return 2
@@ -123,16 +127,22 @@ def _socket_path(args):
 
 def _offline_status(args, exc: ControlError) -> int:
     """The daemon is not running: show what the job store holds."""
-    from daemon.job_store import ACTIVE, TERMINAL, JobStore
+    from daemon.cli import config_from_args
+    from daemon.farm_store import StoreUnavailable, open_store
+    from daemon.job_store import ACTIVE, TERMINAL
 
     print(f"slicerd: {exc}", file=sys.stderr)
     if isinstance(exc, ControlRefused):
         return 2                # another user's daemon: its job store is not ours to read
     db = _paths(args).db
     try:
-        if not db.exists():
+        store = open_store(config_from_args(args).daemon, _paths(args), readonly=True)
+        if store is None:
             return 1
-        store = JobStore(db, readonly=True)
+        db = store.path
+    except StoreUnavailable as exc:
+        print(f"slicerd: {exc}", file=sys.stderr)
+        return 1
     except PermissionError:
         print(f"slicerd: cannot read the job store {db}: permission denied (its folder "
               f"belongs to another user)", file=sys.stderr)
@@ -140,13 +150,16 @@ def _offline_status(args, exc: ControlError) -> int:
     try:
         status = {"running": False, "queue": [j.summary() for j in store.list(states=ACTIVE)],
                   "recent": [j.summary() for j in store.recent(10) if j.state in TERMINAL],
-                  "counts": store.counts()}
+                  "counts": store.counts(),
+                  **({"farm": store.farm()} if store.shared else {})}
     finally:
         store.close()
     if args.json:
         print(json.dumps(status, indent=2, ensure_ascii=False))
     else:
         print(f"not running; job store {db}:")
+        if args.farm:
+            _print_farm(status)
         _print_jobs(status)
     return 1
 
@@ -209,8 +222,26 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(line)
         if p.get("notice"):
             print(f"  {p['notice']}")
+    if args.farm:
+        _print_farm(status)
     _print_jobs(status)
     return 0
+
+
+def _print_farm(status: dict) -> None:
+    """``status --farm``: every host of the farm and every printer, by host."""
+    farm = status.get("farm")
+    if farm is None:
+        print("farm: none (daemon.store is the SQLite file; a farm shares postgresql://)")
+        return
+    print(f"farm ({len(farm['hosts'])} hosts, {len(farm['printers'])} printers; this host "
+          f"{farm['host']}):")
+    for h in farm["hosts"]:
+        print(f"  host {h['host']}: {'up' if h['alive'] else 'DOWN'}, heartbeat "
+              f"{h['heartbeat_age_s']:.0f} s ago")
+        for p in farm["printers"]:
+            if p["host"] == h["host"]:
+                print(f"    printer {p['name']} ({p['port']}): {p['state']}")
 
 
 def _print_jobs(status: dict) -> None:
@@ -220,7 +251,8 @@ def _print_jobs(status: dict) -> None:
             why = f"  {j['delivery_error']}" if j.get("delivery_error") else ""
             if j.get("slicing_progress"):
                 why += f"  {stage_text(j['slicing_progress'])}"
-            print(f"  {j['id']:>5}  {j['state']:<11} {j['printer'] or '-':<12} {j['file']}{why}")
+            where = (j["printer"] or "-") + (f"@{j['host']}" if j.get("host") else "")
+            print(f"  {j['id']:>5}  {j['state']:<11} {where:<12} {j['file']}{why}")
     else:
         print("queue: empty")
     if status["recent"]:

@@ -487,7 +487,8 @@ class HttpFace(OctoPrintClients):
         for row in queue:
             row["hold"] = bool(api.job(row["id"]).options.get("hold"))
         return {"printers": status["printers"], "queue": queue, "recent": status["recent"],
-                "counts": status["counts"], "stopping": status["stopping"]}
+                "counts": status["counts"], "stopping": status["stopping"],
+                "farm": status.get("farm")}
 
     def _layer_index(self, path: str | None) -> LayerIndex | None:
         if not path:

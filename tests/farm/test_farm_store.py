@@ -11,6 +11,8 @@ import time
 import psycopg
 import pytest
 
+from daemon.job_store import FileUnavailable
+
 from daemon.farm_store import SCHEMA_VERSION, FarmStore, FileUnavailable
 from daemon.job_store import JobState, TransitionError
 

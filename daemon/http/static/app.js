@@ -291,7 +291,7 @@ function drawQueue(queue) {
       el("td", {}, row.state + (row.hold ? " (held: bed is clear starts it)" : ""),
          row.slicing_progress ? el("span", {class: "muted", "data-field": "stage"},
                                    ` (${stageText(row.slicing_progress)})`) : null),
-      el("td", {}, row.printer || "–"),
+      el("td", {}, (row.printer || "–") + (row.host ? ` @ ${row.host}` : "")),
       el("td", {class: "num"}, duration(row.eta_s)),
       el("td", {onclick: (event) => event.stopPropagation()},
          pos > 1 ? el("button", {onclick: () => act(`/jobs/${row.id}/move`, {position: pos - 1})}, "▲") : null,
@@ -309,10 +309,25 @@ function drawRecent(recent) {
     const retry = ["failed", "cancelled", "interrupted"].includes(job.state);
     body.append(el("tr", {class: "clickable", "data-job": job.id, onclick: () => showJob(job.id)},
       el("td", {class: "num"}, job.id), el("td", {}, job.file),
-      el("td", {title: job.reason || ""}, job.state), el("td", {}, job.printer || "–"),
+      el("td", {title: job.reason || ""}, job.state),
+      el("td", {}, (job.printer || "–") + (job.host ? ` @ ${job.host}` : "")),
       el("td", {}, ended),
       el("td", {onclick: (event) => event.stopPropagation()},
          retry ? el("button", {onclick: () => act(`/jobs/${job.id}/retry`)}, "retry") : null)));
+  }
+}
+
+// a farm (daemon.store: postgresql): every printer of every host, with its host
+function drawFarm(farm) {
+  document.getElementById("farm-view").hidden = !farm;
+  if (!farm) return;
+  const body = document.querySelector("#farm tbody");
+  body.replaceChildren();
+  for (const p of farm.printers) {
+    const host = farm.hosts.find((h) => h.host === p.host);
+    body.append(el("tr", {"data-printer": p.name},
+      el("td", {}, p.host + (host && !host.alive ? " (down)" : "")), el("td", {}, p.name),
+      el("td", {}, p.state)));
   }
 }
 
@@ -322,6 +337,7 @@ function draw(snapshot) {
   lastSnapshot = snapshot;
   remember(snapshot.printers);
   drawPrinters(snapshot.printers);
+  drawFarm(snapshot.farm);
   drawQueue(snapshot.queue);
   drawRecent(snapshot.recent);
 }
