@@ -43,6 +43,15 @@ class Farm:
         log.info("farm host %s: %d printer(s) registered in %s", self.store.host,
                  len(self.printers), self.store.path)
 
+    def leave(self) -> None:
+        """The daemon stops: this host leaves the farm (its waiting jobs to the others)."""
+        try:
+            released = self.store.leave()
+        except StoreUnavailable:
+            return
+        log.info("farm host %s: left the farm; %d waiting job(s) back in the queue",
+                 self.store.host, len(released))
+
     def reaped_prints(self) -> dict[str, int]:
         """printer -> job for this host's prints another host marked interrupted
         while this one was down (not delivered yet): those printers are made

@@ -429,6 +429,26 @@ class FarmStore(JobStore):
                 changed.append((new, job.state))
         return changed
 
+    def leave(self) -> list[Job]:
+        """This host stops: it is marked down (no one waits for its heartbeat),
+        its printers ``stopped``, and its claimed jobs not printing go back to
+        the queue for any host; those jobs."""
+        def work(db):
+            db.execute("UPDATE hosts SET down = TRUE WHERE host = ?", (self.host,))
+            db.execute("UPDATE printers SET state = 'host stopped' WHERE host = ?", (self.host,))
+        self._run(work, transaction=True, wait=False)
+        released = []
+        for job in self.list(states=(JobState.QUEUED, JobState.READY)):
+            if job.claimed_by == self.host:
+                try:
+                    released.append(super().transition(
+                        job.id, JobState.QUEUED, expect=[job.state], gcode_path=None,
+                        printer=None, claimed_by=None,
+                        note=f"released: its host {self.host} stopped"))
+                except Exception:       # changed meanwhile
+                    continue
+        return released
+
     def farm(self) -> dict[str, Any]:
         """Every host (alive or not, its heartbeat's age) and every printer of the farm."""
         hosts = self._read(f"SELECT host, pid, started_at, {_NOW} - beat_at AS age_s, http_url, "

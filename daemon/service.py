@@ -300,6 +300,8 @@ class Service:
         for face in self._faces:
             face.close()
         self.notifier.close()
+        if self.farm is not None:
+            self.farm.leave()
         if self.store is not None:
             self.store.close()
         log.info("slicerd stopped")

@@ -159,3 +159,18 @@ def test_the_server_going_away_refuses_claims_and_the_store_reconnects(postgres,
     lines = [r.getMessage() for r in caplog.records if "unreachable" in r.getMessage()]
     assert len(lines) == 1 and "no new claims until it is back" in lines[0]
     assert any("reachable again" in r.getMessage() for r in caplog.records)
+
+
+def test_a_host_that_stops_hands_its_waiting_jobs_back(farm_db, tmp_path):
+    a, b = _store(farm_db, "a", tmp_path), _store(farm_db, "b", tmp_path)
+    a.register([{"name": "a1", "state": "idle"}])
+    ready, printing = _add(a, tmp_path, 1), _add(a, tmp_path, 2)
+    for job in (ready, printing):
+        a.claim(["a1"])
+        a.transition(job.id, JobState.READY, printer="a1")
+    a.transition(printing.id, JobState.PRINTING)
+    assert [j.id for j in a.leave()] == [ready.id]
+    assert b.claim(["b1"]).id == ready.id               # at once, not after a timeout
+    assert b.get(printing.id).state == JobState.PRINTING     # its own stop path ends it
+    assert {(p["name"], p["state"]) for p in b.farm()["printers"]} == {("a1", "host stopped")}
+    assert [h["alive"] for h in b.farm()["hosts"]] == [False]

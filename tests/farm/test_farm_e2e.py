@@ -1,0 +1,251 @@
+"""End to end: a farm of three real daemons (``slicerd run``) sharing one PostgreSQL (issue 31).
+
+Three hosts, each with two instant virtual printers, its own inbox and HTTP
+port, all with ``daemon.store`` on one real PostgreSQL server (tests/farm's
+conftest). 60 jobs (57 small G-code files whose every move is unique, and 3
+models, sliced where they are claimed) are dropped into and uploaded to
+random hosts; one per printer is dropped into its printer's folder. Mid-run
+one host is killed with SIGKILL and, once the others have seen it silent,
+started again; PostgreSQL is restarted once. Checked from the database and
+the printers' logs only:
+
+- every job ends exactly once (one change into done, failed, cancelled or
+  interrupted) and none is active;
+- no job was printed twice (at most one ``printing`` event; a done job one);
+- no unique command was executed twice over every printer log of every host
+  (the virtual printers' session logs and the jobs' logs), and a done job's
+  commands all ran;
+- every printer printed.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import aiohttp
+import asyncio
+import psycopg
+
+from test_chaos import UNIQUE, executed, model_job
+from profiles import QUICK
+
+SEED = 31
+HOSTS = 3
+JOBS = 60
+MODELS = (11, 29, 47)           # these indexes are models; the others G-code files
+TERMINAL = ("done", "failed", "cancelled", "interrupted")
+
+CONFIG = """
+daemon:
+  stable_time_s: 0.1
+  poll_interval_s: 0.2
+  http_listen: "127.0.0.1:0"
+  store: "{url}"
+  host_name: "{host}"
+  heartbeat_s: 0.3
+  host_timeout_s: 2.0
+""" + QUICK + """printers:
+  - name: {host}-a
+    port: virtual
+    virtual_time_scale: 0.02
+  - name: {host}-b
+    port: virtual
+    virtual_time_scale: 0.02
+"""
+
+
+def gcode_job(index: int, moves: int = 12) -> str:
+    """A small job whose every move is its own (X = 10 + index + k / 10^4),
+    with a dwell so that prints are under way when the host is killed."""
+    lines = [f"; farm job {index}", "G28", "G90", "M82", "G1 Z0.3 F600"]
+    lines += [f"G1 X{10 + index}.{k:04d} Y50 F6000" for k in range(moves)]
+    lines += ["G4 P8000", "M84"]
+    return "\n".join(lines) + "\n"
+
+
+class Host:
+    """One ``slicerd run`` of the farm in its own folder."""
+
+    def __init__(self, root: Path, name: str, url: str):
+        self.root, self.name = root, name
+        root.mkdir()
+        (root / "slicerd.yaml").write_text(CONFIG.format(url=url, host=name))
+        self.runs = 0
+        self.kept: list[Path] = []      # the virtual printers' session logs of earlier runs
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.runs += 1
+        (self.root / "work" / "http-url").unlink(missing_ok=True)
+        env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+        self.log = open(self.root / f"daemon-{self.runs}.log", "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "run", "--config",
+                                      "slicerd.yaml"], cwd=self.root, stdout=self.log,
+                                     stderr=subprocess.STDOUT, env=env)
+
+    def ready(self) -> bool:
+        if self.proc.poll() is not None:
+            raise AssertionError(f"host {self.name} exited {self.proc.returncode}:\n"
+                                 f"{self.logs()[-4000:]}")
+        url = self.root / "work" / "http-url"
+        if not url.is_file():
+            return False
+        self.url = url.read_text().strip()
+        self.key = (self.root / "work" / "api-key").read_text().strip()
+        return True
+
+    def keep_session_logs(self) -> None:
+        for log in (self.root / "work").glob("virtual-*.log"):
+            kept = self.root / f"{log.stem}.run{self.runs}.log"
+            log.rename(kept)
+            self.kept.append(kept)
+
+    def kill9(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+        self.log.close()
+        self.keep_session_logs()
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(30)
+        self.log.close()
+        self.keep_session_logs()
+        return rc
+
+    def logs(self) -> str:
+        return "\n".join(p.read_text(errors="replace")
+                         for p in sorted(self.root.glob("daemon-*.log")))
+
+    def drop(self, name: str, data: bytes, printer: str | None = None) -> None:
+        folder = self.root / "inbox" / (printer or "")
+        folder.mkdir(parents=True, exist_ok=True)
+        part = folder / f".{name}.part"
+        part.write_bytes(data)
+        part.rename(folder / name)
+
+    def upload(self, name: str, data: bytes) -> int:
+        async def go():
+            form = aiohttp.FormData()
+            form.add_field("print", "true")
+            form.add_field("file", data, filename=name,
+                           content_type="application/octet-stream")
+            async with aiohttp.ClientSession() as session:
+                async with session.post(self.url + "/api/files/local", data=form,
+                                        headers={"X-Api-Key": self.key}) as reply:
+                    await reply.read()
+                    return reply.status
+        return asyncio.run(go())
+
+
+def _wait(predicate, timeout_s: float, what: str, hosts: list[Host]):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}\n" +
+                         "\n".join(f"--- {h.name}\n{h.logs()[-3000:]}" for h in hosts))
+
+
+def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(postgres,
+                                                                           tmp_path):
+    started = time.monotonic()
+    rng = random.Random(SEED)
+    url = postgres.new_database()
+    db = psycopg.connect(url, autocommit=True)
+    hosts = [Host(tmp_path / f"h{i}", f"h{i}", url) for i in range(HOSTS)]
+    try:
+        for h in hosts:
+            h.start()
+        _wait(lambda: all(h.ready() for h in hosts), 60, "three hosts", hosts)
+        printers = [f"{h.name}-{p}" for h in hosts for p in "ab"]
+        jobs = []
+        for i in range(JOBS):
+            if i in MODELS:
+                jobs.append((f"model-{i:02d}.stl", model_job(i)))
+            else:
+                jobs.append((f"job-{i:02d}.gcode", gcode_job(i).encode()))
+        pinned = {i: printers[i] for i in range(len(printers))}   # one per printer
+
+        def enter(batch):
+            for i, (name, data) in batch:
+                if i in pinned:
+                    host = hosts[int(pinned[i][1])]
+                    host.drop(name, data, pinned[i])
+                elif rng.random() < 0.5:
+                    rng.choice(hosts).drop(name, data)
+                else:
+                    host = rng.choice([h for h in hosts if h.proc.poll() is None])
+                    assert host.upload(name, data) in (200, 201)
+
+        def ended() -> int:
+            return db.execute("SELECT COUNT(*) FROM jobs WHERE state = ANY(%s)",
+                              (list(TERMINAL),)).fetchone()[0]
+
+        numbered = list(enumerate(jobs))
+        enter(numbered[:30])
+        # a print under way on host h1 when it is killed
+        _wait(lambda: db.execute("SELECT COUNT(*) FROM jobs WHERE state = 'printing' AND "
+                                 "claimed_by = 'h1'").fetchone()[0] and ended() >= 6, 40,
+              "a print on h1", hosts)
+        hosts[1].kill9()
+        enter([(i, j) for i, j in numbered[30:45] if i not in pinned])
+        # the others see it silent: its print interrupted, its other jobs released
+        _wait(lambda: db.execute("SELECT down FROM hosts WHERE host = 'h1'").fetchone()[0],
+              20, "h1 to be seen down", hosts)
+        hosts[1].start()
+        _wait(hosts[1].ready, 60, "h1 again", hosts)
+        postgres.stop()
+        time.sleep(1.0)
+        postgres.start()
+        db = psycopg.connect(url, autocommit=True)
+        enter(numbered[45:])
+        _wait(lambda: ended() == JOBS and db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
+              == JOBS, 60, "every job to end", hosts)
+        for h in hosts:
+            assert h.stop() == 0, h.logs()[-3000:]
+    finally:
+        for h in hosts:
+            if h.proc is not None and h.proc.poll() is None:
+                h.proc.kill()
+                h.proc.wait(10)
+
+    # -- from the database: every job ends once, none printed twice -----------------
+    rows = db.execute("SELECT id, source_name, state, printer FROM jobs ORDER BY id").fetchall()
+    assert sorted(r[1] for r in rows) == sorted(name for name, _ in jobs)
+    states = Counter(r[2] for r in rows)
+    assert set(states) <= set(TERMINAL), states
+    assert states["done"] >= JOBS - 4, states        # a kill cuts off h1's prints at most
+    by_id = {r[0]: r for r in rows}
+    events: dict[int, list[str]] = {}
+    for job_id, state in db.execute("SELECT job_id, state FROM events ORDER BY seq"):
+        events.setdefault(job_id, []).append(state)
+    for job_id, seen in events.items():
+        into_end = [b for a, b in zip(["none"] + seen, seen) if b in TERMINAL and a not in TERMINAL]
+        assert len(into_end) == 1, (by_id[job_id], seen)
+        printed = seen.count("printing")
+        assert printed <= 1, (by_id[job_id], seen)
+        assert printed == 1 or by_id[job_id][2] != "done", (by_id[job_id], seen)
+    assert states["interrupted"] >= 1, states        # h1's print, cut off by the kill
+    assert {r[3] for r in rows if r[2] == "done"} == set(printers)
+
+    # -- from the printers' logs: no unique command twice, a done job's all ran -----
+    logs = [p for h in hosts for p in h.kept] + list(tmp_path.glob("h*/**/*.printer.log"))
+    counts = Counter(c for log in logs for c in executed(log) if UNIQUE.match(c))
+    twice = {c: n for c, n in counts.items() if n > 1}
+    assert not twice, f"executed more than once: {sorted(twice)[:5]}"
+    for row in rows:
+        index = int(row[1].split("-")[1].split(".")[0])
+        if row[2] == "done" and index not in MODELS:
+            expected = [c for c in gcode_job(index).splitlines() if UNIQUE.match(c)]
+            assert all(counts[c] == 1 for c in expected), f"{row[1]}: done, moves missing"
+    assert time.monotonic() - started < 90, "the farm's end-to-end test took too long"
