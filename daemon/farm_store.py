@@ -317,10 +317,11 @@ class FarmStore(JobStore):
 
     # -- claims ------------------------------------------------------------------
 
-    def claim(self, printers: list[str]) -> Job | None:
+    def claim(self, printers: list[str], *, models: bool = True) -> Job | None:
         """The first queued job in queue order that no host has claimed and that
         one of ``printers`` (this host's, with room for a job) may print,
-        claimed for this host; None when there is none, or the server is away
+        claimed for this host (without ``models``, a G-code file only: this
+        host cannot slice yet); None when there is none, or the server is away
         (a claim never waits for it)."""
         if not printers:
             return None
@@ -330,10 +331,11 @@ class FarmStore(JobStore):
             rows = db.execute(
                 "SELECT j.id FROM jobs j WHERE j.state = ? AND j.claimed_by IS NULL "
                 "AND (j.inbox_printer IS NULL OR j.inbox_printer = ANY(?)) "
+                "AND (? OR j.kind <> 'model') "
                 "AND (j.parent_id IS NULL OR NOT EXISTS (SELECT 1 FROM jobs p WHERE "
                 "p.id = j.parent_id AND p.state IN (?,?,?))) "
                 "ORDER BY COALESCE(j.queue_pos, j.id), j.id LIMIT 1 FOR UPDATE OF j SKIP LOCKED",
-                (str(JobState.QUEUED), list(printers), *waiting)).fetchall()
+                (str(JobState.QUEUED), list(printers), bool(models), *waiting)).fetchall()
             if not rows:
                 return None
             job_id = rows[0][0]

@@ -194,7 +194,10 @@ class Service:
         """Say so once when the job children's kernels take long to load
         (numba compiling them on the first run after an install)."""
         said = []
-        state = self.worker.warm_up(lambda: (said.append(True), log.info(KERNELS_SLOW_NOTE)))
+        try:
+            state = self.worker.warm_up(lambda: (said.append(True), log.info(KERNELS_SLOW_NOTE)))
+        finally:
+            self.slicing.models_ready.set()
         if state is None or not (said or state.get("compiled") or state.get("error")):
             return
         if state.get("error"):

@@ -16,6 +16,7 @@ import logging
 import os
 import shutil
 import stat
+import threading
 import time
 from pathlib import Path
 
@@ -78,6 +79,9 @@ class Slicing:
         # its pipeline's last report (gcode.progress.StageProgress), read by status
         self.progress: StageProgress | None = None
         self.progress_at = 0.0                  # time.monotonic() when it came
+        # set once the job children's kernels are loaded: until then a farm host
+        # claims no model (another host slices it now)
+        self.models_ready = threading.Event()
 
     def loop(self) -> None:
         """The slicer thread: one job after the other until the daemon stops."""
@@ -99,7 +103,7 @@ class Slicing:
         for its first job's G-code (and takes it when it is there). In a farm
         (a shared store), the first this host can print, claimed for it."""
         if self.store.shared:
-            return self.store.claim(self.free_printers())
+            return self.store.claim(self.free_printers(), models=self.models_ready.is_set())
         for job in self.store.queue([JobState.QUEUED]):
             if job.parent_id is None:
                 return job

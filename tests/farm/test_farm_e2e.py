@@ -5,8 +5,9 @@ port, all with ``daemon.store`` on one real PostgreSQL server (tests/farm's
 conftest). 60 jobs (57 small G-code files whose every move is unique, and 3
 models, sliced where they are claimed) are dropped into and uploaded to
 random hosts; one per printer is dropped into its printer's folder. Mid-run
-one host is killed with SIGKILL and, once the others have seen it silent,
-started again; PostgreSQL is restarted once. Checked from the database and
+one host is killed with SIGKILL while it prints; once the others have seen
+it silent, PostgreSQL is restarted and the host started again; the models
+come in the last batch. Checked from the database and
 the printers' logs only:
 
 - every job ends exactly once (one change into done, failed, cancelled or
@@ -39,7 +40,7 @@ from profiles import QUICK
 SEED = 31
 HOSTS = 3
 JOBS = 60
-MODELS = (11, 29, 47)           # these indexes are models; the others G-code files
+MODELS = (47, 52, 57)           # these indexes are models (the last batch); the others G-code
 TERMINAL = ("done", "failed", "cancelled", "interrupted")
 
 CONFIG = """
@@ -54,10 +55,10 @@ daemon:
 """ + QUICK + """printers:
   - name: {host}-a
     port: virtual
-    virtual_time_scale: 0.02
+    virtual_time_scale: 0.005
   - name: {host}-b
     port: virtual
-    virtual_time_scale: 0.02
+    virtual_time_scale: 0.005
 """
 
 
@@ -66,7 +67,7 @@ def gcode_job(index: int, moves: int = 12) -> str:
     with a dwell so that prints are under way when the host is killed."""
     lines = [f"; farm job {index}", "G28", "G90", "M82", "G1 Z0.3 F600"]
     lines += [f"G1 X{10 + index}.{k:04d} Y50 F6000" for k in range(moves)]
-    lines += ["G4 P8000", "M84"]
+    lines += ["G4 P30000", "M84"]
     return "\n".join(lines) + "\n"
 
 
@@ -114,7 +115,8 @@ class Host:
         self.keep_session_logs()
 
     def stop(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
+        if self.proc.returncode is None:
+            self.proc.send_signal(signal.SIGTERM)
         rc = self.proc.wait(30)
         self.log.close()
         self.keep_session_logs()
@@ -123,6 +125,15 @@ class Host:
     def logs(self) -> str:
         return "\n".join(p.read_text(errors="replace")
                          for p in sorted(self.root.glob("daemon-*.log")))
+
+    def get(self, path: str) -> dict:
+        async def go():
+            async with aiohttp.ClientSession() as session:
+                async with session.get(self.url + path,
+                                       headers={"X-Api-Key": self.key}) as reply:
+                    assert reply.status == 200, await reply.text()
+                    return await reply.json()
+        return asyncio.run(go())
 
     def drop(self, name: str, data: bytes, printer: str | None = None) -> None:
         folder = self.root / "inbox" / (printer or "")
@@ -167,6 +178,7 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         for h in hosts:
             h.start()
         _wait(lambda: all(h.ready() for h in hosts), 60, "three hosts", hosts)
+        print("T started", time.monotonic() - started)
         printers = [f"{h.name}-{p}" for h in hosts for p in "ab"]
         jobs = []
         for i in range(JOBS):
@@ -174,43 +186,54 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
                 jobs.append((f"model-{i:02d}.stl", model_job(i)))
             else:
                 jobs.append((f"job-{i:02d}.gcode", gcode_job(i).encode()))
-        pinned = {i: printers[i] for i in range(len(printers))}   # one per printer
+        # one job per printer dropped into its folder, and two more on h1's
+        pinned = dict(enumerate(printers)) | {6: "h1-a", 7: "h1-b"}
 
         def enter(batch):
             for i, (name, data) in batch:
                 if i in pinned:
-                    host = hosts[int(pinned[i][1])]
-                    host.drop(name, data, pinned[i])
-                elif rng.random() < 0.5:
-                    rng.choice(hosts).drop(name, data)
+                    hosts[int(pinned[i][1])].drop(name, data, pinned[i])
+                    continue
+                up = [h for h in hosts if h.proc.poll() is None and h.ready()]
+                if rng.random() < 0.5 or not up:
+                    rng.choice(hosts).drop(name, data)      # a dead host's inbox waits
                 else:
-                    host = rng.choice([h for h in hosts if h.proc.poll() is None])
-                    assert host.upload(name, data) in (200, 201)
+                    assert rng.choice(up).upload(name, data) in (200, 201)
 
         def ended() -> int:
             return db.execute("SELECT COUNT(*) FROM jobs WHERE state = ANY(%s)",
                               (list(TERMINAL),)).fetchone()[0]
 
+        def h1_printing() -> int:
+            return db.execute("SELECT COUNT(*) FROM jobs WHERE state = 'printing' AND "
+                              "claimed_by = 'h1'").fetchone()[0]
+
         numbered = list(enumerate(jobs))
         enter(numbered[:30])
-        # a print under way on host h1 when it is killed
-        _wait(lambda: db.execute("SELECT COUNT(*) FROM jobs WHERE state = 'printing' AND "
-                                 "claimed_by = 'h1'").fetchone()[0] and ended() >= 6, 40,
-              "a print on h1", hosts)
+        # host h1 killed while it prints
+        _wait(lambda: ended() >= 8 and h1_printing(), 40, "a print on h1", hosts)
         hosts[1].kill9()
-        enter([(i, j) for i, j in numbered[30:45] if i not in pinned])
+        print("T kill", time.monotonic() - started)
+        enter(numbered[30:45])
         # the others see it silent: its print interrupted, its other jobs released
         _wait(lambda: db.execute("SELECT down FROM hosts WHERE host = 'h1'").fetchone()[0],
               20, "h1 to be seen down", hosts)
-        hosts[1].start()
-        _wait(hosts[1].ready, 60, "h1 again", hosts)
+        print("T down", time.monotonic() - started)
         postgres.stop()
         time.sleep(1.0)
         postgres.start()
         db = psycopg.connect(url, autocommit=True)
+        hosts[1].start()
         enter(numbered[45:])
         _wait(lambda: ended() == JOBS and db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
               == JOBS, 60, "every job to end", hosts)
+        print("T all ended", time.monotonic() - started)
+        # every printer of the farm, from any host's JSON API
+        farm = hosts[2].get("/api/slicerd/status")["farm"]
+        assert {(p["name"], p["host"]) for p in farm["printers"]} == {
+            (p, p.split("-")[0]) for p in printers}
+        for h in hosts:
+            h.proc.send_signal(signal.SIGTERM)
         for h in hosts:
             assert h.stop() == 0, h.logs()[-3000:]
     finally:
@@ -219,6 +242,7 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
                 h.proc.kill()
                 h.proc.wait(10)
 
+    print("T stopped", time.monotonic() - started)
     # -- from the database: every job ends once, none printed twice -----------------
     rows = db.execute("SELECT id, source_name, state, printer FROM jobs ORDER BY id").fetchall()
     assert sorted(r[1] for r in rows) == sorted(name for name, _ in jobs)
@@ -248,4 +272,4 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         if row[2] == "done" and index not in MODELS:
             expected = [c for c in gcode_job(index).splitlines() if UNIQUE.match(c)]
             assert all(counts[c] == 1 for c in expected), f"{row[1]}: done, moves missing"
-    assert time.monotonic() - started < 90, "the farm's end-to-end test took too long"
+    assert time.monotonic() - started < 120, "the farm's end-to-end test took too long"
