@@ -21,13 +21,11 @@ the printers' logs only:
 
 from __future__ import annotations
 
-import os
 import random
-import signal
-import subprocess
-import sys
+import threading
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import aiohttp
@@ -35,6 +33,7 @@ import asyncio
 import psycopg
 
 from test_chaos import UNIQUE, executed, model_job
+from test_daemon_e2e import Daemon
 from profiles import QUICK
 
 SEED = 31
@@ -71,32 +70,23 @@ def gcode_job(index: int, moves: int = 12) -> str:
     return "\n".join(lines) + "\n"
 
 
-class Host:
-    """One ``slicerd run`` of the farm in its own folder."""
+class Host(Daemon):
+    """One ``slicerd run`` of the farm in its own folder (:class:`test_daemon_e2e.Daemon`)."""
 
     def __init__(self, root: Path, name: str, url: str):
-        self.root, self.name = root, name
         root.mkdir()
-        (root / "slicerd.yaml").write_text(CONFIG.format(url=url, host=name))
-        self.runs = 0
+        super().__init__(root, CONFIG.format(url=url, host=name))
+        self.name = name
         self.kept: list[Path] = []      # the virtual printers' session logs of earlier runs
-        self.proc: subprocess.Popen | None = None
 
-    def start(self) -> None:
-        self.runs += 1
+    def start(self) -> "Host":
         (self.root / "work" / "http-url").unlink(missing_ok=True)
-        env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
-        self.log = open(self.root / f"daemon-{self.runs}.log", "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "run", "--config",
-                                      "slicerd.yaml"], cwd=self.root, stdout=self.log,
-                                     stderr=subprocess.STDOUT, env=env)
+        return super().start()
 
-    def ready(self) -> bool:
-        if self.proc.poll() is not None:
-            raise AssertionError(f"host {self.name} exited {self.proc.returncode}:\n"
-                                 f"{self.logs()[-4000:]}")
+    def up(self) -> bool:
+        """Running, with its HTTP face listening (its URL and key read)."""
         url = self.root / "work" / "http-url"
-        if not url.is_file():
+        if self.proc is None or self.proc.poll() is not None or not url.is_file():
             return False
         self.url = url.read_text().strip()
         self.key = (self.root / "work" / "api-key").read_text().strip()
@@ -109,22 +99,13 @@ class Host:
             self.kept.append(kept)
 
     def kill9(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(10)
-        self.log.close()
+        super().kill9()
         self.keep_session_logs()
 
-    def stop(self) -> int:
-        if self.proc.returncode is None:
-            self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(30)
-        self.log.close()
+    def stop(self, timeout_s: float = 30) -> int:
+        rc = super().stop(timeout_s)
         self.keep_session_logs()
         return rc
-
-    def logs(self) -> str:
-        return "\n".join(p.read_text(errors="replace")
-                         for p in sorted(self.root.glob("daemon-*.log")))
 
     def get(self, path: str) -> dict:
         async def go():
@@ -157,14 +138,18 @@ class Host:
 
 
 def _wait(predicate, timeout_s: float, what: str, hosts: list[Host]):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}\n" +
-                         "\n".join(f"--- {h.name}\n{h.logs()[-3000:]}" for h in hosts))
+    """``hosts[0].wait_for``, failing with every host's log."""
+    try:
+        return hosts[0].wait_for(predicate, timeout_s, what)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n" + "\n".join(f"--- {h.name}\n{h.logs()[-3000:]}"
+                                                     for h in hosts[1:])) from None
+
+
+def _each(hosts: list[Host], call) -> list:
+    """``call(host)`` for every host at once (starts and stops overlap)."""
+    with ThreadPoolExecutor(len(hosts)) as pool:
+        return list(pool.map(call, hosts))
 
 
 def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(postgres,
@@ -175,10 +160,8 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
     db = psycopg.connect(url, autocommit=True)
     hosts = [Host(tmp_path / f"h{i}", f"h{i}", url) for i in range(HOSTS)]
     try:
-        for h in hosts:
-            h.start()
-        _wait(lambda: all(h.ready() for h in hosts), 60, "three hosts", hosts)
-        print("T started", time.monotonic() - started)
+        _each(hosts, Host.start)
+        _wait(lambda: all(h.up() for h in hosts), 60, "three HTTP faces", hosts)
         printers = [f"{h.name}-{p}" for h in hosts for p in "ab"]
         jobs = []
         for i in range(JOBS):
@@ -194,7 +177,7 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
                 if i in pinned:
                     hosts[int(pinned[i][1])].drop(name, data, pinned[i])
                     continue
-                up = [h for h in hosts if h.proc.poll() is None and h.ready()]
+                up = [h for h in hosts if h.up()]
                 if rng.random() < 0.5 or not up:
                     rng.choice(hosts).drop(name, data)      # a dead host's inbox waits
                 else:
@@ -213,36 +196,31 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         # host h1 killed while it prints
         _wait(lambda: ended() >= 8 and h1_printing(), 40, "a print on h1", hosts)
         hosts[1].kill9()
-        print("T kill", time.monotonic() - started)
         enter(numbered[30:45])
         # the others see it silent: its print interrupted, its other jobs released
         _wait(lambda: db.execute("SELECT down FROM hosts WHERE host = 'h1'").fetchone()[0],
               20, "h1 to be seen down", hosts)
-        print("T down", time.monotonic() - started)
         postgres.stop()
         time.sleep(1.0)
         postgres.start()
         db = psycopg.connect(url, autocommit=True)
-        hosts[1].start()
+        restart = threading.Thread(target=hosts[1].start)
+        restart.start()
         enter(numbered[45:])
         _wait(lambda: ended() == JOBS and db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
               == JOBS, 60, "every job to end", hosts)
-        print("T all ended", time.monotonic() - started)
         # every printer of the farm, from any host's JSON API
         farm = hosts[2].get("/api/slicerd/status")["farm"]
         assert {(p["name"], p["host"]) for p in farm["printers"]} == {
             (p, p.split("-")[0]) for p in printers}
-        for h in hosts:
-            h.proc.send_signal(signal.SIGTERM)
-        for h in hosts:
-            assert h.stop() == 0, h.logs()[-3000:]
+        restart.join(60)
+        assert _each(hosts, Host.stop) == [0] * HOSTS, [h.logs()[-3000:] for h in hosts]
     finally:
         for h in hosts:
             if h.proc is not None and h.proc.poll() is None:
                 h.proc.kill()
                 h.proc.wait(10)
 
-    print("T stopped", time.monotonic() - started)
     # -- from the database: every job ends once, none printed twice -----------------
     rows = db.execute("SELECT id, source_name, state, printer FROM jobs ORDER BY id").fetchall()
     assert sorted(r[1] for r in rows) == sorted(name for name, _ in jobs)
