@@ -175,6 +175,10 @@ daemon:
   failed_dir: "failed"   # refused, failed, cancelled and interrupted jobs
   work_dir: "work"   # claimed files, the job store and the control socket; must be on the inbox's file system (claims are renames)
   db_path: ""   # job store (SQLite, WAL); empty = WORK_DIR/slicerd.db
+  store: ""   # the job store: empty or 'sqlite' = the SQLite file db_path; postgresql://USER@HOST/DB = a farm's shared queue (docs/farm.md)
+  host_name: ""   # this host's name in a farm (daemon.store: postgresql://); empty = the machine's host name
+  heartbeat_s: 2.0   # a farm host beats (and updates its printers) this often
+  host_timeout_s: 15.0   # a farm host silent this long is down: its prints interrupted, its other jobs back in the queue
   socket_path: ""   # control socket (mode 0600); empty = WORK_DIR/control.sock
   stable_time_s: 2.0   # size and mtime unchanged this long before a file is taken
   watch: "auto"   # auto: watchdog's native observer, polling if it cannot start
