@@ -2,7 +2,8 @@
 
 3 hosts x 10 instant printers, in-process, each host with its own
 :class:`daemon.farm_store.FarmStore` (its own connection) on one real
-PostgreSQL server (made as the farm's tests make it: tests/farm/conftest.py),
+PostgreSQL server (made as the farm's tests make it: tests/farm/conftest.py,
+but durable: fsync on, as the SQLite store's synchronous=FULL),
 against one host with 30 printers on the SQLite :class:`daemon.job_store.JobStore`.
 Each host runs what the daemon runs for routing: one slicer thread that takes
 the next job (the farm: :meth:`FarmStore.claim` for a printer of its own with
@@ -12,9 +13,12 @@ makes it ready for that printer, and one thread per printer that prints its
 ready jobs (instant: ``ready -> printing -> done``). The jobs (small .gcode
 files, in the store beforehand) are not sliced: the figure is the store's.
 
-Printed: claim latency (the slicer's take-and-assign, median and 95th
-percentile), jobs routed per second (first claim to last done), and the load
-average.
+Printed: claim latency (the slicer's take of the next job and its
+assignment to a printer, ``queued -> ready``, after it has counted its
+printers' load; median and 95th percentile), jobs routed per second (first
+claim to last done), and the load average. The three farm hosts share one
+Python process here (one interpreter lock for their 33 threads, where real
+hosts have one each), so the farm's figures are a floor.
 
     python benchmarks/bench_farm.py [--jobs 600]
 """
@@ -60,8 +64,11 @@ class Host:
         return load
 
     def _take(self):
-        """The next job and its printer, as the daemon's slicer takes it."""
+        """The next job and its printer, as the daemon's slicer takes it; the
+        seconds of the claim (the take and the assignment, after the printers'
+        load is counted)."""
         load = self._load()
+        started = time.perf_counter()
         if self.store.shared:
             job = self.store.claim([p for p in self.printers if load[p] < FARM_AHEAD])
         else:
@@ -71,16 +78,15 @@ class Host:
             return None
         printer = min(self.printers, key=lambda p: (load[p], p))
         self.store.transition(job.id, JobState.READY, expect=[JobState.QUEUED], printer=printer)
-        return job
+        return time.perf_counter() - started
 
     def slicer(self) -> None:
         while not self.stop.is_set():
-            started = time.perf_counter()
-            job = self._take()
-            if job is None:
+            seconds = self._take()
+            if seconds is None:
                 time.sleep(0.002)
                 continue
-            self.latencies.append(time.perf_counter() - started)
+            self.latencies.append(seconds)
             with self.cv:
                 self.cv.notify_all()
 
@@ -145,7 +151,7 @@ def main() -> int:
     from conftest import PostgresServer
 
     server = PostgresServer()
-    server.start()
+    server.start(durable=True)      # every commit on disk, as SQLite's synchronous=FULL
     try:
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)

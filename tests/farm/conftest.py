@@ -66,10 +66,13 @@ class PostgresServer:
         path = self.root / "server.log"
         return path.read_text(errors="replace")[-3000:] if path.exists() else ""
 
-    def start(self) -> None:
+    def start(self, durable: bool = False) -> None:
+        """The server; ``durable``: every commit on disk (fsync, as a farm runs
+        it), else without (the tests: faster, nothing survives a crash)."""
         options = (f"-p {self.port} -k {self.root} -c listen_addresses=127.0.0.1 "
-                   f"-c fsync=off -c synchronous_commit=off -c full_page_writes=off "
                    f"-c max_connections=200")
+        if not durable:
+            options += " -c fsync=off -c synchronous_commit=off -c full_page_writes=off"
         self._run(_binary("pg_ctl"), "-D", str(self.data), "-l", str(self.root / "server.log"),
                   "-o", options, "-w", "-t", "30", "start")
 

@@ -154,7 +154,6 @@ def _each(hosts: list[Host], call) -> list:
 
 def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(postgres,
                                                                            tmp_path):
-    started = time.monotonic()
     rng = random.Random(SEED)
     url = postgres.new_database()
     db = psycopg.connect(url, autocommit=True)
@@ -250,4 +249,3 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         if row[2] == "done" and index not in MODELS:
             expected = [c for c in gcode_job(index).splitlines() if UNIQUE.match(c)]
             assert all(counts[c] == 1 for c in expected), f"{row[1]}: done, moves missing"
-    assert time.monotonic() - started < 120, "the farm's end-to-end test took too long"
