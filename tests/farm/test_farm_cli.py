@@ -43,4 +43,4 @@ def test_queue_history_and_status_show_the_whole_farm(farm_db, tmp_path):
     assert "farm (2 hosts, 2 printers; this host c):" in shown.stdout, shown
     assert "printer a1 (virtual): idle" in shown.stdout
     assert "printer b1 (/dev/ttyACM0): printing" in shown.stdout
-    assert f"b1@b" in shown.stdout          # the queue names the job's host
+    assert "b1@b" in shown.stdout          # the queue names the job's host
