@@ -254,6 +254,21 @@ class FarmStore(JobStore):
     def is_local(self, job: Job) -> bool:
         return (job.claimed_by or job.host) == self.host
 
+    def recover(self) -> list[tuple[Job, str]]:
+        """:meth:`JobStore.recover` for this host's jobs; a job it had claimed
+        but not started goes back to the farm's queue too."""
+        changed = super().recover()
+        for job in self.list(states=[JobState.QUEUED]):
+            if job.claimed_by == self.host:
+                try:
+                    super().transition(job.id, JobState.QUEUED, expect=[JobState.QUEUED],
+                                       claimed_by=None,
+                                       note=f"released: claimed by {self.host} before it "
+                                            f"stopped")
+                except Exception:       # changed meanwhile
+                    continue
+        return changed
+
     def add(self, **fields: Any) -> Job:
         """:meth:`JobStore.add`, its file first kept in the store for every host."""
         if fields.get("state", JobState.QUEUED) == JobState.QUEUED and \

@@ -44,3 +44,17 @@ def test_queue_history_and_status_show_the_whole_farm(farm_db, tmp_path):
     assert "printer a1 (virtual): idle" in shown.stdout
     assert "printer b1 (/dev/ttyACM0): printing" in shown.stdout
     assert "b1@b" in shown.stdout          # the queue names the job's host
+
+
+def test_a_store_that_cannot_be_reached_or_named_stops_the_start_with_one_line(tmp_path):
+    (tmp_path / "slicerd.yaml").write_text('daemon:\n  store: "postgresql://slicerd@127.0.0.1:1/x"\n'
+                                          '  http_listen: ""\n')
+    run = _cli(tmp_path, "run")
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines()[-1].startswith(
+        "slicerd: daemon.store: cannot reach postgresql://slicerd@127.0.0.1:1/x:"), run.stderr
+    assert "Traceback" not in run.stderr
+    (tmp_path / "slicerd.yaml").write_text('daemon:\n  store: "mysql://db/x"\n')
+    run = _cli(tmp_path, "run")
+    assert run.returncode != 0 and "Traceback" not in run.stderr
+    assert "daemon.store = 'mysql://db/x': expected empty or 'sqlite'" in run.stderr, run.stderr

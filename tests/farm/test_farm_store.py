@@ -128,6 +128,18 @@ def test_a_silent_host_has_its_prints_interrupted_and_its_jobs_released(farm_db,
     assert a.recover() == [] and a.get(printing.id).state == JobState.INTERRUPTED
 
 
+def test_a_restarted_host_releases_what_it_had_claimed(farm_db, tmp_path):
+    a, b = _store(farm_db, "a", tmp_path), _store(farm_db, "b", tmp_path)
+    claimed, slicing = _add(a, tmp_path, 1, ), _add(a, tmp_path, 2)
+    a.claim(["a1"])                         # a kill -9 right after the claim
+    a.claim(["a1"])
+    a.transition(slicing.id, JobState.OPTIMIZING, printer="a1")      # ... or while slicing
+    assert b.claim(["b1"]) is None
+    a2 = _store(farm_db, "a", tmp_path)     # the host started again
+    assert [(j.id, old) for j, old in a2.recover()] == [(slicing.id, JobState.OPTIMIZING)]
+    assert sorted([b.claim(["b1"]).id, b.claim(["b1"]).id]) == [claimed.id, slicing.id]
+
+
 def test_a_printer_name_is_the_farms(farm_db, tmp_path):
     from daemon.farm_store import FarmError
 
