@@ -117,8 +117,9 @@ class Delivery:
         known = set()
         for job in store.list():
             known.add(job.work_path)
-            if job.state in TERMINAL and store.is_local(job) and (self.outcomes.job_dir(job.id).exists()
-                                          or not job.outcome_path or job.delivery_error):
+            if job.state in TERMINAL and store.is_local(job) and (
+                    self.outcomes.job_dir(job.id).exists() or not job.outcome_path
+                    or job.delivery_error):
                 try:
                     self.finalize(job)
                 except Exception:   # a bug: the job shows as it is, the others go on

@@ -368,7 +368,8 @@ class JobStore:
     def _place_for(self, db, priority: int) -> float:
         """A queue position for a new job of ``priority`` (inside a transaction)."""
         rows = db.execute(f"SELECT COALESCE(queue_pos, id), priority FROM jobs WHERE state IN "
-                          f"({','.join('?' * len(WAITING))})" + self._ORDER, _words(WAITING)).fetchall()
+                          f"({','.join('?' * len(WAITING))})" + self._ORDER,
+                          _words(WAITING)).fetchall()
         last = db.execute("SELECT MAX(COALESCE(queue_pos, id)) FROM jobs").fetchone()[0] or 0.0
         before = None
         for index, (pos, prio) in enumerate(rows):
