@@ -30,6 +30,11 @@ added since the first release are added to an older store when it is opened.
 The store is used from several threads of one daemon (one connection, one
 lock); ``slicerd status`` may read it from another process while the daemon
 runs (WAL readers do not block the writer).
+
+Its SQL is written once: :mod:`daemon.farm_store` runs the same store (the
+same queries, life cycle and queue rules) on PostgreSQL for a farm of hosts
+(``daemon.store``), through the hooks ``_write``, ``_read`` and the few
+class attributes where the two databases differ.
 """
 
 from __future__ import annotations

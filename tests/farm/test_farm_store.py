@@ -43,6 +43,15 @@ def test_schema_is_created_once_and_versioned(farm_db, tmp_path):
     b.transition(job.id, JobState.CANCELLED, reason="x\ny")
     assert [e[1] for e in a.events(job.id)] == ["queued", "cancelled"]
     assert a.get(job.id).reason == "x y" and a.get(job.id).finished_at is not None
+    # one queue for the farm: priorities and moves as on one host
+    first, second = _add(a, tmp_path, 2), _add(b, tmp_path, 3)
+    urgent = _add(b, tmp_path, 4, priority=5)
+    assert [j.id for j in a.queue()] == [urgent.id, first.id, second.id]
+    assert b.move(second.id, 1) == 1
+    assert [j.id for j in a.queue()] == [second.id, urgent.id, first.id]
+    a.set_bed_waiting("a1", first.id, "job 2 printed on it")
+    a.set_bed_waiting("a1", second.id, "job 3 printed on it")
+    assert b.beds_waiting()["a1"]["job"] == second.id and b.clear_bed("a1")
 
 
 def test_two_hosts_never_claim_one_job(farm_db, tmp_path):
