@@ -2,16 +2,16 @@
 
 Three hosts, each with two instant virtual printers, its own inbox and HTTP
 port, all with ``daemon.store`` on one real PostgreSQL server (tests/farm's
-conftest). 60 jobs (57 small G-code files whose every move is unique, and 3
-models, sliced where they are claimed) are dropped into and uploaded to
-random hosts; one per printer is dropped into its printer's folder. Mid-run
+conftest). 60 jobs (56 small G-code files whose every move is unique, one
+file that is not G-code, and 3 models, sliced where they are claimed) are
+dropped into and uploaded to random hosts; one per printer is dropped into its printer's folder. Mid-run
 one host is killed with SIGKILL while it prints; once the others have seen
 it silent, PostgreSQL is restarted and the host started again; the models
 come in the last batch. Checked from the database and
 the printers' logs only:
 
 - every job ends exactly once (one change into done, failed, cancelled or
-  interrupted) and none is active;
+  interrupted) and none is active; the bad file fails alone, with its reason;
 - no job was printed twice (at most one ``printing`` event; a done job one);
 - no unique command was executed twice over every printer log of every host
   (the virtual printers' session logs and the jobs' logs), and a done job's
@@ -40,6 +40,7 @@ SEED = 31
 HOSTS = 3
 JOBS = 60
 MODELS = (47, 52, 57)           # these indexes are models (the last batch); the others G-code
+BAD = 33                        # not G-code: that job fails, the farm goes on
 TERMINAL = ("done", "failed", "cancelled", "interrupted")
 
 CONFIG = """
@@ -166,6 +167,8 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         for i in range(JOBS):
             if i in MODELS:
                 jobs.append((f"model-{i:02d}.stl", model_job(i)))
+            elif i == BAD:
+                jobs.append((f"job-{i:02d}.gcode", b"this is not G-code\n"))
             else:
                 jobs.append((f"job-{i:02d}.gcode", gcode_job(i).encode()))
         # one job per printer dropped into its folder, and two more on h1's
@@ -221,11 +224,15 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
                 h.proc.wait(10)
 
     # -- from the database: every job ends once, none printed twice -----------------
-    rows = db.execute("SELECT id, source_name, state, printer FROM jobs ORDER BY id").fetchall()
+    rows = db.execute("SELECT id, source_name, state, printer, reason FROM jobs "
+                      "ORDER BY id").fetchall()
     assert sorted(r[1] for r in rows) == sorted(name for name, _ in jobs)
     states = Counter(r[2] for r in rows)
     assert set(states) <= set(TERMINAL), states
-    assert states["done"] >= JOBS - 4, states        # a kill cuts off h1's prints at most
+    bad = next(r for r in rows if r[1] == f"job-{BAD}.gcode")
+    assert bad[2] == "failed" and "is not a G-code command" in bad[4], bad
+    assert states["failed"] == 1, states
+    assert states["done"] >= JOBS - 5, states        # a kill cuts off h1's prints at most
     by_id = {r[0]: r for r in rows}
     events: dict[int, list[str]] = {}
     for job_id, state in db.execute("SELECT job_id, state FROM events ORDER BY seq"):
@@ -246,6 +253,6 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
     assert not twice, f"executed more than once: {sorted(twice)[:5]}"
     for row in rows:
         index = int(row[1].split("-")[1].split(".")[0])
-        if row[2] == "done" and index not in MODELS:
+        if row[2] == "done" and index not in MODELS + (BAD,):
             expected = [c for c in gcode_job(index).splitlines() if UNIQUE.match(c)]
             assert all(counts[c] == 1 for c in expected), f"{row[1]}: done, moves missing"
