@@ -2,7 +2,7 @@
 
 3 hosts x 10 instant printers, in-process, each host with its own
 :class:`daemon.farm_store.FarmStore` (its own connection) on one real
-PostgreSQL server (made as the farm's tests make it: tests/farm/conftest.py,
+PostgreSQL server (made as the farm's tests make it: tests/pg_server.py,
 but durable: fsync on, as the SQLite store's synchronous=FULL),
 against one host with 30 printers on the SQLite :class:`daemon.job_store.JobStore`.
 Each host runs what the daemon runs for routing: one slicer thread that takes
@@ -37,7 +37,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "farm"))
+sys.path.insert(0, str(ROOT / "tests"))
 
 from daemon.farm_store import FarmStore  # noqa: E402
 from daemon.job_store import JobState, JobStore, TransitionError  # noqa: E402
@@ -148,7 +148,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=600)
     args = parser.parse_args()
-    from conftest import PostgresServer
+    from pg_server import PostgresServer
 
     server = PostgresServer()
     server.start(durable=True)      # every commit on disk, as SQLite's synchronous=FULL

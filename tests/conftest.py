@@ -3,6 +3,9 @@ from pathlib import Path
 
 import pytest
 
+# a real PostgreSQL server (the farm's tests, tests/farm/), started by the test process
+from pg_server import farm_db, postgres  # noqa: F401
+
 REPO = Path(__file__).resolve().parents[1]
 # the test models ship with the repository (tests/models/README.md: sources, licences)
 MODELS = REPO / "tests" / "models"

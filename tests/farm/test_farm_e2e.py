@@ -1,14 +1,14 @@
 """End to end: a farm of three real daemons (``slicerd run``) sharing one PostgreSQL (issue 31).
 
 Three hosts, each with two instant virtual printers, its own inbox and HTTP
-port, all with ``daemon.store`` on one real PostgreSQL server (tests/farm's
-conftest). 60 jobs (56 small G-code files whose every move is unique, one
-file that is not G-code, and 3 models, sliced where they are claimed) are
-dropped into and uploaded to random hosts; one per printer is dropped into its printer's folder. Mid-run
-one host is killed with SIGKILL while it prints; once the others have seen
-it silent, PostgreSQL is restarted and the host started again; the models
-come in the last batch. Checked from the database and
-the printers' logs only:
+port, all with ``daemon.store`` on one real PostgreSQL server
+(tests/pg_server.py). 60 jobs (56 small G-code files whose every move is
+unique, one file that is not G-code, and 3 models, sliced where they are
+claimed) are dropped into and uploaded to random hosts; one per printer is
+dropped into its printer's folder. Mid-run one host is killed with SIGKILL
+while it prints; once the others have seen it silent, PostgreSQL is
+restarted and the host started again; the models come in the last batch.
+Checked from the database and the printers' logs only:
 
 - every job ends exactly once (one change into done, failed, cancelled or
   interrupted) and none is active; the bad file fails alone, with its reason;

@@ -1,4 +1,5 @@
-"""A real PostgreSQL server for the farm's tests (Debian's ``postgresql``).
+"""A real PostgreSQL server for the farm's tests (Debian's ``postgresql``):
+the ``postgres`` and ``farm_db`` fixtures (tests/conftest.py takes them in).
 
 The server is made with ``initdb`` in a temporary folder and run with
 ``pg_ctl`` on a free port (its socket in that folder, trust authentication),
