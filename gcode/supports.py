@@ -57,13 +57,23 @@ def _offset(region: BaseGeometry, distance_mm: float) -> BaseGeometry:
     return region.buffer(distance_mm, join_style="mitre", mitre_limit=_MITRE_LIMIT)
 
 
-def closing(region: BaseGeometry, radius_mm: float) -> BaseGeometry:
+def closing(region: BaseGeometry, radius_mm: float, join: str = "mitre") -> BaseGeometry:
     """Morphological closing: ``region`` with its holes and gaps narrower than
-    ``2 * radius_mm`` filled (grow, then shrink by the same offset). Mitred
-    offsets: a gap between two parallel walls is filled right to its open ends
-    (a round closing would leave a bite there), and a square corner stays square."""
+    ``2 * radius_mm`` filled (grow, then shrink by the same offset).
+
+    ``join="mitre"`` (the bridges'): a gap between two parallel walls is filled right to
+    its open ends (a round closing would leave a bite there), and a square corner stays
+    square. ``join="round"`` (the supports' merge): a closing by a disc, which fills only
+    what a disc of ``radius_mm`` cannot reach from outside, never beyond the region's
+    convex hull: the open end of a gap keeps its bite, a comb of spikes is filled only
+    between them (a mitred closing straightens it out to a bevel beyond their tips), and
+    the outline it leaves is smooth. The region is kept whole (the buffers' polygonal
+    discs would round a spike's tip off)."""
     if radius_mm <= 0 or region.is_empty:
         return region
+    if join == "round":
+        grown = region.buffer(radius_mm, quad_segs=_QUAD_SEGS)
+        return shapely.union(grown.buffer(-radius_mm, quad_segs=_QUAD_SEGS), region)
     return _offset(_offset(region, radius_mm), -radius_mm)
 
 
@@ -272,14 +282,15 @@ def fill_holes(geom: BaseGeometry, max_area_mm2: float) -> MultiPolygon:
 
 def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.ndarray:
     """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches, or
-    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (:func:`closing`:
-    the gaps between them filled, so they print as one island) and their small holes
+    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (a round
+    :func:`closing`: the gaps between them filled, so they print as one island, and no
+    more: what it fills is carried down the column to the bed) and their small holes
     filled."""
     new = fill_holes(new, _HOLE_MM2)
     if len(pieces) == 0:
         if radius_mm <= 0:
             return _polygons(new)
-        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm), _HOLE_MM2),
+        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"), _HOLE_MM2),
                                         _COARSE_MM))
     reach = _offset(new, 2.0 * radius_mm) if radius_mm > 0 else new
     shapely.prepare(reach)
@@ -287,7 +298,7 @@ def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.
     if not hit.any() and radius_mm <= 0:
         return np.concatenate([pieces, _polygons(new)])
     merged = simplify_valid(fill_holes(closing(shapely.union_all([new, *pieces[hit]]),
-                                               radius_mm), _HOLE_MM2), _COARSE_MM)
+                                               radius_mm, "round"), _HOLE_MM2), _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
 
 

@@ -361,3 +361,36 @@ def test_close_support_areas_merge_into_one_island():
     several = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER,
                                  supports=apart).layers[5]
     assert sum(p.kind == "support" for p in several.paths) >= 25
+
+
+def test_merged_support_stays_within_the_hull_of_what_needs_it():
+    # issue 27: the closing that merges nearby support areas is carried down the column to
+    # the bed, so whatever it adds is printed on every layer below. A comb of 1 mm teeth,
+    # 2 mm apart, reaching 4 mm beyond a stem needs a column under each tooth; merged into
+    # one island, the support fills between the teeth and no further: not beyond their tips
+    # (a closing by a disc stays within the convex hull of what it closes; the mitred one
+    # bevelled the comb off 1 mm beyond them, down to the bed), nor into the open ends of
+    # the gaps between them.
+    from gcode.geometry import as_multipolygon
+
+    stem = box(100, 100, 110, 110)
+    teeth = shapely.union_all([shapely.Polygon([(110, y), (114, y + 0.5), (110, y + 1)])
+                               for y in np.arange(100.5, 109, 2.0)])
+    sliced = stack([stem] * 20 + [shapely.union(stem, teeth)] * 5)
+    settings = SupportSettings()
+    apart = plan_supports(sliced, SupportSettings(closing_radius_mm=0.0))
+    plan = plan_supports(sliced, settings)
+    assert len(as_multipolygon(support_area(apart, 5)).geoms) == 5
+    hull = teeth.convex_hull.buffer(1e-6)
+    for i in range(19):
+        area = support_area(plan, i)
+        assert len(as_multipolygon(area).geoms) == 1                 # merged
+        assert area.buffer(1e-6).covers(support_area(apart, i))      # under every tooth
+        assert area.distance(stem) >= settings.xy_distance_mm - 1e-3
+        assert hull.covers(area)                                     # and no further
+        # a disc of 2 mm resting on two tips 2 mm apart reaches 2 - sqrt(4 - 1) = 0.27 mm
+        # between them: the bays are filled from deeper than that, open above it
+        across = [shapely.LineString([(x, 101.0), (x, 108.0)]).difference(teeth.buffer(0.05))
+                  for x in (113.5, 113.9)]
+        assert area.buffer(1e-6).covers(across[0])
+        assert not area.intersects(across[1])
