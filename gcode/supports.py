@@ -233,20 +233,21 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
     unsupported_mm2 = 0.0
     body = [_EMPTY] * n
     interface = [_EMPTY] * n
+    lines = [None] * n
     if settings.enabled == "off":
         unsupported_mm2 = overhang_mm2
         if overhang_mm2 > 1.0:
             warnings.append(f"{name}: {overhang_mm2:.0f} mm^2 of overhang (summed over layers) "
                             "needs support and gets none (support.enabled: off)")
     else:
-        body, interface, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings,
+        body, interface, lines, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings,
                                                     grown, workers)
         if unsupported_mm2 > 1.0:
             why = "support.buildplate_only" if settings.buildplate_only else "support.min_area_mm2"
             warnings.append(f"{name}: {unsupported_mm2:.0f} mm^2 of overhang (summed over layers) "
                             f"is left unsupported ({why})")
     out = tuple(SupportLayer(index=layer.index, body=body[i], interface=interface[i],
-                             bridges=bridges[i]) for i, layer in enumerate(layers))
+                             bridges=bridges[i], lines=lines[i]) for i, layer in enumerate(layers))
     return SupportPlan(
         layers=out, enabled=settings.enabled, body_spacing_mm=settings.spacing_mm,
         interface_spacing_mm=settings.interface_spacing_mm, speed_mm_s=settings.speed_mm_s,
@@ -373,12 +374,17 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     # the pieces it concerns (a new overhang, the part's neighbourhood). This pass, top
     # down, only carries the column; what each layer prints of it is made after, per layer
     column = np.empty(0, dtype=object)
+    raw = np.empty(0, dtype=object)           # the same without the closing: what needs it
+    closes = settings.closing_radius_mm > 0
     xy = settings.xy_distance_mm
     at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None]] = {}   # j -> (column, near)
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
-            column = _merge(column, shapely.union_all(added), settings.closing_radius_mm)
+            new = shapely.union_all(added)
+            column = _merge(column, new, settings.closing_radius_mm)
+            if closes:
+                raw = _merge(raw, new)
             if shadows is not None:
                 unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
         if len(column) == 0:
@@ -388,25 +394,30 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         near = None
         if not blocker.is_empty:
             near = simplify_valid(_clip_near(blocker, column, xy + 1.0), _COARSE_MM)
-        at_layer[j] = (column, near)
+        at_layer[j] = (column, near, raw if closes else None)
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
+            if closes:
+                raw = _subtract(raw, near)
 
     small_mm2 = max(settings.min_area_mm2, SLIVER_AREA_MM2)
 
-    def printed(j: int) -> tuple[BaseGeometry, BaseGeometry]:
+    def printed(j: int) -> tuple[BaseGeometry, BaseGeometry, BaseGeometry | None]:
         """(body, interface) of layer j: its column clear of the part by xy_distance_mm,
         dense within interface_layers under a need."""
         if j not in at_layer:
-            return _EMPTY, _EMPTY
-        pieces, near = at_layer[j]
+            return _EMPTY, _EMPTY, None
+        pieces, near, need_pieces = at_layer[j]
         if near is not None:
             keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
         pieces = pieces[shapely.area(pieces) >= small_mm2]
         if len(pieces) == 0:
-            return _EMPTY, _EMPTY
+            return _EMPTY, _EMPTY, None
+        lines = None
+        if need_pieces is not None and len(need_pieces):
+            lines = shapely.union_all(need_pieces)
         area = MultiPolygon(list(pieces))
         if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
             area = as_multipolygon(shapely.make_valid(area, method="structure"))
@@ -415,11 +426,11 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         recent = [grown[k] for t in range(min(n - 1, j + settings.interface_layers - 1), j - 1, -1)
                   for k in starts.get(t, ())]
         if not recent:
-            return area, _EMPTY
+            return area, _EMPTY, lines
         under = shapely.union_all(recent)
         face = as_multipolygon(area.intersection(under), SLIVER_AREA_MM2)
         if face.is_empty:
-            return area, _EMPTY
+            return area, _EMPTY, lines
         body = as_multipolygon(area.difference(face), SLIVER_AREA_MM2)
         # the split leaves slivers along the needs' edges: a body piece smaller than
         # min_area_mm2 prints with the interface it borders, then an interface piece that
@@ -428,11 +439,12 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         # are stubs across it, each one more)
         face, body = _absorb(face, body, small_mm2)
         body, face = _absorb(body, face, small_mm2, settings.interface_spacing_mm)
-        return body, face
+        return body, face, lines
 
     from gcode.parallel import layer_map
 
     both = list(layer_map(printed, n, workers))
-    body = [b for b, _ in both]
-    interface = [f for _, f in both]
-    return body, interface, unsupported
+    body = [b for b, _, _ in both]
+    interface = [f for _, f, _ in both]
+    lines = [g for _, _, g in both]
+    return body, interface, lines, unsupported

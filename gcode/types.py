@@ -154,6 +154,8 @@ class SupportLayer:
     body: object               # sparse support body
     interface: object          # dense interface (the top layers under the part)
     bridges: tuple[Bridge, ...] = ()
+    lines: object = None       # where the body's lines go: the body less the gaps it was
+                               # closed across (nothing above needs them); None: all of it
 
 
 @dataclass(frozen=True)

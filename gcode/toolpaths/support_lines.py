@@ -67,7 +67,10 @@ def _support_lines(layer: _LayerGeometry, support: SupportLayer, plan: SupportPl
         # neighbouring lines joined into zigzags inside the loop (at most two spacings
         # apart), as the part's infill is, instead of a travel between every two
         islands = polygons_of(centre)
-        lines = _by_island(_joined(hatch(centre, plan.body_spacing_mm, 0.0, 0.0, res), centre,
+        # the lines only where the body is needed: not across the gaps its islands were
+        # closed over (the loop round the island holds it together)
+        where = centre if support.lines is None else centre.intersection(support.lines)
+        lines = _by_island(_joined(hatch(where, plan.body_spacing_mm, 0.0, 0.0, res), centre,
                                    s, plan.body_spacing_mm, res), islands)
         # a line shorter than two widths inside a loop holds up nothing the loop does not
         # (a small island's one stub across it: a travel and often a retraction each)

@@ -339,7 +339,9 @@ def test_support_lines_are_zigzags_printed_island_by_island():
 def test_close_support_areas_merge_into_one_island():
     # issue 27: a 5 x 5 grid of 2 mm tabs 1.5 mm apart beside a stem needs 25 columns of
     # support; closed by closing_radius_mm (PrusaSlicer's 2 mm) they are one island a
-    # layer, printed as one path (its sheath, then its lines) with no travel inside it
+    # layer: one sheath round them all, its lines only under the tabs (nothing above the
+    # gaps needs them), joined across the gaps or reached by travels that stay inside the
+    # island (no retraction)
     from gcode.geometry import as_multipolygon
 
     stem = box(100, 100, 110, 110)
@@ -357,7 +359,15 @@ def test_close_support_areas_merge_into_one_island():
     tp = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER, supports=plan)
     layer = tp.layers[5]
     support = [k for k, p in enumerate(layer.paths) if p.kind == "support"]
-    assert len(support) == 1 and _sheath_and_lines(layer.paths[support[0]])[0] is not None
+    split = [_sheath_and_lines(layer.paths[k]) for k in support]
+    assert sum(ring is not None for ring, _ in split) == 1          # one sheath
+    assert _sheath_and_lines(layer.paths[support[0]])[0] is not None
+    runs = [(a, b) for p in (rest for _, rest in split)
+            for a, b in zip(p.points[:-1], p.points[1:]) if abs(b[0] - a[0]) > 1.0]
+    under = tabs.buffer(1e-6)
+    assert all(under.covers(shapely.LineString([a, b])) for a, b in runs)   # only there
+    assert len(runs) >= 15                                      # in every tab's row
+    assert not any(layer.retract[k] for k in support[1:])       # inside the island
     several = generate_toolpaths(sliced, ToolpathSettings(adhesion="none"), PRINTER,
                                  supports=apart).layers[5]
     assert sum(p.kind == "support" for p in several.paths) >= 25
