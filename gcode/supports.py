@@ -17,7 +17,11 @@ The stage between the slicer and the toolpaths. From the layers of a
   layer ``z_distance_mm`` below the part (rounded up to whole layers) to the
   bed; it stops on the part (or, ``buildplate_only``, is left out wherever the
   part lies below it) and keeps ``xy_distance_mm`` from the part on every
-  layer. Islands smaller than ``min_area_mm2`` are dropped;
+  layer. Areas within ``2 * closing_radius_mm`` of each other are merged by a
+  round closing as the column is carried down (one island, one sheath); the
+  body's lines go only over the column without that closing (``lines``: what
+  needs them), and an island of nothing but closing is not printed. Islands
+  smaller than ``min_area_mm2`` are dropped;
 * **interface**: the support within ``interface_layers`` layers under the part
   is dense (``interface_spacing_mm``), the rest a sparse body of lines
   (``spacing_mm``) that the toolpaths stage lays out.
@@ -240,8 +244,8 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
             warnings.append(f"{name}: {overhang_mm2:.0f} mm^2 of overhang (summed over layers) "
                             "needs support and gets none (support.enabled: off)")
     else:
-        body, interface, lines, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings,
-                                                    grown, workers)
+        body, interface, lines, unsupported_mm2 = _project(regions, need, z_bottom, z_top,
+                                                           settings, grown, workers)
         if unsupported_mm2 > 1.0:
             why = "support.buildplate_only" if settings.buildplate_only else "support.min_area_mm2"
             warnings.append(f"{name}: {unsupported_mm2:.0f} mm^2 of overhang (summed over layers) "
@@ -291,8 +295,8 @@ def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.
     if len(pieces) == 0:
         if radius_mm <= 0:
             return _polygons(new)
-        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"), _HOLE_MM2),
-                                        _COARSE_MM))
+        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"),
+                                                   _HOLE_MM2), _COARSE_MM))
     reach = _offset(new, 2.0 * radius_mm) if radius_mm > 0 else new
     shapely.prepare(reach)
     hit = shapely.intersects(reach, pieces)
@@ -348,7 +352,8 @@ def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
              z_top: np.ndarray, settings: SupportSettings,
              grown: dict[int, BaseGeometry] | None = None, workers: int = 1):
-    """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2).
+    """Columns under each layer's need, top-down; returns (body, interface, lines,
+    unsupported mm^2), ``lines`` per layer as :attr:`gcode.types.SupportLayer.lines`.
 
     ``grown`` (layer -> :func:`_grow_need`, for every layer with a need and room for
     a support under it) when already computed; the per-layer part runs on ``workers``
@@ -377,7 +382,8 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     raw = np.empty(0, dtype=object)           # the same without the closing: what needs it
     closes = settings.closing_radius_mm > 0
     xy = settings.xy_distance_mm
-    at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None]] = {}   # j -> (column, near)
+    # j -> (column, near, the column without the closing or None when nothing is closed)
+    at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None, np.ndarray | None]] = {}
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
@@ -403,8 +409,11 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     small_mm2 = max(settings.min_area_mm2, SLIVER_AREA_MM2)
 
     def printed(j: int) -> tuple[BaseGeometry, BaseGeometry, BaseGeometry | None]:
-        """(body, interface) of layer j: its column clear of the part by xy_distance_mm,
-        dense within interface_layers under a need."""
+        """(body, interface, lines) of layer j: its column clear of the part by
+        xy_distance_mm, dense within interface_layers under a need; where the closing
+        merged islands, the body's lines only over what needs it (the column without the
+        closing), and an island of nothing but closing (what it held is stopped on the
+        part above) not printed."""
         if j not in at_layer:
             return _EMPTY, _EMPTY, None
         pieces, near, need_pieces = at_layer[j]
@@ -412,12 +421,14 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
+        lines = None
+        if need_pieces is not None:
+            lines = shapely.union_all(need_pieces) if len(need_pieces) else _EMPTY
+            shapely.prepare(lines)
+            pieces = pieces[shapely.intersects(lines, pieces)]
         pieces = pieces[shapely.area(pieces) >= small_mm2]
         if len(pieces) == 0:
             return _EMPTY, _EMPTY, None
-        lines = None
-        if need_pieces is not None and len(need_pieces):
-            lines = shapely.union_all(need_pieces)
         area = MultiPolygon(list(pieces))
         if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
             area = as_multipolygon(shapely.make_valid(area, method="structure"))
