@@ -7,13 +7,15 @@
 ``make_quality_job(tmp_path_factory, model) -> Path``: a shared model as given, at
 :data:`QUALITY_OVERRIDES` (a 0.8 mm nozzle at 0.6 mm layers, the fan rule's range
 open), by the pipeline in this process: the G-code the cooling and seam tests read.
-The files live beside the session's temporary directories, so pytest-xdist's workers
-slice each once between them (a file lock), not once each.
+The files live in the session's temporary folder (beside the workers' with pytest-xdist),
+so the workers slice each once between them (a file lock), not once each, and no session
+reads another's.
 """
 
 from __future__ import annotations
 
 import fcntl
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -37,9 +39,18 @@ QUALITY_OVERRIDES = (
 QUALITY_LAYER_HEIGHT_MM = 0.6
 
 
+def _session_folder(tmp_path_factory) -> Path:
+    """The folder this test session's processes share: with pytest-xdist the parent of the
+    worker's base temporary directory (the session's), without it that directory itself
+    (its parent is every session's: a file there outlives the session, and the code that
+    made it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 def _made_once(tmp_path_factory, name: str, make) -> Path:
     """``make(part)`` writing the file ``name`` in the session's shared folder, once."""
-    shared = tmp_path_factory.getbasetemp().parent
+    shared = _session_folder(tmp_path_factory)
     out = shared / name
     with open(shared / "sliced-job.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
