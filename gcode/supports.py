@@ -297,14 +297,23 @@ def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.
             return _polygons(new)
         return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"),
                                                    _HOLE_MM2), _COARSE_MM))
-    reach = _offset(new, 2.0 * radius_mm) if radius_mm > 0 else new
-    shapely.prepare(reach)
-    hit = shapely.intersects(reach, pieces)
+    shapely.prepare(new)
+    hit = (shapely.dwithin(new, pieces, 2.0 * radius_mm) if radius_mm > 0
+           else shapely.intersects(new, pieces))
     if not hit.any() and radius_mm <= 0:
         return np.concatenate([pieces, _polygons(new)])
     merged = simplify_valid(fill_holes(closing(shapely.union_all([new, *pieces[hit]]),
                                                radius_mm, "round"), _HOLE_MM2), _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
+
+
+def _disjoint(pieces: np.ndarray) -> MultiPolygon:
+    """The column's pieces as one MultiPolygon (no union: they are disjoint, but where
+    simplified pieces overlap, on self-intersecting meshes, made valid)."""
+    area = MultiPolygon(list(pieces))
+    if not area.is_valid:
+        area = as_multipolygon(shapely.make_valid(area, method="structure"))
+    return area
 
 
 def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
@@ -423,15 +432,13 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
             pieces = _subtract(pieces, keep_out)
         lines = None
         if need_pieces is not None:
-            lines = shapely.union_all(need_pieces) if len(need_pieces) else _EMPTY
+            lines = _disjoint(need_pieces)
             shapely.prepare(lines)
             pieces = pieces[shapely.intersects(lines, pieces)]
         pieces = pieces[shapely.area(pieces) >= small_mm2]
         if len(pieces) == 0:
             return _EMPTY, _EMPTY, None
-        area = MultiPolygon(list(pieces))
-        if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
-            area = as_multipolygon(shapely.make_valid(area, method="structure"))
+        area = _disjoint(pieces)
         # the needs whose support top is at most interface_layers - 1 above, the
         # highest first
         recent = [grown[k] for t in range(min(n - 1, j + settings.interface_layers - 1), j - 1, -1)
