@@ -17,7 +17,11 @@ The stage between the slicer and the toolpaths. From the layers of a
   layer ``z_distance_mm`` below the part (rounded up to whole layers) to the
   bed; it stops on the part (or, ``buildplate_only``, is left out wherever the
   part lies below it) and keeps ``xy_distance_mm`` from the part on every
-  layer. Islands smaller than ``min_area_mm2`` are dropped;
+  layer. Areas within ``2 * closing_radius_mm`` of each other are merged by a
+  round closing as the column is carried down (one island, one sheath); the
+  body's lines go only over the column without that closing (``lines``: what
+  needs them), and an island of nothing but closing is not printed. Islands
+  smaller than ``min_area_mm2`` are dropped;
 * **interface**: the support within ``interface_layers`` layers under the part
   is dense (``interface_spacing_mm``), the rest a sparse body of lines
   (``spacing_mm``) that the toolpaths stage lays out.
@@ -57,13 +61,23 @@ def _offset(region: BaseGeometry, distance_mm: float) -> BaseGeometry:
     return region.buffer(distance_mm, join_style="mitre", mitre_limit=_MITRE_LIMIT)
 
 
-def closing(region: BaseGeometry, radius_mm: float) -> BaseGeometry:
+def closing(region: BaseGeometry, radius_mm: float, join: str = "mitre") -> BaseGeometry:
     """Morphological closing: ``region`` with its holes and gaps narrower than
-    ``2 * radius_mm`` filled (grow, then shrink by the same offset). Mitred
-    offsets: a gap between two parallel walls is filled right to its open ends
-    (a round closing would leave a bite there), and a square corner stays square."""
+    ``2 * radius_mm`` filled (grow, then shrink by the same offset).
+
+    ``join="mitre"`` (the bridges'): a gap between two parallel walls is filled right to
+    its open ends (a round closing would leave a bite there), and a square corner stays
+    square. ``join="round"`` (the supports' merge): a closing by a disc, which fills only
+    what a disc of ``radius_mm`` cannot reach from outside, never beyond the region's
+    convex hull: the open end of a gap keeps its bite, a comb of spikes is filled only
+    between them (a mitred closing straightens it out to a bevel beyond their tips), and
+    the outline it leaves is smooth. The region is kept whole (the buffers' polygonal
+    discs would round a spike's tip off)."""
     if radius_mm <= 0 or region.is_empty:
         return region
+    if join == "round":
+        grown = region.buffer(radius_mm, quad_segs=_QUAD_SEGS)
+        return shapely.union(grown.buffer(-radius_mm, quad_segs=_QUAD_SEGS), region)
     return _offset(_offset(region, radius_mm), -radius_mm)
 
 
@@ -223,20 +237,21 @@ def _plan_supports(sliced: SlicedModel, settings: SupportSettings, name: str, wo
     unsupported_mm2 = 0.0
     body = [_EMPTY] * n
     interface = [_EMPTY] * n
+    lines = [None] * n
     if settings.enabled == "off":
         unsupported_mm2 = overhang_mm2
         if overhang_mm2 > 1.0:
             warnings.append(f"{name}: {overhang_mm2:.0f} mm^2 of overhang (summed over layers) "
                             "needs support and gets none (support.enabled: off)")
     else:
-        body, interface, unsupported_mm2 = _project(regions, need, z_bottom, z_top, settings,
-                                                    grown, workers)
+        body, interface, lines, unsupported_mm2 = _project(regions, need, z_bottom, z_top,
+                                                           settings, grown, workers)
         if unsupported_mm2 > 1.0:
             why = "support.buildplate_only" if settings.buildplate_only else "support.min_area_mm2"
             warnings.append(f"{name}: {unsupported_mm2:.0f} mm^2 of overhang (summed over layers) "
                             f"is left unsupported ({why})")
     out = tuple(SupportLayer(index=layer.index, body=body[i], interface=interface[i],
-                             bridges=bridges[i]) for i, layer in enumerate(layers))
+                             bridges=bridges[i], lines=lines[i]) for i, layer in enumerate(layers))
     return SupportPlan(
         layers=out, enabled=settings.enabled, body_spacing_mm=settings.spacing_mm,
         interface_spacing_mm=settings.interface_spacing_mm, speed_mm_s=settings.speed_mm_s,
@@ -272,23 +287,33 @@ def fill_holes(geom: BaseGeometry, max_area_mm2: float) -> MultiPolygon:
 
 def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.ndarray:
     """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches, or
-    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (:func:`closing`:
-    the gaps between them filled, so they print as one island) and their small holes
+    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (a round
+    :func:`closing`: the gaps between them filled, so they print as one island, and no
+    more: what it fills is carried down the column to the bed) and their small holes
     filled."""
     new = fill_holes(new, _HOLE_MM2)
     if len(pieces) == 0:
         if radius_mm <= 0:
             return _polygons(new)
-        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm), _HOLE_MM2),
-                                        _COARSE_MM))
-    reach = _offset(new, 2.0 * radius_mm) if radius_mm > 0 else new
-    shapely.prepare(reach)
-    hit = shapely.intersects(reach, pieces)
+        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"),
+                                                   _HOLE_MM2), _COARSE_MM))
+    shapely.prepare(new)
+    hit = (shapely.dwithin(new, pieces, 2.0 * radius_mm) if radius_mm > 0
+           else shapely.intersects(new, pieces))
     if not hit.any() and radius_mm <= 0:
         return np.concatenate([pieces, _polygons(new)])
     merged = simplify_valid(fill_holes(closing(shapely.union_all([new, *pieces[hit]]),
-                                               radius_mm), _HOLE_MM2), _COARSE_MM)
+                                               radius_mm, "round"), _HOLE_MM2), _COARSE_MM)
     return np.concatenate([pieces[~hit], _polygons(merged)])
+
+
+def _disjoint(pieces: np.ndarray) -> MultiPolygon:
+    """The column's pieces as one MultiPolygon (no union: they are disjoint, but where
+    simplified pieces overlap, on self-intersecting meshes, made valid)."""
+    area = MultiPolygon(list(pieces))
+    if not area.is_valid:
+        area = as_multipolygon(shapely.make_valid(area, method="structure"))
+    return area
 
 
 def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
@@ -336,7 +361,8 @@ def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
 def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np.ndarray,
              z_top: np.ndarray, settings: SupportSettings,
              grown: dict[int, BaseGeometry] | None = None, workers: int = 1):
-    """Columns under each layer's need, top-down; returns (body, interface, unsupported mm^2).
+    """Columns under each layer's need, top-down; returns (body, interface, lines,
+    unsupported mm^2), ``lines`` per layer as :attr:`gcode.types.SupportLayer.lines`.
 
     ``grown`` (layer -> :func:`_grow_need`, for every layer with a need and room for
     a support under it) when already computed; the per-layer part runs on ``workers``
@@ -362,12 +388,18 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     # the pieces it concerns (a new overhang, the part's neighbourhood). This pass, top
     # down, only carries the column; what each layer prints of it is made after, per layer
     column = np.empty(0, dtype=object)
+    raw = np.empty(0, dtype=object)           # the same without the closing: what needs it
+    closes = settings.closing_radius_mm > 0
     xy = settings.xy_distance_mm
-    at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None]] = {}   # j -> (column, near)
+    # j -> (column, near, the column without the closing or None when nothing is closed)
+    at_layer: dict[int, tuple[np.ndarray, BaseGeometry | None, np.ndarray | None]] = {}
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
-            column = _merge(column, shapely.union_all(added), settings.closing_radius_mm)
+            new = shapely.union_all(added)
+            column = _merge(column, new, settings.closing_radius_mm)
+            if closes:
+                raw = _merge(raw, new)
             if shadows is not None:
                 unsupported += sum(need[k].intersection(shadows[j]).area for k in starts[j])
         if len(column) == 0:
@@ -377,38 +409,46 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         near = None
         if not blocker.is_empty:
             near = simplify_valid(_clip_near(blocker, column, xy + 1.0), _COARSE_MM)
-        at_layer[j] = (column, near)
+        at_layer[j] = (column, near, raw if closes else None)
         if near is not None:
             column = _subtract(column, near)          # the column stops on the part
+            if closes:
+                raw = _subtract(raw, near)
 
     small_mm2 = max(settings.min_area_mm2, SLIVER_AREA_MM2)
 
-    def printed(j: int) -> tuple[BaseGeometry, BaseGeometry]:
-        """(body, interface) of layer j: its column clear of the part by xy_distance_mm,
-        dense within interface_layers under a need."""
+    def printed(j: int) -> tuple[BaseGeometry, BaseGeometry, BaseGeometry | None]:
+        """(body, interface, lines) of layer j: its column clear of the part by
+        xy_distance_mm, dense within interface_layers under a need; where the closing
+        merged islands, the body's lines only over what needs it (the column without the
+        closing), and an island of nothing but closing (what it held is stopped on the
+        part above) not printed."""
         if j not in at_layer:
-            return _EMPTY, _EMPTY
-        pieces, near = at_layer[j]
+            return _EMPTY, _EMPTY, None
+        pieces, near, need_pieces = at_layer[j]
         if near is not None:
             keep_out = simplify_valid(near.buffer(xy, quad_segs=_QUAD_SEGS), _COARSE_MM) \
                 if xy > 0 else near
             pieces = _subtract(pieces, keep_out)
+        lines = None
+        if need_pieces is not None:
+            lines = _disjoint(need_pieces)
+            shapely.prepare(lines)
+            pieces = pieces[shapely.intersects(lines, pieces)]
         pieces = pieces[shapely.area(pieces) >= small_mm2]
         if len(pieces) == 0:
-            return _EMPTY, _EMPTY
-        area = MultiPolygon(list(pieces))
-        if not area.is_valid:       # simplified pieces can overlap (self-intersecting meshes)
-            area = as_multipolygon(shapely.make_valid(area, method="structure"))
+            return _EMPTY, _EMPTY, None
+        area = _disjoint(pieces)
         # the needs whose support top is at most interface_layers - 1 above, the
         # highest first
         recent = [grown[k] for t in range(min(n - 1, j + settings.interface_layers - 1), j - 1, -1)
                   for k in starts.get(t, ())]
         if not recent:
-            return area, _EMPTY
+            return area, _EMPTY, lines
         under = shapely.union_all(recent)
         face = as_multipolygon(area.intersection(under), SLIVER_AREA_MM2)
         if face.is_empty:
-            return area, _EMPTY
+            return area, _EMPTY, lines
         body = as_multipolygon(area.difference(face), SLIVER_AREA_MM2)
         # the split leaves slivers along the needs' edges: a body piece smaller than
         # min_area_mm2 prints with the interface it borders, then an interface piece that
@@ -417,11 +457,12 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
         # are stubs across it, each one more)
         face, body = _absorb(face, body, small_mm2)
         body, face = _absorb(body, face, small_mm2, settings.interface_spacing_mm)
-        return body, face
+        return body, face, lines
 
     from gcode.parallel import layer_map
 
     both = list(layer_map(printed, n, workers))
-    body = [b for b, _ in both]
-    interface = [f for _, f in both]
-    return body, interface, unsupported
+    body = [b for b, _, _ in both]
+    interface = [f for _, f, _ in both]
+    lines = [g for _, _, g in both]
+    return body, interface, lines, unsupported
