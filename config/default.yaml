@@ -76,7 +76,7 @@ support:
   interface_layers: 3   # dense layers at the top of the support, under the part
   interface_spacing_mm: 0.7   # line spacing of the interface layers
   expand_mm: 0.3   # overhangs are grown by this (at least h * tan(angle_deg) + 0.05) inside their layer, so the crescents of a gentle slope merge into one area; 0 = not at all
-  closing_radius_mm: 2.0   # support areas closer than twice this are merged into one (a morphological closing, PrusaSlicer's support_material_closing_radius): one island, one sheath and its lines instead of many small ones; 0 = not at all
+  closing_radius_mm: 2.0   # support areas closer than twice this are merged into one (a morphological closing, PrusaSlicer's support_material_closing_radius, round): one island and one sheath instead of many small ones, the body's lines only where support is needed; 0 = not at all
   min_area_mm2: 1.0   # support islands smaller than this (after merging) are dropped
   speed_mm_s: 50.0   # sparse support body
   interface_speed_mm_s: 40.0   # dense interface layers under the part

@@ -359,8 +359,9 @@ class SupportSettings:
     closing_radius_mm: float = setting(
         2.0, min=0, max=20, doc="support areas closer than twice this are merged into one "
                                 "(a morphological closing, PrusaSlicer's "
-                                "support_material_closing_radius): one island, one sheath and "
-                                "its lines instead of many small ones; 0 = not at all")
+                                "support_material_closing_radius, round): one island and one "
+                                "sheath instead of many small ones, the body's lines only "
+                                "where support is needed; 0 = not at all")
     min_area_mm2: float = setting(1.0, min=0,
                                   doc="support islands smaller than this (after merging) "
                                       "are dropped")

@@ -31,6 +31,7 @@ from pathlib import Path
 import aiohttp
 import asyncio
 import psycopg
+import pytest
 
 from test_chaos import UNIQUE, executed, model_job
 from test_daemon_e2e import Daemon
@@ -153,6 +154,7 @@ def _each(hosts: list[Host], call) -> list:
         return list(pool.map(call, hosts))
 
 
+@pytest.mark.long
 def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(postgres,
                                                                            tmp_path):
     rng = random.Random(SEED)
