@@ -145,7 +145,8 @@ class Intake:
         copies = options.get("copies", 1)
         fields = dict(name=safe_stem(stem), source_name=name, kind=kind or "unknown",
                       sha256=digest, size_bytes=claimed.size_bytes,
-                      inbox_printer=claimed.printer, profile=claimed.profile,
+                      inbox_printer=options.get("printer") or claimed.printer,
+                      profile=claimed.profile,
                       options_json=json.dumps(options) if options else None,
                       priority=options.get("priority", 0))
         job = self.store.add(work_path=str(path), state=state, reason=reason,
@@ -156,7 +157,8 @@ class Intake:
             self.delivery.finalize(job)
             return job
         log.info("job %d queued: %s (%s, %d bytes%s%s%s)", job.id, name, kind,
-                 claimed.size_bytes, f", for {claimed.printer}" if claimed.printer else "",
+                 claimed.size_bytes,
+                 f", for {fields['inbox_printer']}" if fields["inbox_printer"] else "",
                  f", profile {claimed.profile}" if claimed.profile else "",
                  f", copy 1 of {copies}" if copies > 1 else "")
         self.events.emit("queued", job)
@@ -174,13 +176,35 @@ class Intake:
         try:
             options = read_sidecar(claimed.sidecar, shown,
                                    self.base_config(claimed.printer, claimed.profile))
+            pinned = options.get("printer")
+            if pinned is not None:
+                why = self._pin_refusal(pinned, claimed)
+                if why:
+                    return options, f"{shown}: printer = {quote(pinned)}: {why}"
+                if claimed.printer is None and find_slot(self.printers, pinned) is not None:
+                    # checked again against the profile of the printer it names
+                    options = read_sidecar(claimed.sidecar, shown,
+                                           self.base_config(pinned, claimed.profile))
         except SidecarError as exc:
             return {}, str(exc)
         if kind == "gcode" and (options["orientation"] != "optimize"
                                 or options["layer_height_mm"] or options["set"]):
             return options, (f"{shown}: {claimed.source_name} is G-code, already sliced; its "
-                             f"sidecar may only set copies, priority and hold")
+                             f"sidecar may only set copies, priority, hold and printer")
         return options, None
+
+    def _pin_refusal(self, pinned: str, claimed: Claimed) -> str | None:
+        """Why a sidecar's ``printer:`` cannot pin its job (None: it can): a printer
+        that is not one of this host's (or, in a farm, of any host's), or another
+        than the printer folder the file was dropped in names."""
+        if claimed.printer is not None and claimed.printer != pinned:
+            return f"the file is in the folder of printer {quote(claimed.printer)}"
+        names = [slot.name for slot in self.printers]
+        if self.store.shared:
+            names += [p["name"] for p in self.store.farm()["printers"] if p["name"] not in names]
+        if pinned not in names:
+            return f"no such printer (printers: {', '.join(names) or 'none'})"
+        return None
 
     def _add_copy(self, first: Job, claimed: Claimed, index: int, fields: dict) -> Job:
         """Copy ``index`` of ``first`` (a sidecar's ``copies``): a queued job

@@ -7,6 +7,7 @@ Keys::
     orientation: keep             # keep (as placed, +Z) | optimize (GSO) | X,Y,Z
     layer_height_mm: 0.2          # within printer.min/max_layer_height_mm
     hold: true                    # sliced, then waits for `slicerd ready` (an upload's print=false)
+    printer: mk3s                 # this printer only (in a farm: any host's), as its inbox folder
     toolpaths.infill_percent: 40  # any --set key of a slicing section ...
     gcode:                        # ... or a section with its keys
       nozzle_temp_c: 215
@@ -38,7 +39,7 @@ MAX_SIDECAR_DEPTH = 8
 PRINTER_ONLY = ("printer.max_nozzle_temp_c", "printer.max_bed_temp_c")
 SIDECAR_SUFFIXES = (".yaml", ".yml")
 MAX_COPIES = 100
-KEYS = ("copies", "priority", "orientation", "layer_height_mm", "hold")
+KEYS = ("copies", "priority", "orientation", "layer_height_mm", "hold", "printer")
 
 
 class SidecarError(ValueError):
@@ -83,6 +84,10 @@ def parse_sidecar(text: str, name: str, base: Config) -> dict[str, Any]:
                 raise SidecarError(f"{name}: hold = {quote(value)}: expected true or false")
             if value:
                 options["hold"] = True
+        elif key == "printer":
+            if not isinstance(value, str) or not value.strip() or len(value) > 200:
+                raise SidecarError(f"{name}: printer = {quote(value)}: expected a printer's name")
+            options["printer"] = value.strip()
         elif key == "orientation":
             options["orientation"] = _orientation(value, name)
         elif key == "layer_height_mm":

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -219,6 +220,37 @@ def test_sidecars_copies_and_folder_profiles(tmp_path, daemons):
     # the paper profile: h in [0.07, 1.9] with no Z snapping, GSO 200 x 20
     assert cube["layer_height_mm"] > 0.6                     # above the printer's own range
     assert cube["slicing"]["seconds"]["optimize"] > 0
+
+
+def test_a_sidecars_printer_pins_its_job_as_a_printer_folder_does(tmp_path, daemons):
+    """Issue 31: ``printer:`` in a sidecar pins the job to that printer, as dropping it
+    in the printer's folder does; a printer that is not there, or another than the
+    folder's, fails the job in one line naming the sidecar and the key."""
+    printers = ("printers:\n"
+                "  - name: p1\n    port: virtual\n    virtual_time_scale: 0\n"
+                "  - name: p2\n    port: virtual\n    virtual_time_scale: 0\n")
+    d = daemons(tmp_path, config(printers=printers)).start()
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    for i in range(6):                  # all for p2, though p1 is idle
+        (staging / f"pin{i}.gcode").write_text(f"G28\nG1 X{10 + i} Y10 F3000\nG1 X{20 + i} Y10 E1\n")
+        (staging / f"pin{i}.yaml").write_text("printer: p2\npriority: 1\n")
+    (staging / "nowhere.gcode").write_text("G28\nG1 X5 Y5 F3000\n")
+    (staging / "nowhere.yaml").write_text("printer: mk3\n")
+    for path in sorted(staging.glob("*.yaml")) + sorted(staging.glob("*.gcode")):
+        os.rename(path, d.inbox / path.name)
+    (d.inbox / "p1" / "other.gcode").write_text("G28\nG1 X7 Y7 F3000\n")
+    (d.inbox / "p1" / "other.yaml").write_text("printer: p2\n")
+    d.wait_outcomes(8, 120)
+    assert d.stop() == 0
+    found = outcomes(tmp_path)
+    for i in range(6):
+        rec = record(found[f"done/pin{i}"])
+        assert rec["printer"] == "p2" and rec["print"]["state"] == "done"
+    nowhere = (found["failed/nowhere"] / "nowhere.error.txt").read_text()
+    assert nowhere == "nowhere.yaml: printer = 'mk3': no such printer (printers: p1, p2)\n"
+    other = (found["failed/other"] / "other.error.txt").read_text()
+    assert other == "other.yaml: printer = 'p2': the file is in the folder of printer 'p1'\n"
 
 
 def test_a_printer_that_ejects_its_parts_starts_the_next_job_itself(tmp_path, daemons):
