@@ -175,9 +175,16 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
                 jobs.append((f"job-{i:02d}.gcode", gcode_job(i).encode()))
         # one job per printer dropped into its folder, and two more on h1's
         pinned = dict(enumerate(printers)) | {6: "h1-a", 7: "h1-b"}
+        # and two dropped on h0 whose sidecars pin them to h2's printers
+        by_sidecar = {10: "h2-a", 11: "h2-b"}
 
         def enter(batch):
             for i, (name, data) in batch:
+                if i in by_sidecar:
+                    hosts[0].drop(name.replace(".gcode", ".yaml"),
+                                  f"printer: {by_sidecar[i]}\n".encode())
+                    hosts[0].drop(name, data)
+                    continue
                 if i in pinned:
                     hosts[int(pinned[i][1])].drop(name, data, pinned[i])
                     continue
@@ -247,6 +254,9 @@ def test_a_farm_prints_every_job_once_through_a_kill_and_a_database_restart(post
         assert printed == 1 or by_id[job_id][2] != "done", (by_id[job_id], seen)
     assert states["interrupted"] >= 1, states        # h1's print, cut off by the kill
     assert {r[3] for r in rows if r[2] == "done"} == set(printers)
+    for i, printer in by_sidecar.items():       # pinned by a sidecar on another host
+        row = next(r for r in rows if r[1] == f"job-{i:02d}.gcode")
+        assert row[2:4] == ("done", printer), row
 
     # -- from the printers' logs: no unique command twice, a done job's all ran -----
     logs = [p for h in hosts for p in h.kept] + list(tmp_path.glob("h*/**/*.printer.log"))
