@@ -1085,15 +1085,25 @@ class PrintHost:
                 return False
             pump()
             resends = 0
+            # a printer that answers nothing for stall_s may still run what it reads (its
+            # TX lost): the lines still waiting for room then go at once, best effort
+            stall_s = min(1.0, self.settings.response_timeout_s / 3.0)
+            stall_at = time.monotonic() + stall_s
             while awaited or to_send:
-                line = self._read_line(deadline)
+                line = self._read_line(min(deadline, stall_at) if to_send else deadline)
                 if line is None:
-                    if time.monotonic() >= deadline:
+                    now = time.monotonic()
+                    if now >= deadline:
                         return False
+                    if to_send and now >= stall_at:
+                        while to_send:
+                            write(to_send.popleft())
+                        self._job_since_stop = False
                     continue
                 reply = protocol.parse_reply(line)
                 self._note_temperatures(reply)
                 if reply.kind == protocol.OK:
+                    stall_at = time.monotonic() + stall_s
                     if awaited:
                         awaited.popleft()
                 elif reply.kind == protocol.RESEND and reply.line_number == base:
