@@ -522,10 +522,15 @@ class PrintHost:
         self._job_since_stop = False
         s = self.settings
         if first:
-            # the halt's words still owed to what was sent before it are passed over
-            self._write_or_fail(first)
-            self._await_ok(time.monotonic() + min(s.response_timeout_s, 2.0), on_start="return",
-                           halts=False)
+            # The halt's words still owed to what was sent before it are passed over.
+            # Bytes an earlier session left in flight can overrun the board's RX
+            # buffer and cut ``first`` short, so a command not answered is sent again
+            # (three times at most), after a newline that ends the cut line.
+            for attempt in range(3):
+                self._write_or_fail(first if attempt == 0 else "\n" + first)
+                if self._await_ok(time.monotonic() + min(s.response_timeout_s, 2.0),
+                                  on_start="return", halts=False) is not None:
+                    break
         deadline = time.monotonic() + s.connect_timeout_s
         m110 = protocol.format_line(0, "M110 N0")
         saw_start = False

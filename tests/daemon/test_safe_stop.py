@@ -526,6 +526,35 @@ def test_a_halted_virtual_printer_takes_only_its_restart_command(firmware, answe
         assert halt not in printer.accepted_log         # refused lines never run
 
 
+@pytest.mark.parametrize("firmware", ["prusa", "klipper"])
+def test_a_restart_cut_short_by_an_earlier_sessions_bytes_is_sent_again(firmware,
+                                                                        virtual_printer):
+    """A loaded CI machine showed it: the halted board had not read the last session's
+    lines, its RX buffer overran, and the restart lost its tail. The board's partial
+    line (here written by hand) swallows the first restart; the host sends it again
+    after a newline, and the board restarts."""
+    import serial
+
+    from daemon.link.dialects import dialect
+    from daemon.link.host import PrintHost
+    from daemon.link.settings import SerialSettings
+
+    restart = dialect(firmware).restart
+    settings = SerialSettings(baud=0, connect_timeout_s=1.0, response_timeout_s=0.5)
+    with virtual_printer(firmware=firmware, time_scale=0.0, reset_on_open=False) as printer:
+        with PrintHost(printer.path, settings) as host:
+            host.connect()
+            assert host.stream(["G28", "M112"]).halted
+        with serial.Serial(printer.path, timeout=0) as port:
+            port.write(restart[:len(restart) // 2].encode())    # a line cut short
+        with PrintHost(printer.path, settings) as host:
+            info = host.connect(first=restart)
+            assert info.dialect == firmware
+            assert host.stream(["G1 X5"]).state == "done"
+        assert f"- {restart}" in printer.accepted_log
+        assert printer.accepted_log[-2:] == ["N2 G1 X5", "N3 M105"]
+
+
 def test_the_safe_stop_between_jobs_is_numbered_as_the_printer_expects(virtual_printer):
     from daemon.link.host import PrintHost
     from daemon.link.settings import SerialSettings
