@@ -1049,7 +1049,8 @@ class PrintHost:
         base = 1 if renumber else self._next_number     # the job's next, or after it
         stop_lines = [line for line in (protocol.clean_command(raw) for raw in
                                         self.settings.safe_stop_gcode.splitlines()) if line]
-        lines = dict(enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base))
+        lines = {number: protocol.format_line(number, line) for number, line in
+                 enumerate(["M108", f"M110 N{base + 1}", *stop_lines], base)}
         last = base + len(lines) - 1
         deadline = time.monotonic() + self.settings.response_timeout_s
         self._next_number = last + 1
@@ -1068,11 +1069,11 @@ class PrintHost:
         to_send: deque[int] = deque()
 
         def write(number: int) -> None:
-            awaited.append(self._write(protocol.format_line(number, lines[number])))
+            awaited.append(self._write(lines[number]))
 
         def pump() -> None:
             while to_send:
-                size = len(protocol.format_line(to_send[0], lines[to_send[0]])) + 1
+                size = len(lines[to_send[0]]) + 1
                 if awaited and sum(awaited) + size > holds:
                     return
                 write(to_send.popleft())
