@@ -68,11 +68,30 @@ def polygons_of(geom: BaseGeometry | None, min_area_mm2: float = NOISE_AREA_MM2)
     MultiPolygon (nothing nested) is taken apart without :func:`polygon_parts`."""
     if geom is None or geom.is_empty:
         return []
-    kind = geom.geom_type
-    if kind == "Polygon":
-        return [geom] if geom.area > min_area_mm2 else []
-    parts = shapely.get_parts(geom) if kind == "MultiPolygon" else polygon_parts(geom)
-    return parts[shapely.area(parts) > min_area_mm2].tolist()
+    return polygon_array(geom, min_area_mm2).tolist()
+
+
+def polygon_array(geoms, min_area_mm2: float = 0.0) -> np.ndarray:
+    """:func:`polygons_of` as an object array, of one geometry or of each of an array of
+    them in turn (default: every polygon with any area), for the vectorised operations."""
+    if geoms is None:
+        return np.empty(0, dtype=object)
+    if isinstance(geoms, BaseGeometry):
+        if geoms.geom_type == "Polygon":
+            out = np.empty(1, dtype=object)
+            out[0] = geoms
+            return out if geoms.area > min_area_mm2 else out[:0]
+        parts = (shapely.get_parts(geoms) if geoms.geom_type == "MultiPolygon"
+                 else polygon_parts(geoms))
+    else:
+        parts = polygon_parts(np.asarray(geoms, dtype=object))
+    return parts[shapely.area(parts) > min_area_mm2]
+
+
+def multipolygon(polygons: np.ndarray) -> MultiPolygon:
+    """The non-empty ``polygons`` (an object array) as one MultiPolygon, as
+    ``MultiPolygon(list(polygons))`` makes it, without its per-polygon checks."""
+    return shapely.multipolygons(polygons) if len(polygons) else EMPTY
 
 
 def as_multipolygon(geom: BaseGeometry | None, min_area_mm2: float | None = 0.0) -> MultiPolygon:
@@ -170,16 +189,26 @@ def simplify_valid(geoms, tolerance_mm: float):
     ok = shapely.is_valid(quick) & (shapely.get_num_geometries(quick)
                                     == shapely.get_num_geometries(flat))
     if ok.any():
-        holes = [np.bincount(index, shapely.get_num_interior_rings(parts), minlength=len(flat))
-                 for parts, index in (shapely.get_parts(g, return_index=True)
-                                      for g in (quick, flat))]
-        ok &= holes[0] == holes[1]
+        which = np.flatnonzero(ok)
+        ok[which] = _holes(quick[which]) == _holes(flat[which])
     out = quick
     if not ok.all():
         slow = np.flatnonzero(~ok)
         kept = shapely.simplify(flat[slow], tolerance_mm, preserve_topology=True)
         out[slow] = np.where(shapely.is_valid(kept), kept, flat[slow])
     return out.reshape(arr.shape) if arr.ndim else out[0]
+
+
+def _holes(geoms: np.ndarray) -> np.ndarray:
+    """The interior rings of each geometry of ``geoms`` (those of its direct members for
+    a collection); a Polygon's counted without taking it apart."""
+    out = shapely.get_num_interior_rings(geoms)      # 0 where not a Polygon
+    other = np.flatnonzero(shapely.get_type_id(geoms) != _POLYGON)
+    if len(other):
+        parts, index = shapely.get_parts(geoms[other], return_index=True)
+        out[other] = np.bincount(index, shapely.get_num_interior_rings(parts),
+                                 minlength=len(other))
+    return out
 
 
 def simplified(region: BaseGeometry, tolerance_mm: float,

@@ -40,8 +40,8 @@ from shapely.geometry import MultiPolygon, Polygon
 from shapely.errors import GEOSException
 from shapely.geometry.base import BaseGeometry
 
-from gcode.geometry import (EMPTY as _EMPTY, as_multipolygon, geos_reason, simplified,
-                            simplify_valid, snap_regions)
+from gcode.geometry import (EMPTY as _EMPTY, as_multipolygon, geos_reason, multipolygon,
+                            polygon_array, simplified, simplify_valid, snap_regions)
 from gcode.settings import SupportSettings
 from gcode.tolerances import ON_BED_Z_MM, SLIVER_AREA_MM2, SUPPORT_GAP_MM
 from gcode.types import Bridge, SlicedModel, SupportLayer, SupportPlan
@@ -271,46 +271,42 @@ def _shadows(regions: list[BaseGeometry]) -> list[BaseGeometry]:
     return out
 
 
-def _polygons(geom: BaseGeometry) -> np.ndarray:
-    """The polygons of a geometry as an object array."""
-    return np.array(list(as_multipolygon(geom).geoms), dtype=object)
-
-
 def fill_holes(geom: BaseGeometry, max_area_mm2: float) -> MultiPolygon:
     """``geom``'s polygons with their holes smaller than ``max_area_mm2`` filled."""
-    out = []
-    for poly in as_multipolygon(geom).geoms:
+    polys = polygon_array(geom)
+    for i in np.flatnonzero(shapely.get_num_interior_rings(polys)):
+        poly = polys[i]
         keep = [ring for ring in poly.interiors if Polygon(ring).area >= max_area_mm2]
-        out.append(poly if len(keep) == len(poly.interiors) else Polygon(poly.exterior, keep))
-    return MultiPolygon(out) if out else _EMPTY
+        if len(keep) < len(poly.interiors):
+            polys[i] = Polygon(poly.exterior, keep)
+    return multipolygon(polys)
 
 
 def _merge(pieces: np.ndarray, new: BaseGeometry, radius_mm: float = 0.0) -> np.ndarray:
-    """Disjoint polygons ``pieces`` united with ``new``: only the pieces it touches, or
-    comes within ``2 * radius_mm`` of, are merged, closed by ``radius_mm`` (a round
-    :func:`closing`: the gaps between them filled, so they print as one island, and no
-    more: what it fills is carried down the column to the bed) and their small holes
-    filled."""
-    new = fill_holes(new, _HOLE_MM2)
+    """Disjoint polygons ``pieces`` united with ``new`` (its small holes filled, by
+    :func:`fill_holes`): only the pieces it touches, or comes within ``2 * radius_mm``
+    of, are merged, closed by ``radius_mm`` (a round :func:`closing`: the gaps between
+    them filled, so they print as one island, and no more: what it fills is carried down
+    the column to the bed) and their small holes filled."""
     if len(pieces) == 0:
         if radius_mm <= 0:
-            return _polygons(new)
-        return _polygons(simplify_valid(fill_holes(closing(new, radius_mm, "round"),
+            return polygon_array(new)
+        return polygon_array(simplify_valid(fill_holes(closing(new, radius_mm, "round"),
                                                    _HOLE_MM2), _COARSE_MM))
     shapely.prepare(new)
     hit = (shapely.dwithin(new, pieces, 2.0 * radius_mm) if radius_mm > 0
            else shapely.intersects(new, pieces))
     if not hit.any() and radius_mm <= 0:
-        return np.concatenate([pieces, _polygons(new)])
+        return np.concatenate([pieces, polygon_array(new)])
     merged = simplify_valid(fill_holes(closing(shapely.union_all([new, *pieces[hit]]),
                                                radius_mm, "round"), _HOLE_MM2), _COARSE_MM)
-    return np.concatenate([pieces[~hit], _polygons(merged)])
+    return np.concatenate([pieces[~hit], polygon_array(merged)])
 
 
 def _disjoint(pieces: np.ndarray) -> MultiPolygon:
     """The column's pieces as one MultiPolygon (no union: they are disjoint, but where
     simplified pieces overlap, on self-intersecting meshes, made valid)."""
-    area = MultiPolygon(list(pieces))
+    area = multipolygon(pieces)
     if not area.is_valid:
         area = as_multipolygon(shapely.make_valid(area, method="structure"))
     return area
@@ -325,7 +321,7 @@ def _subtract(pieces: np.ndarray, cut: BaseGeometry) -> np.ndarray:
     if not hit.any():
         return pieces
     rest = simplify_valid(shapely.difference(pieces[hit], cut), _COARSE_MM)
-    return np.concatenate([pieces[~hit], *[_polygons(g) for g in rest]])
+    return np.concatenate([pieces[~hit], polygon_array(rest)])
 
 
 def _absorb(into: MultiPolygon, rest: MultiPolygon, small_mm2: float,
@@ -333,7 +329,7 @@ def _absorb(into: MultiPolygon, rest: MultiPolygon, small_mm2: float,
     """(``into`` with the pieces of ``rest`` that touch it and are smaller than
     ``small_mm2`` or narrower than ``narrow_mm`` on average (twice the area over the
     perimeter), ``rest`` without them); the two are disjoint and stay so."""
-    parts = _polygons(rest)
+    parts = polygon_array(rest)
     if len(parts) == 0 or into.is_empty:
         return into, rest
     shapely.prepare(into)
@@ -343,7 +339,7 @@ def _absorb(into: MultiPolygon, rest: MultiPolygon, small_mm2: float,
     if not moved.any():
         return into, rest
     joined = as_multipolygon(shapely.union_all([into, *parts[moved]]), SLIVER_AREA_MM2)
-    return joined, MultiPolygon(list(parts[~moved]))
+    return joined, multipolygon(parts[~moved])
 
 
 def _grow_need(need: BaseGeometry, region: BaseGeometry, height_mm: float,
@@ -396,7 +392,7 @@ def _project(regions: list[BaseGeometry], need: list[BaseGeometry], z_bottom: np
     for j in range(n - 1, -1, -1):
         added = [grown[k] for k in starts.get(j, ())]
         if added:
-            new = shapely.union_all(added)
+            new = fill_holes(shapely.union_all(added), _HOLE_MM2)
             column = _merge(column, new, settings.closing_radius_mm)
             if closes:
                 raw = _merge(raw, new)
