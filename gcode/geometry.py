@@ -68,6 +68,8 @@ def polygons_of(geom: BaseGeometry | None, min_area_mm2: float = NOISE_AREA_MM2)
     MultiPolygon (nothing nested) is taken apart without :func:`polygon_parts`."""
     if geom is None or geom.is_empty:
         return []
+    if geom.geom_type == "Polygon":
+        return [geom] if geom.area > min_area_mm2 else []
     return polygon_array(geom, min_area_mm2).tolist()
 
 
