@@ -21,13 +21,15 @@ fandisk (0, 0, -1), rocker-arm (1, 0, 0), teapot (0, 0, 1)), for which the
 issue quotes PrusaSlicer's support volumes 39,723 / 0 / 6,515 / 1,453 mm^3.
 
     python benchmarks/bench_supports.py --stage-cpu [--models bunny] [--runs 3] [--tree DIR]
+                                        [--direction X,Y,Z] [--layer-height MM]
 
 ``--stage-cpu``: the support stage alone (``gcode.supports.plan_supports`` on one
 worker, the model upright at 0.2 mm as ``slicerd slice --no-optimize`` slices it,
-default profile): its least CPU seconds (``time.process_time``) of ``--runs`` in
-a fresh process, and the plan's body, interface and overhang areas summed over
-layers; with ``--tree DIR`` the same from another checkout, interleaved, each
-run with the load average.
+default profile; ``--direction`` and ``--layer-height`` slice it as ``slicerd slice
+--direction X,Y,Z --layer-height MM`` does instead, e.g. at the optimizer's choice):
+its least CPU seconds (``time.process_time``) of ``--runs`` in a fresh process, and
+the plan's body, interface and overhang areas summed over layers; with ``--tree DIR``
+the same from another checkout, interleaved, each run with the load average.
 """
 
 from __future__ import annotations
@@ -143,6 +145,12 @@ def bench(name: str, label: str, direction, out: Path, volume_only: bool = False
 
 STAGE_CPU = SLICED_PRELUDE + """
 from gcode.supports import plan_supports
+if sys.argv[3] != "z" or float(sys.argv[4]) != 0.2:     # --direction, --layer-height
+    d = (0.0, 0.0, 1.0) if sys.argv[3] == "z" else tuple(map(float, sys.argv[3].split(",")))
+    o = evaluate_fixed(mesh, d, float(sys.argv[4]), config.objective, config.printer)
+    placed = place_mesh(solid_for_slicing(mesh, config.slicer), o.direction, config.printer)
+    sliced = slice_mesh(placed, plan_for(placed, o.layer_height_mm, config.printer,
+                                         config.slicer), config.slicer)
 best = float("inf")
 for _ in range(int(sys.argv[2])):
     start = time.process_time()
@@ -154,15 +162,18 @@ print(f"{best:.3f} {body:.1f} {face:.1f} {plan.overhang_mm2:.1f}")
 """
 
 
-def stage_cpu(models: list[str], runs: int, tree: str | None) -> int:
+def stage_cpu(models: list[str], runs: int, tree: str | None, direction: str = "z",
+              layer_height_mm: float = 0.2) -> int:
     trees = [("this tree", str(REPO))] + ([("--tree", str(Path(tree).resolve()))] if tree else [])
-    print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
+    print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}; direction "
+          f"{direction}, {layer_height_mm:g} mm")
     for name in models:
         for _ in range(runs):
             for label, path in trees:
                 load = loadavg()
                 proc = subprocess.run([sys.executable, "-c", STAGE_CPU, str(MODELS / f"{name}.stl"),
-                                       "1"], capture_output=True, text=True, cwd=path,
+                                       "1", direction, str(layer_height_mm)],
+                                      capture_output=True, text=True, cwd=path,
                                       env=dict(os.environ, PYTHONPATH=path))
                 if proc.returncode != 0:
                     sys.exit(f"bench_supports: {label} failed:\n{proc.stderr[-2000:]}")
@@ -185,10 +196,15 @@ def main(argv=None) -> int:
                    help="the support stage's CPU seconds alone (one worker), --runs times")
     p.add_argument("--runs", type=int, default=3, help="--stage-cpu: rounds")
     p.add_argument("--tree", help="--stage-cpu: another checkout, interleaved")
+    p.add_argument("--direction", default="z",
+                   help="--stage-cpu: build direction X,Y,Z in model coordinates (default z: "
+                        "upright)")
+    p.add_argument("--layer-height", type=float, default=0.2,
+                   help="--stage-cpu: layer height in mm (default 0.2)")
     args = p.parse_args(argv)
     if args.stage_cpu:
         models = args.models.split(",") if args.models != p.get_default("models") else ["bunny"]
-        return stage_cpu(models, args.runs, args.tree)
+        return stage_cpu(models, args.runs, args.tree, args.direction, args.layer_height)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_supports-"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"load average at start: {Path('/proc/loadavg').read_text().strip()}")
