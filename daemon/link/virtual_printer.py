@@ -818,12 +818,15 @@ class VirtualPrinter:
         self._send_ok()
 
     def _kill(self, message: str | None = None) -> None:
-        """Halt: ``message`` (an ``Error:`` line's words) or the dialect's halt line."""
-        self._send("Error:" + message if message else self.dialect.halt)
+        """Halt: ``message`` (an ``Error:`` line's words) or the dialect's halt line.
+        The heaters go off and the board halts before the words go out (Marlin's
+        ``kill()`` disables the heaters first), so a host that has read them sees
+        :attr:`halted` and the targets at 0."""
         self._halted = True
         self._queue.clear()
         self._planner.clear()
         self._heaters.all_off()
+        self._send("Error:" + message if message else self.dialect.halt)
         raise _Abort
 
     def _wait_until(self, deadline: float, until=None, keepalive: bool = False) -> None:

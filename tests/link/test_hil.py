@@ -104,6 +104,29 @@ def test_run_time_faults_halt_reset_lost_oks_runaway_and_disconnect(virtual_prin
         assert printer.wait_closed(2.0)
 
 
+
+def test_a_halts_words_go_out_only_once_the_board_has_halted_with_its_heaters_off(
+        virtual_printer):
+    """A host that has read the halt's words sees the halt: a loaded CI machine read
+    ``kill() called!`` before the board's state said halted (the words went first)."""
+    printer = virtual_printer(time_scale=0)
+    seen = []
+    send = printer._send
+
+    def spy(text):
+        heaters = printer._heaters.by_name
+        seen.append((text, printer.halted, heaters["T"].target_c, heaters["B"].target_c))
+        send(text)
+
+    printer._send = spy
+    with closing(wire_to(printer)) as wire:
+        wire.send("M104 S200")
+        wire.send("M140 S60")
+        printer.wait_for("M140")
+        printer.halt("MAXTEMP triggered, system stopped! Heater_ID: 0")
+        wire.lines_until(lambda line: "kill()" in line)
+    assert ("Error:Printer halted. kill() called!", True, 0.0, 0.0) in seen
+
 def test_options_are_checked_by_name():
     with pytest.raises(ValueError, match=r"unknown option 'firmwar'.*firmware"):
         options(firmwar="prusa")
